@@ -1,0 +1,1 @@
+"""PhenoRig on-board agent."""

@@ -1,0 +1,1 @@
+"""PhenoRig host: recorder and reconstruction pipelines."""
