@@ -1,0 +1,338 @@
+"""Shared point-cloud helpers for the host pipelines (stereo, multi-view, RGB-D).
+
+Everything works on plain numpy arrays: ``points`` is an (N, 3) float array in metres, ``colors`` an
+(N, 3) uint8 RGB array (float colours in [0, 1] are accepted and converted), ``extra`` a dict of
+per-point float scalars (temperature in degC, confidence, ...).
+
+PLY files are written as ``binary_little_endian 1.0`` with one ``vertex`` element whose properties are
+``float x, y, z``, then ``uchar red, green, blue`` when colours are given, then one ``float <name>``
+per extra scalar, in dict order. ``read_ply`` reads those files back and also ASCII / big-endian PLY
+from other tools (any scalar property type; elements other than ``vertex`` are skipped when they
+come after it or are made of fixed-size scalar properties).
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from agent.errors import ReconstructionError, StorageError
+
+__all__ = [
+    "PlyCloud",
+    "DownsampledCloud",
+    "write_ply",
+    "read_ply",
+    "statistical_outlier_removal",
+    "voxel_downsample",
+    "fit_plane_ransac",
+    "rotation_between",
+    "euclidean_clusters",
+]
+
+_PLY_TYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
+    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
+    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+}
+_PROPERTY_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+
+
+class PlyCloud(NamedTuple):
+    points: np.ndarray  # (N, 3) float32
+    colors: np.ndarray | None  # (N, 3) uint8 or None
+    extra: dict[str, np.ndarray]  # other vertex properties, as stored
+
+
+class DownsampledCloud(NamedTuple):
+    points: np.ndarray
+    colors: np.ndarray | None
+    extra: dict[str, np.ndarray] | None
+
+
+def _as_points(points: np.ndarray) -> np.ndarray:
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+    return points
+
+
+def _as_colors(colors: np.ndarray, count: int) -> np.ndarray:
+    colors = np.asarray(colors)
+    if colors.shape != (count, 3):
+        raise ValueError(f"colors must have shape ({count}, 3), got {colors.shape}")
+    if colors.dtype == np.uint8:
+        return colors
+    if np.issubdtype(colors.dtype, np.floating):
+        # float colours are taken as [0, 1] (Open3D convention)
+        return np.clip(np.rint(colors * 255.0), 0, 255).astype(np.uint8)
+    return np.clip(colors, 0, 255).astype(np.uint8)
+
+
+def write_ply(
+    path: str | Path,
+    points: np.ndarray,
+    colors: np.ndarray | None = None,
+    extra: dict[str, np.ndarray] | None = None,
+) -> Path:
+    """Write a binary little-endian PLY point cloud; returns the path written."""
+    path = Path(path)
+    points = _as_points(points)
+    count = len(points)
+    fields: list[tuple[str, str]] = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    columns: dict[str, np.ndarray] = {"x": points[:, 0], "y": points[:, 1], "z": points[:, 2]}
+    if colors is not None:
+        rgb = _as_colors(colors, count)
+        for i, name in enumerate(("red", "green", "blue")):
+            fields.append((name, "u1"))
+            columns[name] = rgb[:, i]
+    for name, values in (extra or {}).items():
+        if not _PROPERTY_NAME.match(name) or name in columns:
+            raise ValueError(f"extra property name {name!r} is not a valid, unused PLY property name")
+        values = np.asarray(values).reshape(-1)
+        if len(values) != count:
+            raise ValueError(f"extra property {name!r} has {len(values)} values for {count} points")
+        fields.append((name, "<f4"))
+        columns[name] = values
+    record = np.empty(count, dtype=np.dtype(fields))
+    for name, values in columns.items():
+        record[name] = values
+    ply_type = {"<f4": "float", "u1": "uchar"}
+    header = ["ply", "format binary_little_endian 1.0", "comment written by phenorig host.cloud",
+              f"element vertex {count}"]
+    header += [f"property {ply_type[dtype]} {name}" for name, dtype in fields]
+    header.append("end_header")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as handle:
+        handle.write(("\n".join(header) + "\n").encode("ascii"))
+        handle.write(record.tobytes())
+    return path
+
+
+def _parse_header(handle) -> tuple[str, list[dict]]:
+    first = handle.readline()
+    if first.strip() != b"ply":
+        raise StorageError(f"{handle.name}: not a PLY file (no 'ply' magic)")
+    fmt = None
+    elements: list[dict] = []
+    while True:
+        line = handle.readline()
+        if not line:
+            raise StorageError(f"{handle.name}: PLY header has no end_header")
+        words = line.decode("ascii", errors="replace").split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        if words[0] == "end_header":
+            break
+        if words[0] == "format":
+            fmt = words[1]
+        elif words[0] == "element":
+            elements.append({"name": words[1], "count": int(words[2]), "props": []})
+        elif words[0] == "property":
+            if not elements:
+                raise StorageError(f"{handle.name}: PLY property before any element")
+            if words[1] == "list":
+                elements[-1]["props"].append(("list", words[4], words[2], words[3]))
+            else:
+                if words[1] not in _PLY_TYPES:
+                    raise StorageError(f"{handle.name}: unknown PLY type {words[1]!r}")
+                elements[-1]["props"].append(("scalar", words[2], words[1]))
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise StorageError(f"{handle.name}: unsupported PLY format {fmt!r}")
+    return fmt, elements
+
+
+def read_ply(path: str | Path) -> PlyCloud:
+    """Read the vertices of a PLY file: xyz as float32, rgb as uint8 (if present), other properties."""
+    path = Path(path)
+    with open(path, "rb") as handle:
+        fmt, elements = _parse_header(handle)
+        endian = ">" if fmt == "binary_big_endian" else "<"
+        vertex = None
+        for element in elements:
+            is_list = any(p[0] == "list" for p in element["props"])
+            if element["name"] == "vertex":
+                if is_list:
+                    raise StorageError(f"{path}: list properties in the vertex element are not supported")
+                dtype = np.dtype([(p[1], endian + _PLY_TYPES[p[2]]) for p in element["props"]])
+                if fmt == "ascii":
+                    rows = [handle.readline().split() for _ in range(element["count"])]
+                    table = np.array(rows, dtype=float).reshape(element["count"], len(dtype.names))
+                    vertex = np.empty(element["count"], dtype=dtype)
+                    for i, name in enumerate(dtype.names):
+                        vertex[name] = table[:, i]
+                else:
+                    raw = handle.read(dtype.itemsize * element["count"])
+                    if len(raw) != dtype.itemsize * element["count"]:
+                        raise StorageError(f"{path}: PLY vertex data is truncated")
+                    vertex = np.frombuffer(raw, dtype=dtype)
+                break
+            # skip an element stored before the vertices
+            if fmt == "ascii":
+                for _ in range(element["count"]):
+                    handle.readline()
+            elif is_list:
+                raise StorageError(f"{path}: cannot skip list element {element['name']!r} before vertices")
+            else:
+                size = sum(np.dtype(_PLY_TYPES[p[2]]).itemsize for p in element["props"])
+                handle.seek(size * element["count"], 1)
+    if vertex is None:
+        raise StorageError(f"{path}: PLY file has no vertex element")
+    names = vertex.dtype.names
+    if not {"x", "y", "z"} <= set(names):
+        raise StorageError(f"{path}: PLY vertices lack x/y/z")
+    points = np.stack([vertex["x"], vertex["y"], vertex["z"]], axis=1).astype(np.float32)
+    colors = None
+    if {"red", "green", "blue"} <= set(names):
+        colors = np.stack([vertex["red"], vertex["green"], vertex["blue"]], axis=1)
+        if colors.dtype != np.uint8:
+            colors = np.clip(colors, 0, 255).astype(np.uint8)
+    skip = {"x", "y", "z", "red", "green", "blue"}
+    extra = {name: np.array(vertex[name]) for name in names if name not in skip}
+    return PlyCloud(points, colors, extra)
+
+
+def statistical_outlier_removal(points: np.ndarray, k: int = 50, std_ratio: float = 0.5) -> np.ndarray:
+    """Boolean keep-mask: a point is kept when its mean distance to its k nearest neighbours is at most
+    the cloud's mean of that figure plus ``std_ratio`` standard deviations."""
+    points = _as_points(points)
+    if len(points) <= 1:
+        return np.ones(len(points), dtype=bool)
+    k = min(k, len(points) - 1)
+    distances, _ = cKDTree(points).query(points, k=k + 1, workers=-1)
+    mean_distance = distances[:, 1:].mean(axis=1)  # column 0 is the point itself
+    limit = mean_distance.mean() + std_ratio * mean_distance.std()
+    return mean_distance <= limit
+
+
+def voxel_downsample(
+    points: np.ndarray,
+    voxel_size: float,
+    colors: np.ndarray | None = None,
+    extra: dict[str, np.ndarray] | None = None,
+) -> DownsampledCloud:
+    """One point per occupied voxel: the mean of its points (and of their colours and extra scalars)."""
+    points = _as_points(points)
+    if voxel_size <= 0:
+        raise ValueError("voxel_size must be positive")
+    if len(points) == 0:
+        return DownsampledCloud(points.copy(), None if colors is None else np.zeros((0, 3), np.uint8),
+                                None if extra is None else {k: np.asarray(v)[:0] for k, v in extra.items()})
+    cells = np.floor((points - points.min(axis=0)) / voxel_size).astype(np.int64)
+    _, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+
+    def cell_mean(values: np.ndarray) -> np.ndarray:
+        values = np.asarray(values, dtype=np.float64)
+        flat = values.reshape(len(values), -1)
+        sums = np.zeros((len(counts), flat.shape[1]))
+        np.add.at(sums, inverse, flat)
+        means = sums / counts[:, None]
+        return means.reshape((len(counts),) + values.shape[1:])
+
+    out_points = cell_mean(points).astype(points.dtype if np.issubdtype(points.dtype, np.floating) else np.float64)
+    out_colors = None
+    if colors is not None:
+        rgb = _as_colors(colors, len(points))
+        out_colors = np.clip(np.rint(cell_mean(rgb)), 0, 255).astype(np.uint8)
+    out_extra = None
+    if extra is not None:
+        out_extra = {name: cell_mean(np.asarray(v).reshape(-1)).astype(np.float32) for name, v in extra.items()}
+    return DownsampledCloud(out_points, out_colors, out_extra)
+
+
+def _plane_from_points(points: np.ndarray) -> tuple[np.ndarray, float]:
+    centroid = points.mean(axis=0)
+    _, _, vt = np.linalg.svd(points - centroid, full_matrices=False)
+    normal = vt[-1]
+    return normal, -float(normal @ centroid)
+
+
+def fit_plane_ransac(
+    points: np.ndarray, threshold: float, iterations: int = 1000, seed: int = 0
+) -> tuple[np.ndarray, float, np.ndarray]:
+    """Plane ``normal . x + d = 0`` with the most points within ``threshold``; least-squares refit on the
+    inliers. Returns (unit normal, d, boolean inlier mask)."""
+    points = _as_points(points).astype(np.float64)
+    if len(points) < 3:
+        raise ReconstructionError(f"plane fit: need at least 3 points, got {len(points)}")
+    rng = np.random.default_rng(seed)
+    best_count, best_mask = -1, None
+    batch = 256
+    for start in range(0, iterations, batch):
+        n = min(batch, iterations - start)
+        picks = np.stack([rng.choice(len(points), 3, replace=False) for _ in range(n)])
+        a, b, c = points[picks[:, 0]], points[picks[:, 1]], points[picks[:, 2]]
+        normals = np.cross(b - a, c - a)
+        norms = np.linalg.norm(normals, axis=1)
+        good = norms > 1e-12  # skip degenerate (collinear) samples
+        if not good.any():
+            continue
+        normals = normals[good] / norms[good, None]
+        offsets = -np.einsum("ij,ij->i", normals, a[good])
+        # score hypotheses in chunks to bound memory on large clouds
+        for i in range(len(normals)):
+            mask = np.abs(points @ normals[i] + offsets[i]) <= threshold
+            count = int(mask.sum())
+            if count > best_count:
+                best_count, best_mask = count, mask
+    if best_mask is None or best_count < 3:
+        raise ReconstructionError("plane fit: no plane hypothesis found (points collinear?)")
+    normal, d = _plane_from_points(points[best_mask])
+    inliers = np.abs(points @ normal + d) <= threshold
+    if inliers.sum() >= 3:
+        normal, d = _plane_from_points(points[inliers])
+        inliers = np.abs(points @ normal + d) <= threshold
+    return normal, d, inliers
+
+
+def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """3x3 rotation taking the direction of ``a`` onto the direction of ``b`` (Rodrigues' formula)."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    na, nb = np.linalg.norm(a), np.linalg.norm(b)
+    if na == 0 or nb == 0:
+        raise ValueError("rotation_between needs non-zero vectors")
+    a, b = a / na, b / nb
+    axis = np.cross(a, b)
+    sin_angle = np.linalg.norm(axis)
+    cos_angle = float(np.clip(a @ b, -1.0, 1.0))
+    if sin_angle < 1e-12:
+        if cos_angle > 0:
+            return np.eye(3)
+        # opposite vectors: turn by pi about any axis orthogonal to a
+        helper = np.eye(3)[np.argmin(np.abs(a))]
+        axis = np.cross(a, helper)
+        axis /= np.linalg.norm(axis)
+        return 2.0 * np.outer(axis, axis) - np.eye(3)
+    axis /= sin_angle
+    skew = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + sin_angle * skew + (1.0 - cos_angle) * skew @ skew
+
+
+def euclidean_clusters(points: np.ndarray, radius: float, min_size: int = 1) -> np.ndarray:
+    """Label each point by its connected component, two points being linked when closer than
+    ``radius``. Labels run 0, 1, ... from the largest cluster down; clusters smaller than
+    ``min_size`` get -1."""
+    points = _as_points(points)
+    count = len(points)
+    labels = np.full(count, -1, dtype=np.int64)
+    if count == 0:
+        return labels
+    pairs = cKDTree(points).query_pairs(radius, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(count, count))
+    _, components = connected_components(graph, directed=False)
+    sizes = np.bincount(components)
+    order = np.argsort(-sizes, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    labels = rank[components]
+    labels[sizes[components] < min_size] = -1
+    return labels
