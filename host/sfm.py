@@ -1,0 +1,596 @@
+"""Structure from motion for turntable and ring captures, on CPU, with pycolmap 4.2.
+
+The pipeline is COLMAP's (SIFT extraction with masks, exhaustive or ring matching, incremental
+mapping), tuned for object captures where the intrinsics are known:
+
+- the intrinsics are written into the database as a PINHOLE camera and kept fixed (on a turntable
+  self-calibration is poorly constrained: focal length trades against distance to the object);
+- features use affine-shape estimation (better matches across the wide baselines of a sparse ring);
+- after mapping a final bundle adjustment with a Cauchy loss down-weights the few bad tracks that
+  incremental mapping keeps; on the Middlebury temple ring this halves the camera-centre error;
+- when the camera centres are known (turntable angles + the camera's pose at angle 0), the model is
+  similarity-aligned to them, which puts it in metres and in the turntable frame, and the residual of
+  that fit is a check on the whole reconstruction.
+
+Import order matters: cv2 is imported before pycolmap (pycolmap first breaks later zlib compression).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import tempfile
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2  # noqa: F401  (must be imported before pycolmap, see module docstring)
+import numpy as np
+import pycolmap
+import structlog
+from tqdm import tqdm
+
+from agent.errors import ReconstructionError
+
+__all__ = [
+    "Intrinsics",
+    "SfmOptions",
+    "Similarity",
+    "SfmResult",
+    "run_sfm",
+    "similarity_fit",
+    "turntable_cam_from_table",
+    "camera_centre",
+    "load_middlebury_cameras",
+    "centre_errors",
+    "ring_pairs",
+    "main_sfm",
+]
+
+log = structlog.get_logger()
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics in pixels (images are assumed undistorted)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    @property
+    def matrix(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @classmethod
+    def from_dict(cls, values: Mapping) -> Intrinsics:
+        return cls(float(values["fx"]), float(values["fy"]), float(values["cx"]), float(values["cy"]),
+                   int(values["width"]), int(values["height"]))
+
+    def scaled(self, factor: float) -> Intrinsics:
+        """The intrinsics of the same camera with images resized by ``factor``."""
+        return Intrinsics(self.fx * factor, self.fy * factor, (self.cx + 0.5) * factor - 0.5,
+                          (self.cy + 0.5) * factor - 0.5, round(self.width * factor),
+                          round(self.height * factor))
+
+
+@dataclass
+class SfmOptions:
+    """Knobs of the SfM stage; the defaults suit 16-64 views of one object."""
+
+    matching: str = "auto"  # "exhaustive", "ring" (pairs up to ring_neighbours apart, wrapping) or "auto"
+    ring_neighbours: int = 4
+    exhaustive_up_to: int = 30  # "auto" matches exhaustively up to this many images, else as a ring
+    max_num_features: int = 8192
+    max_image_size: int = -1
+    estimate_affine_shape: bool = True
+    refine_intrinsics: bool = False
+    robust_final_ba: bool = True
+    num_threads: int = -1
+    seed: int = 0
+    # quality gates
+    min_registered_fraction: float = 0.75  # below this the reconstruction is refused
+    max_mean_reprojection_px: float = 1.0  # above this the model is flagged
+    max_prior_residual_fraction: float = 0.01  # rms centre residual / camera distance; above: refused
+    min_features_per_image: int = 150  # images with fewer are flagged (blur, empty mask)
+
+
+@dataclass
+class Similarity:
+    """``target = scale * rotation @ source + translation``, with the fit's per-point residuals."""
+
+    scale: float
+    rotation: np.ndarray
+    translation: np.ndarray
+    residuals: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        return self.scale * np.asarray(points) @ self.rotation.T + self.translation
+
+    @property
+    def rms(self) -> float:
+        return float(np.sqrt(np.mean(self.residuals**2))) if len(self.residuals) else 0.0
+
+    def as_sim3d(self) -> pycolmap.Sim3d:
+        return pycolmap.Sim3d(np.hstack([self.scale * self.rotation, self.translation[:, None]]))
+
+
+@dataclass
+class SfmResult:
+    """A registered model. Poses are ``cam_from_world`` 4x4 matrices (world = turntable frame in metres
+    when pose priors were given, else COLMAP's arbitrary frame)."""
+
+    reconstruction: pycolmap.Reconstruction
+    intrinsics: Intrinsics
+    image_names: list[str]
+    cam_from_world: dict[str, np.ndarray]
+    points: np.ndarray
+    colors: np.ndarray
+    mean_reprojection_px: float
+    mean_track_length: float
+    features_per_image: dict[str, int]
+    alignment: Similarity | None
+    quality: list[str]
+    stage_seconds: dict[str, float]
+
+    @property
+    def registered_names(self) -> list[str]:
+        return [name for name in self.image_names if name in self.cam_from_world]
+
+    def summary(self) -> dict:
+        out = {
+            "images": len(self.image_names),
+            "registered": len(self.cam_from_world),
+            "unregistered": [n for n in self.image_names if n not in self.cam_from_world],
+            "points": int(len(self.points)),
+            "mean_reprojection_px": round(self.mean_reprojection_px, 4),
+            "mean_track_length": round(self.mean_track_length, 3),
+            "quality": list(self.quality),
+            "stage_seconds": {k: round(v, 3) for k, v in self.stage_seconds.items()},
+        }
+        if self.alignment is not None:
+            out["prior_alignment"] = {
+                "scale": self.alignment.scale,
+                "rms_centre_residual_m": self.alignment.rms,
+                "max_centre_residual_m": float(self.alignment.residuals.max()),
+            }
+        return out
+
+
+def camera_centre(cam_from_world: np.ndarray) -> np.ndarray:
+    """Camera centre in world coordinates: -R^T t."""
+    rotation, translation = cam_from_world[:3, :3], cam_from_world[:3, 3]
+    return -rotation.T @ translation
+
+
+def similarity_fit(source: np.ndarray, target: np.ndarray) -> Similarity:
+    """Least-squares similarity taking ``source`` points onto ``target`` (Umeyama's closed form)."""
+    source = np.asarray(source, dtype=np.float64)
+    target = np.asarray(target, dtype=np.float64)
+    if source.shape != target.shape or len(source) < 3:
+        raise ReconstructionError(f"alignment: need >= 3 matching points, got {source.shape} / {target.shape}")
+    mean_s, mean_t = source.mean(axis=0), target.mean(axis=0)
+    ds, dt = source - mean_s, target - mean_t
+    covariance = dt.T @ ds / len(source)
+    u, singular, vt = np.linalg.svd(covariance)
+    sign = np.eye(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        sign[2, 2] = -1.0
+    rotation = u @ sign @ vt
+    variance = (ds**2).sum() / len(source)
+    if variance <= 0:
+        raise ReconstructionError("alignment: source camera centres coincide")
+    scale = float(np.trace(np.diag(singular) @ sign) / variance)
+    translation = mean_t - scale * rotation @ mean_s
+    fit = Similarity(scale, rotation, translation)
+    fit.residuals = np.linalg.norm(fit.apply(source) - target, axis=1)
+    return fit
+
+
+def turntable_cam_from_table(cam_from_world_at_zero: np.ndarray, angle_deg: float,
+                             axis: Sequence[float] = (0.0, 0.0, 1.0)) -> np.ndarray:
+    """Pose of the fixed camera relative to the turntable after the table turned by ``angle_deg``.
+
+    A point fixed to the table at ``X`` (table frame = world frame at angle 0) sits at ``R_axis(a) X``
+    in the world after a turn by ``a`` (right-handed about ``axis``), so the camera sees it through
+    ``cam_from_world_at_zero @ R_axis(a)``.
+    """
+    axis = np.asarray(axis, dtype=np.float64)
+    axis = axis / np.linalg.norm(axis)
+    turn = np.eye(4)
+    turn[:3, :3] = cv2.Rodrigues(axis * math.radians(angle_deg))[0]
+    return np.asarray(cam_from_world_at_zero, dtype=np.float64) @ turn
+
+
+def load_middlebury_cameras(par_file: Path) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Read a Middlebury ``*_par.txt``: returns ({name: K}, {name: cam_from_world 4x4})."""
+    lines = Path(par_file).read_text().split("\n")
+    calibrations, poses = {}, {}
+    for line in lines[1:]:  # first line is the image count
+        fields = line.split()
+        if len(fields) != 22:
+            continue
+        values = np.array([float(v) for v in fields[1:]])
+        pose = np.eye(4)
+        pose[:3, :3] = values[9:18].reshape(3, 3)
+        pose[:3, 3] = values[18:21]
+        calibrations[fields[0]] = values[:9].reshape(3, 3)
+        poses[fields[0]] = pose
+    if not poses:
+        raise ReconstructionError(f"cameras: no camera lines in {par_file}")
+    return calibrations, poses
+
+
+def centre_errors(result: SfmResult, truth_cam_from_world: Mapping[str, np.ndarray]) -> dict:
+    """Camera-centre error of a model against ground-truth poses after a similarity alignment
+    (so that the model's frame and scale do not matter)."""
+    names = [n for n in result.registered_names if n in truth_cam_from_world]
+    estimated = np.array([camera_centre(result.cam_from_world[n]) for n in names])
+    truth = np.array([camera_centre(truth_cam_from_world[n]) for n in names])
+    fit = similarity_fit(estimated, truth)
+    distance = float(np.linalg.norm(truth - truth.mean(axis=0), axis=1).mean())
+    return {
+        "compared": len(names),
+        "mean_m": float(fit.residuals.mean()),
+        "median_m": float(np.median(fit.residuals)),
+        "max_m": float(fit.residuals.max()),
+        "per_image_m": dict(zip(names, fit.residuals.tolist(), strict=True)),
+        "ring_radius_m": distance,
+    }
+
+
+def ring_pairs(names: Sequence[str], neighbours: int) -> list[tuple[str, str]]:
+    """Pairs of views up to ``neighbours`` steps apart around a closed ring (names in angle order)."""
+    count = len(names)
+    pairs = set()
+    for i in range(count):
+        for step in range(1, min(neighbours, count // 2) + 1):
+            j = (i + step) % count
+            pairs.add((min(i, j), max(i, j)))
+    return [(names[i], names[j]) for i, j in sorted(pairs)]
+
+
+def _pycolmap_device() -> pycolmap.Device:
+    return pycolmap.Device.cpu
+
+
+def _write_masks(masks: Mapping[str, np.ndarray], mask_dir: Path) -> None:
+    # COLMAP reads <mask_path>/<image name>.png; zero pixels get no features
+    for name, mask in masks.items():
+        target = mask_dir / f"{name}.png"
+        target.parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(target), (np.asarray(mask) > 0).astype(np.uint8) * 255):
+            raise ReconstructionError(f"features: could not write mask {target}")
+
+
+def _extract(database: Path, image_dir: Path, names: list[str], intrinsics: Intrinsics,
+             mask_dir: Path | None, options: SfmOptions) -> None:
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "PINHOLE"
+    reader.camera_params = f"{intrinsics.fx},{intrinsics.fy},{intrinsics.cx},{intrinsics.cy}"
+    if mask_dir is not None:
+        reader.mask_path = str(mask_dir)
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = options.num_threads
+    extraction.max_image_size = options.max_image_size
+    extraction.sift.max_num_features = options.max_num_features
+    extraction.sift.estimate_affine_shape = options.estimate_affine_shape
+    pycolmap.extract_features(database, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=reader, extraction_options=extraction, device=_pycolmap_device())
+
+
+def _match(database: Path, names: list[str], work_dir: Path, options: SfmOptions) -> str:
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = options.num_threads
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = options.seed
+    mode = options.matching
+    if mode == "auto":
+        mode = "exhaustive" if len(names) <= options.exhaustive_up_to else "ring"
+    if mode == "exhaustive":
+        pycolmap.match_exhaustive(database, matching_options=matching, verification_options=verification,
+                                  device=_pycolmap_device())
+    elif mode == "ring":
+        pairs_file = work_dir / "pairs.txt"
+        pairs_file.write_text("".join(f"{a} {b}\n" for a, b in ring_pairs(names, options.ring_neighbours)))
+        pairing = pycolmap.ImportedPairingOptions()
+        pairing.match_list_path = str(pairs_file)
+        pycolmap.match_image_pairs(database, matching_options=matching, pairing_options=pairing,
+                                   verification_options=verification, device=_pycolmap_device())
+    else:
+        raise ValueError(f"unknown matching mode {options.matching!r}")
+    return mode
+
+
+def _map(database: Path, image_dir: Path, work_dir: Path, options: SfmOptions) -> pycolmap.Reconstruction | None:
+    pipeline = pycolmap.IncrementalPipelineOptions()
+    pipeline.random_seed = options.seed
+    pipeline.num_threads = options.num_threads
+    pipeline.ba_refine_focal_length = options.refine_intrinsics
+    pipeline.ba_refine_principal_point = False
+    pipeline.ba_refine_extra_params = False
+    pipeline.mapper.abs_pose_refine_focal_length = False
+    pipeline.mapper.abs_pose_refine_extra_params = False
+    # object captures have few hundred features per view: accept smaller initial pairs and registrations
+    pipeline.mapper.abs_pose_min_num_inliers = 15
+    pipeline.mapper.init_min_num_inliers = 50
+    pipeline.mapper.init_min_tri_angle = 8.0
+    pipeline.min_model_size = 3
+    pipeline.triangulation.ignore_two_view_tracks = False
+    pipeline.extract_colors = True
+    models_dir = work_dir / "models"
+    models_dir.mkdir(exist_ok=True)
+    models = pycolmap.incremental_mapping(database, image_dir, models_dir, pipeline)
+    if not models:
+        return None
+    return max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+
+
+def _robust_bundle_adjust(reconstruction: pycolmap.Reconstruction, options: SfmOptions) -> None:
+    adjustment = pycolmap.BundleAdjustmentOptions()
+    adjustment.refine_focal_length = options.refine_intrinsics
+    adjustment.refine_principal_point = False
+    adjustment.refine_extra_params = False
+    adjustment.print_summary = False
+    adjustment.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    adjustment.ceres.loss_function_scale = 1.0
+    pycolmap.bundle_adjustment(reconstruction, adjustment)
+
+
+def _features_per_image(database: Path) -> dict[str, int]:
+    with pycolmap.Database.open(database) as db:
+        return {image.name: db.num_keypoints_for_image(image.image_id) for image in db.read_all_images()}
+
+
+def run_sfm(
+    image_dir: Path,
+    image_names: Sequence[str],
+    intrinsics: Intrinsics,
+    *,
+    masks: Mapping[str, np.ndarray] | None = None,
+    prior_centres: Mapping[str, np.ndarray] | None = None,
+    options: SfmOptions | None = None,
+    work_dir: Path | None = None,
+) -> SfmResult:
+    """Reconstruct cameras and sparse points from ``image_names`` (files in ``image_dir``).
+
+    ``image_names`` should be in capture (angle) order when ring matching is used. ``masks`` maps an
+    image name to a boolean/uint8 mask (non-zero = object). ``prior_centres`` maps names to the camera
+    centres expected in the target frame (e.g. from turntable angles); the model is then aligned to them.
+
+    Raises ``ReconstructionError`` (naming the stage) when the model cannot be trusted; softer problems
+    are listed in ``result.quality``.
+    """
+    options = options or SfmOptions()
+    names = list(image_names)
+    if len(names) < 3:
+        raise ReconstructionError(f"sfm/input: need at least 3 images, got {len(names)}")
+    missing = [n for n in names if not (Path(image_dir) / n).is_file()]
+    if missing:
+        raise ReconstructionError(f"sfm/input: images not found in {image_dir}: {missing[:5]}")
+    owns_work_dir = work_dir is None
+    work_dir = Path(tempfile.mkdtemp(prefix="phenorig-sfm-")) if work_dir is None else Path(work_dir)
+    work_dir.mkdir(parents=True, exist_ok=True)
+    database = work_dir / "database.db"
+    if database.exists():
+        database.unlink()
+    times: dict[str, float] = {}
+    quality: list[str] = []
+    bound = log.bind(stage="sfm", images=len(names))
+    try:
+        with tqdm(total=4, desc="sfm", unit="stage", leave=False) as progress:
+            start = time.perf_counter()
+            mask_dir = None
+            if masks:
+                mask_dir = work_dir / "masks"
+                _write_masks(masks, mask_dir)
+            progress.set_postfix_str("features")
+            _extract(database, Path(image_dir), names, intrinsics, mask_dir, options)
+            features = _features_per_image(database)
+            times["features"] = time.perf_counter() - start
+            progress.update()
+            weak = sorted(n for n in names if features.get(n, 0) < options.min_features_per_image)
+            if weak:
+                quality.append(f"features: {len(weak)} image(s) with < {options.min_features_per_image} "
+                               f"features (blur or empty mask?): {weak[:6]}")
+            if len(weak) > len(names) * (1.0 - options.min_registered_fraction):
+                raise ReconstructionError(
+                    f"sfm/features: {len(weak)} of {len(names)} images have fewer than "
+                    f"{options.min_features_per_image} SIFT features (blurred, dark or masked out)")
+
+            start = time.perf_counter()
+            progress.set_postfix_str("matching")
+            mode = _match(database, names, work_dir, options)
+            times["matching"] = time.perf_counter() - start
+            progress.update()
+
+            start = time.perf_counter()
+            progress.set_postfix_str("mapping")
+            model = _map(database, Path(image_dir), work_dir, options)
+            if model is None:
+                raise ReconstructionError("sfm/mapping: no initial pair found; no model was built "
+                                          "(too few matches between views?)")
+            if options.robust_final_ba:
+                _robust_bundle_adjust(model, options)
+            times["mapping"] = time.perf_counter() - start
+            progress.update()
+
+            registered = {model.images[i].name: i for i in model.reg_image_ids()}
+            fraction = len(registered) / len(names)
+            bound.info("sfm model", matching=mode, registered=len(registered), points=model.num_points3D(),
+                       reprojection_px=round(model.compute_mean_reprojection_error(), 3))
+            if fraction < options.min_registered_fraction:
+                raise ReconstructionError(
+                    f"sfm/mapping: only {len(registered)} of {len(names)} images registered "
+                    f"(need {options.min_registered_fraction:.0%})")
+            if len(registered) < len(names):
+                quality.append(f"mapping: {len(names) - len(registered)} image(s) not registered: "
+                               f"{[n for n in names if n not in registered][:6]}")
+            reprojection = model.compute_mean_reprojection_error()
+            if reprojection > options.max_mean_reprojection_px:
+                quality.append(f"mapping: mean reprojection error {reprojection:.2f} px > "
+                               f"{options.max_mean_reprojection_px} px (wrong intrinsics?)")
+
+            start = time.perf_counter()
+            progress.set_postfix_str("alignment")
+            alignment = None
+            if prior_centres:
+                alignment = _align_to_priors(model, registered, prior_centres, options)
+            times["alignment"] = time.perf_counter() - start
+            progress.update()
+        return _result(model, intrinsics, names, features, alignment, quality, times)
+    finally:
+        if owns_work_dir:
+            shutil.rmtree(work_dir, ignore_errors=True)
+
+
+def _align_to_priors(model: pycolmap.Reconstruction, registered: Mapping[str, int],
+                     prior_centres: Mapping[str, np.ndarray], options: SfmOptions) -> Similarity:
+    names = [n for n in registered if n in prior_centres]
+    if len(names) < 3:
+        raise ReconstructionError(f"sfm/alignment: only {len(names)} registered images have pose priors")
+    estimated = np.array([model.images[registered[n]].projection_center() for n in names])
+    expected = np.array([np.asarray(prior_centres[n], dtype=np.float64) for n in names])
+    fit = similarity_fit(estimated, expected)
+    distance = float(np.linalg.norm(expected - expected.mean(axis=0), axis=1).mean())
+    if distance <= 0:
+        raise ReconstructionError("sfm/alignment: the prior camera centres coincide")
+    log.info("sfm prior alignment", scale=round(fit.scale, 5), rms_mm=round(fit.rms * 1e3, 3),
+             max_mm=round(float(fit.residuals.max()) * 1e3, 3))
+    if fit.rms > options.max_prior_residual_fraction * distance:
+        raise ReconstructionError(
+            f"sfm/alignment: reconstructed cameras do not fit the turntable pose priors (rms "
+            f"{fit.rms * 1e3:.1f} mm = {fit.rms / distance:.1%} of the {distance * 1e3:.0f} mm ring radius; "
+            f"wrong intrinsics, wrong angles or a broken model)")
+    model.transform(fit.as_sim3d())
+    return fit
+
+
+def _result(model: pycolmap.Reconstruction, intrinsics: Intrinsics, names: list[str],
+            features: dict[str, int], alignment: Similarity | None, quality: list[str],
+            times: dict[str, float]) -> SfmResult:
+    poses = {}
+    for image_id in model.reg_image_ids():
+        image = model.images[image_id]
+        pose = np.eye(4)
+        pose[:3, :] = image.cam_from_world().matrix()
+        poses[image.name] = pose
+    ids = list(model.points3D.keys())
+    points = np.array([model.points3D[i].xyz for i in ids], dtype=np.float64).reshape(-1, 3)
+    colors = np.array([model.points3D[i].color for i in ids], dtype=np.uint8).reshape(-1, 3)
+    return SfmResult(
+        reconstruction=model, intrinsics=intrinsics, image_names=names, cam_from_world=poses,
+        points=points, colors=colors, mean_reprojection_px=float(model.compute_mean_reprojection_error()),
+        mean_track_length=float(model.compute_mean_track_length()), features_per_image=features,
+        alignment=alignment, quality=quality, stage_seconds=times)
+
+
+def save_sfm_products(result: SfmResult, out_dir: Path, stem: str = "sparse") -> dict[str, Path]:
+    """Write the sparse cloud (PLY), camera poses (JSON), COLMAP model and a PNG of cameras + points."""
+    from host.cloud import write_ply
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    products = {"cloud": write_ply(out_dir / f"{stem}.ply", result.points, result.colors)}
+    cameras = {
+        "intrinsics": asdict(result.intrinsics),
+        "cam_from_world": {n: p.tolist() for n, p in result.cam_from_world.items()},
+        "summary": result.summary(),
+    }
+    products["cameras"] = out_dir / f"{stem}_cameras.json"
+    products["cameras"].write_text(json.dumps(cameras, indent=1))
+    model_dir = out_dir / f"{stem}_colmap"
+    model_dir.mkdir(exist_ok=True)
+    result.reconstruction.write_text(str(model_dir))
+    products["model"] = model_dir
+    products["picture"] = plot_sfm(result, out_dir / f"{stem}.png")
+    return products
+
+
+def plot_sfm(result: SfmResult, path: Path) -> Path:
+    """Top and side views of the sparse points and the camera centres."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    centres = np.array([camera_centre(p) for p in result.cam_from_world.values()])
+    fig, axes = plt.subplots(1, 2, figsize=(10, 5))
+    for ax, (i, j), title in zip(axes, [(0, 1), (0, 2)], ["top (x-y)", "side (x-z)"], strict=True):
+        if len(result.points):
+            ax.scatter(result.points[:, i], result.points[:, j], s=0.5, c=result.colors / 255.0)
+        ax.scatter(centres[:, i], centres[:, j], s=12, c="red", marker="^", label="cameras")
+        ax.set_title(title)
+        ax.set_aspect("equal", adjustable="datalim")
+    axes[0].legend(loc="upper right")
+    fig.suptitle(f"SfM: {len(result.cam_from_world)}/{len(result.image_names)} views, "
+                 f"{len(result.points)} points, {result.mean_reprojection_px:.2f} px")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return Path(path)
+
+
+def _parse_intrinsics(text: str, image_path: Path) -> Intrinsics:
+    values = [float(v) for v in text.split(",")]
+    if len(values) != 4:
+        raise SystemExit("--intrinsics wants fx,fy,cx,cy")
+    height, width = cv2.imread(str(image_path), cv2.IMREAD_UNCHANGED).shape[:2]
+    return Intrinsics(*values, width=width, height=height)
+
+
+def main_sfm(argv: list[str]) -> int:
+    """``python -m host sfm IMAGES_DIR``: reconstruct a folder of images; prints a JSON summary."""
+    parser = argparse.ArgumentParser(prog="python -m host sfm", description=main_sfm.__doc__)
+    parser.add_argument("images_dir", type=Path)
+    parser.add_argument("--out", type=Path, help="products folder (default IMAGES_DIR/sfm)")
+    parser.add_argument("--intrinsics", help="fx,fy,cx,cy in pixels (kept fixed)")
+    parser.add_argument("--middlebury-par", type=Path,
+                        help="Middlebury *_par.txt: take K from it and report camera-centre errors")
+    parser.add_argument("--masks-dir", type=Path, help="folder of <image name>.png masks (non-zero = object)")
+    parser.add_argument("--matching", choices=["auto", "exhaustive", "ring"], default="auto")
+    parser.add_argument("--pattern", default="*.png", help="image file pattern (default *.png)")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+
+    names = sorted(p.name for p in args.images_dir.glob(args.pattern))
+    if not names:
+        parser.error(f"no images matching {args.pattern} in {args.images_dir}")
+    truth = None
+    if args.middlebury_par:
+        calibrations, truth = load_middlebury_cameras(args.middlebury_par)
+        names = [n for n in names if n in truth]
+        k = calibrations[names[0]]
+        height, width = cv2.imread(str(args.images_dir / names[0])).shape[:2]
+        intrinsics = Intrinsics(k[0, 0], k[1, 1], k[0, 2], k[1, 2], width, height)
+    elif args.intrinsics:
+        intrinsics = _parse_intrinsics(args.intrinsics, args.images_dir / names[0])
+    else:
+        parser.error("give --intrinsics fx,fy,cx,cy or --middlebury-par FILE (intrinsics are kept fixed)")
+    masks = None
+    if args.masks_dir:
+        masks = {}
+        for name in names:
+            mask = cv2.imread(str(args.masks_dir / f"{name}.png"), cv2.IMREAD_GRAYSCALE)
+            if mask is not None:
+                masks[name] = mask
+    try:
+        result = run_sfm(args.images_dir, names, intrinsics, masks=masks,
+                         options=SfmOptions(matching=args.matching, seed=args.seed))
+    except ReconstructionError as error:
+        print(json.dumps({"error": str(error)}))
+        return 2
+    summary = result.summary()
+    if truth is not None:
+        errors = centre_errors(result, truth)
+        summary["centre_error_vs_truth"] = {k: v for k, v in errors.items() if k != "per_image_m"}
+    out_dir = args.out or (args.images_dir / "sfm")
+    summary["products"] = {k: str(v) for k, v in save_sfm_products(result, out_dir).items()}
+    print(json.dumps(summary, indent=1))
+    return 0
