@@ -1,0 +1,90 @@
+"""Frame payload encodings on the bus and in the spool (see docs/protocol.md).
+
+- ``image/png``: lossless PNG; colour images are RGB in metadata terms (PNG stores them as RGB too),
+  depth is 16-bit PNG in millimetres.
+- ``application/octet-stream;phenorig-raw``: the array's bytes, C order, little endian, with ``dtype``
+  and ``shape`` in the metadata (fastest; used for float32 thermal frames always).
+- ``image/jpeg``: previews only (lossy).
+"""
+
+from __future__ import annotations
+
+import zlib
+
+import cv2
+import numpy as np
+
+from agent.errors import StorageError
+
+PNG = "image/png"
+RAW = "application/octet-stream;phenorig-raw"
+JPEG = "image/jpeg"
+
+
+def choose_encoding(image: np.ndarray, preferred: str) -> str:
+    """PNG holds uint8/uint16 only; anything else (float32 thermal) travels raw."""
+    if preferred == "png" and image.dtype in (np.uint8, np.uint16):
+        return PNG
+    return RAW
+
+
+def encode(image: np.ndarray, encoding: str, png_compression: int = 1) -> bytes:
+    if encoding == PNG:
+        img = image
+        if img.ndim == 3 and img.shape[2] == 3:
+            img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)  # cv2 writes BGR input as RGB PNG
+        ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, png_compression])
+        if not ok:
+            raise StorageError(f"PNG encoding failed for an array of {image.dtype} {image.shape}")
+        return buf.tobytes()
+    if encoding == RAW:
+        arr = np.ascontiguousarray(image)
+        if arr.dtype.byteorder == ">":
+            arr = arr.astype(arr.dtype.newbyteorder("<"))
+        return arr.tobytes()
+    raise ValueError(f"unknown frame encoding {encoding!r}")
+
+
+def decode(payload: bytes, encoding: str, dtype: str, shape: list[int] | tuple[int, ...]) -> np.ndarray:
+    """Decode a frame payload; raises ``StorageError`` if it does not match its metadata."""
+    if encoding.startswith(PNG):
+        img = cv2.imdecode(np.frombuffer(payload, np.uint8), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise StorageError("payload is not a decodable PNG")
+        if img.ndim == 3 and img.shape[2] == 3:
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    elif encoding.startswith("application/octet-stream"):
+        dt = np.dtype(dtype).newbyteorder("<")
+        expected = int(np.prod(shape)) * dt.itemsize
+        if len(payload) != expected:
+            raise StorageError(f"raw payload has {len(payload)} bytes, metadata says {expected}")
+        img = np.frombuffer(payload, dt).reshape(shape).astype(np.dtype(dtype), copy=False)
+    else:
+        raise StorageError(f"unknown frame encoding {encoding!r}")
+    if tuple(img.shape) != tuple(shape) or img.dtype != np.dtype(dtype):
+        raise StorageError(f"decoded {img.dtype} {img.shape}, metadata says {dtype} {tuple(shape)}")
+    return img
+
+
+def checksum(payload: bytes) -> str:
+    """CRC-32 of the payload as 8 hex digits: cheap enough for every frame, catches torn files."""
+    return f"{zlib.crc32(payload) & 0xFFFFFFFF:08x}"
+
+
+def preview_jpeg(image: np.ndarray, width: int, quality: int) -> bytes:
+    """A small lossy preview; depth and thermal get a false-colour rendering."""
+    img = image
+    if img.dtype != np.uint8:
+        valid = img[np.isfinite(img)] if img.dtype.kind == "f" else img[img > 0]
+        lo, hi = (np.percentile(valid, [2, 98]) if valid.size else (0, 1))
+        scaled = np.clip((img.astype(np.float32) - lo) / max(hi - lo, 1e-6), 0, 1)
+        img = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_INFERNO)
+    elif img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    h, w = img.shape[:2]
+    if w > width:
+        img = cv2.resize(img, (width, max(1, round(h * width / w))), interpolation=cv2.INTER_AREA)
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise StorageError("JPEG preview encoding failed")
+    return buf.tobytes()

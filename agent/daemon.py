@@ -1,0 +1,275 @@
+"""The agent daemon: devices, one Zenoh session, liveliness, status, commands and the run engine."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import structlog
+import zenoh
+
+from agent.bus import Keys, open_session, serve_commands
+from agent.capture.engine import RunEngine
+from agent.capture.spool import Spool
+from agent.commands import CommandRouter
+from agent.config import RigConfig
+from agent.drivers.base import CameraSettings, Trigger
+from agent.drivers.registry import build_devices
+from agent.errors import CommandError, DeviceError, RunStateError
+from agent.publisher import FramePublisher
+
+log = structlog.get_logger("phenorig.agent")
+
+
+def config_digest(source: str) -> str | None:
+    """SHA-256 of the rig file, so a recorded run says exactly which configuration made it."""
+    try:
+        return hashlib.sha256(Path(source).read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
+class Agent:
+    def __init__(self, config: RigConfig):
+        self.config = config
+        self.keys = Keys(config.zenoh.prefix, config.rig.id)
+        self.devices: dict[str, Any] = {}
+        self.session: zenoh.Session | None = None
+        self.started_ns = time.time_ns()
+        self.config_digest = config_digest(config.source)
+        self._stop = threading.Event()
+        self._status_thread: threading.Thread | None = None
+        self._declared: list[Any] = []
+        self.runs: dict[str, dict[str, Any]] = {}
+        self.events: list[dict[str, Any]] = []  # recent events, for status pages
+        self._event_listeners: list[Any] = []
+
+    # -- lifecycle ----------------------------------------------------------------------------
+    def open_devices(self) -> None:
+        self.devices = build_devices(self.config)
+        for name, dev in self.devices.items():
+            structlog.contextvars.bind_contextvars(device=name)
+            try:
+                dev.open()
+                log.info("device open", driver=self.config.devices[name].driver)
+            except Exception:
+                self._close_devices()
+                raise
+            finally:
+                structlog.contextvars.unbind_contextvars("device")
+
+    def start(self) -> None:
+        structlog.contextvars.bind_contextvars(rig=self.config.rig.id)
+        self.open_devices()
+        try:
+            self.session = open_session(self.config.zenoh)
+        except Exception:
+            self._close_devices()
+            raise
+        storage = self.config.storage
+        self.spool = Spool(storage.spool_dir / self.config.rig.id, int(storage.spool_max_mb * 1e6))
+        self.publisher = FramePublisher(self.session, self.keys, self.spool, self.config.publish)
+        self.engine = RunEngine(self.config.rig.id, self.devices, self.publisher.publish_frameset,
+                                self.publish_event)
+        self.router = CommandRouter(self)
+        self._status_pub = self.session.declare_publisher(self.keys.status, encoding=zenoh.Encoding.APPLICATION_JSON,
+                                                          congestion_control=zenoh.CongestionControl.DROP)
+        self._event_pub = self.session.declare_publisher(self.keys.events, encoding=zenoh.Encoding.APPLICATION_JSON,
+                                                         congestion_control=zenoh.CongestionControl.BLOCK)
+        self._declared += [self._status_pub, self._event_pub]
+        self._declared.append(self.session.liveliness().declare_token(self.keys.alive))
+        self._declared.append(serve_commands(self.session, self.keys, self.router))
+        self._status_thread = threading.Thread(target=self._status_loop, name="status", daemon=True)
+        self._status_thread.start()
+        if len(self.spool):
+            log.info("spool holds unacknowledged frames from before", frames=len(self.spool))
+            self.publisher.resend_pending()
+        log.info("agent started", key_base=self.keys.base, devices=list(self.devices))
+
+    def shutdown(self) -> None:
+        """Stop the run, make every device safe, close everything. Safe to call twice."""
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        engine = getattr(self, "engine", None)
+        if engine is not None and engine.busy():
+            try:
+                engine.abort("agent shutting down")
+            except RunStateError:
+                pass
+            engine.wait(10.0)
+        self._close_devices()
+        if self._status_thread is not None:
+            self._status_thread.join(2.0)
+        if self.session is not None:
+            if getattr(self, "publisher", None) is not None:
+                self.publisher.close()
+            for d in reversed(self._declared):
+                try:
+                    d.undeclare()
+                except Exception:
+                    pass
+            self.session.close()
+            self.session = None
+        log.info("agent stopped")
+
+    def _close_devices(self) -> None:
+        for dev in self.devices.values():
+            dev.safe()
+            try:
+                dev.close()
+            except Exception as exc:
+                log.warning("device close failed", device=dev.name, error=str(exc))
+
+    # -- status and events --------------------------------------------------------------------
+    def status(self) -> dict[str, Any]:
+        run = self.engine.status() if getattr(self, "engine", None) else None
+        return {
+            "rig": self.config.rig.id, "time_ns": time.time_ns(),
+            "uptime_s": round((time.time_ns() - self.started_ns) / 1e9, 3),
+            "state": run["state"] if run and run["state"] in ("running", "pausing", "paused", "aborting")
+            else "idle",
+            "run": run,
+            "devices": {name: self._health(dev) for name, dev in self.devices.items()},
+            "spool": self.spool.status() if getattr(self, "spool", None) else None,
+            "plans": sorted(self.config.plans),
+        }
+
+    @staticmethod
+    def _health(dev: Any) -> dict[str, Any]:
+        try:
+            h = dev.health()
+        except Exception as exc:
+            h = {"ok": False, "error": str(exc)}
+        h["role"] = dev.role
+        if dev.role in ("turntable", "stage"):
+            try:
+                h["pose"] = dev.pose()
+            except Exception as exc:
+                h["pose_error"] = str(exc)
+        return h
+
+    def _status_loop(self) -> None:
+        period = self.config.publish.status_period_s
+        while not self._stop.wait(period):
+            try:
+                self._status_pub.put(json.dumps(self.status(), default=str).encode())
+            except Exception as exc:
+                log.warning("status publication failed", error=str(exc))
+
+    def publish_event(self, event: dict[str, Any]) -> None:
+        if event.get("type") == "state" and "manifest" in event:
+            event["manifest"].update(rig=self.config.rig.id, config_source=self.config.source,
+                                     config_digest=self.config_digest)
+            self.runs[event["run_id"]] = dict(event["manifest"])
+        if event.get("type") == "state":
+            self.runs.setdefault(event["run_id"], {})["state"] = event["to"]
+        self.events.append(event)
+        del self.events[:-200]
+        for listener in list(self._event_listeners):
+            listener(event)
+        if self.session is not None:
+            self._event_pub.put(json.dumps(event, default=str).encode())
+
+    def add_event_listener(self, fn: Any) -> None:
+        self._event_listeners.append(fn)
+
+    def wait_acknowledged(self, run_id: str, timeout: float) -> bool:
+        """Wait until the host has acknowledged every frame of a run (nothing left in the spool)."""
+        end = time.monotonic() + timeout
+        last_resend = time.monotonic()
+        while time.monotonic() < end:
+            if not any(True for _ in self.spool.pending(run_id)):
+                return True
+            if time.monotonic() - last_resend > 3.0:  # a frame may have been missed: send again
+                self.publisher.resend_pending(run_id)
+                last_resend = time.monotonic()
+            time.sleep(0.05)
+        return False
+
+    # -- commands (called by the command router) ----------------------------------------------
+    def plans(self) -> dict[str, Any]:
+        return {name: spec.model_dump(mode="json") for name, spec in self.config.plans.items()}
+
+    def start_plan(self, name: str, params: dict[str, Any] | None = None) -> dict[str, Any]:
+        spec = self.config.plans.get(name)
+        if spec is None:
+            raise CommandError(f"no plan named {name!r}; plans: {', '.join(sorted(self.config.plans))}")
+        if params:
+            spec = spec.with_params(params)
+        run = self.engine.start(name, spec)
+        return run.progress()
+
+    def run_info(self, run_id: str | None) -> dict[str, Any]:
+        if run_id is None:
+            if self.engine.run is None:
+                raise CommandError("no run has been started")
+            run_id = self.engine.run.run_id
+        info = self.runs.get(run_id)
+        if info is None:
+            raise CommandError(f"unknown run {run_id!r}")
+        return info
+
+    def _device(self, name: str, roles: tuple[str, ...]) -> Any:
+        dev = self.devices.get(name)
+        if dev is None:
+            raise CommandError(f"no device named {name!r}")
+        if dev.role not in roles:
+            raise CommandError(f"device {name!r} is a {dev.role}, not a {' or '.join(roles)}")
+        return dev
+
+    def camera_settings(self, camera: str, values: dict[str, Any]) -> dict[str, Any]:
+        cam = self._device(camera, ("camera",))
+        if not values:
+            return cam.settings().to_dict()
+        try:
+            return cam.configure(CameraSettings(**values)).to_dict()
+        except DeviceError as exc:
+            raise CommandError(str(exc)) from None
+
+    def _require_idle(self, what: str) -> None:
+        if self.engine.busy():
+            raise CommandError(f"cannot {what} while run {self.engine.run.run_id} is {self.engine.run.state.value}")
+
+    def test_trigger(self, cameras: list[str] | None) -> dict[str, Any]:
+        """A test capture outside any run: grabs and previews, records nothing."""
+        self._require_idle("trigger a test capture")
+        names = cameras or self.config.devices_with_role("camera")
+        trigger = Trigger(trigger_id=f"test:{time.time_ns()}", requested_ns=time.time_ns())
+        out = {}
+        for name in names:
+            cam = self._device(name, ("camera",))
+            fs = cam.grab(trigger, timeout=10.0)
+            for frame in fs.frames.values():
+                self.publisher.preview(name, frame.image)
+                self.publisher._last_preview.pop(name, None)
+            out[name] = {"trigger_id": fs.trigger_id, "streams": list(fs.frames), "settings": fs.settings}
+        return out
+
+    def move(self, device: str, angle_deg: float | None = None, x: float | None = None, y: float | None = None,
+             z: float | None = None, relative: bool = False) -> dict[str, Any]:
+        dev = self._device(device, ("turntable", "stage"))
+        self._require_idle("move")
+        if dev.role == "turntable":
+            if angle_deg is None or any(v is not None for v in (x, y, z)):
+                raise CommandError("a turntable takes angle_deg only")
+            target = dev.angle() + angle_deg if relative else angle_deg
+            dev.rotate_to(target)
+        else:
+            if angle_deg is not None or all(v is None for v in (x, y, z)):
+                raise CommandError("a stage takes x, y and/or z (mm)")
+            if relative:
+                px, py, pz = dev.position()
+                x, y, z = (None if v is None else p + v for v, p in ((x, px), (y, py), (z, pz)))
+            dev.move_to(x, y, z)
+        return dev.pose()
+
+    def home(self, device: str) -> dict[str, Any]:
+        dev = self._device(device, ("turntable", "stage"))
+        self._require_idle("home")
+        dev.home()
+        return dev.pose()

@@ -1,0 +1,198 @@
+"""The small protocols between drivers and the capture engine.
+
+A driver implements one of these (plus ``Device``); the engine and the command layer only ever talk to
+these methods, so a new driver plugs in through the registry without touching either. Every method that
+can block takes a ``timeout`` in seconds and raises ``DeviceTimeout`` when it runs out.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from agent.errors import DeviceError
+
+
+@runtime_checkable
+class Device(Protocol):
+    """What every device has. ``safe()`` must never raise: it is called on faults and shutdown."""
+
+    name: str
+
+    def open(self) -> None: ...
+
+    def close(self) -> None: ...
+
+    def safe(self) -> None: ...
+
+    def probe(self) -> dict[str, Any]: ...
+
+    def health(self) -> dict[str, Any]: ...
+
+
+@dataclass
+class CameraSettings:
+    """Settings of a camera. ``None`` means "not supported / leave as is"."""
+
+    width: int | None = None
+    height: int | None = None
+    fps: float | None = None
+    exposure_us: float | None = None
+    gain: float | None = None  # analogue gain (ISO / 100 for cameras that speak ISO)
+    white_balance_k: float | None = None
+    auto_exposure: bool | None = None
+    auto_white_balance: bool | None = None
+    trigger_mode: str | None = None  # "free_run" | "software" | "external"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items() if v is not None}
+
+    def merged(self, other: CameraSettings) -> CameraSettings:
+        out = CameraSettings(**self.__dict__)
+        for key, value in other.__dict__.items():
+            if value is not None:
+                setattr(out, key, value)
+        return out
+
+
+@dataclass
+class Frame:
+    """One image of one stream. ``capture_ns`` is on the host (board) clock."""
+
+    stream: str
+    image: np.ndarray
+    capture_ns: int
+    sequence: int
+    device_ts_ns: int | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class FrameSet:
+    """Every stream of one trigger of one camera, with the settings actually in effect."""
+
+    camera: str
+    trigger_id: str
+    frames: dict[str, Frame]
+    settings: dict[str, Any]
+    intrinsics: dict[str, Any] | None = None
+    ground_truth: dict[str, Any] | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Trigger:
+    """A request to capture: the id ties together every frame set fired by it."""
+
+    trigger_id: str
+    requested_ns: int
+
+
+@runtime_checkable
+class Camera(Device, Protocol):
+    streams: tuple[str, ...]
+
+    def configure(self, settings: CameraSettings) -> CameraSettings:
+        """Apply settings; they take effect from the next grab. Returns the read-back settings."""
+        ...
+
+    def settings(self) -> CameraSettings: ...
+
+    def grab(self, trigger: Trigger, timeout: float) -> FrameSet: ...
+
+
+@runtime_checkable
+class Turntable(Device, Protocol):
+    def rotate_to(self, angle_deg: float, timeout: float | None = None) -> float:
+        """Rotate to an absolute angle and wait until settled; returns the angle reached."""
+        ...
+
+    def angle(self) -> float: ...
+
+    def home(self, timeout: float | None = None) -> None: ...
+
+    def stop(self) -> None: ...
+
+    def pose(self) -> dict[str, Any]: ...
+
+
+@runtime_checkable
+class Stage(Device, Protocol):
+    """A gantry or any XYZ positioner (millimetres at this interface, like G-code)."""
+
+    def home(self, timeout: float | None = None) -> None: ...
+
+    def move_to(
+        self, x: float | None = None, y: float | None = None, z: float | None = None,
+        feed_mm_min: float | None = None, timeout: float | None = None,
+    ) -> tuple[float, float, float]:
+        """Move and confirm arrival; returns the confirmed position (mm)."""
+        ...
+
+    def position(self) -> tuple[float, float, float]: ...
+
+    def stop(self) -> None: ...
+
+    def pose(self) -> dict[str, Any]: ...
+
+
+@runtime_checkable
+class Strobe(Device, Protocol):
+    def fire(self, trigger: Trigger, pulse_us: float, delay_us: float = 0.0,
+             timeout: float | None = None) -> dict[str, Any]:
+        """Fire the strobe (and trigger lines) once; returns pulse timestamps."""
+        ...
+
+    def off(self) -> None: ...
+
+
+@runtime_checkable
+class Sensor(Device, Protocol):
+    def read(self, timeout: float | None = None) -> dict[str, float]: ...
+
+
+class SafeStateMixin:
+    """Makes ``safe()`` never raise and remembers the last failure for status reports."""
+
+    name: str
+    last_error: str | None = None
+
+    def safe(self) -> None:
+        try:
+            self._safe()
+        except Exception as exc:  # safe() is called while something else already went wrong
+            self.last_error = f"safe state failed: {exc}"
+
+    def _safe(self) -> None:
+        pass
+
+
+class Deadline:
+    """A monotonic deadline shared by several blocking steps of one operation."""
+
+    def __init__(self, seconds: float):
+        self.seconds = seconds
+        self.end = time.monotonic() + seconds
+
+    def remaining(self) -> float:
+        return max(0.0, self.end - time.monotonic())
+
+    def expired(self) -> bool:
+        return time.monotonic() >= self.end
+
+
+def interruptible_wait(seconds: float, stop: threading.Event | None = None) -> bool:
+    """Sleep that an abort can cut short. Returns True if interrupted."""
+    if stop is None:
+        time.sleep(max(0.0, seconds))
+        return False
+    return stop.wait(max(0.0, seconds))
+
+
+def require_open(device: str, is_open: bool) -> None:
+    if not is_open:
+        raise DeviceError(device, "device is not open")

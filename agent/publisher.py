@@ -1,0 +1,149 @@
+"""Frame publication: metadata, encoding, spool first, then the bus; previews; acknowledgements.
+
+A frame's identity is ``<run_id>:<step>:<camera>:<stream>``: the host de-duplicates by it and
+acknowledges it, and only then is it deleted from the spool. Unacknowledged frames are re-sent.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import structlog
+import zenoh
+
+from agent import codec
+from agent.bus import Keys
+from agent.capture.spool import Spool
+from agent.drivers.base import FrameSet
+
+log = structlog.get_logger("phenorig.publisher")
+
+METADATA_VERSION = 1
+
+
+def frame_id(run_id: str, step: int, camera: str, stream: str) -> str:
+    return f"{run_id}:{step}:{camera}:{stream}"
+
+
+class FramePublisher:
+    def __init__(self, session: zenoh.Session, keys: Keys, spool: Spool, publish: Any):
+        self.session = session
+        self.keys = keys
+        self.spool = spool
+        self.publish_cfg = publish
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._last_preview: dict[str, float] = {}
+        self._lock = threading.Lock()
+        self.sequence = 0
+        self.acked = 0
+        self._ack_sub = session.declare_subscriber(keys.ack, self._on_ack)
+
+    def close(self) -> None:
+        try:
+            self._ack_sub.undeclare()
+        except Exception:
+            pass
+        for pub in self._publishers.values():
+            try:
+                pub.undeclare()
+            except Exception:
+                pass
+
+    # -- acknowledgements ---------------------------------------------------------------------
+    def _on_ack(self, sample: zenoh.Sample) -> None:
+        try:
+            ids = json.loads(sample.payload.to_bytes())["frame_ids"]
+            if not isinstance(ids, list):
+                raise ValueError("frame_ids is not a list")
+        except (ValueError, KeyError, TypeError) as exc:
+            log.warning("bad acknowledgement ignored", error=str(exc))
+            return
+        self.acked += self.spool.ack([str(i) for i in ids])
+
+    # -- publishing ---------------------------------------------------------------------------
+    def _publisher(self, key: str, express: bool = False) -> zenoh.Publisher:
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                                 priority=zenoh.Priority.DATA, express=express,
+                                                 reliability=zenoh.Reliability.RELIABLE)
+            self._publishers[key] = pub
+        return pub
+
+    def build_meta(self, run: Any, step: Any, frameset: FrameSet, stream: str, image: np.ndarray,
+                   encoding: str, pose: dict[str, Any]) -> dict[str, Any]:
+        frame = frameset.frames[stream]
+        s = frameset.settings
+        with self._lock:
+            self.sequence += 1
+            seq = self.sequence
+        meta = {
+            "version": METADATA_VERSION,
+            "frame_id": frame_id(run.run_id, step.index, frameset.camera, stream),
+            "rig": self.keys.rig, "run_id": run.run_id, "plan": run.plan_name,
+            "step": step.index, "steps": len(run.steps), "expected_frames": run.expected_frames,
+            "camera": frameset.camera, "stream": stream, "sequence": seq,
+            "device_sequence": frame.sequence, "trigger_id": frameset.trigger_id,
+            "capture_ns": frame.capture_ns, "device_ts_ns": frame.device_ts_ns, "publish_ns": None,
+            "exposure_us": s.get("exposure_us"), "gain": s.get("gain"),
+            "white_balance_k": s.get("white_balance_k"), "settings": s, "pose": pose,
+            "width": int(image.shape[1]), "height": int(image.shape[0]),
+            "channels": int(image.shape[2]) if image.ndim == 3 else 1,
+            "dtype": str(image.dtype), "shape": list(image.shape), "encoding": encoding,
+            "channel_order": "rgb" if image.ndim == 3 else None,
+            "units": {"depth": "mm", "thermal": "degC"}.get(stream),
+            "intrinsics": frameset.intrinsics, **frameset.extra, **frame.extra,
+        }
+        if frameset.ground_truth is not None:
+            meta["ground_truth"] = frameset.ground_truth
+        return meta
+
+    def publish_frameset(self, run: Any, step: Any, frameset: FrameSet, pose: dict[str, Any]) -> int:
+        """Spool then publish every stream of a frame set; returns the number of frames."""
+        n = 0
+        for stream, frame in frameset.frames.items():
+            encoding = codec.choose_encoding(frame.image, self.publish_cfg.frame_encoding)
+            payload = codec.encode(frame.image, encoding, self.publish_cfg.png_compression)
+            meta = self.build_meta(run, step, frameset, stream, frame.image, encoding, pose)
+            meta["checksum"] = codec.checksum(payload)
+            self.spool.put(meta, payload)  # raises SpoolFull: the engine suspends, nothing is dropped
+            self.send(meta, payload)
+            self.preview(frameset.camera, frame.image)
+            n += 1
+        return n
+
+    def send(self, meta: dict[str, Any], payload: bytes) -> None:
+        meta = {**meta, "publish_ns": time.time_ns()}
+        key = self.keys.frames(meta["camera"], meta["stream"])
+        self._publisher(key).put(payload, encoding=zenoh.Encoding(meta["encoding"]),
+                                 attachment=json.dumps(meta, separators=(",", ":"), default=str).encode())
+
+    def resend_pending(self, run_id: str | None = None) -> int:
+        """Publish every unacknowledged frame again (after a reconnect or restart)."""
+        n = 0
+        for meta, payload in self.spool.pending(run_id):
+            self.send(meta, payload)
+            n += 1
+        if n:
+            log.info("re-sent unacknowledged frames", count=n)
+        return n
+
+    def preview(self, camera: str, image: np.ndarray) -> None:
+        """Lossy JPEG preview, rate-limited, dropped under congestion: it never stalls capture."""
+        now = time.monotonic()
+        if now - self._last_preview.get(camera, 0.0) < 1.0 / self.publish_cfg.preview_max_fps:
+            return
+        self._last_preview[camera] = now
+        key = self.keys.preview(camera)
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
+                                                 priority=zenoh.Priority.DATA_LOW,
+                                                 encoding=zenoh.Encoding.IMAGE_JPEG)
+            self._publishers[key] = pub
+        jpeg = codec.preview_jpeg(image, self.publish_cfg.preview_width, self.publish_cfg.preview_quality)
+        pub.put(jpeg)

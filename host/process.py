@@ -1,0 +1,56 @@
+"""``python -m host process RUN_DIR``: pick the pipelines a recorded run calls for and run them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import structlog
+
+from agent.errors import ReconstructionError
+from host.runs import load_run
+
+log = structlog.get_logger("phenorig.process")
+
+
+def run_kind(streams: set[str], poses: set[str]) -> list[str]:
+    """Which pipelines apply: stereo pairs, thermal with colour, turntable multi-view."""
+    kinds = []
+    if {"left", "right"} <= streams:
+        kinds.append("stereo")
+    if "thermal" in streams and ({"left", "right"} <= streams or "color" in streams):
+        kinds.append("thermal")
+    if "color" in streams and "turntable_deg" in poses:
+        kinds.append("turntable")
+    return kinds
+
+
+def process_run(run_dir: Path) -> dict[str, Any]:
+    run = load_run(run_dir)
+    if not run.frames:
+        raise ReconstructionError(f"{run_dir}: the run holds no frames")
+    status = run.manifest.get("status")
+    streams = {f["stream"] for f in run.frames}
+    poses = {k for f in run.frames for k in (f.get("pose") or {})}
+    kinds = run_kind(streams, poses)
+    if not kinds:
+        raise ReconstructionError(f"{run_dir}: no pipeline for streams {sorted(streams)} with pose "
+                                  f"{sorted(poses)}")
+    summary: dict[str, Any] = {"run": str(run_dir), "status": status, "pipelines": kinds, "ok": True}
+    if status != "complete":
+        summary["warning"] = f"the run is {status!r}: products are from the frames that arrived"
+    for kind in kinds:
+        log.info("processing", run=str(run_dir), pipeline=kind)
+        if kind == "stereo":
+            from host.stereo import process_stereo_run
+
+            summary["stereo"] = process_stereo_run(run.path, None)
+        elif kind == "thermal":
+            from host.thermal import process_thermal_run
+
+            summary["thermal"] = process_thermal_run(run.path)
+        elif kind == "turntable":
+            from host.turntable import process_turntable_run
+
+            summary["turntable"] = process_turntable_run(run.path)
+    return summary
