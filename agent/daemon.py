@@ -85,6 +85,11 @@ class Agent:
         self._declared.append(serve_commands(self.session, self.keys, self.router))
         self._status_thread = threading.Thread(target=self._status_loop, name="status", daemon=True)
         self._status_thread.start()
+        if self.config.web.enabled:
+            from agent.web.server import WebServer  # only rigs with the phone page pay for it
+
+            self.web = WebServer(self)
+            self.web.start()
         if len(self.spool):
             log.info("spool holds unacknowledged frames from before", frames=len(self.spool))
             self.publisher.resend_pending()
@@ -102,6 +107,8 @@ class Agent:
             except RunStateError:
                 pass
             engine.wait(10.0)
+        if getattr(self, "web", None) is not None:
+            self.web.stop()
         self._close_devices()
         if self._status_thread is not None:
             self._status_thread.join(2.0)

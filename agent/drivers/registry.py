@@ -23,7 +23,7 @@ DRIVERS: dict[str, str] = {
     "sim.camera": "agent.drivers.sim.camera:SimCamera",
     "sim.stereo": "agent.drivers.sim.camera:SimStereoCamera",
     "sim.rgbd": "agent.drivers.sim.camera:SimRGBDCamera",
-    "sim.thermal": "agent.drivers.sim.camera:SimThermalCamera",
+    "sim.thermal": "agent.drivers.sim.thermal:SimThermalCamera",
     "sim.strobe": "agent.drivers.sim.strobe:SimStrobe",
     "sim.sensor": "agent.drivers.sim.sensor:SimEnvironmentSensor",
     # serial hardware
