@@ -84,6 +84,7 @@ def _delegate(module: str, func: str) -> Any:
 
 
 DELEGATED = {
+    "demo": ("host.demo", "main", "the main job: a sweep of the simulated rig, recorded and processed"),
     "calibrate": ("host.calibration", "main_calibrate", "calibrate a camera or stereo pair from board images"),
     "stereo": ("host.stereo", "main_stereo", "stereo disparity, cloud and pictures from an image pair"),
     "sfm": ("host.sfm", "main_sfm", "structure from motion on a folder of turntable images"),
@@ -97,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     _record_parser(sub)
     p = sub.add_parser("process", help="produce the products of a recorded run")
     p.add_argument("run_dir")
-    for name, (module, func, help_text) in DELEGATED.items():
+    for name, (_module, _func, help_text) in DELEGATED.items():
         d = sub.add_parser(name, help=help_text, add_help=False)
         d.add_argument("rest", nargs=argparse.REMAINDER)
     args = parser.parse_args(argv)
