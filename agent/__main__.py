@@ -82,7 +82,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from agent.daemon import Agent
 
     config = load_config(args.config)
-    setup_logging(config.logging.level, config.logging.format)
+    setup_logging(config.logging.level, config.logging.format, rig=config.rig.id)
     params = _params(args.param)
     if args.plan and args.plan not in config.plans:
         raise ConfigError(config.source, [(f"plans.{args.plan}", f"no such plan; plans: "

@@ -142,7 +142,7 @@ class Agent:
             else "idle",
             "run": run,
             "devices": {name: self._health(dev) for name, dev in self.devices.items()},
-            "spool": self.spool.status() if getattr(self, "spool", None) else None,
+            "spool": self.spool.status() if getattr(self, "spool", None) is not None else None,
             "plans": sorted(self.config.plans),
         }
 

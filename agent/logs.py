@@ -11,8 +11,16 @@ import structlog
 _LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING, "error": logging.ERROR}
 
 
-def setup_logging(level: str = "info", fmt: str = "auto", stream=None) -> None:
+def setup_logging(level: str = "info", fmt: str = "auto", stream=None, **static: str) -> None:
+    """``static`` (e.g. ``rig="sim"``) is added to every line, on every thread (contextvars are
+    per-thread: lines from Zenoh or HTTP callback threads would otherwise lose the rig)."""
     stream = stream or sys.stderr
+
+    def add_static(_logger, _name, event_dict):
+        for key, value in static.items():
+            event_dict.setdefault(key, value)
+        return event_dict
+
     if fmt == "auto":
         fmt = "console" if getattr(stream, "isatty", lambda: False)() else "json"
     renderer = (structlog.dev.ConsoleRenderer(colors=False) if fmt == "console"
@@ -20,6 +28,7 @@ def setup_logging(level: str = "info", fmt: str = "auto", stream=None) -> None:
     structlog.configure(
         processors=[
             structlog.contextvars.merge_contextvars,
+            add_static,
             structlog.processors.add_log_level,
             structlog.processors.TimeStamper(fmt="iso", utc=True),
             structlog.processors.format_exc_info,
