@@ -1,0 +1,704 @@
+"""Scenes of the simulated rig, with their ground truth.
+
+``make_scene(name, seed, **params)`` builds one of ``SCENE_NAMES``; ``Scene.render(camera, world_to_cam,
+turntable_deg=...)`` draws it (colour, depth, temperature, object ids) with the ray caster in
+:mod:`agent.drivers.sim.render`; ``Scene.ground_truth(turntable_deg)`` returns what the host pipelines
+must find (JSON-serialisable, SI units: m, m^2, m^3, degC). Every scene is deterministic from
+(name, seed, params).
+
+World frame: z up; the turntable axis is the world z axis, its top at z=0. Turntable scenes mount their
+objects on the table (they turn with ``turntable_deg``, counter-clockwise seen from above); field and
+gantry scenes are fixed in the world.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+import threading
+import zlib
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from agent.drivers.sim import texture as tx
+from agent.drivers.sim.render import (
+    BumpyEllipsoid,
+    Cylinder,
+    Frustum,
+    Lighting,
+    PinholeCamera,
+    Planar,
+    Primitive,
+    Render,
+    Sphere,
+    Temperature,
+    frame_from_z,
+    look_at,
+    render_primitives,
+    rigid,
+    rotation_axis_angle,
+    rotation_z,
+)
+
+__all__ = [
+    "SCENE_NAMES",
+    "PinholeCamera",
+    "Render",
+    "Scene",
+    "default_camera_for",
+    "look_at",
+    "make_scene",
+    "rotation_z",
+]
+
+SCENE_NAMES = ("tuber", "potted_plant", "stems", "fruit", "canopy")
+
+_CACHE_SIZE = 6
+LIGHT_BOX_RGB = (0.88, 0.88, 0.88)
+TURNTABLE_RADIUS_M = 0.15
+TURNTABLE_THICKNESS_M = 0.02
+
+
+@dataclass(eq=False)
+class Scene:
+    """A set of primitives plus everything needed to render it and to state its ground truth."""
+
+    name: str
+    seed: int
+    params: dict[str, Any]
+    primitives: list[Primitive]
+    background_rgb: tuple[float, float, float]
+    ambient_temp_c: float
+    truth: Callable[[Scene, float], dict[str, Any]]
+    lighting: Lighting = field(default_factory=Lighting)
+
+    def __post_init__(self):
+        for index, prim in enumerate(self.primitives):
+            prim.object_id = index
+        self._cache: OrderedDict[tuple, Render] = OrderedDict()
+        self._cache_lock = threading.Lock()
+
+    # --- queries
+    def objects(self) -> list[dict[str, Any]]:
+        return [p.describe() for p in self.primitives]
+
+    def ids_with_role(self, *roles: str) -> list[int]:
+        return [p.object_id for p in self.primitives if p.role in roles]
+
+    def mask(self, object_id: np.ndarray, *roles: str) -> np.ndarray:
+        """Boolean mask of the pixels of an ``object_id`` image that show any of ``roles``."""
+        return np.isin(object_id, self.ids_with_role(*roles))
+
+    def primitive(self, name: str) -> Primitive:
+        for prim in self.primitives:
+            if prim.name == name:
+                return prim
+        raise KeyError(f"scene {self.name!r} has no object named {name!r}")
+
+    # --- rendering
+    def render(
+        self,
+        camera: PinholeCamera,
+        world_to_cam: np.ndarray,
+        turntable_deg: float = 0.0,
+        outputs=("color", "depth"),
+        noise_seed: int | None = None,
+        exposure_gain: float = 1.0,
+        noise_std: float = 2.0,
+        thermal_noise_c: float = 0.05,
+        depth_noise_m: float = 0.0,
+    ) -> Render:
+        """Render this scene from ``camera`` at pose ``world_to_cam``.
+
+        Noise (colour std ``noise_std`` in 8-bit steps, thermal ``thermal_noise_c``, depth
+        ``depth_noise_m``) is added only when ``noise_seed`` is given, reproducibly from it. The last few
+        renders are cached: identical inputs return the cached (read-only) arrays."""
+        outputs = tuple(dict.fromkeys(outputs))
+        w2c = np.ascontiguousarray(world_to_cam, dtype=float)
+        key = (camera, w2c.tobytes(), float(turntable_deg), noise_seed, float(exposure_gain),
+               float(noise_std), float(thermal_noise_c), float(depth_noise_m))
+        with self._cache_lock:
+            hit = self._cache.get(key)
+            if hit is not None and all(getattr(hit, name) is not None for name in outputs):
+                self._cache.move_to_end(key)
+                return Render(**{name: getattr(hit, name) for name in outputs})
+        result = render_primitives(
+            self.primitives, camera, w2c, turntable_deg=turntable_deg, outputs=outputs,
+            background_rgb=self.background_rgb, background_temp_c=self.ambient_temp_c,
+            lighting=self.lighting, exposure_gain=exposure_gain, noise_seed=noise_seed,
+            noise_std=noise_std, thermal_noise_c=thermal_noise_c, depth_noise_m=depth_noise_m,
+        )
+        with self._cache_lock:
+            self._cache[key] = result
+            self._cache.move_to_end(key)
+            while len(self._cache) > _CACHE_SIZE:
+                self._cache.popitem(last=False)
+        return result
+
+    def clear_cache(self) -> None:
+        with self._cache_lock:
+            self._cache.clear()
+
+    # --- truth
+    def ground_truth(self, turntable_deg: float = 0.0) -> dict[str, Any]:
+        body = self.truth(self, float(turntable_deg))
+        return _jsonable({
+            "scene": self.name,
+            "seed": self.seed,
+            "params": self.params,
+            "units": {"length": "m", "area": "m^2", "volume": "m^3", "temperature": "degC"},
+            "turntable_deg": float(turntable_deg),
+            "air_temp_c": self.ambient_temp_c,
+            "objects": self.objects(),
+            **body,
+        })
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating | float):
+        return float(value)
+    if isinstance(value, np.bool_):
+        return bool(value)
+    return value
+
+
+def _rng(name: str, seed: int) -> np.random.Generator:
+    # crc32, not hash(): str hashes are salted per process and would break determinism
+    return np.random.default_rng([int(seed), zlib.crc32(name.encode())])
+
+
+def _table_rotation(deg: float) -> np.ndarray:
+    return rigid(rotation_z(deg))
+
+
+def _apply(pose: np.ndarray, points) -> np.ndarray:
+    pts = np.asarray(points, float).reshape(-1, 3)
+    return pts @ pose[:3, :3].T + pose[:3, 3]
+
+
+def _turntable_disc(rng: np.random.Generator) -> Primitive:
+    return Cylinder(
+        name="turntable", role="turntable",
+        material=tx.Material("plain", (0.24, 0.24, 0.24), texel_m=1e-3).with_offsets(rng),
+        temperature=Temperature(0.0),  # replaced by the caller with the ambient value
+        pose=rigid(translation=(0.0, 0.0, -TURNTABLE_THICKNESS_M)),
+        radius=TURNTABLE_RADIUS_M, length=TURNTABLE_THICKNESS_M, cap_top=True,
+    )
+
+
+def _random_unit(rng: np.random.Generator, n: int) -> np.ndarray:
+    v = rng.standard_normal((n, 3))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+# --------------------------------------------------------------------------------------------------
+# tuber
+
+
+def tuber_integrals(tuber: BumpyEllipsoid, n_theta: int = 256, n_phi: int = 512) -> dict[str, Any]:
+    """Volume, surface area, centroid, second moments and principal extents of the perturbed
+    ellipsoid in its own frame, by Gauss-Legendre (polar) x trapezoid (azimuth, spectrally accurate for
+    a periodic integrand) quadrature of its radial function."""
+    nodes, weights = np.polynomial.legendre.leggauss(n_theta)
+    theta = (nodes + 1.0) * (math.pi / 2.0)
+    w_theta = weights * (math.pi / 2.0)
+    phi = np.arange(n_phi) * (2.0 * math.pi / n_phi)
+    w = (w_theta[:, None] * (2.0 * math.pi / n_phi)) * np.ones((1, n_phi))
+    th, ph = np.meshgrid(theta, phi, indexing="ij")
+    st, ct, sp, cp = np.sin(th), np.cos(th), np.sin(ph), np.cos(ph)
+    ux, uy, uz = st * cp, st * sp, ct
+    r = tuber.radius(ux, uy, uz)
+    gx, gy, gz = tuber.h_grad(ux, uy, uz)
+    # tangents of the unit sphere and the radial derivatives along them
+    utx, uty, utz = ct * cp, ct * sp, -st
+    upx, upy, upz = -st * sp, st * cp, np.zeros_like(st)
+    r_t = gx * utx + gy * uty + gz * utz
+    r_p = gx * upx + gy * upy + gz * upz
+    a, b, c = tuber.axes
+    pt = np.stack([a * (r_t * ux + r * utx), b * (r_t * uy + r * uty), c * (r_t * uz + r * utz)])
+    pp = np.stack([a * (r_p * ux + r * upx), b * (r_p * uy + r * upy), c * (r_p * uz + r * upz)])
+    area = float(np.sum(w * np.linalg.norm(np.cross(pt, pp, axis=0), axis=0)))
+    jac = a * b * c * st * w
+    volume = float(np.sum(jac * r**3 / 3.0))
+    scale = np.array([a, b, c])
+    u = np.stack([ux, uy, uz])
+    first = np.array([scale[i] * np.sum(jac * u[i] * r**4 / 4.0) for i in range(3)])
+    second = np.array([[scale[i] * scale[j] * np.sum(jac * u[i] * u[j] * r**5 / 5.0) for j in range(3)]
+                       for i in range(3)])
+    centroid = first / volume
+    covariance = second / volume - np.outer(centroid, centroid)
+    evals, evecs = np.linalg.eigh(covariance)
+    order = np.argsort(evals)[::-1]
+    axes_dirs = evecs[:, order]
+    surface = np.stack(tuber.surface_points(ux, uy, uz)).reshape(3, -1)
+    proj = axes_dirs.T @ (surface - centroid[:, None])
+    extents = proj.max(axis=1) - proj.min(axis=1)
+    return {"volume": volume, "area": area, "centroid": centroid, "principal_axes": axes_dirs,
+            "extents": extents, "min_point": surface[:, np.argmin(surface[2])]}
+
+
+def _build_tuber(rng: np.random.Generator, *, semi_axes_m=None, bump_amplitude: float = 0.07,
+                 n_bumps: int = 7, n_eyes: int = 8, yaw_deg: float | None = None, air_temp_c: float = 22.0,
+                 tuber_temp_c: float | None = None):
+    base = np.array([0.045, 0.030, 0.025])
+    axes = np.asarray(semi_axes_m, float) if semi_axes_m is not None else base * (1.0 + rng.uniform(-0.08, 0.08, 3))
+    centres = _random_unit(rng, n_bumps + n_eyes)
+    amps = np.concatenate([rng.uniform(-0.5, 1.0, n_bumps) * bump_amplitude, -rng.uniform(0.010, 0.020, n_eyes)])
+    kappas = np.concatenate([rng.uniform(3.0, 9.0, n_bumps), rng.uniform(150.0, 300.0, n_eyes)])
+    yaw = float(rng.uniform(0, 360)) if yaw_deg is None else float(yaw_deg)
+    skin = tx.Material("skin", (0.80, 0.62, 0.34), texel_m=2.2e-4, secondary_rgb=(0.50, 0.32, 0.10)).with_offsets(rng)
+    t_tuber = air_temp_c - 1.5 if tuber_temp_c is None else tuber_temp_c
+    tuber = BumpyEllipsoid(
+        name="tuber", role="tuber", material=skin, temperature=Temperature(t_tuber, (0.0, 0.0, 4.0)),
+        axes=tuple(axes), bump_amplitudes=tuple(amps), bump_kappas=tuple(kappas),
+        bump_centres=tuple(map(tuple, centres)),
+    )
+    stats = tuber_integrals(tuber)
+    rot = rotation_z(yaw)
+    lowest = (rot @ stats["min_point"])[2]
+    # the tuber rests on the table: its lowest point touches z=0 (denser search than the quadrature grid)
+    dirs = _random_unit(np.random.default_rng(0), 200000)
+    pts = np.stack(tuber.surface_points(dirs[:, 0], dirs[:, 1], dirs[:, 2]), axis=1) @ rot.T
+    lowest = min(lowest, float(pts[:, 2].min()))
+    tuber.pose = rigid(rot, (0.0, 0.0, -lowest))
+    table = _turntable_disc(rng)
+    table.temperature = Temperature(air_temp_c)
+
+    def truth(scene: Scene, deg: float) -> dict[str, Any]:
+        to_world = _table_rotation(deg) @ tuber.pose
+        centroid = _apply(to_world, stats["centroid"])[0]
+        principal = to_world[:3, :3] @ stats["principal_axes"]
+        return {"tuber": {
+            "object_id": tuber.object_id,
+            "semi_axes_m": list(tuber.axes),
+            "axis_lengths_m": stats["extents"],
+            "principal_axes_world": principal.T,  # rows: length, width, thickness directions
+            "volume_m3": stats["volume"],
+            "surface_area_m2": stats["area"],
+            "centroid_m": centroid,
+            "local_to_world": to_world,
+            "yaw_deg": (yaw + deg) % 360.0,
+            "temperature_c": tuber.temperature.base_c,
+            "bumps": {"amplitudes": amps, "kappas": kappas, "centres": centres},
+        }}
+
+    return [table, tuber], LIGHT_BOX_RGB, air_temp_c, truth
+
+
+# --------------------------------------------------------------------------------------------------
+# potted plant
+
+
+def _leaf_outline(leaf: Planar, n: int = 96) -> np.ndarray:
+    s = np.linspace(-1.0, 1.0, n)
+    half = leaf.b * (1.0 - s * s) if leaf.shape == "leaf" else leaf.b * np.sqrt(np.clip(1 - s * s, 0, 1))
+    x = np.concatenate([s * leaf.a, s[::-1] * leaf.a])
+    y = np.concatenate([half, -half[::-1]])
+    return np.stack([x, y, np.zeros_like(x)], axis=1)
+
+
+def _circle_points(centre, axis_rot: np.ndarray, radius: float, n: int = 48) -> np.ndarray:
+    ang = np.linspace(0, 2 * math.pi, n, endpoint=False)
+    local = np.stack([radius * np.cos(ang), radius * np.sin(ang), np.zeros(n)], axis=1)
+    return local @ axis_rot.T + np.asarray(centre, float)
+
+
+def _max_horizontal_extent(points: np.ndarray) -> float:
+    xy = points[:, :2]
+    best = 0.0
+    for start in range(0, len(xy), 512):  # chunked pairwise distances: a few thousand points at most
+        d = np.linalg.norm(xy[start:start + 512, None, :] - xy[None, :, :], axis=2)
+        best = max(best, float(d.max()))
+    return best
+
+
+def _make_leaf(rng, name, attach, azimuth_deg, elevation_deg, roll_deg, half_length, half_width, material,
+               temperature, mount, role="leaf", petiole=0.004):
+    """A flat leaf whose base sits at ``attach``, pointing out along azimuth and raised by elevation."""
+    az, el = math.radians(azimuth_deg), math.radians(elevation_deg)
+    x_axis = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+    side = np.array([-math.sin(az), math.cos(az), 0.0])
+    side = rotation_axis_angle(x_axis, roll_deg) @ side
+    normal = np.cross(x_axis, side)
+    rot = np.stack([x_axis, side, normal], axis=1)
+    centre = np.asarray(attach, float) + x_axis * (half_length + petiole)
+    return Planar(name=name, role=role, material=material, temperature=temperature, pose=rigid(rot, centre),
+                  mount=mount, shape="leaf", a=half_length, b=half_width,
+                  vein_spacing_m=max(half_length * 0.28, 0.004))
+
+
+def _build_potted_plant(rng: np.random.Generator, *, plant_height_m: float | None = None, n_leaves: int = 8,
+                        pot_top_diameter_m: float = 0.12, pot_bottom_diameter_m: float = 0.09,
+                        pot_height_m: float = 0.10, air_temp_c: float = 22.0, leaf_temp_c: float | None = None):
+    r1, r0, h = pot_top_diameter_m / 2, pot_bottom_diameter_m / 2, pot_height_m
+    soil_z = h - 0.01
+    r_soil = r0 + (r1 - r0) * soil_z / h
+    pot = Frustum(name="pot", role="pot",
+                  material=tx.Material("terracotta", (0.72, 0.38, 0.24), texel_m=2e-4).with_offsets(rng),
+                  temperature=Temperature(air_temp_c), r0=r0, r1=r1, height=h)
+    soil = Planar(name="soil", role="soil",
+                  material=tx.Material("soil", (0.30, 0.22, 0.15), texel_m=1.5e-4,
+                                       secondary_rgb=(0.46, 0.40, 0.33)).with_offsets(rng),
+                  temperature=Temperature(air_temp_c - 1.0), pose=rigid(translation=(0, 0, soil_z)),
+                  shape="ellipse", a=r_soil, b=r_soil)
+    target = float(rng.uniform(0.16, 0.21)) if plant_height_m is None else float(plant_height_m)
+    stem_len = max(target - 0.015, 0.03) + (h - soil_z)
+    stem_r = 0.003
+    t_leaf = air_temp_c - 1.0 if leaf_temp_c is None else leaf_temp_c
+    stem = Cylinder(name="stem", role="stem",
+                    material=tx.Material("bark", (0.30, 0.48, 0.18), texel_m=0.8e-4,
+                                         secondary_rgb=(0.42, 0.58, 0.24)).with_offsets(rng),
+                    temperature=Temperature(t_leaf), pose=rigid(translation=(0, 0, soil_z - 0.002)),
+                    radius=stem_r, length=stem_len + 0.002, cap_top=True)
+    leaves = []
+    golden = 137.5
+    az0 = float(rng.uniform(0, 360))
+    for i in range(n_leaves):
+        frac = 0.25 + 0.72 * (i / max(n_leaves - 1, 1))
+        attach_z = soil_z + frac * stem_len
+        half_length = float(rng.uniform(0.035, 0.055)) * (1.1 - 0.4 * frac)
+        half_width = half_length * float(rng.uniform(0.35, 0.5))
+        azimuth = az0 + golden * i + float(rng.uniform(-15, 15))
+        elevation = float(rng.uniform(-5, 30)) + 20.0 * frac
+        material = tx.Material("leaf", (0.22, 0.45, 0.14), texel_m=1.2e-4,
+                               secondary_rgb=(0.45, 0.62, 0.25)).with_offsets(rng)
+        attach = np.array([stem_r * math.cos(math.radians(azimuth)), stem_r * math.sin(math.radians(azimuth)), attach_z])
+        leaves.append(_make_leaf(rng, f"leaf{i}", attach, azimuth, elevation, float(rng.uniform(-25, 25)),
+                                 half_length, half_width, material,
+                                 Temperature(t_leaf + float(rng.uniform(-0.5, 0.5))), "turntable"))
+    table = _turntable_disc(rng)
+    table.temperature = Temperature(air_temp_c)
+
+    def plant_points(deg: float) -> np.ndarray:
+        rot = _table_rotation(deg)
+        pts = [_apply(rot @ leaf.pose, _leaf_outline(leaf)) for leaf in leaves]
+        top = soil_z - 0.002 + stem.length
+        pts.append(_apply(rot, _circle_points((0, 0, top), np.eye(3), stem_r)))
+        pts.append(_apply(rot, _circle_points((0, 0, soil_z), np.eye(3), stem_r)))
+        return np.concatenate(pts)
+
+    width = _max_horizontal_extent(plant_points(0.0))  # turning about z does not change it
+
+    def truth(scene: Scene, deg: float) -> dict[str, Any]:
+        pts = plant_points(deg)
+        top_z = float(pts[:, 2].max())
+        return {"plant": {
+            "height_above_rim_m": top_z - h,
+            "height_above_turntable_m": top_z,
+            "width_m": width,
+            "bbox_min_m": pts.min(axis=0), "bbox_max_m": pts.max(axis=0),
+            "leaf_count": len(leaves),
+            "leaf_area_m2": sum(leaf.area() for leaf in leaves),
+            "leaves": [{"object_id": leaf.object_id, "centre_m": _apply(_table_rotation(deg) @ leaf.pose, [0, 0, 0])[0],
+                        "length_m": 2 * leaf.a, "width_m": 2 * leaf.b, "area_m2": leaf.area(),
+                        "temperature_c": leaf.temperature.base_c} for leaf in leaves],
+            "stem": {"object_id": stem.object_id, "diameter_m": 2 * stem_r, "base_z_m": soil_z,
+                     "top_z_m": soil_z - 0.002 + stem.length},
+            "plant_object_ids": [stem.object_id] + [leaf.object_id for leaf in leaves],
+        }, "pot": {
+            "object_id": pot.object_id, "top_diameter_m": 2 * r1, "bottom_diameter_m": 2 * r0, "height_m": h,
+            "rim_z_m": h, "soil_z_m": soil_z, "soil_object_id": soil.object_id,
+        }}
+
+    return [table, pot, soil, stem, *leaves], LIGHT_BOX_RGB, air_temp_c, truth
+
+
+# --------------------------------------------------------------------------------------------------
+# stems (field stereo)
+
+
+def _build_stems(rng: np.random.Generator, *, n_stems: int = 5, diameters_m=None, max_tilt_deg: float = 5.0,
+                 attachments: bool = True, air_temp_c: float = 24.0, spread_m: float = 0.26):
+    soil = Planar(name="soil", role="soil",
+                  material=tx.Material("soil", (0.34, 0.25, 0.16), texel_m=2.5e-4,
+                                       secondary_rgb=(0.50, 0.42, 0.33)).with_offsets(rng),
+                  temperature=Temperature(air_temp_c + 3.0), mount="world", shape="rect", a=1.5, b=1.5)
+    if diameters_m is None:
+        diameters = rng.uniform(0.009, 0.035, n_stems)
+    else:
+        diameters = np.asarray(diameters_m, float)
+        n_stems = len(diameters)
+    xs = np.linspace(-spread_m / 2, spread_m / 2, n_stems) + rng.uniform(-0.01, 0.01, n_stems)
+    ys = rng.uniform(-0.03, 0.03, n_stems)
+    prims: list[Primitive] = [soil]
+    stems_truth = []
+    for i in range(n_stems):
+        radius = float(diameters[i]) / 2.0
+        tilt = float(rng.uniform(0, max_tilt_deg))
+        tilt_az = math.radians(float(rng.uniform(0, 360)))
+        direction = np.array([math.sin(math.radians(tilt)) * math.cos(tilt_az),
+                              math.sin(math.radians(tilt)) * math.sin(tilt_az), math.cos(math.radians(tilt))])
+        ground_point = np.array([xs[i], ys[i], 0.0])
+        length = float(rng.uniform(0.40, 0.55))
+        below = 0.03  # start under the soil so the stem meets the ground without a gap
+        rot = frame_from_z(direction)
+        material = tx.Material("bark", (0.44, 0.43, 0.22), texel_m=1.1e-4,
+                               secondary_rgb=(0.28, 0.22, 0.11)).with_offsets(rng)
+        stem = Cylinder(name=f"stem{i}", role="stem", material=material,
+                        temperature=Temperature(air_temp_c - 1.0 + float(rng.uniform(-0.5, 0.5))),
+                        pose=rigid(rot, ground_point - below * direction), mount="world",
+                        radius=radius, length=length + below, cap_top=True)
+        prims.append(stem)
+        entry = {"index": i, "name": stem.name, "diameter_m": 2 * radius,
+                 "axis_point_m": ground_point, "axis_direction": direction, "length_m": length,
+                 "top_point_m": ground_point + length * direction, "tilt_deg": tilt, "attachments": []}
+        if attachments:
+            along = float(rng.uniform(0.08, 0.25))
+            centre = ground_point + along * direction
+            if rng.uniform() < 0.5:
+                collar_r, collar_h = radius + float(rng.uniform(0.003, 0.006)), float(rng.uniform(0.005, 0.009))
+                collar = Cylinder(name=f"collar{i}", role="collar", material=material,
+                                  temperature=stem.temperature, mount="world",
+                                  pose=rigid(rot, centre - 0.5 * collar_h * direction),
+                                  radius=collar_r, length=collar_h, cap_top=True, cap_bottom=True)
+                prims.append(collar)
+                entry["attachments"].append({"kind": "collar", "object_id_index": len(prims) - 1,
+                                             "centre_m": centre, "diameter_m": 2 * collar_r,
+                                             "height_m": collar_h})
+            else:
+                leaf_mat = tx.Material("leaf", (0.24, 0.44, 0.15), texel_m=1.2e-4,
+                                       secondary_rgb=(0.45, 0.60, 0.25)).with_offsets(rng)
+                az = float(rng.uniform(-150, -30))  # towards the camera side (-y) so it is seen
+                attach = centre + radius * np.array([math.cos(math.radians(az)), math.sin(math.radians(az)), 0])
+                leaf = _make_leaf(rng, f"leaf{i}", attach, az, float(rng.uniform(10, 35)), float(rng.uniform(-20, 20)),
+                                  float(rng.uniform(0.04, 0.07)), float(rng.uniform(0.012, 0.02)), leaf_mat,
+                                  Temperature(air_temp_c - 2.0), "world", petiole=0.002)
+                prims.append(leaf)
+                entry["attachments"].append({"kind": "leaf", "object_id_index": len(prims) - 1,
+                                             "attach_m": attach, "length_m": 2 * leaf.a, "width_m": 2 * leaf.b})
+        stems_truth.append(entry)
+
+    def truth(scene: Scene, deg: float) -> dict[str, Any]:
+        out = []
+        for entry in stems_truth:
+            e = dict(entry)
+            e["object_id"] = scene.primitive(entry["name"]).object_id
+            e["attachments"] = [{**{k: v for k, v in a.items() if k != "object_id_index"},
+                                 "object_id": scene.primitives[a["object_id_index"]].object_id}
+                                for a in entry["attachments"]]
+            out.append(e)
+        return {"stems": out, "stem_count": len(out), "stereo_baseline_m": 0.038}
+
+    return prims, (0.80, 0.84, 0.88), air_temp_c, truth
+
+
+# --------------------------------------------------------------------------------------------------
+# fruit (UGV RGB-D)
+
+
+def _build_fruit(rng: np.random.Generator, *, n_fruit: int = 7, n_leaves: int = 28, air_temp_c: float = 24.0):
+    centres, radii = [], []
+    tries = 0
+    while len(centres) < n_fruit and tries < 5000:
+        tries += 1
+        r = float(rng.uniform(0.015, 0.035))
+        c = np.array([rng.uniform(-0.2, 0.2), rng.uniform(-0.04, 0.04), rng.uniform(0.12, 0.45)])
+        if all(np.linalg.norm(c - c2) > r + r2 + 0.005 for c2, r2 in zip(centres, radii, strict=True)):
+            centres.append(c)
+            radii.append(r)
+    prims: list[Primitive] = [Planar(
+        name="soil", role="soil",
+        material=tx.Material("soil", (0.34, 0.25, 0.16), texel_m=3e-4, secondary_rgb=(0.5, 0.42, 0.33)).with_offsets(rng),
+        temperature=Temperature(air_temp_c + 3.0), mount="world", shape="rect", a=1.5, b=1.5)]
+    for i, x in enumerate((-0.16, 0.0, 0.17)):  # vines the fruit hang from
+        prims.append(Cylinder(
+            name=f"vine{i}", role="stem",
+            material=tx.Material("bark", (0.30, 0.46, 0.18), texel_m=1.2e-4, secondary_rgb=(0.42, 0.58, 0.24)).with_offsets(rng),
+            temperature=Temperature(air_temp_c - 1.0), mount="world",
+            pose=rigid(frame_from_z([rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), 1.0]), (x, 0.05, -0.01)),
+            radius=0.005, length=0.6))
+    fruit_ids = []
+    for i, (c, r) in enumerate(zip(centres, radii, strict=True)):
+        prims.append(Sphere(
+            name=f"fruit{i}", role="fruit",
+            material=tx.Material("fruit", (0.78, 0.12, 0.08), texel_m=1e-4, secondary_rgb=(0.92, 0.55, 0.30)).with_offsets(rng),
+            temperature=Temperature(air_temp_c + 1.0), pose=rigid(translation=c), mount="world", radius=r))
+        fruit_ids.append(len(prims) - 1)
+    placed = 0
+    tries = 0
+    while placed < n_leaves and tries < 5000:
+        tries += 1
+        c = np.array([rng.uniform(-0.32, 0.32), rng.uniform(-0.09, 0.12), rng.uniform(0.06, 0.56)])
+        rad = float(rng.uniform(0.025, 0.045))
+        if any(np.linalg.norm(c - c2) < r2 + rad * 0.6 for c2, r2 in zip(centres, radii, strict=True)):
+            continue
+        normal = np.array([rng.uniform(-0.8, 0.8), -1.0, rng.uniform(-0.3, 1.0)])
+        prims.append(Planar(
+            name=f"leaf{placed}", role="leaf",
+            material=tx.Material("leaf", (0.22, 0.45, 0.14), texel_m=1.2e-4, secondary_rgb=(0.45, 0.62, 0.25)).with_offsets(rng),
+            temperature=Temperature(air_temp_c - 2.0), pose=rigid(frame_from_z(normal, (1, 0, 0)), c), mount="world",
+            shape="ellipse", a=rad, b=rad * float(rng.uniform(0.55, 0.8))))
+        placed += 1
+
+    def truth(scene: Scene, deg: float) -> dict[str, Any]:
+        return {"fruit": {
+            "count": len(centres), "centres_m": centres, "radii_m": radii,
+            "diameters_m": [2 * r for r in radii],
+            "object_ids": [scene.primitives[i].object_id for i in fruit_ids],
+        }}
+
+    return prims, (0.80, 0.84, 0.88), air_temp_c, truth
+
+
+# --------------------------------------------------------------------------------------------------
+# canopy (gantry, from above)
+
+
+def _build_canopy(rng: np.random.Generator, *, rows: int = 2, cols: int = 3, spacing_m: float = 0.32,
+                  leaves_per_plant: int = 8, air_temp_c: float = 25.0, wet_ref_temp_c: float | None = None,
+                  dry_ref_temp_c: float | None = None, soil_temp_c: float | None = None):
+    t_wet = air_temp_c - 7.0 if wet_ref_temp_c is None else float(wet_ref_temp_c)
+    t_dry = air_temp_c + 7.0 if dry_ref_temp_c is None else float(dry_ref_temp_c)
+    t_soil = air_temp_c + 4.0 if soil_temp_c is None else float(soil_temp_c)
+    if not t_wet < t_dry:
+        raise ValueError(f"wet reference ({t_wet} degC) must be cooler than the dry one ({t_dry} degC)")
+    prims: list[Primitive] = [Planar(
+        name="soil", role="soil",
+        material=tx.Material("soil", (0.36, 0.27, 0.18), texel_m=5e-4, secondary_rgb=(0.52, 0.45, 0.36)).with_offsets(rng),
+        temperature=Temperature(t_soil, (0.8, -0.6, 0.0)), mount="world", shape="rect", a=0.9, b=0.9)]
+    wet = Planar(name="wet_reference", role="reference_wet",
+                 material=tx.Material("cloth", (0.40, 0.46, 0.55), texel_m=3e-4).with_offsets(rng),
+                 temperature=Temperature(t_wet), pose=rigid(translation=(-0.45, 0.30, 0.004)), mount="world",
+                 shape="rect", a=0.07, b=0.07)
+    dry = Planar(name="dry_reference", role="reference_dry",
+                 material=tx.Material("plain", (0.93, 0.93, 0.92), texel_m=3e-4).with_offsets(rng),
+                 temperature=Temperature(t_dry), pose=rigid(translation=(0.45, 0.30, 0.004)), mount="world",
+                 shape="rect", a=0.07, b=0.07)
+    prims += [wet, dry]
+    plants = []
+    pot_h, pot_r0, pot_r1 = 0.12, 0.05, 0.065
+    span = min(t_dry - t_wet, 14.0)
+    for row in range(rows):
+        for col in range(cols):
+            base = np.array([(col - (cols - 1) / 2) * spacing_m, (row - (rows - 1) / 2) * spacing_m * 0.8 - 0.04, 0.0])
+            base[:2] += rng.uniform(-0.02, 0.02, 2)
+            index = len(plants)
+            pot = Frustum(name=f"pot{index}", role="pot", mount="world",
+                          material=tx.Material("terracotta", (0.70, 0.37, 0.24), texel_m=4e-4).with_offsets(rng),
+                          temperature=Temperature(air_temp_c + 2.0), pose=rigid(translation=base),
+                          r0=pot_r0, r1=pot_r1, height=pot_h)
+            soil_z = pot_h - 0.012
+            r_soil = pot_r0 + (pot_r1 - pot_r0) * soil_z / pot_h
+            pot_soil = Planar(name=f"pot_soil{index}", role="soil", mount="world",
+                              material=tx.Material("soil", (0.28, 0.20, 0.14), texel_m=3e-4,
+                                                   secondary_rgb=(0.42, 0.36, 0.28)).with_offsets(rng),
+                              temperature=Temperature(t_soil - 2.0),
+                              pose=rigid(translation=base + [0, 0, soil_z]), shape="ellipse", a=r_soil, b=r_soil)
+            prims += [pot, pot_soil]
+            # water status per plant: stressed plants run warmer (closer to the dry reference)
+            stress = float(rng.uniform(0.15, 0.75))
+            plant_temp = t_wet + stress * span
+            leaves = []
+            az0 = float(rng.uniform(0, 360))
+            for k in range(leaves_per_plant):
+                az = math.radians(az0 + k * 360.0 / leaves_per_plant + float(rng.uniform(-12, 12)))
+                reach = float(rng.uniform(0.03, 0.07))
+                height = pot_h + float(rng.uniform(0.03, 0.16))
+                centre = base + np.array([reach * math.cos(az), reach * math.sin(az), height])
+                tilt_normal = np.array([rng.uniform(-0.4, 0.4), rng.uniform(-0.4, 0.4), 1.0])
+                temp_c = plant_temp + float(rng.uniform(-0.6, 0.6))
+                rad = float(rng.uniform(0.03, 0.055))
+                leaf = Planar(name=f"plant{index}_leaf{k}", role="leaf", mount="world",
+                              material=tx.Material("leaf", (0.22, 0.46, 0.15), texel_m=2.5e-4,
+                                                   secondary_rgb=(0.42, 0.60, 0.25)).with_offsets(rng),
+                              # linear gradient along the leaf, zero mean over the symmetric disc
+                              temperature=Temperature(temp_c, (float(rng.uniform(-8, 8)), 0.0, 0.0)),
+                              pose=rigid(frame_from_z(tilt_normal, (math.cos(az), math.sin(az), 0)), centre),
+                              shape="ellipse", a=rad, b=rad * float(rng.uniform(0.6, 0.85)))
+                leaves.append(leaf)
+            prims += leaves
+            plants.append({"index": index, "base_m": base, "pot": pot, "leaves": leaves, "stress": stress})
+
+    def truth(scene: Scene, deg: float) -> dict[str, Any]:
+        leaf_rows, all_t, all_a = [], [], []
+        plant_rows = []
+        for plant in plants:
+            temps = [leaf.temperature.base_c for leaf in plant["leaves"]]
+            areas = [leaf.area() for leaf in plant["leaves"]]
+            for leaf, t, a in zip(plant["leaves"], temps, areas, strict=True):
+                leaf_rows.append({"object_id": leaf.object_id, "plant": plant["index"], "temperature_c": t,
+                                  "area_m2": a, "centre_m": leaf.pose[:3, 3]})
+            all_t += temps
+            all_a += areas
+            mean_t = float(np.average(temps, weights=areas))
+            plant_rows.append({"index": plant["index"], "pot_centre_m": plant["base_m"],
+                               "pot_object_id": plant["pot"].object_id, "mean_leaf_temp_c": mean_t,
+                               "cwsi": (mean_t - t_wet) / (t_dry - t_wet),
+                               "top_z_m": max(float(leaf.pose[2, 3]) + leaf.a for leaf in plant["leaves"])})
+        canopy_mean = float(np.average(all_t, weights=all_a))
+        return {"canopy": {
+            "air_temp_c": air_temp_c, "wet_ref_temp_c": t_wet, "dry_ref_temp_c": t_dry, "soil_temp_c": t_soil,
+            "wet_ref_object_id": wet.object_id, "dry_ref_object_id": dry.object_id,
+            "wet_ref_centre_m": wet.pose[:3, 3], "dry_ref_centre_m": dry.pose[:3, 3],
+            "reference_size_m": [2 * wet.a, 2 * wet.b],
+            "canopy_mean_temp_c": canopy_mean,
+            "canopy_cwsi": (canopy_mean - t_wet) / (t_dry - t_wet),
+            "leaves": leaf_rows, "plants": plant_rows,
+            "note": "leaf temperatures are area means; each leaf has a zero-mean linear gradient along it",
+        }}
+
+    return prims, (0.36, 0.27, 0.18), t_soil, truth
+
+
+_BUILDERS = {
+    "tuber": _build_tuber,
+    "potted_plant": _build_potted_plant,
+    "stems": _build_stems,
+    "fruit": _build_fruit,
+    "canopy": _build_canopy,
+}
+
+
+def scene_parameters(name: str) -> dict[str, Any]:
+    """The parameters a scene accepts, with their defaults."""
+    if name not in _BUILDERS:
+        raise ValueError(f"unknown scene {name!r}; choose from {', '.join(SCENE_NAMES)}")
+    sig = inspect.signature(_BUILDERS[name])
+    return {k: p.default for k, p in sig.parameters.items() if p.kind is inspect.Parameter.KEYWORD_ONLY}
+
+
+def make_scene(name: str, seed: int = 0, **params) -> Scene:
+    """Build scene ``name`` (one of ``SCENE_NAMES``); the same (name, seed, params) give the same scene."""
+    accepted = scene_parameters(name)
+    unknown = sorted(set(params) - set(accepted))
+    if unknown:
+        raise ValueError(f"scene {name!r} does not take {unknown}; it accepts {sorted(accepted)}")
+    prims, background, ambient, truth = _BUILDERS[name](_rng(name, seed), **params)
+    lighting = Lighting(ambient=0.55, diffuse=0.55) if name in ("tuber", "potted_plant") else Lighting(ambient=0.35, diffuse=0.8)
+    return Scene(name=name, seed=int(seed), params=dict(params), primitives=prims, background_rgb=background,
+                 ambient_temp_c=float(ambient), truth=truth, lighting=lighting)
+
+
+def default_camera_for(scene_name: str) -> tuple[PinholeCamera, np.ndarray]:
+    """A good default view of a scene: (camera, world_to_cam)."""
+    cam = PinholeCamera.from_fov(1280, 720, 1000.0)
+    if scene_name == "tuber":
+        target = np.array([0.0, 0.0, 0.025])
+        distance, elevation = 0.34, 25.0
+    elif scene_name == "potted_plant":
+        target = np.array([0.0, 0.0, 0.15])
+        distance, elevation = 0.60, 20.0
+    elif scene_name == "stems":
+        return cam, look_at((0.0, -0.38, 0.16), (0.0, 0.0, 0.15))
+    elif scene_name == "fruit":
+        return cam, look_at((0.0, -0.62, 0.32), (0.0, 0.0, 0.29))
+    elif scene_name == "canopy":
+        return cam, look_at((0.0, 0.0, 1.2), (0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0))
+    else:
+        raise ValueError(f"unknown scene {scene_name!r}; choose from {', '.join(SCENE_NAMES)}")
+    el = math.radians(elevation)
+    # the slant distance puts the camera ``distance`` from the axis horizontally
+    eye = target + np.array([0.0, -distance, distance * math.tan(el)])
+    return cam, look_at(eye, target)
