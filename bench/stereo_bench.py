@@ -1,0 +1,120 @@
+"""Stereo benchmark: Middlebury accuracy against a plain cv2.StereoSGBM baseline, and end-to-end time
+at 1280x720 and 2048x1536 against the bare SGBM call, all measured in this run.
+
+    python bench/stereo_bench.py [--data ../shared/data] [--repeat 3]
+
+Accuracy is over each scene's nonocc mask: bad = share of |error| > 1 px, MAE in px, density = share
+of the mask with an estimate. "raw" is our filtered but unfilled disparity (evaluated where valid),
+"filled" the 100 % dense map. The baseline is OpenCV's stereo_match sample setting (blockSize 5,
+P1/P2 = 8/32 * 3 * 5^2, disp12MaxDiff 1, uniqueness 10, speckle 100/32) on the colour images.
+Timing: Middlebury cones upscaled to each size (disparity range scaled with it), rectification from a
+calibration record included (maps built once per rig, as in a run), PLY/PNG writing excluded; the bare
+call is one StereoSGBM.compute with the same parameters on the same grey images.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import structlog
+
+from host.calibration import rectification_maps
+from host.stereo import (
+    compute_disparity,
+    evaluate_disparity,
+    load_middlebury_scene,
+    params_for_range,
+    reconstruct_pair,
+    textbook_sgbm,
+)
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def accuracy_table(data: Path) -> bool:
+    print("Middlebury v2, nonocc mask (bad = |err| > 1 px)")
+    header = (f"{'scene':8s} | {'baseline bad':>12s} {'MAE':>6s} {'dens':>6s} | {'raw bad':>8s} {'MAE':>6s}"
+              f" {'dens':>6s} | {'filled bad':>10s} {'MAE':>6s} {'dens':>6s} | raw<=base")
+    print(header)
+    print("-" * len(header))
+    all_ok = True
+    for name in ("tsukuba", "venus", "teddy", "cones"):
+        scene = load_middlebury_scene(data / "middlebury_stereo" / name)
+        baseline = textbook_sgbm(scene.left, scene.right, scene.num_disparities)
+        base = evaluate_disparity(baseline, np.isfinite(baseline), scene.truth, scene.nonocc)
+        result = compute_disparity(scene.left, scene.right,
+                                   params_for_range(scene.left, 0, scene.num_disparities))
+        raw = evaluate_disparity(result.disparity, result.valid, scene.truth, scene.nonocc)
+        filled = evaluate_disparity(result.filled, np.ones_like(result.valid), scene.truth, scene.nonocc)
+        ok = raw["bad_rate"] <= base["bad_rate"] and raw["mae"] <= base["mae"]
+        all_ok &= ok
+        print(f"{name:8s} | {base['bad_rate'] * 100:11.2f}% {base['mae']:6.3f} {base['density']:6.3f} |"
+              f" {raw['bad_rate'] * 100:7.2f}% {raw['mae']:6.3f} {raw['density']:6.3f} |"
+              f" {filled['bad_rate'] * 100:9.2f}% {filled['mae']:6.3f} {filled['density']:6.3f} | {ok}")
+    print(f"goal (raw no worse than baseline on every scene, filled 100 % dense): {'met' if all_ok else 'MISSED'}")
+    return all_ok
+
+
+def _identity_rig(width: int, height: int, focal: float, baseline: float) -> dict:
+    camera = np.array([[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1]])
+    dist = np.zeros(5)
+    rotation, translation = np.eye(3), np.array([[-baseline], [0.0], [0.0]])
+    r1, r2, p1, p2, q, _, _ = cv2.stereoRectify(camera, dist, camera, dist, (width, height), rotation, translation,
+                                                flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
+    side = {"K": camera.tolist(), "dist": dist.tolist()}
+    return {"image_size": [width, height], "left": side, "right": side, "R1": r1.tolist(), "R2": r2.tolist(),
+            "P1": p1.tolist(), "P2": p2.tolist(), "Q": q.tolist(), "baseline_m": baseline}
+
+
+def timing_table(data: Path, repeat: int) -> bool:
+    scene = load_middlebury_scene(data / "middlebury_stereo" / "cones")
+    print("\nEnd-to-end time (rectify + SGBM + right-view check + speckle + median + fill + reproject)")
+    print(f"{'size':>10s} {'disp':>5s} {'block':>5s} {'check':>5s} | {'bare SGBM':>9s} {'end-to-end':>10s}"
+          f" {'ratio':>6s} | stages")
+    all_ok = True
+    for width, height in ((1280, 720), (2048, 1536)):
+        left = cv2.resize(scene.left, (width, height), interpolation=cv2.INTER_CUBIC)
+        right = cv2.resize(scene.right, (width, height), interpolation=cv2.INTER_CUBIC)
+        count = int(np.ceil(scene.num_disparities * width / scene.left.shape[1] / 16)) * 16
+        params = params_for_range(left, 0, count)
+        calibration = _identity_rig(width, height, focal=1.4 * width, baseline=0.038)
+        maps = rectification_maps(calibration)
+        grey_left, grey_right = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY), cv2.cvtColor(right, cv2.COLOR_BGR2GRAY)
+        bare, full = [], []
+        for _ in range(repeat):
+            start = time.perf_counter()
+            params.matcher().compute(grey_left, grey_right)
+            bare.append(time.perf_counter() - start)
+            start = time.perf_counter()
+            products = reconstruct_pair(left, right, calibration=calibration, params=params, maps=maps,
+                                        depth_range_m=(0.002, 100.0))
+            full.append(time.perf_counter() - start)
+        ratio = min(full) / min(bare)
+        all_ok &= ratio <= 3.0
+        stages = " ".join(f"{k[:-2]}={v:.3f}" for k, v in products.timings_s.items())
+        check = "half" if params.half_right_check(width * height) else "full"
+        print(f"{width:>5d}x{height:<4d} {count:5d} {params.block_size:5d} {check:>5s} | {min(bare):8.3f}s"
+              f" {min(full):9.3f}s {ratio:6.2f} | {stages}")
+    print(f"goal (end-to-end <= 3x the bare SGBM call): {'met' if all_ok else 'MISSED'}"
+          f" (best of {repeat}; the machine is shared, so ratios move by ~0.3)")
+    return all_ok
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--data", type=Path, default=DATA)
+    parser.add_argument("--repeat", type=int, default=3)
+    args = parser.parse_args()
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
+    accurate = accuracy_table(args.data)
+    fast = timing_table(args.data, args.repeat)
+    return 0 if accurate and fast else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
