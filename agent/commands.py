@@ -1,25 +1,40 @@
 """The command layer: one place that validates and executes commands, used by the Zenoh queryables
 and by the HTTP server alike (no logic written twice).
 
-Each command has a pydantic model for its arguments (unknown keys rejected); invalid input raises
-``CommandError`` before anything touches a device.
+Each command has a pydantic model for its arguments (unknown keys rejected, NaN/infinity refused);
+invalid input raises ``CommandError`` before anything touches a device. Checks that need the rig
+(does this device exist, is it the right kind, is a run in the way, how big would this plan be) are
+done here too, so a bad request never reaches a driver whichever transport it came from.
+
+The HTTP server uses these same models as its request bodies (``CameraSettingsValues``,
+``MoveTarget``, ...), so its OpenAPI schema states exactly the limits enforced here.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from agent.errors import CommandError, PlanError
+from agent.errors import CommandError, PlanError, RunStateError
 
 if TYPE_CHECKING:
     from agent.daemon import Agent
 
+# A plan bigger than this is refused before its steps are computed (a typo like counts = [1e6, 1e6]
+# would otherwise fill the board's memory).
+MAX_PLAN_STEPS = 20_000
+
+# Resolution presets offered by the phone page; a camera that cannot switch refuses with a message.
+RESOLUTION_PRESETS: dict[str, tuple[int, int]] = {
+    "qvga": (320, 240), "vga": (640, 480), "hd": (1280, 720), "full_hd": (1920, 1080),
+    "qxga": (2048, 1536),
+}
+
 
 class Args(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class NoArgs(Args):
@@ -27,37 +42,66 @@ class NoArgs(Args):
 
 
 class StartArgs(Args):
-    plan: str = Field(min_length=1, max_length=40)
-    params: dict[str, Any] = Field(default_factory=dict)
+    plan: str = Field(min_length=1, max_length=40, description="name of a plan of the rig file")
+    params: dict[str, Any] = Field(default_factory=dict, max_length=32,
+                                   description="plan parameters to override, validated like the rig file")
 
 
 class AbortArgs(Args):
     reason: str = Field(default="abort requested", max_length=200)
 
 
-class CameraSettingsArgs(Args):
-    camera: str = Field(min_length=1, max_length=40)
-    exposure_us: float | None = Field(default=None, ge=1, le=1_000_000)
-    gain: float | None = Field(default=None, ge=0, le=64)
-    white_balance_k: float | None = Field(default=None, ge=1000, le=15000)
+class CameraSettingsValues(Args):
+    """Settings to apply to a camera; omitted fields are left as they are."""
+
+    exposure_us: float | None = Field(default=None, ge=1, le=1_000_000, description="exposure, microseconds")
+    gain: float | None = Field(default=None, ge=0, le=64, description="analogue gain (ISO / 100)")
+    white_balance_k: float | None = Field(default=None, ge=1000, le=15000, description="white balance, kelvin")
     auto_exposure: bool | None = None
     auto_white_balance: bool | None = None
+    preset: Literal["qvga", "vga", "hd", "full_hd", "qxga"] | None = Field(
+        default=None, description="resolution preset (instead of width and height)")
     width: int | None = Field(default=None, ge=16, le=8192)
     height: int | None = Field(default=None, ge=16, le=8192)
     fps: float | None = Field(default=None, gt=0, le=240)
 
+    @model_validator(mode="after")
+    def _preset_or_size(self) -> CameraSettingsValues:
+        if self.preset is not None and (self.width is not None or self.height is not None):
+            raise ValueError("give a resolution preset or width/height, not both")
+        if (self.width is None) != (self.height is None):
+            raise ValueError("give width and height together")
+        return self
+
+    def device_values(self) -> dict[str, Any]:
+        """The values for ``CameraSettings`` (the preset expanded to width and height)."""
+        values = self.model_dump(exclude={"preset", "camera"}, exclude_none=True)
+        if self.preset is not None:
+            values["width"], values["height"] = RESOLUTION_PRESETS[self.preset]
+        return values
+
+
+class CameraSettingsArgs(CameraSettingsValues):
+    camera: str = Field(min_length=1, max_length=40)
+
 
 class TriggerArgs(Args):
-    cameras: list[str] | None = Field(default=None, max_length=16)
+    cameras: list[str] | None = Field(default=None, max_length=16,
+                                      description="cameras to fire (default: every camera)")
 
 
-class MoveArgs(Args):
-    device: str = Field(min_length=1, max_length=40)
+class MoveTarget(Args):
+    """A turntable takes ``angle_deg``; a stage takes ``x``/``y``/``z`` in mm (any subset)."""
+
     angle_deg: float | None = Field(default=None, ge=-3600, le=3600)
     x: float | None = Field(default=None, ge=-100_000, le=100_000)
     y: float | None = Field(default=None, ge=-100_000, le=100_000)
     z: float | None = Field(default=None, ge=-100_000, le=100_000)
-    relative: bool = False
+    relative: bool = Field(default=False, description="move by these amounts instead of to them")
+
+
+class MoveArgs(MoveTarget):
+    device: str = Field(min_length=1, max_length=40)
 
 
 class DeviceArgs(Args):
@@ -72,57 +116,141 @@ class ResendArgs(Args):
     run_id: str | None = Field(default=None, max_length=120)
 
 
+class EventsArgs(Args):
+    limit: int = Field(default=50, ge=1, le=200)
+
+
 COMMAND_ARGS: dict[str, type[Args]] = {
     "status": NoArgs, "plans": NoArgs, "start": StartArgs, "pause": NoArgs, "resume": NoArgs,
     "abort": AbortArgs, "camera_settings": CameraSettingsArgs, "trigger": TriggerArgs, "move": MoveArgs,
-    "home": DeviceArgs, "run_info": RunInfoArgs, "resend": ResendArgs,
+    "home": DeviceArgs, "run_info": RunInfoArgs, "resend": ResendArgs, "events": EventsArgs,
 }
+
+
+def _describe(exc: ValidationError) -> str:
+    parts = []
+    for e in exc.errors():
+        where = ".".join(str(p) for p in e["loc"]) or "arguments"
+        what = "unknown argument" if e["type"] == "extra_forbidden" else e["msg"]
+        parts.append(f"{where}: {what}")
+    return "; ".join(parts)
 
 
 def parse_args(command: str, raw: dict[str, Any]) -> Args:
     model = COMMAND_ARGS.get(command)
     if model is None:
         raise CommandError(f"unknown command {command!r}; known: {', '.join(sorted(COMMAND_ARGS))}")
+    if not isinstance(raw, dict):
+        raise CommandError(f"{command}: arguments must be a JSON object")
     try:
         return model.model_validate(raw)
     except ValidationError as exc:
-        details = "; ".join(
-            f"{'.'.join(str(p) for p in e['loc']) or 'arguments'}: "
-            f"{'unknown argument' if e['type'] == 'extra_forbidden' else e['msg']}"
-            for e in exc.errors())
-        raise CommandError(f"{command}: {details}") from None
+        raise CommandError(f"{command}: {_describe(exc)}") from None
+
+
+def plan_size(spec: Any) -> int:
+    """Number of steps a plan would have, computed without building them."""
+    kind = getattr(spec, "kind", None)
+    if kind == "turntable_sweep":
+        return int(spec.views) * int(spec.passes)
+    if kind == "gantry_raster":
+        return len(spec.targets) if spec.targets is not None else int(spec.counts[0]) * int(spec.counts[1])
+    if kind == "stream":
+        return int(spec.frames)
+    return len(spec.steps())
 
 
 class CommandRouter:
-    """Dispatches validated commands to the agent."""
+    """Validates commands against the rig, then dispatches them to the agent."""
 
     def __init__(self, agent: Agent):
         self.agent = agent
         self._handlers: dict[str, Callable[[Any], Any]] = {
             "status": lambda a: agent.status(),
             "plans": lambda a: agent.plans(),
-            "start": lambda a: agent.start_plan(a.plan, a.params),
+            "start": self._start,
             "pause": lambda a: agent.engine.pause(),
             "resume": lambda a: agent.engine.resume(),
             "abort": lambda a: agent.engine.abort(a.reason),
             "camera_settings": self._camera_settings,
-            "trigger": lambda a: agent.test_trigger(a.cameras),
+            "trigger": self._trigger,
             "move": self._move,
-            "home": lambda a: agent.home(a.device),
+            "home": self._home,
             "run_info": lambda a: agent.run_info(a.run_id),
             "resend": lambda a: {"resent": agent.publisher.resend_pending(a.run_id)},
+            "events": lambda a: list(agent.events[-a.limit:]),
         }
 
     def __call__(self, command: str, raw: dict[str, Any]) -> Any:
         args = parse_args(command, raw)
+        return self.execute(command, args)
+
+    def execute(self, command: str, args: Args) -> Any:
+        """Run an already parsed command (the HTTP server parses with the same models)."""
         try:
             return self._handlers[command](args)
         except PlanError as exc:
             raise CommandError(str(exc)) from None
 
+    # -- checks against the rig ---------------------------------------------------------------
+    def _device(self, name: str, roles: tuple[str, ...]) -> Any:
+        dev = self.agent.devices.get(name)
+        if dev is None:
+            known = ", ".join(n for n, d in self.agent.devices.items() if d.role in roles) or "none"
+            raise CommandError(f"no device named {name!r} (devices that fit: {known})")
+        if dev.role not in roles:
+            raise CommandError(f"device {name!r} is a {dev.role}, not a {' or '.join(roles)}")
+        return dev
+
+    def _require_idle(self, what: str) -> None:
+        engine = self.agent.engine
+        if engine.busy():
+            raise RunStateError(f"cannot {what} while run {engine.run.run_id} is {engine.run.state.value}")
+
+    # -- handlers -----------------------------------------------------------------------------
+    def _start(self, a: StartArgs) -> dict[str, Any]:
+        spec = self.agent.config.plans.get(a.plan)
+        if spec is None:
+            known = ", ".join(sorted(self.agent.config.plans)) or "none"
+            raise CommandError(f"no plan named {a.plan!r}; plans: {known}")
+        if "kind" in a.params and a.params["kind"] != spec.kind:
+            raise CommandError(f"params.kind: plan {a.plan!r} is a {spec.kind}; its kind cannot change")
+        candidate = spec.with_params(a.params) if a.params else spec  # PlanError -> CommandError
+        for key, role, name in candidate.device_refs():
+            try:
+                self._device(name, (role,))
+            except CommandError as exc:
+                raise CommandError(f"params.{key}: {exc}") from None
+        size = plan_size(candidate)
+        if size > MAX_PLAN_STEPS:
+            raise CommandError(f"plan {a.plan!r} would have {size} steps; at most {MAX_PLAN_STEPS} are allowed")
+        self._require_idle("start a plan")
+        return self.agent.start_plan(a.plan, a.params)
+
     def _camera_settings(self, a: CameraSettingsArgs) -> dict[str, Any]:
-        values = a.model_dump(exclude={"camera"}, exclude_none=True)
-        return self.agent.camera_settings(a.camera, values)
+        self._device(a.camera, ("camera",))
+        return self.agent.camera_settings(a.camera, a.device_values())
+
+    def _trigger(self, a: TriggerArgs) -> dict[str, Any]:
+        names = list(dict.fromkeys(a.cameras)) if a.cameras else None
+        for name in names or []:
+            self._device(name, ("camera",))  # every name checked before any camera fires
+        if names is None and not self.agent.config.devices_with_role("camera"):
+            raise CommandError("this rig has no camera")
+        self._require_idle("trigger a test capture")
+        return self.agent.test_trigger(names)
 
     def _move(self, a: MoveArgs) -> dict[str, Any]:
+        dev = self._device(a.device, ("turntable", "stage"))
+        xyz = (a.x, a.y, a.z)
+        if dev.role == "turntable" and (a.angle_deg is None or any(v is not None for v in xyz)):
+            raise CommandError(f"{a.device} is a turntable: give angle_deg only")
+        if dev.role == "stage" and (a.angle_deg is not None or all(v is None for v in xyz)):
+            raise CommandError(f"{a.device} is a stage: give x, y and/or z (mm), not angle_deg")
+        self._require_idle("move")
         return self.agent.move(a.device, angle_deg=a.angle_deg, x=a.x, y=a.y, z=a.z, relative=a.relative)
+
+    def _home(self, a: DeviceArgs) -> dict[str, Any]:
+        self._device(a.device, ("turntable", "stage"))
+        self._require_idle("home")
+        return self.agent.home(a.device)
