@@ -10,8 +10,9 @@ from __future__ import annotations
 import itertools
 import threading
 import time
-from typing import Any
+from typing import Any, Literal
 
+import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -152,3 +153,249 @@ class SimCamera(SafeStateMixin):
 
     def _intrinsics(self) -> dict[str, Any]:
         return self._camera.to_dict()
+
+
+# --------------------------------------------------------------------------------------------------
+# stereo pair and RGB-D camera
+
+
+def _shifted_view(world_to_cam: np.ndarray, dx_m: float) -> np.ndarray:
+    """The same orientation with the camera centre moved ``dx_m`` along its own x axis (rectified pair)."""
+    shift = np.eye(4)
+    shift[0, 3] = -dx_m
+    return shift @ world_to_cam
+
+
+class NoisePool:
+    """Fresh-looking sensor noise at video rate: one large pre-drawn pool, a random window per frame.
+
+    Drawing 2.7 M Gaussian samples per 1280x720 colour frame costs ~30 ms; slicing a window at a random
+    offset of a pool costs nothing, and neighbouring frames still get different noise."""
+
+    SPARE = 1 << 17
+
+    def __init__(self, shape: tuple[int, ...], sigma: float, seed: int):
+        self.shape = shape
+        self.size = int(np.prod(shape))
+        self._rng = np.random.default_rng(seed)
+        self.pool = np.round(self._rng.standard_normal(self.size + self.SPARE) * sigma).astype(np.int16)
+
+    def next(self) -> np.ndarray:
+        offset = int(self._rng.integers(0, self.SPARE))
+        return self.pool[offset:offset + self.size].reshape(self.shape)
+
+
+class SimStereoOptions(SimCameraOptions):
+    model_config = ConfigDict(extra="forbid")
+    width: int | None = Field(default=1280, ge=16, le=8192)
+    height: int | None = Field(default=720, ge=16, le=8192)
+    baseline_mm: float = Field(default=60.0, gt=0, le=2000)
+    depth_stream: bool = Field(default=False, description="also publish the true left-view depth (uint16 mm)")
+
+
+class SimStereoCamera(SimCamera):
+    """A rectified stereo pair: identical intrinsics, the right camera ``baseline_mm`` along +x."""
+
+    Options = SimStereoOptions
+
+    def __init__(self, name: str, options: SimStereoOptions, ctx: Any = None):
+        super().__init__(name, options, ctx)
+        self.streams = ("left", "right", "depth") if options.depth_stream else ("left", "right")
+        self.hardware_id = options.hardware_id or f"sim:{name}:stereo:{options.scene}:{options.seed}"
+
+    def probe(self) -> dict[str, Any]:
+        return {**super().probe(), "kind": "sim.stereo", "baseline_mm": self.options.baseline_mm}
+
+    def stereo_calibration(self) -> dict[str, Any]:
+        cam = self._camera
+        b = self.options.baseline_mm / 1000.0
+        return {"K": cam.K.tolist(), "width": cam.width, "height": cam.height, "baseline_m": b,
+                "rectified": True, "R": np.eye(3).tolist(), "T_m": [-b, 0.0, 0.0],
+                # disparity d (px) of a point at depth Z (m): d = fx * b / Z
+                "fx_times_baseline": cam.fx * b}
+
+    def grab(self, trigger: Trigger, timeout: float) -> FrameSet:
+        if not self._open:
+            raise DeviceError(self.name, "camera is not open")
+        self._grabs += 1
+        if self.options.fail_every and self._grabs % self.options.fail_every == 0:
+            self.dropped += 1
+            raise DeviceTimeout(self.name, f"no frame within {timeout:.2f} s (injected fault)")
+        with self._lock:
+            settings = self.settings()
+        pose = self._stage_pose()
+        angle = float(pose.get("turntable_deg", 0.0))
+        left_w2c = self._view(pose)
+        right_w2c = _shifted_view(left_w2c, self.options.baseline_mm / 1000.0)
+        t0 = time.monotonic()
+        seed = (self.options.seed * 1_000_003 + self._grabs * 2) % 2**31
+        gain = self._brightness(settings)
+        outputs = ("color", "depth") if self.options.depth_stream else ("color",)
+        left = self._scene.render(self._camera, left_w2c, turntable_deg=angle, outputs=outputs,
+                                  noise_seed=seed, exposure_gain=gain, noise_std=self.options.noise_sigma)
+        right = self._scene.render(self._camera, right_w2c, turntable_deg=angle, outputs=("color",),
+                                   noise_seed=seed + 1, exposure_gain=gain, noise_std=self.options.noise_sigma)
+        if time.monotonic() - t0 > timeout:
+            self.dropped += 1
+            raise DeviceTimeout(self.name, f"render took longer than the {timeout:.2f} s grab timeout")
+        capture_ns = time.time_ns()  # one trigger exposes both sensors at the same instant
+        seq = next(self._sequence)
+        frames = {"left": Frame("left", left.color, capture_ns, seq), "right": Frame("right", right.color, capture_ns, seq)}
+        if self.options.depth_stream:
+            frames["depth"] = Frame("depth", depth_to_mm(left.depth), capture_ns, seq)
+        calib = self.stereo_calibration()
+        return FrameSet(camera=self.name, trigger_id=trigger.trigger_id, frames=frames,
+                        settings=settings.to_dict(), intrinsics={**self._intrinsics(), "stereo": calib},
+                        ground_truth=self._scene.ground_truth(turntable_deg=angle),
+                        extra={"camera_pose": {"world_to_cam": left_w2c.tolist(),
+                                               "right_world_to_cam": right_w2c.tolist()},
+                               "stereo": calib, "hardware_id": self.hardware_id})
+
+
+def depth_to_mm(depth_m: np.ndarray, min_m: float = 0.0, max_m: float = 65.0) -> np.ndarray:
+    """Metric depth (0 = no surface) to uint16 millimetres, 0 outside the sensor's range."""
+    mm = np.rint(depth_m * 1000.0)
+    valid = (depth_m > min_m) & (depth_m <= max_m)
+    return np.where(valid, mm, 0).astype(np.uint16)
+
+
+class SimRGBDOptions(SimCameraOptions):
+    model_config = ConfigDict(extra="forbid")
+    width: int | None = Field(default=1280, ge=16, le=8192)
+    height: int | None = Field(default=720, ge=16, le=8192)
+    fps: float = Field(default=30.0, gt=0, le=120)
+    exposure_us: float = Field(default=5000.0, gt=0, le=1_000_000)
+    trigger_mode: Literal["free_run", "software"] = Field(
+        default="free_run", description="free_run: frames come at fps and a slow reader loses some")
+    min_depth_m: float = Field(default=0.07, ge=0)
+    max_depth_m: float = Field(default=3.0, gt=0)
+    depth_noise_mm: float = Field(default=1.0, ge=0, le=100)
+    imu: bool = Field(default=False, description="attach accelerometer/gyro samples (UGV rigs)")
+    imu_rate_hz: float = Field(default=200.0, gt=0, le=2000)
+
+
+class SimRGBDCamera(SimCamera):
+    """Colour + depth (uint16 mm) from one viewpoint, pixel-aligned, like a D405/OAK-D aligned to colour.
+
+    The clean render is cached by the scene while the rig pose is unchanged (a camera over a belt or on a
+    parked vehicle); every frame still gets fresh sensor noise. In ``free_run`` the sensor ticks at
+    ``fps`` from ``open()``: a grab returns the newest completed frame, frames nobody fetched in time are
+    counted as dropped and show as gaps in the sequence numbers, as with a real free-running camera."""
+
+    Options = SimRGBDOptions
+    streams = ("color", "depth")
+
+    def __init__(self, name: str, options: SimRGBDOptions, ctx: Any = None):
+        super().__init__(name, options, ctx)
+        self.hardware_id = options.hardware_id or f"sim:{name}:rgbd:{options.scene}:{options.seed}"
+        self._settings.fps = options.fps
+        self._settings.trigger_mode = options.trigger_mode
+        self._t0_ns = 0
+        self._last_tick = -1
+        self._color_noise: NoisePool | None = None
+        self._depth_noise: NoisePool | None = None
+
+    def open(self) -> None:
+        super().open()
+        shape = (self._camera.height, self._camera.width)
+        self._color_noise = NoisePool(shape + (3,), self.options.noise_sigma, self.options.seed * 7 + 1)
+        self._depth_noise = NoisePool(shape, self.options.depth_noise_mm, self.options.seed * 7 + 2)
+        self._warm_up()
+        self._t0_ns = time.monotonic_ns()
+        self._last_tick = -1
+
+    def _warm_up(self) -> None:
+        """Render the opening view now, so the stream does not start with a long first frame."""
+        try:
+            pose = self._stage_pose()
+        except DeviceError:
+            return  # the stage is not ready yet; the first grab renders instead
+        self._scene.render(self._camera, self._view(pose), turntable_deg=float(pose.get("turntable_deg", 0.0)),
+                           outputs=("color", "depth"), exposure_gain=self._brightness(self._settings))
+
+    def probe(self) -> dict[str, Any]:
+        return {**super().probe(), "kind": "sim.rgbd", "fps": self.options.fps}
+
+    def configure(self, settings: CameraSettings) -> CameraSettings:
+        if settings.fps is not None and abs(settings.fps - (self._settings.fps or 0)) > 1e-6:
+            raise DeviceRejected(self.name, "the simulated RGB-D camera's frame rate is fixed by its config")
+        if settings.trigger_mode not in (None, "free_run", "software"):
+            raise DeviceRejected(self.name, f"trigger mode {settings.trigger_mode!r} not supported")
+        return super().configure(settings)
+
+    def _wait_for_frame(self, trigger: Trigger, timeout: float) -> tuple[int, int]:
+        """(sequence, capture monotonic ns) of the frame this grab returns, sleeping until it exists."""
+        period_ns = int(1e9 / self.options.fps)
+        if self._settings.trigger_mode == "software":
+            return next(self._sequence), time.monotonic_ns()
+        now = time.monotonic_ns()
+        tick = (now - self._t0_ns) // period_ns
+        if tick <= self._last_tick:  # the newest frame was already delivered: wait for the next one
+            tick = self._last_tick + 1
+            wake = self._t0_ns + tick * period_ns
+            if (wake - now) / 1e9 > timeout:
+                self.dropped += 1
+                raise DeviceTimeout(self.name, f"no frame within {timeout:.2f} s")
+            time.sleep((wake - now) / 1e9)
+        if self._last_tick >= 0 and tick > self._last_tick + 1:
+            self.dropped += tick - self._last_tick - 1  # frames the sensor made that nobody fetched
+        self._last_tick = tick
+        return int(tick), self._t0_ns + tick * period_ns
+
+    def _brightness(self, settings: CameraSettings) -> float:
+        # depth cameras run short exposures under their own lighting: nominal brightness at 5 ms
+        return (settings.exposure_us or 5000.0) / 5000.0 * (settings.gain or 1.0)
+
+    def _imu_samples(self, w2c: np.ndarray, t_from_ns: int, t_to_ns: int) -> list[dict[str, Any]]:
+        # a parked rig: the accelerometer feels +g along world up, the gyro reads noise around zero
+        rng = np.random.default_rng(t_to_ns % 2**32)
+        up_cam = w2c[:3, :3] @ np.array([0.0, 0.0, 9.80665])
+        step = int(1e9 / self.options.imu_rate_hz)
+        out = []
+        for t in range(t_from_ns + step, t_to_ns + 1, step):
+            out.append({"t_ns": t - time.monotonic_ns() + time.time_ns(),
+                        "accel_mps2": (up_cam + rng.normal(0, 0.02, 3)).round(5).tolist(),
+                        "gyro_rps": rng.normal(0, 0.001, 3).round(6).tolist()})
+        return out
+
+    def grab(self, trigger: Trigger, timeout: float) -> FrameSet:
+        if not self._open:
+            raise DeviceError(self.name, "camera is not open")
+        self._grabs += 1
+        if self.options.fail_every and self._grabs % self.options.fail_every == 0:
+            self.dropped += 1
+            raise DeviceTimeout(self.name, f"no frame within {timeout:.2f} s (injected fault)")
+        previous_tick_ns = self._t0_ns + max(self._last_tick, 0) * int(1e9 / self.options.fps)
+        seq, capture_mono_ns = self._wait_for_frame(trigger, timeout)
+        with self._lock:
+            settings = self.settings()
+        pose = self._stage_pose()
+        angle = float(pose.get("turntable_deg", 0.0))
+        w2c = self._view(pose)
+        # noise-free render: identical inputs hit the scene's render cache, so a still pose costs nothing
+        render = self._scene.render(self._camera, w2c, turntable_deg=angle, outputs=("color", "depth"),
+                                    exposure_gain=self._brightness(settings))
+        color = cv2.add(render.color, self._color_noise.next(), dtype=cv2.CV_8U)
+        depth_clean = self._clean_depth_mm(render)
+        depth = cv2.add(depth_clean, self._depth_noise.next(), mask=self._valid_mask, dtype=cv2.CV_16U)
+        capture_ns = capture_mono_ns - time.monotonic_ns() + time.time_ns()
+        frames = {"color": Frame("color", color, capture_ns, seq, device_ts_ns=capture_mono_ns),
+                  "depth": Frame("depth", depth, capture_ns, seq, device_ts_ns=capture_mono_ns,
+                                 extra={"depth_scale_m": 0.001})}
+        extra = {"camera_pose": {"world_to_cam": w2c.tolist()}, "hardware_id": self.hardware_id,
+                 "depth_units": "mm", "aligned_to": "color", "dropped_total": self.dropped}
+        if self.options.imu:
+            extra["imu"] = self._imu_samples(w2c, previous_tick_ns, capture_mono_ns)
+        return FrameSet(camera=self.name, trigger_id=trigger.trigger_id, frames=frames,
+                        settings=settings.to_dict(), intrinsics=self._intrinsics(),
+                        ground_truth=self._scene.ground_truth(turntable_deg=angle), extra=extra)
+
+    def _clean_depth_mm(self, render: Any) -> np.ndarray:
+        """Depth in mm for a render, memoised by render identity (the cache hands back the same array)."""
+        key = id(render.depth)
+        if getattr(self, "_depth_key", None) != key:
+            self._depth_mm = depth_to_mm(render.depth, self.options.min_depth_m, self.options.max_depth_m)
+            self._valid_mask = (self._depth_mm > 0).astype(np.uint8)
+            self._depth_key = key
+            self._depth_ref = render.depth  # keep it alive so its id cannot be reused
+        return self._depth_mm
