@@ -223,7 +223,7 @@ def build_app(web: WebServer) -> FastAPI:
         yield
 
     app = FastAPI(title="PhenoRig agent", version="1", lifespan=lifespan, docs_url=None, redoc_url=None,
-                  openapi_url="/api/openapi.json",
+                  openapi_url=None,
                   description="Control of one PhenoRig rig: status, runs, cameras, motion, previews. Every "
                               "endpoint but `/api/health` needs the rig's token: the cookie set by `/api/pair` "
                               "or `Authorization: Bearer <token>`.")
@@ -240,17 +240,17 @@ def build_app(web: WebServer) -> FastAPI:
             if host != request.headers.get("host"):
                 raise StarletteHTTPException(403, f"cross-origin request from {origin} refused")
 
-    def limit(bucket: RateLimiter, what: str) -> Any:
+    def limit(bucket: str, what: str) -> Any:
         def check() -> None:
-            wait = bucket.take()
+            wait = getattr(web, bucket).take()  # looked up per request: the limiter can be swapped
             if wait:
                 raise RateLimited(what, wait)
         return check
 
     auth = [Depends(require_token)]
     write = [Depends(require_token), Depends(same_origin)]
-    trigger_limit = Depends(limit(web.trigger_limit, "trigger"))
-    motion_limit = Depends(limit(web.motion_limit, "motion"))
+    trigger_limit = Depends(limit("trigger_limit", "trigger"))
+    motion_limit = Depends(limit("motion_limit", "motion"))
 
     # -- errors -------------------------------------------------------------------------------
     @app.exception_handler(PhenoRigError)
@@ -325,6 +325,10 @@ def build_app(web: WebServer) -> FastAPI:
         if name not in STATIC_FILES:
             raise StarletteHTTPException(404, f"no static file {name!r}")
         return static(name)
+
+    @app.get("/api/openapi.json", include_in_schema=False, dependencies=auth)
+    def openapi_schema() -> JSONResponse:
+        return JSONResponse(app.openapi())
 
     @app.get("/api/docs", include_in_schema=False, dependencies=auth)
     def docs() -> Response:
