@@ -392,7 +392,7 @@ class BumpyEllipsoid(Primitive):
     bump_kappas: tuple[float, ...] = ()
     bump_centres: tuple[tuple[float, float, float], ...] = ()
     ray_samples: int = 12
-    refine_steps: int = 8
+    refine_steps: int = 4
 
     def __post_init__(self):
         self._axes = np.asarray(self.axes, float)
@@ -404,22 +404,62 @@ class BumpyEllipsoid(Primitive):
         self.h_min = float(self._amp[self._amp < 0].sum()) if self._amp.size else 0.0
         # python floats: they do not promote float32 ray arrays to float64
         self._bumps = [(float(a), float(k), *map(float, c)) for a, k, c in zip(self._amp, self._kappa, self._centres, strict=True)]
+        if self._amp.size:
+            # a tight bounding ellipsoid saves marching rays that miss: the sampled maximum of h plus a
+            # margin far above its sampling error (h is smooth; its positive bumps are wide)
+            dirs = np.random.default_rng(7).standard_normal((50_000, 3))
+            dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+            sampled = float(self.h(dirs[:, 0], dirs[:, 1], dirs[:, 2]).max())
+            self.h_max = min(self.h_max, max(sampled, 0.0) + 0.01)
 
     # --- the shape function and its gradient (extension of h to R^3, evaluated on unit vectors)
+    # Narrow bumps (eyes) are evaluated only inside their cap: beyond 1 - u.c > 16/kappa a bump is
+    # below exp(-16) ~ 1e-7 of its amplitude, far under any render or truth tolerance.
+    _CUTOFF = 16.0
+
+    def _bump_terms(self, ux, uy, uz):
+        """Yield (amp * exp(kappa (u.c - 1)), kappa, centre, flat index or None) per bump."""
+        for amp, kappa, cx, cy, cz in self._bumps:
+            dot = ux * cx + uy * cy + uz * cz
+            if kappa > 2.0 * self._CUTOFF:  # narrow: its cap is a small part of the sphere
+                flat = dot.reshape(-1)
+                idx = np.flatnonzero(flat > 1.0 - self._CUTOFF / kappa)
+                if idx.size:
+                    yield amp * np.exp(kappa * (flat[idx] - 1.0)), kappa, (cx, cy, cz), idx
+            else:
+                yield amp * np.exp(kappa * (dot - 1.0)), kappa, (cx, cy, cz), None
+
     def h(self, ux, uy, uz):
         out = np.zeros_like(ux)
-        for amp, kappa, cx, cy, cz in self._bumps:
-            out += amp * np.exp(kappa * (ux * cx + uy * cy + uz * cz - 1.0))
+        flat = out.reshape(-1)
+        for term, _kappa, _c, idx in self._bump_terms(ux, uy, uz):
+            if idx is None:
+                out += term
+            else:
+                flat[idx] += term
         return out
 
     def h_grad(self, ux, uy, uz):
-        gx, gy, gz = np.zeros_like(ux), np.zeros_like(ux), np.zeros_like(ux)
-        for amp, kappa, cx, cy, cz in self._bumps:
-            w = amp * kappa * np.exp(kappa * (ux * cx + uy * cy + uz * cz - 1.0))
-            gx += w * cx
-            gy += w * cy
-            gz += w * cz
-        return gx, gy, gz
+        return self.h_and_grad(ux, uy, uz)[1:]
+
+    def h_and_grad(self, ux, uy, uz):
+        """h and the gradient of its extension sum A exp(kappa (x.c - 1)) over R^3, sharing the exps."""
+        h, gx, gy, gz = (np.zeros_like(ux) for _ in range(4))
+        flats = [a.reshape(-1) for a in (h, gx, gy, gz)]
+        for term, kappa, (cx, cy, cz), idx in self._bump_terms(ux, uy, uz):
+            if idx is None:
+                h += term
+                w = term * kappa
+                gx += w * cx
+                gy += w * cy
+                gz += w * cz
+            else:
+                w = term * kappa
+                flats[0][idx] += term
+                flats[1][idx] += w * cx
+                flats[2][idx] += w * cy
+                flats[3][idx] += w * cz
+        return h, gx, gy, gz
 
     def radius(self, ux, uy, uz):
         """Radial function in scaled space along unit directions."""
@@ -465,10 +505,11 @@ class BumpyEllipsoid(Primitive):
         active = np.arange(cand.size)
         t_prev = t_in.copy()
         g_prev = g_at(t_prev, active)
-        bracket_lo = np.full(cand.size, np.nan)
-        bracket_hi = np.full(cand.size, np.nan)
-        g_lo = np.zeros(cand.size)
-        g_hi = np.zeros(cand.size)
+        dtype = qdx.dtype
+        bracket_lo = np.full(cand.size, np.nan, dtype)
+        bracket_hi = np.full(cand.size, np.nan, dtype)
+        g_lo = np.zeros(cand.size, dtype)
+        g_hi = np.zeros(cand.size, dtype)
         inside_start = g_prev <= 0  # camera inside the bound or a hit right at the entry
         if inside_start.any():
             bracket_lo[inside_start] = t_prev[inside_start]
@@ -489,20 +530,27 @@ class BumpyEllipsoid(Primitive):
         found = np.flatnonzero(np.isfinite(bracket_lo))
         lo, hi = bracket_lo[found], bracket_hi[found]
         glo, ghi = g_lo[found], g_hi[found]
-        # Illinois regula falsi: keeps the bracket, converges superlinearly on this smooth g
-        t_est = lo
-        for _ in range(self.refine_steps):
+        qdx_f, qdy_f, qdz_f = qdx[found], qdy[found], qdz[found]
+        # one regula-falsi step inside the bracket, then safeguarded Newton with the analytic slope
+        with np.errstate(divide="ignore", invalid="ignore"):
             denom = glo - ghi
+            t_est = np.where(denom != 0, lo + glo * (hi - lo) / denom, lo)
+        for _ in range(self.refine_steps):
+            qx, qy, qz = qo[0] + t_est * qdx_f, qo[1] + t_est * qdy_f, qo[2] + t_est * qdz_f
+            norm = np.sqrt(qx * qx + qy * qy + qz * qz)
+            ux, uy, uz = qx / norm, qy / norm, qz / norm
+            h, gx, gy, gz = self.h_and_grad(ux, uy, uz)
+            g = norm - 1.0 - h
+            radial = gx * ux + gy * uy + gz * uz
+            slope = ((ux - (gx - radial * ux) / norm) * qdx_f + (uy - (gy - radial * uy) / norm) * qdy_f
+                     + (uz - (gz - radial * uz) / norm) * qdz_f)
+            outside = g > 0
+            lo = np.where(outside, t_est, lo)
+            hi = np.where(outside, hi, t_est)
             with np.errstate(divide="ignore", invalid="ignore"):
-                t_est = np.where(np.abs(denom) > 1e-300, lo + glo * (hi - lo) / denom, 0.5 * (lo + hi))
-            g_est = g_at(t_est, found)
-            left = g_est > 0
-            # new point replaces the side with the same sign; halve the stale side's value
-            ghi = np.where(left, ghi * 0.5, g_est)
-            hi = np.where(left, hi, t_est)
-            glo = np.where(left, g_est, glo)
-            lo = np.where(left, t_est, lo)
-            glo = np.where(~left, glo * 0.5, glo)
+                t_new = t_est - g / slope
+            bad = ~((t_new >= lo) & (t_new <= hi))
+            t_est = np.where(bad, 0.5 * (lo + hi), t_new)
         flat = result.ravel()
         flat[cand[found]] = t_est
         return flat.reshape(dx.shape)
@@ -622,8 +670,8 @@ def render_primitives(
         closer = t < region
         if not closer.any():
             continue
-        region[closer] = t[closer]
-        ids[v0:v1, u0:u1][closer] = prim.object_id
+        np.copyto(region, t, where=closer)
+        np.copyto(ids[v0:v1, u0:u1], np.int16(prim.object_id), where=closer)
         placed.append((prim, box, rot, origin))
 
     want_color = "color" in outputs

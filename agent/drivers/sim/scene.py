@@ -188,14 +188,15 @@ def _apply(pose: np.ndarray, points) -> np.ndarray:
     return pts @ pose[:3, :3].T + pose[:3, 3]
 
 
-def _turntable_disc(rng: np.random.Generator) -> Primitive:
-    return Cylinder(
-        name="turntable", role="turntable",
-        material=tx.Material("plain", (0.24, 0.24, 0.24), texel_m=1e-3).with_offsets(rng),
-        temperature=Temperature(0.0),  # replaced by the caller with the ambient value
-        pose=rigid(translation=(0.0, 0.0, -TURNTABLE_THICKNESS_M)),
-        radius=TURNTABLE_RADIUS_M, length=TURNTABLE_THICKNESS_M, cap_top=True,
-    )
+def _turntable(rng: np.random.Generator, temp_c: float) -> list[Primitive]:
+    """The plain dark-grey table: a flat top (cheap to shade) and its rim."""
+    material = tx.Material("plain", (0.24, 0.24, 0.24), texel_m=1e-3).with_offsets(rng)
+    top = Planar(name="turntable", role="turntable", material=material, temperature=Temperature(temp_c),
+                 shape="ellipse", a=TURNTABLE_RADIUS_M, b=TURNTABLE_RADIUS_M)
+    rim = Cylinder(name="turntable_rim", role="turntable", material=material, temperature=Temperature(temp_c),
+                   pose=rigid(translation=(0.0, 0.0, -TURNTABLE_THICKNESS_M)),
+                   radius=TURNTABLE_RADIUS_M, length=TURNTABLE_THICKNESS_M, cap_top=False)
+    return [top, rim]
 
 
 def _random_unit(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -207,7 +208,7 @@ def _random_unit(rng: np.random.Generator, n: int) -> np.ndarray:
 # tuber
 
 
-def tuber_integrals(tuber: BumpyEllipsoid, n_theta: int = 256, n_phi: int = 512) -> dict[str, Any]:
+def tuber_integrals(tuber: BumpyEllipsoid, n_theta: int = 128, n_phi: int = 256) -> dict[str, Any]:
     """Volume, surface area, centroid, second moments and principal extents of the perturbed
     ellipsoid in its own frame, by Gauss-Legendre (polar) x trapezoid (azimuth, spectrally accurate for
     a periodic integrand) quadrature of its radial function."""
@@ -269,12 +270,11 @@ def _build_tuber(rng: np.random.Generator, *, semi_axes_m=None, bump_amplitude: 
     rot = rotation_z(yaw)
     lowest = (rot @ stats["min_point"])[2]
     # the tuber rests on the table: its lowest point touches z=0 (denser search than the quadrature grid)
-    dirs = _random_unit(np.random.default_rng(0), 200000)
+    dirs = _random_unit(np.random.default_rng(0), 50000)
     pts = np.stack(tuber.surface_points(dirs[:, 0], dirs[:, 1], dirs[:, 2]), axis=1) @ rot.T
     lowest = min(lowest, float(pts[:, 2].min()))
     tuber.pose = rigid(rot, (0.0, 0.0, -lowest))
-    table = _turntable_disc(rng)
-    table.temperature = Temperature(air_temp_c)
+    table = _turntable(rng, air_temp_c)
 
     def truth(scene: Scene, deg: float) -> dict[str, Any]:
         to_world = _table_rotation(deg) @ tuber.pose
@@ -294,7 +294,7 @@ def _build_tuber(rng: np.random.Generator, *, semi_axes_m=None, bump_amplitude: 
             "bumps": {"amplitudes": amps, "kappas": kappas, "centres": centres},
         }}
 
-    return [table, tuber], LIGHT_BOX_RGB, air_temp_c, truth
+    return [*table, tuber], LIGHT_BOX_RGB, air_temp_c, truth
 
 
 # --------------------------------------------------------------------------------------------------
@@ -378,8 +378,7 @@ def _build_potted_plant(rng: np.random.Generator, *, plant_height_m: float | Non
         leaves.append(_make_leaf(rng, f"leaf{i}", attach, azimuth, elevation, float(rng.uniform(-25, 25)),
                                  half_length, half_width, material,
                                  Temperature(t_leaf + float(rng.uniform(-0.5, 0.5))), "turntable"))
-    table = _turntable_disc(rng)
-    table.temperature = Temperature(air_temp_c)
+    table = _turntable(rng, air_temp_c)
 
     def plant_points(deg: float) -> np.ndarray:
         rot = _table_rotation(deg)
@@ -412,7 +411,7 @@ def _build_potted_plant(rng: np.random.Generator, *, plant_height_m: float | Non
             "rim_z_m": h, "soil_z_m": soil_z, "soil_object_id": soil.object_id,
         }}
 
-    return [table, pot, soil, stem, *leaves], LIGHT_BOX_RGB, air_temp_c, truth
+    return [*table, pot, soil, stem, *leaves], LIGHT_BOX_RGB, air_temp_c, truth
 
 
 # --------------------------------------------------------------------------------------------------
