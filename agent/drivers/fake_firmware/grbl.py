@@ -1,0 +1,708 @@
+"""A GRBL 1.1 emulator: the serial interface of a 3-axis GRBL board, with motion that takes time.
+
+What it models (from GRBL 1.1's interface documentation): the 128-byte serial receive buffer that lines
+wait in until the 15-block planner has room; ``ok``/``error:N`` per line; the real-time bytes (``?``
+status, ``!`` feed hold, ``~`` cycle start, 0x18 soft reset, 0x85 jog cancel, overrides); the boot banner;
+the power-up alarm lock when homing is enabled; ``$$``/``$N=v`` settings kept in "EEPROM" across resets
+and replugs; ``$I``, ``$G``, ``$#``, ``$N``, ``$X``, ``$H`` (no status reports while homing); jogging
+(``$J=``); ``G4 P0`` answered only when the planner has drained; soft limits in machine space
+``[-max_travel, 0]`` (homing to the positive end, GRBL's default); ``ALARM:N`` with the critical alarms
+waiting for a reset; a reset during motion raising ``ALARM:3`` (position lost).
+
+Motion: each block is a trapezoidal move from rest to rest (no junction blending); feed hold decelerates
+at the axis acceleration and resumes from rest.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+from agent.drivers.fake_firmware.base import Board, SimPort
+
+VERSION = "1.1h.20190825"
+BANNER = "Grbl 1.1h ['$' for help]"
+RX_BUFFER = 128
+PLANNER_BLOCKS = 15
+LINE_MAX = 80
+TICK_S = 0.002
+
+DEFAULT_SETTINGS: dict[int, float] = {
+    0: 10, 1: 25, 2: 0, 3: 0, 4: 0, 5: 0, 6: 0, 10: 1, 11: 0.010, 12: 0.002, 13: 0,
+    20: 1, 21: 0, 22: 1, 23: 0, 24: 200.0, 25: 2000.0, 26: 250, 27: 1.0, 30: 1000, 31: 0, 32: 0,
+    100: 80.0, 101: 80.0, 102: 400.0, 110: 5000.0, 111: 5000.0, 112: 1000.0,
+    120: 500.0, 121: 500.0, 122: 100.0, 130: 600.0, 131: 400.0, 132: 150.0,
+}
+INT_SETTINGS = {0, 1, 2, 3, 4, 5, 6, 10, 13, 20, 21, 22, 23, 26, 30, 31, 32}
+CRITICAL_ALARMS = {1, 2, 3, 6, 7, 8, 9}
+WORD = re.compile(r"([A-Z])([-+]?(?:\d+\.?\d*|\.\d+))")
+
+
+class GcodeError(Exception):
+    def __init__(self, code: int):
+        self.code = code
+
+
+@dataclass
+class Block:
+    target: tuple[float, float, float]
+    feed_mm_min: float
+    jog: bool = False
+    line_no: int | None = None
+
+
+class Segment:
+    """Trapezoidal motion from ``start`` towards ``target``: starts at speed ``v0``, ends at rest."""
+
+    def __init__(self, start: list[float], target: tuple[float, float, float], vmax: float, accel: float,
+                 t0: float, v0: float = 0.0):
+        self.start = list(start)
+        self.target = tuple(target)
+        delta = [b - a for a, b in zip(start, target)]
+        self.length = math.sqrt(sum(d * d for d in delta))
+        self.unit = [d / self.length for d in delta] if self.length > 0 else [0.0, 0.0, 0.0]
+        self.t0 = t0
+        self.accel = accel
+        self.v0 = v0
+        self.decel = accel
+        vpeak = min(vmax, math.sqrt(max(0.0, (2 * accel * self.length + v0 * v0) / 2)))
+        if vpeak < v0:  # cannot stop in time at the rated deceleration: brake harder
+            vpeak = v0
+            self.decel = v0 * v0 / (2 * self.length) if self.length > 0 else accel
+        self.vpeak = vpeak
+        self.t1 = (vpeak - v0) / accel if accel > 0 else 0.0
+        self.d1 = (vpeak * vpeak - v0 * v0) / (2 * accel) if accel > 0 else 0.0
+        self.t3 = vpeak / self.decel if self.decel > 0 else 0.0
+        self.d3 = vpeak * vpeak / (2 * self.decel) if self.decel > 0 else 0.0
+        d2 = max(0.0, self.length - self.d1 - self.d3)
+        self.t2 = d2 / vpeak if vpeak > 0 else 0.0
+        self.duration = self.t1 + self.t2 + self.t3 if self.length > 0 else 0.0
+
+    def state_at(self, t: float) -> tuple[float, float]:
+        """Distance travelled and speed at board time ``t``."""
+        dt = t - self.t0
+        if dt <= 0:
+            return 0.0, self.v0
+        if dt < self.t1:
+            return self.v0 * dt + 0.5 * self.accel * dt * dt, self.v0 + self.accel * dt
+        dt -= self.t1
+        if dt < self.t2:
+            return self.d1 + self.vpeak * dt, self.vpeak
+        dt -= self.t2
+        if dt < self.t3:
+            return (self.d1 + self.vpeak * self.t2 + self.vpeak * dt - 0.5 * self.decel * dt * dt,
+                    self.vpeak - self.decel * dt)
+        return self.length, 0.0
+
+    def position(self, t: float) -> list[float]:
+        s, _ = self.state_at(t)
+        return [a + u * s for a, u in zip(self.start, self.unit)]
+
+    def done(self, t: float) -> bool:
+        return t - self.t0 >= self.duration
+
+
+class GrblBoard(Board):
+    line_end = b"\r\n"
+
+    def __init__(self, name: str, params: dict[str, str]):
+        super().__init__(name, params)
+        self.settings = dict(DEFAULT_SETTINGS)
+        for key, value in params.items():  # s130=500 overrides $130 (the board's EEPROM at delivery)
+            if key.startswith("s") and key[1:].isdigit() and int(key[1:]) in self.settings:
+                self.settings[int(key[1:])] = float(value)
+        self.wco = [0.0, 0.0, 0.0]
+        self.overflows = 0  # bytes the host sent into a full receive buffer (a driver bug)
+        self.max_rx_used = 0
+        self.reports = 0
+        self.alarms: list[int] = []
+        self.commands: list[str] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"grbl-{name}", daemon=True)
+        self._power_up()
+        self._thread.start()
+
+    # -- state --------------------------------------------------------------------------------
+    def _power_up(self) -> None:
+        self.mpos = [0.0, 0.0, 0.0]
+        self.homed = False
+        self._reset_runtime()
+        self.state = "Alarm" if self.settings[22] else "Idle"
+        self._schedule_boot()
+
+    def _reset_runtime(self) -> None:
+        self.rx = bytearray()
+        self.planner: deque[Block] = deque()
+        self.segment: Segment | None = None
+        self.block: Block | None = None
+        self.hold = False
+        self.hold_segment: Segment | None = None
+        self.dwell_until: float | None = None
+        self.homing_until: float | None = None
+        self.critical = False  # a critical alarm waits for a reset: lines are not processed
+        self.pins = ""
+        self.modal = {"motion": "G0", "distance": "G90", "units": "G21", "feed": 0.0}
+        self.move_started = False
+        self.fault_fired = False
+        self.jog_active = False
+        self.ov = [100, 100, 100]
+
+    def _schedule_boot(self) -> None:
+        self.boot_at = time.monotonic() + self.faults.late_banner_s
+        self.booted = False
+
+    def power_off(self) -> None:
+        self.segment = None
+        self.planner.clear()
+
+    def shutdown(self) -> None:
+        self._stop.set()
+
+    def on_open(self) -> None:
+        # the Arduino's auto-reset on DTR: opening the port reboots GRBL (settings survive)
+        self.mpos = [0.0, 0.0, 0.0]
+        self.homed = False
+        self._reset_runtime()
+        self.state = "Alarm" if self.settings[22] else "Idle"
+        self._schedule_boot()
+
+    def replug(self) -> None:
+        with self.lock:
+            super().replug()
+            self._power_up()
+
+    def unplug(self) -> None:
+        super().unplug()
+
+    # -- input --------------------------------------------------------------------------------
+    def receive(self, data: bytes) -> None:
+        with self.lock:
+            self.rx_log.append(data)
+            if not self.booted:
+                return  # the bootloader ignores input until GRBL starts
+            for byte in data:
+                self._receive_byte(byte)
+
+    def _receive_byte(self, byte: int) -> None:
+        if byte == 0x3F:  # '?'
+            if self.homing_until is None:  # GRBL sends no status while homing
+                self._status_report()
+        elif byte == 0x21:  # '!'
+            self._feed_hold()
+        elif byte == 0x7E:  # '~'
+            self._cycle_start()
+        elif byte == 0x18:
+            self._soft_reset()
+        elif byte == 0x85:
+            self._jog_cancel()
+        elif 0x80 <= byte <= 0xA4:
+            self._override(byte)
+        else:
+            if len(self.rx) >= RX_BUFFER - 1:
+                self.overflows += 1
+                return
+            self.rx.append(byte)
+            self.max_rx_used = max(self.max_rx_used, len(self.rx))
+
+    def _override(self, byte: int) -> None:
+        if byte == 0x90:
+            self.ov[0] = 100
+        elif byte in (0x91, 0x92, 0x93, 0x94):
+            step = {0x91: 10, 0x92: -10, 0x93: 1, 0x94: -1}[byte]
+            self.ov[0] = max(10, min(200, self.ov[0] + step))
+        elif byte in (0x95, 0x96, 0x97):
+            self.ov[1] = {0x95: 100, 0x96: 50, 0x97: 25}[byte]
+
+    # -- real-time commands -------------------------------------------------------------------
+    def _feed_hold(self) -> None:
+        if self.state in ("Alarm", "Home", "Sleep") or self.state.startswith("Door"):
+            return
+        if self.state == "Jog":
+            self._begin_hold(jog_cancel=True)
+            return
+        if self.state == "Run":
+            self._begin_hold()
+        elif self.state == "Idle":
+            self.hold = True
+            self.state = "Hold:0"
+
+    def _begin_hold(self, jog_cancel: bool = False) -> None:
+        t = self.now()
+        seg = self.segment
+        if seg is None:
+            self.state = "Hold:0"
+            self.hold = True
+            return
+        s, v = seg.state_at(t)
+        pos = seg.position(t)
+        stop_len = min(seg.length - s, v * v / (2 * seg.accel)) if seg.accel > 0 else 0.0
+        stop_target = tuple(p + u * stop_len for p, u in zip(pos, seg.unit))
+        self.hold_segment = Segment(pos, stop_target, v, seg.accel, t, v0=v)
+        self.segment = None
+        self.hold = True
+        if jog_cancel:
+            self.jog_active = False
+            self.planner = deque(b for b in self.planner if not b.jog)
+            self.block = None
+            self.state = "Jog"  # decelerate, then Idle
+        else:
+            self.state = "Hold:1"
+
+    def _cycle_start(self) -> None:
+        if self.state == "Hold:0":
+            self.hold = False
+            self.state = "Run" if (self.block or self.planner) else "Idle"
+            if self.block is not None:
+                self.segment = self._segment_for(self.block)
+
+    def _jog_cancel(self) -> None:
+        if self.state == "Jog":
+            self._begin_hold(jog_cancel=True)
+
+    def _soft_reset(self) -> None:
+        in_motion = self.state in ("Run", "Jog", "Hold:1", "Home")
+        if in_motion:
+            if self.segment is not None:
+                self.mpos = self.segment.position(self.now())
+            elif self.hold_segment is not None:
+                self.mpos = self.hold_segment.position(self.now())
+            code = 6 if self.state == "Home" else 3
+            self._alarm(code, critical=False)
+            self.homed = False
+        was_alarm = self.state == "Alarm"
+        self._reset_runtime()
+        self.state = "Alarm" if was_alarm else "Idle"
+        self._schedule_boot()
+        if not self.faults.late_banner_s:
+            self._boot()
+
+    def _boot(self) -> None:
+        self.booted = True
+        self.send_raw(b"\r\n")
+        self.send_line(BANNER)
+        if self.state == "Alarm":
+            self.send_line("[MSG:'$H'|'$X' to unlock]")
+
+    def _alarm(self, code: int, critical: bool = True) -> None:
+        self.alarms.append(code)
+        self.state = "Alarm"
+        self.segment = None
+        self.hold_segment = None
+        self.planner.clear()
+        self.block = None
+        self.homing_until = None
+        self.dwell_until = None
+        self.send_line(f"ALARM:{code}")
+        if critical and code in CRITICAL_ALARMS:
+            self.critical = True
+            self.send_line("[MSG:Reset to continue]")
+
+    # -- status -------------------------------------------------------------------------------
+    def current_position(self) -> list[float]:
+        t = self.now()
+        if self.segment is not None:
+            return self.segment.position(t)
+        if self.hold_segment is not None:
+            return self.hold_segment.position(t)
+        return list(self.mpos)
+
+    def _speed(self) -> float:
+        t = self.now()
+        seg = self.segment or self.hold_segment
+        if seg is None:
+            return 0.0
+        return seg.state_at(t)[1] * 60.0
+
+    def _status_report(self) -> None:
+        self.reports += 1
+        pos = self.current_position()
+        mask = int(self.settings[10])
+        fields = [self.state]
+        if mask & 1:
+            fields.append("MPos:" + ",".join(f"{p:.3f}" for p in pos))
+        else:
+            fields.append("WPos:" + ",".join(f"{p - w:.3f}" for p, w in zip(pos, self.wco)))
+        if mask & 2:
+            fields.append(f"Bf:{PLANNER_BLOCKS - len(self.planner)},{RX_BUFFER - 1 - len(self.rx)}")
+        if self.block is not None and self.block.line_no is not None:
+            fields.append(f"Ln:{self.block.line_no}")
+        fields.append(f"FS:{self._speed():.0f},0")
+        if self.pins:
+            fields.append(f"Pn:{self.pins}")
+        if self.reports % 10 == 1:
+            fields.append("WCO:" + ",".join(f"{w:.3f}" for w in self.wco))
+        elif self.reports % 10 == 2:
+            fields.append("Ov:" + ",".join(str(o) for o in self.ov))
+        self.send_line("<" + "|".join(fields) + ">")
+
+    # -- the main loop ------------------------------------------------------------------------
+    def _run(self) -> None:
+        while not self._stop.wait(TICK_S):
+            try:
+                with self.lock:
+                    if self.unplugged:
+                        continue
+                    if not self.booted:
+                        if self.port is not None and time.monotonic() >= self.boot_at:
+                            self._boot()
+                        continue
+                    self._tick()
+            except Exception as exc:  # an emulator bug must not pass silently
+                self.send_line(f"[MSG:emulator crashed: {exc}]")
+                raise
+
+    def _tick(self) -> None:
+        t = self.now()
+        self._advance_motion(t)
+        if self.homing_until is not None:
+            if time.monotonic() >= self.homing_until:
+                self.homing_until = None
+                pulloff = self.settings[27]
+                self.mpos = [-pulloff, -pulloff, -pulloff]
+                self.homed = True
+                self.state = "Idle"
+                self.send_line("ok")
+            return
+        if self.dwell_until is not None:
+            if self.segment or self.block or self.planner or self.hold or self.hold_segment:
+                return
+            if self.state == "Run":
+                self.state = "Idle"
+            if t >= self.dwell_until:
+                self.dwell_until = None
+                self.send_line("ok")
+            return
+        if self.critical:
+            return
+        while True:
+            idx = self.rx.find(b"\n")
+            if idx < 0:
+                return
+            if len(self.planner) >= PLANNER_BLOCKS:
+                return
+            raw = bytes(self.rx[:idx])
+            del self.rx[: idx + 1]
+            self._execute_line(raw.decode("ascii", "replace").strip())
+            if self.dwell_until is not None or self.homing_until is not None or self.critical:
+                return
+
+    def _advance_motion(self, t: float) -> None:
+        if self.hold_segment is not None:
+            if self.hold_segment.done(t):
+                self.mpos = list(self.hold_segment.target)
+                self.hold_segment = None
+                if self.state == "Jog":  # a cancelled jog ends in Idle with the jog blocks flushed
+                    self.hold = False
+                    self.state = "Idle"
+                else:
+                    self.state = "Hold:0"
+            return
+        if self.hold:
+            return
+        seg = self.segment
+        if seg is not None:
+            frac = min(1.0, (t - seg.t0) / seg.duration) if seg.duration > 0 else 1.0
+            if frac >= 0.5 and not self.fault_fired and not self.block.jog:
+                if self._mid_move_faults(seg, t):
+                    return
+            if seg.done(t):
+                self.mpos = list(seg.target)
+                self.segment = None
+                self.block = None
+        if self.segment is None and self.planner:
+            self.block = self.planner.popleft()
+            self.segment = self._segment_for(self.block)
+            self.fault_fired = False
+            self.state = "Jog" if self.block.jog else "Run"
+        if self.segment is None and self.block is None and self.state in ("Run", "Jog"):
+            self.state = "Idle"
+
+    def _mid_move_faults(self, seg: Segment, t: float) -> bool:
+        f = self.faults
+        if f.alarm_mid_move:
+            code, f.alarm_mid_move = f.alarm_mid_move, 0
+            self.fault_fired = True
+            self.mpos = seg.position(t)  # the steppers are killed where they are
+            self.homed = False
+            self.pins = "X" if code == 1 else ""
+            self._alarm(code)
+            return True
+        if f.disconnect_mid_move:
+            f.disconnect_mid_move = False
+            self.fault_fired = True
+            self.mpos = seg.position(t)
+            threading.Thread(target=self.unplug, daemon=True).start()  # not under our own lock
+            return True
+        if f.hang_mid_move:
+            f.hang_mid_move = False
+            self.fault_fired = True
+            f.silent = True
+        return False
+
+    def _segment_for(self, block: Block) -> Segment:
+        start = self.current_position()
+        delta = [b - a for a, b in zip(start, block.target)]
+        length = math.sqrt(sum(d * d for d in delta)) or 1.0
+        feed = block.feed_mm_min * (self.ov[0] / 100.0 if not block.jog else 1.0)
+        vmax = feed / 60.0
+        accel = float("inf")
+        for i, d in enumerate(delta):
+            if abs(d) > 1e-9:  # no axis may exceed its own rate or acceleration
+                vmax = min(vmax, self.settings[110 + i] / 60.0 * length / abs(d))
+                accel = min(accel, self.settings[120 + i] * length / abs(d))
+        if accel == float("inf"):
+            accel = 1.0
+        return Segment(start, block.target, vmax, accel, self.now())
+
+    # -- lines --------------------------------------------------------------------------------
+    def _execute_line(self, line: str) -> None:
+        if not line:
+            self.send_line("ok")
+            return
+        self.commands.append(line)
+        if self.faults.error_next:
+            code, self.faults.error_next = self.faults.error_next, 0
+            self.send_line(f"error:{code}")
+            return
+        if len(line) >= LINE_MAX:
+            self.send_line("error:11")
+            return
+        try:
+            if line.startswith("$"):
+                self._system_command(line)
+            else:
+                self._gcode(line)
+        except GcodeError as exc:
+            self.send_line(f"error:{exc.code}")
+
+    def _system_command(self, line: str) -> None:
+        cmd = line[1:].upper().replace(" ", "")
+        busy = self.state in ("Run", "Jog", "Home") or self.state.startswith("Hold")
+        if cmd == "":
+            self.send_line("[HLP:$$ $# $G $I $N $x=val $Nx=line $J=line $SLP $C $X $H ~ ! ? ctrl-x]")
+        elif cmd == "$":
+            if busy:
+                raise GcodeError(8)
+            for key in sorted(self.settings):
+                value = self.settings[key]
+                self.send_line(f"${key}={int(value)}" if key in INT_SETTINGS else f"${key}={value:.3f}")
+        elif cmd == "I":
+            if busy:
+                raise GcodeError(8)
+            self.send_line(f"[VER:{VERSION}:]")
+            self.send_line(f"[OPT:V,{PLANNER_BLOCKS},{RX_BUFFER}]")
+        elif cmd == "G":
+            m = self.modal
+            self.send_line(f"[GC:{m['motion']} G54 G17 {m['units']} {m['distance']} G94 M5 M9 T0 "
+                           f"F{m['feed']:g} S0]")
+        elif cmd == "#":
+            w = ",".join(f"{v:.3f}" for v in self.wco)
+            for cs in ("G54", "G55", "G56", "G57", "G58", "G59"):
+                self.send_line(f"[{cs}:{w if cs == 'G54' else '0.000,0.000,0.000'}]")
+            self.send_line("[G28:0.000,0.000,0.000]")
+            self.send_line("[G30:0.000,0.000,0.000]")
+            self.send_line("[G92:0.000,0.000,0.000]")
+            self.send_line("[TLO:0.000]")
+            self.send_line("[PRB:0.000,0.000,0.000:0]")
+        elif cmd == "N":
+            self.send_line("$N0=")
+            self.send_line("$N1=")
+        elif cmd == "X":
+            if self.state == "Alarm":
+                self.send_line("[MSG:Caution: Unlocked]")
+                self.state = "Idle"
+        elif cmd == "H":
+            if not self.settings[22]:
+                raise GcodeError(5)
+            if busy:
+                raise GcodeError(8)
+            travel = max(self.settings[130], self.settings[131], self.settings[132])
+            seek = travel / (self.settings[25] / 60.0)
+            locate = 2 * self.settings[27] / (self.settings[24] / 60.0)
+            self.state = "Home"
+            self.homing_until = time.monotonic() + self.real(seek * 0.5 + locate)
+            return  # ok when the cycle ends
+        elif cmd.startswith("J="):
+            self._jog(line[3:])
+            return
+        elif re.fullmatch(r"\d+=[-+]?[\d.]+", cmd):
+            key, value = cmd.split("=")
+            if busy:
+                raise GcodeError(8)
+            if int(key) not in self.settings:
+                raise GcodeError(3)
+            self.settings[int(key)] = float(value)
+        else:
+            raise GcodeError(3)
+        self.send_line("ok")
+
+    def _words(self, text: str) -> list[tuple[str, float]]:
+        text = re.sub(r"\(.*?\)", "", text.upper()).split(";")[0].replace(" ", "")
+        words = []
+        pos = 0
+        for m in WORD.finditer(text):
+            if m.start() != pos:
+                raise GcodeError(1)
+            words.append((m.group(1), float(m.group(2))))
+            pos = m.end()
+        if pos != len(text):
+            raise GcodeError(2 if text[pos:pos + 1].isalpha() else 1)
+        return words
+
+    def _soft_limit_violation(self, target: tuple[float, float, float]) -> bool:
+        if not self.settings[20]:
+            return False
+        return any(not (-self.settings[130 + i] - 1e-6 <= target[i] <= 1e-6) for i in range(3))
+
+    def _jog(self, text: str) -> None:
+        if self.state not in ("Idle", "Jog"):
+            raise GcodeError(9 if self.state == "Alarm" else 8)
+        words = self._words(text)
+        letters = [w for w, _ in words]
+        if "F" not in letters:
+            raise GcodeError(22)
+        distance = self.modal["distance"]
+        machine = False
+        target = list(self.current_position() if not self.planner else self.planner[-1].target)
+        feed = 0.0
+        axes = {}
+        for letter, value in words:
+            if letter == "G":
+                if value == 91:
+                    distance = "G91"
+                elif value == 90:
+                    distance = "G90"
+                elif value == 53:
+                    machine = True
+                elif value in (20, 21):
+                    pass
+                else:
+                    raise GcodeError(16)
+            elif letter == "F":
+                feed = value
+            elif letter in "XYZ":
+                axes["XYZ".index(letter)] = value
+            else:
+                raise GcodeError(16)
+        if not axes:
+            raise GcodeError(26)
+        for i, v in axes.items():
+            if distance == "G91":
+                target[i] += v
+            else:
+                target[i] = v if machine else v + self.wco[i]
+        if self._soft_limit_violation(tuple(target)):
+            raise GcodeError(15)
+        self.planner.append(Block(tuple(target), feed, jog=True))
+        self.send_line("ok")
+
+    def _gcode(self, line: str) -> None:
+        words = self._words(line)
+        if self.state == "Alarm":
+            raise GcodeError(9)
+        if self.state == "Jog":
+            raise GcodeError(8)
+        seen = set()
+        gcodes = []
+        axes: dict[int, float] = {}
+        feed = None
+        p_value = None
+        line_no = None
+        for letter, value in words:
+            if letter != "G" and letter != "M":
+                if letter in seen:
+                    raise GcodeError(25)
+                seen.add(letter)
+            if letter == "G":
+                gcodes.append(value)
+            elif letter == "M":
+                if value not in (0, 1, 2, 3, 4, 5, 8, 9, 30):
+                    raise GcodeError(20)
+            elif letter in "XYZ":
+                axes["XYZ".index(letter)] = value
+            elif letter == "F":
+                if value < 0:
+                    raise GcodeError(4)
+                feed = value
+            elif letter == "P":
+                p_value = value
+            elif letter == "N":
+                line_no = int(value)
+            elif letter in "ST":
+                pass
+            else:
+                raise GcodeError(20)
+        motion = self.modal["motion"]
+        machine_coords = False
+        dwell = False
+        groups: dict[str, float] = {}
+        for g in gcodes:
+            if g in (0, 1):
+                group = "motion"
+                motion = f"G{int(g)}"
+            elif g in (90, 91):
+                group = "distance"
+                self.modal["distance"] = f"G{int(g)}"
+            elif g in (20, 21):
+                group = "units"
+                self.modal["units"] = f"G{int(g)}"
+            elif g == 53:
+                group = "nonmodal"
+                machine_coords = True
+            elif g == 4:
+                group = "nonmodal"
+                dwell = True
+            elif g in (17, 54, 94):
+                group = f"g{g}"
+            else:
+                raise GcodeError(20)
+            if group in groups:
+                raise GcodeError(21)
+            groups[group] = g
+        if feed is not None:
+            self.modal["feed"] = feed
+        if dwell:
+            if p_value is None:
+                raise GcodeError(28)
+            if axes:
+                raise GcodeError(31)
+            self.dwell_until = self.now() + p_value
+            return  # ok once the planner has drained and the dwell has passed
+        self.modal["motion"] = motion
+        if axes:
+            if machine_coords and self.modal["distance"] == "G91":
+                raise GcodeError(30)
+            base = list(self.planner[-1].target if self.planner else
+                        (self.block.target if self.block else self.current_position()))
+            scale = 25.4 if self.modal["units"] == "G20" else 1.0
+            target = list(base)
+            for i, v in axes.items():
+                v *= scale
+                if self.modal["distance"] == "G91" and not machine_coords:
+                    target[i] = base[i] + v
+                else:
+                    target[i] = v if machine_coords else v + self.wco[i]
+            if motion == "G1" and not self.modal["feed"]:
+                raise GcodeError(22)
+            rate = (self.modal["feed"] * scale if motion == "G1" else
+                    max(self.settings[110], self.settings[111], self.settings[112]))
+            if self._soft_limit_violation(tuple(target)):
+                if self.state == "Run":  # GRBL holds the machine first, then resets into the alarm
+                    self.mpos = self.current_position()
+                self._alarm(2)
+                return
+            self.planner.append(Block(tuple(target), rate, line_no=line_no))
+            if self.state == "Idle":
+                self.state = "Run"
+        self.send_line("ok")
+
+
+class Serial(SimPort):
+    """``grblsim://<name>?time_scale=0.01&late_banner_s=0.5&s130=600`` opens the emulated GRBL ``name``."""
+
+    scheme = "grblsim"
+    board_class = GrblBoard

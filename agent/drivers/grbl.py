@@ -1,0 +1,825 @@
+"""GRBL 1.1 gantry driver (``grbl.gantry``), written against GRBL 1.1's interface documentation.
+
+Connection: wait for the banner (the Arduino resets when the port opens); if none comes, send a soft
+reset (0x18) and wait again; ``$I`` must report a 1.1 version; ``$$`` is read and checked against the
+config (steps/mm, max travel, homing enabled). ``$X`` unlock is sent only when the config allows it.
+
+Streaming: character counting against GRBL's 128-byte receive buffer (a line is sent only when every
+unacknowledged byte plus the new line fits). A reader thread sorts what GRBL sends: ``ok``/``error:N``
+complete the oldest outstanding line, ``<...>`` status reports (every 1.1 field parsed), ``ALARM:N``,
+``[MSG:]``/``[GC:]``/``[VER:]``/``[OPT:]`` and other push messages, the banner (a reset happened).
+
+Moves: soft limits from the config are checked before anything is sent; a move is ``G53 G1`` in machine
+coordinates; ``ok`` only means the line was accepted, so the planner is drained with ``G4 P0`` and arrival
+is confirmed from a fresh ``?`` status report: ``Idle`` at the target within tolerance. The move's deadline
+comes from distance, feed, per-axis rate and acceleration (time spent in feed hold does not count).
+
+Coordinates: the stage interface is millimetres from the stage origin; GRBL homes to the positive end of
+each axis and its machine space runs ``[-max_travel, 0]``, so by default stage = machine + max_travel
+(``origin_mpos`` sets where the stage origin lies in machine coordinates).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import structlog
+from pydantic import BaseModel, ConfigDict, Field
+
+from agent.drivers.base import SafeStateMixin
+from agent.drivers.serial_link import ReconnectPolicy, SerialLink
+from agent.errors import (
+    DeviceDisconnected,
+    DeviceError,
+    DeviceRejected,
+    DeviceTimeout,
+    LimitError,
+    MotionFault,
+    ProtocolError,
+)
+
+log = structlog.get_logger("phenorig.grbl")
+
+RX_BUFFER_BYTES = 128
+AXES = "XYZ"
+
+# GRBL 1.1 doc/csv/error_codes_en_US.csv (code -> description)
+ERROR_MEANINGS: dict[int, str] = {
+    1: "G-code words consist of a letter and a value. Letter was not found.",
+    2: "Missing the expected G-code word value or numeric value format is not valid.",
+    3: "Grbl '$' system command was not recognized or supported.",
+    4: "Negative value received for an expected positive value.",
+    5: "Homing cycle failure. Homing is not enabled via settings.",
+    6: "Minimum step pulse time must be greater than 3usec.",
+    7: "An EEPROM read failed. Auto-restoring affected EEPROM to default values.",
+    8: "Grbl '$' command cannot be used unless Grbl is IDLE. Ensures smooth operation during a job.",
+    9: "G-code commands are locked out during alarm or jog state.",
+    10: "Soft limits cannot be enabled without homing also enabled.",
+    11: "Max characters per line exceeded. Received command line was not executed.",
+    12: "Grbl '$' setting value cause the step rate to exceed the maximum supported.",
+    13: "Safety door detected as opened and door state initiated.",
+    14: "Build info or startup line exceeded EEPROM line length limit. Line not stored.",
+    15: "Jog target exceeds machine travel. Jog command has been ignored.",
+    16: "Jog command has no '=' or contains prohibited g-code.",
+    17: "Laser mode requires PWM output.",
+    20: "Unsupported or invalid g-code command found in block.",
+    21: "More than one g-code command from same modal group found in block.",
+    22: "Feed rate has not yet been set or is undefined.",
+    23: "G-code command in block requires an integer value.",
+    24: "More than one g-code command that requires axis words found in block.",
+    25: "Repeated g-code word found in block.",
+    26: "No axis words found in block for g-code command or current modal state which requires them.",
+    27: "Line number value is invalid.",
+    28: "G-code command is missing a required value word.",
+    29: "G59.x work coordinate systems are not supported.",
+    30: "G53 only allowed with G0 and G1 motion modes.",
+    31: "Axis words found in block when no command or current modal state uses them.",
+    32: "G2 and G3 arcs require at least one in-plane axis word.",
+    33: "Motion command target is invalid.",
+    34: "Arc radius value is invalid.",
+    35: "G2 and G3 arcs require at least one in-plane offset word.",
+    36: "Unused value words found in block.",
+    37: "G43.1 dynamic tool length offset is not assigned to configured tool length axis.",
+    38: "Tool number greater than max supported value.",
+}
+
+# GRBL 1.1 doc/csv/alarm_codes_en_US.csv
+ALARM_MEANINGS: dict[int, str] = {
+    1: "Hard limit triggered. Machine position is likely lost due to sudden halt. Re-homing is highly "
+       "recommended.",
+    2: "Soft limit alarm. G-code motion target exceeds machine travel. Machine position retained. Alarm may "
+       "be safely unlocked.",
+    3: "Reset while in motion. Machine position is likely lost due to sudden halt. Re-homing is highly "
+       "recommended.",
+    4: "Probe fail. Probe is not in the expected initial state before starting probe cycle.",
+    5: "Probe fail. Probe did not contact the workpiece within the programmed travel.",
+    6: "Homing fail. The active homing cycle was reset.",
+    7: "Homing fail. Safety door was opened during homing cycle.",
+    8: "Homing fail. Pull off travel failed to clear limit switch.",
+    9: "Homing fail. Could not find limit switch within search distances.",
+}
+POSITION_KEPT_ALARMS = {2, 4, 5}  # the others need homing again
+
+
+class GrblError(DeviceRejected):
+    """GRBL answered ``error:N``; ``code`` is N and the message carries GRBL's meaning."""
+
+
+class GrblJogLimit(GrblError, LimitError):
+    """``error:15``: a jog target beyond machine travel."""
+
+
+class GrblAlarm(MotionFault):
+    """GRBL raised ``ALARM:N``; ``code`` is N."""
+
+
+class GrblSoftLimitAlarm(GrblAlarm, LimitError):
+    """``ALARM:2``: a motion target beyond GRBL's own soft limits (position is retained)."""
+
+
+def grbl_error(device: str, code: int, line: str) -> GrblError:
+    meaning = ERROR_MEANINGS.get(code, "unknown error code")
+    cls = GrblJogLimit if code == 15 else GrblError
+    return cls(device, f"GRBL error:{code} for {line!r}: {meaning}", code=code)
+
+
+def grbl_alarm(device: str, code: int) -> GrblAlarm:
+    meaning = ALARM_MEANINGS.get(code, "unknown alarm code")
+    cls = GrblSoftLimitAlarm if code == 2 else GrblAlarm
+    return cls(device, f"GRBL ALARM:{code}: {meaning}", code=code)
+
+
+# -- parsing ----------------------------------------------------------------------------------
+@dataclass
+class GrblStatus:
+    """One ``<...>`` real-time status report (GRBL 1.1 fields)."""
+
+    state: str  # Idle, Run, Hold, Jog, Alarm, Door, Check, Home, Sleep
+    substate: int | None = None  # Hold:0/1, Door:0-3
+    mpos: tuple[float, ...] | None = None
+    wpos: tuple[float, ...] | None = None
+    wco: tuple[float, ...] | None = None
+    feed: float | None = None
+    spindle: float | None = None
+    planner_free: int | None = None  # Bf: planner blocks available
+    rx_free: int | None = None  # Bf: serial receive buffer bytes available
+    line: int | None = None  # Ln
+    pins: str = ""  # Pn: X Y Z P D H R S
+    overrides: tuple[int, ...] | None = None  # Ov: feed, rapid, spindle %
+    accessories: str | None = None  # A: S C F M
+    received: float = field(default_factory=time.monotonic)
+    seq: int = 0
+
+    def machine_position(self, wco: tuple[float, ...] | None) -> tuple[float, ...] | None:
+        if self.mpos is not None:
+            return self.mpos
+        if self.wpos is not None and wco is not None:
+            return tuple(w + o for w, o in zip(self.wpos, wco))
+        return None
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    return tuple(float(v) for v in text.split(","))
+
+
+def parse_status(text: str) -> GrblStatus:
+    """Parse ``<Idle|MPos:1.000,2.000,3.000|FS:0,0|...>``. Raises ``ValueError`` on anything malformed."""
+    if not (text.startswith("<") and text.endswith(">")):
+        raise ValueError("status report not in <>")
+    fields_ = text[1:-1].split("|")
+    state, _, sub = fields_[0].partition(":")
+    if state not in ("Idle", "Run", "Hold", "Jog", "Alarm", "Door", "Check", "Home", "Sleep"):
+        raise ValueError(f"unknown machine state {fields_[0]!r}")
+    status = GrblStatus(state=state, substate=int(sub) if sub else None)
+    for item in fields_[1:]:
+        key, sep, value = item.partition(":")
+        if not sep:
+            raise ValueError(f"status field {item!r} has no ':'")
+        if key == "MPos":
+            status.mpos = _floats(value)
+        elif key == "WPos":
+            status.wpos = _floats(value)
+        elif key == "WCO":
+            status.wco = _floats(value)
+        elif key == "FS":
+            status.feed, status.spindle = _floats(value)
+        elif key == "F":
+            status.feed = float(value)
+        elif key == "Bf":
+            status.planner_free, status.rx_free = (int(v) for v in value.split(","))
+        elif key == "Ln":
+            status.line = int(value)
+        elif key == "Pn":
+            if not set(value) <= set("XYZPDHRSABC"):
+                raise ValueError(f"unknown pins {value!r}")
+            status.pins = value
+        elif key == "Ov":
+            status.overrides = tuple(int(v) for v in value.split(","))
+        elif key == "A":
+            status.accessories = value
+        else:
+            raise ValueError(f"unknown status field {key!r}")
+    if status.mpos is None and status.wpos is None:
+        raise ValueError("status report without MPos or WPos")
+    return status
+
+
+BANNER_RE = re.compile(r"^Grbl (\d+\.\d+[a-z]?) \['\$' for help\]$")
+PUSH_RE = re.compile(r"^\[(MSG|GC|HLP|VER|OPT|echo|G5[4-9]|G28|G30|G92|TLO|PRB):(.*)\]$")
+SETTING_RE = re.compile(r"^\$(\d+)=([-+]?[\d.]+)$")
+STARTUP_RE = re.compile(r"^\$N\d=.*$")
+
+
+# -- options ----------------------------------------------------------------------------------
+Vec3 = tuple[float, float, float]
+
+
+class GrblGantryOptions(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    port: str = Field(description="serial port path or URL, e.g. /dev/ttyUSB0 or grblsim://gantry1")
+    baudrate: int = Field(default=115200, gt=0)
+    max_travel_mm: Vec3 = Field(description="must match GRBL's $130-$132")
+    steps_per_mm: Vec3 | None = Field(default=None, description="checked against $100-$102 when given")
+    homing_enabled: bool = Field(default=True, description="checked against $22")
+    soft_limits_mm: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] | None = Field(
+        default=None, description="allowed stage range per axis; default 0..max_travel")
+    origin_mpos: Vec3 | None = Field(default=None, description="machine position of the stage origin; "
+                                                                "default -max_travel (homing to +)")
+    feed_mm_min: float = Field(default=3000.0, gt=0, description="feed when a move does not give one")
+    allow_unlock: bool = Field(default=False, description="may send $X to leave an alarm without homing")
+    position_tolerance_mm: float = Field(default=0.01, gt=0)
+    status_poll_s: float = Field(default=0.2, gt=0, le=5, description="'?' rate while moving (GRBL: <=5 Hz)")
+    status_timeout_s: float = Field(default=1.0, gt=0, description="silence after '?' that is a fault")
+    reply_timeout_s: float = Field(default=2.0, gt=0, description="for ok/error to an ordinary line")
+    banner_timeout_s: float = Field(default=3.0, gt=0)
+    home_timeout_s: float | None = Field(default=None, gt=0, description="default: from travel and $25")
+    timeout_factor: float = Field(default=1.5, ge=1.0)
+    timeout_margin_s: float = Field(default=2.0, ge=0)
+    time_scale: float = Field(default=1.0, gt=0, le=1.0, description="scales motion timeouts (emulator)")
+    reconnect: ReconnectPolicy = ReconnectPolicy.NEVER
+    traffic_log: str | None = None
+    write_timeout_s: float = Field(default=1.0, gt=0)
+
+
+@dataclass
+class _Pending:
+    line: str
+    nbytes: int
+    done: threading.Event = field(default_factory=threading.Event)
+    error: DeviceError | None = None
+    lines: list[str] = field(default_factory=list)
+
+
+class GrblGantry(SafeStateMixin):
+    role = "stage"
+    Options = GrblGantryOptions
+    kind = "grbl.gantry"
+
+    def __init__(self, name: str, options: GrblGantryOptions, ctx: Any = None):
+        self.name = name
+        self.options = options
+        self.link = SerialLink(name, options.port, options.baudrate, write_timeout_s=options.write_timeout_s,
+                               traffic_log=options.traffic_log)
+        self.version: str | None = None
+        self.build_options: str | None = None
+        self.settings: dict[int, float] = {}
+        self.messages: deque[str] = deque(maxlen=100)
+        self.status: GrblStatus | None = None
+        self.wco: tuple[float, ...] = (0.0, 0.0, 0.0)
+        self.homed = False
+        self.alarm: int | None = None
+        self.confirmed: tuple[float, float, float] | None = None
+        self.moves = 0
+        self.faults = 0
+        self._target: tuple[float, float, float] | None = None
+        self._pending: deque[_Pending] = deque()
+        self._cond = threading.Condition()
+        self._status_seq = 0
+        self._banners = 0
+        self._fault: DeviceError | None = None
+        self._reader: threading.Thread | None = None
+        self._reader_stop = threading.Event()
+        self._op_lock = threading.RLock()
+        self._synced = False
+        self._open = False
+
+    # -- coordinates --------------------------------------------------------------------------
+    @property
+    def _origin(self) -> Vec3:
+        if self.options.origin_mpos is not None:
+            return self.options.origin_mpos
+        return tuple(-t for t in self.options.max_travel_mm)  # type: ignore[return-value]
+
+    def _to_machine(self, stage: Vec3) -> Vec3:
+        return tuple(s + o for s, o in zip(stage, self._origin))  # type: ignore[return-value]
+
+    def _to_stage(self, machine: tuple[float, ...]) -> Vec3:
+        return tuple(round(m - o, 4) for m, o in zip(machine, self._origin))  # type: ignore[return-value]
+
+    def _limits(self) -> list[tuple[float, float]]:
+        if self.options.soft_limits_mm is not None:
+            return [tuple(r) for r in self.options.soft_limits_mm]
+        return [(0.0, t) for t in self.options.max_travel_mm]
+
+    # -- lifecycle ----------------------------------------------------------------------------
+    def open(self) -> None:
+        with self._op_lock:
+            self._connect()
+            self._open = True
+
+    def _connect(self) -> None:
+        self._stop_reader()
+        banners_before = self._banners
+        self._synced = False
+        self.link.open()
+        self._fault = None
+        with self._cond:
+            self._pending.clear()
+        self._reader_stop.clear()
+        self._reader = threading.Thread(target=self._read_loop, name=f"grbl-{self.name}", daemon=True)
+        self._reader.start()
+        try:
+            self._synchronise(banners_before)
+        except Exception:
+            self._stop_reader()
+            self.link.close()
+            raise
+
+    def close(self) -> None:
+        with self._op_lock:
+            self._open = False
+            self._stop_reader()
+            self.link.close()
+
+    def _stop_reader(self) -> None:
+        self._reader_stop.set()
+        t = self._reader
+        if t is not None and t is not threading.current_thread():
+            t.join(2.0)
+        self._reader = None
+
+    def _synchronise(self, banners_before: int) -> None:
+        """Banner (or soft reset), version, settings, state."""
+        if not self._wait_banner(self.options.banner_timeout_s, banners_before):
+            log.info("no banner, sending soft reset", device=self.name)
+            before_reset = self._banners
+            self.link.write(b"\x18")
+            if not self._wait_banner(self.options.banner_timeout_s, before_reset):
+                raise DeviceTimeout(self.name, f"no GRBL banner within {self.options.banner_timeout_s:.1f} s "
+                                               f"after opening {self.options.port} and a soft reset "
+                                               f"(traffic: {self.link.recent_traffic()})")
+        lines = self.command("$I")
+        for line in lines:
+            if line.startswith("[VER:"):
+                self.version = line[5:-1].rstrip(":").split(":")[0]
+            elif line.startswith("[OPT:"):
+                self.build_options = line[5:-1]
+        if not self.version or not self.version.startswith("1.1"):
+            raise ProtocolError(self.name, f"firmware reports version {self.version!r}; this driver speaks "
+                                           f"the GRBL 1.1 interface")
+        self.read_settings()
+        self._validate_settings()
+        status = self.query_status()
+        self.alarm = None
+        if status.state == "Alarm":
+            self.homed = False
+            if not self.options.homing_enabled and self.options.allow_unlock:
+                self._unlock()
+        else:
+            # GRBL is out of alarm after a reset only if it was homed (or homing is off): position kept
+            self.homed = self.homed or not self.options.homing_enabled
+            self._setup_modes()
+
+    def _wait_banner(self, timeout: float, since: int | None = None) -> bool:
+        with self._cond:
+            start = self._banners if since is None else since
+            return self._cond.wait_for(lambda: self._banners > start or self._fault is not None, timeout) and \
+                self._banners > start
+
+    def _setup_modes(self) -> None:
+        self.command("G21 G90")  # millimetres, absolute
+
+    def read_settings(self) -> dict[int, float]:
+        settings = {}
+        for line in self.command("$$"):
+            m = SETTING_RE.match(line)
+            if m:
+                settings[int(m.group(1))] = float(m.group(2))
+        if not settings:
+            raise ProtocolError(self.name, "$$ returned no settings")
+        self.settings = settings
+        return settings
+
+    def _validate_settings(self) -> None:
+        s = self.settings
+        problems = []
+        for i, axis in enumerate(AXES):
+            travel = s.get(130 + i)
+            if travel is None or abs(travel - self.options.max_travel_mm[i]) > 1e-3:
+                problems.append(f"${130 + i} (max travel {axis}) is {travel}, config says "
+                                f"{self.options.max_travel_mm[i]}")
+            if self.options.steps_per_mm is not None:
+                steps = s.get(100 + i)
+                if steps is None or abs(steps - self.options.steps_per_mm[i]) > 1e-3:
+                    problems.append(f"${100 + i} ({axis} steps/mm) is {steps}, config says "
+                                    f"{self.options.steps_per_mm[i]}")
+        if bool(s.get(22, 0)) != self.options.homing_enabled:
+            problems.append(f"$22 (homing) is {s.get(22)}, config says homing_enabled="
+                            f"{self.options.homing_enabled}")
+        if s.get(13, 0):
+            problems.append("$13 (report inches) is on; this driver needs millimetre reports")
+        if problems:
+            raise DeviceRejected(self.name, "GRBL settings do not match the rig config: " + "; ".join(problems))
+
+    # -- the reader thread --------------------------------------------------------------------
+    def _read_loop(self) -> None:
+        while not self._reader_stop.is_set():
+            try:
+                raw = self.link.read_line(0.05)
+            except DeviceError as exc:  # lost port or unframed garbage
+                self._set_fault(exc)
+                if isinstance(exc, DeviceDisconnected):
+                    return
+                continue
+            if raw is None:
+                continue
+            try:
+                self._dispatch(raw.decode("ascii"))
+            except (UnicodeDecodeError, ValueError) as exc:
+                if not self._synced:  # bootloader noise before the banner is not a fault
+                    log.debug("ignored bytes before the banner", device=self.name, data=repr(raw))
+                    continue
+                self._set_fault(ProtocolError(self.name, f"garbage from GRBL: {raw!r} ({exc})"))
+
+    def _set_fault(self, exc: DeviceError) -> None:
+        with self._cond:
+            if self._fault is None or isinstance(exc, (DeviceDisconnected, MotionFault)):
+                self._fault = exc
+            for p in self._pending:
+                p.error = p.error or exc
+                p.done.set()
+            self._pending.clear()
+            self._cond.notify_all()
+        self.faults += 1
+        log.warning("grbl fault", device=self.name, error=str(exc))
+
+    def _dispatch(self, line: str) -> None:
+        line = line.strip()
+        if not line:
+            return
+        if line == "ok" or line.startswith("error:"):
+            with self._cond:
+                if not self._pending:
+                    raise ValueError("reply with no command outstanding")
+                p = self._pending.popleft()
+                if line != "ok":
+                    p.error = grbl_error(self.name, int(line[6:]), p.line)
+                p.done.set()
+                self._cond.notify_all()
+            return
+        if line.startswith("<"):
+            status = parse_status(line)
+            with self._cond:
+                self._status_seq += 1
+                status.seq = self._status_seq
+                if status.wco is not None:
+                    self.wco = status.wco
+                self.status = status
+                self._cond.notify_all()
+            return
+        if line.startswith("ALARM:"):
+            code = int(line[6:])
+            self.alarm = code
+            if code not in POSITION_KEPT_ALARMS:
+                self.homed = False
+            self.confirmed = None
+            self._set_fault(grbl_alarm(self.name, code))
+            return
+        if BANNER_RE.match(line):
+            with self._cond:
+                self._synced = True
+                self._banners += 1
+                reset = DeviceError(self.name, "GRBL was reset; the outstanding lines were discarded")
+                for p in self._pending:
+                    p.error = p.error or reset
+                    p.done.set()
+                self._pending.clear()
+                self._cond.notify_all()
+            return
+        m = PUSH_RE.match(line)
+        if m or SETTING_RE.match(line) or STARTUP_RE.match(line):
+            if m and m.group(1) == "MSG":
+                self.messages.append(m.group(2))
+            with self._cond:
+                if self._pending:
+                    self._pending[0].lines.append(line)
+            return
+        raise ValueError("not a GRBL 1.1 message")
+
+    # -- sending ------------------------------------------------------------------------------
+    def _check_fault(self) -> None:
+        if self._fault is not None:
+            raise self._fault
+
+    def realtime(self, byte: bytes) -> None:
+        """Send a real-time command byte (``?``, ``!``, ``~``, 0x18, 0x85, overrides)."""
+        self.link.write(byte)
+
+    def send_line(self, line: str, timeout: float | None = None) -> _Pending:
+        """Queue a line under character counting; returns its pending reply (not waited for)."""
+        data = (line + "\n").encode("ascii")
+        if len(data) > RX_BUFFER_BYTES - 1:
+            raise LimitError(self.name, f"line of {len(data)} bytes cannot fit GRBL's receive buffer")
+        deadline = time.monotonic() + (timeout if timeout is not None else self.options.reply_timeout_s)
+        p = _Pending(line, len(data))
+        with self._cond:
+            while True:
+                self._check_fault()
+                used = sum(q.nbytes for q in self._pending)
+                if used + p.nbytes <= RX_BUFFER_BYTES - 1:
+                    break
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise DeviceTimeout(self.name, f"GRBL's receive buffer did not drain for {line!r}")
+                self._cond.wait(min(remaining, 0.1))
+            self._pending.append(p)
+        try:
+            self.link.write(data)
+        except DeviceError as exc:
+            self._set_fault(exc)
+            raise
+        return p
+
+    def _await(self, p: _Pending, timeout: float, what: str | None = None) -> list[str]:
+        if not p.done.wait(timeout):
+            tail = f"; partial line {self.link.partial!r}" if self.link.partial else ""
+            raise DeviceTimeout(self.name, f"no reply to {what or p.line!r} within {timeout:.2f} s{tail}")
+        if p.error is not None:
+            raise p.error
+        return p.lines
+
+    def command(self, line: str, timeout: float | None = None) -> list[str]:
+        """Send one line and wait for its ``ok``; returns the lines GRBL pushed before it."""
+        t = timeout if timeout is not None else self.options.reply_timeout_s
+        return self._await(self.send_line(line, t), t)
+
+    def stream(self, lines: list[str], timeout: float | None = None) -> None:
+        """Stream several lines with character counting; waits for every ``ok``."""
+        t = timeout if timeout is not None else self.options.reply_timeout_s
+        pending = [self.send_line(line, t) for line in lines]
+        for p in pending:
+            self._await(p, t)
+
+    def query_status(self, timeout: float | None = None, *, despite_fault: bool = False) -> GrblStatus:
+        """Send ``?`` and wait for a report newer than the request."""
+        timeout = timeout if timeout is not None else self.options.status_timeout_s
+        with self._cond:
+            seq = self._status_seq
+        self.realtime(b"?")
+        with self._cond:
+            self._cond.wait_for(lambda: self._status_seq > seq or (self._fault is not None and not despite_fault),
+                                timeout)
+            if self._status_seq > seq:
+                return self.status  # type: ignore[return-value]
+            if not despite_fault:
+                self._check_fault()
+        tail = f"; partial line {self.link.partial!r}" if self.link.partial else ""
+        raise DeviceTimeout(self.name, f"no status report within {timeout:.2f} s of '?' (GRBL silent){tail}")
+
+    # -- operations ---------------------------------------------------------------------------
+    def _ready(self) -> None:
+        if not self._open:
+            raise DeviceError(self.name, "gantry is not open")
+        if self._fault is not None or not self.link.is_open:
+            lost = isinstance(self._fault, DeviceDisconnected) or not self.link.is_open
+            if lost and self.options.reconnect == ReconnectPolicy.IDLE:
+                log.info("reconnecting between moves", device=self.name)
+                self._connect()  # GRBL resets when the port opens: a homed machine will need homing
+            else:
+                raise self._fault or DeviceDisconnected(self.name, "serial port lost")
+
+    def home(self, timeout: float | None = None) -> None:
+        with self._op_lock:
+            self._ready()
+            if not self.options.homing_enabled:
+                self.move_to(0.0, 0.0, 0.0, timeout=timeout)
+                return
+            timeout = timeout if timeout is not None else self._home_timeout()
+            self.confirmed = None
+            self._await(self.send_line("$H"), timeout, "$H homing")
+            self.homed = True
+            self.alarm = None
+            self._setup_modes()
+            self._confirm(self._to_stage(self._mpos(self.query_status())), homing=True)
+
+    def _home_timeout(self) -> float:
+        if self.options.home_timeout_s is not None:
+            return self.options.home_timeout_s
+        seek = max(self.settings.get(25, 500.0), 1.0) / 60.0
+        locate = max(self.settings.get(24, 25.0), 1.0) / 60.0
+        pulloff = self.settings.get(27, 1.0)
+        t = max(self.options.max_travel_mm) * 1.5 / seek + 4 * pulloff / locate
+        return t * self.options.time_scale * self.options.timeout_factor + self.options.timeout_margin_s
+
+    def unlock(self) -> None:
+        """``$X``: leave an alarm without homing, only when the config allows it."""
+        with self._op_lock:
+            self._ready()
+            self._unlock()
+
+    def _unlock(self) -> None:
+        if not self.options.allow_unlock:
+            raise DeviceRejected(self.name, "the rig config does not allow $X unlock (allow_unlock = false); "
+                                            "home the gantry instead")
+        self.command("$X")
+        self.alarm = None
+        self._setup_modes()
+
+    def recover(self) -> None:
+        """After an alarm or a fault: soft reset, resynchronise, then home (or unlock if allowed)."""
+        with self._op_lock:
+            if not self._open:
+                raise DeviceError(self.name, "gantry is not open")
+            alarm, homed, opens = self.alarm, self.homed, self.link.opens
+            if not self.link.is_open:
+                self._connect()
+            else:
+                self._fault = None
+                before = self._banners
+                self.realtime(b"\x18")
+                self._synchronise(before)
+            if self.status is not None and self.status.state == "Alarm":
+                kept = alarm in POSITION_KEPT_ALARMS and homed and self.link.opens == opens
+                if self.options.homing_enabled and not (self.options.allow_unlock and kept):
+                    self.home()
+                else:
+                    self._unlock()
+                    self.homed = kept or not self.options.homing_enabled
+
+    def estimate_move_s(self, start: Vec3, target: Vec3, feed_mm_min: float) -> float:
+        """Trapezoidal move time from distance, feed, each axis' max rate ($110-) and accel ($120-)."""
+        delta = [b - a for a, b in zip(start, target)]
+        length = math.sqrt(sum(d * d for d in delta))
+        if length == 0:
+            return 0.0
+        v = feed_mm_min / 60.0
+        a = float("inf")
+        for i, d in enumerate(delta):
+            if abs(d) > 1e-9:
+                v = min(v, self.settings.get(110 + i, feed_mm_min) / 60.0 * length / abs(d))
+                a = min(a, self.settings.get(120 + i, 10.0) * length / abs(d))
+        if v * v / a >= length:  # triangle profile: never reaches the feed
+            return 2 * math.sqrt(length / a)
+        return length / v + v / a
+
+    def move_to(self, x: float | None = None, y: float | None = None, z: float | None = None,
+                feed_mm_min: float | None = None, timeout: float | None = None) -> Vec3:
+        with self._op_lock:
+            self._ready()
+            if self.options.homing_enabled and not self.homed:
+                raise MotionFault(self.name, "gantry is not homed (power-up, reset or alarm); home it first")
+            current = self._to_stage(self._mpos(self.query_status()))
+            target: Vec3 = tuple(c if v is None else float(v) for v, c in zip((x, y, z), current))  # type: ignore
+            for i, (lo, hi) in enumerate(self._limits()):
+                if not lo - 1e-9 <= target[i] <= hi + 1e-9:
+                    raise LimitError(self.name, f"{AXES[i]}={target[i]:.3f} mm is outside the soft limits "
+                                                f"[{lo:g}, {hi:g}] mm; nothing was sent")
+            feed = feed_mm_min or self.options.feed_mm_min
+            expected = self.estimate_move_s(current, target, feed) * self.options.time_scale
+            budget = expected * self.options.timeout_factor + self.options.timeout_margin_s
+            if timeout is not None and timeout < expected:
+                raise DeviceTimeout(self.name, f"the move needs about {expected:.1f} s, more than the "
+                                               f"{timeout:.1f} s allowed; nothing was sent")
+            budget = min(budget, timeout) if timeout is not None else budget
+            machine = self._to_machine(target)
+            self.confirmed = None
+            self._target = target
+            words = " ".join(f"{a}{m:.3f}" for a, m in zip(AXES, machine))
+            try:
+                self._await(self.send_line(f"G53 G1 {words} F{feed:.1f}"), self.options.reply_timeout_s)
+                drained = self.send_line("G4 P0")  # its ok comes only when the planner is empty
+                self._follow(drained, budget)
+                return self._confirm(target)
+            except DeviceError as exc:
+                # never leave a move running behind an error: hold and flush (an alarm already stopped it)
+                if not isinstance(exc, (GrblAlarm, DeviceDisconnected)):
+                    self._stop_now()
+                self.last_error = str(exc)
+                raise
+
+    def _follow(self, drained: _Pending, budget: float) -> None:
+        """Poll status until the planner drains; time in feed hold extends the budget."""
+        end = time.monotonic() + budget
+        last = time.monotonic()
+        while not drained.done.is_set():
+            status = self.query_status()
+            now = time.monotonic()
+            if status.state in ("Hold", "Door"):
+                end += now - last  # held: the move cannot progress, so that time does not count
+            last = now
+            if status.state == "Alarm":
+                self._check_fault()
+                raise MotionFault(self.name, "GRBL entered Alarm during the move")
+            if now > end:
+                self._stop_now()
+                raise DeviceTimeout(self.name, f"move did not finish within {budget:.2f} s (state "
+                                               f"{status.state}, at {self._to_stage(self._mpos(status))})")
+            drained.done.wait(self.options.status_poll_s)
+        if drained.error is not None:
+            raise drained.error
+
+    def _confirm(self, target: Vec3, homing: bool = False) -> Vec3:
+        """Arrival: a fresh status report must say Idle at the target within tolerance."""
+        status = self.query_status()
+        if status.state != "Idle":
+            raise MotionFault(self.name, f"expected Idle after the move, GRBL reports {status.state}")
+        pos = self._to_stage(self._mpos(status))
+        err = max(abs(p - t) for p, t in zip(pos, target))
+        if err > self.options.position_tolerance_mm:
+            raise MotionFault(self.name, f"arrived at {pos} mm, {err:.3f} mm from the target {target}")
+        self.confirmed = pos
+        self.moves += 0 if homing else 1
+        return pos
+
+    def _mpos(self, status: GrblStatus) -> tuple[float, ...]:
+        mpos = status.machine_position(self.wco)
+        if mpos is None:
+            raise ProtocolError(self.name, "status has WPos but no WCO has been reported yet")
+        return mpos
+
+    def position(self) -> Vec3:
+        with self._op_lock:
+            self._ready()
+            return self._to_stage(self._mpos(self.query_status()))
+
+    # -- real-time control --------------------------------------------------------------------
+    def feed_hold(self) -> None:
+        """``!``: decelerate to a stop; position kept; ``resume()`` continues the move."""
+        self.realtime(b"!")
+
+    def resume(self) -> None:
+        """``~``: cycle start / resume after a feed hold."""
+        self.realtime(b"~")
+
+    def jog(self, dx: float = 0.0, dy: float = 0.0, dz: float = 0.0, feed_mm_min: float | None = None) -> None:
+        """Incremental jog (``$J=G91 ...``), checked against the soft limits first."""
+        with self._op_lock:
+            self._ready()
+            current = self._to_stage(self._mpos(self.query_status()))
+            target = [c + d for c, d in zip(current, (dx, dy, dz))]
+            for i, (lo, hi) in enumerate(self._limits()):
+                if not lo - 1e-9 <= target[i] <= hi + 1e-9:
+                    raise LimitError(self.name, f"jog to {AXES[i]}={target[i]:.3f} mm is outside the soft "
+                                                f"limits [{lo:g}, {hi:g}] mm; nothing was sent")
+            words = " ".join(f"{a}{d:.3f}" for a, d in zip(AXES, (dx, dy, dz)) if d)
+            self.confirmed = None
+            self.command(f"$J=G91 G21 {words} F{feed_mm_min or self.options.feed_mm_min:.1f}")
+
+    def jog_cancel(self) -> None:
+        self.realtime(b"\x85")
+
+    def soft_reset(self) -> None:
+        self.realtime(b"\x18")
+
+    def _stop_now(self) -> None:
+        """Feed hold, wait (bounded) for the hold to complete, then reset to flush the planner."""
+        try:
+            self.link.write(b"!")
+        except DeviceError:
+            return
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end:
+            try:
+                status = self.query_status(min(0.3, self.options.status_timeout_s), despite_fault=True)
+            except DeviceError:
+                break  # silent or gone: nothing to wait for
+            if status.state in ("Idle", "Alarm") or (status.state == "Hold" and status.substate == 0):
+                break
+        try:
+            self.link.write(b"\x18")  # after Hold:0 the reset keeps the position (no ALARM:3)
+        except DeviceError:
+            pass
+        self.confirmed = None
+
+    def stop(self) -> None:
+        self._stop_now()
+
+    def _safe(self) -> None:
+        if self.link.is_open:
+            self._stop_now()
+
+    # -- reports ------------------------------------------------------------------------------
+    def pose(self) -> dict[str, Any]:
+        pos = self.confirmed
+        if pos is None:
+            st = self.status
+            mpos = st.machine_position(self.wco) if st is not None else None
+            pos = self._to_stage(mpos) if mpos is not None else (math.nan, math.nan, math.nan)
+        return {"x_mm": pos[0], "y_mm": pos[1], "z_mm": pos[2], "confirmed": self.confirmed is not None,
+                "target_mm": list(self._target) if self._target else None}
+
+    def probe(self) -> dict[str, Any]:
+        info: dict[str, Any] = {"device": self.name, "kind": self.kind, "port": self.options.port,
+                                "firmware": f"Grbl {self.version}" if self.version else None,
+                                "build_options": self.build_options}
+        try:
+            status = self.query_status()
+            info.update(state=status.state + (f":{status.substate}" if status.substate is not None else ""),
+                        position_mm=list(self._to_stage(self._mpos(status))), homed=self.homed,
+                        pins=status.pins)
+        except DeviceError as exc:
+            info.update(state="unreachable", error=str(exc))
+        return info
+
+    def health(self) -> dict[str, Any]:
+        st = self.status
+        return {"ok": self._open and self._fault is None and self.link.is_open,
+                "state": None if st is None else st.state, "homed": self.homed, "alarm": self.alarm,
+                "moves": self.moves, "faults": self.faults, "error": None if self._fault is None else
+                str(self._fault), "reconnects": max(0, self.link.opens - 1)}
