@@ -13,13 +13,16 @@ import structlog
 import zenoh
 
 from agent.bus import Keys, open_session, serve_commands
-from agent.capture.engine import RunEngine
+from agent.capture.engine import ConditionSuspender, RunEngine, SpoolSuspender
+from agent.capture.journal import Journal
+from agent.capture.plans import Schedule
+from agent.capture.schedule import Scheduler
 from agent.capture.spool import Spool
 from agent.commands import CommandRouter
 from agent.config import RigConfig
 from agent.drivers.base import CameraSettings, Trigger
 from agent.drivers.registry import build_devices
-from agent.errors import CommandError, DeviceError, RunStateError
+from agent.errors import CommandError, ConfigError, DeviceError
 from agent.publisher import FramePublisher
 
 log = structlog.get_logger("phenorig.agent")
@@ -33,9 +36,28 @@ def config_digest(source: str) -> str | None:
         return None
 
 
+def host_alive_key(prefix: str) -> str:
+    """Liveliness tokens of host recorders (``<prefix>/_host/<id>``; rig ids cannot start with '_')."""
+    return f"{prefix}/_host"
+
+
 class Agent:
-    def __init__(self, config: RigConfig):
+    """The daemon. Nothing is lost: runs are journaled and resumed on start-up (``resume_on_start``;
+    otherwise restored paused, for the ``resume`` command), frames stay in the spool until acknowledged
+    and are re-sent when a host (re)appears and when an acknowledgement is overdue."""
+
+    def __init__(self, config: RigConfig, resume_on_start: bool = True, resend_after_s: float = 5.0,
+                 host_unreachable_limit_s: float | None = None):
         self.config = config
+        self.resume_on_start = resume_on_start
+        self.resend_after_s = resend_after_s
+        self.host_unreachable_limit_s = host_unreachable_limit_s
+        self.hosts: set[str] = set()
+        self.host_lost_at: float | None = time.monotonic()
+        self.last_ack_at: float | None = None
+        self.scheduler: Scheduler | None = None
+        self._forward_wake = threading.Event()
+        self._forward_thread: threading.Thread | None = None
         self.keys = Keys(config.zenoh.prefix, config.rig.id)
         self.devices: dict[str, Any] = {}
         self.session: zenoh.Session | None = None
@@ -71,10 +93,21 @@ class Agent:
             self._close_devices()
             raise
         storage = self.config.storage
-        self.spool = Spool(storage.spool_dir / self.config.rig.id, int(storage.spool_max_mb * 1e6))
+        try:
+            self.spool = Spool(storage.spool_dir / self.config.rig.id, int(storage.spool_max_mb * 1e6))
+            self.journal = Journal(storage.journal_dir / self.config.rig.id)
+        except Exception:
+            self._close_devices()
+            self.session.close()
+            raise
         self.publisher = FramePublisher(self.session, self.keys, self.spool, self.config.publish)
+        self.publisher.on_ack.append(self._on_ack)
+        self.spool_suspender = SpoolSuspender(self.spool)
+        suspenders = [self.spool_suspender, ConditionSuspender("devices", self._device_reconnecting)]
+        if self.host_unreachable_limit_s is not None:
+            suspenders.append(ConditionSuspender("host", self._host_unreachable))
         self.engine = RunEngine(self.config.rig.id, self.devices, self.publisher.publish_frameset,
-                                self.publish_event)
+                                self.publish_event, journal=self.journal, suspenders=suspenders)
         self.router = CommandRouter(self)
         self._status_pub = self.session.declare_publisher(self.keys.status, encoding=zenoh.Encoding.APPLICATION_JSON,
                                                           congestion_control=zenoh.CongestionControl.DROP)
@@ -83,8 +116,12 @@ class Agent:
         self._declared += [self._status_pub, self._event_pub]
         self._declared.append(self.session.liveliness().declare_token(self.keys.alive))
         self._declared.append(serve_commands(self.session, self.keys, self.router))
+        self._declared.append(self.session.liveliness().declare_subscriber(
+            f"{host_alive_key(self.config.zenoh.prefix)}/**", self._on_host_token, history=True))
         self._status_thread = threading.Thread(target=self._status_loop, name="status", daemon=True)
         self._status_thread.start()
+        self._forward_thread = threading.Thread(target=self._forward_loop, name="forward", daemon=True)
+        self._forward_thread.start()
         if self.config.web.enabled:
             from agent.web.server import WebServer  # only rigs with the phone page pay for it
 
@@ -93,20 +130,110 @@ class Agent:
         if len(self.spool):
             log.info("spool holds unacknowledged frames from before", frames=len(self.spool))
             self.publisher.resend_pending()
+        self._restore_runs()
+        self._start_scheduler()
         log.info("agent started", key_base=self.keys.base, devices=list(self.devices))
+
+    # -- nothing lost: journal, spool, re-sending ---------------------------------------------
+    def _restore_runs(self) -> None:
+        """Resume the run the journal says was unfinished; torn spool entries are reported and their
+        steps re-captured."""
+        torn = list(self.spool.torn)
+        for entry in torn:
+            self.publish_event({"type": "torn", "rig": self.config.rig.id, **entry.to_dict(),
+                                "time_ns": time.time_ns()})
+        unfinished = self.journal.unfinished()
+        if not unfinished:
+            return
+        *older, latest = unfinished
+        for run in older:  # one run at a time: only the latest can carry on
+            rj = self.journal.reopen(run.run_id)
+            rj.state("aborted", reason=f"superseded by unfinished run {latest.run_id}")
+            rj.close()
+            log.warning("older unfinished run closed as aborted", run_id=run.run_id)
+        redo = sorted(e.step for e in torn if e.run_id == latest.run_id and e.step is not None)
+        for step in redo:
+            latest.completed_steps.discard(step)
+        if redo:
+            log.warning("re-capturing steps whose spooled frames were torn", run_id=latest.run_id, steps=redo)
+        run = self.engine.restore(latest, auto_resume=self.resume_on_start)
+        if run is not None:
+            log.info("journaled run restored", run_id=run.run_id, from_step=run.next_step,
+                     steps=len(run.steps), state=run.state.value)
+
+    def _start_scheduler(self) -> None:
+        schedules = {n: p for n, p in self.config.plans.items() if isinstance(p, Schedule)}
+        if not schedules:
+            return
+        bad = [(f"plans.{n}.plan", f"no plan named {p.plan!r}") for n, p in schedules.items()
+               if p.plan not in self.config.plans or isinstance(self.config.plans[p.plan], Schedule)]
+        if bad:
+            raise ConfigError(self.config.source, bad)
+        self.scheduler = Scheduler(schedules, self.journal.root / "schedules.json", self.start_plan,
+                                   self.engine.busy)
+        self.scheduler.start()
+
+    def _on_host_token(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.hosts.add(key)
+            self.host_lost_at = None
+            log.info("host present", host=key)
+            self._forward_wake.set()  # a (re)connected host: send it everything unacknowledged
+        else:
+            self.hosts.discard(key)
+            if not self.hosts:
+                self.host_lost_at = time.monotonic()
+            log.info("host gone", host=key)
+
+    def _on_ack(self, removed: int) -> None:
+        self.last_ack_at = time.monotonic()
+        if removed:
+            self.engine._wake.set()  # a suspended run re-checks its suspenders now
+
+    def _host_unreachable(self) -> str | None:
+        lost = self.host_lost_at
+        if lost is not None and time.monotonic() - lost > self.host_unreachable_limit_s:
+            return f"no host recorder for {time.monotonic() - lost:.0f} s"
+        return None
+
+    def _device_reconnecting(self) -> str | None:
+        for name, dev in self.devices.items():
+            if getattr(dev, "reconnecting", False):
+                return f"device {name} is reconnecting"
+        return None
+
+    def _forward_loop(self) -> None:
+        """Re-send unacknowledged frames: all of them when a host appears, overdue ones periodically."""
+        while not self._stop.is_set():
+            woke = self._forward_wake.wait(1.0)
+            if self._stop.is_set():
+                return
+            try:
+                if woke:
+                    self._forward_wake.clear()
+                    time.sleep(0.2)  # let the new host's subscriptions propagate before sending
+                    self.publisher.resend_pending()
+                elif len(self.spool) and (self.hosts or (self.last_ack_at is not None
+                                                          and time.monotonic() - self.last_ack_at < 60)):
+                    self.publisher.resend_pending(older_than_s=self.resend_after_s)
+            except Exception as exc:
+                log.warning("re-sending failed", error=str(exc))
 
     def shutdown(self) -> None:
         """Stop the run, make every device safe, close everything. Safe to call twice."""
         if self._stop.is_set():
             return
         self._stop.set()
+        if self.scheduler is not None:
+            self.scheduler.stop()
         engine = getattr(self, "engine", None)
         if engine is not None and engine.busy():
-            try:
-                engine.abort("agent shutting down")
-            except RunStateError:
-                pass
-            engine.wait(10.0)
+            # interrupted, not aborted: the journal keeps the run resumable after the restart
+            engine.interrupt("agent shutting down", timeout=10.0)
+        if self._forward_thread is not None:
+            self._forward_wake.set()
+            self._forward_thread.join(2.0)
         if getattr(self, "web", None) is not None:
             self.web.stop()
         self._close_devices()
@@ -208,6 +335,10 @@ class Agent:
             raise CommandError(f"no plan named {name!r}; plans: {', '.join(sorted(self.config.plans))}")
         if params:
             spec = spec.with_params(params)
+        if isinstance(spec, Schedule):
+            if self.scheduler is None:
+                raise CommandError(f"schedule {name!r} is not running (the agent has no scheduler)")
+            return {"schedule": name, **self.scheduler.activate(name)}
         run = self.engine.start(name, spec)
         return run.progress()
 

@@ -38,8 +38,12 @@ class FramePublisher:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._last_preview: dict[str, float] = {}
         self._lock = threading.Lock()
+        self._pub_lock = threading.Lock()
         self.sequence = 0
         self.acked = 0
+        self.resent = 0
+        self._sent_at: dict[str, float] = {}  # frame_id -> monotonic time of the last publication
+        self.on_ack: list[Any] = []  # callables(count) run after acknowledgements freed spool room
         self._ack_sub = session.declare_subscriber(keys.ack, self._on_ack)
 
     def close(self) -> None:
@@ -62,17 +66,28 @@ class FramePublisher:
         except (ValueError, KeyError, TypeError) as exc:
             log.warning("bad acknowledgement ignored", error=str(exc))
             return
-        self.acked += self.spool.ack([str(i) for i in ids])
+        ids = [str(i) for i in ids]
+        removed = self.spool.ack(ids)
+        self.acked += removed
+        with self._lock:
+            for fid in ids:
+                self._sent_at.pop(fid, None)
+        for fn in list(self.on_ack):
+            try:
+                fn(removed)
+            except Exception:
+                log.exception("acknowledgement listener failed")
 
     # -- publishing ---------------------------------------------------------------------------
     def _publisher(self, key: str, express: bool = False) -> zenoh.Publisher:
-        pub = self._publishers.get(key)
-        if pub is None:
-            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
-                                                 priority=zenoh.Priority.DATA, express=express,
-                                                 reliability=zenoh.Reliability.RELIABLE)
-            self._publishers[key] = pub
-        return pub
+        with self._pub_lock:  # the engine and the re-send thread both publish
+            pub = self._publishers.get(key)
+            if pub is None:
+                pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                                     priority=zenoh.Priority.DATA, express=express,
+                                                     reliability=zenoh.Reliability.RELIABLE)
+                self._publishers[key] = pub
+            return pub
 
     def build_meta(self, run: Any, step: Any, frameset: FrameSet, stream: str, image: np.ndarray,
                    encoding: str, pose: dict[str, Any]) -> dict[str, Any]:
@@ -110,8 +125,11 @@ class FramePublisher:
             payload = codec.encode(frame.image, encoding, self.publish_cfg.png_compression)
             meta = self.build_meta(run, step, frameset, stream, frame.image, encoding, pose)
             meta["checksum"] = codec.checksum(payload)
-            self.spool.put(meta, payload)  # raises SpoolFull: the engine suspends, nothing is dropped
-            self.send(meta, payload)
+            # spool first (fsynced), then the bus; SpoolFull propagates: the engine suspends, nothing is
+            # dropped. An identity already spooled (a step re-done after a restart, or a retry after
+            # SpoolFull) keeps its first copy, which the re-send path publishes.
+            if self.spool.put(meta, payload):
+                self.send(meta, payload)
             self.preview(frameset.camera, frame.image)
             n += 1
         return n
@@ -119,15 +137,26 @@ class FramePublisher:
     def send(self, meta: dict[str, Any], payload: bytes) -> None:
         meta = {**meta, "publish_ns": time.time_ns()}
         key = self.keys.frames(meta["camera"], meta["stream"])
+        with self._lock:
+            self._sent_at[meta["frame_id"]] = time.monotonic()
         self._publisher(key).put(payload, encoding=zenoh.Encoding(meta["encoding"]),
                                  attachment=json.dumps(meta, separators=(",", ":"), default=str).encode())
 
-    def resend_pending(self, run_id: str | None = None) -> int:
-        """Publish every unacknowledged frame again (after a reconnect or restart)."""
+    def resend_pending(self, run_id: str | None = None, older_than_s: float | None = None) -> int:
+        """Publish unacknowledged frames again (after a reconnect or restart). With ``older_than_s``,
+        only those last sent longer ago than that (an acknowledgement was probably lost)."""
+        ids = None
+        if older_than_s is not None:
+            cutoff = time.monotonic() - older_than_s
+            with self._lock:
+                ids = {fid for fid in self.spool.frame_ids(run_id) if self._sent_at.get(fid, 0.0) < cutoff}
+            if not ids:
+                return 0
         n = 0
-        for meta, payload in self.spool.pending(run_id):
+        for meta, payload in self.spool.pending(run_id, ids):
             self.send(meta, payload)
             n += 1
+        self.resent += n
         if n:
             log.info("re-sent unacknowledged frames", count=n)
         return n

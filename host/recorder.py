@@ -12,6 +12,7 @@ import json
 import os
 import threading
 import time
+import uuid
 from pathlib import Path
 from typing import Any
 
@@ -101,6 +102,12 @@ class RunWriter:
         if fid in self.stored:
             self.duplicates += 1
             return False
+        identity = f"{meta['run_id']}:{meta['step']}:{meta['camera']}:{meta['stream']}"
+        steps = self.manifest.get("steps")
+        n_steps = len(steps) if isinstance(steps, list) else meta.get("steps")
+        if fid != identity or (n_steps is not None and not 0 <= int(meta["step"]) < int(n_steps)):
+            self.rejected += 1
+            raise StorageError(f"frame {fid}: identity does not match its metadata or the run's steps")
         if codec.checksum(payload) != meta.get("checksum"):
             self.rejected += 1
             raise StorageError(f"frame {fid}: payload does not match its checksum")
@@ -176,6 +183,9 @@ class Recorder:
         self._frames = session.declare_subscriber(f"{prefix}/{rig}/frames/**",
                                                   zenoh.handlers.FifoChannel(fifo_frames))
         self._events = session.declare_subscriber(f"{prefix}/{rig}/events", zenoh.handlers.FifoChannel(1024))
+        # agents watch this token: when a recorder (re)appears they re-send everything unacknowledged
+        self.host_id = f"recorder-{uuid.uuid4().hex[:8]}"
+        self._token = session.liveliness().declare_token(f"{prefix}/_host/{self.host_id}")
         self._threads = [threading.Thread(target=self._frame_loop, name="recorder-frames", daemon=True),
                          threading.Thread(target=self._event_loop, name="recorder-events", daemon=True)]
         for t in self._threads:
@@ -186,7 +196,7 @@ class Recorder:
         for t in self._threads:
             t.join(5.0)
         self._flush_acks()
-        for sub in (self._frames, self._events):
+        for sub in (self._frames, self._events, self._token):
             try:
                 sub.undeclare()
             except Exception:

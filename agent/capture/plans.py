@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
 from agent.errors import PlanError
 
@@ -24,6 +24,8 @@ class Step:
     strobe: str | None = None
     label: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
+    aux_motion: dict[str, Any] | None = None  # a second axis moved before the main one (e.g. a tilt)
+    at_s: float | None = None  # paced plans: when, after the run (or a resumed run) began, to trigger
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
@@ -37,6 +39,7 @@ class _Plan(BaseModel):
     cameras: list[str] = Field(min_length=1)
     strobe: str | None = None
     exposure_us: float | None = Field(default=None, gt=0, le=10_000_000)
+    home_on_abort: bool = Field(default=False, description="home the motion axes after an abort")
 
     def device_refs(self) -> list[tuple[str, str, str]]:
         refs = [(f"cameras[{i}]", "camera", c) for i, c in enumerate(self.cameras)]
@@ -61,7 +64,11 @@ class _Plan(BaseModel):
 
 
 class TurntableSweep(_Plan):
-    """Rotate by a step, settle, trigger, grab; optionally several passes (e.g. camera elevations)."""
+    """Rotate by a step, settle, trigger, grab; optionally several elevation passes.
+
+    A pass is a full turn. Passes differ by the cameras used (``pass_cameras``: a second camera higher
+    up) and/or by the angle of a tilt axis (``tilt`` device, a rotary axis, at ``tilt_deg`` per pass).
+    """
 
     kind: Literal["turntable_sweep"] = "turntable_sweep"
     turntable: str
@@ -70,6 +77,9 @@ class TurntableSweep(_Plan):
     start_deg: float = 0.0
     settle_s: float = Field(default=2.0, ge=0, le=600)
     passes: int = Field(default=1, ge=1, le=16)
+    pass_cameras: list[list[str]] | None = None
+    tilt: str | None = None
+    tilt_deg: list[float] | None = None
     return_home: bool = True
 
     @model_validator(mode="after")
@@ -80,20 +90,34 @@ class TurntableSweep(_Plan):
             self.views = max(1, round(360.0 / self.step_deg))
         if self.step_deg is None:
             self.step_deg = 360.0 / self.views
+        if self.pass_cameras is not None:
+            if len(self.pass_cameras) != self.passes or not all(self.pass_cameras):
+                raise ValueError(f"pass_cameras needs one non-empty camera list per pass ({self.passes})")
+        if (self.tilt is None) != (self.tilt_deg is None):
+            raise ValueError("tilt and tilt_deg go together")
+        if self.tilt_deg is not None and len(self.tilt_deg) != self.passes:
+            raise ValueError(f"tilt_deg needs one angle per pass ({self.passes})")
         return self
 
     def device_refs(self) -> list[tuple[str, str, str]]:
-        return [("turntable", "turntable", self.turntable), *super().device_refs()]
+        refs = [("turntable", "turntable", self.turntable), *super().device_refs()]
+        for p, cams in enumerate(self.pass_cameras or []):
+            refs += [(f"pass_cameras[{p}][{i}]", "camera", c) for i, c in enumerate(cams)]
+        if self.tilt:
+            refs.append(("tilt", "turntable", self.tilt))
+        return refs
 
     def steps(self) -> list[Step]:
         out = []
         for p in range(self.passes):
+            cams = tuple(self.pass_cameras[p]) if self.pass_cameras else tuple(self.cameras)
+            tilt = {"device": self.tilt, "angle_deg": self.tilt_deg[p]} if self.tilt else None
             for i in range(self.views):
                 angle = (self.start_deg + i * self.step_deg) % 360.0
                 out.append(Step(index=len(out), motion={"device": self.turntable, "angle_deg": angle},
-                                settle_s=self.settle_s, cameras=tuple(self.cameras), strobe=self.strobe,
+                                settle_s=self.settle_s, cameras=cams, strobe=self.strobe,
                                 label=f"pass {p + 1} view {i + 1}/{self.views} at {angle:.2f} deg",
-                                extra={"pass": p}))
+                                extra={"pass": p}, aux_motion=tilt))
         return out
 
 
@@ -165,8 +189,90 @@ class Stream(_Plan):
     def steps(self) -> list[Step]:
         period = 1.0 / self.rate_hz
         return [Step(index=i, motion=None, settle_s=0.0, cameras=tuple(self.cameras), strobe=self.strobe,
-                     label=f"frame {i + 1}/{self.frames}", extra={"at_s": i * period})
+                     label=f"frame {i + 1}/{self.frames}", at_s=i * period)
                 for i in range(self.frames)]
 
 
-PlanSpec = Annotated[TurntableSweep | GantryRaster | Stream, Field(discriminator="kind")]
+class Burst(_Plan):
+    """N strobe-synchronised frame sets at a rate, optionally repeated (the field stereo rig on a vehicle).
+
+    Every frame set fires the strobe once; all cameras of the step share the trigger (and its id).
+    """
+
+    kind: Literal["burst"] = "burst"
+    strobe: str
+    frames: int = Field(ge=1, le=100_000)
+    rate_hz: float = Field(default=12.0, gt=0, le=240)
+    bursts: int = Field(default=1, ge=1, le=10_000)
+    interval_s: float = Field(default=0.0, ge=0, le=86_400, description="pause between two bursts")
+
+    def steps(self) -> list[Step]:
+        period = 1.0 / self.rate_hz
+        burst_len = self.frames * period
+        out = []
+        for b in range(self.bursts):
+            t0 = b * (burst_len + self.interval_s)
+            for i in range(self.frames):
+                out.append(Step(index=len(out), motion=None, settle_s=0.0, cameras=tuple(self.cameras),
+                                strobe=self.strobe, label=f"burst {b + 1} frame set {i + 1}/{self.frames}",
+                                extra={"burst": b}, at_s=t0 + i * period))
+        return out
+
+
+class Schedule(BaseModel):
+    """Run another plan every ``every_min`` minutes inside a daily window (board local time).
+
+    Not a plan of steps itself: the agent's scheduler starts the named plan when a slot is due; its
+    state (active, last start) is kept on disk so a reboot neither loses nor repeats a slot.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+    kind: Literal["schedule"] = "schedule"
+    description: str = ""
+    plan: str = Field(min_length=1, max_length=40)
+    every_min: float = Field(gt=0, le=7 * 24 * 60)
+    window_start: str = Field(default="00:00", pattern=r"^([01]\d|2[0-3]):[0-5]\d$")
+    window_end: str = Field(default="23:59", pattern=r"^([01]\d|2[0-3]):[0-5]\d$")
+    params: dict[str, Any] = Field(default_factory=dict)
+    autostart: bool = Field(default=True, description="active from agent start-up")
+
+    @model_validator(mode="after")
+    def _window(self) -> Schedule:
+        if self.window_end <= self.window_start:
+            raise ValueError("window_end must be after window_start (a window within one day)")
+        return self
+
+    def device_refs(self) -> list[tuple[str, str, str]]:
+        return []
+
+    def steps(self) -> list[Step]:
+        raise PlanError(f"a schedule has no steps of its own: it runs plan {self.plan!r}")
+
+    def with_params(self, params: dict[str, Any]) -> Schedule:
+        try:
+            return Schedule.model_validate({**self.model_dump(), **params})
+        except ValidationError as exc:
+            raise PlanError(f"bad schedule parameters: {exc.errors()[0]['msg']}") from None
+
+
+PlanSpec = Annotated[TurntableSweep | GantryRaster | Stream | Burst | Schedule, Field(discriminator="kind")]
+_PLAN_ADAPTER = TypeAdapter(PlanSpec)
+
+
+def plan_from_dict(data: dict[str, Any]) -> Any:
+    """Rebuild a plan spec from its JSON dump (a journaled run); raises ``PlanError``."""
+    try:
+        return _PLAN_ADAPTER.validate_python(data)
+    except ValidationError as exc:
+        raise PlanError(f"journaled plan no longer validates: {exc.errors()[0]['msg']}") from None
+
+
+def steps_digest(steps: list[Step]) -> str:
+    """A short digest of the step list, so a resumed run can tell its plan still expands the same way."""
+    import hashlib
+    import json
+
+    h = hashlib.sha256()
+    for s in steps:
+        h.update(json.dumps(s.to_dict(), sort_keys=True, default=str).encode())
+    return h.hexdigest()[:16]

@@ -1,10 +1,13 @@
 """Store-and-forward spool on the board: every frame is written here before it is published, and
-deleted only after the host acknowledges it. Bounded: ``put`` raises ``SpoolFull`` rather than drop.
+deleted only after the host acknowledges it. Bounded: ``put`` raises ``SpoolFull`` rather than drop,
+and the engine suspends the run until acknowledgements free room.
 
-Layout: ``<spool>/<run_id>/<name>.bin`` (payload) and ``<name>.json`` (metadata incl. CRC-32 of the
-payload). Both are written to a temporary name, fsynced and renamed, metadata last, so an entry with
-metadata is complete; a power cut leaves only temporaries or a payload without metadata, which
-``recover()`` finds on start-up and reports (never publishes).
+Layout: ``<spool>/<run_id>/<step>.<camera>.<stream>.bin`` (payload) and ``.json`` (metadata incl. the
+CRC-32 of the payload). Both are written to a temporary name, fsynced and renamed, metadata last, so an
+entry with metadata is complete; a power cut leaves only temporaries or a payload without metadata, and
+a corrupted medium leaves a payload that fails its checksum. ``recover()`` finds those on start-up,
+moves them to ``_torn/`` and lists them in ``torn`` (run, step, why) so the engine re-captures the step;
+they are never published.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ import json
 import os
 import threading
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -23,9 +27,23 @@ from agent.errors import SpoolFull, StorageError
 
 log = structlog.get_logger("phenorig.spool")
 
+TORN_DIR = "_torn"
 
-def frame_file_stem(frame_id: str) -> str:
-    return frame_id.replace("/", "_").replace(":", "_")
+
+def frame_file_stem(meta: dict[str, Any]) -> str:
+    """``<step>.<camera>.<stream>``: sorts in capture order; names never contain a dot."""
+    return f"{int(meta['step']):08d}.{meta['camera']}.{meta['stream']}"
+
+
+@dataclass(frozen=True)
+class TornEntry:
+    run_id: str
+    step: int | None
+    entry: str
+    why: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"run_id": self.run_id, "step": self.step, "entry": self.entry, "why": self.why}
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
@@ -37,15 +55,33 @@ def _write_atomic(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
 class Spool:
     def __init__(self, root: Path, max_bytes: int):
         self.root = Path(root)
         self.max_bytes = int(max_bytes)
-        self.root.mkdir(parents=True, exist_ok=True)
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise StorageError(f"cannot create the spool folder {self.root}: {exc}") from exc
         self._lock = threading.Lock()
+        self._room = threading.Condition(self._lock)
         self._index: dict[str, tuple[Path, int]] = {}  # frame_id -> (meta path, bytes)
         self._used = 0
-        self.torn: list[str] = []
+        self.largest_entry = 0
+        self.torn: list[TornEntry] = []
         self.recover()
 
     # -- state --------------------------------------------------------------------------------
@@ -61,32 +97,52 @@ class Spool:
 
     def status(self) -> dict[str, Any]:
         return {"frames": len(self._index), "used_mb": round(self._used / 1e6, 3),
-                "max_mb": round(self.max_bytes / 1e6, 3), "torn": len(self.torn)}
+                "max_mb": round(self.max_bytes / 1e6, 3), "torn": len(self.torn),
+                "full": not self.has_room(max(self.largest_entry, 1))}
 
     def has_room(self, nbytes: int) -> bool:
         return self._used + nbytes <= self.max_bytes
 
+    def wait_for_room(self, nbytes: int, timeout: float) -> bool:
+        """Block until ``nbytes`` fit (acknowledgements free room) or the timeout passes."""
+        with self._room:
+            return self._room.wait_for(lambda: self.has_room(nbytes), timeout)
+
+    def frame_ids(self, run_id: str | None = None) -> list[str]:
+        with self._lock:
+            return [fid for fid, (p, _) in self._index.items() if run_id is None or p.parent.name == run_id]
+
     # -- writing ------------------------------------------------------------------------------
-    def put(self, meta: dict[str, Any], payload: bytes) -> None:
+    def put(self, meta: dict[str, Any], payload: bytes) -> bool:
+        """Write one frame durably. False if that frame identity is already spooled (a re-done step
+        keeps the first complete copy). Raises ``SpoolFull`` (with ``needed`` bytes) when it does not fit."""
         frame_id = meta["frame_id"]
         size = len(payload)
         with self._lock:
             if frame_id in self._index:
-                return  # a re-captured step writes the same identity: keep the first complete copy
+                return False
             if not self.has_room(size):
-                raise SpoolFull(f"spool {self.root} full ({self._used / 1e6:.1f} of "
-                                f"{self.max_bytes / 1e6:.1f} MB) waiting for host acknowledgements")
+                exc = SpoolFull(f"spool {self.root} full ({self._used / 1e6:.2f} of "
+                                f"{self.max_bytes / 1e6:.2f} MB) waiting for host acknowledgements")
+                exc.needed = size  # type: ignore[attr-defined]
+                raise exc
             run_dir = self.root / meta["run_id"]
-            run_dir.mkdir(parents=True, exist_ok=True)
-            stem = frame_file_stem(frame_id)
+            new_dir = not run_dir.exists()
+            stem = frame_file_stem(meta)
             meta = {**meta, "checksum": meta.get("checksum") or checksum(payload), "payload_bytes": size}
             try:
+                run_dir.mkdir(parents=True, exist_ok=True)
+                if new_dir:
+                    _fsync_dir(self.root)
                 _write_atomic(run_dir / f"{stem}.bin", payload)
                 _write_atomic(run_dir / f"{stem}.json", json.dumps(meta).encode())
+                _fsync_dir(run_dir)  # the renames themselves must survive a power cut
             except OSError as exc:
                 raise StorageError(f"spool write failed for {frame_id}: {exc}") from exc
             self._index[frame_id] = (run_dir / f"{stem}.json", size)
             self._used += size
+            self.largest_entry = max(self.largest_entry, size)
+            return True
 
     def ack(self, frame_ids: list[str]) -> int:
         """Delete acknowledged frames; returns how many were removed."""
@@ -104,57 +160,72 @@ class Spool:
                         pass
                 self._used -= size
                 removed += 1
+            if removed:
+                self._room.notify_all()
         return removed
 
     # -- reading ------------------------------------------------------------------------------
-    def pending(self, run_id: str | None = None) -> Iterator[tuple[dict[str, Any], bytes]]:
-        """Unacknowledged frames in capture order, verified against their checksum."""
-        with self._lock:
-            entries = sorted(self._index.items(), key=lambda kv: kv[1][0].name)
-        for fid, (meta_path, _size) in entries:
-            meta = self._read_verified(meta_path)
-            if meta is None:
-                continue
-            if run_id is not None and meta.get("run_id") != run_id:
-                continue
-            yield meta, meta_path.with_suffix(".bin").read_bytes()
+    def pending(self, run_id: str | None = None,
+                frame_ids: set[str] | None = None) -> Iterator[tuple[dict[str, Any], bytes]]:
+        """Unacknowledged frames in capture order, verified against their checksum.
 
-    def _read_verified(self, meta_path: Path) -> dict[str, Any] | None:
+        A frame acknowledged (deleted) while this iterates is skipped, not an error."""
+        with self._lock:
+            entries = [(fid, p) for fid, (p, _size) in self._index.items()
+                       if (run_id is None or p.parent.name == run_id)
+                       and (frame_ids is None or fid in frame_ids)]
+        entries.sort(key=lambda e: (e[1].parent.name, e[1].name))
+        for fid, meta_path in entries:
+            got = self._read_verified(meta_path)
+            if got is None:
+                if fid in self._index and meta_path.exists():
+                    log.error("spooled frame fails its checksum; not sent", frame_id=fid)
+                continue
+            yield got
+
+    def _read_verified(self, meta_path: Path) -> tuple[dict[str, Any], bytes] | None:
         try:
             meta = json.loads(meta_path.read_text())
             payload = meta_path.with_suffix(".bin").read_bytes()
         except (OSError, ValueError):
             return None
-        if checksum(payload) != meta.get("checksum"):
+        if not isinstance(meta, dict) or checksum(payload) != meta.get("checksum"):
             return None
-        return meta
+        return meta, payload
 
-    def recover(self) -> list[str]:
+    def recover(self) -> list[TornEntry]:
         """Rebuild the index from disk; torn entries are moved aside and reported, never published."""
-        self._index.clear()
-        self._used = 0
-        self.torn = []
-        for path in sorted(self.root.glob("*/*")):
-            if path.name.endswith(".tmp"):
-                path.unlink(missing_ok=True)
-                continue
-            if path.suffix == ".bin" and not path.with_suffix(".json").exists():
-                self._quarantine(path, "payload without metadata (write interrupted)")
-            elif path.suffix == ".json":
-                meta = self._read_verified(path)
-                if meta is None:
-                    self._quarantine(path, "payload does not match its checksum (torn write)")
+        with self._lock:
+            self._index.clear()
+            self._used = 0
+            self.torn = []
+            for path in sorted(self.root.glob("*/*")):
+                if path.parent.name == TORN_DIR:
                     continue
-                size = path.with_suffix(".bin").stat().st_size
-                self._index[meta["frame_id"]] = (path, size)
-                self._used += size
-        return self.torn
+                if path.name.endswith(".tmp"):
+                    path.unlink(missing_ok=True)
+                    continue
+                if path.suffix == ".bin" and not path.with_suffix(".json").exists():
+                    self._quarantine(path, "payload without metadata (write interrupted)")
+                elif path.suffix == ".json":
+                    got = self._read_verified(path)
+                    if got is None:
+                        self._quarantine(path, "payload does not match its checksum (torn write)")
+                        continue
+                    meta, payload = got
+                    self._index[meta["frame_id"]] = (path, len(payload))
+                    self._used += len(payload)
+                    self.largest_entry = max(self.largest_entry, len(payload))
+            return list(self.torn)
 
     def _quarantine(self, path: Path, why: str) -> None:
-        bad = self.root / "_torn"
+        bad = self.root / TORN_DIR
         bad.mkdir(exist_ok=True)
         for p in (path.with_suffix(".bin"), path.with_suffix(".json")):
             if p.exists():
                 os.replace(p, bad / f"{p.parent.name}_{p.name}")
-        self.torn.append(f"{path.parent.name}/{path.stem}: {why}")
-        log.warning("torn spool entry quarantined", entry=f"{path.parent.name}/{path.stem}", why=why)
+        head = path.stem.split(".", 1)[0]
+        step = int(head) if head.isdigit() else None
+        entry = TornEntry(run_id=path.parent.name, step=step, entry=f"{path.parent.name}/{path.stem}", why=why)
+        self.torn.append(entry)
+        log.warning("torn spool entry quarantined", entry=entry.entry, why=why)
