@@ -169,20 +169,29 @@ def _shifted_view(world_to_cam: np.ndarray, dx_m: float) -> np.ndarray:
 class NoisePool:
     """Fresh-looking sensor noise at video rate: one large pre-drawn pool, a random window per frame.
 
-    Drawing 2.7 M Gaussian samples per 1280x720 colour frame costs ~30 ms; slicing a window at a random
-    offset of a pool costs nothing, and neighbouring frames still get different noise."""
+    Drawing 2.7 M Gaussian samples per 1280x720 colour frame costs ~30 ms; a window at a random offset
+    of a pool costs nothing, and neighbouring frames still get different noise. The noise is kept as
+    its positive and negative parts in the image's own dtype, so adding it is two saturating passes."""
 
     SPARE = 1 << 17
 
-    def __init__(self, shape: tuple[int, ...], sigma: float, seed: int):
+    def __init__(self, shape: tuple[int, ...], sigma: float, seed: int, dtype=np.uint8):
         self.shape = shape
         self.size = int(np.prod(shape))
         self._rng = np.random.default_rng(seed)
-        self.pool = np.round(self._rng.standard_normal(self.size + self.SPARE) * sigma).astype(np.int16)
+        noise = np.round(self._rng.standard_normal(self.size + self.SPARE) * sigma)
+        self.positive = np.clip(noise, 0, None).astype(dtype)
+        self.negative = np.clip(-noise, 0, None).astype(dtype)
 
-    def next(self) -> np.ndarray:
+    def apply(self, image: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+        """``image`` + noise, saturated; where ``mask`` is 0 the result is 0."""
         offset = int(self._rng.integers(0, self.SPARE))
-        return self.pool[offset:offset + self.size].reshape(self.shape)
+        pos = self.positive[offset:offset + self.size].reshape(self.shape)
+        neg = self.negative[offset:offset + self.size].reshape(self.shape)
+        out = np.zeros_like(image)
+        cv2.add(image, pos, dst=out, mask=mask)
+        cv2.subtract(out, neg, dst=out, mask=mask)
+        return out
 
 
 class SimStereoOptions(SimCameraOptions):
@@ -299,7 +308,7 @@ class SimRGBDCamera(SimCamera):
         super().open()
         shape = (self._camera.height, self._camera.width)
         self._color_noise = NoisePool(shape + (3,), self.options.noise_sigma, self.options.seed * 7 + 1)
-        self._depth_noise = NoisePool(shape, self.options.depth_noise_mm, self.options.seed * 7 + 2)
+        self._depth_noise = NoisePool(shape, self.options.depth_noise_mm, self.options.seed * 7 + 2, np.uint16)
         self._warm_up()
         self._t0_ns = time.monotonic_ns()
         self._last_tick = -1
@@ -375,9 +384,9 @@ class SimRGBDCamera(SimCamera):
         # noise-free render: identical inputs hit the scene's render cache, so a still pose costs nothing
         render = self._scene.render(self._camera, w2c, turntable_deg=angle, outputs=("color", "depth"),
                                     exposure_gain=self._brightness(settings))
-        color = cv2.add(render.color, self._color_noise.next(), dtype=cv2.CV_8U)
+        color = self._color_noise.apply(render.color)
         depth_clean = self._clean_depth_mm(render)
-        depth = cv2.add(depth_clean, self._depth_noise.next(), mask=self._valid_mask, dtype=cv2.CV_16U)
+        depth = self._depth_noise.apply(depth_clean, mask=self._valid_mask)
         capture_ns = capture_mono_ns - time.monotonic_ns() + time.time_ns()
         frames = {"color": Frame("color", color, capture_ns, seq, device_ts_ns=capture_mono_ns),
                   "depth": Frame("depth", depth, capture_ns, seq, device_ts_ns=capture_mono_ns,
