@@ -248,7 +248,9 @@
       .then(function (s) {
         ui.cameras[ui.camera] = s;
         fillSettings(s);
-        $("settings-result").textContent = "applied: " + JSON.stringify(s);
+        $("settings-result").textContent = "applied: " + Object.keys(s).map(function (k) {
+          return k + " " + s[k];
+        }).join(", ");
       }).catch(function (err) { $("settings-result").textContent = err.message; });
   });
 
