@@ -18,6 +18,7 @@ from agent.drivers.sim.scene import (
     default_camera_for,
     look_at,
     make_scene,
+    right_of,
     rotation_z,
 )
 
@@ -307,12 +308,49 @@ def test_plant_parts_are_green_and_nothing_else_is():
     assert np.mean((hue[others] >= 35) & (hue[others] <= 100)) < 0.001
 
 
-def test_sift_finds_many_features_on_the_tuber(tuber_scene):
+def test_sift_matches_across_a_turn_agree_with_the_true_motion(tuber_scene):
+    """Texture gives many SIFT features and their matches follow the table's rotation (what SfM needs)."""
     cam, pose = default_camera_for("tuber")
-    r = tuber_scene.render(cam, pose, outputs=("color", "object_id"))
-    mask = tuber_scene.mask(r.object_id, "tuber").astype(np.uint8) * 255
-    keypoints = cv2.SIFT_create().detect(cv2.cvtColor(r.color, cv2.COLOR_RGB2GRAY), mask)
-    assert len(keypoints) > 400
+    tuber_id = tuber_scene.primitive("tuber").object_id
+    sift = cv2.SIFT_create()
+    views = []
+    for deg in (0.0, 10.0):
+        r = tuber_scene.render(cam, pose, deg, outputs=("color", "depth", "object_id"))
+        mask = (r.object_id == tuber_id).astype(np.uint8) * 255
+        views.append((r, *sift.detectAndCompute(cv2.cvtColor(r.color, cv2.COLOR_RGB2GRAY), mask)))
+    (r0, k0, d0), (_, k1, d1) = views
+    assert len(k0) > 400 and len(k1) > 400
+    pairs = [m for m, n in cv2.BFMatcher().knnMatch(d0, d1, k=2) if m.distance < 0.75 * n.distance]
+    assert len(pairs) > 150
+    p0 = np.array([k0[m.queryIdx].pt for m in pairs])
+    p1 = np.array([k1[m.trainIdx].pt for m in pairs])
+    # predict where each matched point must be after the turn, from depth and the known rotation
+    cols, rows = np.round(p0[:, 0]).astype(int), np.round(p0[:, 1]).astype(int)
+    z = r0.depth[rows, cols].astype(float)
+    cam_pts = np.stack([(p0[:, 0] - cam.cx) / cam.fx * z, (p0[:, 1] - cam.cy) / cam.fy * z, z], axis=1)
+    world = (cam_pts - pose[:3, 3]) @ pose[:3, :3]
+    predicted, _ = project(cam, pose, world @ rotation_z(10.0).T)
+    err = np.linalg.norm(predicted - p1, axis=1)
+    assert np.mean(err < 2.0) > 0.95 and np.median(err) < 0.5
+
+
+def test_stereo_pair_disparity_matches_depth():
+    scene = make_scene("stems", seed=0)
+    cam, left = default_camera_for("stems")
+    right = right_of(left, 0.038)
+    a = scene.render(cam, left, outputs=("depth", "object_id"))
+    b = scene.render(cam, right, outputs=("depth", "object_id"))
+    stems = scene.mask(a.object_id, "stem")
+    rows, cols = np.nonzero(stems)
+    pick = np.random.default_rng(0).choice(rows.size, 2000, replace=False)
+    rows, cols = rows[pick], cols[pick]
+    z = a.depth[rows, cols]
+    cols_r = np.round(cols - cam.fx * 0.038 / z).astype(int)
+    inside = cols_r >= 0
+    same = b.object_id[rows[inside], cols_r[inside]] == a.object_id[rows[inside], cols[inside]]
+    assert same.mean() > 0.9  # the rest: occlusions and silhouette pixels
+    dz = np.abs(b.depth[rows[inside], cols_r[inside]] - z[inside])[same]
+    assert np.median(dz) < 2e-4
 
 
 def test_exposure_gain_brightens(tuber_scene):

@@ -100,6 +100,15 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     return pose
 
 
+def right_of(world_to_cam: np.ndarray, baseline_m: float) -> np.ndarray:
+    """Pose of the right camera of a rectified stereo pair whose left camera is ``world_to_cam``: the
+    same orientation, displaced by ``baseline_m`` along the left camera's x axis (so a point at depth z
+    appears ``fx * baseline / z`` pixels further left in the right image)."""
+    pose = np.array(world_to_cam, float, copy=True)
+    pose[0, 3] -= baseline_m
+    return pose
+
+
 def rotation_z(deg: float) -> np.ndarray:
     a = math.radians(deg)
     c, s = math.cos(a), math.sin(a)
@@ -725,7 +734,10 @@ def render_primitives(
             else:
                 chans = tx.texture_channels(prim.material, prim.projections(px, py, pz, nx, ny, nz))
                 rgb = tx.albedo(prim.material, chans, prim.pattern(px, py, pz))
-            color[flat_index] = np.clip(rgb * (shade * gain255)[:, None] + 0.5, 0, 255).astype(np.uint8)
+            shaded = rgb * (shade * gain255)[:, None]
+            shaded += np.float32(0.5)
+            np.clip(shaded, 0, 255, out=shaded)
+            color[flat_index] = shaded.astype(np.uint8)
 
     result = Render()
     rng = np.random.default_rng(noise_seed) if noise_seed is not None else None

@@ -39,6 +39,7 @@ from agent.drivers.sim.render import (
     frame_from_z,
     look_at,
     render_primitives,
+    right_of,
     rigid,
     rotation_axis_angle,
     rotation_z,
@@ -52,6 +53,7 @@ __all__ = [
     "default_camera_for",
     "look_at",
     "make_scene",
+    "right_of",
     "rotation_z",
 ]
 

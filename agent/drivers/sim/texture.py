@@ -72,8 +72,12 @@ def sample_atlas(u_texels: np.ndarray, v_texels: np.ndarray) -> np.ndarray:
     rows = -(-count // cols)
     map_u = np.zeros(rows * cols, np.float32)
     map_v = np.zeros(rows * cols, np.float32)
-    map_u[:count] = np.mod(u_texels, size)
-    map_v[:count] = np.mod(v_texels, size)
+    # BORDER_WRAP wraps any coordinate, but remap works on 16-bit integer coordinates internally:
+    # fold into range only when needed (np.mod is one of the costliest steps otherwise)
+    for dst, src in ((map_u, u_texels), (map_v, v_texels)):
+        if src.size and max(-float(src.min()), float(src.max())) > 16000.0:
+            src = np.mod(src, size)
+        dst[:count] = src
     out = cv2.remap(
         tex,
         map_u.reshape(rows, cols),
