@@ -1,0 +1,274 @@
+"""PhenoRig MCU protocol: framing, and the gantry / turntable / sensor drivers against the emulated boards."""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+
+from agent.drivers.fake_firmware import board
+from agent.drivers.mcu_gantry import McuAlarm, McuGantry, McuGantryOptions
+from agent.drivers.mcu_protocol import McuError, crc8, decode, encode, request_body
+from agent.errors import (
+    DeviceDisconnected,
+    DeviceError,
+    DeviceRejected,
+    DeviceTimeout,
+    LimitError,
+    MotionFault,
+    ProtocolError,
+)
+from tests.drivers.conftest import Timer, eventually
+
+TRAVEL = (500.0, 500.0, 200.0)
+
+
+# -- framing --------------------------------------------------------------------------------
+def test_crc8_is_crc8_smbus():
+    assert crc8(b"123456789") == 0xF4  # the CRC-8/SMBUS check value
+    assert crc8(b"") == 0
+
+
+def test_frames_round_trip_and_defects_are_refused():
+    raw = encode(request_body(7, "MOVE", {"x": 1.5, "y": 2, "z": None, "f": 3000.0}))
+    assert raw.startswith(b"7 MOVE x=1.5 y=2 f=3000*") and raw.endswith(b"\n")
+    frame = decode(raw[:-1])
+    assert (frame.rid, frame.word, frame.args) == (7, "MOVE", {"x": "1.5", "y": "2", "f": "3000"})
+    ev = decode(encode("! ALARM code=1 text=limit_switch")[:-1])
+    assert ev.rid is None and ev.args["code"] == "1"
+    err = decode(encode("9 ERR 5 not_homed")[:-1])
+    assert err.positional == ["5", "not_homed"]
+    body = raw[:-1]
+    for bad in (body[:-1], body.replace(b"x=1.5", b"x=1.6"), b"7 MOVE x=1", body.replace(b"7 ", b"q ")):
+        with pytest.raises(ValueError):
+            decode(bad)
+
+
+# -- gantry ---------------------------------------------------------------------------------
+def make_gantry(url: str, **over: object) -> McuGantry:
+    opts = dict(port=url, travel_mm=TRAVEL, time_scale=0.01, status_poll_s=0.01, reply_timeout_s=0.3,
+                hello_timeout_s=1.0, timeout_margin_s=1.0, feed_mm_min=6000.0)
+    opts.update(over)
+    return McuGantry("stage", McuGantryOptions(**opts))
+
+
+@pytest.fixture
+def gurl(unique) -> str:
+    return f"mcusim://{unique('m')}?board=gantry&time_scale=0.01"
+
+
+@pytest.fixture
+def gantry(gurl):
+    g = make_gantry(gurl)
+    g.open()
+    yield g
+    g.safe()
+    g.close()
+
+
+def assert_stopped(emu) -> None:
+    eventually(lambda: emu.segment is None and emu.hold_segment is None and emu.state in ("idle", "alarm"),
+               3.0, "the gantry to stop")
+
+
+def start_move(g, *target):
+    out: dict = {}
+
+    def run() -> None:
+        try:
+            out["pos"] = g.move_to(*target)
+        except Exception as exc:
+            out["exc"] = exc
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    return t, out
+
+
+def finish(t, out, timeout=5.0):
+    t.join(timeout)
+    assert not t.is_alive(), "move_to did not return"
+    return out
+
+
+def test_gantry_hello_config_and_probe(gantry, gurl):
+    assert gantry.client.hello["board"] == "gantry" and gantry.client.hello["proto"] == "1"
+    info = gantry.probe()
+    assert info["port"] == gurl and info["firmware"] == "1.3.0" and info["state"] == "idle"
+    assert info["position_mm"] == [0.0, 0.0, 0.0] and info["homed"] is False
+
+
+def test_wrong_board_kind_is_refused(unique):
+    url = f"mcusim://{unique('m')}?board=sensor&time_scale=0.01"
+    g = make_gantry(url)
+    with pytest.raises(DeviceRejected, match=r"\[stage\].*'sensor'"):
+        g.open()
+
+
+def test_travel_mismatch_is_refused(gurl):
+    g = make_gantry(gurl, travel_mm=(400.0, 500.0, 200.0))
+    with pytest.raises(DeviceRejected, match="travel"):
+        g.open()
+
+
+def test_home_then_3x3_grid_each_arrival_confirmed(gantry, gurl):
+    emu = board(gurl)
+    with pytest.raises(MotionFault, match="not homed"):
+        gantry.move_to(10, 10, 10)
+    gantry.home()
+    for y in (100.0, 250.0, 400.0):
+        for x in (100.0, 250.0, 400.0):
+            assert gantry.move_to(x, y, 50.0) == pytest.approx((x, y, 50.0), abs=0.01)
+            assert gantry.pose()["confirmed"] and emu.pos == pytest.approx([x, y, 50.0])
+    assert gantry.moves == 9
+    assert emu.requests.count("MOVE") == 9
+
+
+def test_feed_hold_and_resume_mid_move(gantry, gurl):
+    emu = board(gurl)
+    gantry.home()
+    t, out = start_move(gantry, 450.0, 450.0, 0.0)
+    eventually(lambda: emu.segment is not None, 3.0, "the move to start")
+    gantry.feed_hold()
+    eventually(lambda: emu.state == "hold" and emu.hold_segment is None, 3.0, "the hold to complete")
+    held = list(emu.pos)
+    assert 0 < held[0] < 450.0 and t.is_alive()
+    gantry.resume()
+    out = finish(t, out)
+    assert "exc" not in out, out
+    assert out["pos"] == pytest.approx((450.0, 450.0, 0.0), abs=0.01)
+
+
+def test_soft_limits_checked_before_sending(gantry, gurl):
+    gantry.home()
+    n = len(board(gurl).requests)
+    with pytest.raises(LimitError, match=r"\[stage\]"):
+        gantry.move_to(0, 600, 0)
+    assert "MOVE" not in board(gurl).requests[n:]
+
+
+def test_board_range_error_is_rejected(gurl):
+    g = make_gantry(gurl, soft_limits_mm=((0, 900), (0, 500), (0, 200)))
+    g.open()
+    g.home()
+    with pytest.raises(McuError) as info:
+        g.move_to(800, 0, 0)
+    assert info.value.code == 6 and "out of range" in str(info.value) and isinstance(info.value, DeviceRejected)
+    g.close()
+
+
+def test_alarm_mid_move_then_recover(gantry, gurl):
+    emu = board(gurl)
+    gantry.home()
+    emu.faults.alarm_mid_move = 1
+    with Timer() as t, pytest.raises(McuAlarm) as info:
+        gantry.move_to(400, 400, 100)
+    assert t.elapsed < 2.0 and info.value.code == 1 and "limit switch" in str(info.value)
+    assert info.value.device == "stage" and isinstance(info.value, MotionFault)
+    assert_stopped(emu)
+    with pytest.raises(McuAlarm):
+        gantry.move_to(10, 10, 10)
+    gantry.recover()
+    assert gantry.move_to(200, 200, 20) == pytest.approx((200, 200, 20), abs=0.01)
+
+
+def test_error_reply(gantry, gurl):
+    emu = board(gurl)
+    gantry.home()
+    emu.faults.error_next = 10
+    with pytest.raises(McuError) as info:
+        gantry.move_to(100, 100, 0)
+    assert info.value.code == 10 and "hardware fault" in str(info.value)
+    assert_stopped(emu)
+    assert gantry.move_to(100, 100, 0) == pytest.approx((100, 100, 0), abs=0.01)
+
+
+def test_silence(gantry, gurl):
+    emu = board(gurl)
+    gantry.home()
+    emu.faults.silent = True
+    with Timer() as t, pytest.raises(DeviceTimeout, match=r"\[stage\] no reply"):
+        gantry.move_to(300, 300, 0)
+    assert t.elapsed < 2.0
+    assert_stopped(emu)  # the STOP the driver sent still reached the board
+
+
+def test_hang_mid_move(gantry, gurl):
+    emu = board(gurl)
+    gantry.home()
+    emu.faults.hang_mid_move = True
+    with Timer() as t, pytest.raises(DeviceTimeout):
+        gantry.move_to(450, 450, 0)
+    assert t.elapsed < 2.0
+    assert_stopped(emu)
+
+
+@pytest.mark.parametrize("knob", ["garble_lines", "drop_bytes", "partial_lines"])
+def test_corrupted_replies_mid_move(gantry, gurl, knob):
+    emu = board(gurl)
+    gantry.home()
+    t, out = start_move(gantry, 450.0, 450.0, 0.0)
+    eventually(lambda: emu.segment is not None, 3.0, "the move to start")
+    with Timer() as timer:
+        setattr(emu.faults, knob, 1 if knob != "drop_bytes" else 4)
+        out = finish(t, out)
+    assert timer.elapsed < 2.0
+    exc = out.get("exc")
+    assert isinstance(exc, (ProtocolError, DeviceTimeout)) and exc.device == "stage", out
+    assert_stopped(emu)
+    gantry.home()  # the link resynchronises on the next good frame
+    assert gantry.move_to(50, 50, 0) == pytest.approx((50, 50, 0), abs=0.01)
+
+
+def test_late_hello(unique):
+    url = f"mcusim://{unique('m')}?board=gantry&time_scale=0.01&late_banner_s=0.3"
+    g = make_gantry(url, hello_timeout_s=2.0)
+    with Timer() as t:
+        g.open()
+    assert t.elapsed >= 0.25 and g.client.hello["fw"] == "1.3.0"
+    g.close()
+
+
+def test_hello_too_late_is_a_timeout(unique):
+    url = f"mcusim://{unique('m')}?board=gantry&time_scale=0.01&late_banner_s=5"
+    g = make_gantry(url, hello_timeout_s=0.5)
+    with Timer() as t, pytest.raises(DeviceTimeout, match=r"\[stage\] no HELLO"):
+        g.open()
+    assert t.elapsed < 2.0 and not g.link.is_open
+
+
+def test_disconnect_mid_move_then_replug(gurl):
+    g = make_gantry(gurl, reconnect="idle")
+    g.open()
+    emu = board(gurl)
+    g.home()
+    emu.faults.disconnect_mid_move = True
+    with Timer() as t, pytest.raises(DeviceDisconnected) as info:
+        g.move_to(450, 450, 0)
+    assert t.elapsed < 2.0 and info.value.device == "stage"
+    assert emu.unplugged and emu.segment is None
+    g.safe()
+    with pytest.raises(DeviceDisconnected):
+        g.move_to(10, 10, 10)
+    emu.replug()
+    with pytest.raises(MotionFault, match="not homed"):  # power loss: position gone
+        g.move_to(10, 10, 10)
+    g.home()
+    assert g.move_to(10, 10, 10) == pytest.approx((10, 10, 10), abs=0.01)
+    g.close()
+
+
+def test_disconnect_without_reconnect_stays_faulted(gantry, gurl):
+    emu = board(gurl)
+    gantry.home()
+    emu.unplug()
+    emu.replug()
+    eventually(lambda: not gantry.link.is_open, 2.0, "the loss to be seen")
+    with pytest.raises(DeviceDisconnected):
+        gantry.move_to(10, 10, 10)
+
+
+def test_errors_name_the_device(gantry):
+    with pytest.raises(DeviceError) as info:
+        gantry.move_to(1, 1, 1)
+    assert str(info.value).startswith("[stage]")
