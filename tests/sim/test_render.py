@@ -454,3 +454,20 @@ def test_canopy_temperatures_from_a_thermal_camera():
         px = temp[ids == oid]
         if px.size > 200:
             assert abs(px.mean() - truth) < 0.35  # a zero-mean gradient, partly hidden
+
+
+@pytest.mark.parametrize("name", SCENE_NAMES)
+def test_odd_poses_render_without_error(name):
+    scene = make_scene(name, seed=0)
+    poses = [
+        look_at((0.0, -0.5, 0.3), (0.0, -1.5, 0.8)),  # looking away from everything
+        look_at((0.0, 0.0, -0.3), (0.0, 0.0, -1.0)),  # under the table, looking down
+        look_at((0.0, 0.0, 0.02), (0.3, 0.0, 0.02)),  # from inside the tuber / pot
+        look_at((0.001, 0.0, 2.0), (0.0, 0.0, 0.0)),  # straight down from high above
+    ]
+    for pose in poses:
+        r = scene.render(SMALL, pose, outputs=("color", "depth", "temperature", "object_id"))
+        assert r.color.shape == (240, 320, 3) and r.color.dtype == np.uint8
+        assert r.depth.dtype == np.float32 and np.all(r.depth >= 0) and np.all(np.isfinite(r.depth))
+        assert np.all((r.depth > 0) == (r.object_id >= 0))
+        assert np.all(np.isfinite(r.temperature))

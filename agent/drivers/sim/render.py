@@ -275,10 +275,13 @@ class Planar(Primitive):
         return [(px, py, None)]
 
     def pattern(self, px, py, pz):
-        if self.shape != "leaf" or self.vein_spacing_m <= 0:
+        if self.shape not in ("leaf", "ellipse") or self.vein_spacing_m <= 0:
             return None
         s = px / self.a
-        half_width = np.maximum(self.b * (1.0 - s * s), 1e-6)
+        if self.shape == "leaf":
+            half_width = np.maximum(self.b * (1.0 - s * s), 1e-6)
+        else:
+            half_width = self.b * np.sqrt(np.clip(1.0 - s * s, 1e-12, 1.0))
         midrib = smooth_line(py, 0.0012 * (1.0 - 0.6 * (s + 1.0) / 2.0))
         # lateral veins leave the midrib towards the tip at ~50 degrees
         phase = (px - 0.9 * np.abs(py)) / self.vein_spacing_m

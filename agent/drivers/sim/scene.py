@@ -59,7 +59,7 @@ __all__ = [
 
 SCENE_NAMES = ("tuber", "potted_plant", "stems", "fruit", "canopy")
 
-_CACHE_SIZE = 6
+_CACHE_SIZE = 4  # ~12 MB per full 1280x720 entry: enough for a still depth stream and a stereo pair
 LIGHT_BOX_RGB = (0.88, 0.88, 0.88)
 TURNTABLE_RADIUS_M = 0.15
 TURNTABLE_THICKNESS_M = 0.02
@@ -540,7 +540,7 @@ def _build_fruit(rng: np.random.Generator, *, n_fruit: int = 7, n_leaves: int = 
             name=f"leaf{placed}", role="leaf",
             material=tx.Material("leaf", (0.22, 0.45, 0.14), texel_m=1.2e-4, secondary_rgb=(0.45, 0.62, 0.25)).with_offsets(rng),
             temperature=Temperature(air_temp_c - 2.0), pose=rigid(frame_from_z(normal, (1, 0, 0)), c), mount="world",
-            shape="ellipse", a=rad, b=rad * float(rng.uniform(0.55, 0.8))))
+            shape="ellipse", a=rad, b=rad * float(rng.uniform(0.55, 0.8)), vein_spacing_m=rad * 0.3))
         placed += 1
 
     def truth(scene: Scene, deg: float) -> dict[str, Any]:
@@ -571,11 +571,11 @@ def _build_canopy(rng: np.random.Generator, *, rows: int = 2, cols: int = 3, spa
         temperature=Temperature(t_soil, (0.8, -0.6, 0.0)), mount="world", shape="rect", a=0.9, b=0.9)]
     wet = Planar(name="wet_reference", role="reference_wet",
                  material=tx.Material("cloth", (0.40, 0.46, 0.55), texel_m=3e-4).with_offsets(rng),
-                 temperature=Temperature(t_wet), pose=rigid(translation=(-0.45, 0.30, 0.004)), mount="world",
+                 temperature=Temperature(t_wet), pose=rigid(translation=(-0.40, 0.34, 0.004)), mount="world",
                  shape="rect", a=0.07, b=0.07)
     dry = Planar(name="dry_reference", role="reference_dry",
-                 material=tx.Material("plain", (0.93, 0.93, 0.92), texel_m=3e-4).with_offsets(rng),
-                 temperature=Temperature(t_dry), pose=rigid(translation=(0.45, 0.30, 0.004)), mount="world",
+                 material=tx.Material("plain", (0.86, 0.86, 0.85), texel_m=3e-4).with_offsets(rng),
+                 temperature=Temperature(t_dry), pose=rigid(translation=(0.40, 0.34, 0.004)), mount="world",
                  shape="rect", a=0.07, b=0.07)
     prims += [wet, dry]
     plants = []
@@ -583,7 +583,7 @@ def _build_canopy(rng: np.random.Generator, *, rows: int = 2, cols: int = 3, spa
     span = min(t_dry - t_wet, 14.0)
     for row in range(rows):
         for col in range(cols):
-            base = np.array([(col - (cols - 1) / 2) * spacing_m, (row - (rows - 1) / 2) * spacing_m * 0.8 - 0.04, 0.0])
+            base = np.array([(col - (cols - 1) / 2) * spacing_m, (row - (rows - 1) / 2) * spacing_m * 0.8 - 0.06, 0.0])
             base[:2] += rng.uniform(-0.02, 0.02, 2)
             index = len(plants)
             pot = Frustum(name=f"pot{index}", role="pot", mount="world",
@@ -617,7 +617,8 @@ def _build_canopy(rng: np.random.Generator, *, rows: int = 2, cols: int = 3, spa
                               # linear gradient along the leaf, zero mean over the symmetric disc
                               temperature=Temperature(temp_c, (float(rng.uniform(-8, 8)), 0.0, 0.0)),
                               pose=rigid(frame_from_z(tilt_normal, (math.cos(az), math.sin(az), 0)), centre),
-                              shape="ellipse", a=rad, b=rad * float(rng.uniform(0.6, 0.85)))
+                              shape="ellipse", a=rad, b=rad * float(rng.uniform(0.6, 0.85)),
+                              vein_spacing_m=rad * 0.3)
                 leaves.append(leaf)
             prims += leaves
             plants.append({"index": index, "base_m": base, "pot": pot, "leaves": leaves, "stress": stress})
@@ -677,7 +678,7 @@ def make_scene(name: str, seed: int = 0, **params) -> Scene:
     if unknown:
         raise ValueError(f"scene {name!r} does not take {unknown}; it accepts {sorted(accepted)}")
     prims, background, ambient, truth = _BUILDERS[name](_rng(name, seed), **params)
-    lighting = Lighting(ambient=0.55, diffuse=0.55) if name in ("tuber", "potted_plant") else Lighting(ambient=0.35, diffuse=0.8)
+    lighting = Lighting(ambient=0.55, diffuse=0.55) if name in ("tuber", "potted_plant") else Lighting(ambient=0.3, diffuse=0.75)
     return Scene(name=name, seed=int(seed), params=dict(params), primitives=prims, background_rgb=background,
                  ambient_temp_c=float(ambient), truth=truth, lighting=lighting)
 
