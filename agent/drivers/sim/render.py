@@ -629,6 +629,50 @@ def _screen_bbox(prim: Primitive, local_to_cam: np.ndarray, cam: PinholeCamera):
     return u0, u1, v0, v1
 
 
+_CHUNK = 65536
+
+
+def _shade(prim: Primitive, rot: np.ndarray, origin, t: np.ndarray, cx_dir: np.ndarray, cy_dir: np.ndarray,
+           want_temp: bool, want_color: bool, lighting: Lighting, gain255: np.float32):
+    """Temperature and 8-bit colour of the pixels a primitive won (rays (cx, cy, 1) hit at depth t)."""
+    # hit points in the object frame: camera ray (unit z) mapped by the inverse rotation
+    m = rot.T.tolist()
+    px = origin[0] + t * (m[0][0] * cx_dir + m[0][1] * cy_dir + m[0][2])
+    py = origin[1] + t * (m[1][0] * cx_dir + m[1][1] * cy_dir + m[1][2])
+    pz = origin[2] + t * (m[2][0] * cx_dir + m[2][1] * cy_dir + m[2][2])
+    temps = prim.temperature.at(px, py, pz) if want_temp else None
+    if not want_color:
+        return temps, None
+    nx, ny, nz = prim.normal(px, py, pz)
+    if np.ndim(nx) == 0:  # constant normal (flat primitives)
+        n_cam = (rot @ np.array([nx, ny, nz], float)) / math.sqrt(nx * nx + ny * ny + nz * nz)
+        ncx, ncy, ncz = (float(v) for v in n_cam)  # python floats keep the arrays float32
+        nx, ny, nz = (np.full(px.shape, v, np.float32) for v in (nx, ny, nz))
+    else:
+        inv = 1.0 / np.maximum(np.sqrt(nx * nx + ny * ny + nz * nz), 1e-12)
+        nx, ny, nz = (nx * inv).astype(np.float32), (ny * inv).astype(np.float32), (nz * inv).astype(np.float32)
+        r32 = rot.astype(np.float32)
+        ncx = r32[0, 0] * nx + r32[0, 1] * ny + r32[0, 2] * nz
+        ncy = r32[1, 0] * nx + r32[1, 1] * ny + r32[1, 2] * nz
+        ncz = r32[2, 0] * nx + r32[2, 1] * ny + r32[2, 2] * nz
+    # two-sided surfaces: shade the side that faces the camera
+    flip = np.where(ncx * cx_dir + ncy * cy_dir + ncz > 0, np.float32(-1.0), np.float32(1.0))
+    lx = np.float32(lighting.light_offset_cam[0]) - t * cx_dir
+    ly = np.float32(lighting.light_offset_cam[1]) - t * cy_dir
+    lz = np.float32(lighting.light_offset_cam[2]) - t
+    lambert = (ncx * lx + ncy * ly + ncz * lz) * flip / np.sqrt(lx * lx + ly * ly + lz * lz)
+    shade = np.float32(lighting.ambient) + np.float32(lighting.diffuse) * np.maximum(lambert, 0.0)
+    if prim.material.kind == "plain":
+        rgb = np.asarray(prim.material.rgb, np.float32)[None, :]
+    else:
+        chans = tx.texture_channels(prim.material, prim.projections(px, py, pz, nx, ny, nz))
+        rgb = tx.albedo(prim.material, chans, prim.pattern(px, py, pz))
+    shaded = rgb * (shade * gain255)[:, None]
+    shaded += np.float32(0.5)
+    np.clip(shaded, 0, 255, out=shaded)
+    return temps, shaded.astype(np.uint8)
+
+
 def render_primitives(
     primitives: list[Primitive],
     camera: PinholeCamera,
@@ -694,53 +738,26 @@ def render_primitives(
         color = np.empty((H * W, 3), np.uint8)
         color[:] = np.clip(np.asarray(background_rgb) * 255.0 * exposure_gain + 0.5, 0, 255).astype(np.uint8)
     temp = np.full(H * W, background_temp_c, np.float32) if want_temp else None
-    light = np.asarray(lighting.light_offset_cam, float)
 
     if want_color or want_temp:
+        zflat = zbuf.ravel()
         for prim, (u0, u1, v0, v1), rot, origin in placed:
             won = ids[v0:v1, u0:u1] == prim.object_id
             rows, cols = np.nonzero(won)
             if rows.size == 0:
                 continue
-            flat_index = (rows + v0) * W + (cols + u0)
-            t = zbuf.ravel()[flat_index]
-            # hit points in the object frame: camera ray (unit z) mapped by the inverse rotation
-            cx_dir, cy_dir = xn[cols + u0], yn[rows + v0]
-            m = rot.T.tolist()
-            px = origin[0] + t * (m[0][0] * cx_dir + m[0][1] * cy_dir + m[0][2])
-            py = origin[1] + t * (m[1][0] * cx_dir + m[1][1] * cy_dir + m[1][2])
-            pz = origin[2] + t * (m[2][0] * cx_dir + m[2][1] * cy_dir + m[2][2])
-            if want_temp:
-                temp[flat_index] = prim.temperature.at(px, py, pz)
-            if not want_color:
-                continue
-            nx, ny, nz = prim.normal(px, py, pz)
-            if np.ndim(nx) == 0:  # constant normal (flat primitives)
-                ncx, ncy, ncz = (rot[:, :3] @ np.array([nx, ny, nz], float)) / math.sqrt(nx * nx + ny * ny + nz * nz)
-                nx, ny, nz = (np.full(px.shape, v, np.float32) for v in (nx, ny, nz))
-            else:
-                inv = 1.0 / np.maximum(np.sqrt(nx * nx + ny * ny + nz * nz), 1e-12)
-                nx, ny, nz = (nx * inv).astype(np.float32), (ny * inv).astype(np.float32), (nz * inv).astype(np.float32)
-                r32 = rot.astype(np.float32)
-                ncx = r32[0, 0] * nx + r32[0, 1] * ny + r32[0, 2] * nz
-                ncy = r32[1, 0] * nx + r32[1, 1] * ny + r32[1, 2] * nz
-                ncz = r32[2, 0] * nx + r32[2, 1] * ny + r32[2, 2] * nz
-            # two-sided surfaces: shade the side that faces the camera
-            flip = np.where(ncx * cx_dir + ncy * cy_dir + ncz > 0, np.float32(-1.0), np.float32(1.0))
-            lx = np.float32(light[0]) - t * cx_dir
-            ly = np.float32(light[1]) - t * cy_dir
-            lz = np.float32(light[2]) - t
-            lambert = (ncx * lx + ncy * ly + ncz * lz) * flip / np.sqrt(lx * lx + ly * ly + lz * lz)
-            shade = np.float32(lighting.ambient) + np.float32(lighting.diffuse) * np.maximum(lambert, 0.0)
-            if prim.material.kind == "plain":
-                rgb = np.asarray(prim.material.rgb, np.float32)[None, :]
-            else:
-                chans = tx.texture_channels(prim.material, prim.projections(px, py, pz, nx, ny, nz))
-                rgb = tx.albedo(prim.material, chans, prim.pattern(px, py, pz))
-            shaded = rgb * (shade * gain255)[:, None]
-            shaded += np.float32(0.5)
-            np.clip(shaded, 0, 255, out=shaded)
-            color[flat_index] = shaded.astype(np.uint8)
+            rows += v0
+            cols += u0
+            # chunks small enough to stay in cache: numpy's per-element passes then run several times faster
+            for start in range(0, rows.size, _CHUNK):
+                r, c = rows[start:start + _CHUNK], cols[start:start + _CHUNK]
+                flat_index = r * W + c
+                temps, rgb = _shade(prim, rot, origin, zflat[flat_index], xn[c], yn[r], want_temp, want_color,
+                                    lighting, gain255)
+                if temps is not None:
+                    temp[flat_index] = temps
+                if rgb is not None:
+                    color[flat_index] = rgb
 
     result = Render()
     rng = np.random.default_rng(noise_seed) if noise_seed is not None else None
