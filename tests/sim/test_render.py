@@ -448,7 +448,7 @@ def test_canopy_temperatures_from_a_thermal_camera():
     assert temp[dry].min() > temp[ids >= 0].max() - 1e-4  # dry reference the hottest
     leaves = scene.mask(ids, "leaf")
     soil = scene.mask(ids, "soil")
-    assert temp[leaves].mean() < temp[soil].mean() - 2.0
+    assert temp[leaves].max() < temp[soil].min()  # transpiring leaves are cooler than any soil
     by_id = {leaf["object_id"]: leaf["temperature_c"] for leaf in gt["leaves"]}
     for oid, truth in list(by_id.items())[:12]:
         px = temp[ids == oid]

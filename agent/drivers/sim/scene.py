@@ -595,11 +595,11 @@ def _build_canopy(rng: np.random.Generator, *, rows: int = 2, cols: int = 3, spa
             pot_soil = Planar(name=f"pot_soil{index}", role="soil", mount="world",
                               material=tx.Material("soil", (0.28, 0.20, 0.14), texel_m=3e-4,
                                                    secondary_rgb=(0.42, 0.36, 0.28)).with_offsets(rng),
-                              temperature=Temperature(t_soil - 2.0),
+                              temperature=Temperature(t_soil - 1.0),  # watered: cooler than the floor
                               pose=rigid(translation=base + [0, 0, soil_z]), shape="ellipse", a=r_soil, b=r_soil)
             prims += [pot, pot_soil]
             # water status per plant: stressed plants run warmer (closer to the dry reference)
-            stress = float(rng.uniform(0.15, 0.75))
+            stress = float(rng.uniform(0.1, 0.6))  # keeps every leaf cooler than the soil
             plant_temp = t_wet + stress * span
             leaves = []
             az0 = float(rng.uniform(0, 360))
