@@ -270,6 +270,11 @@ class Agent:
             "run": run,
             "devices": {name: self._health(dev) for name, dev in self.devices.items()},
             "spool": self.spool.status() if getattr(self, "spool", None) is not None else None,
+            "suspended_by": run.get("suspended_by") if run else None,
+            "progress": None if not run else {k: run[k] for k in ("step", "steps", "percent", "elapsed_s",
+                                                                   "remaining_s")},
+            "hosts": len(self.hosts),
+            "schedules": self.scheduler.status() if self.scheduler else {},
             "plans": sorted(self.config.plans),
         }
 

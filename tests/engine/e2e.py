@@ -1,0 +1,183 @@
+"""Helpers for end-to-end engine tests: real agent and recorder processes on loopback Zenoh."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from agent.bus import Keys, call, zenoh_config
+
+REPO = Path(__file__).resolve().parents[2]
+RIG = "enginetest"
+KEYS = Keys("phenorig", RIG)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def rig_toml(tmp: Path, port: int, views: int = 8, settle_s: float = 0.05, spool_mb: float = 200,
+             turntable_extra: str = "", extra: str = "") -> Path:
+    text = f"""
+[rig]
+id = "{RIG}"
+
+[zenoh]
+listen = ["tcp/127.0.0.1:{port}"]
+multicast_scouting = false
+
+[publish]
+status_period_s = 0.2
+
+[storage]
+spool_dir = "spool"
+journal_dir = "journal"
+spool_max_mb = {spool_mb}
+
+[logging]
+format = "json"
+
+[devices.turntable]
+driver = "sim.turntable"
+speed_dps = 3600.0
+settle_s = 0.0
+{turntable_extra}
+
+[devices.cam0]
+driver = "sim.camera"
+scene = "tuber"
+seed = 3
+stage = "turntable"
+width = 320
+height = 180
+
+[devices.strobe]
+driver = "sim.strobe"
+
+[plans.sweep]
+kind = "turntable_sweep"
+turntable = "turntable"
+views = {views}
+settle_s = {settle_s}
+cameras = ["cam0"]
+strobe = "strobe"
+{extra}
+"""
+    path = tmp / "rig.toml"
+    path.write_text(text)
+    return path
+
+
+def spawn(args: list[str], log: Path) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen([sys.executable, *args], cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=open(log, "a"), text=True, env=env)
+
+
+def agent(rig: Path, *args: str) -> subprocess.Popen:
+    return spawn(["-m", "agent", "run", "--config", str(rig), *args], rig.parent / "agent.log")
+
+
+def recorder(rig: Path, out: Path, runs: int = 1, timeout: float = 90) -> subprocess.Popen:
+    return spawn(["-m", "host", "record", "--config", str(rig), "--out", str(out), "--runs", str(runs),
+                  "--timeout", str(timeout)], rig.parent / "recorder.log")
+
+
+def wait_for(predicate, timeout: float, what: str, interval: float = 0.05):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(interval)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def stop(proc: subprocess.Popen, sig: int = signal.SIGTERM, timeout: float = 20) -> int | None:
+    if proc.poll() is None:
+        proc.send_signal(sig)
+        try:
+            return proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            return proc.wait(5)
+    return proc.returncode
+
+
+class Watcher:
+    """A plain Zenoh session in the test: collects the agent's events and answers commands."""
+
+    def __init__(self, port: int):
+        self.session = zenoh.open(zenoh_config("peer", [], [f"tcp/127.0.0.1:{port}"], False))
+        self.events: list[dict[str, Any]] = []
+        self._lock = threading.Lock()
+        self._sub = self.session.declare_subscriber(KEYS.events, self._on_event)
+
+    def _on_event(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            self.events.append(json.loads(sample.payload.to_bytes()))
+
+    def of(self, kind: str, run_id: str | None = None) -> list[dict[str, Any]]:
+        with self._lock:
+            return [e for e in self.events if e.get("type") == kind and (run_id is None or e["run_id"] == run_id)]
+
+    def steps_done(self) -> int:
+        steps = self.of("step")
+        return max((e["step"] for e in steps), default=-1) + 1
+
+    def call(self, command: str, args: dict | None = None, timeout: float = 3.0) -> Any:
+        return call(self.session, KEYS, command, args, timeout=timeout)
+
+    def try_call(self, command: str, args: dict | None = None) -> Any:
+        try:
+            return self.call(command, args, timeout=1.0)
+        except Exception:
+            return None
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self.session.close()
+
+
+def stored_lines(out: Path) -> list[dict[str, Any]]:
+    """Every frames.jsonl line the recorder wrote (all runs)."""
+    lines = []
+    for index in out.glob(f"{RIG}/*/frames.jsonl"):
+        for line in index.read_text().splitlines():
+            if line.strip():
+                try:
+                    lines.append(json.loads(line))
+                except ValueError:
+                    pass
+    return lines
+
+
+def completed_run_dir(proc_out: str) -> Path:
+    lines = [json.loads(x) for x in proc_out.strip().splitlines() if x.startswith("{")]
+    return Path([x["complete"] for x in lines if "complete" in x][-1])
+
+
+def assert_complete_once(run_dir: Path, n: int) -> dict[str, Any]:
+    from host.runs import load_run
+
+    run = load_run(run_dir)
+    m = run.manifest
+    ids = [f["frame_id"] for f in run.frames]
+    assert len(ids) == len(set(ids)), "a frame was stored twice"
+    assert sorted(f["step"] for f in run.frames) == list(range(n)), "a step is missing"
+    assert m["status"] == "complete" and m["expected_frames"] == m["received_frames"] == n
+    files = sorted(p.name for p in (run_dir / "frames").iterdir())
+    assert len(files) == n and not [f for f in files if f.endswith(".tmp")]
+    return m

@@ -1,0 +1,189 @@
+"""Nothing lost, end to end: agent and host recorder as real processes on loopback Zenoh, killed and
+cut off mid-run."""
+
+from __future__ import annotations
+
+import json
+import signal
+
+import pytest
+import zenoh
+
+from agent.bus import zenoh_config
+from tests.engine.e2e import (
+    RIG,
+    Watcher,
+    agent,
+    assert_complete_once,
+    completed_run_dir,
+    free_port,
+    recorder,
+    rig_toml,
+    stop,
+    stored_lines,
+    wait_for,
+)
+
+
+def test_host_recorder_killed_for_several_steps_then_restarted_gets_every_frame_once(tmp_path):
+    port = free_port()
+    rig = rig_toml(tmp_path, port, views=10, settle_s=0.3)
+    out = tmp_path / "runs"
+    rec = recorder(rig, out)
+    ag = agent(rig, "sweep", "--wait-for-host", "60")
+    watch = Watcher(port)
+    rec2 = None
+    try:
+        wait_for(lambda: len(stored_lines(out)) >= 2, 60, "the first frames stored")
+        rec.send_signal(signal.SIGKILL)
+        rec.wait(10)
+        killed_at = watch.steps_done()
+        wait_for(lambda: watch.steps_done() >= killed_at + 3, 60, "three steps while the host is down")
+        assert watch.steps_done() < 10  # the host comes back before the run ends
+        rec2 = recorder(rig, out)
+        rec_out, _ = rec2.communicate(timeout=90)
+        assert rec2.returncode == 0, (tmp_path / "recorder.log").read_text()[-3000:]
+        ag_out, _ = ag.communicate(timeout=60)
+        assert ag.returncode == 0, (tmp_path / "agent.log").read_text()[-3000:]
+    finally:
+        watch.close()
+        for p in (rec, rec2, ag):
+            if p is not None and p.poll() is None:
+                p.kill()
+    result = json.loads(ag_out.strip().splitlines()[-1])
+    assert result["run"]["state"] == "completed" and result["spool"]["frames"] == 0
+    m = assert_complete_once(completed_run_dir(rec_out), 10)
+    assert m["agent_state"] == "completed"
+
+
+def test_agent_killed_mid_run_resumes_after_restart_without_gaps_or_duplicates(tmp_path):
+    port = free_port()
+    rig = rig_toml(tmp_path, port, views=10, settle_s=0.2)
+    out = tmp_path / "runs"
+    rec = recorder(rig, out)
+    ag = agent(rig, "sweep")
+    ag2 = None
+    watch = Watcher(port)
+    try:
+        wait_for(lambda: watch.steps_done() >= 4, 60, "four steps done")
+        ag.send_signal(signal.SIGKILL)  # a power cut, as far as the agent can tell
+        ag.wait(10)
+        done_before = watch.steps_done()
+        run_id = watch.of("step")[0]["run_id"]
+        ag2 = agent(rig)  # the daemon: resumes the journaled run on start-up
+        rec_out, _ = rec.communicate(timeout=120)
+        assert rec.returncode == 0, (tmp_path / "recorder.log").read_text()[-3000:]
+        wait_for(lambda: (watch.try_call("status") or {}).get("run", {}).get("state") == "completed", 30,
+                 "the resumed run to complete")
+        status = watch.call("status")
+        assert status["run"]["run_id"] == run_id
+        # resumed after the last journaled step: at most the step under way when killed is done again
+        assert done_before <= status["run"]["restored_from_step"] <= done_before + 1
+        wait_for(lambda: watch.call("status")["spool"]["frames"] == 0, 30, "every frame acknowledged")
+        assert stop(ag2) == 0
+    finally:
+        watch.close()
+        for p in (rec, ag, ag2):
+            if p is not None and p.poll() is None:
+                p.kill()
+    run_dir = completed_run_dir(rec_out)
+    assert run_dir.name == run_id
+    m = assert_complete_once(run_dir, 10)
+    assert m["agent_state"] == "completed"
+    log = (tmp_path / "agent.log").read_text()
+    assert '"journaled run restored"' in log
+
+
+def test_zenoh_link_cut_then_restored_delivers_the_frames(tmp_path):
+    from host.recorder import Recorder
+
+    port = free_port()
+    rig = rig_toml(tmp_path, port, views=8, settle_s=0.3)
+    out = tmp_path / "runs"
+    ag = agent(rig)
+    watch = Watcher(port)
+    conf = lambda: zenoh_config("peer", [], [f"tcp/127.0.0.1:{port}"], False)  # noqa: E731
+    session = zenoh.open(conf())
+    rec = Recorder(out, session, rig=RIG)
+    try:
+        wait_for(lambda: watch.try_call("status"), 30, "the agent to answer")
+        run = watch.call("start", {"plan": "sweep"})
+        wait_for(lambda: rec.frames_stored >= 2, 60, "frames before the cut")
+        rec.close()
+        session.close()  # the link is gone: the agent keeps capturing into its spool
+        cut_at = watch.steps_done()
+        wait_for(lambda: watch.steps_done() >= cut_at + 3, 60, "steps during the cut")
+        assert watch.call("status")["spool"]["frames"] > 0
+        session = zenoh.open(conf())
+        rec = Recorder(out, session, rig=RIG)
+        [run_dir] = rec.wait_complete(1, timeout=60)
+        assert run_dir.name == run["run_id"]
+        wait_for(lambda: watch.call("status")["spool"]["frames"] == 0, 30, "acks to empty the spool")
+        assert stop(ag) == 0
+    finally:
+        rec.close()
+        session.close()
+        watch.close()
+        if ag.poll() is None:
+            ag.kill()
+    assert_complete_once(run_dir, 8)
+
+
+def test_a_full_spool_suspends_the_run_until_acknowledgements_free_room(tmp_path):
+    port = free_port()
+    rig = rig_toml(tmp_path, port, views=8, spool_mb=0.35)  # room for three frames of ~100 kB
+    out = tmp_path / "runs"
+    ag = agent(rig)
+    watch = Watcher(port)
+    rec = None
+    try:
+        wait_for(lambda: watch.try_call("status"), 30, "the agent to answer")
+        run = watch.call("start", {"plan": "sweep"})
+        status = wait_for(lambda: (s := watch.call("status"))["run"]["state"] == "paused" and s, 60,
+                          "suspension")
+        assert "spool full" in status["suspended_by"] and status["spool"]["full"]
+        assert status["run"]["step"] < 8
+        watch.call("pause")  # the operator pauses too: the run must hold after the spool drains
+        rec = recorder(rig, out)
+        wait_for(lambda: (s := watch.call("status"))["suspended_by"] is None and s["run"]["state"] == "paused",
+                 60, "the suspension to clear while the user's pause holds")
+        with pytest.raises(Exception, match="cannot pause a run that is paused"):
+            watch.call("pause")
+        watch.call("resume")
+        rec_out, _ = rec.communicate(timeout=90)
+        assert rec.returncode == 0, (tmp_path / "recorder.log").read_text()[-3000:]
+        wait_for(lambda: watch.call("status")["run"]["state"] == "completed", 30, "completion")
+        assert stop(ag) == 0
+    finally:
+        watch.close()
+        for p in (ag, rec):
+            if p is not None and p.poll() is None:
+                p.kill()
+    assert_complete_once(completed_run_dir(rec_out), 8)
+    states = [(e["from"], e["to"]) for e in watch.of("state", run["run_id"])]
+    assert ("running", "paused") in states and ("paused", "running") in states
+    assert states[-1] == ("running", "completed")
+
+
+def test_motion_fault_mid_sweep_faults_the_run_with_the_cause_and_leaves_the_rig_safe(tmp_path):
+    port = free_port()
+    rig = rig_toml(tmp_path, port, views=8, turntable_extra="fail_after_moves = 3")
+    ag = agent(rig)
+    watch = Watcher(port)
+    try:
+        wait_for(lambda: watch.try_call("status"), 30, "the agent to answer")
+        run = watch.call("start", {"plan": "sweep"})
+        wait_for(lambda: watch.call("status")["run"]["state"] == "faulted", 60, "the fault")
+        [fault] = [e for e in watch.of("state", run["run_id"]) if e["to"] == "faulted"]
+        assert fault["device"] == "turntable" and "jammed" in fault["error"]
+        status = watch.call("status")
+        assert status["run"]["step"] == 3 and status["run"]["error_device"] == "turntable"
+        assert status["devices"]["strobe"]["lit"] is False
+        assert status["state"] == "idle"  # a new run may start
+        with pytest.raises(Exception, match="cannot pause a run that is faulted"):
+            watch.call("pause")
+        assert stop(ag) == 0
+    finally:
+        watch.close()
+        if ag.poll() is None:
+            ag.kill()
