@@ -98,6 +98,12 @@ def test_bad_names_and_params_are_rejected():
         make_scene("orchid")
     with pytest.raises(ValueError, match="does not take"):
         make_scene("tuber", leaf_count=3)
+    with pytest.raises(ValueError, match="n_stems must be an integer"):
+        make_scene("stems", n_stems=0)
+    with pytest.raises(ValueError, match="pot_height_m must be a positive number"):
+        make_scene("potted_plant", pot_height_m=-0.1)
+    with pytest.raises(ValueError, match="cooler than the dry"):
+        make_scene("canopy", wet_ref_temp_c=30.0, dry_ref_temp_c=20.0)
     with pytest.raises(ValueError, match="unknown render outputs"):
         make_scene("tuber").render(SMALL, np.eye(4), outputs=("colour",))
 

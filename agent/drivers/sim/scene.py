@@ -201,6 +201,23 @@ def _turntable(rng: np.random.Generator, temp_c: float) -> list[Primitive]:
     return [top, rim]
 
 
+def _require(ok: bool, scene: str, message: str) -> None:
+    if not ok:
+        raise ValueError(f"scene {scene!r}: {message}")
+
+
+def _count(value, scene: str, name: str, minimum: int = 1) -> int:
+    _require(isinstance(value, int | np.integer) and not isinstance(value, bool) and value >= minimum,
+             scene, f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _positive(value, scene: str, name: str) -> float:
+    _require(isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value) and value > 0,
+             scene, f"{name} must be a positive number, got {value!r}")
+    return float(value)
+
+
 def _random_unit(rng: np.random.Generator, n: int) -> np.ndarray:
     v = rng.standard_normal((n, 3))
     return v / np.linalg.norm(v, axis=1, keepdims=True)
@@ -255,6 +272,12 @@ def tuber_integrals(tuber: BumpyEllipsoid, n_theta: int = 128, n_phi: int = 256)
 def _build_tuber(rng: np.random.Generator, *, semi_axes_m=None, bump_amplitude: float = 0.07,
                  n_bumps: int = 7, n_eyes: int = 8, yaw_deg: float | None = None, air_temp_c: float = 22.0,
                  tuber_temp_c: float | None = None):
+    n_bumps, n_eyes = _count(n_bumps, "tuber", "n_bumps", 0), _count(n_eyes, "tuber", "n_eyes", 0)
+    _require(0 <= bump_amplitude <= 0.3, "tuber", f"bump_amplitude must be in 0..0.3, got {bump_amplitude!r}")
+    if semi_axes_m is not None:
+        _require(len(semi_axes_m) == 3, "tuber", "semi_axes_m needs three values (m)")
+        for value in semi_axes_m:
+            _positive(value, "tuber", "semi_axes_m")
     base = np.array([0.045, 0.030, 0.025])
     axes = np.asarray(semi_axes_m, float) if semi_axes_m is not None else base * (1.0 + rng.uniform(-0.08, 0.08, 3))
     centres = _random_unit(rng, n_bumps + n_eyes)
@@ -344,7 +367,14 @@ def _make_leaf(rng, name, attach, azimuth_deg, elevation_deg, roll_deg, half_len
 def _build_potted_plant(rng: np.random.Generator, *, plant_height_m: float | None = None, n_leaves: int = 8,
                         pot_top_diameter_m: float = 0.12, pot_bottom_diameter_m: float = 0.09,
                         pot_height_m: float = 0.10, air_temp_c: float = 22.0, leaf_temp_c: float | None = None):
-    r1, r0, h = pot_top_diameter_m / 2, pot_bottom_diameter_m / 2, pot_height_m
+    n_leaves = _count(n_leaves, "potted_plant", "n_leaves")
+    r1 = _positive(pot_top_diameter_m, "potted_plant", "pot_top_diameter_m") / 2
+    r0 = _positive(pot_bottom_diameter_m, "potted_plant", "pot_bottom_diameter_m") / 2
+    h = _positive(pot_height_m, "potted_plant", "pot_height_m")
+    _require(h > 0.02, "potted_plant", "pot_height_m must exceed 0.02 m (the soil sits 1 cm below the rim)")
+    if plant_height_m is not None:
+        _require(0.03 <= _positive(plant_height_m, "potted_plant", "plant_height_m") <= 2.0, "potted_plant",
+                 "plant_height_m must be within 0.03..2 m")
     soil_z = h - 0.01
     r_soil = r0 + (r1 - r0) * soil_z / h
     pot = Frustum(name="pot", role="pot",
@@ -426,10 +456,13 @@ def _build_stems(rng: np.random.Generator, *, n_stems: int = 5, diameters_m=None
                   material=tx.Material("soil", (0.34, 0.25, 0.16), texel_m=2.5e-4,
                                        secondary_rgb=(0.50, 0.42, 0.33)).with_offsets(rng),
                   temperature=Temperature(air_temp_c + 3.0), mount="world", shape="rect", a=1.5, b=1.5)
+    _require(0.0 <= max_tilt_deg <= 45.0, "stems", f"max_tilt_deg must be in 0..45, got {max_tilt_deg!r}")
     if diameters_m is None:
+        n_stems = _count(n_stems, "stems", "n_stems")
         diameters = rng.uniform(0.009, 0.035, n_stems)
     else:
-        diameters = np.asarray(diameters_m, float)
+        diameters = np.array([_positive(d, "stems", "diameters_m") for d in diameters_m])
+        _require(diameters.size >= 1, "stems", "diameters_m must list at least one diameter")
         n_stems = len(diameters)
     xs = np.linspace(-spread_m / 2, spread_m / 2, n_stems) + rng.uniform(-0.01, 0.01, n_stems)
     ys = rng.uniform(-0.03, 0.03, n_stems)
@@ -500,6 +533,7 @@ def _build_stems(rng: np.random.Generator, *, n_stems: int = 5, diameters_m=None
 
 
 def _build_fruit(rng: np.random.Generator, *, n_fruit: int = 7, n_leaves: int = 28, air_temp_c: float = 24.0):
+    n_fruit, n_leaves = _count(n_fruit, "fruit", "n_fruit"), _count(n_leaves, "fruit", "n_leaves", 0)
     centres, radii = [], []
     tries = 0
     while len(centres) < n_fruit and tries < 5000:
@@ -560,6 +594,9 @@ def _build_fruit(rng: np.random.Generator, *, n_fruit: int = 7, n_leaves: int = 
 def _build_canopy(rng: np.random.Generator, *, rows: int = 2, cols: int = 3, spacing_m: float = 0.32,
                   leaves_per_plant: int = 8, air_temp_c: float = 25.0, wet_ref_temp_c: float | None = None,
                   dry_ref_temp_c: float | None = None, soil_temp_c: float | None = None):
+    rows, cols = _count(rows, "canopy", "rows"), _count(cols, "canopy", "cols")
+    leaves_per_plant = _count(leaves_per_plant, "canopy", "leaves_per_plant")
+    spacing_m = _positive(spacing_m, "canopy", "spacing_m")
     t_wet = air_temp_c - 7.0 if wet_ref_temp_c is None else float(wet_ref_temp_c)
     t_dry = air_temp_c + 7.0 if dry_ref_temp_c is None else float(dry_ref_temp_c)
     t_soil = air_temp_c + 4.0 if soil_temp_c is None else float(soil_temp_c)
