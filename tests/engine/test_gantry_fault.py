@@ -1,0 +1,50 @@
+"""A gantry alarm from the GRBL emulator mid-raster: the run faults at once, names the gantry and the
+cause, motion is stopped (nothing left in the planner) and the strobe is off."""
+
+from __future__ import annotations
+
+import uuid
+
+from agent.capture.engine import RunEngine, RunState
+from agent.capture.journal import Journal
+from agent.capture.plans import GantryRaster
+from agent.drivers.fake_firmware.base import board
+from agent.drivers.grbl import GrblGantry, GrblGantryOptions
+from tests.engine.fakes import FakeCamera, FakeStrobe, RecordingSink, wait_for
+
+
+def test_gantry_alarm_mid_raster_faults_the_run_and_stops_motion(tmp_path):
+    url = f"grblsim://engine-{uuid.uuid4().hex[:8]}?time_scale=0.01"
+    gantry = GrblGantry("gantry", GrblGantryOptions(
+        port=url, max_travel_mm=(600.0, 400.0, 150.0), steps_per_mm=(80.0, 80.0, 400.0), time_scale=0.01,
+        status_poll_s=0.01, status_timeout_s=0.3, reply_timeout_s=0.5, banner_timeout_s=0.5,
+        timeout_margin_s=1.0, feed_mm_min=6000.0))
+    gantry.open()
+    emu = board(url)
+    strobe = FakeStrobe()
+    devices = {"gantry": gantry, "cam0": FakeCamera(), "strobe": strobe}
+    events: list[dict] = []
+
+    def on_event(event: dict) -> None:
+        events.append(event)
+        if event["type"] == "step" and event["step"] == 1:
+            emu.faults.alarm_mid_move = 1  # hard limit, halfway through the next move
+
+    sink = RecordingSink()
+    engine = RunEngine("rig", devices, sink, on_event, journal=Journal(tmp_path), poll_s=0.01)
+    plan = GantryRaster(gantry="gantry", cameras=["cam0"], strobe="strobe", origin=(50, 50, 20),
+                        spacing=(100, 100), counts=(3, 2), settle_s=0.0)
+    try:
+        run = engine.start("raster", plan)
+        engine.wait(30)
+        assert run.state == RunState.FAULTED
+        [fault] = [e for e in events if e.get("to") == "faulted"]
+        assert fault["device"] == "gantry" and "Hard limit" in fault["error"], fault["error"]
+        assert len(sink.frames) == 2 and run.next_step == 2  # steps 0 and 1 done, nothing after the alarm
+        wait_for(lambda: emu.segment is None and not emu.planner, 3.0, "motion to stop")
+        assert not strobe.lit and strobe.offs >= 1
+        [journaled] = [r for r in Journal(tmp_path).runs() if r.run_id == run.run_id]
+        assert journaled.state == "faulted" and journaled.completed_steps == {0, 1}
+    finally:
+        gantry.safe()
+        gantry.close()
