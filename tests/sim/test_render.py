@@ -253,10 +253,8 @@ def test_texture_moves_with_the_surface(tuber_scene):
     assert corr > 0.85, corr  # residual differences: re-sampling and the change of shading
 
 
-def test_tuber_volume_and_area_against_a_dense_mesh(tuber_scene):
-    tuber = tuber_scene.primitive("tuber")
-    gt = tuber_scene.ground_truth()["tuber"]
-    n_t, n_p = 400, 800
+def _tuber_mesh(tuber, n_t: int = 400, n_p: int = 800):
+    """A dense latitude-longitude triangle mesh of the tuber surface (local frame)."""
     theta = np.linspace(0.0, math.pi, n_t + 1)
     phi = np.linspace(0.0, 2 * math.pi, n_p, endpoint=False)
     th, ph = np.meshgrid(theta, phi, indexing="ij")
@@ -264,7 +262,13 @@ def test_tuber_volume_and_area_against_a_dense_mesh(tuber_scene):
     verts = np.stack(tuber.surface_points(u[..., 0], u[..., 1], u[..., 2]), axis=-1)
     p00, p01 = verts[:-1], np.roll(verts[:-1], -1, axis=1)
     p10, p11 = verts[1:], np.roll(verts[1:], -1, axis=1)
-    tris = [(p00, p10, p11), (p00, p11, p01)]
+    return verts, [(p00, p10, p11), (p00, p11, p01)]
+
+
+def test_tuber_volume_and_area_against_a_dense_mesh(tuber_scene):
+    tuber = tuber_scene.primitive("tuber")
+    gt = tuber_scene.ground_truth()["tuber"]
+    verts, tris = _tuber_mesh(tuber)
     area = sum(0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=-1).sum() for a, b, c in tris)
     volume = sum(np.einsum("...i,...i", a, np.cross(b, c)).sum() / 6.0 for a, b, c in tris)
     assert gt["volume_m3"] == pytest.approx(volume, rel=5e-3)
@@ -477,3 +481,34 @@ def test_odd_poses_render_without_error(name):
         assert r.depth.dtype == np.float32 and np.all(r.depth >= 0) and np.all(np.isfinite(r.depth))
         assert np.all((r.depth > 0) == (r.object_id >= 0))
         assert np.all(np.isfinite(r.temperature))
+
+
+def test_surface_samples_lie_on_the_true_surfaces(tuber_scene):
+    tuber = tuber_scene.primitive("tuber")
+    pts = tuber_scene.sample_surface("tuber", n=20000, turntable_deg=33.0)
+    to_world = np.array(tuber_scene.ground_truth(33.0)["tuber"]["local_to_world"])
+    local = (pts - to_world[:3, 3]) @ to_world[:3, :3]
+    assert np.abs(_tuber_local_residual(tuber, local)).max() < 1e-9
+    # uniform by area: the share of samples with |local x| > 0.03 m matches that share of the mesh area
+    # (sampling by solid angle instead would be ~6 points too high)
+    _, tris = _tuber_mesh(tuber, 200, 400)
+    tri_area = [0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=-1) for a, b, c in tris]
+    tri_x = [(a[..., 0] + b[..., 0] + c[..., 0]) / 3 for a, b, c in tris]
+    area_share = sum(ar[np.abs(x) > 0.03].sum() for ar, x in zip(tri_area, tri_x, strict=True)) / sum(ar.sum() for ar in tri_area)
+    assert np.mean(np.abs(local[:, 0]) > 0.03) == pytest.approx(area_share, abs=0.015)
+    scene = make_scene("potted_plant", seed=1)
+    pot = scene.primitive("pot")
+    pot_pts = scene.sample_surface("pot", n=20000, seed=2)
+    lower = np.mean(pot_pts[:, 2] < pot.height / 2)
+    r_mid = (pot.r0 + pot.r1) / 2
+    expected = (pot.r0 + r_mid) / (pot.r0 + 2 * r_mid + pot.r1)  # frustum strip areas
+    assert lower == pytest.approx(expected, abs=0.015)
+    stems = make_scene("stems", seed=0)
+    gt = stems.ground_truth()["stems"][0]
+    stem_pts = stems.sample_surface("stem", n=20000)
+    rel = stem_pts - np.array(gt["axis_point_m"])
+    axis = np.array(gt["axis_direction"])
+    radial = np.linalg.norm(rel - np.outer(rel @ axis, axis), axis=1)
+    assert np.sum(np.abs(radial - gt["diameter_m"] / 2) < 1e-9) > 1000  # samples of stem 0's side
+    with pytest.raises(ValueError, match="no objects with roles"):
+        stems.sample_surface("tuber")

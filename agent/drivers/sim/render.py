@@ -204,6 +204,13 @@ class Primitive:
         return {"id": self.object_id, "name": self.name, "role": self.role, "kind": type(self).__name__,
                 "mount": self.mount}
 
+    def sample_local(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """(n, 3) points on the surface in the object frame, uniform by area."""
+        raise NotImplementedError
+
+    def surface_area(self) -> float:
+        raise NotImplementedError
+
 
 def _nearest_root(a, b, c):
     """Both roots of a t^2 + 2 b t + c = 0 (nan where none), smaller first."""
@@ -250,6 +257,17 @@ class Planar(Primitive):
             r2 = x * x + y * y
             return (r2 <= self.a * self.a) & (r2 >= self.b * self.b)
         raise ValueError(f"unknown planar shape {self.shape!r}")
+
+    def surface_area(self) -> float:
+        return self.area()
+
+    def sample_local(self, n, rng):
+        lo, hi = self.local_bounds()
+        out = np.zeros((0, 2))
+        while len(out) < n:  # rejection from the bounding rectangle (acceptance >= 2/3 for a leaf)
+            xy = rng.uniform(lo[:2], hi[:2], (2 * n + 16, 2))
+            out = np.concatenate([out, xy[self.inside(xy[:, 0], xy[:, 1])]])
+        return np.column_stack([out[:n], np.zeros(n)])
 
     def area(self) -> float:
         if self.shape == "ellipse":
@@ -307,6 +325,19 @@ class Cylinder(Primitive):
         r = self.radius
         return np.array([-r, -r, 0.0]), np.array([r, r, self.length])
 
+    def surface_area(self) -> float:
+        caps = int(self.cap_top) + int(self.cap_bottom)
+        return 2 * math.pi * self.radius * self.length + caps * math.pi * self.radius**2
+
+    def sample_local(self, n, rng):
+        side = 2 * math.pi * self.radius * self.length
+        part = rng.choice(3, n, p=np.array([side, math.pi * self.radius**2 * self.cap_bottom,
+                                            math.pi * self.radius**2 * self.cap_top]) / self.surface_area())
+        ang = rng.uniform(0, 2 * math.pi, n)
+        rho = np.where(part == 0, self.radius, self.radius * np.sqrt(rng.uniform(0, 1, n)))
+        z = np.where(part == 0, rng.uniform(0, self.length, n), np.where(part == 1, 0.0, self.length))
+        return np.column_stack([rho * np.cos(ang), rho * np.sin(ang), z])
+
     def intersect(self, o, dx, dy, dz):
         r = self.radius
         a = dx * dx + dy * dy
@@ -355,6 +386,21 @@ class Frustum(Primitive):
         r = max(self.r0, self.r1)
         return np.array([-r, -r, 0.0]), np.array([r, r, self.height])
 
+    def surface_area(self) -> float:
+        return math.pi * (self.r0 + self.r1) * math.hypot(self.r1 - self.r0, self.height)
+
+    def sample_local(self, n, rng):
+        # the area element grows with the radius: invert the CDF of r(z) along the height
+        u = rng.uniform(0, 1, n)
+        if abs(self.r1 - self.r0) < 1e-12:
+            frac = u
+        else:
+            r = np.sqrt(self.r0**2 + u * (self.r1**2 - self.r0**2))
+            frac = (r - self.r0) / (self.r1 - self.r0)
+        radius = self.r0 + (self.r1 - self.r0) * frac
+        ang = rng.uniform(0, 2 * math.pi, n)
+        return np.column_stack([radius * np.cos(ang), radius * np.sin(ang), frac * self.height])
+
     def intersect(self, o, dx, dy, dz):
         k = (self.r1 - self.r0) / self.height
         r_o = self.r0 + k * o[2]
@@ -381,6 +427,13 @@ class Sphere(Primitive):
     def local_bounds(self):
         r = self.radius
         return np.array([-r, -r, -r]), np.array([r, r, r])
+
+    def surface_area(self) -> float:
+        return 4 * math.pi * self.radius**2
+
+    def sample_local(self, n, rng):
+        v = rng.standard_normal((n, 3))
+        return self.radius * v / np.linalg.norm(v, axis=1, keepdims=True)
 
     def intersect(self, o, dx, dy, dz):
         a = dx * dx + dy * dy + dz * dz
@@ -485,6 +538,82 @@ class BumpyEllipsoid(Primitive):
     def local_bounds(self):
         ext = self._axes * (1.0 + self.h_max)
         return -ext, ext
+
+    def _area_per_solid_angle(self, u: np.ndarray) -> np.ndarray:
+        """dA/dOmega of the surface p(u) = D r(u) u along unit directions u (N, 3)."""
+        # |p_t x p_s| for two orthonormal tangents t, s of the unit sphere at u
+        helper = np.where(np.abs(u[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+        t = np.cross(u, helper)
+        t /= np.linalg.norm(t, axis=1, keepdims=True)
+        s_ = np.cross(u, t)
+        r = self.radius(u[:, 0], u[:, 1], u[:, 2])[:, None]
+        grad = np.stack(self.h_grad(u[:, 0], u[:, 1], u[:, 2]), axis=1)
+        axes = self._axes[None, :]
+        p_t = axes * ((grad * t).sum(1, keepdims=True) * u + r * t)
+        p_s = axes * ((grad * s_).sum(1, keepdims=True) * u + r * s_)
+        return np.linalg.norm(np.cross(p_t, p_s), axis=1)
+
+    def integrals(self, n_theta: int = 128, n_phi: int = 256) -> dict[str, Any]:
+        """Volume, surface area, centroid, second moments and principal extents of the perturbed
+        ellipsoid in its own frame, by Gauss-Legendre (polar) x trapezoid (azimuth, spectrally accurate for
+        a periodic integrand) quadrature of its radial function."""
+        nodes, weights = np.polynomial.legendre.leggauss(n_theta)
+        theta = (nodes + 1.0) * (math.pi / 2.0)
+        w_theta = weights * (math.pi / 2.0)
+        phi = np.arange(n_phi) * (2.0 * math.pi / n_phi)
+        w = (w_theta[:, None] * (2.0 * math.pi / n_phi)) * np.ones((1, n_phi))
+        th, ph = np.meshgrid(theta, phi, indexing="ij")
+        st, ct, sp, cp = np.sin(th), np.cos(th), np.sin(ph), np.cos(ph)
+        ux, uy, uz = st * cp, st * sp, ct
+        r = self.radius(ux, uy, uz)
+        gx, gy, gz = self.h_grad(ux, uy, uz)
+        # tangents of the unit sphere and the radial derivatives along them
+        utx, uty, utz = ct * cp, ct * sp, -st
+        upx, upy, upz = -st * sp, st * cp, np.zeros_like(st)
+        r_t = gx * utx + gy * uty + gz * utz
+        r_p = gx * upx + gy * upy + gz * upz
+        a, b, c = self.axes
+        pt = np.stack([a * (r_t * ux + r * utx), b * (r_t * uy + r * uty), c * (r_t * uz + r * utz)])
+        pp = np.stack([a * (r_p * ux + r * upx), b * (r_p * uy + r * upy), c * (r_p * uz + r * upz)])
+        area = float(np.sum(w * np.linalg.norm(np.cross(pt, pp, axis=0), axis=0)))
+        jac = a * b * c * st * w
+        volume = float(np.sum(jac * r**3 / 3.0))
+        scale = np.array([a, b, c])
+        u = np.stack([ux, uy, uz])
+        first = np.array([scale[i] * np.sum(jac * u[i] * r**4 / 4.0) for i in range(3)])
+        second = np.array([[scale[i] * scale[j] * np.sum(jac * u[i] * u[j] * r**5 / 5.0) for j in range(3)]
+                           for i in range(3)])
+        centroid = first / volume
+        covariance = second / volume - np.outer(centroid, centroid)
+        evals, evecs = np.linalg.eigh(covariance)
+        order = np.argsort(evals)[::-1]
+        axes_dirs = evecs[:, order]
+        surface = np.stack(self.surface_points(ux, uy, uz)).reshape(3, -1)
+        proj = axes_dirs.T @ (surface - centroid[:, None])
+        extents = proj.max(axis=1) - proj.min(axis=1)
+        return {"volume": volume, "area": area, "centroid": centroid, "principal_axes": axes_dirs,
+                "extents": extents, "min_point": surface[:, np.argmin(surface[2])]}
+
+
+    def surface_area(self) -> float:
+        if not hasattr(self, "_area"):
+            self._area = self.integrals()["area"]
+        return self._area
+
+    def sample_local(self, n, rng):
+        out = []
+        count = 0
+        bound = None
+        while count < n:
+            u = rng.standard_normal((max(2 * n, 1024), 3))
+            u /= np.linalg.norm(u, axis=1, keepdims=True)
+            density = self._area_per_solid_angle(u)
+            bound = density.max() * 1.2 if bound is None else bound
+            keep = u[rng.uniform(0, bound, len(u)) < density]
+            out.append(keep)
+            count += len(keep)
+        u = np.concatenate(out)[:n]
+        return np.stack(self.surface_points(u[:, 0], u[:, 1], u[:, 2]), axis=1)
 
     def _g(self, qx, qy, qz):
         norm = np.sqrt(qx * qx + qy * qy + qz * qz)

@@ -95,6 +95,24 @@ class Scene:
         """Boolean mask of the pixels of an ``object_id`` image that show any of ``roles``."""
         return np.isin(object_id, self.ids_with_role(*roles))
 
+    def sample_surface(self, *roles: str, n: int = 20000, turntable_deg: float = 0.0, seed: int = 0) -> np.ndarray:
+        """(n, 3) world points on the true surfaces with any of ``roles`` (all objects if none), uniform
+        by area, at a turntable angle: the reference for cloud-to-truth distances of a reconstruction."""
+        prims = [p for p in self.primitives if not roles or p.role in roles]
+        if not prims:
+            raise ValueError(f"scene {self.name!r} has no objects with roles {roles}; it has "
+                             f"{sorted({p.role for p in self.primitives})}")
+        rng = np.random.default_rng(seed)
+        areas = np.array([p.surface_area() for p in prims])
+        counts = rng.multinomial(n, areas / areas.sum())
+        table = _table_rotation(turntable_deg)
+        chunks = []
+        for prim, count in zip(prims, counts, strict=True):
+            if count:
+                pose = (table if prim.mount == "turntable" else np.eye(4)) @ prim.pose
+                chunks.append(_apply(pose, prim.sample_local(int(count), rng)))
+        return np.concatenate(chunks)
+
     def primitive(self, name: str) -> Primitive:
         for prim in self.primitives:
             if prim.name == name:
@@ -228,45 +246,9 @@ def _random_unit(rng: np.random.Generator, n: int) -> np.ndarray:
 
 
 def tuber_integrals(tuber: BumpyEllipsoid, n_theta: int = 128, n_phi: int = 256) -> dict[str, Any]:
-    """Volume, surface area, centroid, second moments and principal extents of the perturbed
-    ellipsoid in its own frame, by Gauss-Legendre (polar) x trapezoid (azimuth, spectrally accurate for
-    a periodic integrand) quadrature of its radial function."""
-    nodes, weights = np.polynomial.legendre.leggauss(n_theta)
-    theta = (nodes + 1.0) * (math.pi / 2.0)
-    w_theta = weights * (math.pi / 2.0)
-    phi = np.arange(n_phi) * (2.0 * math.pi / n_phi)
-    w = (w_theta[:, None] * (2.0 * math.pi / n_phi)) * np.ones((1, n_phi))
-    th, ph = np.meshgrid(theta, phi, indexing="ij")
-    st, ct, sp, cp = np.sin(th), np.cos(th), np.sin(ph), np.cos(ph)
-    ux, uy, uz = st * cp, st * sp, ct
-    r = tuber.radius(ux, uy, uz)
-    gx, gy, gz = tuber.h_grad(ux, uy, uz)
-    # tangents of the unit sphere and the radial derivatives along them
-    utx, uty, utz = ct * cp, ct * sp, -st
-    upx, upy, upz = -st * sp, st * cp, np.zeros_like(st)
-    r_t = gx * utx + gy * uty + gz * utz
-    r_p = gx * upx + gy * upy + gz * upz
-    a, b, c = tuber.axes
-    pt = np.stack([a * (r_t * ux + r * utx), b * (r_t * uy + r * uty), c * (r_t * uz + r * utz)])
-    pp = np.stack([a * (r_p * ux + r * upx), b * (r_p * uy + r * upy), c * (r_p * uz + r * upz)])
-    area = float(np.sum(w * np.linalg.norm(np.cross(pt, pp, axis=0), axis=0)))
-    jac = a * b * c * st * w
-    volume = float(np.sum(jac * r**3 / 3.0))
-    scale = np.array([a, b, c])
-    u = np.stack([ux, uy, uz])
-    first = np.array([scale[i] * np.sum(jac * u[i] * r**4 / 4.0) for i in range(3)])
-    second = np.array([[scale[i] * scale[j] * np.sum(jac * u[i] * u[j] * r**5 / 5.0) for j in range(3)]
-                       for i in range(3)])
-    centroid = first / volume
-    covariance = second / volume - np.outer(centroid, centroid)
-    evals, evecs = np.linalg.eigh(covariance)
-    order = np.argsort(evals)[::-1]
-    axes_dirs = evecs[:, order]
-    surface = np.stack(tuber.surface_points(ux, uy, uz)).reshape(3, -1)
-    proj = axes_dirs.T @ (surface - centroid[:, None])
-    extents = proj.max(axis=1) - proj.min(axis=1)
-    return {"volume": volume, "area": area, "centroid": centroid, "principal_axes": axes_dirs,
-            "extents": extents, "min_point": surface[:, np.argmin(surface[2])]}
+    """Volume, area, centroid, principal axes and extents of the tuber in its own frame (see
+    :meth:`BumpyEllipsoid.integrals`)."""
+    return tuber.integrals(n_theta, n_phi)
 
 
 def _build_tuber(rng: np.random.Generator, *, semi_axes_m=None, bump_amplitude: float = 0.07,
