@@ -9,6 +9,28 @@ must find (JSON-serialisable, SI units: m, m^2, m^3, degC). Every scene is deter
 World frame: z up; the turntable axis is the world z axis, its top at z=0. Turntable scenes mount their
 objects on the table (they turn with ``turntable_deg``, counter-clockwise seen from above); field and
 gantry scenes are fixed in the world.
+
+Scenes (``scene_parameters(name)`` lists each one's parameters and defaults):
+
+- ``tuber``: a perturbed ellipsoid (~45 x 30 x 25 mm semi-axes, smooth bumps and shallow eyes) with
+  yellow-brown lenticelled skin (CIELAB b* > 15) on a plain dark-grey table in a light box (b* ~ 0).
+  Truth ``tuber``: semi_axes_m, axis_lengths_m (extents along its principal axes), volume_m3,
+  surface_area_m2 (quadrature of the exact shape), centroid_m, principal_axes_world, local_to_world.
+- ``potted_plant``: terracotta pot (0.12 m top, 0.10 m high), soil, a stem and veined leaves; only the
+  plant is green (OpenCV hue 35-100). Truth ``plant``: height_above_rim_m, height_above_turntable_m,
+  width_m, leaves, stem; ``pot``: diameters, height, rim and soil z.
+- ``stems``: stems of 9-35 mm diameter with slight tilt, bark texture, collars or leaves, on soil, for a
+  stereo pair 0.38 m away (``right_of(pose, 0.038)``). Truth ``stems``: diameter_m, axis_point_m (where
+  the axis meets z=0), axis_direction, length_m, attachments.
+- ``fruit``: red spheres of 30-70 mm among leaf discs and vines. Truth ``fruit``: count, centres_m,
+  radii_m, object_ids.
+- ``canopy``: gantry view from above: soil, potted plants with disc leaves, a wet (blue-grey cloth) and
+  a dry (white) reference. Truth ``canopy``: air, wet and dry reference and soil temperatures, per-leaf
+  temperatures (area means), canopy_mean_temp_c, per-plant means and CWSI.
+
+Every truth also lists ``objects`` (id, name, role, kind, mount) matching the ``object_id`` image;
+``Scene.mask(object_id, *roles)`` turns it into masks and ``Scene.sample_surface(*roles)`` gives points on
+the true surfaces for cloud-to-truth distances.
 """
 
 from __future__ import annotations
