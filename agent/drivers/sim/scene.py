@@ -719,6 +719,7 @@ def make_scene(name: str, seed: int = 0, **params) -> Scene:
     if unknown:
         raise ValueError(f"scene {name!r} does not take {unknown}; it accepts {sorted(accepted)}")
     prims, background, ambient, truth = _BUILDERS[name](_rng(name, seed), **params)
+    tx.atlas()  # build the shared texture now, not inside a camera's first (timed) grab
     lighting = Lighting(ambient=0.55, diffuse=0.55) if name in ("tuber", "potted_plant") else Lighting(ambient=0.3, diffuse=0.75)
     return Scene(name=name, seed=int(seed), params=dict(params), primitives=prims, background_rgb=background,
                  ambient_temp_c=float(ambient), truth=truth, lighting=lighting)
