@@ -234,6 +234,16 @@ class StemFit:
         return data
 
 
+def _voxel_grid(points: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(voxel centroids, voxel index of every point, points per voxel)."""
+    cells = np.floor((points - points.min(axis=0)) / size).astype(np.int64)
+    _, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    centroids = np.zeros((len(counts), 3))
+    np.add.at(centroids, inverse, points)
+    return centroids / counts[:, None], inverse, counts
+
+
 def _apparent_radius(points: np.ndarray) -> float:
     """Rough radius: half the width the camera (at the origin) sees across the cloud's long direction,
     the median over 5 mm slices so that a leaf widening a few slices does not count."""
@@ -272,14 +282,19 @@ def measure_stem(points: np.ndarray, ground_normal: np.ndarray, ground_d: float,
     near = points[(height >= band_m[0] - margin) & (height <= band_m[1] + margin)]
     if len(near) < min_band_points:
         raise ReconstructionError(f"{label}: {len(near)} points near the {band_m} m band")
-    # isolated noise first: voxel thinning would otherwise give a lone outlier the weight of a voxel
-    # full of surface points
-    near = near[statistical_outlier_removal(near, k=16, std_ratio=2.0)]
+    # isolated noise and the far tails of the depth error first: voxel thinning would otherwise give
+    # a lone outlier the weight of a voxel full of surface points
+    near = near[statistical_outlier_removal(near, k=8, std_ratio=2.0)]
     radius_guess = _apparent_radius(near)
     voxel = float(np.clip(radius_guess / 4, 4e-4, 2.5e-3))
-    thinned = voxel_downsample(near, voxel).points
-    if len(thinned) < min_band_points:
-        thinned = near
+    thinned, voxel_of, counts = _voxel_grid(near, voxel)
+    solid = counts >= max(2, 0.05 * float(np.median(counts)))  # stray points left between voxels
+    if solid.sum() < min_band_points:
+        raise ReconstructionError(f"{label}: {int(solid.sum())} solid voxels near the band")
+    renumber = np.cumsum(solid) - 1
+    keep_points = solid[voxel_of]
+    near, voxel_of = near[keep_points], renumber[voxel_of[keep_points]]
+    thinned = thinned[solid]
     _, normals, cylindricity = local_pca(thinned, k)
     threshold = otsu_threshold(cylindricity)
     keep = cylindricity >= threshold
@@ -301,7 +316,6 @@ def measure_stem(points: np.ndarray, ground_normal: np.ndarray, ground_d: float,
     # every point inherits the features of its voxel; the section is made of the band points that
     # passed the filter and whose normals are orthogonal to the axis (leaf blades and collar tops
     # face along it)
-    _, voxel_of = cKDTree(thinned).query(near, workers=2)
     on_surface = (keep & (np.abs(normals @ axis) < 0.5))[voxel_of]
     near_height = near @ ground_normal + ground_d
     in_band = (near_height >= band_m[0]) & (near_height <= band_m[1])
@@ -311,21 +325,26 @@ def measure_stem(points: np.ndarray, ground_normal: np.ndarray, ground_d: float,
         raise ReconstructionError(f"{label}: {len(section_points)} surface points in the {band_m} m band")
     rotated = section_points @ rotation.T
     xy, z = rotated[:, :2], rotated[:, 2]
-    start = fit_circle_taubin(xy)
-    (cx, cy, radius), residuals, weights = refine_circle_lm(xy, start)
-
-    # drop 5 mm slices whose points sit well outside the circle (collar, leaf base) and refit
-    slice_m = 0.005
-    slice_index = np.floor((z - z.min()) / slice_m).astype(int)
-    scale = max(1.4826 * np.median(np.abs(residuals - np.median(residuals))), 2e-4)
-    bad_slices = [s for s in np.unique(slice_index)
-                  if np.median(residuals[slice_index == s]) > max(3 * scale, 0.15 * radius)]
-    if bad_slices and len(bad_slices) < 0.5 * len(np.unique(slice_index)):
-        kept = ~np.isin(slice_index, bad_slices)
-        xy, z = xy[kept], z[kept]
-        (cx, cy, radius), residuals, weights = refine_circle_lm(xy, fit_circle_taubin(xy))
-    else:
-        bad_slices = []
+    # a collar or a leaf base widens a few 5 mm slices of the band: fit every slice on its own and
+    # keep the slices whose radius agrees with the median slice, then fit them together
+    slice_index = np.floor((z - z.min()) / 0.005).astype(int)
+    slice_radius = {}
+    for index in np.unique(slice_index):
+        members = slice_index == index
+        if members.sum() >= 20:
+            try:
+                slice_radius[index] = refine_circle_lm(xy[members], fit_circle_taubin(xy[members]))[0][2]
+            except (ReconstructionError, np.linalg.LinAlgError):
+                continue
+    bad_slices = []
+    if len(slice_radius) >= 3:
+        median_radius = float(np.median(list(slice_radius.values())))
+        tolerance = max(0.15 * median_radius, 0.001)
+        bad_slices = [i for i, r in slice_radius.items() if abs(r - median_radius) > tolerance]
+        if bad_slices:
+            kept = ~np.isin(slice_index, bad_slices)
+            xy, z = xy[kept], z[kept]
+    (cx, cy, radius), residuals, weights = refine_circle_lm(xy, fit_circle_taubin(xy))
     geometric_radius = radius
     # last, the error model of stereo: the camera is at the origin of the section plane
     (cx, cy, radius), _, ray_weights = refine_circle_along_rays(xy, (cx, cy, radius))
