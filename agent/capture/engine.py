@@ -648,8 +648,8 @@ class RunEngine:
         framesets = []
         t = time.monotonic()
         if step.strobe:
-            exposure = max((self.devices[c].settings().exposure_us or 1000.0) for c in step.cameras)
-            self.devices[step.strobe].fire(trigger, pulse_us=exposure)
+            pulse_us, delay_us = self._strobe_pulse(run, step)
+            self.devices[step.strobe].fire(trigger, pulse_us=pulse_us, delay_us=delay_us)
         for cam_name in step.cameras:
             framesets.append(self._grab_with_retries(self.devices[cam_name], trigger))
         timing.grab_s = time.monotonic() - t
@@ -660,6 +660,20 @@ class RunEngine:
         timing.deliver_s = time.monotonic() - t
         run.frames_sent += frames
         return frames
+
+    def _strobe_pulse(self, run: Run, step: Step) -> tuple[float, float]:
+        """A pulse covering every camera's exposure (``sync.strobe_timing``), with a jitter margin
+        where the LED driver's longest pulse leaves room for one; ``LimitError`` faults the run."""
+        from agent.capture.sync import StrobeLimits, strobe_timing
+
+        strobe = self.devices[step.strobe]
+        limits = StrobeLimits.of(strobe)
+        exposures = {c: self.devices[c].settings().exposure_us for c in step.cameras}
+        rate = getattr(run.plan, "rate_hz", None)
+        longest = max((e or 0.0) for e in exposures.values())
+        jitter = 20.0 if longest + 40.0 <= limits.max_pulse_us else 0.0
+        timing = strobe_timing(exposures, jitter_us=jitter, rate_hz=rate, limits=limits)
+        return timing.pulse_us, timing.delay_us
 
     def _deliver(self, run: Run, step: Step, frameset: FrameSet, pose: dict[str, Any]) -> int:
         """Hand a frame set to the sink; a full spool suspends the run until there is room again
