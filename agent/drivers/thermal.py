@@ -30,7 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from agent.drivers.base import CameraSettings, Deadline, Frame, FrameSet, Trigger
 from agent.drivers.camera_common import CameraBase, monotonic_to_wall_ns
 from agent.drivers.flir import FlirParams, read_flir_jpeg
-from agent.errors import DeviceDisconnected, DeviceError, DeviceRejected, DeviceTimeout, ProtocolError
+from agent.errors import DeviceDisconnected, DeviceRejected, DeviceTimeout, ProtocolError
 
 log = structlog.get_logger("phenorig.thermal")
 
