@@ -5,8 +5,8 @@
 The camera free-runs at ``--fps`` (a real depth camera does not wait for its reader): a grab returns the
 newest frame, and any frame the loop was too slow to fetch is counted as dropped by the camera. Each
 frame set (colour + depth) goes through ``agent.publisher.FramePublisher.publish_frameset`` — spool
-(fsynced files in a temporary folder) then Zenoh — to a second session on loopback TCP whose subscriber
-counts (and checks the checksums of) what arrives. Measured in the same run:
+(fsynced files in a temporary folder) then Zenoh — to a host session in a separate process on loopback
+TCP whose subscriber counts (and checks the checksums of) what arrives. Measured in the same run:
 
 - baseline: grab only (the camera's own rate, no publishing);
 - grab -> publish on one thread, and pipelined (grab thread + publish thread, two-slot queue),
@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import socket
 import sys
@@ -48,20 +49,45 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-class Counter:
-    """Host side: counts frames per stream and checks each payload against its checksum."""
+def host_process(port: int, key: str, commands, results) -> None:
+    """The host, in its own process as on a real rig: counts frames and checks each payload's checksum.
+    Commands: "reset" -> zero the counters; "report" -> send (count, bad) back."""
+    session = zenoh.open(zenoh_config("peer", [], [f"tcp/127.0.0.1:{port}"], False))
+    state = {"count": 0, "bad": 0}
+    lock = threading.Lock()
 
-    def __init__(self):
-        self.count = 0
-        self.bad = 0
-        self.lock = threading.Lock()
-
-    def __call__(self, sample: zenoh.Sample) -> None:
+    def on_frame(sample: zenoh.Sample) -> None:
         meta = json.loads(sample.attachment.to_bytes())
         ok = codec.checksum(sample.payload.to_bytes()) == meta["checksum"]
-        with self.lock:
-            self.count += 1
-            self.bad += not ok
+        with lock:
+            state["count"] += 1
+            state["bad"] += not ok
+
+    sub = session.declare_subscriber(key, on_frame)
+    results.put("ready")
+    while True:
+        cmd = commands.get()
+        if cmd == "stop":
+            break
+        with lock:
+            if cmd == "reset":
+                state["count"] = state["bad"] = 0
+                results.put("ok")
+            elif cmd == "report":
+                results.put((state["count"], state["bad"]))
+    sub.undeclare()
+    session.close()
+
+
+def host_report(commands, results, expected: int, wait_s: float = 5.0) -> tuple[int, int]:
+    """(received, bad) once the host has everything or ``wait_s`` has passed."""
+    end = time.monotonic() + wait_s
+    while True:
+        commands.put("report")
+        count, bad = results.get(timeout=10)
+        if count >= expected or time.monotonic() > end:
+            return count, bad
+        time.sleep(0.05)
 
 
 def make_camera(args) -> SimRGBDCamera:
@@ -137,24 +163,27 @@ def main() -> int:
 
     port = free_port()
     agent = zenoh.open(zenoh_config("peer", [f"tcp/127.0.0.1:{port}"], [], False))
-    host = zenoh.open(zenoh_config("peer", [], [f"tcp/127.0.0.1:{port}"], False))
     keys = Keys("bench", "rig")
+    ctx = multiprocessing.get_context("spawn")
+    commands, results = ctx.Queue(), ctx.Queue()
+    host = ctx.Process(target=host_process, args=(port, keys.frames("rgbd", "*"), commands, results), daemon=True)
+    host.start()
     try:
+        results.get(timeout=30)
+        time.sleep(1.0)  # let the subscription propagate to the agent session
         shm = "/dev/shm" if Path("/dev/shm").is_dir() else None  # noqa: S108 (tmpfs on purpose)
-        variants = [("raw", None, False), ("raw", shm, False), ("raw", shm, True), ("png", shm, False)]
+        variants = [("raw", None, False), ("raw", None, True), ("raw", shm, False), ("raw", shm, True),
+                    ("png", shm, False)]
         for enc, spool_parent, pipelined in variants:
-            if spool_parent is None and shm is None and enc == "png":
-                continue
-            counter = Counter()
-            sub = host.declare_subscriber(keys.frames("rgbd", "*"), counter)
-            time.sleep(0.5)  # let the subscription propagate
+            commands.put("reset")
+            results.get(timeout=10)
             with tempfile.TemporaryDirectory(dir=spool_parent) as tmp:
                 spool = Spool(Path(tmp) / "spool", int(50e9))
                 cfg = SimpleNamespace(frame_encoding=enc, png_compression=1, preview_width=320,
                                       preview_quality=70, preview_max_fps=2.0)
                 publisher = FramePublisher(agent, keys, spool, cfg)
-                run = SimpleNamespace(run_id=f"bench-{enc}", plan_name="bench", steps=[0] * 1_000_000,
-                                      expected_frames=0)
+                run = SimpleNamespace(run_id=f"bench-{enc}-{len(rows)}", plan_name="bench",
+                                      steps=[0] * 1_000_000, expected_frames=0)
                 sent = [0]
 
                 def publish(i, fs, publisher=publisher, run=run, sent=sent):
@@ -162,18 +191,15 @@ def main() -> int:
 
                 loop = run_pipelined if pipelined else run_loop
                 n, elapsed, dropped = loop(cam, args.seconds, publish)
-                deadline = time.monotonic() + 5.0
-                while counter.count < sent[0] and time.monotonic() < deadline:
-                    time.sleep(0.05)
+                received, bad = host_report(commands, results, sent[0])
                 publisher.close()
-            sub.undeclare()
-            lost = sent[0] - counter.count
             where = "tmpfs spool" if spool_parent else "disk spool"
             how = "2 threads" if pipelined else "1 thread"
-            rows.append((f"grab -> publish ({enc}, {where}, {how})", n / elapsed, dropped, lost, counter.bad))
+            rows.append((f"grab -> publish ({enc}, {where}, {how})", n / elapsed, dropped, sent[0] - received, bad))
     finally:
+        commands.put("stop")
+        host.join(10)
         agent.close()
-        host.close()
         cam.close()
 
     print(f"sim RGB-D {args.width}x{args.height} colour + depth, camera at {args.fps:g} fps, scene {args.scene}, "

@@ -177,6 +177,11 @@ class OpenCVCamera(CameraBase):
                     raise DeviceRejected(self.name, f"device rejected focus = {self.options.focus}")
 
     def _disconnect(self) -> None:
+        if self._pending is not None and not self._pending.done():
+            # a read is stuck in the dead device: abandon that worker, later reads get a fresh one
+            self._reader.shutdown(wait=False, cancel_futures=True)
+            self._reader = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=f"cam-{self.name}")
+        self._pending = None
         cap, self._cap = self._cap, None
         if cap is not None:
             try:

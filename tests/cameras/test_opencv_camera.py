@@ -222,14 +222,16 @@ def test_no_frame_from_the_old_connection_after_a_reconnect(bus):
     bus.plug(dev, 0)
     cam = live(bus)
     cam.open()
-    dev.hang_s = 0.4
+    dev.hang_s = 1.5
     with pytest.raises(DeviceTimeout):
-        cam.grab(trig(), timeout=0.1)  # a read of the old connection is still in flight
+        cam.grab(trig(), timeout=0.1)  # a read of the old connection is still stuck in the device
     bus.unplug(dev)
     bus.plug(dev, 1)
     cam.reconnect()
     reconnect_ns = time.time_ns()
+    t0 = time.monotonic()
     fs = cam.grab(trig(1), timeout=2.0)
+    assert time.monotonic() - t0 < 1.0  # not queued behind the stuck read
     assert fs.extra["connection_epoch"] == 2
     assert fs.frames["color"].capture_ns >= reconnect_ns - 1_000_000
 
