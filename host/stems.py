@@ -585,7 +585,7 @@ def process_stems_run(run_dir: Path, calibration: dict | None = None, *,
     from tqdm import tqdm
 
     from host.runs import load_run
-    from host.stereo import _geometry_from_metadata, _stereo_pairs, reconstruct_pair
+    from host.stereo import _geometry_from_metadata, _stereo_pairs, match_range_for, reconstruct_pair
 
     run = load_run(run_dir)
     pairs = _stereo_pairs(run.frames)
@@ -599,9 +599,9 @@ def process_stems_run(run_dir: Path, calibration: dict | None = None, *,
             left, right = cv2.cvtColor(left, cv2.COLOR_RGB2BGR), cv2.cvtColor(right, cv2.COLOR_RGB2BGR)
         geometry = {"calibration": calibration} if calibration is not None else _geometry_from_metadata(
             left_meta, run.path)
-        stereo_meta = left_meta.get("stereo") or {}
-        match_range = match_depth_range_m or tuple(stereo_meta.get("depth_range_m", (0.2, 0.8)))
-        stereo = reconstruct_pair(left, right, **geometry, match_depth_range_m=match_range, use_filled=False)
+        stereo = reconstruct_pair(left, right, **geometry, use_filled=False,
+                                  match_depth_range_m=match_range_for(left_meta, match_depth_range_m),
+                                  depth_range_m=None)
         trigger = left_meta.get("trigger_id", len(rows))
         try:
             scan = measure_stems_in_cloud(stereo.points, stereo.colors, band_m, rules)

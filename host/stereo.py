@@ -130,6 +130,24 @@ def params_for_rig(left: np.ndarray, focal_px: float, baseline_m: float,
     return params_for_range(left, low, count, **overrides)
 
 
+def estimate_disparity_range(left: np.ndarray, right: np.ndarray, scale: int = 4) -> tuple[int, int]:
+    """(minDisparity, numDisparities) from the pair itself, for runs that state no depth range: a
+    coarse SGBM at 1/``scale`` size searching half the width, the 1st-99th percentile of what it
+    finds, widened by 15 % and 16 px."""
+    small_left = cv2.resize(_grey(left), None, fx=1 / scale, fy=1 / scale, interpolation=cv2.INTER_AREA)
+    small_right = cv2.resize(_grey(right), None, fx=1 / scale, fy=1 / scale, interpolation=cv2.INTER_AREA)
+    count = max(16, (small_left.shape[1] // 2) // 16 * 16)
+    coarse = StereoParams(0, count, block_size=5, uniqueness_ratio=15)
+    fixed = _sgbm_padded(coarse, small_left, small_right)
+    found = fixed[fixed > 0].astype(np.float32) / 16.0 * scale
+    if found.size < 0.01 * fixed.size:
+        raise ReconstructionError("stereo: the pair shows no matchable texture to set the disparity range")
+    low, high = np.percentile(found, [1, 99])
+    low = max(0, int(np.floor(low * 0.85)) - 16)
+    high = int(np.ceil(high * 1.15)) + 16
+    return low, int(np.ceil((high - low + 1) / 16.0)) * 16
+
+
 # ------------------------------------------------------------------------------------------ disparity
 @dataclass
 class DisparityResult:
@@ -360,11 +378,13 @@ class StereoProducts:
 def reconstruct_pair(left: np.ndarray, right: np.ndarray, *, calibration: dict | None = None,
                      focal_px: float | None = None, baseline_m: float | None = None,
                      cx: float | None = None, cy: float | None = None, params: StereoParams | None = None,
-                     match_depth_range_m: tuple[float, float] = (0.2, 0.8),
-                     depth_range_m: tuple[float, float] = DEFAULT_DEPTH_RANGE_M,
+                     match_depth_range_m: tuple[float, float] | None = (0.2, 0.8),
+                     depth_range_m: tuple[float, float] | None = DEFAULT_DEPTH_RANGE_M,
                      use_filled: bool = True, maps=None) -> StereoProducts:
     """Full stereo of one pair. With a ``calibration`` the pair is rectified first; otherwise it must be
-    rectified already and ``focal_px``, ``baseline_m`` (and ``cx``, ``cy``) describe it."""
+    rectified already and ``focal_px``, ``baseline_m`` (and ``cx``, ``cy``) describe it.
+    ``match_depth_range_m`` (the depths of interest) sets the disparity search; None estimates it from
+    the pair. ``depth_range_m`` cuts the cloud; None keeps the depths the search covers."""
     timings = {}
     start = time.perf_counter()
     if calibration is not None:
@@ -380,7 +400,15 @@ def reconstruct_pair(left: np.ndarray, right: np.ndarray, *, calibration: dict |
                              (height - 1) / 2 if cy is None else cy, baseline_m)
     timings["rectify_s"] = time.perf_counter() - start
     if params is None:
-        params = params_for_rig(left, focal_px, baseline_m, match_depth_range_m)
+        if match_depth_range_m is None:
+            low, count = estimate_disparity_range(left, right)
+            params = params_for_range(left, low, count)
+        else:
+            params = params_for_rig(left, focal_px, baseline_m, match_depth_range_m)
+    if depth_range_m is None:
+        focal_baseline = focal_px * baseline_m
+        depth_range_m = (focal_baseline / (params.max_disparity + 1),
+                         focal_baseline / max(params.min_disparity, 0.5))
     result = compute_disparity(left, right, params, fill=use_filled)
     timings.update(result.timings_s)
     start = time.perf_counter()
@@ -487,7 +515,7 @@ def _geometry_from_metadata(left_meta: dict, run_dir: Path) -> dict:
     the camera already rectified (simulated rigs, factory-rectified USB binocular cameras)."""
     from host.calibration import load_calibration
 
-    stereo = left_meta.get("stereo") or {}
+    stereo = left_meta.get("stereo") or (left_meta.get("intrinsics") or {}).get("stereo") or {}
     record = left_meta.get("calibration") or stereo.get("calibration")
     if isinstance(record, dict) and "Q" in record:
         return {"calibration": record}
@@ -507,9 +535,19 @@ def _geometry_from_metadata(left_meta: dict, run_dir: Path) -> dict:
             "cy": float(intrinsics.get("cy", (intrinsics.get("height", 1) - 1) / 2))}
 
 
+def match_range_for(left_meta: dict, override: tuple[float, float] | None = None) -> tuple[float, float] | None:
+    """The depth range of interest of a pair: the caller's, else the metadata's ``stereo.depth_range_m``,
+    else None (estimated from the images)."""
+    if override is not None:
+        return tuple(override)
+    stereo = left_meta.get("stereo") or (left_meta.get("intrinsics") or {}).get("stereo") or {}
+    found = stereo.get("depth_range_m")
+    return tuple(found) if found else None
+
+
 def process_stereo_run(run_dir: Path, calibration: dict | None = None, *,
                        match_depth_range_m: tuple[float, float] | None = None,
-                       depth_range_m: tuple[float, float] = DEFAULT_DEPTH_RANGE_M) -> dict:
+                       depth_range_m: tuple[float, float] | None = None) -> dict:
     """Stereo products of every left/right pair of a recorded run, under ``products/``: per pair
     ``stereo_<trigger>.ply`` (coloured cloud), ``..._disparity.png`` (rectified left + filled
     disparity), ``..._disparity_raw.png``, ``..._stereo.json``; and ``stereo.json`` listing them."""
@@ -532,8 +570,7 @@ def process_stereo_run(run_dir: Path, calibration: dict | None = None, *,
             left, right = cv2.cvtColor(left, cv2.COLOR_RGB2BGR), cv2.cvtColor(right, cv2.COLOR_RGB2BGR)
         geometry = {"calibration": calibration} if calibration is not None else _geometry_from_metadata(
             left_meta, run.path)
-        stereo_meta = left_meta.get("stereo") or {}
-        match_range = match_depth_range_m or tuple(stereo_meta.get("depth_range_m", (0.2, 0.8)))
+        match_range = match_range_for(left_meta, match_depth_range_m)
         maps = None
         if geometry.get("calibration") is not None:
             key = id(geometry["calibration"])
@@ -543,7 +580,7 @@ def process_stereo_run(run_dir: Path, calibration: dict | None = None, *,
                 maps_cache[key] = rectification_maps(geometry["calibration"])
             maps = maps_cache[key]
         products = reconstruct_pair(left, right, **geometry, match_depth_range_m=match_range,
-                                    depth_range_m=depth_range_m, maps=maps)
+                                    depth_range_m=depth_range_m or match_range, maps=maps)
         stem = f"stereo_{left_meta.get('trigger_id', len(summaries))}"
         summary = save_stereo_products(products, products_dir, stem)
         summary.update(left=left_meta.get("file"), right=right_meta.get("file"),
@@ -567,7 +604,7 @@ def main_stereo(argv: list[str]) -> int:
     parser.add_argument("--match-depth", type=float, nargs=2, metavar=("NEAR", "FAR"),
                         help="depth range of interest in metres (sets the disparity search)")
     parser.add_argument("--depth-cut", type=float, nargs=2, metavar=("NEAR", "FAR"),
-                        default=DEFAULT_DEPTH_RANGE_M, help="keep points in this depth range (m)")
+                        help="keep points in this depth range (m); default: the matched range")
     parser.add_argument("--out", help="output folder in single-pair mode")
     args = parser.parse_args(argv)
     calibration = None
@@ -578,7 +615,7 @@ def main_stereo(argv: list[str]) -> int:
     if args.run_dir:
         index = process_stereo_run(Path(args.run_dir), calibration,
                                    match_depth_range_m=tuple(args.match_depth) if args.match_depth else None,
-                                   depth_range_m=tuple(args.depth_cut))
+                                   depth_range_m=tuple(args.depth_cut) if args.depth_cut else None)
         print(f"{index['count']} stereo pairs -> {Path(args.run_dir) / 'products'}")
         return 0
     if not (args.left and args.right and args.out):
@@ -589,8 +626,8 @@ def main_stereo(argv: list[str]) -> int:
     geometry = ({"calibration": calibration} if calibration is not None
                 else {"focal_px": args.focal_px, "baseline_m": args.baseline_m})
     products = reconstruct_pair(left, right, **geometry,
-                                match_depth_range_m=tuple(args.match_depth) if args.match_depth else (0.2, 0.8),
-                                depth_range_m=tuple(args.depth_cut))
+                                match_depth_range_m=tuple(args.match_depth) if args.match_depth else None,
+                                depth_range_m=tuple(args.depth_cut) if args.depth_cut else None)
     summary = save_stereo_products(products, Path(args.out), Path(args.left).stem)
     print(f"{summary['points']} points, raw density {summary['raw_density']:.3f} -> {args.out}")
     return 0

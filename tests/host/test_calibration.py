@@ -142,3 +142,22 @@ def test_charuco_calibration_recovers_synthetic_camera():
     assert abs(camera_matrix[0, 0] - 700) < 3.5 and abs(camera_matrix[1, 1] - 700) < 3.5
     assert abs(camera_matrix[0, 2] - 410) < 3 and abs(camera_matrix[1, 2] - 295) < 3
     assert np.abs(calibration["dist"][:2]).max() < 0.05
+
+
+def test_rectified_q_gives_metric_corner_spacing(stereo_set, stereo_calibration):
+    """Corners found in the rectified pair, reprojected with Q: neighbours lie 25 mm apart."""
+    from host.stereo import rectify_pair
+
+    q = np.array(stereo_calibration["Q"])
+    spacings = []
+    for _, left_path, right_path in stereo_set[:4]:
+        left, right = rectify_pair(cv2.imread(str(left_path)), cv2.imread(str(right_path)), stereo_calibration)
+        left_view, right_view = detect_board(left, CHESSBOARD), detect_board(right, CHESSBOARD)
+        if left_view is None or right_view is None:
+            continue
+        disparity = left_view.image_points[:, 0] - right_view.image_points[:, 0]
+        homogeneous = np.column_stack([left_view.image_points, disparity, np.ones(len(disparity))]) @ q.T
+        points = (homogeneous[:, :3] / homogeneous[:, 3:]).reshape(6, 9, 3)
+        spacings.append(np.linalg.norm(np.diff(points, axis=1), axis=2).ravel())
+    assert len(spacings) >= 3
+    assert np.median(np.concatenate(spacings)) == pytest.approx(0.025, rel=0.01)

@@ -146,8 +146,9 @@ def test_process_stems_run_writes_csv_and_sections(tmp_path, stems_pair):
         cv2.imwrite(str(run / "frames" / f"{stream}.png"), stems_pair[stream])
         lines.append(json.dumps({"camera": "stereo", "stream": stream, "trigger_id": 3, "step": 0,
                                  "file": f"frames/{stream}.png", "intrinsics": stems_pair["intrinsics"],
-                                 "stereo": {"baseline_m": 0.038, "rectified": True,
-                                            "depth_range_m": [0.25, 0.8]}}))
+                                 # as the simulated stereo camera publishes it: no depth range, so
+                                 # the disparity search is estimated from the pair
+                                 "stereo": {"baseline_m": 0.038, "rectified": True}}))
     (run / "frames.jsonl").write_text("\n".join(lines) + "\n")
     (run / "manifest.json").write_text(json.dumps({"status": "complete"}))
     summary = process_stems_run(run)

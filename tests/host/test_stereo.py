@@ -15,6 +15,7 @@ from host.stereo import (
     compute_disparity,
     disparity_range_for_rig,
     disparity_to_points,
+    estimate_disparity_range,
     evaluate_disparity,
     fill_disparity_holes,
     left_right_check,
@@ -75,6 +76,14 @@ def test_left_right_check_rejects_inconsistent_pixels():
     checked = left_right_check(left, right, valid, valid, 1.0)
     assert not checked[0, 5] and checked[1, 5]
     assert not checked[:, :2].any()  # x - d falls outside the right image
+
+
+def test_disparity_range_estimated_from_the_pair(shared_data):
+    scene = load_middlebury_scene(shared_data / "middlebury_stereo" / "cones")
+    low, count = estimate_disparity_range(scene.left, scene.right)
+    truth = scene.truth[scene.nonocc]
+    assert low <= np.percentile(truth, 1) and low + count - 1 >= np.percentile(truth, 99.5)
+    assert count <= 128  # cones spans 0-59 px: the search stays tight
 
 
 def test_rig_disparity_range():
