@@ -440,9 +440,9 @@ class OakCamera(CameraBase):
         while True:
             group = self._next_group(deadline)
             capture_ns = self._host_ns(group["color"].getTimestamp())
-            # free-run: frames queued before this trigger (or before a settings change) are not its frames
-            if self.options.trigger_mode == "free_run" and capture_ns < trigger.requested_ns - 2_000_000 \
-                    and not deadline.expired():
+            # frames queued before this trigger are not its frames (free-run: older sensor frames;
+            # external: frames of earlier FSIN pulses)
+            if capture_ns < trigger.requested_ns - 2_000_000 and not deadline.expired():
                 self.stats.stale_discarded += 1
                 self._note_sequence(group["color"].getSequenceNum())
                 continue

@@ -361,7 +361,9 @@ class OpenCVCamera(CameraBase):
             if not ok:
                 if self.live and not self._node_present():
                     raise self.lost(f"camera {self.hardware_id or self.node} vanished")
-                if not self.live and self.source_kind != "url":
+                if self.source_kind == "url":  # the stream broke: reopen the URL at the next grab
+                    raise self.lost(f"network stream {self.options.source} stopped delivering frames")
+                if not self.live:
                     if self.options.loop and self._sequence > 0:
                         self._cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
                         continue
@@ -400,7 +402,9 @@ class OpenCVCamera(CameraBase):
         self._sequence += 1
         settings = self._read_back() if self.live else self._readback
         self._readback = settings
-        extra = {"source": self.source_kind}
+        extra: dict[str, Any] = {"source": self.source_kind}
+        if self.live and self.options.focus is not None:
+            extra["focus"] = self.focus()  # read back: V4L2 may clamp or step the lens position
         if self._adjusted:
             extra["settings_adjusted"] = {k: list(v) for k, v in self._adjusted.items()}
         return self._frameset(trigger, image, capture_ns, device_ns, settings, extra)

@@ -223,3 +223,14 @@ def test_optional_left_right_streams(rig):
     fs = cam.grab(trig(), timeout=2)
     assert fs.frames["left"].image.dtype == np.uint8 and fs.frames["left"].image.shape == (90, 160)
     assert len({f.sequence for f in fs.frames.values()}) == 1
+
+
+def test_external_trigger_mode_skips_frames_of_earlier_pulses(rig):
+    dev, bus, make = rig
+    cam = make(trigger_mode="external")
+    cam.open()
+    assert cam.settings().trigger_mode == "external"
+    dev.backlog = 2  # frames of two earlier FSIN edges still queued
+    t = trig()
+    fs = cam.grab(t, timeout=2)
+    assert fs.frames["color"].capture_ns >= t.requested_ns - 2e6 and fs.settings["trigger_mode"] == "external"

@@ -265,3 +265,57 @@ def test_live_side_by_side_camera_splits_one_trigger(bus):
     assert left.image[0, 0, 0] == 9 and tuple(right.image[0, 0]) == (30, 20, 10)  # BGR -> RGB
     assert left.sequence == right.sequence and fs.trigger_id == "run:7"
     assert dev.props[cv2.CAP_PROP_FOURCC] == cv2.VideoWriter_fourcc(*"MJPG")
+
+
+def test_broken_network_stream_is_reported_and_reopened():
+    """A URL source goes through the same seam; a stream that stops is lost and reopened by URL."""
+    opened = []
+
+    class Stream:
+        def __init__(self, frames):
+            self.frames = frames
+
+        def isOpened(self):
+            return True
+
+        def read(self):
+            if not self.frames:
+                return False, None
+            self.frames -= 1
+            return True, np.full((48, 64, 3), 7, np.uint8)
+
+        def get(self, prop):
+            return {cv2.CAP_PROP_FRAME_WIDTH: 64, cv2.CAP_PROP_FRAME_HEIGHT: 48, cv2.CAP_PROP_FPS: 25}.get(prop, -1)
+
+        def set(self, prop, value):
+            return False
+
+        def release(self):
+            pass
+
+    def factory(target, api):
+        opened.append((target, api))
+        return Stream(frames=1)
+
+    cam = OpenCVCamera("ipcam", OpenCVCameraOptions(source="rtsp://10.0.0.9/live"), capture_factory=factory)
+    cam.open()
+    assert opened == [("rtsp://10.0.0.9/live", cv2.CAP_FFMPEG)] and cam.hardware_id == "url:rtsp://10.0.0.9/live"
+    assert cam.grab(trig(), timeout=1).frames["color"].image.shape == (48, 64, 3)
+    with pytest.raises(DeviceDisconnected, match="stopped delivering"):
+        cam.grab(trig(1), timeout=1)
+    fs = cam.grab(trig(2), timeout=1)
+    assert len(opened) == 2 and fs.extra["connection_epoch"] == 2
+
+
+def test_focus_is_fixed_and_read_back(bus):
+    dev = FakeUvcDevice("SN1", marker=1)
+    bus.plug(dev, 0)
+    cam = live(bus, focus=120)
+    cam.open()
+    assert dev.props[cv2.CAP_PROP_AUTOFOCUS] == 0
+    assert cam.grab(trig(), timeout=2).extra["focus"] == 120
+    dev2 = FakeUvcDevice("SN2", marker=2)
+    bus.plug(dev2, 1)
+    cam2 = live(bus, source=1, focus=400)  # beyond the lens range
+    with pytest.raises(DeviceRejected, match="focus"):
+        cam2.open()
