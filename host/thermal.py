@@ -1120,7 +1120,10 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     from host.runs import read_frame_file
 
     stereo = load_calibration(args.stereo)
-    lefts, thermals = sorted(Path().glob(args.left)), sorted(Path().glob(args.thermal))
+    import glob
+
+    lefts = sorted(Path(p) for p in glob.glob(args.left))
+    thermals = sorted(Path(p) for p in glob.glob(args.thermal))
     if len(lefts) != len(thermals) or not lefts:
         raise ReconstructionError(f"thermal calibration: {len(lefts)} left and {len(thermals)} thermal images; "
                                   "they must pair up one to one")
