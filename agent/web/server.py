@@ -19,7 +19,6 @@ import threading
 import time
 from collections.abc import AsyncIterator
 from importlib import resources
-from pathlib import Path as FsPath
 from typing import Annotated, Any
 
 import structlog
@@ -521,7 +520,7 @@ def build_app(web: WebServer) -> FastAPI:
         period = agent.config.publish.status_period_s
         try:
             yield b"retry: 2000\n\n"
-            yield sse_message("status", agent.status())
+            yield sse_message("status", await asyncio.to_thread(agent.status))
             next_status = time.monotonic() + period
             while not hub.closed:
                 timeout = min(0.5, max(0.0, next_status - time.monotonic()))
@@ -533,13 +532,11 @@ def build_app(web: WebServer) -> FastAPI:
                 except TimeoutError:
                     pass
                 if time.monotonic() >= next_status:
-                    yield sse_message("status", agent.status())
+                    # off the event loop: a real device's health() may talk to it over serial
+                    yield sse_message("status", await asyncio.to_thread(agent.status))
                     next_status = time.monotonic() + period
         finally:
             hub.messages.unsubscribe(queue)
 
     return app
 
-
-def static_dir() -> FsPath:
-    return FsPath(str(resources.files("agent.web").joinpath("static")))

@@ -63,6 +63,13 @@ height = 180
 [devices.strobe]
 driver = "sim.strobe"
 
+[devices.gantry]
+driver = "sim.gantry"
+travel_mm = [500.0, 500.0, 200.0]
+speed_mm_s = 2000.0
+settle_s = 0.0
+time_scale = 0.05
+
 [plans.sweep]
 kind = "turntable_sweep"
 description = "12 quick views"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import stat
+import time
 
 import httpx
 import pytest
@@ -177,7 +178,7 @@ def test_plan_validation(idle, client):
 # -- every command -------------------------------------------------------------------------------
 def test_status_plans_cameras_and_events(idle, client):
     st = client.get("/api/status").json()
-    assert st["rig"] == "webtest" and set(st["devices"]) == {"turntable", "cam0", "strobe"}
+    assert st["rig"] == "webtest" and set(st["devices"]) == {"turntable", "cam0", "strobe", "gantry"}
     assert set(client.get("/api/plans").json()) == {"sweep", "slow"}
     cams = client.get("/api/cameras").json()
     assert list(cams) == ["cam0"] and cams["cam0"]["width"] == 320
@@ -215,6 +216,21 @@ def test_move_and_home_the_turntable(idle, client):
     r = client.post("/api/devices/turntable/home")
     assert r.status_code == 200 and r.json()["turntable_deg"] == pytest.approx(0)
     assert client.post("/api/devices/cam0/home").status_code == 400
+
+
+def test_jog_and_home_the_gantry_within_its_travel(idle, client):
+    r = client.post("/api/devices/gantry/move", json={"x": 10, "relative": True})
+    assert r.status_code == 200 and r.json()["x_mm"] == pytest.approx(10)
+    r = client.post("/api/devices/gantry/move", json={"y": 20, "z": 5})
+    assert (r.json()["x_mm"], r.json()["y_mm"], r.json()["z_mm"]) == pytest.approx((10, 20, 5))
+    r = client.post("/api/devices/gantry/move", json={"x": 600})
+    assert r.status_code == 422, r.text
+    assert r.json()["error"] == "LimitError" and r.json()["device"] == "gantry" and "0..500" in r.json()["message"]
+    assert idle.devices["gantry"].position() == pytest.approx((10, 20, 5))  # nothing moved
+    assert client.post("/api/devices/gantry/move", json={"angle_deg": 5}).status_code == 400
+    assert client.post("/api/devices/gantry/move", json={"relative": True}).status_code == 400
+    r = client.post("/api/devices/gantry/home")
+    assert r.status_code == 200 and r.json()["x_mm"] == 0 and r.json()["confirmed"] is True
 
 
 def test_motion_and_trigger_are_rate_limited(web, idle, client):
@@ -315,6 +331,10 @@ def test_mjpeg_preview_streams_changing_pictures_while_idle(idle, web):
     assert ids == sorted(ids) and len(set(ids)) == 4
     assert all(p[:2] == b"\xff\xd8" for p in pictures)
     assert len(set(pictures)) == 4  # the sim camera's noise makes every frame differ
+    wait_until(lambda: not web.hub.watched())  # the viewer left: idle grabbing stops
+    grabs = web.hub.idle_grabs
+    time.sleep(0.5)
+    assert web.hub.idle_grabs == grabs
 
 
 # -- the Zenoh path shares the same commands -----------------------------------------------------

@@ -35,6 +35,13 @@ def phone(tmp_path):
             context.close()
 
 
+def wait_for_run(page, previous_run_id: str | None, state: str) -> None:
+    """Wait until the page shows a run other than ``previous_run_id`` in ``state``."""
+    page.wait_for_function(
+        "([old, state]) => { const d = document.getElementById('run-line').dataset;"
+        " return d.runId && d.runId !== old && d.state === state; }", arg=[previous_run_id, state])
+
+
 def brightness(png: bytes) -> float:
     return float(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE).mean())
 
@@ -75,8 +82,9 @@ def test_phone_page_end_to_end(web, idle, phone):
     # a sweep on the simulated rig, watched to 100 %
     page.select_option("#plan", "sweep")
     page.fill("#param-views", "12")
+    previous = page.locator("#run-line").get_attribute("data-run-id")  # an earlier test's run, if any
     page.click("#start")
-    page.wait_for_selector("#run-line[data-state='completed']")
+    wait_for_run(page, previous, "completed")
     assert page.locator("#run-progress").inner_text() == "100 %"
     assert page.locator("#run-bar").get_attribute("aria-valuenow") == "100"
     assert "12/12 frames" in page.locator("#run-line").inner_text()
@@ -93,7 +101,7 @@ def test_phone_page_end_to_end(web, idle, phone):
     # another run, aborted from the page
     page.select_option("#plan", "slow")
     page.click("#start")
-    page.wait_for_selector("#run-line[data-state='running']")
+    wait_for_run(page, run_id, "running")
     wait_until(lambda: idle.engine.run.next_step >= 2, timeout=15)
     page.click("#abort")
     page.wait_for_selector("#run-line[data-state='aborted']")
@@ -106,6 +114,10 @@ def test_phone_page_end_to_end(web, idle, phone):
     page.fill("#angle-turntable", "45")
     page.locator("[data-device='turntable'] button", has_text="Rotate").click()
     page.wait_for_selector("#pos-turntable:text('45.0°')")
+    page.locator("[data-device='gantry'] button", has_text="X +").click()
+    page.wait_for_selector("#pos-gantry:text('x 10.0 y 0.0 z 0.0 mm')")
+    page.locator("[data-device='gantry'] button", has_text="Home gantry").click()
+    page.wait_for_selector("#pos-gantry:text('x 0.0 y 0.0 z 0.0 mm')")
 
     page.screenshot(path=str(ARTIFACTS / "phone-aborted.png"))
     assert not errors, errors
