@@ -50,7 +50,7 @@ class CameraStats:
     grabs: int = 0
     framesets: int = 0
     dropped: int = 0  # frames the rig wanted and did not get (timeouts, bad frames)
-    late: int = 0  # frame sets that arrived but only after part of the deadline was spent retrying
+    late: int = 0  # frame sets taken more than 2.5 frame periods after their trigger
     timeouts: int = 0
     bad_frames: int = 0
     stale_discarded: int = 0  # buffered frames older than the trigger / settings change
@@ -171,6 +171,20 @@ class CameraBase(SafeStateMixin):
                 "state": ("open" if self._connected else "disconnected") if self._open else "closed",
                 "streams": list(self.streams), "settings": self._readback.to_dict()}
 
+    def late_after_ns(self) -> int | None:
+        """How long after the trigger a frame may be taken and still count as on time (2.5 frame periods)."""
+        fps = self._readback.fps
+        return int(2.5e9 / fps) if fps else None
+
+    def _note_lateness(self, trigger: Trigger, frameset: FrameSet) -> None:
+        limit = self.late_after_ns()
+        if limit is None or not frameset.frames or trigger.requested_ns <= 0:
+            return
+        delay = min(f.capture_ns for f in frameset.frames.values()) - trigger.requested_ns
+        if delay > limit:
+            self.stats.late += 1
+            frameset.extra["late_ms"] = round(delay / 1e6, 3)
+
     def health(self) -> dict[str, Any]:
         return {"ok": self._open and self._connected, "connected": self._connected, "epoch": self.epoch,
                 "last_error": self.last_error, **asdict(self.stats)}
@@ -223,6 +237,7 @@ class CameraBase(SafeStateMixin):
             if self.epoch != epoch or not self._connected:
                 raise DeviceDisconnected(self.name, "connection changed during the grab; frame set refused")
             self.stats.framesets += 1
+            self._note_lateness(trigger, frameset)
             frameset.extra.setdefault("hardware_id", self.hardware_id)
             frameset.extra["connection_epoch"] = epoch
             frameset.extra["settings_generation"] = self.settings_generation

@@ -387,8 +387,6 @@ class OpenCVCamera(CameraBase):
                 stale += 1
                 self.stats.stale_discarded += 1
                 continue
-            if bad:
-                self.stats.late += 1
             return image, capture_ns, device_ns
 
     def _capture(self, trigger: Trigger, deadline: Deadline) -> FrameSet:

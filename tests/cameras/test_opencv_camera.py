@@ -319,3 +319,15 @@ def test_focus_is_fixed_and_read_back(bus):
     cam2 = live(bus, source=1, focus=400)  # beyond the lens range
     with pytest.raises(DeviceRejected, match="focus"):
         cam2.open()
+
+
+def test_frame_taken_long_after_its_trigger_is_counted_late(bus):
+    dev = FakeUvcDevice("SN1", marker=1)
+    bus.plug(dev, 0)
+    cam = live(bus)
+    cam.open()
+    on_time = cam.grab(trig(), timeout=2)
+    assert "late_ms" not in on_time.extra and cam.health()["late"] == 0
+    delayed = Trigger(trigger_id="r:1", requested_ns=time.time_ns() - 500_000_000)  # 0.5 s ago
+    fs = cam.grab(delayed, timeout=2)
+    assert fs.extra["late_ms"] >= 500 and cam.health()["late"] == 1
