@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import itertools
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -176,17 +177,18 @@ class McuClient:
             raise
 
     def handshake(self) -> dict[str, str]:
-        end_attempts = max(1, int(self.hello_timeout_s / min(self.reply_timeout_s, 0.5)))
+        attempt_s = min(self.reply_timeout_s, 0.15)  # a booted board answers in milliseconds
+        end = time.monotonic() + self.hello_timeout_s
         last: DeviceError | None = None
-        for _ in range(end_attempts):
+        while True:
             try:
-                reply = self.request("HELLO", timeout=min(self.reply_timeout_s, 0.5))
+                reply = self.request("HELLO", timeout=min(attempt_s, max(0.01, end - time.monotonic())))
                 break
-            except DeviceTimeout as exc:  # still booting: ask again
+            except DeviceTimeout as exc:  # still booting (requests are ignored until then): ask again
                 last = exc
-        else:
-            raise DeviceTimeout(self.device, f"no HELLO reply within {self.hello_timeout_s:.1f} s on "
-                                             f"{self.link.url} ({last})")
+            if time.monotonic() >= end:
+                raise DeviceTimeout(self.device, f"no HELLO reply within {self.hello_timeout_s:.1f} s on "
+                                                 f"{self.link.url} ({last})")
         proto = reply.get("proto", "")
         if not proto.isdigit() or int(proto) != PROTOCOL_VERSION:
             raise ProtocolError(self.device, f"board speaks protocol {proto!r}, this driver speaks "

@@ -272,3 +272,144 @@ def test_errors_name_the_device(gantry):
     with pytest.raises(DeviceError) as info:
         gantry.move_to(1, 1, 1)
     assert str(info.value).startswith("[stage]")
+
+
+# -- stepper turntable ----------------------------------------------------------------------
+from agent.drivers.mcu_sensor import McuEnvironmentSensor, McuSensorOptions  # noqa: E402
+from agent.drivers.mcu_turntable import McuTurntable, McuTurntableOptions  # noqa: E402
+
+
+def make_table(url: str, **over: object) -> McuTurntable:
+    opts = dict(port=url, steps_per_rev=200, microstepping=16, time_scale=0.01, status_poll_s=0.01,
+                reply_timeout_s=0.3, hello_timeout_s=1.0, timeout_margin_s=1.0)
+    opts.update(over)
+    return McuTurntable("table", McuTurntableOptions(**opts))
+
+
+@pytest.fixture
+def turl(unique) -> str:
+    return f"mcusim://{unique('t')}?board=turntable&time_scale=0.01"
+
+
+@pytest.fixture
+def table(turl):
+    t = make_table(turl)
+    t.open()
+    yield t
+    t.safe()
+    t.close()
+
+
+def test_turntable_homes_to_index_and_steps_closed_loop(table, turl):
+    emu = board(turl)
+    table.home()
+    assert table.indexed and emu.offset == 0
+    for k in range(1, 9):
+        assert table.rotate_to(45.0 * k % 360) == pytest.approx(45.0 * k % 360, abs=1e-9)
+        assert emu.pos == pytest.approx(400 * k)  # 3200 microsteps per turn, forward only
+    pose = table.pose()
+    assert pose["turntable_deg"] == 0.0 and pose["turntable_uncertainty_deg"] == pytest.approx(360 / 3200 / 2)
+    info = table.probe()
+    assert info["firmware"] == "1.3.0" and info["indexed"] is True and info["port"] == turl
+
+
+def test_turntable_config_mismatch(turl):
+    with pytest.raises(DeviceRejected, match="microstep 16 != 8"):
+        make_table(turl, microstepping=8).open()
+
+
+def test_turntable_without_index_cannot_home_to_one(unique):
+    url = f"mcusim://{unique('t')}?board=turntable&time_scale=0.01&index=0"
+    t = make_table(url, has_index=False)
+    t.open()
+    t.rotate_to(90.0)
+    t.home()  # no index: back to the power-up zero
+    assert t.angle() == 0.0 and board(url).pos == pytest.approx(3200)  # forward to 360
+    t.close()
+
+
+def test_turntable_missed_steps_are_a_motion_fault(unique):
+    url = f"mcusim://{unique('t')}?board=turntable&time_scale=0.01&slip=5"
+    t = make_table(url)
+    t.open()
+    with pytest.raises(MotionFault, match="5 microsteps missed"):
+        t.rotate_to(90.0)
+    t.close()
+
+
+def test_turntable_alarm_mid_move(table, turl):
+    emu = board(turl)
+    emu.faults.alarm_mid_move = 2
+    with Timer() as t, pytest.raises(MotionFault, match=r"\[table\].*ALARM 2"):
+        table.rotate_to(180.0)
+    assert t.elapsed < 2.0 and emu.segment is None
+    with pytest.raises(MotionFault):
+        table.rotate_to(10.0)
+    table.clear_alarm()
+    table.home()
+    assert table.rotate_to(10.0) == pytest.approx(10.0, abs=0.2)
+
+
+@pytest.mark.parametrize("knob,value", [("silent", True), ("hang_mid_move", True), ("garble_lines", 1),
+                                        ("partial_lines", 1), ("drop_bytes", 4)])
+def test_turntable_wire_faults(table, turl, knob, value):
+    emu = board(turl)
+    table.home()
+    setattr(emu.faults, knob, value)
+    with Timer() as t, pytest.raises((DeviceTimeout, ProtocolError)) as info:
+        table.rotate_to(270.0)
+    assert t.elapsed < 2.0 and info.value.device == "table"
+    eventually(lambda: emu.segment is None, 2.0, "the table to stop")
+
+
+def test_turntable_disconnect_mid_move(table, turl):
+    emu = board(turl)
+    emu.faults.disconnect_mid_move = True
+    with Timer() as t, pytest.raises(DeviceDisconnected):
+        table.rotate_to(270.0)
+    assert t.elapsed < 2.0 and emu.segment is None
+    table.safe()
+
+
+def test_turntable_error_reply(table, turl):
+    board(turl).faults.error_next = 4
+    with pytest.raises(McuError, match="busy"):
+        table.rotate_to(90.0)
+
+
+# -- environment sensor ---------------------------------------------------------------------
+def make_sensor(url: str, **over: object) -> McuEnvironmentSensor:
+    opts = dict(port=url, reply_timeout_s=0.3, hello_timeout_s=1.0)
+    opts.update(over)
+    return McuEnvironmentSensor("air", McuSensorOptions(**opts))
+
+
+def test_sensor_reads_and_reconnects_between_reads(unique):
+    url = f"mcusim://{unique('a')}?board=sensor&air_c=24.0&rh=61&lux=1500"
+    s = make_sensor(url)
+    s.open()
+    r = s.read()
+    assert r["air_temperature_c"] == pytest.approx(24.0, abs=0.1)
+    assert (r["relative_humidity_pct"], r["illuminance_lux"]) == (61.0, 1500.0)
+    emu = board(url)
+    emu.unplug()
+    eventually(lambda: not s.link.is_open, 2.0, "the loss to be seen")
+    with pytest.raises(DeviceDisconnected):
+        s.read()
+    emu.replug()
+    assert s.read()["air_temperature_c"] == pytest.approx(24.0, abs=0.1)  # reconnect = "idle" by default
+    assert s.probe()["reading"]["illuminance_lux"] == 1500.0
+    s.close()
+
+
+@pytest.mark.parametrize("knob,value", [("silent", True), ("garble_lines", 1), ("partial_lines", 1),
+                                        ("error_next", 10)])
+def test_sensor_faults(unique, knob, value):
+    url = f"mcusim://{unique('a')}?board=sensor"
+    s = make_sensor(url)
+    s.open()
+    setattr(board(url).faults, knob, value)
+    with Timer() as t, pytest.raises((DeviceTimeout, ProtocolError, McuError)) as info:
+        s.read()
+    assert t.elapsed < 1.0 and info.value.device == "air"
+    s.close()

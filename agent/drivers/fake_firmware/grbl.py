@@ -435,7 +435,8 @@ class GrblBoard(Board):
             f.disconnect_mid_move = False
             self.fault_fired = True
             self.mpos = seg.position(t)
-            threading.Thread(target=self.unplug, daemon=True).start()  # not under our own lock
+            self.segment = None
+            self.unplug()  # under the board lock (re-entrant): no reply can slip out in between
             return True
         if f.hang_mid_move:
             f.hang_mid_move = False

@@ -142,7 +142,7 @@ class McuBoard(Board):
         if f.disconnect_mid_move:
             f.disconnect_mid_move = False
             self.halt()
-            threading.Thread(target=self.unplug, daemon=True).start()
+            self.unplug()  # under the board lock (re-entrant): no reply can slip out in between
             return True
         if f.hang_mid_move:
             f.hang_mid_move = False
