@@ -343,7 +343,11 @@ def thermal_depth_buffer(points_rect: np.ndarray, geometry: FusionGeometry) -> n
     uv = np.rint(geometry.project_to_thermal(points_rect)).astype(np.int64)
     z = geometry.depth_in_thermal(points_rect).astype(np.float32)
     inside = (uv[:, 0] >= 0) & (uv[:, 0] < tw) & (uv[:, 1] >= 0) & (uv[:, 1] < th) & (z > 0)
-    np.minimum.at(zbuf.ravel(), uv[inside, 1] * tw + uv[inside, 0], z[inside])
+    index, depth = uv[inside, 1] * tw + uv[inside, 0], z[inside]
+    order = np.lexsort((depth, index))  # by pixel, nearest first
+    first = np.ones(len(order), bool)
+    first[1:] = index[order][1:] != index[order][:-1]
+    zbuf.ravel()[index[order][first]] = depth[order][first]
     return cv2.erode(zbuf, np.ones((3, 3), np.uint8))  # erode = local minimum
 
 
@@ -660,7 +664,9 @@ def process_capture(left: np.ndarray, right: np.ndarray, thermal: np.ndarray, ge
     if dense_disparity is None:
         from host.stereo import fill_disparity_holes
         dense_disparity = fill_disparity_holes(np.nan_to_num(products.result.disparity), products.result.valid)
-    _, _, all_points, all_valid = _grid_points(dense_disparity, geometry, 1)
+    # the depth buffer needs a little more than one sample per thermal pixel, not every colour pixel
+    zbuf_step = max(1, int(geometry.image_size[0] / geometry.thermal_size[0] / 1.5))
+    _, _, all_points, all_valid = _grid_points(dense_disparity, geometry, zbuf_step)
     zbuf = thermal_depth_buffer(all_points[all_valid], geometry)
     grid_step = max(1, int(round(geometry.image_size[0] / geometry.thermal_size[0])))
     dense = dense_grid(left_rect, canopy, dense_disparity, geometry, grid_step, zbuf, config.occlusion_tolerance_m)
