@@ -22,7 +22,9 @@ from __future__ import annotations
 
 import concurrent.futures
 import os
+import queue
 import re
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -79,6 +81,37 @@ class OpenCVCameraOptions(BaseModel):
         return value
 
 
+class DaemonWorker:
+    """One daemon thread running submitted calls in order. A read stuck in a dead device must neither
+    block later reads (a fresh worker replaces it) nor keep the agent from exiting (daemon thread,
+    unlike ThreadPoolExecutor's workers, which the interpreter joins at exit)."""
+
+    def __init__(self, name: str):
+        self._jobs: queue.SimpleQueue = queue.SimpleQueue()
+        threading.Thread(target=self._run, name=name, daemon=True).start()
+
+    def submit(self, fn: Callable[[], Any]) -> concurrent.futures.Future:
+        future: concurrent.futures.Future = concurrent.futures.Future()
+        self._jobs.put((future, fn))
+        return future
+
+    def shutdown(self) -> None:
+        self._jobs.put(None)
+
+    def _run(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            future, fn = job
+            if not future.set_running_or_notify_cancel():
+                continue
+            try:
+                future.set_result(fn())
+            except BaseException as exc:  # handed to the waiting grab
+                future.set_exception(exc)
+
+
 def classify_source(source: int | str, dev_dir: str = "/dev") -> str:
     """'device' (a V4L2 camera), 'url' (network stream), 'images' (pattern) or 'file' (recording)."""
     if isinstance(source, int) or re.fullmatch(r"\d+", str(source)):
@@ -119,7 +152,7 @@ class OpenCVCamera(CameraBase):
         self.source_kind = classify_source(options.source, options.dev_dir)
         self.live = self.source_kind == "device"
         self._cap: Any = None
-        self._reader = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=f"cam-{name}")
+        self._reader: DaemonWorker | None = None  # started at the first read
         self._pending: concurrent.futures.Future | None = None  # a read that outlived its grab
         self._sequence = 0
         self._adjusted: dict[str, Any] = {}
@@ -179,8 +212,8 @@ class OpenCVCamera(CameraBase):
     def _disconnect(self) -> None:
         if self._pending is not None and not self._pending.done():
             # a read is stuck in the dead device: abandon that worker, later reads get a fresh one
-            self._reader.shutdown(wait=False, cancel_futures=True)
-            self._reader = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=f"cam-{self.name}")
+            self._reader.shutdown()
+            self._reader = None
         self._pending = None
         cap, self._cap = self._cap, None
         if cap is not None:
@@ -191,8 +224,9 @@ class OpenCVCamera(CameraBase):
 
     def close(self) -> None:
         super().close()
-        self._reader.shutdown(wait=False, cancel_futures=True)
-        self._reader = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=f"cam-{self.name}")
+        if self._reader is not None:
+            self._reader.shutdown()
+            self._reader = None
 
     # settings -----------------------------------------------------------------------------------
     def _initial_settings(self) -> CameraSettings:
@@ -310,6 +344,8 @@ class OpenCVCamera(CameraBase):
                     pos_ms = cap.get(cv2.CAP_PROP_POS_MSEC)  # V4L2 buffer timestamp, CLOCK_MONOTONIC
                     device_ns = int(pos_ms * 1e6) if pos_ms and pos_ms > 0 else None
                 return ok, image, host_ns, device_ns
+            if self._reader is None:
+                self._reader = DaemonWorker(f"cam-{self.name}")
             future = self._reader.submit(read_once)
         try:
             result = future.result(timeout=max(deadline.remaining(), 0.0))
