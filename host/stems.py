@@ -99,6 +99,8 @@ def axis_from_normals(normals: np.ndarray, weights: np.ndarray | None = None) ->
 # ------------------------------------------------------------------------------------- circle fits
 def fit_circle_kasa(xy: np.ndarray) -> tuple[float, float, float]:
     """Algebraic (Kasa) circle: least squares of x^2 + y^2 + D x + E y + F = 0."""
+    if len(xy) < 3:
+        raise ReconstructionError(f"circle fit: {len(xy)} points, need 3")
     x, y = xy[:, 0], xy[:, 1]
     design = np.column_stack([x, y, np.ones_like(x)])
     (d, e, f), *_ = np.linalg.lstsq(design, -(x**2 + y**2), rcond=None)
@@ -108,6 +110,8 @@ def fit_circle_kasa(xy: np.ndarray) -> tuple[float, float, float]:
 
 def fit_circle_taubin(xy: np.ndarray) -> tuple[float, float, float]:
     """Taubin's algebraic circle fit (SVD form): nearly unbiased on short arcs, unlike Kasa's."""
+    if len(xy) < 3:
+        raise ReconstructionError(f"circle fit: {len(xy)} points, need 3")
     centroid = xy.mean(axis=0)
     x, y = (xy - centroid).T
     z = x**2 + y**2
@@ -341,9 +345,11 @@ def measure_stem(points: np.ndarray, ground_normal: np.ndarray, ground_d: float,
         median_radius = float(np.median(list(slice_radius.values())))
         tolerance = max(0.15 * median_radius, 0.001)
         bad_slices = [i for i, r in slice_radius.items() if abs(r - median_radius) > tolerance]
-        if bad_slices:
-            kept = ~np.isin(slice_index, bad_slices)
+        kept = ~np.isin(slice_index, bad_slices)
+        if bad_slices and kept.sum() >= min_band_points:
             xy, z = xy[kept], z[kept]
+        else:
+            bad_slices = []
     (cx, cy, radius), residuals, weights = refine_circle_lm(xy, fit_circle_taubin(xy))
     geometric_radius = radius
     # last, the error model of stereo: the camera is at the origin of the section plane
@@ -538,7 +544,7 @@ def measure_stems_in_cloud(points: np.ndarray, colors: np.ndarray, band_m: tuple
         label = f"stem{number}"
         try:
             fit = measure_stem(members, normal, d, band_m, label=label)
-        except ReconstructionError as exc:
+        except (ReconstructionError, np.linalg.LinAlgError) as exc:
             failures.append({"label": label, "points": int(len(members)), "reason": str(exc)})
             continue
         fits.append(fit)
@@ -574,14 +580,24 @@ def save_stem_products(scan: StemScan, out_dir: Path, stem_prefix: str, extra: d
 
 
 # ------------------------------------------------------------------------------------ recorded runs
+def _save_class_overlay(path: Path, left_bgr: np.ndarray, rules: StemColourRules) -> Path:
+    """The left image with the colour classes tinted: bark red, leaves green, soil blue."""
+    classes = colour_classes(cv2.cvtColor(left_bgr, cv2.COLOR_BGR2RGB), rules)
+    overlay = left_bgr.copy()
+    for name, bgr in (("soil", (255, 0, 0)), ("leaf", (0, 255, 0)), ("bark", (0, 0, 255))):
+        overlay[classes[name]] = bgr
+    cv2.imwrite(str(path), cv2.addWeighted(left_bgr, 0.5, overlay, 0.5, 0))
+    return path
+
+
 def process_stems_run(run_dir: Path, calibration: dict | None = None, *,
                       band_m: tuple[float, float] = DEFAULT_BAND_M,
                       match_depth_range_m: tuple[float, float] | None = None,
                       rules: StemColourRules = StemColourRules()) -> dict:
     """Stem diameters of every left/right pair of a recorded run: stereo (checked, unfilled disparity:
     filled pixels are guesses and have no place in a diameter), then ``measure_stems_in_cloud``.
-    Writes ``products/stems.csv`` (one row per stem and pair), ``stems_<trigger>_<stem>_section.png``
-    and ``stems.json``."""
+    Writes ``products/stems.csv`` (one row per stem and pair), ``stems_<trigger>_<stem>_section.png``,
+    ``stems_<trigger>_classes.png`` (the colour classes on the left image) and ``stems.json``."""
     from tqdm import tqdm
 
     from host.runs import load_run
@@ -609,6 +625,7 @@ def process_stems_run(run_dir: Path, calibration: dict | None = None, *,
             failures.append({"trigger_id": trigger, "reason": str(exc)})
             log.warning("no stems measured", trigger_id=trigger, reason=str(exc))
             continue
+        _save_class_overlay(products / f"stems_{trigger}_classes.png", stereo.rectified_left, rules)
         rows += save_stem_products(scan, products, f"stems_{trigger}",
                                    {"trigger_id": trigger, "step": left_meta.get("step"),
                                     "left": left_meta.get("file")})

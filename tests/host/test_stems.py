@@ -155,6 +155,7 @@ def test_process_stems_run_writes_csv_and_sections(tmp_path, stems_pair):
     with open(run / "products" / "stems.csv") as handle:
         rows = list(csv.DictReader(handle))
     assert summary["stems"] == len(rows) == 5
+    assert cv2.imread(str(run / "products" / "stems_3_classes.png")) is not None
     for row in rows:
         assert (run / "products" / row["picture"]).exists()
         assert float(row["arc_coverage_deg"]) > 90
