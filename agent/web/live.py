@@ -35,7 +35,7 @@ FRAME_KEYS = ("frame_id", "run_id", "plan", "step", "steps", "camera", "stream",
               "capture_ns", "publish_ns", "exposure_us", "gain", "white_balance_k", "settings", "pose",
               "width", "height")
 IDLE_PREVIEW_MAX_FPS = 5.0
-THUMBNAILS = 8
+THUMBNAILS = 16  # kept; the page shows the newest 8 (a little slack for pages loading them)
 
 
 class Broadcast:
@@ -151,11 +151,13 @@ class LiveHub:
         meta = dict(self.last_meta.get(camera, {}))
         self.add_picture(camera, sample.payload.to_bytes(), meta)
 
-    def add_picture(self, camera: str, jpeg: bytes, meta: dict[str, Any]) -> Picture:
+    def add_picture(self, camera: str, jpeg: bytes, meta: dict[str, Any], thumbnail: bool = True) -> Picture:
+        """A new preview picture; ``thumbnail``: keep it among the last frames (captures, not idle previews)."""
         pic = Picture(id=next(self._ids), camera=camera, jpeg=jpeg, received_ns=time.time_ns(), meta=meta)
         with self._lock:
             self.latest[camera] = pic
-            self.thumbnails.append(pic)
+            if thumbnail:
+                self.thumbnails.append(pic)
         self.pictures.publish(pic)
         return pic
 
@@ -218,5 +220,5 @@ class LiveHub:
                 "white_balance_k": s.get("white_balance_k"), "settings": s,
                 "width": int(frame.image.shape[1]), "height": int(frame.image.shape[0]), "source": "preview"}
         self.last_meta[name] = meta
-        self.add_picture(name, jpeg, meta)
+        self.add_picture(name, jpeg, meta, thumbnail=False)
         self.messages.publish(("frame", meta))

@@ -371,7 +371,7 @@ def build_app(web: WebServer) -> FastAPI:
         with web.hub._lock:
             thumbs = [{"id": p.id, "camera": p.camera, "received_ns": p.received_ns,
                        "url": f"/api/thumbnails/{p.id}.jpg", "meta": p.meta} for p in web.hub.thumbnails]
-        return {"last": dict(web.hub.last_meta), "thumbnails": thumbs[::-1]}
+        return {"last": dict(web.hub.last_meta), "thumbnails": thumbs[::-1][:8]}
 
     @app.get("/api/thumbnails/{thumb_id}.jpg", tags=["status"], dependencies=auth,
              response_class=Response, responses={200: {"content": {"image/jpeg": {}}}})

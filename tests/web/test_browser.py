@@ -79,6 +79,11 @@ def test_phone_page_end_to_end(web, idle, phone):
     page.click("#apply")
     page.wait_for_selector("#frame-meta[data-exposure='10000']")
 
+    # a test capture from the trigger button lands among the last frames
+    page.click("#trigger")
+    page.wait_for_selector("#toast.show:text('captured')")
+    page.wait_for_selector("#thumbs img")
+
     # a sweep on the simulated rig, watched to 100 %
     page.select_option("#plan", "sweep")
     page.fill("#param-views", "12")
@@ -93,7 +98,8 @@ def test_phone_page_end_to_end(web, idle, phone):
     run_id = page.locator("#run-line").get_attribute("data-run-id")
     assert idle.runs[run_id]["state"] == "completed"
     ARTIFACTS.mkdir(exist_ok=True)
-    page.evaluate("window.scrollTo(0, 0)")
+    page.wait_for_function("[...document.querySelectorAll('#thumbs img')].every(i => i.complete && i.naturalWidth)")
+    page.evaluate("window.scrollTo(0, 0); document.getElementById('toast').className = ''")
     page.screenshot(path=str(ARTIFACTS / "phone.png"), full_page=True)  # the artifact: a finished sweep
     page.screenshot(path=str(ARTIFACTS / "phone-viewport.png"))
     assert (ARTIFACTS / "phone.png").stat().st_size > 10_000

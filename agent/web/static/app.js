@@ -203,6 +203,7 @@
   }
 
   function showFrame(meta) {
+    if (meta.source === "run") { scheduleThumbs(); }  // idle previews are not kept as thumbnails
     if (meta.camera !== ui.camera) { return; }
     var parts = [meta.source === "run" ? "run frame " + (meta.step + 1) + "/" + meta.steps : "preview frame"];
     if (meta.exposure_us !== null && meta.exposure_us !== undefined) { parts.push(meta.exposure_us + " µs"); }
@@ -216,7 +217,6 @@
     box.dataset.gain = String(meta.gain);
     box.dataset.source = meta.source || "";
     box.dataset.sequence = String(meta.sequence);
-    scheduleThumbs();
   }
 
   function scheduleThumbs() {
@@ -231,7 +231,7 @@
     var box = $("thumbs");
     box.textContent = "";
     data.thumbnails.forEach(function (t) {
-      box.appendChild(el("img", {src: t.url, alt: t.camera + " frame", title: t.camera, loading: "lazy"}));
+      box.appendChild(el("img", {src: t.url, alt: t.camera + " frame", title: t.camera}));
     });
   }
 
@@ -255,7 +255,7 @@
   });
 
   $("trigger").addEventListener("click", function () {
-    act("POST", "/api/trigger", ui.camera ? {cameras: [ui.camera]} : {}, "captured");
+    act("POST", "/api/trigger", ui.camera ? {cameras: [ui.camera]} : {}, "captured").then(scheduleThumbs);
   });
 
   // -- plans and runs --------------------------------------------------------------------------
