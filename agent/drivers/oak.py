@@ -28,7 +28,14 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from agent.drivers.base import CameraSettings, Deadline, Frame, FrameSet, Trigger
 from agent.drivers.camera_common import CameraBase, settings_differ
-from agent.errors import DeviceDisconnected, DeviceError, DeviceRejected, DeviceTimeout, DeviceUnavailable, ProtocolError
+from agent.errors import (
+    DeviceDisconnected,
+    DeviceError,
+    DeviceRejected,
+    DeviceTimeout,
+    DeviceUnavailable,
+    ProtocolError,
+)
 
 log = structlog.get_logger("phenorig.oak")
 

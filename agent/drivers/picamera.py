@@ -26,7 +26,14 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from agent.drivers.base import CameraSettings, Deadline, Frame, FrameSet, Trigger
 from agent.drivers.camera_common import CameraBase, monotonic_to_wall_ns, settings_differ
-from agent.errors import DeviceDisconnected, DeviceError, DeviceRejected, DeviceTimeout, DeviceUnavailable, ProtocolError
+from agent.errors import (
+    DeviceDisconnected,
+    DeviceError,
+    DeviceRejected,
+    DeviceTimeout,
+    DeviceUnavailable,
+    ProtocolError,
+)
 
 log = structlog.get_logger("phenorig.picamera")
 

@@ -9,7 +9,13 @@ import pytest
 
 from agent.drivers.base import CameraSettings, Trigger
 from agent.drivers.registry import DeviceContext, driver_class
-from agent.drivers.sim.camera import SimCamera, SimRGBDCamera, SimRGBDOptions, SimStereoCamera, SimStereoOptions
+from agent.drivers.sim.camera import (
+    SimCamera,
+    SimRGBDCamera,
+    SimRGBDOptions,
+    SimStereoCamera,
+    SimStereoOptions,
+)
 from agent.drivers.sim.turntable import SimTurntable
 from agent.errors import DeviceRejected, DeviceTimeout
 

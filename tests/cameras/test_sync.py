@@ -89,7 +89,7 @@ def test_timestamp_pairer_drops_frames_without_partner():
     a_times = [0, 33, 66, 100]
     b_times = [2, 35, 101]  # b lost its frame near 66
     out = []
-    for ta, tb in zip(a_times, b_times + [None]):
+    for ta, tb in zip(a_times, b_times + [None], strict=True):
         for cam, t in (("a", ta), ("b", tb)):
             if t is not None:
                 got = pairer.add(fs(cam, t))
