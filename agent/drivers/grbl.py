@@ -27,7 +27,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 import structlog
 from pydantic import BaseModel, ConfigDict, Field
@@ -160,7 +160,7 @@ class GrblStatus:
         if self.mpos is not None:
             return self.mpos
         if self.wpos is not None and wco is not None:
-            return tuple(w + o for w, o in zip(self.wpos, wco))
+            return tuple(w + o for w, o in zip(self.wpos, wco, strict=False))
         return None
 
 
@@ -297,10 +297,10 @@ class GrblGantry(SafeStateMixin):
         return tuple(-t for t in self.options.max_travel_mm)  # type: ignore[return-value]
 
     def _to_machine(self, stage: Vec3) -> Vec3:
-        return tuple(s + o for s, o in zip(stage, self._origin))  # type: ignore[return-value]
+        return tuple(s + o for s, o in zip(stage, self._origin, strict=False))  # type: ignore[return-value]
 
     def _to_stage(self, machine: tuple[float, ...]) -> Vec3:
-        return tuple(round(m - o, 4) for m, o in zip(machine, self._origin))  # type: ignore[return-value]
+        return tuple(round(m - o, 4) for m, o in zip(machine, self._origin, strict=False))  # type: ignore[return-value]
 
     def _limits(self) -> list[tuple[float, float]]:
         if self.options.soft_limits_mm is not None:
@@ -644,7 +644,7 @@ class GrblGantry(SafeStateMixin):
 
     def estimate_move_s(self, start: Vec3, target: Vec3, feed_mm_min: float) -> float:
         """Trapezoidal move time from distance, feed, each axis' max rate ($110-) and accel ($120-)."""
-        delta = [b - a for a, b in zip(start, target)]
+        delta = [b - a for a, b in zip(start, target, strict=False)]
         length = math.sqrt(sum(d * d for d in delta))
         if length == 0:
             return 0.0
@@ -665,7 +665,7 @@ class GrblGantry(SafeStateMixin):
             if self.options.homing_enabled and not self.homed:
                 raise MotionFault(self.name, "gantry is not homed (power-up, reset or alarm); home it first")
             current = self._to_stage(self._mpos(self.query_status()))
-            target: Vec3 = tuple(c if v is None else float(v) for v, c in zip((x, y, z), current))  # type: ignore
+            target: Vec3 = tuple(c if v is None else float(v) for v, c in zip((x, y, z), current, strict=False))  # type: ignore
             for i, (lo, hi) in enumerate(self._limits()):
                 if not lo - 1e-9 <= target[i] <= hi + 1e-9:
                     raise LimitError(self.name, f"{AXES[i]}={target[i]:.3f} mm is outside the soft limits "
@@ -680,7 +680,7 @@ class GrblGantry(SafeStateMixin):
             machine = self._to_machine(target)
             self.confirmed = None
             self._target = target
-            words = " ".join(f"{a}{m:.3f}" for a, m in zip(AXES, machine))
+            words = " ".join(f"{a}{m:.3f}" for a, m in zip(AXES, machine, strict=False))
             try:
                 self._await(self.send_line(f"G53 G1 {words} F{feed:.1f}"), self.options.reply_timeout_s)
                 drained = self.send_line("G4 P0")  # its ok comes only when the planner is empty
@@ -720,7 +720,7 @@ class GrblGantry(SafeStateMixin):
         if status.state != "Idle":
             raise MotionFault(self.name, f"expected Idle after the move, GRBL reports {status.state}")
         pos = self._to_stage(self._mpos(status))
-        err = max(abs(p - t) for p, t in zip(pos, target))
+        err = max(abs(p - t) for p, t in zip(pos, target, strict=False))
         if err > self.options.position_tolerance_mm:
             raise MotionFault(self.name, f"arrived at {pos} mm, {err:.3f} mm from the target {target}")
         self.confirmed = pos
@@ -752,12 +752,12 @@ class GrblGantry(SafeStateMixin):
         with self._op_lock:
             self._ready()
             current = self._to_stage(self._mpos(self.query_status()))
-            target = [c + d for c, d in zip(current, (dx, dy, dz))]
+            target = [c + d for c, d in zip(current, (dx, dy, dz), strict=False)]
             for i, (lo, hi) in enumerate(self._limits()):
                 if not lo - 1e-9 <= target[i] <= hi + 1e-9:
                     raise LimitError(self.name, f"jog to {AXES[i]}={target[i]:.3f} mm is outside the soft "
                                                 f"limits [{lo:g}, {hi:g}] mm; nothing was sent")
-            words = " ".join(f"{a}{d:.3f}" for a, d in zip(AXES, (dx, dy, dz)) if d)
+            words = " ".join(f"{a}{d:.3f}" for a, d in zip(AXES, (dx, dy, dz), strict=False) if d)
             self.confirmed = None
             self.command(f"$J=G91 G21 {words} F{feed_mm_min or self.options.feed_mm_min:.1f}")
 

@@ -16,7 +16,14 @@ from typing import Any
 from pydantic import Field
 
 from agent.drivers.mcu_protocol import Frame, McuDevice, McuDeviceOptions, McuError, floats
-from agent.errors import DeviceDisconnected, DeviceError, DeviceRejected, DeviceTimeout, LimitError, MotionFault
+from agent.errors import (
+    DeviceDisconnected,
+    DeviceError,
+    DeviceRejected,
+    DeviceTimeout,
+    LimitError,
+    MotionFault,
+)
 
 AXES = "xyz"
 ALARMS = {1: "limit switch hit", 2: "stall detected (position lost)", 3: "stepper driver fault"}
@@ -61,7 +68,7 @@ class McuGantry(McuDevice):
     def after_open(self) -> None:
         self.board_config = self.request("CONFIG")
         travel = floats(self.board_config["travel"])
-        if any(abs(a - b) > 1e-3 for a, b in zip(travel, self.options.travel_mm)):
+        if any(abs(a - b) > 1e-3 for a, b in zip(travel, self.options.travel_mm, strict=False)):
             raise DeviceRejected(self.name, f"board travel {travel} mm does not match the config "
                                             f"{self.options.travel_mm} mm")
         st = self.status()
@@ -131,7 +138,7 @@ class McuGantry(McuDevice):
                 raise MotionFault(self.name, "gantry is not homed (power-up, reboot or alarm); home it first")
             self.status()
             current = self.last_pos
-            target: Vec3 = tuple(c if v is None else float(v) for v, c in zip((x, y, z), current))  # type: ignore
+            target: Vec3 = tuple(c if v is None else float(v) for v, c in zip((x, y, z), current, strict=False))  # type: ignore
             for i, (lo, hi) in enumerate(self._limits()):
                 if not lo - 1e-9 <= target[i] <= hi + 1e-9:
                     raise LimitError(self.name, f"{AXES[i]}={target[i]:.3f} mm is outside the soft limits "
@@ -199,7 +206,7 @@ class McuGantry(McuDevice):
         if st.get("state") != "idle":
             raise MotionFault(self.name, f"expected idle after the move, board reports {st.get('state')}")
         pos = self.last_pos
-        err = max(abs(p - t) for p, t in zip(pos, target))
+        err = max(abs(p - t) for p, t in zip(pos, target, strict=False))
         if err > self.options.position_tolerance_mm:
             raise MotionFault(self.name, f"stopped at {pos} mm, {err:.3f} mm from the target {target}")
         self.confirmed = pos

@@ -17,7 +17,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from enum import Enum
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +34,7 @@ if FAKE_FIRMWARE_PACKAGE not in serial.protocol_handler_packages:
     serial.protocol_handler_packages.append(FAKE_FIRMWARE_PACKAGE)
 
 
-class ReconnectPolicy(str, Enum):
+class ReconnectPolicy(StrEnum):
     """When a driver may reopen a lost port by itself."""
 
     NEVER = "never"  # report the loss and stay faulted until someone calls open() again

@@ -8,7 +8,14 @@ from agent.drivers.base import Trigger
 from agent.drivers.fake_firmware import board
 from agent.drivers.mcu_protocol import McuError
 from agent.drivers.mcu_strobe import McuStrobe, McuStrobeOptions
-from agent.errors import DeviceDisconnected, DeviceError, DeviceRejected, DeviceTimeout, LimitError, ProtocolError
+from agent.errors import (
+    DeviceDisconnected,
+    DeviceError,
+    DeviceRejected,
+    DeviceTimeout,
+    LimitError,
+    ProtocolError,
+)
 from tests.drivers.conftest import Timer, eventually
 
 

@@ -62,7 +62,7 @@ class Segment:
                  t0: float, v0: float = 0.0):
         self.start = list(start)
         self.target = tuple(target)
-        delta = [b - a for a, b in zip(start, target)]
+        delta = [b - a for a, b in zip(start, target, strict=False)]
         self.length = math.sqrt(sum(d * d for d in delta))
         self.unit = [d / self.length for d in delta] if self.length > 0 else [0.0, 0.0, 0.0]
         self.t0 = t0
@@ -100,7 +100,7 @@ class Segment:
 
     def position(self, t: float) -> list[float]:
         s, _ = self.state_at(t)
-        return [a + u * s for a, u in zip(self.start, self.unit)]
+        return [a + u * s for a, u in zip(self.start, self.unit, strict=False)]
 
     def done(self, t: float) -> bool:
         return t - self.t0 >= self.duration
@@ -240,7 +240,7 @@ class GrblBoard(Board):
         s, v = seg.state_at(t)
         pos = seg.position(t)
         stop_len = min(seg.length - s, v * v / (2 * seg.accel)) if seg.accel > 0 else 0.0
-        stop_target = tuple(p + u * stop_len for p, u in zip(pos, seg.unit))
+        stop_target = tuple(p + u * stop_len for p, u in zip(pos, seg.unit, strict=False))
         self.hold_segment = Segment(pos, stop_target, v, seg.accel, t, v0=v)
         self.segment = None
         self.hold = True
@@ -325,7 +325,7 @@ class GrblBoard(Board):
         if mask & 1:
             fields.append("MPos:" + ",".join(f"{p:.3f}" for p in pos))
         else:
-            fields.append("WPos:" + ",".join(f"{p - w:.3f}" for p, w in zip(pos, self.wco)))
+            fields.append("WPos:" + ",".join(f"{p - w:.3f}" for p, w in zip(pos, self.wco, strict=False)))
         if mask & 2:
             fields.append(f"Bf:{PLANNER_BLOCKS - len(self.planner)},{RX_BUFFER - 1 - len(self.rx)}")
         if self.block is not None and self.block.line_no is not None:
@@ -446,7 +446,7 @@ class GrblBoard(Board):
 
     def _segment_for(self, block: Block) -> Segment:
         start = self.current_position()
-        delta = [b - a for a, b in zip(start, block.target)]
+        delta = [b - a for a, b in zip(start, block.target, strict=False)]
         length = math.sqrt(sum(d * d for d in delta)) or 1.0
         feed = block.feed_mm_min * (self.ov[0] / 100.0 if not block.jog else 1.0)
         vmax = feed / 60.0

@@ -243,8 +243,8 @@ class GantryBoard(McuBoard):
         if verb == "MOVE":
             if not self.homed:
                 raise BoardError(5, "not_homed")
-            target = [float(args.get(a, p)) for a, p in zip("xyz", self.current())]
-            for t, limit in zip(target, self.travel):
+            target = [float(args.get(a, p)) for a, p in zip("xyz", self.current(), strict=False)]
+            for t, limit in zip(target, self.travel, strict=False):
                 if not -1e-6 <= t <= limit + 1e-6:
                     raise BoardError(6, "out_of_travel")
             self.feed = min(float(args.get("f", self.vmax)), self.vmax)
@@ -262,7 +262,7 @@ class GantryBoard(McuBoard):
         s, v = seg.state_at(t)
         here = seg.position(t)
         stop = min(seg.length - s, v * v / (2 * self.accel))
-        self.hold_segment = Segment(here, tuple(p + u * stop for p, u in zip(here, seg.unit)), v, self.accel, t, v0=v)
+        self.hold_segment = Segment(here, tuple(p + u * stop for p, u in zip(here, seg.unit, strict=False)), v, self.accel, t, v0=v)
         self.segment = None
 
     def tick(self) -> None:

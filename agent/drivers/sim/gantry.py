@@ -78,8 +78,8 @@ class SimGantry(SafeStateMixin):
                 feed_mm_min: float | None = None, timeout: float | None = None) -> Vec3:
         if not self.homed:
             raise MotionFault(self.name, "gantry is not homed; home it first")
-        target = tuple(p if v is None else float(v) for v, p in zip((x, y, z), self._pos))
-        for axis, value, limit in zip("xyz", target, self.options.travel_mm):
+        target = tuple(p if v is None else float(v) for v, p in zip((x, y, z), self._pos, strict=False))
+        for axis, value, limit in zip("xyz", target, self.options.travel_mm, strict=False):
             if not 0.0 <= value <= limit:
                 raise LimitError(self.name, f"{axis}={value:.3f} mm is outside 0..{limit:g} mm")
         speed = self.options.speed_mm_s if feed_mm_min is None else min(self.options.speed_mm_s, feed_mm_min / 60)
@@ -104,7 +104,7 @@ class SimGantry(SafeStateMixin):
             t0 = time.monotonic()
             while True:
                 frac = min(1.0, (time.monotonic() - t0) / duration) if duration > 0 else 1.0
-                self._pos = [a + (b - a) * frac for a, b in zip(start, target)]
+                self._pos = [a + (b - a) * frac for a, b in zip(start, target, strict=False)]
                 if frac >= 1.0:
                     break
                 if self._stop.wait(min(0.02, duration)):
