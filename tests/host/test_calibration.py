@@ -107,8 +107,10 @@ def test_cli_writes_json_and_picture(tmp_path, shared_data):
     assert cv2.imread(str(out.with_suffix(".png"))) is not None
 
 
-def _render_charuco_views(spec: BoardSpec, camera_matrix: np.ndarray, size=(800, 600), count=10, seed=0):
-    """The board's own generateImage, warped by the homography of known camera poses."""
+def _render_charuco_views(spec: BoardSpec, camera_matrix: np.ndarray, size=(800, 600), count=10, seed=0,
+                          camera_offset_m: float = 0.0):
+    """The board's own generateImage, warped by the homography of known camera poses; a camera
+    ``camera_offset_m`` to the right sees the same poses (x_cam = x_left - offset)."""
     pixels_per_m = 8000.0
     board_w, board_h = spec.columns * spec.square_m, spec.rows * spec.square_m
     texture = spec.charuco_board().generateImage((int(board_w * pixels_per_m), int(board_h * pixels_per_m)),
@@ -120,6 +122,7 @@ def _render_charuco_views(spec: BoardSpec, camera_matrix: np.ndarray, size=(800,
         angles = np.radians(rng.uniform(-30, 30, 3) * [1, 1, 0.5])
         rotation, _ = cv2.Rodrigues(angles)
         translation = np.array([rng.uniform(-0.04, 0.04), rng.uniform(-0.03, 0.03), rng.uniform(0.45, 0.6)])
+        translation[0] -= camera_offset_m
         # board pixel (u, v) -> board metres centred on the board -> camera -> image
         to_board = np.array([[1 / pixels_per_m, 0, -board_w / 2], [0, 1 / pixels_per_m, -board_h / 2], [0, 0, 1]])
         homography = camera_matrix @ np.column_stack([rotation[:, 0], rotation[:, 1], translation]) @ to_board
@@ -161,3 +164,18 @@ def test_rectified_q_gives_metric_corner_spacing(stereo_set, stereo_calibration)
         spacings.append(np.linalg.norm(np.diff(points, axis=1), axis=2).ravel())
     assert len(spacings) >= 3
     assert np.median(np.concatenate(spacings)) == pytest.approx(0.025, rel=0.01)
+
+
+def test_charuco_stereo_calibration_recovers_baseline():
+    """The same board poses seen by two synthetic cameras 60 mm apart (partial views allowed: pairs
+    use the corners both cameras found)."""
+    spec = BoardSpec("charuco", 7, 5, 0.04, 0.03, "DICT_5X5_100")
+    truth = np.array([[700.0, 0, 400.0], [0, 700.0, 300.0], [0, 0, 1]])
+    left_views = _render_charuco_views(spec, truth, count=10, seed=5)
+    right_views = _render_charuco_views(spec, truth, count=10, seed=5, camera_offset_m=0.06)
+    pairs = [(name, left, right) for (name, left), (_, right) in zip(left_views, right_views, strict=True)]
+    calibration = calibrate_stereo(pairs, spec, flags=cv2.CALIB_ZERO_TANGENT_DIST | cv2.CALIB_FIX_K3,
+                                   progress=False)
+    assert calibration["baseline_m"] == pytest.approx(0.06, rel=0.01)
+    assert calibration["rms_px"] < 0.3
+    np.testing.assert_allclose(calibration["R"], np.eye(3), atol=0.005)

@@ -171,3 +171,34 @@ def test_process_stereo_run_without_geometry_fails(tmp_path):
     (run / "manifest.json").write_text("{}")
     with pytest.raises(ReconstructionError, match="baseline"):
         process_stereo_run(run, None)
+
+
+def test_calibrated_pair_lands_on_the_chessboard_plane(shared_data):
+    """Real pairs through calibration, rectification, SGBM and Q: the cloud inside the board's outline
+    lies on the plane of the triangulated corners (views where SGBM is not fooled by the repeating
+    squares)."""
+    from host.calibration import BoardSpec, calibrate_stereo, detect_board
+    from host.cloud import fit_plane_ransac
+    from host.stereo import rectify_pair
+
+    folder = shared_data / "opencv_stereo_calib"
+    numbers = [f"{i:02d}" for i in [*range(1, 10), *range(11, 15)]]
+    spec = BoardSpec("chessboard", 9, 6, 0.025)
+    calibration = calibrate_stereo([(n, folder / f"left{n}.jpg", folder / f"right{n}.jpg") for n in numbers],
+                                   spec, progress=False)
+    q = np.array(calibration["Q"])
+    for number in ("02", "03", "05"):
+        left, right = cv2.imread(str(folder / f"left{number}.jpg")), cv2.imread(str(folder / f"right{number}.jpg"))
+        products = reconstruct_pair(left, right, calibration=calibration, match_depth_range_m=(0.2, 1.5),
+                                    depth_range_m=(0.1, 2.0), use_filled=False)
+        rect_left, rect_right = rectify_pair(left, right, calibration)
+        left_view, right_view = detect_board(rect_left, spec), detect_board(rect_right, spec)
+        disparity = left_view.image_points[:, 0] - right_view.image_points[:, 0]
+        homogeneous = np.column_stack([left_view.image_points, disparity, np.ones(len(disparity))]) @ q.T
+        normal, d, _ = fit_plane_ransac(homogeneous[:, :3] / homogeneous[:, 3:], 0.002, 100, 0)
+        outline = cv2.convexHull(left_view.image_points.astype(np.float32)).reshape(-1, 2)
+        board = np.zeros(rect_left.shape[:2], np.uint8)
+        cv2.fillConvexPoly(board, np.rint(outline).astype(np.int32), 1)
+        on_board = board[products.pixels[:, 0], products.pixels[:, 1]].astype(bool)
+        assert on_board.sum() > 0.4 * board.sum()
+        assert np.median(np.abs(products.points[on_board] @ normal + d)) < 0.002
