@@ -46,7 +46,8 @@ from agent.errors import (
 
 log = structlog.get_logger("phenorig.grbl")
 
-RX_BUFFER_BYTES = 128
+RX_BUFFER_BYTES = 128  # GRBL's serial receive buffer (character counting keeps below it)
+LINE_BUFFER_BYTES = 80  # GRBL's line buffer: longer lines are refused with error:11
 AXES = "XYZ"
 
 # GRBL 1.1 doc/csv/error_codes_en_US.csv (code -> description)
@@ -492,6 +493,12 @@ class GrblGantry(SafeStateMixin):
                 self._pending.clear()
                 self._cond.notify_all()
             return
+        if line.startswith(">") and (line.endswith(":ok") or ":error:" in line):
+            # a startup block ($N0/$N1) ran after a reset: ">G54G21:ok" or ">G54G21:error:N"
+            self.messages.append(line)
+            if ":error:" in line:
+                log.warning("GRBL startup block failed", device=self.name, line=line)
+            return
         m = PUSH_RE.match(line)
         if m or SETTING_RE.match(line) or STARTUP_RE.match(line):
             if m and m.group(1) == "MSG":
@@ -514,8 +521,9 @@ class GrblGantry(SafeStateMixin):
     def send_line(self, line: str, timeout: float | None = None) -> _Pending:
         """Queue a line under character counting; returns its pending reply (not waited for)."""
         data = (line + "\n").encode("ascii")
-        if len(data) > RX_BUFFER_BYTES - 1:
-            raise LimitError(self.name, f"line of {len(data)} bytes cannot fit GRBL's receive buffer")
+        if len(data) > LINE_BUFFER_BYTES:
+            raise LimitError(self.name, f"line of {len(data)} bytes exceeds GRBL's {LINE_BUFFER_BYTES}-byte "
+                                        f"line buffer (error:11); nothing was sent")
         deadline = time.monotonic() + (timeout if timeout is not None else self.options.reply_timeout_s)
         p = _Pending(line, len(data))
         with self._cond:

@@ -106,3 +106,29 @@ def test_check_reports_port_firmware_state_position(tmp_path, gantry_url, capsys
     info = json.loads(line[line.index("{"):])
     assert info["port"] == gantry_url and info["firmware"] == "Grbl 1.1h.20190825"
     assert info["state"] == "Alarm" and len(info["position_mm"]) == 3  # powered up, not homed yet
+
+
+def test_raster_on_the_mcu_gantry(tmp_path):
+    """The same rig with the PhenoRig MCU gantry in place of GRBL: the plan does not change."""
+    port = free_port()
+    url = f"mcusim://e2e{uuid.uuid4().hex[:8]}?board=gantry&time_scale=0.01"
+    data = emulated_rig(tmp_path, "unused", port)
+    data["devices"]["gantry"] = {"driver": "mcu.gantry", "port": url, "travel_mm": [500.0, 500.0, 200.0],
+                                 "time_scale": 0.01, "status_poll_s": 0.01, "reply_timeout_s": 0.5,
+                                 "timeout_margin_s": 2.0}
+    config = parse_config(data, source=str(RIG))
+    agent = Agent(config)
+    agent.start()
+    try:
+        agent.home("gantry")
+        run = agent.engine.start("raster3x3", config.plans["raster3x3"])
+        agent.engine.wait(60.0)
+        assert run.state.value == "completed", run.error
+        metas = sorted((m for m, _ in agent.spool.pending(run.run_id)), key=lambda m: m["step"])
+        targets = config.plans["raster3x3"].target_list()
+        assert [(m["pose"]["x_mm"], m["pose"]["y_mm"], m["pose"]["z_mm"]) for m in metas] == \
+            [pytest.approx(t, abs=0.01) for t in targets]
+        assert all(m["pose"]["confirmed"] for m in metas)
+        assert board(url).requests.count("MOVE") == len(targets)
+    finally:
+        agent.shutdown()
