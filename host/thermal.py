@@ -1029,7 +1029,11 @@ def process_thermal_run(run_dir: Path, *, calibration: Path | None = None, air_t
             air_source = "argument"
             if air is None:
                 for meta in (frames["thermal"], frames["left"]):
-                    air = _find_key({k: v for k, v in meta.items() if k != "ground_truth"}, "air_temp_c")
+                    recorded = {k: v for k, v in meta.items() if k != "ground_truth"}
+                    for key in ("air_temp_c", "air_temperature_c"):  # a sensor reading in the metadata
+                        air = _find_key(recorded, key)
+                        if air is not None:
+                            break
                     if air is not None:
                         air_source = "frame metadata"
                         break
@@ -1079,6 +1083,77 @@ def process_thermal_run(run_dir: Path, *, calibration: Path | None = None, air_t
         plot_cwsi_timeline([Path(run_dir)], out_dir / "cwsi_timeline.png")
     log.info("thermal run processed", run=str(run_dir), processed=summary["processed"], failed=summary["failed"])
     return summary
+
+
+# ------------------------------------------------------------------------------ FLIR region tables
+
+def flir_region_table(jpegs: list[Path], mask_bgr: np.ndarray, colours: dict[int, tuple[int, int, int]],
+                      params_by_image: dict[str, dict[str, float]] | None = None,
+                      overrides: dict[str, float | None] | None = None) -> list[dict[str, Any]]:
+    """Per-object statistics of FLIR radiometric JPEGs over a colour-coded mask (one row per image and
+    object, as IRimage's measurement tables): each image decoded with its own parameters, then
+    ``params_by_image[stem]`` (a session's object parameters), then ``overrides``."""
+    from agent.drivers.flir import read_flir_jpeg
+
+    rows = []
+    for path in jpegs:
+        path = Path(path)
+        image = read_flir_jpeg(path)
+        params = {**((params_by_image or {}).get(path.stem) or {}),
+                  **{k: v for k, v in (overrides or {}).items() if v is not None}}
+        stats = mask_region_stats(image.temperature(**params), mask_bgr, colours)
+        for number, st in stats.items():
+            rows.append({"Image": path.stem, "Object": number, "Obj_area": st["area"],
+                         "Obj_mean_temp": round(st["mean"], 3), "Obj_min_temp": round(st["min"], 3),
+                         "Obj_max_temp": round(st["max"], 3), "Obj_st_dev_temp": round(st["std"], 3)})
+    return rows
+
+
+def read_irimage_parameters(path: Path) -> dict[str, dict[str, float]]:
+    """IRimage's ``parameters.csv`` (Obj_emissivity, Obj_distance, Air_temp, Air_rel_hum, App_refl_temp)."""
+    with open(path, newline="") as handle:
+        return {row["Image"]: {"emissivity": float(row["Obj_emissivity"]),
+                               "object_distance_m": float(row["Obj_distance"]),
+                               "atmospheric_temp_c": float(row["Air_temp"]),
+                               "relative_humidity": float(row["Air_rel_hum"]),
+                               "reflected_temp_c": float(row["App_refl_temp"])} for row in csv.DictReader(handle)}
+
+
+def _cmd_regions(args: argparse.Namespace) -> int:
+    from host.pictures import _pyplot
+
+    mask = cv2.imread(str(args.mask), cv2.IMREAD_COLOR)
+    if mask is None:
+        raise ReconstructionError(f"cannot read mask {args.mask}")
+    colours = {}
+    for spec in args.object or ["1:255,0,0"]:
+        number, _, bgr = spec.partition(":")
+        colours[int(number)] = tuple(int(v) for v in bgr.split(","))
+    params = read_irimage_parameters(Path(args.params)) if args.params else None
+    overrides = {k: getattr(args, k) for k in ("emissivity", "object_distance_m", "reflected_temp_c",
+                                               "atmospheric_temp_c", "relative_humidity")}
+    rows = flir_region_table([Path(p) for p in args.jpegs], mask, colours, params, overrides)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for number in colours:
+        mine = [r for r in rows if r["Object"] == number]
+        ax.errorbar(range(len(mine)), [r["Obj_mean_temp"] for r in mine], yerr=[r["Obj_st_dev_temp"] for r in mine],
+                    marker="o", capsize=3, label=f"object {number}")
+    images = [r["Image"] for r in rows if r["Object"] == next(iter(colours))]
+    ax.set_xticks(range(len(images)), images, rotation=45, ha="right")
+    ax.set_ylabel("mean temperature (degC)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out.with_suffix(".png"), dpi=90)
+    plt.close(fig)
+    print(json.dumps({"rows": len(rows), "csv": str(out), "picture": str(out.with_suffix(".png"))}))
+    return 0
 
 
 # ---------------------------------------------------------------------------------------------- CLI
@@ -1157,6 +1232,18 @@ def main_thermal(argv: list[str]) -> int:
     p.add_argument("--air-temp", dest="atmospheric_temp_c", type=float)
     p.add_argument("--humidity", dest="relative_humidity", type=float, help="0-1 or percent")
     p.set_defaults(func=_cmd_flir)
+    p = sub.add_parser("regions", help="per-object temperatures of FLIR JPEGs over a colour-coded mask")
+    p.add_argument("jpegs", nargs="+")
+    p.add_argument("--mask", required=True, help="colour-coded mask image (e.g. IRimage's leaves.tif)")
+    p.add_argument("--object", action="append", help="NUMBER:B,G,R of an object's mask colour (repeatable)")
+    p.add_argument("--params", default=None, help="IRimage parameters.csv with per-image object parameters")
+    p.add_argument("--out", required=True, help="CSV to write (a PNG is written beside it)")
+    p.add_argument("--emissivity", type=float)
+    p.add_argument("--distance", dest="object_distance_m", type=float)
+    p.add_argument("--reflected", dest="reflected_temp_c", type=float)
+    p.add_argument("--air-temp", dest="atmospheric_temp_c", type=float)
+    p.add_argument("--humidity", dest="relative_humidity", type=float, help="0-1 or percent")
+    p.set_defaults(func=_cmd_regions)
     p = sub.add_parser("run", help="fuse every capture of a recorded gantry run (CWSI cloud, CSV, PNG)")
     p.add_argument("run_dir")
     p.add_argument("--calibration", default=None, help="stereo calibration JSON with a 'thermal' section")

@@ -154,3 +154,27 @@ def test_synthetic_file_round_trip_and_overrides(byte_order):
         image.temperature(emisivity=0.9)
     with pytest.raises(ValueError, match="emissivity"):
         raw_to_temperature(raw, params.overridden(emissivity=0.0))
+
+
+def test_regions_cli_reproduces_measurements_leaves_csv(flir_dir, tmp_path):
+    from host.thermal import main_thermal
+
+    leaf_dir = _leaf_dir(flir_dir)
+    out = tmp_path / "leaves.csv"
+    code = main_thermal(["regions", *[str(leaf_dir / f"{n}.jpg") for n in LEAVES], "--mask",
+                         str(leaf_dir / "mask" / "leaves.tif"), "--object", "1:255,0,0", "--object", "2:0,0,255",
+                         "--params", str(leaf_dir / "results" / "parameters.csv"), "--out", str(out)])
+    assert code == 0 and out.with_suffix(".png").exists()
+    with open(leaf_dir / "results" / "measurements_leaves.csv", newline="") as handle:
+        expected = {(r["Image"], r["Object"]): r for r in csv.DictReader(handle)}
+    with open(out, newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    assert len(rows) == 2 * len(LEAVES)
+    worst = 0.0
+    for row in rows:
+        ref = expected[(row["Image"], row["Object"])]
+        for column in ("Obj_mean_temp", "Obj_min_temp", "Obj_max_temp", "Obj_st_dev_temp"):
+            worst = max(worst, abs(float(row[column]) - float(ref[column])))
+        assert row["Obj_area"] == ref["Obj_area"]
+    print(f"\nper-leaf table vs results/measurements_leaves.csv: worst difference {worst:.4f} degC")
+    assert worst <= 0.01
