@@ -148,8 +148,21 @@ class LiveHub:
 
     def _on_preview(self, sample: Any) -> None:
         camera = str(sample.key_expr).rsplit("/", 1)[-1]
-        meta = dict(self.last_meta.get(camera, {}))
-        self.add_picture(camera, sample.payload.to_bytes(), meta)
+        # a run's preview follows its frame's metadata on the bus; anything else (a test capture) has none
+        meta = self.last_meta.get(camera) or {}
+        recent = meta.get("source") == "run" and time.time_ns() - (meta.get("capture_ns") or 0) < 2e9
+        self.add_picture(camera, sample.payload.to_bytes(), dict(meta) if recent else {"camera": camera})
+
+    def snapshot(self) -> dict[str, Any]:
+        """Last frame metadata per camera and the newest thumbnails (for ``/api/frames``)."""
+        with self._lock:
+            thumbs = [{"id": p.id, "camera": p.camera, "received_ns": p.received_ns,
+                       "url": f"/api/thumbnails/{p.id}.jpg", "meta": p.meta} for p in reversed(self.thumbnails)]
+        return {"last": dict(self.last_meta), "thumbnails": thumbs[:8]}
+
+    def thumbnail(self, picture_id: int) -> Picture | None:
+        with self._lock:
+            return next((p for p in self.thumbnails if p.id == picture_id), None)
 
     def add_picture(self, camera: str, jpeg: bytes, meta: dict[str, Any], thumbnail: bool = True) -> Picture:
         """A new preview picture; ``thumbnail``: keep it among the last frames (captures, not idle previews)."""

@@ -368,18 +368,14 @@ def build_app(web: WebServer) -> FastAPI:
     @app.get("/api/frames", tags=["status"], dependencies=auth,
              summary="Metadata of the last frame of each camera and the thumbnail list")
     def frames() -> dict[str, Any]:
-        with web.hub._lock:
-            thumbs = [{"id": p.id, "camera": p.camera, "received_ns": p.received_ns,
-                       "url": f"/api/thumbnails/{p.id}.jpg", "meta": p.meta} for p in web.hub.thumbnails]
-        return {"last": dict(web.hub.last_meta), "thumbnails": thumbs[::-1][:8]}
+        return web.hub.snapshot()
 
     @app.get("/api/thumbnails/{thumb_id}.jpg", tags=["status"], dependencies=auth,
              response_class=Response, responses={200: {"content": {"image/jpeg": {}}}})
     def thumbnail(thumb_id: Annotated[int, Path(ge=1, le=2**62)]) -> Response:
-        with web.hub._lock:
-            for p in web.hub.thumbnails:
-                if p.id == thumb_id:
-                    return Response(p.jpeg, media_type="image/jpeg")
+        pic = web.hub.thumbnail(thumb_id)
+        if pic is not None:
+            return Response(pic.jpeg, media_type="image/jpeg")
         raise StarletteHTTPException(404, f"thumbnail {thumb_id} is no longer kept")
 
     # -- runs ---------------------------------------------------------------------------------

@@ -126,4 +126,9 @@ def test_phone_page_end_to_end(web, idle, phone):
     page.wait_for_selector("#pos-gantry:text('x 0.0 y 0.0 z 0.0 mm')")
 
     page.screenshot(path=str(ARTIFACTS / "phone-aborted.png"))
+
+    # the API reference renders from the schema, offline
+    page.click("text=API reference")
+    page.wait_for_selector("h2:text('PUT /api/cameras/{camera}/settings')")
+    assert "exposure_us: number (minimum 1, maximum 1000000)" in page.inner_text("main")
     assert not errors, errors
