@@ -260,6 +260,12 @@ class TimestampPairer:
         if fs.camera not in self.buffers:
             raise DeviceError(self.spec.name, f"camera {fs.camera} is not in trigger group {self.spec.name}")
         buf = self.buffers[fs.camera]
+        epoch = fs.extra.get("connection_epoch")
+        if epoch is not None:  # the camera reconnected: its frames of the old connection pair with nothing
+            old = [f for f in buf if f.extra.get("connection_epoch", epoch) != epoch]
+            for f in old:
+                buf.remove(f)
+            self.stats.unmatched_dropped[fs.camera] += len(old)
         buf.append(fs)
         buf.sort(key=capture_ns_of)
         if len(buf) > self.max_buffer:

@@ -128,3 +128,17 @@ def test_fire_group_strobes_once_and_every_camera_shares_the_trigger():
     assert set(out.framesets) == {"l", "r"}
     assert all(f.trigger_id == "run:0" for f in out.framesets.values())
     assert len(strobe.pulses) == 1 and strobe.pulses[0][1] == pytest.approx(320.0)
+
+
+def test_timestamp_pairer_forgets_frames_of_a_previous_connection():
+    pairer = TimestampPairer(TriggerGroupSpec(name="g", cameras=["a", "b"], tolerance_ms=5))
+    old = fs("a", 100.0)
+    old.extra["connection_epoch"] = 1
+    assert pairer.add(old) is None
+    new = fs("a", 400.0)
+    new.extra["connection_epoch"] = 2  # camera a vanished and was reopened
+    assert pairer.add(new) is None
+    got = pairer.add(fs("b", 101.0))  # would have matched the old frame
+    assert got is None and pairer.stats.unmatched_dropped["a"] == 1
+    got = pairer.add(fs("b", 401.0))
+    assert got.framesets["a"] is new
