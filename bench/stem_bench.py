@@ -7,6 +7,7 @@ Synthetic: front-half cylinders 0.38 m from a 1000 px / 38 mm stereo camera, 0.2
 9-35 mm. Simulated: the ray-cast stems scene (agent.drivers.sim.scene, 5 stems per seed) rendered as a
 rectified pair, then the full chain: SGBM stereo (host.stereo), colour rules, ground plane, clusters,
 per-stem fit. "time/stem" is measure_stem (filtering + fitting) on this machine, which is shared.
+"field 2048" repeats the simulated chain at the field rig's 2048x1536 (f = 1600 px, same viewpoint).
 Both the final diameters and the geometric-distance ones (before the ray-error refinement) are shown.
 Goals: MAE <= 1.0 mm, <= 0.5 s per stem.
 """
@@ -65,11 +66,11 @@ def synthetic(count: int, seed: int) -> bool:
     return ok
 
 
-def simulated(scenes: int) -> bool:
+def simulated(scenes: int, name: str = "simulated", size=None, focal_px=None) -> bool:
     truth, final, geometric, seconds = [], [], [], []
     missing, stereo_time = 0, []
     for seed in range(scenes):
-        pair = render_stems_pair(seed)
+        pair = render_stems_pair(seed, size=size, focal_px=focal_px)
         intrinsics = pair["intrinsics"]
         start = time.perf_counter()
         stereo = reconstruct_pair(pair["left"], pair["right"], focal_px=intrinsics["fx"],
@@ -87,9 +88,10 @@ def simulated(scenes: int) -> bool:
             final.append(fit.diameter_m)
             geometric.append(fit.diameter_geometric_m)
             seconds.append(fit.seconds)
-    ok = _summary("simulated", truth, final, geometric, seconds)
+    ok = _summary(name, truth, final, geometric, seconds)
+    width, height = pair["intrinsics"]["width"], pair["intrinsics"]["height"]
     print(f"  {scenes} scenes, {len(truth)} stems measured, {missing} truth stems not found;"
-          f" stereo {np.mean(stereo_time):.2f} s per 1280x720 pair")
+          f" f = {pair['intrinsics']['fx']:.0f} px, stereo {np.mean(stereo_time):.2f} s per {width}x{height} pair")
     return ok and missing == 0
 
 
@@ -97,11 +99,15 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--synthetic", type=int, default=40, help="synthetic stems")
     parser.add_argument("--scenes", type=int, default=6, help="simulated scenes (5 stems each)")
+    parser.add_argument("--field-scenes", type=int, default=2,
+                        help="simulated scenes at the field rig's 2048x1536 (f = 1600 px)")
     parser.add_argument("--seed", type=int, default=1)
     args = parser.parse_args()
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
     ok = synthetic(args.synthetic, args.seed)
     ok &= simulated(args.scenes)
+    if args.field_scenes:
+        ok &= simulated(args.field_scenes, "field 2048", size=(2048, 1536), focal_px=1600.0)
     print(f"goals (MAE <= 1.0 mm, <= 0.5 s per stem, every stem found): {'met' if ok else 'MISSED'}")
     return 0 if ok else 1
 

@@ -272,7 +272,7 @@ def _apparent_radius(points: np.ndarray) -> float:
 
 def measure_stem(points: np.ndarray, ground_normal: np.ndarray, ground_d: float,
                  band_m: tuple[float, float] = DEFAULT_BAND_M, k: int = 40, label: str = "stem",
-                 min_band_points: int = 30) -> StemFit:
+                 min_band_points: int = 30, max_points: int = 30_000) -> StemFit:
     """Diameter of one stem from its points (metres) and the ground plane n.x + d = 0 (n up)."""
     started = time.perf_counter()
     points = np.asarray(points, dtype=np.float64)
@@ -286,6 +286,10 @@ def measure_stem(points: np.ndarray, ground_normal: np.ndarray, ground_d: float,
     near = points[(height >= band_m[0] - margin) & (height <= band_m[1] + margin)]
     if len(near) < min_band_points:
         raise ReconstructionError(f"{label}: {len(near)} points near the {band_m} m band")
+    if len(near) > max_points:
+        # a 2048 px camera puts 50k+ points on a thick stem; the fit gains nothing past a few tens of
+        # thousands, the time per stem does
+        near = near[np.random.default_rng(0).choice(len(near), max_points, replace=False)]
     # isolated noise and the far tails of the depth error first: voxel thinning would otherwise give
     # a lone outlier the weight of a voxel full of surface points
     near = near[statistical_outlier_removal(near, k=8, std_ratio=2.0)]
@@ -662,13 +666,18 @@ def main_stems(argv: list[str]) -> int:
 
 
 # ------------------------------------------------------------------------ simulated-rig validation
-def render_stems_pair(seed: int = 0, baseline_m: float = 0.038, noise_seeds: tuple[int, int] = (1, 2)) -> dict:
-    """A rectified left/right pair (BGR) of the simulated stems scene from its default camera, the
-    right camera ``baseline_m`` to the right; with the intrinsics, pose and ground truth."""
-    from agent.drivers.sim.scene import default_camera_for, make_scene
+def render_stems_pair(seed: int = 0, baseline_m: float = 0.038, noise_seeds: tuple[int, int] = (1, 2),
+                      size: tuple[int, int] | None = None, focal_px: float | None = None) -> dict:
+    """A rectified left/right pair (BGR) of the simulated stems scene from its default viewpoint (its
+    default 1280x720 camera unless ``size``/``focal_px`` are given), the right camera ``baseline_m`` to
+    the right; with the intrinsics, pose and ground truth."""
+    from agent.drivers.sim.scene import PinholeCamera, default_camera_for, make_scene
 
     scene = make_scene("stems", seed)
     camera, world_to_cam = default_camera_for("stems")
+    if size is not None or focal_px is not None:
+        width, height = size or (camera.width, camera.height)
+        camera = PinholeCamera.from_fov(width, height, focal_px or camera.fx)
     right_to_cam = np.array(world_to_cam, dtype=float).copy()
     right_to_cam[0, 3] -= baseline_m  # x_right = x_left - B: same orientation, shifted along +x
     left = scene.render(camera, world_to_cam, outputs=("color",), noise_seed=noise_seeds[0]).color
