@@ -13,6 +13,7 @@ and too large in concavities and on surfaces no camera sees edge-on.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -23,7 +24,7 @@ from tqdm import tqdm
 
 from agent.errors import ReconstructionError
 
-__all__ = ["HullGrid", "HullMesh", "hull_field", "visual_hull", "marching_tetrahedra", "mesh_volume",
+__all__ = ["HullGrid", "HullMesh", "hull_field", "visual_hull", "refine_top_by_photoconsistency", "marching_tetrahedra", "mesh_volume",
            "mesh_area", "vertex_normals", "colour_vertices", "hull_bounds_from_points"]
 
 log = structlog.get_logger()
@@ -82,20 +83,23 @@ def _sample(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 def hull_field(points: np.ndarray, masks: Mapping[str, np.ndarray], cam_from_world: Mapping[str, np.ndarray],
-               camera_matrix: np.ndarray, chunk: int = 1 << 20) -> np.ndarray:
+               camera_matrix: np.ndarray, chunk: int = 1 << 18, tolerated_misses: int = 0) -> np.ndarray:
     """Visual-hull field at ``points`` (N, 3): the smallest metric signed distance to the silhouette
-    over all views (> 0 inside every silhouette)."""
+    over all views (> 0 inside every silhouette). With ``tolerated_misses`` = k the (k+1)-th smallest is
+    used instead, so no k views alone can carve a point away (a flat leaf seen edge-on vanishes from
+    that view's silhouette)."""
     points = np.asarray(points, dtype=np.float64)
     field = np.full(len(points), np.inf, dtype=np.float32)
     distances = {name: _signed_distance_px(mask) for name, mask in masks.items() if name in cam_from_world}
-    if len(distances) < 3:
-        raise ReconstructionError(f"dense/hull: need masks of >= 3 registered views, got {len(distances)}")
+    if len(distances) < 3 + tolerated_misses:
+        raise ReconstructionError(f"dense/hull: need masks of >= {3 + tolerated_misses} registered views, "
+                                  f"got {len(distances)}")
     fx, fy, cx, cy = camera_matrix[0, 0], camera_matrix[1, 1], camera_matrix[0, 2], camera_matrix[1, 2]
     focal = 0.5 * (fx + fy)
     for start in range(0, len(points), chunk):
         block = points[start:start + chunk]
-        out = field[start:start + chunk]
-        for name, signed in distances.items():
+        per_view = np.empty((len(distances), len(block)), np.float32)
+        for row, (name, signed) in enumerate(distances.items()):
             pose = cam_from_world[name]
             cam = block @ pose[:3, :3].T + pose[:3, 3]
             depth = cam[:, 2]
@@ -105,7 +109,11 @@ def hull_field(points: np.ndarray, masks: Mapping[str, np.ndarray], cam_from_wor
             v = fy * cam[:, 1] / safe + cy
             metric = _sample(signed, u, v) * (safe / focal)
             metric[~ahead] = OUTSIDE_FRAME_PX
-            np.minimum(out, metric, out=out)
+            per_view[row] = metric
+        if tolerated_misses == 0:
+            field[start:start + chunk] = per_view.min(axis=0)
+        else:
+            field[start:start + chunk] = np.partition(per_view, tolerated_misses, axis=0)[tolerated_misses]
     return field
 
 
@@ -122,24 +130,39 @@ def hull_bounds_from_points(points: np.ndarray, margin: float = 0.25, percentile
 
 def visual_hull(masks: Mapping[str, np.ndarray], cam_from_world: Mapping[str, np.ndarray],
                 camera_matrix: np.ndarray, bounds: tuple[np.ndarray, np.ndarray], voxel_size: float,
-                images: Mapping[str, np.ndarray] | None = None, max_grow: int = 3) -> HullMesh:
+                images: Mapping[str, np.ndarray] | None = None, floor_plane: tuple[np.ndarray, float] | None = None,
+                max_grow: int = 3, inflate: float = 0.0, tolerated_misses: int = 0) -> HullMesh:
     """Mesh of the visual hull inside ``bounds`` at ``voxel_size`` (metres).
 
     A coarse pass first tightens the box to the hull (growing it when the hull touches a face, up to
-    ``max_grow`` times), then the fine pass samples the field and extracts the surface. With ``images``
-    the vertices are coloured from the view that sees them most frontally.
+    ``max_grow`` times); the fine pass samples the field only in a band around the coarse surface (the
+    sign elsewhere is known) and extracts the surface. ``floor_plane`` (unit normal n, d) keeps only
+    ``n.x + d >= 0`` (the object stands on the turntable: nothing is below its top). With ``images`` the
+    vertices are coloured from the view that sees them most frontally. ``inflate`` (metres) extracts
+    the surface that far outside the hull: thin parts (leaves seen edge-on are a pixel thick) then
+    survive the grid sampling; extents grow by ``inflate`` on every side. ``tolerated_misses``: see
+    :func:`hull_field`.
     """
     low, high = (np.asarray(b, dtype=np.float64) for b in bounds)
+
+    def field_at(nodes: np.ndarray) -> np.ndarray:
+        values = hull_field(nodes, masks, cam_from_world, camera_matrix, tolerated_misses=tolerated_misses)
+        if floor_plane is not None:
+            normal, offset = floor_plane
+            np.minimum(values, (nodes @ np.asarray(normal, dtype=np.float64) + offset).astype(np.float32), out=values)
+        return values
+
     coarse = max(voxel_size * 4, float(np.max(high - low)) / 48)
-    for attempt in range(max_grow + 1):
+    touching = [True]
+    for _ in range(max_grow + 1):
         grid = _grid(low, high, coarse)
-        grid.field = hull_field(grid.node_positions(), masks, cam_from_world, camera_matrix).reshape(grid.field.shape)
+        grid.field = field_at(grid.node_positions()).reshape(grid.field.shape)
         inside = grid.field > -coarse
         if not inside.any():
             raise ReconstructionError("dense/hull: the silhouettes do not intersect (cameras or masks wrong)")
         touching = [inside[0].any(), inside[-1].any(), inside[:, 0].any(), inside[:, -1].any(),
                     inside[:, :, 0].any(), inside[:, :, -1].any()]
-        if not any(touching) or attempt == max_grow:
+        if not any(touching):
             break
         size = high - low
         for axis in range(3):
@@ -147,8 +170,6 @@ def visual_hull(masks: Mapping[str, np.ndarray], cam_from_world: Mapping[str, np
                 low[axis] -= 0.5 * size[axis]
             if touching[2 * axis + 1]:
                 high[axis] += 0.5 * size[axis]
-    else:  # pragma: no cover - loop always breaks
-        pass
     if any(touching):
         raise ReconstructionError("dense/hull: the hull reaches the edge of the working volume (an object "
                                   "not seen by enough views, or masks that include background?)")
@@ -157,11 +178,19 @@ def visual_hull(masks: Mapping[str, np.ndarray], cam_from_world: Mapping[str, np
     high_tight = grid.origin + (occupied.max(axis=0) + 1) * coarse
     fine = _grid(low_tight, high_tight, voxel_size)
     nodes = fine.node_positions()
-    values = np.empty(len(nodes), dtype=np.float32)
-    chunk = 1 << 19
-    for start in tqdm(range(0, len(nodes), chunk), desc="visual hull", unit="block", leave=False):
-        values[start:start + chunk] = hull_field(nodes[start:start + chunk], masks, cam_from_world, camera_matrix)
+    # coarse field interpolated to the fine nodes; only nodes near its zero level need the real field
+    from scipy.ndimage import map_coordinates
+
+    coords = ((nodes - grid.origin) / coarse).T
+    values = map_coordinates(grid.field, coords, order=1, mode="nearest").astype(np.float32)
+    band = np.flatnonzero(np.abs(values) < 2.5 * coarse)
+    chunk = 1 << 18
+    for start in tqdm(range(0, len(band), chunk), desc="visual hull", unit="block", leave=False):
+        pick = band[start:start + chunk]
+        values[pick] = field_at(nodes[pick])
     fine.field = values.reshape(fine.field.shape)
+    if inflate > 0:
+        fine.field += np.float32(inflate)
     # close the surface: the outermost layer of nodes is outside by construction
     fine.field[[0, -1]] = -voxel_size
     fine.field[:, [0, -1]] = -voxel_size
@@ -173,7 +202,7 @@ def visual_hull(masks: Mapping[str, np.ndarray], cam_from_world: Mapping[str, np
     if images:
         colors = colour_vertices(vertices, vertex_normals(vertices, faces), images, cam_from_world, camera_matrix)
     mesh = HullMesh(vertices, faces, colors, fine)
-    log.info("visual hull", nodes=len(nodes), vertices=len(vertices), faces=len(faces),
+    log.info("visual hull", nodes=len(nodes), band_nodes=len(band), vertices=len(vertices), faces=len(faces),
              volume_cm3=round(mesh.volume * 1e6, 3), voxel_mm=voxel_size * 1e3)
     return mesh
 
@@ -314,3 +343,152 @@ def colour_vertices(vertices: np.ndarray, normals: np.ndarray, images: Mapping[s
         colors[valid] = image[vi[valid], ui[valid]]
         best_score[valid] = score[valid]
     return colors
+
+
+def _top_surface(field: np.ndarray, origin: np.ndarray, spacing: float) -> np.ndarray:
+    """Height of the highest zero crossing of each (x, y) column of the field (NaN: empty column)."""
+    inside = field > 0
+    nz = field.shape[2]
+    has = inside.any(axis=2)
+    top = nz - 1 - np.argmax(inside[:, :, ::-1], axis=2)  # highest inside node per column
+    top = np.minimum(top, nz - 2)
+    rows, cols = np.indices(top.shape)
+    below, above = field[rows, cols, top], field[rows, cols, top + 1]
+    fraction = np.where(below - above > 0, below / np.maximum(below - above, 1e-12), 0.0)
+    height = origin[2] + spacing * (top + np.clip(fraction, 0.0, 1.0))
+    return np.where(has, height, np.nan)
+
+
+def _zncc(a: np.ndarray, b: np.ndarray, window: int) -> np.ndarray:
+    box = (window, window)
+    mean_a, mean_b = cv2.boxFilter(a, -1, box), cv2.boxFilter(b, -1, box)
+    var_a = cv2.boxFilter(a * a, -1, box) - mean_a**2
+    var_b = cv2.boxFilter(b * b, -1, box) - mean_b**2
+    cov = cv2.boxFilter(a * b, -1, box) - mean_a * mean_b
+    return cov / np.sqrt(np.maximum(var_a * var_b, 1e-6))
+
+
+def refine_top_by_photoconsistency(
+    hull: HullMesh, masks: Mapping[str, np.ndarray], images: Mapping[str, np.ndarray],
+    cam_from_world: Mapping[str, np.ndarray], camera_matrix: np.ndarray, *,
+    floor_plane: tuple[np.ndarray, float] | None = None, max_depth: float = 0.008, depth_step: float = 0.0001,
+    oversample: int = 2, window: int = 7, max_slope_deg: float = 60.0, min_score: float = 0.4,
+    min_pairs: int = 4, pair_offsets: tuple[int, ...] = (1, 2),
+) -> HullMesh:
+    """Carve the top of a visual hull down to the photo-consistent surface.
+
+    Cameras on one ring above the object never see its top edge-on, so the hull overshoots there (a
+    roof of cone intersections). The top is a height field over the table: for every column of the
+    hull grid, heights from the hull top down to ``max_depth`` below it are tested by the windowed
+    ZNCC of the views (neighbours on the ring) that face that spot; where a height wins clearly, the
+    column is cut there. Views must be given in ring order (as SfM names them).
+    """
+    grid = hull.grid
+    field = grid.field.copy()
+    top = _top_surface(field, grid.origin, grid.spacing)
+    valid_columns = np.isfinite(top)
+    if valid_columns.sum() < 10:
+        return hull
+    filled = np.where(valid_columns, top, np.nanmin(top))
+    # fine ortho grid over the columns
+    nx, ny = top.shape
+    fine_shape = ((nx - 1) * oversample + 1, (ny - 1) * oversample + 1)
+    step = grid.spacing / oversample
+    fine_top = cv2.resize(filled.astype(np.float32), (fine_shape[1], fine_shape[0]), interpolation=cv2.INTER_LINEAR)
+    fine_valid = cv2.resize(valid_columns.astype(np.uint8), (fine_shape[1], fine_shape[0]),
+                            interpolation=cv2.INTER_NEAREST).astype(bool)
+    xs = grid.origin[0] + step * np.arange(fine_shape[0])
+    ys = grid.origin[1] + step * np.arange(fine_shape[1])
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    slope_x, slope_y = np.gradient(fine_top.astype(np.float64), step)
+    normals = np.stack([-slope_x, -slope_y, np.ones_like(slope_x)], axis=-1)
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    steep = normals[..., 2] < math.cos(math.radians(max_slope_deg))
+    active = fine_valid & ~steep
+    if active.sum() < 10:
+        return hull
+    names = [n for n in cam_from_world if n in images]
+    grey = {n: cv2.cvtColor(images[n], cv2.COLOR_RGB2GRAY).astype(np.float32) for n in names}
+    fx, fy, cx, cy = camera_matrix[0, 0], camera_matrix[1, 1], camera_matrix[0, 2], camera_matrix[1, 2]
+    points_xy = np.stack([gx[active], gy[active]], axis=1)
+    top_active = fine_top[active].astype(np.float64)
+    normals_active = normals[active]
+    # which views face each spot (the top is convex-ish: a normal test stands in for visibility)
+    facing = {}
+    for name in names:
+        pose = cam_from_world[name]
+        centre = -pose[:3, :3].T @ pose[:3, 3]
+        ray = centre - np.column_stack([points_xy, top_active])
+        ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+        facing[name] = np.einsum("ij,ij->i", ray, normals_active) > 0.3
+    depths = np.arange(0.0, max_depth + 1e-12, depth_step)
+    scores = np.full((len(depths), len(top_active)), -1.0, np.float32)
+    pairs = [(names[i], names[(i + k) % len(names)]) for k in pair_offsets for i in range(len(names))
+             if len(names) > 2 * k]
+    shape = fine_shape
+    image_of = np.zeros(shape, np.float32)
+    for level, depth in enumerate(tqdm(depths, desc="top refinement", unit="level", leave=False)):
+        z = top_active - depth
+        points = np.column_stack([points_xy, z])
+        ortho = {}
+        for name in names:
+            pose = cam_from_world[name]
+            cam = points @ pose[:3, :3].T + pose[:3, 3]
+            u = fx * cam[:, 0] / cam[:, 2] + cx
+            v = fy * cam[:, 1] / cam[:, 2] + cy
+            image_of[:] = 0.0
+            image_of[active] = _sample_image(grey[name], u, v)
+            ortho[name] = image_of.copy()
+        total = np.zeros(len(top_active), np.float32)
+        count = np.zeros(len(top_active), np.float32)
+        for a, b in pairs:
+            both = facing[a] & facing[b]
+            if not both.any():
+                continue
+            similarity = _zncc(ortho[a], ortho[b], window)[active]
+            total[both] += similarity[both]
+            count[both] += 1
+        scores[level] = np.where(count >= min_pairs, total / np.maximum(count, 1), -1.0)
+    best = np.argmax(scores, axis=0)
+    best_score = scores[best, np.arange(len(best))]
+    # parabola through the neighbours of the best level for a sub-step depth
+    left = scores[np.maximum(best - 1, 0), np.arange(len(best))]
+    right = scores[np.minimum(best + 1, len(depths) - 1), np.arange(len(best))]
+    curvature = left - 2 * best_score + right
+    offset = np.where((best > 0) & (best < len(depths) - 1) & (curvature < 0),
+                      0.5 * (left - right) / np.where(curvature < 0, curvature, -1.0), 0.0)
+    cut = (best + np.clip(offset, -0.5, 0.5)) * depth_step
+    confident = best_score >= min_score
+    cut_map = np.full(shape, np.nan, np.float32)
+    cut_map[active] = np.where(confident, cut, np.nan)
+    # robust smoothing: median of the confident cuts around each column
+    cut_filled = np.where(np.isfinite(cut_map), cut_map, 0).astype(np.float32)
+    weight = np.isfinite(cut_map).astype(np.float32)
+    smooth = cv2.boxFilter(cut_filled, -1, (5, 5), normalize=False) / np.maximum(
+        cv2.boxFilter(weight, -1, (5, 5), normalize=False), 1e-6)
+    smooth = cv2.medianBlur(np.where(weight > 0, smooth, 0).astype(np.float32), 5)
+    column_cut = smooth[::oversample, ::oversample][:nx, :ny]
+    column_ok = (cv2.boxFilter(weight, -1, (5, 5))[::oversample, ::oversample][:nx, :ny] > 0.5) & valid_columns
+    new_top = top - np.where(column_ok, column_cut, 0.0)
+    z_nodes = grid.origin[2] + grid.spacing * np.arange(field.shape[2])
+    cap = np.where(column_ok, new_top, np.inf)[:, :, None] - z_nodes[None, None, :]
+    np.minimum(field, cap.astype(np.float32), out=field)
+    vertices, faces = marching_tetrahedra(field, grid.origin, grid.spacing)
+    refined = HullMesh(vertices, faces, None, HullGrid(grid.origin, grid.spacing, field))
+    log.info("top refinement", columns_cut=int(column_ok.sum()), mean_cut_mm=round(
+        float(np.nanmean(np.where(column_ok, column_cut, np.nan))) * 1e3, 3),
+        confident_fraction=round(float(confident.mean()), 3), volume_before_cm3=round(hull.volume * 1e6, 3),
+        volume_after_cm3=round(refined.volume * 1e6, 3))
+    return refined
+
+
+def _sample_image(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    count = len(u)
+    width = 4096
+    rows = -(-count // width)
+    map_u = np.full(rows * width, -10.0, np.float32)
+    map_v = np.full(rows * width, -10.0, np.float32)
+    map_u[:count], map_v[:count] = u, v
+    values = cv2.remap(image, map_u.reshape(rows, width), map_v.reshape(rows, width), cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_REPLICATE)
+    return values.reshape(-1)[:count]

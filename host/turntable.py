@@ -1,0 +1,390 @@
+"""The turntable pipeline: a recorded multi-view run in, metric clouds, a mesh and traits out.
+
+``process_turntable_run(run_dir)`` reads ``frames.jsonl`` (colour frames with intrinsics, the camera's
+pose at table angle 0 and the commanded table angle), then:
+
+1. masks: the light box is removed (object + turntable feed SfM, the object alone feeds the hull);
+2. SfM (host.sfm) with the intrinsics fixed and the model similarity-aligned to the camera centres the
+   commanded angles predict, which makes it metric and puts it in the turntable frame (z up, table top
+   at z = 0);
+3. levelling check: a RANSAC plane through the sparse turntable points must be z = 0;
+4. dense: the visual hull of the object masks (host.dense), clipped at the table plane, refined on top
+   by photo-consistency; coloured dense cloud and, for tubers, a watertight mesh;
+5. traits (host.traits) with CSV, JSON and pictures, plus errors against the simulator's ground truth
+   when the frames carry it.
+
+Problems that make the result untrustworthy raise ``ReconstructionError`` naming the stage; weaker
+ones are listed under ``quality`` in the returned summary (and in ``traits.json``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import structlog
+
+from agent.errors import ReconstructionError
+from host.cloud import fit_plane_ransac, write_ply
+from host.dense import hull_bounds_from_points, refine_top_by_photoconsistency, visual_hull
+from host.masks import MaskConfig, object_mask, save_mask_overlay
+from host.runs import load_run, write_json_atomic
+from host.sfm import Intrinsics, SfmOptions, run_sfm, save_sfm_products, turntable_cam_from_table
+from host.traits import clean_cloud, plant_traits, plot_three_sides, tuber_traits, write_traits
+
+__all__ = ["TurntableOptions", "TurntableView", "load_turntable_views", "process_turntable_run",
+           "process_turntable_views", "write_simulated_run", "largest_angle_gap"]
+
+log = structlog.get_logger()
+
+# what the SfM sees (object and turntable, not the static light box) and what the hull is built from
+SCENE_MASK = MaskConfig(rules=("not_background",), background_delta_e=12.0, keep_fraction=0.0,
+                        fill_holes=True)
+TUBER_OBJECT = MaskConfig(rules=("yellow",), min_b_star=15.0)
+# leaves seen edge-on are a pixel or two wide: no opening, or they vanish from the silhouettes
+PLANT_OBJECT = MaskConfig(rules=("green",), open_radius=0, close_radius=1, keep_fraction=0.0,
+                          min_area_fraction=0.0001, fill_holes=False)
+POT_OBJECT = MaskConfig(rules=("yellow",), min_b_star=15.0)
+
+
+@dataclass
+class TurntableOptions:
+    kind: str | None = None  # "tuber" or "plant"; None: from the ground truth, else from colours
+    tuber_voxel_m: float = 0.001
+    plant_voxel_m: float = 0.002
+    refine_top: bool = True
+    plant_tolerated_misses: int = 2  # flat leaves vanish from views that see them edge-on
+    max_angle_gap_deg: float = 60.0  # a bigger hole in the ring leaves the hull loose: flagged
+    max_level_tilt_deg: float = 2.0
+    max_level_offset_m: float = 0.003
+    sfm: SfmOptions = field(default_factory=SfmOptions)
+    tuber_mask: MaskConfig = TUBER_OBJECT
+    plant_mask: MaskConfig = PLANT_OBJECT
+    pot_mask: MaskConfig = POT_OBJECT
+    scene_mask: MaskConfig = SCENE_MASK
+
+
+@dataclass
+class TurntableView:
+    name: str  # image path relative to the run folder (what COLMAP calls the image)
+    angle_deg: float
+    image: np.ndarray  # RGB uint8
+    intrinsics: Intrinsics
+    cam_from_world_at_zero: np.ndarray | None
+    ground_truth: dict | None
+
+
+def load_turntable_views(run_dir: Path) -> list[TurntableView]:
+    """The colour frames of a run, in table-angle order."""
+    run = load_run(run_dir)
+    frames = [f for f in run.frames_of("color") if "turntable_deg" in (f.get("pose") or {})]
+    if not frames:
+        raise ReconstructionError(f"turntable/input: {run_dir} has no colour frames with a turntable angle")
+    cameras = {f["camera"] for f in frames}
+    if len(cameras) > 1:
+        # one camera per reconstruction: take the one with most frames
+        best = max(cameras, key=lambda c: sum(f["camera"] == c for f in frames))
+        log.warning("several cameras in a turntable run; using one", cameras=sorted(cameras), used=best)
+        frames = [f for f in frames if f["camera"] == best]
+    views = []
+    for frame in frames:
+        intrinsics = frame.get("intrinsics")
+        if not intrinsics:
+            raise ReconstructionError(f"turntable/input: frame {frame['file']} has no intrinsics")
+        intr = Intrinsics.from_dict({"width": frame.get("width"), "height": frame.get("height"), **intrinsics})
+        pose = (frame.get("camera_pose") or {}).get("world_to_cam")
+        views.append(TurntableView(
+            name=frame["file"], angle_deg=float(frame["pose"]["turntable_deg"]) % 360.0, image=run.image(frame),
+            intrinsics=intr, cam_from_world_at_zero=None if pose is None else np.asarray(pose, dtype=np.float64),
+            ground_truth=frame.get("ground_truth")))
+    views.sort(key=lambda v: v.angle_deg)
+    return views
+
+
+def largest_angle_gap(angles_deg: list[float]) -> float:
+    angles = np.sort(np.mod(angles_deg, 360.0))
+    if len(angles) < 2:
+        return 360.0
+    gaps = np.diff(np.concatenate([angles, [angles[0] + 360.0]]))
+    return float(gaps.max())
+
+
+def _detect_kind(views: list[TurntableView], options: TurntableOptions) -> str:
+    if options.kind:
+        return options.kind
+    truth = views[0].ground_truth or {}
+    if truth.get("scene") in ("tuber", "potted_plant"):
+        return "tuber" if truth["scene"] == "tuber" else "plant"
+    hsv = cv2.cvtColor(views[0].image, cv2.COLOR_RGB2HSV)
+    green = ((hsv[..., 0] >= 35) & (hsv[..., 0] <= 100) & (hsv[..., 1] >= 40)).mean()
+    return "plant" if green > 0.002 else "tuber"
+
+
+def process_turntable_run(run_dir: Path, options: TurntableOptions | None = None) -> dict[str, Any]:
+    """Products of one recorded turntable run (written under ``<run>/products/``); returns a summary."""
+    run_dir = Path(run_dir)
+    views = load_turntable_views(run_dir)
+    return process_turntable_views(run_dir, views, run_dir / "products", options)
+
+
+def process_turntable_views(image_root: Path, views: list[TurntableView], products: Path,
+                            options: TurntableOptions | None = None) -> dict[str, Any]:
+    options = options or TurntableOptions()
+    products = Path(products)
+    products.mkdir(parents=True, exist_ok=True)
+    kind = _detect_kind(views, options)
+    quality: list[str] = []
+    times: dict[str, float] = {}
+    bound = log.bind(pipeline="turntable", kind=kind, views=len(views))
+
+    gap = largest_angle_gap([v.angle_deg for v in views])
+    if gap > options.max_angle_gap_deg:
+        quality.append(f"coverage: {gap:.0f} deg of the ring has no view (> {options.max_angle_gap_deg:.0f}); "
+                       f"the hull is loose there, volumes and widths are overestimated")
+    intrinsics = views[0].intrinsics
+    if any(v.intrinsics != intrinsics for v in views):
+        raise ReconstructionError("turntable/input: views have different intrinsics (one camera expected)")
+
+    start = time.perf_counter()
+    object_config = options.tuber_mask if kind == "tuber" else options.plant_mask
+    scene_masks, object_masks = {}, {}
+    for view in views:
+        try:
+            object_masks[view.name] = object_mask(view.image, object_config)
+            scene_masks[view.name] = object_mask(view.image, options.scene_mask) | object_masks[view.name]
+        except ReconstructionError as error:
+            raise ReconstructionError(f"turntable/masks: {view.name}: {error}") from None
+    save_mask_overlay(views[0].image, object_masks[views[0].name], products / "mask_first_view.png")
+    times["masks"] = time.perf_counter() - start
+
+    if all(v.cam_from_world_at_zero is not None for v in views):
+        prior_poses = {v.name: turntable_cam_from_table(v.cam_from_world_at_zero, v.angle_deg) for v in views}
+    else:
+        raise ReconstructionError("turntable/scale: frames carry no camera_pose, so neither metric scale nor "
+                                  "the turntable frame can be recovered from the table angles")
+    start = time.perf_counter()
+    sfm = run_sfm(image_root, [v.name for v in views], intrinsics, masks=scene_masks,
+                  prior_poses=prior_poses, options=_turntable_sfm_options(options.sfm, views))
+    times["sfm"] = time.perf_counter() - start
+    quality += [f"sfm/{q}" for q in sfm.quality]
+    save_sfm_products(sfm, products, "sparse")
+
+    start = time.perf_counter()
+    floor = _check_level(sfm.points, options, quality)
+    times["levelling"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    images = {v.name: v.image for v in views}
+    # ring order matters to the photo-consistency pairs
+    poses = {v.name: sfm.cam_from_world[v.name] for v in views if v.name in sfm.cam_from_world}
+    masks_used = {n: object_masks[n] for n in poses}
+    voxel = options.tuber_voxel_m if kind == "tuber" else options.plant_voxel_m
+    bounds = _object_bounds(sfm, masks_used, floor)
+    inflate = 0.0 if kind == "tuber" else voxel
+    misses = 0 if kind == "tuber" else options.plant_tolerated_misses
+    hull = visual_hull(masks_used, poses, intrinsics.matrix, bounds, voxel, floor_plane=floor, inflate=inflate,
+                       tolerated_misses=misses)
+    if options.refine_top and kind == "tuber":  # thin leaves are no height field
+        hull = refine_top_by_photoconsistency(hull, masks_used, images, poses, intrinsics.matrix,
+                                              floor_plane=floor)
+    hull.colors = _colours(hull, images, poses, intrinsics.matrix)
+    times["dense"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    summary: dict[str, Any] = {"kind": kind, "views": len(views), "largest_gap_deg": gap}
+    if kind == "tuber":
+        traits = tuber_traits(hull.vertices, hull.faces)
+        _write_mesh(products / "tuber_mesh.ply", hull.vertices, hull.faces, hull.colors)
+        cloud_points, cloud_colors = hull.vertices, hull.colors
+    else:
+        keep = clean_cloud(hull.vertices, None, k=12, std_ratio=3.0, min_cluster_fraction=0.02)
+        cloud_points, cloud_colors = hull.vertices[keep], hull.colors[keep]
+        traits = plant_traits(cloud_points, base_z=0.0, inflation=inflate)
+        traits["height_above_turntable_m"] = traits.pop("height_m")
+        rim = _pot_rim(views, sfm, intrinsics, options, floor, quality)
+        if rim is not None:
+            traits["pot_rim_z_m"] = rim["rim_z_m"]
+            traits["pot_top_diameter_m"] = rim["top_diameter_m"]
+            traits["height_above_rim_m"] = traits["height_above_turntable_m"] - rim["rim_z_m"]
+    write_ply(products / "dense.ply", cloud_points, cloud_colors)
+    plot_three_sides(cloud_points, cloud_colors, products / "dense.png",
+                     title=f"{kind}: visual hull, {len(cloud_points)} points")
+    times["traits"] = time.perf_counter() - start
+
+    summary["traits"] = traits
+    summary["sfm"] = sfm.summary()
+    summary["quality"] = quality
+    summary["trustworthy"] = not quality
+    summary["stage_seconds"] = {k: round(v, 3) for k, v in times.items()}
+    truth = views[0].ground_truth
+    if truth:
+        summary["truth_check"] = compare_with_truth(kind, traits, truth)
+    write_traits({"kind": kind, **traits, "quality": quality}, products)
+    write_json_atomic(products / "turntable_summary.json", summary)
+    summary["products"] = sorted(str(p.relative_to(products)) for p in products.iterdir())
+    bound.info("turntable products", quality=len(quality), **{k: v for k, v in traits.items()
+                                                              if isinstance(v, float)})
+    return summary
+
+
+def _turntable_sfm_options(base: SfmOptions, views: list[TurntableView]) -> SfmOptions:
+    """Ring matching (views up to ~45 deg apart) unless set otherwise: far-apart views of a turntable
+    share no surface, and their matches come from repeated texture on round objects."""
+    from dataclasses import replace
+
+    if base.matching != "auto":
+        return base
+    step = 360.0 / max(len(views), 1)
+    return replace(base, matching="ring", ring_neighbours=max(2, round(45.0 / step)))
+
+
+def _check_level(points: np.ndarray, options: TurntableOptions, quality: list[str]) -> tuple[np.ndarray, float]:
+    """The turntable plane from sparse points below the object; returns the floor plane used (z = 0,
+    the frame the pose priors define) after checking that the fitted plane agrees with it."""
+    floor = (np.array([0.0, 0.0, 1.0]), 0.0)
+    low = points[np.abs(points[:, 2]) < 0.01]
+    if len(low) < 30:  # a plain turntable gives few features: nothing to check against, not a fault
+        log.info("table plane not checked", sparse_points_near_table=len(low))
+        return floor
+    normal, offset, inliers = fit_plane_ransac(low, threshold=0.001, iterations=300, seed=0)
+    if normal[2] < 0:
+        normal, offset = -normal, -offset
+    tilt = math.degrees(math.acos(min(1.0, abs(float(normal[2])))))
+    height = -offset / normal[2]
+    log.info("table plane", tilt_deg=round(tilt, 3), z_mm=round(height * 1e3, 3), inliers=int(inliers.sum()))
+    if tilt > options.max_level_tilt_deg or abs(height) > options.max_level_offset_m:
+        raise ReconstructionError(
+            f"turntable/levelling: the table plane fitted to the model is tilted {tilt:.1f} deg and at "
+            f"z = {height * 1e3:.1f} mm, but the pose priors put it at z = 0 (wrong camera pose or angles?)")
+    return floor
+
+
+def _object_bounds(sfm, masks, floor) -> tuple[np.ndarray, np.ndarray]:
+    above = sfm.points[sfm.points[:, 2] > 0.002]
+    if len(above) >= 10:
+        low, high = hull_bounds_from_points(above, margin=0.3)
+        low[2] = max(low[2], -0.005)
+        return low, high
+    # no sparse points on the object: start from a box around the table centre
+    return np.array([-0.15, -0.15, -0.005]), np.array([0.15, 0.15, 0.3])
+
+
+def _colours(hull, images, poses, matrix):
+    from host.dense import colour_vertices, vertex_normals
+
+    return colour_vertices(hull.vertices, vertex_normals(hull.vertices, hull.faces), images, poses, matrix)
+
+
+def _write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None) -> Path:
+    import trimesh
+
+    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, vertex_colors=colors, process=False)
+    mesh.export(path)
+    return path
+
+
+def _pot_rim(views, sfm, intrinsics, options, floor, quality) -> dict | None:
+    """Rim height and diameter of the pot from its visual hull: the rim is where the hull's horizontal
+    cross-section is widest (above it the hull narrows into the cone no camera can carve)."""
+    masks = {}
+    for view in views:
+        if view.name not in sfm.cam_from_world:
+            continue
+        try:
+            masks[view.name] = object_mask(view.image, options.pot_mask)
+        except ReconstructionError:
+            continue
+    if len(masks) < 3:
+        quality.append("pot: not found in the images (no rim height, plant height is above the table only)")
+        return None
+    bounds = (np.array([-0.12, -0.12, -0.002]), np.array([0.12, 0.12, 0.2]))
+    hull = visual_hull(masks, sfm.cam_from_world, intrinsics.matrix, bounds, 0.002, floor_plane=floor)
+    grid = hull.grid
+    inside = grid.field > 0
+    z = grid.origin[2] + grid.spacing * np.arange(inside.shape[2])
+    xy = grid.node_positions().reshape(inside.shape + (3,))[:, :, 0, :2]
+    distance = np.linalg.norm(xy, axis=-1)
+    radius = np.array([distance[inside[:, :, k]].max() if inside[:, :, k].any() else 0.0 for k in range(len(z))])
+    widest = int(np.argmax(radius))
+    # sub-node position of the widest slice from the vertices near it
+    near = hull.vertices[np.abs(hull.vertices[:, 2] - z[widest]) < 2 * grid.spacing]
+    rim_z = float(z[widest])
+    if len(near):
+        top = near[np.linalg.norm(near[:, :2], axis=1) > 0.97 * radius[widest]]
+        if len(top):
+            rim_z = float(top[:, 2].max())
+    return {"rim_z_m": rim_z, "top_diameter_m": float(2 * radius[widest])}
+
+
+def compare_with_truth(kind: str, traits: dict, truth: dict) -> dict[str, float]:
+    """Measured minus true, for the traits the simulator states."""
+    out: dict[str, float] = {}
+    if kind == "tuber" and "tuber" in truth:
+        gt = truth["tuber"]
+        out["volume_rel_error"] = traits["volume_m3"] / gt["volume_m3"] - 1.0
+        out["area_rel_error"] = traits["surface_area_m2"] / gt["surface_area_m2"] - 1.0
+        for i, (measured, true) in enumerate(zip(traits["axis_lengths_m"], gt["axis_lengths_m"], strict=True)):
+            out[f"axis{i}_error_m"] = measured - true
+    if kind == "plant" and "plant" in truth:
+        gt = truth["plant"]
+        out["height_above_turntable_error_m"] = traits["height_above_turntable_m"] - gt["height_above_turntable_m"]
+        if "height_above_rim_m" in traits:
+            out["height_above_rim_error_m"] = traits["height_above_rim_m"] - gt["height_above_rim_m"]
+        out["width_error_m"] = traits["width_m"] - gt["width_m"]
+    return out
+
+
+def write_simulated_run(out_dir: Path, scene_name: str = "tuber", *, seed: int = 0, views: int = 24,
+                        step_deg: float | None = None, skip_deg: tuple[float, float] | None = None,
+                        image_scale: float = 1.0, blur_sigma_px: float = 0.0,
+                        intrinsics_factor: float = 1.0, rig: str = "sim-turntable",
+                        run_id: str | None = None) -> Path:
+    """Render a turntable run of a simulated scene into the recorded-run layout (for tests, benchmarks and
+    demos). ``skip_deg`` leaves out views in [a, b); ``blur_sigma_px`` blurs every frame;
+    ``intrinsics_factor`` scales the focal lengths written to the metadata (a wrong calibration)."""
+    from agent.drivers.sim.scene import PinholeCamera, default_camera_for, make_scene
+
+    scene = make_scene(scene_name, seed=seed)
+    camera, world_to_cam = default_camera_for(scene_name)
+    if image_scale != 1.0:
+        camera = PinholeCamera(round(camera.width * image_scale), round(camera.height * image_scale),
+                               camera.fx * image_scale, camera.fy * image_scale,
+                               (camera.cx + 0.5) * image_scale - 0.5, (camera.cy + 0.5) * image_scale - 0.5)
+    run_id = run_id or f"{scene_name}-{seed}-{views}v"
+    run_dir = Path(out_dir) / rig / run_id
+    (run_dir / "frames").mkdir(parents=True, exist_ok=True)
+    step_deg = 360.0 / views if step_deg is None else step_deg
+    lines = []
+    written = 0
+    for step in range(views):
+        angle = (step * step_deg) % 360.0
+        if skip_deg is not None and skip_deg[0] <= angle < skip_deg[1]:
+            continue
+        render = scene.render(camera, world_to_cam, turntable_deg=angle, outputs=("color",),
+                              noise_seed=seed * 1000 + step)
+        image = np.array(render.color)
+        if blur_sigma_px > 0:
+            image = cv2.GaussianBlur(image, (0, 0), blur_sigma_px)
+        name = f"frames/cam0_color_{step:04d}.png"
+        cv2.imwrite(str(run_dir / name), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+        intrinsics = camera.to_dict()
+        intrinsics["fx"] *= intrinsics_factor
+        intrinsics["fy"] *= intrinsics_factor
+        lines.append({
+            "rig": rig, "run_id": run_id, "camera": "cam0", "stream": "color", "step": step, "sequence": step,
+            "file": name, "width": camera.width, "height": camera.height, "dtype": "uint8", "encoding": "png",
+            "intrinsics": intrinsics, "camera_pose": {"world_to_cam": np.asarray(world_to_cam).tolist()},
+            "pose": {"turntable_deg": angle}, "ground_truth": scene.ground_truth(turntable_deg=angle),
+        })
+        written += 1
+    (run_dir / "frames.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines))
+    write_json_atomic(run_dir / "manifest.json", {
+        "rig": rig, "run_id": run_id, "plan": {"name": "turntable", "views": views, "step_deg": step_deg},
+        "status": "complete", "expected_frames": written, "received_frames": written})
+    return run_dir
