@@ -428,6 +428,13 @@ def register_capture(left_rect: np.ndarray, right_rect: np.ndarray, thermal: np.
     # each left pixel's surface projects (dense stereo depth): unlike a warp by one homography this has no
     # parallax between leaves at different heights, so the optimum is the true offset
     map_x, map_y, green, region_base = dense.map_x, dense.map_y, dense.green, dense.region
+    ys, xs = np.nonzero(region_base)
+    if len(ys):  # only the canopy's bounding box matters: crop once, every candidate offset is cheaper
+        pad = 8
+        y0, y1 = max(int(ys.min()) - pad, 0), int(ys.max()) + pad + 1
+        x0, x1 = max(int(xs.min()) - pad, 0), int(xs.max()) + pad + 1
+        map_x, map_y = map_x[y0:y1, x0:x1], map_y[y0:y1, x0:x1]
+        green, region_base = green[y0:y1, x0:x1], region_base[y0:y1, x0:x1]
     thermal_f = thermal.astype(np.float32)
 
     def score(dx: float, dy: float) -> float:

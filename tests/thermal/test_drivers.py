@@ -307,3 +307,16 @@ def test_false_colour_fixed_span():
     rgb = false_colour(temp, (10.0, 30.0))
     assert rgb.shape == (2, 2, 3) and rgb.dtype == np.uint8
     assert rgb[0, 0].sum() < rgb[1, 0].sum()  # inferno: cold is dark, hot is bright
+
+
+def test_folder_reads_the_irimage_text_matrices(tmp_path, shared_data):
+    """The gantry rig's kind of vendor output: one tab-separated degC matrix per capture."""
+    source = shared_data / "flir_thermal_leaves" / "example_use_case" / "measurements_leaves_fixed_param" / "text"
+    cam = _folder_cam(tmp_path, width=160, height=120)
+    cam.open()
+    copier = threading.Thread(target=lambda: (time.sleep(0.1), shutil.copy(source / "IR_8240.txt", tmp_path)))
+    copier.start()
+    fs = cam.grab(_trigger(1), timeout=3.0)
+    copier.join()
+    np.testing.assert_allclose(fs.frames["thermal"].image, np.loadtxt(source / "IR_8240.txt", delimiter="\t"),
+                               atol=1e-4)

@@ -234,3 +234,10 @@ def test_process_thermal_run_writes_csv_ply_and_pictures(tmp_path, capture):
     failed = json.loads((broken / "products" / "thermal" / "thermal_summary.json").read_text())
     assert "without its left/right colour pair" in failed["captures"][0]["error"]
     assert main_thermal(["timeline", str(run_dir), str(broken), "--out", str(tmp_path / "day.png")]) == 0
+
+
+def test_orb_features_register_as_well(capture, fused):
+    orb = process_capture(capture["left"], capture["right"], capture["thermal"], _geometry(capture),
+                          capture["ground_truth"]["canopy"]["air_temp_c"], ThermalConfig(detector="orb"))
+    assert np.hypot(*np.subtract(orb.registration.offset_px, fused.registration.offset_px)) <= 0.5
+    assert abs(orb.summary["canopy_cwsi"] - capture["ground_truth"]["canopy"]["canopy_cwsi"]) <= 0.02
