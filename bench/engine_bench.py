@@ -107,7 +107,7 @@ def run_engine(steps: int, sink, journal_dir: Path | None, image: np.ndarray, su
     enc = encode_per_step[5:] if clock is not None else [0.0] * len(ts)
     return {"overhead": [t.overhead_s for t in ts], "deliver": [t.deliver_s for t in ts],
             "journal": [t.journal_s for t in ts], "encode": enc,
-            "engine": [t.overhead_s - e for t, e in zip(ts, enc)]}
+            "engine": [t.overhead_s - e for t, e in zip(ts, enc, strict=True)]}
 
 
 def ms(values: list[float], q: float = 0.5) -> float:

@@ -2,12 +2,13 @@
 deleted only after the host acknowledges it. Bounded: ``put`` raises ``SpoolFull`` rather than drop,
 and the engine suspends the run until acknowledgements free room.
 
-Layout: ``<spool>/<run_id>/<step>.<camera>.<stream>.bin`` (payload) and ``.json`` (metadata incl. the
-CRC-32 of the payload). Both are written to a temporary name, fsynced and renamed, metadata last, so an
-entry with metadata is complete; a power cut leaves only temporaries or a payload without metadata, and
-a corrupted medium leaves a payload that fails its checksum. ``recover()`` finds those on start-up,
-moves them to ``_torn/`` and lists them in ``torn`` (run, step, why) so the engine re-captures the step;
-they are never published.
+Layout: one file per frame, ``<spool>/<run_id>/<step>.<camera>.<stream>.frame``: a magic line, the
+metadata length (8 bytes, big endian), the metadata JSON (incl. the CRC-32 of the payload) and the
+payload. It is written to ``.tmp``, fsynced, renamed and the folder fsynced (two fsyncs a frame, so the
+rename survives a power cut too). A power cut mid-write leaves a ``.tmp``; a medium that lost data leaves
+a file that fails its lengths or checksum. ``recover()`` finds those on start-up, moves them to
+``_torn/`` and lists them in ``torn`` (run, step, why) so the engine re-captures the step; they are never
+published.
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ from agent.errors import SpoolFull, StorageError
 log = structlog.get_logger("phenorig.spool")
 
 TORN_DIR = "_torn"
+SUFFIX = ".frame"
+MAGIC = b"PHENORIG-SPOOL-1\n"
 
 
 def frame_file_stem(meta: dict[str, Any]) -> str:
@@ -130,16 +133,17 @@ class Spool:
             new_dir = not run_dir.exists()
             stem = frame_file_stem(meta)
             meta = {**meta, "checksum": meta.get("checksum") or checksum(payload), "payload_bytes": size}
+            header = json.dumps(meta, separators=(",", ":")).encode()
+            path = run_dir / f"{stem}{SUFFIX}"
             try:
                 run_dir.mkdir(parents=True, exist_ok=True)
                 if new_dir:
                     _fsync_dir(self.root)
-                _write_atomic(run_dir / f"{stem}.bin", payload)
-                _write_atomic(run_dir / f"{stem}.json", json.dumps(meta).encode())
-                _fsync_dir(run_dir)  # the renames themselves must survive a power cut
+                _write_atomic(path, b"".join((MAGIC, len(header).to_bytes(8, "big"), header, payload)))
+                _fsync_dir(run_dir)  # the rename itself must survive a power cut
             except OSError as exc:
                 raise StorageError(f"spool write failed for {frame_id}: {exc}") from exc
-            self._index[frame_id] = (run_dir / f"{stem}.json", size)
+            self._index[frame_id] = (path, size)
             self._used += size
             self.largest_entry = max(self.largest_entry, size)
             return True
@@ -152,12 +156,11 @@ class Spool:
                 entry = self._index.pop(fid, None)
                 if entry is None:
                     continue
-                meta_path, size = entry
-                for p in (meta_path, meta_path.with_suffix(".bin")):
-                    try:
-                        p.unlink()
-                    except FileNotFoundError:
-                        pass
+                path, size = entry
+                try:
+                    path.unlink()
+                except FileNotFoundError:
+                    pass
                 self._used -= size
                 removed += 1
             if removed:
@@ -175,21 +178,32 @@ class Spool:
                        if (run_id is None or p.parent.name == run_id)
                        and (frame_ids is None or fid in frame_ids)]
         entries.sort(key=lambda e: (e[1].parent.name, e[1].name))
-        for fid, meta_path in entries:
-            got = self._read_verified(meta_path)
+        for fid, path in entries:
+            got = self._read_verified(path)
             if got is None:
-                if fid in self._index and meta_path.exists():
+                if fid in self._index and path.exists():
                     log.error("spooled frame fails its checksum; not sent", frame_id=fid)
                 continue
             yield got
 
-    def _read_verified(self, meta_path: Path) -> tuple[dict[str, Any], bytes] | None:
+    @staticmethod
+    def _read_verified(path: Path) -> tuple[dict[str, Any], bytes] | None:
+        """(metadata, payload) of a spool file, or None if it is torn or corrupt."""
         try:
-            meta = json.loads(meta_path.read_text())
-            payload = meta_path.with_suffix(".bin").read_bytes()
-        except (OSError, ValueError):
+            data = path.read_bytes()
+        except OSError:
             return None
-        if not isinstance(meta, dict) or checksum(payload) != meta.get("checksum"):
+        n = len(MAGIC)
+        if not data.startswith(MAGIC) or len(data) < n + 8:
+            return None
+        size = int.from_bytes(data[n:n + 8], "big")
+        try:
+            meta = json.loads(data[n + 8:n + 8 + size])
+        except ValueError:
+            return None
+        payload = data[n + 8 + size:]
+        if (not isinstance(meta, dict) or meta.get("payload_bytes") != len(payload)
+                or checksum(payload) != meta.get("checksum")):
             return None
         return meta, payload
 
@@ -203,11 +217,8 @@ class Spool:
                 if path.parent.name == TORN_DIR:
                     continue
                 if path.name.endswith(".tmp"):
-                    path.unlink(missing_ok=True)
-                    continue
-                if path.suffix == ".bin" and not path.with_suffix(".json").exists():
-                    self._quarantine(path, "payload without metadata (write interrupted)")
-                elif path.suffix == ".json":
+                    self._quarantine(path, "write interrupted (power cut mid-file)")
+                elif path.suffix == SUFFIX:
                     got = self._read_verified(path)
                     if got is None:
                         self._quarantine(path, "payload does not match its checksum (torn write)")
@@ -221,11 +232,9 @@ class Spool:
     def _quarantine(self, path: Path, why: str) -> None:
         bad = self.root / TORN_DIR
         bad.mkdir(exist_ok=True)
-        for p in (path.with_suffix(".bin"), path.with_suffix(".json")):
-            if p.exists():
-                os.replace(p, bad / f"{p.parent.name}_{p.name}")
-        head = path.stem.split(".", 1)[0]
+        os.replace(path, bad / f"{path.parent.name}_{path.name}")
+        head = path.name.split(".", 1)[0]
         step = int(head) if head.isdigit() else None
-        entry = TornEntry(run_id=path.parent.name, step=step, entry=f"{path.parent.name}/{path.stem}", why=why)
+        entry = TornEntry(run_id=path.parent.name, step=step, entry=f"{path.parent.name}/{path.name}", why=why)
         self.torn.append(entry)
         log.warning("torn spool entry quarantined", entry=entry.entry, why=why)

@@ -27,8 +27,8 @@ def test_shutdown_mid_run_then_torn_frame_is_recaptured_after_restart(tmp_path):
     done = run.next_step
     assert 3 <= done < 6
     spool_dir = config.storage.spool_dir / RIG / run.run_id
-    torn = spool_dir / "00000001.cam0.color.bin"
-    torn.write_bytes(torn.read_bytes()[:1000])  # the card lost the tail of step 1's frame
+    torn = spool_dir / "00000001.cam0.color.frame"
+    torn.write_bytes(torn.read_bytes()[:-1000])  # the card lost the tail of step 1's frame
 
     second = Agent(config)
     second.start()

@@ -3,7 +3,6 @@ cut off mid-run."""
 
 from __future__ import annotations
 
-import json
 import signal
 
 import pytest
@@ -30,28 +29,32 @@ def test_host_recorder_killed_for_several_steps_then_restarted_gets_every_frame_
     rig = rig_toml(tmp_path, port, views=10, settle_s=0.3)
     out = tmp_path / "runs"
     rec = recorder(rig, out)
-    ag = agent(rig, "sweep", "--wait-for-host", "60")
+    ag = agent(rig)
     watch = Watcher(port)
     rec2 = None
     try:
+        wait_for(lambda: watch.try_call("status"), 30, "the agent to answer")
+        run = watch.call("start", {"plan": "sweep"})
         wait_for(lambda: len(stored_lines(out)) >= 2, 60, "the first frames stored")
         rec.send_signal(signal.SIGKILL)
         rec.wait(10)
         killed_at = watch.steps_done()
-        wait_for(lambda: watch.steps_done() >= killed_at + 3, 60, "three steps while the host is down")
+        wait_for(lambda: watch.steps_done() >= min(10, killed_at + 3), 60, "three steps while the host is down")
+        assert watch.call("status")["spool"]["frames"] >= 3  # held on the board meanwhile
         rec2 = recorder(rig, out)
         rec_out, _ = rec2.communicate(timeout=90)
         assert rec2.returncode == 0, (tmp_path / "recorder.log").read_text()[-3000:]
-        ag_out, _ = ag.communicate(timeout=60)
-        assert ag.returncode == 0, (tmp_path / "agent.log").read_text()[-3000:]
+        wait_for(lambda: watch.call("status")["run"]["state"] == "completed", 30, "completion")
+        wait_for(lambda: watch.call("status")["spool"]["frames"] == 0, 30, "every frame acknowledged")
+        assert stop(ag) == 0
     finally:
         watch.close()
         for p in (rec, rec2, ag):
             if p is not None and p.poll() is None:
                 p.kill()
-    result = json.loads(ag_out.strip().splitlines()[-1])
-    assert result["run"]["state"] == "completed" and result["spool"]["frames"] == 0
-    assert_complete_once(completed_run_dir(rec_out), 10)
+    run_dir = completed_run_dir(rec_out)
+    assert run_dir.name == run["run_id"]
+    assert_complete_once(run_dir, 10)
 
 
 def test_agent_killed_mid_run_resumes_after_restart_without_gaps_or_duplicates(tmp_path):
@@ -59,10 +62,12 @@ def test_agent_killed_mid_run_resumes_after_restart_without_gaps_or_duplicates(t
     rig = rig_toml(tmp_path, port, views=10, settle_s=0.2)
     out = tmp_path / "runs"
     rec = recorder(rig, out)
-    ag = agent(rig, "sweep")
+    ag = agent(rig)
     ag2 = None
     watch = Watcher(port)
     try:
+        wait_for(lambda: watch.try_call("status"), 30, "the agent to answer")
+        watch.call("start", {"plan": "sweep"})
         wait_for(lambda: watch.steps_done() >= 4, 60, "four steps done")
         ag.send_signal(signal.SIGKILL)  # a power cut, as far as the agent can tell
         ag.wait(10)

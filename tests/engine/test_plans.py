@@ -104,8 +104,10 @@ def test_scheduler_starts_due_runs_and_survives_a_restart(tmp_path):
         started.append(name)
         return {"run_id": f"run{len(started)}"}
 
-    make = lambda: Scheduler({"daily": spec}, tmp_path / "schedules.json", start_plan, lambda: busy["on"],
-                             clock=lambda: now["t"])
+    def make() -> Scheduler:
+        return Scheduler({"daily": spec}, tmp_path / "schedules.json", start_plan, lambda: busy["on"],
+                         clock=lambda: now["t"])
+
     sched = make()
     assert sched.tick() == ["run1"] and sched.tick() == []  # the 09:00 slot, once
     now["t"] = datetime(2026, 6, 1, 9, 31)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import threading
 
 import pytest
@@ -99,27 +98,31 @@ def test_spool_survives_a_restart_in_capture_order(tmp_path):
 def test_torn_spool_entries_are_quarantined_reported_and_never_published(tmp_path):
     spool = Spool(tmp_path, max_bytes=10**6)
     for step in range(4):
-        spool.put(meta(step), b"x" * 100)
+        spool.put(meta(step), bytes(range(100)))
     run_dir = tmp_path / "r1"
-    # step 1: payload written, power cut before its metadata
-    (run_dir / "00000001.cam0.color.json").unlink()
-    # step 2: the payload file was cut short (a medium that lied about fsync)
-    bin2 = run_dir / "00000002.cam0.color.bin"
-    bin2.write_bytes(bin2.read_bytes()[:50])
-    # a temporary left by a cut during the atomic write
-    (run_dir / "00000004.cam0.color.bin.tmp").write_bytes(b"partial")
+    # step 1: the file was cut short (a medium that lied about fsync)
+    f1 = run_dir / "00000001.cam0.color.frame"
+    f1.write_bytes(f1.read_bytes()[:-30])
+    # step 2: one flipped bit in the payload
+    f2 = run_dir / "00000002.cam0.color.frame"
+    data = bytearray(f2.read_bytes())
+    data[-5] ^= 0x10
+    f2.write_bytes(bytes(data))
+    # step 4: a power cut during the write left only the temporary
+    (run_dir / "00000004.cam0.color.frame.tmp").write_bytes(b"PHENORIG-SPOOL-1\npartial")
     again = Spool(tmp_path, max_bytes=10**6)
-    assert sorted((t.run_id, t.step) for t in again.torn) == [("r1", 1), ("r1", 2)]
-    assert {t.why.split(" (")[0] for t in again.torn} == {"payload without metadata",
-                                                           "payload does not match its checksum"}
+    assert sorted((t.run_id, t.step) for t in again.torn) == [("r1", 1), ("r1", 2), ("r1", 4)]
+    whys = {t.step: t.why for t in again.torn}
+    assert "checksum" in whys[1] and "checksum" in whys[2] and "interrupted" in whys[4]
     assert [m["step"] for m, _ in again.pending()] == [0, 3]
-    assert not (run_dir / "00000004.cam0.color.bin.tmp").exists()
+    assert sorted(p.name for p in run_dir.iterdir()) == ["00000000.cam0.color.frame",
+                                                         "00000003.cam0.color.frame"]
     assert len(list((tmp_path / "_torn").iterdir())) == 3
-    assert again.status()["torn"] == 2
+    assert again.status()["torn"] == 3 and again.used_bytes == 200
 
 
 def test_metadata_in_the_spool_carries_the_checksum(tmp_path):
     spool = Spool(tmp_path, max_bytes=10**6)
     spool.put(meta(0), b"abc")
-    m = json.loads((tmp_path / "r1" / "00000000.cam0.color.json").read_text())
-    assert m["checksum"] == "352441c2" and m["payload_bytes"] == 3
+    [(m, payload)] = list(Spool(tmp_path, max_bytes=10**6).pending())
+    assert payload == b"abc" and m["checksum"] == "352441c2" and m["payload_bytes"] == 3
