@@ -67,6 +67,7 @@ from agent.web.live import LiveHub, Picture
 log = structlog.get_logger("phenorig.web")
 
 NAME = r"^[A-Za-z0-9_-]{1,40}$"
+MAX_BODY_BYTES = 64 * 1024  # every command fits in a few hundred bytes
 RUN_ID = r"^[A-Za-z0-9_.:-]{1,120}$"
 STATIC_FILES = {"app.js": "text/javascript", "app.css": "text/css", "index.html": "text/html",
                 "pair.html": "text/html", "pair.js": "text/javascript", "docs.html": "text/html",
@@ -295,7 +296,15 @@ def build_app(web: WebServer) -> FastAPI:
 
     @app.middleware("http")
     async def headers(request: Request, call_next: Any) -> Response:
-        response = await call_next(request)
+        length = request.headers.get("content-length")
+        if length is None and "chunked" in request.headers.get("transfer-encoding", "").lower():
+            response = JSONResponse({"ok": False, "error": "HTTPError",
+                                     "message": "request bodies need a Content-Length"}, status_code=411)
+        elif length is not None and (not length.isdigit() or int(length) > MAX_BODY_BYTES):
+            response = JSONResponse({"ok": False, "error": "HTTPError",
+                                     "message": f"request body over {MAX_BODY_BYTES} bytes"}, status_code=413)
+        else:
+            response = await call_next(request)
         for key, value in SECURITY_HEADERS.items():
             response.headers.setdefault(key, value)
         return response

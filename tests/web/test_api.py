@@ -98,6 +98,23 @@ def test_cors_is_closed_and_cross_site_writes_refused(client):
     assert r.status_code == 403 and "cross-origin" in r.json()["message"]
 
 
+def test_oversized_and_unsized_bodies_are_refused(client):
+    r = client.post("/api/runs", content=b"{" + b" " * 70_000 + b"}", headers={"Content-Type": "application/json"})
+    assert r.status_code == 413 and "over" in r.json()["message"]
+
+    def chunks():
+        yield b'{"plan": "sweep"}'
+
+    r = client.post("/api/runs", content=chunks(), headers={"Content-Type": "application/json"})
+    assert r.status_code == 411
+
+
+def test_security_headers(client):
+    r = client.get("/api/status")
+    assert "default-src 'self'" in r.headers["content-security-policy"]
+    assert r.headers["x-frame-options"] == "DENY" and r.headers["referrer-policy"] == "no-referrer"
+
+
 def test_token_file_is_private_and_kept(tmp_path):
     path = tmp_path / "sub" / "rig.web-token"
     token, created = load_or_create_token(path)
