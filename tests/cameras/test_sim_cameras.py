@@ -17,7 +17,7 @@ from agent.drivers.sim.camera import (
     SimStereoOptions,
 )
 from agent.drivers.sim.turntable import SimTurntable
-from agent.errors import DeviceRejected, DeviceTimeout
+from agent.errors import DeviceDisconnected, DeviceRejected, DeviceTimeout
 
 
 def trig(i=0):
@@ -110,3 +110,14 @@ def test_rgbd_injected_timeouts():
     cam.grab(trig(0), timeout=5)
     with pytest.raises(DeviceTimeout):
         cam.grab(trig(1), timeout=5)
+
+
+def test_sim_camera_can_vanish_and_come_back_on_the_next_grab():
+    cam = SimStereoCamera("st", SimStereoOptions(scene="stems", width=64, height=36, vanish_at=[2]))
+    cam.open()
+    assert cam.grab(trig(0), timeout=5).extra["connection_epoch"] == 1
+    with pytest.raises(DeviceDisconnected, match="vanished"):
+        cam.grab(trig(1), timeout=5)
+    assert cam.health()["connected"] is False
+    fs = cam.grab(trig(2), timeout=5)
+    assert fs.extra["connection_epoch"] == 2 and cam.health()["reconnects"] == 1 and cam.health()["ok"]

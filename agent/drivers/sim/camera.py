@@ -17,7 +17,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from agent.drivers.base import CameraSettings, Frame, FrameSet, SafeStateMixin, Trigger
-from agent.errors import DeviceError, DeviceRejected, DeviceTimeout
+from agent.errors import DeviceDisconnected, DeviceError, DeviceRejected, DeviceTimeout
 
 REFERENCE_EXPOSURE_US = 10_000.0  # the exposure at which the scene renders at its nominal brightness
 
@@ -36,6 +36,9 @@ class SimCameraOptions(BaseModel):
     noise_sigma: float = Field(default=1.5, ge=0, le=50, description="image noise, grey levels")
     hardware_id: str | None = None
     fail_every: int | None = Field(default=None, ge=1, description="fault injection: every Nth grab times out")
+    vanish_at: list[int] = Field(default_factory=list,
+                                 description="fault injection: these grab numbers find the camera unplugged; "
+                                             "the next grab reopens it (a new connection epoch)")
 
     def device_refs(self) -> dict[str, str | None]:
         return {"stage": self.stage}
@@ -62,6 +65,9 @@ class SimCamera(SafeStateMixin):
         self._sequence = itertools.count()
         self._grabs = 0
         self.dropped = 0
+        self.epoch = 1
+        self.reconnects = 0
+        self._vanished = False
         self._lock = threading.Lock()
         self._open = False
 
@@ -90,7 +96,8 @@ class SimCamera(SafeStateMixin):
                 "resolution": [self._settings.width, self._settings.height]}
 
     def health(self) -> dict[str, Any]:
-        return {"ok": self._open, "grabs": self._grabs, "dropped": self.dropped}
+        return {"ok": self._open and not self._vanished, "connected": not self._vanished, "grabs": self._grabs,
+                "dropped": self.dropped, "reconnects": self.reconnects, "epoch": self.epoch}
 
     # settings ----------------------------------------------------------------------------------
     def settings(self) -> CameraSettings:
@@ -109,6 +116,20 @@ class SimCamera(SafeStateMixin):
         return self.settings()
 
     # capture -----------------------------------------------------------------------------------
+    def _inject_faults(self, timeout: float) -> None:
+        """Configured faults, in the order a real camera shows them: gone, then reopened, or late."""
+        self._grabs += 1
+        if self._vanished:  # reopened by its hardware id before this grab, as the real drivers do
+            self._vanished = False
+            self.epoch += 1
+            self.reconnects += 1
+        if self._grabs in self.options.vanish_at:
+            self._vanished = True
+            raise DeviceDisconnected(self.name, f"camera {self.hardware_id} vanished (injected fault)")
+        if self.options.fail_every and self._grabs % self.options.fail_every == 0:
+            self.dropped += 1
+            raise DeviceTimeout(self.name, f"no frame within {timeout:.2f} s (injected fault)")
+
     def _stage_pose(self) -> dict[str, Any]:
         if self.options.stage is None or self.ctx is None:
             return {}
@@ -128,10 +149,7 @@ class SimCamera(SafeStateMixin):
     def grab(self, trigger: Trigger, timeout: float) -> FrameSet:
         if not self._open:
             raise DeviceError(self.name, "camera is not open")
-        self._grabs += 1
-        if self.options.fail_every and self._grabs % self.options.fail_every == 0:
-            self.dropped += 1
-            raise DeviceTimeout(self.name, f"no frame within {timeout:.2f} s (injected fault)")
+        self._inject_faults(timeout)
         with self._lock:
             settings = self.settings()
         pose = self._stage_pose()
@@ -149,7 +167,8 @@ class SimCamera(SafeStateMixin):
         return FrameSet(camera=self.name, trigger_id=trigger.trigger_id, frames={"color": frame},
                         settings=settings.to_dict(), intrinsics=self._intrinsics(),
                         ground_truth=self._scene.ground_truth(turntable_deg=angle),
-                        extra={"camera_pose": {"world_to_cam": w2c.tolist()}, "hardware_id": self.hardware_id})
+                        extra={"camera_pose": {"world_to_cam": w2c.tolist()}, "hardware_id": self.hardware_id,
+                               "connection_epoch": self.epoch})
 
     def _intrinsics(self) -> dict[str, Any]:
         return self._camera.to_dict()
@@ -226,10 +245,7 @@ class SimStereoCamera(SimCamera):
     def grab(self, trigger: Trigger, timeout: float) -> FrameSet:
         if not self._open:
             raise DeviceError(self.name, "camera is not open")
-        self._grabs += 1
-        if self.options.fail_every and self._grabs % self.options.fail_every == 0:
-            self.dropped += 1
-            raise DeviceTimeout(self.name, f"no frame within {timeout:.2f} s (injected fault)")
+        self._inject_faults(timeout)
         with self._lock:
             settings = self.settings()
         pose = self._stage_pose()
@@ -258,7 +274,7 @@ class SimStereoCamera(SimCamera):
                         ground_truth=self._scene.ground_truth(turntable_deg=angle),
                         extra={"camera_pose": {"world_to_cam": left_w2c.tolist(),
                                                "right_world_to_cam": right_w2c.tolist()},
-                               "stereo": calib, "hardware_id": self.hardware_id})
+                               "stereo": calib, "hardware_id": self.hardware_id, "connection_epoch": self.epoch})
 
 
 def depth_to_mm(depth_m: np.ndarray, min_m: float = 0.0, max_m: float = 65.0) -> np.ndarray:
@@ -370,10 +386,7 @@ class SimRGBDCamera(SimCamera):
     def grab(self, trigger: Trigger, timeout: float) -> FrameSet:
         if not self._open:
             raise DeviceError(self.name, "camera is not open")
-        self._grabs += 1
-        if self.options.fail_every and self._grabs % self.options.fail_every == 0:
-            self.dropped += 1
-            raise DeviceTimeout(self.name, f"no frame within {timeout:.2f} s (injected fault)")
+        self._inject_faults(timeout)
         previous_tick_ns = self._t0_ns + max(self._last_tick, 0) * int(1e9 / self.options.fps)
         seq, capture_mono_ns = self._wait_for_frame(trigger, timeout)
         with self._lock:
@@ -392,7 +405,8 @@ class SimRGBDCamera(SimCamera):
                   "depth": Frame("depth", depth, capture_ns, seq, device_ts_ns=capture_mono_ns,
                                  extra={"depth_scale_m": 0.001})}
         extra = {"camera_pose": {"world_to_cam": w2c.tolist()}, "hardware_id": self.hardware_id,
-                 "depth_units": "mm", "aligned_to": "color", "dropped_total": self.dropped}
+                 "depth_units": "mm", "aligned_to": "color", "dropped_total": self.dropped,
+                 "connection_epoch": self.epoch}
         if self.options.imu:
             extra["imu"] = self._imu_samples(w2c, previous_tick_ns, capture_mono_ns)
         return FrameSet(camera=self.name, trigger_id=trigger.trigger_id, frames=frames,
