@@ -373,6 +373,7 @@ class StereoProducts:
     rectified_left: np.ndarray
     q: np.ndarray
     timings_s: dict
+    depth_range_m: tuple[float, float] = DEFAULT_DEPTH_RANGE_M
 
 
 def reconstruct_pair(left: np.ndarray, right: np.ndarray, *, calibration: dict | None = None,
@@ -421,7 +422,7 @@ def reconstruct_pair(left: np.ndarray, right: np.ndarray, *, calibration: dict |
     log.info("stereo pair", points=len(points), density=round(result.density, 3),
              min_disparity=params.min_disparity, num_disparities=params.num_disparities,
              block_size=params.block_size, **{k: round(v, 3) for k, v in timings.items()})
-    return StereoProducts(params, result, points, colors, pixels, left, q, timings)
+    return StereoProducts(params, result, points, colors, pixels, left, q, timings, tuple(depth_range_m))
 
 
 def save_stereo_products(products: StereoProducts, out_dir: Path, stem: str) -> dict:
@@ -430,12 +431,20 @@ def save_stereo_products(products: StereoProducts, out_dir: Path, stem: str) -> 
 
     out_dir.mkdir(parents=True, exist_ok=True)
     ply = write_ply(out_dir / f"{stem}.ply", products.points, products.colors)
+    raw_name = None
+    if products.result.filled is not None:
+        # the checked-only cloud beside the dense one: filled pixels are interpolated, not measured
+        raw_points, raw_colors, _ = disparity_to_points(products.result.disparity, products.result.valid,
+                                                        products.q, products.rectified_left,
+                                                        products.depth_range_m)
+        raw_name = write_ply(out_dir / f"{stem}_raw.ply", raw_points, raw_colors).name
     shown = products.result.filled if products.result.filled is not None else products.result.disparity
     png = save_disparity_picture(out_dir / f"{stem}_disparity.png", shown, np.isfinite(shown),
                                  products.rectified_left)
     raw_png = save_disparity_picture(out_dir / f"{stem}_disparity_raw.png", products.result.disparity,
                                      products.result.valid)
-    summary = {"cloud": ply.name, "disparity_png": png.name, "raw_disparity_png": raw_png.name,
+    summary = {"cloud": ply.name, "raw_cloud": raw_name, "disparity_png": png.name,
+               "raw_disparity_png": raw_png.name,
                "points": len(products.points), "raw_density": products.result.density,
                "params": {k: v for k, v in asdict(products.params).items()},
                "timings_s": products.timings_s}
@@ -549,8 +558,9 @@ def process_stereo_run(run_dir: Path, calibration: dict | None = None, *,
                        match_depth_range_m: tuple[float, float] | None = None,
                        depth_range_m: tuple[float, float] | None = None) -> dict:
     """Stereo products of every left/right pair of a recorded run, under ``products/``: per pair
-    ``stereo_<trigger>.ply`` (coloured cloud), ``..._disparity.png`` (rectified left + filled
-    disparity), ``..._disparity_raw.png``, ``..._stereo.json``; and ``stereo.json`` listing them."""
+    ``stereo_<trigger>.ply`` (coloured cloud of the filled, dense disparity), ``..._raw.ply`` (only
+    the checked pixels), ``..._disparity.png`` (rectified left + filled disparity),
+    ``..._disparity_raw.png``, ``..._stereo.json``; and ``stereo.json`` listing them."""
     from tqdm import tqdm
 
     from host.runs import load_run

@@ -156,6 +156,8 @@ def test_process_stereo_run_writes_products(tmp_path):
     # filled output: everything lies on the plane except the smeared left border
     assert np.median(cloud.points[:, 2]) == pytest.approx(focal * baseline / d, rel=0.01)
     assert cv2.imread(str(products / "stereo_7_disparity.png")) is not None
+    raw = read_ply(products / "stereo_7_raw.ply")
+    assert 0.3 * len(cloud.points) < len(raw.points) < len(cloud.points)
     assert json.loads((products / "stereo.json").read_text())["pairs"][0]["trigger_id"] == 7
 
 
