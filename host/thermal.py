@@ -4,12 +4,15 @@ Per capture (a left/right colour pair and a thermal image of one trigger):
 
 1. **Registration** (the gantry rig's method): canopy by HSV on the colour images, Laplacian sharpening,
    SIFT (or ORB) features matched left-right with Lowe's ratio test and the epipolar constraint
-   (rectified pair: same row, positive disparity), triangulated with the stereo calibration, projected
-   into the thermal image with the thermal calibration, a RANSAC homography thermal -> left, then the
-   refinement: small position offsets of the projected points are searched and the homography that
-   maximises SSIM between the thermal image and the colour image (canopy greenness, over the canopy
-   region both see) is kept. The offset is the per-capture correction of the calibrated geometry
-   (mount drift, thermal/colour timing), in thermal pixels.
+   (rectified pair: same row, disparity within the depth range), triangulated with the stereo
+   calibration, projected into the thermal image with the thermal calibration, a RANSAC homography
+   thermal -> left, then the refinement: small position offsets of the projected points are searched
+   and the one (and its homography) that maximises SSIM between the thermal image and the colour image
+   (canopy greenness) over the canopy region is kept. The offset is the per-capture correction of the
+   calibrated geometry (mount drift), in thermal pixels. For the SSIM the thermal image is sampled
+   where each left pixel's surface projects (dense stereo depth), skipping surfaces the thermal camera
+   cannot see (depth buffer): a single homography would mix the parallax of leaves at different
+   heights into the offset, and occluded soil beside leaves would bias it along the baseline.
 2. **Temperature cloud**: the stereo cloud (``host.stereo``) restricted to the canopy; each point is
    projected into the thermal image through the calibrated geometry plus the refined offset (unlike a
    single homography this has no parallax error between leaves at different heights) and the
