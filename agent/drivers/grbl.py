@@ -169,8 +169,19 @@ def _floats(text: str) -> tuple[float, ...]:
     return tuple(float(v) for v in text.split(","))
 
 
-def parse_status(text: str) -> GrblStatus:
-    """Parse ``<Idle|MPos:1.000,2.000,3.000|FS:0,0|...>``. Raises ``ValueError`` on anything malformed."""
+def parse_status(text: str, axes: int = 3) -> GrblStatus:
+    """Parse ``<Idle|MPos:1.000,2.000,3.000|FS:0,0|...>``. Raises ``ValueError`` on anything malformed.
+
+    Positions must have ``axes`` values (GRBL's N_AXIS): a report that lost bytes in transit usually
+    still looks like numbers, but not like the right number of them.
+    """
+
+    def vector(value: str) -> tuple[float, ...]:
+        out = _floats(value)
+        if len(out) != axes:
+            raise ValueError(f"{len(out)} coordinates in {value!r}, expected {axes}")
+        return out
+
     if not (text.startswith("<") and text.endswith(">")):
         raise ValueError("status report not in <>")
     fields_ = text[1:-1].split("|")
@@ -183,11 +194,11 @@ def parse_status(text: str) -> GrblStatus:
         if not sep:
             raise ValueError(f"status field {item!r} has no ':'")
         if key == "MPos":
-            status.mpos = _floats(value)
+            status.mpos = vector(value)
         elif key == "WPos":
-            status.wpos = _floats(value)
+            status.wpos = vector(value)
         elif key == "WCO":
-            status.wco = _floats(value)
+            status.wco = vector(value)
         elif key == "FS":
             status.feed, status.spindle = _floats(value)
         elif key == "F":
@@ -377,14 +388,27 @@ class GrblGantry(SafeStateMixin):
             self.homed = self.homed or not self.options.homing_enabled
             self._setup_modes()
 
-    def _wait_banner(self, timeout: float, since: int | None = None) -> bool:
+    def _wait_banner(self, timeout: float, since: int | None = None, despite_fault: bool = False) -> bool:
+        def done() -> bool:
+            if self._banners > start:
+                return True
+            if despite_fault:  # recovering: only a lost port ends the wait early
+                return isinstance(self._fault, DeviceDisconnected)
+            return self._fault is not None
+
         with self._cond:
             start = self._banners if since is None else since
-            return self._cond.wait_for(lambda: self._banners > start or self._fault is not None, timeout) and \
-                self._banners > start
+            return self._cond.wait_for(done, timeout) and self._banners > start
 
     def _setup_modes(self) -> None:
         self.command("G21 G90")  # millimetres, absolute
+
+    def parser_state(self) -> list[str]:
+        """``$G``: the active modal words, e.g. ``['G0', 'G54', 'G17', 'G21', 'G90', 'G94', 'M5', ...]``."""
+        for line in self.command("$G"):
+            if line.startswith("[GC:"):
+                return line[4:-1].split()
+        raise ProtocolError(self.name, "$G returned no [GC:...] line")
 
     def read_settings(self) -> dict[int, float]:
         settings = {}
@@ -486,7 +510,8 @@ class GrblGantry(SafeStateMixin):
             with self._cond:
                 self._synced = True
                 self._banners += 1
-                reset = DeviceError(self.name, "GRBL was reset; the outstanding lines were discarded")
+                reset = MotionFault(self.name, "GRBL was reset (motion stopped); the outstanding lines "
+                                               "were discarded")
                 for p in self._pending:
                     p.error = p.error or reset
                     p.done.set()
@@ -638,9 +663,16 @@ class GrblGantry(SafeStateMixin):
             if not self.link.is_open:
                 self._connect()
             else:
-                self._fault = None
                 before = self._banners
+                self._fault = None
                 self.realtime(b"\x18")
+                # stale replies of the failed exchange may still arrive and fault the link: the banner
+                # is the point from which the stream is in step again
+                if not self._wait_banner(self.options.banner_timeout_s, before, despite_fault=True):
+                    self._check_fault()
+                    raise DeviceTimeout(self.name, f"no banner within {self.options.banner_timeout_s:.1f} s "
+                                                   f"of a soft reset")
+                self._fault = None
                 self._synchronise(before)
             if self.status is not None and self.status.state == "Alarm":
                 kept = alarm in POSITION_KEPT_ALARMS and homed and self.link.opens == opens

@@ -93,7 +93,8 @@ def test_status_report_fields_are_parsed():
         (500.0, 8000.0, "XZP", (1.0, 1.0, 0.0), (100, 50, 120), "SFM")
     w = parse_status("<Run|WPos:1.000,2.000,3.000|F:300>")
     assert w.machine_position((1.0, 1.0, 1.0)) == (2.0, 3.0, 4.0) and w.feed == 300.0
-    for bad in ("<Flying|MPos:0,0,0>", "<Idle|MPos:0,0,0|Zz:1>", "Idle|MPos:0,0,0", "<Idle|FS:0,0>"):
+    for bad in ("<Flying|MPos:0,0,0>", "<Idle|MPos:0,0,0|Zz:1>", "Idle|MPos:0,0,0", "<Idle|FS:0,0>",
+                "<Run|MPos:-435.156,-150.000|FS:0,0>"):
         with pytest.raises(ValueError):
             parse_status(bad)
 
@@ -289,7 +290,7 @@ def test_corrupted_replies_mid_move(gantry, url, knob):
     t, out = start_move(gantry, 500.0, 300.0, 0.0)
     eventually(lambda: moving(emu), 3.0, "the move to start")
     with Timer() as timer:
-        setattr(emu.faults, knob, 1 if knob != "drop_bytes" else 5)
+        setattr(emu.faults, knob, 1 if knob != "drop_bytes" else 12)
         out = finish(t, out)
     assert timer.elapsed < 2.0
     exc = out.get("exc")
@@ -354,3 +355,27 @@ def test_errors_always_name_the_device(gantry):
     with pytest.raises(DeviceError) as info:
         gantry.move_to(-5, 0, 0)
     assert str(info.value).startswith("[gantry]")
+
+
+def test_parser_state_and_messages(gantry, url):
+    gantry.home()
+    modes = gantry.parser_state()
+    assert "G21" in modes and "G90" in modes and "G54" in modes
+    assert "'$H'|'$X' to unlock" in list(gantry.messages)
+
+
+def test_move_timeout_comes_from_the_physics(url):
+    g = make(url, timeout_margin_s=0.05, timeout_factor=1.3)  # barely more than the kinematics need
+    g.open()
+    try:
+        g.home()
+        t = g.estimate_move_s((0, 0, 0), (500.0, 300.0, 0.0), 6000.0) * 0.01
+        with Timer() as timer:
+            g.move_to(500.0, 300.0, 0.0)
+        assert t < timer.elapsed < t * 1.3 + 0.05 + 0.1  # the estimate is close to what GRBL really took
+        sent = len(board(url).commands)
+        with pytest.raises(DeviceTimeout, match="nothing was sent"):
+            g.move_to(0.0, 0.0, 0.0, timeout=t / 10)
+        assert len(board(url).commands) == sent
+    finally:
+        g.close()
