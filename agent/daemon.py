@@ -189,7 +189,7 @@ class Agent:
     def _on_ack(self, removed: int) -> None:
         self.last_ack_at = time.monotonic()
         if removed:
-            self.engine._wake.set()  # a suspended run re-checks its suspenders now
+            self.engine.wake()  # a suspended run re-checks its suspenders now
 
     def _host_unreachable(self) -> str | None:
         lost = self.host_lost_at

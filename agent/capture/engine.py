@@ -348,6 +348,10 @@ class RunEngine:
         self._stop_motion()
         self.wait(timeout)
 
+    def wake(self) -> None:
+        """Re-check the suspenders now (e.g. acknowledgements just freed spool room)."""
+        self._wake.set()
+
     def wait(self, timeout: float | None = None) -> Run | None:
         t = self._thread
         if t is not None:
