@@ -95,8 +95,9 @@ class SfmOptions:
     robust_final_ba: bool = True
     filter_stationary_matches: bool = True
     # a light Gaussian blur before SIFT: sensor noise on weak texture otherwise breeds unstable
-    # keypoints (on the simulated pot, sigma 1 px gives 8x more verified matches)
-    pre_blur_sigma_px: float = 1.0
+    # keypoints (on the simulated pot, sigma 1 px gives 8x more verified matches; clean images such
+    # as the Middlebury temple lose views with it, hence off by default)
+    pre_blur_sigma_px: float = 0.0
     # camera-centre priors also enter COLMAP's mapping (position-prior BA), not only the final
     # alignment: weakly textured objects otherwise drift round the ring and never close the loop
     use_prior_positions: bool = True

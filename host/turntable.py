@@ -63,7 +63,7 @@ class TurntableOptions:
     max_angle_gap_deg: float = 60.0  # a bigger hole in the ring leaves the hull loose: flagged
     max_level_tilt_deg: float = 2.0
     max_level_offset_m: float = 0.003
-    sfm: SfmOptions = field(default_factory=SfmOptions)
+    sfm: SfmOptions = field(default_factory=lambda: SfmOptions(pre_blur_sigma_px=1.0))
     tuber_mask: MaskConfig = TUBER_OBJECT
     plant_mask: MaskConfig = PLANT_OBJECT
     pot_mask: MaskConfig = POT_OBJECT

@@ -1,0 +1,122 @@
+"""host.sfm against the Middlebury temple ring (real images, calibrated cameras) and on bad input."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from agent.errors import ReconstructionError
+from host.sfm import (
+    Intrinsics,
+    SfmOptions,
+    camera_centre,
+    centre_errors,
+    load_middlebury_cameras,
+    ring_pairs,
+    run_sfm,
+    similarity_fit,
+    turntable_cam_from_table,
+)
+
+
+@pytest.fixture(scope="module")
+def temple(shared_data):
+    folder = shared_data / "middlebury_multiview" / "templeSparseRing"
+    calibrations, truth = load_middlebury_cameras(folder / "templeSR_par.txt")
+    names = sorted(truth)
+    k = calibrations[names[0]]
+    intrinsics = Intrinsics(k[0, 0], k[1, 1], k[0, 2], k[1, 2], 640, 480)
+    return folder, names, intrinsics, truth
+
+
+@pytest.fixture(scope="module")
+def temple_model(temple):
+    folder, names, intrinsics, _ = temple
+    return run_sfm(folder, names, intrinsics)
+
+
+def test_temple_ring_registers_every_view_with_fixed_intrinsics(temple, temple_model):
+    _, names, intrinsics, _ = temple
+    assert temple_model.registered_names == names
+    assert temple_model.quality == []
+    camera = temple_model.reconstruction.cameras[1]
+    # known K kept fixed (COLMAP's principal point is half a pixel off OpenCV's)
+    assert camera.params[0] == pytest.approx(intrinsics.fx)
+    assert camera.params[2] == pytest.approx(intrinsics.cx + 0.5)
+    assert temple_model.mean_reprojection_px < 0.5
+    assert temple_model.mean_track_length > 2.0
+    assert len(temple_model.points) > 1000
+
+
+def test_temple_camera_centres_within_2mm_of_ground_truth(temple, temple_model):
+    errors = centre_errors(temple_model, temple[3])
+    assert errors["compared"] == 16
+    assert errors["mean_m"] < 0.002
+    assert errors["max_m"] < 0.004
+    # templeSR0001 and templeSR0011 were shot from the same viewpoint
+    twins = [camera_centre(temple_model.cam_from_world[n]) for n in ("templeSR0001.png", "templeSR0011.png")]
+    scale = similarity_fit(np.array([camera_centre(temple_model.cam_from_world[n]) for n in temple[1]]),
+                           np.array([camera_centre(temple[3][n]) for n in temple[1]])).scale
+    assert np.linalg.norm(twins[0] - twins[1]) * scale < 0.003
+
+
+def test_wrong_focal_length_is_refused_when_pose_priors_are_known(temple):
+    folder, names, intrinsics, truth = temple
+    wrong = Intrinsics(intrinsics.fx * 0.7, intrinsics.fy * 0.7, intrinsics.cx, intrinsics.cy, 640, 480)
+    with pytest.raises(ReconstructionError, match=r"sfm/(alignment|mapping)"):
+        run_sfm(folder, names, wrong, prior_poses=truth)
+
+
+def test_right_intrinsics_with_priors_give_a_model_in_the_prior_frame(temple):
+    folder, names, intrinsics, truth = temple
+    result = run_sfm(folder, names[:8], intrinsics, prior_poses=truth)
+    assert result.alignment is not None
+    for name in result.registered_names:
+        assert np.linalg.norm(camera_centre(result.cam_from_world[name]) - camera_centre(truth[name])) < 0.005
+
+
+def test_blurred_views_fail_at_the_feature_stage(temple, tmp_path):
+    folder, names, intrinsics, _ = temple
+    for name in names:
+        cv2.imwrite(str(tmp_path / name), cv2.GaussianBlur(cv2.imread(str(folder / name)), (0, 0), 6))
+    with pytest.raises(ReconstructionError, match="sfm/features"):
+        run_sfm(tmp_path, names, intrinsics, options=SfmOptions(pre_blur_sigma_px=0))
+
+
+def test_too_few_images_and_missing_files_are_input_errors(temple, tmp_path):
+    folder, names, intrinsics, _ = temple
+    with pytest.raises(ReconstructionError, match="sfm/input"):
+        run_sfm(folder, names[:2], intrinsics)
+    with pytest.raises(ReconstructionError, match="sfm/input"):
+        run_sfm(tmp_path, names, intrinsics)
+
+
+def test_similarity_fit_recovers_a_known_transform():
+    rng = np.random.default_rng(1)
+    source = rng.normal(size=(20, 3))
+    rotation = cv2.Rodrigues(np.array([0.3, -0.2, 1.1]))[0]
+    target = 2.5 * source @ rotation.T + np.array([1.0, -2.0, 0.5])
+    fit = similarity_fit(source, target)
+    assert fit.scale == pytest.approx(2.5)
+    assert np.allclose(fit.rotation, rotation)
+    assert fit.rms < 1e-9
+
+
+def test_turntable_pose_matches_the_simulator_convention():
+    # a table point at X sits at Rz(a) X in the world after the table turned by a (counter-clockwise)
+    world_to_cam = np.eye(4)
+    world_to_cam[:3, 3] = [0.0, 0.0, 0.5]
+    point = np.array([0.1, 0.0, 0.0, 1.0])
+    a = math.radians(30.0)
+    turned = np.array([math.cos(a) * 0.1, math.sin(a) * 0.1, 0.0, 1.0])
+    assert np.allclose(turntable_cam_from_table(world_to_cam, 30.0) @ point, world_to_cam @ turned)
+
+
+def test_ring_pairs_wrap_around():
+    pairs = ring_pairs(["a", "b", "c", "d", "e", "f"], 2)
+    assert ("a", "f") in pairs and ("a", "e") in pairs and ("b", "f") in pairs
+    assert ("a", "d") not in pairs
+    assert len(pairs) == 12
