@@ -241,6 +241,8 @@ def marching_tetrahedra(field: np.ndarray, origin: np.ndarray, spacing: float, l
     point towards lower field values (outwards when the field is positive inside). Vertices on shared
     grid edges are merged, so a closed level set gives a watertight mesh."""
     field = np.asarray(field, dtype=np.float64) - level
+    # a node exactly on the level would give coincident vertices on several edges: nudge it outside
+    field = np.where(field == 0.0, -1e-12 * spacing, field)
     nx, ny, nz = field.shape
     flat = field.reshape(-1)
     cube = np.stack(np.meshgrid(np.arange(nx - 1), np.arange(ny - 1), np.arange(nz - 1), indexing="ij"),
@@ -290,8 +292,7 @@ def marching_tetrahedra(field: np.ndarray, origin: np.ndarray, spacing: float, l
     normals = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
     flip = np.einsum("ij,ij->i", normals, outward) < 0
     faces[flip] = faces[flip][:, [0, 2, 1]]
-    area = np.linalg.norm(normals, axis=1)
-    return vertices, faces[area > 0]
+    return vertices, faces
 
 
 def _node_xyz(index: np.ndarray, ny: int, nz: int) -> np.ndarray:
