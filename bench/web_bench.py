@@ -6,16 +6,18 @@ One agent on the simulated rig with the web server on loopback runs a ``stream``
 settle: the engine captures as fast as the camera, the spool and the bus allow; the spool is on tmpfs
 when there is one, so a shared disk's fsync times do not hide the web's cost). Rounds alternate:
 - closed: nobody is connected to the web server (the baseline, measured in the same run);
-- open: a client plays the MJPEG preview and the SSE stream, as the phone page does.
+- open: a client process plays the MJPEG preview and the SSE stream, as the phone page does.
 Prints frames/s of each round, the median of each mode, the ratio open/closed, also paired round by
 round (which cancels the slow drifts of a shared machine; goal: at most 5 % lower), and the preview
 latency (frame capture -> JPEG part received by the HTTP client), median and 95th percentile, during
-runs and while idle.
+runs and while idle, and the agent process's CPU time per frame in both modes (what the web server
+costs on a CPU-bound board, independent of other load on the machine).
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import socket
 import statistics
 import sys
@@ -23,6 +25,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import httpx
 
@@ -72,13 +75,13 @@ def free_port() -> int:
 
 
 class PhoneClient:
-    """Plays the MJPEG preview and the SSE stream on threads; records each picture's latency."""
+    """Plays the MJPEG preview and the SSE stream on threads; records when each picture arrived."""
 
-    def __init__(self, url: str, token: str):
+    def __init__(self, url: str, token: str, ready: Any = None):
         self.url, self.headers = url, {"Authorization": f"Bearer {token}"}
+        self.ready = ready
         self.stop = threading.Event()
-        self.latencies_ms: list[float] = []
-        self.pictures = 0
+        self.pictures: list[tuple[int, float]] = []  # (received ns, capture -> received ms)
         self.messages = 0
         self.threads = [threading.Thread(target=self._mjpeg, daemon=True),
                         threading.Thread(target=self._sse, daemon=True)]
@@ -107,9 +110,10 @@ class PhoneClient:
                     if len(rest) < n + 2:
                         break
                     buf = rest[n + 2:]
-                    self.pictures += 1
                     if "X-Capture-Ns" in fields:
-                        self.latencies_ms.append((now - int(fields["X-Capture-Ns"])) / 1e6)
+                        self.pictures.append((now, (now - int(fields["X-Capture-Ns"])) / 1e6))
+                    if self.ready is not None:
+                        self.ready.set()
                 if self.stop.is_set():
                     return
 
@@ -123,12 +127,42 @@ class PhoneClient:
                     return
 
 
-def run_once(agent: Agent) -> float:
+def phone_process(url: str, token: str, ready: Any, stop: Any, results: Any) -> None:
+    """The phone runs in its own process, as a real phone is its own device (no shared GIL)."""
+    with PhoneClient(url, token, ready) as phone:
+        stop.wait()
+    results.put({"pictures": phone.pictures, "messages": phone.messages})
+
+
+class Phone:
+    def __init__(self, url: str, token: str):
+        ctx = multiprocessing.get_context("spawn")
+        self.ready, self.stop, self.results = ctx.Event(), ctx.Event(), ctx.Queue()
+        self.proc = ctx.Process(target=phone_process, args=(url, token, self.ready, self.stop, self.results),
+                                daemon=True)
+
+    def __enter__(self) -> Phone:
+        self.proc.start()
+        if not self.ready.wait(30):
+            raise SystemExit("the phone client got no preview picture")
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop.set()
+        self.data = self.results.get(timeout=30)
+        self.proc.join(10)
+
+
+def run_once(agent: Agent) -> tuple[float, float, int, int]:
+    """Frames/s and agent CPU ms per frame of one run, and its wall-clock start and end (ns)."""
+    cpu0 = time.process_time()
     run = agent.engine.start("burst", agent.config.plans["burst"])
     agent.engine.wait(300)
+    cpu = time.process_time() - cpu0
     if run.state.value != "completed":
         raise SystemExit(f"bench run ended {run.state.value}: {run.error}")
-    return run.frames_sent / ((run.ended_ns - run.started_ns) / 1e9)
+    fps = run.frames_sent / ((run.ended_ns - run.started_ns) / 1e9)
+    return fps, cpu * 1000 / run.frames_sent, run.started_ns, run.ended_ns
 
 
 def pct(values: list[float], q: float) -> float:
@@ -154,24 +188,26 @@ def main() -> None:
         agent.start()
         try:
             run_once(agent)  # warm-up: first renders build the scene's caches
-            fps = {"closed": [], "open": []}
+            fps: dict[str, list[float]] = {"closed": [], "open": []}
+            cpu: dict[str, list[float]] = {"closed": [], "open": []}
             run_lat: list[float] = []
             for r in range(args.rounds):
                 for mode in (("closed", "open") if r % 2 == 0 else ("open", "closed")):
                     if mode == "closed":
-                        fps[mode].append(run_once(agent))
-                        continue
-                    with PhoneClient(agent.web.url, agent.web.token) as phone:
-                        time.sleep(0.5)  # connected, and idle previews flowing, before the run starts
-                        before = len(phone.latencies_ms)
-                        fps[mode].append(run_once(agent))
-                        run_lat += phone.latencies_ms[before:]
-                    print(f"round {r + 1}: open {fps['open'][-1]:7.1f} frames/s  (preview pictures during the "
-                          f"run: {len(phone.latencies_ms) - before}, SSE messages: {phone.messages})")
-                print(f"round {r + 1}: closed {fps['closed'][-1]:7.1f} frames/s")
-            with PhoneClient(agent.web.url, agent.web.token) as phone:
+                        f, c, _, _ = run_once(agent)
+                    else:
+                        with Phone(agent.web.url, agent.web.token) as phone:
+                            f, c, t0, t1 = run_once(agent)
+                        during = [lat for t, lat in phone.data["pictures"] if t0 <= t <= t1 + 50_000_000]
+                        run_lat += during
+                    fps[mode].append(f)
+                    cpu[mode].append(c)
+                    extra = (f"  (preview pictures during the run: {len(during)}, "
+                             f"SSE messages: {phone.data['messages']})") if mode == "open" else ""
+                    print(f"round {r + 1}: {mode:<6} {f:6.1f} frames/s, agent CPU {c:5.1f} ms/frame{extra}")
+            with Phone(agent.web.url, agent.web.token) as phone:
                 time.sleep(3.0)
-                idle_lat = list(phone.latencies_ms)
+            idle_lat = [lat for _, lat in phone.data["pictures"]]
         finally:
             agent.shutdown()
     closed, opened = statistics.median(fps["closed"]), statistics.median(fps["open"])
@@ -183,6 +219,9 @@ def main() -> None:
     print(f"  preview open:              {opened:7.1f} frames/s (median)")
     print(f"  ratio open/closed:         {opened / closed:7.3f}   (of the medians)")
     print(f"  paired ratio open/closed:  {paired:7.3f}   ({(1 - paired) * 100:+.1f} % lower; goal < 5 %)")
+    cpu_closed, cpu_open = statistics.median(cpu["closed"]), statistics.median(cpu["open"])
+    print(f"  agent CPU per frame:       closed {cpu_closed:.1f} ms, open {cpu_open:.1f} ms "
+          f"({(cpu_open / cpu_closed - 1) * 100:+.1f} %; the load-independent view of the same cost)")
     print("preview latency, capture -> JPEG received by the client:")
     print(f"  during runs: median {pct(run_lat, 0.5):6.1f} ms, p95 {pct(run_lat, 0.95):6.1f} ms "
           f"({len(run_lat)} pictures)")

@@ -148,8 +148,21 @@ class WebServer:
         return f"{self.url}/pair#token={self.token}"
 
     def start(self) -> None:
+        try:
+            self._start()
+        except Exception:
+            if self._print_pairing:  # a secret nobody was shown is useless: make the next start show one
+                self.token_file.unlink(missing_ok=True)
+            raise
+
+    def _start(self) -> None:
+        source = self.agent.config.source
         if (self.config.tls_cert is None) != (self.config.tls_key is None):
-            raise ConfigError(self.agent.config.source, [("web", "give both tls_cert and tls_key, or neither")])
+            raise ConfigError(source, [("web", "give both tls_cert and tls_key, or neither")])
+        for key in ("tls_cert", "tls_key"):
+            path = getattr(self.config, key)
+            if path is not None and not path.expanduser().is_file():
+                raise ConfigError(source, [(f"web.{key}", f"no such file {path}")])
         family = socket.AF_INET6 if ":" in self.config.host else socket.AF_INET
         sock = socket.socket(family, socket.SOCK_STREAM)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -162,20 +175,21 @@ class WebServer:
         self.port = sock.getsockname()[1]
         uv_config = uvicorn.Config(
             self.app, log_level="warning", access_log=False, lifespan="on", timeout_graceful_shutdown=2,
-            ssl_certfile=str(self.config.tls_cert) if self.tls else None,
-            ssl_keyfile=str(self.config.tls_key) if self.tls else None, server_header=False)
+            ssl_certfile=str(self.config.tls_cert.expanduser()) if self.tls else None,
+            ssl_keyfile=str(self.config.tls_key.expanduser()) if self.tls else None, server_header=False)
         self._server = uvicorn.Server(uv_config)
         self.hub.start()
         self._thread = threading.Thread(target=self._server.run, kwargs={"sockets": [sock]}, name="web",
                                         daemon=True)
         self._thread.start()
+        self._sock = sock
         deadline = time.monotonic() + 10.0
         while not self._server.started:
             if not self._thread.is_alive() or time.monotonic() > deadline:
-                self.hub.stop()
-                raise BusError(f"web server did not start on {self.config.host}:{self.port}")
+                self.stop()
+                raise BusError(f"web server did not start on {self.config.host}:{self.port} "
+                               f"(TLS certificate or key unreadable?)")
             time.sleep(0.01)
-        self._sock = sock
         log.info("web server listening", url=self.url, token_file=str(self.token_file), tls=self.tls)
         if self._print_pairing:
             print_pairing(self.pairing_url)

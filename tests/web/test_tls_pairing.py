@@ -61,6 +61,17 @@ def test_tls_needs_both_files(tmp_path, certificate):
     agent.shutdown()
 
 
+def test_missing_tls_file_is_a_config_error_and_the_unshown_token_is_dropped(tmp_path, certificate):
+    cert, _ = certificate
+    token_file = tmp_path / "token"
+    agent = Agent(rig_with(tmp_path, f'tls_cert = "{cert}"\ntls_key = "{tmp_path}/nope.pem"\n'
+                                     f'token_file = "{token_file}"'))
+    with pytest.raises(ConfigError, match="web.tls_key: no such file"):
+        agent.start()
+    agent.shutdown()
+    assert not token_file.exists()  # never printed, so the next start makes and prints a new one
+
+
 def test_pairing_link_and_qr_are_printed_once(tmp_path, capsys):
     token_file = tmp_path / "secret" / "token"
     config = rig_with(tmp_path, f'token_file = "{token_file}"')
