@@ -40,7 +40,8 @@ def test_host_recorder_killed_for_several_steps_then_restarted_gets_every_frame_
         rec.wait(10)
         killed_at = watch.steps_done()
         wait_for(lambda: watch.steps_done() >= min(10, killed_at + 3), 60, "three steps while the host is down")
-        assert watch.call("status")["spool"]["frames"] >= 3  # held on the board meanwhile
+        if killed_at <= 7:
+            assert watch.call("status")["spool"]["frames"] >= 3  # held on the board meanwhile
         rec2 = recorder(rig, out)
         rec_out, _ = rec2.communicate(timeout=90)
         assert rec2.returncode == 0, (tmp_path / "recorder.log").read_text()[-3000:]
@@ -101,7 +102,7 @@ def test_zenoh_link_cut_then_restored_delivers_the_frames(tmp_path):
     from host.recorder import Recorder
 
     port = free_port()
-    rig = rig_toml(tmp_path, port, views=8, settle_s=0.3)
+    rig = rig_toml(tmp_path, port, views=12, settle_s=0.3)
     out = tmp_path / "runs"
     ag = agent(rig)
     watch = Watcher(port)
@@ -115,8 +116,9 @@ def test_zenoh_link_cut_then_restored_delivers_the_frames(tmp_path):
         rec.close()
         session.close()  # the link is gone: the agent keeps capturing into its spool
         cut_at = watch.steps_done()
-        wait_for(lambda: watch.steps_done() >= cut_at + 3, 60, "steps during the cut")
-        assert watch.call("status")["spool"]["frames"] > 0
+        wait_for(lambda: watch.steps_done() >= min(12, cut_at + 3), 60, "steps during the cut")
+        if cut_at < 12:
+            assert watch.call("status")["spool"]["frames"] > 0  # captured meanwhile, held on the board
         session = zenoh.open(conf())
         rec = Recorder(out, session, rig=RIG)
         [run_dir] = rec.wait_complete(1, timeout=60)
@@ -129,7 +131,7 @@ def test_zenoh_link_cut_then_restored_delivers_the_frames(tmp_path):
         watch.close()
         if ag.poll() is None:
             ag.kill()
-    assert_complete_once(run_dir, 8)
+    assert_complete_once(run_dir, 12)
 
 
 def test_a_full_spool_suspends_the_run_until_acknowledgements_free_room(tmp_path):
