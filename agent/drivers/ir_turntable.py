@@ -94,7 +94,9 @@ class IrTurntable(SafeStateMixin):
         self._abort.set()
 
     # -- the IR module ------------------------------------------------------------------------
-    def _send(self, command: int, retries: int = 0) -> None:
+    def _send(self, command: int, retries: int = 0) -> float:
+        """Send one IR command; returns ``time.monotonic()`` of its acknowledgement (the module acks
+        after the NEC frame has gone out, so start and stop share that latency and it cancels)."""
         frame = bytes([0xA1, 0xF1, self.options.address >> 8, self.options.address & 0xFF, command])
         last: DeviceError | None = None
         for _ in range(retries + 1):
@@ -103,7 +105,7 @@ class IrTurntable(SafeStateMixin):
             ack = self.link.read_bytes(1, self.options.ack_timeout_s)
             if ack == bytes([ACK]):
                 self.acks += 1
-                return
+                return time.monotonic()
             if ack:
                 last = ProtocolError(self.name, f"IR module answered {ack.hex()} instead of f1 to {frame.hex()}")
             else:
@@ -112,10 +114,10 @@ class IrTurntable(SafeStateMixin):
         assert last is not None
         raise last
 
-    def _start(self) -> None:
+    def _start(self) -> float:
         """Send start; if it is not acknowledged the table may be turning anyway, so stop it."""
         try:
-            self._send(self.options.codes.start)
+            t_on = self._send(self.options.codes.start)
         except DeviceError:
             try:
                 self._send(self.options.codes.stop, retries=self.options.stop_retries)
@@ -123,6 +125,7 @@ class IrTurntable(SafeStateMixin):
                 pass  # the table may keep turning: the error below is what the caller must act on
             raise
         self.rotating = True
+        return t_on
 
     # -- motion -------------------------------------------------------------------------------
     def angle(self) -> float:
@@ -148,18 +151,17 @@ class IrTurntable(SafeStateMixin):
                 raise DeviceTimeout(self.name, f"a {delta:.1f} deg turn takes {total:.1f} s, over the "
                                                f"{timeout:.1f} s timeout; nothing was sent")
             self._abort.clear()
-            self._start()
-            t0 = time.monotonic()
+            t_on = self._start()
             try:
-                aborted = self._abort.wait(max(0.0, run_s - (time.monotonic() - t0)))
+                aborted = self._abort.wait(max(0.0, run_s - (time.monotonic() - t_on)))
             finally:
                 try:
-                    self._send(self.options.codes.stop, retries=self.options.stop_retries)
+                    t_off = self._send(self.options.codes.stop, retries=self.options.stop_retries)
                     self.rotating = False
                 except DeviceError as exc:
                     raise MotionFault(self.name, f"could not stop the turntable: {exc}") from exc
-            elapsed = time.monotonic() - t0
-            turned = min(delta, elapsed / self.options.time_scale * self.speed_dps)
+            # what the table really turned is the time between the two commands, late or not
+            turned = (t_off - t_on) / self.options.time_scale * self.speed_dps
             self.commanded += turned
             self.variance += (turned * self.options.speed_uncertainty) ** 2 + \
                 (self.options.timing_jitter_s * self.speed_dps) ** 2
