@@ -142,6 +142,7 @@ class Agent:
         for entry in torn:
             self.publish_event({"type": "torn", "rig": self.config.rig.id, **entry.to_dict(),
                                 "time_ns": time.time_ns()})
+        self.journal.prune()
         unfinished = self.journal.unfinished()
         if not unfinished:
             return

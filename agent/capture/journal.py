@@ -210,6 +210,19 @@ class Journal:
                 out.append(run)
         return out
 
+    def prune(self, keep_finished: int = 500) -> int:
+        """Delete the oldest journals of finished runs beyond ``keep_finished`` (an SD card is small);
+        unfinished ones are never deleted. Returns how many were removed."""
+        finished = sorted((r for r in self.runs() if r.finished),
+                          key=lambda r: (r.manifest.get("created_ns", 0), r.run_id))
+        doomed = finished[:max(0, len(finished) - keep_finished)]
+        for run in doomed:
+            try:
+                run.path.unlink()
+            except OSError as exc:
+                log.warning("cannot delete an old journal", path=str(run.path), error=str(exc))
+        return len(doomed)
+
     def unfinished(self) -> list[JournaledRun]:
         """Runs whose journal ends in a non-final state, oldest first."""
         return sorted((r for r in self.runs() if not r.finished),

@@ -227,6 +227,9 @@ class Spool:
                     self._index[meta["frame_id"]] = (path, len(payload))
                     self._used += len(payload)
                     self.largest_entry = max(self.largest_entry, len(payload))
+            for run_dir in self.root.iterdir():  # runs whose frames were all acknowledged
+                if run_dir.is_dir() and run_dir.name != TORN_DIR and not any(run_dir.iterdir()):
+                    run_dir.rmdir()
             return list(self.torn)
 
     def _quarantine(self, path: Path, why: str) -> None:

@@ -37,6 +37,18 @@ def test_journal_records_steps_and_states_and_finds_unfinished_runs(tmp_path):
         j.create(manifest("r1"))
 
 
+def test_old_finished_journals_are_pruned_unfinished_ones_kept(tmp_path):
+    j = Journal(tmp_path)
+    for i in range(5):
+        rj = j.create({**manifest(f"r{i}"), "created_ns": i})
+        rj.state("running")
+        if i != 1:
+            rj.state("completed")
+        rj.close()
+    assert j.prune(keep_finished=2) == 2
+    assert sorted(r.run_id for r in j.runs()) == ["r1", "r3", "r4"]
+
+
 def test_journal_next_step_has_no_gaps(tmp_path):
     j = Journal(tmp_path)
     rj = j.create(manifest())
@@ -93,6 +105,8 @@ def test_spool_survives_a_restart_in_capture_order(tmp_path):
     again = Spool(tmp_path, max_bytes=10**6)
     assert [m["step"] for m, _ in again.pending()] == [1, 2, 10]
     assert again.used_bytes == spool.used_bytes and not again.torn
+    again.ack(again.frame_ids("r1"))
+    assert len(Spool(tmp_path, max_bytes=10**6)) == 0 and not (tmp_path / "r1").exists()
 
 
 def test_torn_spool_entries_are_quarantined_reported_and_never_published(tmp_path):
