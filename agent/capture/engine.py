@@ -595,7 +595,8 @@ class RunEngine:
     def _interrupted(self, run: Run) -> None:
         run.interrupted = True
         if run.state in (RunState.RUNNING, RunState.PAUSING):
-            self._transition(run, RunState.PAUSED, interrupted=True, reason="agent shutting down")
+            # a pause the user asked for (pausing) is kept across the restart; otherwise it carries on
+            self._transition(run, RunState.PAUSED, interrupted=not run.user_paused, reason="agent shutting down")
         elif self._run_journal is not None:  # already paused (suspended): remember it was not the user
             self._run_journal.state("paused", interrupted=not run.user_paused)
         if self._run_journal is not None:

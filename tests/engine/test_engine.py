@@ -256,6 +256,25 @@ def test_a_user_paused_run_is_restored_paused_and_resumed_by_command(tmp_path):
     assert run2.state == RunState.COMPLETED and len(sink2.frames) == 3 - run.next_step
 
 
+def test_a_pause_requested_before_a_shutdown_is_kept_after_the_restart(tmp_path):
+    sink = RecordingSink()
+    engine, _, _, _ = make_engine(tmp_path, sink=sink)
+    sink.gate.clear()
+    run = engine.start("sweep", sweep(views=3))
+    wait_for(lambda: devices_grabs(engine), what="step 0 grabbed")
+    engine.pause()  # pausing: the checkpoint is not reached before the shutdown
+    engine.interrupt(timeout=0.2)
+    sink.gate.set()
+    engine.wait(5)
+    assert run.state == RunState.PAUSED
+    [pending] = Journal(tmp_path / "journal").unfinished()
+    assert not pending.interrupted
+    engine2, _, _, _ = make_engine(tmp_path)
+    assert engine2.restore(pending).state == RunState.PAUSED
+    engine2.abort()
+    engine2.wait(5)
+
+
 def test_starting_the_same_plan_again_continues_the_restored_run(tmp_path):
     engine, _, _, sink = make_engine(tmp_path)
     sink.gate.clear()
