@@ -5,12 +5,16 @@ Per stem (``measure_stem``):
 1. Local shape: for every point, PCA over its k nearest neighbours (kd-tree) gives eigenvalues
    l1 >= l2 >= l3 and a normal (the l3 eigenvector). Cylindricity (l1 - l2) / (l1 - l3) is high where
    the neighbourhood is stretched along a stem and low on leaves (flat, round patches) and noise.
-   The cloud is voxel-thinned to a quarter of the stem's apparent radius first, so that a neighbourhood
-   spans about the stem's visible width whatever the diameter.
+   Isolated noise goes first (statistical outlier removal, then near-empty voxels); the cloud is
+   voxel-thinned to a quarter of the stem's apparent radius and k = 150, so that a neighbourhood
+   spans the stem's visible width whatever the diameter.
 2. Otsu's threshold on the cylindricity histogram splits stem surface from leaf collars, leaves and
-   noise; points below it are dropped.
+   noise; the points above it estimate the axis. (The section does not use the cut: it also takes
+   away the front of a stem, whose patches look flatter than its silhouettes, and leaves one arc on
+   each side.)
 3. Axis: the direction most orthogonal to the surface normals, i.e. the eigenvector of the smallest
-   eigenvalue of sum(n n^T) (least squares); oriented to point away from the ground.
+   eigenvalue of sum(n n^T) (least squares), iterated from the ground normal over the normals nearly
+   orthogonal to the current axis; oriented to point away from the ground.
 4. Rodrigues rotation of the axis onto z; the points whose height above the ground plane lies in the
    band (default 5-10 cm) form the section.
 5. Circle in the axis-normal plane: algebraic start (Taubin, SVD form), then Levenberg-Marquardt on
@@ -271,7 +275,7 @@ def _apparent_radius(points: np.ndarray) -> float:
 
 
 def measure_stem(points: np.ndarray, ground_normal: np.ndarray, ground_d: float,
-                 band_m: tuple[float, float] = DEFAULT_BAND_M, k: int = 40, label: str = "stem",
+                 band_m: tuple[float, float] = DEFAULT_BAND_M, k: int = 150, label: str = "stem",
                  min_band_points: int = 30, max_points: int = 30_000) -> StemFit:
     """Diameter of one stem from its points (metres) and the ground plane n.x + d = 0 (n up)."""
     started = time.perf_counter()
@@ -321,16 +325,17 @@ def measure_stem(points: np.ndarray, ground_normal: np.ndarray, ground_d: float,
             axis = -axis
     rotation = rotation_between(axis, [0.0, 0.0, 1.0])
 
-    # every point inherits the features of its voxel; the section is made of the band points that
-    # passed the filter and whose normals are orthogonal to the axis (leaf blades and collar tops
-    # face along it)
-    on_surface = (keep & (np.abs(normals @ axis) < 0.5))[voxel_of]
+    # every point inherits the features of its voxel; the section is made of the band points whose
+    # normals are orthogonal to the axis (leaf blades and collar tops face along it)
+    on_surface = (np.abs(normals @ axis) < 0.5)[voxel_of]
     near_height = near @ ground_normal + ground_d
     in_band = (near_height >= band_m[0]) & (near_height <= band_m[1])
     band = near[in_band]
     section_points = near[in_band & on_surface]
     if len(section_points) < min_band_points:
         raise ReconstructionError(f"{label}: {len(section_points)} surface points in the {band_m} m band")
+    if len(section_points) > 8000:  # plenty for the circle; the LM passes cost per point
+        section_points = section_points[np.random.default_rng(1).choice(len(section_points), 8000, replace=False)]
     rotated = section_points @ rotation.T
     xy, z = rotated[:, :2], rotated[:, 2]
     # a collar or a leaf base widens a few 5 mm slices of the band: fit every slice on its own and
@@ -356,15 +361,27 @@ def measure_stem(points: np.ndarray, ground_normal: np.ndarray, ground_d: float,
             bad_slices = []
     (cx, cy, radius), residuals, weights = refine_circle_lm(xy, fit_circle_taubin(xy))
     geometric_radius = radius
+    if not 0.25 * radius_guess < radius < 4 * radius_guess:
+        raise ReconstructionError(f"{label}: circle of {2000 * radius:.1f} mm for a stem that looks "
+                                  f"{2000 * radius_guess:.1f} mm wide")
     # last, the error model of stereo: the camera is at the origin of the section plane
-    (cx, cy, radius), _, ray_weights = refine_circle_along_rays(xy, (cx, cy, radius))
+    (ray_cx, ray_cy, ray_radius), _, ray_weights = refine_circle_along_rays(xy, (cx, cy, radius))
+    if abs(ray_radius - radius) <= 0.25 * radius:
+        cx, cy, radius = ray_cx, ray_cy, ray_radius
+    else:  # the ray model ran off (a few silhouette rays can dominate it): keep the geometric circle
+        log.warning("ray refinement rejected", stem=label, geometric_mm=round(2000 * radius, 2),
+                    ray_mm=round(2000 * ray_radius, 2))
+        ray_weights = weights
     residuals = np.hypot(xy[:, 0] - cx, xy[:, 1] - cy) - radius
     inliers = ray_weights > 0
     rms = float(np.sqrt(np.mean(residuals[inliers] ** 2))) if inliers.any() else float("nan")
+    coverage = arc_coverage_deg(xy[inliers], (cx, cy))
+    if coverage < 45:
+        raise ReconstructionError(f"{label}: the fitted points cover only {coverage:.0f} degrees of the circle")
     centre = rotation.T @ np.array([cx, cy, float(np.median(z))])
     fit = StemFit(
         label=label, diameter_m=2 * radius, diameter_geometric_m=2 * geometric_radius, rms_residual_m=rms,
-        arc_coverage_deg=arc_coverage_deg(xy[inliers], (cx, cy)), band_points=int(len(band)),
+        arc_coverage_deg=coverage, band_points=int(len(band)),
         points_in=int(len(points)), points_kept=int(inliers.sum()), axis=axis.tolist(),
         centre_m=centre.tolist(), cylindricity_threshold=threshold, dropped_slices=len(bad_slices),
         seconds=time.perf_counter() - started,
