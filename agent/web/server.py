@@ -68,6 +68,7 @@ log = structlog.get_logger("phenorig.web")
 
 NAME = r"^[A-Za-z0-9_-]{1,40}$"
 MAX_BODY_BYTES = 64 * 1024  # every command fits in a few hundred bytes
+SSE_MIN_INTERVAL_S = 0.2  # per camera / for steps: a 30 fps stream must not mean 60 messages/s per phone
 RUN_ID = r"^[A-Za-z0-9_.:-]{1,120}$"
 STATIC_FILES = {"app.js": "text/javascript", "app.css": "text/css", "index.html": "text/html",
                 "pair.html": "text/html", "pair.js": "text/javascript", "docs.html": "text/html",
@@ -109,6 +110,41 @@ def error_body(exc: BaseException) -> dict[str, Any]:
     if isinstance(exc, DeviceError):
         body["device"] = exc.device
     return body
+
+
+class GuardMiddleware:
+    """Plain ASGI (no per-chunk cost on the long streams): body size limits and security headers."""
+
+    def __init__(self, app: Any):
+        self.app = app
+        self.headers = [(k.lower().encode(), v.encode()) for k, v in SECURITY_HEADERS.items()]
+
+    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        request_headers = dict(scope["headers"])
+        length = request_headers.get(b"content-length")
+        refusal = None
+        if length is None and b"chunked" in request_headers.get(b"transfer-encoding", b"").lower():
+            refusal = (411, "request bodies need a Content-Length")
+        elif length is not None and (not length.isdigit() or int(length) > MAX_BODY_BYTES):
+            refusal = (413, f"request body over {MAX_BODY_BYTES} bytes")
+        if refusal is not None:
+            response = JSONResponse({"ok": False, "error": "HTTPError", "message": refusal[1]},
+                                    status_code=refusal[0], headers={"Connection": "close"})
+            await response(scope, receive, self._with_headers(send))
+            return
+        await self.app(scope, receive, self._with_headers(send))
+
+    def _with_headers(self, send: Any) -> Any:
+        async def wrapped(message: dict[str, Any]) -> None:
+            if message["type"] == "http.response.start":
+                present = {k.lower() for k, _ in message.get("headers", [])}
+                message["headers"] = list(message.get("headers", [])) + [
+                    (k, v) for k, v in self.headers if k not in present]
+            await send(message)
+        return wrapped
 
 
 class PairBody(BaseModel):
@@ -261,6 +297,7 @@ def build_app(web: WebServer) -> FastAPI:
                 raise RateLimited(what, wait)
         return check
 
+    app.add_middleware(GuardMiddleware)
     auth = [Depends(require_token)]
     write = [Depends(require_token), Depends(same_origin)]
     trigger_limit = Depends(limit("trigger_limit", "trigger"))
@@ -307,21 +344,6 @@ def build_app(web: WebServer) -> FastAPI:
     async def on_bug(request: Request, exc: Exception) -> JSONResponse:
         log.error("internal error", path=request.url.path, error=repr(exc), exc_info=exc)
         return JSONResponse({"ok": False, "error": "InternalError", "message": str(exc)}, status_code=500)
-
-    @app.middleware("http")
-    async def headers(request: Request, call_next: Any) -> Response:
-        length = request.headers.get("content-length")
-        if length is None and "chunked" in request.headers.get("transfer-encoding", "").lower():
-            response = JSONResponse({"ok": False, "error": "HTTPError",
-                                     "message": "request bodies need a Content-Length"}, status_code=411)
-        elif length is not None and (not length.isdigit() or int(length) > MAX_BODY_BYTES):
-            response = JSONResponse({"ok": False, "error": "HTTPError",
-                                     "message": f"request body over {MAX_BODY_BYTES} bytes"}, status_code=413)
-        else:
-            response = await call_next(request)
-        for key, value in SECURITY_HEADERS.items():
-            response.headers.setdefault(key, value)
-        return response
 
     # -- pages --------------------------------------------------------------------------------
     def static(name: str) -> Response:
@@ -533,23 +555,49 @@ def build_app(web: WebServer) -> FastAPI:
     def sse_message(kind: str, data: Any) -> bytes:
         return f"event: {kind}\ndata: {json.dumps(data, default=str, separators=(',', ':'))}\n\n".encode()
 
+    def coalesce_key(kind: str, data: Any) -> str | None:
+        """Frames (per camera) and steps are sent at most every SSE_MIN_INTERVAL_S, the newest winning."""
+        if kind == "frame":
+            return f"frame:{data.get('camera')}"
+        if kind == "event" and data.get("type") == "step":
+            return "step"
+        return None
+
     async def sse() -> AsyncIterator[bytes]:
         hub = web.hub
         queue = hub.messages.subscribe()
         period = agent.config.publish.status_period_s
+        pending: dict[str, tuple[str, Any]] = {}  # coalesced messages waiting for their slot
+        last_sent: dict[str, float] = {}
         try:
             yield b"retry: 2000\n\n"
             yield sse_message("status", await asyncio.to_thread(agent.status))
             next_status = time.monotonic() + period
             while not hub.closed:
-                timeout = min(0.5, max(0.0, next_status - time.monotonic()))
+                now = time.monotonic()
+                for key in [k for k in pending if now - last_sent.get(k, 0.0) >= SSE_MIN_INTERVAL_S]:
+                    last_sent[key] = now
+                    yield sse_message(*pending.pop(key))
+                wake = min([next_status, now + 0.5] + [last_sent[k] + SSE_MIN_INTERVAL_S for k in pending])
                 try:
-                    kind, data = await asyncio.wait_for(queue.get(), timeout=timeout)
-                    yield sse_message(kind, data)
-                    if kind == "event" and data.get("type") == "state":
-                        next_status = 0.0  # a state change: send the new status right away
+                    kind, data = await asyncio.wait_for(queue.get(), timeout=max(0.0, wake - now))
                 except TimeoutError:
-                    pass
+                    kind = data = None
+                if kind is not None:
+                    key = coalesce_key(kind, data)
+                    now = time.monotonic()
+                    if key is None:
+                        for k in list(pending):  # keep the order: older coalesced messages go first
+                            yield sse_message(*pending.pop(k))
+                            last_sent[k] = now
+                        yield sse_message(kind, data)
+                        if kind == "event" and data.get("type") == "state":
+                            next_status = 0.0  # a state change: send the new status right away
+                    elif now - last_sent.get(key, 0.0) >= SSE_MIN_INTERVAL_S:
+                        last_sent[key] = now
+                        yield sse_message(kind, data)
+                    else:
+                        pending[key] = (kind, data)
                 if time.monotonic() >= next_status:
                     # off the event loop: a real device's health() may talk to it over serial
                     yield sse_message("status", await asyncio.to_thread(agent.status))

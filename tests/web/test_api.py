@@ -310,18 +310,24 @@ def test_event_stream_pushes_status_and_run_events(idle, web):
     seen: dict[str, list] = {"status": [], "event": [], "frame": []}
     with httpx.Client(base_url=web.url, headers=headers, timeout=20) as c, c.stream("GET", "/api/events") as s:
         assert s.headers["content-type"].startswith("text/event-stream")
-        c.post("/api/runs", json={"plan": "sweep", "params": {"views": 3}})
+        c.post("/api/runs", json={"plan": "sweep", "params": {"views": 30}})
         kind = None
         for line in s.iter_lines():
             if line.startswith("event: "):
                 kind = line[7:]
             elif line.startswith("data: ") and kind:
                 seen[kind].append(json.loads(line[6:]))
-                if any(e.get("to") == "completed" for e in seen["event"]) and len(seen["frame"]) >= 3:
+                run_frames = [f for f in seen["frame"] if f["source"] == "run"]
+                if any(e.get("to") == "completed" for e in seen["event"]) and run_frames \
+                        and run_frames[-1]["step"] == 29:
                     break
     assert seen["status"][0]["rig"] == "webtest"
     assert [e["to"] for e in seen["event"] if e["type"] == "state"] == ["running", "completed"]
-    assert [f["step"] for f in seen["frame"] if f["source"] == "run"] == [0, 1, 2]
+    steps = [f["step"] for f in seen["frame"] if f["source"] == "run"]
+    # frames and steps are coalesced (at most 5/s each), the newest always arrives
+    assert steps == sorted(steps) and steps[-1] == 29 and len(steps) < 30
+    step_events = [e["step"] for e in seen["event"] if e["type"] == "step"]
+    assert step_events == sorted(step_events) and step_events[-1] == 29 and len(step_events) < 30
 
 
 def test_mjpeg_preview_streams_changing_pictures_while_idle(idle, web):
