@@ -98,7 +98,8 @@ def test_synthetic_stereo_stems_mae_within_1mm():
         errors.append(fit.diameter_m - diameter)
         assert fit.arc_coverage_deg >= 90 and fit.rms_residual_m < 0.004
         assert abs(np.dot(fit.axis, scan["axis"])) > np.cos(np.radians(3))
-    assert np.mean(np.abs(errors)) <= 0.001
+    # goal 1.0 mm; this deterministic set measures ~0.1 mm, so guard well below the goal
+    assert np.mean(np.abs(errors)) <= 0.0005
 
 
 def test_measure_stem_refuses_too_few_band_points():
