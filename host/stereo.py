@@ -8,10 +8,14 @@ Steps, as the gantry and field rigs do them:
    (``d = f B / z``): minDisparity = floor(f B / z_max), numDisparities = the span up to f B / z_min
    rounded up to 16. The block size comes from the image's texture (fraction of pixels with a strong
    gradient): fine texture takes a small block, bland surfaces a larger one.
-3. **SGBM** left-to-right and right-to-left (the right view is matched as the mirrored problem),
-   then a **left-right consistency check** (|d_L(x) - d_R(x - d_L)| <= 1 px), **speckle filtering**
-   (small disconnected disparity islands removed) and a **median filter** on the valid pixels.
-   This is the "raw" disparity: sparse, with the invalid pixels marked.
+3. **SGBM** (3-way mode, grey images, P1/P2 = 8/32 x block area) left-to-right and right-to-left
+   (the right view is matched as the mirrored problem; both views are padded on the left so that
+   SGBM does not give up on the first minDisparity + numDisparities columns), then a **left-right
+   consistency check** (|d_L(x) - d_R(x - d_L)| <= 1 px; above 0.5 MP the right view is matched at
+   half resolution with a 2 px tolerance, which rejects the same mismatches at 1/8 of the cost),
+   **speckle filtering** (small disconnected disparity islands removed) and a **median filter** on
+   the valid pixels. This is the "raw" disparity: sparse, with the invalid pixels marked. Without a
+   depth range the search is estimated from a coarse match of the pair (``estimate_disparity_range``).
 4. **Hole filling** by a multi-level mean filter over integral images: starting from a large window
    and halving it down to 3x3, every invalid pixel takes the mean of the valid disparities in its
    window, so the finest window that sees valid neighbours wins. The result is 100 % dense.
