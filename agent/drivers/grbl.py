@@ -283,7 +283,7 @@ class GrblGantry(SafeStateMixin):
         self.settings: dict[int, float] = {}
         self.messages: deque[str] = deque(maxlen=100)
         self.status: GrblStatus | None = None
-        self.wco: tuple[float, ...] = (0.0, 0.0, 0.0)
+        self.wco: tuple[float, ...] | None = None  # unknown until a report carries WCO
         self.homed = False
         self.alarm: int | None = None
         self.confirmed: tuple[float, float, float] | None = None
@@ -329,6 +329,7 @@ class GrblGantry(SafeStateMixin):
         self._stop_reader()
         banners_before = self._banners
         self._synced = False
+        self.wco = None
         self.link.open()
         self._fault = None
         with self._cond:
@@ -768,9 +769,15 @@ class GrblGantry(SafeStateMixin):
         return pos
 
     def _mpos(self, status: GrblStatus) -> tuple[float, ...]:
+        if status.mpos is None and self.wco is None:
+            # WPos reports ($10 bit 0 clear): GRBL includes WCO only every 10-30 reports, so ask again
+            for _ in range(40):
+                status = self.query_status()
+                if self.wco is not None:
+                    break
         mpos = status.machine_position(self.wco)
         if mpos is None:
-            raise ProtocolError(self.name, "status has WPos but no WCO has been reported yet")
+            raise ProtocolError(self.name, "GRBL reports WPos but sent no WCO in 40 status reports")
         return mpos
 
     def position(self) -> Vec3:

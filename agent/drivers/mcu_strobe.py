@@ -16,10 +16,12 @@ from pydantic import Field
 
 from agent.drivers.base import Trigger
 from agent.drivers.mcu_protocol import McuDevice, McuDeviceOptions, McuError
+from agent.drivers.serial_link import ReconnectPolicy
 from agent.errors import DeviceError, DeviceRejected, LimitError, ProtocolError
 
 
 class McuStrobeOptions(McuDeviceOptions):
+    reconnect: ReconnectPolicy = ReconnectPolicy.IDLE  # stateless outputs: safe to reopen between steps
     channels: list[int] = Field(default_factory=lambda: [1], min_length=1, description="strobe outputs")
     trigger_outputs: list[int] = Field(default_factory=list, description="camera trigger outputs")
     trigger_pulse_us: float = Field(default=100.0, gt=0, le=100_000)

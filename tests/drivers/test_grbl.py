@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import threading
 
 import pytest
@@ -207,6 +208,20 @@ def test_grbl_soft_limit_alarm_is_a_limit_error_and_motion_fault(url):
         g.close()
 
 
+def test_work_position_reports_are_converted_with_wco(unique):
+    # $10=0: GRBL reports WPos, and WCO only now and then; the driver must still confirm in machine terms
+    url = f"grblsim://{unique('g')}?time_scale=0.01&s10=0&wco=-300,-200,-50"
+    g = make(url)
+    g.open()
+    try:
+        g.home()
+        assert g.status.wpos is not None and g.status.mpos is None
+        assert g.move_to(120.0, 80.0, 10.0) == pytest.approx((120.0, 80.0, 10.0), abs=0.01)
+        assert board(url).mpos == pytest.approx([120 - 600, 80 - 400, 10 - 150])
+    finally:
+        g.close()
+
+
 def test_unlock_only_when_allowed(gantry):
     with pytest.raises(DeviceRejected, match="allow_unlock"):
         gantry.unlock()
@@ -221,14 +236,26 @@ def test_check_reports_port_version_state_position(gantry, url):
 
 def test_over_a_real_tty(unique):
     with PtyBridge("grblsim", unique("pty"), GrblBoard, time_scale=0.01) as bridge:
+        # like a UART without DTR auto-reset: the power-up banner went out before we opened the port
+        eventually(lambda: bridge.board.booted, 2.0, "the board to boot")
+        os.set_blocking(bridge.slave, False)
+        eventually(lambda: _drained(bridge.slave), 2.0, "the banner to be drained")
         g = make(bridge.path, baudrate=115200)
-        g.open()
+        g.open()  # no banner: the driver soft-resets (0x18) and synchronises on the new banner
+        assert any(b"\x18" in chunk for chunk in bridge.board.rx_log)
         try:
             g.home()
             assert g.move_to(20, 30, 40) == pytest.approx((20, 30, 40), abs=0.01)
         finally:
             g.safe()
             g.close()
+
+
+def _drained(fd: int) -> bool:
+    try:
+        return b"Grbl 1.1h" in os.read(fd, 4096) or _drained(fd)
+    except BlockingIOError:
+        return False
 
 
 # -- faults ---------------------------------------------------------------------------------

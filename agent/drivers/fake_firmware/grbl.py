@@ -115,7 +115,7 @@ class GrblBoard(Board):
         for key, value in params.items():  # s130=500 overrides $130 (the board's EEPROM at delivery)
             if key.startswith("s") and key[1:].isdigit() and int(key[1:]) in self.settings:
                 self.settings[int(key[1:])] = float(value)
-        self.wco = [0.0, 0.0, 0.0]
+        self.wco = [float(v) for v in params.get("wco", "0,0,0").split(",")]  # G54 offset in "EEPROM"
         self.overflows = 0  # bytes the host sent into a full receive buffer (a driver bug)
         self.max_rx_used = 0
         self.reports = 0
@@ -333,9 +333,9 @@ class GrblBoard(Board):
         fields.append(f"FS:{self._speed():.0f},0")
         if self.pins:
             fields.append(f"Pn:{self.pins}")
-        if self.reports % 10 == 1:
+        if self.reports % 10 == 5:  # like GRBL: WCO only every so many reports, not necessarily the first
             fields.append("WCO:" + ",".join(f"{w:.3f}" for w in self.wco))
-        elif self.reports % 10 == 2:
+        elif self.reports % 10 == 6:
             fields.append("Ov:" + ",".join(str(o) for o in self.ov))
         self.send_line("<" + "|".join(fields) + ">")
 

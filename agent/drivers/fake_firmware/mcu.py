@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+import zlib
 from typing import Any
 
 from agent.drivers.fake_firmware.base import Board, SimPort
@@ -53,7 +54,7 @@ class McuBoard(Board):
         self._stop.set()
 
     def hello_args(self) -> dict[str, Any]:
-        return {"proto": PROTOCOL_VERSION, "board": self.kind, "fw": FIRMWARE, "uid": f"{abs(hash(self.name)):08X}"[:8]}
+        return {"proto": PROTOCOL_VERSION, "board": self.kind, "fw": FIRMWARE, "uid": f"{zlib.crc32(self.name.encode()):08X}"}
 
     # -- framing ------------------------------------------------------------------------------
     def send_frame(self, rid: int | str, word: str, args: dict[str, Any] | None = None,
