@@ -181,3 +181,53 @@ def assert_complete_once(run_dir: Path, n: int) -> dict[str, Any]:
     files = sorted(p.name for p in (run_dir / "frames").iterdir())
     assert len(files) == n and not [f for f in files if f.endswith(".tmp")]
     return m
+
+
+def gantry_rig_toml(tmp: Path, port: int, grbl_url: str, counts: tuple[int, int] = (3, 2)) -> Path:
+    """A gantry rig: the GRBL driver on the GRBL 1.1 emulator (fake firmware), a sim camera it carries."""
+    text = f"""
+[rig]
+id = "{RIG}"
+
+[zenoh]
+listen = ["tcp/127.0.0.1:{port}"]
+multicast_scouting = false
+
+[storage]
+spool_dir = "spool"
+journal_dir = "journal"
+
+[logging]
+format = "json"
+
+[devices.gantry]
+driver = "grbl.gantry"
+port = "{grbl_url}"
+max_travel_mm = [600.0, 400.0, 150.0]
+time_scale = 0.01
+status_poll_s = 0.01
+feed_mm_min = 6000.0
+
+[devices.cam0]
+driver = "sim.camera"
+scene = "tuber"
+stage = "gantry"
+width = 160
+height = 90
+
+[devices.strobe]
+driver = "sim.strobe"
+
+[plans.raster]
+kind = "gantry_raster"
+gantry = "gantry"
+origin = [50.0, 50.0, 20.0]
+spacing = [100.0, 100.0]
+counts = [{counts[0]}, {counts[1]}]
+settle_s = 0.0
+cameras = ["cam0"]
+strobe = "strobe"
+"""
+    path = tmp / "rig.toml"
+    path.write_text(text)
+    return path

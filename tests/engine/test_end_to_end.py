@@ -16,6 +16,7 @@ from tests.engine.e2e import (
     assert_complete_once,
     completed_run_dir,
     free_port,
+    gantry_rig_toml,
     recorder,
     rig_toml,
     stop,
@@ -192,3 +193,59 @@ def test_motion_fault_mid_sweep_faults_the_run_with_the_cause_and_leaves_the_rig
         watch.close()
         if ag.poll() is None:
             ag.kill()
+
+
+def test_grbl_alarm_on_the_raster_faults_the_run_as_a_process(tmp_path):
+    """The agent process drives the GRBL emulator; a hard-limit alarm on the way to the first target
+    (after homing) faults the run with the cause; the gantry is left stopped and in alarm."""
+    port = free_port()
+    rig = gantry_rig_toml(tmp_path, port, "grblsim://e2e-alarm?time_scale=0.01&alarm_mid_move=1")
+    ag = agent(rig)
+    watch = Watcher(port)
+    try:
+        wait_for(lambda: watch.try_call("status"), 30, "the agent to answer")
+        run = watch.call("start", {"plan": "raster"})
+        wait_for(lambda: watch.call("status")["run"]["state"] == "faulted", 30, "the fault")
+        [fault] = [e for e in watch.of("state", run["run_id"]) if e["to"] == "faulted"]
+        assert fault["device"] == "gantry" and "ALARM:1" in fault["error"] and "Hard limit" in fault["error"]
+        status = watch.call("status")
+        assert status["run"]["step"] == 0 and status["run"]["frames_sent"] == 0
+        assert status["devices"]["strobe"]["lit"] is False
+        assert status["devices"]["gantry"]["pose"]["confirmed"] is False  # position lost: re-home first
+        assert stop(ag) == 0
+    finally:
+        watch.close()
+        if ag.poll() is None:
+            ag.kill()
+
+
+def test_gantry_raster_on_grbl_homes_visits_serpentine_targets_and_records_their_poses(tmp_path):
+    from host.runs import load_run
+
+    port = free_port()
+    rig = gantry_rig_toml(tmp_path, port, "grblsim://e2e-raster?time_scale=0.01", counts=(3, 2))
+    out = tmp_path / "runs"
+    rec = recorder(rig, out)
+    ag = agent(rig)
+    watch = Watcher(port)
+    try:
+        wait_for(lambda: watch.try_call("status"), 30, "the agent to answer")
+        run = watch.call("start", {"plan": "raster"})
+        rec_out, _ = rec.communicate(timeout=90)
+        assert rec.returncode == 0, (tmp_path / "recorder.log").read_text()[-3000:]
+        wait_for(lambda: watch.call("status")["run"]["state"] == "completed", 30, "completion")
+        pose = watch.call("status")["devices"]["gantry"]["pose"]
+        assert stop(ag) == 0
+    finally:
+        watch.close()
+        for p in (ag, rec):
+            if p.poll() is None:
+                p.kill()
+    run_dir = completed_run_dir(rec_out)
+    assert run_dir.name == run["run_id"]
+    assert_complete_once(run_dir, 6)
+    frames = load_run(run_dir).frames_of("color")
+    xy = [(round(f["pose"]["x_mm"], 1), round(f["pose"]["y_mm"], 1)) for f in frames]
+    assert xy == [(50, 50), (150, 50), (250, 50), (250, 150), (150, 150), (50, 150)]
+    assert all(f["pose"]["confirmed"] for f in frames)
+    assert (pose["x_mm"], pose["y_mm"], pose["z_mm"]) == (599.0, 399.0, 149.0)  # returned home
