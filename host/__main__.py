@@ -69,7 +69,8 @@ def cmd_record(args: argparse.Namespace) -> int:
 def cmd_process(args: argparse.Namespace) -> int:
     from host.process import process_run
 
-    summary = process_run(Path(args.run_dir))
+    pipelines = args.pipelines.split(",") if args.pipelines else None
+    summary = process_run(Path(args.run_dir), pipelines)
     print(json.dumps(summary, indent=2, default=str))
     return 0 if summary.get("ok", True) else 1
 
@@ -89,15 +90,26 @@ DELEGATED = {
     "stereo": ("host.stereo", "main_stereo", "stereo disparity, cloud and pictures from an image pair"),
     "sfm": ("host.sfm", "main_sfm", "structure from motion on a folder of turntable images"),
     "thermal": ("host.thermal", "main_thermal", "thermal decoding, thermal-colour fusion and CWSI"),
+    "stems": ("host.stems", "main_stems", "stem diameters from a stereo pair or a recorded field run"),
 }
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in DELEGATED:  # the pipeline's own parser takes every argument after its name
+        module, func, _ = DELEGATED[argv[0]]
+        try:
+            return _delegate(module, func)(argparse.Namespace(rest=argv[1:]))
+        except PhenoRigError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
     parser = argparse.ArgumentParser(prog="python -m host", description="PhenoRig host")
     sub = parser.add_subparsers(dest="command", required=True)
     _record_parser(sub)
     p = sub.add_parser("process", help="produce the products of a recorded run")
     p.add_argument("run_dir")
+    p.add_argument("--pipelines", default=None,
+                   help="comma-separated subset of stereo,stems,thermal,turntable (default: detected)")
     for name, (_module, _func, help_text) in DELEGATED.items():
         d = sub.add_parser(name, help=help_text, add_help=False)
         d.add_argument("rest", nargs=argparse.REMAINDER)
@@ -105,10 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "record":
             return cmd_record(args)
-        if args.command == "process":
-            return cmd_process(args)
-        module, func, _ = DELEGATED[args.command]
-        return _delegate(module, func)(args)
+        return cmd_process(args)
     except PhenoRigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

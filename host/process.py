@@ -13,11 +13,18 @@ from host.runs import load_run
 log = structlog.get_logger("phenorig.process")
 
 
-def run_kind(streams: set[str], poses: set[str]) -> list[str]:
-    """Which pipelines apply: stereo pairs, thermal with colour, turntable multi-view."""
+PIPELINES = ("stereo", "stems", "thermal", "turntable")
+
+
+def run_kind(streams: set[str], poses: set[str], scenes: set[str] | None = None,
+             plan_kind: str | None = None) -> list[str]:
+    """Which pipelines apply: stereo pairs (stems on field runs: burst plans or the stems scene),
+    thermal with colour, turntable multi-view."""
     kinds = []
     if {"left", "right"} <= streams:
         kinds.append("stereo")
+        if plan_kind == "burst" or "stems" in (scenes or set()):
+            kinds.append("stems")
     if "thermal" in streams and ({"left", "right"} <= streams or "color" in streams):
         kinds.append("thermal")
     if "color" in streams and "turntable_deg" in poses:
@@ -25,14 +32,20 @@ def run_kind(streams: set[str], poses: set[str]) -> list[str]:
     return kinds
 
 
-def process_run(run_dir: Path) -> dict[str, Any]:
+def process_run(run_dir: Path, pipelines: list[str] | None = None) -> dict[str, Any]:
     run = load_run(run_dir)
     if not run.frames:
         raise ReconstructionError(f"{run_dir}: the run holds no frames")
     status = run.manifest.get("status")
     streams = {f["stream"] for f in run.frames}
     poses = {k for f in run.frames for k in (f.get("pose") or {})}
-    kinds = run_kind(streams, poses)
+    scenes = {(f.get("ground_truth") or {}).get("scene") for f in run.frames} - {None}
+    kinds = run_kind(streams, poses, scenes, (run.manifest.get("plan") or {}).get("kind"))
+    if pipelines:
+        unknown = set(pipelines) - set(PIPELINES)
+        if unknown:
+            raise ReconstructionError(f"unknown pipelines {sorted(unknown)}; known: {', '.join(PIPELINES)}")
+        kinds = list(pipelines)
     if not kinds:
         raise ReconstructionError(f"{run_dir}: no pipeline for streams {sorted(streams)} with pose "
                                   f"{sorted(poses)}")
@@ -45,6 +58,10 @@ def process_run(run_dir: Path) -> dict[str, Any]:
             from host.stereo import process_stereo_run
 
             summary["stereo"] = process_stereo_run(run.path, None)
+        elif kind == "stems":
+            from host.stems import process_stems_run
+
+            summary["stems"] = process_stems_run(run.path)
         elif kind == "thermal":
             from host.thermal import process_thermal_run
 
