@@ -88,7 +88,7 @@ cameras = ["cam0"]
 """
 
 
-def write_rig(tmp: Path, **overrides: str) -> Path:
+def write_rig(tmp: Path) -> Path:
     text = RIG.format(zenoh_port=free_port(), tmp=tmp)
     path = tmp / "rig.toml"
     path.write_text(text, encoding="utf-8")
