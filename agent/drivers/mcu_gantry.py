@@ -15,7 +15,7 @@ from typing import Any
 
 from pydantic import Field
 
-from agent.drivers.mcu_protocol import Frame, McuDevice, McuDeviceOptions, McuError, floats
+from agent.drivers.mcu_protocol import Frame, McuDevice, McuDeviceOptions, floats
 from agent.errors import (
     DeviceDisconnected,
     DeviceError,
@@ -162,14 +162,10 @@ class McuGantry(McuDevice):
             raise self._alarm_error()
 
     def _run_motion(self, verb: str, args: dict[str, Any], budget: float, target: Vec3) -> None:
+        rid, _ = self.client.request_with_id(verb, None, **args)  # refused: nothing moves, nothing to stop
         try:
-            rid, _ = self.client.request_with_id(verb, None, **args)
             self._follow(rid, budget)
             self._confirm(target)
-        except McuError as exc:
-            if exc.code == 7:
-                self.alarm = self.alarm or 0
-            raise
         except DeviceError as exc:
             if not isinstance(exc, (MotionFault, DeviceDisconnected)):
                 self._stop_quietly()

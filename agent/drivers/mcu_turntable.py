@@ -13,7 +13,7 @@ from typing import Any, Literal
 
 from pydantic import Field
 
-from agent.drivers.mcu_protocol import Frame, McuDevice, McuDeviceOptions, McuError
+from agent.drivers.mcu_protocol import Frame, McuDevice, McuDeviceOptions
 from agent.errors import DeviceDisconnected, DeviceError, DeviceRejected, DeviceTimeout, MotionFault
 
 
@@ -127,8 +127,8 @@ class McuTurntable(McuDevice):
             self.indexed = True
 
     def _motion(self, verb: str, args: dict[str, Any], budget: float, target: int) -> None:
+        rid, _ = self.client.request_with_id(verb, None, **args)  # refused: nothing moves, nothing to stop
         try:
-            rid, _ = self.client.request_with_id(verb, None, **args)
             end = time.monotonic() + budget
             while rid not in self._done:
                 if self.alarm:
@@ -152,8 +152,6 @@ class McuTurntable(McuDevice):
             if abs(self.encoder - target) > tol:
                 raise MotionFault(self.name, f"encoder reads {self.encoder}, steps {self.steps}: "
                                              f"{abs(self.encoder - target)} microsteps missed")
-        except McuError:
-            raise
         except DeviceError as exc:
             if not isinstance(exc, (DeviceDisconnected,)):
                 self._stop_quietly()

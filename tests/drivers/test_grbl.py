@@ -289,6 +289,35 @@ def test_error_reply_mid_move(gantry, url):
     assert gantry.move_to(100, 100, 0) == pytest.approx((100, 100, 0), abs=0.01)  # an error is not a fault
 
 
+def test_error_reply_mid_move_stops_the_machine(gantry, url):
+    emu = board(url)
+    gantry.home()
+    emu.faults.error_mid_move = 33  # the G4 P0 waiting behind the motion fails while the gantry moves
+    with Timer() as t, pytest.raises(GrblError) as info:
+        gantry.move_to(500, 300, 0)
+    assert t.elapsed < 2.0 and info.value.code == 33 and "Motion command target is invalid" in str(info.value)
+    assert_stopped(emu)
+    x = emu.mpos[0] + TRAVEL[0]
+    assert 500 < x < 599  # held part-way from the home corner, not run on to the target
+    assert gantry.homed  # hold, then reset at Hold:0: GRBL keeps the position
+    assert gantry.move_to(100, 100, 0) == pytest.approx((100, 100, 0), abs=0.01)
+
+
+def test_every_grbl_code_maps_to_a_typed_error_with_its_meaning():
+    from agent.drivers.grbl import ALARM_MEANINGS, ERROR_MEANINGS, GrblJogLimit, grbl_alarm, grbl_error
+
+    for code, meaning in ERROR_MEANINGS.items():
+        exc = grbl_error("g", code, "G0 X1")
+        assert isinstance(exc, DeviceRejected) and exc.code == code and meaning in str(exc)
+        assert str(exc).startswith("[g] GRBL error:")
+    assert isinstance(grbl_error("g", 15, "$J=X1"), (GrblJogLimit, LimitError))
+    for code, meaning in ALARM_MEANINGS.items():
+        exc = grbl_alarm("g", code)
+        assert isinstance(exc, MotionFault) and exc.code == code and meaning in str(exc)
+    assert isinstance(grbl_alarm("g", 2), LimitError)
+    assert "unknown" in str(grbl_error("g", 99, "x")) and "unknown" in str(grbl_alarm("g", 99))
+
+
 def test_silence(gantry, url):
     emu = board(url)
     gantry.home()

@@ -183,6 +183,18 @@ def test_error_reply(gantry, gurl):
     assert gantry.move_to(100, 100, 0) == pytest.approx((100, 100, 0), abs=0.01)
 
 
+def test_error_reply_mid_move_stops_the_gantry(gantry, gurl):
+    emu = board(gurl)
+    gantry.home()
+    emu.faults.error_mid_move = 10
+    with Timer() as t, pytest.raises(McuError) as info:
+        gantry.move_to(450, 450, 0)
+    assert t.elapsed < 2.0 and info.value.code == 10 and info.value.device == "stage"
+    assert_stopped(emu)
+    assert 0 < emu.pos[0] < 450  # stopped part-way
+    assert gantry.move_to(100, 100, 0) == pytest.approx((100, 100, 0), abs=0.01)
+
+
 def test_silence(gantry, gurl):
     emu = board(gurl)
     gantry.home()

@@ -32,6 +32,7 @@ class Faults:
     silent: bool = False  # the board sends nothing at all (it still obeys commands)
     late_banner_s: float = 0.0  # the boot banner comes this long (unscaled seconds) after power-up/reset
     error_next: int = 0  # the next line command is answered with this error code instead of running
+    error_mid_move: int = 0  # halfway through the next move, the pending line/request gets this error code
     alarm_mid_move: int = 0  # this alarm code is raised halfway through the next move
     disconnect_mid_move: bool = False  # the board is unplugged halfway through the next move
     hang_mid_move: bool = False  # the board goes silent (firmware hang) halfway through the next move
@@ -45,7 +46,7 @@ class Faults:
 
 
 FAULT_TYPES = {"drop_bytes": int, "garble_lines": int, "partial_lines": int, "silent": lambda v: v in ("1", "true", "yes"),
-               "late_banner_s": float, "error_next": int, "alarm_mid_move": int,
+               "late_banner_s": float, "error_next": int, "error_mid_move": int, "alarm_mid_move": int,
                "disconnect_mid_move": lambda v: v in ("1", "true", "yes"),
                "hang_mid_move": lambda v: v in ("1", "true", "yes")}
 

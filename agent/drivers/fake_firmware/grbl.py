@@ -423,6 +423,13 @@ class GrblBoard(Board):
 
     def _mid_move_faults(self, seg: Segment, t: float) -> bool:
         f = self.faults
+        if f.error_mid_move and self.dwell_until is not None:
+            # the line waiting behind the motion (the driver's G4 P0) fails; motion goes on
+            code, f.error_mid_move = f.error_mid_move, 0
+            self.fault_fired = True
+            self.dwell_until = None
+            self.send_line(f"error:{code}")
+            return False
         if f.alarm_mid_move:
             code, f.alarm_mid_move = f.alarm_mid_move, 0
             self.fault_fired = True

@@ -28,6 +28,7 @@ class McuBoard(Board):
     def __init__(self, name: str, params: dict[str, str]):
         super().__init__(name, params)
         self.requests: list[str] = []
+        self.error_any = False  # error_next hits any request (set by error_mid_move)
         self.rx = bytearray()
         self._stop = threading.Event()
         self._power_up()
@@ -90,8 +91,9 @@ class McuBoard(Board):
         if frame.rid is None:
             return
         self.requests.append(frame.word)
-        if self.faults.error_next and frame.word not in ("HELLO", "STATUS", "STOP", "OFF"):
+        if self.faults.error_next and (self.error_any or frame.word not in ("HELLO", "STATUS", "STOP", "OFF")):
             code, self.faults.error_next = self.faults.error_next, 0
+            self.error_any = False
             self.send_frame(frame.rid, "ERR", text=f"{code} injected")
             return
         if frame.word == "HELLO":
@@ -136,6 +138,10 @@ class McuBoard(Board):
     def mid_move_faults(self, where: Any) -> bool:
         """Shared mid-move knobs; returns True when the move was interrupted."""
         f = self.faults
+        if f.error_mid_move:  # the next request (the driver's STATUS poll) is refused; motion goes on
+            f.error_next, f.error_mid_move = f.error_mid_move, 0
+            self.error_any = True
+            return False
         if f.alarm_mid_move:
             code, f.alarm_mid_move = f.alarm_mid_move, 0
             self.alarm(code)
