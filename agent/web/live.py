@@ -35,6 +35,7 @@ FRAME_KEYS = ("frame_id", "run_id", "plan", "step", "steps", "camera", "stream",
               "capture_ns", "publish_ns", "exposure_us", "gain", "white_balance_k", "settings", "pose",
               "width", "height")
 IDLE_PREVIEW_MAX_FPS = 5.0
+IDLE_GRAB_TIMEOUT_S = 2.0  # a run starting meanwhile waits at most this for a driver's grab lock
 THUMBNAILS = 16  # kept; the page shows the newest 8 (a little slack for pages loading them)
 
 
@@ -213,9 +214,14 @@ class LiveHub:
         cam = self.agent.devices.get(name)
         if cam is None or getattr(cam, "role", None) != "camera":
             return
+        try:
+            if cam.settings().trigger_mode == "external":
+                return  # it would only wait for a trigger line nobody pulls while idle
+        except PhenoRigError:
+            pass
         now = time.time_ns()
         try:
-            fs = cam.grab(Trigger(trigger_id=f"preview:{now}", requested_ns=now), timeout=5.0)
+            fs = cam.grab(Trigger(trigger_id=f"preview:{now}", requested_ns=now), timeout=IDLE_GRAB_TIMEOUT_S)
             stream = next(iter(fs.frames))
             frame = fs.frames[stream]
             cfg = self.agent.config.publish

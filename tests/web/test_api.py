@@ -385,3 +385,21 @@ def test_error_types_map_to_http_statuses():
     assert http_status(DeviceError("cam0", "broke")) == 502
     assert http_status(SpoolFull("full")) == 507
     assert http_status(RuntimeError("bug")) == 500
+
+
+def test_idle_preview_does_not_grab_an_externally_triggered_camera(idle, web):
+    from agent.drivers.base import CameraSettings
+
+    cam = idle.devices["cam0"]
+    cam.configure(CameraSettings(trigger_mode="external"))
+    web.hub.watch("cam0")
+    try:
+        time.sleep(0.3)
+        grabs = web.hub.idle_grabs
+        time.sleep(0.6)
+        assert web.hub.idle_grabs == grabs
+        cam.configure(CameraSettings(trigger_mode="software"))
+        wait_until(lambda: web.hub.idle_grabs > grabs + 1)
+    finally:
+        web.hub.unwatch("cam0")
+        cam.configure(CameraSettings(trigger_mode="software"))
