@@ -99,9 +99,10 @@ def test_phone_page_end_to_end(web, idle, phone):
     assert idle.runs[run_id]["state"] == "completed"
     ARTIFACTS.mkdir(exist_ok=True)
     page.wait_for_function("[...document.querySelectorAll('#thumbs img')].every(i => i.complete && i.naturalWidth)")
-    page.evaluate("window.scrollTo(0, 0); document.getElementById('toast').className = ''")
+    page.evaluate("window.scrollTo(0, 0); document.getElementById('toast').style.display = 'none'")
     page.screenshot(path=str(ARTIFACTS / "phone.png"), full_page=True)  # the artifact: a finished sweep
     page.screenshot(path=str(ARTIFACTS / "phone-viewport.png"))
+    page.evaluate("document.getElementById('toast').style.display = ''")
     assert (ARTIFACTS / "phone.png").stat().st_size > 10_000
 
     # another run, aborted from the page
