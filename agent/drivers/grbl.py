@@ -573,7 +573,10 @@ class GrblGantry(SafeStateMixin):
     def _await(self, p: _Pending, timeout: float, what: str | None = None) -> list[str]:
         if not p.done.wait(timeout):
             tail = f"; partial line {self.link.partial!r}" if self.link.partial else ""
-            raise DeviceTimeout(self.name, f"no reply to {what or p.line!r} within {timeout:.2f} s{tail}")
+            exc = DeviceTimeout(self.name, f"no reply to {what or p.line!r} within {timeout:.2f} s{tail}")
+            # a missing ok leaves the character count out of step with GRBL: fault until recover()
+            self._set_fault(exc)
+            raise exc
         if p.error is not None:
             raise p.error
         return p.lines
