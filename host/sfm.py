@@ -109,7 +109,7 @@ class SfmOptions:
     min_registered_fraction: float = 0.75  # below this the reconstruction is refused
     max_mean_reprojection_px: float = 1.0  # above this the model is flagged
     max_prior_residual_fraction: float = 0.01  # rms centre residual / camera distance; above: refused
-    min_features_per_image: int = 150  # images with fewer are flagged (blur, empty mask)
+    min_features_per_image: int = 100  # images with fewer are flagged (blur, empty mask)
     min_points: int = 100
 
 
@@ -471,7 +471,12 @@ def run_sfm(
                          with_priors=bool(prior_centres) and options.use_prior_positions)
             if model is not None and options.robust_final_ba:
                 _robust_bundle_adjust(model, options)
-            free_problem = _model_problem(model, names, prior_centres, options)
+            free_problem, contradicts = _model_problem(model, names, prior_centres, options)
+            if contradicts:
+                # a complete model that disagrees with the priors: the images and the metadata cannot
+                # both be right (two-view checks cannot tell a wrong focal length on a turntable)
+                raise ReconstructionError(f"sfm/alignment: {free_problem}: wrong intrinsics, wrong camera "
+                                          f"pose, wrong table angles, or a model bent by a gap in the ring")
             if free_problem and prior_poses:
                 bound.warning("free mapping rejected; rebuilding from the pose priors", problem=free_problem)
                 # poses stay at the priors: a pose BA on a weakly linked ring bends it again
@@ -522,25 +527,27 @@ def run_sfm(
             shutil.rmtree(work_dir, ignore_errors=True)
 
 
-def _model_problem(model, names, prior_centres, options) -> str | None:
-    """Why a freely mapped model cannot be used (None when it can)."""
+def _model_problem(model, names, prior_centres, options) -> tuple[str | None, bool]:
+    """Why a freely mapped model cannot be used (None when it can), and whether it is complete but
+    contradicts the pose priors (rather than merely incomplete, which the priors can make up for)."""
     if model is None:
-        return "no initial image pair found"
+        return "no initial image pair found", False
     registered = {model.images[i].name: i for i in model.reg_image_ids()}
     if len(registered) < options.min_registered_fraction * len(names):
-        return f"only {len(registered)} of {len(names)} images registered"
+        return f"only {len(registered)} of {len(names)} images registered", False
     if not prior_centres:
-        return None
+        return None, False
     common = [n for n in registered if n in prior_centres]
     if len(common) < 3:
-        return "fewer than 3 registered images have pose priors"
+        return "fewer than 3 registered images have pose priors", False
     estimated = np.array([model.images[registered[n]].projection_center() for n in common])
     expected = np.array([prior_centres[n] for n in common])
     fit = similarity_fit(estimated, expected)
     radius = float(np.linalg.norm(expected - expected.mean(axis=0), axis=1).mean())
     if fit.rms > options.max_prior_residual_fraction * radius:
-        return f"cameras off the pose priors by {fit.rms * 1e3:.1f} mm rms"
-    return None
+        return (f"the {len(common)} freely registered cameras are off the pose priors by "
+                f"{fit.rms * 1e3:.1f} mm rms ({fit.rms / radius:.1%} of the ring radius)"), True
+    return None, False
 
 
 def _prior_model(database: Path, image_dir: Path, work_dir: Path,

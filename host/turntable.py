@@ -169,8 +169,13 @@ def process_turntable_views(image_root: Path, views: list[TurntableView], produc
         raise ReconstructionError("turntable/scale: frames carry no camera_pose, so neither metric scale nor "
                                   "the turntable frame can be recovered from the table angles")
     start = time.perf_counter()
-    sfm = run_sfm(image_root, [v.name for v in views], intrinsics, masks=scene_masks,
-                  prior_poses=prior_poses, options=_turntable_sfm_options(options.sfm, views))
+    try:
+        sfm = run_sfm(image_root, [v.name for v in views], intrinsics, masks=scene_masks,
+                      prior_poses=prior_poses, options=_turntable_sfm_options(options.sfm, views))
+    except ReconstructionError as error:
+        if gap > options.max_angle_gap_deg:  # say so: the gap is the likely cause
+            raise ReconstructionError(f"{error} [{quality[0]}]") from None
+        raise
     times["sfm"] = time.perf_counter() - start
     quality += [f"sfm/{q}" for q in sfm.quality]
     save_sfm_products(sfm, products, "sparse")
