@@ -7,8 +7,10 @@
    Zenoh session, the fsynced journal line, events). Measured in the same run for
    - baseline: the engine with a sink that does nothing and no journal (pure bookkeeping);
    - journal: + the fsynced journal line per step;
-   - full: the agent's real path (FramePublisher: PNG or raw encoding, spool, Zenoh put) + journal.
-   Goal: full median < 20 ms on 2 cores.
+   - full: the agent's real path (FramePublisher: PNG or raw encoding, spool, Zenoh put) + journal,
+     with instant moves (the worst case) and with moves of ``--move-ms``, delivering sequentially or
+     pipelined (step k's frames are spooled while step k+1 moves: the engine's default).
+   Goal: median < 20 ms on 2 cores.
 2. Spool throughput: ``Spool.put`` (two fsynced files + directory fsync per frame) of PNG and raw frames,
    against a plain buffered write of the same bytes (baseline) and against each rig profile's camera
    data rate (how many times faster than needed the spool can absorb frames).
@@ -82,12 +84,12 @@ class EncodeClock:
 
 
 def run_engine(steps: int, sink, journal_dir: Path | None, image: np.ndarray, suspenders=(),
-               clock: EncodeClock | None = None) -> dict:
+               clock: EncodeClock | None = None, move_s: float = 0.0, pipeline: bool = True) -> dict:
     camera = FakeCamera()
     camera.image = image
-    devices = {"turntable": FakeTurntable(), "cam0": camera, "strobe": FakeStrobe()}
+    devices = {"turntable": FakeTurntable(move_s=move_s), "cam0": camera, "strobe": FakeStrobe()}
     engine = RunEngine("bench", devices, sink, lambda e: None, journal=Journal(journal_dir) if journal_dir else None,
-                       suspenders=list(suspenders))
+                       suspenders=list(suspenders), pipeline=pipeline)
     plan = TurntableSweep(turntable="turntable", views=steps, settle_s=0.0, cameras=["cam0"], strobe="strobe",
                           return_home=False)
     encode_per_step: list[float] = []
@@ -125,30 +127,37 @@ def bench_overhead(args: argparse.Namespace, root: Path) -> None:
     session = zenoh.open(zenoh_config("peer", [], [], False))
     try:
         rows = []
-        for encoding in ("png", "raw"):
-            spool = Spool(root / f"spool-{encoding}", 10**11)
+        move_s = args.move_ms / 1000
+        variants = [("png", 0.0, True), ("raw", 0.0, True), ("png", move_s, False), ("png", move_s, True),
+                    ("raw", move_s, False), ("raw", move_s, True)]
+        for k, (encoding, move, pipeline) in enumerate(variants):
+            spool = Spool(root / f"spool-{k}", 10**11)
             publish = SimpleNamespace(frame_encoding=encoding, png_compression=1, preview_width=320,
                                       preview_quality=70, preview_max_fps=5.0)
             pub = FramePublisher(session, Keys("bench", "bench"), spool, publish)
             with EncodeClock() as clock:
-                full = run_engine(args.steps, pub.publish_frameset, root / f"journal-{encoding}", image,
-                                  [SpoolSuspender(spool)], clock)
+                full = run_engine(args.steps, pub.publish_frameset, root / f"journal-{k}", image,
+                                  [SpoolSuspender(spool)], clock, move_s=move, pipeline=pipeline)
             pub.close()
-            rows.append((f"full ({encoding})", full))
+            name = f"{encoding}" + (f" mv{args.move_ms:g} {'pipe' if pipeline else 'seq'}" if move else " mv0")
+            rows.append((name, full))
     finally:
         session.close()
     b = ms(base["overhead"])
     print(f"  load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (other work on the machine inflates all)")
-    print(f"  {'variant':<12} {'overhead':>9} {'p90':>7} {'encoding':>9} {'engine':>7} {'p90':>7} {'deliver':>8} "
-          f"{'journal':>8}   (medians, ms; engine = overhead - encoding)")
+    print("  variants: baseline = null sink, no journal; journal = + fsynced journal line; png/raw = the agent's")
+    print(f"  full path; mv0 = instant moves (nothing to overlap), mv{args.move_ms:g} = {args.move_ms:g} ms moves, "
+          "seq = deliver after the grab, pipe = deliver while the next step moves (the default)")
+    print(f"  {'variant':<16} {'overhead':>9} {'p90':>7} {'encoding':>9} {'deliver':>8} {'journal':>8}   (medians, ms)")
     for name, r in [("baseline", base), ("journal", jour), *rows]:
-        print(f"  {name:<12} {ms(r['overhead']):>9.2f} {ms(r['overhead'], 0.9):>7.2f} {ms(r['encode']):>9.2f} "
-              f"{ms(r['engine']):>7.2f} {ms(r['engine'], 0.9):>7.2f} {ms(r['deliver']):>8.2f} {ms(r['journal']):>8.2f}")
-    print(f"  baseline (bookkeeping only) {b:.3f} ms; full raw / baseline = "
+        print(f"  {name:<16} {ms(r['overhead']):>9.2f} {ms(r['overhead'], 0.9):>7.2f} {ms(r['encode']):>9.2f} "
+              f"{ms(r['deliver']):>8.2f} {ms(r['journal']):>8.2f}")
+    print(f"  baseline (bookkeeping only) {b:.3f} ms; full raw mv0 / baseline = "
           f"{ms(rows[1][1]['overhead']) / max(b, 1e-6):.0f} x")
-    worst = max(ms(r["engine"]) for _, r in rows)
-    print(f"  goal: engine < 20 ms median -> {'met' if worst < 20 else 'NOT met'} (worst {worst:.2f} ms); "
-          f"PNG encoding of this frame size is the encoding's own cost: use raw on a wired link")
+    piped = [(n, ms(r["overhead"])) for n, r in rows if n.endswith("pipe")]
+    worst = max(v for _, v in piped)
+    print(f"  goal: overhead < 20 ms median with moves to overlap -> {'met' if worst < 20 else 'NOT met'} "
+          f"(worst pipelined {worst:.2f} ms); with instant moves the step pays encode + fsync in full")
 
 
 def bench_spool(args: argparse.Namespace, root: Path) -> None:
@@ -190,6 +199,8 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--width", type=int, default=1280)
     ap.add_argument("--height", type=int, default=720)
+    ap.add_argument("--move-ms", type=float, default=150.0, help="move time of the moving variants "
+                    "(a 15 deg turntable step at 90 deg/s takes ~170 ms)")
     ap.add_argument("--dir", type=Path, default=None, help="where to put spool and journal (the SD card)")
     args = ap.parse_args()
     import structlog

@@ -49,6 +49,7 @@ class RunWriter:
         (self.path / "products").mkdir(exist_ok=True)
         self.rig, self.run_id = rig, run_id
         self.stored: set[str] = set()
+        self._save_lock = threading.Lock()  # the frame and event threads both save the manifest
         self.duplicates = 0
         self.rejected = 0
         mf = self.path / MANIFEST
@@ -159,7 +160,8 @@ class RunWriter:
         return self.manifest.get("status") == "complete"
 
     def save(self) -> None:
-        write_json_atomic(self.path / MANIFEST, self.manifest)
+        with self._save_lock:
+            write_json_atomic(self.path / MANIFEST, self.manifest)
 
 
 class Recorder:

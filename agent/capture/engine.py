@@ -20,12 +20,14 @@ fast. On fault, abort and shutdown every device is made safe (strobes off, motio
 
 from __future__ import annotations
 
+import contextvars
 import statistics
 import threading
 import time
 import uuid
 from collections import deque
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any, Protocol
@@ -140,6 +142,18 @@ class StepTiming:
 
 
 @dataclass
+class _Delivery:
+    """A captured step on its way to the spool and the bus."""
+
+    step: Step
+    framesets: list[FrameSet]
+    pose: dict[str, Any]
+    timing: StepTiming
+    future: Future | None = None
+
+
+
+@dataclass
 class Run:
     run_id: str
     plan_name: str
@@ -204,7 +218,7 @@ class RunEngine:
                  sink: Callable[[Run, Step, FrameSet, dict[str, Any]], int],
                  on_event: Callable[[dict[str, Any]], None], grab_timeout_s: float = 10.0,
                  camera_retries: int = 2, journal: Journal | None = None,
-                 suspenders: list[Suspender] | None = None, poll_s: float = 0.05):
+                 suspenders: list[Suspender] | None = None, poll_s: float = 0.05, pipeline: bool = True):
         self.rig_id = rig_id
         self.devices = devices
         self.sink = sink
@@ -214,6 +228,9 @@ class RunEngine:
         self.journal = journal
         self.suspenders: list[Suspender] = list(suspenders or [])
         self.poll_s = poll_s
+        # deliver step k (encode, spool fsync, publish) while step k+1 moves and settles; the step is
+        # journaled only once its frames are in the spool, so resuming is unchanged
+        self.pipeline = pipeline
         self.run: Run | None = None
         self._run_journal: RunJournal | None = None
         self._thread: threading.Thread | None = None
@@ -530,40 +547,53 @@ class RunEngine:
     # -- the run ------------------------------------------------------------------------------
     def _execute(self, run: Run) -> None:
         structlog.contextvars.bind_contextvars(rig=self.rig_id, run_id=run.run_id)
+        executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"deliver-{run.run_id}")
+        inflight: list[_Delivery] = []  # at most one: the previous step, being spooled and published
         try:
             if run.state == RunState.PAUSED:
                 self._hold(run)
             self._prepare_motion(run)
-            while run.next_step < len(run.steps):
-                step = run.steps[run.next_step]
+            index = run.next_step
+            while index < len(run.steps):
+                step = run.steps[index]
+                t0 = time.monotonic()
+                if inflight and (run.state == RunState.PAUSING or self._abort.is_set()):
+                    self._complete(run, inflight.pop())  # pause and abort come after a delivered step
                 self._checkpoint(run)
                 structlog.contextvars.bind_contextvars(step=step.index)
-                t0 = time.monotonic()
                 timing = StepTiming()
                 timing.pace_s = self._pace(run, step)
-                frames = self._do_step(run, step, timing)
-                t1 = time.monotonic()
-                if self._run_journal is not None:
-                    self._run_journal.step(step.index, frames)
-                timing.journal_s = time.monotonic() - t1
+                self._move_and_settle(step, timing)
+                if inflight:  # the previous step's frames were written while this one moved and settled
+                    self._complete(run, inflight.pop())
+                delivery = self._capture(run, step, timing)
+                delivery.future = executor.submit(contextvars.copy_context().run, self._deliver_once, run,
+                                                  delivery)
+                inflight.append(delivery)
+                if not self.pipeline:
+                    self._complete(run, inflight.pop())
                 timing.total_s = time.monotonic() - t0
                 run.timings.append(timing)
                 run.step_times.append(timing.total_s)
-                run.next_step = step.index + 1
-                self._emit({"type": "step", "rig": self.rig_id, "run_id": run.run_id, "step": step.index,
-                            "label": step.label, "time_ns": time.time_ns(), "progress": run.progress()})
+                index += 1
+            if inflight:
+                t = time.monotonic()
+                last = inflight[-1]
+                self._complete(run, inflight.pop())
+                last.timing.total_s += time.monotonic() - t
             self._raise_if_aborted()
             self._finish_motion(run)
             with self._lock:
                 self._transition(run, RunState.COMPLETED)
         except AbortRequested:
-            self._end_aborted(run)
+            self._end_aborted(run, inflight)
         except (DeviceError, StorageError) as exc:
             if self._abort.is_set():  # the stop we sent made the move fail: that is the abort, not a fault
                 log.info("device stopped by the abort", error=str(exc))
-                self._end_aborted(run)
+                self._end_aborted(run, inflight)
                 return
             self._safe_all()
+            self._drain(run, inflight)
             device = exc.device if isinstance(exc, DeviceError) else "storage"
             run.error, run.error_device = str(exc), device
             log.error("run faulted", device=device, error=str(exc))
@@ -571,6 +601,7 @@ class RunEngine:
                 self._transition(run, RunState.FAULTED, device=device, error=str(exc))
         except Exception as exc:  # a bug: still leave the rig safe and say so
             self._safe_all()
+            self._drain(run, inflight)
             run.error = f"{type(exc).__name__}: {exc}"
             log.exception("run failed")
             with self._lock:
@@ -579,12 +610,48 @@ class RunEngine:
                 else:
                     self._transition(run, RunState.FAULTED, error=run.error)
         finally:
+            executor.shutdown(wait=True)
             if run.state in FINAL and self._run_journal is not None:
                 self._run_journal.close()
             structlog.contextvars.unbind_contextvars("step", "run_id")
 
-    def _end_aborted(self, run: Run) -> None:
+    def _deliver_once(self, run: Run, delivery: _Delivery) -> int:
+        """On the delivery thread: spool and publish a step's frame sets (SpoolFull is handled later,
+        on the engine thread, where the run can be suspended)."""
+        t = time.monotonic()
+        try:
+            return sum(self.sink(run, delivery.step, fs, delivery.pose) for fs in delivery.framesets)
+        finally:
+            delivery.timing.deliver_s = time.monotonic() - t
+
+    def _complete(self, run: Run, delivery: _Delivery) -> None:
+        """Wait for a step's delivery, then journal it: from here on the step is done."""
+        try:
+            frames = delivery.future.result()
+        except SpoolFull:
+            # again on this thread: suspends until acknowledgements free room; frames already
+            # spooled are skipped by the sink, so nothing is written twice
+            frames = sum(self._deliver(run, delivery.step, fs, delivery.pose) for fs in delivery.framesets)
+        run.frames_sent += frames
+        t = time.monotonic()
+        if self._run_journal is not None:
+            self._run_journal.step(delivery.step.index, frames)
+        delivery.timing.journal_s = time.monotonic() - t
+        run.next_step = delivery.step.index + 1
+        self._emit({"type": "step", "rig": self.rig_id, "run_id": run.run_id, "step": delivery.step.index,
+                    "label": delivery.step.label, "time_ns": time.time_ns(), "progress": run.progress()})
+
+    def _drain(self, run: Run, inflight: list[_Delivery]) -> None:
+        """After an abort or a fault: finish the delivery under way, so captured frames are kept."""
+        while inflight:
+            try:
+                self._complete(run, inflight.pop())
+            except Exception as exc:
+                log.warning("the last delivery did not finish", error=str(exc))
+
+    def _end_aborted(self, run: Run, inflight: list[_Delivery]) -> None:
         self._safe_all()
+        self._drain(run, inflight)
         with self._lock:
             if self._interrupt:
                 self._interrupted(run)
@@ -638,7 +705,7 @@ class RunEngine:
                 if name:
                     self.devices[name].home()
 
-    def _do_step(self, run: Run, step: Step, timing: StepTiming) -> int:
+    def _move_and_settle(self, step: Step, timing: StepTiming) -> None:
         t = time.monotonic()
         for motion in (step.aux_motion, step.motion):
             if motion:
@@ -648,6 +715,8 @@ class RunEngine:
         self._wait(step.settle_s)
         timing.settle_s = time.monotonic() - t
         self._raise_if_aborted()
+
+    def _capture(self, run: Run, step: Step, timing: StepTiming) -> _Delivery:
         pose = self._pose()
         trigger = Trigger(trigger_id=f"{run.run_id}:{step.index}", requested_ns=time.time_ns())
         framesets = []
@@ -658,13 +727,7 @@ class RunEngine:
         for cam_name in step.cameras:
             framesets.append(self._grab_with_retries(self.devices[cam_name], trigger))
         timing.grab_s = time.monotonic() - t
-        t = time.monotonic()
-        frames = 0
-        for frameset in framesets:
-            frames += self._deliver(run, step, frameset, pose)
-        timing.deliver_s = time.monotonic() - t
-        run.frames_sent += frames
-        return frames
+        return _Delivery(step=step, framesets=framesets, pose=pose, timing=timing)
 
     def _strobe_pulse(self, run: Run, step: Step) -> tuple[float, float]:
         """A pulse covering every camera's exposure (``sync.strobe_timing``), with a jitter margin

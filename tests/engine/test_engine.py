@@ -56,7 +56,9 @@ def test_pause_is_deferred_to_the_next_checkpoint_and_resume_carries_on(tmp_path
     assert run.state == RunState.PAUSING  # not yet: step 0 is still being delivered
     sink.gate.set()
     wait_for(lambda: run.state == RunState.PAUSED, what="paused at the checkpoint")
-    assert run.next_step == 1 and len(sink.frames) == 1  # step 0 finished, step 1 not begun
+    # paused at a checkpoint: every step begun is captured, spooled and journaled; none is half done
+    # (step 1 may have begun moving, overlapping step 0's delivery, before the pause came)
+    assert run.next_step in (1, 2) and run.next_step == len(sink.frames) == len(devices_grabs(engine))
     with pytest.raises(RunStateError, match="cannot pause a run that is paused"):
         engine.pause()
     engine.resume()

@@ -22,13 +22,17 @@ def test_gantry_alarm_mid_raster_faults_the_run_and_stops_motion(tmp_path):
     gantry.open()
     emu = board(url)
     strobe = FakeStrobe()
-    devices = {"gantry": gantry, "cam0": FakeCamera(), "strobe": strobe}
-    events: list[dict] = []
 
-    def on_event(event: dict) -> None:
-        events.append(event)
-        if event["type"] == "step" and event["step"] == 1:
-            emu.faults.alarm_mid_move = 1  # hard limit, halfway through the next move
+    class ArmingCamera(FakeCamera):
+        def grab(self, trigger, timeout):
+            fs = super().grab(trigger, timeout)
+            if self.grabs == 2:  # after target 2's frame: hard limit halfway through the next move
+                emu.faults.alarm_mid_move = 1
+            return fs
+
+    devices = {"gantry": gantry, "cam0": ArmingCamera(), "strobe": strobe}
+    events: list[dict] = []
+    on_event = events.append
 
     sink = RecordingSink()
     engine = RunEngine("rig", devices, sink, on_event, journal=Journal(tmp_path), poll_s=0.01)
