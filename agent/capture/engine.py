@@ -14,8 +14,10 @@ condition holds and resume it when it clears. A shutdown interrupts the run (jou
 interrupted) so it resumes after the restart instead of being lost.
 
 Each step: move -> wait until arrived -> settle -> trigger (strobe) -> grab -> hand to the sink (spool +
-bus) -> journal. Camera timeouts are retried a bounded number of times per step; motion faults fail
-fast. On fault, abort and shutdown every device is made safe (strobes off, motion stopped).
+bus) -> journal. The hand-over is pipelined: step k is spooled and published on a delivery thread while
+step k+1 moves and settles, and journaled once it is in the spool. Camera timeouts are retried a
+bounded number of times per step; motion faults fail fast. On fault, abort and shutdown every device is
+made safe (strobes off, motion stopped).
 """
 
 from __future__ import annotations
@@ -304,14 +306,6 @@ class RunEngine:
             self._run_journal = rj
             self._begin(run, RunState.PAUSED if run.user_paused else RunState.RUNNING, restored=True)
             return run
-
-    def rewind(self, step: int) -> None:
-        """Re-capture from ``step`` (e.g. a torn spool entry of a completed step) before continuing."""
-        with self._lock:
-            run = self._require_run()
-            if run.state in FINAL:
-                raise RunStateError(f"cannot rewind a run that is {run.state.value}")
-            run.next_step = max(0, min(run.next_step, step))
 
     def pause(self) -> dict[str, Any]:
         with self._lock:
