@@ -348,6 +348,12 @@ class Agent:
         run = self.engine.start(name, spec)
         return run.progress()
 
+    def set_schedule(self, name: str, active: bool) -> dict[str, Any]:
+        """Turn a schedule on or off (kept across reboots)."""
+        if self.scheduler is None or name not in self.scheduler.schedules:
+            raise CommandError(f"no schedule named {name!r}")
+        return {"schedule": name, **self.scheduler.activate(name, active)}
+
     def run_info(self, run_id: str | None) -> dict[str, Any]:
         if run_id is None:
             if self.engine.run is None:
