@@ -18,6 +18,7 @@ Import order matters: cv2 is imported before pycolmap (pycolmap first breaks lat
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import shutil
@@ -268,6 +269,17 @@ def ring_pairs(names: Sequence[str], neighbours: int) -> list[tuple[str, str]]:
     return [(names[i], names[j]) for i, j in sorted(pairs)]
 
 
+@contextlib.contextmanager
+def _colmap_warnings_only():
+    # COLMAP logs every registration and BA step at INFO; our own log says what matters
+    previous = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 1
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = previous
+
+
 def _pycolmap_device() -> pycolmap.Device:
     return pycolmap.Device.cpu
 
@@ -435,7 +447,7 @@ def run_sfm(
     quality: list[str] = []
     bound = log.bind(stage="sfm", images=len(names))
     try:
-        with tqdm(total=4, desc="sfm", unit="stage", leave=False) as progress:
+        with _colmap_warnings_only(), tqdm(total=4, desc="sfm", unit="stage", leave=False) as progress:
             start = time.perf_counter()
             if options.pre_blur_sigma_px > 0:
                 image_dir = _blurred_copies(Path(image_dir), names, work_dir / "images", options.pre_blur_sigma_px)

@@ -120,3 +120,21 @@ def test_ring_pairs_wrap_around():
     assert ("a", "f") in pairs and ("a", "e") in pairs and ("b", "f") in pairs
     assert ("a", "d") not in pairs
     assert len(pairs) == 12
+
+
+def test_command_line_reports_centre_errors_and_writes_products(temple, tmp_path, capsys):
+    import json
+
+    from host.sfm import main_sfm
+
+    folder = temple[0]
+    code = main_sfm([str(folder), "--middlebury-par", str(folder / "templeSR_par.txt"), "--out", str(tmp_path)])
+    assert code == 0
+    out = capsys.readouterr().out
+    summary = json.loads(out[out.rindex("\n{\n") + 1:] if not out.startswith("{") else out)  # after log lines
+    assert summary["registered"] == 16
+    assert summary["centre_error_vs_truth"]["mean_m"] < 0.002
+    for name in ("sparse.ply", "sparse.png", "sparse_cameras.json"):
+        assert (tmp_path / name).is_file()
+    with pytest.raises(SystemExit):  # no intrinsics given: argparse refuses
+        main_sfm([str(folder)])
