@@ -370,9 +370,8 @@ def _zncc(a: np.ndarray, b: np.ndarray, window: int) -> np.ndarray:
 
 
 def refine_top_by_photoconsistency(
-    hull: HullMesh, masks: Mapping[str, np.ndarray], images: Mapping[str, np.ndarray],
-    cam_from_world: Mapping[str, np.ndarray], camera_matrix: np.ndarray, *,
-    floor_plane: tuple[np.ndarray, float] | None = None, max_depth: float = 0.008, depth_step: float = 0.0001,
+    hull: HullMesh, images: Mapping[str, np.ndarray], cam_from_world: Mapping[str, np.ndarray],
+    camera_matrix: np.ndarray, *, max_depth: float = 0.008, depth_step: float = 0.0001,
     oversample: int = 2, window: int = 7, max_slope_deg: float = 60.0, min_score: float = 0.4,
     min_pairs: int = 4, pair_offsets: tuple[int, ...] = (1, 2),
 ) -> HullMesh:

@@ -190,14 +190,13 @@ def process_turntable_views(image_root: Path, views: list[TurntableView], produc
     poses = {v.name: sfm.cam_from_world[v.name] for v in views if v.name in sfm.cam_from_world}
     masks_used = {n: object_masks[n] for n in poses}
     voxel = options.tuber_voxel_m if kind == "tuber" else options.plant_voxel_m
-    bounds = _object_bounds(sfm, masks_used, floor)
+    bounds = _object_bounds(sfm.points)
     inflate = 0.0 if kind == "tuber" else voxel
     misses = 0 if kind == "tuber" else options.plant_tolerated_misses
     hull = visual_hull(masks_used, poses, intrinsics.matrix, bounds, voxel, floor_plane=floor, inflate=inflate,
                        tolerated_misses=misses)
     if options.refine_top and kind == "tuber":  # thin leaves are no height field
-        hull = refine_top_by_photoconsistency(hull, masks_used, images, poses, intrinsics.matrix,
-                                              floor_plane=floor)
+        hull = refine_top_by_photoconsistency(hull, images, poses, intrinsics.matrix)
     hull.colors = _colours(hull, images, poses, intrinsics.matrix)
     times["dense"] = time.perf_counter() - start
 
@@ -270,8 +269,9 @@ def _check_level(points: np.ndarray, options: TurntableOptions, quality: list[st
     return floor
 
 
-def _object_bounds(sfm, masks, floor) -> tuple[np.ndarray, np.ndarray]:
-    above = sfm.points[sfm.points[:, 2] > 0.002]
+def _object_bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Starting box of the hull: around the sparse points above the table (the hull grows it if needed)."""
+    above = points[points[:, 2] > 0.002]
     if len(above) >= 10:
         low, high = hull_bounds_from_points(above, margin=0.3)
         low[2] = max(low[2], -0.005)

@@ -87,3 +87,56 @@ def test_traits_files_and_picture(tmp_path):
     points = np.random.default_rng(0).normal(size=(500, 3))
     picture = plot_three_sides(points, None, tmp_path / "cloud.png", title="test")
     assert picture.stat().st_size > 1000
+
+
+def _sphere_views(radius: float, centre: np.ndarray, count: int = 12, elevation_deg: float = 20.0):
+    """Exact silhouettes of a sphere from a ring of cameras (160x120, f = 200 px) looking at it."""
+    from host.sfm import turntable_cam_from_table
+
+    k = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    distance = 0.3
+    e = math.radians(elevation_deg)
+    eye = centre + np.array([0.0, -distance * math.cos(e), distance * math.sin(e)])
+    forward = (centre - eye) / np.linalg.norm(centre - eye)
+    right = np.cross(forward, [0, 0, 1.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    zero = np.eye(4)
+    zero[:3, :3] = np.stack([right, down, forward])
+    zero[:3, 3] = -zero[:3, :3] @ eye
+    v, u = np.mgrid[0:120, 0:160]
+    rays = np.stack([(u - 79.5) / 200.0, (v - 59.5) / 200.0, np.ones_like(u, dtype=float)], axis=-1)
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    masks, poses = {}, {}
+    for i in range(count):
+        pose = turntable_cam_from_table(zero, i * 360.0 / count)
+        c = pose[:3, :3] @ centre + pose[:3, 3]  # sphere centre in the camera frame
+        along = rays @ c
+        miss = np.linalg.norm(rays * along[..., None] - c, axis=-1)
+        masks[str(i)], poses[str(i)] = miss < radius, pose
+    return masks, poses, k
+
+
+def test_visual_hull_of_a_sphere_contains_it_and_is_tight_sideways():
+    from host.dense import visual_hull
+
+    centre = np.array([0.0, 0.0, 0.03])
+    masks, poses, k = _sphere_views(0.03, centre)
+    hull = visual_hull(masks, poses, k, (centre - 0.05, centre + 0.05), 0.001)
+    volume = 4 / 3 * math.pi * 0.03**3
+    assert volume * 0.98 < hull.volume < volume * 1.25  # caps no camera grazes stay loose
+    extent = np.ptp(hull.vertices, axis=0)
+    assert extent[:2] == pytest.approx([0.06, 0.06], abs=0.002)
+    assert trimesh.Trimesh(hull.vertices, hull.faces, process=False).is_watertight
+
+
+def test_tolerated_misses_survive_one_bad_silhouette():
+    from host.dense import visual_hull
+
+    centre = np.array([0.0, 0.0, 0.03])
+    masks, poses, k = _sphere_views(0.03, centre)
+    masks["3"] = np.zeros_like(masks["3"])  # a view where the object vanished (edge-on leaf, bad mask)
+    with pytest.raises(ReconstructionError, match="dense/hull"):
+        visual_hull(masks, poses, k, (centre - 0.05, centre + 0.05), 0.002)
+    hull = visual_hull(masks, poses, k, (centre - 0.05, centre + 0.05), 0.002, tolerated_misses=1)
+    assert hull.volume > 4 / 3 * math.pi * 0.03**3 * 0.98
