@@ -373,7 +373,7 @@ def refine_top_by_photoconsistency(
     hull: HullMesh, images: Mapping[str, np.ndarray], cam_from_world: Mapping[str, np.ndarray],
     camera_matrix: np.ndarray, *, max_depth: float = 0.008, depth_step: float = 0.0001,
     oversample: int = 2, window: int = 7, max_slope_deg: float = 60.0, min_score: float = 0.4,
-    min_pairs: int = 4, pair_offsets: tuple[int, ...] = (1, 2),
+    min_pairs: int = 4, pair_offsets: tuple[int, ...] = (1, 2), smooth: int = 3,
 ) -> HullMesh:
     """Carve the top of a visual hull down to the photo-consistent surface.
 
@@ -464,10 +464,11 @@ def refine_top_by_photoconsistency(
     # robust smoothing: median of the confident cuts around each column
     cut_filled = np.where(np.isfinite(cut_map), cut_map, 0).astype(np.float32)
     weight = np.isfinite(cut_map).astype(np.float32)
-    smooth = cv2.boxFilter(cut_filled, -1, (5, 5), normalize=False) / np.maximum(
-        cv2.boxFilter(weight, -1, (5, 5), normalize=False), 1e-6)
-    smooth = cv2.medianBlur(np.where(weight > 0, smooth, 0).astype(np.float32), 5)
-    column_cut = smooth[::oversample, ::oversample][:nx, :ny]
+    box = (smooth, smooth)
+    smoothed = cv2.boxFilter(cut_filled, -1, box, normalize=False) / np.maximum(
+        cv2.boxFilter(weight, -1, box, normalize=False), 1e-6)
+    smoothed = cv2.medianBlur(np.where(weight > 0, smoothed, 0).astype(np.float32), 5)
+    column_cut = smoothed[::oversample, ::oversample][:nx, :ny]
     column_ok = (cv2.boxFilter(weight, -1, (5, 5))[::oversample, ::oversample][:nx, :ny] > 0.5) & valid_columns
     new_top = top - np.where(column_ok, column_cut, 0.0)
     z_nodes = grid.origin[2] + grid.spacing * np.arange(field.shape[2])

@@ -111,7 +111,7 @@ class SfmOptions:
     max_mean_reprojection_px: float = 1.0  # above this the model is flagged
     max_prior_residual_fraction: float = 0.01  # rms centre residual / camera distance; above: refused
     min_features_per_image: int = 100  # images with fewer are flagged (blur, empty mask)
-    min_points: int = 100
+    min_points: int = 50
 
 
 @dataclass
