@@ -16,7 +16,7 @@ from typing import Any
 import structlog
 
 from agent.config import DEFAULT_CONFIG, load_config
-from agent.errors import BusError, ConfigError, DeviceError, PhenoRigError
+from agent.errors import BusError, ConfigError, DeviceError, PhenoRigError, RunStateError
 from agent.logs import setup_logging
 
 log = structlog.get_logger("phenorig.cli")
@@ -107,7 +107,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         while agent.engine.busy() and not stop.wait(0.2):
             pass
         if stop.is_set() and agent.engine.busy():
-            agent.engine.abort("signal")
+            # interrupted, not aborted: shutdown() keeps the run journaled, and the next start resumes it
+            print(json.dumps({"run": run.progress(), "interrupted": True}), flush=True)
+            return 1
         agent.engine.wait(30.0)
         if args.wait_for_host > 0 and run.state.value == "completed":
             agent.wait_acknowledged(run.run_id, args.wait_for_host)
@@ -128,6 +130,9 @@ def main(argv: list[str] | None = None) -> int:
     except (DeviceError, BusError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 3
+    except RunStateError as exc:  # e.g. an interrupted run of another plan is waiting to be resumed
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -78,6 +78,17 @@ class WebSection(Strict):
     motion_rate_per_min: int = Field(default=60, ge=1, le=6000)
 
 
+class EngineSection(Strict):
+    grab_timeout_s: float = Field(default=10.0, gt=0, le=600, description="per grab")
+    camera_retries: int = Field(default=2, ge=0, le=10, description="transient camera faults per step")
+    resume_on_start: bool = Field(default=True, description="carry an interrupted run on at start-up "
+                                                            "(false: restore it paused)")
+    resend_after_s: float = Field(default=5.0, gt=0, le=3600, description="re-send an unacknowledged frame")
+    host_unreachable_limit_s: float | None = Field(default=None, gt=0,
+                                                   description="suspend a run when no host for this long")
+    pipeline: bool = Field(default=True, description="deliver step k while step k+1 moves")
+
+
 class DeviceSection(BaseModel):
     """``driver`` plus that driver's own validated options."""
 
@@ -93,6 +104,7 @@ class RigConfig(Strict):
     storage: StorageSection = Field(default_factory=StorageSection)
     logging: LoggingSection = Field(default_factory=LoggingSection)
     web: WebSection = Field(default_factory=WebSection)
+    engine: EngineSection = Field(default_factory=EngineSection)
     devices: dict[str, DeviceSection]
     plans: dict[str, PlanSpec] = Field(default_factory=dict)
     source: str = "<memory>"

@@ -46,12 +46,15 @@ class Agent:
     otherwise restored paused, for the ``resume`` command), frames stay in the spool until acknowledged
     and are re-sent when a host (re)appears and when an acknowledgement is overdue."""
 
-    def __init__(self, config: RigConfig, resume_on_start: bool = True, resend_after_s: float = 5.0,
-                 host_unreachable_limit_s: float | None = None):
+    def __init__(self, config: RigConfig, resume_on_start: bool | None = None,
+                 resend_after_s: float | None = None, host_unreachable_limit_s: float | None = None):
+        """The keyword arguments override the config's ``[engine]`` section (tests use them)."""
         self.config = config
-        self.resume_on_start = resume_on_start
-        self.resend_after_s = resend_after_s
-        self.host_unreachable_limit_s = host_unreachable_limit_s
+        eng = config.engine
+        self.resume_on_start = eng.resume_on_start if resume_on_start is None else resume_on_start
+        self.resend_after_s = eng.resend_after_s if resend_after_s is None else resend_after_s
+        self.host_unreachable_limit_s = (eng.host_unreachable_limit_s if host_unreachable_limit_s is None
+                                         else host_unreachable_limit_s)
         self.hosts: set[str] = set()
         self.host_lost_at: float | None = time.monotonic()
         self.last_ack_at: float | None = None
@@ -107,7 +110,10 @@ class Agent:
         if self.host_unreachable_limit_s is not None:
             suspenders.append(ConditionSuspender("host", self._host_unreachable))
         self.engine = RunEngine(self.config.rig.id, self.devices, self.publisher.publish_frameset,
-                                self.publish_event, journal=self.journal, suspenders=suspenders)
+                                self.publish_event, journal=self.journal, suspenders=suspenders,
+                                grab_timeout_s=self.config.engine.grab_timeout_s,
+                                camera_retries=self.config.engine.camera_retries,
+                                pipeline=self.config.engine.pipeline)
         self.router = CommandRouter(self)
         self._status_pub = self.session.declare_publisher(self.keys.status, encoding=zenoh.Encoding.APPLICATION_JSON,
                                                           congestion_control=zenoh.CongestionControl.DROP)

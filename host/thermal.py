@@ -953,6 +953,16 @@ def plot_cwsi_timeline(run_dirs: list[Path], out_png: Path) -> Path:
 
 # ------------------------------------------------------------------------------------ recorded runs
 
+def _illumination(meta: dict[str, Any]) -> Any:
+    """The light level a sensor recorded with the frame (``environment.<sensor>.illuminance_lux``)."""
+    recorded = {k: v for k, v in meta.items() if k != "ground_truth"}
+    for key in ("illuminance_lux", "illumination"):
+        value = _find_key(recorded, key)
+        if value is not None:
+            return value
+    return None
+
+
 def _find_key(obj: Any, key: str) -> Any:
     if isinstance(obj, dict):
         if key in obj:
@@ -1071,8 +1081,7 @@ def process_thermal_run(run_dir: Path, *, calibration: Path | None = None, air_t
         row.update({"points": s["points"], "canopy_cwsi": s["canopy_cwsi"],
                     "canopy_mean_temp_c": s["canopy_mean_temp_c"], "t_wet_c": s["t_wet_c"],
                     "t_dry_c": s["t_dry_c"], "air_temp_c": s["air_temp_c"], "air_temp_source": air_source,
-                    "illumination": _find_key({k: v for k, v in frames["left"].items() if k != "ground_truth"},
-                                              "illumination"),
+                    "illumination": _illumination(frames["left"]),
                     "cwsi_clipped_low": s["cwsi_clipped_low"], "cwsi_clipped_high": s["cwsi_clipped_high"],
                     "registration_offset_x_px": reg["offset_px"][0], "registration_offset_y_px": reg["offset_px"][1],
                     "registration_ssim": reg["ssim"], "homography_transfer_rms_px": reg["transfer_rms_px"],

@@ -40,6 +40,7 @@ from agent.capture.journal import Journal, JournaledRun, RunJournal
 from agent.capture.plans import Step, plan_from_dict, steps_digest
 from agent.drivers.base import FrameSet, Trigger
 from agent.errors import (
+    DeviceDisconnected,
     DeviceError,
     DeviceTimeout,
     PhenoRigError,
@@ -77,7 +78,9 @@ TRANSITIONS: dict[RunState, set[RunState]] = {
     RunState.FAULTED: set(),
 }
 FINAL = {RunState.ABORTED, RunState.COMPLETED, RunState.FAULTED}
-TRANSIENT_CAMERA_ERRORS = (DeviceTimeout, ProtocolError)
+# a vanished camera is transient too: its next grab reopens it by hardware id (never mixing frames
+# of two connections in one frame set)
+TRANSIENT_CAMERA_ERRORS = (DeviceTimeout, ProtocolError, DeviceDisconnected)
 
 
 class AbortRequested(PhenoRigError):
@@ -713,15 +716,41 @@ class RunEngine:
     def _capture(self, run: Run, step: Step, timing: StepTiming) -> _Delivery:
         pose = self._pose()
         trigger = Trigger(trigger_id=f"{run.run_id}:{step.index}", requested_ns=time.time_ns())
+        environment = self._environment()
         framesets = []
         t = time.monotonic()
+        fire = None
+        pulses: list[dict[str, Any]] = []
         if step.strobe:
             pulse_us, delay_us = self._strobe_pulse(run, step)
-            self.devices[step.strobe].fire(trigger, pulse_us=pulse_us, delay_us=delay_us)
+
+            def fire() -> None:
+                pulses.append(self.devices[step.strobe].fire(trigger, pulse_us=pulse_us, delay_us=delay_us))
+
+            fire()
         for cam_name in step.cameras:
-            framesets.append(self._grab_with_retries(self.devices[cam_name], trigger))
+            framesets.append(self._grab_with_retries(self.devices[cam_name], trigger, refire=fire))
         timing.grab_s = time.monotonic() - t
+        for fs in framesets:
+            if environment:
+                fs.extra.setdefault("environment", environment)
+            if pulses:  # the controller's own timestamps of the pulse(s) that lit this step
+                fs.extra.setdefault("strobe", {"device": step.strobe, "pulses": pulses})
         return _Delivery(step=step, framesets=framesets, pose=pose, timing=timing)
+
+    def _environment(self) -> dict[str, Any]:
+        """Sensor readings at capture time (air temperature for the water-stress index). A sensor fault
+        does not fail the capture: the frames say what went wrong instead of carrying a stale value."""
+        out: dict[str, Any] = {}
+        for dev in self.devices.values():
+            if getattr(dev, "role", None) != "sensor":
+                continue
+            try:
+                out[dev.name] = dev.read(timeout=2.0)
+            except DeviceError as exc:
+                log.warning("sensor read failed; frames record the error", device=dev.name, error=str(exc))
+                out[dev.name] = {"error": str(exc)}
+        return out
 
     def _strobe_pulse(self, run: Run, step: Step) -> tuple[float, float]:
         """A pulse covering every camera's exposure (``sync.strobe_timing``), with a jitter margin
@@ -753,10 +782,13 @@ class RunEngine:
                 self._suspend(run, self._suspend_reason() or str(exc))
                 self._raise_if_aborted()
 
-    def _grab_with_retries(self, camera: Any, trigger: Trigger) -> FrameSet:
+    def _grab_with_retries(self, camera: Any, trigger: Trigger,
+                           refire: Callable[[], None] | None = None) -> FrameSet:
         for attempt in range(self.camera_retries + 1):
             self._raise_if_aborted()
             try:
+                if attempt and refire is not None:
+                    refire()  # a retried grab needs its own light (and trigger edge)
                 return camera.grab(trigger, timeout=self.grab_timeout_s)
             except TRANSIENT_CAMERA_ERRORS as exc:  # transient: retry a bounded number of times
                 log.warning("grab failed, retrying", device=camera.name, attempt=attempt + 1, error=str(exc))

@@ -3,87 +3,25 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
-import socket
 import subprocess
-import sys
 import threading
-import time
 from pathlib import Path
 from typing import Any
 
 import zenoh
 
 from agent.bus import Keys, call, zenoh_config
+from tests.support import REPO, free_port, sim_rig_toml, spawn, wait_for  # noqa: F401
 
-REPO = Path(__file__).resolve().parents[2]
 RIG = "enginetest"
 KEYS = Keys("phenorig", RIG)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def rig_toml(tmp: Path, port: int, views: int = 8, settle_s: float = 0.05, spool_mb: float = 200,
              turntable_extra: str = "", extra: str = "") -> Path:
-    text = f"""
-[rig]
-id = "{RIG}"
-
-[zenoh]
-listen = ["tcp/127.0.0.1:{port}"]
-multicast_scouting = false
-
-[publish]
-status_period_s = 0.2
-
-[storage]
-spool_dir = "spool"
-journal_dir = "journal"
-spool_max_mb = {spool_mb}
-
-[logging]
-format = "json"
-
-[devices.turntable]
-driver = "sim.turntable"
-speed_dps = 3600.0
-settle_s = 0.0
-{turntable_extra}
-
-[devices.cam0]
-driver = "sim.camera"
-scene = "tuber"
-seed = 3
-stage = "turntable"
-width = 320
-height = 180
-
-[devices.strobe]
-driver = "sim.strobe"
-
-[plans.sweep]
-kind = "turntable_sweep"
-turntable = "turntable"
-views = {views}
-settle_s = {settle_s}
-cameras = ["cam0"]
-strobe = "strobe"
-{extra}
-"""
-    path = tmp / "rig.toml"
-    path.write_text(text)
-    return path
-
-
-def spawn(args: list[str], log: Path) -> subprocess.Popen:
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    return subprocess.Popen([sys.executable, *args], cwd=REPO, stdout=subprocess.PIPE,
-                            stderr=open(log, "a"), text=True, env=env)
+    return sim_rig_toml(tmp, port, rig=RIG, views=views, settle_s=settle_s, spool_mb=spool_mb,
+                        status_period_s=0.2, turntable_extra=turntable_extra, extra=extra)
 
 
 def agent(rig: Path, *args: str) -> subprocess.Popen:
@@ -93,16 +31,6 @@ def agent(rig: Path, *args: str) -> subprocess.Popen:
 def recorder(rig: Path, out: Path, runs: int = 1, timeout: float = 90) -> subprocess.Popen:
     return spawn(["-m", "host", "record", "--config", str(rig), "--out", str(out), "--runs", str(runs),
                   "--timeout", str(timeout)], rig.parent / "recorder.log")
-
-
-def wait_for(predicate, timeout: float, what: str, interval: float = 0.05):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(interval)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 def stop(proc: subprocess.Popen, sig: int = signal.SIGTERM, timeout: float = 20) -> int | None:

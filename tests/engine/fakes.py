@@ -10,6 +10,7 @@ import numpy as np
 
 from agent.drivers.base import CameraSettings, Frame, FrameSet, SafeStateMixin, Trigger
 from agent.errors import DeviceTimeout, MotionFault
+from tests.support import wait_for  # noqa: F401  (re-exported for the engine tests)
 
 
 class FakeTurntable(SafeStateMixin):
@@ -150,13 +151,3 @@ class RecordingSink:
                 self.frames.append(fid)
             n += 1
         return n
-
-
-def wait_for(predicate, timeout: float = 10.0, what: str = "a condition", interval: float = 0.005):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(interval)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")

@@ -39,9 +39,11 @@ def test_host_recorder_killed_for_several_steps_then_restarted_gets_every_frame_
         wait_for(lambda: len(stored_lines(out)) >= 2, 60, "the first frames stored")
         rec.send_signal(signal.SIGKILL)
         rec.wait(10)
+        # the step events reach this watcher a little after the agent: a step it has not heard of yet
+        # may still have been acknowledged before the kill, so wait one step more than is asserted
         killed_at = watch.steps_done()
-        wait_for(lambda: watch.steps_done() >= min(10, killed_at + 3), 60, "three steps while the host is down")
-        if killed_at <= 7:
+        wait_for(lambda: watch.steps_done() >= min(10, killed_at + 4), 60, "four steps while the host is down")
+        if killed_at <= 6:
             assert watch.call("status")["spool"]["frames"] >= 3  # held on the board meanwhile
         rec2 = recorder(rig, out)
         rec_out, _ = rec2.communicate(timeout=90)

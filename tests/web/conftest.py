@@ -4,8 +4,6 @@ Tiny settle times and a 320x180 camera make a run take about a second; ports are
 
 from __future__ import annotations
 
-import socket
-import time
 from pathlib import Path
 
 import httpx
@@ -13,13 +11,7 @@ import pytest
 
 from agent.config import load_config
 from agent.daemon import Agent
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
+from tests.support import free_port, wait_for
 
 RIG = """
 [rig]
@@ -96,13 +88,7 @@ def write_rig(tmp: Path) -> Path:
 
 
 def wait_until(predicate, timeout: float = 10.0, period: float = 0.05):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(period)
-    raise AssertionError(f"condition not met within {timeout} s")
+    return wait_for(predicate, timeout, "a condition", period)
 
 
 @pytest.fixture(scope="session")
