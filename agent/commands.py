@@ -116,6 +116,14 @@ class ResendArgs(Args):
     run_id: str | None = Field(default=None, max_length=120)
 
 
+class ScheduleToggle(Args):
+    active: bool
+
+
+class ScheduleArgs(ScheduleToggle):
+    name: str = Field(min_length=1, max_length=40)
+
+
 class EventsArgs(Args):
     limit: int = Field(default=50, ge=1, le=200)
 
@@ -124,6 +132,7 @@ COMMAND_ARGS: dict[str, type[Args]] = {
     "status": NoArgs, "plans": NoArgs, "start": StartArgs, "pause": NoArgs, "resume": NoArgs,
     "abort": AbortArgs, "camera_settings": CameraSettingsArgs, "trigger": TriggerArgs, "move": MoveArgs,
     "home": DeviceArgs, "run_info": RunInfoArgs, "resend": ResendArgs, "events": EventsArgs,
+    "schedule": ScheduleArgs,
 }
 
 
@@ -179,6 +188,7 @@ class CommandRouter:
             "run_info": lambda a: agent.run_info(a.run_id),
             "resend": lambda a: {"resent": agent.publisher.resend_pending(a.run_id)},
             "events": lambda a: list(agent.events[-a.limit:]),
+            "schedule": lambda a: agent.set_schedule(a.name, a.active),
         }
 
     def __call__(self, command: str, raw: dict[str, Any]) -> Any:

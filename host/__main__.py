@@ -57,6 +57,10 @@ def cmd_record(args: argparse.Namespace) -> int:
                 print(f"timeout: {len(recorder.completed)} of {args.runs} runs complete", file=sys.stderr)
                 return 1
             stop.wait(0.1)
+        # the last frame can beat the agent's final state event: give it a moment to land in the manifest
+        end = time.monotonic() + 3.0
+        while time.monotonic() < end and not all(_agent_finished(p) for p in recorder.completed):
+            time.sleep(0.05)
         time.sleep(0.2)  # let the last acknowledgements go out
         for path in recorder.completed:
             print(json.dumps({"complete": str(path)}), flush=True)
@@ -64,6 +68,14 @@ def cmd_record(args: argparse.Namespace) -> int:
     finally:
         recorder.close()
         session.close()
+
+
+def _agent_finished(run_dir: Path) -> bool:
+    try:
+        state = json.loads((run_dir / "manifest.json").read_text()).get("agent_state")
+    except (OSError, ValueError):
+        return False
+    return state in ("completed", "aborted", "faulted")
 
 
 def cmd_process(args: argparse.Namespace) -> int:

@@ -31,7 +31,7 @@ from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 from typing import Any, Protocol
 
 import structlog
@@ -54,7 +54,7 @@ from agent.errors import (
 log = structlog.get_logger("phenorig.engine")
 
 
-class RunState(str, Enum):
+class RunState(StrEnum):
     IDLE = "idle"
     RUNNING = "running"
     PAUSING = "pausing"

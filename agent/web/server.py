@@ -34,6 +34,7 @@ from agent.commands import (
     CameraSettingsValues,
     MoveTarget,
     ResendArgs,
+    ScheduleToggle,
     StartArgs,
     TriggerArgs,
 )
@@ -457,6 +458,11 @@ def build_app(web: WebServer) -> FastAPI:
     @app.post("/api/resend", tags=["runs"], dependencies=write, summary="Publish unacknowledged frames again")
     def resend(body: Annotated[ResendArgs | None, Body()] = None) -> dict[str, Any]:
         return web.call("resend", (body or ResendArgs()).model_dump())
+
+    @app.put("/api/schedules/{name}", tags=["runs"], dependencies=write,
+             summary="Turn a schedule on or off (kept across reboots)")
+    def schedule(name: str, body: Annotated[ScheduleToggle, Body()]) -> dict[str, Any]:
+        return web.call("schedule", {"name": name, "active": body.active})
 
     # -- cameras ------------------------------------------------------------------------------
     @app.get("/api/cameras", tags=["cameras"], dependencies=auth, summary="Cameras and their settings")
