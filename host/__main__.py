@@ -35,7 +35,6 @@ def cmd_record(args: argparse.Namespace) -> int:
     from agent.logs import setup_logging
     from host.recorder import Recorder
 
-    setup_logging("info", "auto")
     prefix, rig, connect = args.prefix, args.rig, list(args.connect)
     if args.config:
         cfg = load_config(args.config)
@@ -107,6 +106,9 @@ DELEGATED = {
 
 
 def main(argv: list[str] | None = None) -> int:
+    from agent.logs import setup_logging
+
+    setup_logging("info", "auto")  # logs go to stderr: stdout carries only results (JSON)
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in DELEGATED:  # the pipeline's own parser takes every argument after its name
         module, func, _ = DELEGATED[argv[0]]

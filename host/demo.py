@@ -71,8 +71,40 @@ def run_demo(out: Path, config_path: Path, plan: str, process: bool, timeout_s: 
         try:
             summary["products"] = json.loads(proc.stdout)
         except ValueError:
-            summary["products"] = f"see {out / 'process.log'}"
+            summary["products"] = f"processing failed; see {out / 'process.log'}"
+        else:
+            turntable = summary["products"].get("turntable")
+            if turntable:
+                summary["truth_table"] = truth_table(run_dir, turntable)
     return summary
+
+
+TUBER_ROWS = (("length (mm)", "length_m", ("axis_lengths_m", 0), 1e3),
+              ("width (mm)", "width_m", ("axis_lengths_m", 1), 1e3),
+              ("thickness (mm)", "thickness_m", ("axis_lengths_m", 2), 1e3),
+              ("volume (cm3)", "volume_m3", ("volume_m3", None), 1e6),
+              ("surface area (cm2)", "surface_area_m2", ("surface_area_m2", None), 1e4))
+PLANT_ROWS = (("height above rim (mm)", "height_above_rim_m", ("height_above_rim_m", None), 1e3),
+              ("height (mm)", "height_m", ("height_m", None), 1e3),
+              ("width (mm)", "width_m", ("width_m", None), 1e3))
+
+
+def truth_table(run_dir: Path, turntable: dict[str, Any]) -> list[dict[str, Any]]:
+    """Measured traits next to the simulated scene's ground truth (carried in every frame)."""
+    first = json.loads((run_dir / "frames.jsonl").read_text().splitlines()[0])
+    truth = first.get("ground_truth") or {}
+    traits = turntable.get("traits") or {}
+    kind = turntable.get("kind")
+    section, rows = (truth.get("tuber"), TUBER_ROWS) if kind == "tuber" else (truth.get("plant"), PLANT_ROWS)
+    out = []
+    for label, key, (tkey, index), unit in rows:
+        if not section or key not in traits or tkey not in section:
+            continue
+        t = section[tkey] if index is None else section[tkey][index]
+        m = traits[key]
+        out.append({"trait": label, "measured": m * unit, "truth": t * unit, "error": (m - t) * unit,
+                    "error_pct": 100.0 * (m - t) / t})
+    return out
 
 
 def _print_summary(summary: dict[str, Any]) -> None:
@@ -80,20 +112,23 @@ def _print_summary(summary: dict[str, Any]) -> None:
     print(f"Recorded run: {summary['run_dir']}")
     print(f"  status {summary['status']}, frames {summary['frames']}, capture {summary['capture_s']} s")
     products = summary.get("products")
-    if isinstance(products, dict):
-        tt = products.get("turntable") or {}
-        comparison = tt.get("comparison") or tt.get("truth_comparison")
-        if comparison:
-            print("  trait                      measured      truth     error")
-            for row in comparison:
-                print(f"  {row['trait']:<24} {row['measured']:>10.4g} {row['truth']:>10.4g} "
-                      f"{row['error_pct']:>8.2f} %")
-        for key in ("cloud", "traits_csv", "picture"):
-            if tt.get(key):
-                print(f"  {key}: {tt[key]}")
-        print(f"  processing {summary.get('process_s')} s (exit {summary.get('process_exit')})")
-    elif products:
-        print(f"  products: {products}")
+    if not isinstance(products, dict):
+        if products:
+            print(f"  products: {products}")
+        return
+    tt = products.get("turntable") or {}
+    if tt:
+        sfm = tt.get("sfm") or {}
+        print(f"  {tt.get('kind')}: {sfm.get('registered')} of {sfm.get('images')} views registered, "
+              f"reprojection {sfm.get('mean_reprojection_px')} px, trustworthy {tt.get('trustworthy')}")
+        rows = summary.get("truth_table") or []
+        if rows:
+            print(f"  {'trait':<24} {'measured':>10} {'truth':>10} {'error':>9} {'':>8}")
+            for row in rows:
+                print(f"  {row['trait']:<24} {row['measured']:>10.2f} {row['truth']:>10.2f} "
+                      f"{row['error']:>+9.2f} {row['error_pct']:>+7.2f}%")
+        print(f"  products in {summary['run_dir']}/products: {', '.join(tt.get('products', []))}")
+    print(f"  processing {summary.get('process_s')} s")
 
 
 def main(argv: list[str] | None = None) -> int:
