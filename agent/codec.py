@@ -9,8 +9,7 @@
 
 from __future__ import annotations
 
-import zlib
-
+import crc32c
 import cv2
 import numpy as np
 
@@ -67,8 +66,10 @@ def decode(payload: bytes, encoding: str, dtype: str, shape: list[int] | tuple[i
 
 
 def checksum(payload: bytes) -> str:
-    """CRC-32 of the payload as 8 hex digits: cheap enough for every frame, catches torn files."""
-    return f"{zlib.crc32(payload) & 0xFFFFFFFF:08x}"
+    """CRC-32C (Castagnoli) of the payload as 8 hex digits. It catches torn spool files and corrupted
+    copies; CRC-32C rather than zlib's CRC-32 because CPUs compute it in hardware (SSE4.2, ARMv8):
+    about 0.1 ms for a 2.8 MB frame against 1-1.6 ms, which matters at 30 frame sets a second."""
+    return f"{crc32c.crc32c(payload):08x}"
 
 
 def preview_jpeg(image: np.ndarray, width: int, quality: int) -> bytes:

@@ -139,4 +139,4 @@ def test_metadata_in_the_spool_carries_the_checksum(tmp_path):
     spool = Spool(tmp_path, max_bytes=10**6)
     spool.put(meta(0), b"abc")
     [(m, payload)] = list(Spool(tmp_path, max_bytes=10**6).pending())
-    assert payload == b"abc" and m["checksum"] == "352441c2" and m["payload_bytes"] == 3
+    assert payload == b"abc" and m["checksum"] == "364b3fb7" and m["payload_bytes"] == 3

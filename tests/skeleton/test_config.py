@@ -139,3 +139,9 @@ def test_cli_check_probes_devices(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "valid (rig r1, 2 devices, 1 plans)" in proc.stdout
     assert "turntable" in proc.stdout and "cam0" in proc.stdout and " ok " in proc.stdout
+
+
+def test_frame_checksum_is_crc32c():
+    from agent.codec import checksum
+
+    assert checksum(b"123456789") == "e3069283"  # the CRC-32C check value

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import time
-import zlib
 
 import pytest
 
@@ -14,6 +13,7 @@ from tests.skeleton.helpers import free_port, sim_rig_toml, spawn
 
 @pytest.mark.slow
 def test_plain_zenoh_consumer_receives_and_acknowledges_frames(tmp_path):
+    import crc32c
     import cv2
     import numpy as np
     import zenoh
@@ -52,7 +52,7 @@ def test_plain_zenoh_consumer_receives_and_acknowledges_frames(tmp_path):
             data = sample.payload.to_bytes()
             assert str(sample.key_expr) == f"phenorig/doc/frames/{meta['camera']}/{meta['stream']}"
             assert str(sample.encoding).startswith(meta["encoding"])
-            assert f"{zlib.crc32(data) & 0xffffffff:08x}" == meta["checksum"]
+            assert f"{crc32c.crc32c(data):08x}" == meta["checksum"]
             img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
             assert img.shape == tuple(meta["shape"])
             assert meta["frame_id"] == f"{run_id}:{meta['step']}:{meta['camera']}:{meta['stream']}"
