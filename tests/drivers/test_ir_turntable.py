@@ -59,11 +59,13 @@ def test_open_loop_rotation_tracks_the_true_angle(unique):
     table.close()
 
 
-def test_calibration_times_a_full_turn(url):
-    t = make(url, speed_dps=9.0)  # a wrong guess: the table really turns at 12 deg/s
+def test_calibration_times_a_full_turn(unique):
+    # a full turn of 1.5 s (time scale 0.05): a loaded host's few ms of scheduling delay stay < 1 %
+    url = f"irsim://{unique('ir')}?time_scale=0.05"
+    t = make(url, speed_dps=9.0, time_scale=0.05)  # a wrong guess: the table really turns at 12 deg/s
     t.open()
     emu = board(url)
-    speed = t.calibrate_full_turn(lambda timeout: wait_for_mark(emu, timeout), timeout=5.0)
+    speed = t.calibrate_full_turn(lambda timeout: wait_for_mark(emu, timeout), timeout=10.0)
     assert speed == pytest.approx(12.0, rel=0.03)
     assert not emu.running and t.pose()["turntable_uncertainty_deg"] == 0.0
     t.close()
