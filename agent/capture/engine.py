@@ -456,13 +456,20 @@ class RunEngine:
             dev.safe()  # never raises: strobes off, motion stopped (feed hold)
 
     def _home_after_abort(self, run: Run) -> None:
-        if not getattr(run.plan, "home_on_abort", False):
-            return
-        for name in self._motion_devices(run):
+        """The optional part of the safe state after a user's abort: home and/or park the gantry."""
+        if getattr(run.plan, "home_on_abort", False):
+            for name in self._motion_devices(run):
+                try:
+                    self.devices[name].home()
+                except Exception as exc:
+                    log.warning("homing after abort failed", device=name, error=str(exc))
+        park = getattr(run.plan, "park_mm", None)
+        if park is not None:
             try:
-                self.devices[name].home()
+                self.devices[run.plan.gantry].move_to(*park)
+                log.info("gantry parked after abort", device=run.plan.gantry, park_mm=list(park))
             except Exception as exc:
-                log.warning("homing after abort failed", device=name, error=str(exc))
+                log.warning("parking after abort failed", device=run.plan.gantry, error=str(exc))
 
     def _motion_devices(self, run: Run) -> list[str]:
         return [n for n in (getattr(run.plan, "turntable", None), getattr(run.plan, "gantry", None),

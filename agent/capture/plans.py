@@ -135,6 +135,9 @@ class GantryRaster(_Plan):
     settle_s: float = Field(default=1.0, ge=0, le=600)
     home_first: bool = True
     return_home: bool = True
+    park_mm: tuple[float, float, float] | None = Field(
+        default=None, description="after an abort, move the gantry here (out of the plants' way); "
+                                  "never after a fault, when the machine's state is not trusted")
 
     @model_validator(mode="after")
     def _targets(self) -> GantryRaster:

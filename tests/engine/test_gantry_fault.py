@@ -52,3 +52,43 @@ def test_gantry_alarm_mid_raster_faults_the_run_and_stops_motion(tmp_path):
     finally:
         gantry.safe()
         gantry.close()
+
+
+def _sim_gantry_engine(tmp_path, camera):
+    from agent.drivers.sim.gantry import SimGantry, SimGantryOptions
+
+    gantry = SimGantry("gantry", SimGantryOptions(speed_mm_s=2000.0, settle_s=0.0, time_scale=0.05))
+    gantry.open()
+    devices = {"gantry": gantry, "cam0": camera}
+    events: list[dict] = []
+    engine = RunEngine("rig", devices, RecordingSink(), events.append, journal=Journal(tmp_path), poll_s=0.01)
+    return gantry, engine, events
+
+
+def test_aborted_raster_parks_the_gantry_out_of_the_way(tmp_path):
+    camera = FakeCamera()
+    gantry, engine, _ = _sim_gantry_engine(tmp_path, camera)
+    plan = GantryRaster(gantry="gantry", cameras=["cam0"], origin=(50, 50, 20), spacing=(100, 100),
+                        counts=(3, 3), settle_s=0.5, park_mm=(0.0, 450.0, 0.0))
+    run = engine.start("raster", plan)
+    wait_for(lambda: camera.grabs >= 1, 10, "the first capture")
+    engine.abort("user")
+    engine.wait(10)
+    assert run.state == RunState.ABORTED
+    assert gantry.position() == (0.0, 450.0, 0.0)
+
+
+def test_faulted_raster_is_not_parked(tmp_path):
+    class FailingCamera(FakeCamera):
+        def grab(self, trigger, timeout):
+            from agent.errors import DeviceError
+
+            raise DeviceError(self.name, "sensor overheated")
+
+    gantry, engine, _ = _sim_gantry_engine(tmp_path, FailingCamera())
+    plan = GantryRaster(gantry="gantry", cameras=["cam0"], origin=(50, 50, 20), spacing=(100, 100),
+                        counts=(2, 1), settle_s=0.0, park_mm=(0.0, 450.0, 0.0), home_first=False)
+    run = engine.start("raster", plan)
+    engine.wait(10)
+    assert run.state == RunState.FAULTED
+    assert gantry.position() == (50.0, 50.0, 20.0)  # stopped where it was, not moved after a fault
