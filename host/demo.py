@@ -26,46 +26,56 @@ def _python(*args: str) -> list[str]:
     return [sys.executable, *args]
 
 
-def run_demo(out: Path, config_path: Path, plan: str, process: bool, timeout_s: float) -> dict[str, Any]:
+def run_demo(out: Path, config_path: Path, plans: list[str], process: bool,
+             timeout_s: float) -> list[dict[str, Any]]:
+    """Record one run of each plan (one recorder, one agent process per plan), then process each."""
     config = load_config(config_path)
-    if plan not in config.plans:
-        raise SystemExit(f"{config_path}: no plan {plan!r}")
+    missing = [p for p in plans if p not in config.plans]
+    if missing:
+        raise SystemExit(f"{config_path}: no plan {', '.join(map(repr, missing))}; "
+                         f"plans: {', '.join(sorted(config.plans))}")
     out.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    t0 = time.monotonic()
     recorder = subprocess.Popen(
-        _python("-m", "host", "record", "--config", str(config_path), "--out", str(out), "--runs", "1",
-                "--timeout", str(timeout_s)),
+        _python("-m", "host", "record", "--config", str(config_path), "--out", str(out), "--runs",
+                str(len(plans)), "--timeout", str(timeout_s)),
         stdout=subprocess.PIPE, stderr=open(out / "recorder.log", "w"), text=True, env=env)
+    capture_s = {}
     try:
-        agent = subprocess.run(
-            _python("-m", "agent", "run", "--config", str(config_path), plan, "--wait-for-host", "30"),
-            stdout=subprocess.PIPE, stderr=open(out / "agent.log", "w"), text=True, env=env,
-            timeout=timeout_s)
+        for plan in plans:
+            t0 = time.monotonic()
+            agent = subprocess.run(
+                _python("-m", "agent", "run", "--config", str(config_path), plan, "--wait-for-host", "30"),
+                stdout=subprocess.PIPE, stderr=open(out / "agent.log", "a"), text=True, env=env,
+                timeout=timeout_s)
+            if agent.returncode != 0:
+                raise SystemExit(f"agent exited {agent.returncode} on plan {plan}; see {out / 'agent.log'}")
+            capture_s[json.loads(agent.stdout.strip().splitlines()[-1])["run"]["run_id"]] = \
+                round(time.monotonic() - t0, 1)
         rec_out, _ = recorder.communicate(timeout=60)
     finally:
         if recorder.poll() is None:
             recorder.terminate()
             recorder.wait(10)
-    capture_s = time.monotonic() - t0
-    if agent.returncode != 0:
-        raise SystemExit(f"agent exited {agent.returncode}; see {out / 'agent.log'}")
     if recorder.returncode != 0:
         raise SystemExit(f"recorder exited {recorder.returncode}; see {out / 'recorder.log'}")
     run_dirs = [Path(json.loads(line)["complete"]) for line in rec_out.splitlines() if line.startswith("{")]
-    if not run_dirs:
-        raise SystemExit(f"no complete run recorded; see {out / 'recorder.log'}")
-    run_dir = run_dirs[0]
+    if len(run_dirs) != len(plans):
+        raise SystemExit(f"{len(run_dirs)} of {len(plans)} runs complete; see {out / 'recorder.log'}")
+    return [_summarise(run_dir, capture_s.get(run_dir.name), process, out, env) for run_dir in run_dirs]
+
+
+def _summarise(run_dir: Path, capture_s: float | None, process: bool, out: Path,
+               env: dict[str, str]) -> dict[str, Any]:
     manifest = json.loads((run_dir / "manifest.json").read_text())
     summary: dict[str, Any] = {
-        "run_dir": str(run_dir), "status": manifest["status"],
-        "frames": f"{manifest['received_frames']} of {manifest['expected_frames']}",
-        "capture_s": round(capture_s, 1),
+        "run_dir": str(run_dir), "plan": manifest.get("plan_name"), "status": manifest["status"],
+        "frames": f"{manifest['received_frames']} of {manifest['expected_frames']}", "capture_s": capture_s,
     }
     if process:
         t1 = time.monotonic()
         proc = subprocess.run(_python("-m", "host", "process", str(run_dir)), stdout=subprocess.PIPE,
-                              stderr=open(out / "process.log", "w"), text=True, env=env)
+                              stderr=open(out / "process.log", "a"), text=True, env=env)
         summary["process_s"] = round(time.monotonic() - t1, 1)
         summary["process_exit"] = proc.returncode
         try:
@@ -109,7 +119,7 @@ def truth_table(run_dir: Path, turntable: dict[str, Any]) -> list[dict[str, Any]
 
 def _print_summary(summary: dict[str, Any]) -> None:
     print()
-    print(f"Recorded run: {summary['run_dir']}")
+    print(f"Recorded run of plan {summary.get('plan')}: {summary['run_dir']}")
     print(f"  status {summary['status']}, frames {summary['frames']}, capture {summary['capture_s']} s")
     products = summary.get("products")
     if not isinstance(products, dict):
@@ -128,6 +138,15 @@ def _print_summary(summary: dict[str, Any]) -> None:
                 print(f"  {row['trait']:<24} {row['measured']:>10.2f} {row['truth']:>10.2f} "
                       f"{row['error']:>+9.2f} {row['error_pct']:>+7.2f}%")
         print(f"  products in {summary['run_dir']}/products: {', '.join(tt.get('products', []))}")
+    stems = products.get("stems") or {}
+    if stems:
+        check = stems.get("truth_check") or {}
+        print(f"  stems: {stems.get('stems')} diameters from {stems.get('pairs')} stereo pairs, "
+              f"{check.get('matched')} matched to truth: MAE {check.get('mae_mm')} mm, "
+              f"RMSE {check.get('rmse_mm')} mm")
+        print(f"  diameters (mm): {', '.join(f'{d:.1f}' for d in stems.get('diameters_mm', []))}")
+        print(f"  products in {summary['run_dir']}/products: stems.csv, stereo clouds (PLY), disparity "
+              f"and section pictures (PNG)")
     print(f"  processing {summary.get('process_s')} s")
 
 
@@ -135,14 +154,19 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m host demo", description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, default=Path("runs"))
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
-    p.add_argument("--plan", default="sweep24")
+    p.add_argument("--plan", action="append", default=None,
+                   help="plan to run (repeatable; default: sweep24 and stems)")
     p.add_argument("--no-process", action="store_true", help="record only")
     p.add_argument("--timeout", type=float, default=300.0)
     args = p.parse_args(argv)
-    summary = run_demo(args.out, args.config, args.plan, not args.no_process, args.timeout)
-    _print_summary(summary)
-    (args.out / "demo_summary.json").write_text(json.dumps(summary, indent=2, default=str))
-    ok = summary["status"] == "complete" and summary.get("process_exit", 0) == 0
+    t0 = time.monotonic()
+    summaries = run_demo(args.out, args.config, args.plan or ["sweep24", "stems"], not args.no_process,
+                         args.timeout)
+    for summary in summaries:
+        _print_summary(summary)
+    print(f"\ndemo finished in {time.monotonic() - t0:.0f} s; summary in {args.out / 'demo_summary.json'}")
+    (args.out / "demo_summary.json").write_text(json.dumps(summaries, indent=2, default=str))
+    ok = all(s["status"] == "complete" and s.get("process_exit", 0) == 0 for s in summaries)
     return 0 if ok else 1
 
 

@@ -24,6 +24,11 @@ MANIFEST = "manifest.json"
 FRAMES_INDEX = "frames.jsonl"
 
 
+def file_safe(text: object) -> str:
+    """Trigger ids hold ':'; product file names must open on any file system (FAT, SMB, Windows)."""
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in str(text))
+
+
 def write_json_atomic(path: Path, obj: Any) -> None:
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w", encoding="utf-8") as fh:

@@ -38,6 +38,7 @@ import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -52,6 +53,7 @@ from host.cloud import (
     statistical_outlier_removal,
     voxel_downsample,
 )
+from host.runs import file_safe
 
 log = structlog.get_logger()
 
@@ -646,15 +648,24 @@ def process_stems_run(run_dir: Path, calibration: dict | None = None, *,
             failures.append({"trigger_id": trigger, "reason": str(exc)})
             log.warning("no stems measured", trigger_id=trigger, reason=str(exc))
             continue
-        _save_class_overlay(products / f"stems_{trigger}_classes.png", stereo.rectified_left, rules)
-        rows += save_stem_products(scan, products, f"stems_{trigger}",
-                                   {"trigger_id": trigger, "step": left_meta.get("step"),
-                                    "left": left_meta.get("file")})
+        name = f"stems_{file_safe(trigger)}"
+        _save_class_overlay(products / f"{name}_classes.png", stereo.rectified_left, rules)
+        new_rows = save_stem_products(scan, products, name,
+                                      {"trigger_id": trigger, "step": left_meta.get("step"),
+                                       "left": left_meta.get("file")})
+        _add_truth(new_rows, scan, left_meta)
+        rows += new_rows
         failures += [{"trigger_id": trigger, **f} for f in scan.failures]
     csv_path = write_stems_csv(products / "stems.csv", rows)
     summary = {"stems_csv": csv_path.name, "stems": len(rows), "pairs": len(pairs), "band_m": list(band_m),
                "failures": failures,
                "diameters_mm": [round(r["diameter_m"] * 1000, 2) for r in rows]}
+    errors = [r["truth_error_m"] for r in rows if r.get("truth_error_m") is not None]
+    if any("truth_diameter_m" in r for r in rows):  # simulated runs carry the stems' true diameters
+        summary["truth_check"] = {
+            "matched": len(errors), "unmatched": sum(1 for r in rows if r.get("truth_diameter_m") is None),
+            "mae_mm": round(1000 * float(np.mean(np.abs(errors))), 3) if errors else None,
+            "rmse_mm": round(1000 * float(np.sqrt(np.mean(np.square(errors)))), 3) if errors else None}
     (products / "stems.json").write_text(json.dumps(summary, indent=2, default=str))
     log.info("stems run processed", run=str(run_dir), stems=len(rows), pairs=len(pairs))
     return summary
@@ -703,6 +714,18 @@ def render_stems_pair(seed: int = 0, baseline_m: float = 0.038, noise_seeds: tup
             "right": cv2.cvtColor(np.asarray(right), cv2.COLOR_RGB2BGR),
             "intrinsics": camera.to_dict(), "world_to_cam": np.asarray(world_to_cam, float),
             "baseline_m": baseline_m, "truth": scene.ground_truth()}
+
+
+def _add_truth(rows: list[dict], scan: Any, left_meta: dict) -> None:
+    """On simulated frames: each fitted stem's true diameter and the error (rows gain two columns)."""
+    truth = (left_meta.get("ground_truth") or {}).get("stems")
+    pose = (left_meta.get("camera_pose") or {}).get("world_to_cam")
+    if not truth or pose is None:
+        return
+    matches = match_to_truth([f.centre_m for f in scan.fits], truth, np.asarray(pose, dtype=float))
+    for row, fit, match in zip(rows, scan.fits, matches, strict=True):
+        row["truth_diameter_m"] = None if match is None else match["diameter_m"]
+        row["truth_error_m"] = None if match is None else fit.diameter_m - match["diameter_m"]
 
 
 def match_to_truth(centres_m: list, truth_stems: list[dict], world_to_cam: np.ndarray,

@@ -39,6 +39,7 @@ import structlog
 
 from agent.errors import ReconstructionError, StorageError
 from host.cloud import write_ply
+from host.runs import file_safe
 
 log = structlog.get_logger()
 
@@ -595,7 +596,7 @@ def process_stereo_run(run_dir: Path, calibration: dict | None = None, *,
             maps = maps_cache[key]
         products = reconstruct_pair(left, right, **geometry, match_depth_range_m=match_range,
                                     depth_range_m=depth_range_m or match_range, maps=maps)
-        stem = f"stereo_{left_meta.get('trigger_id', len(summaries))}"
+        stem = f"stereo_{file_safe(left_meta.get('trigger_id', len(summaries)))}"
         summary = save_stereo_products(products, products_dir, stem)
         summary.update(left=left_meta.get("file"), right=right_meta.get("file"),
                        trigger_id=left_meta.get("trigger_id"), step=left_meta.get("step"))
