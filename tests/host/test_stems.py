@@ -149,7 +149,9 @@ def test_process_stems_run_writes_csv_and_sections(tmp_path, stems_pair):
                                  "file": f"frames/{stream}.png", "intrinsics": stems_pair["intrinsics"],
                                  # as the simulated stereo camera publishes it: no depth range, so
                                  # the disparity search is estimated from the pair
-                                 "stereo": {"baseline_m": 0.038, "rectified": True}}))
+                                 "stereo": {"baseline_m": 0.038, "rectified": True},
+                                 "ground_truth": stems_pair["truth"],
+                                 "camera_pose": {"world_to_cam": np.asarray(stems_pair["world_to_cam"]).tolist()}}))
     (run / "frames.jsonl").write_text("\n".join(lines) + "\n")
     (run / "manifest.json").write_text(json.dumps({"status": "complete"}))
     summary = process_stems_run(run)
@@ -163,3 +165,7 @@ def test_process_stems_run_writes_csv_and_sections(tmp_path, stems_pair):
     truth = sorted(s["diameter_m"] for s in stems_pair["truth"]["stems"])
     measured = sorted(float(r["diameter_m"]) for r in rows)
     assert np.max(np.abs(np.subtract(measured, truth))) < 0.003
+    # simulated frames carry the truth: every stem is matched and the run reports its error
+    check = summary["truth_check"]
+    assert check["matched"] == 5 and check["unmatched"] == 0 and check["mae_mm"] <= 1.0
+    assert all(float(r["truth_diameter_m"]) > 0 for r in rows)
