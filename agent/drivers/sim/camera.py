@@ -146,15 +146,21 @@ class SimCamera(SafeStateMixin):
             w2c[:3, 3] -= w2c[:3, :3] @ offset
         return w2c
 
-    def grab(self, trigger: Trigger, timeout: float) -> FrameSet:
+    def _require_open(self, timeout: float) -> None:
         if not self._open:
             raise DeviceError(self.name, "camera is not open")
         self._inject_faults(timeout)
+
+    def _snapshot(self) -> tuple[CameraSettings, dict[str, Any], float, np.ndarray]:
+        """Settings in effect, stage pose, turntable angle and view of this grab: read once, together."""
         with self._lock:
             settings = self.settings()
         pose = self._stage_pose()
-        angle = float(pose.get("turntable_deg", 0.0))
-        w2c = self._view(pose)
+        return settings, pose, float(pose.get("turntable_deg", 0.0)), self._view(pose)
+
+    def grab(self, trigger: Trigger, timeout: float) -> FrameSet:
+        self._require_open(timeout)
+        settings, pose, angle, w2c = self._snapshot()
         t0 = time.monotonic()
         render = self._scene.render(self._camera, w2c, turntable_deg=angle, outputs=("color",),
                                     noise_seed=(self.options.seed * 1_000_003 + self._grabs) % 2**31,
@@ -243,14 +249,8 @@ class SimStereoCamera(SimCamera):
                 "fx_times_baseline": cam.fx * b}
 
     def grab(self, trigger: Trigger, timeout: float) -> FrameSet:
-        if not self._open:
-            raise DeviceError(self.name, "camera is not open")
-        self._inject_faults(timeout)
-        with self._lock:
-            settings = self.settings()
-        pose = self._stage_pose()
-        angle = float(pose.get("turntable_deg", 0.0))
-        left_w2c = self._view(pose)
+        self._require_open(timeout)
+        settings, pose, angle, left_w2c = self._snapshot()
         right_w2c = _shifted_view(left_w2c, self.options.baseline_mm / 1000.0)
         t0 = time.monotonic()
         seed = (self.options.seed * 1_000_003 + self._grabs * 2) % 2**31
@@ -384,16 +384,10 @@ class SimRGBDCamera(SimCamera):
         return out
 
     def grab(self, trigger: Trigger, timeout: float) -> FrameSet:
-        if not self._open:
-            raise DeviceError(self.name, "camera is not open")
-        self._inject_faults(timeout)
+        self._require_open(timeout)
         previous_tick_ns = self._t0_ns + max(self._last_tick, 0) * int(1e9 / self.options.fps)
         seq, capture_mono_ns = self._wait_for_frame(trigger, timeout)
-        with self._lock:
-            settings = self.settings()
-        pose = self._stage_pose()
-        angle = float(pose.get("turntable_deg", 0.0))
-        w2c = self._view(pose)
+        settings, pose, angle, w2c = self._snapshot()
         # noise-free render: identical inputs hit the scene's render cache, so a still pose costs nothing
         render = self._scene.render(self._camera, w2c, turntable_deg=angle, outputs=("color", "depth"),
                                     exposure_gain=self._brightness(settings))
