@@ -13,13 +13,15 @@ from host.runs import load_run
 log = structlog.get_logger("phenorig.process")
 
 
-PIPELINES = ("stereo", "stems", "thermal", "turntable")
+PIPELINES = ("calibration", "stereo", "stems", "thermal", "turntable")
 
 
 def run_kind(streams: set[str], poses: set[str], scenes: set[str] | None = None,
              plan_kind: str | None = None) -> list[str]:
     """Which pipelines apply: stereo pairs (stems on field runs: burst plans or the stems scene),
-    thermal with colour, turntable multi-view."""
+    thermal with colour, turntable multi-view; a calibration run (board views) only calibrates."""
+    if plan_kind == "calibration":
+        return ["calibration"]
     kinds = []
     if {"left", "right"} <= streams:
         kinds.append("stereo")
@@ -54,7 +56,11 @@ def process_run(run_dir: Path, pipelines: list[str] | None = None) -> dict[str, 
         summary["warning"] = f"the run is {status!r}: products are from the frames that arrived"
     for kind in kinds:
         log.info("processing", run=str(run_dir), pipeline=kind)
-        if kind == "stereo":
+        if kind == "calibration":
+            from host.calibration_run import process_calibration_run
+
+            summary["calibration"] = process_calibration_run(run.path)
+        elif kind == "stereo":
             from host.stereo import process_stereo_run
 
             summary["stereo"] = process_stereo_run(run.path, None)

@@ -155,6 +155,7 @@ class _Delivery:
     pose: dict[str, Any]
     timing: StepTiming
     future: Future | None = None
+    note: dict[str, Any] | None = None  # what the plan's acceptor said about it (for the step event)
 
 
 
@@ -180,6 +181,8 @@ class Run:
     restored_from_step: int | None = None
     created_ns: int = field(default_factory=time.time_ns)
     pace_origin: float | None = None  # monotonic time that step at_s = 0 corresponds to
+    acceptor: Any = None  # the plan's judge of frame sets (calibration), fresh for every run
+    feedback: str | None = None  # the acceptor's last word on the step under way (status)
 
     def progress(self) -> dict[str, Any]:
         n = len(self.steps)
@@ -196,7 +199,8 @@ class Run:
                 "remaining_s": None if remaining is None else round(remaining, 3),
                 "frames_sent": self.frames_sent, "expected_frames": self.expected_frames,
                 "suspended_by": self.suspended_by, "restored_from_step": self.restored_from_step,
-                "error": self.error, "error_device": self.error_device}
+                "error": self.error, "error_device": self.error_device,
+                **({"feedback": self.feedback} if self.feedback else {})}
 
     def manifest(self) -> dict[str, Any]:
         return {"run_id": self.run_id, "plan_name": self.plan_name, "plan": self.plan.model_dump(mode="json"),
@@ -556,6 +560,7 @@ class RunEngine:
         try:
             if run.state == RunState.PAUSED:
                 self._hold(run)
+            run.acceptor = run.plan.acceptor() if hasattr(run.plan, "acceptor") else None
             self._prepare_motion(run)
             index = run.next_step
             while index < len(run.steps):
@@ -570,7 +575,7 @@ class RunEngine:
                 self._move_and_settle(step, timing)
                 if inflight:  # the previous step's frames were written while this one moved and settled
                     self._complete(run, inflight.pop())
-                delivery = self._capture(run, step, timing)
+                delivery = self._capture_accepted(run, step, timing)
                 delivery.future = executor.submit(contextvars.copy_context().run, self._deliver_once, run,
                                                   delivery)
                 inflight.append(delivery)
@@ -643,7 +648,8 @@ class RunEngine:
         delivery.timing.journal_s = time.monotonic() - t
         run.next_step = delivery.step.index + 1
         self._emit({"type": "step", "rig": self.rig_id, "run_id": run.run_id, "step": delivery.step.index,
-                    "label": delivery.step.label, "time_ns": time.time_ns(), "progress": run.progress()})
+                    "label": delivery.step.label, "time_ns": time.time_ns(), "progress": run.progress(),
+                    **(delivery.note or {})})
 
     def _drain(self, run: Run, inflight: list[_Delivery]) -> None:
         """After an abort or a fault: finish the delivery under way, so captured frames are kept."""
@@ -744,6 +750,34 @@ class RunEngine:
             if pulses:  # the controller's own timestamps of the pulse(s) that lit this step
                 fs.extra.setdefault("strobe", {"device": step.strobe, "pulses": pulses})
         return _Delivery(step=step, framesets=framesets, pose=pose, timing=timing)
+
+    def _capture_accepted(self, run: Run, step: Step, timing: StepTiming) -> _Delivery:
+        """Capture a step; with a plan's acceptor (calibration), grab again at the plan's ``rate_hz``
+        until it accepts a frame set, or fault the step after ``timeout_s``, naming the device and what
+        is missing. Each refusal is an ``attempt`` event (at most one a second), the acceptance too."""
+        if run.acceptor is None:
+            return self._capture(run, step, timing)
+        period = 1.0 / getattr(run.plan, "rate_hz", 4.0)
+        timeout_s = getattr(run.plan, "timeout_s", 60.0)
+        deadline = time.monotonic() + timeout_s
+        last_event = 0.0
+        while True:
+            t = time.monotonic()
+            delivery = self._capture(run, step, timing)
+            accepted, info = run.acceptor.accept(step, delivery.framesets)
+            run.feedback = info.get("reason")
+            if accepted or t - last_event >= 1.0:
+                last_event = t
+                self._emit({"type": "attempt", "rig": self.rig_id, "run_id": run.run_id, "step": step.index,
+                            "label": step.label, "accepted": accepted, "time_ns": time.time_ns(), **info})
+            if accepted:
+                delivery.note = {k: v for k, v in info.items() if k not in ("device", "reason")}
+                return delivery
+            if time.monotonic() >= deadline:
+                raise DeviceError(info.get("device") or step.cameras[0],
+                                  f"{step.label}: no frame set accepted within {timeout_s:g} s: "
+                                  f"{info.get('reason', 'refused')}")
+            self._wait(period - (time.monotonic() - t))  # an abort interrupts it at once
 
     def _environment(self) -> dict[str, Any]:
         """Sensor readings at capture time (air temperature for the water-stress index). A sensor fault

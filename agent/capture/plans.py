@@ -222,6 +222,91 @@ class Burst(_Plan):
         return out
 
 
+class CalibrationBoard(BaseModel):
+    """The target held up to the cameras. Chessboard: ``columns`` x ``rows`` inner corners (the host's
+    convention); ChArUco: squares, with ``marker_mm`` and the ArUco ``dictionary``."""
+
+    model_config = ConfigDict(extra="forbid")
+    kind: Literal["chessboard", "charuco"] = "chessboard"
+    columns: int = Field(default=9, ge=2, le=100)
+    rows: int = Field(default=6, ge=2, le=100)
+    square_mm: float = Field(default=25.0, gt=0, le=1000)
+    marker_mm: float | None = Field(default=None, gt=0, le=1000)
+    dictionary: str = Field(default="DICT_5X5_100", pattern=r"^DICT_[0-9A-Z_]+$")
+
+    @model_validator(mode="after")
+    def _charuco(self) -> CalibrationBoard:
+        if self.kind == "charuco" and (self.marker_mm is None or self.marker_mm >= self.square_mm):
+            raise ValueError("a ChArUco board needs marker_mm smaller than square_mm")
+        return self
+
+
+class CalibrationCoverage(BaseModel):
+    """Which views count as new. A view falls in one cell of: board centre on a ``grid`` over the image
+    x board size class (``size_edges`` on sqrt(board area / image area), i.e. distance) x tilt class
+    (``tilt_edges`` on the foreshortening of the board's outline)."""
+
+    model_config = ConfigDict(extra="forbid")
+    grid: tuple[int, int] = (3, 3)
+    size_edges: list[float] = Field(default_factory=lambda: [0.4])
+    tilt_edges: list[float] = Field(default_factory=lambda: [0.15])
+    min_distance: float = Field(default=0.05, ge=0, le=2,
+                                description="a view closer than this to an accepted one (board centre, "
+                                            "size and tilt, in image fractions) is a repeat")
+    patience_s: float = Field(default=5.0, ge=0, le=3600,
+                              description="after this long on a view without a new cell, take any view "
+                                          "that is not a repeat (cells a rig cannot reach do not stall it)")
+
+    @model_validator(mode="after")
+    def _edges(self) -> CalibrationCoverage:
+        if min(self.grid) < 1 or max(self.grid) > 10:
+            raise ValueError("grid must be 1..10 cells each way")
+        for name in ("size_edges", "tilt_edges"):
+            edges = getattr(self, name)
+            if edges != sorted(set(edges)) or any(e <= 0 for e in edges):
+                raise ValueError(f"{name} must be increasing positive numbers")
+        return self
+
+
+class CalibrationCapture(_Plan):
+    """Someone shows a board; keep ``views`` well-spread frame sets with the board in every camera.
+
+    One step per view: the engine grabs at ``rate_hz`` until ``acceptor()`` takes a frame set (board
+    found in every image stream of every camera, and a new cell of the coverage or, after
+    ``coverage.patience_s``, any view that is not a repeat), or faults the step after ``timeout_s``.
+    The host calibrates the recorded run (``python -m host process``)."""
+
+    kind: Literal["calibration"] = "calibration"
+    board: CalibrationBoard = Field(default_factory=CalibrationBoard)
+    views: int = Field(default=15, ge=3, le=500)
+    rate_hz: float = Field(default=4.0, gt=0, le=60, description="how often to try while waiting for a view")
+    timeout_s: float = Field(default=60.0, gt=0, le=3600, description="per view")
+    coverage: CalibrationCoverage = Field(default_factory=CalibrationCoverage)
+    detect_max_px: int = Field(default=640, ge=160, le=8192,
+                               description="board detection runs on images downscaled to this long side")
+    stereo_pair: tuple[str, str] | None = Field(
+        default=None, description="two of the cameras the host calibrates as a stereo pair (left, right); "
+                                  "a camera with left and right streams is a pair by itself")
+
+    @model_validator(mode="after")
+    def _pair(self) -> CalibrationCapture:
+        if self.stereo_pair is not None and (len(set(self.stereo_pair)) != 2
+                                             or not set(self.stereo_pair) <= set(self.cameras)):
+            raise ValueError("stereo_pair must name two different cameras of the plan")
+        return self
+
+    def steps(self) -> list[Step]:
+        return [Step(index=i, motion=None, settle_s=0.0, cameras=tuple(self.cameras), strobe=self.strobe,
+                     label=f"calibration view {i + 1}/{self.views}")
+                for i in range(self.views)]
+
+    def acceptor(self) -> Any:
+        """A fresh per-run judge of frame sets (``accept(step, framesets) -> (bool, info)``)."""
+        from agent.capture.calibration import CoverageTracker
+
+        return CoverageTracker(self)
+
+
 class Schedule(BaseModel):
     """Run another plan every ``every_min`` minutes inside a daily window (board local time).
 
@@ -258,7 +343,7 @@ class Schedule(BaseModel):
             raise PlanError(f"bad schedule parameters: {exc.errors()[0]['msg']}") from None
 
 
-PlanSpec = Annotated[TurntableSweep | GantryRaster | Stream | Burst | Schedule, Field(discriminator="kind")]
+PlanSpec = Annotated[TurntableSweep | GantryRaster | Stream | Burst | CalibrationCapture | Schedule, Field(discriminator="kind")]
 _PLAN_ADAPTER = TypeAdapter(PlanSpec)
 
 
