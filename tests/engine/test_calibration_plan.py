@@ -260,3 +260,43 @@ coverage = {{ patience_s = 0.1, min_distance = 0.04 }}
     frames = load_run(run_dir).frames
     assert len(frames) == 26 and {f["source"] for f in frames} == set(NUMBERS)
     assert all(f["calibration"]["found"] and f["calibration"]["coverage"]["views_wanted"] == 13 for f in frames)
+
+
+def test_charuco_outline_comes_from_the_markers_even_with_part_of_the_board_hidden():
+    from agent.capture.plans import CalibrationBoard
+
+    board = CalibrationBoard(kind="charuco", columns=7, rows=5, square_mm=40, marker_mm=30)
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_5X5_100)
+    texture = cv2.aruco.CharucoBoard((7, 5), 40.0, 30.0, dictionary).generateImage((700, 500), marginSize=0)
+    # squares are 100 px in the texture: the inner-corner outline runs from (100, 100) to (600, 400)
+    corners = np.float32([[0, 0], [700, 0], [700, 500], [0, 500]])
+    placed = np.float32([[300, 200], [1000, 120], [1000, 700], [300, 620]])  # turned: right side nearer
+    warp = cv2.getPerspectiveTransform(corners, placed)
+    image = cv2.warpPerspective(texture, warp, (1280, 800), borderValue=255)
+    truth = cv2.perspectiveTransform(np.float32([[[100, 100]], [[600, 100]], [[600, 400]], [[100, 400]]]),
+                                     warp).reshape(4, 2)
+    outline = find_board(image, board, max_px=640)
+    assert outline is not None and np.abs(outline - truth).max() < 3.0
+    image[:, 800:] = 255  # hide the right third: the homography still places the whole board
+    hidden = find_board(image, board, max_px=640)
+    assert hidden is not None and np.abs(hidden - truth).max() < 6.0
+    features = ViewFeatures.of(outline, 1280, 800)
+    assert features.tilt_x < -0.1  # left edge shorter than the right one
+    assert find_board(np.full((800, 1280), 255, np.uint8), board) is None
+
+
+def test_host_targets_pair_streams_or_the_plans_stereo_pair_and_calibrate_the_rest_mono():
+    from host.calibration_run import calibration_targets
+
+    def frame(camera, stream, step, dtype="uint8", found=True):
+        return {"camera": camera, "stream": stream, "step": step, "dtype": dtype, "file": f"{camera}{stream}{step}",
+                "calibration": {"found": found}}
+
+    frames = [f for s in range(3) for f in (frame("stereo", "left", s), frame("stereo", "right", s),
+                                            frame("stereo", "depth", s, "uint16"), frame("cam", "color", s),
+                                            frame("a", "color", s), frame("b", "color", s),
+                                            frame("t", "thermal", s, "float32"))]
+    assert calibration_targets(frames, ["a", "b"]) == [
+        ("stereo", ("a", "color"), ("b", "color")), ("stereo", ("stereo", "left"), ("stereo", "right")),
+        ("mono", ("cam", "color"), None)]
+    assert ("mono", ("a", "color"), None) in calibration_targets(frames)
