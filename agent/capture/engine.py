@@ -754,7 +754,8 @@ class RunEngine:
     def _capture_accepted(self, run: Run, step: Step, timing: StepTiming) -> _Delivery:
         """Capture a step; with a plan's acceptor (calibration), grab again at the plan's ``rate_hz``
         until it accepts a frame set, or fault the step after ``timeout_s``, naming the device and what
-        is missing. Each refusal is an ``attempt`` event (at most one a second), the acceptance too."""
+        is missing. Each refusal is an ``attempt`` event (at most one a second), the acceptance too.
+        A pause asked for while waiting takes effect at once (the previous step is already delivered)."""
         if run.acceptor is None:
             return self._capture(run, step, timing)
         period = 1.0 / getattr(run.plan, "rate_hz", 4.0)
@@ -762,6 +763,9 @@ class RunEngine:
         deadline = time.monotonic() + timeout_s
         last_event = 0.0
         while True:
+            if run.state == RunState.PAUSING:  # nothing of this step is kept yet: pause here
+                self._checkpoint(run)
+                deadline = time.monotonic() + timeout_s  # and give the full time again after it
             t = time.monotonic()
             delivery = self._capture(run, step, timing)
             accepted, info = run.acceptor.accept(step, delivery.framesets)

@@ -52,6 +52,8 @@ class BoardStereoCamera(SafeStateMixin):
             right = cv2.imread(str(folder / f"right{n}.jpg"), cv2.IMREAD_GRAYSCALE)
             self.sequence.append(("blank", blank, blank))
             self.sequence.append((n, left, right if options.right_sees_board else blank))
+        self.blank = blank
+        self.hidden = False  # True: nobody is showing the board
         self.grabs = 0
         self.served: list[str] = []
 
@@ -68,6 +70,8 @@ class BoardStereoCamera(SafeStateMixin):
 
     def grab(self, trigger: Trigger, timeout: float) -> FrameSet:
         source, left, right = self.sequence[self.grabs % len(self.sequence)]
+        if self.hidden:
+            source, left, right = "blank", self.blank, self.blank
         self.grabs += 1
         self.served.append(source)
         now = time.time_ns()
@@ -152,6 +156,23 @@ def test_abort_while_waiting_for_the_board_is_immediate(folder):
     engine.abort("person gave up")
     engine.wait(5)
     assert run.state == RunState.ABORTED and time.monotonic() - t < 1.0
+
+
+def test_pause_while_waiting_for_the_board_holds_without_timing_out(folder):
+    camera = BoardStereoCamera("stereo", BoardStereoCamera.Options(folder=str(folder)))
+    camera.hidden = True
+    engine, run, delivered, _ = run_engine(camera, plan(views=3, timeout_s=1.0))
+    wait_for(lambda: camera.grabs >= 2, 10, "a few tries")
+    engine.pause()
+    wait_for(lambda: run.state == RunState.PAUSED, 5, "paused while waiting")
+    grabs = camera.grabs
+    time.sleep(1.2)  # longer than the view's timeout: a paused run neither grabs nor times out
+    assert run.state == RunState.PAUSED and camera.grabs == grabs and not delivered
+    camera.hidden = False
+    engine.resume()
+    engine.wait(30)
+    assert run.state == RunState.COMPLETED, run.error
+    assert len(delivered) == 3
 
 
 def test_coverage_tracker_refuses_repeats_and_covered_cells_until_patience(folder):
