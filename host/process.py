@@ -34,7 +34,23 @@ def run_kind(streams: set[str], poses: set[str], scenes: set[str] | None = None,
     return kinds
 
 
-def process_run(run_dir: Path, pipelines: list[str] | None = None) -> dict[str, Any]:
+def scale_prior_of(manifest: dict):
+    """The turntable scale prior a run's manifest states (``plan.scale_prior`` or ``config.scale_prior``:
+    a dict of host.scale.ScalePrior fields, or its text form ``pot=0.12x0.10,marker=0.03``); None if none."""
+    from host.scale import ScalePrior, parse_scale_prior
+
+    for section in ("plan", "config"):
+        value = (manifest.get(section) or {}).get("scale_prior")
+        if isinstance(value, str):
+            return parse_scale_prior(value)
+        if isinstance(value, dict):
+            return ScalePrior(**value)
+    return None
+
+
+def process_run(run_dir: Path, pipelines: list[str] | None = None, scale_prior=None) -> dict[str, Any]:
+    """``scale_prior`` (host.scale.ScalePrior) overrides the manifest's, for turntable runs without a
+    camera pose."""
     run = load_run(run_dir)
     if not run.frames:
         raise ReconstructionError(f"{run_dir}: the run holds no frames")
@@ -73,7 +89,9 @@ def process_run(run_dir: Path, pipelines: list[str] | None = None) -> dict[str, 
 
             summary["thermal"] = process_thermal_run(run.path)
         elif kind == "turntable":
-            from host.turntable import process_turntable_run
+            from host.turntable import TurntableOptions, process_turntable_run
 
-            summary["turntable"] = process_turntable_run(run.path)
+            prior = scale_prior or scale_prior_of(run.manifest)
+            options = TurntableOptions(scale_prior=prior) if prior is not None else None
+            summary["turntable"] = process_turntable_run(run.path, options)
     return summary

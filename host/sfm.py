@@ -151,6 +151,8 @@ class SfmResult:
     alignment: Similarity | None
     quality: list[str]
     stage_seconds: dict[str, float]
+    # runs without a camera pose: the camera's pose relative to the table found from the matches
+    turntable_rig: object | None = None
 
     @property
     def registered_names(self) -> list[str]:
@@ -167,6 +169,10 @@ class SfmResult:
             "quality": list(self.quality),
             "stage_seconds": {k: round(v, 3) for k, v in self.stage_seconds.items()},
         }
+        if self.turntable_rig is not None:
+            out["turntable_rig"] = {"rms_sampson_px": self.turntable_rig.rms_sampson_px,
+                                    "matches": self.turntable_rig.matches, "pairs": self.turntable_rig.pairs,
+                                    "nominal_distance": self.turntable_rig.distance}
         if self.alignment is not None:
             out["prior_alignment"] = {
                 "scale": self.alignment.scale,
@@ -415,6 +421,7 @@ def run_sfm(
     prior_poses: Mapping[str, np.ndarray] | None = None,
     options: SfmOptions | None = None,
     work_dir: Path | None = None,
+    turntable_angles_deg: Mapping[str, float] | None = None,
 ) -> SfmResult:
     """Reconstruct cameras and sparse points from ``image_names`` (files in ``image_dir``).
 
@@ -425,6 +432,12 @@ def run_sfm(
     them. When free mapping does not fit the priors (weak texture lets it drift round the ring), the
     model is rebuilt from the priors: points triangulated with the prior poses, then a robust bundle
     adjustment of poses and points, checked against the priors again.
+
+    ``turntable_angles_deg`` (without ``prior_poses``): the table angle of every view of a turntable
+    sweep whose camera pose is unknown. The camera's pose relative to the axis is then fitted to the
+    verified matches (host.scale.turntable_rig_from_matches) and serves as the pose prior: the model
+    comes out in the turntable frame (z = axis, origin on the axis at the camera's height) in nominal
+    units (camera 0.5 from the axis), to be scaled by the caller.
 
     Raises ``ReconstructionError`` (naming the stage) when the model cannot be trusted; softer problems
     are listed in ``result.quality``.
@@ -474,6 +487,14 @@ def run_sfm(
             start = time.perf_counter()
             progress.set_postfix_str("matching")
             mode = _match(database, names, work_dir, options)
+            rig = None
+            if turntable_angles_deg and not prior_poses:
+                rig = _rig_from_database(database, turntable_angles_deg, intrinsics, options)
+                prior_poses = {n: turntable_cam_from_table(rig.cam_from_table_at_zero, turntable_angles_deg[n])
+                               for n in names}
+                prior_centres = {n: camera_centre(p) for n, p in prior_poses.items()}
+                if options.use_prior_positions:
+                    _write_position_priors(database, prior_centres, options.prior_sigma_m)
             times["matching"] = time.perf_counter() - start
             progress.update()
 
@@ -533,10 +554,39 @@ def run_sfm(
                 alignment = _align_to_priors(model, registered, prior_centres, options)
             times["alignment"] = time.perf_counter() - start
             progress.update()
-        return _result(model, intrinsics, names, features, alignment, quality, times)
+        result = _result(model, intrinsics, names, features, alignment, quality, times)
+        result.turntable_rig = rig
+        return result
     finally:
         if owns_work_dir:
             shutil.rmtree(work_dir, ignore_errors=True)
+
+
+def _rig_from_database(database: Path, angles_deg: Mapping[str, float], intrinsics: Intrinsics,
+                       options: SfmOptions):
+    """The turntable rig fitted to the verified inlier matches of every matched pair."""
+    from host.scale import turntable_rig_from_matches
+
+    pairs = []
+    with pycolmap.Database.open(database) as db:
+        images = {image.image_id: image.name for image in db.read_all_images()}
+        keypoints = {i: db.read_keypoints(i)[:, :2].astype(np.float64) for i in images}
+        ids = sorted(images)
+        for a_index, first in enumerate(ids):
+            for second in ids[a_index + 1:]:
+                if not db.exists_two_view_geometry(first, second):
+                    continue
+                inliers = np.asarray(db.read_two_view_geometry(first, second).inlier_matches)
+                if len(inliers) < 15:
+                    continue
+                name_1, name_2 = images[first], images[second]
+                delta = float(angles_deg[name_2]) - float(angles_deg[name_1])
+                pairs.append((delta, keypoints[first][inliers[:, 0]], keypoints[second][inliers[:, 1]]))
+    # COLMAP keypoints put pixel centres at +0.5, as do the database intrinsics
+    matrix = intrinsics.matrix.copy()
+    matrix[0, 2] += 0.5
+    matrix[1, 2] += 0.5
+    return turntable_rig_from_matches(pairs, matrix, seed=options.seed)
 
 
 def _model_problem(model, names, prior_centres, options) -> tuple[str | None, bool]:

@@ -13,6 +13,12 @@ pose at table angle 0 and the commanded table angle), then:
 5. traits (host.traits) with CSV, JSON and pictures, plus errors against the simulator's ground truth
    when the frames carry it.
 
+Runs without a camera pose (rigs with no pose calibration) need a scale prior (``TurntableOptions.
+scale_prior``: the pot's rim diameter and height, or printed ArUco markers of known size): the camera's
+pose relative to the table axis is fitted to the matches and refined on the outlines (host.scale), which
+gives the turntable frame up to scale; markers (triangulated) or the pot's visual hull then give the
+scale and the table plane. Without a pose and without a prior the run is refused ("turntable/scale").
+
 Problems that make the result untrustworthy raise ``ReconstructionError`` naming the stage; weaker
 ones are listed under ``quality`` in the returned summary (and in ``traits.json``).
 """
@@ -35,7 +41,21 @@ from host.cloud import fit_plane_ransac, write_ply
 from host.dense import hull_bounds_from_points, refine_top_by_photoconsistency, visual_hull
 from host.masks import MaskConfig, object_mask, save_mask_overlay
 from host.runs import load_run, write_json_atomic
-from host.sfm import Intrinsics, SfmOptions, run_sfm, save_sfm_products, turntable_cam_from_table
+from host.scale import (
+    ScalePrior,
+    refine_rig_by_silhouettes,
+    scale_from_markers,
+    scale_from_object_prior,
+    turntable_axis_from_centres,
+)
+from host.sfm import (
+    Intrinsics,
+    SfmOptions,
+    camera_centre,
+    run_sfm,
+    save_sfm_products,
+    turntable_cam_from_table,
+)
 from host.traits import clean_cloud, plant_traits, plot_three_sides, tuber_traits, write_traits
 
 __all__ = ["TurntableOptions", "TurntableView", "load_turntable_views", "process_turntable_run",
@@ -68,6 +88,9 @@ class TurntableOptions:
     plant_mask: MaskConfig = PLANT_OBJECT
     pot_mask: MaskConfig = POT_OBJECT
     scene_mask: MaskConfig = SCENE_MASK
+    # runs without a camera pose take their scale from this (pot size and/or printed markers)
+    scale_prior: ScalePrior = field(default_factory=ScalePrior)
+    max_scale_disagreement: float = 0.03  # pot x/y vs z factor, or marker spread: above it, flagged
 
 
 @dataclass
@@ -163,19 +186,28 @@ def process_turntable_views(image_root: Path, views: list[TurntableView], produc
     save_mask_overlay(views[0].image, object_masks[views[0].name], products / "mask_first_view.png")
     times["masks"] = time.perf_counter() - start
 
-    if all(v.cam_from_world_at_zero is not None for v in views):
-        prior_poses = {v.name: turntable_cam_from_table(v.cam_from_world_at_zero, v.angle_deg) for v in views}
-    else:
-        raise ReconstructionError("turntable/scale: frames carry no camera_pose, so neither metric scale nor "
-                                  "the turntable frame can be recovered from the table angles")
+    posed = all(v.cam_from_world_at_zero is not None for v in views)
+    prior = options.scale_prior
+    if not posed and not (prior.has_pot or prior.has_markers):
+        raise ReconstructionError(
+            "turntable/scale: frames carry no camera_pose and no scale prior was given (neither a pot "
+            "diameter and height nor a printed marker size): neither metric scale nor the turntable frame "
+            "can be recovered from the table angles alone")
+    prior_poses = ({v.name: turntable_cam_from_table(v.cam_from_world_at_zero, v.angle_deg) for v in views}
+                   if posed else None)
     start = time.perf_counter()
     try:
         sfm = run_sfm(image_root, [v.name for v in views], intrinsics, masks=scene_masks,
-                      prior_poses=prior_poses, options=_turntable_sfm_options(options.sfm, views))
+                      prior_poses=prior_poses, options=_turntable_sfm_options(options.sfm, views),
+                      turntable_angles_deg=None if posed else {v.name: v.angle_deg for v in views})
     except ReconstructionError as error:
         if gap > options.max_angle_gap_deg:  # say so: the gap is the likely cause
             raise ReconstructionError(f"{error} [{quality[0]}]") from None
         raise
+    scale_summary = None
+    if not posed:
+        _refine_rig(sfm, views, object_masks, kind)
+        scale_summary = _make_metric(sfm, views, options, quality)
     times["sfm"] = time.perf_counter() - start
     quality += [f"sfm/{q}" for q in sfm.quality]
     save_sfm_products(sfm, products, "sparse")
@@ -223,6 +255,8 @@ def process_turntable_views(image_root: Path, views: list[TurntableView], produc
 
     summary["traits"] = traits
     summary["sfm"] = sfm.summary()
+    if scale_summary is not None:
+        summary["scale"] = scale_summary
     summary["quality"] = quality
     summary["trustworthy"] = not quality
     summary["stage_seconds"] = {k: round(v, 3) for k, v in times.items()}
@@ -235,6 +269,103 @@ def process_turntable_views(image_root: Path, views: list[TurntableView], produc
     bound.info("turntable products", quality=len(quality), **{k: v for k, v in traits.items()
                                                               if isinstance(v, float)})
     return summary
+
+
+def _refine_rig(sfm, views, object_masks, kind: str) -> None:
+    """Pose-less runs: the rig found from the matches, refined on the object's outlines (few matches
+    on weak texture leave its axis degrees off), becomes every view's pose."""
+    angles = {v.name: v.angle_deg for v in views if v.name in sfm.cam_from_world}
+    masks = {n: object_masks[n] for n in angles}
+    if kind == "plant":  # the pot's outline is the cleanest edge there is
+        pots = {}
+        for view in views:
+            if view.name in masks:
+                try:
+                    pots[view.name] = object_mask(view.image, POT_OBJECT)
+                except ReconstructionError:
+                    pots[view.name] = np.zeros_like(masks[view.name])
+        masks = {n: masks[n] | pots[n] for n in masks}
+    rig = refine_rig_by_silhouettes(sfm.turntable_rig, masks, angles, sfm.intrinsics.matrix)
+    sfm.turntable_rig = rig
+    for name, angle in angles.items():
+        sfm.cam_from_world[name] = turntable_cam_from_table(rig.cam_from_table_at_zero, angle)
+
+
+def _make_metric(sfm, views, options: TurntableOptions, quality: list[str]) -> dict:
+    """Scale a pose-less model (turntable frame up to scale, origin at the camera's height) into
+    metres with the table top at z = 0, in place: from printed markers when they are seen, else from
+    the pot's prior size."""
+    prior = options.scale_prior
+    matrix = sfm.intrinsics.matrix
+    images = {v.name: v.image for v in views}
+    axis = turntable_axis_from_centres(np.array([camera_centre(sfm.cam_from_world[n]) for n in sfm.registered_names]))
+    estimate, table_z, problems = None, None, []
+    if prior.has_markers:
+        try:
+            estimate = scale_from_markers(images, sfm.cam_from_world, matrix, prior.marker_length_m,
+                                          prior.marker_dictionary)
+            corners = np.concatenate(list(estimate.details.pop("corners_model").values()))
+            table_z = float(np.median(corners[:, 2]))  # markers lie on the table top
+        except ReconstructionError as error:
+            problems.append(str(error))
+    if estimate is None and prior.has_pot:
+        try:
+            pot_surface = _pot_hull_unscaled(sfm, views, options)
+            estimate = scale_from_object_prior(pot_surface, prior.pot_diameter_m, prior.pot_height_m)
+            table_z = estimate.details["table_z_model"]
+        except ReconstructionError as error:
+            problems.append(str(error))
+    if estimate is None:
+        raise ReconstructionError(f"turntable/scale: no camera_pose and the scale prior gave no scale: "
+                                  f"{'; '.join(problems)}")
+    if estimate.spread > options.max_scale_disagreement:
+        quality.append(f"scale: {estimate.source} spread {estimate.spread:.1%} > "
+                       f"{options.max_scale_disagreement:.0%} (scale uncertain)")
+    _scale_model(sfm, estimate.scale, table_z)
+    log.info("pose-less model made metric", source=estimate.source, scale=round(estimate.scale, 5),
+             table_z_model=round(table_z, 5), spread=round(estimate.spread, 4))
+    return {**estimate.summary(), "table_z_model": table_z,
+            "axis_rms_off_circle_rel": axis["rms_off_circle_rel"], "problems": problems}
+
+
+def _pot_hull_unscaled(sfm, views, options: TurntableOptions) -> np.ndarray:
+    """Vertices of the pot's visual hull in the model's own units (no table plane to clip it at)."""
+    masks = {}
+    for view in views:
+        if view.name in sfm.cam_from_world:
+            try:
+                masks[view.name] = _convex_fill(object_mask(view.image, options.pot_mask))
+            except ReconstructionError:
+                continue
+    if len(masks) < 3:
+        raise ReconstructionError(f"scale/pot: the pot is found in only {len(masks)} registered views")
+    distance = float(np.mean([np.linalg.norm(camera_centre(p)[:2]) for p in sfm.cam_from_world.values()]))
+    height = float(np.mean([camera_centre(p)[2] for p in sfm.cam_from_world.values()]))
+    # the pot stands on the axis below the cameras: start from a box there, the hull grows it
+    bounds = (np.array([-0.3, -0.3, -1.2]) * distance + [0, 0, height], np.array([0.3, 0.3, 0.0]) * distance + [0, 0, height])
+    hull = visual_hull(masks, sfm.cam_from_world, sfm.intrinsics.matrix, bounds, distance / 500.0, max_grow=4)
+    return hull.vertices
+
+
+def _convex_fill(mask: np.ndarray) -> np.ndarray:
+    """A pot's outline is convex: its convex hull restores what leaves in front of the rim cut away."""
+    mask = np.asarray(mask) > 0
+    points = cv2.findNonZero(mask.astype(np.uint8))
+    if points is None:
+        return mask
+    filled = np.zeros(mask.shape, np.uint8)
+    cv2.fillConvexPoly(filled, cv2.convexHull(points), 1)
+    return filled > 0
+
+
+def _scale_model(sfm, scale: float, table_z: float) -> None:
+    """``X' = scale * (X - table_z e_z)`` applied to the sparse points and the cameras (kept rigid)."""
+    shift = np.array([0.0, 0.0, table_z])
+    sfm.points = scale * (sfm.points - shift)
+    for name, pose in sfm.cam_from_world.items():
+        scaled = pose.copy()
+        scaled[:3, 3] = scale * (pose[:3, :3] @ shift + pose[:3, 3])
+        sfm.cam_from_world[name] = scaled
 
 
 def _turntable_sfm_options(base: SfmOptions, views: list[TurntableView]) -> SfmOptions:
@@ -349,10 +480,11 @@ def write_simulated_run(out_dir: Path, scene_name: str = "tuber", *, seed: int =
                         step_deg: float | None = None, skip_deg: tuple[float, float] | None = None,
                         image_scale: float = 1.0, blur_sigma_px: float = 0.0,
                         intrinsics_factor: float = 1.0, rig: str = "sim-turntable",
-                        run_id: str | None = None) -> Path:
+                        run_id: str | None = None, camera_pose: bool = True) -> Path:
     """Render a turntable run of a simulated scene into the recorded-run layout (for tests, benchmarks and
     demos). ``skip_deg`` leaves out views in [a, b); ``blur_sigma_px`` blurs every frame;
-    ``intrinsics_factor`` scales the focal lengths written to the metadata (a wrong calibration)."""
+    ``intrinsics_factor`` scales the focal lengths written to the metadata (a wrong calibration);
+    ``camera_pose=False`` leaves the camera's pose out of the metadata (a rig without pose calibration)."""
     from agent.drivers.sim.scene import PinholeCamera, default_camera_for, make_scene
 
     scene = make_scene(scene_name, seed=seed)
@@ -387,6 +519,8 @@ def write_simulated_run(out_dir: Path, scene_name: str = "tuber", *, seed: int =
             "intrinsics": intrinsics, "camera_pose": {"world_to_cam": np.asarray(world_to_cam).tolist()},
             "pose": {"turntable_deg": angle}, "ground_truth": scene.ground_truth(turntable_deg=angle),
         })
+        if not camera_pose:
+            del lines[-1]["camera_pose"]
         written += 1
     (run_dir / "frames.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines))
     write_json_atomic(run_dir / "manifest.json", {
