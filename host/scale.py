@@ -31,7 +31,7 @@ import structlog
 from agent.errors import ReconstructionError
 
 __all__ = ["ScalePrior", "ScaleEstimate", "TurntableRig", "turntable_rig_from_matches",
-           "turntable_axis_from_centres", "refine_rig_by_silhouettes", "rig_from_params", "rig_params",
+           "turntable_axis_from_centres", "turntable_rig_from_poses", "refine_rig_by_silhouettes", "rig_from_params", "rig_params",
            "scale_from_object_prior", "scale_from_markers",
            "detect_markers", "triangulate_views", "parse_scale_prior"]
 
@@ -101,6 +101,7 @@ class TurntableRig:
     rms_sampson_px: float
     matches: int
     pairs: int
+    source: str = "matches"  # "matches", "free_model" (a complete free SfM sweep) or "silhouettes"
 
 
 # ---------------------------------------------------------------------------------------------- axis
@@ -221,6 +222,35 @@ def rig_params(cam_from_table_at_zero: np.ndarray) -> np.ndarray:
     return np.array([math.acos(np.clip(u[2], -1.0, 1.0)), math.atan2(u[1], u[0]), math.atan2(q @ e2, q @ e1)])
 
 
+def turntable_rig_from_poses(cam_from_world: Mapping[str, np.ndarray], angles_deg: Mapping[str, float],
+                             distance: float = 0.5, previous: TurntableRig | None = None) -> TurntableRig:
+    """The rig of a freely reconstructed sweep (any frame and scale): the axis is the normal of the
+    camera centres' circle (pointing up by the turning sense), seen from every camera; the closest
+    axis point gives the direction of q. Averaged over the cameras."""
+    names = [n for n in cam_from_world if n in angles_deg]
+    poses = [np.asarray(cam_from_world[n], dtype=np.float64) for n in names]
+    centres = np.array([-p[:3, :3].T @ p[:3, 3] for p in poses])
+    axis = turntable_axis_from_centres(centres, [angles_deg[n] for n in names])
+    normal, centre = axis["axis"], axis["centre"]
+    u = np.mean([p[:3, :3] @ normal for p in poses], axis=0)
+    u /= np.linalg.norm(u)
+    directions = []
+    for pose in poses:
+        point = pose[:3, :3] @ centre + pose[:3, 3]
+        q = point - (point @ u) * u
+        directions.append(q / np.linalg.norm(q))
+    q = np.mean(directions, axis=0)
+    q -= (q @ u) * u
+    pose = np.eye(4)
+    q_hat = q / np.linalg.norm(q)
+    pose[:3, :3] = np.column_stack([np.cross(q_hat, u), q_hat, u])
+    pose[:3, 3] = q_hat * distance
+    log.info("turntable rig from the free model", cameras=len(names),
+             off_circle_rel=round(axis["rms_off_circle_rel"], 5), off_plane_rel=round(axis["rms_off_plane_rel"], 5))
+    return TurntableRig(pose, u, distance, previous.rms_sampson_px if previous else math.nan,
+                        previous.matches if previous else 0, previous.pairs if previous else 0, "free_model")
+
+
 def refine_rig_by_silhouettes(rig: TurntableRig, masks: Mapping[str, np.ndarray], angles_deg: Mapping[str, float],
                               camera_matrix: np.ndarray, ray_views: int = 8, pixels_per_view: int = 150,
                               depth_samples: int = 96, tolerated_misses: int = 2, seed: int = 0) -> TurntableRig:
@@ -290,7 +320,8 @@ def refine_rig_by_silhouettes(rig: TurntableRig, masks: Mapping[str, np.ndarray]
     change = math.degrees(math.acos(np.clip(pose[:3, 2] @ rig.axis_in_camera, -1.0, 1.0)))
     log.info("turntable rig refined on silhouettes", miss_before=round(before, 6), miss_after=round(float(fit.fun), 6),
              axis_change_deg=round(change, 3), evaluations=fit.nfev)
-    return TurntableRig(pose, pose[:3, 2].copy(), rig.distance, rig.rms_sampson_px, rig.matches, rig.pairs)
+    return TurntableRig(pose, pose[:3, 2].copy(), rig.distance, rig.rms_sampson_px, rig.matches, rig.pairs,
+                        "silhouettes")
 
 
 def turntable_axis_from_centres(centres: np.ndarray, angles_deg: Sequence[float] | None = None) -> dict:

@@ -172,7 +172,8 @@ class SfmResult:
         if self.turntable_rig is not None:
             out["turntable_rig"] = {"rms_sampson_px": self.turntable_rig.rms_sampson_px,
                                     "matches": self.turntable_rig.matches, "pairs": self.turntable_rig.pairs,
-                                    "nominal_distance": self.turntable_rig.distance}
+                                    "nominal_distance": self.turntable_rig.distance,
+                                    "source": self.turntable_rig.source}
         if self.alignment is not None:
             out["prior_alignment"] = {
                 "scale": self.alignment.scale,
@@ -493,17 +494,23 @@ def run_sfm(
                 prior_poses = {n: turntable_cam_from_table(rig.cam_from_table_at_zero, turntable_angles_deg[n])
                                for n in names}
                 prior_centres = {n: camera_centre(p) for n, p in prior_poses.items()}
-                if options.use_prior_positions:
-                    _write_position_priors(database, prior_centres, options.prior_sigma_m)
+                # no position priors in the mapping: a rig a degree off would bend the model towards it
             times["matching"] = time.perf_counter() - start
             progress.update()
 
             start = time.perf_counter()
             progress.set_postfix_str("mapping")
             model = _map(database, Path(image_dir), work_dir, options,
-                         with_priors=bool(prior_centres) and options.use_prior_positions)
+                         with_priors=bool(prior_centres) and options.use_prior_positions and rig is None)
             if model is not None and options.robust_final_ba:
                 _robust_bundle_adjust(model, options)
+            if rig is not None and model is not None and \
+                    model.num_reg_images() >= options.min_registered_fraction * len(names):
+                # pose-less sweep mapped freely: its own cameras tell the rig better than the matches
+                rig = _rig_from_model(model, turntable_angles_deg, rig)
+                prior_poses = {n: turntable_cam_from_table(rig.cam_from_table_at_zero, turntable_angles_deg[n])
+                               for n in names}
+                prior_centres = {n: camera_centre(p) for n, p in prior_poses.items()}
             free_problem, contradicts = _model_problem(model, names, prior_centres, options)
             if contradicts:
                 # a complete model that disagrees with the priors: the images and the metadata cannot
@@ -560,6 +567,18 @@ def run_sfm(
     finally:
         if owns_work_dir:
             shutil.rmtree(work_dir, ignore_errors=True)
+
+
+def _rig_from_model(model: pycolmap.Reconstruction, angles_deg: Mapping[str, float], previous):
+    from host.scale import turntable_rig_from_poses
+
+    poses = {}
+    for image_id in model.reg_image_ids():
+        image = model.images[image_id]
+        pose = np.eye(4)
+        pose[:3, :] = image.cam_from_world().matrix()
+        poses[image.name] = pose
+    return turntable_rig_from_poses(poses, angles_deg, previous.distance, previous)
 
 
 def _rig_from_database(database: Path, angles_deg: Mapping[str, float], intrinsics: Intrinsics,

@@ -205,8 +205,10 @@ def process_turntable_views(image_root: Path, views: list[TurntableView], produc
             raise ReconstructionError(f"{error} [{quality[0]}]") from None
         raise
     scale_summary = None
-    if not posed:
+    if not posed and sfm.turntable_rig.source == "matches":
+        # the cameras sit on a rig fitted to few matches (the free model was incomplete)
         _refine_rig(sfm, views, object_masks, kind)
+    if not posed:
         scale_summary = _make_metric(sfm, views, options, quality)
     times["sfm"] = time.perf_counter() - start
     quality += [f"sfm/{q}" for q in sfm.quality]
@@ -222,7 +224,9 @@ def process_turntable_views(image_root: Path, views: list[TurntableView], produc
     poses = {v.name: sfm.cam_from_world[v.name] for v in views if v.name in sfm.cam_from_world}
     masks_used = {n: object_masks[n] for n in poses}
     voxel = options.tuber_voxel_m if kind == "tuber" else options.plant_voxel_m
-    bounds = _object_bounds(sfm.points)
+    # a freely mapped pose-less model also holds the textured table (markers): its points would blow the
+    # box up and the coarse hull pass would miss thin leaves
+    bounds = _object_bounds(sfm.points, 0.002 if posed else 0.01)
     inflate = 0.0 if kind == "tuber" else voxel
     misses = 0 if kind == "tuber" else options.plant_tolerated_misses
     hull = visual_hull(masks_used, poses, intrinsics.matrix, bounds, voxel, floor_plane=floor, inflate=inflate,
@@ -400,9 +404,9 @@ def _check_level(points: np.ndarray, options: TurntableOptions, quality: list[st
     return floor
 
 
-def _object_bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _object_bounds(points: np.ndarray, min_z: float = 0.002) -> tuple[np.ndarray, np.ndarray]:
     """Starting box of the hull: around the sparse points above the table (the hull grows it if needed)."""
-    above = points[points[:, 2] > 0.002]
+    above = points[points[:, 2] > min_z]
     if len(above) >= 10:
         low, high = hull_bounds_from_points(above, margin=0.3)
         low[2] = max(low[2], -0.005)

@@ -10,8 +10,9 @@ import cv2
 import numpy as np
 import pytest
 
-from agent.drivers.sim.scene import look_at
+from agent.drivers.sim.scene import default_camera_for, look_at
 from agent.errors import ReconstructionError
+from host.masks import object_mask
 from host.scale import (
     ScalePrior,
     parse_scale_prior,
@@ -20,7 +21,13 @@ from host.scale import (
     turntable_axis_from_centres,
 )
 from host.sfm import camera_centre, turntable_cam_from_table
-from host.turntable import TurntableOptions, process_turntable_run, write_simulated_run
+from host.turntable import (
+    PLANT_OBJECT,
+    POT_OBJECT,
+    TurntableOptions,
+    process_turntable_run,
+    write_simulated_run,
+)
 
 MARKER_M = 0.03
 GAP_M = 0.012
@@ -126,6 +133,49 @@ def test_potted_plant_without_camera_pose_scaled_by_the_pot_prior(tmp_path):
     assert traits["height_above_turntable_m"] == pytest.approx(truth["plant"]["height_above_turntable_m"], abs=0.003)
     assert traits["height_above_rim_m"] == pytest.approx(truth["plant"]["height_above_rim_m"], abs=0.003)
     assert traits["width_m"] == pytest.approx(truth["plant"]["width_m"], abs=0.015)
+
+
+def _print_table_markers(run, length_m: float = MARKER_M, radius_m: float = 0.11) -> None:
+    """Compose four ArUco markers lying on the turntable top into a simulated run's frames (test-only:
+    warped with the true camera pose, hidden where the pot or plant is in front)."""
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+    _, world_to_cam = default_camera_for("potted_plant")
+    cell_px = 40
+    for line in (run / "frames.jsonl").read_text().splitlines():
+        frame = json.loads(line)
+        k = frame["intrinsics"]
+        matrix = np.array([[k["fx"], 0, k["cx"]], [0, k["fy"], k["cy"]], [0, 0, 1]])
+        path = run / frame["file"]
+        image = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
+        in_front = object_mask(image, PLANT_OBJECT) | object_mask(image, POT_OBJECT)
+        pose = turntable_cam_from_table(np.asarray(world_to_cam), frame["pose"]["turntable_deg"])
+        for marker_id, azimuth in enumerate((0.0, 90.0, 180.0, 270.0)):
+            marker = cv2.aruco.generateImageMarker(dictionary, marker_id, 6 * cell_px)  # 4x4 bits + border
+            tile = cv2.copyMakeBorder(marker, cell_px, cell_px, cell_px, cell_px, cv2.BORDER_CONSTANT, value=255)
+            side_m = length_m * tile.shape[0] / (6 * cell_px)
+            centre = radius_m * np.array([math.cos(math.radians(azimuth)), math.sin(math.radians(azimuth))])
+            to_table = np.array([[side_m / tile.shape[0], 0, centre[0] - side_m / 2],
+                                 [0, -side_m / tile.shape[0], centre[1] + side_m / 2], [0, 0, 1]])
+            homography = matrix @ pose[:3, [0, 1, 3]] @ to_table
+            size = (image.shape[1], image.shape[0])
+            warped = cv2.warpPerspective(tile, homography, size, flags=cv2.INTER_AREA)
+            cover = cv2.warpPerspective(np.full_like(tile, 255), homography, size, flags=cv2.INTER_NEAREST) > 0
+            paint = cover & ~in_front
+            image[paint] = (warped[paint, None] * 0.8).astype(np.uint8)  # paper under the light box
+        cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+
+
+@pytest.mark.slow
+def test_potted_plant_without_camera_pose_scaled_by_table_markers(tmp_path):
+    run = write_simulated_run(tmp_path, "potted_plant", seed=0, views=24, image_scale=0.5, camera_pose=False)
+    _print_table_markers(run)
+    truth = json.loads((run / "frames.jsonl").read_text().splitlines()[0])["ground_truth"]
+    summary = process_turntable_run(run, TurntableOptions(scale_prior=ScalePrior(marker_length_m=MARKER_M)))
+    scale = summary["scale"]
+    assert scale["source"] == "markers" and len(scale["markers"]) == 4 and scale["relative_spread"] < 0.01
+    # half-size frames, 25 px markers: the scale comes out ~2 % large (measured), the height within 4 mm
+    assert summary["traits"]["height_above_turntable_m"] == pytest.approx(
+        truth["plant"]["height_above_turntable_m"], abs=0.004)
 
 
 @pytest.mark.slow
