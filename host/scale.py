@@ -408,7 +408,9 @@ def detect_markers(image: np.ndarray, dictionary: str = "DICT_4X4_50") -> dict[i
     """ArUco markers in an RGB or grey image: {id: 4x2 corner pixels (OpenCV's order)}, sub-pixel."""
     grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
     parameters = cv2.aruco.DetectorParameters()
-    parameters.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    # AprilTag's edge-fit refinement: on 25 px markers (half-size frames) the corner-based SUBPIX
+    # refinement pulls corners inwards, 1.8 % too short an edge; this one is within 0.3 %
+    parameters.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_APRILTAG
     detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)),
                                        parameters)
     corners, ids, _ = detector.detectMarkers(grey)

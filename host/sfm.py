@@ -491,8 +491,7 @@ def run_sfm(
             rig = None
             if turntable_angles_deg and not prior_poses:
                 rig = _rig_from_database(database, turntable_angles_deg, intrinsics, options)
-                prior_poses = {n: turntable_cam_from_table(rig.cam_from_table_at_zero, turntable_angles_deg[n])
-                               for n in names}
+                prior_poses = _rig_poses(rig, turntable_angles_deg, names)
                 prior_centres = {n: camera_centre(p) for n, p in prior_poses.items()}
                 # no position priors in the mapping: a rig a degree off would bend the model towards it
             times["matching"] = time.perf_counter() - start
@@ -504,14 +503,22 @@ def run_sfm(
                          with_priors=bool(prior_centres) and options.use_prior_positions and rig is None)
             if model is not None and options.robust_final_ba:
                 _robust_bundle_adjust(model, options)
+            match_rig = rig
             if rig is not None and model is not None and \
                     model.num_reg_images() >= options.min_registered_fraction * len(names):
                 # pose-less sweep mapped freely: its own cameras tell the rig better than the matches
                 rig = _rig_from_model(model, turntable_angles_deg, rig)
-                prior_poses = {n: turntable_cam_from_table(rig.cam_from_table_at_zero, turntable_angles_deg[n])
-                               for n in names}
+                prior_poses = _rig_poses(rig, turntable_angles_deg, names)
                 prior_centres = {n: camera_centre(p) for n, p in prior_poses.items()}
             free_problem, contradicts = _model_problem(model, names, prior_centres, options)
+            if contradicts and rig is not match_rig:
+                # a free model that is no turntable sweep (bent round the ring): back to the rig from the
+                # matches, the points triangulated with its poses
+                bound.warning("free model is no turntable sweep; using the rig from the matches",
+                              problem=free_problem)
+                rig, contradicts = match_rig, False
+                prior_poses = _rig_poses(rig, turntable_angles_deg, names)
+                prior_centres = {n: camera_centre(p) for n, p in prior_poses.items()}
             if contradicts:
                 # a complete model that disagrees with the priors: the images and the metadata cannot
                 # both be right (two-view checks cannot tell a wrong focal length on a turntable)
@@ -567,6 +574,10 @@ def run_sfm(
     finally:
         if owns_work_dir:
             shutil.rmtree(work_dir, ignore_errors=True)
+
+
+def _rig_poses(rig, angles_deg: Mapping[str, float], names: Sequence[str]) -> dict[str, np.ndarray]:
+    return {n: turntable_cam_from_table(rig.cam_from_table_at_zero, angles_deg[n]) for n in names}
 
 
 def _rig_from_model(model: pycolmap.Reconstruction, angles_deg: Mapping[str, float], previous):

@@ -1,5 +1,7 @@
 """Scale without a camera pose (host.scale): printed ArUco markers warped into views of known cameras,
-the turntable axis of a camera sweep, and the refusal of a run that offers no source of scale."""
+the turntable axis of a camera sweep, the pot prior on a frustum, the simulated potted plant recorded
+without camera_pose and scaled by its pot or by markers composed onto the table, and the refusal of a
+run that offers no source of scale."""
 
 from __future__ import annotations
 
@@ -173,7 +175,10 @@ def test_potted_plant_without_camera_pose_scaled_by_table_markers(tmp_path):
     summary = process_turntable_run(run, TurntableOptions(scale_prior=ScalePrior(marker_length_m=MARKER_M)))
     scale = summary["scale"]
     assert scale["source"] == "markers" and len(scale["markers"]) == 4 and scale["relative_spread"] < 0.01
-    # half-size frames, 25 px markers: the scale comes out ~2 % large (measured), the height within 4 mm
+    # the rig puts the camera a nominal distance from the axis; the sim's camera is 0.6 m from it
+    camera_to_axis_m = scale["scale"] * summary["sfm"]["turntable_rig"]["nominal_distance"]
+    assert camera_to_axis_m == pytest.approx(0.6, rel=0.01)
+    # the hull's own error comes on top of the scale's (the pot prior run above shows ~2 mm of it)
     assert summary["traits"]["height_above_turntable_m"] == pytest.approx(
         truth["plant"]["height_above_turntable_m"], abs=0.004)
 
