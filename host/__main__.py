@@ -32,7 +32,6 @@ def _record_parser(sub: Any) -> None:
 def cmd_record(args: argparse.Namespace) -> int:
     from agent.bus import open_session
     from agent.config import ZenohSection, load_config
-    from agent.logs import setup_logging
     from host.recorder import Recorder
 
     prefix, rig, connect = args.prefix, args.rig, list(args.connect)
@@ -79,9 +78,11 @@ def _agent_finished(run_dir: Path) -> bool:
 
 def cmd_process(args: argparse.Namespace) -> int:
     from host.process import process_run
+    from host.scale import parse_scale_prior
 
     pipelines = args.pipelines.split(",") if args.pipelines else None
-    summary = process_run(Path(args.run_dir), pipelines)
+    prior = parse_scale_prior(args.scale_prior) if args.scale_prior else None
+    summary = process_run(Path(args.run_dir), pipelines, scale_prior=prior)
     print(json.dumps(summary, indent=2, default=str))
     return 0 if summary.get("ok", True) else 1
 
@@ -124,6 +125,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("run_dir")
     p.add_argument("--pipelines", default=None,
                    help="comma-separated subset of stereo,stems,thermal,turntable (default: detected)")
+    p.add_argument("--scale-prior", default=None, metavar="SPEC",
+                   help="turntable runs without a camera pose: metric scale from the pot and/or printed "
+                        "markers, e.g. pot=0.12x0.10 (diameter x height, m) or marker=0.03:DICT_4X4_50")
     for name, (_module, _func, help_text) in DELEGATED.items():
         d = sub.add_parser(name, help=help_text, add_help=False)
         d.add_argument("rest", nargs=argparse.REMAINDER)

@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 import structlog
 
-from agent.errors import ReconstructionError
+from agent.errors import PlanError, ReconstructionError
 
 __all__ = ["ScalePrior", "ScaleEstimate", "TurntableRig", "turntable_rig_from_matches",
            "turntable_axis_from_centres", "turntable_rig_from_poses", "refine_rig_by_silhouettes", "rig_from_params", "rig_params",
@@ -57,20 +57,30 @@ class ScalePrior:
 
 
 def parse_scale_prior(text: str) -> ScalePrior:
-    """``pot=0.12x0.10`` (diameter x height) and/or ``marker=0.03[:DICT_4X4_50]``, comma separated."""
+    """``pot=0.12x0.10`` (diameter x height) and/or ``marker=0.03[:DICT_4X4_50]``, comma separated.
+    Bad text raises ``PlanError`` (a ``ValueError``) saying what was expected."""
     values: dict = {}
     for item in filter(None, (part.strip() for part in text.split(","))):
         key, _, value = item.partition("=")
-        if key == "pot":
-            diameter, _, height = value.partition("x")
-            values["pot_diameter_m"], values["pot_height_m"] = float(diameter), float(height)
-        elif key == "marker":
-            length, _, dictionary = value.partition(":")
-            values["marker_length_m"] = float(length)
-            if dictionary:
-                values["marker_dictionary"] = dictionary
-        else:
-            raise ValueError(f"scale prior {item!r}: expected pot=DxH or marker=L[:DICT]")
+        try:
+            if key == "pot":
+                diameter, _, height = value.partition("x")
+                values["pot_diameter_m"], values["pot_height_m"] = float(diameter), float(height)
+            elif key == "marker":
+                length, _, dictionary = value.partition(":")
+                values["marker_length_m"] = float(length)
+                if dictionary:
+                    if not hasattr(cv2.aruco, dictionary):
+                        raise ValueError(f"unknown ArUco dictionary {dictionary!r}")
+                    values["marker_dictionary"] = dictionary
+            else:
+                raise ValueError("unknown key")
+        except ValueError as exc:
+            raise PlanError(f"scale prior {item!r}: expected pot=DIAMETERxHEIGHT (metres) or "
+                            f"marker=LENGTH[:DICT_4X4_50] ({exc})") from None
+    positive = [v for k, v in values.items() if k.endswith("_m")]
+    if any(not v > 0 for v in positive):
+        raise PlanError(f"scale prior {text!r}: sizes must be positive metres")
     return ScalePrior(**values)
 
 

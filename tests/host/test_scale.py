@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from agent.drivers.sim.scene import default_camera_for, look_at
-from agent.errors import ReconstructionError
+from agent.errors import PlanError, ReconstructionError
 from host.masks import object_mask
 from host.scale import (
     ScalePrior,
@@ -118,6 +118,10 @@ def test_parse_scale_prior():
     assert prior == ScalePrior(0.12, 0.10, 0.03, "DICT_5X5_50")
     with pytest.raises(ValueError):
         parse_scale_prior("size=3")
+    for bad, says in (("pot=abc", "DIAMETERxHEIGHT"), ("marker=0.03:DICT_NOPE", "unknown ArUco dictionary"),
+                      ("pot=-0.1x0.1", "positive")):
+        with pytest.raises(PlanError, match=says):
+            parse_scale_prior(bad)
 
 
 @pytest.mark.slow
