@@ -17,7 +17,15 @@ from agent.capture.plans import PlanSpec
 from agent.drivers.registry import DRIVERS, driver_class
 from agent.errors import ConfigError, DeviceUnavailable
 
-DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config" / "sim.toml"
+def _default_config() -> Path:
+    """config/sim.toml of the source tree (editable installs, the demo), else of the working folder
+    (the agent image runs from /opt/phenorig, which holds config/)."""
+    candidates = [Path(__file__).resolve().parent.parent / "config" / "sim.toml",
+                  Path.cwd() / "config" / "sim.toml"]
+    return next((c for c in candidates if c.is_file()), candidates[0])
+
+
+DEFAULT_CONFIG = _default_config()
 
 
 class Strict(BaseModel):
