@@ -17,6 +17,7 @@ from agent.capture.plans import PlanSpec
 from agent.drivers.registry import DRIVERS, driver_class
 from agent.errors import ConfigError, DeviceUnavailable
 
+
 def _default_config() -> Path:
     """config/sim.toml of the source tree (editable installs, the demo), else of the working folder
     (the agent image runs from /opt/phenorig, which holds config/)."""
