@@ -171,6 +171,25 @@ class SafeStateMixin:
         pass
 
 
+class SimMotionLifecycle(SafeStateMixin):
+    """open/close/stop/safe of a simulated axis: ``_stop`` (an Event) cuts a move short."""
+
+    _stop: threading.Event
+    _open: bool
+
+    def open(self) -> None:
+        self._open = True
+
+    def close(self) -> None:
+        self._open = False
+
+    def _safe(self) -> None:
+        self.stop()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+
 class Deadline:
     """A monotonic deadline shared by several blocking steps of one operation."""
 

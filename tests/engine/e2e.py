@@ -61,6 +61,15 @@ class Watcher:
         with self._lock:
             return [e for e in self.events if e.get("type") == kind and (run_id is None or e["run_id"] == run_id)]
 
+    def fault_event(self, run_id: str, timeout: float = 10.0) -> dict[str, Any]:
+        """The run's single ``faulted`` state event (a status query can answer before it arrives)."""
+        def faults():
+            return [e for e in self.of("state", run_id) if e["to"] == "faulted"]
+
+        wait_for(faults, timeout, "the fault event")
+        [fault] = faults()
+        return fault
+
     def steps_done(self) -> int:
         steps = self.of("step")
         return max((e["step"] for e in steps), default=-1) + 1

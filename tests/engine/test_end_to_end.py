@@ -182,10 +182,7 @@ def test_motion_fault_mid_sweep_faults_the_run_with_the_cause_and_leaves_the_rig
         wait_for(lambda: watch.try_call("status"), 30, "the agent to answer")
         run = watch.call("start", {"plan": "sweep"})
         wait_for(lambda: watch.call("status")["run"]["state"] == "faulted", 60, "the fault")
-        # the status query can answer before the state event reaches this watcher: wait for the event
-        fault = wait_for(lambda: next((e for e in watch.of("state", run["run_id"]) if e["to"] == "faulted"),
-                                      None), 10, "the fault event")
-        assert len([e for e in watch.of("state", run["run_id"]) if e["to"] == "faulted"]) == 1
+        fault = watch.fault_event(run["run_id"])
         assert fault["device"] == "turntable" and "jammed" in fault["error"]
         status = watch.call("status")
         assert status["run"]["step"] == 3 and status["run"]["error_device"] == "turntable"
@@ -211,10 +208,7 @@ def test_grbl_alarm_on_the_raster_faults_the_run_as_a_process(tmp_path):
         wait_for(lambda: watch.try_call("status"), 30, "the agent to answer")
         run = watch.call("start", {"plan": "raster"})
         wait_for(lambda: watch.call("status")["run"]["state"] == "faulted", 30, "the fault")
-        # the status query can answer before the state event reaches this watcher: wait for the event
-        fault = wait_for(lambda: next((e for e in watch.of("state", run["run_id"]) if e["to"] == "faulted"),
-                                      None), 10, "the fault event")
-        assert len([e for e in watch.of("state", run["run_id"]) if e["to"] == "faulted"]) == 1
+        fault = watch.fault_event(run["run_id"])
         assert fault["device"] == "gantry" and "ALARM:1" in fault["error"] and "Hard limit" in fault["error"]
         status = watch.call("status")
         assert status["run"]["step"] == 0 and status["run"]["frames_sent"] == 0

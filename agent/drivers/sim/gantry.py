@@ -13,7 +13,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from agent.drivers.base import Deadline, SafeStateMixin
+from agent.drivers.base import Deadline, SimMotionLifecycle
 from agent.errors import DeviceError, DeviceTimeout, LimitError, MotionFault
 
 Vec3 = tuple[float, float, float]
@@ -29,7 +29,7 @@ class SimGantryOptions(BaseModel):
     fail_after_moves: int | None = Field(default=None, ge=0, description="fault injection: stall after N moves")
 
 
-class SimGantry(SafeStateMixin):
+class SimGantry(SimMotionLifecycle):
     role = "stage"
     Options = SimGantryOptions
 
@@ -43,18 +43,6 @@ class SimGantry(SafeStateMixin):
         self._lock = threading.Lock()
         self._open = False
         self._confirmed = True
-
-    def open(self) -> None:
-        self._open = True
-
-    def close(self) -> None:
-        self._open = False
-
-    def _safe(self) -> None:
-        self.stop()
-
-    def stop(self) -> None:
-        self._stop.set()
 
     def position(self) -> Vec3:
         return tuple(self._pos)  # type: ignore[return-value]

@@ -8,7 +8,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from agent.drivers.base import Deadline, SafeStateMixin
+from agent.drivers.base import Deadline, SimMotionLifecycle
 from agent.errors import DeviceError, DeviceTimeout
 
 
@@ -20,7 +20,7 @@ class SimTurntableOptions(BaseModel):
     fail_after_moves: int | None = Field(default=None, ge=0, description="fault injection: jam after N moves")
 
 
-class SimTurntable(SafeStateMixin):
+class SimTurntable(SimMotionLifecycle):
     role = "turntable"
     Options = SimTurntableOptions
 
@@ -32,18 +32,6 @@ class SimTurntable(SafeStateMixin):
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._open = False
-
-    def open(self) -> None:
-        self._open = True
-
-    def close(self) -> None:
-        self._open = False
-
-    def _safe(self) -> None:
-        self.stop()
-
-    def stop(self) -> None:
-        self._stop.set()
 
     def angle(self) -> float:
         return self._angle
