@@ -28,10 +28,20 @@ def _parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="run the agent daemon, or one plan and exit")
     run.add_argument("--config", default=None, help=f"rig TOML (default: {DEFAULT_CONFIG.name})")
     run.add_argument("plan", nargs="?", help="run this plan once and exit (0 only if it completed)")
-    run.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
-                     help="override a plan parameter (JSON value), e.g. --param views=12")
-    run.add_argument("--wait-for-host", type=float, default=0.0, metavar="S",
-                     help="with a plan: wait up to S seconds for the host to acknowledge every frame")
+    run.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a plan parameter (JSON value), e.g. --param views=12",
+    )
+    run.add_argument(
+        "--wait-for-host",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="with a plan: wait up to S seconds for the host to acknowledge every frame",
+    )
     check = sub.add_parser("check", help="validate a config and probe its devices")
     check.add_argument("--config", default=None)
     check.add_argument("--no-probe", action="store_true", help="validate only; touch no hardware")
@@ -53,8 +63,10 @@ def _params(pairs: list[str]) -> dict[str, Any]:
 
 def cmd_check(args: argparse.Namespace) -> int:
     config = load_config(args.config)
-    print(f"{config.source}: valid (rig {config.rig.id}, {len(config.devices)} devices, "
-          f"{len(config.plans)} plans)")
+    print(
+        f"{config.source}: valid (rig {config.rig.id}, {len(config.devices)} devices, "
+        f"{len(config.plans)} plans)"
+    )
     if args.no_probe:
         return 0
     from agent.drivers.registry import build_devices
@@ -85,8 +97,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     setup_logging(config.logging.level, config.logging.format, rig=config.rig.id)
     params = _params(args.param)
     if args.plan and args.plan not in config.plans:
-        raise ConfigError(config.source, [(f"plans.{args.plan}", f"no such plan; plans: "
-                                           f"{', '.join(sorted(config.plans)) or 'none'}")])
+        raise ConfigError(
+            config.source,
+            [(f"plans.{args.plan}", f"no such plan; plans: {', '.join(sorted(config.plans)) or 'none'}")],
+        )
     agent = Agent(config)
     stop = threading.Event()
 
@@ -102,8 +116,9 @@ def cmd_run(args: argparse.Namespace) -> int:
             while not stop.wait(0.5):
                 pass
             return 0
-        run = agent.engine.start(args.plan, config.plans[args.plan].with_params(params) if params
-                                 else config.plans[args.plan])
+        run = agent.engine.start(
+            args.plan, config.plans[args.plan].with_params(params) if params else config.plans[args.plan]
+        )
         while agent.engine.busy() and not stop.wait(0.2):
             pass
         if stop.is_set() and agent.engine.busy():

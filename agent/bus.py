@@ -66,8 +66,12 @@ class Keys:
         return f"{self.base}/cmd/{name}"
 
 
-def zenoh_config(mode: str = "peer", listen: list[str] | None = None, connect: list[str] | None = None,
-                 multicast_scouting: bool = False) -> zenoh.Config:
+def zenoh_config(
+    mode: str = "peer",
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+    multicast_scouting: bool = False,
+) -> zenoh.Config:
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     if listen:
@@ -86,11 +90,14 @@ def open_session(section: Any) -> zenoh.Session:
             zenoh.init_log_from_env_or("error")
             _LOG_DONE = True
     try:
-        return zenoh.open(zenoh_config(section.mode, section.listen, section.connect,
-                                       section.multicast_scouting))
+        return zenoh.open(
+            zenoh_config(section.mode, section.listen, section.connect, section.multicast_scouting)
+        )
     except Exception as exc:  # zenoh raises ZError for bad endpoints, ports in use ...
-        raise BusError(f"cannot open the Zenoh session ({section.mode}, listen={section.listen}, "
-                       f"connect={section.connect}): {exc}") from exc
+        raise BusError(
+            f"cannot open the Zenoh session ({section.mode}, listen={section.listen}, "
+            f"connect={section.connect}): {exc}"
+        ) from exc
 
 
 def recv_timeout(handler: Any, timeout: float) -> Any | None:
@@ -111,8 +118,9 @@ def _json_bytes(obj: Any) -> bytes:
     return json.dumps(obj, separators=(",", ":"), default=str).encode()
 
 
-def serve_commands(session: zenoh.Session, keys: Keys,
-                   handler: Callable[[str, dict[str, Any]], Any]) -> zenoh.Queryable:
+def serve_commands(
+    session: zenoh.Session, keys: Keys, handler: Callable[[str, dict[str, Any]], Any]
+) -> zenoh.Queryable:
     """Declare ``<rig>/cmd/**``: the command name is the key's tail, the JSON payload its arguments.
 
     Replies ``{"ok": true, "result": ...}`` or an error reply ``{"ok": false, "error": type, "message":
@@ -121,7 +129,7 @@ def serve_commands(session: zenoh.Session, keys: Keys,
     base = keys.cmd("")
 
     def on_query(query: zenoh.Query) -> None:
-        name = str(query.key_expr)[len(base):]
+        name = str(query.key_expr)[len(base) :]
         try:
             try:
                 args = json.loads(query.payload.to_bytes() or b"{}") if query.payload is not None else {}
@@ -133,23 +141,31 @@ def serve_commands(session: zenoh.Session, keys: Keys,
                 args = {"value": args}
             try:
                 result = handler(name, args)
-                query.reply(query.key_expr, _json_bytes({"ok": True, "result": result}),
-                            encoding=zenoh.Encoding.APPLICATION_JSON)
+                query.reply(
+                    query.key_expr,
+                    _json_bytes({"ok": True, "result": result}),
+                    encoding=zenoh.Encoding.APPLICATION_JSON,
+                )
             except PhenoRigError as exc:
-                query.reply_err(_json_bytes({"ok": False, "error": type(exc).__name__, "message": str(exc)}),
-                                encoding=zenoh.Encoding.APPLICATION_JSON)
+                query.reply_err(
+                    _json_bytes({"ok": False, "error": type(exc).__name__, "message": str(exc)}),
+                    encoding=zenoh.Encoding.APPLICATION_JSON,
+                )
             except Exception as exc:  # a bug must still answer the caller, and be logged
                 log.exception("command failed", command=name)
-                query.reply_err(_json_bytes({"ok": False, "error": "InternalError", "message": str(exc)}),
-                                encoding=zenoh.Encoding.APPLICATION_JSON)
+                query.reply_err(
+                    _json_bytes({"ok": False, "error": "InternalError", "message": str(exc)}),
+                    encoding=zenoh.Encoding.APPLICATION_JSON,
+                )
         finally:
             query.drop()  # the reply is final only once the query is dropped
 
     return session.declare_queryable(keys.cmd("**"), on_query)
 
 
-def call(session: zenoh.Session, keys: Keys, command: str, args: dict[str, Any] | None = None,
-         timeout: float = 5.0) -> Any:
+def call(
+    session: zenoh.Session, keys: Keys, command: str, args: dict[str, Any] | None = None, timeout: float = 5.0
+) -> Any:
     """Send a command to an agent and return its result; raises the agent's error as ``BusError``."""
     replies = session.get(keys.cmd(command), payload=_json_bytes(args or {}), timeout=timeout)
     for reply in replies:

@@ -77,7 +77,7 @@ def preview_jpeg(image: np.ndarray, width: int, quality: int) -> bytes:
     img = image
     if img.dtype != np.uint8:
         valid = img[np.isfinite(img)] if img.dtype.kind == "f" else img[img > 0]
-        lo, hi = (np.percentile(valid, [2, 98]) if valid.size else (0, 1))
+        lo, hi = np.percentile(valid, [2, 98]) if valid.size else (0, 1)
         scaled = np.clip((img.astype(np.float32) - lo) / max(hi - lo, 1e-6), 0, 1)
         img = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_INFERNO)
     elif img.ndim == 3:

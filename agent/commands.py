@@ -28,7 +28,10 @@ MAX_PLAN_STEPS = 20_000
 
 # Resolution presets offered by the phone page; a camera that cannot switch refuses with a message.
 RESOLUTION_PRESETS: dict[str, tuple[int, int]] = {
-    "qvga": (320, 240), "vga": (640, 480), "hd": (1280, 720), "full_hd": (1920, 1080),
+    "qvga": (320, 240),
+    "vga": (640, 480),
+    "hd": (1280, 720),
+    "full_hd": (1920, 1080),
     "qxga": (2048, 1536),
 }
 
@@ -43,8 +46,11 @@ class NoArgs(Args):
 
 class StartArgs(Args):
     plan: str = Field(min_length=1, max_length=40, description="name of a plan of the rig file")
-    params: dict[str, Any] = Field(default_factory=dict, max_length=32,
-                                   description="plan parameters to override, validated like the rig file")
+    params: dict[str, Any] = Field(
+        default_factory=dict,
+        max_length=32,
+        description="plan parameters to override, validated like the rig file",
+    )
 
 
 class AbortArgs(Args):
@@ -56,11 +62,14 @@ class CameraSettingsValues(Args):
 
     exposure_us: float | None = Field(default=None, ge=1, le=1_000_000, description="exposure, microseconds")
     gain: float | None = Field(default=None, ge=0, le=64, description="analogue gain (ISO / 100)")
-    white_balance_k: float | None = Field(default=None, ge=1000, le=15000, description="white balance, kelvin")
+    white_balance_k: float | None = Field(
+        default=None, ge=1000, le=15000, description="white balance, kelvin"
+    )
     auto_exposure: bool | None = None
     auto_white_balance: bool | None = None
     preset: Literal["qvga", "vga", "hd", "full_hd", "qxga"] | None = Field(
-        default=None, description="resolution preset (instead of width and height)")
+        default=None, description="resolution preset (instead of width and height)"
+    )
     width: int | None = Field(default=None, ge=16, le=8192)
     height: int | None = Field(default=None, ge=16, le=8192)
     fps: float | None = Field(default=None, gt=0, le=240)
@@ -86,8 +95,9 @@ class CameraSettingsArgs(CameraSettingsValues):
 
 
 class TriggerArgs(Args):
-    cameras: list[str] | None = Field(default=None, max_length=16,
-                                      description="cameras to fire (default: every camera)")
+    cameras: list[str] | None = Field(
+        default=None, max_length=16, description="cameras to fire (default: every camera)"
+    )
 
 
 class MoveTarget(Args):
@@ -129,9 +139,19 @@ class EventsArgs(Args):
 
 
 COMMAND_ARGS: dict[str, type[Args]] = {
-    "status": NoArgs, "plans": NoArgs, "start": StartArgs, "pause": NoArgs, "resume": NoArgs,
-    "abort": AbortArgs, "camera_settings": CameraSettingsArgs, "trigger": TriggerArgs, "move": MoveArgs,
-    "home": DeviceArgs, "run_info": RunInfoArgs, "resend": ResendArgs, "events": EventsArgs,
+    "status": NoArgs,
+    "plans": NoArgs,
+    "start": StartArgs,
+    "pause": NoArgs,
+    "resume": NoArgs,
+    "abort": AbortArgs,
+    "camera_settings": CameraSettingsArgs,
+    "trigger": TriggerArgs,
+    "move": MoveArgs,
+    "home": DeviceArgs,
+    "run_info": RunInfoArgs,
+    "resend": ResendArgs,
+    "events": EventsArgs,
     "schedule": ScheduleArgs,
 }
 
@@ -187,7 +207,7 @@ class CommandRouter:
             "home": self._home,
             "run_info": lambda a: agent.run_info(a.run_id),
             "resend": lambda a: {"resent": agent.publisher.resend_pending(a.run_id)},
-            "events": lambda a: list(agent.events[-a.limit:]),
+            "events": lambda a: list(agent.events[-a.limit :]),
             "schedule": lambda a: agent.set_schedule(a.name, a.active),
         }
 
@@ -233,7 +253,9 @@ class CommandRouter:
                 raise CommandError(f"params.{key}: {exc}") from None
         size = plan_size(candidate)
         if size > MAX_PLAN_STEPS:
-            raise CommandError(f"plan {a.plan!r} would have {size} steps; at most {MAX_PLAN_STEPS} are allowed")
+            raise CommandError(
+                f"plan {a.plan!r} would have {size} steps; at most {MAX_PLAN_STEPS} are allowed"
+            )
         self._require_idle("start a plan")
         return self.agent.start_plan(a.plan, a.params)
 

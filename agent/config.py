@@ -21,8 +21,10 @@ from agent.errors import ConfigError, DeviceUnavailable
 def _default_config() -> Path:
     """config/sim.toml of the source tree (editable installs, the demo), else of the working folder
     (the agent image runs from /opt/phenorig, which holds config/)."""
-    candidates = [Path(__file__).resolve().parent.parent / "config" / "sim.toml",
-                  Path.cwd() / "config" / "sim.toml"]
+    candidates = [
+        Path(__file__).resolve().parent.parent / "config" / "sim.toml",
+        Path.cwd() / "config" / "sim.toml",
+    ]
     return next((c for c in candidates if c.is_file()), candidates[0])
 
 
@@ -67,8 +69,9 @@ class StorageSection(Strict):
             p = p.expanduser()
             return p if p.is_absolute() else (base / p)
 
-        return StorageSection(spool_dir=fix(self.spool_dir), journal_dir=fix(self.journal_dir),
-                              spool_max_mb=self.spool_max_mb)
+        return StorageSection(
+            spool_dir=fix(self.spool_dir), journal_dir=fix(self.journal_dir), spool_max_mb=self.spool_max_mb
+        )
 
 
 class LoggingSection(Strict):
@@ -90,11 +93,13 @@ class WebSection(Strict):
 class EngineSection(Strict):
     grab_timeout_s: float = Field(default=10.0, gt=0, le=600, description="per grab")
     camera_retries: int = Field(default=2, ge=0, le=10, description="transient camera faults per step")
-    resume_on_start: bool = Field(default=True, description="carry an interrupted run on at start-up "
-                                                            "(false: restore it paused)")
+    resume_on_start: bool = Field(
+        default=True, description="carry an interrupted run on at start-up (false: restore it paused)"
+    )
     resend_after_s: float = Field(default=5.0, gt=0, le=3600, description="re-send an unacknowledged frame")
-    host_unreachable_limit_s: float | None = Field(default=None, gt=0,
-                                                   description="suspend a run when no host for this long")
+    host_unreachable_limit_s: float | None = Field(
+        default=None, gt=0, description="suspend a run when no host for this long"
+    )
     pipeline: bool = Field(default=True, description="deliver step k while step k+1 moves")
 
 
@@ -183,7 +188,9 @@ def parse_config(data: dict[str, Any], source: str = "<memory>") -> RigConfig:
             problems.append((f"{path}.driver", "missing: which driver runs this device"))
             continue
         if kind not in DRIVERS:
-            problems.append((f"{path}.driver", f"unknown driver {kind!r}; known: {', '.join(sorted(DRIVERS))}"))
+            problems.append(
+                (f"{path}.driver", f"unknown driver {kind!r}; known: {', '.join(sorted(DRIVERS))}")
+            )
             continue
         try:
             cls = driver_class(kind)

@@ -46,15 +46,21 @@ class Agent:
     otherwise restored paused, for the ``resume`` command), frames stay in the spool until acknowledged
     and are re-sent when a host (re)appears and when an acknowledgement is overdue."""
 
-    def __init__(self, config: RigConfig, resume_on_start: bool | None = None,
-                 resend_after_s: float | None = None, host_unreachable_limit_s: float | None = None):
+    def __init__(
+        self,
+        config: RigConfig,
+        resume_on_start: bool | None = None,
+        resend_after_s: float | None = None,
+        host_unreachable_limit_s: float | None = None,
+    ):
         """The keyword arguments override the config's ``[engine]`` section (tests use them)."""
         self.config = config
         eng = config.engine
         self.resume_on_start = eng.resume_on_start if resume_on_start is None else resume_on_start
         self.resend_after_s = eng.resend_after_s if resend_after_s is None else resend_after_s
-        self.host_unreachable_limit_s = (eng.host_unreachable_limit_s if host_unreachable_limit_s is None
-                                         else host_unreachable_limit_s)
+        self.host_unreachable_limit_s = (
+            eng.host_unreachable_limit_s if host_unreachable_limit_s is None else host_unreachable_limit_s
+        )
         self.hosts: set[str] = set()
         self.host_lost_at: float | None = time.monotonic()
         self.last_ack_at: float | None = None
@@ -109,21 +115,36 @@ class Agent:
         suspenders = [self.spool_suspender, ConditionSuspender("devices", self._device_reconnecting)]
         if self.host_unreachable_limit_s is not None:
             suspenders.append(ConditionSuspender("host", self._host_unreachable))
-        self.engine = RunEngine(self.config.rig.id, self.devices, self.publisher.publish_frameset,
-                                self.publish_event, journal=self.journal, suspenders=suspenders,
-                                grab_timeout_s=self.config.engine.grab_timeout_s,
-                                camera_retries=self.config.engine.camera_retries,
-                                pipeline=self.config.engine.pipeline)
+        self.engine = RunEngine(
+            self.config.rig.id,
+            self.devices,
+            self.publisher.publish_frameset,
+            self.publish_event,
+            journal=self.journal,
+            suspenders=suspenders,
+            grab_timeout_s=self.config.engine.grab_timeout_s,
+            camera_retries=self.config.engine.camera_retries,
+            pipeline=self.config.engine.pipeline,
+        )
         self.router = CommandRouter(self)
-        self._status_pub = self.session.declare_publisher(self.keys.status, encoding=zenoh.Encoding.APPLICATION_JSON,
-                                                          congestion_control=zenoh.CongestionControl.DROP)
-        self._event_pub = self.session.declare_publisher(self.keys.events, encoding=zenoh.Encoding.APPLICATION_JSON,
-                                                         congestion_control=zenoh.CongestionControl.BLOCK)
+        self._status_pub = self.session.declare_publisher(
+            self.keys.status,
+            encoding=zenoh.Encoding.APPLICATION_JSON,
+            congestion_control=zenoh.CongestionControl.DROP,
+        )
+        self._event_pub = self.session.declare_publisher(
+            self.keys.events,
+            encoding=zenoh.Encoding.APPLICATION_JSON,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
         self._declared += [self._status_pub, self._event_pub]
         self._declared.append(self.session.liveliness().declare_token(self.keys.alive))
         self._declared.append(serve_commands(self.session, self.keys, self.router))
-        self._declared.append(self.session.liveliness().declare_subscriber(
-            f"{host_alive_key(self.config.zenoh.prefix)}/**", self._on_host_token, history=True))
+        self._declared.append(
+            self.session.liveliness().declare_subscriber(
+                f"{host_alive_key(self.config.zenoh.prefix)}/**", self._on_host_token, history=True
+            )
+        )
         self._status_thread = threading.Thread(target=self._status_loop, name="status", daemon=True)
         self._status_thread.start()
         self._forward_thread = threading.Thread(target=self._forward_loop, name="forward", daemon=True)
@@ -146,8 +167,9 @@ class Agent:
         steps re-captured."""
         torn = list(self.spool.torn)
         for entry in torn:
-            self.publish_event({"type": "torn", "rig": self.config.rig.id, **entry.to_dict(),
-                                "time_ns": time.time_ns()})
+            self.publish_event(
+                {"type": "torn", "rig": self.config.rig.id, **entry.to_dict(), "time_ns": time.time_ns()}
+            )
         self.journal.prune()
         unfinished = self.journal.unfinished()
         if not unfinished:
@@ -165,19 +187,28 @@ class Agent:
             log.warning("re-capturing steps whose spooled frames were torn", run_id=latest.run_id, steps=redo)
         run = self.engine.restore(latest, auto_resume=self.resume_on_start)
         if run is not None:
-            log.info("journaled run restored", run_id=run.run_id, from_step=run.next_step,
-                     steps=len(run.steps), state=run.state.value)
+            log.info(
+                "journaled run restored",
+                run_id=run.run_id,
+                from_step=run.next_step,
+                steps=len(run.steps),
+                state=run.state.value,
+            )
 
     def _start_scheduler(self) -> None:
         schedules = {n: p for n, p in self.config.plans.items() if isinstance(p, Schedule)}
         if not schedules:
             return
-        bad = [(f"plans.{n}.plan", f"no plan named {p.plan!r}") for n, p in schedules.items()
-               if p.plan not in self.config.plans or isinstance(self.config.plans[p.plan], Schedule)]
+        bad = [
+            (f"plans.{n}.plan", f"no plan named {p.plan!r}")
+            for n, p in schedules.items()
+            if p.plan not in self.config.plans or isinstance(self.config.plans[p.plan], Schedule)
+        ]
         if bad:
             raise ConfigError(self.config.source, bad)
-        self.scheduler = Scheduler(schedules, self.journal.root / "schedules.json", self.start_plan,
-                                   self.engine.busy)
+        self.scheduler = Scheduler(
+            schedules, self.journal.root / "schedules.json", self.start_plan, self.engine.busy
+        )
         self.scheduler.start()
 
     def _on_host_token(self, sample: zenoh.Sample) -> None:
@@ -221,8 +252,9 @@ class Agent:
                     self._forward_wake.clear()
                     time.sleep(0.2)  # let the new host's subscriptions propagate before sending
                     self.publisher.resend_pending()
-                elif len(self.spool) and (self.hosts or (self.last_ack_at is not None
-                                                          and time.monotonic() - self.last_ack_at < 60)):
+                elif len(self.spool) and (
+                    self.hosts or (self.last_ack_at is not None and time.monotonic() - self.last_ack_at < 60)
+                ):
                     self.publisher.resend_pending(older_than_s=self.resend_after_s)
             except Exception as exc:
                 log.warning("re-sending failed", error=str(exc))
@@ -270,16 +302,19 @@ class Agent:
     def status(self) -> dict[str, Any]:
         run = self.engine.status() if getattr(self, "engine", None) else None
         return {
-            "rig": self.config.rig.id, "time_ns": time.time_ns(),
+            "rig": self.config.rig.id,
+            "time_ns": time.time_ns(),
             "uptime_s": round((time.time_ns() - self.started_ns) / 1e9, 3),
-            "state": run["state"] if run and run["state"] in ("running", "pausing", "paused", "aborting")
+            "state": run["state"]
+            if run and run["state"] in ("running", "pausing", "paused", "aborting")
             else "idle",
             "run": run,
             "devices": {name: self._health(dev) for name, dev in self.devices.items()},
             "spool": self.spool.status() if getattr(self, "spool", None) is not None else None,
             "suspended_by": run.get("suspended_by") if run else None,
-            "progress": None if not run else {k: run[k] for k in ("step", "steps", "percent", "elapsed_s",
-                                                                   "remaining_s")},
+            "progress": None
+            if not run
+            else {k: run[k] for k in ("step", "steps", "percent", "elapsed_s", "remaining_s")},
             "hosts": len(self.hosts),
             "schedules": self.scheduler.status() if self.scheduler else {},
             "plans": sorted(self.config.plans),
@@ -309,8 +344,9 @@ class Agent:
 
     def publish_event(self, event: dict[str, Any]) -> None:
         if event.get("type") == "state" and "manifest" in event:
-            event["manifest"].update(rig=self.config.rig.id, config_source=self.config.source,
-                                     config_digest=self.config_digest)
+            event["manifest"].update(
+                rig=self.config.rig.id, config_source=self.config.source, config_digest=self.config_digest
+            )
             self.runs[event["run_id"]] = dict(event["manifest"])
         if event.get("type") == "state":
             self.runs.setdefault(event["run_id"], {})["state"] = event["to"]
@@ -389,7 +425,9 @@ class Agent:
 
     def _require_idle(self, what: str) -> None:
         if self.engine.busy():
-            raise CommandError(f"cannot {what} while run {self.engine.run.run_id} is {self.engine.run.state.value}")
+            raise CommandError(
+                f"cannot {what} while run {self.engine.run.run_id} is {self.engine.run.state.value}"
+            )
 
     def test_trigger(self, cameras: list[str] | None) -> dict[str, Any]:
         """A test capture outside any run: grabs and previews, records nothing."""
@@ -406,8 +444,15 @@ class Agent:
             out[name] = {"trigger_id": fs.trigger_id, "streams": list(fs.frames), "settings": fs.settings}
         return out
 
-    def move(self, device: str, angle_deg: float | None = None, x: float | None = None, y: float | None = None,
-             z: float | None = None, relative: bool = False) -> dict[str, Any]:
+    def move(
+        self,
+        device: str,
+        angle_deg: float | None = None,
+        x: float | None = None,
+        y: float | None = None,
+        z: float | None = None,
+        relative: bool = False,
+    ) -> dict[str, Any]:
         dev = self._device(device, ("turntable", "stage"))
         self._require_idle("move")
         if dev.role == "turntable":

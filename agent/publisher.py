@@ -83,14 +83,26 @@ class FramePublisher:
         with self._pub_lock:  # the engine and the re-send thread both publish
             pub = self._publishers.get(key)
             if pub is None:
-                pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
-                                                     priority=zenoh.Priority.DATA, express=express,
-                                                     reliability=zenoh.Reliability.RELIABLE)
+                pub = self.session.declare_publisher(
+                    key,
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                    priority=zenoh.Priority.DATA,
+                    express=express,
+                    reliability=zenoh.Reliability.RELIABLE,
+                )
                 self._publishers[key] = pub
             return pub
 
-    def build_meta(self, run: Any, step: Any, frameset: FrameSet, stream: str, image: np.ndarray,
-                   encoding: str, pose: dict[str, Any]) -> dict[str, Any]:
+    def build_meta(
+        self,
+        run: Any,
+        step: Any,
+        frameset: FrameSet,
+        stream: str,
+        image: np.ndarray,
+        encoding: str,
+        pose: dict[str, Any],
+    ) -> dict[str, Any]:
         frame = frameset.frames[stream]
         s = frameset.settings
         with self._lock:
@@ -99,19 +111,36 @@ class FramePublisher:
         meta = {
             "version": METADATA_VERSION,
             "frame_id": frame_id(run.run_id, step.index, frameset.camera, stream),
-            "rig": self.keys.rig, "run_id": run.run_id, "plan": run.plan_name,
-            "step": step.index, "steps": len(run.steps), "expected_frames": run.expected_frames,
-            "camera": frameset.camera, "stream": stream, "sequence": seq,
-            "device_sequence": frame.sequence, "trigger_id": frameset.trigger_id,
-            "capture_ns": frame.capture_ns, "device_ts_ns": frame.device_ts_ns, "publish_ns": None,
-            "exposure_us": s.get("exposure_us"), "gain": s.get("gain"),
-            "white_balance_k": s.get("white_balance_k"), "settings": s, "pose": pose,
-            "width": int(image.shape[1]), "height": int(image.shape[0]),
+            "rig": self.keys.rig,
+            "run_id": run.run_id,
+            "plan": run.plan_name,
+            "step": step.index,
+            "steps": len(run.steps),
+            "expected_frames": run.expected_frames,
+            "camera": frameset.camera,
+            "stream": stream,
+            "sequence": seq,
+            "device_sequence": frame.sequence,
+            "trigger_id": frameset.trigger_id,
+            "capture_ns": frame.capture_ns,
+            "device_ts_ns": frame.device_ts_ns,
+            "publish_ns": None,
+            "exposure_us": s.get("exposure_us"),
+            "gain": s.get("gain"),
+            "white_balance_k": s.get("white_balance_k"),
+            "settings": s,
+            "pose": pose,
+            "width": int(image.shape[1]),
+            "height": int(image.shape[0]),
             "channels": int(image.shape[2]) if image.ndim == 3 else 1,
-            "dtype": str(image.dtype), "shape": list(image.shape), "encoding": encoding,
+            "dtype": str(image.dtype),
+            "shape": list(image.shape),
+            "encoding": encoding,
             "channel_order": "rgb" if image.ndim == 3 else None,
             "units": {"depth": "mm", "thermal": "degC"}.get(stream),
-            "intrinsics": frameset.intrinsics, **frameset.extra, **frame.extra,
+            "intrinsics": frameset.intrinsics,
+            **frameset.extra,
+            **frame.extra,
         }
         if frameset.ground_truth is not None:
             meta["ground_truth"] = frameset.ground_truth
@@ -139,8 +168,11 @@ class FramePublisher:
         key = self.keys.frames(meta["camera"], meta["stream"])
         with self._lock:
             self._sent_at[meta["frame_id"]] = time.monotonic()
-        self._publisher(key).put(payload, encoding=zenoh.Encoding(meta["encoding"]),
-                                 attachment=json.dumps(meta, separators=(",", ":"), default=str).encode())
+        self._publisher(key).put(
+            payload,
+            encoding=zenoh.Encoding(meta["encoding"]),
+            attachment=json.dumps(meta, separators=(",", ":"), default=str).encode(),
+        )
 
     def resend_pending(self, run_id: str | None = None, older_than_s: float | None = None) -> int:
         """Publish unacknowledged frames again (after a reconnect or restart). With ``older_than_s``,
@@ -170,9 +202,12 @@ class FramePublisher:
         key = self.keys.preview(camera)
         pub = self._publishers.get(key)
         if pub is None:
-            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
-                                                 priority=zenoh.Priority.DATA_LOW,
-                                                 encoding=zenoh.Encoding.IMAGE_JPEG)
+            pub = self.session.declare_publisher(
+                key,
+                congestion_control=zenoh.CongestionControl.DROP,
+                priority=zenoh.Priority.DATA_LOW,
+                encoding=zenoh.Encoding.IMAGE_JPEG,
+            )
             self._publishers[key] = pub
         jpeg = codec.preview_jpeg(image, self.publish_cfg.preview_width, self.publish_cfg.preview_quality)
         pub.put(jpeg)

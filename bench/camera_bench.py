@@ -91,8 +91,12 @@ def host_report(commands, results, expected: int, wait_s: float = 5.0) -> tuple[
 
 
 def make_camera(args) -> SimRGBDCamera:
-    cam = SimRGBDCamera("rgbd", SimRGBDOptions(scene=args.scene, width=args.width, height=args.height,
-                                               fps=args.fps, trigger_mode="free_run"))
+    cam = SimRGBDCamera(
+        "rgbd",
+        SimRGBDOptions(
+            scene=args.scene, width=args.width, height=args.height, fps=args.fps, trigger_mode="free_run"
+        ),
+    )
     cam.open()
     return cam
 
@@ -148,7 +152,9 @@ def main() -> int:
     ap.add_argument("--height", type=int, default=720)
     ap.add_argument("--fps", type=float, default=30.0)
     ap.add_argument("--scene", default="tuber")
-    ap.add_argument("--cores", type=int, default=2, help="pin the process to this many cores (0 = no pinning)")
+    ap.add_argument(
+        "--cores", type=int, default=2, help="pin the process to this many cores (0 = no pinning)"
+    )
     args = ap.parse_args()
     if args.cores and hasattr(os, "sched_setaffinity"):
         available = sorted(os.sched_getaffinity(0))
@@ -166,24 +172,40 @@ def main() -> int:
     keys = Keys("bench", "rig")
     ctx = multiprocessing.get_context("spawn")
     commands, results = ctx.Queue(), ctx.Queue()
-    host = ctx.Process(target=host_process, args=(port, keys.frames("rgbd", "*"), commands, results), daemon=True)
+    host = ctx.Process(
+        target=host_process, args=(port, keys.frames("rgbd", "*"), commands, results), daemon=True
+    )
     host.start()
     try:
         results.get(timeout=30)
         time.sleep(1.0)  # let the subscription propagate to the agent session
         shm = "/dev/shm" if Path("/dev/shm").is_dir() else None  # noqa: S108 (tmpfs on purpose)
-        variants = [("raw", None, False), ("raw", None, True), ("raw", shm, False), ("raw", shm, True),
-                    ("png", shm, False)]
+        variants = [
+            ("raw", None, False),
+            ("raw", None, True),
+            ("raw", shm, False),
+            ("raw", shm, True),
+            ("png", shm, False),
+        ]
         for enc, spool_parent, pipelined in variants:
             commands.put("reset")
             results.get(timeout=10)
             with tempfile.TemporaryDirectory(dir=spool_parent) as tmp:
                 spool = Spool(Path(tmp) / "spool", int(50e9))
-                cfg = SimpleNamespace(frame_encoding=enc, png_compression=1, preview_width=320,
-                                      preview_quality=70, preview_max_fps=2.0)
+                cfg = SimpleNamespace(
+                    frame_encoding=enc,
+                    png_compression=1,
+                    preview_width=320,
+                    preview_quality=70,
+                    preview_max_fps=2.0,
+                )
                 publisher = FramePublisher(agent, keys, spool, cfg)
-                run = SimpleNamespace(run_id=f"bench-{enc}-{len(rows)}", plan_name="bench",
-                                      steps=[0] * 1_000_000, expected_frames=0)
+                run = SimpleNamespace(
+                    run_id=f"bench-{enc}-{len(rows)}",
+                    plan_name="bench",
+                    steps=[0] * 1_000_000,
+                    expected_frames=0,
+                )
                 sent = [0]
 
                 def publish(i, fs, publisher=publisher, run=run, sent=sent):
@@ -195,15 +217,19 @@ def main() -> int:
                 publisher.close()
             where = "tmpfs spool" if spool_parent else "disk spool"
             how = "2 threads" if pipelined else "1 thread"
-            rows.append((f"grab -> publish ({enc}, {where}, {how})", n / elapsed, dropped, sent[0] - received, bad))
+            rows.append(
+                (f"grab -> publish ({enc}, {where}, {how})", n / elapsed, dropped, sent[0] - received, bad)
+            )
     finally:
         commands.put("stop")
         host.join(10)
         agent.close()
         cam.close()
 
-    print(f"sim RGB-D {args.width}x{args.height} colour + depth, camera at {args.fps:g} fps, scene {args.scene}, "
-          f"{args.seconds:g} s per row, {cores} cores, loopback TCP, load average {os.getloadavg()[0]:.1f}")
+    print(
+        f"sim RGB-D {args.width}x{args.height} colour + depth, camera at {args.fps:g} fps, scene {args.scene}, "
+        f"{args.seconds:g} s per row, {cores} cores, loopback TCP, load average {os.getloadavg()[0]:.1f}"
+    )
     print(f"{'path':<50} {'sets/s':>7} {'ratio':>6} {'camera drops':>13} {'bus lost':>9} {'bad':>4}")
     for name, fps, dropped, lost, bad in rows:
         print(f"{name:<50} {fps:>7.1f} {fps / baseline:>6.2f} {dropped:>13} {lost:>9} {bad:>4}")

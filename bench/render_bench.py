@@ -57,8 +57,16 @@ def _time_outputs(scene, camera, pose, outputs, repeat):
         scene.render(camera, pose, turntable_deg=angle, outputs=outputs)
 
     def render_without_bbox(angle):
-        render_primitives(scene.primitives, camera, pose, turntable_deg=angle, outputs=outputs,
-                          background_rgb=scene.background_rgb, lighting=scene.lighting, use_bbox=False)
+        render_primitives(
+            scene.primitives,
+            camera,
+            pose,
+            turntable_deg=angle,
+            outputs=outputs,
+            background_rgb=scene.background_rgb,
+            lighting=scene.lighting,
+            use_bbox=False,
+        )
 
     def still(_angle):  # a depth stream of a still scene: same inputs every time
         scene.render(camera, pose, turntable_deg=0.5, outputs=outputs)
@@ -70,7 +78,9 @@ def _time_outputs(scene, camera, pose, outputs, repeat):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--scenes", nargs="*", default=list(SCENE_NAMES), choices=SCENE_NAMES)
     args = parser.parse_args()
@@ -78,19 +88,24 @@ def main() -> None:
     start = time.perf_counter()
     texture.atlas()
     print(f"texture atlas (once per process): {(time.perf_counter() - start) * 1000:.0f} ms")
-    print(f"{'scene':<13} {'outputs':<12} {'ms/render':>9} {'no-bbox ms':>10} {'speed-up':>8} {'cache hit ms':>12}")
+    print(
+        f"{'scene':<13} {'outputs':<12} {'ms/render':>9} {'no-bbox ms':>10} {'speed-up':>8} {'cache hit ms':>12}"
+    )
     for name in args.scenes:
         scene = make_scene(name, seed=0)
         camera, pose = default_camera_for(name)
         for label, outputs in OUTPUT_SETS.items():
             ms, baseline, hit = _time_outputs(scene, camera, pose, outputs, args.repeat)
             flag = "" if ms < BUDGET_MS or name not in ("tuber", "potted_plant") else "  OVER BUDGET"
-            print(f"{name:<13} {label:<12} {ms:9.1f} {baseline:10.1f} {baseline / ms:7.1f}x {hit:12.3f}{flag}")
+            print(
+                f"{name:<13} {label:<12} {ms:9.1f} {baseline:10.1f} {baseline / ms:7.1f}x {hit:12.3f}{flag}"
+            )
     thermal = PinholeCamera.from_hfov_deg(384, 288, 50.0)
     scene = make_scene("canopy", seed=0)
     _, pose = default_camera_for("canopy")
-    ms = _median_ms(lambda angle: scene.render(thermal, pose, turntable_deg=angle, outputs=("temperature",)),
-                    args.repeat)
+    ms = _median_ms(
+        lambda angle: scene.render(thermal, pose, turntable_deg=angle, outputs=("temperature",)), args.repeat
+    )
     print(f"canopy thermal 384x288 temperature: {ms:.1f} ms/render")
     print(f"budget: tuber and potted_plant colour+depth < {BUDGET_MS:.0f} ms (aim ~100 ms)")
 

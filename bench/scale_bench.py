@@ -44,17 +44,37 @@ def main() -> int:
     rows = []
     with tempfile.TemporaryDirectory(prefix="scale-bench-") as tmp:
         for seed in (int(s) for s in args.seeds.split(",")):
-            posed = write_simulated_run(Path(tmp), "potted_plant", seed=seed, views=24, image_scale=args.scale,
-                                        run_id=f"posed-{seed}")
-            bare = write_simulated_run(Path(tmp), "potted_plant", seed=seed, views=24, image_scale=args.scale,
-                                       run_id=f"no-pose-{seed}", camera_pose=False)
-            marked = write_simulated_run(Path(tmp), "potted_plant", seed=seed, views=24, image_scale=args.scale,
-                                         run_id=f"markers-{seed}", camera_pose=False)
+            posed = write_simulated_run(
+                Path(tmp), "potted_plant", seed=seed, views=24, image_scale=args.scale, run_id=f"posed-{seed}"
+            )
+            bare = write_simulated_run(
+                Path(tmp),
+                "potted_plant",
+                seed=seed,
+                views=24,
+                image_scale=args.scale,
+                run_id=f"no-pose-{seed}",
+                camera_pose=False,
+            )
+            marked = write_simulated_run(
+                Path(tmp),
+                "potted_plant",
+                seed=seed,
+                views=24,
+                image_scale=args.scale,
+                run_id=f"markers-{seed}",
+                camera_pose=False,
+            )
             _print_table_markers(marked)
             truth = json.loads((posed / "frames.jsonl").read_text().splitlines()[0])["ground_truth"]
-            pot = ScalePrior(pot_diameter_m=truth["pot"]["top_diameter_m"], pot_height_m=truth["pot"]["height_m"])
-            cases = [("posed (baseline)", posed, None), ("pot prior", bare, TurntableOptions(scale_prior=pot)),
-                     ("markers", marked, TurntableOptions(scale_prior=ScalePrior(marker_length_m=MARKER_M)))]
+            pot = ScalePrior(
+                pot_diameter_m=truth["pot"]["top_diameter_m"], pot_height_m=truth["pot"]["height_m"]
+            )
+            cases = [
+                ("posed (baseline)", posed, None),
+                ("pot prior", bare, TurntableOptions(scale_prior=pot)),
+                ("markers", marked, TurntableOptions(scale_prior=ScalePrior(marker_length_m=MARKER_M))),
+            ]
             baseline = None
             for name, run, options in cases:
                 try:
@@ -64,10 +84,18 @@ def main() -> int:
                     continue
                 baseline = baseline or seconds
                 check = summary.get("truth_check", {})
-                row = {"seed": seed, "case": name, "seconds": round(seconds, 1),
-                       "time_vs_baseline": round(seconds / baseline, 2),
-                       "height_error_mm": round(check.get("height_above_turntable_error_m", float("nan")) * 1e3, 2),
-                       "height_above_rim_error_mm": round(check.get("height_above_rim_error_m", float("nan")) * 1e3, 2)}
+                row = {
+                    "seed": seed,
+                    "case": name,
+                    "seconds": round(seconds, 1),
+                    "time_vs_baseline": round(seconds / baseline, 2),
+                    "height_error_mm": round(
+                        check.get("height_above_turntable_error_m", float("nan")) * 1e3, 2
+                    ),
+                    "height_above_rim_error_mm": round(
+                        check.get("height_above_rim_error_m", float("nan")) * 1e3, 2
+                    ),
+                }
                 if "scale" in summary:
                     distance = summary["scale"]["scale"] * summary["sfm"]["turntable_rig"]["nominal_distance"]
                     row["camera_to_axis_m"] = round(distance, 4)

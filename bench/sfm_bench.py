@@ -44,7 +44,9 @@ from host.sfm import (  # noqa: E402
 from host.turntable import process_turntable_run, write_simulated_run  # noqa: E402
 
 
-def plain_pycolmap(image_dir: Path, names: list[str], work: Path) -> tuple[dict[str, float], pycolmap.Reconstruction | None]:
+def plain_pycolmap(
+    image_dir: Path, names: list[str], work: Path
+) -> tuple[dict[str, float], pycolmap.Reconstruction | None]:
     """COLMAP with its default options: what a user would run without this project."""
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
@@ -77,8 +79,10 @@ def bench_tuber(root: Path, views: int, scale: float) -> dict:
     sfm_stages = summary["sfm"]["stage_seconds"]
     ours_sfm = sum(sfm_stages.values())
     plain_times, plain_model = plain_pycolmap(run, names, root / "plain")
-    print(f"\nTuber turntable run: {views} views at {int(1280 * scale)}x{int(720 * scale)}, "
-          f"{os.cpu_count()} cores")
+    print(
+        f"\nTuber turntable run: {views} views at {int(1280 * scale)}x{int(720 * scale)}, "
+        f"{os.cpu_count()} cores"
+    )
     print("  stage times, ours (s):")
     for stage, seconds in summary["stage_seconds"].items():
         _row(stage, f"{seconds:.2f}")
@@ -100,7 +104,9 @@ def bench_tuber(root: Path, views: int, scale: float) -> dict:
 
 
 def bench_plant(root: Path, views: int, scale: float) -> dict:
-    run = write_simulated_run(root, "potted_plant", seed=0, views=views, image_scale=scale, run_id="bench-plant")
+    run = write_simulated_run(
+        root, "potted_plant", seed=0, views=views, image_scale=scale, run_id="bench-plant"
+    )
     start = time.perf_counter()
     summary = process_turntable_run(run)
     return {"summary": summary, "total_s": time.perf_counter() - start}
@@ -122,13 +128,18 @@ def bench_temple(data: Path, root: Path) -> dict:
         estimated = np.array([im.projection_center() for im in reg])
         expected = np.array([camera_centre(truth[im.name]) for im in reg])
         fit = similarity_fit(estimated, expected)
-        plain_errors = {"registered": len(reg), "mean_m": float(fit.residuals.mean()),
-                        "max_m": float(fit.residuals.max())}
+        plain_errors = {
+            "registered": len(reg),
+            "mean_m": float(fit.residuals.mean()),
+            "max_m": float(fit.residuals.max()),
+        }
     return {"ours": errors, "ours_s": ours_s, "plain": plain_errors, "plain_s": plain_times["total"]}
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--views", type=int, default=24)
     parser.add_argument("--scale", type=float, default=1.0, help="image size factor (1.0 = 1280x720)")
     parser.add_argument("--skip-plant", action="store_true")
@@ -148,13 +159,20 @@ def main(argv: list[str] | None = None) -> int:
         _row("tuber volume error", f"{check['volume_rel_error'] * 100:+.2f} %", "goal within 2 %")
         _row("tuber surface area error", f"{check['area_rel_error'] * 100:+.2f} %")
         for i in range(3):
-            _row(f"tuber axis {i} length error", f"{check[f'axis{i}_error_m'] * 1e3:+.2f} mm", "goal within 1 mm")
+            _row(
+                f"tuber axis {i} length error",
+                f"{check[f'axis{i}_error_m'] * 1e3:+.2f} mm",
+                "goal within 1 mm",
+            )
         if not args.skip_plant:
             plant = bench_plant(root, args.views, args.scale)
             check = plant["summary"]["truth_check"]
             figures["plant"] = {"total_s": plant["total_s"], "truth_check": check}
-            _row("plant height above turntable error", f"{check['height_above_turntable_error_m'] * 1e3:+.2f} mm",
-                 "goal within 3 mm")
+            _row(
+                "plant height above turntable error",
+                f"{check['height_above_turntable_error_m'] * 1e3:+.2f} mm",
+                "goal within 3 mm",
+            )
             if "height_above_rim_error_m" in check:
                 _row("plant height above pot rim error", f"{check['height_above_rim_error_m'] * 1e3:+.2f} mm")
             _row("plant width (max horizontal extent) error", f"{check['width_error_m'] * 1e3:+.2f} mm")
@@ -164,13 +182,18 @@ def main(argv: list[str] | None = None) -> int:
             figures["temple"] = {k: v for k, v in temple.items()}
             figures["temple"]["ours"] = {k: v for k, v in temple["ours"].items() if k != "per_image_m"}
             ours = temple["ours"]
-            _row("temple centre error ours mean / max",
-                 f"{ours['mean_m'] * 1e3:.2f} / {ours['max_m'] * 1e3:.2f} mm", "goal mean < 2 mm")
+            _row(
+                "temple centre error ours mean / max",
+                f"{ours['mean_m'] * 1e3:.2f} / {ours['max_m'] * 1e3:.2f} mm",
+                "goal mean < 2 mm",
+            )
             _row("temple views registered ours", f"{ours['compared']} / 16")
             if temple["plain"]:
                 plain = temple["plain"]
-                _row("temple centre error plain pycolmap mean / max",
-                     f"{plain['mean_m'] * 1e3:.2f} / {plain['max_m'] * 1e3:.2f} mm")
+                _row(
+                    "temple centre error plain pycolmap mean / max",
+                    f"{plain['mean_m'] * 1e3:.2f} / {plain['max_m'] * 1e3:.2f} mm",
+                )
                 _row("temple views registered plain pycolmap", f"{plain['registered']} / 16")
             _row("temple SfM time ours / plain", f"{temple['ours_s']:.1f} / {temple['plain_s']:.1f} s")
         if args.json:

@@ -31,16 +31,20 @@ from host.stems import (
 from host.stereo import reconstruct_pair
 
 
-def _summary(name: str, truth: list[float], final: list[float], geometric: list[float], seconds: list[float]) -> bool:
+def _summary(
+    name: str, truth: list[float], final: list[float], geometric: list[float], seconds: list[float]
+) -> bool:
     truth, final, geometric = (np.asarray(v) * 1000 for v in (truth, final, geometric))
     error, geometric_error = final - truth, geometric - truth
     mae = float(np.mean(np.abs(error)))
     r = float(np.corrcoef(truth, final)[0, 1]) if len(truth) > 2 else float("nan")
     per_stem = float(np.mean(seconds))
-    print(f"{name:10s} n={len(truth):3d}  MAE {mae:.3f} mm  RMSE {np.sqrt(np.mean(error**2)):.3f} mm"
-          f"  bias {error.mean():+.3f} mm  max {np.abs(error).max():.3f} mm  r {r:.4f}"
-          f"  | geometric only: MAE {np.mean(np.abs(geometric_error)):.3f} bias {geometric_error.mean():+.3f}"
-          f"  | time/stem {per_stem:.3f} s (max {max(seconds):.3f})")
+    print(
+        f"{name:10s} n={len(truth):3d}  MAE {mae:.3f} mm  RMSE {np.sqrt(np.mean(error**2)):.3f} mm"
+        f"  bias {error.mean():+.3f} mm  max {np.abs(error).max():.3f} mm  r {r:.4f}"
+        f"  | geometric only: MAE {np.mean(np.abs(geometric_error)):.3f} bias {geometric_error.mean():+.3f}"
+        f"  | time/stem {per_stem:.3f} s (max {max(seconds):.3f})"
+    )
     return mae <= 1.0 and per_stem <= 0.5
 
 
@@ -62,7 +66,9 @@ def synthetic(count: int, seed: int) -> bool:
         chosen = [i for i, k in enumerate(kinds) if k == kind]
         if chosen:
             errors = np.abs(np.array(final)[chosen] - np.array(truth)[chosen]) * 1000
-            print(f"  with {kind:6s}: n={len(chosen):2d} MAE {errors.mean():.3f} mm max {errors.max():.3f} mm")
+            print(
+                f"  with {kind:6s}: n={len(chosen):2d} MAE {errors.mean():.3f} mm max {errors.max():.3f} mm"
+            )
     return ok
 
 
@@ -73,9 +79,16 @@ def simulated(scenes: int, name: str = "simulated", size=None, focal_px=None) ->
         pair = render_stems_pair(seed, size=size, focal_px=focal_px)
         intrinsics = pair["intrinsics"]
         start = time.perf_counter()
-        stereo = reconstruct_pair(pair["left"], pair["right"], focal_px=intrinsics["fx"],
-                                  baseline_m=pair["baseline_m"], cx=intrinsics["cx"], cy=intrinsics["cy"],
-                                  match_depth_range_m=(0.25, 0.8), use_filled=False)
+        stereo = reconstruct_pair(
+            pair["left"],
+            pair["right"],
+            focal_px=intrinsics["fx"],
+            baseline_m=pair["baseline_m"],
+            cx=intrinsics["cx"],
+            cy=intrinsics["cy"],
+            match_depth_range_m=(0.25, 0.8),
+            use_filled=False,
+        )
         stereo_time.append(time.perf_counter() - start)
         scan = measure_stems_in_cloud(stereo.points, stereo.colors)
         stems = pair["truth"]["stems"]
@@ -90,8 +103,10 @@ def simulated(scenes: int, name: str = "simulated", size=None, focal_px=None) ->
             seconds.append(fit.seconds)
     ok = _summary(name, truth, final, geometric, seconds)
     width, height = pair["intrinsics"]["width"], pair["intrinsics"]["height"]
-    print(f"  {scenes} scenes, {len(truth)} stems measured, {missing} truth stems not found;"
-          f" f = {pair['intrinsics']['fx']:.0f} px, stereo {np.mean(stereo_time):.2f} s per {width}x{height} pair")
+    print(
+        f"  {scenes} scenes, {len(truth)} stems measured, {missing} truth stems not found;"
+        f" f = {pair['intrinsics']['fx']:.0f} px, stereo {np.mean(stereo_time):.2f} s per {width}x{height} pair"
+    )
     return ok and missing == 0
 
 
@@ -99,8 +114,12 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--synthetic", type=int, default=40, help="synthetic stems")
     parser.add_argument("--scenes", type=int, default=6, help="simulated scenes (5 stems each)")
-    parser.add_argument("--field-scenes", type=int, default=2,
-                        help="simulated scenes at the field rig's 2048x1536 (f = 1600 px)")
+    parser.add_argument(
+        "--field-scenes",
+        type=int,
+        default=2,
+        help="simulated scenes at the field rig's 2048x1536 (f = 1600 px)",
+    )
     parser.add_argument("--seed", type=int, default=1)
     args = parser.parse_args()
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))

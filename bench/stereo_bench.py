@@ -38,8 +38,10 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 def accuracy_table(data: Path) -> bool:
     print("Middlebury v2, nonocc mask (bad = |err| > 1 px)")
-    header = (f"{'scene':8s} | {'baseline bad':>12s} {'MAE':>6s} {'dens':>6s} | {'raw bad':>8s} {'MAE':>6s}"
-              f" {'dens':>6s} | {'filled bad':>10s} {'MAE':>6s} {'dens':>6s} | raw<=base")
+    header = (
+        f"{'scene':8s} | {'baseline bad':>12s} {'MAE':>6s} {'dens':>6s} | {'raw bad':>8s} {'MAE':>6s}"
+        f" {'dens':>6s} | {'filled bad':>10s} {'MAE':>6s} {'dens':>6s} | raw<=base"
+    )
     print(header)
     print("-" * len(header))
     all_ok = True
@@ -47,16 +49,21 @@ def accuracy_table(data: Path) -> bool:
         scene = load_middlebury_scene(data / "middlebury_stereo" / name)
         baseline = textbook_sgbm(scene.left, scene.right, scene.num_disparities)
         base = evaluate_disparity(baseline, np.isfinite(baseline), scene.truth, scene.nonocc)
-        result = compute_disparity(scene.left, scene.right,
-                                   params_for_range(scene.left, 0, scene.num_disparities))
+        result = compute_disparity(
+            scene.left, scene.right, params_for_range(scene.left, 0, scene.num_disparities)
+        )
         raw = evaluate_disparity(result.disparity, result.valid, scene.truth, scene.nonocc)
         filled = evaluate_disparity(result.filled, np.ones_like(result.valid), scene.truth, scene.nonocc)
         ok = raw["bad_rate"] <= base["bad_rate"] and raw["mae"] <= base["mae"]
         all_ok &= ok
-        print(f"{name:8s} | {base['bad_rate'] * 100:11.2f}% {base['mae']:6.3f} {base['density']:6.3f} |"
-              f" {raw['bad_rate'] * 100:7.2f}% {raw['mae']:6.3f} {raw['density']:6.3f} |"
-              f" {filled['bad_rate'] * 100:9.2f}% {filled['mae']:6.3f} {filled['density']:6.3f} | {ok}")
-    print(f"goal (raw no worse than baseline on every scene, filled 100 % dense): {'met' if all_ok else 'MISSED'}")
+        print(
+            f"{name:8s} | {base['bad_rate'] * 100:11.2f}% {base['mae']:6.3f} {base['density']:6.3f} |"
+            f" {raw['bad_rate'] * 100:7.2f}% {raw['mae']:6.3f} {raw['density']:6.3f} |"
+            f" {filled['bad_rate'] * 100:9.2f}% {filled['mae']:6.3f} {filled['density']:6.3f} | {ok}"
+        )
+    print(
+        f"goal (raw no worse than baseline on every scene, filled 100 % dense): {'met' if all_ok else 'MISSED'}"
+    )
     return all_ok
 
 
@@ -64,18 +71,38 @@ def _identity_rig(width: int, height: int, focal: float, baseline: float) -> dic
     camera = np.array([[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1]])
     dist = np.zeros(5)
     rotation, translation = np.eye(3), np.array([[-baseline], [0.0], [0.0]])
-    r1, r2, p1, p2, q, _, _ = cv2.stereoRectify(camera, dist, camera, dist, (width, height), rotation, translation,
-                                                flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
+    r1, r2, p1, p2, q, _, _ = cv2.stereoRectify(
+        camera,
+        dist,
+        camera,
+        dist,
+        (width, height),
+        rotation,
+        translation,
+        flags=cv2.CALIB_ZERO_DISPARITY,
+        alpha=0,
+    )
     side = {"K": camera.tolist(), "dist": dist.tolist()}
-    return {"image_size": [width, height], "left": side, "right": side, "R1": r1.tolist(), "R2": r2.tolist(),
-            "P1": p1.tolist(), "P2": p2.tolist(), "Q": q.tolist(), "baseline_m": baseline}
+    return {
+        "image_size": [width, height],
+        "left": side,
+        "right": side,
+        "R1": r1.tolist(),
+        "R2": r2.tolist(),
+        "P1": p1.tolist(),
+        "P2": p2.tolist(),
+        "Q": q.tolist(),
+        "baseline_m": baseline,
+    }
 
 
 def timing_table(data: Path, repeat: int) -> bool:
     scene = load_middlebury_scene(data / "middlebury_stereo" / "cones")
     print("\nEnd-to-end time (rectify + SGBM + right-view check + speckle + median + fill + reproject)")
-    print(f"{'size':>10s} {'disp':>5s} {'block':>5s} {'check':>5s} | {'bare SGBM':>9s} {'end-to-end':>10s}"
-          f" {'ratio':>6s} | stages")
+    print(
+        f"{'size':>10s} {'disp':>5s} {'block':>5s} {'check':>5s} | {'bare SGBM':>9s} {'end-to-end':>10s}"
+        f" {'ratio':>6s} | stages"
+    )
     all_ok = True
     for width, height in ((1280, 720), (2048, 1536)):
         left = cv2.resize(scene.left, (width, height), interpolation=cv2.INTER_CUBIC)
@@ -84,24 +111,32 @@ def timing_table(data: Path, repeat: int) -> bool:
         params = params_for_range(left, 0, count)
         calibration = _identity_rig(width, height, focal=1.4 * width, baseline=0.038)
         maps = rectification_maps(calibration)
-        grey_left, grey_right = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY), cv2.cvtColor(right, cv2.COLOR_BGR2GRAY)
+        grey_left, grey_right = (
+            cv2.cvtColor(left, cv2.COLOR_BGR2GRAY),
+            cv2.cvtColor(right, cv2.COLOR_BGR2GRAY),
+        )
         bare, full = [], []
         for _ in range(repeat):
             start = time.perf_counter()
             params.matcher().compute(grey_left, grey_right)
             bare.append(time.perf_counter() - start)
             start = time.perf_counter()
-            products = reconstruct_pair(left, right, calibration=calibration, params=params, maps=maps,
-                                        depth_range_m=(0.002, 100.0))
+            products = reconstruct_pair(
+                left, right, calibration=calibration, params=params, maps=maps, depth_range_m=(0.002, 100.0)
+            )
             full.append(time.perf_counter() - start)
         ratio = min(full) / min(bare)
         all_ok &= ratio <= 3.0
         stages = " ".join(f"{k[:-2]}={v:.3f}" for k, v in products.timings_s.items())
         check = "half" if params.half_right_check(width * height) else "full"
-        print(f"{width:>5d}x{height:<4d} {count:5d} {params.block_size:5d} {check:>5s} | {min(bare):8.3f}s"
-              f" {min(full):9.3f}s {ratio:6.2f} | {stages}")
-    print(f"goal (end-to-end <= 3x the bare SGBM call): {'met' if all_ok else 'MISSED'}"
-          f" (best of {repeat}; the machine is shared, so ratios move by ~0.3)")
+        print(
+            f"{width:>5d}x{height:<4d} {count:5d} {params.block_size:5d} {check:>5s} | {min(bare):8.3f}s"
+            f" {min(full):9.3f}s {ratio:6.2f} | {stages}"
+        )
+    print(
+        f"goal (end-to-end <= 3x the bare SGBM call): {'met' if all_ok else 'MISSED'}"
+        f" (best of {repeat}; the machine is shared, so ratios move by ~0.3)"
+    )
     return all_ok
 
 

@@ -65,8 +65,9 @@ def consume(sub, n: int, decode: bool, done: threading.Event, result: dict, veri
     done.set()
 
 
-def measure(pub_session, sub_session, key: str, n: int, send, decode: bool,
-            verify: bool = True) -> tuple[float, int]:
+def measure(
+    pub_session, sub_session, key: str, n: int, send, decode: bool, verify: bool = True
+) -> tuple[float, int]:
     sub = sub_session.declare_subscriber(key, zenoh.handlers.FifoChannel(16))
     time.sleep(0.5)  # let the subscription propagate
     done, result = threading.Event(), {}
@@ -108,23 +109,35 @@ def main() -> int:
     fps, got = measure(agent, host, "bench/raw", args.frames, lambda i: baseline_pub.put(raw_bytes), False)
     rows.append(("raw zenoh, one bytes object re-put", fps, got))
     # the fair baseline: a raw zenoh program must turn each new frame into bytes before put
-    fps, got = measure(agent, host, "bench/raw", args.frames, lambda i: baseline_pub.put(image.tobytes()), False)
+    fps, got = measure(
+        agent, host, "bench/raw", args.frames, lambda i: baseline_pub.put(image.tobytes()), False
+    )
     rows.append(("raw zenoh, fresh bytes per frame (baseline)", fps, got))
     baseline = fps
 
     with tempfile.TemporaryDirectory() as tmp:
         spool = Spool(Path(tmp) / "spool", int(50e9))
         for enc in ("raw", "png"):
-            cfg = SimpleNamespace(frame_encoding=enc, png_compression=1, preview_width=320,
-                                  preview_quality=70, preview_max_fps=0.001)
+            cfg = SimpleNamespace(
+                frame_encoding=enc,
+                png_compression=1,
+                preview_width=320,
+                preview_quality=70,
+                preview_max_fps=0.001,
+            )
             publisher = FramePublisher(agent, keys, spool, cfg)
-            run = SimpleNamespace(run_id=f"bench-{enc}", plan_name="bench", steps=[0] * args.frames,
-                                  expected_frames=args.frames)
+            run = SimpleNamespace(
+                run_id=f"bench-{enc}", plan_name="bench", steps=[0] * args.frames, expected_frames=args.frames
+            )
             encoding = codec.choose_encoding(image, enc)
 
             def send(i, publisher=publisher, run=run, encoding=encoding):
-                fs = FrameSet(camera="cam0", trigger_id=f"t{i}",
-                              frames={"color": Frame("color", image, time.time_ns(), i)}, settings={})
+                fs = FrameSet(
+                    camera="cam0",
+                    trigger_id=f"t{i}",
+                    frames={"color": Frame("color", image, time.time_ns(), i)},
+                    settings={},
+                )
                 step = SimpleNamespace(index=i)
                 payload = codec.encode(image, encoding, 1)
                 meta = publisher.build_meta(run, step, fs, "color", image, encoding, {})
@@ -138,9 +151,14 @@ def main() -> int:
                 rows.append(("phenorig frame path, raw, no host CRC", fps, got))
 
             if enc == "raw":
+
                 def full(i, publisher=publisher, run=run):
-                    fs = FrameSet(camera="cam0", trigger_id=f"f{i}",
-                                  frames={"color": Frame("color", image, time.time_ns(), i)}, settings={})
+                    fs = FrameSet(
+                        camera="cam0",
+                        trigger_id=f"f{i}",
+                        frames={"color": Frame("color", image, time.time_ns(), i)},
+                        settings={},
+                    )
                     publisher.publish_frameset(run, SimpleNamespace(index=10_000 + i), fs, {})
 
                 n_full = min(args.frames, 60)

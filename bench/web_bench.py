@@ -83,8 +83,10 @@ class PhoneClient:
         self.stop = threading.Event()
         self.pictures: list[tuple[int, float]] = []  # (received ns, capture -> received ms)
         self.messages = 0
-        self.threads = [threading.Thread(target=self._mjpeg, daemon=True),
-                        threading.Thread(target=self._sse, daemon=True)]
+        self.threads = [
+            threading.Thread(target=self._mjpeg, daemon=True),
+            threading.Thread(target=self._sse, daemon=True),
+        ]
 
     def __enter__(self) -> PhoneClient:
         for t in self.threads:
@@ -97,8 +99,10 @@ class PhoneClient:
             t.join(5)
 
     def _mjpeg(self) -> None:
-        with httpx.Client(base_url=self.url, headers=self.headers, timeout=30) as c, \
-                c.stream("GET", "/api/cameras/cam0/preview.mjpg") as s:
+        with (
+            httpx.Client(base_url=self.url, headers=self.headers, timeout=30) as c,
+            c.stream("GET", "/api/cameras/cam0/preview.mjpg") as s,
+        ):
             buf = b""
             for chunk in s.iter_bytes():
                 now = time.time_ns()
@@ -109,7 +113,7 @@ class PhoneClient:
                     n = int(fields["Content-Length"])
                     if len(rest) < n + 2:
                         break
-                    buf = rest[n + 2:]
+                    buf = rest[n + 2 :]
                     if "X-Capture-Ns" in fields:
                         self.pictures.append((now, (now - int(fields["X-Capture-Ns"])) / 1e6))
                     if self.ready is not None:
@@ -118,8 +122,10 @@ class PhoneClient:
                     return
 
     def _sse(self) -> None:
-        with httpx.Client(base_url=self.url, headers=self.headers, timeout=30) as c, \
-                c.stream("GET", "/api/events") as s:
+        with (
+            httpx.Client(base_url=self.url, headers=self.headers, timeout=30) as c,
+            c.stream("GET", "/api/events") as s,
+        ):
             for line in s.iter_lines():
                 if line.startswith("data: "):
                     self.messages += 1
@@ -138,8 +144,9 @@ class Phone:
     def __init__(self, url: str, token: str):
         ctx = multiprocessing.get_context("spawn")
         self.ready, self.stop, self.results = ctx.Event(), ctx.Event(), ctx.Queue()
-        self.proc = ctx.Process(target=phone_process, args=(url, token, self.ready, self.stop, self.results),
-                                daemon=True)
+        self.proc = ctx.Process(
+            target=phone_process, args=(url, token, self.ready, self.stop, self.results), daemon=True
+        )
 
     def __enter__(self) -> Phone:
         self.proc.start()
@@ -182,8 +189,9 @@ def main() -> None:
     shm = "/dev/shm" if Path("/dev/shm").is_dir() else None
     with tempfile.TemporaryDirectory(dir=shm) as tmp:
         rig = Path(tmp) / "rig.toml"
-        rig.write_text(RIG.format(port=free_port(), tmp=tmp, width=args.width, height=args.height,
-                                  frames=args.frames))
+        rig.write_text(
+            RIG.format(port=free_port(), tmp=tmp, width=args.width, height=args.height, frames=args.frames)
+        )
         agent = Agent(load_config(rig))
         agent.start()
         try:
@@ -192,7 +200,7 @@ def main() -> None:
             cpu: dict[str, list[float]] = {"closed": [], "open": []}
             run_lat: list[float] = []
             for r in range(args.rounds):
-                for mode in (("closed", "open") if r % 2 == 0 else ("open", "closed")):
+                for mode in ("closed", "open") if r % 2 == 0 else ("open", "closed"):
                     if mode == "closed":
                         f, c, _, _ = run_once(agent)
                     else:
@@ -202,8 +210,14 @@ def main() -> None:
                         run_lat += during
                     fps[mode].append(f)
                     cpu[mode].append(c)
-                    extra = (f"  (preview pictures during the run: {len(during)}, "
-                             f"SSE messages: {phone.data['messages']})") if mode == "open" else ""
+                    extra = (
+                        (
+                            f"  (preview pictures during the run: {len(during)}, "
+                            f"SSE messages: {phone.data['messages']})"
+                        )
+                        if mode == "open"
+                        else ""
+                    )
                     print(f"round {r + 1}: {mode:<6} {f:6.1f} frames/s, agent CPU {c:5.1f} ms/frame{extra}")
             with Phone(agent.web.url, agent.web.token) as phone:
                 time.sleep(3.0)
@@ -220,13 +234,19 @@ def main() -> None:
     print(f"  ratio open/closed:         {opened / closed:7.3f}   (of the medians)")
     print(f"  paired ratio open/closed:  {paired:7.3f}   ({(1 - paired) * 100:+.1f} % lower; goal < 5 %)")
     cpu_closed, cpu_open = statistics.median(cpu["closed"]), statistics.median(cpu["open"])
-    print(f"  agent CPU per frame:       closed {cpu_closed:.1f} ms, open {cpu_open:.1f} ms "
-          f"({(cpu_open / cpu_closed - 1) * 100:+.1f} %; the load-independent view of the same cost)")
+    print(
+        f"  agent CPU per frame:       closed {cpu_closed:.1f} ms, open {cpu_open:.1f} ms "
+        f"({(cpu_open / cpu_closed - 1) * 100:+.1f} %; the load-independent view of the same cost)"
+    )
     print("preview latency, capture -> JPEG received by the client:")
-    print(f"  during runs: median {pct(run_lat, 0.5):6.1f} ms, p95 {pct(run_lat, 0.95):6.1f} ms "
-          f"({len(run_lat)} pictures)")
-    print(f"  idle:        median {pct(idle_lat, 0.5):6.1f} ms, p95 {pct(idle_lat, 0.95):6.1f} ms "
-          f"({len(idle_lat)} pictures)")
+    print(
+        f"  during runs: median {pct(run_lat, 0.5):6.1f} ms, p95 {pct(run_lat, 0.95):6.1f} ms "
+        f"({len(run_lat)} pictures)"
+    )
+    print(
+        f"  idle:        median {pct(idle_lat, 0.5):6.1f} ms, p95 {pct(idle_lat, 0.95):6.1f} ms "
+        f"({len(idle_lat)} pictures)"
+    )
 
 
 if __name__ == "__main__":

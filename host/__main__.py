@@ -98,7 +98,11 @@ def _delegate(module: str, func: str) -> Any:
 
 DELEGATED = {
     "demo": ("host.demo", "main", "the main job: a sweep of the simulated rig, recorded and processed"),
-    "calibrate": ("host.calibration", "main_calibrate", "calibrate a camera or stereo pair from board images"),
+    "calibrate": (
+        "host.calibration",
+        "main_calibrate",
+        "calibrate a camera or stereo pair from board images",
+    ),
     "stereo": ("host.stereo", "main_stereo", "stereo disparity, cloud and pictures from an image pair"),
     "sfm": ("host.sfm", "main_sfm", "structure from motion on a folder of turntable images"),
     "thermal": ("host.thermal", "main_thermal", "thermal decoding, thermal-colour fusion and CWSI"),
@@ -123,11 +127,18 @@ def main(argv: list[str] | None = None) -> int:
     _record_parser(sub)
     p = sub.add_parser("process", help="produce the products of a recorded run")
     p.add_argument("run_dir")
-    p.add_argument("--pipelines", default=None,
-                   help="comma-separated subset of stereo,stems,thermal,turntable (default: detected)")
-    p.add_argument("--scale-prior", default=None, metavar="SPEC",
-                   help="turntable runs without a camera pose: metric scale from the pot and/or printed "
-                        "markers, e.g. pot=0.12x0.10 (diameter x height, m) or marker=0.03:DICT_4X4_50")
+    p.add_argument(
+        "--pipelines",
+        default=None,
+        help="comma-separated subset of stereo,stems,thermal,turntable (default: detected)",
+    )
+    p.add_argument(
+        "--scale-prior",
+        default=None,
+        metavar="SPEC",
+        help="turntable runs without a camera pose: metric scale from the pot and/or printed "
+        "markers, e.g. pot=0.12x0.10 (diameter x height, m) or marker=0.03:DICT_4X4_50",
+    )
     for name, (_module, _func, help_text) in DELEGATED.items():
         d = sub.add_parser(name, help=help_text, add_help=False)
         d.add_argument("rest", nargs=argparse.REMAINDER)

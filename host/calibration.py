@@ -101,8 +101,13 @@ class BoardSpec:
 
     @classmethod
     def from_dict(cls, data: dict) -> BoardSpec:
-        return cls(**{k: data[k] for k in ("kind", "columns", "rows", "square_m", "marker_m", "dictionary")
-                      if k in data})
+        return cls(
+            **{
+                k: data[k]
+                for k in ("kind", "columns", "rows", "square_m", "marker_m", "dictionary")
+                if k in data
+            }
+        )
 
 
 @dataclass
@@ -133,11 +138,14 @@ def find_chessboard_corners(image: np.ndarray, pattern: tuple[int, int]) -> np.n
     # the refinement window must not reach the neighbouring corners: a window as large as OpenCV's
     # usual 11 px half-size on small boards pulls corners and doubles the RMS (0.41 -> 0.18 px here)
     grid = corners.reshape(pattern[1], pattern[0], 2)
-    spacing = min(np.linalg.norm(np.diff(grid, axis=0), axis=2).min(),
-                  np.linalg.norm(np.diff(grid, axis=1), axis=2).min())
+    spacing = min(
+        np.linalg.norm(np.diff(grid, axis=0), axis=2).min(),
+        np.linalg.norm(np.diff(grid, axis=1), axis=2).min(),
+    )
     half = int(np.clip(spacing * 0.3, 2, 11))
-    refined = cv2.cornerSubPix(gray, corners.reshape(-1, 1, 2).astype(np.float32), (half, half), (-1, -1),
-                               _SUBPIX_CRITERIA)
+    refined = cv2.cornerSubPix(
+        gray, corners.reshape(-1, 1, 2).astype(np.float32), (half, half), (-1, -1), _SUBPIX_CRITERIA
+    )
     return refined.reshape(-1, 2)
 
 
@@ -151,8 +159,11 @@ def find_charuco_corners(image: np.ndarray, spec: BoardSpec, min_corners: int = 
     object_points, image_points = board.matchImagePoints(corners, ids)
     if object_points is None or len(object_points) < min_corners:
         return None
-    return BoardView(object_points.reshape(-1, 3).astype(np.float32),
-                     image_points.reshape(-1, 2).astype(np.float32), ids.reshape(-1).astype(int))
+    return BoardView(
+        object_points.reshape(-1, 3).astype(np.float32),
+        image_points.reshape(-1, 2).astype(np.float32),
+        ids.reshape(-1).astype(int),
+    )
 
 
 def detect_board(image: np.ndarray, spec: BoardSpec) -> BoardView | None:
@@ -178,8 +189,13 @@ def _outlier_views(errors: dict[str, float]) -> list[str]:
 def _calibrate_views(views: dict[str, BoardView], image_size: tuple[int, int], flags: int):
     names = list(views)
     result = cv2.calibrateCameraExtended(
-        [views[n].object_points for n in names], [views[n].image_points for n in names], image_size,
-        None, None, flags=flags)
+        [views[n].object_points for n in names],
+        [views[n].image_points for n in names],
+        image_size,
+        None,
+        None,
+        flags=flags,
+    )
     rms, camera_matrix, dist = result[0], result[1], result[2]
     per_view = {n: float(e) for n, e in zip(names, np.asarray(result[7]).reshape(-1), strict=True)}
     return float(rms), camera_matrix, dist.reshape(-1), per_view
@@ -196,8 +212,11 @@ def _load_images(images: Iterable[tuple[str, np.ndarray | str | Path]]):
 
 
 def calibrate_camera(
-    images: Iterable[tuple[str, np.ndarray | str | Path]], spec: BoardSpec, flags: int = 0,
-    *, progress: bool = True,
+    images: Iterable[tuple[str, np.ndarray | str | Path]],
+    spec: BoardSpec,
+    flags: int = 0,
+    *,
+    progress: bool = True,
 ) -> dict:
     """Calibrate one camera from (name, image or path) views; returns the camera-calibration record."""
     views: dict[str, BoardView] = {}
@@ -220,7 +239,8 @@ def calibrate_camera(
 def _calibrate_detected(views, rejected, image_size, spec: BoardSpec, flags: int) -> dict:
     if len(views) < _MIN_VIEWS:
         raise ReconstructionError(
-            f"calibration: board found in {len(views)} views, need at least {_MIN_VIEWS} ({rejected})")
+            f"calibration: board found in {len(views)} views, need at least {_MIN_VIEWS} ({rejected})"
+        )
     rms, camera_matrix, dist, per_view = _calibrate_views(views, image_size, flags)
     outliers = _outlier_views(per_view)
     if outliers and len(views) - len(outliers) >= _MIN_VIEWS:
@@ -228,8 +248,14 @@ def _calibrate_detected(views, rejected, image_size, spec: BoardSpec, flags: int
             rejected[name] = f"outlier reprojection error {per_view[name]:.3f} px"
             del views[name]
         rms, camera_matrix, dist, per_view = _calibrate_views(views, image_size, flags)
-    log.info("camera calibrated", views=len(views), rejected=len(rejected), rms_px=round(rms, 4),
-             fx=round(float(camera_matrix[0, 0]), 2), fy=round(float(camera_matrix[1, 1]), 2))
+    log.info(
+        "camera calibrated",
+        views=len(views),
+        rejected=len(rejected),
+        rms_px=round(rms, 4),
+        fx=round(float(camera_matrix[0, 0]), 2),
+        fy=round(float(camera_matrix[1, 1]), 2),
+    )
     return {
         "schema": CAMERA_SCHEMA,
         "board": asdict(spec),
@@ -252,21 +278,29 @@ def _common_corners(left: BoardView, right: BoardView) -> tuple[np.ndarray, np.n
 
 
 def calibrate_stereo(
-    pairs: Sequence[tuple[str, np.ndarray | str | Path, np.ndarray | str | Path]], spec: BoardSpec,
-    flags: int = 0, rectify_alpha: float = 0.0, *, progress: bool = True,
+    pairs: Sequence[tuple[str, np.ndarray | str | Path, np.ndarray | str | Path]],
+    spec: BoardSpec,
+    flags: int = 0,
+    rectify_alpha: float = 0.0,
+    *,
+    progress: bool = True,
 ) -> dict:
     """Calibrate a stereo pair from (name, left, right) views; returns the stereo-calibration record."""
     left = calibrate_camera([(n, a) for n, a, _ in pairs], spec, flags, progress=progress)
     right = calibrate_camera([(n, b) for n, _, b in pairs], spec, flags, progress=progress)
     if left["image_size"] != right["image_size"]:
         raise ReconstructionError(
-            f"stereo calibration: left images are {left['image_size']}, right {right['image_size']}")
+            f"stereo calibration: left images are {left['image_size']}, right {right['image_size']}"
+        )
     image_size = tuple(left["image_size"])
     rejected: dict[str, str] = {}
     matched: dict[str, tuple] = {}
     for name, _, _ in pairs:
-        reasons = [f"{side}: {cal['rejected_views'][name]}" for side, cal in (("left", left), ("right", right))
-                   if name in cal["rejected_views"]]
+        reasons = [
+            f"{side}: {cal['rejected_views'][name]}"
+            for side, cal in (("left", left), ("right", right))
+            if name in cal["rejected_views"]
+        ]
         if reasons:
             rejected[name] = "; ".join(reasons)
             continue
@@ -283,9 +317,19 @@ def calibrate_stereo(
 
     def solve(names):
         result = cv2.stereoCalibrateExtended(
-            [matched[n][0] for n in names], [matched[n][1] for n in names], [matched[n][2] for n in names],
-            k1, d1, k2, d2, image_size, None, None, flags=cv2.CALIB_FIX_INTRINSIC,
-            criteria=(cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-6))
+            [matched[n][0] for n in names],
+            [matched[n][1] for n in names],
+            [matched[n][2] for n in names],
+            k1,
+            d1,
+            k2,
+            d2,
+            image_size,
+            None,
+            None,
+            flags=cv2.CALIB_FIX_INTRINSIC,
+            criteria=(cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-6),
+        )
         errors = np.asarray(result[11]).reshape(len(names), 2)
         return result, {n: [float(e[0]), float(e[1])] for n, e in zip(names, errors, strict=True)}
 
@@ -298,12 +342,31 @@ def calibrate_stereo(
         names = [n for n in names if n not in outliers]
         result, per_view = solve(names)
     rms, rotation, translation, essential, fundamental = (
-        float(result[0]), result[5], result[6].reshape(3), result[7], result[8])
+        float(result[0]),
+        result[5],
+        result[6].reshape(3),
+        result[7],
+        result[8],
+    )
     r1, r2, p1, p2, q, roi1, roi2 = cv2.stereoRectify(
-        k1, d1, k2, d2, image_size, rotation, translation.reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=rectify_alpha)
+        k1,
+        d1,
+        k2,
+        d2,
+        image_size,
+        rotation,
+        translation.reshape(3, 1),
+        flags=cv2.CALIB_ZERO_DISPARITY,
+        alpha=rectify_alpha,
+    )
     baseline = float(np.linalg.norm(translation))
-    log.info("stereo calibrated", pairs=len(names), rejected=len(rejected), rms_px=round(rms, 4),
-             baseline_mm=round(baseline * 1000, 2))
+    log.info(
+        "stereo calibrated",
+        pairs=len(names),
+        rejected=len(rejected),
+        rms_px=round(rms, 4),
+        baseline_mm=round(baseline * 1000, 2),
+    )
     for camera in (left, right):
         camera.pop("_views", None)
     return {
@@ -312,9 +375,17 @@ def calibrate_stereo(
         "image_size": list(image_size),
         "left": left,
         "right": right,
-        "R": rotation.tolist(), "T": translation.tolist(), "E": essential.tolist(), "F": fundamental.tolist(),
-        "R1": r1.tolist(), "R2": r2.tolist(), "P1": p1.tolist(), "P2": p2.tolist(), "Q": q.tolist(),
-        "roi_left": [int(v) for v in roi1], "roi_right": [int(v) for v in roi2],
+        "R": rotation.tolist(),
+        "T": translation.tolist(),
+        "E": essential.tolist(),
+        "F": fundamental.tolist(),
+        "R1": r1.tolist(),
+        "R2": r2.tolist(),
+        "P1": p1.tolist(),
+        "P2": p2.tolist(),
+        "Q": q.tolist(),
+        "roi_left": [int(v) for v in roi1],
+        "roi_right": [int(v) for v in roi2],
         "rectify_alpha": rectify_alpha,
         "baseline_m": baseline,
         "rms_px": rms,
@@ -332,8 +403,13 @@ def rectification_maps(calibration: dict) -> tuple[np.ndarray, np.ndarray, np.nd
     for side, rect, proj in (("left", "R1", "P1"), ("right", "R2", "P2")):
         camera = calibration[side]
         map_x, map_y = cv2.initUndistortRectifyMap(
-            np.array(camera["K"]), np.array(camera["dist"]), np.array(calibration[rect]),
-            np.array(calibration[proj]), size, cv2.CV_32FC1)
+            np.array(camera["K"]),
+            np.array(camera["dist"]),
+            np.array(calibration[rect]),
+            np.array(calibration[proj]),
+            size,
+            cv2.CV_32FC1,
+        )
         maps += [map_x, map_y]
     return tuple(maps)
 
@@ -372,8 +448,12 @@ def load_calibration(path: str | Path) -> dict:
         raise StorageError(f"{path}: 'schema' must be one of {sorted(_REQUIRED)}, got {schema!r}")
     missing = [key for key in _REQUIRED[schema] if key not in data]
     if schema == STEREO_SCHEMA:
-        missing += [f"{side}.{key}" for side in ("left", "right") for key in ("K", "dist")
-                    if key not in data.get(side, {})]
+        missing += [
+            f"{side}.{key}"
+            for side in ("left", "right")
+            for key in ("K", "dist")
+            if key not in data.get(side, {})
+        ]
     if missing:
         raise StorageError(f"{path}: calibration lacks {', '.join(missing)}")
     return data
@@ -403,8 +483,14 @@ def main_calibrate(argv: list[str]) -> int:
     parser.add_argument("--alpha", type=float, default=0.0, help="stereoRectify free scaling (0..1)")
     parser.add_argument("--out", required=True, help="calibration JSON to write (a PNG is written beside it)")
     args = parser.parse_args(argv)
-    spec = BoardSpec(args.board, args.columns, args.rows, args.square_mm / 1000.0,
-                     None if args.marker_mm is None else args.marker_mm / 1000.0, args.dictionary)
+    spec = BoardSpec(
+        args.board,
+        args.columns,
+        args.rows,
+        args.square_mm / 1000.0,
+        None if args.marker_mm is None else args.marker_mm / 1000.0,
+        args.dictionary,
+    )
     flags = cv2.CALIB_RATIONAL_MODEL if args.rational else 0
     from host.pictures import save_calibration_picture
 
@@ -422,8 +508,10 @@ def main_calibrate(argv: list[str]) -> int:
         parser.error("give --images, or --left and --right")
     out = save_calibration(calibration, args.out)
     save_calibration_picture(calibration, out.with_suffix(".png"), sample)
-    print(f"rms {calibration['rms_px']:.4f} px over {calibration['views_used']} views"
-          + (f", baseline {calibration['baseline_m'] * 1000:.2f} mm" if "baseline_m" in calibration else ""))
+    print(
+        f"rms {calibration['rms_px']:.4f} px over {calibration['views_used']} views"
+        + (f", baseline {calibration['baseline_m'] * 1000:.2f} mm" if "baseline_m" in calibration else "")
+    )
     for name, error in calibration["per_view_rms_px"].items():
         print(f"  {name}: {error}")
     for name, reason in calibration["rejected_views"].items():

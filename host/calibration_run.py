@@ -32,10 +32,14 @@ def board_from_plan(plan: dict[str, Any]) -> BoardSpec:
     """The host's board spec from the plan's ``board`` (millimetres there, metres here)."""
     board = plan.get("board") or {}
     marker = board.get("marker_mm")
-    return BoardSpec(kind=board.get("kind", "chessboard"), columns=int(board.get("columns", 9)),
-                     rows=int(board.get("rows", 6)), square_m=float(board.get("square_mm", 25.0)) / 1000.0,
-                     marker_m=None if marker is None else float(marker) / 1000.0,
-                     dictionary=board.get("dictionary", "DICT_5X5_100"))
+    return BoardSpec(
+        kind=board.get("kind", "chessboard"),
+        columns=int(board.get("columns", 9)),
+        rows=int(board.get("rows", 6)),
+        square_m=float(board.get("square_mm", 25.0)) / 1000.0,
+        marker_m=None if marker is None else float(marker) / 1000.0,
+        dictionary=board.get("dictionary", "DICT_5X5_100"),
+    )
 
 
 def _image_frames(frames: list[dict[str, Any]]) -> dict[tuple[str, str], dict[int, dict[str, Any]]]:
@@ -50,8 +54,9 @@ def _image_frames(frames: list[dict[str, Any]]) -> dict[tuple[str, str], dict[in
     return out
 
 
-def calibration_targets(frames: list[dict[str, Any]], stereo_pair: list[str] | None = None
-                        ) -> list[tuple[str, Any, Any]]:
+def calibration_targets(
+    frames: list[dict[str, Any]], stereo_pair: list[str] | None = None
+) -> list[tuple[str, Any, Any]]:
     """What to calibrate: ("stereo", (camera, stream) left, right) and ("mono", (camera, stream), None)."""
     sources = _image_frames(frames)
     targets: list[tuple[str, Any, Any]] = []
@@ -61,8 +66,9 @@ def calibration_targets(frames: list[dict[str, Any]], stereo_pair: list[str] | N
         for camera in stereo_pair:
             streams = sorted(s for c, s in sources if c == camera)
             if len(streams) != 1:
-                raise ReconstructionError(f"stereo_pair camera {camera!r} has image streams {streams}; "
-                                          f"need exactly one")
+                raise ReconstructionError(
+                    f"stereo_pair camera {camera!r} has image streams {streams}; need exactly one"
+                )
             sides.append((camera, streams[0]))
         targets.append(("stereo", sides[0], sides[1]))
         used.update(sides)
@@ -94,8 +100,10 @@ def process_calibration_run(run_dir: str | Path, *, progress: bool = True) -> di
         stem = "calibration" if len(targets) == 1 else f"calibration_{file_safe(name)}"
         if kind == "stereo":
             steps = sorted(set(sources[first]) & set(sources[second]))
-            pairs = [(f"step{s:04d}", run.path / sources[first][s]["file"], run.path / sources[second][s]["file"])
-                     for s in steps]
+            pairs = [
+                (f"step{s:04d}", run.path / sources[first][s]["file"], run.path / sources[second][s]["file"])
+                for s in steps
+            ]
             log.info("stereo calibration", left="/".join(first), right="/".join(second), pairs=len(pairs))
             calibration = calibrate_stereo(pairs, spec, progress=progress)
             sample = (cv2.imread(str(pairs[0][1])), cv2.imread(str(pairs[0][2])))
@@ -106,9 +114,15 @@ def process_calibration_run(run_dir: str | Path, *, progress: bool = True) -> di
             sample = None
         path = save_calibration(calibration, run.products / f"{stem}.json")
         picture = save_calibration_picture(calibration, path.with_suffix(".png"), sample)
-        entry = {"kind": kind, "source": ["/".join(first)] + (["/".join(second)] if second else []),
-                 "json": str(path), "png": str(picture), "rms_px": round(calibration["rms_px"], 4),
-                 "views_used": calibration["views_used"], "rejected_views": len(calibration["rejected_views"])}
+        entry = {
+            "kind": kind,
+            "source": ["/".join(first)] + (["/".join(second)] if second else []),
+            "json": str(path),
+            "png": str(picture),
+            "rms_px": round(calibration["rms_px"], 4),
+            "views_used": calibration["views_used"],
+            "rejected_views": len(calibration["rejected_views"]),
+        }
         if kind == "stereo":
             entry["baseline_mm"] = round(calibration["baseline_m"] * 1000.0, 3)
         summary["calibrations"].append(entry)

@@ -37,10 +37,22 @@ __all__ = [
 ]
 
 _PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
 }
 _PROPERTY_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
@@ -105,8 +117,12 @@ def write_ply(
     for name, values in columns.items():
         record[name] = values
     ply_type = {"<f4": "float", "u1": "uchar"}
-    header = ["ply", "format binary_little_endian 1.0", "comment written by phenorig host.cloud",
-              f"element vertex {count}"]
+    header = [
+        "ply",
+        "format binary_little_endian 1.0",
+        "comment written by phenorig host.cloud",
+        f"element vertex {count}",
+    ]
     header += [f"property {ply_type[dtype]} {name}" for name, dtype in fields]
     header.append("end_header")
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -223,8 +239,11 @@ def voxel_downsample(
     if voxel_size <= 0:
         raise ValueError("voxel_size must be positive")
     if len(points) == 0:
-        return DownsampledCloud(points.copy(), None if colors is None else np.zeros((0, 3), np.uint8),
-                                None if extra is None else {k: np.asarray(v)[:0] for k, v in extra.items()})
+        return DownsampledCloud(
+            points.copy(),
+            None if colors is None else np.zeros((0, 3), np.uint8),
+            None if extra is None else {k: np.asarray(v)[:0] for k, v in extra.items()},
+        )
     cells = np.floor((points - points.min(axis=0)) / voxel_size).astype(np.int64)
     _, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
@@ -237,14 +256,18 @@ def voxel_downsample(
         means = sums / counts[:, None]
         return means.reshape((len(counts),) + values.shape[1:])
 
-    out_points = cell_mean(points).astype(points.dtype if np.issubdtype(points.dtype, np.floating) else np.float64)
+    out_points = cell_mean(points).astype(
+        points.dtype if np.issubdtype(points.dtype, np.floating) else np.float64
+    )
     out_colors = None
     if colors is not None:
         rgb = _as_colors(colors, len(points))
         out_colors = np.clip(np.rint(cell_mean(rgb)), 0, 255).astype(np.uint8)
     out_extra = None
     if extra is not None:
-        out_extra = {name: cell_mean(np.asarray(v).reshape(-1)).astype(np.float32) for name, v in extra.items()}
+        out_extra = {
+            name: cell_mean(np.asarray(v).reshape(-1)).astype(np.float32) for name, v in extra.items()
+        }
     return DownsampledCloud(out_points, out_colors, out_extra)
 
 

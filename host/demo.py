@@ -26,32 +26,55 @@ def _python(*args: str) -> list[str]:
     return [sys.executable, *args]
 
 
-def run_demo(out: Path, config_path: Path, plans: list[str], process: bool,
-             timeout_s: float) -> list[dict[str, Any]]:
+def run_demo(
+    out: Path, config_path: Path, plans: list[str], process: bool, timeout_s: float
+) -> list[dict[str, Any]]:
     """Record one run of each plan (one recorder, one agent process per plan), then process each."""
     config = load_config(config_path)
     missing = [p for p in plans if p not in config.plans]
     if missing:
-        raise SystemExit(f"{config_path}: no plan {', '.join(map(repr, missing))}; "
-                         f"plans: {', '.join(sorted(config.plans))}")
+        raise SystemExit(
+            f"{config_path}: no plan {', '.join(map(repr, missing))}; "
+            f"plans: {', '.join(sorted(config.plans))}"
+        )
     out.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     recorder = subprocess.Popen(
-        _python("-m", "host", "record", "--config", str(config_path), "--out", str(out), "--runs",
-                str(len(plans)), "--timeout", str(timeout_s)),
-        stdout=subprocess.PIPE, stderr=open(out / "recorder.log", "w"), text=True, env=env)
+        _python(
+            "-m",
+            "host",
+            "record",
+            "--config",
+            str(config_path),
+            "--out",
+            str(out),
+            "--runs",
+            str(len(plans)),
+            "--timeout",
+            str(timeout_s),
+        ),
+        stdout=subprocess.PIPE,
+        stderr=open(out / "recorder.log", "w"),
+        text=True,
+        env=env,
+    )
     capture_s = {}
     try:
         for plan in plans:
             t0 = time.monotonic()
             agent = subprocess.run(
                 _python("-m", "agent", "run", "--config", str(config_path), plan, "--wait-for-host", "30"),
-                stdout=subprocess.PIPE, stderr=open(out / "agent.log", "a"), text=True, env=env,
-                timeout=timeout_s)
+                stdout=subprocess.PIPE,
+                stderr=open(out / "agent.log", "a"),
+                text=True,
+                env=env,
+                timeout=timeout_s,
+            )
             if agent.returncode != 0:
                 raise SystemExit(f"agent exited {agent.returncode} on plan {plan}; see {out / 'agent.log'}")
-            capture_s[json.loads(agent.stdout.strip().splitlines()[-1])["run"]["run_id"]] = \
-                round(time.monotonic() - t0, 1)
+            capture_s[json.loads(agent.stdout.strip().splitlines()[-1])["run"]["run_id"]] = round(
+                time.monotonic() - t0, 1
+            )
         rec_out, _ = recorder.communicate(timeout=60)
     finally:
         if recorder.poll() is None:
@@ -65,17 +88,26 @@ def run_demo(out: Path, config_path: Path, plans: list[str], process: bool,
     return [_summarise(run_dir, capture_s.get(run_dir.name), process, out, env) for run_dir in run_dirs]
 
 
-def _summarise(run_dir: Path, capture_s: float | None, process: bool, out: Path,
-               env: dict[str, str]) -> dict[str, Any]:
+def _summarise(
+    run_dir: Path, capture_s: float | None, process: bool, out: Path, env: dict[str, str]
+) -> dict[str, Any]:
     manifest = json.loads((run_dir / "manifest.json").read_text())
     summary: dict[str, Any] = {
-        "run_dir": str(run_dir), "plan": manifest.get("plan_name"), "status": manifest["status"],
-        "frames": f"{manifest['received_frames']} of {manifest['expected_frames']}", "capture_s": capture_s,
+        "run_dir": str(run_dir),
+        "plan": manifest.get("plan_name"),
+        "status": manifest["status"],
+        "frames": f"{manifest['received_frames']} of {manifest['expected_frames']}",
+        "capture_s": capture_s,
     }
     if process:
         t1 = time.monotonic()
-        proc = subprocess.run(_python("-m", "host", "process", str(run_dir)), stdout=subprocess.PIPE,
-                              stderr=open(out / "process.log", "a"), text=True, env=env)
+        proc = subprocess.run(
+            _python("-m", "host", "process", str(run_dir)),
+            stdout=subprocess.PIPE,
+            stderr=open(out / "process.log", "a"),
+            text=True,
+            env=env,
+        )
         summary["process_s"] = round(time.monotonic() - t1, 1)
         summary["process_exit"] = proc.returncode
         try:
@@ -89,14 +121,18 @@ def _summarise(run_dir: Path, capture_s: float | None, process: bool, out: Path,
     return summary
 
 
-TUBER_ROWS = (("length (mm)", "length_m", ("axis_lengths_m", 0), 1e3),
-              ("width (mm)", "width_m", ("axis_lengths_m", 1), 1e3),
-              ("thickness (mm)", "thickness_m", ("axis_lengths_m", 2), 1e3),
-              ("volume (cm3)", "volume_m3", ("volume_m3", None), 1e6),
-              ("surface area (cm2)", "surface_area_m2", ("surface_area_m2", None), 1e4))
-PLANT_ROWS = (("height above rim (mm)", "height_above_rim_m", ("height_above_rim_m", None), 1e3),
-              ("height (mm)", "height_m", ("height_m", None), 1e3),
-              ("width (mm)", "width_m", ("width_m", None), 1e3))
+TUBER_ROWS = (
+    ("length (mm)", "length_m", ("axis_lengths_m", 0), 1e3),
+    ("width (mm)", "width_m", ("axis_lengths_m", 1), 1e3),
+    ("thickness (mm)", "thickness_m", ("axis_lengths_m", 2), 1e3),
+    ("volume (cm3)", "volume_m3", ("volume_m3", None), 1e6),
+    ("surface area (cm2)", "surface_area_m2", ("surface_area_m2", None), 1e4),
+)
+PLANT_ROWS = (
+    ("height above rim (mm)", "height_above_rim_m", ("height_above_rim_m", None), 1e3),
+    ("height (mm)", "height_m", ("height_m", None), 1e3),
+    ("width (mm)", "width_m", ("width_m", None), 1e3),
+)
 
 
 def truth_table(run_dir: Path, turntable: dict[str, Any]) -> list[dict[str, Any]]:
@@ -112,8 +148,15 @@ def truth_table(run_dir: Path, turntable: dict[str, Any]) -> list[dict[str, Any]
             continue
         t = section[tkey] if index is None else section[tkey][index]
         m = traits[key]
-        out.append({"trait": label, "measured": m * unit, "truth": t * unit, "error": (m - t) * unit,
-                    "error_pct": 100.0 * (m - t) / t})
+        out.append(
+            {
+                "trait": label,
+                "measured": m * unit,
+                "truth": t * unit,
+                "error": (m - t) * unit,
+                "error_pct": 100.0 * (m - t) / t,
+            }
+        )
     return out
 
 
@@ -129,24 +172,32 @@ def _print_summary(summary: dict[str, Any]) -> None:
     tt = products.get("turntable") or {}
     if tt:
         sfm = tt.get("sfm") or {}
-        print(f"  {tt.get('kind')}: {sfm.get('registered')} of {sfm.get('images')} views registered, "
-              f"reprojection {sfm.get('mean_reprojection_px')} px, trustworthy {tt.get('trustworthy')}")
+        print(
+            f"  {tt.get('kind')}: {sfm.get('registered')} of {sfm.get('images')} views registered, "
+            f"reprojection {sfm.get('mean_reprojection_px')} px, trustworthy {tt.get('trustworthy')}"
+        )
         rows = summary.get("truth_table") or []
         if rows:
             print(f"  {'trait':<24} {'measured':>10} {'truth':>10} {'error':>9} {'':>8}")
             for row in rows:
-                print(f"  {row['trait']:<24} {row['measured']:>10.2f} {row['truth']:>10.2f} "
-                      f"{row['error']:>+9.2f} {row['error_pct']:>+7.2f}%")
+                print(
+                    f"  {row['trait']:<24} {row['measured']:>10.2f} {row['truth']:>10.2f} "
+                    f"{row['error']:>+9.2f} {row['error_pct']:>+7.2f}%"
+                )
         print(f"  products in {summary['run_dir']}/products: {', '.join(tt.get('products', []))}")
     stems = products.get("stems") or {}
     if stems:
         check = stems.get("truth_check") or {}
-        print(f"  stems: {stems.get('stems')} diameters from {stems.get('pairs')} stereo pairs, "
-              f"{check.get('matched')} matched to truth: MAE {check.get('mae_mm')} mm, "
-              f"RMSE {check.get('rmse_mm')} mm")
+        print(
+            f"  stems: {stems.get('stems')} diameters from {stems.get('pairs')} stereo pairs, "
+            f"{check.get('matched')} matched to truth: MAE {check.get('mae_mm')} mm, "
+            f"RMSE {check.get('rmse_mm')} mm"
+        )
         print(f"  diameters (mm): {', '.join(f'{d:.1f}' for d in stems.get('diameters_mm', []))}")
-        print(f"  products in {summary['run_dir']}/products: stems.csv, stereo clouds (PLY), disparity "
-              f"and section pictures (PNG)")
+        print(
+            f"  products in {summary['run_dir']}/products: stems.csv, stereo clouds (PLY), disparity "
+            f"and section pictures (PNG)"
+        )
     print(f"  processing {summary.get('process_s')} s")
 
 
@@ -154,14 +205,16 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m host demo", description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, default=Path("runs"))
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
-    p.add_argument("--plan", action="append", default=None,
-                   help="plan to run (repeatable; default: sweep24 and stems)")
+    p.add_argument(
+        "--plan", action="append", default=None, help="plan to run (repeatable; default: sweep24 and stems)"
+    )
     p.add_argument("--no-process", action="store_true", help="record only")
     p.add_argument("--timeout", type=float, default=300.0)
     args = p.parse_args(argv)
     t0 = time.monotonic()
-    summaries = run_demo(args.out, args.config, args.plan or ["sweep24", "stems"], not args.no_process,
-                         args.timeout)
+    summaries = run_demo(
+        args.out, args.config, args.plan or ["sweep24", "stems"], not args.no_process, args.timeout
+    )
     for summary in summaries:
         _print_summary(summary)
     print(f"\ndemo finished in {time.monotonic() - t0:.0f} s; summary in {args.out / 'demo_summary.json'}")

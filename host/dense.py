@@ -24,8 +24,19 @@ from tqdm import tqdm
 
 from agent.errors import ReconstructionError
 
-__all__ = ["HullGrid", "HullMesh", "hull_field", "visual_hull", "refine_top_by_photoconsistency", "marching_tetrahedra", "mesh_volume",
-           "mesh_area", "vertex_normals", "colour_vertices", "hull_bounds_from_points"]
+__all__ = [
+    "HullGrid",
+    "HullMesh",
+    "hull_field",
+    "visual_hull",
+    "refine_top_by_photoconsistency",
+    "marching_tetrahedra",
+    "mesh_volume",
+    "mesh_area",
+    "vertex_normals",
+    "colour_vertices",
+    "hull_bounds_from_points",
+]
 
 log = structlog.get_logger()
 
@@ -77,13 +88,25 @@ def _sample(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     map_u = np.full(rows * width, -10.0, np.float32)
     map_v = np.full(rows * width, -10.0, np.float32)
     map_u[:count], map_v[:count] = u, v
-    values = cv2.remap(image, map_u.reshape(rows, width), map_v.reshape(rows, width), cv2.INTER_LINEAR,
-                       borderMode=cv2.BORDER_CONSTANT, borderValue=OUTSIDE_FRAME_PX)
+    values = cv2.remap(
+        image,
+        map_u.reshape(rows, width),
+        map_v.reshape(rows, width),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=OUTSIDE_FRAME_PX,
+    )
     return values.reshape(-1)[:count]
 
 
-def hull_field(points: np.ndarray, masks: Mapping[str, np.ndarray], cam_from_world: Mapping[str, np.ndarray],
-               camera_matrix: np.ndarray, chunk: int = 1 << 18, tolerated_misses: int = 0) -> np.ndarray:
+def hull_field(
+    points: np.ndarray,
+    masks: Mapping[str, np.ndarray],
+    cam_from_world: Mapping[str, np.ndarray],
+    camera_matrix: np.ndarray,
+    chunk: int = 1 << 18,
+    tolerated_misses: int = 0,
+) -> np.ndarray:
     """Visual-hull field at ``points`` (N, 3): the smallest metric signed distance to the silhouette
     over all views (> 0 inside every silhouette). With ``tolerated_misses`` = k the (k+1)-th smallest is
     used instead, so no k views alone can carve a point away (a flat leaf seen edge-on vanishes from
@@ -92,12 +115,13 @@ def hull_field(points: np.ndarray, masks: Mapping[str, np.ndarray], cam_from_wor
     field = np.full(len(points), np.inf, dtype=np.float32)
     distances = {name: _signed_distance_px(mask) for name, mask in masks.items() if name in cam_from_world}
     if len(distances) < 3 + tolerated_misses:
-        raise ReconstructionError(f"dense/hull: need masks of >= {3 + tolerated_misses} registered views, "
-                                  f"got {len(distances)}")
+        raise ReconstructionError(
+            f"dense/hull: need masks of >= {3 + tolerated_misses} registered views, got {len(distances)}"
+        )
     fx, fy, cx, cy = camera_matrix[0, 0], camera_matrix[1, 1], camera_matrix[0, 2], camera_matrix[1, 2]
     focal = 0.5 * (fx + fy)
     for start in range(0, len(points), chunk):
-        block = points[start:start + chunk]
+        block = points[start : start + chunk]
         per_view = np.empty((len(distances), len(block)), np.float32)
         for row, (name, signed) in enumerate(distances.items()):
             pose = cam_from_world[name]
@@ -111,9 +135,9 @@ def hull_field(points: np.ndarray, masks: Mapping[str, np.ndarray], cam_from_wor
             metric[~ahead] = OUTSIDE_FRAME_PX
             per_view[row] = metric
         if tolerated_misses == 0:
-            field[start:start + chunk] = per_view.min(axis=0)
+            field[start : start + chunk] = per_view.min(axis=0)
         else:
-            field[start:start + chunk] = np.partition(per_view, tolerated_misses, axis=0)[tolerated_misses]
+            field[start : start + chunk] = np.partition(per_view, tolerated_misses, axis=0)[tolerated_misses]
     return field
 
 
@@ -128,10 +152,18 @@ def hull_bounds_from_points(points: np.ndarray, margin: float = 0.25, percentile
     return low - margin * size, high + margin * size
 
 
-def visual_hull(masks: Mapping[str, np.ndarray], cam_from_world: Mapping[str, np.ndarray],
-                camera_matrix: np.ndarray, bounds: tuple[np.ndarray, np.ndarray], voxel_size: float,
-                images: Mapping[str, np.ndarray] | None = None, floor_plane: tuple[np.ndarray, float] | None = None,
-                max_grow: int = 3, inflate: float = 0.0, tolerated_misses: int = 0) -> HullMesh:
+def visual_hull(
+    masks: Mapping[str, np.ndarray],
+    cam_from_world: Mapping[str, np.ndarray],
+    camera_matrix: np.ndarray,
+    bounds: tuple[np.ndarray, np.ndarray],
+    voxel_size: float,
+    images: Mapping[str, np.ndarray] | None = None,
+    floor_plane: tuple[np.ndarray, float] | None = None,
+    max_grow: int = 3,
+    inflate: float = 0.0,
+    tolerated_misses: int = 0,
+) -> HullMesh:
     """Mesh of the visual hull inside ``bounds`` at ``voxel_size`` (metres).
 
     A coarse pass first tightens the box to the hull (growing it when the hull touches a face, up to
@@ -149,7 +181,9 @@ def visual_hull(masks: Mapping[str, np.ndarray], cam_from_world: Mapping[str, np
         values = hull_field(nodes, masks, cam_from_world, camera_matrix, tolerated_misses=tolerated_misses)
         if floor_plane is not None:
             normal, offset = floor_plane
-            np.minimum(values, (nodes @ np.asarray(normal, dtype=np.float64) + offset).astype(np.float32), out=values)
+            np.minimum(
+                values, (nodes @ np.asarray(normal, dtype=np.float64) + offset).astype(np.float32), out=values
+            )
         return values
 
     coarse = max(voxel_size * 4, float(np.max(high - low)) / 48)
@@ -160,8 +194,14 @@ def visual_hull(masks: Mapping[str, np.ndarray], cam_from_world: Mapping[str, np
         inside = grid.field > -coarse
         if not inside.any():
             raise ReconstructionError("dense/hull: the silhouettes do not intersect (cameras or masks wrong)")
-        touching = [inside[0].any(), inside[-1].any(), inside[:, 0].any(), inside[:, -1].any(),
-                    inside[:, :, 0].any(), inside[:, :, -1].any()]
+        touching = [
+            inside[0].any(),
+            inside[-1].any(),
+            inside[:, 0].any(),
+            inside[:, -1].any(),
+            inside[:, :, 0].any(),
+            inside[:, :, -1].any(),
+        ]
         if not any(touching):
             break
         size = high - low
@@ -171,8 +211,10 @@ def visual_hull(masks: Mapping[str, np.ndarray], cam_from_world: Mapping[str, np
             if touching[2 * axis + 1]:
                 high[axis] += 0.5 * size[axis]
     if any(touching):
-        raise ReconstructionError("dense/hull: the hull reaches the edge of the working volume (an object "
-                                  "not seen by enough views, or masks that include background?)")
+        raise ReconstructionError(
+            "dense/hull: the hull reaches the edge of the working volume (an object "
+            "not seen by enough views, or masks that include background?)"
+        )
     occupied = np.argwhere(inside)
     low_tight = grid.origin + (occupied.min(axis=0) - 1) * coarse
     high_tight = grid.origin + (occupied.max(axis=0) + 1) * coarse
@@ -186,7 +228,7 @@ def visual_hull(masks: Mapping[str, np.ndarray], cam_from_world: Mapping[str, np
     band = np.flatnonzero(np.abs(values) < 2.5 * coarse)
     chunk = 1 << 18
     for start in tqdm(range(0, len(band), chunk), desc="visual hull", unit="block", leave=False):
-        pick = band[start:start + chunk]
+        pick = band[start : start + chunk]
         values[pick] = field_at(nodes[pick])
     fine.field = values.reshape(fine.field.shape)
     if inflate > 0:
@@ -200,10 +242,19 @@ def visual_hull(masks: Mapping[str, np.ndarray], cam_from_world: Mapping[str, np
         raise ReconstructionError("dense/hull: empty hull at the fine resolution")
     colors = None
     if images:
-        colors = colour_vertices(vertices, vertex_normals(vertices, faces), images, cam_from_world, camera_matrix)
+        colors = colour_vertices(
+            vertices, vertex_normals(vertices, faces), images, cam_from_world, camera_matrix
+        )
     mesh = HullMesh(vertices, faces, colors, fine)
-    log.info("visual hull", nodes=len(nodes), band_nodes=len(band), vertices=len(vertices), faces=len(faces),
-             volume_cm3=round(mesh.volume * 1e6, 3), voxel_mm=voxel_size * 1e3)
+    log.info(
+        "visual hull",
+        nodes=len(nodes),
+        band_nodes=len(band),
+        vertices=len(vertices),
+        faces=len(faces),
+        volume_cm3=round(mesh.volume * 1e6, 3),
+        voxel_mm=voxel_size * 1e3,
+    )
     return mesh
 
 
@@ -245,8 +296,9 @@ def marching_tetrahedra(field: np.ndarray, origin: np.ndarray, spacing: float, l
     field = np.where(field == 0.0, -1e-12 * spacing, field)
     nx, ny, nz = field.shape
     flat = field.reshape(-1)
-    cube = np.stack(np.meshgrid(np.arange(nx - 1), np.arange(ny - 1), np.arange(nz - 1), indexing="ij"),
-                    axis=-1).reshape(-1, 3)
+    cube = np.stack(
+        np.meshgrid(np.arange(nx - 1), np.arange(ny - 1), np.arange(nz - 1), indexing="ij"), axis=-1
+    ).reshape(-1, 3)
     base = (cube[:, 0] * ny + cube[:, 1]) * nz + cube[:, 2]
     corner_offset = np.array([((k & 1) * ny + (k >> 1 & 1)) * nz + (k >> 2 & 1) for k in range(8)])
     corners = base[:, None] + corner_offset[None, :]
@@ -272,8 +324,9 @@ def marching_tetrahedra(field: np.ndarray, origin: np.ndarray, spacing: float, l
                 if outside_mean is None:
                     out_cols = [i for i in range(4) if not code >> i & 1]
                     in_cols = [i for i in range(4) if code >> i & 1]
-                    outside_mean = (_node_xyz(sel[:, out_cols], ny, nz).mean(axis=1)
-                                    - _node_xyz(sel[:, in_cols], ny, nz).mean(axis=1))
+                    outside_mean = _node_xyz(sel[:, out_cols], ny, nz).mean(axis=1) - _node_xyz(
+                        sel[:, in_cols], ny, nz
+                    ).mean(axis=1)
                 tri_out.append(outside_mean)
     if not edge_a:
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
@@ -289,7 +342,9 @@ def marching_tetrahedra(field: np.ndarray, origin: np.ndarray, spacing: float, l
     t = fp / (fp - fq)
     xyz_p, xyz_q = _node_xyz(p, ny, nz), _node_xyz(q, ny, nz)
     vertices = np.asarray(origin) + spacing * (xyz_p + t[:, None] * (xyz_q - xyz_p))
-    normals = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    normals = np.cross(
+        vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]]
+    )
     flip = np.einsum("ij,ij->i", normals, outward) < 0
     faces[flip] = faces[flip][:, [0, 2, 1]]
     return vertices, faces
@@ -320,8 +375,13 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-15)
 
 
-def colour_vertices(vertices: np.ndarray, normals: np.ndarray, images: Mapping[str, np.ndarray],
-                    cam_from_world: Mapping[str, np.ndarray], camera_matrix: np.ndarray) -> np.ndarray:
+def colour_vertices(
+    vertices: np.ndarray,
+    normals: np.ndarray,
+    images: Mapping[str, np.ndarray],
+    cam_from_world: Mapping[str, np.ndarray],
+    camera_matrix: np.ndarray,
+) -> np.ndarray:
     """RGB per vertex from the view whose ray meets the surface most head-on (no occlusion test, so
     meant for convex-ish objects and pictures)."""
     best_score = np.full(len(vertices), -np.inf)
@@ -370,10 +430,20 @@ def _zncc(a: np.ndarray, b: np.ndarray, window: int) -> np.ndarray:
 
 
 def refine_top_by_photoconsistency(
-    hull: HullMesh, images: Mapping[str, np.ndarray], cam_from_world: Mapping[str, np.ndarray],
-    camera_matrix: np.ndarray, *, max_depth: float = 0.008, depth_step: float = 0.0001,
-    oversample: int = 2, window: int = 7, max_slope_deg: float = 60.0, min_score: float = 0.4,
-    min_pairs: int = 4, pair_offsets: tuple[int, ...] = (1, 2), smooth: int = 3,
+    hull: HullMesh,
+    images: Mapping[str, np.ndarray],
+    cam_from_world: Mapping[str, np.ndarray],
+    camera_matrix: np.ndarray,
+    *,
+    max_depth: float = 0.008,
+    depth_step: float = 0.0001,
+    oversample: int = 2,
+    window: int = 7,
+    max_slope_deg: float = 60.0,
+    min_score: float = 0.4,
+    min_pairs: int = 4,
+    pair_offsets: tuple[int, ...] = (1, 2),
+    smooth: int = 3,
 ) -> HullMesh:
     """Carve the top of a visual hull down to the photo-consistent surface.
 
@@ -394,9 +464,12 @@ def refine_top_by_photoconsistency(
     nx, ny = top.shape
     fine_shape = ((nx - 1) * oversample + 1, (ny - 1) * oversample + 1)
     step = grid.spacing / oversample
-    fine_top = cv2.resize(filled.astype(np.float32), (fine_shape[1], fine_shape[0]), interpolation=cv2.INTER_LINEAR)
-    fine_valid = cv2.resize(valid_columns.astype(np.uint8), (fine_shape[1], fine_shape[0]),
-                            interpolation=cv2.INTER_NEAREST).astype(bool)
+    fine_top = cv2.resize(
+        filled.astype(np.float32), (fine_shape[1], fine_shape[0]), interpolation=cv2.INTER_LINEAR
+    )
+    fine_valid = cv2.resize(
+        valid_columns.astype(np.uint8), (fine_shape[1], fine_shape[0]), interpolation=cv2.INTER_NEAREST
+    ).astype(bool)
     xs = grid.origin[0] + step * np.arange(fine_shape[0])
     ys = grid.origin[1] + step * np.arange(fine_shape[1])
     gx, gy = np.meshgrid(xs, ys, indexing="ij")
@@ -423,8 +496,12 @@ def refine_top_by_photoconsistency(
         facing[name] = np.einsum("ij,ij->i", ray, normals_active) > 0.3
     depths = np.arange(0.0, max_depth + 1e-12, depth_step)
     scores = np.full((len(depths), len(top_active)), -1.0, np.float32)
-    pairs = [(names[i], names[(i + k) % len(names)]) for k in pair_offsets for i in range(len(names))
-             if len(names) > 2 * k]
+    pairs = [
+        (names[i], names[(i + k) % len(names)])
+        for k in pair_offsets
+        for i in range(len(names))
+        if len(names) > 2 * k
+    ]
     shape = fine_shape
     image_of = np.zeros(shape, np.float32)
     for level, depth in enumerate(tqdm(depths, desc="top refinement", unit="level", leave=False)):
@@ -455,8 +532,11 @@ def refine_top_by_photoconsistency(
     left = scores[np.maximum(best - 1, 0), np.arange(len(best))]
     right = scores[np.minimum(best + 1, len(depths) - 1), np.arange(len(best))]
     curvature = left - 2 * best_score + right
-    offset = np.where((best > 0) & (best < len(depths) - 1) & (curvature < 0),
-                      0.5 * (left - right) / np.where(curvature < 0, curvature, -1.0), 0.0)
+    offset = np.where(
+        (best > 0) & (best < len(depths) - 1) & (curvature < 0),
+        0.5 * (left - right) / np.where(curvature < 0, curvature, -1.0),
+        0.0,
+    )
     cut = (best + np.clip(offset, -0.5, 0.5)) * depth_step
     confident = best_score >= min_score
     cut_map = np.full(shape, np.nan, np.float32)
@@ -466,20 +546,27 @@ def refine_top_by_photoconsistency(
     weight = np.isfinite(cut_map).astype(np.float32)
     box = (smooth, smooth)
     smoothed = cv2.boxFilter(cut_filled, -1, box, normalize=False) / np.maximum(
-        cv2.boxFilter(weight, -1, box, normalize=False), 1e-6)
+        cv2.boxFilter(weight, -1, box, normalize=False), 1e-6
+    )
     smoothed = cv2.medianBlur(np.where(weight > 0, smoothed, 0).astype(np.float32), 5)
     column_cut = smoothed[::oversample, ::oversample][:nx, :ny]
-    column_ok = (cv2.boxFilter(weight, -1, (5, 5))[::oversample, ::oversample][:nx, :ny] > 0.5) & valid_columns
+    column_ok = (
+        cv2.boxFilter(weight, -1, (5, 5))[::oversample, ::oversample][:nx, :ny] > 0.5
+    ) & valid_columns
     new_top = top - np.where(column_ok, column_cut, 0.0)
     z_nodes = grid.origin[2] + grid.spacing * np.arange(field.shape[2])
     cap = np.where(column_ok, new_top, np.inf)[:, :, None] - z_nodes[None, None, :]
     np.minimum(field, cap.astype(np.float32), out=field)
     vertices, faces = marching_tetrahedra(field, grid.origin, grid.spacing)
     refined = HullMesh(vertices, faces, None, HullGrid(grid.origin, grid.spacing, field))
-    log.info("top refinement", columns_cut=int(column_ok.sum()), mean_cut_mm=round(
-        float(np.nanmean(np.where(column_ok, column_cut, np.nan))) * 1e3, 3),
-        confident_fraction=round(float(confident.mean()), 3), volume_before_cm3=round(hull.volume * 1e6, 3),
-        volume_after_cm3=round(refined.volume * 1e6, 3))
+    log.info(
+        "top refinement",
+        columns_cut=int(column_ok.sum()),
+        mean_cut_mm=round(float(np.nanmean(np.where(column_ok, column_cut, np.nan))) * 1e3, 3),
+        confident_fraction=round(float(confident.mean()), 3),
+        volume_before_cm3=round(hull.volume * 1e6, 3),
+        volume_after_cm3=round(refined.volume * 1e6, 3),
+    )
     return refined
 
 
@@ -490,6 +577,11 @@ def _sample_image(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray
     map_u = np.full(rows * width, -10.0, np.float32)
     map_v = np.full(rows * width, -10.0, np.float32)
     map_u[:count], map_v[:count] = u, v
-    values = cv2.remap(image, map_u.reshape(rows, width), map_v.reshape(rows, width), cv2.INTER_LINEAR,
-                       borderMode=cv2.BORDER_REPLICATE)
+    values = cv2.remap(
+        image,
+        map_u.reshape(rows, width),
+        map_v.reshape(rows, width),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
     return values.reshape(-1)[:count]

@@ -25,8 +25,15 @@ import numpy as np
 
 from agent.errors import ReconstructionError
 
-__all__ = ["MaskConfig", "TUBER_MASK", "PLANT_MASK", "POTTED_PLANT_MASK", "object_mask", "rule_masks",
-           "save_mask_overlay"]
+__all__ = [
+    "MaskConfig",
+    "TUBER_MASK",
+    "PLANT_MASK",
+    "POTTED_PLANT_MASK",
+    "object_mask",
+    "rule_masks",
+    "save_mask_overlay",
+]
 
 RULES = ("yellow", "green", "not_background")
 
@@ -62,9 +69,14 @@ def _disk(radius: int) -> np.ndarray:
 
 
 def _border_pixels(image: np.ndarray, width: int) -> np.ndarray:
-    return np.concatenate([image[:width].reshape(-1, image.shape[2]), image[-width:].reshape(-1, image.shape[2]),
-                           image[:, :width].reshape(-1, image.shape[2]),
-                           image[:, -width:].reshape(-1, image.shape[2])])
+    return np.concatenate(
+        [
+            image[:width].reshape(-1, image.shape[2]),
+            image[-width:].reshape(-1, image.shape[2]),
+            image[:, :width].reshape(-1, image.shape[2]),
+            image[:, -width:].reshape(-1, image.shape[2]),
+        ]
+    )
 
 
 def rule_masks(rgb: np.ndarray, config: MaskConfig) -> dict[str, np.ndarray]:
@@ -82,8 +94,12 @@ def rule_masks(rgb: np.ndarray, config: MaskConfig) -> dict[str, np.ndarray]:
     if "green" in config.rules:
         hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
         low, high = config.hue_range
-        out["green"] = ((hsv[..., 0] >= low) & (hsv[..., 0] <= high) & (hsv[..., 1] >= config.min_saturation)
-                        & (hsv[..., 2] >= config.min_value))
+        out["green"] = (
+            (hsv[..., 0] >= low)
+            & (hsv[..., 0] <= high)
+            & (hsv[..., 1] >= config.min_saturation)
+            & (hsv[..., 2] >= config.min_value)
+        )
     if "not_background" in config.rules:
         background = np.median(_border_pixels(lab, config.border_width), axis=0)
         out["not_background"] = np.linalg.norm(lab - background, axis=2) > config.background_delta_e
@@ -112,8 +128,9 @@ def object_mask(rgb: np.ndarray, config: MaskConfig = TUBER_MASK) -> np.ndarray:
         mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _disk(config.close_radius))
     count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     if count <= 1 or stats[1:, cv2.CC_STAT_AREA].max() < config.min_area_fraction * mask.size:
-        raise ReconstructionError(f"masks: no object found (rules {config.rules}); wrong mask settings "
-                                  f"or an empty light box?")
+        raise ReconstructionError(
+            f"masks: no object found (rules {config.rules}); wrong mask settings or an empty light box?"
+        )
     areas = stats[1:, cv2.CC_STAT_AREA]
     keep_labels = 1 + np.flatnonzero(areas >= config.keep_fraction * areas.max())
     mask = np.isin(labels, keep_labels)

@@ -17,8 +17,12 @@ def _pyplot():
     return plt
 
 
-def disparity_false_colour(disparity: np.ndarray, valid: np.ndarray | None = None,
-                           vmin: float | None = None, vmax: float | None = None) -> np.ndarray:
+def disparity_false_colour(
+    disparity: np.ndarray,
+    valid: np.ndarray | None = None,
+    vmin: float | None = None,
+    vmax: float | None = None,
+) -> np.ndarray:
     """BGR turbo false-colour image of a disparity map; invalid pixels black."""
     disparity = np.asarray(disparity, dtype=np.float32)
     if valid is None:
@@ -34,8 +38,12 @@ def disparity_false_colour(disparity: np.ndarray, valid: np.ndarray | None = Non
     return colour
 
 
-def save_disparity_picture(path: str | Path, disparity: np.ndarray, valid: np.ndarray | None = None,
-                           left_image: np.ndarray | None = None) -> Path:
+def save_disparity_picture(
+    path: str | Path,
+    disparity: np.ndarray,
+    valid: np.ndarray | None = None,
+    left_image: np.ndarray | None = None,
+) -> Path:
     """False-colour disparity PNG, with the rectified left image beside it when given."""
     path = Path(path)
     picture = disparity_false_colour(disparity, valid)
@@ -47,8 +55,9 @@ def save_disparity_picture(path: str | Path, disparity: np.ndarray, valid: np.nd
     return path
 
 
-def save_calibration_picture(calibration: dict, path: str | Path,
-                             sample_pair: tuple[np.ndarray, np.ndarray] | None = None) -> Path:
+def save_calibration_picture(
+    calibration: dict, path: str | Path, sample_pair: tuple[np.ndarray, np.ndarray] | None = None
+) -> Path:
     """Bar chart of per-view RMS errors; for a stereo pair also a rectified sample with epipolar lines."""
     plt = _pyplot()
     path = Path(path)
@@ -64,12 +73,16 @@ def save_calibration_picture(calibration: dict, path: str | Path,
         chart.bar(positions - 0.2, errors[:, 0], 0.4, label="left")
         chart.bar(positions + 0.2, errors[:, 1], 0.4, label="right")
         chart.legend()
-        title = (f"stereo RMS {calibration['rms_px']:.3f} px, baseline {calibration['baseline_m'] * 1000:.2f} mm,"
-                 f" {calibration['views_used']} pairs, {len(calibration['rejected_views'])} rejected")
+        title = (
+            f"stereo RMS {calibration['rms_px']:.3f} px, baseline {calibration['baseline_m'] * 1000:.2f} mm,"
+            f" {calibration['views_used']} pairs, {len(calibration['rejected_views'])} rejected"
+        )
     else:
         chart.bar(positions, [per_view[n] for n in names])
-        title = (f"RMS {calibration['rms_px']:.3f} px, {calibration['views_used']} views,"
-                 f" {len(calibration['rejected_views'])} rejected")
+        title = (
+            f"RMS {calibration['rms_px']:.3f} px, {calibration['views_used']} views,"
+            f" {len(calibration['rejected_views'])} rejected"
+        )
     chart.set_xticks(positions, names, rotation=45, ha="right", fontsize=7)
     chart.set_ylabel("reprojection RMS [px]")
     chart.set_title(title)

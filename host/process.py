@@ -16,8 +16,9 @@ log = structlog.get_logger("phenorig.process")
 PIPELINES = ("calibration", "stereo", "stems", "thermal", "turntable")
 
 
-def run_kind(streams: set[str], poses: set[str], scenes: set[str] | None = None,
-             plan_kind: str | None = None) -> list[str]:
+def run_kind(
+    streams: set[str], poses: set[str], scenes: set[str] | None = None, plan_kind: str | None = None
+) -> list[str]:
     """Which pipelines apply: stereo pairs (stems on field runs: burst plans or the stems scene),
     thermal with colour, turntable multi-view; a calibration run (board views) only calibrates."""
     if plan_kind == "calibration":
@@ -65,8 +66,9 @@ def process_run(run_dir: Path, pipelines: list[str] | None = None, scale_prior=N
             raise ReconstructionError(f"unknown pipelines {sorted(unknown)}; known: {', '.join(PIPELINES)}")
         kinds = list(pipelines)
     if not kinds:
-        raise ReconstructionError(f"{run_dir}: no pipeline for streams {sorted(streams)} with pose "
-                                  f"{sorted(poses)}")
+        raise ReconstructionError(
+            f"{run_dir}: no pipeline for streams {sorted(streams)} with pose {sorted(poses)}"
+        )
     summary: dict[str, Any] = {"run": str(run_dir), "status": status, "pipelines": kinds, "ok": True}
     if status != "complete":
         summary["warning"] = f"the run is {status!r}: products are from the frames that arrived"

@@ -53,9 +53,18 @@ class RunWriter:
         self.duplicates = 0
         self.rejected = 0
         mf = self.path / MANIFEST
-        self.manifest: dict[str, Any] = json.loads(mf.read_text()) if mf.exists() else {
-            "run_id": run_id, "rig": rig, "status": "recording", "expected_frames": None,
-            "received_frames": 0, "created_ns": time.time_ns()}
+        self.manifest: dict[str, Any] = (
+            json.loads(mf.read_text())
+            if mf.exists()
+            else {
+                "run_id": run_id,
+                "rig": rig,
+                "status": "recording",
+                "expected_frames": None,
+                "received_frames": 0,
+                "created_ns": time.time_ns(),
+            }
+        )
         self._repair_index()
         self._index = open(self.path / FRAMES_INDEX, "a", encoding="utf-8")
 
@@ -165,8 +174,15 @@ class RunWriter:
 
 
 class Recorder:
-    def __init__(self, out_dir: Path, session: zenoh.Session, prefix: str = "phenorig", rig: str = "*",
-                 ack_period_s: float = 0.05, fifo_frames: int = 64):
+    def __init__(
+        self,
+        out_dir: Path,
+        session: zenoh.Session,
+        prefix: str = "phenorig",
+        rig: str = "*",
+        ack_period_s: float = 0.05,
+        fifo_frames: int = 64,
+    ):
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
         self.session = session
@@ -182,14 +198,17 @@ class Recorder:
         self._done = threading.Condition()
         self.frames_stored = 0
         self.errors = 0
-        self._frames = session.declare_subscriber(f"{prefix}/{rig}/frames/**",
-                                                  zenoh.handlers.FifoChannel(fifo_frames))
+        self._frames = session.declare_subscriber(
+            f"{prefix}/{rig}/frames/**", zenoh.handlers.FifoChannel(fifo_frames)
+        )
         self._events = session.declare_subscriber(f"{prefix}/{rig}/events", zenoh.handlers.FifoChannel(1024))
         # agents watch this token: when a recorder (re)appears they re-send everything unacknowledged
         self.host_id = f"recorder-{uuid.uuid4().hex[:8]}"
         self._token = session.liveliness().declare_token(f"{prefix}/_host/{self.host_id}")
-        self._threads = [threading.Thread(target=self._frame_loop, name="recorder-frames", daemon=True),
-                         threading.Thread(target=self._event_loop, name="recorder-events", daemon=True)]
+        self._threads = [
+            threading.Thread(target=self._frame_loop, name="recorder-frames", daemon=True),
+            threading.Thread(target=self._event_loop, name="recorder-events", daemon=True),
+        ]
         for t in self._threads:
             t.start()
 
@@ -282,8 +301,11 @@ class Recorder:
             self._mark_if_complete(w)
         except (StorageError, KeyError, ValueError, TypeError) as exc:
             self.errors += 1
-            log.error("frame rejected (not acknowledged; the agent will re-send)", key=str(sample.key_expr),
-                      error=str(exc))
+            log.error(
+                "frame rejected (not acknowledged; the agent will re-send)",
+                key=str(sample.key_expr),
+                error=str(exc),
+            )
 
     def _flush_acks(self) -> None:
         for rig, ids in list(self._pending_acks.items()):
@@ -291,8 +313,9 @@ class Recorder:
                 continue
             pub = self._ack_pubs.get(rig)
             if pub is None:
-                pub = self.session.declare_publisher(Keys(self.prefix, rig).ack,
-                                                     congestion_control=zenoh.CongestionControl.BLOCK)
+                pub = self.session.declare_publisher(
+                    Keys(self.prefix, rig).ack, congestion_control=zenoh.CongestionControl.BLOCK
+                )
                 self._ack_pubs[rig] = pub
             pub.put(json.dumps({"frame_ids": ids}).encode())
             self._pending_acks[rig] = []

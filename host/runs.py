@@ -1,10 +1,10 @@
 """The recorded-run layout on the host, and helpers to read it back.
 
-    <out>/<rig>/<run_id>/
-        manifest.json     plan, steps, config digest, status, start/end, expected and received counts
-        frames.jsonl      one metadata line per stored frame (the agent's metadata + "file")
-        frames/           the frames: colour PNG (RGB), depth 16-bit PNG (mm), thermal float32 TIFF (degC)
-        products/         clouds (PLY), traits (CSV, JSON), pictures (PNG)
+<out>/<rig>/<run_id>/
+    manifest.json     plan, steps, config digest, status, start/end, expected and received counts
+    frames.jsonl      one metadata line per stored frame (the agent's metadata + "file")
+    frames/           the frames: colour PNG (RGB), depth 16-bit PNG (mm), thermal float32 TIFF (degC)
+    products/         clouds (PLY), traits (CSV, JSON), pictures (PNG)
 """
 
 from __future__ import annotations
@@ -51,8 +51,11 @@ class RecordedRun:
         return p
 
     def frames_of(self, stream: str | None = None, camera: str | None = None) -> list[dict[str, Any]]:
-        out = [f for f in self.frames if (stream is None or f["stream"] == stream)
-               and (camera is None or f["camera"] == camera)]
+        out = [
+            f
+            for f in self.frames
+            if (stream is None or f["stream"] == stream) and (camera is None or f["camera"] == camera)
+        ]
         return sorted(out, key=lambda f: (f["step"], f["camera"], f["stream"]))
 
     def image(self, frame: dict[str, Any]) -> np.ndarray:

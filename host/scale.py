@@ -30,10 +30,22 @@ import structlog
 
 from agent.errors import PlanError, ReconstructionError
 
-__all__ = ["ScalePrior", "ScaleEstimate", "TurntableRig", "turntable_rig_from_matches",
-           "turntable_axis_from_centres", "turntable_rig_from_poses", "refine_rig_by_silhouettes", "rig_from_params", "rig_params",
-           "scale_from_object_prior", "scale_from_markers",
-           "detect_markers", "triangulate_views", "parse_scale_prior"]
+__all__ = [
+    "ScalePrior",
+    "ScaleEstimate",
+    "TurntableRig",
+    "turntable_rig_from_matches",
+    "turntable_axis_from_centres",
+    "turntable_rig_from_poses",
+    "refine_rig_by_silhouettes",
+    "rig_from_params",
+    "rig_params",
+    "scale_from_object_prior",
+    "scale_from_markers",
+    "detect_markers",
+    "triangulate_views",
+    "parse_scale_prior",
+]
 
 log = structlog.get_logger()
 
@@ -76,8 +88,10 @@ def parse_scale_prior(text: str) -> ScalePrior:
             else:
                 raise ValueError("unknown key")
         except ValueError as exc:
-            raise PlanError(f"scale prior {item!r}: expected pot=DIAMETERxHEIGHT (metres) or "
-                            f"marker=LENGTH[:DICT_4X4_50] ({exc})") from None
+            raise PlanError(
+                f"scale prior {item!r}: expected pot=DIAMETERxHEIGHT (metres) or "
+                f"marker=LENGTH[:DICT_4X4_50] ({exc})"
+            ) from None
     positive = [v for k, v in values.items() if k.endswith("_m")]
     if any(not v > 0 for v in positive):
         raise PlanError(f"scale prior {text!r}: sizes must be positive metres")
@@ -96,8 +110,13 @@ class ScaleEstimate:
     details: dict
 
     def summary(self) -> dict:
-        return {"scale": self.scale, "relative_spread": self.spread, "source": self.source,
-                "samples": self.samples, **self.details}
+        return {
+            "scale": self.scale,
+            "relative_spread": self.spread,
+            "source": self.source,
+            "samples": self.samples,
+            **self.details,
+        }
 
 
 @dataclass
@@ -115,6 +134,7 @@ class TurntableRig:
 
 
 # ---------------------------------------------------------------------------------------------- axis
+
 
 def _rotation(axis: np.ndarray, angle_rad: float) -> np.ndarray:
     return cv2.Rodrigues(np.asarray(axis, dtype=np.float64) * angle_rad)[0]
@@ -156,9 +176,13 @@ def _sampson(params, pairs, k_inv) -> np.ndarray:
     return np.concatenate(out)
 
 
-def turntable_rig_from_matches(matches: Sequence[tuple[float, np.ndarray, np.ndarray]],
-                               camera_matrix: np.ndarray, distance: float = 0.5,
-                               max_points_per_pair: int = 400, seed: int = 0) -> TurntableRig:
+def turntable_rig_from_matches(
+    matches: Sequence[tuple[float, np.ndarray, np.ndarray]],
+    camera_matrix: np.ndarray,
+    distance: float = 0.5,
+    max_points_per_pair: int = 400,
+    seed: int = 0,
+) -> TurntableRig:
     """Camera pose relative to the turntable from matched pixels of view pairs, up to scale.
 
     ``matches``: (angle of view 2 minus angle of view 1 in degrees, pixels in view 1 (N, 2), pixels in
@@ -181,8 +205,10 @@ def turntable_rig_from_matches(matches: Sequence[tuple[float, np.ndarray, np.nda
         h2 = np.hstack([np.asarray(x2, np.float64)[pick], np.ones((len(pick), 1))])
         prepared.append((math.radians(delta_deg), h1, h2))
     if len(prepared) < 2:
-        raise ReconstructionError(f"scale/rig: only {len(prepared)} view pairs with matches and a baseline; "
-                                  f"cannot recover the camera's pose relative to the turntable")
+        raise ReconstructionError(
+            f"scale/rig: only {len(prepared)} view pairs with matches and a baseline; "
+            f"cannot recover the camera's pose relative to the turntable"
+        )
     k_inv = np.linalg.inv(camera_matrix)
     best = None
     # the camera stands upright looking at the axis, from somewhere between level and steeply above
@@ -194,8 +220,15 @@ def turntable_rig_from_matches(matches: Sequence[tuple[float, np.ndarray, np.nda
         theta0, phi0 = math.acos(np.clip(u0[2], -1, 1)), math.atan2(u0[1], u0[0])
         e1, e2 = _perpendicular_basis(_unit_from_angles(theta0, phi0))
         psi0 = math.atan2(q0 @ e2, q0 @ e1)
-        fit = least_squares(_sampson, np.array([theta0, phi0, psi0]), args=(prepared, k_inv), loss="huber",
-                            f_scale=1.0, x_scale=0.1, max_nfev=200)
+        fit = least_squares(
+            _sampson,
+            np.array([theta0, phi0, psi0]),
+            args=(prepared, k_inv),
+            loss="huber",
+            f_scale=1.0,
+            x_scale=0.1,
+            max_nfev=200,
+        )
         if best is None or fit.cost < best.cost:
             best = fit
     u, _ = _rig_from_params(best.x)
@@ -204,12 +237,19 @@ def turntable_rig_from_matches(matches: Sequence[tuple[float, np.ndarray, np.nda
     rms = float(np.sqrt(np.mean(residuals[inliers] ** 2))) if inliers.any() else math.inf
     pose = rig_from_params(best.x, distance)
     tilt = math.degrees(math.acos(np.clip(-u[1], -1.0, 1.0)))
-    log.info("turntable rig from matches", pairs=len(prepared), matches=int(len(residuals)),
-             inlier_fraction=round(float(inliers.mean()), 3), rms_sampson_px=round(rms, 3),
-             axis_tilt_from_image_up_deg=round(tilt, 2))
+    log.info(
+        "turntable rig from matches",
+        pairs=len(prepared),
+        matches=int(len(residuals)),
+        inlier_fraction=round(float(inliers.mean()), 3),
+        rms_sampson_px=round(rms, 3),
+        axis_tilt_from_image_up_deg=round(tilt, 2),
+    )
     if inliers.mean() < 0.3:
-        raise ReconstructionError(f"scale/rig: the matches do not fit one camera turning about one axis "
-                                  f"({inliers.mean():.0%} within 2 px): wrong table angles or intrinsics?")
+        raise ReconstructionError(
+            f"scale/rig: the matches do not fit one camera turning about one axis "
+            f"({inliers.mean():.0%} within 2 px): wrong table angles or intrinsics?"
+        )
     return TurntableRig(pose, u, distance, rms, int(len(residuals)), len(prepared))
 
 
@@ -232,8 +272,12 @@ def rig_params(cam_from_table_at_zero: np.ndarray) -> np.ndarray:
     return np.array([math.acos(np.clip(u[2], -1.0, 1.0)), math.atan2(u[1], u[0]), math.atan2(q @ e2, q @ e1)])
 
 
-def turntable_rig_from_poses(cam_from_world: Mapping[str, np.ndarray], angles_deg: Mapping[str, float],
-                             distance: float = 0.5, previous: TurntableRig | None = None) -> TurntableRig:
+def turntable_rig_from_poses(
+    cam_from_world: Mapping[str, np.ndarray],
+    angles_deg: Mapping[str, float],
+    distance: float = 0.5,
+    previous: TurntableRig | None = None,
+) -> TurntableRig:
     """The rig of a freely reconstructed sweep (any frame and scale): the axis is the normal of the
     camera centres' circle (pointing up by the turning sense), seen from every camera; the closest
     axis point gives the direction of q. Averaged over the cameras."""
@@ -255,15 +299,34 @@ def turntable_rig_from_poses(cam_from_world: Mapping[str, np.ndarray], angles_de
     q_hat = q / np.linalg.norm(q)
     pose[:3, :3] = np.column_stack([np.cross(q_hat, u), q_hat, u])
     pose[:3, 3] = q_hat * distance
-    log.info("turntable rig from the free model", cameras=len(names),
-             off_circle_rel=round(axis["rms_off_circle_rel"], 5), off_plane_rel=round(axis["rms_off_plane_rel"], 5))
-    return TurntableRig(pose, u, distance, previous.rms_sampson_px if previous else math.nan,
-                        previous.matches if previous else 0, previous.pairs if previous else 0, "free_model")
+    log.info(
+        "turntable rig from the free model",
+        cameras=len(names),
+        off_circle_rel=round(axis["rms_off_circle_rel"], 5),
+        off_plane_rel=round(axis["rms_off_plane_rel"], 5),
+    )
+    return TurntableRig(
+        pose,
+        u,
+        distance,
+        previous.rms_sampson_px if previous else math.nan,
+        previous.matches if previous else 0,
+        previous.pairs if previous else 0,
+        "free_model",
+    )
 
 
-def refine_rig_by_silhouettes(rig: TurntableRig, masks: Mapping[str, np.ndarray], angles_deg: Mapping[str, float],
-                              camera_matrix: np.ndarray, ray_views: int = 8, pixels_per_view: int = 150,
-                              depth_samples: int = 96, tolerated_misses: int = 2, seed: int = 0) -> TurntableRig:
+def refine_rig_by_silhouettes(
+    rig: TurntableRig,
+    masks: Mapping[str, np.ndarray],
+    angles_deg: Mapping[str, float],
+    camera_matrix: np.ndarray,
+    ray_views: int = 8,
+    pixels_per_view: int = 150,
+    depth_samples: int = 96,
+    tolerated_misses: int = 2,
+    seed: int = 0,
+) -> TurntableRig:
     """Refine the rig on silhouette coherence: with the right poses the ray through every object pixel
     near a silhouette's edge meets the visual hull of the other views; a tilted axis makes rays miss.
     The cost is the mean metric miss of such rays (host.dense.hull_field, ``tolerated_misses`` views
@@ -323,15 +386,24 @@ def refine_rig_by_silhouettes(rig: TurntableRig, masks: Mapping[str, np.ndarray]
     before = cost(start)
     step = math.radians(2.0)
     simplex = np.array([start, start + [step, 0, 0], start + [0, step, 0], start + [0, 0, step]])
-    fit = minimize(cost, start, method="Nelder-Mead",
-                   options={"initial_simplex": simplex, "xatol": math.radians(0.02), "fatol": 1e-7,
-                            "maxfev": 150})
+    fit = minimize(
+        cost,
+        start,
+        method="Nelder-Mead",
+        options={"initial_simplex": simplex, "xatol": math.radians(0.02), "fatol": 1e-7, "maxfev": 150},
+    )
     pose = rig_from_params(fit.x, rig.distance)
     change = math.degrees(math.acos(np.clip(pose[:3, 2] @ rig.axis_in_camera, -1.0, 1.0)))
-    log.info("turntable rig refined on silhouettes", miss_before=round(before, 6), miss_after=round(float(fit.fun), 6),
-             axis_change_deg=round(change, 3), evaluations=fit.nfev)
-    return TurntableRig(pose, pose[:3, 2].copy(), rig.distance, rig.rms_sampson_px, rig.matches, rig.pairs,
-                        "silhouettes")
+    log.info(
+        "turntable rig refined on silhouettes",
+        miss_before=round(before, 6),
+        miss_after=round(float(fit.fun), 6),
+        axis_change_deg=round(change, 3),
+        evaluations=fit.nfev,
+    )
+    return TurntableRig(
+        pose, pose[:3, 2].copy(), rig.distance, rig.rms_sampson_px, rig.matches, rig.pairs, "silhouettes"
+    )
 
 
 def turntable_axis_from_centres(centres: np.ndarray, angles_deg: Sequence[float] | None = None) -> dict:
@@ -362,15 +434,21 @@ def turntable_axis_from_centres(centres: np.ndarray, angles_deg: Sequence[float]
             normal = -normal
     off_plane = (centres - mean) @ normal
     off_circle = np.linalg.norm(xy - centre_xy, axis=1) - radius
-    return {"axis": normal, "centre": centre, "radius": radius,
-            "rms_off_plane_rel": float(np.sqrt(np.mean(off_plane**2)) / max(radius, 1e-12)),
-            "rms_off_circle_rel": float(np.sqrt(np.mean(off_circle**2)) / max(radius, 1e-12))}
+    return {
+        "axis": normal,
+        "centre": centre,
+        "radius": radius,
+        "rms_off_plane_rel": float(np.sqrt(np.mean(off_plane**2)) / max(radius, 1e-12)),
+        "rms_off_circle_rel": float(np.sqrt(np.mean(off_circle**2)) / max(radius, 1e-12)),
+    }
 
 
 # ------------------------------------------------------------------------------------------ object
 
-def scale_from_object_prior(pot_surface: np.ndarray, diameter_m: float, height_m: float,
-                            slice_fraction: float = 0.01) -> ScaleEstimate:
+
+def scale_from_object_prior(
+    pot_surface: np.ndarray, diameter_m: float, height_m: float, slice_fraction: float = 0.01
+) -> ScaleEstimate:
     """Scale from a pot of known rim diameter and height, measured on points of its surface (visual
     hull vertices) in a levelled model (z along the turntable axis, any scale and z offset).
 
@@ -406,13 +484,25 @@ def scale_from_object_prior(pot_surface: np.ndarray, diameter_m: float, height_m
     spread = abs(factor_x / factor_y - 1.0)
     rim_z = float(rim[:, 2].mean())  # mid-slice, a quarter of a percent of the width from the top
     table_z = rim_z - height_m / scale
-    log.info("scale from pot prior", scale=round(scale, 5), x_vs_y=round(spread, 4), rim_z_model=round(rim_z, 5),
-             table_z_model=round(table_z, 5), surface_points=len(points))
-    return ScaleEstimate(scale, spread, "pot_prior", int(len(rim)), {
-        "factor_x": factor_x, "factor_y": factor_y, "rim_z_model": rim_z, "table_z_model": table_z})
+    log.info(
+        "scale from pot prior",
+        scale=round(scale, 5),
+        x_vs_y=round(spread, 4),
+        rim_z_model=round(rim_z, 5),
+        table_z_model=round(table_z, 5),
+        surface_points=len(points),
+    )
+    return ScaleEstimate(
+        scale,
+        spread,
+        "pot_prior",
+        int(len(rim)),
+        {"factor_x": factor_x, "factor_y": factor_y, "rim_z_model": rim_z, "table_z_model": table_z},
+    )
 
 
 # ----------------------------------------------------------------------------------------- markers
+
 
 def detect_markers(image: np.ndarray, dictionary: str = "DICT_4X4_50") -> dict[int, np.ndarray]:
     """ArUco markers in an RGB or grey image: {id: 4x2 corner pixels (OpenCV's order)}, sub-pixel."""
@@ -421,8 +511,9 @@ def detect_markers(image: np.ndarray, dictionary: str = "DICT_4X4_50") -> dict[i
     # AprilTag's edge-fit refinement: on 25 px markers (half-size frames) the corner-based SUBPIX
     # refinement pulls corners inwards, 1.8 % too short an edge; this one is within 0.3 %
     parameters.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_APRILTAG
-    detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)),
-                                       parameters)
+    detector = cv2.aruco.ArucoDetector(
+        cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)), parameters
+    )
     corners, ids, _ = detector.detectMarkers(grey)
     if ids is None:
         return {}
@@ -435,8 +526,9 @@ def detect_markers(image: np.ndarray, dictionary: str = "DICT_4X4_50") -> dict[i
     return {k: v for k, v in found.items() if v is not None}
 
 
-def triangulate_views(pixels: Sequence[np.ndarray], cam_from_world: Sequence[np.ndarray],
-                      camera_matrix: np.ndarray) -> np.ndarray:
+def triangulate_views(
+    pixels: Sequence[np.ndarray], cam_from_world: Sequence[np.ndarray], camera_matrix: np.ndarray
+) -> np.ndarray:
     """Least-squares (DLT) point seen at ``pixels[i]`` by cameras ``cam_from_world[i]``."""
     rows = []
     for pixel, pose in zip(pixels, cam_from_world, strict=True):
@@ -447,9 +539,14 @@ def triangulate_views(pixels: Sequence[np.ndarray], cam_from_world: Sequence[np.
     return vt[-1, :3] / vt[-1, 3]
 
 
-def scale_from_markers(images: Mapping[str, np.ndarray], cam_from_world: Mapping[str, np.ndarray],
-                       camera_matrix: np.ndarray, marker_length_m: float, dictionary: str = "DICT_4X4_50",
-                       min_views: int = 2) -> ScaleEstimate:
+def scale_from_markers(
+    images: Mapping[str, np.ndarray],
+    cam_from_world: Mapping[str, np.ndarray],
+    camera_matrix: np.ndarray,
+    marker_length_m: float,
+    dictionary: str = "DICT_4X4_50",
+    min_views: int = 2,
+) -> ScaleEstimate:
     """Scale from ArUco markers of known edge length: their corners are triangulated with the model's
     cameras from every view that sees them; each of a marker's four edges gives known / reconstructed
     length. The scale is the median over markers and edges; ``spread`` is the median absolute deviation
@@ -466,20 +563,29 @@ def scale_from_markers(images: Mapping[str, np.ndarray], cam_from_world: Mapping
         if len(sightings) < min_views:
             continue
         poses = [cam_from_world[name] for name, _ in sightings]
-        corners = np.array([triangulate_views([c[i] for _, c in sightings], poses, camera_matrix)
-                            for i in range(4)])
+        corners = np.array(
+            [triangulate_views([c[i] for _, c in sightings], poses, camera_matrix) for i in range(4)]
+        )
         edges = np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1)
         marker_ratios = marker_length_m / edges
         ratios.extend(marker_ratios.tolist())
         per_marker[marker_id] = {"views": len(sightings), "scale": float(np.median(marker_ratios))}
         corners_model[marker_id] = corners
     if not ratios:
-        raise ReconstructionError(f"scale/markers: no {dictionary} marker seen in >= {min_views} registered "
-                                  f"views ({len(seen)} marker id(s) detected at all)")
+        raise ReconstructionError(
+            f"scale/markers: no {dictionary} marker seen in >= {min_views} registered "
+            f"views ({len(seen)} marker id(s) detected at all)"
+        )
     ratios = np.array(ratios)
     scale = float(np.median(ratios))
     spread = float(np.median(np.abs(ratios - scale)) / scale)
-    log.info("scale from markers", scale=round(scale, 6), relative_spread=round(spread, 5),
-             markers=len(per_marker), edges=len(ratios))
-    return ScaleEstimate(scale, spread, "markers", len(ratios),
-                         {"markers": per_marker, "corners_model": corners_model})
+    log.info(
+        "scale from markers",
+        scale=round(scale, 6),
+        relative_spread=round(spread, 5),
+        markers=len(per_marker),
+        edges=len(ratios),
+    )
+    return ScaleEstimate(
+        scale, spread, "markers", len(ratios), {"markers": per_marker, "corners_model": corners_model}
+    )

@@ -71,14 +71,25 @@ class Intrinsics:
 
     @classmethod
     def from_dict(cls, values: Mapping) -> Intrinsics:
-        return cls(float(values["fx"]), float(values["fy"]), float(values["cx"]), float(values["cy"]),
-                   int(values["width"]), int(values["height"]))
+        return cls(
+            float(values["fx"]),
+            float(values["fy"]),
+            float(values["cx"]),
+            float(values["cy"]),
+            int(values["width"]),
+            int(values["height"]),
+        )
 
     def scaled(self, factor: float) -> Intrinsics:
         """The intrinsics of the same camera with images resized by ``factor``."""
-        return Intrinsics(self.fx * factor, self.fy * factor, (self.cx + 0.5) * factor - 0.5,
-                          (self.cy + 0.5) * factor - 0.5, round(self.width * factor),
-                          round(self.height * factor))
+        return Intrinsics(
+            self.fx * factor,
+            self.fy * factor,
+            (self.cx + 0.5) * factor - 0.5,
+            (self.cy + 0.5) * factor - 0.5,
+            round(self.width * factor),
+            round(self.height * factor),
+        )
 
 
 @dataclass
@@ -170,10 +181,13 @@ class SfmResult:
             "stage_seconds": {k: round(v, 3) for k, v in self.stage_seconds.items()},
         }
         if self.turntable_rig is not None:
-            out["turntable_rig"] = {"rms_sampson_px": self.turntable_rig.rms_sampson_px,
-                                    "matches": self.turntable_rig.matches, "pairs": self.turntable_rig.pairs,
-                                    "nominal_distance": self.turntable_rig.distance,
-                                    "source": self.turntable_rig.source}
+            out["turntable_rig"] = {
+                "rms_sampson_px": self.turntable_rig.rms_sampson_px,
+                "matches": self.turntable_rig.matches,
+                "pairs": self.turntable_rig.pairs,
+                "nominal_distance": self.turntable_rig.distance,
+                "source": self.turntable_rig.source,
+            }
         if self.alignment is not None:
             out["prior_alignment"] = {
                 "scale": self.alignment.scale,
@@ -194,7 +208,9 @@ def similarity_fit(source: np.ndarray, target: np.ndarray) -> Similarity:
     source = np.asarray(source, dtype=np.float64)
     target = np.asarray(target, dtype=np.float64)
     if source.shape != target.shape or len(source) < 3:
-        raise ReconstructionError(f"alignment: need >= 3 matching points, got {source.shape} / {target.shape}")
+        raise ReconstructionError(
+            f"alignment: need >= 3 matching points, got {source.shape} / {target.shape}"
+        )
     mean_s, mean_t = source.mean(axis=0), target.mean(axis=0)
     ds, dt = source - mean_s, target - mean_t
     covariance = dt.T @ ds / len(source)
@@ -213,8 +229,9 @@ def similarity_fit(source: np.ndarray, target: np.ndarray) -> Similarity:
     return fit
 
 
-def turntable_cam_from_table(cam_from_world_at_zero: np.ndarray, angle_deg: float,
-                             axis: Sequence[float] = (0.0, 0.0, 1.0)) -> np.ndarray:
+def turntable_cam_from_table(
+    cam_from_world_at_zero: np.ndarray, angle_deg: float, axis: Sequence[float] = (0.0, 0.0, 1.0)
+) -> np.ndarray:
     """Pose of the fixed camera relative to the turntable after the table turned by ``angle_deg``.
 
     A point fixed to the table at ``X`` (table frame = world frame at angle 0) sits at ``R_axis(a) X``
@@ -311,8 +328,14 @@ def _write_masks(masks: Mapping[str, np.ndarray], mask_dir: Path) -> None:
             raise ReconstructionError(f"features: could not write mask {target}")
 
 
-def _extract(database: Path, image_dir: Path, names: list[str], intrinsics: Intrinsics,
-             mask_dir: Path | None, options: SfmOptions) -> None:
+def _extract(
+    database: Path,
+    image_dir: Path,
+    names: list[str],
+    intrinsics: Intrinsics,
+    mask_dir: Path | None,
+    options: SfmOptions,
+) -> None:
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "PINHOLE"
     # COLMAP puts pixel centres at +0.5 (OpenCV, and our Intrinsics, at integers)
@@ -325,8 +348,15 @@ def _extract(database: Path, image_dir: Path, names: list[str], intrinsics: Intr
     extraction.sift.max_num_features = options.max_num_features
     extraction.sift.peak_threshold = options.peak_threshold
     extraction.sift.estimate_affine_shape = options.estimate_affine_shape
-    pycolmap.extract_features(database, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
-                              reader_options=reader, extraction_options=extraction, device=_pycolmap_device())
+    pycolmap.extract_features(
+        database,
+        image_dir,
+        image_names=names,
+        camera_mode=pycolmap.CameraMode.SINGLE,
+        reader_options=reader,
+        extraction_options=extraction,
+        device=_pycolmap_device(),
+    )
 
 
 def _match(database: Path, names: list[str], work_dir: Path, options: SfmOptions) -> str:
@@ -342,15 +372,21 @@ def _match(database: Path, names: list[str], work_dir: Path, options: SfmOptions
     if mode == "auto":
         mode = "exhaustive" if len(names) <= options.exhaustive_up_to else "ring"
     if mode == "exhaustive":
-        pycolmap.match_exhaustive(database, matching_options=matching, verification_options=verification,
-                                  device=_pycolmap_device())
+        pycolmap.match_exhaustive(
+            database, matching_options=matching, verification_options=verification, device=_pycolmap_device()
+        )
     elif mode == "ring":
         pairs_file = work_dir / "pairs.txt"
         pairs_file.write_text("".join(f"{a} {b}\n" for a, b in ring_pairs(names, options.ring_neighbours)))
         pairing = pycolmap.ImportedPairingOptions()
         pairing.match_list_path = str(pairs_file)
-        pycolmap.match_image_pairs(database, matching_options=matching, pairing_options=pairing,
-                                   verification_options=verification, device=_pycolmap_device())
+        pycolmap.match_image_pairs(
+            database,
+            matching_options=matching,
+            pairing_options=pairing,
+            verification_options=verification,
+            device=_pycolmap_device(),
+        )
     else:
         raise ValueError(f"unknown matching mode {options.matching!r}")
     return mode
@@ -369,8 +405,9 @@ def _write_position_priors(database: Path, centres: Mapping[str, np.ndarray], si
             db.write_pose_prior(prior)
 
 
-def _map(database: Path, image_dir: Path, work_dir: Path, options: SfmOptions,
-         with_priors: bool = False) -> pycolmap.Reconstruction | None:
+def _map(
+    database: Path, image_dir: Path, work_dir: Path, options: SfmOptions, with_priors: bool = False
+) -> pycolmap.Reconstruction | None:
     pipeline = pycolmap.IncrementalPipelineOptions()
     if with_priors:
         pipeline.use_prior_position = True
@@ -445,7 +482,9 @@ def run_sfm(
     """
     options = options or SfmOptions()
     names = list(image_names)
-    prior_centres = None if not prior_poses else {n: camera_centre(np.asarray(p)) for n, p in prior_poses.items()}
+    prior_centres = (
+        None if not prior_poses else {n: camera_centre(np.asarray(p)) for n, p in prior_poses.items()}
+    )
     if len(names) < 3:
         raise ReconstructionError(f"sfm/input: need at least 3 images, got {len(names)}")
     missing = [n for n in names if not (Path(image_dir) / n).is_file()]
@@ -464,7 +503,9 @@ def run_sfm(
         with _colmap_warnings_only(), tqdm(total=4, desc="sfm", unit="stage", leave=False) as progress:
             start = time.perf_counter()
             if options.pre_blur_sigma_px > 0:
-                image_dir = _blurred_copies(Path(image_dir), names, work_dir / "images", options.pre_blur_sigma_px)
+                image_dir = _blurred_copies(
+                    Path(image_dir), names, work_dir / "images", options.pre_blur_sigma_px
+                )
             mask_dir = None
             if masks:
                 mask_dir = work_dir / "masks"
@@ -478,12 +519,15 @@ def run_sfm(
             progress.update()
             weak = sorted(n for n in names if features.get(n, 0) < options.min_features_per_image)
             if weak:
-                quality.append(f"features: {len(weak)} image(s) with < {options.min_features_per_image} "
-                               f"features (blur or empty mask?): {weak[:6]}")
+                quality.append(
+                    f"features: {len(weak)} image(s) with < {options.min_features_per_image} "
+                    f"features (blur or empty mask?): {weak[:6]}"
+                )
             if len(weak) > len(names) * (1.0 - options.min_registered_fraction):
                 raise ReconstructionError(
                     f"sfm/features: {len(weak)} of {len(names)} images have fewer than "
-                    f"{options.min_features_per_image} SIFT features (blurred, dark or masked out)")
+                    f"{options.min_features_per_image} SIFT features (blurred, dark or masked out)"
+                )
 
             start = time.perf_counter()
             progress.set_postfix_str("matching")
@@ -499,13 +543,21 @@ def run_sfm(
 
             start = time.perf_counter()
             progress.set_postfix_str("mapping")
-            model = _map(database, Path(image_dir), work_dir, options,
-                         with_priors=bool(prior_centres) and options.use_prior_positions and rig is None)
+            model = _map(
+                database,
+                Path(image_dir),
+                work_dir,
+                options,
+                with_priors=bool(prior_centres) and options.use_prior_positions and rig is None,
+            )
             if model is not None and options.robust_final_ba:
                 _robust_bundle_adjust(model, options)
             match_rig = rig
-            if rig is not None and model is not None and \
-                    model.num_reg_images() >= options.min_registered_fraction * len(names):
+            if (
+                rig is not None
+                and model is not None
+                and model.num_reg_images() >= options.min_registered_fraction * len(names)
+            ):
                 # pose-less sweep mapped freely: its own cameras tell the rig better than the matches
                 rig = _rig_from_model(model, turntable_angles_deg, rig)
                 prior_poses = _rig_poses(rig, turntable_angles_deg, names)
@@ -514,16 +566,19 @@ def run_sfm(
             if contradicts and rig is not match_rig:
                 # a free model that is no turntable sweep (bent round the ring): back to the rig from the
                 # matches, the points triangulated with its poses
-                bound.warning("free model is no turntable sweep; using the rig from the matches",
-                              problem=free_problem)
+                bound.warning(
+                    "free model is no turntable sweep; using the rig from the matches", problem=free_problem
+                )
                 rig, contradicts = match_rig, False
                 prior_poses = _rig_poses(rig, turntable_angles_deg, names)
                 prior_centres = {n: camera_centre(p) for n, p in prior_poses.items()}
             if contradicts:
                 # a complete model that disagrees with the priors: the images and the metadata cannot
                 # both be right (two-view checks cannot tell a wrong focal length on a turntable)
-                raise ReconstructionError(f"sfm/alignment: {free_problem}: wrong intrinsics, wrong camera "
-                                          f"pose, wrong table angles, or a model bent by a gap in the ring")
+                raise ReconstructionError(
+                    f"sfm/alignment: {free_problem}: wrong intrinsics, wrong camera "
+                    f"pose, wrong table angles, or a model bent by a gap in the ring"
+                )
             if free_problem and prior_poses:
                 bound.warning("free mapping rejected; rebuilding from the pose priors", problem=free_problem)
                 # poses stay at the priors: a pose BA on a weakly linked ring bends it again
@@ -533,9 +588,12 @@ def run_sfm(
                     raise ReconstructionError(
                         f"sfm/mapping: free SfM failed ({free_problem}) and the matches do not fit the pose "
                         f"priors either ({error:.2f} px mean reprojection error): wrong intrinsics, camera "
-                        f"pose or table angles")
-                quality.append(f"mapping: free SfM rejected ({free_problem}); points triangulated with the "
-                               f"cameras at their pose priors")
+                        f"pose or table angles"
+                    )
+                quality.append(
+                    f"mapping: free SfM rejected ({free_problem}); points triangulated with the "
+                    f"cameras at their pose priors"
+                )
             elif free_problem:
                 raise ReconstructionError(f"sfm/mapping: {free_problem}")
             if model is None or model.num_reg_images() == 0:
@@ -545,19 +603,29 @@ def run_sfm(
 
             registered = {model.images[i].name: i for i in model.reg_image_ids()}
             fraction = len(registered) / len(names)
-            bound.info("sfm model", matching=mode, registered=len(registered), points=model.num_points3D(),
-                       reprojection_px=round(model.compute_mean_reprojection_error(), 3))
+            bound.info(
+                "sfm model",
+                matching=mode,
+                registered=len(registered),
+                points=model.num_points3D(),
+                reprojection_px=round(model.compute_mean_reprojection_error(), 3),
+            )
             if fraction < options.min_registered_fraction:
                 raise ReconstructionError(
                     f"sfm/mapping: only {len(registered)} of {len(names)} images registered "
-                    f"(need {options.min_registered_fraction:.0%})")
+                    f"(need {options.min_registered_fraction:.0%})"
+                )
             if len(registered) < len(names):
-                quality.append(f"mapping: {len(names) - len(registered)} image(s) not registered: "
-                               f"{[n for n in names if n not in registered][:6]}")
+                quality.append(
+                    f"mapping: {len(names) - len(registered)} image(s) not registered: "
+                    f"{[n for n in names if n not in registered][:6]}"
+                )
             reprojection = model.compute_mean_reprojection_error()
             if reprojection > options.max_mean_reprojection_px:
-                quality.append(f"mapping: mean reprojection error {reprojection:.2f} px > "
-                               f"{options.max_mean_reprojection_px} px (wrong intrinsics?)")
+                quality.append(
+                    f"mapping: mean reprojection error {reprojection:.2f} px > "
+                    f"{options.max_mean_reprojection_px} px (wrong intrinsics?)"
+                )
             if model.num_points3D() < options.min_points:
                 raise ReconstructionError(f"sfm/mapping: only {model.num_points3D()} 3D points triangulated")
 
@@ -592,8 +660,9 @@ def _rig_from_model(model: pycolmap.Reconstruction, angles_deg: Mapping[str, flo
     return turntable_rig_from_poses(poses, angles_deg, previous.distance, previous)
 
 
-def _rig_from_database(database: Path, angles_deg: Mapping[str, float], intrinsics: Intrinsics,
-                       options: SfmOptions):
+def _rig_from_database(
+    database: Path, angles_deg: Mapping[str, float], intrinsics: Intrinsics, options: SfmOptions
+):
     """The turntable rig fitted to the verified inlier matches of every matched pair."""
     from host.scale import turntable_rig_from_matches
 
@@ -603,7 +672,7 @@ def _rig_from_database(database: Path, angles_deg: Mapping[str, float], intrinsi
         keypoints = {i: db.read_keypoints(i)[:, :2].astype(np.float64) for i in images}
         ids = sorted(images)
         for a_index, first in enumerate(ids):
-            for second in ids[a_index + 1:]:
+            for second in ids[a_index + 1 :]:
                 if not db.exists_two_view_geometry(first, second):
                     continue
                 inliers = np.asarray(db.read_two_view_geometry(first, second).inlier_matches)
@@ -637,13 +706,16 @@ def _model_problem(model, names, prior_centres, options) -> tuple[str | None, bo
     fit = similarity_fit(estimated, expected)
     radius = float(np.linalg.norm(expected - expected.mean(axis=0), axis=1).mean())
     if fit.rms > options.max_prior_residual_fraction * radius:
-        return (f"the {len(common)} freely registered cameras are off the pose priors by "
-                f"{fit.rms * 1e3:.1f} mm rms ({fit.rms / radius:.1%} of the ring radius)"), True
+        return (
+            f"the {len(common)} freely registered cameras are off the pose priors by "
+            f"{fit.rms * 1e3:.1f} mm rms ({fit.rms / radius:.1%} of the ring radius)"
+        ), True
     return None, False
 
 
-def _prior_model(database: Path, image_dir: Path, work_dir: Path,
-                 prior_poses: Mapping[str, np.ndarray]) -> pycolmap.Reconstruction:
+def _prior_model(
+    database: Path, image_dir: Path, work_dir: Path, prior_poses: Mapping[str, np.ndarray]
+) -> pycolmap.Reconstruction:
     """Points triangulated from the verified matches with the cameras held at their prior poses."""
     reconstruction = pycolmap.Reconstruction()
     with pycolmap.Database.open(database) as db:
@@ -653,8 +725,12 @@ def _prior_model(database: Path, image_dir: Path, work_dir: Path,
             if image.name not in prior_poses:
                 continue
             keypoints = db.read_keypoints(image.image_id)[:, :2].astype(np.float64)
-            posed = pycolmap.Image(name=image.name, camera_id=image.camera_id, image_id=image.image_id,
-                                   points2D=pycolmap.Point2DList([pycolmap.Point2D(p) for p in keypoints]))
+            posed = pycolmap.Image(
+                name=image.name,
+                camera_id=image.camera_id,
+                image_id=image.image_id,
+                points2D=pycolmap.Point2DList([pycolmap.Point2D(p) for p in keypoints]),
+            )
             pose = np.asarray(prior_poses[image.name], dtype=np.float64)
             reconstruction.add_image_with_trivial_frame(posed, pycolmap.Rigid3d(pose[:3, :]))
     options = pycolmap.IncrementalPipelineOptions()
@@ -664,8 +740,12 @@ def _prior_model(database: Path, image_dir: Path, work_dir: Path,
     return pycolmap.triangulate_points(reconstruction, database, image_dir, out_dir, options=options)
 
 
-def _align_to_priors(model: pycolmap.Reconstruction, registered: Mapping[str, int],
-                     prior_centres: Mapping[str, np.ndarray], options: SfmOptions) -> Similarity:
+def _align_to_priors(
+    model: pycolmap.Reconstruction,
+    registered: Mapping[str, int],
+    prior_centres: Mapping[str, np.ndarray],
+    options: SfmOptions,
+) -> Similarity:
     names = [n for n in registered if n in prior_centres]
     if len(names) < 3:
         raise ReconstructionError(f"sfm/alignment: only {len(names)} registered images have pose priors")
@@ -675,20 +755,31 @@ def _align_to_priors(model: pycolmap.Reconstruction, registered: Mapping[str, in
     distance = float(np.linalg.norm(expected - expected.mean(axis=0), axis=1).mean())
     if distance <= 0:
         raise ReconstructionError("sfm/alignment: the prior camera centres coincide")
-    log.info("sfm prior alignment", scale=round(fit.scale, 5), rms_mm=round(fit.rms * 1e3, 3),
-             max_mm=round(float(fit.residuals.max()) * 1e3, 3))
+    log.info(
+        "sfm prior alignment",
+        scale=round(fit.scale, 5),
+        rms_mm=round(fit.rms * 1e3, 3),
+        max_mm=round(float(fit.residuals.max()) * 1e3, 3),
+    )
     if fit.rms > options.max_prior_residual_fraction * distance:
         raise ReconstructionError(
             f"sfm/alignment: reconstructed cameras do not fit the turntable pose priors (rms "
             f"{fit.rms * 1e3:.1f} mm = {fit.rms / distance:.1%} of the {distance * 1e3:.0f} mm ring radius; "
-            f"wrong intrinsics, wrong angles or a broken model)")
+            f"wrong intrinsics, wrong angles or a broken model)"
+        )
     model.transform(fit.as_sim3d())
     return fit
 
 
-def _result(model: pycolmap.Reconstruction, intrinsics: Intrinsics, names: list[str],
-            features: dict[str, int], alignment: Similarity | None, quality: list[str],
-            times: dict[str, float]) -> SfmResult:
+def _result(
+    model: pycolmap.Reconstruction,
+    intrinsics: Intrinsics,
+    names: list[str],
+    features: dict[str, int],
+    alignment: Similarity | None,
+    quality: list[str],
+    times: dict[str, float],
+) -> SfmResult:
     poses = {}
     for image_id in model.reg_image_ids():
         image = model.images[image_id]
@@ -699,10 +790,19 @@ def _result(model: pycolmap.Reconstruction, intrinsics: Intrinsics, names: list[
     points = np.array([model.points3D[i].xyz for i in ids], dtype=np.float64).reshape(-1, 3)
     colors = np.array([model.points3D[i].color for i in ids], dtype=np.uint8).reshape(-1, 3)
     return SfmResult(
-        reconstruction=model, intrinsics=intrinsics, image_names=names, cam_from_world=poses,
-        points=points, colors=colors, mean_reprojection_px=float(model.compute_mean_reprojection_error()),
-        mean_track_length=float(model.compute_mean_track_length()), features_per_image=features,
-        alignment=alignment, quality=quality, stage_seconds=times)
+        reconstruction=model,
+        intrinsics=intrinsics,
+        image_names=names,
+        cam_from_world=poses,
+        points=points,
+        colors=colors,
+        mean_reprojection_px=float(model.compute_mean_reprojection_error()),
+        mean_track_length=float(model.compute_mean_track_length()),
+        features_per_image=features,
+        alignment=alignment,
+        quality=quality,
+        stage_seconds=times,
+    )
 
 
 def save_sfm_products(result: SfmResult, out_dir: Path, stem: str = "sparse") -> dict[str, Path]:
@@ -743,8 +843,10 @@ def plot_sfm(result: SfmResult, path: Path) -> Path:
         ax.set_title(title)
         ax.set_aspect("equal", adjustable="datalim")
     axes[0].legend(loc="upper right")
-    fig.suptitle(f"SfM: {len(result.cam_from_world)}/{len(result.image_names)} views, "
-                 f"{len(result.points)} points, {result.mean_reprojection_px:.2f} px")
+    fig.suptitle(
+        f"SfM: {len(result.cam_from_world)}/{len(result.image_names)} views, "
+        f"{len(result.points)} points, {result.mean_reprojection_px:.2f} px"
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -765,8 +867,11 @@ def main_sfm(argv: list[str]) -> int:
     parser.add_argument("images_dir", type=Path)
     parser.add_argument("--out", type=Path, help="products folder (default IMAGES_DIR/sfm)")
     parser.add_argument("--intrinsics", help="fx,fy,cx,cy in pixels (kept fixed)")
-    parser.add_argument("--middlebury-par", type=Path,
-                        help="Middlebury *_par.txt: take K from it and report camera-centre errors")
+    parser.add_argument(
+        "--middlebury-par",
+        type=Path,
+        help="Middlebury *_par.txt: take K from it and report camera-centre errors",
+    )
     parser.add_argument("--masks-dir", type=Path, help="folder of <image name>.png masks (non-zero = object)")
     parser.add_argument("--matching", choices=["auto", "exhaustive", "ring"], default="auto")
     parser.add_argument("--pattern", default="*.png", help="image file pattern (default *.png)")
@@ -795,8 +900,13 @@ def main_sfm(argv: list[str]) -> int:
             if mask is not None:
                 masks[name] = mask
     try:
-        result = run_sfm(args.images_dir, names, intrinsics, masks=masks,
-                         options=SfmOptions(matching=args.matching, seed=args.seed))
+        result = run_sfm(
+            args.images_dir,
+            names,
+            intrinsics,
+            masks=masks,
+            options=SfmOptions(matching=args.matching, seed=args.seed),
+        )
     except ReconstructionError as error:
         print(json.dumps({"error": str(error)}))
         return 2

@@ -170,8 +170,9 @@ def _levenberg_marquardt(model, params: np.ndarray, iterations: int, robust: boo
     return params, residuals, weights
 
 
-def refine_circle_lm(xy: np.ndarray, start: tuple[float, float, float], iterations: int = 50,
-                     robust: bool = True) -> tuple[tuple[float, float, float], np.ndarray, np.ndarray]:
+def refine_circle_lm(
+    xy: np.ndarray, start: tuple[float, float, float], iterations: int = 50, robust: bool = True
+) -> tuple[tuple[float, float, float], np.ndarray, np.ndarray]:
     """Levenberg-Marquardt on geometric distances |p - c| - r, with Tukey biweights when ``robust``
     (scale from the residuals' MAD). Returns ((cx, cy, r), residuals, weights)."""
 
@@ -185,8 +186,9 @@ def refine_circle_lm(xy: np.ndarray, start: tuple[float, float, float], iteratio
     return (float(params[0]), float(params[1]), float(abs(params[2]))), residuals, weights
 
 
-def refine_circle_along_rays(xy: np.ndarray, start: tuple[float, float, float], iterations: int = 50,
-                             robust: bool = True) -> tuple[tuple[float, float, float], np.ndarray, np.ndarray]:
+def refine_circle_along_rays(
+    xy: np.ndarray, start: tuple[float, float, float], iterations: int = 50, robust: bool = True
+) -> tuple[tuple[float, float, float], np.ndarray, np.ndarray]:
     """Levenberg-Marquardt on the error along each point's viewing ray, the direction in which stereo
     errs (the camera sits at the origin of the section plane): residual = |q| - s, s the range at which
     the ray through q meets the circle. Geometric distances treat that error as isotropic and pull the
@@ -210,8 +212,9 @@ def refine_circle_along_rays(xy: np.ndarray, start: tuple[float, float, float], 
     return (float(params[0]), float(params[1]), float(abs(params[2]))), residuals, weights
 
 
-def arc_coverage_deg(xy: np.ndarray, center: tuple[float, float], bin_deg: float = 10.0,
-                     min_points: int = 2) -> float:
+def arc_coverage_deg(
+    xy: np.ndarray, center: tuple[float, float], bin_deg: float = 10.0, min_points: int = 2
+) -> float:
     """Degrees of the circle that carry points (10-degree sectors with at least ``min_points``)."""
     angles = np.degrees(np.arctan2(xy[:, 1] - center[1], xy[:, 0] - center[0])) % 360
     counts = np.bincount((angles // bin_deg).astype(int), minlength=int(360 / bin_deg))
@@ -276,9 +279,16 @@ def _apparent_radius(points: np.ndarray) -> float:
     return max(float(np.median(widths)) / 2, 1e-3)
 
 
-def measure_stem(points: np.ndarray, ground_normal: np.ndarray, ground_d: float,
-                 band_m: tuple[float, float] = DEFAULT_BAND_M, k: int = 150, label: str = "stem",
-                 min_band_points: int = 30, max_points: int = 30_000) -> StemFit:
+def measure_stem(
+    points: np.ndarray,
+    ground_normal: np.ndarray,
+    ground_d: float,
+    band_m: tuple[float, float] = DEFAULT_BAND_M,
+    k: int = 150,
+    label: str = "stem",
+    min_band_points: int = 30,
+    max_points: int = 30_000,
+) -> StemFit:
     """Diameter of one stem from its points (metres) and the ground plane n.x + d = 0 (n up)."""
     started = time.perf_counter()
     points = np.asarray(points, dtype=np.float64)
@@ -337,7 +347,9 @@ def measure_stem(points: np.ndarray, ground_normal: np.ndarray, ground_d: float,
     if len(section_points) < min_band_points:
         raise ReconstructionError(f"{label}: {len(section_points)} surface points in the {band_m} m band")
     if len(section_points) > 8000:  # plenty for the circle; the LM passes cost per point
-        section_points = section_points[np.random.default_rng(1).choice(len(section_points), 8000, replace=False)]
+        section_points = section_points[
+            np.random.default_rng(1).choice(len(section_points), 8000, replace=False)
+        ]
     rotated = section_points @ rotation.T
     xy, z = rotated[:, :2], rotated[:, 2]
     # a collar or a leaf base widens a few 5 mm slices of the band: fit every slice on its own and
@@ -364,40 +376,68 @@ def measure_stem(points: np.ndarray, ground_normal: np.ndarray, ground_d: float,
     (cx, cy, radius), residuals, weights = refine_circle_lm(xy, fit_circle_taubin(xy))
     geometric_radius = radius
     if not 0.25 * radius_guess < radius < 4 * radius_guess:
-        raise ReconstructionError(f"{label}: circle of {2000 * radius:.1f} mm for a stem that looks "
-                                  f"{2000 * radius_guess:.1f} mm wide")
+        raise ReconstructionError(
+            f"{label}: circle of {2000 * radius:.1f} mm for a stem that looks "
+            f"{2000 * radius_guess:.1f} mm wide"
+        )
     # last, the error model of stereo: the camera is at the origin of the section plane
     (ray_cx, ray_cy, ray_radius), _, ray_weights = refine_circle_along_rays(xy, (cx, cy, radius))
     if abs(ray_radius - radius) <= 0.25 * radius:
         cx, cy, radius = ray_cx, ray_cy, ray_radius
     else:  # the ray model ran off (a few silhouette rays can dominate it): keep the geometric circle
-        log.warning("ray refinement rejected", stem=label, geometric_mm=round(2000 * radius, 2),
-                    ray_mm=round(2000 * ray_radius, 2))
+        log.warning(
+            "ray refinement rejected",
+            stem=label,
+            geometric_mm=round(2000 * radius, 2),
+            ray_mm=round(2000 * ray_radius, 2),
+        )
         ray_weights = weights
     residuals = np.hypot(xy[:, 0] - cx, xy[:, 1] - cy) - radius
     inliers = ray_weights > 0
     rms = float(np.sqrt(np.mean(residuals[inliers] ** 2))) if inliers.any() else float("nan")
     coverage = arc_coverage_deg(xy[inliers], (cx, cy))
     if coverage < 45:
-        raise ReconstructionError(f"{label}: the fitted points cover only {coverage:.0f} degrees of the circle")
+        raise ReconstructionError(
+            f"{label}: the fitted points cover only {coverage:.0f} degrees of the circle"
+        )
     centre = rotation.T @ np.array([cx, cy, float(np.median(z))])
     fit = StemFit(
-        label=label, diameter_m=2 * radius, diameter_geometric_m=2 * geometric_radius, rms_residual_m=rms,
-        arc_coverage_deg=coverage, band_points=int(len(band)),
-        points_in=int(len(points)), points_kept=int(inliers.sum()), axis=axis.tolist(),
-        centre_m=centre.tolist(), cylindricity_threshold=threshold, dropped_slices=len(bad_slices),
+        label=label,
+        diameter_m=2 * radius,
+        diameter_geometric_m=2 * geometric_radius,
+        rms_residual_m=rms,
+        arc_coverage_deg=coverage,
+        band_points=int(len(band)),
+        points_in=int(len(points)),
+        points_kept=int(inliers.sum()),
+        axis=axis.tolist(),
+        centre_m=centre.tolist(),
+        cylindricity_threshold=threshold,
+        dropped_slices=len(bad_slices),
         seconds=time.perf_counter() - started,
-        section={"points_2d": xy - [cx, cy], "center": [0.0, 0.0], "radius": radius,
-                 "label": f"{label}: {2 * radius * 1000:.1f} mm, rms {rms * 1000:.2f} mm"})
-    log.info("stem fitted", stem=label, diameter_mm=round(fit.diameter_m * 1000, 2),
-             rms_mm=round(rms * 1000, 3), arc_deg=fit.arc_coverage_deg, points=fit.points_kept,
-             seconds=round(fit.seconds, 3))
+        section={
+            "points_2d": xy - [cx, cy],
+            "center": [0.0, 0.0],
+            "radius": radius,
+            "label": f"{label}: {2 * radius * 1000:.1f} mm, rms {rms * 1000:.2f} mm",
+        },
+    )
+    log.info(
+        "stem fitted",
+        stem=label,
+        diameter_mm=round(fit.diameter_m * 1000, 2),
+        rms_mm=round(rms * 1000, 3),
+        arc_deg=fit.arc_coverage_deg,
+        points=fit.points_kept,
+        seconds=round(fit.seconds, 3),
+    )
     return fit
 
 
 # --------------------------------------------------------------------------- synthetic validation
-def _ray_cylinder(rays: np.ndarray, point: np.ndarray, direction: np.ndarray, radius: float,
-                  along: tuple[float, float]) -> np.ndarray:
+def _ray_cylinder(
+    rays: np.ndarray, point: np.ndarray, direction: np.ndarray, radius: float, along: tuple[float, float]
+) -> np.ndarray:
     """Distance t along unit rays from the origin to the first hit of a finite cylinder (inf = miss)."""
     w = -point
     ray_perp = rays - np.outer(rays @ direction, direction)
@@ -415,10 +455,19 @@ def _ray_cylinder(rays: np.ndarray, point: np.ndarray, direction: np.ndarray, ra
     return t
 
 
-def synthetic_stem_scan(diameter_m: float, rng: np.random.Generator, *, distance_m: float = 0.38,
-                        focal_px: float = 1000.0, baseline_m: float = 0.038, disparity_noise_px: float = 0.25,
-                        camera_height_m: float = 0.16, attachment: str | None = "random",
-                        tilt_max_deg: float = 5.0, outlier_fraction: float = 0.02) -> dict:
+def synthetic_stem_scan(
+    diameter_m: float,
+    rng: np.random.Generator,
+    *,
+    distance_m: float = 0.38,
+    focal_px: float = 1000.0,
+    baseline_m: float = 0.038,
+    disparity_noise_px: float = 0.25,
+    camera_height_m: float = 0.16,
+    attachment: str | None = "random",
+    tilt_max_deg: float = 5.0,
+    outlier_fraction: float = 0.02,
+) -> dict:
     """A stem as a stereo camera sees it: rays through a pixel grid hit a (tilted) cylinder, only the
     front half is seen, depth gets the stereo error sigma_z = z^2 / (f B) * sigma_d, and a leaf or a
     collar may sit in or near the measuring band. Camera frame (x right, y down, z forward); ground
@@ -434,11 +483,14 @@ def synthetic_stem_scan(diameter_m: float, rng: np.random.Generator, *, distance
     # pixels covering the stem from 1 cm to 14 cm above the ground
     heights = np.array([0.01, 0.14])
     ends = base + heights[:, None] * direction / (direction @ up)
-    u_range = focal_px * (np.array([ends[:, 0].min() - 2.5 * radius, ends[:, 0].max() + 2.5 * radius])
-                          / distance_m)
+    u_range = focal_px * (
+        np.array([ends[:, 0].min() - 2.5 * radius, ends[:, 0].max() + 2.5 * radius]) / distance_m
+    )
     v_range = focal_px * np.sort(ends[:, 1]) / ends[:, 2].mean()
-    us, vs = np.meshgrid(np.arange(np.floor(u_range[0]), np.ceil(u_range[1])),
-                         np.arange(np.floor(v_range[0]), np.ceil(v_range[1])))
+    us, vs = np.meshgrid(
+        np.arange(np.floor(u_range[0]), np.ceil(u_range[1])),
+        np.arange(np.floor(v_range[0]), np.ceil(v_range[1])),
+    )
     rays = np.column_stack([us.ravel() / focal_px, vs.ravel() / focal_px, np.ones(us.size)])
     rays /= np.linalg.norm(rays, axis=1, keepdims=True)
     t = _ray_cylinder(rays, base, direction, radius, (0.0, 0.2))
@@ -450,7 +502,9 @@ def synthetic_stem_scan(diameter_m: float, rng: np.random.Generator, *, distance
         collar_radius = radius + rng.uniform(0.003, 0.006)
         centre = rng.uniform(0.04, 0.11)
         height = rng.uniform(0.005, 0.009)
-        t_collar = _ray_cylinder(rays, base, direction, collar_radius, (centre - height / 2, centre + height / 2))
+        t_collar = _ray_cylinder(
+            rays, base, direction, collar_radius, (centre - height / 2, centre + height / 2)
+        )
         closer = t_collar < t
         t[closer], kinds[closer] = t_collar[closer], 1
     points = rays[np.isfinite(t)] * t[np.isfinite(t), None]
@@ -471,7 +525,11 @@ def synthetic_stem_scan(diameter_m: float, rng: np.random.Generator, *, distance
         a, b = np.meshgrid(np.arange(-1, 1, step / half_length), np.arange(-1, 1, step / half_width))
         inside = (a**2 + b**2) <= 1
         attach = base + along * direction + radius * out
-        leaf = attach + ((a[inside] + 1) * half_length)[:, None] * length_dir + (b[inside] * half_width)[:, None] * width_dir
+        leaf = (
+            attach
+            + ((a[inside] + 1) * half_length)[:, None] * length_dir
+            + (b[inside] * half_width)[:, None] * width_dir
+        )
         points = np.vstack([points, leaf])
         kinds = np.concatenate([kinds, np.full(len(leaf), 2)])
     # stereo depth error along each ray
@@ -484,8 +542,15 @@ def synthetic_stem_scan(diameter_m: float, rng: np.random.Generator, *, distance
         noise = centre + rng.normal(0, 3 * radius + 0.005, (outliers, 3))
         points = np.vstack([points, noise])
         kinds = np.concatenate([kinds, np.full(outliers, 3)])
-    return {"points": points, "kinds": kinds, "ground_normal": up, "ground_d": camera_height_m,
-            "diameter_m": diameter_m, "attachment": kind, "axis": direction}
+    return {
+        "points": points,
+        "kinds": kinds,
+        "ground_normal": up,
+        "ground_d": camera_height_m,
+        "diameter_m": diameter_m,
+        "attachment": kind,
+        "axis": direction,
+    }
 
 
 # ------------------------------------------------------------------------------- a whole stereo cloud
@@ -507,12 +572,22 @@ class StemColourRules:
 def colour_classes(rgb: np.ndarray, rules: StemColourRules = StemColourRules()) -> dict[str, np.ndarray]:
     """Boolean masks ``bark``, ``leaf``, ``soil`` for (N, 3) or (H, W, 3) RGB uint8 colours."""
     shape = rgb.shape[:-1]
-    hsv = cv2.cvtColor(np.ascontiguousarray(rgb, np.uint8).reshape(-1, 1, 3), cv2.COLOR_RGB2HSV).reshape(-1, 3)
+    hsv = cv2.cvtColor(np.ascontiguousarray(rgb, np.uint8).reshape(-1, 1, 3), cv2.COLOR_RGB2HSV).reshape(
+        -1, 3
+    )
     hue, saturation, value = hsv[:, 0].astype(int), hsv[:, 1].astype(int), hsv[:, 2].astype(int)
-    bark = ((hue >= rules.bark_hue[0]) & (hue <= rules.bark_hue[1]) & (saturation >= rules.bark_min_saturation)
-            & (value >= rules.bark_min_value))
+    bark = (
+        (hue >= rules.bark_hue[0])
+        & (hue <= rules.bark_hue[1])
+        & (saturation >= rules.bark_min_saturation)
+        & (value >= rules.bark_min_value)
+    )
     leaf = (hue >= rules.leaf_hue[0]) & (hue <= rules.leaf_hue[1]) & (saturation >= rules.leaf_min_saturation)
-    soil = (hue <= rules.soil_max_hue) & (saturation >= rules.soil_min_saturation) & (value <= rules.soil_max_value)
+    soil = (
+        (hue <= rules.soil_max_hue)
+        & (saturation >= rules.soil_min_saturation)
+        & (value <= rules.soil_max_value)
+    )
     return {name: mask.reshape(shape) for name, mask in (("bark", bark), ("leaf", leaf), ("soil", soil))}
 
 
@@ -524,8 +599,9 @@ class StemScan:
     failures: list[dict]  # clusters that did not give a diameter, with the reason
 
 
-def fit_ground(points: np.ndarray, soil: np.ndarray, threshold_m: float = 0.006, seed: int = 0
-               ) -> tuple[np.ndarray, float]:
+def fit_ground(
+    points: np.ndarray, soil: np.ndarray, threshold_m: float = 0.006, seed: int = 0
+) -> tuple[np.ndarray, float]:
     """Ground plane n.x + d = 0 from the soil-coloured points, n pointing to the camera's side."""
     if soil.sum() < 100:
         raise ReconstructionError(f"stems: only {int(soil.sum())} soil points, cannot place the ground")
@@ -535,13 +611,21 @@ def fit_ground(points: np.ndarray, soil: np.ndarray, threshold_m: float = 0.006,
     normal, d, inliers = fit_plane_ransac(candidates, threshold_m, iterations=300, seed=seed)
     if d < 0:  # the camera (origin) lies above the ground: n.0 + d > 0
         normal, d = -normal, -d
-    log.info("ground plane", inliers=int(inliers.sum()), of=len(candidates), camera_height_m=round(float(d), 4))
+    log.info(
+        "ground plane", inliers=int(inliers.sum()), of=len(candidates), camera_height_m=round(float(d), 4)
+    )
     return normal, float(d)
 
 
-def measure_stems_in_cloud(points: np.ndarray, colors: np.ndarray, band_m: tuple[float, float] = DEFAULT_BAND_M,
-                           rules: StemColourRules = StemColourRules(), cluster_radius_m: float = 0.004,
-                           min_cluster_points: int = 400, progress: bool = False) -> StemScan:
+def measure_stems_in_cloud(
+    points: np.ndarray,
+    colors: np.ndarray,
+    band_m: tuple[float, float] = DEFAULT_BAND_M,
+    rules: StemColourRules = StemColourRules(),
+    cluster_radius_m: float = 0.004,
+    min_cluster_points: int = 400,
+    progress: bool = False,
+) -> StemScan:
     """Every stem in a coloured stereo cloud (camera frame, metres): ground plane from the soil,
     bark-coloured points above it split into stems by Euclidean clustering, one fit per stem."""
     from tqdm import tqdm
@@ -576,8 +660,21 @@ def measure_stems_in_cloud(points: np.ndarray, colors: np.ndarray, band_m: tuple
     return StemScan(fits, normal, d, failures)
 
 
-STEM_CSV_FIELDS = ("label", "diameter_m", "diameter_geometric_m", "rms_residual_m", "arc_coverage_deg", "band_points", "points_kept",
-                   "points_in", "axis", "centre_m", "cylindricity_threshold", "dropped_slices", "seconds")
+STEM_CSV_FIELDS = (
+    "label",
+    "diameter_m",
+    "diameter_geometric_m",
+    "rms_residual_m",
+    "arc_coverage_deg",
+    "band_points",
+    "points_kept",
+    "points_in",
+    "axis",
+    "centre_m",
+    "cylindricity_threshold",
+    "dropped_slices",
+    "seconds",
+)
 
 
 def write_stems_csv(path: str | Path, rows: list[dict]) -> Path:
@@ -591,13 +688,17 @@ def write_stems_csv(path: str | Path, rows: list[dict]) -> Path:
     return path
 
 
-def save_stem_products(scan: StemScan, out_dir: Path, stem_prefix: str, extra: dict | None = None) -> list[dict]:
+def save_stem_products(
+    scan: StemScan, out_dir: Path, stem_prefix: str, extra: dict | None = None
+) -> list[dict]:
     """Rows for stems.csv and one section PNG per fitted stem."""
     from host.pictures import save_stem_sections_picture
 
     rows = []
     for fit in scan.fits:
-        picture = save_stem_sections_picture(out_dir / f"{stem_prefix}_{fit.label}_section.png", [fit.section])
+        picture = save_stem_sections_picture(
+            out_dir / f"{stem_prefix}_{fit.label}_section.png", [fit.section]
+        )
         rows.append({**(extra or {}), **fit.row(), "picture": picture.name})
     return rows
 
@@ -613,10 +714,14 @@ def _save_class_overlay(path: Path, left_bgr: np.ndarray, rules: StemColourRules
     return path
 
 
-def process_stems_run(run_dir: Path, calibration: dict | None = None, *,
-                      band_m: tuple[float, float] = DEFAULT_BAND_M,
-                      match_depth_range_m: tuple[float, float] | None = None,
-                      rules: StemColourRules = StemColourRules()) -> dict:
+def process_stems_run(
+    run_dir: Path,
+    calibration: dict | None = None,
+    *,
+    band_m: tuple[float, float] = DEFAULT_BAND_M,
+    match_depth_range_m: tuple[float, float] | None = None,
+    rules: StemColourRules = StemColourRules(),
+) -> dict:
     """Stem diameters of every left/right pair of a recorded run: stereo (checked, unfilled disparity:
     filled pixels are guesses and have no place in a diameter), then ``measure_stems_in_cloud``.
     Writes ``products/stems.csv`` (one row per stem and pair), ``stems_<trigger>_<stem>_section.png``,
@@ -636,11 +741,19 @@ def process_stems_run(run_dir: Path, calibration: dict | None = None, *,
         left, right = run.image(left_meta), run.image(right_meta)
         if left.ndim == 3:
             left, right = cv2.cvtColor(left, cv2.COLOR_RGB2BGR), cv2.cvtColor(right, cv2.COLOR_RGB2BGR)
-        geometry = {"calibration": calibration} if calibration is not None else _geometry_from_metadata(
-            left_meta, run.path)
-        stereo = reconstruct_pair(left, right, **geometry, use_filled=False,
-                                  match_depth_range_m=match_range_for(left_meta, match_depth_range_m),
-                                  depth_range_m=None)
+        geometry = (
+            {"calibration": calibration}
+            if calibration is not None
+            else _geometry_from_metadata(left_meta, run.path)
+        )
+        stereo = reconstruct_pair(
+            left,
+            right,
+            **geometry,
+            use_filled=False,
+            match_depth_range_m=match_range_for(left_meta, match_depth_range_m),
+            depth_range_m=None,
+        )
         trigger = left_meta.get("trigger_id", len(rows))
         try:
             scan = measure_stems_in_cloud(stereo.points, stereo.colors, band_m, rules)
@@ -650,22 +763,32 @@ def process_stems_run(run_dir: Path, calibration: dict | None = None, *,
             continue
         name = f"stems_{file_safe(trigger)}"
         _save_class_overlay(products / f"{name}_classes.png", stereo.rectified_left, rules)
-        new_rows = save_stem_products(scan, products, name,
-                                      {"trigger_id": trigger, "step": left_meta.get("step"),
-                                       "left": left_meta.get("file")})
+        new_rows = save_stem_products(
+            scan,
+            products,
+            name,
+            {"trigger_id": trigger, "step": left_meta.get("step"), "left": left_meta.get("file")},
+        )
         _add_truth(new_rows, scan, left_meta)
         rows += new_rows
         failures += [{"trigger_id": trigger, **f} for f in scan.failures]
     csv_path = write_stems_csv(products / "stems.csv", rows)
-    summary = {"stems_csv": csv_path.name, "stems": len(rows), "pairs": len(pairs), "band_m": list(band_m),
-               "failures": failures,
-               "diameters_mm": [round(r["diameter_m"] * 1000, 2) for r in rows]}
+    summary = {
+        "stems_csv": csv_path.name,
+        "stems": len(rows),
+        "pairs": len(pairs),
+        "band_m": list(band_m),
+        "failures": failures,
+        "diameters_mm": [round(r["diameter_m"] * 1000, 2) for r in rows],
+    }
     errors = [r["truth_error_m"] for r in rows if r.get("truth_error_m") is not None]
     if any("truth_diameter_m" in r for r in rows):  # simulated runs carry the stems' true diameters
         summary["truth_check"] = {
-            "matched": len(errors), "unmatched": sum(1 for r in rows if r.get("truth_diameter_m") is None),
+            "matched": len(errors),
+            "unmatched": sum(1 for r in rows if r.get("truth_diameter_m") is None),
             "mae_mm": round(1000 * float(np.mean(np.abs(errors))), 3) if errors else None,
-            "rmse_mm": round(1000 * float(np.sqrt(np.mean(np.square(errors)))), 3) if errors else None}
+            "rmse_mm": round(1000 * float(np.sqrt(np.mean(np.square(errors)))), 3) if errors else None,
+        }
     (products / "stems.json").write_text(json.dumps(summary, indent=2, default=str))
     log.info("stems run processed", run=str(run_dir), stems=len(rows), pairs=len(pairs))
     return summary
@@ -676,26 +799,48 @@ def main_stems(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="python -m host stems", description=main_stems.__doc__)
     parser.add_argument("run_dir", help="recorded run folder with left/right pairs")
     parser.add_argument("--calibration", help="stereo calibration JSON (else the frames' own geometry)")
-    parser.add_argument("--band", type=float, nargs=2, default=DEFAULT_BAND_M, metavar=("LOW", "HIGH"),
-                        help="measuring band, metres above the ground (default 0.05 0.10)")
-    parser.add_argument("--match-depth", type=float, nargs=2, metavar=("NEAR", "FAR"),
-                        help="depth range of interest in metres (sets the disparity search)")
+    parser.add_argument(
+        "--band",
+        type=float,
+        nargs=2,
+        default=DEFAULT_BAND_M,
+        metavar=("LOW", "HIGH"),
+        help="measuring band, metres above the ground (default 0.05 0.10)",
+    )
+    parser.add_argument(
+        "--match-depth",
+        type=float,
+        nargs=2,
+        metavar=("NEAR", "FAR"),
+        help="depth range of interest in metres (sets the disparity search)",
+    )
     args = parser.parse_args(argv)
     calibration = None
     if args.calibration:
         from host.calibration import load_calibration
 
         calibration = load_calibration(args.calibration)
-    summary = process_stems_run(Path(args.run_dir), calibration, band_m=tuple(args.band),
-                                match_depth_range_m=tuple(args.match_depth) if args.match_depth else None)
-    print(f"{summary['stems']} stems from {summary['pairs']} pairs: {summary['diameters_mm']} mm"
-          f" -> {Path(args.run_dir) / 'products' / 'stems.csv'}")
+    summary = process_stems_run(
+        Path(args.run_dir),
+        calibration,
+        band_m=tuple(args.band),
+        match_depth_range_m=tuple(args.match_depth) if args.match_depth else None,
+    )
+    print(
+        f"{summary['stems']} stems from {summary['pairs']} pairs: {summary['diameters_mm']} mm"
+        f" -> {Path(args.run_dir) / 'products' / 'stems.csv'}"
+    )
     return 0
 
 
 # ------------------------------------------------------------------------ simulated-rig validation
-def render_stems_pair(seed: int = 0, baseline_m: float = 0.038, noise_seeds: tuple[int, int] = (1, 2),
-                      size: tuple[int, int] | None = None, focal_px: float | None = None) -> dict:
+def render_stems_pair(
+    seed: int = 0,
+    baseline_m: float = 0.038,
+    noise_seeds: tuple[int, int] = (1, 2),
+    size: tuple[int, int] | None = None,
+    focal_px: float | None = None,
+) -> dict:
     """A rectified left/right pair (BGR) of the simulated stems scene from its default viewpoint (its
     default 1280x720 camera unless ``size``/``focal_px`` are given), the right camera ``baseline_m`` to
     the right; with the intrinsics, pose and ground truth."""
@@ -710,10 +855,14 @@ def render_stems_pair(seed: int = 0, baseline_m: float = 0.038, noise_seeds: tup
     right_to_cam[0, 3] -= baseline_m  # x_right = x_left - B: same orientation, shifted along +x
     left = scene.render(camera, world_to_cam, outputs=("color",), noise_seed=noise_seeds[0]).color
     right = scene.render(camera, right_to_cam, outputs=("color",), noise_seed=noise_seeds[1]).color
-    return {"left": cv2.cvtColor(np.asarray(left), cv2.COLOR_RGB2BGR),
-            "right": cv2.cvtColor(np.asarray(right), cv2.COLOR_RGB2BGR),
-            "intrinsics": camera.to_dict(), "world_to_cam": np.asarray(world_to_cam, float),
-            "baseline_m": baseline_m, "truth": scene.ground_truth()}
+    return {
+        "left": cv2.cvtColor(np.asarray(left), cv2.COLOR_RGB2BGR),
+        "right": cv2.cvtColor(np.asarray(right), cv2.COLOR_RGB2BGR),
+        "intrinsics": camera.to_dict(),
+        "world_to_cam": np.asarray(world_to_cam, float),
+        "baseline_m": baseline_m,
+        "truth": scene.ground_truth(),
+    }
 
 
 def _add_truth(rows: list[dict], scan: Any, left_meta: dict) -> None:
@@ -728,8 +877,9 @@ def _add_truth(rows: list[dict], scan: Any, left_meta: dict) -> None:
         row["truth_error_m"] = None if match is None else fit.diameter_m - match["diameter_m"]
 
 
-def match_to_truth(centres_m: list, truth_stems: list[dict], world_to_cam: np.ndarray,
-                   max_distance_m: float = 0.01) -> list[dict | None]:
+def match_to_truth(
+    centres_m: list, truth_stems: list[dict], world_to_cam: np.ndarray, max_distance_m: float = 0.01
+) -> list[dict | None]:
     """For each fitted axis point (camera frame) the truth stem whose axis passes nearest (or None)."""
     rotation, translation = world_to_cam[:3, :3], world_to_cam[:3, 3]
     matches = []

@@ -87,18 +87,28 @@ class StereoParams:
     def matcher(self) -> cv2.StereoSGBM:
         area = self.channels * self.block_size**2
         return cv2.StereoSGBM_create(
-            minDisparity=self.min_disparity, numDisparities=self.num_disparities, blockSize=self.block_size,
-            P1=8 * area, P2=32 * area, disp12MaxDiff=-1,  # our own LR check replaces OpenCV's
-            preFilterCap=self.pre_filter_cap, uniquenessRatio=self.uniqueness_ratio,
-            speckleWindowSize=0, speckleRange=0, mode=self.mode)
+            minDisparity=self.min_disparity,
+            numDisparities=self.num_disparities,
+            blockSize=self.block_size,
+            P1=8 * area,
+            P2=32 * area,
+            disp12MaxDiff=-1,  # our own LR check replaces OpenCV's
+            preFilterCap=self.pre_filter_cap,
+            uniquenessRatio=self.uniqueness_ratio,
+            speckleWindowSize=0,
+            speckleRange=0,
+            mode=self.mode,
+        )
 
 
-def disparity_range_for_rig(focal_px: float, baseline_m: float, depth_min_m: float, depth_max_m: float,
-                            max_disparities: int = 512) -> tuple[int, int]:
+def disparity_range_for_rig(
+    focal_px: float, baseline_m: float, depth_min_m: float, depth_max_m: float, max_disparities: int = 512
+) -> tuple[int, int]:
     """(minDisparity, numDisparities) covering depths depth_min_m..depth_max_m (d = f B / z)."""
     if focal_px <= 0 or baseline_m <= 0 or not 0 < depth_min_m < depth_max_m:
         raise ReconstructionError(
-            f"stereo: bad rig geometry f={focal_px} px, B={baseline_m} m, depth {depth_min_m}-{depth_max_m} m")
+            f"stereo: bad rig geometry f={focal_px} px, B={baseline_m} m, depth {depth_min_m}-{depth_max_m} m"
+        )
     focal_baseline = focal_px * baseline_m
     low = int(np.floor(focal_baseline / depth_max_m))
     high = int(np.ceil(focal_baseline / depth_min_m))
@@ -127,8 +137,13 @@ def params_for_range(left: np.ndarray, min_disparity: int, num_disparities: int,
     return StereoParams(min_disparity=int(min_disparity), num_disparities=num_disparities, **settings)
 
 
-def params_for_rig(left: np.ndarray, focal_px: float, baseline_m: float,
-                   depth_range_m: tuple[float, float] = (0.2, 0.8), **overrides) -> StereoParams:
+def params_for_rig(
+    left: np.ndarray,
+    focal_px: float,
+    baseline_m: float,
+    depth_range_m: tuple[float, float] = (0.2, 0.8),
+    **overrides,
+) -> StereoParams:
     low, count = disparity_range_for_rig(focal_px, baseline_m, *depth_range_m)
     # the search cannot reach past the image: keep at least half of the width matchable
     count = max(16, min(count, (left.shape[1] // 2 - low) // 16 * 16))
@@ -212,8 +227,13 @@ def _match_both_ways(left: np.ndarray, right: np.ndarray, params: StereoParams, 
     return fixed_left, disparity_right
 
 
-def left_right_check(disparity_left: np.ndarray, disparity_right: np.ndarray, valid_left: np.ndarray,
-                     valid_right: np.ndarray, max_diff: float) -> np.ndarray:
+def left_right_check(
+    disparity_left: np.ndarray,
+    disparity_right: np.ndarray,
+    valid_left: np.ndarray,
+    valid_right: np.ndarray,
+    max_diff: float,
+) -> np.ndarray:
     """Valid mask of left disparities confirmed by the right view: d_R(x - d_L(x)) ~ d_L(x)."""
     height, width = disparity_left.shape
     columns = np.arange(width, dtype=np.float32)[None, :]
@@ -226,8 +246,9 @@ def left_right_check(disparity_left: np.ndarray, disparity_right: np.ndarray, va
     return valid_left & inside & seen_valid & (np.abs(seen - disparity_left) <= max_diff)
 
 
-def compute_disparity(left: np.ndarray, right: np.ndarray, params: StereoParams, fill: bool = True
-                      ) -> DisparityResult:
+def compute_disparity(
+    left: np.ndarray, right: np.ndarray, params: StereoParams, fill: bool = True
+) -> DisparityResult:
     """Raw (checked, speckle- and median-filtered) disparity of a rectified pair, plus the filled map."""
     if left.shape[:2] != right.shape[:2]:
         raise ReconstructionError(f"stereo: left is {left.shape[:2]}, right is {right.shape[:2]}")
@@ -243,8 +264,9 @@ def compute_disparity(left: np.ndarray, right: np.ndarray, params: StereoParams,
     valid_left = fixed_left > invalid_fixed
     disparity_left = fixed_left.astype(np.float32) / 16.0
     tolerance = max(params.lr_max_diff, 2.0) if half_right else params.lr_max_diff
-    valid = left_right_check(disparity_left, disparity_right, valid_left, np.isfinite(disparity_right),
-                             tolerance)
+    valid = left_right_check(
+        disparity_left, disparity_right, valid_left, np.isfinite(disparity_right), tolerance
+    )
 
     # speckles: islands of similar disparity smaller than ~1/4000 of the image
     speckle_size = params.speckle_size or max(50, left_grey.size // 4000)
@@ -336,22 +358,38 @@ def rectify_pair(left: np.ndarray, right: np.ndarray, calibration: dict, maps=No
     size = tuple(calibration["image_size"])
     if (left.shape[1], left.shape[0]) != size or (right.shape[1], right.shape[0]) != size:
         raise ReconstructionError(
-            f"stereo: images are {left.shape[1]}x{left.shape[0]}, calibration is for {size[0]}x{size[1]}")
+            f"stereo: images are {left.shape[1]}x{left.shape[0]}, calibration is for {size[0]}x{size[1]}"
+        )
     left_x, left_y, right_x, right_y = maps or rectification_maps(calibration)
-    return (cv2.remap(left, left_x, left_y, cv2.INTER_LINEAR),
-            cv2.remap(right, right_x, right_y, cv2.INTER_LINEAR))
+    return (
+        cv2.remap(left, left_x, left_y, cv2.INTER_LINEAR),
+        cv2.remap(right, right_x, right_y, cv2.INTER_LINEAR),
+    )
 
 
-def q_from_rectified(fx: float, cx: float, cy: float, baseline_m: float, cx_right: float | None = None
-                     ) -> np.ndarray:
+def q_from_rectified(
+    fx: float, cx: float, cy: float, baseline_m: float, cx_right: float | None = None
+) -> np.ndarray:
     """Q of an already rectified pair (as cv2.stereoRectify builds it with CALIB_ZERO_DISPARITY)."""
     cx_right = cx if cx_right is None else cx_right
-    return np.array([[1, 0, 0, -cx], [0, 1, 0, -cy], [0, 0, 0, fx],
-                     [0, 0, 1.0 / baseline_m, -(cx - cx_right) / baseline_m]], dtype=np.float64)
+    return np.array(
+        [
+            [1, 0, 0, -cx],
+            [0, 1, 0, -cy],
+            [0, 0, 0, fx],
+            [0, 0, 1.0 / baseline_m, -(cx - cx_right) / baseline_m],
+        ],
+        dtype=np.float64,
+    )
 
 
-def disparity_to_points(disparity: np.ndarray, valid: np.ndarray, q: np.ndarray,
-                        colors: np.ndarray | None = None, depth_range_m=DEFAULT_DEPTH_RANGE_M):
+def disparity_to_points(
+    disparity: np.ndarray,
+    valid: np.ndarray,
+    q: np.ndarray,
+    colors: np.ndarray | None = None,
+    depth_range_m=DEFAULT_DEPTH_RANGE_M,
+):
     """(points (N, 3) metres, colours (N, 3) RGB uint8 or None, pixels (N, 2) as row, col) of the valid
     pixels whose depth lies in ``depth_range_m``: [X Y Z W] = Q [x y d 1]."""
     safe = np.where(valid, disparity, np.float32(1.0)).astype(np.float32)
@@ -381,12 +419,21 @@ class StereoProducts:
     depth_range_m: tuple[float, float] = DEFAULT_DEPTH_RANGE_M
 
 
-def reconstruct_pair(left: np.ndarray, right: np.ndarray, *, calibration: dict | None = None,
-                     focal_px: float | None = None, baseline_m: float | None = None,
-                     cx: float | None = None, cy: float | None = None, params: StereoParams | None = None,
-                     match_depth_range_m: tuple[float, float] | None = (0.2, 0.8),
-                     depth_range_m: tuple[float, float] | None = DEFAULT_DEPTH_RANGE_M,
-                     use_filled: bool = True, maps=None) -> StereoProducts:
+def reconstruct_pair(
+    left: np.ndarray,
+    right: np.ndarray,
+    *,
+    calibration: dict | None = None,
+    focal_px: float | None = None,
+    baseline_m: float | None = None,
+    cx: float | None = None,
+    cy: float | None = None,
+    params: StereoParams | None = None,
+    match_depth_range_m: tuple[float, float] | None = (0.2, 0.8),
+    depth_range_m: tuple[float, float] | None = DEFAULT_DEPTH_RANGE_M,
+    use_filled: bool = True,
+    maps=None,
+) -> StereoProducts:
     """Full stereo of one pair. With a ``calibration`` the pair is rectified first; otherwise it must be
     rectified already and ``focal_px``, ``baseline_m`` (and ``cx``, ``cy``) describe it.
     ``match_depth_range_m`` (the depths of interest) sets the disparity search; None estimates it from
@@ -400,10 +447,16 @@ def reconstruct_pair(left: np.ndarray, right: np.ndarray, *, calibration: dict |
         baseline_m = float(calibration["baseline_m"])
     else:
         if focal_px is None or baseline_m is None:
-            raise ReconstructionError("stereo: need a calibration, or focal_px and baseline_m of a rectified pair")
+            raise ReconstructionError(
+                "stereo: need a calibration, or focal_px and baseline_m of a rectified pair"
+            )
         height, width = left.shape[:2]
-        q = q_from_rectified(focal_px, (width - 1) / 2 if cx is None else cx,
-                             (height - 1) / 2 if cy is None else cy, baseline_m)
+        q = q_from_rectified(
+            focal_px,
+            (width - 1) / 2 if cx is None else cx,
+            (height - 1) / 2 if cy is None else cy,
+            baseline_m,
+        )
     timings["rectify_s"] = time.perf_counter() - start
     if params is None:
         if match_depth_range_m is None:
@@ -413,8 +466,10 @@ def reconstruct_pair(left: np.ndarray, right: np.ndarray, *, calibration: dict |
             params = params_for_rig(left, focal_px, baseline_m, match_depth_range_m)
     if depth_range_m is None:
         focal_baseline = focal_px * baseline_m
-        depth_range_m = (focal_baseline / (params.max_disparity + 1),
-                         focal_baseline / max(params.min_disparity, 0.5))
+        depth_range_m = (
+            focal_baseline / (params.max_disparity + 1),
+            focal_baseline / max(params.min_disparity, 0.5),
+        )
     result = compute_disparity(left, right, params, fill=use_filled)
     timings.update(result.timings_s)
     start = time.perf_counter()
@@ -424,9 +479,15 @@ def reconstruct_pair(left: np.ndarray, right: np.ndarray, *, calibration: dict |
         disparity, valid = result.disparity, result.valid
     points, colors, pixels = disparity_to_points(disparity, valid, q, left, depth_range_m)
     timings["reproject_s"] = time.perf_counter() - start
-    log.info("stereo pair", points=len(points), density=round(result.density, 3),
-             min_disparity=params.min_disparity, num_disparities=params.num_disparities,
-             block_size=params.block_size, **{k: round(v, 3) for k, v in timings.items()})
+    log.info(
+        "stereo pair",
+        points=len(points),
+        density=round(result.density, 3),
+        min_disparity=params.min_disparity,
+        num_disparities=params.num_disparities,
+        block_size=params.block_size,
+        **{k: round(v, 3) for k, v in timings.items()},
+    )
     return StereoProducts(params, result, points, colors, pixels, left, q, timings, tuple(depth_range_m))
 
 
@@ -439,20 +500,31 @@ def save_stereo_products(products: StereoProducts, out_dir: Path, stem: str) -> 
     raw_name = None
     if products.result.filled is not None:
         # the checked-only cloud beside the dense one: filled pixels are interpolated, not measured
-        raw_points, raw_colors, _ = disparity_to_points(products.result.disparity, products.result.valid,
-                                                        products.q, products.rectified_left,
-                                                        products.depth_range_m)
+        raw_points, raw_colors, _ = disparity_to_points(
+            products.result.disparity,
+            products.result.valid,
+            products.q,
+            products.rectified_left,
+            products.depth_range_m,
+        )
         raw_name = write_ply(out_dir / f"{stem}_raw.ply", raw_points, raw_colors).name
     shown = products.result.filled if products.result.filled is not None else products.result.disparity
-    png = save_disparity_picture(out_dir / f"{stem}_disparity.png", shown, np.isfinite(shown),
-                                 products.rectified_left)
-    raw_png = save_disparity_picture(out_dir / f"{stem}_disparity_raw.png", products.result.disparity,
-                                     products.result.valid)
-    summary = {"cloud": ply.name, "raw_cloud": raw_name, "disparity_png": png.name,
-               "raw_disparity_png": raw_png.name,
-               "points": len(products.points), "raw_density": products.result.density,
-               "params": {k: v for k, v in asdict(products.params).items()},
-               "timings_s": products.timings_s}
+    png = save_disparity_picture(
+        out_dir / f"{stem}_disparity.png", shown, np.isfinite(shown), products.rectified_left
+    )
+    raw_png = save_disparity_picture(
+        out_dir / f"{stem}_disparity_raw.png", products.result.disparity, products.result.valid
+    )
+    summary = {
+        "cloud": ply.name,
+        "raw_cloud": raw_name,
+        "disparity_png": png.name,
+        "raw_disparity_png": raw_png.name,
+        "points": len(products.points),
+        "raw_density": products.result.density,
+        "params": {k: v for k, v in asdict(products.params).items()},
+        "timings_s": products.timings_s,
+    }
     (out_dir / f"{stem}_stereo.json").write_text(json.dumps(summary, indent=2))
     return summary
 
@@ -478,29 +550,42 @@ def load_middlebury_scene(folder: str | Path) -> MiddleburyScene:
     nonocc = cv2.imread(str(folder / "nonocc.png"), cv2.IMREAD_GRAYSCALE)
     if left is None or right is None or truth is None or nonocc is None:
         raise StorageError(f"{folder}: incomplete Middlebury scene")
-    return MiddleburyScene(folder.name, left, right, truth.astype(np.float32) / scale, (nonocc == 255) & (truth > 0),
-                           count)
+    return MiddleburyScene(
+        folder.name, left, right, truth.astype(np.float32) / scale, (nonocc == 255) & (truth > 0), count
+    )
 
 
-def evaluate_disparity(disparity: np.ndarray, valid: np.ndarray, truth: np.ndarray, mask: np.ndarray,
-                       bad_threshold: float = 1.0) -> dict:
+def evaluate_disparity(
+    disparity: np.ndarray, valid: np.ndarray, truth: np.ndarray, mask: np.ndarray, bad_threshold: float = 1.0
+) -> dict:
     """Bad-pixel rate (|error| > bad_threshold) and mean absolute error over ``mask`` where ``valid``;
     density = share of the mask that has a valid estimate."""
     evaluated = mask & valid & np.isfinite(disparity)
     error = np.abs(disparity[evaluated] - truth[evaluated])
-    return {"bad_rate": float(np.mean(error > bad_threshold)) if error.size else float("nan"),
-            "mae": float(error.mean()) if error.size else float("nan"),
-            "density": float(evaluated.sum() / max(mask.sum(), 1))}
+    return {
+        "bad_rate": float(np.mean(error > bad_threshold)) if error.size else float("nan"),
+        "mae": float(error.mean()) if error.size else float("nan"),
+        "density": float(evaluated.sum() / max(mask.sum(), 1)),
+    }
 
 
-def textbook_sgbm(left: np.ndarray, right: np.ndarray, num_disparities: int, block_size: int = 5) -> np.ndarray:
+def textbook_sgbm(
+    left: np.ndarray, right: np.ndarray, num_disparities: int, block_size: int = 5
+) -> np.ndarray:
     """A plain cv2.StereoSGBM with the parameters of OpenCV's stereo_match sample (the baseline);
     returns float disparity, NaN where SGBM marks it invalid."""
     channels = 1 if left.ndim == 2 else left.shape[2]
-    matcher = cv2.StereoSGBM_create(minDisparity=0, numDisparities=int(np.ceil(num_disparities / 16)) * 16,
-                                    blockSize=block_size, P1=8 * channels * block_size**2,
-                                    P2=32 * channels * block_size**2, disp12MaxDiff=1, uniquenessRatio=10,
-                                    speckleWindowSize=100, speckleRange=32)
+    matcher = cv2.StereoSGBM_create(
+        minDisparity=0,
+        numDisparities=int(np.ceil(num_disparities / 16)) * 16,
+        blockSize=block_size,
+        P1=8 * channels * block_size**2,
+        P2=32 * channels * block_size**2,
+        disp12MaxDiff=1,
+        uniquenessRatio=10,
+        speckleWindowSize=100,
+        speckleRange=32,
+    )
     disparity = matcher.compute(left, right).astype(np.float32) / 16.0
     disparity[disparity < 0] = np.nan
     return disparity
@@ -540,16 +625,24 @@ def _geometry_from_metadata(left_meta: dict, run_dir: Path) -> dict:
     intrinsics = left_meta.get("intrinsics") or {}
     if "baseline_m" not in stereo or "fx" not in intrinsics:
         raise ReconstructionError(
-            f"stereo: frame {left_meta.get('file')} has no calibration and no intrinsics + stereo.baseline_m")
+            f"stereo: frame {left_meta.get('file')} has no calibration and no intrinsics + stereo.baseline_m"
+        )
     if any(abs(float(c)) > 1e-9 for c in intrinsics.get("dist") or []) and not stereo.get("rectified", False):
-        log.warning("stereo pair has lens distortion but no calibration; matching it unrectified",
-                    file=left_meta.get("file"))
-    return {"focal_px": float(intrinsics["fx"]), "baseline_m": float(stereo["baseline_m"]),
-            "cx": float(intrinsics.get("cx", (intrinsics.get("width", 1) - 1) / 2)),
-            "cy": float(intrinsics.get("cy", (intrinsics.get("height", 1) - 1) / 2))}
+        log.warning(
+            "stereo pair has lens distortion but no calibration; matching it unrectified",
+            file=left_meta.get("file"),
+        )
+    return {
+        "focal_px": float(intrinsics["fx"]),
+        "baseline_m": float(stereo["baseline_m"]),
+        "cx": float(intrinsics.get("cx", (intrinsics.get("width", 1) - 1) / 2)),
+        "cy": float(intrinsics.get("cy", (intrinsics.get("height", 1) - 1) / 2)),
+    }
 
 
-def match_range_for(left_meta: dict, override: tuple[float, float] | None = None) -> tuple[float, float] | None:
+def match_range_for(
+    left_meta: dict, override: tuple[float, float] | None = None
+) -> tuple[float, float] | None:
     """The depth range of interest of a pair: the caller's, else the metadata's ``stereo.depth_range_m``,
     else None (estimated from the images)."""
     if override is not None:
@@ -559,9 +652,13 @@ def match_range_for(left_meta: dict, override: tuple[float, float] | None = None
     return tuple(found) if found else None
 
 
-def process_stereo_run(run_dir: Path, calibration: dict | None = None, *,
-                       match_depth_range_m: tuple[float, float] | None = None,
-                       depth_range_m: tuple[float, float] | None = None) -> dict:
+def process_stereo_run(
+    run_dir: Path,
+    calibration: dict | None = None,
+    *,
+    match_depth_range_m: tuple[float, float] | None = None,
+    depth_range_m: tuple[float, float] | None = None,
+) -> dict:
     """Stereo products of every left/right pair of a recorded run, under ``products/``: per pair
     ``stereo_<trigger>.ply`` (coloured cloud of the filled, dense disparity), ``..._raw.ply`` (only
     the checked pixels), ``..._disparity.png`` (rectified left + filled disparity),
@@ -583,8 +680,11 @@ def process_stereo_run(run_dir: Path, calibration: dict | None = None, *,
         right = run.image(right_meta)
         if left.ndim == 3:
             left, right = cv2.cvtColor(left, cv2.COLOR_RGB2BGR), cv2.cvtColor(right, cv2.COLOR_RGB2BGR)
-        geometry = {"calibration": calibration} if calibration is not None else _geometry_from_metadata(
-            left_meta, run.path)
+        geometry = (
+            {"calibration": calibration}
+            if calibration is not None
+            else _geometry_from_metadata(left_meta, run.path)
+        )
         match_range = match_range_for(left_meta, match_depth_range_m)
         maps = None
         if geometry.get("calibration") is not None:
@@ -594,12 +694,22 @@ def process_stereo_run(run_dir: Path, calibration: dict | None = None, *,
 
                 maps_cache[key] = rectification_maps(geometry["calibration"])
             maps = maps_cache[key]
-        products = reconstruct_pair(left, right, **geometry, match_depth_range_m=match_range,
-                                    depth_range_m=depth_range_m or match_range, maps=maps)
+        products = reconstruct_pair(
+            left,
+            right,
+            **geometry,
+            match_depth_range_m=match_range,
+            depth_range_m=depth_range_m or match_range,
+            maps=maps,
+        )
         stem = f"stereo_{file_safe(left_meta.get('trigger_id', len(summaries)))}"
         summary = save_stereo_products(products, products_dir, stem)
-        summary.update(left=left_meta.get("file"), right=right_meta.get("file"),
-                       trigger_id=left_meta.get("trigger_id"), step=left_meta.get("step"))
+        summary.update(
+            left=left_meta.get("file"),
+            right=right_meta.get("file"),
+            trigger_id=left_meta.get("trigger_id"),
+            step=left_meta.get("step"),
+        )
         summaries.append(summary)
     index = {"pairs": summaries, "count": len(summaries)}
     (products_dir / "stereo.json").write_text(json.dumps(index, indent=2, default=str))
@@ -616,10 +726,20 @@ def main_stereo(argv: list[str]) -> int:
     parser.add_argument("--calibration", help="stereo calibration JSON from 'python -m host calibrate'")
     parser.add_argument("--focal-px", type=float, help="focal length of an already rectified pair")
     parser.add_argument("--baseline-m", type=float, help="baseline of an already rectified pair")
-    parser.add_argument("--match-depth", type=float, nargs=2, metavar=("NEAR", "FAR"),
-                        help="depth range of interest in metres (sets the disparity search)")
-    parser.add_argument("--depth-cut", type=float, nargs=2, metavar=("NEAR", "FAR"),
-                        help="keep points in this depth range (m); default: the matched range")
+    parser.add_argument(
+        "--match-depth",
+        type=float,
+        nargs=2,
+        metavar=("NEAR", "FAR"),
+        help="depth range of interest in metres (sets the disparity search)",
+    )
+    parser.add_argument(
+        "--depth-cut",
+        type=float,
+        nargs=2,
+        metavar=("NEAR", "FAR"),
+        help="keep points in this depth range (m); default: the matched range",
+    )
     parser.add_argument("--out", help="output folder in single-pair mode")
     args = parser.parse_args(argv)
     calibration = None
@@ -628,9 +748,12 @@ def main_stereo(argv: list[str]) -> int:
 
         calibration = load_calibration(args.calibration)
     if args.run_dir:
-        index = process_stereo_run(Path(args.run_dir), calibration,
-                                   match_depth_range_m=tuple(args.match_depth) if args.match_depth else None,
-                                   depth_range_m=tuple(args.depth_cut) if args.depth_cut else None)
+        index = process_stereo_run(
+            Path(args.run_dir),
+            calibration,
+            match_depth_range_m=tuple(args.match_depth) if args.match_depth else None,
+            depth_range_m=tuple(args.depth_cut) if args.depth_cut else None,
+        )
         print(f"{index['count']} stereo pairs -> {Path(args.run_dir) / 'products'}")
         return 0
     if not (args.left and args.right and args.out):
@@ -638,11 +761,18 @@ def main_stereo(argv: list[str]) -> int:
     left, right = cv2.imread(args.left), cv2.imread(args.right)
     if left is None or right is None:
         raise StorageError(f"cannot read {args.left if left is None else args.right}")
-    geometry = ({"calibration": calibration} if calibration is not None
-                else {"focal_px": args.focal_px, "baseline_m": args.baseline_m})
-    products = reconstruct_pair(left, right, **geometry,
-                                match_depth_range_m=tuple(args.match_depth) if args.match_depth else None,
-                                depth_range_m=tuple(args.depth_cut) if args.depth_cut else None)
+    geometry = (
+        {"calibration": calibration}
+        if calibration is not None
+        else {"focal_px": args.focal_px, "baseline_m": args.baseline_m}
+    )
+    products = reconstruct_pair(
+        left,
+        right,
+        **geometry,
+        match_depth_range_m=tuple(args.match_depth) if args.match_depth else None,
+        depth_range_m=tuple(args.depth_cut) if args.depth_cut else None,
+    )
     summary = save_stereo_products(products, Path(args.out), Path(args.left).stem)
     print(f"{summary['points']} points, raw density {summary['raw_density']:.3f} -> {args.out}")
     return 0

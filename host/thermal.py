@@ -48,6 +48,7 @@ log = structlog.get_logger()
 
 # ------------------------------------------------------------------------------------------ config
 
+
 @dataclass
 class ThermalConfig:
     # canopy in HSV, OpenCV units (H 0-179, S and V 0-255) as the gantry rig gave them: H 35-100,
@@ -69,7 +70,9 @@ class ThermalConfig:
     offset_fine_step_px: float = 0.25
     ssim_min: float = 0.15
     depth_range_m: tuple[float, float] = (0.3, 3.0)
-    occlusion_tolerance_m: float = 0.02  # a point farther than the thermal view's nearest surface + this is hidden
+    occlusion_tolerance_m: float = (
+        0.02  # a point farther than the thermal view's nearest surface + this is hidden
+    )
     outlier_neighbours: int = 50
     outlier_std_ratio: float = 0.5
     kmeans: bool = True
@@ -99,6 +102,7 @@ class ThermalConfig:
 
 
 # ------------------------------------------------------------------------------------------ geometry
+
 
 @dataclass
 class FusionGeometry:
@@ -146,19 +150,31 @@ class FusionGeometry:
         r_tl = np.array(thermal["R"], float).reshape(3, 3)
         t_tl = np.array(thermal["T"], float).reshape(3)
         # X_t = R_tl X_left = R_tl R1^T X_rect
-        return cls(image_size=size, P1=p1, P2=p2, baseline_m=baseline,
-                   thermal_size=tuple(int(v) for v in thermal["image_size"]),
-                   thermal_K=np.array(thermal["K"], float).reshape(3, 3),
-                   thermal_dist=np.array(thermal.get("dist", [0, 0, 0, 0, 0]), float).reshape(-1),
-                   R=r_tl @ rect_from_left.T, T=t_tl, stereo_calibration=calibration)
+        return cls(
+            image_size=size,
+            P1=p1,
+            P2=p2,
+            baseline_m=baseline,
+            thermal_size=tuple(int(v) for v in thermal["image_size"]),
+            thermal_K=np.array(thermal["K"], float).reshape(3, 3),
+            thermal_dist=np.array(thermal.get("dist", [0, 0, 0, 0, 0]), float).reshape(-1),
+            R=r_tl @ rect_from_left.T,
+            T=t_tl,
+            stereo_calibration=calibration,
+        )
 
     def project_to_thermal(self, points_rect: np.ndarray) -> np.ndarray:
         """(N, 3) rectified-left points -> (N, 2) thermal pixel coordinates (x, y)."""
         if len(points_rect) == 0:
             return np.zeros((0, 2))
         rvec, _ = cv2.Rodrigues(self.R)
-        uv, _ = cv2.projectPoints(np.asarray(points_rect, np.float64).reshape(-1, 1, 3), rvec,
-                                  self.T.reshape(3, 1), self.thermal_K, self.thermal_dist)
+        uv, _ = cv2.projectPoints(
+            np.asarray(points_rect, np.float64).reshape(-1, 1, 3),
+            rvec,
+            self.T.reshape(3, 1),
+            self.thermal_K,
+            self.thermal_dist,
+        )
         return uv.reshape(-1, 2)
 
     def depth_in_thermal(self, points_rect: np.ndarray) -> np.ndarray:
@@ -166,6 +182,7 @@ class FusionGeometry:
 
 
 # ------------------------------------------------------------------------------------- image helpers
+
 
 def canopy_mask(rgb: np.ndarray, config: ThermalConfig) -> np.ndarray:
     """Boolean canopy mask of an RGB image from the HSV thresholds."""
@@ -196,13 +213,13 @@ def excess_green(rgb: np.ndarray) -> np.ndarray:
 
 def ssim_masked(a: np.ndarray, b: np.ndarray, mask: np.ndarray, sigma: float = 1.5) -> float:
     """Mean SSIM (Gaussian window) of two [0, 1] images over ``mask``."""
-    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    c1, c2 = 0.01**2, 0.03**2
     blur = lambda x: cv2.GaussianBlur(x, (0, 0), sigma)  # noqa: E731
     mu_a, mu_b = blur(a), blur(b)
     var_a = blur(a * a) - mu_a * mu_a
     var_b = blur(b * b) - mu_b * mu_b
     cov = blur(a * b) - mu_a * mu_b
-    ssim = ((2 * mu_a * mu_b + c1) * (2 * cov + c2)) / ((mu_a ** 2 + mu_b ** 2 + c1) * (var_a + var_b + c2))
+    ssim = ((2 * mu_a * mu_b + c1) * (2 * cov + c2)) / ((mu_a**2 + mu_b**2 + c1) * (var_a + var_b + c2))
     return float(ssim[mask].mean()) if mask.any() else -1.0
 
 
@@ -234,6 +251,7 @@ def sample_bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------- registration
+
 
 @dataclass
 class Registration:
@@ -269,8 +287,9 @@ def _features(gray: np.ndarray, mask: np.ndarray, config: ThermalConfig):
     return keypoints, descriptors, norm
 
 
-def match_left_right(left_rect: np.ndarray, right_rect: np.ndarray, config: ThermalConfig,
-                     disparity_range: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+def match_left_right(
+    left_rect: np.ndarray, right_rect: np.ndarray, config: ThermalConfig, disparity_range: tuple[float, float]
+) -> tuple[np.ndarray, np.ndarray]:
     """Canopy feature matches of a rectified pair: (N, 2) left and right (x, y) pixels."""
     # features on a reduced copy of large images: area averaging removes pixel-level texture noise
     # that matches nowhere, and SIFT's own scale space handles the rest
@@ -279,7 +298,9 @@ def match_left_right(left_rect: np.ndarray, right_rect: np.ndarray, config: Ther
     for image in (left_rect, right_rect):
         if scale < 1.0:
             image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-        gray = sharpen_laplacian(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), config.sharpen, config.presmooth_sigma)
+        gray = sharpen_laplacian(
+            cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), config.sharpen, config.presmooth_sigma
+        )
         points.append(_features(gray, canopy_mask(image, config), config))
     (kp_l, des_l, norm), (kp_r, des_r, _) = points
     for keypoints in (kp_l, kp_r):
@@ -354,8 +375,9 @@ def thermal_depth_buffer(points_rect: np.ndarray, geometry: FusionGeometry) -> n
     return cv2.erode(zbuf, np.ones((3, 3), np.uint8))  # erode = local minimum
 
 
-def visible_in_thermal(points_rect: np.ndarray, zbuf: np.ndarray, geometry: FusionGeometry,
-                       tolerance_m: float) -> np.ndarray:
+def visible_in_thermal(
+    points_rect: np.ndarray, zbuf: np.ndarray, geometry: FusionGeometry, tolerance_m: float
+) -> np.ndarray:
     if len(points_rect) == 0:
         return np.zeros(0, bool)
     th, tw = zbuf.shape
@@ -367,8 +389,15 @@ def visible_in_thermal(points_rect: np.ndarray, zbuf: np.ndarray, geometry: Fusi
     return inside & (z <= nearest + tolerance_m)
 
 
-def dense_grid(left_rect: np.ndarray, canopy: np.ndarray, disparity: np.ndarray, geometry: FusionGeometry,
-               step: int, zbuf: np.ndarray | None = None, occlusion_tolerance_m: float = 0.02) -> DenseGrid:
+def dense_grid(
+    left_rect: np.ndarray,
+    canopy: np.ndarray,
+    disparity: np.ndarray,
+    geometry: FusionGeometry,
+    step: int,
+    zbuf: np.ndarray | None = None,
+    occlusion_tolerance_m: float = 0.02,
+) -> DenseGrid:
     rows, cols, pts, valid = _grid_points(disparity, geometry, step)
     if zbuf is not None:  # surfaces hidden from the thermal camera would compare a leaf with soil
         visible = np.zeros_like(valid)
@@ -385,10 +414,15 @@ def dense_grid(left_rect: np.ndarray, canopy: np.ndarray, disparity: np.ndarray,
     return DenseGrid(step, map_x, map_y, green.astype(np.float32), region)
 
 
-def register_capture(left_rect: np.ndarray, right_rect: np.ndarray, thermal: np.ndarray,
-                     geometry: FusionGeometry, config: ThermalConfig,
-                     control_points: tuple[np.ndarray, np.ndarray] | None = None,
-                     dense: DenseGrid | None = None) -> Registration:
+def register_capture(
+    left_rect: np.ndarray,
+    right_rect: np.ndarray,
+    thermal: np.ndarray,
+    geometry: FusionGeometry,
+    config: ThermalConfig,
+    control_points: tuple[np.ndarray, np.ndarray] | None = None,
+    dense: DenseGrid | None = None,
+) -> Registration:
     """Register the thermal image to the rectified left image (see the module doc, step 1)."""
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -397,9 +431,11 @@ def register_capture(left_rect: np.ndarray, right_rect: np.ndarray, thermal: np.
     left_px, right_px = match_left_right(left_rect, right_rect, config, (fb / z_hi, fb / z_lo))
     timings["features_s"] = time.perf_counter() - t0
     if len(left_px) < config.min_matches:
-        raise ReconstructionError(f"thermal registration: only {len(left_px)} canopy feature matches between "
-                                  f"left and right (need {config.min_matches}); too little texture or "
-                                  "canopy in view, or the HSV thresholds miss the canopy")
+        raise ReconstructionError(
+            f"thermal registration: only {len(left_px)} canopy feature matches between "
+            f"left and right (need {config.min_matches}); too little texture or "
+            "canopy in view, or the HSV thresholds miss the canopy"
+        )
     t0 = time.perf_counter()
     homog = cv2.triangulatePoints(geometry.P1, geometry.P2, left_px.T, right_px.T)
     points = (homog[:3] / homog[3]).T
@@ -407,19 +443,27 @@ def register_capture(left_rect: np.ndarray, right_rect: np.ndarray, thermal: np.
     points, left_px = points[in_front], left_px[in_front]
     thermal_px = geometry.project_to_thermal(points)
     tw, th = geometry.thermal_size
-    seen = (thermal_px[:, 0] >= 0) & (thermal_px[:, 0] <= tw - 1) & (thermal_px[:, 1] >= 0) & (thermal_px[:, 1] <= th - 1)
+    seen = (
+        (thermal_px[:, 0] >= 0)
+        & (thermal_px[:, 0] <= tw - 1)
+        & (thermal_px[:, 1] >= 0)
+        & (thermal_px[:, 1] <= th - 1)
+    )
     thermal_px, left_px = thermal_px[seen], left_px[seen]
     if len(thermal_px) < config.min_matches:
-        raise ReconstructionError(f"thermal registration: only {len(thermal_px)} triangulated canopy points "
-                                  f"project into the thermal image (need {config.min_matches})")
+        raise ReconstructionError(
+            f"thermal registration: only {len(thermal_px)} triangulated canopy points "
+            f"project into the thermal image (need {config.min_matches})"
+        )
     cv2.setRNGSeed(0)  # RANSAC: the same capture gives the same homography
     H, inlier_mask = cv2.findHomography(thermal_px, left_px, cv2.RANSAC, config.ransac_px)
     if H is None:
         raise ReconstructionError("thermal registration: RANSAC found no homography")
     inliers = inlier_mask.ravel().astype(bool)
     if inliers.sum() < config.min_matches:
-        raise ReconstructionError(f"thermal registration: {int(inliers.sum())} homography inliers "
-                                  f"(need {config.min_matches})")
+        raise ReconstructionError(
+            f"thermal registration: {int(inliers.sum())} homography inliers (need {config.min_matches})"
+        )
     mapped = cv2.perspectiveTransform(thermal_px[inliers].reshape(-1, 1, 2), H).reshape(-1, 2)
     transfer_rms = float(np.sqrt(np.mean(np.sum((mapped - left_px[inliers]) ** 2, axis=1))))
     timings["homography_s"] = time.perf_counter() - t0
@@ -441,8 +485,14 @@ def register_capture(left_rect: np.ndarray, right_rect: np.ndarray, thermal: np.
     thermal_f = thermal.astype(np.float32)
 
     def score(dx: float, dy: float) -> float:
-        sampled = cv2.remap(thermal_f, map_x + np.float32(dx), map_y + np.float32(dy), cv2.INTER_LINEAR,
-                            borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
+        sampled = cv2.remap(
+            thermal_f,
+            map_x + np.float32(dx),
+            map_y + np.float32(dy),
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=float("nan"),
+        )
         region = region_base & np.isfinite(sampled)
         if region.sum() < 200:
             return -1.0
@@ -459,7 +509,9 @@ def register_capture(left_rect: np.ndarray, right_rect: np.ndarray, thermal: np.
             s = score(float(dx), float(dy))
             if s > best[0]:
                 best = (s, float(dx), float(dy))
-    fine = np.arange(-config.offset_coarse_step_px, config.offset_coarse_step_px + 1e-9, config.offset_fine_step_px)
+    fine = np.arange(
+        -config.offset_coarse_step_px, config.offset_coarse_step_px + 1e-9, config.offset_fine_step_px
+    )
     centre = best[1:]
     grid: dict[tuple[float, float], float] = {}
     for dy in fine:
@@ -490,7 +542,9 @@ def register_capture(left_rect: np.ndarray, right_rect: np.ndarray, thermal: np.
     H_refined = H @ _translation(-dx, -dy)
     flags = []
     if max(abs(dx), abs(dy)) >= span - 1e-9:
-        flags.append(f"SSIM offset hit the search limit ({dx:+.2f}, {dy:+.2f}) px: the calibration may be off")
+        flags.append(
+            f"SSIM offset hit the search limit ({dx:+.2f}, {dy:+.2f}) px: the calibration may be off"
+        )
     if ssim_best < config.ssim_min:
         flags.append(f"low thermal-colour SSIM {ssim_best:.3f} (< {config.ssim_min}): registration doubtful")
     cp_error = None
@@ -498,13 +552,23 @@ def register_capture(left_rect: np.ndarray, right_rect: np.ndarray, thermal: np.
         left_cp, thermal_cp = (np.asarray(c, float).reshape(-1, 2) for c in control_points)
         mapped_cp = cv2.perspectiveTransform(thermal_cp.reshape(-1, 1, 2), H_refined).reshape(-1, 2)
         cp_error = float(np.mean(np.linalg.norm(mapped_cp - left_cp, axis=1)))
-    return Registration(homography=H_refined, offset_px=(dx, dy), ssim=ssim_best, ssim_unrefined=unrefined,
-                        matches=int(len(in_front)), triangulated=int(in_front.sum()), inliers=int(inliers.sum()),
-                        transfer_rms_px=transfer_rms, control_point_error_px=cp_error, flags=flags,
-                        timings_s=timings)
+    return Registration(
+        homography=H_refined,
+        offset_px=(dx, dy),
+        ssim=ssim_best,
+        ssim_unrefined=unrefined,
+        matches=int(len(in_front)),
+        triangulated=int(in_front.sum()),
+        inliers=int(inliers.sum()),
+        transfer_rms_px=transfer_rms,
+        control_point_error_px=cp_error,
+        flags=flags,
+        timings_s=timings,
+    )
 
 
 # ------------------------------------------------------------------------------ temperature cloud
+
 
 def two_means_1d(values: np.ndarray) -> tuple[np.ndarray, float, float]:
     """Exact 2-cluster k-means of 1-D values (best split of the sorted values).
@@ -556,24 +620,29 @@ class WetReference:
     source: str  # "configured" | "detected"
 
 
-def find_wet_reference(thermal: np.ndarray, canopy_in_thermal: np.ndarray, air_temp_c: float,
-                       config: ThermalConfig) -> WetReference:
+def find_wet_reference(
+    thermal: np.ndarray, canopy_in_thermal: np.ndarray, air_temp_c: float, config: ThermalConfig
+) -> WetReference:
     """The wet reference's temperature: a configured thermal region, or the coldest uniform window
     that is not canopy and is colder than the air. Raises ``ReconstructionError`` if none is in view."""
     h, w = thermal.shape
     if config.wet_region_thermal_px is not None:
         x0, y0, x1, y1 = (int(v) for v in config.wet_region_thermal_px)
         if not (0 <= x0 < x1 <= w and 0 <= y0 < y1 <= h):
-            raise ReconstructionError(f"CWSI: the configured wet reference region {config.wet_region_thermal_px} "
-                                      f"lies outside the {w}x{h} thermal image")
+            raise ReconstructionError(
+                f"CWSI: the configured wet reference region {config.wet_region_thermal_px} "
+                f"lies outside the {w}x{h} thermal image"
+            )
         patch = thermal[y0:y1, x0:x1]
         patch = patch[np.isfinite(patch)]
         if patch.size == 0:
             raise ReconstructionError("CWSI: the configured wet reference region has no valid temperatures")
         ref = WetReference(float(np.median(patch)), float(patch.std()), (x0, y0, x1, y1), "configured")
         if ref.std_c > 3 * config.wet_max_std_c:
-            raise ReconstructionError(f"CWSI: the configured wet reference region is not uniform "
-                                      f"(std {ref.std_c:.2f} degC): is the reference in view?")
+            raise ReconstructionError(
+                f"CWSI: the configured wet reference region is not uniform "
+                f"(std {ref.std_c:.2f} degC): is the reference in view?"
+            )
         return ref
     win = config.wet_window_px
     t = np.nan_to_num(thermal.astype(np.float64), nan=1e6)
@@ -583,18 +652,19 @@ def find_wet_reference(thermal: np.ndarray, canopy_in_thermal: np.ndarray, air_t
     canopy_share = cv2.boxFilter(canopy_in_thermal.astype(np.float64), -1, (win, win), normalize=True)
     half = win // 2
     candidates = (std <= config.wet_max_std_c) & (canopy_share < 0.05)
-    candidates[:half + 1] = candidates[-half - 1:] = False  # whole window inside the image
-    candidates[:, :half + 1] = candidates[:, -half - 1:] = False
+    candidates[: half + 1] = candidates[-half - 1 :] = False  # whole window inside the image
+    candidates[:, : half + 1] = candidates[:, -half - 1 :] = False
     candidates &= mean < air_temp_c - config.wet_min_depression_c
     if not candidates.any():
         raise ReconstructionError(
             f"CWSI: no wet reference in view (no uniform non-canopy patch of {win}x{win} px colder than "
             f"the air {air_temp_c:.1f} degC - {config.wet_min_depression_c} degC); configure "
-            "wet_region_thermal_px or bring the reference into the thermal view")
+            "wet_region_thermal_px or bring the reference into the thermal view"
+        )
     scored = np.where(candidates, mean, np.inf)
     y, x = np.unravel_index(int(np.argmin(scored)), scored.shape)
     region = (int(x - half), int(y - half), int(x + half + 1), int(y + half + 1))
-    patch = thermal[region[1]:region[3], region[0]:region[2]]
+    patch = thermal[region[1] : region[3], region[0] : region[2]]
     return WetReference(float(np.median(patch)), float(np.std(patch)), region, "detected")
 
 
@@ -624,20 +694,30 @@ def check_same_trigger(frames: dict[str, dict[str, Any]], max_skew_ms: float) ->
     """Frames of one capture must come from one trigger; their capture times within ``max_skew_ms``."""
     ids = {name: meta.get("trigger_id") for name, meta in frames.items()}
     if len({v for v in ids.values()}) != 1 or None in ids.values():
-        raise ReconstructionError(f"thermal fusion: frames come from different triggers {ids}; "
-                                  "a thermal image is only fused with the colour pair of its own trigger")
+        raise ReconstructionError(
+            f"thermal fusion: frames come from different triggers {ids}; "
+            "a thermal image is only fused with the colour pair of its own trigger"
+        )
     times = [meta["capture_ns"] for meta in frames.values() if meta.get("capture_ns") is not None]
     skew_ms = (max(times) - min(times)) / 1e6 if len(times) > 1 else 0.0
     if skew_ms > max_skew_ms:
-        raise ReconstructionError(f"thermal fusion: capture times of one trigger differ by {skew_ms:.0f} ms "
-                                  f"(> {max_skew_ms:.0f} ms): the rig moved or a frame is stale")
+        raise ReconstructionError(
+            f"thermal fusion: capture times of one trigger differ by {skew_ms:.0f} ms "
+            f"(> {max_skew_ms:.0f} ms): the rig moved or a frame is stale"
+        )
     return {"trigger_id": next(iter(ids.values())), "skew_ms": skew_ms}
 
 
-def process_capture(left: np.ndarray, right: np.ndarray, thermal: np.ndarray, geometry: FusionGeometry,
-                    air_temp_c: float, config: ThermalConfig | None = None,
-                    frames_meta: dict[str, dict[str, Any]] | None = None,
-                    control_points: tuple[np.ndarray, np.ndarray] | None = None) -> CaptureResult:
+def process_capture(
+    left: np.ndarray,
+    right: np.ndarray,
+    thermal: np.ndarray,
+    geometry: FusionGeometry,
+    air_temp_c: float,
+    config: ThermalConfig | None = None,
+    frames_meta: dict[str, dict[str, Any]] | None = None,
+    control_points: tuple[np.ndarray, np.ndarray] | None = None,
+) -> CaptureResult:
     """Fuse one capture (RGB left/right, thermal degC) into a temperature + CWSI cloud."""
     from host.cloud import statistical_outlier_removal
     from host.stereo import reconstruct_pair
@@ -646,26 +726,38 @@ def process_capture(left: np.ndarray, right: np.ndarray, thermal: np.ndarray, ge
     timings: dict[str, float] = {}
     trigger = check_same_trigger(frames_meta, config.max_trigger_skew_ms) if frames_meta else {}
     if thermal.ndim != 2 or (thermal.shape[1], thermal.shape[0]) != tuple(geometry.thermal_size):
-        raise ReconstructionError(f"thermal fusion: thermal image {thermal.shape} does not match the thermal "
-                                  f"calibration {geometry.thermal_size}")
+        raise ReconstructionError(
+            f"thermal fusion: thermal image {thermal.shape} does not match the thermal "
+            f"calibration {geometry.thermal_size}"
+        )
     if left.shape != right.shape or (left.shape[1], left.shape[0]) != tuple(geometry.image_size):
-        raise ReconstructionError(f"thermal fusion: colour images {left.shape}/{right.shape} do not match the "
-                                  f"stereo calibration {geometry.image_size}")
+        raise ReconstructionError(
+            f"thermal fusion: colour images {left.shape}/{right.shape} do not match the "
+            f"stereo calibration {geometry.image_size}"
+        )
     # rectify (the sim publishes rectified pairs) and build the stereo cloud; host.stereo wants BGR
     t0 = time.perf_counter()
     left_bgr, right_bgr = cv2.cvtColor(left, cv2.COLOR_RGB2BGR), cv2.cvtColor(right, cv2.COLOR_RGB2BGR)
     if geometry.stereo_calibration is not None:
         from host.stereo import rectify_pair
+
         left_bgr, right_bgr = rectify_pair(left_bgr, right_bgr, geometry.stereo_calibration)
     left_rect = cv2.cvtColor(left_bgr, cv2.COLOR_BGR2RGB)
     right_rect = cv2.cvtColor(right_bgr, cv2.COLOR_BGR2RGB)
     timings["rectify_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    products = reconstruct_pair(left_bgr, right_bgr, focal_px=geometry.focal_px, baseline_m=geometry.baseline_m,
-                                cx=float(geometry.P1[0, 2]), cy=float(geometry.P1[1, 2]),
-                                match_depth_range_m=config.depth_range_m, depth_range_m=config.depth_range_m,
-                                use_filled=False)
+    products = reconstruct_pair(
+        left_bgr,
+        right_bgr,
+        focal_px=geometry.focal_px,
+        baseline_m=geometry.baseline_m,
+        cx=float(geometry.P1[0, 2]),
+        cy=float(geometry.P1[1, 2]),
+        match_depth_range_m=config.depth_range_m,
+        depth_range_m=config.depth_range_m,
+        use_filled=False,
+    )
     timings["stereo_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -673,13 +765,18 @@ def process_capture(left: np.ndarray, right: np.ndarray, thermal: np.ndarray, ge
     dense_disparity = products.result.filled
     if dense_disparity is None:
         from host.stereo import fill_disparity_holes
-        dense_disparity = fill_disparity_holes(np.nan_to_num(products.result.disparity), products.result.valid)
+
+        dense_disparity = fill_disparity_holes(
+            np.nan_to_num(products.result.disparity), products.result.valid
+        )
     # the depth buffer needs a little more than one sample per thermal pixel, not every colour pixel
     zbuf_step = max(1, int(geometry.image_size[0] / geometry.thermal_size[0] / 1.5))
     _, _, all_points, all_valid = _grid_points(dense_disparity, geometry, zbuf_step)
     zbuf = thermal_depth_buffer(all_points[all_valid], geometry)
     grid_step = max(1, int(round(geometry.image_size[0] / geometry.thermal_size[0])))
-    dense = dense_grid(left_rect, canopy, dense_disparity, geometry, grid_step, zbuf, config.occlusion_tolerance_m)
+    dense = dense_grid(
+        left_rect, canopy, dense_disparity, geometry, grid_step, zbuf, config.occlusion_tolerance_m
+    )
     timings["dense_grid_s"] = time.perf_counter() - t0
 
     registration = register_capture(left_rect, right_rect, thermal, geometry, config, control_points, dense)
@@ -688,7 +785,11 @@ def process_capture(left: np.ndarray, right: np.ndarray, thermal: np.ndarray, ge
     t0 = time.perf_counter()
     rows, cols = products.pixels[:, 0], products.pixels[:, 1]
     on_canopy = canopy[rows, cols]
-    points, colors, pixels = products.points[on_canopy], products.colors[on_canopy], products.pixels[on_canopy]
+    points, colors, pixels = (
+        products.points[on_canopy],
+        products.colors[on_canopy],
+        products.pixels[on_canopy],
+    )
     if len(points) < config.min_matches:
         raise ReconstructionError(f"thermal fusion: only {len(points)} stereo points on the canopy")
     dx, dy = registration.offset_px
@@ -698,8 +799,12 @@ def process_capture(left: np.ndarray, right: np.ndarray, thermal: np.ndarray, ge
     # a lower leaf the left camera sees but the thermal camera sees through an upper one gets no temperature
     unoccluded = visible_in_thermal(points, zbuf, geometry, config.occlusion_tolerance_m)
     seen = in_view & unoccluded
-    counts = {"stereo_points": int(len(products.points)), "canopy_points": int(len(points)),
-              "outside_thermal_view": int((~in_view).sum()), "occluded_in_thermal": int((in_view & ~unoccluded).sum())}
+    counts = {
+        "stereo_points": int(len(products.points)),
+        "canopy_points": int(len(points)),
+        "outside_thermal_view": int((~in_view).sum()),
+        "occluded_in_thermal": int((in_view & ~unoccluded).sum()),
+    }
     points, colors, pixels, temps, thermal_px = (a[seen] for a in (points, colors, pixels, temps, thermal_px))
     timings["sample_s"] = time.perf_counter() - t0
 
@@ -721,72 +826,121 @@ def process_capture(left: np.ndarray, right: np.ndarray, thermal: np.ndarray, ge
     counts["kmeans_removed"] = removed
     flags = list(registration.flags)
     if len(temps) and removed / len(temps) > config.kmeans_max_removed:
-        flags.append(f"k-means removed {removed} of {len(temps)} points ({removed / len(temps):.0%}): "
-                     "check registration and the canopy thresholds")
+        flags.append(
+            f"k-means removed {removed} of {len(temps)} points ({removed / len(temps):.0%}): "
+            "check registration and the canopy thresholds"
+        )
     points, colors, pixels, temps, thermal_px, labels = (
-        a[keep] for a in (points, colors, pixels, temps, thermal_px, labels))
+        a[keep] for a in (points, colors, pixels, temps, thermal_px, labels)
+    )
     timings["kmeans_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     tw, th = geometry.thermal_size
-    canopy_in_thermal = cv2.warpPerspective(canopy.astype(np.uint8), np.linalg.inv(registration.homography),
-                                            (tw, th), flags=cv2.INTER_NEAREST) > 0
+    canopy_in_thermal = (
+        cv2.warpPerspective(
+            canopy.astype(np.uint8), np.linalg.inv(registration.homography), (tw, th), flags=cv2.INTER_NEAREST
+        )
+        > 0
+    )
     wet = find_wet_reference(thermal, canopy_in_thermal, air_temp_c, config)
     t_dry = air_temp_c + config.dry_offset_c
     if wet.temp_c > air_temp_c - config.wet_min_depression_c:
-        flags.append(f"wet reference {wet.temp_c:.2f} degC is not below the air {air_temp_c:.2f} degC: "
-                     "is the reference wet and in the configured region?")
+        flags.append(
+            f"wet reference {wet.temp_c:.2f} degC is not below the air {air_temp_c:.2f} degC: "
+            "is the reference wet and in the configured region?"
+        )
     cwsi, clipped_low, clipped_high = cwsi_values(temps, wet.temp_c, t_dry)
     share_clipped = (clipped_low + clipped_high) / max(len(cwsi), 1)
     if share_clipped > config.cwsi_clip_warn:
         flags.append(f"{share_clipped:.0%} of the CWSI values were clipped to [0, 1]")
     timings["cwsi_s"] = time.perf_counter() - t0
 
-    thermal_on_left = cv2.warpPerspective(thermal.astype(np.float32), registration.homography,
-                                          tuple(geometry.image_size), flags=cv2.INTER_LINEAR,
-                                          borderValue=float("nan"))
+    thermal_on_left = cv2.warpPerspective(
+        thermal.astype(np.float32),
+        registration.homography,
+        tuple(geometry.image_size),
+        flags=cv2.INTER_LINEAR,
+        borderValue=float("nan"),
+    )
     plants = []
     for label in np.unique(labels[labels >= 0]):
         sel = labels == label
-        plants.append({"plant": int(label), "points": int(sel.sum()), "mean_temp_c": float(temps[sel].mean()),
-                       "cwsi": float(cwsi[sel].mean()),
-                       "centre_m": [float(v) for v in points[sel].mean(axis=0)]})
+        plants.append(
+            {
+                "plant": int(label),
+                "points": int(sel.sum()),
+                "mean_temp_c": float(temps[sel].mean()),
+                "cwsi": float(cwsi[sel].mean()),
+                "centre_m": [float(v) for v in points[sel].mean(axis=0)],
+            }
+        )
     canopy_mean_t = float(temps.mean()) if len(temps) else math.nan
     summary = {
         **trigger,
-        "points": int(len(points)), **counts,
-        "air_temp_c": float(air_temp_c), "t_dry_c": float(t_dry), "t_wet_c": wet.temp_c,
+        "points": int(len(points)),
+        **counts,
+        "air_temp_c": float(air_temp_c),
+        "t_dry_c": float(t_dry),
+        "t_wet_c": wet.temp_c,
         "wet_reference": asdict(wet),
         "canopy_mean_temp_c": canopy_mean_t,
         "canopy_cwsi": float(cwsi.mean()) if len(cwsi) else math.nan,
         "canopy_cwsi_of_mean_temp": (canopy_mean_t - wet.temp_c) / (t_dry - wet.temp_c),
-        "cwsi_clipped_low": clipped_low, "cwsi_clipped_high": clipped_high,
+        "cwsi_clipped_low": clipped_low,
+        "cwsi_clipped_high": clipped_high,
         "registration": {k: v for k, v in registration.to_dict().items() if k not in ("timings_s",)},
         "plants": plants,
         "flags": flags,
         "ok": not flags,
         "timings_s": {k: round(v, 4) for k, v in timings.items()},
     }
-    log.info("thermal capture fused", trigger_id=trigger.get("trigger_id"), points=len(points),
-             canopy_cwsi=round(summary["canopy_cwsi"], 4), t_wet_c=round(wet.temp_c, 2),
-             offset_px=[round(dx, 2), round(dy, 2)], ssim=round(registration.ssim, 3), flags=len(flags))
-    return CaptureResult(summary=summary, points=points, colors=colors, temperature_c=temps, cwsi=cwsi,
-                         pixels=pixels, thermal_px=thermal_px, registration=registration,
-                         thermal_on_left=thermal_on_left, left_rect=left_rect)
+    log.info(
+        "thermal capture fused",
+        trigger_id=trigger.get("trigger_id"),
+        points=len(points),
+        canopy_cwsi=round(summary["canopy_cwsi"], 4),
+        t_wet_c=round(wet.temp_c, 2),
+        offset_px=[round(dx, 2), round(dy, 2)],
+        ssim=round(registration.ssim, 3),
+        flags=len(flags),
+    )
+    return CaptureResult(
+        summary=summary,
+        points=points,
+        colors=colors,
+        temperature_c=temps,
+        cwsi=cwsi,
+        pixels=pixels,
+        thermal_px=thermal_px,
+        registration=registration,
+        thermal_on_left=thermal_on_left,
+        left_rect=left_rect,
+    )
 
 
 # -------------------------------------------------------------------------- calibration (thermal)
+
 
 def thermal_to_gray(thermal: np.ndarray, invert: bool = False) -> np.ndarray:
     """8-bit rendering of a temperature image for target detection (heated board: warm = white)."""
     finite = thermal[np.isfinite(thermal)]
     lo, hi = np.percentile(finite, [1, 99]) if finite.size else (0.0, 1.0)
-    gray = np.clip((np.nan_to_num(thermal, nan=lo) - lo) / max(hi - lo, 1e-6) * 255.0, 0, 255).astype(np.uint8)
+    gray = np.clip((np.nan_to_num(thermal, nan=lo) - lo) / max(hi - lo, 1e-6) * 255.0, 0, 255).astype(
+        np.uint8
+    )
     return 255 - gray if invert else gray
 
 
-def calibrate_thermal(views: list[tuple[str, np.ndarray, np.ndarray]], spec: Any, left_K: np.ndarray,
-                      left_dist: np.ndarray, *, invert_thermal: bool = False, flags: int = 0) -> dict:
+def calibrate_thermal(
+    views: list[tuple[str, np.ndarray, np.ndarray]],
+    spec: Any,
+    left_K: np.ndarray,
+    left_dist: np.ndarray,
+    *,
+    invert_thermal: bool = False,
+    flags: int = 0,
+) -> dict:
     """Thermal intrinsics and the left-camera -> thermal extrinsics from (name, left RGB, thermal degC)
     views of a target both cameras see (a heated or high-emissivity-contrast chessboard/ChArUco).
 
@@ -813,24 +967,48 @@ def calibrate_thermal(views: list[tuple[str, np.ndarray, np.ndarray]], spec: Any
         thermal_points.append(seen_thermal.image_points[ti].astype(np.float32))
         used.append(name)
     if len(used) < 3:
-        raise ReconstructionError(f"thermal calibration: the target was found in both cameras in only "
-                                  f"{len(used)} views (need 3)")
+        raise ReconstructionError(
+            f"thermal calibration: the target was found in both cameras in only {len(used)} views (need 3)"
+        )
     left_size = (views[0][1].shape[1], views[0][1].shape[0])
-    result = cv2.stereoCalibrate(object_points, left_points, thermal_points, np.asarray(left_K, float),
-                                 np.asarray(left_dist, float), k_t, d_t, left_size, flags=cv2.CALIB_FIX_INTRINSIC)
+    result = cv2.stereoCalibrate(
+        object_points,
+        left_points,
+        thermal_points,
+        np.asarray(left_K, float),
+        np.asarray(left_dist, float),
+        k_t,
+        d_t,
+        left_size,
+        flags=cv2.CALIB_FIX_INTRINSIC,
+    )
     rms, rotation, translation = float(result[0]), result[5], result[6].reshape(3)
-    log.info("thermal calibrated", views=len(used), rms_px=round(rms, 3),
-             intrinsics_rms_px=round(float(intrinsics["rms_px"]), 3) if "rms_px" in intrinsics else None)
-    return {"schema": "phenorig.thermal_calibration/1", "K": k_t.tolist(), "dist": d_t.reshape(-1).tolist(),
-            "image_size": intrinsics["image_size"], "R": rotation.tolist(), "T": translation.tolist(),
-            "stereo_rms_px": rms, "intrinsics": {k: v for k, v in intrinsics.items() if k not in ("K", "dist")},
-            "views_used": used, "reference": "left camera (unrectified) -> thermal"}
+    log.info(
+        "thermal calibrated",
+        views=len(used),
+        rms_px=round(rms, 3),
+        intrinsics_rms_px=round(float(intrinsics["rms_px"]), 3) if "rms_px" in intrinsics else None,
+    )
+    return {
+        "schema": "phenorig.thermal_calibration/1",
+        "K": k_t.tolist(),
+        "dist": d_t.reshape(-1).tolist(),
+        "image_size": intrinsics["image_size"],
+        "R": rotation.tolist(),
+        "T": translation.tolist(),
+        "stereo_rms_px": rms,
+        "intrinsics": {k: v for k, v in intrinsics.items() if k not in ("K", "dist")},
+        "views_used": used,
+        "reference": "left camera (unrectified) -> thermal",
+    }
 
 
 # ---------------------------------------------------------------------------------- region statistics
 
-def mask_region_stats(temperature: np.ndarray, mask_bgr: np.ndarray,
-                      colours: dict[int, tuple[int, int, int]]) -> dict[int, dict[str, float]]:
+
+def mask_region_stats(
+    temperature: np.ndarray, mask_bgr: np.ndarray, colours: dict[int, tuple[int, int, int]]
+) -> dict[int, dict[str, float]]:
     """Per-object temperature statistics over a colour-coded mask (ImageJ/IRimage convention).
 
     ``colours`` maps object number -> BGR colour of its pixels in ``mask_bgr``. Returns, per object,
@@ -845,13 +1023,18 @@ def mask_region_stats(temperature: np.ndarray, mask_bgr: np.ndarray,
         if values.size == 0:
             out[number] = {"area": 0, "mean": math.nan, "min": math.nan, "max": math.nan, "std": math.nan}
             continue
-        out[number] = {"area": int(values.size), "mean": float(values.mean()), "min": float(values.min()),
-                       "max": float(values.max()),
-                       "std": float(values.std(ddof=1)) if values.size > 1 else 0.0}
+        out[number] = {
+            "area": int(values.size),
+            "mean": float(values.mean()),
+            "min": float(values.min()),
+            "max": float(values.max()),
+            "std": float(values.std(ddof=1)) if values.size > 1 else 0.0,
+        }
     return out
 
 
 # ------------------------------------------------------------------------------------------ products
+
 
 def save_capture_products(result: CaptureResult, out_dir: Path, stem: str) -> dict[str, str]:
     """PLY (colour, temperature, cwsi per point), a PNG heat map, and the thermal overlay PNG."""
@@ -859,28 +1042,44 @@ def save_capture_products(result: CaptureResult, out_dir: Path, stem: str) -> di
     from host.pictures import _pyplot
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    ply = write_ply(out_dir / f"{stem}_cwsi.ply", result.points, result.colors,
-                    {"temperature": result.temperature_c.astype(np.float32), "cwsi": result.cwsi.astype(np.float32)})
+    ply = write_ply(
+        out_dir / f"{stem}_cwsi.ply",
+        result.points,
+        result.colors,
+        {"temperature": result.temperature_c.astype(np.float32), "cwsi": result.cwsi.astype(np.float32)},
+    )
     plt = _pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(16, 5.2))
     axes[0].imshow(result.left_rect)
     overlay = result.thermal_on_left
     axes[0].imshow(np.ma.masked_invalid(overlay), cmap="inferno", alpha=0.45)
-    axes[0].set_title(f"thermal on left (offset {result.registration.offset_px[0]:+.2f}, "
-                      f"{result.registration.offset_px[1]:+.2f} px, SSIM {result.registration.ssim:.3f})")
+    axes[0].set_title(
+        f"thermal on left (offset {result.registration.offset_px[0]:+.2f}, "
+        f"{result.registration.offset_px[1]:+.2f} px, SSIM {result.registration.ssim:.3f})"
+    )
     pts = result.points
     order = np.argsort(-pts[:, 2])  # draw the highest points (nearest the camera) last
     for ax, values, label, cmap, span in (
-            (axes[1], result.temperature_c, "temperature (degC)", "inferno", None),
-            (axes[2], result.cwsi, "CWSI", "RdYlBu_r", (0.0, 1.0))):
-        sc = ax.scatter(pts[order, 0], -pts[order, 1], c=values[order], s=0.5, cmap=cmap,
-                        vmin=None if span is None else span[0], vmax=None if span is None else span[1])
+        (axes[1], result.temperature_c, "temperature (degC)", "inferno", None),
+        (axes[2], result.cwsi, "CWSI", "RdYlBu_r", (0.0, 1.0)),
+    ):
+        sc = ax.scatter(
+            pts[order, 0],
+            -pts[order, 1],
+            c=values[order],
+            s=0.5,
+            cmap=cmap,
+            vmin=None if span is None else span[0],
+            vmax=None if span is None else span[1],
+        )
         ax.set_aspect("equal")
         ax.set_xlabel("x (m, left camera)")
         ax.set_ylabel("-y (m)")
         fig.colorbar(sc, ax=ax, label=label, shrink=0.8)
     s = result.summary
-    axes[2].set_title(f"canopy CWSI {s['canopy_cwsi']:.3f} (T_wet {s['t_wet_c']:.2f}, T_dry {s['t_dry_c']:.2f} degC)")
+    axes[2].set_title(
+        f"canopy CWSI {s['canopy_cwsi']:.3f} (T_wet {s['t_wet_c']:.2f}, T_dry {s['t_dry_c']:.2f} degC)"
+    )
     axes[1].set_title(f"{s['points']} canopy points")
     fig.tight_layout()
     png = out_dir / f"{stem}_cwsi.png"
@@ -889,11 +1088,29 @@ def save_capture_products(result: CaptureResult, out_dir: Path, stem: str) -> di
     return {"ply": str(ply), "png": str(png)}
 
 
-CSV_COLUMNS = ("step", "trigger_id", "capture_time", "points", "canopy_cwsi", "canopy_mean_temp_c", "t_wet_c",
-               "t_dry_c", "air_temp_c", "illumination", "cwsi_clipped_low", "cwsi_clipped_high",
-               "registration_offset_x_px", "registration_offset_y_px", "registration_ssim",
-               "homography_transfer_rms_px", "control_point_error_px", "kmeans_removed", "outliers_removed",
-               "flags", "error")
+CSV_COLUMNS = (
+    "step",
+    "trigger_id",
+    "capture_time",
+    "points",
+    "canopy_cwsi",
+    "canopy_mean_temp_c",
+    "t_wet_c",
+    "t_dry_c",
+    "air_temp_c",
+    "illumination",
+    "cwsi_clipped_low",
+    "cwsi_clipped_high",
+    "registration_offset_x_px",
+    "registration_offset_y_px",
+    "registration_ssim",
+    "homography_transfer_rms_px",
+    "control_point_error_px",
+    "kmeans_removed",
+    "outliers_removed",
+    "flags",
+    "error",
+)
 
 
 def write_run_csv(rows: list[dict[str, Any]], path: Path) -> Path:
@@ -953,6 +1170,7 @@ def plot_cwsi_timeline(run_dirs: list[Path], out_png: Path) -> Path:
 
 # ------------------------------------------------------------------------------------ recorded runs
 
+
 def _illumination(meta: dict[str, Any]) -> Any:
     """The light level a sensor recorded with the frame (``environment.<sensor>.illuminance_lux``)."""
     recorded = {k: v for k, v in meta.items() if k != "ground_truth"}
@@ -990,20 +1208,38 @@ def geometry_from_sim_metadata(left_meta: dict, thermal_meta: dict) -> FusionGeo
     geometry = _find_key(thermal_meta.get("ground_truth") or {}, "thermal_geometry")
     t_intr = thermal_meta.get("intrinsics") or {}
     if not intr or baseline is None or geometry is None or not t_intr:
-        raise ReconstructionError("thermal fusion: no calibration given and the frames carry no simulated "
-                                  "geometry (left intrinsics + baseline_m, thermal intrinsics + "
-                                  "thermal_geometry); pass --calibration")
-    stereo = {"rectified": True, "image_size": [intr["width"], intr["height"]], "fx": intr["fx"],
-              "fy": intr.get("fy", intr["fx"]), "cx": intr["cx"], "cy": intr["cy"], "baseline_m": baseline}
+        raise ReconstructionError(
+            "thermal fusion: no calibration given and the frames carry no simulated "
+            "geometry (left intrinsics + baseline_m, thermal intrinsics + "
+            "thermal_geometry); pass --calibration"
+        )
+    stereo = {
+        "rectified": True,
+        "image_size": [intr["width"], intr["height"]],
+        "fx": intr["fx"],
+        "fy": intr.get("fy", intr["fx"]),
+        "cx": intr["cx"],
+        "cy": intr["cy"],
+        "baseline_m": baseline,
+    }
     t_from_l = np.array(geometry["thermal_from_colour"], float)
-    thermal = {"K": [[t_intr["fx"], 0, t_intr["cx"]], [0, t_intr["fy"], t_intr["cy"]], [0, 0, 1]],
-               "dist": [0, 0, 0, 0, 0], "image_size": [t_intr["width"], t_intr["height"]],
-               "R": t_from_l[:3, :3].tolist(), "T": t_from_l[:3, 3].tolist()}
+    thermal = {
+        "K": [[t_intr["fx"], 0, t_intr["cx"]], [0, t_intr["fy"], t_intr["cy"]], [0, 0, 1]],
+        "dist": [0, 0, 0, 0, 0],
+        "image_size": [t_intr["width"], t_intr["height"]],
+        "R": t_from_l[:3, :3].tolist(),
+        "T": t_from_l[:3, 3].tolist(),
+    }
     return FusionGeometry.from_calibrations(stereo, thermal)
 
 
-def process_thermal_run(run_dir: Path, *, calibration: Path | None = None, air_temp_c: float | None = None,
-                        config: ThermalConfig | dict | None = None) -> dict[str, Any]:
+def process_thermal_run(
+    run_dir: Path,
+    *,
+    calibration: Path | None = None,
+    air_temp_c: float | None = None,
+    config: ThermalConfig | dict | None = None,
+) -> dict[str, Any]:
     """Fuse every capture of a recorded gantry run; writes ``products/thermal/`` and returns a summary."""
     from tqdm import tqdm
 
@@ -1033,10 +1269,14 @@ def process_thermal_run(run_dir: Path, *, calibration: Path | None = None, air_t
     rows, results = [], []
     for step in tqdm(sorted(captures, key=lambda s: (s is None, s)), desc="thermal fusion", unit="capture"):
         frames = captures[step]
-        row: dict[str, Any] = {"step": step, "trigger_id": frames["thermal"].get("trigger_id"),
-                               "capture_ns": frames["thermal"].get("capture_ns")}
+        row: dict[str, Any] = {
+            "step": step,
+            "trigger_id": frames["thermal"].get("trigger_id"),
+            "capture_ns": frames["thermal"].get("capture_ns"),
+        }
         if row["capture_ns"]:
             import datetime as dt
+
             row["capture_time"] = dt.datetime.fromtimestamp(row["capture_ns"] / 1e9, tz=dt.UTC).isoformat()
         try:
             if "left" not in frames or "right" not in frames:
@@ -1065,50 +1305,86 @@ def process_thermal_run(run_dir: Path, *, calibration: Path | None = None, air_t
                     air = _find_key(truth, "air_temp_c")
                 air_source = "simulated ground truth"
             if air is None:
-                raise ReconstructionError(f"step {step}: no air temperature (no sensor reading in the "
-                                          "metadata); pass --air-temp")
-            result = process_capture(run.image(frames["left"]), run.image(frames["right"]),
-                                     run.image(frames["thermal"]).astype(np.float32), capture_geometry,
-                                     float(air), config, frames_meta=frames)
+                raise ReconstructionError(
+                    f"step {step}: no air temperature (no sensor reading in the metadata); pass --air-temp"
+                )
+            result = process_capture(
+                run.image(frames["left"]),
+                run.image(frames["right"]),
+                run.image(frames["thermal"]).astype(np.float32),
+                capture_geometry,
+                float(air),
+                config,
+                frames_meta=frames,
+            )
         except ReconstructionError as exc:
             log.error("thermal capture failed", run=str(run_dir), step=step, error=str(exc))
             row["error"] = str(exc)
             rows.append(row)
             continue
         s = result.summary
-        files = save_capture_products(result, out_dir, f"step{step:04d}" if isinstance(step, int) else str(step))
+        files = save_capture_products(
+            result, out_dir, f"step{step:04d}" if isinstance(step, int) else str(step)
+        )
         reg = s["registration"]
-        row.update({"points": s["points"], "canopy_cwsi": s["canopy_cwsi"],
-                    "canopy_mean_temp_c": s["canopy_mean_temp_c"], "t_wet_c": s["t_wet_c"],
-                    "t_dry_c": s["t_dry_c"], "air_temp_c": s["air_temp_c"], "air_temp_source": air_source,
-                    "illumination": _illumination(frames["left"]),
-                    "cwsi_clipped_low": s["cwsi_clipped_low"], "cwsi_clipped_high": s["cwsi_clipped_high"],
-                    "registration_offset_x_px": reg["offset_px"][0], "registration_offset_y_px": reg["offset_px"][1],
-                    "registration_ssim": reg["ssim"], "homography_transfer_rms_px": reg["transfer_rms_px"],
-                    "control_point_error_px": reg["control_point_error_px"],
-                    "kmeans_removed": s["kmeans_removed"], "outliers_removed": s["outliers_removed"],
-                    "flags": "; ".join(s["flags"]), "files": files, "plants": s["plants"],
-                    "timings_s": s["timings_s"]})
+        row.update(
+            {
+                "points": s["points"],
+                "canopy_cwsi": s["canopy_cwsi"],
+                "canopy_mean_temp_c": s["canopy_mean_temp_c"],
+                "t_wet_c": s["t_wet_c"],
+                "t_dry_c": s["t_dry_c"],
+                "air_temp_c": s["air_temp_c"],
+                "air_temp_source": air_source,
+                "illumination": _illumination(frames["left"]),
+                "cwsi_clipped_low": s["cwsi_clipped_low"],
+                "cwsi_clipped_high": s["cwsi_clipped_high"],
+                "registration_offset_x_px": reg["offset_px"][0],
+                "registration_offset_y_px": reg["offset_px"][1],
+                "registration_ssim": reg["ssim"],
+                "homography_transfer_rms_px": reg["transfer_rms_px"],
+                "control_point_error_px": reg["control_point_error_px"],
+                "kmeans_removed": s["kmeans_removed"],
+                "outliers_removed": s["outliers_removed"],
+                "flags": "; ".join(s["flags"]),
+                "files": files,
+                "plants": s["plants"],
+                "timings_s": s["timings_s"],
+            }
+        )
         rows.append(row)
         results.append(result)
     csv_path = write_run_csv(rows, out_dir / "thermal_cwsi.csv")
     ok_rows = [r for r in rows if not r.get("error")]
-    summary = {"run": str(run_dir), "captures": rows, "csv": str(csv_path), "geometry": geometry_source,
-               "processed": len(ok_rows), "failed": len(rows) - len(ok_rows),
-               "ok": bool(ok_rows) and len(ok_rows) == len(rows) and not any(r.get("flags") for r in ok_rows),
-               "mean_canopy_cwsi": float(np.mean([r["canopy_cwsi"] for r in ok_rows])) if ok_rows else None}
+    summary = {
+        "run": str(run_dir),
+        "captures": rows,
+        "csv": str(csv_path),
+        "geometry": geometry_source,
+        "processed": len(ok_rows),
+        "failed": len(rows) - len(ok_rows),
+        "ok": bool(ok_rows) and len(ok_rows) == len(rows) and not any(r.get("flags") for r in ok_rows),
+        "mean_canopy_cwsi": float(np.mean([r["canopy_cwsi"] for r in ok_rows])) if ok_rows else None,
+    }
     write_json_atomic(out_dir / "thermal_summary.json", summary)
     if ok_rows:
         plot_cwsi_timeline([Path(run_dir)], out_dir / "cwsi_timeline.png")
-    log.info("thermal run processed", run=str(run_dir), processed=summary["processed"], failed=summary["failed"])
+    log.info(
+        "thermal run processed", run=str(run_dir), processed=summary["processed"], failed=summary["failed"]
+    )
     return summary
 
 
 # ------------------------------------------------------------------------------ FLIR region tables
 
-def flir_region_table(jpegs: list[Path], mask_bgr: np.ndarray, colours: dict[int, tuple[int, int, int]],
-                      params_by_image: dict[str, dict[str, float]] | None = None,
-                      overrides: dict[str, float | None] | None = None) -> list[dict[str, Any]]:
+
+def flir_region_table(
+    jpegs: list[Path],
+    mask_bgr: np.ndarray,
+    colours: dict[int, tuple[int, int, int]],
+    params_by_image: dict[str, dict[str, float]] | None = None,
+    overrides: dict[str, float | None] | None = None,
+) -> list[dict[str, Any]]:
     """Per-object statistics of FLIR radiometric JPEGs over a colour-coded mask (one row per image and
     object, as IRimage's measurement tables): each image decoded with its own parameters, then
     ``params_by_image[stem]`` (a session's object parameters), then ``overrides``."""
@@ -1118,24 +1394,39 @@ def flir_region_table(jpegs: list[Path], mask_bgr: np.ndarray, colours: dict[int
     for path in jpegs:
         path = Path(path)
         image = read_flir_jpeg(path)
-        params = {**((params_by_image or {}).get(path.stem) or {}),
-                  **{k: v for k, v in (overrides or {}).items() if v is not None}}
+        params = {
+            **((params_by_image or {}).get(path.stem) or {}),
+            **{k: v for k, v in (overrides or {}).items() if v is not None},
+        }
         stats = mask_region_stats(image.temperature(**params), mask_bgr, colours)
         for number, st in stats.items():
-            rows.append({"Image": path.stem, "Object": number, "Obj_area": st["area"],
-                         "Obj_mean_temp": round(st["mean"], 3), "Obj_min_temp": round(st["min"], 3),
-                         "Obj_max_temp": round(st["max"], 3), "Obj_st_dev_temp": round(st["std"], 3)})
+            rows.append(
+                {
+                    "Image": path.stem,
+                    "Object": number,
+                    "Obj_area": st["area"],
+                    "Obj_mean_temp": round(st["mean"], 3),
+                    "Obj_min_temp": round(st["min"], 3),
+                    "Obj_max_temp": round(st["max"], 3),
+                    "Obj_st_dev_temp": round(st["std"], 3),
+                }
+            )
     return rows
 
 
 def read_irimage_parameters(path: Path) -> dict[str, dict[str, float]]:
     """IRimage's ``parameters.csv`` (Obj_emissivity, Obj_distance, Air_temp, Air_rel_hum, App_refl_temp)."""
     with open(path, newline="") as handle:
-        return {row["Image"]: {"emissivity": float(row["Obj_emissivity"]),
-                               "object_distance_m": float(row["Obj_distance"]),
-                               "atmospheric_temp_c": float(row["Air_temp"]),
-                               "relative_humidity": float(row["Air_rel_hum"]),
-                               "reflected_temp_c": float(row["App_refl_temp"])} for row in csv.DictReader(handle)}
+        return {
+            row["Image"]: {
+                "emissivity": float(row["Obj_emissivity"]),
+                "object_distance_m": float(row["Obj_distance"]),
+                "atmospheric_temp_c": float(row["Air_temp"]),
+                "relative_humidity": float(row["Air_rel_hum"]),
+                "reflected_temp_c": float(row["App_refl_temp"]),
+            }
+            for row in csv.DictReader(handle)
+        }
 
 
 def _cmd_regions(args: argparse.Namespace) -> int:
@@ -1149,8 +1440,16 @@ def _cmd_regions(args: argparse.Namespace) -> int:
         number, _, bgr = spec.partition(":")
         colours[int(number)] = tuple(int(v) for v in bgr.split(","))
     params = read_irimage_parameters(Path(args.params)) if args.params else None
-    overrides = {k: getattr(args, k) for k in ("emissivity", "object_distance_m", "reflected_temp_c",
-                                               "atmospheric_temp_c", "relative_humidity")}
+    overrides = {
+        k: getattr(args, k)
+        for k in (
+            "emissivity",
+            "object_distance_m",
+            "reflected_temp_c",
+            "atmospheric_temp_c",
+            "relative_humidity",
+        )
+    }
     rows = flir_region_table([Path(p) for p in args.jpegs], mask, colours, params, overrides)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -1162,8 +1461,14 @@ def _cmd_regions(args: argparse.Namespace) -> int:
     fig, ax = plt.subplots(figsize=(8, 4))
     for number in colours:
         mine = [r for r in rows if r["Object"] == number]
-        ax.errorbar(range(len(mine)), [r["Obj_mean_temp"] for r in mine], yerr=[r["Obj_st_dev_temp"] for r in mine],
-                    marker="o", capsize=3, label=f"object {number}")
+        ax.errorbar(
+            range(len(mine)),
+            [r["Obj_mean_temp"] for r in mine],
+            yerr=[r["Obj_st_dev_temp"] for r in mine],
+            marker="o",
+            capsize=3,
+            label=f"object {number}",
+        )
     images = [r["Image"] for r in rows if r["Object"] == next(iter(colours))]
     ax.set_xticks(range(len(images)), images, rotation=45, ha="right")
     ax.set_ylabel("mean temperature (degC)")
@@ -1177,34 +1482,59 @@ def _cmd_regions(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------------------------- CLI
 
+
 def _cmd_flir(args: argparse.Namespace) -> int:
     from agent.drivers.flir import read_flir_jpeg
     from agent.drivers.thermal import false_colour
 
-    overrides = {k: getattr(args, k) for k in ("emissivity", "object_distance_m", "reflected_temp_c",
-                                               "atmospheric_temp_c", "relative_humidity")}
+    overrides = {
+        k: getattr(args, k)
+        for k in (
+            "emissivity",
+            "object_distance_m",
+            "reflected_temp_c",
+            "atmospheric_temp_c",
+            "relative_humidity",
+        )
+    }
     image = read_flir_jpeg(args.jpeg)
     temperature = image.temperature(**overrides)
     out = Path(args.out) if args.out else Path(args.jpeg).with_suffix("")
     out.parent.mkdir(parents=True, exist_ok=True)
     np.savetxt(f"{out}_degC.txt", temperature, fmt="%.3f", delimiter="\t")
     cv2.imwrite(f"{out}_degC.png", cv2.cvtColor(false_colour(temperature), cv2.COLOR_RGB2BGR))
-    print(json.dumps({"file": str(args.jpeg), "camera": image.info.get("camera_model"),
-                      "size": [int(temperature.shape[1]), int(temperature.shape[0])],
-                      "params": image.params.overridden(**overrides).to_dict(),
-                      "min_c": float(np.nanmin(temperature)), "max_c": float(np.nanmax(temperature)),
-                      "mean_c": float(np.nanmean(temperature)),
-                      "matrix": f"{out}_degC.txt", "picture": f"{out}_degC.png"}, indent=2))
+    print(
+        json.dumps(
+            {
+                "file": str(args.jpeg),
+                "camera": image.info.get("camera_model"),
+                "size": [int(temperature.shape[1]), int(temperature.shape[0])],
+                "params": image.params.overridden(**overrides).to_dict(),
+                "min_c": float(np.nanmin(temperature)),
+                "max_c": float(np.nanmax(temperature)),
+                "mean_c": float(np.nanmean(temperature)),
+                "matrix": f"{out}_degC.txt",
+                "picture": f"{out}_degC.png",
+            },
+            indent=2,
+        )
+    )
     return 0
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
     config = json.loads(Path(args.config).read_text()) if args.config else None
-    summary = process_thermal_run(Path(args.run_dir), calibration=Path(args.calibration) if args.calibration else None,
-                                  air_temp_c=args.air_temp, config=config)
+    summary = process_thermal_run(
+        Path(args.run_dir),
+        calibration=Path(args.calibration) if args.calibration else None,
+        air_temp_c=args.air_temp,
+        config=config,
+    )
     brief = {k: v for k, v in summary.items() if k != "captures"}
-    brief["captures"] = [{k: r.get(k) for k in ("step", "canopy_cwsi", "t_wet_c", "flags", "error")}
-                         for r in summary["captures"]]
+    brief["captures"] = [
+        {k: r.get(k) for k in ("step", "canopy_cwsi", "t_wet_c", "flags", "error")}
+        for r in summary["captures"]
+    ]
     print(json.dumps(brief, indent=2, default=str))
     return 0 if summary["ok"] else 1
 
@@ -1225,22 +1555,41 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     lefts = sorted(Path(p) for p in glob.glob(args.left))
     thermals = sorted(Path(p) for p in glob.glob(args.thermal))
     if len(lefts) != len(thermals) or not lefts:
-        raise ReconstructionError(f"thermal calibration: {len(lefts)} left and {len(thermals)} thermal images; "
-                                  "they must pair up one to one")
-    views = [(p.stem, read_frame_file(p), read_frame_file(q).astype(np.float32)) for p, q in zip(lefts, thermals, strict=True)]
+        raise ReconstructionError(
+            f"thermal calibration: {len(lefts)} left and {len(thermals)} thermal images; "
+            "they must pair up one to one"
+        )
+    views = [
+        (p.stem, read_frame_file(p), read_frame_file(q).astype(np.float32))
+        for p, q in zip(lefts, thermals, strict=True)
+    ]
     spec = BoardSpec(kind=args.board, columns=args.columns, rows=args.rows, square_m=args.square_m)
-    record = calibrate_thermal(views, spec, np.array(stereo["left"]["K"]), np.array(stereo["left"]["dist"]),
-                               invert_thermal=args.invert)
+    record = calibrate_thermal(
+        views,
+        spec,
+        np.array(stereo["left"]["K"]),
+        np.array(stereo["left"]["dist"]),
+        invert_thermal=args.invert,
+    )
     stereo["thermal"] = record
     save_calibration(stereo, args.out or args.stereo)
-    print(json.dumps({"stereo_rms_px": record["stereo_rms_px"], "views_used": record["views_used"],
-                      "saved": str(args.out or args.stereo)}, indent=2))
+    print(
+        json.dumps(
+            {
+                "stereo_rms_px": record["stereo_rms_px"],
+                "views_used": record["views_used"],
+                "saved": str(args.out or args.stereo),
+            },
+            indent=2,
+        )
+    )
     return 0
 
 
 def main_thermal(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="python -m host thermal",
-                                     description="FLIR decoding, thermal-colour fusion and CWSI")
+    parser = argparse.ArgumentParser(
+        prog="python -m host thermal", description="FLIR decoding, thermal-colour fusion and CWSI"
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("flir", help="decode a FLIR radiometric JPEG to a degC matrix and picture")
     p.add_argument("jpeg")

@@ -24,14 +24,24 @@ from scipy.spatial import ConvexHull
 from agent.errors import ReconstructionError
 from host.cloud import euclidean_clusters, fit_plane_ransac, rotation_between, statistical_outlier_removal
 
-__all__ = ["solid_moments", "principal_extents", "level_by_plane", "clean_cloud", "plant_traits", "tuber_traits", "write_traits",
-           "plot_three_sides", "colour_noise_mask"]
+__all__ = [
+    "solid_moments",
+    "principal_extents",
+    "level_by_plane",
+    "clean_cloud",
+    "plant_traits",
+    "tuber_traits",
+    "write_traits",
+    "plot_three_sides",
+    "colour_noise_mask",
+]
 
 log = structlog.get_logger()
 
 
-def level_by_plane(points: np.ndarray, threshold: float, up_hint=(0.0, 0.0, 1.0), seed: int = 0,
-                   iterations: int = 500) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def level_by_plane(
+    points: np.ndarray, threshold: float, up_hint=(0.0, 0.0, 1.0), seed: int = 0, iterations: int = 500
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Fit the dominant plane and rotate it onto z = 0 with its normal along +z (the side of
     ``up_hint``). Returns (levelled points, 4x4 transform applied, inlier mask)."""
     normal, offset, inliers = fit_plane_ransac(points, threshold, iterations=iterations, seed=seed)
@@ -51,8 +61,15 @@ def colour_noise_mask(colors: np.ndarray, dark: int = 25, white: int = 235) -> n
     return ~((colors.max(axis=1) <= dark) | (colors.min(axis=1) >= white))
 
 
-def clean_cloud(points: np.ndarray, colors: np.ndarray | None = None, *, k: int = 16, std_ratio: float = 2.0,
-                cluster_radius: float | None = None, min_cluster_fraction: float = 0.01) -> np.ndarray:
+def clean_cloud(
+    points: np.ndarray,
+    colors: np.ndarray | None = None,
+    *,
+    k: int = 16,
+    std_ratio: float = 2.0,
+    cluster_radius: float | None = None,
+    min_cluster_fraction: float = 0.01,
+) -> np.ndarray:
     """Keep-mask after colour filtering, statistical outlier removal and keeping the largest Euclidean
     cluster (plus clusters of at least ``min_cluster_fraction`` of all points, for plants)."""
     points = np.asarray(points)
@@ -68,7 +85,9 @@ def clean_cloud(points: np.ndarray, colors: np.ndarray | None = None, *, k: int 
         spacing = np.median(np.linalg.norm(np.diff(np.sort(points[idx], axis=0), axis=0), axis=1))
         extent = float(np.max(np.ptp(points[idx], axis=0)))
         cluster_radius = max(extent / 50.0, 3.0 * spacing)
-    labels = euclidean_clusters(points[idx], cluster_radius, min_size=max(1, int(min_cluster_fraction * len(idx))))
+    labels = euclidean_clusters(
+        points[idx], cluster_radius, min_size=max(1, int(min_cluster_fraction * len(idx)))
+    )
     idx = idx[labels >= 0]
     out = np.zeros(len(points), dtype=bool)
     out[idx] = True
@@ -112,8 +131,12 @@ def solid_moments(vertices: np.ndarray, faces: np.ndarray) -> tuple[float, np.nd
     centroid = (signed[:, None] * (a + b + c)).sum(axis=0) / (4.0 * volume)
     # second moment of a tetrahedron with one vertex at the origin: V/20 (sum v v^T + (sum v)(sum v)^T)
     total = a + b + c
-    second = (np.einsum("i,ij,ik->jk", signed, a, a) + np.einsum("i,ij,ik->jk", signed, b, b)
-              + np.einsum("i,ij,ik->jk", signed, c, c) + np.einsum("i,ij,ik->jk", signed, total, total)) / 20.0
+    second = (
+        np.einsum("i,ij,ik->jk", signed, a, a)
+        + np.einsum("i,ij,ik->jk", signed, b, b)
+        + np.einsum("i,ij,ik->jk", signed, c, c)
+        + np.einsum("i,ij,ik->jk", signed, total, total)
+    ) / 20.0
     covariance = second / volume - np.outer(centroid, centroid)
     return float(volume), centroid, covariance
 
@@ -194,8 +217,9 @@ def write_traits(traits: Mapping, products_dir: Path, stem: str = "traits") -> t
     return csv_path, json_path
 
 
-def plot_three_sides(points: np.ndarray, colors: np.ndarray | None, path: Path, title: str = "",
-                     max_points: int = 60000) -> Path:
+def plot_three_sides(
+    points: np.ndarray, colors: np.ndarray | None, path: Path, title: str = "", max_points: int = 60000
+) -> Path:
     """PNG of a cloud seen from the front (x-z), the side (y-z) and the top (x-y), equal scales, mm."""
     import matplotlib
 
@@ -209,9 +233,12 @@ def plot_three_sides(points: np.ndarray, colors: np.ndarray | None, path: Path, 
         colors = None if colors is None else np.asarray(colors)[pick]
     shown = None if colors is None else np.asarray(colors) / 255.0
     fig, axes = plt.subplots(1, 3, figsize=(15, 5))
-    for ax, (i, j), name in zip(axes, [(0, 2), (1, 2), (0, 1)], ["front (x-z)", "side (y-z)", "top (x-y)"],
-                                strict=True):
-        ax.scatter(points[:, i] * 1e3, points[:, j] * 1e3, s=0.3, c=shown if shown is not None else "tab:green")
+    for ax, (i, j), name in zip(
+        axes, [(0, 2), (1, 2), (0, 1)], ["front (x-z)", "side (y-z)", "top (x-y)"], strict=True
+    ):
+        ax.scatter(
+            points[:, i] * 1e3, points[:, j] * 1e3, s=0.3, c=shown if shown is not None else "tab:green"
+        )
         ax.set_title(name)
         ax.set_xlabel("mm")
         ax.set_aspect("equal", adjustable="datalim")

@@ -58,18 +58,32 @@ from host.sfm import (
 )
 from host.traits import clean_cloud, plant_traits, plot_three_sides, tuber_traits, write_traits
 
-__all__ = ["TurntableOptions", "TurntableView", "load_turntable_views", "process_turntable_run",
-           "process_turntable_views", "write_simulated_run", "largest_angle_gap"]
+__all__ = [
+    "TurntableOptions",
+    "TurntableView",
+    "load_turntable_views",
+    "process_turntable_run",
+    "process_turntable_views",
+    "write_simulated_run",
+    "largest_angle_gap",
+]
 
 log = structlog.get_logger()
 
 # what the SfM sees (object and turntable, not the static light box) and what the hull is built from
-SCENE_MASK = MaskConfig(rules=("not_background",), background_delta_e=12.0, keep_fraction=0.0,
-                        fill_holes=True)
+SCENE_MASK = MaskConfig(
+    rules=("not_background",), background_delta_e=12.0, keep_fraction=0.0, fill_holes=True
+)
 TUBER_OBJECT = MaskConfig(rules=("yellow",), min_b_star=15.0)
 # leaves seen edge-on are a pixel or two wide: no opening, or they vanish from the silhouettes
-PLANT_OBJECT = MaskConfig(rules=("green",), open_radius=0, close_radius=1, keep_fraction=0.0,
-                          min_area_fraction=0.0001, fill_holes=False)
+PLANT_OBJECT = MaskConfig(
+    rules=("green",),
+    open_radius=0,
+    close_radius=1,
+    keep_fraction=0.0,
+    min_area_fraction=0.0001,
+    fill_holes=False,
+)
 POT_OBJECT = MaskConfig(rules=("yellow",), min_b_star=15.0)
 
 
@@ -120,12 +134,20 @@ def load_turntable_views(run_dir: Path) -> list[TurntableView]:
         intrinsics = frame.get("intrinsics")
         if not intrinsics:
             raise ReconstructionError(f"turntable/input: frame {frame['file']} has no intrinsics")
-        intr = Intrinsics.from_dict({"width": frame.get("width"), "height": frame.get("height"), **intrinsics})
+        intr = Intrinsics.from_dict(
+            {"width": frame.get("width"), "height": frame.get("height"), **intrinsics}
+        )
         pose = (frame.get("camera_pose") or {}).get("world_to_cam")
-        views.append(TurntableView(
-            name=frame["file"], angle_deg=float(frame["pose"]["turntable_deg"]) % 360.0, image=run.image(frame),
-            intrinsics=intr, cam_from_world_at_zero=None if pose is None else np.asarray(pose, dtype=np.float64),
-            ground_truth=frame.get("ground_truth")))
+        views.append(
+            TurntableView(
+                name=frame["file"],
+                angle_deg=float(frame["pose"]["turntable_deg"]) % 360.0,
+                image=run.image(frame),
+                intrinsics=intr,
+                cam_from_world_at_zero=None if pose is None else np.asarray(pose, dtype=np.float64),
+                ground_truth=frame.get("ground_truth"),
+            )
+        )
     views.sort(key=lambda v: v.angle_deg)
     return views
 
@@ -156,8 +178,9 @@ def process_turntable_run(run_dir: Path, options: TurntableOptions | None = None
     return process_turntable_views(run_dir, views, run_dir / "products", options)
 
 
-def process_turntable_views(image_root: Path, views: list[TurntableView], products: Path,
-                            options: TurntableOptions | None = None) -> dict[str, Any]:
+def process_turntable_views(
+    image_root: Path, views: list[TurntableView], products: Path, options: TurntableOptions | None = None
+) -> dict[str, Any]:
     options = options or TurntableOptions()
     products = Path(products)
     products.mkdir(parents=True, exist_ok=True)
@@ -168,8 +191,10 @@ def process_turntable_views(image_root: Path, views: list[TurntableView], produc
 
     gap = largest_angle_gap([v.angle_deg for v in views])
     if gap > options.max_angle_gap_deg:
-        quality.append(f"coverage: {gap:.0f} deg of the ring has no view (> {options.max_angle_gap_deg:.0f}); "
-                       f"the hull is loose there, volumes and widths are overestimated")
+        quality.append(
+            f"coverage: {gap:.0f} deg of the ring has no view (> {options.max_angle_gap_deg:.0f}); "
+            f"the hull is loose there, volumes and widths are overestimated"
+        )
     intrinsics = views[0].intrinsics
     if any(v.intrinsics != intrinsics for v in views):
         raise ReconstructionError("turntable/input: views have different intrinsics (one camera expected)")
@@ -192,14 +217,24 @@ def process_turntable_views(image_root: Path, views: list[TurntableView], produc
         raise ReconstructionError(
             "turntable/scale: frames carry no camera_pose and no scale prior was given (neither a pot "
             "diameter and height nor a printed marker size): neither metric scale nor the turntable frame "
-            "can be recovered from the table angles alone")
-    prior_poses = ({v.name: turntable_cam_from_table(v.cam_from_world_at_zero, v.angle_deg) for v in views}
-                   if posed else None)
+            "can be recovered from the table angles alone"
+        )
+    prior_poses = (
+        {v.name: turntable_cam_from_table(v.cam_from_world_at_zero, v.angle_deg) for v in views}
+        if posed
+        else None
+    )
     start = time.perf_counter()
     try:
-        sfm = run_sfm(image_root, [v.name for v in views], intrinsics, masks=scene_masks,
-                      prior_poses=prior_poses, options=_turntable_sfm_options(options.sfm, views),
-                      turntable_angles_deg=None if posed else {v.name: v.angle_deg for v in views})
+        sfm = run_sfm(
+            image_root,
+            [v.name for v in views],
+            intrinsics,
+            masks=scene_masks,
+            prior_poses=prior_poses,
+            options=_turntable_sfm_options(options.sfm, views),
+            turntable_angles_deg=None if posed else {v.name: v.angle_deg for v in views},
+        )
     except ReconstructionError as error:
         if gap > options.max_angle_gap_deg:  # say so: the gap is the likely cause
             raise ReconstructionError(f"{error} [{quality[0]}]") from None
@@ -229,8 +264,16 @@ def process_turntable_views(image_root: Path, views: list[TurntableView], produc
     bounds = _object_bounds(sfm.points, 0.002 if posed else 0.01)
     inflate = 0.0 if kind == "tuber" else voxel
     misses = 0 if kind == "tuber" else options.plant_tolerated_misses
-    hull = visual_hull(masks_used, poses, intrinsics.matrix, bounds, voxel, floor_plane=floor, inflate=inflate,
-                       tolerated_misses=misses)
+    hull = visual_hull(
+        masks_used,
+        poses,
+        intrinsics.matrix,
+        bounds,
+        voxel,
+        floor_plane=floor,
+        inflate=inflate,
+        tolerated_misses=misses,
+    )
     if options.refine_top and kind == "tuber":  # thin leaves are no height field
         hull = refine_top_by_photoconsistency(hull, images, poses, intrinsics.matrix)
     hull.colors = _colours(hull, images, poses, intrinsics.matrix)
@@ -253,8 +296,12 @@ def process_turntable_views(image_root: Path, views: list[TurntableView], produc
             traits["pot_top_diameter_m"] = rim["top_diameter_m"]
             traits["height_above_rim_m"] = traits["height_above_turntable_m"] - rim["rim_z_m"]
     write_ply(products / "dense.ply", cloud_points, cloud_colors)
-    plot_three_sides(cloud_points, cloud_colors, products / "dense.png",
-                     title=f"{kind}: visual hull, {len(cloud_points)} points")
+    plot_three_sides(
+        cloud_points,
+        cloud_colors,
+        products / "dense.png",
+        title=f"{kind}: visual hull, {len(cloud_points)} points",
+    )
     times["traits"] = time.perf_counter() - start
 
     summary["traits"] = traits
@@ -270,8 +317,11 @@ def process_turntable_views(image_root: Path, views: list[TurntableView], produc
     write_traits({"kind": kind, **traits, "quality": quality}, products)
     write_json_atomic(products / "turntable_summary.json", summary)
     summary["products"] = sorted(str(p.relative_to(products)) for p in products.iterdir())
-    bound.info("turntable products", quality=len(quality), **{k: v for k, v in traits.items()
-                                                              if isinstance(v, float)})
+    bound.info(
+        "turntable products",
+        quality=len(quality),
+        **{k: v for k, v in traits.items() if isinstance(v, float)},
+    )
     return summary
 
 
@@ -302,12 +352,15 @@ def _make_metric(sfm, views, options: TurntableOptions, quality: list[str]) -> d
     prior = options.scale_prior
     matrix = sfm.intrinsics.matrix
     images = {v.name: v.image for v in views}
-    axis = turntable_axis_from_centres(np.array([camera_centre(sfm.cam_from_world[n]) for n in sfm.registered_names]))
+    axis = turntable_axis_from_centres(
+        np.array([camera_centre(sfm.cam_from_world[n]) for n in sfm.registered_names])
+    )
     estimate, table_z, problems = None, None, []
     if prior.has_markers:
         try:
-            estimate = scale_from_markers(images, sfm.cam_from_world, matrix, prior.marker_length_m,
-                                          prior.marker_dictionary)
+            estimate = scale_from_markers(
+                images, sfm.cam_from_world, matrix, prior.marker_length_m, prior.marker_dictionary
+            )
             corners = np.concatenate(list(estimate.details.pop("corners_model").values()))
             table_z = float(np.median(corners[:, 2]))  # markers lie on the table top
         except ReconstructionError as error:
@@ -320,16 +373,28 @@ def _make_metric(sfm, views, options: TurntableOptions, quality: list[str]) -> d
         except ReconstructionError as error:
             problems.append(str(error))
     if estimate is None:
-        raise ReconstructionError(f"turntable/scale: no camera_pose and the scale prior gave no scale: "
-                                  f"{'; '.join(problems)}")
+        raise ReconstructionError(
+            f"turntable/scale: no camera_pose and the scale prior gave no scale: {'; '.join(problems)}"
+        )
     if estimate.spread > options.max_scale_disagreement:
-        quality.append(f"scale: {estimate.source} spread {estimate.spread:.1%} > "
-                       f"{options.max_scale_disagreement:.0%} (scale uncertain)")
+        quality.append(
+            f"scale: {estimate.source} spread {estimate.spread:.1%} > "
+            f"{options.max_scale_disagreement:.0%} (scale uncertain)"
+        )
     _scale_model(sfm, estimate.scale, table_z)
-    log.info("pose-less model made metric", source=estimate.source, scale=round(estimate.scale, 5),
-             table_z_model=round(table_z, 5), spread=round(estimate.spread, 4))
-    return {**estimate.summary(), "table_z_model": table_z,
-            "axis_rms_off_circle_rel": axis["rms_off_circle_rel"], "problems": problems}
+    log.info(
+        "pose-less model made metric",
+        source=estimate.source,
+        scale=round(estimate.scale, 5),
+        table_z_model=round(table_z, 5),
+        spread=round(estimate.spread, 4),
+    )
+    return {
+        **estimate.summary(),
+        "table_z_model": table_z,
+        "axis_rms_off_circle_rel": axis["rms_off_circle_rel"],
+        "problems": problems,
+    }
 
 
 def _pot_hull_unscaled(sfm, views, options: TurntableOptions) -> np.ndarray:
@@ -346,7 +411,10 @@ def _pot_hull_unscaled(sfm, views, options: TurntableOptions) -> np.ndarray:
     distance = float(np.mean([np.linalg.norm(camera_centre(p)[:2]) for p in sfm.cam_from_world.values()]))
     height = float(np.mean([camera_centre(p)[2] for p in sfm.cam_from_world.values()]))
     # the pot stands on the axis below the cameras: start from a box there, the hull grows it
-    bounds = (np.array([-0.3, -0.3, -1.2]) * distance + [0, 0, height], np.array([0.3, 0.3, 0.0]) * distance + [0, 0, height])
+    bounds = (
+        np.array([-0.3, -0.3, -1.2]) * distance + [0, 0, height],
+        np.array([0.3, 0.3, 0.0]) * distance + [0, 0, height],
+    )
     hull = visual_hull(masks, sfm.cam_from_world, sfm.intrinsics.matrix, bounds, distance / 500.0, max_grow=4)
     return hull.vertices
 
@@ -383,7 +451,9 @@ def _turntable_sfm_options(base: SfmOptions, views: list[TurntableView]) -> SfmO
     return replace(base, matching="ring", ring_neighbours=max(2, round(45.0 / step)))
 
 
-def _check_level(points: np.ndarray, options: TurntableOptions, quality: list[str]) -> tuple[np.ndarray, float]:
+def _check_level(
+    points: np.ndarray, options: TurntableOptions, quality: list[str]
+) -> tuple[np.ndarray, float]:
     """The turntable plane from sparse points below the object; returns the floor plane used (z = 0,
     the frame the pose priors define) after checking that the fitted plane agrees with it."""
     floor = (np.array([0.0, 0.0, 1.0]), 0.0)
@@ -400,7 +470,8 @@ def _check_level(points: np.ndarray, options: TurntableOptions, quality: list[st
     if tilt > options.max_level_tilt_deg or abs(height) > options.max_level_offset_m:
         raise ReconstructionError(
             f"turntable/levelling: the table plane fitted to the model is tilted {tilt:.1f} deg and at "
-            f"z = {height * 1e3:.1f} mm, but the pose priors put it at z = 0 (wrong camera pose or angles?)")
+            f"z = {height * 1e3:.1f} mm, but the pose priors put it at z = 0 (wrong camera pose or angles?)"
+        )
     return floor
 
 
@@ -450,7 +521,9 @@ def _pot_rim(views, sfm, intrinsics, options, floor, quality) -> dict | None:
     z = grid.origin[2] + grid.spacing * np.arange(inside.shape[2])
     xy = grid.node_positions().reshape(inside.shape + (3,))[:, :, 0, :2]
     distance = np.linalg.norm(xy, axis=-1)
-    radius = np.array([distance[inside[:, :, k]].max() if inside[:, :, k].any() else 0.0 for k in range(len(z))])
+    radius = np.array(
+        [distance[inside[:, :, k]].max() if inside[:, :, k].any() else 0.0 for k in range(len(z))]
+    )
     widest = int(np.argmax(radius))
     # sub-node position of the widest slice from the vertices near it
     near = hull.vertices[np.abs(hull.vertices[:, 2] - z[widest]) < 2 * grid.spacing]
@@ -469,22 +542,36 @@ def compare_with_truth(kind: str, traits: dict, truth: dict) -> dict[str, float]
         gt = truth["tuber"]
         out["volume_rel_error"] = traits["volume_m3"] / gt["volume_m3"] - 1.0
         out["area_rel_error"] = traits["surface_area_m2"] / gt["surface_area_m2"] - 1.0
-        for i, (measured, true) in enumerate(zip(traits["axis_lengths_m"], gt["axis_lengths_m"], strict=True)):
+        for i, (measured, true) in enumerate(
+            zip(traits["axis_lengths_m"], gt["axis_lengths_m"], strict=True)
+        ):
             out[f"axis{i}_error_m"] = measured - true
     if kind == "plant" and "plant" in truth:
         gt = truth["plant"]
-        out["height_above_turntable_error_m"] = traits["height_above_turntable_m"] - gt["height_above_turntable_m"]
+        out["height_above_turntable_error_m"] = (
+            traits["height_above_turntable_m"] - gt["height_above_turntable_m"]
+        )
         if "height_above_rim_m" in traits:
             out["height_above_rim_error_m"] = traits["height_above_rim_m"] - gt["height_above_rim_m"]
         out["width_error_m"] = traits["width_m"] - gt["width_m"]
     return out
 
 
-def write_simulated_run(out_dir: Path, scene_name: str = "tuber", *, seed: int = 0, views: int = 24,
-                        step_deg: float | None = None, skip_deg: tuple[float, float] | None = None,
-                        image_scale: float = 1.0, blur_sigma_px: float = 0.0,
-                        intrinsics_factor: float = 1.0, rig: str = "sim-turntable",
-                        run_id: str | None = None, camera_pose: bool = True) -> Path:
+def write_simulated_run(
+    out_dir: Path,
+    scene_name: str = "tuber",
+    *,
+    seed: int = 0,
+    views: int = 24,
+    step_deg: float | None = None,
+    skip_deg: tuple[float, float] | None = None,
+    image_scale: float = 1.0,
+    blur_sigma_px: float = 0.0,
+    intrinsics_factor: float = 1.0,
+    rig: str = "sim-turntable",
+    run_id: str | None = None,
+    camera_pose: bool = True,
+) -> Path:
     """Render a turntable run of a simulated scene into the recorded-run layout (for tests, benchmarks and
     demos). ``skip_deg`` leaves out views in [a, b); ``blur_sigma_px`` blurs every frame;
     ``intrinsics_factor`` scales the focal lengths written to the metadata (a wrong calibration);
@@ -494,9 +581,14 @@ def write_simulated_run(out_dir: Path, scene_name: str = "tuber", *, seed: int =
     scene = make_scene(scene_name, seed=seed)
     camera, world_to_cam = default_camera_for(scene_name)
     if image_scale != 1.0:
-        camera = PinholeCamera(round(camera.width * image_scale), round(camera.height * image_scale),
-                               camera.fx * image_scale, camera.fy * image_scale,
-                               (camera.cx + 0.5) * image_scale - 0.5, (camera.cy + 0.5) * image_scale - 0.5)
+        camera = PinholeCamera(
+            round(camera.width * image_scale),
+            round(camera.height * image_scale),
+            camera.fx * image_scale,
+            camera.fy * image_scale,
+            (camera.cx + 0.5) * image_scale - 0.5,
+            (camera.cy + 0.5) * image_scale - 0.5,
+        )
     run_id = run_id or f"{scene_name}-{seed}-{views}v"
     run_dir = Path(out_dir) / rig / run_id
     (run_dir / "frames").mkdir(parents=True, exist_ok=True)
@@ -507,8 +599,9 @@ def write_simulated_run(out_dir: Path, scene_name: str = "tuber", *, seed: int =
         angle = (step * step_deg) % 360.0
         if skip_deg is not None and skip_deg[0] <= angle < skip_deg[1]:
             continue
-        render = scene.render(camera, world_to_cam, turntable_deg=angle, outputs=("color",),
-                              noise_seed=seed * 1000 + step)
+        render = scene.render(
+            camera, world_to_cam, turntable_deg=angle, outputs=("color",), noise_seed=seed * 1000 + step
+        )
         image = np.array(render.color)
         if blur_sigma_px > 0:
             image = cv2.GaussianBlur(image, (0, 0), blur_sigma_px)
@@ -517,17 +610,38 @@ def write_simulated_run(out_dir: Path, scene_name: str = "tuber", *, seed: int =
         intrinsics = camera.to_dict()
         intrinsics["fx"] *= intrinsics_factor
         intrinsics["fy"] *= intrinsics_factor
-        lines.append({
-            "rig": rig, "run_id": run_id, "camera": "cam0", "stream": "color", "step": step, "sequence": step,
-            "file": name, "width": camera.width, "height": camera.height, "dtype": "uint8", "encoding": "png",
-            "intrinsics": intrinsics, "camera_pose": {"world_to_cam": np.asarray(world_to_cam).tolist()},
-            "pose": {"turntable_deg": angle}, "ground_truth": scene.ground_truth(turntable_deg=angle),
-        })
+        lines.append(
+            {
+                "rig": rig,
+                "run_id": run_id,
+                "camera": "cam0",
+                "stream": "color",
+                "step": step,
+                "sequence": step,
+                "file": name,
+                "width": camera.width,
+                "height": camera.height,
+                "dtype": "uint8",
+                "encoding": "png",
+                "intrinsics": intrinsics,
+                "camera_pose": {"world_to_cam": np.asarray(world_to_cam).tolist()},
+                "pose": {"turntable_deg": angle},
+                "ground_truth": scene.ground_truth(turntable_deg=angle),
+            }
+        )
         if not camera_pose:
             del lines[-1]["camera_pose"]
         written += 1
     (run_dir / "frames.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines))
-    write_json_atomic(run_dir / "manifest.json", {
-        "rig": rig, "run_id": run_id, "plan": {"name": "turntable", "views": views, "step_deg": step_deg},
-        "status": "complete", "expected_frames": written, "received_frames": written})
+    write_json_atomic(
+        run_dir / "manifest.json",
+        {
+            "rig": rig,
+            "run_id": run_id,
+            "plan": {"name": "turntable", "views": views, "step_deg": step_deg},
+            "status": "complete",
+            "expected_frames": written,
+            "received_frames": written,
+        },
+    )
     return run_dir

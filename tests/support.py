@@ -33,13 +33,25 @@ def wait_for(predicate, timeout: float = 10.0, what: str = "a condition", interv
 def spawn(args: list[str], log: Path) -> subprocess.Popen:
     """``python ARGS`` from the repo root, stdout piped, stderr appended to ``log``."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    return subprocess.Popen([sys.executable, *args], cwd=REPO, stdout=subprocess.PIPE,
-                            stderr=open(log, "a"), text=True, env=env)
+    return subprocess.Popen(
+        [sys.executable, *args], cwd=REPO, stdout=subprocess.PIPE, stderr=open(log, "a"), text=True, env=env
+    )
 
 
-def sim_rig_toml(tmp: Path, port: int, *, rig: str = "simtest", views: int = 6, settle_s: float = 0.0,
-                 width: int = 320, height: int = 180, spool_mb: float = 200,
-                 status_period_s: float | None = None, turntable_extra: str = "", extra: str = "") -> Path:
+def sim_rig_toml(
+    tmp: Path,
+    port: int,
+    *,
+    rig: str = "simtest",
+    views: int = 6,
+    settle_s: float = 0.0,
+    width: int = 320,
+    height: int = 180,
+    spool_mb: float = 200,
+    status_period_s: float | None = None,
+    turntable_extra: str = "",
+    extra: str = "",
+) -> Path:
     """The devices of config/sim.toml, small and fast, listening on ``port``; written to tmp/rig.toml."""
     publish = f"[publish]\nstatus_period_s = {status_period_s}\n" if status_period_s else ""
     text = f"""

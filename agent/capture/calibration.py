@@ -75,8 +75,9 @@ def _find_charuco(small: np.ndarray, board: Any, scale: float, min_corners: int 
     homography, _ = cv2.findHomography(grid, corners.reshape(-1, 2).astype(np.float32))
     if homography is None:
         return None
-    outline = np.array([[0, 0], [per_row - 1, 0], [per_row - 1, board.rows - 2], [0, board.rows - 2]],
-                       np.float32).reshape(-1, 1, 2)
+    outline = np.array(
+        [[0, 0], [per_row - 1, 0], [per_row - 1, board.rows - 2], [0, board.rows - 2]], np.float32
+    ).reshape(-1, 1, 2)
     return cv2.perspectiveTransform(outline, homography).reshape(4, 2).astype(np.float64) / scale
 
 
@@ -94,12 +95,17 @@ class ViewFeatures:
     def of(cls, outline: np.ndarray, width: int, height: int) -> ViewFeatures:
         centre = outline.mean(axis=0)
         area = abs(cv2.contourArea(outline.astype(np.float32)))
-        top, right, bottom, left = (float(np.linalg.norm(outline[(i + 1) % 4] - outline[i])) for i in range(4))
+        top, right, bottom, left = (
+            float(np.linalg.norm(outline[(i + 1) % 4] - outline[i])) for i in range(4)
+        )
         eps = 1e-6
-        return cls(u=float(np.clip(centre[0] / width, 0, 1)), v=float(np.clip(centre[1] / height, 0, 1)),
-                   size=float(np.sqrt(area / (width * height))),
-                   tilt_x=float(np.log((left + eps) / (right + eps))),
-                   tilt_y=float(np.log((top + eps) / (bottom + eps))))
+        return cls(
+            u=float(np.clip(centre[0] / width, 0, 1)),
+            v=float(np.clip(centre[1] / height, 0, 1)),
+            size=float(np.sqrt(area / (width * height))),
+            tilt_x=float(np.log((left + eps) / (right + eps))),
+            tilt_y=float(np.log((top + eps) / (bottom + eps))),
+        )
 
     @property
     def tilt(self) -> float:
@@ -155,7 +161,12 @@ class CoverageTracker:
     def accept(self, step: Any, framesets: list[Any]) -> tuple[bool, dict[str, Any]]:
         if step.index != self._step:
             self._step, self._step_began, self._tries, self._misses, self._repeats = (
-                step.index, time.monotonic(), 0, {}, 0)
+                step.index,
+                time.monotonic(),
+                0,
+                {},
+                0,
+            )
         self._tries += 1
         reference: tuple[np.ndarray, int, int] | None = None
         missing: list[tuple[str, str]] = []
@@ -168,41 +179,53 @@ class CoverageTracker:
                 t = time.perf_counter()
                 outline = find_board(frame.image, self.board, self.plan.detect_max_px)
                 self.detect_s.append(time.perf_counter() - t)
-                frame.extra["calibration"] = {"found": outline is not None,
-                                              "corners_px_bbox": None if outline is None else bbox(outline)}
+                frame.extra["calibration"] = {
+                    "found": outline is not None,
+                    "corners_px_bbox": None if outline is None else bbox(outline),
+                }
                 if outline is None:
                     missing.append((fs.camera, stream))
                 elif reference is None:
                     reference = (outline, frame.image.shape[1], frame.image.shape[0])
         if not searched:
             camera = framesets[0].camera if framesets else "?"
-            return False, {"device": camera, "reason": f"no 8-bit image stream to look for the board in "
-                                                       f"({', '.join(fs.camera for fs in framesets)})"}
+            return False, {
+                "device": camera,
+                "reason": f"no 8-bit image stream to look for the board in "
+                f"({', '.join(fs.camera for fs in framesets)})",
+            }
         if missing:
             for camera, stream in missing:
                 self._misses[f"{camera}/{stream}"] = self._misses.get(f"{camera}/{stream}", 0) + 1
             tally = sorted(self._misses.items(), key=lambda kv: -kv[1])
-            return False, {"device": tally[0][0].split("/")[0],
-                           "reason": f"board not found in {', '.join(f'{c}/{s}' for c, s in missing)} "
-                                     f"(of {self._tries} tries, missing in "
-                                     f"{', '.join(f'{k} {n}' for k, n in tally)})",
-                           "missing": [f"{c}/{s}" for c, s in missing]}
+            return False, {
+                "device": tally[0][0].split("/")[0],
+                "reason": f"board not found in {', '.join(f'{c}/{s}' for c, s in missing)} "
+                f"(of {self._tries} tries, missing in "
+                f"{', '.join(f'{k} {n}' for k, n in tally)})",
+                "missing": [f"{c}/{s}" for c, s in missing],
+            }
         features = ViewFeatures.of(*reference)
         cell = self.cell_of(features)
         nearest, distance = self._nearest(features)
         device = framesets[0].camera
         if nearest is not None and distance < self.spec.min_distance:
             self._repeats += 1
-            return False, {"device": device, "reason": f"board found but it repeats accepted view {nearest + 1} "
-                                                       f"(distance {distance:.3f} < {self.spec.min_distance}; "
-                                                       f"{self._repeats} repeats); move or tilt it",
-                           "cell": self._cell_dict(cell)}
+            return False, {
+                "device": device,
+                "reason": f"board found but it repeats accepted view {nearest + 1} "
+                f"(distance {distance:.3f} < {self.spec.min_distance}; "
+                f"{self._repeats} repeats); move or tilt it",
+                "cell": self._cell_dict(cell),
+            }
         new_cell = cell not in self.covered
         waited = time.monotonic() - self._step_began
         if not new_cell and len(self.covered) < self.cells_total and waited < self.spec.patience_s:
-            return False, {"device": device, "reason": f"cell {self._cell_name(cell)} is covered; "
-                                                       f"{self.hint()}",
-                           "cell": self._cell_dict(cell)}
+            return False, {
+                "device": device,
+                "reason": f"cell {self._cell_name(cell)} is covered; {self.hint()}",
+                "cell": self._cell_dict(cell),
+            }
         self.covered.add(cell)
         self.accepted.append(features)
         coverage = self.coverage(cell, new_cell, features)
@@ -210,15 +233,21 @@ class CoverageTracker:
             for frame in fs.frames.values():
                 if "calibration" in frame.extra:
                     frame.extra["calibration"]["coverage"] = coverage
-        return True, {"coverage": coverage,
-                      "reason": f"view {len(self.accepted)}/{self.plan.views} accepted "
-                                f"({self._cell_name(cell)}{', new cell' if new_cell else ''}); "
-                                f"{len(self.covered)} of {self.cells_total} cells covered"}
+        return True, {
+            "coverage": coverage,
+            "reason": f"view {len(self.accepted)}/{self.plan.views} accepted "
+            f"({self._cell_name(cell)}{', new cell' if new_cell else ''}); "
+            f"{len(self.covered)} of {self.cells_total} cells covered",
+        }
 
     # -- bookkeeping ----------------------------------------------------------------------------
     def cell_of(self, f: ViewFeatures) -> tuple[int, int, int, int]:
-        return (min(int(f.u * self.columns), self.columns - 1), min(int(f.v * self.rows), self.rows - 1),
-                bisect.bisect(self.spec.size_edges, f.size), bisect.bisect(self.spec.tilt_edges, f.tilt))
+        return (
+            min(int(f.u * self.columns), self.columns - 1),
+            min(int(f.v * self.rows), self.rows - 1),
+            bisect.bisect(self.spec.size_edges, f.size),
+            bisect.bisect(self.spec.tilt_edges, f.tilt),
+        )
 
     def _nearest(self, f: ViewFeatures) -> tuple[int | None, float]:
         if not self.accepted:
@@ -233,8 +262,10 @@ class CoverageTracker:
         return f"column {column + 1} row {row + 1}"
 
     def _cell_name(self, cell: tuple[int, int, int, int]) -> str:
-        return (f"{self._position_name(cell[0], cell[1])}, size {cell[2] + 1}/{self.size_classes}, "
-                f"tilt {cell[3] + 1}/{self.tilt_classes}")
+        return (
+            f"{self._position_name(cell[0], cell[1])}, size {cell[2] + 1}/{self.size_classes}, "
+            f"tilt {cell[3] + 1}/{self.tilt_classes}"
+        )
 
     @staticmethod
     def _cell_dict(cell: tuple[int, int, int, int]) -> dict[str, int]:
@@ -253,8 +284,12 @@ class CoverageTracker:
     def hint(self) -> str:
         """What to show next: board positions, sizes and tilts no accepted view has yet."""
         positions, sizes, tilts = self._marginals()
-        wanted = [self._position_name(c, r) for r in range(self.rows) for c in range(self.columns)
-                  if not positions[r][c]]
+        wanted = [
+            self._position_name(c, r)
+            for r in range(self.rows)
+            for c in range(self.columns)
+            if not positions[r][c]
+        ]
         if 0 in sizes:
             wanted.append("nearer" if sizes.index(0) > 0 else "further away")
         if 0 in tilts[1:]:
@@ -263,13 +298,24 @@ class CoverageTracker:
             return "show it at a new position, distance or tilt"
         return "still wanted: " + ", ".join(wanted[:5]) + (" ..." if len(wanted) > 5 else "")
 
-    def coverage(self, cell: tuple[int, int, int, int] | None = None, new_cell: bool = False,
-                 features: ViewFeatures | None = None) -> dict[str, Any]:
+    def coverage(
+        self,
+        cell: tuple[int, int, int, int] | None = None,
+        new_cell: bool = False,
+        features: ViewFeatures | None = None,
+    ) -> dict[str, Any]:
         """Coverage so far (goes into the accepted frames' metadata and the step event)."""
         positions, sizes, tilts = self._marginals()
-        out: dict[str, Any] = {"views": len(self.accepted), "views_wanted": self.plan.views,
-                               "cells_covered": len(self.covered), "cells_total": self.cells_total,
-                               "positions": positions, "sizes": sizes, "tilts": tilts, "hint": self.hint()}
+        out: dict[str, Any] = {
+            "views": len(self.accepted),
+            "views_wanted": self.plan.views,
+            "cells_covered": len(self.covered),
+            "cells_total": self.cells_total,
+            "positions": positions,
+            "sizes": sizes,
+            "tilts": tilts,
+            "hint": self.hint(),
+        }
         if cell is not None:
             out["cell"] = self._cell_dict(cell)
             out["new_cell"] = new_cell

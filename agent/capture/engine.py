@@ -67,10 +67,20 @@ class RunState(StrEnum):
 
 TRANSITIONS: dict[RunState, set[RunState]] = {
     RunState.IDLE: {RunState.RUNNING, RunState.PAUSED},
-    RunState.RUNNING: {RunState.PAUSING, RunState.PAUSED, RunState.ABORTING, RunState.COMPLETED,
-                       RunState.FAULTED},
-    RunState.PAUSING: {RunState.PAUSED, RunState.RUNNING, RunState.ABORTING, RunState.FAULTED,
-                       RunState.COMPLETED},
+    RunState.RUNNING: {
+        RunState.PAUSING,
+        RunState.PAUSED,
+        RunState.ABORTING,
+        RunState.COMPLETED,
+        RunState.FAULTED,
+    },
+    RunState.PAUSING: {
+        RunState.PAUSED,
+        RunState.RUNNING,
+        RunState.ABORTING,
+        RunState.FAULTED,
+        RunState.COMPLETED,
+    },
     RunState.PAUSED: {RunState.RUNNING, RunState.ABORTING, RunState.FAULTED},
     RunState.ABORTING: {RunState.ABORTED},
     RunState.ABORTED: set(),
@@ -124,8 +134,10 @@ class SpoolSuspender:
     def check(self) -> str | None:
         need = max(self.needed, self.spool.largest_entry)
         if need and not self.spool.has_room(need):
-            return (f"spool full ({self.spool.used_bytes / 1e6:.2f} of {self.spool.max_bytes / 1e6:.2f} MB); "
-                    f"waiting for host acknowledgements")
+            return (
+                f"spool full ({self.spool.used_bytes / 1e6:.2f} of {self.spool.max_bytes / 1e6:.2f} MB); "
+                f"waiting for host acknowledgements"
+            )
         self.needed = 0
         return None
 
@@ -156,7 +168,6 @@ class _Delivery:
     timing: StepTiming
     future: Future | None = None
     note: dict[str, Any] | None = None  # what the plan's acceptor said about it (for the step event)
-
 
 
 @dataclass
@@ -193,19 +204,33 @@ class Run:
             remaining = 0.0
         elif self.step_times:
             remaining = statistics.median(self.step_times) * (n - done)
-        return {"run_id": self.run_id, "plan": self.plan_name, "state": self.state.value, "step": done,
-                "steps": n, "percent": round(100.0 * done / n, 1) if n else 100.0,
-                "elapsed_s": round(elapsed, 3),
-                "remaining_s": None if remaining is None else round(remaining, 3),
-                "frames_sent": self.frames_sent, "expected_frames": self.expected_frames,
-                "suspended_by": self.suspended_by, "restored_from_step": self.restored_from_step,
-                "error": self.error, "error_device": self.error_device,
-                **({"feedback": self.feedback} if self.feedback else {})}
+        return {
+            "run_id": self.run_id,
+            "plan": self.plan_name,
+            "state": self.state.value,
+            "step": done,
+            "steps": n,
+            "percent": round(100.0 * done / n, 1) if n else 100.0,
+            "elapsed_s": round(elapsed, 3),
+            "remaining_s": None if remaining is None else round(remaining, 3),
+            "frames_sent": self.frames_sent,
+            "expected_frames": self.expected_frames,
+            "suspended_by": self.suspended_by,
+            "restored_from_step": self.restored_from_step,
+            "error": self.error,
+            "error_device": self.error_device,
+            **({"feedback": self.feedback} if self.feedback else {}),
+        }
 
     def manifest(self) -> dict[str, Any]:
-        return {"run_id": self.run_id, "plan_name": self.plan_name, "plan": self.plan.model_dump(mode="json"),
-                "steps": [s.to_dict() for s in self.steps], "expected_frames": self.expected_frames,
-                "created_ns": self.created_ns}
+        return {
+            "run_id": self.run_id,
+            "plan_name": self.plan_name,
+            "plan": self.plan.model_dump(mode="json"),
+            "steps": [s.to_dict() for s in self.steps],
+            "expected_frames": self.expected_frames,
+            "created_ns": self.created_ns,
+        }
 
     def journal_manifest(self) -> dict[str, Any]:
         """The manifest without the step list (recomputed from the plan on resume, checked by digest)."""
@@ -223,11 +248,19 @@ def new_run_id(plan_name: str) -> str:
 class RunEngine:
     """Runs one plan at a time on a background thread."""
 
-    def __init__(self, rig_id: str, devices: dict[str, Any],
-                 sink: Callable[[Run, Step, FrameSet, dict[str, Any]], int],
-                 on_event: Callable[[dict[str, Any]], None], grab_timeout_s: float = 10.0,
-                 camera_retries: int = 2, journal: Journal | None = None,
-                 suspenders: list[Suspender] | None = None, poll_s: float = 0.05, pipeline: bool = True):
+    def __init__(
+        self,
+        rig_id: str,
+        devices: dict[str, Any],
+        sink: Callable[[Run, Step, FrameSet, dict[str, Any]], int],
+        on_event: Callable[[dict[str, Any]], None],
+        grab_timeout_s: float = 10.0,
+        camera_retries: int = 2,
+        journal: Journal | None = None,
+        suspenders: list[Suspender] | None = None,
+        poll_s: float = 0.05,
+        pipeline: bool = True,
+    ):
         self.rig_id = rig_id
         self.devices = devices
         self.sink = sink
@@ -259,19 +292,29 @@ class RunEngine:
         with self._lock:
             if self.busy():
                 run = self.run
-                if (run.restored_from_step is not None and run.plan_name == plan_name
-                        and run.plan.model_dump(mode="json") == plan.model_dump(mode="json")):
+                if (
+                    run.restored_from_step is not None
+                    and run.plan_name == plan_name
+                    and run.plan.model_dump(mode="json") == plan.model_dump(mode="json")
+                ):
                     # the same plan as the interrupted run: carry that run on rather than start over
-                    log.info("resuming the interrupted run of this plan instead of starting a new one",
-                             run_id=run.run_id)
+                    log.info(
+                        "resuming the interrupted run of this plan instead of starting a new one",
+                        run_id=run.run_id,
+                    )
                     if run.state == RunState.PAUSED and run.user_paused:
                         self.resume()
                     return run
                 raise RunStateError(f"run {run.run_id} is {run.state.value}; abort it first")
             steps = plan.steps()
             self._check_devices(steps)
-            run = Run(run_id=new_run_id(plan_name), plan_name=plan_name, plan=plan, steps=steps,
-                      expected_frames=self.expected_frames(steps))
+            run = Run(
+                run_id=new_run_id(plan_name),
+                plan_name=plan_name,
+                plan=plan,
+                steps=steps,
+                expected_frames=self.expected_frames(steps),
+            )
             self._begin(run, RunState.RUNNING)
             return run
 
@@ -284,7 +327,9 @@ class RunEngine:
         m = journaled.manifest
         with self._lock:
             if self.busy():
-                raise RunStateError(f"run {self.run.run_id} is {self.run.state.value}; cannot restore another")
+                raise RunStateError(
+                    f"run {self.run.run_id} is {self.run.state.value}; cannot restore another"
+                )
             rj = self.journal.reopen(journaled.run_id) if self.journal else None
             if journaled.state == "aborting":
                 if rj:
@@ -303,10 +348,16 @@ class RunEngine:
                     rj.close()
                 log.error("journaled run cannot be resumed", run_id=journaled.run_id, error=str(exc))
                 return None
-            run = Run(run_id=journaled.run_id, plan_name=m["plan_name"], plan=plan, steps=steps,
-                      expected_frames=m.get("expected_frames") or self.expected_frames(steps),
-                      next_step=journaled.next_step, frames_sent=journaled.frames,
-                      created_ns=m.get("created_ns", time.time_ns()))
+            run = Run(
+                run_id=journaled.run_id,
+                plan_name=m["plan_name"],
+                plan=plan,
+                steps=steps,
+                expected_frames=m.get("expected_frames") or self.expected_frames(steps),
+                next_step=journaled.next_step,
+                frames_sent=journaled.frames,
+                created_ns=m.get("created_ns", time.time_ns()),
+            )
             run.restored_from_step = journaled.next_step
             user_paused = journaled.state in ("paused", "pausing") and not journaled.interrupted
             run.user_paused = user_paused or not auto_resume
@@ -385,8 +436,10 @@ class RunEngine:
         if run is None or not run.timings:
             return None
         ts = list(run.timings)
-        out = {k: statistics.median(getattr(t, k) for t in ts)
-               for k in ("move_s", "settle_s", "pace_s", "grab_s", "deliver_s", "journal_s", "total_s")}
+        out = {
+            k: statistics.median(getattr(t, k) for t in ts)
+            for k in ("move_s", "settle_s", "pace_s", "grab_s", "deliver_s", "journal_s", "total_s")
+        }
         out["overhead_s"] = statistics.median(t.overhead_s for t in ts)
         return out
 
@@ -415,8 +468,9 @@ class RunEngine:
         if restored:
             extra["resumed_from_step"] = run.restored_from_step
         self._transition(run, state, **extra)
-        self._thread = threading.Thread(target=self._execute, args=(run,), name=f"run-{run.run_id}",
-                                        daemon=True)
+        self._thread = threading.Thread(
+            target=self._execute, args=(run,), name=f"run-{run.run_id}", daemon=True
+        )
         self._thread.start()
 
     def _require_run(self) -> Run:
@@ -431,14 +485,30 @@ class RunEngine:
         if new in FINAL:
             run.ended_ns = time.time_ns()
         if self._run_journal is not None:
-            record = {k: v for k, v in extra.items() if k in ("reason", "error", "device", "suspended_by",
-                                                              "interrupted")}
+            record = {
+                k: v
+                for k, v in extra.items()
+                if k in ("reason", "error", "device", "suspended_by", "interrupted")
+            }
             self._run_journal.state(new.value, **record)
-        event = {"type": "state", "rig": self.rig_id, "run_id": run.run_id, "plan": run.plan_name,
-                 "from": old.value, "to": new.value, "time_ns": time.time_ns(), "progress": run.progress(),
-                 **extra}
-        log.info("run state", run_id=run.run_id, old=old.value, new=new.value,
-                 **{k: v for k, v in extra.items() if k in ("reason", "error", "device", "suspended_by")})
+        event = {
+            "type": "state",
+            "rig": self.rig_id,
+            "run_id": run.run_id,
+            "plan": run.plan_name,
+            "from": old.value,
+            "to": new.value,
+            "time_ns": time.time_ns(),
+            "progress": run.progress(),
+            **extra,
+        }
+        log.info(
+            "run state",
+            run_id=run.run_id,
+            old=old.value,
+            new=new.value,
+            **{k: v for k, v in extra.items() if k in ("reason", "error", "device", "suspended_by")},
+        )
         self._emit(event)
 
     def _emit(self, event: dict[str, Any]) -> None:
@@ -476,8 +546,15 @@ class RunEngine:
                 log.warning("parking after abort failed", device=run.plan.gantry, error=str(exc))
 
     def _motion_devices(self, run: Run) -> list[str]:
-        return [n for n in (getattr(run.plan, "turntable", None), getattr(run.plan, "gantry", None),
-                            getattr(run.plan, "tilt", None)) if n]
+        return [
+            n
+            for n in (
+                getattr(run.plan, "turntable", None),
+                getattr(run.plan, "gantry", None),
+                getattr(run.plan, "tilt", None),
+            )
+            if n
+        ]
 
     # -- checkpoints, suspension, pacing ------------------------------------------------------
     def _suspend_reason(self) -> str | None:
@@ -502,8 +579,15 @@ class RunEngine:
                 if reason != run.suspended_by:
                     if reason is None:
                         log.info("suspension cleared", run_id=run.run_id, was=run.suspended_by)
-                        self._emit({"type": "suspension", "rig": self.rig_id, "run_id": run.run_id,
-                                    "cleared": run.suspended_by, "time_ns": time.time_ns()})
+                        self._emit(
+                            {
+                                "type": "suspension",
+                                "rig": self.rig_id,
+                                "run_id": run.run_id,
+                                "cleared": run.suspended_by,
+                                "time_ns": time.time_ns(),
+                            }
+                        )
                     run.suspended_by = reason
                 if reason is None and not run.user_paused:
                     self._transition(run, RunState.RUNNING, resumed_after="suspension")
@@ -576,8 +660,9 @@ class RunEngine:
                 if inflight:  # the previous step's frames were written while this one moved and settled
                     self._complete(run, inflight.pop())
                 delivery = self._capture_accepted(run, step, timing)
-                delivery.future = executor.submit(contextvars.copy_context().run, self._deliver_once, run,
-                                                  delivery)
+                delivery.future = executor.submit(
+                    contextvars.copy_context().run, self._deliver_once, run, delivery
+                )
                 inflight.append(delivery)
                 if not self.pipeline:
                     self._complete(run, inflight.pop())
@@ -647,9 +732,18 @@ class RunEngine:
             self._run_journal.step(delivery.step.index, frames)
         delivery.timing.journal_s = time.monotonic() - t
         run.next_step = delivery.step.index + 1
-        self._emit({"type": "step", "rig": self.rig_id, "run_id": run.run_id, "step": delivery.step.index,
-                    "label": delivery.step.label, "time_ns": time.time_ns(), "progress": run.progress(),
-                    **(delivery.note or {})})
+        self._emit(
+            {
+                "type": "step",
+                "rig": self.rig_id,
+                "run_id": run.run_id,
+                "step": delivery.step.index,
+                "label": delivery.step.label,
+                "time_ns": time.time_ns(),
+                "progress": run.progress(),
+                **(delivery.note or {}),
+            }
+        )
 
     def _drain(self, run: Run, inflight: list[_Delivery]) -> None:
         """After an abort or a fault: finish the delivery under way, so captured frames are kept."""
@@ -673,7 +767,9 @@ class RunEngine:
         run.interrupted = True
         if run.state in (RunState.RUNNING, RunState.PAUSING):
             # a pause the user asked for (pausing) is kept across the restart; otherwise it carries on
-            self._transition(run, RunState.PAUSED, interrupted=not run.user_paused, reason="agent shutting down")
+            self._transition(
+                run, RunState.PAUSED, interrupted=not run.user_paused, reason="agent shutting down"
+            )
         elif self._run_journal is not None:  # already paused (suspended): remember it was not the user
             self._run_journal.state("paused", interrupted=not run.user_paused)
         if self._run_journal is not None:
@@ -772,15 +868,27 @@ class RunEngine:
             run.feedback = info.get("reason")
             if accepted or t - last_event >= 1.0:
                 last_event = t
-                self._emit({"type": "attempt", "rig": self.rig_id, "run_id": run.run_id, "step": step.index,
-                            "label": step.label, "accepted": accepted, "time_ns": time.time_ns(), **info})
+                self._emit(
+                    {
+                        "type": "attempt",
+                        "rig": self.rig_id,
+                        "run_id": run.run_id,
+                        "step": step.index,
+                        "label": step.label,
+                        "accepted": accepted,
+                        "time_ns": time.time_ns(),
+                        **info,
+                    }
+                )
             if accepted:
                 delivery.note = {k: v for k, v in info.items() if k not in ("device", "reason")}
                 return delivery
             if time.monotonic() >= deadline:
-                raise DeviceError(info.get("device") or step.cameras[0],
-                                  f"{step.label}: no frame set accepted within {timeout_s:g} s: "
-                                  f"{info.get('reason', 'refused')}")
+                raise DeviceError(
+                    info.get("device") or step.cameras[0],
+                    f"{step.label}: no frame set accepted within {timeout_s:g} s: "
+                    f"{info.get('reason', 'refused')}",
+                )
             self._wait(period - (time.monotonic() - t))  # an abort interrupts it at once
 
     def _environment(self) -> dict[str, Any]:
@@ -827,8 +935,9 @@ class RunEngine:
                 self._suspend(run, self._suspend_reason() or str(exc))
                 self._raise_if_aborted()
 
-    def _grab_with_retries(self, camera: Any, trigger: Trigger,
-                           refire: Callable[[], None] | None = None) -> FrameSet:
+    def _grab_with_retries(
+        self, camera: Any, trigger: Trigger, refire: Callable[[], None] | None = None
+    ) -> FrameSet:
         for attempt in range(self.camera_retries + 1):
             self._raise_if_aborted()
             try:

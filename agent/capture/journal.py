@@ -191,7 +191,9 @@ class Journal:
                 run.completed_steps.add(int(record["step"]))
                 run.frames += int(record.get("frames", 0))
         if torn or good_bytes < len(raw):
-            log.warning("journal has a torn tail; cut off", path=str(path), dropped_bytes=len(raw) - good_bytes)
+            log.warning(
+                "journal has a torn tail; cut off", path=str(path), dropped_bytes=len(raw) - good_bytes
+            )
             try:
                 with open(path, "r+b") as fh:
                     fh.truncate(good_bytes)
@@ -213,9 +215,10 @@ class Journal:
     def prune(self, keep_finished: int = 500) -> int:
         """Delete the oldest journals of finished runs beyond ``keep_finished`` (an SD card is small);
         unfinished ones are never deleted. Returns how many were removed."""
-        finished = sorted((r for r in self.runs() if r.finished),
-                          key=lambda r: (r.manifest.get("created_ns", 0), r.run_id))
-        doomed = finished[:max(0, len(finished) - keep_finished)]
+        finished = sorted(
+            (r for r in self.runs() if r.finished), key=lambda r: (r.manifest.get("created_ns", 0), r.run_id)
+        )
+        doomed = finished[: max(0, len(finished) - keep_finished)]
         for run in doomed:
             try:
                 run.path.unlink()
@@ -225,5 +228,7 @@ class Journal:
 
     def unfinished(self) -> list[JournaledRun]:
         """Runs whose journal ends in a non-final state, oldest first."""
-        return sorted((r for r in self.runs() if not r.finished),
-                      key=lambda r: (r.manifest.get("created_ns", 0), r.run_id))
+        return sorted(
+            (r for r in self.runs() if not r.finished),
+            key=lambda r: (r.manifest.get("created_ns", 0), r.run_id),
+        )

@@ -114,10 +114,18 @@ class TurntableSweep(_Plan):
             tilt = {"device": self.tilt, "angle_deg": self.tilt_deg[p]} if self.tilt else None
             for i in range(self.views):
                 angle = (self.start_deg + i * self.step_deg) % 360.0
-                out.append(Step(index=len(out), motion={"device": self.turntable, "angle_deg": angle},
-                                settle_s=self.settle_s, cameras=cams, strobe=self.strobe,
-                                label=f"pass {p + 1} view {i + 1}/{self.views} at {angle:.2f} deg",
-                                extra={"pass": p}, aux_motion=tilt))
+                out.append(
+                    Step(
+                        index=len(out),
+                        motion={"device": self.turntable, "angle_deg": angle},
+                        settle_s=self.settle_s,
+                        cameras=cams,
+                        strobe=self.strobe,
+                        label=f"pass {p + 1} view {i + 1}/{self.views} at {angle:.2f} deg",
+                        extra={"pass": p},
+                        aux_motion=tilt,
+                    )
+                )
         return out
 
 
@@ -136,8 +144,10 @@ class GantryRaster(_Plan):
     home_first: bool = True
     return_home: bool = True
     park_mm: tuple[float, float, float] | None = Field(
-        default=None, description="after an abort, move the gantry here (out of the plants' way); "
-                                  "never after a fault, when the machine's state is not trusted")
+        default=None,
+        description="after an abort, move the gantry here (out of the plants' way); "
+        "never after a fault, when the machine's state is not trusted",
+    )
 
     @model_validator(mode="after")
     def _targets(self) -> GantryRaster:
@@ -166,9 +176,14 @@ class GantryRaster(_Plan):
 
     def steps(self) -> list[Step]:
         return [
-            Step(index=k, motion={"device": self.gantry, "x": x, "y": y, "z": z, "feed_mm_min": self.feed_mm_min},
-                 settle_s=self.settle_s, cameras=tuple(self.cameras), strobe=self.strobe,
-                 label=f"target {k + 1} at ({x:.1f}, {y:.1f}, {z:.1f}) mm")
+            Step(
+                index=k,
+                motion={"device": self.gantry, "x": x, "y": y, "z": z, "feed_mm_min": self.feed_mm_min},
+                settle_s=self.settle_s,
+                cameras=tuple(self.cameras),
+                strobe=self.strobe,
+                label=f"target {k + 1} at ({x:.1f}, {y:.1f}, {z:.1f}) mm",
+            )
             for k, (x, y, z) in enumerate(self.target_list())
         ]
 
@@ -191,9 +206,18 @@ class Stream(_Plan):
 
     def steps(self) -> list[Step]:
         period = 1.0 / self.rate_hz
-        return [Step(index=i, motion=None, settle_s=0.0, cameras=tuple(self.cameras), strobe=self.strobe,
-                     label=f"frame {i + 1}/{self.frames}", at_s=i * period)
-                for i in range(self.frames)]
+        return [
+            Step(
+                index=i,
+                motion=None,
+                settle_s=0.0,
+                cameras=tuple(self.cameras),
+                strobe=self.strobe,
+                label=f"frame {i + 1}/{self.frames}",
+                at_s=i * period,
+            )
+            for i in range(self.frames)
+        ]
 
 
 class Burst(_Plan):
@@ -216,9 +240,18 @@ class Burst(_Plan):
         for b in range(self.bursts):
             t0 = b * (burst_len + self.interval_s)
             for i in range(self.frames):
-                out.append(Step(index=len(out), motion=None, settle_s=0.0, cameras=tuple(self.cameras),
-                                strobe=self.strobe, label=f"burst {b + 1} frame set {i + 1}/{self.frames}",
-                                extra={"burst": b}, at_s=t0 + i * period))
+                out.append(
+                    Step(
+                        index=len(out),
+                        motion=None,
+                        settle_s=0.0,
+                        cameras=tuple(self.cameras),
+                        strobe=self.strobe,
+                        label=f"burst {b + 1} frame set {i + 1}/{self.frames}",
+                        extra={"burst": b},
+                        at_s=t0 + i * period,
+                    )
+                )
         return out
 
 
@@ -250,12 +283,20 @@ class CalibrationCoverage(BaseModel):
     grid: tuple[int, int] = (3, 3)
     size_edges: list[float] = Field(default_factory=lambda: [0.4])
     tilt_edges: list[float] = Field(default_factory=lambda: [0.15])
-    min_distance: float = Field(default=0.05, ge=0, le=2,
-                                description="a view closer than this to an accepted one (board centre, "
-                                            "size and tilt, in image fractions) is a repeat")
-    patience_s: float = Field(default=5.0, ge=0, le=3600,
-                              description="after this long on a view without a new cell, take any view "
-                                          "that is not a repeat (cells a rig cannot reach do not stall it)")
+    min_distance: float = Field(
+        default=0.05,
+        ge=0,
+        le=2,
+        description="a view closer than this to an accepted one (board centre, "
+        "size and tilt, in image fractions) is a repeat",
+    )
+    patience_s: float = Field(
+        default=5.0,
+        ge=0,
+        le=3600,
+        description="after this long on a view without a new cell, take any view "
+        "that is not a repeat (cells a rig cannot reach do not stall it)",
+    )
 
     @model_validator(mode="after")
     def _edges(self) -> CalibrationCoverage:
@@ -282,23 +323,38 @@ class CalibrationCapture(_Plan):
     rate_hz: float = Field(default=4.0, gt=0, le=60, description="how often to try while waiting for a view")
     timeout_s: float = Field(default=60.0, gt=0, le=3600, description="per view")
     coverage: CalibrationCoverage = Field(default_factory=CalibrationCoverage)
-    detect_max_px: int = Field(default=640, ge=160, le=8192,
-                               description="board detection runs on images downscaled to this long side")
+    detect_max_px: int = Field(
+        default=640,
+        ge=160,
+        le=8192,
+        description="board detection runs on images downscaled to this long side",
+    )
     stereo_pair: tuple[str, str] | None = Field(
-        default=None, description="two of the cameras the host calibrates as a stereo pair (left, right); "
-                                  "a camera with left and right streams is a pair by itself")
+        default=None,
+        description="two of the cameras the host calibrates as a stereo pair (left, right); "
+        "a camera with left and right streams is a pair by itself",
+    )
 
     @model_validator(mode="after")
     def _pair(self) -> CalibrationCapture:
-        if self.stereo_pair is not None and (len(set(self.stereo_pair)) != 2
-                                             or not set(self.stereo_pair) <= set(self.cameras)):
+        if self.stereo_pair is not None and (
+            len(set(self.stereo_pair)) != 2 or not set(self.stereo_pair) <= set(self.cameras)
+        ):
             raise ValueError("stereo_pair must name two different cameras of the plan")
         return self
 
     def steps(self) -> list[Step]:
-        return [Step(index=i, motion=None, settle_s=0.0, cameras=tuple(self.cameras), strobe=self.strobe,
-                     label=f"calibration view {i + 1}/{self.views}")
-                for i in range(self.views)]
+        return [
+            Step(
+                index=i,
+                motion=None,
+                settle_s=0.0,
+                cameras=tuple(self.cameras),
+                strobe=self.strobe,
+                label=f"calibration view {i + 1}/{self.views}",
+            )
+            for i in range(self.views)
+        ]
 
     def acceptor(self) -> Any:
         """A fresh per-run judge of frame sets (``accept(step, framesets) -> (bool, info)``)."""
@@ -343,7 +399,10 @@ class Schedule(BaseModel):
             raise PlanError(f"bad schedule parameters: {exc.errors()[0]['msg']}") from None
 
 
-PlanSpec = Annotated[TurntableSweep | GantryRaster | Stream | Burst | CalibrationCapture | Schedule, Field(discriminator="kind")]
+PlanSpec = Annotated[
+    TurntableSweep | GantryRaster | Stream | Burst | CalibrationCapture | Schedule,
+    Field(discriminator="kind"),
+]
 _PLAN_ADAPTER = TypeAdapter(PlanSpec)
 
 

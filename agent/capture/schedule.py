@@ -88,9 +88,15 @@ class ScheduleState:
 class Scheduler:
     """Starts the plans of active schedules when their slot is due and the engine is free."""
 
-    def __init__(self, schedules: dict[str, Schedule], state_path: Path,
-                 start_plan: Callable[[str, dict[str, Any]], dict[str, Any]], busy: Callable[[], bool],
-                 clock: Callable[[], datetime] = datetime.now, poll_s: float = 5.0):
+    def __init__(
+        self,
+        schedules: dict[str, Schedule],
+        state_path: Path,
+        start_plan: Callable[[str, dict[str, Any]], dict[str, Any]],
+        busy: Callable[[], bool],
+        clock: Callable[[], datetime] = datetime.now,
+        poll_s: float = 5.0,
+    ):
         self.schedules = schedules
         self.state = ScheduleState(state_path)
         self.start_plan = start_plan
@@ -117,8 +123,13 @@ class Scheduler:
         out = {}
         for name, spec in self.schedules.items():
             st = self.get_state(name)
-            out[name] = {"plan": spec.plan, "active": st["active"], "last_start": st["last_start"],
-                         "last_run": st["last_run"], "next_slot": next_slot(spec, now).isoformat()}
+            out[name] = {
+                "plan": spec.plan,
+                "active": st["active"],
+                "last_start": st["last_start"],
+                "last_run": st["last_run"],
+                "next_slot": next_slot(spec, now).isoformat(),
+            }
         return out
 
     def tick(self) -> list[str]:

@@ -99,9 +99,13 @@ class Spool:
         return frame_id in self._index
 
     def status(self) -> dict[str, Any]:
-        return {"frames": len(self._index), "used_mb": round(self._used / 1e6, 3),
-                "max_mb": round(self.max_bytes / 1e6, 3), "torn": len(self.torn),
-                "full": not self.has_room(max(self.largest_entry, 1))}
+        return {
+            "frames": len(self._index),
+            "used_mb": round(self._used / 1e6, 3),
+            "max_mb": round(self.max_bytes / 1e6, 3),
+            "torn": len(self.torn),
+            "full": not self.has_room(max(self.largest_entry, 1)),
+        }
 
     def has_room(self, nbytes: int) -> bool:
         return self._used + nbytes <= self.max_bytes
@@ -125,8 +129,10 @@ class Spool:
             if frame_id in self._index:
                 return False
             if not self.has_room(size):
-                exc = SpoolFull(f"spool {self.root} full ({self._used / 1e6:.2f} of "
-                                f"{self.max_bytes / 1e6:.2f} MB) waiting for host acknowledgements")
+                exc = SpoolFull(
+                    f"spool {self.root} full ({self._used / 1e6:.2f} of "
+                    f"{self.max_bytes / 1e6:.2f} MB) waiting for host acknowledgements"
+                )
                 exc.needed = size  # type: ignore[attr-defined]
                 raise exc
             run_dir = self.root / meta["run_id"]
@@ -168,15 +174,18 @@ class Spool:
         return removed
 
     # -- reading ------------------------------------------------------------------------------
-    def pending(self, run_id: str | None = None,
-                frame_ids: set[str] | None = None) -> Iterator[tuple[dict[str, Any], bytes]]:
+    def pending(
+        self, run_id: str | None = None, frame_ids: set[str] | None = None
+    ) -> Iterator[tuple[dict[str, Any], bytes]]:
         """Unacknowledged frames in capture order, verified against their checksum.
 
         A frame acknowledged (deleted) while this iterates is skipped, not an error."""
         with self._lock:
-            entries = [(fid, p) for fid, (p, _size) in self._index.items()
-                       if (run_id is None or p.parent.name == run_id)
-                       and (frame_ids is None or fid in frame_ids)]
+            entries = [
+                (fid, p)
+                for fid, (p, _size) in self._index.items()
+                if (run_id is None or p.parent.name == run_id) and (frame_ids is None or fid in frame_ids)
+            ]
         entries.sort(key=lambda e: (e[1].parent.name, e[1].name))
         for fid, path in entries:
             got = self._read_verified(path)
@@ -196,14 +205,17 @@ class Spool:
         n = len(MAGIC)
         if not data.startswith(MAGIC) or len(data) < n + 8:
             return None
-        size = int.from_bytes(data[n:n + 8], "big")
+        size = int.from_bytes(data[n : n + 8], "big")
         try:
-            meta = json.loads(data[n + 8:n + 8 + size])
+            meta = json.loads(data[n + 8 : n + 8 + size])
         except ValueError:
             return None
-        payload = data[n + 8 + size:]
-        if (not isinstance(meta, dict) or meta.get("payload_bytes") != len(payload)
-                or checksum(payload) != meta.get("checksum")):
+        payload = data[n + 8 + size :]
+        if (
+            not isinstance(meta, dict)
+            or meta.get("payload_bytes") != len(payload)
+            or checksum(payload) != meta.get("checksum")
+        ):
             return None
         return meta, payload
 
@@ -238,6 +250,8 @@ class Spool:
         os.replace(path, bad / f"{path.parent.name}_{path.name}")
         head = path.name.split(".", 1)[0]
         step = int(head) if head.isdigit() else None
-        entry = TornEntry(run_id=path.parent.name, step=step, entry=f"{path.parent.name}/{path.name}", why=why)
+        entry = TornEntry(
+            run_id=path.parent.name, step=step, entry=f"{path.parent.name}/{path.name}", why=why
+        )
         self.torn.append(entry)
         log.warning("torn spool entry quarantined", entry=entry.entry, why=why)

@@ -47,8 +47,9 @@ class TriggerGroupSpec(BaseModel):
     mode: Literal["hardware", "software"] = "software"
     tolerance_ms: float = Field(default=5.0, gt=0, le=1000, description="max timestamp skew (software mode)")
     strobe: str | None = None
-    latency_us: dict[str, float] = Field(default_factory=dict,
-                                         description="trigger-to-exposure-start delay per camera")
+    latency_us: dict[str, float] = Field(
+        default_factory=dict, description="trigger-to-exposure-start delay per camera"
+    )
     jitter_us: float = Field(default=20.0, ge=0, le=100_000, description="margin each side of the exposures")
 
     @model_validator(mode="after")
@@ -76,8 +77,11 @@ class StrobeLimits:
     def of(cls, strobe: Any) -> StrobeLimits:
         """Limits from a strobe device's options where it states them (sim.strobe, mcu.strobe ...)."""
         opts = getattr(strobe, "options", None)
-        values = {k: getattr(opts, k) for k in ("max_pulse_us", "min_pulse_us", "max_delay_us", "max_duty",
-                                                "rearm_us") if hasattr(opts, k)}
+        values = {
+            k: getattr(opts, k)
+            for k in ("max_pulse_us", "min_pulse_us", "max_delay_us", "max_duty", "rearm_us")
+            if hasattr(opts, k)
+        }
         return cls(name=getattr(strobe, "name", "strobe"), **values)
 
 
@@ -89,9 +93,14 @@ class StrobeTiming:
     duty: float  # at the requested rate (0 when the rate is not given)
 
 
-def strobe_timing(exposures_us: dict[str, float], latency_us: dict[str, float] | None = None, *,
-                  jitter_us: float = 20.0, rate_hz: float | None = None,
-                  limits: StrobeLimits = StrobeLimits()) -> StrobeTiming:
+def strobe_timing(
+    exposures_us: dict[str, float],
+    latency_us: dict[str, float] | None = None,
+    *,
+    jitter_us: float = 20.0,
+    rate_hz: float | None = None,
+    limits: StrobeLimits = StrobeLimits(),
+) -> StrobeTiming:
     """The pulse that lights every camera's whole exposure, or ``LimitError`` if the strobe cannot."""
     if not exposures_us:
         raise LimitError(limits.name, "no camera exposures to cover")
@@ -104,21 +113,31 @@ def strobe_timing(exposures_us: dict[str, float], latency_us: dict[str, float] |
     delay = max(0.0, start - jitter_us)
     pulse = end + jitter_us - delay
     if pulse > limits.max_pulse_us:
-        raise LimitError(limits.name, f"exposures need a {pulse:.0f} us pulse; the strobe gives at most "
-                                      f"{limits.max_pulse_us:.0f} us")
+        raise LimitError(
+            limits.name,
+            f"exposures need a {pulse:.0f} us pulse; the strobe gives at most {limits.max_pulse_us:.0f} us",
+        )
     pulse = max(pulse, limits.min_pulse_us)
     if delay > limits.max_delay_us:
-        raise LimitError(limits.name, f"pulse delay {delay:.0f} us exceeds the strobe's {limits.max_delay_us:.0f} us")
+        raise LimitError(
+            limits.name, f"pulse delay {delay:.0f} us exceeds the strobe's {limits.max_delay_us:.0f} us"
+        )
     duty = 0.0
     if rate_hz is not None:
         period_us = 1e6 / rate_hz
         if delay + pulse + limits.rearm_us > period_us:
-            raise LimitError(limits.name, f"at {rate_hz:g} Hz the period is {period_us:.0f} us, shorter than "
-                                          f"delay + pulse + re-arm ({delay + pulse + limits.rearm_us:.0f} us)")
+            raise LimitError(
+                limits.name,
+                f"at {rate_hz:g} Hz the period is {period_us:.0f} us, shorter than "
+                f"delay + pulse + re-arm ({delay + pulse + limits.rearm_us:.0f} us)",
+            )
         duty = pulse / period_us
         if duty > limits.max_duty:
-            raise LimitError(limits.name, f"{pulse:.0f} us at {rate_hz:g} Hz is a {duty:.1%} duty cycle; the LED "
-                                          f"driver is rated for {limits.max_duty:.0%}")
+            raise LimitError(
+                limits.name,
+                f"{pulse:.0f} us at {rate_hz:g} Hz is a {duty:.1%} duty cycle; the LED "
+                f"driver is rated for {limits.max_duty:.0%}",
+            )
     return StrobeTiming(pulse_us=pulse, delay_us=delay, exposure_window_us=(start, end), duty=duty)
 
 
@@ -135,8 +154,13 @@ class GroupFrameSet:
     def annotate(self, tolerance_ns: int | None = None) -> None:
         """Record the match in every member's metadata (the publisher copies ``extra`` into each frame)."""
         for fs in self.framesets.values():
-            fs.extra["sync"] = {"group": self.group, "mode": self.mode, "skew_ns": int(self.skew_ns),
-                                "tolerance_ns": tolerance_ns, "members": sorted(self.framesets)}
+            fs.extra["sync"] = {
+                "group": self.group,
+                "mode": self.mode,
+                "skew_ns": int(self.skew_ns),
+                "tolerance_ns": tolerance_ns,
+                "members": sorted(self.framesets),
+            }
 
 
 def capture_ns_of(fs: FrameSet) -> int:
@@ -163,13 +187,22 @@ class TriggerGroup:
     def name(self) -> str:
         return self.spec.name
 
-    def strobe_timing(self, exposures_us: dict[str, float], rate_hz: float | None = None,
-                      limits: StrobeLimits = StrobeLimits()) -> StrobeTiming:
+    def strobe_timing(
+        self,
+        exposures_us: dict[str, float],
+        rate_hz: float | None = None,
+        limits: StrobeLimits = StrobeLimits(),
+    ) -> StrobeTiming:
         missing = sorted(set(self.spec.cameras) - set(exposures_us))
         if missing:
             raise LimitError(limits.name, f"no exposure given for {missing}")
-        return strobe_timing({c: exposures_us[c] for c in self.spec.cameras}, self.spec.latency_us,
-                             jitter_us=self.spec.jitter_us, rate_hz=rate_hz, limits=limits)
+        return strobe_timing(
+            {c: exposures_us[c] for c in self.spec.cameras},
+            self.spec.latency_us,
+            jitter_us=self.spec.jitter_us,
+            rate_hz=rate_hz,
+            limits=limits,
+        )
 
     def assemble(self, framesets: list[FrameSet], trigger: Trigger) -> GroupFrameSet:
         """Join one grab of every member. Hardware: all must carry the trigger's id. Software: their
@@ -182,25 +215,42 @@ class TriggerGroup:
             wrong = {c: fs.trigger_id for c, fs in by_cam.items() if fs.trigger_id != trigger.trigger_id}
             if wrong:
                 self.rejected += 1
-                raise ProtocolError(self.name, f"frames of trigger {trigger.trigger_id} came with other ids: {wrong}")
+                raise ProtocolError(
+                    self.name, f"frames of trigger {trigger.trigger_id} came with other ids: {wrong}"
+                )
         skew = skew_of(by_cam)
         if self.spec.mode == "software" and skew > self.tolerance_ns:
             self.rejected += 1
-            raise DeviceTimeout(self.name, f"frames {skew / 1e6:.2f} ms apart, tolerance {self.spec.tolerance_ms:g} ms")
+            raise DeviceTimeout(
+                self.name, f"frames {skew / 1e6:.2f} ms apart, tolerance {self.spec.tolerance_ms:g} ms"
+            )
         self.matched += 1
         self.max_skew_ns = max(self.max_skew_ns, skew)
-        out = GroupFrameSet(self.name, trigger.trigger_id, self.spec.mode,
-                            {c: by_cam[c] for c in self.spec.cameras}, skew)
+        out = GroupFrameSet(
+            self.name, trigger.trigger_id, self.spec.mode, {c: by_cam[c] for c in self.spec.cameras}, skew
+        )
         out.annotate(self.tolerance_ns if self.spec.mode == "software" else None)
         return out
 
     def health(self) -> dict[str, Any]:
-        return {"group": self.name, "mode": self.spec.mode, "matched": self.matched, "rejected": self.rejected,
-                "max_skew_ms": self.max_skew_ns / 1e6}
+        return {
+            "group": self.name,
+            "mode": self.spec.mode,
+            "matched": self.matched,
+            "rejected": self.rejected,
+            "max_skew_ms": self.max_skew_ns / 1e6,
+        }
 
 
-def fire_group(group: TriggerGroup, cameras: dict[str, Any], trigger: Trigger, timeout: float, *,
-               strobe: Any = None, timing: StrobeTiming | None = None) -> GroupFrameSet:
+def fire_group(
+    group: TriggerGroup,
+    cameras: dict[str, Any],
+    trigger: Trigger,
+    timeout: float,
+    *,
+    strobe: Any = None,
+    timing: StrobeTiming | None = None,
+) -> GroupFrameSet:
     """Fire a group once: strobe pulse (which also drives hardware trigger lines), then every member's
     grab at the same time on its own thread, then assembly. The first member error is raised."""
     results: dict[str, FrameSet] = {}
@@ -212,7 +262,9 @@ def fire_group(group: TriggerGroup, cameras: dict[str, Any], trigger: Trigger, t
         except BaseException as exc:  # reported below, on the caller's thread
             errors[name] = exc
 
-    threads = [threading.Thread(target=grab, args=(n,), name=f"grab-{n}", daemon=True) for n in group.spec.cameras]
+    threads = [
+        threading.Thread(target=grab, args=(n,), name=f"grab-{n}", daemon=True) for n in group.spec.cameras
+    ]
     if group.spec.mode == "hardware":
         for t in threads:  # armed first: each camera waits for the pulse on its trigger line
             t.start()
@@ -317,15 +369,24 @@ class TriggerAssembler:
         members = self.pending.setdefault(fs.trigger_id, {})
         if fs.camera in members:
             self.duplicates += 1
-            log.warning("second frame set for one trigger ignored", group=self.spec.name, camera=fs.camera,
-                        trigger_id=fs.trigger_id)
+            log.warning(
+                "second frame set for one trigger ignored",
+                group=self.spec.name,
+                camera=fs.camera,
+                trigger_id=fs.trigger_id,
+            )
             return None
         members[fs.camera] = fs
         if len(members) == len(self.spec.cameras):
             del self.pending[fs.trigger_id]
             self.completed += 1
-            out = GroupFrameSet(self.spec.name, fs.trigger_id, "hardware",
-                                {c: members[c] for c in self.spec.cameras}, skew_of(members))
+            out = GroupFrameSet(
+                self.spec.name,
+                fs.trigger_id,
+                "hardware",
+                {c: members[c] for c in self.spec.cameras},
+                skew_of(members),
+            )
             out.annotate(None)
             self._expire()
             return out
@@ -336,5 +397,9 @@ class TriggerAssembler:
         while len(self.pending) > self.max_pending:
             trigger_id, members = self.pending.popitem(last=False)
             self.incomplete += 1
-            log.warning("incomplete trigger given up", group=self.spec.name, trigger_id=trigger_id,
-                        missing=sorted(set(self.spec.cameras) - set(members)))
+            log.warning(
+                "incomplete trigger given up",
+                group=self.spec.name,
+                trigger_id=trigger_id,
+                missing=sorted(set(self.spec.cameras) - set(members)),
+            )

@@ -127,8 +127,12 @@ class Stage(Device, Protocol):
     def home(self, timeout: float | None = None) -> None: ...
 
     def move_to(
-        self, x: float | None = None, y: float | None = None, z: float | None = None,
-        feed_mm_min: float | None = None, timeout: float | None = None,
+        self,
+        x: float | None = None,
+        y: float | None = None,
+        z: float | None = None,
+        feed_mm_min: float | None = None,
+        timeout: float | None = None,
     ) -> tuple[float, float, float]:
         """Move and confirm arrival; returns the confirmed position (mm)."""
         ...
@@ -142,8 +146,9 @@ class Stage(Device, Protocol):
 
 @runtime_checkable
 class Strobe(Device, Protocol):
-    def fire(self, trigger: Trigger, pulse_us: float, delay_us: float = 0.0,
-             timeout: float | None = None) -> dict[str, Any]:
+    def fire(
+        self, trigger: Trigger, pulse_us: float, delay_us: float = 0.0, timeout: float | None = None
+    ) -> dict[str, Any]:
         """Fire the strobe (and trigger lines) once; returns pulse timestamps."""
         ...
 

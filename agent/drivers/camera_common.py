@@ -37,8 +37,9 @@ log = structlog.get_logger("phenorig.camera")
 TRIGGER_MODES = ("free_run", "software", "external")
 
 
-def monotonic_to_wall_ns(monotonic_ns: int, *, now_wall_ns: int | None = None,
-                         now_mono_ns: int | None = None) -> int:
+def monotonic_to_wall_ns(
+    monotonic_ns: int, *, now_wall_ns: int | None = None, now_mono_ns: int | None = None
+) -> int:
     """Map a CLOCK_MONOTONIC timestamp (V4L2 buffers, depthai host-synced clock) to the host wall clock."""
     now_wall_ns = time.time_ns() if now_wall_ns is None else now_wall_ns
     now_mono_ns = time.monotonic_ns() if now_mono_ns is None else now_mono_ns
@@ -150,13 +151,19 @@ class CameraBase(SafeStateMixin):
                 self._connect()
             except DeviceError as exc:
                 self.last_error = str(exc)
-                raise DeviceDisconnected(self.name, f"camera {self.hardware_id} is still gone: {exc.detail}") from exc
+                raise DeviceDisconnected(
+                    self.name, f"camera {self.hardware_id} is still gone: {exc.detail}"
+                ) from exc
             self._connected = True
             self.epoch += 1
             self.stats.reconnects += 1
             self._apply_initial()
-            log.warning("camera reopened by hardware id", device=self.name, hardware_id=self.hardware_id,
-                        epoch=self.epoch)
+            log.warning(
+                "camera reopened by hardware id",
+                device=self.name,
+                hardware_id=self.hardware_id,
+                epoch=self.epoch,
+            )
 
     def lost(self, reason: str) -> DeviceDisconnected:
         """Mark the camera as vanished; returns the error for the caller to raise."""
@@ -167,9 +174,14 @@ class CameraBase(SafeStateMixin):
         return DeviceDisconnected(self.name, reason)
 
     def probe(self) -> dict[str, Any]:
-        return {"device": self.name, "kind": self.kind, "hardware_id": self.hardware_id,
-                "state": ("open" if self._connected else "disconnected") if self._open else "closed",
-                "streams": list(self.streams), "settings": self._readback.to_dict()}
+        return {
+            "device": self.name,
+            "kind": self.kind,
+            "hardware_id": self.hardware_id,
+            "state": ("open" if self._connected else "disconnected") if self._open else "closed",
+            "streams": list(self.streams),
+            "settings": self._readback.to_dict(),
+        }
 
     def late_after_ns(self) -> int | None:
         """How long after the trigger a frame may be taken and still count as on time (2.5 frame periods)."""
@@ -186,8 +198,13 @@ class CameraBase(SafeStateMixin):
             frameset.extra["late_ms"] = round(delay / 1e6, 3)
 
     def health(self) -> dict[str, Any]:
-        return {"ok": self._open and self._connected, "connected": self._connected, "epoch": self.epoch,
-                "last_error": self.last_error, **asdict(self.stats)}
+        return {
+            "ok": self._open and self._connected,
+            "connected": self._connected,
+            "epoch": self.epoch,
+            "last_error": self.last_error,
+            **asdict(self.stats),
+        }
 
     # settings -----------------------------------------------------------------------------------
     def settings(self) -> CameraSettings:
@@ -196,7 +213,9 @@ class CameraBase(SafeStateMixin):
     def configure(self, settings: CameraSettings) -> CameraSettings:
         """Apply now; the next frame set is the first one taken with them (and carries the read-back)."""
         if settings.trigger_mode is not None and settings.trigger_mode not in TRIGGER_MODES:
-            raise DeviceError(self.name, f"trigger mode {settings.trigger_mode!r} is not one of {TRIGGER_MODES}")
+            raise DeviceError(
+                self.name, f"trigger mode {settings.trigger_mode!r} is not one of {TRIGGER_MODES}"
+            )
         with self._lock:
             if not self._open or not self._connected:
                 raise DeviceError(self.name, "camera is not connected; settings not applied")

@@ -62,9 +62,13 @@ _CAMERA_FLOATS: dict[int, tuple[str, bool]] = {
     0x30C: ("planck_r2", False),
 }
 _CAMERA_PLANCK_O = 0x308  # int32
-_CAMERA_STRINGS = {0xD4: ("camera_model", 32), 0xF4: ("camera_part_number", 16),
-                   0x104: ("camera_serial", 16), 0x114: ("camera_software", 16),
-                   0x170: ("lens_model", 32)}
+_CAMERA_STRINGS = {
+    0xD4: ("camera_model", 32),
+    0xF4: ("camera_part_number", 16),
+    0x104: ("camera_serial", 16),
+    0x114: ("camera_software", 16),
+    0x170: ("lens_model", 32),
+}
 _CAMERA_RAW_MEDIAN = 0x338  # u16: median raw value, used to settle the raw image's byte order
 _CAMERA_RAW_RANGE = 0x33C
 
@@ -126,9 +130,12 @@ class FlirImage:
 
 # ----------------------------------------------------------------------------------------- conversion
 
+
 def _planck_raw(temp_c: float | np.ndarray, p: FlirParams) -> float | np.ndarray:
-    return p.planck_r1 / (p.planck_r2 * (np.exp(p.planck_b / (np.asarray(temp_c) + KELVIN)) - p.planck_f)) \
+    return (
+        p.planck_r1 / (p.planck_r2 * (np.exp(p.planck_b / (np.asarray(temp_c) + KELVIN)) - p.planck_f))
         - p.planck_o
+    )
 
 
 def atmospheric_transmission(p: FlirParams, distance_m: float | None = None) -> float:
@@ -139,8 +146,9 @@ def atmospheric_transmission(p: FlirParams, distance_m: float | None = None) -> 
     h2o = p.relative_humidity * math.exp(1.5587 + 0.06939 * t - 0.00027816 * t**2 + 0.00000068455 * t**3)
     root_d = math.sqrt(max(distance, 0.0))
     sqrt_h2o = math.sqrt(max(h2o, 0.0))
-    return (p.atm_x * math.exp(-root_d * (p.atm_alpha1 + p.atm_beta1 * sqrt_h2o))
-            + (1.0 - p.atm_x) * math.exp(-root_d * (p.atm_alpha2 + p.atm_beta2 * sqrt_h2o)))
+    return p.atm_x * math.exp(-root_d * (p.atm_alpha1 + p.atm_beta1 * sqrt_h2o)) + (1.0 - p.atm_x) * math.exp(
+        -root_d * (p.atm_alpha2 + p.atm_beta2 * sqrt_h2o)
+    )
 
 
 def _path_transmissions(p: FlirParams) -> tuple[float, float]:
@@ -171,8 +179,13 @@ def raw_to_temperature(raw: np.ndarray, p: FlirParams) -> np.ndarray:
     atmosphere_1 = (1.0 - tau1) / e / tau1 * raw_atmosphere
     window = (1.0 - window_t) / e / tau1 / window_t * raw_window  # window reflection assumed 0
     atmosphere_2 = (1.0 - tau2) / e / tau1 / window_t / tau2 * raw_atmosphere
-    raw_object = (np.asarray(raw, dtype=np.float64) / (e * tau1 * window_t * tau2)
-                  - atmosphere_1 - atmosphere_2 - window - reflected_1)
+    raw_object = (
+        np.asarray(raw, dtype=np.float64) / (e * tau1 * window_t * tau2)
+        - atmosphere_1
+        - atmosphere_2
+        - window
+        - reflected_1
+    )
     with np.errstate(invalid="ignore", divide="ignore"):
         temp_k = p.planck_b / np.log(p.planck_r1 / (p.planck_r2 * (raw_object + p.planck_o)) + p.planck_f)
     return (temp_k - KELVIN).astype(np.float32)
@@ -185,14 +198,18 @@ def temperature_to_raw(temp_c: np.ndarray, p: FlirParams) -> np.ndarray:
     raw_reflected = float(_planck_raw(p.reflected_temp_c, p))
     raw_atmosphere = float(_planck_raw(p.atmospheric_temp_c, p))
     raw_window = float(_planck_raw(p.ir_window_temp_c, p))
-    extra = ((1.0 - e) / e * raw_reflected + (1.0 - tau1) / e / tau1 * raw_atmosphere
-             + (1.0 - window_t) / e / tau1 / window_t * raw_window
-             + (1.0 - tau2) / e / tau1 / window_t / tau2 * raw_atmosphere)
+    extra = (
+        (1.0 - e) / e * raw_reflected
+        + (1.0 - tau1) / e / tau1 * raw_atmosphere
+        + (1.0 - window_t) / e / tau1 / window_t * raw_window
+        + (1.0 - tau2) / e / tau1 / window_t / tau2 * raw_atmosphere
+    )
     raw_object = np.asarray(_planck_raw(np.asarray(temp_c, dtype=np.float64), p))
     return (raw_object + extra) * (e * tau1 * window_t * tau2)
 
 
 # ------------------------------------------------------------------------------------------- parsing
+
 
 def _jpeg_flir_blob(data: bytes, source: str) -> bytes:
     """Concatenate the APP1 'FLIR' segment payloads of a JPEG in segment-index order."""
@@ -213,15 +230,18 @@ def _jpeg_flir_blob(data: bytes, source: str) -> bytes:
             continue
         if marker in (0xDA, 0xD9):  # start of scan: no metadata segments after this
             break
-        (length,) = struct.unpack(">H", data[pos + 2:pos + 4])
-        payload = data[pos + 4:pos + 2 + length]
+        (length,) = struct.unpack(">H", data[pos + 2 : pos + 4])
+        payload = data[pos + 4 : pos + 2 + length]
         if marker == 0xE1 and payload[:5] == b"FLIR\x00" and len(payload) >= 8:
             parts[payload[6]] = payload[8:]
             last_index = payload[7]
         pos += 2 + length
     if not parts:
-        raise ProtocolError(source, "JPEG carries no FLIR radiometric data (no APP1 'FLIR' segment); "
-                            "it is a plain picture, not a radiometric image")
+        raise ProtocolError(
+            source,
+            "JPEG carries no FLIR radiometric data (no APP1 'FLIR' segment); "
+            "it is a plain picture, not a radiometric image",
+        )
     missing = [i for i in range(0, (last_index or 0) + 1) if i not in parts]
     if missing:
         raise ProtocolError(source, f"FLIR segments {missing} are missing (file truncated or edited)")
@@ -243,13 +263,13 @@ def _records(blob: bytes, source: str) -> dict[int, bytes]:
         raise ProtocolError(source, "FFF record index lies outside the data")
     records: dict[int, bytes] = {}
     for k in range(count):
-        entry = blob[index_offset + 32 * k:index_offset + 32 * (k + 1)]
+        entry = blob[index_offset + 32 * k : index_offset + 32 * (k + 1)]
         rec_type, _sub, _ver, _ident, offset, length = struct.unpack(order + "HHIIII", entry[:20])
         if rec_type == 0 or rec_type in records:
             continue
         if offset + length > len(blob):
             raise ProtocolError(source, f"FFF record type 0x{rec_type:02x} runs past the end of the data")
-        records[rec_type] = blob[offset:offset + length]
+        records[rec_type] = blob[offset : offset + length]
     return records
 
 
@@ -264,23 +284,32 @@ def _parse_camera_info(record: bytes, source: str) -> tuple[FlirParams, dict[str
     order = _record_order(record)
     values: dict[str, float] = {}
     for offset, (name, kelvin) in _CAMERA_FLOATS.items():
-        (value,) = struct.unpack(order + "f", record[offset:offset + 4])
+        (value,) = struct.unpack(order + "f", record[offset : offset + 4])
         values[name] = float(value) - KELVIN if kelvin else float(value)
-    (values["planck_o"],) = struct.unpack(order + "i", record[_CAMERA_PLANCK_O:_CAMERA_PLANCK_O + 4])
+    (values["planck_o"],) = struct.unpack(order + "i", record[_CAMERA_PLANCK_O : _CAMERA_PLANCK_O + 4])
     values["planck_o"] = float(values["planck_o"])
     if values["relative_humidity"] > 2.0:  # some cameras store percent
         values["relative_humidity"] /= 100.0
     # round the float32 storage noise off the user-facing values (0.95 is stored as 0.949999988)
-    for name in ("emissivity", "object_distance_m", "reflected_temp_c", "atmospheric_temp_c",
-                 "ir_window_temp_c", "ir_window_transmission", "relative_humidity"):
+    for name in (
+        "emissivity",
+        "object_distance_m",
+        "reflected_temp_c",
+        "atmospheric_temp_c",
+        "ir_window_temp_c",
+        "ir_window_transmission",
+        "relative_humidity",
+    ):
         values[name] = round(values[name], 6)
     if not values["planck_r1"] or not values["planck_b"]:
         raise ProtocolError(source, "FLIR CameraInfo has no Planck constants: not a radiometric image")
     info: dict[str, Any] = {}
     for offset, (name, size) in _CAMERA_STRINGS.items():
-        info[name] = record[offset:offset + size].split(b"\x00", 1)[0].decode("latin-1").strip()
-    info["raw_value_median"] = struct.unpack(order + "H", record[_CAMERA_RAW_MEDIAN:_CAMERA_RAW_MEDIAN + 2])[0]
-    info["raw_value_range"] = struct.unpack(order + "H", record[_CAMERA_RAW_RANGE:_CAMERA_RAW_RANGE + 2])[0]
+        info[name] = record[offset : offset + size].split(b"\x00", 1)[0].decode("latin-1").strip()
+    info["raw_value_median"] = struct.unpack(
+        order + "H", record[_CAMERA_RAW_MEDIAN : _CAMERA_RAW_MEDIAN + 2]
+    )[0]
+    info["raw_value_range"] = struct.unpack(order + "H", record[_CAMERA_RAW_RANGE : _CAMERA_RAW_RANGE + 2])[0]
     return FlirParams(**values), info
 
 
@@ -300,8 +329,8 @@ def decode_png_gray16(png: bytes, source: str = "png") -> np.ndarray:
         raise ProtocolError(source, "embedded raw image is not a PNG")
     pos, idat, header = 8, [], None
     while pos + 8 <= len(png):
-        length, kind = struct.unpack(">I4s", png[pos:pos + 8])
-        body = png[pos + 8:pos + 8 + length]
+        length, kind = struct.unpack(">I4s", png[pos : pos + 8])
+        body = png[pos + 8 : pos + 8 + length]
         if kind == b"IHDR":
             header = struct.unpack(">IIBBBBB", body)
         elif kind == b"IDAT":
@@ -313,8 +342,11 @@ def decode_png_gray16(png: bytes, source: str = "png") -> np.ndarray:
         raise ProtocolError(source, "PNG has no IHDR chunk")
     width, height, depth, colour, _comp, _filt, interlace = header
     if colour != 0 or depth not in (8, 16) or interlace:
-        raise ProtocolError(source, f"unsupported PNG (colour type {colour}, depth {depth}, "
-                            f"interlace {interlace}); expected non-interlaced greyscale")
+        raise ProtocolError(
+            source,
+            f"unsupported PNG (colour type {colour}, depth {depth}, "
+            f"interlace {interlace}); expected non-interlaced greyscale",
+        )
     bpp = depth // 8
     stride = width * bpp
     try:
@@ -367,14 +399,16 @@ def _parse_raw_data(record: bytes, median_hint: int | None, source: str) -> tupl
     else:
         need = 2 * width * height
         if width == 0 or height == 0 or len(body) < need:
-            raise ProtocolError(source, f"FLIR raw image {width}x{height} needs {need} bytes, "
-                                f"record has {len(body)}")
+            raise ProtocolError(
+                source, f"FLIR raw image {width}x{height} needs {need} bytes, record has {len(body)}"
+            )
         image = np.frombuffer(body, dtype=order + "u2", count=width * height).reshape(height, width)
         image, fmt = image.astype(np.uint16), "raw"
         candidates = (image, image.byteswap())
     if image.shape != (height, width):
-        raise ProtocolError(source, f"FLIR raw image is {image.shape[1]}x{image.shape[0]}, "
-                            f"header says {width}x{height}")
+        raise ProtocolError(
+            source, f"FLIR raw image is {image.shape[1]}x{image.shape[0]}, header says {width}x{height}"
+        )
     # the byte order of the samples is not marked reliably (PNG ones are usually little-endian);
     # pick the interpretation whose median matches the camera's recorded median, else the smoother one
     if median_hint:
@@ -417,9 +451,16 @@ def flir_temperature(source: str | Path | bytes, **overrides: float | None) -> n
 
 # ------------------------------------------------------------------------------------------- writing
 
-def encode_flir_jpeg(preview_jpeg: bytes, raw: np.ndarray, params: FlirParams, *,
-                     camera_model: str = "PhenoRig synthetic", raw_byte_order: str = "<",
-                     segment_size: int = 65000) -> bytes:
+
+def encode_flir_jpeg(
+    preview_jpeg: bytes,
+    raw: np.ndarray,
+    params: FlirParams,
+    *,
+    camera_model: str = "PhenoRig synthetic",
+    raw_byte_order: str = "<",
+    segment_size: int = 65000,
+) -> bytes:
     """Embed raw counts and parameters into a JPEG the way FLIR cameras lay them out.
 
     For simulated FLIR cameras and for tests of the decoder's byte-order and multi-segment handling.
@@ -440,7 +481,7 @@ def encode_flir_jpeg(preview_jpeg: bytes, raw: np.ndarray, params: FlirParams, *
         struct.pack_into(order + "f", cam, offset, value + KELVIN if kelvin else value)
     struct.pack_into(order + "i", cam, _CAMERA_PLANCK_O, int(round(params.planck_o)))
     model = camera_model.encode("latin-1")[:31]
-    cam[0xD4:0xD4 + len(model)] = model
+    cam[0xD4 : 0xD4 + len(model)] = model
     struct.pack_into(order + "H", cam, _CAMERA_RAW_MEDIAN, int(np.median(raw16)))
     struct.pack_into(order + "H", cam, _CAMERA_RAW_RANGE, int(raw16.max()) - int(raw16.min()))
     records = [(RECORD_CAMERA_INFO, bytes(cam)), (RECORD_RAW_DATA, bytes(raw_record))]
@@ -454,7 +495,7 @@ def encode_flir_jpeg(preview_jpeg: bytes, raw: np.ndarray, params: FlirParams, *
     header[0:4] = b"FFF\x00"
     struct.pack_into(">III", header, 0x14, 100, header_size, len(records))
     blob = bytes(header) + bytes(index) + bytes(body)
-    chunks = [blob[i:i + segment_size] for i in range(0, len(blob), segment_size)]
+    chunks = [blob[i : i + segment_size] for i in range(0, len(blob), segment_size)]
     segments = b""
     for k, chunk in enumerate(chunks):
         payload = b"FLIR\x00\x01" + bytes([k, len(chunks) - 1]) + chunk

@@ -49,8 +49,13 @@ class GpioStrobe(SafeStateMixin):
     Options = GpioStrobeOptions
     kind = "gpio.strobe"
 
-    def __init__(self, name: str, options: GpioStrobeOptions, ctx: Any = None,
-                 request_lines: Callable[..., Any] | None = None):
+    def __init__(
+        self,
+        name: str,
+        options: GpioStrobeOptions,
+        ctx: Any = None,
+        request_lines: Callable[..., Any] | None = None,
+    ):
         self.name = name
         self.options = options
         self._request_lines = request_lines
@@ -64,21 +69,27 @@ class GpioStrobe(SafeStateMixin):
             import gpiod
             from gpiod.line import Direction, Value
         except ImportError as exc:
-            raise DeviceUnavailable(self.name, f"the gpiod package (libgpiod 2) is not installed: {exc}") from exc
+            raise DeviceUnavailable(
+                self.name, f"the gpiod package (libgpiod 2) is not installed: {exc}"
+            ) from exc
         return gpiod, Direction, Value
 
     def open(self) -> None:
         gpiod, direction, value = self._gpiod()
         self._active, self._inactive = value.ACTIVE, value.INACTIVE
         offsets = list(dict.fromkeys(self.options.strobe_lines + self.options.trigger_lines))
-        settings = gpiod.LineSettings(direction=direction.OUTPUT, output_value=value.INACTIVE,
-                                      active_low=self.options.active_low)
+        settings = gpiod.LineSettings(
+            direction=direction.OUTPUT, output_value=value.INACTIVE, active_low=self.options.active_low
+        )
         request = self._request_lines or gpiod.request_lines
         try:
-            self._request = request(self.options.chip, consumer=self.options.consumer,
-                                    config={tuple(offsets): settings})
+            self._request = request(
+                self.options.chip, consumer=self.options.consumer, config={tuple(offsets): settings}
+            )
         except (OSError, ValueError) as exc:
-            raise DeviceError(self.name, f"cannot request lines {offsets} on {self.options.chip}: {exc}") from exc
+            raise DeviceError(
+                self.name, f"cannot request lines {offsets} on {self.options.chip}: {exc}"
+            ) from exc
 
     def close(self) -> None:
         self.safe()
@@ -98,12 +109,19 @@ class GpioStrobe(SafeStateMixin):
     def _safe(self) -> None:
         self.off()
 
-    def fire(self, trigger: Trigger, pulse_us: float, delay_us: float = 0.0,
-             timeout: float | None = None) -> dict[str, Any]:
+    def fire(
+        self, trigger: Trigger, pulse_us: float, delay_us: float = 0.0, timeout: float | None = None
+    ) -> dict[str, Any]:
         if self._request is None:
             raise DeviceError(self.name, "strobe is not open")
-        duty_guard(self.name, self.history, pulse_us, self.options.max_pulse_us, self.options.max_duty,
-                   self.options.duty_window_s)
+        duty_guard(
+            self.name,
+            self.history,
+            pulse_us,
+            self.options.max_pulse_us,
+            self.options.max_duty,
+            self.options.duty_window_s,
+        )
         strobe_on = {off: self._active for off in self.options.strobe_lines}
         trig_on = {off: self._active for off in self.options.trigger_lines}
         try:
@@ -115,8 +133,12 @@ class GpioStrobe(SafeStateMixin):
             trig_off_ns = on_ns + int(self.options.trigger_pulse_us * 1000)
             strobe_off_ns = on_ns + int(pulse_us * 1000)
             off_ns = on_ns
-            for when, lines, is_strobe in sorted([(trig_off_ns, self.options.trigger_lines, False),
-                                                  (strobe_off_ns, self.options.strobe_lines, True)]):
+            for when, lines, is_strobe in sorted(
+                [
+                    (trig_off_ns, self.options.trigger_lines, False),
+                    (strobe_off_ns, self.options.strobe_lines, True),
+                ]
+            ):
                 if lines:
                     _precise_wait(when)
                     self._request.set_values({off: self._inactive for off in lines})
@@ -129,14 +151,25 @@ class GpioStrobe(SafeStateMixin):
             self.lit = False
         self.history.append((time.monotonic(), pulse_us))
         self.pulses += 1
-        return {"trigger_id": trigger.trigger_id, "pulse_start_ns": on_ns, "pulse_end_ns": off_ns,
-                "pulse_us": (off_ns - on_ns) / 1000.0, "delay_us": delay_us,
-                "strobe_lines": self.options.strobe_lines, "trigger_lines": self.options.trigger_lines}
+        return {
+            "trigger_id": trigger.trigger_id,
+            "pulse_start_ns": on_ns,
+            "pulse_end_ns": off_ns,
+            "pulse_us": (off_ns - on_ns) / 1000.0,
+            "delay_us": delay_us,
+            "strobe_lines": self.options.strobe_lines,
+            "trigger_lines": self.options.trigger_lines,
+        }
 
     def probe(self) -> dict[str, Any]:
-        return {"device": self.name, "kind": self.kind, "port": self.options.chip, "firmware": None,
-                "state": "open" if self._request is not None else "closed",
-                "lines": self.options.strobe_lines + self.options.trigger_lines}
+        return {
+            "device": self.name,
+            "kind": self.kind,
+            "port": self.options.chip,
+            "firmware": None,
+            "state": "open" if self._request is not None else "closed",
+            "lines": self.options.strobe_lines + self.options.trigger_lines,
+        }
 
     def health(self) -> dict[str, Any]:
         return {"ok": self._request is not None, "pulses": self.pulses, "lit": self.lit}

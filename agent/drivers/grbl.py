@@ -93,11 +93,11 @@ ERROR_MEANINGS: dict[int, str] = {
 # GRBL 1.1 doc/csv/alarm_codes_en_US.csv
 ALARM_MEANINGS: dict[int, str] = {
     1: "Hard limit triggered. Machine position is likely lost due to sudden halt. Re-homing is highly "
-       "recommended.",
+    "recommended.",
     2: "Soft limit alarm. G-code motion target exceeds machine travel. Machine position retained. Alarm may "
-       "be safely unlocked.",
+    "be safely unlocked.",
     3: "Reset while in motion. Machine position is likely lost due to sudden halt. Re-homing is highly "
-       "recommended.",
+    "recommended.",
     4: "Probe fail. Probe is not in the expected initial state before starting probe cycle.",
     5: "Probe fail. Probe did not contact the workpiece within the programmed travel.",
     6: "Homing fail. The active homing cycle was reset.",
@@ -240,9 +240,11 @@ class GrblGantryOptions(BaseModel):
     steps_per_mm: Vec3 | None = Field(default=None, description="checked against $100-$102 when given")
     homing_enabled: bool = Field(default=True, description="checked against $22")
     soft_limits_mm: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] | None = Field(
-        default=None, description="allowed stage range per axis; default 0..max_travel")
-    origin_mpos: Vec3 | None = Field(default=None, description="machine position of the stage origin; "
-                                                                "default -max_travel (homing to +)")
+        default=None, description="allowed stage range per axis; default 0..max_travel"
+    )
+    origin_mpos: Vec3 | None = Field(
+        default=None, description="machine position of the stage origin; default -max_travel (homing to +)"
+    )
     feed_mm_min: float = Field(default=3000.0, gt=0, description="feed when a move does not give one")
     allow_unlock: bool = Field(default=False, description="may send $X to leave an alarm without homing")
     position_tolerance_mm: float = Field(default=0.01, gt=0)
@@ -276,8 +278,13 @@ class GrblGantry(SafeStateMixin):
     def __init__(self, name: str, options: GrblGantryOptions, ctx: Any = None):
         self.name = name
         self.options = options
-        self.link = SerialLink(name, options.port, options.baudrate, write_timeout_s=options.write_timeout_s,
-                               traffic_log=options.traffic_log)
+        self.link = SerialLink(
+            name,
+            options.port,
+            options.baudrate,
+            write_timeout_s=options.write_timeout_s,
+            traffic_log=options.traffic_log,
+        )
         self.version: str | None = None
         self.build_options: str | None = None
         self.settings: dict[int, float] = {}
@@ -364,9 +371,12 @@ class GrblGantry(SafeStateMixin):
             before_reset = self._banners
             self.link.write(b"\x18")
             if not self._wait_banner(self.options.banner_timeout_s, before_reset):
-                raise DeviceTimeout(self.name, f"no GRBL banner within {self.options.banner_timeout_s:.1f} s "
-                                               f"after opening {self.options.port} and a soft reset "
-                                               f"(traffic: {self.link.recent_traffic()})")
+                raise DeviceTimeout(
+                    self.name,
+                    f"no GRBL banner within {self.options.banner_timeout_s:.1f} s "
+                    f"after opening {self.options.port} and a soft reset "
+                    f"(traffic: {self.link.recent_traffic()})",
+                )
         lines = self.command("$I")
         for line in lines:
             if line.startswith("[VER:"):
@@ -374,8 +384,10 @@ class GrblGantry(SafeStateMixin):
             elif line.startswith("[OPT:"):
                 self.build_options = line[5:-1]
         if not self.version or not self.version.startswith("1.1"):
-            raise ProtocolError(self.name, f"firmware reports version {self.version!r}; this driver speaks "
-                                           f"the GRBL 1.1 interface")
+            raise ProtocolError(
+                self.name,
+                f"firmware reports version {self.version!r}; this driver speaks the GRBL 1.1 interface",
+            )
         self.read_settings()
         self._validate_settings()
         status = self.query_status()
@@ -428,20 +440,25 @@ class GrblGantry(SafeStateMixin):
         for i, axis in enumerate(AXES):
             travel = s.get(130 + i)
             if travel is None or abs(travel - self.options.max_travel_mm[i]) > 1e-3:
-                problems.append(f"${130 + i} (max travel {axis}) is {travel}, config says "
-                                f"{self.options.max_travel_mm[i]}")
+                problems.append(
+                    f"${130 + i} (max travel {axis}) is {travel}, config says {self.options.max_travel_mm[i]}"
+                )
             if self.options.steps_per_mm is not None:
                 steps = s.get(100 + i)
                 if steps is None or abs(steps - self.options.steps_per_mm[i]) > 1e-3:
-                    problems.append(f"${100 + i} ({axis} steps/mm) is {steps}, config says "
-                                    f"{self.options.steps_per_mm[i]}")
+                    problems.append(
+                        f"${100 + i} ({axis} steps/mm) is {steps}, config says {self.options.steps_per_mm[i]}"
+                    )
         if bool(s.get(22, 0)) != self.options.homing_enabled:
-            problems.append(f"$22 (homing) is {s.get(22)}, config says homing_enabled="
-                            f"{self.options.homing_enabled}")
+            problems.append(
+                f"$22 (homing) is {s.get(22)}, config says homing_enabled={self.options.homing_enabled}"
+            )
         if s.get(13, 0):
             problems.append("$13 (report inches) is on; this driver needs millimetre reports")
         if problems:
-            raise DeviceRejected(self.name, "GRBL settings do not match the rig config: " + "; ".join(problems))
+            raise DeviceRejected(
+                self.name, "GRBL settings do not match the rig config: " + "; ".join(problems)
+            )
 
     # -- the reader thread --------------------------------------------------------------------
     def _read_loop(self) -> None:
@@ -511,8 +528,9 @@ class GrblGantry(SafeStateMixin):
             with self._cond:
                 self._synced = True
                 self._banners += 1
-                reset = MotionFault(self.name, "GRBL was reset (motion stopped); the outstanding lines "
-                                               "were discarded")
+                reset = MotionFault(
+                    self.name, "GRBL was reset (motion stopped); the outstanding lines were discarded"
+                )
                 for p in self._pending:
                     p.error = p.error or reset
                     p.done.set()
@@ -548,8 +566,11 @@ class GrblGantry(SafeStateMixin):
         """Queue a line under character counting; returns its pending reply (not waited for)."""
         data = (line + "\n").encode("ascii")
         if len(data) > LINE_BUFFER_BYTES:
-            raise LimitError(self.name, f"line of {len(data)} bytes exceeds GRBL's {LINE_BUFFER_BYTES}-byte "
-                                        f"line buffer (error:11); nothing was sent")
+            raise LimitError(
+                self.name,
+                f"line of {len(data)} bytes exceeds GRBL's {LINE_BUFFER_BYTES}-byte "
+                f"line buffer (error:11); nothing was sent",
+            )
         deadline = time.monotonic() + (timeout if timeout is not None else self.options.reply_timeout_s)
         p = _Pending(line, len(data))
         with self._cond:
@@ -600,8 +621,9 @@ class GrblGantry(SafeStateMixin):
             seq = self._status_seq
         self.realtime(b"?")
         with self._cond:
-            self._cond.wait_for(lambda: self._status_seq > seq or (self._fault is not None and not despite_fault),
-                                timeout)
+            self._cond.wait_for(
+                lambda: self._status_seq > seq or (self._fault is not None and not despite_fault), timeout
+            )
             if self._status_seq > seq:
                 return self.status  # type: ignore[return-value]
             if not despite_fault:
@@ -652,8 +674,10 @@ class GrblGantry(SafeStateMixin):
 
     def _unlock(self) -> None:
         if not self.options.allow_unlock:
-            raise DeviceRejected(self.name, "the rig config does not allow $X unlock (allow_unlock = false); "
-                                            "home the gantry instead")
+            raise DeviceRejected(
+                self.name,
+                "the rig config does not allow $X unlock (allow_unlock = false); home the gantry instead",
+            )
         self.command("$X")
         self.alarm = None
         self._setup_modes()
@@ -674,8 +698,9 @@ class GrblGantry(SafeStateMixin):
                 # is the point from which the stream is in step again
                 if not self._wait_banner(self.options.banner_timeout_s, before, despite_fault=True):
                     self._check_fault()
-                    raise DeviceTimeout(self.name, f"no banner within {self.options.banner_timeout_s:.1f} s "
-                                                   f"of a soft reset")
+                    raise DeviceTimeout(
+                        self.name, f"no banner within {self.options.banner_timeout_s:.1f} s of a soft reset"
+                    )
                 self._fault = None
                 self._synchronise(before)
             if self.status is not None and self.status.state == "Alarm":
@@ -702,24 +727,38 @@ class GrblGantry(SafeStateMixin):
             return 2 * math.sqrt(length / a)
         return length / v + v / a
 
-    def move_to(self, x: float | None = None, y: float | None = None, z: float | None = None,
-                feed_mm_min: float | None = None, timeout: float | None = None) -> Vec3:
+    def move_to(
+        self,
+        x: float | None = None,
+        y: float | None = None,
+        z: float | None = None,
+        feed_mm_min: float | None = None,
+        timeout: float | None = None,
+    ) -> Vec3:
         with self._op_lock:
             self._ready()
             if self.options.homing_enabled and not self.homed:
                 raise MotionFault(self.name, "gantry is not homed (power-up, reset or alarm); home it first")
             current = self._to_stage(self._mpos(self.query_status()))
-            target: Vec3 = tuple(c if v is None else float(v) for v, c in zip((x, y, z), current, strict=False))  # type: ignore
+            target: Vec3 = tuple(
+                c if v is None else float(v) for v, c in zip((x, y, z), current, strict=False)
+            )  # type: ignore
             for i, (lo, hi) in enumerate(self._limits()):
                 if not lo - 1e-9 <= target[i] <= hi + 1e-9:
-                    raise LimitError(self.name, f"{AXES[i]}={target[i]:.3f} mm is outside the soft limits "
-                                                f"[{lo:g}, {hi:g}] mm; nothing was sent")
+                    raise LimitError(
+                        self.name,
+                        f"{AXES[i]}={target[i]:.3f} mm is outside the soft limits "
+                        f"[{lo:g}, {hi:g}] mm; nothing was sent",
+                    )
             feed = feed_mm_min or self.options.feed_mm_min
             expected = self.estimate_move_s(current, target, feed) * self.options.time_scale
             budget = expected * self.options.timeout_factor + self.options.timeout_margin_s
             if timeout is not None and timeout < expected:
-                raise DeviceTimeout(self.name, f"the move needs about {expected:.1f} s, more than the "
-                                               f"{timeout:.1f} s allowed; nothing was sent")
+                raise DeviceTimeout(
+                    self.name,
+                    f"the move needs about {expected:.1f} s, more than the "
+                    f"{timeout:.1f} s allowed; nothing was sent",
+                )
             budget = min(budget, timeout) if timeout is not None else budget
             machine = self._to_machine(target)
             self.confirmed = None
@@ -752,8 +791,11 @@ class GrblGantry(SafeStateMixin):
                 raise MotionFault(self.name, "GRBL entered Alarm during the move")
             if now > end:
                 self._stop_now()
-                raise DeviceTimeout(self.name, f"move did not finish within {budget:.2f} s (state "
-                                               f"{status.state}, at {self._to_stage(self._mpos(status))})")
+                raise DeviceTimeout(
+                    self.name,
+                    f"move did not finish within {budget:.2f} s (state "
+                    f"{status.state}, at {self._to_stage(self._mpos(status))})",
+                )
             drained.done.wait(self.options.status_poll_s)
         if drained.error is not None:
             raise drained.error
@@ -797,7 +839,9 @@ class GrblGantry(SafeStateMixin):
         """``~``: cycle start / resume after a feed hold."""
         self.realtime(b"~")
 
-    def jog(self, dx: float = 0.0, dy: float = 0.0, dz: float = 0.0, feed_mm_min: float | None = None) -> None:
+    def jog(
+        self, dx: float = 0.0, dy: float = 0.0, dz: float = 0.0, feed_mm_min: float | None = None
+    ) -> None:
         """Incremental jog (``$J=G91 ...``), checked against the soft limits first."""
         with self._op_lock:
             self._ready()
@@ -805,8 +849,11 @@ class GrblGantry(SafeStateMixin):
             target = [c + d for c, d in zip(current, (dx, dy, dz), strict=False)]
             for i, (lo, hi) in enumerate(self._limits()):
                 if not lo - 1e-9 <= target[i] <= hi + 1e-9:
-                    raise LimitError(self.name, f"jog to {AXES[i]}={target[i]:.3f} mm is outside the soft "
-                                                f"limits [{lo:g}, {hi:g}] mm; nothing was sent")
+                    raise LimitError(
+                        self.name,
+                        f"jog to {AXES[i]}={target[i]:.3f} mm is outside the soft "
+                        f"limits [{lo:g}, {hi:g}] mm; nothing was sent",
+                    )
             words = " ".join(f"{a}{d:.3f}" for a, d in zip(AXES, (dx, dy, dz), strict=False) if d)
             self.confirmed = None
             self.command(f"$J=G91 G21 {words} F{feed_mm_min or self.options.feed_mm_min:.1f}")
@@ -851,25 +898,43 @@ class GrblGantry(SafeStateMixin):
             st = self.status
             mpos = st.machine_position(self.wco) if st is not None else None
             pos = self._to_stage(mpos) if mpos is not None else (math.nan, math.nan, math.nan)
-        return {"x_mm": pos[0], "y_mm": pos[1], "z_mm": pos[2], "confirmed": self.confirmed is not None,
-                "target_mm": list(self._target) if self._target else None}
+        return {
+            "x_mm": pos[0],
+            "y_mm": pos[1],
+            "z_mm": pos[2],
+            "confirmed": self.confirmed is not None,
+            "target_mm": list(self._target) if self._target else None,
+        }
 
     def probe(self) -> dict[str, Any]:
-        info: dict[str, Any] = {"device": self.name, "kind": self.kind, "port": self.options.port,
-                                "firmware": f"Grbl {self.version}" if self.version else None,
-                                "build_options": self.build_options}
+        info: dict[str, Any] = {
+            "device": self.name,
+            "kind": self.kind,
+            "port": self.options.port,
+            "firmware": f"Grbl {self.version}" if self.version else None,
+            "build_options": self.build_options,
+        }
         try:
             status = self.query_status()
-            info.update(state=status.state + (f":{status.substate}" if status.substate is not None else ""),
-                        position_mm=list(self._to_stage(self._mpos(status))), homed=self.homed,
-                        pins=status.pins)
+            info.update(
+                state=status.state + (f":{status.substate}" if status.substate is not None else ""),
+                position_mm=list(self._to_stage(self._mpos(status))),
+                homed=self.homed,
+                pins=status.pins,
+            )
         except DeviceError as exc:
             info.update(state="unreachable", error=str(exc))
         return info
 
     def health(self) -> dict[str, Any]:
         st = self.status
-        return {"ok": self._open and self._fault is None and self.link.is_open,
-                "state": None if st is None else st.state, "homed": self.homed, "alarm": self.alarm,
-                "moves": self.moves, "faults": self.faults, "error": None if self._fault is None else
-                str(self._fault), "reconnects": max(0, self.link.opens - 1)}
+        return {
+            "ok": self._open and self._fault is None and self.link.is_open,
+            "state": None if st is None else st.state,
+            "homed": self.homed,
+            "alarm": self.alarm,
+            "moves": self.moves,
+            "faults": self.faults,
+            "error": None if self._fault is None else str(self._fault),
+            "reconnects": max(0, self.link.opens - 1),
+        }

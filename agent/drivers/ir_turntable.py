@@ -107,10 +107,15 @@ class IrTurntable(SafeStateMixin):
                 self.acks += 1
                 return time.monotonic()
             if ack:
-                last = ProtocolError(self.name, f"IR module answered {ack.hex()} instead of f1 to {frame.hex()}")
+                last = ProtocolError(
+                    self.name, f"IR module answered {ack.hex()} instead of f1 to {frame.hex()}"
+                )
             else:
-                last = DeviceTimeout(self.name, f"no acknowledgement from the IR module within "
-                                                f"{self.options.ack_timeout_s:.2f} s for {frame.hex()}")
+                last = DeviceTimeout(
+                    self.name,
+                    f"no acknowledgement from the IR module within "
+                    f"{self.options.ack_timeout_s:.2f} s for {frame.hex()}",
+                )
         assert last is not None
         raise last
 
@@ -135,8 +140,11 @@ class IrTurntable(SafeStateMixin):
         return math.sqrt(self.variance)
 
     def pose(self) -> dict[str, Any]:
-        return {"turntable_deg": round(self.angle(), 4), "turntable_uncertainty_deg": round(self.uncertainty_deg(), 4),
-                "turntable_open_loop": True}
+        return {
+            "turntable_deg": round(self.angle(), 4),
+            "turntable_uncertainty_deg": round(self.uncertainty_deg(), 4),
+            "turntable_open_loop": True,
+        }
 
     def rotate_to(self, angle_deg: float, timeout: float | None = None) -> float:
         with self._lock:
@@ -148,8 +156,11 @@ class IrTurntable(SafeStateMixin):
             run_s = delta / self.speed_dps * self.options.time_scale
             total = run_s + self.options.settle_s * self.options.time_scale
             if timeout is not None and total > timeout:
-                raise DeviceTimeout(self.name, f"a {delta:.1f} deg turn takes {total:.1f} s, over the "
-                                               f"{timeout:.1f} s timeout; nothing was sent")
+                raise DeviceTimeout(
+                    self.name,
+                    f"a {delta:.1f} deg turn takes {total:.1f} s, over the "
+                    f"{timeout:.1f} s timeout; nothing was sent",
+                )
             self._abort.clear()
             t_on = self._start()
             try:
@@ -163,8 +174,9 @@ class IrTurntable(SafeStateMixin):
             # what the table really turned is the time between the two commands, late or not
             turned = (t_off - t_on) / self.options.time_scale * self.speed_dps
             self.commanded += turned
-            self.variance += (turned * self.options.speed_uncertainty) ** 2 + \
-                (self.options.timing_jitter_s * self.speed_dps) ** 2
+            self.variance += (turned * self.options.speed_uncertainty) ** 2 + (
+                self.options.timing_jitter_s * self.speed_dps
+            ) ** 2
             self.moves += 1
             if aborted:
                 raise MotionFault(self.name, f"rotation stopped at about {self.angle():.1f} deg")
@@ -181,7 +193,9 @@ class IrTurntable(SafeStateMixin):
         self.commanded = 0.0
         self.variance = 0.0
 
-    def calibrate_full_turn(self, wait_for_mark: Callable[[float], float | None], timeout: float = 120.0) -> float:
+    def calibrate_full_turn(
+        self, wait_for_mark: Callable[[float], float | None], timeout: float = 120.0
+    ) -> float:
         """Time a full turn between two passes of the 0-degree mark; sets and returns ``speed_dps``.
 
         ``wait_for_mark(timeout)`` blocks until the mark passes its sensor (or an operator presses a key)
@@ -206,11 +220,21 @@ class IrTurntable(SafeStateMixin):
 
     # -- reports ------------------------------------------------------------------------------
     def probe(self) -> dict[str, Any]:
-        return {"device": self.name, "kind": self.kind, "port": self.options.port, "firmware": None,
-                "state": ("rotating" if self.rotating else "stopped") if self._open else "closed",
-                "angle_deg": round(self.angle(), 3), "uncertainty_deg": round(self.uncertainty_deg(), 3),
-                "speed_dps": self.speed_dps}
+        return {
+            "device": self.name,
+            "kind": self.kind,
+            "port": self.options.port,
+            "firmware": None,
+            "state": ("rotating" if self.rotating else "stopped") if self._open else "closed",
+            "angle_deg": round(self.angle(), 3),
+            "uncertainty_deg": round(self.uncertainty_deg(), 3),
+            "speed_dps": self.speed_dps,
+        }
 
     def health(self) -> dict[str, Any]:
-        return {"ok": self._open and self.link.is_open, "moves": self.moves, "acks": self.acks,
-                "uncertainty_deg": round(self.uncertainty_deg(), 3)}
+        return {
+            "ok": self._open and self.link.is_open,
+            "moves": self.moves,
+            "acks": self.acks,
+            "uncertainty_deg": round(self.uncertainty_deg(), 3),
+        }

@@ -69,8 +69,9 @@ class McuGantry(McuDevice):
         self.board_config = self.request("CONFIG")
         travel = floats(self.board_config["travel"])
         if any(abs(a - b) > 1e-3 for a, b in zip(travel, self.options.travel_mm, strict=False)):
-            raise DeviceRejected(self.name, f"board travel {travel} mm does not match the config "
-                                            f"{self.options.travel_mm} mm")
+            raise DeviceRejected(
+                self.name, f"board travel {travel} mm does not match the config {self.options.travel_mm} mm"
+            )
         st = self.status()
         self.homed = st["homed"] == "1"
 
@@ -125,12 +126,22 @@ class McuGantry(McuDevice):
             self.ready()
             self._check_alarm()
             self.confirmed = None
-            self._run_motion("HOME", {}, timeout or self.options.home_timeout_s * self.options.time_scale + 1.0,
-                             target=(0.0, 0.0, 0.0))
+            self._run_motion(
+                "HOME",
+                {},
+                timeout or self.options.home_timeout_s * self.options.time_scale + 1.0,
+                target=(0.0, 0.0, 0.0),
+            )
             self.homed = True
 
-    def move_to(self, x: float | None = None, y: float | None = None, z: float | None = None,
-                feed_mm_min: float | None = None, timeout: float | None = None) -> Vec3:
+    def move_to(
+        self,
+        x: float | None = None,
+        y: float | None = None,
+        z: float | None = None,
+        feed_mm_min: float | None = None,
+        timeout: float | None = None,
+    ) -> Vec3:
         with self._op_lock:
             self.ready()
             self._check_alarm()
@@ -138,22 +149,32 @@ class McuGantry(McuDevice):
                 raise MotionFault(self.name, "gantry is not homed (power-up, reboot or alarm); home it first")
             self.status()
             current = self.last_pos
-            target: Vec3 = tuple(c if v is None else float(v) for v, c in zip((x, y, z), current, strict=False))  # type: ignore
+            target: Vec3 = tuple(
+                c if v is None else float(v) for v, c in zip((x, y, z), current, strict=False)
+            )  # type: ignore
             for i, (lo, hi) in enumerate(self._limits()):
                 if not lo - 1e-9 <= target[i] <= hi + 1e-9:
-                    raise LimitError(self.name, f"{AXES[i]}={target[i]:.3f} mm is outside the soft limits "
-                                                f"[{lo:g}, {hi:g}] mm; nothing was sent")
+                    raise LimitError(
+                        self.name,
+                        f"{AXES[i]}={target[i]:.3f} mm is outside the soft limits "
+                        f"[{lo:g}, {hi:g}] mm; nothing was sent",
+                    )
             feed = feed_mm_min or self.options.feed_mm_min
             expected = self.estimate_move_s(current, target, feed) * self.options.time_scale
             budget = expected * self.options.timeout_factor + self.options.timeout_margin_s
             if timeout is not None:
                 if timeout < expected:
-                    raise DeviceTimeout(self.name, f"the move needs about {expected:.1f} s, more than the "
-                                                   f"{timeout:.1f} s allowed; nothing was sent")
+                    raise DeviceTimeout(
+                        self.name,
+                        f"the move needs about {expected:.1f} s, more than the "
+                        f"{timeout:.1f} s allowed; nothing was sent",
+                    )
                 budget = min(budget, timeout)
             self.confirmed = None
             self._target = target
-            self._run_motion("MOVE", {"x": target[0], "y": target[1], "z": target[2], "f": feed}, budget, target)
+            self._run_motion(
+                "MOVE", {"x": target[0], "y": target[1], "z": target[2], "f": feed}, budget, target
+            )
             self.moves += 1
             return self.confirmed  # type: ignore[return-value]
 
@@ -191,8 +212,11 @@ class McuGantry(McuDevice):
                 return
             last = now
             if now > end:
-                raise DeviceTimeout(self.name, f"move did not finish within {budget:.2f} s "
-                                               f"(state {st.get('state')}, at {st.get('pos')})")
+                raise DeviceTimeout(
+                    self.name,
+                    f"move did not finish within {budget:.2f} s "
+                    f"(state {st.get('state')}, at {st.get('pos')})",
+                )
             with self._cond:
                 self._cond.wait_for(lambda: rid in self._done_ids or self.alarm, self.options.status_poll_s)
         self._done_ids.discard(rid)
@@ -243,14 +267,28 @@ class McuGantry(McuDevice):
     # -- reports ------------------------------------------------------------------------------
     def pose(self) -> dict[str, Any]:
         pos = self.confirmed or self.last_pos or (math.nan, math.nan, math.nan)
-        return {"x_mm": pos[0], "y_mm": pos[1], "z_mm": pos[2], "confirmed": self.confirmed is not None,
-                "target_mm": list(self._target) if self._target else None}
+        return {
+            "x_mm": pos[0],
+            "y_mm": pos[1],
+            "z_mm": pos[2],
+            "confirmed": self.confirmed is not None,
+            "target_mm": list(self._target) if self._target else None,
+        }
 
     def probe_state(self) -> dict[str, Any]:
         st = self.status()
-        return {"state": st.get("state"), "position_mm": list(self.last_pos), "homed": st.get("homed") == "1",
-                "alarm": int(st.get("alarm", 0))}
+        return {
+            "state": st.get("state"),
+            "position_mm": list(self.last_pos),
+            "homed": st.get("homed") == "1",
+            "alarm": int(st.get("alarm", 0)),
+        }
 
     def health(self) -> dict[str, Any]:
-        return {**super().health(), "state": self.state, "homed": self.homed, "alarm": self.alarm,
-                "moves": self.moves}
+        return {
+            **super().health(),
+            "state": self.state,
+            "homed": self.homed,
+            "alarm": self.alarm,
+            "moves": self.moves,
+        }

@@ -97,7 +97,7 @@ def decode(line: bytes) -> Frame:
     star = line.rfind(b"*")
     if star < 0 or len(line) - star != 3:
         raise ValueError("no *CRC at the end")
-    body, crc_text = line[:star], line[star + 1:]
+    body, crc_text = line[:star], line[star + 1 :]
     try:
         crc = int(crc_text, 16)
     except ValueError:
@@ -143,9 +143,15 @@ class _Waiter:
 class McuClient:
     """Request/reply over a ``SerialLink`` with a reader thread; events go to ``on_event``."""
 
-    def __init__(self, device: str, link: SerialLink, board_kind: str,
-                 on_event: Callable[[Frame], None] | None = None, reply_timeout_s: float = 1.0,
-                 hello_timeout_s: float = 3.0):
+    def __init__(
+        self,
+        device: str,
+        link: SerialLink,
+        board_kind: str,
+        on_event: Callable[[Frame], None] | None = None,
+        reply_timeout_s: float = 1.0,
+        hello_timeout_s: float = 3.0,
+    ):
         self.device = device
         self.link = link
         self.board_kind = board_kind
@@ -187,15 +193,20 @@ class McuClient:
             except DeviceTimeout as exc:  # still booting (requests are ignored until then): ask again
                 last = exc
             if time.monotonic() >= end:
-                raise DeviceTimeout(self.device, f"no HELLO reply within {self.hello_timeout_s:.1f} s on "
-                                                 f"{self.link.url} ({last})")
+                raise DeviceTimeout(
+                    self.device,
+                    f"no HELLO reply within {self.hello_timeout_s:.1f} s on {self.link.url} ({last})",
+                )
         proto = reply.get("proto", "")
         if not proto.isdigit() or int(proto) != PROTOCOL_VERSION:
-            raise ProtocolError(self.device, f"board speaks protocol {proto!r}, this driver speaks "
-                                             f"{PROTOCOL_VERSION}")
+            raise ProtocolError(
+                self.device, f"board speaks protocol {proto!r}, this driver speaks {PROTOCOL_VERSION}"
+            )
         if reply.get("board") != self.board_kind:
-            raise DeviceRejected(self.device, f"the board on {self.link.url} is a {reply.get('board')!r}, "
-                                              f"expected a {self.board_kind!r}")
+            raise DeviceRejected(
+                self.device,
+                f"the board on {self.link.url} is a {reply.get('board')!r}, expected a {self.board_kind!r}",
+            )
         self.hello = reply
         return reply
 
@@ -258,7 +269,9 @@ class McuClient:
         """Send one request; returns the reply's key=value arguments. ``ERR`` raises ``McuError``."""
         return self.request_with_id(verb, timeout, **args)[1]
 
-    def request_with_id(self, verb: str, timeout: float | None = None, **args: Any) -> tuple[int, dict[str, str]]:
+    def request_with_id(
+        self, verb: str, timeout: float | None = None, **args: Any
+    ) -> tuple[int, dict[str, str]]:
         """Like ``request`` but also returns the request id (motion events refer to it)."""
         if isinstance(self.fault, DeviceDisconnected) or not self.link.is_open:
             raise self.fault or DeviceDisconnected(self.device, "serial port is not open")
@@ -302,7 +315,9 @@ class McuDeviceOptions(BaseModel):
     """Options every MCU-protocol device has."""
 
     model_config = ConfigDict(extra="forbid")
-    port: str = Field(description="serial port path or URL, e.g. /dev/ttyACM0 or mcusim://stage1?board=gantry")
+    port: str = Field(
+        description="serial port path or URL, e.g. /dev/ttyACM0 or mcusim://stage1?board=gantry"
+    )
     baudrate: int = Field(default=115200, gt=0)
     reply_timeout_s: float = Field(default=1.0, gt=0)
     hello_timeout_s: float = Field(default=3.0, gt=0)
@@ -321,8 +336,9 @@ class McuDevice(SafeStateMixin):
         self.name = name
         self.options = options
         self.link = SerialLink(name, options.port, options.baudrate, traffic_log=options.traffic_log)
-        self.client = McuClient(name, self.link, self.board_kind, self._on_event, options.reply_timeout_s,
-                                options.hello_timeout_s)
+        self.client = McuClient(
+            name, self.link, self.board_kind, self._on_event, options.reply_timeout_s, options.hello_timeout_s
+        )
         self._cond = threading.Condition()
         self._events: list[Frame] = []
         self._open = False
@@ -372,9 +388,15 @@ class McuDevice(SafeStateMixin):
         return self.client.request(verb, timeout, **args)
 
     def probe(self) -> dict[str, Any]:
-        info: dict[str, Any] = {"device": self.name, "kind": self.kind, "port": self.options.port,
-                                "firmware": self.client.hello.get("fw"), "board": self.client.hello.get("board"),
-                                "protocol": self.client.hello.get("proto"), "uid": self.client.hello.get("uid")}
+        info: dict[str, Any] = {
+            "device": self.name,
+            "kind": self.kind,
+            "port": self.options.port,
+            "firmware": self.client.hello.get("fw"),
+            "board": self.client.hello.get("board"),
+            "protocol": self.client.hello.get("proto"),
+            "uid": self.client.hello.get("uid"),
+        }
         try:
             info.update(self.probe_state())
         except DeviceError as exc:
@@ -385,6 +407,9 @@ class McuDevice(SafeStateMixin):
         return {"state": self.request("STATUS").get("state")}
 
     def health(self) -> dict[str, Any]:
-        return {"ok": self._open and self.link.is_open and self.client.fault is None,
-                "error": None if self.client.fault is None else str(self.client.fault),
-                "board_resets": self.client.resets, "reconnects": max(0, self.link.opens - 1)}
+        return {
+            "ok": self._open and self.link.is_open and self.client.fault is None,
+            "error": None if self.client.fault is None else str(self.client.fault),
+            "board_resets": self.client.resets,
+            "reconnects": max(0, self.link.opens - 1),
+        }

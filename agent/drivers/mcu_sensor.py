@@ -34,14 +34,19 @@ class McuEnvironmentSensor(McuDevice):
             self.ready()
             r = self.request("READ", timeout)
             try:
-                reading = {"air_temperature_c": float(r["t"]), "relative_humidity_pct": float(r["rh"]),
-                           "illuminance_lux": float(r["lux"])}
+                reading = {
+                    "air_temperature_c": float(r["t"]),
+                    "relative_humidity_pct": float(r["rh"]),
+                    "illuminance_lux": float(r["lux"]),
+                }
                 age = int(r.get("age_ms", 0))
             except (KeyError, ValueError) as exc:
                 raise ProtocolError(self.name, f"READ reply {r} lacks t/rh/lux: {exc}") from None
             if age > self.options.max_age_ms:
                 raise ProtocolError(self.name, f"reading is {age} ms old (sensor stuck?)")
-            if not (-40 <= reading["air_temperature_c"] <= 85 and 0 <= reading["relative_humidity_pct"] <= 100):
+            if not (
+                -40 <= reading["air_temperature_c"] <= 85 and 0 <= reading["relative_humidity_pct"] <= 100
+            ):
                 raise ProtocolError(self.name, f"reading {reading} outside the sensor's range")
             self.last = reading
             return reading

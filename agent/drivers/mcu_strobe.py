@@ -30,8 +30,15 @@ class McuStrobeOptions(McuDeviceOptions):
     duty_window_s: float = Field(default=1.0, gt=0)
 
 
-def duty_guard(device: str, history: deque[tuple[float, float]], pulse_us: float, max_pulse_us: float,
-               max_duty: float, window_s: float, now: float | None = None) -> None:
+def duty_guard(
+    device: str,
+    history: deque[tuple[float, float]],
+    pulse_us: float,
+    max_pulse_us: float,
+    max_duty: float,
+    window_s: float,
+    now: float | None = None,
+) -> None:
     """Refuse a pulse that is too long or would push the on-time over ``max_duty`` within the window."""
     if not 0 < pulse_us <= max_pulse_us:
         raise LimitError(device, f"pulse {pulse_us:g} us outside (0, {max_pulse_us:g}] us")
@@ -39,8 +46,11 @@ def duty_guard(device: str, history: deque[tuple[float, float]], pulse_us: float
     on_us = sum(w for t, w in history if now - t < window_s) + pulse_us
     duty = on_us / (window_s * 1e6)
     if duty > max_duty:
-        raise LimitError(device, f"a {pulse_us:g} us pulse would make the duty cycle {duty:.1%} over "
-                                 f"{window_s:g} s, above the LED driver's {max_duty:.0%} rating; refused")
+        raise LimitError(
+            device,
+            f"a {pulse_us:g} us pulse would make the duty cycle {duty:.1%} over "
+            f"{window_s:g} s, above the LED driver's {max_duty:.0%} rating; refused",
+        )
 
 
 class McuStrobe(McuDevice):
@@ -63,20 +73,36 @@ class McuStrobe(McuDevice):
             raise DeviceRejected(self.name, f"the controller has no output(s) {missing}")
         self.off()
 
-    def fire(self, trigger: Trigger, pulse_us: float, delay_us: float = 0.0,
-             timeout: float | None = None) -> dict[str, Any]:
+    def fire(
+        self, trigger: Trigger, pulse_us: float, delay_us: float = 0.0, timeout: float | None = None
+    ) -> dict[str, Any]:
         with self._op_lock:
             self.ready()
-            duty_guard(self.name, self.history, pulse_us, self.options.max_pulse_us, self.options.max_duty,
-                       self.options.duty_window_s)
+            duty_guard(
+                self.name,
+                self.history,
+                pulse_us,
+                self.options.max_pulse_us,
+                self.options.max_duty,
+                self.options.duty_window_s,
+            )
             try:
-                self.request("ARM", timeout, ch=self.options.channels, pulse_us=pulse_us, delay_us=delay_us,
-                             trig=self.options.trigger_outputs or [0], trig_us=self.options.trigger_pulse_us)
+                self.request(
+                    "ARM",
+                    timeout,
+                    ch=self.options.channels,
+                    pulse_us=pulse_us,
+                    delay_us=delay_us,
+                    trig=self.options.trigger_outputs or [0],
+                    trig_us=self.options.trigger_pulse_us,
+                )
                 r = self.request("FIRE", timeout)
             except McuError as exc:
                 self.off()
                 if exc.code == 8:
-                    raise LimitError(self.name, f"controller refused: duty-cycle limit ({exc.detail})") from exc
+                    raise LimitError(
+                        self.name, f"controller refused: duty-cycle limit ({exc.detail})"
+                    ) from exc
                 raise
             except DeviceError:
                 self.off()  # on any fault the LEDs go dark
@@ -90,8 +116,14 @@ class McuStrobe(McuDevice):
             except (KeyError, ValueError) as exc:
                 self.off()
                 raise ProtocolError(self.name, f"FIRE reply {r} is malformed: {exc}") from None
-            return {"trigger_id": trigger.trigger_id, "controller_t_us": t_us, "pulse_us": pulse_us,
-                    "delay_us": delay_us, "strobes": strobes, "triggers": trigs}
+            return {
+                "trigger_id": trigger.trigger_id,
+                "controller_t_us": t_us,
+                "pulse_us": pulse_us,
+                "delay_us": delay_us,
+                "strobes": strobes,
+                "triggers": trigs,
+            }
 
     def off(self) -> None:
         """All outputs off; raises if the board cannot be told (``safe()`` swallows that)."""

@@ -61,7 +61,9 @@ class McuTurntable(McuDevice):
         if (cfg.get("index") == "1") != self.options.has_index:
             problems.append(f"index sensor {cfg.get('index')} but config has_index={self.options.has_index}")
         if problems:
-            raise DeviceRejected(self.name, "board config does not match the rig config: " + "; ".join(problems))
+            raise DeviceRejected(
+                self.name, "board config does not match the rig config: " + "; ".join(problems)
+            )
         self._status()
 
     def on_event(self, frame: Frame) -> None:
@@ -87,8 +89,10 @@ class McuTurntable(McuDevice):
     def pose(self) -> dict[str, Any]:
         step_deg = 360.0 / self.steps_per_turn
         slip = abs(self.encoder - self.steps)
-        return {"turntable_deg": round(self.angle(), 6),
-                "turntable_uncertainty_deg": round(max(0.5, slip) * step_deg, 6)}
+        return {
+            "turntable_deg": round(self.angle(), 6),
+            "turntable_uncertainty_deg": round(max(0.5, slip) * step_deg, 6),
+        }
 
     def _estimate_s(self, steps: float) -> float:
         v, a = self.options.rate_steps_s, self.options.accel_steps_s2
@@ -101,14 +105,18 @@ class McuTurntable(McuDevice):
         with self._op_lock:
             self.ready()
             if self.alarm:
-                raise MotionFault(self.name, f"turntable ALARM {self.alarm}; clear it and home first", code=self.alarm)
+                raise MotionFault(
+                    self.name, f"turntable ALARM {self.alarm}; clear it and home first", code=self.alarm
+                )
             self._status()
             delta_deg = (angle_deg - self.angle()) % 360.0
             if self.options.direction == "shortest" and delta_deg > 180.0:
                 delta_deg -= 360.0
             target = self.steps + round(delta_deg / 360.0 * self.steps_per_turn)
-            budget = (self._estimate_s(target - self.steps) * self.options.time_scale * self.options.timeout_factor
-                      + self.options.timeout_margin_s)
+            budget = (
+                self._estimate_s(target - self.steps) * self.options.time_scale * self.options.timeout_factor
+                + self.options.timeout_margin_s
+            )
             if timeout is not None:
                 budget = min(budget, timeout)
             self._motion("MOVE", {"pos": target, "rate": self.options.rate_steps_s}, budget, target)
@@ -121,8 +129,10 @@ class McuTurntable(McuDevice):
             if not self.options.has_index:
                 self.rotate_to(0.0, timeout)  # no index: 0 deg is where the table was at power-up
                 return
-            budget = timeout or (self._estimate_s(self.steps_per_turn) * self.options.time_scale
-                                 * self.options.timeout_factor + self.options.timeout_margin_s)
+            budget = timeout or (
+                self._estimate_s(self.steps_per_turn) * self.options.time_scale * self.options.timeout_factor
+                + self.options.timeout_margin_s
+            )
             self._motion("HOME", {}, budget, 0)
             self.indexed = True
 
@@ -132,7 +142,9 @@ class McuTurntable(McuDevice):
             end = time.monotonic() + budget
             while rid not in self._done:
                 if self.alarm:
-                    raise MotionFault(self.name, f"turntable ALARM {self.alarm} during {verb}", code=self.alarm)
+                    raise MotionFault(
+                        self.name, f"turntable ALARM {self.alarm} during {verb}", code=self.alarm
+                    )
                 st = self._status()
                 if st["state"] == "alarm":
                     self.alarm = self.alarm or int(st.get("alarm", 0)) or 99
@@ -140,18 +152,25 @@ class McuTurntable(McuDevice):
                 if st["state"] == "idle":
                     break
                 if time.monotonic() > end:
-                    raise DeviceTimeout(self.name, f"{verb} did not finish within {budget:.2f} s (at step "
-                                                   f"{self.steps} of {target})")
+                    raise DeviceTimeout(
+                        self.name,
+                        f"{verb} did not finish within {budget:.2f} s (at step {self.steps} of {target})",
+                    )
                 with self._cond:
                     self._cond.wait_for(lambda: rid in self._done or self.alarm, self.options.status_poll_s)
             self._done.discard(rid)
             st = self._status()
             tol = self.options.tolerance_steps
             if st["state"] != "idle" or abs(self.steps - target) > tol:
-                raise MotionFault(self.name, f"{verb} ended {st['state']} at step {self.steps}, target {target}")
+                raise MotionFault(
+                    self.name, f"{verb} ended {st['state']} at step {self.steps}, target {target}"
+                )
             if abs(self.encoder - target) > tol:
-                raise MotionFault(self.name, f"encoder reads {self.encoder}, steps {self.steps}: "
-                                             f"{abs(self.encoder - target)} microsteps missed")
+                raise MotionFault(
+                    self.name,
+                    f"encoder reads {self.encoder}, steps {self.steps}: "
+                    f"{abs(self.encoder - target)} microsteps missed",
+                )
         except DeviceError as exc:
             if not isinstance(exc, (DeviceDisconnected,)):
                 self._stop_quietly()
@@ -179,8 +198,13 @@ class McuTurntable(McuDevice):
 
     def probe_state(self) -> dict[str, Any]:
         self._status()
-        return {"state": self.state, "angle_deg": round(self.angle(), 4), "steps": self.steps,
-                "encoder": self.encoder, "indexed": self.indexed}
+        return {
+            "state": self.state,
+            "angle_deg": round(self.angle(), 4),
+            "steps": self.steps,
+            "encoder": self.encoder,
+            "indexed": self.indexed,
+        }
 
     def health(self) -> dict[str, Any]:
         return {**super().health(), "state": self.state, "alarm": self.alarm, "moves": self.moves}

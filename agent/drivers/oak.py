@@ -54,7 +54,9 @@ def _dai():
 
 class OakOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    device_id: str | None = Field(default=None, description="device id (MxId); None = first found, then locked")
+    device_id: str | None = Field(
+        default=None, description="device id (MxId); None = first found, then locked"
+    )
     width: int = Field(default=1280, ge=64, le=4056)
     height: int = Field(default=720, ge=64, le=3040)
     fps: float = Field(default=30.0, gt=0, le=60)
@@ -130,8 +132,9 @@ def xlink_lost(exc: BaseException) -> bool:
     if isinstance(exc, (dai.XLinkError, dai.MessageQueue.QueueException)):
         return True
     text = str(exc)
-    return isinstance(exc, RuntimeError) and ("X_LINK" in text or "Communication exception" in text
-                                              or "closed" in text.lower())
+    return isinstance(exc, RuntimeError) and (
+        "X_LINK" in text or "Communication exception" in text or "closed" in text.lower()
+    )
 
 
 def control_for(settings: CameraSettings) -> Any | None:
@@ -183,11 +186,21 @@ class DepthaiLink:
             calib = self.device.readCalibration()
             k = calib.getCameraIntrinsics(dai.CameraBoardSocket.CAM_A, options.width, options.height)
             baseline_cm = calib.getBaselineDistance(dai.CameraBoardSocket.CAM_C, dai.CameraBoardSocket.CAM_B)
-            intrinsics = {"width": options.width, "height": options.height, "fx": k[0][0], "fy": k[1][1],
-                          "cx": k[0][2], "cy": k[1][2]}
-            return OakDeviceInfo(device_id=self.device.getDeviceId(), name=self.device.getDeviceName(),
-                                 intrinsics=intrinsics, baseline_m=baseline_cm / 100.0,
-                                 imu=options.imu and self.device.getConnectedIMU() not in ("", "NONE"))
+            intrinsics = {
+                "width": options.width,
+                "height": options.height,
+                "fx": k[0][0],
+                "fy": k[1][1],
+                "cx": k[0][2],
+                "cy": k[1][2],
+            }
+            return OakDeviceInfo(
+                device_id=self.device.getDeviceId(),
+                name=self.device.getDeviceName(),
+                intrinsics=intrinsics,
+                baseline_m=baseline_cm / 100.0,
+                imu=options.imu and self.device.getConnectedIMU() not in ("", "NONE"),
+            )
         except OakLinkLost:
             self.close()
             raise
@@ -202,7 +215,11 @@ class DepthaiLink:
         right = p.create(dai.node.Camera).build(dai.CameraBoardSocket.CAM_C, sensorFps=o.fps)
         for cam in (color, left, right):
             if o.frame_sync != "off":
-                role = dai.CameraControl.FrameSyncMode.OUTPUT if o.frame_sync == "output" else dai.CameraControl.FrameSyncMode.INPUT
+                role = (
+                    dai.CameraControl.FrameSyncMode.OUTPUT
+                    if o.frame_sync == "output"
+                    else dai.CameraControl.FrameSyncMode.INPUT
+                )
                 cam.initialControl.setFrameSyncMode(role)
             if o.trigger_mode == "external":
                 cam.initialControl.setExternalTrigger(1, 0)  # one frame per FSIN edge, none discarded
@@ -214,7 +231,8 @@ class DepthaiLink:
         stereo = p.create(dai.node.StereoDepth).build(
             left.requestOutput((o.mono_width, o.mono_height), fps=o.fps),
             right.requestOutput((o.mono_width, o.mono_height), fps=o.fps),
-            presetMode=dai.node.StereoDepth.PresetMode.DEFAULT)
+            presetMode=dai.node.StereoDepth.PresetMode.DEFAULT,
+        )
         stereo.setDepthAlign(dai.CameraBoardSocket.CAM_A)
         stereo.setOutputSize(o.width, o.height)
         stereo.setLeftRightCheck(True)
@@ -300,15 +318,21 @@ class OakCamera(CameraBase):
         try:
             info = link.open(self.hardware_id, self.options)
         except OakLinkLost as exc:
-            raise DeviceDisconnected(self.name, f"cannot open OAK {self.hardware_id or '(any)'}: {exc}") from exc
+            raise DeviceDisconnected(
+                self.name, f"cannot open OAK {self.hardware_id or '(any)'}: {exc}"
+            ) from exc
         if self.hardware_id is not None and info.device_id != self.hardware_id:
             link.close()
             raise DeviceDisconnected(self.name, f"asked for OAK {self.hardware_id}, got {info.device_id}")
         self.link, self.info = link, info
         self.hardware_id = info.device_id
         self._last_seq = None
-        self._readback = CameraSettings(width=self.options.width, height=self.options.height, fps=self.options.fps,
-                                        trigger_mode=self.options.trigger_mode)
+        self._readback = CameraSettings(
+            width=self.options.width,
+            height=self.options.height,
+            fps=self.options.fps,
+            trigger_mode=self.options.trigger_mode,
+        )
 
     def _disconnect(self) -> None:
         link, self.link = self.link, None
@@ -327,22 +351,33 @@ class OakCamera(CameraBase):
     # settings -----------------------------------------------------------------------------------
     def _initial_settings(self) -> CameraSettings:
         o = self.options
-        return CameraSettings(exposure_us=None if o.auto_exposure else o.exposure_us,
-                              gain=None if o.auto_exposure or o.iso is None else o.iso / 100,
-                              auto_exposure=o.auto_exposure or None, white_balance_k=o.white_balance_k)
+        return CameraSettings(
+            exposure_us=None if o.auto_exposure else o.exposure_us,
+            gain=None if o.auto_exposure or o.iso is None else o.iso / 100,
+            auto_exposure=o.auto_exposure or None,
+            white_balance_k=o.white_balance_k,
+        )
 
     def _validate(self, s: CameraSettings) -> None:
         if s.width is not None or s.height is not None or s.fps is not None:
-            if (s.width or self.options.width, s.height or self.options.height, s.fps or self.options.fps) != (
-                    self.options.width, self.options.height, self.options.fps):
-                raise DeviceRejected(self.name, "resolution and fps are fixed when the pipeline is built (config)")
+            if (
+                s.width or self.options.width,
+                s.height or self.options.height,
+                s.fps or self.options.fps,
+            ) != (self.options.width, self.options.height, self.options.fps):
+                raise DeviceRejected(
+                    self.name, "resolution and fps are fixed when the pipeline is built (config)"
+                )
         if s.trigger_mode is not None and s.trigger_mode != self.options.trigger_mode:
             raise DeviceRejected(self.name, "the trigger mode is set when the pipeline is built (config)")
         if s.exposure_us is not None:
             limit = min(EXPOSURE_RANGE_US[1], 1e6 / self.options.fps)
             if not EXPOSURE_RANGE_US[0] <= s.exposure_us <= limit:
-                raise DeviceRejected(self.name, f"exposure {s.exposure_us:g} us outside {EXPOSURE_RANGE_US[0]}.."
-                                                f"{limit:.0f} us at {self.options.fps:g} fps")
+                raise DeviceRejected(
+                    self.name,
+                    f"exposure {s.exposure_us:g} us outside {EXPOSURE_RANGE_US[0]}.."
+                    f"{limit:.0f} us at {self.options.fps:g} fps",
+                )
         if s.gain is not None and not ISO_RANGE[0] <= s.gain * 100 <= ISO_RANGE[1]:
             raise DeviceRejected(self.name, f"ISO {s.gain * 100:g} outside {ISO_RANGE[0]}..{ISO_RANGE[1]}")
         if s.white_balance_k is not None and not WB_RANGE_K[0] <= s.white_balance_k <= WB_RANGE_K[1]:
@@ -355,7 +390,9 @@ class OakCamera(CameraBase):
             raise DeviceDisconnected(self.name, "camera is not connected")
         self._validate(settings)
         if settings.exposure_us is not None and settings.gain is None:
-            settings = settings.merged(CameraSettings(gain=self._readback.gain or (self.options.iso or 100) / 100))
+            settings = settings.merged(
+                CameraSettings(gain=self._readback.gain or (self.options.iso or 100) / 100)
+            )
         ctrl = control_for(settings)
         if ctrl is None:
             return self.settings()
@@ -363,8 +400,9 @@ class OakCamera(CameraBase):
             self.link.send_control(ctrl)
         except OakLinkLost as exc:
             raise self.lost(f"X_LINK error sending control: {exc}") from exc
-        wanted = CameraSettings(exposure_us=settings.exposure_us, gain=settings.gain,
-                                white_balance_k=settings.white_balance_k)
+        wanted = CameraSettings(
+            exposure_us=settings.exposure_us, gain=settings.gain, white_balance_k=settings.white_balance_k
+        )
         deadline = Deadline(max(2.0, 3 * self.options.settle_frames / self.options.fps))
         last = None
         for _ in range(self.options.settle_frames):
@@ -373,7 +411,9 @@ class OakCamera(CameraBase):
             self.stats.stale_discarded += 1
             if settings.auto_exposure or not settings_differ(wanted, last, self.options.settings_tolerance):
                 break
-        adjusted = {} if settings.auto_exposure else settings_differ(wanted, last, self.options.settings_tolerance)
+        adjusted = (
+            {} if settings.auto_exposure else settings_differ(wanted, last, self.options.settings_tolerance)
+        )
         if adjusted:  # the sensor clamps or quantises: report what it does, and say so
             log.warning("OAK applied other values than asked", device=self.name, adjusted=adjusted)
         self._adjusted = adjusted
@@ -391,12 +431,17 @@ class OakCamera(CameraBase):
         exposure_us = _ns(color.getExposureTime()) / 1000.0
         iso = color.getSensitivity()
         wb = color.getColorTemperature()
-        return CameraSettings(width=color.getWidth(), height=color.getHeight(), fps=self.options.fps,
-                              exposure_us=exposure_us or None, gain=iso / 100.0 if iso else None,
-                              white_balance_k=float(wb) if wb else None,
-                              auto_exposure=self._readback.auto_exposure,
-                              auto_white_balance=self._readback.auto_white_balance,
-                              trigger_mode=self.options.trigger_mode)
+        return CameraSettings(
+            width=color.getWidth(),
+            height=color.getHeight(),
+            fps=self.options.fps,
+            exposure_us=exposure_us or None,
+            gain=iso / 100.0 if iso else None,
+            white_balance_k=float(wb) if wb else None,
+            auto_exposure=self._readback.auto_exposure,
+            auto_white_balance=self._readback.auto_white_balance,
+            trigger_mode=self.options.trigger_mode,
+        )
 
     # capture ------------------------------------------------------------------------------------
     def _next_group(self, deadline: Deadline) -> dict[str, Any]:
@@ -461,21 +506,36 @@ class OakCamera(CameraBase):
         for name in self.streams:
             msg = group[name]
             image = self._image(name, msg)
-            frames[name] = Frame(stream=name, image=image, capture_ns=self._host_ns(msg.getTimestamp()),
-                                 sequence=msg.getSequenceNum(), device_ts_ns=_ns(msg.getTimestampDevice()))
+            frames[name] = Frame(
+                stream=name,
+                image=image,
+                capture_ns=self._host_ns(msg.getTimestamp()),
+                sequence=msg.getSequenceNum(),
+                device_ts_ns=_ns(msg.getTimestampDevice()),
+            )
         frames["depth"].extra["depth_scale_m"] = 0.001
         settings = self._settings_from(color_msg)
         self._readback = settings
-        extra: dict[str, Any] = {"depth_units": "mm", "aligned_to": "color", "sequence_gaps": self.sequence_gaps,
-                                 "lens_position": color_msg.getLensPosition()}
+        extra: dict[str, Any] = {
+            "depth_units": "mm",
+            "aligned_to": "color",
+            "sequence_gaps": self.sequence_gaps,
+            "lens_position": color_msg.getLensPosition(),
+        }
         if self.info is not None and self.info.baseline_m is not None:
             extra["baseline_m"] = self.info.baseline_m
         if self._adjusted:
             extra["settings_adjusted"] = {k: list(v) for k, v in self._adjusted.items()}
         if self.options.imu:
             extra["imu"] = self._imu()
-        return FrameSet(camera=self.name, trigger_id=trigger.trigger_id, frames=frames, settings=settings.to_dict(),
-                        intrinsics=dict(self.info.intrinsics) if self.info else None, extra=extra)
+        return FrameSet(
+            camera=self.name,
+            trigger_id=trigger.trigger_id,
+            frames=frames,
+            settings=settings.to_dict(),
+            intrinsics=dict(self.info.intrinsics) if self.info else None,
+            extra=extra,
+        )
 
     def _note_sequence(self, seq: int) -> None:
         if self._last_seq is not None and seq > self._last_seq + 1:
@@ -505,8 +565,14 @@ class OakCamera(CameraBase):
         out = []
         for p in packets:
             a, g = p.acceleroMeter, p.gyroscope
-            out.append({"t_ns": self._host_ns(a.getTimestamp()), "accel_mps2": [a.x, a.y, a.z],
-                        "gyro_rps": [g.x, g.y, g.z], "sequence": a.getSequenceNum()})
+            out.append(
+                {
+                    "t_ns": self._host_ns(a.getTimestamp()),
+                    "accel_mps2": [a.x, a.y, a.z],
+                    "gyro_rps": [g.x, g.y, g.z],
+                    "sequence": a.getSequenceNum(),
+                }
+            )
         return out
 
     def grab(self, trigger: Trigger, timeout: float) -> FrameSet:

@@ -43,13 +43,20 @@ log = structlog.get_logger("phenorig.opencv_camera")
 
 V4L2_EXPOSURE_UNIT_US = 100.0  # V4L2_CID_EXPOSURE_ABSOLUTE counts 100 us steps
 V4L2_AE_MANUAL, V4L2_AE_APERTURE_PRIORITY = 1, 3
-_BACKENDS = {"auto": cv2.CAP_ANY, "v4l2": cv2.CAP_V4L2, "ffmpeg": cv2.CAP_FFMPEG, "images": cv2.CAP_IMAGES,
-             "gstreamer": cv2.CAP_GSTREAMER}
+_BACKENDS = {
+    "auto": cv2.CAP_ANY,
+    "v4l2": cv2.CAP_V4L2,
+    "ffmpeg": cv2.CAP_FFMPEG,
+    "images": cv2.CAP_IMAGES,
+    "gstreamer": cv2.CAP_GSTREAMER,
+}
 
 
 class OpenCVCameraOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    source: int | str = Field(description="index, /dev node, /dev/v4l/by-id path, video file, image pattern or URL")
+    source: int | str = Field(
+        description="index, /dev node, /dev/v4l/by-id path, video file, image pattern or URL"
+    )
     hardware_id: str | None = Field(default=None, description="by-id link name to (re)open the camera by")
     backend: Literal["auto", "v4l2", "ffmpeg", "images", "gstreamer"] = "auto"
     width: int | None = Field(default=None, ge=16, le=8192)
@@ -64,7 +71,9 @@ class OpenCVCameraOptions(BaseModel):
     focus: float | None = Field(default=None, ge=0, description="V4L2 focus_absolute")
     trigger_mode: Literal["free_run", "software", "external"] = "software"
     buffer_size: int = Field(default=1, ge=1, le=32)
-    max_stale_frames: int = Field(default=16, ge=0, le=1000, description="buffered frames discarded per grab at most")
+    max_stale_frames: int = Field(
+        default=16, ge=0, le=1000, description="buffered frames discarded per grab at most"
+    )
     loop: bool = Field(default=False, description="replay: start again at the end of the recording")
     settings_tolerance: float = Field(default=0.05, ge=0, le=1)
     dev_dir: str = Field(default="/dev", description="where device nodes live (tests point it elsewhere)")
@@ -145,8 +154,13 @@ class OpenCVCamera(CameraBase):
     Options = OpenCVCameraOptions
     streams: tuple[str, ...] = ("color",)
 
-    def __init__(self, name: str, options: OpenCVCameraOptions, ctx: Any = None,
-                 capture_factory: Callable[[Any, int], Any] | None = None):
+    def __init__(
+        self,
+        name: str,
+        options: OpenCVCameraOptions,
+        ctx: Any = None,
+        capture_factory: Callable[[Any, int], Any] | None = None,
+    ):
         super().__init__(name, options, ctx)
         self.capture_factory = capture_factory or cv2.VideoCapture
         self.source_kind = classify_source(options.source, options.dev_dir)
@@ -164,7 +178,9 @@ class OpenCVCamera(CameraBase):
         if self.hardware_id is not None:
             link = Path(self.options.by_id_path()) / self.hardware_id
             if not link.exists():
-                raise DeviceDisconnected(self.name, f"no camera {self.hardware_id} in {self.options.by_id_path()}")
+                raise DeviceDisconnected(
+                    self.name, f"no camera {self.hardware_id} in {self.options.by_id_path()}"
+                )
             return os.path.realpath(link)
         if self._open:  # reopening without a stable id could pick up a different camera
             raise DeviceDisconnected(self.name, "cannot reopen: the camera has no by-id hardware id")
@@ -181,8 +197,11 @@ class OpenCVCamera(CameraBase):
             if self.hardware_id is None:
                 self.hardware_id = find_by_id(self.options.by_id_path(), node)
                 if self.hardware_id is None:
-                    log.warning("camera has no by-id link; it cannot be reopened after an unplug",
-                                device=self.name, node=node)
+                    log.warning(
+                        "camera has no by-id link; it cannot be reopened after an unplug",
+                        device=self.name,
+                        node=node,
+                    )
             api = _BACKENDS["v4l2" if self.options.backend == "auto" else self.options.backend]
             target: Any = node
         else:
@@ -191,8 +210,11 @@ class OpenCVCamera(CameraBase):
                 target = str(Path(target).expanduser())
                 if self.source_kind == "file" and not Path(target).is_file():
                     raise DeviceError(self.name, f"recording {target} does not exist")
-            api = _BACKENDS["images" if self.source_kind == "images" and self.options.backend == "auto"
-                            else self.options.backend]
+            api = _BACKENDS[
+                "images"
+                if self.source_kind == "images" and self.options.backend == "auto"
+                else self.options.backend
+            ]
             if self.options.backend == "auto" and self.source_kind in ("file", "url"):
                 api = cv2.CAP_FFMPEG
             self.hardware_id = self.hardware_id or f"{self.source_kind}:{target}"
@@ -206,7 +228,9 @@ class OpenCVCamera(CameraBase):
         if self.live:
             cap.set(cv2.CAP_PROP_BUFFERSIZE, self.options.buffer_size)
             if self.options.focus is not None:  # fixed focus: autofocus off first, as V4L2 requires
-                if not (cap.set(cv2.CAP_PROP_AUTOFOCUS, 0) and cap.set(cv2.CAP_PROP_FOCUS, self.options.focus)):
+                if not (
+                    cap.set(cv2.CAP_PROP_AUTOFOCUS, 0) and cap.set(cv2.CAP_PROP_FOCUS, self.options.focus)
+                ):
                     raise DeviceRejected(self.name, f"device rejected focus = {self.options.focus}")
 
     def _disconnect(self) -> None:
@@ -231,9 +255,17 @@ class OpenCVCamera(CameraBase):
     # settings -----------------------------------------------------------------------------------
     def _initial_settings(self) -> CameraSettings:
         o = self.options
-        return CameraSettings(width=o.width, height=o.height, fps=o.fps, exposure_us=o.exposure_us, gain=o.gain,
-                              white_balance_k=o.white_balance_k, auto_exposure=o.auto_exposure,
-                              auto_white_balance=o.auto_white_balance, trigger_mode=o.trigger_mode)
+        return CameraSettings(
+            width=o.width,
+            height=o.height,
+            fps=o.fps,
+            exposure_us=o.exposure_us,
+            gain=o.gain,
+            white_balance_k=o.white_balance_k,
+            auto_exposure=o.auto_exposure,
+            auto_white_balance=o.auto_white_balance,
+            trigger_mode=o.trigger_mode,
+        )
 
     def _property_plan(self, s: CameraSettings) -> list[tuple[str, int, float]]:
         """(field, property, raw value) in the order V4L2 needs them (auto off before manual values)."""
@@ -248,13 +280,22 @@ class OpenCVCamera(CameraBase):
             plan.append(("fps", cv2.CAP_PROP_FPS, s.fps))
         auto_exposure = s.auto_exposure if s.auto_exposure is not None else (False if s.exposure_us else None)
         if auto_exposure is not None:
-            plan.append(("auto_exposure", cv2.CAP_PROP_AUTO_EXPOSURE,
-                         V4L2_AE_APERTURE_PRIORITY if auto_exposure else V4L2_AE_MANUAL))
+            plan.append(
+                (
+                    "auto_exposure",
+                    cv2.CAP_PROP_AUTO_EXPOSURE,
+                    V4L2_AE_APERTURE_PRIORITY if auto_exposure else V4L2_AE_MANUAL,
+                )
+            )
         if s.exposure_us is not None:
             plan.append(("exposure_us", cv2.CAP_PROP_EXPOSURE, s.exposure_us / V4L2_EXPOSURE_UNIT_US))
         if s.gain is not None:
             plan.append(("gain", cv2.CAP_PROP_GAIN, s.gain))
-        auto_wb = s.auto_white_balance if s.auto_white_balance is not None else (False if s.white_balance_k else None)
+        auto_wb = (
+            s.auto_white_balance
+            if s.auto_white_balance is not None
+            else (False if s.white_balance_k else None)
+        )
         if auto_wb is not None:
             plan.append(("auto_white_balance", cv2.CAP_PROP_AUTO_WB, 1 if auto_wb else 0))
         if s.white_balance_k is not None:
@@ -267,8 +308,12 @@ class OpenCVCamera(CameraBase):
             return CameraSettings(trigger_mode=self.options.trigger_mode)
         width, height = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
         fps = float(cap.get(cv2.CAP_PROP_FPS))
-        out = CameraSettings(width=width or None, height=height or None, fps=fps if fps > 0 else None,
-                             trigger_mode=self._readback.trigger_mode or self.options.trigger_mode)
+        out = CameraSettings(
+            width=width or None,
+            height=height or None,
+            fps=fps if fps > 0 else None,
+            trigger_mode=self._readback.trigger_mode or self.options.trigger_mode,
+        )
         if not self.live:
             return out
         ae = cap.get(cv2.CAP_PROP_AUTO_EXPOSURE)
@@ -297,9 +342,13 @@ class OpenCVCamera(CameraBase):
             raise DeviceRejected(self.name, f"a {self.source_kind} source has no camera controls")
         if not self.live and plan:
             # replayed footage has the size it was recorded with: accept only a request that matches it
-            mismatch = settings_differ(CameraSettings(width=settings.width, height=settings.height), before, 0)
+            mismatch = settings_differ(
+                CameraSettings(width=settings.width, height=settings.height), before, 0
+            )
             if mismatch:
-                raise DeviceRejected(self.name, f"recording is {before.width}x{before.height}, asked {mismatch}")
+                raise DeviceRejected(
+                    self.name, f"recording is {before.width}x{before.height}, asked {mismatch}"
+                )
             plan = []
         done: list[tuple[str, int, float]] = []
         for field_name, prop, value in plan:
@@ -315,9 +364,16 @@ class OpenCVCamera(CameraBase):
         if size_wrong:
             self._restore(done, before)
             raise DeviceRejected(self.name, f"device cannot deliver the frame size: {size_wrong}")
-        adjusted = settings_differ(CameraSettings(exposure_us=settings.exposure_us, gain=settings.gain,
-                                                  white_balance_k=settings.white_balance_k, fps=settings.fps),
-                                   after, self.options.settings_tolerance)
+        adjusted = settings_differ(
+            CameraSettings(
+                exposure_us=settings.exposure_us,
+                gain=settings.gain,
+                white_balance_k=settings.white_balance_k,
+                fps=settings.fps,
+            ),
+            after,
+            self.options.settings_tolerance,
+        )
         if adjusted:
             log.warning("device adjusted settings", device=self.name, adjusted=adjusted)
         self._adjusted = adjusted
@@ -336,6 +392,7 @@ class OpenCVCamera(CameraBase):
         cap = self._cap
         future = self._pending
         if future is None:
+
             def read_once():
                 ok, image = cap.read()
                 host_ns = time.time_ns()
@@ -344,6 +401,7 @@ class OpenCVCamera(CameraBase):
                     pos_ms = cap.get(cv2.CAP_PROP_POS_MSEC)  # V4L2 buffer timestamp, CLOCK_MONOTONIC
                     device_ns = int(pos_ms * 1e6) if pos_ms and pos_ms > 0 else None
                 return ok, image, host_ns, device_ns
+
             if self._reader is None:
                 self._reader = DaemonWorker(f"cam-{self.name}")
             future = self._reader.submit(read_once)
@@ -392,7 +450,9 @@ class OpenCVCamera(CameraBase):
                 ok, image, host_ns, device_ns = self._read(deadline)
             except DeviceTimeout:
                 if bad:  # the stream is alive but broken: say so rather than "no frame"
-                    raise ProtocolError(self.name, f"{bad} bad frames and no good one: {last_problem}") from None
+                    raise ProtocolError(
+                        self.name, f"{bad} bad frames and no good one: {last_problem}"
+                    ) from None
                 raise
             if not ok:
                 if self.live and not self._node_present():
@@ -443,12 +503,29 @@ class OpenCVCamera(CameraBase):
             extra["settings_adjusted"] = {k: list(v) for k, v in self._adjusted.items()}
         return self._frameset(trigger, image, capture_ns, device_ns, settings, extra)
 
-    def _frameset(self, trigger: Trigger, image: np.ndarray, capture_ns: int, device_ns: int | None,
-                  settings: CameraSettings, extra: dict[str, Any]) -> FrameSet:
-        frame = Frame(stream="color", image=image, capture_ns=capture_ns, sequence=self._sequence,
-                      device_ts_ns=device_ns)
-        return FrameSet(camera=self.name, trigger_id=trigger.trigger_id, frames={"color": frame},
-                        settings=settings.to_dict(), extra=extra)
+    def _frameset(
+        self,
+        trigger: Trigger,
+        image: np.ndarray,
+        capture_ns: int,
+        device_ns: int | None,
+        settings: CameraSettings,
+        extra: dict[str, Any],
+    ) -> FrameSet:
+        frame = Frame(
+            stream="color",
+            image=image,
+            capture_ns=capture_ns,
+            sequence=self._sequence,
+            device_ts_ns=device_ns,
+        )
+        return FrameSet(
+            camera=self.name,
+            trigger_id=trigger.trigger_id,
+            frames={"color": frame},
+            settings=settings.to_dict(),
+            extra=extra,
+        )
 
 
 class SideBySideStereoOptions(OpenCVCameraOptions):
@@ -471,22 +548,42 @@ class SideBySideStereoCamera(OpenCVCamera):
             problem = f"side-by-side frame width {image.shape[1]} is odd"
         return problem
 
-    def _frameset(self, trigger: Trigger, image: np.ndarray, capture_ns: int, device_ns: int | None,
-                  settings: CameraSettings, extra: dict[str, Any]) -> FrameSet:
+    def _frameset(
+        self,
+        trigger: Trigger,
+        image: np.ndarray,
+        capture_ns: int,
+        device_ns: int | None,
+        settings: CameraSettings,
+        extra: dict[str, Any],
+    ) -> FrameSet:
         half = image.shape[1] // 2
         first, second = np.ascontiguousarray(image[:, :half]), np.ascontiguousarray(image[:, half:])
         left, right = (first, second) if self.options.eye_order == "left_right" else (second, first)
-        frames = {stream: Frame(stream=stream, image=eye, capture_ns=capture_ns, sequence=self._sequence,
-                                device_ts_ns=device_ns)
-                  for stream, eye in (("left", left), ("right", right))}
+        frames = {
+            stream: Frame(
+                stream=stream,
+                image=eye,
+                capture_ns=capture_ns,
+                sequence=self._sequence,
+                device_ts_ns=device_ns,
+            )
+            for stream, eye in (("left", left), ("right", right))
+        }
         per_eye = settings.to_dict()
         if "width" in per_eye:
             per_eye["eye_width"] = per_eye["width"] // 2
         intrinsics = self._calibration()
         if self.options.baseline_mm is not None:
             extra["baseline_mm"] = self.options.baseline_mm
-        return FrameSet(camera=self.name, trigger_id=trigger.trigger_id, frames=frames, settings=per_eye,
-                        intrinsics=intrinsics, extra=extra)
+        return FrameSet(
+            camera=self.name,
+            trigger_id=trigger.trigger_id,
+            frames=frames,
+            settings=per_eye,
+            intrinsics=intrinsics,
+            extra=extra,
+        )
 
     def _calibration(self) -> dict[str, Any] | None:
         if self.options.calibration is None:

@@ -37,8 +37,10 @@ from agent.errors import (
 
 log = structlog.get_logger("phenorig.picamera")
 
-INSTALL_HINT = ("picamera2 is not installed; on Raspberry Pi OS: sudo apt install python3-picamera2 "
-                "(it needs libcamera and is not available off the Pi)")
+INSTALL_HINT = (
+    "picamera2 is not installed; on Raspberry Pi OS: sudo apt install python3-picamera2 "
+    "(it needs libcamera and is not available off the Pi)"
+)
 
 
 def load_picamera2() -> Any:
@@ -58,7 +60,9 @@ class PiCameraOptions(BaseModel):
     exposure_us: float | None = Field(default=10_000.0, gt=0)
     gain: float | None = Field(default=1.0, ge=1.0)
     auto_exposure: bool = False
-    colour_gains: tuple[float, float] | None = Field(default=None, description="(red, blue): fixes white balance")
+    colour_gains: tuple[float, float] | None = Field(
+        default=None, description="(red, blue): fixes white balance"
+    )
     auto_white_balance: bool = True
     trigger_mode: Literal["free_run", "software", "external"] = "software"
     buffer_count: int = Field(default=2, ge=1, le=8)
@@ -93,8 +97,9 @@ class PiCamera(CameraBase):
         cameras = Picamera2.global_camera_info()
         if self.hardware_id is None:
             if self.options.camera_num >= len(cameras):
-                raise DeviceDisconnected(self.name, f"no camera number {self.options.camera_num} "
-                                                    f"({len(cameras)} cameras found)")
+                raise DeviceDisconnected(
+                    self.name, f"no camera number {self.options.camera_num} ({len(cameras)} cameras found)"
+                )
             return self.options.camera_num
         for index, info in enumerate(cameras):
             if info.get("Id") == self.hardware_id:
@@ -107,9 +112,10 @@ class PiCamera(CameraBase):
         try:
             cam = Picamera2(camera_num=num)
             info = Picamera2.global_camera_info()[num]
-            config = cam.create_still_configuration(main={"size": (self.options.width, self.options.height),
-                                                          "format": "RGB888"},
-                                                    buffer_count=self.options.buffer_count)
+            config = cam.create_still_configuration(
+                main={"size": (self.options.width, self.options.height), "format": "RGB888"},
+                buffer_count=self.options.buffer_count,
+            )
             cam.configure(config)
             cam.start()
             actual = cam.camera_configuration()  # what libcamera settled on (sizes may be aligned)
@@ -121,8 +127,10 @@ class PiCamera(CameraBase):
         size = tuple(actual["main"]["size"])
         if size != (self.options.width, self.options.height):
             self._disconnect()
-            raise DeviceRejected(self.name, f"camera gives {size[0]}x{size[1]}, configured "
-                                            f"{self.options.width}x{self.options.height}")
+            raise DeviceRejected(
+                self.name,
+                f"camera gives {size[0]}x{size[1]}, configured {self.options.width}x{self.options.height}",
+            )
         self._readback = CameraSettings(width=size[0], height=size[1], trigger_mode=self.options.trigger_mode)
 
     def _disconnect(self) -> None:
@@ -141,22 +149,30 @@ class PiCamera(CameraBase):
     # settings -----------------------------------------------------------------------------------
     def _initial_settings(self) -> CameraSettings:
         o = self.options
-        return CameraSettings(exposure_us=None if o.auto_exposure else o.exposure_us,
-                              gain=None if o.auto_exposure else o.gain, auto_exposure=o.auto_exposure,
-                              auto_white_balance=o.auto_white_balance if o.colour_gains is None else False)
+        return CameraSettings(
+            exposure_us=None if o.auto_exposure else o.exposure_us,
+            gain=None if o.auto_exposure else o.gain,
+            auto_exposure=o.auto_exposure,
+            auto_white_balance=o.auto_white_balance if o.colour_gains is None else False,
+        )
 
     def _controls_for(self, s: CameraSettings) -> dict[str, Any]:
         if s.width is not None or s.height is not None or s.fps is not None:
-            if (s.width or self.options.width, s.height or self.options.height) != (self.options.width,
-                                                                                     self.options.height):
+            if (s.width or self.options.width, s.height or self.options.height) != (
+                self.options.width,
+                self.options.height,
+            ):
                 raise DeviceRejected(self.name, "the frame size is fixed by the configuration")
             if s.fps is not None:
                 raise DeviceRejected(self.name, "set the frame rate through exposure (stills configuration)")
         if s.trigger_mode is not None and s.trigger_mode != self.options.trigger_mode:
             raise DeviceRejected(self.name, "the trigger mode is fixed by the configuration")
         if s.white_balance_k is not None:
-            raise DeviceRejected(self.name, "libcamera fixes white balance by colour gains, not kelvin: "
-                                            "set colour_gains in the config, or auto_white_balance")
+            raise DeviceRejected(
+                self.name,
+                "libcamera fixes white balance by colour gains, not kelvin: "
+                "set colour_gains in the config, or auto_white_balance",
+            )
         controls: dict[str, Any] = {}
         if s.auto_exposure is not None:
             controls["AeEnable"] = bool(s.auto_exposure)
@@ -185,13 +201,17 @@ class PiCamera(CameraBase):
 
     def _settings_from(self, md: dict[str, Any]) -> CameraSettings:
         r = self._readback
-        return CameraSettings(width=r.width, height=r.height,
-                              fps=1e6 / md["FrameDuration"] if md.get("FrameDuration") else None,
-                              exposure_us=float(md["ExposureTime"]) if "ExposureTime" in md else None,
-                              gain=float(md["AnalogueGain"]) if "AnalogueGain" in md else None,
-                              white_balance_k=float(md["ColourTemperature"]) if md.get("ColourTemperature") else None,
-                              auto_exposure=r.auto_exposure, auto_white_balance=r.auto_white_balance,
-                              trigger_mode=self.options.trigger_mode)
+        return CameraSettings(
+            width=r.width,
+            height=r.height,
+            fps=1e6 / md["FrameDuration"] if md.get("FrameDuration") else None,
+            exposure_us=float(md["ExposureTime"]) if "ExposureTime" in md else None,
+            gain=float(md["AnalogueGain"]) if "AnalogueGain" in md else None,
+            white_balance_k=float(md["ColourTemperature"]) if md.get("ColourTemperature") else None,
+            auto_exposure=r.auto_exposure,
+            auto_white_balance=r.auto_white_balance,
+            trigger_mode=self.options.trigger_mode,
+        )
 
     def _apply(self, settings: CameraSettings) -> CameraSettings:
         if self.cam is None:
@@ -215,18 +235,24 @@ class PiCamera(CameraBase):
         for _ in range(self.options.settle_frames):
             _, md = self._request(deadline, want_image=False)
             self.stats.stale_discarded += 1
-            if controls.get("AeEnable") or not settings_differ(wanted, self._settings_from(md),
-                                                               self.options.settings_tolerance):
+            if controls.get("AeEnable") or not settings_differ(
+                wanted, self._settings_from(md), self.options.settings_tolerance
+            ):
                 break
         readback = self._settings_from(md)
-        self._adjusted = {} if controls.get("AeEnable") else settings_differ(wanted, readback,
-                                                                             self.options.settings_tolerance)
+        self._adjusted = (
+            {}
+            if controls.get("AeEnable")
+            else settings_differ(wanted, readback, self.options.settings_tolerance)
+        )
         if self._adjusted:
             log.warning("camera applied other values than asked", device=self.name, adjusted=self._adjusted)
         return readback
 
     # capture ------------------------------------------------------------------------------------
-    def _request(self, deadline: Deadline, want_image: bool = True) -> tuple[np.ndarray | None, dict[str, Any]]:
+    def _request(
+        self, deadline: Deadline, want_image: bool = True
+    ) -> tuple[np.ndarray | None, dict[str, Any]]:
         """One completed request within the deadline: (BGR array or None, metadata)."""
         try:
             job = self.cam.capture_request(wait=False)
@@ -264,8 +290,11 @@ class PiCamera(CameraBase):
                 if bad == 1:
                     log.warning("bad frame dropped", device=self.name, problem=problem)
                 continue
-            if self.options.trigger_mode != "free_run" and capture_ns < trigger.requested_ns - 1_000_000 \
-                    and not deadline.expired():
+            if (
+                self.options.trigger_mode != "free_run"
+                and capture_ns < trigger.requested_ns - 1_000_000
+                and not deadline.expired()
+            ):
                 self.stats.stale_discarded += 1  # exposure began before the trigger: not this trigger's frame
                 continue
             break
@@ -280,13 +309,24 @@ class PiCamera(CameraBase):
         if self._adjusted:
             extra["settings_adjusted"] = {k: list(v) for k, v in self._adjusted.items()}
         rgb = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)  # libcamera "RGB888" is B, G, R in memory
-        frame = Frame(stream="color", image=rgb, capture_ns=capture_ns, sequence=self._sequence,
-                      device_ts_ns=sensor_ns)
-        return FrameSet(camera=self.name, trigger_id=trigger.trigger_id, frames={"color": frame},
-                        settings=settings.to_dict(), extra=extra)
+        frame = Frame(
+            stream="color", image=rgb, capture_ns=capture_ns, sequence=self._sequence, device_ts_ns=sensor_ns
+        )
+        return FrameSet(
+            camera=self.name,
+            trigger_id=trigger.trigger_id,
+            frames={"color": frame},
+            settings=settings.to_dict(),
+            extra=extra,
+        )
 
     def _check(self, image: Any) -> str | None:
-        if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        if (
+            not isinstance(image, np.ndarray)
+            or image.ndim != 3
+            or image.shape[2] != 3
+            or image.dtype != np.uint8
+        ):
             return f"unexpected array {getattr(image, 'dtype', None)} {getattr(image, 'shape', None)}"
         if image.shape[:2] != (self.options.height, self.options.width):
             return f"frame is {image.shape[1]}x{image.shape[0]}"

@@ -48,9 +48,19 @@ class SerialLink:
     come from several (real-time bytes such as GRBL's ``!`` are written while a reply is awaited).
     """
 
-    def __init__(self, device: str, url: str, baudrate: int = 115200, *, newline: bytes = b"\n",
-                 write_timeout_s: float = 1.0, max_line: int = 512, traffic_log: str | Path | None = None,
-                 poll_s: float = 0.02, dsrdtr: bool | None = None):
+    def __init__(
+        self,
+        device: str,
+        url: str,
+        baudrate: int = 115200,
+        *,
+        newline: bytes = b"\n",
+        write_timeout_s: float = 1.0,
+        max_line: int = 512,
+        traffic_log: str | Path | None = None,
+        poll_s: float = 0.02,
+        dsrdtr: bool | None = None,
+    ):
         self.device = device
         self.url = url
         self.baudrate = baudrate
@@ -79,8 +89,13 @@ class SerialLink:
         """Open the port (closing any previous handle). Raises ``DeviceDisconnected`` if it is absent."""
         self.close()
         try:
-            port = serial.serial_for_url(self.url, baudrate=self.baudrate, timeout=self.poll_s,
-                                         write_timeout=self.write_timeout_s, do_not_open=True)
+            port = serial.serial_for_url(
+                self.url,
+                baudrate=self.baudrate,
+                timeout=self.poll_s,
+                write_timeout=self.write_timeout_s,
+                do_not_open=True,
+            )
             if self._dsrdtr is not None:
                 port.dsrdtr = self._dsrdtr
             port.open()
@@ -137,8 +152,9 @@ class SerialLink:
             try:
                 port.write(data)
             except serial.SerialTimeoutException as exc:
-                raise DeviceTimeout(self.device, f"write to {self.url} timed out after "
-                                                 f"{self.write_timeout_s:.2f} s") from exc
+                raise DeviceTimeout(
+                    self.device, f"write to {self.url} timed out after {self.write_timeout_s:.2f} s"
+                ) from exc
             except (serial.SerialException, OSError) as exc:
                 self._mark_lost()
                 raise DeviceDisconnected(self.device, f"serial port {self.url} lost on write: {exc}") from exc
@@ -219,13 +235,17 @@ class SerialLink:
             if len(self._buffer) > self.max_line:
                 junk = bytes(self._buffer[:64])
                 self._buffer.clear()
-                raise ProtocolError(self.device, f"more than {self.max_line} bytes without a line end "
-                                                 f"(starts {junk!r}); input discarded")
+                raise ProtocolError(
+                    self.device,
+                    f"more than {self.max_line} bytes without a line end (starts {junk!r}); input discarded",
+                )
             return None
         line = bytes(self._buffer[:idx])
-        del self._buffer[:idx + len(self.newline)]
+        del self._buffer[: idx + len(self.newline)]
         if idx > self.max_line:
-            raise ProtocolError(self.device, f"line of {idx} bytes exceeds {self.max_line} (starts {line[:64]!r})")
+            raise ProtocolError(
+                self.device, f"line of {idx} bytes exceeds {self.max_line} (starts {line[:64]!r})"
+            )
         return line.rstrip(b"\r")
 
     def _fill(self, wait_s: float, limit: int | None = None) -> None:

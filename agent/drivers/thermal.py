@@ -60,39 +60,76 @@ def check_plausible(device: str, temperature: np.ndarray) -> None:
         raise ProtocolError(device, "thermal frame has no finite values")
     lo, hi = float(np.min(temperature[finite])), float(np.max(temperature[finite]))
     if lo < PLAUSIBLE_C[0] or hi > PLAUSIBLE_C[1]:
-        raise ProtocolError(device, f"thermal frame spans {lo:.1f}..{hi:.1f} degC, outside "
-                            f"{PLAUSIBLE_C[0]:.0f}..{PLAUSIBLE_C[1]:.0f}: wrong units or a corrupt frame")
+        raise ProtocolError(
+            device,
+            f"thermal frame spans {lo:.1f}..{hi:.1f} degC, outside "
+            f"{PLAUSIBLE_C[0]:.0f}..{PLAUSIBLE_C[1]:.0f}: wrong units or a corrupt frame",
+        )
 
 
-def thermal_frameset(camera: CameraBase, trigger: Trigger, temperature: np.ndarray, capture_ns: int,
-                     sequence: int, *, preview: bool, span_c: tuple[float, float] | None,
-                     extra: dict[str, Any] | None = None, frame_extra: dict[str, Any] | None = None) -> FrameSet:
+def thermal_frameset(
+    camera: CameraBase,
+    trigger: Trigger,
+    temperature: np.ndarray,
+    capture_ns: int,
+    sequence: int,
+    *,
+    preview: bool,
+    span_c: tuple[float, float] | None,
+    extra: dict[str, Any] | None = None,
+    frame_extra: dict[str, Any] | None = None,
+) -> FrameSet:
     temperature = np.ascontiguousarray(temperature, dtype=np.float32)
     finite = temperature[np.isfinite(temperature)]
-    stats = {"units": "degC", "min_c": float(finite.min()), "max_c": float(finite.max()),
-             "mean_c": float(finite.mean()), **(frame_extra or {})}
-    frames = {"thermal": Frame(stream="thermal", image=temperature, capture_ns=capture_ns,
-                               sequence=sequence, extra=stats)}
+    stats = {
+        "units": "degC",
+        "min_c": float(finite.min()),
+        "max_c": float(finite.max()),
+        "mean_c": float(finite.mean()),
+        **(frame_extra or {}),
+    }
+    frames = {
+        "thermal": Frame(
+            stream="thermal", image=temperature, capture_ns=capture_ns, sequence=sequence, extra=stats
+        )
+    }
     if preview:
-        frames["preview"] = Frame(stream="preview", image=false_colour(temperature, span_c),
-                                  capture_ns=capture_ns, sequence=sequence,
-                                  extra={"preview_of": "thermal", "palette": "inferno",
-                                         "span_c": list(span_c) if span_c else [stats["min_c"], stats["max_c"]]})
-    return FrameSet(camera=camera.name, trigger_id=trigger.trigger_id, frames=frames,
-                    settings=camera.settings().to_dict(), extra=dict(extra or {}))
+        frames["preview"] = Frame(
+            stream="preview",
+            image=false_colour(temperature, span_c),
+            capture_ns=capture_ns,
+            sequence=sequence,
+            extra={
+                "preview_of": "thermal",
+                "palette": "inferno",
+                "span_c": list(span_c) if span_c else [stats["min_c"], stats["max_c"]],
+            },
+        )
+    return FrameSet(
+        camera=camera.name,
+        trigger_id=trigger.trigger_id,
+        frames=frames,
+        settings=camera.settings().to_dict(),
+        extra=dict(extra or {}),
+    )
 
 
 # ----------------------------------------------------------------------------------------------- Y16
 
+
 class Y16ThermalCameraOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
     source: int | str = Field(description="device index, /dev node or /dev/v4l/by-id path")
-    hardware_id: str | None = Field(default=None, description="stable id (by-id path) to reopen the camera by")
+    hardware_id: str | None = Field(
+        default=None, description="stable id (by-id path) to reopen the camera by"
+    )
     backend: Literal["auto", "v4l2"] = "v4l2"
     width: int = Field(default=160, ge=8, le=4096)
     height: int = Field(default=120, ge=8, le=4096)
     fps: float | None = Field(default=None, gt=0, le=120)
-    telemetry_rows: int = Field(default=0, ge=0, le=8, description="rows of telemetry after the image (Lepton)")
+    telemetry_rows: int = Field(
+        default=0, ge=0, le=8, description="rows of telemetry after the image (Lepton)"
+    )
     scale: float = Field(default=0.01, gt=0, description="kelvin per count (0.01 = centi-kelvin)")
     offset_k: float = Field(default=0.0, description="kelvin added after scaling")
     flush_frames: int = Field(default=2, ge=0, le=30, description="buffered frames dropped before a grab")
@@ -107,16 +144,24 @@ class Y16ThermalCamera(CameraBase):
     Options = Y16ThermalCameraOptions
     streams = ("thermal", "preview")
 
-    def __init__(self, name: str, options: Y16ThermalCameraOptions, ctx: Any = None,
-                 capture_factory: Callable[..., Any] | None = None):
+    def __init__(
+        self,
+        name: str,
+        options: Y16ThermalCameraOptions,
+        ctx: Any = None,
+        capture_factory: Callable[..., Any] | None = None,
+    ):
         super().__init__(name, options, ctx)
         self.capture_factory = capture_factory or cv2.VideoCapture
         self._cap = None
         self._sequence = 0
 
     def _connect(self) -> None:
-        target = self.hardware_id if self.hardware_id and str(self.hardware_id).startswith("/") else \
-            self.options.source
+        target = (
+            self.hardware_id
+            if self.hardware_id and str(self.hardware_id).startswith("/")
+            else self.options.source
+        )
         cap = self.capture_factory(target, _BACKENDS[self.options.backend])
         if cap is None or not cap.isOpened():
             raise DeviceDisconnected(self.name, f"cannot open thermal camera {target!r}")
@@ -129,12 +174,17 @@ class Y16ThermalCamera(CameraBase):
             cap.set(cv2.CAP_PROP_FPS, self.options.fps)
         if cap.get(cv2.CAP_PROP_CONVERT_RGB) not in (0, 0.0, -1, -1.0):
             cap.release()
-            raise DeviceRejected(self.name, "the backend refuses to switch off RGB conversion: "
-                                 "no radiometric data would reach us")
+            raise DeviceRejected(
+                self.name,
+                "the backend refuses to switch off RGB conversion: no radiometric data would reach us",
+            )
         self._cap = cap
         if self.hardware_id is None:
-            self.hardware_id = str(self.options.source) if str(self.options.source).startswith("/") \
+            self.hardware_id = (
+                str(self.options.source)
+                if str(self.options.source).startswith("/")
                 else f"v4l:{self.options.source}"
+            )
 
     def _disconnect(self) -> None:
         cap, self._cap = self._cap, None
@@ -153,16 +203,26 @@ class Y16ThermalCamera(CameraBase):
             raise DeviceRejected(self.name, f"trigger mode {settings.trigger_mode} not supported over UVC")
         if settings.width is not None or settings.height is not None:
             cap.set(cv2.CAP_PROP_FRAME_WIDTH, settings.width or self.options.width)
-            cap.set(cv2.CAP_PROP_FRAME_HEIGHT, (settings.height or self.options.height) + self.options.telemetry_rows)
+            cap.set(
+                cv2.CAP_PROP_FRAME_HEIGHT,
+                (settings.height or self.options.height) + self.options.telemetry_rows,
+            )
         if settings.fps is not None:
             cap.set(cv2.CAP_PROP_FPS, settings.fps)
         width = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)) or self.options.width
-        height = (int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)) or self.options.height + self.options.telemetry_rows) \
-            - self.options.telemetry_rows
+        height = (
+            int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)) or self.options.height + self.options.telemetry_rows
+        ) - self.options.telemetry_rows
         fps = float(cap.get(cv2.CAP_PROP_FPS)) or None
-        if settings.width is not None and settings.width != width or \
-                settings.height is not None and settings.height != height:
-            raise DeviceRejected(self.name, f"asked {settings.width}x{settings.height}, camera runs {width}x{height}")
+        if (
+            settings.width is not None
+            and settings.width != width
+            or settings.height is not None
+            and settings.height != height
+        ):
+            raise DeviceRejected(
+                self.name, f"asked {settings.width}x{settings.height}, camera runs {width}x{height}"
+            )
         return CameraSettings(width=width, height=height, fps=fps, trigger_mode="software")
 
     def _to_counts(self, frame: np.ndarray) -> np.ndarray:
@@ -173,15 +233,19 @@ class Y16ThermalCamera(CameraBase):
         elif frame.dtype == np.uint8 and frame.size == 2 * opts.width * rows:
             counts = np.frombuffer(frame.tobytes(), dtype="<u2").reshape(rows, opts.width)  # V4L2 raw buffer
         elif frame.ndim == 3:
-            raise ProtocolError(self.name, f"got a {frame.shape} colour frame: RGB conversion is on, "
-                                "the camera is not delivering Y16")
+            raise ProtocolError(
+                self.name,
+                f"got a {frame.shape} colour frame: RGB conversion is on, the camera is not delivering Y16",
+            )
         else:
-            raise ProtocolError(self.name, f"unexpected frame {frame.dtype} {frame.shape} for Y16 "
-                                f"{opts.width}x{rows}")
+            raise ProtocolError(
+                self.name, f"unexpected frame {frame.dtype} {frame.shape} for Y16 {opts.width}x{rows}"
+            )
         if counts.shape != (rows, opts.width):
-            raise ProtocolError(self.name, f"frame is {counts.shape[1]}x{counts.shape[0]}, "
-                                f"expected {opts.width}x{rows}")
-        return counts[:opts.height]
+            raise ProtocolError(
+                self.name, f"frame is {counts.shape[1]}x{counts.shape[0]}, expected {opts.width}x{rows}"
+            )
+        return counts[: opts.height]
 
     def _capture(self, trigger: Trigger, deadline: Deadline) -> FrameSet:
         cap = self._cap
@@ -223,19 +287,29 @@ class Y16ThermalCamera(CameraBase):
         if not counts.any():
             self.stats.bad_frames += 1
             raise ProtocolError(self.name, "all-zero frame (sensor not ready or FFC in progress)")
-        temperature = counts.astype(np.float32) * np.float32(self.options.scale) + np.float32(self.options.offset_k - KELVIN)
+        temperature = counts.astype(np.float32) * np.float32(self.options.scale) + np.float32(
+            self.options.offset_k - KELVIN
+        )
         try:
             check_plausible(self.name, temperature)
         except ProtocolError:
             self.stats.bad_frames += 1
             raise
         self._sequence += 1
-        return thermal_frameset(self, trigger, temperature, capture_ns, self._sequence,
-                                preview=self.options.preview, span_c=self.options.preview_span_c,
-                                frame_extra={"raw_scale_k": self.options.scale, "raw_offset_k": self.options.offset_k})
+        return thermal_frameset(
+            self,
+            trigger,
+            temperature,
+            capture_ns,
+            self._sequence,
+            preview=self.options.preview,
+            span_c=self.options.preview_span_c,
+            frame_extra={"raw_scale_k": self.options.scale, "raw_offset_k": self.options.offset_k},
+        )
 
 
 # -------------------------------------------------------------------------------------- folder watch
+
 
 class FolderThermalCameraOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
@@ -247,7 +321,8 @@ class FolderThermalCameraOptions(BaseModel):
     settle_s: float = Field(default=0.2, ge=0, le=10, description="file size must be stable this long")
     poll_s: float = Field(default=0.02, gt=0, le=1)
     trigger_command: list[str] | str | None = Field(
-        default=None, description="command that makes the vendor tool capture; {trigger_id} is substituted")
+        default=None, description="command that makes the vendor tool capture; {trigger_id} is substituted"
+    )
     command_timeout_s: float = Field(default=10.0, gt=0, le=300)
     hardware_id: str | None = None
     preview: bool = True
@@ -290,8 +365,13 @@ class FolderThermalCamera(CameraBase):
         current = self.settings()
         width = settings.width or current.width or self.options.width
         height = settings.height or current.height or self.options.height
-        return CameraSettings(width=width, height=height, trigger_mode=settings.trigger_mode or
-                              current.trigger_mode or ("software" if self.options.trigger_command else "external"))
+        return CameraSettings(
+            width=width,
+            height=height,
+            trigger_mode=settings.trigger_mode
+            or current.trigger_mode
+            or ("software" if self.options.trigger_command else "external"),
+        )
 
     def _listing(self) -> list[Path]:
         try:
@@ -306,15 +386,22 @@ class FolderThermalCamera(CameraBase):
         argv = shlex.split(command) if isinstance(command, str) else list(command)
         argv = [a.replace("{trigger_id}", trigger.trigger_id) for a in argv]
         try:
-            done = subprocess.run(argv, capture_output=True, timeout=min(self.options.command_timeout_s,
-                                                                         max(deadline.remaining(), 0.01)))
+            done = subprocess.run(
+                argv,
+                capture_output=True,
+                timeout=min(self.options.command_timeout_s, max(deadline.remaining(), 0.01)),
+            )
         except subprocess.TimeoutExpired as exc:
             raise DeviceTimeout(self.name, f"trigger command did not finish: {argv[0]}") from exc
         except OSError as exc:
             raise DeviceDisconnected(self.name, f"trigger command cannot run: {exc}") from exc
         if done.returncode != 0:
-            raise DeviceRejected(self.name, f"trigger command exited {done.returncode}: "
-                                 f"{done.stderr.decode(errors='replace').strip()[:200]}", code=done.returncode)
+            raise DeviceRejected(
+                self.name,
+                f"trigger command exited {done.returncode}: "
+                f"{done.stderr.decode(errors='replace').strip()[:200]}",
+                code=done.returncode,
+            )
 
     def _wait_for_new_file(self, deadline: Deadline) -> Path:
         sizes: dict[str, tuple[int, float]] = {}
@@ -336,8 +423,10 @@ class FolderThermalCamera(CameraBase):
                 break  # pair strictly in arrival order: wait for the oldest new file to settle
             if deadline.expired():
                 pending = ", ".join(sorted(sizes)) or "none"
-                raise DeviceTimeout(self.name, f"no complete capture file within {deadline.seconds:.2f} s "
-                                    f"(new files seen: {pending})")
+                raise DeviceTimeout(
+                    self.name,
+                    f"no complete capture file within {deadline.seconds:.2f} s (new files seen: {pending})",
+                )
             time.sleep(self.options.poll_s)
 
     def _read_matrix(self, path: Path) -> np.ndarray:
@@ -369,8 +458,13 @@ class FolderThermalCamera(CameraBase):
         if stale:  # written before this trigger: pairing them with it would mislabel the capture
             self.stats.stale_discarded += len(stale)
             self._seen.update(stale)
-            log.warning("discarded capture files that predate the trigger", device=self.name,
-                        files=stale[:5], count=len(stale), trigger_id=trigger.trigger_id)
+            log.warning(
+                "discarded capture files that predate the trigger",
+                device=self.name,
+                files=stale[:5],
+                count=len(stale),
+                trigger_id=trigger.trigger_id,
+            )
         self._fire(trigger, deadline)
         path = self._wait_for_new_file(deadline)
         self._seen.add(path.name)
@@ -382,8 +476,10 @@ class FolderThermalCamera(CameraBase):
         want = (self.options.height, self.options.width)
         if self.options.width and self.options.height and temperature.shape != want:
             self.stats.bad_frames += 1
-            raise ProtocolError(self.name, f"{path.name}: {temperature.shape[1]}x{temperature.shape[0]}, "
-                                f"expected {want[1]}x{want[0]}")
+            raise ProtocolError(
+                self.name,
+                f"{path.name}: {temperature.shape[1]}x{temperature.shape[0]}, expected {want[1]}x{want[0]}",
+            )
         try:
             check_plausible(self.name, temperature)
         except ProtocolError:
@@ -393,13 +489,21 @@ class FolderThermalCamera(CameraBase):
             self._readback.width, self._readback.height = temperature.shape[1], temperature.shape[0]
         self._sequence += 1
         capture_ns = path.stat().st_mtime_ns
-        return thermal_frameset(self, trigger, temperature, capture_ns, self._sequence,
-                                preview=self.options.preview, span_c=self.options.preview_span_c,
-                                extra={"source_file": path.name, "trigger_requested_ns": trigger.requested_ns},
-                                frame_extra=frame_extra)
+        return thermal_frameset(
+            self,
+            trigger,
+            temperature,
+            capture_ns,
+            self._sequence,
+            preview=self.options.preview,
+            span_c=self.options.preview_span_c,
+            extra={"source_file": path.name, "trigger_requested_ns": trigger.requested_ns},
+            frame_extra=frame_extra,
+        )
 
 
 # ----------------------------------------------------------------------------------------- FLIR JPEG
+
 
 class FlirJpegThermalCameraOptions(FolderThermalCameraOptions):
     pattern: str = "*.jpg"
@@ -411,11 +515,20 @@ class FlirJpegThermalCameraOptions(FolderThermalCameraOptions):
     relative_humidity: float | None = Field(default=None, ge=0, le=100, description="0..1 or percent")
     ir_window_temp_c: float | None = Field(default=None, ge=-100, le=1000)
     ir_window_transmission: float | None = Field(default=None, gt=0, le=1)
-    keep_jpeg: bool = Field(default=False, description="also publish the visible JPEG picture (stream 'visible')")
+    keep_jpeg: bool = Field(
+        default=False, description="also publish the visible JPEG picture (stream 'visible')"
+    )
 
 
-_OVERRIDES = ("emissivity", "object_distance_m", "reflected_temp_c", "atmospheric_temp_c",
-              "relative_humidity", "ir_window_temp_c", "ir_window_transmission")
+_OVERRIDES = (
+    "emissivity",
+    "object_distance_m",
+    "reflected_temp_c",
+    "atmospheric_temp_c",
+    "relative_humidity",
+    "ir_window_temp_c",
+    "ir_window_transmission",
+)
 
 
 class FlirJpegThermalCamera(FolderThermalCamera):
@@ -449,5 +562,9 @@ class FlirJpegThermalCamera(FolderThermalCamera):
             temperature = image.temperature(**self.overrides)
         except ValueError as exc:
             raise ProtocolError(self.name, f"{path.name}: {exc}") from exc
-        return temperature, {"flir_params": params.to_dict(), "flir_overrides": dict(self.overrides),
-                             "flir_camera": image.info.get("camera_model"), "raw_format": image.raw_format}
+        return temperature, {
+            "flir_params": params.to_dict(),
+            "flir_overrides": dict(self.overrides),
+            "flir_camera": image.info.get("camera_model"),
+            "raw_format": image.raw_format,
+        }

@@ -31,9 +31,26 @@ from agent.errors import PhenoRigError
 log = structlog.get_logger("phenorig.web")
 
 # Frame metadata the page shows; the rest (ground truth, intrinsics, camera pose) stays off the phone.
-FRAME_KEYS = ("frame_id", "run_id", "plan", "step", "steps", "camera", "stream", "sequence", "trigger_id",
-              "capture_ns", "publish_ns", "exposure_us", "gain", "white_balance_k", "settings", "pose",
-              "width", "height")
+FRAME_KEYS = (
+    "frame_id",
+    "run_id",
+    "plan",
+    "step",
+    "steps",
+    "camera",
+    "stream",
+    "sequence",
+    "trigger_id",
+    "capture_ns",
+    "publish_ns",
+    "exposure_us",
+    "gain",
+    "white_balance_k",
+    "settings",
+    "pose",
+    "width",
+    "height",
+)
 IDLE_PREVIEW_MAX_FPS = 5.0
 IDLE_GRAB_TIMEOUT_S = 2.0  # a run starting meanwhile waits at most this for a driver's grab lock
 THUMBNAILS = 16  # kept; the page shows the newest 8 (a little slack for pages loading them)
@@ -157,8 +174,16 @@ class LiveHub:
     def snapshot(self) -> dict[str, Any]:
         """Last frame metadata per camera and the newest thumbnails (for ``/api/frames``)."""
         with self._lock:
-            thumbs = [{"id": p.id, "camera": p.camera, "received_ns": p.received_ns,
-                       "url": f"/api/thumbnails/{p.id}.jpg", "meta": p.meta} for p in reversed(self.thumbnails)]
+            thumbs = [
+                {
+                    "id": p.id,
+                    "camera": p.camera,
+                    "received_ns": p.received_ns,
+                    "url": f"/api/thumbnails/{p.id}.jpg",
+                    "meta": p.meta,
+                }
+                for p in reversed(self.thumbnails)
+            ]
         return {"last": dict(self.last_meta), "thumbnails": thumbs[:8]}
 
     def thumbnail(self, picture_id: int) -> Picture | None:
@@ -234,10 +259,20 @@ class LiveHub:
         self._idle_errors.pop(name, None)
         self.idle_grabs += 1
         s = fs.settings
-        meta = {"camera": name, "stream": stream, "trigger_id": fs.trigger_id, "capture_ns": frame.capture_ns,
-                "sequence": frame.sequence, "exposure_us": s.get("exposure_us"), "gain": s.get("gain"),
-                "white_balance_k": s.get("white_balance_k"), "settings": s,
-                "width": int(frame.image.shape[1]), "height": int(frame.image.shape[0]), "source": "preview"}
+        meta = {
+            "camera": name,
+            "stream": stream,
+            "trigger_id": fs.trigger_id,
+            "capture_ns": frame.capture_ns,
+            "sequence": frame.sequence,
+            "exposure_us": s.get("exposure_us"),
+            "gain": s.get("gain"),
+            "white_balance_k": s.get("white_balance_k"),
+            "settings": s,
+            "width": int(frame.image.shape[1]),
+            "height": int(frame.image.shape[0]),
+            "source": "preview",
+        }
         self.last_meta[name] = meta
         self.add_picture(name, jpeg, meta, thumbnail=False)
         self.messages.publish(("frame", meta))

@@ -71,14 +71,22 @@ NAME = r"^[A-Za-z0-9_-]{1,40}$"
 MAX_BODY_BYTES = 64 * 1024  # every command fits in a few hundred bytes
 SSE_MIN_INTERVAL_S = 0.2  # per camera / for steps: a 30 fps stream must not mean 60 messages/s per phone
 RUN_ID = r"^[A-Za-z0-9_.:-]{1,120}$"
-STATIC_FILES = {"app.js": "text/javascript", "app.css": "text/css", "index.html": "text/html",
-                "pair.html": "text/html", "pair.js": "text/javascript", "docs.html": "text/html",
-                "docs.js": "text/javascript"}
+STATIC_FILES = {
+    "app.js": "text/javascript",
+    "app.css": "text/css",
+    "index.html": "text/html",
+    "pair.html": "text/html",
+    "pair.js": "text/javascript",
+    "docs.html": "text/html",
+    "docs.js": "text/javascript",
+}
 PUBLIC_STATIC = {"pair.js", "app.css"}  # what the pairing page needs before it has the token
 SECURITY_HEADERS = {
-    "X-Content-Type-Options": "nosniff", "X-Frame-Options": "DENY", "Referrer-Policy": "no-referrer",
+    "X-Content-Type-Options": "nosniff",
+    "X-Frame-Options": "DENY",
+    "Referrer-Policy": "no-referrer",
     "Content-Security-Policy": "default-src 'self'; img-src 'self' data: blob:; style-src 'self'; "
-                               "script-src 'self'; connect-src 'self'; frame-ancestors 'none'",
+    "script-src 'self'; connect-src 'self'; frame-ancestors 'none'",
     "Cache-Control": "no-store",
 }
 
@@ -132,8 +140,11 @@ class GuardMiddleware:
         elif length is not None and (not length.isdigit() or int(length) > MAX_BODY_BYTES):
             refusal = (413, f"request body over {MAX_BODY_BYTES} bytes")
         if refusal is not None:
-            response = JSONResponse({"ok": False, "error": "HTTPError", "message": refusal[1]},
-                                    status_code=refusal[0], headers={"Connection": "close"})
+            response = JSONResponse(
+                {"ok": False, "error": "HTTPError", "message": refusal[1]},
+                status_code=refusal[0],
+                headers={"Connection": "close"},
+            )
             await response(scope, receive, self._with_headers(send))
             return
         await self.app(scope, receive, self._with_headers(send))
@@ -143,8 +154,10 @@ class GuardMiddleware:
             if message["type"] == "http.response.start":
                 present = {k.lower() for k, _ in message.get("headers", [])}
                 message["headers"] = list(message.get("headers", [])) + [
-                    (k, v) for k, v in self.headers if k not in present]
+                    (k, v) for k, v in self.headers if k not in present
+                ]
             await send(message)
+
         return wrapped
 
 
@@ -207,25 +220,35 @@ class WebServer:
             sock.bind((self.config.host, self.config.port))
         except OSError as exc:
             sock.close()
-            raise BusError(f"web server cannot listen on {self.config.host}:{self.config.port}: "
-                           f"{exc.strerror}") from exc
+            raise BusError(
+                f"web server cannot listen on {self.config.host}:{self.config.port}: {exc.strerror}"
+            ) from exc
         self.port = sock.getsockname()[1]
         uv_config = uvicorn.Config(
-            self.app, log_level="warning", access_log=False, lifespan="on", timeout_graceful_shutdown=2,
+            self.app,
+            log_level="warning",
+            access_log=False,
+            lifespan="on",
+            timeout_graceful_shutdown=2,
             ssl_certfile=str(self.config.tls_cert.expanduser()) if self.tls else None,
-            ssl_keyfile=str(self.config.tls_key.expanduser()) if self.tls else None, server_header=False)
+            ssl_keyfile=str(self.config.tls_key.expanduser()) if self.tls else None,
+            server_header=False,
+        )
         self._server = uvicorn.Server(uv_config)
         self.hub.start()
-        self._thread = threading.Thread(target=self._server.run, kwargs={"sockets": [sock]}, name="web",
-                                        daemon=True)
+        self._thread = threading.Thread(
+            target=self._server.run, kwargs={"sockets": [sock]}, name="web", daemon=True
+        )
         self._thread.start()
         self._sock = sock
         deadline = time.monotonic() + 10.0
         while not self._server.started:
             if not self._thread.is_alive() or time.monotonic() > deadline:
                 self.stop()
-                raise BusError(f"web server did not start on {self.config.host}:{self.port} "
-                               f"(TLS certificate or key unreadable?)")
+                raise BusError(
+                    f"web server did not start on {self.config.host}:{self.port} "
+                    f"(TLS certificate or key unreadable?)"
+                )
             time.sleep(0.01)
         log.info("web server listening", url=self.url, token_file=str(self.token_file), tls=self.tls)
         if self._print_pairing:
@@ -273,11 +296,17 @@ def build_app(web: WebServer) -> FastAPI:
         web.hub.pictures.loop = loop
         yield
 
-    app = FastAPI(title="PhenoRig agent", version="1", lifespan=lifespan, docs_url=None, redoc_url=None,
-                  openapi_url=None,
-                  description="Control of one PhenoRig rig: status, runs, cameras, motion, previews. Every "
-                              "endpoint but `/api/health` needs the rig's token: the cookie set by `/api/pair` "
-                              "or `Authorization: Bearer <token>`.")
+    app = FastAPI(
+        title="PhenoRig agent",
+        version="1",
+        lifespan=lifespan,
+        docs_url=None,
+        redoc_url=None,
+        openapi_url=None,
+        description="Control of one PhenoRig rig: status, runs, cameras, motion, previews. Every "
+        "endpoint but `/api/health` needs the rig's token: the cookie set by `/api/pair` "
+        "or `Authorization: Bearer <token>`.",
+    )
 
     def require_token(request: Request) -> None:
         if not web.authorised(request):
@@ -296,6 +325,7 @@ def build_app(web: WebServer) -> FastAPI:
             wait = getattr(web, bucket).take()  # looked up per request: the limiter can be swapped
             if wait:
                 raise RateLimited(what, wait)
+
         return check
 
     app.add_middleware(GuardMiddleware)
@@ -314,15 +344,21 @@ def build_app(web: WebServer) -> FastAPI:
 
     @app.exception_handler(Unauthorised)
     async def on_unauthorised(request: Request, exc: Unauthorised) -> Response:
-        body = {"ok": False, "error": "Unauthorised",
-                "message": "this rig needs its token: open the pairing link shown on the agent's console"}
+        body = {
+            "ok": False,
+            "error": "Unauthorised",
+            "message": "this rig needs its token: open the pairing link shown on the agent's console",
+        }
         return JSONResponse(body, status_code=401, headers={"WWW-Authenticate": "Bearer"})
 
     @app.exception_handler(RateLimited)
     async def on_rate_limited(request: Request, exc: RateLimited) -> JSONResponse:
         retry = max(1, round(exc.retry_after + 0.499))
-        body = {"ok": False, "error": "RateLimited",
-                "message": f"too many {exc.what} requests; try again in {retry} s"}
+        body = {
+            "ok": False,
+            "error": "RateLimited",
+            "message": f"too many {exc.what} requests; try again in {retry} s",
+        }
         return JSONResponse(body, status_code=429, headers={"Retry-After": str(retry)})
 
     @app.exception_handler(RequestValidationError)
@@ -332,14 +368,21 @@ def build_app(web: WebServer) -> FastAPI:
             loc = [str(p) for p in e.get("loc", ()) if p != "body"]
             what = "unknown argument" if e.get("type") == "extra_forbidden" else e.get("msg", "invalid")
             parts.append(f"{'.'.join(loc) or 'body'}: {what}")
-        body = {"ok": False, "error": "ValidationError", "message": "; ".join(parts),
-                "details": json.loads(json.dumps(exc.errors(), default=str))}
+        body = {
+            "ok": False,
+            "error": "ValidationError",
+            "message": "; ".join(parts),
+            "details": json.loads(json.dumps(exc.errors(), default=str)),
+        }
         return JSONResponse(body, status_code=422)
 
     @app.exception_handler(StarletteHTTPException)
     async def on_http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        return JSONResponse({"ok": False, "error": "HTTPError", "message": str(exc.detail)},
-                            status_code=exc.status_code, headers=getattr(exc, "headers", None))
+        return JSONResponse(
+            {"ok": False, "error": "HTTPError", "message": str(exc.detail)},
+            status_code=exc.status_code,
+            headers=getattr(exc, "headers", None),
+        )
 
     @app.exception_handler(Exception)
     async def on_bug(request: Request, exc: Exception) -> JSONResponse:
@@ -354,9 +397,12 @@ def build_app(web: WebServer) -> FastAPI:
     @app.get("/", include_in_schema=False)
     def index(request: Request) -> Response:
         if not web.authorised(request):
-            return HTMLResponse("<!doctype html><meta name=viewport content='width=device-width'>"
-                                "<h1>PhenoRig</h1><p>Not paired: open the pairing link (or scan the QR code) "
-                                "shown on the agent's console.</p>", status_code=401)
+            return HTMLResponse(
+                "<!doctype html><meta name=viewport content='width=device-width'>"
+                "<h1>PhenoRig</h1><p>Not paired: open the pairing link (or scan the QR code) "
+                "shown on the agent's console.</p>",
+                status_code=401,
+            )
         return static("index.html")
 
     @app.get("/pair", include_in_schema=False)
@@ -394,8 +440,9 @@ def build_app(web: WebServer) -> FastAPI:
             raise Unauthorised()
         web.pair_limit.tokens = web.pair_limit.capacity  # a right token does not count as an attempt
         response = JSONResponse({"ok": True, "rig": agent.config.rig.id})
-        response.set_cookie(COOKIE, web.token, max_age=365 * 86400, httponly=True, samesite="strict",
-                            secure=web.tls, path="/")
+        response.set_cookie(
+            COOKIE, web.token, max_age=365 * 86400, httponly=True, samesite="strict", secure=web.tls, path="/"
+        )
         return response
 
     # -- status -------------------------------------------------------------------------------
@@ -411,13 +458,22 @@ def build_app(web: WebServer) -> FastAPI:
     def recent_events(limit: Annotated[int, Query(ge=1, le=200)] = 50) -> list[dict[str, Any]]:
         return web.call("events", {"limit": limit})
 
-    @app.get("/api/frames", tags=["status"], dependencies=auth,
-             summary="Metadata of the last frame of each camera and the thumbnail list")
+    @app.get(
+        "/api/frames",
+        tags=["status"],
+        dependencies=auth,
+        summary="Metadata of the last frame of each camera and the thumbnail list",
+    )
     def frames() -> dict[str, Any]:
         return web.hub.snapshot()
 
-    @app.get("/api/thumbnails/{thumb_id}.jpg", tags=["status"], dependencies=auth,
-             response_class=Response, responses={200: {"content": {"image/jpeg": {}}}})
+    @app.get(
+        "/api/thumbnails/{thumb_id}.jpg",
+        tags=["status"],
+        dependencies=auth,
+        response_class=Response,
+        responses={200: {"content": {"image/jpeg": {}}}},
+    )
     def thumbnail(thumb_id: Annotated[int, Path(ge=1, le=2**62)]) -> Response:
         pic = web.hub.thumbnail(thumb_id)
         if pic is not None:
@@ -459,34 +515,55 @@ def build_app(web: WebServer) -> FastAPI:
     def resend(body: Annotated[ResendArgs | None, Body()] = None) -> dict[str, Any]:
         return web.call("resend", (body or ResendArgs()).model_dump())
 
-    @app.put("/api/schedules/{name}", tags=["runs"], dependencies=write,
-             summary="Turn a schedule on or off (kept across reboots)")
+    @app.put(
+        "/api/schedules/{name}",
+        tags=["runs"],
+        dependencies=write,
+        summary="Turn a schedule on or off (kept across reboots)",
+    )
     def schedule(name: str, body: Annotated[ScheduleToggle, Body()]) -> dict[str, Any]:
         return web.call("schedule", {"name": name, "active": body.active})
 
     # -- cameras ------------------------------------------------------------------------------
     @app.get("/api/cameras", tags=["cameras"], dependencies=auth, summary="Cameras and their settings")
     def cameras() -> dict[str, Any]:
-        return {name: web.call("camera_settings", {"camera": name})
-                for name in agent.config.devices_with_role("camera")}
+        return {
+            name: web.call("camera_settings", {"camera": name})
+            for name in agent.config.devices_with_role("camera")
+        }
 
     @app.get("/api/cameras/{camera}/settings", tags=["cameras"], dependencies=auth)
     def camera_settings(camera: Annotated[str, Path(pattern=NAME)]) -> dict[str, Any]:
         return web.call("camera_settings", {"camera": camera})
 
-    @app.put("/api/cameras/{camera}/settings", tags=["cameras"], dependencies=write,
-             summary="Apply settings live (from the next frame)")
-    def set_camera_settings(camera: Annotated[str, Path(pattern=NAME)],
-                            body: CameraSettingsValues) -> dict[str, Any]:
+    @app.put(
+        "/api/cameras/{camera}/settings",
+        tags=["cameras"],
+        dependencies=write,
+        summary="Apply settings live (from the next frame)",
+    )
+    def set_camera_settings(
+        camera: Annotated[str, Path(pattern=NAME)], body: CameraSettingsValues
+    ) -> dict[str, Any]:
         return web.call("camera_settings", {"camera": camera, **body.model_dump(exclude_none=True)})
 
-    @app.post("/api/trigger", tags=["cameras"], dependencies=[*write, trigger_limit],
-              summary="A test capture (previewed, not recorded); rate-limited")
+    @app.post(
+        "/api/trigger",
+        tags=["cameras"],
+        dependencies=[*write, trigger_limit],
+        summary="A test capture (previewed, not recorded); rate-limited",
+    )
     def trigger(body: Annotated[TriggerArgs | None, Body()] = None) -> dict[str, Any]:
         return web.call("trigger", (body or TriggerArgs()).model_dump())
 
-    @app.get("/api/cameras/{camera}/latest.jpg", tags=["cameras"], dependencies=auth, response_class=Response,
-             responses={200: {"content": {"image/jpeg": {}}}}, summary="The latest preview picture")
+    @app.get(
+        "/api/cameras/{camera}/latest.jpg",
+        tags=["cameras"],
+        dependencies=auth,
+        response_class=Response,
+        responses={200: {"content": {"image/jpeg": {}}}},
+        summary="The latest preview picture",
+    )
     def latest(camera: Annotated[str, Path(pattern=NAME)]) -> Response:
         known_camera(camera)
         pic = web.hub.latest.get(camera)
@@ -494,18 +571,24 @@ def build_app(web: WebServer) -> FastAPI:
             raise StarletteHTTPException(404, f"no preview of {camera} yet")
         return Response(pic.jpeg, media_type="image/jpeg", headers=picture_headers(pic))
 
-    @app.get("/api/cameras/{camera}/preview.mjpg", tags=["cameras"], dependencies=auth,
-             response_class=StreamingResponse,
-             responses={200: {"content": {"multipart/x-mixed-replace; boundary=frame": {}}}},
-             summary="Live MJPEG preview (grabs at a low rate while idle; a run's own previews while running)")
+    @app.get(
+        "/api/cameras/{camera}/preview.mjpg",
+        tags=["cameras"],
+        dependencies=auth,
+        response_class=StreamingResponse,
+        responses={200: {"content": {"multipart/x-mixed-replace; boundary=frame": {}}}},
+        summary="Live MJPEG preview (grabs at a low rate while idle; a run's own previews while running)",
+    )
     async def preview(camera: Annotated[str, Path(pattern=NAME)]) -> StreamingResponse:
         known_camera(camera)
         return StreamingResponse(mjpeg(camera), media_type="multipart/x-mixed-replace; boundary=frame")
 
     def known_camera(camera: str) -> None:
         if camera not in agent.config.devices_with_role("camera"):
-            raise CommandError(f"no camera named {camera!r}; cameras: "
-                               f"{', '.join(agent.config.devices_with_role('camera')) or 'none'}")
+            raise CommandError(
+                f"no camera named {camera!r}; cameras: "
+                f"{', '.join(agent.config.devices_with_role('camera')) or 'none'}"
+            )
 
     def picture_headers(pic: Picture) -> dict[str, str]:
         headers = {"X-Picture-Id": str(pic.id), "X-Received-Ns": str(pic.received_ns)}
@@ -515,8 +598,11 @@ def build_app(web: WebServer) -> FastAPI:
 
     def part(pic: Picture) -> bytes:
         head = "".join(f"{k}: {v}\r\n" for k, v in picture_headers(pic).items())
-        return (f"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: {len(pic.jpeg)}\r\n{head}\r\n"
-                .encode() + pic.jpeg + b"\r\n")
+        return (
+            f"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: {len(pic.jpeg)}\r\n{head}\r\n".encode()
+            + pic.jpeg
+            + b"\r\n"
+        )
 
     async def mjpeg(camera: str) -> AsyncIterator[bytes]:
         hub = web.hub
@@ -541,8 +627,12 @@ def build_app(web: WebServer) -> FastAPI:
             hub.pictures.unsubscribe(queue)
 
     # -- motion -------------------------------------------------------------------------------
-    @app.post("/api/devices/{device}/move", tags=["motion"], dependencies=[*write, motion_limit],
-              summary="Rotate a turntable or jog a stage, within its configured limits; rate-limited")
+    @app.post(
+        "/api/devices/{device}/move",
+        tags=["motion"],
+        dependencies=[*write, motion_limit],
+        summary="Rotate a turntable or jog a stage, within its configured limits; rate-limited",
+    )
     def move(device: Annotated[str, Path(pattern=NAME)], body: MoveTarget) -> dict[str, Any]:
         return web.call("move", {"device": device, **body.model_dump(exclude_none=True)})
 
@@ -551,12 +641,16 @@ def build_app(web: WebServer) -> FastAPI:
         return web.call("home", {"device": device})
 
     # -- pushed updates -----------------------------------------------------------------------
-    @app.get("/api/events", tags=["status"], dependencies=auth, response_class=StreamingResponse,
-             responses={200: {"content": {"text/event-stream": {}}}},
-             summary="Server-Sent Events: status (every status period), event (run events), frame (metadata)")
+    @app.get(
+        "/api/events",
+        tags=["status"],
+        dependencies=auth,
+        response_class=StreamingResponse,
+        responses={200: {"content": {"text/event-stream": {}}}},
+        summary="Server-Sent Events: status (every status period), event (run events), frame (metadata)",
+    )
     async def events() -> StreamingResponse:
-        return StreamingResponse(sse(), media_type="text/event-stream",
-                                 headers={"X-Accel-Buffering": "no"})
+        return StreamingResponse(sse(), media_type="text/event-stream", headers={"X-Accel-Buffering": "no"})
 
     def sse_message(kind: str, data: Any) -> bytes:
         return f"event: {kind}\ndata: {json.dumps(data, default=str, separators=(',', ':'))}\n\n".encode()
@@ -612,4 +706,3 @@ def build_app(web: WebServer) -> FastAPI:
             hub.messages.unsubscribe(queue)
 
     return app
-

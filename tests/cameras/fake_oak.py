@@ -85,16 +85,28 @@ class FakeOakLink:
         self.pipeline.start()
         self.imu_seq = 0
         self.last_imu = dai.Clock.now()
-        return OakDeviceInfo(device_id=dev.device_id, name="OAK-D-FAKE",
-                             intrinsics={"width": dev.width, "height": dev.height, "fx": 100.0, "fy": 100.0,
-                                         "cx": dev.width / 2, "cy": dev.height / 2},
-                             baseline_m=0.075, imu=options.imu)
+        return OakDeviceInfo(
+            device_id=dev.device_id,
+            name="OAK-D-FAKE",
+            intrinsics={
+                "width": dev.width,
+                "height": dev.height,
+                "fx": 100.0,
+                "fy": 100.0,
+                "cx": dev.width / 2,
+                "cy": dev.height / 2,
+            },
+            baseline_m=0.075,
+            imu=options.imu,
+        )
 
     def _alive(self) -> FakeOakDevice:
         dev = self.device
         if dev is None or not dev.present:
-            raise OakLinkLost("Communication exception - possible device error/misconfiguration. Original "
-                              "message 'Couldn't read data from stream: 'sync' (X_LINK_ERROR)'")
+            raise OakLinkLost(
+                "Communication exception - possible device error/misconfiguration. Original "
+                "message 'Couldn't read data from stream: 'sync' (X_LINK_ERROR)'"
+            )
         return dev
 
     def _frames(self, dev: FakeOakDevice, ts: datetime.timedelta, bad: bool) -> None:

@@ -61,21 +61,33 @@ class FakeRequest:
 class FakePicamera2:
     @staticmethod
     def global_camera_info():
-        return [{"Model": s.model, "Location": 2, "Rotation": 0, "Id": s.id, "Num": i}
-                for i, s in enumerate(s for s in FakeBoard.sensors if s.present)]
+        return [
+            {"Model": s.model, "Location": 2, "Rotation": 0, "Id": s.id, "Num": i}
+            for i, s in enumerate(s for s in FakeBoard.sensors if s.present)
+        ]
 
     def __init__(self, camera_num=0):
         present = [s for s in FakeBoard.sensors if s.present]
         if camera_num >= len(present):
             raise IndexError("list index out of range")  # what picamera2 does for a missing camera
         self.sensor = present[camera_num]
-        self.camera_controls = {"ExposureTime": (114, 694_434_349, None), "AnalogueGain": (1.0, 22.26, None),
-                                "AeEnable": (False, True, None), "AwbEnable": (False, True, None),
-                                "ColourGains": (0.0, 32.0, None), "FrameDurationLimits": (33_333, 694_434_742, None)}
+        self.camera_controls = {
+            "ExposureTime": (114, 694_434_349, None),
+            "AnalogueGain": (1.0, 22.26, None),
+            "AeEnable": (False, True, None),
+            "AwbEnable": (False, True, None),
+            "ColourGains": (0.0, 32.0, None),
+            "FrameDurationLimits": (33_333, 694_434_742, None),
+        }
         self.config = None
         self.started = False
-        self.applied = {"ExposureTime": 20_000, "AnalogueGain": 1.0, "AeEnable": True, "AwbEnable": True,
-                        "ColourGains": (2.0, 1.6)}
+        self.applied = {
+            "ExposureTime": 20_000,
+            "AnalogueGain": 1.0,
+            "AeEnable": True,
+            "AwbEnable": True,
+            "ColourGains": (2.0, 1.6),
+        }
         self.pending: list[list] = []
         self.control_log: list[dict] = []
         self.outstanding = 0
@@ -142,10 +154,16 @@ class FakePicamera2:
         if s.queued_old:
             s.queued_old -= 1
             age = 300_000_000
-        md = {"SensorTimestamp": now - age, "ExposureTime": self.applied["ExposureTime"],
-              "AnalogueGain": self.applied["AnalogueGain"], "ColourTemperature": 4900 if self.applied["AwbEnable"] else 5600,
-              "ColourGains": self.applied["ColourGains"], "FrameDuration": s.frame_us, "SensorTemperature": 41.0,
-              "Lux": 400.0}
+        md = {
+            "SensorTimestamp": now - age,
+            "ExposureTime": self.applied["ExposureTime"],
+            "AnalogueGain": self.applied["AnalogueGain"],
+            "ColourTemperature": 4900 if self.applied["AwbEnable"] else 5600,
+            "ColourGains": self.applied["ColourGains"],
+            "FrameDuration": s.frame_us,
+            "SensorTemperature": 41.0,
+            "Lux": 400.0,
+        }
         return img, md
 
     def capture_request(self, wait=None, signal_function=None):

@@ -18,21 +18,39 @@ import numpy as np
 
 
 class FakeUvcDevice:
-    def __init__(self, serial: str, marker: int, width=640, height=480, fps=30.0,
-                 sizes=((640, 480), (1280, 720), (2560, 720))):
+    def __init__(
+        self,
+        serial: str,
+        marker: int,
+        width=640,
+        height=480,
+        fps=30.0,
+        sizes=((640, 480), (1280, 720), (2560, 720)),
+    ):
         self.serial = serial
         self.marker = marker  # written into pixel (0, 0) so a test can tell cameras apart
         self.sizes = set(sizes)
         self.props = {
-            cv2.CAP_PROP_FRAME_WIDTH: float(width), cv2.CAP_PROP_FRAME_HEIGHT: float(height),
-            cv2.CAP_PROP_FPS: float(fps), cv2.CAP_PROP_AUTO_EXPOSURE: 3.0, cv2.CAP_PROP_EXPOSURE: 156.0,
-            cv2.CAP_PROP_GAIN: 0.0, cv2.CAP_PROP_AUTO_WB: 1.0, cv2.CAP_PROP_WB_TEMPERATURE: 4600.0,
-            cv2.CAP_PROP_FOCUS: 0.0, cv2.CAP_PROP_AUTOFOCUS: 1.0, cv2.CAP_PROP_BUFFERSIZE: 4.0,
+            cv2.CAP_PROP_FRAME_WIDTH: float(width),
+            cv2.CAP_PROP_FRAME_HEIGHT: float(height),
+            cv2.CAP_PROP_FPS: float(fps),
+            cv2.CAP_PROP_AUTO_EXPOSURE: 3.0,
+            cv2.CAP_PROP_EXPOSURE: 156.0,
+            cv2.CAP_PROP_GAIN: 0.0,
+            cv2.CAP_PROP_AUTO_WB: 1.0,
+            cv2.CAP_PROP_WB_TEMPERATURE: 4600.0,
+            cv2.CAP_PROP_FOCUS: 0.0,
+            cv2.CAP_PROP_AUTOFOCUS: 1.0,
+            cv2.CAP_PROP_BUFFERSIZE: 4.0,
             cv2.CAP_PROP_FOURCC: float(cv2.VideoWriter_fourcc(*"YUYV")),
         }
-        self.ranges = {cv2.CAP_PROP_EXPOSURE: (1, 5000), cv2.CAP_PROP_GAIN: (0, 100),
-                       cv2.CAP_PROP_WB_TEMPERATURE: (2800, 6500), cv2.CAP_PROP_FOCUS: (0, 255),
-                       cv2.CAP_PROP_FPS: (5, 60)}
+        self.ranges = {
+            cv2.CAP_PROP_EXPOSURE: (1, 5000),
+            cv2.CAP_PROP_GAIN: (0, 100),
+            cv2.CAP_PROP_WB_TEMPERATURE: (2800, 6500),
+            cv2.CAP_PROP_FOCUS: (0, 255),
+            cv2.CAP_PROP_FPS: (5, 60),
+        }
         self.integer_props = {cv2.CAP_PROP_EXPOSURE, cv2.CAP_PROP_GAIN, cv2.CAP_PROP_WB_TEMPERATURE}
         self.present = True
         self.hang_s = 0.0  # the next read blocks this long (a stalled USB transfer)

@@ -27,7 +27,9 @@ def test_field_stereo_strobe_can_light_the_burst_and_refuses_what_it_cannot():
     config = load_config(CONFIG / "field_stereo.toml")
     devices = build_devices(config)  # instantiated, nothing opened
     plan = config.plans["pairs"]
-    group = TriggerGroup(TriggerGroupSpec(name="pair", cameras=plan.cameras, mode="hardware", strobe=plan.strobe))
+    group = TriggerGroup(
+        TriggerGroupSpec(name="pair", cameras=plan.cameras, mode="hardware", strobe=plan.strobe)
+    )
     limits = StrobeLimits.of(devices["strobe"])
     exposures = {c: devices[c].options.exposure_us for c in plan.cameras}
     timing = group.strobe_timing(exposures, rate_hz=plan.rate_hz, limits=limits)
@@ -38,7 +40,13 @@ def test_field_stereo_strobe_can_light_the_burst_and_refuses_what_it_cannot():
 
 def test_conveyor_sim_variant_streams_colour_and_depth():
     raw = tomllib.loads((CONFIG / "conveyor_rgbd.toml").read_text())
-    raw["devices"]["depth"] = {"driver": "sim.rgbd", "scene": "tuber", "width": 160, "height": 90, "fps": 30.0}
+    raw["devices"]["depth"] = {
+        "driver": "sim.rgbd",
+        "scene": "tuber",
+        "width": 160,
+        "height": 90,
+        "fps": 30.0,
+    }
     config = parse_config(raw, "conveyor_rgbd.toml (sim variant)")
     cam = build_devices(config)["depth"]
     cam.open()

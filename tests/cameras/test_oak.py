@@ -75,7 +75,9 @@ def test_controls_are_real_camera_control_messages():
     assert ctrl.getExposureTime() == datetime.timedelta(microseconds=5000) and ctrl.getSensitivity() == 400
     assert ctrl.wbColorTemp == 4500
     auto = control_for(CameraSettings(auto_exposure=True, auto_white_balance=True))
-    assert auto.getCommand(dai.CameraControl.Command.AE_AUTO) and auto.getCommand(dai.CameraControl.Command.AWB_MODE)
+    assert auto.getCommand(dai.CameraControl.Command.AE_AUTO) and auto.getCommand(
+        dai.CameraControl.Command.AWB_MODE
+    )
     assert control_for(CameraSettings()) is None
 
 
@@ -105,10 +107,16 @@ def test_frame_set_colour_depth_timestamps_and_readback(rig):
     assert color.sequence == depth.sequence
     assert t.requested_ns - 2e6 <= color.capture_ns <= time.time_ns()  # host wall clock
     assert color.device_ts_ns is not None and color.device_ts_ns != color.capture_ns
-    assert fs.settings["exposure_us"] == 5000 and fs.settings["gain"] == 4.0 and fs.settings["auto_exposure"] is False
+    assert (
+        fs.settings["exposure_us"] == 5000
+        and fs.settings["gain"] == 4.0
+        and fs.settings["auto_exposure"] is False
+    )
     assert fs.intrinsics["fx"] == 100.0 and fs.extra["baseline_m"] == 0.075
     imu = fs.extra["imu"]
-    assert imu and imu[0]["accel_mps2"][1] == pytest.approx(-9.81) and abs(imu[0]["t_ns"] - time.time_ns()) < 1e9
+    assert (
+        imu and imu[0]["accel_mps2"][1] == pytest.approx(-9.81) and abs(imu[0]["t_ns"] - time.time_ns()) < 1e9
+    )
 
 
 def test_settings_take_effect_at_the_next_frame_set_with_device_values(rig):
@@ -132,10 +140,13 @@ def test_settings_the_device_cannot_take_are_rejected_before_sending(rig):
     cam.open()
     sent = len(dev.controls_received)
     before = cam.settings()
-    for bad, match in ((CameraSettings(exposure_us=40_000), "exposure"), (CameraSettings(gain=32), "ISO"),
-                       (CameraSettings(white_balance_k=500), "white balance"),
-                       (CameraSettings(width=1920, height=1080), "fixed"),
-                       (CameraSettings(trigger_mode="external"), "trigger mode")):
+    for bad, match in (
+        (CameraSettings(exposure_us=40_000), "exposure"),
+        (CameraSettings(gain=32), "ISO"),
+        (CameraSettings(white_balance_k=500), "white balance"),
+        (CameraSettings(width=1920, height=1080), "fixed"),
+        (CameraSettings(trigger_mode="external"), "trigger mode"),
+    ):
         with pytest.raises(DeviceRejected, match=match):
             cam.configure(bad)
     assert len(dev.controls_received) == sent and cam.settings() == before

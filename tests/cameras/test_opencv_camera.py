@@ -27,7 +27,9 @@ def trig(i: int = 0) -> Trigger:
 
 def middlebury_pair(shared_data, name):
     folder = shared_data / "middlebury_stereo" / name
-    return cv2.imread(str(folder / "imL.png"), cv2.IMREAD_COLOR), cv2.imread(str(folder / "imR.png"), cv2.IMREAD_COLOR)
+    return cv2.imread(str(folder / "imL.png"), cv2.IMREAD_COLOR), cv2.imread(
+        str(folder / "imR.png"), cv2.IMREAD_COLOR
+    )
 
 
 def test_sources_are_classified():
@@ -42,8 +44,9 @@ def test_replayed_ffv1_side_by_side_video_gives_the_source_images(shared_data, t
     left, right = middlebury_pair(shared_data, "tsukuba")  # 384x288: even, as video codecs need
     sbs = np.hstack([left, right])
     path = tmp_path / "pairs.mkv"
-    writer = cv2.VideoWriter(str(path), cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*"FFV1"), 10.0,
-                             (sbs.shape[1], sbs.shape[0]))
+    writer = cv2.VideoWriter(
+        str(path), cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*"FFV1"), 10.0, (sbs.shape[1], sbs.shape[0])
+    )
     assert writer.isOpened(), "this OpenCV build cannot write FFV1"
     for _ in range(3):
         writer.write(sbs)
@@ -70,8 +73,9 @@ def test_replayed_png_sequence_keeps_odd_sized_pairs_exact(shared_data, tmp_path
     left, right = middlebury_pair(shared_data, "teddy")  # 450x375: odd height, kept by PNG
     for i in range(2):
         assert cv2.imwrite(str(tmp_path / f"sbs_{i:04d}.png"), np.hstack([left, right]))
-    cam = SideBySideStereoCamera("stereo", SideBySideStereoOptions(source=str(tmp_path / "sbs_%04d.png"),
-                                                                   loop=True))
+    cam = SideBySideStereoCamera(
+        "stereo", SideBySideStereoOptions(source=str(tmp_path / "sbs_%04d.png"), loop=True)
+    )
     cam.open()
     try:
         for i in range(3):  # the third grab loops back to the first file
@@ -95,6 +99,7 @@ def test_missing_recording_is_a_clear_error(tmp_path):
 
 
 # --- live cameras through the fake V4L2 layer -------------------------------------------------------
+
 
 @pytest.fixture
 def bus(tmp_path):
@@ -138,7 +143,9 @@ def test_settings_read_back_and_take_effect_from_the_next_frame_set(bus):
     assert fs.settings["exposure_us"] == 300  # read back, not the 333 asked
     assert fs.extra["settings_adjusted"]["exposure_us"] == [333, 300]
     assert fs.extra["settings_generation"] == gen + 1
-    assert fs.frames["color"].image[5, 5, 0] == 3 // 2  # pixels exposed with the new setting, not buffered ones
+    assert (
+        fs.frames["color"].image[5, 5, 0] == 3 // 2
+    )  # pixels exposed with the new setting, not buffered ones
     assert cam.health()["stale_discarded"] >= 3
 
 
@@ -255,8 +262,15 @@ def test_camera_without_stable_id_is_not_reopened_by_index(bus, tmp_path):
 def test_live_side_by_side_camera_splits_one_trigger(bus):
     dev = FakeUvcDevice("SN9", marker=9, width=2560, height=720)
     bus.plug(dev, 0)
-    cam = live(bus, SideBySideStereoCamera, SideBySideStereoOptions, source=str(bus.by_id / bus.link_name(dev)),
-               width=2560, height=720, fourcc="MJPG")
+    cam = live(
+        bus,
+        SideBySideStereoCamera,
+        SideBySideStereoOptions,
+        source=str(bus.by_id / bus.link_name(dev)),
+        width=2560,
+        height=720,
+        fourcc="MJPG",
+    )
     cam.open()
     assert cam.hardware_id == bus.link_name(dev)
     fs = cam.grab(trig(7), timeout=2.0)
@@ -285,7 +299,9 @@ def test_broken_network_stream_is_reported_and_reopened():
             return True, np.full((48, 64, 3), 7, np.uint8)
 
         def get(self, prop):
-            return {cv2.CAP_PROP_FRAME_WIDTH: 64, cv2.CAP_PROP_FRAME_HEIGHT: 48, cv2.CAP_PROP_FPS: 25}.get(prop, -1)
+            return {cv2.CAP_PROP_FRAME_WIDTH: 64, cv2.CAP_PROP_FRAME_HEIGHT: 48, cv2.CAP_PROP_FPS: 25}.get(
+                prop, -1
+            )
 
         def set(self, prop, value):
             return False
@@ -299,7 +315,9 @@ def test_broken_network_stream_is_reported_and_reopened():
 
     cam = OpenCVCamera("ipcam", OpenCVCameraOptions(source="rtsp://10.0.0.9/live"), capture_factory=factory)
     cam.open()
-    assert opened == [("rtsp://10.0.0.9/live", cv2.CAP_FFMPEG)] and cam.hardware_id == "url:rtsp://10.0.0.9/live"
+    assert (
+        opened == [("rtsp://10.0.0.9/live", cv2.CAP_FFMPEG)] and cam.hardware_id == "url:rtsp://10.0.0.9/live"
+    )
     assert cam.grab(trig(), timeout=1).frames["color"].image.shape == (48, 64, 3)
     with pytest.raises(DeviceDisconnected, match="stopped delivering"):
         cam.grab(trig(1), timeout=1)

@@ -57,8 +57,13 @@ def test_open_identifies_by_libcamera_id_and_applies_manual_controls(board):
     cam = make(Fake, exposure_us=300, gain=2.0, colour_gains=(2.1, 1.7), auto_white_balance=False)
     cam.open()
     assert cam.hardware_id == HQ and cam.model == "imx477"
-    assert cam.cam.control_log[0] == {"AeEnable": False, "ExposureTime": 300, "AnalogueGain": 2.0,
-                                      "AwbEnable": False, "ColourGains": (2.1, 1.7)}
+    assert cam.cam.control_log[0] == {
+        "AeEnable": False,
+        "ExposureTime": 300,
+        "AnalogueGain": 2.0,
+        "AwbEnable": False,
+        "ColourGains": (2.1, 1.7),
+    }
     fs = cam.grab(trig(), timeout=2)
     img = fs.frames["color"].image
     assert img.shape == (480, 640, 3) and tuple(img[0, 0]) == (30, 20, 10)  # BGR in memory -> RGB
@@ -88,9 +93,12 @@ def test_rejected_settings_change_nothing(board):
     cam.open()
     sent = len(cam.cam.control_log)
     before = cam.settings()
-    for bad, match in ((CameraSettings(gain=40.0), "AnalogueGain"), (CameraSettings(exposure_us=50), "ExposureTime"),
-                       (CameraSettings(white_balance_k=5000), "colour gains"),
-                       (CameraSettings(width=1920, height=1080), "fixed")):
+    for bad, match in (
+        (CameraSettings(gain=40.0), "AnalogueGain"),
+        (CameraSettings(exposure_us=50), "ExposureTime"),
+        (CameraSettings(white_balance_k=5000), "colour gains"),
+        (CameraSettings(width=1920, height=1080), "fixed"),
+    ):
         with pytest.raises(DeviceRejected, match=match):
             cam.configure(bad)
     assert len(cam.cam.control_log) == sent and cam.settings() == before

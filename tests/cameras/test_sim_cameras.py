@@ -31,8 +31,12 @@ def test_registry_resolves_the_sim_camera_kinds():
 
 
 def test_stereo_pair_is_rectified_with_the_stated_baseline():
-    cam = SimStereoCamera("st", SimStereoOptions(scene="stems", width=320, height=180, baseline_mm=38,
-                                                 depth_stream=True, noise_sigma=0))
+    cam = SimStereoCamera(
+        "st",
+        SimStereoOptions(
+            scene="stems", width=320, height=180, baseline_mm=38, depth_stream=True, noise_sigma=0
+        ),
+    )
     cam.open()
     fs = cam.grab(trig(), timeout=10)
     left, right, depth = (fs.frames[s].image for s in ("left", "right", "depth"))
@@ -54,15 +58,21 @@ def test_stereo_pair_is_rectified_with_the_stated_baseline():
 
 
 def test_rgbd_depth_is_aligned_metric_and_noisy_per_frame():
-    cam = SimRGBDCamera("d", SimRGBDOptions(scene="tuber", width=320, height=180, trigger_mode="software",
-                                            depth_noise_mm=1.0))
+    cam = SimRGBDCamera(
+        "d", SimRGBDOptions(scene="tuber", width=320, height=180, trigger_mode="software", depth_noise_mm=1.0)
+    )
     cam.open()
     a = cam.grab(trig(0), timeout=10)
     b = cam.grab(trig(1), timeout=10)
     ca, da = a.frames["color"].image, a.frames["depth"].image
-    assert ca.shape == (180, 320, 3) and da.dtype == np.uint16 and a.frames["depth"].extra["depth_scale_m"] == 0.001
-    render = cam._scene.render(cam._camera, np.asarray(a.extra["camera_pose"]["world_to_cam"]),
-                               outputs=("depth", "object_id"))
+    assert (
+        ca.shape == (180, 320, 3)
+        and da.dtype == np.uint16
+        and a.frames["depth"].extra["depth_scale_m"] == 0.001
+    )
+    render = cam._scene.render(
+        cam._camera, np.asarray(a.extra["camera_pose"]["world_to_cam"]), outputs=("depth", "object_id")
+    )
     truth_mm = render.depth * 1000
     surface = render.depth > 0
     assert np.array_equal(da > 0, surface)  # aligned: depth exactly where colour shows a surface
@@ -91,8 +101,11 @@ def test_rgbd_follows_the_turntable_and_reports_imu():
     table = SimTurntable("tt", SimTurntable.Options(speed_dps=3600, settle_s=0), ctx)
     ctx.devices["tt"] = table
     table.open()
-    cam = SimRGBDCamera("d", SimRGBDOptions(scene="tuber", width=160, height=90, stage="tt", imu=True,
-                                            trigger_mode="software"), ctx)
+    cam = SimRGBDCamera(
+        "d",
+        SimRGBDOptions(scene="tuber", width=160, height=90, stage="tt", imu=True, trigger_mode="software"),
+        ctx,
+    )
     cam.open()
     a = cam.grab(trig(0), timeout=10)
     table.rotate_to(90)
@@ -104,8 +117,9 @@ def test_rgbd_follows_the_turntable_and_reports_imu():
 
 
 def test_rgbd_injected_timeouts():
-    cam = SimRGBDCamera("d", SimRGBDOptions(scene="tuber", width=64, height=36, fail_every=2,
-                                            trigger_mode="software"))
+    cam = SimRGBDCamera(
+        "d", SimRGBDOptions(scene="tuber", width=64, height=36, fail_every=2, trigger_mode="software")
+    )
     cam.open()
     cam.grab(trig(0), timeout=5)
     with pytest.raises(DeviceTimeout):

@@ -26,8 +26,12 @@ MS = 1_000_000
 
 def fs(camera: str, t_ms: float, trigger_id: str = "t") -> FrameSet:
     img = np.zeros((2, 2), np.uint8)
-    return FrameSet(camera=camera, trigger_id=trigger_id,
-                    frames={"color": Frame("color", img, int(t_ms * MS), 0)}, settings={})
+    return FrameSet(
+        camera=camera,
+        trigger_id=trigger_id,
+        frames={"color": Frame("color", img, int(t_ms * MS), 0)},
+        settings={},
+    )
 
 
 def test_pulse_covers_every_exposure_with_margin():
@@ -77,8 +81,13 @@ def test_software_group_pairs_within_tolerance_and_records_skew():
     trig = Trigger("run:1", 0)
     out = group.assemble([fs("l", 100.0), fs("r", 103.5)], trig)
     assert out.skew_ns == int(3.5 * MS)
-    assert out.framesets["r"].extra["sync"] == {"group": "pair", "mode": "software", "skew_ns": int(3.5 * MS),
-                                                 "tolerance_ns": 5 * MS, "members": ["l", "r"]}
+    assert out.framesets["r"].extra["sync"] == {
+        "group": "pair",
+        "mode": "software",
+        "skew_ns": int(3.5 * MS),
+        "tolerance_ns": 5 * MS,
+        "members": ["l", "r"],
+    }
     with pytest.raises(DeviceTimeout, match="apart"):
         group.assemble([fs("l", 100.0), fs("r", 106.0)], trig)
     assert group.health()["rejected"] == 1 and group.health()["max_skew_ms"] == pytest.approx(3.5)
@@ -95,8 +104,13 @@ def test_timestamp_pairer_drops_frames_without_partner():
                 got = pairer.add(fs(cam, t))
                 if got:
                     out.append(got)
-    pairs = [(round(g.framesets["a"].frames["color"].capture_ns / MS), round(g.framesets["b"].frames["color"].capture_ns / MS))
-             for g in out]
+    pairs = [
+        (
+            round(g.framesets["a"].frames["color"].capture_ns / MS),
+            round(g.framesets["b"].frames["color"].capture_ns / MS),
+        )
+        for g in out
+    ]
     assert pairs == [(0, 2), (33, 35), (100, 101)]
     assert pairer.stats.unmatched_dropped == {"a": 1, "b": 0}
     assert pairer.stats.max_skew_ns == 2 * MS
@@ -115,14 +129,18 @@ def test_trigger_assembler_never_mixes_pulses():
 
 
 def test_fire_group_strobes_once_and_every_camera_shares_the_trigger():
-    cams = {n: SimCamera(n, SimCameraOptions(scene="stems", width=64, height=48, exposure_us=300)) for n in ("l", "r")}
+    cams = {
+        n: SimCamera(n, SimCameraOptions(scene="stems", width=64, height=48, exposure_us=300))
+        for n in ("l", "r")
+    }
     for c in cams.values():
         c.open()
     strobe = SimStrobe("s", SimStrobeOptions())
     strobe.open()
     group = TriggerGroup(TriggerGroupSpec(name="pair", cameras=["l", "r"], mode="hardware", strobe="s"))
-    timing = group.strobe_timing({n: c.settings().exposure_us for n, c in cams.items()}, rate_hz=12,
-                                 limits=StrobeLimits.of(strobe))
+    timing = group.strobe_timing(
+        {n: c.settings().exposure_us for n, c in cams.items()}, rate_hz=12, limits=StrobeLimits.of(strobe)
+    )
     trig = Trigger("run:0", time.time_ns())
     out = fire_group(group, cams, trig, timeout=10, strobe=strobe, timing=timing)
     assert set(out.framesets) == {"l", "r"}

@@ -49,8 +49,13 @@ def strobe():
         requests.append(req)
         return req
 
-    s = GpioStrobe("led", GpioStrobeOptions(chip="/dev/gpiochip4", strobe_lines=[17, 27], trigger_lines=[22],
-                                            trigger_pulse_us=100.0), request_lines=request_lines)
+    s = GpioStrobe(
+        "led",
+        GpioStrobeOptions(
+            chip="/dev/gpiochip4", strobe_lines=[17, 27], trigger_lines=[22], trigger_pulse_us=100.0
+        ),
+        request_lines=request_lines,
+    )
     s.open()
     s.fake = requests[0]
     yield s

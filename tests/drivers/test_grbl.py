@@ -33,9 +33,18 @@ TRAVEL = (600.0, 400.0, 150.0)  # the emulator's $130-$132
 
 
 def make(url: str, **over: object) -> GrblGantry:
-    opts = dict(port=url, max_travel_mm=TRAVEL, steps_per_mm=(80.0, 80.0, 400.0), time_scale=0.01,
-                status_poll_s=0.01, status_timeout_s=0.3, reply_timeout_s=0.5, banner_timeout_s=0.5,
-                timeout_margin_s=1.0, feed_mm_min=6000.0)
+    opts = dict(
+        port=url,
+        max_travel_mm=TRAVEL,
+        steps_per_mm=(80.0, 80.0, 400.0),
+        time_scale=0.01,
+        status_poll_s=0.01,
+        status_timeout_s=0.3,
+        reply_timeout_s=0.5,
+        banner_timeout_s=0.5,
+        timeout_margin_s=1.0,
+        feed_mm_min=6000.0,
+    )
     opts.update(over)
     return GrblGantry("gantry", GrblGantryOptions(**opts))
 
@@ -56,8 +65,16 @@ def gantry(url):
 
 def assert_stopped(emu: GrblBoard) -> None:
     """Safe state: nothing moving and nothing left in the planner."""
-    eventually(lambda: emu.segment is None and emu.hold_segment is None and not emu.planner and
-               emu.state in ("Idle", "Alarm", "Hold:0"), 3.0, "motion to stop")
+    eventually(
+        lambda: (
+            emu.segment is None
+            and emu.hold_segment is None
+            and not emu.planner
+            and emu.state in ("Idle", "Alarm", "Hold:0")
+        ),
+        3.0,
+        "motion to stop",
+    )
 
 
 def moving(emu: GrblBoard) -> bool:
@@ -86,16 +103,35 @@ def finish(t: threading.Thread, out: dict, timeout: float = 5.0) -> dict:
 
 # -- parsing --------------------------------------------------------------------------------
 def test_status_report_fields_are_parsed():
-    s = parse_status("<Hold:0|MPos:-1.000,-2.500,3.000|Bf:15,127|Ln:42|FS:500,8000|Pn:XZP|"
-                     "WCO:1.000,1.000,0.000|Ov:100,50,120|A:SFM>")
-    assert (s.state, s.substate, s.mpos, s.planner_free, s.rx_free, s.line) == \
-        ("Hold", 0, (-1.0, -2.5, 3.0), 15, 127, 42)
-    assert (s.feed, s.spindle, s.pins, s.wco, s.overrides, s.accessories) == \
-        (500.0, 8000.0, "XZP", (1.0, 1.0, 0.0), (100, 50, 120), "SFM")
+    s = parse_status(
+        "<Hold:0|MPos:-1.000,-2.500,3.000|Bf:15,127|Ln:42|FS:500,8000|Pn:XZP|"
+        "WCO:1.000,1.000,0.000|Ov:100,50,120|A:SFM>"
+    )
+    assert (s.state, s.substate, s.mpos, s.planner_free, s.rx_free, s.line) == (
+        "Hold",
+        0,
+        (-1.0, -2.5, 3.0),
+        15,
+        127,
+        42,
+    )
+    assert (s.feed, s.spindle, s.pins, s.wco, s.overrides, s.accessories) == (
+        500.0,
+        8000.0,
+        "XZP",
+        (1.0, 1.0, 0.0),
+        (100, 50, 120),
+        "SFM",
+    )
     w = parse_status("<Run|WPos:1.000,2.000,3.000|F:300>")
     assert w.machine_position((1.0, 1.0, 1.0)) == (2.0, 3.0, 4.0) and w.feed == 300.0
-    for bad in ("<Flying|MPos:0,0,0>", "<Idle|MPos:0,0,0|Zz:1>", "Idle|MPos:0,0,0", "<Idle|FS:0,0>",
-                "<Run|MPos:-435.156,-150.000|FS:0,0>"):
+    for bad in (
+        "<Flying|MPos:0,0,0>",
+        "<Idle|MPos:0,0,0|Zz:1>",
+        "Idle|MPos:0,0,0",
+        "<Idle|FS:0,0>",
+        "<Run|MPos:-435.156,-150.000|FS:0,0>",
+    ):
         with pytest.raises(ValueError):
             parse_status(bad)
 

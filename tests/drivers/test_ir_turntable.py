@@ -14,8 +14,17 @@ CODES = {"start": 0x45, "stop": 0x46, "reverse": 0x47, "speed": 0x18}  # speed l
 
 
 def make(url: str, **over: object) -> IrTurntable:
-    opts = dict(port=url, address=0x00FF, codes=CODES, speed_dps=12.0, settle_s=0.2, time_scale=0.01,
-                ack_timeout_s=0.2, speed_uncertainty=0.01, timing_jitter_s=0.01)
+    opts = dict(
+        port=url,
+        address=0x00FF,
+        codes=CODES,
+        speed_dps=12.0,
+        settle_s=0.2,
+        time_scale=0.01,
+        ack_timeout_s=0.2,
+        speed_uncertainty=0.01,
+        timing_jitter_s=0.01,
+    )
     opts.update(over)
     return IrTurntable("table", IrTurntableOptions(**opts))
 
@@ -141,7 +150,9 @@ def test_abort_stops_mid_rotation(table, url):
     import threading
 
     out = {}
-    th = threading.Thread(target=lambda: out.setdefault("r", _catch(lambda: table.rotate_to(350.0))), daemon=True)
+    th = threading.Thread(
+        target=lambda: out.setdefault("r", _catch(lambda: table.rotate_to(350.0))), daemon=True
+    )
     th.start()
     eventually(lambda: emu.running, 2.0, "the rotation to start")
     table.stop()

@@ -46,8 +46,16 @@ def test_frames_round_trip_and_defects_are_refused():
 
 # -- gantry ---------------------------------------------------------------------------------
 def make_gantry(url: str, **over: object) -> McuGantry:
-    opts = dict(port=url, travel_mm=TRAVEL, time_scale=0.01, status_poll_s=0.01, reply_timeout_s=0.3,
-                hello_timeout_s=1.0, timeout_margin_s=1.0, feed_mm_min=6000.0)
+    opts = dict(
+        port=url,
+        travel_mm=TRAVEL,
+        time_scale=0.01,
+        status_poll_s=0.01,
+        reply_timeout_s=0.3,
+        hello_timeout_s=1.0,
+        timeout_margin_s=1.0,
+        feed_mm_min=6000.0,
+    )
     opts.update(over)
     return McuGantry("stage", McuGantryOptions(**opts))
 
@@ -67,8 +75,11 @@ def gantry(gurl):
 
 
 def assert_stopped(emu) -> None:
-    eventually(lambda: emu.segment is None and emu.hold_segment is None and emu.state in ("idle", "alarm"),
-               3.0, "the gantry to stop")
+    eventually(
+        lambda: emu.segment is None and emu.hold_segment is None and emu.state in ("idle", "alarm"),
+        3.0,
+        "the gantry to stop",
+    )
 
 
 def start_move(g, *target):
@@ -153,7 +164,9 @@ def test_board_range_error_is_rejected(gurl):
     g.home()
     with pytest.raises(McuError) as info:
         g.move_to(800, 0, 0)
-    assert info.value.code == 6 and "out of range" in str(info.value) and isinstance(info.value, DeviceRejected)
+    assert (
+        info.value.code == 6 and "out of range" in str(info.value) and isinstance(info.value, DeviceRejected)
+    )
     g.close()
 
 
@@ -292,8 +305,16 @@ from agent.drivers.mcu_turntable import McuTurntable, McuTurntableOptions  # noq
 
 
 def make_table(url: str, **over: object) -> McuTurntable:
-    opts = dict(port=url, steps_per_rev=200, microstepping=16, time_scale=0.01, status_poll_s=0.01,
-                reply_timeout_s=0.3, hello_timeout_s=1.0, timeout_margin_s=1.0)
+    opts = dict(
+        port=url,
+        steps_per_rev=200,
+        microstepping=16,
+        time_scale=0.01,
+        status_poll_s=0.01,
+        reply_timeout_s=0.3,
+        hello_timeout_s=1.0,
+        timeout_margin_s=1.0,
+    )
     opts.update(over)
     return McuTurntable("table", McuTurntableOptions(**opts))
 
@@ -362,8 +383,10 @@ def test_turntable_alarm_mid_move(table, turl):
     assert table.rotate_to(10.0) == pytest.approx(10.0, abs=0.2)
 
 
-@pytest.mark.parametrize("knob,value", [("silent", True), ("hang_mid_move", True), ("garble_lines", 1),
-                                        ("partial_lines", 1), ("drop_bytes", 4)])
+@pytest.mark.parametrize(
+    "knob,value",
+    [("silent", True), ("hang_mid_move", True), ("garble_lines", 1), ("partial_lines", 1), ("drop_bytes", 4)],
+)
 def test_turntable_wire_faults(table, turl, knob, value):
     emu = board(turl)
     table.home()
@@ -414,8 +437,9 @@ def test_sensor_reads_and_reconnects_between_reads(unique):
     s.close()
 
 
-@pytest.mark.parametrize("knob,value", [("silent", True), ("garble_lines", 1), ("partial_lines", 1),
-                                        ("error_next", 10)])
+@pytest.mark.parametrize(
+    "knob,value", [("silent", True), ("garble_lines", 1), ("partial_lines", 1), ("error_next", 10)]
+)
 def test_sensor_faults(unique, knob, value):
     url = f"mcusim://{unique('a')}?board=sensor"
     s = make_sensor(url)

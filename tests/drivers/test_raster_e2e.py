@@ -32,11 +32,20 @@ def emulated_rig(tmp_path: Path, gantry_url: str, port: int) -> dict:
     """``config/gantry_grbl.toml`` with the emulator in place of /dev/ttyUSB0 (its documented test variant)."""
     data = tomllib.loads(RIG.read_text())
     data["zenoh"]["listen"] = [f"tcp/127.0.0.1:{port}"]
-    data["storage"] = {"spool_dir": str(tmp_path / "spool"), "journal_dir": str(tmp_path / "journal"),
-                       "spool_max_mb": 200}
-    data["devices"]["gantry"].update(port=gantry_url, time_scale=0.01, status_poll_s=0.01,
-                                     status_timeout_s=0.5, reply_timeout_s=1.0, banner_timeout_s=1.0,
-                                     timeout_margin_s=2.0)
+    data["storage"] = {
+        "spool_dir": str(tmp_path / "spool"),
+        "journal_dir": str(tmp_path / "journal"),
+        "spool_max_mb": 200,
+    }
+    data["devices"]["gantry"].update(
+        port=gantry_url,
+        time_scale=0.01,
+        status_poll_s=0.01,
+        status_timeout_s=0.5,
+        reply_timeout_s=1.0,
+        banner_timeout_s=1.0,
+        timeout_margin_s=2.0,
+    )
     data["devices"]["cam0"].update(width=96, height=72, scene="tuber")
     data["plans"]["raster3x3"]["settle_s"] = 0.0
     return data
@@ -55,8 +64,9 @@ def test_raster_runs_end_to_end_with_confirmed_poses(tmp_path, gantry_url):
     agent.start()
     client = zenoh.open(zenoh_config("peer", connect=[f"tcp/127.0.0.1:{port}"]))
     metas: list[dict] = []
-    sub = client.declare_subscriber(agent.keys.frames(),
-                                    lambda s: metas.append(json.loads(s.attachment.to_bytes())))
+    sub = client.declare_subscriber(
+        agent.keys.frames(), lambda s: metas.append(json.loads(s.attachment.to_bytes()))
+    )
     try:
         emu = board(gantry_url)
         eventually(lambda: _answers(client, agent), 10.0, "the agent to answer on the bus")
@@ -103,7 +113,7 @@ def test_check_reports_port_firmware_state_position(tmp_path, gantry_url, capsys
     assert agent_main(["check", "--config", str(rig)]) == 0
     out = capsys.readouterr().out
     line = next(row for row in out.splitlines() if row.strip().startswith("gantry"))
-    info = json.loads(line[line.index("{"):])
+    info = json.loads(line[line.index("{") :])
     assert info["port"] == gantry_url and info["firmware"] == "Grbl 1.1h.20190825"
     assert info["state"] == "Alarm" and len(info["position_mm"]) == 3  # powered up, not homed yet
 
@@ -113,9 +123,15 @@ def test_raster_on_the_mcu_gantry(tmp_path):
     port = free_port()
     url = f"mcusim://e2e{uuid.uuid4().hex[:8]}?board=gantry&time_scale=0.01"
     data = emulated_rig(tmp_path, "unused", port)
-    data["devices"]["gantry"] = {"driver": "mcu.gantry", "port": url, "travel_mm": [500.0, 500.0, 200.0],
-                                 "time_scale": 0.01, "status_poll_s": 0.01, "reply_timeout_s": 0.5,
-                                 "timeout_margin_s": 2.0}
+    data["devices"]["gantry"] = {
+        "driver": "mcu.gantry",
+        "port": url,
+        "travel_mm": [500.0, 500.0, 200.0],
+        "time_scale": 0.01,
+        "status_poll_s": 0.01,
+        "reply_timeout_s": 0.5,
+        "timeout_margin_s": 2.0,
+    }
     config = parse_config(data, source=str(RIG))
     agent = Agent(config)
     agent.start()
@@ -126,8 +142,9 @@ def test_raster_on_the_mcu_gantry(tmp_path):
         assert run.state.value == "completed", run.error
         metas = sorted((m for m, _ in agent.spool.pending(run.run_id)), key=lambda m: m["step"])
         targets = config.plans["raster3x3"].target_list()
-        assert [(m["pose"]["x_mm"], m["pose"]["y_mm"], m["pose"]["z_mm"]) for m in metas] == \
-            [pytest.approx(t, abs=0.01) for t in targets]
+        assert [(m["pose"]["x_mm"], m["pose"]["y_mm"], m["pose"]["z_mm"]) for m in metas] == [
+            pytest.approx(t, abs=0.01) for t in targets
+        ]
         assert all(m["pose"]["confirmed"] for m in metas)
         assert board(url).requests.count("MOVE") == len(targets)
     finally:

@@ -40,7 +40,10 @@ def test_deadline_is_overall_even_while_bytes_trickle_in(loop):
     t = threading.Thread(target=trickle, daemon=True)
     t.start()
     try:
-        with Timer() as timer, pytest.raises(DeviceTimeout, match=r"\[dev\] no reply within 0.30 s; partial line"):
+        with (
+            Timer() as timer,
+            pytest.raises(DeviceTimeout, match=r"\[dev\] no reply within 0.30 s; partial line"),
+        ):
             loop.expect_line(0.3, "reply")
     finally:
         stop.set()

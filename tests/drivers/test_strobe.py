@@ -98,8 +98,9 @@ def test_error_reply_turns_strobes_off(strobe, surl):
     assert_dark(emu)
 
 
-@pytest.mark.parametrize("knob,value", [("silent", True), ("garble_lines", 1), ("drop_bytes", 3),
-                                        ("partial_lines", 1)])
+@pytest.mark.parametrize(
+    "knob,value", [("silent", True), ("garble_lines", 1), ("drop_bytes", 3), ("partial_lines", 1)]
+)
 def test_wire_faults_are_typed_and_leave_strobes_off(strobe, surl, knob, value):
     emu = board(surl)
     setattr(emu.faults, knob, value)

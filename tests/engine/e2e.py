@@ -18,10 +18,26 @@ RIG = "enginetest"
 KEYS = Keys("phenorig", RIG)
 
 
-def rig_toml(tmp: Path, port: int, views: int = 8, settle_s: float = 0.05, spool_mb: float = 200,
-             turntable_extra: str = "", extra: str = "") -> Path:
-    return sim_rig_toml(tmp, port, rig=RIG, views=views, settle_s=settle_s, spool_mb=spool_mb,
-                        status_period_s=0.2, turntable_extra=turntable_extra, extra=extra)
+def rig_toml(
+    tmp: Path,
+    port: int,
+    views: int = 8,
+    settle_s: float = 0.05,
+    spool_mb: float = 200,
+    turntable_extra: str = "",
+    extra: str = "",
+) -> Path:
+    return sim_rig_toml(
+        tmp,
+        port,
+        rig=RIG,
+        views=views,
+        settle_s=settle_s,
+        spool_mb=spool_mb,
+        status_period_s=0.2,
+        turntable_extra=turntable_extra,
+        extra=extra,
+    )
 
 
 def agent(rig: Path, *args: str) -> subprocess.Popen:
@@ -29,8 +45,22 @@ def agent(rig: Path, *args: str) -> subprocess.Popen:
 
 
 def recorder(rig: Path, out: Path, runs: int = 1, timeout: float = 90) -> subprocess.Popen:
-    return spawn(["-m", "host", "record", "--config", str(rig), "--out", str(out), "--runs", str(runs),
-                  "--timeout", str(timeout)], rig.parent / "recorder.log")
+    return spawn(
+        [
+            "-m",
+            "host",
+            "record",
+            "--config",
+            str(rig),
+            "--out",
+            str(out),
+            "--runs",
+            str(runs),
+            "--timeout",
+            str(timeout),
+        ],
+        rig.parent / "recorder.log",
+    )
 
 
 def stop(proc: subprocess.Popen, sig: int = signal.SIGTERM, timeout: float = 20) -> int | None:
@@ -59,10 +89,13 @@ class Watcher:
 
     def of(self, kind: str, run_id: str | None = None) -> list[dict[str, Any]]:
         with self._lock:
-            return [e for e in self.events if e.get("type") == kind and (run_id is None or e["run_id"] == run_id)]
+            return [
+                e for e in self.events if e.get("type") == kind and (run_id is None or e["run_id"] == run_id)
+            ]
 
     def fault_event(self, run_id: str, timeout: float = 10.0) -> dict[str, Any]:
         """The run's single ``faulted`` state event (a status query can answer before it arrives)."""
+
         def faults():
             return [e for e in self.of("state", run_id) if e["to"] == "faulted"]
 

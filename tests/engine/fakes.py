@@ -28,8 +28,11 @@ class FakeTurntable(SafeStateMixin):
 
     def open(self) -> None: ...
     def close(self) -> None: ...
-    def probe(self) -> dict[str, Any]: return {}
-    def health(self) -> dict[str, Any]: return {"ok": True}
+    def probe(self) -> dict[str, Any]:
+        return {}
+
+    def health(self) -> dict[str, Any]:
+        return {"ok": True}
 
     def _safe(self) -> None:
         self.stop()
@@ -74,8 +77,11 @@ class FakeCamera(SafeStateMixin):
 
     def open(self) -> None: ...
     def close(self) -> None: ...
-    def probe(self) -> dict[str, Any]: return {}
-    def health(self) -> dict[str, Any]: return {"ok": True}
+    def probe(self) -> dict[str, Any]:
+        return {}
+
+    def health(self) -> dict[str, Any]:
+        return {"ok": True}
 
     def settings(self) -> CameraSettings:
         return CameraSettings(**self._settings.__dict__)
@@ -92,8 +98,12 @@ class FakeCamera(SafeStateMixin):
             time.sleep(self.grab_s)
         self.triggers.append(trigger.trigger_id)
         frame = Frame(stream="color", image=self.image, capture_ns=time.time_ns(), sequence=self.grabs)
-        return FrameSet(camera=self.name, trigger_id=trigger.trigger_id, frames={"color": frame},
-                        settings=self._settings.to_dict())
+        return FrameSet(
+            camera=self.name,
+            trigger_id=trigger.trigger_id,
+            frames={"color": frame},
+            settings=self._settings.to_dict(),
+        )
 
 
 class FakeStrobe(SafeStateMixin):
@@ -107,8 +117,11 @@ class FakeStrobe(SafeStateMixin):
 
     def open(self) -> None: ...
     def close(self) -> None: ...
-    def probe(self) -> dict[str, Any]: return {}
-    def health(self) -> dict[str, Any]: return {"ok": True, "lit": self.lit}
+    def probe(self) -> dict[str, Any]:
+        return {}
+
+    def health(self) -> dict[str, Any]:
+        return {"ok": True, "lit": self.lit}
 
     def _safe(self) -> None:
         self.off()
@@ -117,8 +130,9 @@ class FakeStrobe(SafeStateMixin):
         self.offs += 1
         self.lit = False
 
-    def fire(self, trigger: Trigger, pulse_us: float, delay_us: float = 0.0,
-             timeout: float | None = None) -> dict[str, Any]:
+    def fire(
+        self, trigger: Trigger, pulse_us: float, delay_us: float = 0.0, timeout: float | None = None
+    ) -> dict[str, Any]:
         self.lit = True  # a driver that latches until told off: safe() must turn it off
         self.pulses.append((trigger.trigger_id, pulse_us))
         return {"trigger_id": trigger.trigger_id, "pulse_us": pulse_us}
@@ -143,8 +157,13 @@ class RecordingSink:
         for stream in frameset.frames:
             fid = f"{run.run_id}:{step.index}:{frameset.camera}:{stream}"
             if self.spool is not None:
-                meta = {"frame_id": fid, "run_id": run.run_id, "step": step.index, "camera": frameset.camera,
-                        "stream": stream}
+                meta = {
+                    "frame_id": fid,
+                    "run_id": run.run_id,
+                    "step": step.index,
+                    "camera": frameset.camera,
+                    "stream": stream,
+                }
                 if self.spool.put(meta, b"x" * 1000):
                     self.frames.append(fid)
             else:

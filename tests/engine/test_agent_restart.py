@@ -42,8 +42,11 @@ def test_shutdown_mid_run_then_torn_frame_is_recaptured_after_restart(tmp_path):
         [run_dir] = recorder.wait_complete(1, timeout=60)
         wait_for(lambda: resumed.state.value == "completed", 30, "the resumed run to complete")
         wait_for(lambda: len(second.spool) == 0, 30, "every frame acknowledged")
-        wait_for(lambda: recorder.runs[(RIG, run.run_id)].manifest.get("agent_state") == "completed", 10,
-                 "the recorder to hear the run completed")
+        wait_for(
+            lambda: recorder.runs[(RIG, run.run_id)].manifest.get("agent_state") == "completed",
+            10,
+            "the recorder to hear the run completed",
+        )
     finally:
         recorder.close()
         session.close()

@@ -59,8 +59,11 @@ class BoardStereoCamera(SafeStateMixin):
 
     def open(self) -> None: ...
     def close(self) -> None: ...
-    def probe(self) -> dict[str, Any]: return {"frames": len(self.sequence)}
-    def health(self) -> dict[str, Any]: return {"ok": True}
+    def probe(self) -> dict[str, Any]:
+        return {"frames": len(self.sequence)}
+
+    def health(self) -> dict[str, Any]:
+        return {"ok": True}
 
     def settings(self) -> CameraSettings:
         return CameraSettings(exposure_us=1000.0, gain=1.0)
@@ -75,11 +78,15 @@ class BoardStereoCamera(SafeStateMixin):
         self.grabs += 1
         self.served.append(source)
         now = time.time_ns()
-        frames = {stream: Frame(stream=stream, image=image, capture_ns=now, sequence=self.grabs,
-                                extra={"source": source})
-                  for stream, image in (("left", left), ("right", right))}
-        return FrameSet(camera=self.name, trigger_id=trigger.trigger_id, frames=frames,
-                        settings=self.settings().to_dict())
+        frames = {
+            stream: Frame(
+                stream=stream, image=image, capture_ns=now, sequence=self.grabs, extra={"source": source}
+            )
+            for stream, image in (("left", left), ("right", right))
+        }
+        return FrameSet(
+            camera=self.name, trigger_id=trigger.trigger_id, frames=frames, settings=self.settings().to_dict()
+        )
 
 
 @pytest.fixture(scope="module")
@@ -89,8 +96,14 @@ def folder(shared_data) -> Path:
 
 def plan(views: int = 12, **kw: Any) -> CalibrationCapture:
     coverage = {"patience_s": 0.1, **kw.pop("coverage", {})}
-    return CalibrationCapture(cameras=["stereo"], views=views, rate_hz=60, timeout_s=kw.pop("timeout_s", 20),
-                              coverage=coverage, **kw)
+    return CalibrationCapture(
+        cameras=["stereo"],
+        views=views,
+        rate_hz=60,
+        timeout_s=kw.pop("timeout_s", 20),
+        coverage=coverage,
+        **kw,
+    )
 
 
 def run_engine(camera: BoardStereoCamera, spec: CalibrationCapture, timeout: float = 30):
@@ -129,13 +142,17 @@ def test_only_new_board_views_are_kept_and_the_run_stops_at_n(folder):
     assert covered == sorted(covered) and 3 <= covered[-1] <= 12
     assert sum(sum(row) for row in steps[-1]["coverage"]["positions"]) == 12
     attempts = [e for e in events if e["type"] == "attempt"]
-    assert any("board not found in stereo/left, stereo/right" in e["reason"] for e in attempts if not e["accepted"])
+    assert any(
+        "board not found in stereo/left, stereo/right" in e["reason"] for e in attempts if not e["accepted"]
+    )
     assert sum(e["accepted"] for e in attempts) == 12
     assert engine.run.progress()["feedback"].startswith("view 12/12 accepted")
 
 
 def test_a_view_that_never_comes_faults_the_step_naming_the_camera(folder):
-    camera = BoardStereoCamera("stereo", BoardStereoCamera.Options(folder=str(folder), right_sees_board=False))
+    camera = BoardStereoCamera(
+        "stereo", BoardStereoCamera.Options(folder=str(folder), right_sees_board=False)
+    )
     engine, run, delivered, events = run_engine(camera, plan(views=5, timeout_s=0.6))
     engine.wait(10)
     assert run.state == RunState.FAULTED and run.error_device == "stereo"
@@ -149,7 +166,9 @@ def test_a_view_that_never_comes_faults_the_step_naming_the_camera(folder):
 
 
 def test_abort_while_waiting_for_the_board_is_immediate(folder):
-    camera = BoardStereoCamera("stereo", BoardStereoCamera.Options(folder=str(folder), right_sees_board=False))
+    camera = BoardStereoCamera(
+        "stereo", BoardStereoCamera.Options(folder=str(folder), right_sees_board=False)
+    )
     engine, run, _, _ = run_engine(camera, plan(views=5, timeout_s=600))
     wait_for(lambda: camera.grabs >= 3, 10, "a few tries")
     t = time.monotonic()
@@ -280,7 +299,9 @@ coverage = {{ patience_s = 0.1, min_distance = 0.04 }}
 
     frames = load_run(run_dir).frames
     assert len(frames) == 26 and {f["source"] for f in frames} == set(NUMBERS)
-    assert all(f["calibration"]["found"] and f["calibration"]["coverage"]["views_wanted"] == 13 for f in frames)
+    assert all(
+        f["calibration"]["found"] and f["calibration"]["coverage"]["views_wanted"] == 13 for f in frames
+    )
 
 
 def test_charuco_outline_comes_from_the_markers_even_with_part_of_the_board_hidden():
@@ -294,8 +315,9 @@ def test_charuco_outline_comes_from_the_markers_even_with_part_of_the_board_hidd
     placed = np.float32([[300, 200], [1000, 120], [1000, 700], [300, 620]])  # turned: right side nearer
     warp = cv2.getPerspectiveTransform(corners, placed)
     image = cv2.warpPerspective(texture, warp, (1280, 800), borderValue=255)
-    truth = cv2.perspectiveTransform(np.float32([[[100, 100]], [[600, 100]], [[600, 400]], [[100, 400]]]),
-                                     warp).reshape(4, 2)
+    truth = cv2.perspectiveTransform(
+        np.float32([[[100, 100]], [[600, 100]], [[600, 400]], [[100, 400]]]), warp
+    ).reshape(4, 2)
     outline = find_board(image, board, max_px=640)
     assert outline is not None and np.abs(outline - truth).max() < 3.0
     image[:, 800:] = 255  # hide the right third: the homography still places the whole board
@@ -310,14 +332,31 @@ def test_host_targets_pair_streams_or_the_plans_stereo_pair_and_calibrate_the_re
     from host.calibration_run import calibration_targets
 
     def frame(camera, stream, step, dtype="uint8", found=True):
-        return {"camera": camera, "stream": stream, "step": step, "dtype": dtype, "file": f"{camera}{stream}{step}",
-                "calibration": {"found": found}}
+        return {
+            "camera": camera,
+            "stream": stream,
+            "step": step,
+            "dtype": dtype,
+            "file": f"{camera}{stream}{step}",
+            "calibration": {"found": found},
+        }
 
-    frames = [f for s in range(3) for f in (frame("stereo", "left", s), frame("stereo", "right", s),
-                                            frame("stereo", "depth", s, "uint16"), frame("cam", "color", s),
-                                            frame("a", "color", s), frame("b", "color", s),
-                                            frame("t", "thermal", s, "float32"))]
+    frames = [
+        f
+        for s in range(3)
+        for f in (
+            frame("stereo", "left", s),
+            frame("stereo", "right", s),
+            frame("stereo", "depth", s, "uint16"),
+            frame("cam", "color", s),
+            frame("a", "color", s),
+            frame("b", "color", s),
+            frame("t", "thermal", s, "float32"),
+        )
+    ]
     assert calibration_targets(frames, ["a", "b"]) == [
-        ("stereo", ("a", "color"), ("b", "color")), ("stereo", ("stereo", "left"), ("stereo", "right")),
-        ("mono", ("cam", "color"), None)]
+        ("stereo", ("a", "color"), ("b", "color")),
+        ("stereo", ("stereo", "left"), ("stereo", "right")),
+        ("mono", ("cam", "color"), None),
+    ]
     assert ("mono", ("a", "color"), None) in calibration_targets(frames)

@@ -18,8 +18,9 @@ daily_swing_c = 0.0
 
 
 def run_sweep(tmp_path, sensor_extra=""):
-    config = load_config(sim_rig_toml(tmp_path, free_port(), views=4,
-                                      extra=SENSOR.format(extra=sensor_extra)))
+    config = load_config(
+        sim_rig_toml(tmp_path, free_port(), views=4, extra=SENSOR.format(extra=sensor_extra))
+    )
     agent = Agent(config)
     agent.start()
     try:
@@ -50,5 +51,8 @@ def test_a_failing_sensor_is_recorded_not_fatal(tmp_path):
     errors = [m["environment"]["air"].get("error") for m in metas]
     assert sum(e is not None for e in errors) == 2
     assert all("[air]" in e for e in errors if e)
-    assert all("air_temperature_c" in m["environment"]["air"] for m, e in zip(metas, errors, strict=True)
-               if e is None)
+    assert all(
+        "air_temperature_c" in m["environment"]["air"]
+        for m, e in zip(metas, errors, strict=True)
+        if e is None
+    )

@@ -42,7 +42,9 @@ def test_host_recorder_killed_for_several_steps_then_restarted_gets_every_frame_
         # the step events reach this watcher a little after the agent: a step it has not heard of yet
         # may still have been acknowledged before the kill, so wait one step more than is asserted
         killed_at = watch.steps_done()
-        wait_for(lambda: watch.steps_done() >= min(10, killed_at + 4), 60, "four steps while the host is down")
+        wait_for(
+            lambda: watch.steps_done() >= min(10, killed_at + 4), 60, "four steps while the host is down"
+        )
         if killed_at <= 6:
             assert watch.call("status")["spool"]["frames"] >= 3  # held on the board meanwhile
         rec2 = recorder(rig, out)
@@ -80,8 +82,11 @@ def test_agent_killed_mid_run_resumes_after_restart_without_gaps_or_duplicates(t
         ag2 = agent(rig)  # the daemon: resumes the journaled run on start-up
         rec_out, _ = rec.communicate(timeout=120)
         assert rec.returncode == 0, (tmp_path / "recorder.log").read_text()[-3000:]
-        wait_for(lambda: (watch.try_call("status") or {}).get("run", {}).get("state") == "completed", 30,
-                 "the resumed run to complete")
+        wait_for(
+            lambda: (watch.try_call("status") or {}).get("run", {}).get("state") == "completed",
+            30,
+            "the resumed run to complete",
+        )
         status = watch.call("status")
         assert status["run"]["run_id"] == run_id
         # resumed after the last journaled step: at most the step under way when killed is done again
@@ -147,14 +152,18 @@ def test_a_full_spool_suspends_the_run_until_acknowledgements_free_room(tmp_path
     try:
         wait_for(lambda: watch.try_call("status"), 30, "the agent to answer")
         run = watch.call("start", {"plan": "sweep"})
-        status = wait_for(lambda: (s := watch.call("status"))["run"]["state"] == "paused" and s, 60,
-                          "suspension")
+        status = wait_for(
+            lambda: (s := watch.call("status"))["run"]["state"] == "paused" and s, 60, "suspension"
+        )
         assert "spool full" in status["suspended_by"] and status["spool"]["full"]
         assert status["run"]["step"] < 8
         watch.call("pause")  # the operator pauses too: the run must hold after the spool drains
         rec = recorder(rig, out)
-        wait_for(lambda: (s := watch.call("status"))["suspended_by"] is None and s["run"]["state"] == "paused",
-                 60, "the suspension to clear while the user's pause holds")
+        wait_for(
+            lambda: (s := watch.call("status"))["suspended_by"] is None and s["run"]["state"] == "paused",
+            60,
+            "the suspension to clear while the user's pause holds",
+        )
         with pytest.raises(Exception, match="cannot pause a run that is paused"):
             watch.call("pause")
         watch.call("resume")

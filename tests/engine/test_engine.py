@@ -14,16 +14,30 @@ from tests.engine.fakes import FakeCamera, FakeStrobe, FakeTurntable, RecordingS
 
 
 def sweep(views: int = 4, settle_s: float = 0.0, **kw) -> TurntableSweep:
-    return TurntableSweep(turntable="turntable", views=views, settle_s=settle_s, cameras=["cam0"],
-                          strobe="strobe", **kw)
+    return TurntableSweep(
+        turntable="turntable", views=views, settle_s=settle_s, cameras=["cam0"], strobe="strobe", **kw
+    )
 
 
 def make_engine(tmp_path, *, turntable=None, camera=None, sink=None, suspenders=None, retries=2):
-    devices = {"turntable": turntable or FakeTurntable(), "cam0": camera or FakeCamera(), "strobe": FakeStrobe()}
+    devices = {
+        "turntable": turntable or FakeTurntable(),
+        "cam0": camera or FakeCamera(),
+        "strobe": FakeStrobe(),
+    }
     events: list[dict] = []
     sink = sink or RecordingSink()
-    engine = RunEngine("rig", devices, sink, events.append, grab_timeout_s=1.0, camera_retries=retries,
-                       journal=Journal(tmp_path / "journal"), suspenders=suspenders, poll_s=0.01)
+    engine = RunEngine(
+        "rig",
+        devices,
+        sink,
+        events.append,
+        grab_timeout_s=1.0,
+        camera_retries=retries,
+        journal=Journal(tmp_path / "journal"),
+        suspenders=suspenders,
+        poll_s=0.01,
+    )
     return engine, devices, events, sink
 
 
@@ -64,8 +78,13 @@ def test_pause_is_deferred_to_the_next_checkpoint_and_resume_carries_on(tmp_path
     engine.resume()
     engine.wait(10)
     assert run.state == RunState.COMPLETED and len(sink.frames) == 3
-    assert states(events) == [("idle", "running"), ("running", "pausing"), ("pausing", "paused"),
-                              ("paused", "running"), ("running", "completed")]
+    assert states(events) == [
+        ("idle", "running"),
+        ("running", "pausing"),
+        ("pausing", "paused"),
+        ("paused", "running"),
+        ("running", "completed"),
+    ]
 
 
 def devices_grabs(engine):
@@ -95,8 +114,9 @@ def test_abort_stops_a_move_under_way(tmp_path):
     assert devices["turntable"].homes == 1  # home_on_abort
 
 
-@pytest.mark.parametrize("state", ["idle", "running", "pausing", "paused", "aborting", "aborted",
-                                   "completed", "faulted"])
+@pytest.mark.parametrize(
+    "state", ["idle", "running", "pausing", "paused", "aborting", "aborted", "completed", "faulted"]
+)
 def test_pause_resume_abort_in_every_state(tmp_path, state):
     sink = RecordingSink()
     turntable = FakeTurntable(fault_at_move=0 if state == "faulted" else None)
@@ -125,8 +145,15 @@ def test_pause_resume_abort_in_every_state(tmp_path, state):
             engine.abort()
         engine.wait(10)
     assert run.state.value == state
-    allowed = {"running": {"pause", "abort"}, "pausing": {"resume", "abort"}, "paused": {"resume", "abort"},
-               "aborting": set(), "aborted": set(), "completed": set(), "faulted": set()}[state]
+    allowed = {
+        "running": {"pause", "abort"},
+        "pausing": {"resume", "abort"},
+        "paused": {"resume", "abort"},
+        "aborting": set(),
+        "aborted": set(),
+        "completed": set(),
+        "faulted": set(),
+    }[state]
     for name in ("pause", "resume", "abort"):
         if name in allowed:
             continue
@@ -138,8 +165,9 @@ def test_pause_resume_abort_in_every_state(tmp_path, state):
         getattr(engine, name)()
     sink.gate.set()
     engine.wait(10)
-    assert run.state == (RunState[state.upper()] if state in ("aborted", "completed", "faulted")
-                         else RunState.ABORTED)
+    assert run.state == (
+        RunState[state.upper()] if state in ("aborted", "completed", "faulted") else RunState.ABORTED
+    )
 
 
 def test_illegal_start_while_busy_is_refused(tmp_path):

@@ -15,10 +15,21 @@ from tests.engine.fakes import FakeCamera, FakeStrobe, RecordingSink, wait_for
 
 def test_gantry_alarm_mid_raster_faults_the_run_and_stops_motion(tmp_path):
     url = f"grblsim://engine-{uuid.uuid4().hex[:8]}?time_scale=0.01"
-    gantry = GrblGantry("gantry", GrblGantryOptions(
-        port=url, max_travel_mm=(600.0, 400.0, 150.0), steps_per_mm=(80.0, 80.0, 400.0), time_scale=0.01,
-        status_poll_s=0.01, status_timeout_s=0.3, reply_timeout_s=0.5, banner_timeout_s=0.5,
-        timeout_margin_s=1.0, feed_mm_min=6000.0))
+    gantry = GrblGantry(
+        "gantry",
+        GrblGantryOptions(
+            port=url,
+            max_travel_mm=(600.0, 400.0, 150.0),
+            steps_per_mm=(80.0, 80.0, 400.0),
+            time_scale=0.01,
+            status_poll_s=0.01,
+            status_timeout_s=0.3,
+            reply_timeout_s=0.5,
+            banner_timeout_s=0.5,
+            timeout_margin_s=1.0,
+            feed_mm_min=6000.0,
+        ),
+    )
     gantry.open()
     emu = board(url)
     strobe = FakeStrobe()
@@ -36,8 +47,15 @@ def test_gantry_alarm_mid_raster_faults_the_run_and_stops_motion(tmp_path):
 
     sink = RecordingSink()
     engine = RunEngine("rig", devices, sink, on_event, journal=Journal(tmp_path), poll_s=0.01)
-    plan = GantryRaster(gantry="gantry", cameras=["cam0"], strobe="strobe", origin=(50, 50, 20),
-                        spacing=(100, 100), counts=(3, 2), settle_s=0.0)
+    plan = GantryRaster(
+        gantry="gantry",
+        cameras=["cam0"],
+        strobe="strobe",
+        origin=(50, 50, 20),
+        spacing=(100, 100),
+        counts=(3, 2),
+        settle_s=0.0,
+    )
     try:
         run = engine.start("raster", plan)
         engine.wait(30)
@@ -68,8 +86,15 @@ def _sim_gantry_engine(tmp_path, camera):
 def test_aborted_raster_parks_the_gantry_out_of_the_way(tmp_path):
     camera = FakeCamera()
     gantry, engine, _ = _sim_gantry_engine(tmp_path, camera)
-    plan = GantryRaster(gantry="gantry", cameras=["cam0"], origin=(50, 50, 20), spacing=(100, 100),
-                        counts=(3, 3), settle_s=0.5, park_mm=(0.0, 450.0, 0.0))
+    plan = GantryRaster(
+        gantry="gantry",
+        cameras=["cam0"],
+        origin=(50, 50, 20),
+        spacing=(100, 100),
+        counts=(3, 3),
+        settle_s=0.5,
+        park_mm=(0.0, 450.0, 0.0),
+    )
     run = engine.start("raster", plan)
     wait_for(lambda: camera.grabs >= 1, 10, "the first capture")
     engine.abort("user")
@@ -86,8 +111,16 @@ def test_faulted_raster_is_not_parked(tmp_path):
             raise DeviceError(self.name, "sensor overheated")
 
     gantry, engine, _ = _sim_gantry_engine(tmp_path, FailingCamera())
-    plan = GantryRaster(gantry="gantry", cameras=["cam0"], origin=(50, 50, 20), spacing=(100, 100),
-                        counts=(2, 1), settle_s=0.0, park_mm=(0.0, 450.0, 0.0), home_first=False)
+    plan = GantryRaster(
+        gantry="gantry",
+        cameras=["cam0"],
+        origin=(50, 50, 20),
+        spacing=(100, 100),
+        counts=(2, 1),
+        settle_s=0.0,
+        park_mm=(0.0, 450.0, 0.0),
+        home_first=False,
+    )
     run = engine.start("raster", plan)
     engine.wait(10)
     assert run.state == RunState.FAULTED

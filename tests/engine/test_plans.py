@@ -21,8 +21,16 @@ from agent.errors import ConfigError, PlanError
 
 
 def test_sweep_with_elevation_passes_by_tilt_and_by_camera():
-    plan = TurntableSweep(turntable="tt", views=4, cameras=["low"], passes=2, pass_cameras=[["low"], ["high"]],
-                          tilt="tilt", tilt_deg=[0.0, 30.0], settle_s=0.5)
+    plan = TurntableSweep(
+        turntable="tt",
+        views=4,
+        cameras=["low"],
+        passes=2,
+        pass_cameras=[["low"], ["high"]],
+        tilt="tilt",
+        tilt_deg=[0.0, 30.0],
+        settle_s=0.5,
+    )
     steps = plan.steps()
     assert len(steps) == 8 and [s.index for s in steps] == list(range(8))
     assert [s.motion["angle_deg"] for s in steps[:4]] == [0, 90, 180, 270]
@@ -65,19 +73,41 @@ def test_plans_round_trip_for_the_journal_and_parameters_are_validated():
 
 
 def test_schedules_parse_from_toml_and_have_no_steps_of_their_own():
-    cfg = parse_config({
-        "rig": {"id": "g"},
-        "devices": {"cam": {"driver": "sim.camera"}},
-        "plans": {"snap": {"kind": "stream", "cameras": ["cam"], "frames": 1},
-                  "daily": {"kind": "schedule", "plan": "snap", "every_min": 20, "window_start": "08:00",
-                            "window_end": "17:00"}}})
+    cfg = parse_config(
+        {
+            "rig": {"id": "g"},
+            "devices": {"cam": {"driver": "sim.camera"}},
+            "plans": {
+                "snap": {"kind": "stream", "cameras": ["cam"], "frames": 1},
+                "daily": {
+                    "kind": "schedule",
+                    "plan": "snap",
+                    "every_min": 20,
+                    "window_start": "08:00",
+                    "window_end": "17:00",
+                },
+            },
+        }
+    )
     assert isinstance(cfg.plans["daily"], Schedule)
     with pytest.raises(PlanError, match="no steps of its own"):
         cfg.plans["daily"].steps()
     with pytest.raises(ConfigError, match="window_end must be after"):
-        parse_config({"rig": {"id": "g"}, "devices": {"cam": {"driver": "sim.camera"}},
-                      "plans": {"x": {"kind": "schedule", "plan": "p", "every_min": 5,
-                                      "window_start": "18:00", "window_end": "08:00"}}})
+        parse_config(
+            {
+                "rig": {"id": "g"},
+                "devices": {"cam": {"driver": "sim.camera"}},
+                "plans": {
+                    "x": {
+                        "kind": "schedule",
+                        "plan": "p",
+                        "every_min": 5,
+                        "window_start": "18:00",
+                        "window_end": "08:00",
+                    }
+                },
+            }
+        )
 
 
 def test_schedule_slots_inside_the_daily_window():
@@ -86,8 +116,9 @@ def test_schedule_slots_inside_the_daily_window():
     assert due_slot(spec, day.replace(hour=7, minute=59), None) is None
     assert due_slot(spec, day.replace(hour=8, minute=5), None) == day.replace(hour=8)
     assert due_slot(spec, day.replace(hour=8, minute=19), day.replace(hour=8, minute=1)) is None
-    assert due_slot(spec, day.replace(hour=8, minute=45), day.replace(hour=8, minute=1)) == \
-        day.replace(hour=8, minute=40)  # missed 08:20 while off: run once for the latest slot
+    assert due_slot(spec, day.replace(hour=8, minute=45), day.replace(hour=8, minute=1)) == day.replace(
+        hour=8, minute=40
+    )  # missed 08:20 while off: run once for the latest slot
     assert next_slot(spec, day.replace(hour=16, minute=59)) == day.replace(hour=17)
     assert next_slot(spec, day.replace(hour=17, minute=1)) == datetime(2026, 6, 2, 8, 0)
     slots = slots_of_day(spec, day)  # 08:00, 08:20 ... 17:00: 27 intervals, 28 runs a day
@@ -105,8 +136,13 @@ def test_scheduler_starts_due_runs_and_survives_a_restart(tmp_path):
         return {"run_id": f"run{len(started)}"}
 
     def make() -> Scheduler:
-        return Scheduler({"daily": spec}, tmp_path / "schedules.json", start_plan, lambda: busy["on"],
-                         clock=lambda: now["t"])
+        return Scheduler(
+            {"daily": spec},
+            tmp_path / "schedules.json",
+            start_plan,
+            lambda: busy["on"],
+            clock=lambda: now["t"],
+        )
 
     sched = make()
     assert sched.tick() == ["run1"] and sched.tick() == []  # the 09:00 slot, once

@@ -16,8 +16,13 @@ def manifest(run_id: str = "r1") -> dict:
 
 
 def meta(step: int, run_id: str = "r1", camera: str = "cam0", stream: str = "color") -> dict:
-    return {"frame_id": f"{run_id}:{step}:{camera}:{stream}", "run_id": run_id, "step": step,
-            "camera": camera, "stream": stream}
+    return {
+        "frame_id": f"{run_id}:{step}:{camera}:{stream}",
+        "run_id": run_id,
+        "step": step,
+        "camera": camera,
+        "stream": stream,
+    }
 
 
 def test_journal_records_steps_and_states_and_finds_unfinished_runs(tmp_path):
@@ -72,7 +77,7 @@ def test_a_torn_journal_tail_is_cut_off_and_appends_continue(tmp_path, damage):
         path.write_bytes(raw[:-7])
     else:  # a flipped byte in the last line: its CRC no longer matches
         i = raw.rindex(b'"step":1')
-        path.write_bytes(raw[:i] + b'"step":7' + raw[i + 8:])
+        path.write_bytes(raw[:i] + b'"step":7' + raw[i + 8 :])
     run = j.load(path)
     assert run.completed_steps == {0} and run.next_step == 1 and run.torn_lines == 1
     rj = j.reopen("r1")
@@ -129,8 +134,10 @@ def test_torn_spool_entries_are_quarantined_reported_and_never_published(tmp_pat
     whys = {t.step: t.why for t in again.torn}
     assert "checksum" in whys[1] and "checksum" in whys[2] and "interrupted" in whys[4]
     assert [m["step"] for m, _ in again.pending()] == [0, 3]
-    assert sorted(p.name for p in run_dir.iterdir()) == ["00000000.cam0.color.frame",
-                                                         "00000003.cam0.color.frame"]
+    assert sorted(p.name for p in run_dir.iterdir()) == [
+        "00000000.cam0.color.frame",
+        "00000003.cam0.color.frame",
+    ]
     assert len(list((tmp_path / "_torn").iterdir())) == 3
     assert again.status()["torn"] == 3 and again.used_bytes == 200
 

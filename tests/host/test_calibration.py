@@ -100,21 +100,29 @@ def test_views_without_board_are_rejected_and_too_few_fail(stereo_set):
 def test_cli_writes_json_and_picture(tmp_path, shared_data):
     folder = shared_data / "opencv_stereo_calib"
     out = tmp_path / "stereo.json"
-    code = main_calibrate(["--left", str(folder / "left0*.jpg"), "--right", str(folder / "right0*.jpg"),
-                           "--out", str(out)])
+    code = main_calibrate(
+        ["--left", str(folder / "left0*.jpg"), "--right", str(folder / "right0*.jpg"), "--out", str(out)]
+    )
     assert code == 0
     assert load_calibration(out)["views_used"] >= 7
     assert cv2.imread(str(out.with_suffix(".png"))) is not None
 
 
-def _render_charuco_views(spec: BoardSpec, camera_matrix: np.ndarray, size=(800, 600), count=10, seed=0,
-                          camera_offset_m: float = 0.0):
+def _render_charuco_views(
+    spec: BoardSpec,
+    camera_matrix: np.ndarray,
+    size=(800, 600),
+    count=10,
+    seed=0,
+    camera_offset_m: float = 0.0,
+):
     """The board's own generateImage, warped by the homography of known camera poses; a camera
     ``camera_offset_m`` to the right sees the same poses (x_cam = x_left - offset)."""
     pixels_per_m = 8000.0
     board_w, board_h = spec.columns * spec.square_m, spec.rows * spec.square_m
-    texture = spec.charuco_board().generateImage((int(board_w * pixels_per_m), int(board_h * pixels_per_m)),
-                                                 marginSize=0, borderBits=1)
+    texture = spec.charuco_board().generateImage(
+        (int(board_w * pixels_per_m), int(board_h * pixels_per_m)), marginSize=0, borderBits=1
+    )
     texture = cv2.GaussianBlur(texture, (0, 0), 3.0)  # anti-alias before the ~6x minification
     rng = np.random.default_rng(seed)
     views = []
@@ -124,10 +132,13 @@ def _render_charuco_views(spec: BoardSpec, camera_matrix: np.ndarray, size=(800,
         translation = np.array([rng.uniform(-0.04, 0.04), rng.uniform(-0.03, 0.03), rng.uniform(0.45, 0.6)])
         translation[0] -= camera_offset_m
         # board pixel (u, v) -> board metres centred on the board -> camera -> image
-        to_board = np.array([[1 / pixels_per_m, 0, -board_w / 2], [0, 1 / pixels_per_m, -board_h / 2], [0, 0, 1]])
+        to_board = np.array(
+            [[1 / pixels_per_m, 0, -board_w / 2], [0, 1 / pixels_per_m, -board_h / 2], [0, 0, 1]]
+        )
         homography = camera_matrix @ np.column_stack([rotation[:, 0], rotation[:, 1], translation]) @ to_board
-        image = cv2.warpPerspective(texture, homography, size, flags=cv2.INTER_LINEAR,
-                                    borderMode=cv2.BORDER_CONSTANT, borderValue=160)
+        image = cv2.warpPerspective(
+            texture, homography, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=160
+        )
         noisy = image.astype(np.float32) + rng.normal(0, 2.0, image.shape)
         views.append((f"view{i}", np.clip(noisy, 0, 255).astype(np.uint8)))
     return views
@@ -137,8 +148,9 @@ def test_charuco_calibration_recovers_synthetic_camera():
     spec = BoardSpec("charuco", 7, 5, 0.04, 0.03, "DICT_5X5_100")
     truth = np.array([[700.0, 0, 410.0], [0, 700.0, 295.0], [0, 0, 1]])
     views = _render_charuco_views(spec, truth)
-    calibration = calibrate_camera(views, spec, flags=cv2.CALIB_ZERO_TANGENT_DIST | cv2.CALIB_FIX_K3,
-                                   progress=False)
+    calibration = calibrate_camera(
+        views, spec, flags=cv2.CALIB_ZERO_TANGENT_DIST | cv2.CALIB_FIX_K3, progress=False
+    )
     camera_matrix = np.array(calibration["K"])
     assert calibration["views_used"] >= 8
     assert calibration["rms_px"] < 0.3
@@ -154,7 +166,9 @@ def test_rectified_q_gives_metric_corner_spacing(stereo_set, stereo_calibration)
     q = np.array(stereo_calibration["Q"])
     spacings = []
     for _, left_path, right_path in stereo_set[:4]:
-        left, right = rectify_pair(cv2.imread(str(left_path)), cv2.imread(str(right_path)), stereo_calibration)
+        left, right = rectify_pair(
+            cv2.imread(str(left_path)), cv2.imread(str(right_path)), stereo_calibration
+        )
         left_view, right_view = detect_board(left, CHESSBOARD), detect_board(right, CHESSBOARD)
         if left_view is None or right_view is None:
             continue
@@ -174,8 +188,9 @@ def test_charuco_stereo_calibration_recovers_baseline():
     left_views = _render_charuco_views(spec, truth, count=10, seed=5)
     right_views = _render_charuco_views(spec, truth, count=10, seed=5, camera_offset_m=0.06)
     pairs = [(name, left, right) for (name, left), (_, right) in zip(left_views, right_views, strict=True)]
-    calibration = calibrate_stereo(pairs, spec, flags=cv2.CALIB_ZERO_TANGENT_DIST | cv2.CALIB_FIX_K3,
-                                   progress=False)
+    calibration = calibrate_stereo(
+        pairs, spec, flags=cv2.CALIB_ZERO_TANGENT_DIST | cv2.CALIB_FIX_K3, progress=False
+    )
     assert calibration["baseline_m"] == pytest.approx(0.06, rel=0.01)
     assert calibration["rms_px"] < 0.3
     np.testing.assert_allclose(calibration["R"], np.eye(3), atol=0.005)

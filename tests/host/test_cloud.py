@@ -44,10 +44,12 @@ def test_ply_float_colours_and_points_only(tmp_path):
 
 
 def test_read_ascii_ply_with_faces_after_vertices(tmp_path):
-    text = ("ply\nformat ascii 1.0\nelement vertex 3\nproperty double x\nproperty double y\n"
-            "property double z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\n"
-            "element face 1\nproperty list uchar int vertex_indices\nend_header\n"
-            "0 0 0 10 20 30\n1 0 0 40 50 60\n0 1 0 70 80 90\n3 0 1 2\n")
+    text = (
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty double x\nproperty double y\n"
+        "property double z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\n"
+        "element face 1\nproperty list uchar int vertex_indices\nend_header\n"
+        "0 0 0 10 20 30\n1 0 0 40 50 60\n0 1 0 70 80 90\n3 0 1 2\n"
+    )
     (tmp_path / "t.ply").write_text(text)
     cloud = read_ply(tmp_path / "t.ply")
     assert cloud.points.shape == (3, 3) and cloud.colors[2].tolist() == [70, 80, 90]
@@ -102,8 +104,16 @@ def test_fit_plane_ransac_finds_tilted_plane_among_clutter():
     assert inliers[:2000].mean() > 0.98 and inliers[2000:].mean() < 0.05
 
 
-@pytest.mark.parametrize("a,b", [([1, 0, 0], [0, 0, 1]), ([0.2, 0.3, -0.9], [0.5, 0.5, 0.1]),
-                                 ([0, 0, 1], [0, 0, 1]), ([0, 0, 1], [0, 0, -2]), ([1, 1, 0], [-1, -1, 0])])
+@pytest.mark.parametrize(
+    "a,b",
+    [
+        ([1, 0, 0], [0, 0, 1]),
+        ([0.2, 0.3, -0.9], [0.5, 0.5, 0.1]),
+        ([0, 0, 1], [0, 0, 1]),
+        ([0, 0, 1], [0, 0, -2]),
+        ([1, 1, 0], [-1, -1, 0]),
+    ],
+)
 def test_rotation_between_maps_a_onto_b(a, b):
     rotation = rotation_between(a, b)
     a, b = np.asarray(a, float), np.asarray(b, float)

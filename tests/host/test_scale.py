@@ -45,19 +45,25 @@ def _board_views(count: int = 8, elevation_deg: float = 45.0, distance: float = 
     margin_px = 80  # white quiet zone round the markers
     board_image = board.generateImage((round(side_m * px_per_m) + 2 * margin_px,) * 2, marginSize=margin_px)
     # board pixel (u, v) -> table metres (x right, y up the board, centred)
-    to_metres = np.array([[1 / px_per_m, 0, -(side_m / 2 + margin_px / px_per_m)],
-                          [0, -1 / px_per_m, side_m / 2 + margin_px / px_per_m], [0, 0, 1]])
+    to_metres = np.array(
+        [
+            [1 / px_per_m, 0, -(side_m / 2 + margin_px / px_per_m)],
+            [0, -1 / px_per_m, side_m / 2 + margin_px / px_per_m],
+            [0, 0, 1],
+        ]
+    )
     images, poses = {}, {}
     rng = np.random.default_rng(0)
     for i in range(count):
         azimuth = math.radians(360.0 * i / count + 7.0)
         el = math.radians(elevation_deg)
-        eye = distance * np.array([math.cos(el) * math.cos(azimuth), math.cos(el) * math.sin(azimuth), math.sin(el)])
+        eye = distance * np.array(
+            [math.cos(el) * math.cos(azimuth), math.cos(el) * math.sin(azimuth), math.sin(el)]
+        )
         pose = np.asarray(look_at(eye, (0.0, 0.0, 0.0)), dtype=np.float64)
         plane_to_image = K @ pose[:3, [0, 1, 3]]  # z = 0 points
         homography = plane_to_image @ to_metres
-        view = cv2.warpPerspective(board_image, homography, (640, 480), flags=cv2.INTER_AREA,
-                                   borderValue=200)
+        view = cv2.warpPerspective(board_image, homography, (640, 480), flags=cv2.INTER_AREA, borderValue=200)
         noisy = np.clip(view.astype(np.float32) + rng.normal(0, 2.0, view.shape), 0, 255).astype(np.uint8)
         images[f"v{i}"] = cv2.cvtColor(noisy, cv2.COLOR_GRAY2RGB)
         poses[f"v{i}"] = pose
@@ -118,8 +124,11 @@ def test_parse_scale_prior():
     assert prior == ScalePrior(0.12, 0.10, 0.03, "DICT_5X5_50")
     with pytest.raises(ValueError):
         parse_scale_prior("size=3")
-    for bad, says in (("pot=abc", "DIAMETERxHEIGHT"), ("marker=0.03:DICT_NOPE", "unknown ArUco dictionary"),
-                      ("pot=-0.1x0.1", "positive")):
+    for bad, says in (
+        ("pot=abc", "DIAMETERxHEIGHT"),
+        ("marker=0.03:DICT_NOPE", "unknown ArUco dictionary"),
+        ("pot=-0.1x0.1", "positive"),
+    ):
         with pytest.raises(PlanError, match=says):
             parse_scale_prior(bad)
 
@@ -136,7 +145,9 @@ def test_potted_plant_without_camera_pose_scaled_by_the_pot_prior(tmp_path):
     summary = process_turntable_run(run, TurntableOptions(scale_prior=prior))
     traits = summary["traits"]
     assert summary["scale"]["source"] == "pot_prior" and summary["scale"]["relative_spread"] < 0.03
-    assert traits["height_above_turntable_m"] == pytest.approx(truth["plant"]["height_above_turntable_m"], abs=0.003)
+    assert traits["height_above_turntable_m"] == pytest.approx(
+        truth["plant"]["height_above_turntable_m"], abs=0.003
+    )
     assert traits["height_above_rim_m"] == pytest.approx(truth["plant"]["height_above_rim_m"], abs=0.003)
     assert traits["width_m"] == pytest.approx(truth["plant"]["width_m"], abs=0.015)
 
@@ -157,15 +168,24 @@ def _print_table_markers(run, length_m: float = MARKER_M, radius_m: float = 0.11
         pose = turntable_cam_from_table(np.asarray(world_to_cam), frame["pose"]["turntable_deg"])
         for marker_id, azimuth in enumerate((0.0, 90.0, 180.0, 270.0)):
             marker = cv2.aruco.generateImageMarker(dictionary, marker_id, 6 * cell_px)  # 4x4 bits + border
-            tile = cv2.copyMakeBorder(marker, cell_px, cell_px, cell_px, cell_px, cv2.BORDER_CONSTANT, value=255)
+            tile = cv2.copyMakeBorder(
+                marker, cell_px, cell_px, cell_px, cell_px, cv2.BORDER_CONSTANT, value=255
+            )
             side_m = length_m * tile.shape[0] / (6 * cell_px)
             centre = radius_m * np.array([math.cos(math.radians(azimuth)), math.sin(math.radians(azimuth))])
-            to_table = np.array([[side_m / tile.shape[0], 0, centre[0] - side_m / 2],
-                                 [0, -side_m / tile.shape[0], centre[1] + side_m / 2], [0, 0, 1]])
+            to_table = np.array(
+                [
+                    [side_m / tile.shape[0], 0, centre[0] - side_m / 2],
+                    [0, -side_m / tile.shape[0], centre[1] + side_m / 2],
+                    [0, 0, 1],
+                ]
+            )
             homography = matrix @ pose[:3, [0, 1, 3]] @ to_table
             size = (image.shape[1], image.shape[0])
             warped = cv2.warpPerspective(tile, homography, size, flags=cv2.INTER_AREA)
-            cover = cv2.warpPerspective(np.full_like(tile, 255), homography, size, flags=cv2.INTER_NEAREST) > 0
+            cover = (
+                cv2.warpPerspective(np.full_like(tile, 255), homography, size, flags=cv2.INTER_NEAREST) > 0
+            )
             paint = cover & ~in_front
             image[paint] = (warped[paint, None] * 0.8).astype(np.uint8)  # paper under the light box
         cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
@@ -184,14 +204,18 @@ def test_potted_plant_without_camera_pose_scaled_by_table_markers(tmp_path):
     assert camera_to_axis_m == pytest.approx(0.6, rel=0.01)
     # the hull's own error comes on top of the scale's (the pot prior run above shows ~2 mm of it)
     assert summary["traits"]["height_above_turntable_m"] == pytest.approx(
-        truth["plant"]["height_above_turntable_m"], abs=0.004)
+        truth["plant"]["height_above_turntable_m"], abs=0.004
+    )
 
 
 @pytest.mark.slow
 def test_run_without_pose_or_prior_is_refused_naming_what_is_missing(tmp_path):
-    run = write_simulated_run(tmp_path, "tuber", seed=4, views=6, image_scale=0.25, run_id="no-pose",
-                              camera_pose=False)
-    assert all("camera_pose" not in json.loads(line) for line in (run / "frames.jsonl").read_text().splitlines())
+    run = write_simulated_run(
+        tmp_path, "tuber", seed=4, views=6, image_scale=0.25, run_id="no-pose", camera_pose=False
+    )
+    assert all(
+        "camera_pose" not in json.loads(line) for line in (run / "frames.jsonl").read_text().splitlines()
+    )
     with pytest.raises(ReconstructionError, match="turntable/scale") as error:
         process_turntable_run(run, TurntableOptions())
     message = str(error.value)
@@ -202,5 +226,7 @@ def test_scale_prior_from_the_run_manifest():
     from host.process import scale_prior_of
 
     assert scale_prior_of({"plan": {"scale_prior": "pot=0.12x0.1"}}) == ScalePrior(0.12, 0.1)
-    assert scale_prior_of({"config": {"scale_prior": {"marker_length_m": 0.04}}}) == ScalePrior(marker_length_m=0.04)
+    assert scale_prior_of({"config": {"scale_prior": {"marker_length_m": 0.04}}}) == ScalePrior(
+        marker_length_m=0.04
+    )
     assert scale_prior_of({"plan": {"name": "turntable"}}) is None

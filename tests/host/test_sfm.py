@@ -58,8 +58,10 @@ def test_temple_camera_centres_within_2mm_of_ground_truth(temple, temple_model):
     assert errors["max_m"] < 0.004
     # templeSR0001 and templeSR0011 were shot from the same viewpoint
     twins = [camera_centre(temple_model.cam_from_world[n]) for n in ("templeSR0001.png", "templeSR0011.png")]
-    scale = similarity_fit(np.array([camera_centre(temple_model.cam_from_world[n]) for n in temple[1]]),
-                           np.array([camera_centre(temple[3][n]) for n in temple[1]])).scale
+    scale = similarity_fit(
+        np.array([camera_centre(temple_model.cam_from_world[n]) for n in temple[1]]),
+        np.array([camera_centre(temple[3][n]) for n in temple[1]]),
+    ).scale
     assert np.linalg.norm(twins[0] - twins[1]) * scale < 0.003
 
 
@@ -128,10 +130,14 @@ def test_command_line_reports_centre_errors_and_writes_products(temple, tmp_path
     from host.sfm import main_sfm
 
     folder = temple[0]
-    code = main_sfm([str(folder), "--middlebury-par", str(folder / "templeSR_par.txt"), "--out", str(tmp_path)])
+    code = main_sfm(
+        [str(folder), "--middlebury-par", str(folder / "templeSR_par.txt"), "--out", str(tmp_path)]
+    )
     assert code == 0
     out = capsys.readouterr().out
-    summary = json.loads(out[out.rindex("\n{\n") + 1:] if not out.startswith("{") else out)  # after log lines
+    summary = json.loads(
+        out[out.rindex("\n{\n") + 1 :] if not out.startswith("{") else out
+    )  # after log lines
     assert summary["registered"] == 16
     assert summary["centre_error_vs_truth"]["mean_m"] < 0.002
     for name in ("sparse.ply", "sparse.png", "sparse_cameras.json"):

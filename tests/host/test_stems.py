@@ -110,7 +110,9 @@ def test_measure_stem_refuses_too_few_band_points():
 
 
 def test_colour_classes_on_typical_colours():
-    rgb = np.array([[112, 110, 56], [61, 112, 38], [87, 64, 41], [205, 214, 224]], np.uint8)  # bark leaf soil sky
+    rgb = np.array(
+        [[112, 110, 56], [61, 112, 38], [87, 64, 41], [205, 214, 224]], np.uint8
+    )  # bark leaf soil sky
     classes = colour_classes(rgb)
     assert classes["bark"].tolist() == [True, False, False, False]
     assert classes["leaf"].tolist() == [False, True, False, False]
@@ -125,9 +127,16 @@ def stems_pair():
 def test_simulated_stems_scene_full_pipeline(stems_pair):
     """Rendered stereo pair -> SGBM -> colour rules, ground, clusters -> diameters vs scene truth."""
     intrinsics = stems_pair["intrinsics"]
-    stereo = reconstruct_pair(stems_pair["left"], stems_pair["right"], focal_px=intrinsics["fx"],
-                              baseline_m=stems_pair["baseline_m"], cx=intrinsics["cx"], cy=intrinsics["cy"],
-                              match_depth_range_m=(0.25, 0.8), use_filled=False)
+    stereo = reconstruct_pair(
+        stems_pair["left"],
+        stems_pair["right"],
+        focal_px=intrinsics["fx"],
+        baseline_m=stems_pair["baseline_m"],
+        cx=intrinsics["cx"],
+        cy=intrinsics["cy"],
+        match_depth_range_m=(0.25, 0.8),
+        use_filled=False,
+    )
     scan = measure_stems_in_cloud(stereo.points, stereo.colors)
     truth = stems_pair["truth"]["stems"]
     matches = match_to_truth([f.centre_m for f in scan.fits], truth, stems_pair["world_to_cam"])
@@ -145,13 +154,23 @@ def test_process_stems_run_writes_csv_and_sections(tmp_path, stems_pair):
     lines = []
     for stream in ("left", "right"):
         cv2.imwrite(str(run / "frames" / f"{stream}.png"), stems_pair[stream])
-        lines.append(json.dumps({"camera": "stereo", "stream": stream, "trigger_id": 3, "step": 0,
-                                 "file": f"frames/{stream}.png", "intrinsics": stems_pair["intrinsics"],
-                                 # as the simulated stereo camera publishes it: no depth range, so
-                                 # the disparity search is estimated from the pair
-                                 "stereo": {"baseline_m": 0.038, "rectified": True},
-                                 "ground_truth": stems_pair["truth"],
-                                 "camera_pose": {"world_to_cam": np.asarray(stems_pair["world_to_cam"]).tolist()}}))
+        lines.append(
+            json.dumps(
+                {
+                    "camera": "stereo",
+                    "stream": stream,
+                    "trigger_id": 3,
+                    "step": 0,
+                    "file": f"frames/{stream}.png",
+                    "intrinsics": stems_pair["intrinsics"],
+                    # as the simulated stereo camera publishes it: no depth range, so
+                    # the disparity search is estimated from the pair
+                    "stereo": {"baseline_m": 0.038, "rectified": True},
+                    "ground_truth": stems_pair["truth"],
+                    "camera_pose": {"world_to_cam": np.asarray(stems_pair["world_to_cam"]).tolist()},
+                }
+            )
+        )
     (run / "frames.jsonl").write_text("\n".join(lines) + "\n")
     (run / "manifest.json").write_text(json.dumps({"status": "complete"}))
     summary = process_stems_run(run)

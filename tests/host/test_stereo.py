@@ -35,7 +35,9 @@ def test_middlebury_raw_no_worse_than_plain_sgbm_and_filled_dense(shared_data, n
     scene = load_middlebury_scene(shared_data / "middlebury_stereo" / name)
     baseline = textbook_sgbm(scene.left, scene.right, scene.num_disparities)
     base = evaluate_disparity(baseline, np.isfinite(baseline), scene.truth, scene.nonocc)
-    result = compute_disparity(scene.left, scene.right, params_for_range(scene.left, 0, scene.num_disparities))
+    result = compute_disparity(
+        scene.left, scene.right, params_for_range(scene.left, 0, scene.num_disparities)
+    )
     raw = evaluate_disparity(result.disparity, result.valid, scene.truth, scene.nonocc)
     filled = evaluate_disparity(result.filled, np.ones_like(result.valid), scene.truth, scene.nonocc)
     assert raw["bad_rate"] <= base["bad_rate"] and raw["mae"] <= base["mae"]
@@ -108,8 +110,11 @@ def test_reprojection_matches_opencv_and_cuts_depth():
 
 def _textured_plane_pair(disparity_px: int, size=(240, 320), seed=1):
     rng = np.random.default_rng(seed)
-    texture = cv2.resize(rng.integers(0, 256, (size[0] // 3, (size[1] + disparity_px) // 3 + 1), np.uint8),
-                         ((size[1] + disparity_px) // 3 * 3 + 3, size[0]), interpolation=cv2.INTER_CUBIC)
+    texture = cv2.resize(
+        rng.integers(0, 256, (size[0] // 3, (size[1] + disparity_px) // 3 + 1), np.uint8),
+        ((size[1] + disparity_px) // 3 * 3 + 3, size[0]),
+        interpolation=cv2.INTER_CUBIC,
+    )
     left = texture[:, : size[1]]
     right = texture[:, disparity_px : disparity_px + size[1]]  # imL(x) == imR(x - d)
     return cv2.cvtColor(left, cv2.COLOR_GRAY2BGR), cv2.cvtColor(right, cv2.COLOR_GRAY2BGR)
@@ -118,8 +123,9 @@ def _textured_plane_pair(disparity_px: int, size=(240, 320), seed=1):
 def test_reconstruct_plane_depth():
     focal, baseline, d = 600.0, 0.038, 57
     left, right = _textured_plane_pair(d)
-    products = reconstruct_pair(left, right, focal_px=focal, baseline_m=baseline,
-                                match_depth_range_m=(0.25, 0.8), use_filled=False)
+    products = reconstruct_pair(
+        left, right, focal_px=focal, baseline_m=baseline, match_depth_range_m=(0.25, 0.8), use_filled=False
+    )
     depth = products.points[:, 2]
     assert len(depth) > 0.6 * left.shape[0] * left.shape[1]
     assert np.median(depth) == pytest.approx(focal * baseline / d, rel=0.01)
@@ -141,11 +147,28 @@ def test_process_stereo_run_writes_products(tmp_path):
     lines = []
     for stream, image in (("left", left), ("right", right)):
         cv2.imwrite(str(run / "frames" / f"{stream}.png"), image)
-        lines.append(json.dumps({
-            "camera": "stereo", "stream": stream, "trigger_id": 7, "step": 0, "file": f"frames/{stream}.png",
-            "width": 320, "height": 240,
-            "intrinsics": {"fx": focal, "fy": focal, "cx": 159.5, "cy": 119.5, "width": 320, "height": 240},
-            "stereo": {"baseline_m": baseline, "rectified": True, "depth_range_m": [0.25, 0.8]}}))
+        lines.append(
+            json.dumps(
+                {
+                    "camera": "stereo",
+                    "stream": stream,
+                    "trigger_id": 7,
+                    "step": 0,
+                    "file": f"frames/{stream}.png",
+                    "width": 320,
+                    "height": 240,
+                    "intrinsics": {
+                        "fx": focal,
+                        "fy": focal,
+                        "cx": 159.5,
+                        "cy": 119.5,
+                        "width": 320,
+                        "height": 240,
+                    },
+                    "stereo": {"baseline_m": baseline, "rectified": True, "depth_range_m": [0.25, 0.8]},
+                }
+            )
+        )
     (run / "frames.jsonl").write_text("\n".join(lines) + "\n")
     (run / "manifest.json").write_text(json.dumps({"status": "complete"}))
     index = process_stereo_run(run, None)
@@ -167,9 +190,12 @@ def test_process_stereo_run_without_geometry_fails(tmp_path):
     left, right = _textured_plane_pair(20)
     for stream, image in (("left", left), ("right", right)):
         cv2.imwrite(str(run / "frames" / f"{stream}.png"), image)
-    (run / "frames.jsonl").write_text("\n".join(json.dumps({"camera": "c", "stream": s, "trigger_id": 1,
-                                                             "step": 0, "file": f"frames/{s}.png"})
-                                                 for s in ("left", "right")))
+    (run / "frames.jsonl").write_text(
+        "\n".join(
+            json.dumps({"camera": "c", "stream": s, "trigger_id": 1, "step": 0, "file": f"frames/{s}.png"})
+            for s in ("left", "right")
+        )
+    )
     (run / "manifest.json").write_text("{}")
     with pytest.raises(ReconstructionError, match="baseline"):
         process_stereo_run(run, None)
@@ -186,13 +212,23 @@ def test_calibrated_pair_lands_on_the_chessboard_plane(shared_data):
     folder = shared_data / "opencv_stereo_calib"
     numbers = [f"{i:02d}" for i in [*range(1, 10), *range(11, 15)]]
     spec = BoardSpec("chessboard", 9, 6, 0.025)
-    calibration = calibrate_stereo([(n, folder / f"left{n}.jpg", folder / f"right{n}.jpg") for n in numbers],
-                                   spec, progress=False)
+    calibration = calibrate_stereo(
+        [(n, folder / f"left{n}.jpg", folder / f"right{n}.jpg") for n in numbers], spec, progress=False
+    )
     q = np.array(calibration["Q"])
     for number in ("02", "03", "05"):
-        left, right = cv2.imread(str(folder / f"left{number}.jpg")), cv2.imread(str(folder / f"right{number}.jpg"))
-        products = reconstruct_pair(left, right, calibration=calibration, match_depth_range_m=(0.2, 1.5),
-                                    depth_range_m=(0.1, 2.0), use_filled=False)
+        left, right = (
+            cv2.imread(str(folder / f"left{number}.jpg")),
+            cv2.imread(str(folder / f"right{number}.jpg")),
+        )
+        products = reconstruct_pair(
+            left,
+            right,
+            calibration=calibration,
+            match_depth_range_m=(0.2, 1.5),
+            depth_range_m=(0.1, 2.0),
+            use_filled=False,
+        )
         rect_left, rect_right = rectify_pair(left, right, calibration)
         left_view, right_view = detect_board(rect_left, spec), detect_board(rect_right, spec)
         disparity = left_view.image_points[:, 0] - right_view.image_points[:, 0]

@@ -43,8 +43,17 @@ def test_tuber_traits_match_the_simulated_truth(tuber_result):
 def test_tuber_products_are_written(tuber_result):
     run, summary = tuber_result
     products = run / "products"
-    for name in ("traits.csv", "traits.json", "dense.ply", "dense.png", "sparse.ply", "sparse.png",
-                 "tuber_mesh.ply", "mask_first_view.png", "turntable_summary.json"):
+    for name in (
+        "traits.csv",
+        "traits.json",
+        "dense.ply",
+        "dense.png",
+        "sparse.ply",
+        "sparse.png",
+        "tuber_mesh.ply",
+        "mask_first_view.png",
+        "turntable_summary.json",
+    ):
         assert (products / name).is_file(), name
     mesh = trimesh.load(products / "tuber_mesh.ply", process=False)
     assert mesh.is_watertight
@@ -62,7 +71,9 @@ def test_potted_plant_height_within_3mm(runs):
     truth = json.loads((run / "frames.jsonl").read_text().splitlines()[0])["ground_truth"]
     traits = summary["traits"]
     assert summary["kind"] == "plant"
-    assert traits["height_above_turntable_m"] == pytest.approx(truth["plant"]["height_above_turntable_m"], abs=0.003)
+    assert traits["height_above_turntable_m"] == pytest.approx(
+        truth["plant"]["height_above_turntable_m"], abs=0.003
+    )
     assert traits["height_above_rim_m"] == pytest.approx(truth["plant"]["height_above_rim_m"], abs=0.003)
     # half-size images: the rim is 1.2 mm a pixel here; at full size the diameter comes within 0.2 mm
     assert traits["pot_top_diameter_m"] == pytest.approx(truth["pot"]["top_diameter_m"], abs=0.005)
@@ -82,15 +93,17 @@ def test_missing_quarter_of_the_ring_is_flagged(runs):
 
 
 def test_wrong_intrinsics_are_refused(runs):
-    run = write_simulated_run(runs, "tuber", seed=2, views=24, image_scale=0.5, intrinsics_factor=0.7,
-                              run_id="tuber-wrong-k")
+    run = write_simulated_run(
+        runs, "tuber", seed=2, views=24, image_scale=0.5, intrinsics_factor=0.7, run_id="tuber-wrong-k"
+    )
     with pytest.raises(ReconstructionError, match="sfm/"):
         process_turntable_run(run)
 
 
 def test_blurred_views_are_refused(runs):
-    run = write_simulated_run(runs, "tuber", seed=3, views=24, image_scale=0.5, blur_sigma_px=5.0,
-                              run_id="tuber-blurred")
+    run = write_simulated_run(
+        runs, "tuber", seed=3, views=24, image_scale=0.5, blur_sigma_px=5.0, run_id="tuber-blurred"
+    )
     with pytest.raises(ReconstructionError, match="sfm/features"):
         process_turntable_run(run)
 

@@ -126,7 +126,9 @@ def test_only_requested_outputs_and_cache(tuber_scene):
 def test_bbox_culling_changes_nothing():
     scene = make_scene("potted_plant", seed=2)
     _, pose = default_camera_for("potted_plant")
-    args = dict(outputs=("color", "depth", "object_id"), background_rgb=scene.background_rgb, lighting=scene.lighting)
+    args = dict(
+        outputs=("color", "depth", "object_id"), background_rgb=scene.background_rgb, lighting=scene.lighting
+    )
     culled = render_primitives(scene.primitives, SMALL, pose, turntable_deg=40.0, **args)
     full = render_primitives(scene.primitives, SMALL, pose, turntable_deg=40.0, use_bbox=False, **args)
     np.testing.assert_array_equal(culled.object_id, full.object_id)
@@ -138,15 +140,30 @@ def test_bbox_culling_changes_nothing():
 
 
 def _single(prims) -> Scene:
-    return Scene(name="test", seed=0, params={}, primitives=prims, background_rgb=(0.5, 0.5, 0.5),
-                 ambient_temp_c=20.0, truth=lambda scene, deg: {})
+    return Scene(
+        name="test",
+        seed=0,
+        params={},
+        primitives=prims,
+        background_rgb=(0.5, 0.5, 0.5),
+        ambient_temp_c=20.0,
+        truth=lambda scene, deg: {},
+    )
 
 
 def test_depth_of_a_fronto_parallel_plane_and_its_edges():
     cam = PinholeCamera.from_fov(320, 240, 300.0)
-    disc = Planar(name="disc", role="target", material=tx.Material("plain", (0.8, 0.8, 0.8)),
-                  temperature=Temperature(30.0), mount="world", shape="rect", a=0.1, b=0.05,
-                  pose=rigid(translation=(0.0, 0.0, 0.5)))
+    disc = Planar(
+        name="disc",
+        role="target",
+        material=tx.Material("plain", (0.8, 0.8, 0.8)),
+        temperature=Temperature(30.0),
+        mount="world",
+        shape="rect",
+        a=0.1,
+        b=0.05,
+        pose=rigid(translation=(0.0, 0.0, 0.5)),
+    )
     r = _single([disc]).render(cam, np.eye(4), outputs=("depth", "object_id", "temperature"))
     hit = r.object_id == 0
     np.testing.assert_allclose(r.depth[hit], 0.5, atol=1e-6)
@@ -163,9 +180,15 @@ def test_depth_of_a_fronto_parallel_plane_and_its_edges():
 def test_depth_of_a_sphere_and_its_silhouette():
     cam = PinholeCamera.from_fov(400, 400, 500.0)
     radius, dist = 0.05, 0.6
-    ball = Sphere(name="ball", role="target", material=tx.Material("fruit", (0.8, 0.2, 0.1)),
-                  temperature=Temperature(25.0), mount="world", radius=radius,
-                  pose=rigid(translation=(0.0, 0.0, dist)))
+    ball = Sphere(
+        name="ball",
+        role="target",
+        material=tx.Material("fruit", (0.8, 0.2, 0.1)),
+        temperature=Temperature(25.0),
+        mount="world",
+        radius=radius,
+        pose=rigid(translation=(0.0, 0.0, dist)),
+    )
     pose = look_at((0.1, -0.2, 0.3), (0.1, -0.2 + dist, 0.3))  # sphere must then sit at +y dist
     ball.pose = rigid(translation=(0.1, -0.2 + dist, 0.3))
     r = _single([ball]).render(cam, pose, outputs=("depth", "object_id"))
@@ -247,8 +270,12 @@ def test_texture_moves_with_the_surface(tuber_scene):
     gray_a = cv2.cvtColor(a.color, cv2.COLOR_RGB2GRAY).astype(np.float32)
     gray_b = cv2.cvtColor(b.color, cv2.COLOR_RGB2GRAY).astype(np.float32)
     src = gray_a[mask][visible]
-    mapped = cv2.remap(gray_b, uv[visible, 0].astype(np.float32)[None], uv[visible, 1].astype(np.float32)[None],
-                       cv2.INTER_LINEAR)[0]
+    mapped = cv2.remap(
+        gray_b,
+        uv[visible, 0].astype(np.float32)[None],
+        uv[visible, 1].astype(np.float32)[None],
+        cv2.INTER_LINEAR,
+    )[0]
     corr = np.corrcoef(src, mapped)[0, 1]
     assert corr > 0.85, corr  # residual differences: re-sampling and the change of shading
 
@@ -494,7 +521,9 @@ def test_surface_samples_lie_on_the_true_surfaces(tuber_scene):
     _, tris = _tuber_mesh(tuber, 200, 400)
     tri_area = [0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=-1) for a, b, c in tris]
     tri_x = [(a[..., 0] + b[..., 0] + c[..., 0]) / 3 for a, b, c in tris]
-    area_share = sum(ar[np.abs(x) > 0.03].sum() for ar, x in zip(tri_area, tri_x, strict=True)) / sum(ar.sum() for ar in tri_area)
+    area_share = sum(ar[np.abs(x) > 0.03].sum() for ar, x in zip(tri_area, tri_x, strict=True)) / sum(
+        ar.sum() for ar in tri_area
+    )
     assert np.mean(np.abs(local[:, 0]) > 0.03) == pytest.approx(area_share, abs=0.015)
     scene = make_scene("potted_plant", seed=1)
     pot = scene.primitive("pot")

@@ -73,20 +73,22 @@ def test_unknown_top_level_section(tmp_path):
 
 def test_wrong_type_says_what_was_expected(tmp_path):
     err = problems(tmp_path, GOOD.replace("views = 4", 'views = "four"'))
-    (path, what), = err.problems
+    ((path, what),) = err.problems
     assert path == "plans.sweep.views"
     assert "integer" in what and "'four'" in what
 
 
 def test_out_of_range_value(tmp_path):
-    err = problems(tmp_path, GOOD.replace('driver = "sim.turntable"', 'driver = "sim.turntable"\nspeed_dps = -1'))
-    (path, what), = err.problems
+    err = problems(
+        tmp_path, GOOD.replace('driver = "sim.turntable"', 'driver = "sim.turntable"\nspeed_dps = -1')
+    )
+    ((path, what),) = err.problems
     assert path == "devices.turntable.speed_dps" and "greater than 0" in what
 
 
 def test_missing_device_referenced_by_a_plan(tmp_path):
     err = problems(tmp_path, GOOD.replace('cameras = ["cam0"]', 'cameras = ["cam9"]'))
-    (path, what), = err.problems
+    ((path, what),) = err.problems
     assert path == "plans.sweep.cameras[0]"
     assert "cam9" in what and "cam0" in what
 
@@ -98,13 +100,13 @@ def test_missing_device_referenced_by_a_device(tmp_path):
 
 def test_device_of_the_wrong_role(tmp_path):
     err = problems(tmp_path, GOOD.replace('turntable = "turntable"', 'turntable = "cam0"'))
-    (path, what), = err.problems
+    ((path, what),) = err.problems
     assert path == "plans.sweep.turntable" and "is a camera, expected a turntable" in what
 
 
 def test_unknown_driver(tmp_path):
     err = problems(tmp_path, GOOD.replace('"sim.turntable"', '"sim.turntabel"'))
-    (path, what), = err.problems
+    ((path, what),) = err.problems
     assert path == "devices.turntable.driver" and "unknown driver 'sim.turntabel'" in what
 
 
@@ -115,7 +117,7 @@ def test_missing_required_key(tmp_path):
 
 def test_not_toml(tmp_path):
     err = problems(tmp_path, "[rig\nid = 1")
-    (path, what), = err.problems
+    ((path, what),) = err.problems
     assert "not valid TOML" in what
 
 
@@ -126,16 +128,26 @@ def test_missing_file(tmp_path):
 
 def test_cli_reports_config_errors_and_exits_non_zero(tmp_path):
     path = write(tmp_path, GOOD.replace('cameras = ["cam0"]', 'cameras = ["cam9"]'))
-    proc = subprocess.run([sys.executable, "-m", "agent", "check", "--config", str(path)],
-                          capture_output=True, text=True, cwd=REPO, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "agent", "check", "--config", str(path)],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=60,
+    )
     assert proc.returncode == 2
     assert f"{path}: plans.sweep.cameras[0]: no device named 'cam9'" in proc.stderr
     assert proc.stdout == ""  # nothing was probed
 
 
 def test_cli_check_probes_devices(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "agent", "check", "--config", str(write(tmp_path, GOOD))],
-                          capture_output=True, text=True, cwd=REPO, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "agent", "check", "--config", str(write(tmp_path, GOOD))],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "valid (rig r1, 2 devices, 1 plans)" in proc.stdout
     assert "turntable" in proc.stdout and "cam0" in proc.stdout and " ok " in proc.stdout

@@ -32,8 +32,9 @@ def test_entry_point_is_the_real_agent_cli():
     cmd = json.loads(instructions("CMD")[0])
     assert entry == ["python", "-m", "agent"]
     # the same arguments must parse with the real CLI
-    proc = subprocess.run([sys.executable, "-m", "agent", *cmd, "--help"], capture_output=True, text=True,
-                          cwd=REPO, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "agent", *cmd, "--help"], capture_output=True, text=True, cwd=REPO, timeout=60
+    )
     assert proc.returncode == 0 and "--config" in proc.stdout
 
 

@@ -18,11 +18,15 @@ def test_sweep_recorded_by_a_separate_host_process(tmp_path):
     port = free_port()
     rig = sim_rig_toml(tmp_path, port, views=6)
     out = tmp_path / "runs"
-    recorder = spawn(["-m", "host", "record", "--config", str(rig), "--out", str(out), "--runs", "1",
-                      "--timeout", "90"], tmp_path / "recorder.log")
+    recorder = spawn(
+        ["-m", "host", "record", "--config", str(rig), "--out", str(out), "--runs", "1", "--timeout", "90"],
+        tmp_path / "recorder.log",
+    )
     try:
-        agent = spawn(["-m", "agent", "run", "--config", str(rig), "sweep", "--wait-for-host", "30"],
-                      tmp_path / "agent.log")
+        agent = spawn(
+            ["-m", "agent", "run", "--config", str(rig), "sweep", "--wait-for-host", "30"],
+            tmp_path / "agent.log",
+        )
         agent_out, _ = agent.communicate(timeout=120)
         assert agent.returncode == 0, (tmp_path / "agent.log").read_text()[-3000:]
         result = json.loads(agent_out.strip().splitlines()[-1])
@@ -48,9 +52,27 @@ def test_sweep_recorded_by_a_separate_host_process(tmp_path):
     # the view changes with the turntable angle, as a real object would
     assert np.abs(images[0].astype(int) - images[1].astype(int)).mean() > 1.0
     for f in run.frames:
-        for key in ("rig", "run_id", "step", "camera", "stream", "sequence", "trigger_id", "capture_ns",
-                    "publish_ns", "exposure_us", "gain", "white_balance_k", "pose", "width", "height",
-                    "dtype", "encoding", "ground_truth", "intrinsics"):
+        for key in (
+            "rig",
+            "run_id",
+            "step",
+            "camera",
+            "stream",
+            "sequence",
+            "trigger_id",
+            "capture_ns",
+            "publish_ns",
+            "exposure_us",
+            "gain",
+            "white_balance_k",
+            "pose",
+            "width",
+            "height",
+            "dtype",
+            "encoding",
+            "ground_truth",
+            "intrinsics",
+        ):
             assert key in f, key
         assert f["publish_ns"] >= f["capture_ns"]
         assert f["ground_truth"]["scene"] == "tuber"

@@ -34,8 +34,9 @@ def test_plain_zenoh_consumer_receives_and_acknowledges_frames(tmp_path):
         deadline = time.monotonic() + 30
         started = None
         while started is None and time.monotonic() < deadline:
-            for reply in session.get("phenorig/doc/cmd/start", payload=json.dumps({"plan": "sweep"}).encode(),
-                                     timeout=2):
+            for reply in session.get(
+                "phenorig/doc/cmd/start", payload=json.dumps({"plan": "sweep"}).encode(), timeout=2
+            ):
                 if reply.ok is not None:
                     started = json.loads(reply.ok.payload.to_bytes())
             time.sleep(0.2)

@@ -28,18 +28,26 @@ def _board_texture() -> np.ndarray:
     for j in range(squares_y):
         for i in range(squares_x):
             if (i + j) % 2 == 0:
-                tex[(j + 1) * TEXEL:(j + 2) * TEXEL, (i + 1) * TEXEL:(i + 2) * TEXEL] = 0.0
+                tex[(j + 1) * TEXEL : (j + 2) * TEXEL, (i + 1) * TEXEL : (i + 2) * TEXEL] = 0.0
     return cv2.GaussianBlur(tex, (0, 0), TEXEL / 12)
 
 
-def _render(texture: np.ndarray, K: np.ndarray, board_to_cam: np.ndarray, size, background: float) -> np.ndarray:
+def _render(
+    texture: np.ndarray, K: np.ndarray, board_to_cam: np.ndarray, size, background: float
+) -> np.ndarray:
     # texture pixel -> board metres: the first inner corner (board origin) is 2 squares in
     sq = SPEC.square_m
     tex_to_board = np.array([[sq / TEXEL, 0, -2 * sq], [0, sq / TEXEL, -2 * sq], [0, 0, 1]])
     plane = np.column_stack([board_to_cam[:3, 0], board_to_cam[:3, 1], board_to_cam[:3, 3]])
     homography = K @ plane @ tex_to_board
-    return cv2.warpPerspective(texture, homography, size, flags=cv2.INTER_LINEAR,
-                               borderMode=cv2.BORDER_CONSTANT, borderValue=background)
+    return cv2.warpPerspective(
+        texture,
+        homography,
+        size,
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=background,
+    )
 
 
 def _views(count: int = 7):
@@ -68,15 +76,24 @@ def test_thermal_calibration_recovers_intrinsics_and_mount():
     K = np.array(record["K"])
     R, T = np.array(record["R"]), np.array(record["T"])
     angle = math.degrees(math.acos(np.clip((np.trace(R @ TRUE_T_FROM_L[:3, :3].T) - 1) / 2, -1, 1)))
-    print(f"\nthermal calibration: fx {K[0, 0]:.2f} (true 400), stereo RMS {record['stereo_rms_px']:.3f} px, "
-          f"rotation error {angle:.4f} deg, translation error "
-          f"{np.linalg.norm(T - TRUE_T_FROM_L[:3, 3]) * 1000:.2f} mm, views {len(record['views_used'])}")
+    print(
+        f"\nthermal calibration: fx {K[0, 0]:.2f} (true 400), stereo RMS {record['stereo_rms_px']:.3f} px, "
+        f"rotation error {angle:.4f} deg, translation error "
+        f"{np.linalg.norm(T - TRUE_T_FROM_L[:3, 3]) * 1000:.2f} mm, views {len(record['views_used'])}"
+    )
     assert abs(K[0, 0] - 400) < 4 and abs(K[1, 2] - 143.5) < 3
     assert angle < 0.15
     assert np.linalg.norm(T - TRUE_T_FROM_L[:3, 3]) < 0.004
     assert record["stereo_rms_px"] < 0.5
     # the record plugs straight into the fusion geometry
-    stereo = {"rectified": True, "image_size": [1280, 720], "fx": 1000.0, "cx": 639.5, "cy": 359.5, "baseline_m": 0.06}
+    stereo = {
+        "rectified": True,
+        "image_size": [1280, 720],
+        "fx": 1000.0,
+        "cx": 639.5,
+        "cy": 359.5,
+        "baseline_m": 0.06,
+    }
     geometry = FusionGeometry.from_calibrations(stereo, record)
     point = np.array([[0.05, -0.02, 0.9]])
     truth = TRUE_T_FROM_L[:3, :3] @ point[0] + TRUE_T_FROM_L[:3, 3]
@@ -96,17 +113,39 @@ def test_calibrate_cli_saves_thermal_section_beside_stereo(tmp_path):
     for name, left, thermal in views:
         cv2.imwrite(str(tmp_path / f"{name}_left.png"), cv2.cvtColor(left, cv2.COLOR_RGB2BGR))
         cv2.imwrite(str(tmp_path / f"{name}_thermal.tiff"), thermal)
-    stereo = {"schema": "phenorig.stereo_calibration/1", "image_size": [1280, 720],
-              "left": {"K": LEFT_K.tolist(), "dist": [0.0] * 5}, "right": {"K": LEFT_K.tolist(), "dist": [0.0] * 5},
-              "R": np.eye(3).tolist(), "T": [-0.06, 0, 0], "R1": np.eye(3).tolist(), "R2": np.eye(3).tolist(),
-              "P1": [[1000, 0, 639.5, 0], [0, 1000, 359.5, 0], [0, 0, 1, 0]],
-              "P2": [[1000, 0, 639.5, -60], [0, 1000, 359.5, 0], [0, 0, 1, 0]],
-              "Q": np.eye(4).tolist(), "baseline_m": 0.06}
+    stereo = {
+        "schema": "phenorig.stereo_calibration/1",
+        "image_size": [1280, 720],
+        "left": {"K": LEFT_K.tolist(), "dist": [0.0] * 5},
+        "right": {"K": LEFT_K.tolist(), "dist": [0.0] * 5},
+        "R": np.eye(3).tolist(),
+        "T": [-0.06, 0, 0],
+        "R1": np.eye(3).tolist(),
+        "R2": np.eye(3).tolist(),
+        "P1": [[1000, 0, 639.5, 0], [0, 1000, 359.5, 0], [0, 0, 1, 0]],
+        "P2": [[1000, 0, 639.5, -60], [0, 1000, 359.5, 0], [0, 0, 1, 0]],
+        "Q": np.eye(4).tolist(),
+        "baseline_m": 0.06,
+    }
     path = tmp_path / "stereo.json"
     path.write_text(json.dumps(stereo))
-    code = main_thermal(["calibrate", "--stereo", str(path), "--left", str(tmp_path / "*_left.png"),
-                         "--thermal", str(tmp_path / "*_thermal.tiff"), "--columns", "9", "--rows", "6",
-                         "--square-m", "0.04"])
+    code = main_thermal(
+        [
+            "calibrate",
+            "--stereo",
+            str(path),
+            "--left",
+            str(tmp_path / "*_left.png"),
+            "--thermal",
+            str(tmp_path / "*_thermal.tiff"),
+            "--columns",
+            "9",
+            "--rows",
+            "6",
+            "--square-m",
+            "0.04",
+        ]
+    )
     assert code == 0
     saved = json.loads(path.read_text())
     assert saved["thermal"]["schema"] == "phenorig.thermal_calibration/1"

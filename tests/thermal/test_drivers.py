@@ -39,8 +39,13 @@ class FakeY16Capture:
     def __init__(self, frames, props=None):
         self.frames = list(frames)
         self.opened = True
-        self.props = {cv2.CAP_PROP_FRAME_WIDTH: 160, cv2.CAP_PROP_FRAME_HEIGHT: 120, cv2.CAP_PROP_FPS: 9.0,
-                      cv2.CAP_PROP_CONVERT_RGB: 1.0, **(props or {})}
+        self.props = {
+            cv2.CAP_PROP_FRAME_WIDTH: 160,
+            cv2.CAP_PROP_FRAME_HEIGHT: 120,
+            cv2.CAP_PROP_FPS: 9.0,
+            cv2.CAP_PROP_CONVERT_RGB: 1.0,
+            **(props or {}),
+        }
         self.refuse_convert_off = False
         self.vanish_after: int | None = None
         self.reads = 0
@@ -84,8 +89,9 @@ class Factory:
 
 
 def _y16(name="lepton", factory=None, **opts):
-    options = Y16ThermalCamera.Options(source=opts.pop("source", "/dev/v4l/by-id/usb-GroupGets_PureThermal-video-index0"),
-                                       **opts)
+    options = Y16ThermalCamera.Options(
+        source=opts.pop("source", "/dev/v4l/by-id/usb-GroupGets_PureThermal-video-index0"), **opts
+    )
     return Y16ThermalCamera(name, options, None, capture_factory=factory)
 
 
@@ -183,6 +189,7 @@ def test_y16_vanishes_and_is_reopened_by_hardware_id():
 
 # ------------------------------------------------------------------------------------------ folder
 
+
 def _write_later(path: Path, data: str | bytes, delay: float, chunks: int = 1) -> threading.Thread:
     def run():
         time.sleep(delay)
@@ -190,9 +197,10 @@ def _write_later(path: Path, data: str | bytes, delay: float, chunks: int = 1) -
         step = max(1, len(payload) // chunks)
         with open(path, "wb") as handle:
             for i in range(0, len(payload), step):
-                handle.write(payload[i:i + step])
+                handle.write(payload[i : i + step])
                 handle.flush()
                 time.sleep(0.05)
+
     thread = threading.Thread(target=run, daemon=True)
     thread.start()
     return thread
@@ -239,16 +247,31 @@ def test_folder_trigger_command_european_csv_and_kelvin(tmp_path):
     source.write_text(_matrix_text(truth + 273.15, sep=";", decimal=","))
     watch = tmp_path / "watch"
     watch.mkdir()
-    script = (f"import shutil,sys; shutil.copy({str(source)!r}, {str(watch)!r} + '/ir_' + sys.argv[1] + '.csv')")
-    cam = FolderThermalCamera("vendor", FolderThermalCamera.Options(
-        folder=str(watch), pattern="*.csv", units="k", settle_s=0.05,
-        trigger_command=[sys.executable, "-c", script, "{trigger_id}"]), None)
+    script = (
+        f"import shutil,sys; shutil.copy({str(source)!r}, {str(watch)!r} + '/ir_' + sys.argv[1] + '.csv')"
+    )
+    cam = FolderThermalCamera(
+        "vendor",
+        FolderThermalCamera.Options(
+            folder=str(watch),
+            pattern="*.csv",
+            units="k",
+            settle_s=0.05,
+            trigger_command=[sys.executable, "-c", script, "{trigger_id}"],
+        ),
+        None,
+    )
     cam.open()
     fs = cam.grab(_trigger(7), timeout=5.0)
     assert fs.extra["source_file"] == "ir_t7.csv"
     np.testing.assert_allclose(fs.frames["thermal"].image, truth, atol=0.006)
-    failing = FolderThermalCamera("vendor2", FolderThermalCamera.Options(
-        folder=str(watch), trigger_command=[sys.executable, "-c", "import sys; sys.exit(3)"]), None)
+    failing = FolderThermalCamera(
+        "vendor2",
+        FolderThermalCamera.Options(
+            folder=str(watch), trigger_command=[sys.executable, "-c", "import sys; sys.exit(3)"]
+        ),
+        None,
+    )
     failing.open()
     with pytest.raises(DeviceRejected, match="exited 3"):
         failing.grab(_trigger(8), timeout=2.0)
@@ -274,14 +297,27 @@ def test_folder_bad_files_and_missing_folder(tmp_path):
 
 # -------------------------------------------------------------------------------------- FLIR folder
 
+
 def test_flir_folder_camera_decodes_with_session_parameters(tmp_path, shared_data):
     leaf_dir = shared_data / "flir_thermal_leaves" / "example_use_case" / "measurements_leaves_fixed_param"
     reference = np.loadtxt(leaf_dir / "text" / "IR_8234.txt", delimiter="\t")
-    cam = FlirJpegThermalCamera("e40", FlirJpegThermalCamera.Options(
-        folder=str(tmp_path), settle_s=0.05, emissivity=0.95, object_distance_m=4, atmospheric_temp_c=30.8,
-        relative_humidity=45, reflected_temp_c=32), None)
+    cam = FlirJpegThermalCamera(
+        "e40",
+        FlirJpegThermalCamera.Options(
+            folder=str(tmp_path),
+            settle_s=0.05,
+            emissivity=0.95,
+            object_distance_m=4,
+            atmospheric_temp_c=30.8,
+            relative_humidity=45,
+            reflected_temp_c=32,
+        ),
+        None,
+    )
     cam.open()
-    copier = threading.Thread(target=lambda: (time.sleep(0.1), shutil.copy(leaf_dir / "IR_8234.jpg", tmp_path)))
+    copier = threading.Thread(
+        target=lambda: (time.sleep(0.1), shutil.copy(leaf_dir / "IR_8234.jpg", tmp_path))
+    )
     copier.start()
     fs = cam.grab(_trigger(1), timeout=3.0)
     copier.join()
@@ -290,8 +326,9 @@ def test_flir_folder_camera_decodes_with_session_parameters(tmp_path, shared_dat
     assert fs.frames["thermal"].extra["flir_params"]["relative_humidity"] == pytest.approx(0.45)
     # a new session parameter takes effect from the next capture
     cam.set_object_parameters(emissivity=0.90)
-    copier = threading.Thread(target=lambda: (time.sleep(0.1),
-                                              shutil.copy(leaf_dir / "IR_8236.jpg", tmp_path)))
+    copier = threading.Thread(
+        target=lambda: (time.sleep(0.1), shutil.copy(leaf_dir / "IR_8236.jpg", tmp_path))
+    )
     copier.start()
     fs2 = cam.grab(_trigger(2), timeout=3.0)
     copier.join()
@@ -311,12 +348,15 @@ def test_false_colour_fixed_span():
 
 def test_folder_reads_the_irimage_text_matrices(tmp_path, shared_data):
     """The gantry rig's kind of vendor output: one tab-separated degC matrix per capture."""
-    source = shared_data / "flir_thermal_leaves" / "example_use_case" / "measurements_leaves_fixed_param" / "text"
+    source = (
+        shared_data / "flir_thermal_leaves" / "example_use_case" / "measurements_leaves_fixed_param" / "text"
+    )
     cam = _folder_cam(tmp_path, width=160, height=120)
     cam.open()
     copier = threading.Thread(target=lambda: (time.sleep(0.1), shutil.copy(source / "IR_8240.txt", tmp_path)))
     copier.start()
     fs = cam.grab(_trigger(1), timeout=3.0)
     copier.join()
-    np.testing.assert_allclose(fs.frames["thermal"].image, np.loadtxt(source / "IR_8240.txt", delimiter="\t"),
-                               atol=1e-4)
+    np.testing.assert_allclose(
+        fs.frames["thermal"].image, np.loadtxt(source / "IR_8240.txt", delimiter="\t"), atol=1e-4
+    )

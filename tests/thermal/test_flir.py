@@ -36,11 +36,16 @@ def _leaf_dir(flir_dir: Path) -> Path:
 def _leaf_parameters(flir_dir: Path) -> dict[str, dict[str, float]]:
     with open(_leaf_dir(flir_dir) / "results" / "parameters.csv", newline="") as handle:
         rows = list(csv.DictReader(handle))
-    return {row["Image"]: {"emissivity": float(row["Obj_emissivity"]),
-                           "object_distance_m": float(row["Obj_distance"]),
-                           "atmospheric_temp_c": float(row["Air_temp"]),
-                           "relative_humidity": float(row["Air_rel_hum"]),  # percent: converted
-                           "reflected_temp_c": float(row["App_refl_temp"])} for row in rows}
+    return {
+        row["Image"]: {
+            "emissivity": float(row["Obj_emissivity"]),
+            "object_distance_m": float(row["Obj_distance"]),
+            "atmospheric_temp_c": float(row["Air_temp"]),
+            "relative_humidity": float(row["Air_rel_hum"]),  # percent: converted
+            "reflected_temp_c": float(row["App_refl_temp"]),
+        }
+        for row in rows
+    }
 
 
 def test_comparison_images_match_irimage_and_flir_tools(flir_dir):
@@ -50,14 +55,18 @@ def test_comparison_images_match_irimage_and_flir_tools(flir_dir):
     for name in COMPARISON:
         image = read_flir_jpeg(folder / f"{name}.jpg")
         temperature = image.temperature()
-        for kind, path in (("IRimage text", folder / "text" / f"{name}.txt"),
-                           ("FLIR Tools csv", folder / "csv" / f"{name}.csv")):
+        for kind, path in (
+            ("IRimage text", folder / "text" / f"{name}.txt"),
+            ("FLIR Tools csv", folder / "csv" / f"{name}.csv"),
+        ):
             reference = np.loadtxt(path, delimiter="\t")
             assert temperature.shape == reference.shape, (name, kind)
             mae = float(np.mean(np.abs(temperature - reference)))
             worst = float(np.max(np.abs(temperature - reference)))
-            print(f"  {name:22s} {kind:15s} {image.info['camera_model']:16s} {image.raw_format:4s} "
-                  f"{temperature.shape[1]}x{temperature.shape[0]}  MAE {mae:.4f}  max {worst:.4f}")
+            print(
+                f"  {name:22s} {kind:15s} {image.info['camera_model']:16s} {image.raw_format:4s} "
+                f"{temperature.shape[1]}x{temperature.shape[0]}  MAE {mae:.4f}  max {worst:.4f}"
+            )
             assert mae <= 0.1, (name, kind, mae)
             assert mae <= 0.005, f"{name} {kind}: MAE {mae:.4f} degC, the decoder used to reach < 0.005"
 
@@ -111,21 +120,21 @@ def test_truncated_multi_segment_file_is_refused(flir_dir):
     # drop the second of its three FLIR APP1 segments
     first = data.index(b"FLIR\x00\x01\x01")
     start = first - 4
-    length = int.from_bytes(data[start + 2:start + 4], "big")
+    length = int.from_bytes(data[start + 2 : start + 4], "big")
     with pytest.raises(ProtocolError, match="missing"):
-        read_flir_jpeg(data[:start] + data[start + 2 + length:])
+        read_flir_jpeg(data[:start] + data[start + 2 + length :])
 
 
 def test_embedded_png_decoder_agrees_with_opencv(flir_dir):
     data = (flir_dir / "comparison_with_flir_tools" / "Linear_load.jpg").read_bytes()
-    png = data[data.index(b"\x89PNG"):]
-    png = png[:png.index(b"IEND") + 8]
+    png = data[data.index(b"\x89PNG") :]
+    png = png[: png.index(b"IEND") + 8]
     ours = decode_png_gray16(png)
     theirs = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
     np.testing.assert_array_equal(ours, theirs)
     # every PNG row filter (OpenCV's encoder mixes them on a textured image)
     rng = np.random.default_rng(3)
-    image = (np.add.outer(np.arange(50) * 300, np.arange(70) * 170) + rng.integers(0, 900, (50, 70)))
+    image = np.add.outer(np.arange(50) * 300, np.arange(70) * 170) + rng.integers(0, 900, (50, 70))
     image = image.astype(np.uint16)
     ok, encoded = cv2.imencode(".png", image)
     np.testing.assert_array_equal(decode_png_gray16(encoded.tobytes()), image)
@@ -133,8 +142,13 @@ def test_embedded_png_decoder_agrees_with_opencv(flir_dir):
 
 @pytest.mark.parametrize("byte_order", ["<", ">"])
 def test_synthetic_file_round_trip_and_overrides(byte_order):
-    params = FlirParams(emissivity=0.97, object_distance_m=2.5, reflected_temp_c=18.0,
-                        atmospheric_temp_c=22.0, relative_humidity=0.6)
+    params = FlirParams(
+        emissivity=0.97,
+        object_distance_m=2.5,
+        reflected_temp_c=18.0,
+        atmospheric_temp_c=22.0,
+        relative_humidity=0.6,
+    )
     truth = np.linspace(10.0, 45.0, 96 * 128).reshape(96, 128)
     raw = np.round(temperature_to_raw(truth, params)).astype(np.uint16)
     ok, preview = cv2.imencode(".jpg", np.zeros((96, 128, 3), np.uint8))
@@ -161,9 +175,22 @@ def test_regions_cli_reproduces_measurements_leaves_csv(flir_dir, tmp_path):
 
     leaf_dir = _leaf_dir(flir_dir)
     out = tmp_path / "leaves.csv"
-    code = main_thermal(["regions", *[str(leaf_dir / f"{n}.jpg") for n in LEAVES], "--mask",
-                         str(leaf_dir / "mask" / "leaves.tif"), "--object", "1:255,0,0", "--object", "2:0,0,255",
-                         "--params", str(leaf_dir / "results" / "parameters.csv"), "--out", str(out)])
+    code = main_thermal(
+        [
+            "regions",
+            *[str(leaf_dir / f"{n}.jpg") for n in LEAVES],
+            "--mask",
+            str(leaf_dir / "mask" / "leaves.tif"),
+            "--object",
+            "1:255,0,0",
+            "--object",
+            "2:0,0,255",
+            "--params",
+            str(leaf_dir / "results" / "parameters.csv"),
+            "--out",
+            str(out),
+        ]
+    )
     assert code == 0 and out.with_suffix(".png").exists()
     with open(leaf_dir / "results" / "measurements_leaves.csv", newline="") as handle:
         expected = {(r["Image"], r["Object"]): r for r in csv.DictReader(handle)}

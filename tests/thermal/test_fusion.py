@@ -29,12 +29,24 @@ DRIFT = thermal_from_colour_matrix((0.002, 0.0, 0.0), (0.25, -0.2, 0.0))
 
 def _geometry(capture: dict, drift: np.ndarray | None = DRIFT) -> FusionGeometry:
     cc, tc = capture["colour_camera"], capture["thermal_camera"]
-    stereo = {"rectified": True, "image_size": [cc["width"], cc["height"]], "fx": cc["fx"], "cx": cc["cx"],
-              "cy": cc["cy"], "baseline_m": capture["baseline_m"]}
-    believed = capture["thermal_from_left"] if drift is None else np.linalg.inv(drift) @ capture["thermal_from_left"]
-    thermal = {"K": [[tc["fx"], 0, tc["cx"]], [0, tc["fy"], tc["cy"]], [0, 0, 1]], "dist": [0] * 5,
-               "image_size": [tc["width"], tc["height"]], "R": believed[:3, :3].tolist(),
-               "T": believed[:3, 3].tolist()}
+    stereo = {
+        "rectified": True,
+        "image_size": [cc["width"], cc["height"]],
+        "fx": cc["fx"],
+        "cx": cc["cx"],
+        "cy": cc["cy"],
+        "baseline_m": capture["baseline_m"],
+    }
+    believed = (
+        capture["thermal_from_left"] if drift is None else np.linalg.inv(drift) @ capture["thermal_from_left"]
+    )
+    thermal = {
+        "K": [[tc["fx"], 0, tc["cx"]], [0, tc["fy"], tc["cy"]], [0, 0, 1]],
+        "dist": [0] * 5,
+        "image_size": [tc["width"], tc["height"]],
+        "R": believed[:3, :3].tolist(),
+        "T": believed[:3, 3].tolist(),
+    }
     return FusionGeometry.from_calibrations(stereo, thermal)
 
 
@@ -46,7 +58,9 @@ def _true_thermal_px(capture: dict, pixels: np.ndarray) -> np.ndarray:
     xyz = np.stack([(cols - cc["cx"]) / cc["fx"] * z, (rows - cc["cy"]) / cc["fy"] * z, z], axis=1)
     t = capture["thermal_from_left"]
     xt = xyz @ t[:3, :3].T + t[:3, 3]
-    return np.stack([tc["fx"] * xt[:, 0] / xt[:, 2] + tc["cx"], tc["fy"] * xt[:, 1] / xt[:, 2] + tc["cy"]], axis=1)
+    return np.stack(
+        [tc["fx"] * xt[:, 0] / xt[:, 2] + tc["cx"], tc["fy"] * xt[:, 1] / xt[:, 2] + tc["cy"]], axis=1
+    )
 
 
 def _control_points(capture: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -60,10 +74,19 @@ def _control_points(capture: dict) -> tuple[np.ndarray, np.ndarray]:
     world = np.c_[np.array(corners), np.ones(len(corners))]
     cam = (capture["world_to_left"] @ world.T).T[:, :3]
     cc, tc = capture["colour_camera"], capture["thermal_camera"]
-    left = np.stack([cc["fx"] * cam[:, 0] / cam[:, 2] + cc["cx"], cc["fy"] * cam[:, 1] / cam[:, 2] + cc["cy"]], 1)
+    left = np.stack(
+        [cc["fx"] * cam[:, 0] / cam[:, 2] + cc["cx"], cc["fy"] * cam[:, 1] / cam[:, 2] + cc["cy"]], 1
+    )
     th = (capture["world_to_thermal"] @ world.T).T[:, :3]
-    thermal = np.stack([tc["fx"] * th[:, 0] / th[:, 2] + tc["cx"], tc["fy"] * th[:, 1] / th[:, 2] + tc["cy"]], 1)
-    inside = (thermal[:, 0] >= 0) & (thermal[:, 0] < tc["width"]) & (thermal[:, 1] >= 0) & (thermal[:, 1] < tc["height"])
+    thermal = np.stack(
+        [tc["fx"] * th[:, 0] / th[:, 2] + tc["cx"], tc["fy"] * th[:, 1] / th[:, 2] + tc["cy"]], 1
+    )
+    inside = (
+        (thermal[:, 0] >= 0)
+        & (thermal[:, 0] < tc["width"])
+        & (thermal[:, 1] >= 0)
+        & (thermal[:, 1] < tc["height"])
+    )
     return left[inside], thermal[inside]
 
 
@@ -74,9 +97,15 @@ def capture() -> dict:
 
 @pytest.fixture(scope="module")
 def fused(capture):
-    return process_capture(capture["left"], capture["right"], capture["thermal"], _geometry(capture),
-                           capture["ground_truth"]["canopy"]["air_temp_c"], ThermalConfig(),
-                           control_points=_control_points(capture))
+    return process_capture(
+        capture["left"],
+        capture["right"],
+        capture["thermal"],
+        _geometry(capture),
+        capture["ground_truth"]["canopy"]["air_temp_c"],
+        ThermalConfig(),
+        control_points=_control_points(capture),
+    )
 
 
 def test_registration_error_below_one_pixel_after_refinement(capture, fused):
@@ -85,11 +114,13 @@ def test_registration_error_below_one_pixel_after_refinement(capture, fused):
     offset = np.array(fused.registration.offset_px)
     unrefined = np.linalg.norm(fused.thermal_px - offset - truth_px, axis=1)
     reg = fused.registration
-    print(f"\nregistration (thermal px): median {np.median(error):.3f}, mean {error.mean():.3f}, "
-          f"p95 {np.percentile(error, 95):.3f}; without the SSIM refinement median {np.median(unrefined):.3f}; "
-          f"offset {offset.round(2).tolist()}, SSIM {reg.ssim_unrefined:.3f} -> {reg.ssim:.3f}; "
-          f"homography transfer RMS {reg.transfer_rms_px:.3f} left px on {reg.inliers} inliers; "
-          f"control-point error (homography, ground-level plates) {reg.control_point_error_px:.2f} left px")
+    print(
+        f"\nregistration (thermal px): median {np.median(error):.3f}, mean {error.mean():.3f}, "
+        f"p95 {np.percentile(error, 95):.3f}; without the SSIM refinement median {np.median(unrefined):.3f}; "
+        f"offset {offset.round(2).tolist()}, SSIM {reg.ssim_unrefined:.3f} -> {reg.ssim:.3f}; "
+        f"homography transfer RMS {reg.transfer_rms_px:.3f} left px on {reg.inliers} inliers; "
+        f"control-point error (homography, ground-level plates) {reg.control_point_error_px:.2f} left px"
+    )
     assert np.median(error) <= 1.0 and error.mean() <= 1.0
     assert np.median(unrefined) > 1.0, "the calibration drift should have needed the refinement"
     assert np.median(error) < 0.6 * np.median(unrefined)
@@ -102,33 +133,46 @@ def test_per_point_temperature_and_canopy_cwsi_match_truth(capture, fused):
     rows, cols = fused.pixels[:, 0], fused.pixels[:, 1]
     error = fused.temperature_c - capture["left_temperature"][rows, cols]
     summary = fused.summary
-    print(f"\nper-point temperature error: MAE {np.abs(error).mean():.3f} degC, median {np.median(np.abs(error)):.3f}, "
-          f"p95 {np.percentile(np.abs(error), 95):.3f}, bias {error.mean():+.3f} over {len(error)} points; "
-          f"canopy CWSI {summary['canopy_cwsi']:.4f} vs truth {truth['canopy_cwsi']:.4f}; "
-          f"T_wet {summary['t_wet_c']:.2f} vs {truth['wet_ref_temp_c']:.2f} degC")
+    print(
+        f"\nper-point temperature error: MAE {np.abs(error).mean():.3f} degC, median {np.median(np.abs(error)):.3f}, "
+        f"p95 {np.percentile(np.abs(error), 95):.3f}, bias {error.mean():+.3f} over {len(error)} points; "
+        f"canopy CWSI {summary['canopy_cwsi']:.4f} vs truth {truth['canopy_cwsi']:.4f}; "
+        f"T_wet {summary['t_wet_c']:.2f} vs {truth['wet_ref_temp_c']:.2f} degC"
+    )
     assert np.abs(error).mean() < 0.3
     assert abs(summary["t_wet_c"] - truth["wet_ref_temp_c"]) < 0.15
     assert summary["t_dry_c"] == pytest.approx(truth["dry_ref_temp_c"])
     assert abs(summary["canopy_cwsi"] - truth["canopy_cwsi"]) <= 0.02
-    assert summary["ok"] and summary["cwsi_clipped_low"] + summary["cwsi_clipped_high"] < 0.01 * summary["points"]
+    assert (
+        summary["ok"]
+        and summary["cwsi_clipped_low"] + summary["cwsi_clipped_high"] < 0.01 * summary["points"]
+    )
     # every plant found, each with its own CWSI close to the truth (matched by position)
     w2l = capture["world_to_left"]
     for plant in truth["plants"]:
         centre = w2l[:3, :3] @ np.asarray(plant["pot_centre_m"]) + w2l[:3, 3]
-        nearest = min(summary["plants"], key=lambda p: np.hypot(p["centre_m"][0] - centre[0], p["centre_m"][1] - centre[1]))
+        nearest = min(
+            summary["plants"],
+            key=lambda p: np.hypot(p["centre_m"][0] - centre[0], p["centre_m"][1] - centre[1]),
+        )
         assert abs(nearest["cwsi"] - plant["cwsi"]) < 0.05, (plant["index"], nearest["cwsi"], plant["cwsi"])
 
 
 def test_frames_of_different_triggers_are_refused(capture):
-    meta = {"left": {"trigger_id": "t1", "capture_ns": 0}, "right": {"trigger_id": "t1", "capture_ns": 0},
-            "thermal": {"trigger_id": "t2", "capture_ns": 0}}
+    meta = {
+        "left": {"trigger_id": "t1", "capture_ns": 0},
+        "right": {"trigger_id": "t1", "capture_ns": 0},
+        "thermal": {"trigger_id": "t2", "capture_ns": 0},
+    }
     with pytest.raises(ReconstructionError, match="different triggers"):
-        process_capture(capture["left"], capture["right"], capture["thermal"], _geometry(capture), 25.0,
-                        frames_meta=meta)
+        process_capture(
+            capture["left"], capture["right"], capture["thermal"], _geometry(capture), 25.0, frames_meta=meta
+        )
     meta["thermal"] = {"trigger_id": "t1", "capture_ns": 900_000_000}
     with pytest.raises(ReconstructionError, match="differ by 900 ms"):
-        process_capture(capture["left"], capture["right"], capture["thermal"], _geometry(capture), 25.0,
-                        frames_meta=meta)
+        process_capture(
+            capture["left"], capture["right"], capture["thermal"], _geometry(capture), 25.0, frames_meta=meta
+        )
 
 
 def test_thermal_from_another_position_is_flagged(capture):
@@ -143,8 +187,14 @@ def test_too_few_features_is_refused(capture):
     with pytest.raises(ReconstructionError, match="feature matches"):
         process_capture(*blurred, capture["thermal"], _geometry(capture), 25.0)
     with pytest.raises(ReconstructionError, match="feature matches"):  # thresholds that miss the canopy
-        process_capture(capture["left"], capture["right"], capture["thermal"], _geometry(capture), 25.0,
-                        ThermalConfig(hue=(140, 170)))
+        process_capture(
+            capture["left"],
+            capture["right"],
+            capture["thermal"],
+            _geometry(capture),
+            25.0,
+            ThermalConfig(hue=(140, 170)),
+        )
 
 
 def test_no_wet_reference_in_view_is_refused(capture):
@@ -152,16 +202,26 @@ def test_no_wet_reference_in_view_is_refused(capture):
     with pytest.raises(ReconstructionError, match="no wet reference in view"):
         process_capture(away["left"], away["right"], away["thermal"], _geometry(away), 25.0)
     with pytest.raises(ReconstructionError, match="outside"):
-        process_capture(capture["left"], capture["right"], capture["thermal"], _geometry(capture), 25.0,
-                        ThermalConfig(wet_region_thermal_px=(370, 10, 420, 40)))
+        process_capture(
+            capture["left"],
+            capture["right"],
+            capture["thermal"],
+            _geometry(capture),
+            25.0,
+            ThermalConfig(wet_region_thermal_px=(370, 10, 420, 40)),
+        )
     # a configured region on the plate gives the same T_wet as detection
     region = ThermalConfig(wet_region_thermal_px=(68, 14, 100, 46))
-    fused = process_capture(capture["left"], capture["right"], capture["thermal"], _geometry(capture), 25.0, region)
+    fused = process_capture(
+        capture["left"], capture["right"], capture["thermal"], _geometry(capture), 25.0, region
+    )
     assert fused.summary["wet_reference"]["source"] == "configured"
     assert abs(fused.summary["t_wet_c"] - capture["ground_truth"]["canopy"]["wet_ref_temp_c"]) < 0.15
     # a region on dry soil is not a wet reference: the result is flagged, not silently used
     soil = ThermalConfig(wet_region_thermal_px=(150, 5, 180, 30))
-    fused = process_capture(capture["left"], capture["right"], capture["thermal"], _geometry(capture), 25.0, soil)
+    fused = process_capture(
+        capture["left"], capture["right"], capture["thermal"], _geometry(capture), 25.0, soil
+    )
     assert not fused.summary["ok"] and any("not below the air" in f for f in fused.summary["flags"])
 
 
@@ -202,10 +262,22 @@ def _write_run(run_dir, capture, *, drop_right: bool = False):
         else:
             name = f"000000_stereo_{stream}.png"
             cv2.imwrite(str(frames_dir / name), cv2.cvtColor(capture[stream], cv2.COLOR_RGB2BGR))
-            meta = {"camera": "stereo", "intrinsics": cc, "stereo": {"baseline_m": capture["baseline_m"],
-                                                                      "rectified": True}}
-        lines.append({**meta, "stream": stream, "step": 0, "trigger_id": "run1-s0", "capture_ns": 1_765_000_000_000_000_000,
-                      "file": f"frames/{name}", "pose": {"x_mm": 0.0, "y_mm": 0.0, "z_mm": 0.0}})
+            meta = {
+                "camera": "stereo",
+                "intrinsics": cc,
+                "stereo": {"baseline_m": capture["baseline_m"], "rectified": True},
+            }
+        lines.append(
+            {
+                **meta,
+                "stream": stream,
+                "step": 0,
+                "trigger_id": "run1-s0",
+                "capture_ns": 1_765_000_000_000_000_000,
+                "file": f"frames/{name}",
+                "pose": {"x_mm": 0.0, "y_mm": 0.0, "z_mm": 0.0},
+            }
+        )
     (run_dir / "manifest.json").write_text(json.dumps({"status": "complete", "plan": "gantry"}))
     (run_dir / "frames.jsonl").write_text("\n".join(json.dumps(line, default=str) for line in lines) + "\n")
 
@@ -223,6 +295,7 @@ def test_process_thermal_run_writes_csv_ply_and_pictures(tmp_path, capture):
     csv_text = (out / "thermal_cwsi.csv").read_text().splitlines()
     assert csv_text[0].startswith("step,trigger_id") and len(csv_text) == 2
     from host.cloud import read_ply
+
     cloud = read_ply(row["files"]["ply"])
     assert {"temperature", "cwsi"} <= set(cloud.extra) and len(cloud.points) == row["points"]
     for png in (row["files"]["png"], out / "cwsi_timeline.png"):
@@ -237,7 +310,13 @@ def test_process_thermal_run_writes_csv_ply_and_pictures(tmp_path, capture):
 
 
 def test_orb_features_register_as_well(capture, fused):
-    orb = process_capture(capture["left"], capture["right"], capture["thermal"], _geometry(capture),
-                          capture["ground_truth"]["canopy"]["air_temp_c"], ThermalConfig(detector="orb"))
+    orb = process_capture(
+        capture["left"],
+        capture["right"],
+        capture["thermal"],
+        _geometry(capture),
+        capture["ground_truth"]["canopy"]["air_temp_c"],
+        ThermalConfig(detector="orb"),
+    )
     assert np.hypot(*np.subtract(orb.registration.offset_px, fused.registration.offset_px)) <= 0.5
     assert abs(orb.summary["canopy_cwsi"] - capture["ground_truth"]["canopy"]["canopy_cwsi"]) <= 0.02

@@ -30,7 +30,9 @@ def _record(tmp_path, positions):
     gantry = FakeGantry()
     ctx = DeviceContext(rig_id="sim-gantry", devices={"gantry": gantry})
     stereo_cls, thermal_cls = driver_class("sim.stereo"), driver_class("sim.thermal")
-    stereo = stereo_cls("stereo", stereo_cls.Options(scene="canopy", seed=3, stage="gantry", width=640, height=360), ctx)
+    stereo = stereo_cls(
+        "stereo", stereo_cls.Options(scene="canopy", seed=3, stage="gantry", width=640, height=360), ctx
+    )
     thermal = thermal_cls("ir", thermal_cls.Options(scene="canopy", seed=3, stage="gantry"), ctx)
     stereo.open()
     thermal.open()
@@ -44,13 +46,28 @@ def _record(tmp_path, positions):
                     continue
                 encoding = codec.choose_encoding(frame.image, "png")
                 payload = codec.encode(frame.image, encoding)
-                meta = {"frame_id": f"run1:{step}:{frameset.camera}:{stream}", "run_id": "run1", "rig": "sim-gantry",
-                        "step": step, "steps": len(positions), "camera": frameset.camera, "stream": stream,
-                        "trigger_id": frameset.trigger_id, "capture_ns": frame.capture_ns,
-                        "pose": gantry.pose(), "width": int(frame.image.shape[1]), "height": int(frame.image.shape[0]),
-                        "dtype": str(frame.image.dtype), "shape": list(frame.image.shape), "encoding": encoding,
-                        "intrinsics": frameset.intrinsics, **frameset.extra, **frame.extra,
-                        "ground_truth": frameset.ground_truth, "checksum": codec.checksum(payload)}
+                meta = {
+                    "frame_id": f"run1:{step}:{frameset.camera}:{stream}",
+                    "run_id": "run1",
+                    "rig": "sim-gantry",
+                    "step": step,
+                    "steps": len(positions),
+                    "camera": frameset.camera,
+                    "stream": stream,
+                    "trigger_id": frameset.trigger_id,
+                    "capture_ns": frame.capture_ns,
+                    "pose": gantry.pose(),
+                    "width": int(frame.image.shape[1]),
+                    "height": int(frame.image.shape[0]),
+                    "dtype": str(frame.image.dtype),
+                    "shape": list(frame.image.shape),
+                    "encoding": encoding,
+                    "intrinsics": frameset.intrinsics,
+                    **frameset.extra,
+                    **frame.extra,
+                    "ground_truth": frameset.ground_truth,
+                    "checksum": codec.checksum(payload),
+                }
                 writer.store(json.loads(json.dumps(meta, default=str)), payload)
     writer.manifest["status"] = "complete"
     writer.save()
@@ -64,8 +81,10 @@ def test_recorded_sim_gantry_run_gives_cwsi_close_to_truth(tmp_path):
     truth = thermal._scene.ground_truth()["canopy"]
     assert summary["processed"] == 2 and summary["ok"], summary
     for row in summary["captures"]:
-        print(f"\nstep {row['step']}: CWSI {row['canopy_cwsi']:.4f} vs truth {truth['canopy_cwsi']:.4f}, "
-              f"offset ({row['registration_offset_x_px']:+.2f}, {row['registration_offset_y_px']:+.2f}) px")
+        print(
+            f"\nstep {row['step']}: CWSI {row['canopy_cwsi']:.4f} vs truth {truth['canopy_cwsi']:.4f}, "
+            f"offset ({row['registration_offset_x_px']:+.2f}, {row['registration_offset_y_px']:+.2f}) px"
+        )
         assert abs(row["canopy_cwsi"] - truth["canopy_cwsi"]) <= 0.02
         assert abs(row["t_wet_c"] - truth["wet_ref_temp_c"]) < 0.15
         # the true geometry came with the frames: nothing to correct beyond SSIM's own resolution

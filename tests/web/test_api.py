@@ -32,8 +32,12 @@ OPEN_PATHS = {"/api/health", "/api/pair"}
 
 
 def concrete(path: str) -> str:
-    return (path.replace("{camera}", "cam0").replace("{device}", "turntable").replace("{run_id}", "x")
-            .replace("{thumb_id}", "1"))
+    return (
+        path.replace("{camera}", "cam0")
+        .replace("{device}", "turntable")
+        .replace("{run_id}", "x")
+        .replace("{thumb_id}", "1")
+    )
 
 
 # -- authentication ------------------------------------------------------------------------------
@@ -89,8 +93,9 @@ def test_pairing_attempts_are_rate_limited(web, anon):
 
 
 def test_cors_is_closed_and_cross_site_writes_refused(client):
-    r = client.options("/api/status", headers={"Origin": "http://evil.example",
-                                               "Access-Control-Request-Method": "GET"})
+    r = client.options(
+        "/api/status", headers={"Origin": "http://evil.example", "Access-Control-Request-Method": "GET"}
+    )
     assert "access-control-allow-origin" not in r.headers
     r = client.get("/api/status", headers={"Origin": "http://evil.example"})
     assert "access-control-allow-origin" not in r.headers
@@ -99,7 +104,9 @@ def test_cors_is_closed_and_cross_site_writes_refused(client):
 
 
 def test_oversized_and_unsized_bodies_are_refused(client):
-    r = client.post("/api/runs", content=b"{" + b" " * 70_000 + b"}", headers={"Content-Type": "application/json"})
+    r = client.post(
+        "/api/runs", content=b"{" + b" " * 70_000 + b"}", headers={"Content-Type": "application/json"}
+    )
     assert r.status_code == 413 and "over" in r.json()["message"]
 
     def chunks():
@@ -127,17 +134,20 @@ def test_token_file_is_private_and_kept(tmp_path):
 
 
 # -- validation ----------------------------------------------------------------------------------
-@pytest.mark.parametrize("body, where", [
-    ({"exposure_us": 0}, "exposure_us"),
-    ({"exposure_us": 2_000_000}, "exposure_us"),
-    ({"exposure_us": "bright"}, "exposure_us"),
-    ({"gain": -1}, "gain"),
-    ({"white_balance_k": 50}, "white_balance_k"),
-    ({"shutter": 5}, "unknown argument"),
-    ({"preset": "8k"}, "preset"),
-    ({"preset": "vga", "width": 640, "height": 480}, "preset or width"),
-    ({"width": 640}, "width and height together"),
-])
+@pytest.mark.parametrize(
+    "body, where",
+    [
+        ({"exposure_us": 0}, "exposure_us"),
+        ({"exposure_us": 2_000_000}, "exposure_us"),
+        ({"exposure_us": "bright"}, "exposure_us"),
+        ({"gain": -1}, "gain"),
+        ({"white_balance_k": 50}, "white_balance_k"),
+        ({"shutter": 5}, "unknown argument"),
+        ({"preset": "8k"}, "preset"),
+        ({"preset": "vga", "width": 640, "height": 480}, "preset or width"),
+        ({"width": 640}, "width and height together"),
+    ],
+)
 def test_camera_settings_out_of_range_are_refused_before_the_camera(rig_agent, client, body, where):
     before = rig_agent.devices["cam0"].settings()
     r = client.put("/api/cameras/cam0/settings", json=body)
@@ -156,14 +166,17 @@ def test_camera_refusal_is_a_clear_4xx(rig_agent, client):
     assert client.get("/api/cameras/bad%20name/settings").status_code == 422
 
 
-@pytest.mark.parametrize("device, body, status, words", [
-    ("turntable", {"angle_deg": 5000}, 422, "angle_deg"),
-    ("turntable", {"x": 10}, 400, "angle_deg only"),
-    ("turntable", {}, 400, "angle_deg only"),
-    ("turntable", {"angle_deg": 10, "speed": 3}, 422, "unknown argument"),
-    ("cam0", {"angle_deg": 10}, 400, "not a turntable or stage"),
-    ("ghost", {"angle_deg": 10}, 400, "no device named"),
-])
+@pytest.mark.parametrize(
+    "device, body, status, words",
+    [
+        ("turntable", {"angle_deg": 5000}, 422, "angle_deg"),
+        ("turntable", {"x": 10}, 400, "angle_deg only"),
+        ("turntable", {}, 400, "angle_deg only"),
+        ("turntable", {"angle_deg": 10, "speed": 3}, 422, "unknown argument"),
+        ("cam0", {"angle_deg": 10}, 400, "not a turntable or stage"),
+        ("ghost", {"angle_deg": 10}, 400, "no device named"),
+    ],
+)
 def test_motion_validation(idle, client, device, body, status, words):
     before = idle.devices["turntable"].angle()
     r = client.post(f"/api/devices/{device}/move", json=body)
@@ -187,8 +200,12 @@ def test_plan_validation(idle, client):
         assert r.status_code == 400, (body, r.text)
         assert words in r.json()["message"], (body, r.text)
     assert client.post("/api/runs", json={"plan": ""}).status_code == 422
-    assert client.post("/api/runs", content=b"{not json", headers={"Content-Type": "application/json"}
-                       ).status_code == 422
+    assert (
+        client.post(
+            "/api/runs", content=b"{not json", headers={"Content-Type": "application/json"}
+        ).status_code
+        == 422
+    )
     assert not idle.engine.busy()
 
 
@@ -204,13 +221,17 @@ def test_status_plans_cameras_and_events(idle, client):
 
 
 def test_camera_settings_apply_and_read_back(idle, client):
-    r = client.put("/api/cameras/cam0/settings", json={"exposure_us": 4000, "gain": 2.0, "white_balance_k": 4200,
-                                                        "auto_exposure": False})
+    r = client.put(
+        "/api/cameras/cam0/settings",
+        json={"exposure_us": 4000, "gain": 2.0, "white_balance_k": 4200, "auto_exposure": False},
+    )
     assert r.status_code == 200
     assert r.json()["exposure_us"] == 4000 and r.json()["gain"] == 2.0 and r.json()["white_balance_k"] == 4200
     assert client.get("/api/cameras/cam0/settings").json()["exposure_us"] == 4000
     assert idle.devices["cam0"].settings().gain == 2.0
-    client.put("/api/cameras/cam0/settings", json={"exposure_us": 10000, "gain": 1.0, "white_balance_k": 5500})
+    client.put(
+        "/api/cameras/cam0/settings", json={"exposure_us": 10000, "gain": 1.0, "white_balance_k": 5500}
+    )
 
 
 def test_trigger_previews_without_recording(idle, client):
@@ -242,7 +263,11 @@ def test_jog_and_home_the_gantry_within_its_travel(idle, client):
     assert (r.json()["x_mm"], r.json()["y_mm"], r.json()["z_mm"]) == pytest.approx((10, 20, 5))
     r = client.post("/api/devices/gantry/move", json={"x": 600})
     assert r.status_code == 422, r.text
-    assert r.json()["error"] == "LimitError" and r.json()["device"] == "gantry" and "0..500" in r.json()["message"]
+    assert (
+        r.json()["error"] == "LimitError"
+        and r.json()["device"] == "gantry"
+        and "0..500" in r.json()["message"]
+    )
     assert idle.devices["gantry"].position() == pytest.approx((10, 20, 5))  # nothing moved
     assert client.post("/api/devices/gantry/move", json={"angle_deg": 5}).status_code == 400
     assert client.post("/api/devices/gantry/move", json={"relative": True}).status_code == 400
@@ -254,8 +279,10 @@ def test_motion_and_trigger_are_rate_limited(web, idle, client):
     saved = web.motion_limit, web.trigger_limit
     web.motion_limit, web.trigger_limit = RateLimiter(60, burst=2), RateLimiter(60, burst=1)
     try:
-        codes = [client.post("/api/devices/turntable/move", json={"angle_deg": 10, "relative": True}).status_code
-                 for _ in range(3)]
+        codes = [
+            client.post("/api/devices/turntable/move", json={"angle_deg": 10, "relative": True}).status_code
+            for _ in range(3)
+        ]
         assert codes == [200, 200, 429]
         r = client.post("/api/devices/turntable/home")
         assert r.status_code == 429 and int(r.headers["retry-after"]) >= 1
@@ -308,7 +335,10 @@ def test_pause_resume_abort_and_conflicts(idle, client):
 def test_event_stream_pushes_status_and_run_events(idle, web):
     headers = {"Authorization": f"Bearer {web.token}"}
     seen: dict[str, list] = {"status": [], "event": [], "frame": []}
-    with httpx.Client(base_url=web.url, headers=headers, timeout=20) as c, c.stream("GET", "/api/events") as s:
+    with (
+        httpx.Client(base_url=web.url, headers=headers, timeout=20) as c,
+        c.stream("GET", "/api/events") as s,
+    ):
         assert s.headers["content-type"].startswith("text/event-stream")
         c.post("/api/runs", json={"plan": "sweep", "params": {"views": 30}})
         kind = None
@@ -318,8 +348,11 @@ def test_event_stream_pushes_status_and_run_events(idle, web):
             elif line.startswith("data: ") and kind:
                 seen[kind].append(json.loads(line[6:]))
                 run_frames = [f for f in seen["frame"] if f["source"] == "run"]
-                if any(e.get("to") == "completed" for e in seen["event"]) and run_frames \
-                        and run_frames[-1]["step"] == 29:
+                if (
+                    any(e.get("to") == "completed" for e in seen["event"])
+                    and run_frames
+                    and run_frames[-1]["step"] == 29
+                ):
                     break
     assert seen["status"][0]["rig"] == "webtest"
     assert [e["to"] for e in seen["event"] if e["type"] == "state"] == ["running", "completed"]
@@ -348,7 +381,7 @@ def test_mjpeg_preview_streams_changing_pictures_while_idle(idle, web):
                         break
                     ids.append(int(fields["X-Picture-Id"]))
                     pictures.append(rest[:n])
-                    buf = rest[n + 2:]
+                    buf = rest[n + 2 :]
                 if len(ids) >= 4:
                     break
     assert ids == sorted(ids) and len(set(ids)) == 4

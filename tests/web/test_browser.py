@@ -15,8 +15,16 @@ playwright = pytest.importorskip("playwright.sync_api")
 
 CHROMIUM = "/usr/bin/chromium"
 ARTIFACTS = Path(__file__).resolve().parents[2] / "artifacts"
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
 
 
 @pytest.fixture()
@@ -25,9 +33,16 @@ def phone(tmp_path):
         pytest.skip(f"no Chromium at {CHROMIUM}")
     with playwright.sync_playwright() as p:
         context = p.chromium.launch_persistent_context(
-            str(tmp_path / "profile"), executable_path=CHROMIUM, headless=True, args=ARGS,
-            viewport={"width": 390, "height": 844}, device_scale_factor=2, is_mobile=True, has_touch=True,
-            bypass_csp=True)  # the page's CSP forbids eval, which wait_for_function needs
+            str(tmp_path / "profile"),
+            executable_path=CHROMIUM,
+            headless=True,
+            args=ARGS,
+            viewport={"width": 390, "height": 844},
+            device_scale_factor=2,
+            is_mobile=True,
+            has_touch=True,
+            bypass_csp=True,
+        )  # the page's CSP forbids eval, which wait_for_function needs
         context.set_default_timeout(20_000)
         try:
             yield context.pages[0] if context.pages else context.new_page()
@@ -39,7 +54,9 @@ def wait_for_run(page, previous_run_id: str | None, state: str) -> None:
     """Wait until the page shows a run other than ``previous_run_id`` in ``state``."""
     page.wait_for_function(
         "([old, state]) => { const d = document.getElementById('run-line').dataset;"
-        " return d.runId && d.runId !== old && d.state === state; }", arg=[previous_run_id, state])
+        " return d.runId && d.runId !== old && d.state === state; }",
+        arg=[previous_run_id, state],
+    )
 
 
 def brightness(png: bytes) -> float:
@@ -98,7 +115,9 @@ def test_phone_page_end_to_end(web, idle, phone):
     run_id = page.locator("#run-line").get_attribute("data-run-id")
     assert idle.runs[run_id]["state"] == "completed"
     ARTIFACTS.mkdir(exist_ok=True)
-    page.wait_for_function("[...document.querySelectorAll('#thumbs img')].every(i => i.complete && i.naturalWidth)")
+    page.wait_for_function(
+        "[...document.querySelectorAll('#thumbs img')].every(i => i.complete && i.naturalWidth)"
+    )
     page.evaluate("window.scrollTo(0, 0); document.getElementById('toast').style.display = 'none'")
     page.screenshot(path=str(ARTIFACTS / "phone.png"), full_page=True)  # the artifact: a finished sweep
     page.screenshot(path=str(ARTIFACTS / "phone-viewport.png"))

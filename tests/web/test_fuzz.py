@@ -39,16 +39,24 @@ def test_fuzz_api_has_no_server_errors(web, idle):
                     break
 
                 @given(case=op.as_strategy(generation_mode=mode))
-                @settings(max_examples=EXAMPLES, deadline=None, database=None, derandomize=True,
-                          phases=[Phase.explicit, Phase.generate], suppress_health_check=list(HealthCheck))
+                @settings(
+                    max_examples=EXAMPLES,
+                    deadline=None,
+                    database=None,
+                    derandomize=True,
+                    phases=[Phase.explicit, Phase.generate],
+                    suppress_health_check=list(HealthCheck),
+                )
                 def exercise(case):
                     if time.monotonic() > deadline:
                         return
                     response = case.call(base_url=web.url, headers=headers, timeout=20)
                     counts["requests"] += 1
                     if response.status_code >= 500:
-                        failures.append(f"{case.method} {case.formatted_path} {case.body!r} {case.query!r} -> "
-                                        f"{response.status_code} {response.text[:200]}")
+                        failures.append(
+                            f"{case.method} {case.formatted_path} {case.body!r} {case.query!r} -> "
+                            f"{response.status_code} {response.text[:200]}"
+                        )
 
                 try:
                     exercise()

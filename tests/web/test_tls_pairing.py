@@ -28,9 +28,28 @@ def certificate(tmp_path):
     if shutil.which("openssl") is None:
         pytest.skip("openssl not installed")
     cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
-    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2", "-subj", "/CN=rig",
-                    "-addext", "subjectAltName=IP:127.0.0.1", "-keyout", str(key), "-out", str(cert)],
-                   check=True, capture_output=True)
+    subprocess.run(
+        [
+            "openssl",
+            "req",
+            "-x509",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-days",
+            "2",
+            "-subj",
+            "/CN=rig",
+            "-addext",
+            "subjectAltName=IP:127.0.0.1",
+            "-keyout",
+            str(key),
+            "-out",
+            str(cert),
+        ],
+        check=True,
+        capture_output=True,
+    )
     return cert, key
 
 
@@ -64,8 +83,11 @@ def test_tls_needs_both_files(tmp_path, certificate):
 def test_missing_tls_file_is_a_config_error_and_the_unshown_token_is_dropped(tmp_path, certificate):
     cert, _ = certificate
     token_file = tmp_path / "token"
-    agent = Agent(rig_with(tmp_path, f'tls_cert = "{cert}"\ntls_key = "{tmp_path}/nope.pem"\n'
-                                     f'token_file = "{token_file}"'))
+    agent = Agent(
+        rig_with(
+            tmp_path, f'tls_cert = "{cert}"\ntls_key = "{tmp_path}/nope.pem"\ntoken_file = "{token_file}"'
+        )
+    )
     with pytest.raises(ConfigError, match="web.tls_key: no such file"):
         agent.start()
     agent.shutdown()

@@ -45,10 +45,18 @@ class Faults:
             setattr(self, key, value)
 
 
-FAULT_TYPES = {"drop_bytes": int, "garble_lines": int, "partial_lines": int, "silent": lambda v: v in ("1", "true", "yes"),
-               "late_banner_s": float, "error_next": int, "error_mid_move": int, "alarm_mid_move": int,
-               "disconnect_mid_move": lambda v: v in ("1", "true", "yes"),
-               "hang_mid_move": lambda v: v in ("1", "true", "yes")}
+FAULT_TYPES = {
+    "drop_bytes": int,
+    "garble_lines": int,
+    "partial_lines": int,
+    "silent": lambda v: v in ("1", "true", "yes"),
+    "late_banner_s": float,
+    "error_next": int,
+    "error_mid_move": int,
+    "alarm_mid_move": int,
+    "disconnect_mid_move": lambda v: v in ("1", "true", "yes"),
+    "hang_mid_move": lambda v: v in ("1", "true", "yes"),
+}
 
 
 class Board:
@@ -136,7 +144,7 @@ class Board:
             n = min(f.drop_bytes, max(0, len(body) - 1))
             f.drop_bytes = 0
             mid = max(1, (len(body) - n) // 2)
-            line = body[:mid] + body[mid + n:] + end
+            line = body[:mid] + body[mid + n :] + end
         if f.garble_lines > 0:
             f.garble_lines -= 1
             body = bytearray(line[: -len(self.line_end)])
@@ -197,8 +205,9 @@ class SimPort(serial.SerialBase):
         if not self.is_open:
             raise serial.PortNotOpenError()
         if self._lost:
-            raise serial.SerialException("device reports readiness to read but returned no data "
-                                         "(device disconnected?)")
+            raise serial.SerialException(
+                "device reports readiness to read but returned no data (device disconnected?)"
+            )
 
     @property
     def in_waiting(self) -> int:
@@ -274,8 +283,9 @@ _BOARDS: dict[tuple[str, str], Board] = {}
 _BOARDS_LOCK = threading.Lock()
 
 
-def get_board(scheme: str, name: str, params: dict[str, str] | None = None,
-              cls: type[Board] | None = None) -> Board:
+def get_board(
+    scheme: str, name: str, params: dict[str, str] | None = None, cls: type[Board] | None = None
+) -> Board:
     """The board behind ``<scheme>://<name>``, created on first use with the URL's parameters."""
     with _BOARDS_LOCK:
         board = _BOARDS.get((scheme, name))

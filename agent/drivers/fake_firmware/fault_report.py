@@ -19,10 +19,18 @@ from agent.drivers.fake_firmware.base import board, forget_boards
 from agent.drivers.grbl import GrblGantry, GrblGantryOptions
 from agent.drivers.mcu_gantry import McuGantry, McuGantryOptions
 
-FAST = dict(time_scale=0.01, status_poll_s=0.01, reply_timeout_s=0.3, timeout_margin_s=1.0, feed_mm_min=6000.0)
+FAST = dict(
+    time_scale=0.01, status_poll_s=0.01, reply_timeout_s=0.3, timeout_margin_s=1.0, feed_mm_min=6000.0
+)
 KNOBS: list[tuple[str, Any]] = [
-    ("garble_lines", 1), ("drop_bytes", 12), ("partial_lines", 1), ("silent", True), ("error_mid_move", 33),
-    ("alarm_mid_move", 1), ("disconnect_mid_move", True), ("hang_mid_move", True),
+    ("garble_lines", 1),
+    ("drop_bytes", 12),
+    ("partial_lines", 1),
+    ("silent", True),
+    ("error_mid_move", 33),
+    ("alarm_mid_move", 1),
+    ("disconnect_mid_move", True),
+    ("hang_mid_move", True),
 ]
 
 
@@ -30,12 +38,21 @@ def _gantry(kind: str) -> tuple[Any, Any]:
     name = uuid.uuid4().hex[:8]
     if kind == "grbl":
         url = f"grblsim://{name}?time_scale=0.01"
-        dev = GrblGantry("gantry", GrblGantryOptions(port=url, max_travel_mm=(600.0, 400.0, 150.0),
-                                                     status_timeout_s=0.3, banner_timeout_s=0.5, **FAST))
+        dev = GrblGantry(
+            "gantry",
+            GrblGantryOptions(
+                port=url,
+                max_travel_mm=(600.0, 400.0, 150.0),
+                status_timeout_s=0.3,
+                banner_timeout_s=0.5,
+                **FAST,
+            ),
+        )
     else:
         url = f"mcusim://{name}?board=gantry&time_scale=0.01"
-        dev = McuGantry("gantry", McuGantryOptions(port=url, travel_mm=(500.0, 500.0, 200.0), hello_timeout_s=1.0,
-                                                   **FAST))
+        dev = McuGantry(
+            "gantry", McuGantryOptions(port=url, travel_mm=(500.0, 500.0, 200.0), hello_timeout_s=1.0, **FAST)
+        )
     dev.open()
     dev.home()
     return dev, board(url)
@@ -64,9 +81,14 @@ def inject(kind: str, knob: str, value: Any) -> dict[str, Any]:
     end = time.monotonic() + 3.0
     while emu.segment is not None and time.monotonic() < end:
         time.sleep(0.001)
-    result = {"driver": kind, "knob": knob, "error": type(out.get("error")).__name__,
-              "detail": str(out.get("error", "no error")), "ms": round(elapsed * 1000),
-              "moving_after": emu.segment is not None}
+    result = {
+        "driver": kind,
+        "knob": knob,
+        "error": type(out.get("error")).__name__,
+        "detail": str(out.get("error", "no error")),
+        "ms": round(elapsed * 1000),
+        "moving_after": emu.segment is not None,
+    }
     dev.close()
     forget_boards()
     return result
@@ -78,8 +100,10 @@ def main() -> int:
     for kind in ("grbl", "mcu"):
         for knob, value in KNOBS:
             r = inject(kind, knob, value)
-            print(f"{r['driver']:6} {r['knob']:20} {r['error']:20} {r['ms']:6d}  {'YES' if r['moving_after'] else 'no':6}"
-                  f"  {r['detail'][:80]}")
+            print(
+                f"{r['driver']:6} {r['knob']:20} {r['error']:20} {r['ms']:6d}  {'YES' if r['moving_after'] else 'no':6}"
+                f"  {r['detail'][:80]}"
+            )
     return 0
 
 

@@ -32,10 +32,40 @@ LINE_MAX = 80
 TICK_S = 0.002
 
 DEFAULT_SETTINGS: dict[int, float] = {
-    0: 10, 1: 25, 2: 0, 3: 0, 4: 0, 5: 0, 6: 0, 10: 1, 11: 0.010, 12: 0.002, 13: 0,
-    20: 1, 21: 0, 22: 1, 23: 0, 24: 200.0, 25: 2000.0, 26: 250, 27: 1.0, 30: 1000, 31: 0, 32: 0,
-    100: 80.0, 101: 80.0, 102: 400.0, 110: 5000.0, 111: 5000.0, 112: 1000.0,
-    120: 500.0, 121: 500.0, 122: 100.0, 130: 600.0, 131: 400.0, 132: 150.0,
+    0: 10,
+    1: 25,
+    2: 0,
+    3: 0,
+    4: 0,
+    5: 0,
+    6: 0,
+    10: 1,
+    11: 0.010,
+    12: 0.002,
+    13: 0,
+    20: 1,
+    21: 0,
+    22: 1,
+    23: 0,
+    24: 200.0,
+    25: 2000.0,
+    26: 250,
+    27: 1.0,
+    30: 1000,
+    31: 0,
+    32: 0,
+    100: 80.0,
+    101: 80.0,
+    102: 400.0,
+    110: 5000.0,
+    111: 5000.0,
+    112: 1000.0,
+    120: 500.0,
+    121: 500.0,
+    122: 100.0,
+    130: 600.0,
+    131: 400.0,
+    132: 150.0,
 }
 INT_SETTINGS = {0, 1, 2, 3, 4, 5, 6, 10, 13, 20, 21, 22, 23, 26, 30, 31, 32}
 CRITICAL_ALARMS = {1, 2, 3, 6, 7, 8, 9}
@@ -58,8 +88,15 @@ class Block:
 class Segment:
     """Trapezoidal motion from ``start`` towards ``target``: starts at speed ``v0``, ends at rest."""
 
-    def __init__(self, start: list[float], target: tuple[float, float, float], vmax: float, accel: float,
-                 t0: float, v0: float = 0.0):
+    def __init__(
+        self,
+        start: list[float],
+        target: tuple[float, float, float],
+        vmax: float,
+        accel: float,
+        t0: float,
+        v0: float = 0.0,
+    ):
         self.start = list(start)
         self.target = tuple(target)
         delta = [b - a for a, b in zip(start, target, strict=False)]
@@ -94,8 +131,10 @@ class Segment:
             return self.d1 + self.vpeak * dt, self.vpeak
         dt -= self.t2
         if dt < self.t3:
-            return (self.d1 + self.vpeak * self.t2 + self.vpeak * dt - 0.5 * self.decel * dt * dt,
-                    self.vpeak - self.decel * dt)
+            return (
+                self.d1 + self.vpeak * self.t2 + self.vpeak * dt - 0.5 * self.decel * dt * dt,
+                self.vpeak - self.decel * dt,
+            )
         return self.length, 0.0
 
     def position(self, t: float) -> list[float]:
@@ -505,8 +544,9 @@ class GrblBoard(Board):
             self.send_line(f"[OPT:V,{PLANNER_BLOCKS},{RX_BUFFER}]")
         elif cmd == "G":
             m = self.modal
-            self.send_line(f"[GC:{m['motion']} G54 G17 {m['units']} {m['distance']} G94 M5 M9 T0 "
-                           f"F{m['feed']:g} S0]")
+            self.send_line(
+                f"[GC:{m['motion']} G54 G17 {m['units']} {m['distance']} G94 M5 M9 T0 F{m['feed']:g} S0]"
+            )
         elif cmd == "#":
             w = ",".join(f"{v:.3f}" for v in self.wco)
             for cs in ("G54", "G55", "G56", "G57", "G58", "G59"):
@@ -558,7 +598,7 @@ class GrblBoard(Board):
             words.append((m.group(1), float(m.group(2))))
             pos = m.end()
         if pos != len(text):
-            raise GcodeError(2 if text[pos:pos + 1].isalpha() else 1)
+            raise GcodeError(2 if text[pos : pos + 1].isalpha() else 1)
         return words
 
     def _soft_limit_violation(self, target: tuple[float, float, float]) -> bool:
@@ -684,8 +724,11 @@ class GrblBoard(Board):
         if axes:
             if machine_coords and self.modal["distance"] == "G91":
                 raise GcodeError(30)
-            base = list(self.planner[-1].target if self.planner else
-                        (self.block.target if self.block else self.current_position()))
+            base = list(
+                self.planner[-1].target
+                if self.planner
+                else (self.block.target if self.block else self.current_position())
+            )
             scale = 25.4 if self.modal["units"] == "G20" else 1.0
             target = list(base)
             for i, v in axes.items():
@@ -696,8 +739,11 @@ class GrblBoard(Board):
                     target[i] = v if machine_coords else v + self.wco[i]
             if motion == "G1" and not self.modal["feed"]:
                 raise GcodeError(22)
-            rate = (self.modal["feed"] * scale if motion == "G1" else
-                    max(self.settings[110], self.settings[111], self.settings[112]))
+            rate = (
+                self.modal["feed"] * scale
+                if motion == "G1"
+                else max(self.settings[110], self.settings[111], self.settings[112])
+            )
             if self._soft_limit_violation(tuple(target)):
                 if self.state == "Run":  # GRBL holds the machine first, then resets into the alarm
                     self.mpos = self.current_position()

@@ -55,11 +55,17 @@ class McuBoard(Board):
         self._stop.set()
 
     def hello_args(self) -> dict[str, Any]:
-        return {"proto": PROTOCOL_VERSION, "board": self.kind, "fw": FIRMWARE, "uid": f"{zlib.crc32(self.name.encode()):08X}"}
+        return {
+            "proto": PROTOCOL_VERSION,
+            "board": self.kind,
+            "fw": FIRMWARE,
+            "uid": f"{zlib.crc32(self.name.encode()):08X}",
+        }
 
     # -- framing ------------------------------------------------------------------------------
-    def send_frame(self, rid: int | str, word: str, args: dict[str, Any] | None = None,
-                   text: str = "") -> None:
+    def send_frame(
+        self, rid: int | str, word: str, args: dict[str, Any] | None = None, text: str = ""
+    ) -> None:
         parts = [str(rid), word]
         parts += [f"{k}={format_value(v)}" for k, v in (args or {}).items()]
         if text:
@@ -86,12 +92,16 @@ class McuBoard(Board):
             frame = decode(line)
         except (ValueError, UnicodeDecodeError):
             rid = line.split(b" ", 1)[0]
-            self.send_frame(rid.decode("ascii", "replace") if rid.isdigit() else "0", "ERR", text="1 bad_frame")
+            self.send_frame(
+                rid.decode("ascii", "replace") if rid.isdigit() else "0", "ERR", text="1 bad_frame"
+            )
             return
         if frame.rid is None:
             return
         self.requests.append(frame.word)
-        if self.faults.error_next and (self.error_any or frame.word not in ("HELLO", "STATUS", "STOP", "OFF")):
+        if self.faults.error_next and (
+            self.error_any or frame.word not in ("HELLO", "STATUS", "STOP", "OFF")
+        ):
             code, self.faults.error_next = self.faults.error_next, 0
             self.error_any = False
             self.send_frame(frame.rid, "ERR", text=f"{code} injected")
@@ -159,7 +169,9 @@ class McuBoard(Board):
     def alarm(self, code: int) -> None:
         self.halt()
         self.alarm_code = code
-        self.event("ALARM", code=code, text={1: "limit_switch", 2: "stall", 3: "driver_fault"}.get(code, "fault"))
+        self.event(
+            "ALARM", code=code, text={1: "limit_switch", 2: "stall", 3: "driver_fault"}.get(code, "fault")
+        )
 
     def halt(self) -> None:
         pass
@@ -208,8 +220,12 @@ class GantryBoard(McuBoard):
 
     def handle(self, verb: str, args: dict[str, str], rid: int) -> dict[str, Any] | None:
         if verb == "STATUS":
-            return {"state": self.state, "pos": [round(p, 3) for p in self.current()],
-                    "homed": self.homed, "alarm": self.alarm_code}
+            return {
+                "state": self.state,
+                "pos": [round(p, 3) for p in self.current()],
+                "homed": self.homed,
+                "alarm": self.alarm_code,
+            }
         if verb == "CONFIG":
             return {"travel": self.travel, "vmax": self.vmax, "accel": self.accel}
         if verb == "STOP":
@@ -244,7 +260,9 @@ class GantryBoard(McuBoard):
             raise BoardError(4, "busy")
         if verb == "HOME":
             self.state = "homing"
-            self.homing_until = time.monotonic() + self.real(max(self.travel) / (self.vmax / 60.0) * 0.5 + 0.5)
+            self.homing_until = time.monotonic() + self.real(
+                max(self.travel) / (self.vmax / 60.0) * 0.5 + 0.5
+            )
             self.move_rid = rid
             return {}
         if verb == "MOVE":
@@ -269,7 +287,9 @@ class GantryBoard(McuBoard):
         s, v = seg.state_at(t)
         here = seg.position(t)
         stop = min(seg.length - s, v * v / (2 * self.accel))
-        self.hold_segment = Segment(here, tuple(p + u * stop for p, u in zip(here, seg.unit, strict=False)), v, self.accel, t, v0=v)
+        self.hold_segment = Segment(
+            here, tuple(p + u * stop for p, u in zip(here, seg.unit, strict=False)), v, self.accel, t, v0=v
+        )
         self.segment = None
 
     def tick(self) -> None:
@@ -335,8 +355,13 @@ class TurntableBoard(McuBoard):
     def handle(self, verb: str, args: dict[str, str], rid: int) -> dict[str, Any] | None:
         if verb == "STATUS":
             pos = round(self.current())
-            return {"state": self.state, "pos": pos, "enc": pos + (self.slip_steps if self.state == "idle" else 0),
-                    "indexed": self.indexed, "alarm": self.alarm_code}
+            return {
+                "state": self.state,
+                "pos": pos,
+                "enc": pos + (self.slip_steps if self.state == "idle" else 0),
+                "indexed": self.indexed,
+                "alarm": self.alarm_code,
+            }
         if verb == "CONFIG":
             return {"steps_rev": self.steps_rev, "microstep": self.microstep, "index": self.has_index}
         if verb == "STOP":
@@ -369,7 +394,9 @@ class TurntableBoard(McuBoard):
         raise BoardError(2, "unknown_verb")
 
     def _start(self, target: float, rid: int, homing: bool = False, rate: float | None = None) -> None:
-        self.segment = Segment([self.pos, 0, 0], (target, 0, 0), rate or self.max_rate, self.accel, self.now())
+        self.segment = Segment(
+            [self.pos, 0, 0], (target, 0, 0), rate or self.max_rate, self.accel, self.now()
+        )
         self.state = "homing" if homing else "moving"
         self.homing = homing
         self.move_rid = rid
@@ -380,7 +407,12 @@ class TurntableBoard(McuBoard):
         if seg is None:
             return
         t = self.now()
-        if not self.fault_fired and not self.homing and seg.duration > 0 and (t - seg.t0) / seg.duration >= 0.5:
+        if (
+            not self.fault_fired
+            and not self.homing
+            and seg.duration > 0
+            and (t - seg.t0) / seg.duration >= 0.5
+        ):
             self.fault_fired = True
             if self.mid_move_faults(seg):
                 return
@@ -421,11 +453,18 @@ class StrobeBoard(McuBoard):
 
     def handle(self, verb: str, args: dict[str, str], rid: int) -> dict[str, Any] | None:
         if verb == "STATUS":
-            return {"state": "armed" if self.armed else "idle", "lit": ",".join(map(str, sorted(self.lit))) or "0",
-                    "duty": round(self.duty(), 4)}
+            return {
+                "state": "armed" if self.armed else "idle",
+                "lit": ",".join(map(str, sorted(self.lit))) or "0",
+                "duty": round(self.duty(), 4),
+            }
         if verb == "CONFIG":
-            return {"channels": self.channels, "triggers": self.triggers, "max_duty": self.max_duty,
-                    "max_pulse_us": self.max_pulse_us}
+            return {
+                "channels": self.channels,
+                "triggers": self.triggers,
+                "max_duty": self.max_duty,
+                "max_pulse_us": self.max_pulse_us,
+            }
         if verb in ("OFF", "STOP"):
             self.armed = None
             self.lit.clear()
@@ -436,12 +475,19 @@ class StrobeBoard(McuBoard):
             trig = [int(c) for c in args.get("trig", "0").split(",") if c != "0"]
             pulse = float(args["pulse_us"])
             delay = float(args.get("delay_us", 0))
-            if any(not 1 <= c <= self.channels for c in chans) or any(not 1 <= c <= self.triggers for c in trig):
+            if any(not 1 <= c <= self.channels for c in chans) or any(
+                not 1 <= c <= self.triggers for c in trig
+            ):
                 raise BoardError(6, "no_such_channel")
             if not 0 < pulse <= self.max_pulse_us:
                 raise BoardError(6, "pulse_width")
-            self.armed = {"ch": chans, "trig": trig, "pulse": pulse, "delay": delay,
-                          "trig_us": float(args.get("trig_us", 100))}
+            self.armed = {
+                "ch": chans,
+                "trig": trig,
+                "pulse": pulse,
+                "delay": delay,
+                "trig_us": float(args.get("trig_us", 100)),
+            }
             return {}
         if verb == "FIRE":
             if not self.armed:
@@ -483,15 +529,23 @@ class SensorBoard(McuBoard):
             return {"state": "idle"}
         if verb == "READ":
             wobble = 0.05 * math.sin(self.now() / 60.0)  # slow drift, deterministic
-            return {"t": round(self.air_c + wobble, 2), "rh": round(self.rh, 1), "lux": round(self.lux, 0),
-                    "age_ms": 20}
+            return {
+                "t": round(self.air_c + wobble, 2),
+                "rh": round(self.rh, 1),
+                "lux": round(self.lux, 0),
+                "age_ms": 20,
+            }
         if verb == "STOP":
             return {}
         raise BoardError(2, "unknown_verb")
 
 
-BOARD_KINDS: dict[str, type[McuBoard]] = {"gantry": GantryBoard, "turntable": TurntableBoard,
-                                          "strobe": StrobeBoard, "sensor": SensorBoard}
+BOARD_KINDS: dict[str, type[McuBoard]] = {
+    "gantry": GantryBoard,
+    "turntable": TurntableBoard,
+    "strobe": StrobeBoard,
+    "sensor": SensorBoard,
+}
 
 
 def _make_board(name: str, params: dict[str, str]) -> McuBoard:

@@ -35,10 +35,14 @@ class SimCameraOptions(BaseModel):
     white_balance_k: float = Field(default=5500.0, ge=2000, le=10000)
     noise_sigma: float = Field(default=1.5, ge=0, le=50, description="image noise, grey levels")
     hardware_id: str | None = None
-    fail_every: int | None = Field(default=None, ge=1, description="fault injection: every Nth grab times out")
-    vanish_at: list[int] = Field(default_factory=list,
-                                 description="fault injection: these grab numbers find the camera unplugged; "
-                                             "the next grab reopens it (a new connection epoch)")
+    fail_every: int | None = Field(
+        default=None, ge=1, description="fault injection: every Nth grab times out"
+    )
+    vanish_at: list[int] = Field(
+        default_factory=list,
+        description="fault injection: these grab numbers find the camera unplugged; "
+        "the next grab reopens it (a new connection epoch)",
+    )
 
     def device_refs(self) -> dict[str, str | None]:
         return {"stage": self.stage}
@@ -59,9 +63,14 @@ class SimCamera(SafeStateMixin):
         self._scene = None
         self._camera = None
         self._world_to_cam = None
-        self._settings = CameraSettings(exposure_us=options.exposure_us, gain=options.gain,
-                                        white_balance_k=options.white_balance_k, auto_exposure=False,
-                                        auto_white_balance=False, trigger_mode="software")
+        self._settings = CameraSettings(
+            exposure_us=options.exposure_us,
+            gain=options.gain,
+            white_balance_k=options.white_balance_k,
+            auto_exposure=False,
+            auto_white_balance=False,
+            trigger_mode="software",
+        )
         self._sequence = itertools.count()
         self._grabs = 0
         self.dropped = 0
@@ -91,13 +100,24 @@ class SimCamera(SafeStateMixin):
         self._open = False
 
     def probe(self) -> dict[str, Any]:
-        return {"device": self.name, "kind": "sim.camera", "hardware_id": self.hardware_id,
-                "state": "open" if self._open else "closed", "scene": self.options.scene,
-                "resolution": [self._settings.width, self._settings.height]}
+        return {
+            "device": self.name,
+            "kind": "sim.camera",
+            "hardware_id": self.hardware_id,
+            "state": "open" if self._open else "closed",
+            "scene": self.options.scene,
+            "resolution": [self._settings.width, self._settings.height],
+        }
 
     def health(self) -> dict[str, Any]:
-        return {"ok": self._open and not self._vanished, "connected": not self._vanished, "grabs": self._grabs,
-                "dropped": self.dropped, "reconnects": self.reconnects, "epoch": self.epoch}
+        return {
+            "ok": self._open and not self._vanished,
+            "connected": not self._vanished,
+            "grabs": self._grabs,
+            "dropped": self.dropped,
+            "reconnects": self.reconnects,
+            "epoch": self.epoch,
+        }
 
     # settings ----------------------------------------------------------------------------------
     def settings(self) -> CameraSettings:
@@ -136,7 +156,9 @@ class SimCamera(SafeStateMixin):
         return self.ctx.device(self.options.stage, asker=self.name).pose()
 
     def _brightness(self, settings: CameraSettings) -> float:
-        return (settings.exposure_us or REFERENCE_EXPOSURE_US) / REFERENCE_EXPOSURE_US * (settings.gain or 1.0)
+        return (
+            (settings.exposure_us or REFERENCE_EXPOSURE_US) / REFERENCE_EXPOSURE_US * (settings.gain or 1.0)
+        )
 
     def _view(self, pose: dict[str, Any]) -> np.ndarray:
         """World-to-camera for the current stage pose (a gantry carries the camera by x/y/z mm)."""
@@ -162,19 +184,33 @@ class SimCamera(SafeStateMixin):
         self._require_open(timeout)
         settings, pose, angle, w2c = self._snapshot()
         t0 = time.monotonic()
-        render = self._scene.render(self._camera, w2c, turntable_deg=angle, outputs=("color",),
-                                    noise_seed=(self.options.seed * 1_000_003 + self._grabs) % 2**31,
-                                    exposure_gain=self._brightness(settings))
+        render = self._scene.render(
+            self._camera,
+            w2c,
+            turntable_deg=angle,
+            outputs=("color",),
+            noise_seed=(self.options.seed * 1_000_003 + self._grabs) % 2**31,
+            exposure_gain=self._brightness(settings),
+        )
         if time.monotonic() - t0 > timeout:
             self.dropped += 1
             raise DeviceTimeout(self.name, f"render took longer than the {timeout:.2f} s grab timeout")
-        frame = Frame(stream="color", image=render.color, capture_ns=time.time_ns(),
-                      sequence=next(self._sequence))
-        return FrameSet(camera=self.name, trigger_id=trigger.trigger_id, frames={"color": frame},
-                        settings=settings.to_dict(), intrinsics=self._intrinsics(),
-                        ground_truth=self._scene.ground_truth(turntable_deg=angle),
-                        extra={"camera_pose": {"world_to_cam": w2c.tolist()}, "hardware_id": self.hardware_id,
-                               "connection_epoch": self.epoch})
+        frame = Frame(
+            stream="color", image=render.color, capture_ns=time.time_ns(), sequence=next(self._sequence)
+        )
+        return FrameSet(
+            camera=self.name,
+            trigger_id=trigger.trigger_id,
+            frames={"color": frame},
+            settings=settings.to_dict(),
+            intrinsics=self._intrinsics(),
+            ground_truth=self._scene.ground_truth(turntable_deg=angle),
+            extra={
+                "camera_pose": {"world_to_cam": w2c.tolist()},
+                "hardware_id": self.hardware_id,
+                "connection_epoch": self.epoch,
+            },
+        )
 
     def _intrinsics(self) -> dict[str, Any]:
         return self._camera.to_dict()
@@ -211,8 +247,8 @@ class NoisePool:
     def apply(self, image: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
         """``image`` + noise, saturated; where ``mask`` is 0 the result is 0."""
         offset = int(self._rng.integers(0, self.SPARE))
-        pos = self.positive[offset:offset + self.size].reshape(self.shape)
-        neg = self.negative[offset:offset + self.size].reshape(self.shape)
+        pos = self.positive[offset : offset + self.size].reshape(self.shape)
+        neg = self.negative[offset : offset + self.size].reshape(self.shape)
         out = np.zeros_like(image)
         cv2.add(image, pos, dst=out, mask=mask)
         cv2.subtract(out, neg, dst=out, mask=mask)
@@ -243,10 +279,17 @@ class SimStereoCamera(SimCamera):
     def stereo_calibration(self) -> dict[str, Any]:
         cam = self._camera
         b = self.options.baseline_mm / 1000.0
-        return {"K": cam.K.tolist(), "width": cam.width, "height": cam.height, "baseline_m": b,
-                "rectified": True, "R": np.eye(3).tolist(), "T_m": [-b, 0.0, 0.0],
-                # disparity d (px) of a point at depth Z (m): d = fx * b / Z
-                "fx_times_baseline": cam.fx * b}
+        return {
+            "K": cam.K.tolist(),
+            "width": cam.width,
+            "height": cam.height,
+            "baseline_m": b,
+            "rectified": True,
+            "R": np.eye(3).tolist(),
+            "T_m": [-b, 0.0, 0.0],
+            # disparity d (px) of a point at depth Z (m): d = fx * b / Z
+            "fx_times_baseline": cam.fx * b,
+        }
 
     def grab(self, trigger: Trigger, timeout: float) -> FrameSet:
         self._require_open(timeout)
@@ -256,25 +299,50 @@ class SimStereoCamera(SimCamera):
         seed = (self.options.seed * 1_000_003 + self._grabs * 2) % 2**31
         gain = self._brightness(settings)
         outputs = ("color", "depth") if self.options.depth_stream else ("color",)
-        left = self._scene.render(self._camera, left_w2c, turntable_deg=angle, outputs=outputs,
-                                  noise_seed=seed, exposure_gain=gain, noise_std=self.options.noise_sigma)
-        right = self._scene.render(self._camera, right_w2c, turntable_deg=angle, outputs=("color",),
-                                   noise_seed=seed + 1, exposure_gain=gain, noise_std=self.options.noise_sigma)
+        left = self._scene.render(
+            self._camera,
+            left_w2c,
+            turntable_deg=angle,
+            outputs=outputs,
+            noise_seed=seed,
+            exposure_gain=gain,
+            noise_std=self.options.noise_sigma,
+        )
+        right = self._scene.render(
+            self._camera,
+            right_w2c,
+            turntable_deg=angle,
+            outputs=("color",),
+            noise_seed=seed + 1,
+            exposure_gain=gain,
+            noise_std=self.options.noise_sigma,
+        )
         if time.monotonic() - t0 > timeout:
             self.dropped += 1
             raise DeviceTimeout(self.name, f"render took longer than the {timeout:.2f} s grab timeout")
         capture_ns = time.time_ns()  # one trigger exposes both sensors at the same instant
         seq = next(self._sequence)
-        frames = {"left": Frame("left", left.color, capture_ns, seq), "right": Frame("right", right.color, capture_ns, seq)}
+        frames = {
+            "left": Frame("left", left.color, capture_ns, seq),
+            "right": Frame("right", right.color, capture_ns, seq),
+        }
         if self.options.depth_stream:
             frames["depth"] = Frame("depth", depth_to_mm(left.depth), capture_ns, seq)
         calib = self.stereo_calibration()
-        return FrameSet(camera=self.name, trigger_id=trigger.trigger_id, frames=frames,
-                        settings=settings.to_dict(), intrinsics={**self._intrinsics(), "stereo": calib},
-                        ground_truth=self._scene.ground_truth(turntable_deg=angle),
-                        extra={"camera_pose": {"world_to_cam": left_w2c.tolist(),
-                                               "right_world_to_cam": right_w2c.tolist()},
-                               "stereo": calib, "hardware_id": self.hardware_id, "connection_epoch": self.epoch})
+        return FrameSet(
+            camera=self.name,
+            trigger_id=trigger.trigger_id,
+            frames=frames,
+            settings=settings.to_dict(),
+            intrinsics={**self._intrinsics(), "stereo": calib},
+            ground_truth=self._scene.ground_truth(turntable_deg=angle),
+            extra={
+                "camera_pose": {"world_to_cam": left_w2c.tolist(), "right_world_to_cam": right_w2c.tolist()},
+                "stereo": calib,
+                "hardware_id": self.hardware_id,
+                "connection_epoch": self.epoch,
+            },
+        )
 
 
 def depth_to_mm(depth_m: np.ndarray, min_m: float = 0.0, max_m: float = 65.0) -> np.ndarray:
@@ -291,7 +359,8 @@ class SimRGBDOptions(SimCameraOptions):
     fps: float = Field(default=30.0, gt=0, le=120)
     exposure_us: float = Field(default=5000.0, gt=0, le=1_000_000)
     trigger_mode: Literal["free_run", "software"] = Field(
-        default="free_run", description="free_run: frames come at fps and a slow reader loses some")
+        default="free_run", description="free_run: frames come at fps and a slow reader loses some"
+    )
     min_depth_m: float = Field(default=0.07, ge=0)
     max_depth_m: float = Field(default=3.0, gt=0)
     depth_noise_mm: float = Field(default=1.0, ge=0, le=100)
@@ -324,7 +393,9 @@ class SimRGBDCamera(SimCamera):
         super().open()
         shape = (self._camera.height, self._camera.width)
         self._color_noise = NoisePool(shape + (3,), self.options.noise_sigma, self.options.seed * 7 + 1)
-        self._depth_noise = NoisePool(shape, self.options.depth_noise_mm, self.options.seed * 7 + 2, np.uint16)
+        self._depth_noise = NoisePool(
+            shape, self.options.depth_noise_mm, self.options.seed * 7 + 2, np.uint16
+        )
         self._warm_up()
         self._t0_ns = time.monotonic_ns()
         self._last_tick = -1
@@ -335,8 +406,13 @@ class SimRGBDCamera(SimCamera):
             pose = self._stage_pose()
         except DeviceError:
             return  # the stage is not ready yet; the first grab renders instead
-        self._scene.render(self._camera, self._view(pose), turntable_deg=float(pose.get("turntable_deg", 0.0)),
-                           outputs=("color", "depth"), exposure_gain=self._brightness(self._settings))
+        self._scene.render(
+            self._camera,
+            self._view(pose),
+            turntable_deg=float(pose.get("turntable_deg", 0.0)),
+            outputs=("color", "depth"),
+            exposure_gain=self._brightness(self._settings),
+        )
 
     def probe(self) -> dict[str, Any]:
         return {**super().probe(), "kind": "sim.rgbd", "fps": self.options.fps}
@@ -378,9 +454,13 @@ class SimRGBDCamera(SimCamera):
         step = int(1e9 / self.options.imu_rate_hz)
         out = []
         for t in range(t_from_ns + step, t_to_ns + 1, step):
-            out.append({"t_ns": t - time.monotonic_ns() + time.time_ns(),
-                        "accel_mps2": (up_cam + rng.normal(0, 0.02, 3)).round(5).tolist(),
-                        "gyro_rps": rng.normal(0, 0.001, 3).round(6).tolist()})
+            out.append(
+                {
+                    "t_ns": t - time.monotonic_ns() + time.time_ns(),
+                    "accel_mps2": (up_cam + rng.normal(0, 0.02, 3)).round(5).tolist(),
+                    "gyro_rps": rng.normal(0, 0.001, 3).round(6).tolist(),
+                }
+            )
         return out
 
     def grab(self, trigger: Trigger, timeout: float) -> FrameSet:
@@ -389,23 +469,42 @@ class SimRGBDCamera(SimCamera):
         seq, capture_mono_ns = self._wait_for_frame(trigger, timeout)
         settings, pose, angle, w2c = self._snapshot()
         # noise-free render: identical inputs hit the scene's render cache, so a still pose costs nothing
-        render = self._scene.render(self._camera, w2c, turntable_deg=angle, outputs=("color", "depth"),
-                                    exposure_gain=self._brightness(settings))
+        render = self._scene.render(
+            self._camera,
+            w2c,
+            turntable_deg=angle,
+            outputs=("color", "depth"),
+            exposure_gain=self._brightness(settings),
+        )
         color = self._color_noise.apply(render.color)
         depth_clean = self._clean_depth_mm(render)
         depth = self._depth_noise.apply(depth_clean, mask=self._valid_mask)
         capture_ns = capture_mono_ns - time.monotonic_ns() + time.time_ns()
-        frames = {"color": Frame("color", color, capture_ns, seq, device_ts_ns=capture_mono_ns),
-                  "depth": Frame("depth", depth, capture_ns, seq, device_ts_ns=capture_mono_ns,
-                                 extra={"depth_scale_m": 0.001})}
-        extra = {"camera_pose": {"world_to_cam": w2c.tolist()}, "hardware_id": self.hardware_id,
-                 "depth_units": "mm", "aligned_to": "color", "dropped_total": self.dropped,
-                 "connection_epoch": self.epoch}
+        frames = {
+            "color": Frame("color", color, capture_ns, seq, device_ts_ns=capture_mono_ns),
+            "depth": Frame(
+                "depth", depth, capture_ns, seq, device_ts_ns=capture_mono_ns, extra={"depth_scale_m": 0.001}
+            ),
+        }
+        extra = {
+            "camera_pose": {"world_to_cam": w2c.tolist()},
+            "hardware_id": self.hardware_id,
+            "depth_units": "mm",
+            "aligned_to": "color",
+            "dropped_total": self.dropped,
+            "connection_epoch": self.epoch,
+        }
         if self.options.imu:
             extra["imu"] = self._imu_samples(w2c, previous_tick_ns, capture_mono_ns)
-        return FrameSet(camera=self.name, trigger_id=trigger.trigger_id, frames=frames,
-                        settings=settings.to_dict(), intrinsics=self._intrinsics(),
-                        ground_truth=self._scene.ground_truth(turntable_deg=angle), extra=extra)
+        return FrameSet(
+            camera=self.name,
+            trigger_id=trigger.trigger_id,
+            frames=frames,
+            settings=settings.to_dict(),
+            intrinsics=self._intrinsics(),
+            ground_truth=self._scene.ground_truth(turntable_deg=angle),
+            extra=extra,
+        )
 
     def _clean_depth_mm(self, render: Any) -> np.ndarray:
         """Depth in mm for a render, memoised by render identity (the cache hands back the same array)."""

@@ -26,7 +26,9 @@ class SimGantryOptions(BaseModel):
     settle_s: float = Field(default=0.1, ge=0, le=60)
     time_scale: float = Field(default=1.0, gt=0, le=1.0)
     homed_at_start: bool = Field(default=True, description="False: moves are refused until home()")
-    fail_after_moves: int | None = Field(default=None, ge=0, description="fault injection: stall after N moves")
+    fail_after_moves: int | None = Field(
+        default=None, ge=0, description="fault injection: stall after N moves"
+    )
 
 
 class SimGantry(SimMotionLifecycle):
@@ -52,8 +54,15 @@ class SimGantry(SimMotionLifecycle):
         return {"x_mm": round(x, 6), "y_mm": round(y, 6), "z_mm": round(z, 6), "confirmed": self._confirmed}
 
     def probe(self) -> dict[str, Any]:
-        return {"device": self.name, "kind": "sim.gantry", "port": None, "firmware": None,
-                "state": "open" if self._open else "closed", "position_mm": list(self._pos), "homed": self.homed}
+        return {
+            "device": self.name,
+            "kind": "sim.gantry",
+            "port": None,
+            "firmware": None,
+            "state": "open" if self._open else "closed",
+            "position_mm": list(self._pos),
+            "homed": self.homed,
+        }
 
     def health(self) -> dict[str, Any]:
         return {"ok": self._open, "moves": self.moves, "homed": self.homed}
@@ -62,15 +71,23 @@ class SimGantry(SimMotionLifecycle):
         self.homed = True
         self._travel((0.0, 0.0, 0.0), timeout)
 
-    def move_to(self, x: float | None = None, y: float | None = None, z: float | None = None,
-                feed_mm_min: float | None = None, timeout: float | None = None) -> Vec3:
+    def move_to(
+        self,
+        x: float | None = None,
+        y: float | None = None,
+        z: float | None = None,
+        feed_mm_min: float | None = None,
+        timeout: float | None = None,
+    ) -> Vec3:
         if not self.homed:
             raise MotionFault(self.name, "gantry is not homed; home it first")
         target = tuple(p if v is None else float(v) for v, p in zip((x, y, z), self._pos, strict=False))
         for axis, value, limit in zip("xyz", target, self.options.travel_mm, strict=False):
             if not 0.0 <= value <= limit:
                 raise LimitError(self.name, f"{axis}={value:.3f} mm is outside 0..{limit:g} mm")
-        speed = self.options.speed_mm_s if feed_mm_min is None else min(self.options.speed_mm_s, feed_mm_min / 60)
+        speed = (
+            self.options.speed_mm_s if feed_mm_min is None else min(self.options.speed_mm_s, feed_mm_min / 60)
+        )
         return self._travel(target, timeout, speed)
 
     def _travel(self, target: tuple[float, ...], timeout: float | None, speed: float | None = None) -> Vec3:
@@ -84,8 +101,10 @@ class SimGantry(SimMotionLifecycle):
         duration = (dist / speed + self.options.settle_s) * self.options.time_scale
         deadline = Deadline(timeout if timeout is not None else duration * 2 + 5.0)
         if duration > deadline.seconds:
-            raise DeviceTimeout(self.name, f"a {dist:.1f} mm move takes {duration:.1f} s, over the "
-                                           f"{deadline.seconds:.1f} s timeout")
+            raise DeviceTimeout(
+                self.name,
+                f"a {dist:.1f} mm move takes {duration:.1f} s, over the {deadline.seconds:.1f} s timeout",
+            )
         with self._lock:
             self._stop.clear()
             self._confirmed = False

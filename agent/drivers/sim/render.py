@@ -48,8 +48,14 @@ class PinholeCamera:
     @classmethod
     def from_fov(cls, width: int, height: int, fx: float, fy: float | None = None) -> PinholeCamera:
         """Square pixels by default, principal point at the image centre."""
-        return cls(int(width), int(height), float(fx), float(fy if fy is not None else fx),
-                   (width - 1) / 2.0, (height - 1) / 2.0)
+        return cls(
+            int(width),
+            int(height),
+            float(fx),
+            float(fy if fy is not None else fx),
+            (width - 1) / 2.0,
+            (height - 1) / 2.0,
+        )
 
     @classmethod
     def from_hfov_deg(cls, width: int, height: int, hfov_deg: float) -> PinholeCamera:
@@ -61,18 +67,32 @@ class PinholeCamera:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
     def to_dict(self) -> dict[str, float | int]:
-        return {"width": self.width, "height": self.height, "fx": self.fx, "fy": self.fy,
-                "cx": self.cx, "cy": self.cy}
+        return {
+            "width": self.width,
+            "height": self.height,
+            "fx": self.fx,
+            "fy": self.fy,
+            "cx": self.cx,
+            "cy": self.cy,
+        }
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PinholeCamera:
-        return cls(int(data["width"]), int(data["height"]), float(data["fx"]), float(data["fy"]),
-                   float(data["cx"]), float(data["cy"]))
+        return cls(
+            int(data["width"]),
+            int(data["height"]),
+            float(data["fx"]),
+            float(data["fy"]),
+            float(data["cx"]),
+            float(data["cy"]),
+        )
 
     def project(self, points_cam: np.ndarray) -> np.ndarray:
         """(N, 3) camera-frame points -> (N, 2) pixel coordinates."""
         p = np.asarray(points_cam, float).reshape(-1, 3)
-        return np.stack([self.fx * p[:, 0] / p[:, 2] + self.cx, self.fy * p[:, 1] / p[:, 2] + self.cy], axis=1)
+        return np.stack(
+            [self.fx * p[:, 0] / p[:, 2] + self.cx, self.fy * p[:, 1] / p[:, 2] + self.cy], axis=1
+        )
 
 
 def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
@@ -201,8 +221,13 @@ class Primitive:
         return None
 
     def describe(self) -> dict[str, Any]:
-        return {"id": self.object_id, "name": self.name, "role": self.role, "kind": type(self).__name__,
-                "mount": self.mount}
+        return {
+            "id": self.object_id,
+            "name": self.name,
+            "role": self.role,
+            "kind": type(self).__name__,
+            "mount": self.mount,
+        }
 
     def sample_local(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """(n, 3) points on the surface in the object frame, uniform by area."""
@@ -242,8 +267,9 @@ class Planar(Primitive):
     vein_spacing_m: float = 0.0  # leaves: lateral vein spacing; 0 = no veins
 
     def local_bounds(self):
-        return np.array([-self.a, -max(self.a, self.b) if self.shape == "annulus" else -self.b, 0.0]), \
-            np.array([self.a, max(self.a, self.b) if self.shape == "annulus" else self.b, 0.0])
+        return np.array(
+            [-self.a, -max(self.a, self.b) if self.shape == "annulus" else -self.b, 0.0]
+        ), np.array([self.a, max(self.a, self.b) if self.shape == "annulus" else self.b, 0.0])
 
     def inside(self, x, y):
         if self.shape == "ellipse":
@@ -331,8 +357,14 @@ class Cylinder(Primitive):
 
     def sample_local(self, n, rng):
         side = 2 * math.pi * self.radius * self.length
-        part = rng.choice(3, n, p=np.array([side, math.pi * self.radius**2 * self.cap_bottom,
-                                            math.pi * self.radius**2 * self.cap_top]) / self.surface_area())
+        part = rng.choice(
+            3,
+            n,
+            p=np.array(
+                [side, math.pi * self.radius**2 * self.cap_bottom, math.pi * self.radius**2 * self.cap_top]
+            )
+            / self.surface_area(),
+        )
         ang = rng.uniform(0, 2 * math.pi, n)
         rho = np.where(part == 0, self.radius, self.radius * np.sqrt(rng.uniform(0, 1, n)))
         z = np.where(part == 0, rng.uniform(0, self.length, n), np.where(part == 1, 0.0, self.length))
@@ -468,7 +500,10 @@ class BumpyEllipsoid(Primitive):
         self.h_max = float(self._amp[self._amp > 0].sum()) if self._amp.size else 0.0
         self.h_min = float(self._amp[self._amp < 0].sum()) if self._amp.size else 0.0
         # python floats: they do not promote float32 ray arrays to float64
-        self._bumps = [(float(a), float(k), *map(float, c)) for a, k, c in zip(self._amp, self._kappa, self._centres, strict=True)]
+        self._bumps = [
+            (float(a), float(k), *map(float, c))
+            for a, k, c in zip(self._amp, self._kappa, self._centres, strict=True)
+        ]
         if self._amp.size:
             # a tight bounding ellipsoid saves marching rays that miss: the sampled maximum of h plus a
             # margin far above its sampling error (h is smooth; its positive bumps are wide)
@@ -581,8 +616,12 @@ class BumpyEllipsoid(Primitive):
         scale = np.array([a, b, c])
         u = np.stack([ux, uy, uz])
         first = np.array([scale[i] * np.sum(jac * u[i] * r**4 / 4.0) for i in range(3)])
-        second = np.array([[scale[i] * scale[j] * np.sum(jac * u[i] * u[j] * r**5 / 5.0) for j in range(3)]
-                           for i in range(3)])
+        second = np.array(
+            [
+                [scale[i] * scale[j] * np.sum(jac * u[i] * u[j] * r**5 / 5.0) for j in range(3)]
+                for i in range(3)
+            ]
+        )
         centroid = first / volume
         covariance = second / volume - np.outer(centroid, centroid)
         evals, evecs = np.linalg.eigh(covariance)
@@ -591,9 +630,14 @@ class BumpyEllipsoid(Primitive):
         surface = np.stack(self.surface_points(ux, uy, uz)).reshape(3, -1)
         proj = axes_dirs.T @ (surface - centroid[:, None])
         extents = proj.max(axis=1) - proj.min(axis=1)
-        return {"volume": volume, "area": area, "centroid": centroid, "principal_axes": axes_dirs,
-                "extents": extents, "min_point": surface[:, np.argmin(surface[2])]}
-
+        return {
+            "volume": volume,
+            "area": area,
+            "centroid": centroid,
+            "principal_axes": axes_dirs,
+            "extents": extents,
+            "min_point": surface[:, np.argmin(surface[2])],
+        }
 
     def surface_area(self) -> float:
         if not hasattr(self, "_area"):
@@ -625,7 +669,7 @@ class BumpyEllipsoid(Primitive):
         s = 1.0 + self.h_max + 1e-6  # bounding ellipsoid in scaled space
         qo = (o[0] / a, o[1] / b, o[2] / c)
         qdx, qdy, qdz = dx / a, dy / b, dz / c
-        aa = (qdx * qdx + qdy * qdy + qdz * qdz)
+        aa = qdx * qdx + qdy * qdy + qdz * qdz
         bb = qo[0] * qdx + qo[1] * qdy + qo[2] * qdz
         cc = qo[0] ** 2 + qo[1] ** 2 + qo[2] ** 2 - s * s
         t_in, t_out = _nearest_root(aa, bb, cc)
@@ -683,8 +727,11 @@ class BumpyEllipsoid(Primitive):
             h, gx, gy, gz = self.h_and_grad(ux, uy, uz)
             g = norm - 1.0 - h
             radial = gx * ux + gy * uy + gz * uz
-            slope = ((ux - (gx - radial * ux) / norm) * qdx_f + (uy - (gy - radial * uy) / norm) * qdy_f
-                     + (uz - (gz - radial * uz) / norm) * qdz_f)
+            slope = (
+                (ux - (gx - radial * ux) / norm) * qdx_f
+                + (uy - (gy - radial * uy) / norm) * qdy_f
+                + (uz - (gz - radial * uz) / norm) * qdz_f
+            )
             outside = g > 0
             lo = np.where(outside, t_est, lo)
             hi = np.where(outside, hi, t_est)
@@ -761,8 +808,18 @@ def _screen_bbox(prim: Primitive, local_to_cam: np.ndarray, cam: PinholeCamera):
 _CHUNK = 65536
 
 
-def _shade(prim: Primitive, rot: np.ndarray, origin, t: np.ndarray, cx_dir: np.ndarray, cy_dir: np.ndarray,
-           want_temp: bool, want_color: bool, lighting: Lighting, gain255: np.float32):
+def _shade(
+    prim: Primitive,
+    rot: np.ndarray,
+    origin,
+    t: np.ndarray,
+    cx_dir: np.ndarray,
+    cy_dir: np.ndarray,
+    want_temp: bool,
+    want_color: bool,
+    lighting: Lighting,
+    gain255: np.float32,
+):
     """Temperature and 8-bit colour of the pixels a primitive won (rays (cx, cy, 1) hit at depth t)."""
     # hit points in the object frame: camera ray (unit z) mapped by the inverse rotation
     m = rot.T.tolist()
@@ -779,7 +836,11 @@ def _shade(prim: Primitive, rot: np.ndarray, origin, t: np.ndarray, cx_dir: np.n
         nx, ny, nz = (np.full(px.shape, v, np.float32) for v in (nx, ny, nz))
     else:
         inv = 1.0 / np.maximum(np.sqrt(nx * nx + ny * ny + nz * nz), 1e-12)
-        nx, ny, nz = (nx * inv).astype(np.float32), (ny * inv).astype(np.float32), (nz * inv).astype(np.float32)
+        nx, ny, nz = (
+            (nx * inv).astype(np.float32),
+            (ny * inv).astype(np.float32),
+            (nz * inv).astype(np.float32),
+        )
         r32 = rot.astype(np.float32)
         ncx = r32[0, 0] * nx + r32[0, 1] * ny + r32[0, 2] * nz
         ncy = r32[1, 0] * nx + r32[1, 1] * ny + r32[1, 2] * nz
@@ -879,10 +940,20 @@ def render_primitives(
             cols += u0
             # chunks small enough to stay in cache: numpy's per-element passes then run several times faster
             for start in range(0, rows.size, _CHUNK):
-                r, c = rows[start:start + _CHUNK], cols[start:start + _CHUNK]
+                r, c = rows[start : start + _CHUNK], cols[start : start + _CHUNK]
                 flat_index = r * W + c
-                temps, rgb = _shade(prim, rot, origin, zflat[flat_index], xn[c], yn[r], want_temp, want_color,
-                                    lighting, gain255)
+                temps, rgb = _shade(
+                    prim,
+                    rot,
+                    origin,
+                    zflat[flat_index],
+                    xn[c],
+                    yn[r],
+                    want_temp,
+                    want_color,
+                    lighting,
+                    gain255,
+                )
                 if temps is not None:
                     temp[flat_index] = temps
                 if rgb is not None:
@@ -906,7 +977,9 @@ def render_primitives(
     if want_temp:
         temperature = temp.reshape(H, W)
         if rng is not None and thermal_noise_c > 0:
-            temperature = temperature + rng.standard_normal(temperature.shape, dtype=np.float32) * np.float32(thermal_noise_c)
+            temperature = temperature + rng.standard_normal(temperature.shape, dtype=np.float32) * np.float32(
+                thermal_noise_c
+            )
         result.temperature = temperature
     if "object_id" in outputs:
         result.object_id = ids

@@ -117,13 +117,17 @@ class Scene:
         """Boolean mask of the pixels of an ``object_id`` image that show any of ``roles``."""
         return np.isin(object_id, self.ids_with_role(*roles))
 
-    def sample_surface(self, *roles: str, n: int = 20000, turntable_deg: float = 0.0, seed: int = 0) -> np.ndarray:
+    def sample_surface(
+        self, *roles: str, n: int = 20000, turntable_deg: float = 0.0, seed: int = 0
+    ) -> np.ndarray:
         """(n, 3) world points on the true surfaces with any of ``roles`` (all objects if none), uniform
         by area, at a turntable angle: the reference for cloud-to-truth distances of a reconstruction."""
         prims = [p for p in self.primitives if not roles or p.role in roles]
         if not prims:
-            raise ValueError(f"scene {self.name!r} has no objects with roles {roles}; it has "
-                             f"{sorted({p.role for p in self.primitives})}")
+            raise ValueError(
+                f"scene {self.name!r} has no objects with roles {roles}; it has "
+                f"{sorted({p.role for p in self.primitives})}"
+            )
         rng = np.random.default_rng(seed)
         areas = np.array([p.surface_area() for p in prims])
         counts = rng.multinomial(n, areas / areas.sum())
@@ -161,18 +165,35 @@ class Scene:
         renders are cached: identical inputs return the cached (read-only) arrays."""
         outputs = tuple(dict.fromkeys(outputs))
         w2c = np.ascontiguousarray(world_to_cam, dtype=float)
-        key = (camera, w2c.tobytes(), float(turntable_deg), noise_seed, float(exposure_gain),
-               float(noise_std), float(thermal_noise_c), float(depth_noise_m))
+        key = (
+            camera,
+            w2c.tobytes(),
+            float(turntable_deg),
+            noise_seed,
+            float(exposure_gain),
+            float(noise_std),
+            float(thermal_noise_c),
+            float(depth_noise_m),
+        )
         with self._cache_lock:
             hit = self._cache.get(key)
             if hit is not None and all(getattr(hit, name) is not None for name in outputs):
                 self._cache.move_to_end(key)
                 return Render(**{name: getattr(hit, name) for name in outputs})
         result = render_primitives(
-            self.primitives, camera, w2c, turntable_deg=turntable_deg, outputs=outputs,
-            background_rgb=self.background_rgb, background_temp_c=self.ambient_temp_c,
-            lighting=self.lighting, exposure_gain=exposure_gain, noise_seed=noise_seed,
-            noise_std=noise_std, thermal_noise_c=thermal_noise_c, depth_noise_m=depth_noise_m,
+            self.primitives,
+            camera,
+            w2c,
+            turntable_deg=turntable_deg,
+            outputs=outputs,
+            background_rgb=self.background_rgb,
+            background_temp_c=self.ambient_temp_c,
+            lighting=self.lighting,
+            exposure_gain=exposure_gain,
+            noise_seed=noise_seed,
+            noise_std=noise_std,
+            thermal_noise_c=thermal_noise_c,
+            depth_noise_m=depth_noise_m,
         )
         with self._cache_lock:
             self._cache[key] = result
@@ -188,16 +209,18 @@ class Scene:
     # --- truth
     def ground_truth(self, turntable_deg: float = 0.0) -> dict[str, Any]:
         body = self.truth(self, float(turntable_deg))
-        return _jsonable({
-            "scene": self.name,
-            "seed": self.seed,
-            "params": self.params,
-            "units": {"length": "m", "area": "m^2", "volume": "m^3", "temperature": "degC"},
-            "turntable_deg": float(turntable_deg),
-            "air_temp_c": self.ambient_temp_c,
-            "objects": self.objects(),
-            **body,
-        })
+        return _jsonable(
+            {
+                "scene": self.name,
+                "seed": self.seed,
+                "params": self.params,
+                "units": {"length": "m", "area": "m^2", "volume": "m^3", "temperature": "degC"},
+                "turntable_deg": float(turntable_deg),
+                "air_temp_c": self.ambient_temp_c,
+                "objects": self.objects(),
+                **body,
+            }
+        )
 
 
 def _jsonable(value):
@@ -233,11 +256,25 @@ def _apply(pose: np.ndarray, points) -> np.ndarray:
 def _turntable(rng: np.random.Generator, temp_c: float) -> list[Primitive]:
     """The plain dark-grey table: a flat top (cheap to shade) and its rim."""
     material = tx.Material("plain", (0.24, 0.24, 0.24), texel_m=1e-3).with_offsets(rng)
-    top = Planar(name="turntable", role="turntable", material=material, temperature=Temperature(temp_c),
-                 shape="ellipse", a=TURNTABLE_RADIUS_M, b=TURNTABLE_RADIUS_M)
-    rim = Cylinder(name="turntable_rim", role="turntable", material=material, temperature=Temperature(temp_c),
-                   pose=rigid(translation=(0.0, 0.0, -TURNTABLE_THICKNESS_M)),
-                   radius=TURNTABLE_RADIUS_M, length=TURNTABLE_THICKNESS_M, cap_top=False)
+    top = Planar(
+        name="turntable",
+        role="turntable",
+        material=material,
+        temperature=Temperature(temp_c),
+        shape="ellipse",
+        a=TURNTABLE_RADIUS_M,
+        b=TURNTABLE_RADIUS_M,
+    )
+    rim = Cylinder(
+        name="turntable_rim",
+        role="turntable",
+        material=material,
+        temperature=Temperature(temp_c),
+        pose=rigid(translation=(0.0, 0.0, -TURNTABLE_THICKNESS_M)),
+        radius=TURNTABLE_RADIUS_M,
+        length=TURNTABLE_THICKNESS_M,
+        cap_top=False,
+    )
     return [top, rim]
 
 
@@ -247,14 +284,20 @@ def _require(ok: bool, scene: str, message: str) -> None:
 
 
 def _count(value, scene: str, name: str, minimum: int = 1) -> int:
-    _require(isinstance(value, int | np.integer) and not isinstance(value, bool) and value >= minimum,
-             scene, f"{name} must be an integer >= {minimum}, got {value!r}")
+    _require(
+        isinstance(value, int | np.integer) and not isinstance(value, bool) and value >= minimum,
+        scene,
+        f"{name} must be an integer >= {minimum}, got {value!r}",
+    )
     return int(value)
 
 
 def _positive(value, scene: str, name: str) -> float:
-    _require(isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value) and value > 0,
-             scene, f"{name} must be a positive number, got {value!r}")
+    _require(
+        isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value) and value > 0,
+        scene,
+        f"{name} must be a positive number, got {value!r}",
+    )
     return float(value)
 
 
@@ -273,9 +316,17 @@ def tuber_integrals(tuber: BumpyEllipsoid, n_theta: int = 128, n_phi: int = 256)
     return tuber.integrals(n_theta, n_phi)
 
 
-def _build_tuber(rng: np.random.Generator, *, semi_axes_m=None, bump_amplitude: float = 0.07,
-                 n_bumps: int = 7, n_eyes: int = 8, yaw_deg: float | None = None, air_temp_c: float = 22.0,
-                 tuber_temp_c: float | None = None):
+def _build_tuber(
+    rng: np.random.Generator,
+    *,
+    semi_axes_m=None,
+    bump_amplitude: float = 0.07,
+    n_bumps: int = 7,
+    n_eyes: int = 8,
+    yaw_deg: float | None = None,
+    air_temp_c: float = 22.0,
+    tuber_temp_c: float | None = None,
+):
     n_bumps, n_eyes = _count(n_bumps, "tuber", "n_bumps", 0), _count(n_eyes, "tuber", "n_eyes", 0)
     _require(0 <= bump_amplitude <= 0.3, "tuber", f"bump_amplitude must be in 0..0.3, got {bump_amplitude!r}")
     if semi_axes_m is not None:
@@ -283,16 +334,29 @@ def _build_tuber(rng: np.random.Generator, *, semi_axes_m=None, bump_amplitude: 
         for value in semi_axes_m:
             _positive(value, "tuber", "semi_axes_m")
     base = np.array([0.045, 0.030, 0.025])
-    axes = np.asarray(semi_axes_m, float) if semi_axes_m is not None else base * (1.0 + rng.uniform(-0.08, 0.08, 3))
+    axes = (
+        np.asarray(semi_axes_m, float)
+        if semi_axes_m is not None
+        else base * (1.0 + rng.uniform(-0.08, 0.08, 3))
+    )
     centres = _random_unit(rng, n_bumps + n_eyes)
-    amps = np.concatenate([rng.uniform(-0.5, 1.0, n_bumps) * bump_amplitude, -rng.uniform(0.010, 0.020, n_eyes)])
+    amps = np.concatenate(
+        [rng.uniform(-0.5, 1.0, n_bumps) * bump_amplitude, -rng.uniform(0.010, 0.020, n_eyes)]
+    )
     kappas = np.concatenate([rng.uniform(3.0, 9.0, n_bumps), rng.uniform(150.0, 300.0, n_eyes)])
     yaw = float(rng.uniform(0, 360)) if yaw_deg is None else float(yaw_deg)
-    skin = tx.Material("skin", (0.80, 0.62, 0.34), texel_m=2.2e-4, secondary_rgb=(0.50, 0.32, 0.10)).with_offsets(rng)
+    skin = tx.Material(
+        "skin", (0.80, 0.62, 0.34), texel_m=2.2e-4, secondary_rgb=(0.50, 0.32, 0.10)
+    ).with_offsets(rng)
     t_tuber = air_temp_c - 1.5 if tuber_temp_c is None else tuber_temp_c
     tuber = BumpyEllipsoid(
-        name="tuber", role="tuber", material=skin, temperature=Temperature(t_tuber, (0.0, 0.0, 4.0)),
-        axes=tuple(axes), bump_amplitudes=tuple(amps), bump_kappas=tuple(kappas),
+        name="tuber",
+        role="tuber",
+        material=skin,
+        temperature=Temperature(t_tuber, (0.0, 0.0, 4.0)),
+        axes=tuple(axes),
+        bump_amplitudes=tuple(amps),
+        bump_kappas=tuple(kappas),
         bump_centres=tuple(map(tuple, centres)),
     )
     stats = tuber_integrals(tuber)
@@ -309,19 +373,21 @@ def _build_tuber(rng: np.random.Generator, *, semi_axes_m=None, bump_amplitude: 
         to_world = _table_rotation(deg) @ tuber.pose
         centroid = _apply(to_world, stats["centroid"])[0]
         principal = to_world[:3, :3] @ stats["principal_axes"]
-        return {"tuber": {
-            "object_id": tuber.object_id,
-            "semi_axes_m": list(tuber.axes),
-            "axis_lengths_m": stats["extents"],
-            "principal_axes_world": principal.T,  # rows: length, width, thickness directions
-            "volume_m3": stats["volume"],
-            "surface_area_m2": stats["area"],
-            "centroid_m": centroid,
-            "local_to_world": to_world,
-            "yaw_deg": (yaw + deg) % 360.0,
-            "temperature_c": tuber.temperature.base_c,
-            "bumps": {"amplitudes": amps, "kappas": kappas, "centres": centres},
-        }}
+        return {
+            "tuber": {
+                "object_id": tuber.object_id,
+                "semi_axes_m": list(tuber.axes),
+                "axis_lengths_m": stats["extents"],
+                "principal_axes_world": principal.T,  # rows: length, width, thickness directions
+                "volume_m3": stats["volume"],
+                "surface_area_m2": stats["area"],
+                "centroid_m": centroid,
+                "local_to_world": to_world,
+                "yaw_deg": (yaw + deg) % 360.0,
+                "temperature_c": tuber.temperature.base_c,
+                "bumps": {"amplitudes": amps, "kappas": kappas, "centres": centres},
+            }
+        }
 
     return [*table, tuber], LIGHT_BOX_RGB, air_temp_c, truth
 
@@ -348,13 +414,26 @@ def _max_horizontal_extent(points: np.ndarray) -> float:
     xy = points[:, :2]
     best = 0.0
     for start in range(0, len(xy), 512):  # chunked pairwise distances: a few thousand points at most
-        d = np.linalg.norm(xy[start:start + 512, None, :] - xy[None, :, :], axis=2)
+        d = np.linalg.norm(xy[start : start + 512, None, :] - xy[None, :, :], axis=2)
         best = max(best, float(d.max()))
     return best
 
 
-def _make_leaf(rng, name, attach, azimuth_deg, elevation_deg, roll_deg, half_length, half_width, material,
-               temperature, mount, role="leaf", petiole=0.004):
+def _make_leaf(
+    rng,
+    name,
+    attach,
+    azimuth_deg,
+    elevation_deg,
+    roll_deg,
+    half_length,
+    half_width,
+    material,
+    temperature,
+    mount,
+    role="leaf",
+    petiole=0.004,
+):
     """A flat leaf whose base sits at ``attach``, pointing out along azimuth and raised by elevation."""
     az, el = math.radians(azimuth_deg), math.radians(elevation_deg)
     x_axis = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
@@ -363,41 +442,81 @@ def _make_leaf(rng, name, attach, azimuth_deg, elevation_deg, roll_deg, half_len
     normal = np.cross(x_axis, side)
     rot = np.stack([x_axis, side, normal], axis=1)
     centre = np.asarray(attach, float) + x_axis * (half_length + petiole)
-    return Planar(name=name, role=role, material=material, temperature=temperature, pose=rigid(rot, centre),
-                  mount=mount, shape="leaf", a=half_length, b=half_width,
-                  vein_spacing_m=max(half_length * 0.28, 0.004))
+    return Planar(
+        name=name,
+        role=role,
+        material=material,
+        temperature=temperature,
+        pose=rigid(rot, centre),
+        mount=mount,
+        shape="leaf",
+        a=half_length,
+        b=half_width,
+        vein_spacing_m=max(half_length * 0.28, 0.004),
+    )
 
 
-def _build_potted_plant(rng: np.random.Generator, *, plant_height_m: float | None = None, n_leaves: int = 8,
-                        pot_top_diameter_m: float = 0.12, pot_bottom_diameter_m: float = 0.09,
-                        pot_height_m: float = 0.10, air_temp_c: float = 22.0, leaf_temp_c: float | None = None):
+def _build_potted_plant(
+    rng: np.random.Generator,
+    *,
+    plant_height_m: float | None = None,
+    n_leaves: int = 8,
+    pot_top_diameter_m: float = 0.12,
+    pot_bottom_diameter_m: float = 0.09,
+    pot_height_m: float = 0.10,
+    air_temp_c: float = 22.0,
+    leaf_temp_c: float | None = None,
+):
     n_leaves = _count(n_leaves, "potted_plant", "n_leaves")
     r1 = _positive(pot_top_diameter_m, "potted_plant", "pot_top_diameter_m") / 2
     r0 = _positive(pot_bottom_diameter_m, "potted_plant", "pot_bottom_diameter_m") / 2
     h = _positive(pot_height_m, "potted_plant", "pot_height_m")
     _require(h > 0.02, "potted_plant", "pot_height_m must exceed 0.02 m (the soil sits 1 cm below the rim)")
     if plant_height_m is not None:
-        _require(0.03 <= _positive(plant_height_m, "potted_plant", "plant_height_m") <= 2.0, "potted_plant",
-                 "plant_height_m must be within 0.03..2 m")
+        _require(
+            0.03 <= _positive(plant_height_m, "potted_plant", "plant_height_m") <= 2.0,
+            "potted_plant",
+            "plant_height_m must be within 0.03..2 m",
+        )
     soil_z = h - 0.01
     r_soil = r0 + (r1 - r0) * soil_z / h
-    pot = Frustum(name="pot", role="pot",
-                  material=tx.Material("terracotta", (0.72, 0.38, 0.24), texel_m=2e-4).with_offsets(rng),
-                  temperature=Temperature(air_temp_c), r0=r0, r1=r1, height=h)
-    soil = Planar(name="soil", role="soil",
-                  material=tx.Material("soil", (0.30, 0.22, 0.15), texel_m=1.5e-4,
-                                       secondary_rgb=(0.46, 0.40, 0.33)).with_offsets(rng),
-                  temperature=Temperature(air_temp_c - 1.0), pose=rigid(translation=(0, 0, soil_z)),
-                  shape="ellipse", a=r_soil, b=r_soil)
+    pot = Frustum(
+        name="pot",
+        role="pot",
+        material=tx.Material("terracotta", (0.72, 0.38, 0.24), texel_m=2e-4).with_offsets(rng),
+        temperature=Temperature(air_temp_c),
+        r0=r0,
+        r1=r1,
+        height=h,
+    )
+    soil = Planar(
+        name="soil",
+        role="soil",
+        material=tx.Material(
+            "soil", (0.30, 0.22, 0.15), texel_m=1.5e-4, secondary_rgb=(0.46, 0.40, 0.33)
+        ).with_offsets(rng),
+        temperature=Temperature(air_temp_c - 1.0),
+        pose=rigid(translation=(0, 0, soil_z)),
+        shape="ellipse",
+        a=r_soil,
+        b=r_soil,
+    )
     target = float(rng.uniform(0.16, 0.21)) if plant_height_m is None else float(plant_height_m)
     stem_len = max(target - 0.015, 0.03) + (h - soil_z)
     stem_r = 0.003
     t_leaf = air_temp_c - 1.0 if leaf_temp_c is None else leaf_temp_c
-    stem = Cylinder(name="stem", role="stem",
-                    material=tx.Material("bark", (0.30, 0.48, 0.18), texel_m=0.8e-4,
-                                         secondary_rgb=(0.42, 0.58, 0.24)).with_offsets(rng),
-                    temperature=Temperature(t_leaf), pose=rigid(translation=(0, 0, soil_z - 0.002)),
-                    radius=stem_r, length=stem_len + 0.002, cap_top=True)
+    stem = Cylinder(
+        name="stem",
+        role="stem",
+        material=tx.Material(
+            "bark", (0.30, 0.48, 0.18), texel_m=0.8e-4, secondary_rgb=(0.42, 0.58, 0.24)
+        ).with_offsets(rng),
+        temperature=Temperature(t_leaf),
+        pose=rigid(translation=(0, 0, soil_z - 0.002)),
+        radius=stem_r,
+        length=stem_len + 0.002,
+        cap_top=True,
+    )
     leaves = []
     golden = 137.5
     az0 = float(rng.uniform(0, 360))
@@ -408,12 +527,27 @@ def _build_potted_plant(rng: np.random.Generator, *, plant_height_m: float | Non
         half_width = half_length * float(rng.uniform(0.35, 0.5))
         azimuth = az0 + golden * i + float(rng.uniform(-15, 15))
         elevation = float(rng.uniform(-5, 30)) + 20.0 * frac
-        material = tx.Material("leaf", (0.22, 0.45, 0.14), texel_m=1.2e-4,
-                               secondary_rgb=(0.45, 0.62, 0.25)).with_offsets(rng)
-        attach = np.array([stem_r * math.cos(math.radians(azimuth)), stem_r * math.sin(math.radians(azimuth)), attach_z])
-        leaves.append(_make_leaf(rng, f"leaf{i}", attach, azimuth, elevation, float(rng.uniform(-25, 25)),
-                                 half_length, half_width, material,
-                                 Temperature(t_leaf + float(rng.uniform(-0.5, 0.5))), "turntable"))
+        material = tx.Material(
+            "leaf", (0.22, 0.45, 0.14), texel_m=1.2e-4, secondary_rgb=(0.45, 0.62, 0.25)
+        ).with_offsets(rng)
+        attach = np.array(
+            [stem_r * math.cos(math.radians(azimuth)), stem_r * math.sin(math.radians(azimuth)), attach_z]
+        )
+        leaves.append(
+            _make_leaf(
+                rng,
+                f"leaf{i}",
+                attach,
+                azimuth,
+                elevation,
+                float(rng.uniform(-25, 25)),
+                half_length,
+                half_width,
+                material,
+                Temperature(t_leaf + float(rng.uniform(-0.5, 0.5))),
+                "turntable",
+            )
+        )
     table = _turntable(rng, air_temp_c)
 
     def plant_points(deg: float) -> np.ndarray:
@@ -429,23 +563,44 @@ def _build_potted_plant(rng: np.random.Generator, *, plant_height_m: float | Non
     def truth(scene: Scene, deg: float) -> dict[str, Any]:
         pts = plant_points(deg)
         top_z = float(pts[:, 2].max())
-        return {"plant": {
-            "height_above_rim_m": top_z - h,
-            "height_above_turntable_m": top_z,
-            "width_m": width,
-            "bbox_min_m": pts.min(axis=0), "bbox_max_m": pts.max(axis=0),
-            "leaf_count": len(leaves),
-            "leaf_area_m2": sum(leaf.area() for leaf in leaves),
-            "leaves": [{"object_id": leaf.object_id, "centre_m": _apply(_table_rotation(deg) @ leaf.pose, [0, 0, 0])[0],
-                        "length_m": 2 * leaf.a, "width_m": 2 * leaf.b, "area_m2": leaf.area(),
-                        "temperature_c": leaf.temperature.base_c} for leaf in leaves],
-            "stem": {"object_id": stem.object_id, "diameter_m": 2 * stem_r, "base_z_m": soil_z,
-                     "top_z_m": soil_z - 0.002 + stem.length},
-            "plant_object_ids": [stem.object_id] + [leaf.object_id for leaf in leaves],
-        }, "pot": {
-            "object_id": pot.object_id, "top_diameter_m": 2 * r1, "bottom_diameter_m": 2 * r0, "height_m": h,
-            "rim_z_m": h, "soil_z_m": soil_z, "soil_object_id": soil.object_id,
-        }}
+        return {
+            "plant": {
+                "height_above_rim_m": top_z - h,
+                "height_above_turntable_m": top_z,
+                "width_m": width,
+                "bbox_min_m": pts.min(axis=0),
+                "bbox_max_m": pts.max(axis=0),
+                "leaf_count": len(leaves),
+                "leaf_area_m2": sum(leaf.area() for leaf in leaves),
+                "leaves": [
+                    {
+                        "object_id": leaf.object_id,
+                        "centre_m": _apply(_table_rotation(deg) @ leaf.pose, [0, 0, 0])[0],
+                        "length_m": 2 * leaf.a,
+                        "width_m": 2 * leaf.b,
+                        "area_m2": leaf.area(),
+                        "temperature_c": leaf.temperature.base_c,
+                    }
+                    for leaf in leaves
+                ],
+                "stem": {
+                    "object_id": stem.object_id,
+                    "diameter_m": 2 * stem_r,
+                    "base_z_m": soil_z,
+                    "top_z_m": soil_z - 0.002 + stem.length,
+                },
+                "plant_object_ids": [stem.object_id] + [leaf.object_id for leaf in leaves],
+            },
+            "pot": {
+                "object_id": pot.object_id,
+                "top_diameter_m": 2 * r1,
+                "bottom_diameter_m": 2 * r0,
+                "height_m": h,
+                "rim_z_m": h,
+                "soil_z_m": soil_z,
+                "soil_object_id": soil.object_id,
+            },
+        }
 
     return [*table, pot, soil, stem, *leaves], LIGHT_BOX_RGB, air_temp_c, truth
 
@@ -454,12 +609,28 @@ def _build_potted_plant(rng: np.random.Generator, *, plant_height_m: float | Non
 # stems (field stereo)
 
 
-def _build_stems(rng: np.random.Generator, *, n_stems: int = 5, diameters_m=None, max_tilt_deg: float = 5.0,
-                 attachments: bool = True, air_temp_c: float = 24.0, spread_m: float = 0.26):
-    soil = Planar(name="soil", role="soil",
-                  material=tx.Material("soil", (0.34, 0.25, 0.16), texel_m=2.5e-4,
-                                       secondary_rgb=(0.50, 0.42, 0.33)).with_offsets(rng),
-                  temperature=Temperature(air_temp_c + 3.0), mount="world", shape="rect", a=1.5, b=1.5)
+def _build_stems(
+    rng: np.random.Generator,
+    *,
+    n_stems: int = 5,
+    diameters_m=None,
+    max_tilt_deg: float = 5.0,
+    attachments: bool = True,
+    air_temp_c: float = 24.0,
+    spread_m: float = 0.26,
+):
+    soil = Planar(
+        name="soil",
+        role="soil",
+        material=tx.Material(
+            "soil", (0.34, 0.25, 0.16), texel_m=2.5e-4, secondary_rgb=(0.50, 0.42, 0.33)
+        ).with_offsets(rng),
+        temperature=Temperature(air_temp_c + 3.0),
+        mount="world",
+        shape="rect",
+        a=1.5,
+        b=1.5,
+    )
     _require(0.0 <= max_tilt_deg <= 45.0, "stems", f"max_tilt_deg must be in 0..45, got {max_tilt_deg!r}")
     if diameters_m is None:
         n_stems = _count(n_stems, "stems", "n_stems")
@@ -476,46 +647,105 @@ def _build_stems(rng: np.random.Generator, *, n_stems: int = 5, diameters_m=None
         radius = float(diameters[i]) / 2.0
         tilt = float(rng.uniform(0, max_tilt_deg))
         tilt_az = math.radians(float(rng.uniform(0, 360)))
-        direction = np.array([math.sin(math.radians(tilt)) * math.cos(tilt_az),
-                              math.sin(math.radians(tilt)) * math.sin(tilt_az), math.cos(math.radians(tilt))])
+        direction = np.array(
+            [
+                math.sin(math.radians(tilt)) * math.cos(tilt_az),
+                math.sin(math.radians(tilt)) * math.sin(tilt_az),
+                math.cos(math.radians(tilt)),
+            ]
+        )
         ground_point = np.array([xs[i], ys[i], 0.0])
         length = float(rng.uniform(0.40, 0.55))
         below = 0.03  # start under the soil so the stem meets the ground without a gap
         rot = frame_from_z(direction)
-        material = tx.Material("bark", (0.44, 0.43, 0.22), texel_m=1.1e-4,
-                               secondary_rgb=(0.28, 0.22, 0.11)).with_offsets(rng)
-        stem = Cylinder(name=f"stem{i}", role="stem", material=material,
-                        temperature=Temperature(air_temp_c - 1.0 + float(rng.uniform(-0.5, 0.5))),
-                        pose=rigid(rot, ground_point - below * direction), mount="world",
-                        radius=radius, length=length + below, cap_top=True)
+        material = tx.Material(
+            "bark", (0.44, 0.43, 0.22), texel_m=1.1e-4, secondary_rgb=(0.28, 0.22, 0.11)
+        ).with_offsets(rng)
+        stem = Cylinder(
+            name=f"stem{i}",
+            role="stem",
+            material=material,
+            temperature=Temperature(air_temp_c - 1.0 + float(rng.uniform(-0.5, 0.5))),
+            pose=rigid(rot, ground_point - below * direction),
+            mount="world",
+            radius=radius,
+            length=length + below,
+            cap_top=True,
+        )
         prims.append(stem)
-        entry = {"index": i, "name": stem.name, "diameter_m": 2 * radius,
-                 "axis_point_m": ground_point, "axis_direction": direction, "length_m": length,
-                 "top_point_m": ground_point + length * direction, "tilt_deg": tilt, "attachments": []}
+        entry = {
+            "index": i,
+            "name": stem.name,
+            "diameter_m": 2 * radius,
+            "axis_point_m": ground_point,
+            "axis_direction": direction,
+            "length_m": length,
+            "top_point_m": ground_point + length * direction,
+            "tilt_deg": tilt,
+            "attachments": [],
+        }
         if attachments:
             along = float(rng.uniform(0.08, 0.25))
             centre = ground_point + along * direction
             if rng.uniform() < 0.5:
-                collar_r, collar_h = radius + float(rng.uniform(0.003, 0.006)), float(rng.uniform(0.005, 0.009))
-                collar = Cylinder(name=f"collar{i}", role="collar", material=material,
-                                  temperature=stem.temperature, mount="world",
-                                  pose=rigid(rot, centre - 0.5 * collar_h * direction),
-                                  radius=collar_r, length=collar_h, cap_top=True, cap_bottom=True)
+                collar_r, collar_h = (
+                    radius + float(rng.uniform(0.003, 0.006)),
+                    float(rng.uniform(0.005, 0.009)),
+                )
+                collar = Cylinder(
+                    name=f"collar{i}",
+                    role="collar",
+                    material=material,
+                    temperature=stem.temperature,
+                    mount="world",
+                    pose=rigid(rot, centre - 0.5 * collar_h * direction),
+                    radius=collar_r,
+                    length=collar_h,
+                    cap_top=True,
+                    cap_bottom=True,
+                )
                 prims.append(collar)
-                entry["attachments"].append({"kind": "collar", "object_id_index": len(prims) - 1,
-                                             "centre_m": centre, "diameter_m": 2 * collar_r,
-                                             "height_m": collar_h})
+                entry["attachments"].append(
+                    {
+                        "kind": "collar",
+                        "object_id_index": len(prims) - 1,
+                        "centre_m": centre,
+                        "diameter_m": 2 * collar_r,
+                        "height_m": collar_h,
+                    }
+                )
             else:
-                leaf_mat = tx.Material("leaf", (0.24, 0.44, 0.15), texel_m=1.2e-4,
-                                       secondary_rgb=(0.45, 0.60, 0.25)).with_offsets(rng)
+                leaf_mat = tx.Material(
+                    "leaf", (0.24, 0.44, 0.15), texel_m=1.2e-4, secondary_rgb=(0.45, 0.60, 0.25)
+                ).with_offsets(rng)
                 az = float(rng.uniform(-150, -30))  # towards the camera side (-y) so it is seen
-                attach = centre + radius * np.array([math.cos(math.radians(az)), math.sin(math.radians(az)), 0])
-                leaf = _make_leaf(rng, f"leaf{i}", attach, az, float(rng.uniform(10, 35)), float(rng.uniform(-20, 20)),
-                                  float(rng.uniform(0.04, 0.07)), float(rng.uniform(0.012, 0.02)), leaf_mat,
-                                  Temperature(air_temp_c - 2.0), "world", petiole=0.002)
+                attach = centre + radius * np.array(
+                    [math.cos(math.radians(az)), math.sin(math.radians(az)), 0]
+                )
+                leaf = _make_leaf(
+                    rng,
+                    f"leaf{i}",
+                    attach,
+                    az,
+                    float(rng.uniform(10, 35)),
+                    float(rng.uniform(-20, 20)),
+                    float(rng.uniform(0.04, 0.07)),
+                    float(rng.uniform(0.012, 0.02)),
+                    leaf_mat,
+                    Temperature(air_temp_c - 2.0),
+                    "world",
+                    petiole=0.002,
+                )
                 prims.append(leaf)
-                entry["attachments"].append({"kind": "leaf", "object_id_index": len(prims) - 1,
-                                             "attach_m": attach, "length_m": 2 * leaf.a, "width_m": 2 * leaf.b})
+                entry["attachments"].append(
+                    {
+                        "kind": "leaf",
+                        "object_id_index": len(prims) - 1,
+                        "attach_m": attach,
+                        "length_m": 2 * leaf.a,
+                        "width_m": 2 * leaf.b,
+                    }
+                )
         stems_truth.append(entry)
 
     def truth(scene: Scene, deg: float) -> dict[str, Any]:
@@ -523,9 +753,13 @@ def _build_stems(rng: np.random.Generator, *, n_stems: int = 5, diameters_m=None
         for entry in stems_truth:
             e = dict(entry)
             e["object_id"] = scene.primitive(entry["name"]).object_id
-            e["attachments"] = [{**{k: v for k, v in a.items() if k != "object_id_index"},
-                                 "object_id": scene.primitives[a["object_id_index"]].object_id}
-                                for a in entry["attachments"]]
+            e["attachments"] = [
+                {
+                    **{k: v for k, v in a.items() if k != "object_id_index"},
+                    "object_id": scene.primitives[a["object_id_index"]].object_id,
+                }
+                for a in entry["attachments"]
+            ]
             out.append(e)
         return {"stems": out, "stem_count": len(out), "stereo_baseline_m": 0.038}
 
@@ -547,23 +781,52 @@ def _build_fruit(rng: np.random.Generator, *, n_fruit: int = 7, n_leaves: int = 
         if all(np.linalg.norm(c - c2) > r + r2 + 0.005 for c2, r2 in zip(centres, radii, strict=True)):
             centres.append(c)
             radii.append(r)
-    prims: list[Primitive] = [Planar(
-        name="soil", role="soil",
-        material=tx.Material("soil", (0.34, 0.25, 0.16), texel_m=3e-4, secondary_rgb=(0.5, 0.42, 0.33)).with_offsets(rng),
-        temperature=Temperature(air_temp_c + 3.0), mount="world", shape="rect", a=1.5, b=1.5)]
+    prims: list[Primitive] = [
+        Planar(
+            name="soil",
+            role="soil",
+            material=tx.Material(
+                "soil", (0.34, 0.25, 0.16), texel_m=3e-4, secondary_rgb=(0.5, 0.42, 0.33)
+            ).with_offsets(rng),
+            temperature=Temperature(air_temp_c + 3.0),
+            mount="world",
+            shape="rect",
+            a=1.5,
+            b=1.5,
+        )
+    ]
     for i, x in enumerate((-0.16, 0.0, 0.17)):  # vines the fruit hang from
-        prims.append(Cylinder(
-            name=f"vine{i}", role="stem",
-            material=tx.Material("bark", (0.30, 0.46, 0.18), texel_m=1.2e-4, secondary_rgb=(0.42, 0.58, 0.24)).with_offsets(rng),
-            temperature=Temperature(air_temp_c - 1.0), mount="world",
-            pose=rigid(frame_from_z([rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), 1.0]), (x, 0.05, -0.01)),
-            radius=0.005, length=0.6))
+        prims.append(
+            Cylinder(
+                name=f"vine{i}",
+                role="stem",
+                material=tx.Material(
+                    "bark", (0.30, 0.46, 0.18), texel_m=1.2e-4, secondary_rgb=(0.42, 0.58, 0.24)
+                ).with_offsets(rng),
+                temperature=Temperature(air_temp_c - 1.0),
+                mount="world",
+                pose=rigid(
+                    frame_from_z([rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), 1.0]), (x, 0.05, -0.01)
+                ),
+                radius=0.005,
+                length=0.6,
+            )
+        )
     fruit_ids = []
     for i, (c, r) in enumerate(zip(centres, radii, strict=True)):
-        prims.append(Sphere(
-            name=f"fruit{i}", role="fruit",
-            material=tx.Material("fruit", (0.78, 0.12, 0.08), texel_m=1e-4, secondary_rgb=(0.92, 0.55, 0.30)).with_offsets(rng),
-            temperature=Temperature(air_temp_c + 1.0), pose=rigid(translation=c), mount="world", radius=r))
+        prims.append(
+            Sphere(
+                name=f"fruit{i}",
+                role="fruit",
+                material=tx.Material(
+                    "fruit", (0.78, 0.12, 0.08), texel_m=1e-4, secondary_rgb=(0.92, 0.55, 0.30)
+                ).with_offsets(rng),
+                temperature=Temperature(air_temp_c + 1.0),
+                pose=rigid(translation=c),
+                mount="world",
+                radius=r,
+            )
+        )
         fruit_ids.append(len(prims) - 1)
     placed = 0
     tries = 0
@@ -574,19 +837,34 @@ def _build_fruit(rng: np.random.Generator, *, n_fruit: int = 7, n_leaves: int = 
         if any(np.linalg.norm(c - c2) < r2 + rad * 0.6 for c2, r2 in zip(centres, radii, strict=True)):
             continue
         normal = np.array([rng.uniform(-0.8, 0.8), -1.0, rng.uniform(-0.3, 1.0)])
-        prims.append(Planar(
-            name=f"leaf{placed}", role="leaf",
-            material=tx.Material("leaf", (0.22, 0.45, 0.14), texel_m=1.2e-4, secondary_rgb=(0.45, 0.62, 0.25)).with_offsets(rng),
-            temperature=Temperature(air_temp_c - 2.0), pose=rigid(frame_from_z(normal, (1, 0, 0)), c), mount="world",
-            shape="ellipse", a=rad, b=rad * float(rng.uniform(0.55, 0.8)), vein_spacing_m=rad * 0.3))
+        prims.append(
+            Planar(
+                name=f"leaf{placed}",
+                role="leaf",
+                material=tx.Material(
+                    "leaf", (0.22, 0.45, 0.14), texel_m=1.2e-4, secondary_rgb=(0.45, 0.62, 0.25)
+                ).with_offsets(rng),
+                temperature=Temperature(air_temp_c - 2.0),
+                pose=rigid(frame_from_z(normal, (1, 0, 0)), c),
+                mount="world",
+                shape="ellipse",
+                a=rad,
+                b=rad * float(rng.uniform(0.55, 0.8)),
+                vein_spacing_m=rad * 0.3,
+            )
+        )
         placed += 1
 
     def truth(scene: Scene, deg: float) -> dict[str, Any]:
-        return {"fruit": {
-            "count": len(centres), "centres_m": centres, "radii_m": radii,
-            "diameters_m": [2 * r for r in radii],
-            "object_ids": [scene.primitives[i].object_id for i in fruit_ids],
-        }}
+        return {
+            "fruit": {
+                "count": len(centres),
+                "centres_m": centres,
+                "radii_m": radii,
+                "diameters_m": [2 * r for r in radii],
+                "object_ids": [scene.primitives[i].object_id for i in fruit_ids],
+            }
+        }
 
     return prims, (0.80, 0.84, 0.88), air_temp_c, truth
 
@@ -595,9 +873,18 @@ def _build_fruit(rng: np.random.Generator, *, n_fruit: int = 7, n_leaves: int = 
 # canopy (gantry, from above)
 
 
-def _build_canopy(rng: np.random.Generator, *, rows: int = 2, cols: int = 3, spacing_m: float = 0.32,
-                  leaves_per_plant: int = 8, air_temp_c: float = 25.0, wet_ref_temp_c: float | None = None,
-                  dry_ref_temp_c: float | None = None, soil_temp_c: float | None = None):
+def _build_canopy(
+    rng: np.random.Generator,
+    *,
+    rows: int = 2,
+    cols: int = 3,
+    spacing_m: float = 0.32,
+    leaves_per_plant: int = 8,
+    air_temp_c: float = 25.0,
+    wet_ref_temp_c: float | None = None,
+    dry_ref_temp_c: float | None = None,
+    soil_temp_c: float | None = None,
+):
     rows, cols = _count(rows, "canopy", "rows"), _count(cols, "canopy", "cols")
     leaves_per_plant = _count(leaves_per_plant, "canopy", "leaves_per_plant")
     spacing_m = _positive(spacing_m, "canopy", "spacing_m")
@@ -606,38 +893,79 @@ def _build_canopy(rng: np.random.Generator, *, rows: int = 2, cols: int = 3, spa
     t_soil = air_temp_c + 4.0 if soil_temp_c is None else float(soil_temp_c)
     if not t_wet < t_dry:
         raise ValueError(f"wet reference ({t_wet} degC) must be cooler than the dry one ({t_dry} degC)")
-    prims: list[Primitive] = [Planar(
-        name="soil", role="soil",
-        material=tx.Material("soil", (0.36, 0.27, 0.18), texel_m=5e-4, secondary_rgb=(0.52, 0.45, 0.36)).with_offsets(rng),
-        temperature=Temperature(t_soil, (0.8, -0.6, 0.0)), mount="world", shape="rect", a=0.9, b=0.9)]
-    wet = Planar(name="wet_reference", role="reference_wet",
-                 material=tx.Material("cloth", (0.40, 0.46, 0.55), texel_m=3e-4).with_offsets(rng),
-                 temperature=Temperature(t_wet), pose=rigid(translation=(-0.40, 0.34, 0.004)), mount="world",
-                 shape="rect", a=0.07, b=0.07)
-    dry = Planar(name="dry_reference", role="reference_dry",
-                 material=tx.Material("plain", (0.86, 0.86, 0.85), texel_m=3e-4).with_offsets(rng),
-                 temperature=Temperature(t_dry), pose=rigid(translation=(0.40, 0.34, 0.004)), mount="world",
-                 shape="rect", a=0.07, b=0.07)
+    prims: list[Primitive] = [
+        Planar(
+            name="soil",
+            role="soil",
+            material=tx.Material(
+                "soil", (0.36, 0.27, 0.18), texel_m=5e-4, secondary_rgb=(0.52, 0.45, 0.36)
+            ).with_offsets(rng),
+            temperature=Temperature(t_soil, (0.8, -0.6, 0.0)),
+            mount="world",
+            shape="rect",
+            a=0.9,
+            b=0.9,
+        )
+    ]
+    wet = Planar(
+        name="wet_reference",
+        role="reference_wet",
+        material=tx.Material("cloth", (0.40, 0.46, 0.55), texel_m=3e-4).with_offsets(rng),
+        temperature=Temperature(t_wet),
+        pose=rigid(translation=(-0.40, 0.34, 0.004)),
+        mount="world",
+        shape="rect",
+        a=0.07,
+        b=0.07,
+    )
+    dry = Planar(
+        name="dry_reference",
+        role="reference_dry",
+        material=tx.Material("plain", (0.86, 0.86, 0.85), texel_m=3e-4).with_offsets(rng),
+        temperature=Temperature(t_dry),
+        pose=rigid(translation=(0.40, 0.34, 0.004)),
+        mount="world",
+        shape="rect",
+        a=0.07,
+        b=0.07,
+    )
     prims += [wet, dry]
     plants = []
     pot_h, pot_r0, pot_r1 = 0.12, 0.05, 0.065
     span = min(t_dry - t_wet, 14.0)
     for row in range(rows):
         for col in range(cols):
-            base = np.array([(col - (cols - 1) / 2) * spacing_m, (row - (rows - 1) / 2) * spacing_m * 0.8 - 0.06, 0.0])
+            base = np.array(
+                [(col - (cols - 1) / 2) * spacing_m, (row - (rows - 1) / 2) * spacing_m * 0.8 - 0.06, 0.0]
+            )
             base[:2] += rng.uniform(-0.02, 0.02, 2)
             index = len(plants)
-            pot = Frustum(name=f"pot{index}", role="pot", mount="world",
-                          material=tx.Material("terracotta", (0.70, 0.37, 0.24), texel_m=4e-4).with_offsets(rng),
-                          temperature=Temperature(air_temp_c + 2.0), pose=rigid(translation=base),
-                          r0=pot_r0, r1=pot_r1, height=pot_h)
+            pot = Frustum(
+                name=f"pot{index}",
+                role="pot",
+                mount="world",
+                material=tx.Material("terracotta", (0.70, 0.37, 0.24), texel_m=4e-4).with_offsets(rng),
+                temperature=Temperature(air_temp_c + 2.0),
+                pose=rigid(translation=base),
+                r0=pot_r0,
+                r1=pot_r1,
+                height=pot_h,
+            )
             soil_z = pot_h - 0.012
             r_soil = pot_r0 + (pot_r1 - pot_r0) * soil_z / pot_h
-            pot_soil = Planar(name=f"pot_soil{index}", role="soil", mount="world",
-                              material=tx.Material("soil", (0.28, 0.20, 0.14), texel_m=3e-4,
-                                                   secondary_rgb=(0.42, 0.36, 0.28)).with_offsets(rng),
-                              temperature=Temperature(t_soil - 1.0),  # watered: cooler than the floor
-                              pose=rigid(translation=base + [0, 0, soil_z]), shape="ellipse", a=r_soil, b=r_soil)
+            pot_soil = Planar(
+                name=f"pot_soil{index}",
+                role="soil",
+                mount="world",
+                material=tx.Material(
+                    "soil", (0.28, 0.20, 0.14), texel_m=3e-4, secondary_rgb=(0.42, 0.36, 0.28)
+                ).with_offsets(rng),
+                temperature=Temperature(t_soil - 1.0),  # watered: cooler than the floor
+                pose=rigid(translation=base + [0, 0, soil_z]),
+                shape="ellipse",
+                a=r_soil,
+                b=r_soil,
+            )
             prims += [pot, pot_soil]
             # water status per plant: stressed plants run warmer (closer to the dry reference)
             stress = float(rng.uniform(0.1, 0.6))  # keeps every leaf cooler than the soil
@@ -652,14 +980,21 @@ def _build_canopy(rng: np.random.Generator, *, rows: int = 2, cols: int = 3, spa
                 tilt_normal = np.array([rng.uniform(-0.4, 0.4), rng.uniform(-0.4, 0.4), 1.0])
                 temp_c = plant_temp + float(rng.uniform(-0.6, 0.6))
                 rad = float(rng.uniform(0.03, 0.055))
-                leaf = Planar(name=f"plant{index}_leaf{k}", role="leaf", mount="world",
-                              material=tx.Material("leaf", (0.22, 0.46, 0.15), texel_m=2.5e-4,
-                                                   secondary_rgb=(0.42, 0.60, 0.25)).with_offsets(rng),
-                              # linear gradient along the leaf, zero mean over the symmetric disc
-                              temperature=Temperature(temp_c, (float(rng.uniform(-8, 8)), 0.0, 0.0)),
-                              pose=rigid(frame_from_z(tilt_normal, (math.cos(az), math.sin(az), 0)), centre),
-                              shape="ellipse", a=rad, b=rad * float(rng.uniform(0.6, 0.85)),
-                              vein_spacing_m=rad * 0.3)
+                leaf = Planar(
+                    name=f"plant{index}_leaf{k}",
+                    role="leaf",
+                    mount="world",
+                    material=tx.Material(
+                        "leaf", (0.22, 0.46, 0.15), texel_m=2.5e-4, secondary_rgb=(0.42, 0.60, 0.25)
+                    ).with_offsets(rng),
+                    # linear gradient along the leaf, zero mean over the symmetric disc
+                    temperature=Temperature(temp_c, (float(rng.uniform(-8, 8)), 0.0, 0.0)),
+                    pose=rigid(frame_from_z(tilt_normal, (math.cos(az), math.sin(az), 0)), centre),
+                    shape="ellipse",
+                    a=rad,
+                    b=rad * float(rng.uniform(0.6, 0.85)),
+                    vein_spacing_m=rad * 0.3,
+                )
                 leaves.append(leaf)
             prims += leaves
             plants.append({"index": index, "base_m": base, "pot": pot, "leaves": leaves, "stress": stress})
@@ -671,26 +1006,47 @@ def _build_canopy(rng: np.random.Generator, *, rows: int = 2, cols: int = 3, spa
             temps = [leaf.temperature.base_c for leaf in plant["leaves"]]
             areas = [leaf.area() for leaf in plant["leaves"]]
             for leaf, t, a in zip(plant["leaves"], temps, areas, strict=True):
-                leaf_rows.append({"object_id": leaf.object_id, "plant": plant["index"], "temperature_c": t,
-                                  "area_m2": a, "centre_m": leaf.pose[:3, 3]})
+                leaf_rows.append(
+                    {
+                        "object_id": leaf.object_id,
+                        "plant": plant["index"],
+                        "temperature_c": t,
+                        "area_m2": a,
+                        "centre_m": leaf.pose[:3, 3],
+                    }
+                )
             all_t += temps
             all_a += areas
             mean_t = float(np.average(temps, weights=areas))
-            plant_rows.append({"index": plant["index"], "pot_centre_m": plant["base_m"],
-                               "pot_object_id": plant["pot"].object_id, "mean_leaf_temp_c": mean_t,
-                               "cwsi": (mean_t - t_wet) / (t_dry - t_wet),
-                               "top_z_m": max(float(leaf.pose[2, 3]) + leaf.a for leaf in plant["leaves"])})
+            plant_rows.append(
+                {
+                    "index": plant["index"],
+                    "pot_centre_m": plant["base_m"],
+                    "pot_object_id": plant["pot"].object_id,
+                    "mean_leaf_temp_c": mean_t,
+                    "cwsi": (mean_t - t_wet) / (t_dry - t_wet),
+                    "top_z_m": max(float(leaf.pose[2, 3]) + leaf.a for leaf in plant["leaves"]),
+                }
+            )
         canopy_mean = float(np.average(all_t, weights=all_a))
-        return {"canopy": {
-            "air_temp_c": air_temp_c, "wet_ref_temp_c": t_wet, "dry_ref_temp_c": t_dry, "soil_temp_c": t_soil,
-            "wet_ref_object_id": wet.object_id, "dry_ref_object_id": dry.object_id,
-            "wet_ref_centre_m": wet.pose[:3, 3], "dry_ref_centre_m": dry.pose[:3, 3],
-            "reference_size_m": [2 * wet.a, 2 * wet.b],
-            "canopy_mean_temp_c": canopy_mean,
-            "canopy_cwsi": (canopy_mean - t_wet) / (t_dry - t_wet),
-            "leaves": leaf_rows, "plants": plant_rows,
-            "note": "leaf temperatures are area means; each leaf has a zero-mean linear gradient along it",
-        }}
+        return {
+            "canopy": {
+                "air_temp_c": air_temp_c,
+                "wet_ref_temp_c": t_wet,
+                "dry_ref_temp_c": t_dry,
+                "soil_temp_c": t_soil,
+                "wet_ref_object_id": wet.object_id,
+                "dry_ref_object_id": dry.object_id,
+                "wet_ref_centre_m": wet.pose[:3, 3],
+                "dry_ref_centre_m": dry.pose[:3, 3],
+                "reference_size_m": [2 * wet.a, 2 * wet.b],
+                "canopy_mean_temp_c": canopy_mean,
+                "canopy_cwsi": (canopy_mean - t_wet) / (t_dry - t_wet),
+                "leaves": leaf_rows,
+                "plants": plant_rows,
+                "note": "leaf temperatures are area means; each leaf has a zero-mean linear gradient along it",
+            }
+        }
 
     return prims, (0.36, 0.27, 0.18), t_soil, truth
 
@@ -720,9 +1076,21 @@ def make_scene(name: str, seed: int = 0, **params) -> Scene:
         raise ValueError(f"scene {name!r} does not take {unknown}; it accepts {sorted(accepted)}")
     prims, background, ambient, truth = _BUILDERS[name](_rng(name, seed), **params)
     tx.atlas()  # build the shared texture now, not inside a camera's first (timed) grab
-    lighting = Lighting(ambient=0.55, diffuse=0.55) if name in ("tuber", "potted_plant") else Lighting(ambient=0.3, diffuse=0.75)
-    return Scene(name=name, seed=int(seed), params=dict(params), primitives=prims, background_rgb=background,
-                 ambient_temp_c=float(ambient), truth=truth, lighting=lighting)
+    lighting = (
+        Lighting(ambient=0.55, diffuse=0.55)
+        if name in ("tuber", "potted_plant")
+        else Lighting(ambient=0.3, diffuse=0.75)
+    )
+    return Scene(
+        name=name,
+        seed=int(seed),
+        params=dict(params),
+        primitives=prims,
+        background_rgb=background,
+        ambient_temp_c=float(ambient),
+        truth=truth,
+        lighting=lighting,
+    )
 
 
 def default_camera_for(scene_name: str) -> tuple[PinholeCamera, np.ndarray]:

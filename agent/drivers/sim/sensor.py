@@ -22,7 +22,9 @@ class SimSensorOptions(BaseModel):
     humidity_pct: float = Field(default=55.0, ge=0, le=100)
     illuminance_lux: float = Field(default=800.0, ge=0, le=200_000)
     daily_swing_c: float = Field(default=2.0, ge=0, le=20, description="peak-to-mean of the daily cycle")
-    fail_every: int | None = Field(default=None, ge=1, description="fault injection: every Nth read times out")
+    fail_every: int | None = Field(
+        default=None, ge=1, description="fault injection: every Nth read times out"
+    )
 
 
 class SimEnvironmentSensor(SafeStateMixin):
@@ -56,5 +58,8 @@ class SimEnvironmentSensor(SafeStateMixin):
         phase = 2 * math.pi * ((time.time() % 86400) / 86400 - 0.375)  # warmest mid-afternoon
         air = self.options.air_temperature_c + self.options.daily_swing_c * math.sin(phase)
         rh = min(100.0, max(0.0, self.options.humidity_pct - 2.5 * (air - self.options.air_temperature_c)))
-        return {"air_temperature_c": round(air, 2), "relative_humidity_pct": round(rh, 1),
-                "illuminance_lux": round(self.options.illuminance_lux, 1)}
+        return {
+            "air_temperature_c": round(air, 2),
+            "relative_humidity_pct": round(rh, 1),
+            "illuminance_lux": round(self.options.illuminance_lux, 1),
+        }

@@ -55,15 +55,21 @@ class SimStrobe(SafeStateMixin):
         on_us = sum(w for t, w in self.pulses if now_ns - t < window_ns) + extra_us
         return on_us / (self.options.duty_window_s * 1e6)
 
-    def fire(self, trigger: Trigger, pulse_us: float, delay_us: float = 0.0,
-             timeout: float | None = None) -> dict[str, Any]:
+    def fire(
+        self, trigger: Trigger, pulse_us: float, delay_us: float = 0.0, timeout: float | None = None
+    ) -> dict[str, Any]:
         if not self._open:
             raise DeviceError(self.name, "strobe is not open")
         if not 0 < pulse_us <= self.options.max_pulse_us:
             raise LimitError(self.name, f"pulse {pulse_us} us outside (0, {self.options.max_pulse_us}] us")
         if self.duty(extra_us=pulse_us) > self.options.max_duty:
-            raise LimitError(self.name, f"pulse would exceed the {self.options.max_duty:.0%} duty-cycle rating")
+            raise LimitError(
+                self.name, f"pulse would exceed the {self.options.max_duty:.0%} duty-cycle rating"
+            )
         t = time.monotonic_ns() + int(delay_us * 1000)
         self.pulses.append((t, pulse_us))
-        return {"trigger_id": trigger.trigger_id, "pulse_start_ns": time.time_ns() + int(delay_us * 1000),
-                "pulse_us": pulse_us}
+        return {
+            "trigger_id": trigger.trigger_id,
+            "pulse_start_ns": time.time_ns() + int(delay_us * 1000),
+            "pulse_us": pulse_us,
+        }

@@ -110,7 +110,9 @@ class Material:
         return Material(self.kind, self.rgb, self.texel_m, offs, self.secondary_rgb)
 
 
-def texture_channels(material: Material, projections: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]]) -> np.ndarray:
+def texture_channels(
+    material: Material, projections: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]]
+) -> np.ndarray:
     """Blend atlas lookups of several planar projections ``(u_m, v_m, weight)``; weight None = 1."""
     scale = 1.0 / material.texel_m
     total = None

@@ -52,13 +52,16 @@ class SimThermalCameraOptions(BaseModel):
     height: int = Field(default=288, ge=16, le=4096)
     fx: float = Field(default=400.0, gt=0, description="focal length, thermal pixels")
     offset_m: tuple[float, float, float] = Field(
-        default=(-0.065, 0.01, 0.0), description="thermal camera centre in the colour camera frame")
+        default=(-0.065, 0.01, 0.0), description="thermal camera centre in the colour camera frame"
+    )
     rotation_deg: tuple[float, float, float] = Field(default=(0.4, -0.6, 0.3))
     resolution_c: float = Field(default=0.1, ge=0, le=1, description="output quantisation (0 = none)")
     noise_c: float = Field(default=0.05, ge=0, le=5, description="sensor noise, degC std")
     preview: bool = True
     hardware_id: str | None = None
-    fail_every: int | None = Field(default=None, ge=1, description="fault injection: every Nth grab times out")
+    fail_every: int | None = Field(
+        default=None, ge=1, description="fault injection: every Nth grab times out"
+    )
 
     def device_refs(self) -> dict[str, str | None]:
         return {"stage": self.stage}
@@ -100,9 +103,14 @@ class SimThermalCamera(SafeStateMixin):
         self._open = False
 
     def probe(self) -> dict[str, Any]:
-        return {"device": self.name, "kind": "sim.thermal", "hardware_id": self.hardware_id,
-                "state": "open" if self._open else "closed", "scene": self.options.scene,
-                "resolution": [self.options.width, self.options.height]}
+        return {
+            "device": self.name,
+            "kind": "sim.thermal",
+            "hardware_id": self.hardware_id,
+            "state": "open" if self._open else "closed",
+            "scene": self.options.scene,
+            "resolution": [self.options.width, self.options.height],
+        }
 
     def health(self) -> dict[str, Any]:
         return {"ok": self._open, "grabs": self._grabs, "dropped": self.dropped}
@@ -114,8 +122,12 @@ class SimThermalCamera(SafeStateMixin):
         for key in ("exposure_us", "gain", "white_balance_k", "auto_exposure", "auto_white_balance"):
             if getattr(settings, key) is not None:
                 raise DeviceRejected(self.name, f"{key} cannot be set on a radiometric thermal camera")
-        if (settings.width not in (None, self.options.width)) or (settings.height not in (None, self.options.height)):
-            raise DeviceRejected(self.name, "the simulated thermal camera's resolution is fixed by its config")
+        if (settings.width not in (None, self.options.width)) or (
+            settings.height not in (None, self.options.height)
+        ):
+            raise DeviceRejected(
+                self.name, "the simulated thermal camera's resolution is fixed by its config"
+            )
         with self._lock:
             self._settings = self._settings.merged(settings)
         return self.settings()
@@ -137,8 +149,14 @@ class SimThermalCamera(SafeStateMixin):
         """(temperature degC float32, world_to_thermal) at a stage pose."""
         w2t = self.thermal_from_colour @ self.colour_view(pose)
         angle = float(pose.get("turntable_deg", 0.0))
-        render = self._scene.render(self._camera, w2t, turntable_deg=angle, outputs=("temperature",),
-                                    noise_seed=noise_seed, thermal_noise_c=self.options.noise_c)
+        render = self._scene.render(
+            self._camera,
+            w2t,
+            turntable_deg=angle,
+            outputs=("temperature",),
+            noise_seed=noise_seed,
+            thermal_noise_c=self.options.noise_c,
+        )
         temperature = np.asarray(render.temperature, dtype=np.float32)
         if self.options.resolution_c > 0:
             step = np.float32(self.options.resolution_c)
@@ -160,27 +178,52 @@ class SimThermalCamera(SafeStateMixin):
             raise DeviceTimeout(self.name, f"render took longer than the {timeout:.2f} s grab timeout")
         capture_ns = time.time_ns()
         seq = next(self._sequence)
-        frames = {"thermal": Frame(stream="thermal", image=temperature, capture_ns=capture_ns, sequence=seq,
-                                   extra={"units": "degC", "resolution_c": self.options.resolution_c})}
+        frames = {
+            "thermal": Frame(
+                stream="thermal",
+                image=temperature,
+                capture_ns=capture_ns,
+                sequence=seq,
+                extra={"units": "degC", "resolution_c": self.options.resolution_c},
+            )
+        }
         if self.options.preview:
-            frames["preview"] = Frame(stream="preview", image=false_colour(temperature), capture_ns=capture_ns,
-                                      sequence=seq, extra={"preview_of": "thermal", "palette": "inferno"})
+            frames["preview"] = Frame(
+                stream="preview",
+                image=false_colour(temperature),
+                capture_ns=capture_ns,
+                sequence=seq,
+                extra={"preview_of": "thermal", "palette": "inferno"},
+            )
         truth = self._scene.ground_truth(turntable_deg=float(pose.get("turntable_deg", 0.0)))
         truth["thermal_geometry"] = {
             "thermal_from_colour": self.thermal_from_colour.tolist(),
             "colour_reference": "default camera of the scene (left camera of the simulated stereo pair)",
             "world_to_thermal": w2t.tolist(),
         }
-        return FrameSet(camera=self.name, trigger_id=trigger.trigger_id, frames=frames,
-                        settings=self.settings().to_dict(), intrinsics=self._camera.to_dict(),
-                        ground_truth=truth,
-                        extra={"camera_pose": {"world_to_cam": w2t.tolist()}, "hardware_id": self.hardware_id})
+        return FrameSet(
+            camera=self.name,
+            trigger_id=trigger.trigger_id,
+            frames=frames,
+            settings=self.settings().to_dict(),
+            intrinsics=self._camera.to_dict(),
+            ground_truth=truth,
+            extra={"camera_pose": {"world_to_cam": w2t.tolist()}, "hardware_id": self.hardware_id},
+        )
 
 
-def render_gantry_capture(seed: int = 0, *, width: int = 1280, height: int = 720, fx: float = 1000.0,
-                          baseline_m: float = 0.06, gantry_mm: tuple[float, float, float] = (0.0, 0.0, 0.0),
-                          thermal: SimThermalCameraOptions | None = None, scene_params: dict | None = None,
-                          noise_seed: int | None = 1) -> dict[str, Any]:
+def render_gantry_capture(
+    seed: int = 0,
+    *,
+    width: int = 1280,
+    height: int = 720,
+    fx: float = 1000.0,
+    baseline_m: float = 0.06,
+    gantry_mm: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    thermal: SimThermalCameraOptions | None = None,
+    scene_params: dict | None = None,
+    noise_seed: int | None = 1,
+) -> dict[str, Any]:
     """One simulated gantry capture: a rectified colour pair and a thermal image of the same canopy scene
     from one gantry position, plus everything true about it (for tests and benchmarks).
 
@@ -201,13 +244,26 @@ def render_gantry_capture(seed: int = 0, *, width: int = 1280, height: int = 720
     w2l = camera.colour_view(pose)
     w2r = w2l.copy()
     w2r[0, 3] -= baseline_m  # right camera centre sits baseline_m along the left camera's +x
-    left = scene.render(colour, w2l, outputs=("color", "depth", "temperature", "object_id"), noise_seed=noise_seed)
-    right = scene.render(colour, w2r, outputs=("color",),
-                         noise_seed=None if noise_seed is None else noise_seed + 1)
+    left = scene.render(
+        colour, w2l, outputs=("color", "depth", "temperature", "object_id"), noise_seed=noise_seed
+    )
+    right = scene.render(
+        colour, w2r, outputs=("color",), noise_seed=None if noise_seed is None else noise_seed + 1
+    )
     temperature, w2t = camera.render(pose, None if noise_seed is None else noise_seed + 2)
-    return {"left": np.array(left.color), "right": np.array(right.color), "thermal": temperature,
-            "left_depth": np.array(left.depth), "left_temperature": np.array(left.temperature),
-            "left_object_id": np.array(left.object_id), "colour_camera": colour.to_dict(),
-            "thermal_camera": camera._camera.to_dict(), "thermal_from_left": camera.thermal_from_colour,
-            "world_to_left": w2l, "world_to_thermal": w2t, "baseline_m": baseline_m,
-            "ground_truth": scene.ground_truth(), "scene": scene}
+    return {
+        "left": np.array(left.color),
+        "right": np.array(right.color),
+        "thermal": temperature,
+        "left_depth": np.array(left.depth),
+        "left_temperature": np.array(left.temperature),
+        "left_object_id": np.array(left.object_id),
+        "colour_camera": colour.to_dict(),
+        "thermal_camera": camera._camera.to_dict(),
+        "thermal_from_left": camera.thermal_from_colour,
+        "world_to_left": w2l,
+        "world_to_thermal": w2t,
+        "baseline_m": baseline_m,
+        "ground_truth": scene.ground_truth(),
+        "scene": scene,
+    }

@@ -40,8 +40,12 @@ class SimTurntable(SimMotionLifecycle):
         return {"turntable_deg": round(self._angle, 6), "turntable_uncertainty_deg": 0.0}
 
     def probe(self) -> dict[str, Any]:
-        return {"device": self.name, "kind": "sim.turntable", "state": "open" if self._open else "closed",
-                "angle_deg": self._angle}
+        return {
+            "device": self.name,
+            "kind": "sim.turntable",
+            "state": "open" if self._open else "closed",
+            "angle_deg": self._angle,
+        }
 
     def health(self) -> dict[str, Any]:
         return {"ok": self._open, "angle_deg": round(self._angle, 3), "moves": self._moves}
@@ -57,8 +61,10 @@ class SimTurntable(SimMotionLifecycle):
         duration = (delta / self.options.speed_dps + self.options.settle_s) * self.options.time_scale
         deadline = Deadline(timeout if timeout is not None else duration * 2 + 5.0)
         if duration > deadline.seconds:
-            raise DeviceTimeout(self.name, f"a {delta:.1f} deg turn takes {duration:.1f} s, over the "
-                                           f"{deadline.seconds:.1f} s timeout")
+            raise DeviceTimeout(
+                self.name,
+                f"a {delta:.1f} deg turn takes {duration:.1f} s, over the {deadline.seconds:.1f} s timeout",
+            )
         if self.options.fail_after_moves is not None and self._moves >= self.options.fail_after_moves:
             raise DeviceTimeout(self.name, "turntable jammed (injected fault): no arrival")
         with self._lock:
