@@ -16,7 +16,18 @@ comes from distance, feed, per-axis rate and acceleration (time spent in feed ho
 
 Coordinates: the stage interface is millimetres from the stage origin; GRBL homes to the positive end of
 each axis and its machine space runs ``[-max_travel, 0]``, so by default stage = machine + max_travel
-(``origin_mpos`` sets where the stage origin lies in machine coordinates).
+(``origin_mpos`` sets where the stage origin lies in machine coordinates). The default soft limits keep
+the pull-off distance (``$27``) away from the homing switch: the end of travel at the switch is where the
+switch trips, and a move there is a hard-limit alarm.
+
+Alarms and resets, on GRBL 1.1's real timing: after ``ALARM:1``/``ALARM:2`` GRBL waits 500 ms
+(``report_alarm_message()``), discards any reset received meanwhile and prints ``[MSG:Reset to
+continue]``; only a reset after that message is taken. ``recover()`` waits for the message (and sends the
+reset again if no banner follows). After a reset GRBL still answers ``ok`` for the line it was running
+(the ``G4 P0`` behind a move): every line outstanding at a reset or alarm is failed there and then, and
+replies that arrive before the next banner are recognised as theirs, never as "planner drained".
+Homing: GRBL homes Z, then X and Y, at ``$25`` capped by each axis' ``$110``-``$112``; the timeout comes
+from that, and a homing (or any) timeout ends in feed hold + reset so nothing keeps moving.
 """
 
 from __future__ import annotations
@@ -106,6 +117,9 @@ ALARM_MEANINGS: dict[int, str] = {
     9: "Homing fail. Could not find limit switch within search distances.",
 }
 POSITION_KEPT_ALARMS = {2, 4, 5}  # the others need homing again
+LOCKING_ALARMS = {1, 2}  # GRBL waits for a reset after these (and ignores one in the first 500 ms)
+HOMING_CYCLES = ((2,), (0, 1))  # GRBL's default HOMING_CYCLE_0 = Z, HOMING_CYCLE_1 = X and Y
+RESET_RETRY_S = 0.8  # a reset with no banner this long after it was lost: send it again
 
 
 class GrblError(DeviceRejected):
@@ -222,6 +236,22 @@ def parse_status(text: str, axes: int = 3) -> GrblStatus:
     return status
 
 
+def stored_chars(line: str) -> int:
+    """Characters of a line GRBL stores in its 80-byte line buffer: no whitespace, no comments."""
+    n = 0
+    in_paren = False
+    for c in line:
+        if in_paren:
+            in_paren = c != ")"
+        elif c == "(":
+            in_paren = True
+        elif c == ";":
+            break
+        elif c > " ":
+            n += 1
+    return n
+
+
 BANNER_RE = re.compile(r"^Grbl (\d+\.\d+[a-z]?) \['\$' for help\]$")
 PUSH_RE = re.compile(r"^\[(MSG|GC|HLP|VER|OPT|echo|G5[4-9]|G28|G30|G92|TLO|PRB):(.*)\]$")
 SETTING_RE = re.compile(r"^\$(\d+)=([-+]?[\d.]+)$")
@@ -252,7 +282,12 @@ class GrblGantryOptions(BaseModel):
     status_timeout_s: float = Field(default=1.0, gt=0, description="silence after '?' that is a fault")
     reply_timeout_s: float = Field(default=2.0, gt=0, description="for ok/error to an ordinary line")
     banner_timeout_s: float = Field(default=3.0, gt=0)
-    home_timeout_s: float | None = Field(default=None, gt=0, description="default: from travel and $25")
+    home_timeout_s: float | None = Field(
+        default=None, gt=0, description="default: from travel, $24/$25/$27 and $110-$112, Z then XY"
+    )
+    alarm_report_s: float = Field(
+        default=1.5, gt=0, le=10, description="wait for [MSG:Reset to continue] after ALARM:1/2"
+    )
     timeout_factor: float = Field(default=1.5, ge=1.0)
     timeout_margin_s: float = Field(default=2.0, ge=0)
     time_scale: float = Field(default=1.0, gt=0, le=1.0, description="scales motion timeouts (emulator)")
@@ -301,6 +336,11 @@ class GrblGantry(SafeStateMixin):
         self._cond = threading.Condition()
         self._status_seq = 0
         self._banners = 0
+        self._lock_msgs = 0  # "[MSG:Reset to continue]" lines seen
+        self._lock_msgs_at_alarm = 0
+        self._orphan_replies = False  # replies before the next banner belong to lines a reset aborted
+        self.orphans = 0
+        self.recoveries: list[dict[str, Any]] = []  # what recover()/unlock() did, for status and benches
         self._fault: DeviceError | None = None
         self._reader: threading.Thread | None = None
         self._reader_stop = threading.Event()
@@ -324,7 +364,26 @@ class GrblGantry(SafeStateMixin):
     def _limits(self) -> list[tuple[float, float]]:
         if self.options.soft_limits_mm is not None:
             return [tuple(r) for r in self.options.soft_limits_mm]
-        return [(0.0, t) for t in self.options.max_travel_mm]
+        margin = self.switch_margin_mm()
+        out = []
+        for i, travel in enumerate(self.options.max_travel_mm):
+            lo, hi = sorted(self._to_stage_axis(i, m) for m in (-travel, 0.0))
+            if self._switch_at_negative_end(i):
+                lo += margin
+            else:
+                hi -= margin
+            out.append((round(lo, 4), round(hi, 4)))
+        return out
+
+    def switch_margin_mm(self) -> float:
+        """Distance kept from the homing switch: at least GRBL's pull-off ($27)."""
+        return max(float(self.settings.get(27, 1.0)), 0.1)
+
+    def _switch_at_negative_end(self, axis: int) -> bool:
+        return bool(int(self.settings.get(23, 0)) >> axis & 1)  # $23 homing direction invert mask
+
+    def _to_stage_axis(self, axis: int, machine: float) -> float:
+        return machine - self._origin[axis]
 
     # -- lifecycle ----------------------------------------------------------------------------
     def open(self) -> None:
@@ -498,6 +557,11 @@ class GrblGantry(SafeStateMixin):
             return
         if line == "ok" or line.startswith("error:"):
             with self._cond:
+                if not self._pending and self._orphan_replies:
+                    # GRBL answers the line it was running when a reset or alarm aborted it
+                    self.orphans += 1
+                    log.debug("reply for a line aborted by a reset", device=self.name, line=line)
+                    return
                 if not self._pending:
                     raise ValueError("reply with no command outstanding")
                 p = self._pending.popleft()
@@ -518,6 +582,9 @@ class GrblGantry(SafeStateMixin):
             return
         if line.startswith("ALARM:"):
             code = int(line[6:])
+            with self._cond:
+                self._orphan_replies = True
+                self._lock_msgs_at_alarm = self._lock_msgs
             self.alarm = code
             if code not in POSITION_KEPT_ALARMS:
                 self.homed = False
@@ -528,6 +595,7 @@ class GrblGantry(SafeStateMixin):
             with self._cond:
                 self._synced = True
                 self._banners += 1
+                self._orphan_replies = False
                 reset = MotionFault(
                     self.name, "GRBL was reset (motion stopped); the outstanding lines were discarded"
                 )
@@ -547,6 +615,11 @@ class GrblGantry(SafeStateMixin):
         if m or SETTING_RE.match(line) or STARTUP_RE.match(line):
             if m and m.group(1) == "MSG":
                 self.messages.append(m.group(2))
+                if m.group(2) == "Reset to continue":
+                    with self._cond:
+                        self._lock_msgs += 1
+                        self._cond.notify_all()
+                    return
             with self._cond:
                 if self._pending:
                     self._pending[0].lines.append(line)
@@ -565,11 +638,12 @@ class GrblGantry(SafeStateMixin):
     def send_line(self, line: str, timeout: float | None = None) -> _Pending:
         """Queue a line under character counting; returns its pending reply (not waited for)."""
         data = (line + "\n").encode("ascii")
-        if len(data) > LINE_BUFFER_BYTES:
+        stored = stored_chars(line)
+        if stored >= LINE_BUFFER_BYTES:
             raise LimitError(
                 self.name,
-                f"line of {len(data)} bytes exceeds GRBL's {LINE_BUFFER_BYTES}-byte "
-                f"line buffer (error:11); nothing was sent",
+                f"line of {stored} characters (spaces and comments not counted) exceeds GRBL's "
+                f"{LINE_BUFFER_BYTES}-byte line buffer (error:11); nothing was sent",
             )
         deadline = time.monotonic() + (timeout if timeout is not None else self.options.reply_timeout_s)
         p = _Pending(line, len(data))
@@ -644,33 +718,62 @@ class GrblGantry(SafeStateMixin):
                 raise self._fault or DeviceDisconnected(self.name, "serial port lost")
 
     def home(self, timeout: float | None = None) -> None:
+        """``$H``. After an alarm or a fault the board is reset and resynchronised first."""
         with self._op_lock:
+            if self._open and self.link.is_open and self._fault is not None and not self._lost():
+                self._reset_and_resync()
             self._ready()
             if not self.options.homing_enabled:
                 self.move_to(0.0, 0.0, 0.0, timeout=timeout)
                 return
             timeout = timeout if timeout is not None else self._home_timeout()
             self.confirmed = None
-            self._await(self.send_line("$H"), timeout, "$H homing")
+            try:
+                self._await(self.send_line("$H"), timeout, "$H homing")
+            except DeviceTimeout:
+                self._abort_now()  # GRBL would go on homing: hold (ignored while homing) and reset
+                raise
             self.homed = True
             self.alarm = None
             self._setup_modes()
             self._confirm(self._to_stage(self._mpos(self.query_status())), homing=True)
 
+    def _lost(self) -> bool:
+        return isinstance(self._fault, DeviceDisconnected)
+
     def _home_timeout(self) -> float:
+        """Worst case of GRBL's homing: per cycle (Z, then X and Y) a seek over 1.5 x max travel at $25
+        capped by the axis' $110-$112, pull-off, a locate over 5 x pull-off at $24, pull-off again."""
         if self.options.home_timeout_s is not None:
             return self.options.home_timeout_s
-        seek = max(self.settings.get(25, 500.0), 1.0) / 60.0
-        locate = max(self.settings.get(24, 25.0), 1.0) / 60.0
-        pulloff = self.settings.get(27, 1.0)
-        t = max(self.options.max_travel_mm) * 1.5 / seek + 4 * pulloff / locate
-        return t * self.options.time_scale * self.options.timeout_factor + self.options.timeout_margin_s
+        s = self.settings
+        seek_feed = max(s.get(25, 500.0), 1.0)
+        locate = max(s.get(24, 25.0), 1.0) / 60.0
+        pulloff = s.get(27, 1.0)
+        total = 0.0
+        for cycle in HOMING_CYCLES:
+            worst = 0.0
+            for i in cycle:
+                rate = min(seek_feed, max(s.get(110 + i, seek_feed), 1.0)) / 60.0
+                accel = max(s.get(120 + i, 10.0), 1e-3)
+                seek = 1.5 * self.options.max_travel_mm[i] / rate + 2 * pulloff / rate
+                worst = max(worst, seek + 4 * rate / accel)  # four starts and stops
+            total += worst + 5 * pulloff / locate
+        return total * self.options.time_scale * self.options.timeout_factor + self.options.timeout_margin_s
 
     def unlock(self) -> None:
-        """``$X``: leave an alarm without homing, only when the config allows it."""
+        """``$X``: leave an alarm without homing, only when the config allows it (after a limit alarm the
+        board is reset first: GRBL takes nothing but a reset until then)."""
         with self._op_lock:
+            if not self.options.allow_unlock:
+                self._unlock()  # refuses with the reason
+            started = time.monotonic()
+            alarm = self.alarm
+            if self._open and self.link.is_open and self._fault is not None and not self._lost():
+                self._reset_and_resync()
             self._ready()
             self._unlock()
+            self._record("unlock", alarm, started)
 
     def _unlock(self) -> None:
         if not self.options.allow_unlock:
@@ -687,22 +790,12 @@ class GrblGantry(SafeStateMixin):
         with self._op_lock:
             if not self._open:
                 raise DeviceError(self.name, "gantry is not open")
+            started = time.monotonic()
             alarm, homed, opens = self.alarm, self.homed, self.link.opens
             if not self.link.is_open:
                 self._connect()
             else:
-                before = self._banners
-                self._fault = None
-                self.realtime(b"\x18")
-                # stale replies of the failed exchange may still arrive and fault the link: the banner
-                # is the point from which the stream is in step again
-                if not self._wait_banner(self.options.banner_timeout_s, before, despite_fault=True):
-                    self._check_fault()
-                    raise DeviceTimeout(
-                        self.name, f"no banner within {self.options.banner_timeout_s:.1f} s of a soft reset"
-                    )
-                self._fault = None
-                self._synchronise(before)
+                self._reset_and_resync()
             if self.status is not None and self.status.state == "Alarm":
                 kept = alarm in POSITION_KEPT_ALARMS and homed and self.link.opens == opens
                 if self.options.homing_enabled and not (self.options.allow_unlock and kept):
@@ -710,6 +803,59 @@ class GrblGantry(SafeStateMixin):
                 else:
                     self._unlock()
                     self.homed = kept or not self.options.homing_enabled
+            self._record("recover", alarm, started)
+
+    def _record(self, action: str, alarm: int | None, started: float) -> None:
+        entry = {"action": action, "alarm": alarm, "seconds": round(time.monotonic() - started, 3)}
+        self.recoveries.append(entry)
+        del self.recoveries[:-20]
+        log.info("gantry recovered", device=self.name, **entry)
+
+    def _reset_and_resync(self) -> None:
+        """Soft reset on GRBL's real timing, then banner, version, settings and state again.
+
+        After ALARM:1/2 a reset is only taken once ``[MSG:Reset to continue]`` has come (GRBL discards one
+        received during its 500 ms alarm report); if no banner follows a reset, it is sent again."""
+        before = self._banners
+        self._fault = None
+        if self.alarm in LOCKING_ALARMS:
+            with self._cond:
+                self._cond.wait_for(
+                    lambda: self._lock_msgs > self._lock_msgs_at_alarm or self._lost(),
+                    self.options.alarm_report_s,
+                )
+        end = time.monotonic() + self.options.banner_timeout_s + self.options.alarm_report_s
+        resets = 0
+        while True:
+            self._send_reset()
+            resets += 1
+            wait = min(RESET_RETRY_S, max(0.0, end - time.monotonic()))
+            # stale replies of the failed exchange may still arrive and fault the link: the banner
+            # is the point from which the stream is in step again
+            if self._wait_banner(wait, before, despite_fault=True):
+                break
+            if self._lost() or time.monotonic() >= end:
+                self._check_fault()
+                raise DeviceTimeout(
+                    self.name,
+                    f"no banner within {self.options.banner_timeout_s + self.options.alarm_report_s:.1f} s "
+                    f"of {resets} soft reset(s)",
+                )
+            log.info("no banner after a soft reset, sending it again", device=self.name, resets=resets)
+        self._fault = None
+        self._synchronise(before)
+
+    def _send_reset(self) -> None:
+        """0x18. Lines outstanding now are aborted; replies GRBL still sends for them are expected."""
+        with self._cond:
+            aborted = MotionFault(self.name, "GRBL was reset; the outstanding lines were discarded")
+            for p in self._pending:
+                p.error = p.error or aborted
+                p.done.set()
+            self._pending.clear()
+            self._orphan_replies = True
+            self._cond.notify_all()
+        self.link.write(b"\x18")
 
     def estimate_move_s(self, start: Vec3, target: Vec3, feed_mm_min: float) -> float:
         """Trapezoidal move time from distance, feed, each axis' max rate ($110-) and accel ($120-)."""
@@ -862,7 +1008,7 @@ class GrblGantry(SafeStateMixin):
         self.realtime(b"\x85")
 
     def soft_reset(self) -> None:
-        self.realtime(b"\x18")
+        self._send_reset()
 
     def _stop_now(self) -> None:
         """Feed hold, wait (bounded) for the hold to complete, then reset to flush the planner."""
@@ -879,7 +1025,16 @@ class GrblGantry(SafeStateMixin):
             if status.state in ("Idle", "Alarm") or (status.state == "Hold" and status.substate == 0):
                 break
         try:
-            self.link.write(b"\x18")  # after Hold:0 the reset keeps the position (no ALARM:3)
+            self._send_reset()  # after Hold:0 the reset keeps the position (no ALARM:3)
+        except DeviceError:
+            pass
+        self.confirmed = None
+
+    def _abort_now(self) -> None:
+        """Feed hold and reset at once (homing ignores a hold; the reset ends it with ALARM:6)."""
+        try:
+            self.link.write(b"!")
+            self._send_reset()
         except DeviceError:
             pass
         self.confirmed = None

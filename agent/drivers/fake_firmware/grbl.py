@@ -6,11 +6,47 @@ status, ``!`` feed hold, ``~`` cycle start, 0x18 soft reset, 0x85 jog cancel, ov
 the power-up alarm lock when homing is enabled; ``$$``/``$N=v`` settings kept in "EEPROM" across resets
 and replugs; ``$I``, ``$G``, ``$#``, ``$N``, ``$X``, ``$H`` (no status reports while homing); jogging
 (``$J=``); ``G4 P0`` answered only when the planner has drained; soft limits in machine space
-``[-max_travel, 0]`` (homing to the positive end, GRBL's default); ``ALARM:N`` with the critical alarms
+``[-max_travel, 0]`` (homing to the positive end, GRBL's default); ``ALARM:N`` with the limit alarms
 waiting for a reset; a reset during motion raising ``ALARM:3`` (position lost).
 
 Motion: each block is a trapezoidal move from rest to rest (no junction blending); feed hold decelerates
 at the axis acceleration and resumes from rest.
+
+Firmware timing and quirks modelled, each from the gnea/grbl 1.1h source (read, not copied):
+
+- **500 ms alarm report delay** (``report.c`` ``report_alarm_message()``: ``delay_ms(500)`` after printing
+  ``ALARM:N``). The main loop is blocked meanwhile; the serial interrupt still takes bytes, so a ``?`` or a
+  0x18 only sets a flag. Knob ``alarm_delay_s`` (real seconds, not scaled; default 0.5).
+- **Reset lost inside that window after a limit alarm** (``protocol.c`` ``protocol_exec_rt_system()``:
+  for ``EXEC_ALARM_HARD_LIMIT``/``EXEC_ALARM_SOFT_LIMIT`` it prints ``[MSG:Reset to continue]``, calls
+  ``system_clear_exec_state_flag(EXEC_RESET)`` and spins until a *new* reset). Only ALARM:1 and 2 lock
+  like this; the other alarms leave the board in Alarm state, and the ones raised by a reset (3, 6) or
+  with one (9: ``limits.c`` ``limits_go_home()`` calls ``mc_reset()``) reboot after the delay.
+- **No status while homing or locked** (``limits.c`` ``limits_go_home()`` and the lock loop above never
+  call the status report): a ``?`` only sets ``EXEC_STATUS_REPORT`` and is answered when the main loop runs
+  again (after homing, after the report delay). A reset clears it unanswered (``main.c`` zeroes
+  ``sys_rt_exec_state`` on every re-initialisation).
+- **``ok`` for the aborted line** (``protocol.c`` ``protocol_main_loop()`` prints the status of the line
+  it was executing, ``report_status_message(gc_execute_line(line))``, before it sees ``sys.abort`` and
+  returns): a line blocked in ``G4`` (``mc_dwell()`` -> ``protocol_buffer_synchronize()``), in ``$H`` or
+  waiting for planner room (``mc_line()``), or the line that raised ALARM:2, gets ``ok`` after the reset
+  and before the banner.
+- **``[MSG:Check Limits]``** after a reset with a limit switch pressed (``protocol.c``
+  ``protocol_main_loop()``, ``CHECK_LIMITS_AT_INIT`` with hard limits on); knob ``check_limits`` (default 1).
+- **Hard limits** (``$21``; ``limits.c`` ``ISR(LIMIT_INT_vect)``): one switch per axis at the homing end
+  (machine 0 when homing to +, ``$23`` bit set: at -max_travel), tripping on the edge into the switch
+  during motion: ALARM:1, the steppers stop where they are (position lost).
+- **Homing** (``limits.c`` ``limits_go_home()``, ``config.h`` ``HOMING_CYCLE_0`` Z then ``HOMING_CYCLE_1``
+  X and Y): per cycle, seek to the switch at ``$25`` capped by each axis' ``$110``-``$112``, pull off
+  ``$27``, locate at ``$24``, pull off again. Machine position afterwards: ``-$27`` on each axis.
+- **WCO/Ov only in some reports** (``report.c`` ``report_realtime_status()``: ``report_wco_counter``
+  refreshes every 10 reports idle / 30 busy, ``report_ovr_counter`` every 10 / 20, and a WCO report
+  forces Ov into the next one; both counters start at 0 after a reset). **Pn only while a pin is active**.
+- **80-character line limit counting stored characters** (``protocol.c`` ``protocol_main_loop()``: spaces,
+  control characters, ``(...)`` and ``;`` comments are not stored; ``char_counter >= LINE_BUFFER_SIZE-1``
+  is an overflow, error:11).
+- **No DTR reset on a pty** (``pty.PtyBridge``): the board boots once when the bridge starts; opening the
+  tty does not reboot it, so a driver sees no banner unless it sends 0x18.
 """
 
 from __future__ import annotations
@@ -44,7 +80,7 @@ DEFAULT_SETTINGS: dict[int, float] = {
     12: 0.002,
     13: 0,
     20: 1,
-    21: 0,
+    21: 1,
     22: 1,
     23: 0,
     24: 200.0,
@@ -68,7 +104,14 @@ DEFAULT_SETTINGS: dict[int, float] = {
     132: 150.0,
 }
 INT_SETTINGS = {0, 1, 2, 3, 4, 5, 6, 10, 13, 20, 21, 22, 23, 26, 30, 31, 32}
-CRITICAL_ALARMS = {1, 2, 3, 6, 7, 8, 9}
+LOCKING_ALARMS = {1, 2}  # protocol.c: only hard and soft limits wait for a new reset
+ALARM_REPORT_DELAY_S = 0.5  # report.c report_alarm_message(): delay_ms(500)
+HOMING_SEARCH_SCALAR = 1.5  # config.h HOMING_AXIS_SEARCH_SCALAR: seek travel = 1.5 x max travel
+HOMING_LOCATE_SCALAR = 5.0  # config.h HOMING_AXIS_LOCATE_SCALAR
+HOMING_CYCLES = ((2,), (0, 1))  # config.h HOMING_CYCLE_0 (Z), HOMING_CYCLE_1 (X and Y)
+WCO_REFRESH = (10, 30)  # config.h REPORT_WCO_REFRESH_IDLE_COUNT / _BUSY_COUNT
+OVR_REFRESH = (10, 20)  # config.h REPORT_OVR_REFRESH_IDLE_COUNT / _BUSY_COUNT
+SWITCH_EPS_MM = 1e-3
 WORD = re.compile(r"([A-Z])([-+]?(?:\d+\.?\d*|\.\d+))")
 
 
@@ -160,6 +203,10 @@ class GrblBoard(Board):
         self.reports = 0
         self.alarms: list[int] = []
         self.commands: list[str] = []
+        self.alarm_delay_s = float(params.get("alarm_delay_s", ALARM_REPORT_DELAY_S))
+        self.check_limits = params.get("check_limits", "1") not in ("0", "false", "no")
+        self.lost_resets = 0  # 0x18 bytes that arrived inside the alarm report delay and were discarded
+        self.homing_s: float | None = None  # duration of the last homing cycle (board seconds)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"grbl-{name}", daemon=True)
         self._power_up()
@@ -167,6 +214,15 @@ class GrblBoard(Board):
 
     # -- state --------------------------------------------------------------------------------
     def _power_up(self) -> None:
+        """Power-up or DTR reboot: GRBL counts from MPos 0 wherever the axes physically stand."""
+        old = getattr(self, "offset", None)
+        if old is None:  # first power-up: the carriage stands mid-travel (param power_up_mpos=x,y,z)
+            given = self.params.get("power_up_mpos")
+            travel = [self.settings[130 + i] for i in range(3)]
+            old = [float(v) for v in given.split(",")] if given else [-t / 2 for t in travel]
+            self.mpos = [0.0, 0.0, 0.0]
+        physical = [m + o for m, o in zip(self.mpos, old, strict=False)]
+        self.offset = physical  # true machine position = reported MPos + offset (0 once homed)
         self.mpos = [0.0, 0.0, 0.0]
         self.homed = False
         self._reset_runtime()
@@ -182,8 +238,17 @@ class GrblBoard(Board):
         self.hold_segment: Segment | None = None
         self.dwell_until: float | None = None
         self.homing_until: float | None = None
-        self.critical = False  # a critical alarm waits for a reset: lines are not processed
-        self.pins = ""
+        self.homing_started: float | None = None
+        self.locked = False  # ALARM:1/2 wait for a new reset: nothing but a reset is processed
+        self.report_delay_until: float | None = None  # report_alarm_message()'s 500 ms
+        self.reported_alarm: int | None = None
+        self.reset_requested = False  # EXEC_RESET set while the main loop is blocked
+        self.status_requested = False  # EXEC_STATUS_REPORT set while the main loop is blocked
+        self.executing = False  # a line is being executed: its ok is still owed, even across a reset
+        self.wco_counter = 0
+        self.ovr_counter = 0
+        self.pins = ""  # pins forced by a fault knob (the limit switches come from the position)
+        self.switch_pressed = self._pressed()
         self.modal = {"motion": "G0", "distance": "G90", "units": "G21", "feed": 0.0}
         self.move_started = False
         self.fault_fired = False
@@ -203,11 +268,7 @@ class GrblBoard(Board):
 
     def on_open(self) -> None:
         # the Arduino's auto-reset on DTR: opening the port reboots GRBL (settings survive)
-        self.mpos = [0.0, 0.0, 0.0]
-        self.homed = False
-        self._reset_runtime()
-        self.state = "Alarm" if self.settings[22] else "Idle"
-        self._schedule_boot()
+        self._power_up()
 
     def replug(self) -> None:
         with self.lock:
@@ -216,6 +277,25 @@ class GrblBoard(Board):
 
     def unplug(self) -> None:
         super().unplug()
+
+    # -- limit switches -----------------------------------------------------------------------
+    def _switch_mpos(self, axis: int) -> float:
+        """Machine position of the axis' switch: the homing end (``$23`` bit set: the negative end)."""
+        return -self.settings[130 + axis] if int(self.settings[23]) >> axis & 1 else 0.0
+
+    def _pressed(self, pos: list[float] | None = None) -> str:
+        """Axes whose switch is closed at reported position ``pos`` (the true position decides)."""
+        pos = self.mpos if pos is None else pos
+        out = ""
+        for i, axis in enumerate("XYZ"):
+            switch = self._switch_mpos(i)
+            towards = -1.0 if int(self.settings[23]) >> i & 1 else 1.0
+            if (pos[i] + self.offset[i] - switch) * towards >= -SWITCH_EPS_MM:
+                out += axis
+        return out
+
+    def _main_loop_blocked(self) -> bool:
+        return self.homing_until is not None or self.report_delay_until is not None or self.locked
 
     # -- input --------------------------------------------------------------------------------
     def receive(self, data: bytes) -> None:
@@ -228,14 +308,19 @@ class GrblBoard(Board):
 
     def _receive_byte(self, byte: int) -> None:
         if byte == 0x3F:  # '?'
-            if self.homing_until is None:  # GRBL sends no status while homing
+            if self._main_loop_blocked():  # only the flag is set; answered when the loop runs again
+                self.status_requested = True
+            else:
                 self._status_report()
         elif byte == 0x21:  # '!'
             self._feed_hold()
         elif byte == 0x7E:  # '~'
             self._cycle_start()
         elif byte == 0x18:
-            self._soft_reset()
+            if self.report_delay_until is not None:
+                self.reset_requested = True  # a limit alarm discards it when the delay ends
+            else:
+                self._soft_reset()
         elif byte == 0x85:
             self._jog_cancel()
         elif 0x80 <= byte <= 0xA4:
@@ -303,15 +388,26 @@ class GrblBoard(Board):
             self._begin_hold(jog_cancel=True)
 
     def _soft_reset(self) -> None:
+        """0x18 taken by the main loop (motion_control.c ``mc_reset()``)."""
+        if self.locked:
+            self._reboot()
+            return
         in_motion = self.state in ("Run", "Jog", "Hold:1", "Home")
         if in_motion:
             if self.segment is not None:
                 self.mpos = self.segment.position(self.now())
             elif self.hold_segment is not None:
                 self.mpos = self.hold_segment.position(self.now())
-            code = 6 if self.state == "Home" else 3
-            self._alarm(code, critical=False)
             self.homed = False
+            self.reset_requested = True  # the reboot follows the alarm report
+            self._alarm(6 if self.state == "Home" else 3)
+            return
+        self._reboot()
+
+    def _reboot(self) -> None:
+        """The abort returns to main(): the owed ok, then re-initialisation and the banner."""
+        if self.executing or (len(self.planner) >= PLANNER_BLOCKS and b"\n" in self.rx):
+            self.send_line("ok")  # protocol_main_loop() reports the interrupted line before returning
         was_alarm = self.state == "Alarm"
         self._reset_runtime()
         self.state = "Alarm" if was_alarm else "Idle"
@@ -323,11 +419,18 @@ class GrblBoard(Board):
         self.booted = True
         self.send_raw(b"\r\n")
         self.send_line(BANNER)
+        self.switch_pressed = self._pressed()
+        if self.settings[21] and self.check_limits and self.switch_pressed:
+            self.state = "Alarm"  # CHECK_LIMITS_AT_INIT
+            self.send_line("[MSG:Check Limits]")
         if self.state == "Alarm":
             self.send_line("[MSG:'$H'|'$X' to unlock]")
 
-    def _alarm(self, code: int, critical: bool = True) -> None:
+    def _alarm(self, code: int) -> None:
+        """``ALARM:N``, then the main loop is blocked for the report delay (see ``_end_report_delay``)."""
         self.alarms.append(code)
+        blocked_line = len(self.planner) >= PLANNER_BLOCKS and b"\n" in self.rx
+        self.executing = self.executing or blocked_line or self.dwell_until is not None
         self.state = "Alarm"
         self.segment = None
         self.hold_segment = None
@@ -336,9 +439,22 @@ class GrblBoard(Board):
         self.homing_until = None
         self.dwell_until = None
         self.send_line(f"ALARM:{code}")
-        if critical and code in CRITICAL_ALARMS:
-            self.critical = True
+        self.reported_alarm = code
+        self.report_delay_until = time.monotonic() + self.alarm_delay_s
+
+    def _end_report_delay(self) -> None:
+        self.report_delay_until = None
+        if self.reported_alarm in LOCKING_ALARMS:
+            if self.reset_requested:
+                self.lost_resets += 1
+            self.reset_requested = False  # system_clear_exec_state_flag(EXEC_RESET)
             self.send_line("[MSG:Reset to continue]")
+            self.locked = True
+        elif self.reset_requested:
+            self._reboot()
+        elif self.status_requested:
+            self.status_requested = False
+            self._status_report()
 
     # -- status -------------------------------------------------------------------------------
     def current_position(self) -> list[float]:
@@ -370,11 +486,21 @@ class GrblBoard(Board):
         if self.block is not None and self.block.line_no is not None:
             fields.append(f"Ln:{self.block.line_no}")
         fields.append(f"FS:{self._speed():.0f},0")
-        if self.pins:
-            fields.append(f"Pn:{self.pins}")
-        if self.reports % 10 == 5:  # like GRBL: WCO only every so many reports, not necessarily the first
+        pins = "".join(a for a in "XYZ" if a in self._pressed(pos) + self.pins)
+        if pins:  # report.c: the Pn field is left out while no pin is active
+            fields.append(f"Pn:{pins}")
+        busy = self.state in ("Run", "Jog", "Home") or self.state.startswith(("Hold", "Door"))
+        if self.wco_counter > 0:
+            self.wco_counter -= 1
+        else:
+            self.wco_counter = WCO_REFRESH[busy] - 1
+            if self.ovr_counter == 0:
+                self.ovr_counter = 1  # a WCO report puts Ov into the next one
             fields.append("WCO:" + ",".join(f"{w:.3f}" for w in self.wco))
-        elif self.reports % 10 == 6:
+        if self.ovr_counter > 0:
+            self.ovr_counter -= 1
+        else:
+            self.ovr_counter = OVR_REFRESH[busy] - 1
             fields.append("Ov:" + ",".join(str(o) for o in self.ov))
         self.send_line("<" + "|".join(fields) + ">")
 
@@ -395,16 +521,19 @@ class GrblBoard(Board):
                 raise
 
     def _tick(self) -> None:
+        if self.report_delay_until is not None:
+            if time.monotonic() >= self.report_delay_until:
+                self._end_report_delay()
+            return
+        if self.locked:
+            return
         t = self.now()
+        moving = self.segment is not None or self.hold_segment is not None
         self._advance_motion(t)
+        if self._hard_limit_tripped(moving):
+            return
         if self.homing_until is not None:
-            if time.monotonic() >= self.homing_until:
-                self.homing_until = None
-                pulloff = self.settings[27]
-                self.mpos = [-pulloff, -pulloff, -pulloff]
-                self.homed = True
-                self.state = "Idle"
-                self.send_line("ok")
+            self._homing_tick()
             return
         if self.dwell_until is not None:
             if self.segment or self.block or self.planner or self.hold or self.hold_segment:
@@ -413,9 +542,8 @@ class GrblBoard(Board):
                 self.state = "Idle"
             if t >= self.dwell_until:
                 self.dwell_until = None
+                self.executing = False
                 self.send_line("ok")
-            return
-        if self.critical:
             return
         while True:
             idx = self.rx.find(b"\n")
@@ -426,8 +554,59 @@ class GrblBoard(Board):
             raw = bytes(self.rx[:idx])
             del self.rx[: idx + 1]
             self._execute_line(raw.decode("ascii", "replace").strip())
-            if self.dwell_until is not None or self.homing_until is not None or self.critical:
+            if self._main_loop_blocked() or self.dwell_until is not None:
                 return
+
+    def _hard_limit_tripped(self, moving: bool) -> bool:
+        """limits.c ISR(LIMIT_INT_vect): a switch closing during motion kills the steppers (ALARM:1)."""
+        pressed = self._pressed(self.current_position())
+        new = [a for a in pressed if a not in self.switch_pressed]
+        self.switch_pressed = pressed
+        if not new or not self.settings[21] or not moving:
+            return False
+        self.mpos = self.current_position()
+        self.homed = False
+        self._alarm(1)
+        return True
+
+    def _homing_duration(self) -> float:
+        """Board seconds of ``$H`` from the true position: Z, then X and Y (limits.c, config.h)."""
+        pulloff, locate = self.settings[27], max(self.settings[24], 1e-3) / 60.0
+        total = 0.0
+        for cycle in HOMING_CYCLES:
+            seek = 0.0
+            for i in cycle:
+                rate = min(self.settings[25], self.settings[110 + i]) / 60.0
+                distance = abs(self._switch_mpos(i) - self.mpos[i] - self.offset[i])
+                seek = max(seek, distance / rate + 2 * pulloff / rate)
+            total += seek + pulloff / locate
+        return total
+
+    def _homing_tick(self) -> None:
+        f = self.faults
+        if f.alarm_mid_move and self.homing_started is not None:
+            if time.monotonic() >= (self.homing_started + self.homing_until) / 2:
+                code, f.alarm_mid_move = f.alarm_mid_move, 0
+                self.homed = False
+                self.reset_requested = True  # limits_go_home() calls mc_reset() on a homing failure
+                self._alarm(code)
+                return
+        if time.monotonic() >= self.homing_until:
+            self.homing_until = None
+            pulloff = self.settings[27]
+            self.mpos = [
+                self._switch_mpos(i) + (pulloff if int(self.settings[23]) >> i & 1 else -pulloff)
+                for i in range(3)
+            ]
+            self.offset = [0.0, 0.0, 0.0]
+            self.switch_pressed = self._pressed()
+            self.homed = True
+            self.state = "Idle"
+            self.executing = False
+            self.send_line("ok")
+            if self.status_requested:  # the '?' that came during the cycle
+                self.status_requested = False
+                self._status_report()
 
     def _advance_motion(self, t: float) -> None:
         if self.hold_segment is not None:
@@ -474,7 +653,7 @@ class GrblBoard(Board):
             self.fault_fired = True
             self.mpos = seg.position(t)  # the steppers are killed where they are
             self.homed = False
-            self.pins = "X" if code == 1 else ""
+            self.pins = "X" if code == 1 else ""  # a switch bounce: released again after the reset
             self._alarm(code)
             return True
         if f.disconnect_mid_move:
@@ -515,7 +694,7 @@ class GrblBoard(Board):
             code, self.faults.error_next = self.faults.error_next, 0
             self.send_line(f"error:{code}")
             return
-        if len(line) >= LINE_MAX:
+        if stored_chars(line) >= LINE_MAX:
             self.send_line("error:11")
             return
         try:
@@ -568,11 +747,11 @@ class GrblBoard(Board):
                 raise GcodeError(5)
             if busy:
                 raise GcodeError(8)
-            travel = max(self.settings[130], self.settings[131], self.settings[132])
-            seek = travel / (self.settings[25] / 60.0)
-            locate = 2 * self.settings[27] / (self.settings[24] / 60.0)
+            self.homing_s = self._homing_duration()
             self.state = "Home"
-            self.homing_until = time.monotonic() + self.real(seek * 0.5 + locate)
+            self.executing = True
+            self.homing_started = time.monotonic()
+            self.homing_until = self.homing_started + self.real(self.homing_s)
             return  # ok when the cycle ends
         elif cmd.startswith("J="):
             self._jog(line[3:])
@@ -719,6 +898,7 @@ class GrblBoard(Board):
             if axes:
                 raise GcodeError(31)
             self.dwell_until = self.now() + p_value
+            self.executing = True  # mc_dwell() -> protocol_buffer_synchronize(): the ok is owed
             return  # ok once the planner has drained and the dwell has passed
         self.modal["motion"] = motion
         if axes:
@@ -747,12 +927,21 @@ class GrblBoard(Board):
             if self._soft_limit_violation(tuple(target)):
                 if self.state == "Run":  # GRBL holds the machine first, then resets into the alarm
                     self.mpos = self.current_position()
+                self.executing = True  # mc_line() returns into the parser: this line's ok comes later
                 self._alarm(2)
                 return
             self.planner.append(Block(tuple(target), rate, line_no=line_no))
             if self.state == "Idle":
                 self.state = "Run"
         self.send_line("ok")
+
+
+UNSTORED = re.compile(r"\([^)]*\)?|;.*|[\x00- ]")  # comments, whitespace and control characters
+
+
+def stored_chars(line: str) -> int:
+    """What protocol_main_loop() stores of a line: comments and characters <= ' ' are dropped."""
+    return len(UNSTORED.sub("", line))
 
 
 class Serial(SimPort):
