@@ -1,4 +1,5 @@
-"""``python -m agent run [--config FILE] [PLAN]`` and ``python -m agent check [--config FILE]``.
+"""``python -m agent run [--config FILE] [PLAN]``, ``python -m agent check [--config FILE]`` and
+``python -m agent commands [--config FILE] [--json]`` (each device's own commands).
 
 Exit codes: 0 success (a plan run: completed), 1 plan did not complete, 2 bad config or usage,
 3 a device or the bus could not be opened.
@@ -45,6 +46,9 @@ def _parser() -> argparse.ArgumentParser:
     check = sub.add_parser("check", help="validate a config and probe its devices")
     check.add_argument("--config", default=None)
     check.add_argument("--no-probe", action="store_true", help="validate only; touch no hardware")
+    cmds = sub.add_parser("commands", help="list each device's own commands (touches no hardware)")
+    cmds.add_argument("--config", default=None)
+    cmds.add_argument("--json", action="store_true", help="print the catalogue as JSON")
     return p
 
 
@@ -138,6 +142,10 @@ def cmd_run(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
+        if args.command == "commands":
+            from agent.device_commands import print_catalogue
+
+            return print_catalogue(load_config(args.config), as_json=args.json)
         return cmd_check(args) if args.command == "check" else cmd_run(args)
     except ConfigError as exc:
         print(f"config error:\n{exc}", file=sys.stderr)

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from agent.device_commands import DEVICE_PREFIX, DeviceCommands
 from agent.errors import CommandError, PlanError, RunStateError
 
 if TYPE_CHECKING:
@@ -194,6 +195,7 @@ class CommandRouter:
 
     def __init__(self, agent: Agent):
         self.agent = agent
+        self.device_commands = DeviceCommands(agent)
         self._handlers: dict[str, Callable[[Any], Any]] = {
             "status": lambda a: agent.status(),
             "plans": lambda a: agent.plans(),
@@ -212,6 +214,8 @@ class CommandRouter:
         }
 
     def __call__(self, command: str, raw: dict[str, Any]) -> Any:
+        if command.startswith(DEVICE_PREFIX):  # commands the drivers register (agent.device_commands)
+            return self.device_commands.handle(command, raw)
         args = parse_args(command, raw)
         return self.execute(command, args)
 

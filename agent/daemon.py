@@ -20,6 +20,7 @@ from agent.capture.schedule import Scheduler
 from agent.capture.spool import Spool
 from agent.commands import CommandRouter
 from agent.config import RigConfig
+from agent.device_commands import specs_of
 from agent.drivers.base import CameraSettings, Trigger
 from agent.drivers.registry import build_devices
 from agent.errors import CommandError, ConfigError, DeviceError
@@ -327,6 +328,7 @@ class Agent:
         except Exception as exc:
             h = {"ok": False, "error": str(exc)}
         h["role"] = dev.role
+        h["commands"] = [spec.name for spec in specs_of(dev)]  # agent.device_commands
         if dev.role in ("turntable", "stage"):
             try:
                 h["pose"] = dev.pose()

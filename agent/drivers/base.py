@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from agent.errors import DeviceError
 
@@ -158,6 +160,54 @@ class Strobe(Device, Protocol):
 @runtime_checkable
 class Sensor(Device, Protocol):
     def read(self, timeout: float | None = None) -> dict[str, float]: ...
+
+
+# -- commands a driver offers (Klipper's register_command, as a small protocol) ---------------------
+class CommandArgs(BaseModel):
+    """Base of a device command's arguments: unknown keys, NaN/inf and loose types are refused."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
+
+
+class NoCommandArgs(CommandArgs):
+    pass
+
+
+class JogArgs(CommandArgs):
+    """An incremental jog of a stage, in mm (checked against the soft limits by the driver)."""
+
+    dx: float = Field(default=0.0, ge=-5000, le=5000, description="X increment, mm")
+    dy: float = Field(default=0.0, ge=-5000, le=5000, description="Y increment, mm")
+    dz: float = Field(default=0.0, ge=-5000, le=5000, description="Z increment, mm")
+    feed_mm_min: float | None = Field(default=None, gt=0, le=60000, description="jog feed, mm/min")
+
+    @model_validator(mode="after")
+    def _some_motion(self) -> JogArgs:
+        if not (self.dx or self.dy or self.dz):
+            raise ValueError("give dx, dy and/or dz (mm), not all zero")
+        return self
+
+
+@dataclass(frozen=True)
+class CommandSpec:
+    """One command a device offers: ``run(args)`` is called with a validated ``args`` model.
+
+    ``moves``: the command moves (or may move) the device, so it is refused while a run uses it.
+    ``clears_alarm``: the command is a way out of an alarm (the event log records who used it)."""
+
+    name: str
+    summary: str
+    run: Callable[[Any], Any]
+    args: type[CommandArgs] = NoCommandArgs
+    moves: bool = True
+    clears_alarm: bool = False
+
+
+@runtime_checkable
+class Commandable(Protocol):
+    """A device that registers its own commands (served over Zenoh and HTTP by ``agent.device_commands``)."""
+
+    def commands(self) -> list[CommandSpec]: ...
 
 
 class SafeStateMixin:

@@ -43,7 +43,7 @@ from typing import Any
 import structlog
 from pydantic import BaseModel, ConfigDict, Field
 
-from agent.drivers.base import SafeStateMixin
+from agent.drivers.base import CommandSpec, JogArgs, SafeStateMixin
 from agent.drivers.serial_link import ReconnectPolicy, SerialLink
 from agent.errors import (
     DeviceDisconnected,
@@ -1046,6 +1046,39 @@ class GrblGantry(SafeStateMixin):
         if self.link.is_open:
             self._stop_now()
 
+    # -- commands registered for the command layer ----------------------------------------------
+    def commands(self) -> list[CommandSpec]:
+        return [
+            CommandSpec(
+                "recover",
+                "Soft reset, resynchronise, then home (or $X when the alarm kept the position and unlock "
+                "is allowed)",
+                lambda a: self.recover(),
+                clears_alarm=True,
+            ),
+            CommandSpec(
+                "unlock",
+                "$X: leave the alarm without homing (only if allow_unlock)",
+                lambda a: self.unlock(),
+                clears_alarm=True,
+            ),
+            CommandSpec(
+                "home",
+                "$H homing cycle (after an alarm: reset first)",
+                lambda a: self.home(),
+                clears_alarm=True,
+            ),
+            CommandSpec(
+                "jog",
+                "Incremental jog ($J=G91), within the soft limits",
+                lambda a: self.jog(a.dx, a.dy, a.dz, a.feed_mm_min),
+                args=JogArgs,
+            ),
+            CommandSpec("jog_cancel", "Cancel a jog (0x85)", lambda a: self.jog_cancel()),
+            CommandSpec("feed_hold", "Feed hold (!): decelerate and hold", lambda a: self.feed_hold()),
+            CommandSpec("resume", "Cycle start (~) after a feed hold", lambda a: self.resume()),
+        ]
+
     # -- reports ------------------------------------------------------------------------------
     def pose(self) -> dict[str, Any]:
         pos = self.confirmed
@@ -1060,6 +1093,14 @@ class GrblGantry(SafeStateMixin):
             "confirmed": self.confirmed is not None,
             "target_mm": list(self._target) if self._target else None,
         }
+
+    def _clear_with(self) -> list[str]:
+        """The commands that clear the current alarm or fault (the phone page shows these buttons)."""
+        if self.alarm is None and self._fault is None:
+            return []
+        kept = self.alarm in POSITION_KEPT_ALARMS and self.homed
+        ways = ["unlock"] if self.options.allow_unlock and (kept or not self.options.homing_enabled) else []
+        return ways + (["home"] if self.options.homing_enabled else []) + ["recover"]
 
     def probe(self) -> dict[str, Any]:
         info: dict[str, Any] = {
@@ -1088,8 +1129,11 @@ class GrblGantry(SafeStateMixin):
             "state": None if st is None else st.state,
             "homed": self.homed,
             "alarm": self.alarm,
+            "alarm_text": None if self.alarm is None else ALARM_MEANINGS.get(self.alarm, "unknown alarm"),
+            "clear_with": self._clear_with(),
             "moves": self.moves,
             "faults": self.faults,
+            "last_recovery": self.recoveries[-1] if self.recoveries else None,
             "error": None if self._fault is None else str(self._fault),
             "reconnects": max(0, self.link.opens - 1),
         }

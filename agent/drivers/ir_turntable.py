@@ -10,6 +10,7 @@ and the pose reports both. ``calibrate_full_turn`` times a full turn between two
 from __future__ import annotations
 
 import math
+import queue
 import threading
 import time
 from collections.abc import Callable
@@ -17,7 +18,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from agent.drivers.base import SafeStateMixin
+from agent.drivers.base import CommandArgs, CommandSpec, SafeStateMixin
 from agent.drivers.serial_link import SerialLink
 from agent.errors import DeviceError, DeviceTimeout, MotionFault, ProtocolError
 
@@ -47,6 +48,10 @@ class IrTurntableOptions(BaseModel):
     time_scale: float = Field(default=1.0, gt=0, le=1.0)
 
 
+class CalibrateArgs(CommandArgs):
+    timeout_s: float = Field(default=120.0, ge=5, le=600, description="wait for each pass of the mark, s")
+
+
 class IrTurntable(SafeStateMixin):
     role = "turntable"
     Options = IrTurntableOptions
@@ -63,6 +68,7 @@ class IrTurntable(SafeStateMixin):
         self.moves = 0
         self.acks = 0
         self._abort = threading.Event()
+        self._marks: queue.Queue[float] = queue.Queue(maxsize=8)  # operator "mark passed" presses
         self._lock = threading.RLock()
         self._open = False
 
@@ -217,6 +223,40 @@ class IrTurntable(SafeStateMixin):
             self.speed_dps = 360.0 / period
             self.zero()  # the table stopped just past the mark
             return self.speed_dps
+
+    # -- commands registered for the command layer ----------------------------------------------
+    def mark(self) -> None:
+        """The operator saw the table's mark pass its pointer (during ``calibrate``)."""
+        try:
+            self._marks.put_nowait(time.monotonic())
+        except queue.Full:
+            pass  # nobody is calibrating; the presses are not kept
+
+    def _wait_for_mark(self, timeout: float) -> float | None:
+        try:
+            return self._marks.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def calibrate(self, timeout_s: float = 120.0) -> dict[str, float]:
+        """Full-turn calibration by hand: the table turns; press ``mark`` twice as the mark passes."""
+        while not self._marks.empty():
+            self._marks.get_nowait()
+        speed = self.calibrate_full_turn(self._wait_for_mark, timeout=timeout_s)
+        return {"speed_dps": round(speed, 4)}
+
+    def commands(self) -> list[CommandSpec]:
+        return [
+            CommandSpec(
+                "calibrate",
+                "Time a full turn: the table turns; send mark each time its mark passes the pointer (twice)",
+                lambda a: self.calibrate(a.timeout_s),
+                args=CalibrateArgs,
+            ),
+            CommandSpec(
+                "mark", "The mark passed the pointer (during calibrate)", lambda a: self.mark(), moves=False
+            ),
+        ]
 
     # -- reports ------------------------------------------------------------------------------
     def probe(self) -> dict[str, Any]:

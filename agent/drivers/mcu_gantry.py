@@ -15,6 +15,7 @@ from typing import Any
 
 from pydantic import Field
 
+from agent.drivers.base import CommandSpec, JogArgs
 from agent.drivers.mcu_protocol import Frame, McuDevice, McuDeviceOptions, floats
 from agent.errors import (
     DeviceDisconnected,
@@ -246,9 +247,46 @@ class McuGantry(McuDevice):
             self.alarm = None
 
     def recover(self) -> None:
-        """After an alarm or a fault: clear, then home."""
-        self.clear_alarm()
-        self.home()
+        """After an alarm or a fault: clear, then home (the board considers the position lost)."""
+        with self._op_lock:
+            self.clear_alarm()
+            self.home()
+
+    def jog(
+        self, dx: float = 0.0, dy: float = 0.0, dz: float = 0.0, feed_mm_min: float | None = None
+    ) -> Vec3:
+        """A relative move (the MCU protocol has no jog mode), within the soft limits; arrival confirmed."""
+        with self._op_lock:
+            self.ready()
+            self.status()
+            x, y, z = (p + d for p, d in zip(self.last_pos, (dx, dy, dz), strict=False))
+            return self.move_to(x, y, z, feed_mm_min=feed_mm_min)
+
+    def commands(self) -> list[CommandSpec]:
+        return [
+            CommandSpec("recover", "CLEAR the alarm, then HOME", lambda a: self.recover(), clears_alarm=True),
+            CommandSpec(
+                "unlock",
+                "CLEAR the alarm without homing (moves stay refused until homed)",
+                lambda a: self.clear_alarm(),
+                clears_alarm=True,
+            ),
+            CommandSpec(
+                "home",
+                "HOME (after an alarm: CLEAR first)",
+                lambda a: self.recover() if self.alarm else self.home(),
+                clears_alarm=True,
+            ),
+            CommandSpec(
+                "jog",
+                "Relative move, within the soft limits",
+                lambda a: self.jog(a.dx, a.dy, a.dz, a.feed_mm_min),
+                args=JogArgs,
+            ),
+            CommandSpec("jog_cancel", "STOP the jog (controlled deceleration)", lambda a: self.stop()),
+            CommandSpec("feed_hold", "HOLD: decelerate and hold", lambda a: self.feed_hold()),
+            CommandSpec("resume", "RESUME after a hold", lambda a: self.resume()),
+        ]
 
     def _stop_quietly(self) -> None:
         try:
@@ -290,5 +328,7 @@ class McuGantry(McuDevice):
             "state": self.state,
             "homed": self.homed,
             "alarm": self.alarm,
+            "alarm_text": None if not self.alarm else ALARMS.get(self.alarm, "unknown alarm"),
+            "clear_with": ["unlock", "home", "recover"] if self.alarm else [],
             "moves": self.moves,
         }

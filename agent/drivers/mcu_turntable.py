@@ -13,6 +13,7 @@ from typing import Any, Literal
 
 from pydantic import Field
 
+from agent.drivers.base import CommandSpec
 from agent.drivers.mcu_protocol import Frame, McuDevice, McuDeviceOptions
 from agent.errors import DeviceDisconnected, DeviceError, DeviceRejected, DeviceTimeout, MotionFault
 
@@ -183,6 +184,26 @@ class McuTurntable(McuDevice):
             self.request("CLEAR")
             self.alarm = None
 
+    def recover(self) -> None:
+        """After an alarm: CLEAR, then home (a stall or encoder alarm loses the index)."""
+        with self._op_lock:
+            self.clear_alarm()
+            self.home()
+
+    def commands(self) -> list[CommandSpec]:
+        return [
+            CommandSpec("recover", "CLEAR the alarm, then home", lambda a: self.recover(), clears_alarm=True),
+            CommandSpec(
+                "unlock", "CLEAR the alarm without homing", lambda a: self.clear_alarm(), clears_alarm=True
+            ),
+            CommandSpec(
+                "home",
+                "Home (after an alarm: CLEAR first)",
+                lambda a: self.recover() if self.alarm else self.home(),
+                clears_alarm=True,
+            ),
+        ]
+
     def _stop_quietly(self) -> None:
         try:
             self.client.request("STOP", timeout=min(0.5, self.options.reply_timeout_s))
@@ -207,4 +228,10 @@ class McuTurntable(McuDevice):
         }
 
     def health(self) -> dict[str, Any]:
-        return {**super().health(), "state": self.state, "alarm": self.alarm, "moves": self.moves}
+        return {
+            **super().health(),
+            "state": self.state,
+            "alarm": self.alarm,
+            "clear_with": ["unlock", "home", "recover"] if self.alarm else [],
+            "moves": self.moves,
+        }

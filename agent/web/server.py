@@ -38,6 +38,7 @@ from agent.commands import (
     StartArgs,
     TriggerArgs,
 )
+from agent.device_commands import add_routes as add_device_command_routes
 from agent.errors import (
     BusError,
     CommandError,
@@ -639,6 +640,8 @@ def build_app(web: WebServer) -> FastAPI:
     @app.post("/api/devices/{device}/home", tags=["motion"], dependencies=[*write, motion_limit])
     def home(device: Annotated[str, Path(pattern=NAME)]) -> dict[str, Any]:
         return web.call("home", {"device": device})
+
+    add_device_command_routes(app, web, [*write, motion_limit], COOKIE)  # the drivers' own commands
 
     # -- pushed updates -----------------------------------------------------------------------
     @app.get(

@@ -3,7 +3,7 @@
 (function () {
   "use strict";
   var $ = function (id) { return document.getElementById(id); };
-  var ui = {status: null, plans: {}, cameras: {}, camera: null, motionKey: "", thumbsTimer: null, runId: null};
+  var ui = {status: null, plans: {}, cameras: {}, camera: null, motionKey: "", alarmKey: null, thumbsTimer: null, runId: null};
 
   function el(tag, attrs, text) {
     var e = document.createElement(tag);
@@ -102,6 +102,51 @@
       list.appendChild(li);
     });
     buildMotion(st.devices);
+    showAlarms(st.devices);
+  }
+
+  // -- alarms: what happened, what it means, the buttons that clear it -------------------------
+  var CLEAR_LABELS = {unlock: "Unlock", home: "Home", recover: "Recover"};
+
+  function showAlarms(devices) {
+    var names = Object.keys(devices).filter(function (n) {
+      var d = devices[n];
+      return (d.alarm !== null && d.alarm !== undefined) || (d.clear_with && d.clear_with.length);
+    });
+    var key = JSON.stringify(names.map(function (n) {
+      return [n, devices[n].alarm, devices[n].clear_with, devices[n].error];
+    }));
+    if (key === ui.alarmKey) { return; }
+    ui.alarmKey = key;
+    var box = $("alarms");
+    box.textContent = "";
+    $("alarm-card").hidden = !names.length;
+    names.forEach(function (name) {
+      var d = devices[name];
+      var div = el("div", {"class": "alarm-dev", "data-device": name, "data-alarm": String(d.alarm)});
+      var title = d.alarm !== null && d.alarm !== undefined ? name + ": ALARM " + d.alarm : name + ": fault";
+      div.appendChild(el("div", {"class": "alarm-title"}, title));
+      var meaning = d.alarm_text || d.error || "";
+      if (meaning) { div.appendChild(el("div", {"class": "small alarm-text"}, meaning)); }
+      var row = el("div", {"class": "row buttons"});
+      (d.clear_with || []).forEach(function (cmd) {
+        var btn = el("button", {type: "button", id: "clear-" + name + "-" + cmd,
+                                "class": cmd === "recover" ? "primary" : ""}, CLEAR_LABELS[cmd] || cmd);
+        btn.addEventListener("click", function () {
+          Array.prototype.forEach.call(row.children, function (b) { b.disabled = true; });
+          var path = "/api/devices/" + encodeURIComponent(name) + "/commands/" + encodeURIComponent(cmd);
+          act("POST", path, undefined, name + ": " + (CLEAR_LABELS[cmd] || cmd).toLowerCase() + " done")
+            .catch(function () {})
+            .then(function () {
+              Array.prototype.forEach.call(row.children, function (b) { b.disabled = false; });
+              ui.alarmKey = null;  // redraw from the next status
+            });
+        });
+        row.appendChild(btn);
+      });
+      div.appendChild(row);
+      box.appendChild(div);
+    });
   }
 
   // -- motion ----------------------------------------------------------------------------------
@@ -317,11 +362,23 @@
   function logEvent(ev) {
     if (ev.type === "step") { return; }  // steps move the progress bar; the log keeps transitions
     var t = new Date(ev.time_ns / 1e6).toLocaleTimeString();
+    if (ev.type === "device_command") { logDeviceCommand(t, ev); return; }
     var text = t + " " + (ev.plan || "") + " " + (ev.from ? ev.from + " → " + ev.to : ev.type);
     if (ev.reason) { text += " (" + ev.reason + ")"; }
     if (ev.error) { text += " — " + ev.error; }
     var log = $("log");
     var li = el("li", {"data-to": ev.to || ""}, text);
+    log.insertBefore(li, log.firstChild);
+    while (log.children.length > 100) { log.removeChild(log.lastChild); }
+  }
+
+  function logDeviceCommand(t, ev) {
+    var text = t + " " + ev.device + " " + ev.command + " by " + ev.by;
+    if (ev.cleared_alarm) { text += " — cleared ALARM " + ev.alarm_before; }
+    if (!ev.ok) { text += " — failed: " + ev.error; }
+    var li = el("li", {"data-command": ev.command, "data-device": ev.device,
+                       "data-cleared": ev.cleared_alarm ? "1" : "0"}, text);
+    var log = $("log");
     log.insertBefore(li, log.firstChild);
     while (log.children.length > 100) { log.removeChild(log.lastChild); }
   }
