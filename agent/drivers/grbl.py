@@ -328,6 +328,7 @@ class GrblGantry(SafeStateMixin):
         self.wco: tuple[float, ...] | None = None  # unknown until a report carries WCO
         self.homed = False
         self.alarm: int | None = None
+        self.alarm_at: float | None = None  # monotonic time the last ALARM line arrived
         self.confirmed: tuple[float, float, float] | None = None
         self.moves = 0
         self.faults = 0
@@ -586,6 +587,7 @@ class GrblGantry(SafeStateMixin):
                 self._orphan_replies = True
                 self._lock_msgs_at_alarm = self._lock_msgs
             self.alarm = code
+            self.alarm_at = time.monotonic()
             if code not in POSITION_KEPT_ALARMS:
                 self.homed = False
             self.confirmed = None
