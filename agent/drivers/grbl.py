@@ -983,8 +983,14 @@ class GrblGantry(SafeStateMixin):
         """``!``: decelerate to a stop; position kept; ``resume()`` continues the move."""
         self.realtime(b"!")
 
-    def resume(self) -> None:
-        """``~``: cycle start / resume after a feed hold."""
+    def resume(self, timeout: float = 5.0) -> None:
+        """``~``: cycle start after a feed hold, once the hold is complete (GRBL ignores it during
+        ``Hold:1``, the deceleration)."""
+        end = time.monotonic() + timeout
+        st = self.status
+        while st is not None and st.state == "Hold" and st.substate == 1 and time.monotonic() < end:
+            time.sleep(self.options.status_poll_s)
+            st = self.query_status(despite_fault=True)
         self.realtime(b"~")
 
     def jog(

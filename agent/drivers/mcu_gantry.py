@@ -236,7 +236,16 @@ class McuGantry(McuDevice):
     def feed_hold(self) -> None:
         self.request("HOLD")
 
-    def resume(self) -> None:
+    def resume(self, timeout: float = 5.0) -> None:
+        """``RESUME``, once the hold has come to rest (the board ignores it while still decelerating)."""
+        end = time.monotonic() + timeout
+        last = None
+        while time.monotonic() < end:
+            st = self.status()
+            if st.get("state") != "hold" or st.get("pos") == last:
+                break
+            last = st.get("pos")
+            time.sleep(self.options.status_poll_s)
         self.request("RESUME")
 
     def clear_alarm(self) -> None:
