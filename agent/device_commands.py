@@ -102,15 +102,6 @@ def print_catalogue(config: Any, as_json: bool = False) -> int:
     return 0
 
 
-def _describe(exc: ValidationError) -> str:
-    parts = []
-    for e in exc.errors():
-        where = ".".join(str(p) for p in e["loc"]) or "arguments"
-        what = "unknown argument" if e["type"] == "extra_forbidden" else e["msg"]
-        parts.append(f"{where}: {what}")
-    return "; ".join(parts)
-
-
 class DeviceCommands:
     """Validates and runs device commands for the agent; one device command at a time per device."""
 
@@ -137,6 +128,8 @@ class DeviceCommands:
         try:
             return spec.args.model_validate(raw)
         except ValidationError as exc:
+            from agent.commands import _describe  # the one wording of validation errors (a cycle at import)
+
             raise CommandError(f"{device}/{command}: {_describe(exc)}") from None
 
     def handle(self, name: str, raw: Any, client: str = "zenoh") -> dict[str, Any]:

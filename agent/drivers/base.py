@@ -203,6 +203,18 @@ class CommandSpec:
     clears_alarm: bool = False
 
 
+def stage_motion_commands(
+    dev: Any, jog: str, jog_cancel: str, feed_hold: str, resume: str
+) -> list[CommandSpec]:
+    """The jog and hold commands every stage driver offers; the summaries name its own protocol."""
+    return [
+        CommandSpec("jog", jog, lambda a: dev.jog(a.dx, a.dy, a.dz, a.feed_mm_min), args=JogArgs),
+        CommandSpec("jog_cancel", jog_cancel, lambda a: dev.jog_cancel()),
+        CommandSpec("feed_hold", feed_hold, lambda a: dev.feed_hold()),
+        CommandSpec("resume", resume, lambda a: dev.resume()),
+    ]
+
+
 @runtime_checkable
 class Commandable(Protocol):
     """A device that registers its own commands (served over Zenoh and HTTP by ``agent.device_commands``)."""

@@ -43,7 +43,7 @@ from typing import Any
 import structlog
 from pydantic import BaseModel, ConfigDict, Field
 
-from agent.drivers.base import CommandSpec, JogArgs, SafeStateMixin
+from agent.drivers.base import CommandSpec, SafeStateMixin, stage_motion_commands
 from agent.drivers.serial_link import ReconnectPolicy, SerialLink
 from agent.errors import (
     DeviceDisconnected,
@@ -1051,6 +1051,8 @@ class GrblGantry(SafeStateMixin):
         self._stop_now()
 
     def _safe(self) -> None:
+        if isinstance(self._fault, GrblAlarm):
+            return  # an alarm already stopped every axis; a reset now would fall in GRBL's 500 ms window
         if self.link.is_open:
             self._stop_now()
 
@@ -1076,15 +1078,13 @@ class GrblGantry(SafeStateMixin):
                 lambda a: self.home(),
                 clears_alarm=True,
             ),
-            CommandSpec(
-                "jog",
-                "Incremental jog ($J=G91), within the soft limits",
-                lambda a: self.jog(a.dx, a.dy, a.dz, a.feed_mm_min),
-                args=JogArgs,
+            *stage_motion_commands(
+                self,
+                jog="Incremental jog ($J=G91), within the soft limits",
+                jog_cancel="Cancel a jog (0x85)",
+                feed_hold="Feed hold (!): decelerate and hold",
+                resume="Cycle start (~) once the hold is complete",
             ),
-            CommandSpec("jog_cancel", "Cancel a jog (0x85)", lambda a: self.jog_cancel()),
-            CommandSpec("feed_hold", "Feed hold (!): decelerate and hold", lambda a: self.feed_hold()),
-            CommandSpec("resume", "Cycle start (~) after a feed hold", lambda a: self.resume()),
         ]
 
     # -- reports ------------------------------------------------------------------------------

@@ -15,7 +15,7 @@ from typing import Any
 
 from pydantic import Field
 
-from agent.drivers.base import CommandSpec, JogArgs
+from agent.drivers.base import CommandSpec, stage_motion_commands
 from agent.drivers.mcu_protocol import Frame, McuDevice, McuDeviceOptions, floats
 from agent.errors import (
     DeviceDisconnected,
@@ -286,16 +286,17 @@ class McuGantry(McuDevice):
                 lambda a: self.recover() if self.alarm else self.home(),
                 clears_alarm=True,
             ),
-            CommandSpec(
-                "jog",
-                "Relative move, within the soft limits",
-                lambda a: self.jog(a.dx, a.dy, a.dz, a.feed_mm_min),
-                args=JogArgs,
+            *stage_motion_commands(
+                self,
+                jog="Relative move, within the soft limits",
+                jog_cancel="STOP the jog (controlled deceleration)",
+                feed_hold="HOLD: decelerate and hold",
+                resume="RESUME once the hold has come to rest",
             ),
-            CommandSpec("jog_cancel", "STOP the jog (controlled deceleration)", lambda a: self.stop()),
-            CommandSpec("feed_hold", "HOLD: decelerate and hold", lambda a: self.feed_hold()),
-            CommandSpec("resume", "RESUME after a hold", lambda a: self.resume()),
         ]
+
+    def jog_cancel(self) -> None:
+        self.stop()
 
     def _stop_quietly(self) -> None:
         try:

@@ -13,11 +13,10 @@ import serial
 from agent.drivers.fake_firmware import board
 from agent.drivers.fake_firmware.grbl import GrblBoard
 from agent.drivers.fake_firmware.pty import PtyBridge
-from agent.drivers.grbl import GrblAlarm, GrblGantry, GrblGantryOptions
+from agent.drivers.grbl import GrblAlarm
 from agent.errors import DeviceTimeout, LimitError, MotionFault
 from tests.drivers.conftest import Timer, eventually
-
-TRAVEL = (600.0, 400.0, 150.0)
+from tests.drivers.test_grbl import make
 
 
 class Raw:
@@ -196,22 +195,6 @@ def test_pty_open_is_not_a_reset(unique):
 
 
 # -- the driver on this timing ------------------------------------------------------------------
-def make(url: str, **over: object) -> GrblGantry:
-    opts = dict(
-        port=url,
-        max_travel_mm=TRAVEL,
-        time_scale=0.01,
-        status_poll_s=0.01,
-        status_timeout_s=0.3,
-        reply_timeout_s=0.5,
-        banner_timeout_s=0.5,
-        timeout_margin_s=1.0,
-        feed_mm_min=6000.0,
-    )
-    opts.update(over)
-    return GrblGantry("gantry", GrblGantryOptions(**opts))
-
-
 @pytest.fixture
 def url(unique) -> str:
     return f"grblsim://{unique('g')}?time_scale=0.01"

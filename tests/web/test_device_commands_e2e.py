@@ -5,44 +5,20 @@ without restarting the agent."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 
 from .conftest import wait_until
 from .device_rig import grbl_rig
-from .test_browser import ARGS, CHROMIUM
+from .test_browser import phone  # noqa: F401 (headless Chromium at a phone viewport)
 
 playwright = pytest.importorskip("playwright.sync_api")
-
-
-@pytest.fixture()
-def phone(tmp_path):
-    if not Path(CHROMIUM).exists():
-        pytest.skip(f"no Chromium at {CHROMIUM}")
-    with playwright.sync_playwright() as p:
-        context = p.chromium.launch_persistent_context(
-            str(tmp_path / "profile"),
-            executable_path=CHROMIUM,
-            headless=True,
-            args=ARGS,
-            viewport={"width": 390, "height": 844},
-            is_mobile=True,
-            has_touch=True,
-            bypass_csp=True,
-        )
-        context.set_default_timeout(20_000)
-        try:
-            yield context.pages[0] if context.pages else context.new_page()
-        finally:
-            context.close()
 
 
 def run_events(agent, run_id: str, kind: str) -> list[dict]:
     return [e for e in agent.events if e.get("run_id") == run_id and e.get("type") == kind]
 
 
-def test_hard_limit_mid_raster_recovered_from_the_phone_page_then_the_raster_completes(tmp_path, phone):
+def test_hard_limit_mid_raster_recovered_from_the_phone_page_then_the_raster_completes(tmp_path, phone):  # noqa: F811 (phone: the fixture)
     with grbl_rig(tmp_path) as (agent, emu, _):
         page = phone
         errors: list[str] = []
