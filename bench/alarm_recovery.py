@@ -5,7 +5,8 @@ times ``recover()`` (reset on GRBL's timing, resynchronise, re-home) from the mo
 arrived until the gantry is homed and Idle again. Baseline, measured in the same run: ``recover()`` on
 the same gantry with no alarm (a reset and resynchronisation only), so the ratio shows what the alarm
 (GRBL's 500 ms report delay, the reset it discards, the re-homing) costs. "engine resets lost" counts
-the runs in which the engine's ``safe()`` reset fell into the 500 ms window and GRBL discarded it. Motion runs 100x fast (time_scale 0.01); GRBL's 500 ms alarm report delay and the serial
+resets GRBL discarded inside its 500 ms window (the engine's ``safe()`` runs first, as on a fault; it
+sends no reset into an alarm any more, so this stays 0). Motion runs 100x fast (time_scale 0.01); GRBL's 500 ms alarm report delay and the serial
 exchanges run in real time, as on the board.
 
     ALARM:1  hard limit: a move onto the X homing switch (a config without the pull-off margin)

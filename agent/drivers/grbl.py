@@ -770,11 +770,14 @@ class GrblGantry(SafeStateMixin):
             if not self.options.allow_unlock:
                 self._unlock()  # refuses with the reason
             started = time.monotonic()
-            alarm = self.alarm
+            alarm, homed, opens = self.alarm, self.homed, self.link.opens
             if self._open and self.link.is_open and self._fault is not None and not self._lost():
                 self._reset_and_resync()
             self._ready()
             self._unlock()
+            # the position survives a soft-limit (or probe) alarm; after any other, home before moving
+            kept = alarm in POSITION_KEPT_ALARMS and homed and self.link.opens == opens
+            self.homed = self.homed or kept or not self.options.homing_enabled
             self._record("unlock", alarm, started)
 
     def _unlock(self) -> None:

@@ -221,7 +221,9 @@ def test_recover_after_a_real_hard_limit_works_the_first_time(url):
     with pytest.raises(GrblAlarm) as info:
         g.move_to(600.0, 100.0, 100.0)
     assert info.value.code == 1
-    g.safe()  # the engine's safe(): its reset lands in the 500 ms window
+    g.safe()  # the engine's safe(): sends nothing into the alarm's 500 ms window
+    g.soft_reset()  # a reset right after the alarm (as the old driver's stop did): GRBL discards it
+    eventually(lambda: emu.lost_resets == 1, 2.0, "the early reset to be discarded")
     with Timer() as t:
         g.recover()
     assert g.homed and emu.state == "Idle" and g.health()["ok"]
@@ -281,4 +283,23 @@ def test_driver_counts_stored_characters_for_the_line_limit(url):
     assert g.command("$G" + " " * 90)[0].startswith("[GC:")  # long in bytes, 2 stored characters
     with pytest.raises(LimitError, match="line buffer"):
         g.send_line("G4P0" + "0" * 76)
+    g.close()
+
+
+def test_soft_limit_alarm_with_unlock_allowed_recovers_by_unlock_keeping_the_position(url):
+    g = make(url, allow_unlock=True, soft_limits_mm=((0, 700), (0, 400), (0, 150)))
+    g.open()
+    g.home()
+    emu = board(url)
+    g.move_to(300.0, 200.0, 100.0)
+    with pytest.raises(GrblAlarm) as info:
+        g.move_to(650.0, 200.0, 100.0)  # beyond GRBL's own $130: ALARM:2 before any motion
+    assert info.value.code == 2
+    assert g.health()["clear_with"] == ["unlock", "home", "recover"]
+    homings = emu.commands.count("$H")
+    g.unlock()  # reset after "Reset to continue", resynchronise, $X: no homing needed
+    assert emu.commands.count("$H") == homings and "$X" in emu.commands
+    assert g.homed and g.alarm is None and g.recoveries[-1]["action"] == "unlock"
+    assert g.position() == pytest.approx((300.0, 200.0, 100.0), abs=0.01)
+    assert g.move_to(310.0, 210.0, 100.0) == pytest.approx((310.0, 210.0, 100.0), abs=0.01)
     g.close()
