@@ -144,6 +144,31 @@ def test_no_status_while_homing_the_queued_request_answered_after(raw):
     assert r.texts()[0] == "ok" and r.texts()[1].startswith("<Idle")  # ok of $H, then the report
 
 
+def test_homing_failure_reboots_by_itself_after_the_report_delay(raw):
+    r, emu = raw
+    emu.faults.alarm_mid_move = 9  # the switch not found halfway through $H
+    r.send("$H\n")
+    t_alarm = r.wait_for("ALARM:9")
+    t_banner = r.wait_for("Grbl 1.1h")  # limits_go_home() called mc_reset(): no reset needed
+    assert 0.45 < t_banner - t_alarm < 1.5
+    texts = r.texts()
+    assert texts[texts.index("ALARM:9") + 1] == "ok"  # the $H line's own status, before the banner
+    r.wait_for("[MSG:'$H'|'$X' to unlock]")
+    assert emu.state == "Alarm" and "[MSG:Reset to continue]" not in texts
+
+
+def test_reset_while_moving_is_alarm_3_then_the_owed_ok_then_the_banner(raw):
+    r, emu = raw
+    r.send("G53 G1 X-500 F3000\nG4 P0\n")
+    eventually(lambda: emu.segment is not None, 2.0, "the move")
+    r.send(b"\x18")
+    t_alarm = r.wait_for("ALARM:3")
+    t_banner = r.wait_for("Grbl 1.1h")
+    assert 0.45 < t_banner - t_alarm < 1.5
+    texts = r.texts()
+    assert texts[texts.index("ALARM:3") + 1] == "ok" and texts[texts.index("ALARM:3") + 2].startswith("Grbl")
+
+
 def test_wco_in_the_first_report_after_reset_then_ov_then_every_tenth(raw):
     r, emu = raw
     r.send(b"\x18")
