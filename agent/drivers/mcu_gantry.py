@@ -15,6 +15,7 @@ from typing import Any
 
 from pydantic import Field
 
+from agent.drivers.base import CommandSpec, stage_motion_commands
 from agent.drivers.mcu_protocol import Frame, McuDevice, McuDeviceOptions, floats
 from agent.errors import (
     DeviceDisconnected,
@@ -235,7 +236,16 @@ class McuGantry(McuDevice):
     def feed_hold(self) -> None:
         self.request("HOLD")
 
-    def resume(self) -> None:
+    def resume(self, timeout: float = 5.0) -> None:
+        """``RESUME``, once the hold has come to rest (the board ignores it while still decelerating)."""
+        end = time.monotonic() + timeout
+        last = None
+        while time.monotonic() < end:
+            st = self.status()
+            if st.get("state") != "hold" or st.get("pos") == last:
+                break
+            last = st.get("pos")
+            time.sleep(self.options.status_poll_s)
         self.request("RESUME")
 
     def clear_alarm(self) -> None:
@@ -246,9 +256,47 @@ class McuGantry(McuDevice):
             self.alarm = None
 
     def recover(self) -> None:
-        """After an alarm or a fault: clear, then home."""
-        self.clear_alarm()
-        self.home()
+        """After an alarm or a fault: clear, then home (the board considers the position lost)."""
+        with self._op_lock:
+            self.clear_alarm()
+            self.home()
+
+    def jog(
+        self, dx: float = 0.0, dy: float = 0.0, dz: float = 0.0, feed_mm_min: float | None = None
+    ) -> Vec3:
+        """A relative move (the MCU protocol has no jog mode), within the soft limits; arrival confirmed."""
+        with self._op_lock:
+            self.ready()
+            self.status()
+            x, y, z = (p + d for p, d in zip(self.last_pos, (dx, dy, dz), strict=False))
+            return self.move_to(x, y, z, feed_mm_min=feed_mm_min)
+
+    def commands(self) -> list[CommandSpec]:
+        return [
+            CommandSpec("recover", "CLEAR the alarm, then HOME", lambda a: self.recover(), clears_alarm=True),
+            CommandSpec(
+                "unlock",
+                "CLEAR the alarm without homing (moves stay refused until homed)",
+                lambda a: self.clear_alarm(),
+                clears_alarm=True,
+            ),
+            CommandSpec(
+                "home",
+                "HOME (after an alarm: CLEAR first)",
+                lambda a: self.recover() if self.alarm else self.home(),
+                clears_alarm=True,
+            ),
+            *stage_motion_commands(
+                self,
+                jog="Relative move, within the soft limits",
+                jog_cancel="STOP the jog (controlled deceleration)",
+                feed_hold="HOLD: decelerate and hold",
+                resume="RESUME once the hold has come to rest",
+            ),
+        ]
+
+    def jog_cancel(self) -> None:
+        self.stop()
 
     def _stop_quietly(self) -> None:
         try:
@@ -290,5 +338,7 @@ class McuGantry(McuDevice):
             "state": self.state,
             "homed": self.homed,
             "alarm": self.alarm,
+            "alarm_text": None if not self.alarm else ALARMS.get(self.alarm, "unknown alarm"),
+            "clear_with": ["unlock", "home", "recover"] if self.alarm else [],
             "moves": self.moves,
         }
