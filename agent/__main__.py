@@ -15,9 +15,18 @@ from typing import Any
 
 import structlog
 
-from agent.config import DEFAULT_CONFIG, load_config
-from agent.errors import BusError, ConfigError, DeviceError, PhenoRigError, RunStateError
+from agent.config import DEFAULT_CONFIG, RigConfig, load_config, preflight
+from agent.errors import (
+    BusError,
+    ConfigError,
+    DeviceError,
+    PhenoRigError,
+    PlanError,
+    RunStateError,
+    StorageError,
+)
 from agent.logs import setup_logging
+from agent.validation import quote
 
 log = structlog.get_logger("phenorig.cli")
 
@@ -52,17 +61,45 @@ def _params(pairs: list[str]) -> dict[str, Any]:
     out = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
-        if not sep:
-            raise ConfigError("--param", [(pair, "expected KEY=VALUE")])
+        if not sep or not key:
+            raise ConfigError("--param", [(quote(pair), "expected KEY=VALUE")])
         try:
-            out[key] = json.loads(value)
-        except ValueError:
-            out[key] = value
+            out[key] = json.loads(value)  # NaN/Infinity parse here and are refused by the plan model
+        except (ValueError, RecursionError):
+            out[key] = value  # a plain word: the plan model says whether a string fits
     return out
 
 
+def _plan_with_params(config: RigConfig, plan: str | None, pairs: list[str]) -> Any:
+    """The plan to run, its ``--param`` values validated like the rig file (or ``None``: daemon)."""
+    params = _params(pairs)
+    if plan is None:
+        if params:
+            raise ConfigError("--param", [("", "parameters need a PLAN to apply to")])
+        return None
+    spec = config.plans.get(plan)
+    if spec is None:
+        known = ", ".join(sorted(config.plans)) or "none"
+        raise ConfigError(config.source, [(f"plans.{quote(plan)}", f"no such plan; plans: {known}")])
+    if not params:
+        return spec
+    try:
+        return spec.with_params(params)
+    except PlanError as exc:
+        raise ConfigError("--param", [(plan, str(exc))]) from None
+
+
+def _load_ready(path: str | None) -> RigConfig:
+    """The rig file, valid, and the machine able to give ``run`` what it needs (folders, TLS files)."""
+    config = load_config(path)
+    missing = preflight(config)
+    if missing:
+        raise ConfigError(config.source, missing)
+    return config
+
+
 def cmd_check(args: argparse.Namespace) -> int:
-    config = load_config(args.config)
+    config = _load_ready(args.config)
     print(
         f"{config.source}: valid (rig {config.rig.id}, {len(config.devices)} devices, "
         f"{len(config.plans)} plans)"
@@ -93,14 +130,9 @@ def cmd_check(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from agent.daemon import Agent
 
-    config = load_config(args.config)
+    config = _load_ready(args.config)
+    spec = _plan_with_params(config, args.plan, args.param)
     setup_logging(config.logging.level, config.logging.format, rig=config.rig.id)
-    params = _params(args.param)
-    if args.plan and args.plan not in config.plans:
-        raise ConfigError(
-            config.source,
-            [(f"plans.{args.plan}", f"no such plan; plans: {', '.join(sorted(config.plans)) or 'none'}")],
-        )
     agent = Agent(config)
     stop = threading.Event()
 
@@ -110,15 +142,13 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    agent.start()
     try:
+        agent.start()  # a failure half-way (web server, scheduler) still goes through shutdown()
         if not args.plan:
             while not stop.wait(0.5):
                 pass
             return 0
-        run = agent.engine.start(
-            args.plan, config.plans[args.plan].with_params(params) if params else config.plans[args.plan]
-        )
+        run = agent.engine.start(args.plan, spec)
         while agent.engine.busy() and not stop.wait(0.2):
             pass
         if stop.is_set() and agent.engine.busy():
@@ -139,15 +169,18 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         return cmd_check(args) if args.command == "check" else cmd_run(args)
-    except ConfigError as exc:
-        print(f"config error:\n{exc}", file=sys.stderr)
+    except ConfigError as exc:  # one line per problem: "config error: FILE: key: why"
+        for path, why in exc.problems:
+            print(f"config error: {exc.file}: {path or '<top>'}: {why}", file=sys.stderr)
         return 2
-    except (DeviceError, BusError) as exc:
+    except (DeviceError, BusError, StorageError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 3
-    except RunStateError as exc:  # e.g. an interrupted run of another plan is waiting to be resumed
+    except (RunStateError, PhenoRigError) as exc:  # e.g. an interrupted run of another plan waits
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        return 130
 
 
 if __name__ == "__main__":

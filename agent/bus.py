@@ -24,6 +24,7 @@ import structlog
 import zenoh
 
 from agent.errors import BusError, PhenoRigError
+from agent.validation import loads_limited, quote
 
 log = structlog.get_logger("phenorig.bus")
 
@@ -131,14 +132,12 @@ def serve_commands(
     def on_query(query: zenoh.Query) -> None:
         name = str(query.key_expr)[len(base) :]
         try:
-            try:
-                args = json.loads(query.payload.to_bytes() or b"{}") if query.payload is not None else {}
-            except ValueError:
-                raise_bad = {"ok": False, "error": "CommandError", "message": "payload is not valid JSON"}
-                query.reply_err(_json_bytes(raise_bad), encoding=zenoh.Encoding.APPLICATION_JSON)
+            try:  # size and nesting checked before parsing; the same category as HTTP's 422
+                args = loads_limited(query.payload.to_bytes() or b"{}") if query.payload is not None else {}
+            except ValueError as exc:
+                bad = {"ok": False, "error": "ArgumentError", "message": f"{name}: {exc}"}
+                query.reply_err(_json_bytes(bad), encoding=zenoh.Encoding.APPLICATION_JSON)
                 return
-            if not isinstance(args, dict):
-                args = {"value": args}
             try:
                 result = handler(name, args)
                 query.reply(
@@ -154,7 +153,7 @@ def serve_commands(
             except Exception as exc:  # a bug must still answer the caller, and be logged
                 log.exception("command failed", command=name)
                 query.reply_err(
-                    _json_bytes({"ok": False, "error": "InternalError", "message": str(exc)}),
+                    _json_bytes({"ok": False, "error": "InternalError", "message": quote(str(exc), 300)}),
                     encoding=zenoh.Encoding.APPLICATION_JSON,
                 )
         finally:

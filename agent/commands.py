@@ -17,7 +17,8 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from agent.errors import CommandError, PlanError, RunStateError
+from agent.errors import ArgumentError, CommandError, LimitError, PlanError, RunStateError
+from agent.validation import Finite, Int, Text, describe, outside_bounds, quote
 
 if TYPE_CHECKING:
     from agent.daemon import Agent
@@ -37,7 +38,7 @@ RESOLUTION_PRESETS: dict[str, tuple[int, int]] = {
 
 
 class Args(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
 
 
 class NoArgs(Args):
@@ -45,7 +46,7 @@ class NoArgs(Args):
 
 
 class StartArgs(Args):
-    plan: str = Field(min_length=1, max_length=40, description="name of a plan of the rig file")
+    plan: Text(40, min_length=1) = Field(description="name of a plan of the rig file")
     params: dict[str, Any] = Field(
         default_factory=dict,
         max_length=32,
@@ -54,25 +55,23 @@ class StartArgs(Args):
 
 
 class AbortArgs(Args):
-    reason: str = Field(default="abort requested", max_length=200)
+    reason: Text(200) = "abort requested"
 
 
 class CameraSettingsValues(Args):
     """Settings to apply to a camera; omitted fields are left as they are."""
 
-    exposure_us: float | None = Field(default=None, ge=1, le=1_000_000, description="exposure, microseconds")
-    gain: float | None = Field(default=None, ge=0, le=64, description="analogue gain (ISO / 100)")
-    white_balance_k: float | None = Field(
-        default=None, ge=1000, le=15000, description="white balance, kelvin"
-    )
+    exposure_us: Finite(ge=1, le=1_000_000, description="exposure, microseconds") | None = None
+    gain: Finite(ge=0, le=64, description="analogue gain (ISO / 100)") | None = None
+    white_balance_k: Finite(ge=1000, le=15000, description="white balance, kelvin") | None = None
     auto_exposure: bool | None = None
     auto_white_balance: bool | None = None
     preset: Literal["qvga", "vga", "hd", "full_hd", "qxga"] | None = Field(
         default=None, description="resolution preset (instead of width and height)"
     )
-    width: int | None = Field(default=None, ge=16, le=8192)
-    height: int | None = Field(default=None, ge=16, le=8192)
-    fps: float | None = Field(default=None, gt=0, le=240)
+    width: Int(ge=16, le=8192) | None = None
+    height: Int(ge=16, le=8192) | None = None
+    fps: Finite(ge=0.01, le=240) | None = None
 
     @model_validator(mode="after")
     def _preset_or_size(self) -> CameraSettingsValues:
@@ -91,11 +90,11 @@ class CameraSettingsValues(Args):
 
 
 class CameraSettingsArgs(CameraSettingsValues):
-    camera: str = Field(min_length=1, max_length=40)
+    camera: Text(40, min_length=1)
 
 
 class TriggerArgs(Args):
-    cameras: list[str] | None = Field(
+    cameras: list[Text(40, min_length=1)] | None = Field(
         default=None, max_length=16, description="cameras to fire (default: every camera)"
     )
 
@@ -103,27 +102,27 @@ class TriggerArgs(Args):
 class MoveTarget(Args):
     """A turntable takes ``angle_deg``; a stage takes ``x``/``y``/``z`` in mm (any subset)."""
 
-    angle_deg: float | None = Field(default=None, ge=-3600, le=3600)
-    x: float | None = Field(default=None, ge=-100_000, le=100_000)
-    y: float | None = Field(default=None, ge=-100_000, le=100_000)
-    z: float | None = Field(default=None, ge=-100_000, le=100_000)
+    angle_deg: Finite(ge=-3600, le=3600) | None = None
+    x: Finite(ge=-100_000, le=100_000) | None = None
+    y: Finite(ge=-100_000, le=100_000) | None = None
+    z: Finite(ge=-100_000, le=100_000) | None = None
     relative: bool = Field(default=False, description="move by these amounts instead of to them")
 
 
 class MoveArgs(MoveTarget):
-    device: str = Field(min_length=1, max_length=40)
+    device: Text(40, min_length=1)
 
 
 class DeviceArgs(Args):
-    device: str = Field(min_length=1, max_length=40)
+    device: Text(40, min_length=1)
 
 
 class RunInfoArgs(Args):
-    run_id: str | None = Field(default=None, max_length=120)
+    run_id: Text(120) | None = None
 
 
 class ResendArgs(Args):
-    run_id: str | None = Field(default=None, max_length=120)
+    run_id: Text(120) | None = None
 
 
 class ScheduleToggle(Args):
@@ -131,11 +130,11 @@ class ScheduleToggle(Args):
 
 
 class ScheduleArgs(ScheduleToggle):
-    name: str = Field(min_length=1, max_length=40)
+    name: Text(40, min_length=1)
 
 
 class EventsArgs(Args):
-    limit: int = Field(default=50, ge=1, le=200)
+    limit: Int(ge=1, le=200) = 50
 
 
 COMMAND_ARGS: dict[str, type[Args]] = {
@@ -156,25 +155,17 @@ COMMAND_ARGS: dict[str, type[Args]] = {
 }
 
 
-def _describe(exc: ValidationError) -> str:
-    parts = []
-    for e in exc.errors():
-        where = ".".join(str(p) for p in e["loc"]) or "arguments"
-        what = "unknown argument" if e["type"] == "extra_forbidden" else e["msg"]
-        parts.append(f"{where}: {what}")
-    return "; ".join(parts)
-
-
 def parse_args(command: str, raw: dict[str, Any]) -> Args:
+    """Validate a command's arguments; ``ArgumentError`` names each bad field (values quoted short)."""
     model = COMMAND_ARGS.get(command)
     if model is None:
-        raise CommandError(f"unknown command {command!r}; known: {', '.join(sorted(COMMAND_ARGS))}")
+        raise CommandError(f"unknown command {quote(command)}; known: {', '.join(sorted(COMMAND_ARGS))}")
     if not isinstance(raw, dict):
-        raise CommandError(f"{command}: arguments must be a JSON object")
+        raise ArgumentError(f"{command}: arguments must be a JSON object")
     try:
         return model.model_validate(raw)
     except ValidationError as exc:
-        raise CommandError(f"{command}: {_describe(exc)}") from None
+        raise ArgumentError(f"{command}: {describe(exc, unknown='unknown argument')}") from None
 
 
 def plan_size(spec: Any) -> int:
@@ -245,7 +236,10 @@ class CommandRouter:
             raise CommandError(f"no plan named {a.plan!r}; plans: {known}")
         if "kind" in a.params and a.params["kind"] != spec.kind:
             raise CommandError(f"params.kind: plan {a.plan!r} is a {spec.kind}; its kind cannot change")
-        candidate = spec.with_params(a.params) if a.params else spec  # PlanError -> CommandError
+        try:  # validated like the rig file: a bad parameter is a bad argument
+            candidate = spec.with_params(a.params) if a.params else spec
+        except PlanError as exc:
+            raise ArgumentError(f"start: {exc}") from None
         for key, role, name in candidate.device_refs():
             try:
                 self._device(name, (role,))
@@ -260,8 +254,13 @@ class CommandRouter:
         return self.agent.start_plan(a.plan, a.params)
 
     def _camera_settings(self, a: CameraSettingsArgs) -> dict[str, Any]:
-        self._device(a.camera, ("camera",))
-        return self.agent.camera_settings(a.camera, a.device_values())
+        cam = self._device(a.camera, ("camera",))
+        values = a.device_values()
+        options = getattr(type(cam), "Options", None)  # the camera's own limits, e.g. 2000..10000 K
+        bad = outside_bounds(options, values) if options is not None else []
+        if bad:
+            raise LimitError(a.camera, "; ".join(f"{key}: {why}" for key, why in bad))
+        return self.agent.camera_settings(a.camera, values)
 
     def _trigger(self, a: TriggerArgs) -> dict[str, Any]:
         names = list(dict.fromkeys(a.cameras)) if a.cameras else None

@@ -7,15 +7,19 @@ model then validates the rest of the section, so each driver owns its options (a
 
 from __future__ import annotations
 
+import os
+import re
 import tomllib
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
 from agent.capture.plans import PlanSpec
 from agent.drivers.registry import DRIVERS, driver_class
-from agent.errors import ConfigError, DeviceUnavailable
+from agent.errors import ConfigError, DeviceUnavailable, PlanError
+from agent.validation import Finite, Int, InvalidInput, Text, quote, validate_strict
+from agent.validation import problems as field_problems
 
 
 def _default_config() -> Path:
@@ -29,38 +33,57 @@ def _default_config() -> Path:
 
 
 DEFAULT_CONFIG = _default_config()
+MAX_CONFIG_BYTES = 4 * 1024 * 1024  # a rig file is a few KB; a 50 MB one is a mistake
 
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=False)
+    model_config = ConfigDict(extra="forbid", frozen=False, allow_inf_nan=False)
+
+
+def _endpoint(value: str) -> str:
+    """A Zenoh locator ``proto/address[:port]``; the port, when given, must be a TCP/UDP port."""
+    if "/" not in value:
+        raise ValueError("a Zenoh endpoint is proto/address:port, e.g. tcp/0.0.0.0:7447")
+    match = re.search(r":(\d+)(#.*)?$", value)
+    if match and not 0 <= int(match.group(1)) <= 65535:
+        raise ValueError(f"port {match.group(1)} is outside 0..65535")
+    return value
+
+
+Endpoint = Annotated[Text(300, min_length=3), AfterValidator(_endpoint)]
 
 
 class RigSection(Strict):
-    id: str = Field(pattern=r"^[a-z0-9][a-z0-9_-]{0,62}$", description="rig id used in Zenoh keys")
-    description: str = ""
+    id: str = Field(
+        strict=True,
+        max_length=63,
+        pattern=r"^[a-z0-9][a-z0-9_-]{0,62}$",
+        description="rig id used in Zenoh keys",
+    )
+    description: Text(2000) = ""
 
 
 class ZenohSection(Strict):
     mode: Literal["peer", "client", "router"] = "peer"
-    listen: list[str] = Field(default_factory=list)
-    connect: list[str] = Field(default_factory=list)
+    listen: list[Endpoint] = Field(default_factory=list, max_length=16)
+    connect: list[Endpoint] = Field(default_factory=list, max_length=16)
     multicast_scouting: bool = False
     prefix: str = Field(default="phenorig", pattern=r"^[A-Za-z0-9_-]+(/[A-Za-z0-9_-]+)*$")
 
 
 class PublishSection(Strict):
     frame_encoding: Literal["png", "raw"] = "png"
-    png_compression: int = Field(default=1, ge=0, le=9)
-    preview_width: int = Field(default=320, ge=32, le=1920)
-    preview_quality: int = Field(default=70, ge=10, le=95)
-    preview_max_fps: float = Field(default=5.0, gt=0, le=30)
-    status_period_s: float = Field(default=1.0, gt=0, le=60)
+    png_compression: Int(ge=0, le=9) = 1
+    preview_width: Int(ge=32, le=1920) = 320
+    preview_quality: Int(ge=10, le=95) = 70
+    preview_max_fps: Finite(ge=0.01, le=30) = 5.0
+    status_period_s: Finite(ge=0.01, le=60) = 1.0
 
 
 class StorageSection(Strict):
     spool_dir: Path = Path("~/.local/share/phenorig/spool")
     journal_dir: Path = Path("~/.local/share/phenorig/journal")
-    spool_max_mb: float = Field(default=2048.0, gt=0)
+    spool_max_mb: Finite(ge=1, le=16_000_000, description="spool size limit, MB") = 2048.0
 
     def resolved(self, base: Path) -> StorageSection:
         """Paths relative to the config file's folder, ``~`` expanded."""
@@ -82,24 +105,24 @@ class LoggingSection(Strict):
 class WebSection(Strict):
     enabled: bool = False
     host: str = "127.0.0.1"
-    port: int = Field(default=8080, ge=0, le=65535)
+    port: Int(ge=0, le=65535) = 8080
     token_file: Path | None = None
     tls_cert: Path | None = None
     tls_key: Path | None = None
-    trigger_rate_per_min: int = Field(default=60, ge=1, le=6000)
-    motion_rate_per_min: int = Field(default=60, ge=1, le=6000)
+    trigger_rate_per_min: Int(ge=1, le=6000) = 60
+    motion_rate_per_min: Int(ge=1, le=6000) = 60
 
 
 class EngineSection(Strict):
-    grab_timeout_s: float = Field(default=10.0, gt=0, le=600, description="per grab")
-    camera_retries: int = Field(default=2, ge=0, le=10, description="transient camera faults per step")
+    grab_timeout_s: Finite(ge=0.01, le=600, description="per grab") = 10.0
+    camera_retries: Int(ge=0, le=10, description="transient camera faults per step") = 2
     resume_on_start: bool = Field(
         default=True, description="carry an interrupted run on at start-up (false: restore it paused)"
     )
-    resend_after_s: float = Field(default=5.0, gt=0, le=3600, description="re-send an unacknowledged frame")
-    host_unreachable_limit_s: float | None = Field(
-        default=None, gt=0, description="suspend a run when no host for this long"
-    )
+    resend_after_s: Finite(ge=0.01, le=3600, description="re-send an unacknowledged frame") = 5.0
+    host_unreachable_limit_s: (
+        Finite(ge=0.01, le=7 * 86_400, description="suspend a run when no host for this long") | None
+    ) = None
     pipeline: bool = Field(default=True, description="deliver step k while step k+1 moves")
 
 
@@ -131,30 +154,9 @@ _PLAN_ADAPTER = TypeAdapter(PlanSpec)
 _NAME_PATTERN = r"^[A-Za-z0-9_-]{1,40}$"
 
 
-def _dotted(loc: tuple[Any, ...]) -> str:
-    out = ""
-    for part in loc:
-        if isinstance(part, int):
-            out += f"[{part}]"
-        else:
-            out += ("." if out else "") + str(part)
-    return out
-
-
 def _problems(exc: ValidationError, prefix: str = "") -> list[tuple[str, str]]:
-    problems = []
-    for err in exc.errors():
-        loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and p.startswith("function-")))
-        # a discriminated union puts the tag in the path: drop it, the plan's own keys are what matter
-        loc = tuple(p for p in loc if p not in _PLAN_KINDS)
-        path = ".".join(filter(None, [prefix, _dotted(loc)])).replace(".[", "[")
-        msg = err["msg"]
-        if err["type"] == "extra_forbidden":
-            msg = "unknown key"
-        elif "input" in err and err["type"] != "missing":
-            msg = f"{msg} (got {err['input']!r})"
-        problems.append((path, msg))
-    return problems
+    # a discriminated union puts the tag in the path: drop it, the plan's own keys are what matter
+    return field_problems(exc, prefix, skip=_PLAN_KINDS)
 
 
 _PLAN_KINDS: set[str] = set()
@@ -180,16 +182,18 @@ def parse_config(data: dict[str, Any], source: str = "<memory>") -> RigConfig:
             problems.append((path, "expected a table with a driver key"))
             continue
         if not _valid_name(name):
-            problems.append((path, "device names are letters, digits, '_' or '-' (at most 40)"))
+            problems.append(
+                (f"devices.{quote(name)}", "device names are letters, digits, '_' or '-' (at most 40)")
+            )
             continue
         section = dict(section)
         kind = section.pop("driver", None)
         if kind is None:
             problems.append((f"{path}.driver", "missing: which driver runs this device"))
             continue
-        if kind not in DRIVERS:
+        if not isinstance(kind, str) or kind not in DRIVERS:
             problems.append(
-                (f"{path}.driver", f"unknown driver {kind!r}; known: {', '.join(sorted(DRIVERS))}")
+                (f"{path}.driver", f"unknown driver {quote(kind)}; known: {', '.join(sorted(DRIVERS))}")
             )
             continue
         try:
@@ -197,10 +201,10 @@ def parse_config(data: dict[str, Any], source: str = "<memory>") -> RigConfig:
         except DeviceUnavailable as exc:
             problems.append((f"{path}.driver", str(exc)))
             continue
-        try:
-            options = cls.Options.model_validate(section)
-        except ValidationError as exc:
-            problems.extend(_problems(exc, path))
+        try:  # the driver's own model, with the numeric policy of agent.validation
+            options = validate_strict(cls.Options, section, path)
+        except InvalidInput as exc:
+            problems.extend(exc.problems)
             continue
         devices[name] = DeviceSection(driver=kind, options=options)
 
@@ -211,7 +215,9 @@ def parse_config(data: dict[str, Any], source: str = "<memory>") -> RigConfig:
     for name, spec in raw_plans.items():
         path = f"plans.{name}"
         if not _valid_name(name):
-            problems.append((path, "plan names are letters, digits, '_' or '-' (at most 40)"))
+            problems.append(
+                (f"plans.{quote(name)}", "plan names are letters, digits, '_' or '-' (at most 40)")
+            )
             continue
         try:
             plans[name] = _PLAN_ADAPTER.validate_python(spec)
@@ -234,10 +240,8 @@ def parse_config(data: dict[str, Any], source: str = "<memory>") -> RigConfig:
     return config
 
 
-def _valid_name(name: str) -> bool:
-    import re
-
-    return re.match(_NAME_PATTERN, name) is not None
+def _valid_name(name: Any) -> bool:
+    return isinstance(name, str) and re.match(_NAME_PATTERN, name) is not None
 
 
 def _cross_check(config: RigConfig, raw_devices: dict[str, Any]) -> list[tuple[str, str]]:
@@ -257,7 +261,93 @@ def _cross_check(config: RigConfig, raw_devices: dict[str, Any]) -> list[tuple[s
                 problems.append((path, f"no device named {value!r} (devices: {known})"))
             elif value in roles and roles[value] != wanted_role:
                 problems.append((path, f"device {value!r} is a {roles[value]}, expected a {wanted_role}"))
+    for name, section in config.devices.items():
+        problems += [(f"devices.{name}.{key}", why) for key, why in _device_checks(section)]
+    problems += _plan_checks(config)
+    if (config.web.tls_cert is None) != (config.web.tls_key is None):
+        missing = "tls_key" if config.web.tls_key is None else "tls_cert"
+        problems.append((f"web.{missing}", "give both tls_cert and tls_key, or neither"))
     return problems
+
+
+def _device_checks(section: DeviceSection) -> list[tuple[str, str]]:
+    """Option values a driver would only trip over later (a scene it cannot build, an odd width)."""
+    options, out = section.options, []
+    if section.driver.startswith("sim") and isinstance(getattr(options, "scene", None), str):
+        from agent.drivers.sim.scene import SCENE_NAMES
+
+        if options.scene not in SCENE_NAMES:
+            out.append(("scene", f"unknown scene {quote(options.scene)}; known: {', '.join(SCENE_NAMES)}"))
+    if section.driver == "opencv.sbs_stereo" and (getattr(options, "width", None) or 0) % 2:
+        out.append(("width", f"a side-by-side frame splits in two halves: {options.width} is odd"))
+    return out
+
+
+def _travel(section: DeviceSection) -> tuple[float, float, float] | None:
+    options = section.options
+    return getattr(options, "travel_mm", None) or getattr(options, "max_travel_mm", None)
+
+
+def _plan_checks(config: RigConfig) -> list[tuple[str, str]]:
+    """Schedules name a real plan; gantry targets lie inside the gantry's travel."""
+    from agent.capture.plans import GantryRaster, Schedule
+
+    out = []
+    for name, plan in config.plans.items():
+        if isinstance(plan, Schedule):
+            target = config.plans.get(plan.plan)
+            if target is None or isinstance(target, Schedule):
+                known = ", ".join(n for n, p in config.plans.items() if not isinstance(p, Schedule))
+                why = f"no plan named {quote(plan.plan)} (plans: {known or 'none'})"
+                out.append((f"plans.{name}.plan", why))
+            elif plan.params:
+                try:
+                    target.with_params(plan.params)
+                except PlanError as exc:
+                    out.append((f"plans.{name}.params", str(exc)))
+        elif isinstance(plan, GantryRaster) and plan.gantry in config.devices:
+            travel = _travel(config.devices[plan.gantry])
+            if travel is None:
+                continue
+            for k, point in enumerate(plan.target_list()):
+                if any(not 0 <= v <= limit for v, limit in zip(point, travel, strict=True)):
+                    out.append(
+                        (
+                            f"plans.{name}.{'targets' if plan.targets else 'origin'}",
+                            f"target {k + 1} at {point} mm is outside the gantry's travel {tuple(travel)} mm",
+                        )
+                    )
+                    break
+    return out
+
+
+def preflight(config: RigConfig) -> list[tuple[str, str]]:
+    """What ``run`` needs from the machine, checked without opening a device: storage folders that
+    can be created and written, TLS files that can be read. ``check`` and ``run`` both call it."""
+    out = []
+    storage = config.storage
+    for key, folder in (("spool_dir", storage.spool_dir), ("journal_dir", storage.journal_dir)):
+        why = _writable_folder(Path(folder).expanduser() / config.rig.id)
+        if why:
+            out.append((f"storage.{key}", why))
+    for key in ("tls_cert", "tls_key"):
+        path = getattr(config.web, key)
+        if config.web.enabled and path is not None and not os.access(Path(path).expanduser(), os.R_OK):
+            out.append((f"web.{key}", f"cannot read {quote(str(path))}"))
+    return out
+
+
+def _writable_folder(folder: Path) -> str | None:
+    """None if ``folder`` exists (or can be made) and is writable, else why not."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        return f"cannot create {quote(str(folder))}: {exc.strerror or exc}"
+    if not folder.is_dir():
+        return f"{quote(str(folder))} is not a folder"
+    if not os.access(folder, os.W_OK | os.X_OK):
+        return f"cannot write in {quote(str(folder))}"
+    return None
 
 
 def load_config(path: str | Path | None = None) -> RigConfig:
@@ -265,15 +355,26 @@ def load_config(path: str | Path | None = None) -> RigConfig:
     file = Path(path) if path is not None else DEFAULT_CONFIG
     source = str(file)
     try:
-        text = file.read_text(encoding="utf-8")
+        raw = file.read_bytes()
     except FileNotFoundError:
         raise ConfigError(source, [("", "file not found")]) from None
     except OSError as exc:
-        raise ConfigError(source, [("", f"cannot read: {exc.strerror}")]) from None
+        raise ConfigError(source, [("", f"cannot read: {exc.strerror or exc}")]) from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(source, [("", f"{len(raw)} bytes: a rig file is at most {MAX_CONFIG_BYTES}")])
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        raise ConfigError(
+            source, [("", f"not UTF-8 text (byte {raw[exc.start]:#04x} on line {line})")]
+        ) from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(source, [("", f"not valid TOML: {exc}")]) from None
+        raise ConfigError(source, [("", f"not valid TOML: {str(exc)[:200]}")]) from None
+    except RecursionError:  # thousands of nested inline arrays
+        raise ConfigError(source, [("", "not valid TOML: nested too deeply")]) from None
     config = parse_config(data, source)
     config.storage = config.storage.resolved(file.resolve().parent)
     return config

@@ -22,7 +22,7 @@ from agent.commands import CommandRouter
 from agent.config import RigConfig
 from agent.drivers.base import CameraSettings, Trigger
 from agent.drivers.registry import build_devices
-from agent.errors import CommandError, ConfigError, DeviceError
+from agent.errors import CommandError
 from agent.publisher import FramePublisher
 
 log = structlog.get_logger("phenorig.agent")
@@ -199,13 +199,7 @@ class Agent:
         schedules = {n: p for n, p in self.config.plans.items() if isinstance(p, Schedule)}
         if not schedules:
             return
-        bad = [
-            (f"plans.{n}.plan", f"no plan named {p.plan!r}")
-            for n, p in schedules.items()
-            if p.plan not in self.config.plans or isinstance(self.config.plans[p.plan], Schedule)
-        ]
-        if bad:
-            raise ConfigError(self.config.source, bad)
+        # that each schedule names a plan is checked with the rig file (agent.config), not here
         self.scheduler = Scheduler(
             schedules, self.journal.root / "schedules.json", self.start_plan, self.engine.busy
         )
@@ -396,6 +390,9 @@ class Agent:
             raise CommandError(f"no schedule named {name!r}")
         return {"schedule": name, **self.scheduler.activate(name, active)}
 
+    # The methods below are called by ``agent.commands.CommandRouter`` once it has validated the
+    # arguments against the rig (device exists and has the right role, no run in the way): that is
+    # the one validation path, so they do not check again.
     def run_info(self, run_id: str | None) -> dict[str, Any]:
         if run_id is None:
             if self.engine.run is None:
@@ -406,37 +403,19 @@ class Agent:
             raise CommandError(f"unknown run {run_id!r}")
         return info
 
-    def _device(self, name: str, roles: tuple[str, ...]) -> Any:
-        dev = self.devices.get(name)
-        if dev is None:
-            raise CommandError(f"no device named {name!r}")
-        if dev.role not in roles:
-            raise CommandError(f"device {name!r} is a {dev.role}, not a {' or '.join(roles)}")
-        return dev
-
     def camera_settings(self, camera: str, values: dict[str, Any]) -> dict[str, Any]:
-        cam = self._device(camera, ("camera",))
+        cam = self.devices[camera]
         if not values:
             return cam.settings().to_dict()
-        try:
-            return cam.configure(CameraSettings(**values)).to_dict()
-        except DeviceError as exc:
-            raise CommandError(str(exc)) from None
-
-    def _require_idle(self, what: str) -> None:
-        if self.engine.busy():
-            raise CommandError(
-                f"cannot {what} while run {self.engine.run.run_id} is {self.engine.run.state.value}"
-            )
+        return cam.configure(CameraSettings(**values)).to_dict()  # a refusal names the camera
 
     def test_trigger(self, cameras: list[str] | None) -> dict[str, Any]:
         """A test capture outside any run: grabs and previews, records nothing."""
-        self._require_idle("trigger a test capture")
         names = cameras or self.config.devices_with_role("camera")
         trigger = Trigger(trigger_id=f"test:{time.time_ns()}", requested_ns=time.time_ns())
         out = {}
         for name in names:
-            cam = self._device(name, ("camera",))
+            cam = self.devices[name]
             fs = cam.grab(trigger, timeout=10.0)
             for frame in fs.frames.values():
                 self.publisher.preview(name, frame.image)
@@ -453,16 +432,11 @@ class Agent:
         z: float | None = None,
         relative: bool = False,
     ) -> dict[str, Any]:
-        dev = self._device(device, ("turntable", "stage"))
-        self._require_idle("move")
+        dev = self.devices[device]
         if dev.role == "turntable":
-            if angle_deg is None or any(v is not None for v in (x, y, z)):
-                raise CommandError("a turntable takes angle_deg only")
             target = dev.angle() + angle_deg if relative else angle_deg
             dev.rotate_to(target)
         else:
-            if angle_deg is not None or all(v is None for v in (x, y, z)):
-                raise CommandError("a stage takes x, y and/or z (mm)")
             if relative:
                 px, py, pz = dev.position()
                 x, y, z = (None if v is None else p + v for v, p in ((x, px), (y, py), (z, pz)))
@@ -470,7 +444,6 @@ class Agent:
         return dev.pose()
 
     def home(self, device: str) -> dict[str, Any]:
-        dev = self._device(device, ("turntable", "stage"))
-        self._require_idle("home")
+        dev = self.devices[device]
         dev.home()
         return dev.pose()

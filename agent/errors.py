@@ -26,6 +26,11 @@ class CommandError(PhenoRigError, ValueError):
     """A command (Zenoh, HTTP, CLI) was malformed or not allowed now; nothing was changed."""
 
 
+class ArgumentError(CommandError):
+    """A command's arguments failed validation (wrong type, not finite, out of range, unknown key).
+    The same category over Zenoh (``"error": "ArgumentError"``) and HTTP (422)."""
+
+
 class PlanError(PhenoRigError, ValueError):
     """A plan cannot be built from its spec or parameters."""
 

@@ -10,9 +10,15 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, TypeAdapter, ValidationError, model_validator
 
 from agent.errors import PlanError
+from agent.validation import Finite, Int, Text, describe
+
+Name = Text(40, min_length=1)
+Coordinate = Finite(ge=0, le=100_000)  # mm from the stage origin (0 .. travel)
+Point = tuple[Coordinate, Coordinate, Coordinate]
+Strict = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 @dataclass(frozen=True)
@@ -34,12 +40,14 @@ class Step:
 
 
 class _Plan(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    description: str = ""
-    cameras: list[str] = Field(min_length=1)
-    strobe: str | None = None
-    exposure_us: float | None = Field(default=None, gt=0, le=10_000_000)
+    model_config = Strict
+    description: Text(2000) = ""
+    cameras: list[Name] = Field(min_length=1, max_length=16)
+    strobe: Name | None = None
+    exposure_us: Finite(ge=1, le=10_000_000) | None = None
     home_on_abort: bool = Field(default=False, description="home the motion axes after an abort")
+    # fields the plan computed from others (views from step_deg, ...): re-derived when parameters change
+    _derived: set[str] = PrivateAttr(default_factory=set)
 
     def device_refs(self) -> list[tuple[str, str, str]]:
         refs = [(f"cameras[{i}]", "camera", c) for i, c in enumerate(self.cameras)]
@@ -51,16 +59,13 @@ class _Plan(BaseModel):
         raise NotImplementedError
 
     def with_params(self, params: dict[str, Any]) -> _Plan:
-        """A copy with parameters overridden (from a start command), validated like the TOML."""
+        """A copy with parameters overridden (from a start command), validated like the TOML. A value
+        the plan derived (``step_deg`` from ``views``) is derived again from the new parameters."""
+        base = self.model_dump(exclude=self._derived - set(params))
         try:
-            return type(self).model_validate({**self.model_dump(), **params})
+            return type(self).model_validate({**base, **params})
         except ValidationError as exc:
-            details = "; ".join(
-                f"{'.'.join(str(p) for p in e['loc'])}: "
-                f"{'unknown parameter' if e['type'] == 'extra_forbidden' else e['msg']}"
-                for e in exc.errors()
-            )
-            raise PlanError(f"bad plan parameters: {details}") from None
+            raise PlanError(f"bad plan parameters: {describe(exc, 'params', 'unknown parameter')}") from None
 
 
 class TurntableSweep(_Plan):
@@ -71,15 +76,15 @@ class TurntableSweep(_Plan):
     """
 
     kind: Literal["turntable_sweep"] = "turntable_sweep"
-    turntable: str
-    views: int | None = Field(default=None, ge=1, le=3600)
-    step_deg: float | None = Field(default=None, gt=0, le=360)
-    start_deg: float = 0.0
-    settle_s: float = Field(default=2.0, ge=0, le=600)
-    passes: int = Field(default=1, ge=1, le=16)
-    pass_cameras: list[list[str]] | None = None
-    tilt: str | None = None
-    tilt_deg: list[float] | None = None
+    turntable: Name
+    views: Int(ge=1, le=3600) | None = None
+    step_deg: Finite(ge=0.01, le=360, description="degrees between views") | None = None
+    start_deg: Finite(ge=-360, le=360) = 0.0
+    settle_s: Finite(ge=0, le=600) = 2.0
+    passes: Int(ge=1, le=16) = 1
+    pass_cameras: list[list[Name]] | None = None
+    tilt: Name | None = None
+    tilt_deg: list[Finite(ge=-180, le=180)] | None = None
     return_home: bool = True
 
     @model_validator(mode="after")
@@ -87,9 +92,16 @@ class TurntableSweep(_Plan):
         if self.views is None and self.step_deg is None:
             raise ValueError("give views or step_deg")
         if self.views is None:
+            self._derived = {"views"}
             self.views = max(1, round(360.0 / self.step_deg))
-        if self.step_deg is None:
+        elif self.step_deg is None:
+            self._derived = {"step_deg"}
             self.step_deg = 360.0 / self.views
+        elif self.views * self.step_deg > 360.0 + 1e-6:
+            raise ValueError(
+                f"views = {self.views} at step_deg = {self.step_deg:g} is more than a full turn; "
+                "give one of them (the other is derived) or a partial sweep"
+            )
         if self.pass_cameras is not None:
             if len(self.pass_cameras) != self.passes or not all(self.pass_cameras):
                 raise ValueError(f"pass_cameras needs one non-empty camera list per pass ({self.passes})")
@@ -133,17 +145,17 @@ class GantryRaster(_Plan):
     """Visit targets (explicit or a grid, serpentine), capture at each; home first, home at the end."""
 
     kind: Literal["gantry_raster"] = "gantry_raster"
-    gantry: str
-    targets: list[tuple[float, float, float]] | None = None
-    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    spacing: tuple[float, float] = (100.0, 100.0)
-    counts: tuple[int, int] = (1, 1)
+    gantry: Name
+    targets: list[Point] | None = Field(default=None, max_length=20_000)
+    origin: Point = (0.0, 0.0, 0.0)
+    spacing: tuple[Finite(ge=-100_000, le=100_000), Finite(ge=-100_000, le=100_000)] = (100.0, 100.0)
+    counts: tuple[Int(ge=1, le=10_000), Int(ge=1, le=10_000)] = (1, 1)
     serpentine: bool = True
-    feed_mm_min: float | None = Field(default=None, gt=0, le=100_000)
-    settle_s: float = Field(default=1.0, ge=0, le=600)
+    feed_mm_min: Finite(ge=1, le=100_000) | None = None
+    settle_s: Finite(ge=0, le=600) = 1.0
     home_first: bool = True
     return_home: bool = True
-    park_mm: tuple[float, float, float] | None = Field(
+    park_mm: Point | None = Field(
         default=None,
         description="after an abort, move the gantry here (out of the plants' way); "
         "never after a fault, when the machine's state is not trusted",
@@ -192,15 +204,16 @@ class Stream(_Plan):
     """Continuous capture at a rate for a frame count or a duration (the conveyor RGB-D rig)."""
 
     kind: Literal["stream"] = "stream"
-    rate_hz: float = Field(default=10.0, gt=0, le=240)
-    frames: int | None = Field(default=None, ge=1, le=10_000_000)
-    duration_s: float | None = Field(default=None, gt=0)
+    rate_hz: Finite(ge=0.001, le=240) = 10.0
+    frames: Int(ge=1, le=10_000_000) | None = None
+    duration_s: Finite(ge=0.001, le=30 * 86_400) | None = None
 
     @model_validator(mode="after")
     def _count(self) -> Stream:
         if self.frames is None and self.duration_s is None:
             raise ValueError("give frames or duration_s")
         if self.frames is None:
+            self._derived = {"frames"}
             self.frames = max(1, round(self.duration_s * self.rate_hz))
         return self
 
@@ -227,11 +240,11 @@ class Burst(_Plan):
     """
 
     kind: Literal["burst"] = "burst"
-    strobe: str
-    frames: int = Field(ge=1, le=100_000)
-    rate_hz: float = Field(default=12.0, gt=0, le=240)
-    bursts: int = Field(default=1, ge=1, le=10_000)
-    interval_s: float = Field(default=0.0, ge=0, le=86_400, description="pause between two bursts")
+    strobe: Name
+    frames: Int(ge=1, le=100_000)
+    rate_hz: Finite(ge=0.001, le=240) = 12.0
+    bursts: Int(ge=1, le=10_000) = 1
+    interval_s: Finite(ge=0, le=86_400, description="pause between two bursts") = 0.0
 
     def steps(self) -> list[Step]:
         period = 1.0 / self.rate_hz
@@ -259,12 +272,12 @@ class CalibrationBoard(BaseModel):
     """The target held up to the cameras. Chessboard: ``columns`` x ``rows`` inner corners (the host's
     convention); ChArUco: squares, with ``marker_mm`` and the ArUco ``dictionary``."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = Strict
     kind: Literal["chessboard", "charuco"] = "chessboard"
-    columns: int = Field(default=9, ge=2, le=100)
-    rows: int = Field(default=6, ge=2, le=100)
-    square_mm: float = Field(default=25.0, gt=0, le=1000)
-    marker_mm: float | None = Field(default=None, gt=0, le=1000)
+    columns: Int(ge=2, le=100) = 9
+    rows: Int(ge=2, le=100) = 6
+    square_mm: Finite(ge=0.1, le=1000) = 25.0
+    marker_mm: Finite(ge=0.1, le=1000) | None = None
     dictionary: str = Field(default="DICT_5X5_100", pattern=r"^DICT_[0-9A-Z_]+$")
 
     @model_validator(mode="after")
@@ -279,12 +292,13 @@ class CalibrationCoverage(BaseModel):
     x board size class (``size_edges`` on sqrt(board area / image area), i.e. distance) x tilt class
     (``tilt_edges`` on the foreshortening of the board's outline)."""
 
-    model_config = ConfigDict(extra="forbid")
-    grid: tuple[int, int] = (3, 3)
-    size_edges: list[float] = Field(default_factory=lambda: [0.4])
-    tilt_edges: list[float] = Field(default_factory=lambda: [0.15])
+    model_config = Strict
+    grid: tuple[Int(ge=1, le=10), Int(ge=1, le=10)] = (3, 3)
+    size_edges: list[Finite(gt=0, le=10)] = Field(default_factory=lambda: [0.4], max_length=20)
+    tilt_edges: list[Finite(gt=0, le=10)] = Field(default_factory=lambda: [0.15], max_length=20)
     min_distance: float = Field(
         default=0.05,
+        strict=True,
         ge=0,
         le=2,
         description="a view closer than this to an accepted one (board centre, "
@@ -292,6 +306,7 @@ class CalibrationCoverage(BaseModel):
     )
     patience_s: float = Field(
         default=5.0,
+        strict=True,
         ge=0,
         le=3600,
         description="after this long on a view without a new cell, take any view "
@@ -319,17 +334,18 @@ class CalibrationCapture(_Plan):
 
     kind: Literal["calibration"] = "calibration"
     board: CalibrationBoard = Field(default_factory=CalibrationBoard)
-    views: int = Field(default=15, ge=3, le=500)
-    rate_hz: float = Field(default=4.0, gt=0, le=60, description="how often to try while waiting for a view")
-    timeout_s: float = Field(default=60.0, gt=0, le=3600, description="per view")
+    views: Int(ge=3, le=500) = 15
+    rate_hz: Finite(ge=0.01, le=60, description="how often to try while waiting for a view") = 4.0
+    timeout_s: Finite(ge=0.1, le=3600, description="per view") = 60.0
     coverage: CalibrationCoverage = Field(default_factory=CalibrationCoverage)
     detect_max_px: int = Field(
         default=640,
+        strict=True,
         ge=160,
         le=8192,
         description="board detection runs on images downscaled to this long side",
     )
-    stereo_pair: tuple[str, str] | None = Field(
+    stereo_pair: tuple[Name, Name] | None = Field(
         default=None,
         description="two of the cameras the host calibrates as a stereo pair (left, right); "
         "a camera with left and right streams is a pair by itself",
@@ -370,14 +386,14 @@ class Schedule(BaseModel):
     state (active, last start) is kept on disk so a reboot neither loses nor repeats a slot.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = Strict
     kind: Literal["schedule"] = "schedule"
-    description: str = ""
-    plan: str = Field(min_length=1, max_length=40)
-    every_min: float = Field(gt=0, le=7 * 24 * 60)
+    description: Text(2000) = ""
+    plan: Name
+    every_min: Finite(ge=0.1, le=7 * 24 * 60)
     window_start: str = Field(default="00:00", pattern=r"^([01]\d|2[0-3]):[0-5]\d$")
     window_end: str = Field(default="23:59", pattern=r"^([01]\d|2[0-3]):[0-5]\d$")
-    params: dict[str, Any] = Field(default_factory=dict)
+    params: dict[Name, Any] = Field(default_factory=dict, max_length=32)
     autostart: bool = Field(default=True, description="active from agent start-up")
 
     @model_validator(mode="after")
@@ -396,7 +412,9 @@ class Schedule(BaseModel):
         try:
             return Schedule.model_validate({**self.model_dump(), **params})
         except ValidationError as exc:
-            raise PlanError(f"bad schedule parameters: {exc.errors()[0]['msg']}") from None
+            raise PlanError(
+                f"bad schedule parameters: {describe(exc, 'params', 'unknown parameter')}"
+            ) from None
 
 
 PlanSpec = Annotated[
@@ -411,7 +429,7 @@ def plan_from_dict(data: dict[str, Any]) -> Any:
     try:
         return _PLAN_ADAPTER.validate_python(data)
     except ValidationError as exc:
-        raise PlanError(f"journaled plan no longer validates: {exc.errors()[0]['msg']}") from None
+        raise PlanError(f"journaled plan no longer validates: {describe(exc)}") from None
 
 
 def steps_digest(steps: list[Step]) -> str:

@@ -39,6 +39,7 @@ from agent.commands import (
     TriggerArgs,
 )
 from agent.errors import (
+    ArgumentError,
     BusError,
     CommandError,
     ConfigError,
@@ -54,6 +55,7 @@ from agent.errors import (
     SpoolFull,
     StorageError,
 )
+from agent.validation import MAX_JSON_DEPTH, describe, json_depth, json_safe_errors, quote
 from agent.web.auth import (
     COOKIE,
     RateLimiter,
@@ -69,6 +71,7 @@ log = structlog.get_logger("phenorig.web")
 
 NAME = r"^[A-Za-z0-9_-]{1,40}$"
 MAX_BODY_BYTES = 64 * 1024  # every command fits in a few hundred bytes
+BODY_DEADLINE_S = 5.0  # the whole body must arrive by then (a lying Content-Length holds nothing)
 SSE_MIN_INTERVAL_S = 0.2  # per camera / for steps: a 30 fps stream must not mean 60 messages/s per phone
 RUN_ID = r"^[A-Za-z0-9_.:-]{1,120}$"
 STATIC_FILES = {
@@ -95,7 +98,7 @@ def http_status(exc: BaseException) -> int:
     """HTTP status for an error of the one hierarchy (most specific first)."""
     if isinstance(exc, RunStateError):
         return 409
-    if isinstance(exc, LimitError):
+    if isinstance(exc, (LimitError, ArgumentError)):
         return 422
     if isinstance(exc, DeviceRejected):
         return 400
@@ -139,6 +142,10 @@ class GuardMiddleware:
             refusal = (411, "request bodies need a Content-Length")
         elif length is not None and (not length.isdigit() or int(length) > MAX_BODY_BYTES):
             refusal = (413, f"request body over {MAX_BODY_BYTES} bytes")
+        if refusal is None and length not in (None, b"0"):
+            body, refusal = await self._read_body(receive)
+            if refusal is None:
+                receive = _replay(body, receive)
         if refusal is not None:
             response = JSONResponse(
                 {"ok": False, "error": "HTTPError", "message": refusal[1]},
@@ -148,6 +155,30 @@ class GuardMiddleware:
             await response(scope, receive, self._with_headers(send))
             return
         await self.app(scope, receive, self._with_headers(send))
+
+    @staticmethod
+    async def _read_body(receive: Any) -> tuple[bytes, tuple[int, str] | None]:
+        """The whole body within ``BODY_DEADLINE_S``, and its JSON nesting checked before any parser
+        sees it (Python's json would hit its recursion limit: a 500)."""
+        chunks: list[bytes] = []
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + BODY_DEADLINE_S
+        while True:
+            try:
+                message = await asyncio.wait_for(receive(), timeout=max(0.0, deadline - loop.time()))
+            except TimeoutError:
+                return b"", (408, f"request body not received within {BODY_DEADLINE_S:g} s")
+            if message["type"] == "http.disconnect":
+                return b"", (400, "client went away before sending the body")
+            chunks.append(message.get("body", b""))
+            if sum(map(len, chunks)) > MAX_BODY_BYTES:
+                return b"", (413, f"request body over {MAX_BODY_BYTES} bytes")
+            if not message.get("more_body", False):
+                break
+        body = b"".join(chunks)
+        if json_depth(body) > MAX_JSON_DEPTH:
+            return b"", (422, f"request body nested deeper than {MAX_JSON_DEPTH} levels")
+        return body, None
 
     def _with_headers(self, send: Any) -> Any:
         async def wrapped(message: dict[str, Any]) -> None:
@@ -159,6 +190,16 @@ class GuardMiddleware:
             await send(message)
 
         return wrapped
+
+
+def _replay(body: bytes, receive: Any) -> Any:
+    """A ``receive`` that gives the already read body once, then waits on the real one (disconnects)."""
+    pending = [{"type": "http.request", "body": body, "more_body": False}]
+
+    async def replayed() -> dict[str, Any]:
+        return pending.pop() if pending else await receive()
+
+    return replayed
 
 
 class PairBody(BaseModel):
@@ -207,8 +248,7 @@ class WebServer:
 
     def _start(self) -> None:
         source = self.agent.config.source
-        if (self.config.tls_cert is None) != (self.config.tls_key is None):
-            raise ConfigError(source, [("web", "give both tls_cert and tls_key, or neither")])
+        # a tls_cert without tls_key is refused with the rig file (agent.config); files can vanish since
         for key in ("tls_cert", "tls_key"):
             path = getattr(self.config, key)
             if path is not None and not path.expanduser().is_file():
@@ -315,10 +355,10 @@ def build_app(web: WebServer) -> FastAPI:
     def same_origin(request: Request) -> None:
         """Refuse state changes from another site's page (the cookie is SameSite too; belt and braces)."""
         origin = request.headers.get("origin")
-        if origin is not None and origin != "null":
-            host = origin.split("://", 1)[-1]
-            if host != request.headers.get("host"):
-                raise StarletteHTTPException(403, f"cross-origin request from {origin} refused")
+        if origin is not None:  # "null" (a sandboxed frame, a file: page) is another site too
+            host = origin.split("://", 1)[-1] if "://" in origin else None
+            if host is None or host != request.headers.get("host"):
+                raise StarletteHTTPException(403, f"cross-origin request from {quote(origin)} refused")
 
     def limit(bucket: str, what: str) -> Any:
         def check() -> None:
@@ -363,16 +403,13 @@ def build_app(web: WebServer) -> FastAPI:
 
     @app.exception_handler(RequestValidationError)
     async def on_invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
-        parts = []
-        for e in exc.errors():
-            loc = [str(p) for p in e.get("loc", ()) if p != "body"]
-            what = "unknown argument" if e.get("type") == "extra_forbidden" else e.get("msg", "invalid")
-            parts.append(f"{'.'.join(loc) or 'body'}: {what}")
+        """The same category and wording as a bad command over Zenoh (``ArgumentError``)."""
+        errors = exc.errors()
         body = {
             "ok": False,
-            "error": "ValidationError",
-            "message": "; ".join(parts),
-            "details": json.loads(json.dumps(exc.errors(), default=str)),
+            "error": "ArgumentError",
+            "message": describe(errors, unknown="unknown argument"),
+            "details": json_safe_errors(errors),
         }
         return JSONResponse(body, status_code=422)
 

@@ -157,8 +157,11 @@ def test_camera_settings_out_of_range_are_refused_before_the_camera(rig_agent, c
 
 
 def test_camera_refusal_is_a_clear_4xx(rig_agent, client):
-    r = client.put("/api/cameras/cam0/settings", json={"gain": 0.5})  # the sim camera's own range is 1..16
-    assert r.status_code == 400 and "gain" in r.json()["message"]
+    # the sim camera's own range (its Options model) is 1..16: refused before the driver, as a limit
+    r = client.put("/api/cameras/cam0/settings", json={"gain": 0.5})
+    assert r.status_code == 422 and "gain" in r.json()["message"] and r.json()["device"] == "cam0"
+    r = client.put("/api/cameras/cam0/settings", json={"white_balance_k": 1500})  # sim range 2000..10000
+    assert r.status_code == 422 and "2000..10000" in r.json()["message"]
     r = client.put("/api/cameras/cam0/settings", json={"preset": "full_hd"})
     assert r.status_code == 400 and "resolution" in r.json()["message"]
     assert client.put("/api/cameras/nope/settings", json={"gain": 2}).status_code == 400
@@ -187,17 +190,17 @@ def test_motion_validation(idle, client, device, body, status, words):
 
 def test_plan_validation(idle, client):
     cases = [
-        ({"plan": "nope"}, "no plan named"),
-        ({"plan": "sweep", "params": {"views": 0}}, "views"),
-        ({"plan": "sweep", "params": {"colour": 1}}, "unknown parameter"),
-        ({"plan": "sweep", "params": {"cameras": ["turntable"]}}, "not a camera"),
-        ({"plan": "sweep", "params": {"cameras": ["ghost"]}}, "no device named"),
-        ({"plan": "sweep", "params": {"kind": "stream"}}, "kind cannot change"),
-        ({"plan": "sweep", "params": {"views": 3600, "passes": 16}}, "at most"),
+        ({"plan": "nope"}, 400, "no plan named"),
+        ({"plan": "sweep", "params": {"views": 0}}, 422, "views"),  # a bad argument, as over Zenoh
+        ({"plan": "sweep", "params": {"colour": 1}}, 422, "unknown parameter"),
+        ({"plan": "sweep", "params": {"cameras": ["turntable"]}}, 400, "not a camera"),
+        ({"plan": "sweep", "params": {"cameras": ["ghost"]}}, 400, "no device named"),
+        ({"plan": "sweep", "params": {"kind": "stream"}}, 400, "kind cannot change"),
+        ({"plan": "sweep", "params": {"views": 3600, "passes": 16}}, 400, "at most"),
     ]
-    for body, words in cases:
+    for body, status, words in cases:
         r = client.post("/api/runs", json=body)
-        assert r.status_code == 400, (body, r.text)
+        assert r.status_code == status, (body, r.text)
         assert words in r.json()["message"], (body, r.text)
     assert client.post("/api/runs", json={"plan": ""}).status_code == 422
     assert (

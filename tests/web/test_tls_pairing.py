@@ -74,10 +74,8 @@ def test_tls_serves_https_with_a_secure_cookie(tmp_path, certificate):
 
 def test_tls_needs_both_files(tmp_path, certificate):
     cert, _ = certificate
-    agent = Agent(rig_with(tmp_path, f'tls_cert = "{cert}"'))
-    with pytest.raises(ConfigError, match="tls_cert and tls_key"):
-        agent.start()
-    agent.shutdown()
+    with pytest.raises(ConfigError, match="web.tls_key: give both tls_cert and tls_key"):
+        rig_with(tmp_path, f'tls_cert = "{cert}"')  # refused with the rig file, before anything opens
 
 
 def test_missing_tls_file_is_a_config_error_and_the_unshown_token_is_dropped(tmp_path, certificate):
