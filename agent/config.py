@@ -278,6 +278,10 @@ def _device_checks(section: DeviceSection) -> list[tuple[str, str]]:
 
         if options.scene not in SCENE_NAMES:
             out.append(("scene", f"unknown scene {quote(options.scene)}; known: {', '.join(SCENE_NAMES)}"))
+    travel = _travel(section)
+    if travel is not None and any(v <= 0 for v in travel):
+        key = "travel_mm" if hasattr(options, "travel_mm") else "max_travel_mm"
+        out.append((key, f"each axis needs a positive travel (got {quote(tuple(travel))})"))
     if section.driver == "opencv.sbs_stereo" and (getattr(options, "width", None) or 0) % 2:
         out.append(("width", f"a side-by-side frame splits in two halves: {options.width} is odd"))
     return out
@@ -338,15 +342,18 @@ def preflight(config: RigConfig) -> list[tuple[str, str]]:
 
 
 def _writable_folder(folder: Path) -> str | None:
-    """None if ``folder`` exists (or can be made) and is writable, else why not."""
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        return f"cannot create {quote(str(folder))}: {exc.strerror or exc}"
-    if not folder.is_dir():
-        return f"{quote(str(folder))} is not a folder"
-    if not os.access(folder, os.W_OK | os.X_OK):
-        return f"cannot write in {quote(str(folder))}"
+    """None if ``folder`` exists and is writable, or could be created (its nearest existing ancestor is
+    a writable folder); else why not. Creates nothing: ``check`` leaves the machine as it was."""
+    probe = folder
+    while not probe.exists():
+        if probe.is_symlink():
+            return f"{quote(str(probe))} is a dangling link"
+        probe = probe.parent
+    if not probe.is_dir():
+        return f"cannot create {quote(str(folder))}: {quote(str(probe))} is not a folder"
+    if not os.access(probe, os.W_OK | os.X_OK):
+        verb = "write in" if probe == folder else "create"
+        return f"cannot {verb} {quote(str(folder))}: {quote(str(probe))} is not writable"
     return None
 
 

@@ -115,7 +115,7 @@ def problems(
     for err in errors:
         loc = [p for p in err.get("loc", ()) if not (skip and p in skip)]
         path = dotted(loc, prefix)
-        msg = err.get("msg", "invalid")
+        msg = err.get("msg", "invalid").removeprefix("Value error, ")
         if err.get("type") == "extra_forbidden":
             msg = unknown
         elif "input" in err and err.get("type") != "missing":

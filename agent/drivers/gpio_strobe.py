@@ -31,8 +31,8 @@ class GpioStrobeOptions(BaseModel):
     active_low: bool = False
     trigger_pulse_us: float = Field(default=100.0, gt=0, le=100_000)
     max_duty: float = Field(default=0.10, gt=0, le=1.0)
-    max_pulse_us: float = Field(default=10_000.0, gt=0)
-    duty_window_s: float = Field(default=1.0, gt=0)
+    max_pulse_us: float = Field(default=10_000.0, gt=0, le=1_000_000)
+    duty_window_s: float = Field(default=1.0, gt=0, le=60)
     consumer: str = "phenorig-strobe"
 
 

@@ -235,7 +235,7 @@ Vec3 = tuple[float, float, float]
 class GrblGantryOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
     port: str = Field(description="serial port path or URL, e.g. /dev/ttyUSB0 or grblsim://gantry1")
-    baudrate: int = Field(default=115200, gt=0)
+    baudrate: int = Field(default=115200, ge=300, le=4_000_000)
     max_travel_mm: Vec3 = Field(description="must match GRBL's $130-$132")
     steps_per_mm: Vec3 | None = Field(default=None, description="checked against $100-$102 when given")
     homing_enabled: bool = Field(default=True, description="checked against $22")
@@ -245,20 +245,24 @@ class GrblGantryOptions(BaseModel):
     origin_mpos: Vec3 | None = Field(
         default=None, description="machine position of the stage origin; default -max_travel (homing to +)"
     )
-    feed_mm_min: float = Field(default=3000.0, gt=0, description="feed when a move does not give one")
+    feed_mm_min: float = Field(
+        default=3000.0, gt=0, le=100_000, description="feed when a move does not give one"
+    )
     allow_unlock: bool = Field(default=False, description="may send $X to leave an alarm without homing")
-    position_tolerance_mm: float = Field(default=0.01, gt=0)
+    position_tolerance_mm: float = Field(default=0.01, gt=0, le=10)
     status_poll_s: float = Field(default=0.2, gt=0, le=5, description="'?' rate while moving (GRBL: <=5 Hz)")
-    status_timeout_s: float = Field(default=1.0, gt=0, description="silence after '?' that is a fault")
-    reply_timeout_s: float = Field(default=2.0, gt=0, description="for ok/error to an ordinary line")
-    banner_timeout_s: float = Field(default=3.0, gt=0)
-    home_timeout_s: float | None = Field(default=None, gt=0, description="default: from travel and $25")
-    timeout_factor: float = Field(default=1.5, ge=1.0)
-    timeout_margin_s: float = Field(default=2.0, ge=0)
+    status_timeout_s: float = Field(default=1.0, gt=0, le=60, description="silence after '?' that is a fault")
+    reply_timeout_s: float = Field(default=2.0, gt=0, le=600, description="for ok/error to an ordinary line")
+    banner_timeout_s: float = Field(default=3.0, gt=0, le=600)
+    home_timeout_s: float | None = Field(
+        default=None, gt=0, le=3600, description="default: from travel and $25"
+    )
+    timeout_factor: float = Field(default=1.5, ge=1.0, le=100)
+    timeout_margin_s: float = Field(default=2.0, ge=0, le=600)
     time_scale: float = Field(default=1.0, gt=0, le=1.0, description="scales motion timeouts (emulator)")
     reconnect: ReconnectPolicy = ReconnectPolicy.NEVER
     traffic_log: str | None = None
-    write_timeout_s: float = Field(default=1.0, gt=0)
+    write_timeout_s: float = Field(default=1.0, gt=0, le=600)
 
 
 @dataclass

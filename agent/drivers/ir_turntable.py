@@ -35,14 +35,14 @@ class IrCodes(BaseModel):
 class IrTurntableOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
     port: str = Field(description="the IR module's serial port, e.g. /dev/ttyUSB1 or irsim://table")
-    baudrate: int = Field(default=9600, gt=0)
+    baudrate: int = Field(default=9600, ge=300, le=4_000_000)
     address: int = Field(ge=0, le=0xFFFF, description="the remote's NEC address (16 bits)")
     codes: IrCodes
     speed_dps: float = Field(gt=0, le=360, description="calibrated rotation speed, degrees/s")
     speed_uncertainty: float = Field(default=0.01, ge=0, le=1, description="relative error of speed_dps")
-    timing_jitter_s: float = Field(default=0.02, ge=0, description="start/stop command timing jitter")
+    timing_jitter_s: float = Field(default=0.02, ge=0, le=5, description="start/stop command timing jitter")
     settle_s: float = Field(default=0.5, ge=0, le=60)
-    ack_timeout_s: float = Field(default=0.5, gt=0)
+    ack_timeout_s: float = Field(default=0.5, gt=0, le=60)
     stop_retries: int = Field(default=3, ge=0, le=10)
     time_scale: float = Field(default=1.0, gt=0, le=1.0)
 

@@ -34,12 +34,12 @@ Vec3 = tuple[float, float, float]
 class McuGantryOptions(McuDeviceOptions):
     travel_mm: Vec3 = Field(description="must match the board's CONFIG travel")
     soft_limits_mm: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] | None = None
-    feed_mm_min: float = Field(default=3000.0, gt=0)
+    feed_mm_min: float = Field(default=3000.0, gt=0, le=100_000)
     accel_mm_s2: float | None = Field(default=None, gt=0, description="default: the board's CONFIG accel")
-    position_tolerance_mm: float = Field(default=0.01, gt=0)
+    position_tolerance_mm: float = Field(default=0.01, gt=0, le=10)
     timeout_factor: float = Field(default=1.5, ge=1.0)
-    timeout_margin_s: float = Field(default=2.0, ge=0)
-    home_timeout_s: float = Field(default=60.0, gt=0)
+    timeout_margin_s: float = Field(default=2.0, ge=0, le=600)
+    home_timeout_s: float = Field(default=60.0, gt=0, le=3600)
     time_scale: float = Field(default=1.0, gt=0, le=1.0)
 
 

@@ -318,9 +318,9 @@ class McuDeviceOptions(BaseModel):
     port: str = Field(
         description="serial port path or URL, e.g. /dev/ttyACM0 or mcusim://stage1?board=gantry"
     )
-    baudrate: int = Field(default=115200, gt=0)
-    reply_timeout_s: float = Field(default=1.0, gt=0)
-    hello_timeout_s: float = Field(default=3.0, gt=0)
+    baudrate: int = Field(default=115200, ge=300, le=4_000_000)
+    reply_timeout_s: float = Field(default=1.0, gt=0, le=600)
+    hello_timeout_s: float = Field(default=3.0, gt=0, le=600)
     status_poll_s: float = Field(default=0.1, gt=0, le=5)
     reconnect: ReconnectPolicy = ReconnectPolicy.NEVER
     traffic_log: str | None = None

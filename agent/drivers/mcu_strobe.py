@@ -26,8 +26,8 @@ class McuStrobeOptions(McuDeviceOptions):
     trigger_outputs: list[int] = Field(default_factory=list, description="camera trigger outputs")
     trigger_pulse_us: float = Field(default=100.0, gt=0, le=100_000)
     max_duty: float = Field(default=0.10, gt=0, le=1.0, description="LED driver duty-cycle rating")
-    max_pulse_us: float = Field(default=10_000.0, gt=0)
-    duty_window_s: float = Field(default=1.0, gt=0)
+    max_pulse_us: float = Field(default=10_000.0, gt=0, le=1_000_000)
+    duty_window_s: float = Field(default=1.0, gt=0, le=60)
 
 
 def duty_guard(

@@ -22,12 +22,12 @@ class McuTurntableOptions(McuDeviceOptions):
     microstepping: int = Field(default=16, ge=1, le=256)
     gear_ratio: float = Field(default=1.0, gt=0, description="motor turns per table turn")
     has_index: bool = Field(default=True, description="an index sensor marks 0 deg")
-    rate_steps_s: float = Field(default=3200.0, gt=0, description="microsteps per second")
-    accel_steps_s2: float = Field(default=6400.0, gt=0)
+    rate_steps_s: float = Field(default=3200.0, gt=0, le=1_000_000, description="microsteps per second")
+    accel_steps_s2: float = Field(default=6400.0, gt=0, le=10_000_000)
     direction: Literal["forward", "shortest"] = "forward"
-    tolerance_steps: int = Field(default=2, ge=0)
+    tolerance_steps: int = Field(default=2, ge=0, le=10_000)
     timeout_factor: float = Field(default=1.5, ge=1.0)
-    timeout_margin_s: float = Field(default=2.0, ge=0)
+    timeout_margin_s: float = Field(default=2.0, ge=0, le=600)
     time_scale: float = Field(default=1.0, gt=0, le=1.0)
 
 

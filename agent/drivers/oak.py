@@ -63,7 +63,7 @@ class OakOptions(BaseModel):
     mono_width: int = Field(default=640, ge=64, le=1280)
     mono_height: int = Field(default=400, ge=64, le=800)
     left_right: bool = Field(default=False, description="also publish the rectified mono images")
-    exposure_us: float | None = Field(default=5000.0, gt=0)
+    exposure_us: float | None = Field(default=5000.0, ge=1, le=33_000)  # depthai: 1..33000 us
     iso: int | None = Field(default=400, ge=100, le=1600)
     white_balance_k: float | None = Field(default=None, ge=1000, le=12000)
     auto_exposure: bool = False

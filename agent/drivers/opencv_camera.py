@@ -63,8 +63,8 @@ class OpenCVCameraOptions(BaseModel):
     height: int | None = Field(default=None, ge=16, le=8192)
     fps: float | None = Field(default=None, gt=0, le=1000)
     fourcc: str | None = Field(default=None, description="pixel format, e.g. MJPG for 2560x720 at 30 fps")
-    exposure_us: float | None = Field(default=None, gt=0)
-    gain: float | None = Field(default=None, ge=0)
+    exposure_us: float | None = Field(default=None, ge=1, le=10_000_000)
+    gain: float | None = Field(default=None, ge=0, le=10_000)
     white_balance_k: float | None = Field(default=None, ge=1000, le=15000)
     auto_exposure: bool | None = None
     auto_white_balance: bool | None = None
@@ -531,7 +531,7 @@ class OpenCVCamera(CameraBase):
 class SideBySideStereoOptions(OpenCVCameraOptions):
     model_config = ConfigDict(extra="forbid")
     eye_order: Literal["left_right", "right_left"] = "left_right"
-    baseline_mm: float | None = Field(default=None, gt=0)
+    baseline_mm: float | None = Field(default=None, gt=0, le=10_000)
     calibration: str | None = Field(default=None, description="stereo calibration JSON (host.calibration)")
 
 

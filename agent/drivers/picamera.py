@@ -57,8 +57,8 @@ class PiCameraOptions(BaseModel):
     hardware_id: str | None = Field(default=None, description="libcamera camera Id to open")
     width: int = Field(default=4056, ge=64, le=9152)
     height: int = Field(default=3040, ge=64, le=6944)
-    exposure_us: float | None = Field(default=10_000.0, gt=0)
-    gain: float | None = Field(default=1.0, ge=1.0)
+    exposure_us: float | None = Field(default=10_000.0, ge=1, le=10_000_000)
+    gain: float | None = Field(default=1.0, ge=1.0, le=22.26)  # IMX477 analogue gain
     auto_exposure: bool = False
     colour_gains: tuple[float, float] | None = Field(
         default=None, description="(red, blue): fixes white balance"

@@ -25,11 +25,11 @@ REFERENCE_EXPOSURE_US = 10_000.0  # the exposure at which the scene renders at i
 class SimCameraOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
     scene: str = "tuber"
-    seed: int = Field(default=0, ge=0)
+    seed: int = Field(default=0, ge=0, le=2**32 - 1)
     stage: str | None = Field(default=None, description="turntable or gantry whose pose moves the view")
     width: int | None = Field(default=None, ge=16, le=8192)
     height: int | None = Field(default=None, ge=16, le=8192)
-    fx: float | None = Field(default=None, gt=0)
+    fx: float | None = Field(default=None, gt=0, le=100_000)
     exposure_us: float = Field(default=REFERENCE_EXPOSURE_US, gt=0, le=1_000_000)
     gain: float = Field(default=1.0, ge=1.0, le=16.0)
     white_balance_k: float = Field(default=5500.0, ge=2000, le=10000)
@@ -361,8 +361,8 @@ class SimRGBDOptions(SimCameraOptions):
     trigger_mode: Literal["free_run", "software"] = Field(
         default="free_run", description="free_run: frames come at fps and a slow reader loses some"
     )
-    min_depth_m: float = Field(default=0.07, ge=0)
-    max_depth_m: float = Field(default=3.0, gt=0)
+    min_depth_m: float = Field(default=0.07, ge=0, le=100)
+    max_depth_m: float = Field(default=3.0, gt=0, le=100)
     depth_noise_mm: float = Field(default=1.0, ge=0, le=100)
     imu: bool = Field(default=False, description="attach accelerometer/gyro samples (UGV rigs)")
     imu_rate_hz: float = Field(default=200.0, gt=0, le=2000)

@@ -15,8 +15,8 @@ from agent.errors import DeviceError, LimitError
 class SimStrobeOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
     max_duty: float = Field(default=0.10, gt=0, le=1.0, description="LED driver duty-cycle rating")
-    max_pulse_us: float = Field(default=10_000.0, gt=0)
-    duty_window_s: float = Field(default=1.0, gt=0)
+    max_pulse_us: float = Field(default=10_000.0, gt=0, le=1_000_000)
+    duty_window_s: float = Field(default=1.0, gt=0, le=60)
 
 
 class SimStrobe(SafeStateMixin):

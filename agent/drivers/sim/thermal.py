@@ -46,7 +46,7 @@ def thermal_from_colour_matrix(offset_m, rotation_deg) -> np.ndarray:
 class SimThermalCameraOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
     scene: str = "canopy"
-    seed: int = Field(default=0, ge=0)
+    seed: int = Field(default=0, ge=0, le=2**32 - 1)
     stage: str | None = Field(default=None, description="gantry or turntable whose pose moves the view")
     width: int = Field(default=384, ge=16, le=4096)
     height: int = Field(default=288, ge=16, le=4096)
