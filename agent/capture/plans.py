@@ -296,22 +296,18 @@ class CalibrationCoverage(BaseModel):
     grid: tuple[Int(ge=1, le=10), Int(ge=1, le=10)] = (3, 3)
     size_edges: list[Finite(gt=0, le=10)] = Field(default_factory=lambda: [0.4], max_length=20)
     tilt_edges: list[Finite(gt=0, le=10)] = Field(default_factory=lambda: [0.15], max_length=20)
-    min_distance: float = Field(
-        default=0.05,
-        strict=True,
+    min_distance: Finite(
         ge=0,
         le=2,
         description="a view closer than this to an accepted one (board centre, "
         "size and tilt, in image fractions) is a repeat",
-    )
-    patience_s: float = Field(
-        default=5.0,
-        strict=True,
+    ) = 0.05
+    patience_s: Finite(
         ge=0,
         le=3600,
         description="after this long on a view without a new cell, take any view "
         "that is not a repeat (cells a rig cannot reach do not stall it)",
-    )
+    ) = 5.0
 
     @model_validator(mode="after")
     def _edges(self) -> CalibrationCoverage:
