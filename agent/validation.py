@@ -118,7 +118,7 @@ def problems(
         msg = err.get("msg", "invalid").removeprefix("Value error, ")
         if err.get("type") == "extra_forbidden":
             msg = unknown
-        elif "input" in err and err.get("type") != "missing":
+        elif "input" in err and err.get("type") != "missing" and loc:  # not a whole-model check
             msg = f"{msg} (got {quote(err['input'])})"
         out.append((path, msg))
     return out

@@ -8,9 +8,9 @@ grab -> hand to the spool -> verify.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, TypeAdapter, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
 from agent.errors import PlanError
 from agent.validation import Finite, Int, Text, describe
@@ -46,8 +46,12 @@ class _Plan(BaseModel):
     strobe: Name | None = None
     exposure_us: Finite(ge=1, le=10_000_000) | None = None
     home_on_abort: bool = Field(default=False, description="home the motion axes after an abort")
-    # fields the plan computed from others (views from step_deg, ...): re-derived when parameters change
-    _derived: set[str] = PrivateAttr(default_factory=set)
+    # fields that say one thing two ways (views and step_deg) or that a plan computes (frames from
+    # duration_s): unless the rig file gave them all, parameters re-derive the ones they do not set
+    _derivable: ClassVar[frozenset[str]] = frozenset()
+
+    def _derive(self, name: str, value: Any) -> None:
+        self.__dict__[name] = value  # not through __setattr__: stays out of model_fields_set
 
     def device_refs(self) -> list[tuple[str, str, str]]:
         refs = [(f"cameras[{i}]", "camera", c) for i, c in enumerate(self.cameras)]
@@ -61,7 +65,10 @@ class _Plan(BaseModel):
     def with_params(self, params: dict[str, Any]) -> _Plan:
         """A copy with parameters overridden (from a start command), validated like the TOML. A value
         the plan derived (``step_deg`` from ``views``) is derived again from the new parameters."""
-        base = self.model_dump(exclude=self._derived - set(params))
+        derived_again = set()
+        if not self._derivable <= self.model_fields_set:  # all given (a partial sweep): keep them
+            derived_again = set(self._derivable) - set(params)
+        base = self.model_dump(exclude=derived_again)
         try:
             return type(self).model_validate({**base, **params})
         except ValidationError as exc:
@@ -76,6 +83,7 @@ class TurntableSweep(_Plan):
     """
 
     kind: Literal["turntable_sweep"] = "turntable_sweep"
+    _derivable = frozenset({"views", "step_deg"})
     turntable: Name
     views: Int(ge=1, le=3600) | None = None
     step_deg: Finite(ge=0.01, le=360, description="degrees between views") | None = None
@@ -92,11 +100,9 @@ class TurntableSweep(_Plan):
         if self.views is None and self.step_deg is None:
             raise ValueError("give views or step_deg")
         if self.views is None:
-            self._derived = {"views"}
-            self.views = max(1, round(360.0 / self.step_deg))
+            self._derive("views", max(1, round(360.0 / self.step_deg)))
         elif self.step_deg is None:
-            self._derived = {"step_deg"}
-            self.step_deg = 360.0 / self.views
+            self._derive("step_deg", 360.0 / self.views)
         elif self.views * self.step_deg > 360.0 + 1e-6:
             raise ValueError(
                 f"views = {self.views} at step_deg = {self.step_deg:g} is more than a full turn; "
@@ -204,6 +210,7 @@ class Stream(_Plan):
     """Continuous capture at a rate for a frame count or a duration (the conveyor RGB-D rig)."""
 
     kind: Literal["stream"] = "stream"
+    _derivable = frozenset({"frames"})
     rate_hz: Finite(ge=0.001, le=240) = 10.0
     frames: Int(ge=1, le=10_000_000) | None = None
     duration_s: Finite(ge=0.001, le=30 * 86_400) | None = None
@@ -213,8 +220,7 @@ class Stream(_Plan):
         if self.frames is None and self.duration_s is None:
             raise ValueError("give frames or duration_s")
         if self.frames is None:
-            self._derived = {"frames"}
-            self.frames = max(1, round(self.duration_s * self.rate_hz))
+            self._derive("frames", max(1, round(self.duration_s * self.rate_hz)))
         return self
 
     def steps(self) -> list[Step]:
