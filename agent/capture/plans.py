@@ -65,10 +65,10 @@ class _Plan(BaseModel):
     def with_params(self, params: dict[str, Any]) -> _Plan:
         """A copy with parameters overridden (from a start command), validated like the TOML. A value
         the plan derived (``step_deg`` from ``views``) is derived again from the new parameters."""
-        derived_again = set()
-        if not self._derivable <= self.model_fields_set:  # all given (a partial sweep): keep them
-            derived_again = set(self._derivable) - set(params)
-        base = self.model_dump(exclude=derived_again)
+        derived_again = set(self._derivable - self.model_fields_set)  # computed: compute again
+        if self._derivable & set(params) and not self._derivable <= self.model_fields_set:
+            derived_again |= self._derivable - set(params)  # views given: step_deg follows, and back
+        base = self.model_dump(exclude=derived_again - set(params))
         try:
             return type(self).model_validate({**base, **params})
         except ValidationError as exc:

@@ -53,3 +53,11 @@ def test_the_cli_param_example_runs_twelve_views_thirty_degrees_apart(tmp_path):
     assert angles(spec) == [30.0 * i for i in range(12)]
     with pytest.raises(ConfigError, match="views"):
         _plan_with_params(config, "sweep", ["views=NaN"])
+
+
+def test_an_unrelated_parameter_keeps_the_given_views():
+    plan = TurntableSweep(turntable="tt", cameras=["c"], views=6)
+    again = plan.with_params({"cameras": ["d"], "start_deg": 5.0})
+    assert again.views == 6 and angles(again) == [5.0 + 60.0 * i for i in range(6)]
+    partial = TurntableSweep(turntable="tt", cameras=["c"], views=3, step_deg=10.0)
+    assert angles(partial.with_params({"views": 5})) == [0.0, 10.0, 20.0, 30.0, 40.0]  # a partial sweep
