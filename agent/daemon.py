@@ -285,12 +285,13 @@ class Agent:
         log.info("agent stopped")
 
     def _close_devices(self) -> None:
+        """Safe, then closed; twice is harmless (a failed start-up closes, then shutdown() does)."""
         for dev in self.devices.values():
-            dev.safe()
-            try:
-                dev.close()
-            except Exception as exc:
-                log.warning("device close failed", device=dev.name, error=str(exc))
+            for step in (dev.safe, dev.close):
+                try:
+                    step()
+                except Exception as exc:
+                    log.warning("device close failed", device=dev.name, step=step.__name__, error=str(exc))
 
     # -- status and events --------------------------------------------------------------------
     def status(self) -> dict[str, Any]:

@@ -63,3 +63,21 @@ def test_sigterm_during_a_plan_run_ends_the_process(tmp_path):
         _stop(proc)
     assert rc == 1, log.read_text()[-2000:]  # interrupted, journaled for the next start
     assert '"interrupted": true' in out
+
+
+def test_a_device_that_cannot_open_is_one_line_and_exit_3(tmp_path):
+    rig = tmp_path / "rig.toml"
+    rig.write_text(
+        f'[rig]\nid = "devfail"\n[zenoh]\nlisten = ["tcp/127.0.0.1:{free_port()}"]\n'
+        f'[storage]\nspool_dir = "{tmp_path}/s"\njournal_dir = "{tmp_path}/j"\n'
+        '[devices.tt]\ndriver = "mcu.turntable"\nport = "/dev/ttyNOPE0"\n'
+    )
+    log = tmp_path / "agent.log"
+    proc = spawn(["-m", "agent", "run", "--config", str(rig)], log)
+    try:
+        rc = proc.wait(60)
+    finally:
+        _stop(proc)
+    text = log.read_text()
+    assert rc == 3 and "Traceback" not in text, text[-2000:]
+    assert [line for line in text.splitlines() if line.startswith("error: [tt] ")], text[-2000:]
