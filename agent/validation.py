@@ -78,13 +78,6 @@ def Text(  # noqa: N802
     return Annotated[str, Field(strict=True, min_length=min_length, max_length=max_length, pattern=pattern)]
 
 
-FiniteFloat = Finite()
-StrictInt = Int()
-Degrees = Finite(ge=-36_000, le=36_000, description="an angle, degrees")
-Seconds = Finite(ge=0, le=86_400 * 7)
-Millimetres = Finite(ge=-100_000, le=100_000)
-
-
 # -- error text ---------------------------------------------------------------------------------
 def dotted(loc: tuple[Any, ...] | list[Any], prefix: str = "") -> str:
     """``("plans", "a", "cameras", 0)`` -> ``plans.a.cameras[0]`` (pydantic's internal tags dropped)."""
