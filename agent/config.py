@@ -83,7 +83,7 @@ class PublishSection(Strict):
 class StorageSection(Strict):
     spool_dir: Path = Path("~/.local/share/phenorig/spool")
     journal_dir: Path = Path("~/.local/share/phenorig/journal")
-    spool_max_mb: Finite(ge=1, le=16_000_000, description="spool size limit, MB") = 2048.0
+    spool_max_mb: Finite(ge=0.01, le=16_000_000, description="spool size limit, MB") = 2048.0
 
     def resolved(self, base: Path) -> StorageSection:
         """Paths relative to the config file's folder, ``~`` expanded."""

@@ -248,7 +248,8 @@ class WebServer:
 
     def _start(self) -> None:
         source = self.agent.config.source
-        # a tls_cert without tls_key is refused with the rig file (agent.config); files can vanish since
+        # a tls_cert without tls_key is refused with the rig file (agent.config); the files are checked
+        # again here because they can vanish between `check` and the start
         for key in ("tls_cert", "tls_key"):
             path = getattr(self.config, key)
             if path is not None and not path.expanduser().is_file():
