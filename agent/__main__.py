@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import signal
 import sys
 import threading
@@ -31,6 +32,17 @@ from agent.validation import quote
 log = structlog.get_logger("phenorig.cli")
 
 
+def _seconds(text: str) -> float:
+    """A finite number of seconds, 0 to a day (``inf`` would wait for ever, NaN never)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {quote(text)}") from None
+    if not math.isfinite(value) or not 0 <= value <= 86_400:
+        raise argparse.ArgumentTypeError(f"{quote(text)} is not 0..86400 seconds")
+    return value
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m agent", description="PhenoRig on-board agent")
     sub = p.add_subparsers(dest="command", required=True)
@@ -46,7 +58,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--wait-for-host",
-        type=float,
+        type=_seconds,
         default=0.0,
         metavar="S",
         help="with a plan: wait up to S seconds for the host to acknowledge every frame",
