@@ -19,6 +19,7 @@ from agent import codec
 from agent.bus import Keys
 from agent.capture.spool import Spool
 from agent.drivers.base import FrameSet
+from agent.validation import loads_limited
 
 log = structlog.get_logger("phenorig.publisher")
 
@@ -60,7 +61,7 @@ class FramePublisher:
     # -- acknowledgements ---------------------------------------------------------------------
     def _on_ack(self, sample: zenoh.Sample) -> None:
         try:
-            ids = json.loads(sample.payload.to_bytes())["frame_ids"]
+            ids = loads_limited(sample.payload.to_bytes(), max_bytes=4 * 1024 * 1024)["frame_ids"]
             if not isinstance(ids, list):
                 raise ValueError("frame_ids is not a list")
         except (ValueError, KeyError, TypeError) as exc:

@@ -22,6 +22,7 @@ from agent.config import load_config
 from agent.daemon import Agent
 from agent.validation import MAX_JSON_BYTES, non_finite
 from agent.web.server import BODY_DEADLINE_S
+from tests.support import wait_for
 from tests.web.conftest import write_rig
 
 SPIED = ("rotate_to", "move_to", "configure", "home", "fire", "arm", "grab", "rotate_by", "move_by")
@@ -221,3 +222,17 @@ def test_unknown_commands_are_answered_with_a_short_error(rig):
     reply = zenoh_raw(session, agent, "x" * 3000, b"{}")
     assert reply["ok"] is False and len(reply["message"]) < 400
     assert math.isfinite(len(reply["message"]))
+
+
+def test_hostile_acknowledgements_are_ignored_and_good_ones_still_work(rig, client):
+    agent, _, session = rig
+    if not len(agent.spool):  # frames of a run nobody recorded (no host in this test rig)
+        assert client.post("/api/runs", json={"plan": "sweep", "params": {"views": 2}}).status_code == 200
+        assert agent.engine.wait(30.0)
+    ids = agent.spool.frame_ids()
+    assert ids
+    for payload in (b"[" * 30_000 + b"]" * 30_000, b"\xff", b'{"frame_ids": 5}', b"{}", b"null"):
+        session.put(agent.keys.ack, payload)
+    session.put(agent.keys.ack, json.dumps({"frame_ids": ids[:1]}).encode())
+    wait_for(lambda: ids[0] not in agent.spool, 10, "the good acknowledgement")
+    assert all(i in agent.spool for i in ids[1:])
