@@ -16,19 +16,24 @@ def _stop(proc: subprocess.Popen) -> None:
         proc.wait(10)
 
 
+def _run_to_exit(tmp_path, rig) -> tuple[int, str]:
+    """Run the agent daemon on ``rig`` until it exits by itself (at most 60 s): (exit code, its log)."""
+    log = tmp_path / "agent.log"
+    proc = spawn(["-m", "agent", "run", "--config", str(rig)], log)
+    try:
+        rc = proc.wait(60)
+    finally:
+        _stop(proc)
+    return rc, log.read_text()
+
+
 def test_a_start_up_failure_after_zenoh_is_open_exits_instead_of_hanging(tmp_path):
     with socket.socket() as taken:  # the web port is in use: the web server fails after Zenoh opened
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         web_port = taken.getsockname()[1]
         rig = sim_rig_toml(tmp_path, free_port(), extra=f"\n[web]\nenabled = true\nport = {web_port}\n")
-        log = tmp_path / "agent.log"
-        proc = spawn(["-m", "agent", "run", "--config", str(rig)], log)
-        try:
-            rc = proc.wait(60)
-        finally:
-            _stop(proc)
-    text = log.read_text()
+        rc, text = _run_to_exit(tmp_path, rig)
     assert rc == 3, text[-2000:]
     assert "Traceback" not in text
     errors = [line for line in text.splitlines() if line.startswith("error: ")]
@@ -72,12 +77,6 @@ def test_a_device_that_cannot_open_is_one_line_and_exit_3(tmp_path):
         f'[storage]\nspool_dir = "{tmp_path}/s"\njournal_dir = "{tmp_path}/j"\n'
         '[devices.tt]\ndriver = "mcu.turntable"\nport = "/dev/ttyNOPE0"\n'
     )
-    log = tmp_path / "agent.log"
-    proc = spawn(["-m", "agent", "run", "--config", str(rig)], log)
-    try:
-        rc = proc.wait(60)
-    finally:
-        _stop(proc)
-    text = log.read_text()
+    rc, text = _run_to_exit(tmp_path, rig)
     assert rc == 3 and "Traceback" not in text, text[-2000:]
     assert [line for line in text.splitlines() if line.startswith("error: [tt] ")], text[-2000:]
