@@ -27,7 +27,8 @@ import structlog
 from pydantic import ValidationError
 
 from agent.drivers.base import Commandable, CommandArgs, CommandSpec
-from agent.errors import CommandError, DeviceError, RunStateError
+from agent.errors import ArgumentError, CommandError, DeviceError, RunStateError
+from agent.validation import describe
 
 if TYPE_CHECKING:
     from agent.daemon import Agent
@@ -124,13 +125,11 @@ class DeviceCommands:
     def parse(self, device: str, command: str, raw: Any) -> CommandArgs:
         _, spec = self.spec(device, command)
         if not isinstance(raw, dict):
-            raise CommandError(f"{device}/{command}: arguments must be a JSON object")
+            raise ArgumentError(f"{device}/{command}: arguments must be a JSON object")
         try:
             return spec.args.model_validate(raw)
         except ValidationError as exc:
-            from agent.commands import _describe  # the one wording of validation errors (a cycle at import)
-
-            raise CommandError(f"{device}/{command}: {_describe(exc)}") from None
+            raise ArgumentError(f"{device}/{command}: {describe(exc, unknown='unknown argument')}") from None
 
     def handle(self, name: str, raw: Any, client: str = "zenoh") -> dict[str, Any]:
         """A ``device/<device>/<command>`` name from the command router (the Zenoh door)."""
