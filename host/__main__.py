@@ -107,6 +107,8 @@ DELEGATED = {
     "sfm": ("host.sfm", "main_sfm", "structure from motion on a folder of turntable images"),
     "thermal": ("host.thermal", "main_thermal", "thermal decoding, thermal-colour fusion and CWSI"),
     "stems": ("host.stems", "main_stems", "stem diameters from a stereo pair or a recorded field run"),
+    "import": ("host.bags.cli", "main_import", "a ROS 1/ROS 2 bag or MCAP file into a recorded run"),
+    "export": ("host.export.cli", "main_export", "a recorded run to MCAP, Rerun and plain files"),
 }
 
 

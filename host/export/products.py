@@ -1,0 +1,103 @@
+"""The products of a run (``products/``) as typed items the exporters share: clouds and meshes (PLY, GLB,
+OBJ), traits tables (CSV), summaries (JSON) and pictures (PNG)."""
+
+from __future__ import annotations
+
+import csv
+import math
+import re
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import structlog
+
+from agent.errors import StorageError
+
+log = structlog.get_logger("phenorig.export")
+
+
+@dataclass
+class Product:
+    kind: str  # cloud, mesh, traits, summary, picture
+    path: Path
+    points: np.ndarray | None = None  # cloud points / mesh vertices (N, 3) float64
+    colors: np.ndarray | None = None  # (N, 3) uint8
+    faces: np.ndarray | None = None  # (F, 3) int
+    rows: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def topic_name(self) -> str:
+        return re.sub(r"[^A-Za-z0-9_]", "_", self.path.stem)
+
+
+def _ply_faces(path: Path) -> int:
+    """Faces a PLY header declares (0 for a point cloud)."""
+    with open(path, "rb") as fh:
+        head = fh.read(4096).split(b"end_header", 1)[0].decode("ascii", errors="replace")
+    match = re.search(r"^element face (\d+)", head, re.MULTILINE)
+    return int(match.group(1)) if match else 0
+
+
+def load_mesh(path: Path) -> Product:
+    import trimesh
+
+    try:
+        mesh = trimesh.load(path, force="mesh", process=False)
+    except Exception as exc:  # trimesh raises many types for a bad file
+        raise StorageError(f"{path}: cannot read the mesh ({exc})") from None
+    colors = None
+    visual = getattr(mesh, "visual", None)
+    if visual is not None and getattr(visual, "kind", None) == "vertex":
+        colors = np.asarray(visual.vertex_colors)[:, :3].astype(np.uint8)
+    return Product("mesh", path, np.asarray(mesh.vertices, float), colors, np.asarray(mesh.faces, int))
+
+
+def load_cloud(path: Path) -> Product:
+    from host.cloud import read_ply
+
+    cloud = read_ply(path)
+    return Product("cloud", path, np.asarray(cloud.points, float), cloud.colors)
+
+
+def _value(text: str) -> Any:
+    """CSV cells as numbers where they are numbers (finite), else text; empty -> None."""
+    if text == "":
+        return None
+    try:
+        number = float(text)
+    except ValueError:
+        return text
+    if not math.isfinite(number):
+        return None
+    return int(number) if re.fullmatch(r"[+-]?\d+", text.strip()) else number
+
+
+def load_traits(path: Path) -> Product:
+    with open(path, newline="", encoding="utf-8") as fh:
+        rows = [{k: _value(v or "") for k, v in row.items()} for row in csv.DictReader(fh)]
+    return Product("traits", path, rows=rows)
+
+
+def run_products(run_dir: Path) -> Iterator[Product]:
+    """Every product file of the run, typed; an unreadable one is logged and left out (named)."""
+    folder = Path(run_dir) / "products"
+    if not folder.is_dir():
+        return
+    for path in sorted(p for p in folder.iterdir() if p.is_file()):
+        suffix = path.suffix.lower()
+        try:
+            if suffix == ".ply":
+                yield load_mesh(path) if _ply_faces(path) else load_cloud(path)
+            elif suffix in (".glb", ".obj"):
+                yield load_mesh(path)
+            elif suffix == ".csv":
+                yield load_traits(path)
+            elif suffix == ".json":
+                yield Product("summary", path)
+            elif suffix == ".png":
+                yield Product("picture", path)
+        except (StorageError, OSError, ValueError) as exc:
+            log.error("product not exported: unreadable", file=str(path), error=str(exc))
