@@ -84,8 +84,9 @@ def export_mcap(run_dir: str | Path, target: str | Path) -> dict[str, Any]:
             _write_static_tf(channels, frames, t0)
             _write_events(channels, run, t0, t_end)
             _write_frames(channels, run, frames)
-            for product in run_products(run.path):
-                _write_product(channels, product, t_end)
+            turning = any("turntable_deg" in (f.get("pose") or {}) for f in frames)
+            for product in run_products(run.path, frames):
+                _write_product(channels, product, t_end, turning)
             writer.add_metadata("phenorig.manifest", {"manifest": json.dumps(run.manifest, default=str)})
             writer.finish()
             fh.flush()
@@ -186,17 +187,20 @@ def _rot_z(angle: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _write_product(channels: _Channels, product: Product, t_ns: int) -> None:
+def _write_product(channels: _Channels, product: Product, t_ns: int, turning: bool) -> None:
+    """Clouds and meshes in their frame: a stereo cloud in its left eye's optical frame, a turntable
+    model on the turntable (at angle 0 the turntable frame is the world)."""
     name = product.topic_name
+    frame = optical_frame(*product.camera) if product.camera else ("turntable" if turning else WORLD)
     if product.kind == "cloud":
         channels.write(
-            f"/phenorig/cloud/{name}", t_ns, ros.point_cloud(t_ns, WORLD, product.points, product.colors)
+            f"/phenorig/cloud/{name}", t_ns, ros.point_cloud(t_ns, frame, product.points, product.colors)
         )
     elif product.kind == "mesh":
         channels.write(
             f"/phenorig/mesh/{name}",
             t_ns,
-            ros.mesh_marker(t_ns, WORLD, name, product.points, product.faces, product.colors),
+            ros.mesh_marker(t_ns, frame, name, product.points, product.faces, product.colors),
         )
     elif product.kind == "traits":
         channels.write(

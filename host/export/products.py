@@ -27,6 +27,7 @@ class Product:
     colors: np.ndarray | None = None  # (N, 3) uint8
     faces: np.ndarray | None = None  # (F, 3) int
     rows: list[dict[str, Any]] = field(default_factory=list)
+    camera: tuple[str, str] | None = None  # (camera, stream) whose frame the coordinates are in
 
     @property
     def topic_name(self) -> str:
@@ -81,7 +82,18 @@ def load_traits(path: Path) -> Product:
     return Product("traits", path, rows=rows)
 
 
-def run_products(run_dir: Path) -> Iterator[Product]:
+def cloud_camera(stem: str, frames: list[dict]) -> tuple[str, str] | None:
+    """Stereo clouds (``stereo_<trigger>[_raw].ply``) are in their left eye's frame; other clouds
+    (turntable models) in the run's world."""
+    from host.runs import file_safe
+
+    for frame in frames:
+        if frame.get("stream") == "left" and stem.startswith(f"stereo_{file_safe(frame.get('trigger_id'))}"):
+            return frame["camera"], "left"
+    return None
+
+
+def run_products(run_dir: Path, frames: list[dict] | None = None) -> Iterator[Product]:
     """Every product file of the run, typed; an unreadable one is logged and left out (named)."""
     folder = Path(run_dir) / "products"
     if not folder.is_dir():
@@ -90,7 +102,9 @@ def run_products(run_dir: Path) -> Iterator[Product]:
         suffix = path.suffix.lower()
         try:
             if suffix == ".ply":
-                yield load_mesh(path) if _ply_faces(path) else load_cloud(path)
+                item = load_mesh(path) if _ply_faces(path) else load_cloud(path)
+                item.camera = cloud_camera(path.stem, frames or [])
+                yield item
             elif suffix in (".glb", ".obj"):
                 yield load_mesh(path)
             elif suffix == ".csv":
