@@ -27,6 +27,7 @@ from host.runs import RecordedRun, load_run
 log = structlog.get_logger("phenorig.export")
 
 WORLD = "world"
+LARGE_COORDINATE_M = 1e4
 
 
 def optical_frame(camera: str, stream: str) -> str:
@@ -192,15 +193,25 @@ def _write_product(channels: _Channels, product: Product, t_ns: int, turning: bo
     model on the turntable (at angle 0 the turntable frame is the world)."""
     name = product.topic_name
     frame = optical_frame(*product.camera) if product.camera else ("turntable" if turning else WORLD)
-    if product.kind == "cloud":
+    points = None if product.points is None else np.asarray(product.points, float)
+    if points is not None and len(points) and np.abs(points).max() > LARGE_COORDINATE_M:
+        # float32 fields keep ~1 mm only within ~10 km: far geometry goes about its centre, in a frame
+        # placed there (tf keeps the float64 offset)
+        offset = np.eye(4)
+        offset[:3, 3] = np.round(points.mean(axis=0))
+        points = points - offset[:3, 3]
+        child = f"{name}_origin"
         channels.write(
-            f"/phenorig/cloud/{name}", t_ns, ros.point_cloud(t_ns, frame, product.points, product.colors)
+            "/tf_static", t_ns, ros.tf_message([ros.transform_stamped(t_ns, frame, child, offset)])
         )
+        frame = child
+    if product.kind == "cloud":
+        channels.write(f"/phenorig/cloud/{name}", t_ns, ros.point_cloud(t_ns, frame, points, product.colors))
     elif product.kind == "mesh":
         channels.write(
             f"/phenorig/mesh/{name}",
             t_ns,
-            ros.mesh_marker(t_ns, frame, name, product.points, product.faces, product.colors),
+            ros.mesh_marker(t_ns, frame, name, points, product.faces, product.colors),
         )
     elif product.kind == "traits":
         channels.write(
