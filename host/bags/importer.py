@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -80,6 +81,7 @@ def import_bag(
         if target.exists():
             raise StorageError(f"{target} exists already: import into another --out or pass --run-id")
         writer = RunWriter(Path(out), rig, run_id)
+        done = False
         try:
             info = _plan_info(bag, mapping, scan, sets, original)
             writer.manifest["sync"] = _sync_summary(mapping, info["steps"])
@@ -89,9 +91,13 @@ def import_bag(
             _write_series(writer.path, scan.series)
             end_ns = max(r.t_ns for r in scan.images)
             writer.set_agent_state("completed", {"time_ns": end_ns})
+            done = True
         finally:
-            writer.save()
             writer.close()
+            if done:
+                writer.save()
+            else:  # bad input changes nothing: the half-written run goes
+                shutil.rmtree(target, ignore_errors=True)
     skews = [abs(r.skew_ns) for r in scan.images]
     summary = {
         "run": str(writer.path),
@@ -185,7 +191,8 @@ def assign_frame_sets(records: list[ImageRecord], tolerance_ns: int) -> list[lis
     if current:
         sets.append(current)
     for step, members in enumerate(sets):
-        reference = int(np.median([r.t_ns for r in members]))
+        stamps = sorted(r.t_ns for r in members)
+        reference = stamps[(len(stamps) - 1) // 2]  # the (lower) median: exact integer nanoseconds
         for record in members:
             record.step, record.skew_ns = step, record.t_ns - reference
     return sets
@@ -204,7 +211,7 @@ def _plan_info(bag: Path, mapping: BagMapping, scan: Scan, sets: list, original:
                 "cameras": sorted({r.image.camera for r in members}),
                 "strobe": None,
                 "label": "frame set",
-                "reference_ns": min(r.t_ns for r in members) - min(0, min(r.skew_ns for r in members)),
+                "reference_ns": members[0].t_ns - members[0].skew_ns,
                 "skew_ms": round(max(abs(r.skew_ns) for r in members) / 1e6, 3),
                 "missing": [f"{c}/{s}" for c, s in streams if (c, s) not in have],
             }

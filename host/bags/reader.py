@@ -10,8 +10,11 @@ from typing import Any
 
 import cv2
 import numpy as np
+import structlog
 
-from agent.errors import StorageError
+from agent.errors import PhenoRigError, StorageError
+
+log = structlog.get_logger("phenorig.bags")
 
 
 @contextlib.contextmanager
@@ -34,7 +37,12 @@ def open_bag(path: str | Path) -> Iterator[Any]:
         raise StorageError(f"{path}: not a readable ROS bag or MCAP file ({_why(exc)})") from None
     try:
         yield reader
-    except (Reader1Error, Reader2Error, EOFError, ValueError, KeyError, IndexError, AssertionError) as exc:
+    except PhenoRigError:
+        raise
+    except (Reader1Error, Reader2Error, EOFError, OSError) as exc:
+        raise StorageError(f"{path}: the bag is damaged or truncated ({_why(exc)})") from None
+    except Exception as exc:  # a damaged chunk surfaces from the decompressors or the CDR decoder
+        log.debug("bag read failed", path=str(path), exc_info=True)
         raise StorageError(f"{path}: the bag is damaged or truncated ({_why(exc)})") from None
     finally:
         with contextlib.suppress(Exception):
