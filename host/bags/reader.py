@@ -43,7 +43,9 @@ def open_bag(path: str | Path) -> Iterator[Any]:
         raise StorageError(f"{path}: the bag is damaged or truncated ({_why(exc)})") from None
     except Exception as exc:  # a damaged chunk surfaces from the decompressors or the CDR decoder
         log.debug("bag read failed", path=str(path), exc_info=True)
-        raise StorageError(f"{path}: the bag is damaged or truncated ({_why(exc)})") from None
+        raise StorageError(
+            f"{path}: cannot read the bag: damaged or unexpected content ({_why(exc)})"
+        ) from None
     finally:
         with contextlib.suppress(Exception):
             reader.close()
@@ -137,11 +139,16 @@ def _depth_mm(image: np.ndarray) -> np.ndarray:
     return np.clip(image, 0, 65535).astype(np.uint16)
 
 
+def _field(msg: Any, name: str) -> Any:
+    """ROS 2 CameraInfo spells its matrices k, d, r, p; ROS 1 K, D, R, P."""
+    return getattr(msg, name) if hasattr(msg, name) else getattr(msg, name.upper())
+
+
 def intrinsics_of(info: Any) -> dict[str, Any]:
     """PhenoRig intrinsics of a sensor_msgs/CameraInfo, with the stereo baseline of a right camera
     (ROS: ``P[3] = -fx * baseline``)."""
-    k = [float(v) for v in info.k]
-    p = [float(v) for v in info.p]
+    k = [float(v) for v in _field(info, "k")]
+    p = [float(v) for v in _field(info, "p")]
     out: dict[str, Any] = {
         "width": int(info.width),
         "height": int(info.height),
@@ -149,7 +156,7 @@ def intrinsics_of(info: Any) -> dict[str, Any]:
         "fy": k[4],
         "cx": k[2],
         "cy": k[5],
-        "dist": [float(v) for v in info.d],
+        "dist": [float(v) for v in _field(info, "d")],
         "distortion_model": str(info.distortion_model) or None,
     }
     if not all(np.isfinite(k)) or k[0] <= 0 or k[4] <= 0:
