@@ -84,15 +84,15 @@ def load_mapping(path: str | Path | None) -> BagMapping:
     try:
         data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"mapping {path}: cannot read: {exc}") from None
+        raise ConfigError(f"mapping {path}", [("", f"cannot read: {exc}")]) from None
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"mapping {path}: not TOML: {exc}") from None
+        raise ConfigError(f"mapping {path}", [("", f"not TOML: {exc}")]) from None
     try:
         return BagMapping.model_validate(data)
     except ValidationError as exc:
         first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or "(top level)"
-        raise ConfigError(f"mapping {path}: {where}: {first['msg']}") from None
+        where = ".".join(str(p) for p in first["loc"])
+        raise ConfigError(f"mapping {path}", [(where, first["msg"])]) from None  # the first, in one line
 
 
 # (pattern on the topic, stream); the camera is the topic's first name (``/camera/...`` -> ``camera``).
