@@ -145,6 +145,7 @@ def _write_frames(channels: _Channels, run: RecordedRun, frames: list[dict]) -> 
     from tqdm import tqdm
 
     baselines = _baselines(frames)
+    last_pose = None
     for f in tqdm(frames, desc="MCAP frames", unit="frame"):
         t_ns = int(f.get("capture_ns") or 0)
         cam, stream = f["camera"], f["stream"]
@@ -154,24 +155,29 @@ def _write_frames(channels: _Channels, run: RecordedRun, frames: list[dict]) -> 
         if f.get("intrinsics") and "fx" in f["intrinsics"]:
             tx = baselines.get((cam, f.get("trigger_id")), 0.0) if stream == "right" else 0.0
             channels.write(f"{base}/camera_info", t_ns, ros.camera_info(t_ns, frame_id, f["intrinsics"], tx))
-        pose = f.get("pose") or {}
-        joints = {}
-        if "turntable_deg" in pose:
-            joints["turntable"] = float(np.radians(pose["turntable_deg"]))
-            turn = np.eye(4)
-            turn[:3, :3] = _rot_z(joints["turntable"])
-            channels.write(
-                "/tf", t_ns, ros.tf_message([ros.transform_stamped(t_ns, WORLD, "turntable", turn)])
-            )
-        for key, joint in (("x_mm", "gantry_x"), ("y_mm", "gantry_y"), ("z_mm", "gantry_z")):
-            if key in pose:
-                joints[joint] = float(pose[key]) / 1000.0
-        if joints:
-            channels.write("/joint_states", t_ns, ros.joint_state(t_ns, joints))
+        pose_key = (f.get("step"), json.dumps(f.get("pose") or {}, sort_keys=True))
+        if pose_key != last_pose:  # once per step: every frame of a step shares the rig's pose
+            _write_pose(channels, t_ns, f.get("pose") or {})
+            last_pose = pose_key
         sidecar = {k: v for k, v in f.items() if k not in ("file", "received_ns")} | {
             "ros_topic": f"{base}/image_raw"
         }
         channels.write("/phenorig/frames", t_ns, ros.string(json.dumps(sidecar, default=str)))
+
+
+def _write_pose(channels: _Channels, t_ns: int, pose: dict) -> None:
+    """The turntable as a turning tf frame and a joint (rad); gantry axes as joints (m)."""
+    joints = {}
+    if "turntable_deg" in pose:
+        joints["turntable"] = float(np.radians(pose["turntable_deg"]))
+        turn = np.eye(4)
+        turn[:3, :3] = _rot_z(joints["turntable"])
+        channels.write("/tf", t_ns, ros.tf_message([ros.transform_stamped(t_ns, WORLD, "turntable", turn)]))
+    for key, joint in (("x_mm", "gantry_x"), ("y_mm", "gantry_y"), ("z_mm", "gantry_z")):
+        if key in pose:
+            joints[joint] = float(pose[key]) / 1000.0
+    if joints:
+        channels.write("/joint_states", t_ns, ros.joint_state(t_ns, joints))
 
 
 def _baselines(frames: list[dict]) -> dict[tuple, float]:

@@ -62,6 +62,7 @@ def _log_frames(rec: Any, run: RecordedRun, counts: dict[str, int]) -> None:
     import rerun as rr
     from tqdm import tqdm
 
+    turned_at = None
     for frame in tqdm(run.frames_of(), desc="Rerun frames", unit="frame"):
         _at(rec, frame)
         entity = f"world/{frame['camera']}/{frame['stream']}"
@@ -91,7 +92,8 @@ def _log_frames(rec: Any, run: RecordedRun, counts: dict[str, int]) -> None:
         else:
             rec.log(f"{entity}/image", rr.Image(image))
         pose = frame.get("pose") or {}
-        if "turntable_deg" in pose:
+        if "turntable_deg" in pose and frame["step"] != turned_at:
+            turned_at = frame["step"]
             turn = rr.RotationAxisAngle(axis=[0, 0, 1], degrees=float(pose["turntable_deg"]))
             rec.log("world/turntable", rr.Transform3D(rotation=turn))
         counts[entity] = counts.get(entity, 0) + 1

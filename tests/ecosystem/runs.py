@@ -90,3 +90,56 @@ def stems_run(root: Path, seeds=(0,), run_id: str = "stems-run") -> Path:
     writer.close()
     assert writer.complete
     return writer.path
+
+
+def mixed_run(root: Path, steps: int = 3) -> Path:
+    """A small run of every stream type on a turning table and a gantry: colour, depth (mm) and
+    thermal (float32 degC) per step, posed cameras."""
+    rng = np.random.default_rng(7)
+    writer = RunWriter(root, "lab", "mixed-run")
+    plan_steps = [
+        {
+            "index": i,
+            "motion": {"turntable_deg": 30.0 * i},
+            "settle_s": 0.1,
+            "cameras": ["cam0"],
+            "strobe": None,
+            "label": f"view {i}",
+        }
+        for i in range(steps)
+    ]
+    writer.set_plan(
+        {"plan_name": "sweep3", "plan": {"kind": "sweep"}, "steps": plan_steps, "expected_frames": 3 * steps}
+    )
+    world_to_cam = np.eye(4)
+    world_to_cam[:3, :3] = [[1, 0, 0], [0, 0, -1], [0, 1, 0]]  # looking along +y at the table
+    world_to_cam[:3, 3] = [0.0, 0.1, 0.5]
+    k = {
+        "width": 32,
+        "height": 24,
+        "fx": 40.0,
+        "fy": 41.0,
+        "cx": 15.5,
+        "cy": 11.5,
+        "dist": [0.01, -0.002, 0.0, 0.0, 0.0],
+    }
+    images = {
+        "color": lambda: rng.integers(0, 255, (24, 32, 3), dtype=np.uint8),
+        "depth": lambda: rng.integers(0, 3000, (24, 32), dtype=np.uint16),
+        "thermal": lambda: rng.normal(22.0, 3.0, (24, 32)).astype(np.float32),
+    }
+    for step in range(steps):
+        common = {
+            "capture_ns": 1_700_000_000_000_000_000 + step * 700_000_000,
+            "device_ts_ns": None,
+            "intrinsics": k,
+            "camera_pose": {"world_to_cam": world_to_cam.tolist()},
+            "pose": {"turntable_deg": 30.0 * step, "x_mm": 10.0 * step, "y_mm": 5.0, "z_mm": 0.0},
+        }
+        for stream, make in images.items():
+            units = {"depth": "mm", "thermal": "degC"}.get(stream)
+            store_frame(writer, step, steps, 3 * steps, "cam0", stream, make(), units=units, **common)
+    writer.set_agent_state("completed", {"time_ns": 1_700_000_000_000_000_000 + steps * 10**9})
+    writer.close()
+    assert writer.complete
+    return writer.path
