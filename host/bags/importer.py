@@ -58,6 +58,7 @@ class Scan:
     series: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
     sidecar: dict[tuple[str, int], dict[str, Any]] = field(default_factory=dict)
     manifest: dict[str, Any] | None = None
+    unused: list[str] = field(default_factory=list)  # topics of the bag nothing maps
 
 
 def import_bag(
@@ -70,6 +71,9 @@ def import_bag(
         topics = {c.topic: c.msgtype for c in reader.connections}
         images = _mapped_images(mapping, topics, bag)
         series = mapping.series if mapping.series is not None else default_series(topics)
+        for item in series:
+            if item.topic not in topics:
+                raise StorageError(f"{bag}: mapped series topic {item.topic} is not in the bag")
         scan = _scan(reader, images, series, mapping)
         if not scan.images:
             raise StorageError(f"{bag}: the image topics {[i.topic for i in images]} hold no messages")
@@ -85,7 +89,11 @@ def import_bag(
         try:
             info = _plan_info(bag, mapping, scan, sets, original)
             writer.manifest["sync"] = _sync_summary(mapping, info["steps"])
-            writer.manifest["imported_from"] = {"path": str(bag), "topics": len(topics)}
+            writer.manifest["imported_from"] = {
+                "path": str(bag),
+                "topics": len(topics),
+                "unused": scan.unused,
+            }
             writer.set_plan(info)
             stored = _write_frames(reader, writer, scan, mapping, bag, run_id, rig)
             _write_series(writer.path, scan.series)
@@ -107,9 +115,20 @@ def import_bag(
         "max_skew_ms": round(max(skews) / 1e6, 3),
         "series": sorted(scan.series),
         "status": writer.manifest.get("status"),
+        "unused_topics": scan.unused,
+        "without_camera_info": _uncalibrated(images, scan),
     }
+    if scan.unused:
+        log.warning("bag topics left out (no mapping for them)", run=run_id, topics=scan.unused)
     log.info("bag imported", run=run_id, bag=str(bag), frames=stored, steps=len(sets))
     return summary
+
+
+def _uncalibrated(images: list[ImageTopic], scan: Scan) -> list[str]:
+    missing = [i.topic for i in images if (i.camera_info or camera_info_topic(i.topic)) not in scan.infos]
+    if missing:
+        log.warning("image topics without camera_info: their frames have no intrinsics", topics=missing)
+    return missing
 
 
 def _mapped_images(mapping: BagMapping, topics: dict[str, str], bag: Path) -> list[ImageTopic]:
@@ -133,6 +152,8 @@ def _scan(reader: Any, images: list[ImageTopic], series: list[SeriesTopic], mapp
     series_names = {s.topic: s.name for s in series}
     wanted = set(by_topic) | set(info_topics) | set(series_names) | {"/tf", "/tf_static"}
     wanted |= {SIDECAR_FRAMES, SIDECAR_MANIFEST, mapping.poses.odometry_topic or ""}
+    wanted |= {c.topic for c in reader.connections if c.msgtype == "sensor_msgs/msg/JointState"}
+    scan.unused = sorted({c.topic for c in reader.connections} - wanted)
     connections = [c for c in reader.connections if c.topic in wanted]
     ordinals: dict[str, int] = {}
     for conn, log_ns, raw in reader.messages(connections=connections):

@@ -14,7 +14,6 @@ DIR/cameras.json          the run's cameras and views (form in docs/ecosystem.md
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from pathlib import Path
 from typing import Any
@@ -23,7 +22,7 @@ import numpy as np
 import structlog
 
 from agent.errors import StorageError
-from host.export.products import Product, run_products
+from host.export.products import Product, atomic_output, run_products, write_bytes_atomic
 from host.runs import load_run, write_json_atomic
 
 log = structlog.get_logger("phenorig.export")
@@ -52,18 +51,8 @@ def write_ply_float64(path: Path, points: np.ndarray, colors: np.ndarray | None 
     header.append(f"element vertex {len(points)}")
     header += [f"property {'double' if t == '<f8' else 'uchar'} {n}" for n, t in fields]
     header.append("end_header")
-    _atomic_write(path, ("\n".join(header) + "\n").encode("ascii") + record.tobytes())
+    write_bytes_atomic(path, ("\n".join(header) + "\n").encode("ascii") + record.tobytes())
     return path
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
 
 
 def write_mesh(folder: Path, product: Product) -> list[Path]:
@@ -75,7 +64,7 @@ def write_mesh(folder: Path, product: Product) -> list[Path]:
     out = []
     for suffix in (".ply", ".glb"):
         target = folder / f"{product.path.stem}{suffix}"
-        _atomic_write(target, mesh.export(file_type=suffix[1:]))
+        write_bytes_atomic(target, mesh.export(file_type=suffix[1:]))
         out.append(target)
     return out
 
@@ -85,13 +74,12 @@ def write_traits(folder: Path, product: Product) -> list[Path]:
     import pyarrow.parquet as pq
 
     csv_target = folder / f"{product.path.stem}.csv"
-    _atomic_write(csv_target, product.path.read_bytes())  # the table as the pipeline wrote it
+    write_bytes_atomic(csv_target, product.path.read_bytes())  # the table as the pipeline wrote it
     columns = list(product.rows[0]) if product.rows else []
     table = pa.table({c: _column(c, [row.get(c) for row in product.rows]) for c in columns})
     parquet_target = folder / f"{product.path.stem}.parquet"
-    tmp = parquet_target.with_name(parquet_target.name + ".tmp")
-    pq.write_table(table, tmp)
-    os.replace(tmp, parquet_target)
+    with atomic_output(parquet_target) as tmp:
+        pq.write_table(table, tmp)
     return [csv_target, parquet_target]
 
 

@@ -19,10 +19,9 @@ from typing import Any
 import numpy as np
 import structlog
 
-from agent.errors import StorageError
 from host.export import ros_messages as ros
-from host.export.products import Product, run_products
-from host.runs import RecordedRun, load_run
+from host.export.products import Product, atomic_output, exportable_run, run_products
+from host.runs import RecordedRun
 
 log = structlog.get_logger("phenorig.export")
 
@@ -67,34 +66,26 @@ def export_mcap(run_dir: str | Path, target: str | Path) -> dict[str, Any]:
     """Write the run to ``target`` (atomically); returns the topics and their message counts."""
     from mcap.writer import CompressionType, Writer
 
-    run = load_run(run_dir)
-    if not run.frames:
-        raise StorageError(f"{run_dir}: the run holds no frames to export")
-    target = Path(target)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(target.name + ".tmp")
+    run = exportable_run(run_dir)
     frames = sorted(run.frames, key=lambda f: (int(f.get("capture_ns") or 0), f["camera"], f["stream"]))
     t0 = int(frames[0].get("capture_ns") or 0)
     t_end = max(int(f.get("capture_ns") or 0) for f in frames)
-    try:
-        with open(tmp, "wb") as fh:
-            writer = Writer(fh, compression=CompressionType.ZSTD)
-            writer.start(profile="ros2", library="phenorig host.export")
-            channels = _Channels(writer)
-            channels.write("/phenorig/manifest", t0, ros.string(json.dumps(run.manifest, default=str)))
-            _write_static_tf(channels, frames, t0)
-            _write_events(channels, run, t0, t_end)
-            _write_frames(channels, run, frames)
-            turning = any("turntable_deg" in (f.get("pose") or {}) for f in frames)
-            for product in run_products(run.path, frames):
-                _write_product(channels, product, t_end, turning)
-            writer.add_metadata("phenorig.manifest", {"manifest": json.dumps(run.manifest, default=str)})
-            writer.finish()
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, target)
-    finally:
-        tmp.unlink(missing_ok=True)
+    target = Path(target)
+    with atomic_output(target) as tmp, open(tmp, "wb") as fh:
+        writer = Writer(fh, compression=CompressionType.ZSTD)
+        writer.start(profile="ros2", library="phenorig host.export")
+        channels = _Channels(writer)
+        channels.write("/phenorig/manifest", t0, ros.string(json.dumps(run.manifest, default=str)))
+        _write_static_tf(channels, frames, t0)
+        _write_events(channels, run, t0, t_end)
+        _write_frames(channels, run, frames)
+        turning = any("turntable_deg" in (f.get("pose") or {}) for f in frames)
+        for product in run_products(run.path, frames):
+            _write_product(channels, product, t_end, turning)
+        writer.add_metadata("phenorig.manifest", {"manifest": json.dumps(run.manifest, default=str)})
+        writer.finish()
+        fh.flush()
+        os.fsync(fh.fileno())
     log.info(
         "run exported to MCAP", run=run.manifest.get("run_id"), path=str(target), topics=len(channels.counts)
     )

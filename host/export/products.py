@@ -3,8 +3,10 @@ OBJ), traits tables (CSV), summaries (JSON) and pictures (PNG)."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import math
+import os
 import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -15,6 +17,7 @@ import numpy as np
 import structlog
 
 from agent.errors import StorageError
+from host.runs import RecordedRun, load_run
 
 log = structlog.get_logger("phenorig.export")
 
@@ -115,3 +118,30 @@ def run_products(run_dir: Path, frames: list[dict] | None = None) -> Iterator[Pr
                 yield Product("picture", path)
         except (StorageError, OSError, ValueError) as exc:
             log.error("product not exported: unreadable", file=str(path), error=str(exc))
+
+
+def exportable_run(run_dir: str | Path) -> RecordedRun:
+    run = load_run(run_dir)
+    if not run.frames:
+        raise StorageError(f"{run_dir}: the run holds no frames to export")
+    return run
+
+
+@contextlib.contextmanager
+def atomic_output(target: Path, tmp_suffix: str = ".tmp") -> Iterator[Path]:
+    """A temporary path beside ``target`` that replaces it when the block succeeds: a reader never
+    sees half a file, and a failed export leaves neither a partial file nor the temporary one."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(target.name + tmp_suffix)
+    try:
+        yield tmp
+        os.replace(tmp, target)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_bytes_atomic(path: Path, data: bytes) -> None:
+    with atomic_output(path) as tmp, open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())

@@ -8,16 +8,14 @@ Entities: ``world/<camera>/<stream>`` (Transform3D world->camera, Pinhole, Image
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import structlog
 
-from agent.errors import StorageError
-from host.export.products import Product, run_products
-from host.runs import RecordedRun, load_run
+from host.export.products import Product, atomic_output, exportable_run, run_products
+from host.runs import RecordedRun
 
 log = structlog.get_logger("phenorig.export")
 
@@ -27,16 +25,12 @@ LARGE_COORDINATE_M = 1e4  # beyond this float32 positions lose millimetres: log 
 def export_rerun(run_dir: str | Path, target: str | Path) -> dict[str, Any]:
     import rerun as rr
 
-    run = load_run(run_dir)
-    if not run.frames:
-        raise StorageError(f"{run_dir}: the run holds no frames to export")
-    target = Path(target)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(target.name + ".tmp.rrd")
+    run = exportable_run(run_dir)
     run_id = str(run.manifest.get("run_id") or run.path.name)
     rec = rr.RecordingStream("phenorig", recording_id=run_id)
     counts: dict[str, int] = {}
-    try:
+    target = Path(target)
+    with atomic_output(target, ".tmp.rrd") as tmp:
         rec.save(str(tmp))
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         _log_frames(rec, run, counts)
@@ -46,9 +40,6 @@ def export_rerun(run_dir: str | Path, target: str | Path) -> dict[str, Any]:
             _log_product(rec, product, counts, poses)
         rec.flush()
         rec.disconnect()
-        os.replace(tmp, target)
-    finally:
-        tmp.unlink(missing_ok=True)
     log.info("run exported to Rerun", run=run_id, path=str(target))
     return {"rrd": str(target), "entities": dict(sorted(counts.items()))}
 

@@ -40,6 +40,7 @@ def test_realsense_topics_import_with_the_default_mapping(realsense):
     run_dir, written = realsense
     run = load_run(run_dir)
     assert run.manifest["status"] == "complete" and run.manifest["received_frames"] == 8
+    assert run.manifest["imported_from"]["unused"] == ["/rosout"]
     assert {(f["camera"], f["stream"]) for f in run.frames} == {
         ("camera", s) for s in ("color", "depth", "left", "right")
     }
