@@ -26,6 +26,7 @@ from host.bags.mapping import (
     default_images,
     default_series,
 )
+from host.bags.quality import import_quality, save_sync_picture
 from host.bags.reader import image_array, intrinsics_of, open_bag, stamp_ns
 from host.bags.series import PoseTrack, series_line
 from host.bags.tf import TfTree
@@ -78,6 +79,7 @@ def import_bag(
         if not scan.images:
             raise StorageError(f"{bag}: the image topics {[i.topic for i in images]} hold no messages")
         sets = assign_frame_sets(scan.images, int(mapping.sync_tolerance_s * 1e9))
+        uncalibrated = _uncalibrated(images, scan)
         original = scan.manifest or {}
         run_id = file_safe(run_id or original.get("run_id") or bag.stem.split(".")[0]).replace(":", "_")
         rig = file_safe(original.get("rig") or mapping.rig) if mapping.rig == "imported" else mapping.rig
@@ -95,8 +97,10 @@ def import_bag(
                 "unused": scan.unused,
             }
             writer.set_plan(info)
-            stored = _write_frames(reader, writer, scan, mapping, bag, run_id, rig)
+            stored, posed = _write_frames(reader, writer, scan, mapping, bag, run_id, rig)
             _write_series(writer.path, scan.series)
+            writer.manifest["import_quality"] = import_quality(info["steps"], uncalibrated, posed, stored)
+            save_sync_picture(writer.path / "products" / "import_sync.png", scan.images, sets)
             end_ns = max(r.t_ns for r in scan.images)
             writer.set_agent_state("completed", {"time_ns": end_ns})
             done = True
@@ -116,7 +120,8 @@ def import_bag(
         "series": sorted(scan.series),
         "status": writer.manifest.get("status"),
         "unused_topics": scan.unused,
-        "without_camera_info": _uncalibrated(images, scan),
+        "trustworthy": writer.manifest["import_quality"]["trustworthy"],
+        "without_camera_info": uncalibrated,
     }
     if scan.unused:
         log.warning("bag topics left out (no mapping for them)", run=run_id, topics=scan.unused)
@@ -261,7 +266,8 @@ def _sync_summary(mapping: BagMapping, steps: list[dict]) -> dict[str, Any]:
 
 def _write_frames(
     reader: Any, writer: RunWriter, scan: Scan, mapping: BagMapping, bag: Path, run_id: str, rig: str
-) -> int:
+) -> tuple[int, int]:
+    """Second pass: the pixels. Returns the frames stored and how many of them have a camera pose."""
     from tqdm import tqdm
 
     records = {(r.topic, r.ordinal): r for r in scan.images}
@@ -269,7 +275,7 @@ def _write_frames(
     connections = [c for c in reader.connections if c.topic in topics]
     ordinals: dict[str, int] = {}
     tolerance_ns = max(int(mapping.sync_tolerance_s * 1e9), 50_000_000)
-    stored = 0
+    stored = posed = 0
     with tqdm(total=len(records), desc="importing frames", unit="frame") as bar:
         for sequence, (conn, log_ns, raw) in enumerate(reader.messages(connections=connections)):
             n = ordinals[conn.topic] = ordinals.get(conn.topic, -1) + 1
@@ -285,8 +291,9 @@ def _write_frames(
             payload = codec.encode(image, encoding)
             meta |= {"encoding": encoding, "checksum": codec.checksum(payload)}
             stored += writer.store(meta, payload)
+            posed += "camera_pose" in meta
             bar.update(1)
-    return stored
+    return stored, posed
 
 
 def _frame_meta(
@@ -302,7 +309,7 @@ def _frame_meta(
     cam, stream = record.image.camera, record.image.stream
     base = dict(scan.sidecar.get((record.topic, record.t_ns), {}))
     base.pop("ros_topic", None)
-    intrinsics = _intrinsics_for(record, scan)
+    intrinsics = _intrinsics_for(record, scan, image.shape)
     meta = base | {
         "version": 1,
         "frame_id": f"{run_id}:{record.step}:{cam}:{stream}",
@@ -342,10 +349,21 @@ def _frame_meta(
     return meta
 
 
-def _intrinsics_for(record: ImageRecord, scan: Scan) -> dict[str, Any] | None:
+def _intrinsics_for(record: ImageRecord, scan: Scan, shape: tuple) -> dict[str, Any] | None:
+    """The camera_info of the image's topic, if it describes images of this size (a driver that
+    changed resolution mid-bag must not lend one size's focal length to another)."""
     topic = record.image.camera_info or camera_info_topic(record.topic)
     found = scan.infos.get(topic)
     if found is None:
+        return None
+    if (found["height"], found["width"]) != tuple(shape[:2]) and found["width"] > 0:
+        log.warning(
+            "camera_info is for another image size: frame left without intrinsics",
+            topic=record.topic,
+            step=record.step,
+            info=f"{found['width']}x{found['height']}",
+            image=f"{shape[1]}x{shape[0]}",
+        )
         return None
     return {k: v for k, v in found.items() if k not in ("baseline_m", "projection_tx")}
 

@@ -195,3 +195,37 @@ def test_export_refuses_a_folder_that_is_not_a_run(tmp_path):
     done = _cli("export", str(tmp_path), "--mcap", str(tmp_path / "x.mcap"))
     assert done.returncode == 2 and done.stderr.strip().count("\n") == 0
     assert "is not a recorded run" in done.stderr and not (tmp_path / "x.mcap").exists()
+
+
+def test_import_checks_itself_and_draws_its_timing(tmp_path, small_bag):
+    from host.runs import load_run
+
+    summary = import_bag(small_bag, tmp_path / "runs")
+    run = load_run(summary["run"])
+    quality = run.manifest["import_quality"]
+    assert quality["trustworthy"] and summary["trustworthy"]
+    assert [c["passed"] for c in quality["checks"]] == [True, True]
+    import cv2
+
+    picture = cv2.imread(str(run.path / "products" / "import_sync.png"))
+    assert picture is not None and picture.shape[1] == 1000
+
+
+def test_an_image_without_camera_info_is_flagged(tmp_path):
+    from rosbags.rosbag2 import Writer
+
+    with Writer(tmp_path / "bare", version=9) as writer:
+        conn = writer.add_connection("/cam/color/image_raw", "sensor_msgs/msg/Image", typestore=TS)
+        for n in range(2):
+            rgb = np.zeros((6, 8, 3), np.uint8)
+            writer.write(
+                conn,
+                T0 + n,
+                TS.serialize_cdr(ros_image(T0 + n * 10**8, "c", rgb, "rgb8"), "sensor_msgs/msg/Image"),
+            )
+    summary = import_bag(tmp_path / "bare", tmp_path / "runs")
+    assert not summary["trustworthy"] and summary["without_camera_info"] == ["/cam/color/image_raw"]
+    from host.runs import load_run
+
+    reason = load_run(summary["run"]).manifest["import_quality"]["reason"]
+    assert reason == "failed: every image topic has a camera_info"
