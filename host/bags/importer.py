@@ -155,9 +155,10 @@ def _scan(reader: Any, images: list[ImageTopic], series: list[SeriesTopic], mapp
     by_topic = {i.topic: i for i in images}
     info_topics = {(i.camera_info or camera_info_topic(i.topic)): i for i in images}
     series_names = {s.topic: s.name for s in series}
-    wanted = set(by_topic) | set(info_topics) | set(series_names) | {"/tf", "/tf_static"}
+    wanted = set(by_topic) | set(info_topics) | set(series_names)
     wanted |= {SIDECAR_FRAMES, SIDECAR_MANIFEST, mapping.poses.odometry_topic or ""}
-    wanted |= {c.topic for c in reader.connections if c.msgtype == "sensor_msgs/msg/JointState"}
+    pose_types = ("sensor_msgs/msg/JointState", "tf2_msgs/msg/TFMessage")
+    wanted |= {c.topic for c in reader.connections if c.msgtype in pose_types}
     scan.unused = sorted({c.topic for c in reader.connections} - wanted)
     connections = [c for c in reader.connections if c.topic in wanted]
     ordinals: dict[str, int] = {}
@@ -173,7 +174,7 @@ def _scan(reader: Any, images: list[ImageTopic], series: list[SeriesTopic], mapp
         if topic in info_topics and msgtype == "sensor_msgs/msg/CameraInfo":
             scan.infos.setdefault(topic, intrinsics_of(msg))
         elif msgtype == "tf2_msgs/msg/TFMessage":
-            scan.tf.add(msg, static=topic == "/tf_static")
+            scan.tf.add(msg, static=topic.endswith("tf_static"))
         elif topic in (SIDECAR_FRAMES, SIDECAR_MANIFEST) and msgtype == "std_msgs/msg/String":
             _read_sidecar(scan, topic, str(msg.data))
         if msgtype == "sensor_msgs/msg/JointState":

@@ -21,19 +21,15 @@ log = structlog.get_logger("phenorig.bags")
 def open_bag(path: str | Path) -> Iterator[Any]:
     """An open rosbags AnyReader; a missing, unknown, corrupt or truncated bag raises StorageError
     with one line naming the file."""
-    from rosbags.highlevel import AnyReader
     from rosbags.rosbag1 import ReaderError as Reader1Error
     from rosbags.rosbag2 import ReaderError as Reader2Error
-    from rosbags.typesys import Stores, get_typestore
 
     path = Path(path)
     if not path.exists():
         raise StorageError(f"{path}: no such bag or MCAP file")
-    # bags without embedded definitions (old ROS 2 sqlite3) fall back to the Humble message types
-    reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
     try:
-        reader.open()
-    except Exception as exc:  # rosbags raises many types for a damaged file; all mean the same here
+        reader = _open_reader(path)
+    except Exception as exc:  # the readers raise many types for a damaged file; all mean the same here
         raise StorageError(f"{path}: not a readable ROS bag or MCAP file ({_why(exc)})") from None
     try:
         yield reader
@@ -49,6 +45,26 @@ def open_bag(path: str | Path) -> Iterator[Any]:
     finally:
         with contextlib.suppress(Exception):
             reader.close()
+
+
+def _open_reader(path: Path) -> Any:
+    """rosbags for ROS bags and ROS 2 MCAP; the Foxglove JSON reader for other MCAP files."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    from host.bags.foxglove import FoxgloveJsonReader, mcap_profile
+
+    if path.is_file() and path.suffix == ".mcap" and mcap_profile(path) not in (None, "ros2"):
+        handle = open(path, "rb")  # noqa: SIM115 (the reader owns it; open_bag closes it)
+        try:
+            return FoxgloveJsonReader(handle)
+        except Exception:
+            handle.close()
+            raise
+    # bags without embedded definitions (old ROS 2 sqlite3) fall back to the Humble message types
+    reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+    reader.open()
+    return reader
 
 
 def _why(exc: BaseException) -> str:

@@ -169,3 +169,79 @@ def test_compressed_and_float_encodings_decode():
     assert raw.dtype == np.uint16 and raw[0, 0] == 0 and raw[1, 1] == 432
     bgr = image_array(ros_image(T0, "f", rgb[..., ::-1], "bgr8"), "sensor_msgs/msg/Image", "color")
     assert np.array_equal(bgr, rgb)
+
+
+def test_foxglove_json_mcap_imports(tmp_path):
+    """A plain MCAP of Foxglove's own JSON schemas (what the Foxglove SDK writes), no ROS at all."""
+    import base64
+
+    from mcap.writer import Writer
+
+    rgb = (np.arange(12 * 16 * 3) % 256).astype(np.uint8).reshape(12, 16, 3)
+    with open(tmp_path / "fox.mcap", "wb") as fh:
+        writer = Writer(fh)
+        writer.start(profile="", library="test")
+        ids = {
+            name: writer.register_schema(f"foxglove.{name}", "jsonschema", b"{}")
+            for name in ("RawImage", "CameraCalibration", "FrameTransform", "Log")
+        }
+        image = writer.register_channel("/cam/color/image_raw", "json", ids["RawImage"])
+        calib = writer.register_channel("/cam/color/camera_info", "json", ids["CameraCalibration"])
+        tf = writer.register_channel("/tf", "json", ids["FrameTransform"])
+        logs = writer.register_channel("/log", "json", ids["Log"])
+        for n in range(2):
+            t = T0 + n * 200_000_000
+            stamp = {"sec": t // 10**9, "nsec": t % 10**9}
+            data = base64.b64encode(rgb.tobytes()).decode()
+            msgs = [
+                (
+                    image,
+                    {
+                        "timestamp": stamp,
+                        "frame_id": "cam",
+                        "width": 16,
+                        "height": 12,
+                        "encoding": "rgb8",
+                        "step": 48,
+                        "data": data,
+                    },
+                ),
+                (
+                    calib,
+                    {
+                        "timestamp": stamp,
+                        "frame_id": "cam",
+                        "width": 16,
+                        "height": 12,
+                        "distortion_model": "plumb_bob",
+                        "D": [0, 0, 0, 0, 0],
+                        "K": [20, 0, 7.5, 0, 21, 5.5, 0, 0, 1],
+                        "R": [1, 0, 0, 0, 1, 0, 0, 0, 1],
+                        "P": [20, 0, 7.5, 0, 0, 21, 5.5, 0, 0, 0, 1, 0],
+                    },
+                ),
+                (
+                    tf,
+                    {
+                        "timestamp": stamp,
+                        "parent_frame_id": "map",
+                        "child_frame_id": "cam",
+                        "translation": {"x": 0.1 * n, "y": 0, "z": 1},
+                        "rotation": {"x": 0, "y": 0, "z": 0, "w": 1},
+                    },
+                ),
+                (
+                    logs,
+                    {"timestamp": stamp, "level": 2, "message": "hello", "name": "x", "file": "", "line": 0},
+                ),
+            ]
+            for channel, msg in msgs:
+                writer.add_message(channel, t, json.dumps(msg).encode(), t)
+        writer.finish()
+    assert host_main(["import", str(tmp_path / "fox.mcap"), "--out", str(tmp_path / "runs")]) == 0
+    run = load_run(tmp_path / "runs" / "imported" / "fox")
+    assert len(run.frames) == 2 and np.array_equal(run.image(run.frames[0]), rgb)
+    assert run.frames[0]["intrinsics"]["fy"] == 21.0
+    second = np.asarray(run.frames_of("color")[1]["camera_pose"]["world_to_cam"])
+    assert np.allclose(second[:3, 3], [-0.1, 0.0, -1.0])  # camera at (0.1, 0, 1) in the map
+    assert run.manifest["imported_from"]["unused"] == ["/log"]
