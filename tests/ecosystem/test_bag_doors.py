@@ -49,22 +49,27 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
     )
 
 
-def test_corrupt_and_truncated_bags_end_in_one_line(tmp_path, small_bag):
+def test_corrupt_and_truncated_bags_end_in_one_line(tmp_path, small_bag, capsys):
     db3 = next(small_bag.glob("*.db3"))
     truncated = tmp_path / "truncated"
     truncated.mkdir()
     (truncated / "metadata.yaml").write_bytes((small_bag / "metadata.yaml").read_bytes())
     (truncated / db3.name).write_bytes(db3.read_bytes()[:3000])
+    # the real command line once: exit code 2, one line on stderr, no traceback
+    done = _cli("import", str(truncated), "--out", str(tmp_path / "out"))
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and str(truncated) in lines[0], done.stderr
     garbage = tmp_path / "garbage.mcap"
     garbage.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 64)
-    cases = [truncated, garbage, tmp_path / "missing.bag"]
-    for bag in cases:
-        out = tmp_path / f"out_{bag.name}"
-        done = _cli("import", str(bag), "--out", str(out))
-        assert done.returncode == 2, (bag, done.stderr)
-        lines = done.stderr.strip().splitlines()
-        assert len(lines) == 1 and lines[0].startswith("error: ") and str(bag) in lines[0], done.stderr
-        assert not any(out.glob("*/*")), "a refused import wrote something"
+    for bag in (garbage, tmp_path / "missing.bag", tmp_path / "notes.txt"):
+        if bag.suffix == ".txt":
+            bag.write_text("not a bag")
+        capsys.readouterr()
+        assert host_main(["import", str(bag), "--out", str(tmp_path / "out")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error: ") and str(bag) in err[0], err
+    assert not any((tmp_path / "out").glob("*/*")), "a refused import wrote something"
 
 
 def test_a_truncated_mcap_file_is_refused(tmp_path, small_bag):
