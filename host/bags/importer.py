@@ -60,6 +60,7 @@ class Scan:
     sidecar: dict[tuple[str, int], dict[str, Any]] = field(default_factory=dict)
     manifest: dict[str, Any] | None = None
     unused: list[str] = field(default_factory=list)  # topics of the bag nothing maps
+    steps: int = 0  # frame sets, once grouped
 
 
 def import_bag(
@@ -79,6 +80,7 @@ def import_bag(
         if not scan.images:
             raise StorageError(f"{bag}: the image topics {[i.topic for i in images]} hold no messages")
         sets = assign_frame_sets(scan.images, int(mapping.sync_tolerance_s * 1e9))
+        scan.steps = len(sets)
         uncalibrated = _uncalibrated(images, scan)
         original = scan.manifest or {}
         run_id = file_safe(run_id or original.get("run_id") or bag.stem.split(".")[0]).replace(":", "_")
@@ -138,6 +140,11 @@ def _uncalibrated(images: list[ImageTopic], scan: Scan) -> list[str]:
 
 def _mapped_images(mapping: BagMapping, topics: dict[str, str], bag: Path) -> list[ImageTopic]:
     images = list(mapping.images) or default_images(topics)
+    seen: dict[tuple[str, str], str] = {}
+    for image in images:
+        other = seen.setdefault((image.camera, image.stream), image.topic)
+        if other != image.topic:
+            raise StorageError(f"{bag}: {other} and {image.topic} both map to {image.camera}/{image.stream}")
     for image in images:
         if image.topic not in topics:
             raise StorageError(f"{bag}: mapped topic {image.topic} is not in the bag")
@@ -318,7 +325,7 @@ def _frame_meta(
         "run_id": run_id,
         "plan": base.get("plan", "imported"),
         "step": record.step,
-        "steps": len({r.step for r in scan.images}),
+        "steps": scan.steps,
         "expected_frames": len(scan.images),
         "camera": cam,
         "stream": stream,

@@ -3,6 +3,8 @@ sets and default topic names behave as documented."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import subprocess
 import sys
 from pathlib import Path
@@ -11,6 +13,7 @@ import numpy as np
 import pytest
 
 from agent.errors import ConfigError, StorageError
+from agent.logs import setup_logging
 from host.__main__ import main as host_main
 from host.bags import import_bag, load_mapping
 from host.bags.importer import ImageRecord, assign_frame_sets
@@ -49,7 +52,7 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
     )
 
 
-def test_corrupt_and_truncated_bags_end_in_one_line(tmp_path, small_bag, capsys):
+def test_corrupt_and_truncated_bags_end_in_one_line(tmp_path, small_bag):
     db3 = next(small_bag.glob("*.db3"))
     truncated = tmp_path / "truncated"
     truncated.mkdir()
@@ -65,10 +68,12 @@ def test_corrupt_and_truncated_bags_end_in_one_line(tmp_path, small_bag, capsys)
     for bag in (garbage, tmp_path / "missing.bag", tmp_path / "notes.txt"):
         if bag.suffix == ".txt":
             bag.write_text("not a bag")
-        capsys.readouterr()
-        assert host_main(["import", str(bag), "--out", str(tmp_path / "out")]) == 2
-        err = capsys.readouterr().err.strip().splitlines()
+        stderr = io.StringIO()
+        with contextlib.redirect_stderr(stderr):
+            assert host_main(["import", str(bag), "--out", str(tmp_path / "out")]) == 2
+        err = stderr.getvalue().strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error: ") and str(bag) in err[0], err
+    setup_logging("info", "auto")  # host_main pointed the logs at the StringIO: point them back
     assert not any((tmp_path / "out").glob("*/*")), "a refused import wrote something"
 
 
@@ -234,3 +239,11 @@ def test_an_image_without_camera_info_is_flagged(tmp_path):
 
     reason = load_run(summary["run"]).manifest["import_quality"]["reason"]
     assert reason == "failed: every image topic has a camera_info"
+
+
+def test_two_topics_for_one_stream_are_refused(tmp_path, small_bag):
+    path = tmp_path / "map.toml"
+    twice = '[[images]]\ntopic = "/cam/color/image_raw"\ncamera = "c"\nstream = "color"\n'
+    path.write_text(twice + twice.replace("/cam/color/image_raw", "/cam/color/camera_info"))
+    with pytest.raises(StorageError, match="both map to c/color"):
+        import_bag(small_bag, tmp_path / "runs", load_mapping(path))
