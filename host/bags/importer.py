@@ -290,7 +290,7 @@ def _write_frames(
             record = records[(conn.topic, n)]
             msg = reader.deserialize(raw, conn.msgtype)
             try:
-                image = image_array(msg, conn.msgtype, record.image.stream)
+                image = image_array(msg, conn.msgtype, record.image.stream, record.image.depth_unit_m)
             except StorageError as exc:
                 raise StorageError(f"{bag}: {conn.topic} message {n}: {exc}") from None
             meta = _frame_meta(record, image, scan, mapping, run_id, rig, sequence, tolerance_ns)

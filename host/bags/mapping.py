@@ -12,6 +12,7 @@ A mapping file (every key optional)::
     camera = "camera"
     stream = "color"               # color, left, right, depth, ir, thermal
     camera_info = "/camera/color/camera_info"   # default: the sibling camera_info topic
+    depth_unit_m = 0.001           # integer depth images: metres per count (default mm, REP 118)
 
     [[series]]                     # IMU, odometry, joint states... kept as series/<name>.jsonl
     topic = "/camera/imu"
@@ -54,6 +55,8 @@ class ImageTopic(_Strict):
     camera: str = Field(pattern=_NAME, max_length=64)
     stream: Stream
     camera_info: str | None = Field(default=None, pattern=_TOPIC, max_length=256)
+    # what one count of an integer depth image is (REP 118: mm); e.g. 0.0001 for 0.1 mm units
+    depth_unit_m: float = Field(default=0.001, gt=0.0, le=1.0)
 
 
 class SeriesTopic(_Strict):

@@ -86,14 +86,14 @@ _BAYER = {
 }
 
 
-def image_array(msg: Any, msgtype: str, stream: str) -> np.ndarray:
+def image_array(msg: Any, msgtype: str, stream: str, depth_unit_m: float = 0.001) -> np.ndarray:
     """The message's image as PhenoRig stores it: colour RGB uint8, grey uint8, depth uint16 mm,
     thermal float32 degC (as published); raises StorageError for an encoding it cannot read."""
     if msgtype.endswith("CompressedImage"):
         image = _compressed(msg)
     else:
         image = _raw(msg)
-    return _depth_mm(image) if stream == "depth" else image
+    return _depth_mm(image, depth_unit_m) if stream == "depth" else image
 
 
 def _raw(msg: Any) -> np.ndarray:
@@ -143,16 +143,16 @@ def _compressed(msg: Any) -> np.ndarray:
     return image
 
 
-def _depth_mm(image: np.ndarray) -> np.ndarray:
-    """ROS depth: 16UC1 in millimetres (REP 118 allows it), 32FC1 in metres (NaN = no measurement)."""
+def _depth_mm(image: np.ndarray, unit_m: float) -> np.ndarray:
+    """Depth as PhenoRig stores it (uint16 mm, 0 = none): ROS 16UC1 counts of ``unit_m`` (REP 118:
+    mm), 32FC1 metres (NaN = no measurement). Depths beyond 65.535 m become 0 (no measurement)."""
     if image.ndim != 2:
         raise StorageError(f"depth image has shape {image.shape}, not one channel")
-    if image.dtype == np.uint16:
+    if image.dtype == np.uint16 and unit_m == 0.001:
         return image
-    if np.issubdtype(image.dtype, np.floating):
-        mm = np.where(np.isfinite(image) & (image > 0), np.rint(image * 1000.0), 0)
-        return np.clip(mm, 0, 65535).astype(np.uint16)
-    return np.clip(image, 0, 65535).astype(np.uint16)
+    metres = image.astype(np.float64) * (1.0 if np.issubdtype(image.dtype, np.floating) else unit_m)
+    mm = np.where(np.isfinite(metres) & (metres > 0), np.rint(metres * 1000.0), 0)
+    return np.where(mm <= 65535, mm, 0).astype(np.uint16)
 
 
 def _field(msg: Any, name: str) -> Any:

@@ -167,6 +167,9 @@ def test_compressed_and_float_encodings_decode():
     metres[0, 0] = np.nan
     raw = image_array(ros_image(T0, "f", metres, "32FC1"), "sensor_msgs/msg/Image", "depth")
     assert raw.dtype == np.uint16 and raw[0, 0] == 0 and raw[1, 1] == 432
+    tenths = np.array([[4000, 0], [65535, 123]], np.uint16)  # 0.1 mm counts (e.g. a D405)
+    as_mm = image_array(ros_image(T0, "f", tenths, "16UC1"), "sensor_msgs/msg/Image", "depth", 0.0001)
+    assert as_mm.tolist() == [[400, 0], [6554, 12]]
     bgr = image_array(ros_image(T0, "f", rgb[..., ::-1], "bgr8"), "sensor_msgs/msg/Image", "color")
     assert np.array_equal(bgr, rgb)
 
