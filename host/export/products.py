@@ -91,7 +91,8 @@ def cloud_camera(stem: str, frames: list[dict]) -> tuple[str, str] | None:
     from host.runs import file_safe
 
     for frame in frames:
-        if frame.get("stream") == "left" and stem.startswith(f"stereo_{file_safe(frame.get('trigger_id'))}"):
+        name = f"stereo_{file_safe(frame.get('trigger_id'))}"
+        if frame.get("stream") == "left" and stem in (name, f"{name}_raw"):
             return frame["camera"], "left"
     return None
 
