@@ -20,7 +20,7 @@ import numpy as np
 import structlog
 
 from host.export import ros_messages as ros
-from host.export.products import Product, atomic_output, exportable_run, run_products
+from host.export.products import Product, atomic_output, exportable_run, run_events, run_products
 from host.runs import RecordedRun
 
 log = structlog.get_logger("phenorig.export")
@@ -77,7 +77,7 @@ def export_mcap(run_dir: str | Path, target: str | Path) -> dict[str, Any]:
         channels = _Channels(writer)
         channels.write("/phenorig/manifest", t0, ros.string(json.dumps(run.manifest, default=str)))
         _write_static_tf(channels, frames, t0)
-        _write_events(channels, run, t0, t_end)
+        _write_events(channels, run)
         _write_frames(channels, run, frames)
         turning = any("turntable_deg" in (f.get("pose") or {}) for f in frames)
         for product in run_products(run.path, frames):
@@ -106,30 +106,9 @@ def _write_static_tf(channels: _Channels, frames: list[dict], t0: int) -> None:
         channels.write("/tf_static", t0, ros.tf_message(transforms))
 
 
-def _write_events(channels: _Channels, run: RecordedRun, t0: int, t_end: int) -> None:
-    m = run.manifest
-    started = int(m.get("started_ns") or t0)
-    channels.write(
-        "/phenorig/events",
-        started,
-        ros.log_message(
-            started,
-            "info",
-            "phenorig.run",
-            f"run {m.get('run_id')} of plan {m.get('plan_name')} started ({len(m.get('steps') or [])} steps)",
-        ),
-    )
-    ended = int(m.get("ended_ns") or t_end)
-    state = m.get("agent_state") or "unknown"
-    level = "info" if state == "completed" else "error"
-    text = f"run {state}: {m.get('received_frames')} of {m.get('expected_frames')} frames stored, status {m.get('status')}"
-    if m.get("agent_error"):
-        text += f"; error: {m['agent_error']}"
-    channels.write(
-        "/phenorig/events",
-        max(ended, started),
-        ros.log_message(max(ended, started), level, "phenorig.run", text),
-    )
+def _write_events(channels: _Channels, run: RecordedRun) -> None:
+    for t_ns, level, text in run_events(run):
+        channels.write("/phenorig/events", t_ns, ros.log_message(t_ns, level, "phenorig.run", text))
 
 
 def _write_frames(channels: _Channels, run: RecordedRun, frames: list[dict]) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import json
 import math
 import os
 import re
@@ -146,3 +147,37 @@ def write_bytes_atomic(path: Path, data: bytes) -> None:
         fh.write(data)
         fh.flush()
         os.fsync(fh.fileno())
+
+
+def run_events(run: RecordedRun) -> list[tuple[int, str, str]]:
+    """The run's story as (time_ns, level, text): started, each step (when its first frame was taken,
+    with the streams a frame set missed), ended (error level unless it completed)."""
+    m = run.manifest
+    first: dict[int, int] = {}
+    for frame in run.frames:
+        t_ns = int(frame.get("capture_ns") or 0)
+        first[frame["step"]] = min(first.get(frame["step"], t_ns), t_ns)
+    t0, t_end = min(first.values()), max(first.values())
+    started = int(m.get("started_ns") or t0)
+    steps = m.get("steps") or []
+    events = [
+        (started, "info", f"run {m.get('run_id')} of plan {m.get('plan_name')} started ({len(steps)} steps)")
+    ]
+    for step in steps if isinstance(steps, list) else []:
+        index = step.get("index")
+        if index not in first:
+            events.append((t_end, "warn", f"step {index}: no frame stored"))
+            continue
+        text = f"step {index}: {step.get('label') or ''} {json.dumps(step.get('motion'))}".strip()
+        missing = step.get("missing") or []
+        events.append(
+            (first[index], "warn" if missing else "info", text + (f"; missing {missing}" if missing else ""))
+        )
+    state = m.get("agent_state") or "unknown"
+    text = f"run {state}: {m.get('received_frames')} of {m.get('expected_frames')} frames stored, status {m.get('status')}"
+    if m.get("agent_error"):
+        text += f"; error: {m['agent_error']}"
+    events.append(
+        (max(int(m.get("ended_ns") or t_end), started), "info" if state == "completed" else "error", text)
+    )
+    return sorted(events, key=lambda e: e[0])

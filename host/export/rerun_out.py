@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import structlog
 
-from host.export.products import Product, atomic_output, exportable_run, run_products
+from host.export.products import Product, atomic_output, exportable_run, run_events, run_products
 from host.runs import RecordedRun
 
 log = structlog.get_logger("phenorig.export")
@@ -93,19 +93,10 @@ def _log_frames(rec: Any, run: RecordedRun, counts: dict[str, int]) -> None:
 def _log_events(rec: Any, run: RecordedRun) -> None:
     import rerun as rr
 
-    m = run.manifest
-    for key, text, level in (
-        ("started_ns", f"run {m.get('run_id')} of plan {m.get('plan_name')} started", rr.TextLogLevel.INFO),
-        (
-            "ended_ns",
-            f"run {m.get('agent_state')}: {m.get('received_frames')} of {m.get('expected_frames')} frames, "
-            f"status {m.get('status')}" + (f"; error: {m['agent_error']}" if m.get("agent_error") else ""),
-            rr.TextLogLevel.INFO if m.get("agent_state") == "completed" else rr.TextLogLevel.ERROR,
-        ),
-    ):
-        if m.get(key):
-            rec.set_time("capture", timestamp=np.datetime64(int(m[key]), "ns"))
-            rec.log("events", rr.TextLog(text, level=level))
+    levels = {"info": rr.TextLogLevel.INFO, "warn": rr.TextLogLevel.WARN, "error": rr.TextLogLevel.ERROR}
+    for t_ns, level, text in run_events(run):
+        rec.set_time("capture", timestamp=np.datetime64(t_ns, "ns"))
+        rec.log("events", rr.TextLog(text, level=levels[level]))
 
 
 def _camera_poses(run: RecordedRun) -> dict[tuple[str, str], np.ndarray]:

@@ -93,7 +93,7 @@ def test_mcap_loads_with_the_mcap_reader(trip):
         topics = {c.id: c.topic for c in summary.channels.values()}
         counts = {topics[i]: n for i, n in summary.statistics.channel_message_counts.items()}
         assert counts["/stereo/left/image_raw"] == counts["/stereo/right/camera_info"] == 1
-        assert counts["/phenorig/events"] == 2 and counts["/tf_static"] == 1
+        assert counts["/phenorig/events"] == 3 and counts["/tf_static"] == 1
         decoded = {}
         for _schema, channel, _message, msg in reader.iter_decoded_messages():
             decoded.setdefault(channel.topic, msg)
@@ -134,7 +134,7 @@ def test_rrd_loads_with_the_rerun_reader(trip):
     triangles = batches["/world/turntable/mesh/tuber_mesh"][0].column("Mesh3D:triangle_indices")
     assert len(triangles[0]) == 320
     assert "TextDocument:text" in columns["/traits/stems"]
-    assert sum(b.num_rows for b in batches["/events"]) == 2
+    assert sum(b.num_rows for b in batches["/events"]) == 3  # started, step 0, completed
     # the stereo cloud went from the left eye into the world: its points sit where the eye looks
     world_to_cam = np.asarray(load_run(trip["original"]).frames_of("left")[0]["camera_pose"]["world_to_cam"])
     world = np.asarray(positions[0].values.flatten().to_numpy(), float).reshape(-1, 3)

@@ -23,6 +23,7 @@ def mixed(tmp_path_factory):
 def test_colour_depth_thermal_and_poses_come_back(mixed):
     run_dir, root, summary = mixed
     assert summary["topics"]["/joint_states"] == 3 and summary["topics"]["/tf"] == 3  # one per step
+    assert summary["topics"]["/phenorig/events"] == 5  # started, three steps, completed
     back = load_run(import_bag(root / "mixed.mcap", root / "back")["run"])
     original = load_run(run_dir)
     assert back.manifest["received_frames"] == 9 and len(back.manifest["steps"]) == 3
