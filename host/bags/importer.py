@@ -6,7 +6,6 @@ odometry, IMU and the like kept as ``series/<name>.jsonl``."""
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,7 +27,7 @@ from host.bags.mapping import (
 )
 from host.bags.quality import import_quality, save_sync_picture
 from host.bags.reader import image_array, intrinsics_of, open_bag, stamp_ns
-from host.bags.series import PoseTrack, series_line
+from host.bags.series import PoseTrack, SeriesFiles, series_line
 from host.bags.tf import TfTree
 from host.recorder import RunWriter
 from host.runs import file_safe
@@ -56,7 +55,7 @@ class Scan:
     infos: dict[str, dict[str, Any]] = field(default_factory=dict)
     tf: TfTree = field(default_factory=TfTree)
     poses: PoseTrack = field(default_factory=PoseTrack)
-    series: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
+    series: SeriesFiles | None = None
     sidecar: dict[tuple[str, int], dict[str, Any]] = field(default_factory=dict)
     manifest: dict[str, Any] | None = None
     unused: list[str] = field(default_factory=list)  # topics of the bag nothing maps
@@ -68,7 +67,7 @@ def import_bag(
 ) -> dict[str, Any]:
     """Import ``bag`` into ``out/<rig>/<run_id>``; returns a summary. Refuses (StorageError, nothing
     written) a bag without mapped images and a run folder that exists already."""
-    bag, mapping = Path(bag), mapping or BagMapping()
+    bag, out, mapping = Path(bag), Path(out), mapping or BagMapping()
     with open_bag(bag) as reader:
         topics = {c.topic: c.msgtype for c in reader.connections}
         images = _mapped_images(mapping, topics, bag)
@@ -76,59 +75,75 @@ def import_bag(
         for item in series:
             if item.topic not in topics:
                 raise StorageError(f"{bag}: mapped series topic {item.topic} is not in the bag")
-        scan = _scan(reader, images, series, mapping)
-        if not scan.images:
-            raise StorageError(f"{bag}: the image topics {[i.topic for i in images]} hold no messages")
-        sets = assign_frame_sets(scan.images, int(mapping.sync_tolerance_s * 1e9))
-        scan.steps = len(sets)
-        uncalibrated = _uncalibrated(images, scan)
-        original = scan.manifest or {}
-        run_id = file_safe(run_id or original.get("run_id") or bag.stem.split(".")[0]).replace(":", "_")
-        rig = file_safe(original.get("rig") or mapping.rig) if mapping.rig == "imported" else mapping.rig
-        target = Path(out) / rig / run_id
-        if target.exists():
-            raise StorageError(f"{target} exists already: import into another --out or pass --run-id")
-        writer = RunWriter(Path(out), rig, run_id)
-        done = False
+        scan = Scan(series=SeriesFiles(out))
         try:
-            info = _plan_info(bag, mapping, scan, sets, original)
-            writer.manifest["sync"] = _sync_summary(mapping, info["steps"])
-            writer.manifest["imported_from"] = {
-                "path": str(bag),
-                "topics": len(topics),
-                "unused": scan.unused,
-            }
-            writer.set_plan(info)
-            stored, posed = _write_frames(reader, writer, scan, mapping, bag, run_id, rig)
-            _write_series(writer.path, scan.series)
-            writer.manifest["import_quality"] = import_quality(info["steps"], uncalibrated, posed, stored)
-            save_sync_picture(writer.path / "products" / "import_sync.png", scan.images, sets)
-            end_ns = max(r.t_ns for r in scan.images)
-            writer.set_agent_state("completed", {"time_ns": end_ns})
-            done = True
+            _scan(reader, images, series, mapping, scan)
+            if not scan.images:
+                raise StorageError(f"{bag}: the image topics {[i.topic for i in images]} hold no messages")
+            sets = assign_frame_sets(scan.images, int(mapping.sync_tolerance_s * 1e9))
+            scan.steps = len(sets)
+            original = scan.manifest or {}
+            run_id = file_safe(run_id or original.get("run_id") or bag.stem.split(".")[0])
+            rig = file_safe(original.get("rig") or mapping.rig) if mapping.rig == "imported" else mapping.rig
+            if (out / rig / run_id).exists():
+                raise StorageError(
+                    f"{out / rig / run_id} exists already: import into another --out or pass --run-id"
+                )
+            writer = RunWriter(out, rig, run_id)
+            uncalibrated = _uncalibrated(images, scan)
+            stored = _fill_run(reader, writer, bag, mapping, scan, sets, original, len(topics), uncalibrated)
         finally:
-            writer.close()
-            if done:
-                writer.save()
-            else:  # bad input changes nothing: the half-written run goes
-                shutil.rmtree(target, ignore_errors=True)
+            scan.series.discard()  # moved into the run by then, or thrown away with it
     skews = [abs(r.skew_ns) for r in scan.images]
-    summary = {
+    if scan.unused:
+        log.warning("bag topics left out (no mapping for them)", run=run_id, topics=scan.unused)
+    log.info("bag imported", run=run_id, bag=str(bag), frames=stored, steps=len(sets))
+    return {
         "run": str(writer.path),
         "frames": stored,
         "steps": len(sets),
         "streams": sorted({f"{i.camera}/{i.stream}" for i in images}),
         "max_skew_ms": round(max(skews) / 1e6, 3),
-        "series": sorted(scan.series),
+        "series": sorted(scan.series.counts),
         "status": writer.manifest.get("status"),
         "unused_topics": scan.unused,
         "trustworthy": writer.manifest["import_quality"]["trustworthy"],
         "without_camera_info": uncalibrated,
     }
-    if scan.unused:
-        log.warning("bag topics left out (no mapping for them)", run=run_id, topics=scan.unused)
-    log.info("bag imported", run=run_id, bag=str(bag), frames=stored, steps=len(sets))
-    return summary
+
+
+def _fill_run(
+    reader: Any,
+    writer: RunWriter,
+    bag: Path,
+    mapping: BagMapping,
+    scan: Scan,
+    sets: list,
+    original: dict,
+    n_topics: int,
+    uncalibrated: list[str],
+) -> int:
+    """Plan, frames, series, checks and picture of a new run; a failure half way removes the run
+    (bad input changes nothing). Returns the frames stored."""
+    done = False
+    try:
+        info = _plan_info(bag, mapping, scan, sets, original)
+        writer.manifest["sync"] = _sync_summary(mapping, info["steps"])
+        writer.manifest["imported_from"] = {"path": str(bag), "topics": n_topics, "unused": scan.unused}
+        writer.set_plan(info)
+        stored, posed = _write_frames(reader, writer, scan, mapping, bag, writer.run_id, writer.rig)
+        scan.series.move_into(writer.path)
+        writer.manifest["import_quality"] = import_quality(info["steps"], uncalibrated, posed, stored)
+        save_sync_picture(writer.path / "products" / "import_sync.png", scan.images, sets)
+        writer.set_agent_state("completed", {"time_ns": max(r.t_ns for r in scan.images)})
+        done = True
+    finally:
+        writer.close()
+        if done:
+            writer.save()
+        else:
+            shutil.rmtree(writer.path, ignore_errors=True)
+    return stored
 
 
 def _uncalibrated(images: list[ImageTopic], scan: Scan) -> list[str]:
@@ -156,9 +171,10 @@ def _mapped_images(mapping: BagMapping, topics: dict[str, str], bag: Path) -> li
     return images
 
 
-def _scan(reader: Any, images: list[ImageTopic], series: list[SeriesTopic], mapping: BagMapping) -> Scan:
+def _scan(
+    reader: Any, images: list[ImageTopic], series: list[SeriesTopic], mapping: BagMapping, scan: Scan
+) -> None:
     """First pass: everything but the pixels."""
-    scan = Scan()
     by_topic = {i.topic: i for i in images}
     info_topics = {(i.camera_info or camera_info_topic(i.topic)): i for i in images}
     series_names = {s.topic: s.name for s in series}
@@ -191,8 +207,7 @@ def _scan(reader: Any, images: list[ImageTopic], series: list[SeriesTopic], mapp
         if topic in series_names:
             line = series_line(msg, msgtype, int(log_ns))
             if line is not None:
-                scan.series.setdefault(series_names[topic], []).append(line)
-    return scan
+                scan.series.write(series_names[topic], line)
 
 
 def _read_sidecar(scan: Scan, topic: str, text: str) -> None:
@@ -397,19 +412,3 @@ def _camera_pose(record: ImageRecord, scan: Scan, mapping: BagMapping, tolerance
     if world_T_cam is None:
         return None
     return np.linalg.inv(world_T_cam).tolist()
-
-
-def _write_series(run_dir: Path, series: dict[str, list[dict[str, Any]]]) -> None:
-    if not series:
-        return
-    folder = run_dir / "series"
-    folder.mkdir(exist_ok=True)
-    for name, lines in series.items():
-        target = folder / f"{name}.jsonl"
-        tmp = target.with_name(target.name + ".tmp")
-        with open(tmp, "w", encoding="utf-8") as fh:
-            for line in lines:
-                fh.write(json.dumps(line, separators=(",", ":"), allow_nan=False) + "\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, target)

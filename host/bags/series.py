@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 import bisect
+import json
 import math
-from typing import Any
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any, TextIO
 
 from scipy.spatial.transform import Rotation
 
@@ -113,3 +118,41 @@ def _no_nan(value: Any) -> Any:
     if isinstance(value, dict):
         return {k: _no_nan(v) for k, v in value.items()}
     return value
+
+
+class SeriesFiles:
+    """Series lines go to disk as they are read (hours of 200 Hz IMU must not sit in memory): into a
+    temporary folder beside the runs, moved into the run's ``series/`` when the import succeeds."""
+
+    def __init__(self, out: Path):
+        out.mkdir(parents=True, exist_ok=True)
+        self.folder = Path(tempfile.mkdtemp(prefix=".import-series-", dir=out))
+        self._files: dict[str, TextIO] = {}
+        self.counts: dict[str, int] = {}
+
+    def write(self, name: str, line: dict[str, Any]) -> None:
+        handle = self._files.get(name)
+        if handle is None:
+            handle = self._files[name] = open(self.folder / f"{name}.jsonl", "w", encoding="utf-8")  # noqa: SIM115
+        handle.write(json.dumps(line, separators=(",", ":"), allow_nan=False) + "\n")
+        self.counts[name] = self.counts.get(name, 0) + 1
+
+    def close(self) -> None:
+        for handle in self._files.values():
+            handle.flush()
+            os.fsync(handle.fileno())
+            handle.close()
+        self._files.clear()
+
+    def move_into(self, run_dir: Path) -> None:
+        self.close()
+        if self.counts:
+            target = run_dir / "series"
+            target.mkdir(exist_ok=True)
+            for name in self.counts:
+                os.replace(self.folder / f"{name}.jsonl", target / f"{name}.jsonl")
+        self.discard()
+
+    def discard(self) -> None:
+        self.close()
+        shutil.rmtree(self.folder, ignore_errors=True)

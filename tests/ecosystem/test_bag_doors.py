@@ -99,6 +99,7 @@ def test_existing_run_is_not_overwritten(tmp_path, small_bag):
     before = manifest.read_bytes()
     with pytest.raises(StorageError, match="exists already"):
         import_bag(small_bag, tmp_path / "runs")
+    assert not list((tmp_path / "runs").glob(".import-series-*"))
     assert manifest.read_bytes() == before
     assert import_bag(small_bag, tmp_path / "runs", run_id="again")["frames"] == 3
 

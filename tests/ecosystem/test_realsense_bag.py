@@ -77,6 +77,7 @@ def test_tf_and_imu_come_along(realsense):
     colour = run.frames_of("color")[0]
     assert np.allclose(np.asarray(colour["camera_pose"]["world_to_cam"])[:3, 3], [0.015, 0.0, 0.0], atol=1e-9)
     assert "camera_pose" not in run.frames_of("right")[0]  # infra2 is not in this bag's tf tree
+    assert not list(run_dir.parents[1].glob(".import-series-*"))  # the staging folder went
     lines = (run_dir / "series" / "camera_imu.jsonl").read_text().splitlines()
     assert len(lines) == written["imu"]
     first = json.loads(lines[0])
