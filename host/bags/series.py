@@ -125,14 +125,17 @@ class SeriesFiles:
     temporary folder beside the runs, moved into the run's ``series/`` when the import succeeds."""
 
     def __init__(self, out: Path):
-        out.mkdir(parents=True, exist_ok=True)
-        self.folder = Path(tempfile.mkdtemp(prefix=".import-series-", dir=out))
+        self.out = out
+        self.folder: Path | None = None  # made at the first line: a refused import leaves nothing
         self._files: dict[str, TextIO] = {}
         self.counts: dict[str, int] = {}
 
     def write(self, name: str, line: dict[str, Any]) -> None:
         handle = self._files.get(name)
         if handle is None:
+            if self.folder is None:
+                self.out.mkdir(parents=True, exist_ok=True)
+                self.folder = Path(tempfile.mkdtemp(prefix=".import-series-", dir=self.out))
             handle = self._files[name] = open(self.folder / f"{name}.jsonl", "w", encoding="utf-8")  # noqa: SIM115
         handle.write(json.dumps(line, separators=(",", ":"), allow_nan=False) + "\n")
         self.counts[name] = self.counts.get(name, 0) + 1
@@ -155,4 +158,5 @@ class SeriesFiles:
 
     def discard(self) -> None:
         self.close()
-        shutil.rmtree(self.folder, ignore_errors=True)
+        if self.folder is not None:
+            shutil.rmtree(self.folder, ignore_errors=True)

@@ -74,7 +74,7 @@ def test_corrupt_and_truncated_bags_end_in_one_line(tmp_path, small_bag):
         err = stderr.getvalue().strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error: ") and str(bag) in err[0], err
     setup_logging("info", "auto")  # host_main pointed the logs at the StringIO: point them back
-    assert not any((tmp_path / "out").glob("*/*")), "a refused import wrote something"
+    assert not (tmp_path / "out").exists(), "a refused import wrote something"
 
 
 def test_a_truncated_mcap_file_is_refused(tmp_path, small_bag):
