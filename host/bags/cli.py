@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from pydantic import ValidationError
+
 from agent.errors import PhenoRigError
 
 
@@ -41,8 +43,9 @@ def main_import(argv: list[str]) -> int:
     except PhenoRigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    except ValueError as exc:  # pydantic: a bad --rig/--plan-kind
-        print(f"error: {' '.join(str(exc).split())[:300]}", file=sys.stderr)
+    except ValidationError as exc:  # a bad --rig / --plan-kind
+        first = exc.errors()[0]
+        print(f"error: --{str(first['loc'][0]).replace('_', '-')}: {first['msg']}", file=sys.stderr)
         return 2
     print(json.dumps(summary, indent=2))
     return 0

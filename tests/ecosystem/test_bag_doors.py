@@ -248,3 +248,13 @@ def test_two_topics_for_one_stream_are_refused(tmp_path, small_bag):
     path.write_text(twice + twice.replace("/cam/color/image_raw", "/cam/color/camera_info"))
     with pytest.raises(StorageError, match="both map to c/color"):
         import_bag(small_bag, tmp_path / "runs", load_mapping(path))
+
+
+def test_bad_options_are_one_line(tmp_path, small_bag):
+    stderr = io.StringIO()
+    with contextlib.redirect_stderr(stderr):
+        assert host_main(["import", str(small_bag), "--out", str(tmp_path / "o"), "--rig", "a b"]) == 2
+    setup_logging("info", "auto")  # host_main pointed the logs at the StringIO: point them back
+    err = stderr.getvalue().strip().splitlines()
+    assert err == ["error: --rig: String should match pattern '^[A-Za-z0-9_\\-]+$'"]
+    assert not (tmp_path / "o").exists()
