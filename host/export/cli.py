@@ -23,9 +23,16 @@ def main_export(argv: list[str]) -> int:
     parser.add_argument(
         "--files", type=Path, help="folder of plain files: PLY, GLB, CSV, Parquet, cameras.json"
     )
+    parser.add_argument(
+        "--rerun-connect",
+        metavar="URL",
+        help="stream the run to a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy",
+    )
     args = parser.parse_args(argv)
-    if not (args.mcap or args.rerun or args.files):
-        parser.error("give at least one of --mcap, --rerun, --files")
+    if not (args.mcap or args.rerun or args.files or args.rerun_connect):
+        parser.error("give at least one of --mcap, --rerun, --rerun-connect, --files")
+    if args.rerun_connect and not args.rerun_connect.startswith(("rerun+http://", "rerun+https://")):
+        parser.error("--rerun-connect URL must start with rerun+http:// or rerun+https://")
     if args.rerun and args.rerun.suffix != ".rrd":
         parser.error("--rerun FILE must end in .rrd")
     summary: dict = {"run": str(args.run_dir)}
@@ -38,6 +45,10 @@ def main_export(argv: list[str]) -> int:
             from host.export.rerun_out import export_rerun
 
             summary["rerun"] = export_rerun(args.run_dir, args.rerun)
+        if args.rerun_connect:
+            from host.export.rerun_out import send_to_viewer
+
+            summary["rerun_connect"] = send_to_viewer(args.run_dir, args.rerun_connect)
         if args.files:
             from host.export.files import export_files
 

@@ -14,34 +14,80 @@ from typing import Any
 import numpy as np
 import structlog
 
+from agent.errors import StorageError
 from host.export.products import Product, atomic_output, exportable_run, run_events, run_products
 from host.runs import RecordedRun
 
 log = structlog.get_logger("phenorig.export")
 
 LARGE_COORDINATE_M = 1e4  # beyond this float32 positions lose millimetres: log them about an offset
+FLUSH_TIMEOUT_S = 120.0  # a viewer that stopped reading must not hang the export
 
 
 def export_rerun(run_dir: str | Path, target: str | Path) -> dict[str, Any]:
+    """Write the run to a ``.rrd`` file (atomically)."""
     import rerun as rr
 
     run = exportable_run(run_dir)
-    run_id = str(run.manifest.get("run_id") or run.path.name)
-    rec = rr.RecordingStream("phenorig", recording_id=run_id)
-    counts: dict[str, int] = {}
+    rec = rr.RecordingStream("phenorig", recording_id=_run_id(run))
     target = Path(target)
     with atomic_output(target, ".tmp.rrd") as tmp:
         rec.save(str(tmp))
-        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        _log_frames(rec, run, counts)
-        _log_events(rec, run)
-        poses = _camera_poses(run)
-        for product in run_products(run.path, run.frames):
-            _log_product(rec, product, counts, poses)
-        rec.flush()
+        counts = _log_run(rec, run)
+        rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
         rec.disconnect()
-    log.info("run exported to Rerun", run=run_id, path=str(target))
+    log.info("run exported to Rerun", run=_run_id(run), path=str(target))
     return {"rrd": str(target), "entities": dict(sorted(counts.items()))}
+
+
+def send_to_viewer(run_dir: str | Path, url: str) -> dict[str, Any]:
+    """Stream the run to a running Rerun viewer or server (``rerun+http://host:9876/proxy``)."""
+    import rerun as rr
+
+    run = exportable_run(run_dir)
+    _check_listening(url)
+    rec = rr.RecordingStream("phenorig", recording_id=_run_id(run))
+    try:
+        rec.connect_grpc(url)
+        counts = _log_run(rec, run)
+        rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+    except Exception as exc:  # rerun raises its own types for a refused or dead connection
+        raise StorageError(f"Rerun viewer at {url}: {exc}") from None
+    finally:
+        rec.disconnect()
+    log.info("run sent to a Rerun viewer", run=_run_id(run), url=url)
+    return {"url": url, "entities": dict(sorted(counts.items()))}
+
+
+def _check_listening(url: str, timeout_s: float = 3.0) -> None:
+    """Fail fast, in one line, when nothing listens at the URL (rerun would retry, then drop)."""
+    import socket
+    from urllib.parse import urlparse
+
+    parsed = urlparse(url)
+    host, port = parsed.hostname or "127.0.0.1", parsed.port or 9876
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            pass
+    except OSError as exc:
+        raise StorageError(f"no Rerun viewer listening at {url} ({exc})") from None
+
+
+def _run_id(run: RecordedRun) -> str:
+    return str(run.manifest.get("run_id") or run.path.name)
+
+
+def _log_run(rec: Any, run: RecordedRun) -> dict[str, int]:
+    import rerun as rr
+
+    counts: dict[str, int] = {}
+    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    _log_frames(rec, run, counts)
+    _log_events(rec, run)
+    poses = _camera_poses(run)
+    for product in run_products(run.path, run.frames):
+        _log_product(rec, product, counts, poses)
+    return counts
 
 
 def _at(rec: Any, frame: dict) -> None:

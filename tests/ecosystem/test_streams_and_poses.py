@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -89,3 +92,48 @@ def test_rerun_shows_depth_thermal_and_the_turning_table(mixed, tmp_path):
     assert any(c.startswith("Image:") for c in columns["/world/cam0/thermal/image"])
     assert "Transform3D:rotation_axis_angle" in columns["/world/turntable"]
     assert rows["/world/turntable"] == 3 and rows["/world/cam0/color/image"] == 3
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
+def test_a_run_streams_to_a_running_rerun_viewer(mixed, tmp_path):
+    """``export --rerun-connect``: the rerun CLI (shipped with rerun-sdk) stands in for the viewer and
+    saves what it receives."""
+    import shutil
+    import signal
+    import subprocess
+
+    from rerun.chunk import RrdReader
+
+    from host.__main__ import main as host_main
+    from tests.support import free_port, wait_for
+
+    run_dir, _root, _ = mixed
+    port, saved = free_port(), tmp_path / "received.rrd"
+    rerun_cli = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+    log = open(tmp_path / "rerun.log", "w")  # noqa: SIM115
+    viewer = subprocess.Popen([rerun_cli, "--port", str(port), "--save", str(saved)], stdout=log, stderr=log)
+    try:
+        wait_for(lambda: "Saving incoming" in (tmp_path / "rerun.log").read_text(), 30, "the rerun server")
+        url = f"rerun+http://127.0.0.1:{port}/proxy"
+        assert host_main(["export", str(run_dir), "--rerun-connect", url]) == 0
+        wait_for(lambda: saved.exists() and saved.stat().st_size > 10_000, 30, "the received recording")
+    finally:
+        viewer.send_signal(signal.SIGINT)
+        try:
+            viewer.wait(15)
+        except subprocess.TimeoutExpired:
+            viewer.kill()
+            viewer.wait(5)
+        log.close()
+    # a streamed save has no footer (the viewer never "finishes" it): read it chunk by chunk
+    entities = {chunk.entity_path for chunk in RrdReader(saved).stream()}
+    assert {"/world/cam0/color/image", "/world/turntable", "/events"} <= entities
+
+
+def test_no_viewer_is_one_line(mixed, tmp_path):
+    from agent.errors import StorageError
+    from host.export.rerun_out import send_to_viewer
+    from tests.support import free_port
+
+    with pytest.raises(StorageError, match="no Rerun viewer listening at rerun"):
+        send_to_viewer(mixed[0], f"rerun+http://127.0.0.1:{free_port()}/proxy")
