@@ -18,6 +18,7 @@ import structlog
 from agent.config import DEFAULT_CONFIG, load_config
 from agent.errors import BusError, ConfigError, DeviceError, PhenoRigError, RunStateError
 from agent.logs import setup_logging
+from agent.service import Notifier
 
 log = structlog.get_logger("phenorig.cli")
 
@@ -110,17 +111,23 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    service = Notifier()  # systemd's notify/watchdog protocol; a no-op outside a Type=notify unit
     agent.start()
+    service.ready(f"rig {config.rig.id}: {'plan ' + args.plan if args.plan else 'daemon'}")
+
+    def alive() -> None:  # the main loop's heartbeat: pings only while the agent's own loops run
+        service.ping(*agent.health_check())
+
     try:
         if not args.plan:
             while not stop.wait(0.5):
-                pass
+                alive()
             return 0
         run = agent.engine.start(
             args.plan, config.plans[args.plan].with_params(params) if params else config.plans[args.plan]
         )
         while agent.engine.busy() and not stop.wait(0.2):
-            pass
+            alive()
         if stop.is_set() and agent.engine.busy():
             # interrupted, not aborted: shutdown() keeps the run journaled, and the next start resumes it
             print(json.dumps({"run": run.progress(), "interrupted": True}), flush=True)
@@ -132,7 +139,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(json.dumps({"run": progress, "spool": agent.spool.status()}), flush=True)
         return 0 if run.state.value == "completed" else 1
     finally:
+        service.stopping()
         agent.shutdown()
+        service.close()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -101,6 +101,10 @@ class EngineSection(Strict):
         default=None, gt=0, description="suspend a run when no host for this long"
     )
     pipeline: bool = Field(default=True, description="deliver step k while step k+1 moves")
+    schedules_wait_for_clock: bool = Field(
+        default=True,
+        description="hold schedules while the kernel says the clock is not synchronised (boards without RTC)",
+    )
 
 
 class DeviceSection(BaseModel):

@@ -12,6 +12,7 @@ from typing import Any
 import structlog
 import zenoh
 
+from agent.board import BoardMonitor
 from agent.bus import Keys, open_session, serve_commands
 from agent.capture.engine import ConditionSuspender, RunEngine, SpoolSuspender
 from agent.capture.journal import Journal
@@ -74,6 +75,7 @@ class Agent:
         self.config_digest = config_digest(config.source)
         self._stop = threading.Event()
         self._status_thread: threading.Thread | None = None
+        self._status_at = time.monotonic()
         self._declared: list[Any] = []
         self.runs: dict[str, dict[str, Any]] = {}
         self.events: list[dict[str, Any]] = []  # recent events, for status pages
@@ -109,6 +111,7 @@ class Agent:
             self._close_devices()
             self.session.close()
             raise
+        self.board = BoardMonitor(storage.spool_dir)
         self.publisher = FramePublisher(self.session, self.keys, self.spool, self.config.publish)
         self.publisher.on_ack.append(self._on_ack)
         self.spool_suspender = SpoolSuspender(self.spool)
@@ -206,8 +209,9 @@ class Agent:
         ]
         if bad:
             raise ConfigError(self.config.source, bad)
+        hold = self.board.clock_hold if self.config.engine.schedules_wait_for_clock else (lambda: None)
         self.scheduler = Scheduler(
-            schedules, self.journal.root / "schedules.json", self.start_plan, self.engine.busy
+            schedules, self.journal.root / "schedules.json", self.start_plan, self.engine.busy, hold=hold
         )
         self.scheduler.start()
 
@@ -318,6 +322,7 @@ class Agent:
             "hosts": len(self.hosts),
             "schedules": self.scheduler.status() if self.scheduler else {},
             "plans": sorted(self.config.plans),
+            "board": self.board.last if getattr(self, "board", None) is not None else None,
         }
 
     @staticmethod
@@ -338,9 +343,23 @@ class Agent:
         period = self.config.publish.status_period_s
         while not self._stop.wait(period):
             try:
+                _, board_events = self.board.sample()
+                for event in board_events:  # clock sync changes, USB devices appearing/re-enumerating
+                    self.publish_event(event)
                 self._status_pub.put(json.dumps(self.status(), default=str).encode())
+                self._status_at = time.monotonic()
             except Exception as exc:
                 log.warning("status publication failed", error=str(exc))
+
+    def health_check(self) -> tuple[bool, str]:
+        """What the service watchdog asks before each ping: are the agent's own loops still running?"""
+        for name, thread in (("status", self._status_thread), ("forward", self._forward_thread)):
+            if thread is None or not thread.is_alive():
+                return False, f"{name} thread not running"
+        late = time.monotonic() - self._status_at
+        if late > max(10.0, 5 * self.config.publish.status_period_s):
+            return False, f"no status published for {late:.0f} s"
+        return True, ""
 
     def publish_event(self, event: dict[str, Any]) -> None:
         if event.get("type") == "state" and "manifest" in event:

@@ -96,13 +96,17 @@ class Scheduler:
         busy: Callable[[], bool],
         clock: Callable[[], datetime] = datetime.now,
         poll_s: float = 5.0,
+        hold: Callable[[], str | None] = lambda: None,
     ):
+        """``hold`` says why no slot may start now (e.g. the clock is not synchronised yet), or None."""
         self.schedules = schedules
         self.state = ScheduleState(state_path)
         self.start_plan = start_plan
         self.busy = busy
         self.clock = clock
         self.poll_s = poll_s
+        self.hold = hold
+        self._held_by: str | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         for name, spec in schedules.items():
@@ -120,12 +124,14 @@ class Scheduler:
 
     def status(self) -> dict[str, Any]:
         now = self.clock()
+        held_by = self.hold()
         out = {}
         for name, spec in self.schedules.items():
             st = self.get_state(name)
             out[name] = {
                 "plan": spec.plan,
                 "active": st["active"],
+                "held_by": held_by,
                 "last_start": st["last_start"],
                 "last_run": st["last_run"],
                 "next_slot": next_slot(spec, now).isoformat(),
@@ -134,7 +140,13 @@ class Scheduler:
 
     def tick(self) -> list[str]:
         """Start what is due now; returns the run ids started (one call = one decision, for tests)."""
-        started = []
+        started: list[str] = []
+        held_by = self.hold()
+        if held_by != self._held_by:
+            log.info("schedules held" if held_by else "schedules released", reason=held_by)
+            self._held_by = held_by
+        if held_by:
+            return started
         now = self.clock()
         for name, spec in self.schedules.items():
             st = self.get_state(name)
