@@ -4,6 +4,11 @@
   depth is 16-bit PNG in millimetres.
 - ``application/octet-stream;phenorig-raw``: the array's bytes, C order, little endian, with ``dtype``
   and ``shape`` in the metadata (fastest; used for float32 thermal frames always).
+- ``application/octet-stream;phenorig-raw;zstd;FILTER``: the same bytes after a reversible filter, then
+  Zstandard level 1 (fast lossless; what fits a board's SD card). FILTER is ``none`` (16-bit depth:
+  its plateaus compress best as they are), ``shuffle`` (float32 thermal: the four byte planes one after
+  another) or ``planar`` (colour: one plane per channel, each minus its left neighbour modulo 256). Undo
+  the filter after decompressing (docs/protocol.md). The choices are measured in bench/codec_bench.py.
 - ``image/jpeg``: previews only (lossy).
 """
 
@@ -12,18 +17,60 @@ from __future__ import annotations
 import crc32c
 import cv2
 import numpy as np
+import zstandard
 
 from agent.errors import StorageError
 
 PNG = "image/png"
 RAW = "application/octet-stream;phenorig-raw"
 JPEG = "image/jpeg"
+ZSTD = RAW + ";zstd"
+ZSTD_LEVEL = 1  # measured in bench/codec_bench.py: level 3 buys a few % of size for half the speed
+_MAX_DECOMPRESSED = 1 << 31  # a frame header claiming more than 2 GiB is corrupt, not a frame
+
+
+def _filter_name(image: np.ndarray) -> str:
+    if image.dtype == np.uint16:
+        return "none"
+    if image.dtype == np.uint8:
+        return "planar"
+    return "shuffle"
+
+
+def _apply_filter(arr: np.ndarray, name: str) -> bytes:
+    if name == "none":
+        return arr.tobytes()
+    if name == "planar":  # uint8 (H, W[, C]): channel planes, each as left-neighbour differences
+        chan = arr if arr.ndim == 3 else arr[:, :, None]
+        pred = np.diff(chan, axis=1, prepend=np.zeros_like(chan[:, :1]))
+        return np.moveaxis(pred, -1, 0).tobytes()
+    if name == "shuffle":  # any other dtype: byte planes (exponents compress apart from mantissas)
+        return np.moveaxis(arr.reshape(-1).view(np.uint8).reshape(-1, arr.itemsize), -1, 0).tobytes()
+    raise ValueError(f"unknown filter {name!r}")
+
+
+def _undo_filter(data: bytes, name: str, dtype: np.dtype, shape: tuple[int, ...]) -> np.ndarray:
+    buf = np.frombuffer(data, np.uint8)
+    if name == "none":
+        return buf.view(dtype).reshape(shape)
+    if name == "planar":
+        h, w = shape[:2]
+        c = shape[2] if len(shape) == 3 else 1
+        pred = np.moveaxis(buf.reshape(c, h, w), 0, -1)
+        img = np.cumsum(pred, axis=1, dtype=np.uint8)
+        return img if len(shape) == 3 else img[:, :, 0]
+    if name == "shuffle":
+        planes = buf.reshape(dtype.itemsize, -1)
+        return np.ascontiguousarray(planes.T).view(dtype).reshape(shape)
+    raise StorageError(f"unknown frame filter {name!r}")
 
 
 def choose_encoding(image: np.ndarray, preferred: str) -> str:
-    """PNG holds uint8/uint16 only; anything else (float32 thermal) travels raw."""
+    """PNG holds uint8/uint16 only; anything else (float32 thermal) travels raw (or zstd)."""
     if preferred == "png" and image.dtype in (np.uint8, np.uint16):
         return PNG
+    if preferred == "zstd":
+        return f"{ZSTD};{_filter_name(image)}"
     return RAW
 
 
@@ -36,11 +83,14 @@ def encode(image: np.ndarray, encoding: str, png_compression: int = 1) -> bytes:
         if not ok:
             raise StorageError(f"PNG encoding failed for an array of {image.dtype} {image.shape}")
         return buf.tobytes()
-    if encoding == RAW:
+    if encoding == RAW or encoding.startswith(ZSTD + ";"):
         arr = np.ascontiguousarray(image)
         if arr.dtype.byteorder == ">":
             arr = arr.astype(arr.dtype.newbyteorder("<"))
-        return arr.tobytes()
+        if encoding == RAW:
+            return arr.tobytes()
+        filtered = _apply_filter(arr, encoding.rsplit(";", 1)[1])
+        return zstandard.ZstdCompressor(level=ZSTD_LEVEL).compress(filtered)
     raise ValueError(f"unknown frame encoding {encoding!r}")
 
 
@@ -52,6 +102,8 @@ def decode(payload: bytes, encoding: str, dtype: str, shape: list[int] | tuple[i
             raise StorageError("payload is not a decodable PNG")
         if img.ndim == 3 and img.shape[2] == 3:
             img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    elif encoding.startswith(ZSTD + ";"):
+        img = _decode_zstd(payload, encoding.rsplit(";", 1)[1], dtype, tuple(shape))
     elif encoding.startswith("application/octet-stream"):
         dt = np.dtype(dtype).newbyteorder("<")
         expected = int(np.prod(shape)) * dt.itemsize
@@ -63,6 +115,23 @@ def decode(payload: bytes, encoding: str, dtype: str, shape: list[int] | tuple[i
     if tuple(img.shape) != tuple(shape) or img.dtype != np.dtype(dtype):
         raise StorageError(f"decoded {img.dtype} {img.shape}, metadata says {dtype} {tuple(shape)}")
     return img
+
+
+def _decode_zstd(payload: bytes, filter_name: str, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
+    dt = np.dtype(dtype).newbyteorder("<")
+    expected = int(np.prod(shape)) * dt.itemsize
+    try:
+        claimed = zstandard.frame_content_size(payload)
+        if claimed > expected:  # refused before inflating anything (a corrupt or hostile header)
+            raise StorageError(f"zstd payload claims {claimed} bytes, metadata says {expected}")
+        data = zstandard.ZstdDecompressor().decompress(
+            payload, max_output_size=min(expected, _MAX_DECOMPRESSED)
+        )
+    except zstandard.ZstdError as exc:
+        raise StorageError(f"zstd payload does not decompress: {exc}") from exc
+    if len(data) != expected:
+        raise StorageError(f"zstd payload holds {len(data)} bytes, metadata says {expected}")
+    return _undo_filter(data, filter_name, dt, shape).astype(np.dtype(dtype), copy=False)
 
 
 def checksum(payload: bytes) -> str:

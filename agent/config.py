@@ -49,7 +49,7 @@ class ZenohSection(Strict):
 
 
 class PublishSection(Strict):
-    frame_encoding: Literal["png", "raw"] = "png"
+    frame_encoding: Literal["png", "raw", "zstd"] = "png"
     png_compression: int = Field(default=1, ge=0, le=9)
     preview_width: int = Field(default=320, ge=32, le=1920)
     preview_quality: int = Field(default=70, ge=10, le=95)
