@@ -7,7 +7,12 @@
 # Serial gantries/turntables: --device /dev/ttyUSB0 (or /dev/serial/by-id/...); UVC cameras:
 # --device /dev/video0; Luxonis OAK: the USB bus and cgroup rule above (the OAK re-enumerates on boot);
 # GPIO strobes: --device /dev/gpiochip0. --network host lets Zenoh reach the host recorder.
+# Extras: only the camera libraries the rig uses (`oak` adds depthai, ~240 MB):
+#   docker buildx build --build-arg EXTRAS=gpio,oak ...
+# /dev/shm: Docker's default 64 MB tmpfs is enough; where it is missing or read-only the agent turns
+# Zenoh's shared-memory transport off instead of failing.
 FROM python:3.11-slim-bookworm
+ARG EXTRAS=gpio
 
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1
 
@@ -25,7 +30,7 @@ COPY agent ./agent
 COPY host/__init__.py ./host/__init__.py
 COPY config ./config
 # The agent and its hardware extras only: the host's heavy libraries never go on the board.
-RUN pip install ".[oak,gpio]"
+RUN pip install ".[${EXTRAS}]"
 
 # Spool and journal live on a volume so that nothing is lost across container restarts.
 RUN mkdir -p /data /config && chown phenorig:phenorig /data
@@ -34,5 +39,8 @@ ENV HOME=/data
 
 USER phenorig
 EXPOSE 7447 8080
+# Healthy = the agent answers its own status query over Zenoh and reports every device ok.
+HEALTHCHECK --interval=30s --timeout=10s --start-period=60s --retries=3 \
+    CMD ["python", "-m", "agent", "health", "--config", "/config/rig.toml"]
 ENTRYPOINT ["python", "-m", "agent"]
 CMD ["run", "--config", "/config/rig.toml"]

@@ -11,6 +11,7 @@ import json
 import signal
 import sys
 import threading
+from pathlib import Path
 from typing import Any
 
 import structlog
@@ -46,7 +47,74 @@ def _parser() -> argparse.ArgumentParser:
     check = sub.add_parser("check", help="validate a config and probe its devices")
     check.add_argument("--config", default=None)
     check.add_argument("--no-probe", action="store_true", help="validate only; touch no hardware")
+    health = sub.add_parser("health", help="ask the running agent of a config whether it is healthy")
+    health.add_argument("--config", default=None)
+    health.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the agent (0.1-60)")
+    init = sub.add_parser("init", help="write an example rig config to edit (list them with --list)")
+    init.add_argument("rig", nargs="?", help="example name, e.g. turntable_pi, gantry_grbl, sim")
+    init.add_argument("--out", default=None, help="where to write it (default: ./<rig>.toml)")
+    init.add_argument("--force", action="store_true", help="overwrite an existing file")
+    init.add_argument("--list", action="store_true", help="list the examples and exit")
     return p
+
+
+def cmd_health(args: argparse.Namespace) -> int:
+    """For a container's HEALTHCHECK or a monitoring probe: 0 healthy, 1 unhealthy or not answering."""
+    import math
+
+    import zenoh
+
+    from agent.bus import Keys, call, zenoh_config
+
+    if not (math.isfinite(args.timeout) and 0.1 <= args.timeout <= 60):
+        raise ConfigError("--timeout", [(str(args.timeout)[:80], "expected seconds from 0.1 to 60")])
+    config = load_config(args.config)
+    endpoints = [e.replace("0.0.0.0", "127.0.0.1") for e in config.zenoh.listen] or config.zenoh.connect
+    try:
+        session = zenoh.open(zenoh_config("client", [], endpoints, False))
+    except zenoh.ZError as exc:
+        print(f"unhealthy: no agent reachable on {', '.join(endpoints)}: {str(exc).split(' at ')[0]}")
+        return 1
+    try:
+        status = call(session, Keys(config.zenoh.prefix, config.rig.id), "status", timeout=args.timeout)
+    except BusError as exc:
+        print(f"unhealthy: {exc}")
+        return 1
+    finally:
+        session.close()
+    bad = [
+        f"{name}: {h.get('error', 'not ok')}"
+        for name, h in status.get("devices", {}).items()
+        if not h.get("ok")
+    ]
+    warnings = (status.get("board") or {}).get("warnings", [])
+    print(f"{'unhealthy' if bad else 'healthy'}: state {status.get('state')}; " + "; ".join(bad + warnings))
+    return 1 if bad else 0
+
+
+def cmd_init(args: argparse.Namespace) -> int:
+    from agent.config import example_configs
+
+    examples = example_configs()
+    if args.list or not args.rig:
+        for name, path in examples.items():
+            first = next((ln for ln in path.read_text().splitlines() if ln.startswith("#")), "#")
+            print(f"{name:<16} {first.lstrip('# ')}")
+        return 0 if args.list else 2
+    if args.rig not in examples:
+        raise ConfigError(
+            "init", [(args.rig[:80], f"no example rig of that name; examples: {', '.join(examples)}")]
+        )
+    out = Path(args.out) if args.out else Path.cwd() / f"{args.rig}.toml"
+    if out.exists() and not args.force:
+        raise ConfigError(str(out), [("", "exists already (--force to overwrite)")])
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(examples[args.rig].read_text())
+    except OSError as exc:
+        raise ConfigError(str(out), [("", f"cannot write: {exc.strerror}")]) from None
+    print(f"wrote {out}: edit it, then `python -m agent check --config {out}`")
+    return 0
 
 
 def _params(pairs: list[str]) -> dict[str, Any]:
@@ -147,7 +215,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        return cmd_check(args) if args.command == "check" else cmd_run(args)
+        commands = {"check": cmd_check, "run": cmd_run, "init": cmd_init, "health": cmd_health}
+        return commands[args.command](args)
     except ConfigError as exc:
         print(f"config error:\n{exc}", file=sys.stderr)
         return 2

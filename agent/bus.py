@@ -14,6 +14,7 @@ Key space (prefix default ``phenorig``; see docs/protocol.md for payloads):
 from __future__ import annotations
 
 import json
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -79,7 +80,15 @@ def zenoh_config(
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+    if not shm_usable():
+        # Zenoh's shared-memory transport needs a writable /dev/shm (a container or chroot may lack it,
+        # and then the session fails to open); frames go over TCP/loopback just as well without it.
+        conf.insert_json5("transport/shared_memory/enabled", "false")
     return conf
+
+
+def shm_usable(path: str = "/dev/shm") -> bool:
+    return os.path.isdir(path) and os.access(path, os.W_OK | os.X_OK)
 
 
 def open_session(section: Any) -> zenoh.Session:

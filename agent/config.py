@@ -17,13 +17,21 @@ from agent.capture.plans import PlanSpec
 from agent.drivers.registry import DRIVERS, driver_class
 from agent.errors import ConfigError, DeviceUnavailable
 
+EXAMPLES = Path(__file__).resolve().parent / "examples"  # config/ of the source tree, shipped in the wheel
+
+
+def example_configs() -> dict[str, Path]:
+    """The example rigs by name (``sim``, ``turntable_pi`` ...), as installed with the package."""
+    return {p.stem: p for p in sorted(EXAMPLES.glob("*.toml"))}
+
 
 def _default_config() -> Path:
     """config/sim.toml of the source tree (editable installs, the demo), else of the working folder
-    (the agent image runs from /opt/phenorig, which holds config/)."""
+    (the agent image runs from /opt/phenorig, which holds config/), else the copy in the package."""
     candidates = [
         Path(__file__).resolve().parent.parent / "config" / "sim.toml",
         Path.cwd() / "config" / "sim.toml",
+        EXAMPLES / "sim.toml",
     ]
     return next((c for c in candidates if c.is_file()), candidates[0])
 

@@ -10,7 +10,7 @@ import tomllib
 
 from tests.skeleton.helpers import REPO
 
-DOCKERFILE = (REPO / "Dockerfile").read_text()
+DOCKERFILE = (REPO / "Dockerfile").read_text().replace("\\\n", " ")  # continuation lines joined
 
 
 def instructions(name: str) -> list[str]:
@@ -47,7 +47,9 @@ def test_copied_files_exist():
 
 def test_installs_only_agent_extras():
     (install,) = [r for r in instructions("RUN") if "pip install" in r]
-    extras = re.search(r"\.\[([a-z,]+)\]", install).group(1).split(",")
+    assert '".[${EXTRAS}]"' in install
+    (arg,) = [a for a in instructions("ARG") if a.startswith("EXTRAS=")]
+    extras = arg.split("=", 1)[1].split(",")
     project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
     assert "host" not in extras and "dev" not in extras
     assert set(extras) <= set(project["optional-dependencies"])
@@ -56,3 +58,17 @@ def test_installs_only_agent_extras():
 def test_config_comes_from_a_volume():
     assert "/config" in instructions("VOLUME")[0]
     assert "/config/" in instructions("CMD")[0]
+
+
+def test_health_check_is_the_real_agent_cli():
+    (check,) = instructions("HEALTHCHECK")
+    cmd = json.loads(check.split("CMD", 1)[1])
+    assert cmd[:3] == ["python", "-m", "agent"]
+    proc = subprocess.run(
+        [sys.executable, "-m", "agent", *cmd[3:], "--help"],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=60,
+    )
+    assert proc.returncode == 0 and "--config" in proc.stdout
