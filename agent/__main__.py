@@ -13,6 +13,7 @@ import math
 import signal
 import sys
 import threading
+from pathlib import Path
 from typing import Any
 
 import structlog
@@ -28,6 +29,7 @@ from agent.errors import (
     StorageError,
 )
 from agent.logs import setup_logging
+from agent.service import Notifier
 from agent.validation import quote
 
 log = structlog.get_logger("phenorig.cli")
@@ -70,7 +72,74 @@ def _parser() -> argparse.ArgumentParser:
     cmds = sub.add_parser("commands", help="list each device's own commands (touches no hardware)")
     cmds.add_argument("--config", default=None)
     cmds.add_argument("--json", action="store_true", help="print the catalogue as JSON")
+    health = sub.add_parser("health", help="ask the running agent of a config whether it is healthy")
+    health.add_argument("--config", default=None)
+    health.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the agent (0.1-60)")
+    init = sub.add_parser("init", help="write an example rig config to edit (list them with --list)")
+    init.add_argument("rig", nargs="?", help="example name, e.g. turntable_pi, gantry_grbl, sim")
+    init.add_argument("--out", default=None, help="where to write it (default: ./<rig>.toml)")
+    init.add_argument("--force", action="store_true", help="overwrite an existing file")
+    init.add_argument("--list", action="store_true", help="list the examples and exit")
     return p
+
+
+def cmd_health(args: argparse.Namespace) -> int:
+    """For a container's HEALTHCHECK or a monitoring probe: 0 healthy, 1 unhealthy or not answering."""
+    import math
+
+    import zenoh
+
+    from agent.bus import Keys, call, zenoh_config
+
+    if not (math.isfinite(args.timeout) and 0.1 <= args.timeout <= 60):
+        raise ConfigError("--timeout", [(str(args.timeout)[:80], "expected seconds from 0.1 to 60")])
+    config = load_config(args.config)
+    endpoints = [e.replace("0.0.0.0", "127.0.0.1") for e in config.zenoh.listen] or config.zenoh.connect
+    try:
+        session = zenoh.open(zenoh_config("client", [], endpoints, False))
+    except zenoh.ZError as exc:
+        print(f"unhealthy: no agent reachable on {', '.join(endpoints)}: {str(exc).split(' at ')[0]}")
+        return 1
+    try:
+        status = call(session, Keys(config.zenoh.prefix, config.rig.id), "status", timeout=args.timeout)
+    except BusError as exc:
+        print(f"unhealthy: {exc}")
+        return 1
+    finally:
+        session.close()
+    bad = [
+        f"{name}: {h.get('error', 'not ok')}"
+        for name, h in status.get("devices", {}).items()
+        if not h.get("ok")
+    ]
+    warnings = (status.get("board") or {}).get("warnings", [])
+    print(f"{'unhealthy' if bad else 'healthy'}: state {status.get('state')}; " + "; ".join(bad + warnings))
+    return 1 if bad else 0
+
+
+def cmd_init(args: argparse.Namespace) -> int:
+    from agent.config import example_configs
+
+    examples = example_configs()
+    if args.list or not args.rig:
+        for name, path in examples.items():
+            first = next((ln for ln in path.read_text().splitlines() if ln.startswith("#")), "#")
+            print(f"{name:<16} {first.lstrip('# ')}")
+        return 0 if args.list else 2
+    if args.rig not in examples:
+        raise ConfigError(
+            "init", [(args.rig[:80], f"no example rig of that name; examples: {', '.join(examples)}")]
+        )
+    out = Path(args.out) if args.out else Path.cwd() / f"{args.rig}.toml"
+    if out.exists() and not args.force:
+        raise ConfigError(str(out), [("", "exists already (--force to overwrite)")])
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(examples[args.rig].read_text())
+    except OSError as exc:
+        raise ConfigError(str(out), [("", f"cannot write: {exc.strerror}")]) from None
+    print(f"wrote {out}: edit it, then `python -m agent check --config {out}`")
+    return 0
 
 
 def _params(pairs: list[str]) -> dict[str, Any]:
@@ -158,15 +227,21 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    service = Notifier()  # systemd's notify/watchdog protocol; a no-op outside a Type=notify unit
+
+    def alive() -> None:  # the main loop's heartbeat: pings only while the agent's own loops run
+        service.ping(*agent.health_check())
+
     try:
         agent.start()  # a failure half-way (web server, scheduler) still goes through shutdown()
+        service.ready(f"rig {config.rig.id}: {'plan ' + args.plan if args.plan else 'daemon'}")
         if not args.plan:
             while not stop.wait(0.5):
-                pass
+                alive()
             return 0
         run = agent.engine.start(args.plan, spec)
         while agent.engine.busy() and not stop.wait(0.2):
-            pass
+            alive()
         if stop.is_set() and agent.engine.busy():
             # interrupted, not aborted: shutdown() keeps the run journaled, and the next start resumes it
             print(json.dumps({"run": run.progress(), "interrupted": True}), flush=True)
@@ -178,7 +253,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(json.dumps({"run": progress, "spool": agent.spool.status()}), flush=True)
         return 0 if run.state.value == "completed" else 1
     finally:
+        service.stopping()
         agent.shutdown()
+        service.close()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -188,7 +265,8 @@ def main(argv: list[str] | None = None) -> int:
             from agent.device_commands import print_catalogue
 
             return print_catalogue(load_config(args.config), as_json=args.json)
-        return cmd_check(args) if args.command == "check" else cmd_run(args)
+        commands = {"check": cmd_check, "run": cmd_run, "init": cmd_init, "health": cmd_health}
+        return commands[args.command](args)
     except ConfigError as exc:  # one line per problem: "config error: FILE: key: why"
         for path, why in exc.problems:
             print(f"config error: {exc.file}: {path or '<top>'}: {why}", file=sys.stderr)

@@ -21,13 +21,21 @@ from agent.errors import ConfigError, DeviceUnavailable, PlanError
 from agent.validation import Finite, Int, InvalidInput, Text, quote, validate_strict
 from agent.validation import problems as field_problems
 
+EXAMPLES = Path(__file__).resolve().parent / "examples"  # config/ of the source tree, shipped in the wheel
+
+
+def example_configs() -> dict[str, Path]:
+    """The example rigs by name (``sim``, ``turntable_pi`` ...), as installed with the package."""
+    return {p.stem: p for p in sorted(EXAMPLES.glob("*.toml"))}
+
 
 def _default_config() -> Path:
     """config/sim.toml of the source tree (editable installs, the demo), else of the working folder
-    (the agent image runs from /opt/phenorig, which holds config/)."""
+    (the agent image runs from /opt/phenorig, which holds config/), else the copy in the package."""
     candidates = [
         Path(__file__).resolve().parent.parent / "config" / "sim.toml",
         Path.cwd() / "config" / "sim.toml",
+        EXAMPLES / "sim.toml",
     ]
     return next((c for c in candidates if c.is_file()), candidates[0])
 
@@ -72,7 +80,7 @@ class ZenohSection(Strict):
 
 
 class PublishSection(Strict):
-    frame_encoding: Literal["png", "raw"] = "png"
+    frame_encoding: Literal["png", "raw", "zstd"] = "png"
     png_compression: Int(ge=0, le=9) = 1
     preview_width: Int(ge=32, le=1920) = 320
     preview_quality: Int(ge=10, le=95) = 70
@@ -124,6 +132,10 @@ class EngineSection(Strict):
         Finite(ge=0.01, le=7 * 86_400, description="suspend a run when no host for this long") | None
     ) = None
     pipeline: bool = Field(default=True, description="deliver step k while step k+1 moves")
+    schedules_wait_for_clock: bool = Field(
+        default=True,
+        description="hold schedules while the kernel says the clock is not synchronised (boards without RTC)",
+    )
 
 
 class DeviceSection(BaseModel):
