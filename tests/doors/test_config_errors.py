@@ -294,6 +294,16 @@ BAD_ARGS: list[tuple[list[str], str]] = [
     (["run", "--config", "{truncated}"], "not valid TOML"),
     (["check", "--config", "{wrongtypes}"], "rig.id"),
     (["run", "--config", "{wrongtypes}"], "rig.id"),
+    (["commands", "--config", "/nonexistent/rig.toml"], "file not found"),
+    (["commands", "--config", "{binary}"], "not UTF-8"),
+    (["health", "--config", "/nonexistent/rig.toml"], "file not found"),
+    (["health", "--config", "{good}", "--timeout", "nan"], "0.1 to 60"),
+    (["health", "--config", "{good}", "--timeout", "inf"], "0.1 to 60"),
+    (["health", "--config", "{good}", "--timeout", "0"], "0.1 to 60"),
+    (["health", "--config", "{good}", "--timeout", "soon"], "invalid float value"),
+    (["init", "no_such_rig"], "no example rig of that name"),
+    (["init", "sim", "--out", "{good}"], "exists already"),
+    (["init", "sim", "--out", "/proc/phenorig.toml"], "cannot write"),
 ]
 
 
