@@ -149,6 +149,11 @@ class BlockWriteRate:
         return max(0.0, (sectors - last[1]) * self.SECTOR / (now - last[0]))
 
 
+def _event(kind: str, **fields: Any) -> dict[str, Any]:
+    """A board event on the rig's event key: ``{"type": "board", "kind": ..., "time_ns": ...}``."""
+    return {"type": "board", "kind": kind, "time_ns": time.time_ns(), **fields}
+
+
 class BoardMonitor:
     """Sampled by the agent's status loop: a status dict, and events for what changed since last time."""
 
@@ -187,14 +192,14 @@ class BoardMonitor:
         events: list[dict[str, Any]] = []
         clock_ok = self.clock_source()
         if clock_ok != self._clock_ok:
-            events.append({"event": "clock", "synchronised": clock_ok})
+            events.append(_event("clock", synchronised=clock_ok))
             self._clock_ok = clock_ok
         usb = usb_devices(self.sys_root)
         for bus_path in sorted(set(usb) | set(self._usb)):
             before, after = self._usb.get(bus_path), usb.get(bus_path)
             if before != after:
                 kind = "usb_added" if before is None else "usb_removed" if after is None else "usb_changed"
-                events.append({"event": kind, "bus_path": bus_path, "device": after or before})
+                events.append(_event(kind, bus_path=bus_path, device=after or before))
         self._usb = usb
         temps = cpu_temperatures(self.sys_root)
         rate = self.write_rate.sample()

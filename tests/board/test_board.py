@@ -62,9 +62,10 @@ def test_usb_reenumeration_and_clock_events(tmp_path):
     moved.rename(tmp_path / "bus/usb/devices/1-1.3")
     synced["ok"] = True
     _, events = mon.sample()
-    kinds = {(e["event"], e.get("bus_path")) for e in events}
+    assert all(e["type"] == "board" and e["time_ns"] > 0 for e in events)
+    kinds = {(e["kind"], e.get("bus_path")) for e in events}
     assert ("usb_removed", "1-1.2") in kinds and ("usb_added", "1-1.3") in kinds
-    assert {"event": "clock", "synchronised": True} in events
+    assert any(e["kind"] == "clock" and e["synchronised"] is True for e in events)
     assert mon.clock_hold() is None
 
 

@@ -103,6 +103,29 @@
     });
     buildMotion(st.devices);
     showAlarms(st.devices);
+    showBoard(st.board);
+  }
+
+  // -- the board in the field: heat, throttling, card, clock -----------------------------------
+  function showBoard(b) {
+    var list = $("board"), warn = $("board-warnings");
+    list.textContent = "";
+    warn.textContent = "";
+    if (!b) { list.appendChild(el("li", {"class": "muted"}, "no board readings yet")); return; }
+    (b.warnings || []).forEach(function (w) { warn.appendChild(el("div", {"class": "bad"}, "⚠ " + w)); });
+    var rows = [
+      ["CPU", b.cpu_temp_c == null ? "—" : b.cpu_temp_c.toFixed(1) + " °C" +
+        (b.cpu_freq_ratio == null ? "" : ", " + Math.round(b.cpu_freq_ratio * 100) + " % clock")],
+      ["Throttling", b.throttling ? (b.throttling.now.join(", ") || "none") +
+        (b.throttling.since_boot.length ? " (since boot: " + b.throttling.since_boot.join(", ") + ")" : "") : "—"],
+      ["Card", b.storage_free_mb == null ? "—" : (b.storage_free_mb / 1000).toFixed(1) + " GB free" +
+        (b.storage_write_mb_s == null ? "" : ", writing " + b.storage_write_mb_s.toFixed(1) + " MB/s")],
+      ["Clock", b.clock_synchronised == null ? "unknown" : b.clock_synchronised ? "synchronised" : "NOT synchronised"],
+      ["USB devices", String(b.usb_devices)]
+    ];
+    rows.forEach(function (r) {
+      list.appendChild(el("li", {"data-board": r[0]}, r[0] + ": " + r[1]));
+    });
   }
 
   // -- alarms: what happened, what it means, the buttons that clear it -------------------------
@@ -363,11 +386,21 @@
     if (ev.type === "step") { return; }  // steps move the progress bar; the log keeps transitions
     var t = new Date(ev.time_ns / 1e6).toLocaleTimeString();
     if (ev.type === "device_command") { logDeviceCommand(t, ev); return; }
+    if (ev.type === "board") { logBoardEvent(t, ev); return; }
     var text = t + " " + (ev.plan || "") + " " + (ev.from ? ev.from + " → " + ev.to : ev.type);
     if (ev.reason) { text += " (" + ev.reason + ")"; }
     if (ev.error) { text += " — " + ev.error; }
     var log = $("log");
     var li = el("li", {"data-to": ev.to || ""}, text);
+    log.insertBefore(li, log.firstChild);
+    while (log.children.length > 100) { log.removeChild(log.lastChild); }
+  }
+
+  function logBoardEvent(t, ev) {
+    var what = ev.kind === "clock" ? "clock " + (ev.synchronised ? "synchronised" : "NOT synchronised")
+      : ev.kind.replace("_", " ") + " " + ev.bus_path + " " + (ev.device || "");
+    var li = el("li", {"data-board-event": ev.kind}, t + " board: " + what);
+    var log = $("log");
     log.insertBefore(li, log.firstChild);
     while (log.children.length > 100) { log.removeChild(log.lastChild); }
   }
