@@ -26,8 +26,11 @@ Per stem (``measure_stem``):
 6. Diameter with its quality: RMS residual of the kept points, arc coverage (degrees of the circle
    that carry points; a stereo camera sees at most ~180), points used.
 
-``measure_stems_in_cloud`` runs this on a coloured stereo cloud: colour rules split soil (ground plane
-by RANSAC), green leaves and stem bark; Euclidean clustering separates the stems.
+``measure_stems_in_cloud`` runs this on a stereo cloud: geometry (``host.stem_finder``) finds the ground
+plane and the upright columns above it whatever their colour; colour is only a hint learnt per stem.
+Every stem carries its self-checks (``stem_quality``: arc coverage, residual, diameter against its
+silhouette width, points used, column persistence) and ``trustworthy: false`` with the reasons when
+one fails; a column that cannot be fitted is a failed stem in ``failures``, never a crashed pair.
 """
 
 from __future__ import annotations
@@ -47,13 +50,18 @@ from scipy.spatial import cKDTree
 
 from agent.errors import ReconstructionError
 from host.cloud import (
-    euclidean_clusters,
-    fit_plane_ransac,
     rotation_between,
     statistical_outlier_removal,
-    voxel_downsample,
 )
 from host.runs import file_safe
+from host.stem_finder import (
+    CAMERA_UP,
+    colour_outliers,
+    fit_ground_geometric,
+    ground_basis,
+    stem_candidates,
+    stem_colour_model,
+)
 
 log = structlog.get_logger()
 
@@ -81,7 +89,10 @@ def local_pca(points: np.ndarray, k: int = 40) -> tuple[np.ndarray, np.ndarray, 
 def otsu_threshold(values: np.ndarray, bins: int = 128) -> float:
     """Otsu's threshold of a 1-D sample: the cut that maximises the between-class variance."""
     values = np.asarray(values, dtype=np.float64)
-    if values.size == 0 or np.ptp(values) == 0:
+    values = values[np.isfinite(values)]
+    # a (nearly) constant sample has nothing to split, and numpy refuses bins narrower than the
+    # float spacing ("Too many bins for data range"), so a degenerate cluster gets its minimum
+    if values.size == 0 or np.ptp(values) <= 1e-9 * max(1.0, float(np.abs(values).max())):
         return float(values.min()) if values.size else 0.0
     counts, edges = np.histogram(values, bins=bins)
     centres = (edges[:-1] + edges[1:]) / 2
@@ -237,11 +248,19 @@ class StemFit:
     cylindricity_threshold: float
     dropped_slices: int
     seconds: float
+    apparent_diameter_m: float = float("nan")  # silhouette width across the view, independent of the fit
+    column_persistence: float = 1.0  # share of the window's height slices holding the stem's column
+    lean_deg: float = 0.0
+    trustworthy: bool = True
+    reasons: list[str] = field(default_factory=list)
+    quality: dict = field(default_factory=dict)
     section: dict = field(default_factory=dict, repr=False)  # 2-D points and circle, for the picture
 
     def row(self) -> dict:
         data = asdict(self)
         data.pop("section")
+        data.pop("quality")
+        data["reasons"] = "; ".join(self.reasons)
         data["axis"] = " ".join(f"{v:.5f}" for v in self.axis)
         data["centre_m"] = " ".join(f"{v:.5f}" for v in self.centre_m)
         return data
@@ -415,6 +434,7 @@ def measure_stem(
         cylindricity_threshold=threshold,
         dropped_slices=len(bad_slices),
         seconds=time.perf_counter() - started,
+        apparent_diameter_m=2 * radius_guess,
         section={
             "points_2d": xy - [cx, cy],
             "center": [0.0, 0.0],
@@ -555,40 +575,72 @@ def synthetic_stem_scan(
 
 # ------------------------------------------------------------------------------- a whole stereo cloud
 @dataclass(frozen=True)
-class StemColourRules:
-    """Colour classes on OpenCV HSV (H 0-180, S and V 0-255). Defaults: olive/brown bark, green
-    leaves, brown soil under strobes (as in the field rig and the simulated stems scene)."""
+class StemChecks:
+    """Limits of the per-stem self-checks; a stem failing one is reported with ``trustworthy: false``.
+    A stereo camera sees at most ~180 degrees of a stem; fewer than ~90 leave the radius poorly held.
+    The apparent width is the stem's silhouette across the view, an estimate of the diameter that does
+    not depend on the circle fit (a fit on a flat patch reads a 20 mm stem as 85 mm; its silhouette
+    does not)."""
 
-    bark_hue: tuple[int, int] = (21, 38)
-    bark_min_saturation: int = 90
-    bark_min_value: int = 35
-    leaf_hue: tuple[int, int] = (39, 80)
-    leaf_min_saturation: int = 100
-    soil_max_hue: int = 25
-    soil_min_saturation: int = 70
-    soil_max_value: int = 95
+    min_arc_deg: float = 90.0
+    max_rms_fraction: float = 0.12  # RMS residual / radius
+    min_rms_floor_m: float = 0.0013  # stereo depth noise at 0.4 m is ~1 mm: residuals below pass
+    # the silhouette read from the points is narrower than the stem (2-98 percentiles drop 4 %, stereo
+    # loses the grazing edges); on the tuning seeds diameter ~ 1.11 x width - 0.8 mm (std 0.75 mm)
+    silhouette_gain: float = 1.11
+    silhouette_offset_m: float = -0.0008
+    max_over_silhouette_m: float = 0.002  # fitted diameter may exceed the silhouette's by this + 4 %
+    max_under_silhouette_m: float = 0.003
+    diameter_range_m: tuple[float, float] = (0.003, 0.15)
+    min_points: int = 150
+    min_persistence: float = 0.6  # share of the window's slices in which the column is present
 
 
-def colour_classes(rgb: np.ndarray, rules: StemColourRules = StemColourRules()) -> dict[str, np.ndarray]:
-    """Boolean masks ``bark``, ``leaf``, ``soil`` for (N, 3) or (H, W, 3) RGB uint8 colours."""
-    shape = rgb.shape[:-1]
-    hsv = cv2.cvtColor(np.ascontiguousarray(rgb, np.uint8).reshape(-1, 1, 3), cv2.COLOR_RGB2HSV).reshape(
-        -1, 3
-    )
-    hue, saturation, value = hsv[:, 0].astype(int), hsv[:, 1].astype(int), hsv[:, 2].astype(int)
-    bark = (
-        (hue >= rules.bark_hue[0])
-        & (hue <= rules.bark_hue[1])
-        & (saturation >= rules.bark_min_saturation)
-        & (value >= rules.bark_min_value)
-    )
-    leaf = (hue >= rules.leaf_hue[0]) & (hue <= rules.leaf_hue[1]) & (saturation >= rules.leaf_min_saturation)
-    soil = (
-        (hue <= rules.soil_max_hue)
-        & (saturation >= rules.soil_min_saturation)
-        & (value <= rules.soil_max_value)
-    )
-    return {name: mask.reshape(shape) for name, mask in (("bark", bark), ("leaf", leaf), ("soil", soil))}
+def _rounded(limit):
+    return [round(float(v), 3) for v in limit] if isinstance(limit, list) else round(float(limit), 3)
+
+
+def stem_quality(fit: StemFit, checks: StemChecks = StemChecks()) -> tuple[dict, list[str]]:
+    """Per-stem self-checks: {check: {value, limit, passed}} and the reasons of the failed ones."""
+    radius = fit.diameter_m / 2
+    rms_limit = max(checks.min_rms_floor_m, checks.max_rms_fraction * radius)
+    silhouette = checks.silhouette_gain * fit.apparent_diameter_m + checks.silhouette_offset_m
+    slack = 0.04 * fit.diameter_m
+    excess = fit.diameter_m - silhouette
+    figures = {
+        "arc_coverage_deg": (
+            fit.arc_coverage_deg,
+            checks.min_arc_deg,
+            fit.arc_coverage_deg >= checks.min_arc_deg,
+        ),
+        "rms_residual_mm": (1000 * fit.rms_residual_m, 1000 * rms_limit, fit.rms_residual_m <= rms_limit),
+        "diameter_minus_silhouette_mm": (
+            1000 * excess,
+            [-1000 * (checks.max_under_silhouette_m + slack), 1000 * (checks.max_over_silhouette_m + slack)],
+            -(checks.max_under_silhouette_m + slack) <= excess <= checks.max_over_silhouette_m + slack,
+        ),
+        "diameter_mm": (
+            1000 * fit.diameter_m,
+            [1000 * v for v in checks.diameter_range_m],
+            checks.diameter_range_m[0] <= fit.diameter_m <= checks.diameter_range_m[1],
+        ),
+        "points_used": (fit.points_kept, checks.min_points, fit.points_kept >= checks.min_points),
+        "column_persistence": (
+            fit.column_persistence,
+            checks.min_persistence,
+            fit.column_persistence >= checks.min_persistence,
+        ),
+    }
+    quality = {
+        name: {"value": round(float(value), 4), "limit": _rounded(limit), "passed": bool(passed)}
+        for name, (value, limit, passed) in figures.items()
+    }
+    reasons = [
+        f"{name} {quality[name]['value']} outside {quality[name]['limit']}"
+        for name, (_, _, passed) in figures.items()
+        if not passed
+    ]
+    return quality, reasons
 
 
 @dataclass
@@ -596,68 +648,102 @@ class StemScan:
     fits: list[StemFit]
     ground_normal: np.ndarray
     ground_d: float
-    failures: list[dict]  # clusters that did not give a diameter, with the reason
+    failures: list[dict]  # columns that did not give a diameter, each a failed stem with its reason
+    point_labels: np.ndarray | None = None  # per cloud point: -2 other, -1 ground, k = fits[k] / failure
+
+    @property
+    def trustworthy(self) -> bool:
+        return not self.failures and all(f.trustworthy for f in self.fits)
 
 
 def fit_ground(
-    points: np.ndarray, soil: np.ndarray, threshold_m: float = 0.006, seed: int = 0
-) -> tuple[np.ndarray, float]:
-    """Ground plane n.x + d = 0 from the soil-coloured points, n pointing to the camera's side."""
-    if soil.sum() < 100:
-        raise ReconstructionError(f"stems: only {int(soil.sum())} soil points, cannot place the ground")
-    candidates = points[soil]
-    if len(candidates) > 50_000:  # RANSAC needs no more; keeps it fast on dense clouds
-        candidates = candidates[np.random.default_rng(seed).choice(len(candidates), 50_000, replace=False)]
-    normal, d, inliers = fit_plane_ransac(candidates, threshold_m, iterations=300, seed=seed)
-    if d < 0:  # the camera (origin) lies above the ground: n.0 + d > 0
-        normal, d = -normal, -d
-    log.info(
-        "ground plane", inliers=int(inliers.sum()), of=len(candidates), camera_height_m=round(float(d), 4)
+    points: np.ndarray, up_hint=None, threshold_m: float = 0.006, seed: int = 0
+) -> tuple[np.ndarray, float, np.ndarray]:
+    """Ground plane n.x + d = 0 from geometry alone (the largest ground-like plane), n towards the camera."""
+    normal, d, inliers = fit_ground_geometric(
+        points, up_hint or CAMERA_UP, threshold_m=threshold_m, seed=seed
     )
-    return normal, float(d)
+    log.info("ground plane", inliers=int(inliers.sum()), of=len(points), camera_height_m=round(float(d), 4))
+    return normal, d, inliers
+
+
+def _drop_other_colours(colors: np.ndarray | None, members: np.ndarray, core: np.ndarray) -> np.ndarray:
+    """Colour as a hint only: learn the stem's colour from its column core (Lab), drop the members
+    far from it (a green leaf on a brown stem); never more than a third, never when the core is thin."""
+    if colors is None or core.sum() < 50:
+        return members
+    local = colors[members]
+    outliers = colour_outliers(local, stem_colour_model(local, core))
+    if outliers.mean() > 0.33:  # the model is not the stem's colour (lighting, a mixed column)
+        return members
+    return members[~outliers]
+
+
+def _column_core(points: np.ndarray, normal: np.ndarray, width_m: float) -> np.ndarray:
+    """Points within a third of the column's width of its centre line (the stem itself, not a leaf)."""
+    uv = (points @ ground_basis(normal).T)[:, :2]
+    height = points @ normal
+    design = np.column_stack([height, np.ones(len(height))])
+    coef, *_ = np.linalg.lstsq(design, uv, rcond=None)
+    offset = np.linalg.norm(uv - design @ coef, axis=1)
+    return offset <= max(width_m / 3, 0.002)
 
 
 def measure_stems_in_cloud(
     points: np.ndarray,
-    colors: np.ndarray,
+    colors: np.ndarray | None = None,
     band_m: tuple[float, float] = DEFAULT_BAND_M,
-    rules: StemColourRules = StemColourRules(),
     cluster_radius_m: float = 0.004,
     min_cluster_points: int = 400,
     progress: bool = False,
+    checks: StemChecks = StemChecks(),
+    colour_hint: bool = True,
 ) -> StemScan:
-    """Every stem in a coloured stereo cloud (camera frame, metres): ground plane from the soil,
-    bark-coloured points above it split into stems by Euclidean clustering, one fit per stem."""
+    """Every stem in a stereo cloud (camera frame, metres) by geometry: ground plane, upright columns
+    above it (``host.stem_finder``), one fit per column with its self-checks. Colours, when given, are
+    only a hint learnt per stem. A column that cannot be fitted is a failed stem, never an exception."""
     from tqdm import tqdm
 
     points = np.asarray(points, dtype=np.float64)
-    classes = colour_classes(colors, rules)
-    normal, d = fit_ground(points, classes["soil"])
-    height = points @ normal + d
+    normal, d, ground = fit_ground(points)
     margin = 0.5 * (band_m[1] - band_m[0])
-    candidate = classes["bark"] & (height > max(0.01, band_m[0] - margin)) & (height < band_m[1] + margin)
-    stem_points = points[candidate]
-    if len(stem_points) < min_cluster_points:
-        raise ReconstructionError(f"stems: only {len(stem_points)} bark-coloured points near the band")
-    # cluster a thinned copy (dense clouds make radius graphs huge), then label every point
-    thinned = voxel_downsample(stem_points, cluster_radius_m / 2).points
-    labels_thinned = euclidean_clusters(thinned, cluster_radius_m, min_size=5)
-    _, nearest = cKDTree(thinned).query(stem_points, workers=2)
-    labels = labels_thinned[nearest]
+    window = (max(0.015, band_m[0] - margin), band_m[1] + margin)
+    candidates, unexplained = stem_candidates(points, normal, d, window, cluster_radius_m, min_cluster_points)
+    labels = np.full(len(points), -2, np.int64)
+    labels[ground] = -1
     fits, failures = [], []
-    cluster_ids = [c for c in range(labels.max() + 1) if (labels == c).sum() >= min_cluster_points]
-    for number, cluster in enumerate(tqdm(cluster_ids, desc="stems", disable=not progress)):
-        members = stem_points[labels == cluster]
+    for number, (members, column) in enumerate(tqdm(candidates, desc="stems", disable=not progress)):
         label = f"stem{number}"
+        labels[members] = number
         try:
-            fit = measure_stem(members, normal, d, band_m, label=label)
-        except (ReconstructionError, np.linalg.LinAlgError) as exc:
-            failures.append({"label": label, "points": int(len(members)), "reason": str(exc)})
+            if colour_hint and colors is not None:
+                members = _drop_other_colours(
+                    colors, members, _column_core(points[members], normal, column.width_m)
+                )
+            fit = measure_stem(points[members], normal, d, band_m, label=label)
+        except (ReconstructionError, np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:
+            failures.append(
+                {
+                    "label": label,
+                    "points": int(len(members)),
+                    "reason": str(exc),
+                    "trustworthy": False,
+                    "centre_m": points[members].mean(axis=0).tolist(),
+                }
+            )
             continue
+        fit.column_persistence = column.persistence
+        fit.lean_deg = column.lean_deg
+        fit.quality, fit.reasons = stem_quality(fit, checks)
+        fit.trustworthy = not fit.reasons
+        if fit.reasons:
+            log.warning("stem not trustworthy", stem=label, reasons=fit.reasons)
         fits.append(fit)
+    for number, structure in enumerate(unexplained, start=len(candidates)):
+        failures.append({"label": f"stem{number}", **structure, "trustworthy": False})
     # left to right in the image, as a person reads the picture
     fits.sort(key=lambda f: f.centre_m[0] / max(f.centre_m[2], 1e-6))
-    return StemScan(fits, normal, d, failures)
+    return StemScan(fits, normal, d, failures, labels)
 
 
 STEM_CSV_FIELDS = (
@@ -704,12 +790,19 @@ def save_stem_products(
 
 
 # ------------------------------------------------------------------------------------ recorded runs
-def _save_class_overlay(path: Path, left_bgr: np.ndarray, rules: StemColourRules) -> Path:
-    """The left image with the colour classes tinted: bark red, leaves green, soil blue."""
-    classes = colour_classes(cv2.cvtColor(left_bgr, cv2.COLOR_BGR2RGB), rules)
+def _save_class_overlay(path: Path, left_bgr: np.ndarray, pixels: np.ndarray, scan: StemScan) -> Path:
+    """The left image with what the geometry found tinted: ground blue, trustworthy stems red, stems
+    that failed a check (or the fit) orange."""
     overlay = left_bgr.copy()
-    for name, bgr in (("soil", (255, 0, 0)), ("leaf", (0, 255, 0)), ("bark", (0, 0, 255))):
-        overlay[classes[name]] = bgr
+    labels = scan.point_labels if scan.point_labels is not None else np.full(len(pixels), -2)
+    untrusted = {int(f.label.removeprefix("stem")) for f in scan.fits if not f.trustworthy}
+    untrusted |= {int(f["label"].removeprefix("stem")) for f in scan.failures}
+    rows, cols = pixels[:, 0], pixels[:, 1]
+    overlay[rows[labels == -1], cols[labels == -1]] = (255, 0, 0)
+    stem = labels >= 0
+    bad = stem & np.isin(labels, sorted(untrusted))
+    overlay[rows[stem & ~bad], cols[stem & ~bad]] = (0, 0, 255)
+    overlay[rows[bad], cols[bad]] = (0, 165, 255)
     cv2.imwrite(str(path), cv2.addWeighted(left_bgr, 0.5, overlay, 0.5, 0))
     return path
 
@@ -720,12 +813,12 @@ def process_stems_run(
     *,
     band_m: tuple[float, float] = DEFAULT_BAND_M,
     match_depth_range_m: tuple[float, float] | None = None,
-    rules: StemColourRules = StemColourRules(),
 ) -> dict:
     """Stem diameters of every left/right pair of a recorded run: stereo (checked, unfilled disparity:
     filled pixels are guesses and have no place in a diameter), then ``measure_stems_in_cloud``.
     Writes ``products/stems.csv`` (one row per stem and pair), ``stems_<trigger>_<stem>_section.png``,
-    ``stems_<trigger>_classes.png`` (the colour classes on the left image) and ``stems.json``."""
+    ``stems_<trigger>_classes.png`` (ground and stems found on the left image) and ``stems.json``.
+    A stem that fails its fit or a self-check is listed with ``trustworthy: false`` and the reason."""
     from tqdm import tqdm
 
     from host.runs import load_run
@@ -756,13 +849,13 @@ def process_stems_run(
         )
         trigger = left_meta.get("trigger_id", len(rows))
         try:
-            scan = measure_stems_in_cloud(stereo.points, stereo.colors, band_m, rules)
+            scan = measure_stems_in_cloud(stereo.points, stereo.colors, band_m)
         except ReconstructionError as exc:
             failures.append({"trigger_id": trigger, "reason": str(exc)})
             log.warning("no stems measured", trigger_id=trigger, reason=str(exc))
             continue
         name = f"stems_{file_safe(trigger)}"
-        _save_class_overlay(products / f"{name}_classes.png", stereo.rectified_left, rules)
+        _save_class_overlay(products / f"{name}_classes.png", stereo.rectified_left, stereo.pixels, scan)
         new_rows = save_stem_products(
             scan,
             products,
@@ -780,6 +873,8 @@ def process_stems_run(
         "band_m": list(band_m),
         "failures": failures,
         "diameters_mm": [round(r["diameter_m"] * 1000, 2) for r in rows],
+        "untrustworthy": sum(1 for r in rows if not r["trustworthy"]),
+        "trustworthy": bool(rows) and not failures and all(r["trustworthy"] for r in rows),
     }
     errors = [r["truth_error_m"] for r in rows if r.get("truth_error_m") is not None]
     if any("truth_diameter_m" in r for r in rows):  # simulated runs carry the stems' true diameters
@@ -840,13 +935,15 @@ def render_stems_pair(
     noise_seeds: tuple[int, int] = (1, 2),
     size: tuple[int, int] | None = None,
     focal_px: float | None = None,
+    scene_params: dict | None = None,
 ) -> dict:
     """A rectified left/right pair (BGR) of the simulated stems scene from its default viewpoint (its
     default 1280x720 camera unless ``size``/``focal_px`` are given), the right camera ``baseline_m`` to
-    the right; with the intrinsics, pose and ground truth."""
+    the right; with the intrinsics, pose and ground truth. ``scene_params`` go to ``make_scene``
+    (e.g. ``{"varied": True}``)."""
     from agent.drivers.sim.scene import PinholeCamera, default_camera_for, make_scene
 
-    scene = make_scene("stems", seed)
+    scene = make_scene("stems", seed, **(scene_params or {}))
     camera, world_to_cam = default_camera_for("stems")
     if size is not None or focal_px is not None:
         width, height = size or (camera.width, camera.height)

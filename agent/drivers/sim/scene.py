@@ -609,6 +609,68 @@ def _build_potted_plant(
 # stems (field stereo)
 
 
+# bark and soil looks of the varied stems scene (sRGB albedo, 0-1): the colours field stems and soils
+# come in, each jittered per stem so no two scenes share a palette
+BARK_LOOKS = {
+    "green": (0.30, 0.46, 0.18),
+    "olive": (0.44, 0.43, 0.22),
+    "brown": (0.40, 0.27, 0.16),
+    "reddish": (0.52, 0.24, 0.17),
+    "grey": (0.47, 0.46, 0.44),
+}
+SOIL_LOOKS = {
+    "dark": (0.22, 0.17, 0.12),
+    "brown": (0.36, 0.26, 0.17),
+    "sandy": (0.62, 0.52, 0.38),
+    "red": (0.50, 0.28, 0.18),
+    "grey": (0.40, 0.39, 0.37),
+}
+
+
+def _jitter_rgb(rng: np.random.Generator, rgb, spread: float = 0.18) -> tuple[float, float, float]:
+    out = np.clip(np.asarray(rgb) * rng.uniform(1 - spread, 1 + spread, 3), 0.03, 0.95)
+    return tuple(float(v) for v in out)
+
+
+STEMS_EYE = np.array([0.0, -0.38, 0.16])  # the stems scene's default (left) camera
+
+
+def _stems_apart(grounds: np.ndarray, directions: np.ndarray, diameters: np.ndarray) -> bool:
+    """True when, over 0-0.3 m of height, every two stem surfaces stay 2 cm apart in space and 1 cm
+    apart as the default camera sees them (stems of one row do not grow through each other, and an
+    operator aims the rig at a row where each stem is in view)."""
+    heights = np.linspace(0.0, 0.3, 16)
+    axes = grounds[:, None, :] + heights[None, :, None] * directions[:, None, :] / directions[:, None, 2:3]
+    rel = axes - STEMS_EYE
+    depth = rel[..., 1]  # the camera looks along +y
+    across = rel[..., 0] / depth * 0.38  # lateral position seen at the 0.38 m reference distance
+    radius_seen = diameters[:, None] / 2 / depth * 0.38
+    for i in range(len(diameters)):
+        for j in range(i + 1, len(diameters)):
+            if np.min(np.linalg.norm(axes[i] - axes[j], axis=1)) < (diameters[i] + diameters[j]) / 2 + 0.02:
+                return False
+            if np.min(np.abs(across[i] - across[j]) - radius_seen[i] - radius_seen[j]) < 0.01:
+                return False
+    return True
+
+
+def _varied_stem_layout(rng: np.random.Generator, n_stems: int, spread_m: float, max_tilt_deg: float):
+    """Stem diameters, ground positions and axis directions (leaning up to ``max_tilt_deg``) drawn
+    until the stems stand apart (``_stems_apart``); a crowded draw loses a stem."""
+    diameters = rng.uniform(0.006, 0.040, n_stems)
+    for _ in range(300):
+        xs = rng.uniform(-spread_m / 2, spread_m / 2, n_stems)
+        ys = rng.uniform(-0.06, 0.06, n_stems)
+        tilts = np.radians(rng.uniform(0, max_tilt_deg, n_stems))
+        azimuths = rng.uniform(0, 2 * np.pi, n_stems)
+        directions = np.column_stack(
+            [np.sin(tilts) * np.cos(azimuths), np.sin(tilts) * np.sin(azimuths), np.cos(tilts)]
+        )
+        if _stems_apart(np.column_stack([xs, ys, np.zeros(n_stems)]), directions, diameters):
+            return diameters, xs, ys, directions
+    return _varied_stem_layout(rng, max(1, n_stems - 1), spread_m, max_tilt_deg)
+
+
 def _build_stems(
     rng: np.random.Generator,
     *,
@@ -618,13 +680,21 @@ def _build_stems(
     attachments: bool = True,
     air_temp_c: float = 24.0,
     spread_m: float = 0.26,
+    varied: bool = False,
 ):
+    """``varied``: draw the look and layout per seed from wide ranges (any bark and soil colour of
+    ``BARK_LOOKS``/``SOIL_LOOKS``, 3-7 stems of 6-40 mm, leaning up to 12 degrees, anywhere across the
+    view but apart from each other, see ``_stems_apart``); the default keeps the demo scene as it was."""
+    soil_rgb, soil_secondary = (0.34, 0.25, 0.16), (0.50, 0.42, 0.33)
+    if varied:
+        soil_rgb = _jitter_rgb(rng, SOIL_LOOKS[str(rng.choice(list(SOIL_LOOKS)))])
+        soil_secondary = _jitter_rgb(rng, np.asarray(soil_rgb) * 1.35, 0.1)
     soil = Planar(
         name="soil",
         role="soil",
-        material=tx.Material(
-            "soil", (0.34, 0.25, 0.16), texel_m=2.5e-4, secondary_rgb=(0.50, 0.42, 0.33)
-        ).with_offsets(rng),
+        material=tx.Material("soil", soil_rgb, texel_m=2.5e-4, secondary_rgb=soil_secondary).with_offsets(
+            rng
+        ),
         temperature=Temperature(air_temp_c + 3.0),
         mount="world",
         shape="rect",
@@ -632,35 +702,53 @@ def _build_stems(
         b=1.5,
     )
     _require(0.0 <= max_tilt_deg <= 45.0, "stems", f"max_tilt_deg must be in 0..45, got {max_tilt_deg!r}")
-    if diameters_m is None:
-        n_stems = _count(n_stems, "stems", "n_stems")
-        diameters = rng.uniform(0.009, 0.035, n_stems)
-    else:
-        diameters = np.array([_positive(d, "stems", "diameters_m") for d in diameters_m])
-        _require(diameters.size >= 1, "stems", "diameters_m must list at least one diameter")
+    directions = None  # drawn with the layout in a varied scene, per stem below otherwise
+    if varied and diameters_m is None:
+        n_stems = int(rng.integers(3, 8))
+        max_tilt_deg = max(max_tilt_deg, 12.0)
+        diameters, xs, ys, directions = _varied_stem_layout(
+            rng, n_stems, float(rng.uniform(0.20, 0.34)), max_tilt_deg
+        )
         n_stems = len(diameters)
-    xs = np.linspace(-spread_m / 2, spread_m / 2, n_stems) + rng.uniform(-0.01, 0.01, n_stems)
-    ys = rng.uniform(-0.03, 0.03, n_stems)
+    else:
+        if diameters_m is None:
+            n_stems = _count(n_stems, "stems", "n_stems")
+            diameters = rng.uniform(0.009, 0.035, n_stems)
+        else:
+            diameters = np.array([_positive(d, "stems", "diameters_m") for d in diameters_m])
+            _require(diameters.size >= 1, "stems", "diameters_m must list at least one diameter")
+            n_stems = len(diameters)
+        xs = np.linspace(-spread_m / 2, spread_m / 2, n_stems) + rng.uniform(-0.01, 0.01, n_stems)
+        ys = rng.uniform(-0.03, 0.03, n_stems)
+    bark_look = str(rng.choice(list(BARK_LOOKS))) if varied else "olive"
     prims: list[Primitive] = [soil]
     stems_truth = []
     for i in range(n_stems):
         radius = float(diameters[i]) / 2.0
-        tilt = float(rng.uniform(0, max_tilt_deg))
-        tilt_az = math.radians(float(rng.uniform(0, 360)))
-        direction = np.array(
-            [
-                math.sin(math.radians(tilt)) * math.cos(tilt_az),
-                math.sin(math.radians(tilt)) * math.sin(tilt_az),
-                math.cos(math.radians(tilt)),
-            ]
-        )
+        if directions is not None:
+            direction = directions[i]
+            tilt = math.degrees(math.acos(float(direction[2])))
+        else:
+            tilt = float(rng.uniform(0, max_tilt_deg))
+            tilt_az = math.radians(float(rng.uniform(0, 360)))
+            direction = np.array(
+                [
+                    math.sin(math.radians(tilt)) * math.cos(tilt_az),
+                    math.sin(math.radians(tilt)) * math.sin(tilt_az),
+                    math.cos(math.radians(tilt)),
+                ]
+            )
         ground_point = np.array([xs[i], ys[i], 0.0])
         length = float(rng.uniform(0.40, 0.55))
         below = 0.03  # start under the soil so the stem meets the ground without a gap
         rot = frame_from_z(direction)
-        material = tx.Material(
-            "bark", (0.44, 0.43, 0.22), texel_m=1.1e-4, secondary_rgb=(0.28, 0.22, 0.11)
-        ).with_offsets(rng)
+        bark_rgb, bark_secondary = (0.44, 0.43, 0.22), (0.28, 0.22, 0.11)
+        if varied:  # one look per scene (a field of one crop), each stem a little different
+            bark_rgb = _jitter_rgb(rng, BARK_LOOKS[bark_look], 0.12)
+            bark_secondary = _jitter_rgb(rng, np.asarray(bark_rgb) * 0.62, 0.1)
+        material = tx.Material("bark", bark_rgb, texel_m=1.1e-4, secondary_rgb=bark_secondary).with_offsets(
+            rng
+        )
         stem = Cylinder(
             name=f"stem{i}",
             role="stem",
@@ -715,8 +803,9 @@ def _build_stems(
                     }
                 )
             else:
+                leaf_rgb = _jitter_rgb(rng, (0.24, 0.44, 0.15), 0.25) if varied else (0.24, 0.44, 0.15)
                 leaf_mat = tx.Material(
-                    "leaf", (0.24, 0.44, 0.15), texel_m=1.2e-4, secondary_rgb=(0.45, 0.60, 0.25)
+                    "leaf", leaf_rgb, texel_m=1.2e-4, secondary_rgb=(0.45, 0.60, 0.25)
                 ).with_offsets(rng)
                 az = float(rng.uniform(-150, -30))  # towards the camera side (-y) so it is seen
                 attach = centre + radius * np.array(
@@ -761,7 +850,12 @@ def _build_stems(
                 for a in entry["attachments"]
             ]
             out.append(e)
-        return {"stems": out, "stem_count": len(out), "stereo_baseline_m": 0.038}
+        return {
+            "stems": out,
+            "stem_count": len(out),
+            "stereo_baseline_m": 0.038,
+            "look": {"bark": bark_look, "varied": bool(varied)},
+        }
 
     return prims, (0.80, 0.84, 0.88), air_temp_c, truth
 
