@@ -66,6 +66,15 @@ from host.stem_finder import (
 log = structlog.get_logger()
 
 DEFAULT_BAND_M = (0.05, 0.10)
+# The stem's silhouette across the view is a second estimate of its diameter, independent of the
+# circle: the points' 2-98 percentile width drops ~4 % and stereo loses the grazing edges, so on the
+# tuning seeds (bench/robustness/stems.py) diameter ~ 1.11 x width - 0.8 mm, residual std 0.75 mm.
+SILHOUETTE_GAIN = 1.11
+SILHOUETTE_OFFSET_M = -0.0008
+SILHOUETTE_SIGMA_M = 0.00075
+# The circle's covariance treats every stereo point as independent; SGBM blocks correlate ~5x5 pixels,
+# so its standard error is inflated by 5 (sqrt of 25) before the two estimates are weighted.
+FIT_SIGMA_INFLATION = 5.0
 
 
 # ----------------------------------------------------------------------------------- local geometry
@@ -223,6 +232,25 @@ def refine_circle_along_rays(
     return (float(params[0]), float(params[1]), float(abs(params[2]))), residuals, weights
 
 
+def circle_radius_sigma(xy: np.ndarray, circle: tuple[float, float, float]) -> float:
+    """Standard error of a fitted circle's radius from the Gauss-Newton covariance s^2 (J^T J)^-1 of
+    the geometric distances (as if every point were independent; stereo points are not, see
+    ``FIT_SIGMA_INFLATION``)."""
+    cx, cy, radius = circle
+    offset = xy - [cx, cy]
+    distance = np.maximum(np.hypot(offset[:, 0], offset[:, 1]), 1e-12)
+    jacobian = np.column_stack([-offset / distance[:, None], -np.ones(len(xy))])
+    residuals = distance - radius
+    if len(xy) <= 3:
+        return float("inf")
+    variance = float(residuals @ residuals) / (len(xy) - 3)
+    try:
+        covariance = variance * np.linalg.inv(jacobian.T @ jacobian)
+    except np.linalg.LinAlgError:
+        return float("inf")
+    return float(np.sqrt(max(covariance[2, 2], 0.0)))
+
+
 def arc_coverage_deg(
     xy: np.ndarray, center: tuple[float, float], bin_deg: float = 10.0, min_points: int = 2
 ) -> float:
@@ -249,6 +277,9 @@ class StemFit:
     dropped_slices: int
     seconds: float
     apparent_diameter_m: float = float("nan")  # silhouette width across the view, independent of the fit
+    diameter_fit_m: float = float("nan")  # the circle alone (ray-refined)
+    diameter_silhouette_m: float = float("nan")  # the silhouette alone, bias-corrected
+    diameter_sigma_m: float = float("nan")  # standard error of diameter_m
     column_persistence: float = 1.0  # share of the window's height slices holding the stem's column
     lean_deg: float = 0.0
     trustworthy: bool = True
@@ -413,6 +444,7 @@ def measure_stem(
         ray_weights = weights
     residuals = np.hypot(xy[:, 0] - cx, xy[:, 1] - cy) - radius
     inliers = ray_weights > 0
+    radius_sigma = circle_radius_sigma(xy[inliers], (cx, cy, radius)) if inliers.sum() > 3 else float("inf")
     rms = float(np.sqrt(np.mean(residuals[inliers] ** 2))) if inliers.any() else float("nan")
     coverage = arc_coverage_deg(xy[inliers], (cx, cy))
     if coverage < 45:
@@ -420,9 +452,15 @@ def measure_stem(
             f"{label}: the fitted points cover only {coverage:.0f} degrees of the circle"
         )
     centre = rotation.T @ np.array([cx, cy, float(np.median(z))])
+    # the circle and the silhouette, weighted by their standard errors: on a thin stem the depth noise
+    # is a third of the radius and the silhouette carries the diameter, on a thick one the circle does
+    fit_sigma = max(FIT_SIGMA_INFLATION * 2 * radius_sigma, 1e-6)
+    silhouette = SILHOUETTE_GAIN * 2 * radius_guess + SILHOUETTE_OFFSET_M
+    weights = np.array([fit_sigma**-2, SILHOUETTE_SIGMA_M**-2])
+    diameter = float(np.dot(weights, [2 * radius, silhouette]) / weights.sum())
     fit = StemFit(
         label=label,
-        diameter_m=2 * radius,
+        diameter_m=diameter,
         diameter_geometric_m=2 * geometric_radius,
         rms_residual_m=rms,
         arc_coverage_deg=coverage,
@@ -435,11 +473,14 @@ def measure_stem(
         dropped_slices=len(bad_slices),
         seconds=time.perf_counter() - started,
         apparent_diameter_m=2 * radius_guess,
+        diameter_fit_m=2 * radius,
+        diameter_silhouette_m=silhouette,
+        diameter_sigma_m=float(weights.sum() ** -0.5),
         section={
             "points_2d": xy - [cx, cy],
             "center": [0.0, 0.0],
             "radius": radius,
-            "label": f"{label}: {2 * radius * 1000:.1f} mm, rms {rms * 1000:.2f} mm",
+            "label": f"{label}: {diameter * 1000:.1f} mm (circle {2000 * radius:.1f}), rms {rms * 1000:.2f} mm",
         },
     )
     log.info(
@@ -585,11 +626,8 @@ class StemChecks:
     min_arc_deg: float = 90.0
     max_rms_fraction: float = 0.12  # RMS residual / radius
     min_rms_floor_m: float = 0.0013  # stereo depth noise at 0.4 m is ~1 mm: residuals below pass
-    # the silhouette read from the points is narrower than the stem (2-98 percentiles drop 4 %, stereo
-    # loses the grazing edges); on the tuning seeds diameter ~ 1.11 x width - 0.8 mm (std 0.75 mm)
-    silhouette_gain: float = 1.11
-    silhouette_offset_m: float = -0.0008
-    max_over_silhouette_m: float = 0.002  # fitted diameter may exceed the silhouette's by this + 4 %
+    # the circle and the silhouette (``SILHOUETTE_GAIN``) must agree: the circle may exceed it by this + 4 %
+    max_over_silhouette_m: float = 0.002
     max_under_silhouette_m: float = 0.003
     diameter_range_m: tuple[float, float] = (0.003, 0.15)
     min_points: int = 150
@@ -604,9 +642,8 @@ def stem_quality(fit: StemFit, checks: StemChecks = StemChecks()) -> tuple[dict,
     """Per-stem self-checks: {check: {value, limit, passed}} and the reasons of the failed ones."""
     radius = fit.diameter_m / 2
     rms_limit = max(checks.min_rms_floor_m, checks.max_rms_fraction * radius)
-    silhouette = checks.silhouette_gain * fit.apparent_diameter_m + checks.silhouette_offset_m
-    slack = 0.04 * fit.diameter_m
-    excess = fit.diameter_m - silhouette
+    slack = 0.04 * fit.diameter_fit_m
+    excess = fit.diameter_fit_m - fit.diameter_silhouette_m
     figures = {
         "arc_coverage_deg": (
             fit.arc_coverage_deg,
@@ -614,7 +651,7 @@ def stem_quality(fit: StemFit, checks: StemChecks = StemChecks()) -> tuple[dict,
             fit.arc_coverage_deg >= checks.min_arc_deg,
         ),
         "rms_residual_mm": (1000 * fit.rms_residual_m, 1000 * rms_limit, fit.rms_residual_m <= rms_limit),
-        "diameter_minus_silhouette_mm": (
+        "circle_minus_silhouette_mm": (
             1000 * excess,
             [-1000 * (checks.max_under_silhouette_m + slack), 1000 * (checks.max_over_silhouette_m + slack)],
             -(checks.max_under_silhouette_m + slack) <= excess <= checks.max_over_silhouette_m + slack,

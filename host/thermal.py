@@ -20,7 +20,11 @@ Per capture (a left/right colour pair and a thermal image of one trigger):
    plant (connected canopy region) drops soil-mismatched points when the clusters are really apart.
 3. **CWSI** per point (T_c - T_wet) / (T_dry - T_wet), T_dry = air + 7 degC (configurable), T_wet from
    the wet reference (a configured thermal region, or detected as the coldest uniform non-canopy patch
-   below air temperature); clipped to [0, 1] with the counts; canopy mean.
+   below air temperature); clipped to [0, 1] with the counts; canopy mean weighted by each point's
+   footprint (depth^2: an area mean, not a pixel mean that favours the leaves nearest the camera).
+4. **Self-checks** (``capture_quality``): registration SSIM and offset inside its search, homography
+   residual, canopy fraction of the image and the share of it the thermal camera saw, wet-reference
+   spread and the dry-wet span; ``summary["trustworthy"]`` is false, with ``reasons``, when one fails.
 
 A capture that cannot give a trustworthy figure raises ``ReconstructionError`` (frames of different
 triggers, too few features, no wet reference in view); softer doubts go into ``flags``.
@@ -87,6 +91,12 @@ class ThermalConfig:
     wet_min_depression_c: float = 1.0  # a wet surface evaporates: colder than the air by at least this
     max_trigger_skew_ms: float = 100.0
     cwsi_clip_warn: float = 0.25  # flag when more than this share of points is clipped
+    # self-checks of a CWSI (``capture_quality``); a failed one makes the capture untrustworthy
+    min_canopy_fraction: float = 0.01  # canopy share of the left image
+    max_canopy_fraction: float = 0.9  # more: the colour rule took the background for canopy
+    min_canopy_seen: float = 0.5  # share of canopy stereo points that got a temperature
+    min_reference_span_c: float = 3.0  # T_dry - T_wet: a 0.1 degC error is 0.033 CWSI at 3 degC
+    min_registration_ssim: float = 0.3
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None) -> ThermalConfig:
@@ -676,6 +686,55 @@ def cwsi_values(temps: np.ndarray, t_wet: float, t_dry: float) -> tuple[np.ndarr
     return np.clip(raw, 0.0, 1.0), int((raw < 0).sum()), int((raw > 1).sum())
 
 
+def capture_quality(
+    registration: Registration,
+    counts: dict[str, int],
+    canopy_fraction: float,
+    wet: WetReference,
+    t_dry: float,
+    config: ThermalConfig,
+) -> tuple[dict[str, dict[str, Any]], list[str]]:
+    """Self-checks of one fused capture: registration (SSIM of the refined offset, offset inside the
+    search, homography inlier residual), canopy fraction and the share of it the thermal camera saw,
+    and the references (wet patch spread, dry-wet span). Returns ({check: value, limit, passed}, reasons)."""
+    span = config.offset_search_px
+    offset = max(abs(v) for v in registration.offset_px)
+    seen = counts["canopy_seen"] / max(counts["canopy_points"], 1)
+    checks = {
+        "registration_ssim": (registration.ssim, config.min_registration_ssim, "min"),
+        "registration_offset_px": (offset, span - 1e-6, "max_open"),
+        "registration_transfer_rms_px": (registration.transfer_rms_px, 3 * config.ransac_px, "max"),
+        "canopy_fraction": (
+            canopy_fraction,
+            [config.min_canopy_fraction, config.max_canopy_fraction],
+            "range",
+        ),
+        "canopy_seen_in_thermal": (seen, config.min_canopy_seen, "min"),
+        "wet_reference_std_c": (
+            wet.std_c,
+            config.wet_max_std_c * (3 if wet.source == "configured" else 1),
+            "max",
+        ),
+        "reference_span_c": (t_dry - wet.temp_c, config.min_reference_span_c, "min"),
+    }
+    quality, reasons = {}, []
+    for name, (value, limit, kind) in checks.items():
+        value = float(value)
+        if kind == "min":
+            passed = value >= limit
+        elif kind == "max":
+            passed = value <= limit
+        elif kind == "max_open":
+            passed = value < limit
+        else:
+            passed = limit[0] <= value <= limit[1]
+        passed = passed and math.isfinite(value)
+        quality[name] = {"value": round(value, 4), "limit": limit, "passed": bool(passed)}
+        if not passed:
+            reasons.append(f"{name} {value:.3f} outside its limit {limit}")
+    return quality, reasons
+
+
 @dataclass
 class CaptureResult:
     summary: dict[str, Any]
@@ -805,6 +864,7 @@ def process_capture(
         "outside_thermal_view": int((~in_view).sum()),
         "occluded_in_thermal": int((in_view & ~unoccluded).sum()),
     }
+    counts["canopy_seen"] = int(seen.sum())
     points, colors, pixels, temps, thermal_px = (a[seen] for a in (points, colors, pixels, temps, thermal_px))
     timings["sample_s"] = time.perf_counter() - t0
 
@@ -863,6 +923,9 @@ def process_capture(
         flags=cv2.INTER_LINEAR,
         borderValue=float("nan"),
     )
+    # every stereo point is one left pixel, whose footprint grows with depth^2: weighting by it makes
+    # the means area means of the canopy, not over-weighting the tall leaves nearest the camera
+    area = np.maximum(points[:, 2], 1e-3) ** 2 if len(points) else np.zeros(0)
     plants = []
     for label in np.unique(labels[labels >= 0]):
         sel = labels == label
@@ -870,12 +933,13 @@ def process_capture(
             {
                 "plant": int(label),
                 "points": int(sel.sum()),
-                "mean_temp_c": float(temps[sel].mean()),
-                "cwsi": float(cwsi[sel].mean()),
+                "mean_temp_c": float(np.average(temps[sel], weights=area[sel])),
+                "cwsi": float(np.average(cwsi[sel], weights=area[sel])),
                 "centre_m": [float(v) for v in points[sel].mean(axis=0)],
             }
         )
-    canopy_mean_t = float(temps.mean()) if len(temps) else math.nan
+    canopy_mean_t = float(np.average(temps, weights=area)) if len(temps) else math.nan
+    quality, reasons = capture_quality(registration, counts, float(canopy.mean()), wet, t_dry, config)
     summary = {
         **trigger,
         "points": int(len(points)),
@@ -885,7 +949,7 @@ def process_capture(
         "t_wet_c": wet.temp_c,
         "wet_reference": asdict(wet),
         "canopy_mean_temp_c": canopy_mean_t,
-        "canopy_cwsi": float(cwsi.mean()) if len(cwsi) else math.nan,
+        "canopy_cwsi": float(np.average(cwsi, weights=area)) if len(cwsi) else math.nan,
         "canopy_cwsi_of_mean_temp": (canopy_mean_t - wet.temp_c) / (t_dry - wet.temp_c),
         "cwsi_clipped_low": clipped_low,
         "cwsi_clipped_high": clipped_high,
@@ -893,6 +957,9 @@ def process_capture(
         "plants": plants,
         "flags": flags,
         "ok": not flags,
+        "quality": quality,
+        "trustworthy": not flags and not reasons,
+        "reasons": flags + reasons,
         "timings_s": {k: round(v, 4) for k, v in timings.items()},
     }
     log.info(

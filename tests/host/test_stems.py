@@ -12,7 +12,6 @@ import pytest
 from agent.errors import ReconstructionError
 from host.stems import (
     axis_from_normals,
-    colour_classes,
     fit_circle_kasa,
     fit_circle_taubin,
     match_to_truth,
@@ -109,23 +108,13 @@ def test_measure_stem_refuses_too_few_band_points():
         measure_stem(scan["points"], scan["ground_normal"], scan["ground_d"], band_m=(0.3, 0.35))
 
 
-def test_colour_classes_on_typical_colours():
-    rgb = np.array(
-        [[112, 110, 56], [61, 112, 38], [87, 64, 41], [205, 214, 224]], np.uint8
-    )  # bark leaf soil sky
-    classes = colour_classes(rgb)
-    assert classes["bark"].tolist() == [True, False, False, False]
-    assert classes["leaf"].tolist() == [False, True, False, False]
-    assert classes["soil"].tolist() == [False, False, True, False]
-
-
 @pytest.fixture(scope="module")
 def stems_pair():
     return render_stems_pair(seed=0)
 
 
 def test_simulated_stems_scene_full_pipeline(stems_pair):
-    """Rendered stereo pair -> SGBM -> colour rules, ground, clusters -> diameters vs scene truth."""
+    """Rendered stereo pair -> SGBM -> ground plane, upright columns -> diameters vs scene truth."""
     intrinsics = stems_pair["intrinsics"]
     stereo = reconstruct_pair(
         stems_pair["left"],

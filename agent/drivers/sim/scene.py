@@ -681,10 +681,12 @@ def _build_stems(
     air_temp_c: float = 24.0,
     spread_m: float = 0.26,
     varied: bool = False,
+    bark_look: str | None = None,
 ):
     """``varied``: draw the look and layout per seed from wide ranges (any bark and soil colour of
     ``BARK_LOOKS``/``SOIL_LOOKS``, 3-7 stems of 6-40 mm, leaning up to 12 degrees, anywhere across the
-    view but apart from each other, see ``_stems_apart``); the default keeps the demo scene as it was."""
+    view but apart from each other, see ``_stems_apart``); the default keeps the demo scene as it was.
+    ``bark_look`` names the bark colour of a varied scene instead of drawing it."""
     soil_rgb, soil_secondary = (0.34, 0.25, 0.16), (0.50, 0.42, 0.33)
     if varied:
         soil_rgb = _jitter_rgb(rng, SOIL_LOOKS[str(rng.choice(list(SOIL_LOOKS)))])
@@ -720,7 +722,13 @@ def _build_stems(
             n_stems = len(diameters)
         xs = np.linspace(-spread_m / 2, spread_m / 2, n_stems) + rng.uniform(-0.01, 0.01, n_stems)
         ys = rng.uniform(-0.03, 0.03, n_stems)
-    bark_look = str(rng.choice(list(BARK_LOOKS))) if varied else "olive"
+    _require(
+        bark_look is None or bark_look in BARK_LOOKS,
+        "stems",
+        f"bark_look must be one of {sorted(BARK_LOOKS)}, got {bark_look!r}",
+    )
+    drawn_look = str(rng.choice(list(BARK_LOOKS))) if varied else "olive"
+    bark_look = bark_look or drawn_look
     prims: list[Primitive] = [soil]
     stems_truth = []
     for i in range(n_stems):
@@ -978,10 +986,16 @@ def _build_canopy(
     wet_ref_temp_c: float | None = None,
     dry_ref_temp_c: float | None = None,
     soil_temp_c: float | None = None,
+    varied: bool = False,
 ):
+    """``varied``: pots of 8-18 cm, leaves from 2 to 30 cm above the rim, any soil look and leaf shade,
+    air 15-35 degC; the default keeps the demo scene as it was."""
     rows, cols = _count(rows, "canopy", "rows"), _count(cols, "canopy", "cols")
     leaves_per_plant = _count(leaves_per_plant, "canopy", "leaves_per_plant")
     spacing_m = _positive(spacing_m, "canopy", "spacing_m")
+    look = np.random.default_rng(rng.integers(2**63)) if varied else None  # keeps the default draws
+    if look is not None:
+        air_temp_c = float(look.uniform(15.0, 35.0))
     t_wet = air_temp_c - 7.0 if wet_ref_temp_c is None else float(wet_ref_temp_c)
     t_dry = air_temp_c + 7.0 if dry_ref_temp_c is None else float(dry_ref_temp_c)
     t_soil = air_temp_c + 4.0 if soil_temp_c is None else float(soil_temp_c)
@@ -992,7 +1006,12 @@ def _build_canopy(
             name="soil",
             role="soil",
             material=tx.Material(
-                "soil", (0.36, 0.27, 0.18), texel_m=5e-4, secondary_rgb=(0.52, 0.45, 0.36)
+                "soil",
+                (0.36, 0.27, 0.18)
+                if look is None
+                else _jitter_rgb(look, SOIL_LOOKS[str(look.choice(list(SOIL_LOOKS)))]),
+                texel_m=5e-4,
+                secondary_rgb=(0.52, 0.45, 0.36),
             ).with_offsets(rng),
             temperature=Temperature(t_soil, (0.8, -0.6, 0.0)),
             mount="world",
@@ -1001,12 +1020,17 @@ def _build_canopy(
             b=0.9,
         )
     ]
+    wet_xy, dry_xy = (-0.40, 0.34), (0.40, 0.34)
+    if look is not None:  # anywhere along the far edge, on either side
+        side = float(look.choice([-1.0, 1.0]))
+        wet_xy = (side * float(look.uniform(0.18, 0.42)), float(look.uniform(0.25, 0.32)))
+        dry_xy = (-side * float(look.uniform(0.18, 0.42)), float(look.uniform(0.25, 0.32)))
     wet = Planar(
         name="wet_reference",
         role="reference_wet",
         material=tx.Material("cloth", (0.40, 0.46, 0.55), texel_m=3e-4).with_offsets(rng),
         temperature=Temperature(t_wet),
-        pose=rigid(translation=(-0.40, 0.34, 0.004)),
+        pose=rigid(translation=(*wet_xy, 0.004)),
         mount="world",
         shape="rect",
         a=0.07,
@@ -1017,7 +1041,7 @@ def _build_canopy(
         role="reference_dry",
         material=tx.Material("plain", (0.86, 0.86, 0.85), texel_m=3e-4).with_offsets(rng),
         temperature=Temperature(t_dry),
-        pose=rigid(translation=(0.40, 0.34, 0.004)),
+        pose=rigid(translation=(*dry_xy, 0.004)),
         mount="world",
         shape="rect",
         a=0.07,
@@ -1027,8 +1051,15 @@ def _build_canopy(
     plants = []
     pot_h, pot_r0, pot_r1 = 0.12, 0.05, 0.065
     span = min(t_dry - t_wet, 14.0)
+    leaf_rise = (0.03, 0.16)
+    leaf_rgb = (0.22, 0.46, 0.15)
+    if look is not None:
+        leaf_rise = (0.02, float(look.uniform(0.08, 0.30)))
+        leaf_rgb = _jitter_rgb(look, leaf_rgb, 0.2)
     for row in range(rows):
         for col in range(cols):
+            if look is not None:
+                pot_h = float(look.uniform(0.08, 0.18))
             base = np.array(
                 [(col - (cols - 1) / 2) * spacing_m, (row - (rows - 1) / 2) * spacing_m * 0.8 - 0.06, 0.0]
             )
@@ -1069,7 +1100,7 @@ def _build_canopy(
             for k in range(leaves_per_plant):
                 az = math.radians(az0 + k * 360.0 / leaves_per_plant + float(rng.uniform(-12, 12)))
                 reach = float(rng.uniform(0.03, 0.07))
-                height = pot_h + float(rng.uniform(0.03, 0.16))
+                height = pot_h + float(rng.uniform(*leaf_rise))
                 centre = base + np.array([reach * math.cos(az), reach * math.sin(az), height])
                 tilt_normal = np.array([rng.uniform(-0.4, 0.4), rng.uniform(-0.4, 0.4), 1.0])
                 temp_c = plant_temp + float(rng.uniform(-0.6, 0.6))
@@ -1079,7 +1110,7 @@ def _build_canopy(
                     role="leaf",
                     mount="world",
                     material=tx.Material(
-                        "leaf", (0.22, 0.46, 0.15), texel_m=2.5e-4, secondary_rgb=(0.42, 0.60, 0.25)
+                        "leaf", leaf_rgb, texel_m=2.5e-4, secondary_rgb=(0.42, 0.60, 0.25)
                     ).with_offsets(rng),
                     # linear gradient along the leaf, zero mean over the symmetric disc
                     temperature=Temperature(temp_c, (float(rng.uniform(-8, 8)), 0.0, 0.0)),

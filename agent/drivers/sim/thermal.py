@@ -43,6 +43,28 @@ def thermal_from_colour_matrix(offset_m, rotation_deg) -> np.ndarray:
     return out
 
 
+def varied_thermal_mount(
+    rng: np.random.Generator,
+    distance_m: tuple[float, float] = (0.12, 0.20),
+    max_rotation_deg: float = 3.0,
+    aim_distance_m: float = 1.2,
+) -> dict[str, tuple[float, float, float]]:
+    """A thermal camera mounted ``distance_m`` from the colour camera in any direction of its image
+    plane (beside, above or below it, on its own bracket), toed in to look at the colour camera's view
+    centre ``aim_distance_m`` away as a rig builder aims it, then off that aim by up to
+    ``max_rotation_deg`` about each axis (bracket tolerance): ``{"offset_m", "rotation_deg"}``."""
+    angle = rng.uniform(0, 2 * np.pi)
+    distance = rng.uniform(*distance_m)
+    offset = np.array([distance * np.cos(angle), distance * np.sin(angle), rng.uniform(-0.01, 0.01)])
+    # toe-in: the thermal z axis through the aim point; R = Rz Ry Rx, so a turn about y then x
+    to_aim = np.array([0.0, 0.0, aim_distance_m]) - offset
+    yaw = math.degrees(math.atan2(to_aim[0], to_aim[2]))
+    pitch = -math.degrees(math.atan2(to_aim[1], math.hypot(to_aim[0], to_aim[2])))
+    error = rng.uniform(-max_rotation_deg, max_rotation_deg, 3)
+    rotation = (float(pitch + error[0]), float(yaw + error[1]), float(error[2]))
+    return {"offset_m": tuple(float(v) for v in offset), "rotation_deg": rotation}
+
+
 class SimThermalCameraOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
     scene: str = "canopy"
