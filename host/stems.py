@@ -629,6 +629,7 @@ class StemChecks:
     # the circle and the silhouette (``SILHOUETTE_GAIN``) must agree: the circle may exceed it by this + 4 %
     max_over_silhouette_m: float = 0.002
     max_under_silhouette_m: float = 0.003
+    max_relative_disagreement: float = 0.25  # of the silhouette diameter (1.5x that below it)
     diameter_range_m: tuple[float, float] = (0.003, 0.15)
     min_points: int = 150
     min_persistence: float = 0.6  # share of the window's slices in which the column is present
@@ -644,6 +645,10 @@ def stem_quality(fit: StemFit, checks: StemChecks = StemChecks()) -> tuple[dict,
     rms_limit = max(checks.min_rms_floor_m, checks.max_rms_fraction * radius)
     slack = 0.04 * fit.diameter_fit_m
     excess = fit.diameter_fit_m - fit.diameter_silhouette_m
+    # on a thin stem a few millimetres of disagreement is a large share of it: cap the limits by it
+    relative = checks.max_relative_disagreement * max(fit.diameter_silhouette_m, 0.0)
+    over_limit = min(checks.max_over_silhouette_m + slack, relative)
+    under_limit = min(checks.max_under_silhouette_m + slack, 1.5 * relative)
     figures = {
         "arc_coverage_deg": (
             fit.arc_coverage_deg,
@@ -653,8 +658,8 @@ def stem_quality(fit: StemFit, checks: StemChecks = StemChecks()) -> tuple[dict,
         "rms_residual_mm": (1000 * fit.rms_residual_m, 1000 * rms_limit, fit.rms_residual_m <= rms_limit),
         "circle_minus_silhouette_mm": (
             1000 * excess,
-            [-1000 * (checks.max_under_silhouette_m + slack), 1000 * (checks.max_over_silhouette_m + slack)],
-            -(checks.max_under_silhouette_m + slack) <= excess <= checks.max_over_silhouette_m + slack,
+            [-1000 * under_limit, 1000 * over_limit],
+            -under_limit <= excess <= over_limit,
         ),
         "diameter_mm": (
             1000 * fit.diameter_m,
@@ -997,6 +1002,23 @@ def render_stems_pair(
         "baseline_m": baseline_m,
         "truth": scene.ground_truth(),
     }
+
+
+def stereo_of_pair(pair: dict, match_depth_range_m: tuple[float, float] = (0.25, 0.8)):
+    """``host.stereo.reconstruct_pair`` on a ``render_stems_pair`` result (unfilled disparity)."""
+    from host.stereo import reconstruct_pair
+
+    intrinsics = pair["intrinsics"]
+    return reconstruct_pair(
+        pair["left"],
+        pair["right"],
+        focal_px=intrinsics["fx"],
+        baseline_m=pair["baseline_m"],
+        cx=intrinsics["cx"],
+        cy=intrinsics["cy"],
+        match_depth_range_m=match_depth_range_m,
+        use_filled=False,
+    )
 
 
 def _add_truth(rows: list[dict], scan: Any, left_meta: dict) -> None:

@@ -95,6 +95,10 @@ class ThermalConfig:
     min_canopy_fraction: float = 0.01  # canopy share of the left image
     max_canopy_fraction: float = 0.9  # more: the colour rule took the background for canopy
     min_canopy_seen: float = 0.5  # share of canopy stereo points that got a temperature
+    # share of canopy pixels the stereo matched, overall and for the worst plant: the mean over the
+    # points is the canopy's only if the points cover it
+    min_canopy_coverage: float = 0.7
+    min_plant_coverage: float = 0.55
     min_reference_span_c: float = 3.0  # T_dry - T_wet: a 0.1 degC error is 0.033 CWSI at 3 degC
     min_registration_ssim: float = 0.3
 
@@ -686,6 +690,17 @@ def cwsi_values(temps: np.ndarray, t_wet: float, t_dry: float) -> tuple[np.ndarr
     return np.clip(raw, 0.0, 1.0), int((raw < 0).sum()), int((raw > 1).sum())
 
 
+def _min_plant_coverage(
+    canopy: np.ndarray, label_image: np.ndarray, stereo_px: np.ndarray, small: np.ndarray
+) -> float:
+    """The lowest share, over the plants, of canopy pixels the stereo matched: a plant matched only in
+    part is a biased sample of its leaves (the thermal side's losses are ``canopy_seen_in_thermal``)."""
+    pixels = np.bincount(label_image[canopy], minlength=len(small))
+    points = np.bincount(label_image[stereo_px[:, 0], stereo_px[:, 1]], minlength=len(small))
+    plants = [k for k in range(1, len(small)) if not small[k] and pixels[k] > 0]
+    return float(min(points[k] / pixels[k] for k in plants)) if plants else 0.0
+
+
 def capture_quality(
     registration: Registration,
     counts: dict[str, int],
@@ -695,11 +710,13 @@ def capture_quality(
     config: ThermalConfig,
 ) -> tuple[dict[str, dict[str, Any]], list[str]]:
     """Self-checks of one fused capture: registration (SSIM of the refined offset, offset inside the
-    search, homography inlier residual), canopy fraction and the share of it the thermal camera saw,
+    search, homography inlier residual), canopy fraction, the share of it the stereo matched (overall
+    and for the worst plant) and the share of that the thermal camera saw,
     and the references (wet patch spread, dry-wet span). Returns ({check: value, limit, passed}, reasons)."""
     span = config.offset_search_px
     offset = max(abs(v) for v in registration.offset_px)
     seen = counts["canopy_seen"] / max(counts["canopy_points"], 1)
+    coverage = counts["canopy_stereo_pixels"] / max(counts["canopy_pixels"], 1)
     checks = {
         "registration_ssim": (registration.ssim, config.min_registration_ssim, "min"),
         "registration_offset_px": (offset, span - 1e-6, "max_open"),
@@ -710,6 +727,8 @@ def capture_quality(
             "range",
         ),
         "canopy_seen_in_thermal": (seen, config.min_canopy_seen, "min"),
+        "canopy_stereo_coverage": (coverage, config.min_canopy_coverage, "min"),
+        "min_plant_coverage": (counts["min_plant_coverage"], config.min_plant_coverage, "min"),
         "wet_reference_std_c": (
             wet.std_c,
             config.wet_max_std_c * (3 if wet.source == "configured" else 1),
@@ -851,6 +870,7 @@ def process_capture(
     )
     if len(points) < config.min_matches:
         raise ReconstructionError(f"thermal fusion: only {len(points)} stereo points on the canopy")
+    stereo_canopy_px = pixels  # every canopy pixel the stereo matched, before the thermal side drops any
     dx, dy = registration.offset_px
     thermal_px = geometry.project_to_thermal(points) + np.array([dx, dy])
     temps = sample_bilinear(thermal, thermal_px)
@@ -939,6 +959,9 @@ def process_capture(
             }
         )
     canopy_mean_t = float(np.average(temps, weights=area)) if len(temps) else math.nan
+    counts["canopy_pixels"] = int(canopy.sum())
+    counts["canopy_stereo_pixels"] = int(len(stereo_canopy_px))
+    counts["min_plant_coverage"] = _min_plant_coverage(canopy, label_image, stereo_canopy_px, small)
     quality, reasons = capture_quality(registration, counts, float(canopy.mean()), wet, t_dry, config)
     summary = {
         **trigger,
@@ -1176,6 +1199,8 @@ CSV_COLUMNS = (
     "kmeans_removed",
     "outliers_removed",
     "flags",
+    "trustworthy",
+    "reasons",
     "error",
 )
 
@@ -1414,6 +1439,9 @@ def process_thermal_run(
                 "kmeans_removed": s["kmeans_removed"],
                 "outliers_removed": s["outliers_removed"],
                 "flags": "; ".join(s["flags"]),
+                "trustworthy": s["trustworthy"],
+                "reasons": "; ".join(s["reasons"]),
+                "quality": s["quality"],
                 "files": files,
                 "plants": s["plants"],
                 "timings_s": s["timings_s"],
@@ -1431,6 +1459,7 @@ def process_thermal_run(
         "processed": len(ok_rows),
         "failed": len(rows) - len(ok_rows),
         "ok": bool(ok_rows) and len(ok_rows) == len(rows) and not any(r.get("flags") for r in ok_rows),
+        "trustworthy": bool(ok_rows) and len(ok_rows) == len(rows) and all(r["trustworthy"] for r in ok_rows),
         "mean_canopy_cwsi": float(np.mean([r["canopy_cwsi"] for r in ok_rows])) if ok_rows else None,
     }
     write_json_atomic(out_dir / "thermal_summary.json", summary)

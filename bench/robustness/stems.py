@@ -27,11 +27,17 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from agent.errors import ReconstructionError  # noqa: E402
-from host.stems import match_to_truth, measure_stems_in_cloud, render_stems_pair  # noqa: E402
-from host.stereo import reconstruct_pair  # noqa: E402
+from host.stems import (  # noqa: E402
+    match_to_truth,
+    measure_stems_in_cloud,
+    render_stems_pair,
+    stereo_of_pair,
+)
 
-TUNING_SEEDS = list(range(100, 110))
-REPORT_SEEDS = list(range(1000, 1020))
+# 1000-1019 were the first report seeds; a thin stem read 3.3 mm wide unflagged there led to the
+# relative limit of the circle-silhouette check, so they count as tuning seeds from then on
+TUNING_SEEDS = list(range(100, 110)) + list(range(1000, 1020))
+REPORT_SEEDS = list(range(2000, 2020))
 GOAL_MM = 3.0  # per stem: beyond this a diameter must be flagged
 PIPELINE = "stems"
 
@@ -56,19 +62,9 @@ def _row(seed, metric, value, truth, goal, flagged, reason) -> dict:
 def measure_seed(seed: int, quick: bool = False) -> list[dict]:
     size, focal = ((853, 480), 667.0) if quick else (None, None)
     pair = render_stems_pair(seed, size=size, focal_px=focal, scene_params={"varied": True})
-    intrinsics = pair["intrinsics"]
     truth = pair["truth"]["stems"]
     try:
-        stereo = reconstruct_pair(
-            pair["left"],
-            pair["right"],
-            focal_px=intrinsics["fx"],
-            baseline_m=pair["baseline_m"],
-            cx=intrinsics["cx"],
-            cy=intrinsics["cy"],
-            match_depth_range_m=(0.25, 0.8),
-            use_filled=False,
-        )
+        stereo = stereo_of_pair(pair)
         scan = measure_stems_in_cloud(stereo.points, stereo.colors)
     except ReconstructionError as exc:  # a refusal with its reason: every stem of the pair is flagged
         return [

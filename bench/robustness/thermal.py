@@ -30,20 +30,19 @@ import numpy as np  # noqa: E402
 import structlog  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
-for path in (REPO, REPO / "bench"):
-    if str(path) not in sys.path:
-        sys.path.insert(0, str(path))
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
 
-from thermal_bench import geometry_for  # noqa: E402
 
 from agent.drivers.sim.thermal import (  # noqa: E402
     SimThermalCameraOptions,
+    calibration_records,
     render_gantry_capture,
     thermal_from_colour_matrix,
     varied_thermal_mount,
 )
 from agent.errors import ReconstructionError  # noqa: E402
-from host.thermal import ThermalConfig, process_capture  # noqa: E402
+from host.thermal import FusionGeometry, ThermalConfig, process_capture  # noqa: E402
 
 TUNING_SEEDS = list(range(100, 106))
 REPORT_SEEDS = list(range(1000, 1020))
@@ -105,7 +104,10 @@ def measure_seed(seed: int, quick: bool = False) -> dict:
             capture["left"],
             capture["right"],
             capture["thermal"],
-            geometry_for(capture, drift),
+            # the calibration the host believes: the true mount, knocked by the drift
+            FusionGeometry.from_calibrations(
+                *calibration_records(capture, np.linalg.inv(drift) @ capture["thermal_from_left"])
+            ),
             truth["air_temp_c"],
             ThermalConfig(),
         )

@@ -13,23 +13,9 @@ from host.stems import (
     otsu_threshold,
     render_stems_pair,
     stem_quality,
+    stereo_of_pair,
     synthetic_stem_scan,
 )
-from host.stereo import reconstruct_pair
-
-
-def _stereo(pair):
-    intrinsics = pair["intrinsics"]
-    return reconstruct_pair(
-        pair["left"],
-        pair["right"],
-        focal_px=intrinsics["fx"],
-        baseline_m=pair["baseline_m"],
-        cx=intrinsics["cx"],
-        cy=intrinsics["cy"],
-        match_depth_range_m=(0.25, 0.8),
-        use_filled=False,
-    )
 
 
 @pytest.mark.parametrize(("seed", "bark"), [(7, "grey"), (8, "reddish")])
@@ -38,7 +24,7 @@ def test_off_palette_bark_is_found_and_measured(seed, bark):
     found by geometry, and any stem off by more than 3 mm says so."""
     pair = render_stems_pair(seed, scene_params={"varied": True, "bark_look": bark})
     assert pair["truth"]["look"]["bark"] == bark
-    stereo = _stereo(pair)
+    stereo = stereo_of_pair(pair)
     scan = measure_stems_in_cloud(stereo.points, stereo.colors)
     truth = pair["truth"]["stems"]
     matches = match_to_truth([f.centre_m for f in scan.fits], truth, pair["world_to_cam"])

@@ -289,3 +289,26 @@ def render_gantry_capture(
         "ground_truth": scene.ground_truth(),
         "scene": scene,
     }
+
+
+def calibration_records(capture: dict[str, Any], thermal_from_left: np.ndarray) -> tuple[dict, dict]:
+    """The (stereo, thermal) calibration records a host loads for a ``render_gantry_capture``: the
+    rectified pair as it is, and the thermal camera at ``thermal_from_left`` (the true mount, or one a
+    calibration got slightly wrong), in the form ``host.thermal.FusionGeometry.from_calibrations`` takes."""
+    cc, tc = capture["colour_camera"], capture["thermal_camera"]
+    stereo = {
+        "rectified": True,
+        "image_size": [cc["width"], cc["height"]],
+        "fx": cc["fx"],
+        "cx": cc["cx"],
+        "cy": cc["cy"],
+        "baseline_m": capture["baseline_m"],
+    }
+    thermal = {
+        "K": [[tc["fx"], 0, tc["cx"]], [0, tc["fy"], tc["cy"]], [0, 0, 1]],
+        "dist": [0] * 5,
+        "image_size": [tc["width"], tc["height"]],
+        "R": np.asarray(thermal_from_left)[:3, :3].tolist(),
+        "T": np.asarray(thermal_from_left)[:3, 3].tolist(),
+    }
+    return stereo, thermal
