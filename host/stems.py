@@ -280,6 +280,7 @@ class StemFit:
     diameter_fit_m: float = float("nan")  # the circle alone (ray-refined)
     diameter_silhouette_m: float = float("nan")  # the silhouette alone, bias-corrected
     diameter_sigma_m: float = float("nan")  # standard error of diameter_m
+    pixels_across: float = float("nan")  # image pixels across the stem
     column_persistence: float = 1.0  # share of the window's height slices holding the stem's column
     lean_deg: float = 0.0
     trustworthy: bool = True
@@ -305,6 +306,17 @@ def _voxel_grid(points: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray
     centroids = np.zeros((len(counts), 3))
     np.add.at(centroids, inverse, points)
     return centroids / counts[:, None], inverse, counts
+
+
+def _pixel_pitch(points: np.ndarray, sample: int = 20_000) -> float:
+    """Median distance between neighbouring points: one stereo point per pixel, so this is the size
+    of a pixel on the stem (z / f) without knowing the camera. A contiguous chunk keeps the image's
+    neighbourhoods (the cloud comes row by row)."""
+    chunk = points[:sample]
+    if len(chunk) < 2:
+        return float("nan")
+    distances, _ = cKDTree(chunk).query(chunk, k=2, workers=2)
+    return float(np.median(distances[:, 1]))
 
 
 def _apparent_radius(points: np.ndarray) -> float:
@@ -352,6 +364,7 @@ def measure_stem(
     near = points[(height >= band_m[0] - margin) & (height <= band_m[1] + margin)]
     if len(near) < min_band_points:
         raise ReconstructionError(f"{label}: {len(near)} points near the {band_m} m band")
+    pitch = _pixel_pitch(near)
     if len(near) > max_points:
         # a 2048 px camera puts 50k+ points on a thick stem; the fit gains nothing past a few tens of
         # thousands, the time per stem does
@@ -476,6 +489,7 @@ def measure_stem(
         diameter_fit_m=2 * radius,
         diameter_silhouette_m=silhouette,
         diameter_sigma_m=float(weights.sum() ** -0.5),
+        pixels_across=float(silhouette / pitch) if pitch > 0 else float("nan"),
         section={
             "points_2d": xy - [cx, cy],
             "center": [0.0, 0.0],
@@ -632,6 +646,9 @@ class StemChecks:
     max_relative_disagreement: float = 0.25  # of the silhouette diameter (1.5x that below it)
     diameter_range_m: tuple[float, float] = (0.003, 0.15)
     min_points: int = 150
+    # SGBM's 5-7 px block fattens an object by up to half a block on each side; across fewer pixels
+    # than this that is over a quarter of the stem, and circle and silhouette widen together
+    min_pixels_across: float = 24.0
     min_persistence: float = 0.6  # share of the window's slices in which the column is present
 
 
@@ -667,6 +684,11 @@ def stem_quality(fit: StemFit, checks: StemChecks = StemChecks()) -> tuple[dict,
             checks.diameter_range_m[0] <= fit.diameter_m <= checks.diameter_range_m[1],
         ),
         "points_used": (fit.points_kept, checks.min_points, fit.points_kept >= checks.min_points),
+        "pixels_across": (
+            fit.pixels_across,
+            checks.min_pixels_across,
+            bool(fit.pixels_across >= checks.min_pixels_across),
+        ),
         "column_persistence": (
             fit.column_persistence,
             checks.min_persistence,

@@ -101,6 +101,7 @@ def _fit(**changes) -> StemFit:
         apparent_diameter_m=0.0188,
         diameter_fit_m=0.02,
         diameter_silhouette_m=0.0201,
+        pixels_across=48.0,
     )
     return StemFit(**{**values, **changes})
 
