@@ -21,12 +21,16 @@ Scenes (``scene_parameters(name)`` lists each one's parameters and defaults):
   width_m, leaves, stem; ``pot``: diameters, height, rim and soil z.
 - ``stems``: stems of 9-35 mm diameter with slight tilt, bark texture, collars or leaves, on soil, for a
   stereo pair 0.38 m away (``right_of(pose, 0.038)``). Truth ``stems``: diameter_m, axis_point_m (where
-  the axis meets z=0), axis_direction, length_m, attachments.
+  the axis meets z=0), axis_direction, length_m, attachments. ``varied=True`` draws look and layout
+  per seed (``BARK_LOOKS`` green/olive/brown/reddish/grey bark, ``SOIL_LOOKS`` soils, 3-7 stems of
+  6-40 mm leaning up to 12 degrees, apart in space and in the default view); truth ``look``.
 - ``fruit``: red spheres of 30-70 mm among leaf discs and vines. Truth ``fruit``: count, centres_m,
   radii_m, object_ids.
 - ``canopy``: gantry view from above: soil, potted plants with disc leaves, a wet (blue-grey cloth) and
   a dry (white) reference. Truth ``canopy``: air, wet and dry reference and soil temperatures, per-leaf
-  temperatures (area means), canopy_mean_temp_c, per-plant means and CWSI.
+  temperatures (area means), canopy_mean_temp_c, per-plant means and CWSI. ``varied=True``: pots of
+  8-18 cm, leaves 2-30 cm above them, any soil look and leaf shade, air 15-35 degC, references
+  anywhere along the far edge (the thermal mount varies in ``sim.thermal.varied_thermal_mount``).
 
 Every truth also lists ``objects`` (id, name, role, kind, mount) matching the ``object_id`` image;
 ``Scene.mask(object_id, *roles)`` turns it into masks and ``Scene.sample_surface(*roles)`` gives points on
