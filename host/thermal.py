@@ -100,6 +100,9 @@ class ThermalConfig:
     min_canopy_coverage: float = 0.7
     min_plant_coverage: float = 0.55
     min_reference_span_c: float = 3.0  # T_dry - T_wet: a 0.1 degC error is 0.033 CWSI at 3 degC
+    max_below_wet_share: float = 0.1  # canopy points colder than the wet reference
+    ground_tolerance_m: float = 0.015  # stereo points this close to the floor plane are floor
+    min_ground_share: float = 0.2
     min_registration_ssim: float = 0.3
 
     @classmethod
@@ -690,6 +693,38 @@ def cwsi_values(temps: np.ndarray, t_wet: float, t_dry: float) -> tuple[np.ndarr
     return np.clip(raw, 0.0, 1.0), int((raw < 0).sum()), int((raw > 1).sum())
 
 
+def ground_pixels(
+    points: np.ndarray, pixels: np.ndarray, shape: tuple[int, int], config: ThermalConfig
+) -> np.ndarray:
+    """Boolean image of the stereo pixels on the floor: the largest plane of the cloud (RANSAC), kept
+    only when it holds at least ``min_ground_share`` of the points (else no floor is in view)."""
+    from host.cloud import fit_plane_ransac
+
+    mask = np.zeros(shape, bool)
+    if len(points) < 1000:
+        return mask
+    rng = np.random.default_rng(0)
+    sample = points[rng.choice(len(points), min(len(points), 20_000), replace=False)]
+    normal, d, inliers = fit_plane_ransac(sample, config.ground_tolerance_m, iterations=200, seed=0)
+    if inliers.mean() < config.min_ground_share:
+        return mask
+    on_plane = np.abs(points @ normal + d) <= config.ground_tolerance_m
+    mask[pixels[on_plane, 0], pixels[on_plane, 1]] = True
+    # the few floor pixels the stereo left without depth lie among floor pixels: close them in
+    return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((7, 7), np.uint8)) > 0
+
+
+def splat_mask(uv: np.ndarray, size: tuple[int, int], grow_px: int = 3) -> np.ndarray:
+    """Boolean (h, w) mask of the pixels hit by (N, 2) x, y positions, closed and grown by ``grow_px``."""
+    w, h = size
+    mask = np.zeros((h, w), np.uint8)
+    cells = np.rint(uv).astype(np.int64)
+    inside = (cells[:, 0] >= 0) & (cells[:, 0] < w) & (cells[:, 1] >= 0) & (cells[:, 1] < h)
+    mask[cells[inside, 1], cells[inside, 0]] = 1
+    kernel = np.ones((2 * grow_px + 1, 2 * grow_px + 1), np.uint8)
+    return cv2.dilate(cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel), kernel) > 0
+
+
 def _min_plant_coverage(
     canopy: np.ndarray, label_image: np.ndarray, stereo_px: np.ndarray, small: np.ndarray
 ) -> float:
@@ -697,7 +732,9 @@ def _min_plant_coverage(
     part is a biased sample of its leaves (the thermal side's losses are ``canopy_seen_in_thermal``)."""
     pixels = np.bincount(label_image[canopy], minlength=len(small))
     points = np.bincount(label_image[stereo_px[:, 0], stereo_px[:, 1]], minlength=len(small))
-    plants = [k for k in range(1, len(small)) if not small[k] and pixels[k] > 0]
+    # a region the stereo did not match at all (< 5 %) is no plant in depth range (a far background
+    # the colour rule took for canopy); it gives no points and cannot bias the mean
+    plants = [k for k in range(1, len(small)) if not small[k] and points[k] > 0.05 * pixels[k] > 0]
     return float(min(points[k] / pixels[k] for k in plants)) if plants else 0.0
 
 
@@ -735,6 +772,13 @@ def capture_quality(
             "max",
         ),
         "reference_span_c": (t_dry - wet.temp_c, config.min_reference_span_c, "min"),
+        # a leaf cannot evaporate more than a wet surface: most of the canopy is warmer than T_wet,
+        # else the "reference" found is a leaf or the reference is not wet
+        "canopy_colder_than_wet_share": (
+            counts["below_wet_share"],
+            config.max_below_wet_share,
+            "max",
+        ),
     }
     quality, reasons = {}, []
     for name, (value, limit, kind) in checks.items():
@@ -840,6 +884,10 @@ def process_capture(
 
     t0 = time.perf_counter()
     canopy = canopy_mask(left_rect, config)
+    # geometry before colour: whatever the colour rule says, a pixel on the floor plane is not canopy
+    # (a sandy or yellowish soil passes a green hue rule)
+    ground = ground_pixels(products.points, products.pixels, canopy.shape, config)
+    canopy &= ~ground
     dense_disparity = products.result.filled
     if dense_disparity is None:
         from host.stereo import fill_disparity_holes
@@ -873,6 +921,7 @@ def process_capture(
     stereo_canopy_px = pixels  # every canopy pixel the stereo matched, before the thermal side drops any
     dx, dy = registration.offset_px
     thermal_px = geometry.project_to_thermal(points) + np.array([dx, dy])
+    canopy_splat = thermal_px.copy()  # where the canopy lies in the thermal image, parallax included
     temps = sample_bilinear(thermal, thermal_px)
     in_view = np.isfinite(temps)
     # a lower leaf the left camera sees but the thermal camera sees through an upper one gets no temperature
@@ -917,12 +966,14 @@ def process_capture(
 
     t0 = time.perf_counter()
     tw, th = geometry.thermal_size
+    # the canopy in the thermal view: the homography warp of the mask, and (since one homography cannot
+    # hold leaves at different heights seen from 12-20 cm away) the canopy points projected in 3D
     canopy_in_thermal = (
         cv2.warpPerspective(
             canopy.astype(np.uint8), np.linalg.inv(registration.homography), (tw, th), flags=cv2.INTER_NEAREST
         )
         > 0
-    )
+    ) | splat_mask(canopy_splat, (tw, th))
     wet = find_wet_reference(thermal, canopy_in_thermal, air_temp_c, config)
     t_dry = air_temp_c + config.dry_offset_c
     if wet.temp_c > air_temp_c - config.wet_min_depression_c:
@@ -931,6 +982,7 @@ def process_capture(
             "is the reference wet and in the configured region?"
         )
     cwsi, clipped_low, clipped_high = cwsi_values(temps, wet.temp_c, t_dry)
+    counts["below_wet_share"] = clipped_low / max(len(cwsi), 1)
     share_clipped = (clipped_low + clipped_high) / max(len(cwsi), 1)
     if share_clipped > config.cwsi_clip_warn:
         flags.append(f"{share_clipped:.0%} of the CWSI values were clipped to [0, 1]")
@@ -959,9 +1011,13 @@ def process_capture(
             }
         )
     canopy_mean_t = float(np.average(temps, weights=area)) if len(temps) else math.nan
-    counts["canopy_pixels"] = int(canopy.sum())
+    # the left image's first columns (up to the largest disparity) have no match in the right one:
+    # coverage counts only where stereo can exist
+    matchable = canopy.copy()
+    matchable[:, : int(products.pixels[:, 1].min())] = False
+    counts["canopy_pixels"] = int(matchable.sum())
     counts["canopy_stereo_pixels"] = int(len(stereo_canopy_px))
-    counts["min_plant_coverage"] = _min_plant_coverage(canopy, label_image, stereo_canopy_px, small)
+    counts["min_plant_coverage"] = _min_plant_coverage(matchable, label_image, stereo_canopy_px, small)
     quality, reasons = capture_quality(registration, counts, float(canopy.mean()), wet, t_dry, config)
     summary = {
         **trigger,

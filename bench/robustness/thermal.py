@@ -44,8 +44,10 @@ from agent.drivers.sim.thermal import (  # noqa: E402
 from agent.errors import ReconstructionError  # noqa: E402
 from host.thermal import FusionGeometry, ThermalConfig, process_capture  # noqa: E402
 
-TUNING_SEEDS = list(range(100, 106))
-REPORT_SEEDS = list(range(1000, 1020))
+# 1000-1019 were the first report seeds; two unflagged failures there (a sandy soil taken for canopy)
+# led to the floor-plane rule and the coverage checks, so they count as tuning seeds from then on
+TUNING_SEEDS = list(range(100, 106)) + list(range(1000, 1020))
+REPORT_SEEDS = list(range(2000, 2020))
 GOAL = 0.015
 PIPELINE = "thermal_cwsi"
 
