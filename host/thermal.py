@@ -20,7 +20,11 @@ Per capture (a left/right colour pair and a thermal image of one trigger):
    plant (connected canopy region) drops soil-mismatched points when the clusters are really apart.
 3. **CWSI** per point (T_c - T_wet) / (T_dry - T_wet), T_dry = air + 7 degC (configurable), T_wet from
    the wet reference (a configured thermal region, or detected as the coldest uniform non-canopy patch
-   below air temperature); clipped to [0, 1] with the counts; canopy mean.
+   below air temperature); clipped to [0, 1] with the counts; canopy mean weighted by each point's
+   footprint (depth^2: an area mean, not a pixel mean that favours the leaves nearest the camera).
+4. **Self-checks** (``capture_quality``): registration SSIM and offset inside its search, homography
+   residual, canopy fraction of the image and the share of it the thermal camera saw, wet-reference
+   spread and the dry-wet span; ``summary["trustworthy"]`` is false, with ``reasons``, when one fails.
 
 A capture that cannot give a trustworthy figure raises ``ReconstructionError`` (frames of different
 triggers, too few features, no wet reference in view); softer doubts go into ``flags``.
@@ -87,6 +91,19 @@ class ThermalConfig:
     wet_min_depression_c: float = 1.0  # a wet surface evaporates: colder than the air by at least this
     max_trigger_skew_ms: float = 100.0
     cwsi_clip_warn: float = 0.25  # flag when more than this share of points is clipped
+    # self-checks of a CWSI (``capture_quality``); a failed one makes the capture untrustworthy
+    min_canopy_fraction: float = 0.01  # canopy share of the left image
+    max_canopy_fraction: float = 0.9  # more: the colour rule took the background for canopy
+    min_canopy_seen: float = 0.5  # share of canopy stereo points that got a temperature
+    # share of canopy pixels the stereo matched, overall and for the worst plant: the mean over the
+    # points is the canopy's only if the points cover it
+    min_canopy_coverage: float = 0.7
+    min_plant_coverage: float = 0.55
+    min_reference_span_c: float = 3.0  # T_dry - T_wet: a 0.1 degC error is 0.033 CWSI at 3 degC
+    max_below_wet_share: float = 0.1  # canopy points colder than the wet reference
+    ground_tolerance_m: float = 0.015  # stereo points this close to the floor plane are floor
+    min_ground_share: float = 0.2
+    min_registration_ssim: float = 0.3
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None) -> ThermalConfig:
@@ -676,6 +693,111 @@ def cwsi_values(temps: np.ndarray, t_wet: float, t_dry: float) -> tuple[np.ndarr
     return np.clip(raw, 0.0, 1.0), int((raw < 0).sum()), int((raw > 1).sum())
 
 
+def ground_pixels(
+    points: np.ndarray, pixels: np.ndarray, shape: tuple[int, int], config: ThermalConfig
+) -> np.ndarray:
+    """Boolean image of the stereo pixels on the floor: the largest plane of the cloud (RANSAC), kept
+    only when it holds at least ``min_ground_share`` of the points (else no floor is in view)."""
+    from host.cloud import fit_plane_ransac
+
+    mask = np.zeros(shape, bool)
+    if len(points) < 1000:
+        return mask
+    rng = np.random.default_rng(0)
+    sample = points[rng.choice(len(points), min(len(points), 20_000), replace=False)]
+    normal, d, inliers = fit_plane_ransac(sample, config.ground_tolerance_m, iterations=200, seed=0)
+    if inliers.mean() < config.min_ground_share:
+        return mask
+    on_plane = np.abs(points @ normal + d) <= config.ground_tolerance_m
+    mask[pixels[on_plane, 0], pixels[on_plane, 1]] = True
+    # the few floor pixels the stereo left without depth lie among floor pixels: close them in
+    return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((7, 7), np.uint8)) > 0
+
+
+def splat_mask(uv: np.ndarray, size: tuple[int, int], grow_px: int = 3) -> np.ndarray:
+    """Boolean (h, w) mask of the pixels hit by (N, 2) x, y positions, closed and grown by ``grow_px``."""
+    w, h = size
+    mask = np.zeros((h, w), np.uint8)
+    cells = np.rint(uv).astype(np.int64)
+    inside = (cells[:, 0] >= 0) & (cells[:, 0] < w) & (cells[:, 1] >= 0) & (cells[:, 1] < h)
+    mask[cells[inside, 1], cells[inside, 0]] = 1
+    kernel = np.ones((2 * grow_px + 1, 2 * grow_px + 1), np.uint8)
+    return cv2.dilate(cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel), kernel) > 0
+
+
+def _min_plant_coverage(
+    canopy: np.ndarray, label_image: np.ndarray, stereo_px: np.ndarray, small: np.ndarray
+) -> float:
+    """The lowest share, over the plants, of canopy pixels the stereo matched: a plant matched only in
+    part is a biased sample of its leaves (the thermal side's losses are ``canopy_seen_in_thermal``)."""
+    pixels = np.bincount(label_image[canopy], minlength=len(small))
+    points = np.bincount(label_image[stereo_px[:, 0], stereo_px[:, 1]], minlength=len(small))
+    # a region the stereo did not match at all (< 5 %) is no plant in depth range (a far background
+    # the colour rule took for canopy); it gives no points and cannot bias the mean
+    plants = [k for k in range(1, len(small)) if not small[k] and points[k] > 0.05 * pixels[k] > 0]
+    return float(min(points[k] / pixels[k] for k in plants)) if plants else 0.0
+
+
+def capture_quality(
+    registration: Registration,
+    counts: dict[str, int],
+    canopy_fraction: float,
+    wet: WetReference,
+    t_dry: float,
+    config: ThermalConfig,
+) -> tuple[dict[str, dict[str, Any]], list[str]]:
+    """Self-checks of one fused capture: registration (SSIM of the refined offset, offset inside the
+    search, homography inlier residual), canopy fraction, the share of it the stereo matched (overall
+    and for the worst plant) and the share of that the thermal camera saw,
+    and the references (wet patch spread, dry-wet span). Returns ({check: value, limit, passed}, reasons)."""
+    span = config.offset_search_px
+    offset = max(abs(v) for v in registration.offset_px)
+    seen = counts["canopy_seen"] / max(counts["canopy_points"], 1)
+    coverage = counts["canopy_stereo_pixels"] / max(counts["canopy_pixels"], 1)
+    checks = {
+        "registration_ssim": (registration.ssim, config.min_registration_ssim, "min"),
+        "registration_offset_px": (offset, span - 1e-6, "max_open"),
+        "registration_transfer_rms_px": (registration.transfer_rms_px, 3 * config.ransac_px, "max"),
+        "canopy_fraction": (
+            canopy_fraction,
+            [config.min_canopy_fraction, config.max_canopy_fraction],
+            "range",
+        ),
+        "canopy_seen_in_thermal": (seen, config.min_canopy_seen, "min"),
+        "canopy_stereo_coverage": (coverage, config.min_canopy_coverage, "min"),
+        "min_plant_coverage": (counts["min_plant_coverage"], config.min_plant_coverage, "min"),
+        "wet_reference_std_c": (
+            wet.std_c,
+            config.wet_max_std_c * (3 if wet.source == "configured" else 1),
+            "max",
+        ),
+        "reference_span_c": (t_dry - wet.temp_c, config.min_reference_span_c, "min"),
+        # a leaf cannot evaporate more than a wet surface: most of the canopy is warmer than T_wet,
+        # else the "reference" found is a leaf or the reference is not wet
+        "canopy_colder_than_wet_share": (
+            counts["below_wet_share"],
+            config.max_below_wet_share,
+            "max",
+        ),
+    }
+    quality, reasons = {}, []
+    for name, (value, limit, kind) in checks.items():
+        value = float(value)
+        if kind == "min":
+            passed = value >= limit
+        elif kind == "max":
+            passed = value <= limit
+        elif kind == "max_open":
+            passed = value < limit
+        else:
+            passed = limit[0] <= value <= limit[1]
+        passed = passed and math.isfinite(value)
+        quality[name] = {"value": round(value, 4), "limit": limit, "passed": bool(passed)}
+        if not passed:
+            reasons.append(f"{name} {value:.3f} outside its limit {limit}")
+    return quality, reasons
+
+
 @dataclass
 class CaptureResult:
     summary: dict[str, Any]
@@ -762,6 +884,10 @@ def process_capture(
 
     t0 = time.perf_counter()
     canopy = canopy_mask(left_rect, config)
+    # geometry before colour: whatever the colour rule says, a pixel on the floor plane is not canopy
+    # (a sandy or yellowish soil passes a green hue rule)
+    ground = ground_pixels(products.points, products.pixels, canopy.shape, config)
+    canopy &= ~ground
     dense_disparity = products.result.filled
     if dense_disparity is None:
         from host.stereo import fill_disparity_holes
@@ -792,8 +918,10 @@ def process_capture(
     )
     if len(points) < config.min_matches:
         raise ReconstructionError(f"thermal fusion: only {len(points)} stereo points on the canopy")
+    stereo_canopy_px = pixels  # every canopy pixel the stereo matched, before the thermal side drops any
     dx, dy = registration.offset_px
     thermal_px = geometry.project_to_thermal(points) + np.array([dx, dy])
+    canopy_splat = thermal_px.copy()  # where the canopy lies in the thermal image, parallax included
     temps = sample_bilinear(thermal, thermal_px)
     in_view = np.isfinite(temps)
     # a lower leaf the left camera sees but the thermal camera sees through an upper one gets no temperature
@@ -805,6 +933,7 @@ def process_capture(
         "outside_thermal_view": int((~in_view).sum()),
         "occluded_in_thermal": int((in_view & ~unoccluded).sum()),
     }
+    counts["canopy_seen"] = int(seen.sum())
     points, colors, pixels, temps, thermal_px = (a[seen] for a in (points, colors, pixels, temps, thermal_px))
     timings["sample_s"] = time.perf_counter() - t0
 
@@ -837,12 +966,14 @@ def process_capture(
 
     t0 = time.perf_counter()
     tw, th = geometry.thermal_size
+    # the canopy in the thermal view: the homography warp of the mask, and (since one homography cannot
+    # hold leaves at different heights seen from 12-20 cm away) the canopy points projected in 3D
     canopy_in_thermal = (
         cv2.warpPerspective(
             canopy.astype(np.uint8), np.linalg.inv(registration.homography), (tw, th), flags=cv2.INTER_NEAREST
         )
         > 0
-    )
+    ) | splat_mask(canopy_splat, (tw, th))
     wet = find_wet_reference(thermal, canopy_in_thermal, air_temp_c, config)
     t_dry = air_temp_c + config.dry_offset_c
     if wet.temp_c > air_temp_c - config.wet_min_depression_c:
@@ -851,6 +982,7 @@ def process_capture(
             "is the reference wet and in the configured region?"
         )
     cwsi, clipped_low, clipped_high = cwsi_values(temps, wet.temp_c, t_dry)
+    counts["below_wet_share"] = clipped_low / max(len(cwsi), 1)
     share_clipped = (clipped_low + clipped_high) / max(len(cwsi), 1)
     if share_clipped > config.cwsi_clip_warn:
         flags.append(f"{share_clipped:.0%} of the CWSI values were clipped to [0, 1]")
@@ -863,6 +995,9 @@ def process_capture(
         flags=cv2.INTER_LINEAR,
         borderValue=float("nan"),
     )
+    # every stereo point is one left pixel, whose footprint grows with depth^2: weighting by it makes
+    # the means area means of the canopy, not over-weighting the tall leaves nearest the camera
+    area = np.maximum(points[:, 2], 1e-3) ** 2 if len(points) else np.zeros(0)
     plants = []
     for label in np.unique(labels[labels >= 0]):
         sel = labels == label
@@ -870,12 +1005,20 @@ def process_capture(
             {
                 "plant": int(label),
                 "points": int(sel.sum()),
-                "mean_temp_c": float(temps[sel].mean()),
-                "cwsi": float(cwsi[sel].mean()),
+                "mean_temp_c": float(np.average(temps[sel], weights=area[sel])),
+                "cwsi": float(np.average(cwsi[sel], weights=area[sel])),
                 "centre_m": [float(v) for v in points[sel].mean(axis=0)],
             }
         )
-    canopy_mean_t = float(temps.mean()) if len(temps) else math.nan
+    canopy_mean_t = float(np.average(temps, weights=area)) if len(temps) else math.nan
+    # the left image's first columns (up to the largest disparity) have no match in the right one:
+    # coverage counts only where stereo can exist
+    matchable = canopy.copy()
+    matchable[:, : int(products.pixels[:, 1].min())] = False
+    counts["canopy_pixels"] = int(matchable.sum())
+    counts["canopy_stereo_pixels"] = int(len(stereo_canopy_px))
+    counts["min_plant_coverage"] = _min_plant_coverage(matchable, label_image, stereo_canopy_px, small)
+    quality, reasons = capture_quality(registration, counts, float(canopy.mean()), wet, t_dry, config)
     summary = {
         **trigger,
         "points": int(len(points)),
@@ -885,7 +1028,7 @@ def process_capture(
         "t_wet_c": wet.temp_c,
         "wet_reference": asdict(wet),
         "canopy_mean_temp_c": canopy_mean_t,
-        "canopy_cwsi": float(cwsi.mean()) if len(cwsi) else math.nan,
+        "canopy_cwsi": float(np.average(cwsi, weights=area)) if len(cwsi) else math.nan,
         "canopy_cwsi_of_mean_temp": (canopy_mean_t - wet.temp_c) / (t_dry - wet.temp_c),
         "cwsi_clipped_low": clipped_low,
         "cwsi_clipped_high": clipped_high,
@@ -893,6 +1036,9 @@ def process_capture(
         "plants": plants,
         "flags": flags,
         "ok": not flags,
+        "quality": quality,
+        "trustworthy": not flags and not reasons,
+        "reasons": flags + reasons,
         "timings_s": {k: round(v, 4) for k, v in timings.items()},
     }
     log.info(
@@ -1109,6 +1255,8 @@ CSV_COLUMNS = (
     "kmeans_removed",
     "outliers_removed",
     "flags",
+    "trustworthy",
+    "reasons",
     "error",
 )
 
@@ -1347,6 +1495,9 @@ def process_thermal_run(
                 "kmeans_removed": s["kmeans_removed"],
                 "outliers_removed": s["outliers_removed"],
                 "flags": "; ".join(s["flags"]),
+                "trustworthy": s["trustworthy"],
+                "reasons": "; ".join(s["reasons"]),
+                "quality": s["quality"],
                 "files": files,
                 "plants": s["plants"],
                 "timings_s": s["timings_s"],
@@ -1364,6 +1515,7 @@ def process_thermal_run(
         "processed": len(ok_rows),
         "failed": len(rows) - len(ok_rows),
         "ok": bool(ok_rows) and len(ok_rows) == len(rows) and not any(r.get("flags") for r in ok_rows),
+        "trustworthy": bool(ok_rows) and len(ok_rows) == len(rows) and all(r["trustworthy"] for r in ok_rows),
         "mean_canopy_cwsi": float(np.mean([r["canopy_cwsi"] for r in ok_rows])) if ok_rows else None,
     }
     write_json_atomic(out_dir / "thermal_summary.json", summary)

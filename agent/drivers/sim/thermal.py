@@ -43,6 +43,28 @@ def thermal_from_colour_matrix(offset_m, rotation_deg) -> np.ndarray:
     return out
 
 
+def varied_thermal_mount(
+    rng: np.random.Generator,
+    distance_m: tuple[float, float] = (0.12, 0.20),
+    max_rotation_deg: float = 3.0,
+    aim_distance_m: float = 1.2,
+) -> dict[str, tuple[float, float, float]]:
+    """A thermal camera mounted ``distance_m`` from the colour camera in any direction of its image
+    plane (beside, above or below it, on its own bracket), toed in to look at the colour camera's view
+    centre ``aim_distance_m`` away as a rig builder aims it, then off that aim by up to
+    ``max_rotation_deg`` about each axis (bracket tolerance): ``{"offset_m", "rotation_deg"}``."""
+    angle = rng.uniform(0, 2 * np.pi)
+    distance = rng.uniform(*distance_m)
+    offset = np.array([distance * np.cos(angle), distance * np.sin(angle), rng.uniform(-0.01, 0.01)])
+    # toe-in: the thermal z axis through the aim point; R = Rz Ry Rx, so a turn about y then x
+    to_aim = np.array([0.0, 0.0, aim_distance_m]) - offset
+    yaw = math.degrees(math.atan2(to_aim[0], to_aim[2]))
+    pitch = -math.degrees(math.atan2(to_aim[1], math.hypot(to_aim[0], to_aim[2])))
+    error = rng.uniform(-max_rotation_deg, max_rotation_deg, 3)
+    rotation = (float(pitch + error[0]), float(yaw + error[1]), float(error[2]))
+    return {"offset_m": tuple(float(v) for v in offset), "rotation_deg": rotation}
+
+
 class SimThermalCameraOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
     scene: str = "canopy"
@@ -267,3 +289,26 @@ def render_gantry_capture(
         "ground_truth": scene.ground_truth(),
         "scene": scene,
     }
+
+
+def calibration_records(capture: dict[str, Any], thermal_from_left: np.ndarray) -> tuple[dict, dict]:
+    """The (stereo, thermal) calibration records a host loads for a ``render_gantry_capture``: the
+    rectified pair as it is, and the thermal camera at ``thermal_from_left`` (the true mount, or one a
+    calibration got slightly wrong), in the form ``host.thermal.FusionGeometry.from_calibrations`` takes."""
+    cc, tc = capture["colour_camera"], capture["thermal_camera"]
+    stereo = {
+        "rectified": True,
+        "image_size": [cc["width"], cc["height"]],
+        "fx": cc["fx"],
+        "cx": cc["cx"],
+        "cy": cc["cy"],
+        "baseline_m": capture["baseline_m"],
+    }
+    thermal = {
+        "K": [[tc["fx"], 0, tc["cx"]], [0, tc["fy"], tc["cy"]], [0, 0, 1]],
+        "dist": [0] * 5,
+        "image_size": [tc["width"], tc["height"]],
+        "R": np.asarray(thermal_from_left)[:3, :3].tolist(),
+        "T": np.asarray(thermal_from_left)[:3, 3].tolist(),
+    }
+    return stereo, thermal
