@@ -1,4 +1,8 @@
-"""``python -m host record|process|calibrate|stereo|sfm|thermal ...``: a thin CLI over plain functions."""
+"""``python -m host record|process|calibrate|stereo|sfm|thermal|turntable|thermal-fuse|cloud-traits ...``.
+
+A thin CLI over plain functions, with one error boundary (``main``): every bad input ends in one line
+``error: <command>: <why>`` on stderr and exit code 2, never a traceback.
+"""
 
 from __future__ import annotations
 
@@ -80,11 +84,18 @@ def cmd_process(args: argparse.Namespace) -> int:
     from host.process import process_run
     from host.scale import parse_scale_prior
 
+    run_dir = Path(args.run_dir)
+    if not run_dir.is_dir():
+        raise InputError(f"{run_dir}: not a recorded-run folder (a folder with manifest.json and frames/)")
     pipelines = args.pipelines.split(",") if args.pipelines else None
     prior = parse_scale_prior(args.scale_prior) if args.scale_prior else None
-    summary = process_run(Path(args.run_dir), pipelines, scale_prior=prior)
+    summary = process_run(run_dir, pipelines, scale_prior=prior)
     print(json.dumps(summary, indent=2, default=str))
     return 0 if summary.get("ok", True) else 1
+
+
+class InputError(ValueError):
+    """Bad input found by the CLI itself (the message says what and why)."""
 
 
 def _delegate(module: str, func: str) -> Any:
@@ -96,6 +107,8 @@ def _delegate(module: str, func: str) -> Any:
     return run
 
 
+# Subcommands whose own parser takes every argument after the name: name -> (module, function, help).
+# A new pipeline registers here with one line (or with ``register``).
 DELEGATED = {
     "demo": ("host.demo", "main", "the main job: a sweep of the simulated rig, recorded and processed"),
     "calibrate": (
@@ -107,21 +120,46 @@ DELEGATED = {
     "sfm": ("host.sfm", "main_sfm", "structure from motion on a folder of turntable images"),
     "thermal": ("host.thermal", "main_thermal", "thermal decoding, thermal-colour fusion and CWSI"),
     "stems": ("host.stems", "main_stems", "stem diameters from a stereo pair or a recorded field run"),
+    "turntable": (
+        "host.files.turntable",
+        "main_turntable",
+        "the turntable pipeline on a plain folder of images + intrinsics + table angles",
+    ),
+    "thermal-fuse": (
+        "host.files.thermal",
+        "main_thermal_fuse",
+        "thermal-colour fusion and CWSI of one left/right/thermal triple + a calibration file",
+    ),
+    "cloud-traits": (
+        "host.files.cloud_traits",
+        "main_cloud_traits",
+        "plant traits of a point cloud from any scanner (.ply, .pcd, .xyz)",
+    ),
 }
 
 
-def main(argv: list[str] | None = None) -> int:
-    from agent.logs import setup_logging
+def register(name: str, module: str, func: str, help_text: str) -> None:
+    """Add a subcommand whose ``module.func(argv)`` parses its own arguments."""
+    DELEGATED[name] = (module, func, help_text)
 
-    setup_logging("info", "auto")  # logs go to stderr: stdout carries only results (JSON)
-    argv = list(sys.argv[1:] if argv is None else argv)
+
+def _why(exc: BaseException) -> str:
+    """One line saying why, without Python's decoration."""
+    if isinstance(exc, OSError) and exc.strerror:
+        name = exc.filename if exc.filename is not None else ""
+        return f"{name}: {exc.strerror}" if name else exc.strerror
+    if isinstance(exc, KeyError):
+        return f"missing field {exc.args[0]!r}" if exc.args else "missing field"
+    text = " ".join(str(exc).split())  # one line
+    if isinstance(exc, (PhenoRigError, InputError, ValueError)) or not text:
+        return text or type(exc).__name__
+    return f"{type(exc).__name__}: {text}"
+
+
+def _dispatch(argv: list[str]) -> int:
     if argv and argv[0] in DELEGATED:  # the pipeline's own parser takes every argument after its name
         module, func, _ = DELEGATED[argv[0]]
-        try:
-            return _delegate(module, func)(argparse.Namespace(rest=argv[1:]))
-        except PhenoRigError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
+        return _delegate(module, func)(argparse.Namespace(rest=argv[1:]))
     parser = argparse.ArgumentParser(prog="python -m host", description="PhenoRig host")
     sub = parser.add_subparsers(dest="command", required=True)
     _record_parser(sub)
@@ -143,12 +181,32 @@ def main(argv: list[str] | None = None) -> int:
         d = sub.add_parser(name, help=help_text, add_help=False)
         d.add_argument("rest", nargs=argparse.REMAINDER)
     args = parser.parse_args(argv)
+    if args.command == "record":
+        return cmd_record(args)
+    return cmd_process(args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The one error boundary of the host CLI: bad input ends in ``error: <what>: <why>`` and exit 2."""
+    from agent.logs import setup_logging
+
+    setup_logging("info", "auto")  # logs go to stderr: stdout carries only results (JSON)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    what = argv[0] if argv and not argv[0].startswith("-") else "host"
     try:
-        if args.command == "record":
-            return cmd_record(args)
-        return cmd_process(args)
-    except PhenoRigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        return _dispatch(argv)
+    except SystemExit as exc:  # argparse has printed its usage line and "error: ..."
+        code = exc.code
+        return code if isinstance(code, int) else (0 if code is None else 2)
+    except KeyboardInterrupt:
+        print(f"error: {what}: interrupted", file=sys.stderr)
+        return 130
+    except RecursionError as exc:
+        print(f"error: {what}: input nested too deeply ({exc})", file=sys.stderr)
+        return 2
+    except Exception as exc:  # noqa: BLE001  (the boundary: whatever the input broke, one clean line)
+        print(f"error: {what}: {_why(exc)}", file=sys.stderr)
+        log.debug("error detail", command=what, exc_info=True)
         return 2
 
 

@@ -58,7 +58,7 @@ _PROPERTY_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
 
 class PlyCloud(NamedTuple):
-    points: np.ndarray  # (N, 3) float32
+    points: np.ndarray  # (N, 3) float64
     colors: np.ndarray | None  # (N, 3) uint8 or None
     extra: dict[str, np.ndarray]  # other vertex properties, as stored
 
@@ -98,7 +98,9 @@ def write_ply(
     path = Path(path)
     points = _as_points(points)
     count = len(points)
-    fields: list[tuple[str, str]] = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    # float32 keeps ~0.1 mm only up to ~1 km from the origin: georeferenced clouds are written as double
+    coordinate = "<f8" if count and float(np.abs(points).max()) > 1e3 else "<f4"
+    fields: list[tuple[str, str]] = [("x", coordinate), ("y", coordinate), ("z", coordinate)]
     columns: dict[str, np.ndarray] = {"x": points[:, 0], "y": points[:, 1], "z": points[:, 2]}
     if colors is not None:
         rgb = _as_colors(colors, count)
@@ -116,7 +118,7 @@ def write_ply(
     record = np.empty(count, dtype=np.dtype(fields))
     for name, values in columns.items():
         record[name] = values
-    ply_type = {"<f4": "float", "u1": "uchar"}
+    ply_type = {"<f4": "float", "<f8": "double", "u1": "uchar"}
     header = [
         "ply",
         "format binary_little_endian 1.0",
@@ -148,12 +150,16 @@ def _parse_header(handle) -> tuple[str, list[dict]]:
         if words[0] == "end_header":
             break
         if words[0] == "format":
-            fmt = words[1]
+            fmt = words[1] if len(words) > 1 else None
         elif words[0] == "element":
+            if len(words) < 3 or not words[2].isdigit():
+                raise StorageError(f"{handle.name}: bad PLY element line {line.strip()[:60]!r}")
             elements.append({"name": words[1], "count": int(words[2]), "props": []})
         elif words[0] == "property":
             if not elements:
                 raise StorageError(f"{handle.name}: PLY property before any element")
+            if len(words) < 3 or (words[1] == "list" and len(words) < 5):
+                raise StorageError(f"{handle.name}: bad PLY property line {line.strip()[:60]!r}")
             if words[1] == "list":
                 elements[-1]["props"].append(("list", words[4], words[2], words[3]))
             else:
@@ -165,9 +171,31 @@ def _parse_header(handle) -> tuple[str, list[dict]]:
     return fmt, elements
 
 
+def _read_ascii_vertices(handle, path: Path, count: int, dtype: np.dtype) -> np.ndarray:
+    width = len(dtype.names)
+    rows = []
+    for index in range(count):
+        words = handle.readline().split()
+        if not words:
+            raise StorageError(f"{path}: PLY vertex data is truncated ({index} of {count} vertices)")
+        if len(words) < width:
+            raise StorageError(f"{path}: PLY vertex {index} has {len(words)} values, the header says {width}")
+        rows.append(words[:width])
+    try:
+        table = np.array(rows, dtype=np.float64).reshape(count, width)
+    except ValueError as exc:
+        raise StorageError(f"{path}: PLY vertex data is not numeric ({exc})") from None
+    vertex = np.empty(count, dtype=dtype)
+    for i, name in enumerate(dtype.names):
+        vertex[name] = table[:, i]
+    return vertex
+
+
 def read_ply(path: str | Path) -> PlyCloud:
-    """Read the vertices of a PLY file: xyz as float32, rgb as uint8 (if present), other properties."""
+    """Read the vertices of a PLY file: xyz as float64 (georeferenced coordinates keep their
+    millimetres), rgb as uint8 (if present), other properties as stored."""
     path = Path(path)
+    file_size = path.stat().st_size
     with open(path, "rb") as handle:
         fmt, elements = _parse_header(handle)
         endian = ">" if fmt == "binary_big_endian" else "<"
@@ -179,16 +207,15 @@ def read_ply(path: str | Path) -> PlyCloud:
                     raise StorageError(f"{path}: list properties in the vertex element are not supported")
                 dtype = np.dtype([(p[1], endian + _PLY_TYPES[p[2]]) for p in element["props"]])
                 if fmt == "ascii":
-                    rows = [handle.readline().split() for _ in range(element["count"])]
-                    table = np.array(rows, dtype=float).reshape(element["count"], len(dtype.names))
-                    vertex = np.empty(element["count"], dtype=dtype)
-                    for i, name in enumerate(dtype.names):
-                        vertex[name] = table[:, i]
+                    vertex = _read_ascii_vertices(handle, path, element["count"], dtype)
                 else:
-                    raw = handle.read(dtype.itemsize * element["count"])
-                    if len(raw) != dtype.itemsize * element["count"]:
-                        raise StorageError(f"{path}: PLY vertex data is truncated")
-                    vertex = np.frombuffer(raw, dtype=dtype)
+                    need = dtype.itemsize * element["count"]
+                    if need > file_size - handle.tell():  # also guards against a huge bogus count
+                        raise StorageError(
+                            f"{path}: PLY vertex data is truncated (header says {element['count']} "
+                            f"vertices = {need} bytes, the file has {file_size - handle.tell()} left)"
+                        )
+                    vertex = np.frombuffer(handle.read(need), dtype=dtype)
                 break
             # skip an element stored before the vertices
             if fmt == "ascii":
@@ -197,14 +224,14 @@ def read_ply(path: str | Path) -> PlyCloud:
             elif is_list:
                 raise StorageError(f"{path}: cannot skip list element {element['name']!r} before vertices")
             else:
-                size = sum(np.dtype(_PLY_TYPES[p[2]]).itemsize for p in element["props"])
-                handle.seek(size * element["count"], 1)
+                record_size = sum(np.dtype(_PLY_TYPES[p[2]]).itemsize for p in element["props"])
+                handle.seek(record_size * element["count"], 1)
     if vertex is None:
         raise StorageError(f"{path}: PLY file has no vertex element")
     names = vertex.dtype.names
     if not {"x", "y", "z"} <= set(names):
         raise StorageError(f"{path}: PLY vertices lack x/y/z")
-    points = np.stack([vertex["x"], vertex["y"], vertex["z"]], axis=1).astype(np.float32)
+    points = np.stack([vertex["x"], vertex["y"], vertex["z"]], axis=1).astype(np.float64)
     colors = None
     if {"red", "green", "blue"} <= set(names):
         colors = np.stack([vertex["red"], vertex["green"], vertex["blue"]], axis=1)

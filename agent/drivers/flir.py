@@ -69,8 +69,25 @@ _CAMERA_STRINGS = {
     0x114: ("camera_software", 16),
     0x170: ("lens_model", 32),
 }
-_CAMERA_RAW_MEDIAN = 0x338  # u16: median raw value, used to settle the raw image's byte order
-_CAMERA_RAW_RANGE = 0x33C
+_CAMERA_RAW_MEDIAN = 0x338  # u16: median raw value (reported only)
+_CAMERA_RAW_RANGE = 0x33C  # u16: raw range of the scene, used to settle the raw image's byte order
+
+
+# physical ranges of the parameters: (low, high, low is excluded). Temperatures cover what a thermal
+# camera can measure (FLIR's widest ranges reach -40..2000 degC); humidity is a fraction after percent
+# conversion; distances beyond 10 km are no thermography.
+_PARAM_RANGES: dict[str, tuple[float | None, float | None, bool]] = {
+    "emissivity": (0.0, 1.0, True),
+    "object_distance_m": (0.0, 10_000.0, False),
+    "reflected_temp_c": (-273.15, 3000.0, True),
+    "atmospheric_temp_c": (-100.0, 200.0, False),
+    "ir_window_temp_c": (-273.15, 3000.0, True),
+    "ir_window_transmission": (0.0, 1.0, True),
+    "relative_humidity": (0.0, 1.0, False),
+    "planck_r1": (0.0, None, True),
+    "planck_r2": (0.0, None, True),
+    "planck_b": (0.0, None, True),
+}
 
 
 @dataclass(frozen=True)
@@ -94,6 +111,21 @@ class FlirParams:
     atm_beta1: float = -0.002276
     atm_beta2: float = -0.00667
     atm_x: float = 1.9
+
+    def __post_init__(self) -> None:
+        for spec in fields(self):
+            value = getattr(self, spec.name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"{spec.name}: want a number, got {type(value).__name__}")
+            if not math.isfinite(value):
+                raise ValueError(f"{spec.name}: {value} is not a finite number")
+            low, high, low_open = _PARAM_RANGES.get(spec.name, (None, None, False))
+            if low is not None and (value < low or (low_open and value == low)):
+                raise ValueError(
+                    f"{spec.name}: {value:g} is out of range ({'>' if low_open else '>='} {low:g})"
+                )
+            if high is not None and value > high:
+                raise ValueError(f"{spec.name}: {value:g} is out of range (<= {high:g})")
 
     def overridden(self, **overrides: float | None) -> FlirParams:
         """A copy with the given fields replaced (``None`` keeps the file's value).
@@ -310,7 +342,11 @@ def _parse_camera_info(record: bytes, source: str) -> tuple[FlirParams, dict[str
         order + "H", record[_CAMERA_RAW_MEDIAN : _CAMERA_RAW_MEDIAN + 2]
     )[0]
     info["raw_value_range"] = struct.unpack(order + "H", record[_CAMERA_RAW_RANGE : _CAMERA_RAW_RANGE + 2])[0]
-    return FlirParams(**values), info
+    try:
+        params = FlirParams(**values)
+    except ValueError as exc:
+        raise ProtocolError(source, f"FLIR CameraInfo stores an impossible parameter: {exc}") from None
+    return params, info
 
 
 def _paeth(a: int, b: int, c: int) -> int:
@@ -387,7 +423,36 @@ def decode_png_gray16(png: bytes, source: str = "png") -> np.ndarray:
     return out.view(">u2").reshape(height, width).astype(np.uint16)
 
 
-def _parse_raw_data(record: bytes, median_hint: int | None, source: str) -> tuple[np.ndarray, str]:
+def _roughness(image: np.ndarray) -> float:
+    """Mean absolute difference of horizontal neighbours, relative to the image's spread: a real thermal
+    image is smooth; read with the wrong byte order its noise lands in the high byte and it is not."""
+    values = image.astype(np.float64)
+    spread = float(np.percentile(values, 99) - np.percentile(values, 1)) or 1.0
+    return float(np.mean(np.abs(np.diff(values, axis=1)))) / spread
+
+
+def pick_byte_order(candidates: tuple[np.ndarray, np.ndarray], range_hint: int | None) -> int:
+    """Index of the right reading of the raw samples.
+
+    The camera records the raw range of the scene (CameraInfo 0x33C, ExifTool's RawValueRange); the
+    right order's max - min is close to it (within a factor 3 on the public files: the camera measures it
+    on a window of the frame) while the swapped one's is scrambled, usually most of 0..65535. When the
+    hint does not settle it (absent, zero, or both readings within a factor 4 of each other's fit), the
+    smoother image wins. The recorded median is
+    not used: cameras write it from a window of the frame, and on one public file it picked the wrong
+    order."""
+    roughness = [_roughness(image) for image in candidates]
+    smoother = int(np.argmin(roughness))
+    if range_hint:
+        spans = [max(int(image.max()) - int(image.min()), 1) for image in candidates]
+        errors = [abs(math.log(span / range_hint)) for span in spans]
+        best = int(np.argmin(errors))
+        if errors[1 - best] - errors[best] > math.log(4.0):
+            return best
+    return smoother
+
+
+def _parse_raw_data(record: bytes, range_hint: int | None, source: str) -> tuple[np.ndarray, str]:
     if len(record) < 32:
         raise ProtocolError(source, "FLIR RawData record too short")
     order = _record_order(record)
@@ -395,7 +460,6 @@ def _parse_raw_data(record: bytes, median_hint: int | None, source: str) -> tupl
     body = record[32:]
     if body[:8] == b"\x89PNG\r\n\x1a\n":
         image, fmt = decode_png_gray16(body, source), "png"
-        candidates = (image, image.byteswap())
     else:
         need = 2 * width * height
         if width == 0 or height == 0 or len(body) < need:
@@ -404,18 +468,13 @@ def _parse_raw_data(record: bytes, median_hint: int | None, source: str) -> tupl
             )
         image = np.frombuffer(body, dtype=order + "u2", count=width * height).reshape(height, width)
         image, fmt = image.astype(np.uint16), "raw"
-        candidates = (image, image.byteswap())
     if image.shape != (height, width):
         raise ProtocolError(
             source, f"FLIR raw image is {image.shape[1]}x{image.shape[0]}, header says {width}x{height}"
         )
-    # the byte order of the samples is not marked reliably (PNG ones are usually little-endian);
-    # pick the interpretation whose median matches the camera's recorded median, else the smoother one
-    if median_hint:
-        chosen = min(candidates, key=lambda im: abs(float(np.median(im)) - median_hint))
-    else:
-        chosen = min(candidates, key=lambda im: float(np.mean(np.abs(np.diff(im.astype(np.int32), axis=1)))))
-    return np.ascontiguousarray(chosen), fmt
+    # the byte order of the samples is not marked reliably (PNG ones are usually little-endian)
+    candidates = (image, image.byteswap())
+    return np.ascontiguousarray(candidates[pick_byte_order(candidates, range_hint)]), fmt
 
 
 def read_flir_jpeg(source: str | Path | bytes, *, device: str | None = None) -> FlirImage:
@@ -440,7 +499,7 @@ def read_flir_jpeg(source: str | Path | bytes, *, device: str | None = None) -> 
     if RECORD_RAW_DATA not in records:
         raise ProtocolError(label, "FLIR data has no RawData record: no raw thermal image")
     params, info = _parse_camera_info(records[RECORD_CAMERA_INFO], label)
-    raw, fmt = _parse_raw_data(records[RECORD_RAW_DATA], info.get("raw_value_median"), label)
+    raw, fmt = _parse_raw_data(records[RECORD_RAW_DATA], info.get("raw_value_range"), label)
     return FlirImage(raw=raw, params=params, info=info, raw_format=fmt)
 
 
