@@ -18,6 +18,7 @@ from typing import Any
 import structlog
 
 from agent.errors import PhenoRigError
+from host.cli_types import bounded_int, finite_float
 
 log = structlog.get_logger("phenorig.host")
 
@@ -29,8 +30,18 @@ def _record_parser(sub: Any) -> None:
     p.add_argument("--connect", action="append", default=[], help="Zenoh endpoint of an agent (repeatable)")
     p.add_argument("--rig", default=None, help="record this rig only (default: the config's rig, or all)")
     p.add_argument("--prefix", default=None, help="key prefix (default: the config's, or phenorig)")
-    p.add_argument("--runs", type=int, default=0, help="exit after this many complete runs (0: run forever)")
-    p.add_argument("--timeout", type=float, default=0.0, help="with --runs: give up after S seconds")
+    p.add_argument(
+        "--runs",
+        type=bounded_int(0, 1_000_000),
+        default=0,
+        help="exit after this many complete runs (0: forever)",
+    )
+    p.add_argument(
+        "--timeout",
+        type=finite_float(0.0, 7 * 86400.0),
+        default=0.0,
+        help="with --runs: give up after S seconds",
+    )
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -148,6 +159,15 @@ def _why(exc: BaseException) -> str:
     if isinstance(exc, OSError) and exc.strerror:
         name = exc.filename if exc.filename is not None else ""
         return f"{name}: {exc.strerror}" if name else exc.strerror
+    if isinstance(exc, UnicodeDecodeError):
+        return "not a text file (UTF-8 expected): binary or another encoding"
+    if isinstance(exc, json.JSONDecodeError):
+        return f"not valid JSON ({exc})"
+    if type(exc).__name__ == "error" and type(exc).__module__.startswith("cv2"):
+        # OpenCV's own words say which check failed: keep that part
+        text = str(exc)
+        detail = text.split("error: ", 2)[-1].strip() if "error: " in text else text
+        return f"OpenCV refused the input: {' '.join(detail.split())}"
     if isinstance(exc, KeyError):
         return f"missing field {exc.args[0]!r}" if exc.args else "missing field"
     text = " ".join(str(exc).split())  # one line
@@ -197,7 +217,10 @@ def main(argv: list[str] | None = None) -> int:
         return _dispatch(argv)
     except SystemExit as exc:  # argparse has printed its usage line and "error: ..."
         code = exc.code
-        return code if isinstance(code, int) else (0 if code is None else 2)
+        if isinstance(code, str):  # SystemExit("why") from a pipeline
+            print(f"error: {what}: {' '.join(code.split())}", file=sys.stderr)
+            return 2
+        return code if isinstance(code, int) else 0
     except KeyboardInterrupt:
         print(f"error: {what}: interrupted", file=sys.stderr)
         return 130

@@ -438,11 +438,10 @@ _REQUIRED = {
 
 def load_calibration(path: str | Path) -> dict:
     """Read and check a calibration JSON written by ``save_calibration``."""
+    from host.files.schemas import load_json
+
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise StorageError(f"{path}: cannot read calibration JSON: {exc}") from exc
+    data = load_json(path)  # strict: NaN/Infinity and duplicate keys refused
     schema = data.get("schema") if isinstance(data, dict) else None
     if schema not in _REQUIRED:
         raise StorageError(f"{path}: 'schema' must be one of {sorted(_REQUIRED)}, got {schema!r}")
@@ -456,6 +455,10 @@ def load_calibration(path: str | Path) -> dict:
         ]
     if missing:
         raise StorageError(f"{path}: calibration lacks {', '.join(missing)}")
+    if schema == STEREO_SCHEMA:  # types and sizes of every field (docs/schemas/)
+        from host.files.schemas import validate
+
+        validate(data, "stereo_calibration", str(path))
     return data
 
 
@@ -469,18 +472,29 @@ def _paths(pattern: str) -> list[Path]:
 
 def main_calibrate(argv: list[str]) -> int:
     """``python -m host calibrate``: mono (``--images``) or stereo (``--left`` + ``--right``)."""
+    from host.cli_types import bounded_int, finite_float
+
     parser = argparse.ArgumentParser(prog="python -m host calibrate", description=__doc__.split("\n")[0])
     parser.add_argument("--images", help="glob of single-camera views, e.g. 'cal/left*.jpg'")
     parser.add_argument("--left", help="glob of left views (stereo); paired with --right in sorted order")
     parser.add_argument("--right", help="glob of right views (stereo)")
     parser.add_argument("--board", choices=("chessboard", "charuco"), default="chessboard")
-    parser.add_argument("--columns", type=int, default=9, help="chessboard inner corners / ChArUco squares")
-    parser.add_argument("--rows", type=int, default=6)
-    parser.add_argument("--square-mm", type=float, default=25.0)
-    parser.add_argument("--marker-mm", type=float, default=None, help="ChArUco marker side")
+    parser.add_argument(
+        "--columns", type=bounded_int(2, 200), default=9, help="chessboard inner corners / ChArUco squares"
+    )
+    parser.add_argument("--rows", type=bounded_int(2, 200), default=6)
+    parser.add_argument("--square-mm", type=finite_float(0.0, 10000.0, low_open=True), default=25.0)
+    parser.add_argument(
+        "--marker-mm",
+        type=finite_float(0.0, 10000.0, low_open=True),
+        default=None,
+        help="ChArUco marker side",
+    )
     parser.add_argument("--dictionary", default="DICT_5X5_100")
     parser.add_argument("--rational", action="store_true", help="8-coefficient rational distortion model")
-    parser.add_argument("--alpha", type=float, default=0.0, help="stereoRectify free scaling (0..1)")
+    parser.add_argument(
+        "--alpha", type=finite_float(0.0, 1.0), default=0.0, help="stereoRectify free scaling (0..1)"
+    )
     parser.add_argument("--out", required=True, help="calibration JSON to write (a PNG is written beside it)")
     args = parser.parse_args(argv)
     spec = BoardSpec(

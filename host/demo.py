@@ -202,6 +202,8 @@ def _print_summary(summary: dict[str, Any]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from host.cli_types import finite_float
+
     p = argparse.ArgumentParser(prog="python -m host demo", description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, default=Path("runs"))
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
@@ -209,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
         "--plan", action="append", default=None, help="plan to run (repeatable; default: sweep24 and stems)"
     )
     p.add_argument("--no-process", action="store_true", help="record only")
-    p.add_argument("--timeout", type=float, default=300.0)
+    p.add_argument("--timeout", type=finite_float(1.0, 86400.0, unit="s"), default=300.0)
     args = p.parse_args(argv)
     t0 = time.monotonic()
     summaries = run_demo(

@@ -450,6 +450,114 @@ def _features_per_image(database: Path) -> dict[str, int]:
         return {image.name: db.num_keypoints_for_image(image.image_id) for image in db.read_all_images()}
 
 
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of an image file; ``ReconstructionError`` when it cannot be read."""
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise ReconstructionError(f"sfm/input: {path} is not a readable image")
+    return int(image.shape[1]), int(image.shape[0])
+
+
+def check_image_sizes(image_dir: Path, names: Sequence[str], intrinsics: Intrinsics) -> None:
+    """One camera, one resolution: name the images whose size differs from the intrinsics'."""
+    sizes = {n: image_size(image_dir / n) for n in names}
+    expected = (intrinsics.width, intrinsics.height)
+    odd = {n: size for n, size in sizes.items() if size != expected}
+    if odd:
+        shown = ", ".join(f"{n} is {w}x{h}" for n, (w, h) in list(odd.items())[:4])
+        raise ReconstructionError(
+            f"sfm/input: image sizes differ from the intrinsics' {expected[0]}x{expected[1]} "
+            f"({len(odd)} of {len(names)}: {shown}); one camera at one resolution is expected "
+            f"(resize the images or give the intrinsics of that size)"
+        )
+
+
+def focal_consistency(result: SfmResult) -> tuple[float, float]:
+    """(focal the matches prefer, given focal), px: a copy of the model bundle-adjusted with the focal
+    length free. Fixed wrong intrinsics still give a tidy model (focal trades against distance), but
+    the free focal drifts back towards the true one (1.5x wrong on the temple ring: 29 % away)."""
+    model = pycolmap.Reconstruction(result.reconstruction)
+    adjustment = pycolmap.BundleAdjustmentOptions()
+    adjustment.refine_focal_length = True
+    adjustment.refine_principal_point = False
+    adjustment.refine_extra_params = False
+    adjustment.print_summary = False
+    adjustment.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    with _colmap_warnings_only():
+        pycolmap.bundle_adjustment(model, adjustment)
+    camera = next(iter(model.cameras.values()))
+    given = 0.5 * (result.intrinsics.fx + result.intrinsics.fy)
+    return float(0.5 * (camera.params[0] + camera.params[1])), float(given)
+
+
+def assess_sfm(result: SfmResult, options: SfmOptions | None = None, max_focal_error: float = 0.10) -> dict:
+    """``trustworthy``, ``checks`` (every check with its figure and limit) and ``quality`` (the failed
+    ones, plus what the pipeline itself flagged) of an SfM result, as ``host process`` reports them."""
+    options = options or SfmOptions()
+    checks = []
+
+    def check(name: str, passed: bool, figure: float, limit: str, detail: str) -> None:
+        checks.append(
+            {
+                "check": name,
+                "passed": bool(passed),
+                "figure": round(figure, 4),
+                "limit": limit,
+                "detail": detail,
+            }
+        )
+
+    share = len(result.cam_from_world) / max(len(result.image_names), 1)
+    check(
+        "registered_share",
+        share >= 0.999,
+        share,
+        "all images",
+        f"{len(result.cam_from_world)} of {len(result.image_names)} images registered",
+    )
+    check(
+        "reprojection_px",
+        result.mean_reprojection_px <= options.max_mean_reprojection_px,
+        result.mean_reprojection_px,
+        f"<= {options.max_mean_reprojection_px}",
+        "mean reprojection error",
+    )
+    preferred, given = focal_consistency(result)
+    error = preferred / given - 1.0
+    check(
+        "focal_consistency",
+        abs(error) <= max_focal_error,
+        error,
+        f"|error| <= {max_focal_error:.0%}",
+        f"with the focal length free the model prefers {preferred:.0f} px, {error:+.0%} from the given "
+        f"{given:.0f} px"
+        + ("" if abs(error) <= max_focal_error else ": wrong intrinsics (or resized images)?"),
+    )
+    if result.alignment is not None:
+        check(
+            "scale",
+            True,
+            result.alignment.rms,
+            "pose priors fitted (else refused)",
+            f"metric by the pose priors, rms camera-centre residual {result.alignment.rms * 1e3:.2f} mm",
+        )
+    failed = [f"{c['check']}: {c['detail']}" for c in checks if not c["passed"]]
+    # the registered share is already in the pipeline's own list when images were left out
+    quality = list(result.quality) + [
+        q
+        for q in failed
+        if not (q.startswith("registered_share") and any("registered" in r for r in result.quality))
+    ]
+    metric = result.alignment is not None
+    return {
+        "trustworthy": not quality,
+        "quality": quality,
+        "checks": checks,
+        "metric": metric,
+        "units": "m" if metric else "arbitrary (no pose or scale prior: the model is up to scale)",
+    }
+
+
 def run_sfm(
     image_dir: Path,
     image_names: Sequence[str],
@@ -490,6 +598,7 @@ def run_sfm(
     missing = [n for n in names if not (Path(image_dir) / n).is_file()]
     if missing:
         raise ReconstructionError(f"sfm/input: images not found in {image_dir}: {missing[:5]}")
+    check_image_sizes(Path(image_dir), names, intrinsics)
     owns_work_dir = work_dir is None
     work_dir = Path(tempfile.mkdtemp(prefix="phenorig-sfm-")) if work_dir is None else Path(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
@@ -853,68 +962,95 @@ def plot_sfm(result: SfmResult, path: Path) -> Path:
     return Path(path)
 
 
-def _parse_intrinsics(text: str, image_path: Path) -> Intrinsics:
-    values = [float(v) for v in text.split(",")]
-    if len(values) != 4:
-        raise SystemExit("--intrinsics wants fx,fy,cx,cy")
-    height, width = cv2.imread(str(image_path), cv2.IMREAD_UNCHANGED).shape[:2]
-    return Intrinsics(*values, width=width, height=height)
+def _sfm_parser() -> argparse.ArgumentParser:
+    from host.cli_types import bounded_int, existing_dir, existing_file, finite_float
+
+    parser = argparse.ArgumentParser(prog="python -m host sfm", description=main_sfm.__doc__)
+    parser.add_argument("images_dir", type=existing_dir)
+    parser.add_argument("--out", type=Path, help="products folder (default IMAGES_DIR/sfm)")
+    parser.add_argument("--intrinsics", help="fx,fy,cx,cy in pixels, or a JSON file with them (kept fixed)")
+    parser.add_argument(
+        "--middlebury-par",
+        type=existing_file,
+        help="Middlebury *_par.txt: take K from it and report camera-centre errors",
+    )
+    parser.add_argument("--masks-dir", type=existing_dir, help="folder of masks (non-zero = object)")
+    parser.add_argument("--matching", choices=["auto", "exhaustive", "ring"], default="auto")
+    parser.add_argument("--pattern", default="*.png", help="image file pattern (default *.png)")
+    parser.add_argument(
+        "--angles", type=existing_file, help="CSV image,angle_deg: the ring order of the views"
+    )
+    parser.add_argument("--angle-start", type=finite_float(-360, 360), help="angle of the first image (deg)")
+    parser.add_argument(
+        "--angle-step", type=finite_float(-359.99, 359.99), help="angle step in name order (deg)"
+    )
+    parser.add_argument("--seed", type=bounded_int(0, 2**31 - 1), default=0)
+    return parser
+
+
+def _ring_hint(options: SfmOptions, count: int, ordered_by_angles: bool) -> str:
+    mode = options.matching
+    why = "--matching ring"
+    if mode == "auto":
+        mode = "exhaustive" if count <= options.exhaustive_up_to else "ring"
+        why = f"auto: {count} views > {options.exhaustive_up_to}"
+    if mode != "ring" or ordered_by_angles:
+        return ""
+    return (
+        f" [ring matching ({why}) pairs each view with its "
+        f"neighbours in file-name order; if the names are not in angle order give --angles CSV (or "
+        f"--angle-start/--angle-step), or use --matching exhaustive]"
+    )
 
 
 def main_sfm(argv: list[str]) -> int:
-    """``python -m host sfm IMAGES_DIR``: reconstruct a folder of images; prints a JSON summary."""
-    parser = argparse.ArgumentParser(prog="python -m host sfm", description=main_sfm.__doc__)
-    parser.add_argument("images_dir", type=Path)
-    parser.add_argument("--out", type=Path, help="products folder (default IMAGES_DIR/sfm)")
-    parser.add_argument("--intrinsics", help="fx,fy,cx,cy in pixels (kept fixed)")
-    parser.add_argument(
-        "--middlebury-par",
-        type=Path,
-        help="Middlebury *_par.txt: take K from it and report camera-centre errors",
-    )
-    parser.add_argument("--masks-dir", type=Path, help="folder of <image name>.png masks (non-zero = object)")
-    parser.add_argument("--matching", choices=["auto", "exhaustive", "ring"], default="auto")
-    parser.add_argument("--pattern", default="*.png", help="image file pattern (default *.png)")
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(argv)
+    """``python -m host sfm IMAGES_DIR``: reconstruct a folder of images; prints a JSON summary with
+    ``trustworthy`` and ``quality``."""
+    from host.files.inputs import angles_from_step, find_masks, read_angles, read_intrinsics
 
-    names = sorted(p.name for p in args.images_dir.glob(args.pattern))
+    parser = _sfm_parser()
+    args = parser.parse_args(argv)
+    names = sorted(p.name for p in args.images_dir.glob(args.pattern) if p.is_file())
     if not names:
-        parser.error(f"no images matching {args.pattern} in {args.images_dir}")
+        raise ReconstructionError(f"sfm/input: no images matching {args.pattern} in {args.images_dir}")
     truth = None
+    width, height = image_size(args.images_dir / names[0])
     if args.middlebury_par:
         calibrations, truth = load_middlebury_cameras(args.middlebury_par)
         names = [n for n in names if n in truth]
+        if not names:
+            raise ReconstructionError(f"sfm/input: {args.middlebury_par} names none of the images")
         k = calibrations[names[0]]
-        height, width = cv2.imread(str(args.images_dir / names[0])).shape[:2]
         intrinsics = Intrinsics(k[0, 0], k[1, 1], k[0, 2], k[1, 2], width, height)
     elif args.intrinsics:
-        intrinsics = _parse_intrinsics(args.intrinsics, args.images_dir / names[0])
+        intrinsics = Intrinsics.from_dict(read_intrinsics(args.intrinsics, width, height))
     else:
         parser.error("give --intrinsics fx,fy,cx,cy or --middlebury-par FILE (intrinsics are kept fixed)")
-    masks = None
-    if args.masks_dir:
-        masks = {}
-        for name in names:
-            mask = cv2.imread(str(args.masks_dir / f"{name}.png"), cv2.IMREAD_GRAYSCALE)
-            if mask is not None:
-                masks[name] = mask
+    angles = None
+    if args.angles:
+        angles = read_angles(args.angles, names)
+    elif (args.angle_start is None) != (args.angle_step is None):
+        parser.error("--angle-start and --angle-step go together")
+    elif args.angle_step is not None:
+        angles = angles_from_step(names, args.angle_start, args.angle_step)
+    if angles:  # the ring order comes from the angles, never from the names
+        names = sorted(names, key=lambda n: angles[n])
+    masks = find_masks(args.masks_dir, names, (height, width)) if args.masks_dir else None
+    options = SfmOptions(matching=args.matching, seed=args.seed)
     try:
-        result = run_sfm(
-            args.images_dir,
-            names,
-            intrinsics,
-            masks=masks,
-            options=SfmOptions(matching=args.matching, seed=args.seed),
-        )
+        result = run_sfm(args.images_dir, names, intrinsics, masks=masks, options=options)
     except ReconstructionError as error:
-        print(json.dumps({"error": str(error)}))
-        return 2
+        hint = _ring_hint(options, len(names), bool(angles)) if "registered" in str(error) else ""
+        raise ReconstructionError(f"{error}{hint}") from None
     summary = result.summary()
+    summary.update(assess_sfm(result, options))
+    if angles:
+        summary["angles_deg"] = {n: angles[n] for n in names}
     if truth is not None:
         errors = centre_errors(result, truth)
         summary["centre_error_vs_truth"] = {k: v for k, v in errors.items() if k != "per_image_m"}
     out_dir = args.out or (args.images_dir / "sfm")
     summary["products"] = {k: str(v) for k, v in save_sfm_products(result, out_dir).items()}
-    print(json.dumps(summary, indent=1))
+    (Path(out_dir) / "sfm_summary.json").write_text(json.dumps(summary, indent=1, default=str))
+    print(json.dumps(summary, indent=1, default=str))
     return 0

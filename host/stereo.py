@@ -719,23 +719,33 @@ def process_stereo_run(
 
 def main_stereo(argv: list[str]) -> int:
     """``python -m host stereo``: a recorded run (RUN_DIR) or one pair (--left/--right)."""
+    from host.cli_types import finite_float
+
     parser = argparse.ArgumentParser(prog="python -m host stereo", description=__doc__.split("\n")[0])
     parser.add_argument("run_dir", nargs="?", help="recorded run folder")
     parser.add_argument("--left", help="left image (single-pair mode)")
     parser.add_argument("--right", help="right image (single-pair mode)")
     parser.add_argument("--calibration", help="stereo calibration JSON from 'python -m host calibrate'")
-    parser.add_argument("--focal-px", type=float, help="focal length of an already rectified pair")
-    parser.add_argument("--baseline-m", type=float, help="baseline of an already rectified pair")
+    parser.add_argument(
+        "--focal-px",
+        type=finite_float(0.0, 1e6, low_open=True),
+        help="focal length of an already rectified pair",
+    )
+    parser.add_argument(
+        "--baseline-m",
+        type=finite_float(0.0, 100.0, low_open=True),
+        help="baseline of an already rectified pair",
+    )
     parser.add_argument(
         "--match-depth",
-        type=float,
+        type=finite_float(0.0, 1e4, low_open=True),
         nargs=2,
         metavar=("NEAR", "FAR"),
         help="depth range of interest in metres (sets the disparity search)",
     )
     parser.add_argument(
         "--depth-cut",
-        type=float,
+        type=finite_float(0.0, 1e4, low_open=True),
         nargs=2,
         metavar=("NEAR", "FAR"),
         help="keep points in this depth range (m); default: the matched range",
@@ -761,6 +771,18 @@ def main_stereo(argv: list[str]) -> int:
     left, right = cv2.imread(args.left), cv2.imread(args.right)
     if left is None or right is None:
         raise StorageError(f"cannot read {args.left if left is None else args.right}")
+    if left.shape != right.shape:  # before any matching: say it plainly
+        raise StorageError(
+            f"left {args.left} is {left.shape[1]}x{left.shape[0]}, right {args.right} is "
+            f"{right.shape[1]}x{right.shape[0]}: a stereo pair has one size"
+        )
+    if calibration is not None and list(calibration["image_size"]) != [left.shape[1], left.shape[0]]:
+        raise StorageError(
+            f"the pair is {left.shape[1]}x{left.shape[0]}, the calibration {args.calibration} is for "
+            f"{calibration['image_size'][0]}x{calibration['image_size'][1]}"
+        )
+    if calibration is None and (args.focal_px is None or args.baseline_m is None):
+        parser.error("give --calibration, or --focal-px and --baseline-m of an already rectified pair")
     geometry = (
         {"calibration": calibration}
         if calibration is not None

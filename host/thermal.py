@@ -1587,6 +1587,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def main_thermal(argv: list[str]) -> int:
+    from host.cli_types import bounded_int, finite_float
+
     parser = argparse.ArgumentParser(
         prog="python -m host thermal", description="FLIR decoding, thermal-colour fusion and CWSI"
     )
@@ -1594,11 +1596,13 @@ def main_thermal(argv: list[str]) -> int:
     p = sub.add_parser("flir", help="decode a FLIR radiometric JPEG to a degC matrix and picture")
     p.add_argument("jpeg")
     p.add_argument("--out", default=None, help="output stem (default: beside the JPEG)")
-    p.add_argument("--emissivity", type=float)
-    p.add_argument("--distance", dest="object_distance_m", type=float)
-    p.add_argument("--reflected", dest="reflected_temp_c", type=float)
-    p.add_argument("--air-temp", dest="atmospheric_temp_c", type=float)
-    p.add_argument("--humidity", dest="relative_humidity", type=float, help="0-1 or percent")
+    p.add_argument("--emissivity", type=finite_float(0.0, 1.0, low_open=True))
+    p.add_argument("--distance", dest="object_distance_m", type=finite_float(0.0, 10000.0, unit="m"))
+    p.add_argument("--reflected", dest="reflected_temp_c", type=finite_float(-273.15, 3000.0, low_open=True))
+    p.add_argument("--air-temp", dest="atmospheric_temp_c", type=finite_float(-100.0, 200.0))
+    p.add_argument(
+        "--humidity", dest="relative_humidity", type=finite_float(0.0, 100.0), help="0-1 or percent"
+    )
     p.set_defaults(func=_cmd_flir)
     p = sub.add_parser("regions", help="per-object temperatures of FLIR JPEGs over a colour-coded mask")
     p.add_argument("jpegs", nargs="+")
@@ -1606,16 +1610,23 @@ def main_thermal(argv: list[str]) -> int:
     p.add_argument("--object", action="append", help="NUMBER:B,G,R of an object's mask colour (repeatable)")
     p.add_argument("--params", default=None, help="IRimage parameters.csv with per-image object parameters")
     p.add_argument("--out", required=True, help="CSV to write (a PNG is written beside it)")
-    p.add_argument("--emissivity", type=float)
-    p.add_argument("--distance", dest="object_distance_m", type=float)
-    p.add_argument("--reflected", dest="reflected_temp_c", type=float)
-    p.add_argument("--air-temp", dest="atmospheric_temp_c", type=float)
-    p.add_argument("--humidity", dest="relative_humidity", type=float, help="0-1 or percent")
+    p.add_argument("--emissivity", type=finite_float(0.0, 1.0, low_open=True))
+    p.add_argument("--distance", dest="object_distance_m", type=finite_float(0.0, 10000.0, unit="m"))
+    p.add_argument("--reflected", dest="reflected_temp_c", type=finite_float(-273.15, 3000.0, low_open=True))
+    p.add_argument("--air-temp", dest="atmospheric_temp_c", type=finite_float(-100.0, 200.0))
+    p.add_argument(
+        "--humidity", dest="relative_humidity", type=finite_float(0.0, 100.0), help="0-1 or percent"
+    )
     p.set_defaults(func=_cmd_regions)
     p = sub.add_parser("run", help="fuse every capture of a recorded gantry run (CWSI cloud, CSV, PNG)")
     p.add_argument("run_dir")
     p.add_argument("--calibration", default=None, help="stereo calibration JSON with a 'thermal' section")
-    p.add_argument("--air-temp", type=float, default=None, help="air temperature if no sensor is recorded")
+    p.add_argument(
+        "--air-temp",
+        type=finite_float(-40.0, 60.0),
+        default=None,
+        help="air temperature if no sensor is recorded",
+    )
     p.add_argument("--config", default=None, help="JSON of ThermalConfig options")
     p.set_defaults(func=_cmd_run)
     p = sub.add_parser("timeline", help="CWSI versus time across processed runs")
@@ -1627,9 +1638,9 @@ def main_thermal(argv: list[str]) -> int:
     p.add_argument("--left", required=True, help="glob of left images")
     p.add_argument("--thermal", required=True, help="glob of thermal images (float32 degC TIFF/.npy)")
     p.add_argument("--board", default="chessboard", choices=("chessboard", "charuco"))
-    p.add_argument("--columns", type=int, default=9)
-    p.add_argument("--rows", type=int, default=6)
-    p.add_argument("--square-m", type=float, default=0.025)
+    p.add_argument("--columns", type=bounded_int(2, 100), default=9)
+    p.add_argument("--rows", type=bounded_int(2, 100), default=6)
+    p.add_argument("--square-m", type=finite_float(0.0, 1.0, low_open=True), default=0.025)
     p.add_argument("--invert", action="store_true", help="the target's warm squares are the dark ones")
     p.add_argument("--out", default=None, help="where to save (default: update the stereo JSON)")
     p.set_defaults(func=_cmd_calibrate)
