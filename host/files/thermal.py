@@ -130,7 +130,8 @@ def main_thermal_fuse(argv: list[str]) -> int:
     result = process_capture(left, right, thermal, geometry, args.air_temp, ThermalConfig())
     out = args.out or Path(args.left).parent / "fused"
     products = save_capture_products(result, Path(out), args.stem)
-    summary = {**result.summary, "products": products}
+    flags = list(result.summary.get("flags", []))
+    summary = {**result.summary, "quality": flags, "trustworthy": not flags, "products": products}
     (Path(out) / f"{args.stem}_summary.json").write_text(json.dumps(summary, indent=1, default=str))
     print(json.dumps(summary, indent=1, default=str))
     return 0
