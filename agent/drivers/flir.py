@@ -519,11 +519,15 @@ def encode_flir_jpeg(
     camera_model: str = "PhenoRig synthetic",
     raw_byte_order: str = "<",
     segment_size: int = 65000,
+    samples_byte_order: str | None = None,
+    raw_range: int | None = None,
 ) -> bytes:
     """Embed raw counts and parameters into a JPEG the way FLIR cameras lay them out.
 
     For simulated FLIR cameras and for tests of the decoder's byte-order and multi-segment handling.
     ``preview_jpeg`` is any baseline JPEG (the visible picture); the FLIR segments go right after SOI.
+    ``samples_byte_order`` (default: the record's) writes the raw samples in another order than the
+    record header, as some cameras do; ``raw_range`` overrides the recorded raw range (CameraInfo 0x33C).
     """
     if preview_jpeg[:2] != b"\xff\xd8":
         raise ValueError("preview_jpeg is not a JPEG")
@@ -532,7 +536,7 @@ def encode_flir_jpeg(
     order = raw_byte_order
     raw_record = bytearray(32)
     struct.pack_into(order + "HHH", raw_record, 0, 2, width, height)
-    raw_record += raw16.astype(order + "u2").tobytes()
+    raw_record += raw16.astype((samples_byte_order or order) + "u2").tobytes()
     cam = bytearray(0x400)
     struct.pack_into(order + "H", cam, 0, 2)
     for offset, (name, kelvin) in _CAMERA_FLOATS.items():
@@ -542,7 +546,8 @@ def encode_flir_jpeg(
     model = camera_model.encode("latin-1")[:31]
     cam[0xD4 : 0xD4 + len(model)] = model
     struct.pack_into(order + "H", cam, _CAMERA_RAW_MEDIAN, int(np.median(raw16)))
-    struct.pack_into(order + "H", cam, _CAMERA_RAW_RANGE, int(raw16.max()) - int(raw16.min()))
+    span = int(raw16.max()) - int(raw16.min()) if raw_range is None else raw_range
+    struct.pack_into(order + "H", cam, _CAMERA_RAW_RANGE, span)
     records = [(RECORD_CAMERA_INFO, bytes(cam)), (RECORD_RAW_DATA, bytes(raw_record))]
     header_size, index_size = 64, 32 * len(records)
     index, body, offset = bytearray(), bytearray(), header_size + index_size
