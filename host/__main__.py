@@ -1,13 +1,15 @@
 """``python -m host record|process|calibrate|stereo|sfm|thermal|turntable|thermal-fuse|cloud-traits ...``.
 
 A thin CLI over plain functions, with one error boundary (``main``): every bad input ends in one line
-``error: <command>: <why>`` on stderr and exit code 2, never a traceback.
+``error: <command>: <why>`` on stderr and exit code 2, never a traceback (``PHENORIG_TRACEBACK=1``
+shows it, for developers).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
@@ -228,8 +230,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {what}: input nested too deeply ({exc})", file=sys.stderr)
         return 2
     except Exception as exc:  # noqa: BLE001  (the boundary: whatever the input broke, one clean line)
+        if os.environ.get("PHENORIG_TRACEBACK"):  # for developers: the whole story
+            raise
         print(f"error: {what}: {_why(exc)}", file=sys.stderr)
-        log.debug("error detail", command=what, exc_info=True)
         return 2
 
 

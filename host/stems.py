@@ -796,12 +796,14 @@ def process_stems_run(
 
 def main_stems(argv: list[str]) -> int:
     """``python -m host stems RUN_DIR``: stem diameters of a recorded field-stereo run."""
+    from host.cli_types import finite_float
+
     parser = argparse.ArgumentParser(prog="python -m host stems", description=main_stems.__doc__)
     parser.add_argument("run_dir", help="recorded run folder with left/right pairs")
     parser.add_argument("--calibration", help="stereo calibration JSON (else the frames' own geometry)")
     parser.add_argument(
         "--band",
-        type=float,
+        type=finite_float(-10.0, 10.0, unit="m"),
         nargs=2,
         default=DEFAULT_BAND_M,
         metavar=("LOW", "HIGH"),
@@ -809,7 +811,7 @@ def main_stems(argv: list[str]) -> int:
     )
     parser.add_argument(
         "--match-depth",
-        type=float,
+        type=finite_float(0.0, 1e4, low_open=True, unit="m"),
         nargs=2,
         metavar=("NEAR", "FAR"),
         help="depth range of interest in metres (sets the disparity search)",

@@ -1586,6 +1586,19 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_flir_overrides(p: argparse.ArgumentParser) -> None:
+    """The FLIR parameters a user may override, each refused at the door when not physical."""
+    from host.cli_types import finite_float
+
+    p.add_argument("--emissivity", type=finite_float(0.0, 1.0, low_open=True))
+    p.add_argument("--distance", dest="object_distance_m", type=finite_float(0.0, 10000.0, unit="m"))
+    p.add_argument("--reflected", dest="reflected_temp_c", type=finite_float(-273.15, 3000.0, low_open=True))
+    p.add_argument("--air-temp", dest="atmospheric_temp_c", type=finite_float(-100.0, 200.0))
+    p.add_argument(
+        "--humidity", dest="relative_humidity", type=finite_float(0.0, 100.0), help="0-1 or percent"
+    )
+
+
 def main_thermal(argv: list[str]) -> int:
     from host.cli_types import bounded_int, finite_float
 
@@ -1596,13 +1609,7 @@ def main_thermal(argv: list[str]) -> int:
     p = sub.add_parser("flir", help="decode a FLIR radiometric JPEG to a degC matrix and picture")
     p.add_argument("jpeg")
     p.add_argument("--out", default=None, help="output stem (default: beside the JPEG)")
-    p.add_argument("--emissivity", type=finite_float(0.0, 1.0, low_open=True))
-    p.add_argument("--distance", dest="object_distance_m", type=finite_float(0.0, 10000.0, unit="m"))
-    p.add_argument("--reflected", dest="reflected_temp_c", type=finite_float(-273.15, 3000.0, low_open=True))
-    p.add_argument("--air-temp", dest="atmospheric_temp_c", type=finite_float(-100.0, 200.0))
-    p.add_argument(
-        "--humidity", dest="relative_humidity", type=finite_float(0.0, 100.0), help="0-1 or percent"
-    )
+    _add_flir_overrides(p)
     p.set_defaults(func=_cmd_flir)
     p = sub.add_parser("regions", help="per-object temperatures of FLIR JPEGs over a colour-coded mask")
     p.add_argument("jpegs", nargs="+")
@@ -1610,13 +1617,7 @@ def main_thermal(argv: list[str]) -> int:
     p.add_argument("--object", action="append", help="NUMBER:B,G,R of an object's mask colour (repeatable)")
     p.add_argument("--params", default=None, help="IRimage parameters.csv with per-image object parameters")
     p.add_argument("--out", required=True, help="CSV to write (a PNG is written beside it)")
-    p.add_argument("--emissivity", type=finite_float(0.0, 1.0, low_open=True))
-    p.add_argument("--distance", dest="object_distance_m", type=finite_float(0.0, 10000.0, unit="m"))
-    p.add_argument("--reflected", dest="reflected_temp_c", type=finite_float(-273.15, 3000.0, low_open=True))
-    p.add_argument("--air-temp", dest="atmospheric_temp_c", type=finite_float(-100.0, 200.0))
-    p.add_argument(
-        "--humidity", dest="relative_humidity", type=finite_float(0.0, 100.0), help="0-1 or percent"
-    )
+    _add_flir_overrides(p)
     p.set_defaults(func=_cmd_regions)
     p = sub.add_parser("run", help="fuse every capture of a recorded gantry run (CWSI cloud, CSV, PNG)")
     p.add_argument("run_dir")

@@ -173,6 +173,8 @@ def cases(command: str, bad: dict[str, Path]) -> list[list[str]]:
     elif command == "stems":
         c += _files(bad, ["{}"])
         c += _files(bad, [folder, "--calibration", "{}"])
+        c += _numbers([folder, "--band", "{n}", "0.1"])
+        c += _numbers([folder, "--match-depth", "0.2", "{n}"])
     elif command == "sfm":
         c += _files(bad, ["{}", "--intrinsics", "50,50,32,24"])
         c += _files(bad, [folder, "--intrinsics", "{}"])
