@@ -208,11 +208,24 @@ def _dispatch(argv: list[str]) -> int:
     return cmd_process(args)
 
 
+class _CurrentStderr:
+    def write(self, text: str) -> int:
+        return sys.stderr.write(text)
+
+    def flush(self) -> None:
+        sys.stderr.flush()
+
+    def isatty(self) -> bool:
+        return sys.stderr.isatty()
+
+
 def main(argv: list[str] | None = None) -> int:
     """The one error boundary of the host CLI: bad input ends in ``error: <what>: <why>`` and exit 2."""
     from agent.logs import setup_logging
 
-    setup_logging("info", "auto")  # logs go to stderr: stdout carries only results (JSON)
+    # logs go to stderr: stdout carries only results (JSON); looked up per line, so a caller that swaps
+    # sys.stderr (tests, an embedding program) never leaves the logger on a closed stream
+    setup_logging("info", "auto", stream=_CurrentStderr())
     argv = list(sys.argv[1:] if argv is None else argv)
     what = argv[0] if argv and not argv[0].startswith("-") else "host"
     try:
