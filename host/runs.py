@@ -82,6 +82,9 @@ def load_run(run_dir: str | Path) -> RecordedRun:
         raise StorageError(f"{run_dir} is not a recorded run (no {MANIFEST})") from None
     except ValueError as exc:
         raise StorageError(f"{run_dir / MANIFEST} is corrupt: {exc}") from None
+    from host.files.schemas import validate  # docs/schemas/: field types named on error
+
+    validate(manifest, "run_manifest", str(run_dir / MANIFEST))
     frames = []
     index = run_dir / FRAMES_INDEX
     if index.exists():
@@ -93,6 +96,7 @@ def load_run(run_dir: str | Path) -> RecordedRun:
             except ValueError:
                 # a line torn by a power cut is the last one; anything else is corruption
                 raise StorageError(f"{index}:{n}: corrupt metadata line") from None
+            validate(frames[-1], "frame_line", f"{index}:{n}")
     return RecordedRun(path=run_dir, manifest=manifest, frames=frames)
 
 
