@@ -1192,6 +1192,13 @@ def _find_key(obj: Any, key: str) -> Any:
     return None
 
 
+def _thermal_degc(matrix: np.ndarray, source: str) -> np.ndarray:
+    """A recorded thermal frame must be degC: an 8-bit picture or kelvin values are refused."""
+    from host.files.thermal import check_thermal_degc
+
+    return check_thermal_degc(np.asarray(matrix), source)
+
+
 def _load_calibration_file(path: Path) -> tuple[dict, dict]:
     data = json.loads(Path(path).read_text())
     if "stereo" in data and "thermal" in data:
@@ -1311,7 +1318,7 @@ def process_thermal_run(
             result = process_capture(
                 run.image(frames["left"]),
                 run.image(frames["right"]),
-                run.image(frames["thermal"]).astype(np.float32),
+                _thermal_degc(run.image(frames["thermal"]), frames["thermal"].get("file", "thermal")),
                 capture_geometry,
                 float(air),
                 config,
