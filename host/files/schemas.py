@@ -50,8 +50,15 @@ def _field(path) -> str:
 
 
 def validate(obj: Any, kind: str, where: str) -> None:
-    """Raise ``StorageError`` naming ``where`` and the first bad field when ``obj`` breaks the schema."""
+    """Raise ``StorageError`` naming ``where`` and the first bad field when ``obj`` breaks the schema.
+
+    The schemas live in the source tree (``docs/schemas/``); an installation without them (a wheel)
+    says so once in the log and reads files with the pipelines' own checks only."""
     from jsonschema.exceptions import best_match
+
+    if not SCHEMA_DIR.is_dir():
+        _warn_missing_schemas()
+        return
 
     error = best_match(_validator(kind).iter_errors(obj))
     if error is not None:
@@ -61,6 +68,15 @@ def validate(obj: Any, kind: str, where: str) -> None:
         raise StorageError(
             f"{where}: {_field(error.absolute_path)}: {message} (schema docs/schemas/{kind}.schema.json)"
         )
+
+
+@cache
+def _warn_missing_schemas() -> None:
+    import structlog
+
+    structlog.get_logger().warning(
+        "JSON schemas not installed: files checked by the pipelines only", folder=str(SCHEMA_DIR)
+    )
 
 
 def _refuse_constant(token: str):

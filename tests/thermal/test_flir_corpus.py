@@ -53,32 +53,34 @@ def _corpus(shared_data):
     return files
 
 
-def _exiftool(path):
-    """ExifTool's tags and its raw image, decoded by OpenCV: TIFF as written; FLIR's PNGs hold
-    little-endian samples (ExifTool's documentation of RawThermalImage), so they are byte-swapped."""
+def _exiftool(paths, tmp_path):
+    """ExifTool's tags and raw images of ``paths`` (two runs in all), the raw decoded by OpenCV: TIFF as
+    written; FLIR's PNGs hold little-endian samples (ExifTool's documentation of RawThermalImage), so
+    they are byte-swapped."""
+    run = {"capture_output": True, "check": True, "timeout": 120}
     tags = json.loads(
-        subprocess.run(
-            [EXIFTOOL, "-j", "-n", *(f"-{t}" for t in TAGS), str(path)],
-            capture_output=True,
-            check=True,
-            timeout=60,
-        ).stdout
-    )[0]
-    blob = subprocess.run(
-        [EXIFTOOL, "-b", "-RawThermalImage", str(path)], capture_output=True, check=True, timeout=60
-    ).stdout
-    raw = cv2.imdecode(np.frombuffer(blob, np.uint8), cv2.IMREAD_UNCHANGED)
-    if tags["RawThermalImageType"] == "PNG":
-        raw = raw.byteswap()
-    return tags, raw
+        subprocess.run([EXIFTOOL, "-j", "-n", *(f"-{t}" for t in TAGS), *map(str, paths)], **run).stdout
+    )
+    pattern = str(tmp_path / "%f.raw")
+    subprocess.run([EXIFTOOL, "-q", "-b", "-RawThermalImage", "-w", pattern, *map(str, paths)], **run)
+    out = {}
+    for entry in tags:
+        name = entry["SourceFile"].rsplit("/", 1)[-1]
+        blob = (tmp_path / (name.rsplit(".", 1)[0] + ".raw")).read_bytes()
+        raw = cv2.imdecode(np.frombuffer(blob, np.uint8), cv2.IMREAD_UNCHANGED)
+        out[name] = (entry, raw.byteswap() if entry["RawThermalImageType"] == "PNG" else raw)
+    return out
 
 
 @needs_exiftool
-def test_every_file_matches_exiftool(shared_data):
+def test_every_file_matches_exiftool(shared_data, tmp_path):
     models = set()
-    for path in _corpus(shared_data):
+    corpus = _corpus(shared_data)
+    independent = _exiftool(corpus, tmp_path)
+    assert len(independent) == len(corpus)
+    for path in corpus:
         ours = read_flir_jpeg(path)
-        tags, raw = _exiftool(path)
+        tags, raw = independent[path.name]
         models.add(tags["Model"])
         assert ours.raw.shape == (tags["RawThermalImageHeight"], tags["RawThermalImageWidth"]), path.name
         np.testing.assert_array_equal(ours.raw, raw, err_msg=path.name)
