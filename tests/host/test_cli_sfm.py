@@ -56,15 +56,28 @@ def _summary(out: str) -> dict:
 
 
 @pytest.mark.slow
-def test_views_not_named_in_angle_order_register_when_angles_are_given(temple, shuffled, tmp_path, capsys):
-    argv = ["sfm", str(shuffled / "images"), "--intrinsics", _intrinsics(temple[3]), "--matching", "ring"]
+def test_views_out_of_angle_order_register_with_angles_and_a_wrong_focal_is_flagged(
+    temple, shuffled, tmp_path, capsys
+):
+    """One SfM run for both points (the suite's time): names not in angle order register under ring
+    matching once the angles are given, and a focal length 1.5x wrong (which still registers every
+    view at a sub-pixel reprojection error) is caught by the focal-consistency check."""
+    argv = [
+        "sfm",
+        str(shuffled / "images"),
+        "--intrinsics",
+        _intrinsics(temple[3], 1.5),
+        "--matching",
+        "ring",
+    ]
     assert main([*argv, "--angles", str(shuffled / "angles.csv"), "--out", str(tmp_path)]) == 0
     summary = _summary(capsys.readouterr().out)
-    assert summary["registered"] == 16
-    assert summary["trustworthy"] and summary["quality"] == []
     checks = {c["check"]: c for c in summary["checks"]}
-    assert checks["focal_consistency"]["passed"] and abs(checks["focal_consistency"]["figure"]) < 0.05
-    assert checks["registered_share"]["figure"] == 1.0 and not summary["metric"]
+    assert summary["registered"] == 16 and checks["registered_share"]["passed"]
+    assert checks["reprojection_px"]["passed"]  # the model looks fine by its residuals...
+    assert not checks["focal_consistency"]["passed"] and checks["focal_consistency"]["figure"] < -0.15
+    assert not summary["trustworthy"] and any(q.startswith("focal_consistency") for q in summary["quality"])
+    assert not summary["metric"]
     validate(json.loads((tmp_path / "sfm_summary.json").read_text()), "sfm_summary", "sfm_summary")
 
 
@@ -79,18 +92,6 @@ def test_a_ring_failure_without_angles_says_to_give_them(temple, shuffled, monke
     assert "only 8 of 16" in err and "--angles" in err and "--matching exhaustive" in err
     assert main([*argv, "--angles", str(shuffled / "angles.csv")]) == 2  # ordered: no such hint
     assert "--angles" not in capsys.readouterr().err
-
-
-@pytest.mark.slow
-def test_a_focal_length_1_5x_wrong_is_flagged(temple, tmp_path, capsys):
-    folder, _, _, k = temple
-    argv = ["sfm", str(folder), "--intrinsics", _intrinsics(k, 1.5), "--out", str(tmp_path)]
-    assert main(argv) == 0
-    summary = _summary(capsys.readouterr().out)
-    checks = {c["check"]: c for c in summary["checks"]}
-    assert not summary["trustworthy"]
-    assert not checks["focal_consistency"]["passed"] and checks["focal_consistency"]["figure"] < -0.15
-    assert any(q.startswith("focal_consistency") for q in summary["quality"])
 
 
 def test_mixed_image_sizes_are_named(temple, tmp_path, capsys):

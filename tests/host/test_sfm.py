@@ -51,6 +51,15 @@ def test_temple_ring_registers_every_view_with_fixed_intrinsics(temple, temple_m
     assert len(temple_model.points) > 1000
 
 
+def test_right_intrinsics_pass_every_check(temple_model):
+    from host.sfm import assess_sfm
+
+    verdict = assess_sfm(temple_model)
+    checks = {c["check"]: c for c in verdict["checks"]}
+    assert verdict["trustworthy"] and verdict["quality"] == []
+    assert checks["focal_consistency"]["passed"] and abs(checks["focal_consistency"]["figure"]) < 0.05
+
+
 def test_temple_camera_centres_within_2mm_of_ground_truth(temple, temple_model):
     errors = centre_errors(temple_model, temple[3])
     assert errors["compared"] == 16
