@@ -213,6 +213,15 @@ def cases(command: str, bad: dict[str, Path]) -> list[list[str]]:
         c += _numbers([str(bad["truncated_ply"]), "--base-z", "{n}"])
         c += _numbers([str(bad["truncated_ply"]), "--min-leaf-points", "{n}"])
         c += [[str(bad["truncated_ply"]), "--units", "furlongs"], [str(bad["truncated_ply"]), "--up", "w"]]
+    elif command == "import":  # developer 22's (registered on main)
+        c += _files(bad, ["{}", "--out", out])
+        c += _files(bad, [str(bad["random_json"]), "--out", out, "--mapping", "{}"])
+    elif command == "export":  # developer 22's (registered on main)
+        c += _files(bad, ["{}", "--files", out])
+        c += _files(bad, ["{}", "--mcap", out + ".mcap"])
+    else:  # a subcommand registered later: bad files where its first argument goes
+        c += _files(bad, ["{}"])
+        c += _files(bad, ["{}", "--out", out])
     return [[command, *argv] for argv in c]
 
 
