@@ -14,6 +14,7 @@ import zenoh
 
 from agent.bus import Keys, open_session, serve_commands
 from agent.capture.engine import ConditionSuspender, RunEngine, SpoolSuspender
+from agent.capture.folder_lock import lock_storage
 from agent.capture.journal import Journal
 from agent.capture.plans import Schedule
 from agent.capture.schedule import Scheduler
@@ -95,6 +96,7 @@ class Agent:
 
     def start(self) -> None:
         structlog.contextvars.bind_contextvars(rig=self.config.rig.id)
+        lock_storage(self.config.storage.spool_dir, self.config.storage.journal_dir, self.config.rig.id)
         self.open_devices()
         try:
             self.session = open_session(self.config.zenoh)

@@ -42,6 +42,10 @@ class StorageError(PhenoRigError, OSError):
     """Spool, journal or recorded-run storage failed or is corrupt."""
 
 
+class FolderLocked(StorageError, RunStateError):
+    """A spool or journal folder is held by another agent process (the message names its pid)."""
+
+
 class SpoolFull(StorageError):
     """The on-board spool has no room; the run must wait for acknowledgements."""
 

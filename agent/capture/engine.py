@@ -359,8 +359,17 @@ class RunEngine:
                 created_ns=m.get("created_ns", time.time_ns()),
             )
             run.restored_from_step = journaled.next_step
-            user_paused = journaled.state in ("paused", "pausing") and not journaled.interrupted
-            run.user_paused = user_paused or not auto_resume
+            run.suspended_by = journaled.suspended_by if journaled.paused_by == "suspender" else None
+            if rj is not None and not journaled.interrupted:
+                # no shutdown wrote it: the agent was killed or lost power; say so before going on
+                rj.state(
+                    journaled.state,
+                    interrupted=True,
+                    paused_by=journaled.paused_by,
+                    suspended_by=journaled.suspended_by,
+                    reason="the agent stopped without a clean shutdown (crash or power cut)",
+                )
+            run.user_paused = journaled.user_paused or not auto_resume
             self._run_journal = rj
             self._begin(run, RunState.PAUSED if run.user_paused else RunState.RUNNING, restored=True)
             return run
@@ -370,6 +379,7 @@ class RunEngine:
             run = self._require_run()
             if run.state == RunState.PAUSED and run.suspended_by and not run.user_paused:
                 run.user_paused = True  # stays paused after the suspension clears
+                self._journal_pause(run)
                 return run.progress()
             if run.state != RunState.RUNNING:
                 raise RunStateError(f"cannot pause a run that is {run.state.value}")
@@ -387,7 +397,8 @@ class RunEngine:
                 run.user_paused = False
                 if not run.suspended_by:
                     self._transition(run, RunState.RUNNING)
-                # else: it carries on by itself once the suspender clears
+                else:  # it carries on by itself once the suspender clears (after a restart too)
+                    self._journal_pause(run)
                 self._wake.set()
             else:
                 raise RunStateError(f"cannot resume a run that is {run.state.value}")
@@ -478,6 +489,19 @@ class RunEngine:
             raise RunStateError("no run has been started")
         return self.run
 
+    @staticmethod
+    def _paused_by(run: Run) -> str:
+        if run.user_paused:
+            return "user"
+        return "suspender" if run.suspended_by else "shutdown"
+
+    def _journal_pause(self, run: Run, **extra: Any) -> None:
+        """A paused run whose holder changed (the user paused or resumed it while suspended)."""
+        if self._run_journal is not None:
+            self._run_journal.state(
+                "paused", paused_by=self._paused_by(run), suspended_by=run.suspended_by, **extra
+            )
+
     def _transition(self, run: Run, new: RunState, **extra: Any) -> None:
         if new not in TRANSITIONS[run.state]:
             raise RunStateError(f"illegal transition {run.state.value} -> {new.value}")
@@ -490,6 +514,9 @@ class RunEngine:
                 for k, v in extra.items()
                 if k in ("reason", "error", "device", "suspended_by", "interrupted")
             }
+            if new in (RunState.PAUSED, RunState.PAUSING):
+                record["paused_by"] = "user" if new == RunState.PAUSING else self._paused_by(run)
+                record.setdefault("suspended_by", run.suspended_by)
             self._run_journal.state(new.value, **record)
         event = {
             "type": "state",
@@ -767,11 +794,9 @@ class RunEngine:
         run.interrupted = True
         if run.state in (RunState.RUNNING, RunState.PAUSING):
             # a pause the user asked for (pausing) is kept across the restart; otherwise it carries on
-            self._transition(
-                run, RunState.PAUSED, interrupted=not run.user_paused, reason="agent shutting down"
-            )
-        elif self._run_journal is not None:  # already paused (suspended): remember it was not the user
-            self._run_journal.state("paused", interrupted=not run.user_paused)
+            self._transition(run, RunState.PAUSED, interrupted=True, reason="agent shutting down")
+        else:  # already paused (suspended or by the user): keep who holds it, and that it stopped
+            self._journal_pause(run, interrupted=True, reason="agent shutting down")
         if self._run_journal is not None:
             self._run_journal.close()
             self._run_journal = None

@@ -4,7 +4,9 @@ One file per run, ``<journal_dir>/<run_id>.journal``, one JSON record a line, ea
 own CRC-32 (``<json>\\t<crc>``), fsynced before the engine moves on. Records:
 
 - ``plan``: the run's manifest (plan name, plan spec, step count and digest, expected frames);
-- ``state``: every state change (``to``, and ``interrupted`` when the agent stopped mid-run);
+- ``state``: every state change (``to``; for ``paused``, ``paused_by``: ``user``, ``suspender`` or
+  ``shutdown``, with ``suspended_by`` naming the condition; ``interrupted`` when the agent stopped
+  mid-run, written by the shutdown itself or, after a crash or power cut, by the restart);
 - ``step``: a step completed (its frames are in the spool, fsynced, before this line is written).
 
 After a crash or power cut the journal says exactly where the run is: the last line may be torn (its
@@ -27,6 +29,7 @@ from typing import Any
 
 import structlog
 
+from agent.capture.folder_lock import lock_folder
 from agent.errors import StorageError
 
 log = structlog.get_logger("phenorig.journal")
@@ -56,6 +59,19 @@ def _parse(line: bytes) -> dict[str, Any] | None:
     return record if isinstance(record, dict) else None
 
 
+def _paused_by(record: dict[str, Any]) -> str | None:
+    """Who paused the run; journals written before ``paused_by`` existed are read by their other keys."""
+    if record.get("to") not in ("paused", "pausing"):
+        return None
+    if record.get("paused_by") in ("user", "suspender", "shutdown"):
+        return record["paused_by"]
+    if record.get("to") == "pausing":
+        return "user"
+    if record.get("suspended_by"):
+        return "suspender"
+    return "shutdown" if record.get("interrupted") else "user"
+
+
 @dataclass
 class JournaledRun:
     """What a journal file says about a run."""
@@ -64,6 +80,8 @@ class JournaledRun:
     manifest: dict[str, Any]
     state: str
     interrupted: bool = False
+    paused_by: str | None = None  # "user", "suspender" or "shutdown" while the run is paused
+    suspended_by: str | None = None
     completed_steps: set[int] = field(default_factory=set)
     frames: int = 0
     torn_lines: int = 0
@@ -75,6 +93,12 @@ class JournaledRun:
     @property
     def finished(self) -> bool:
         return self.state in FINAL_STATES
+
+    @property
+    def user_paused(self) -> bool:
+        """Paused because a person asked: stays paused after a restart. A run held by a suspender or
+        stopped by a shutdown or crash carries on by itself."""
+        return self.state in ("paused", "pausing") and self.paused_by == "user"
 
     @property
     def next_step(self) -> int:
@@ -146,6 +170,7 @@ class Journal:
             self.root.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise StorageError(f"cannot create the journal folder {self.root}: {exc}") from exc
+        lock_folder(self.root, "journal")  # one agent per journal: a second one is refused
 
     def path_of(self, run_id: str) -> Path:
         return self.root / f"{run_id}{SUFFIX}"
@@ -187,6 +212,8 @@ class Journal:
             elif kind == "state":
                 run.state = record["to"]
                 run.interrupted = bool(record.get("interrupted"))
+                run.suspended_by = record.get("suspended_by")
+                run.paused_by = _paused_by(record)
             elif kind == "step":
                 run.completed_steps.add(int(record["step"]))
                 run.frames += int(record.get("frames", 0))

@@ -23,6 +23,7 @@ from typing import Any
 
 import structlog
 
+from agent.capture.folder_lock import lock_folder
 from agent.codec import checksum
 from agent.errors import SpoolFull, StorageError
 
@@ -79,6 +80,7 @@ class Spool:
             self.root.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise StorageError(f"cannot create the spool folder {self.root}: {exc}") from exc
+        lock_folder(self.root, "spool")  # one agent per spool: a second one is refused
         self._lock = threading.Lock()
         self._room = threading.Condition(self._lock)
         self._index: dict[str, tuple[Path, int]] = {}  # frame_id -> (meta path, bytes)
@@ -239,7 +241,9 @@ class Spool:
                     self._index[meta["frame_id"]] = (path, len(payload))
                     self._used += len(payload)
                     self.largest_entry = max(self.largest_entry, len(payload))
-            for run_dir in self.root.iterdir():  # runs whose frames were all acknowledged
+            for run_dir in (
+                self.root.iterdir()
+            ):  # (the .lock file is not a run folder)  # runs whose frames were all acknowledged
                 if run_dir.is_dir() and run_dir.name != TORN_DIR and not any(run_dir.iterdir()):
                     run_dir.rmdir()
             return list(self.torn)

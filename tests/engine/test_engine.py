@@ -277,7 +277,7 @@ def test_a_user_paused_run_is_restored_paused_and_resumed_by_command(tmp_path):
     wait_for(lambda: run.state == RunState.PAUSED, what="paused")
     engine.interrupt(timeout=5)
     [pending] = Journal(tmp_path / "journal").unfinished()
-    assert not pending.interrupted  # the user's pause is kept
+    assert pending.interrupted and pending.user_paused  # stopped, and the user's pause is kept
     engine2, _, _, sink2 = make_engine(tmp_path)
     run2 = engine2.restore(pending)
     assert run2.state == RunState.PAUSED
@@ -298,7 +298,7 @@ def test_a_pause_requested_before_a_shutdown_is_kept_after_the_restart(tmp_path)
     engine.wait(5)
     assert run.state == RunState.PAUSED
     [pending] = Journal(tmp_path / "journal").unfinished()
-    assert not pending.interrupted
+    assert pending.interrupted and pending.user_paused
     engine2, _, _, _ = make_engine(tmp_path)
     assert engine2.restore(pending).state == RunState.PAUSED
     engine2.abort()
