@@ -27,6 +27,11 @@ def _record_parser(sub: Any) -> None:
     p.add_argument("--prefix", default=None, help="key prefix (default: the config's, or phenorig)")
     p.add_argument("--runs", type=int, default=0, help="exit after this many complete runs (0: run forever)")
     p.add_argument("--timeout", type=float, default=0.0, help="with --runs: give up after S seconds")
+    p.add_argument(
+        "--exit-on-storage-error",
+        action="store_true",
+        help="exit 4 when OUT cannot store (default: withdraw from agents, retry until space returns)",
+    )
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -42,7 +47,13 @@ def cmd_record(args: argparse.Namespace) -> int:
         connect = connect or [e.replace("0.0.0.0", "127.0.0.1") for e in cfg.zenoh.listen]
     zs = ZenohSection(mode="peer", connect=connect, listen=[], multicast_scouting=False)
     session = open_session(zs)
-    recorder = Recorder(args.out, session, prefix=prefix or "phenorig", rig=rig or "*")
+    recorder = Recorder(
+        args.out,
+        session,
+        prefix=prefix or "phenorig",
+        rig=rig or "*",
+        exit_on_storage_error=args.exit_on_storage_error,
+    )
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
@@ -51,6 +62,9 @@ def cmd_record(args: argparse.Namespace) -> int:
         while not stop.is_set():
             if args.runs and len(recorder.completed) >= args.runs:
                 break
+            if recorder.fatal:  # --exit-on-storage-error: nothing was acknowledged that is not stored
+                print(f"storage error: {recorder.storage_error}", file=sys.stderr)
+                return 4
             if args.runs and args.timeout and time.monotonic() - start > args.timeout:
                 print(f"timeout: {len(recorder.completed)} of {args.runs} runs complete", file=sys.stderr)
                 return 1

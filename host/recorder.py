@@ -4,10 +4,18 @@ Lossless by construction: the frame subscriber uses a bounded FIFO channel, so a
 back-pressure to the publisher (which blocks, its frames safe in the board's spool) instead of
 dropping; every frame is verified against its checksum, de-duplicated by identity, written and fsynced
 before it is acknowledged; a run is marked complete only when every expected frame is stored.
+
+Storage errors are a state, not a crash. When the output folder cannot store (disk full, I/O error,
+read-only), the recorder stops acknowledging, withdraws its liveliness token (agents must not count a
+host that cannot store; their spools keep the frames), publishes why on ``<prefix>/_host/<id>/status``
+and probes the folder every ``storage_retry_s``; once a probe write succeeds it reopens its runs from
+disk, declares its token again and the agents re-send everything unacknowledged. With
+``exit_on_storage_error`` it sets ``fatal`` instead, for a supervisor that restarts it elsewhere.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import threading
@@ -66,7 +74,7 @@ class RunWriter:
             }
         )
         self._repair_index()
-        self._index = open(self.path / FRAMES_INDEX, "a", encoding="utf-8")
+        self._index = open(self.path / FRAMES_INDEX, "ab", buffering=0)
 
     def _repair_index(self) -> None:
         """Re-read stored frame ids; drop a last line torn by a crash (its frame is re-sent)."""
@@ -138,19 +146,35 @@ class RunWriter:
             if not ok:
                 raise StorageError(f"frame {fid}: cannot encode {ext}")
             data = buf.tobytes()
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, target)
+        try:
+            with open(tmp, "wb") as fh:
+                fh.write(data)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, target)
+        except OSError:
+            tmp.unlink(missing_ok=True)  # a half-written file must not fill what little room is left
+            raise
         line = {**meta, "file": f"frames/{name}", "received_ns": time.time_ns()}
-        self._index.write(json.dumps(line, separators=(",", ":"), default=str) + "\n")
-        self._index.flush()
-        os.fsync(self._index.fileno())
+        self._append_index((json.dumps(line, separators=(",", ":"), default=str) + "\n").encode())
         self.stored.add(fid)
         self.manifest["received_frames"] = len(self.stored)
         self._update_status()
         return True
+
+    def _append_index(self, data: bytes) -> None:
+        """One fsynced index line; a failed write is cut back off so the next line starts clean."""
+        fd = self._index.fileno()
+        size = os.fstat(fd).st_size
+        try:
+            os.write(fd, data)
+            os.fsync(fd)
+        except OSError:
+            try:
+                os.ftruncate(fd, size)
+            except OSError:
+                pass  # the reopen after recovery repairs the index (a torn line is dropped)
+            raise
 
     def _update_status(self) -> None:
         expected = self.manifest.get("expected_frames")
@@ -182,6 +206,8 @@ class Recorder:
         rig: str = "*",
         ack_period_s: float = 0.05,
         fifo_frames: int = 64,
+        storage_retry_s: float = 1.0,
+        exit_on_storage_error: bool = False,
     ):
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
@@ -198,13 +224,28 @@ class Recorder:
         self._done = threading.Condition()
         self.frames_stored = 0
         self.errors = 0
+        self.storage_retry_s = storage_retry_s
+        self.exit_on_storage_error = exit_on_storage_error
+        self.storage_error: str | None = None  # why the output folder cannot store, while it cannot
+        self.storage_errors = 0  # how many times storage became unusable
+        self.frames_refused = 0  # frames not stored (nor acknowledged) while storage was unusable
+        self.fatal = False  # exit_on_storage_error and storage failed: the caller should exit non-zero
+        self._storage_since_ns: int | None = None
+        self._largest_frame = 0
+        self._refresh: set[tuple[str, str]] = set()  # runs to re-ask the agent about after recovery
         self._frames = session.declare_subscriber(
             f"{prefix}/{rig}/frames/**", zenoh.handlers.FifoChannel(fifo_frames)
         )
         self._events = session.declare_subscriber(f"{prefix}/{rig}/events", zenoh.handlers.FifoChannel(1024))
         # agents watch this token: when a recorder (re)appears they re-send everything unacknowledged
         self.host_id = f"recorder-{uuid.uuid4().hex[:8]}"
-        self._token = session.liveliness().declare_token(f"{prefix}/_host/{self.host_id}")
+        self.status_key = f"{prefix}/_host/{self.host_id}/status"
+        self._token_lock = threading.Lock()
+        self._token: Any = None
+        self._status_pub = session.declare_publisher(
+            self.status_key, encoding=zenoh.Encoding.APPLICATION_JSON
+        )
+        self._declare_token()
         self._threads = [
             threading.Thread(target=self._frame_loop, name="recorder-frames", daemon=True),
             threading.Thread(target=self._event_loop, name="recorder-events", daemon=True),
@@ -217,7 +258,8 @@ class Recorder:
         for t in self._threads:
             t.join(5.0)
         self._flush_acks()
-        for sub in (self._frames, self._events, self._token):
+        self._withdraw_token()
+        for sub in (self._frames, self._events, self._status_pub):
             try:
                 sub.undeclare()
             except Exception:
@@ -228,8 +270,103 @@ class Recorder:
             except Exception:
                 pass
         for w in self.runs.values():
-            w.save()
+            try:
+                w.save()
+            except OSError as exc:
+                log.error("manifest not saved at close", run_id=w.run_id, error=str(exc))
             w.close()
+
+    # -- storage as a state -------------------------------------------------------------------
+    def _declare_token(self) -> None:
+        with self._token_lock:
+            if self._token is None:
+                self._token = self.session.liveliness().declare_token(f"{self.prefix}/_host/{self.host_id}")
+
+    def _withdraw_token(self) -> None:
+        with self._token_lock:
+            token, self._token = self._token, None
+        if token is not None:
+            try:
+                token.undeclare()
+            except Exception:
+                pass
+
+    @property
+    def storing(self) -> bool:
+        """True while the output folder can store (and the liveliness token is declared)."""
+        return self.storage_error is None
+
+    def status(self) -> dict[str, Any]:
+        try:
+            free = os.statvfs(self.out)
+            free_bytes: int | None = free.f_bavail * free.f_frsize
+        except OSError:
+            free_bytes = None
+        return {
+            "host_id": self.host_id,
+            "time_ns": time.time_ns(),
+            "state": "recording" if self.storing else "storage_unavailable",
+            "reason": self.storage_error,
+            "since_ns": self._storage_since_ns,
+            "out": str(self.out),
+            "free_bytes": free_bytes,
+            "frames_stored": self.frames_stored,
+            "frames_refused": self.frames_refused,
+            "storage_errors": self.storage_errors,
+        }
+
+    def _publish_status(self) -> None:
+        try:
+            self._status_pub.put(json.dumps(self.status()).encode())
+        except Exception as exc:
+            log.warning("recorder status not published", error=str(exc))
+
+    def _storage_failed(self, exc: OSError, where: str) -> None:
+        """The folder cannot store: stop acknowledging, withdraw the token, say why."""
+        name = errno.errorcode.get(exc.errno or 0, "OSError")
+        reason = f"{where}: [{name}] {exc.strerror or exc}"
+        if self.storage_error is not None:
+            return
+        self.storage_error = reason
+        self.storage_errors += 1
+        self._storage_since_ns = time.time_ns()
+        self._withdraw_token()
+        log.error(
+            "storage unusable: not acknowledging, liveliness withdrawn until it recovers",
+            out=str(self.out),
+            reason=reason,
+            exit=self.exit_on_storage_error,
+        )
+        self._publish_status()
+        if self.exit_on_storage_error:
+            self.fatal = True
+
+    def _probe_storage(self) -> bool:
+        """Write, fsync and delete a file the size of two frames: can the folder store again?"""
+        probe = self.out / ".storage-probe"
+        try:
+            with open(probe, "wb") as fh:
+                fh.write(b"\0" * max(2 * self._largest_frame, 1 << 20))
+                fh.flush()
+                os.fsync(fh.fileno())
+            return True
+        except OSError as exc:
+            log.debug("storage still unusable", error=str(exc))
+            return False
+        finally:
+            probe.unlink(missing_ok=True)
+
+    def _storage_recovered(self) -> None:
+        """Reopen every run from disk (a write cut short is repaired there), then take frames again."""
+        with self._lock:
+            for key, w in list(self.runs.items()):
+                w.close()
+                self._refresh.add(key)  # its state events may have been missed meanwhile
+            self.runs.clear()
+            was, self.storage_error, self._storage_since_ns = self.storage_error, None, None
+        log.info("storage usable again: recording, liveliness declared", out=str(self.out), was=was)
+        self._declare_token()  # agents see the host (re)appear and re-send all they hold
+        self._publish_status()
 
     # -- runs ---------------------------------------------------------------------------------
     def _writer(self, rig: str, run_id: str) -> RunWriter:
@@ -238,7 +375,8 @@ class Recorder:
         if w is None:
             w = RunWriter(self.out, rig, run_id)
             self.runs[key] = w
-            if "plan" not in w.manifest:
+            if "plan" not in w.manifest or key in self._refresh:
+                self._refresh.discard(key)
                 self._fetch_plan(w)
         return w
 
@@ -269,8 +407,7 @@ class Recorder:
 
     # -- loops --------------------------------------------------------------------------------
     def _frame_loop(self) -> None:
-        last_ack = time.monotonic()
-        last_save = time.monotonic()
+        last_ack = last_save = last_probe = last_status = time.monotonic()
         while not self._stop.is_set():
             sample = recv_timeout(self._frames.handler, 0.05)
             if sample is not None:
@@ -279,11 +416,24 @@ class Recorder:
             if now - last_ack >= self.ack_period_s:
                 self._flush_acks()
                 last_ack = now
-            if now - last_save >= 0.5:
-                with self._lock:
-                    for w in list(self.runs.values()):
-                        w.save()
+            if now - last_save >= 0.5 and self.storing:
+                self._save_all()
                 last_save = now
+            if not self.storing and not self.fatal and now - last_probe >= self.storage_retry_s:
+                last_probe = now
+                if self._probe_storage():
+                    self._storage_recovered()
+            if now - last_status >= 1.0:
+                self._publish_status()
+                last_status = now
+
+    def _save_all(self) -> None:
+        try:
+            with self._lock:
+                for w in list(self.runs.values()):
+                    w.save()
+        except OSError as exc:
+            self._storage_failed(exc, "saving a run manifest")
 
     def _on_frame(self, sample: zenoh.Sample) -> None:
         try:
@@ -291,6 +441,10 @@ class Recorder:
                 raise StorageError(f"frame on {sample.key_expr} has no metadata attachment")
             meta = json.loads(sample.attachment.to_bytes())
             payload = sample.payload.to_bytes()
+            self._largest_frame = max(self._largest_frame, len(payload))
+            if not self.storing:  # not stored, so not acknowledged: it stays in the agent's spool
+                self.frames_refused += 1
+                return
             with self._lock:
                 w = self._writer(meta["rig"], meta["run_id"])
                 stored = w.store(meta, payload)
@@ -306,6 +460,9 @@ class Recorder:
                 key=str(sample.key_expr),
                 error=str(exc),
             )
+        except OSError as exc:  # the folder, not the frame: ENOSPC, EIO, EROFS ...
+            self.frames_refused += 1
+            self._storage_failed(exc, f"storing frame {sample.key_expr}")
 
     def _flush_acks(self) -> None:
         for rig, ids in list(self._pending_acks.items()):
@@ -329,11 +486,17 @@ class Recorder:
                 event = json.loads(sample.payload.to_bytes())
                 if event.get("type") != "state":
                     continue
+                if not self.storing:
+                    continue  # the run's state is asked for again when storage recovers
                 with self._lock:
                     w = self._writer(event["rig"], event["run_id"])
                     if "manifest" in event:
                         w.set_plan(event["manifest"])
                     w.set_agent_state(event["to"], event)
                     self._mark_if_complete(w)
+            except StorageError as exc:
+                log.warning("bad event ignored", error=str(exc))
+            except OSError as exc:
+                self._storage_failed(exc, "saving a run manifest")
             except (ValueError, KeyError, TypeError) as exc:
                 log.warning("bad event ignored", error=str(exc))
