@@ -39,7 +39,10 @@ FAULTS = (
     "device_disconnect",
     "clock_jump",
 )
-FAKETIME_LIB = Path("/usr/lib/x86_64-linux-gnu/faketime/libfaketime.so.1")
+FAKETIME_LIB = next(
+    iter(sorted(Path("/usr/lib").glob("*/faketime/libfaketime.so.1"))),
+    Path("/usr/lib/faketime/libfaketime.so.1"),
+)
 VIEWS = 8
 SPOOL_MB = 0.35  # room for three ~100 kB frames: a recorder away for a few steps fills it
 
@@ -165,16 +168,20 @@ class Outcome:
     duplicated: int
     safe: bool
     seconds: float
-    notes: list[str] = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)  # anything else that went wrong (fails the row)
 
     @property
     def ok(self) -> bool:
         return (
-            self.outcome == "completed"
-            and self.recorded == self.expected
-            and self.duplicated == 0
-            and self.safe
-        ) or (self.outcome.startswith("faulted: ") and self.duplicated == 0 and self.safe)
+            not self.problems
+            and (
+                self.outcome == "completed"
+                and self.recorded == self.expected
+                and self.duplicated == 0
+                and self.safe
+            )
+            or (self.outcome.startswith("faulted: ") and self.duplicated == 0 and self.safe)
+        )
 
 
 class Scenario:
@@ -188,7 +195,7 @@ class Scenario:
         self.port = free_port()
         self.out = self.tmp / "hostdisk"
         self.clock_file = self.tmp / "clock"
-        self.notes: list[str] = []
+        self.problems: list[str] = []
         self.agent: subprocess.Popen | None = None
         self.recorder: subprocess.Popen | None = None
         self.relay: LinkRelay | None = None
@@ -255,9 +262,10 @@ class Scenario:
     def begin(self, fault: str) -> None:
         if fault in ("kill_agent", "sigterm_agent"):
             sig = signal.SIGKILL if fault == "kill_agent" else signal.SIGTERM
+            alive = self.agent.poll() is None
             rc = stop(self.agent, sig, timeout=30)
-            if fault == "sigterm_agent" and rc != 0:
-                self.notes.append(f"agent exit {rc} on SIGTERM")
+            if fault == "sigterm_agent" and alive and rc != 0:
+                self.problems.append(f"agent exit {rc} on SIGTERM")
         elif fault == "kill_recorder":
             stop(self.recorder, signal.SIGKILL)
         elif fault == "spool_full":  # the host goes away; the spool fills and suspends the run
@@ -363,7 +371,7 @@ class Scenario:
             duplicated=duplicated,
             safe=safe,
             seconds=round(time.monotonic() - t0, 1),
-            notes=self.notes,
+            problems=self.problems,
         )
 
     def finish(self, deadline: float) -> tuple[str, bool]:
