@@ -321,16 +321,21 @@ class Recorder:
         except Exception as exc:
             log.warning("recorder status not published", error=str(exc))
 
+    @staticmethod
+    def _reason(exc: OSError, where: str) -> str:
+        name = errno.errorcode.get(exc.errno or 0, "OSError")
+        return f"{where}: [{name}] {exc.strerror or exc}"
+
     def _storage_failed(self, exc: OSError, where: str) -> None:
         """The folder cannot store: stop acknowledging, withdraw the token, say why."""
-        name = errno.errorcode.get(exc.errno or 0, "OSError")
-        reason = f"{where}: [{name}] {exc.strerror or exc}"
+        reason = self._reason(exc, where)
         if self.storage_error is not None:
             return
         self.storage_error = reason
         self.storage_errors += 1
         self._storage_since_ns = time.time_ns()
         self._withdraw_token()
+        self._drop_writers()  # no descriptor stays open on a failing disk (it can be remounted, repaired)
         log.error(
             "storage unusable: not acknowledging, liveliness withdrawn until it recovers",
             out=str(self.out),
@@ -351,18 +356,33 @@ class Recorder:
                 os.fsync(fh.fileno())
             return True
         except OSError as exc:
-            log.debug("storage still unusable", error=str(exc))
+            reason = self._reason(exc, "probing the folder")
+            if reason != self.storage_error:  # the cause changed (e.g. full, then read-only): say so
+                log.warning("storage still unusable", out=str(self.out), reason=reason)
+                self.storage_error = reason
+                self._publish_status()
             return False
         finally:
-            probe.unlink(missing_ok=True)
+            try:
+                probe.unlink(missing_ok=True)
+            except OSError:
+                pass  # read-only: there is nothing to remove either
 
-    def _storage_recovered(self) -> None:
-        """Reopen every run from disk (a write cut short is repaired there), then take frames again."""
+    def _drop_writers(self) -> None:
+        """Close every open run; each is reopened from disk (and repaired there) by its next frame."""
         with self._lock:
             for key, w in list(self.runs.items()):
-                w.close()
-                self._refresh.add(key)  # its state events may have been missed meanwhile
+                try:
+                    w.close()
+                except OSError:
+                    pass
+                self._refresh.add(key)  # its state events may be missed meanwhile: ask the agent then
             self.runs.clear()
+
+    def _storage_recovered(self) -> None:
+        """Take frames again: runs reopen from disk, the token is declared, agents re-send."""
+        self._drop_writers()
+        with self._lock:
             was, self.storage_error, self._storage_since_ns = self.storage_error, None, None
         log.info("storage usable again: recording, liveliness declared", out=str(self.out), was=was)
         self._declare_token()  # agents see the host (re)appear and re-send all they hold

@@ -44,7 +44,7 @@ FAKETIME_LIB = next(
     Path("/usr/lib/faketime/libfaketime.so.1"),
 )
 VIEWS = 8
-SPOOL_MB = 0.35  # room for three ~100 kB frames: a recorder away for a few steps fills it
+SPOOL_MB = 0.25  # room for two ~100 kB frames: a recorder away for three steps fills it
 
 
 class FaultSetupError(RuntimeError):
@@ -271,11 +271,17 @@ class Scenario:
         elif fault == "spool_full":  # the host goes away; the spool fills and suspends the run
             stop(self.recorder, signal.SIGTERM)
             if self.agent.poll() is None:
-                self.wait(
-                    lambda: "spool full" in str((self.status() or {}).get("suspended_by")),
+                status = self.wait(
+                    lambda: (
+                        (s := self.status())
+                        and ("spool full" in str(s.get("suspended_by")) or s["state"] == "idle")
+                        and s
+                    ),
                     60,
                     "the run to be suspended by a full spool",
                 )
+                if status["state"] == "idle":
+                    self.problems.append("the spool never filled: the run ended first")
         elif fault == "host_disk_full":
             self.ballast = fill_filesystem(self.out)
             if self.recorder.poll() is None and self.agent.poll() is None:
