@@ -43,6 +43,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", nargs="+", choices=FAULTS, help="pairs containing one of these faults")
     ap.add_argument("--timeout", type=float, default=120.0, help="per scenario, seconds")
     args = ap.parse_args(argv)
+    late = [p for p in args.points if not 1 <= p <= VIEWS - 3]
+    if late:  # a spool with room for two frames fills only if three steps are left to capture
+        ap.error(f"--points must be within 1..{VIEWS - 3} (three steps must be left after a fault begins)")
     header = (
         f"| {'fault pair':<36} | point | {'outcome':<48} | exp | rec | dup | safe | {'s':>6} |      |\n"
         f"|{'-' * 38}|-------|{'-' * 50}|-----|-----|-----|------|--------|------|"
