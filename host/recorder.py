@@ -15,7 +15,6 @@ disk, declares its token again and the agents re-send everything unacknowledged.
 
 from __future__ import annotations
 
-import errno
 import json
 import os
 import threading
@@ -33,6 +32,7 @@ from agent import codec
 from agent.bus import Keys, call, recv_timeout
 from agent.errors import BusError, StorageError
 from host.runs import FRAMES_INDEX, MANIFEST, write_json_atomic
+from host.storage_health import StorageHealth
 
 log = structlog.get_logger("phenorig.recorder")
 
@@ -226,11 +226,9 @@ class Recorder:
         self.errors = 0
         self.storage_retry_s = storage_retry_s
         self.exit_on_storage_error = exit_on_storage_error
-        self.storage_error: str | None = None  # why the output folder cannot store, while it cannot
-        self.storage_errors = 0  # how many times storage became unusable
+        self.health = StorageHealth(self.out)  # can the output folder store? (a state, not a crash)
         self.frames_refused = 0  # frames not stored (nor acknowledged) while storage was unusable
         self.fatal = False  # exit_on_storage_error and storage failed: the caller should exit non-zero
-        self._storage_since_ns: int | None = None
         self._largest_frame = 0
         self._refresh: set[tuple[str, str]] = set()  # runs to re-ask the agent about after recovery
         self._frames = session.declare_subscriber(
@@ -294,25 +292,25 @@ class Recorder:
     @property
     def storing(self) -> bool:
         """True while the output folder can store (and the liveliness token is declared)."""
-        return self.storage_error is None
+        return self.health.ok
+
+    @property
+    def storage_error(self) -> str | None:
+        """Why the output folder cannot store, while it cannot."""
+        return self.health.error
 
     def status(self) -> dict[str, Any]:
-        try:
-            free = os.statvfs(self.out)
-            free_bytes: int | None = free.f_bavail * free.f_frsize
-        except OSError:
-            free_bytes = None
         return {
             "host_id": self.host_id,
             "time_ns": time.time_ns(),
             "state": "recording" if self.storing else "storage_unavailable",
-            "reason": self.storage_error,
-            "since_ns": self._storage_since_ns,
+            "reason": self.health.error,
+            "since_ns": self.health.since_ns,
             "out": str(self.out),
-            "free_bytes": free_bytes,
+            "free_bytes": self.health.free_bytes(),
             "frames_stored": self.frames_stored,
             "frames_refused": self.frames_refused,
-            "storage_errors": self.storage_errors,
+            "storage_errors": self.health.failures,
         }
 
     def _publish_status(self) -> None:
@@ -321,19 +319,11 @@ class Recorder:
         except Exception as exc:
             log.warning("recorder status not published", error=str(exc))
 
-    @staticmethod
-    def _reason(exc: OSError, where: str) -> str:
-        name = errno.errorcode.get(exc.errno or 0, "OSError")
-        return f"{where}: [{name}] {exc.strerror or exc}"
-
     def _storage_failed(self, exc: OSError, where: str) -> None:
         """The folder cannot store: stop acknowledging, withdraw the token, say why."""
-        reason = self._reason(exc, where)
-        if self.storage_error is not None:
+        if not self.health.fail(exc, where):
             return
-        self.storage_error = reason
-        self.storage_errors += 1
-        self._storage_since_ns = time.time_ns()
+        reason = self.health.error
         self._withdraw_token()
         self._drop_writers()  # no descriptor stays open on a failing disk (it can be remounted, repaired)
         log.error(
@@ -347,26 +337,12 @@ class Recorder:
             self.fatal = True
 
     def _probe_storage(self) -> bool:
-        """Write, fsync and delete a file the size of two frames: can the folder store again?"""
-        probe = self.out / ".storage-probe"
-        try:
-            with open(probe, "wb") as fh:
-                fh.write(b"\0" * max(2 * self._largest_frame, 1 << 20))
-                fh.flush()
-                os.fsync(fh.fileno())
-            return True
-        except OSError as exc:
-            reason = self._reason(exc, "probing the folder")
-            if reason != self.storage_error:  # the cause changed (e.g. full, then read-only): say so
-                log.warning("storage still unusable", out=str(self.out), reason=reason)
-                self.storage_error = reason
-                self._publish_status()
-            return False
-        finally:
-            try:
-                probe.unlink(missing_ok=True)
-            except OSError:
-                pass  # read-only: there is nothing to remove either
+        """Can the folder store two frames again? A changed cause is published at once."""
+        was = self.health.error
+        ok = self.health.probe(max(2 * self._largest_frame, 1 << 20))
+        if not ok and self.health.error != was:
+            self._publish_status()
+        return ok
 
     def _drop_writers(self) -> None:
         """Close every open run; each is reopened from disk (and repaired there) by its next frame."""
@@ -383,7 +359,7 @@ class Recorder:
         """Take frames again: runs reopen from disk, the token is declared, agents re-send."""
         self._drop_writers()
         with self._lock:
-            was, self.storage_error, self._storage_since_ns = self.storage_error, None, None
+            was = self.health.clear()
         log.info("storage usable again: recording, liveliness declared", out=str(self.out), was=was)
         self._declare_token()  # agents see the host (re)appear and re-send all they hold
         self._publish_status()
