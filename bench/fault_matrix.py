@@ -5,8 +5,8 @@ clock through libfaketime). Prints one row per scenario: fault pair, point (step
 fault began), outcome, frames expected / recorded / duplicated, rig safe, seconds; exits 1 if any row
 failed. Needs root (mount) and libfaketime (apt-get install faketime).
 
-    PYTHONPATH=$PWD python bench/fault_matrix.py                 # every pair at points 1 and 5
-    PYTHONPATH=$PWD python bench/fault_matrix.py --points 1 3 6 --only kill_agent
+    PYTHONPATH=$PWD python bench/fault_matrix.py                 # every pair at points 1, 3 and 6
+    PYTHONPATH=$PWD python bench/fault_matrix.py --points 2 --only kill_agent
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tests.faults.harness import FAULTS, VIEWS, FaultSetupError, Outcome, run_scenario  # noqa: E402
+from tests.faults.harness import FAULTS, LAST_POINT, VIEWS, FaultSetupError, Outcome, run_scenario  # noqa: E402
 
 
 def pairs(only: list[str] | None) -> list[tuple[str, str]]:
@@ -31,21 +31,22 @@ def pairs(only: list[str] | None) -> list[tuple[str, str]]:
 def row(o: Outcome) -> str:
     verdict = "ok" if o.ok else "FAIL"
     pair = " + ".join(o.pair)
+    outcome = "; ".join([o.outcome, *o.problems])
     return (
-        f"| {pair:<36} | {o.point:>5} | {o.outcome[:48]:<48} | {o.expected:>3} | {o.recorded:>3} | "
+        f"| {pair:<36} | {o.point:>5} | {outcome[:48]:<48} | {o.expected:>3} | {o.recorded:>3} | "
         f"{o.duplicated:>3} | {'yes' if o.safe else 'NO':<4} | {o.seconds:>6.1f} | {verdict:<4} |"
     )
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--points", type=int, nargs="+", default=[1, 5], help=f"steps done (of {VIEWS})")
+    ap.add_argument("--points", type=int, nargs="+", default=[1, 3, 6], help=f"steps done (of {VIEWS})")
     ap.add_argument("--only", nargs="+", choices=FAULTS, help="pairs containing one of these faults")
     ap.add_argument("--timeout", type=float, default=120.0, help="per scenario, seconds")
     args = ap.parse_args(argv)
-    late = [p for p in args.points if not 1 <= p <= VIEWS - 3]
+    late = [p for p in args.points if not 1 <= p <= LAST_POINT]
     if late:  # a spool with room for two frames fills only if three steps are left to capture
-        ap.error(f"--points must be within 1..{VIEWS - 3} (three steps must be left after a fault begins)")
+        ap.error(f"--points must be within 1..{LAST_POINT} (enough steps must be left for the spool to fill)")
     header = (
         f"| {'fault pair':<36} | point | {'outcome':<48} | exp | rec | dup | safe | {'s':>6} |      |\n"
         f"|{'-' * 38}|-------|{'-' * 50}|-----|-----|-----|------|--------|------|"

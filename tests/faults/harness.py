@@ -43,8 +43,9 @@ FAKETIME_LIB = next(
     iter(sorted(Path("/usr/lib").glob("*/faketime/libfaketime.so.1"))),
     Path("/usr/lib/faketime/libfaketime.so.1"),
 )
-VIEWS = 8
+VIEWS = 10
 SPOOL_MB = 0.25  # room for two ~100 kB frames: a recorder away for three steps fills it
+LAST_POINT = VIEWS - 4  # a fault begins with at least four steps left (one may be in flight)
 
 
 class FaultSetupError(RuntimeError):
