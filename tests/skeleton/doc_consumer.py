@@ -85,7 +85,7 @@ def main(port: int, rig: str, doc: Path) -> dict:
             started, _ = command("start", {"plan": "sweep"})
             time.sleep(0.2)
         run_id = started["result"]["run_id"]
-        ok, err = command("move", {"device": "turntable", "angle_deg": 10.0})  # refused during a run
+        ok, err = command("move", {"device": "no_such_table", "angle_deg": 10.0})  # refused: no such device
         summary = {"run_id": run_id, "error_reply": err, "ok_reply_to_refused": ok, "frames": {}}
 
         end = time.monotonic() + 60

@@ -42,4 +42,4 @@ def test_plain_zenoh_consumer_receives_verifies_and_acknowledges_frames(tmp_path
     assert summary["spool_frames"] == 0
     assert summary["ok_reply_to_refused"] is None  # an error is reply.err, never reply.ok
     err = summary["error_reply"]
-    assert err["ok"] is False and err["error"] == "RunStateError" and "cannot move" in err["message"]
+    assert err["ok"] is False and err["error"] == "CommandError" and "no_such_table" in err["message"]
