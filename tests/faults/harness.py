@@ -269,8 +269,8 @@ class Scenario:
                 self.problems.append(f"agent exit {rc} on SIGTERM")
         elif fault == "kill_recorder":
             stop(self.recorder, signal.SIGKILL)
-        elif fault == "spool_full":  # the host goes away; the spool fills and suspends the run
-            stop(self.recorder, signal.SIGTERM)
+        elif fault == "spool_full":  # the host vanishes (a clean stop would ack for a while yet); the
+            stop(self.recorder, signal.SIGKILL)  # spool fills and suspends the run
             if self.agent.poll() is None:
                 status = self.wait(
                     lambda: (
