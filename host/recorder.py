@@ -155,7 +155,12 @@ class RunWriter:
         except OSError:
             tmp.unlink(missing_ok=True)  # a half-written file must not fill what little room is left
             raise
-        line = {**meta, "file": f"frames/{name}", "received_ns": time.time_ns()}
+        received = time.time_ns()
+        line = {**meta, "file": f"frames/{name}", "received_ns": received}
+        if isinstance(meta.get("publish_ns"), int):
+            # host clock minus the board's, plus the (small) transit time: a board without RTC whose clock
+            # is wrong shows here as seconds or hours, frame by frame, where the host can correct it
+            line["clock_offset_ns"] = received - meta["publish_ns"]
         self._append_index((json.dumps(line, separators=(",", ":"), default=str) + "\n").encode())
         self.stored.add(fid)
         self.manifest["received_frames"] = len(self.stored)
