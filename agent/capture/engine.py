@@ -142,6 +142,41 @@ class SpoolSuspender:
         return None
 
 
+class PaceSuspender:
+    """Holds a paced run (stream, burst) that falls behind its rate.
+
+    The engine never skips a step to catch up, so a board whose card cannot absorb the stream would
+    otherwise just capture slower than asked, silently. Past ``max_lag_s`` behind schedule the run is
+    suspended for ``hold_s`` with the reason (how late, how long delivery takes against the period), and
+    then goes on at its rate from where it is: every frame kept, and the shortfall visible in the events
+    and status. ``bench/codec_bench.py`` says which encodings let a rate fit a card.
+    """
+
+    name = "pace"
+
+    def __init__(self, max_lag_s: float = 1.0, hold_s: float = 2.0):
+        self.max_lag_s = max_lag_s
+        self.hold_s = hold_s
+        self._reason: str | None = None
+        self._until = 0.0
+
+    def note_lag(self, run: Run, step: Step, lag_s: float) -> None:
+        periods = [t.deliver_s for t in list(run.timings)[-10:]]
+        deliver = sum(periods) / len(periods) if periods else 0.0
+        period = step.at_s / step.index if step.index else 0.0
+        self._reason = (
+            f"capture fell {lag_s:.1f} s behind its rate at step {step.index}: delivering a step takes "
+            f"{deliver * 1e3:.0f} ms against a period of {period * 1e3:.0f} ms (the spool cannot keep up)"
+        )
+        self._until = time.monotonic() + self.hold_s
+
+    def check(self) -> str | None:
+        if self._reason is not None and time.monotonic() < self._until:
+            return self._reason
+        self._reason = None
+        return None
+
+
 @dataclass
 class StepTiming:
     move_s: float = 0.0
@@ -268,7 +303,8 @@ class RunEngine:
         self.grab_timeout_s = grab_timeout_s
         self.camera_retries = camera_retries
         self.journal = journal
-        self.suspenders: list[Suspender] = list(suspenders or [])
+        self.pace = PaceSuspender()  # always on: a paced run that falls behind says so
+        self.suspenders: list[Suspender] = [*(suspenders or []), self.pace]
         self.poll_s = poll_s
         # deliver step k (encode, spool fsync, publish) while step k+1 moves and settles; the step is
         # journaled only once its frames are in the spool, so resuming is unchanged
@@ -661,6 +697,10 @@ class RunEngine:
         if delay > 0:
             self._wait(delay)
             return delay
+        if -delay > self.pace.max_lag_s:
+            self.pace.note_lag(run, step, -delay)
+            self._suspend(run, self.pace.check() or "capture behind its rate")
+            run.pace_origin = time.monotonic() - step.at_s  # on at the rate from here, nothing skipped
         return 0.0
 
     # -- the run ------------------------------------------------------------------------------

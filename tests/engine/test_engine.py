@@ -352,3 +352,31 @@ def test_stream_and_burst_are_paced_and_strobed(tmp_path):
     run = engine.start("stream", Stream(cameras=["cam0"], frames=3, rate_hz=100.0))
     engine.wait(10)
     assert run.state == RunState.COMPLETED and len(sink.frames) == 8
+
+
+def test_a_stream_the_spool_cannot_keep_up_with_is_suspended_with_the_reason_and_loses_nothing(tmp_path):
+    """A card slower than the stream: the run says so (a suspension naming the cause), never drops."""
+    import time as _t
+
+    class SlowCard(RecordingSink):
+        def __call__(self, run, step, frameset, pose):
+            _t.sleep(0.06)  # writing a frame set takes 60 ms; the stream asks for one every 20 ms
+            return super().__call__(run, step, frameset, pose)
+
+    engine, _, events, sink = make_engine(tmp_path, sink=SlowCard())
+    engine.pace.max_lag_s, engine.pace.hold_s = 0.2, 0.2
+    run = engine.start("stream", Stream(cameras=["cam0"], frames=15, rate_hz=50.0))
+    engine.wait(30)
+    assert run.state == RunState.COMPLETED
+    assert sink.frames == [f"{run.run_id}:{i}:cam0:color" for i in range(15)]  # every frame, in order
+    paused = [e for e in events if e["type"] == "state" and e["to"] == "paused"]
+    assert paused and "the spool cannot keep up" in paused[0]["suspended_by"]
+    assert "against a period of 20 ms" in paused[0]["suspended_by"]
+
+
+def test_a_stream_that_keeps_its_rate_is_never_suspended(tmp_path):
+    engine, _, events, sink = make_engine(tmp_path)
+    run = engine.start("stream", Stream(cameras=["cam0"], frames=10, rate_hz=20.0))
+    engine.wait(30)
+    assert run.state == RunState.COMPLETED and len(sink.frames) == 10
+    assert not [e for e in events if e["type"] == "state" and e["to"] == "paused"]
