@@ -161,12 +161,20 @@ class PaceSuspender:
         self._until = 0.0
 
     def note_lag(self, run: Run, step: Step, lag_s: float) -> None:
-        periods = [t.deliver_s for t in list(run.timings)[-10:]]
-        deliver = sum(periods) / len(periods) if periods else 0.0
+        recent = list(run.timings)[-10:]
+        deliver = sum(t.deliver_s for t in recent) / len(recent) if recent else 0.0
+        grab = sum(t.grab_s for t in recent) / len(recent) if recent else 0.0
+        step_s = sum(t.total_s for t in recent) / len(recent) if recent else 0.0
         period = step.at_s / step.index if step.index else 0.0
+        if deliver > period:
+            why = f"delivering a step takes {deliver * 1e3:.0f} ms: the spool cannot keep up"
+        elif grab > period:
+            why = f"grabbing a frame set takes {grab * 1e3:.0f} ms: the camera cannot keep up"
+        else:
+            why = f"a step takes {step_s * 1e3:.0f} ms"
         self._reason = (
-            f"capture fell {lag_s:.1f} s behind its rate at step {step.index}: delivering a step takes "
-            f"{deliver * 1e3:.0f} ms against a period of {period * 1e3:.0f} ms (the spool cannot keep up)"
+            f"capture fell {lag_s:.1f} s behind its rate at step {step.index} "
+            f"(period {period * 1e3:.0f} ms): {why}"
         )
         self._until = time.monotonic() + self.hold_s
 

@@ -371,7 +371,7 @@ def test_a_stream_the_spool_cannot_keep_up_with_is_suspended_with_the_reason_and
     assert sink.frames == [f"{run.run_id}:{i}:cam0:color" for i in range(15)]  # every frame, in order
     paused = [e for e in events if e["type"] == "state" and e["to"] == "paused"]
     assert paused and "the spool cannot keep up" in paused[0]["suspended_by"]
-    assert "against a period of 20 ms" in paused[0]["suspended_by"]
+    assert "(period 20 ms)" in paused[0]["suspended_by"]
 
 
 def test_a_stream_that_keeps_its_rate_is_never_suspended(tmp_path):
