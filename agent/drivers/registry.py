@@ -38,6 +38,7 @@ DRIVERS: dict[str, str] = {
     "opencv.uvc": "agent.drivers.opencv_camera:OpenCVCamera",
     "opencv.sbs_stereo": "agent.drivers.opencv_camera:SideBySideStereoCamera",
     "oak.rgbd": "agent.drivers.oak:OakCamera",
+    "realsense.rgbd": "agent.drivers.realsense:RealsenseCamera",
     "thermal.y16": "agent.drivers.thermal:Y16ThermalCamera",
     "thermal.folder": "agent.drivers.thermal:FolderThermalCamera",
     "thermal.flir_jpeg": "agent.drivers.thermal:FlirJpegThermalCamera",
