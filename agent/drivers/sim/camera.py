@@ -84,9 +84,16 @@ class SimCamera(SafeStateMixin):
     def open(self) -> None:
         from agent.drivers.sim.scene import PinholeCamera, default_camera_for, make_scene
 
-        self._scene = make_scene(self.options.scene, seed=self.options.seed)
-        camera, world_to_cam = default_camera_for(self.options.scene)
-        if self.options.width or self.options.height or self.options.fx:
+        if self.options.scene == "conveyor":  # the belt moves with time: its own module (sim/conveyor.py)
+            from agent.drivers.sim.conveyor import open_conveyor
+
+            self._scene, camera, world_to_cam = open_conveyor(self.options)
+        else:
+            self._scene = make_scene(self.options.scene, seed=self.options.seed)
+            camera, world_to_cam = default_camera_for(self.options.scene)
+        if self.options.scene != "conveyor" and (
+            self.options.width or self.options.height or self.options.fx
+        ):
             w = self.options.width or camera.width
             h = self.options.height or camera.height
             fx = self.options.fx or camera.fx * w / camera.width
@@ -366,6 +373,8 @@ class SimRGBDOptions(SimCameraOptions):
     depth_noise_mm: float = Field(default=1.0, ge=0, le=100)
     imu: bool = Field(default=False, description="attach accelerometer/gyro samples (UGV rigs)")
     imu_rate_hz: float = Field(default=200.0, gt=0, le=2000)
+    belt_speed_mps: float = Field(default=0.8, gt=0, le=3.0, description="scene 'conveyor': belt speed")
+    belt_tubers: int = Field(default=50, ge=1, le=2000, description="scene 'conveyor': tubers on the belt")
 
 
 class SimRGBDCamera(SimCamera):
@@ -393,9 +402,10 @@ class SimRGBDCamera(SimCamera):
         super().open()
         shape = (self._camera.height, self._camera.width)
         self._color_noise = NoisePool(shape + (3,), self.options.noise_sigma, self.options.seed * 7 + 1)
-        self._depth_noise = NoisePool(
-            shape, self.options.depth_noise_mm, self.options.seed * 7 + 2, np.uint16
-        )
+        depth_sigma = (
+            0.0 if self.options.scene == "conveyor" else self.options.depth_noise_mm
+        )  # own D405 model
+        self._depth_noise = NoisePool(shape, depth_sigma, self.options.seed * 7 + 2, np.uint16)
         self._warm_up()
         self._t0_ns = time.monotonic_ns()
         self._last_tick = -1
@@ -467,6 +477,8 @@ class SimRGBDCamera(SimCamera):
         self._require_open(timeout)
         previous_tick_ns = self._t0_ns + max(self._last_tick, 0) * int(1e9 / self.options.fps)
         seq, capture_mono_ns = self._wait_for_frame(trigger, timeout)
+        if hasattr(self._scene, "at_time"):  # a moving scene (the belt) is drawn at the frame's own time
+            self._scene.at_time((capture_mono_ns - self._t0_ns) / 1e9)
         settings, pose, angle, w2c = self._snapshot()
         # noise-free render: identical inputs hit the scene's render cache, so a still pose costs nothing
         render = self._scene.render(
