@@ -13,11 +13,15 @@ from host.runs import load_run
 log = structlog.get_logger("phenorig.process")
 
 
-PIPELINES = ("calibration", "stereo", "stems", "thermal", "turntable")
+PIPELINES = ("calibration", "stereo", "stems", "thermal", "turntable", "conveyor")
 
 
 def run_kind(
-    streams: set[str], poses: set[str], scenes: set[str] | None = None, plan_kind: str | None = None
+    streams: set[str],
+    poses: set[str],
+    scenes: set[str] | None = None,
+    plan_kind: str | None = None,
+    rigs: set[str] | None = None,
 ) -> list[str]:
     """Which pipelines apply: stereo pairs (stems on field runs: burst plans or the stems scene),
     thermal with colour, turntable multi-view; a calibration run (board views) only calibrates."""
@@ -32,6 +36,8 @@ def run_kind(
         kinds.append("thermal")
     if "color" in streams and "turntable_deg" in poses:
         kinds.append("turntable")
+    elif {"color", "depth"} <= streams and "conveyor" in (scenes or set()) | (rigs or set()):
+        kinds.append("conveyor")  # an RGB-D stream over a belt (sim scene, or a rig named conveyor*)
     return kinds
 
 
@@ -59,7 +65,8 @@ def process_run(run_dir: Path, pipelines: list[str] | None = None, scale_prior=N
     streams = {f["stream"] for f in run.frames}
     poses = {k for f in run.frames for k in (f.get("pose") or {})}
     scenes = {(f.get("ground_truth") or {}).get("scene") for f in run.frames} - {None}
-    kinds = run_kind(streams, poses, scenes, (run.manifest.get("plan") or {}).get("kind"))
+    rigs = {"conveyor" for f in run.frames if "conveyor" in str(f.get("rig", ""))}
+    kinds = run_kind(streams, poses, scenes, (run.manifest.get("plan") or {}).get("kind"), rigs)
     if pipelines:
         unknown = set(pipelines) - set(PIPELINES)
         if unknown:
@@ -96,4 +103,8 @@ def process_run(run_dir: Path, pipelines: list[str] | None = None, scale_prior=N
             prior = scale_prior or scale_prior_of(run.manifest)
             options = TurntableOptions(scale_prior=prior) if prior is not None else None
             summary["turntable"] = process_turntable_run(run.path, options)
+        elif kind == "conveyor":
+            from host.conveyor import process_conveyor_run
+
+            summary["conveyor"] = process_conveyor_run(run.path)
     return summary

@@ -1,0 +1,325 @@
+"""One tuber from its track: fused partial cloud, traits, and the checks behind them.
+
+Fusion: every unclipped view is moved onto the view nearest the image centre by the shift of the tuber's
+cap (see :func:`fuse`); optionally refined by a point-to-plane ICP (a refinement that moves a view more
+than 6 mm or fits badly is refused). The views are merged on a 1 mm voxel grid (means: noise averages
+out), voxels seen in a single view only are dropped (flying pixels rarely repeat), then outliers.
+
+Traits (belt frame, z up from the belt):
+- length, width: extents along the footprint's principal axes, the larger of what is seen (all points
+  projected on the belt) and of an ellipsoid fitted to the upper half (the equator is seen edge-on);
+- visible height = thickness: the top of the tuber above the belt it rests on;
+- volume by symmetric shape completion: the tuber touches the belt (its bottom is at z = 0, its top at
+  the visible height H) and is close to centrally symmetric about its centre (footprint centroid, H/2),
+  as every ellipsoid is in any orientation; the unseen underside is the seen top reflected through that
+  centre: thickness(p) = top(p) + top(2c - p) - H, summed over the footprint (:func:`completed_volume`).
+  Chosen over an ellipsoid fit because it keeps the tuber's own bumps and asymmetry in plan view, needs
+  no training data (the published network was trained on 3DPotatoTwin, which we do not have), and is
+  exact for an ellipsoid lying flat. The ellipsoid of the same length, width and height (pi/6 L W H)
+  is the cross-check: a completion far from it means the view or the symmetry assumption failed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from host.cloud import statistical_outlier_removal, voxel_downsample
+from host.conveyor.track import Track
+
+GRID_M = 0.001
+
+
+@dataclass(frozen=True)
+class MeasureOptions:
+    min_views: int = 4
+    icp: bool = False  # point-to-plane ICP after the cap placement (slow; the caps already agree)
+    max_icp_correction_m: float = 0.006
+    min_coverage: float = 0.6  # the steep rim near the equator is seen edge-on and rarely measured
+    completion_ratio: tuple[float, float] = (0.8, 1.25)
+    height_range_m: tuple[float, float] = (0.012, 0.12)
+
+
+@dataclass
+class TuberResult:
+    track_id: int
+    points: np.ndarray
+    colors: np.ndarray
+    traits: dict[str, Any]
+    quality: dict[str, Any]
+    trustworthy: bool
+    reasons: list[str] = field(default_factory=list)
+    views: int = 0
+    reference: Any = None  # the view nearest the image centre (an Observation)
+    offset_at: dict[int, np.ndarray] = field(default_factory=dict)  # frame -> belt shift since the first view
+    truth: dict[str, Any] | None = None
+
+
+def _icp_refine(src: np.ndarray, ref, ref_tree_pts: np.ndarray, max_corr: float) -> np.ndarray | None:
+    """Translation-and-rotation correction (4x4) of ``src`` onto the reference, None if refused."""
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src))
+    result = o3d.pipelines.registration.registration_icp(
+        pc,
+        ref,
+        0.004,
+        np.eye(4),
+        o3d.pipelines.registration.TransformationEstimationPointToPlane(),
+        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=15),
+    )
+    t = np.asarray(result.transformation)
+    if result.fitness < 0.5 or np.linalg.norm(t[:3, 3]) > max_corr:
+        return None
+    return t
+
+
+def fuse(track: Track, o: MeasureOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
+    """(voxel points, their colours, raw aligned points, views used, ICP refinements refused) of a track,
+    in the frame of its view nearest the image centre. A view is placed by its own cap (the top tenth
+    of the tuber, seen whole from every viewpoint, see track.py): far less drift than integrating the
+    belt's frame-to-frame displacement over 20-30 frames; the belt shift is the check on it."""
+    views = [obs for obs in track.observations if not obs.touches_border]
+    if not views:
+        return (
+            np.zeros((0, 3)),
+            np.zeros((0, 3), np.uint8),
+            (np.zeros((0, 3)), np.zeros((0, 3), np.uint8)),
+            0,
+            0,
+        )
+    centre = int(np.argmin([abs(obs.centroid[0]) for obs in views]))
+    ref_cap = views[centre].cap
+    moved = []
+    for obs in views:
+        p = obs.points.copy()
+        p[:, :2] -= obs.cap - ref_cap
+        moved.append((p, obs.colors))
+    refused = 0
+    if o.icp and len(moved) > 1:
+        import open3d as o3d
+
+        ref = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(moved[centre][0][::2]))
+        ref.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.004, max_nn=20))
+        for k, (p, c) in enumerate(moved):
+            if k == centre:
+                continue
+            t = _icp_refine(p[::3], ref, moved[centre][0], o.max_icp_correction_m)
+            if t is None:
+                refused += 1
+                continue
+            moved[k] = (p @ t[:3, :3].T + t[:3, 3], c)
+    pts = np.concatenate([m[0] for m in moved])
+    cols = np.concatenate([m[1] for m in moved])
+    view_id = np.concatenate([np.full(len(m[0]), k, np.int64) for k, m in enumerate(moved)])
+    down = voxel_downsample(pts, GRID_M, cols)
+    # views per voxel (same cell order as voxel_downsample's)
+    cells = np.floor((pts - pts.min(axis=0)) / GRID_M).astype(np.int64)
+    _, inverse = np.unique(cells, axis=0, return_inverse=True)
+    views_per_voxel = np.zeros(len(down.points))
+    pairs = np.unique(np.stack([inverse.reshape(-1), view_id], 1), axis=0)
+    np.add.at(views_per_voxel, pairs[:, 0], 1)
+    keep = views_per_voxel >= min(2, len(moved))
+    p, c = down.points[keep], down.colors[keep]
+    if len(p) > 50:
+        ok = statistical_outlier_removal(p, k=20, std_ratio=2.0)
+        p, c = p[ok], c[ok]
+    return p, c, (pts, cols), len(moved), refused
+
+
+def _top_grid(raw: np.ndarray, support: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(top height grid with NaN holes, measured mask, filled footprint mask) on a GRID_M grid.
+
+    The top of a cell is the mean of the raw points of the surface cluster nearest its highest point
+    (a plain maximum of noisy points would sit a noise sigma above the surface: +15 ml on a tuber).
+    ``support`` (the cleaned voxel cloud) decides which cells are measured."""
+    lo = support[:, :2].min(axis=0) - 2 * GRID_M
+    shape = tuple(np.floor((support[:, :2].max(axis=0) - lo) / GRID_M).astype(int) + 3)
+    ij = np.floor((raw[:, :2] - lo) / GRID_M).astype(int)
+    inside = (ij >= 0).all(axis=1) & (ij[:, 0] < shape[0]) & (ij[:, 1] < shape[1])
+    ij, z = ij[inside], raw[inside, 2]
+    flat = ij[:, 0] * shape[1] + ij[:, 1]
+    size = shape[0] * shape[1]
+    peak = np.full(size, -np.inf)
+    np.maximum.at(peak, flat, z)
+    # the top cluster of a cell: its points within a few noise sigma of the top surface; the windows
+    # follow the depth noise, measured here as the spread of points within cells (it grows with depth
+    # and shrinks with resolution), and are symmetric about the cluster's mean once found
+    sigma = 0.001
+    near = z >= peak[flat] - 0.003
+    for _ in range(3):
+        total = np.bincount(flat[near], z[near], size)
+        count = np.bincount(flat[near], minlength=size)
+        mean = np.where(count > 0, total / np.maximum(count, 1), -np.inf)
+        sq = np.bincount(flat[near], z[near] ** 2, size)
+        var = sq / np.maximum(count, 1) - np.where(count > 0, mean, 0) ** 2
+        spread = np.sqrt(np.clip(var[count >= 4], 0, None))
+        if len(spread) > 20:  # cluster std under a 2.5 sigma window is ~0.8 sigma
+            sigma = float(np.clip(np.median(spread) / 0.8, 0.0003, 0.006))
+        near = np.abs(z - mean[flat]) <= 2.5 * sigma
+    sup = np.floor((support[:, :2] - lo) / GRID_M).astype(int)
+    supported = np.zeros(shape, bool)
+    supported[sup[:, 0], sup[:, 1]] = True
+    top = mean.reshape(shape)
+    measured = supported & np.isfinite(top)
+    closed = cv2.morphologyEx(measured.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
+    flood = closed.copy()
+    mask = np.zeros((shape[0] + 2, shape[1] + 2), np.uint8)
+    cv2.floodFill(flood, mask, (0, 0), 1)
+    footprint = (closed > 0) | (flood == 0)
+    filled = np.where(measured, top, np.nan).astype(np.float32)
+    for _ in range(20):  # fill holes from their measured neighbours (mean of the 3x3 ring)
+        holes = footprint & np.isnan(filled)
+        if not holes.any():
+            break
+        vals = np.nan_to_num(filled)
+        counts = cv2.blur((~np.isnan(filled)).astype(np.float32), (3, 3))
+        sums = cv2.blur(vals, (3, 3))
+        fill = np.where(counts > 0, sums / np.maximum(counts, 1e-9), np.nan)
+        filled[holes] = fill[holes]
+    return filled, measured, footprint
+
+
+def _dome_semi_axes(proj: np.ndarray, z: np.ndarray, height: float) -> tuple[float, float]:
+    """Semi-axes along the footprint's principal axes of the ellipsoid through the upper half (0 if the
+    fit fails)."""
+    c = height / 2
+    up = z > 1.2 * c
+    if up.sum() < 50:
+        return 0.0, 0.0
+    centre = proj[up].mean(axis=0)
+    xy = proj[up] - centre
+    rhs = 1.0 - ((z[up] - c) / c) ** 2
+    coef, *_ = np.linalg.lstsq(xy**2, rhs, rcond=None)
+    if np.any(coef <= 0):
+        return 0.0, 0.0
+    return float(1 / np.sqrt(coef[0])), float(1 / np.sqrt(coef[1]))
+
+
+def completed_volume(top: np.ndarray, footprint: np.ndarray, height: float) -> float:
+    """Volume (m^3) of the solid whose upper surface is ``top`` (GRID_M cells), resting on z = 0 with its
+    top at ``height``, completed by central symmetry about its centre (footprint centroid, height / 2):
+    the thickness over a cell p is top(p) + top(2c - p) - height. Ellipsoids in any orientation are
+    centrally symmetric, so a tilted tuber is completed as well as a flat one."""
+    t = np.where(footprint, np.nan_to_num(top, nan=0.0), -np.inf).astype(np.float64)
+    rows, cols = np.nonzero(footprint)
+    cr, cc = rows.mean(), cols.mean()
+    # reflect through the centre with bilinear sampling (the centre is rarely on a cell corner)
+    map_r = (2 * cr - np.arange(t.shape[0]))[:, None] * np.ones((1, t.shape[1]))
+    map_c = np.ones((t.shape[0], 1)) * (2 * cc - np.arange(t.shape[1]))[None, :]
+    finite = np.where(np.isfinite(t), t, -1.0).astype(np.float32)
+    mirrored = cv2.remap(
+        finite,
+        map_c.astype(np.float32),
+        map_r.astype(np.float32),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=-1.0,
+    )
+    thickness = np.where(footprint, np.clip(finite + mirrored - height, 0, None), 0.0)
+    return float(thickness.sum() * GRID_M * GRID_M)
+
+
+def colour_outliers(colors: np.ndarray, k: float = 5.0) -> np.ndarray:
+    """Points whose chroma is far from the tuber's own (learnt from its points, never a constant): a
+    push-pin head, a label. Robust: median and MAD of CIELAB a*, b*."""
+    if len(colors) < 20:
+        return np.zeros(len(colors), bool)
+    lab = cv2.cvtColor(np.asarray(colors, np.uint8).reshape(-1, 1, 3), cv2.COLOR_RGB2LAB).reshape(-1, 3)
+    ab = lab[:, 1:].astype(np.float32)
+    med = np.median(ab, axis=0)
+    dist = np.linalg.norm(ab - med, axis=1)
+    mad = float(np.median(dist)) + 1.0
+    return dist > k * mad + 12.0
+
+
+def traits_of(points: np.ndarray, raw: np.ndarray, raw_colors: np.ndarray | None = None) -> dict[str, Any]:
+    xy = points[:, :2] - points[:, :2].mean(axis=0)
+    _, _, vt = np.linalg.svd(xy, full_matrices=False)
+    proj = xy @ vt.T
+    lo, hi = np.percentile(proj, [0.2, 99.8], axis=0)
+    seen_length, seen_width = (hi - lo).tolist()
+    if raw_colors is not None:  # a pin head stands 4 mm proud of the skin: not part of the tuber's height
+        raw = raw[~colour_outliers(raw_colors)]
+    top, measured, footprint = _top_grid(raw, points)
+    # the top: the 97th percentile of the top grid, corrected for a dome (on an ellipsoid the top 3 % of
+    # the footprint lies within 0.75 % of the height of the apex); a push-pin head (~95 mm^2, 4 mm
+    # proud) or a soil crumb on the apex covers less than 3 % and does not lift it
+    # (on the top grid averaged over 7 x 7 mm: a single cell is a few noisy points, and the upper
+    # percentile of noise is biased upwards; the apex of a tuber is flat at that scale)
+    known = np.isfinite(top)
+    weight = cv2.blur(known.astype(np.float32), (7, 7))
+    smooth = cv2.blur(np.where(known, top, 0).astype(np.float32), (7, 7)) / np.maximum(weight, 1e-6)
+    inner = footprint & (weight > 0.6)
+    height = float(np.percentile(smooth[inner if inner.any() else footprint], 97.0)) / (1.0 - 0.03 / 4.0)
+    volume = completed_volume(top, footprint, height)
+    # the outline at the equator is seen edge-on (steep, dropped as flying pixels): take length and width
+    # from the dome's curvature too, an ellipsoid (x/a)^2 + (y/b)^2 + ((z - H/2) / (H/2))^2 = 1 fitted to
+    # the upper half, and keep the larger of fitted and seen extents
+    fit_a, fit_b = _dome_semi_axes(proj, points[:, 2], height)
+    length, width = max(seen_length, 2 * fit_a), max(seen_width, 2 * fit_b)
+    ellipsoid = float(np.pi / 6 * length * width * height)
+    coverage = float(measured[footprint].mean())
+    angle = float(np.degrees(np.arctan2(vt[0, 1], vt[0, 0])) % 180.0)
+    return {
+        "length_mm": round(length * 1000, 2),
+        "width_mm": round(width * 1000, 2),
+        "visible_height_mm": round(height * 1000, 2),
+        "thickness_mm": round(height * 1000, 2),
+        "volume_ml": round(volume * 1e6, 2),
+        "volume_ellipsoid_ml": round(ellipsoid * 1e6, 2),
+        "footprint_area_mm2": round(float(footprint.sum()) * 1e6 * GRID_M * GRID_M, 1),
+        "top_coverage": round(coverage, 3),
+        "seen_length_mm": round(seen_length * 1000, 2),
+        "seen_width_mm": round(seen_width * 1000, 2),
+        "major_axis_deg": round(angle, 1),
+        "centroid_belt_m": points.mean(axis=0).round(5).tolist(),
+    }
+
+
+def measure_track(track: Track, o: MeasureOptions = MeasureOptions()) -> TuberResult:
+    points, colors, raw, views, refused = fuse(track, o)
+    checks: dict[str, Any] = {}
+    reasons: list[str] = []
+
+    def check(name: str, ok: bool, value: Any, limit: str) -> None:
+        checks[name] = {"ok": bool(ok), "value": value, "limit": limit}
+        if not ok:
+            reasons.append(f"{name} = {value} ({limit})")
+
+    check("views", views >= o.min_views, views, f">= {o.min_views} unclipped views")
+    if len(points) < 200:
+        check("points", False, int(len(points)), ">= 200 fused points")
+        return TuberResult(track.id, points, colors, {}, checks, False, reasons, views)
+    traits = traits_of(points, raw[0], raw[1])
+    check(
+        "top_coverage",
+        traits["top_coverage"] >= o.min_coverage,
+        traits["top_coverage"],
+        f">= {o.min_coverage}",
+    )
+    ratio = traits["volume_ml"] / max(traits["volume_ellipsoid_ml"], 1e-9)
+    lo, hi = o.completion_ratio
+    check("completion_vs_ellipsoid", lo <= ratio <= hi, round(ratio, 3), f"{lo}..{hi}")
+    h = traits["visible_height_mm"] / 1000
+    check(
+        "height",
+        o.height_range_m[0] <= h <= o.height_range_m[1],
+        traits["visible_height_mm"],
+        f"{o.height_range_m[0] * 1000:g}..{o.height_range_m[1] * 1000:g} mm",
+    )
+    split = any(obs.split_from_group for obs in track.observations)
+    checks["touching_neighbour"] = {"ok": True, "value": split, "limit": "information"}
+    checks["icp_refused"] = {
+        "ok": refused <= max(1, views // 3),
+        "value": refused,
+        "limit": "<= a third of the views",
+    }
+    if not checks["icp_refused"]["ok"]:
+        reasons.append(f"icp_refused = {refused} of {views} views")
+    traits["views"] = views
+    traits["frames_seen"] = len(track.observations)
+    return TuberResult(track.id, points, colors, traits, checks, not reasons, reasons, views)
