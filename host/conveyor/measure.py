@@ -36,7 +36,7 @@ GRID_M = 0.001
 @dataclass(frozen=True)
 class MeasureOptions:
     min_views: int = 4
-    icp: bool = False  # point-to-plane ICP after the cap placement (slow; the caps already agree)
+    icp: bool = True  # point-to-plane ICP after the cap placement (the caps agree to ~0.5 mm, ICP to ~0.1)
     max_icp_correction_m: float = 0.006
     min_coverage: float = 0.6  # the steep rim near the equator is seen edge-on and rarely measured
     completion_ratio: tuple[float, float] = (0.8, 1.25)
@@ -127,6 +127,13 @@ def fuse(track: Track, o: MeasureOptions) -> tuple[np.ndarray, np.ndarray, np.nd
     if len(p) > 50:
         ok = statistical_outlier_removal(p, k=20, std_ratio=2.0)
         p, c = p[ok], c[ok]
+        # a voxel mean does not average noise along the surface normal (noisy points spread over several
+        # voxels in depth): each point becomes the mean of its nearest raw points from every view instead
+        # (a ~2 mm patch of 20-30 views: noise / 5-10, curvature bias < 0.1 mm)
+        from scipy.spatial import cKDTree
+
+        _, idx = cKDTree(pts).query(p, k=min(48, len(pts)), workers=1)
+        p = pts[idx].mean(axis=1)
     return p, c, (pts, cols), len(moved), refused
 
 
@@ -223,7 +230,7 @@ def completed_volume(top: np.ndarray, footprint: np.ndarray, height: float) -> f
     return float(thickness.sum() * GRID_M * GRID_M)
 
 
-def colour_outliers(colors: np.ndarray, k: float = 5.0) -> np.ndarray:
+def colour_outliers(colors: np.ndarray, k: float = 5.0, floor: float = 12.0) -> np.ndarray:
     """Points whose chroma is far from the tuber's own (learnt from its points, never a constant): a
     push-pin head, a label. Robust: median and MAD of CIELAB a*, b*."""
     if len(colors) < 20:
@@ -233,7 +240,7 @@ def colour_outliers(colors: np.ndarray, k: float = 5.0) -> np.ndarray:
     med = np.median(ab, axis=0)
     dist = np.linalg.norm(ab - med, axis=1)
     mad = float(np.median(dist)) + 1.0
-    return dist > k * mad + 12.0
+    return dist > k * mad + floor
 
 
 def traits_of(points: np.ndarray, raw: np.ndarray, raw_colors: np.ndarray | None = None) -> dict[str, Any]:

@@ -523,3 +523,35 @@ def open_conveyor(options: Any) -> tuple[ConveyorScene, PinholeCamera, np.ndarra
         belt_speed_mps=getattr(options, "belt_speed_mps", 0.8),
     )
     return scene, d405_camera(width, height), scene.world_to_cam()
+
+
+def _albedo_at(prim: Any, local: np.ndarray) -> np.ndarray:
+    """Unlit sRGB (uint8) of a primitive's surface at local points (what a multi-view model records)."""
+    px, py, pz = (local[:, i].astype(np.float32) for i in range(3))
+    if prim.material.kind == "plain":
+        rgb = np.repeat(np.asarray(prim.material.rgb, np.float32)[None], len(local), 0)
+    else:
+        nx, ny, nz = (
+            np.asarray(v, np.float32) * np.ones(len(local), np.float32) for v in prim.normal(px, py, pz)
+        )
+        norm = np.sqrt(nx * nx + ny * ny + nz * nz) + 1e-12
+        nx, ny, nz = nx / norm, ny / norm, nz / norm
+        chans = tx.texture_channels(prim.material, prim.projections(px, py, pz, nx, ny, nz))
+        rgb = tx.albedo(prim.material, chans, prim.pattern(px, py, pz))
+    return np.clip(rgb * 255 * 0.85 + 0.5, 0, 255).astype(np.uint8)
+
+
+def twin_cloud(t: BeltTuber, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The tuber's complete coloured surface in its own frame (local), with its pin head and soil: the
+    "digital twin" a close-range multi-view (SfM) scan of the same tuber would give."""
+    pts = t.body.sample_local(n, rng)
+    cols = _albedo_at(t.body, pts)
+    to_local = np.linalg.inv(t.rest)
+    out_p, out_c = [pts], [cols]
+    for prim, rest in zip(t.extras, t.rest_extras, strict=True):
+        m = max(50, int(n * prim.surface_area() / t.stats["area"]))
+        local = prim.sample_local(m, rng)
+        part_to_body = to_local @ rest
+        out_p.append(local @ part_to_body[:3, :3].T + part_to_body[:3, 3])
+        out_c.append(_albedo_at(prim, local))
+    return np.concatenate(out_p), np.concatenate(out_c)

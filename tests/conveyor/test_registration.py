@@ -1,0 +1,60 @@
+"""Registration of a partial view onto its twin: pin-guided with automatic rotation choice, and
+geometric (no pin) flagged as less certain."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from agent.drivers.sim.conveyor import ConveyorScene, twin_cloud
+from agent.errors import ReconstructionError
+from host.registration import find_pin, register, rotation_error_deg
+
+
+def _partial_and_twin(seed: int, pin: bool):
+    """The twin (complete, own frame, moved by a random rigid G) and a partial view from above of the
+    tuber at rest (its upper surface with 0.3 mm noise), as a fused belt cloud would be."""
+    scene = ConveyorScene(seed, n_tubers=1, pin_fraction=1.0 if pin else 0.0)
+    tuber = scene.tubers[0]
+    rng = np.random.default_rng(seed)
+    local, colours = twin_cloud(tuber, 60000, rng)
+    world = local @ tuber.rest[:3, :3].T + tuber.rest[:3, 3]
+    # seen from 0.33 m above: keep points nearer the camera than the surface behind them (top part)
+    up = world[:, 2] > np.percentile(world[:, 2], 45)
+    partial = world[up][::3]
+    partial = partial + rng.normal(0, 0.0003, partial.shape)
+    g = np.eye(4)
+    g[:3, :3] = Rotation.random(random_state=seed).as_matrix()
+    g[:3, 3] = rng.uniform(-0.1, 0.1, 3)
+    twin = local @ g[:3, :3].T + g[:3, 3]
+    truth = g @ np.linalg.inv(tuber.rest)
+    return partial, colours[up][::3], twin, colours, truth
+
+
+def test_pin_guided_registration_picks_the_right_rotation():
+    partial, pc, twin, tc, truth = _partial_and_twin(71, pin=True)
+    assert find_pin(partial, pc) is not None and find_pin(twin, tc) is not None
+    result = register(partial, pc, twin, tc)
+    assert result.pin_used and result.certainty == "high"
+    assert rotation_error_deg(result.transform, truth) < 2.0
+    assert np.linalg.norm(result.transform[:3, 3] - truth[:3, 3]) < 0.002
+    assert result.rmse_m < 0.0006 and result.chamfer_m < 0.0006 and result.trustworthy
+    assert len(result.candidates) == 36 and result.to_dict()["transform"][3] == [0, 0, 0, 1]
+
+
+def test_without_a_pin_global_registration_is_flagged_less_certain():
+    partial, pc, twin, tc, truth = _partial_and_twin(72, pin=False)
+    result = register(partial, pc, twin, tc)
+    assert not result.pin_used and result.certainty == "low" and not result.trustworthy
+    assert not result.quality["pin"]["ok"]
+
+
+def test_bad_clouds_are_refused():
+    pts = np.zeros((10, 3))
+    with pytest.raises(ReconstructionError, match="partial cloud"):
+        register(pts, np.zeros((10, 3), np.uint8), np.random.rand(500, 3), np.zeros((500, 3), np.uint8))
+    bad = np.random.rand(500, 3)
+    bad[3, 1] = np.nan
+    with pytest.raises(ReconstructionError, match="twin"):
+        register(np.random.rand(500, 3), np.zeros((500, 3), np.uint8), bad, np.zeros((500, 3), np.uint8))
