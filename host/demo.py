@@ -5,7 +5,9 @@
 1. starts the host recorder (``python -m host record``) and the agent (``python -m agent run PLAN``),
 2. the agent performs the sweep and publishes every frame; the recorder stores and acknowledges them,
 3. the run is processed (``python -m host process``): reconstruction and traits against ground truth,
-4. prints where the run is and a short summary.
+4. prints where the run is and a short summary,
+5. a short conveyor belt run (simulated D405 stream as a PNG folder, ``--no-belt`` skips it): tubers
+   counted and measured, per-tuber traits next to the truth.
 """
 
 from __future__ import annotations
@@ -201,6 +203,68 @@ def _print_summary(summary: dict[str, Any]) -> None:
     print(f"  processing {summary.get('process_s')} s")
 
 
+def belt_demo(out: Path, seed: int = 17, tubers: int = 4) -> dict[str, Any]:
+    """A short conveyor run: the simulated belt (D405 view at 30 fps) written as a plain folder of colour +
+    depth PNGs with its intrinsics (``python -m host.conveyor`` reads it back), processed by the conveyor
+    pipeline, per-tuber traits next to the simulator's truth."""
+    import cv2
+
+    from agent.drivers.sim.conveyor import ConveyorScene
+    from host.conveyor.pipeline import ConveyorRun
+    from host.conveyor.products import write_products
+    from host.conveyor.simstream import attach_truth, belt_stream
+
+    folder = out / "belt"
+    for sub in ("color", "depth"):
+        (folder / sub).mkdir(parents=True, exist_ok=True)
+    scene = ConveyorScene(seed, n_tubers=tubers, touching_fraction=0.4, pin_fraction=0.6)
+    run, metas = ConveyorRun(), {}
+    t0 = time.monotonic()
+    for f in belt_stream(scene, width=424, height=240):
+        cv2.imwrite(str(folder / "color" / f"{f.index:05d}.png"), cv2.cvtColor(f.color, cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(folder / "depth" / f"{f.index:05d}.png"), f.depth_mm)
+        metas[f.index] = f.meta
+        run.add(f)
+        k = f.intrinsics
+    result = run.finish()
+    (folder / "intrinsics.json").write_text(json.dumps(k.__dict__))
+    attach_truth(metas, result.tubers, result.belt)
+    summary = write_products(result, folder / "products" / "conveyor")
+    summary["folder"] = str(folder)
+    summary["seconds"] = round(time.monotonic() - t0, 1)
+    summary["true_count"] = tubers
+    summary["true_speed_mps"] = scene.speed
+    return summary
+
+
+def _pair(row: dict[str, Any], key: str, truth_key: str, fmt: str = "{:6.1f}") -> str:
+    m, tr = row.get(key), row.get(truth_key)
+    return (
+        (fmt.format(m) if m is not None else "   -  ")
+        + " / "
+        + (fmt.format(tr) if tr is not None else "  -   ")
+    )
+
+
+def _print_belt(summary: dict[str, Any]) -> None:
+    print()
+    print(f"Belt run (simulated D405 over a conveyor, 30 fps): {summary['folder']}")
+    belt = summary["belt"]
+    print(
+        f"  {summary['tuber_count']} tubers counted (truth {summary['true_count']}), belt speed "
+        f"{belt['speed_mps']} m/s estimated (truth {summary['true_speed_mps']}), {summary['frames']} frames, "
+        f"{summary['seconds']} s"
+    )
+    print(f"  {'tuber':>5} {'ok':>3} {'length mm':>15} {'width mm':>15} {'height mm':>15} {'volume ml':>17}")
+    for t in summary["tubers"]:
+        print(
+            f"  {t['tuber']:>5} {'yes' if t['trustworthy'] else 'no':>3} {_pair(t, 'length_mm', 'truth_length_mm')} "
+            f"{_pair(t, 'width_mm', 'truth_width_mm')} {_pair(t, 'visible_height_mm', 'truth_height_mm')} "
+            f"{_pair(t, 'volume_ml', 'truth_volume_ml', '{:7.1f}')}"
+        )
+    print("  (measured / truth; the same folder: python -m host.conveyor " + summary["folder"] + ")")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m host demo", description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, default=Path("runs"))
@@ -210,6 +274,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--no-process", action="store_true", help="record only")
     p.add_argument("--timeout", type=float, default=300.0)
+    p.add_argument("--no-belt", action="store_true", help="skip the short conveyor belt run")
     args = p.parse_args(argv)
     t0 = time.monotonic()
     summaries = run_demo(
@@ -217,6 +282,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     for summary in summaries:
         _print_summary(summary)
+    if not args.no_belt and not args.no_process:
+        belt = belt_demo(args.out)
+        _print_belt(belt)
+        summaries.append({"belt": {k: v for k, v in belt.items() if k != "tubers"}, "tubers": belt["tubers"]})
     print(f"\ndemo finished in {time.monotonic() - t0:.0f} s; summary in {args.out / 'demo_summary.json'}")
     (args.out / "demo_summary.json").write_text(json.dumps(summaries, indent=2, default=str))
     ok = all(s["status"] == "complete" and s.get("process_exit", 0) == 0 for s in summaries)
