@@ -39,7 +39,7 @@ class MeasureOptions:
     icp: bool = True  # point-to-plane ICP after the cap placement (the caps agree to ~0.5 mm, ICP to ~0.1)
     max_icp_correction_m: float = 0.006
     min_coverage: float = 0.6  # the steep rim near the equator is seen edge-on and rarely measured
-    completion_ratio: tuple[float, float] = (0.8, 1.25)
+    completion_ratio: tuple[float, float] = (0.85, 1.2)
     height_range_m: tuple[float, float] = (0.012, 0.12)
 
 
