@@ -430,18 +430,15 @@ class RealsenseCamera(CameraBase):
     def _settings_from(self, md: dict[str, float]) -> CameraSettings:
         """Settings as the frame metadata states them (options read back where metadata lacks them)."""
         scale = 100.0 if self._rgb_units() else 1.0
-        exposure = md.get("actual_exposure")
-        if exposure is None:
-            exposure = self.link.get_option("exposure")
-        gain = md.get("gain_level")
-        if gain is None:
-            gain = self.link.get_option("gain")
-        wb = md.get("white_balance")
-        if wb is None:
-            wb = self.link.get_option("white_balance")
-        auto = md.get("auto_exposure")
-        if auto is None:
-            auto = self.link.get_option("enable_auto_exposure")
+        exposure, gain, wb, auto = (
+            md[key] if key in md else self.link.get_option(option)
+            for key, option in (
+                ("actual_exposure", "exposure"),
+                ("gain_level", "gain"),
+                ("white_balance", "white_balance"),
+                ("auto_exposure", "enable_auto_exposure"),
+            )
+        )
         return CameraSettings(
             width=self.options.width,
             height=self.options.height,
