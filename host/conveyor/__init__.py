@@ -36,11 +36,21 @@ def process_conveyor_run(run_dir: Path, options: ConveyorOptions | None = None) 
     from host.conveyor.products import write_products
     from host.conveyor.simstream import attach_truth
 
-    frames, _manifest = run_frames(Path(run_dir))
-    with _progress(len(frames), "conveyor") as bar:
-        result = analyse_stream(frames, options or ConveyorOptions(), bar)
-    if any("ground_truth" in f.meta for f in frames):
-        attach_truth({f.index: f.meta for f in frames}, result.tubers, result.belt)
+    frames, count, _manifest = run_frames(Path(run_dir))
+    metas: dict[int, dict[str, Any]] = {}
+
+    def keep_truth(stream):
+        for frame in stream:
+            if "ground_truth" in frame.meta:
+                metas[frame.index] = {
+                    k: frame.meta[k] for k in ("ground_truth", "camera_pose") if k in frame.meta
+                }
+            yield frame
+
+    with _progress(count, "conveyor") as bar:
+        result = analyse_stream(keep_truth(frames), options or ConveyorOptions(), bar)
+    if metas:  # a simulated run: its truth, matched tuber by tuber
+        attach_truth(metas, result.tubers, result.belt)
     return write_products(result, Path(run_dir) / "products" / "conveyor")
 
 

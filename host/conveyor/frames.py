@@ -98,8 +98,9 @@ class RGBDFrame:
             )
 
 
-def run_frames(run_dir: Path) -> tuple[list[RGBDFrame], dict[str, Any]]:
-    """Colour + depth pairs of a recorded run (paired by trigger), in capture order."""
+def run_frames(run_dir: Path) -> tuple[Iterator[RGBDFrame], int, dict[str, Any]]:
+    """Colour + depth pairs of a recorded run (paired by trigger), in capture order, read lazily:
+    (frames, how many, manifest)."""
     run = load_run(run_dir)
     by_trigger: dict[tuple, dict[str, dict]] = {}
     for f in run.frames:
@@ -110,13 +111,13 @@ def run_frames(run_dir: Path) -> tuple[list[RGBDFrame], dict[str, Any]]:
         raise ReconstructionError(f"{run_dir}: no colour + depth pairs in the run")
     pairs.sort(key=lambda p: (p["color"].get("capture_ns") or 0, p["color"]["step"]))
     t0 = pairs[0]["color"].get("capture_ns") or 0
-    frames = []
-    for i, p in enumerate(pairs):
-        intr = p["color"].get("intrinsics") or p["depth"].get("intrinsics")
-        if not intr:
-            raise ReconstructionError(f"{run_dir}: frame {p['color']['file']} has no intrinsics")
-        frames.append(
-            RGBDFrame(
+
+    def frames() -> Iterator[RGBDFrame]:
+        for i, p in enumerate(pairs):
+            intr = p["color"].get("intrinsics") or p["depth"].get("intrinsics")
+            if not intr:
+                raise ReconstructionError(f"{run_dir}: frame {p['color']['file']} has no intrinsics")
+            yield RGBDFrame(
                 index=i,
                 t_s=((p["color"].get("capture_ns") or t0) - t0) / 1e9,
                 color=run.image(p["color"]),
@@ -124,8 +125,8 @@ def run_frames(run_dir: Path) -> tuple[list[RGBDFrame], dict[str, Any]]:
                 intrinsics=Intrinsics.from_dict(intr),
                 meta=p["color"],
             )
-        )
-    return frames, run.manifest
+
+    return frames(), len(pairs), run.manifest
 
 
 def _pick_dir(folder: Path, names: tuple[str, ...]) -> Path:

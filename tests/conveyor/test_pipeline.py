@@ -200,3 +200,34 @@ def test_flying_pixels_are_the_depth_jumps():
     depth[5:15, 5:15] = 290
     fly = flying_pixels(depth, 6.0)
     assert fly[10, 4] and fly[10, 5] and not fly[10, 10] and not fly[10, 1]
+
+
+def test_demo_belt_table_prints_measured_next_to_truth(capsys):
+    from host.demo import _print_belt
+
+    summary = {
+        "folder": "runs/belt",
+        "tuber_count": 1,
+        "true_count": 1,
+        "true_speed_mps": 0.8,
+        "frames": 40,
+        "seconds": 9.0,
+        "belt": {"speed_mps": 0.79},
+        "tubers": [
+            {
+                "tuber": 1,
+                "trustworthy": True,
+                "length_mm": 80.0,
+                "truth_length_mm": 81.0,
+                "width_mm": 50.0,
+                "truth_width_mm": 51.0,
+                "visible_height_mm": 40.0,
+                "truth_height_mm": 40.5,
+                "volume_ml": 90.0,
+                "truth_volume_ml": 92.0,
+            }
+        ],
+    }
+    _print_belt(summary)
+    out = capsys.readouterr().out
+    assert "1 tubers counted (truth 1)" in out and "90.0 /    92.0" in out
