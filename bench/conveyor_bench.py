@@ -140,11 +140,12 @@ def registration_report(scene, result, metas, n: int, rng) -> None:
             print(f"registration {label}: none")
             continue
         a = np.array([x[:4] for x in s])
+        a[~np.isfinite(a)] = np.nan
         wrong = np.mean(a[:, 2] > 10)
         print(
-            f"registration {label} (n={len(s)}): RMSE median {np.median(a[:, 0]):.3f} mm (p90 "
-            f"{np.percentile(a[:, 0], 90):.3f}), one-way Chamfer median {np.median(a[:, 1]):.3f} mm, rotation "
-            f"error median {np.median(a[:, 2]):.2f} deg (p90 {np.percentile(a[:, 2], 90):.2f}), translation "
+            f"registration {label} (n={len(s)}): RMSE median {np.nanmedian(a[:, 0]):.3f} mm (p90 "
+            f"{np.nanpercentile(a[:, 0], 90):.3f}), one-way Chamfer median {np.nanmedian(a[:, 1]):.3f} mm, rotation "
+            f"error median {np.median(a[:, 2]):.2f} deg (p90 {np.nanpercentile(a[:, 2], 90):.2f}), translation "
             f"median {np.median(a[:, 3]):.2f} mm; wrong rotation chosen {wrong * 100:.0f} %; pin found in both "
             f"{sum(x[5] for x in s)}/{len(s)}; trustworthy {sum(x[4] for x in s)}/{len(s)}; "
             f"{np.mean([x[6] for x in s]):.1f} s each"

@@ -103,12 +103,14 @@ def _cloud(points: np.ndarray, colors: np.ndarray | None, voxel: float):
     return pc
 
 
-PIN_HEAD_M = (0.006, 0.017)  # extent of a push-pin head as seen: 11 mm across, a few mm high
+PIN_HEAD_M = (0.006, 0.02)  # bounding-box diagonal of a push-pin head as seen: 11 mm across, 4 mm high
+PIN_PROUD_M = 0.002  # how far (at least) its top stands out of the skin around it
 
 
 def find_pin(points: np.ndarray, colors: np.ndarray, cluster_m: float = 0.008) -> Pin | None:
     """The pin head: a compact group of chroma outliers (relative to this cloud's own skin) the size of an
-    11 mm head; soil patches are larger and duller, lone odd points smaller. None if there is none."""
+    11 mm head that stands out of the skin around it; soil patches are larger, flat on the skin and
+    duller, lone odd points smaller. None if there is none."""
     from host.cloud import euclidean_clusters
     from host.conveyor.measure import colour_outliers
 
@@ -117,21 +119,26 @@ def find_pin(points: np.ndarray, colors: np.ndarray, cluster_m: float = 0.008) -
         return None
     p = points[odd]
     labels = euclidean_clusters(p, 0.0015, min_size=15)
+    skin = points[~odd]
     best, best_n = None, 0
     for k in range(labels.max() + 1):
         group = p[labels == k]
         extent = float(np.linalg.norm(group.max(axis=0) - group.min(axis=0)))
-        if PIN_HEAD_M[0] <= extent <= PIN_HEAD_M[1] * 1.5 and len(group) > best_n:
-            best, best_n = group, len(group)
+        if not PIN_HEAD_M[0] <= extent <= PIN_HEAD_M[1] or len(group) <= best_n:
+            continue
+        centre = group.mean(axis=0)
+        around = skin[np.linalg.norm(skin - centre, axis=1) < 2 * cluster_m]
+        if len(around) < 20:
+            continue
+        mid = around.mean(axis=0)
+        _, _, vt = np.linalg.svd(around - mid, full_matrices=False)
+        normal = vt[2] if vt[2] @ (centre - points.mean(axis=0)) >= 0 else -vt[2]  # outward
+        # a pin head stands proud of the skin around it (~4 mm); soil and blemishes lie on it
+        if float(np.max((group - mid) @ normal)) >= PIN_PROUD_M:
+            best, best_n = (centre, normal), len(group)
     if best is None:
         return None
-    centre = best.mean(axis=0)
-    near = points[np.linalg.norm(points - centre, axis=1) < 2 * cluster_m]
-    _, _, vt = np.linalg.svd(near - near.mean(axis=0), full_matrices=False)
-    normal = vt[2]
-    if normal @ (centre - points.mean(axis=0)) < 0:  # outward, away from the tuber's middle
-        normal = -normal
-    return Pin(centre, normal / np.linalg.norm(normal), best_n)
+    return Pin(best[0], best[1] / np.linalg.norm(best[1]), best_n)
 
 
 def _rotation_about(axis: np.ndarray, deg: float) -> np.ndarray:

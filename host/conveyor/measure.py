@@ -27,7 +27,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from host.cloud import statistical_outlier_removal, voxel_downsample
+from host.cloud import statistical_outlier_removal
 from host.conveyor.track import Track
 
 GRID_M = 0.001
@@ -102,12 +102,12 @@ def fuse(track: Track, o: MeasureOptions) -> tuple[np.ndarray, np.ndarray, np.nd
     if o.icp and len(moved) > 1:
         import open3d as o3d
 
-        ref = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(moved[centre][0][::2]))
+        ref = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(moved[centre][0][::3]))
         ref.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.004, max_nn=20))
         for k, (p, c) in enumerate(moved):
             if k == centre:
                 continue
-            t = _icp_refine(p[::3], ref, moved[centre][0], o.max_icp_correction_m)
+            t = _icp_refine(p[::6], ref, moved[centre][0], o.max_icp_correction_m)
             if t is None:
                 refused += 1
                 continue
@@ -115,26 +115,36 @@ def fuse(track: Track, o: MeasureOptions) -> tuple[np.ndarray, np.ndarray, np.nd
     pts = np.concatenate([m[0] for m in moved])
     cols = np.concatenate([m[1] for m in moved])
     view_id = np.concatenate([np.full(len(m[0]), k, np.int64) for k, m in enumerate(moved)])
-    down = voxel_downsample(pts, GRID_M, cols)
-    # views per voxel (same cell order as voxel_downsample's)
-    cells = np.floor((pts - pts.min(axis=0)) / GRID_M).astype(np.int64)
-    _, inverse = np.unique(cells, axis=0, return_inverse=True)
-    views_per_voxel = np.zeros(len(down.points))
-    pairs = np.unique(np.stack([inverse.reshape(-1), view_id], 1), axis=0)
-    np.add.at(views_per_voxel, pairs[:, 0], 1)
+    down_points, down_colors, views_per_voxel = _voxel_merge(pts, cols, view_id)
     keep = views_per_voxel >= min(2, len(moved))
-    p, c = down.points[keep], down.colors[keep]
+    p, c = down_points[keep], down_colors[keep]
     if len(p) > 50:
         ok = statistical_outlier_removal(p, k=20, std_ratio=2.0)
         p, c = p[ok], c[ok]
         # a voxel mean does not average noise along the surface normal (noisy points spread over several
         # voxels in depth): each point becomes the mean of its nearest raw points from every view instead
-        # (a ~2 mm patch of 20-30 views: noise / 5-10, curvature bias < 0.1 mm)
+        # (a patch of ~1.5 mm seen by most views: noise / 5, curvature bias < 0.1 mm)
         from scipy.spatial import cKDTree
 
-        _, idx = cKDTree(pts).query(p, k=min(48, len(pts)), workers=1)
+        _, idx = cKDTree(pts).query(p, k=min(24, len(pts)), workers=-1)
         p = pts[idx].mean(axis=1)
     return p, c, (pts, cols), len(moved), refused
+
+
+def _voxel_merge(pts: np.ndarray, cols: np.ndarray, view_id: np.ndarray):
+    """Means of points and colours per GRID_M voxel, and how many views saw each voxel (1-D voxel keys:
+    a row-wise unique over 3-D cells costs ten times more on a few hundred thousand points)."""
+    cells = np.floor((pts - pts.min(axis=0)) / GRID_M).astype(np.int64)
+    span = cells.max(axis=0) + 1
+    key = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]
+    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    n = len(counts)
+    points = np.stack([np.bincount(inverse, pts[:, i], n) for i in range(3)], 1) / counts[:, None]
+    colours = np.stack([np.bincount(inverse, cols[:, i].astype(np.float64), n) for i in range(3)], 1)
+    colours = np.clip(np.rint(colours / counts[:, None]), 0, 255).astype(np.uint8)
+    pairs = np.unique(inverse * (int(view_id.max()) + 1) + view_id)
+    views = np.bincount(pairs // (int(view_id.max()) + 1), minlength=n)
+    return points, colours, views
 
 
 def _top_grid(raw: np.ndarray, support: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
