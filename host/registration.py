@@ -104,7 +104,7 @@ def _cloud(points: np.ndarray, colors: np.ndarray | None, voxel: float):
 
 
 PIN_HEAD_M = (0.006, 0.02)  # bounding-box diagonal of a push-pin head as seen: 11 mm across, 4 mm high
-PIN_PROUD_M = 0.002  # how far (at least) its top stands out of the skin around it
+PIN_PROUD_M = 0.0012  # its top stands out of the skin around it (4 mm; ~2 mm left after denoising)
 
 
 def find_pin(points: np.ndarray, colors: np.ndarray, cluster_m: float = 0.008) -> Pin | None:

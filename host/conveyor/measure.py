@@ -123,10 +123,10 @@ def fuse(track: Track, o: MeasureOptions) -> tuple[np.ndarray, np.ndarray, np.nd
         p, c = p[ok], c[ok]
         # a voxel mean does not average noise along the surface normal (noisy points spread over several
         # voxels in depth): each point becomes the mean of its nearest raw points from every view instead
-        # (a patch of ~1.5 mm seen by most views: noise / 5, curvature bias < 0.1 mm)
+        # (a ~2 mm patch of 20-30 views: noise / 5-10, curvature bias < 0.1 mm)
         from scipy.spatial import cKDTree
 
-        _, idx = cKDTree(pts).query(p, k=min(24, len(pts)), workers=-1)
+        _, idx = cKDTree(pts).query(p, k=min(48, len(pts)), workers=-1)
         p = pts[idx].mean(axis=1)
     return p, c, (pts, cols), len(moved), refused
 
