@@ -159,6 +159,11 @@ DELEGATED = {
         "main_thermal_fuse",
         "thermal-colour fusion and CWSI of one left/right/thermal triple + a calibration file",
     ),
+    "conveyor": (
+        "host.conveyor.__main__",
+        "main",
+        "the conveyor pipeline on a folder of colour + 16-bit depth PNGs with intrinsics",
+    ),
     "cloud-traits": (
         "host.files.cloud_traits",
         "main_cloud_traits",

@@ -1,5 +1,6 @@
-"""``python -m host.conveyor FOLDER [--out DIR] [--fps 30] [--intrinsics FILE]``: the conveyor pipeline on a
-plain folder (``color/*.png``, ``depth/*.png`` 16-bit, ``intrinsic.json``)."""
+"""``python -m host conveyor FOLDER [--out DIR] [--fps 30] [--intrinsics FILE]``: the conveyor pipeline on a
+plain folder (``color/*.png``, ``depth/*.png`` 16-bit, ``intrinsic.json``). Errors reach the host CLI's one
+error boundary (``error: conveyor: why``, exit 2)."""
 
 from __future__ import annotations
 
@@ -7,8 +8,6 @@ import argparse
 import math
 import sys
 from pathlib import Path
-
-from agent.errors import PhenoRigError
 
 
 def _fps(text: str) -> float:
@@ -22,7 +21,7 @@ def _fps(text: str) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m host.conveyor", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m host conveyor", description=__doc__)
     parser.add_argument("folder", type=Path)
     parser.add_argument(
         "--out", type=Path, default=None, help="products folder (default FOLDER/products/conveyor)"
@@ -32,11 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     from host.conveyor import process_folder
 
-    try:
-        summary = process_folder(args.folder, args.out, args.fps, args.intrinsics)
-    except (PhenoRigError, OSError) as exc:
-        print(f"conveyor: {exc}", file=sys.stderr)
-        return 2
+    summary = process_folder(args.folder, args.out, args.fps, args.intrinsics)
     print(
         f"{summary['tuber_count']} tubers ({summary['trustworthy_count']} trustworthy), belt "
         f"{summary['belt']['speed_mps']} m/s; products in {summary['files']['csv']} ..."
@@ -45,4 +40,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from host.__main__ import main as host_main
+
+    sys.exit(host_main(["conveyor", *sys.argv[1:]]))

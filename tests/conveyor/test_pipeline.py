@@ -81,13 +81,14 @@ def test_plain_folder_door_and_products(belt, tmp_path):
 
 
 def test_plain_folder_refuses_bad_input(tmp_path, capsys):
-    from host.conveyor.__main__ import main
+    from host.__main__ import main
 
     (tmp_path / "color").mkdir()
-    assert main([str(tmp_path)]) == 2
-    assert "no depth/ folder" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        main([str(tmp_path), "--fps", "nan"])
+    assert main(["conveyor", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "error: conveyor: " in err and "no depth/ folder" in err and "Traceback" not in err
+    assert main(["conveyor", str(tmp_path), "--fps", "nan"]) == 2
+    assert "fps" in capsys.readouterr().err
     with pytest.raises(ReconstructionError, match="finite"):
         Intrinsics.from_dict(
             {"width": 640, "height": 360, "fx": float("nan"), "fy": 1.0, "cx": 1.0, "cy": 1.0}
