@@ -23,6 +23,7 @@ from agent.errors import (
     BusError,
     ConfigError,
     DeviceError,
+    FolderLocked,
     PhenoRigError,
     PlanError,
     RunStateError,
@@ -271,6 +272,11 @@ def main(argv: list[str] | None = None) -> int:
         for path, why in exc.problems:
             print(f"config error: {exc.file}: {path or '<top>'}: {why}", file=sys.stderr)
         return 2
+    except (
+        FolderLocked
+    ) as exc:  # another agent runs on these folders: nothing here failed, the plan did not run
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     except (DeviceError, BusError, StorageError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 3
