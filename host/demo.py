@@ -262,7 +262,7 @@ def _print_belt(summary: dict[str, Any]) -> None:
             f"{_pair(t, 'width_mm', 'truth_width_mm')} {_pair(t, 'visible_height_mm', 'truth_height_mm')} "
             f"{_pair(t, 'volume_ml', 'truth_volume_ml', '{:7.1f}')}"
         )
-    print("  (measured / truth; the same folder: python -m host.conveyor " + summary["folder"] + ")")
+    print("  (measured / truth; the same folder: python -m host conveyor " + summary["folder"] + ")")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,7 +1,7 @@
 """The conveyor RGB-D pipeline: tubers on a belt under a depth camera, counted once each and measured.
 
 ``analyse_stream(frames)`` on :class:`~host.conveyor.frames.RGBDFrame`s; ``process_conveyor_run(run_dir)``
-for a recorded run (``python -m host process``); ``python -m host.conveyor FOLDER`` for a plain folder of
+for a recorded run (``python -m host process``); ``python -m host conveyor FOLDER`` for a plain folder of
 colour + depth PNGs with intrinsics. Modules: frames (input), belt (plane, frame, heights), segment (tubers
 per frame), track (belt motion, one track per tuber), measure (fusion, traits, checks), products (CSV,
 PLY, JSON, PNG), simstream (the simulated belt as a stream, matching to its truth).
