@@ -261,3 +261,36 @@ class CameraBase(SafeStateMixin):
             frameset.extra["connection_epoch"] = epoch
             frameset.extra["settings_generation"] = self.settings_generation
             return frameset
+
+
+def next_good(
+    name: str,
+    deadline: Deadline,
+    fetch: Any,
+    check: Any,
+    stats: Any,
+    what: str = "frame set",
+) -> Any:
+    """The next well-formed item of a device queue before ``deadline``.
+
+    ``fetch(remaining_s)`` returns an item or None (nothing yet) and raises the driver's own lost-device
+    error; ``check(item)`` returns why an item is bad, or None. Bad items are dropped and counted in
+    ``stats.bad_frames`` (the first one logged); with none good in time, the error says which it was.
+    """
+    bad, problem = 0, None
+    while True:
+        remaining = deadline.remaining()
+        if remaining <= 0:
+            if bad:
+                raise ProtocolError(name, f"{bad} bad {what}s and no good one: {problem}")
+            raise DeviceTimeout(name, f"no {what} within {deadline.seconds:.2f} s")
+        item = fetch(remaining)
+        if item is None:
+            continue
+        problem = check(item)
+        if problem is None:
+            return item
+        bad += 1
+        stats.bad_frames += 1
+        if bad == 1:
+            log.warning(f"bad {what} dropped", device=name, problem=problem)

@@ -27,12 +27,11 @@ import structlog
 from pydantic import BaseModel, ConfigDict, Field
 
 from agent.drivers.base import CameraSettings, Deadline, Frame, FrameSet, Trigger
-from agent.drivers.camera_common import CameraBase, settings_differ
+from agent.drivers.camera_common import CameraBase, next_good, settings_differ
 from agent.errors import (
     DeviceDisconnected,
     DeviceError,
     DeviceRejected,
-    DeviceTimeout,
     DeviceUnavailable,
     ProtocolError,
 )
@@ -446,26 +445,14 @@ class OakCamera(CameraBase):
     # capture ------------------------------------------------------------------------------------
     def _next_group(self, deadline: Deadline) -> dict[str, Any]:
         """The next complete, well-formed group; bad ones are dropped and counted."""
-        bad, problem = 0, None
-        while True:
-            remaining = deadline.remaining()
-            if remaining <= 0:
-                if bad:
-                    raise ProtocolError(self.name, f"{bad} bad frame groups and no good one: {problem}")
-                raise DeviceTimeout(self.name, f"no frame group within {deadline.seconds:.2f} s")
+
+        def fetch(remaining: float) -> dict[str, Any] | None:
             try:
-                group = self.link.next_group(remaining)
+                return self.link.next_group(remaining)
             except OakLinkLost as exc:
                 raise self.lost(f"X_LINK error: {exc}") from exc
-            if group is None:
-                continue
-            problem = self._check_group(group)
-            if problem is None:
-                return group
-            bad += 1
-            self.stats.bad_frames += 1
-            if bad == 1:
-                log.warning("bad frame group dropped", device=self.name, problem=problem)
+
+        return next_good(self.name, deadline, fetch, self._check_group, self.stats, "frame group")
 
     def _check_group(self, group: dict[str, Any]) -> str | None:
         missing = [s for s in self.streams if s not in group]

@@ -31,8 +31,8 @@ import structlog
 from pydantic import BaseModel, ConfigDict, Field
 
 from agent.drivers.base import CameraSettings, Deadline, Frame, FrameSet, Trigger
-from agent.drivers.camera_common import CameraBase, settings_differ
-from agent.errors import DeviceDisconnected, DeviceRejected, DeviceTimeout, DeviceUnavailable, ProtocolError
+from agent.drivers.camera_common import CameraBase, next_good, settings_differ
+from agent.errors import DeviceDisconnected, DeviceRejected, DeviceUnavailable
 
 log = structlog.get_logger("phenorig.realsense")
 
@@ -453,26 +453,16 @@ class RealsenseCamera(CameraBase):
 
     # capture ------------------------------------------------------------------------------------
     def _next_frames(self, deadline: Deadline) -> dict[str, Any]:
-        bad, problem = 0, None
-        while True:
-            remaining = deadline.remaining()
-            if remaining <= 0:
-                if bad:
-                    raise ProtocolError(self.name, f"{bad} bad frame sets and no good one: {problem}")
-                raise DeviceTimeout(self.name, f"no frame set within {deadline.seconds:.2f} s")
+        def fetch(remaining: float) -> dict[str, Any] | None:
             try:
-                got = self.link.next_frames(remaining)
+                return self.link.next_frames(remaining)
             except RealsenseLinkLost as exc:
                 raise self.lost(f"USB link lost: {exc}") from exc
-            if got is None:
-                continue
-            problem = got.get("problem") or self._check(got)
-            if problem is None:
-                return got
-            bad += 1
-            self.stats.bad_frames += 1
-            if bad == 1:
-                log.warning("bad frame set dropped", device=self.name, problem=problem)
+
+        def check(got: dict[str, Any]) -> str | None:
+            return got.get("problem") or self._check(got)
+
+        return next_good(self.name, deadline, fetch, check, self.stats, "frame set")
 
     def _check(self, got: dict[str, Any]) -> str | None:
         color, depth = got["color"]["image"], got["depth"]["image"]
