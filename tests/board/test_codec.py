@@ -82,6 +82,8 @@ def test_zstd_frames_are_recorded_like_png_ones(tmp_path):
     assert run.manifest["received_frames"] == 3
     frames = run.frames_of("color")
     assert {f["encoding"] for f in frames} == {codec.ZSTD + ";planar"}
+    # the host's clock minus the board's, plus transit: both clocks are this machine's, so near zero
+    assert all(0 <= f["clock_offset_ns"] == f["received_ns"] - f["publish_ns"] < 30e9 for f in frames)
     images = [run.image(f) for f in frames]
     assert images[0].shape == (180, 320, 3) and images[0].dtype == np.uint8
     assert np.abs(images[0].astype(int) - images[1].astype(int)).mean() > 1.0
