@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from agent.device_commands import DEVICE_PREFIX, DeviceCommands
+from agent.drivers.base import Role, role_of
 from agent.errors import ArgumentError, CommandError, LimitError, PlanError, RunStateError
 from agent.validation import Finite, Int, Text, describe, outside_bounds, quote
 
@@ -218,13 +219,13 @@ class CommandRouter:
             raise CommandError(str(exc)) from None
 
     # -- checks against the rig ---------------------------------------------------------------
-    def _device(self, name: str, roles: tuple[str, ...]) -> Any:
+    def _device(self, name: str, roles: tuple[Role, ...]) -> Any:
         dev = self.agent.devices.get(name)
         if dev is None:
-            known = ", ".join(n for n, d in self.agent.devices.items() if d.role in roles) or "none"
+            known = ", ".join(n for n, d in self.agent.devices.items() if role_of(d) in roles) or "none"
             raise CommandError(f"no device named {name!r} (devices that fit: {known})")
-        if dev.role not in roles:
-            raise CommandError(f"device {name!r} is a {dev.role}, not a {' or '.join(roles)}")
+        if role_of(dev) not in roles:
+            raise CommandError(f"device {name!r} is a {role_of(dev)}, not a {' or '.join(roles)}")
         return dev
 
     def _require_idle(self, what: str) -> None:
@@ -258,7 +259,7 @@ class CommandRouter:
         return self.agent.start_plan(a.plan, a.params)
 
     def _camera_settings(self, a: CameraSettingsArgs) -> dict[str, Any]:
-        cam = self._device(a.camera, ("camera",))
+        cam = self._device(a.camera, (Role.CAMERA,))
         values = a.device_values()
         options = getattr(type(cam), "Options", None)  # the camera's own limits, e.g. 2000..10000 K
         bad = outside_bounds(options, values) if options is not None else []
@@ -269,23 +270,23 @@ class CommandRouter:
     def _trigger(self, a: TriggerArgs) -> dict[str, Any]:
         names = list(dict.fromkeys(a.cameras)) if a.cameras else None
         for name in names or []:
-            self._device(name, ("camera",))  # every name checked before any camera fires
-        if names is None and not self.agent.config.devices_with_role("camera"):
+            self._device(name, (Role.CAMERA,))  # every name checked before any camera fires
+        if names is None and not self.agent.config.devices_with_role(Role.CAMERA):
             raise CommandError("this rig has no camera")
         self._require_idle("trigger a test capture")
         return self.agent.test_trigger(names)
 
     def _move(self, a: MoveArgs) -> dict[str, Any]:
-        dev = self._device(a.device, ("turntable", "stage"))
+        dev = self._device(a.device, (Role.TURNTABLE, Role.STAGE))
         xyz = (a.x, a.y, a.z)
-        if dev.role == "turntable" and (a.angle_deg is None or any(v is not None for v in xyz)):
+        if role_of(dev) == Role.TURNTABLE and (a.angle_deg is None or any(v is not None for v in xyz)):
             raise CommandError(f"{a.device} is a turntable: give angle_deg only")
-        if dev.role == "stage" and (a.angle_deg is not None or all(v is None for v in xyz)):
+        if role_of(dev) == Role.STAGE and (a.angle_deg is not None or all(v is None for v in xyz)):
             raise CommandError(f"{a.device} is a stage: give x, y and/or z (mm), not angle_deg")
         self._require_idle("move")
         return self.agent.move(a.device, angle_deg=a.angle_deg, x=a.x, y=a.y, z=a.z, relative=a.relative)
 
     def _home(self, a: DeviceArgs) -> dict[str, Any]:
-        self._device(a.device, ("turntable", "stage"))
+        self._device(a.device, (Role.TURNTABLE, Role.STAGE))
         self._require_idle("home")
         return self.agent.home(a.device)

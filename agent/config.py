@@ -16,6 +16,7 @@ from typing import Annotated, Any, Literal
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
 from agent.capture.plans import PlanSpec
+from agent.drivers.base import Role
 from agent.drivers.registry import DRIVERS, driver_class
 from agent.errors import ConfigError, DeviceUnavailable, PlanError
 from agent.validation import Finite, Int, InvalidInput, Text, quote, validate_strict
@@ -158,7 +159,7 @@ class RigConfig(Strict):
     plans: dict[str, PlanSpec] = Field(default_factory=dict)
     source: str = "<memory>"
 
-    def devices_with_role(self, role: str) -> list[str]:
+    def devices_with_role(self, role: Role) -> list[str]:
         return [name for name, d in self.devices.items() if driver_class(d.driver).role == role]
 
 

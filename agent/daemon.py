@@ -23,7 +23,7 @@ from agent.capture.spool import Spool
 from agent.commands import CommandRouter
 from agent.config import RigConfig
 from agent.device_commands import specs_of
-from agent.drivers.base import CameraSettings, Trigger
+from agent.drivers.base import MOTION_ROLES, CameraSettings, Devices, Role, Trigger, role_of
 from agent.drivers.registry import build_devices
 from agent.errors import CommandError
 from agent.publisher import FramePublisher
@@ -71,7 +71,7 @@ class Agent:
         self._forward_wake = threading.Event()
         self._forward_thread: threading.Thread | None = None
         self.keys = Keys(config.zenoh.prefix, config.rig.id)
-        self.devices: dict[str, Any] = {}
+        self.devices: Devices = {}
         self.session: zenoh.Session | None = None
         self.started_ns = time.time_ns()
         self.config_digest = config_digest(config.source)
@@ -329,9 +329,9 @@ class Agent:
             h = dev.health()
         except Exception as exc:
             h = {"ok": False, "error": str(exc)}
-        h["role"] = dev.role
+        h["role"] = role_of(dev)
         h["commands"] = [spec.name for spec in specs_of(dev)]  # agent.device_commands
-        if dev.role in ("turntable", "stage"):
+        if role_of(dev) in MOTION_ROLES:
             try:
                 h["pose"] = dev.pose()
             except Exception as exc:
@@ -435,7 +435,7 @@ class Agent:
 
     def test_trigger(self, cameras: list[str] | None) -> dict[str, Any]:
         """A test capture outside any run: grabs and previews, records nothing."""
-        names = cameras or self.config.devices_with_role("camera")
+        names = cameras or self.config.devices_with_role(Role.CAMERA)
         trigger = Trigger(trigger_id=f"test:{time.time_ns()}", requested_ns=time.time_ns())
         out = {}
         for name in names:
@@ -457,7 +457,7 @@ class Agent:
         relative: bool = False,
     ) -> dict[str, Any]:
         dev = self.devices[device]
-        if dev.role == "turntable":
+        if role_of(dev) == Role.TURNTABLE:
             target = dev.angle() + angle_deg if relative else angle_deg
             dev.rotate_to(target)
         else:

@@ -11,7 +11,8 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from enum import StrEnum
+from typing import Any, Protocol, TypeAlias, runtime_checkable
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -19,11 +20,25 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from agent.errors import DeviceError
 
 
+class Role(StrEnum):
+    """What a device is to the engine. A ``StrEnum``: it equals its string (configs, status JSON)."""
+
+    CAMERA = "camera"
+    TURNTABLE = "turntable"
+    STAGE = "stage"
+    STROBE = "strobe"
+    SENSOR = "sensor"
+
+
+MOTION_ROLES = frozenset({Role.TURNTABLE, Role.STAGE})
+
+
 @runtime_checkable
 class Device(Protocol):
     """What every device has. ``safe()`` must never raise: it is called on faults and shutdown."""
 
     name: str
+    role: Role
 
     def open(self) -> None: ...
 
@@ -160,6 +175,31 @@ class Strobe(Device, Protocol):
 @runtime_checkable
 class Sensor(Device, Protocol):
     def read(self, timeout: float | None = None) -> dict[str, float]: ...
+
+
+# The contract the conformance test checks on every registry entry (tests/drivers/test_conformance.py).
+ROLE_PROTOCOLS: dict[Role, type] = {
+    Role.CAMERA: Camera,
+    Role.TURNTABLE: Turntable,
+    Role.STAGE: Stage,
+    Role.STROBE: Strobe,
+    Role.SENSOR: Sensor,
+}
+AnyDevice: TypeAlias = Camera | Turntable | Stage | Strobe | Sensor
+Devices: TypeAlias = dict[str, AnyDevice]  # name -> device, in config order
+
+
+def role_of(device: Any) -> Role | None:
+    """A device's role, or None for an object that declares none (or an unknown one)."""
+    try:
+        return Role(getattr(device, "role", None))
+    except ValueError:
+        return None
+
+
+def of_role(devices: Devices, *roles: Role) -> dict[str, Any]:
+    """The devices of these roles, in config order."""
+    return {name: dev for name, dev in devices.items() if role_of(dev) in roles}
 
 
 # -- commands a driver offers (Klipper's register_command, as a small protocol) ---------------------

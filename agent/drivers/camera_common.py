@@ -29,7 +29,7 @@ from typing import Any
 
 import structlog
 
-from agent.drivers.base import CameraSettings, Deadline, FrameSet, SafeStateMixin, Trigger
+from agent.drivers.base import CameraSettings, Deadline, FrameSet, Role, SafeStateMixin, Trigger
 from agent.errors import DeviceDisconnected, DeviceError, DeviceTimeout, ProtocolError
 
 log = structlog.get_logger("phenorig.camera")
@@ -76,7 +76,7 @@ def settings_differ(requested: CameraSettings, actual: CameraSettings, rel_tol: 
 
 
 class CameraBase(SafeStateMixin):
-    role = "camera"
+    role = Role.CAMERA
     kind = "camera"
     streams: tuple[str, ...] = ()
 

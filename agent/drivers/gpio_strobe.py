@@ -16,7 +16,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from agent.drivers.base import SafeStateMixin, Trigger
+from agent.drivers.base import Role, SafeStateMixin, Trigger
 from agent.drivers.mcu_strobe import duty_guard
 from agent.errors import DeviceError, DeviceUnavailable
 
@@ -45,7 +45,7 @@ def _precise_wait(until_ns: int) -> None:
 
 
 class GpioStrobe(SafeStateMixin):
-    role = "strobe"
+    role = Role.STROBE
     Options = GpioStrobeOptions
     kind = "gpio.strobe"
 

@@ -43,7 +43,7 @@ from typing import Any
 import structlog
 from pydantic import BaseModel, ConfigDict, Field
 
-from agent.drivers.base import CommandSpec, SafeStateMixin, stage_motion_commands
+from agent.drivers.base import CommandSpec, Role, SafeStateMixin, stage_motion_commands
 from agent.drivers.serial_link import ReconnectPolicy, SerialLink
 from agent.errors import (
     DeviceDisconnected,
@@ -308,7 +308,7 @@ class _Pending:
 
 
 class GrblGantry(SafeStateMixin):
-    role = "stage"
+    role = Role.STAGE
     Options = GrblGantryOptions
     kind = "grbl.gantry"
 

@@ -18,7 +18,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from agent.drivers.base import CommandArgs, CommandSpec, SafeStateMixin
+from agent.drivers.base import CommandArgs, CommandSpec, Role, SafeStateMixin
 from agent.drivers.serial_link import SerialLink
 from agent.errors import DeviceError, DeviceTimeout, MotionFault, ProtocolError
 
@@ -53,7 +53,7 @@ class CalibrateArgs(CommandArgs):
 
 
 class IrTurntable(SafeStateMixin):
-    role = "turntable"
+    role = Role.TURNTABLE
     Options = IrTurntableOptions
     kind = "ir.turntable"
 

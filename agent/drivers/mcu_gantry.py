@@ -15,7 +15,7 @@ from typing import Any
 
 from pydantic import Field
 
-from agent.drivers.base import CommandSpec, stage_motion_commands
+from agent.drivers.base import CommandSpec, Role, stage_motion_commands
 from agent.drivers.mcu_protocol import Frame, McuDevice, McuDeviceOptions, floats
 from agent.errors import (
     DeviceDisconnected,
@@ -49,7 +49,7 @@ class McuAlarm(MotionFault):
 
 
 class McuGantry(McuDevice):
-    role = "stage"
+    role = Role.STAGE
     Options = McuGantryOptions
     board_kind = "gantry"
     kind = "mcu.gantry"

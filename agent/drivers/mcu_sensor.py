@@ -9,6 +9,7 @@ from typing import Any
 
 from pydantic import Field
 
+from agent.drivers.base import Role
 from agent.drivers.mcu_protocol import McuDevice, McuDeviceOptions
 from agent.drivers.serial_link import ReconnectPolicy
 from agent.errors import ProtocolError
@@ -20,7 +21,7 @@ class McuSensorOptions(McuDeviceOptions):
 
 
 class McuEnvironmentSensor(McuDevice):
-    role = "sensor"
+    role = Role.SENSOR
     Options = McuSensorOptions
     board_kind = "sensor"
     kind = "mcu.sensor"

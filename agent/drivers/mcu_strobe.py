@@ -14,7 +14,7 @@ from typing import Any
 
 from pydantic import Field
 
-from agent.drivers.base import Trigger
+from agent.drivers.base import Role, Trigger
 from agent.drivers.mcu_protocol import McuDevice, McuDeviceOptions, McuError
 from agent.drivers.serial_link import ReconnectPolicy
 from agent.errors import DeviceError, DeviceRejected, LimitError, ProtocolError
@@ -54,7 +54,7 @@ def duty_guard(
 
 
 class McuStrobe(McuDevice):
-    role = "strobe"
+    role = Role.STROBE
     Options = McuStrobeOptions
     board_kind = "strobe"
     kind = "mcu.strobe"

@@ -13,7 +13,7 @@ from typing import Any, Literal
 
 from pydantic import Field
 
-from agent.drivers.base import CommandSpec
+from agent.drivers.base import CommandSpec, Role
 from agent.drivers.mcu_protocol import Frame, McuDevice, McuDeviceOptions
 from agent.errors import DeviceDisconnected, DeviceError, DeviceRejected, DeviceTimeout, MotionFault
 
@@ -33,7 +33,7 @@ class McuTurntableOptions(McuDeviceOptions):
 
 
 class McuTurntable(McuDevice):
-    role = "turntable"
+    role = Role.TURNTABLE
     Options = McuTurntableOptions
     board_kind = "turntable"
     kind = "mcu.turntable"

@@ -3,7 +3,8 @@
 Entries are import paths, imported only when a rig uses them, so an agent without depthai (or a board
 without libgpiod) still loads every other driver. A driver class has:
 
-- ``role``: "camera" | "turntable" | "stage" | "strobe" | "sensor"
+- ``role``: a ``Role`` (camera, turntable, stage, strobe, sensor); the class satisfies that role's
+  protocol in ``base.ROLE_PROTOCOLS`` (checked for every entry by tests/drivers/test_conformance.py)
 - ``Options``: a pydantic model (``extra="forbid"``) of its config options
 - ``__init__(self, name: str, options: Options, ctx: DeviceContext)``
 """
@@ -14,6 +15,8 @@ import importlib
 from dataclasses import dataclass, field
 from typing import Any
 
+from agent.drivers.base import Devices, Role, role_of
+from agent.drivers.contract import contract_problems
 from agent.errors import DeviceError, DeviceUnavailable
 
 DRIVERS: dict[str, str] = {
@@ -45,7 +48,7 @@ DRIVERS: dict[str, str] = {
     "picamera": "agent.drivers.picamera:PiCamera",
 }
 
-ROLES = ("camera", "turntable", "stage", "strobe", "sensor")
+ROLES = tuple(Role)
 
 
 def driver_class(kind: str) -> type:
@@ -57,9 +60,13 @@ def driver_class(kind: str) -> type:
     except ImportError as exc:
         raise DeviceUnavailable(kind, f"driver module {module_name} cannot be imported: {exc}") from exc
     try:
-        return getattr(module, class_name)
+        cls = getattr(module, class_name)
     except AttributeError as exc:
         raise DeviceUnavailable(kind, f"{module_name} has no driver class {class_name}") from exc
+    problems = contract_problems(cls)
+    if problems:  # a broken driver is refused when it is loaded, not halfway through a run
+        raise DeviceUnavailable(kind, f"{class_name} breaks the device contract: {'; '.join(problems)}")
+    return cls
 
 
 @dataclass
@@ -67,19 +74,19 @@ class DeviceContext:
     """What a driver may know of the rest of the rig (e.g. a sim camera reads the sim stage's pose)."""
 
     rig_id: str
-    devices: dict[str, Any] = field(default_factory=dict)
+    devices: Devices = field(default_factory=dict)
 
-    def device(self, name: str, role: str | None = None, *, asker: str = "?") -> Any:
+    def device(self, name: str, role: Role | None = None, *, asker: str = "?") -> Any:
         try:
             dev = self.devices[name]
         except KeyError:
             raise DeviceError(asker, f"refers to device {name!r}, which is not in this rig") from None
-        if role is not None and getattr(dev, "role", None) != role:
-            raise DeviceError(asker, f"device {name!r} is a {getattr(dev, 'role', '?')}, not a {role}")
+        if role is not None and role_of(dev) != role:
+            raise DeviceError(asker, f"device {name!r} is a {role_of(dev) or '?'}, not a {role}")
         return dev
 
 
-def build_devices(config: Any) -> dict[str, Any]:
+def build_devices(config: Any) -> Devices:
     """Instantiate (not open) every configured device, in config order."""
     ctx = DeviceContext(rig_id=config.rig.id)
     for name, section in config.devices.items():

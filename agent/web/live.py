@@ -25,7 +25,7 @@ from typing import Any
 import structlog
 
 from agent import codec
-from agent.drivers.base import Trigger
+from agent.drivers.base import Role, Trigger, role_of
 from agent.errors import PhenoRigError
 
 log = structlog.get_logger("phenorig.web")
@@ -237,7 +237,7 @@ class LiveHub:
 
     def _grab_preview(self, name: str) -> None:
         cam = self.agent.devices.get(name)
-        if cam is None or getattr(cam, "role", None) != "camera":
+        if cam is None or role_of(cam) != Role.CAMERA:
             return
         try:
             if cam.settings().trigger_mode == "external":

@@ -39,6 +39,7 @@ from agent.commands import (
     TriggerArgs,
 )
 from agent.device_commands import add_routes as add_device_command_routes
+from agent.drivers.base import Role
 from agent.errors import (
     ArgumentError,
     BusError,
@@ -568,7 +569,7 @@ def build_app(web: WebServer) -> FastAPI:
     def cameras() -> dict[str, Any]:
         return {
             name: web.call("camera_settings", {"camera": name})
-            for name in agent.config.devices_with_role("camera")
+            for name in agent.config.devices_with_role(Role.CAMERA)
         }
 
     @app.get("/api/cameras/{camera}/settings", tags=["cameras"], dependencies=auth)
@@ -623,10 +624,10 @@ def build_app(web: WebServer) -> FastAPI:
         return StreamingResponse(mjpeg(camera), media_type="multipart/x-mixed-replace; boundary=frame")
 
     def known_camera(camera: str) -> None:
-        if camera not in agent.config.devices_with_role("camera"):
+        if camera not in agent.config.devices_with_role(Role.CAMERA):
             raise CommandError(
                 f"no camera named {camera!r}; cameras: "
-                f"{', '.join(agent.config.devices_with_role('camera')) or 'none'}"
+                f"{', '.join(agent.config.devices_with_role(Role.CAMERA)) or 'none'}"
             )
 
     def picture_headers(pic: Picture) -> dict[str, str]:

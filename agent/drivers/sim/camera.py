@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from agent.drivers.base import CameraSettings, Frame, FrameSet, SafeStateMixin, Trigger
+from agent.drivers.base import CameraSettings, Frame, FrameSet, Role, SafeStateMixin, Trigger
 from agent.errors import DeviceDisconnected, DeviceError, DeviceRejected, DeviceTimeout
 
 REFERENCE_EXPOSURE_US = 10_000.0  # the exposure at which the scene renders at its nominal brightness
@@ -51,7 +51,7 @@ class SimCameraOptions(BaseModel):
 class SimCamera(SafeStateMixin):
     """A colour camera looking at the simulated scene."""
 
-    role = "camera"
+    role = Role.CAMERA
     Options = SimCameraOptions
     streams: tuple[str, ...] = ("color",)
 

@@ -13,7 +13,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from agent.drivers.base import Deadline, SimMotionLifecycle
+from agent.drivers.base import Deadline, Role, SimMotionLifecycle
 from agent.errors import DeviceError, DeviceTimeout, LimitError, MotionFault
 
 Vec3 = tuple[float, float, float]
@@ -32,7 +32,7 @@ class SimGantryOptions(BaseModel):
 
 
 class SimGantry(SimMotionLifecycle):
-    role = "stage"
+    role = Role.STAGE
     Options = SimGantryOptions
 
     def __init__(self, name: str, options: SimGantryOptions, ctx: Any = None):

@@ -12,7 +12,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from agent.drivers.base import SafeStateMixin
+from agent.drivers.base import Role, SafeStateMixin
 from agent.errors import DeviceError, DeviceTimeout
 
 
@@ -28,7 +28,7 @@ class SimSensorOptions(BaseModel):
 
 
 class SimEnvironmentSensor(SafeStateMixin):
-    role = "sensor"
+    role = Role.SENSOR
     Options = SimSensorOptions
 
     def __init__(self, name: str, options: SimSensorOptions, ctx: Any = None):

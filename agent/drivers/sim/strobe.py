@@ -8,7 +8,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from agent.drivers.base import SafeStateMixin, Trigger
+from agent.drivers.base import Role, SafeStateMixin, Trigger
 from agent.errors import DeviceError, LimitError
 
 
@@ -20,7 +20,7 @@ class SimStrobeOptions(BaseModel):
 
 
 class SimStrobe(SafeStateMixin):
-    role = "strobe"
+    role = Role.STROBE
     Options = SimStrobeOptions
 
     def __init__(self, name: str, options: SimStrobeOptions, ctx: Any = None):

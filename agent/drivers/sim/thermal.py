@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from agent.drivers.base import CameraSettings, Frame, FrameSet, SafeStateMixin, Trigger
+from agent.drivers.base import CameraSettings, Frame, FrameSet, Role, SafeStateMixin, Trigger
 from agent.drivers.thermal import false_colour
 from agent.errors import DeviceError, DeviceRejected, DeviceTimeout
 
@@ -92,7 +92,7 @@ class SimThermalCameraOptions(BaseModel):
 class SimThermalCamera(SafeStateMixin):
     """A radiometric thermal camera (384x288, 0.1 degC) looking at the simulated scene."""
 
-    role = "camera"
+    role = Role.CAMERA
     Options = SimThermalCameraOptions
     streams: tuple[str, ...] = ("thermal", "preview")
 

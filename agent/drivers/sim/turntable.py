@@ -8,7 +8,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from agent.drivers.base import Deadline, SimMotionLifecycle
+from agent.drivers.base import Deadline, Role, SimMotionLifecycle
 from agent.errors import DeviceError, DeviceTimeout
 
 
@@ -21,7 +21,7 @@ class SimTurntableOptions(BaseModel):
 
 
 class SimTurntable(SimMotionLifecycle):
-    role = "turntable"
+    role = Role.TURNTABLE
     Options = SimTurntableOptions
 
     def __init__(self, name: str, options: SimTurntableOptions, ctx: Any = None):
