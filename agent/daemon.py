@@ -118,7 +118,7 @@ class Agent:
         self.publisher = FramePublisher(self.session, self.keys, self.spool, self.config.publish)
         self.publisher.on_ack.append(self._on_ack)
         self.spool_suspender = SpoolSuspender(self.spool)
-        suspenders = [self.spool_suspender, ConditionSuspender("devices", self._device_reconnecting)]
+        suspenders: list = [self.spool_suspender]
         if self.host_unreachable_limit_s is not None:
             suspenders.append(ConditionSuspender("host", self._host_unreachable))
         self.engine = RunEngine(
@@ -234,12 +234,6 @@ class Agent:
         lost = self.host_lost_at
         if lost is not None and time.monotonic() - lost > self.host_unreachable_limit_s:
             return f"no host recorder for {time.monotonic() - lost:.0f} s"
-        return None
-
-    def _device_reconnecting(self) -> str | None:
-        for name, dev in self.devices.items():
-            if getattr(dev, "reconnecting", False):
-                return f"device {name} is reconnecting"
         return None
 
     def _forward_loop(self) -> None:

@@ -9,7 +9,7 @@ States and legal transitions (every transition is published as an event and jour
     idle -> paused                                    (a journaled run restored in its paused state)
 
 Pause is deferred to the next checkpoint (before a step, when the previous one has settled and been
-delivered). Suspenders (spool full, host unreachable, a device reconnecting) pause the run while their
+delivered). Suspenders (spool full, host unreachable, a paced run behind its rate) pause the run while their
 condition holds and resume it when it clears. A shutdown interrupts the run (journaled as paused and
 interrupted) so it resumes after the restart instead of being lost.
 
