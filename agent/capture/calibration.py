@@ -142,6 +142,8 @@ class CoverageTracker:
 
     def __init__(self, plan: Any):
         self.plan = plan
+        self.retry_period_s = 1.0 / plan.rate_hz  # the FrameAcceptor interface (plan_kinds)
+        self.timeout_s = plan.timeout_s
         self.board = plan.board
         self.spec = plan.coverage
         self.columns, self.rows = self.spec.grid

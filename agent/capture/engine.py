@@ -37,8 +37,19 @@ from typing import Any, Protocol
 import structlog
 
 from agent.capture.journal import Journal, JournaledRun, RunJournal
+from agent.capture.plan_kinds import (
+    Action,
+    Configure,
+    FrameAcceptor,
+    Home,
+    MoveTo,
+    Park,
+    PlanKind,
+    Rotate,
+    motion_action,
+)
 from agent.capture.plans import Step, plan_from_dict, steps_digest
-from agent.drivers.base import FrameSet, Trigger
+from agent.drivers.base import MOTION_ROLES, CameraSettings, Devices, FrameSet, Role, Trigger, of_role
 from agent.errors import (
     DeviceDisconnected,
     DeviceError,
@@ -217,7 +228,7 @@ class _Delivery:
 class Run:
     run_id: str
     plan_name: str
-    plan: Any
+    plan: PlanKind
     steps: list[Step]
     expected_frames: int
     state: RunState = RunState.IDLE
@@ -235,7 +246,7 @@ class Run:
     restored_from_step: int | None = None
     created_ns: int = field(default_factory=time.time_ns)
     pace_origin: float | None = None  # monotonic time that step at_s = 0 corresponds to
-    acceptor: Any = None  # the plan's judge of frame sets (calibration), fresh for every run
+    acceptor: FrameAcceptor | None = None  # the plan's judge of frame sets (calibration), fresh per run
     feedback: str | None = None  # the acceptor's last word on the step under way (status)
 
     def progress(self) -> dict[str, Any]:
@@ -294,7 +305,7 @@ class RunEngine:
     def __init__(
         self,
         rig_id: str,
-        devices: dict[str, Any],
+        devices: Devices,
         sink: Callable[[Run, Step, FrameSet, dict[str, Any]], int],
         on_event: Callable[[dict[str, Any]], None],
         grab_timeout_s: float = 10.0,
@@ -332,7 +343,7 @@ class RunEngine:
     def expected_frames(self, steps: list[Step]) -> int:
         return sum(len(self.devices[c].streams) for s in steps for c in s.cameras)
 
-    def start(self, plan_name: str, plan: Any) -> Run:
+    def start(self, plan_name: str, plan: PlanKind) -> Run:
         with self._lock:
             if self.busy():
                 run = self.run
@@ -589,43 +600,43 @@ class RunEngine:
             log.exception("event publication failed", run_id=event.get("run_id"))
 
     def _stop_motion(self) -> None:
-        for dev in self.devices.values():
-            if getattr(dev, "role", None) in ("turntable", "stage"):
-                try:
-                    dev.stop()
-                except Exception:
-                    log.exception("stop failed", device=dev.name)
+        for dev in of_role(self.devices, *MOTION_ROLES).values():
+            try:
+                dev.stop()
+            except Exception:
+                log.exception("stop failed", device=dev.name)
 
     def _safe_all(self) -> None:
         for dev in self.devices.values():
             dev.safe()  # never raises: strobes off, motion stopped (feed hold)
 
     def _home_after_abort(self, run: Run) -> None:
-        """The optional part of the safe state after a user's abort: home and/or park the gantry."""
-        if getattr(run.plan, "home_on_abort", False):
-            for name in self._motion_devices(run):
-                try:
-                    self.devices[name].home()
-                except Exception as exc:
-                    log.warning("homing after abort failed", device=name, error=str(exc))
-        park = getattr(run.plan, "park_mm", None)
-        if park is not None:
+        """The optional part of the safe state after a user's abort (the plan's ``abort_steps``: home
+        and/or park); each is tried, a failure is logged and the next still runs."""
+        for action in run.plan.abort_steps():
             try:
-                self.devices[run.plan.gantry].move_to(*park)
-                log.info("gantry parked after abort", device=run.plan.gantry, park_mm=list(park))
+                self._perform(action)
+                log.info("after abort", action=type(action).__name__, device=action.device)
             except Exception as exc:
-                log.warning("parking after abort failed", device=run.plan.gantry, error=str(exc))
+                log.warning(
+                    "after abort failed", action=type(action).__name__, device=action.device, error=str(exc)
+                )
 
-    def _motion_devices(self, run: Run) -> list[str]:
-        return [
-            n
-            for n in (
-                getattr(run.plan, "turntable", None),
-                getattr(run.plan, "gantry", None),
-                getattr(run.plan, "tilt", None),
-            )
-            if n
-        ]
+    def _perform(self, action: Action) -> None:
+        """Execute one of the plan's typed actions (plan_kinds) on its device."""
+        dev = self.devices[action.device]
+        if isinstance(action, Configure):
+            dev.configure(CameraSettings(exposure_us=action.exposure_us))
+        elif isinstance(action, Home):
+            dev.home()
+        elif isinstance(action, Rotate):
+            dev.rotate_to(action.angle_deg)
+        elif isinstance(action, MoveTo):
+            dev.move_to(action.x, action.y, action.z, action.feed_mm_min)
+        elif isinstance(action, Park):
+            dev.move_to(action.x, action.y, action.z)
+        else:
+            raise PlanError(f"the engine cannot execute {action!r}")
 
     # -- checkpoints, suspension, pacing ------------------------------------------------------
     def _suspend_reason(self) -> str | None:
@@ -719,8 +730,8 @@ class RunEngine:
         try:
             if run.state == RunState.PAUSED:
                 self._hold(run)
-            run.acceptor = run.plan.acceptor() if hasattr(run.plan, "acceptor") else None
-            self._prepare_motion(run)
+            run.acceptor = run.plan.acceptor()
+            self._prologue(run)
             index = run.next_step
             while index < len(run.steps):
                 step = run.steps[index]
@@ -751,7 +762,8 @@ class RunEngine:
                 self._complete(run, inflight.pop())
                 last.timing.total_s += time.monotonic() - t
             self._raise_if_aborted()
-            self._finish_motion(run)
+            for action in run.plan.epilogue():
+                self._perform(action)
             with self._lock:
                 self._transition(run, RunState.COMPLETED)
         except AbortRequested:
@@ -851,44 +863,24 @@ class RunEngine:
 
     def _pose(self) -> dict[str, Any]:
         pose: dict[str, Any] = {}
-        for dev in self.devices.values():
-            if getattr(dev, "role", None) in ("turntable", "stage"):
-                pose.update(dev.pose())
+        for dev in of_role(self.devices, *MOTION_ROLES).values():
+            pose.update(dev.pose())
         return pose
 
-    def _move_one(self, motion: dict[str, Any]) -> None:
-        motion = dict(motion)
-        dev = self.devices[motion.pop("device")]
-        if dev.role == "turntable":
-            dev.rotate_to(motion["angle_deg"])
-        else:
-            dev.move_to(motion.get("x"), motion.get("y"), motion.get("z"), motion.get("feed_mm_min"))
-
-    def _prepare_motion(self, run: Run) -> None:
-        """Camera exposure from the plan; home first (always again after a restart: position is lost)."""
-        exposure = getattr(run.plan, "exposure_us", None)
-        if exposure:
-            from agent.drivers.base import CameraSettings
-
-            for cam in {c for s in run.steps for c in s.cameras}:
-                self.devices[cam].configure(CameraSettings(exposure_us=exposure))
-        if getattr(run.plan, "home_first", False) and run.next_step < len(run.steps):
-            name = getattr(run.plan, "gantry", None)
-            if name:
-                self._raise_if_aborted()
-                self.devices[name].home()
-
-    def _finish_motion(self, run: Run) -> None:
-        if getattr(run.plan, "return_home", False):
-            for name in (getattr(run.plan, "turntable", None), getattr(run.plan, "gantry", None)):
-                if name:
-                    self.devices[name].home()
+    def _prologue(self, run: Run) -> None:
+        """The plan's prologue (exposure, homing) before the first step still to run; a run resumed
+        after a restart homes again, since position is lost."""
+        if run.next_step >= len(run.steps):
+            return
+        for action in run.plan.prologue():
+            self._raise_if_aborted()
+            self._perform(action)
 
     def _move_and_settle(self, step: Step, timing: StepTiming) -> None:
         t = time.monotonic()
         for motion in (step.aux_motion, step.motion):
             if motion:
-                self._move_one(motion)  # motion faults propagate at once: no retries
+                self._perform(motion_action(motion))  # motion faults propagate at once: no retries
         timing.move_s = time.monotonic() - t
         t = time.monotonic()
         self._wait(step.settle_s)
@@ -921,14 +913,13 @@ class RunEngine:
         return _Delivery(step=step, framesets=framesets, pose=pose, timing=timing)
 
     def _capture_accepted(self, run: Run, step: Step, timing: StepTiming) -> _Delivery:
-        """Capture a step; with a plan's acceptor (calibration), grab again at the plan's ``rate_hz``
-        until it accepts a frame set, or fault the step after ``timeout_s``, naming the device and what
-        is missing. Each refusal is an ``attempt`` event (at most one a second), the acceptance too.
+        """Capture a step; with a plan's acceptor (calibration), grab again every ``retry_period_s``
+        until it accepts a frame set, or fault the step after its ``timeout_s``, naming the device and
+        what is missing. Each refusal is an ``attempt`` event (at most one a second), the acceptance too.
         A pause asked for while waiting takes effect at once (the previous step is already delivered)."""
         if run.acceptor is None:
             return self._capture(run, step, timing)
-        period = 1.0 / getattr(run.plan, "rate_hz", 4.0)
-        timeout_s = getattr(run.plan, "timeout_s", 60.0)
+        period, timeout_s = run.acceptor.retry_period_s, run.acceptor.timeout_s
         deadline = time.monotonic() + timeout_s
         last_event = 0.0
         while True:
@@ -968,9 +959,7 @@ class RunEngine:
         """Sensor readings at capture time (air temperature for the water-stress index). A sensor fault
         does not fail the capture: the frames say what went wrong instead of carrying a stale value."""
         out: dict[str, Any] = {}
-        for dev in self.devices.values():
-            if getattr(dev, "role", None) != "sensor":
-                continue
+        for dev in of_role(self.devices, Role.SENSOR).values():
             try:
                 out[dev.name] = dev.read(timeout=2.0)
             except DeviceError as exc:
@@ -986,7 +975,7 @@ class RunEngine:
         strobe = self.devices[step.strobe]
         limits = StrobeLimits.of(strobe)
         exposures = {c: self.devices[c].settings().exposure_us for c in step.cameras}
-        rate = getattr(run.plan, "rate_hz", None)
+        rate = run.plan.trigger_rate_hz()
         longest = max((e or 0.0) for e in exposures.values())
         jitter = 20.0 if longest + 40.0 <= limits.max_pulse_us else 0.0
         timing = strobe_timing(exposures, jitter_us=jitter, rate_hz=rate, limits=limits)

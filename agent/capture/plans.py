@@ -2,16 +2,29 @@
 
 The steps are computed before the run starts and recorded, so the host knows how many frames to expect
 and a resumed run knows where it is. Each step is: move -> wait until arrived -> settle -> trigger ->
-grab -> hand to the spool -> verify.
+grab -> hand to the spool -> verify. Every kind implements ``plan_kinds.PlanKind`` (size, devices it
+moves, prologue/epilogue/abort actions, trigger rate, acceptor) and is registered by
+``register_plan_kind``; the engine knows plans only through that interface.
 """
 
 from __future__ import annotations
 
+from abc import abstractmethod
 from dataclasses import asdict, dataclass, field
-from typing import Annotated, Any, ClassVar, Literal
+from typing import Annotated, Any, ClassVar, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
+from agent.capture.plan_kinds import (
+    PLAN_KINDS,
+    Action,
+    Configure,
+    FrameAcceptor,
+    Home,
+    Park,
+    register_plan_kind,
+)
+from agent.drivers.base import Role
 from agent.errors import PlanError
 from agent.validation import Finite, Int, Text, describe
 
@@ -54,13 +67,43 @@ class _Plan(BaseModel):
         self.__dict__[name] = value  # not through __setattr__: stays out of model_fields_set
 
     def device_refs(self) -> list[tuple[str, str, str]]:
-        refs = [(f"cameras[{i}]", "camera", c) for i, c in enumerate(self.cameras)]
+        refs = [(f"cameras[{i}]", Role.CAMERA, c) for i, c in enumerate(self.cameras)]
         if self.strobe:
-            refs.append(("strobe", "strobe", self.strobe))
+            refs.append(("strobe", Role.STROBE, self.strobe))
         return refs
 
-    def steps(self) -> list[Step]:
-        raise NotImplementedError
+    # -- the plan interface (plan_kinds.PlanKind); what every kind must say for itself ---------
+    @abstractmethod
+    def size(self) -> int: ...
+
+    @abstractmethod
+    def steps(self) -> list[Step]: ...
+
+    @abstractmethod
+    def moved_devices(self) -> tuple[str, ...]: ...
+
+    # -- what follows from the fields every kind shares -----------------------------------------
+    def captured_cameras(self) -> list[str]:
+        return list(self.cameras)
+
+    def prologue(self) -> list[Action]:
+        """Before the first step still to run: the plan's exposure on every camera it uses."""
+        if not self.exposure_us:
+            return []
+        return [Configure(cam, self.exposure_us) for cam in self.captured_cameras()]
+
+    def epilogue(self) -> list[Action]:
+        return []
+
+    def abort_steps(self) -> list[Action]:
+        """After a user's abort (never after a fault): home the moved axes with ``home_on_abort``."""
+        return [Home(name) for name in self.moved_devices()] if self.home_on_abort else []
+
+    def trigger_rate_hz(self) -> float | None:
+        return None
+
+    def acceptor(self) -> FrameAcceptor | None:
+        return None
 
     def with_params(self, params: dict[str, Any]) -> _Plan:
         """A copy with parameters overridden (from a start command), validated like the TOML. A value
@@ -75,6 +118,7 @@ class _Plan(BaseModel):
             raise PlanError(f"bad plan parameters: {describe(exc, 'params', 'unknown parameter')}") from None
 
 
+@register_plan_kind
 class TurntableSweep(_Plan):
     """Rotate by a step, settle, trigger, grab; optionally several elevation passes.
 
@@ -118,12 +162,26 @@ class TurntableSweep(_Plan):
         return self
 
     def device_refs(self) -> list[tuple[str, str, str]]:
-        refs = [("turntable", "turntable", self.turntable), *super().device_refs()]
+        refs = [("turntable", Role.TURNTABLE, self.turntable), *super().device_refs()]
         for p, cams in enumerate(self.pass_cameras or []):
-            refs += [(f"pass_cameras[{p}][{i}]", "camera", c) for i, c in enumerate(cams)]
+            refs += [(f"pass_cameras[{p}][{i}]", Role.CAMERA, c) for i, c in enumerate(cams)]
         if self.tilt:
-            refs.append(("tilt", "turntable", self.tilt))
+            refs.append(("tilt", Role.TURNTABLE, self.tilt))
         return refs
+
+    def size(self) -> int:
+        return int(self.views) * int(self.passes)
+
+    def moved_devices(self) -> tuple[str, ...]:
+        return (self.turntable, self.tilt) if self.tilt else (self.turntable,)
+
+    def captured_cameras(self) -> list[str]:
+        if not self.pass_cameras:
+            return list(self.cameras)
+        return list(dict.fromkeys(c for cams in self.pass_cameras for c in cams))
+
+    def epilogue(self) -> list[Action]:
+        return [Home(self.turntable)] if self.return_home else []
 
     def steps(self) -> list[Step]:
         out = []
@@ -147,6 +205,7 @@ class TurntableSweep(_Plan):
         return out
 
 
+@register_plan_kind
 class GantryRaster(_Plan):
     """Visit targets (explicit or a grid, serpentine), capture at each; home first, home at the end."""
 
@@ -176,7 +235,24 @@ class GantryRaster(_Plan):
         return self
 
     def device_refs(self) -> list[tuple[str, str, str]]:
-        return [("gantry", "stage", self.gantry), *super().device_refs()]
+        return [("gantry", Role.STAGE, self.gantry), *super().device_refs()]
+
+    def size(self) -> int:
+        return len(self.targets) if self.targets is not None else int(self.counts[0]) * int(self.counts[1])
+
+    def moved_devices(self) -> tuple[str, ...]:
+        return (self.gantry,)
+
+    def prologue(self) -> list[Action]:
+        """The exposure, then homing: always again after a restart, since position is lost."""
+        return [*super().prologue(), *([Home(self.gantry)] if self.home_first else [])]
+
+    def epilogue(self) -> list[Action]:
+        return [Home(self.gantry)] if self.return_home else []
+
+    def abort_steps(self) -> list[Action]:
+        park = [Park(self.gantry, *self.park_mm)] if self.park_mm is not None else []
+        return [*super().abort_steps(), *park]
 
     def target_list(self) -> list[tuple[float, float, float]]:
         if self.targets is not None:
@@ -206,6 +282,7 @@ class GantryRaster(_Plan):
         ]
 
 
+@register_plan_kind
 class Stream(_Plan):
     """Continuous capture at a rate for a frame count or a duration (the conveyor RGB-D rig)."""
 
@@ -223,6 +300,15 @@ class Stream(_Plan):
             self._derive("frames", max(1, round(self.duration_s * self.rate_hz)))
         return self
 
+    def size(self) -> int:
+        return int(self.frames)
+
+    def moved_devices(self) -> tuple[str, ...]:
+        return ()
+
+    def trigger_rate_hz(self) -> float | None:
+        return self.rate_hz
+
     def steps(self) -> list[Step]:
         period = 1.0 / self.rate_hz
         return [
@@ -239,6 +325,7 @@ class Stream(_Plan):
         ]
 
 
+@register_plan_kind
 class Burst(_Plan):
     """N strobe-synchronised frame sets at a rate, optionally repeated (the field stereo rig on a vehicle).
 
@@ -251,6 +338,15 @@ class Burst(_Plan):
     rate_hz: Finite(ge=0.001, le=240) = 12.0
     bursts: Int(ge=1, le=10_000) = 1
     interval_s: Finite(ge=0, le=86_400, description="pause between two bursts") = 0.0
+
+    def size(self) -> int:
+        return int(self.frames) * int(self.bursts)
+
+    def moved_devices(self) -> tuple[str, ...]:
+        return ()
+
+    def trigger_rate_hz(self) -> float | None:
+        return self.rate_hz
 
     def steps(self) -> list[Step]:
         period = 1.0 / self.rate_hz
@@ -326,6 +422,7 @@ class CalibrationCoverage(BaseModel):
         return self
 
 
+@register_plan_kind
 class CalibrationCapture(_Plan):
     """Someone shows a board; keep ``views`` well-spread frame sets with the board in every camera.
 
@@ -374,13 +471,23 @@ class CalibrationCapture(_Plan):
             for i in range(self.views)
         ]
 
-    def acceptor(self) -> Any:
+    def size(self) -> int:
+        return int(self.views)
+
+    def moved_devices(self) -> tuple[str, ...]:
+        return ()
+
+    def trigger_rate_hz(self) -> float | None:
+        return self.rate_hz
+
+    def acceptor(self) -> FrameAcceptor:
         """A fresh per-run judge of frame sets (``accept(step, framesets) -> (bool, info)``)."""
         from agent.capture.calibration import CoverageTracker
 
         return CoverageTracker(self)
 
 
+@register_plan_kind
 class Schedule(BaseModel):
     """Run another plan every ``every_min`` minutes inside a daily window (board local time).
 
@@ -407,8 +514,29 @@ class Schedule(BaseModel):
     def device_refs(self) -> list[tuple[str, str, str]]:
         return []
 
+    def size(self) -> int:
+        return 0  # the plan it starts is sized when it starts
+
     def steps(self) -> list[Step]:
         raise PlanError(f"a schedule has no steps of its own: it runs plan {self.plan!r}")
+
+    def moved_devices(self) -> tuple[str, ...]:
+        return ()
+
+    def prologue(self) -> list[Action]:
+        return []
+
+    def epilogue(self) -> list[Action]:
+        return []
+
+    def abort_steps(self) -> list[Action]:
+        return []
+
+    def trigger_rate_hz(self) -> float | None:
+        return None
+
+    def acceptor(self) -> FrameAcceptor | None:
+        return None
 
     def with_params(self, params: dict[str, Any]) -> Schedule:
         try:
@@ -419,10 +547,8 @@ class Schedule(BaseModel):
             ) from None
 
 
-PlanSpec = Annotated[
-    TurntableSweep | GantryRaster | Stream | Burst | CalibrationCapture | Schedule,
-    Field(discriminator="kind"),
-]
+# every registered kind, told apart by ``kind`` (a config's plans and a journaled plan alike)
+PlanSpec = Annotated[Union[tuple(PLAN_KINDS.values())], Field(discriminator="kind")]  # noqa: UP007
 _PLAN_ADAPTER = TypeAdapter(PlanSpec)
 
 
