@@ -170,18 +170,6 @@ def parse_args(command: str, raw: dict[str, Any]) -> Args:
         raise ArgumentError(f"{command}: {describe(exc, unknown='unknown argument')}") from None
 
 
-def plan_size(spec: Any) -> int:
-    """Number of steps a plan would have, computed without building them."""
-    kind = getattr(spec, "kind", None)
-    if kind == "turntable_sweep":
-        return int(spec.views) * int(spec.passes)
-    if kind == "gantry_raster":
-        return len(spec.targets) if spec.targets is not None else int(spec.counts[0]) * int(spec.counts[1])
-    if kind == "stream":
-        return int(spec.frames)
-    return len(spec.steps())
-
-
 class CommandRouter:
     """Validates commands against the rig, then dispatches them to the agent."""
 
@@ -199,10 +187,10 @@ class CommandRouter:
             "trigger": self._trigger,
             "move": self._move,
             "home": self._home,
-            "run_info": lambda a: agent.run_info(a.run_id),
+            "run_info": self._run_info,
             "resend": lambda a: {"resent": agent.publisher.resend_pending(a.run_id)},
             "events": lambda a: list(agent.events[-a.limit :]),
-            "schedule": lambda a: agent.set_schedule(a.name, a.active),
+            "schedule": self._schedule,
         }
 
     def __call__(self, command: str, raw: dict[str, Any]) -> Any:
@@ -250,13 +238,34 @@ class CommandRouter:
                 self._device(name, (role,))
             except CommandError as exc:
                 raise CommandError(f"params.{key}: {exc}") from None
-        size = plan_size(candidate)
+        if spec.kind == "schedule":  # starting a schedule turns it on; a run under way does not matter
+            if self.agent.scheduler is None:
+                raise CommandError(f"schedule {a.plan!r} is not running (the agent has no scheduler)")
+            return self.agent.start_plan(a.plan, a.params)
+        size = candidate.size()  # known without building the steps
         if size > MAX_PLAN_STEPS:
             raise CommandError(
                 f"plan {a.plan!r} would have {size} steps; at most {MAX_PLAN_STEPS} are allowed"
             )
         self._require_idle("start a plan")
         return self.agent.start_plan(a.plan, a.params)
+
+    def _run_info(self, a: RunInfoArgs) -> dict[str, Any]:
+        run_id = a.run_id
+        if run_id is None:
+            if self.agent.engine is None or self.agent.engine.run is None:
+                raise RunStateError("no run has been started")  # as pause/resume/abort say it
+            run_id = self.agent.engine.run.run_id
+        if run_id not in self.agent.runs:
+            raise CommandError(f"unknown run {run_id!r}")
+        return self.agent.run_info(run_id)
+
+    def _schedule(self, a: ScheduleArgs) -> dict[str, Any]:
+        scheduler = self.agent.scheduler
+        if scheduler is None or a.name not in scheduler.schedules:
+            known = ", ".join(sorted(scheduler.schedules)) if scheduler else "none"
+            raise CommandError(f"no schedule named {a.name!r} (schedules: {known})")
+        return self.agent.set_schedule(a.name, a.active)
 
     def _camera_settings(self, a: CameraSettingsArgs) -> dict[str, Any]:
         cam = self._device(a.camera, (Role.CAMERA,))

@@ -7,7 +7,7 @@ import json
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import structlog
 import zenoh
@@ -25,8 +25,10 @@ from agent.config import RigConfig
 from agent.device_commands import specs_of
 from agent.drivers.base import MOTION_ROLES, CameraSettings, Devices, Role, Trigger, role_of
 from agent.drivers.registry import build_devices
-from agent.errors import CommandError
 from agent.publisher import FramePublisher
+
+if TYPE_CHECKING:
+    from agent.web.server import WebServer
 
 log = structlog.get_logger("phenorig.agent")
 
@@ -82,6 +84,18 @@ class Agent:
         self.runs: dict[str, dict[str, Any]] = {}
         self.events: list[dict[str, Any]] = []  # recent events, for status pages
         self._event_listeners: list[Any] = []
+        # what start() opens (storage, bus, engine): None until then, and after a failed start
+        self.spool: Spool | None = None
+        self.journal: Journal | None = None
+        self.board: BoardMonitor | None = None
+        self.publisher: FramePublisher | None = None
+        self.spool_suspender: SpoolSuspender | None = None
+        self.engine: RunEngine | None = None
+        self.web: WebServer | None = None
+        self._status_pub: Any = None
+        self._event_pub: Any = None
+        # the one validation path of every door (Zenoh, HTTP, the scheduler)
+        self.router = CommandRouter(self)
 
     # -- lifecycle ----------------------------------------------------------------------------
     def open_devices(self) -> None:
@@ -132,7 +146,6 @@ class Agent:
             camera_retries=self.config.engine.camera_retries,
             pipeline=self.config.engine.pipeline,
         )
-        self.router = CommandRouter(self)
         self._status_pub = self.session.declare_publisher(
             self.keys.status,
             encoding=zenoh.Encoding.APPLICATION_JSON,
@@ -208,7 +221,11 @@ class Agent:
         # that each schedule names a plan is checked with the rig file (agent.config), not here
         hold = self.board.clock_hold if self.config.engine.schedules_wait_for_clock else (lambda: None)
         self.scheduler = Scheduler(
-            schedules, self.journal.root / "schedules.json", self.start_plan, self.engine.busy, hold=hold
+            schedules,
+            self.journal.root / "schedules.json",
+            self._start_scheduled,
+            self.engine.busy,
+            hold=hold,
         )
         self.scheduler.start()
 
@@ -261,20 +278,19 @@ class Agent:
         self._stop.set()
         if self.scheduler is not None:
             self.scheduler.stop()
-        engine = getattr(self, "engine", None)
-        if engine is not None and engine.busy():
+        if self.engine is not None and self.engine.busy():
             # interrupted, not aborted: the journal keeps the run resumable after the restart
-            engine.interrupt("agent shutting down", timeout=10.0)
+            self.engine.interrupt("agent shutting down", timeout=10.0)
         if self._forward_thread is not None:
             self._forward_wake.set()
             self._forward_thread.join(2.0)
-        if getattr(self, "web", None) is not None:
+        if self.web is not None:
             self.web.stop()
         self._close_devices()
         if self._status_thread is not None:
             self._status_thread.join(2.0)
         if self.session is not None:
-            if getattr(self, "publisher", None) is not None:
+            if self.publisher is not None:
                 self.publisher.close()
             for d in reversed(self._declared):
                 try:
@@ -296,7 +312,7 @@ class Agent:
 
     # -- status and events --------------------------------------------------------------------
     def status(self) -> dict[str, Any]:
-        run = self.engine.status() if getattr(self, "engine", None) else None
+        run = self.engine.status() if self.engine is not None else None
         return {
             "rig": self.config.rig.id,
             "time_ns": time.time_ns(),
@@ -306,7 +322,7 @@ class Agent:
             else "idle",
             "run": run,
             "devices": {name: self._health(dev) for name, dev in self.devices.items()},
-            "spool": self.spool.status() if getattr(self, "spool", None) is not None else None,
+            "spool": self.spool.status() if self.spool is not None else None,
             "suspended_by": run.get("suspended_by") if run else None,
             "progress": None
             if not run
@@ -314,7 +330,7 @@ class Agent:
             "hosts": len(self.hosts),
             "schedules": self.scheduler.status() if self.scheduler else {},
             "plans": sorted(self.config.plans),
-            "board": self.board.last if getattr(self, "board", None) is not None else None,
+            "board": self.board.last if self.board is not None else None,
         }
 
     @staticmethod
@@ -389,37 +405,28 @@ class Agent:
     def plans(self) -> dict[str, Any]:
         return {name: spec.model_dump(mode="json") for name, spec in self.config.plans.items()}
 
+    def _start_scheduled(self, name: str, params: dict[str, Any]) -> dict[str, Any]:
+        """A schedule's slot starts its plan through the router, checked like any other start."""
+        return self.router("start", {"plan": name, "params": params})
+
+    # The methods below are called by ``agent.commands.CommandRouter`` once it has validated the
+    # arguments against the rig (the plan, schedule, run or device exists and is of the right kind,
+    # no run in the way): that is the one validation path, so they do not check again.
     def start_plan(self, name: str, params: dict[str, Any] | None = None) -> dict[str, Any]:
-        spec = self.config.plans.get(name)
-        if spec is None:
-            raise CommandError(f"no plan named {name!r}; plans: {', '.join(sorted(self.config.plans))}")
+        spec = self.config.plans[name]
         if params:
             spec = spec.with_params(params)
         if isinstance(spec, Schedule):
-            if self.scheduler is None:
-                raise CommandError(f"schedule {name!r} is not running (the agent has no scheduler)")
             return {"schedule": name, **self.scheduler.activate(name)}
         run = self.engine.start(name, spec)
         return run.progress()
 
     def set_schedule(self, name: str, active: bool) -> dict[str, Any]:
         """Turn a schedule on or off (kept across reboots)."""
-        if self.scheduler is None or name not in self.scheduler.schedules:
-            raise CommandError(f"no schedule named {name!r}")
         return {"schedule": name, **self.scheduler.activate(name, active)}
 
-    # The methods below are called by ``agent.commands.CommandRouter`` once it has validated the
-    # arguments against the rig (device exists and has the right role, no run in the way): that is
-    # the one validation path, so they do not check again.
-    def run_info(self, run_id: str | None) -> dict[str, Any]:
-        if run_id is None:
-            if self.engine.run is None:
-                raise CommandError("no run has been started")
-            run_id = self.engine.run.run_id
-        info = self.runs.get(run_id)
-        if info is None:
-            raise CommandError(f"unknown run {run_id!r}")
-        return info
+    def run_info(self, run_id: str) -> dict[str, Any]:
+        return self.runs[run_id]
 
     def camera_settings(self, camera: str, values: dict[str, Any]) -> dict[str, Any]:
         cam = self.devices[camera]

@@ -140,13 +140,11 @@ class DeviceCommands:
         return self.execute(device, command, self.parse(device, command, raw), client)
 
     def _require_not_in_run(self, device: str, spec: CommandSpec) -> None:
-        engine = getattr(self.agent, "engine", None)
+        engine = self.agent.engine
         if not spec.moves or engine is None or not engine.busy():
             return
         run = engine.run
-        refs = getattr(run.plan, "device_refs", None)
-        used = {name for _, _, name in refs()} if callable(refs) else None
-        if used is None or device in used:
+        if device in {name for _, _, name in run.plan.device_refs()}:
             raise RunStateError(
                 f"cannot {spec.name} {device} while run {run.run_id} ({run.state.value}) moves it; "
                 f"pause or abort the run first"

@@ -223,7 +223,7 @@ class LiveHub:
         period = 1.0 / fps
         while not self._closed.is_set():
             cameras = self.watched()
-            engine = getattr(self.agent, "engine", None)
+            engine = self.agent.engine
             if not cameras or engine is None or engine.busy():
                 self._wake.wait(period)  # woken by a new watcher or a run event
                 self._wake.clear()

@@ -529,7 +529,7 @@ def build_app(web: WebServer) -> FastAPI:
     def current_run() -> dict[str, Any]:
         try:
             return web.call("run_info", {})
-        except CommandError as exc:
+        except (CommandError, RunStateError) as exc:  # no run yet, or not known: nothing to show
             raise StarletteHTTPException(404, str(exc)) from None
 
     @app.get("/api/runs/{run_id}", tags=["runs"], dependencies=auth, summary="Manifest of a run")
