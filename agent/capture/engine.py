@@ -23,16 +23,11 @@ made safe (strobes off, motion stopped).
 from __future__ import annotations
 
 import contextvars
-import statistics
 import threading
 import time
-import uuid
-from collections import deque
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
-from enum import StrEnum
-from typing import Any, Protocol
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
 
 import structlog
 
@@ -40,7 +35,6 @@ from agent.capture.journal import Journal, JournaledRun, RunJournal
 from agent.capture.plan_kinds import (
     Action,
     Configure,
-    FrameAcceptor,
     Home,
     MoveTo,
     Park,
@@ -49,6 +43,8 @@ from agent.capture.plan_kinds import (
     motion_action,
 )
 from agent.capture.plans import Step, plan_from_dict, steps_digest
+from agent.capture.run import FINAL, TRANSITIONS, Run, RunState, StepTiming, _Delivery, new_run_id
+from agent.capture.suspenders import ConditionSuspender, PaceSuspender, SpoolSuspender, Suspender
 from agent.drivers.base import MOTION_ROLES, CameraSettings, Devices, FrameSet, Role, Trigger, of_role
 from agent.errors import (
     DeviceDisconnected,
@@ -64,41 +60,11 @@ from agent.errors import (
 
 log = structlog.get_logger("phenorig.engine")
 
-
-class RunState(StrEnum):
-    IDLE = "idle"
-    RUNNING = "running"
-    PAUSING = "pausing"
-    PAUSED = "paused"
-    ABORTING = "aborting"
-    ABORTED = "aborted"
-    COMPLETED = "completed"
-    FAULTED = "faulted"
+# the engine's public names, wherever they now live (``from agent.capture.engine import ...`` keeps working)
+__all__ = ["FINAL", "TRANSITIONS", "ConditionSuspender", "PaceSuspender", "Run", "RunEngine"]
+__all__ += ["RunState", "SpoolSuspender", "StepTiming", "Suspender", "new_run_id"]
 
 
-TRANSITIONS: dict[RunState, set[RunState]] = {
-    RunState.IDLE: {RunState.RUNNING, RunState.PAUSED},
-    RunState.RUNNING: {
-        RunState.PAUSING,
-        RunState.PAUSED,
-        RunState.ABORTING,
-        RunState.COMPLETED,
-        RunState.FAULTED,
-    },
-    RunState.PAUSING: {
-        RunState.PAUSED,
-        RunState.RUNNING,
-        RunState.ABORTING,
-        RunState.FAULTED,
-        RunState.COMPLETED,
-    },
-    RunState.PAUSED: {RunState.RUNNING, RunState.ABORTING, RunState.FAULTED},
-    RunState.ABORTING: {RunState.ABORTED},
-    RunState.ABORTED: set(),
-    RunState.COMPLETED: set(),
-    RunState.FAULTED: set(),
-}
-FINAL = {RunState.ABORTED, RunState.COMPLETED, RunState.FAULTED}
 # a vanished camera is transient too: its next grab reopens it by hardware id (never mixing frames
 # of two connections in one frame set)
 TRANSIENT_CAMERA_ERRORS = (DeviceTimeout, ProtocolError, DeviceDisconnected)
@@ -106,197 +72,6 @@ TRANSIENT_CAMERA_ERRORS = (DeviceTimeout, ProtocolError, DeviceDisconnected)
 
 class AbortRequested(PhenoRigError):
     pass
-
-
-class Suspender(Protocol):
-    """A condition that holds a run: ``check()`` returns why the run must wait, or None."""
-
-    name: str
-
-    def check(self) -> str | None: ...
-
-
-class ConditionSuspender:
-    """A suspender from a function returning a reason (or None)."""
-
-    def __init__(self, name: str, condition: Callable[[], str | None]):
-        self.name = name
-        self.condition = condition
-
-    def check(self) -> str | None:
-        try:
-            return self.condition()
-        except Exception as exc:  # a broken check must not kill the run; say so and hold it
-            return f"{self.name} check failed: {exc}"
-
-
-class SpoolSuspender:
-    """Holds the run while the spool has no room for another frame (after a ``SpoolFull``)."""
-
-    name = "spool"
-
-    def __init__(self, spool: Any):
-        self.spool = spool
-        self.needed = 0
-
-    def note_full(self, needed: int) -> None:
-        self.needed = max(self.needed, int(needed))
-
-    def check(self) -> str | None:
-        need = max(self.needed, self.spool.largest_entry)
-        if need and not self.spool.has_room(need):
-            return (
-                f"spool full ({self.spool.used_bytes / 1e6:.2f} of {self.spool.max_bytes / 1e6:.2f} MB); "
-                f"waiting for host acknowledgements"
-            )
-        self.needed = 0
-        return None
-
-
-class PaceSuspender:
-    """Holds a paced run (stream, burst) that falls behind its rate.
-
-    The engine never skips a step to catch up, so a board whose card cannot absorb the stream would
-    otherwise just capture slower than asked, silently. Past ``max_lag_s`` behind schedule the run is
-    suspended for ``hold_s`` with the reason (how late, how long delivery takes against the period), and
-    then goes on at its rate from where it is: every frame kept, and the shortfall visible in the events
-    and status. ``bench/codec_bench.py`` says which encodings let a rate fit a card.
-    """
-
-    name = "pace"
-
-    def __init__(self, max_lag_s: float = 1.0, hold_s: float = 2.0):
-        self.max_lag_s = max_lag_s
-        self.hold_s = hold_s
-        self._reason: str | None = None
-        self._until = 0.0
-
-    def note_lag(self, run: Run, step: Step, lag_s: float) -> None:
-        recent = list(run.timings)[-10:]
-        deliver = sum(t.deliver_s for t in recent) / len(recent) if recent else 0.0
-        grab = sum(t.grab_s for t in recent) / len(recent) if recent else 0.0
-        step_s = sum(t.total_s for t in recent) / len(recent) if recent else 0.0
-        period = step.at_s / step.index if step.index else 0.0
-        if deliver > period:
-            why = f"delivering a step takes {deliver * 1e3:.0f} ms: the spool cannot keep up"
-        elif grab > period:
-            why = f"grabbing a frame set takes {grab * 1e3:.0f} ms: the camera cannot keep up"
-        else:
-            why = f"a step takes {step_s * 1e3:.0f} ms"
-        self._reason = (
-            f"capture fell {lag_s:.1f} s behind its rate at step {step.index} "
-            f"(period {period * 1e3:.0f} ms): {why}"
-        )
-        self._until = time.monotonic() + self.hold_s
-
-    def check(self) -> str | None:
-        if self._reason is not None and time.monotonic() < self._until:
-            return self._reason
-        self._reason = None
-        return None
-
-
-@dataclass
-class StepTiming:
-    move_s: float = 0.0
-    settle_s: float = 0.0
-    pace_s: float = 0.0
-    grab_s: float = 0.0
-    deliver_s: float = 0.0
-    journal_s: float = 0.0
-    total_s: float = 0.0
-
-    @property
-    def overhead_s(self) -> float:
-        """Engine time beyond moving, settling, pacing and the camera's own grab."""
-        return self.total_s - self.move_s - self.settle_s - self.pace_s - self.grab_s
-
-
-@dataclass
-class _Delivery:
-    """A captured step on its way to the spool and the bus."""
-
-    step: Step
-    framesets: list[FrameSet]
-    pose: dict[str, Any]
-    timing: StepTiming
-    future: Future | None = None
-    note: dict[str, Any] | None = None  # what the plan's acceptor said about it (for the step event)
-
-
-@dataclass
-class Run:
-    run_id: str
-    plan_name: str
-    plan: PlanKind
-    steps: list[Step]
-    expected_frames: int
-    state: RunState = RunState.IDLE
-    started_ns: int = 0
-    ended_ns: int | None = None
-    next_step: int = 0
-    frames_sent: int = 0
-    error: str | None = None
-    error_device: str | None = None
-    step_times: deque[float] = field(default_factory=lambda: deque(maxlen=200))
-    timings: deque[StepTiming] = field(default_factory=lambda: deque(maxlen=10_000))
-    suspended_by: str | None = None
-    user_paused: bool = False
-    interrupted: bool = False
-    restored_from_step: int | None = None
-    created_ns: int = field(default_factory=time.time_ns)
-    pace_origin: float | None = None  # monotonic time that step at_s = 0 corresponds to
-    acceptor: FrameAcceptor | None = None  # the plan's judge of frame sets (calibration), fresh per run
-    feedback: str | None = None  # the acceptor's last word on the step under way (status)
-
-    def progress(self) -> dict[str, Any]:
-        n = len(self.steps)
-        elapsed = ((self.ended_ns or time.time_ns()) - self.started_ns) / 1e9 if self.started_ns else 0.0
-        done = self.next_step
-        remaining = None
-        if self.state in FINAL:
-            remaining = 0.0
-        elif self.step_times:
-            remaining = statistics.median(self.step_times) * (n - done)
-        return {
-            "run_id": self.run_id,
-            "plan": self.plan_name,
-            "state": self.state.value,
-            "step": done,
-            "steps": n,
-            "percent": round(100.0 * done / n, 1) if n else 100.0,
-            "elapsed_s": round(elapsed, 3),
-            "remaining_s": None if remaining is None else round(remaining, 3),
-            "frames_sent": self.frames_sent,
-            "expected_frames": self.expected_frames,
-            "suspended_by": self.suspended_by,
-            "restored_from_step": self.restored_from_step,
-            "error": self.error,
-            "error_device": self.error_device,
-            **({"feedback": self.feedback} if self.feedback else {}),
-        }
-
-    def manifest(self) -> dict[str, Any]:
-        return {
-            "run_id": self.run_id,
-            "plan_name": self.plan_name,
-            "plan": self.plan.model_dump(mode="json"),
-            "steps": [s.to_dict() for s in self.steps],
-            "expected_frames": self.expected_frames,
-            "created_ns": self.created_ns,
-        }
-
-    def journal_manifest(self) -> dict[str, Any]:
-        """The manifest without the step list (recomputed from the plan on resume, checked by digest)."""
-        m = self.manifest()
-        m.pop("steps")
-        m["step_count"] = len(self.steps)
-        m["steps_digest"] = steps_digest(self.steps)
-        return m
-
-
-def new_run_id(plan_name: str) -> str:
-    return f"{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}-{plan_name}-{uuid.uuid4().hex[:6]}"
 
 
 class RunEngine:
@@ -498,16 +273,7 @@ class RunEngine:
 
     def timing_summary(self) -> dict[str, float] | None:
         """Medians over the current run's steps (seconds): what the bench reports."""
-        run = self.run
-        if run is None or not run.timings:
-            return None
-        ts = list(run.timings)
-        out = {
-            k: statistics.median(getattr(t, k) for t in ts)
-            for k in ("move_s", "settle_s", "pace_s", "grab_s", "deliver_s", "journal_s", "total_s")
-        }
-        out["overhead_s"] = statistics.median(t.overhead_s for t in ts)
-        return out
+        return self.run.timing_summary() if self.run is not None else None
 
     # -- internals ----------------------------------------------------------------------------
     def _check_devices(self, steps: list[Step]) -> None:
