@@ -28,22 +28,49 @@ reset again if no banner follows). After a reset GRBL still answers ``ok`` for t
 replies that arrive before the next banner are recognised as theirs, never as "planner drained".
 Homing: GRBL homes Z, then X and Y, at ``$25`` capped by each axis' ``$110``-``$112``; the timeout comes
 from that, and a homing (or any) timeout ends in feed hold + reset so nothing keeps moving.
+
+Modules: ``grbl_protocol`` (codes, errors, parsers; names re-exported here), ``grbl_stream`` (reader
+thread and character-counted sending, a mixin), this one (options, connection, moves, alarms).
 """
 
 from __future__ import annotations
 
 import math
-import re
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
 from typing import Any
 
 import structlog
 from pydantic import BaseModel, ConfigDict, Field
 
 from agent.drivers.base import CommandSpec, Role, SafeStateMixin, stage_motion_commands
+from agent.drivers.grbl_protocol import (  # noqa: F401  (re-exported: agent.drivers.grbl stays the import path)
+    ALARM_MEANINGS,
+    AXES,
+    BANNER_RE,
+    ERROR_MEANINGS,
+    HOMING_CYCLES,
+    LINE_BUFFER_BYTES,
+    LOCKING_ALARMS,
+    POSITION_KEPT_ALARMS,
+    PUSH_RE,
+    RESET_RETRY_S,
+    RX_BUFFER_BYTES,
+    SETTING_RE,
+    STARTUP_RE,
+    GrblAlarm,
+    GrblError,
+    GrblJogLimit,
+    GrblSoftLimitAlarm,
+    GrblStatus,
+    _floats,
+    grbl_alarm,
+    grbl_error,
+    parse_status,
+    stored_chars,
+)
+from agent.drivers.grbl_stream import GrblStream, _Pending
 from agent.drivers.serial_link import ReconnectPolicy, SerialLink
 from agent.errors import (
     DeviceDisconnected,
@@ -56,206 +83,6 @@ from agent.errors import (
 )
 
 log = structlog.get_logger("phenorig.grbl")
-
-RX_BUFFER_BYTES = 128  # GRBL's serial receive buffer (character counting keeps below it)
-LINE_BUFFER_BYTES = 80  # GRBL's line buffer: longer lines are refused with error:11
-AXES = "XYZ"
-
-# GRBL 1.1 doc/csv/error_codes_en_US.csv (code -> description)
-ERROR_MEANINGS: dict[int, str] = {
-    1: "G-code words consist of a letter and a value. Letter was not found.",
-    2: "Missing the expected G-code word value or numeric value format is not valid.",
-    3: "Grbl '$' system command was not recognized or supported.",
-    4: "Negative value received for an expected positive value.",
-    5: "Homing cycle failure. Homing is not enabled via settings.",
-    6: "Minimum step pulse time must be greater than 3usec.",
-    7: "An EEPROM read failed. Auto-restoring affected EEPROM to default values.",
-    8: "Grbl '$' command cannot be used unless Grbl is IDLE. Ensures smooth operation during a job.",
-    9: "G-code commands are locked out during alarm or jog state.",
-    10: "Soft limits cannot be enabled without homing also enabled.",
-    11: "Max characters per line exceeded. Received command line was not executed.",
-    12: "Grbl '$' setting value cause the step rate to exceed the maximum supported.",
-    13: "Safety door detected as opened and door state initiated.",
-    14: "Build info or startup line exceeded EEPROM line length limit. Line not stored.",
-    15: "Jog target exceeds machine travel. Jog command has been ignored.",
-    16: "Jog command has no '=' or contains prohibited g-code.",
-    17: "Laser mode requires PWM output.",
-    20: "Unsupported or invalid g-code command found in block.",
-    21: "More than one g-code command from same modal group found in block.",
-    22: "Feed rate has not yet been set or is undefined.",
-    23: "G-code command in block requires an integer value.",
-    24: "More than one g-code command that requires axis words found in block.",
-    25: "Repeated g-code word found in block.",
-    26: "No axis words found in block for g-code command or current modal state which requires them.",
-    27: "Line number value is invalid.",
-    28: "G-code command is missing a required value word.",
-    29: "G59.x work coordinate systems are not supported.",
-    30: "G53 only allowed with G0 and G1 motion modes.",
-    31: "Axis words found in block when no command or current modal state uses them.",
-    32: "G2 and G3 arcs require at least one in-plane axis word.",
-    33: "Motion command target is invalid.",
-    34: "Arc radius value is invalid.",
-    35: "G2 and G3 arcs require at least one in-plane offset word.",
-    36: "Unused value words found in block.",
-    37: "G43.1 dynamic tool length offset is not assigned to configured tool length axis.",
-    38: "Tool number greater than max supported value.",
-}
-
-# GRBL 1.1 doc/csv/alarm_codes_en_US.csv
-ALARM_MEANINGS: dict[int, str] = {
-    1: "Hard limit triggered. Machine position is likely lost due to sudden halt. Re-homing is highly "
-    "recommended.",
-    2: "Soft limit alarm. G-code motion target exceeds machine travel. Machine position retained. Alarm may "
-    "be safely unlocked.",
-    3: "Reset while in motion. Machine position is likely lost due to sudden halt. Re-homing is highly "
-    "recommended.",
-    4: "Probe fail. Probe is not in the expected initial state before starting probe cycle.",
-    5: "Probe fail. Probe did not contact the workpiece within the programmed travel.",
-    6: "Homing fail. The active homing cycle was reset.",
-    7: "Homing fail. Safety door was opened during homing cycle.",
-    8: "Homing fail. Pull off travel failed to clear limit switch.",
-    9: "Homing fail. Could not find limit switch within search distances.",
-}
-POSITION_KEPT_ALARMS = {2, 4, 5}  # the others need homing again
-LOCKING_ALARMS = {1, 2}  # GRBL waits for a reset after these (and ignores one in the first 500 ms)
-HOMING_CYCLES = ((2,), (0, 1))  # GRBL's default HOMING_CYCLE_0 = Z, HOMING_CYCLE_1 = X and Y
-RESET_RETRY_S = 0.8  # a reset with no banner this long after it was lost: send it again
-
-
-class GrblError(DeviceRejected):
-    """GRBL answered ``error:N``; ``code`` is N and the message carries GRBL's meaning."""
-
-
-class GrblJogLimit(GrblError, LimitError):
-    """``error:15``: a jog target beyond machine travel."""
-
-
-class GrblAlarm(MotionFault):
-    """GRBL raised ``ALARM:N``; ``code`` is N."""
-
-
-class GrblSoftLimitAlarm(GrblAlarm, LimitError):
-    """``ALARM:2``: a motion target beyond GRBL's own soft limits (position is retained)."""
-
-
-def grbl_error(device: str, code: int, line: str) -> GrblError:
-    meaning = ERROR_MEANINGS.get(code, "unknown error code")
-    cls = GrblJogLimit if code == 15 else GrblError
-    return cls(device, f"GRBL error:{code} for {line!r}: {meaning}", code=code)
-
-
-def grbl_alarm(device: str, code: int) -> GrblAlarm:
-    meaning = ALARM_MEANINGS.get(code, "unknown alarm code")
-    cls = GrblSoftLimitAlarm if code == 2 else GrblAlarm
-    return cls(device, f"GRBL ALARM:{code}: {meaning}", code=code)
-
-
-# -- parsing ----------------------------------------------------------------------------------
-@dataclass
-class GrblStatus:
-    """One ``<...>`` real-time status report (GRBL 1.1 fields)."""
-
-    state: str  # Idle, Run, Hold, Jog, Alarm, Door, Check, Home, Sleep
-    substate: int | None = None  # Hold:0/1, Door:0-3
-    mpos: tuple[float, ...] | None = None
-    wpos: tuple[float, ...] | None = None
-    wco: tuple[float, ...] | None = None
-    feed: float | None = None
-    spindle: float | None = None
-    planner_free: int | None = None  # Bf: planner blocks available
-    rx_free: int | None = None  # Bf: serial receive buffer bytes available
-    line: int | None = None  # Ln
-    pins: str = ""  # Pn: X Y Z P D H R S
-    overrides: tuple[int, ...] | None = None  # Ov: feed, rapid, spindle %
-    accessories: str | None = None  # A: S C F M
-    received: float = field(default_factory=time.monotonic)
-    seq: int = 0
-
-    def machine_position(self, wco: tuple[float, ...] | None) -> tuple[float, ...] | None:
-        if self.mpos is not None:
-            return self.mpos
-        if self.wpos is not None and wco is not None:
-            return tuple(w + o for w, o in zip(self.wpos, wco, strict=False))
-        return None
-
-
-def _floats(text: str) -> tuple[float, ...]:
-    return tuple(float(v) for v in text.split(","))
-
-
-def parse_status(text: str, axes: int = 3) -> GrblStatus:
-    """Parse ``<Idle|MPos:1.000,2.000,3.000|FS:0,0|...>``. Raises ``ValueError`` on anything malformed.
-
-    Positions must have ``axes`` values (GRBL's N_AXIS): a report that lost bytes in transit usually
-    still looks like numbers, but not like the right number of them.
-    """
-
-    def vector(value: str) -> tuple[float, ...]:
-        out = _floats(value)
-        if len(out) != axes:
-            raise ValueError(f"{len(out)} coordinates in {value!r}, expected {axes}")
-        return out
-
-    if not (text.startswith("<") and text.endswith(">")):
-        raise ValueError("status report not in <>")
-    fields_ = text[1:-1].split("|")
-    state, _, sub = fields_[0].partition(":")
-    if state not in ("Idle", "Run", "Hold", "Jog", "Alarm", "Door", "Check", "Home", "Sleep"):
-        raise ValueError(f"unknown machine state {fields_[0]!r}")
-    status = GrblStatus(state=state, substate=int(sub) if sub else None)
-    for item in fields_[1:]:
-        key, sep, value = item.partition(":")
-        if not sep:
-            raise ValueError(f"status field {item!r} has no ':'")
-        if key == "MPos":
-            status.mpos = vector(value)
-        elif key == "WPos":
-            status.wpos = vector(value)
-        elif key == "WCO":
-            status.wco = vector(value)
-        elif key == "FS":
-            status.feed, status.spindle = _floats(value)
-        elif key == "F":
-            status.feed = float(value)
-        elif key == "Bf":
-            status.planner_free, status.rx_free = (int(v) for v in value.split(","))
-        elif key == "Ln":
-            status.line = int(value)
-        elif key == "Pn":
-            if not set(value) <= set("XYZPDHRSABC"):
-                raise ValueError(f"unknown pins {value!r}")
-            status.pins = value
-        elif key == "Ov":
-            status.overrides = tuple(int(v) for v in value.split(","))
-        elif key == "A":
-            status.accessories = value
-        else:
-            raise ValueError(f"unknown status field {key!r}")
-    if status.mpos is None and status.wpos is None:
-        raise ValueError("status report without MPos or WPos")
-    return status
-
-
-def stored_chars(line: str) -> int:
-    """Characters of a line GRBL stores in its 80-byte line buffer: no whitespace, no comments."""
-    n = 0
-    in_paren = False
-    for c in line:
-        if in_paren:
-            in_paren = c != ")"
-        elif c == "(":
-            in_paren = True
-        elif c == ";":
-            break
-        elif c > " ":
-            n += 1
-    return n
-
-
-BANNER_RE = re.compile(r"^Grbl (\d+\.\d+[a-z]?) \['\$' for help\]$")
-PUSH_RE = re.compile(r"^\[(MSG|GC|HLP|VER|OPT|echo|G5[4-9]|G28|G30|G92|TLO|PRB):(.*)\]$")
-SETTING_RE = re.compile(r"^\$(\d+)=([-+]?[\d.]+)$")
-STARTUP_RE = re.compile(r"^\$N\d=.*$")
 
 
 # -- options ----------------------------------------------------------------------------------
@@ -298,16 +125,7 @@ class GrblGantryOptions(BaseModel):
     write_timeout_s: float = Field(default=1.0, gt=0, le=600)
 
 
-@dataclass
-class _Pending:
-    line: str
-    nbytes: int
-    done: threading.Event = field(default_factory=threading.Event)
-    error: DeviceError | None = None
-    lines: list[str] = field(default_factory=list)
-
-
-class GrblGantry(SafeStateMixin):
+class GrblGantry(GrblStream, SafeStateMixin):
     role = Role.STAGE
     Options = GrblGantryOptions
     kind = "grbl.gantry"
@@ -521,193 +339,6 @@ class GrblGantry(SafeStateMixin):
             raise DeviceRejected(
                 self.name, "GRBL settings do not match the rig config: " + "; ".join(problems)
             )
-
-    # -- the reader thread --------------------------------------------------------------------
-    def _read_loop(self) -> None:
-        while not self._reader_stop.is_set():
-            try:
-                raw = self.link.read_line(0.05)
-            except DeviceError as exc:  # lost port or unframed garbage
-                self._set_fault(exc)
-                if isinstance(exc, DeviceDisconnected):
-                    return
-                continue
-            if raw is None:
-                continue
-            try:
-                self._dispatch(raw.decode("ascii"))
-            except (UnicodeDecodeError, ValueError) as exc:
-                if not self._synced:  # bootloader noise before the banner is not a fault
-                    log.debug("ignored bytes before the banner", device=self.name, data=repr(raw))
-                    continue
-                self._set_fault(ProtocolError(self.name, f"garbage from GRBL: {raw!r} ({exc})"))
-
-    def _set_fault(self, exc: DeviceError) -> None:
-        with self._cond:
-            if self._fault is None or isinstance(exc, (DeviceDisconnected, MotionFault)):
-                self._fault = exc
-            for p in self._pending:
-                p.error = p.error or exc
-                p.done.set()
-            self._pending.clear()
-            self._cond.notify_all()
-        self.faults += 1
-        log.warning("grbl fault", device=self.name, error=str(exc))
-
-    def _dispatch(self, line: str) -> None:
-        line = line.strip()
-        if not line:
-            return
-        if line == "ok" or line.startswith("error:"):
-            with self._cond:
-                if not self._pending and self._orphan_replies:
-                    # GRBL answers the line it was running when a reset or alarm aborted it
-                    self.orphans += 1
-                    log.debug("reply for a line aborted by a reset", device=self.name, line=line)
-                    return
-                if not self._pending:
-                    raise ValueError("reply with no command outstanding")
-                p = self._pending.popleft()
-                if line != "ok":
-                    p.error = grbl_error(self.name, int(line[6:]), p.line)
-                p.done.set()
-                self._cond.notify_all()
-            return
-        if line.startswith("<"):
-            status = parse_status(line)
-            with self._cond:
-                self._status_seq += 1
-                status.seq = self._status_seq
-                if status.wco is not None:
-                    self.wco = status.wco
-                self.status = status
-                self._cond.notify_all()
-            return
-        if line.startswith("ALARM:"):
-            code = int(line[6:])
-            with self._cond:
-                self._orphan_replies = True
-                self._lock_msgs_at_alarm = self._lock_msgs
-            self.alarm = code
-            self.alarm_at = time.monotonic()
-            if code not in POSITION_KEPT_ALARMS:
-                self.homed = False
-            self.confirmed = None
-            self._set_fault(grbl_alarm(self.name, code))
-            return
-        if BANNER_RE.match(line):
-            with self._cond:
-                self._synced = True
-                self._banners += 1
-                self._orphan_replies = False
-                reset = MotionFault(
-                    self.name, "GRBL was reset (motion stopped); the outstanding lines were discarded"
-                )
-                for p in self._pending:
-                    p.error = p.error or reset
-                    p.done.set()
-                self._pending.clear()
-                self._cond.notify_all()
-            return
-        if line.startswith(">") and (line.endswith(":ok") or ":error:" in line):
-            # a startup block ($N0/$N1) ran after a reset: ">G54G21:ok" or ">G54G21:error:N"
-            self.messages.append(line)
-            if ":error:" in line:
-                log.warning("GRBL startup block failed", device=self.name, line=line)
-            return
-        m = PUSH_RE.match(line)
-        if m or SETTING_RE.match(line) or STARTUP_RE.match(line):
-            if m and m.group(1) == "MSG":
-                self.messages.append(m.group(2))
-                if m.group(2) == "Reset to continue":
-                    with self._cond:
-                        self._lock_msgs += 1
-                        self._cond.notify_all()
-                    return
-            with self._cond:
-                if self._pending:
-                    self._pending[0].lines.append(line)
-            return
-        raise ValueError("not a GRBL 1.1 message")
-
-    # -- sending ------------------------------------------------------------------------------
-    def _check_fault(self) -> None:
-        if self._fault is not None:
-            raise self._fault
-
-    def realtime(self, byte: bytes) -> None:
-        """Send a real-time command byte (``?``, ``!``, ``~``, 0x18, 0x85, overrides)."""
-        self.link.write(byte)
-
-    def send_line(self, line: str, timeout: float | None = None) -> _Pending:
-        """Queue a line under character counting; returns its pending reply (not waited for)."""
-        data = (line + "\n").encode("ascii")
-        stored = stored_chars(line)
-        if stored >= LINE_BUFFER_BYTES:
-            raise LimitError(
-                self.name,
-                f"line of {stored} characters (spaces and comments not counted) exceeds GRBL's "
-                f"{LINE_BUFFER_BYTES}-byte line buffer (error:11); nothing was sent",
-            )
-        deadline = time.monotonic() + (timeout if timeout is not None else self.options.reply_timeout_s)
-        p = _Pending(line, len(data))
-        with self._cond:
-            while True:
-                self._check_fault()
-                used = sum(q.nbytes for q in self._pending)
-                if used + p.nbytes <= RX_BUFFER_BYTES - 1:
-                    break
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    raise DeviceTimeout(self.name, f"GRBL's receive buffer did not drain for {line!r}")
-                self._cond.wait(min(remaining, 0.1))
-            self._pending.append(p)
-        try:
-            self.link.write(data)
-        except DeviceError as exc:
-            self._set_fault(exc)
-            raise
-        return p
-
-    def _await(self, p: _Pending, timeout: float, what: str | None = None) -> list[str]:
-        if not p.done.wait(timeout):
-            tail = f"; partial line {self.link.partial!r}" if self.link.partial else ""
-            exc = DeviceTimeout(self.name, f"no reply to {what or p.line!r} within {timeout:.2f} s{tail}")
-            # a missing ok leaves the character count out of step with GRBL: fault until recover()
-            self._set_fault(exc)
-            raise exc
-        if p.error is not None:
-            raise p.error
-        return p.lines
-
-    def command(self, line: str, timeout: float | None = None) -> list[str]:
-        """Send one line and wait for its ``ok``; returns the lines GRBL pushed before it."""
-        t = timeout if timeout is not None else self.options.reply_timeout_s
-        return self._await(self.send_line(line, t), t)
-
-    def stream(self, lines: list[str], timeout: float | None = None) -> None:
-        """Stream several lines with character counting; waits for every ``ok``."""
-        t = timeout if timeout is not None else self.options.reply_timeout_s
-        pending = [self.send_line(line, t) for line in lines]
-        for p in pending:
-            self._await(p, t)
-
-    def query_status(self, timeout: float | None = None, *, despite_fault: bool = False) -> GrblStatus:
-        """Send ``?`` and wait for a report newer than the request."""
-        timeout = timeout if timeout is not None else self.options.status_timeout_s
-        with self._cond:
-            seq = self._status_seq
-        self.realtime(b"?")
-        with self._cond:
-            self._cond.wait_for(
-                lambda: self._status_seq > seq or (self._fault is not None and not despite_fault), timeout
-            )
-            if self._status_seq > seq:
-                return self.status  # type: ignore[return-value]
-            if not despite_fault:
-                self._check_fault()
-        tail = f"; partial line {self.link.partial!r}" if self.link.partial else ""
-        raise DeviceTimeout(self.name, f"no status report within {timeout:.2f} s of '?' (GRBL silent){tail}")
 
     # -- operations ---------------------------------------------------------------------------
     def _ready(self) -> None:
