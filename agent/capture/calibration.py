@@ -161,6 +161,7 @@ class CoverageTracker:
 
     # -- the hook -------------------------------------------------------------------------------
     def accept(self, step: Any, framesets: list[Any]) -> tuple[bool, dict[str, Any]]:
+        """Find the board in every image, then judge the view: a repeat, a covered cell, or kept."""
         if step.index != self._step:
             self._step, self._step_began, self._tries, self._misses, self._repeats = (
                 step.index,
@@ -170,6 +171,24 @@ class CoverageTracker:
                 0,
             )
         self._tries += 1
+        reference, missing, searched = self._find_boards(framesets)
+        if not searched:
+            camera = framesets[0].camera if framesets else "?"
+            return False, {
+                "device": camera,
+                "reason": f"no 8-bit image stream to look for the board in "
+                f"({', '.join(fs.camera for fs in framesets)})",
+            }
+        if missing:
+            return False, self._missing(missing)
+        return self._judge_view(ViewFeatures.of(*reference), framesets)
+
+    def _find_boards(
+        self, framesets: list[Any]
+    ) -> tuple[tuple[np.ndarray, int, int] | None, list[tuple[str, str]], int]:
+        """Look for the board in every 8-bit image stream, noting the result in each frame's metadata.
+        Returns the first outline found (with its image size), the (camera, stream) pairs without
+        the board, and how many images were searched."""
         reference: tuple[np.ndarray, int, int] | None = None
         missing: list[tuple[str, str]] = []
         searched = 0
@@ -189,25 +208,23 @@ class CoverageTracker:
                     missing.append((fs.camera, stream))
                 elif reference is None:
                     reference = (outline, frame.image.shape[1], frame.image.shape[0])
-        if not searched:
-            camera = framesets[0].camera if framesets else "?"
-            return False, {
-                "device": camera,
-                "reason": f"no 8-bit image stream to look for the board in "
-                f"({', '.join(fs.camera for fs in framesets)})",
-            }
-        if missing:
-            for camera, stream in missing:
-                self._misses[f"{camera}/{stream}"] = self._misses.get(f"{camera}/{stream}", 0) + 1
-            tally = sorted(self._misses.items(), key=lambda kv: -kv[1])
-            return False, {
-                "device": tally[0][0].split("/")[0],
-                "reason": f"board not found in {', '.join(f'{c}/{s}' for c, s in missing)} "
-                f"(of {self._tries} tries, missing in "
-                f"{', '.join(f'{k} {n}' for k, n in tally)})",
-                "missing": [f"{c}/{s}" for c, s in missing],
-            }
-        features = ViewFeatures.of(*reference)
+        return reference, missing, searched
+
+    def _missing(self, missing: list[tuple[str, str]]) -> dict[str, Any]:
+        """The refusal when the board is not in every image: blames the camera that misses it most."""
+        for camera, stream in missing:
+            self._misses[f"{camera}/{stream}"] = self._misses.get(f"{camera}/{stream}", 0) + 1
+        tally = sorted(self._misses.items(), key=lambda kv: -kv[1])
+        return {
+            "device": tally[0][0].split("/")[0],
+            "reason": f"board not found in {', '.join(f'{c}/{s}' for c, s in missing)} "
+            f"(of {self._tries} tries, missing in "
+            f"{', '.join(f'{k} {n}' for k, n in tally)})",
+            "missing": [f"{c}/{s}" for c, s in missing],
+        }
+
+    def _judge_view(self, features: ViewFeatures, framesets: list[Any]) -> tuple[bool, dict[str, Any]]:
+        """The board is in every image: refuse a repeat or (until patience runs out) a covered cell."""
         cell = self.cell_of(features)
         nearest, distance = self._nearest(features)
         device = framesets[0].camera
