@@ -10,13 +10,12 @@ misses part of the interface is refused by ``register_plan_kind`` when its modul
 
 from __future__ import annotations
 
-import inspect
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol, get_args, runtime_checkable
 
 from pydantic import BaseModel
 
-from agent.drivers.contract import protocol_methods, signature_problem
+from agent.drivers.contract import method_problems
 
 
 # -- actions the engine executes ----------------------------------------------------------------
@@ -123,15 +122,7 @@ def plan_kind_problems(cls: type) -> list[str]:
     problems = []
     if field is None or len(literal) != 1 or field.annotation != Literal[literal]:
         problems.append("needs a field kind: Literal['<name>'] = '<name>'")
-    for name, wanted in protocol_methods(PlanKind).items():
-        member = getattr(cls, name, None)
-        if not callable(member) or getattr(member, "__isabstractmethod__", False):
-            problems.append(f"{name}() is not implemented")
-            continue
-        why = signature_problem(wanted, inspect.signature(member))
-        if why:
-            problems.append(f"{name}(): {why}")
-    return problems
+    return problems + method_problems(cls, PlanKind, missing="not implemented")
 
 
 def register_plan_kind(cls: type[BaseModel]) -> type[BaseModel]:

@@ -70,10 +70,16 @@ def contract_problems(cls: type) -> list[str]:
         problems.append("has no pydantic Options model")
     elif options.model_config.get("extra") != "forbid":
         problems.append("Options must refuse unknown keys (extra='forbid')")
-    for name, wanted in protocol_methods(ROLE_PROTOCOLS[role]).items():
+    return problems + method_problems(cls, ROLE_PROTOCOLS[role], missing=f"missing (a {role} must have it)")
+
+
+def method_problems(cls: type, protocol: type, missing: str = "missing") -> list[str]:
+    """Each method of ``protocol`` that ``cls`` lacks (or leaves abstract) or cannot be called as asked."""
+    problems = []
+    for name, wanted in protocol_methods(protocol).items():
         member: Any = getattr(cls, name, None)
-        if not callable(member):
-            problems.append(f"{name}(): missing (a {role} must have it)")
+        if not callable(member) or getattr(member, "__isabstractmethod__", False):
+            problems.append(f"{name}(): {missing}")
             continue
         why = signature_problem(wanted, inspect.signature(member))
         if why:

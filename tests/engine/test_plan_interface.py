@@ -34,7 +34,7 @@ def test_a_model_without_the_interface_fails_at_registration(kinds):
             return []
 
     with pytest.raises(
-        TypeError, match=r"Wander does not implement the plan interface: size\(\) is not implemented"
+        TypeError, match=r"Wander does not implement the plan interface: size\(\): not implemented"
     ):
         register_plan_kind(Wander)
     assert "wander" not in kinds
@@ -49,8 +49,8 @@ def test_a_plan_subclass_that_forgets_its_size_and_motion_fails_at_registration(
 
     with pytest.raises(TypeError) as err:
         register_plan_kind(Hover)
-    assert "size() is not implemented" in str(err.value)
-    assert "moved_devices() is not implemented" in str(err.value)
+    assert "size(): not implemented" in str(err.value)
+    assert "moved_devices(): not implemented" in str(err.value)
 
 
 def test_a_kind_needs_a_literal_kind_and_a_name_of_its_own(kinds):
