@@ -143,3 +143,22 @@ def test_a_new_kind_runs_in_the_unchanged_engine(kinds, tmp_path):
     engine.wait(10)
     assert run.state == RunState.COMPLETED
     assert table.moves == [45.0, 0.0]
+
+
+def test_the_engine_reads_plans_only_through_the_interface():
+    """No getattr/hasattr on a plan anywhere in the engine (the acceptance line of issue 14)."""
+    import ast
+    import inspect as py_inspect
+
+    import agent.capture.engine as engine_module
+
+    tree = ast.parse(py_inspect.getsource(engine_module))
+    probes = [
+        ast.unparse(node)
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Call)
+        and isinstance(node.func, ast.Name)
+        and node.func.id in ("getattr", "hasattr")
+        and "plan" in ast.unparse(node.args[0])
+    ]
+    assert probes == []
