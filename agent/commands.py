@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from agent.capture.plans import Schedule
 from agent.device_commands import DEVICE_PREFIX, DeviceCommands
 from agent.drivers.base import Role, role_of
 from agent.errors import ArgumentError, CommandError, LimitError, PlanError, RunStateError
@@ -238,7 +239,7 @@ class CommandRouter:
                 self._device(name, (role,))
             except CommandError as exc:
                 raise CommandError(f"params.{key}: {exc}") from None
-        if spec.kind == "schedule":  # starting a schedule turns it on; a run under way does not matter
+        if isinstance(spec, Schedule):  # starting a schedule turns it on; a run under way does not matter
             if self.agent.scheduler is None:
                 raise CommandError(f"schedule {a.plan!r} is not running (the agent has no scheduler)")
             return self.agent.start_plan(a.plan, a.params)

@@ -9,7 +9,7 @@ import zenoh
 from agent.bus import Keys, call, zenoh_config
 from agent.config import load_config
 from agent.daemon import Agent
-from agent.errors import BusError
+from agent.errors import ArgumentError, BusError
 from tests.support import free_port, sim_rig_toml
 
 SCHEDULE = """
@@ -45,5 +45,10 @@ def test_schedule_on_off_by_command_and_kept_across_restart(tmp_path):
     again.start()
     try:
         assert again.status()["schedules"]["daily"]["active"] is True
+        again.router("schedule", {"name": "daily", "active": False})
+        # starting a schedule by name turns it on (its size is 0: the plan it runs is sized when it runs)
+        assert again.router("start", {"plan": "daily"})["active"] is True
+        with pytest.raises(ArgumentError, match="every_min"):
+            again.router("start", {"plan": "daily", "params": {"every_min": 0}})
     finally:
         again.shutdown()
