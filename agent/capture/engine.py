@@ -754,7 +754,7 @@ class RunEngine:
             try:
                 return self.sink(run, step, frameset, pose)
             except SpoolFull as exc:
-                handlers = [s for s in self.suspenders if hasattr(s, "note_full")]
+                handlers = [s for s in self.suspenders if isinstance(s, SpoolSuspender)]
                 if not handlers:
                     raise
                 for s in handlers:
