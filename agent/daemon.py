@@ -14,7 +14,7 @@ import zenoh
 
 from agent.board import BoardMonitor
 from agent.bus import Keys, open_session, serve_commands
-from agent.capture.engine import ConditionSuspender, RunEngine, SpoolSuspender
+from agent.capture.engine import ConditionSuspender, RunEngine, SpoolSuspender, Suspender
 from agent.capture.folder_lock import lock_storage
 from agent.capture.journal import Journal
 from agent.capture.plans import Schedule
@@ -132,7 +132,7 @@ class Agent:
         self.publisher = FramePublisher(self.session, self.keys, self.spool, self.config.publish)
         self.publisher.on_ack.append(self._on_ack)
         self.spool_suspender = SpoolSuspender(self.spool)
-        suspenders: list = [self.spool_suspender]
+        suspenders: list[Suspender] = [self.spool_suspender]
         if self.host_unreachable_limit_s is not None:
             suspenders.append(ConditionSuspender("host", self._host_unreachable))
         self.engine = RunEngine(
