@@ -17,7 +17,9 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from agent.capture.plans import Schedule
 from agent.device_commands import DEVICE_PREFIX, DeviceCommands
+from agent.drivers.base import Role, role_of
 from agent.errors import ArgumentError, CommandError, LimitError, PlanError, RunStateError
 from agent.validation import Finite, Int, Text, describe, outside_bounds, quote
 
@@ -169,18 +171,6 @@ def parse_args(command: str, raw: dict[str, Any]) -> Args:
         raise ArgumentError(f"{command}: {describe(exc, unknown='unknown argument')}") from None
 
 
-def plan_size(spec: Any) -> int:
-    """Number of steps a plan would have, computed without building them."""
-    kind = getattr(spec, "kind", None)
-    if kind == "turntable_sweep":
-        return int(spec.views) * int(spec.passes)
-    if kind == "gantry_raster":
-        return len(spec.targets) if spec.targets is not None else int(spec.counts[0]) * int(spec.counts[1])
-    if kind == "stream":
-        return int(spec.frames)
-    return len(spec.steps())
-
-
 class CommandRouter:
     """Validates commands against the rig, then dispatches them to the agent."""
 
@@ -198,10 +188,10 @@ class CommandRouter:
             "trigger": self._trigger,
             "move": self._move,
             "home": self._home,
-            "run_info": lambda a: agent.run_info(a.run_id),
+            "run_info": self._run_info,
             "resend": lambda a: {"resent": agent.publisher.resend_pending(a.run_id)},
             "events": lambda a: list(agent.events[-a.limit :]),
-            "schedule": lambda a: agent.set_schedule(a.name, a.active),
+            "schedule": self._schedule,
         }
 
     def __call__(self, command: str, raw: dict[str, Any]) -> Any:
@@ -218,13 +208,13 @@ class CommandRouter:
             raise CommandError(str(exc)) from None
 
     # -- checks against the rig ---------------------------------------------------------------
-    def _device(self, name: str, roles: tuple[str, ...]) -> Any:
+    def _device(self, name: str, roles: tuple[Role, ...]) -> Any:
         dev = self.agent.devices.get(name)
         if dev is None:
-            known = ", ".join(n for n, d in self.agent.devices.items() if d.role in roles) or "none"
+            known = ", ".join(n for n, d in self.agent.devices.items() if role_of(d) in roles) or "none"
             raise CommandError(f"no device named {name!r} (devices that fit: {known})")
-        if dev.role not in roles:
-            raise CommandError(f"device {name!r} is a {dev.role}, not a {' or '.join(roles)}")
+        if role_of(dev) not in roles:
+            raise CommandError(f"device {name!r} is a {role_of(dev)}, not a {' or '.join(roles)}")
         return dev
 
     def _require_idle(self, what: str) -> None:
@@ -249,7 +239,11 @@ class CommandRouter:
                 self._device(name, (role,))
             except CommandError as exc:
                 raise CommandError(f"params.{key}: {exc}") from None
-        size = plan_size(candidate)
+        if isinstance(spec, Schedule):  # starting a schedule turns it on; a run under way does not matter
+            if self.agent.scheduler is None:
+                raise CommandError(f"schedule {a.plan!r} is not running (the agent has no scheduler)")
+            return self.agent.start_plan(a.plan, a.params)
+        size = candidate.size()  # known without building the steps
         if size > MAX_PLAN_STEPS:
             raise CommandError(
                 f"plan {a.plan!r} would have {size} steps; at most {MAX_PLAN_STEPS} are allowed"
@@ -257,8 +251,25 @@ class CommandRouter:
         self._require_idle("start a plan")
         return self.agent.start_plan(a.plan, a.params)
 
+    def _run_info(self, a: RunInfoArgs) -> dict[str, Any]:
+        run_id = a.run_id
+        if run_id is None:
+            if self.agent.engine is None or self.agent.engine.run is None:
+                raise RunStateError("no run has been started")  # as pause/resume/abort say it
+            run_id = self.agent.engine.run.run_id
+        if run_id not in self.agent.runs:
+            raise CommandError(f"unknown run {run_id!r}")
+        return self.agent.run_info(run_id)
+
+    def _schedule(self, a: ScheduleArgs) -> dict[str, Any]:
+        scheduler = self.agent.scheduler
+        if scheduler is None or a.name not in scheduler.schedules:
+            known = ", ".join(sorted(scheduler.schedules)) if scheduler else "none"
+            raise CommandError(f"no schedule named {a.name!r} (schedules: {known})")
+        return self.agent.set_schedule(a.name, a.active)
+
     def _camera_settings(self, a: CameraSettingsArgs) -> dict[str, Any]:
-        cam = self._device(a.camera, ("camera",))
+        cam = self._device(a.camera, (Role.CAMERA,))
         values = a.device_values()
         options = getattr(type(cam), "Options", None)  # the camera's own limits, e.g. 2000..10000 K
         bad = outside_bounds(options, values) if options is not None else []
@@ -269,23 +280,23 @@ class CommandRouter:
     def _trigger(self, a: TriggerArgs) -> dict[str, Any]:
         names = list(dict.fromkeys(a.cameras)) if a.cameras else None
         for name in names or []:
-            self._device(name, ("camera",))  # every name checked before any camera fires
-        if names is None and not self.agent.config.devices_with_role("camera"):
+            self._device(name, (Role.CAMERA,))  # every name checked before any camera fires
+        if names is None and not self.agent.config.devices_with_role(Role.CAMERA):
             raise CommandError("this rig has no camera")
         self._require_idle("trigger a test capture")
         return self.agent.test_trigger(names)
 
     def _move(self, a: MoveArgs) -> dict[str, Any]:
-        dev = self._device(a.device, ("turntable", "stage"))
+        dev = self._device(a.device, (Role.TURNTABLE, Role.STAGE))
         xyz = (a.x, a.y, a.z)
-        if dev.role == "turntable" and (a.angle_deg is None or any(v is not None for v in xyz)):
+        if role_of(dev) == Role.TURNTABLE and (a.angle_deg is None or any(v is not None for v in xyz)):
             raise CommandError(f"{a.device} is a turntable: give angle_deg only")
-        if dev.role == "stage" and (a.angle_deg is not None or all(v is None for v in xyz)):
+        if role_of(dev) == Role.STAGE and (a.angle_deg is not None or all(v is None for v in xyz)):
             raise CommandError(f"{a.device} is a stage: give x, y and/or z (mm), not angle_deg")
         self._require_idle("move")
         return self.agent.move(a.device, angle_deg=a.angle_deg, x=a.x, y=a.y, z=a.z, relative=a.relative)
 
     def _home(self, a: DeviceArgs) -> dict[str, Any]:
-        self._device(a.device, ("turntable", "stage"))
+        self._device(a.device, (Role.TURNTABLE, Role.STAGE))
         self._require_idle("home")
         return self.agent.home(a.device)

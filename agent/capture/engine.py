@@ -9,7 +9,7 @@ States and legal transitions (every transition is published as an event and jour
     idle -> paused                                    (a journaled run restored in its paused state)
 
 Pause is deferred to the next checkpoint (before a step, when the previous one has settled and been
-delivered). Suspenders (spool full, host unreachable, a device reconnecting) pause the run while their
+delivered). Suspenders (spool full, host unreachable, a paced run behind its rate) pause the run while their
 condition holds and resume it when it clears. A shutdown interrupts the run (journaled as paused and
 interrupted) so it resumes after the restart instead of being lost.
 
@@ -23,22 +23,29 @@ made safe (strobes off, motion stopped).
 from __future__ import annotations
 
 import contextvars
-import statistics
 import threading
 import time
-import uuid
-from collections import deque
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
-from enum import StrEnum
-from typing import Any, Protocol
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
 
 import structlog
 
 from agent.capture.journal import Journal, JournaledRun, RunJournal
+from agent.capture.plan_kinds import (
+    Action,
+    Configure,
+    Home,
+    MoveTo,
+    Park,
+    PlanKind,
+    Rotate,
+    motion_action,
+)
 from agent.capture.plans import Step, plan_from_dict, steps_digest
-from agent.drivers.base import FrameSet, Trigger
+from agent.capture.run import FINAL, TRANSITIONS, Run, RunState, StepTiming, _Delivery, new_run_id
+from agent.capture.suspenders import ConditionSuspender, PaceSuspender, SpoolSuspender, Suspender
+from agent.drivers.base import MOTION_ROLES, CameraSettings, Devices, FrameSet, Role, Trigger, of_role
 from agent.errors import (
     DeviceDisconnected,
     DeviceError,
@@ -53,41 +60,11 @@ from agent.errors import (
 
 log = structlog.get_logger("phenorig.engine")
 
-
-class RunState(StrEnum):
-    IDLE = "idle"
-    RUNNING = "running"
-    PAUSING = "pausing"
-    PAUSED = "paused"
-    ABORTING = "aborting"
-    ABORTED = "aborted"
-    COMPLETED = "completed"
-    FAULTED = "faulted"
+# the engine's public names, wherever they now live (``from agent.capture.engine import ...`` keeps working)
+__all__ = ["FINAL", "TRANSITIONS", "ConditionSuspender", "PaceSuspender", "Run", "RunEngine"]
+__all__ += ["RunState", "SpoolSuspender", "StepTiming", "Suspender", "new_run_id"]
 
 
-TRANSITIONS: dict[RunState, set[RunState]] = {
-    RunState.IDLE: {RunState.RUNNING, RunState.PAUSED},
-    RunState.RUNNING: {
-        RunState.PAUSING,
-        RunState.PAUSED,
-        RunState.ABORTING,
-        RunState.COMPLETED,
-        RunState.FAULTED,
-    },
-    RunState.PAUSING: {
-        RunState.PAUSED,
-        RunState.RUNNING,
-        RunState.ABORTING,
-        RunState.FAULTED,
-        RunState.COMPLETED,
-    },
-    RunState.PAUSED: {RunState.RUNNING, RunState.ABORTING, RunState.FAULTED},
-    RunState.ABORTING: {RunState.ABORTED},
-    RunState.ABORTED: set(),
-    RunState.COMPLETED: set(),
-    RunState.FAULTED: set(),
-}
-FINAL = {RunState.ABORTED, RunState.COMPLETED, RunState.FAULTED}
 # a vanished camera is transient too: its next grab reopens it by hardware id (never mixing frames
 # of two connections in one frame set)
 TRANSIENT_CAMERA_ERRORS = (DeviceTimeout, ProtocolError, DeviceDisconnected)
@@ -97,204 +74,13 @@ class AbortRequested(PhenoRigError):
     pass
 
 
-class Suspender(Protocol):
-    """A condition that holds a run: ``check()`` returns why the run must wait, or None."""
-
-    name: str
-
-    def check(self) -> str | None: ...
-
-
-class ConditionSuspender:
-    """A suspender from a function returning a reason (or None)."""
-
-    def __init__(self, name: str, condition: Callable[[], str | None]):
-        self.name = name
-        self.condition = condition
-
-    def check(self) -> str | None:
-        try:
-            return self.condition()
-        except Exception as exc:  # a broken check must not kill the run; say so and hold it
-            return f"{self.name} check failed: {exc}"
-
-
-class SpoolSuspender:
-    """Holds the run while the spool has no room for another frame (after a ``SpoolFull``)."""
-
-    name = "spool"
-
-    def __init__(self, spool: Any):
-        self.spool = spool
-        self.needed = 0
-
-    def note_full(self, needed: int) -> None:
-        self.needed = max(self.needed, int(needed))
-
-    def check(self) -> str | None:
-        need = max(self.needed, self.spool.largest_entry)
-        if need and not self.spool.has_room(need):
-            return (
-                f"spool full ({self.spool.used_bytes / 1e6:.2f} of {self.spool.max_bytes / 1e6:.2f} MB); "
-                f"waiting for host acknowledgements"
-            )
-        self.needed = 0
-        return None
-
-
-class PaceSuspender:
-    """Holds a paced run (stream, burst) that falls behind its rate.
-
-    The engine never skips a step to catch up, so a board whose card cannot absorb the stream would
-    otherwise just capture slower than asked, silently. Past ``max_lag_s`` behind schedule the run is
-    suspended for ``hold_s`` with the reason (how late, how long delivery takes against the period), and
-    then goes on at its rate from where it is: every frame kept, and the shortfall visible in the events
-    and status. ``bench/codec_bench.py`` says which encodings let a rate fit a card.
-    """
-
-    name = "pace"
-
-    def __init__(self, max_lag_s: float = 1.0, hold_s: float = 2.0):
-        self.max_lag_s = max_lag_s
-        self.hold_s = hold_s
-        self._reason: str | None = None
-        self._until = 0.0
-
-    def note_lag(self, run: Run, step: Step, lag_s: float) -> None:
-        recent = list(run.timings)[-10:]
-        deliver = sum(t.deliver_s for t in recent) / len(recent) if recent else 0.0
-        grab = sum(t.grab_s for t in recent) / len(recent) if recent else 0.0
-        step_s = sum(t.total_s for t in recent) / len(recent) if recent else 0.0
-        period = step.at_s / step.index if step.index else 0.0
-        if deliver > period:
-            why = f"delivering a step takes {deliver * 1e3:.0f} ms: the spool cannot keep up"
-        elif grab > period:
-            why = f"grabbing a frame set takes {grab * 1e3:.0f} ms: the camera cannot keep up"
-        else:
-            why = f"a step takes {step_s * 1e3:.0f} ms"
-        self._reason = (
-            f"capture fell {lag_s:.1f} s behind its rate at step {step.index} "
-            f"(period {period * 1e3:.0f} ms): {why}"
-        )
-        self._until = time.monotonic() + self.hold_s
-
-    def check(self) -> str | None:
-        if self._reason is not None and time.monotonic() < self._until:
-            return self._reason
-        self._reason = None
-        return None
-
-
-@dataclass
-class StepTiming:
-    move_s: float = 0.0
-    settle_s: float = 0.0
-    pace_s: float = 0.0
-    grab_s: float = 0.0
-    deliver_s: float = 0.0
-    journal_s: float = 0.0
-    total_s: float = 0.0
-
-    @property
-    def overhead_s(self) -> float:
-        """Engine time beyond moving, settling, pacing and the camera's own grab."""
-        return self.total_s - self.move_s - self.settle_s - self.pace_s - self.grab_s
-
-
-@dataclass
-class _Delivery:
-    """A captured step on its way to the spool and the bus."""
-
-    step: Step
-    framesets: list[FrameSet]
-    pose: dict[str, Any]
-    timing: StepTiming
-    future: Future | None = None
-    note: dict[str, Any] | None = None  # what the plan's acceptor said about it (for the step event)
-
-
-@dataclass
-class Run:
-    run_id: str
-    plan_name: str
-    plan: Any
-    steps: list[Step]
-    expected_frames: int
-    state: RunState = RunState.IDLE
-    started_ns: int = 0
-    ended_ns: int | None = None
-    next_step: int = 0
-    frames_sent: int = 0
-    error: str | None = None
-    error_device: str | None = None
-    step_times: deque[float] = field(default_factory=lambda: deque(maxlen=200))
-    timings: deque[StepTiming] = field(default_factory=lambda: deque(maxlen=10_000))
-    suspended_by: str | None = None
-    user_paused: bool = False
-    interrupted: bool = False
-    restored_from_step: int | None = None
-    created_ns: int = field(default_factory=time.time_ns)
-    pace_origin: float | None = None  # monotonic time that step at_s = 0 corresponds to
-    acceptor: Any = None  # the plan's judge of frame sets (calibration), fresh for every run
-    feedback: str | None = None  # the acceptor's last word on the step under way (status)
-
-    def progress(self) -> dict[str, Any]:
-        n = len(self.steps)
-        elapsed = ((self.ended_ns or time.time_ns()) - self.started_ns) / 1e9 if self.started_ns else 0.0
-        done = self.next_step
-        remaining = None
-        if self.state in FINAL:
-            remaining = 0.0
-        elif self.step_times:
-            remaining = statistics.median(self.step_times) * (n - done)
-        return {
-            "run_id": self.run_id,
-            "plan": self.plan_name,
-            "state": self.state.value,
-            "step": done,
-            "steps": n,
-            "percent": round(100.0 * done / n, 1) if n else 100.0,
-            "elapsed_s": round(elapsed, 3),
-            "remaining_s": None if remaining is None else round(remaining, 3),
-            "frames_sent": self.frames_sent,
-            "expected_frames": self.expected_frames,
-            "suspended_by": self.suspended_by,
-            "restored_from_step": self.restored_from_step,
-            "error": self.error,
-            "error_device": self.error_device,
-            **({"feedback": self.feedback} if self.feedback else {}),
-        }
-
-    def manifest(self) -> dict[str, Any]:
-        return {
-            "run_id": self.run_id,
-            "plan_name": self.plan_name,
-            "plan": self.plan.model_dump(mode="json"),
-            "steps": [s.to_dict() for s in self.steps],
-            "expected_frames": self.expected_frames,
-            "created_ns": self.created_ns,
-        }
-
-    def journal_manifest(self) -> dict[str, Any]:
-        """The manifest without the step list (recomputed from the plan on resume, checked by digest)."""
-        m = self.manifest()
-        m.pop("steps")
-        m["step_count"] = len(self.steps)
-        m["steps_digest"] = steps_digest(self.steps)
-        return m
-
-
-def new_run_id(plan_name: str) -> str:
-    return f"{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}-{plan_name}-{uuid.uuid4().hex[:6]}"
-
-
 class RunEngine:
     """Runs one plan at a time on a background thread."""
 
     def __init__(
         self,
         rig_id: str,
-        devices: dict[str, Any],
+        devices: Devices,
         sink: Callable[[Run, Step, FrameSet, dict[str, Any]], int],
         on_event: Callable[[dict[str, Any]], None],
         grab_timeout_s: float = 10.0,
@@ -332,7 +118,7 @@ class RunEngine:
     def expected_frames(self, steps: list[Step]) -> int:
         return sum(len(self.devices[c].streams) for s in steps for c in s.cameras)
 
-    def start(self, plan_name: str, plan: Any) -> Run:
+    def start(self, plan_name: str, plan: PlanKind) -> Run:
         with self._lock:
             if self.busy():
                 run = self.run
@@ -487,16 +273,7 @@ class RunEngine:
 
     def timing_summary(self) -> dict[str, float] | None:
         """Medians over the current run's steps (seconds): what the bench reports."""
-        run = self.run
-        if run is None or not run.timings:
-            return None
-        ts = list(run.timings)
-        out = {
-            k: statistics.median(getattr(t, k) for t in ts)
-            for k in ("move_s", "settle_s", "pace_s", "grab_s", "deliver_s", "journal_s", "total_s")
-        }
-        out["overhead_s"] = statistics.median(t.overhead_s for t in ts)
-        return out
+        return self.run.timing_summary() if self.run is not None else None
 
     # -- internals ----------------------------------------------------------------------------
     def _check_devices(self, steps: list[Step]) -> None:
@@ -589,43 +366,43 @@ class RunEngine:
             log.exception("event publication failed", run_id=event.get("run_id"))
 
     def _stop_motion(self) -> None:
-        for dev in self.devices.values():
-            if getattr(dev, "role", None) in ("turntable", "stage"):
-                try:
-                    dev.stop()
-                except Exception:
-                    log.exception("stop failed", device=dev.name)
+        for dev in of_role(self.devices, *MOTION_ROLES).values():
+            try:
+                dev.stop()
+            except Exception:
+                log.exception("stop failed", device=dev.name)
 
     def _safe_all(self) -> None:
         for dev in self.devices.values():
             dev.safe()  # never raises: strobes off, motion stopped (feed hold)
 
     def _home_after_abort(self, run: Run) -> None:
-        """The optional part of the safe state after a user's abort: home and/or park the gantry."""
-        if getattr(run.plan, "home_on_abort", False):
-            for name in self._motion_devices(run):
-                try:
-                    self.devices[name].home()
-                except Exception as exc:
-                    log.warning("homing after abort failed", device=name, error=str(exc))
-        park = getattr(run.plan, "park_mm", None)
-        if park is not None:
+        """The optional part of the safe state after a user's abort (the plan's ``abort_steps``: home
+        and/or park); each is tried, a failure is logged and the next still runs."""
+        for action in run.plan.abort_steps():
             try:
-                self.devices[run.plan.gantry].move_to(*park)
-                log.info("gantry parked after abort", device=run.plan.gantry, park_mm=list(park))
+                self._perform(action)
+                log.info("after abort", action=type(action).__name__, device=action.device)
             except Exception as exc:
-                log.warning("parking after abort failed", device=run.plan.gantry, error=str(exc))
+                log.warning(
+                    "after abort failed", action=type(action).__name__, device=action.device, error=str(exc)
+                )
 
-    def _motion_devices(self, run: Run) -> list[str]:
-        return [
-            n
-            for n in (
-                getattr(run.plan, "turntable", None),
-                getattr(run.plan, "gantry", None),
-                getattr(run.plan, "tilt", None),
-            )
-            if n
-        ]
+    def _perform(self, action: Action) -> None:
+        """Execute one of the plan's typed actions (plan_kinds) on its device."""
+        dev = self.devices[action.device]
+        if isinstance(action, Configure):
+            dev.configure(CameraSettings(exposure_us=action.exposure_us))
+        elif isinstance(action, Home):
+            dev.home()
+        elif isinstance(action, Rotate):
+            dev.rotate_to(action.angle_deg)
+        elif isinstance(action, MoveTo):
+            dev.move_to(action.x, action.y, action.z, action.feed_mm_min)
+        elif isinstance(action, Park):
+            dev.move_to(action.x, action.y, action.z)
+        else:
+            raise PlanError(f"the engine cannot execute {action!r}")
 
     # -- checkpoints, suspension, pacing ------------------------------------------------------
     def _suspend_reason(self) -> str | None:
@@ -719,8 +496,8 @@ class RunEngine:
         try:
             if run.state == RunState.PAUSED:
                 self._hold(run)
-            run.acceptor = run.plan.acceptor() if hasattr(run.plan, "acceptor") else None
-            self._prepare_motion(run)
+            run.acceptor = run.plan.acceptor()
+            self._prologue(run)
             index = run.next_step
             while index < len(run.steps):
                 step = run.steps[index]
@@ -751,7 +528,8 @@ class RunEngine:
                 self._complete(run, inflight.pop())
                 last.timing.total_s += time.monotonic() - t
             self._raise_if_aborted()
-            self._finish_motion(run)
+            for action in run.plan.epilogue():
+                self._perform(action)
             with self._lock:
                 self._transition(run, RunState.COMPLETED)
         except AbortRequested:
@@ -851,44 +629,24 @@ class RunEngine:
 
     def _pose(self) -> dict[str, Any]:
         pose: dict[str, Any] = {}
-        for dev in self.devices.values():
-            if getattr(dev, "role", None) in ("turntable", "stage"):
-                pose.update(dev.pose())
+        for dev in of_role(self.devices, *MOTION_ROLES).values():
+            pose.update(dev.pose())
         return pose
 
-    def _move_one(self, motion: dict[str, Any]) -> None:
-        motion = dict(motion)
-        dev = self.devices[motion.pop("device")]
-        if dev.role == "turntable":
-            dev.rotate_to(motion["angle_deg"])
-        else:
-            dev.move_to(motion.get("x"), motion.get("y"), motion.get("z"), motion.get("feed_mm_min"))
-
-    def _prepare_motion(self, run: Run) -> None:
-        """Camera exposure from the plan; home first (always again after a restart: position is lost)."""
-        exposure = getattr(run.plan, "exposure_us", None)
-        if exposure:
-            from agent.drivers.base import CameraSettings
-
-            for cam in {c for s in run.steps for c in s.cameras}:
-                self.devices[cam].configure(CameraSettings(exposure_us=exposure))
-        if getattr(run.plan, "home_first", False) and run.next_step < len(run.steps):
-            name = getattr(run.plan, "gantry", None)
-            if name:
-                self._raise_if_aborted()
-                self.devices[name].home()
-
-    def _finish_motion(self, run: Run) -> None:
-        if getattr(run.plan, "return_home", False):
-            for name in (getattr(run.plan, "turntable", None), getattr(run.plan, "gantry", None)):
-                if name:
-                    self.devices[name].home()
+    def _prologue(self, run: Run) -> None:
+        """The plan's prologue (exposure, homing) before the first step still to run; a run resumed
+        after a restart homes again, since position is lost."""
+        if run.next_step >= len(run.steps):
+            return
+        for action in run.plan.prologue():
+            self._raise_if_aborted()
+            self._perform(action)
 
     def _move_and_settle(self, step: Step, timing: StepTiming) -> None:
         t = time.monotonic()
         for motion in (step.aux_motion, step.motion):
             if motion:
-                self._move_one(motion)  # motion faults propagate at once: no retries
+                self._perform(motion_action(motion))  # motion faults propagate at once: no retries
         timing.move_s = time.monotonic() - t
         t = time.monotonic()
         self._wait(step.settle_s)
@@ -921,14 +679,13 @@ class RunEngine:
         return _Delivery(step=step, framesets=framesets, pose=pose, timing=timing)
 
     def _capture_accepted(self, run: Run, step: Step, timing: StepTiming) -> _Delivery:
-        """Capture a step; with a plan's acceptor (calibration), grab again at the plan's ``rate_hz``
-        until it accepts a frame set, or fault the step after ``timeout_s``, naming the device and what
-        is missing. Each refusal is an ``attempt`` event (at most one a second), the acceptance too.
+        """Capture a step; with a plan's acceptor (calibration), grab again every ``retry_period_s``
+        until it accepts a frame set, or fault the step after its ``timeout_s``, naming the device and
+        what is missing. Each refusal is an ``attempt`` event (at most one a second), the acceptance too.
         A pause asked for while waiting takes effect at once (the previous step is already delivered)."""
         if run.acceptor is None:
             return self._capture(run, step, timing)
-        period = 1.0 / getattr(run.plan, "rate_hz", 4.0)
-        timeout_s = getattr(run.plan, "timeout_s", 60.0)
+        period, timeout_s = run.acceptor.retry_period_s, run.acceptor.timeout_s
         deadline = time.monotonic() + timeout_s
         last_event = 0.0
         while True:
@@ -968,9 +725,7 @@ class RunEngine:
         """Sensor readings at capture time (air temperature for the water-stress index). A sensor fault
         does not fail the capture: the frames say what went wrong instead of carrying a stale value."""
         out: dict[str, Any] = {}
-        for dev in self.devices.values():
-            if getattr(dev, "role", None) != "sensor":
-                continue
+        for dev in of_role(self.devices, Role.SENSOR).values():
             try:
                 out[dev.name] = dev.read(timeout=2.0)
             except DeviceError as exc:
@@ -986,7 +741,7 @@ class RunEngine:
         strobe = self.devices[step.strobe]
         limits = StrobeLimits.of(strobe)
         exposures = {c: self.devices[c].settings().exposure_us for c in step.cameras}
-        rate = getattr(run.plan, "rate_hz", None)
+        rate = run.plan.trigger_rate_hz()
         longest = max((e or 0.0) for e in exposures.values())
         jitter = 20.0 if longest + 40.0 <= limits.max_pulse_us else 0.0
         timing = strobe_timing(exposures, jitter_us=jitter, rate_hz=rate, limits=limits)
@@ -999,7 +754,7 @@ class RunEngine:
             try:
                 return self.sink(run, step, frameset, pose)
             except SpoolFull as exc:
-                handlers = [s for s in self.suspenders if hasattr(s, "note_full")]
+                handlers = [s for s in self.suspenders if isinstance(s, SpoolSuspender)]
                 if not handlers:
                     raise
                 for s in handlers:
