@@ -33,7 +33,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from agent.drivers.sim.thermal import render_gantry_capture, thermal_from_colour_matrix  # noqa: E402
-from host.thermal import FusionGeometry, ThermalConfig, cwsi_values, process_capture, sample_bilinear  # noqa: E402
+from host.sampling import sample_bilinear  # noqa: E402
+from host.thermal import FusionGeometry, ThermalConfig, cwsi_values, process_capture  # noqa: E402
 
 DRIFT = thermal_from_colour_matrix((0.002, 0.0, 0.0), (0.25, -0.2, 0.0))
 

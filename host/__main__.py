@@ -21,6 +21,7 @@ import structlog
 
 from agent.errors import PhenoRigError
 from host.cli_types import bounded_int, finite_float
+from host.stage import stage_of
 
 log = structlog.get_logger("phenorig.host")
 
@@ -266,7 +267,8 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # noqa: BLE001  (the boundary: whatever the input broke, one clean line)
         if os.environ.get("PHENORIG_TRACEBACK"):  # for developers: the whole story
             raise
-        print(f"error: {what}: {_why(exc)}", file=sys.stderr)
+        where = f"[{stage_of(exc)}] " if stage_of(exc) else ""  # the host.stage it failed in
+        print(f"error: {what}: {where}{_why(exc)}", file=sys.stderr)
         return 2
 
 
