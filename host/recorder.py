@@ -31,6 +31,7 @@ import zenoh
 from agent import codec
 from agent.bus import Keys, call, recv_timeout
 from agent.errors import BusError, StorageError
+from agent.fsutil import atomic_write
 from host.runs import FRAMES_INDEX, MANIFEST, write_json_atomic
 from host.storage_health import StorageHealth
 
@@ -90,9 +91,7 @@ class RunWriter:
             if (self.path / meta["file"]).exists():
                 good.append(line)
                 self.stored.add(meta["frame_id"])
-        tmp = index.with_suffix(".tmp")
-        tmp.write_text("".join(g + "\n" for g in good))
-        os.replace(tmp, index)
+        atomic_write(index, "".join(g + "\n" for g in good))
 
     def close(self) -> None:
         self._index.close()
@@ -134,7 +133,6 @@ class RunWriter:
             self.manifest.setdefault("plan_name", meta.get("plan"))
         name = _frame_file_name(meta)
         target = self.path / "frames" / name
-        tmp = target.with_name(target.name + ".tmp")
         if meta["encoding"].startswith(codec.PNG):
             data = payload  # already PNG: store the exact bytes that were sent
         else:
@@ -146,15 +144,7 @@ class RunWriter:
             if not ok:
                 raise StorageError(f"frame {fid}: cannot encode {ext}")
             data = buf.tobytes()
-        try:
-            with open(tmp, "wb") as fh:
-                fh.write(data)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, target)
-        except OSError:
-            tmp.unlink(missing_ok=True)  # a half-written file must not fill what little room is left
-            raise
+        atomic_write(target, data)  # a failed write removes its half-written file
         received = time.time_ns()
         line = {**meta, "file": f"frames/{name}", "received_ns": received}
         if isinstance(meta.get("publish_ns"), int):

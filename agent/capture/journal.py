@@ -31,6 +31,7 @@ import structlog
 
 from agent.capture.folder_lock import lock_folder
 from agent.errors import StorageError
+from agent.fsutil import fsync_dir
 
 log = structlog.get_logger("phenorig.journal")
 
@@ -119,20 +120,8 @@ class RunJournal:
             self._fh = open(self.path, "ab", buffering=0)
         except OSError as exc:
             raise StorageError(f"cannot open run journal {self.path}: {exc}") from exc
-        self._fsync_dir()
-
-    def _fsync_dir(self) -> None:
         # a new file's directory entry must be durable too, or a power cut can lose the whole journal
-        try:
-            fd = os.open(self.path.parent, os.O_RDONLY)
-        except OSError:
-            return
-        try:
-            os.fsync(fd)
-        except OSError:
-            pass
-        finally:
-            os.close(fd)
+        fsync_dir(self.path.parent)
 
     def append(self, record: dict[str, Any]) -> None:
         record = {**record, "time_ns": record.get("time_ns") or time.time_ns()}

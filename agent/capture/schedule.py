@@ -9,7 +9,6 @@ not run again, and a slot missed while the board was off is run once (not once p
 from __future__ import annotations
 
 import json
-import os
 import threading
 from collections.abc import Callable
 from datetime import datetime, timedelta
@@ -20,6 +19,7 @@ import structlog
 
 from agent.capture.plans import Schedule
 from agent.errors import PhenoRigError, StorageError
+from agent.fsutil import atomic_write
 
 log = structlog.get_logger("phenorig.schedule")
 
@@ -74,13 +74,8 @@ class ScheduleState:
         return self.data.setdefault(name, {"active": False, "last_start": None, "last_run": None})
 
     def save(self) -> None:
-        tmp = self.path.with_name(self.path.name + ".tmp")
         try:
-            with open(tmp, "w", encoding="utf-8") as fh:
-                json.dump(self.data, fh, indent=1)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, self.path)
+            atomic_write(self.path, json.dumps(self.data, indent=1))
         except OSError as exc:
             raise StorageError(f"cannot save schedule state {self.path}: {exc}") from exc
 

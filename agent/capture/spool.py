@@ -26,6 +26,7 @@ import structlog
 from agent.capture.folder_lock import lock_folder
 from agent.codec import checksum
 from agent.errors import SpoolFull, StorageError
+from agent.fsutil import atomic_write, fsync_dir
 
 log = structlog.get_logger("phenorig.spool")
 
@@ -48,28 +49,6 @@ class TornEntry:
 
     def to_dict(self) -> dict[str, Any]:
         return {"run_id": self.run_id, "step": self.step, "entry": self.entry, "why": self.why}
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 class Spool:
@@ -146,9 +125,9 @@ class Spool:
             try:
                 run_dir.mkdir(parents=True, exist_ok=True)
                 if new_dir:
-                    _fsync_dir(self.root)
-                _write_atomic(path, b"".join((MAGIC, len(header).to_bytes(8, "big"), header, payload)))
-                _fsync_dir(run_dir)  # the rename itself must survive a power cut
+                    fsync_dir(self.root)
+                # fsyncs the file and run_dir: the rename itself must survive a power cut
+                atomic_write(path, b"".join((MAGIC, len(header).to_bytes(8, "big"), header, payload)))
             except OSError as exc:
                 raise StorageError(f"spool write failed for {frame_id}: {exc}") from exc
             self._index[frame_id] = (path, size)

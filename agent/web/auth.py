@@ -10,7 +10,6 @@ the MJPEG ``<img>``) then carry. Scripts may send ``Authorization: Bearer <token
 from __future__ import annotations
 
 import hmac
-import os
 import secrets
 import socket
 import sys
@@ -22,6 +21,7 @@ from typing import Any, TextIO
 import structlog
 
 from agent.errors import StorageError
+from agent.fsutil import atomic_write
 
 log = structlog.get_logger("phenorig.web")
 
@@ -50,11 +50,7 @@ def load_or_create_token(path: Path) -> tuple[str, bool]:
     token = secrets.token_urlsafe(TOKEN_BYTES)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(token + "\n")
-        os.replace(tmp, path)
+        atomic_write(path, token + "\n", mode=0o600)
     except OSError as exc:
         raise StorageError(f"cannot write the pairing token {path}: {exc.strerror}") from exc
     return token, True

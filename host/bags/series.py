@@ -13,6 +13,7 @@ from typing import Any, TextIO
 
 from scipy.spatial.transform import Rotation
 
+from agent.fsutil import fsync_dir
 from host.bags.mapping import PoseSources
 
 
@@ -154,6 +155,7 @@ class SeriesFiles:
             target.mkdir(exist_ok=True)
             for name in self.counts:
                 os.replace(self.folder / f"{name}.jsonl", target / f"{name}.jsonl")
+            fsync_dir(target)  # the renames must survive a power cut too
         self.discard()
 
     def discard(self) -> None:

@@ -18,6 +18,7 @@ import numpy as np
 import structlog
 
 from agent.errors import StorageError
+from agent.fsutil import atomic_write
 from host.runs import RecordedRun, load_run
 
 log = structlog.get_logger("phenorig.export")
@@ -143,10 +144,8 @@ def atomic_output(target: Path, tmp_suffix: str = ".tmp") -> Iterator[Path]:
 
 
 def write_bytes_atomic(path: Path, data: bytes) -> None:
-    with atomic_output(path) as tmp, open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(path, data)
 
 
 def run_events(run: RecordedRun) -> list[tuple[int, str, str]]:
