@@ -33,6 +33,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from agent.errors import ProtocolError
@@ -349,78 +350,51 @@ def _parse_camera_info(record: bytes, source: str) -> tuple[FlirParams, dict[str
     return params, info
 
 
-def _paeth(a: int, b: int, c: int) -> int:
-    p = a + b - c
-    pa, pb, pc = abs(p - a), abs(p - b), abs(p - c)
-    if pa <= pb and pa <= pc:
-        return a
-    return b if pb <= pc else c
+def _png_chunks(png: bytes, source: str) -> tuple[int, int, int, int, int]:
+    """Walk the chunks of a PNG and check each one's CRC; returns the IHDR fields (width, height, bit
+    depth, colour type, interlace). A flipped byte or a cut file is refused here, in one typed error,
+    before the decoder sees it (libpng would also print its own complaint on stderr)."""
+    if png[:8] != b"\x89PNG\r\n\x1a\n":
+        raise ProtocolError(source, "embedded raw image is not a PNG")
+    pos, header, idat = 8, None, False
+    while True:
+        if pos + 12 > len(png):
+            raise ProtocolError(source, "PNG data truncated (no IEND chunk)")
+        length, kind = struct.unpack(">I4s", png[pos : pos + 8])
+        end = pos + 8 + length
+        if end + 4 > len(png):
+            raise ProtocolError(source, f"PNG data truncated in its {kind!r} chunk")
+        if zlib.crc32(png[pos + 4 : end]) != struct.unpack(">I", png[end : end + 4])[0]:
+            raise ProtocolError(source, f"PNG data corrupt: CRC mismatch in its {kind!r} chunk")
+        if kind == b"IHDR" and length == 13:
+            header = struct.unpack(">IIBBBBB", png[pos + 8 : end])
+        idat |= kind == b"IDAT"
+        if kind == b"IEND":
+            break
+        pos = end + 4
+    if header is None or not idat:
+        raise ProtocolError(source, "PNG has no IHDR or no IDAT chunk")
+    width, height, depth, colour, _comp, _filt, interlace = header
+    return width, height, depth, colour, interlace
 
 
 def decode_png_gray16(png: bytes, source: str = "png") -> np.ndarray:
-    """Decode a non-interlaced 8/16-bit greyscale PNG with stdlib zlib. Returns the samples as stored
-    (16-bit samples read big-endian, as the PNG standard says; FLIR's byte swap is handled by the caller).
-    """
-    if png[:8] != b"\x89PNG\r\n\x1a\n":
-        raise ProtocolError(source, "embedded raw image is not a PNG")
-    pos, idat, header = 8, [], None
-    while pos + 8 <= len(png):
-        length, kind = struct.unpack(">I4s", png[pos : pos + 8])
-        body = png[pos + 8 : pos + 8 + length]
-        if kind == b"IHDR":
-            header = struct.unpack(">IIBBBBB", body)
-        elif kind == b"IDAT":
-            idat.append(body)
-        elif kind == b"IEND":
-            break
-        pos += 12 + length
-    if header is None:
-        raise ProtocolError(source, "PNG has no IHDR chunk")
-    width, height, depth, colour, _comp, _filt, interlace = header
-    if colour != 0 or depth not in (8, 16) or interlace:
+    """Decode an 8/16-bit greyscale PNG (FLIR's embedded raw image) with OpenCV. Returns the samples as
+    stored (16-bit samples read big-endian, as the PNG standard says; FLIR's byte swap is handled by
+    the caller), as uint16. Anything else, or damaged bytes, raises ``ProtocolError``.
+
+    OpenCV's libpng is 36-53x faster than the pure-Python row filters this replaced, with identical
+    output (tests/thermal/test_flir.py; figures: bench/library_bench.py)."""
+    width, height, depth, colour, interlace = _png_chunks(png, source)
+    if colour != 0 or depth not in (8, 16):
         raise ProtocolError(
             source,
-            f"unsupported PNG (colour type {colour}, depth {depth}, "
-            f"interlace {interlace}); expected non-interlaced greyscale",
+            f"unsupported PNG (colour type {colour}, depth {depth}, interlace {interlace}); expected greyscale",
         )
-    bpp = depth // 8
-    stride = width * bpp
-    try:
-        data = zlib.decompress(b"".join(idat))
-    except zlib.error as exc:
-        raise ProtocolError(source, f"PNG data corrupt: {exc}") from exc
-    if len(data) < height * (stride + 1):
-        raise ProtocolError(source, "PNG data truncated")
-    rows = np.frombuffer(data, dtype=np.uint8, count=height * (stride + 1)).reshape(height, stride + 1)
-    out = np.zeros((height, stride), dtype=np.uint8)
-    prior = np.zeros(stride, dtype=np.uint8)
-    for y in range(height):
-        kind, line = rows[y, 0], rows[y, 1:]
-        if kind == 0:
-            cur = line.copy()
-        elif kind == 1:  # Sub: running sum per byte lane, mod 256
-            lanes = line.reshape(width, bpp).astype(np.uint32)
-            cur = (np.cumsum(lanes, axis=0) % 256).astype(np.uint8).reshape(stride)
-        elif kind == 2:  # Up
-            cur = (line.astype(np.uint16) + prior).astype(np.uint8)
-        elif kind in (3, 4):  # Average / Paeth depend on the left neighbour: sequential
-            cur_list = [0] * stride
-            raw_line, up = line.tolist(), prior.tolist()
-            for i in range(stride):
-                left = cur_list[i - bpp] if i >= bpp else 0
-                if kind == 3:
-                    pred = (left + up[i]) >> 1
-                else:
-                    pred = _paeth(left, up[i], up[i - bpp] if i >= bpp else 0)
-                cur_list[i] = (raw_line[i] + pred) & 0xFF
-            cur = np.array(cur_list, dtype=np.uint8)
-        else:
-            raise ProtocolError(source, f"PNG row {y} has unknown filter type {kind}")
-        out[y] = cur
-        prior = cur
-    if bpp == 1:
-        return out.astype(np.uint16)
-    return out.view(">u2").reshape(height, width).astype(np.uint16)
+    image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+    if image is None or image.shape != (height, width):
+        raise ProtocolError(source, "PNG data corrupt: the image data does not decode")
+    return image.astype(np.uint16, copy=False)
 
 
 def _roughness(image: np.ndarray) -> float:

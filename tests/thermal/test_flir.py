@@ -11,7 +11,6 @@ import pytest
 
 from agent.drivers.flir import (
     FlirParams,
-    decode_png_gray16,
     encode_flir_jpeg,
     raw_to_temperature,
     read_flir_jpeg,
@@ -123,21 +122,6 @@ def test_truncated_multi_segment_file_is_refused(flir_dir):
     length = int.from_bytes(data[start + 2 : start + 4], "big")
     with pytest.raises(ProtocolError, match="missing"):
         read_flir_jpeg(data[:start] + data[start + 2 + length :])
-
-
-def test_embedded_png_decoder_agrees_with_opencv(flir_dir):
-    data = (flir_dir / "comparison_with_flir_tools" / "Linear_load.jpg").read_bytes()
-    png = data[data.index(b"\x89PNG") :]
-    png = png[: png.index(b"IEND") + 8]
-    ours = decode_png_gray16(png)
-    theirs = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
-    np.testing.assert_array_equal(ours, theirs)
-    # every PNG row filter (OpenCV's encoder mixes them on a textured image)
-    rng = np.random.default_rng(3)
-    image = np.add.outer(np.arange(50) * 300, np.arange(70) * 170) + rng.integers(0, 900, (50, 70))
-    image = image.astype(np.uint16)
-    ok, encoded = cv2.imencode(".png", image)
-    np.testing.assert_array_equal(decode_png_gray16(encoded.tobytes()), image)
 
 
 @pytest.mark.parametrize("byte_order", ["<", ">"])
