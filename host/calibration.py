@@ -58,6 +58,7 @@ import structlog
 from tqdm import tqdm
 
 from agent.errors import ReconstructionError, StorageError
+from host.stage import stage
 
 log = structlog.get_logger()
 
@@ -286,61 +287,18 @@ def calibrate_stereo(
     progress: bool = True,
 ) -> dict:
     """Calibrate a stereo pair from (name, left, right) views; returns the stereo-calibration record."""
-    left = calibrate_camera([(n, a) for n, a, _ in pairs], spec, flags, progress=progress)
-    right = calibrate_camera([(n, b) for n, _, b in pairs], spec, flags, progress=progress)
+    with stage("calibration/left"):
+        left = calibrate_camera([(n, a) for n, a, _ in pairs], spec, flags, progress=progress)
+    with stage("calibration/right"):
+        right = calibrate_camera([(n, b) for n, _, b in pairs], spec, flags, progress=progress)
     if left["image_size"] != right["image_size"]:
         raise ReconstructionError(
             f"stereo calibration: left images are {left['image_size']}, right {right['image_size']}"
         )
     image_size = tuple(left["image_size"])
-    rejected: dict[str, str] = {}
-    matched: dict[str, tuple] = {}
-    for name, _, _ in pairs:
-        reasons = [
-            f"{side}: {cal['rejected_views'][name]}"
-            for side, cal in (("left", left), ("right", right))
-            if name in cal["rejected_views"]
-        ]
-        if reasons:
-            rejected[name] = "; ".join(reasons)
-            continue
-        common = _common_corners(left["_views"][name], right["_views"][name])
-        if common is None:
-            rejected[name] = "fewer than 6 corners seen by both cameras"
-        else:
-            matched[name] = common
-    if len(matched) < _MIN_VIEWS:
-        raise ReconstructionError(f"stereo calibration: only {len(matched)} usable pairs ({rejected})")
-
-    k1, d1 = np.array(left["K"]), np.array(left["dist"])
-    k2, d2 = np.array(right["K"]), np.array(right["dist"])
-
-    def solve(names):
-        result = cv2.stereoCalibrateExtended(
-            [matched[n][0] for n in names],
-            [matched[n][1] for n in names],
-            [matched[n][2] for n in names],
-            k1,
-            d1,
-            k2,
-            d2,
-            image_size,
-            None,
-            None,
-            flags=cv2.CALIB_FIX_INTRINSIC,
-            criteria=(cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-6),
-        )
-        errors = np.asarray(result[11]).reshape(len(names), 2)
-        return result, {n: [float(e[0]), float(e[1])] for n, e in zip(names, errors, strict=True)}
-
-    names = list(matched)
-    result, per_view = solve(names)
-    outliers = _outlier_views({n: float(np.hypot(*e) / np.sqrt(2)) for n, e in per_view.items()})
-    if outliers and len(names) - len(outliers) >= _MIN_VIEWS:
-        for name in outliers:
-            rejected[name] = f"outlier stereo reprojection error {per_view[name]}"
-        names = [n for n in names if n not in outliers]
-        result, per_view = solve(names)
+    matched, rejected = _stereo_views(pairs, left, right)
+    with stage("calibration/stereo"):
+        names, result, per_view = _solve_without_outliers(matched, rejected, left, right, image_size)
     rms, rotation, translation, essential, fundamental = (
         float(result[0]),
         result[5],
@@ -349,10 +307,10 @@ def calibrate_stereo(
         result[8],
     )
     r1, r2, p1, p2, q, roi1, roi2 = cv2.stereoRectify(
-        k1,
-        d1,
-        k2,
-        d2,
+        np.array(left["K"]),
+        np.array(left["dist"]),
+        np.array(right["K"]),
+        np.array(right["dist"]),
         image_size,
         rotation,
         translation.reshape(3, 1),
@@ -393,6 +351,67 @@ def calibrate_stereo(
         "rejected_views": rejected,
         "views_used": len(names),
     }
+
+
+def _stereo_views(pairs: Sequence[tuple], left: dict, right: dict) -> tuple[dict[str, tuple], dict[str, str]]:
+    """The views both cameras accepted, with their common corners, and why the others were rejected."""
+    rejected: dict[str, str] = {}
+    matched: dict[str, tuple] = {}
+    for name, _, _ in pairs:
+        reasons = [
+            f"{side}: {cal['rejected_views'][name]}"
+            for side, cal in (("left", left), ("right", right))
+            if name in cal["rejected_views"]
+        ]
+        if reasons:
+            rejected[name] = "; ".join(reasons)
+            continue
+        common = _common_corners(left["_views"][name], right["_views"][name])
+        if common is None:
+            rejected[name] = "fewer than 6 corners seen by both cameras"
+        else:
+            matched[name] = common
+    if len(matched) < _MIN_VIEWS:
+        raise ReconstructionError(f"stereo calibration: only {len(matched)} usable pairs ({rejected})")
+    return matched, rejected
+
+
+def _solve_without_outliers(
+    matched: dict[str, tuple], rejected: dict[str, str], left: dict, right: dict, image_size: tuple
+) -> tuple[list[str], tuple, dict[str, list[float]]]:
+    """The extrinsics (intrinsics fixed), solved again without the views whose stereo reprojection
+    error is an outlier (they are added to ``rejected``). Returns (names used, OpenCV's result,
+    per-view RMS)."""
+    k1, d1 = np.array(left["K"]), np.array(left["dist"])
+    k2, d2 = np.array(right["K"]), np.array(right["dist"])
+
+    def solve(names):
+        result = cv2.stereoCalibrateExtended(
+            [matched[n][0] for n in names],
+            [matched[n][1] for n in names],
+            [matched[n][2] for n in names],
+            k1,
+            d1,
+            k2,
+            d2,
+            image_size,
+            None,
+            None,
+            flags=cv2.CALIB_FIX_INTRINSIC,
+            criteria=(cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-6),
+        )
+        errors = np.asarray(result[11]).reshape(len(names), 2)
+        return result, {n: [float(e[0]), float(e[1])] for n, e in zip(names, errors, strict=True)}
+
+    names = list(matched)
+    result, per_view = solve(names)
+    outliers = _outlier_views({n: float(np.hypot(*e) / np.sqrt(2)) for n, e in per_view.items()})
+    if outliers and len(names) - len(outliers) >= _MIN_VIEWS:
+        for name in outliers:
+            rejected[name] = f"outlier stereo reprojection error {per_view[name]}"
+        names = [n for n in names if n not in outliers]
+        result, per_view = solve(names)
+    return names, result, per_view
 
 
 # ------------------------------------------------------------------------------------ use and store
