@@ -4,8 +4,8 @@ COLMAP's patch-match stereo needs CUDA, so the dense model of a turntable captur
 Instead of binary voxel carving, the hull is an implicit field on a grid: for each view the mask's
 signed distance transform (pixels, positive inside) is sampled at the node's projection and turned into
 metres (times depth / focal length); the hull field is the minimum over views. Its zero level set is
-the hull surface with sub-voxel accuracy, extracted by marching tetrahedra (scikit-image is not
-available) into a closed, consistently oriented mesh: watertight for closed objects such as tubers.
+the hull surface with sub-voxel accuracy, extracted by marching cubes (``host.mesh``, scikit-image's)
+into a closed, consistently oriented mesh: watertight for closed objects such as tubers.
 
 The visual hull contains the object; it is exact where some camera's viewing ray grazes the surface
 and too large in concavities and on surfaces no camera sees edge-on.
@@ -23,6 +23,8 @@ import structlog
 from tqdm import tqdm
 
 from agent.errors import ReconstructionError
+from host.mesh import marching_cubes
+from host.sampling import sample_bilinear
 
 __all__ = [
     "HullGrid",
@@ -82,21 +84,7 @@ def _signed_distance_px(mask: np.ndarray) -> np.ndarray:
 
 def _sample(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Bilinear samples of a float image at pixel coordinates (OpenCV convention), via cv2.remap."""
-    count = len(u)
-    width = 4096
-    rows = -(-count // width)
-    map_u = np.full(rows * width, -10.0, np.float32)
-    map_v = np.full(rows * width, -10.0, np.float32)
-    map_u[:count], map_v[:count] = u, v
-    values = cv2.remap(
-        image,
-        map_u.reshape(rows, width),
-        map_v.reshape(rows, width),
-        cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_CONSTANT,
-        borderValue=OUTSIDE_FRAME_PX,
-    )
-    return values.reshape(-1)[:count]
+    return sample_bilinear(image, np.column_stack([u, v]), outside=OUTSIDE_FRAME_PX, exact=False)
 
 
 def hull_field(
@@ -237,7 +225,7 @@ def visual_hull(
     fine.field[[0, -1]] = -voxel_size
     fine.field[:, [0, -1]] = -voxel_size
     fine.field[:, :, [0, -1]] = -voxel_size
-    vertices, faces = marching_tetrahedra(fine.field, fine.origin, fine.spacing)
+    vertices, faces = marching_cubes(fine.field, fine.origin, fine.spacing)
     if len(faces) == 0:
         raise ReconstructionError("dense/hull: empty hull at the fine resolution")
     colors = None
@@ -557,7 +545,7 @@ def refine_top_by_photoconsistency(
     z_nodes = grid.origin[2] + grid.spacing * np.arange(field.shape[2])
     cap = np.where(column_ok, new_top, np.inf)[:, :, None] - z_nodes[None, None, :]
     np.minimum(field, cap.astype(np.float32), out=field)
-    vertices, faces = marching_tetrahedra(field, grid.origin, grid.spacing)
+    vertices, faces = marching_cubes(field, grid.origin, grid.spacing)
     refined = HullMesh(vertices, faces, None, HullGrid(grid.origin, grid.spacing, field))
     log.info(
         "top refinement",
@@ -571,17 +559,4 @@ def refine_top_by_photoconsistency(
 
 
 def _sample_image(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    count = len(u)
-    width = 4096
-    rows = -(-count // width)
-    map_u = np.full(rows * width, -10.0, np.float32)
-    map_v = np.full(rows * width, -10.0, np.float32)
-    map_u[:count], map_v[:count] = u, v
-    values = cv2.remap(
-        image,
-        map_u.reshape(rows, width),
-        map_v.reshape(rows, width),
-        cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_REPLICATE,
-    )
-    return values.reshape(-1)[:count]
+    return sample_bilinear(image, np.column_stack([u, v]), outside="replicate", exact=False)
