@@ -54,3 +54,17 @@ def test_border_value_and_replicate():
     assert sample_bilinear(image, [[10, 10]], outside="replicate")[0] == image[2, 3]
     with pytest.raises(ValueError):
         sample_bilinear(np.zeros((3, 4, 3)), [[0, 0]])
+
+
+def test_the_fast_path_is_opencv_remap_with_the_same_borders():
+    rng = np.random.default_rng(5)
+    image = rng.normal(0.0, 10.0, (40, 50)).astype(np.float32)
+    uv = rng.uniform([-5, -5], [55, 45], (9000, 2))  # more than one 4096-wide map row
+    fast = sample_bilinear(image, uv, outside=-7.0, exact=False)
+    exact = sample_bilinear(image, uv, outside=-7.0)
+    inside = (uv[:, 0] <= 48.9) & (uv[:, 1] <= 38.9) & (uv[:, 0] >= 0) & (uv[:, 1] >= 0)
+    np.testing.assert_allclose(fast[inside], exact[inside], atol=0.05 * 10.0 * 4)
+    assert (fast[(uv[:, 0] < -1.5) | (uv[:, 1] > 40.5)] == -7.0).all()
+    replicate = sample_bilinear(image, [[-20.0, 3.0], [70.0, 39.0]], outside="replicate", exact=False)
+    np.testing.assert_allclose(replicate, [image[3, 0], image[39, 49]])
+    assert sample_bilinear(image, np.zeros((0, 2)), exact=False).shape == (0,)
