@@ -242,6 +242,9 @@ def read_ply(path: str | Path) -> PlyCloud:
     return PlyCloud(points, colors, extra)
 
 
+# Ours, not Open3D's remove_statistical_outlier: bench/library_bench.py measures Open3D only 1.3x faster
+# on 200k points and not the same result (99.99 % of the decisions: it counts the point itself among its
+# neighbours and uses the sample std); the thermal and stem figures rest on this exact rule.
 def statistical_outlier_removal(points: np.ndarray, k: int = 50, std_ratio: float = 0.5) -> np.ndarray:
     """Boolean keep-mask: a point is kept when its mean distance to its k nearest neighbours is at most
     the cloud's mean of that figure plus ``std_ratio`` standard deviations."""
@@ -255,6 +258,9 @@ def statistical_outlier_removal(points: np.ndarray, k: int = 50, std_ratio: floa
     return mean_distance <= limit
 
 
+# Ours, not Open3D's voxel_down_sample (5x faster in bench/library_bench.py): Open3D's point cloud cannot
+# carry the per-point scalars averaged here (temperature, confidence) and anchors its grid elsewhere,
+# so the points differ (86.6k vs 88.9k on the bench cloud).
 def voxel_downsample(
     points: np.ndarray,
     voxel_size: float,
@@ -305,6 +311,10 @@ def _plane_from_points(points: np.ndarray) -> tuple[np.ndarray, float]:
     return normal, -float(normal @ centroid)
 
 
+# Ours for now: Open3D's segment_plane finds the same plane (0.00 deg apart, 99.97 % of the inliers)
+# 6x faster in bench/library_bench.py, but its random samples differ, so the floor, belt and ground
+# masks of four pipelines (turntable, traits, conveyor, thermal) would move by a few points: a switch
+# for when their owners re-measure their figures with it.
 def fit_plane_ransac(
     points: np.ndarray, threshold: float, iterations: int = 1000, seed: int = 0
 ) -> tuple[np.ndarray, float, np.ndarray]:
@@ -367,6 +377,8 @@ def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.eye(3) + sin_angle * skew + (1.0 - cos_angle) * skew @ skew
 
 
+# Ours: same partition as Open3D's cluster_dbscan(eps, min_points=1) and scikit-learn's DBSCAN, and
+# faster than both (1.4x and 11x, bench/library_bench.py).
 def euclidean_clusters(points: np.ndarray, radius: float, min_size: int = 1) -> np.ndarray:
     """Label each point by its connected component, two points being linked when closer than
     ``radius``. Labels run 0, 1, ... from the largest cluster down; clusters smaller than
