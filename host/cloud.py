@@ -377,8 +377,9 @@ def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.eye(3) + sin_angle * skew + (1.0 - cos_angle) * skew @ skew
 
 
-# Ours: same partition as Open3D's cluster_dbscan(eps, min_points=1) and scikit-learn's DBSCAN, and
-# faster than both (1.4x and 11x, bench/library_bench.py).
+# Ours: same partition as Open3D's cluster_dbscan(eps, min_points=1) and scikit-learn's DBSCAN, about
+# as fast as Open3D's (0.7-1.5x its time across runs of bench/library_bench.py) and 5-11x faster than
+# scikit-learn's.
 def euclidean_clusters(points: np.ndarray, radius: float, min_size: int = 1) -> np.ndarray:
     """Label each point by its connected component, two points being linked when closer than
     ``radius``. Labels run 0, 1, ... from the largest cluster down; clusters smaller than
