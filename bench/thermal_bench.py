@@ -125,77 +125,60 @@ def flir_table(shared: Path) -> list[tuple[str, str, float]]:
     return rows
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--quick", action="store_true", help="640x360 colour, two captures")
-    parser.add_argument("--threads", type=int, default=2)
-    args = parser.parse_args(argv)
-    cv2.setNumThreads(args.threads)
-    width, height, fx = (640, 360, 500.0) if args.quick else (1280, 720, 1000.0)
-    setups = (
-        [(0, (0.0, 0.0, 0.0)), (1, (40.0, -30.0, 0.0))]
-        if args.quick
-        else [(0, (0.0, 0.0, 0.0)), (1, (40.0, -30.0, 0.0)), (2, (-30.0, 20.0, 0.0))]
-    )
-    print(
-        f"thermal bench: colour {width}x{height}, thermal 384x288, {len(setups)} captures, "
-        f"{args.threads} OpenCV threads, calibration drift 0.25/-0.2 deg + 2 mm"
-    )
+def measure_capture(seed: int, gantry: tuple, width: int, height: int, fx: float) -> dict:
+    """One simulated capture fused: its stage timings, total and stereo-alone seconds, accuracy rows."""
     from host.stereo import reconstruct_pair
 
-    stage_rows, accuracy, totals, stereo_alone = [], [], [], []
-    for seed, gantry in setups:
-        capture = render_gantry_capture(seed, width=width, height=height, fx=fx, gantry_mm=gantry)
-        geometry = geometry_for(capture, DRIFT)
-        config = ThermalConfig()
-        left_bgr = cv2.cvtColor(capture["left"], cv2.COLOR_RGB2BGR)
-        right_bgr = cv2.cvtColor(capture["right"], cv2.COLOR_RGB2BGR)
-        t0 = time.perf_counter()
-        reconstruct_pair(
-            left_bgr,
-            right_bgr,
-            focal_px=fx,
-            baseline_m=capture["baseline_m"],
-            cx=capture["colour_camera"]["cx"],
-            cy=capture["colour_camera"]["cy"],
-            match_depth_range_m=config.depth_range_m,
-            depth_range_m=config.depth_range_m,
-            use_filled=False,
-        )
-        stereo_alone.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        result = process_capture(
-            capture["left"],
-            capture["right"],
-            capture["thermal"],
-            geometry,
-            capture["ground_truth"]["canopy"]["air_temp_c"],
-            config,
-        )
-        totals.append(time.perf_counter() - t0)
-        stage_rows.append(result.summary["timings_s"])
-        offset = np.array(result.registration.offset_px)
-        pixels_xy = result.pixels[:, ::-1].astype(np.float64)
-        planar = cv2.perspectiveTransform(
-            pixels_xy.reshape(-1, 1, 2), np.linalg.inv(result.registration.homography)
-        ).reshape(-1, 2)
-        label = f"seed {seed} gantry {gantry[0]:+.0f},{gantry[1]:+.0f} mm"
-        for method, px in (
-            ("refined (ours)", result.thermal_px),
-            ("no refinement", result.thermal_px - offset),
-            ("homography (rig)", planar),
-        ):
-            row = evaluate(method, capture, result, px)
-            row["capture"] = label
-            row["truth_cwsi"] = capture["ground_truth"]["canopy"]["canopy_cwsi"]
-            row["t_wet_error"] = (
-                result.summary["t_wet_c"] - capture["ground_truth"]["canopy"]["wet_ref_temp_c"]
-            )
-            row["points"] = result.summary["points"]
-            accuracy.append(row)
+    capture = render_gantry_capture(seed, width=width, height=height, fx=fx, gantry_mm=gantry)
+    geometry = geometry_for(capture, DRIFT)
+    config = ThermalConfig()
+    left_bgr = cv2.cvtColor(capture["left"], cv2.COLOR_RGB2BGR)
+    right_bgr = cv2.cvtColor(capture["right"], cv2.COLOR_RGB2BGR)
+    t0 = time.perf_counter()
+    reconstruct_pair(
+        left_bgr,
+        right_bgr,
+        focal_px=fx,
+        baseline_m=capture["baseline_m"],
+        cx=capture["colour_camera"]["cx"],
+        cy=capture["colour_camera"]["cy"],
+        match_depth_range_m=config.depth_range_m,
+        depth_range_m=config.depth_range_m,
+        use_filled=False,
+    )
+    stereo_alone = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    result = process_capture(
+        capture["left"],
+        capture["right"],
+        capture["thermal"],
+        geometry,
+        capture["ground_truth"]["canopy"]["air_temp_c"],
+        config,
+    )
+    total = time.perf_counter() - t0
+    offset = np.array(result.registration.offset_px)
+    pixels_xy = result.pixels[:, ::-1].astype(np.float64)
+    planar = cv2.perspectiveTransform(
+        pixels_xy.reshape(-1, 1, 2), np.linalg.inv(result.registration.homography)
+    ).reshape(-1, 2)
+    label = f"seed {seed} gantry {gantry[0]:+.0f},{gantry[1]:+.0f} mm"
+    rows = []
+    for method, px in (
+        ("refined (ours)", result.thermal_px),
+        ("no refinement", result.thermal_px - offset),
+        ("homography (rig)", planar),
+    ):
+        row = evaluate(method, capture, result, px)
+        row["capture"] = label
+        row["truth_cwsi"] = capture["ground_truth"]["canopy"]["canopy_cwsi"]
+        row["t_wet_error"] = result.summary["t_wet_c"] - capture["ground_truth"]["canopy"]["wet_ref_temp_c"]
+        row["points"] = result.summary["points"]
+        rows.append(row)
+    return {"timings": result.summary["timings_s"], "total": total, "stereo": stereo_alone, "rows": rows}
 
+
+def print_stages(stage_rows: list[dict], totals: list[float], stereo_alone: list[float]) -> None:
     stages = sorted({k for row in stage_rows for k in row})
     print("\nper-capture fusion time by stage (s, mean over captures):")
     for stage in stages:
@@ -207,6 +190,8 @@ def main(argv: list[str] | None = None) -> int:
         f"fusion / stereo = {mean_total / mean_stereo:.2f}x)"
     )
 
+
+def print_accuracy(accuracy: list[dict]) -> None:
     print("\naccuracy vs simulator truth (registration in thermal px; temperature MAE degC; CWSI error):")
     header = (
         f"  {'capture':28s} {'method':16s} {'reg med':>8s} {'reg mean':>8s} {'reg p95':>8s} "
@@ -229,6 +214,30 @@ def main(argv: list[str] | None = None) -> int:
         f"homography/ours {np.mean([r['reg_mean_px'] for r in planar]) / np.mean([r['reg_mean_px'] for r in ours]):.1f}x"
     )
 
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--quick", action="store_true", help="640x360 colour, two captures")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args(argv)
+    cv2.setNumThreads(args.threads)
+    width, height, fx = (640, 360, 500.0) if args.quick else (1280, 720, 1000.0)
+    setups = (
+        [(0, (0.0, 0.0, 0.0)), (1, (40.0, -30.0, 0.0))]
+        if args.quick
+        else [(0, (0.0, 0.0, 0.0)), (1, (40.0, -30.0, 0.0)), (2, (-30.0, 20.0, 0.0))]
+    )
+    print(
+        f"thermal bench: colour {width}x{height}, thermal 384x288, {len(setups)} captures, "
+        f"{args.threads} OpenCV threads, calibration drift 0.25/-0.2 deg + 2 mm"
+    )
+    measured = [measure_capture(seed, gantry, width, height, fx) for seed, gantry in setups]
+    print_stages(
+        [m["timings"] for m in measured], [m["total"] for m in measured], [m["stereo"] for m in measured]
+    )
+    print_accuracy([row for m in measured for row in m["rows"]])
     shared = REPO.parent / "shared" / "data"
     if shared.is_dir():
         print("\nFLIR decoder, mean absolute error per reference image (degC):")
