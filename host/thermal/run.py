@@ -101,8 +101,9 @@ def process_thermal_run(
 
     from host.runs import load_run, write_json_atomic
 
-    run = load_run(run_dir)
+    # the options first: a bad one is refused before anything is read or written
     config = config if isinstance(config, ThermalConfig) else ThermalConfig.from_dict(config)
+    run = load_run(run_dir)
     captures = _captures_by_step(run.frames)
     if not captures:
         raise ReconstructionError(f"{run_dir}: no thermal frames")
