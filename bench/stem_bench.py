@@ -16,19 +16,17 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import structlog
 
-from host.stems import (
-    match_to_truth,
-    measure_stem,
-    measure_stems_in_cloud,
-    render_stems_pair,
-    synthetic_stem_scan,
-)
-from host.stereo import reconstruct_pair
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo root: bench.* and host.*
+
+from bench.stems_validation import render_stems_pair, stereo_of_pair, synthetic_stem_scan
+from host.stems import match_to_truth, measure_stem, measure_stems_in_cloud
 
 
 def _summary(
@@ -77,18 +75,8 @@ def simulated(scenes: int, name: str = "simulated", size=None, focal_px=None) ->
     missing, stereo_time = 0, []
     for seed in range(scenes):
         pair = render_stems_pair(seed, size=size, focal_px=focal_px)
-        intrinsics = pair["intrinsics"]
         start = time.perf_counter()
-        stereo = reconstruct_pair(
-            pair["left"],
-            pair["right"],
-            focal_px=intrinsics["fx"],
-            baseline_m=pair["baseline_m"],
-            cx=intrinsics["cx"],
-            cy=intrinsics["cy"],
-            match_depth_range_m=(0.25, 0.8),
-            use_filled=False,
-        )
+        stereo = stereo_of_pair(pair, (0.25, 0.8))
         stereo_time.append(time.perf_counter() - start)
         scan = measure_stems_in_cloud(stereo.points, stereo.colors)
         stems = pair["truth"]["stems"]

@@ -28,16 +28,7 @@ def _cmd_regions(args: argparse.Namespace) -> int:
         number, _, bgr = spec.partition(":")
         colours[int(number)] = tuple(int(v) for v in bgr.split(","))
     params = read_irimage_parameters(Path(args.params)) if args.params else None
-    overrides = {
-        k: getattr(args, k)
-        for k in (
-            "emissivity",
-            "object_distance_m",
-            "reflected_temp_c",
-            "atmospheric_temp_c",
-            "relative_humidity",
-        )
-    }
+    overrides = _flir_overrides(args)
     rows = flir_region_table([Path(p) for p in args.jpegs], mask, colours, params, overrides)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -72,16 +63,7 @@ def _cmd_flir(args: argparse.Namespace) -> int:
     from agent.drivers.flir import read_flir_jpeg
     from agent.drivers.thermal import false_colour
 
-    overrides = {
-        k: getattr(args, k)
-        for k in (
-            "emissivity",
-            "object_distance_m",
-            "reflected_temp_c",
-            "atmospheric_temp_c",
-            "relative_humidity",
-        )
-    }
+    overrides = _flir_overrides(args)
     image = read_flir_jpeg(args.jpeg)
     temperature = image.temperature(**overrides)
     out = Path(args.out) if args.out else Path(args.jpeg).with_suffix("")
@@ -169,6 +151,20 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         )
     )
     return 0
+
+
+FLIR_OVERRIDES = (
+    "emissivity",
+    "object_distance_m",
+    "reflected_temp_c",
+    "atmospheric_temp_c",
+    "relative_humidity",
+)
+
+
+def _flir_overrides(args: argparse.Namespace) -> dict[str, float | None]:
+    """The FLIR parameters given on the command line (None: the file's own)."""
+    return {k: getattr(args, k) for k in FLIR_OVERRIDES}
 
 
 def _add_flir_overrides(p: argparse.ArgumentParser) -> None:
