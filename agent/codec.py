@@ -14,6 +14,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import crc32c
 import cv2
 import numpy as np
@@ -65,6 +67,42 @@ def _undo_filter(data: bytes, name: str, dtype: np.dtype, shape: tuple[int, ...]
     raise StorageError(f"unknown frame filter {name!r}")
 
 
+def grab_buffer(shape: tuple[int, ...], dtype=np.uint8) -> np.ndarray:
+    """A zeroed, writable array whose memory is a ``bytearray``. A driver that grabs (converts, adds
+    noise, ...) straight into it hands the raw encoding that very buffer: ``encode`` returns it as the
+    payload without copying, so the only copy left on the way to the wire is Zenoh's own."""
+    dt = np.dtype(dtype)
+    return np.frombuffer(bytearray(int(np.prod(shape)) * dt.itemsize), dt).reshape(shape)
+
+
+def _owning_buffer(arr: np.ndarray) -> bytes | bytearray | None:
+    """The bytes/bytearray ``arr`` views in full (same start, same length, C order), else None."""
+    base = arr.base
+    while isinstance(base, np.ndarray):
+        base = base.base
+    if isinstance(base, memoryview):  # np.frombuffer keeps a memoryview of the buffer it wraps
+        base = base.obj
+    if not isinstance(base, (bytes, bytearray)) or len(base) != arr.nbytes or not arr.flags.c_contiguous:
+        return None
+    if arr.dtype.byteorder == ">" or (arr.dtype.byteorder == "=" and sys.byteorder == "big"):
+        return None
+    if arr.nbytes == 0:
+        return None
+    start = np.frombuffer(base, np.uint8).ctypes.data
+    return base if start == arr.ctypes.data else None
+
+
+def raw_payload(image: np.ndarray) -> bytes | bytearray:
+    """The array's bytes, C order, little endian: its own buffer when it is a grab buffer (no copy)."""
+    owned = _owning_buffer(image)
+    if owned is not None:
+        return owned
+    arr = np.ascontiguousarray(image)
+    if arr.dtype.byteorder == ">":
+        arr = arr.astype(arr.dtype.newbyteorder("<"))
+    return arr.tobytes()
+
+
 def choose_encoding(image: np.ndarray, preferred: str) -> str:
     """PNG holds uint8/uint16 only; anything else (float32 thermal) travels raw (or zstd)."""
     if preferred == "png" and image.dtype in (np.uint8, np.uint16):
@@ -74,7 +112,7 @@ def choose_encoding(image: np.ndarray, preferred: str) -> str:
     return RAW
 
 
-def encode(image: np.ndarray, encoding: str, png_compression: int = 1) -> bytes:
+def encode(image: np.ndarray, encoding: str, png_compression: int = 1) -> bytes | bytearray:
     if encoding == PNG:
         img = image
         if img.ndim == 3 and img.shape[2] == 3:
@@ -83,12 +121,12 @@ def encode(image: np.ndarray, encoding: str, png_compression: int = 1) -> bytes:
         if not ok:
             raise StorageError(f"PNG encoding failed for an array of {image.dtype} {image.shape}")
         return buf.tobytes()
-    if encoding == RAW or encoding.startswith(ZSTD + ";"):
+    if encoding == RAW:
+        return raw_payload(image)
+    if encoding.startswith(ZSTD + ";"):
         arr = np.ascontiguousarray(image)
         if arr.dtype.byteorder == ">":
             arr = arr.astype(arr.dtype.newbyteorder("<"))
-        if encoding == RAW:
-            return arr.tobytes()
         filtered = _apply_filter(arr, encoding.rsplit(";", 1)[1])
         return zstandard.ZstdCompressor(level=ZSTD_LEVEL).compress(filtered)
     raise ValueError(f"unknown frame encoding {encoding!r}")
@@ -134,7 +172,7 @@ def _decode_zstd(payload: bytes, filter_name: str, dtype: str, shape: tuple[int,
     return _undo_filter(data, filter_name, dt, shape).astype(np.dtype(dtype), copy=False)
 
 
-def checksum(payload: bytes) -> str:
+def checksum(payload: bytes | bytearray | memoryview) -> str:
     """CRC-32C (Castagnoli) of the payload as 8 hex digits. It catches torn spool files and corrupted
     copies; CRC-32C rather than zlib's CRC-32 because CPUs compute it in hardware (SSE4.2, ARMv8):
     about 0.1 ms for a 2.8 MB frame against 1-1.6 ms, which matters at 30 frame sets a second."""

@@ -9,6 +9,8 @@ from __future__ import annotations
 import json
 import threading
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
 from typing import Any
 
 import numpy as np
@@ -24,6 +26,8 @@ from agent.validation import loads_limited
 log = structlog.get_logger("phenorig.publisher")
 
 METADATA_VERSION = 1
+CHECKSUM_TIMEOUT_S = 10.0  # a CRC-32C of the largest frame takes milliseconds; more means a hung worker
+SEND_TIMEOUT_S = 30.0  # one put blocked longer than this (congestion) no longer holds capture back
 
 
 def frame_id(run_id: str, step: int, camera: str, stream: str) -> str:
@@ -45,9 +49,19 @@ class FramePublisher:
         self.resent = 0
         self._sent_at: dict[str, float] = {}  # frame_id -> monotonic time of the last publication
         self.on_ack: list[Any] = []  # callables(count) run after acknowledgements freed spool room
+        # CRC-32C of a frame set's payloads on a worker (crc32c releases the GIL): the checksum of one
+        # stream runs while the next one is encoded
+        self._checksums = ThreadPoolExecutor(max_workers=1, thread_name_prefix="frame-crc")
+        # Zenoh puts on their own thread (the binding releases the GIL): the next frame's encoding and
+        # checksum overlap this frame's put; one put in flight at most, so congestion still blocks capture
+        self._sender = ThreadPoolExecutor(max_workers=1, thread_name_prefix="frame-send")
+        self._in_flight: Future | None = None
         self._ack_sub = session.declare_subscriber(keys.ack, self._on_ack)
 
     def close(self) -> None:
+        self.flush()
+        self._checksums.shutdown(wait=False, cancel_futures=True)
+        self._sender.shutdown(wait=False, cancel_futures=True)
         try:
             self._ack_sub.undeclare()
         except Exception:
@@ -147,24 +161,68 @@ class FramePublisher:
             meta["ground_truth"] = frameset.ground_truth
         return meta
 
-    def publish_frameset(self, run: Any, step: Any, frameset: FrameSet, pose: dict[str, Any]) -> int:
-        """Spool then publish every stream of a frame set; returns the number of frames."""
-        n = 0
-        for stream, frame in frameset.frames.items():
+    def prepare(
+        self, run: Any, step: Any, frameset: FrameSet, pose: dict[str, Any]
+    ) -> list[tuple[dict[str, Any], bytes | bytearray]]:
+        """(metadata with checksum, payload) of every stream of a frame set. A raw frame grabbed into a
+        grab buffer (``codec.grab_buffer``) is its own payload: no copy. With several streams the
+        checksums run on the worker while the next stream is encoded; the last one (or a lone one) is
+        computed here, where handing it over would cost more than the CRC itself (~0.1 ms a frame)."""
+        streams = list(frameset.frames.items())
+        pending = []
+        for i, (stream, frame) in enumerate(streams):
             encoding = codec.choose_encoding(frame.image, self.publish_cfg.frame_encoding)
             payload = codec.encode(frame.image, encoding, self.publish_cfg.png_compression)
+            crc = self._checksums.submit(codec.checksum, payload) if i < len(streams) - 1 else None
             meta = self.build_meta(run, step, frameset, stream, frame.image, encoding, pose)
-            meta["checksum"] = codec.checksum(payload)
-            # spool first (fsynced), then the bus; SpoolFull propagates: the engine suspends, nothing is
-            # dropped. An identity already spooled (a step re-done after a restart, or a retry after
-            # SpoolFull) keeps its first copy, which the re-send path publishes.
-            if self.spool.put(meta, payload):
-                self.send(meta, payload)
-            self.preview(frameset.camera, frame.image)
-            n += 1
-        return n
+            pending.append((meta, payload, crc))
+        prepared = []
+        for meta, payload, crc in pending:
+            meta["checksum"] = codec.checksum(payload) if crc is None else crc.result(CHECKSUM_TIMEOUT_S)
+            prepared.append((meta, payload))
+        return prepared
 
-    def send(self, meta: dict[str, Any], payload: bytes) -> None:
+    def publish_frameset(self, run: Any, step: Any, frameset: FrameSet, pose: dict[str, Any]) -> int:
+        """Spool then publish every stream of a frame set; returns the number of frames."""
+        prepared = self.prepare(run, step, frameset, pose)
+        # spool first (fsynced, the whole set together), then the bus; SpoolFull propagates: the engine
+        # suspends, nothing is dropped. An identity already spooled (a step re-done after a restart, or
+        # a retry after SpoolFull) keeps its first copy, which the re-send path publishes.
+        written = self.spool.put_set(prepared)
+        for (meta, payload), new in zip(prepared, written, strict=True):
+            if new:
+                self.send_pipelined(meta, payload)
+        for frame in frameset.frames.values():
+            self.preview(frameset.camera, frame.image)
+        return len(prepared)
+
+    def send_pipelined(self, meta: dict[str, Any], payload: bytes | bytearray) -> None:
+        """``send`` on the sender thread, after the previous pipelined put has gone out. A failed put
+        is logged; the frame stays in the spool and the re-send path publishes it again."""
+        self.flush()
+        self._in_flight = self._sender.submit(self._send_logged, meta, payload)
+
+    def flush(self, timeout: float = SEND_TIMEOUT_S) -> None:
+        """Wait for the pipelined put in flight, if any."""
+        in_flight, self._in_flight = self._in_flight, None
+        if in_flight is None:
+            return
+        try:
+            in_flight.result(timeout)
+        except FutureTimeout:
+            log.warning(
+                "frame put still blocked; capture goes on, the spool keeps the frame", timeout_s=timeout
+            )
+
+    def _send_logged(self, meta: dict[str, Any], payload: bytes | bytearray) -> None:
+        try:
+            self.send(meta, payload)
+        except Exception as exc:  # the spool keeps it: re-sent when unacknowledged
+            log.error(
+                "frame put failed; it stays spooled for re-sending", frame_id=meta["frame_id"], error=str(exc)
+            )
+
+    def send(self, meta: dict[str, Any], payload: bytes | bytearray) -> None:
         meta = {**meta, "publish_ns": time.time_ns()}
         key = self.keys.frames(meta["camera"], meta["stream"])
         with self._lock:

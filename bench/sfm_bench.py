@@ -45,29 +45,63 @@ from host.turntable import process_turntable_run, write_simulated_run  # noqa: E
 
 
 def plain_pycolmap(
-    image_dir: Path, names: list[str], work: Path
+    image_dir: Path, names: list[str], work: Path, intrinsics: Intrinsics | None = None
 ) -> tuple[dict[str, float], pycolmap.Reconstruction | None]:
-    """COLMAP with its default options: what a user would run without this project."""
+    """Plain COLMAP on the same images: exhaustive matching and incremental mapping, default options.
+
+    Without ``intrinsics`` COLMAP self-calibrates one focal length per image (its default, labelled
+    "self-calibrating"); with them it is what a user who knows the camera runs (the fair baseline):
+    one PINHOLE camera with those parameters, never refined."""
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
     database = work / "database.db"
     times = {}
+    reader = pycolmap.ImageReaderOptions()
+    mode = pycolmap.CameraMode.AUTO
+    pipeline = pycolmap.IncrementalPipelineOptions()
+    if intrinsics is not None:
+        reader.camera_model = "PINHOLE"
+        # COLMAP puts pixel centres at +0.5
+        i = intrinsics
+        reader.camera_params = f"{i.fx},{i.fy},{i.cx + 0.5},{i.cy + 0.5}"
+        mode = pycolmap.CameraMode.SINGLE
+        pipeline.ba_refine_focal_length = False
+        pipeline.ba_refine_principal_point = False
+        pipeline.ba_refine_extra_params = False
     start = time.perf_counter()
-    pycolmap.extract_features(database, image_dir, image_names=names, device=pycolmap.Device.cpu)
+    pycolmap.extract_features(
+        database,
+        image_dir,
+        image_names=names,
+        camera_mode=mode,
+        reader_options=reader,
+        device=pycolmap.Device.cpu,
+    )
     times["features"] = time.perf_counter() - start
     start = time.perf_counter()
     pycolmap.match_exhaustive(database, device=pycolmap.Device.cpu)
     times["matching"] = time.perf_counter() - start
     start = time.perf_counter()
-    models = pycolmap.incremental_mapping(database, image_dir, work)
+    models = pycolmap.incremental_mapping(database, image_dir, work, pipeline)
     times["mapping"] = time.perf_counter() - start
     times["total"] = sum(times.values())
     best = max(models.values(), key=lambda r: r.num_reg_images()) if models else None
     return times, best
 
 
+FIXED = "plain pycolmap, fixed intrinsics"
+SELF_CAL = "plain pycolmap, self-calibrating"
+
+
 def _row(name: str, value: str, goal: str = "") -> None:
     print(f"  {name:<44} {value:>18}   {goal}")
+
+
+def _run_intrinsics(run: Path) -> Intrinsics:
+    """The colour camera's intrinsics as the run recorded them (what plain COLMAP is given)."""
+    with open(run / "frames.jsonl") as fh:
+        frame = json.loads(fh.readline())
+    return Intrinsics.from_dict({"width": frame["width"], "height": frame["height"], **frame["intrinsics"]})
 
 
 def bench_tuber(root: Path, views: int, scale: float) -> dict:
@@ -78,6 +112,7 @@ def bench_tuber(root: Path, views: int, scale: float) -> dict:
     ours_total = time.perf_counter() - start
     sfm_stages = summary["sfm"]["stage_seconds"]
     ours_sfm = sum(sfm_stages.values())
+    fixed_times, fixed_model = plain_pycolmap(run, names, root / "plain-fixed", _run_intrinsics(run))
     plain_times, plain_model = plain_pycolmap(run, names, root / "plain")
     print(
         f"\nTuber turntable run: {views} views at {int(1280 * scale)}x{int(720 * scale)}, "
@@ -88,19 +123,44 @@ def bench_tuber(root: Path, views: int, scale: float) -> dict:
         _row(stage, f"{seconds:.2f}")
     for stage, seconds in sfm_stages.items():
         _row(f"  sfm/{stage}", f"{seconds:.2f}")
-    print("  plain pycolmap, default options (s):")
-    for stage, seconds in plain_times.items():
-        _row(stage, f"{seconds:.2f}")
+    for label, times in ((FIXED, fixed_times), (SELF_CAL, plain_times)):
+        print(f"  {label} (s):")
+        for stage, seconds in times.items():
+            _row(stage, f"{seconds:.2f}")
+    ratio_fixed = ours_sfm / fixed_times["total"]
     ratio = ours_sfm / plain_times["total"]
-    _row("SfM ours / plain pycolmap", f"{ratio:.2f}x", "goal <= 1.2x")
+    _row("SfM ours / plain, fixed intrinsics", f"{ratio_fixed:.2f}x", "goal <= 1.0x")
+    _row("SfM ours / plain, self-calibrating (old)", f"{ratio:.2f}x")
     _row("end to end ours (masks+SfM+dense+traits)", f"{ours_total:.1f} s", "goal <= 60 s")
-    registered_plain = plain_model.num_reg_images() if plain_model else 0
-    _row("registered views ours / plain", f"{summary['sfm']['registered']} / {registered_plain}")
-    if plain_model:
-        _row("plain pycolmap reprojection error", f"{plain_model.compute_mean_reprojection_error():.3f} px")
+    registered = [m.num_reg_images() if m else 0 for m in (fixed_model, plain_model)]
+    _row(
+        "registered views ours / fixed / self-cal",
+        f"{summary['sfm']['registered']} / {registered[0]} / {registered[1]}",
+    )
+    for label, model in (("fixed", fixed_model), ("self-cal", plain_model)):
+        if model:
+            _row(
+                f"plain pycolmap ({label}) reprojection error",
+                f"{model.compute_mean_reprojection_error():.3f} px",
+            )
     _row("ours reprojection error", f"{summary['sfm']['mean_reprojection_px']:.3f} px")
     _row("ours mean track length", f"{summary['sfm']['mean_track_length']:.2f}")
-    return {"summary": summary, "ratio": ratio, "total_s": ours_total, "plain": plain_times}
+    return {
+        "summary": summary,
+        "ratio": ratio,
+        "ratio_fixed": ratio_fixed,
+        "total_s": ours_total,
+        "plain": plain_times,
+        "plain_fixed": fixed_times,
+    }
+
+
+def print_tuber_accuracy(check: dict) -> None:
+    print("\nAccuracy against ground truth")
+    _row("tuber volume error", f"{check['volume_rel_error'] * 100:+.2f} %", "goal within 2 %")
+    _row("tuber surface area error", f"{check['area_rel_error'] * 100:+.2f} %")
+    for i in range(3):
+        _row(f"tuber axis {i} length error", f"{check[f'axis{i}_error_m'] * 1e3:+.2f} mm", "goal within 1 mm")
 
 
 def bench_plant(root: Path, views: int, scale: float) -> dict:
@@ -112,28 +172,89 @@ def bench_plant(root: Path, views: int, scale: float) -> dict:
     return {"summary": summary, "total_s": time.perf_counter() - start}
 
 
-def bench_temple(data: Path, root: Path) -> dict:
+def _plain_centre_errors(model: pycolmap.Reconstruction | None, truth: dict) -> dict | None:
+    if model is None:
+        return None
+    reg = [model.images[i] for i in model.reg_image_ids()]
+    if len(reg) < 3:
+        return {"registered": len(reg), "mean_m": float("nan"), "max_m": float("nan")}
+    estimated = np.array([im.projection_center() for im in reg])
+    expected = np.array([camera_centre(truth[im.name]) for im in reg])
+    fit = similarity_fit(estimated, expected)
+    return {
+        "registered": len(reg),
+        "mean_m": float(fit.residuals.mean()),
+        "max_m": float(fit.residuals.max()),
+    }
+
+
+def bench_temple(data: Path, root: Path, repeat: int) -> dict:
+    """Ours, plain fixed-intrinsics and plain self-calibrating COLMAP, interleaved ``repeat`` times;
+    times are medians of the same run (the machine is shared), accuracy is from the last round."""
     folder = data / "middlebury_multiview" / "templeSparseRing"
     calibrations, truth = load_middlebury_cameras(folder / "templeSR_par.txt")
     names = sorted(truth)
     k = calibrations[names[0]]
-    start = time.perf_counter()
-    ours = run_sfm(folder, names, Intrinsics(k[0, 0], k[1, 1], k[0, 2], k[1, 2], 640, 480))
-    ours_s = time.perf_counter() - start
-    errors = centre_errors(ours, truth)
-    plain_times, plain = plain_pycolmap(folder, names, root / "plain-temple")
-    plain_errors = None
-    if plain is not None:
-        reg = [plain.images[i] for i in plain.reg_image_ids()]
-        estimated = np.array([im.projection_center() for im in reg])
-        expected = np.array([camera_centre(truth[im.name]) for im in reg])
-        fit = similarity_fit(estimated, expected)
-        plain_errors = {
-            "registered": len(reg),
-            "mean_m": float(fit.residuals.mean()),
-            "max_m": float(fit.residuals.max()),
-        }
-    return {"ours": errors, "ours_s": ours_s, "plain": plain_errors, "plain_s": plain_times["total"]}
+    intrinsics = Intrinsics(k[0, 0], k[1, 1], k[0, 2], k[1, 2], 640, 480)
+    seconds: dict[str, list[float]] = {"ours": [], "fixed": [], "selfcal": []}
+    for _ in range(repeat):
+        start = time.perf_counter()
+        ours = run_sfm(folder, names, intrinsics)
+        seconds["ours"].append(time.perf_counter() - start)
+        fixed_times, fixed = plain_pycolmap(folder, names, root / "plain-temple-fixed", intrinsics)
+        seconds["fixed"].append(fixed_times["total"])
+        plain_times, plain = plain_pycolmap(folder, names, root / "plain-temple")
+        seconds["selfcal"].append(plain_times["total"])
+    return {
+        "ours": centre_errors(ours, truth),
+        "ours_s": float(np.median(seconds["ours"])),
+        "ours_stages": ours.stage_seconds,
+        "fixed": _plain_centre_errors(fixed, truth),
+        "fixed_s": float(np.median(seconds["fixed"])),
+        "fixed_stages": fixed_times,
+        "plain": _plain_centre_errors(plain, truth),
+        "plain_s": float(np.median(seconds["selfcal"])),
+        "repeat": repeat,
+    }
+
+
+def print_temple(temple: dict) -> None:
+    ours = temple["ours"]
+    _row(
+        "temple centre error ours mean / max",
+        f"{ours['mean_m'] * 1e3:.2f} / {ours['max_m'] * 1e3:.2f} mm",
+        "goal mean < 2 mm",
+    )
+    _row("temple views registered ours", f"{ours['compared']} / 16")
+    for key, label in (("fixed", FIXED), ("plain", SELF_CAL)):
+        plain = temple[key]
+        if plain:
+            _row(
+                f"temple centre error {label} mean / max",
+                f"{plain['mean_m'] * 1e3:.2f} / {plain['max_m'] * 1e3:.2f} mm",
+            )
+            _row(f"temple views registered {label}", f"{plain['registered']} / 16")
+    fixed = temple["fixed"]
+    if fixed and np.isfinite(fixed["mean_m"]):
+        halved = ours["mean_m"] <= 0.5 * fixed["mean_m"]
+        _row(
+            "temple centre error ours / fixed (mean)",
+            f"{ours['mean_m'] / fixed['mean_m']:.2f}",
+            f"goal <= 0.5: {'met' if halved else 'NOT met'}",
+        )
+    stages = " ".join(f"{k}={v:.2f}" for k, v in temple["ours_stages"].items())
+    _row("temple SfM stages ours (s, last round)", stages)
+    stages = " ".join(f"{k}={v:.2f}" for k, v in temple["fixed_stages"].items() if k != "total")
+    _row("temple stages plain fixed (s, last round)", stages)
+    for key, label in (("fixed_s", FIXED), ("plain_s", SELF_CAL)):
+        ratio = temple["ours_s"] / temple[key]
+        goal = f"goal <= 1.0x: {'met' if ratio <= 1.0 else 'NOT met'}" if key == "fixed_s" else ""
+        _row(
+            f"temple SfM time ours / {label}",
+            f"{temple['ours_s']:.1f} / {temple[key]:.1f} s = {ratio:.2f}x",
+            goal,
+        )
+    _row("(medians of interleaved rounds)", str(temple["repeat"]))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -144,6 +265,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scale", type=float, default=1.0, help="image size factor (1.0 = 1280x720)")
     parser.add_argument("--skip-plant", action="store_true")
     parser.add_argument("--skip-temple", action="store_true")
+    parser.add_argument("--skip-tuber", action="store_true")
+    parser.add_argument("--repeat", type=int, default=3, help="interleaved rounds on the temple")
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data")
     parser.add_argument("--json", type=Path, help="also write the figures to this JSON file")
     args = parser.parse_args(argv)
@@ -151,19 +274,11 @@ def main(argv: list[str] | None = None) -> int:
     root = Path(tempfile.mkdtemp(prefix="phenorig-sfm-bench-"))
     figures: dict = {}
     try:
-        tuber = bench_tuber(root, args.views, args.scale)
-        figures["tuber"] = {k: v for k, v in tuber.items() if k != "summary"}
-        figures["tuber"]["truth_check"] = tuber["summary"].get("truth_check")
-        print("\nAccuracy against ground truth")
-        check = tuber["summary"]["truth_check"]
-        _row("tuber volume error", f"{check['volume_rel_error'] * 100:+.2f} %", "goal within 2 %")
-        _row("tuber surface area error", f"{check['area_rel_error'] * 100:+.2f} %")
-        for i in range(3):
-            _row(
-                f"tuber axis {i} length error",
-                f"{check[f'axis{i}_error_m'] * 1e3:+.2f} mm",
-                "goal within 1 mm",
-            )
+        if not args.skip_tuber:
+            tuber = bench_tuber(root, args.views, args.scale)
+            figures["tuber"] = {k: v for k, v in tuber.items() if k != "summary"}
+            figures["tuber"]["truth_check"] = tuber["summary"].get("truth_check")
+            print_tuber_accuracy(tuber["summary"]["truth_check"])
         if not args.skip_plant:
             plant = bench_plant(root, args.views, args.scale)
             check = plant["summary"]["truth_check"]
@@ -178,24 +293,10 @@ def main(argv: list[str] | None = None) -> int:
             _row("plant width (max horizontal extent) error", f"{check['width_error_m'] * 1e3:+.2f} mm")
             _row("plant run end to end", f"{plant['total_s']:.1f} s")
         if not args.skip_temple:
-            temple = bench_temple(args.data, root)
+            temple = bench_temple(args.data, root, args.repeat)
             figures["temple"] = {k: v for k, v in temple.items()}
             figures["temple"]["ours"] = {k: v for k, v in temple["ours"].items() if k != "per_image_m"}
-            ours = temple["ours"]
-            _row(
-                "temple centre error ours mean / max",
-                f"{ours['mean_m'] * 1e3:.2f} / {ours['max_m'] * 1e3:.2f} mm",
-                "goal mean < 2 mm",
-            )
-            _row("temple views registered ours", f"{ours['compared']} / 16")
-            if temple["plain"]:
-                plain = temple["plain"]
-                _row(
-                    "temple centre error plain pycolmap mean / max",
-                    f"{plain['mean_m'] * 1e3:.2f} / {plain['max_m'] * 1e3:.2f} mm",
-                )
-                _row("temple views registered plain pycolmap", f"{plain['registered']} / 16")
-            _row("temple SfM time ours / plain", f"{temple['ours_s']:.1f} / {temple['plain_s']:.1f} s")
+            print_temple(temple)
         if args.json:
             args.json.write_text(json.dumps(figures, indent=2, default=float))
     finally:

@@ -35,6 +35,7 @@ import numpy as np
 import structlog
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from agent import codec
 from agent.drivers.base import CameraSettings, Deadline, Frame, FrameSet, Trigger
 from agent.drivers.camera_common import CameraBase, monotonic_to_wall_ns, settings_differ
 from agent.errors import DeviceDisconnected, DeviceError, DeviceRejected, DeviceTimeout, ProtocolError
@@ -489,10 +490,10 @@ class OpenCVCamera(CameraBase):
         if self._cap is None:
             raise self.lost("camera is not connected")
         image, capture_ns, device_ns = self._next_image(trigger, deadline)
-        if image.ndim == 2:
-            image = cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
-        else:
-            image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+        # converted straight into a grab buffer: the raw encoding sends that memory without a copy
+        rgb = codec.grab_buffer((image.shape[0], image.shape[1], 3), np.uint8)
+        code = cv2.COLOR_GRAY2RGB if image.ndim == 2 else cv2.COLOR_BGR2RGB
+        image = cv2.cvtColor(image, code, dst=rgb)
         self._sequence += 1
         settings = self._read_back() if self.live else self._readback
         self._readback = settings

@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from agent import codec
 from agent.drivers.base import CameraSettings, Frame, FrameSet, SafeStateMixin, Trigger
 from agent.errors import DeviceDisconnected, DeviceError, DeviceRejected, DeviceTimeout
 
@@ -256,7 +257,7 @@ class NoisePool:
         offset = int(self._rng.integers(0, self.SPARE))
         pos = self.positive[offset : offset + self.size].reshape(self.shape)
         neg = self.negative[offset : offset + self.size].reshape(self.shape)
-        out = np.zeros_like(image)
+        out = codec.grab_buffer(image.shape, image.dtype)  # zeroed; the bus sends it without a copy
         cv2.add(image, pos, dst=out, mask=mask)
         cv2.subtract(out, neg, dst=out, mask=mask)
         return out
