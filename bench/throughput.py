@@ -1,25 +1,43 @@
-"""Frame throughput: agent-side publish -> host-side decoded frame, against raw zenoh, same run.
+"""Frame throughput and spool rate, each against its own limit measured in the same run.
 
-    python bench/throughput.py [--frames 200] [--width 1280 --height 720]
+    python bench/throughput.py [--frames 200] [--rounds 5] [--width 1280 --height 720]
 
-Two Zenoh sessions on loopback TCP (as agent and host are on a real rig). Measured:
-- baseline: plain ``session.put`` of the same bytes and a subscriber that only takes the bytes;
-- phenorig raw: the agent's frame path (metadata, checksum, attachment, publisher) with the raw
-  encoding, and a host side that parses the metadata, verifies the checksum and decodes the array;
-- phenorig png: the same with PNG (compression 1), the default for Wi-Fi links;
-- full step: spool write (fsynced files in a temp folder) + publish + host decode.
-Prints frames/s, MB/s (of raw pixel data) and the ratio to the baseline (goal >= 0.8 for raw).
+Two Zenoh sessions on loopback TCP (as agent and host are on a real rig). Every figure is the median of
+``--rounds`` interleaved rounds (baseline, then ours, then the next round), because the machine is shared.
+
+Ratios are medians over the rounds of (rate / the baseline's rate in the same round).
+
+Frame path (goal >= 0.95 of the baseline):
+- limit: plain ``put`` of one bytes object again and again (no per-frame work at all);
+- baseline: what a raw Zenoh program does per new frame: ``ndarray.tobytes()`` and ``put``, and a
+  subscriber that only takes the bytes;
+- ours: the agent's frame path (``FramePublisher.prepare``: grab buffer as payload without a copy,
+  CRC-32C, metadata) and ``send_pipelined`` (the put on the sender thread, overlapping the next
+  frame's checksum), with a host that parses the metadata, verifies the
+  checksum and decodes the array; PNG (compression 1, the default for Wi-Fi links) on fewer frames.
+
+Spool (goal >= 0.8 of the disk's limit), colour (HxWx3 uint8) + depth (HxW uint16) frame sets:
+- limit: the disk's own fsynced sequential write rate, a plain ``write`` + ``fsync`` loop of the same
+  sizes into one file in the same folder (and, for reference, the same loop with one fsync per set);
+- ours: ``Spool.put_set`` (one file per frame, preallocated, one folder fsync per set), acknowledged
+  (deleted) between rounds.
+
+Full step: spool + publish + host decode, raw, against the frame-path baseline.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import random
 import socket
+import statistics
 import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -41,15 +59,23 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def consume(sub, n: int, decode: bool, done: threading.Event, result: dict, verify: bool = True) -> None:
+def photo_like(width: int, height: int, seed: int = 0) -> np.ndarray:
+    """Smooth + texture: PNG on pure noise would be unrealistically slow."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    base = rng.integers(0, 255, (height // 8, width // 8, 3), dtype=np.uint8)
+    image = cv2.resize(base, (width, height), interpolation=cv2.INTER_CUBIC)
+    return np.clip(image.astype(np.int16) + rng.integers(-6, 6, image.shape), 0, 255).astype(np.uint8)
+
+
+# ------------------------------------------------------------------------------------- the host side
+def consume(sub, n: int, decode: bool, verify: bool, result: dict) -> None:
     got = 0
-    t_first = None
     while got < n:
         sample = recv_timeout(sub.handler, 10.0)
         if sample is None:
             break
-        if t_first is None:
-            t_first = time.perf_counter()
         payload = sample.payload.to_bytes()
         if not decode:
             np.frombuffer(payload, np.uint8)
@@ -62,116 +88,241 @@ def consume(sub, n: int, decode: bool, done: threading.Event, result: dict, veri
         got += 1
     result["got"] = got
     result["end"] = time.perf_counter()
-    done.set()
 
 
-def measure(
-    pub_session, sub_session, key: str, n: int, send, decode: bool, verify: bool = True
-) -> tuple[float, int]:
-    sub = sub_session.declare_subscriber(key, zenoh.handlers.FifoChannel(16))
-    time.sleep(0.5)  # let the subscription propagate
-    done, result = threading.Event(), {}
-    t = threading.Thread(target=consume, args=(sub, n, decode, done, result, verify), daemon=True)
-    t.start()
-    t0 = time.perf_counter()
+def measure(host, key: str, n: int, send: Callable[[int], None], decode: bool, verify: bool = True) -> float:
+    """Frames/s from the first send to the last frame the host took (and checked)."""
+    sub = host.declare_subscriber(key, zenoh.handlers.RingChannel(16))
+    time.sleep(0.3)  # let the subscription propagate
+    result: dict = {}
+    thread = threading.Thread(target=consume, args=(sub, n, decode, verify, result), daemon=True)
+    thread.start()
+    start = time.perf_counter()
     for i in range(n):
         send(i)
-    done.wait(60)
+    thread.join(60)
     sub.undeclare()
-    elapsed = result["end"] - t0
-    return result["got"] / elapsed, result["got"]
+    if result.get("got") != n:
+        raise SystemExit(f"{key}: the host took {result.get('got')} of {n} frames")
+    return n / (result["end"] - start)
+
+
+# ------------------------------------------------------------------------------------- frame path
+def _grab_buffer(shape, dtype) -> np.ndarray:
+    make = getattr(codec, "grab_buffer", None)  # absent before issue 21 (for the before figures)
+    return make(shape, dtype) if make else np.zeros(shape, dtype)
+
+
+def _prepare(publisher: FramePublisher, run, step, fs: FrameSet) -> list:
+    if hasattr(publisher, "prepare"):
+        return publisher.prepare(run, step, fs, {})
+    items = []  # an older publisher: the same steps inline
+    for stream, frame in fs.frames.items():
+        encoding = codec.choose_encoding(frame.image, publisher.publish_cfg.frame_encoding)
+        payload = codec.encode(frame.image, encoding, 1)
+        meta = publisher.build_meta(run, step, fs, stream, frame.image, encoding, {})
+        meta["checksum"] = codec.checksum(payload)
+        items.append((meta, payload))
+    return items
+
+
+def _publisher(agent, keys: Keys, spool: Spool, encoding: str) -> FramePublisher:
+    cfg = SimpleNamespace(
+        frame_encoding=encoding,
+        png_compression=1,
+        preview_width=320,
+        preview_quality=70,
+        preview_max_fps=0.001,
+    )
+    return FramePublisher(agent, keys, spool, cfg)
+
+
+def _run(name: str, frames: int) -> SimpleNamespace:
+    return SimpleNamespace(run_id=name, plan_name="bench", steps=[0] * frames, expected_frames=frames)
+
+
+def frame_path_senders(agent, keys: Keys, spool: Spool, image: np.ndarray, frames: int) -> dict:
+    """name -> (key, frames, send(i), decode, verify); the grab buffer stands for the camera's frame."""
+    grabbed = _grab_buffer(image.shape, image.dtype)
+    grabbed[...] = image  # the camera's own work (the grab), the same in every path, not timed
+    raw_pub = agent.declare_publisher("bench/raw", congestion_control=zenoh.CongestionControl.BLOCK)
+    once = image.tobytes()
+    ours = {enc: _publisher(agent, keys, spool, enc) for enc in ("raw", "png")}
+    runs = {enc: _run(f"bench-{enc}", frames) for enc in ("raw", "png")}
+
+    def our_send(enc: str) -> Callable[[int], None]:
+        def send(i: int) -> None:
+            fs = FrameSet("cam0", f"t{i}", {"color": Frame("color", grabbed, time.time_ns(), i)}, {})
+            publisher = ours[enc]
+            send = getattr(publisher, "send_pipelined", publisher.send)
+            for meta, payload in _prepare(publisher, runs[enc], SimpleNamespace(index=i), fs):
+                send(meta, payload)
+
+        return send
+
+    def full(i: int) -> None:
+        fs = FrameSet("cam0", f"f{i}", {"color": Frame("color", grabbed, time.time_ns(), i)}, {})
+        ours["raw"].publish_frameset(runs["raw"], SimpleNamespace(index=10_000_000 + i), fs, {})
+        ours["raw"].spool.ack(ours["raw"].spool.frame_ids())
+
+    frames_key = f"{keys.base}/frames/**"
+    senders = {
+        "limit: raw zenoh, one bytes object re-put": ("bench/raw", frames, lambda i: raw_pub.put(once), 0, 0),
+        "baseline: raw zenoh, tobytes + put": (
+            "bench/raw",
+            frames,
+            lambda i: raw_pub.put(image.tobytes()),
+            0,
+            0,
+        ),
+        "ours: frame path raw, host verifies CRC": (frames_key, frames, our_send("raw"), 1, 1),
+        "ours: frame path raw, no host CRC": (frames_key, frames, our_send("raw"), 1, 0),
+        "ours: spool (fsync) + publish + decode": (frames_key, min(frames, 40), full, 1, 1),
+        "ours: frame path png, host verifies CRC": (frames_key, min(frames, 20), our_send("png"), 1, 1),
+    }
+    return {"senders": senders, "close": [p.close for p in ours.values()] + [raw_pub.undeclare]}
+
+
+def bench_frame_path(args, image: np.ndarray, tmp: Path) -> list[tuple[str, float, float]]:
+    port = free_port()
+    agent = zenoh.open(zenoh_config("peer", [f"tcp/127.0.0.1:{port}"], [], False))
+    host = zenoh.open(zenoh_config("peer", [], [f"tcp/127.0.0.1:{port}"], False))
+    time.sleep(0.5)
+    spool = Spool(tmp / "spool-frame-path", int(50e9))
+    made = frame_path_senders(agent, Keys("bench", "rig"), spool, image, args.frames)
+    rates: dict[str, list[float]] = {name: [] for name in made["senders"]}
+    order = list(made["senders"])
+    rng = random.Random(0)
+    try:
+        for _ in range(args.rounds):
+            rng.shuffle(order)  # no path always runs right after the slow PNG one
+            for name in order:
+                key, n, send, decode, verify = made["senders"][name]
+                rates[name].append(measure(host, key, n, send, bool(decode), bool(verify)))
+    finally:
+        for close in made["close"]:
+            close()
+        agent.close()
+        host.close()
+    return ratio_rows(rates, "baseline: raw zenoh, tobytes + put")
+
+
+def ratio_rows(rates: dict[str, list[float]], baseline: str) -> list[tuple[str, float, float]]:
+    """(name, median rate, median over rounds of rate / that round's baseline rate)."""
+    base = rates[baseline]
+    return [
+        (name, statistics.median(r), statistics.median(x / b for x, b in zip(r, base, strict=True)))
+        for name, r in rates.items()
+    ]
+
+
+# ------------------------------------------------------------------------------------- spool
+def frame_set_items(image: np.ndarray, run_id: str, step: int) -> list[tuple[dict, bytes | bytearray]]:
+    depth = _grab_buffer(image.shape[:2], np.uint16)
+    depth[...] = image[..., 0].astype(np.uint16) * 7
+    colour = _grab_buffer(image.shape, np.uint8)
+    colour[...] = image
+    items = []
+    for stream, arr in (("color", colour), ("depth", depth)):
+        payload = codec.encode(arr, codec.RAW)
+        meta = {
+            "frame_id": f"{run_id}:{step}:cam0:{stream}",
+            "run_id": run_id,
+            "step": step,
+            "camera": "cam0",
+            "stream": stream,
+            "checksum": codec.checksum(payload),
+        }
+        items.append((meta, payload))
+    return items
+
+
+def disk_limit(
+    folder: Path, sets: list[list[tuple[dict, bytes | bytearray]]], per_set: bool = False
+) -> float:
+    """Frame sets/s of a plain write + fsync loop of the same sizes into one file: an fsync after
+    every frame, or with ``per_set`` after the frames of each set (as the spool flushes)."""
+    path = folder / "disk-limit.bin"
+    start = time.perf_counter()
+    with open(path, "wb", buffering=0) as fh:
+        for items in sets:
+            for _, payload in items:
+                fh.write(payload)
+                if not per_set:
+                    os.fsync(fh.fileno())
+            if per_set:
+                os.fsync(fh.fileno())
+    rate = len(sets) / (time.perf_counter() - start)
+    path.unlink()
+    return rate
+
+
+def spool_rate(spool: Spool, sets: list[list[tuple[dict, bytes | bytearray]]]) -> float:
+    put_set = getattr(spool, "put_set", None)
+    start = time.perf_counter()
+    for items in sets:
+        if put_set is not None:
+            put_set(items)
+        else:  # an older spool: one frame at a time
+            for meta, payload in items:
+                spool.put(meta, payload)
+    rate = len(sets) / (time.perf_counter() - start)
+    spool.ack(spool.frame_ids())
+    return rate
+
+
+def bench_spool(args, image: np.ndarray, tmp: Path) -> list[tuple[str, float, float]]:
+    spool = Spool(tmp / "spool", int(50e9))
+    n_sets = max(args.frames // 4, 10)
+    rates: dict[str, list[float]] = {LIMIT: [], LIMIT_PER_SET: [], OURS_SPOOL: []}
+    for r in range(args.rounds):
+        sets = [frame_set_items(image, f"spool-{r}", i) for i in range(n_sets)]
+        runs = [
+            (LIMIT, lambda sets=sets: disk_limit(tmp, sets)),
+            (LIMIT_PER_SET, lambda sets=sets: disk_limit(tmp, sets, per_set=True)),
+            (OURS_SPOOL, lambda sets=sets: spool_rate(spool, sets)),
+        ]
+        for name, run in runs[r % 3 :] + runs[: r % 3]:  # rotate who goes first (writeback, cache)
+            rates[name].append(run())
+    return ratio_rows(rates, LIMIT)
+
+
+LIMIT = "limit: disk write + fsync loop, same sizes"
+LIMIT_PER_SET = "  the same, one fsync per frame set"
+OURS_SPOOL = "ours: Spool.put_set, colour + depth"
+
+
+def print_table(title: str, unit: str, mb: float, rows: list[tuple[str, float, float]], goal: float) -> None:
+    print(f"\n{title}")
+    print(f"{'path':<46} {unit:>9} {'MB/s':>8} {'ratio':>6}")
+    for name, rate, ratio in rows:
+        print(f"{name:<46} {rate:>9.1f} {rate * mb:>8.1f} {ratio:>6.2f}")
+    ours = rows[2]
+    print(f"goal {ours[0]} >= {goal:.2f} of the baseline: {'met' if ours[2] >= goal else 'NOT met'}")
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--width", type=int, default=1280)
     ap.add_argument("--height", type=int, default=720)
+    ap.add_argument("--dir", type=Path, default=None, help="folder on the disk to test (default: temp)")
+    ap.add_argument("--only", choices=("frames", "spool"), default=None)
     args = ap.parse_args()
-    rng = np.random.default_rng(0)
-    # a photo-like image (smooth + texture): PNG on pure noise would be unrealistically slow
-    base = rng.integers(0, 255, (args.height // 8, args.width // 8, 3), dtype=np.uint8)
-    import cv2
-
-    image = cv2.resize(base, (args.width, args.height), interpolation=cv2.INTER_CUBIC)
-    image = np.clip(image.astype(np.int16) + rng.integers(-6, 6, image.shape), 0, 255).astype(np.uint8)
+    image = photo_like(args.width, args.height)
+    with tempfile.TemporaryDirectory(dir=args.dir) as tmp:
+        frames = bench_frame_path(args, image, Path(tmp)) if args.only != "spool" else None
+        spool = bench_spool(args, image, Path(tmp)) if args.only != "frames" else None
     mb = image.nbytes / 1e6
-
-    port = free_port()
-    agent = zenoh.open(zenoh_config("peer", [f"tcp/127.0.0.1:{port}"], [], False))
-    host = zenoh.open(zenoh_config("peer", [], [f"tcp/127.0.0.1:{port}"], False))
-    time.sleep(0.5)
-    keys = Keys("bench", "rig")
-    raw_bytes = codec.encode(image, codec.RAW)
-
-    baseline_pub = agent.declare_publisher("bench/raw", congestion_control=zenoh.CongestionControl.BLOCK)
-    rows = []
-    fps, got = measure(agent, host, "bench/raw", args.frames, lambda i: baseline_pub.put(raw_bytes), False)
-    rows.append(("raw zenoh, one bytes object re-put", fps, got))
-    # the fair baseline: a raw zenoh program must turn each new frame into bytes before put
-    fps, got = measure(
-        agent, host, "bench/raw", args.frames, lambda i: baseline_pub.put(image.tobytes()), False
+    print(
+        f"frame {args.width}x{args.height}x3 uint8 = {mb:.2f} MB, {args.frames} frames, loopback TCP, "
+        f"median of {args.rounds} interleaved rounds, load average {os.getloadavg()[0]:.1f}"
     )
-    rows.append(("raw zenoh, fresh bytes per frame (baseline)", fps, got))
-    baseline = fps
-
-    with tempfile.TemporaryDirectory() as tmp:
-        spool = Spool(Path(tmp) / "spool", int(50e9))
-        for enc in ("raw", "png"):
-            cfg = SimpleNamespace(
-                frame_encoding=enc,
-                png_compression=1,
-                preview_width=320,
-                preview_quality=70,
-                preview_max_fps=0.001,
-            )
-            publisher = FramePublisher(agent, keys, spool, cfg)
-            run = SimpleNamespace(
-                run_id=f"bench-{enc}", plan_name="bench", steps=[0] * args.frames, expected_frames=args.frames
-            )
-            encoding = codec.choose_encoding(image, enc)
-
-            def send(i, publisher=publisher, run=run, encoding=encoding):
-                fs = FrameSet(
-                    camera="cam0",
-                    trigger_id=f"t{i}",
-                    frames={"color": Frame("color", image, time.time_ns(), i)},
-                    settings={},
-                )
-                step = SimpleNamespace(index=i)
-                payload = codec.encode(image, encoding, 1)
-                meta = publisher.build_meta(run, step, fs, "color", image, encoding, {})
-                meta["checksum"] = codec.checksum(payload)
-                publisher.send(meta, payload)
-
-            fps, got = measure(agent, host, f"{keys.base}/frames/**", args.frames, send, True)
-            rows.append((f"phenorig frame path, {enc}, host verifies CRC", fps, got))
-            if enc == "raw":
-                fps, got = measure(agent, host, f"{keys.base}/frames/**", args.frames, send, True, False)
-                rows.append(("phenorig frame path, raw, no host CRC", fps, got))
-
-            if enc == "raw":
-
-                def full(i, publisher=publisher, run=run):
-                    fs = FrameSet(
-                        camera="cam0",
-                        trigger_id=f"f{i}",
-                        frames={"color": Frame("color", image, time.time_ns(), i)},
-                        settings={},
-                    )
-                    publisher.publish_frameset(run, SimpleNamespace(index=10_000 + i), fs, {})
-
-                n_full = min(args.frames, 60)
-                fps, got = measure(agent, host, f"{keys.base}/frames/**", n_full, full, True)
-                rows.append(("spool (fsync) + publish + decode, raw", fps, got))
-            publisher.close()
-
-    print(f"frame {args.width}x{args.height}x3 uint8 = {mb:.2f} MB, {args.frames} frames, loopback TCP")
-    print(f"{'path':<42} {'frames/s':>9} {'MB/s':>8} {'ratio':>6} {'received':>9}")
-    for name, fps, got in rows:
-        print(f"{name:<42} {fps:>9.1f} {fps * mb:>8.1f} {fps / baseline:>6.2f} {got:>9}")
-    agent.close()
-    host.close()
+    if frames:
+        print_table("Frame path (ratio to the baseline)", "frames/s", mb, frames, 0.95)
+    if spool:
+        print_table("Spool (ratio to the disk limit)", "sets/s", mb * 5 / 3, spool, 0.8)
     return 0
 
 

@@ -2,17 +2,24 @@
 deleted only after the host acknowledges it. Bounded: ``put`` raises ``SpoolFull`` rather than drop,
 and the engine suspends the run until acknowledgements free room.
 
-Layout: one file per frame, ``<spool>/<run_id>/<step>.<camera>.<stream>.frame``: a magic line, the
-metadata length (8 bytes, big endian), the metadata JSON (incl. the CRC-32 of the payload) and the
-payload. It is written to ``.tmp``, fsynced, renamed and the folder fsynced (two fsyncs a frame, so the
-rename survives a power cut too). A power cut mid-write leaves a ``.tmp``; a medium that lost data leaves
-a file that fails its lengths or checksum. ``recover()`` finds those on start-up, moves them to
-``_torn/`` and lists them in ``torn`` (run, step, why) so the engine re-captures the step; they are never
-published.
+Layout: one file per frame set (the streams of one trigger that reach ``put_set`` together),
+``<spool>/<run_id>/<step>.<camera>.<stream>[+<stream>...].frame``: a magic line, then per frame the
+metadata length (8 bytes, big endian), the metadata JSON (incl. the CRC-32C and length of the payload)
+and the payload. A set costs one preallocated file written in one ``writev`` (no joined copy), one data
+flush (``fdatasync``) and one fsync of the run folder so the new name survives a power cut; only then
+does ``put_set`` return and the frames count as spooled. (One file per frame cost a data flush per
+frame and a folder fsync, each a journal commit: 0.7 of the disk's fsynced write rate; bench/
+throughput.py measures both.) A file is self-checking, so no rename is needed to tell a whole file from
+a torn one: a power cut mid-write leaves a file that fails its lengths or a checksum (older versions
+left a ``.tmp``). ``recover()`` finds those on start-up, moves them to ``_torn/`` and lists them in
+``torn`` (run, step, why) so the engine re-captures the step; they are never published. A file is
+deleted once every frame in it is acknowledged; after a restart the still-present frames of a partly
+acknowledged file are offered again (the host de-duplicates by frame identity).
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import threading
@@ -50,24 +57,43 @@ class TornEntry:
         return {"run_id": self.run_id, "step": self.step, "entry": self.entry, "why": self.why}
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+def _write_synced(path: Path, parts: tuple[bytes | bytearray, ...]) -> None:
+    """Write ``parts`` as one preallocated file and flush its data (the caller fsyncs the folder)."""
+    total = sum(len(p) for p in parts)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    try:
+        if total and hasattr(os, "posix_fallocate"):
+            try:  # one extent up front: no allocation work between the write and the flush
+                os.posix_fallocate(fd, 0, total)
+            except OSError as exc:
+                if exc.errno not in (errno.EOPNOTSUPP, errno.EINVAL):
+                    raise  # ENOSPC and friends are real
+        views = [memoryview(p) for p in parts]
+        while views:  # writev may write less than asked (signals, pipes, some filesystems)
+            written = os.writev(fd, views)
+            while views and written >= len(views[0]):
+                written -= len(views[0])
+                views.pop(0)
+            if views and written:
+                views[0] = views[0][written:]
+        (os.fdatasync if hasattr(os, "fdatasync") else os.fsync)(fd)
+    finally:
+        os.close(fd)
 
 
-def _fsync_dir(path: Path) -> None:
+def _fsync_dir(path: Path, strict: bool = False) -> None:
+    """fsync a folder so the names in it survive a power cut; ``strict`` raises what goes wrong."""
     try:
         fd = os.open(path, os.O_RDONLY)
     except OSError:
+        if strict:
+            raise
         return
     try:
         os.fsync(fd)
     except OSError:
-        pass
+        if strict:
+            raise
     finally:
         os.close(fd)
 
@@ -83,7 +109,8 @@ class Spool:
         lock_folder(self.root, "spool")  # one agent per spool: a second one is refused
         self._lock = threading.Lock()
         self._room = threading.Condition(self._lock)
-        self._index: dict[str, tuple[Path, int]] = {}  # frame_id -> (meta path, bytes)
+        self._index: dict[str, tuple[Path, int]] = {}  # frame_id -> (file, payload bytes)
+        self._files: dict[Path, set[str]] = {}  # file -> the frames in it not yet acknowledged
         self._used = 0
         self.largest_entry = 0
         self.torn: list[TornEntry] = []
@@ -122,42 +149,66 @@ class Spool:
             return [fid for fid, (p, _) in self._index.items() if run_id is None or p.parent.name == run_id]
 
     # -- writing ------------------------------------------------------------------------------
-    def put(self, meta: dict[str, Any], payload: bytes) -> bool:
+    def put(self, meta: dict[str, Any], payload: bytes | bytearray) -> bool:
         """Write one frame durably. False if that frame identity is already spooled (a re-done step
         keeps the first complete copy). Raises ``SpoolFull`` (with ``needed`` bytes) when it does not fit."""
-        frame_id = meta["frame_id"]
-        size = len(payload)
+        return self.put_set([(meta, payload)])[0]
+
+    def put_set(self, items: list[tuple[dict[str, Any], bytes | bytearray]]) -> list[bool]:
+        """Write the frames of one frame set durably, as one file. Per item: False if that identity is
+        already spooled. ``SpoolFull`` (with ``needed`` bytes) when the new ones do not all fit: then
+        none is written, so a set is never half spooled for lack of room."""
         with self._lock:
-            if frame_id in self._index:
-                return False
-            if not self.has_room(size):
+            fresh = [i for i, (meta, _) in enumerate(items) if meta["frame_id"] not in self._index]
+            ids = [items[i][0]["frame_id"] for i in fresh]
+            if len(set(ids)) != len(ids) or len({items[i][0]["run_id"] for i in fresh}) > 1:
+                raise ValueError(f"a frame set has one run and distinct frame identities: {ids}")
+            needed = sum(len(items[i][1]) for i in fresh)
+            if fresh and not self.has_room(needed):
                 exc = SpoolFull(
                     f"spool {self.root} full ({self._used / 1e6:.2f} of "
                     f"{self.max_bytes / 1e6:.2f} MB) waiting for host acknowledgements"
                 )
-                exc.needed = size  # type: ignore[attr-defined]
+                exc.needed = needed  # type: ignore[attr-defined]
                 raise exc
-            run_dir = self.root / meta["run_id"]
-            new_dir = not run_dir.exists()
-            stem = frame_file_stem(meta)
+            if fresh:
+                path = self._write_set([items[i] for i in fresh])
+                self._add(path, [(fid, len(items[i][1])) for fid, i in zip(ids, fresh, strict=True)])
+        done = set(fresh)
+        return [i in done for i in range(len(items))]
+
+    def _write_set(self, items: list[tuple[dict[str, Any], bytes | bytearray]]) -> Path:
+        first = items[0][0]
+        run_dir = self.root / first["run_id"]
+        streams = "+".join(str(meta["stream"]) for meta, _ in items)
+        path = run_dir / f"{frame_file_stem({**first, 'stream': streams})}{SUFFIX}"
+        parts: list[bytes | bytearray] = [MAGIC]
+        for meta, payload in items:
+            size = len(payload)
             meta = {**meta, "checksum": meta.get("checksum") or checksum(payload), "payload_bytes": size}
             header = json.dumps(meta, separators=(",", ":")).encode()
-            path = run_dir / f"{stem}{SUFFIX}"
-            try:
+            parts += [len(header).to_bytes(8, "big") + header, payload]
+        try:
+            if not run_dir.exists():
                 run_dir.mkdir(parents=True, exist_ok=True)
-                if new_dir:
-                    _fsync_dir(self.root)
-                _write_atomic(path, b"".join((MAGIC, len(header).to_bytes(8, "big"), header, payload)))
-                _fsync_dir(run_dir)  # the rename itself must survive a power cut
-            except OSError as exc:
-                raise StorageError(f"spool write failed for {frame_id}: {exc}") from exc
+                _fsync_dir(self.root)  # the new run folder itself must survive a power cut
+            _write_synced(path, tuple(parts))
+            _fsync_dir(run_dir, strict=True)  # and so must the new file's name
+        except OSError as exc:
+            ids = ", ".join(str(meta["frame_id"]) for meta, _ in items)
+            raise StorageError(f"spool write failed for {ids}: {exc}") from exc
+        return path
+
+    def _add(self, path: Path, frames: list[tuple[str, int]]) -> None:
+        for frame_id, size in frames:
             self._index[frame_id] = (path, size)
             self._used += size
             self.largest_entry = max(self.largest_entry, size)
-            return True
+        self._files.setdefault(path, set()).update(fid for fid, _ in frames)
 
     def ack(self, frame_ids: list[str]) -> int:
-        """Delete acknowledged frames; returns how many were removed."""
+        """Forget acknowledged frames and delete every file none of whose frames is left; returns
+        how many were removed."""
         removed = 0
         with self._lock:
             for fid in frame_ids:
@@ -165,10 +216,14 @@ class Spool:
                 if entry is None:
                     continue
                 path, size = entry
-                try:
-                    path.unlink()
-                except FileNotFoundError:
-                    pass
+                members = self._files.get(path, set())
+                members.discard(fid)
+                if not members:
+                    self._files.pop(path, None)
+                    try:
+                        path.unlink()
+                    except FileNotFoundError:
+                        pass
                 self._used -= size
                 removed += 1
             if removed:
@@ -183,48 +238,54 @@ class Spool:
 
         A frame acknowledged (deleted) while this iterates is skipped, not an error."""
         with self._lock:
-            entries = [
-                (fid, p)
+            wanted = {
+                fid: p
                 for fid, (p, _size) in self._index.items()
                 if (run_id is None or p.parent.name == run_id) and (frame_ids is None or fid in frame_ids)
-            ]
-        entries.sort(key=lambda e: (e[1].parent.name, e[1].name))
-        for fid, path in entries:
-            got = self._read_verified(path)
-            if got is None:
-                if fid in self._index and path.exists():
-                    log.error("spooled frame fails its checksum; not sent", frame_id=fid)
+            }
+        for path in sorted(set(wanted.values()), key=lambda p: (p.parent.name, p.name)):
+            records = self._read_verified(path)
+            if records is None:
+                if path.exists() and any(fid in self._index for fid, p in wanted.items() if p == path):
+                    log.error("spooled frame set fails its checksum; not sent", file=str(path))
                 continue
-            yield got
+            for meta, payload in records:
+                if meta.get("frame_id") in wanted and meta["frame_id"] in self._index:
+                    yield meta, payload
 
     @staticmethod
-    def _read_verified(path: Path) -> tuple[dict[str, Any], bytes] | None:
-        """(metadata, payload) of a spool file, or None if it is torn or corrupt."""
+    def _read_verified(path: Path) -> list[tuple[dict[str, Any], bytes]] | None:
+        """The (metadata, payload) records of a spool file, or None if it is torn or corrupt."""
         try:
             data = path.read_bytes()
         except OSError:
             return None
-        n = len(MAGIC)
-        if not data.startswith(MAGIC) or len(data) < n + 8:
+        if not data.startswith(MAGIC):
             return None
-        size = int.from_bytes(data[n : n + 8], "big")
-        try:
-            meta = json.loads(data[n + 8 : n + 8 + size])
-        except ValueError:
-            return None
-        payload = data[n + 8 + size :]
-        if (
-            not isinstance(meta, dict)
-            or meta.get("payload_bytes") != len(payload)
-            or checksum(payload) != meta.get("checksum")
-        ):
-            return None
-        return meta, payload
+        records, offset = [], len(MAGIC)
+        while offset < len(data) or not records:
+            if len(data) < offset + 8:
+                return None
+            size = int.from_bytes(data[offset : offset + 8], "big")
+            try:
+                meta = json.loads(data[offset + 8 : offset + 8 + size])
+            except ValueError:
+                return None
+            start = offset + 8 + size
+            if not isinstance(meta, dict) or not isinstance(meta.get("payload_bytes"), int):
+                return None
+            payload = data[start : start + meta["payload_bytes"]]
+            if len(payload) != meta["payload_bytes"] or checksum(payload) != meta.get("checksum"):
+                return None
+            records.append((meta, payload))
+            offset = start + len(payload)
+        return records
 
     def recover(self) -> list[TornEntry]:
         """Rebuild the index from disk; torn entries are moved aside and reported, never published."""
         with self._lock:
             self._index.clear()
+            self._files.clear()
             self._used = 0
             self.torn = []
             for path in sorted(self.root.glob("*/*")):
@@ -233,17 +294,12 @@ class Spool:
                 if path.name.endswith(".tmp"):
                     self._quarantine(path, "write interrupted (power cut mid-file)")
                 elif path.suffix == SUFFIX:
-                    got = self._read_verified(path)
-                    if got is None:
+                    records = self._read_verified(path)
+                    if records is None:
                         self._quarantine(path, "payload does not match its checksum (torn write)")
                         continue
-                    meta, payload = got
-                    self._index[meta["frame_id"]] = (path, len(payload))
-                    self._used += len(payload)
-                    self.largest_entry = max(self.largest_entry, len(payload))
-            for run_dir in (
-                self.root.iterdir()
-            ):  # (the .lock file is not a run folder)  # runs whose frames were all acknowledged
+                    self._add(path, [(meta["frame_id"], len(payload)) for meta, payload in records])
+            for run_dir in self.root.iterdir():  # runs whose frames were all acknowledged
                 if run_dir.is_dir() and run_dir.name != TORN_DIR and not any(run_dir.iterdir()):
                     run_dir.rmdir()
             return list(self.torn)
