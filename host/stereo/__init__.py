@@ -1,0 +1,80 @@
+"""Stereo reconstruction: rectify, SGBM both ways, filter, fill, reproject, write a coloured cloud.
+
+Steps, as the gantry and field rigs do them:
+
+1. **Rectify** the pair with the calibration's maps (``host.calibration``); frames that a simulated
+   or factory-rectified camera publishes (metadata ``stereo.rectified``) are used as they are.
+2. **Parameters from the rig**: the depth range of interest and ``f * B`` give the disparity range
+   (``d = f B / z``): minDisparity = floor(f B / z_max), numDisparities = the span up to f B / z_min
+   rounded up to 16. The block size comes from the image's texture (fraction of pixels with a strong
+   gradient): fine texture takes a small block, bland surfaces a larger one.
+3. **SGBM** (3-way mode, grey images, P1/P2 = 8/32 x block area) left-to-right and right-to-left
+   (the right view is matched as the mirrored problem; both views are padded on the left so that
+   SGBM does not give up on the first minDisparity + numDisparities columns), then a **left-right
+   consistency check** (|d_L(x) - d_R(x - d_L)| <= 1 px; above 0.5 MP the right view is matched at
+   half resolution with a 2 px tolerance, which rejects the same mismatches at 1/8 of the cost),
+   **speckle filtering** (small disconnected disparity islands removed) and a **median filter** on
+   the valid pixels. This is the "raw" disparity: sparse, with the invalid pixels marked. Without a
+   depth range the search is estimated from a coarse match of the pair (``estimate_disparity_range``).
+4. **Hole filling** by a multi-level mean filter over integral images: starting from a large window
+   and halving it down to 3x3, every invalid pixel takes the mean of the valid disparities in its
+   window, so the finest window that sees valid neighbours wins. The result is 100 % dense.
+5. **Reprojection** with the rectified Q to metres in the rectified left camera frame, a depth cut
+   (the field rig kept 0.002-0.8 m), a coloured PLY (``host.cloud.write_ply``) and a false-colour
+   disparity PNG.
+"""
+
+from host.stereo.disparity import (
+    DisparityResult,
+    compute_disparity,
+    fill_disparity_holes,
+    left_right_check,
+)
+from host.stereo.evaluation import MiddleburyScene, evaluate_disparity, load_middlebury_scene, textbook_sgbm
+from host.stereo.geometry import disparity_to_points, q_from_rectified, rectify_pair
+from host.stereo.params import (
+    DEFAULT_DEPTH_RANGE_M,
+    StereoParams,
+    disparity_range_for_rig,
+    estimate_disparity_range,
+    params_for_range,
+    params_for_rig,
+    texture_block_size,
+)
+from host.stereo.pipeline import StereoProducts, reconstruct_pair, save_stereo_products
+from host.stereo.run import (
+    _geometry_from_metadata,
+    _stereo_pairs,
+    main_stereo,
+    match_range_for,
+    process_stereo_run,
+)
+
+__all__ = [
+    "DEFAULT_DEPTH_RANGE_M",
+    "DisparityResult",
+    "MiddleburyScene",
+    "StereoParams",
+    "StereoProducts",
+    "_geometry_from_metadata",
+    "_stereo_pairs",
+    "compute_disparity",
+    "disparity_range_for_rig",
+    "disparity_to_points",
+    "estimate_disparity_range",
+    "evaluate_disparity",
+    "fill_disparity_holes",
+    "left_right_check",
+    "load_middlebury_scene",
+    "main_stereo",
+    "match_range_for",
+    "params_for_range",
+    "params_for_rig",
+    "process_stereo_run",
+    "q_from_rectified",
+    "reconstruct_pair",
+    "rectify_pair",
+    "save_stereo_products",
+    "textbook_sgbm",
+    "texture_block_size",
+]
