@@ -145,6 +145,61 @@ def run_pipelined(cam, seconds: float, publish) -> tuple[int, float, int]:
     return published[0], time.perf_counter() - t0, cam.dropped - dropped0
 
 
+VARIANTS = [  # (encoding, spool parent: None = disk, pipelined)
+    ("raw", None, False),
+    ("raw", None, True),
+    ("raw", "shm", False),
+    ("raw", "shm", True),
+    ("png", "shm", False),
+]
+
+
+def bench_variant(agent, keys: Keys, cam, seconds: float, variant, row: int, host) -> tuple:
+    """One row: the camera through ``publish_frameset`` to the host process, for ``seconds``."""
+    enc, where, pipelined = variant
+    commands, results = host
+    shm = "/dev/shm" if Path("/dev/shm").is_dir() else None  # noqa: S108 (tmpfs on purpose)
+    spool_parent = shm if where == "shm" else None
+    commands.put("reset")
+    results.get(timeout=10)
+    with tempfile.TemporaryDirectory(dir=spool_parent) as tmp:
+        spool = Spool(Path(tmp) / "spool", int(50e9))
+        cfg = SimpleNamespace(
+            frame_encoding=enc, png_compression=1, preview_width=320, preview_quality=70, preview_max_fps=2.0
+        )
+        publisher = FramePublisher(agent, keys, spool, cfg)
+        run = SimpleNamespace(
+            run_id=f"bench-{enc}-{row}", plan_name="bench", steps=[0] * 1_000_000, expected_frames=0
+        )
+        sent = [0]
+
+        def publish(i, fs, publisher=publisher, run=run, sent=sent):
+            sent[0] += publisher.publish_frameset(run, SimpleNamespace(index=i), fs, {})
+
+        loop = run_pipelined if pipelined else run_loop
+        n, elapsed, dropped = loop(cam, seconds, publish)
+        publisher.flush()  # the last pipelined put
+        received, bad = host_report(commands, results, sent[0])
+        publisher.close()
+    where = "tmpfs spool" if spool_parent else "disk spool"
+    how = "2 threads" if pipelined else "1 thread"
+    return (f"grab -> publish ({enc}, {where}, {how})", n / elapsed, dropped, sent[0] - received, bad)
+
+
+def print_rows(args, cores: int, rows: list[tuple]) -> None:
+    baseline = rows[0][1]
+    print(
+        f"sim RGB-D {args.width}x{args.height} colour + depth, camera at {args.fps:g} fps, scene {args.scene}, "
+        f"{args.seconds:g} s per row, {cores} cores, loopback TCP, load average {os.getloadavg()[0]:.1f}"
+    )
+    print(f"{'path':<50} {'sets/s':>7} {'ratio':>6} {'camera drops':>13} {'bus lost':>9} {'bad':>4}")
+    for name, fps, dropped, lost, bad in rows:
+        print(f"{name:<50} {fps:>7.1f} {fps / baseline:>6.2f} {dropped:>13} {lost:>9} {bad:>4}")
+    for name, fps, dropped, lost, _ in rows[1:]:
+        verdict = "met" if fps >= 0.98 * args.fps and dropped == 0 and lost == 0 else "NOT met"
+        print(f"goal {args.fps:g} sets/s with zero drops, {name}: {verdict}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=10.0)
@@ -161,12 +216,9 @@ def main() -> int:
         os.sched_setaffinity(0, set(available[: args.cores]))
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 
-    rows = []
     cam = make_camera(args)
     n, elapsed, dropped = run_loop(cam, args.seconds)
-    baseline = n / elapsed
-    rows.append(("grab only (baseline)", n / elapsed, dropped, 0, 0))
-
+    rows = [("grab only (baseline)", n / elapsed, dropped, 0, 0)]
     port = free_port()
     agent = zenoh.open(zenoh_config("peer", [f"tcp/127.0.0.1:{port}"], [], False))
     keys = Keys("bench", "rig")
@@ -179,63 +231,16 @@ def main() -> int:
     try:
         results.get(timeout=30)
         time.sleep(1.0)  # let the subscription propagate to the agent session
-        shm = "/dev/shm" if Path("/dev/shm").is_dir() else None  # noqa: S108 (tmpfs on purpose)
-        variants = [
-            ("raw", None, False),
-            ("raw", None, True),
-            ("raw", shm, False),
-            ("raw", shm, True),
-            ("png", shm, False),
-        ]
-        for enc, spool_parent, pipelined in variants:
-            commands.put("reset")
-            results.get(timeout=10)
-            with tempfile.TemporaryDirectory(dir=spool_parent) as tmp:
-                spool = Spool(Path(tmp) / "spool", int(50e9))
-                cfg = SimpleNamespace(
-                    frame_encoding=enc,
-                    png_compression=1,
-                    preview_width=320,
-                    preview_quality=70,
-                    preview_max_fps=2.0,
-                )
-                publisher = FramePublisher(agent, keys, spool, cfg)
-                run = SimpleNamespace(
-                    run_id=f"bench-{enc}-{len(rows)}",
-                    plan_name="bench",
-                    steps=[0] * 1_000_000,
-                    expected_frames=0,
-                )
-                sent = [0]
-
-                def publish(i, fs, publisher=publisher, run=run, sent=sent):
-                    sent[0] += publisher.publish_frameset(run, SimpleNamespace(index=i), fs, {})
-
-                loop = run_pipelined if pipelined else run_loop
-                n, elapsed, dropped = loop(cam, args.seconds, publish)
-                received, bad = host_report(commands, results, sent[0])
-                publisher.close()
-            where = "tmpfs spool" if spool_parent else "disk spool"
-            how = "2 threads" if pipelined else "1 thread"
+        for variant in VARIANTS:
             rows.append(
-                (f"grab -> publish ({enc}, {where}, {how})", n / elapsed, dropped, sent[0] - received, bad)
+                bench_variant(agent, keys, cam, args.seconds, variant, len(rows), (commands, results))
             )
     finally:
         commands.put("stop")
         host.join(10)
         agent.close()
         cam.close()
-
-    print(
-        f"sim RGB-D {args.width}x{args.height} colour + depth, camera at {args.fps:g} fps, scene {args.scene}, "
-        f"{args.seconds:g} s per row, {cores} cores, loopback TCP, load average {os.getloadavg()[0]:.1f}"
-    )
-    print(f"{'path':<50} {'sets/s':>7} {'ratio':>6} {'camera drops':>13} {'bus lost':>9} {'bad':>4}")
-    for name, fps, dropped, lost, bad in rows:
-        print(f"{name:<50} {fps:>7.1f} {fps / baseline:>6.2f} {dropped:>13} {lost:>9} {bad:>4}")
-    for name, fps, dropped, lost, _ in rows[1:]:
-        verdict = "met" if fps >= 0.98 * args.fps and dropped == 0 and lost == 0 else "NOT met"
-        print(f"goal {args.fps:g} sets/s with zero drops, {name}: {verdict}")
+    print_rows(args, cores, rows)
     return 0
 
 

@@ -34,6 +34,7 @@ from host.stereo import (
 )
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+GOAL_1280 = 1.5  # issue 21 (was 3x)
 
 
 def accuracy_table(data: Path) -> bool:
@@ -126,7 +127,8 @@ def timing_table(data: Path, repeat: int) -> bool:
             )
             full.append(time.perf_counter() - start)
         ratio = min(full) / min(bare)
-        all_ok &= ratio <= 3.0
+        if width == 1280:
+            all_ok &= ratio <= GOAL_1280
         stages = " ".join(f"{k[:-2]}={v:.3f}" for k, v in products.timings_s.items())
         check = "half" if params.half_right_check(width * height) else "full"
         print(
@@ -134,7 +136,7 @@ def timing_table(data: Path, repeat: int) -> bool:
             f" {min(full):9.3f}s {ratio:6.2f} | {stages}"
         )
     print(
-        f"goal (end-to-end <= 3x the bare SGBM call): {'met' if all_ok else 'MISSED'}"
+        f"goal (end-to-end <= {GOAL_1280}x the bare SGBM call at 1280x720): {'met' if all_ok else 'MISSED'}"
         f" (best of {repeat}; the machine is shared, so ratios move by ~0.3)"
     )
     return all_ok

@@ -1,0 +1,185 @@
+"""The pycolmap steps: features (with masks), matching (exhaustive or ring), mapping, robust bundle adjustment."""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import cv2  # noqa: F401  (must be imported before pycolmap, see host.sfm)
+import numpy as np
+import pycolmap
+import structlog
+
+from agent.errors import ReconstructionError
+from host.sfm.model import Intrinsics, SfmOptions
+
+log = structlog.get_logger()
+
+
+def ring_pairs(names: Sequence[str], neighbours: int) -> list[tuple[str, str]]:
+    """Pairs of views up to ``neighbours`` steps apart around a closed ring (names in angle order)."""
+    count = len(names)
+    pairs = set()
+    for i in range(count):
+        for step in range(1, min(neighbours, count // 2) + 1):
+            j = (i + step) % count
+            pairs.add((min(i, j), max(i, j)))
+    return [(names[i], names[j]) for i, j in sorted(pairs)]
+
+
+@contextlib.contextmanager
+def _colmap_warnings_only():
+    # COLMAP logs every registration and BA step at INFO; our own log says what matters
+    previous = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 1
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = previous
+
+
+def _pycolmap_device() -> pycolmap.Device:
+    return pycolmap.Device.cpu
+
+
+def _blurred_copies(image_dir: Path, names: list[str], target: Path, sigma: float) -> Path:
+    for name in names:
+        image = cv2.imread(str(image_dir / name), cv2.IMREAD_COLOR)
+        if image is None:
+            raise ReconstructionError(f"sfm/input: cannot read {image_dir / name}")
+        out = target / name
+        out.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(out), cv2.GaussianBlur(image, (0, 0), sigma), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    return target
+
+
+def _write_masks(masks: Mapping[str, np.ndarray], mask_dir: Path) -> None:
+    # COLMAP reads <mask_path>/<image name>.png; zero pixels get no features
+    for name, mask in masks.items():
+        target = mask_dir / f"{name}.png"
+        target.parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(target), (np.asarray(mask) > 0).astype(np.uint8) * 255):
+            raise ReconstructionError(f"features: could not write mask {target}")
+
+
+def _extract(
+    database: Path,
+    image_dir: Path,
+    names: list[str],
+    intrinsics: Intrinsics,
+    mask_dir: Path | None,
+    options: SfmOptions,
+) -> None:
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "PINHOLE"
+    # COLMAP puts pixel centres at +0.5 (OpenCV, and our Intrinsics, at integers)
+    reader.camera_params = f"{intrinsics.fx},{intrinsics.fy},{intrinsics.cx + 0.5},{intrinsics.cy + 0.5}"
+    if mask_dir is not None:
+        reader.mask_path = str(mask_dir)
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = options.num_threads
+    extraction.max_image_size = options.max_image_size
+    extraction.sift.max_num_features = options.max_num_features
+    extraction.sift.peak_threshold = options.peak_threshold
+    extraction.sift.estimate_affine_shape = options.estimate_affine_shape
+    pycolmap.extract_features(
+        database,
+        image_dir,
+        image_names=names,
+        camera_mode=pycolmap.CameraMode.SINGLE,
+        reader_options=reader,
+        extraction_options=extraction,
+        device=_pycolmap_device(),
+    )
+
+
+def _match(database: Path, names: list[str], work_dir: Path, options: SfmOptions) -> str:
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = options.num_threads
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = options.seed
+    # on a turntable the outlines of round things (table, pot, rim) stay put in the image while the
+    # object turns; matches that do not move would pull the model towards "no motion"
+    verification.filter_stationary_matches = options.filter_stationary_matches
+    verification.stationary_matches_max_error = options.stationary_max_px
+    mode = options.matching
+    if mode == "auto":
+        mode = "exhaustive" if len(names) <= options.exhaustive_up_to else "ring"
+    if mode == "exhaustive":
+        pycolmap.match_exhaustive(
+            database, matching_options=matching, verification_options=verification, device=_pycolmap_device()
+        )
+    elif mode == "ring":
+        pairs_file = work_dir / "pairs.txt"
+        pairs_file.write_text("".join(f"{a} {b}\n" for a, b in ring_pairs(names, options.ring_neighbours)))
+        pairing = pycolmap.ImportedPairingOptions()
+        pairing.match_list_path = str(pairs_file)
+        pycolmap.match_image_pairs(
+            database,
+            matching_options=matching,
+            pairing_options=pairing,
+            verification_options=verification,
+            device=_pycolmap_device(),
+        )
+    else:
+        raise ValueError(f"unknown matching mode {options.matching!r}")
+    return mode
+
+
+def _write_position_priors(database: Path, centres: Mapping[str, np.ndarray], sigma: float) -> None:
+    with pycolmap.Database.open(database) as db:
+        for image in db.read_all_images():
+            if image.name not in centres:
+                continue
+            prior = pycolmap.PosePrior()
+            prior.corr_data_id = image.data_id
+            prior.position = np.asarray(centres[image.name], dtype=np.float64)
+            prior.position_covariance = np.eye(3) * sigma**2
+            prior.coordinate_system = pycolmap.PosePriorCoordinateSystem.CARTESIAN
+            db.write_pose_prior(prior)
+
+
+def _map(
+    database: Path, image_dir: Path, work_dir: Path, options: SfmOptions, with_priors: bool = False
+) -> pycolmap.Reconstruction | None:
+    pipeline = pycolmap.IncrementalPipelineOptions()
+    if with_priors:
+        pipeline.use_prior_position = True
+        pipeline.use_robust_loss_on_prior_position = True
+    pipeline.random_seed = options.seed
+    pipeline.num_threads = options.num_threads
+    pipeline.ba_refine_focal_length = options.refine_intrinsics
+    pipeline.ba_refine_principal_point = False
+    pipeline.ba_refine_extra_params = False
+    pipeline.mapper.abs_pose_refine_focal_length = False
+    pipeline.mapper.abs_pose_refine_extra_params = False
+    # object captures have few hundred features per view: accept smaller initial pairs and registrations
+    pipeline.mapper.abs_pose_min_num_inliers = 15
+    pipeline.mapper.init_min_num_inliers = 50
+    pipeline.mapper.init_min_tri_angle = 8.0
+    pipeline.min_model_size = 3
+    pipeline.triangulation.ignore_two_view_tracks = False
+    pipeline.extract_colors = True
+    models_dir = work_dir / "models"
+    models_dir.mkdir(exist_ok=True)
+    models = pycolmap.incremental_mapping(database, image_dir, models_dir, pipeline)
+    if not models:
+        return None
+    return max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+
+
+def _robust_bundle_adjust(reconstruction: pycolmap.Reconstruction, options: SfmOptions) -> None:
+    adjustment = pycolmap.BundleAdjustmentOptions()
+    adjustment.refine_focal_length = options.refine_intrinsics
+    adjustment.refine_principal_point = False
+    adjustment.refine_extra_params = False
+    adjustment.print_summary = False
+    adjustment.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    adjustment.ceres.loss_function_scale = 1.0
+    pycolmap.bundle_adjustment(reconstruction, adjustment)
+
+
+def _features_per_image(database: Path) -> dict[str, int]:
+    with pycolmap.Database.open(database) as db:
+        return {image.name: db.num_keypoints_for_image(image.image_id) for image in db.read_all_images()}

@@ -1,0 +1,156 @@
+"""The SfM data types: intrinsics, options, similarity, result."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import cv2  # noqa: F401  (must be imported before pycolmap, see host.sfm)
+import numpy as np
+import pycolmap
+import structlog
+
+log = structlog.get_logger()
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics in pixels (images are assumed undistorted)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    @property
+    def matrix(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @classmethod
+    def from_dict(cls, values: Mapping) -> Intrinsics:
+        return cls(
+            float(values["fx"]),
+            float(values["fy"]),
+            float(values["cx"]),
+            float(values["cy"]),
+            int(values["width"]),
+            int(values["height"]),
+        )
+
+    def scaled(self, factor: float) -> Intrinsics:
+        """The intrinsics of the same camera with images resized by ``factor``."""
+        return Intrinsics(
+            self.fx * factor,
+            self.fy * factor,
+            (self.cx + 0.5) * factor - 0.5,
+            (self.cy + 0.5) * factor - 0.5,
+            round(self.width * factor),
+            round(self.height * factor),
+        )
+
+
+@dataclass
+class SfmOptions:
+    """Knobs of the SfM stage; the defaults suit 16-64 views of one object."""
+
+    matching: str = "auto"  # "exhaustive", "ring" (pairs up to ring_neighbours apart, wrapping) or "auto"
+    ring_neighbours: int = 4
+    exhaustive_up_to: int = 30  # "auto" matches exhaustively up to this many images, else as a ring
+    max_num_features: int = 8192
+    peak_threshold: float = 0.0067  # SIFT DoG peak threshold (COLMAP's default 0.02 / 3)
+    max_image_size: int = -1
+    estimate_affine_shape: bool = True
+    refine_intrinsics: bool = False
+    robust_final_ba: bool = True
+    filter_stationary_matches: bool = True
+    # a light Gaussian blur before SIFT: sensor noise on weak texture otherwise breeds unstable
+    # keypoints (on the simulated pot, sigma 1 px gives 8x more verified matches; clean images such
+    # as the Middlebury temple lose views with it, hence off by default)
+    pre_blur_sigma_px: float = 0.0
+    # camera-centre priors also enter COLMAP's mapping (position-prior BA), not only the final
+    # alignment: weakly textured objects otherwise drift round the ring and never close the loop
+    use_prior_positions: bool = True
+    prior_sigma_m: float = 0.003
+    stationary_max_px: float = 2.0
+    num_threads: int = -1
+    seed: int = 0
+    # quality gates
+    min_registered_fraction: float = 0.75  # below this the reconstruction is refused
+    max_mean_reprojection_px: float = 1.0  # above this the model is flagged
+    max_prior_residual_fraction: float = 0.01  # rms centre residual / camera distance; above: refused
+    min_features_per_image: int = 100  # images with fewer are flagged (blur, empty mask)
+    min_points: int = 50
+
+
+@dataclass
+class Similarity:
+    """``target = scale * rotation @ source + translation``, with the fit's per-point residuals."""
+
+    scale: float
+    rotation: np.ndarray
+    translation: np.ndarray
+    residuals: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        return self.scale * np.asarray(points) @ self.rotation.T + self.translation
+
+    @property
+    def rms(self) -> float:
+        return float(np.sqrt(np.mean(self.residuals**2))) if len(self.residuals) else 0.0
+
+    def as_sim3d(self) -> pycolmap.Sim3d:
+        return pycolmap.Sim3d(np.hstack([self.scale * self.rotation, self.translation[:, None]]))
+
+
+@dataclass
+class SfmResult:
+    """A registered model. Poses are ``cam_from_world`` 4x4 matrices (world = turntable frame in metres
+    when pose priors were given, else COLMAP's arbitrary frame)."""
+
+    reconstruction: pycolmap.Reconstruction
+    intrinsics: Intrinsics
+    image_names: list[str]
+    cam_from_world: dict[str, np.ndarray]
+    points: np.ndarray
+    colors: np.ndarray
+    mean_reprojection_px: float
+    mean_track_length: float
+    features_per_image: dict[str, int]
+    alignment: Similarity | None
+    quality: list[str]
+    stage_seconds: dict[str, float]
+    # runs without a camera pose: the camera's pose relative to the table found from the matches
+    turntable_rig: object | None = None
+
+    @property
+    def registered_names(self) -> list[str]:
+        return [name for name in self.image_names if name in self.cam_from_world]
+
+    def summary(self) -> dict:
+        out = {
+            "images": len(self.image_names),
+            "registered": len(self.cam_from_world),
+            "unregistered": [n for n in self.image_names if n not in self.cam_from_world],
+            "points": int(len(self.points)),
+            "mean_reprojection_px": round(self.mean_reprojection_px, 4),
+            "mean_track_length": round(self.mean_track_length, 3),
+            "quality": list(self.quality),
+            "stage_seconds": {k: round(v, 3) for k, v in self.stage_seconds.items()},
+        }
+        if self.turntable_rig is not None:
+            out["turntable_rig"] = {
+                "rms_sampson_px": self.turntable_rig.rms_sampson_px,
+                "matches": self.turntable_rig.matches,
+                "pairs": self.turntable_rig.pairs,
+                "nominal_distance": self.turntable_rig.distance,
+                "source": self.turntable_rig.source,
+            }
+        if self.alignment is not None:
+            out["prior_alignment"] = {
+                "scale": self.alignment.scale,
+                "rms_centre_residual_m": self.alignment.rms,
+                "max_centre_residual_m": float(self.alignment.residuals.max()),
+            }
+        return out

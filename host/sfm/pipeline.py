@@ -1,0 +1,447 @@
+"""``run_sfm``: the stages from images to an aligned, checked sparse model."""
+
+from __future__ import annotations
+
+import math
+import shutil
+import tempfile
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2  # noqa: F401  (must be imported before pycolmap, see host.sfm)
+import numpy as np
+import pycolmap
+import structlog
+from tqdm import tqdm
+
+from agent.errors import ReconstructionError
+from host.sfm.checks import check_image_sizes
+from host.sfm.colmap import (
+    _blurred_copies,
+    _colmap_warnings_only,
+    _extract,
+    _features_per_image,
+    _map,
+    _match,
+    _robust_bundle_adjust,
+    _write_masks,
+    _write_position_priors,
+)
+from host.sfm.geometry import camera_centre, similarity_fit, turntable_cam_from_table
+from host.sfm.model import Intrinsics, SfmOptions, SfmResult, Similarity
+
+log = structlog.get_logger()
+
+
+def run_sfm(
+    image_dir: Path,
+    image_names: Sequence[str],
+    intrinsics: Intrinsics,
+    *,
+    masks: Mapping[str, np.ndarray] | None = None,
+    prior_poses: Mapping[str, np.ndarray] | None = None,
+    options: SfmOptions | None = None,
+    work_dir: Path | None = None,
+    turntable_angles_deg: Mapping[str, float] | None = None,
+) -> SfmResult:
+    """Reconstruct cameras and sparse points from ``image_names`` (files in ``image_dir``).
+
+    ``image_names`` should be in capture (angle) order when ring matching is used. ``masks`` maps an
+    image name to a boolean/uint8 mask (non-zero = object). ``prior_poses`` maps names to the
+    ``cam_from_world`` poses expected in the target frame (e.g. from turntable angles and the camera's
+    pose at angle 0): their centres become position priors of the mapping and the model is aligned to
+    them. When free mapping does not fit the priors (weak texture lets it drift round the ring), the
+    model is rebuilt from the priors: points triangulated with the prior poses, then a robust bundle
+    adjustment of poses and points, checked against the priors again.
+
+    ``turntable_angles_deg`` (without ``prior_poses``): the table angle of every view of a turntable
+    sweep whose camera pose is unknown. The camera's pose relative to the axis is then fitted to the
+    verified matches (host.scale.turntable_rig_from_matches) and serves as the pose prior: the model
+    comes out in the turntable frame (z = axis, origin on the axis at the camera's height) in nominal
+    units (camera 0.5 from the axis), to be scaled by the caller.
+
+    Raises ``ReconstructionError`` (naming the stage) when the model cannot be trusted; softer problems
+    are listed in ``result.quality``.
+    """
+    options = options or SfmOptions()
+    names = list(image_names)
+    _check_inputs(Path(image_dir), names, intrinsics)
+    owns_work_dir = work_dir is None
+    work_dir = Path(tempfile.mkdtemp(prefix="phenorig-sfm-")) if work_dir is None else Path(work_dir)
+    work_dir.mkdir(parents=True, exist_ok=True)
+    state = _Run(
+        image_dir=Path(image_dir),
+        names=names,
+        intrinsics=intrinsics,
+        options=options,
+        work_dir=work_dir,
+        angles=turntable_angles_deg,
+        prior_poses=dict(prior_poses) if prior_poses else None,
+        log=log.bind(stage="sfm", images=len(names)),
+    )
+    try:
+        with _colmap_warnings_only(), tqdm(total=4, desc="sfm", unit="stage", leave=False) as progress:
+            for name, stage in (
+                ("features", lambda: _stage_features(state, masks)),
+                ("matching", lambda: _stage_matching(state)),
+                ("mapping", lambda: _stage_mapping(state)),
+                ("alignment", lambda: _stage_alignment(state)),
+            ):
+                progress.set_postfix_str(name)
+                start = time.perf_counter()
+                stage()
+                state.times[name] = time.perf_counter() - start
+                progress.update()
+        result = _result(
+            state.model,
+            intrinsics,
+            names,
+            state.features,
+            state.alignment,
+            state.quality,
+            state.times,
+        )
+        result.turntable_rig = state.rig
+        return result
+    finally:
+        if owns_work_dir:
+            shutil.rmtree(work_dir, ignore_errors=True)
+
+
+@dataclass
+class _Run:
+    """What the stages of one ``run_sfm`` share and hand on."""
+
+    image_dir: Path
+    names: list[str]
+    intrinsics: Intrinsics
+    options: SfmOptions
+    work_dir: Path
+    angles: Mapping[str, float] | None
+    prior_poses: dict[str, np.ndarray] | None
+    log: Any
+    times: dict[str, float] = field(default_factory=dict)
+    quality: list[str] = field(default_factory=list)
+    features: dict[str, int] = field(default_factory=dict)
+    mode: str = ""
+    rig: Any = None
+    model: pycolmap.Reconstruction | None = None
+    registered: dict[str, int] = field(default_factory=dict)
+    alignment: Similarity | None = None
+
+    @property
+    def database(self) -> Path:
+        return self.work_dir / "database.db"
+
+    @property
+    def prior_centres(self) -> dict[str, np.ndarray] | None:
+        if not self.prior_poses:
+            return None
+        return {n: camera_centre(np.asarray(p)) for n, p in self.prior_poses.items()}
+
+    def use_rig(self, rig) -> None:
+        self.rig = rig
+        self.prior_poses = _rig_poses(rig, self.angles, self.names)
+
+
+def _check_inputs(image_dir: Path, names: list[str], intrinsics: Intrinsics) -> None:
+    if len(names) < 3:
+        raise ReconstructionError(f"sfm/input: need at least 3 images, got {len(names)}")
+    missing = [n for n in names if not (image_dir / n).is_file()]
+    if missing:
+        raise ReconstructionError(f"sfm/input: images not found in {image_dir}: {missing[:5]}")
+    check_image_sizes(image_dir, names, intrinsics)
+
+
+def _stage_features(state: _Run, masks: Mapping[str, np.ndarray] | None) -> None:
+    options, names = state.options, state.names
+    if state.database.exists():
+        state.database.unlink()
+    if options.pre_blur_sigma_px > 0:
+        state.image_dir = _blurred_copies(
+            state.image_dir, names, state.work_dir / "images", options.pre_blur_sigma_px
+        )
+    mask_dir = None
+    if masks:
+        mask_dir = state.work_dir / "masks"
+        _write_masks(masks, mask_dir)
+    _extract(state.database, state.image_dir, names, state.intrinsics, mask_dir, options)
+    state.features = _features_per_image(state.database)
+    if state.prior_centres and options.use_prior_positions:
+        _write_position_priors(state.database, state.prior_centres, options.prior_sigma_m)
+    weak = sorted(n for n in names if state.features.get(n, 0) < options.min_features_per_image)
+    if weak:
+        state.quality.append(
+            f"features: {len(weak)} image(s) with < {options.min_features_per_image} "
+            f"features (blur or empty mask?): {weak[:6]}"
+        )
+    if len(weak) > len(names) * (1.0 - options.min_registered_fraction):
+        raise ReconstructionError(
+            f"sfm/features: {len(weak)} of {len(names)} images have fewer than "
+            f"{options.min_features_per_image} SIFT features (blurred, dark or masked out)"
+        )
+
+
+def _stage_matching(state: _Run) -> None:
+    state.mode = _match(state.database, state.names, state.work_dir, state.options)
+    if state.angles and not state.prior_poses:
+        # no position priors in the mapping: a rig a degree off would bend the model towards it
+        state.use_rig(_rig_from_database(state.database, state.angles, state.intrinsics, state.options))
+
+
+def _stage_mapping(state: _Run) -> None:
+    options, names = state.options, state.names
+    with_priors = bool(state.prior_centres) and options.use_prior_positions and state.rig is None
+    model = _map(state.database, state.image_dir, state.work_dir, options, with_priors=with_priors)
+    if model is not None and options.robust_final_ba:
+        _robust_bundle_adjust(model, options)
+    match_rig = state.rig
+    if (
+        state.rig is not None
+        and model is not None
+        and model.num_reg_images() >= options.min_registered_fraction * len(names)
+    ):
+        # pose-less sweep mapped freely: its own cameras tell the rig better than the matches
+        state.use_rig(_rig_from_model(model, state.angles, state.rig))
+    free_problem, contradicts = _model_problem(model, names, state.prior_centres, options)
+    if contradicts and state.rig is not match_rig:
+        # a free model that is no turntable sweep (bent round the ring): back to the rig from the
+        # matches, the points triangulated with its poses
+        state.log.warning(
+            "free model is no turntable sweep; using the rig from the matches", problem=free_problem
+        )
+        state.use_rig(match_rig)
+        contradicts = False
+    if contradicts:
+        # a complete model that disagrees with the priors: the images and the metadata cannot
+        # both be right (two-view checks cannot tell a wrong focal length on a turntable)
+        raise ReconstructionError(
+            f"sfm/alignment: {free_problem}: wrong intrinsics, wrong camera "
+            f"pose, wrong table angles, or a model bent by a gap in the ring"
+        )
+    if free_problem and state.prior_poses:
+        model = _rebuild_from_priors(state, free_problem)
+    elif free_problem:
+        raise ReconstructionError(f"sfm/mapping: {free_problem}")
+    if model is None or model.num_reg_images() == 0:
+        raise ReconstructionError("sfm/mapping: no model was built (too few matches between views?)")
+    state.model = model
+    _check_registration(state)
+
+
+def _rebuild_from_priors(state: _Run, free_problem: str) -> pycolmap.Reconstruction:
+    state.log.warning("free mapping rejected; rebuilding from the pose priors", problem=free_problem)
+    # poses stay at the priors: a pose BA on a weakly linked ring bends it again
+    model = _prior_model(state.database, state.image_dir, state.work_dir, state.prior_poses)
+    error = model.compute_mean_reprojection_error() if model.num_points3D() else math.inf
+    if error > state.options.max_mean_reprojection_px:
+        raise ReconstructionError(
+            f"sfm/mapping: free SfM failed ({free_problem}) and the matches do not fit the pose "
+            f"priors either ({error:.2f} px mean reprojection error): wrong intrinsics, camera "
+            f"pose or table angles"
+        )
+    state.quality.append(
+        f"mapping: free SfM rejected ({free_problem}); points triangulated with the "
+        f"cameras at their pose priors"
+    )
+    return model
+
+
+def _check_registration(state: _Run) -> None:
+    model, names, options = state.model, state.names, state.options
+    state.registered = {model.images[i].name: i for i in model.reg_image_ids()}
+    registered = state.registered
+    state.log.info(
+        "sfm model",
+        matching=state.mode,
+        registered=len(registered),
+        points=model.num_points3D(),
+        reprojection_px=round(model.compute_mean_reprojection_error(), 3),
+    )
+    if len(registered) / len(names) < options.min_registered_fraction:
+        raise ReconstructionError(
+            f"sfm/mapping: only {len(registered)} of {len(names)} images registered "
+            f"(need {options.min_registered_fraction:.0%})"
+        )
+    if len(registered) < len(names):
+        state.quality.append(
+            f"mapping: {len(names) - len(registered)} image(s) not registered: "
+            f"{[n for n in names if n not in registered][:6]}"
+        )
+    reprojection = model.compute_mean_reprojection_error()
+    if reprojection > options.max_mean_reprojection_px:
+        state.quality.append(
+            f"mapping: mean reprojection error {reprojection:.2f} px > "
+            f"{options.max_mean_reprojection_px} px (wrong intrinsics?)"
+        )
+    if model.num_points3D() < options.min_points:
+        raise ReconstructionError(f"sfm/mapping: only {model.num_points3D()} 3D points triangulated")
+
+
+def _stage_alignment(state: _Run) -> None:
+    if state.prior_centres:
+        state.alignment = _align_to_priors(state.model, state.registered, state.prior_centres, state.options)
+
+
+def _rig_poses(rig, angles_deg: Mapping[str, float], names: Sequence[str]) -> dict[str, np.ndarray]:
+    return {n: turntable_cam_from_table(rig.cam_from_table_at_zero, angles_deg[n]) for n in names}
+
+
+def _rig_from_model(model: pycolmap.Reconstruction, angles_deg: Mapping[str, float], previous):
+    from host.scale import turntable_rig_from_poses
+
+    poses = {}
+    for image_id in model.reg_image_ids():
+        image = model.images[image_id]
+        pose = np.eye(4)
+        pose[:3, :] = image.cam_from_world().matrix()
+        poses[image.name] = pose
+    return turntable_rig_from_poses(poses, angles_deg, previous.distance, previous)
+
+
+def _rig_from_database(
+    database: Path, angles_deg: Mapping[str, float], intrinsics: Intrinsics, options: SfmOptions
+):
+    """The turntable rig fitted to the verified inlier matches of every matched pair."""
+    from host.scale import turntable_rig_from_matches
+
+    pairs = []
+    with pycolmap.Database.open(database) as db:
+        images = {image.image_id: image.name for image in db.read_all_images()}
+        keypoints = {i: db.read_keypoints(i)[:, :2].astype(np.float64) for i in images}
+        ids = sorted(images)
+        for a_index, first in enumerate(ids):
+            for second in ids[a_index + 1 :]:
+                if not db.exists_two_view_geometry(first, second):
+                    continue
+                inliers = np.asarray(db.read_two_view_geometry(first, second).inlier_matches)
+                if len(inliers) < 15:
+                    continue
+                name_1, name_2 = images[first], images[second]
+                delta = float(angles_deg[name_2]) - float(angles_deg[name_1])
+                pairs.append((delta, keypoints[first][inliers[:, 0]], keypoints[second][inliers[:, 1]]))
+    # COLMAP keypoints put pixel centres at +0.5, as do the database intrinsics
+    matrix = intrinsics.matrix.copy()
+    matrix[0, 2] += 0.5
+    matrix[1, 2] += 0.5
+    return turntable_rig_from_matches(pairs, matrix, seed=options.seed)
+
+
+def _model_problem(model, names, prior_centres, options) -> tuple[str | None, bool]:
+    """Why a freely mapped model cannot be used (None when it can), and whether it is complete but
+    contradicts the pose priors (rather than merely incomplete, which the priors can make up for)."""
+    if model is None:
+        return "no initial image pair found", False
+    registered = {model.images[i].name: i for i in model.reg_image_ids()}
+    if len(registered) < options.min_registered_fraction * len(names):
+        return f"only {len(registered)} of {len(names)} images registered", False
+    if not prior_centres:
+        return None, False
+    common = [n for n in registered if n in prior_centres]
+    if len(common) < 3:
+        return "fewer than 3 registered images have pose priors", False
+    estimated = np.array([model.images[registered[n]].projection_center() for n in common])
+    expected = np.array([prior_centres[n] for n in common])
+    fit = similarity_fit(estimated, expected)
+    radius = float(np.linalg.norm(expected - expected.mean(axis=0), axis=1).mean())
+    if fit.rms > options.max_prior_residual_fraction * radius:
+        return (
+            f"the {len(common)} freely registered cameras are off the pose priors by "
+            f"{fit.rms * 1e3:.1f} mm rms ({fit.rms / radius:.1%} of the ring radius)"
+        ), True
+    return None, False
+
+
+def _prior_model(
+    database: Path, image_dir: Path, work_dir: Path, prior_poses: Mapping[str, np.ndarray]
+) -> pycolmap.Reconstruction:
+    """Points triangulated from the verified matches with the cameras held at their prior poses."""
+    reconstruction = pycolmap.Reconstruction()
+    with pycolmap.Database.open(database) as db:
+        for camera in db.read_all_cameras():
+            reconstruction.add_camera_with_trivial_rig(camera)
+        for image in db.read_all_images():
+            if image.name not in prior_poses:
+                continue
+            keypoints = db.read_keypoints(image.image_id)[:, :2].astype(np.float64)
+            posed = pycolmap.Image(
+                name=image.name,
+                camera_id=image.camera_id,
+                image_id=image.image_id,
+                points2D=pycolmap.Point2DList([pycolmap.Point2D(p) for p in keypoints]),
+            )
+            pose = np.asarray(prior_poses[image.name], dtype=np.float64)
+            reconstruction.add_image_with_trivial_frame(posed, pycolmap.Rigid3d(pose[:3, :]))
+    options = pycolmap.IncrementalPipelineOptions()
+    options.triangulation.ignore_two_view_tracks = False
+    out_dir = work_dir / "prior_model"
+    out_dir.mkdir(exist_ok=True)
+    return pycolmap.triangulate_points(reconstruction, database, image_dir, out_dir, options=options)
+
+
+def _align_to_priors(
+    model: pycolmap.Reconstruction,
+    registered: Mapping[str, int],
+    prior_centres: Mapping[str, np.ndarray],
+    options: SfmOptions,
+) -> Similarity:
+    names = [n for n in registered if n in prior_centres]
+    if len(names) < 3:
+        raise ReconstructionError(f"sfm/alignment: only {len(names)} registered images have pose priors")
+    estimated = np.array([model.images[registered[n]].projection_center() for n in names])
+    expected = np.array([np.asarray(prior_centres[n], dtype=np.float64) for n in names])
+    fit = similarity_fit(estimated, expected)
+    distance = float(np.linalg.norm(expected - expected.mean(axis=0), axis=1).mean())
+    if distance <= 0:
+        raise ReconstructionError("sfm/alignment: the prior camera centres coincide")
+    log.info(
+        "sfm prior alignment",
+        scale=round(fit.scale, 5),
+        rms_mm=round(fit.rms * 1e3, 3),
+        max_mm=round(float(fit.residuals.max()) * 1e3, 3),
+    )
+    if fit.rms > options.max_prior_residual_fraction * distance:
+        raise ReconstructionError(
+            f"sfm/alignment: reconstructed cameras do not fit the turntable pose priors (rms "
+            f"{fit.rms * 1e3:.1f} mm = {fit.rms / distance:.1%} of the {distance * 1e3:.0f} mm ring radius; "
+            f"wrong intrinsics, wrong angles or a broken model)"
+        )
+    model.transform(fit.as_sim3d())
+    return fit
+
+
+def _result(
+    model: pycolmap.Reconstruction,
+    intrinsics: Intrinsics,
+    names: list[str],
+    features: dict[str, int],
+    alignment: Similarity | None,
+    quality: list[str],
+    times: dict[str, float],
+) -> SfmResult:
+    poses = {}
+    for image_id in model.reg_image_ids():
+        image = model.images[image_id]
+        pose = np.eye(4)
+        pose[:3, :] = image.cam_from_world().matrix()
+        poses[image.name] = pose
+    ids = list(model.points3D.keys())
+    points = np.array([model.points3D[i].xyz for i in ids], dtype=np.float64).reshape(-1, 3)
+    colors = np.array([model.points3D[i].color for i in ids], dtype=np.uint8).reshape(-1, 3)
+    return SfmResult(
+        reconstruction=model,
+        intrinsics=intrinsics,
+        image_names=names,
+        cam_from_world=poses,
+        points=points,
+        colors=colors,
+        mean_reprojection_px=float(model.compute_mean_reprojection_error()),
+        mean_track_length=float(model.compute_mean_track_length()),
+        features_per_image=features,
+        alignment=alignment,
+        quality=quality,
+        stage_seconds=times,
+    )
