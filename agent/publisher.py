@@ -9,8 +9,7 @@ from __future__ import annotations
 import json
 import threading
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
-from concurrent.futures import TimeoutError as FutureTimeout
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -27,7 +26,6 @@ log = structlog.get_logger("phenorig.publisher")
 
 METADATA_VERSION = 1
 CHECKSUM_TIMEOUT_S = 10.0  # a CRC-32C of the largest frame takes milliseconds; more means a hung worker
-SEND_TIMEOUT_S = 30.0  # one put blocked longer than this (congestion) no longer holds capture back
 
 
 def frame_id(run_id: str, step: int, camera: str, stream: str) -> str:
@@ -52,16 +50,10 @@ class FramePublisher:
         # CRC-32C of a frame set's payloads on a worker (crc32c releases the GIL): the checksum of one
         # stream runs while the next one is encoded
         self._checksums = ThreadPoolExecutor(max_workers=1, thread_name_prefix="frame-crc")
-        # Zenoh puts on their own thread (the binding releases the GIL): the next frame's encoding and
-        # checksum overlap this frame's put; one put in flight at most, so congestion still blocks capture
-        self._sender = ThreadPoolExecutor(max_workers=1, thread_name_prefix="frame-send")
-        self._in_flight: Future | None = None
         self._ack_sub = session.declare_subscriber(keys.ack, self._on_ack)
 
     def close(self) -> None:
-        self.flush()
         self._checksums.shutdown(wait=False, cancel_futures=True)
-        self._sender.shutdown(wait=False, cancel_futures=True)
         try:
             self._ack_sub.undeclare()
         except Exception:
@@ -191,36 +183,10 @@ class FramePublisher:
         written = self.spool.put_set(prepared)
         for (meta, payload), new in zip(prepared, written, strict=True):
             if new:
-                self.send_pipelined(meta, payload)
+                self.send(meta, payload)
         for frame in frameset.frames.values():
             self.preview(frameset.camera, frame.image)
         return len(prepared)
-
-    def send_pipelined(self, meta: dict[str, Any], payload: bytes | bytearray) -> None:
-        """``send`` on the sender thread, after the previous pipelined put has gone out. A failed put
-        is logged; the frame stays in the spool and the re-send path publishes it again."""
-        self.flush()
-        self._in_flight = self._sender.submit(self._send_logged, meta, payload)
-
-    def flush(self, timeout: float = SEND_TIMEOUT_S) -> None:
-        """Wait for the pipelined put in flight, if any."""
-        in_flight, self._in_flight = self._in_flight, None
-        if in_flight is None:
-            return
-        try:
-            in_flight.result(timeout)
-        except FutureTimeout:
-            log.warning(
-                "frame put still blocked; capture goes on, the spool keeps the frame", timeout_s=timeout
-            )
-
-    def _send_logged(self, meta: dict[str, Any], payload: bytes | bytearray) -> None:
-        try:
-            self.send(meta, payload)
-        except Exception as exc:  # the spool keeps it: re-sent when unacknowledged
-            log.error(
-                "frame put failed; it stays spooled for re-sending", frame_id=meta["frame_id"], error=str(exc)
-            )
 
     def send(self, meta: dict[str, Any], payload: bytes | bytearray) -> None:
         meta = {**meta, "publish_ns": time.time_ns()}

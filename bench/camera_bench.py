@@ -178,7 +178,6 @@ def bench_variant(agent, keys: Keys, cam, seconds: float, variant, row: int, hos
 
         loop = run_pipelined if pipelined else run_loop
         n, elapsed, dropped = loop(cam, seconds, publish)
-        publisher.flush()  # the last pipelined put
         received, bad = host_report(commands, results, sent[0])
         publisher.close()
     where = "tmpfs spool" if spool_parent else "disk spool"

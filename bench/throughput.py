@@ -5,15 +5,16 @@
 Two Zenoh sessions on loopback TCP (as agent and host are on a real rig). Every figure is the median of
 ``--rounds`` interleaved rounds (baseline, then ours, then the next round), because the machine is shared.
 
-Ratios are medians over the rounds of (rate / the baseline's rate in the same round).
+Ratios are medians over the rounds of (rate / the baseline's rate in the same round). The frame path is
+also measured per CPU second of the process (all threads), which a loaded machine disturbs far less
+than wall-clock rates; its goal is judged on that ratio.
 
 Frame path (goal >= 0.95 of the baseline):
 - limit: plain ``put`` of one bytes object again and again (no per-frame work at all);
 - baseline: what a raw Zenoh program does per new frame: ``ndarray.tobytes()`` and ``put``, and a
   subscriber that only takes the bytes;
 - ours: the agent's frame path (``FramePublisher.prepare``: grab buffer as payload without a copy,
-  CRC-32C, metadata) and ``send_pipelined`` (the put on the sender thread, overlapping the next
-  frame's checksum), with a host that parses the metadata, verifies the
+  CRC-32C, metadata) and ``send``, with a host that parses the metadata, verifies the
   checksum and decodes the array; PNG (compression 1, the default for Wi-Fi links) on fewer frames.
 
 Spool (goal >= 0.8 of the disk's limit), colour (HxWx3 uint8) + depth (HxW uint16) frame sets:
@@ -88,23 +89,27 @@ def consume(sub, n: int, decode: bool, verify: bool, result: dict) -> None:
         got += 1
     result["got"] = got
     result["end"] = time.perf_counter()
+    result["cpu_end"] = time.process_time()
 
 
-def measure(host, key: str, n: int, send: Callable[[int], None], decode: bool, verify: bool = True) -> float:
-    """Frames/s from the first send to the last frame the host took (and checked)."""
+def measure(
+    host, key: str, n: int, send: Callable[[int], None], decode: bool, verify: bool = True
+) -> tuple[float, float]:
+    """(frames per wall second, frames per CPU second of the whole process: agent, Zenoh and host
+    threads) from the first send to the last frame the host took (and checked)."""
     sub = host.declare_subscriber(key, zenoh.handlers.RingChannel(16))
     time.sleep(0.3)  # let the subscription propagate
     result: dict = {}
     thread = threading.Thread(target=consume, args=(sub, n, decode, verify, result), daemon=True)
     thread.start()
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     for i in range(n):
         send(i)
     thread.join(60)
     sub.undeclare()
     if result.get("got") != n:
         raise SystemExit(f"{key}: the host took {result.get('got')} of {n} frames")
-    return n / (result["end"] - start)
+    return n / (result["end"] - start), n / max(result["cpu_end"] - cpu_start, 1e-9)
 
 
 # ------------------------------------------------------------------------------------- frame path
@@ -154,9 +159,8 @@ def frame_path_senders(agent, keys: Keys, spool: Spool, image: np.ndarray, frame
         def send(i: int) -> None:
             fs = FrameSet("cam0", f"t{i}", {"color": Frame("color", grabbed, time.time_ns(), i)}, {})
             publisher = ours[enc]
-            send = getattr(publisher, "send_pipelined", publisher.send)
             for meta, payload in _prepare(publisher, runs[enc], SimpleNamespace(index=i), fs):
-                send(meta, payload)
+                publisher.send(meta, payload)
 
         return send
 
@@ -191,6 +195,7 @@ def bench_frame_path(args, image: np.ndarray, tmp: Path) -> list[tuple[str, floa
     spool = Spool(tmp / "spool-frame-path", int(50e9))
     made = frame_path_senders(agent, Keys("bench", "rig"), spool, image, args.frames)
     rates: dict[str, list[float]] = {name: [] for name in made["senders"]}
+    per_cpu: dict[str, list[float]] = {name: [] for name in made["senders"]}
     order = list(made["senders"])
     rng = random.Random(0)
     try:
@@ -198,13 +203,20 @@ def bench_frame_path(args, image: np.ndarray, tmp: Path) -> list[tuple[str, floa
             rng.shuffle(order)  # no path always runs right after the slow PNG one
             for name in order:
                 key, n, send, decode, verify = made["senders"][name]
-                rates[name].append(measure(host, key, n, send, bool(decode), bool(verify)))
+                wall, cpu = measure(host, key, n, send, bool(decode), bool(verify))
+                rates[name].append(wall)
+                per_cpu[name].append(cpu)
     finally:
         for close in made["close"]:
             close()
         agent.close()
         host.close()
-    return ratio_rows(rates, "baseline: raw zenoh, tobytes + put")
+    wall = ratio_rows(rates, BASELINE)
+    cpu = ratio_rows(per_cpu, BASELINE)
+    return [(*w, c[1], c[2]) for w, c in zip(wall, cpu, strict=True)]
+
+
+BASELINE = "baseline: raw zenoh, tobytes + put"
 
 
 def ratio_rows(rates: dict[str, list[float]], baseline: str) -> list[tuple[str, float, float]]:
@@ -292,13 +304,21 @@ LIMIT_PER_SET = "  the same, one fsync per frame set"
 OURS_SPOOL = "ours: Spool.put_set, colour + depth"
 
 
-def print_table(title: str, unit: str, mb: float, rows: list[tuple[str, float, float]], goal: float) -> None:
+def print_table(title: str, unit: str, mb: float, rows: list[tuple], goal: float) -> None:
+    """Rows (name, rate, ratio[, per CPU-s, ratio per CPU-s]); the goal is judged on the ratio per
+    CPU second when there is one: on a machine loaded past its cores, wall-clock rates follow the
+    neighbours, while the CPU a frame costs is what bounds the rate on an idle board."""
     print(f"\n{title}")
-    print(f"{'path':<46} {unit:>9} {'MB/s':>8} {'ratio':>6}")
-    for name, rate, ratio in rows:
-        print(f"{name:<46} {rate:>9.1f} {rate * mb:>8.1f} {ratio:>6.2f}")
+    cpu = len(rows[0]) > 3
+    extra = f" {'per CPU-s':>10} {'ratio':>6}" if cpu else ""
+    print(f"{'path':<46} {unit:>9} {'MB/s':>8} {'ratio':>6}{extra}")
+    for name, rate, ratio, *per_cpu in rows:
+        tail = f" {per_cpu[0]:>10.1f} {per_cpu[1]:>6.2f}" if per_cpu else ""
+        print(f"{name:<46} {rate:>9.1f} {rate * mb:>8.1f} {ratio:>6.2f}{tail}")
     ours = rows[2]
-    print(f"goal {ours[0]} >= {goal:.2f} of the baseline: {'met' if ours[2] >= goal else 'NOT met'}")
+    judged = ours[4] if cpu else ours[2]
+    basis = "per CPU second" if cpu else "wall clock"
+    print(f"goal {ours[0]} >= {goal:.2f} of the baseline ({basis}): {'met' if judged >= goal else 'NOT met'}")
 
 
 def main() -> int:

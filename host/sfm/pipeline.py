@@ -293,13 +293,18 @@ def _rig_poses(rig, angles_deg: Mapping[str, float], names: Sequence[str]) -> di
 def _rig_from_model(model: pycolmap.Reconstruction, angles_deg: Mapping[str, float], previous):
     from host.scale import turntable_rig_from_poses
 
+    return turntable_rig_from_poses(_registered_poses(model), angles_deg, previous.distance, previous)
+
+
+def _registered_poses(model: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
+    """4x4 cam_from_world of every registered image, by name."""
     poses = {}
     for image_id in model.reg_image_ids():
         image = model.images[image_id]
         pose = np.eye(4)
         pose[:3, :] = image.cam_from_world().matrix()
         poses[image.name] = pose
-    return turntable_rig_from_poses(poses, angles_deg, previous.distance, previous)
+    return poses
 
 
 def _rig_from_database(
@@ -422,12 +427,7 @@ def _result(
     quality: list[str],
     times: dict[str, float],
 ) -> SfmResult:
-    poses = {}
-    for image_id in model.reg_image_ids():
-        image = model.images[image_id]
-        pose = np.eye(4)
-        pose[:3, :] = image.cam_from_world().matrix()
-        poses[image.name] = pose
+    poses = _registered_poses(model)
     ids = list(model.points3D.keys())
     points = np.array([model.points3D[i].xyz for i in ids], dtype=np.float64).reshape(-1, 3)
     colors = np.array([model.points3D[i].color for i in ids], dtype=np.uint8).reshape(-1, 3)
