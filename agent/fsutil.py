@@ -15,17 +15,21 @@ import secrets
 from pathlib import Path
 
 
-def fsync_dir(path: str | os.PathLike[str]) -> None:
+def fsync_dir(path: str | os.PathLike[str], *, strict: bool = False) -> None:
     """Make a folder's entries (a new file, a rename) durable. Best effort: a file system that cannot
-    fsync a folder (some network and Windows ones) is left as it is."""
+    fsync a folder (some network and Windows ones) is left as it is, unless ``strict`` (the spool's
+    frame names must be durable before the frame is reported stored), which raises the ``OSError``."""
     try:
         fd = os.open(path, os.O_RDONLY)
     except OSError:
+        if strict:
+            raise
         return
     try:
         os.fsync(fd)
     except OSError:
-        pass
+        if strict:
+            raise
     finally:
         os.close(fd)
 
