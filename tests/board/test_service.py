@@ -35,6 +35,14 @@ def _messages(sock: socket.socket, seconds: float) -> list[dict[str, str]]:
     return out
 
 
+def _messages_until(sock: socket.socket, enough, seconds: float) -> list[dict[str, str]]:
+    """Datagrams received until ``enough(messages)`` holds or ``seconds`` pass (an event, not a sleep)."""
+    out, end = [], time.monotonic() + seconds
+    while time.monotonic() < end and not enough(out):
+        out += _messages(sock, min(0.2, max(0.0, end - time.monotonic())))
+    return out
+
+
 def test_outside_systemd_every_call_is_a_no_op():
     n = Notifier(environ={})
     assert not n.active
@@ -98,8 +106,12 @@ def test_agent_process_pings_and_a_hung_agent_is_caught(tmp_path):
             if any(m.get("READY") == "1" for m in _messages(sock, 0.5)):
                 ready_at = time.monotonic()
         assert ready_at is not None, (tmp_path / "agent.log").read_text()[-2000:]
-        pings = [m for m in _messages(sock, 3 * watchdog_s) if m.get("WATCHDOG") == "1"]
-        assert len(pings) >= 3  # at least one per half interval (allowing for a loaded machine)
+
+        def three_pings(msgs):
+            return sum(m.get("WATCHDOG") == "1" for m in msgs) >= 3
+
+        pings = [m for m in _messages_until(sock, three_pings, 3 * watchdog_s) if m.get("WATCHDOG") == "1"]
+        assert len(pings) >= 3  # six due in 3 intervals (one per half interval): half, for a loaded machine
 
         os.kill(proc.pid, signal.SIGSTOP)  # the whole agent hangs: no loop can ping
         last_ping = time.monotonic()
@@ -137,7 +149,11 @@ def test_agent_stops_with_stopping_message(tmp_path):
         while time.monotonic() < end and not any(m.get("READY") == "1" for m in _messages(sock, 0.5)):
             assert proc.poll() is None
         proc.send_signal(signal.SIGTERM)
-        assert any(m.get("STOPPING") == "1" for m in _messages(sock, 5.0))
+
+        def stopping(msgs):
+            return any(m.get("STOPPING") == "1" for m in msgs)
+
+        assert stopping(_messages_until(sock, stopping, 5.0))
         assert proc.wait(30) == 0
     finally:
         if proc.poll() is None:
