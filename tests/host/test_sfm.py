@@ -133,16 +133,29 @@ def test_ring_pairs_wrap_around():
     assert len(pairs) == 12
 
 
-def test_command_line_reports_centre_errors_and_writes_products(temple, tmp_path, capsys):
+def test_command_line_reports_centre_errors_and_writes_products(
+    temple, temple_model, tmp_path, capsys, monkeypatch
+):
+    """The CLI's own path (argument parsing, Middlebury cameras, centre errors, products) on the model
+    the tests above checked: the CLI asks for exactly that reconstruction, so it is not run twice."""
     import json
 
+    import host.sfm as sfm_module
     from host.sfm import main_sfm
 
-    folder = temple[0]
+    folder, names, intrinsics, _ = temple
+    asked = []
+
+    def same_reconstruction(images_dir, names_, intrinsics_, masks=None, options=None):
+        asked.append((images_dir, names_, intrinsics_, masks, options))
+        return temple_model
+
+    monkeypatch.setattr(sfm_module, "run_sfm", same_reconstruction)
     code = main_sfm(
         [str(folder), "--middlebury-par", str(folder / "templeSR_par.txt"), "--out", str(tmp_path)]
     )
     assert code == 0
+    assert asked == [(folder, names, intrinsics, None, SfmOptions())]  # temple_model's inputs
     out = capsys.readouterr().out
     summary = json.loads(
         out[out.rindex("\n{\n") + 1 :] if not out.startswith("{") else out
