@@ -101,8 +101,9 @@ def test_wrong_intrinsics_are_refused(runs):
 
 
 def test_blurred_views_are_refused(runs):
+    # 8 views: the refusal is per image (too few SIFT features), so a full ring adds time, not proof
     run = write_simulated_run(
-        runs, "tuber", seed=3, views=24, image_scale=0.5, blur_sigma_px=5.0, run_id="tuber-blurred"
+        runs, "tuber", seed=3, views=8, image_scale=0.5, blur_sigma_px=5.0, run_id="tuber-blurred"
     )
     with pytest.raises(ReconstructionError, match="sfm/features"):
         process_turntable_run(run)
