@@ -24,6 +24,8 @@ from tests.engine.e2e import (
     wait_for,
 )
 
+pytestmark = pytest.mark.slow  # real agent and recorder processes
+
 
 def test_host_recorder_killed_for_several_steps_then_restarted_gets_every_frame_once(tmp_path):
     port = free_port()
