@@ -14,6 +14,7 @@ PAIRS = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("pair", PAIRS, ids=["+".join(p) for p in PAIRS])
 def test_fault_pair_ends_completed_with_every_frame_once(scenario, pair):
     outcome = scenario(pair, point=3).run(timeout=120)
