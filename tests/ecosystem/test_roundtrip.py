@@ -40,6 +40,7 @@ def trip(tmp_path_factory):
     return {"original": original, "imported": imported, "mcap": mcap, "rrd": rrd, "files": files}
 
 
+@pytest.mark.slow  # the module's trip: two stereo runs processed, exported and imported
 def test_round_trip_gives_the_same_traits(trip):
     before = _rows(trip["original"] / "products" / "stems.csv")
     after = _rows(trip["imported"] / "products" / "stems.csv")
