@@ -38,6 +38,7 @@ def temple_model(temple):
     return run_sfm(folder, names, intrinsics)
 
 
+@pytest.mark.slow  # the module's 16-view temple reconstruction
 def test_temple_ring_registers_every_view_with_fixed_intrinsics(temple, temple_model):
     _, names, intrinsics, _ = temple
     assert temple_model.registered_names == names
@@ -74,6 +75,7 @@ def test_temple_camera_centres_within_2mm_of_ground_truth(temple, temple_model):
     assert np.linalg.norm(twins[0] - twins[1]) * scale < 0.003
 
 
+@pytest.mark.slow
 def test_wrong_focal_length_is_refused_when_pose_priors_are_known(temple):
     folder, names, intrinsics, truth = temple
     wrong = Intrinsics(intrinsics.fx * 0.7, intrinsics.fy * 0.7, intrinsics.cx, intrinsics.cy, 640, 480)
