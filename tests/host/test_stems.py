@@ -85,6 +85,7 @@ def test_axis_from_normals_of_a_cylinder():
     assert abs(axis_from_normals(normals) @ axis) == pytest.approx(1.0, abs=1e-9)
 
 
+@pytest.mark.slow
 def test_synthetic_stereo_stems_mae_within_1mm():
     """Front-half cylinders 0.38 m away seen by a 38 mm stereo pair (0.25 px disparity noise, ~1 mm
     in depth), with a leaf or a collar and 2 % outliers, diameters 9-35 mm."""
