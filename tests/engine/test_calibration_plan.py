@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import cv2
@@ -194,7 +195,14 @@ def test_pause_while_waiting_for_the_board_holds_without_timing_out(folder):
     assert len(delivered) == 3
 
 
-def test_coverage_tracker_refuses_repeats_and_covered_cells_until_patience(folder):
+def test_coverage_tracker_refuses_repeats_and_covered_cells_until_patience(folder, monkeypatch):
+    import agent.capture.calibration as calibration
+
+    # the tracker's own clock, advanced by hand: board detection on a loaded machine can take longer
+    # than the patience, which would accept the covered cell early
+    clock = [1000.0]
+    fake_time = SimpleNamespace(monotonic=lambda: clock[0], perf_counter=time.perf_counter)
+    monkeypatch.setattr(calibration, "time", fake_time)
     camera = BoardStereoCamera("stereo", BoardStereoCamera.Options(folder=str(folder)))
     tracker = CoverageTracker(plan(views=5, coverage={"patience_s": 0.3}))
     pair = {}
@@ -217,7 +225,7 @@ def test_coverage_tracker_refuses_repeats_and_covered_cells_until_patience(folde
     assert cell(pair["12"]) == cell(pair["04"])
     ok, info = tracker.accept(step, [pair["12"]])
     assert not ok and "is covered" in info["reason"] and "still wanted" in info["reason"]
-    time.sleep(0.3)
+    clock[0] += 0.31  # the patience runs out
     ok, info = tracker.accept(step, [pair["12"]])
     assert ok and not info["coverage"]["new_cell"] and info["coverage"]["views"] == 2
 
