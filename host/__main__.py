@@ -169,6 +169,8 @@ DELEGATED = {
         "main_cloud_traits",
         "plant traits of a point cloud from any scanner (.ply, .pcd, .xyz)",
     ),
+    "serve": ("host.facility.cli", "main_serve", "process recorded runs as they land, on a Dask cluster"),
+    "traits": ("host.catalogue.cli", "main_traits", "the trait catalogue: list, export, plot per plant"),
 }
 
 
