@@ -9,6 +9,7 @@ picks up where it stopped: runs it had in flight are queued again.
 from __future__ import annotations
 
 import logging
+import re
 import sys
 import threading
 import time
@@ -21,7 +22,7 @@ import structlog
 
 from agent.errors import ReconstructionError, StorageError
 from host.catalogue import Catalogue, default_db_url, open_catalogue, rows_from_summary
-from host.facility.discover import find_complete_runs
+from host.facility.discover import STAGING_PREFIX, find_complete_runs
 from host.facility.tasks import commit_products, pipelines_of, remove_staging, run_pipeline
 from host.runs import load_run
 
@@ -50,6 +51,12 @@ class InFlight:
     path: str
     future: Any
     started: float
+
+
+def unstaged(text: str, run_dir: Path) -> str:
+    """An error names the staging view a pipeline ran in: name the run instead."""
+    view = re.escape(str(run_dir.parent / f"{STAGING_PREFIX}{run_dir.name}-")) + r"[a-z_]+-[0-9a-f]{8}"
+    return re.sub(view, str(run_dir), text)
 
 
 class Facility:
@@ -153,7 +160,9 @@ class Facility:
             run = load_run(flight.path)
             rows = rows_from_summary(summary, run.manifest, run.frames)
         except Exception as exc:  # noqa: BLE001  (any pipeline error is the run's, recorded with it)
-            self._failed(flight.rig, flight.run_id, f"{type(exc).__name__}: {' '.join(str(exc).split())}")
+            error = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+            self._failed(flight.rig, flight.run_id, unstaged(error, Path(flight.path)))
+            remove_staging(Path(flight.path))
             return
         worker = ",".join(summary.get("workers") or [])
         seconds = float(sum((summary.get("seconds") or {}).values()))  # processing, not queueing

@@ -131,9 +131,9 @@ def commit_products(run_dir: str, parts: list[dict[str, Any]]) -> dict[str, Any]
     os.rename(fresh, current)  # between the two renames a crash leaves no products: the retry redoes
     fsync_dir(run)
     fsync_dir(run.parent)
-    shutil.rmtree(old, ignore_errors=True)
-    for part in parts:
-        shutil.rmtree(part["stage"], ignore_errors=True)
+    # the merged stages, the old products, and what attempts on killed workers left (the graph's
+    # pipelines are all done here, and the coordinator runs one graph per run)
+    remove_staging(run)
     return summary
 
 

@@ -24,7 +24,11 @@ def _summary(height: float, cwsi: float, trustworthy: bool = True) -> dict:
     return {
         "pipelines": ["turntable", "thermal"],
         "turntable": {
-            "traits": {"height_above_rim_m": height, "convex_hull_volume_m3": height**3, "major_axis": [0, 0, 1]},
+            "traits": {
+                "height_above_rim_m": height,
+                "convex_hull_volume_m3": height**3,
+                "major_axis": [0, 0, 1],
+            },
             "trustworthy": trustworthy,
             "quality": [] if trustworthy else ["sfm/mapping: 2 of 24 images registered"],
         },
@@ -38,19 +42,43 @@ def _summary(height: float, cwsi: float, trustworthy: bool = True) -> dict:
 
 
 def _manifest(rig: str, run: str, day: int, plant: str) -> dict:
-    return {"rig": rig, "run_id": run, "plan": {"name": "sweep24"}, "started_ns": T0 + day * DAY_NS, "plant_id": plant}
+    return {
+        "rig": rig,
+        "run_id": run,
+        "plan": {"name": "sweep24"},
+        "started_ns": T0 + day * DAY_NS,
+        "plant_id": plant,
+    }
 
 
 def _fill(cat) -> None:
     """Plant P-7 seen in 5 runs on two rigs (growing, drying), plant P-8 in 2."""
     for day in range(5):
         rig = f"turntable-{day % 2}"
-        rows = rows_from_summary(_summary(0.10 + 0.02 * day, 0.2 + 0.1 * day, day != 3), _manifest(rig, f"r{day}", day, "P-7"))
-        cat.upsert_run({"rig": rig, "run_id": f"r{day}", "path": f"/runs/{rig}/r{day}", "fingerprint": "f", "time_utc": rows[0].time_utc})
+        rows = rows_from_summary(
+            _summary(0.10 + 0.02 * day, 0.2 + 0.1 * day, day != 3), _manifest(rig, f"r{day}", day, "P-7")
+        )
+        cat.upsert_run(
+            {
+                "rig": rig,
+                "run_id": f"r{day}",
+                "path": f"/runs/{rig}/r{day}",
+                "fingerprint": "f",
+                "time_utc": rows[0].time_utc,
+            }
+        )
         cat.replace_traits(rig, f"r{day}", rows)
     for day in range(2):
         rows = rows_from_summary(_summary(0.3, 0.5), _manifest("turntable-2", f"s{day}", day, "P-8"))
-        cat.upsert_run({"rig": "turntable-2", "run_id": f"s{day}", "path": "/x", "fingerprint": "g", "time_utc": rows[0].time_utc})
+        cat.upsert_run(
+            {
+                "rig": "turntable-2",
+                "run_id": f"s{day}",
+                "path": "/x",
+                "fingerprint": "g",
+                "time_utc": rows[0].time_utc,
+            }
+        )
         cat.replace_traits("turntable-2", f"s{day}", rows)
 
 
@@ -118,16 +146,26 @@ def test_traits_cli_lists_exports_and_plots_a_plant_seen_in_five_runs(tmp_path, 
     lines = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
     assert [round(x["value"], 3) for x in lines] == [0.2, 0.3, 0.4, 0.5, 0.6]
     assert main(["traits", "--db", postgres_url, "export", str(tmp_path / "t.parquet")]) == 0
-    assert main(["traits", "--db", postgres_url, "export", str(tmp_path / "t.csv"), "--rig", "turntable-2"]) == 0
+    assert (
+        main(["traits", "--db", postgres_url, "export", str(tmp_path / "t.csv"), "--rig", "turntable-2"]) == 0
+    )
     import pyarrow.parquet as pq
 
     table = pq.read_table(tmp_path / "t.parquet")
-    assert table.num_rows == len(cat_rows := table.to_pylist()) and {r["plant_id"] for r in cat_rows} == {"P-7", "P-8"}
+    assert table.num_rows == len(cat_rows := table.to_pylist()) and {r["plant_id"] for r in cat_rows} == {
+        "P-7",
+        "P-8",
+    }
     assert str(table.schema.field("trustworthy").type) == "bool"
     csv_lines = (tmp_path / "t.csv").read_text().splitlines()
-    assert csv_lines[0].startswith("rig,run_id,pipeline") and all(",turntable-2," in f",{x}" for x in csv_lines[1:])
+    assert csv_lines[0].startswith("rig,run_id,pipeline") and all(
+        ",turntable-2," in f",{x}" for x in csv_lines[1:]
+    )
     capsys.readouterr()
-    assert main(["traits", "--db", postgres_url, "plot", "--out", str(tmp_path / "plots"), "--plant", "P-7"]) == 0
+    assert (
+        main(["traits", "--db", postgres_url, "plot", "--out", str(tmp_path / "plots"), "--plant", "P-7"])
+        == 0
+    )
     png = tmp_path / "plots" / "plant_P-7.png"
     image = cv2.imread(str(png))
     assert image is not None and image.shape[0] > 500  # one panel per trait: height, volume, CWSI ...
