@@ -25,12 +25,27 @@ from host.cli_types import bounded_int, finite_float
 log = structlog.get_logger("phenorig.host")
 
 
+def _rig_id(text: str) -> str:
+    """A rig id as agent configs allow it (it is a Zenoh key chunk: no '/', '*' or spaces)."""
+    import re
+
+    if not re.fullmatch(r"[a-z0-9][a-z0-9_-]{0,62}", text):
+        raise argparse.ArgumentTypeError(f"{text[:70]!r}: a rig id is 1-63 of a-z 0-9 _ - (as in [rig] id)")
+    return text
+
+
 def _record_parser(sub: Any) -> None:
     p = sub.add_parser("record", help="record what agents publish into recorded runs")
     p.add_argument("--out", required=True, type=Path, help="output folder (runs go to OUT/<rig>/<run_id>)")
     p.add_argument("--config", default=None, help="the rig TOML: the recorder connects to its agent")
     p.add_argument("--connect", action="append", default=[], help="Zenoh endpoint of an agent (repeatable)")
-    p.add_argument("--rig", default=None, help="record this rig only (default: the config's rig, or all)")
+    p.add_argument(
+        "--rig",
+        action="append",
+        type=_rig_id,
+        default=None,
+        help="record this rig (repeatable; default: the config's rig, or every rig under the prefix)",
+    )
     p.add_argument("--prefix", default=None, help="key prefix (default: the config's, or phenorig)")
     p.add_argument(
         "--runs",
@@ -56,11 +71,11 @@ def cmd_record(args: argparse.Namespace) -> int:
     from agent.config import ZenohSection, load_config
     from host.recorder import Recorder
 
-    prefix, rig, connect = args.prefix, args.rig, list(args.connect)
+    prefix, rigs, connect = args.prefix, args.rig, list(args.connect)
     if args.config:
         cfg = load_config(args.config)
         prefix = prefix or cfg.zenoh.prefix
-        rig = rig or cfg.rig.id
+        rigs = rigs or [cfg.rig.id]
         connect = connect or [e.replace("0.0.0.0", "127.0.0.1") for e in cfg.zenoh.listen]
     zs = ZenohSection(mode="peer", connect=connect, listen=[], multicast_scouting=False)
     session = open_session(zs)
@@ -68,7 +83,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         args.out,
         session,
         prefix=prefix or "phenorig",
-        rig=rig or "*",
+        rigs=rigs,
         exit_on_storage_error=args.exit_on_storage_error,
     )
     stop = threading.Event()

@@ -58,6 +58,7 @@ class RunWriter:
         self.rig, self.run_id = rig, run_id
         self.stored: set[str] = set()
         self._save_lock = threading.Lock()  # the frame and event threads both save the manifest
+        self.store_lock = threading.Lock()  # a rig's lane and the discovery lane may both hold a frame
         self.duplicates = 0
         self.rejected = 0
         mf = self.path / MANIFEST
@@ -198,7 +199,7 @@ class RunWriter:
         return self.manifest.get("status") == "complete"
 
     def save(self) -> None:
-        with self._save_lock:
+        with self.store_lock, self._save_lock:  # never a manifest half-way through a frame's update
             write_json_atomic(self.path / MANIFEST, self.manifest)
 
 
@@ -213,7 +214,11 @@ class Recorder:
         fifo_frames: int = 64,
         storage_retry_s: float = 1.0,
         exit_on_storage_error: bool = False,
+        rigs: list[str] | None = None,
     ):
+        """``rig``: one rig id, or ``*`` for every rig under the prefix; ``rigs``: a list instead. Each
+        rig gets its own lane (subscriber, bounded FIFO, thread): a rig whose frames arrive faster than
+        they are stored is held back alone, the others keep recording."""
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
         self.session = session
@@ -236,10 +241,21 @@ class Recorder:
         self.fatal = False  # exit_on_storage_error and storage failed: the caller should exit non-zero
         self._largest_frame = 0
         self._refresh: set[tuple[str, str]] = set()  # runs to re-ask the agent about after recovery
-        self._frames = session.declare_subscriber(
-            f"{prefix}/{rig}/frames/**", zenoh.handlers.FifoChannel(fifo_frames)
+        self.fifo_frames = fifo_frames
+        self.rigs = list(rigs) if rigs else ([] if rig == "*" else [rig])
+        self._acks_lock = threading.Lock()
+        self._lanes: dict[str, Any] = {}  # rig -> its frame subscriber
+        self._lane_threads: list[threading.Thread] = []
+        self.frames_by_rig: dict[str, int] = {}
+        self._discovery = None
+        if not self.rigs:  # every rig: frames of a rig without a lane yet come here, and open its lane
+            self._discovery = session.declare_subscriber(
+                f"{prefix}/*/frames/**", zenoh.handlers.FifoChannel(fifo_frames)
+            )
+        events = "*" if len(self.rigs) != 1 else self.rigs[0]
+        self._events = session.declare_subscriber(
+            f"{prefix}/{events}/events", zenoh.handlers.FifoChannel(1024)
         )
-        self._events = session.declare_subscriber(f"{prefix}/{rig}/events", zenoh.handlers.FifoChannel(1024))
         # agents watch this token: when a recorder (re)appears they re-send everything unacknowledged
         self.host_id = f"recorder-{uuid.uuid4().hex[:8]}"
         self.status_key = f"{prefix}/_host/{self.host_id}/status"
@@ -250,19 +266,26 @@ class Recorder:
         )
         self._declare_token()
         self._threads = [
-            threading.Thread(target=self._frame_loop, name="recorder-frames", daemon=True),
+            threading.Thread(target=self._housekeeping_loop, name="recorder-housekeeping", daemon=True),
             threading.Thread(target=self._event_loop, name="recorder-events", daemon=True),
         ]
+        if self._discovery is not None:
+            self._threads.append(
+                threading.Thread(target=self._discovery_loop, name="recorder-discovery", daemon=True)
+            )
         for t in self._threads:
             t.start()
+        for r in self.rigs:
+            self._open_lane(r)
 
     def close(self) -> None:
         self._stop.set()
-        for t in self._threads:
+        for t in self._threads + self._lane_threads:
             t.join(5.0)
         self._flush_acks()
         self._withdraw_token()
-        for sub in (self._frames, self._events, self._status_pub):
+        subscribers = [*self._lanes.values(), self._discovery, self._events, self._status_pub]
+        for sub in (s for s in subscribers if s is not None):
             try:
                 sub.undeclare()
             except Exception:
@@ -314,6 +337,7 @@ class Recorder:
             "out": str(self.out),
             "free_bytes": self.health.free_bytes(),
             "frames_stored": self.frames_stored,
+            "frames_by_rig": dict(self.frames_by_rig),
             "frames_refused": self.frames_refused,
             "storage_errors": self.health.failures,
         }
@@ -399,20 +423,60 @@ class Recorder:
         return list(self.completed)
 
     def _mark_if_complete(self, w: RunWriter) -> None:
-        if w.complete and w.path not in self.completed:
+        if not w.complete:
+            return
+        with self._done:  # lanes, the discovery lane and the event thread all get here
+            if w.path in self.completed:
+                return
             w.save()
-            log.info("run complete", rig=w.rig, run_id=w.run_id, frames=len(w.stored), path=str(w.path))
-            with self._done:
-                self.completed.append(w.path)
-                self._done.notify_all()
+            self.completed.append(w.path)
+            self._done.notify_all()
+        log.info("run complete", rig=w.rig, run_id=w.run_id, frames=len(w.stored), path=str(w.path))
 
     # -- loops --------------------------------------------------------------------------------
-    def _frame_loop(self) -> None:
-        last_ack = last_save = last_probe = last_status = time.monotonic()
+    def _open_lane(self, rig: str) -> None:
+        """A rig's own subscriber, FIFO and thread. Declared before it is registered: a frame that
+        arrives meanwhile reaches both lanes and is stored once (frames are de-duplicated by id)."""
+        with self._lock:
+            if rig in self._lanes:
+                return
+        sub = self.session.declare_subscriber(
+            f"{self.prefix}/{rig}/frames/**", zenoh.handlers.FifoChannel(self.fifo_frames)
+        )
+        thread = threading.Thread(target=self._lane_loop, args=(sub,), name=f"recorder-{rig}", daemon=True)
+        with self._lock:
+            if rig in self._lanes:  # another thread opened it first
+                sub.undeclare()
+                return
+            self._lanes[rig] = sub
+            self._lane_threads.append(thread)
+        thread.start()
+        log.info("recording rig", rig=rig, prefix=self.prefix)
+
+    def _lane_loop(self, sub: Any) -> None:
         while not self._stop.is_set():
-            sample = recv_timeout(self._frames.handler, 0.05)
+            sample = recv_timeout(sub.handler, 0.05)
             if sample is not None:
                 self._on_frame(sample)
+
+    def _discovery_loop(self) -> None:
+        """Frames of rigs that have no lane yet are stored here and open the rig's lane; frames of
+        rigs with a lane are left to it (this FIFO drains fast, so no rig is held back by another)."""
+        prefix_parts = len(self.prefix.split("/"))
+        while not self._stop.is_set():
+            sample = recv_timeout(self._discovery.handler, 0.05)
+            if sample is None:
+                continue
+            rig = str(sample.key_expr).split("/")[prefix_parts]
+            if rig in self._lanes:
+                continue
+            self._on_frame(sample)
+            self._open_lane(rig)
+
+    def _housekeeping_loop(self) -> None:
+        last_ack = last_save = last_probe = last_status = time.monotonic()
+        while not self._stop.is_set():
+            self._stop.wait(0.01)
             now = time.monotonic()
             if now - last_ack >= self.ack_period_s:
                 self._flush_acks()
@@ -448,11 +512,14 @@ class Recorder:
                 return
             with self._lock:
                 w = self._writer(meta["rig"], meta["run_id"])
+            with w.store_lock:  # rigs store in parallel, each run's frames one at a time
                 stored = w.store(meta, payload)
             # duplicates are acknowledged too: the agent re-sent because an ack was lost
-            self._pending_acks.setdefault(meta["rig"], []).append(meta["frame_id"])
-            if stored:
-                self.frames_stored += 1
+            with self._acks_lock:
+                self._pending_acks.setdefault(meta["rig"], []).append(meta["frame_id"])
+                if stored:
+                    self.frames_stored += 1
+                    self.frames_by_rig[meta["rig"]] = self.frames_by_rig.get(meta["rig"], 0) + 1
             self._mark_if_complete(w)
         except (StorageError, KeyError, ValueError, TypeError) as exc:
             self.errors += 1
@@ -466,9 +533,10 @@ class Recorder:
             self._storage_failed(exc, f"storing frame {sample.key_expr}")
 
     def _flush_acks(self) -> None:
-        for rig, ids in list(self._pending_acks.items()):
-            if not ids:
-                continue
+        with self._acks_lock:
+            batches = [(rig, ids) for rig, ids in self._pending_acks.items() if ids]
+            self._pending_acks = {}
+        for rig, ids in batches:
             pub = self._ack_pubs.get(rig)
             if pub is None:
                 pub = self.session.declare_publisher(
@@ -476,7 +544,6 @@ class Recorder:
                 )
                 self._ack_pubs[rig] = pub
             pub.put(json.dumps({"frame_ids": ids}).encode())
-            self._pending_acks[rig] = []
 
     def _event_loop(self) -> None:
         while not self._stop.is_set():
@@ -485,7 +552,7 @@ class Recorder:
                 continue
             try:
                 event = json.loads(sample.payload.to_bytes())
-                if event.get("type") != "state":
+                if event.get("type") != "state" or (self.rigs and event.get("rig") not in self.rigs):
                     continue
                 if not self.storing:
                     continue  # the run's state is asked for again when storage recovers
