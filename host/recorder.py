@@ -164,9 +164,24 @@ class RunWriter:
             line["clock_offset_ns"] = received - meta["publish_ns"]
         self._append_index((json.dumps(line, separators=(",", ":"), default=str) + "\n").encode())
         self.stored.add(fid)
+        self._note_plant(meta)
         self.manifest["received_frames"] = len(self.stored)
         self._update_status()
         return True
+
+    def _note_plant(self, meta: dict[str, Any]) -> None:
+        """The plant each step shows (agent/capture/plant_identity.py), and the run's when they agree."""
+        plant = meta.get("plant_id")
+        if not isinstance(plant, str) or not plant:
+            return
+        by_step = self.manifest.setdefault("plant_ids", {})
+        by_step[str(meta["step"])] = plant
+        if meta.get("plant_id_source"):
+            self.manifest["plant_id_source"] = meta["plant_id_source"]
+        if len(set(by_step.values())) == 1:
+            self.manifest["plant_id"] = plant
+        else:
+            self.manifest.pop("plant_id", None)  # several plants in one run: per step only
 
     def _append_index(self, data: bytes) -> None:
         """One fsynced index line; a failed write is cut back off so the next line starts clean."""

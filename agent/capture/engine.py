@@ -36,6 +36,7 @@ from typing import Any, Protocol
 
 import structlog
 
+from agent.capture import plant_identity
 from agent.capture.journal import Journal, JournaledRun, RunJournal
 from agent.capture.plans import Step, plan_from_dict, steps_digest
 from agent.drivers.base import FrameSet, Trigger
@@ -995,6 +996,7 @@ class RunEngine:
     def _deliver(self, run: Run, step: Step, frameset: FrameSet, pose: dict[str, Any]) -> int:
         """Hand a frame set to the sink; a full spool suspends the run until there is room again
         (the frames wait in memory; the sink skips those already spooled when retried)."""
+        plant_identity.tag(run, step, frameset)  # the plant in view, into the frames' metadata
         while True:
             try:
                 return self.sink(run, step, frameset, pose)

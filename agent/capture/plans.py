@@ -46,6 +46,10 @@ class _Plan(BaseModel):
     strobe: Name | None = None
     exposure_us: Finite(ge=1, le=10_000_000) | None = None
     home_on_abort: bool = Field(default=False, description="home the motion axes after an abort")
+    # plant identity (agent/capture/plant_identity.py): a label read in view, or positions -> plant ids
+    plant_label: Literal["qr", "aruco"] | None = None
+    plant_aruco_dictionary: Text(40, pattern=r"^DICT_[0-9A-Z_]+$") = "DICT_4X4_50"
+    plant_ids: dict[Name, Text(64, min_length=1)] = Field(default_factory=dict, max_length=10_000)
     # fields that say one thing two ways (views and step_deg) or that a plan computes (frames from
     # duration_s): unless the rig file gave them all, parameters re-derive the ones they do not set
     _derivable: ClassVar[frozenset[str]] = frozenset()

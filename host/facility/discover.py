@@ -88,17 +88,56 @@ def inspect_run(run_dir: Path) -> FoundRun:
     )
 
 
-def find_complete_runs(root: Path) -> tuple[list[FoundRun], dict[str, str]]:
-    """(complete runs, {folder: why it is not ready}) for every folder under ``root`` that has a
-    manifest; the walk skips products, frames and hidden (staging) folders."""
-    runs, waiting = [], {}
+def _stamp(folder: Path) -> tuple:
+    """What changes when a run's content does (cheap: two stat calls)."""
+    out = []
+    for name in (MANIFEST, FRAMES_INDEX):
+        try:
+            st = (folder / name).stat()
+            out.append((st.st_mtime_ns, st.st_size))
+        except OSError:
+            out.append(None)
+    return tuple(out)
+
+
+class RunFinder:
+    """``find_complete_runs`` that re-reads only the folders whose manifest or frame index changed
+    since the last scan (a facility root holds thousands of runs; most never change again)."""
+
+    def __init__(self, root: Path):
+        self.root = Path(root)
+        self._known: dict[str, tuple[tuple, FoundRun | str]] = {}
+
+    def scan(self) -> tuple[list[FoundRun], dict[str, str]]:
+        runs, waiting = [], {}
+        for folder in run_folders(self.root):
+            stamp = _stamp(folder)
+            known = self._known.get(str(folder))
+            if known is None or known[0] != stamp:
+                try:
+                    result: FoundRun | str = inspect_run(folder)
+                except (StorageError, ValueError) as exc:
+                    result = str(exc)
+                known = self._known[str(folder)] = (stamp, result)
+            if isinstance(known[1], FoundRun):
+                runs.append(known[1])
+            else:
+                waiting[str(folder)] = known[1]
+        return runs, waiting
+
+
+def run_folders(root: Path) -> list[Path]:
+    """Every folder under ``root`` with a manifest; the walk skips products, frames and hidden
+    (staging) folders, and does not look inside a run."""
+    found = []
     for folder, subfolders, files in os.walk(root):
         subfolders[:] = sorted(d for d in subfolders if not d.startswith(".") and d not in SKIP_FOLDERS)
-        if MANIFEST not in files:
-            continue
-        subfolders[:] = []  # a run holds no runs
-        try:
-            runs.append(inspect_run(Path(folder)))
-        except (StorageError, ValueError) as exc:
-            waiting[folder] = str(exc)
-    return runs, waiting
+        if MANIFEST in files:
+            subfolders[:] = []  # a run holds no runs
+            found.append(Path(folder))
+    return found
+
+
+def find_complete_runs(root: Path) -> tuple[list[FoundRun], dict[str, str]]:
+    """(complete runs, {folder: why it is not ready}) for every folder under ``root`` that has a manifest."""
+    return RunFinder(root).scan()

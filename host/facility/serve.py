@@ -22,7 +22,7 @@ import structlog
 
 from agent.errors import ReconstructionError, StorageError
 from host.catalogue import Catalogue, default_db_url, open_catalogue, rows_from_summary
-from host.facility.discover import STAGING_PREFIX, find_complete_runs
+from host.facility.discover import STAGING_PREFIX, RunFinder
 from host.facility.tasks import commit_products, pipelines_of, remove_staging, run_pipeline
 from host.runs import load_run
 
@@ -67,6 +67,8 @@ class Facility:
         self._own_cluster = None
         self.client = client or self._start_client()
         self.in_flight: dict[tuple[str, str], InFlight] = {}
+        self.finder = RunFinder(self.root)
+        self._upserted: dict[tuple[str, str], tuple[str, str]] = {}  # run -> (path, fingerprint) recorded
         self.stop = threading.Event()
         self._last_line = ""
         requeued = self.catalogue.requeue("running")  # in flight when the last coordinator stopped
@@ -101,9 +103,11 @@ class Facility:
     # -- the loop ------------------------------------------------------------------------------
     def scan(self) -> int:
         """Queue every complete run that is new or changed; returns how many runs were found."""
-        runs, waiting = find_complete_runs(self.root)
+        runs, waiting = self.finder.scan()
         for run in runs:
-            self.catalogue.upsert_run(run.as_dict())
+            if self._upserted.get(run.key) != (run.path, run.fingerprint):  # one write per change
+                self.catalogue.upsert_run(run.as_dict())
+                self._upserted[run.key] = (run.path, run.fingerprint)
         if waiting:
             log.debug("runs not ready", count=len(waiting))
         return len(runs)
