@@ -219,6 +219,12 @@ def cases(command: str, bad: dict[str, Path]) -> list[list[str]]:
     elif command == "export":  # developer 22's (registered on main)
         c += _files(bad, ["{}", "--files", out])
         c += _files(bad, ["{}", "--mcap", out + ".mcap"])
+    elif command == "serve":  # developer 19's: a good folder would serve (forever without --once)
+        c += [[str(bad[k]), "--once"] for k in BAD_FILES if k != "folder"]
+        c += _numbers([folder, "--once", "--workers", "{n}"])
+        c += _numbers([folder, "--once", "--poll", "{n}"])
+        c += [[folder, "--once", "--scheduler", s] for s in ("http://x:8786", "localhost:8786", "tcp://")]
+        c += [[folder, "--once", "--db", d] for d in ("mysql://x/y", "sqlite:///nonexistent/dir/c.sqlite")]
     else:  # a subcommand registered later: bad files where its first argument goes
         c += _files(bad, ["{}"])
         c += _files(bad, ["{}", "--out", out])
