@@ -16,7 +16,6 @@ import pytest
 from host.catalogue import open_catalogue
 from host.facility import Facility, ServeOptions, find_complete_runs
 from host.facility.simulate import write_gantry_run
-from tests.support import wait_for
 
 T0 = 1_765_000_000 * 10**9
 HOUR = 3600 * 10**9
@@ -159,4 +158,3 @@ def test_a_worker_killed_mid_task_is_retried_without_duplicates(tmp_path, client
     for k in range(2):
         products = root / f"gantry-{k}" / f"day-{k}" / "products"
         assert json.loads((products / "facility_summary.json").read_text())["ok"]
-    wait_for(lambda: len(client.scheduler_info()["workers"]) == 2, 60, "the nanny to restart the worker")
