@@ -57,17 +57,12 @@ def serial_rate(runs: list[Path]) -> float:
 
 def serve(root: Path, workers: int, db: str | None, kill_after: int | None = None) -> dict:
     """Runs/hour of serve on ``root`` (cluster start not counted) and what the kill thread did."""
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
     from host.facility import Facility, ServeOptions
+    from host.facility.serve import local_cluster
 
-    cluster = LocalCluster(
-        n_workers=workers,
-        threads_per_worker=1,
-        processes=True,
-        dashboard_address=None,
-        silence_logs=logging.ERROR,
-    )
+    cluster = local_cluster(workers, logging.ERROR)
     client = Client(cluster, timeout=120)
     client.run(lambda: __import__("host.thermal"))  # workers warm, as a serving facility's are
     facility = Facility(

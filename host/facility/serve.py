@@ -53,6 +53,23 @@ class InFlight:
     started: float
 
 
+def local_cluster(workers: int, silence_logs: int = logging.WARNING) -> Any:
+    """A LocalCluster of ``workers`` processes, one task thread each (a pipeline uses its own threads).
+    Dask's statistical profiler is off: sampling every thread's stack every 10 ms made the Python-heavy
+    pipelines 3x slower in a worker than in a plain process (measured: 28.5 s vs 9.6 s per thermal run)."""
+    import dask
+    from distributed import LocalCluster
+
+    with dask.config.set({"distributed.worker.profile.enabled": False}):
+        return LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            silence_logs=silence_logs,
+        )
+
+
 def unstaged(text: str, run_dir: Path) -> str:
     """An error names the staging view a pipeline ran in: name the run instead."""
     view = re.escape(str(run_dir.parent / f"{STAGING_PREFIX}{run_dir.name}-")) + r"[a-z_]+-[0-9a-f]{8}"
@@ -77,17 +94,11 @@ class Facility:
         log.info("facility serving", root=str(self.root), db=self.catalogue.url, requeued=requeued)
 
     def _start_client(self) -> Any:
-        from distributed import Client, LocalCluster
+        from distributed import Client
 
         if self.options.scheduler:
             return Client(self.options.scheduler, timeout=CLUSTER_START_TIMEOUT_S)
-        self._own_cluster = LocalCluster(
-            n_workers=self.options.workers,
-            threads_per_worker=1,  # one run's pipeline per process: the pipelines use their own threads
-            processes=True,
-            dashboard_address=None,
-            silence_logs=logging.WARNING,
-        )
+        self._own_cluster = local_cluster(self.options.workers)
         return Client(self._own_cluster, timeout=CLUSTER_START_TIMEOUT_S)
 
     def close(self) -> None:

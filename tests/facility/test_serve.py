@@ -26,11 +26,11 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def client():
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
-    cluster = LocalCluster(
-        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=logging.ERROR
-    )
+    from host.facility.serve import local_cluster
+
+    cluster = local_cluster(2, logging.ERROR)
     c = Client(cluster, timeout=120)
     yield c
     c.close()
