@@ -34,7 +34,7 @@ def series_by_plant(rows: list[dict[str, Any]], traits: tuple[str, ...]) -> dict
     return {p: {t: sorted(v, key=lambda r: r["time_utc"]) for t, v in ts.items()} for p, ts in out.items()}
 
 
-def plot_plant(plant: str, series: dict[str, list[dict]], out_dir: Path) -> Path:
+def plot_plant(plant: str, series: dict[str, list[dict]], out_dir: Path, missing: int = 0) -> Path:
     """One PNG: a panel per trait, trustworthy values filled, untrustworthy ones hollow and labelled."""
     import matplotlib
 
@@ -61,7 +61,8 @@ def plot_plant(plant: str, series: dict[str, list[dict]], out_dir: Path) -> Path
     axes[-1, 0].xaxis.set_major_formatter(mdates.DateFormatter("%m-%d %H:%M"))
     fig.autofmt_xdate()
     runs = len({(r["rig"], r["run_id"]) for rows in series.values() for r in rows})
-    fig.suptitle(f"plant {plant}: {runs} runs", fontsize=10)
+    gaps = f"; {missing} more without a finite value (failed checks)" if missing else ""
+    fig.suptitle(f"plant {plant}: {runs} runs{gaps}", fontsize=10)
     fig.tight_layout()
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / f"plant_{file_safe(plant)}.png"
@@ -75,4 +76,9 @@ def plot_plant(plant: str, series: dict[str, list[dict]], out_dir: Path) -> Path
 def plot_plants(
     rows: list[dict[str, Any]], out_dir: Path, traits: tuple[str, ...] = DEFAULT_TRAITS
 ) -> list[Path]:
-    return [plot_plant(p, s, Path(out_dir)) for p, s in sorted(series_by_plant(rows, traits).items())]
+    paths = []
+    for plant, series in sorted(series_by_plant(rows, traits).items()):
+        plotted = {(r["rig"], r["run_id"]) for ts in series.values() for r in ts}
+        seen = {(r["rig"], r["run_id"]) for r in rows if r["plant_id"] == plant and r["trait"] in traits}
+        paths.append(plot_plant(plant, series, Path(out_dir), missing=len(seen - plotted)))
+    return paths
