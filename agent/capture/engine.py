@@ -31,6 +31,7 @@ from typing import Any
 
 import structlog
 
+from agent.capture import plant_identity
 from agent.capture.journal import Journal, JournaledRun, RunJournal
 from agent.capture.plan_kinds import (
     Action,
@@ -750,6 +751,7 @@ class RunEngine:
     def _deliver(self, run: Run, step: Step, frameset: FrameSet, pose: dict[str, Any]) -> int:
         """Hand a frame set to the sink; a full spool suspends the run until there is room again
         (the frames wait in memory; the sink skips those already spooled when retried)."""
+        plant_identity.tag(run, step, frameset)  # the plant in view, into the frames' metadata
         while True:
             try:
                 return self.sink(run, step, frameset, pose)
