@@ -132,6 +132,7 @@ def registration_report(scene, result, metas, n: int, rng) -> None:
                 reg.trustworthy,
                 reg.pin_used,
                 time.perf_counter() - t0,
+                [r.split(" = ")[0] for r in reg.reasons],
             )
         )
     for with_pin, label in ((True, "with pin"), (False, "without pin (global, flagged)")):
@@ -142,6 +143,11 @@ def registration_report(scene, result, metas, n: int, rng) -> None:
         a = np.array([x[:4] for x in s])
         a[~np.isfinite(a)] = np.nan
         wrong = np.mean(a[:, 2] > 10)
+        trusted_wrong = sum(1 for x, row in zip(s, a, strict=True) if x[4] and row[2] > 10)
+        reasons = {}
+        for x in s:
+            for r in x[7]:
+                reasons[r] = reasons.get(r, 0) + 1
         print(
             f"registration {label} (n={len(s)}): RMSE median {np.nanmedian(a[:, 0]):.3f} mm (p90 "
             f"{np.nanpercentile(a[:, 0], 90):.3f}), one-way Chamfer median {np.nanmedian(a[:, 1]):.3f} mm, rotation "
@@ -150,6 +156,7 @@ def registration_report(scene, result, metas, n: int, rng) -> None:
             f"{sum(x[5] for x in s)}/{len(s)}; trustworthy {sum(x[4] for x in s)}/{len(s)}; "
             f"{np.mean([x[6] for x in s]):.1f} s each"
         )
+        print(f"   wrong and marked trustworthy: {trusted_wrong} (must be 0); flag reasons {reasons}")
         if with_pin:
             print(
                 "   targets: RMSE <= 0.5 mm median, rotation <= 2 deg (published: 0.59 +- 0.11 mm, Chamfer 1.04)"

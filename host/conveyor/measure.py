@@ -31,6 +31,7 @@ from host.cloud import statistical_outlier_removal
 from host.conveyor.track import Track
 
 GRID_M = 0.001
+MARGIN_CELLS = 5  # empty cells around the footprint's grid (> half the 5 x 5 closing kernel)
 
 
 @dataclass(frozen=True)
@@ -41,6 +42,7 @@ class MeasureOptions:
     min_coverage: float = 0.6  # the steep rim near the equator is seen edge-on and rarely measured
     completion_ratio: tuple[float, float] = (0.85, 1.2)
     height_range_m: tuple[float, float] = (0.012, 0.12)
+    max_dome_share: float = 0.3
 
 
 @dataclass
@@ -121,14 +123,33 @@ def fuse(track: Track, o: MeasureOptions) -> tuple[np.ndarray, np.ndarray, np.nd
     if len(p) > 50:
         ok = statistical_outlier_removal(p, k=20, std_ratio=2.0)
         p, c = p[ok], c[ok]
-        # a voxel mean does not average noise along the surface normal (noisy points spread over several
-        # voxels in depth): each point becomes the mean of its nearest raw points from every view instead
-        # (a ~2 mm patch of 20-30 views: noise / 5-10, curvature bias < 0.1 mm)
-        from scipy.spatial import cKDTree
-
-        _, idx = cKDTree(pts).query(p, k=min(48, len(pts)), workers=-1)
-        p = pts[idx].mean(axis=1)
+        p = surface_mean(p, pts)
     return p, c, (pts, cols), len(moved), refused
+
+
+def surface_mean(points: np.ndarray, raw: np.ndarray, k: int = 64, iterations: int = 4) -> np.ndarray:
+    """Each point moved along its surface normal to the mean of the raw points (all views) around it.
+
+    A voxel mean, or a plain mean of a point's nearest raw neighbours, does not remove the depth noise:
+    the neighbours are picked by 3-D distance from an already noisy point, so they share its error (the
+    window along the normal, ~1 mm, is narrower than the noise). Re-centring the window on the new
+    estimate a few times (mean shift along the normal) converges on the surface; moving only along the
+    normal keeps points from drifting along the skin. Normals from the point cloud itself (3 mm patches)."""
+    from scipy.spatial import cKDTree
+
+    if len(points) < 24 or len(raw) < k:
+        return points
+    _, nb = cKDTree(points).query(points, k=24, workers=-1)
+    local = points[nb] - points[nb].mean(axis=1, keepdims=True)
+    _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))
+    normal = vecs[:, :, 0]  # the direction of least spread
+    tree = cKDTree(raw)
+    out = points.copy()
+    for _ in range(iterations):
+        _, idx = tree.query(out, k=k, workers=-1)
+        along = np.einsum("nkj,nj->n", raw[idx] - out[:, None, :], normal) / k
+        out += normal * along[:, None]
+    return out
 
 
 def _voxel_merge(pts: np.ndarray, cols: np.ndarray, view_id: np.ndarray):
@@ -147,14 +168,17 @@ def _voxel_merge(pts: np.ndarray, cols: np.ndarray, view_id: np.ndarray):
     return points, colours, views
 
 
-def _top_grid(raw: np.ndarray, support: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(top height grid with NaN holes, measured mask, filled footprint mask) on a GRID_M grid.
+def _top_grid(raw: np.ndarray, support: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(top height grid with NaN holes, measured mask, filled footprint mask, grid origin) on a GRID_M grid.
 
     The top of a cell is the mean of the raw points of the surface cluster nearest its highest point
     (a plain maximum of noisy points would sit a noise sigma above the surface: +15 ml on a tuber).
     ``support`` (the cleaned voxel cloud) decides which cells are measured."""
-    lo = support[:, :2].min(axis=0) - 2 * GRID_M
-    shape = tuple(np.floor((support[:, :2].max(axis=0) - lo) / GRID_M).astype(int) + 3)
+    # a margin wider than the closing kernel: the background must stay one connected ring around the
+    # tuber, or the flood fill below takes the cut-off corners for holes in the footprint (the +6.8 %
+    # volume bias of issue 17: corners filled with rim heights)
+    lo = support[:, :2].min(axis=0) - MARGIN_CELLS * GRID_M
+    shape = tuple(np.floor((support[:, :2].max(axis=0) - lo) / GRID_M).astype(int) + 2 * MARGIN_CELLS + 1)
     ij = np.floor((raw[:, :2] - lo) / GRID_M).astype(int)
     inside = (ij >= 0).all(axis=1) & (ij[:, 0] < shape[0]) & (ij[:, 1] < shape[1])
     ij, z = ij[inside], raw[inside, 2]
@@ -197,23 +221,43 @@ def _top_grid(raw: np.ndarray, support: np.ndarray) -> tuple[np.ndarray, np.ndar
         sums = cv2.blur(vals, (3, 3))
         fill = np.where(counts > 0, sums / np.maximum(counts, 1e-9), np.nan)
         filled[holes] = fill[holes]
-    return filled, measured, footprint
+    return filled, measured, footprint, lo
 
 
-def _dome_semi_axes(proj: np.ndarray, z: np.ndarray, height: float) -> tuple[float, float]:
-    """Semi-axes along the footprint's principal axes of the ellipsoid through the upper half (0 if the
-    fit fails)."""
+def _dome_semi_axes(proj: np.ndarray, z: np.ndarray, height: float) -> tuple[float, float, np.ndarray]:
+    """Semi-axes along the footprint's principal axes of the ellipsoid through the upper half, and its
+    centre in those axes (0, 0 if the fit fails)."""
     c = height / 2
     up = z > 1.2 * c
     if up.sum() < 50:
-        return 0.0, 0.0
+        return 0.0, 0.0, np.zeros(2)
     centre = proj[up].mean(axis=0)
     xy = proj[up] - centre
     rhs = 1.0 - ((z[up] - c) / c) ** 2
     coef, *_ = np.linalg.lstsq(xy**2, rhs, rcond=None)
     if np.any(coef <= 0):
-        return 0.0, 0.0
-    return float(1 / np.sqrt(coef[0])), float(1 / np.sqrt(coef[1]))
+        return 0.0, 0.0, centre
+    return float(1 / np.sqrt(coef[0])), float(1 / np.sqrt(coef[1])), centre
+
+
+def extend_to_dome(top, footprint, lo, mean_xy, axes, dome) -> tuple[np.ndarray, np.ndarray, int]:
+    """The footprint grown to the fitted dome's outline, with the dome's heights in the added cells.
+
+    The band around the equator is seen edge-on (steep, its pixels dropped as flying or missing), so the
+    measured footprint falls short of the true outline by a few mm all round (-4 % volume on the
+    simulated belt); the dome fitted to the seen upper half knows where the outline is. Returns (top,
+    footprint, cells added); nothing is added when the fit failed."""
+    a, b, centre, height = dome
+    if a <= 0 or b <= 0:
+        return top, footprint, 0
+    ii, jj = np.meshgrid(np.arange(top.shape[0]), np.arange(top.shape[1]), indexing="ij")
+    xy = np.stack([lo[0] + (ii + 0.5) * GRID_M, lo[1] + (jj + 0.5) * GRID_M], -1) - mean_xy
+    u = xy @ axes.T - centre
+    r2 = (u[..., 0] / a) ** 2 + (u[..., 1] / b) ** 2
+    add = (r2 < 1.0) & ~footprint
+    top = top.copy()
+    top[add] = height / 2 * (1 + np.sqrt(1 - r2[add]))
+    return top, footprint | add, int(add.sum())
 
 
 def completed_volume(top: np.ndarray, footprint: np.ndarray, height: float) -> float:
@@ -261,7 +305,7 @@ def traits_of(points: np.ndarray, raw: np.ndarray, raw_colors: np.ndarray | None
     seen_length, seen_width = (hi - lo).tolist()
     if raw_colors is not None:  # a pin head stands 4 mm proud of the skin: not part of the tuber's height
         raw = raw[~colour_outliers(raw_colors)]
-    top, measured, footprint = _top_grid(raw, points)
+    top, measured, footprint, lo = _top_grid(raw, points)
     # the top: the 97th percentile of the top grid, corrected for a dome (on an ellipsoid the top 3 % of
     # the footprint lies within 0.75 % of the height of the apex); a push-pin head (~95 mm^2, 4 mm
     # proud) or a soil crumb on the apex covers less than 3 % and does not lift it
@@ -272,12 +316,15 @@ def traits_of(points: np.ndarray, raw: np.ndarray, raw_colors: np.ndarray | None
     smooth = cv2.blur(np.where(known, top, 0).astype(np.float32), (7, 7)) / np.maximum(weight, 1e-6)
     inner = footprint & (weight > 0.6)
     height = float(np.percentile(smooth[inner if inner.any() else footprint], 97.0)) / (1.0 - 0.03 / 4.0)
-    volume = completed_volume(top, footprint, height)
     # the outline at the equator is seen edge-on (steep, dropped as flying pixels): take length and width
     # from the dome's curvature too, an ellipsoid (x/a)^2 + (y/b)^2 + ((z - H/2) / (H/2))^2 = 1 fitted to
     # the upper half, and keep the larger of fitted and seen extents
-    fit_a, fit_b = _dome_semi_axes(proj, points[:, 2], height)
+    fit_a, fit_b, dome_centre = _dome_semi_axes(proj, points[:, 2], height)
     length, width = max(seen_length, 2 * fit_a), max(seen_width, 2 * fit_b)
+    grown, whole, added = extend_to_dome(
+        top, footprint, lo, points[:, :2].mean(axis=0), vt, (fit_a, fit_b, dome_centre, height)
+    )
+    volume = completed_volume(grown, whole, height)
     ellipsoid = float(np.pi / 6 * length * width * height)
     coverage = float(measured[footprint].mean())
     angle = float(np.degrees(np.arctan2(vt[0, 1], vt[0, 0])) % 180.0)
@@ -288,7 +335,8 @@ def traits_of(points: np.ndarray, raw: np.ndarray, raw_colors: np.ndarray | None
         "thickness_mm": round(height * 1000, 2),
         "volume_ml": round(volume * 1e6, 2),
         "volume_ellipsoid_ml": round(ellipsoid * 1e6, 2),
-        "footprint_area_mm2": round(float(footprint.sum()) * 1e6 * GRID_M * GRID_M, 1),
+        "footprint_area_mm2": round(float(whole.sum()) * 1e6 * GRID_M * GRID_M, 1),
+        "footprint_from_dome_mm2": round(added * 1e6 * GRID_M * GRID_M, 1),
         "top_coverage": round(coverage, 3),
         "seen_length_mm": round(seen_length * 1000, 2),
         "seen_width_mm": round(seen_width * 1000, 2),
@@ -321,6 +369,14 @@ def measure_track(track: Track, o: MeasureOptions = MeasureOptions()) -> TuberRe
     ratio = traits["volume_ml"] / max(traits["volume_ellipsoid_ml"], 1e-9)
     lo, hi = o.completion_ratio
     check("completion_vs_ellipsoid", lo <= ratio <= hi, round(ratio, 3), f"{lo}..{hi}")
+    from_dome = traits["footprint_from_dome_mm2"] / max(traits["footprint_area_mm2"], 1e-9)
+    check(
+        "footprint_from_dome",
+        from_dome <= o.max_dome_share,
+        round(from_dome, 3),
+        f"<= {o.max_dome_share} of the footprint extrapolated from the dome fit (else the volume rests on "
+        "an outline that was not seen)",
+    )
     h = traits["visible_height_mm"] / 1000
     check(
         "height",

@@ -40,7 +40,9 @@ def test_pin_guided_registration_picks_the_right_rotation():
     assert rotation_error_deg(result.transform, truth) < 2.0
     assert np.linalg.norm(result.transform[:3, 3] - truth[:3, 3]) < 0.002
     assert result.rmse_m < 0.0006 and result.chamfer_m < 0.0006 and result.trustworthy
-    assert len(result.candidates) == 36 and result.to_dict()["transform"][3] == [0, 0, 0, 1]
+    assert sum(c["name"].startswith("pin") for c in result.candidates) == 36
+    assert result.to_dict()["transform"][3] == [0, 0, 0, 1]
+    assert result.quality["pin_agreement"]["ok"] and result.quality["geometry_agreement"]["ok"]
 
 
 def test_without_a_pin_global_registration_is_flagged_less_certain():

@@ -1,0 +1,39 @@
+"""Registration of a partial RGB-D tuber cloud to its complete multi-view (SfM) twin, with no manual step.
+
+With a push-pin in both clouds (the 3DPotatoTwin protocol): the pin head is found in each cloud as the
+compact group of points whose chroma is far from the tuber's own skin (learnt per cloud, no colour
+constants); the pins' centres and outward surface normals fix the alignment up to a rotation about the
+pin normal. That rotation is searched (every ``step_deg``): each candidate is refined by point-to-plane
+ICP and scored by its trimmed RMSE and overlap; the best candidate wins and is refined by Open3D's
+coloured ICP (``lambda_geometric`` weights geometry against colour). The gap to the runner-up is kept:
+two candidates that fit equally well are an ambiguity, reported as such.
+
+Geometry-only candidates come from global registration (FPFH features + RANSAC) and from the principal
+axes of both clouds (four proper sign flips). Without a pin (or when one cloud shows none) they are the
+only candidates and the result is flagged ``certainty: "low"``; with a pin they are the independent
+cross-check of the pin-guided choice.
+
+Every result checks itself (:mod:`host.registration.checks`): fit, residuals against the clouds' own
+noise, the margin of the chosen rotation over its rivals, the pins still together after ICP and of one
+colour, agreement with the geometry-only choice; any failed check makes it ``trustworthy: false`` with
+the reason. Modules: ``pin`` (finding the head), ``geometry`` (candidates, ICP, fit measures),
+``checks``, ``core`` (``register``).
+
+Outputs (``RegistrationResult.to_dict``): the 4x4 transform taking the partial cloud onto the twin,
+inlier RMSE, one-way Chamfer distance (mean distance of the partial cloud's points to the twin), the
+candidates and their scores, ``trustworthy``, ``reasons`` and ``quality``.
+"""
+
+from host.registration.core import RegistrationOptions, RegistrationResult, register
+from host.registration.geometry import one_way_chamfer, rotation_error_deg
+from host.registration.pin import Pin, find_pin
+
+__all__ = [
+    "Pin",
+    "RegistrationOptions",
+    "RegistrationResult",
+    "find_pin",
+    "one_way_chamfer",
+    "register",
+    "rotation_error_deg",
+]
