@@ -286,10 +286,12 @@ def _device_checks(section: DeviceSection) -> list[tuple[str, str]]:
     """Option values a driver would only trip over later (a scene it cannot build, an odd width)."""
     options, out = section.options, []
     if section.driver.startswith("sim") and isinstance(getattr(options, "scene", None), str):
+        from agent.drivers.sim.camera import MOVING_SCENES
         from agent.drivers.sim.scene import SCENE_NAMES
 
-        if options.scene not in SCENE_NAMES:
-            out.append(("scene", f"unknown scene {quote(options.scene)}; known: {', '.join(SCENE_NAMES)}"))
+        known = SCENE_NAMES + (MOVING_SCENES if section.driver == "sim.rgbd" else ())
+        if options.scene not in known:
+            out.append(("scene", f"unknown scene {quote(options.scene)}; known: {', '.join(known)}"))
     travel = _travel(section)
     if travel is not None and any(v <= 0 for v in travel):
         key = "travel_mm" if hasattr(options, "travel_mm") else "max_travel_mm"

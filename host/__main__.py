@@ -164,6 +164,11 @@ DELEGATED = {
         "main",
         "the conveyor pipeline on a folder of colour + 16-bit depth PNGs with intrinsics",
     ),
+    "mapping": (
+        "host.mapping.__main__",
+        "main",
+        "UGV mapping of a greenhouse row from colour + depth PNGs (+ IMU)",
+    ),
     "cloud-traits": (
         "host.files.cloud_traits",
         "main_cloud_traits",

@@ -13,7 +13,7 @@ from host.runs import load_run
 log = structlog.get_logger("phenorig.process")
 
 
-PIPELINES = ("calibration", "stereo", "stems", "thermal", "turntable", "conveyor")
+PIPELINES = ("calibration", "stereo", "stems", "thermal", "turntable", "conveyor", "mapping")
 
 
 def run_kind(
@@ -38,6 +38,10 @@ def run_kind(
         kinds.append("turntable")
     elif {"color", "depth"} <= streams and "conveyor" in (scenes or set()) | (rigs or set()):
         kinds.append("conveyor")  # an RGB-D stream over a belt (sim scene, or a rig named conveyor*)
+    elif {"color", "depth"} <= streams and {"greenhouse", "ugv"} & ((scenes or set()) | (rigs or set())):
+        kinds.append(
+            "mapping"
+        )  # a UGV's RGB-D stream along a greenhouse row (sim scene, or a rig named ugv*)
     return kinds
 
 
@@ -65,7 +69,7 @@ def process_run(run_dir: Path, pipelines: list[str] | None = None, scale_prior=N
     streams = {f["stream"] for f in run.frames}
     poses = {k for f in run.frames for k in (f.get("pose") or {})}
     scenes = {(f.get("ground_truth") or {}).get("scene") for f in run.frames} - {None}
-    rigs = {"conveyor" for f in run.frames if "conveyor" in str(f.get("rig", ""))}
+    rigs = {r for f in run.frames for r in ("conveyor", "ugv") if r in str(f.get("rig", ""))}
     kinds = run_kind(streams, poses, scenes, (run.manifest.get("plan") or {}).get("kind"), rigs)
     if pipelines:
         unknown = set(pipelines) - set(PIPELINES)
@@ -107,4 +111,8 @@ def process_run(run_dir: Path, pipelines: list[str] | None = None, scale_prior=N
             from host.conveyor import process_conveyor_run
 
             summary["conveyor"] = process_conveyor_run(run.path)
+        elif kind == "mapping":
+            from host.mapping import process_mapping_run
+
+            summary["mapping"] = process_mapping_run(run.path)
     return summary

@@ -20,6 +20,7 @@ from agent.drivers.base import CameraSettings, Frame, FrameSet, SafeStateMixin, 
 from agent.errors import DeviceDisconnected, DeviceError, DeviceRejected, DeviceTimeout
 
 REFERENCE_EXPOSURE_US = 10_000.0  # the exposure at which the scene renders at its nominal brightness
+MOVING_SCENES = ("conveyor", "greenhouse")  # sim.rgbd only: scenes that move with time, in their own modules
 
 
 class SimCameraOptions(BaseModel):
@@ -88,10 +89,14 @@ class SimCamera(SafeStateMixin):
             from agent.drivers.sim.conveyor import open_conveyor
 
             self._scene, camera, world_to_cam = open_conveyor(self.options)
+        elif self.options.scene == "greenhouse":  # the UGV loops round a row: sim/greenhouse.py
+            from agent.drivers.sim.greenhouse import open_greenhouse
+
+            self._scene, camera, world_to_cam = open_greenhouse(self.options)
         else:
             self._scene = make_scene(self.options.scene, seed=self.options.seed)
             camera, world_to_cam = default_camera_for(self.options.scene)
-        if self.options.scene != "conveyor" and (
+        if self.options.scene not in ("conveyor", "greenhouse") and (
             self.options.width or self.options.height or self.options.fx
         ):
             w = self.options.width or camera.width
@@ -169,6 +174,8 @@ class SimCamera(SafeStateMixin):
 
     def _view(self, pose: dict[str, Any]) -> np.ndarray:
         """World-to-camera for the current stage pose (a gantry carries the camera by x/y/z mm)."""
+        if hasattr(self._scene, "current_world_to_cam"):  # the scene moves the camera (a vehicle)
+            return self._scene.current_world_to_cam()
         w2c = self._world_to_cam.copy()
         if "x_mm" in pose:
             offset = np.array([pose["x_mm"], pose["y_mm"], pose["z_mm"]]) / 1000.0
@@ -403,8 +410,8 @@ class SimRGBDCamera(SimCamera):
         shape = (self._camera.height, self._camera.width)
         self._color_noise = NoisePool(shape + (3,), self.options.noise_sigma, self.options.seed * 7 + 1)
         depth_sigma = (
-            0.0 if self.options.scene == "conveyor" else self.options.depth_noise_mm
-        )  # own D405 model
+            0.0 if self.options.scene in ("conveyor", "greenhouse") else self.options.depth_noise_mm
+        )  # own D405 / D435i models
         self._depth_noise = NoisePool(shape, depth_sigma, self.options.seed * 7 + 2, np.uint16)
         self._warm_up()
         self._t0_ns = time.monotonic_ns()
@@ -473,6 +480,12 @@ class SimRGBDCamera(SimCamera):
             )
         return out
 
+    def _scene_imu(self, t_from_ns: int, t_to_ns: int) -> list[dict[str, Any]]:
+        """The scene's IMU samples between two sensor ticks, stamped on the host clock like the frames."""
+        to_wall = time.time_ns() - time.monotonic_ns()
+        samples = self._scene.imu_between((t_from_ns - self._t0_ns) / 1e9, (t_to_ns - self._t0_ns) / 1e9)
+        return [{"t_ns": self._t0_ns + int(s.pop("t_s") * 1e9) + to_wall, **s} for s in samples]
+
     def grab(self, trigger: Trigger, timeout: float) -> FrameSet:
         self._require_open(timeout)
         previous_tick_ns = self._t0_ns + max(self._last_tick, 0) * int(1e9 / self.options.fps)
@@ -506,7 +519,9 @@ class SimRGBDCamera(SimCamera):
             "dropped_total": self.dropped,
             "connection_epoch": self.epoch,
         }
-        if self.options.imu:
+        if self.options.imu and hasattr(self._scene, "imu_between"):  # a moving vehicle's own IMU
+            extra["imu"] = self._scene_imu(previous_tick_ns, capture_mono_ns)
+        elif self.options.imu:
             extra["imu"] = self._imu_samples(w2c, previous_tick_ns, capture_mono_ns)
         return FrameSet(
             camera=self.name,

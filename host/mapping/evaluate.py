@@ -1,0 +1,134 @@
+"""Comparison with the simulator's truth: trajectory error (``evo``), plants and fruit matched and scored.
+
+The trajectory is aligned to the truth by evo's Umeyama alignment (SE(3), no scale) and scored by APE on
+the translation (RMSE and mean, metres). The same alignment (composed with the row frame) carries the map's
+plants and fruit into the world frame of the truth, where they are matched: plants by stem position along
+the row (within 15 cm), fruit by centre (within 2 cm, after removing the median offset of a first 3 cm matching), one to one, nearest first.
+
+A true fruit counts as *visible* if some frame showed at least ``VISIBLE_FRACTION`` of its disc (the
+simulator's per-frame fruit pixel counts against the disc's projected area); the count error is measured
+against the visible fruit.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+VISIBLE_FRACTION = 0.3
+
+
+def trajectory_error(times: np.ndarray, poses: np.ndarray, truth: np.ndarray) -> dict[str, Any]:
+    """APE (translation) of camera-to-map ``poses`` against camera-to-world ``truth``, after SE(3)
+    alignment; also the alignment map -> world."""
+    from evo.core import metrics
+    from evo.core.trajectory import PoseTrajectory3D
+
+    est = PoseTrajectory3D(poses_se3=list(poses), timestamps=np.asarray(times, float))
+    ref = PoseTrajectory3D(poses_se3=list(truth), timestamps=np.asarray(times, float))
+    r, t, _s = est.align(ref, correct_scale=False)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    align = np.eye(4)
+    align[:3, :3], align[:3, 3] = r, t
+    path = float(np.sum(np.linalg.norm(np.diff(truth[:, :3, 3], axis=0), axis=1)))
+    stats = {k: round(float(v), 4) for k, v in ape.get_all_statistics().items()}
+    return {"ape_m": stats, "rmse_m": stats["rmse"], "path_m": round(path, 2), "map_to_world": align}
+
+
+def visible_fruit(truth: dict[str, Any], frames_meta: list[dict[str, Any]], fx: float) -> set[int]:
+    """Ids of the true fruit some frame showed at least VISIBLE_FRACTION of."""
+    by_id = {f["id"]: f for f in truth["fruits"]}
+    best: dict[int, float] = {}
+    for meta in frames_meta:
+        gt = meta.get("ground_truth") or {}
+        pix = gt.get("fruit_pixels") or {}
+        if not pix:
+            continue
+        w2c = np.linalg.inv(np.asarray(gt["cam_to_world"]))
+        for key, count in pix.items():
+            f = by_id.get(int(key))
+            if f is None:
+                continue
+            z = float(w2c[2, :3] @ np.asarray(f["centre_m"]) + w2c[2, 3])
+            if z <= 0.05:
+                continue
+            disc = math.pi * (fx * f["radius_m"] / z) ** 2
+            best[f["id"]] = max(best.get(f["id"], 0.0), count / disc)
+    return {i for i, v in best.items() if v >= VISIBLE_FRACTION}
+
+
+def _match(est: np.ndarray, ref: np.ndarray, gate: float) -> list[tuple[int, int, float]]:
+    if not len(est) or not len(ref):
+        return []
+    d = np.linalg.norm(est[:, None, :] - ref[None, :, :], axis=2)
+    pairs, used_e, used_r = [], set(), set()
+    for flat in np.argsort(d, axis=None):
+        i, j = np.unravel_index(flat, d.shape)
+        if d[i, j] > gate:
+            break
+        if i in used_e or j in used_r:
+            continue
+        used_e.add(i)
+        used_r.add(j)
+        pairs.append((int(i), int(j), float(d[i, j])))
+    return pairs
+
+
+def _rel(est: float | None, true: float) -> float | None:
+    return None if est is None or true == 0 else abs(est - true) / true
+
+
+def score_plants(plants: list, row_to_world: np.ndarray, truth: dict[str, Any]) -> dict[str, Any]:
+    stems = np.array([row_to_world[:2, :2] @ p.stem_xy + row_to_world[:2, 3] for p in plants]).reshape(-1, 2)
+    true = truth["plants"]
+    ref = np.array([t["base_xy_m"] for t in true]).reshape(-1, 2)
+    errs: dict[str, list[float]] = {"height": [], "canopy_width": [], "volume": []}
+    for i, j, _d in _match(stems, ref, 0.15):
+        p, t = plants[i], true[j]
+        p.truth = t
+        if not p.trustworthy:
+            continue
+        for key, est, tv in (
+            ("height", p.height_m, t["height_m"]),
+            ("canopy_width", p.canopy_width_m, t["canopy_width_m"]),
+            ("volume", p.volume_m3, t["volume_m3"]),
+        ):
+            e = _rel(est, tv)
+            if e is not None:
+                errs[key].append(e)
+    out = {f"{k}_error_pct": round(100 * float(np.mean(v)), 2) if v else None for k, v in errs.items()}
+    out.update({"plants_true": len(true), "plants_found": len(plants), "plants_scored": len(errs["height"])})
+    return out
+
+
+def score_fruit(
+    fruits: list, row_to_world: np.ndarray, truth: dict[str, Any], visible: set[int]
+) -> dict[str, Any]:
+    centres = np.array([row_to_world[:3, :3] @ f.centre + row_to_world[:3, 3] for f in fruits]).reshape(-1, 3)
+    true = truth["fruits"]
+    ref = np.array([t["centre_m"] for t in true]).reshape(-1, 3)
+    pairs = _match(centres, ref, 0.03)
+    if len(pairs) >= 3:  # take out the map's residual local offset there, then match tightly
+        shift = np.median([ref[j] - centres[i] for i, j, _d in pairs], axis=0)
+        pairs = _match(centres + shift, ref, 0.02)
+    vol_err, rad_err = [], []
+    for i, j, _d in pairs:
+        fruits[i].truth = true[j]
+        vol_err.append(abs(fruits[i].volume_m3 - true[j]["volume_m3"]) / true[j]["volume_m3"])
+        rad_err.append(abs(fruits[i].radius_m - true[j]["radius_m"]) * 1000)
+    matched_true = {true[j]["id"] for _i, j, _d in pairs}
+    n_vis = len(visible)
+    return {
+        "fruit_true": len(true),
+        "fruit_visible": n_vis,
+        "fruit_found": len(fruits),
+        "fruit_matched": len(pairs),
+        "fruit_false": len(fruits) - len(pairs),
+        "fruit_missed_visible": len(visible - matched_true),
+        "count_error_pct": round(100 * abs(len(fruits) - n_vis) / n_vis, 2) if n_vis else None,
+        "volume_error_pct": round(100 * float(np.mean(vol_err)), 2) if vol_err else None,
+        "radius_error_mm": round(float(np.mean(rad_err)), 2) if rad_err else None,
+    }

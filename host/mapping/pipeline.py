@@ -1,0 +1,240 @@
+"""The mapping pipeline as plain steps: track -> close loops -> optimise -> integrate -> row frame ->
+filter -> OctoMap -> plants -> fruit -> (truth) -> products, each timed, with the checks that decide
+``trustworthy``."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import structlog
+from tqdm import tqdm
+
+from agent.errors import ReconstructionError
+from host.mapping import evaluate, fruit, fusion, plants
+from host.mapping.odometry import OdometryOptions, Tracker, close_loops, optimise
+
+log = structlog.get_logger("phenorig.mapping")
+
+
+@dataclass(frozen=True)
+class MappingOptions:
+    odometry: OdometryOptions = field(default_factory=OdometryOptions)
+    voxel_m: float = 0.005
+    integrate_depth_max_m: float = 1.6
+    octomap_m: float = 0.01
+    row_half_width_m: float = 0.45
+    floor_clearance_m: float = 0.025
+    max_lost_fraction: float = 0.02
+    max_loop_drift_fraction: float = 0.03
+    seed: int = 0
+
+
+@dataclass
+class MappingResult:
+    times: np.ndarray
+    poses: np.ndarray  # camera -> map
+    points: np.ndarray  # filtered dense map, row frame
+    colours: np.ndarray
+    row_points: np.ndarray
+    row_colours: np.ndarray
+    plants: list
+    fruits: list
+    octomap: dict[str, Any]
+    summary: dict[str, Any]
+
+
+class Timer:
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+
+    def __call__(self, name: str):
+        timer = self
+
+        class _Span:
+            def __enter__(self):
+                self.t0 = time.perf_counter()
+
+            def __exit__(self, *exc):
+                timer.seconds[name] = timer.seconds.get(name, 0.0) + time.perf_counter() - self.t0
+
+        return _Span()
+
+
+def _track(frames: Iterable, count: int | None, options: MappingOptions, timer: Timer, run: str):
+    tracker, metas, fx = None, [], None
+    bar = tqdm(frames, total=count, desc="mapping: tracking", unit="frame", leave=False, disable=None)
+    for frame in bar:
+        frame.check()
+        if tracker is None:
+            tracker, fx = Tracker(frame, options.odometry), frame.intrinsics.fx
+        with timer("odometry"):
+            tracker.track(frame)
+        metas.append(
+            {"ground_truth": frame.meta.get("ground_truth")} if frame.meta.get("ground_truth") else {}
+        )
+    if tracker is None:
+        raise ReconstructionError(f"{run}: no frames to map")
+    log.info("tracked", run=run, step="odometry", frames=len(metas), keyframes=len(tracker.traj.keyframes),
+             lost=tracker.traj.lost)  # fmt: skip
+    return tracker, metas, fx
+
+
+def _up_in_map(traj, poses: np.ndarray) -> np.ndarray | None:
+    g = np.array(traj.gravity_cam)
+    ok = np.all(np.isfinite(g), axis=1)
+    if ok.sum() < 3:
+        return None
+    return np.mean(np.einsum("nij,nj->ni", poses[ok, :3, :3], g[ok]), axis=0)
+
+
+def _checks(traj, n_frames: int, loop: dict, options: MappingOptions, path_m: float) -> list[dict[str, Any]]:
+    lost = traj.lost / max(n_frames, 1)
+    checks = [
+        {"check": "tracking", "passed": lost <= options.max_lost_fraction, "lost_frames": traj.lost,
+         "lost_fraction": round(lost, 4), "fallbacks": traj.fallbacks, "limit": options.max_lost_fraction},
+    ]  # fmt: skip
+    accepted = [r for r in traj.loops if r["accepted"]]
+    closes = (
+        len(traj.keyframes) > 2
+        and np.linalg.norm(traj.keyframes[-1].pose[:3, 3] - traj.keyframes[0].pose[:3, 3])
+        < options.odometry.loop_radius_m
+    )
+    if accepted:
+        drift = max(r["drift_m"] for r in accepted)
+        frac = drift / max(path_m, 1e-6)
+        checks.append({"check": "loop_closure_drift", "passed": frac <= options.max_loop_drift_fraction,
+                       "drift_m": drift, "drift_fraction": round(frac, 4), "loops": len(accepted),
+                       "limit": options.max_loop_drift_fraction, **loop})  # fmt: skip
+    elif closes or traj.loops:
+        checks.append({"check": "loop_closure_drift", "passed": False, "loops": 0,
+                       "candidates": len(traj.loops), "why": "the path returns but no loop closure was accepted: "
+                       "drift is not bounded"})  # fmt: skip
+    return checks
+
+
+def map_frames(
+    frames: Iterable, count: int | None = None, options: MappingOptions | None = None, run: str = "folder",
+    truth: dict[str, Any] | None = None,
+) -> MappingResult:  # fmt: skip
+    """Map an RGB-D(+IMU) sequence; with ``truth`` (the simulator's) also score it."""
+    options = options or MappingOptions()
+    timer = Timer()
+    rng = np.random.default_rng(options.seed)
+    wall0 = time.perf_counter()
+    tracker, metas, fx = _track(frames, count, options, timer, run)
+    traj = tracker.traj
+    with timer("loop_closure"):
+        close_loops(tracker, traj)
+        loop = optimise(traj)
+    poses = traj.frame_poses()
+    times = np.asarray(traj.times)
+    path_m = float(np.sum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)))
+    with timer("integration"):
+        dense, dense_cols, raw_points = fusion.integrate(
+            traj.keyframes, tracker.K, options.voxel_m, options.integrate_depth_max_m
+        )
+    if len(dense) < 1000:
+        raise ReconstructionError(f"{run}: the map has only {len(dense)} points: nothing to measure")
+    checks = _checks(traj, len(metas), loop, options, path_m)
+    with timer("filtering"):
+        up = _up_in_map(traj, poses)
+        if up is None:
+            up = -poses[0, :3, 1]  # no IMU: the first view's image-up
+            checks.append({"check": "gravity", "passed": True, "note": "no IMU: up from the first view"})
+        grav, floor = fusion.gravity_frame(dense, up, rng)
+        checks.append({"check": "floor", "passed": "floor_tilt_from_imu_deg" in floor, **floor})
+        g_pts = fusion.apply(grav, dense)
+        row_t, row_info = plants.row_frame(fusion.apply(grav, poses[:, :3, 3]), g_pts)
+        to_row = row_t @ grav
+        pts = fusion.apply(row_t, g_pts)
+        keep = fusion.statistical_filter(pts, 16, 2.0)
+        pts, cols = pts[keep], dense_cols[keep]
+        x_range = tuple(row_info["path_along_m"])
+        band = plants.pass_through(pts, options.row_half_width_m, x_range, options.floor_clearance_m)
+        row_pts, row_cols = pts[band], cols[band]
+    with timer("octomap"):
+        octo = fusion.octomap_store(pts, options.octomap_m)
+    with timer("plants"):
+        stems = plants.find_stems(row_pts)
+        plant_results = plants.measure_plants(row_pts, stems, x_range)
+    with timer("fruit"):
+        above = row_pts[:, 2] > 0.02
+        fruits, colour_model = fruit.find_fruit(row_pts[above], row_cols[above], rng)
+        centres = np.array([f.centre for f in fruits]).reshape(-1, 3)
+        for f, pid in zip(fruits, plants.assign_fruit(plant_results, centres), strict=True):
+            f.plant = pid
+    wall = time.perf_counter() - wall0
+    summary = _summary(run, traj, times, loop, checks, octo, len(dense), raw_points, plant_results, fruits,
+                       colour_model, row_info, timer, wall, metas)  # fmt: skip
+    result = MappingResult(times, poses, pts, cols, row_pts, row_cols, plant_results, fruits, octo, summary)
+    result.summary["map_to_row"] = to_row.round(6).tolist()
+    if truth is not None:
+        result.summary["truth"] = score(result, to_row, truth, metas, fx)
+    return result
+
+
+def _summary(run, traj, times, loop, checks, octo, n_dense, raw_points, plant_results, fruits, colour_model,
+             row_info, timer, wall, metas) -> dict[str, Any]:  # fmt: skip
+    duration = float(times[-1] - times[0]) + (float(np.median(np.diff(times))) if len(times) > 1 else 0.0)
+    processing = sum(timer.seconds.values())
+    dense_bytes = n_dense * fusion.POINT_BYTES
+    raw_bytes = raw_points * fusion.POINT_BYTES
+    octo = {**octo, "dense_cloud_points": n_dense, "dense_cloud_bytes": dense_bytes,
+            "memory_ratio_to_dense": round(octo["memory_bytes"] / max(dense_bytes, 1), 4),
+            "raw_keyframe_points": raw_points,
+            "memory_ratio_to_raw_keyframes": round(octo["memory_bytes"] / max(raw_bytes, 1), 4)}  # fmt: skip
+    reasons = [
+        f"{c['check']} failed" + (f": {c['why']}" if "why" in c else "") for c in checks if not c["passed"]
+    ]
+    if not plant_results:
+        reasons.append("no plants found along the row")
+    bad_fruit = sum(1 for f in fruits if not f.trustworthy)
+    checks.append(
+        {"check": "fruit_support", "passed": True, "fruit": len(fruits), "not_trustworthy": bad_fruit}
+    )
+    return {
+        "run": run,
+        "frames": len(metas),
+        "keyframes": len(traj.keyframes),
+        "duration_s": round(duration, 3),
+        "trustworthy": not reasons,
+        "reasons": reasons,
+        "quality": {"checks": checks},
+        "loop_closure": {**loop, "candidates": traj.loops},
+        "row": row_info,
+        "octomap": octo,
+        "plants": [p.row() for p in plant_results],
+        "plant_count": len(plant_results),
+        "fruit_count": len(fruits),
+        "fruit_trustworthy_count": len(fruits) - bad_fruit,
+        "fruit_volume_cm3": round(sum(f.volume_m3 for f in fruits) * 1e6, 1),
+        "colour_model": colour_model,
+        "timing_s": {k: round(v, 2) for k, v in timer.seconds.items()}
+        | {"reading_frames": round(max(wall - processing, 0.0), 2)},
+        "speed": {
+            "processing_s": round(processing, 2),
+            "sequence_s": round(duration, 2),
+            "realtime_ratio": round(duration / max(processing, 1e-9), 3),
+            "ms_per_frame": round(1000 * processing / max(len(metas), 1), 1),
+        },  # fmt: skip
+    }
+
+
+def score(result: MappingResult, to_row: np.ndarray, truth: dict[str, Any], metas: list, fx: float) -> dict:
+    """The simulator's truth against the result (see host.mapping.evaluate)."""
+    gts = [m.get("ground_truth") for m in metas]
+    if any(g is None or "cam_to_world" not in g for g in gts):
+        return {"note": "frames carry no true pose: trajectory and map not scored"}
+    ref = np.array([g["cam_to_world"] for g in gts], float)
+    traj = evaluate.trajectory_error(result.times, result.poses, ref)
+    row_to_world = traj.pop("map_to_world") @ np.linalg.inv(to_row)
+    visible = evaluate.visible_fruit(truth, metas, fx)
+    return {
+        "trajectory": traj,
+        "plants": evaluate.score_plants(result.plants, row_to_world, truth),
+        "fruit": evaluate.score_fruit(result.fruits, row_to_world, truth, visible),
+    }
