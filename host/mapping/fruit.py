@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 
 RADIUS_BOUNDS_M = (0.023, 0.030)
-SEARCH_BOUNDS_M = (0.019, 0.035)
+SEARCH_BOUNDS_M = (0.019, 0.035)  # RANSAC hypotheses outside these are dropped at once
+FREE_BOUNDS_M = (0.0215, 0.0315)  # the refined sphere's unconstrained radius must be a fruit's (+-1.5 mm)
 
 
 @dataclass
@@ -100,6 +101,11 @@ def _sphere_from(p: np.ndarray) -> tuple[np.ndarray, float] | None:
     return (c, math.sqrt(r2)) if r2 > 0 else None
 
 
+def _free_radius(p: np.ndarray, c: np.ndarray) -> float:
+    """The radius the points want about centre ``c`` (mean distance)."""
+    return float(np.mean(np.linalg.norm(p - c, axis=1)))
+
+
 def _refine(p: np.ndarray, c: np.ndarray, r: float, steps: int = 10) -> tuple[np.ndarray, float]:
     """Geometric least squares (Gauss-Newton) of centre and radius, radius held to the fruit bounds."""
     for _ in range(steps):
@@ -120,13 +126,22 @@ def ransac_spheres(
     p: np.ndarray, rng: np.random.Generator, tol_m: float = 0.003, min_points: int = 25, iterations: int = 250
 ) -> list[tuple[np.ndarray, float, np.ndarray]]:
     """Spheres (centre, radius, inlier mask over ``p``) found one after another in a point group."""
+    from scipy.spatial import cKDTree
+
     out = []
     remaining = np.arange(len(p))
-    while len(remaining) >= min_points:
+    misses = 0
+    while len(remaining) >= min_points and misses < 3:
         q = p[remaining]
+        tree = cKDTree(q)
         best, best_in = None, None
         for _ in range(iterations):
-            s = _sphere_from(q[rng.choice(len(q), 4, replace=False)])
+            # a seed point and three of its neighbours: a truss holds several fruit, four points drawn
+            # from the whole group would rarely lie on the same one
+            near = tree.query_ball_point(q[rng.integers(len(q))], 1.6 * SEARCH_BOUNDS_M[1])
+            if len(near) < 4:
+                continue
+            s = _sphere_from(q[rng.choice(near, 4, replace=False)])
             if s is None or not SEARCH_BOUNDS_M[0] <= s[1] <= SEARCH_BOUNDS_M[1]:
                 continue
             inl = np.abs(np.linalg.norm(q - s[0], axis=1) - s[1]) < tol_m
@@ -137,12 +152,16 @@ def ransac_spheres(
         c, r = _refine(q[best_in], best[0], float(np.clip(best[1], *RADIUS_BOUNDS_M)))
         inl = np.abs(np.linalg.norm(q - c, axis=1) - r) < tol_m
         if inl.sum() < min_points:
-            break
+            misses += 1  # the refined sphere lost its support: try again with fresh samples
+            continue
         c, r = _refine(q[inl], c, r)
-        mask = np.zeros(len(p), bool)
-        mask[remaining[inl]] = True
-        out.append((c, r, mask))
+        remaining_before = remaining
         remaining = remaining[~inl]
+        if not FREE_BOUNDS_M[0] <= _free_radius(q[inl], c) <= FREE_BOUNDS_M[1]:
+            continue  # held at a bound the points do not agree with: a leaf's curve, not a fruit
+        mask = np.zeros(len(p), bool)
+        mask[remaining_before[inl]] = True
+        out.append((c, r, mask))
     return out
 
 
@@ -181,6 +200,8 @@ def find_fruit(
             f = Fruit(
                 c, r, int(mask.sum()), rms, _coverage(inl, c), cand_lab[group][mask].mean(0).round(1).tolist()
             )
+            if f.coverage < min_coverage / 2:
+                continue  # a curved patch of something else, not a fruit
             if f.points < min_points:
                 f.trustworthy, f.reasons = False, [f"fitted on {f.points} points (< {min_points})"]
             if f.coverage < min_coverage:

@@ -117,8 +117,8 @@ def statistical_filter(pts: np.ndarray, neighbours: int = 16, std_ratio: float =
     return mask
 
 
-def octomap_store(pts: np.ndarray, resolution_m: float, path: Path | None = None) -> dict[str, Any]:
-    """Occupied voxels of ``pts`` in an OcTree; memory figures (and the ``.bt`` written to ``path``)."""
+def octomap_store(pts: np.ndarray, resolution_m: float) -> tuple[Any, dict[str, Any]]:
+    """Occupied voxels of ``pts`` in an OcTree: (tree, memory figures)."""
     import pyoctomap
 
     tree = pyoctomap.OcTree(float(resolution_m))
@@ -132,7 +132,11 @@ def octomap_store(pts: np.ndarray, resolution_m: float, path: Path | None = None
         "nodes": int(tree.size()),
         "memory_bytes": int(tree.memoryUsage()),
     }
-    if path is not None:
-        tree.writeBinary(str(path))
-        out["bt_bytes"] = Path(path).stat().st_size
-    return out
+    return tree, out
+
+
+def write_octomap(tree: Any, path: Path) -> int:
+    """The tree as a binary ``.bt`` (OctoMap's maximum-likelihood format); its size in bytes."""
+    if not tree.writeBinary(str(path)):
+        raise OSError(f"{path}: could not write the OctoMap")
+    return Path(path).stat().st_size

@@ -14,6 +14,12 @@ if that fails too it takes the IMU prediction and counts as *lost*. A frame that
 Open3D's information matrix). After the run, keyframes that are near in space but far apart along the path
 are registered to each other (loop closure candidates); accepted ones become uncertain edges and the graph
 is optimised. Poses are camera-to-map (map = the first camera frame).
+
+The IMU: the gyro bias is the gyro's mean while the vehicle stands at the start (VIO initialisation); then
+each pair of consecutive keyframes also gets a *gyro edge*, the gyro's rotation between them with its own
+(small) uncertainty and no say on translation. RGB-D odometry alone drifts in yaw (a sideways step and a
+small turn look alike to it; ~0.2 deg per keyframe here), the gyro does not; the optimiser, through the
+odometry edges' coupled rotation/translation information, moves the translations to agree.
 """
 
 from __future__ import annotations
@@ -25,6 +31,8 @@ from typing import Any
 import numpy as np
 
 from host.conveyor.frames import RGBDFrame
+
+GYRO_ANGLE_WALK = 2.5e-4  # rad/sqrt(s): a MEMS gyro's angle random walk (BMI055: 0.014 deg/s/sqrt(Hz))
 
 
 @dataclass(frozen=True)
@@ -38,8 +46,11 @@ class OdometryOptions:
     loop_radius_m: float = 0.6
     loop_deg: float = 35.0
     loop_min_path_m: float = 3.0
-    loop_min_fitness: float = 0.25
+    loop_min_fitness: float = 0.15
     track_width_px: int = 320  # odometry runs on images this wide (the TSDF gets the full frames)
+    still_m: float = 0.01  # the images see no more motion than this at a standstill (tracking jitter)
+    min_still_samples: int = 100  # 0.5 s at 200 Hz for a standstill gyro bias
+    gyro_sigma_floor_rad: float = 3e-4  # the least rotation uncertainty a gyro edge claims
 
 
 def _so3_exp(w: np.ndarray) -> np.ndarray:
@@ -93,6 +104,7 @@ class Trajectory:
     edges: list = field(default_factory=list)  # (source kf, target kf, T source->target, info, uncertain)
     loops: list[dict[str, Any]] = field(default_factory=list)
     gravity_cam: list[np.ndarray] = field(default_factory=list)  # mean accelerometer per frame (camera)
+    gyro_bias: dict[str, Any] = field(default_factory=dict)  # how the bias was found, and its value
 
     def frame_poses(self) -> np.ndarray:
         return np.stack(
@@ -120,6 +132,9 @@ class Tracker:
         self._velocity = np.eye(4)  # last frame-to-frame motion (prev -> cur in prev frame)
         self._path = 0.0
         self._kf_rgbd = None
+        self._still: list[np.ndarray] | None = []  # gyro samples while parked at the start (None: moved)
+        self._gyro_kf = np.eye(3)  # gyro rotation since the current keyframe
+        self._gyro_kf_s = 0.0
 
     def rgbd(self, color: np.ndarray, depth_mm: np.ndarray):
         """Open3D RGB-D image at tracking resolution (colour area-averaged, depth subsampled: no mixing
@@ -174,6 +189,36 @@ class Tracker:
         alpha = 1.0 / self._bias_n if self._bias_n < 30 else 1.0 / 30
         self.gyro_bias = self.gyro_bias + alpha * residual_rate
 
+    def _update_bias(self, pose, imu, prev_pose, prev_t: float, t: float) -> None:
+        """While the vehicle is still parked, the gyro's mean is its bias; when it moves off, that mean is
+        kept (>= ``min_still_samples``) or, without a standstill, the bias is learnt against the images."""
+        o = self.options
+        if self._still is not None:
+            gyro = np.array([s["gyro_rps"] for s in imu], float)
+            accel = np.array([s["accel_mps2"] for s in imu], float)
+            quiet = len(imu) >= 5 and accel.std(axis=0).max() < 0.06 and gyro.std(axis=0).max() < 0.012
+            if quiet and np.linalg.norm(pose[:3, 3]) < o.still_m:  # zero-velocity: IMU and images agree
+                self._still.extend(gyro)
+                return
+            if len(self._still) >= o.min_still_samples:
+                self.gyro_bias = np.mean(self._still, axis=0)
+                self.traj.gyro_bias = {"source": "standstill", "samples": len(self._still)}
+            else:
+                self.traj.gyro_bias = {"source": "learnt online (no standstill at the start)"}
+            self._still = None
+        if self.traj.gyro_bias.get("source") != "standstill":
+            self._learn_bias(prev_pose[:3, :3].T @ pose[:3, :3], imu, prev_t, t)
+
+    def _gyro_edge(self, k_new: int, rel: np.ndarray) -> None:
+        """An edge holding the gyro's rotation between two keyframes (translation left to the images)."""
+        if self._gyro_kf_s <= 0 or self.traj.gyro_bias.get("source") != "standstill":
+            return
+        t = rel.copy()
+        t[:3, :3] = self._gyro_kf
+        sigma = max(GYRO_ANGLE_WALK * math.sqrt(self._gyro_kf_s), self.options.gyro_sigma_floor_rad)
+        info = np.diag([1 / sigma**2] * 3 + [1e-6] * 3)
+        self.traj.edges.append((k_new, k_new - 1, t, info, False))
+
     def _new_keyframe(self, frame: RGBDFrame, rgbd, pose: np.ndarray) -> None:
         kf = Keyframe(frame.index, frame.t_s, pose, frame.color.copy(), frame.depth_mm.copy(), self._path)
         self.traj.keyframes.append(kf)
@@ -201,7 +246,9 @@ class Tracker:
         pred_rel[:3, 3] = self._velocity[:3, 3]
         pose = self._track_pose(rgbd, prev_rgbd, prev_pose, kf, pred_rel)
         if imu:
-            self._learn_bias(prev_pose[:3, :3].T @ pose[:3, :3], imu, prev_t, frame.t_s)
+            self._update_bias(pose, imu, prev_pose, prev_t, frame.t_s)
+            self._gyro_kf = self._gyro_kf @ gyro_rotation(imu, prev_t, frame.t_s, self.gyro_bias)
+            self._gyro_kf_s += frame.t_s - prev_t
         rel_prev = np.linalg.inv(prev_pose) @ pose
         self._path += float(np.linalg.norm(rel_prev[:3, 3]))
         self._velocity = rel_prev
@@ -231,6 +278,8 @@ class Tracker:
             info = self.information(rgbd, self._kf_rgbd, rel)
             self._new_keyframe(frame, rgbd, pose)
             self.traj.edges.append((k_prev + 1, k_prev, rel, info, False))  # source -> target
+            self._gyro_edge(k_prev + 1, rel)
+            self._gyro_kf, self._gyro_kf_s = np.eye(3), 0.0
             self.traj.frame_kf.append(k_prev + 1)
             self.traj.frame_rel.append(np.eye(4))
         else:
@@ -292,7 +341,7 @@ def optimise(traj: Trajectory) -> dict[str, Any]:
         graph.nodes.append(reg.PoseGraphNode(k.pose))
     for s, t, trans, info, uncertain in traj.edges:
         graph.edges.append(reg.PoseGraphEdge(s, t, trans, info, uncertain=uncertain))
-    if not any(e[4] for e in traj.edges):
+    if len(traj.keyframes) < 2:
         return {"optimised": False, "loop_edges": 0}
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     option = reg.GlobalOptimizationOption(
@@ -309,4 +358,10 @@ def optimise(traj: Trajectory) -> dict[str, Any]:
         moved.append(float(np.linalg.norm(node.pose[:3, 3] - k.pose[:3, 3])))
         k.pose = np.asarray(node.pose)
     kept = sum(1 for e in graph.edges if e.uncertain and e.confidence > 0.5)
-    return {"optimised": True, "loop_edges": kept, "max_keyframe_shift_m": round(max(moved), 4)}
+    gyro_edges = len(traj.edges) - len(traj.keyframes) + 1 - sum(1 for e in traj.edges if e[4])
+    return {
+        "optimised": True,
+        "loop_edges": kept,
+        "gyro_edges": gyro_edges,
+        "max_keyframe_shift_m": round(max(moved), 4),
+    }

@@ -45,6 +45,7 @@ class MappingResult:
     fruits: list
     octomap: dict[str, Any]
     summary: dict[str, Any]
+    octree: Any = None  # pyoctomap.OcTree of the filtered map
 
 
 class Timer:
@@ -128,8 +129,12 @@ def map_frames(
     tracker, metas, fx = _track(frames, count, options, timer, run)
     traj = tracker.traj
     with timer("loop_closure"):
+        optimise(traj)  # odometry + gyro edges first: loop candidates are then found from better poses
         close_loops(tracker, traj)
-        loop = optimise(traj)
+        loop = (
+            optimise(traj) if any(r["accepted"] for r in traj.loops) else {"optimised": True, "loop_edges": 0}
+        )
+        loop["gyro_bias"] = {**traj.gyro_bias, "rad_s": tracker.gyro_bias.round(6).tolist()}
     poses = traj.frame_poses()
     times = np.asarray(traj.times)
     path_m = float(np.sum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)))
@@ -157,7 +162,7 @@ def map_frames(
         band = plants.pass_through(pts, options.row_half_width_m, x_range, options.floor_clearance_m)
         row_pts, row_cols = pts[band], cols[band]
     with timer("octomap"):
-        octo = fusion.octomap_store(pts, options.octomap_m)
+        octree, octo = fusion.octomap_store(pts, options.octomap_m)
     with timer("plants"):
         stems = plants.find_stems(row_pts)
         plant_results = plants.measure_plants(row_pts, stems, x_range)
@@ -170,7 +175,9 @@ def map_frames(
     wall = time.perf_counter() - wall0
     summary = _summary(run, traj, times, loop, checks, octo, len(dense), raw_points, plant_results, fruits,
                        colour_model, row_info, timer, wall, metas)  # fmt: skip
-    result = MappingResult(times, poses, pts, cols, row_pts, row_cols, plant_results, fruits, octo, summary)
+    result = MappingResult(
+        times, poses, pts, cols, row_pts, row_cols, plant_results, fruits, octo, summary, octree
+    )
     result.summary["map_to_row"] = to_row.round(6).tolist()
     if truth is not None:
         result.summary["truth"] = score(result, to_row, truth, metas, fx)

@@ -110,8 +110,11 @@ def write_products(out: Path, result: Any) -> dict[str, str]:
     write_csv(files["fruit_csv"], [f.row(i) for i, f in enumerate(result.fruits)], FRUIT_HEADER)
     row_picture(files["picture"], result.row_points, result.row_colours, result.plants, result.fruits)
     paths = {k: str(v) for k, v in files.items()}
-    if result.octomap.get("bt_path"):
-        paths["octomap_bt"] = result.octomap["bt_path"]
+    if result.octree is not None:
+        from host.mapping.fusion import write_octomap
+
+        paths["octomap_bt"] = str(out / "map.bt")
+        result.summary["octomap"]["bt_bytes"] = write_octomap(result.octree, out / "map.bt")
     result.summary["files"] = paths
     files["summary"].write_text(json.dumps(result.summary, indent=2, default=_json_default) + "\n")
     return paths

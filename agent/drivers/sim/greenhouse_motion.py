@@ -3,8 +3,10 @@
 World frame: floor z = 0, the row along +x at y = 0 from x = 0 to ``row_length_m``. The vehicle drives a
 loop around the row: along the aisle at y = -aisle, a half circle round the row's end, back along
 y = +aisle, a half circle round its start (so a 20 m loop is a 6.2 m row with 0.9 m aisles). The RGB-D
-camera looks out of the vehicle's left side, i.e. always at the row. Speed wanders by ±10 % around its
-mean and the floor is not quite flat (sub-degree roll and pitch, a few mm of bounce).
+camera looks out of the vehicle's left side, i.e. always at the row. The vehicle stands for
+``standstill_s`` while the recording starts (as a UGV does for its IMU to initialise), then pulls away;
+speed wanders by ±10 % around its mean and the floor is not quite flat (sub-degree roll and pitch, a few
+mm of bounce).
 
 The IMU (a D435i carries a Bosch BMI055) sits in the camera housing; its axes are the camera's (OpenCV:
 x right, y down, z forward). Specific force and angular rate come from the exact motion, plus white
@@ -98,15 +100,19 @@ class VehicleMotion:
         speed_mps: float = 0.3,
         camera_height_m: float = 0.55,
         laps: float = 1.0,
+        standstill_s: float = 2.0,
     ):
         self.path, self.camera_height = path, float(camera_height_m)
-        self.duration_s = laps * path.length / speed_mps
-        # speed: mean plus two slow sinusoids (the driver is not a metronome)
+        self.standstill_s = float(standstill_s)  # parked while the recording starts (IMU initialisation)
+        self.duration_s = self.standstill_s + 1.0 + laps * path.length / speed_mps
+        # speed: mean plus two slow sinusoids (the driver is not a metronome), a 1 s ramp from standstill
         self._grid_t = np.arange(0.0, self.duration_s + 2.0, 0.005)
         f = rng.uniform(0.03, 0.12, 2)
         ph = rng.uniform(0, 2 * np.pi, 2)
         v = speed_mps * (1 + 0.06 * np.sin(2 * np.pi * f[0] * self._grid_t + ph[0]))
         v *= 1 + 0.04 * np.sin(2 * np.pi * f[1] * self._grid_t + ph[1])
+        ramp = np.clip(self._grid_t - self.standstill_s, 0.0, 1.0)
+        v *= ramp * ramp * (3 - 2 * ramp)
         s = np.concatenate([[0.0], np.cumsum((v[1:] + v[:-1]) / 2 * np.diff(self._grid_t))])
         self._grid_s = s * (laps * path.length / np.interp(self.duration_s, self._grid_t, s))
         self._bumps = {
@@ -116,8 +122,11 @@ class VehicleMotion:
         }
 
     def _wave(self, name: str, t: np.ndarray) -> np.ndarray:
+        """Floor bumps: they grow with the speed (nothing rocks a parked vehicle)."""
         amp, freq, phase = self._bumps[name]
-        return sum(a * np.sin(2 * np.pi * f * t + p) for a, f, p in zip(amp, freq, phase, strict=True))
+        moving = np.clip(t - self.standstill_s, 0.0, 1.0)
+        wave = sum(a * np.sin(2 * np.pi * f * t + p) for a, f, p in zip(amp, freq, phase, strict=True))
+        return wave * moving
 
     def cam_to_world(self, t) -> np.ndarray:
         """(N, 4, 4) camera-to-world at times ``t`` (s); a scalar gives (4, 4)."""

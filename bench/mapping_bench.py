@@ -1,0 +1,139 @@
+"""UGV mapping bench: the simulated greenhouse row looped round (20 m) by a D435i-like camera + IMU at 15 fps,
+mapped by host.mapping, every acceptance figure of issue 18 printed against the seed system's.
+
+    PYTHONPATH=. python bench/mapping_bench.py                 # seeds 11 12, 640x480, 20 m loop (~15 min idle)
+    PYTHONPATH=. python bench/mapping_bench.py --seeds 21 --row-length 2 --width 320 --height 240   # quick
+
+Seeds 11 and up were never used while tuning (tuning used 1 and 3). Speed is the mapping time (rendering
+the simulator's frames excluded) as a ratio to the sequence's real time at the stream's fps, with the share
+of each step. OctoMap memory (``OcTree::memoryUsage`` at 1 cm) is a ratio to the dense cloud (the TSDF's
+zero crossing, 15 bytes a point) and to the raw keyframe clouds (what a dense SLAM map without fusion keeps,
+the seed system's reference).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ACCEPT = {  # issue 18 acceptance (seed system's field figures in brackets)
+    "trajectory_rmse_m": (0.05, "0.21 m"),
+    "fruit_count_error_pct": (5.0, "14.36 %"),
+    "fruit_volume_error_pct": (8.0, "14.25 %"),
+    "plant_height_error_pct": (2.0, "3.86 %"),
+    "canopy_width_error_pct": (7.0, "14.34 %"),
+    "plant_volume_error_pct": (15.0, "27.14 %"),
+    "octomap_memory_ratio": (0.03, "3.3 % (-96.7 %)"),
+}
+
+
+def run_seed(seed: int, args) -> dict:
+    from agent.drivers.sim.greenhouse import GreenhouseScene
+    from host.mapping import MappingOptions, map_frames
+    from host.mapping.frames import greenhouse_stream
+    from host.mapping.products import write_products
+
+    scene = GreenhouseScene(seed, row_length_m=args.row_length, speed_mps=args.speed)
+    count = int(scene.duration_s() * args.fps)
+    t0 = time.perf_counter()
+    result = map_frames(
+        greenhouse_stream(scene, args.fps, args.width, args.height), count, MappingOptions(seed=seed),
+        run=f"bench-seed{seed}", truth=scene.truth(),
+    )  # fmt: skip
+    wall = time.perf_counter() - t0
+    if args.out:
+        write_products(Path(args.out) / f"seed{seed}", result)
+    s, truth = result.summary, result.summary["truth"]
+    return {
+        "seed": seed,
+        "loop_m": truth["trajectory"]["path_m"],
+        "frames": s["frames"],
+        "trustworthy": s["trustworthy"],
+        "reasons": s["reasons"],
+        "trajectory_rmse_m": truth["trajectory"]["rmse_m"],
+        "trajectory_mean_m": truth["trajectory"]["ape_m"]["mean"],
+        "loop_drift_m": next((c.get("drift_m") for c in s["quality"]["checks"] if c["check"] == "loop_closure_drift"), None),
+        "fruit": truth["fruit"],
+        "fruit_count_error_pct": truth["fruit"]["count_error_pct"],
+        "fruit_volume_error_pct": truth["fruit"]["volume_error_pct"],
+        "plants": truth["plants"],
+        "plant_height_error_pct": truth["plants"]["height_error_pct"],
+        "canopy_width_error_pct": truth["plants"]["canopy_width_error_pct"],
+        "plant_volume_error_pct": truth["plants"]["volume_error_pct"],
+        "octomap_memory_ratio": s["octomap"]["memory_ratio_to_dense"],
+        "octomap_ratio_to_raw": s["octomap"]["memory_ratio_to_raw_keyframes"],
+        "octomap": s["octomap"],
+        "speed": s["speed"],
+        "timing_s": s["timing_s"],
+        "wall_s": round(wall, 1),
+    }  # fmt: skip
+
+
+def _fmt(v, nd=3):
+    return "n/a" if v is None else f"{v:.{nd}f}" if isinstance(v, float) else str(v)
+
+
+def report(rows: list[dict], args) -> None:
+    print(f"\nUGV mapping bench: {len(rows)} unseen seeds, {args.width}x{args.height} at {args.fps:g} fps, "
+          f"{args.speed} m/s, row {args.row_length} m\n")  # fmt: skip
+    for r in rows:
+        f = r["fruit"]
+        print(f"seed {r['seed']}: loop {r['loop_m']} m, {r['frames']} frames, trustworthy {r['trustworthy']}"
+              + (f" ({'; '.join(r['reasons'])})" if r["reasons"] else ""))  # fmt: skip
+        print(f"  fruit: {f['fruit_found']} found / {f['fruit_visible']} visible / {f['fruit_true']} true; "
+              f"{f['fruit_matched']} matched, {f['fruit_false']} false, {f['fruit_missed_visible']} missed; "
+              f"radius error {_fmt(f['radius_error_mm'], 2)} mm")  # fmt: skip
+        p = r["plants"]
+        print(f"  plants: {p['plants_found']} found / {p['plants_true']} true, {p['plants_scored']} scored")
+        o = r["octomap"]
+        print(f"  octomap: {o['memory_bytes']} B in memory ({o['leaf_nodes']} leaves at {o['resolution_m']} m) vs "
+              f"dense cloud {o['dense_cloud_bytes']} B ({o['dense_cloud_points']} points): "
+              f"{100 * o['memory_ratio_to_dense']:.1f} %; vs raw keyframe clouds "
+              f"{100 * o['memory_ratio_to_raw_keyframes']:.2f} %")  # fmt: skip
+        sp, t = r["speed"], r["timing_s"]
+        shares = ", ".join(f"{k} {v:.1f} s ({100 * v / max(sp['processing_s'], 1e-9):.0f} %)" for k, v in t.items()
+                           if k != "reading_frames")  # fmt: skip
+        print(f"  speed: {sp['processing_s']} s for {sp['sequence_s']} s of stream = {sp['realtime_ratio']:.3f}x "
+              f"real time ({sp['ms_per_frame']} ms/frame); {shares}; sim rendering {t['reading_frames']} s "
+              "(not counted)")  # fmt: skip
+    print("\nfigure                      target     seed system   " + "  ".join(f"seed {r['seed']:>4}" for r in rows)
+          + "      mean  met")  # fmt: skip
+    for key, (target, seed_fig) in ACCEPT.items():
+        vals = [r[key] for r in rows]
+        good = [v for v in vals if v is not None]
+        mean = float(np.mean(good)) if good else None
+        met = mean is not None and mean <= target and len(good) == len(vals)
+        print(f"{key:<27} <= {target:<7g} {seed_fig:<13} " + "  ".join(f"{_fmt(v):>9}" for v in vals)
+              + f"  {_fmt(mean):>8}  {'yes' if met else 'NO'}")  # fmt: skip
+    speeds = [r["speed"]["realtime_ratio"] for r in rows]
+    print(f"{'speed (x real time)':<27} {'report':<10} {'-':<13} " + "  ".join(f"{v:>9.3f}" for v in speeds))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[11, 12])
+    ap.add_argument("--row-length", type=float, default=6.2, help="6.2 m gives a 20 m loop")
+    ap.add_argument("--speed", type=float, default=0.3)
+    ap.add_argument("--width", type=int, default=640)
+    ap.add_argument("--height", type=int, default=480)
+    ap.add_argument("--fps", type=float, default=15.0)
+    ap.add_argument("--out", type=Path, default=None, help="write each seed's products here")
+    ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
+    args = ap.parse_args(argv)
+    rows = []
+    for seed in args.seeds:
+        rows.append(run_seed(seed, args))
+        print(f"seed {seed} done in {rows[-1]['wall_s']} s", file=sys.stderr, flush=True)
+    report(rows, args)
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=2, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
