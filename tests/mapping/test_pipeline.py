@@ -140,7 +140,9 @@ def test_lost_tracking_is_flagged(row):
     tracker = Tracker(frames[0])
     for f in frames[:40]:
         if 28 <= f.index < 34:  # the camera sees nothing for 0.75 s (a lens cap, a cable fault)
-            f = type(f)(f.index, f.t_s, np.zeros_like(f.color), np.zeros_like(f.depth_mm), f.intrinsics, f.meta)
+            f = type(f)(
+                f.index, f.t_s, np.zeros_like(f.color), np.zeros_like(f.depth_mm), f.intrinsics, f.meta
+            )
         tracker.track(f)
     assert tracker.traj.lost >= 5
     checks = _checks(tracker.traj, 40, {}, MappingOptions(), 3.0)
