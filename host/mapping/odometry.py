@@ -156,17 +156,30 @@ class Tracker:
         """(T source->target, fitness, inlier rmse) of hybrid multi-scale odometry."""
         odo = self.o3d.t.pipelines.odometry
         criteria = [odo.OdometryConvergenceCriteria(n) for n in iterations]
-        res = odo.rgbd_odometry_multi_scale(
-            source, target, self.K_t, self.core.Tensor(init), 1000.0, self.options.depth_max_m, criteria
-        )
+        try:
+            res = odo.rgbd_odometry_multi_scale(
+                source, target, self.K_t, self.core.Tensor(init), 1000.0, self.options.depth_max_m, criteria
+            )
+        except RuntimeError:  # Open3D: "singular 6x6 system" when a view holds no usable depth
+            return init, 0.0, math.inf
         return res.transformation.numpy(), float(res.fitness), float(res.inlier_rmse)
 
     def information(self, source, target, t: np.ndarray) -> np.ndarray:
+        """Open3D's 6x6 information of an odometry edge; a weak one if there are no correspondences."""
         odo = self.o3d.t.pipelines.odometry
-        info = odo.compute_odometry_information_matrix(
-            source.depth, target.depth, self.K_t, self.core.Tensor(t), 0.02, 1000.0, self.options.depth_max_m
-        )
-        return info.numpy().astype(np.float64)
+        try:
+            info = odo.compute_odometry_information_matrix(
+                source.depth,
+                target.depth,
+                self.K_t,
+                self.core.Tensor(t),
+                0.02,
+                1000.0,
+                self.options.depth_max_m,
+            ).numpy()
+        except RuntimeError:
+            info = np.zeros((6, 6))
+        return info.astype(np.float64) + np.eye(6) * 1.0
 
     def _good(self, t: np.ndarray, fit: float, rmse: float, gyro_pred: np.ndarray) -> bool:
         o = self.options

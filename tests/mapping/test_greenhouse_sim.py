@@ -89,11 +89,14 @@ def test_sim_rgbd_streams_the_greenhouse_with_imu():
     try:
         fs1 = cam.grab(Trigger("t1", 0), timeout=10)
         fs2 = cam.grab(Trigger("t2", 0), timeout=10)
+        scene_pose = cam._scene.world_to_cam()  # the vehicle's pose at the last frame's time
+        later = cam._scene.world_to_cam(6.0)  # after the standstill it has driven off
     finally:
         cam.close()
     assert fs1.frames["depth"].image.shape == (120, 160) and fs1.frames["color"].image.shape == (120, 160, 3)
     assert fs2.extra["imu"] and all(len(s["gyro_rps"]) == 3 for s in fs2.extra["imu"])
     assert fs2.ground_truth["scene"] == "greenhouse" and "cam_to_world" in fs2.ground_truth
-    w1 = np.array(fs1.extra["camera_pose"]["world_to_cam"])
     w2 = np.array(fs2.extra["camera_pose"]["world_to_cam"])
-    assert not np.allclose(w1, w2)  # the vehicle moved between the frames
+    assert np.allclose(w2, scene_pose) and not np.allclose(w2, later)
+    stamps = np.array([s["t_ns"] for s in fs2.extra["imu"]])
+    assert np.allclose(np.diff(stamps), 5e6, atol=1e4)  # 200 Hz, on one clock
