@@ -6,9 +6,9 @@ mapped by host.mapping, every acceptance figure of issue 18 printed against the 
 
 Seeds 11 and up were never used while tuning (tuning used 1 and 3). Speed is the mapping time (rendering
 the simulator's frames excluded) as a ratio to the sequence's real time at the stream's fps, with the share
-of each step. OctoMap memory (``OcTree::memoryUsage`` at 1 cm) is a ratio to the dense cloud (the TSDF's
-zero crossing, 15 bytes a point) and to the raw keyframe clouds (what a dense SLAM map without fusion keeps,
-the seed system's reference).
+of each step. OctoMap memory (``OcTree::memoryUsage`` at 1 cm) and the stored ``.bt`` are ratios to the dense
+cloud (the TSDF's zero crossing, 15 bytes a point); the memory also to the raw keyframe clouds (what a dense
+SLAM map without fusion keeps).
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -28,7 +29,8 @@ ACCEPT = {  # issue 18 acceptance (seed system's field figures in brackets)
     "plant_height_error_pct": (2.0, "3.86 %"),
     "canopy_width_error_pct": (7.0, "14.34 %"),
     "plant_volume_error_pct": (15.0, "27.14 %"),
-    "octomap_memory_ratio": (0.03, "3.3 % (-96.7 %)"),
+    "octomap_memory_ratio": (0.03, "3.3 % (-96.7 %)"),  # OcTree in memory / dense cloud
+    "octomap_bt_ratio": (0.03, "3.3 % (-96.7 %)"),  # the stored .bt / dense cloud
 }
 
 
@@ -46,8 +48,8 @@ def run_seed(seed: int, args) -> dict:
         run=f"bench-seed{seed}", truth=scene.truth(),
     )  # fmt: skip
     wall = time.perf_counter() - t0
-    if args.out:
-        write_products(Path(args.out) / f"seed{seed}", result)
+    with tempfile.TemporaryDirectory() as tmp:  # products always written: the .bt's size is a figure
+        write_products(Path(args.out or tmp) / f"seed{seed}", result)
     s, truth = result.summary, result.summary["truth"]
     return {
         "seed": seed,
@@ -66,6 +68,7 @@ def run_seed(seed: int, args) -> dict:
         "canopy_width_error_pct": truth["plants"]["canopy_width_error_pct"],
         "plant_volume_error_pct": truth["plants"]["volume_error_pct"],
         "octomap_memory_ratio": s["octomap"]["memory_ratio_to_dense"],
+        "octomap_bt_ratio": round(s["octomap"]["bt_bytes"] / s["octomap"]["dense_cloud_bytes"], 4),
         "octomap_ratio_to_raw": s["octomap"]["memory_ratio_to_raw_keyframes"],
         "octomap": s["octomap"],
         "speed": s["speed"],
@@ -94,7 +97,8 @@ def report(rows: list[dict], args) -> None:
         print(f"  octomap: {o['memory_bytes']} B in memory ({o['leaf_nodes']} leaves at {o['resolution_m']} m) vs "
               f"dense cloud {o['dense_cloud_bytes']} B ({o['dense_cloud_points']} points): "
               f"{100 * o['memory_ratio_to_dense']:.1f} %; vs raw keyframe clouds "
-              f"{100 * o['memory_ratio_to_raw_keyframes']:.2f} %")  # fmt: skip
+              f"{100 * o['memory_ratio_to_raw_keyframes']:.2f} %; stored .bt {o['bt_bytes']} B = "
+              f"{100 * r['octomap_bt_ratio']:.2f} % of the dense cloud")  # fmt: skip
         sp, t = r["speed"], r["timing_s"]
         shares = ", ".join(f"{k} {v:.1f} s ({100 * v / max(sp['processing_s'], 1e-9):.0f} %)" for k, v in t.items()
                            if k != "reading_frames")  # fmt: skip

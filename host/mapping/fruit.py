@@ -59,6 +59,9 @@ class Fruit:
             "b": self.colour_lab[2],
             "trustworthy": self.trustworthy,
             "reasons": "; ".join(self.reasons),
+            "truth_id": ""
+            if self.truth is None
+            else self.truth["id"],  # simulated runs: the matched true fruit
         }
 
 
