@@ -9,7 +9,11 @@ prior; fits outside a slightly wider band are rejected), refined by least square
 inliers are removed and the next sphere sought until too few points remain.
 
 Each fruit records its points, residual RMS and how much of the sphere they cover (``coverage``: 1 -
-|mean unit vector|; 0.5 for a full hemisphere). Too few points or too little coverage -> not trustworthy.
+|mean unit vector|; 0.5 for a full hemisphere). A fit is a fruit only with half a hemisphere's coverage
+(0.5) and 60 points (a third of a hemisphere at 5 mm voxels); lesser fits are slivers: the gap between
+neighbours in a truss, a leaf's curve, a mostly hidden fruit (chosen on tuning seed 3: true fruit had
+coverage 0.69-0.92, false fits 0.12-0.48). Fruit are solid, so interpenetrating fits are one fruit. A fit
+with a surface residual over 2.5 mm is not trustworthy.
 """
 
 from __future__ import annotations
@@ -177,8 +181,9 @@ def find_fruit(
     pts: np.ndarray,
     colours: np.ndarray,
     rng: np.random.Generator,
-    min_points: int = 40,
-    min_coverage: float = 0.12,
+    min_points: int = 60,
+    min_coverage: float = 0.5,
+    max_rms_m: float = 0.0025,
 ) -> tuple[list[Fruit], dict[str, Any]]:
     """Fruit of the row cloud (row frame, metres) and a record of the colour model."""
     import open3d as o3d
@@ -192,7 +197,7 @@ def find_fruit(
         return [], info
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cand_pts))
     labels = np.asarray(pcd.cluster_dbscan(eps=0.012, min_points=6))
-    fruits = []
+    fruits, rejected = [], 0
     for label in range(labels.max() + 1):
         group = np.flatnonzero(labels == label)
         if len(group) < min_points // 2:
@@ -203,24 +208,23 @@ def find_fruit(
             f = Fruit(
                 c, r, int(mask.sum()), rms, _coverage(inl, c), cand_lab[group][mask].mean(0).round(1).tolist()
             )
-            if f.coverage < min_coverage / 2:
-                continue  # a curved patch of something else, not a fruit
-            if f.points < min_points:
-                f.trustworthy, f.reasons = False, [f"fitted on {f.points} points (< {min_points})"]
-            if f.coverage < min_coverage:
-                f.trustworthy = False
-                f.reasons.append(f"points cover too little of the sphere ({f.coverage:.2f})")
+            if f.coverage < min_coverage or f.points < min_points:
+                rejected += 1  # a sliver of sphere: a gap between neighbours, a leaf's curve, a hidden fruit
+                continue
+            if f.rms_m > max_rms_m:
+                f.trustworthy, f.reasons = False, [f"surface residual {1000 * f.rms_m:.1f} mm"]
             fruits.append(f)
     fruits = _merge_duplicates(fruits)
-    info["groups"] = int(labels.max() + 1)
+    info.update(groups=int(labels.max() + 1), rejected_fits=rejected)
     return fruits, info
 
 
-def _merge_duplicates(fruits: list[Fruit]) -> list[Fruit]:
-    """Two spheres whose centres are closer than the smaller radius are one fruit: keep the better-supported."""
+def _merge_duplicates(fruits: list[Fruit], overlap: float = 0.9) -> list[Fruit]:
+    """Fruit are solid: two fitted spheres that interpenetrate (centres closer than ``overlap`` x the sum of
+    their radii) cannot both be fruit; keep the better supported (more points)."""
     fruits = sorted(fruits, key=lambda f: -f.points)
     kept: list[Fruit] = []
     for f in fruits:
-        if all(np.linalg.norm(f.centre - k.centre) > min(f.radius_m, k.radius_m) for k in kept):
+        if all(np.linalg.norm(f.centre - k.centre) > overlap * (f.radius_m + k.radius_m) for k in kept):
             kept.append(f)
     return kept
