@@ -3,7 +3,8 @@
 The trajectory is aligned to the truth by evo's Umeyama alignment (SE(3), no scale) and scored by APE on
 the translation (RMSE and mean, metres). The same alignment (composed with the row frame) carries the map's
 plants and fruit into the world frame of the truth, where they are matched: plants by stem position along
-the row (within 15 cm), fruit by centre (within 2 cm, after removing the median offset of a first 3 cm matching), one to one, nearest first.
+the row (within 15 cm), fruit by centre within 2 cm after removing the local map offset (median over the fruit within 1 m along
+the row, each to its nearest truth within 6 cm), one to one, nearest first.
 
 A true fruit counts as *visible* if some frame showed at least ``VISIBLE_FRACTION`` of its disc (the
 simulator's per-frame fruit pixel counts against the disc's projected area); the count error is measured
@@ -77,6 +78,24 @@ def _match(est: np.ndarray, ref: np.ndarray, gate: float) -> list[tuple[int, int
     return pairs
 
 
+def _local_shift(est: np.ndarray, ref: np.ndarray, window_m: float = 1.0, gate_m: float = 0.06) -> np.ndarray:
+    """Per estimate, the median offset to the nearest truth of the estimates within ``window_m`` along the
+    row: the global (trajectory) alignment leaves a few cm of local map error over a 20 m loop, more than
+    the 2 cm matching gate; this takes it out without letting any estimate pick its own partner."""
+    shift = np.zeros_like(est)
+    if not len(est) or not len(ref):
+        return shift
+    d = np.linalg.norm(est[:, None, :] - ref[None, :, :], axis=2)
+    nearest = np.argmin(d, axis=1)
+    offset = ref[nearest] - est
+    ok = d[np.arange(len(est)), nearest] < gate_m
+    for i in range(len(est)):
+        near = ok & (np.abs(est[:, 0] - est[i, 0]) < window_m / 2)
+        if near.sum() >= 3:
+            shift[i] = np.median(offset[near], axis=0)
+    return shift
+
+
 def _rel(est: float | None, true: float) -> float | None:
     return None if est is None or true == 0 else abs(est - true) / true
 
@@ -110,10 +129,7 @@ def score_fruit(
     centres = np.array([row_to_world[:3, :3] @ f.centre + row_to_world[:3, 3] for f in fruits]).reshape(-1, 3)
     true = truth["fruits"]
     ref = np.array([t["centre_m"] for t in true]).reshape(-1, 3)
-    pairs = _match(centres, ref, 0.03)
-    if len(pairs) >= 3:  # take out the map's residual local offset there, then match tightly
-        shift = np.median([ref[j] - centres[i] for i, j, _d in pairs], axis=0)
-        pairs = _match(centres + shift, ref, 0.02)
+    pairs = _match(centres + _local_shift(centres, ref), ref, 0.02)
     vol_err, rad_err = [], []
     for i, j, _d in pairs:
         fruits[i].truth = true[j]
