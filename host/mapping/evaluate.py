@@ -89,10 +89,15 @@ def _local_shift(est: np.ndarray, ref: np.ndarray, window_m: float = 1.0, gate_m
     nearest = np.argmin(d, axis=1)
     offset = ref[nearest] - est
     ok = d[np.arange(len(est)), nearest] < gate_m
+    idx = np.flatnonzero(ok)
+    if len(idx) < 3:
+        return shift
     for i in range(len(est)):
-        near = ok & (np.abs(est[:, 0] - est[i, 0]) < window_m / 2)
-        if near.sum() >= 3:
-            shift[i] = np.median(offset[near], axis=0)
+        along = np.abs(est[idx, 0] - est[i, 0])
+        near = idx[along < window_m / 2]
+        if len(near) < 3:  # sparse fruit there: its three nearest along the row
+            near = idx[np.argsort(along)[:3]]
+        shift[i] = np.median(offset[near], axis=0)
     return shift
 
 

@@ -153,3 +153,20 @@ def test_greenhouse_runs_go_to_the_mapping_pipeline():
     assert run_kind({"color", "depth"}, set(), {"greenhouse"}) == ["mapping"]
     assert run_kind({"color", "depth"}, set(), set(), None, {"ugv"}) == ["mapping"]
     assert run_kind({"color", "depth"}, set(), {"conveyor"}) == ["conveyor"]
+
+
+def test_fruit_scoring_takes_out_the_local_map_offset_but_not_false_fits():
+    from host.mapping.evaluate import score_fruit
+    from host.mapping.fruit import Fruit
+
+    rng = np.random.default_rng(0)
+    true = [
+        {"id": i, "centre_m": [0.3 * i, 0.0, 0.3 + 0.01 * (i % 3)], "radius_m": 0.026, "volume_m3": 7.36e-5}
+        for i in range(12)
+    ]
+    offset = np.array([0.035, -0.02, 0.01])  # the map's local error there, beyond the 2 cm gate
+    found = [Fruit(np.add(t["centre_m"], offset + rng.normal(0, 0.002, 3)), 0.026, 200, 0.0015, 0.7, [0, 0, 0])
+             for t in true[:10]]  # fmt: skip
+    found.append(Fruit(np.array([1.05, 0.2, 0.9]), 0.025, 200, 0.0015, 0.7, [0, 0, 0]))  # not a fruit
+    score = score_fruit(found, np.eye(4), {"fruits": true}, {t["id"] for t in true})
+    assert score["fruit_matched"] == 10 and score["fruit_false"] == 1 and score["fruit_missed_visible"] == 2
