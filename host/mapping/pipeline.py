@@ -194,15 +194,25 @@ def _summary(run, traj, times, loop, checks, octo, n_dense, raw_points, plant_re
             "memory_ratio_to_dense": round(octo["memory_bytes"] / max(dense_bytes, 1), 4),
             "raw_keyframe_points": raw_points,
             "memory_ratio_to_raw_keyframes": round(octo["memory_bytes"] / max(raw_bytes, 1), 4)}  # fmt: skip
+    bad_fruit = sum(1 for f in fruits if not f.trustworthy)
+    rejected = int(colour_model.get("rejected_fits", 0))
+    supported = rejected <= max(
+        3, len(fruits) - bad_fruit
+    )  # more slivers than fruit: the count is unsupported
+    fruit_check = {
+        "check": "fruit_support",
+        "passed": supported,
+        "fruit": len(fruits),
+        "rejected_fits": rejected,
+    }
+    if not supported:
+        fruit_check["why"] = "most sphere fits were slivers: the fruit were seen too partially to count"
+    checks.append({**fruit_check, "not_trustworthy": bad_fruit})
     reasons = [
         f"{c['check']} failed" + (f": {c['why']}" if "why" in c else "") for c in checks if not c["passed"]
     ]
     if not plant_results:
         reasons.append("no plants found along the row")
-    bad_fruit = sum(1 for f in fruits if not f.trustworthy)
-    checks.append(
-        {"check": "fruit_support", "passed": True, "fruit": len(fruits), "not_trustworthy": bad_fruit}
-    )
     return {
         "run": run,
         "frames": len(metas),
