@@ -42,14 +42,15 @@ class RunFacts:
             streams=frozenset(f["stream"] for f in frames),
             poses=frozenset(k for f in frames for k in (f.get("pose") or {})),
             scenes=frozenset({(f.get("ground_truth") or {}).get("scene") for f in frames} - {None}),
-            rigs=frozenset("conveyor" for f in frames if "conveyor" in str(f.get("rig", ""))),
+            rigs=frozenset(r for f in frames for r in ("conveyor", "ugv") if r in str(f.get("rig", ""))),
             plan_kind=(run.manifest.get("plan") or {}).get("kind"),
         )
 
 
 def by_streams(facts: RunFacts) -> list[str]:
     """Pipelines from the streams: stereo pairs (stems with the stems scene), thermal with colour,
-    turntable multi-view, an RGB-D stream over a belt (sim scene, or a rig named conveyor*)."""
+    turntable multi-view, an RGB-D stream over a belt (sim scene, or a rig named conveyor*) or along a
+    greenhouse row (sim scene, or a rig named ugv*)."""
     streams = facts.streams
     kinds = []
     if {"left", "right"} <= streams:
@@ -62,6 +63,10 @@ def by_streams(facts: RunFacts) -> list[str]:
         kinds.append("turntable")
     elif {"color", "depth"} <= streams and "conveyor" in facts.scenes | facts.rigs:
         kinds.append("conveyor")
+    elif {"color", "depth"} <= streams and {"greenhouse", "ugv"} & (facts.scenes | facts.rigs):
+        kinds.append(
+            "mapping"
+        )  # a UGV's RGB-D stream along a greenhouse row (sim scene, or a rig named ugv*)
     return kinds
 
 
@@ -121,6 +126,12 @@ def _conveyor(run: RecordedRun, options: ProcessOptions) -> dict[str, Any]:
     return process_conveyor_run(run.path)
 
 
+def _mapping(run: RecordedRun, options: ProcessOptions) -> dict[str, Any]:
+    from host.mapping import process_mapping_run
+
+    return process_mapping_run(run.path)
+
+
 # pipeline name -> the function that processes a recorded run with it
 PIPELINES: dict[str, Callable[[RecordedRun, ProcessOptions], dict[str, Any]]] = {
     "calibration": _calibration,
@@ -129,6 +140,7 @@ PIPELINES: dict[str, Callable[[RecordedRun, ProcessOptions], dict[str, Any]]] = 
     "thermal": _thermal,
     "turntable": _turntable,
     "conveyor": _conveyor,
+    "mapping": _mapping,
 }
 
 
