@@ -39,7 +39,7 @@ def write_gantry_run(
     manifest = {
         "rig": rig,
         "run_id": run_id,
-        "plan": {"name": "gantry_thermal", "kind": "gantry", "targets": len(plants)},
+        "plan": {"name": "gantry_thermal", "kind": "gantry_raster", "targets": len(plants)},
         "status": "complete",
         "agent_state": "completed",
         "expected_frames": len(lines),
