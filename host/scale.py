@@ -332,14 +332,33 @@ def refine_rig_by_silhouettes(
     The cost is the mean metric miss of such rays (host.dense.hull_field, ``tolerated_misses`` views
     may disagree: thin leaves vanish edge-on); Nelder-Mead from the match-based rig. Few matches on a
     weakly textured object leave the axis a few degrees off; the outlines pin it down."""
-    from scipy.optimize import minimize
-
-    from host.dense import _sample, _signed_distance_px
-    from host.sfm import turntable_cam_from_table
-
     rng = np.random.default_rng(seed)
     names = sorted(masks, key=lambda n: angles_deg[n])
     chosen = names[:: max(1, len(names) // ray_views)][:ray_views]
+    rays = _silhouette_edge_rays(masks, chosen, camera_matrix, pixels_per_view, rng)
+    depths = np.linspace(0.3, 2.0, depth_samples) * rig.distance
+    cost = _silhouette_miss_cost(
+        rig, masks, angles_deg, names, camera_matrix, rays, depths, depth_samples, tolerated_misses
+    )
+    start = rig_params(rig.cam_from_table_at_zero)
+    before = cost(start)
+    fit = _nelder_mead_from_rig(cost, start)
+    pose = rig_from_params(fit.x, rig.distance)
+    change = math.degrees(math.acos(np.clip(pose[:3, 2] @ rig.axis_in_camera, -1.0, 1.0)))
+    log.info(
+        "turntable rig refined on silhouettes",
+        miss_before=round(before, 6),
+        miss_after=round(float(fit.fun), 6),
+        axis_change_deg=round(change, 3),
+        evaluations=fit.nfev,
+    )
+    return TurntableRig(
+        pose, pose[:3, 2].copy(), rig.distance, rig.rms_sampson_px, rig.matches, rig.pairs, "silhouettes"
+    )
+
+
+def _silhouette_edge_rays(masks, chosen, camera_matrix, pixels_per_view, rng) -> dict[str, np.ndarray]:
+    """Camera-frame ray directions through random object pixels near each chosen view's outline."""
     kernel = np.ones((5, 5), np.uint8)
     k_inv = np.linalg.inv(camera_matrix)
     rays = {}
@@ -351,7 +370,16 @@ def refine_rig_by_silhouettes(
             continue
         pick = rng.choice(len(u), min(pixels_per_view, len(u)), replace=False)
         rays[name] = np.column_stack([u[pick], v[pick], np.ones(len(pick))]) @ k_inv.T
-    depths = np.linspace(0.3, 2.0, depth_samples) * rig.distance
+    return rays
+
+
+def _silhouette_miss_cost(
+    rig, masks, angles_deg, names, camera_matrix, rays, depths, depth_samples, tolerated_misses
+):
+    """The silhouette-coherence cost of rig parameters: RMS metric miss of the edge rays."""
+    from host.dense import _sample, _signed_distance_px
+    from host.sfm import turntable_cam_from_table
+
     signed = {n: _signed_distance_px(masks[n]) for n in names}  # pixels, > 0 inside
     fx, fy, cx, cy = camera_matrix[0, 0], camera_matrix[1, 1], camera_matrix[0, 2], camera_matrix[1, 2]
     focal = 0.5 * (fx + fy)
@@ -382,27 +410,20 @@ def refine_rig_by_silhouettes(
             count += len(directions)
         return math.sqrt(total / max(count, 1))
 
-    start = rig_params(rig.cam_from_table_at_zero)
-    before = cost(start)
+    return cost
+
+
+def _nelder_mead_from_rig(cost, start: np.ndarray):
+    """Minimise ``cost`` by Nelder-Mead from ``start`` on a 2-degree initial simplex."""
+    from scipy.optimize import minimize
+
     step = math.radians(2.0)
     simplex = np.array([start, start + [step, 0, 0], start + [0, step, 0], start + [0, 0, step]])
-    fit = minimize(
+    return minimize(
         cost,
         start,
         method="Nelder-Mead",
         options={"initial_simplex": simplex, "xatol": math.radians(0.02), "fatol": 1e-7, "maxfev": 150},
-    )
-    pose = rig_from_params(fit.x, rig.distance)
-    change = math.degrees(math.acos(np.clip(pose[:3, 2] @ rig.axis_in_camera, -1.0, 1.0)))
-    log.info(
-        "turntable rig refined on silhouettes",
-        miss_before=round(before, 6),
-        miss_after=round(float(fit.fun), 6),
-        axis_change_deg=round(change, 3),
-        evaluations=fit.nfev,
-    )
-    return TurntableRig(
-        pose, pose[:3, 2].copy(), rig.distance, rig.rms_sampson_px, rig.matches, rig.pairs, "silhouettes"
     )
 
 
