@@ -189,6 +189,60 @@ def process_turntable_views(
     times: dict[str, float] = {}
     bound = log.bind(pipeline="turntable", kind=kind, views=len(views))
 
+    gap, intrinsics = _check_coverage_and_camera(views, options, quality)
+
+    start = time.perf_counter()
+    scene_masks, object_masks = _turntable_masks(views, kind, options, products)
+    times["masks"] = time.perf_counter() - start
+
+    posed, prior_poses = _prior_poses(views, options)
+    start = time.perf_counter()
+    sfm, scale_summary = _turntable_sfm(
+        image_root,
+        views,
+        intrinsics,
+        scene_masks,
+        object_masks,
+        posed,
+        prior_poses,
+        kind,
+        options,
+        gap,
+        quality,
+    )
+    times["sfm"] = time.perf_counter() - start
+    quality += [f"sfm/{q}" for q in sfm.quality]
+    save_sfm_products(sfm, products, "sparse")
+
+    start = time.perf_counter()
+    floor = _check_level(sfm.points, options, quality)
+    times["levelling"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    hull, inflate = _turntable_hull(sfm, views, object_masks, intrinsics, kind, options, posed, floor)
+    times["dense"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    summary: dict[str, Any] = {"kind": kind, "views": len(views), "largest_gap_deg": gap}
+    traits = _turntable_traits_and_clouds(
+        hull, views, sfm, intrinsics, kind, options, floor, inflate, quality, products
+    )
+    times["traits"] = time.perf_counter() - start
+
+    _fill_summary(summary, traits, sfm, scale_summary, quality, times, views, kind)
+    write_traits({"kind": kind, **traits, "quality": quality}, products)
+    write_json_atomic(products / "turntable_summary.json", summary)
+    summary["products"] = sorted(str(p.relative_to(products)) for p in products.iterdir())
+    bound.info(
+        "turntable products",
+        quality=len(quality),
+        **{k: v for k, v in traits.items() if isinstance(v, float)},
+    )
+    return summary
+
+
+def _check_coverage_and_camera(views: list[TurntableView], options: TurntableOptions, quality: list[str]):
+    """Largest ring gap (flagged if too wide) and the one camera's intrinsics shared by all views."""
     gap = largest_angle_gap([v.angle_deg for v in views])
     if gap > options.max_angle_gap_deg:
         quality.append(
@@ -198,8 +252,11 @@ def process_turntable_views(
     intrinsics = views[0].intrinsics
     if any(v.intrinsics != intrinsics for v in views):
         raise ReconstructionError("turntable/input: views have different intrinsics (one camera expected)")
+    return gap, intrinsics
 
-    start = time.perf_counter()
+
+def _turntable_masks(views: list[TurntableView], kind: str, options: TurntableOptions, products: Path):
+    """Scene and object masks of every view; the first view's object mask is saved as an overlay."""
     object_config = options.tuber_mask if kind == "tuber" else options.plant_mask
     scene_masks, object_masks = {}, {}
     for view in views:
@@ -209,8 +266,11 @@ def process_turntable_views(
         except ReconstructionError as error:
             raise ReconstructionError(f"turntable/masks: {view.name}: {error}") from None
     save_mask_overlay(views[0].image, object_masks[views[0].name], products / "mask_first_view.png")
-    times["masks"] = time.perf_counter() - start
+    return scene_masks, object_masks
 
+
+def _prior_poses(views: list[TurntableView], options: TurntableOptions):
+    """Whether every view carries a camera pose, and the per-view prior poses if so (else a scale prior is required)."""
     posed = all(v.cam_from_world_at_zero is not None for v in views)
     prior = options.scale_prior
     if not posed and not (prior.has_pot or prior.has_markers):
@@ -224,7 +284,13 @@ def process_turntable_views(
         if posed
         else None
     )
-    start = time.perf_counter()
+    return posed, prior_poses
+
+
+def _turntable_sfm(
+    image_root, views, intrinsics, scene_masks, object_masks, posed, prior_poses, kind, options, gap, quality
+):
+    """Structure from motion on the views; pose-less runs get their rig refined and are made metric."""
     try:
         sfm = run_sfm(
             image_root,
@@ -245,15 +311,11 @@ def process_turntable_views(
         _refine_rig(sfm, views, object_masks, kind)
     if not posed:
         scale_summary = _make_metric(sfm, views, options, quality)
-    times["sfm"] = time.perf_counter() - start
-    quality += [f"sfm/{q}" for q in sfm.quality]
-    save_sfm_products(sfm, products, "sparse")
+    return sfm, scale_summary
 
-    start = time.perf_counter()
-    floor = _check_level(sfm.points, options, quality)
-    times["levelling"] = time.perf_counter() - start
 
-    start = time.perf_counter()
+def _turntable_hull(sfm, views, object_masks, intrinsics, kind, options, posed, floor):
+    """The coloured visual hull of the object (top refined by photo-consistency for tubers), and its inflation."""
     images = {v.name: v.image for v in views}
     # ring order matters to the photo-consistency pairs
     poses = {v.name: sfm.cam_from_world[v.name] for v in views if v.name in sfm.cam_from_world}
@@ -277,10 +339,13 @@ def process_turntable_views(
     if options.refine_top and kind == "tuber":  # thin leaves are no height field
         hull = refine_top_by_photoconsistency(hull, images, poses, intrinsics.matrix)
     hull.colors = _colours(hull, images, poses, intrinsics.matrix)
-    times["dense"] = time.perf_counter() - start
+    return hull, inflate
 
-    start = time.perf_counter()
-    summary: dict[str, Any] = {"kind": kind, "views": len(views), "largest_gap_deg": gap}
+
+def _turntable_traits_and_clouds(
+    hull, views, sfm, intrinsics, kind, options, floor, inflate, quality, products
+):
+    """Tuber or plant traits of the hull; writes the mesh (tubers), dense cloud and its three-side plot."""
     if kind == "tuber":
         traits = tuber_traits(hull.vertices, hull.faces)
         _write_mesh(products / "tuber_mesh.ply", hull.vertices, hull.faces, hull.colors)
@@ -302,8 +367,11 @@ def process_turntable_views(
         products / "dense.png",
         title=f"{kind}: visual hull, {len(cloud_points)} points",
     )
-    times["traits"] = time.perf_counter() - start
+    return traits
 
+
+def _fill_summary(summary, traits, sfm, scale_summary, quality, times, views, kind) -> None:
+    """Add traits, SfM, scale, quality, stage times and the truth check (if any) to the run summary."""
     summary["traits"] = traits
     summary["sfm"] = sfm.summary()
     if scale_summary is not None:
@@ -314,15 +382,6 @@ def process_turntable_views(
     truth = views[0].ground_truth
     if truth:
         summary["truth_check"] = compare_with_truth(kind, traits, truth)
-    write_traits({"kind": kind, **traits, "quality": quality}, products)
-    write_json_atomic(products / "turntable_summary.json", summary)
-    summary["products"] = sorted(str(p.relative_to(products)) for p in products.iterdir())
-    bound.info(
-        "turntable products",
-        quality=len(quality),
-        **{k: v for k, v in traits.items() if isinstance(v, float)},
-    )
-    return summary
 
 
 def _refine_rig(sfm, views, object_masks, kind: str) -> None:
