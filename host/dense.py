@@ -164,6 +164,33 @@ def visual_hull(
     :func:`hull_field`.
     """
     low, high = (np.asarray(b, dtype=np.float64) for b in bounds)
+    field_at = _hull_field_function(masks, cam_from_world, camera_matrix, floor_plane, tolerated_misses)
+    coarse = max(voxel_size * 4, float(np.max(high - low)) / 48)
+    grid, inside = _coarse_hull_grid(field_at, low, high, coarse, max_grow)
+    fine, nodes, band = _fine_hull_field(field_at, grid, inside, coarse, voxel_size, inflate)
+    vertices, faces = marching_cubes(fine.field, fine.origin, fine.spacing)
+    if len(faces) == 0:
+        raise ReconstructionError("dense/hull: empty hull at the fine resolution")
+    colors = None
+    if images:
+        colors = colour_vertices(
+            vertices, vertex_normals(vertices, faces), images, cam_from_world, camera_matrix
+        )
+    mesh = HullMesh(vertices, faces, colors, fine)
+    log.info(
+        "visual hull",
+        nodes=len(nodes),
+        band_nodes=len(band),
+        vertices=len(vertices),
+        faces=len(faces),
+        volume_cm3=round(mesh.volume * 1e6, 3),
+        voxel_mm=voxel_size * 1e3,
+    )
+    return mesh
+
+
+def _hull_field_function(masks, cam_from_world, camera_matrix, floor_plane, tolerated_misses):
+    """The hull field at given nodes, clipped by the floor plane when one is given."""
 
     def field_at(nodes: np.ndarray) -> np.ndarray:
         values = hull_field(nodes, masks, cam_from_world, camera_matrix, tolerated_misses=tolerated_misses)
@@ -174,7 +201,11 @@ def visual_hull(
             )
         return values
 
-    coarse = max(voxel_size * 4, float(np.max(high - low)) / 48)
+    return field_at
+
+
+def _coarse_hull_grid(field_at, low: np.ndarray, high: np.ndarray, coarse: float, max_grow: int):
+    """Coarse pass: sample the field on a grid, growing the box while the hull touches a face."""
     touching = [True]
     for _ in range(max_grow + 1):
         grid = _grid(low, high, coarse)
@@ -203,6 +234,13 @@ def visual_hull(
             "dense/hull: the hull reaches the edge of the working volume (an object "
             "not seen by enough views, or masks that include background?)"
         )
+    return grid, inside
+
+
+def _fine_hull_field(
+    field_at, grid: HullGrid, inside: np.ndarray, coarse: float, voxel_size: float, inflate: float
+):
+    """Fine pass on the tightened box: the real field only in a band around the coarse surface, closed."""
     occupied = np.argwhere(inside)
     low_tight = grid.origin + (occupied.min(axis=0) - 1) * coarse
     high_tight = grid.origin + (occupied.max(axis=0) + 1) * coarse
@@ -225,25 +263,7 @@ def visual_hull(
     fine.field[[0, -1]] = -voxel_size
     fine.field[:, [0, -1]] = -voxel_size
     fine.field[:, :, [0, -1]] = -voxel_size
-    vertices, faces = marching_cubes(fine.field, fine.origin, fine.spacing)
-    if len(faces) == 0:
-        raise ReconstructionError("dense/hull: empty hull at the fine resolution")
-    colors = None
-    if images:
-        colors = colour_vertices(
-            vertices, vertex_normals(vertices, faces), images, cam_from_world, camera_matrix
-        )
-    mesh = HullMesh(vertices, faces, colors, fine)
-    log.info(
-        "visual hull",
-        nodes=len(nodes),
-        band_nodes=len(band),
-        vertices=len(vertices),
-        faces=len(faces),
-        volume_cm3=round(mesh.volume * 1e6, 3),
-        voxel_mm=voxel_size * 1e3,
-    )
-    return mesh
+    return fine, nodes, band
 
 
 def _grid(low: np.ndarray, high: np.ndarray, spacing: float) -> HullGrid:
