@@ -467,6 +467,73 @@ def refine_top_by_photoconsistency(
     valid_columns = np.isfinite(top)
     if valid_columns.sum() < 10:
         return hull
+    nx, ny = top.shape
+    fine_shape, step, fine_top, fine_valid, gx, gy = _fine_top_grid(top, valid_columns, grid, oversample)
+    normals = _height_field_normals(fine_top, step)
+    steep = normals[..., 2] < math.cos(math.radians(max_slope_deg))
+    active = fine_valid & ~steep
+    if active.sum() < 10:
+        return hull
+    names = [n for n in cam_from_world if n in images]
+    grey = {n: cv2.cvtColor(images[n], cv2.COLOR_RGB2GRAY).astype(np.float32) for n in names}
+    points_xy = np.stack([gx[active], gy[active]], axis=1)
+    top_active = fine_top[active].astype(np.float64)
+    facing = _facing_views(names, cam_from_world, points_xy, top_active, normals[active])
+    depths = np.arange(0.0, max_depth + 1e-12, depth_step)
+    pairs = _ring_pairs(names, pair_offsets)
+    scores = _photoconsistency_scores(
+        depths,
+        points_xy,
+        top_active,
+        names,
+        grey,
+        cam_from_world,
+        camera_matrix,
+        active,
+        fine_shape,
+        facing,
+        pairs,
+        window,
+        min_pairs,
+    )
+    cut, confident = _best_cut_depths(scores, depths, depth_step, min_score)
+    cut_map = np.full(fine_shape, np.nan, np.float32)
+    cut_map[active] = np.where(confident, cut, np.nan)
+    column_cut, column_ok = _smoothed_column_cuts(cut_map, smooth, oversample, nx, ny, valid_columns)
+    _cap_columns(field, grid, top, column_ok, column_cut)
+    vertices, faces = marching_cubes(field, grid.origin, grid.spacing)
+    refined = HullMesh(vertices, faces, None, HullGrid(grid.origin, grid.spacing, field))
+    log.info(
+        "top refinement",
+        columns_cut=int(column_ok.sum()),
+        mean_cut_mm=round(float(np.nanmean(np.where(column_ok, column_cut, np.nan))) * 1e3, 3),
+        confident_fraction=round(float(confident.mean()), 3),
+        volume_before_cm3=round(hull.volume * 1e6, 3),
+        volume_after_cm3=round(refined.volume * 1e6, 3),
+    )
+    return refined
+
+
+def _ring_pairs(names: list[str], pair_offsets: tuple[int, ...]) -> list[tuple[str, str]]:
+    """View pairs ``k`` apart on the ring for every offset ``k`` the ring is long enough for."""
+    return [
+        (names[i], names[(i + k) % len(names)])
+        for k in pair_offsets
+        for i in range(len(names))
+        if len(names) > 2 * k
+    ]
+
+
+def _cap_columns(field, grid: HullGrid, top, column_ok, column_cut) -> None:
+    """Lower the field's top in place to the cut height of every column with a confident cut."""
+    new_top = top - np.where(column_ok, column_cut, 0.0)
+    z_nodes = grid.origin[2] + grid.spacing * np.arange(field.shape[2])
+    cap = np.where(column_ok, new_top, np.inf)[:, :, None] - z_nodes[None, None, :]
+    np.minimum(field, cap.astype(np.float32), out=field)
+
+
+def _fine_top_grid(top: np.ndarray, valid_columns: np.ndarray, grid: HullGrid, oversample: int):
+    """The hull top resampled on a grid ``oversample`` times finer than the columns, with its x/y nodes."""
     filled = np.where(valid_columns, top, np.nanmin(top))
     # fine ortho grid over the columns
     nx, ny = top.shape
@@ -481,20 +548,19 @@ def refine_top_by_photoconsistency(
     xs = grid.origin[0] + step * np.arange(fine_shape[0])
     ys = grid.origin[1] + step * np.arange(fine_shape[1])
     gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    return fine_shape, step, fine_top, fine_valid, gx, gy
+
+
+def _height_field_normals(fine_top: np.ndarray, step: float) -> np.ndarray:
+    """Unit upward normals of a height field sampled every ``step`` metres."""
     slope_x, slope_y = np.gradient(fine_top.astype(np.float64), step)
     normals = np.stack([-slope_x, -slope_y, np.ones_like(slope_x)], axis=-1)
     normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
-    steep = normals[..., 2] < math.cos(math.radians(max_slope_deg))
-    active = fine_valid & ~steep
-    if active.sum() < 10:
-        return hull
-    names = [n for n in cam_from_world if n in images]
-    grey = {n: cv2.cvtColor(images[n], cv2.COLOR_RGB2GRAY).astype(np.float32) for n in names}
-    fx, fy, cx, cy = camera_matrix[0, 0], camera_matrix[1, 1], camera_matrix[0, 2], camera_matrix[1, 2]
-    points_xy = np.stack([gx[active], gy[active]], axis=1)
-    top_active = fine_top[active].astype(np.float64)
-    normals_active = normals[active]
-    # which views face each spot (the top is convex-ish: a normal test stands in for visibility)
+    return normals
+
+
+def _facing_views(names, cam_from_world, points_xy, top_active, normals_active) -> dict[str, np.ndarray]:
+    """Per view, which top points face it (the top is convex-ish: a normal test stands in for visibility)."""
     facing = {}
     for name in names:
         pose = cam_from_world[name]
@@ -502,15 +568,27 @@ def refine_top_by_photoconsistency(
         ray = centre - np.column_stack([points_xy, top_active])
         ray /= np.linalg.norm(ray, axis=1, keepdims=True)
         facing[name] = np.einsum("ij,ij->i", ray, normals_active) > 0.3
-    depths = np.arange(0.0, max_depth + 1e-12, depth_step)
+    return facing
+
+
+def _photoconsistency_scores(
+    depths,
+    points_xy,
+    top_active,
+    names,
+    grey,
+    cam_from_world,
+    camera_matrix,
+    active,
+    shape,
+    facing,
+    pairs,
+    window,
+    min_pairs,
+) -> np.ndarray:
+    """Mean windowed ZNCC of the facing view pairs at every tested depth below every active top point."""
+    fx, fy, cx, cy = camera_matrix[0, 0], camera_matrix[1, 1], camera_matrix[0, 2], camera_matrix[1, 2]
     scores = np.full((len(depths), len(top_active)), -1.0, np.float32)
-    pairs = [
-        (names[i], names[(i + k) % len(names)])
-        for k in pair_offsets
-        for i in range(len(names))
-        if len(names) > 2 * k
-    ]
-    shape = fine_shape
     image_of = np.zeros(shape, np.float32)
     for level, depth in enumerate(tqdm(depths, desc="top refinement", unit="level", leave=False)):
         z = top_active - depth
@@ -534,6 +612,11 @@ def refine_top_by_photoconsistency(
             total[both] += similarity[both]
             count[both] += 1
         scores[level] = np.where(count >= min_pairs, total / np.maximum(count, 1), -1.0)
+    return scores
+
+
+def _best_cut_depths(scores: np.ndarray, depths: np.ndarray, depth_step: float, min_score: float):
+    """Best-scoring cut depth per point (parabolic sub-step) and whether its score is confident."""
     best = np.argmax(scores, axis=0)
     best_score = scores[best, np.arange(len(best))]
     # parabola through the neighbours of the best level for a sub-step depth
@@ -547,8 +630,11 @@ def refine_top_by_photoconsistency(
     )
     cut = (best + np.clip(offset, -0.5, 0.5)) * depth_step
     confident = best_score >= min_score
-    cut_map = np.full(shape, np.nan, np.float32)
-    cut_map[active] = np.where(confident, cut, np.nan)
+    return cut, confident
+
+
+def _smoothed_column_cuts(cut_map, smooth: int, oversample: int, nx: int, ny: int, valid_columns):
+    """Robustly smoothed cuts (median of the confident ones around) per hull column, and where to apply them."""
     # robust smoothing: median of the confident cuts around each column
     cut_filled = np.where(np.isfinite(cut_map), cut_map, 0).astype(np.float32)
     weight = np.isfinite(cut_map).astype(np.float32)
@@ -561,21 +647,7 @@ def refine_top_by_photoconsistency(
     column_ok = (
         cv2.boxFilter(weight, -1, (5, 5))[::oversample, ::oversample][:nx, :ny] > 0.5
     ) & valid_columns
-    new_top = top - np.where(column_ok, column_cut, 0.0)
-    z_nodes = grid.origin[2] + grid.spacing * np.arange(field.shape[2])
-    cap = np.where(column_ok, new_top, np.inf)[:, :, None] - z_nodes[None, None, :]
-    np.minimum(field, cap.astype(np.float32), out=field)
-    vertices, faces = marching_cubes(field, grid.origin, grid.spacing)
-    refined = HullMesh(vertices, faces, None, HullGrid(grid.origin, grid.spacing, field))
-    log.info(
-        "top refinement",
-        columns_cut=int(column_ok.sum()),
-        mean_cut_mm=round(float(np.nanmean(np.where(column_ok, column_cut, np.nan))) * 1e3, 3),
-        confident_fraction=round(float(confident.mean()), 3),
-        volume_before_cm3=round(hull.volume * 1e6, 3),
-        volume_after_cm3=round(refined.volume * 1e6, 3),
-    )
-    return refined
+    return column_cut, column_ok
 
 
 def _sample_image(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
