@@ -61,6 +61,17 @@ def _mark(exc: BaseException, path: str) -> None:
         pass
 
 
+def _joined(parent: tuple[str, ...], name: str) -> tuple[str, ...]:
+    """The path of ``name`` inside ``parent``. A qualified name (``thermal/registration``) whose first part
+    is already on the path continues from there, so ``thermal`` > ``thermal/run`` > ``thermal/registration``
+    reads ``thermal/registration``, not ``thermal/thermal/run/thermal/registration``."""
+    parts = tuple(name.split("/"))
+    segments = tuple("/".join(parent).split("/")) if parent else ()
+    if parts[0] in segments:
+        return segments[: segments.index(parts[0])] + parts
+    return segments + parts
+
+
 @contextmanager
 def stage(
     name: str,
@@ -73,7 +84,7 @@ def stage(
     """Run a block as the named stage (see the module doc). ``level``: the log level of its line."""
     if not name or not isinstance(name, str):
         raise ValueError("a stage needs a name")
-    path = _path.get() + (name,)
+    path = _joined(_path.get(), name)
     token = _path.set(path)
     timer = StageTimer(name=name, path="/".join(path), started=time.perf_counter())
     ok = False

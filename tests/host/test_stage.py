@@ -63,3 +63,12 @@ def test_the_cli_boundary_prints_the_stage(monkeypatch, capsys):
     assert main(["probe"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1] == "error: probe: [probe/fit] too few points"
+
+
+def test_a_qualified_stage_inside_its_own_pipeline_is_not_repeated():
+    with stage("thermal"):
+        with stage("thermal/run"):
+            with stage("thermal/registration"):
+                with stage("features") as inner:
+                    assert current_stage() == "thermal/registration/features"
+    assert inner.path == "thermal/registration/features"
