@@ -51,7 +51,7 @@ def process_stems_run(
     from tqdm import tqdm
 
     from host.runs import load_run
-    from host.stereo import _geometry_from_metadata, _stereo_pairs, match_range_for, reconstruct_pair
+    from host.stereo import _stereo_pairs, match_range_for, pair_inputs, reconstruct_pair
 
     run = load_run(run_dir)
     pairs = _stereo_pairs(run.frames)
@@ -60,14 +60,7 @@ def process_stems_run(
     products = run.products
     rows, failures = [], []
     for left_meta, right_meta in tqdm(pairs, desc="stem pairs", unit="pair"):
-        left, right = run.image(left_meta), run.image(right_meta)
-        if left.ndim == 3:
-            left, right = cv2.cvtColor(left, cv2.COLOR_RGB2BGR), cv2.cvtColor(right, cv2.COLOR_RGB2BGR)
-        geometry = (
-            {"calibration": calibration}
-            if calibration is not None
-            else _geometry_from_metadata(left_meta, run.path)
-        )
+        left, right, geometry = pair_inputs(run, left_meta, right_meta, calibration)
         stereo = reconstruct_pair(
             left,
             right,

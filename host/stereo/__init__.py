@@ -47,6 +47,7 @@ from host.stereo.run import (
     _stereo_pairs,
     main_stereo,
     match_range_for,
+    pair_inputs,
     process_stereo_run,
 )
 
@@ -68,6 +69,7 @@ __all__ = [
     "load_middlebury_scene",
     "main_stereo",
     "match_range_for",
+    "pair_inputs",
     "params_for_range",
     "params_for_rig",
     "process_stereo_run",

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -65,6 +66,20 @@ def _geometry_from_metadata(left_meta: dict, run_dir: Path) -> dict:
     }
 
 
+def pair_inputs(run: Any, left_meta: dict, right_meta: dict, calibration: Any = None) -> tuple:
+    """A recorded pair as the stereo pipeline takes it: both images in OpenCV's BGR order (frames are
+    stored RGB) and its geometry (the given calibration, else the one its metadata names)."""
+    left, right = run.image(left_meta), run.image(right_meta)
+    if left.ndim == 3:
+        left, right = cv2.cvtColor(left, cv2.COLOR_RGB2BGR), cv2.cvtColor(right, cv2.COLOR_RGB2BGR)
+    geometry = (
+        {"calibration": calibration}
+        if calibration is not None
+        else _geometry_from_metadata(left_meta, run.path)
+    )
+    return left, right, geometry
+
+
 def match_range_for(
     left_meta: dict, override: tuple[float, float] | None = None
 ) -> tuple[float, float] | None:
@@ -100,16 +115,7 @@ def process_stereo_run(
     summaries = []
     maps_cache: dict = {}
     for left_meta, right_meta in tqdm(pairs, desc="stereo pairs", unit="pair"):
-        # frames are stored RGB; the pipeline works in OpenCV's BGR order
-        left = run.image(left_meta)
-        right = run.image(right_meta)
-        if left.ndim == 3:
-            left, right = cv2.cvtColor(left, cv2.COLOR_RGB2BGR), cv2.cvtColor(right, cv2.COLOR_RGB2BGR)
-        geometry = (
-            {"calibration": calibration}
-            if calibration is not None
-            else _geometry_from_metadata(left_meta, run.path)
-        )
+        left, right, geometry = pair_inputs(run, left_meta, right_meta, calibration)
         match_range = match_range_for(left_meta, match_depth_range_m)
         maps = None
         if geometry.get("calibration") is not None:
