@@ -27,6 +27,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from agent.errors import ReconstructionError  # noqa: E402
+from bench.robustness.seeds import add_seed_arguments, chosen_seeds  # noqa: E402
 from host.stems import (  # noqa: E402
     match_to_truth,
     measure_stems_in_cloud,
@@ -162,14 +163,10 @@ def summarise(rows: list[dict], title: str) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="2/3 resolution, 3 tuning and 5 report seeds")
-    parser.add_argument("--report-seeds", type=int, nargs="*", default=None)
-    parser.add_argument("--tuning-seeds", type=int, nargs="*", default=None)
+    add_seed_arguments(parser, "2/3 resolution, 3 tuning and 5 report seeds")
     args = parser.parse_args(argv)
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.ERROR))
-    tuning = args.tuning_seeds if args.tuning_seeds is not None else TUNING_SEEDS[: 3 if args.quick else None]
-    report = args.report_seeds if args.report_seeds is not None else REPORT_SEEDS[: 5 if args.quick else None]
-    assert not set(tuning) & set(report), "tuning and report seeds must be disjoint"
+    tuning, report = chosen_seeds(args, TUNING_SEEDS, REPORT_SEEDS, 3, 5)
     print(f"stems robustness: tuning seeds {tuning}; report seeds {report}")
     if tuning:
         summarise(run(tuning, args.quick), "tuning seeds")
