@@ -40,8 +40,10 @@ def db_url_of(args: argparse.Namespace, create: bool) -> str:
         if not args.runs.is_dir():
             raise StorageError(f"{args.runs}: not a folder of recorded runs")
         url = default_db_url(args.runs)
-    if not create and url.startswith("sqlite:///") and not Path(url[len("sqlite:///") :]).is_file():
-        raise StorageError(f"no catalogue at {url[len('sqlite:///') :]} (python -m host serve makes it)")
+    # an SQLite file, named as sqlite:///PATH or as a plain path (host.catalogue.db takes both)
+    sqlite_path = url[len("sqlite:///") :] if url.startswith("sqlite:///") else None if "://" in url else url
+    if not create and sqlite_path is not None and not Path(sqlite_path).is_file():
+        raise StorageError(f"no catalogue at {sqlite_path} (python -m host serve makes it)")
     return url
 
 

@@ -179,6 +179,7 @@ def test_traits_cli_lists_exports_and_plots_a_plant_seen_in_five_runs(tmp_path, 
         ["--db", "mysql://x/y", "list"],
         ["--db", "postgresql://nobody@/nodb?host=/nonexistent", "list"],
         ["--db", "sqlite:///{tmp}/no/such/folder/c.sqlite", "list"],
+        ["--db", "{tmp}/nan", "list"],  # a plain path that is no catalogue: not created by reading
         ["--runs", "{tmp}/missing", "list"],
         ["--runs", "{tmp}", "--db", "sqlite:///{tmp}/c.sqlite", "list"],
         ["--db", "sqlite:///{tmp}/c.sqlite", "list", "--plant", ""],
