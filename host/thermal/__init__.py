@@ -20,18 +20,23 @@ Per capture (a left/right colour pair and a thermal image of one trigger):
    plant (connected canopy region) drops soil-mismatched points when the clusters are really apart.
 3. **CWSI** per point (T_c - T_wet) / (T_dry - T_wet), T_dry = air + 7 degC (configurable), T_wet from
    the wet reference (a configured thermal region, or detected as the coldest uniform non-canopy patch
-   below air temperature); clipped to [0, 1] with the counts; canopy mean weighted by each point's
-   footprint (depth^2: an area mean, not a pixel mean that favours the leaves nearest the camera).
+   below air temperature); clipped to [0, 1] with the counts; the canopy mean is an area mean of the
+   canopy the colour camera sees (``area``): each point weighted by its footprint (depth^2, not a
+   pixel mean that favours the leaves nearest the camera) and scaled to stand for its stratum (a small
+   tile of one plant), so a plant that lost points to the thermal view's edge, to occlusion from the
+   thermal camera's side or to the filters keeps its share of the canopy.
 4. **Self-checks** (``capture_quality``): registration SSIM and offset inside its search, homography
    residual, canopy fraction of the image and the share of it the thermal camera saw, wet-reference
-   spread and the dry-wet span; ``summary["trustworthy"]`` is false, with ``reasons``, when one fails.
+   spread and the dry-wet span, the canopy area measured, how far the area weighting and the samples
+   at the canopy edge (mixed leaf and soil pixels) move the mean, the share hidden from the thermal
+   camera; ``summary["trustworthy"]`` is false, with ``reasons``, when one fails.
 
 A capture that cannot give a trustworthy figure raises ``ReconstructionError`` (frames of different
 triggers, too few features, no wet reference in view); softer doubts go into ``flags``.
 
 The package, by step: ``config`` (ThermalConfig), ``geometry`` (calibrated cameras, depth buffer,
 dense grid), ``images`` (colour rules, SSIM), ``registration``, ``cwsi`` (clean-up, wet reference,
-checks), ``fusion`` (``process_capture``), ``calibration`` (thermal camera), ``products``, ``run``
+checks), ``area`` (area means and their evidence), ``fusion`` (``process_capture``), ``calibration`` (thermal camera), ``products``, ``run``
 (recorded runs), ``regions`` (IRimage-style tables), ``cli`` (``python -m host thermal``).
 Everything other modules used from the former single module is importable from here.
 """

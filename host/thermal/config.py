@@ -74,6 +74,16 @@ class ThermalConfig(BaseModel):
     )
     min_ground_share: Finite(ge=0.0, le=1.0) = 0.2
     min_registration_ssim: Finite(ge=-1.0, le=1.0) = 0.3
+    # area means (``host.thermal.area``): strata of this many thermal pixels, cut again by plant
+    area_tile_thermal_px: Int(ge=1, le=1000) = 12
+    min_canopy_area_measured: Finite(ge=0.0, le=1.0) = 0.85  # area share of plants with a temperature
+    min_plant_area_measured: Finite(ge=0.0, le=1.0) = 0.5  # of a plant's area, the share measured directly
+    # |area-weighted - plain point mean|: the result rests on filling unseen canopy from its neighbours
+    max_area_weighting_shift_cwsi: Finite(ge=0.0, le=1.0) = 0.03
+    # samples closer than this to the canopy edge in the thermal image mix leaf with soil
+    mixed_pixel_margin_thermal_px: Finite(ge=0.0, le=100.0) = 1.5
+    max_mixed_pixel_shift_cwsi: Finite(ge=0.0, le=1.0) = 0.01  # |mean of all - mean away from the edge|
+    max_occluded_in_thermal_share: Finite(ge=0.0, le=1.0) = 0.3  # canopy hidden from the thermal camera
 
     @model_validator(mode="after")
     def _ordered(self) -> ThermalConfig:

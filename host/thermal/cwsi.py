@@ -176,7 +176,9 @@ def capture_quality(
     """Self-checks of one fused capture: registration (SSIM of the refined offset, offset inside the
     search, homography inlier residual), canopy fraction, the share of it the stereo matched (overall
     and for the worst plant) and the share of that the thermal camera saw,
-    and the references (wet patch spread, dry-wet span). Returns ({check: value, limit, passed}, reasons)."""
+    and the references (wet patch spread, dry-wet span), and the evidence under the area mean (canopy
+    area measured, area-weighting and mixed-pixel shifts, share hidden from the thermal camera).
+    Returns ({check: value, limit, passed}, reasons)."""
     span = config.offset_search_px
     offset = max(abs(v) for v in registration.offset_px)
     seen = counts["canopy_seen"] / max(counts["canopy_points"], 1)
@@ -204,6 +206,30 @@ def capture_quality(
         "canopy_colder_than_wet_share": (
             counts["below_wet_share"],
             config.max_below_wet_share,
+            "max",
+        ),
+        # the canopy mean is an area mean of the canopy the colour camera sees (``host.thermal.area``):
+        # enough of it measured, not resting on filling unseen parts in, not moved by mixed edge pixels,
+        # not mostly hidden from the thermal camera's side
+        "canopy_area_measured": (counts["canopy_area_measured"], config.min_canopy_area_measured, "min"),
+        "min_plant_area_measured": (
+            counts["min_plant_area_measured"],
+            config.min_plant_area_measured,
+            "min",
+        ),
+        "area_weighting_shift_cwsi": (
+            abs(counts["area_weighting_shift_cwsi"]),
+            config.max_area_weighting_shift_cwsi,
+            "max",
+        ),
+        "mixed_pixel_shift_cwsi": (
+            abs(counts["mixed_pixel_shift_cwsi"]),
+            config.max_mixed_pixel_shift_cwsi,
+            "max",
+        ),
+        "occluded_in_thermal_share": (
+            counts["occluded_in_thermal_share"],
+            config.max_occluded_in_thermal_share,
             "max",
         ),
     }

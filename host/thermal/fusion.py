@@ -13,6 +13,12 @@ import structlog
 from agent.errors import ReconstructionError
 from host.sampling import sample_bilinear
 from host.stage import stage
+from host.thermal.area import (
+    canopy_area_weights,
+    dense_depth_m,
+    edge_distance_px,
+    stratum_image,
+)
 from host.thermal.config import ThermalConfig
 from host.thermal.cwsi import (
     _min_plant_coverage,
@@ -89,7 +95,7 @@ def process_capture(
     with stage("thermal/stereo", timings, key="stereo_s"):
         products = _stereo_cloud(left_bgr, right_bgr, geometry, config)
     with stage("thermal/dense_grid", timings, key="dense_grid_s"):
-        canopy, zbuf, dense = _canopy_and_grid(left_rect, products, geometry, config)
+        canopy, zbuf, dense, depth_m = _canopy_and_grid(left_rect, products, geometry, config)
     with stage("thermal/registration"):
         registration = register_capture(
             left_rect, right_rect, thermal, geometry, config, control_points, dense
@@ -103,13 +109,28 @@ def process_capture(
     with stage("thermal/kmeans", timings, key="kmeans_s"):
         cloud, plant_labels = _kmeans_per_plant(cloud, canopy, counts, flags, config)
     with stage("thermal/cwsi", timings, key="cwsi_s"):
-        wet, t_dry, cwsi, clipped = _reference_and_cwsi(
+        wet, t_dry, cwsi, clipped, canopy_in_thermal = _reference_and_cwsi(
             thermal, canopy, cloud, registration, geometry, air_temp_c, counts, flags, config
         )
     _coverage_counts(canopy, products, plant_labels, counts, config)
+    weights = _area_evidence(
+        cloud, cwsi, canopy, plant_labels[0], depth_m, canopy_in_thermal, geometry, counts, config
+    )
     quality, reasons = capture_quality(registration, counts, float(canopy.mean()), wet, t_dry, config)
     summary = _summary(
-        trigger, cloud, cwsi, clipped, counts, registration, wet, t_dry, air_temp_c, flags, quality, reasons
+        trigger,
+        cloud,
+        cwsi,
+        weights,
+        clipped,
+        counts,
+        registration,
+        wet,
+        t_dry,
+        air_temp_c,
+        flags,
+        quality,
+        reasons,
     )
     summary["timings_s"] = {k: round(v, 4) for k, v in timings.items()}
     log.info(
@@ -207,8 +228,9 @@ def _stereo_cloud(
 
 def _canopy_and_grid(
     left_rect: np.ndarray, products, geometry: FusionGeometry, config: ThermalConfig
-) -> tuple[np.ndarray, np.ndarray, DenseGrid]:
-    """Canopy mask (colour rule minus the floor plane), the thermal view's depth buffer, the SSIM grid."""
+) -> tuple[np.ndarray, np.ndarray, DenseGrid, np.ndarray]:
+    """Canopy mask (colour rule minus the floor plane), the thermal view's depth buffer, the SSIM grid
+    and the left view's dense depth (m, NaN where unknown)."""
     canopy = canopy_mask(left_rect, config)
     # geometry before colour: whatever the colour rule says, a pixel on the floor plane is not canopy
     # (a sandy or yellowish soil passes a green hue rule)
@@ -229,7 +251,7 @@ def _canopy_and_grid(
     dense = dense_grid(
         left_rect, canopy, dense_disparity, geometry, grid_step, zbuf, config.occlusion_tolerance_m
     )
-    return canopy, zbuf, dense
+    return canopy, zbuf, dense, dense_depth_m(dense_disparity, geometry.focal_px, geometry.baseline_m)
 
 
 def _sample_temperatures(
@@ -311,14 +333,14 @@ def _reference_and_cwsi(
     config: ThermalConfig,
 ):
     """The wet reference (outside the canopy as the thermal camera sees it), T_dry, and CWSI per point.
-    Returns (wet, t_dry, cwsi, (clipped low, clipped high))."""
+    Returns (wet, t_dry, cwsi, (clipped low, clipped high), the canopy mask in the thermal image)."""
     tw, th = geometry.thermal_size
     # the canopy in the thermal view: the homography warp of the mask, and (since one homography cannot
     # hold leaves at different heights seen from 12-20 cm away) the canopy points projected in 3D
     warped = cv2.warpPerspective(
         canopy.astype(np.uint8), np.linalg.inv(registration.homography), (tw, th), flags=cv2.INTER_NEAREST
     )
-    canopy_in_thermal = (warped > 0) | splat_mask(counts.pop("_canopy_splat"), (tw, th))
+    canopy_in_thermal = (warped > 0) | splat_mask(counts["_canopy_splat"], (tw, th))
     wet = find_wet_reference(thermal, canopy_in_thermal, air_temp_c, config)
     t_dry = air_temp_c + config.dry_offset_c
     if wet.temp_c > air_temp_c - config.wet_min_depression_c:
@@ -331,7 +353,7 @@ def _reference_and_cwsi(
     share_clipped = (clipped_low + clipped_high) / max(len(cwsi), 1)
     if share_clipped > config.cwsi_clip_warn:
         flags.append(f"{share_clipped:.0%} of the CWSI values were clipped to [0, 1]")
-    return wet, t_dry, cwsi, (clipped_low, clipped_high)
+    return wet, t_dry, cwsi, (clipped_low, clipped_high), canopy_in_thermal
 
 
 def _coverage_counts(
@@ -349,10 +371,57 @@ def _coverage_counts(
     counts["min_plant_coverage"] = _min_plant_coverage(matchable, label_image, stereo_canopy_px, small)
 
 
+def _area_evidence(
+    cloud: _CanopyCloud,
+    cwsi: np.ndarray,
+    canopy: np.ndarray,
+    label_image: np.ndarray,
+    depth_m: np.ndarray,
+    canopy_in_thermal: np.ndarray,
+    geometry: FusionGeometry,
+    counts: dict[str, Any],
+    config: ThermalConfig,
+) -> np.ndarray:
+    """Area weights of the points (``host.thermal.area``) and the figures that say whether the canopy
+    mean can stand on them: the canopy area measured, how far the area weighting moved the mean,
+    how far the samples near the canopy edge (mixed leaf and soil) move it, the share hidden from the
+    thermal camera. Returns the weights; the figures go into ``counts``."""
+    tw, th = geometry.thermal_size
+    tile_px = int(round(config.area_tile_thermal_px * geometry.image_size[0] / tw))
+    strata = stratum_image(canopy, label_image, tile_px)
+    area = canopy_area_weights(strata, label_image, depth_m, cloud.pixels, cloud.points[:, 2])
+    footprint = np.maximum(cloud.points[:, 2], 1e-3) ** 2
+    # the canopy as the thermal camera sees it, closed but not grown (the wet-reference search grows it)
+    splat = splat_mask(counts.pop("_canopy_splat"), (tw, th), grow_px=3).astype(np.uint8)
+    edge_free = cv2.erode(splat, np.ones((7, 7), np.uint8)) > 0
+    distance = edge_distance_px(cloud.thermal_px, edge_free)
+    core = distance >= config.mixed_pixel_margin_thermal_px
+    if len(cwsi) and area.weights.sum() > 0:
+        mean = float(np.average(cwsi, weights=area.weights))
+        shift = mean - float(np.average(cwsi, weights=footprint))
+        core_mean = float(np.average(cwsi[core], weights=area.weights[core])) if core.any() else math.nan
+    else:
+        mean = shift = core_mean = math.nan
+    counts.update(
+        {
+            "canopy_area_measured": area.measured_share,
+            "min_plant_area_measured": area.min_plant_measured,
+            "area_strata": area.strata,
+            "area_strata_measured": area.strata_measured,
+            "area_weighting_shift_cwsi": shift,
+            "edge_point_share": float(1.0 - core.mean()) if len(core) else math.nan,
+            "mixed_pixel_shift_cwsi": mean - core_mean,
+            "occluded_in_thermal_share": counts["occluded_in_thermal"] / max(counts["canopy_points"], 1),
+        }
+    )
+    return area.weights
+
+
 def _summary(
     trigger: dict[str, Any],
     cloud: _CanopyCloud,
     cwsi: np.ndarray,
+    weights: np.ndarray,
     clipped: tuple[int, int],
     counts: dict[str, Any],
     registration: Registration,
@@ -363,10 +432,10 @@ def _summary(
     quality: dict,
     reasons: list[str],
 ) -> dict[str, Any]:
-    # every stereo point is one left pixel, whose footprint grows with depth^2: weighting by it makes
-    # the means area means of the canopy, not over-weighting the tall leaves nearest the camera
+    # area means of the canopy the colour camera sees (``host.thermal.area``): each point's footprint
+    # (depth^2, not over-weighting the tall leaves nearest the camera), scaled to its stratum's area
     points, temps, labels = cloud.points, cloud.temps, cloud.labels
-    area = np.maximum(points[:, 2], 1e-3) ** 2 if len(points) else np.zeros(0)
+    area = weights
     plants = []
     for label in np.unique(labels[labels >= 0]):
         sel = labels == label
