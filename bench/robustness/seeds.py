@@ -1,15 +1,26 @@
 """The tuning / report seed split every robustness bench uses: report figures come only from seeds that
-were never used for tuning, and the two lists may not overlap."""
+were never used for tuning, and the lists may not overlap.
+
+Three sets: ``tuning`` seeds (looked at while changing the code), ``report`` seeds (the set the last
+figures were published on; once a failure there has been diagnosed they are no longer unseen, which
+the bench says) and ``FRESH_SEEDS`` (first used for the issue-15 re-measure, never looked at before a
+change was final).
+"""
 
 from __future__ import annotations
 
 import argparse
+
+FRESH_SEEDS = list(range(3000, 3020))
 
 
 def add_seed_arguments(parser: argparse.ArgumentParser, quick_help: str) -> None:
     parser.add_argument("--quick", action="store_true", help=quick_help)
     parser.add_argument("--report-seeds", type=int, nargs="*", default=None)
     parser.add_argument("--tuning-seeds", type=int, nargs="*", default=None)
+    parser.add_argument(
+        "--fresh-seeds", type=int, nargs="*", default=None, help=f"default {FRESH_SEEDS[0]}-{FRESH_SEEDS[-1]}"
+    )
 
 
 def chosen_seeds(
@@ -25,3 +36,17 @@ def chosen_seeds(
     if set(chosen_tuning) & set(chosen_report):
         raise SystemExit("error: tuning and report seeds must be disjoint")
     return chosen_tuning, chosen_report
+
+
+def chosen_fresh_seeds(
+    args: argparse.Namespace, tuning: list[int], quick_fresh: int, fresh: list[int] | None = None
+) -> list[int]:
+    """The fresh seeds asked for (``--fresh-seeds``), else ``FRESH_SEEDS`` (the first few with
+    ``--quick``); refuses seeds that are also tuning seeds."""
+    fresh = FRESH_SEEDS if fresh is None else fresh
+    given = getattr(args, "fresh_seeds", None)
+    chosen = given if given is not None else fresh[: quick_fresh if args.quick else None]
+    chosen_tuning = args.tuning_seeds if args.tuning_seeds is not None else tuning
+    if set(chosen) & set(chosen_tuning):
+        raise SystemExit("error: fresh seeds must not be tuning seeds")
+    return chosen

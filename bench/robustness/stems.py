@@ -9,7 +9,10 @@ grey, any soil, 3-7 stems of 6-40 mm leaning up to 12 degrees anywhere across th
 stereo pair (38 mm baseline), runs SGBM (``host.stereo``) and ``host.stems.measure_stems_in_cloud``
 (geometry first), and matches each true stem to a measured one. Goal per stem: |error| <= 3 mm, or the
 stem flagged (``trustworthy: false`` or a failed stem); overall: >= 90 % found, MAE <= 1.0 mm.
-``run`` returns one row per true stem (and per spurious stem or crashed pair).
+``run(seeds, quick=False) -> rows`` (one row per true stem, and per spurious stem or crashed pair, each
+with the seed's bark colour) and ``summarise(rows, title) -> figures`` (also per bark colour) are what
+``bench/robustness_bench.py`` calls. Report seeds 2000-2019 as published; ``FRESH_SEEDS`` 3000-3019
+(``bench.robustness.seeds``) first run for the issue-15 re-measure.
 """
 
 from __future__ import annotations
@@ -27,7 +30,11 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from agent.errors import ReconstructionError  # noqa: E402
-from bench.robustness.seeds import add_seed_arguments, chosen_seeds  # noqa: E402
+from bench.robustness.seeds import (  # noqa: E402
+    add_seed_arguments,
+    chosen_fresh_seeds,
+    chosen_seeds,
+)
 from host.stems import (  # noqa: E402
     match_to_truth,
     measure_stems_in_cloud,
@@ -43,7 +50,7 @@ GOAL_MM = 3.0  # per stem: beyond this a diameter must be flagged
 PIPELINE = "stems"
 
 
-def _row(seed, metric, value, truth, goal, flagged, reason) -> dict:
+def _row(seed, metric, value, truth, goal, flagged, reason, bark=None) -> dict:
     error = None if value is None or truth is None else value - truth
     within = error is not None and abs(error) <= goal
     return {
@@ -57,6 +64,7 @@ def _row(seed, metric, value, truth, goal, flagged, reason) -> dict:
         "within_goal": bool(within),
         "flagged": bool(flagged),
         "reason": reason,
+        "bark": bark,
     }
 
 
@@ -64,6 +72,13 @@ def measure_seed(seed: int, quick: bool = False) -> list[dict]:
     size, focal = ((853, 480), 667.0) if quick else (None, None)
     pair = render_stems_pair(seed, size=size, focal_px=focal, scene_params={"varied": True})
     truth = pair["truth"]["stems"]
+    rows = _measure_pair(seed, pair, truth)
+    for row in rows:
+        row["bark"] = pair["truth"].get("look", {}).get("bark")
+    return rows
+
+
+def _measure_pair(seed: int, pair: dict, truth: list[dict]) -> list[dict]:
     try:
         stereo = stereo_of_pair(pair)
         scan = measure_stems_in_cloud(stereo.points, stereo.colors)
@@ -122,24 +137,11 @@ def run(seeds: list[int], quick: bool = False) -> list[dict]:
     return rows
 
 
-def summarise(rows: list[dict], title: str) -> dict:
-    """Print the per-seed table and the distribution; return the acceptance figures."""
-    print(f"\n{title}")
-    print(f"{'seed':>6} {'stem':>16} {'value':>8} {'truth':>7} {'error':>7}  ok  flagged  reason")
-    for r in rows:
-        value = "-" if r["value"] is None else f"{r['value']:.2f}"
-        truth = "-" if r["truth"] is None else f"{r['truth']:.2f}"
-        error = "-" if r["error"] is None else f"{r['error']:+.2f}"
-        print(
-            f"{r['seed']:>6} {r['metric'].removeprefix('diameter_mm '):>16} {value:>8} {truth:>7} {error:>7}"
-            f"  {'y' if r['within_goal'] else 'N':>2}  {'yes' if r['flagged'] else 'no':>7}  {r['reason'][:70]}"
-        )
+def _figures(rows: list[dict]) -> dict:
     stems = [r for r in rows if r["metric"].startswith("diameter_mm")]
     found = [r for r in stems if r["value"] is not None]
     errors = np.abs([r["error"] for r in found]) if found else np.array([np.nan])
-    unflagged = [r for r in rows if not r["within_goal"] and not r["flagged"]]
-    crashes = [r for r in rows if r["reason"].startswith("crash")]
-    figures = {
+    return {
         "stems": len(stems),
         "found_share": len(found) / max(len(stems), 1),
         "mae_mm": float(np.mean(errors)),
@@ -147,39 +149,76 @@ def summarise(rows: list[dict], title: str) -> dict:
         "p90_mm": float(np.percentile(errors, 90)),
         "max_mm": float(np.max(errors)),
         "out_of_goal": sum(1 for r in rows if not r["within_goal"]),
-        "unflagged_failures": len(unflagged),
-        "crashes": len(crashes),
+        "unflagged_failures": sum(1 for r in rows if not r["within_goal"] and not r["flagged"]),
+        "crashes": sum(1 for r in rows if r["reason"].startswith("crash")),
         "flagged_within_goal": sum(1 for r in rows if r["within_goal"] and r["flagged"]),
     }
+
+
+def summarise(rows: list[dict], title: str) -> dict:
+    """Print the per-seed table, the distribution and one line per bark colour; return the acceptance
+    figures (per bark colour under ``by_bark``)."""
+    print(f"\n{title}")
+    print(f"{'seed':>6} {'bark':>8} {'stem':>16} {'value':>8} {'truth':>7} {'error':>7}  ok  flagged  reason")
+    for r in rows:
+        value = "-" if r["value"] is None else f"{r['value']:.2f}"
+        truth = "-" if r["truth"] is None else f"{r['truth']:.2f}"
+        error = "-" if r["error"] is None else f"{r['error']:+.2f}"
+        print(
+            f"{r['seed']:>6} {r.get('bark') or '-':>8} {r['metric'].removeprefix('diameter_mm '):>16} {value:>8}"
+            f" {truth:>7} {error:>7}  {'y' if r['within_goal'] else 'N':>2}  {'yes' if r['flagged'] else 'no':>7}"
+            f"  {r['reason'][:70]}"
+        )
+    figures = _figures(rows)
     print(
-        f"  {len(found)}/{len(stems)} stems found ({100 * figures['found_share']:.0f} %), |error| MAE"
+        f"  {round(figures['found_share'] * figures['stems'])}/{figures['stems']} stems found"
+        f" ({100 * figures['found_share']:.0f} %), |error| MAE"
         f" {figures['mae_mm']:.3f} mm, median {figures['median_mm']:.3f}, p90 {figures['p90_mm']:.3f},"
         f" max {figures['max_mm']:.3f} mm; {figures['out_of_goal']} outside the goal, of them"
         f" {figures['unflagged_failures']} unflagged; {figures['crashes']} crashes;"
         f" {figures['flagged_within_goal']} good results flagged (false alarms)"
     )
+    figures["by_bark"] = {}
+    for bark in sorted({r.get("bark") for r in rows if r.get("bark")}):
+        f = _figures([r for r in rows if r.get("bark") == bark])
+        figures["by_bark"][bark] = f
+        print(
+            f"  bark {bark:>8}: {round(f['found_share'] * f['stems'])}/{f['stems']} found,"
+            f" MAE {f['mae_mm']:.3f} mm, max {f['max_mm']:.3f} mm, {f['unflagged_failures']} unflagged,"
+            f" {f['crashes']} crashes"
+        )
     return figures
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    add_seed_arguments(parser, "2/3 resolution, 3 tuning and 5 report seeds")
-    args = parser.parse_args(argv)
-    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.ERROR))
-    tuning, report = chosen_seeds(args, TUNING_SEEDS, REPORT_SEEDS, 3, 5)
-    print(f"stems robustness: tuning seeds {tuning}; report seeds {report}")
-    if tuning:
-        summarise(run(tuning, args.quick), "tuning seeds")
-    figures = summarise(run(report, args.quick), "report seeds")
-    met = (
+def _met(figures: dict) -> bool:
+    return (
         figures["found_share"] >= 0.9
         and figures["mae_mm"] <= 1.0
         and figures["crashes"] == 0
         and figures["unflagged_failures"] == 0
     )
-    print(
-        f"acceptance (>= 90 % found, MAE <= 1.0 mm, no crash, zero unflagged): {'met' if met else 'MISSED'}"
-    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    add_seed_arguments(parser, "2/3 resolution, 3 tuning, 5 report and 5 fresh seeds")
+    args = parser.parse_args(argv)
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.ERROR))
+    tuning, report = chosen_seeds(args, TUNING_SEEDS, REPORT_SEEDS, 3, 5)
+    fresh = chosen_fresh_seeds(args, TUNING_SEEDS, 5)
+    print(f"stems robustness: tuning seeds {tuning}; report seeds {report}; fresh seeds {fresh}")
+    if tuning:
+        summarise(run(tuning, args.quick), "tuning seeds")
+    met = True
+    for title, seeds in (("report seeds", report), ("fresh seeds (never tuned on)", fresh)):
+        if not seeds:
+            continue
+        ok = _met(summarise(run(seeds, args.quick), title))
+        print(
+            f"acceptance on the {title.split(' (')[0]} (>= 90 % found, MAE <= 1.0 mm, no crash,"
+            f" zero unflagged): {'met' if ok else 'MISSED'}"
+        )
+        met = met and ok
     return 0 if met else 1
 
 

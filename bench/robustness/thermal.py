@@ -10,9 +10,23 @@ gantry's stereo pair (60 mm baseline) and a thermal camera mounted 12-20 cm from
 any direction, toed in and off by up to 3 degrees (``varied_thermal_mount``). The host believes a
 calibration that is off from the true mount by a random drift (up to 0.4 degrees and 3 mm, as after a
 knock) and runs ``host.thermal.process_capture``. Goal: |CWSI - truth| <= 0.015, or the capture
-flagged (``trustworthy: false`` or refused with a reason). The truth is the scene's canopy CWSI (the
-area mean over every leaf, hidden ones included); the table also shows the error against the canopy
-the colour camera sees (``visible``), which is what a camera can measure.
+flagged (``trustworthy: false`` or refused with a reason).
+
+What "canopy CWSI" is compared with. A thermal camera looking down sees the top layer of the canopy
+and nothing under it; the CWSI of Idso and Jones is defined on the canopy temperature such a sensor
+measures. So the truth is the **visible canopy**: the true temperatures of the leaf surface the colour
+camera sees, each pixel weighted by its footprint (depth^2), with the scene's true references
+(``visible_truth_cwsi``; the host reports the same quantity, an area mean of the canopy the colour
+camera sees). The scene's own ``canopy_cwsi`` (area mean over every leaf, hidden ones included) is
+shown beside it (``all leaves``) with its own acceptance line: leaves hidden under leaves cannot be
+measured from above, and how far they sit from the visible mean depends only on which leaves the
+scene stacked (up to 0.010 CWSI on the seeds we looked at), so it is reported, not hidden.
+
+Seeds: ``TUNING_SEEDS`` were looked at while the host changed; of ``REPORT_SEEDS`` (the set the last
+figures were published on) seed 2017 was diagnosed for the area-weighted mean, so they are no longer
+unseen; ``FRESH_SEEDS`` (3000-3019, ``bench.robustness.seeds``) were first run after the change.
+``run(seeds, quick=False) -> rows`` and ``summarise(rows, title) -> figures`` are what
+``bench/robustness_bench.py`` calls.
 """
 
 from __future__ import annotations
@@ -42,15 +56,27 @@ from agent.drivers.sim.thermal import (  # noqa: E402
     varied_thermal_mount,
 )
 from agent.errors import ReconstructionError  # noqa: E402
-from bench.robustness.seeds import add_seed_arguments, chosen_seeds  # noqa: E402
+from bench.robustness.seeds import (  # noqa: E402
+    add_seed_arguments,
+    chosen_fresh_seeds,
+    chosen_seeds,
+)
 from host.thermal import FusionGeometry, ThermalConfig, process_capture  # noqa: E402
 
 # 1000-1019 were the first report seeds; two unflagged failures there (a sandy soil taken for canopy)
-# led to the floor-plane rule and the coverage checks, so they count as tuning seeds from then on
+# led to the floor-plane rule and the coverage checks, so they count as tuning seeds from then on;
+# the area-weighted mean's limits were set on these 26 seeds alone
 TUNING_SEEDS = list(range(100, 106)) + list(range(1000, 1020))
 REPORT_SEEDS = list(range(2000, 2020))
 GOAL = 0.015
 PIPELINE = "thermal_cwsi"
+# the self-check figures each row carries (``quality`` of the capture)
+CHECK_FIGURES = (
+    "canopy_area_measured",
+    "area_weighting_shift_cwsi",
+    "mixed_pixel_shift_cwsi",
+    "occluded_in_thermal_share",
+)
 
 
 def visible_truth_cwsi(capture: dict) -> float:
@@ -93,14 +119,19 @@ def measure_seed(seed: int, quick: bool = False) -> dict:
         "seed": seed,
         "metric": "canopy_cwsi",
         "value": None,
-        "truth": truth["canopy_cwsi"],
+        "truth": visible_truth_cwsi(capture),
         "error": None,
         "goal": GOAL,
         "within_goal": False,
         "flagged": True,
         "reason": "",
-        "visible_truth": visible_truth_cwsi(capture),
+        "truth_all_leaves": truth["canopy_cwsi"],
+        "error_all_leaves": None,
+        "within_goal_all_leaves": False,
         "mount_offset_m": float(np.linalg.norm(capture["thermal_from_left"][:3, 3])),
+        "mount_rotation_deg": _mount_rotation_deg(capture["thermal_from_left"]),
+        "canopy_height_m": _canopy_height_m(truth),
+        "checks": {},
     }
     try:
         result = process_capture(
@@ -119,60 +150,115 @@ def measure_seed(seed: int, quick: bool = False) -> dict:
         return row
     summary = result.summary
     row["value"] = summary["canopy_cwsi"]
-    row["error"] = summary["canopy_cwsi"] - truth["canopy_cwsi"]
+    row["error"] = summary["canopy_cwsi"] - row["truth"]
     row["within_goal"] = bool(abs(row["error"]) <= GOAL)
+    row["error_all_leaves"] = summary["canopy_cwsi"] - truth["canopy_cwsi"]
+    row["within_goal_all_leaves"] = bool(abs(row["error_all_leaves"]) <= GOAL)
     row["flagged"] = not summary["trustworthy"]
     row["reason"] = "; ".join(summary["reasons"])
+    row["checks"] = {name: summary["quality"][name]["value"] for name in CHECK_FIGURES}
     return row
 
 
+def _mount_rotation_deg(thermal_from_left: np.ndarray) -> float:
+    """How far the thermal camera's axis is turned from the colour camera's (toe-in + bracket error)."""
+    axis_z = np.asarray(thermal_from_left)[2, :3]  # the thermal z axis in the colour frame
+    return float(np.degrees(np.arccos(np.clip(axis_z[2], -1.0, 1.0))))
+
+
+def _canopy_height_m(truth: dict) -> float:
+    """Highest leaf above the floor: canopies from 10 to 50 cm tall."""
+    return float(max(plant["top_z_m"] for plant in truth["plants"]))
+
+
 def run(seeds: list[int], quick: bool = False) -> list[dict]:
+    """One row per seed (keys as every robustness bench's rows, plus the all-leaves truth, the mount
+    and canopy of the seed and the self-check figures)."""
     return [measure_seed(seed, quick) for seed in seeds]
 
 
-def summarise(rows: list[dict], title: str) -> dict:
-    print(f"\n{title}")
+def _print_rows(rows: list[dict]) -> None:
     print(
-        f"{'seed':>6} {'mount':>7} {'cwsi':>7} {'truth':>7} {'error':>8} {'visible':>8}  ok  flagged  reason"
+        f"{'seed':>6} {'mount':>13} {'canopy':>6} {'cwsi':>7} {'visible':>7} {'error':>8} {'all lv':>8}"
+        f" {'area':>5} {'shift':>7} {'mixed':>7}  ok  flagged  reason"
     )
     for r in rows:
         value = "-" if r["value"] is None else f"{r['value']:.4f}"
         error = "-" if r["error"] is None else f"{r['error']:+.4f}"
-        visible = "-" if r["value"] is None else f"{r['value'] - r['visible_truth']:+.4f}"
-        print(
-            f"{r['seed']:>6} {100 * r['mount_offset_m']:5.1f}cm {value:>7} {r['truth']:7.4f} {error:>8} {visible:>8}"
-            f"  {'y' if r['within_goal'] else 'N':>2}  {'yes' if r['flagged'] else 'no':>7}  {r['reason'][:80]}"
+        error_all = "-" if r["error_all_leaves"] is None else f"{r['error_all_leaves']:+.4f}"
+        c = r["checks"]
+        figures = (
+            f"{c['canopy_area_measured']:5.3f} {c['area_weighting_shift_cwsi']:+7.4f}"
+            f" {c['mixed_pixel_shift_cwsi']:+7.4f}"
+            if c
+            else f"{'-':>5} {'-':>7} {'-':>7}"
         )
-    measured = [r for r in rows if r["error"] is not None]
-    errors = np.abs([r["error"] for r in measured]) if measured else np.array([np.nan])
-    figures = {
-        "within_share": sum(r["within_goal"] for r in rows) / max(len(rows), 1),
+        print(
+            f"{r['seed']:>6} {100 * r['mount_offset_m']:4.1f}cm {r['mount_rotation_deg']:4.1f}deg"
+            f" {100 * r['canopy_height_m']:4.0f}cm {value:>7} {r['truth']:7.4f} {error:>8} {error_all:>8}"
+            f" {figures}  {'y' if r['within_goal'] else 'N':>2}  {'yes' if r['flagged'] else 'no':>7}"
+            f"  {r['reason'][:70]}"
+        )
+
+
+def _figures(rows: list[dict], error_key: str, within_key: str) -> dict:
+    measured = [r for r in rows if r[error_key] is not None]
+    errors = np.abs([r[error_key] for r in measured]) if measured else np.array([np.nan])
+    return {
+        "within_share": sum(r[within_key] for r in rows) / max(len(rows), 1),
         "median": float(np.median(errors)),
         "p90": float(np.percentile(errors, 90)),
         "max": float(np.max(errors)),
-        "unflagged_failures": sum(1 for r in rows if not r["within_goal"] and not r["flagged"]),
-        "false_alarms": sum(1 for r in rows if r["within_goal"] and r["flagged"]),
+        "unflagged_failures": sum(1 for r in rows if not r[within_key] and not r["flagged"]),
+        "false_alarms": sum(1 for r in rows if r[within_key] and r["flagged"]),
+        "unflagged_seeds": [r["seed"] for r in rows if not r[within_key] and not r["flagged"]],
     }
-    print(
-        f"  {sum(r['within_goal'] for r in rows)}/{len(rows)} within {GOAL} ({100 * figures['within_share']:.0f} %);"
-        f" |error| median {figures['median']:.4f}, p90 {figures['p90']:.4f}, max {figures['max']:.4f};"
-        f" {figures['unflagged_failures']} unflagged failures; {figures['false_alarms']} good results flagged"
-    )
+
+
+def summarise(rows: list[dict], title: str) -> dict:
+    """Print the per-seed table and the distributions (against the visible canopy, the truth, and
+    against all leaves); return the figures against the visible canopy, with the all-leaves ones
+    under ``all_leaves``."""
+    print(f"\n{title}")
+    _print_rows(rows)
+    figures = _figures(rows, "error", "within_goal")
+    figures["all_leaves"] = _figures(rows, "error_all_leaves", "within_goal_all_leaves")
+    for label, f in (("visible canopy", figures), ("all leaves", figures["all_leaves"])):
+        within = round(f["within_share"] * len(rows))
+        print(
+            f"  vs {label}: {within}/{len(rows)} within {GOAL} ({100 * f['within_share']:.0f} %);"
+            f" |error| median {f['median']:.4f}, p90 {f['p90']:.4f}, max {f['max']:.4f};"
+            f" {f['unflagged_failures']} unflagged failures {f['unflagged_seeds'] or ''};"
+            f" {f['false_alarms']} good results flagged"
+        )
     return figures
+
+
+def _met(figures: dict) -> bool:
+    return figures["within_share"] >= 0.95 and figures["unflagged_failures"] == 0
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    add_seed_arguments(parser, "640x360 colour, 2 tuning and 5 report seeds")
+    add_seed_arguments(parser, "640x360 colour, 2 tuning, 5 report and 5 fresh seeds")
     args = parser.parse_args(argv)
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.ERROR))
     tuning, report = chosen_seeds(args, TUNING_SEEDS, REPORT_SEEDS, 2, 5)
-    print(f"thermal CWSI robustness: tuning seeds {tuning}; report seeds {report}")
+    fresh = chosen_fresh_seeds(args, TUNING_SEEDS, 5)
+    print(f"thermal CWSI robustness: tuning seeds {tuning}; report seeds {report}; fresh seeds {fresh}")
     if tuning:
         summarise(run(tuning, args.quick), "tuning seeds")
-    figures = summarise(run(report, args.quick), "report seeds")
-    met = figures["within_share"] >= 0.95 and figures["unflagged_failures"] == 0
-    print(f"acceptance (>= 95 % within {GOAL}, zero unflagged failures): {'met' if met else 'MISSED'}")
+    met = True
+    for title, seeds in (("report seeds (2017 diagnosed)", report), ("fresh seeds (never tuned on)", fresh)):
+        if not seeds:
+            continue
+        figures = summarise(run(seeds, args.quick), title)
+        for label, f in (("visible canopy", figures), ("all leaves", figures["all_leaves"])):
+            print(
+                f"acceptance on the {title.split(' (')[0]} vs {label} (>= 95 % within {GOAL},"
+                f" zero unflagged failures): {'met' if _met(f) else 'MISSED'}"
+            )
+        met = met and _met(figures)
     return 0 if met else 1
 
 

@@ -55,7 +55,10 @@ def _record(tmp_path, positions):
                     "camera": frameset.camera,
                     "stream": stream,
                     "trigger_id": frameset.trigger_id,
-                    "capture_ns": frame.capture_ns,
+                    # a rig's hardware trigger exposes both cameras at once; the two sim cameras
+                    # render one after the other (hundreds of ms apart on a loaded machine), which
+                    # the fusion's trigger-skew check would rightly refuse: stamp the trigger time
+                    "capture_ns": trigger.requested_ns,
                     "pose": gantry.pose(),
                     "width": int(frame.image.shape[1]),
                     "height": int(frame.image.shape[0]),

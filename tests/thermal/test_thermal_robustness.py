@@ -54,7 +54,49 @@ def test_offset_thermal_camera_gives_canopy_cwsi(offset_capture):
     assert summary["trustworthy"], summary["reasons"]
     assert all(check["passed"] for check in summary["quality"].values())
     assert summary["canopy_cwsi"] == pytest.approx(truth["canopy_cwsi"], abs=0.015)
+    # the area mean of the canopy the colour camera sees, against the same quantity's truth
+    assert summary["canopy_cwsi"] == pytest.approx(_visible_canopy_cwsi(capture), abs=0.01)
     assert summary["t_wet_c"] == pytest.approx(truth["wet_ref_temp_c"], abs=0.2)
+
+
+def _visible_canopy_cwsi(capture: dict) -> float:
+    """CWSI of the leaf surface the colour camera sees (true temperatures, footprint depth^2)."""
+    truth = capture["ground_truth"]["canopy"]
+    leaves = np.isin(capture["left_object_id"], [leaf["object_id"] for leaf in truth["leaves"]])
+    mean_t = np.average(capture["left_temperature"][leaves], weights=capture["left_depth"][leaves] ** 2)
+    return (mean_t - truth["wet_ref_temp_c"]) / (truth["dry_ref_temp_c"] - truth["wet_ref_temp_c"])
+
+
+def _without_plants(capture: dict, plants: list[int]) -> np.ndarray:
+    """The thermal image with no reading over the given plants (as beyond its view: NaN)."""
+    thermal = capture["thermal"].copy()
+    cam, w2t = capture["thermal_camera"], capture["world_to_thermal"]
+    rows, cols = np.indices(thermal.shape)
+    for plant in (capture["ground_truth"]["canopy"]["plants"][k] for k in plants):
+        centre = np.append(np.asarray(plant["pot_centre_m"][:2]), plant["top_z_m"] - 0.05)
+        x, y, z = w2t[:3, :3] @ centre + w2t[:3, 3]
+        u, v, radius = cam["fx"] * x / z + cam["cx"], cam["fy"] * y / z + cam["cy"], cam["fx"] * 0.16 / z
+        thermal[(cols - u) ** 2 + (rows - v) ** 2 <= radius**2] = np.nan
+    return thermal
+
+
+def test_plants_the_thermal_camera_did_not_see_flag_the_canopy_mean(offset_capture):
+    """Two of six plants without a thermal reading: their share of the canopy is unmeasured and the
+    canopy CWSI (of the four others) must not come back trustworthy; the plants seen keep their own."""
+    capture = offset_capture
+    believed = np.linalg.inv(DRIFT) @ capture["thermal_from_left"]
+    result = process_capture(
+        capture["left"],
+        capture["right"],
+        _without_plants(capture, [0, 1]),
+        _geometry(capture, believed),
+        capture["ground_truth"]["canopy"]["air_temp_c"],
+        ThermalConfig(),
+    )
+    summary = result.summary
+    assert not summary["trustworthy"]
+    assert not summary["quality"]["canopy_area_measured"]["passed"], summary["quality"]
+    assert any(reason.startswith("canopy_area_measured") for reason in summary["reasons"])
 
 
 def test_calibration_that_misses_the_mount_is_flagged_or_refused(offset_capture):
