@@ -10,7 +10,9 @@ gantry's stereo pair (60 mm baseline) and a thermal camera mounted 12-20 cm from
 any direction, toed in and off by up to 3 degrees (``varied_thermal_mount``). The host believes a
 calibration that is off from the true mount by a random drift (up to 0.4 degrees and 3 mm, as after a
 knock) and runs ``host.thermal.process_capture``. Goal: |CWSI - truth| <= 0.015, or the capture
-flagged (``trustworthy: false`` or refused with a reason).
+flagged (``trustworthy: false`` or refused with a reason); a refusal counts as outside the goal (and
+flagged) in the within-goal share. The table shows each seed's mount (offset, angle between the two
+optical axes: toe-in plus bracket error) and canopy height (top leaf above the floor).
 
 What "canopy CWSI" is compared with. A thermal camera looking down sees the top layer of the canopy
 and nothing under it; the CWSI of Idso and Jones is defined on the canopy temperature such a sensor
