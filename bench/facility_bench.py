@@ -1,11 +1,12 @@
 """The facility at work: simulated gantry runs from 4 rigs processed by ``host serve`` on a Dask
 LocalCluster, against ``host process`` one run after another in the same session.
 
-    PYTHONPATH=. python bench/facility_bench.py [--runs 40] [--throughput-runs 8] [--db postgresql://...]
+    PYTHONPATH=. python bench/facility_bench.py [--runs 40] [--throughput-runs 8] [--rounds 3] [--db ...]
 
-Prints (1) runs/hour serially (host.process.process_run in this process, one run after another), with
-1 and with 2 serve workers, as ratios to the serial rate, on the same kind of runs (fresh copies, so
-nothing is cached); (2) the acceptance run: ``--runs`` runs from 4 rigs by serve with 2 workers while one
+Prints (1) runs/hour serially as a user runs it (``python -m host process RUN``, a new process per run)
+and in one warm process (host.process.process_run one run after another), and with 1 and 2 serve
+workers, in ``--rounds`` interleaved rounds on the same kind of runs (fresh copies, so nothing is
+cached): medians, per-round ratios, CPU seconds and serve's time per phase; (2) the acceptance run: ``--runs`` runs from 4 rigs by serve with 2 workers while one
 worker is SIGKILLed mid-task: every run in the catalogue exactly once, no staging left, and the growth /
 CWSI plot of a plant seen in 5 runs. Scenes are randomised per seed (never tuned on); the machine's
 load is printed too: the ratios only mean something on an otherwise idle machine.
@@ -17,8 +18,10 @@ import argparse
 import json
 import logging
 import os
+import resource
 import shutil
 import signal
+import subprocess
 import sys
 import tempfile
 import threading
@@ -28,6 +31,7 @@ from pathlib import Path
 HOUR_NS = 3600 * 10**9
 T0 = 1_765_000_000 * 10**9
 RIGS = ("gantry-a1", "gantry-a2", "gantry-b1", "gantry-b2")
+REPO = Path(__file__).resolve().parent.parent
 
 
 def make_runs(root: Path, count: int, seed0: int, size: dict) -> list[Path]:
@@ -46,13 +50,35 @@ def make_runs(root: Path, count: int, seed0: int, size: dict) -> list[Path]:
     return runs
 
 
-def serial_rate(runs: list[Path]) -> float:
+def serial_inprocess(runs: list[Path]) -> dict:
+    """host.process.process_run in this (warm) process, one run after another: the floor."""
     from host.process import process_run
 
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for run in runs:
         process_run(run)
-    return len(runs) / (time.perf_counter() - start) * 3600.0
+    seconds = time.perf_counter() - start
+    return {"rate": len(runs) / seconds * 3600.0, "seconds": seconds, "cpu_s": time.process_time() - cpu}
+
+
+def serial_cli(runs: list[Path]) -> dict:
+    """What a user runs without serve: ``python -m host process RUN`` one run after another, a new
+    process each (its imports paid every time), in this session."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    start = time.perf_counter()
+    for run in runs:
+        subprocess.run(
+            [sys.executable, "-m", "host", "process", str(run)],
+            check=True,
+            timeout=900,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            env={**os.environ, "PYTHONPATH": str(REPO)},
+        )
+    seconds = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return {"rate": len(runs) / seconds * 3600.0, "seconds": seconds, "cpu_s": cpu}
 
 
 def serve(root: Path, workers: int, db: str | None, kill_after: int | None = None) -> dict:
@@ -64,22 +90,39 @@ def serve(root: Path, workers: int, db: str | None, kill_after: int | None = Non
 
     cluster = local_cluster(workers, logging.ERROR)
     client = Client(cluster, timeout=120)
-    client.run(lambda: __import__("host.thermal"))  # workers warm, as a serving facility's are
-    facility = Facility(
+    facility = Facility(  # registers the worker set-up: warm imports, cores shared out
         ServeOptions(root=root, db_url=db, once=True, poll_s=0.2, progress=open(os.devnull, "w")),
         client=client,
     )
     killed: list[int] = []
     if kill_after is not None:
         threading.Thread(target=_killer, args=(facility, client, kill_after, killed), daemon=True).start()
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), _cluster_cpu(client) + time.process_time()
     try:
         counts = facility.serve()
+        cpu = _cluster_cpu(client) + time.process_time() - cpu  # workers' and the coordinator's
     finally:
         facility.close()
         cluster.close()
     seconds = time.perf_counter() - start
-    return {"counts": counts, "seconds": seconds, "rate": counts["done"] / seconds * 3600.0, "killed": killed}
+    return {
+        "counts": counts,
+        "seconds": seconds,
+        "rate": counts["done"] / seconds * 3600.0,
+        "killed": killed,
+        "cpu_s": cpu,
+        "phases": {k: round(v, 2) for k, v in sorted(facility.timings.items())},
+    }
+
+
+def _own_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
+def _cluster_cpu(client) -> float:
+    """CPU seconds the workers have used (a killed worker's are lost: only a bound)."""
+    return float(sum(client.run(_own_cpu).values()))
 
 
 def _killer(facility, client, after: int, killed: list[int]) -> None:
@@ -126,10 +169,59 @@ def check_catalogue(root: Path, db: str | None, expected: int) -> dict:
         }
 
 
+def throughput(base: Path, n: int, rounds: int, size: dict) -> dict:
+    """Serial (CLI and in-process) and serve with 1 and 2 workers, ``rounds`` times, interleaved (the
+    order turns each round) so a change in the machine's load falls on all of them alike."""
+    kinds = ["cli", "inprocess", "serve1", "serve2"]
+    results: dict[str, list[dict]] = {k: [] for k in kinds}
+    for r in range(rounds):
+        order = kinds[r % len(kinds) :] + kinds[: r % len(kinds)]
+        for kind in order:
+            root = base / f"round{r}-{kind}"
+            runs = make_runs(root, n, 1000 + 100 * r, size)  # each kind the same runs, fresh copies
+            if kind == "cli":
+                out = serial_cli(runs)
+            elif kind == "inprocess":
+                out = serial_inprocess(runs)
+            else:
+                out = serve(root, int(kind[-1]), None)
+            results[kind].append(out)
+            shutil.rmtree(root, ignore_errors=True)
+        line = ", ".join(f"{k} {results[k][-1]['rate']:.0f}" for k in kinds)
+        print(
+            f"round {r + 1}/{rounds} ({n} runs each), runs/h: {line}; load {os.getloadavg()[0]:.1f}",
+            flush=True,
+        )
+    return results
+
+
+def report_throughput(results: dict) -> None:
+    import statistics
+
+    def med(kind: str, key: str = "rate") -> float:
+        return statistics.median(x[key] for x in results[kind])
+
+    cli, warm = med("cli"), med("inprocess")
+    print(
+        f"serial python -m host process (a process per run): {cli:.0f} runs/h, {med('cli', 'cpu_s'):.1f} CPU s"
+    )
+    print(f"serial process_run in one warm process:            {warm:.0f} runs/h = {warm / cli:.2f}x CLI")
+    for w in (1, 2):
+        kind = f"serve{w}"
+        rate = med(kind)
+        ratios = [s["rate"] / c["rate"] for s, c in zip(results[kind], results["cli"], strict=True)]
+        print(
+            f"serve, {w} worker(s): {rate:.0f} runs/h = {rate / cli:.2f}x CLI serial, {rate / warm:.2f}x warm"
+            f" serial (per round vs CLI: {', '.join(f'{x:.2f}' for x in ratios)}); CPU {med(kind, 'cpu_s'):.1f} s"
+        )
+        print(f"  time per phase, summed over runs (last round): {results[kind][-1]['phases']}")
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--runs", type=int, default=40)
+    p.add_argument("--runs", type=int, default=40, help="acceptance runs (0: skip the acceptance run)")
     p.add_argument("--throughput-runs", type=int, default=8)
+    p.add_argument("--rounds", type=int, default=3, help="interleaved throughput rounds (0: skip)")
     p.add_argument("--db", default=None, help="catalogue URL (default: SQLite beside the runs)")
     p.add_argument("--width", type=int, default=320)
     p.add_argument("--out", type=Path, default=None, help="keep the runs here (default: a temp folder)")
@@ -137,18 +229,10 @@ def main() -> int:
     size = {"width": args.width, "height": args.width * 9 // 16, "fx": args.width * 0.78}
     base = args.out or Path(tempfile.mkdtemp(prefix="facility-bench-"))
     print(f"load average before: {os.getloadavg()}; {os.cpu_count()} cores")
-    figures: dict = {}
-    n = args.throughput_runs
-    serial = serial_rate(make_runs(base / "serial", n, 1000, size))
-    print(f"serial host process: {serial:.0f} runs/h ({n} runs)")
-    for workers in (1, 2):
-        root = base / f"serve{workers}"
-        make_runs(root, n, 1000, size)
-        r = serve(root, workers, None)
-        figures[f"serve_{workers}"] = r
-        print(
-            f"serve, {workers} worker(s): {r['rate']:.0f} runs/h = {r['rate'] / serial:.2f}x serial ({r['counts']})"
-        )
+    if args.rounds:
+        report_throughput(throughput(base, args.throughput_runs, args.rounds, size))
+    if not args.runs:
+        return 0
     accept = base / "acceptance"
     make_runs(accept, args.runs, 2000, size)
     db = args.db
@@ -166,8 +250,6 @@ def main() -> int:
         and not check["staging_left"]
         and r["killed"]
     )
-    if args.out is None:
-        shutil.rmtree(base / "serial", ignore_errors=True)
     return 0 if ok else 1
 
 

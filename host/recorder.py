@@ -220,10 +220,12 @@ class Recorder:
         storage_retry_s: float = 1.0,
         exit_on_storage_error: bool = False,
         rigs: list[str] | None = None,
+        announce: bool = True,
     ):
         """``rig``: one rig id, or ``*`` for every rig under the prefix; ``rigs``: a list instead. Each
         rig gets its own lane (subscriber, bounded FIFO, thread): a rig whose frames arrive faster than
-        they are stored is held back alone, the others keep recording."""
+        they are stored is held back alone, the others keep recording. ``announce``: write a completion
+        note for each complete run (host/facility/inbox.py), so ``host serve`` queues it at once."""
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
         self.session = session
@@ -248,6 +250,7 @@ class Recorder:
         self._refresh: set[tuple[str, str]] = set()  # runs to re-ask the agent about after recovery
         self.fifo_frames = fifo_frames
         self.rigs = list(rigs) if rigs else ([] if rig == "*" else [rig])
+        self.announce = announce
         self._acks_lock = threading.Lock()
         self._lanes: dict[str, Any] = {}  # rig -> its frame subscriber
         self._lane_threads: list[threading.Thread] = []
@@ -437,6 +440,21 @@ class Recorder:
             self.completed.append(w.path)
             self._done.notify_all()
         log.info("run complete", rig=w.rig, run_id=w.run_id, frames=len(w.stored), path=str(w.path))
+        if self.announce:
+            self._announce(w)
+
+    def _announce(self, w: RunWriter) -> None:
+        """Tell ``host serve`` (after the manifest is saved); if the note cannot be written the run is
+        still found by serve's scan, so this is a warning, not a storage failure."""
+        from host.facility.inbox import announce
+
+        try:
+            note = announce(self.out, w.rig, w.run_id, w.path, len(w.stored))
+            log.info("run announced", rig=w.rig, run_id=w.run_id, step="announce", note=str(note))
+        except (OSError, ValueError) as exc:
+            log.warning(
+                "completion note not written: serve's scan will find the run", run_id=w.run_id, error=str(exc)
+            )
 
     # -- loops --------------------------------------------------------------------------------
     def _open_lane(self, rig: str) -> None:

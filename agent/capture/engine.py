@@ -568,6 +568,8 @@ class RunEngine:
         on the engine thread, where the run can be suspended)."""
         t = time.monotonic()
         try:
+            for fs in delivery.framesets:  # the plant in view, into the frames' metadata (before spooling)
+                plant_identity.tag(run, delivery.step, fs)
             return sum(self.sink(run, delivery.step, fs, delivery.pose) for fs in delivery.framesets)
         finally:
             delivery.timing.deliver_s = time.monotonic() - t

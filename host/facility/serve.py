@@ -8,12 +8,12 @@ picks up where it stopped: runs it had in flight are queued again.
 
 from __future__ import annotations
 
-import logging
 import re
 import sys
 import threading
 import time
 import uuid
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,13 +22,16 @@ import structlog
 
 from agent.errors import ReconstructionError, StorageError
 from host.catalogue import Catalogue, default_db_url, open_catalogue, rows_from_summary
-from host.facility.discover import STAGING_PREFIX, RunFinder
+from host.facility.discover import STAGING_PREFIX, FoundRun, RunFinder, inspect_run
+from host.facility.inbox import Inbox
 from host.facility.tasks import commit_products, pipelines_of, remove_staging, run_pipeline
+from host.facility.workers import local_cluster, prepare_workers
 from host.runs import load_run
 
 log = structlog.get_logger("phenorig.facility")
 
 CLUSTER_START_TIMEOUT_S = 120.0
+NOTE_CHECK_S = 0.25  # how often the loop looks for the recorder's completion notes (at least)
 
 
 @dataclass
@@ -53,23 +56,6 @@ class InFlight:
     started: float
 
 
-def local_cluster(workers: int, silence_logs: int = logging.WARNING) -> Any:
-    """A LocalCluster of ``workers`` processes, one task thread each (a pipeline uses its own threads).
-    Dask's statistical profiler is off: sampling every thread's stack every 10 ms made the Python-heavy
-    pipelines 3x slower in a worker than in a plain process (measured: 28.5 s vs 9.6 s per thermal run)."""
-    import dask
-    from distributed import LocalCluster
-
-    with dask.config.set({"distributed.worker.profile.enabled": False}):
-        return LocalCluster(
-            n_workers=workers,
-            threads_per_worker=1,
-            processes=True,
-            dashboard_address=None,
-            silence_logs=silence_logs,
-        )
-
-
 def unstaged(text: str, run_dir: Path) -> str:
     """An error names the staging view a pipeline ran in: name the run instead."""
     view = re.escape(str(run_dir.parent / f"{STAGING_PREFIX}{run_dir.name}-")) + r"[a-z_]+-[0-9a-f]{8}"
@@ -83,10 +69,14 @@ class Facility:
         self.catalogue: Catalogue = open_catalogue(options.db_url or default_db_url(self.root))
         self._own_cluster = None
         self.client = client or self._start_client()
+        self._prepare_workers()
         self.in_flight: dict[tuple[str, str], InFlight] = {}
         self.finder = RunFinder(self.root)
+        self.inbox = Inbox(self.root)
+        self.scans = 0  # folder scans done (the fallback; the recorder's notes need none)
         self._upserted: dict[tuple[str, str], tuple[str, str]] = {}  # run -> (path, fingerprint) recorded
         self.stop = threading.Event()
+        self.timings: Counter[str] = Counter()  # seconds per phase (discovery, staging, pipeline, ...)
         self._last_line = ""
         requeued = self.catalogue.requeue("running")  # in flight when the last coordinator stopped
         if options.retry_failed:
@@ -101,6 +91,10 @@ class Facility:
         self._own_cluster = local_cluster(self.options.workers)
         return Client(self._own_cluster, timeout=CLUSTER_START_TIMEOUT_S)
 
+    def _prepare_workers(self) -> None:
+        per_host = prepare_workers(self.client)
+        log.info("workers prepared", step="worker_setup", workers_per_host=per_host)
+
     def close(self) -> None:
         for flight in self.in_flight.values():  # not finished: queued again for the next coordinator
             flight.future.cancel()
@@ -114,21 +108,51 @@ class Facility:
     # -- the loop ------------------------------------------------------------------------------
     def scan(self) -> int:
         """Queue every complete run that is new or changed; returns how many runs were found."""
+        start = time.perf_counter()
+        self.scans += 1
         runs, waiting = self.finder.scan()
-        for run in runs:
-            if self._upserted.get(run.key) != (run.path, run.fingerprint):  # one write per change
-                self.catalogue.upsert_run(run.as_dict())
-                self._upserted[run.key] = (run.path, run.fingerprint)
+        self.timings["discovery"] += time.perf_counter() - start
+        self._queue(runs)
         if waiting:
             log.debug("runs not ready", count=len(waiting))
         return len(runs)
 
+    def _queue(self, runs: list[FoundRun]) -> None:
+        start = time.perf_counter()
+        for run in runs:
+            if self._upserted.get(run.key) != (run.path, run.fingerprint):  # one write per change
+                self.catalogue.upsert_run(run.as_dict())
+                self._upserted[run.key] = (run.path, run.fingerprint)
+        self.timings["catalogue"] += time.perf_counter() - start
+
+    def take_notes(self) -> int:
+        """Queue the runs the recorder announced as complete (checked by content, like the scan);
+        returns how many were queued."""
+        queued = 0
+        for note_path, note in self.inbox.pending():
+            try:
+                run = inspect_run(self.inbox.run_dir(note))
+                if run.key != (note.rig, note.run_id):
+                    raise StorageError(
+                        f"the run there is {run.rig}/{run.run_id}, not {note.rig}/{note.run_id}"
+                    )
+            except (StorageError, ValueError) as exc:
+                self.inbox.refuse(note_path, f"names {note.path}: {exc}")
+                continue
+            self._queue([run])
+            self.inbox.done(note_path)  # after the catalogue's commit: a crash here re-reads the note
+            log.info("run announced", rig=run.rig, run=run.run_id, step="inbox", path=run.path)
+            queued += 1
+        return queued
+
     def submit_queued(self) -> None:
+        start = time.perf_counter()
         for run in self.catalogue.runs("queued"):
             key = (run["rig"], run["run_id"])
             if key in self.in_flight:
                 continue
             self._submit(run)
+        self.timings["submit"] += time.perf_counter() - start
 
     def _submit(self, run: dict[str, Any]) -> None:
         rig, run_id, path = run["rig"], run["run_id"], run["path"]
@@ -181,7 +205,11 @@ class Facility:
             return
         worker = ",".join(summary.get("workers") or [])
         seconds = float(sum((summary.get("seconds") or {}).values()))  # processing, not queueing
+        for phase, took in (summary.get("phases") or {}).items():
+            self.timings[phase] += float(took)
+        start = time.perf_counter()
         self.catalogue.replace_traits(flight.rig, flight.run_id, rows, seconds=seconds, worker=worker)
+        self.timings["catalogue"] += time.perf_counter() - start
         log.info(
             "run done",
             rig=flight.rig,
@@ -215,6 +243,7 @@ class Facility:
             if time.monotonic() >= next_scan:
                 self.scan()
                 next_scan = time.monotonic() + self.options.poll_s
+            self.take_notes()
             self.submit_queued()
             self._report()
             if self.options.once and not self.in_flight and not self.catalogue.runs("queued"):
@@ -227,6 +256,6 @@ class Facility:
                 raise TimeoutError(
                     f"serve --once: not finished after {self.options.timeout_s:.0f} s ({self.progress_line()})"
                 )
-            self.collect(min(self.options.poll_s, 1.0))
+            self.collect(min(self.options.poll_s, NOTE_CHECK_S))
         self._report()
         return self.catalogue.counts()

@@ -58,6 +58,7 @@ def run_pipeline(run_dir: str, pipeline: str) -> dict[str, Any]:
     _worker_logging()
     start = time.perf_counter()
     stage = _stage(Path(run_dir), pipeline)
+    staged = time.perf_counter()
     log.info("pipeline started", run=run_dir, step=pipeline, worker=worker_name())
     summary = process_run(stage, [pipeline])
     seconds = time.perf_counter() - start
@@ -67,6 +68,7 @@ def run_pipeline(run_dir: str, pipeline: str) -> dict[str, Any]:
         "stage": str(stage),
         "summary": summary,
         "seconds": seconds,
+        "phases": {"staging": staged - start, "pipeline": seconds - (staged - start)},
         "worker": worker_name(),
     }
 
@@ -108,6 +110,7 @@ def _merge(parts: list[dict[str, Any]], run_dir: Path, into: Path) -> None:
 def commit_products(run_dir: str, parts: list[dict[str, Any]]) -> dict[str, Any]:
     """Merge the pipelines' staging products into ``<run>/products`` atomically; returns the run's
     summary (the shape of ``host process``'s), paths naming the run."""
+    start = time.perf_counter()
     run = Path(run_dir)
     fresh = run.parent / f"{STAGING_PREFIX}{run.name}-commit-{uuid.uuid4().hex[:8]}"
     _merge(parts, run, fresh)
@@ -134,6 +137,11 @@ def commit_products(run_dir: str, parts: list[dict[str, Any]]) -> dict[str, Any]
     # the merged stages, the old products, and what attempts on killed workers left (the graph's
     # pipelines are all done here, and the coordinator runs one graph per run)
     remove_staging(run)
+    phases = {"staging": 0.0, "pipeline": 0.0}
+    for part in parts:
+        for phase, took in (part.get("phases") or {}).items():
+            phases[phase] = phases.get(phase, 0.0) + took
+    summary["phases"] = {**phases, "commit": time.perf_counter() - start}  # seconds, summed over pipelines
     return summary
 
 

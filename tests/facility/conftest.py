@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import itertools
+import logging
 import tempfile
 from pathlib import Path
 
@@ -29,3 +30,28 @@ def postgres_server():
 def postgres_url(postgres_server) -> str:
     """A fresh database on the session's server."""
     return postgres_server.create_database(f"catalogue_{next(_names)}")
+
+
+@pytest.fixture(scope="session")
+def dask_client():
+    """One real Dask LocalCluster of 2 worker processes for the facility's tests (its start-up, a few
+    seconds, paid once); a coordinator under test must not close it."""
+    from distributed import Client
+
+    from host.facility.serve import local_cluster
+
+    cluster = local_cluster(2, logging.ERROR)
+    client = Client(cluster, timeout=120)
+    yield client
+    client.close()
+    cluster.close()
+
+
+class SharedClient:
+    """Stands in for the session's client when a coordinator closes: the cluster outlives it."""
+
+    def __init__(self, client):
+        self.client = client
+
+    def close(self):
+        pass

@@ -5,7 +5,6 @@ SIGKILLed mid-task retried without duplicate rows or half-written products."""
 from __future__ import annotations
 
 import json
-import logging
 import os
 import signal
 import threading
@@ -16,6 +15,7 @@ import pytest
 from host.catalogue import open_catalogue
 from host.facility import Facility, ServeOptions, find_complete_runs
 from host.facility.simulate import write_gantry_run
+from tests.facility.conftest import SharedClient
 
 T0 = 1_765_000_000 * 10**9
 HOUR = 3600 * 10**9
@@ -24,41 +24,20 @@ SMALL = {"width": 200, "height": 120, "fx": 160.0}
 pytestmark = pytest.mark.slow
 
 
-@pytest.fixture(scope="module")
-def client():
-    from distributed import Client
-
-    from host.facility.serve import local_cluster
-
-    cluster = local_cluster(2, logging.ERROR)
-    c = Client(cluster, timeout=120)
-    yield c
-    c.close()
-    cluster.close()
-
-
 def _serve(root, client, **kw) -> dict:
     facility = Facility(ServeOptions(root=root, once=True, poll_s=0.2, timeout_s=240, **kw), client=client)
     try:
         return facility.serve()
     finally:
-        facility.client = _NoClose(client)  # the module's cluster outlives this coordinator
+        facility.client = SharedClient(client)  # the session's cluster outlives this coordinator
         facility.close()
-
-
-class _NoClose:
-    def __init__(self, client):
-        self.client = client
-
-    def close(self):
-        pass
 
 
 def _leftovers(root) -> list[str]:
     return [str(p) for p in root.rglob(".facility-*")]
 
 
-def test_complete_runs_are_processed_once_and_a_broken_one_fails_then_retries(tmp_path, client):
+def test_complete_runs_are_processed_once_and_a_broken_one_fails_then_retries(tmp_path, dask_client):
     root = tmp_path / "runs"
     good = [
         write_gantry_run(
@@ -92,7 +71,7 @@ def test_complete_runs_are_processed_once_and_a_broken_one_fails_then_retries(tm
         "unreadable" in w for w in waiting.values()
     )
 
-    counts = _serve(root, client)
+    counts = _serve(root, dask_client)
     assert counts == {"queued": 0, "running": 0, "done": 1, "failed": 1}
     with open_catalogue(f"sqlite:///{root / 'catalogue.sqlite'}") as cat:
         failed = cat.runs("failed")
@@ -109,8 +88,8 @@ def test_complete_runs_are_processed_once_and_a_broken_one_fails_then_retries(tm
     assert _leftovers(root) == []
 
     thermal.write_bytes(thermal_bytes)  # the operator fixes the file, then asks for a retry
-    assert _serve(root, client) == {"queued": 0, "running": 0, "done": 1, "failed": 1}  # not by itself
-    counts = _serve(root, client, retry_failed=True)
+    assert _serve(root, dask_client) == {"queued": 0, "running": 0, "done": 1, "failed": 1}  # not by itself
+    counts = _serve(root, dask_client, retry_failed=True)
     assert counts == {"queued": 0, "running": 0, "done": 2, "failed": 0}
     with open_catalogue(f"sqlite:///{root / 'catalogue.sqlite'}") as cat:
         assert [r for r in cat.traits() if r["run_id"] != "broken"] == rows_before  # the others untouched
@@ -126,7 +105,7 @@ def _worker_pid_running_a_pipeline(client) -> int | None:
     return None
 
 
-def test_a_worker_killed_mid_task_is_retried_without_duplicates(tmp_path, client):
+def test_a_worker_killed_mid_task_is_retried_without_duplicates(tmp_path, dask_client):
     root = tmp_path / "runs"
     for k in range(2):
         write_gantry_run(
@@ -137,7 +116,7 @@ def test_a_worker_killed_mid_task_is_retried_without_duplicates(tmp_path, client
     def kill_when_running() -> None:
         end = time.monotonic() + 120
         while time.monotonic() < end and not killed:
-            pid = _worker_pid_running_a_pipeline(client)
+            pid = _worker_pid_running_a_pipeline(dask_client)
             if pid is not None and list(root.glob("*/.facility-*-thermal-*")):
                 os.kill(pid, signal.SIGKILL)
                 killed.append(pid)
@@ -146,7 +125,7 @@ def test_a_worker_killed_mid_task_is_retried_without_duplicates(tmp_path, client
 
     killer = threading.Thread(target=kill_when_running, daemon=True)
     killer.start()
-    counts = _serve(root, client)
+    counts = _serve(root, dask_client)
     killer.join(5)
     assert killed, "no worker was caught mid-task"
     assert counts == {"queued": 0, "running": 0, "done": 2, "failed": 0}

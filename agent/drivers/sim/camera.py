@@ -18,6 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from agent import codec
 from agent.drivers.base import CameraSettings, Frame, FrameSet, Role, SafeStateMixin, Trigger
+from agent.drivers.sim.label import PlantTagOptions, TagPlacement
 from agent.errors import DeviceDisconnected, DeviceError, DeviceRejected, DeviceTimeout
 
 REFERENCE_EXPOSURE_US = 10_000.0  # the exposure at which the scene renders at its nominal brightness
@@ -45,6 +46,9 @@ class SimCameraOptions(BaseModel):
         description="fault injection: these grab numbers find the camera unplugged; "
         "the next grab reopens it (a new connection epoch)",
     )
+    plant_tag: PlantTagOptions | None = Field(
+        default=None, description="a plant label card in view (sim/label.py), for plant_label plans"
+    )
 
     def device_refs(self) -> dict[str, str | None]:
         return {"stage": self.stage}
@@ -65,6 +69,7 @@ class SimCamera(SafeStateMixin):
         self._scene = None
         self._camera = None
         self._world_to_cam = None
+        self._tag: TagPlacement | None = None
         self._settings = CameraSettings(
             exposure_us=options.exposure_us,
             gain=options.gain,
@@ -107,7 +112,15 @@ class SimCamera(SafeStateMixin):
         self._camera = camera
         self._world_to_cam = np.asarray(world_to_cam, dtype=np.float64)
         self._settings.width, self._settings.height = camera.width, camera.height
+        tag = self.options.plant_tag
+        self._tag = TagPlacement(tag, camera.width, camera.height, self.options.seed) if tag else None
         self._open = True
+
+    def _with_tag(self, image: np.ndarray, angle: float, shift_px: float = 0.0) -> np.ndarray:
+        """The plant label card drawn in, when the camera has one and it faces the camera."""
+        if self._tag is None or not self._tag.visible(angle):
+            return image
+        return self._tag.draw(image, shift_px, noise_seed=self._grabs)
 
     def close(self) -> None:
         self._open = False
@@ -211,7 +224,10 @@ class SimCamera(SafeStateMixin):
             self.dropped += 1
             raise DeviceTimeout(self.name, f"render took longer than the {timeout:.2f} s grab timeout")
         frame = Frame(
-            stream="color", image=render.color, capture_ns=time.time_ns(), sequence=next(self._sequence)
+            stream="color",
+            image=self._with_tag(render.color, angle),
+            capture_ns=time.time_ns(),
+            sequence=next(self._sequence),
         )
         return FrameSet(
             camera=self.name,
@@ -306,6 +322,13 @@ class SimStereoCamera(SimCamera):
             "fx_times_baseline": cam.fx * b,
         }
 
+    def _tag_disparity(self, depth: np.ndarray) -> float:
+        """Disparity (px) of the label card: it stands in front of what the left view sees there."""
+        cx, cy = self._tag.centre()
+        behind = depth[max(0, cy - 3) : cy + 4, max(0, cx - 3) : cx + 4]
+        z = float(np.nanmin(np.where(np.isfinite(behind) & (behind > 0), behind, np.inf)))
+        return 0.0 if not np.isfinite(z) else self._camera.fx * self.options.baseline_mm / 1000.0 / z
+
     def grab(self, trigger: Trigger, timeout: float) -> FrameSet:
         self._require_open(timeout)
         settings, pose, angle, left_w2c = self._snapshot()
@@ -313,7 +336,8 @@ class SimStereoCamera(SimCamera):
         t0 = time.monotonic()
         seed = (self.options.seed * 1_000_003 + self._grabs * 2) % 2**31
         gain = self._brightness(settings)
-        outputs = ("color", "depth") if self.options.depth_stream else ("color",)
+        tagged = self._tag is not None  # the card's disparity comes from the depth behind it
+        outputs = ("color", "depth") if self.options.depth_stream or tagged else ("color",)
         left = self._scene.render(
             self._camera,
             left_w2c,
@@ -337,9 +361,13 @@ class SimStereoCamera(SimCamera):
             raise DeviceTimeout(self.name, f"render took longer than the {timeout:.2f} s grab timeout")
         capture_ns = time.time_ns()  # one trigger exposes both sensors at the same instant
         seq = next(self._sequence)
+        left_image, right_image = left.color, right.color
+        if tagged:
+            left_image = self._with_tag(left_image, angle)
+            right_image = self._with_tag(right_image, angle, self._tag_disparity(left.depth))
         frames = {
-            "left": Frame("left", left.color, capture_ns, seq),
-            "right": Frame("right", right.color, capture_ns, seq),
+            "left": Frame("left", left_image, capture_ns, seq),
+            "right": Frame("right", right_image, capture_ns, seq),
         }
         if self.options.depth_stream:
             frames["depth"] = Frame("depth", depth_to_mm(left.depth), capture_ns, seq)
