@@ -32,6 +32,9 @@ HOUR_NS = 3600 * 10**9
 T0 = 1_765_000_000 * 10**9
 RIGS = ("gantry-a1", "gantry-a2", "gantry-b1", "gantry-b2")
 REPO = Path(__file__).resolve().parent.parent
+# the environment a user's shell gives ``host process``: Dask's nanny writes its workers' settings
+# (OMP_NUM_THREADS, MALLOC_TRIM_THRESHOLD_ ...) into this process's os.environ before it spawns them
+USER_ENV = dict(os.environ)
 
 
 def make_runs(root: Path, count: int, seed0: int, size: dict) -> list[Path]:
@@ -73,7 +76,7 @@ def serial_cli(runs: list[Path]) -> dict:
             timeout=900,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
-            env={**os.environ, "PYTHONPATH": str(REPO)},
+            env={**USER_ENV, "PYTHONPATH": str(REPO)},
         )
     seconds = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)

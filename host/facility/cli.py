@@ -38,7 +38,9 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="catalogue: sqlite:///PATH or postgresql://... (default: ROOT/catalogue.sqlite)",
     )
-    p.add_argument("--workers", type=bounded_int(1, 256), default=2, help="LocalCluster worker processes")
+    p.add_argument(
+        "--workers", type=bounded_int(1, 256), default=None, help="LocalCluster worker processes (default 2)"
+    )
     p.add_argument("--scheduler", type=scheduler_url, default=None, help="a running Dask scheduler instead")
     p.add_argument("--once", action="store_true", help="process what is there, then exit")
     p.add_argument(
@@ -57,11 +59,16 @@ def _parser() -> argparse.ArgumentParser:
 def main_serve(argv: list[str]) -> int:
     from host.facility.serve import Facility, ServeOptions
 
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.workers is not None and args.scheduler:
+        parser.error("--workers sizes a local cluster; a --scheduler cluster has its own workers")
+    if args.timeout and not args.once:
+        parser.error("--timeout limits a --once pass; a serving facility runs until stopped")
     options = ServeOptions(
         root=args.root,
         db_url=args.db,
-        workers=args.workers,
+        workers=args.workers or 2,
         scheduler=args.scheduler,
         once=args.once,
         poll_s=args.poll,

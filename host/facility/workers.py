@@ -19,6 +19,12 @@ log = structlog.get_logger("phenorig.facility")
 # what every pipeline task imports: paid once when the worker starts (1-3 s), never inside a run
 WARM_MODULES = ("cv2", "host.process", "host.stereo", "host.thermal", "matplotlib.pyplot")
 THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+# Dask sets MALLOC_TRIM_THRESHOLD_=65536 in its workers to hand memory back to the OS sooner. Setting it
+# at all turns off glibc's adaptive mmap threshold, so every large numpy temporary of a pipeline is
+# mmap'd and unmapped again: measured on a gantry run, 190k page faults and +0.7 s of system time per
+# run (+30 % CPU) against 13k faults in a plain process. A pipeline worker runs one run at a time and
+# frees it all at the end, so the adaptive default is the right one.
+DASK_MALLOC_TRIM = ("MALLOC_TRIM_THRESHOLD_", "65536")
 
 
 def threads_per_worker(cores: int | None, workers_here: int) -> int:
@@ -38,6 +44,11 @@ def local_cluster(workers: int, silence_logs: int = logging.WARNING) -> Any:
     threads = str(threads_per_worker(os.cpu_count(), workers))
     environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}) or {})
     environ.update({name: threads for name in THREAD_ENV})
+    environ[DASK_MALLOC_TRIM[0]] = None  # None: Dask leaves the variable out
+    if os.environ.get(DASK_MALLOC_TRIM[0]) == DASK_MALLOC_TRIM[1]:
+        # an earlier cluster in this process wrote Dask's value into os.environ (the nanny does,
+        # before it spawns): a worker would inherit it from there
+        del os.environ[DASK_MALLOC_TRIM[0]]
     settings = {"distributed.worker.profile.enabled": False, "distributed.nanny.pre-spawn-environ": environ}
     with dask.config.set(settings):
         return LocalCluster(

@@ -225,6 +225,7 @@ def cases(command: str, bad: dict[str, Path]) -> list[list[str]]:
         c += _numbers([folder, "--once", "--poll", "{n}"])
         c += [[folder, "--once", "--scheduler", s] for s in ("http://x:8786", "localhost:8786", "tcp://")]
         c += [[folder, "--once", "--db", d] for d in ("mysql://x/y", "sqlite:///nonexistent/dir/c.sqlite")]
+        c += [[folder, "--timeout", "5"], [folder, "--once", "--workers", "2", "--scheduler", "tcp://x:8786"]]
     else:  # a subcommand registered later: bad files where its first argument goes
         c += _files(bad, ["{}"])
         c += _files(bad, ["{}", "--out", out])
