@@ -55,7 +55,7 @@ def run_pipeline(run_dir: str, pipeline: str) -> dict[str, Any]:
     """One pipeline of one run through host.process's public entry, into a fresh staging folder."""
     from host.process import process_run
 
-    _worker_logging()
+    worker_logging()
     start = time.perf_counter()
     stage = _stage(Path(run_dir), pipeline)
     staged = time.perf_counter()
@@ -76,7 +76,7 @@ def run_pipeline(run_dir: str, pipeline: str) -> dict[str, Any]:
 _logging_ready = False
 
 
-def _worker_logging() -> None:
+def worker_logging() -> None:
     """A worker process logs structlog JSON lines to its stderr, like the host (stdout stays clean)."""
     global _logging_ready
     if not _logging_ready:

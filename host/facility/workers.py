@@ -83,6 +83,9 @@ class WorkerSetup(WorkerPlugin):
     def setup(self, worker: Any) -> None:
         import importlib
 
+        from host.facility.tasks import worker_logging
+
+        worker_logging()  # structlog JSON on the worker's stderr, before the first line
         start = time.perf_counter()
         host = getattr(worker, "ip", None) or ""
         threads = threads_per_worker(

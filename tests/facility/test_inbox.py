@@ -5,6 +5,7 @@ root, a run that is not complete) is refused with one log line, once, and change
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 from structlog.testing import capture_logs
@@ -61,9 +62,11 @@ def test_bad_notes_are_refused_once_each_and_stay(tmp_path):
 def test_serve_queues_a_noted_run_by_its_content_and_refuses_a_false_note(tmp_path, dask_client):
     root = tmp_path / "runs"
     run = write_gantry_run(root, "gantry-1", "night-1", seed=4, started_ns=T0, plants=["P1"], **SMALL)
-    unfinished = write_gantry_run(root, "gantry-2", "night-2", seed=5, started_ns=T0, plants=["P2"], **SMALL)
+    unfinished = root / "gantry-2" / "night-2"  # the same frames, still recording (one render is enough)
+    shutil.copytree(run, unfinished)
     manifest = json.loads((unfinished / "manifest.json").read_text())
-    (unfinished / "manifest.json").write_text(json.dumps({**manifest, "status": "recording"}))
+    manifest.update(rig="gantry-2", run_id="night-2", status="recording")
+    (unfinished / "manifest.json").write_text(json.dumps(manifest))
     good = announce(root, "gantry-1", "night-1", run, frames=3)
     false = announce(root, "gantry-2", "night-2", unfinished, frames=3)
     wrong = announce(root, "gantry-9", "night-1", run, frames=3)  # names another run than is there
