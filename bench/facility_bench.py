@@ -100,9 +100,12 @@ def serve(root: Path, workers: int, db: str | None, kill_after: int | None = Non
     killed: list[int] = []
     if kill_after is not None:
         threading.Thread(target=_killer, args=(facility, client, kill_after, killed), daemon=True).start()
+    from distributed import get_task_stream
+
     start, cpu = time.perf_counter(), _cluster_cpu(client) + time.process_time()
     try:
-        counts = facility.serve()
+        with get_task_stream(client) as stream:  # Dask's own record of every task: where, when, how long
+            counts = facility.serve()
         cpu = _cluster_cpu(client) + time.process_time() - cpu  # workers' and the coordinator's
     finally:
         facility.close()
@@ -115,7 +118,19 @@ def serve(root: Path, workers: int, db: str | None, kill_after: int | None = Non
         "killed": killed,
         "cpu_s": cpu,
         "phases": {k: round(v, 2) for k, v in sorted(facility.timings.items())},
+        "busy": busy_share(stream.data, seconds),
     }
+
+
+def busy_share(tasks: list[dict], seconds: float) -> dict[str, float]:
+    """Per worker, the share of the serve time it spent computing tasks (1.0: never idle)."""
+    busy: dict[str, float] = {}
+    for task in tasks:
+        for part in task.get("startstops", ()):
+            if part.get("action") == "compute":
+                worker = str(task.get("worker", "?")).rsplit(":", 1)[-1]
+                busy[worker] = busy.get(worker, 0.0) + part["stop"] - part["start"]
+    return {w: round(b / seconds, 2) for w, b in sorted(busy.items())}
 
 
 def _own_cpu() -> float:
@@ -208,7 +223,10 @@ def report_throughput(results: dict) -> None:
     print(
         f"serial python -m host process (a process per run): {cli:.0f} runs/h, {med('cli', 'cpu_s'):.1f} CPU s"
     )
-    print(f"serial process_run in one warm process:            {warm:.0f} runs/h = {warm / cli:.2f}x CLI")
+    print(
+        f"serial process_run in one warm process:            {warm:.0f} runs/h = {warm / cli:.2f}x CLI,"
+        f" {med('inprocess', 'cpu_s'):.1f} CPU s"
+    )
     for w in (1, 2):
         kind = f"serve{w}"
         rate = med(kind)
@@ -217,7 +235,9 @@ def report_throughput(results: dict) -> None:
             f"serve, {w} worker(s): {rate:.0f} runs/h = {rate / cli:.2f}x CLI serial, {rate / warm:.2f}x warm"
             f" serial (per round vs CLI: {', '.join(f'{x:.2f}' for x in ratios)}); CPU {med(kind, 'cpu_s'):.1f} s"
         )
-        print(f"  time per phase, summed over runs (last round): {results[kind][-1]['phases']}")
+        last = results[kind][-1]
+        print(f"  time per phase, summed over runs (last round): {last['phases']}")
+        print(f"  share of the time each worker computed (Dask task stream, last round): {last['busy']}")
 
 
 def main() -> int:
@@ -229,6 +249,9 @@ def main() -> int:
     p.add_argument("--width", type=int, default=320)
     p.add_argument("--out", type=Path, default=None, help="keep the runs here (default: a temp folder)")
     args = p.parse_args()
+    from agent.logs import setup_logging
+
+    setup_logging("warning", "json", stream=sys.stderr)  # the in-process runs' stage logs: not here
     size = {"width": args.width, "height": args.width * 9 // 16, "fx": args.width * 0.78}
     base = args.out or Path(tempfile.mkdtemp(prefix="facility-bench-"))
     print(f"load average before: {os.getloadavg()}; {os.cpu_count()} cores")

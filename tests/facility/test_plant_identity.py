@@ -119,3 +119,44 @@ def test_the_engine_hook_tags_frames_from_a_label_or_the_position_map(tmp_path):
 def test_bad_identity_settings_are_refused(extra):
     with pytest.raises(PlanError):
         _plan(**extra)
+
+
+@pytest.mark.parametrize("seed", [2, 17])
+def test_the_sim_plant_tag_is_readable_and_turns_away_with_the_plant(seed):
+    from agent.drivers.sim.label import PlantTagOptions, TagPlacement
+
+    scene = _scene(seed)
+    for tag, want in (
+        ({"kind": "aruco", "aruco_id": 7}, "aruco-7"),
+        ({"kind": "qr", "text": "P-0042"}, "P-0042"),
+    ):
+        options = PlantTagOptions(**tag)
+        placed = TagPlacement(options, scene.shape[1], scene.shape[0], seed)
+        drawn = placed.draw(scene, noise_seed=seed)
+        assert plant_identity.read_label(drawn, options.kind) == want
+        assert placed.visible(30.0) and placed.visible(-60.0) and placed.visible(350.0)
+        assert not placed.visible(120.0) and not placed.visible(180.0)  # facing away: not in view
+        assert placed.draw(scene, shift_px=10_000).tobytes() == scene.tobytes()  # out of view: untouched
+
+
+@pytest.mark.parametrize(
+    "tag",
+    [
+        {"kind": "aruco"},
+        {"kind": "aruco", "aruco_id": 50},
+        {"kind": "aruco", "aruco_id": True},
+        {"kind": "aruco", "aruco_id": 7, "text": "x"},
+        {"kind": "qr"},
+        {"kind": "qr", "text": ""},
+        {"kind": "barcode", "text": "x"},
+        {"kind": "aruco", "aruco_id": 7, "size_frac": float("nan")},
+        {"kind": "aruco", "aruco_id": 7, "colour": "red"},
+    ],
+)
+def test_bad_sim_plant_tags_are_refused(tag):
+    from pydantic import ValidationError
+
+    from agent.drivers.sim.camera import SimCameraOptions
+
+    with pytest.raises(ValidationError):
+        SimCameraOptions(scene="canopy", plant_tag=tag)
