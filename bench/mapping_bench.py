@@ -73,6 +73,7 @@ def run_seed(seed: int, args) -> dict:
         "octomap": s["octomap"],
         "speed": s["speed"],
         "timing_s": s["timing_s"],
+        "fruit_model": s["colour_model"],
         "wall_s": round(wall, 1),
     }  # fmt: skip
 

@@ -6,9 +6,11 @@ plants and fruit into the world frame of the truth, where they are matched: plan
 the row (within 15 cm), fruit by centre within 2 cm after removing the local map offset (median over the fruit within 1 m along
 the row, each to its nearest truth within 6 cm), one to one, nearest first.
 
-A true fruit counts as *visible* if some frame showed at least ``VISIBLE_FRACTION`` of its disc (the
-simulator's per-frame fruit pixel counts against the disc's projected area); the count error is measured
-against the visible fruit.
+A true fruit counts as *visible* if some frame within the map's depth range (``depth_max_m``, the TSDF's:
+a farther view adds nothing to the map) showed at least ``VISIBLE_FRACTION`` of its disc and at least
+``VISIBLE_MIN_PX`` pixels of it (the simulator's per-frame fruit pixel counts against the disc's projected
+area); the count error is measured against the visible fruit. (Without the range, a fruit seen as one
+pixel from the far end of the row, 6 m away, counted as visible.)
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from typing import Any
 import numpy as np
 
 VISIBLE_FRACTION = 0.3
+VISIBLE_MIN_PX = 12
 
 
 def trajectory_error(times: np.ndarray, poses: np.ndarray, truth: np.ndarray) -> dict[str, Any]:
@@ -39,8 +42,10 @@ def trajectory_error(times: np.ndarray, poses: np.ndarray, truth: np.ndarray) ->
     return {"ape_m": stats, "rmse_m": stats["rmse"], "path_m": round(path, 2), "map_to_world": align}
 
 
-def visible_fruit(truth: dict[str, Any], frames_meta: list[dict[str, Any]], fx: float) -> set[int]:
-    """Ids of the true fruit some frame showed at least VISIBLE_FRACTION of."""
+def visible_fruit(
+    truth: dict[str, Any], frames_meta: list[dict[str, Any]], fx: float, depth_max_m: float = 1.6
+) -> set[int]:
+    """Ids of the true fruit some frame within ``depth_max_m`` showed enough of (see the module doc)."""
     by_id = {f["id"]: f for f in truth["fruits"]}
     best: dict[int, float] = {}
     for meta in frames_meta:
@@ -54,7 +59,7 @@ def visible_fruit(truth: dict[str, Any], frames_meta: list[dict[str, Any]], fx: 
             if f is None:
                 continue
             z = float(w2c[2, :3] @ np.asarray(f["centre_m"]) + w2c[2, 3])
-            if z <= 0.05:
+            if not 0.05 < z <= depth_max_m or count < VISIBLE_MIN_PX:
                 continue
             disc = math.pi * (fx * f["radius_m"] / z) ** 2
             best[f["id"]] = max(best.get(f["id"], 0.0), count / disc)

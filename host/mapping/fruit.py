@@ -3,17 +3,24 @@
 Colour: the row's points are mostly foliage (leaves, stems), so the foliage colour model is the dominant
 mode of the points' CIELAB colours (mean and covariance, re-estimated on the points within it until it
 settles); fruit candidates are the points far outside it (red, orange, and the paler, yellower green of
-unripe fruit). No colour constant is used. Geometry: candidates are grouped by distance (DBSCAN), and each
-group yields spheres by RANSAC with the radius held to the fruit bounds (23-30 mm, the seed system's
-prior; fits outside a slightly wider band are rejected), refined by least squares on their inliers;
-inliers are removed and the next sphere sought until too few points remain.
+unripe fruit). No colour constant is used.
+
+Geometry: every candidate point votes for a centre one mid-fruit radius (26.5 mm) behind it along its
+outward normal (normals turned towards the vehicle's path). A sphere's votes pile up within a few mm
+whatever its colour class; a leaf's or a stem's spread out, and the touching fruit of a truss (centres at
+least 46 mm apart) give separate piles, so a truss splits into its fruit without any grouping of the
+cloud. Each pile (a seed) gets a RANSAC sphere on all map points round it, the centre held within 12 mm
+of the seed and the radius to the fruit bounds (23-30 mm, the seed system's prior), refined by least
+squares; fits whose unconstrained radius disagrees with the bounds are rejected. (The earlier DBSCAN of
+the candidate cloud + sequential RANSAC found 62 of 120 fruit on tuning seed 1's 20 m loop, in 370 s
+under load; voting found 82 in 40 s.)
 
 Each fruit records its points, residual RMS and how much of the sphere they cover (``coverage``: 1 -
-|mean unit vector|; 0.5 for a full hemisphere). A fit is a fruit only with half a hemisphere's coverage
-(0.5) and 60 points (a third of a hemisphere at 5 mm voxels); lesser fits are slivers: the gap between
-neighbours in a truss, a leaf's curve, a mostly hidden fruit (chosen on tuning seed 3: true fruit had
-coverage 0.69-0.92, false fits 0.12-0.48). Fruit are solid, so interpenetrating fits are one fruit. A fit
-with a surface residual over 2.5 mm is not trustworthy.
+|mean unit vector|; 0.5 for a full hemisphere). A fit under 0.3 coverage or 30 points is a sliver (a gap
+between truss neighbours, a leaf's curve, a mostly hidden fruit) and is not counted; a fruit under 0.45
+coverage or 80 points, or with a surface residual over 2.5 mm, is counted but not trustworthy (its radius,
+hence volume, is weakly supported). Limits chosen on tuning seeds 1 and 3 (true fruit: coverage 5th
+percentile 0.51, points 130). Fruit are solid, so interpenetrating fits are one fruit.
 """
 
 from __future__ import annotations
@@ -80,8 +87,10 @@ def lab(colours: np.ndarray) -> np.ndarray:
 
 
 def foliage_model(lab_pts: np.ndarray, iterations: int = 6) -> tuple[np.ndarray, np.ndarray]:
-    """(mean, covariance) of the dominant colour mode."""
-    keep = np.ones(len(lab_pts), bool)
+    """(mean, covariance) of the dominant colour mode: started from the half of the points nearest the
+    median colour (the mean of everything lies between foliage and fruit and could settle on the fruit)."""
+    dist = np.linalg.norm(lab_pts - np.median(lab_pts, axis=0), axis=1)
+    keep = dist <= np.median(dist)
     for _ in range(iterations):
         mean = lab_pts[keep].mean(axis=0)
         cov = np.cov(lab_pts[keep].T) + np.eye(3) * 1.0
@@ -129,94 +138,150 @@ def _refine(p: np.ndarray, c: np.ndarray, r: float, steps: int = 10) -> tuple[np
     return c, r
 
 
-def ransac_spheres(
-    p: np.ndarray, rng: np.random.Generator, tol_m: float = 0.003, min_points: int = 25, iterations: int = 250
-) -> list[tuple[np.ndarray, float, np.ndarray]]:
-    """Spheres (centre, radius, inlier mask over ``p``) found one after another in a point group."""
-    from scipy.spatial import cKDTree
-
-    out = []
-    remaining = np.arange(len(p))
-    misses = 0
-    while len(remaining) >= min_points and misses < 3:
-        q = p[remaining]
-        tree = cKDTree(q)
-        best, best_in = None, None
-        for _ in range(iterations):
-            # a seed point and three of its neighbours: a truss holds several fruit, four points drawn
-            # from the whole group would rarely lie on the same one
-            near = tree.query_ball_point(q[rng.integers(len(q))], 1.6 * SEARCH_BOUNDS_M[1])
-            if len(near) < 4:
-                continue
-            s = _sphere_from(q[rng.choice(near, 4, replace=False)])
-            if s is None or not SEARCH_BOUNDS_M[0] <= s[1] <= SEARCH_BOUNDS_M[1]:
-                continue
-            inl = np.abs(np.linalg.norm(q - s[0], axis=1) - s[1]) < tol_m
-            if best_in is None or inl.sum() > best_in.sum():
-                best, best_in = s, inl
-        if best is None or best_in.sum() < min_points:
-            break
-        c, r = _refine(q[best_in], best[0], float(np.clip(best[1], *RADIUS_BOUNDS_M)))
-        inl = np.abs(np.linalg.norm(q - c, axis=1) - r) < tol_m
-        if inl.sum() < min_points:
-            misses += 1  # the refined sphere lost its support: try again with fresh samples
-            continue
-        c, r = _refine(q[inl], c, r)
-        remaining_before = remaining
-        remaining = remaining[~inl]
-        if not FREE_BOUNDS_M[0] <= _free_radius(q[inl], c) <= FREE_BOUNDS_M[1]:
-            continue  # held at a bound the points do not agree with: a leaf's curve, not a fruit
-        mask = np.zeros(len(p), bool)
-        mask[remaining_before[inl]] = True
-        out.append((c, r, mask))
-    return out
-
-
 def _coverage(p: np.ndarray, c: np.ndarray) -> float:
     u = (p - c) / np.maximum(np.linalg.norm(p - c, axis=1, keepdims=True), 1e-9)
     return float(1.0 - np.linalg.norm(u.mean(axis=0)))
 
 
-def find_fruit(
-    pts: np.ndarray,
-    colours: np.ndarray,
-    rng: np.random.Generator,
-    min_points: int = 60,
-    min_coverage: float = 0.5,
-    max_rms_m: float = 0.0025,
-) -> tuple[list[Fruit], dict[str, Any]]:
-    """Fruit of the row cloud (row frame, metres) and a record of the colour model."""
+def _outward_normals(pts: np.ndarray, cam_positions: np.ndarray) -> np.ndarray:
+    """Unit normals of the cloud (12 neighbours), each turned towards the nearest camera position: the
+    side of a surface the vehicle saw is its outside."""
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(12))
+    n = np.asarray(pcd.normals).copy()
+    _, near = cKDTree(cam_positions).query(pts)
+    n[np.einsum("ij,ij->i", n, cam_positions[near] - pts) < 0] *= -1
+    return n
+
+
+def centre_seeds(
+    pts: np.ndarray, normals: np.ndarray, min_votes: int = 15, eps_m: float = 0.004
+) -> list[tuple[np.ndarray, int]]:
+    """Fruit centre hypotheses: every candidate point votes for the centre one mid-fruit radius behind it
+    along its inward normal; a sphere's votes pile up within a few mm, a leaf's or a stem's spread out.
+    Touching fruit of a truss (centres >= 46 mm apart) give separate piles. (centre, votes) per pile."""
     import open3d as o3d
 
+    votes = pts - np.mean(RADIUS_BOUNDS_M) * normals
+    labels = np.asarray(
+        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(votes)).cluster_dbscan(eps=eps_m, min_points=8)
+    )
+    out = []
+    for k in range(labels.max() + 1):
+        pile = labels == k
+        if pile.sum() >= min_votes:
+            out.append((votes[pile].mean(axis=0), int(pile.sum())))
+    return out
+
+
+def fit_at_seed(
+    q: np.ndarray, seed: np.ndarray, rng: np.random.Generator, tol_m: float = 0.003, reach_m: float = 0.012,
+    iterations: int = 60,
+) -> tuple[np.ndarray, float, np.ndarray] | None:  # fmt: skip
+    """RANSAC sphere of the points ``q`` round one seed: hypotheses within the search radii and with the
+    centre within ``reach_m`` of the seed, refined by least squares (radius held to the fruit bounds)."""
+    best, best_in = None, None
+    for _ in range(iterations):
+        s = _sphere_from(q[rng.choice(len(q), 4, replace=False)])
+        if s is None or not SEARCH_BOUNDS_M[0] <= s[1] <= SEARCH_BOUNDS_M[1]:
+            continue
+        if np.linalg.norm(s[0] - seed) > reach_m:
+            continue
+        inl = np.abs(np.linalg.norm(q - s[0], axis=1) - s[1]) < tol_m
+        if best_in is None or inl.sum() > best_in.sum():
+            best, best_in = s, inl
+    if best is None or best_in.sum() < 8:
+        return None
+    c, r = _refine(q[best_in], best[0], float(np.clip(best[1], *RADIUS_BOUNDS_M)))
+    inl = np.abs(np.linalg.norm(q - c, axis=1) - r) < tol_m
+    if inl.sum() < 8:
+        return None
+    c, r = _refine(q[inl], c, r)
+    return c, r, np.abs(np.linalg.norm(q - c, axis=1) - r) < tol_m
+
+
+def _judge(f: Fruit, free_radius: float, opt: dict[str, float]) -> str | None:
+    """Why a fit is no fruit (None: it is one); marks weak fruit not trustworthy with the reason."""
+    if f.points < opt["min_points"] or f.coverage < opt["min_coverage"]:
+        return "sliver"  # a gap between truss neighbours, a leaf's curve, a fruit mostly hidden
+    if not FREE_BOUNDS_M[0] <= free_radius <= FREE_BOUNDS_M[1]:
+        return "radius"  # held at a bound the points do not agree with: not a fruit-sized sphere
+    if f.rms_m > opt["max_rms_m"]:
+        f.trustworthy = False
+        f.reasons.append(f"surface residual {1000 * f.rms_m:.1f} mm")
+    if f.coverage < opt["trusted_coverage"]:
+        f.trustworthy = False
+        f.reasons.append(f"only {f.coverage:.2f} of the sphere seen (a hemisphere is 0.5)")
+    if f.points < opt["trusted_points"]:
+        f.trustworthy = False
+        f.reasons.append(f"fitted on {f.points} points")
+    return None
+
+
+FIT_LIMITS = {  # chosen on tuning seeds 1 and 3 (true fruit: coverage p5 0.51, points p5 130)
+    "min_points": 30, "min_coverage": 0.3, "max_rms_m": 0.0025, "trusted_coverage": 0.45, "trusted_points": 80,
+}  # fmt: skip
+
+
+def find_fruit(
+    pts: np.ndarray, colours: np.ndarray, rng: np.random.Generator, cam_positions: np.ndarray,
+    limits: dict[str, float] | None = None,
+) -> tuple[list[Fruit], dict[str, Any]]:  # fmt: skip
+    """Fruit of the row cloud (row frame, metres; ``cam_positions`` the path in the same frame) and a
+    record of the colour model and the fits."""
+    from scipy.spatial import cKDTree
+
+    opt = FIT_LIMITS | (limits or {})
     lab_pts = lab(colours)
     mean, cov = foliage_model(lab_pts)
     candidate = _mahalanobis2(lab_pts, mean, cov) > 16.0
-    info = {"foliage_lab_mean": mean.round(1).tolist(), "candidate_points": int(candidate.sum())}
-    cand_pts, cand_lab = pts[candidate], lab_pts[candidate]
-    if len(cand_pts) < min_points:
-        return [], info
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cand_pts))
-    labels = np.asarray(pcd.cluster_dbscan(eps=0.012, min_points=6))
-    fruits, rejected = [], 0
-    for label in range(labels.max() + 1):
-        group = np.flatnonzero(labels == label)
-        if len(group) < min_points // 2:
+    info: dict[str, Any] = {
+        "foliage_lab_mean": mean.round(1).tolist(),
+        "candidate_points": int(candidate.sum()),
+    }
+    if candidate.sum() < opt["min_points"]:
+        return [], info | {"seeds": 0, "rejected_fits": 0, "rejected": {}}
+    normals = _outward_normals(pts, cam_positions)
+    seeds = centre_seeds(pts[candidate], normals[candidate])
+    tree = cKDTree(pts)
+    fruits, rejected = [], {"sliver": 0, "radius": 0, "no_fit": 0}
+    for seed, _votes in seeds:
+        idx = np.asarray(tree.query_ball_point(seed, RADIUS_BOUNDS_M[1] + 0.006), int)
+        fit = fit_at_seed(pts[idx], seed, rng) if len(idx) >= opt["min_points"] else None
+        if fit is None:
+            rejected["no_fit"] += 1
             continue
-        for c, r, mask in ransac_spheres(cand_pts[group], rng, min_points=min_points // 2):
-            inl = cand_pts[group][mask]
-            rms = float(np.sqrt(np.mean((np.linalg.norm(inl - c, axis=1) - r) ** 2)))
-            f = Fruit(
-                c, r, int(mask.sum()), rms, _coverage(inl, c), cand_lab[group][mask].mean(0).round(1).tolist()
-            )
-            if f.coverage < min_coverage or f.points < min_points:
-                rejected += 1  # a sliver of sphere: a gap between neighbours, a leaf's curve, a hidden fruit
-                continue
-            if f.rms_m > max_rms_m:
-                f.trustworthy, f.reasons = False, [f"surface residual {1000 * f.rms_m:.1f} mm"]
-            fruits.append(f)
+        c, r, inl = fit
+        q = pts[idx[inl]]
+        rms = float(np.sqrt(np.mean((np.linalg.norm(q - c, axis=1) - r) ** 2)))
+        f = Fruit(c, r, int(inl.sum()), rms, _coverage(q, c), lab_pts[idx[inl]].mean(0).round(1).tolist())
+        why = _judge(f, _free_radius(q, c), opt)
+        if why:
+            rejected[why] += 1
+            continue
+        fruits.append(f)
     fruits = _merge_duplicates(fruits)
-    info.update(groups=int(labels.max() + 1), rejected_fits=rejected)
+    info.update(seeds=len(seeds), rejected_fits=rejected["sliver"] + rejected["radius"], rejected=rejected,
+                candidates_explained=_explained(pts[candidate], fruits))  # fmt: skip
     return fruits, info
+
+
+def _explained(cand: np.ndarray, fruits: list[Fruit], margin_m: float = 0.006) -> float:
+    """Share of the fruit-coloured points that lie on a counted fruit: what is left are fruit not counted
+    (or other off-foliage colour: strings, calyxes, floor debris), the count's own evidence of misses."""
+    if not len(cand):
+        return 1.0
+    if not fruits:
+        return 0.0
+    from scipy.spatial import cKDTree
+
+    centres = np.array([f.centre for f in fruits])
+    radii = np.array([f.radius_m for f in fruits])
+    d, k = cKDTree(centres).query(cand)
+    return round(float(np.mean(d < radii[k] + margin_m)), 4)
 
 
 def _merge_duplicates(fruits: list[Fruit], overlap: float = 0.9) -> list[Fruit]:

@@ -168,7 +168,8 @@ def map_frames(
         plant_results = plants.measure_plants(row_pts, stems, x_range)
     with timer("fruit"):
         above = row_pts[:, 2] > 0.02
-        fruits, colour_model = fruit.find_fruit(row_pts[above], row_cols[above], rng)
+        path_row = fusion.apply(to_row, poses[:, :3, 3])
+        fruits, colour_model = fruit.find_fruit(row_pts[above], row_cols[above], rng, path_row)
         centres = np.array([f.centre for f in fruits]).reshape(-1, 3)
         for f, pid in zip(fruits, plants.assign_fruit(plant_results, centres), strict=True):
             f.plant = pid
@@ -180,8 +181,36 @@ def map_frames(
     )
     result.summary["map_to_row"] = to_row.round(6).tolist()
     if truth is not None:
-        result.summary["truth"] = score(result, to_row, truth, metas, fx)
+        result.summary["truth"] = score(result, to_row, truth, metas, fx, options.integrate_depth_max_m)
     return result
+
+
+MIN_EXPLAINED = 0.85  # fruit-coloured points on counted fruit; tuning seed 1 at a 30 % undercount: 0.70
+MAX_AT_BOUND = 0.2  # fruit whose radius sits at 23 or 30 mm: the points did not pin the radius down
+
+
+def _fruit_checks(fruits: list, colour_model: dict[str, Any], bad_fruit: int) -> list[dict[str, Any]]:
+    """The fruit count's and volumes' own evidence: slivers against fruit, fruit-coloured points left on no
+    counted fruit (missed fruit), radii held at a bound (volume unresolved)."""
+    rejected = int(colour_model.get("rejected_fits", 0))
+    support = {"check": "fruit_support", "passed": rejected <= max(3, len(fruits) - bad_fruit),
+               "fruit": len(fruits), "rejected_fits": rejected, "not_trustworthy": bad_fruit}  # fmt: skip
+    if not support["passed"]:
+        support["why"] = "most sphere fits were slivers: the fruit were seen too partially to count"
+    explained = float(colour_model.get("candidates_explained", 1.0))
+    missed = {"check": "fruit_count_complete", "passed": explained >= MIN_EXPLAINED,
+              "candidates_explained": explained, "limit": MIN_EXPLAINED}  # fmt: skip
+    if not missed["passed"]:
+        missed["why"] = (f"only {100 * explained:.0f} % of the fruit-coloured points lie on a counted fruit: "
+                         "fruit were missed, the count is low")  # fmt: skip
+    at_bound = [f for f in fruits if min(abs(f.radius_m - b) for b in fruit.RADIUS_BOUNDS_M) < 2e-4]
+    share = len(at_bound) / max(len(fruits), 1)
+    volume = {"check": "fruit_volume", "passed": bool(fruits) and share <= MAX_AT_BOUND,
+              "radius_at_bound_fraction": round(share, 3), "limit": MAX_AT_BOUND}  # fmt: skip
+    if not volume["passed"]:
+        volume["why"] = (f"{100 * share:.0f} % of the fitted radii sit at the 23/30 mm bounds: the map does "
+                         "not resolve the radius, volumes are uncertain")  # fmt: skip
+    return [support, missed, volume]
 
 
 def _summary(run, traj, times, loop, checks, octo, n_dense, raw_points, plant_results, fruits, colour_model,
@@ -195,19 +224,7 @@ def _summary(run, traj, times, loop, checks, octo, n_dense, raw_points, plant_re
             "raw_keyframe_points": raw_points,
             "memory_ratio_to_raw_keyframes": round(octo["memory_bytes"] / max(raw_bytes, 1), 4)}  # fmt: skip
     bad_fruit = sum(1 for f in fruits if not f.trustworthy)
-    rejected = int(colour_model.get("rejected_fits", 0))
-    supported = rejected <= max(
-        3, len(fruits) - bad_fruit
-    )  # more slivers than fruit: the count is unsupported
-    fruit_check = {
-        "check": "fruit_support",
-        "passed": supported,
-        "fruit": len(fruits),
-        "rejected_fits": rejected,
-    }
-    if not supported:
-        fruit_check["why"] = "most sphere fits were slivers: the fruit were seen too partially to count"
-    checks.append({**fruit_check, "not_trustworthy": bad_fruit})
+    checks += _fruit_checks(fruits, colour_model, bad_fruit)
     reasons = [
         f"{c['check']} failed" + (f": {c['why']}" if "why" in c else "") for c in checks if not c["passed"]
     ]
@@ -241,7 +258,10 @@ def _summary(run, traj, times, loop, checks, octo, n_dense, raw_points, plant_re
     }
 
 
-def score(result: MappingResult, to_row: np.ndarray, truth: dict[str, Any], metas: list, fx: float) -> dict:
+def score(
+    result: MappingResult, to_row: np.ndarray, truth: dict[str, Any], metas: list, fx: float,
+    depth_max_m: float = 1.6,
+) -> dict:  # fmt: skip
     """The simulator's truth against the result (see host.mapping.evaluate)."""
     gts = [m.get("ground_truth") for m in metas]
     if any(g is None or "cam_to_world" not in g for g in gts):
@@ -249,7 +269,7 @@ def score(result: MappingResult, to_row: np.ndarray, truth: dict[str, Any], meta
     ref = np.array([g["cam_to_world"] for g in gts], float)
     traj = evaluate.trajectory_error(result.times, result.poses, ref)
     row_to_world = traj.pop("map_to_world") @ np.linalg.inv(to_row)
-    visible = evaluate.visible_fruit(truth, metas, fx)
+    visible = evaluate.visible_fruit(truth, metas, fx, depth_max_m)
     return {
         "trajectory": traj,
         "plants": evaluate.score_plants(result.plants, row_to_world, truth),
