@@ -83,11 +83,15 @@ def gravity_frame(
         record["floor"] = "not found: the lowest 1 % of points taken as the floor"
     else:
         n, d = best
-        inl = low[np.abs(low @ n - d) < tol_m]  # least-squares refit on the inliers
-        c = inl.mean(axis=0)
-        n = np.linalg.svd(inl - c, full_matrices=False)[2][2]
-        n = n if n @ up > 0 else -n
-        d = float(c @ n)
+        # least-squares refits on the plane's inliers among *all* points: the lowest-12 % subset cuts the
+        # floor's depth noise at a percentile, keeps its lower tail and put the floor 4-7 mm low (tuning
+        # seed 1: plants 1 cm too tall); each refit re-centres the band on the floor's noise
+        for _ in range(3):
+            inl = points[np.abs(points @ n - d) < tol_m]
+            c = inl.mean(axis=0)
+            n = np.linalg.svd(inl - c, full_matrices=False)[2][2]
+            n = n if n @ up > 0 else -n
+            d = float(c @ n)
         record["floor_tilt_from_imu_deg"] = round(math.degrees(math.acos(min(1.0, float(n @ up)))), 3)
     x = np.array([1.0, 0.0, 0.0]) - n[0] * n
     if np.linalg.norm(x) < 1e-6:

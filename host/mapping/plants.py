@@ -166,7 +166,23 @@ def measure_plants(
         if res.volume_m3 is None:
             res.trustworthy = False
         out.append(res)
+    _flag_gaps(out)
     return out
+
+
+def _flag_gaps(plants: list[PlantResult], factor: float = 1.6, min_gap_m: float = 0.6) -> None:
+    """A gap between found stems much wider than the row's pitch (its lower quartile of gaps) is a stem
+    missed: the plants either side of it may hold that plant's points, so their traits are not trusted."""
+    if len(plants) < 3:
+        return
+    xs = np.array([p.stem_xy[0] for p in plants])
+    gaps = np.diff(xs)
+    limit = max(min_gap_m, factor * float(np.percentile(gaps, 25)))
+    for i in np.flatnonzero(gaps > limit):
+        for p in (plants[i], plants[i + 1]):
+            p.trustworthy = False
+            p.reasons.append(f"a stem was probably missed beside it ({gaps[i]:.2f} m to the next, pitch "
+                             f"{np.percentile(gaps, 25):.2f} m): it may hold that plant's points")  # fmt: skip
 
 
 def assign_fruit(plants: list[PlantResult], fruit_centres: np.ndarray) -> list[int | None]:
