@@ -122,16 +122,22 @@ def statistical_filter(pts: np.ndarray, neighbours: int = 16, std_ratio: float =
 
 
 def octomap_store(pts: np.ndarray, resolution_m: float) -> tuple[Any, dict[str, Any]]:
-    """Occupied voxels of ``pts`` in an OcTree: (tree, memory figures)."""
+    """Occupied voxels of ``pts`` (row frame, floor at z = 0) in an OcTree: (tree, memory figures).
+
+    The tree's frame is the row frame raised by half a voxel (``z_offset_m``): OcTree voxel faces lie at
+    multiples of the resolution, so the floor at z = 0 would straddle two voxel layers and take twice the
+    nodes; raised, it fills one."""
     import pyoctomap
 
     tree = pyoctomap.OcTree(float(resolution_m))
-    keys = np.unique(np.floor(pts / resolution_m).astype(np.int64), axis=0)
+    lift = np.array([0.0, 0.0, resolution_m / 2])
+    keys = np.unique(np.floor((pts + lift) / resolution_m).astype(np.int64), axis=0)
     centres = (keys + 0.5) * resolution_m
     tree.updateNodes(np.ascontiguousarray(centres, np.float64), True, lazy_eval=True)
     tree.updateInnerOccupancy()
     out = {
         "resolution_m": resolution_m,
+        "z_offset_m": resolution_m / 2,
         "leaf_nodes": int(tree.getNumLeafNodes()),
         "nodes": int(tree.size()),
         "memory_bytes": int(tree.memoryUsage()),

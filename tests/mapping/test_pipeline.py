@@ -105,7 +105,7 @@ def test_products_are_readable(mapped):
     tree = pyoctomap.OcTree(0.01)
     assert tree.readBinary(summary["files"]["octomap_bt"]) and tree.getNumLeafNodes() > 1000
     picture = cv2.imread(str(out / "row.png"))
-    assert picture is not None and picture.shape[1] > 150
+    assert picture is not None and picture.shape[1] > 80  # the 0.5 m row at 5 mm/px, floor cut off
     assert summary["speed"]["realtime_ratio"] > 0 and summary["timing_s"]["odometry"] > 0
 
 
