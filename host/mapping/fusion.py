@@ -83,11 +83,15 @@ def gravity_frame(
         record["floor"] = "not found: the lowest 1 % of points taken as the floor"
     else:
         n, d = best
-        inl = low[np.abs(low @ n - d) < tol_m]  # least-squares refit on the inliers
-        c = inl.mean(axis=0)
-        n = np.linalg.svd(inl - c, full_matrices=False)[2][2]
-        n = n if n @ up > 0 else -n
-        d = float(c @ n)
+        # least-squares refits on the plane's inliers among *all* points: the lowest-12 % subset cuts the
+        # floor's depth noise at a percentile, keeps its lower tail and put the floor 4-7 mm low (tuning
+        # seed 1: plants 1 cm too tall); each refit re-centres the band on the floor's noise
+        for _ in range(3):
+            inl = points[np.abs(points @ n - d) < tol_m]
+            c = inl.mean(axis=0)
+            n = np.linalg.svd(inl - c, full_matrices=False)[2][2]
+            n = n if n @ up > 0 else -n
+            d = float(c @ n)
         record["floor_tilt_from_imu_deg"] = round(math.degrees(math.acos(min(1.0, float(n @ up)))), 3)
     x = np.array([1.0, 0.0, 0.0]) - n[0] * n
     if np.linalg.norm(x) < 1e-6:
@@ -118,16 +122,22 @@ def statistical_filter(pts: np.ndarray, neighbours: int = 16, std_ratio: float =
 
 
 def octomap_store(pts: np.ndarray, resolution_m: float) -> tuple[Any, dict[str, Any]]:
-    """Occupied voxels of ``pts`` in an OcTree: (tree, memory figures)."""
+    """Occupied voxels of ``pts`` (row frame, floor at z = 0) in an OcTree: (tree, memory figures).
+
+    The tree's frame is the row frame raised by half a voxel (``z_offset_m``): OcTree voxel faces lie at
+    multiples of the resolution, so the floor at z = 0 would straddle two voxel layers and take twice the
+    nodes; raised, it fills one."""
     import pyoctomap
 
     tree = pyoctomap.OcTree(float(resolution_m))
-    keys = np.unique(np.floor(pts / resolution_m).astype(np.int64), axis=0)
+    lift = np.array([0.0, 0.0, resolution_m / 2])
+    keys = np.unique(np.floor((pts + lift) / resolution_m).astype(np.int64), axis=0)
     centres = (keys + 0.5) * resolution_m
     tree.updateNodes(np.ascontiguousarray(centres, np.float64), True, lazy_eval=True)
     tree.updateInnerOccupancy()
     out = {
         "resolution_m": resolution_m,
+        "z_offset_m": resolution_m / 2,
         "leaf_nodes": int(tree.getNumLeafNodes()),
         "nodes": int(tree.size()),
         "memory_bytes": int(tree.memoryUsage()),
