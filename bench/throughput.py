@@ -38,6 +38,7 @@ import sys
 import tempfile
 import threading
 import time
+import zlib
 from collections.abc import Callable
 from pathlib import Path
 from types import SimpleNamespace
@@ -228,6 +229,49 @@ def ratio_rows(rates: dict[str, list[float]], baseline: str) -> list[tuple[str, 
     ]
 
 
+# ------------------------------------------------------------------------------------- profile
+def _cpu_ms(run: Callable[[], object], repeat: int = 40, rounds: int = 5) -> float:
+    """Best over ``rounds`` of the mean CPU milliseconds of ``run``."""
+    best = float("inf")
+    for _ in range(rounds):
+        start = time.process_time()
+        for _ in range(repeat):
+            run()
+        best = min(best, (time.process_time() - start) / repeat)
+    return best * 1e3
+
+
+def profile_frame(image: np.ndarray) -> list[tuple[str, float]]:
+    """CPU milliseconds of each piece of work a frame costs on its way, on this frame: where the gap
+    between the baseline and ours goes. A CRC-32C pass costs as much as a copy of the frame (both
+    are bound by memory bandwidth), so a checksum on each side is what ours pays beyond the baseline."""
+    grabbed = _grab_buffer(image.shape, image.dtype)
+    grabbed[...] = image
+    payload = codec.raw_payload(grabbed)
+    once = image.tobytes()
+    session = zenoh.open(zenoh_config("peer", [], [], False))
+    try:
+        publisher = session.declare_publisher("bench/profile")
+        carried = zenoh.ZBytes(once)
+        rows = [
+            ("copy: ndarray.tobytes (baseline agent)", _cpu_ms(image.tobytes)),
+            ("copy: zenoh put, no subscriber (both)", _cpu_ms(lambda: publisher.put(once))),
+            ("copy: ZBytes.to_bytes (both hosts)", _cpu_ms(carried.to_bytes)),
+            ("CRC-32C of the payload (ours, each side)", _cpu_ms(lambda: codec.checksum(payload))),
+            ("zlib CRC-32 of the payload (before issue 21)", _cpu_ms(lambda: zlib.crc32(payload), 10)),
+        ]
+        publisher.undeclare()
+    finally:
+        session.close()
+    return rows
+
+
+def print_profile(rows: list[tuple[str, float]]) -> None:
+    print("\nWhere a frame's CPU goes (ms per frame, best of 5 rounds)")
+    for name, ms in rows:
+        print(f"  {name:<46} {ms:>7.3f}")
+
+
 # ------------------------------------------------------------------------------------- spool
 def frame_set_items(image: np.ndarray, run_id: str, step: int) -> list[tuple[dict, bytes | bytearray]]:
     depth = _grab_buffer(image.shape[:2], np.uint16)
@@ -328,12 +372,13 @@ def main() -> int:
     ap.add_argument("--width", type=int, default=1280)
     ap.add_argument("--height", type=int, default=720)
     ap.add_argument("--dir", type=Path, default=None, help="folder on the disk to test (default: temp)")
-    ap.add_argument("--only", choices=("frames", "spool"), default=None)
+    ap.add_argument("--only", choices=("frames", "spool", "profile"), default=None)
     args = ap.parse_args()
     image = photo_like(args.width, args.height)
     with tempfile.TemporaryDirectory(dir=args.dir) as tmp:
-        frames = bench_frame_path(args, image, Path(tmp)) if args.only != "spool" else None
-        spool = bench_spool(args, image, Path(tmp)) if args.only != "frames" else None
+        frames = bench_frame_path(args, image, Path(tmp)) if args.only in (None, "frames") else None
+        spool = bench_spool(args, image, Path(tmp)) if args.only in (None, "spool") else None
+    profile = profile_frame(image) if args.only in (None, "frames", "profile") else None
     mb = image.nbytes / 1e6
     print(
         f"frame {args.width}x{args.height}x3 uint8 = {mb:.2f} MB, {args.frames} frames, loopback TCP, "
@@ -341,6 +386,8 @@ def main() -> int:
     )
     if frames:
         print_table("Frame path (ratio to the baseline)", "frames/s", mb, frames, 0.95)
+    if profile:
+        print_profile(profile)
     if spool:
         print_table("Spool (ratio to the disk limit)", "sets/s", mb * 5 / 3, spool, 0.8)
     return 0
