@@ -5,6 +5,8 @@ mapping), tuned for object captures where the intrinsics are known:
 
 - the intrinsics are written into the database as a PINHOLE camera and kept fixed (on a turntable
   self-calibration is poorly constrained: focal length trades against distance to the object);
+- pairs are matched by the views' known angles when there are some (up to 70 deg apart, the loop
+  closed, each view with at least its two nearest), else exhaustively (or as a ring in name order);
 - features use affine-shape estimation (better matches across the wide baselines of a sparse ring);
 - after mapping a final bundle adjustment with a Cauchy loss down-weights the few bad tracks that
   incremental mapping keeps; on the Middlebury temple ring this halves the camera-centre error;
@@ -21,10 +23,11 @@ import cv2  # noqa: F401  (must be imported before pycolmap, see above)
 
 from host.sfm.checks import assess_sfm, check_image_sizes, focal_consistency, image_size
 from host.sfm.cli import main_sfm, plot_sfm, save_sfm_products
-from host.sfm.colmap import ring_pairs
+from host.sfm.colmap import angle_pairs, ring_pairs
 from host.sfm.geometry import (
     camera_centre,
     centre_errors,
+    load_middlebury_angles,
     load_middlebury_cameras,
     similarity_fit,
     turntable_cam_from_table,
@@ -34,6 +37,7 @@ from host.sfm.pipeline import run_sfm
 
 __all__ = [
     "Intrinsics",
+    "angle_pairs",
     "SfmOptions",
     "Similarity",
     "SfmResult",
@@ -43,6 +47,7 @@ __all__ = [
     "check_image_sizes",
     "focal_consistency",
     "image_size",
+    "load_middlebury_angles",
     "load_middlebury_cameras",
     "main_sfm",
     "plot_sfm",

@@ -80,7 +80,13 @@ def _sfm_parser() -> argparse.ArgumentParser:
         help="Middlebury *_par.txt: take K from it and report camera-centre errors",
     )
     parser.add_argument("--masks-dir", type=existing_dir, help="folder of masks (non-zero = object)")
-    parser.add_argument("--matching", choices=["auto", "exhaustive", "ring"], default="auto")
+    parser.add_argument(
+        "--matching",
+        choices=["auto", "exhaustive", "ring", "angles"],
+        default="auto",
+        help="auto: by the views' angles when given (--angles or --angle-start/--angle-step), else "
+        "exhaustive up to 30 views, else ring in name order",
+    )
     parser.add_argument("--pattern", default="*.png", help="image file pattern (default *.png)")
     parser.add_argument(
         "--angles", type=existing_file, help="CSV image,angle_deg: the ring order of the views"
@@ -141,11 +147,15 @@ def main_sfm(argv: list[str]) -> int:
         angles = angles_from_step(names, args.angle_start, args.angle_step)
     if angles:  # the ring order comes from the angles, never from the names
         names = sorted(names, key=lambda n: angles[n])
+    elif args.matching == "angles":
+        parser.error("--matching angles needs --angles CSV or --angle-start/--angle-step")
     masks = find_masks(args.masks_dir, names, (height, width)) if args.masks_dir else None
     options = SfmOptions(matching=args.matching, seed=args.seed)
     try:
         # looked up on the package, so that host.sfm.run_sfm is what runs (and what a test patches)
-        result = sfm_package.run_sfm(args.images_dir, names, intrinsics, masks=masks, options=options)
+        result = sfm_package.run_sfm(
+            args.images_dir, names, intrinsics, masks=masks, options=options, pair_angles_deg=angles
+        )
     except ReconstructionError as error:
         hint = _ring_hint(options, len(names), bool(angles)) if "registered" in str(error) else ""
         raise ReconstructionError(f"{error}{hint}") from None

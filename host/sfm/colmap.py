@@ -28,6 +28,25 @@ def ring_pairs(names: Sequence[str], neighbours: int) -> list[tuple[str, str]]:
     return [(names[i], names[j]) for i, j in sorted(pairs)]
 
 
+def angle_pairs(
+    angles_deg: Mapping[str, float], window_deg: float, min_partners: int = 2
+) -> list[tuple[str, str]]:
+    """Pairs of views whose angles around the object differ by at most ``window_deg`` (wrapping at
+    360, so the loop closes), plus each view's ``min_partners`` nearest views whatever their distance
+    (a gap in the sweep must not cut a view off). Views far apart share no surface on a turntable:
+    matching them costs time and only adds matches on repeated texture."""
+    names = list(angles_deg)
+    angles = np.array([float(angles_deg[n]) for n in names])
+    difference = np.abs((angles[:, None] - angles[None, :] + 180.0) % 360.0 - 180.0)
+    np.fill_diagonal(difference, np.inf)
+    chosen = set()
+    for i in range(len(names)):
+        nearest = np.argsort(difference[i], kind="stable")[:min_partners]
+        for j in set(np.flatnonzero(difference[i] <= window_deg)) | set(nearest.tolist()):
+            chosen.add((min(i, int(j)), max(i, int(j))))
+    return [(names[i], names[j]) for i, j in sorted(chosen)]
+
+
 @contextlib.contextmanager
 def _colmap_warnings_only():
     # COLMAP logs every registration and BA step at INFO; our own log says what matters
@@ -82,6 +101,7 @@ def _extract(
     extraction.max_image_size = options.max_image_size
     extraction.sift.max_num_features = options.max_num_features
     extraction.sift.peak_threshold = options.peak_threshold
+    extraction.sift.first_octave = options.first_octave
     extraction.sift.estimate_affine_shape = options.estimate_affine_shape
     pycolmap.extract_features(
         database,
@@ -94,7 +114,23 @@ def _extract(
     )
 
 
-def _match(database: Path, names: list[str], work_dir: Path, options: SfmOptions) -> str:
+def matching_mode(options: SfmOptions, count: int, angles_known: bool) -> str:
+    """The matching mode "auto" stands for: by angles when the views' angles are known, else
+    exhaustive up to ``exhaustive_up_to`` views and ring (in name order) above."""
+    if options.matching != "auto":
+        return options.matching
+    if angles_known:
+        return "angles"
+    return "exhaustive" if count <= options.exhaustive_up_to else "ring"
+
+
+def _match(
+    database: Path,
+    names: list[str],
+    work_dir: Path,
+    options: SfmOptions,
+    angles_deg: Mapping[str, float] | None = None,
+) -> str:
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = options.num_threads
     verification = pycolmap.TwoViewGeometryOptions()
@@ -103,16 +139,20 @@ def _match(database: Path, names: list[str], work_dir: Path, options: SfmOptions
     # object turns; matches that do not move would pull the model towards "no motion"
     verification.filter_stationary_matches = options.filter_stationary_matches
     verification.stationary_matches_max_error = options.stationary_max_px
-    mode = options.matching
-    if mode == "auto":
-        mode = "exhaustive" if len(names) <= options.exhaustive_up_to else "ring"
+    mode = matching_mode(options, len(names), angles_deg is not None)
     if mode == "exhaustive":
         pycolmap.match_exhaustive(
             database, matching_options=matching, verification_options=verification, device=_pycolmap_device()
         )
-    elif mode == "ring":
+    elif mode in ("ring", "angles"):
+        if mode == "ring":
+            pairs = ring_pairs(names, options.ring_neighbours)
+        elif angles_deg is None:
+            raise ValueError('matching "angles" needs the angles of the views')
+        else:
+            pairs = angle_pairs({n: angles_deg[n] for n in names}, options.angle_window_deg)
         pairs_file = work_dir / "pairs.txt"
-        pairs_file.write_text("".join(f"{a} {b}\n" for a, b in ring_pairs(names, options.ring_neighbours)))
+        pairs_file.write_text("".join(f"{a} {b}\n" for a, b in pairs))
         pairing = pycolmap.ImportedPairingOptions()
         pairing.match_list_path = str(pairs_file)
         pycolmap.match_image_pairs(
@@ -159,7 +199,7 @@ def _map(
     pipeline.mapper.init_min_num_inliers = 50
     pipeline.mapper.init_min_tri_angle = 8.0
     pipeline.min_model_size = 3
-    pipeline.triangulation.ignore_two_view_tracks = False
+    pipeline.triangulation.ignore_two_view_tracks = not options.two_view_tracks
     pipeline.extract_colors = True
     models_dir = work_dir / "models"
     models_dir.mkdir(exist_ok=True)

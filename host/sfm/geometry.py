@@ -83,6 +83,29 @@ def load_middlebury_cameras(par_file: Path) -> tuple[dict[str, np.ndarray], dict
     return calibrations, poses
 
 
+def load_middlebury_angles(ang_file: Path) -> dict[str, float]:
+    """Read a Middlebury ``*_ang.txt`` (``latitude longitude name`` per line) into each view's angle
+    around the ring in degrees, in (-180, 180]. Its README: (lat, lon) is the viewpoint of (-lat,
+    180 + lon) (the gantry flipped over, the image turned 180 deg), so views of positive latitude
+    are put at lon + 180."""
+    angles = {}
+    for number, line in enumerate(Path(ang_file).read_text().split("\n"), start=1):
+        fields = line.split()
+        if not fields:
+            continue
+        try:
+            latitude, longitude = float(fields[0]), float(fields[1])
+        except (ValueError, IndexError):
+            raise ReconstructionError(f"angles: {ang_file} line {number} is not 'lat lon name'") from None
+        if len(fields) != 3 or not (math.isfinite(latitude) and math.isfinite(longitude)):
+            raise ReconstructionError(f"angles: {ang_file} line {number} is not 'lat lon name'")
+        angle = longitude + (180.0 if latitude > 0 else 0.0)
+        angles[fields[2]] = 180.0 - (180.0 - angle) % 360.0
+    if not angles:
+        raise ReconstructionError(f"angles: no view lines in {ang_file}")
+    return angles
+
+
 def centre_errors(result: SfmResult, truth_cam_from_world: Mapping[str, np.ndarray]) -> dict:
     """Camera-centre error of a model against ground-truth poses after a similarity alignment
     (so that the model's frame and scale do not matter)."""

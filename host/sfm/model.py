@@ -55,14 +55,27 @@ class Intrinsics:
 class SfmOptions:
     """Knobs of the SfM stage; the defaults suit 16-64 views of one object."""
 
-    matching: str = "auto"  # "exhaustive", "ring" (pairs up to ring_neighbours apart, wrapping) or "auto"
+    # "exhaustive", "ring" (pairs up to ring_neighbours apart in name order, wrapping), "angles" (pairs
+    # up to angle_window_deg apart by the views' known angles, see colmap.angle_pairs) or "auto"
+    # (angles when they are known, else exhaustive up to exhaustive_up_to views, else ring)
+    matching: str = "auto"
     ring_neighbours: int = 4
+    # measured on the temple ring (mean centre error): exhaustive 1.02 mm, 50 deg 1.08, 70 deg 0.99
+    angle_window_deg: float = 70.0
     exhaustive_up_to: int = 30  # "auto" matches exhaustively up to this many images, else as a ring
     max_num_features: int = 8192
     peak_threshold: float = 0.0067  # SIFT DoG peak threshold (COLMAP's default 0.02 / 3)
     max_image_size: int = -1
+    # SIFT's first octave: -1 starts on the image upsampled 2x (COLMAP's default), 0 on the image itself
+    # (4x fewer pixels per level, 3x faster). Measured with 0: the temple (640x480) registers 12 of 16
+    # views, the simulated tuber (1280x720) maps 4.8 mm rms off its pose priors; hence -1
+    first_octave: int = -1
     estimate_affine_shape: bool = True
     refine_intrinsics: bool = False
+    # points seen by two views only (one ray pair, no check by a third view) in incremental mapping:
+    # on the temple ring they add 2.5x the points, double the bundle adjustment's time and pull the
+    # cameras off (mean centre error 0.99 mm with them, 0.81 mm without; bench/sfm_bench.py)
+    two_view_tracks: bool = False
     robust_final_ba: bool = True
     filter_stationary_matches: bool = True
     # a light Gaussian blur before SIFT: sensor noise on weak texture otherwise breeds unstable
@@ -121,6 +134,8 @@ class SfmResult:
     alignment: Similarity | None
     quality: list[str]
     stage_seconds: dict[str, float]
+    # CPU seconds of the process (all threads) per stage: what bounds the time on an idle machine
+    stage_cpu_seconds: dict[str, float] = field(default_factory=dict)
     # runs without a camera pose: the camera's pose relative to the table found from the matches
     turntable_rig: object | None = None
 
@@ -138,6 +153,7 @@ class SfmResult:
             "mean_track_length": round(self.mean_track_length, 3),
             "quality": list(self.quality),
             "stage_seconds": {k: round(v, 3) for k, v in self.stage_seconds.items()},
+            "stage_cpu_seconds": {k: round(v, 3) for k, v in self.stage_cpu_seconds.items()},
         }
         if self.turntable_rig is not None:
             out["turntable_rig"] = {

@@ -46,6 +46,7 @@ def run_sfm(
     options: SfmOptions | None = None,
     work_dir: Path | None = None,
     turntable_angles_deg: Mapping[str, float] | None = None,
+    pair_angles_deg: Mapping[str, float] | None = None,
 ) -> SfmResult:
     """Reconstruct cameras and sparse points from ``image_names`` (files in ``image_dir``).
 
@@ -63,12 +64,19 @@ def run_sfm(
     comes out in the turntable frame (z = axis, origin on the axis at the camera's height) in nominal
     units (camera 0.5 from the axis), to be scaled by the caller.
 
+    ``pair_angles_deg``: the angle of every view around the object (a ring or sweep whose poses are
+    not otherwise used), only to choose the pairs to match: views up to ``options.angle_window_deg``
+    apart (``matching="auto"`` or ``"angles"``). ``turntable_angles_deg`` serve for that too.
+
     Raises ``ReconstructionError`` (naming the stage) when the model cannot be trusted; softer problems
     are listed in ``result.quality``.
     """
     options = options or SfmOptions()
     names = list(image_names)
     _check_inputs(Path(image_dir), names, intrinsics)
+    pair_angles = _pair_angles(names, pair_angles_deg or turntable_angles_deg)
+    if options.matching == "angles" and pair_angles is None:
+        raise ReconstructionError('sfm/input: matching "angles" needs the angle of every view')
     owns_work_dir = work_dir is None
     work_dir = Path(tempfile.mkdtemp(prefix="phenorig-sfm-")) if work_dir is None else Path(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
@@ -80,6 +88,7 @@ def run_sfm(
         work_dir=work_dir,
         angles=turntable_angles_deg,
         prior_poses=dict(prior_poses) if prior_poses else None,
+        pair_angles=pair_angles,
         log=log.bind(stage="sfm", images=len(names)),
     )
     try:
@@ -91,9 +100,10 @@ def run_sfm(
                 ("alignment", lambda: _stage_alignment(state)),
             ):
                 progress.set_postfix_str(name)
-                start = time.perf_counter()
+                start, cpu = time.perf_counter(), time.process_time()
                 stage()
                 state.times[name] = time.perf_counter() - start
+                state.cpu_times[name] = time.process_time() - cpu
                 progress.update()
         result = _result(
             state.model,
@@ -105,6 +115,7 @@ def run_sfm(
             state.times,
         )
         result.turntable_rig = state.rig
+        result.stage_cpu_seconds = state.cpu_times
         return result
     finally:
         if owns_work_dir:
@@ -123,7 +134,9 @@ class _Run:
     angles: Mapping[str, float] | None
     prior_poses: dict[str, np.ndarray] | None
     log: Any
+    pair_angles: dict[str, float] | None = None
     times: dict[str, float] = field(default_factory=dict)
+    cpu_times: dict[str, float] = field(default_factory=dict)
     quality: list[str] = field(default_factory=list)
     features: dict[str, int] = field(default_factory=dict)
     mode: str = ""
@@ -156,6 +169,19 @@ def _check_inputs(image_dir: Path, names: list[str], intrinsics: Intrinsics) -> 
     check_image_sizes(image_dir, names, intrinsics)
 
 
+def _pair_angles(names: list[str], angles: Mapping[str, float] | None) -> dict[str, float] | None:
+    if angles is None:
+        return None
+    missing = [n for n in names if n not in angles]
+    if missing:
+        raise ReconstructionError(f"sfm/input: no angle for {len(missing)} view(s): {missing[:5]}")
+    values = {n: float(angles[n]) for n in names}
+    bad = [n for n, a in values.items() if not math.isfinite(a)]
+    if bad:
+        raise ReconstructionError(f"sfm/input: the angle of {bad[:5]} is not a finite number")
+    return values
+
+
 def _stage_features(state: _Run, masks: Mapping[str, np.ndarray] | None) -> None:
     options, names = state.options, state.names
     if state.database.exists():
@@ -186,7 +212,7 @@ def _stage_features(state: _Run, masks: Mapping[str, np.ndarray] | None) -> None
 
 
 def _stage_matching(state: _Run) -> None:
-    state.mode = _match(state.database, state.names, state.work_dir, state.options)
+    state.mode = _match(state.database, state.names, state.work_dir, state.options, state.pair_angles)
     if state.angles and not state.prior_poses:
         # no position priors in the mapping: a rig a degree off would bend the model towards it
         state.use_rig(_rig_from_database(state.database, state.angles, state.intrinsics, state.options))

@@ -12,8 +12,10 @@ from agent.errors import ReconstructionError
 from host.sfm import (
     Intrinsics,
     SfmOptions,
+    angle_pairs,
     camera_centre,
     centre_errors,
+    load_middlebury_angles,
     load_middlebury_cameras,
     ring_pairs,
     run_sfm,
@@ -34,8 +36,10 @@ def temple(shared_data):
 
 @pytest.fixture(scope="module")
 def temple_model(temple):
+    # pairs chosen by the ring's angles (what a turntable knows), as bench/sfm_bench.py runs it
     folder, names, intrinsics, _ = temple
-    return run_sfm(folder, names, intrinsics)
+    angles = load_middlebury_angles(folder / "templeSR_ang.txt")
+    return run_sfm(folder, names, intrinsics, pair_angles_deg=angles)
 
 
 @pytest.mark.slow  # the module's 16-view temple reconstruction
@@ -58,14 +62,16 @@ def test_right_intrinsics_pass_every_check(temple_model):
     verdict = assess_sfm(temple_model)
     checks = {c["check"]: c for c in verdict["checks"]}
     assert verdict["trustworthy"] and verdict["quality"] == []
-    assert checks["focal_consistency"]["passed"] and abs(checks["focal_consistency"]["figure"]) < 0.05
+    # right K: the free focal stays within 8 % (0.066 on this model of >= 3-view tracks, < 0.05 with
+    # two-view tracks); 1.5x wrong drifts back by more than 15 % (tests/host/test_cli_sfm.py)
+    assert checks["focal_consistency"]["passed"] and abs(checks["focal_consistency"]["figure"]) < 0.08
 
 
 def test_temple_camera_centres_within_2mm_of_ground_truth(temple, temple_model):
     errors = centre_errors(temple_model, temple[3])
     assert errors["compared"] == 16
-    assert errors["mean_m"] < 0.002
-    assert errors["max_m"] < 0.004
+    assert errors["mean_m"] < 0.0015  # 0.81 mm (plain fixed-intrinsics pycolmap: 1.95 mm, 13 views)
+    assert errors["max_m"] < 0.003
     # templeSR0001 and templeSR0011 were shot from the same viewpoint
     twins = [camera_centre(temple_model.cam_from_world[n]) for n in ("templeSR0001.png", "templeSR0011.png")]
     scale = similarity_fit(
@@ -133,6 +139,58 @@ def test_ring_pairs_wrap_around():
     assert ("a", "f") in pairs and ("a", "e") in pairs and ("b", "f") in pairs
     assert ("a", "d") not in pairs
     assert len(pairs) == 12
+
+
+def test_angle_pairs_close_the_loop_and_keep_a_view_across_a_gap_linked():
+    # 10 deg steps from 0 to 300: the window (25 deg) pairs neighbours up to two steps apart and no
+    # further; the 60 deg gap is wider than the window and both its sides have nearer partners
+    angles = {f"v{a:03d}": float(a) for a in range(0, 301, 10)}
+    pairs = set(angle_pairs(angles, 25.0))
+    assert ("v000", "v010") in pairs and ("v000", "v020") in pairs and ("v000", "v030") not in pairs
+    assert ("v000", "v300") not in pairs
+    assert all(a < b for a, b in pairs)
+    assert len(pairs) < len(angles) * (len(angles) - 1) / 2 / 4  # far fewer than exhaustive
+    # a sparse ring (40 deg steps, wrapping at 360) with the same window: every view still gets its
+    # two nearest, so the ring stays connected and closes
+    sparse = {f"s{a:03d}": float(a) - 180.0 for a in range(0, 360, 40)}
+    pairs = set(angle_pairs(sparse, 25.0))
+    assert ("s000", "s320") in pairs and ("s000", "s040") in pairs
+    assert len(pairs) == len(sparse)
+
+
+def test_middlebury_angles_put_every_view_on_one_ring(temple):
+    folder, names, _, truth = temple
+    angles = load_middlebury_angles(folder / "templeSR_ang.txt")
+    assert sorted(angles) == names
+    # the azimuth of each true camera centre about the ring's axis differs from its angle by one
+    # constant (the frames' origins differ), flipped views included
+    centres = np.array([camera_centre(truth[n]) for n in names])
+    offsets = centres - centres.mean(axis=0)
+    axes = np.linalg.svd(offsets)[2]
+    azimuth = np.degrees(np.arctan2(offsets @ np.cross(axes[2], axes[0]), offsets @ axes[0]))
+    sign = (
+        1.0
+        if np.corrcoef(np.unwrap(np.radians(azimuth)), np.unwrap(np.radians([angles[n] for n in names])))[
+            0, 1
+        ]
+        > 0
+        else -1.0
+    )
+    difference = (sign * azimuth - np.array([angles[n] for n in names]) + 180.0) % 360.0 - 180.0
+    spread = np.abs((difference - difference[0] + 180.0) % 360.0 - 180.0)
+    assert spread.max() < 10.0
+
+
+def test_bad_angles_are_input_errors(temple, tmp_path):
+    folder, names, intrinsics, _ = temple
+    with pytest.raises(ReconstructionError, match="sfm/input: no angle"):
+        run_sfm(folder, names, intrinsics, pair_angles_deg={names[0]: 0.0})
+    with pytest.raises(ReconstructionError, match="sfm/input: the angle"):
+        run_sfm(folder, names, intrinsics, pair_angles_deg={n: math.nan for n in names})
+    bad = tmp_path / "ang.txt"
+    bad.write_text("82.1 lon templeSR0001.png\n")
+    with pytest.raises(ReconstructionError, match="line 1"):
+        load_middlebury_angles(bad)
 
 
 def test_command_line_reports_centre_errors_and_writes_products(
