@@ -192,6 +192,8 @@ def _map(
     pipeline.ba_refine_focal_length = options.refine_intrinsics
     pipeline.ba_refine_principal_point = False
     pipeline.ba_refine_extra_params = False
+    pipeline.ba_global_function_tolerance = options.ba_function_tolerance
+    pipeline.ba_local_function_tolerance = options.ba_function_tolerance
     pipeline.mapper.abs_pose_refine_focal_length = False
     pipeline.mapper.abs_pose_refine_extra_params = False
     # object captures have few hundred features per view: accept smaller initial pairs and registrations
@@ -217,6 +219,7 @@ def _robust_bundle_adjust(reconstruction: pycolmap.Reconstruction, options: SfmO
     adjustment.print_summary = False
     adjustment.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     adjustment.ceres.loss_function_scale = 1.0
+    adjustment.ceres.solver_options.function_tolerance = options.ba_function_tolerance
     pycolmap.bundle_adjustment(reconstruction, adjustment)
 
 

@@ -77,6 +77,10 @@ class SfmOptions:
     # cameras off (mean centre error 0.99 mm with them, 0.81 mm without; bench/sfm_bench.py)
     two_view_tracks: bool = False
     robust_final_ba: bool = True
+    # bundle adjustments stop when an iteration improves the cost by less than this share (Ceres'
+    # own default; COLMAP sets 0 and runs to 100 iterations): on the temple the robust BA takes a
+    # third of the time for the same cameras (0.811 mm mean centre error either way)
+    ba_function_tolerance: float = 1e-6
     filter_stationary_matches: bool = True
     # a light Gaussian blur before SIFT: sensor noise on weak texture otherwise breeds unstable
     # keypoints (on the simulated pot, sigma 1 px gives 8x more verified matches; clean images such

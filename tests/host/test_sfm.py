@@ -206,8 +206,8 @@ def test_command_line_reports_centre_errors_and_writes_products(
     folder, names, intrinsics, _ = temple
     asked = []
 
-    def same_reconstruction(images_dir, names_, intrinsics_, masks=None, options=None):
-        asked.append((images_dir, names_, intrinsics_, masks, options))
+    def same_reconstruction(images_dir, names_, intrinsics_, masks=None, options=None, pair_angles_deg=None):
+        asked.append((images_dir, names_, intrinsics_, masks, options, pair_angles_deg))
         return temple_model
 
     monkeypatch.setattr(sfm_module, "run_sfm", same_reconstruction)
@@ -215,7 +215,8 @@ def test_command_line_reports_centre_errors_and_writes_products(
         [str(folder), "--middlebury-par", str(folder / "templeSR_par.txt"), "--out", str(tmp_path)]
     )
     assert code == 0
-    assert asked == [(folder, names, intrinsics, None, SfmOptions())]  # temple_model's inputs
+    # temple_model's images and K (the CLI was given no angles: it matches exhaustively)
+    assert asked == [(folder, names, intrinsics, None, SfmOptions(), None)]
     out = capsys.readouterr().out
     summary = json.loads(
         out[out.rindex("\n{\n") + 1 :] if not out.startswith("{") else out
