@@ -7,7 +7,7 @@ mapping), tuned for object captures where the intrinsics are known:
   self-calibration is poorly constrained: focal length trades against distance to the object);
 - pairs are matched by the views' known angles when there are some (up to 70 deg apart, the loop
   closed, each view with at least its two nearest), else exhaustively (or as a ring in name order);
-- features use affine-shape estimation (better matches across the wide baselines of a sparse ring);
+- plain SIFT features (affine-shape estimation is an option: 1.4x the extraction time for little gain);
 - after mapping a final bundle adjustment with a Cauchy loss down-weights the few bad tracks that
   incremental mapping keeps; on the Middlebury temple ring this halves the camera-centre error;
 - when the camera centres are known (turntable angles + the camera's pose at angle 0), the model is

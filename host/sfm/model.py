@@ -70,7 +70,11 @@ class SfmOptions:
     # (4x fewer pixels per level, 3x faster). Measured with 0: the temple (640x480) registers 12 of 16
     # views, the simulated tuber (1280x720) maps 4.8 mm rms off its pose priors; hence -1
     first_octave: int = -1
-    estimate_affine_shape: bool = True
+    # affine-shape SIFT (covariant detector) costs 1.4x the extraction time; with the pairs chosen by
+    # angle and no two-view tracks it no longer pays: temple mean / max centre error 0.81 / 1.49 mm
+    # with it, 0.84 / 1.89 mm without (both under half plain pycolmap's 1.9 / 6 mm), SfM CPU time
+    # 1.17x plain pycolmap's with it, 0.84x without (bench/sfm_bench.py)
+    estimate_affine_shape: bool = False
     refine_intrinsics: bool = False
     # points seen by two views only (one ray pair, no check by a third view) in incremental mapping:
     # on the temple ring they add 2.5x the points, double the bundle adjustment's time and pull the
