@@ -78,7 +78,7 @@ class SfmOptions:
     refine_intrinsics: bool = False
     # points seen by two views only (one ray pair, no check by a third view) in incremental mapping:
     # on the temple ring they add 2.5x the points, double the bundle adjustment's time and pull the
-    # cameras off (mean centre error 0.99 mm with them, 0.81 mm without; bench/sfm_bench.py)
+    # cameras off (affine features: mean centre error 0.99 mm with them, 0.81 without; sfm_bench)
     two_view_tracks: bool = False
     robust_final_ba: bool = True
     # bundle adjustments stop when an iteration improves the cost by less than this share (Ceres'

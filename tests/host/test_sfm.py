@@ -62,15 +62,15 @@ def test_right_intrinsics_pass_every_check(temple_model):
     verdict = assess_sfm(temple_model)
     checks = {c["check"]: c for c in verdict["checks"]}
     assert verdict["trustworthy"] and verdict["quality"] == []
-    # right K: the free focal stays within 8 % (0.066 on this model of >= 3-view tracks, < 0.05 with
-    # two-view tracks); 1.5x wrong drifts back by more than 15 % (tests/host/test_cli_sfm.py)
+    # right K: the free focal stays within 8 % (0.066 with affine features and >= 3-view tracks only,
+    # < 0.05 with two-view tracks); 1.5x wrong drifts back by more than 15 % (tests/host/test_cli_sfm.py)
     assert checks["focal_consistency"]["passed"] and abs(checks["focal_consistency"]["figure"]) < 0.08
 
 
 def test_temple_camera_centres_within_2mm_of_ground_truth(temple, temple_model):
     errors = centre_errors(temple_model, temple[3])
     assert errors["compared"] == 16
-    assert errors["mean_m"] < 0.0015  # 0.81 mm (plain fixed-intrinsics pycolmap: 1.95 mm, 13 views)
+    assert errors["mean_m"] < 0.0015  # 0.84 mm (plain fixed-intrinsics pycolmap: 1.95 mm, 13 views)
     assert errors["max_m"] < 0.003
     # templeSR0001 and templeSR0011 were shot from the same viewpoint
     twins = [camera_centre(temple_model.cam_from_world[n]) for n in ("templeSR0001.png", "templeSR0011.png")]
