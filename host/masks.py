@@ -154,3 +154,124 @@ def save_mask_overlay(rgb: np.ndarray, mask: np.ndarray, path: Path) -> Path:
     if not cv2.imwrite(str(path), cv2.cvtColor(shown, cv2.COLOR_RGB2BGR)):
         raise ReconstructionError(f"masks: could not write {path}")
     return path
+
+
+# ------------------------------------------------------------------------------------------------
+# masks learnt from the scene: colour classes seeded by geometric labels, no palette constants
+
+
+def lab_features(rgb: np.ndarray) -> np.ndarray:
+    """(N, 3) CIELAB features of RGB pixels with lightness halved: shading moves L far more than it
+    moves a*/b*, so a shaded part of the object stays near its lit part."""
+    lab = cv2.cvtColor(
+        np.asarray(rgb, np.uint8).reshape(-1, 1, 3).astype(np.float32) / 255.0, cv2.COLOR_RGB2LAB
+    )
+    lab = lab.reshape(-1, 3)
+    lab[:, 0] *= 0.5
+    return lab
+
+
+@dataclass
+class SceneColours:
+    """Two Gaussian mixtures in Lab, learnt from one run: ``object`` (seeded where the object's sparse
+    3D points project) and ``other`` (pixels no ray of which can meet the object: table, background).
+    A pixel is object when the object model explains it better, or when the other model cannot explain
+    it at all (a colour of the object that no seed covered, e.g. the plain side of a pot)."""
+
+    object_model: object
+    other_model: object
+    novelty_log_lik: float  # below this the "other" model does not explain a pixel
+    object_samples: int
+    other_samples: int
+    _table: np.ndarray | None = None
+
+    def _decide(self, rgb_pixels: np.ndarray) -> np.ndarray:
+        features = lab_features(rgb_pixels)
+        other = self.other_model.score_samples(features)
+        obj = self.object_model.score_samples(features)
+        return (obj > other) | (other < self.novelty_log_lik)
+
+    def object_score(self, rgb_pixels: np.ndarray) -> np.ndarray:
+        """Boolean: which of the (N, 3) RGB pixels are object (decided once per 6-bit colour cell,
+        then looked up: a run has millions of pixels but far fewer colours)."""
+        if len(rgb_pixels) == 0:
+            return np.zeros(0, bool)
+        if self._table is None:
+            levels = np.arange(64, dtype=np.uint8) * 4 + 2
+            grid = np.stack(np.meshgrid(levels, levels, levels, indexing="ij"), axis=-1).reshape(-1, 3)
+            self._table = self._decide(grid)
+        cells = np.asarray(rgb_pixels, np.uint8).reshape(-1, 3) >> 2
+        index = (cells[:, 0].astype(np.int32) << 12) | (cells[:, 1].astype(np.int32) << 6) | cells[:, 2]
+        return self._table[index]
+
+
+def learn_scene_colours(
+    object_pixels: np.ndarray, other_pixels: np.ndarray, seed: int = 0, max_samples: int = 20000
+) -> SceneColours:
+    """Fit :class:`SceneColours` to RGB samples of the two geometric classes."""
+    from sklearn.mixture import GaussianMixture
+
+    rng = np.random.default_rng(seed)
+    if len(object_pixels) < 50 or len(other_pixels) < 200:
+        raise ReconstructionError(
+            f"masks/colours: too few geometric seeds to learn the scene's colours "
+            f"({len(object_pixels)} object, {len(other_pixels)} other pixels)"
+        )
+
+    def subsample(pixels):
+        pixels = np.asarray(pixels).reshape(-1, 3)
+        if len(pixels) > max_samples:
+            pixels = pixels[rng.choice(len(pixels), max_samples, replace=False)]
+        return lab_features(pixels)
+
+    obj, other = subsample(object_pixels), subsample(other_pixels)
+    object_model = GaussianMixture(4, covariance_type="full", reg_covar=1.0, random_state=seed).fit(obj)
+    other_model = GaussianMixture(4, covariance_type="full", reg_covar=1.0, random_state=seed).fit(other)
+    # the 0.2 % tail of the other class's own pixels: sensor noise and anti-aliased edges stay inside
+    novelty = float(np.percentile(other_model.score_samples(other), 0.2)) - 2.0
+    return SceneColours(object_model, other_model, novelty, len(obj), len(other))
+
+
+def clean_object_mask(
+    raw: np.ndarray, *, open_radius: int, fill_holes: bool, keep_fraction: float
+) -> np.ndarray:
+    """Opening (drops structures thinner than ``2 open_radius + 1`` px: a pin under a tuber), closing,
+    components of at least ``keep_fraction`` of the largest, optional hole filling."""
+    mask = np.asarray(raw, np.uint8)
+    if open_radius > 0:
+        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _disk(open_radius))
+    mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _disk(1))
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    if count <= 1:
+        return np.zeros(mask.shape, bool)
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    mask = np.isin(labels, 1 + np.flatnonzero(areas >= keep_fraction * areas.max()))
+    return _fill_holes(mask) if fill_holes else mask
+
+
+def points_outside_share(mask: np.ndarray, pixels: np.ndarray, tolerance_px: float = 1.5) -> float:
+    """Share of projected points (N, 2 pixel coordinates) that fall more than ``tolerance_px`` outside
+    the mask (points off the image count as outside)."""
+    if len(pixels) == 0:
+        return 0.0
+    distance = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 3)
+    u, v = np.round(pixels[:, 0]).astype(int), np.round(pixels[:, 1]).astype(int)
+    inside = (u >= 0) & (v >= 0) & (u < mask.shape[1]) & (v < mask.shape[0])
+    far = np.ones(len(pixels), bool)
+    far[inside] = distance[v[inside], u[inside]] > tolerance_px
+    return float(far.mean())
+
+
+def grow_to_contain(
+    mask: np.ndarray, pixels: np.ndarray, allowed: np.ndarray, max_share: float = 0.01, max_steps: int = 6
+) -> tuple[np.ndarray, int, float, float]:
+    """A mask that leaves object points outside is too tight: dilate it (within ``allowed``) two pixels
+    at a time until at most ``max_share`` of them is outside. Returns (mask, pixels grown, share
+    before, share after)."""
+    before = share = points_outside_share(mask, pixels)
+    grown = 0
+    while share > max_share and grown < 2 * max_steps:
+        mask = (cv2.dilate(mask.astype(np.uint8), _disk(2)) > 0) & allowed
+        grown += 2
+        share = points_outside_share(mask, pixels)
+    return mask, grown, before, share

@@ -3,7 +3,10 @@
 ``process_turntable_run(run_dir)`` reads ``frames.jsonl`` (colour frames with intrinsics, the camera's
 pose at table angle 0 and the commanded table angle), then:
 
-1. masks: the light box is removed (object + turntable feed SfM, the object alone feeds the hull);
+1. masks: the light box is removed (object + turntable feed SfM); after SfM the object's masks are
+   learnt from the run itself (host.turntable_masks: the object's sparse points and box, then colour
+   mixtures seeded by them; no palette constants), checked against the sparse points and grown when
+   too tight;
 2. SfM (host.sfm) with the intrinsics fixed and the model similarity-aligned to the camera centres the
    commanded angles predict, which makes it metric and puts it in the turntable frame (z up, table top
    at z = 0);
@@ -38,8 +41,9 @@ import structlog
 
 from agent.errors import ReconstructionError
 from host.cloud import fit_plane_ransac, write_ply
-from host.dense import hull_bounds_from_points, refine_top_by_photoconsistency, visual_hull
+from host.dense import HullMesh, hull_bounds_from_points, refine_top_by_photoconsistency, visual_hull
 from host.masks import MaskConfig, object_mask, save_mask_overlay
+from host.pot import PotFit, find_pot, pot_surface
 from host.runs import load_run, write_json_atomic
 from host.scale import (
     ScalePrior,
@@ -57,6 +61,7 @@ from host.sfm import (
     turntable_cam_from_table,
 )
 from host.traits import clean_cloud, plant_traits, plot_three_sides, tuber_traits, write_traits
+from host.turntable_masks import learnt_object_masks, silhouette_agreement
 
 __all__ = [
     "TurntableOptions",
@@ -74,17 +79,6 @@ log = structlog.get_logger()
 SCENE_MASK = MaskConfig(
     rules=("not_background",), background_delta_e=12.0, keep_fraction=0.0, fill_holes=True
 )
-TUBER_OBJECT = MaskConfig(rules=("yellow",), min_b_star=15.0)
-# leaves seen edge-on are a pixel or two wide: no opening, or they vanish from the silhouettes
-PLANT_OBJECT = MaskConfig(
-    rules=("green",),
-    open_radius=0,
-    close_radius=1,
-    keep_fraction=0.0,
-    min_area_fraction=0.0001,
-    fill_holes=False,
-)
-POT_OBJECT = MaskConfig(rules=("yellow",), min_b_star=15.0)
 
 
 @dataclass
@@ -98,13 +92,15 @@ class TurntableOptions:
     max_level_tilt_deg: float = 2.0
     max_level_offset_m: float = 0.003
     sfm: SfmOptions = field(default_factory=lambda: SfmOptions(pre_blur_sigma_px=1.0))
-    tuber_mask: MaskConfig = TUBER_OBJECT
-    plant_mask: MaskConfig = PLANT_OBJECT
-    pot_mask: MaskConfig = POT_OBJECT
     scene_mask: MaskConfig = SCENE_MASK
     # runs without a camera pose take their scale from this (pot size and/or printed markers)
     scale_prior: ScalePrior = field(default_factory=ScalePrior)
     max_scale_disagreement: float = 0.03  # pot x/y vs z factor, or marker spread: above it, flagged
+    max_pot_foot_gap_m: float = 0.004  # pose-less: the pot's foot vs the table the prior height implies
+    pot_voxel_m: float = 0.0015
+    max_filtered_share: float = 0.10  # plant cloud: more removed as outliers than this, flagged
+    min_silhouette_iou_tuber: float = 0.93
+    min_silhouette_iou_plant: float = 0.6
 
 
 @dataclass
@@ -200,15 +196,12 @@ def process_turntable_views(
         raise ReconstructionError("turntable/input: views have different intrinsics (one camera expected)")
 
     start = time.perf_counter()
-    object_config = options.tuber_mask if kind == "tuber" else options.plant_mask
-    scene_masks, object_masks = {}, {}
+    scene_masks = {}
     for view in views:
         try:
-            object_masks[view.name] = object_mask(view.image, object_config)
-            scene_masks[view.name] = object_mask(view.image, options.scene_mask) | object_masks[view.name]
+            scene_masks[view.name] = object_mask(view.image, options.scene_mask)
         except ReconstructionError as error:
             raise ReconstructionError(f"turntable/masks: {view.name}: {error}") from None
-    save_mask_overlay(views[0].image, object_masks[views[0].name], products / "mask_first_view.png")
     times["masks"] = time.perf_counter() - start
 
     posed = all(v.cam_from_world_at_zero is not None for v in views)
@@ -239,13 +232,21 @@ def process_turntable_views(
         if gap > options.max_angle_gap_deg:  # say so: the gap is the likely cause
             raise ReconstructionError(f"{error} [{quality[0]}]") from None
         raise
+    times["sfm"] = time.perf_counter() - start
+    start = time.perf_counter()
+    object_masks, mask_report = _object_masks(views, scene_masks, sfm, kind, posed)
+    quality += mask_report.problems
+    first = next(v for v in views if v.name in object_masks)
+    save_mask_overlay(first.image, object_masks[first.name], products / "mask_first_view.png")
+    times["masks"] += time.perf_counter() - start
+    start = time.perf_counter()
     scale_summary = None
     if not posed and sfm.turntable_rig.source == "matches":
         # the cameras sit on a rig fitted to few matches (the free model was incomplete)
-        _refine_rig(sfm, views, object_masks, kind)
+        _refine_rig(sfm, views, object_masks)
     if not posed:
-        scale_summary = _make_metric(sfm, views, options, quality)
-    times["sfm"] = time.perf_counter() - start
+        scale_summary = _make_metric(sfm, views, object_masks, options, quality)
+    times["sfm"] += time.perf_counter() - start
     quality += [f"sfm/{q}" for q in sfm.quality]
     save_sfm_products(sfm, products, "sparse")
 
@@ -287,14 +288,27 @@ def process_turntable_views(
         cloud_points, cloud_colors = hull.vertices, hull.colors
     else:
         keep = clean_cloud(hull.vertices, None, k=12, std_ratio=3.0, min_cluster_fraction=0.02)
+        removed = 1.0 - keep.mean()
+        summary["filter_removed_share"] = round(float(removed), 4)
+        if removed > options.max_filtered_share:
+            quality.append(
+                f"cloud: the outlier filter removed {removed:.1%} of the hull's points "
+                f"(> {options.max_filtered_share:.0%}): the masks hold stray parts"
+            )
         cloud_points, cloud_colors = hull.vertices[keep], hull.colors[keep]
         traits = plant_traits(cloud_points, base_z=0.0, inflation=inflate)
         traits["height_above_turntable_m"] = traits.pop("height_m")
-        rim = _pot_rim(views, sfm, intrinsics, options, floor, quality)
-        if rim is not None:
-            traits["pot_rim_z_m"] = rim["rim_z_m"]
-            traits["pot_top_diameter_m"] = rim["top_diameter_m"]
-            traits["height_above_rim_m"] = traits["height_above_turntable_m"] - rim["rim_z_m"]
+        pot = _pot_rim(masks_used, poses, intrinsics, options, floor, quality)
+        if pot is not None:
+            summary["pot"] = pot.summary()
+            traits["pot_rim_z_m"] = pot.rim_z
+            traits["pot_top_diameter_m"] = pot.top_diameter
+            traits["height_above_rim_m"] = traits["height_above_turntable_m"] - pot.rim_z
+            above_rim = cloud_points[cloud_points[:, 2] > pot.rim_z + 2 * voxel]
+            if len(above_rim) >= 4:  # the plant's width, not the pot's
+                traits["width_m"] = plant_traits(above_rim, base_z=0.0, inflation=inflate)["width_m"]
+    summary["masks"] = mask_report.summary()
+    summary["silhouettes"] = _check_silhouettes(hull, masks_used, poses, intrinsics, kind, options, quality)
     write_ply(products / "dense.ply", cloud_points, cloud_colors)
     plot_three_sides(
         cloud_points,
@@ -325,27 +339,60 @@ def process_turntable_views(
     return summary
 
 
-def _refine_rig(sfm, views, object_masks, kind: str) -> None:
+def _object_masks(views, scene_masks, sfm, kind: str, posed: bool):
+    """Object masks of the registered views, learnt from the run's own geometry and colours
+    (host.turntable_masks): for plants everything on the table (pot, soil, plant), for tubers the tuber."""
+    poses = {v.name: sfm.cam_from_world[v.name] for v in views if v.name in sfm.cam_from_world}
+    try:
+        return learnt_object_masks(
+            {v.name: v.image for v in views},
+            scene_masks,
+            poses,
+            sfm.intrinsics.matrix,
+            sfm.points,
+            posed=posed,
+            thin_parts=kind == "plant",
+        )
+    except ReconstructionError as error:
+        raise ReconstructionError(f"turntable/masks: {error}") from None
+
+
+def _check_silhouettes(hull, masks, poses, intrinsics, kind: str, options, quality: list[str]) -> dict:
+    """The final mesh re-projected into every view against its mask (intersection over union)."""
+    # a vertex every voxel: the closing that joins them grows with the voxel's size in pixels
+    distance = float(np.median([np.linalg.norm(camera_centre(p)) for p in poses.values()]))
+    close_px = max(1, math.ceil(1.5 * intrinsics.matrix[0, 0] * hull.grid.spacing / distance))
+    scores = silhouette_agreement(hull.vertices, masks, poses, intrinsics.matrix, close_px)
+    if not scores:
+        quality.append("silhouettes: the mesh projects into no view")
+        return {}
+    values = np.array(list(scores.values()))
+    worst = min(scores, key=scores.get)
+    least = options.min_silhouette_iou_tuber if kind == "tuber" else options.min_silhouette_iou_plant
+    if values.min() < least:
+        quality.append(
+            f"silhouettes: the mesh covers its mask in {worst} with IoU {values.min():.3f} only "
+            f"(< {least:.2f}): masks that disagree between views"
+        )
+    return {
+        "iou_min": round(float(values.min()), 4),
+        "iou_median": round(float(np.median(values)), 4),
+        "worst": worst,
+    }
+
+
+def _refine_rig(sfm, views, object_masks) -> None:
     """Pose-less runs: the rig found from the matches, refined on the object's outlines (few matches
     on weak texture leave its axis degrees off), becomes every view's pose."""
-    angles = {v.name: v.angle_deg for v in views if v.name in sfm.cam_from_world}
+    angles = {v.name: v.angle_deg for v in views if v.name in sfm.cam_from_world and v.name in object_masks}
     masks = {n: object_masks[n] for n in angles}
-    if kind == "plant":  # the pot's outline is the cleanest edge there is
-        pots = {}
-        for view in views:
-            if view.name in masks:
-                try:
-                    pots[view.name] = object_mask(view.image, POT_OBJECT)
-                except ReconstructionError:
-                    pots[view.name] = np.zeros_like(masks[view.name])
-        masks = {n: masks[n] | pots[n] for n in masks}
     rig = refine_rig_by_silhouettes(sfm.turntable_rig, masks, angles, sfm.intrinsics.matrix)
     sfm.turntable_rig = rig
     for name, angle in angles.items():
         sfm.cam_from_world[name] = turntable_cam_from_table(rig.cam_from_table_at_zero, angle)
 
 
-def _make_metric(sfm, views, options: TurntableOptions, quality: list[str]) -> dict:
+def _make_metric(sfm, views, object_masks, options: TurntableOptions, quality: list[str]) -> dict:
     """Scale a pose-less model (turntable frame up to scale, origin at the camera's height) into
     metres with the table top at z = 0, in place: from printed markers when they are seen, else from
     the pot's prior size."""
@@ -367,9 +414,21 @@ def _make_metric(sfm, views, options: TurntableOptions, quality: list[str]) -> d
             problems.append(str(error))
     if estimate is None and prior.has_pot:
         try:
-            pot_surface = _pot_hull_unscaled(sfm, views, options)
-            estimate = scale_from_object_prior(pot_surface, prior.pot_diameter_m, prior.pot_height_m)
+            pot_hull = _pot_hull_unscaled(sfm, object_masks)
+            pot = find_pot(pot_hull)
+            estimate = scale_from_object_prior(
+                pot_surface(pot_hull, pot), prior.pot_diameter_m, prior.pot_height_m
+            )
             table_z = estimate.details["table_z_model"]
+            quality += [f"scale/{problem}" for problem in pot.problems]
+            # the hull's own foot (a pot stands on the table) against the prior's height
+            foot_gap = (pot.foot_z - table_z) * estimate.scale
+            estimate.details["pot_foot_gap_m"] = foot_gap
+            if abs(foot_gap) > options.max_pot_foot_gap_m:
+                quality.append(
+                    f"scale: the pot's foot in the hull is {foot_gap * 1e3:+.1f} mm from where the prior "
+                    f"height puts the table (> {options.max_pot_foot_gap_m * 1e3:.0f} mm): wrong prior or pot"
+                )
         except ReconstructionError as error:
             problems.append(str(error))
     if estimate is None:
@@ -397,17 +456,11 @@ def _make_metric(sfm, views, options: TurntableOptions, quality: list[str]) -> d
     }
 
 
-def _pot_hull_unscaled(sfm, views, options: TurntableOptions) -> np.ndarray:
-    """Vertices of the pot's visual hull in the model's own units (no table plane to clip it at)."""
-    masks = {}
-    for view in views:
-        if view.name in sfm.cam_from_world:
-            try:
-                masks[view.name] = _convex_fill(object_mask(view.image, options.pot_mask))
-            except ReconstructionError:
-                continue
+def _pot_hull_unscaled(sfm, object_masks) -> HullMesh:
+    """Visual hull of everything on the table in the model's own units (no table plane to clip at)."""
+    masks = {n: object_masks[n] for n in sfm.cam_from_world if n in object_masks}
     if len(masks) < 3:
-        raise ReconstructionError(f"scale/pot: the pot is found in only {len(masks)} registered views")
+        raise ReconstructionError(f"scale/pot: object masks in only {len(masks)} registered views")
     distance = float(np.mean([np.linalg.norm(camera_centre(p)[:2]) for p in sfm.cam_from_world.values()]))
     height = float(np.mean([camera_centre(p)[2] for p in sfm.cam_from_world.values()]))
     # the pot stands on the axis below the cameras: start from a box there, the hull grows it
@@ -415,19 +468,8 @@ def _pot_hull_unscaled(sfm, views, options: TurntableOptions) -> np.ndarray:
         np.array([-0.3, -0.3, -1.2]) * distance + [0, 0, height],
         np.array([0.3, 0.3, 0.0]) * distance + [0, 0, height],
     )
-    hull = visual_hull(masks, sfm.cam_from_world, sfm.intrinsics.matrix, bounds, distance / 500.0, max_grow=4)
-    return hull.vertices
-
-
-def _convex_fill(mask: np.ndarray) -> np.ndarray:
-    """A pot's outline is convex: its convex hull restores what leaves in front of the rim cut away."""
-    mask = np.asarray(mask) > 0
-    points = cv2.findNonZero(mask.astype(np.uint8))
-    if points is None:
-        return mask
-    filled = np.zeros(mask.shape, np.uint8)
-    cv2.fillConvexPoly(filled, cv2.convexHull(points), 1)
-    return filled > 0
+    poses = {n: sfm.cam_from_world[n] for n in masks}
+    return visual_hull(masks, poses, sfm.intrinsics.matrix, bounds, distance / 400.0, max_grow=4)
 
 
 def _scale_model(sfm, scale: float, table_z: float) -> None:
@@ -500,39 +542,25 @@ def _write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray, colors: np.
     return path
 
 
-def _pot_rim(views, sfm, intrinsics, options, floor, quality) -> dict | None:
-    """Rim height and diameter of the pot from its visual hull: the rim is where the hull's horizontal
-    cross-section is widest (above it the hull narrows into the cone no camera can carve)."""
-    masks = {}
-    for view in views:
-        if view.name not in sfm.cam_from_world:
-            continue
-        try:
-            masks[view.name] = object_mask(view.image, options.pot_mask)
-        except ReconstructionError:
-            continue
-    if len(masks) < 3:
-        quality.append("pot: not found in the images (no rim height, plant height is above the table only)")
+def _pot_rim(masks, poses, intrinsics, options, floor, quality) -> PotFit | None:
+    """The pot by its shape (host.pot) in a strict visual hull of everything on the table."""
+    bounds = (np.array([-0.15, -0.15, -0.002]), np.array([0.15, 0.15, 0.25]))
+    try:
+        hull = visual_hull(masks, poses, intrinsics.matrix, bounds, options.pot_voxel_m, floor_plane=floor)
+        pot = find_pot(hull)
+    except ReconstructionError as error:
+        quality.append(f"pot: not found ({error}); no height above the rim")
         return None
-    bounds = (np.array([-0.12, -0.12, -0.002]), np.array([0.12, 0.12, 0.2]))
-    hull = visual_hull(masks, sfm.cam_from_world, intrinsics.matrix, bounds, 0.002, floor_plane=floor)
-    grid = hull.grid
-    inside = grid.field > 0
-    z = grid.origin[2] + grid.spacing * np.arange(inside.shape[2])
-    xy = grid.node_positions().reshape(inside.shape + (3,))[:, :, 0, :2]
-    distance = np.linalg.norm(xy, axis=-1)
-    radius = np.array(
-        [distance[inside[:, :, k]].max() if inside[:, :, k].any() else 0.0 for k in range(len(z))]
-    )
-    widest = int(np.argmax(radius))
-    # sub-node position of the widest slice from the vertices near it
-    near = hull.vertices[np.abs(hull.vertices[:, 2] - z[widest]) < 2 * grid.spacing]
-    rim_z = float(z[widest])
-    if len(near):
-        top = near[np.linalg.norm(near[:, :2], axis=1) > 0.97 * radius[widest]]
-        if len(top):
-            rim_z = float(top[:, 2].max())
-    return {"rim_z_m": rim_z, "top_diameter_m": float(2 * radius[widest])}
+    quality += list(pot.problems)
+    if pot.foot_z > 0.01:
+        quality.append(f"pot: the round part starts {pot.foot_z * 1e3:.0f} mm above the table (not a pot?)")
+    prior = options.scale_prior
+    if prior.has_pot and abs(pot.top_diameter / prior.pot_diameter_m - 1) > options.max_scale_disagreement:
+        quality.append(
+            f"pot: rim diameter {pot.top_diameter * 1e3:.1f} mm against the prior's "
+            f"{prior.pot_diameter_m * 1e3:.1f} mm"
+        )
+    return pot
 
 
 def compare_with_truth(kind: str, traits: dict, truth: dict) -> dict[str, float]:
@@ -571,15 +599,22 @@ def write_simulated_run(
     rig: str = "sim-turntable",
     run_id: str | None = None,
     camera_pose: bool = True,
+    varied: bool = False,
 ) -> Path:
     """Render a turntable run of a simulated scene into the recorded-run layout (for tests, benchmarks and
     demos). ``skip_deg`` leaves out views in [a, b); ``blur_sigma_px`` blurs every frame;
     ``intrinsics_factor`` scales the focal lengths written to the metadata (a wrong calibration);
-    ``camera_pose=False`` leaves the camera's pose out of the metadata (a rig without pose calibration)."""
-    from agent.drivers.sim.scene import PinholeCamera, default_camera_for, make_scene
+    ``camera_pose=False`` leaves the camera's pose out of the metadata (a rig without pose calibration);
+    ``varied=True`` draws the scene's look (colours, light, box, placement) and the camera's place from
+    ``seed`` (the robustness bench)."""
+    from agent.drivers.sim.scene import PinholeCamera, default_camera_for, make_scene, varied_camera_for
 
-    scene = make_scene(scene_name, seed=seed)
-    camera, world_to_cam = default_camera_for(scene_name)
+    if varied:
+        scene = make_scene(scene_name, seed=seed, varied=True)
+        camera, world_to_cam = varied_camera_for(scene_name, seed)
+    else:
+        scene = make_scene(scene_name, seed=seed)
+        camera, world_to_cam = default_camera_for(scene_name)
     if image_scale != 1.0:
         camera = PinholeCamera(
             round(camera.width * image_scale),

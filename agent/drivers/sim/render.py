@@ -773,11 +773,22 @@ class Render:
 
 @dataclass(frozen=True)
 class Lighting:
-    """Diffuse light-box lighting: ambient plus a Lambertian light near the camera."""
+    """Light-box lighting: ambient plus a Lambertian light near the camera, and optionally a distant
+    key light fixed in the world (``key`` > 0: a lamp above or beside the rig that does not turn with
+    the camera, so undersides and far sides fall into shade)."""
 
     ambient: float = 0.5
     diffuse: float = 0.6
     light_offset_cam: tuple[float, float, float] = (0.0, -0.08, 0.0)  # light just above the lens
+    key: float = 0.0
+    key_towards_world: tuple[float, float, float] = (0.0, 0.0, 1.0)  # direction from the scene to the key
+
+    def key_in_camera(self, world_to_cam: np.ndarray) -> tuple[float, float, float] | None:
+        if self.key <= 0:
+            return None
+        direction = np.asarray(self.key_towards_world, float)
+        direction = world_to_cam[:3, :3] @ (direction / np.linalg.norm(direction))
+        return tuple(float(v) for v in direction)
 
 
 _VALID_OUTPUTS = {"color", "depth", "temperature", "object_id"}
@@ -819,6 +830,7 @@ def _shade(
     want_color: bool,
     lighting: Lighting,
     gain255: np.float32,
+    key_cam: tuple[float, float, float] | None = None,
 ):
     """Temperature and 8-bit colour of the pixels a primitive won (rays (cx, cy, 1) hit at depth t)."""
     # hit points in the object frame: camera ray (unit z) mapped by the inverse rotation
@@ -852,6 +864,9 @@ def _shade(
     lz = np.float32(lighting.light_offset_cam[2]) - t
     lambert = (ncx * lx + ncy * ly + ncz * lz) * flip / np.sqrt(lx * lx + ly * ly + lz * lz)
     shade = np.float32(lighting.ambient) + np.float32(lighting.diffuse) * np.maximum(lambert, 0.0)
+    if key_cam is not None:
+        facing = (ncx * key_cam[0] + ncy * key_cam[1] + ncz * key_cam[2]) * flip
+        shade = shade + np.float32(lighting.key) * np.maximum(facing, 0.0)
     if prim.material.kind == "plain":
         rgb = np.asarray(prim.material.rgb, np.float32)[None, :]
     else:
@@ -923,6 +938,7 @@ def render_primitives(
     want_color = "color" in outputs
     want_temp = "temperature" in outputs
     gain255 = np.float32(255.0 * exposure_gain)
+    key_cam = lighting.key_in_camera(w2c)
     color = None
     if want_color:  # composed directly in 8 bits: no full-frame float passes
         color = np.empty((H * W, 3), np.uint8)
@@ -953,6 +969,7 @@ def render_primitives(
                     want_color,
                     lighting,
                     gain255,
+                    key_cam,
                 )
                 if temps is not None:
                     temp[flat_index] = temps

@@ -41,7 +41,7 @@ import threading
 import zlib
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -74,6 +74,7 @@ __all__ = [
     "Scene",
     "default_camera_for",
     "look_at",
+    "varied_camera_for",
     "make_scene",
     "right_of",
     "rotation_z",
@@ -307,6 +308,79 @@ def _random_unit(rng: np.random.Generator, n: int) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------------
+# varied looks (``varied=True``): what another rig, another light box, another crop would look like
+
+
+def _lab(rgb) -> np.ndarray:
+    """CIELAB of one sRGB colour (0-1), for keeping drawn colours apart."""
+    import cv2
+
+    return cv2.cvtColor(np.asarray(rgb, np.float32).reshape(1, 1, 3), cv2.COLOR_RGB2LAB).reshape(3)
+
+
+def _jitter(rng: np.random.Generator, rgb, amount: float) -> tuple[float, float, float]:
+    return tuple(float(np.clip(c * (1.0 + rng.uniform(-amount, amount)), 0.02, 0.98)) for c in rgb)
+
+
+def _blend(rng: np.random.Generator, palette: list[tuple[float, float, float]]) -> np.ndarray:
+    """A colour between two neighbours of a palette (a continuous range, not a few fixed colours)."""
+    i = int(rng.integers(len(palette)))
+    j = min(i + 1, len(palette) - 1)
+    t = float(rng.uniform(0, 1))
+    return (1 - t) * np.asarray(palette[i]) + t * np.asarray(palette[j])
+
+
+_BOX_COLOURS = [
+    (0.92, 0.92, 0.90),
+    (0.70, 0.70, 0.72),
+    (0.55, 0.62, 0.78),
+    (0.25, 0.32, 0.55),
+    (0.07, 0.07, 0.08),
+]
+
+
+def _varied_box(rng: np.random.Generator, avoid: list) -> tuple[tuple[float, float, float], tuple]:
+    """Background and table colours drawn far enough (Delta E > 25) from each other and from ``avoid``
+    (a rig operator does not put a black pot in a black box)."""
+    for _ in range(50):
+        background = _jitter(rng, _BOX_COLOURS[int(rng.integers(len(_BOX_COLOURS)))], 0.08)
+        grey = float(rng.uniform(0.12, 0.5))
+        table = _jitter(
+            rng, (grey, grey * float(rng.uniform(0.9, 1.1)), grey * float(rng.uniform(0.85, 1.15))), 0.05
+        )
+        labs = [_lab(c) for c in avoid]
+        if np.linalg.norm(_lab(background) - _lab(table)) > 25 and all(
+            np.linalg.norm(_lab(background) - lab) > 25 for lab in labs
+        ):
+            return background, table
+    return (0.88, 0.88, 0.88), (0.24, 0.24, 0.24)
+
+
+def _varied_lighting(rng: np.random.Generator) -> Lighting:
+    """Ambient, a light at the lens and a world-fixed key light of random strength and direction."""
+    elevation = math.radians(rng.uniform(25, 90))
+    azimuth = math.radians(rng.uniform(0, 360))
+    return Lighting(
+        ambient=float(rng.uniform(0.25, 0.6)),
+        diffuse=float(rng.uniform(0.2, 0.6)),
+        key=float(rng.uniform(0.0, 0.6)),
+        key_towards_world=(
+            math.cos(elevation) * math.cos(azimuth),
+            math.cos(elevation) * math.sin(azimuth),
+            math.sin(elevation),
+        ),
+    )
+
+
+def _off_centre(rng: np.random.Generator, max_m: float) -> np.ndarray:
+    r, a = max_m * math.sqrt(float(rng.uniform(0, 1))), float(rng.uniform(0, 2 * math.pi))
+    return np.array([r * math.cos(a), r * math.sin(a)])
+
+
+_SKINS = [(0.88, 0.80, 0.55), (0.80, 0.62, 0.34), (0.62, 0.42, 0.28), (0.68, 0.26, 0.22), (0.40, 0.18, 0.32)]
+_SOILS = [(0.22, 0.16, 0.11), (0.36, 0.27, 0.18), (0.48, 0.42, 0.34), (0.32, 0.30, 0.28)]
+
+# --------------------------------------------------------------------------------------------------
 # tuber
 
 
@@ -326,6 +400,7 @@ def _build_tuber(
     yaw_deg: float | None = None,
     air_temp_c: float = 22.0,
     tuber_temp_c: float | None = None,
+    varied: bool = False,
 ):
     n_bumps, n_eyes = _count(n_bumps, "tuber", "n_bumps", 0), _count(n_eyes, "tuber", "n_eyes", 0)
     _require(0 <= bump_amplitude <= 0.3, "tuber", f"bump_amplitude must be in 0..0.3, got {bump_amplitude!r}")
@@ -348,6 +423,9 @@ def _build_tuber(
     skin = tx.Material(
         "skin", (0.80, 0.62, 0.34), texel_m=2.2e-4, secondary_rgb=(0.50, 0.32, 0.10)
     ).with_offsets(rng)
+    look = _varied_tuber_look(rng) if varied else None
+    if look is not None:
+        skin = look["skin"]
     t_tuber = air_temp_c - 1.5 if tuber_temp_c is None else tuber_temp_c
     tuber = BumpyEllipsoid(
         name="tuber",
@@ -368,6 +446,27 @@ def _build_tuber(
     lowest = min(lowest, float(pts[:, 2].min()))
     tuber.pose = rigid(rot, (0.0, 0.0, -lowest))
     table = _turntable(rng, air_temp_c)
+    extra: list[Primitive] = []
+    if look is not None:
+        # off centre, and on a pin above the table (the shaded underside is then in view)
+        lowest_xy = pts[np.argmin(pts[:, 2]), :2]
+        shift = np.array([*look["offset_xy"], look["lift_m"]])
+        tuber.pose = rigid(rot, (shift[0], shift[1], shift[2] - lowest))
+        for part in table:
+            part.material = replace(part.material, rgb=look["table_rgb"])
+        if look["lift_m"] > 0:
+            extra.append(
+                Cylinder(
+                    name="pin",
+                    role="pin",
+                    material=tx.Material("plain", (0.55, 0.56, 0.58)),
+                    temperature=Temperature(air_temp_c),
+                    pose=rigid(translation=(*(lowest_xy + shift[:2]), 0.0)),
+                    radius=0.0015,
+                    length=look["lift_m"] + 0.006,  # pushed 6 mm into the flesh
+                    cap_top=True,
+                )
+            )
 
     def truth(scene: Scene, deg: float) -> dict[str, Any]:
         to_world = _table_rotation(deg) @ tuber.pose
@@ -389,7 +488,34 @@ def _build_tuber(
             }
         }
 
+    if look is not None:
+        return [*table, *extra, tuber], look["background_rgb"], air_temp_c, truth, look["lighting"]
     return [*table, tuber], LIGHT_BOX_RGB, air_temp_c, truth
+
+
+def _varied_tuber_look(rng: np.random.Generator) -> dict[str, Any]:
+    """Skin from pale yellow through russet and red to purple, soil patches on some, any light box."""
+    base = _jitter(rng, _blend(rng, _SKINS), 0.06)
+    second = _jitter(rng, np.asarray(base) * rng.uniform(0.45, 0.7), 0.1)
+    soiled = rng.uniform() < 0.5
+    skin = tx.Material(
+        "skin",
+        base,
+        texel_m=float(rng.uniform(1.8e-4, 2.8e-4)),
+        secondary_rgb=second,
+        patch_rgb=tuple(_blend(rng, _SOILS)) if soiled else None,
+        patch_cover=float(rng.uniform(0.05, 0.3)) if soiled else 0.0,
+    ).with_offsets(rng)
+    background, table = _varied_box(rng, [base])
+    placement = rng.uniform()
+    return {
+        "skin": skin,
+        "background_rgb": background,
+        "table_rgb": table,
+        "lighting": _varied_lighting(rng),
+        "offset_xy": _off_centre(rng, 0.035) if placement > 0.3 else np.zeros(2),
+        "lift_m": float(rng.uniform(0.015, 0.035)) if placement > 0.55 else 0.0,
+    }
 
 
 # --------------------------------------------------------------------------------------------------
@@ -466,8 +592,10 @@ def _build_potted_plant(
     pot_height_m: float = 0.10,
     air_temp_c: float = 22.0,
     leaf_temp_c: float | None = None,
+    varied: bool = False,
 ):
     n_leaves = _count(n_leaves, "potted_plant", "n_leaves")
+    look = _varied_plant_look(rng) if varied else None
     r1 = _positive(pot_top_diameter_m, "potted_plant", "pot_top_diameter_m") / 2
     r0 = _positive(pot_bottom_diameter_m, "potted_plant", "pot_bottom_diameter_m") / 2
     h = _positive(pot_height_m, "potted_plant", "pot_height_m")
@@ -483,7 +611,9 @@ def _build_potted_plant(
     pot = Frustum(
         name="pot",
         role="pot",
-        material=tx.Material("terracotta", (0.72, 0.38, 0.24), texel_m=2e-4).with_offsets(rng),
+        material=look["pot"]
+        if look
+        else tx.Material("terracotta", (0.72, 0.38, 0.24), texel_m=2e-4).with_offsets(rng),
         temperature=Temperature(air_temp_c),
         r0=r0,
         r1=r1,
@@ -530,6 +660,8 @@ def _build_potted_plant(
         material = tx.Material(
             "leaf", (0.22, 0.45, 0.14), texel_m=1.2e-4, secondary_rgb=(0.45, 0.62, 0.25)
         ).with_offsets(rng)
+        if look:
+            material = replace(material, rgb=look["leaf_rgb"], secondary_rgb=look["vein_rgb"])
         attach = np.array(
             [stem_r * math.cos(math.radians(azimuth)), stem_r * math.sin(math.radians(azimuth)), attach_z]
         )
@@ -549,13 +681,14 @@ def _build_potted_plant(
             )
         )
     table = _turntable(rng, air_temp_c)
+    if look:
+        _place_potted_plant(look, table, pot, soil, stem, leaves)
 
     def plant_points(deg: float) -> np.ndarray:
         rot = _table_rotation(deg)
         pts = [_apply(rot @ leaf.pose, _leaf_outline(leaf)) for leaf in leaves]
-        top = soil_z - 0.002 + stem.length
-        pts.append(_apply(rot, _circle_points((0, 0, top), np.eye(3), stem_r)))
-        pts.append(_apply(rot, _circle_points((0, 0, soil_z), np.eye(3), stem_r)))
+        pts.append(_apply(rot @ stem.pose, _circle_points((0, 0, stem.length), np.eye(3), stem_r)))
+        pts.append(_apply(rot @ stem.pose, _circle_points((0, 0, 0.002), np.eye(3), stem_r)))
         return np.concatenate(pts)
 
     width = _max_horizontal_extent(plant_points(0.0))  # turning about z does not change it
@@ -598,11 +731,56 @@ def _build_potted_plant(
                 "height_m": h,
                 "rim_z_m": h,
                 "soil_z_m": soil_z,
+                "centre_xy_m": pot.pose[:2, 3],
                 "soil_object_id": soil.object_id,
             },
         }
 
-    return [*table, pot, soil, stem, *leaves], LIGHT_BOX_RGB, air_temp_c, truth
+    prims = [*table, pot, soil, stem, *leaves]
+    if look:
+        return prims, look["background_rgb"], air_temp_c, truth, look["lighting"]
+    return prims, LIGHT_BOX_RGB, air_temp_c, truth
+
+
+_POTS = [
+    ("terracotta", (0.72, 0.38, 0.24)),
+    ("plastic", (0.10, 0.10, 0.11)),
+    ("plastic", (0.90, 0.90, 0.88)),
+    ("plastic", (0.20, 0.45, 0.22)),
+    ("plastic", (0.45, 0.46, 0.48)),
+    ("plastic", (0.20, 0.30, 0.60)),
+    ("plastic", (0.65, 0.18, 0.15)),
+]
+_LEAVES = [(0.30, 0.55, 0.12), (0.22, 0.45, 0.14), (0.12, 0.32, 0.12), (0.30, 0.40, 0.20), (0.45, 0.22, 0.16)]
+
+
+def _varied_plant_look(rng: np.random.Generator) -> dict[str, Any]:
+    """Pots of any colour, greens from yellow-green to dark (and a bronze-leaved cultivar), any box."""
+    kind, rgb = _POTS[int(rng.integers(len(_POTS)))]
+    pot_rgb = _jitter(rng, rgb, 0.08)
+    pot = tx.Material(kind, pot_rgb, texel_m=float(rng.uniform(1.5e-4, 3e-4))).with_offsets(rng)
+    leaf = _jitter(rng, _blend(rng, _LEAVES), 0.08)
+    background, table = _varied_box(rng, [pot_rgb, leaf])
+    return {
+        "pot": pot,
+        "leaf_rgb": leaf,
+        "vein_rgb": _jitter(rng, np.asarray(leaf) * 1.35, 0.05),
+        "soil_rgb": tuple(_blend(rng, _SOILS)),
+        "background_rgb": background,
+        "table_rgb": table,
+        "lighting": _varied_lighting(rng),
+        "offset_xy": _off_centre(rng, 0.025) if rng.uniform() > 0.3 else np.zeros(2),
+    }
+
+
+def _place_potted_plant(look, table, pot, soil, stem, leaves) -> None:
+    """Colours of the table and soil, and the whole plant moved off the table's centre."""
+    for part in table:
+        part.material = replace(part.material, rgb=look["table_rgb"])
+    soil.material = replace(soil.material, rgb=look["soil_rgb"])
+    shift = rigid(translation=(*look["offset_xy"], 0.0))
+    for prim in (pot, soil, stem, *leaves):
+        prim.pose = shift @ prim.pose
 
 
 # --------------------------------------------------------------------------------------------------
@@ -1074,13 +1252,16 @@ def make_scene(name: str, seed: int = 0, **params) -> Scene:
     unknown = sorted(set(params) - set(accepted))
     if unknown:
         raise ValueError(f"scene {name!r} does not take {unknown}; it accepts {sorted(accepted)}")
-    prims, background, ambient, truth = _BUILDERS[name](_rng(name, seed), **params)
+    built = _BUILDERS[name](_rng(name, seed), **params)
+    prims, background, ambient, truth = built[:4]
     tx.atlas()  # build the shared texture now, not inside a camera's first (timed) grab
     lighting = (
         Lighting(ambient=0.55, diffuse=0.55)
         if name in ("tuber", "potted_plant")
         else Lighting(ambient=0.3, diffuse=0.75)
     )
+    if len(built) > 4:  # a varied look brings its own light
+        lighting = built[4]
     return Scene(
         name=name,
         seed=int(seed),
@@ -1113,4 +1294,23 @@ def default_camera_for(scene_name: str) -> tuple[PinholeCamera, np.ndarray]:
     el = math.radians(elevation)
     # the slant distance puts the camera ``distance`` from the axis horizontally
     eye = target + np.array([0.0, -distance, distance * math.tan(el)])
+    return cam, look_at(eye, target)
+
+
+def varied_camera_for(scene_name: str, seed: int) -> tuple[PinholeCamera, np.ndarray]:
+    """A turntable camera placed as another rig would place it: height (elevation 12-40 deg), distance
+    and aim (a tilt that puts the object off the image centre) drawn from ``seed``."""
+    rng = _rng(f"camera/{scene_name}", seed)
+    cam = PinholeCamera.from_fov(1280, 720, 1000.0)
+    if scene_name == "tuber":
+        target = np.array([*rng.uniform(-0.01, 0.01, 2), rng.uniform(0.015, 0.04)])
+        distance, elevation = float(rng.uniform(0.30, 0.38)), float(rng.uniform(15.0, 40.0))
+    elif scene_name == "potted_plant":
+        target = np.array([*rng.uniform(-0.015, 0.015, 2), rng.uniform(0.12, 0.17)])
+        distance, elevation = float(rng.uniform(0.58, 0.68)), float(rng.uniform(12.0, 30.0))
+    else:
+        raise ValueError(f"no varied turntable camera for scene {scene_name!r} (tuber, potted_plant)")
+    el = math.radians(elevation)
+    azimuth = math.radians(float(rng.uniform(-20, 20)) - 90.0)
+    eye = target + distance * np.array([math.cos(azimuth), math.sin(azimuth), math.tan(el)])
     return cam, look_at(eye, target)

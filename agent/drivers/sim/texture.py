@@ -11,7 +11,7 @@ per pixel than evaluating multi-octave 3D noise in numpy. Materials then mix the
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import cv2
@@ -104,10 +104,12 @@ class Material:
     texel_m: float = 1.2e-4
     offsets: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     secondary_rgb: tuple[float, float, float] | None = None  # spots / veins / darker patches
+    patch_rgb: tuple[float, float, float] | None = None  # skin: clinging soil patches of this colour
+    patch_cover: float = 0.0  # skin: rough share of the surface the soil patches cover (0-0.5)
 
     def with_offsets(self, rng: np.random.Generator) -> Material:
         offs = tuple(float(x) for x in rng.uniform(0, ATLAS_SIZE, 6))
-        return Material(self.kind, self.rgb, self.texel_m, offs, self.secondary_rgb)
+        return replace(self, offsets=offs)
 
 
 def texture_channels(
@@ -161,6 +163,13 @@ def albedo(material: Material, channels: np.ndarray, pattern: np.ndarray | None 
         net = smoothstep(0.6, 1.4, np.abs(streak)) * 0.25
         colour = colour * (1.0 - net) + second * net
         colour = colour * (1.0 - spots) + second * spots
+        if material.patch_rgb is not None and material.patch_cover > 0:
+            # soil left on the skin: blotches where the coarse channel is high, sharp-edged
+            edge = 1.2 - 2.4 * material.patch_cover
+            soil = smoothstep(edge, edge + 0.25, low + 0.3 * mid) * 0.9
+            colour = colour * (1.0 - soil) + np.asarray(material.patch_rgb, np.float32)[None, :] * soil
+    elif kind == "plastic":  # moulded pots: nearly uniform, a faint grain and mould lines
+        colour = base * (1.0 + 0.03 * low + 0.05 * np.clip(fine, -2.5, 2.5) * 0.5 + 0.04 * streak)
     elif kind == "leaf":
         colour = base * (1.0 + 0.10 * low + 0.12 * mid + 0.06 * fine)
         if pattern is not None:
