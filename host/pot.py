@@ -132,9 +132,9 @@ def _rim_height(hull: HullMesh, rim_row, rim_radius: float) -> float:
     spacing = hull.grid.spacing
     near = hull.vertices[np.abs(hull.vertices[:, 2] - z) < 2 * spacing]
     if len(near):
-        ring = near[np.linalg.norm(near[:, :2] - centre, axis=1) > rim_radius - spacing]
-        if len(ring):
-            return float(ring[:, 2].max())
+        ring = near[np.linalg.norm(near[:, :2] - centre, axis=1) > rim_radius - 0.5 * spacing]
+        if len(ring):  # the top of the outer wall, not a stray vertex of the cone over the opening
+            return float(np.percentile(ring[:, 2], 90))
     return float(z)
 
 

@@ -97,7 +97,7 @@ class TurntableOptions:
     scale_prior: ScalePrior = field(default_factory=ScalePrior)
     max_scale_disagreement: float = 0.03  # pot x/y vs z factor, or marker spread: above it, flagged
     max_pot_foot_gap_m: float = 0.004  # pose-less: the pot's foot vs the table the prior height implies
-    pot_voxel_m: float = 0.0015
+    pot_voxel_m: float = 0.002
     max_filtered_share: float = 0.10  # plant cloud: more removed as outliers than this, flagged
     min_silhouette_iou_tuber: float = 0.93
     min_silhouette_iou_plant: float = 0.6

@@ -80,8 +80,10 @@ def object_points(points: np.ndarray, posed: bool) -> np.ndarray:
         points = points[points[:, 2] > 0.004]
     if len(points) < 20:
         raise ReconstructionError(f"masks/geometry: only {len(points)} sparse points on the object (need 20)")
-    low, high = np.percentile(points, [0.5, 99.5], axis=0)
-    keep = np.all((points >= low - 0.05 * (high - low)) & (points <= high + 0.05 * (high - low)), axis=1)
+    # badly triangulated points (few matches on weak texture) would blow the object's box up to the
+    # whole table: keep the central 96 % on each axis (the box's margin covers the object's ends)
+    low, high = np.percentile(points, [2, 98], axis=0)
+    keep = np.all((points >= low) & (points <= high), axis=1)
     return points[keep]
 
 

@@ -14,7 +14,7 @@ import pytest
 
 from agent.drivers.sim.scene import default_camera_for, look_at
 from agent.errors import PlanError, ReconstructionError
-from host.masks import object_mask
+from host.masks import MaskConfig, object_mask
 from host.scale import (
     ScalePrior,
     parse_scale_prior,
@@ -23,14 +23,14 @@ from host.scale import (
     turntable_axis_from_centres,
 )
 from host.sfm import camera_centre, turntable_cam_from_table
-from host.turntable import (
-    PLANT_OBJECT,
-    POT_OBJECT,
-    TurntableOptions,
-    process_turntable_run,
-    write_simulated_run,
-)
+from host.turntable import TurntableOptions, process_turntable_run, write_simulated_run
 
+# where the default scene's plant and pot hide the composed markers (its palette is known: a test
+# composition, not a pipeline)
+PLANT_OBJECT = MaskConfig(
+    rules=("green",), open_radius=0, close_radius=1, keep_fraction=0.0, fill_holes=False
+)
+POT_OBJECT = MaskConfig(rules=("yellow",), min_b_star=15.0)
 MARKER_M = 0.03
 GAP_M = 0.012
 K = np.array([[900.0, 0.0, 319.5], [0.0, 900.0, 239.5], [0.0, 0.0, 1.0]])

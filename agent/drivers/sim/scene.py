@@ -357,13 +357,16 @@ def _varied_box(rng: np.random.Generator, avoid: list) -> tuple[tuple[float, flo
 
 
 def _varied_lighting(rng: np.random.Generator) -> Lighting:
-    """Ambient, a light at the lens and a world-fixed key light of random strength and direction."""
+    """Ambient, a light at the lens and a world-fixed key light of random shares and direction; the
+    total is what a camera's auto-exposure would bring a lit surface to (0.9-1.25 of the default)."""
     elevation = math.radians(rng.uniform(25, 90))
     azimuth = math.radians(rng.uniform(0, 360))
+    shares = rng.dirichlet([3.0, 2.0, 1.5])
+    total = float(rng.uniform(0.9, 1.25)) * 1.1
     return Lighting(
-        ambient=float(rng.uniform(0.25, 0.6)),
-        diffuse=float(rng.uniform(0.2, 0.6)),
-        key=float(rng.uniform(0.0, 0.6)),
+        ambient=float(total * max(shares[0], 0.2)),
+        diffuse=float(total * shares[1]),
+        key=float(total * shares[2]),
         key_towards_world=(
             math.cos(elevation) * math.cos(azimuth),
             math.cos(elevation) * math.sin(azimuth),

@@ -1,0 +1,177 @@
+"""Turntable traits on randomised scenes: tuber volume and axes, plant height above the table and above
+the pot's rim, and the pose-less scale from the pot prior; per result, whether it was flagged.
+
+    python bench/robustness/turntable.py             # tuning seeds, then the report seeds
+    python bench/robustness/turntable.py --quick     # 12 views, fewer seeds
+
+Each seed renders the ``tuber`` and ``potted_plant`` scenes with ``varied=True`` (skins pale yellow to
+red and purple with soil patches; pots of any colour; any light box, table shade, key-light direction
+and strength; the object off centre or held on a pin above the table) from a camera whose height,
+distance and aim are drawn from the seed (``varied_camera_for``), 24 views at half size (1280x720
+halved: about a quarter of a full run's processing), and runs ``process_turntable_run``: the tuber and
+the plant with the camera pose, the plant again without it, scaled by its pot (rim diameter and height
+from the truth, as a user would type them). Goals: volume 3 %, axes 1.5 mm, heights 3 mm, scale 2 %;
+a result outside its goal must carry ``trustworthy: false`` (the run's quality says why), or the run
+must be refused with a reason.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import tempfile
+from pathlib import Path
+
+import cv2  # noqa: F401  (before pycolmap, see host.sfm)
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[2]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from agent.drivers.sim.scene import varied_camera_for  # noqa: E402
+from agent.errors import ReconstructionError  # noqa: E402
+from host.scale import ScalePrior  # noqa: E402
+from host.turntable import TurntableOptions, process_turntable_run, write_simulated_run  # noqa: E402
+
+PIPELINE = "turntable"
+TUNING_SEEDS = list(range(100, 106))
+REPORT_SEEDS = list(range(2000, 2020))
+GOALS = {"volume_rel": 0.03, "axis_m": 0.0015, "height_m": 0.003, "scale_rel": 0.02}
+
+
+def _row(seed, metric, value, truth, goal, flagged, reason, relative=False) -> dict:
+    error = None
+    if value is not None and truth is not None:
+        error = value / truth - 1.0 if relative else value - truth
+    return {
+        "pipeline": PIPELINE,
+        "seed": seed,
+        "metric": metric,
+        "value": value,
+        "truth": truth,
+        "error": error,
+        "goal": goal,
+        "within_goal": error is not None and abs(error) <= goal,
+        "flagged": bool(flagged),
+        "reason": reason,
+    }
+
+
+def _process(run: Path, options: TurntableOptions | None) -> tuple[dict | None, bool, str]:
+    """(summary or None, flagged, reason): a refused run is flagged by its refusal."""
+    try:
+        summary = process_turntable_run(run, options)
+    except ReconstructionError as error:
+        return None, True, f"refused: {error}"
+    return summary, not summary["trustworthy"], "; ".join(summary["quality"])[:300]
+
+
+def _truth(run: Path) -> dict:
+    with (run / "frames.jsonl").open() as lines:
+        return json.loads(lines.readline())["ground_truth"]
+
+
+def _tuber_rows(seed: int, out: Path, views: int, scale: float) -> list[dict]:
+    run = write_simulated_run(out, "tuber", seed=seed, views=views, image_scale=scale, varied=True)
+    truth = _truth(run)["tuber"]
+    summary, flagged, reason = _process(run, None)
+    traits = (summary or {}).get("traits", {})
+    rows = [
+        _row(
+            seed,
+            "tuber volume",
+            traits.get("volume_m3"),
+            truth["volume_m3"],
+            GOALS["volume_rel"],
+            flagged,
+            reason,
+            True,
+        )
+    ]
+    measured = traits.get("axis_lengths_m") or [None] * 3
+    for index, (value, true) in enumerate(zip(measured, truth["axis_lengths_m"], strict=True)):
+        rows.append(_row(seed, f"tuber axis {index}", value, true, GOALS["axis_m"], flagged, reason))
+    return rows
+
+
+def _plant_rows(seed: int, out: Path, views: int, scale: float) -> list[dict]:
+    run = write_simulated_run(out, "potted_plant", seed=seed, views=views, image_scale=scale, varied=True)
+    truth = _truth(run)
+    plant = truth["plant"]
+    summary, flagged, reason = _process(run, None)
+    traits = (summary or {}).get("traits", {})
+    rows = [
+        _row(seed, "plant height above table", traits.get("height_above_turntable_m"),
+             plant["height_above_turntable_m"], GOALS["height_m"], flagged, reason),
+        _row(seed, "plant height above rim", traits.get("height_above_rim_m"), plant["height_above_rim_m"],
+             GOALS["height_m"], flagged or "height_above_rim_m" not in traits, reason),
+    ]  # fmt: skip
+    return rows + _poseless_rows(seed, out, views, scale, truth)
+
+
+def _poseless_rows(seed: int, out: Path, views: int, scale: float, truth: dict) -> list[dict]:
+    run = write_simulated_run(
+        out, "potted_plant", seed=seed, views=views, image_scale=scale, varied=True, camera_pose=False,
+        run_id=f"potted_plant-{seed}-noprior",
+    )  # fmt: skip
+    pot = truth["pot"]
+    options = TurntableOptions(
+        scale_prior=ScalePrior(pot_diameter_m=pot["top_diameter_m"], pot_height_m=pot["height_m"])
+    )
+    summary, flagged, reason = _process(run, options)
+    _, world_to_cam = varied_camera_for("potted_plant", seed)
+    centre = -world_to_cam[:3, :3].T @ world_to_cam[:3, 3]
+    true_distance = math.hypot(centre[0], centre[1])
+    distance = None
+    if summary is not None and "scale" in summary:
+        distance = summary["scale"]["scale"] * summary["sfm"]["turntable_rig"]["nominal_distance"]
+    traits = (summary or {}).get("traits", {})
+    return [
+        _row(seed, "pose-less scale", distance, true_distance, GOALS["scale_rel"], flagged, reason, True),
+        _row(seed, "pose-less height above table", traits.get("height_above_turntable_m"),
+             truth["plant"]["height_above_turntable_m"], GOALS["height_m"], flagged, reason),
+    ]  # fmt: skip
+
+
+def _task(part: str, seed: int, views: int, scale: float) -> list[dict]:
+    with tempfile.TemporaryDirectory(prefix=f"robust-{part}-{seed}-") as tmp:
+        rows = (_tuber_rows if part == "tuber" else _plant_rows)(seed, Path(tmp), views, scale)
+    for row in rows:  # progress: a long bench that is stopped still leaves its rows
+        print(json.dumps(row), file=sys.stderr, flush=True)
+    return rows
+
+
+def run(seeds: list[int], quick: bool = False, workers: int = 2) -> list[dict]:
+    """One row per (seed, metric): the bench contract (bench/robustness_bench.py). Tubers and plants
+    run in ``workers`` processes."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    views, scale = (12, 0.5) if quick else (24, 0.5)
+    tasks = [(part, seed) for seed in seeds for part in ("tuber", "plant")]
+    with ProcessPoolExecutor(workers) as pool:
+        futures = [pool.submit(_task, part, seed, views, scale) for part, seed in tasks]
+        rows = [row for future in futures for row in future.result()]
+    return sorted(rows, key=lambda r: (r["metric"].split()[0], r["seed"]))
+
+
+def main() -> int:
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--seeds", help="comma-separated seeds (default: tuning, then report seeds)")
+    args = parser.parse_args()
+    seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else TUNING_SEEDS + REPORT_SEEDS
+    for row in run(seeds, args.quick):
+        error = "-" if row["error"] is None else f"{row['error']:+.4f}"
+        print(
+            f"{row['seed']:>5} {row['metric']:<32} {error:>9} ok={row['within_goal']} flagged={row['flagged']}"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    np.seterr(all="ignore")
+    raise SystemExit(main())

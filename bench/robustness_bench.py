@@ -1,0 +1,127 @@
+"""Robustness of every host pipeline on randomised simulated scenes the pipelines were not tuned on.
+
+    python bench/robustness_bench.py [--pipelines turntable,stems,thermal] [--seeds 2000-2019] [--quick]
+
+Each pipeline is a module ``bench/robustness/<name>.py`` with ``run(seeds, quick) -> rows`` (one row
+per seed and metric: pipeline, seed, metric, value, truth, error, goal, within_goal, flagged, reason)
+and its own ``TUNING_SEEDS`` and ``REPORT_SEEDS``; the bench loads whichever modules exist, runs them
+on their report seeds (or ``--seeds``), refuses seeds that overlap the tuning seeds, and prints per
+pipeline and metric: every seed's error, the distribution of |error| (median / p90 / max), the share
+within the goal, and for each result outside its goal whether it was flagged. The last line counts
+the unflagged failures (the worst defect: a wrong number marked trustworthy); the exit code is 1 when
+there is any.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import logging
+import time
+from pathlib import Path
+
+import cv2  # noqa: F401  (before pycolmap, see host.sfm)
+import numpy as np
+import structlog
+
+HERE = Path(__file__).resolve().parent
+PIPELINES = ("turntable", "stems", "thermal")
+
+
+def _load(name: str):
+    path = HERE / "robustness" / f"{name}.py"
+    if not path.exists():
+        return None
+    spec = importlib.util.spec_from_file_location(f"robustness_{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _seeds(text: str) -> list[int]:
+    seeds: list[int] = []
+    for part in text.split(","):
+        first, _, last = part.partition("-")
+        seeds += list(range(int(first), int(last) + 1)) if last else [int(first)]
+    return seeds
+
+
+def _scaled(metric: str, value: float) -> str:
+    """Errors in the unit a reader thinks in: mm for lengths, % for relative ones."""
+    if value is None:
+        return "-"
+    if any(word in metric for word in ("volume", "scale")):
+        return f"{value * 100:+.2f}%"
+    if any(word in metric for word in ("axis", "height", "diameter", "width")):
+        return f"{value * 1e3:+.2f}mm"
+    return f"{value:+.4f}"
+
+
+def print_table(rows: list[dict]) -> int:
+    """Per-seed errors, distribution and flags of one pipeline's rows; returns the unflagged failures."""
+    unflagged = 0
+    for metric in dict.fromkeys(r["metric"] for r in rows):
+        mine = [r for r in rows if r["metric"] == metric]
+        errors = np.array([abs(r["error"]) for r in mine if r["error"] is not None])
+        within = sum(r["within_goal"] for r in mine)
+        failures = [r for r in mine if not r["within_goal"]]
+        bad = [r for r in failures if not r["flagged"]]
+        unflagged += len(bad)
+        goal = _scaled(metric, mine[0]["goal"]).lstrip("+")
+        dist = (
+            f"median {_scaled(metric, float(np.median(errors))).lstrip('+')}  "
+            f"p90 {_scaled(metric, float(np.percentile(errors, 90))).lstrip('+')}  "
+            f"max {_scaled(metric, float(errors.max())).lstrip('+')}"
+            if len(errors)
+            else "no values"
+        )
+        print(f"  {metric:<30} goal {goal:>7}  {within}/{len(mine)} within  |error| {dist}")
+        per_seed = "  ".join(
+            f"{r['seed']}:{_scaled(metric, r['error'])}{'' if r['within_goal'] else ('F' if r['flagged'] else '!')}"
+            for r in mine
+        )
+        print(f"      {per_seed}")
+        for r in failures:
+            state = "flagged" if r["flagged"] else "NOT FLAGGED"
+            print(
+                f"      outside goal: seed {r['seed']} {_scaled(metric, r['error'])} {state}: {r['reason'][:160]}"
+            )
+    return unflagged
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--pipelines", default=",".join(PIPELINES))
+    parser.add_argument("--seeds", help="e.g. 2000-2019 or 1,2,3 (default: each pipeline's report seeds)")
+    parser.add_argument("--quick", action="store_true", help="smaller runs, for a first look")
+    args = parser.parse_args()
+    logging.disable(logging.WARNING)
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.ERROR))
+    total_unflagged, ran = 0, 0
+    for name in args.pipelines.split(","):
+        module = _load(name.strip())
+        if module is None:
+            print(f"{name}: no bench/robustness/{name}.py, skipped")
+            continue
+        seeds = _seeds(args.seeds) if args.seeds else list(module.REPORT_SEEDS)
+        overlap = sorted(set(seeds) & set(module.TUNING_SEEDS))
+        if overlap:
+            print(f"{name}: seeds {overlap} were used for tuning; report on others")
+            return 2
+        start = time.perf_counter()
+        rows = module.run(seeds, quick=args.quick)
+        seconds = time.perf_counter() - start
+        print(
+            f"\n{name}: tuning seeds {module.TUNING_SEEDS[0]}..{module.TUNING_SEEDS[-1]} "
+            f"({len(module.TUNING_SEEDS)}), report seeds {seeds[0]}..{seeds[-1]} ({len(seeds)}), "
+            f"{'quick, ' if args.quick else ''}{seconds:.0f} s"
+        )
+        print("  (per seed: error; F = outside the goal and flagged, ! = outside the goal and NOT flagged)")
+        total_unflagged += print_table(rows)
+        ran += 1
+    print(f"\n{ran} pipelines, unflagged failures: {total_unflagged}")
+    return 1 if total_unflagged else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
