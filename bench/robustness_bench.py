@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import logging
+import sys
 import time
 from pathlib import Path
 
@@ -34,6 +35,7 @@ def _load(name: str):
         return None
     spec = importlib.util.spec_from_file_location(f"robustness_{name}", path)
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # worker processes find the module's functions by this name
     spec.loader.exec_module(module)
     return module
 

@@ -9,6 +9,11 @@ A light box gives a plain background, so colour rules separate the object well:
 - ``not_background``: CIELAB distance from the background colour, estimated from the image border,
   above a threshold (catches pots, soil and anything that is not the light box).
 
+These rules suit a known light box (the tuber studio's own data); the turntable pipeline uses only
+``not_background`` (learnt from the image border) and learns the object's colours from each run
+(``learn_scene_colours``, seeded by geometry in host.turntable_masks): no palette constant decides what
+the object is.
+
 The rules selected in ``MaskConfig.rules`` are OR-ed, then cleaned by morphological opening/closing,
 hole filling and keeping the largest connected component (plus any component larger than
 ``keep_fraction`` of it, for plants whose leaves separate in the silhouette).

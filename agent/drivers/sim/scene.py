@@ -28,6 +28,12 @@ Scenes (``scene_parameters(name)`` lists each one's parameters and defaults):
   a dry (white) reference. Truth ``canopy``: air, wet and dry reference and soil temperatures, per-leaf
   temperatures (area means), canopy_mean_temp_c, per-plant means and CWSI.
 
+``varied=True`` (tuber, potted_plant) draws the look from the seed instead: skins from pale yellow to
+red and purple with soil patches, pots of any colour (terracotta or plastic), leaf shades, light box and
+table colours, a world-fixed key light of random direction and strength, the object off centre, a tuber
+held on a pin above the table; ``varied_camera_for(name, seed)`` places the camera (height, distance,
+aim). The default looks stay as they were (the demo's scenes).
+
 Every truth also lists ``objects`` (id, name, role, kind, mount) matching the ``object_id`` image;
 ``Scene.mask(object_id, *roles)`` turns it into masks and ``Scene.sample_surface(*roles)`` gives points on
 the true surfaces for cloud-to-truth distances.
