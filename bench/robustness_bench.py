@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import json
 import logging
 import sys
 import time
@@ -96,7 +97,21 @@ def main() -> int:
     parser.add_argument("--pipelines", default=",".join(PIPELINES))
     parser.add_argument("--seeds", help="e.g. 2000-2019 or 1,2,3 (default: each pipeline's report seeds)")
     parser.add_argument("--quick", action="store_true", help="smaller runs, for a first look")
+    parser.add_argument("--rows", type=Path, help="print the tables of rows saved before (JSON lines)")
     args = parser.parse_args()
+    if args.rows:  # a bench stopped part-way leaves its rows on stderr: tables of what was measured
+        rows = [
+            json.loads(line[line.index("{") :])
+            for line in args.rows.read_text().splitlines()
+            if '"pipeline"' in line
+        ]
+        total = 0
+        for name in dict.fromkeys(r["pipeline"] for r in rows):
+            mine = [r for r in rows if r["pipeline"] == name]
+            print(f"\n{name}: seeds {sorted({r['seed'] for r in mine})} (rows saved in {args.rows})")
+            total += print_table(sorted(mine, key=lambda r: (r["metric"].split()[0], r["seed"])))
+        print(f"\nunflagged failures: {total}")
+        return 1 if total else 0
     logging.disable(logging.WARNING)
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.ERROR))
     total_unflagged, ran = 0, 0

@@ -75,9 +75,10 @@ __all__ = [
 
 log = structlog.get_logger()
 
-# what the SfM sees (object and turntable, not the static light box) and what the hull is built from
+# what the SfM sees (object and turntable, not the static light box); no opening: leaves seen edge-on
+# are a pixel or two wide
 SCENE_MASK = MaskConfig(
-    rules=("not_background",), background_delta_e=12.0, keep_fraction=0.0, fill_holes=True
+    rules=("not_background",), background_delta_e=12.0, open_radius=0, keep_fraction=0.0, fill_holes=True
 )
 
 

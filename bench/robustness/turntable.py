@@ -7,8 +7,9 @@ the pot's rim, and the pose-less scale from the pot prior; per result, whether i
 Each seed renders the ``tuber`` and ``potted_plant`` scenes with ``varied=True`` (skins pale yellow to
 red and purple with soil patches; pots of any colour; any light box, table shade, key-light direction
 and strength; the object off centre or held on a pin above the table) from a camera whose height,
-distance and aim are drawn from the seed (``varied_camera_for``), 24 views at half size (1280x720
-halved: about a quarter of a full run's processing), and runs ``process_turntable_run``: the tuber and
+distance and aim are drawn from the seed (``varied_camera_for``), 24 views (``--quick``: 16), tubers at
+full size 1280x720 (at half size SfM on a tuber is fragile even on the default look), plants at half
+size, and runs ``process_turntable_run``: the tuber and
 the plant with the camera pose, the plant again without it, scaled by its pot (rim diameter and height
 from the truth, as a user would type them). Goals: volume 3 %, axes 1.5 mm, heights 3 mm, scale 2 %;
 a result outside its goal must carry ``trustworthy: false`` (the run's quality says why), or the run
@@ -74,7 +75,8 @@ def _truth(run: Path) -> dict:
 
 
 def _tuber_rows(seed: int, out: Path, views: int, scale: float) -> list[dict]:
-    run = write_simulated_run(out, "tuber", seed=seed, views=views, image_scale=scale, varied=True)
+    # full size: the tuber is a third of the plant's size in the image, and SfM needs its texture
+    run = write_simulated_run(out, "tuber", seed=seed, views=views, image_scale=1.0, varied=True)
     truth = _truth(run)["tuber"]
     summary, flagged, reason = _process(run, None)
     traits = (summary or {}).get("traits", {})
@@ -148,7 +150,7 @@ def run(seeds: list[int], quick: bool = False, workers: int = 2) -> list[dict]:
     run in ``workers`` processes."""
     from concurrent.futures import ProcessPoolExecutor
 
-    views, scale = (12, 0.5) if quick else (24, 0.5)
+    views, scale = (16, 0.5) if quick else (24, 0.5)
     tasks = [(part, seed) for seed in seeds for part in ("tuber", "plant")]
     with ProcessPoolExecutor(workers) as pool:
         futures = [pool.submit(_task, part, seed, views, scale) for part, seed in tasks]
