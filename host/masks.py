@@ -231,6 +231,11 @@ def learn_scene_colours(
 
     obj, other = subsample(object_pixels), subsample(other_pixels)
     object_model = GaussianMixture(4, covariance_type="full", reg_covar=1.0, random_state=seed).fit(obj)
+    # the "other" seeds may hold a little of the object (a leaf over the table's far edge): drop the
+    # samples the object model explains as well as its own typical pixel
+    typical = np.percentile(object_model.score_samples(obj), 10)
+    cleaner = other[object_model.score_samples(other) < typical]
+    other = cleaner if len(cleaner) >= 200 else other
     other_model = GaussianMixture(4, covariance_type="full", reg_covar=1.0, random_state=seed).fit(other)
     # the 0.2 % tail of the other class's own pixels: sensor noise and anti-aliased edges stay inside
     novelty = float(np.percentile(other_model.score_samples(other), 0.2)) - 2.0

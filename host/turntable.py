@@ -101,6 +101,8 @@ class TurntableOptions:
     pot_voxel_m: float = 0.002
     max_filtered_share: float = 0.10  # plant cloud: more removed as outliers than this, flagged
     min_silhouette_iou_tuber: float = 0.93
+    max_underside_gap_m: float = 0.006  # tuber: hull bottom below the lowest sparse point
+    max_underside_gap_rel: float = 0.15  # ... or this share of its thickness, whichever is larger
     min_silhouette_iou_plant: float = 0.6
 
 
@@ -285,6 +287,7 @@ def process_turntable_views(
     summary: dict[str, Any] = {"kind": kind, "views": len(views), "largest_gap_deg": gap}
     if kind == "tuber":
         traits = tuber_traits(hull.vertices, hull.faces)
+        summary["underside"] = _check_underside(hull, sfm.points, traits, options, quality)
         _write_mesh(products / "tuber_mesh.ply", hull.vertices, hull.faces, hull.colors)
         cloud_points, cloud_colors = hull.vertices, hull.colors
     else:
@@ -380,6 +383,30 @@ def _check_silhouettes(hull, masks, poses, intrinsics, kind: str, options, quali
         "iou_median": round(float(np.median(values)), 4),
         "worst": worst,
     }
+
+
+def _check_underside(hull, sparse_points, traits, options, quality: list[str]) -> dict:
+    """No camera looks up: under an object held above the table (on a pin) the silhouettes leave a
+    cone that no view carves, and a shaded underside gives no features. Where the hull reaches far
+    below the object's lowest sparse point, its bottom is a guess: flagged."""
+    from scipy.spatial import cKDTree
+
+    bottom = float(hull.vertices[:, 2].min())
+    # the object's own points: on the hull's surface (table points lie off it, or under it)
+    distance, _ = cKDTree(hull.vertices).query(sparse_points, distance_upper_bound=0.003)
+    on_surface = sparse_points[np.isfinite(distance)]
+    if len(on_surface) < 20:
+        quality.append("underside: too few sparse points on the object to check the hull's bottom")
+        return {}
+    lowest = float(np.percentile(on_surface[:, 2], 2))
+    gap = lowest - bottom
+    limit = max(options.max_underside_gap_m, options.max_underside_gap_rel * traits["thickness_m"])
+    if gap > limit:
+        quality.append(
+            f"underside: the hull reaches {gap * 1e3:.1f} mm below the lowest sparse point "
+            f"(> {limit * 1e3:.1f} mm): its bottom is not seen (held above the table, or a shaded underside)"
+        )
+    return {"hull_bottom_z_m": bottom, "lowest_sparse_z_m": lowest, "gap_m": gap}
 
 
 def _refine_rig(sfm, views, object_masks) -> None:

@@ -112,6 +112,45 @@ def box_region(shape: tuple[int, int], box, cam_from_world: np.ndarray, matrix: 
     return region > 0
 
 
+def table_radius(scene_masks: dict, poses: dict, matrix: np.ndarray) -> float | None:
+    """Radius of the table top (posed models: z = 0, centred on the axis): the largest circle on it
+    that stays inside the scene mask all round in most views (a bigger one crosses the background)."""
+    radii = np.arange(0.03, 0.6, 0.0025)
+    ring = np.linspace(0.0, 2 * np.pi, 180, endpoint=False)
+    found = []
+    for name in list(poses)[:: max(1, len(poses) // 6)]:
+        mask = scene_masks[name]
+        best = None
+        for radius in radii:
+            circle = np.stack([radius * np.cos(ring), radius * np.sin(ring), np.zeros_like(ring)], axis=1)
+            uv, z = project(circle, poses[name], matrix)
+            u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+            seen = (z > 0) & (u >= 0) & (v >= 0) & (u < mask.shape[1]) & (v < mask.shape[0])
+            if seen.sum() < 90 or mask[v[seen], u[seen]].mean() < 0.97:
+                break
+            best = radius
+        if best is not None:
+            found.append(best)
+    return float(np.median(found)) if len(found) >= 2 else None
+
+
+def _table_regions(shape, pose, matrix, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """(everything the table can cover: its top and a generous rim below it, the outer ring of its
+    top) in one view."""
+    ring = np.linspace(0.0, 2 * np.pi, 120, endpoint=False)
+
+    def disc(r: float, z: float) -> np.ndarray:
+        return np.stack([r * np.cos(ring), r * np.sin(ring), np.full_like(ring, z)], axis=1)
+
+    covered = np.zeros(shape, np.uint8)
+    uv, _ = project(np.concatenate([disc(radius + 0.004, 0.0), disc(radius + 0.004, -0.04)]), pose, matrix)
+    cv2.fillConvexPoly(covered, cv2.convexHull(np.round(uv).astype(np.int32)), 1)
+    outer, inner = np.zeros(shape, np.uint8), np.zeros(shape, np.uint8)
+    cv2.fillPoly(outer, [np.round(project(disc(radius - 0.003, 0.0), pose, matrix)[0]).astype(np.int32)], 1)
+    cv2.fillPoly(inner, [np.round(project(disc(0.8 * radius, 0.0), pose, matrix)[0]).astype(np.int32)], 1)
+    return covered > 0, (outer > 0) & (inner == 0)
+
+
 def _pixels_at(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
     ok = (u >= 0) & (v >= 0) & (u < image.shape[1]) & (v < image.shape[0])
@@ -134,6 +173,11 @@ def learnt_object_masks(
     points = object_points(sparse_points, posed)
     box = object_box(points, posed)
     rng = np.random.default_rng(0)
+    radius = table_radius(scene_masks, poses, matrix) if posed else None
+
+    def some(pixels: np.ndarray, n: int) -> np.ndarray:
+        return pixels[rng.choice(len(pixels), min(len(pixels), n), replace=False)] if len(pixels) else pixels
+
     projected, regions, object_samples, other_samples = {}, {}, [], []
     for name, pose in poses.items():
         image = images[name]
@@ -141,9 +185,13 @@ def learnt_object_masks(
         projected[name] = uv
         regions[name] = box_region(image.shape[:2], box, pose, matrix)
         object_samples.append(_pixels_at(image, uv))
-        outside = image[~regions[name]]
-        if len(outside):
-            other_samples.append(outside[rng.choice(len(outside), min(len(outside), 3000), replace=False)])
+        other_samples.append(some(image[~regions[name]], 3000))
+        if radius is not None:
+            # not background and not where the table can be: the object seen against the light box
+            # (leaves above the table's horizon); the outer ring of the table top: the table itself
+            covered, table_ring = _table_regions(image.shape[:2], pose, matrix, radius)
+            object_samples.append(some(image[scene_masks[name] & ~covered], 1500))
+            other_samples.append(some(image[table_ring & scene_masks[name]], 1500))
     colours = learn_scene_colours(np.concatenate(object_samples), np.concatenate(other_samples))
     masks, before, after, grown_views, most = {}, [], [], 0, 0
     for name in poses:

@@ -145,13 +145,13 @@ def _task(part: str, seed: int, views: int, scale: float) -> list[dict]:
     return rows
 
 
-def run(seeds: list[int], quick: bool = False, workers: int = 2) -> list[dict]:
+def run(seeds: list[int], quick: bool = False, workers: int = 2, parts=("tuber", "plant")) -> list[dict]:
     """One row per (seed, metric): the bench contract (bench/robustness_bench.py). Tubers and plants
     run in ``workers`` processes."""
     from concurrent.futures import ProcessPoolExecutor
 
     views, scale = (16, 0.5) if quick else (24, 0.5)
-    tasks = [(part, seed) for seed in seeds for part in ("tuber", "plant")]
+    tasks = [(part, seed) for seed in seeds for part in parts]
     with ProcessPoolExecutor(workers) as pool:
         futures = [pool.submit(_task, part, seed, views, scale) for part, seed in tasks]
         rows = [row for future in futures for row in future.result()]
@@ -164,9 +164,10 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--seeds", help="comma-separated seeds (default: tuning, then report seeds)")
+    parser.add_argument("--parts", default="tuber,plant", help="tuber, plant (the plant includes pose-less)")
     args = parser.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else TUNING_SEEDS + REPORT_SEEDS
-    for row in run(seeds, args.quick):
+    for row in run(seeds, args.quick, parts=tuple(args.parts.split(","))):
         error = "-" if row["error"] is None else f"{row['error']:+.4f}"
         print(
             f"{row['seed']:>5} {row['metric']:<32} {error:>9} ok={row['within_goal']} flagged={row['flagged']}"
