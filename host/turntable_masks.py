@@ -34,6 +34,7 @@ __all__ = ["MaskReport", "box_region", "learnt_object_masks", "object_points", "
 
 MAX_SHARE_OUTSIDE = 0.02  # after growing: more object points than this outside a mask is a failure
 MAX_GROWN_PX = 6  # a mask that needed more growth than this was wrong, not just tight
+WEAK_SFM_POINTS = 500  # fewer object points than this: not trusted as colour seeds
 
 
 @dataclass
@@ -178,21 +179,25 @@ def learnt_object_masks(
     def some(pixels: np.ndarray, n: int) -> np.ndarray:
         return pixels[rng.choice(len(pixels), min(len(pixels), n), replace=False)] if len(pixels) else pixels
 
-    projected, regions, object_samples, other_samples = {}, {}, [], []
+    projected, regions, point_samples, sky_samples, other_samples = {}, {}, [], [], []
     for name, pose in poses.items():
         image = images[name]
         uv, _ = project(points, pose, matrix)
         projected[name] = uv
         regions[name] = box_region(image.shape[:2], box, pose, matrix)
-        object_samples.append(_pixels_at(image, uv))
+        point_samples.append(_pixels_at(image, uv))
         other_samples.append(some(image[~regions[name]], 3000))
         if radius is not None:
             # not background and not where the table can be: the object seen against the light box
             # (leaves above the table's horizon); the outer ring of the table top: the table itself
             covered, table_ring = _table_regions(image.shape[:2], pose, matrix, radius)
-            object_samples.append(some(image[scene_masks[name] & ~covered], 1500))
+            sky_samples.append(some(image[scene_masks[name] & ~covered], 1500))
             other_samples.append(some(image[table_ring & scene_masks[name]], 1500))
-    colours = learn_scene_colours(np.concatenate(object_samples), np.concatenate(other_samples))
+    sky = np.concatenate(sky_samples) if sky_samples else np.zeros((0, 3), np.uint8)
+    # few sparse points (SfM fell back to the priors) are often badly triangulated ones that land on
+    # the table: then the object's colours come from where it is seen against the box alone
+    seeds = [sky] if len(points) < WEAK_SFM_POINTS and len(sky) >= 500 else [*point_samples, sky]
+    colours = learn_scene_colours(np.concatenate(seeds), np.concatenate(other_samples))
     masks, before, after, grown_views, most = {}, [], [], 0, 0
     for name in poses:
         image = images[name]
