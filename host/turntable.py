@@ -401,12 +401,24 @@ def _check_underside(hull, sparse_points, traits, options, quality: list[str]) -
     lowest = float(np.percentile(on_surface[:, 2], 2))
     gap = lowest - bottom
     limit = max(options.max_underside_gap_m, options.max_underside_gap_rel * traits["thickness_m"])
-    if gap > limit:
+
+    def box_area(z: float) -> float:
+        near = hull.vertices[np.abs(hull.vertices[:, 2] - z) < 0.5 * hull.grid.spacing]
+        return float(np.ptp(near[:, 0]) * np.ptp(near[:, 1])) if len(near) > 2 else 0.0
+
+    # resting on the table the hull's foot is broad (the true contact and the lip round it); held
+    # above it the foot floats or tapers to the tip of the uncarved cone
+    foot_share = box_area(bottom + hull.grid.spacing) / max(
+        box_area(0.5 * (bottom + hull.vertices[:, 2].max())), 1e-12
+    )
+    hanging = bottom > options.max_underside_gap_m / 3 or foot_share < 0.05
+    if gap > limit and hanging:
         quality.append(
-            f"underside: the hull reaches {gap * 1e3:.1f} mm below the lowest sparse point "
-            f"(> {limit * 1e3:.1f} mm): its bottom is not seen (held above the table, or a shaded underside)"
+            f"underside: the hull reaches {gap * 1e3:.1f} mm below the lowest sparse point (> {limit * 1e3:.1f} "
+            f"mm) and does not stand on the table (foot {bottom * 1e3:.1f} mm up, {foot_share:.0%} of the "
+            f"middle's width): the object is held above the table and its bottom is not seen"
         )
-    return {"hull_bottom_z_m": bottom, "lowest_sparse_z_m": lowest, "gap_m": gap}
+    return {"hull_bottom_z_m": bottom, "lowest_sparse_z_m": lowest, "gap_m": gap, "foot_share": foot_share}
 
 
 def _refine_rig(sfm, views, object_masks) -> None:
