@@ -172,3 +172,25 @@ def test_silhouette_agreement_of_a_mesh_with_its_masks():
         hull.vertices, {"good": good > 0, "wrong": wrong > 0}, {"good": pose, "wrong": pose}, cam.K, 2
     )
     assert scores["good"] > 0.9 and scores["wrong"] < 0.8
+
+
+def test_a_hull_hanging_below_the_seen_part_of_a_lifted_tuber_is_flagged():
+    from host.turntable import TurntableOptions, _check_underside
+
+    def ellipsoid(lift: float):
+        return lambda x, y, z: np.where(
+            (x / 0.045) ** 2 + (y / 0.03) ** 2 + ((z - lift - 0.025) / 0.025) ** 2 <= 1, 1, -1
+        )
+
+    rng = np.random.default_rng(0)
+    for lift, flagged in ((0.0, False), (0.02, True)):
+        hull = _hull_from_field(
+            ellipsoid(lift), spacing=0.0015, low=(-0.05, -0.04, -0.002), high=(0.05, 0.04, 0.08)
+        )
+        # sparse points on the lit upper two thirds only (the underside gives no features)
+        seen = hull.vertices[hull.vertices[:, 2] > lift + 0.018]
+        sparse = seen[rng.choice(len(seen), 400, replace=False)]
+        quality: list[str] = []
+        figures = _check_underside(hull, sparse, {"thickness_m": 0.05}, TurntableOptions(), quality)
+        assert figures["gap_m"] > 0.01
+        assert bool(quality) is flagged, quality
