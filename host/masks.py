@@ -238,7 +238,7 @@ def learn_scene_colours(
     other = cleaner if len(cleaner) >= 200 else other
     other_model = GaussianMixture(4, covariance_type="full", reg_covar=1.0, random_state=seed).fit(other)
     # the 0.2 % tail of the other class's own pixels: sensor noise and anti-aliased edges stay inside
-    novelty = float(np.percentile(other_model.score_samples(other), 0.2)) - 2.0
+    novelty = float(np.percentile(other_model.score_samples(other), 0.2)) - 3.0
     return SceneColours(object_model, other_model, novelty, len(obj), len(other))
 
 
@@ -273,14 +273,20 @@ def points_outside_share(mask: np.ndarray, pixels: np.ndarray, tolerance_px: flo
 
 
 def grow_to_contain(
-    mask: np.ndarray, pixels: np.ndarray, allowed: np.ndarray, max_share: float = 0.01, max_steps: int = 6
+    mask: np.ndarray,
+    pixels: np.ndarray,
+    allowed: np.ndarray,
+    max_share: float = 0.01,
+    max_steps: int = 6,
+    hopeless_share: float = 0.1,
 ) -> tuple[np.ndarray, int, float, float]:
     """A mask that leaves object points outside is too tight: dilate it (within ``allowed``) two pixels
-    at a time until at most ``max_share`` of them is outside. Returns (mask, pixels grown, share
-    before, share after)."""
+    at a time until at most ``max_share`` of them is outside. One that leaves more than
+    ``hopeless_share`` outside is not tight but wrong (or the points are): left as it is, for the
+    caller to flag. Returns (mask, pixels grown, share before, share after)."""
     before = share = points_outside_share(mask, pixels)
     grown = 0
-    while share > max_share and grown < 2 * max_steps:
+    while max_share < share <= hopeless_share and grown < 2 * max_steps:
         mask = (cv2.dilate(mask.astype(np.uint8), _disk(2)) > 0) & allowed
         grown += 2
         share = points_outside_share(mask, pixels)

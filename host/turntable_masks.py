@@ -136,8 +136,8 @@ def table_radius(scene_masks: dict, poses: dict, matrix: np.ndarray) -> float | 
 
 
 def _table_regions(shape, pose, matrix, radius: float) -> tuple[np.ndarray, np.ndarray]:
-    """(everything the table can cover: its top and a generous rim below it, the outer ring of its
-    top) in one view."""
+    """(everything the table can cover: its top and a generous rim below it, the outer half of its
+    top, whose shading spans the table's) in one view."""
     ring = np.linspace(0.0, 2 * np.pi, 120, endpoint=False)
 
     def disc(r: float, z: float) -> np.ndarray:
@@ -148,7 +148,7 @@ def _table_regions(shape, pose, matrix, radius: float) -> tuple[np.ndarray, np.n
     cv2.fillConvexPoly(covered, cv2.convexHull(np.round(uv).astype(np.int32)), 1)
     outer, inner = np.zeros(shape, np.uint8), np.zeros(shape, np.uint8)
     cv2.fillPoly(outer, [np.round(project(disc(radius - 0.003, 0.0), pose, matrix)[0]).astype(np.int32)], 1)
-    cv2.fillPoly(inner, [np.round(project(disc(0.8 * radius, 0.0), pose, matrix)[0]).astype(np.int32)], 1)
+    cv2.fillPoly(inner, [np.round(project(disc(0.5 * radius, 0.0), pose, matrix)[0]).astype(np.int32)], 1)
     return covered > 0, (outer > 0) & (inner == 0)
 
 

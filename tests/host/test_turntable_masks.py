@@ -101,13 +101,18 @@ def test_colours_are_learnt_from_seeds_not_constants():
         learn_scene_colours(purple[:10], blue_box)
 
 
-def test_a_tight_mask_is_grown_until_the_points_fit():
-    mask = np.zeros((60, 60), bool)
-    mask[20:40, 20:40] = True
-    points = np.array([[x, y] for x in range(16, 44, 2) for y in range(16, 44, 2)], float)
-    assert points_outside_share(mask, points) > 0.2
+def test_a_tight_mask_is_grown_until_the_points_fit_and_a_wrong_one_is_not():
+    mask = np.zeros((100, 100), bool)
+    mask[10:90, 10:90] = True
+    points = np.array([[x, y] for x in range(8, 93, 2) for y in range(8, 93, 2)], float)
+    assert 0.05 < points_outside_share(mask, points) < 0.1
     grown, pixels, before, after = grow_to_contain(mask, points, np.ones_like(mask))
-    assert before > 0.2 and after <= 0.01 and 2 <= pixels <= 6 and grown.sum() > mask.sum()
+    assert before > 0.05 and after <= 0.01 and 2 <= pixels <= 6 and grown.sum() > mask.sum()
+    # half the points outside: not a tight mask but a wrong one (or wrong points): left for the flag
+    half = mask.copy()
+    half[50:] = False
+    same, pixels, before, after = grow_to_contain(half, points, np.ones_like(mask))
+    assert pixels == 0 and before == after > 0.3 and np.array_equal(same, half)
 
 
 def _hull_from_field(inside_fn, spacing=0.002, low=(-0.1, -0.1, -0.004), high=(0.1, 0.1, 0.18)) -> HullMesh:
