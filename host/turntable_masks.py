@@ -175,6 +175,9 @@ def learnt_object_masks(
     box = object_box(points, posed)
     rng = np.random.default_rng(0)
     radius = table_radius(scene_masks, poses, matrix) if posed else None
+    if radius is not None and len(points) < WEAK_SFM_POINTS:
+        # a few badly triangulated points bound nothing: whatever stands on the table top may be object
+        box = (np.array([-radius, -radius, -0.002]), np.array([radius, radius, max(box[1][2], 4 * radius)]))
 
     def some(pixels: np.ndarray, n: int) -> np.ndarray:
         return pixels[rng.choice(len(pixels), min(len(pixels), n), replace=False)] if len(pixels) else pixels
