@@ -34,6 +34,7 @@ __all__ = ["MaskReport", "box_region", "learnt_object_masks", "object_points", "
 
 MAX_SHARE_OUTSIDE = 0.02  # after growing: more object points than this outside a mask is a failure
 MAX_GROWN_PX = 6  # a mask that needed more growth than this was wrong, not just tight
+MAX_INCONSISTENT_SHARE = 0.08  # more object points than this outside many views' masks is a failure
 WEAK_SFM_POINTS = 500  # fewer object points than this: not trusted as colour seeds
 
 
@@ -41,6 +42,7 @@ WEAK_SFM_POINTS = 500  # fewer object points than this: not trusted as colour se
 class MaskReport:
     views: int
     object_points: int
+    inconsistent_points: int  # outside the masks of many views: badly triangulated, not grown for
     colour_samples: tuple[int, int]
     outside_share_before: float  # worst view, before growing
     outside_share_after: float  # worst view, after growing
@@ -52,6 +54,7 @@ class MaskReport:
         return {
             "views": self.views,
             "object_points": self.object_points,
+            "inconsistent_points": self.inconsistent_points,
             "colour_samples": {"object": self.colour_samples[0], "other": self.colour_samples[1]},
             "outside_share_before_max": round(self.outside_share_before, 4),
             "outside_share_after_max": round(self.outside_share_after, 4),
@@ -172,7 +175,7 @@ def learnt_object_masks(
     edge-on are a pixel wide: no opening, no hole filling); otherwise a compact object (a tuber:
     structures much thinner than it, a pin holding it, are opened away)."""
     points = object_points(sparse_points, posed)
-    box = object_box(points, posed)
+    box = points_box = object_box(points, posed)
     rng = np.random.default_rng(0)
     radius = table_radius(scene_masks, poses, matrix) if posed else None
     if radius is not None and len(points) < WEAK_SFM_POINTS:
@@ -195,32 +198,46 @@ def learnt_object_masks(
             # (leaves above the table's horizon); the outer ring of the table top: the table itself
             covered, table_ring = _table_regions(image.shape[:2], pose, matrix, radius)
             sky_samples.append(some(image[scene_masks[name] & ~covered], 1500))
-            other_samples.append(some(image[table_ring & scene_masks[name]], 1500))
+            # the object standing on the table hides the ring's far side: where the object's own
+            # points' box is seen, the ring's pixels may be the object (its lit side taught to "other"
+            # would cut it out of every view it faces)
+            table_ring &= scene_masks[name] & ~box_region(image.shape[:2], points_box, pose, matrix)
+            other_samples.append(some(image[table_ring], 1500))
     sky = np.concatenate(sky_samples) if sky_samples else np.zeros((0, 3), np.uint8)
     # few sparse points (SfM fell back to the priors) are often badly triangulated ones that land on
     # the table: then the object's colours come from where it is seen against the box alone
     seeds = [sky] if len(points) < WEAK_SFM_POINTS and len(sky) >= 500 else [*point_samples, sky]
     colours = learn_scene_colours(np.concatenate(seeds), np.concatenate(other_samples))
-    masks, before, after, grown_views, most = {}, [], [], 0, 0
+    masks = {}
     for name in poses:
         image = images[name]
         allowed = regions[name] & scene_masks[name]
         raw = np.zeros(allowed.shape, bool)
         raw[allowed] = colours.object_score(image[allowed])
         area = max(int(raw.sum()), 1)
-        mask = clean_object_mask(
+        masks[name] = clean_object_mask(
             raw,
             open_radius=0 if thin_parts else max(1, round(0.03 * np.sqrt(area))),
             fill_holes=not thin_parts,
             keep_fraction=0.002 if thin_parts else 0.05,
         )
-        mask, grown, share_before, share_after = grow_to_contain(mask, projected[name], allowed)
-        masks[name] = mask
+    consistent = _consistent_points(masks, projected)
+    before, after, grown_views, most = [], [], 0, 0
+    for name in poses:
+        allowed = regions[name] & scene_masks[name]
+        projected[name] = projected[name][consistent]
+        masks[name], grown, share_before, share_after = grow_to_contain(masks[name], projected[name], allowed)
         before.append(share_before)
         after.append(share_after)
         grown_views += grown > 0
         most = max(most, grown)
     problems = []
+    dropped = 1.0 - float(consistent.mean())
+    if dropped > MAX_INCONSISTENT_SHARE:
+        problems.append(
+            f"masks: {dropped:.1%} of the object's sparse points fall outside the masks of over a quarter "
+            f"of the views (> {MAX_INCONSISTENT_SHARE:.0%}): the masks or the points are wrong"
+        )
     if max(after) > MAX_SHARE_OUTSIDE:
         worst = max(poses, key=lambda n: points_outside_share(masks[n], projected[n]))
         problems.append(
@@ -235,6 +252,7 @@ def learnt_object_masks(
     report = MaskReport(
         views=len(poses),
         object_points=len(points),
+        inconsistent_points=int((~consistent).sum()),
         colour_samples=(colours.object_samples, colours.other_samples),
         outside_share_before=max(before),
         outside_share_after=max(after),
@@ -243,6 +261,22 @@ def learnt_object_masks(
         problems=problems,
     )
     return masks, report
+
+
+def _consistent_points(masks: dict[str, np.ndarray], projected: dict[str, np.ndarray]) -> np.ndarray:
+    """Which object points fit the masks: a mask too tight in one view leaves a point outside in one
+    or two views (grown for); a badly triangulated point (weak texture, few matches) lands outside in
+    many, and growing every mask until it fits would bloat the hull. Outside in over a quarter of
+    the views: not trusted (counted, flagged when many)."""
+    outside = np.zeros(len(next(iter(projected.values()))), int)
+    for name, mask in masks.items():
+        distance = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 3)
+        u, v = np.round(projected[name][:, 0]).astype(int), np.round(projected[name][:, 1]).astype(int)
+        seen = (u >= 0) & (v >= 0) & (u < mask.shape[1]) & (v < mask.shape[0])
+        far = ~seen
+        far[seen] = distance[v[seen], u[seen]] > 1.5
+        outside += far
+    return outside <= 0.25 * len(masks)
 
 
 def silhouette_agreement(
