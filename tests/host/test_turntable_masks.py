@@ -84,6 +84,44 @@ def test_masks_that_miss_the_object_are_flagged_not_trusted(pinned_purple_tuber)
     assert report.problems and "outside the mask" in report.problems[0]
 
 
+def test_badly_triangulated_points_are_counted_not_grown_for_and_many_are_flagged(pinned_purple_tuber):
+    """Points outside the masks of most views are bad triangulations (weak texture, few matches):
+    growing every mask to hold them would bloat the hull; they are counted, and flagged when many."""
+    scene = pinned_purple_tuber
+    images, poses, ids = _views(scene, _small_pose("tuber", scene.seed), n=4)
+    sparse = scene.sample_surface("tuber", n=600, seed=1)
+    scene_masks = {n: ids[n] >= 0 for n in images}
+    top = sparse[:, 2].max()
+    rng = np.random.default_rng(3)
+
+    def floating(n: int) -> np.ndarray:  # a thin sheet 2 cm over the tuber: seen against the box
+        xy = sparse[rng.choice(len(sparse), n), :2]
+        return np.column_stack([xy, np.full(n, top + 0.02)])
+
+    masks, report = learnt_object_masks(
+        images,
+        scene_masks,
+        poses,
+        SMALL.K,
+        np.concatenate([sparse, floating(20)]),
+        posed=True,
+        thin_parts=False,
+    )
+    assert not report.problems and report.inconsistent_points >= 15 and report.most_grown_px == 0
+    for name in images:
+        assert _iou(masks[name], scene.mask(ids[name], "tuber")) > 0.93, name
+    _, report = learnt_object_masks(
+        images,
+        scene_masks,
+        poses,
+        SMALL.K,
+        np.concatenate([sparse, floating(90)]),
+        posed=True,
+        thin_parts=False,
+    )
+    assert any("over a quarter of the views" in problem for problem in report.problems)
+
+
 def test_colours_are_learnt_from_seeds_not_constants():
     rng = np.random.default_rng(0)
     purple = rng.normal((90, 40, 80), 4, (500, 3)).clip(0, 255).astype(np.uint8)
