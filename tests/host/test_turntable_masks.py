@@ -94,31 +94,16 @@ def test_badly_triangulated_points_are_counted_not_grown_for_and_many_are_flagge
     top = sparse[:, 2].max()
     rng = np.random.default_rng(3)
 
-    def floating(n: int) -> np.ndarray:  # a thin sheet 2 cm over the tuber: seen against the box
+    def with_floating(n: int):  # n points on a thin sheet 2 cm over the tuber: seen against the box
         xy = sparse[rng.choice(len(sparse), n), :2]
-        return np.column_stack([xy, np.full(n, top + 0.02)])
+        points = np.concatenate([sparse, np.column_stack([xy, np.full(n, top + 0.02)])])
+        return learnt_object_masks(images, scene_masks, poses, SMALL.K, points, posed=True, thin_parts=False)
 
-    masks, report = learnt_object_masks(
-        images,
-        scene_masks,
-        poses,
-        SMALL.K,
-        np.concatenate([sparse, floating(20)]),
-        posed=True,
-        thin_parts=False,
-    )
+    masks, report = with_floating(20)
     assert not report.problems and report.inconsistent_points >= 15 and report.most_grown_px == 0
     for name in images:
         assert _iou(masks[name], scene.mask(ids[name], "tuber")) > 0.93, name
-    _, report = learnt_object_masks(
-        images,
-        scene_masks,
-        poses,
-        SMALL.K,
-        np.concatenate([sparse, floating(90)]),
-        posed=True,
-        thin_parts=False,
-    )
+    _, report = with_floating(90)
     assert any("over a quarter of the views" in problem for problem in report.problems)
 
 
