@@ -49,6 +49,17 @@ def _seeds(text: str) -> list[int]:
     return seeds
 
 
+def _ranges(seeds: list[int]) -> str:
+    """1,2,3,7 -> "1-3,7"."""
+    parts, ordered = [], sorted(seeds)
+    for seed in ordered:
+        if parts and seed == parts[-1][1] + 1:
+            parts[-1][1] = seed
+        else:
+            parts.append([seed, seed])
+    return ",".join(f"{a}-{b}" if b > a else f"{a}" for a, b in parts)
+
+
 def _scaled(metric: str, value: float) -> str:
     """Errors in the unit a reader thinks in: mm for lengths, % for relative ones."""
     if value is None:
@@ -129,8 +140,8 @@ def main() -> int:
         rows = module.run(seeds, quick=args.quick)
         seconds = time.perf_counter() - start
         print(
-            f"\n{name}: tuning seeds {module.TUNING_SEEDS[0]}..{module.TUNING_SEEDS[-1]} "
-            f"({len(module.TUNING_SEEDS)}), report seeds {seeds[0]}..{seeds[-1]} ({len(seeds)}), "
+            f"\n{name}: tuning seeds {_ranges(module.TUNING_SEEDS)} ({len(module.TUNING_SEEDS)}), "
+            f"report seeds {_ranges(seeds)} ({len(seeds)}), "
             f"{'quick, ' if args.quick else ''}{seconds:.0f} s"
         )
         print("  (per seed: error; F = outside the goal and flagged, ! = outside the goal and NOT flagged)")

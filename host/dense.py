@@ -187,6 +187,38 @@ def visual_hull(
         return values
 
     coarse = max(voxel_size * 4, float(np.max(high - low)) / 48)
+    grid, inside = _coarse_hull(field_at, low, high, coarse, max_grow)
+    fine, nodes, band = _fine_field(field_at, grid, inside, voxel_size)
+    if inflate > 0:
+        fine.field += np.float32(inflate)
+    # close the surface: the outermost layer of nodes is outside by construction
+    fine.field[[0, -1]] = -voxel_size
+    fine.field[:, [0, -1]] = -voxel_size
+    fine.field[:, :, [0, -1]] = -voxel_size
+    vertices, faces = marching_tetrahedra(fine.field, fine.origin, fine.spacing)
+    if len(faces) == 0:
+        raise ReconstructionError("dense/hull: empty hull at the fine resolution")
+    colors = None
+    if images:
+        colors = colour_vertices(
+            vertices, vertex_normals(vertices, faces), images, cam_from_world, camera_matrix
+        )
+    mesh = HullMesh(vertices, faces, colors, fine)
+    log.info(
+        "visual hull",
+        nodes=len(nodes),
+        band_nodes=len(band),
+        vertices=len(vertices),
+        faces=len(faces),
+        volume_cm3=round(mesh.volume * 1e6, 3),
+        voxel_mm=voxel_size * 1e3,
+    )
+    return mesh
+
+
+def _coarse_hull(field_at, low: np.ndarray, high: np.ndarray, coarse: float, max_grow: int):
+    """(coarse grid with its field, inside nodes): the box grown by half its size on every face the
+    hull touches, up to ``max_grow`` times; a hull that still touches one is refused."""
     touching = [True]
     for _ in range(max_grow + 1):
         grid = _grid(low, high, coarse)
@@ -215,14 +247,20 @@ def visual_hull(
             "dense/hull: the hull reaches the edge of the working volume (an object "
             "not seen by enough views, or masks that include background?)"
         )
+    return grid, inside
+
+
+def _fine_field(field_at, grid: HullGrid, inside: np.ndarray, voxel_size: float):
+    """(fine grid over the coarse hull's box, its node count, band node count): the coarse field
+    interpolated to the fine nodes; only nodes near its zero level need the real field."""
+    from scipy.ndimage import map_coordinates
+
+    coarse = grid.spacing
     occupied = np.argwhere(inside)
     low_tight = grid.origin + (occupied.min(axis=0) - 1) * coarse
     high_tight = grid.origin + (occupied.max(axis=0) + 1) * coarse
     fine = _grid(low_tight, high_tight, voxel_size)
     nodes = fine.node_positions()
-    # coarse field interpolated to the fine nodes; only nodes near its zero level need the real field
-    from scipy.ndimage import map_coordinates
-
     coords = ((nodes - grid.origin) / coarse).T
     values = map_coordinates(grid.field, coords, order=1, mode="nearest").astype(np.float32)
     band = np.flatnonzero(np.abs(values) < 2.5 * coarse)
@@ -231,31 +269,7 @@ def visual_hull(
         pick = band[start : start + chunk]
         values[pick] = field_at(nodes[pick])
     fine.field = values.reshape(fine.field.shape)
-    if inflate > 0:
-        fine.field += np.float32(inflate)
-    # close the surface: the outermost layer of nodes is outside by construction
-    fine.field[[0, -1]] = -voxel_size
-    fine.field[:, [0, -1]] = -voxel_size
-    fine.field[:, :, [0, -1]] = -voxel_size
-    vertices, faces = marching_tetrahedra(fine.field, fine.origin, fine.spacing)
-    if len(faces) == 0:
-        raise ReconstructionError("dense/hull: empty hull at the fine resolution")
-    colors = None
-    if images:
-        colors = colour_vertices(
-            vertices, vertex_normals(vertices, faces), images, cam_from_world, camera_matrix
-        )
-    mesh = HullMesh(vertices, faces, colors, fine)
-    log.info(
-        "visual hull",
-        nodes=len(nodes),
-        band_nodes=len(band),
-        vertices=len(vertices),
-        faces=len(faces),
-        volume_cm3=round(mesh.volume * 1e6, 3),
-        voxel_mm=voxel_size * 1e3,
-    )
-    return mesh
+    return fine, nodes, band
 
 
 def _grid(low: np.ndarray, high: np.ndarray, spacing: float) -> HullGrid:
@@ -459,8 +473,51 @@ def refine_top_by_photoconsistency(
     valid_columns = np.isfinite(top)
     if valid_columns.sum() < 10:
         return hull
+    surface = _fine_top(top, valid_columns, grid, oversample, max_slope_deg)
+    if surface.active.sum() < 10:
+        return hull
+    names = [n for n in cam_from_world if n in images]
+    pairs = [
+        (names[i], names[(i + k) % len(names)])
+        for k in pair_offsets
+        for i in range(len(names))
+        if len(names) > 2 * k
+    ]
+    depths = np.arange(0.0, max_depth + 1e-12, depth_step)
+    scores = _depth_scores(surface, depths, images, cam_from_world, camera_matrix, pairs, window, min_pairs)
+    cut, confident = _best_cuts(scores, depth_step, min_score)
+    column_cut, column_ok = _column_cuts(surface, cut, confident, oversample, smooth, valid_columns)
+    new_top = top - np.where(column_ok, column_cut, 0.0)
+    z_nodes = grid.origin[2] + grid.spacing * np.arange(field.shape[2])
+    cap = np.where(column_ok, new_top, np.inf)[:, :, None] - z_nodes[None, None, :]
+    np.minimum(field, cap.astype(np.float32), out=field)
+    vertices, faces = marching_tetrahedra(field, grid.origin, grid.spacing)
+    refined = HullMesh(vertices, faces, None, HullGrid(grid.origin, grid.spacing, field))
+    log.info(
+        "top refinement",
+        columns_cut=int(column_ok.sum()),
+        mean_cut_mm=round(float(np.nanmean(np.where(column_ok, column_cut, np.nan))) * 1e3, 3),
+        confident_fraction=round(float(confident.mean()), 3),
+        volume_before_cm3=round(hull.volume * 1e6, 3),
+        volume_after_cm3=round(refined.volume * 1e6, 3),
+    )
+    return refined
+
+
+@dataclass
+class _TopSurface:
+    """The hull's top on a grid ``oversample`` times finer than the hull's: heights, where it is
+    usable (inside the hull's columns, not steeper than the slope limit), and there: xy, z, normals."""
+
+    shape: tuple[int, int]
+    active: np.ndarray
+    points_xy: np.ndarray
+    z: np.ndarray
+    normals: np.ndarray
+
+
+def _fine_top(top, valid_columns, grid: HullGrid, oversample: int, max_slope_deg: float) -> _TopSurface:
     filled = np.where(valid_columns, top, np.nanmin(top))
-    # fine ortho grid over the columns
     nx, ny = top.shape
     fine_shape = ((nx - 1) * oversample + 1, (ny - 1) * oversample + 1)
     step = grid.spacing / oversample
@@ -478,35 +535,35 @@ def refine_top_by_photoconsistency(
     normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
     steep = normals[..., 2] < math.cos(math.radians(max_slope_deg))
     active = fine_valid & ~steep
-    if active.sum() < 10:
-        return hull
+    return _TopSurface(
+        fine_shape,
+        active,
+        np.stack([gx[active], gy[active]], axis=1),
+        fine_top[active].astype(np.float64),
+        normals[active],
+    )
+
+
+def _depth_scores(
+    surface: _TopSurface, depths, images, cam_from_world, camera_matrix, pairs, window, min_pairs
+):
+    """(depths, spots) mean ZNCC over the view pairs that both face a spot, at each depth below the
+    hull's top (-1 where fewer than ``min_pairs`` pairs see it)."""
     names = [n for n in cam_from_world if n in images]
     grey = {n: cv2.cvtColor(images[n], cv2.COLOR_RGB2GRAY).astype(np.float32) for n in names}
     fx, fy, cx, cy = camera_matrix[0, 0], camera_matrix[1, 1], camera_matrix[0, 2], camera_matrix[1, 2]
-    points_xy = np.stack([gx[active], gy[active]], axis=1)
-    top_active = fine_top[active].astype(np.float64)
-    normals_active = normals[active]
     # which views face each spot (the top is convex-ish: a normal test stands in for visibility)
     facing = {}
     for name in names:
         pose = cam_from_world[name]
         centre = -pose[:3, :3].T @ pose[:3, 3]
-        ray = centre - np.column_stack([points_xy, top_active])
+        ray = centre - np.column_stack([surface.points_xy, surface.z])
         ray /= np.linalg.norm(ray, axis=1, keepdims=True)
-        facing[name] = np.einsum("ij,ij->i", ray, normals_active) > 0.3
-    depths = np.arange(0.0, max_depth + 1e-12, depth_step)
-    scores = np.full((len(depths), len(top_active)), -1.0, np.float32)
-    pairs = [
-        (names[i], names[(i + k) % len(names)])
-        for k in pair_offsets
-        for i in range(len(names))
-        if len(names) > 2 * k
-    ]
-    shape = fine_shape
-    image_of = np.zeros(shape, np.float32)
+        facing[name] = np.einsum("ij,ij->i", ray, surface.normals) > 0.3
+    scores = np.full((len(depths), len(surface.z)), -1.0, np.float32)
+    image_of = np.zeros(surface.shape, np.float32)
     for level, depth in enumerate(tqdm(depths, desc="top refinement", unit="level", leave=False)):
-        z = top_active - depth
-        points = np.column_stack([points_xy, z])
+        points = np.column_stack([surface.points_xy, surface.z - depth])
         ortho = {}
         for name in names:
             pose = cam_from_world[name]
@@ -514,34 +571,44 @@ def refine_top_by_photoconsistency(
             u = fx * cam[:, 0] / cam[:, 2] + cx
             v = fy * cam[:, 1] / cam[:, 2] + cy
             image_of[:] = 0.0
-            image_of[active] = _sample_image(grey[name], u, v)
+            image_of[surface.active] = _sample_image(grey[name], u, v)
             ortho[name] = image_of.copy()
-        total = np.zeros(len(top_active), np.float32)
-        count = np.zeros(len(top_active), np.float32)
+        total = np.zeros(len(surface.z), np.float32)
+        count = np.zeros(len(surface.z), np.float32)
         for a, b in pairs:
             both = facing[a] & facing[b]
             if not both.any():
                 continue
-            similarity = _zncc(ortho[a], ortho[b], window)[active]
+            similarity = _zncc(ortho[a], ortho[b], window)[surface.active]
             total[both] += similarity[both]
             count[both] += 1
         scores[level] = np.where(count >= min_pairs, total / np.maximum(count, 1), -1.0)
+    return scores
+
+
+def _best_cuts(scores: np.ndarray, depth_step: float, min_score: float) -> tuple[np.ndarray, np.ndarray]:
+    """(depth of the best score per spot, refined by a parabola through its neighbours; whether that
+    score is at least ``min_score``)."""
+    columns = np.arange(scores.shape[1])
     best = np.argmax(scores, axis=0)
-    best_score = scores[best, np.arange(len(best))]
-    # parabola through the neighbours of the best level for a sub-step depth
-    left = scores[np.maximum(best - 1, 0), np.arange(len(best))]
-    right = scores[np.minimum(best + 1, len(depths) - 1), np.arange(len(best))]
+    best_score = scores[best, columns]
+    left = scores[np.maximum(best - 1, 0), columns]
+    right = scores[np.minimum(best + 1, len(scores) - 1), columns]
     curvature = left - 2 * best_score + right
     offset = np.where(
-        (best > 0) & (best < len(depths) - 1) & (curvature < 0),
+        (best > 0) & (best < len(scores) - 1) & (curvature < 0),
         0.5 * (left - right) / np.where(curvature < 0, curvature, -1.0),
         0.0,
     )
-    cut = (best + np.clip(offset, -0.5, 0.5)) * depth_step
-    confident = best_score >= min_score
-    cut_map = np.full(shape, np.nan, np.float32)
-    cut_map[active] = np.where(confident, cut, np.nan)
-    # robust smoothing: median of the confident cuts around each column
+    return (best + np.clip(offset, -0.5, 0.5)) * depth_step, best_score >= min_score
+
+
+def _column_cuts(surface: _TopSurface, cut, confident, oversample: int, smooth: int, valid_columns):
+    """(cut per hull column, where it is backed by confident spots): a robust smoothing (median of
+    the confident cuts around each column) brought back to the hull's grid."""
+    nx, ny = valid_columns.shape
+    cut_map = np.full(surface.shape, np.nan, np.float32)
+    cut_map[surface.active] = np.where(confident, cut, np.nan)
     cut_filled = np.where(np.isfinite(cut_map), cut_map, 0).astype(np.float32)
     weight = np.isfinite(cut_map).astype(np.float32)
     box = (smooth, smooth)
@@ -553,21 +620,7 @@ def refine_top_by_photoconsistency(
     column_ok = (
         cv2.boxFilter(weight, -1, (5, 5))[::oversample, ::oversample][:nx, :ny] > 0.5
     ) & valid_columns
-    new_top = top - np.where(column_ok, column_cut, 0.0)
-    z_nodes = grid.origin[2] + grid.spacing * np.arange(field.shape[2])
-    cap = np.where(column_ok, new_top, np.inf)[:, :, None] - z_nodes[None, None, :]
-    np.minimum(field, cap.astype(np.float32), out=field)
-    vertices, faces = marching_tetrahedra(field, grid.origin, grid.spacing)
-    refined = HullMesh(vertices, faces, None, HullGrid(grid.origin, grid.spacing, field))
-    log.info(
-        "top refinement",
-        columns_cut=int(column_ok.sum()),
-        mean_cut_mm=round(float(np.nanmean(np.where(column_ok, column_cut, np.nan))) * 1e3, 3),
-        confident_fraction=round(float(confident.mean()), 3),
-        volume_before_cm3=round(hull.volume * 1e6, 3),
-        volume_after_cm3=round(refined.volume * 1e6, 3),
-    )
-    return refined
+    return column_cut, column_ok
 
 
 def _sample_image(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -326,31 +326,75 @@ def refine_rig_by_silhouettes(
     depth_samples: int = 96,
     tolerated_misses: int = 2,
     seed: int = 0,
+    ray_masks: Mapping[str, np.ndarray] | None = None,
 ) -> TurntableRig:
     """Refine the rig on silhouette coherence: with the right poses the ray through every object pixel
     near a silhouette's edge meets the visual hull of the other views; a tilted axis makes rays miss.
     The cost is the mean metric miss of such rays (host.dense.hull_field, ``tolerated_misses`` views
     may disagree: thin leaves vanish edge-on); Nelder-Mead from the match-based rig. Few matches on a
-    weakly textured object leave the axis a few degrees off; the outlines pin it down."""
+    weakly textured object leave the axis a few degrees off; the outlines pin it down. ``ray_masks``:
+    where the rays may start (default: anywhere on the outline)."""
     from scipy.optimize import minimize
 
-    from host.dense import _sample, _signed_distance_px
-    from host.sfm import turntable_cam_from_table
-
-    rng = np.random.default_rng(seed)
     names = sorted(masks, key=lambda n: angles_deg[n])
     chosen = names[:: max(1, len(names) // ray_views)][:ray_views]
+    rays = _outline_rays(
+        masks, chosen, camera_matrix, pixels_per_view, np.random.default_rng(seed), ray_masks
+    )
+    cost = _silhouette_miss(
+        rig, masks, names, angles_deg, camera_matrix, rays, depth_samples, tolerated_misses
+    )
+    start = rig_params(rig.cam_from_table_at_zero)
+    before = cost(start)
+    step = math.radians(2.0)
+    simplex = np.array([start, start + [step, 0, 0], start + [0, step, 0], start + [0, 0, step]])
+    fit = minimize(
+        cost,
+        start,
+        method="Nelder-Mead",
+        options={"initial_simplex": simplex, "xatol": math.radians(0.02), "fatol": 1e-7, "maxfev": 150},
+    )
+    pose = rig_from_params(fit.x, rig.distance)
+    change = math.degrees(math.acos(np.clip(pose[:3, 2] @ rig.axis_in_camera, -1.0, 1.0)))
+    log.info(
+        "turntable rig refined on silhouettes",
+        miss_before=round(before, 6),
+        miss_after=round(float(fit.fun), 6),
+        axis_change_deg=round(change, 3),
+        evaluations=fit.nfev,
+    )
+    return TurntableRig(
+        pose, pose[:3, 2].copy(), rig.distance, rig.rms_sampson_px, rig.matches, rig.pairs, "silhouettes"
+    )
+
+
+def _outline_rays(
+    masks, chosen, camera_matrix, pixels_per_view: int, rng, ray_masks=None
+) -> dict[str, np.ndarray]:
+    """Camera-frame directions through up to ``pixels_per_view`` object pixels within 2 px of the
+    outline (and inside ``ray_masks`` when given), per chosen view."""
     kernel = np.ones((5, 5), np.uint8)
     k_inv = np.linalg.inv(camera_matrix)
     rays = {}
     for name in chosen:
         mask = (np.asarray(masks[name]) > 0).astype(np.uint8)
-        edge = mask & (1 - cv2.erode(mask, kernel))  # object pixels within 2 px of the outline
+        edge = mask & (1 - cv2.erode(mask, kernel))
+        if ray_masks is not None:
+            edge &= np.asarray(ray_masks[name]).astype(np.uint8)
         v, u = np.nonzero(edge)
         if len(u) == 0:
             continue
         pick = rng.choice(len(u), min(pixels_per_view, len(u)), replace=False)
         rays[name] = np.column_stack([u[pick], v[pick], np.ones(len(pick))]) @ k_inv.T
+    return rays
+
+
+def _silhouette_miss(rig, masks, names, angles_deg, camera_matrix, rays, depth_samples, tolerated_misses):
+    """The cost of rig parameters: rms over the outline rays of how far (metric) each misses the
+    visual hull of the other views at its best depth."""
+    from host.dense import _sample, _signed_distance_px
+    from host.sfm import turntable_cam_from_table
+
     depths = np.linspace(0.3, 2.0, depth_samples) * rig.distance
     signed = {n: _signed_distance_px(masks[n]) for n in names}  # pixels, > 0 inside
     fx, fy, cx, cy = camera_matrix[0, 0], camera_matrix[1, 1], camera_matrix[0, 2], camera_matrix[1, 2]
@@ -382,28 +426,7 @@ def refine_rig_by_silhouettes(
             count += len(directions)
         return math.sqrt(total / max(count, 1))
 
-    start = rig_params(rig.cam_from_table_at_zero)
-    before = cost(start)
-    step = math.radians(2.0)
-    simplex = np.array([start, start + [step, 0, 0], start + [0, step, 0], start + [0, 0, step]])
-    fit = minimize(
-        cost,
-        start,
-        method="Nelder-Mead",
-        options={"initial_simplex": simplex, "xatol": math.radians(0.02), "fatol": 1e-7, "maxfev": 150},
-    )
-    pose = rig_from_params(fit.x, rig.distance)
-    change = math.degrees(math.acos(np.clip(pose[:3, 2] @ rig.axis_in_camera, -1.0, 1.0)))
-    log.info(
-        "turntable rig refined on silhouettes",
-        miss_before=round(before, 6),
-        miss_after=round(float(fit.fun), 6),
-        axis_change_deg=round(change, 3),
-        evaluations=fit.nfev,
-    )
-    return TurntableRig(
-        pose, pose[:3, 2].copy(), rig.distance, rig.rms_sampson_px, rig.matches, rig.pairs, "silhouettes"
-    )
+    return cost
 
 
 def turntable_axis_from_centres(centres: np.ndarray, angles_deg: Sequence[float] | None = None) -> dict:

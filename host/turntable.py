@@ -31,6 +31,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -61,7 +62,13 @@ from host.sfm import (
     turntable_cam_from_table,
 )
 from host.traits import clean_cloud, plant_traits, plot_three_sides, tuber_traits, write_traits
-from host.turntable_masks import learnt_object_masks, silhouette_agreement
+from host.turntable_checks import (
+    check_outline_edges,
+    check_silhouettes,
+    check_underside,
+    check_underside_support,
+)
+from host.turntable_masks import learnt_object_masks
 
 __all__ = [
     "TurntableOptions",
@@ -103,6 +110,11 @@ class TurntableOptions:
     min_silhouette_iou_tuber: float = 0.93
     max_underside_gap_m: float = 0.006  # tuber: hull bottom below the lowest sparse point
     max_underside_gap_rel: float = 0.15  # ... or this share of its thickness, whichever is larger
+    # resting tuber: an axis that the unsupported underside (the uncarved lip under its belly) may
+    # lengthen by more than this is flagged (with the hull's other errors it may miss the 1.5 mm goal)
+    max_underside_axis_doubt_m: float = 0.0006
+    # tuber: edge energy 2-4 px outside the mask's lower outline over that on it (a cut-away underside)
+    max_outline_edge_ratio: float = 0.3
     min_silhouette_iou_plant: float = 0.6
 
 
@@ -180,6 +192,7 @@ def process_turntable_run(run_dir: Path, options: TurntableOptions | None = None
 def process_turntable_views(
     image_root: Path, views: list[TurntableView], products: Path, options: TurntableOptions | None = None
 ) -> dict[str, Any]:
+    """The pipeline of the module doc on views already loaded; products are written to ``products``."""
     options = options or TurntableOptions()
     products = Path(products)
     products.mkdir(parents=True, exist_ok=True)
@@ -187,141 +200,59 @@ def process_turntable_views(
     quality: list[str] = []
     times: dict[str, float] = {}
     bound = log.bind(pipeline="turntable", kind=kind, views=len(views))
-
-    gap = largest_angle_gap([v.angle_deg for v in views])
-    if gap > options.max_angle_gap_deg:
-        quality.append(
-            f"coverage: {gap:.0f} deg of the ring has no view (> {options.max_angle_gap_deg:.0f}); "
-            f"the hull is loose there, volumes and widths are overestimated"
-        )
+    gap = _check_coverage(views, options, quality)
     intrinsics = views[0].intrinsics
-    if any(v.intrinsics != intrinsics for v in views):
-        raise ReconstructionError("turntable/input: views have different intrinsics (one camera expected)")
-
-    start = time.perf_counter()
-    scene_masks = {}
-    for view in views:
-        try:
-            scene_masks[view.name] = object_mask(view.image, options.scene_mask)
-        except ReconstructionError as error:
-            raise ReconstructionError(f"turntable/masks: {view.name}: {error}") from None
-    times["masks"] = time.perf_counter() - start
-
-    posed = all(v.cam_from_world_at_zero is not None for v in views)
-    prior = options.scale_prior
-    if not posed and not (prior.has_pot or prior.has_markers):
-        raise ReconstructionError(
-            "turntable/scale: frames carry no camera_pose and no scale prior was given (neither a pot "
-            "diameter and height nor a printed marker size): neither metric scale nor the turntable frame "
-            "can be recovered from the table angles alone"
-        )
-    prior_poses = (
-        {v.name: turntable_cam_from_table(v.cam_from_world_at_zero, v.angle_deg) for v in views}
-        if posed
-        else None
-    )
-    start = time.perf_counter()
-    try:
-        sfm = run_sfm(
-            image_root,
-            [v.name for v in views],
-            intrinsics,
-            masks=scene_masks,
-            prior_poses=prior_poses,
-            options=_turntable_sfm_options(options.sfm, views),
-            turntable_angles_deg=None if posed else {v.name: v.angle_deg for v in views},
-        )
-    except ReconstructionError as error:
-        if gap > options.max_angle_gap_deg:  # say so: the gap is the likely cause
-            raise ReconstructionError(f"{error} [{quality[0]}]") from None
-        raise
-    times["sfm"] = time.perf_counter() - start
-    start = time.perf_counter()
-    object_masks, mask_report = _object_masks(views, scene_masks, sfm, kind, posed)
-    quality += mask_report.problems
-    first = next(v for v in views if v.name in object_masks)
-    save_mask_overlay(first.image, object_masks[first.name], products / "mask_first_view.png")
-    times["masks"] += time.perf_counter() - start
-    start = time.perf_counter()
-    scale_summary = None
-    if not posed and sfm.turntable_rig.source == "matches":
-        # the cameras sit on a rig fitted to few matches (the free model was incomplete)
-        _refine_rig(sfm, views, object_masks)
-    if not posed:
-        scale_summary = _make_metric(sfm, views, object_masks, options, quality)
-    times["sfm"] += time.perf_counter() - start
+    with _timed(times, "masks"):
+        scene_masks = _scene_masks(views, options)
+    posed = _posed_or_prior(views, options)
+    with _timed(times, "sfm"):
+        sfm = _sparse_model(image_root, views, scene_masks, posed, options, quality)
+    with _timed(times, "masks"):
+        if not posed and sfm.turntable_rig.source == "matches":
+            # the rig fitted to few matches is refined on the outlines of what turns, before the
+            # table (found from its far edge on these poses) seeds the masks' colours
+            _refine_rig(sfm, views, scene_masks)
+        object_masks, mask_report = _object_masks(views, scene_masks, sfm, kind, posed)
+        quality += mask_report.problems
+        first = next(v for v in views if v.name in object_masks)
+        save_mask_overlay(first.image, object_masks[first.name], products / "mask_first_view.png")
+    with _timed(times, "sfm"):
+        scale_summary = None if posed else _make_metric(sfm, views, object_masks, options, quality)
     quality += [f"sfm/{q}" for q in sfm.quality]
     save_sfm_products(sfm, products, "sparse")
-
-    start = time.perf_counter()
-    floor = _check_level(sfm.points, options, quality)
-    times["levelling"] = time.perf_counter() - start
-
-    start = time.perf_counter()
-    images = {v.name: v.image for v in views}
+    with _timed(times, "levelling"):
+        floor = _check_level(sfm.points, options, quality)
     # ring order matters to the photo-consistency pairs
     poses = {v.name: sfm.cam_from_world[v.name] for v in views if v.name in sfm.cam_from_world}
     masks_used = {n: object_masks[n] for n in poses}
-    voxel = options.tuber_voxel_m if kind == "tuber" else options.plant_voxel_m
-    # a freely mapped pose-less model also holds the textured table (markers): its points would blow the
-    # box up and the coarse hull pass would miss thin leaves
-    bounds = _object_bounds(sfm.points, 0.002 if posed else 0.01)
-    inflate = 0.0 if kind == "tuber" else voxel
-    misses = 0 if kind == "tuber" else options.plant_tolerated_misses
-    hull = visual_hull(
-        masks_used,
-        poses,
-        intrinsics.matrix,
-        bounds,
-        voxel,
-        floor_plane=floor,
-        inflate=inflate,
-        tolerated_misses=misses,
-    )
-    if options.refine_top and kind == "tuber":  # thin leaves are no height field
-        hull = refine_top_by_photoconsistency(hull, images, poses, intrinsics.matrix)
-    hull.colors = _colours(hull, images, poses, intrinsics.matrix)
-    times["dense"] = time.perf_counter() - start
-
-    start = time.perf_counter()
-    summary: dict[str, Any] = {"kind": kind, "views": len(views), "largest_gap_deg": gap}
-    if kind == "tuber":
-        traits = tuber_traits(hull.vertices, hull.faces)
-        summary["underside"] = _check_underside(hull, sfm.points, traits, options, quality)
-        _write_mesh(products / "tuber_mesh.ply", hull.vertices, hull.faces, hull.colors)
-        cloud_points, cloud_colors = hull.vertices, hull.colors
-    else:
-        keep = clean_cloud(hull.vertices, None, k=12, std_ratio=3.0, min_cluster_fraction=0.02)
-        removed = 1.0 - keep.mean()
-        summary["filter_removed_share"] = round(float(removed), 4)
-        if removed > options.max_filtered_share:
-            quality.append(
-                f"cloud: the outlier filter removed {removed:.1%} of the hull's points "
-                f"(> {options.max_filtered_share:.0%}): the masks hold stray parts"
+    images = {v.name: v.image for v in views}
+    with _timed(times, "dense"):
+        hull = _dense_hull(images, masks_used, poses, sfm, floor, kind, posed, options)
+    with _timed(times, "traits"):
+        summary: dict[str, Any] = {"kind": kind, "views": len(views), "largest_gap_deg": gap}
+        if kind == "tuber":
+            traits, cloud_points, cloud_colors = _tuber_results(
+                hull, sfm, masks_used, poses, options, products, summary, quality
             )
-        cloud_points, cloud_colors = hull.vertices[keep], hull.colors[keep]
-        traits = plant_traits(cloud_points, base_z=0.0, inflation=inflate)
-        traits["height_above_turntable_m"] = traits.pop("height_m")
-        pot = _pot_rim(masks_used, poses, intrinsics, options, floor, quality)
-        if pot is not None:
-            summary["pot"] = pot.summary()
-            traits["pot_rim_z_m"] = pot.rim_z
-            traits["pot_top_diameter_m"] = pot.top_diameter
-            traits["height_above_rim_m"] = traits["height_above_turntable_m"] - pot.rim_z
-            above_rim = cloud_points[cloud_points[:, 2] > pot.rim_z + 2 * voxel]
-            if len(above_rim) >= 4:  # the plant's width, not the pot's
-                traits["width_m"] = plant_traits(above_rim, base_z=0.0, inflation=inflate)["width_m"]
-    summary["masks"] = mask_report.summary()
-    summary["silhouettes"] = _check_silhouettes(hull, masks_used, poses, intrinsics, kind, options, quality)
-    write_ply(products / "dense.ply", cloud_points, cloud_colors)
-    plot_three_sides(
-        cloud_points,
-        cloud_colors,
-        products / "dense.png",
-        title=f"{kind}: visual hull, {len(cloud_points)} points",
-    )
-    times["traits"] = time.perf_counter() - start
-
+        else:
+            traits, cloud_points, cloud_colors = _plant_results(
+                hull, masks_used, poses, intrinsics, options, floor, summary, quality
+            )
+        summary["masks"] = mask_report.summary()
+        if kind == "tuber":
+            summary["masks"]["outline_edges"] = check_outline_edges(
+                images, masks_used, scene_masks, options, quality
+            )
+        summary["silhouettes"] = check_silhouettes(
+            hull, masks_used, poses, intrinsics, kind, options, quality
+        )
+        write_ply(products / "dense.ply", cloud_points, cloud_colors)
+        plot_three_sides(
+            cloud_points,
+            cloud_colors,
+            products / "dense.png",
+            title=f"{kind}: visual hull, {len(cloud_points)} points",
+        )
     summary["traits"] = traits
     summary["sfm"] = sfm.summary()
     if scale_summary is not None:
@@ -343,6 +274,140 @@ def process_turntable_views(
     return summary
 
 
+@contextmanager
+def _timed(times: dict[str, float], stage: str):
+    """Adds the block's wall time to ``times[stage]``."""
+    start = time.perf_counter()
+    try:
+        yield
+    finally:
+        times[stage] = times.get(stage, 0.0) + time.perf_counter() - start
+
+
+def _check_coverage(views: list[TurntableView], options: TurntableOptions, quality: list[str]) -> float:
+    """The largest hole in the ring of views (flagged when the hull is loose there); one camera only."""
+    gap = largest_angle_gap([v.angle_deg for v in views])
+    if gap > options.max_angle_gap_deg:
+        quality.append(
+            f"coverage: {gap:.0f} deg of the ring has no view (> {options.max_angle_gap_deg:.0f}); "
+            f"the hull is loose there, volumes and widths are overestimated"
+        )
+    if any(v.intrinsics != views[0].intrinsics for v in views):
+        raise ReconstructionError("turntable/input: views have different intrinsics (one camera expected)")
+    return gap
+
+
+def _scene_masks(views: list[TurntableView], options: TurntableOptions) -> dict[str, np.ndarray]:
+    """What differs from the empty light box (object and table), per view."""
+    scene_masks = {}
+    for view in views:
+        try:
+            scene_masks[view.name] = object_mask(view.image, options.scene_mask)
+        except ReconstructionError as error:
+            raise ReconstructionError(f"turntable/masks: {view.name}: {error}") from None
+    return scene_masks
+
+
+def _posed_or_prior(views: list[TurntableView], options: TurntableOptions) -> bool:
+    """Whether every frame carries the camera's pose; a pose-less run without a scale prior is refused."""
+    posed = all(v.cam_from_world_at_zero is not None for v in views)
+    prior = options.scale_prior
+    if not posed and not (prior.has_pot or prior.has_markers):
+        raise ReconstructionError(
+            "turntable/scale: frames carry no camera_pose and no scale prior was given (neither a pot "
+            "diameter and height nor a printed marker size): neither metric scale nor the turntable frame "
+            "can be recovered from the table angles alone"
+        )
+    return posed
+
+
+def _sparse_model(image_root, views, scene_masks, posed: bool, options, quality: list[str]):
+    """SfM on the scene masks: posed runs on the commanded angles' poses, pose-less ones on a rig
+    fitted to the matches."""
+    prior_poses = (
+        {v.name: turntable_cam_from_table(v.cam_from_world_at_zero, v.angle_deg) for v in views}
+        if posed
+        else None
+    )
+    try:
+        sfm = run_sfm(
+            image_root,
+            [v.name for v in views],
+            views[0].intrinsics,
+            masks=scene_masks,
+            prior_poses=prior_poses,
+            options=_turntable_sfm_options(options.sfm, views),
+            turntable_angles_deg=None if posed else {v.name: v.angle_deg for v in views},
+        )
+    except ReconstructionError as error:
+        coverage = [q for q in quality if q.startswith("coverage:")]
+        if coverage:  # say so: the gap is the likely cause
+            raise ReconstructionError(f"{error} [{coverage[0]}]") from None
+        raise
+    return sfm
+
+
+def _dense_hull(images, masks, poses, sfm, floor, kind: str, posed: bool, options) -> HullMesh:
+    """The visual hull of the object masks (plants: inflated by a voxel, thin leaves may vanish from a
+    few views), the tuber's top refined by photo-consistency, coloured from the views."""
+    matrix = sfm.intrinsics.matrix
+    voxel = options.tuber_voxel_m if kind == "tuber" else options.plant_voxel_m
+    # a freely mapped pose-less model also holds the textured table (markers): its points would blow the
+    # box up and the coarse hull pass would miss thin leaves
+    bounds = _object_bounds(sfm.points, 0.002 if posed else 0.01)
+    hull = visual_hull(
+        masks,
+        poses,
+        matrix,
+        bounds,
+        voxel,
+        floor_plane=floor,
+        inflate=0.0 if kind == "tuber" else voxel,
+        tolerated_misses=0 if kind == "tuber" else options.plant_tolerated_misses,
+    )
+    if options.refine_top and kind == "tuber":  # thin leaves are no height field
+        hull = refine_top_by_photoconsistency(hull, images, poses, matrix)
+    hull.colors = _colours(hull, images, poses, matrix)
+    return hull
+
+
+def _tuber_results(hull, sfm, masks, poses, options, products: Path, summary: dict, quality: list[str]):
+    """(traits, cloud points, cloud colours) of a tuber: its watertight mesh and the checks of its
+    bottom and lower outline (host.turntable_checks)."""
+    traits = tuber_traits(hull.vertices, hull.faces)
+    summary["underside"] = check_underside(hull, sfm.points, traits, options, quality)
+    summary["underside_support"] = check_underside_support(hull, summary["underside"], options, quality)
+    _write_mesh(products / "tuber_mesh.ply", hull.vertices, hull.faces, hull.colors)
+    return traits, hull.vertices, hull.colors
+
+
+def _plant_results(hull, masks, poses, intrinsics, options, floor, summary: dict, quality: list[str]):
+    """(traits, cloud points, cloud colours) of a potted plant: the filtered cloud, its height above
+    the table and, when the pot is found by its shape, above the rim and the width above it."""
+    voxel, inflate = options.plant_voxel_m, options.plant_voxel_m
+    keep = clean_cloud(hull.vertices, None, k=12, std_ratio=3.0, min_cluster_fraction=0.02)
+    removed = 1.0 - keep.mean()
+    summary["filter_removed_share"] = round(float(removed), 4)
+    if removed > options.max_filtered_share:
+        quality.append(
+            f"cloud: the outlier filter removed {removed:.1%} of the hull's points "
+            f"(> {options.max_filtered_share:.0%}): the masks hold stray parts"
+        )
+    cloud_points, cloud_colors = hull.vertices[keep], hull.colors[keep]
+    traits = plant_traits(cloud_points, base_z=0.0, inflation=inflate)
+    traits["height_above_turntable_m"] = traits.pop("height_m")
+    pot = _pot_rim(masks, poses, intrinsics, options, floor, quality)
+    if pot is not None:
+        summary["pot"] = pot.summary()
+        traits["pot_rim_z_m"] = pot.rim_z
+        traits["pot_top_diameter_m"] = pot.top_diameter
+        traits["height_above_rim_m"] = traits["height_above_turntable_m"] - pot.rim_z
+        above_rim = cloud_points[cloud_points[:, 2] > pot.rim_z + 2 * voxel]
+        if len(above_rim) >= 4:  # the plant's width, not the pot's
+            traits["width_m"] = plant_traits(above_rim, base_z=0.0, inflation=inflate)["width_m"]
+    return traits, cloud_points, cloud_colors
+
+
 def _object_masks(views, scene_masks, sfm, kind: str, posed: bool):
     """Object masks of the registered views, learnt from the run's own geometry and colours
     (host.turntable_masks): for plants everything on the table (pot, soil, plant), for tubers the tuber."""
@@ -361,73 +426,27 @@ def _object_masks(views, scene_masks, sfm, kind: str, posed: bool):
         raise ReconstructionError(f"turntable/masks: {error}") from None
 
 
-def _check_silhouettes(hull, masks, poses, intrinsics, kind: str, options, quality: list[str]) -> dict:
-    """The final mesh re-projected into every view against its mask (intersection over union)."""
-    # a vertex every voxel: the closing that joins them grows with the voxel's size in pixels
-    distance = float(np.median([np.linalg.norm(camera_centre(p)) for p in poses.values()]))
-    close_px = max(1, math.ceil(1.5 * intrinsics.matrix[0, 0] * hull.grid.spacing / distance))
-    scores = silhouette_agreement(hull.vertices, masks, poses, intrinsics.matrix, close_px)
-    if not scores:
-        quality.append("silhouettes: the mesh projects into no view")
-        return {}
-    values = np.array(list(scores.values()))
-    worst = min(scores, key=scores.get)
-    least = options.min_silhouette_iou_tuber if kind == "tuber" else options.min_silhouette_iou_plant
-    if values.min() < least:
-        quality.append(
-            f"silhouettes: the mesh covers its mask in {worst} with IoU {values.min():.3f} only "
-            f"(< {least:.2f}): masks that disagree between views"
-        )
-    return {
-        "iou_min": round(float(values.min()), 4),
-        "iou_median": round(float(np.median(values)), 4),
-        "worst": worst,
-    }
-
-
-def _check_underside(hull, sparse_points, traits, options, quality: list[str]) -> dict:
-    """No camera looks up: under an object held above the table (on a pin) the silhouettes leave a
-    cone that no view carves, and a shaded underside gives no features. Where the hull reaches far
-    below the object's lowest sparse point, its bottom is a guess: flagged."""
-    from scipy.spatial import cKDTree
-
-    bottom = float(hull.vertices[:, 2].min())
-    # the object's own points: on the hull's surface (table points lie off it, or under it)
-    distance, _ = cKDTree(hull.vertices).query(sparse_points, distance_upper_bound=0.003)
-    on_surface = sparse_points[np.isfinite(distance)]
-    if len(on_surface) < 20:
-        quality.append("underside: too few sparse points on the object to check the hull's bottom")
-        return {}
-    lowest = float(np.percentile(on_surface[:, 2], 2))
-    gap = lowest - bottom
-    limit = max(options.max_underside_gap_m, options.max_underside_gap_rel * traits["thickness_m"])
-
-    def box_area(z: float) -> float:
-        near = hull.vertices[np.abs(hull.vertices[:, 2] - z) < 0.5 * hull.grid.spacing]
-        return float(np.ptp(near[:, 0]) * np.ptp(near[:, 1])) if len(near) > 2 else 0.0
-
-    # resting on the table the hull's foot is broad (the true contact and the lip round it); held
-    # above it the foot floats or tapers to the tip of the uncarved cone
-    foot_share = box_area(bottom + hull.grid.spacing) / max(
-        box_area(0.5 * (bottom + hull.vertices[:, 2].max())), 1e-12
+def _refine_rig(sfm, views, scene_masks) -> None:
+    """Pose-less runs: the rig found from the matches, refined on the outlines of what turns (few
+    matches on weak texture leave its axis degrees off), becomes every view's pose. The scene masks
+    hold the table too, whose outline is the same in every view (it says little about the axis and
+    would outweigh the object's): the rays start on the outline away from what never moves. The
+    sparse points, triangulated on the old rig, move with it as the first camera sees them."""
+    angles = {v.name: v.angle_deg for v in views if v.name in sfm.cam_from_world and v.name in scene_masks}
+    masks = {n: scene_masks[n] for n in angles}
+    static = np.mean([m for m in masks.values()], axis=0) >= 0.9
+    moving = cv2.dilate(static.astype(np.uint8), np.ones((7, 7), np.uint8)) == 0
+    old = sfm.turntable_rig.cam_from_table_at_zero
+    rig = refine_rig_by_silhouettes(
+        sfm.turntable_rig,
+        masks,
+        angles,
+        sfm.intrinsics.matrix,
+        ray_masks={n: moving for n in masks} if moving.sum() > 0 else None,
     )
-    hanging = bottom > options.max_underside_gap_m / 3 or foot_share < 0.05
-    if gap > limit and hanging:
-        quality.append(
-            f"underside: the hull reaches {gap * 1e3:.1f} mm below the lowest sparse point (> {limit * 1e3:.1f} "
-            f"mm) and does not stand on the table (foot {bottom * 1e3:.1f} mm up, {foot_share:.0%} of the "
-            f"middle's width): the object is held above the table and its bottom is not seen"
-        )
-    return {"hull_bottom_z_m": bottom, "lowest_sparse_z_m": lowest, "gap_m": gap, "foot_share": foot_share}
-
-
-def _refine_rig(sfm, views, object_masks) -> None:
-    """Pose-less runs: the rig found from the matches, refined on the object's outlines (few matches
-    on weak texture leave its axis degrees off), becomes every view's pose."""
-    angles = {v.name: v.angle_deg for v in views if v.name in sfm.cam_from_world and v.name in object_masks}
-    masks = {n: object_masks[n] for n in angles}
-    rig = refine_rig_by_silhouettes(sfm.turntable_rig, masks, angles, sfm.intrinsics.matrix)
     sfm.turntable_rig = rig
+    moved = np.linalg.inv(rig.cam_from_table_at_zero) @ old
+    sfm.points = sfm.points @ moved[:3, :3].T + moved[:3, 3]
     for name, angle in angles.items():
         sfm.cam_from_world[name] = turntable_cam_from_table(rig.cam_from_table_at_zero, angle)
 
@@ -647,6 +666,64 @@ def write_simulated_run(
     ``camera_pose=False`` leaves the camera's pose out of the metadata (a rig without pose calibration);
     ``varied=True`` draws the scene's look (colours, light, box, placement) and the camera's place from
     ``seed`` (the robustness bench)."""
+    scene, camera, world_to_cam = _simulated_scene(scene_name, seed, varied, image_scale)
+    run_id = run_id or f"{scene_name}-{seed}-{views}v"
+    run_dir = Path(out_dir) / rig / run_id
+    (run_dir / "frames").mkdir(parents=True, exist_ok=True)
+    step_deg = 360.0 / views if step_deg is None else step_deg
+    intrinsics = camera.to_dict()
+    intrinsics["fx"] *= intrinsics_factor
+    intrinsics["fy"] *= intrinsics_factor
+    lines = []
+    for step in range(views):
+        angle = (step * step_deg) % 360.0
+        if skip_deg is not None and skip_deg[0] <= angle < skip_deg[1]:
+            continue
+        render = scene.render(
+            camera, world_to_cam, turntable_deg=angle, outputs=("color",), noise_seed=seed * 1000 + step
+        )
+        image = np.array(render.color)
+        if blur_sigma_px > 0:
+            image = cv2.GaussianBlur(image, (0, 0), blur_sigma_px)
+        name = f"frames/cam0_color_{step:04d}.png"
+        cv2.imwrite(str(run_dir / name), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+        line = {
+            "rig": rig,
+            "run_id": run_id,
+            "camera": "cam0",
+            "stream": "color",
+            "step": step,
+            "sequence": step,
+            "file": name,
+            "width": camera.width,
+            "height": camera.height,
+            "dtype": "uint8",
+            "encoding": "png",
+            "intrinsics": dict(intrinsics),
+            "pose": {"turntable_deg": angle},
+            "ground_truth": scene.ground_truth(turntable_deg=angle),
+        }
+        if camera_pose:
+            line["camera_pose"] = {"world_to_cam": np.asarray(world_to_cam).tolist()}
+        lines.append(line)
+    (run_dir / "frames.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines))
+    write_json_atomic(
+        run_dir / "manifest.json",
+        {
+            "rig": rig,
+            "run_id": run_id,
+            "plan": {"name": "turntable", "views": views, "step_deg": step_deg},
+            "status": "complete",
+            "expected_frames": len(lines),
+            "received_frames": len(lines),
+        },
+    )
+    return run_dir
+
+
+def _simulated_scene(scene_name: str, seed: int, varied: bool, image_scale: float):
+    """(scene, camera, world_to_cam) of a simulated run: the default look and camera, or both drawn
+    from ``seed``; the camera's image scaled by ``image_scale`` (pixel centres kept)."""
     from agent.drivers.sim.scene import PinholeCamera, default_camera_for, make_scene, varied_camera_for
 
     if varied:
@@ -664,59 +741,4 @@ def write_simulated_run(
             (camera.cx + 0.5) * image_scale - 0.5,
             (camera.cy + 0.5) * image_scale - 0.5,
         )
-    run_id = run_id or f"{scene_name}-{seed}-{views}v"
-    run_dir = Path(out_dir) / rig / run_id
-    (run_dir / "frames").mkdir(parents=True, exist_ok=True)
-    step_deg = 360.0 / views if step_deg is None else step_deg
-    lines = []
-    written = 0
-    for step in range(views):
-        angle = (step * step_deg) % 360.0
-        if skip_deg is not None and skip_deg[0] <= angle < skip_deg[1]:
-            continue
-        render = scene.render(
-            camera, world_to_cam, turntable_deg=angle, outputs=("color",), noise_seed=seed * 1000 + step
-        )
-        image = np.array(render.color)
-        if blur_sigma_px > 0:
-            image = cv2.GaussianBlur(image, (0, 0), blur_sigma_px)
-        name = f"frames/cam0_color_{step:04d}.png"
-        cv2.imwrite(str(run_dir / name), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-        intrinsics = camera.to_dict()
-        intrinsics["fx"] *= intrinsics_factor
-        intrinsics["fy"] *= intrinsics_factor
-        lines.append(
-            {
-                "rig": rig,
-                "run_id": run_id,
-                "camera": "cam0",
-                "stream": "color",
-                "step": step,
-                "sequence": step,
-                "file": name,
-                "width": camera.width,
-                "height": camera.height,
-                "dtype": "uint8",
-                "encoding": "png",
-                "intrinsics": intrinsics,
-                "camera_pose": {"world_to_cam": np.asarray(world_to_cam).tolist()},
-                "pose": {"turntable_deg": angle},
-                "ground_truth": scene.ground_truth(turntable_deg=angle),
-            }
-        )
-        if not camera_pose:
-            del lines[-1]["camera_pose"]
-        written += 1
-    (run_dir / "frames.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines))
-    write_json_atomic(
-        run_dir / "manifest.json",
-        {
-            "rig": rig,
-            "run_id": run_id,
-            "plan": {"name": "turntable", "views": views, "step_deg": step_deg},
-            "status": "complete",
-            "expected_frames": written,
-            "received_frames": written,
-        },
-    )
-    return run_dir
+    return scene, camera, world_to_cam

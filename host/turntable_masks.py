@@ -7,8 +7,10 @@
    ray misses the box (convex: its image is the hull of its projected corners) sees table or
    background, whatever its colour.
 3. Colours are learnt from the run itself: Lab mixtures for "object" (pixels where the object's sparse
-   points project) and "other" (pixels outside the box's image); inside the box's image a pixel is
-   object when the object model explains it better or the other model cannot explain it.
+   points project) and "other" (pixels outside the box's image, and the table's own pixels: the outer
+   ring of its top and its side, the table found at z = 0 in a posed model, from its far edge in a
+   pose-less one); inside the box's image a pixel is object when the object model explains it better
+   or the other model cannot explain it.
 4. Every object point must project inside every mask: the share outside is measured per view, and a
    mask that is too tight is grown (never trusted) until the points fit; the figures go to quality.
 """
@@ -36,6 +38,7 @@ MAX_SHARE_OUTSIDE = 0.02  # after growing: more object points than this outside 
 MAX_GROWN_PX = 6  # a mask that needed more growth than this was wrong, not just tight
 MAX_INCONSISTENT_SHARE = 0.08  # more object points than this outside many views' masks is a failure
 WEAK_SFM_POINTS = 500  # fewer object points than this: not trusted as colour seeds
+TYPICAL_CAMERA_DISTANCE_M = 0.5  # sizes margins and search steps in pose-less (unscaled) models
 
 
 @dataclass
@@ -76,12 +79,23 @@ def project(
     return uv, z
 
 
-def object_points(points: np.ndarray, posed: bool) -> np.ndarray:
-    """The sparse points of the object: above the table top in a posed (metric, table at z = 0)
-    model; in a pose-less model (table height unknown yet) all of them but the outer 1 %."""
+@dataclass(frozen=True)
+class TableTop:
+    """The turntable's top: a disc of ``radius`` at height ``z`` centred on the axis, in the model's
+    units; ``unit`` is one metre's worth of them (1 in a posed, metric model; in a pose-less one the
+    camera's distance against a typical rig's: it only sizes margins and search steps)."""
+
+    z: float
+    radius: float
+    unit: float
+
+
+def object_points(points: np.ndarray, table: TableTop | None) -> np.ndarray:
+    """The sparse points of the object: above the table top when it is known; otherwise all of them
+    but the outer 2 % on each axis."""
     points = np.asarray(points, np.float64)
-    if posed:
-        points = points[points[:, 2] > 0.004]
+    if table is not None:
+        points = points[points[:, 2] > table.z + 0.004 * table.unit]
     if len(points) < 20:
         raise ReconstructionError(f"masks/geometry: only {len(points)} sparse points on the object (need 20)")
     # badly triangulated points (few matches on weak texture) would blow the object's box up to the
@@ -91,14 +105,14 @@ def object_points(points: np.ndarray, posed: bool) -> np.ndarray:
     return points[keep]
 
 
-def object_box(points: np.ndarray, posed: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Where the object can be: its points' box, widened by a quarter of its size (plus 1 cm when
-    metric); posed models never reach below the table top."""
+def object_box(points: np.ndarray, table: TableTop | None) -> tuple[np.ndarray, np.ndarray]:
+    """Where the object can be: its points' box, widened by a quarter of its size (plus 1 cm), never
+    below the table top when it is known."""
     low, high = points.min(axis=0), points.max(axis=0)
-    margin = 0.25 * (high - low).max() + (0.01 if posed else 0.0)
+    margin = 0.25 * (high - low).max() + (0.01 * table.unit if table is not None else 0.0)
     low, high = low - margin, high + margin
-    if posed:
-        low[2] = max(low[2], -0.002)
+    if table is not None:
+        low[2] = max(low[2], table.z - 0.002 * table.unit)
     return low, high
 
 
@@ -116,43 +130,124 @@ def box_region(shape: tuple[int, int], box, cam_from_world: np.ndarray, matrix: 
     return region > 0
 
 
-def table_radius(scene_masks: dict, poses: dict, matrix: np.ndarray) -> float | None:
-    """Radius of the table top (posed models: z = 0, centred on the axis): the largest circle on it
-    that stays inside the scene mask all round in most views (a bigger one crosses the background)."""
-    radii = np.arange(0.03, 0.6, 0.0025)
+def table_radius(
+    scene_masks: dict, poses: dict, matrix: np.ndarray, z: float = 0.0, unit: float = 1.0
+) -> float | None:
+    """Radius of the table top at height ``z`` (centred on the axis): the largest circle there that
+    stays inside the scene mask all round in most views (a bigger one crosses the background)."""
+    radii = np.arange(0.03, 0.6, 0.0025) * unit
     ring = np.linspace(0.0, 2 * np.pi, 180, endpoint=False)
+    circles = np.stack(
+        [np.outer(radii, np.cos(ring)), np.outer(radii, np.sin(ring)), np.full((len(radii), len(ring)), z)],
+        axis=-1,
+    ).reshape(-1, 3)
     found = []
     for name in list(poses)[:: max(1, len(poses) // 6)]:
         mask = scene_masks[name]
-        best = None
-        for radius in radii:
-            circle = np.stack([radius * np.cos(ring), radius * np.sin(ring), np.zeros_like(ring)], axis=1)
-            uv, z = project(circle, poses[name], matrix)
-            u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
-            seen = (z > 0) & (u >= 0) & (v >= 0) & (u < mask.shape[1]) & (v < mask.shape[0])
-            if seen.sum() < 90 or mask[v[seen], u[seen]].mean() < 0.97:
-                break
-            best = radius
-        if best is not None:
-            found.append(best)
+        uv, depth = project(circles, poses[name], matrix)
+        u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+        seen = (depth > 0) & (u >= 0) & (v >= 0) & (u < mask.shape[1]) & (v < mask.shape[0])
+        hit = np.zeros(len(u), bool)
+        hit[seen] = mask[v[seen], u[seen]]
+        seen, hit = seen.reshape(len(radii), -1), hit.reshape(len(radii), -1)
+        fits = (seen.sum(axis=1) >= 90) & (hit.sum(axis=1) >= 0.97 * np.maximum(seen.sum(axis=1), 1))
+        first_miss = int(np.argmin(fits)) if not fits.all() else len(radii)
+        if first_miss > 0:
+            found.append(radii[first_miss - 1])
     return float(np.median(found)) if len(found) >= 2 else None
 
 
-def _table_regions(shape, pose, matrix, radius: float) -> tuple[np.ndarray, np.ndarray]:
-    """(everything the table can cover: its top and a generous rim below it, the outer half of its
-    top, whose shading spans the table's) in one view."""
-    ring = np.linspace(0.0, 2 * np.pi, 120, endpoint=False)
+def find_table(scene_masks: dict, poses: dict, matrix: np.ndarray, posed: bool) -> TableTop | None:
+    """The table top: at z = 0 in a posed model. In a pose-less one (z along the axis, the cameras
+    at z = 0, unknown scale) by its far edge (host.turntable_masks.far_edge_fit)."""
+    if posed:
+        radius = table_radius(scene_masks, poses, matrix)
+        return TableTop(0.0, radius, 1.0) if radius is not None else None
+    return far_edge_fit(scene_masks, poses, matrix)
 
-    def disc(r: float, z: float) -> np.ndarray:
-        return np.stack([r * np.cos(ring), r * np.sin(ring), np.full_like(ring, z)], axis=1)
+
+def far_edge_fit(
+    scene_masks: dict, poses: dict, matrix: np.ndarray, min_score: float = 0.5
+) -> TableTop | None:
+    """The table top of a pose-less model from its far edge: the far half of a circle on the axis
+    (height z, radius r) must run along the scene mask's outline, object inside, light box just
+    beyond. Its near half is often out of the frame, and circles inside the mask fit a band of
+    heights; the far edge's curve (apex and sides, an ellipse whose flattening depends on its height)
+    fits one. The pot's rim is such a circle too, and the pot hides the middle of the table's far
+    edge: the table is the widest circle that fits at least half as well as the best. None when no
+    circle fits ``min_score`` of its far half."""
+    from host.sfm import camera_centre
+
+    distance = float(np.median([np.linalg.norm(camera_centre(p)[:2]) for p in poses.values()]))
+    unit = distance / TYPICAL_CAMERA_DISTANCE_M
+    heights = np.linspace(-0.05, -1.2, 116) * distance  # below the cameras, as far as a rig reaches
+    radii = np.arange(0.03, 0.6, 0.0025) * unit
+    names = list(poses)[:: max(1, len(poses) // 6)]
+    scores = np.array(
+        [[_far_edge_score(scene_masks, poses, matrix, z, radii, n) for n in names] for z in heights]
+    )
+    scores = scores.mean(axis=1)  # (heights, radii)
+    if scores.max() < min_score:
+        return None
+    good = np.argwhere(scores >= max(min_score, 0.5 * scores.max()))
+    k, j = good[np.argmax(radii[good[:, 1]])]
+    return TableTop(float(heights[k]), float(radii[j]), unit)
+
+
+def _far_edge_score(scene_masks, poses, matrix, z: float, radii: np.ndarray, name: str, step_px: float = 3.0):
+    """Per radius: the share of a circle's far half (farther from the camera than its centre) that
+    lies in the scene mask with the light box ``step_px`` beyond it (away from the circle's centre)."""
+    mask = scene_masks[name]
+    pose = poses[name]
+    ring = np.linspace(0.0, 2 * np.pi, 120, endpoint=False)
+    circles = np.stack(
+        [np.outer(radii, np.cos(ring)), np.outer(radii, np.sin(ring)), np.full((len(radii), len(ring)), z)],
+        axis=-1,
+    ).reshape(-1, 3)
+    uv, depth = project(circles, pose, matrix)
+    centre_uv, centre_depth = project(np.array([[0.0, 0.0, z]]), pose, matrix)
+    direction = uv - centre_uv
+    direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-9)
+    beyond = uv + step_px * direction
+    height, width = mask.shape
+
+    def lookup(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        u, v = np.round(points[:, 0]).astype(int), np.round(points[:, 1]).astype(int)
+        seen = (u >= 0) & (v >= 0) & (u < width) & (v < height)
+        value = np.zeros(len(points), bool)
+        value[seen] = mask[v[seen], u[seen]]
+        return seen, value
+
+    seen_on, on = lookup(uv)
+    seen_beyond, past = lookup(beyond)
+    far = (depth > centre_depth[0]) & (depth > 0)
+    fits = far & seen_on & seen_beyond & on & ~past
+    far, fits = far.reshape(len(radii), -1), fits.reshape(len(radii), -1)
+    return fits.sum(axis=1) / np.maximum(far.sum(axis=1), 1)
+
+
+def _table_regions(shape, pose, matrix, table: TableTop) -> tuple[np.ndarray, np.ndarray]:
+    """(everything the table can cover: its top and a generous rim below it; the table's own pixels:
+    the outer half of its top, whose shading spans the table's, and its side below the top's edge,
+    shaded otherwise) in one view."""
+    ring = np.linspace(0.0, 2 * np.pi, 120, endpoint=False)
+    radius, unit = table.radius, table.unit
+
+    def disc(r: float, dz: float) -> np.ndarray:
+        return np.stack([r * np.cos(ring), r * np.sin(ring), np.full_like(ring, table.z + dz)], axis=1)
 
     covered = np.zeros(shape, np.uint8)
-    uv, _ = project(np.concatenate([disc(radius + 0.004, 0.0), disc(radius + 0.004, -0.04)]), pose, matrix)
-    cv2.fillConvexPoly(covered, cv2.convexHull(np.round(uv).astype(np.int32)), 1)
+    rims = np.concatenate([disc(radius + 0.004 * unit, 0.0), disc(radius + 0.004 * unit, -0.04 * unit)])
+    cv2.fillConvexPoly(covered, cv2.convexHull(np.round(project(rims, pose, matrix)[0]).astype(np.int32)), 1)
     outer, inner = np.zeros(shape, np.uint8), np.zeros(shape, np.uint8)
-    cv2.fillPoly(outer, [np.round(project(disc(radius - 0.003, 0.0), pose, matrix)[0]).astype(np.int32)], 1)
+    top = disc(radius - 0.003 * unit, 0.0)
+    cv2.fillPoly(outer, [np.round(project(top, pose, matrix)[0]).astype(np.int32)], 1)
     cv2.fillPoly(inner, [np.round(project(disc(0.5 * radius, 0.0), pose, matrix)[0]).astype(np.int32)], 1)
-    return covered > 0, (outer > 0) & (inner == 0)
+    whole_top = np.zeros(shape, np.uint8)
+    cv2.fillPoly(
+        whole_top, [np.round(project(disc(radius + 0.003 * unit, 0.0), pose, matrix)[0]).astype(np.int32)], 1
+    )
+    return covered > 0, ((outer > 0) & (inner == 0)) | ((covered > 0) & (whole_top == 0))
 
 
 def _pixels_at(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -174,13 +269,20 @@ def learnt_object_masks(
     """Object masks of the registered views (see the module doc). ``thin_parts``: plants (leaves seen
     edge-on are a pixel wide: no opening, no hole filling); otherwise a compact object (a tuber:
     structures much thinner than it, a pin holding it, are opened away)."""
-    points = object_points(sparse_points, posed)
-    box = points_box = object_box(points, posed)
+    table = find_table(scene_masks, poses, matrix, posed)
+    # a pose-less table is found from its far edge to a few millimetres on a rig that may still be a
+    # little off (and the sim's truth is not there to say): it seeds the table's colours, bounds nothing
+    bounding_table = table if posed else None
+    points = object_points(sparse_points, bounding_table)
+    box = object_box(points, bounding_table)
+    # where the object may hide the table's ring (the ring's seeds skip it): the object's box above
+    # the table (unclamped, a pose-less box spans the whole table and would leave no seeds)
+    points_box = box if posed or table is None else object_box(points, table)
     rng = np.random.default_rng(0)
-    radius = table_radius(scene_masks, poses, matrix) if posed else None
-    if radius is not None and len(points) < WEAK_SFM_POINTS:
+    if bounding_table is not None and len(points) < WEAK_SFM_POINTS:
         # a few badly triangulated points bound nothing: whatever stands on the table top may be object
-        box = (np.array([-radius, -radius, -0.002]), np.array([radius, radius, max(box[1][2], 4 * radius)]))
+        r, z = table.radius, table.z
+        box = (np.array([-r, -r, z - 0.002 * table.unit]), np.array([r, r, max(box[1][2], z + 4 * r)]))
 
     def some(pixels: np.ndarray, n: int) -> np.ndarray:
         return pixels[rng.choice(len(pixels), min(len(pixels), n), replace=False)] if len(pixels) else pixels
@@ -193,15 +295,17 @@ def learnt_object_masks(
         regions[name] = box_region(image.shape[:2], box, pose, matrix)
         point_samples.append(_pixels_at(image, uv))
         other_samples.append(some(image[~regions[name]], 3000))
-        if radius is not None:
+        if table is not None:
             # not background and not where the table can be: the object seen against the light box
             # (leaves above the table's horizon); the outer ring of the table top: the table itself
-            covered, table_ring = _table_regions(image.shape[:2], pose, matrix, radius)
+            covered, table_ring = _table_regions(image.shape[:2], pose, matrix, table)
             sky_samples.append(some(image[scene_masks[name] & ~covered], 1500))
             # the object standing on the table hides the ring's far side: where the object's own
             # points' box is seen, the ring's pixels may be the object (its lit side taught to "other"
             # would cut it out of every view it faces)
-            table_ring &= scene_masks[name] & ~box_region(image.shape[:2], points_box, pose, matrix)
+            table_ring &= scene_masks[name]
+            if points_box is not None:
+                table_ring &= ~box_region(image.shape[:2], points_box, pose, matrix)
             other_samples.append(some(image[table_ring], 1500))
     sky = np.concatenate(sky_samples) if sky_samples else np.zeros((0, 3), np.uint8)
     # few sparse points (SfM fell back to the priors) are often badly triangulated ones that land on
@@ -303,3 +407,45 @@ def silhouette_agreement(
         union = (drawn | mask).sum()
         scores[name] = float((drawn & mask).sum() / union) if union else 0.0
     return scores
+
+
+def outline_edge_offset(
+    images: dict[str, np.ndarray],
+    masks: dict[str, np.ndarray],
+    scene_masks: dict[str, np.ndarray],
+    every: int = 3,
+) -> dict[str, float]:
+    """Whether the object's outline against the table sits on the image's edge: per view (every
+    ``every``-th), the mean colour gradient 2-4 px outside the mask's lower outline (the part seen
+    against the table, decided by colour alone) over the mean gradient on the outline. A mask that
+    follows the object's edge leaves little edge outside it (a ratio well under 0.3); one that cut
+    away a shaded underside of the table's colour leaves the true edge outside it."""
+    ratios = {}
+    for name in list(masks)[::every]:
+        mask = masks[name]
+        if mask.sum() < 50:
+            continue
+        gradient = _colour_gradient(images[name])
+        inside = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 5)
+        outside = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 5)
+        rows = np.nonzero(mask)[0]
+        centre, bottom = rows.mean(), rows.max()
+        lower = np.zeros(mask.shape, bool)
+        lower[int(centre + 0.3 * (bottom - centre)) :] = True
+        lower &= scene_masks[name] | mask  # seen against the table, not against the light box
+        on_outline = lower & ((mask & (inside <= 1.5)) | (~mask & (outside <= 1.0)))
+        beyond = lower & ~mask & (outside >= 1.5) & (outside <= 4.5)
+        if on_outline.sum() < 20 or beyond.sum() < 20:
+            continue
+        ratios[name] = float(gradient[beyond].mean() / max(gradient[on_outline].mean(), 1e-6))
+    return ratios
+
+
+def _colour_gradient(rgb: np.ndarray) -> np.ndarray:
+    """Magnitude of the Lab colour gradient (lightly smoothed against sensor noise)."""
+    lab = cv2.GaussianBlur(cv2.cvtColor(rgb.astype(np.float32) / 255.0, cv2.COLOR_RGB2LAB), (0, 0), 1.0)
+    total = np.zeros(rgb.shape[:2], np.float32)
+    for channel in range(3):
+        total += cv2.Sobel(lab[..., channel], cv2.CV_32F, 1, 0) ** 2
+        total += cv2.Sobel(lab[..., channel], cv2.CV_32F, 0, 1) ** 2
+    return np.sqrt(total)

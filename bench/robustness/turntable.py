@@ -37,8 +37,10 @@ from host.scale import ScalePrior  # noqa: E402
 from host.turntable import TurntableOptions, process_turntable_run, write_simulated_run  # noqa: E402
 
 PIPELINE = "turntable"
-TUNING_SEEDS = list(range(100, 106))
-REPORT_SEEDS = list(range(2000, 2020))
+# 100-105: tuned on by the first turntable work; 2000-2019 were its report seeds, and the checks of the
+# tuber's underside and outline were designed after its misses there: the report moved on to 3000-3019
+TUNING_SEEDS = [*range(100, 106), *range(2000, 2020)]
+REPORT_SEEDS = list(range(3000, 3020))
 GOALS = {"volume_rel": 0.03, "axis_m": 0.0015, "height_m": 0.003, "scale_rel": 0.02}
 
 

@@ -203,7 +203,8 @@ def test_silhouette_agreement_of_a_mesh_with_its_masks():
 
 
 def test_a_hull_hanging_below_the_seen_part_of_a_lifted_tuber_is_flagged():
-    from host.turntable import TurntableOptions, _check_underside
+    from host.turntable import TurntableOptions
+    from host.turntable_checks import check_underside
 
     def ellipsoid(lift: float):
         return lambda x, y, z: np.where(
@@ -219,6 +220,76 @@ def test_a_hull_hanging_below_the_seen_part_of_a_lifted_tuber_is_flagged():
         seen = hull.vertices[hull.vertices[:, 2] > lift + 0.018]
         sparse = seen[rng.choice(len(seen), 400, replace=False)]
         quality: list[str] = []
-        figures = _check_underside(hull, sparse, {"thickness_m": 0.05}, TurntableOptions(), quality)
+        figures = check_underside(hull, sparse, {"thickness_m": 0.05}, TurntableOptions(), quality)
         assert figures["gap_m"] > 0.01
         assert bool(quality) is flagged, quality
+
+
+def test_an_axis_that_the_unseen_underside_may_lengthen_is_flagged():
+    # a resting ellipsoid, and the same with the uncarved lip a hull leaves under a belly (here a
+    # skirt on the table wider than the equator): only the second depends on the unseen underside
+    from host.turntable import TurntableOptions
+    from host.turntable_checks import check_underside_support
+
+    def resting(lip: bool):
+        def inside(x, y, z):
+            body = (x / 0.045) ** 2 + (y / 0.03) ** 2 + ((z - 0.025) / 0.025) ** 2 <= 1
+            skirt = (z >= 0) & (z <= 0.004) & ((x / 0.05) ** 2 + (y / 0.034) ** 2 <= 1)
+            return np.where(body | (skirt if lip else False), 1, -1)
+
+        return inside
+
+    for lip in (False, True):
+        hull = _hull_from_field(
+            resting(lip), spacing=0.0015, low=(-0.06, -0.05, -0.0015), high=(0.06, 0.05, 0.06)
+        )
+        hull.vertices[:, 2] = np.maximum(hull.vertices[:, 2], 0.0)  # the table clips it
+        quality: list[str] = []
+        figures = check_underside_support(hull, {"lowest_sparse_z_m": 0.012}, TurntableOptions(), quality)
+        doubt = max(figures["axis_doubt_m"])
+        assert (doubt > 0.004) is lip and bool(quality) is lip, (doubt, quality)
+
+
+def test_a_mask_that_cut_away_the_lower_outline_is_flagged():
+    # a dark disc on a dark table, its lower half shaded towards the table's colour: the mask that
+    # follows it leaves no edge outside; one 3 px too tight below (a cut-away underside) does
+    from host.turntable_masks import outline_edge_offset
+
+    rng = np.random.default_rng(0)
+    v, u = np.mgrid[0:240, 0:320]
+    disc = (u - 160) ** 2 + (v - 120) ** 2 <= 60**2
+    table = np.array([60, 75, 65], np.float32)
+    skin = np.array([150, 110, 70], np.float32)
+    shade = np.clip((v - 90) / 90.0, 0, 1)[..., None]  # the lower part darkens towards the table
+    image = np.where(disc[..., None], skin * (1 - 0.6 * shade) + table * 0.6 * shade * 0.5, table)
+    image = np.clip(image + rng.normal(0, 2.0, image.shape), 0, 255).astype(np.uint8)
+    cut = disc & ~(((u - 160) ** 2 + (v - 117) ** 2 > 60**2) & (v > 120))  # 3 px off the lower outline
+    scene = np.ones(disc.shape, bool)
+    good = outline_edge_offset({"a": image}, {"a": disc}, {"a": scene}, every=1)["a"]
+    tight = outline_edge_offset({"a": image}, {"a": cut}, {"a": scene}, every=1)["a"]
+    assert good < 0.2 < 0.3 < tight, (good, tight)
+
+
+def test_the_table_of_a_pose_less_model_is_found_by_its_far_edge():
+    # a pose-less model: the cameras at z = 0 on the axis's frame, at an unknown scale (here 0.4);
+    # the near edge of the table is out of the frame, the pot's rim is a circle on the axis as well
+    from host.masks import object_mask
+    from host.turntable import SCENE_MASK
+    from host.turntable_masks import far_edge_fit
+
+    scene = make_scene("potted_plant", seed=104, varied=True)
+    pose = _small_pose("potted_plant", 104)
+    images, poses, _ = _views(scene, pose, n=6)
+    height = float((-pose[:3, :3].T @ pose[:3, 3])[2])
+    model_units = 0.4
+    shifted = {}
+    for name, cam_from_table in poses.items():
+        moved = cam_from_table @ np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, height], [0, 0, 0, 1.0]])
+        moved[:3, 3] *= model_units  # the same rays, the world shrunk about the cameras' height
+        shifted[name] = moved
+    masks = {name: object_mask(image, SCENE_MASK) for name, image in images.items()}
+    table = far_edge_fit(masks, shifted, SMALL.K)
+    assert table is not None
+    # 320 px wide views: a pixel spans ~2 mm on the far edge (at full size the fit is within ~5 mm)
+    assert table.z == pytest.approx(-height * model_units, abs=0.02 * model_units)
+    assert table.radius == pytest.approx(0.15 * model_units, abs=0.015 * model_units)

@@ -1,0 +1,127 @@
+"""Self-checks of a turntable result (host.turntable): each appends its reason to ``quality`` when it
+fails (the result is then ``trustworthy: false``) and returns its figures for the summary.
+
+- silhouettes: the final mesh re-projected into every view against that view's mask;
+- underside: a hull that reaches far below the object's lowest sparse point and does not stand on
+  the table (an object held on a pin: its bottom is an uncarved cone);
+- underside support: how much the principal axes depend on the part of a resting object below its
+  lowest sparse point, which no feature supports and no view sees from below (the uncarved lip
+  between the object's belly and the table);
+- outline edges: whether the mask's lower outline, seen against the table and decided by colour
+  alone, lies on the image's edge (a shaded underside of the table's colour cut away leaves the true
+  edge outside the mask and the hull too small).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from host.sfm import camera_centre
+from host.traits import principal_extents, solid_moments
+from host.turntable_masks import outline_edge_offset, silhouette_agreement
+
+__all__ = ["check_outline_edges", "check_silhouettes", "check_underside", "check_underside_support"]
+
+
+def check_silhouettes(hull, masks, poses, intrinsics, kind: str, options, quality: list[str]) -> dict:
+    """The final mesh re-projected into every view against its mask (intersection over union)."""
+    # a vertex every voxel: the closing that joins them grows with the voxel's size in pixels
+    distance = float(np.median([np.linalg.norm(camera_centre(p)) for p in poses.values()]))
+    close_px = max(1, math.ceil(1.5 * intrinsics.matrix[0, 0] * hull.grid.spacing / distance))
+    scores = silhouette_agreement(hull.vertices, masks, poses, intrinsics.matrix, close_px)
+    if not scores:
+        quality.append("silhouettes: the mesh projects into no view")
+        return {}
+    values = np.array(list(scores.values()))
+    worst = min(scores, key=scores.get)
+    least = options.min_silhouette_iou_tuber if kind == "tuber" else options.min_silhouette_iou_plant
+    if values.min() < least:
+        quality.append(
+            f"silhouettes: the mesh covers its mask in {worst} with IoU {values.min():.3f} only "
+            f"(< {least:.2f}): masks that disagree between views"
+        )
+    return {
+        "iou_min": round(float(values.min()), 4),
+        "iou_median": round(float(np.median(values)), 4),
+        "worst": worst,
+    }
+
+
+def check_underside(hull, sparse_points, traits, options, quality: list[str]) -> dict:
+    """No camera looks up: under an object held above the table (on a pin) the silhouettes leave a
+    cone that no view carves, and a shaded underside gives no features. Where the hull reaches far
+    below the object's lowest sparse point, its bottom is a guess: flagged."""
+    from scipy.spatial import cKDTree
+
+    bottom = float(hull.vertices[:, 2].min())
+    # the object's own points: on the hull's surface (table points lie off it, or under it)
+    distance, _ = cKDTree(hull.vertices).query(sparse_points, distance_upper_bound=0.003)
+    on_surface = sparse_points[np.isfinite(distance)]
+    if len(on_surface) < 20:
+        quality.append("underside: too few sparse points on the object to check the hull's bottom")
+        return {}
+    lowest = float(np.percentile(on_surface[:, 2], 2))
+    gap = lowest - bottom
+    limit = max(options.max_underside_gap_m, options.max_underside_gap_rel * traits["thickness_m"])
+
+    def box_area(z: float) -> float:
+        near = hull.vertices[np.abs(hull.vertices[:, 2] - z) < 0.5 * hull.grid.spacing]
+        return float(np.ptp(near[:, 0]) * np.ptp(near[:, 1])) if len(near) > 2 else 0.0
+
+    # resting on the table the hull's foot is broad (the true contact and the lip round it); held
+    # above it the foot floats or tapers to the tip of the uncarved cone
+    foot_share = box_area(bottom + hull.grid.spacing) / max(
+        box_area(0.5 * (bottom + hull.vertices[:, 2].max())), 1e-12
+    )
+    hanging = bottom > options.max_underside_gap_m / 3 or foot_share < 0.05
+    if gap > limit and hanging:
+        quality.append(
+            f"underside: the hull reaches {gap * 1e3:.1f} mm below the lowest sparse point (> {limit * 1e3:.1f} "
+            f"mm) and does not stand on the table (foot {bottom * 1e3:.1f} mm up, {foot_share:.0%} of the "
+            f"middle's width): the object is held above the table and its bottom is not seen"
+        )
+    return {"hull_bottom_z_m": bottom, "lowest_sparse_z_m": lowest, "gap_m": gap, "foot_share": foot_share}
+
+
+def check_underside_support(hull, underside: dict, options, quality: list[str]) -> dict:
+    """A resting object's principal axes with and without the part below its lowest sparse point:
+    the least object the evidence allows keeps the hull above that height and touches the table at
+    one point under its centroid; the difference per axis bounds what the unseen underside adds."""
+    if "lowest_sparse_z_m" not in underside:
+        return {}
+    vertices, faces = hull.vertices, hull.faces
+    extents, axes = principal_extents(vertices, faces)
+    _, centroid, _ = solid_moments(vertices, faces)
+    bottom = float(vertices[:, 2].min())
+    supported = vertices[vertices[:, 2] >= underside["lowest_sparse_z_m"]]
+    if len(supported) < 10:
+        return {}
+    least = np.vstack([supported, [[centroid[0], centroid[1], bottom]]])
+    projected = (least - centroid) @ axes.T
+    doubt = extents - (projected.max(axis=0) - projected.min(axis=0))
+    worst = int(np.argmax(doubt))
+    if doubt[worst] > options.max_underside_axis_doubt_m:
+        quality.append(
+            f"underside: axis {worst} depends by up to {doubt[worst] * 1e3:.1f} mm (> "
+            f"{options.max_underside_axis_doubt_m * 1e3:.1f} mm) on the hull below "
+            f"{underside['lowest_sparse_z_m'] * 1e3:.0f} mm, which no sparse point supports and no view "
+            f"sees from below: it may be overestimated"
+        )
+    return {"axis_doubt_m": [round(float(d), 6) for d in doubt]}
+
+
+def check_outline_edges(images, masks, scene_masks, options, quality: list[str]) -> dict:
+    """The mask's lower outline on the image's edge (host.turntable_masks.outline_edge_offset)."""
+    ratios = outline_edge_offset(images, masks, scene_masks)
+    if not ratios:
+        return {}
+    median = float(np.median(list(ratios.values())))
+    if median > options.max_outline_edge_ratio:
+        quality.append(
+            f"masks: the image's edges run 2-4 px outside the object's lower outline (edge ratio "
+            f"{median:.2f} > {options.max_outline_edge_ratio:.2f} over {len(ratios)} views): the masks "
+            f"cut away a shaded part of the table's colour, the hull is too small there"
+        )
+    return {"edge_ratio_median": round(median, 3), "views": len(ratios)}
