@@ -210,8 +210,11 @@ def process_turntable_views(
     with _timed(times, "masks"):
         if not posed and sfm.turntable_rig.source == "matches":
             # the rig fitted to few matches is refined on the outlines of what turns, before the
-            # table (found from its far edge on these poses) seeds the masks' colours
+            # table (found from its far edge on these poses) seeds the masks' colours; then once
+            # more on the object's own outlines, and the masks are learnt again on those poses
             _refine_rig(sfm, views, scene_masks)
+            object_masks, _ = _object_masks(views, scene_masks, sfm, kind, posed)
+            _refine_rig(sfm, views, object_masks, moving_only=False)
         object_masks, mask_report = _object_masks(views, scene_masks, sfm, kind, posed)
         quality += mask_report.problems
         first = next(v for v in views if v.name in object_masks)
@@ -426,7 +429,7 @@ def _object_masks(views, scene_masks, sfm, kind: str, posed: bool):
         raise ReconstructionError(f"turntable/masks: {error}") from None
 
 
-def _refine_rig(sfm, views, scene_masks) -> None:
+def _refine_rig(sfm, views, scene_masks, moving_only: bool = True) -> None:
     """Pose-less runs: the rig found from the matches, refined on the outlines of what turns (few
     matches on weak texture leave its axis degrees off), becomes every view's pose. The scene masks
     hold the table too, whose outline is the same in every view (it says little about the axis and
@@ -442,7 +445,7 @@ def _refine_rig(sfm, views, scene_masks) -> None:
         masks,
         angles,
         sfm.intrinsics.matrix,
-        ray_masks={n: moving for n in masks} if moving.sum() > 0 else None,
+        ray_masks={n: moving for n in masks} if moving_only and moving.sum() > 0 else None,
     )
     sfm.turntable_rig = rig
     moved = np.linalg.inv(rig.cam_from_table_at_zero) @ old
