@@ -226,7 +226,7 @@ def _far_edge_score(scene_masks, poses, matrix, z: float, radii: np.ndarray, nam
     return fits.sum(axis=1) / np.maximum(far.sum(axis=1), 1)
 
 
-def _table_regions(shape, pose, matrix, table: TableTop) -> tuple[np.ndarray, np.ndarray]:
+def _table_regions(shape, pose, matrix, table: TableTop, side: bool) -> tuple[np.ndarray, np.ndarray]:
     """(everything the table can cover: its top and a generous rim below it; the table's own pixels:
     the outer half of its top, whose shading spans the table's, and its side below the top's edge,
     shaded otherwise) in one view."""
@@ -247,7 +247,8 @@ def _table_regions(shape, pose, matrix, table: TableTop) -> tuple[np.ndarray, np
     cv2.fillPoly(
         whole_top, [np.round(project(disc(radius + 0.003 * unit, 0.0), pose, matrix)[0]).astype(np.int32)], 1
     )
-    return covered > 0, ((outer > 0) & (inner == 0)) | ((covered > 0) & (whole_top == 0))
+    ring = (outer > 0) & (inner == 0)
+    return covered > 0, ring | ((covered > 0) & (whole_top == 0)) if side else ring
 
 
 def _pixels_at(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -298,7 +299,9 @@ def learnt_object_masks(
         if table is not None:
             # not background and not where the table can be: the object seen against the light box
             # (leaves above the table's horizon); the outer ring of the table top: the table itself
-            covered, table_ring = _table_regions(image.shape[:2], pose, matrix, table)
+            # the side's seeds: pose-less runs only (where nothing else keeps the table out; on the
+            # default posed tuber they cost ~0.15 % of volume)
+            covered, table_ring = _table_regions(image.shape[:2], pose, matrix, table, side=not posed)
             sky_samples.append(some(image[scene_masks[name] & ~covered], 1500))
             # the object standing on the table hides the ring's far side: where the object's own
             # points' box is seen, the ring's pixels may be the object (its lit side taught to "other"
