@@ -16,6 +16,7 @@ from typing import Annotated, Any, Literal
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
 from agent.capture.plans import PlanSpec
+from agent.drivers.base import Role
 from agent.drivers.registry import DRIVERS, driver_class
 from agent.errors import ConfigError, DeviceUnavailable, PlanError
 from agent.validation import Finite, Int, InvalidInput, Text, quote, validate_strict
@@ -158,7 +159,7 @@ class RigConfig(Strict):
     plans: dict[str, PlanSpec] = Field(default_factory=dict)
     source: str = "<memory>"
 
-    def devices_with_role(self, role: str) -> list[str]:
+    def devices_with_role(self, role: Role) -> list[str]:
         return [name for name, d in self.devices.items() if driver_class(d.driver).role == role]
 
 
@@ -286,10 +287,12 @@ def _device_checks(section: DeviceSection) -> list[tuple[str, str]]:
     """Option values a driver would only trip over later (a scene it cannot build, an odd width)."""
     options, out = section.options, []
     if section.driver.startswith("sim") and isinstance(getattr(options, "scene", None), str):
+        from agent.drivers.sim.camera import MOVING_SCENES
         from agent.drivers.sim.scene import SCENE_NAMES
 
-        if options.scene not in SCENE_NAMES:
-            out.append(("scene", f"unknown scene {quote(options.scene)}; known: {', '.join(SCENE_NAMES)}"))
+        known = SCENE_NAMES + (MOVING_SCENES if section.driver == "sim.rgbd" else ())
+        if options.scene not in known:
+            out.append(("scene", f"unknown scene {quote(options.scene)}; known: {', '.join(known)}"))
     travel = _travel(section)
     if travel is not None and any(v <= 0 for v in travel):
         key = "travel_mm" if hasattr(options, "travel_mm") else "max_travel_mm"

@@ -4,8 +4,8 @@ COLMAP's patch-match stereo needs CUDA, so the dense model of a turntable captur
 Instead of binary voxel carving, the hull is an implicit field on a grid: for each view the mask's
 signed distance transform (pixels, positive inside) is sampled at the node's projection and turned into
 metres (times depth / focal length); the hull field is the minimum over views. Its zero level set is
-the hull surface with sub-voxel accuracy, extracted by marching tetrahedra (scikit-image is not
-available) into a closed, consistently oriented mesh: watertight for closed objects such as tubers.
+the hull surface with sub-voxel accuracy, extracted by marching cubes (``host.mesh``, scikit-image's)
+into a closed, consistently oriented mesh: watertight for closed objects such as tubers.
 
 The visual hull contains the object; it is exact where some camera's viewing ray grazes the surface
 and too large in concavities and on surfaces no camera sees edge-on.
@@ -23,6 +23,8 @@ import structlog
 from tqdm import tqdm
 
 from agent.errors import ReconstructionError
+from host.mesh import marching_cubes
+from host.sampling import sample_bilinear
 
 __all__ = [
     "HullGrid",
@@ -82,21 +84,7 @@ def _signed_distance_px(mask: np.ndarray) -> np.ndarray:
 
 def _sample(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Bilinear samples of a float image at pixel coordinates (OpenCV convention), via cv2.remap."""
-    count = len(u)
-    width = 4096
-    rows = -(-count // width)
-    map_u = np.full(rows * width, -10.0, np.float32)
-    map_v = np.full(rows * width, -10.0, np.float32)
-    map_u[:count], map_v[:count] = u, v
-    values = cv2.remap(
-        image,
-        map_u.reshape(rows, width),
-        map_v.reshape(rows, width),
-        cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_CONSTANT,
-        borderValue=OUTSIDE_FRAME_PX,
-    )
-    return values.reshape(-1)[:count]
+    return sample_bilinear(image, np.column_stack([u, v]), outside=OUTSIDE_FRAME_PX, exact=False)
 
 
 def hull_field(
@@ -176,26 +164,11 @@ def visual_hull(
     :func:`hull_field`.
     """
     low, high = (np.asarray(b, dtype=np.float64) for b in bounds)
-
-    def field_at(nodes: np.ndarray) -> np.ndarray:
-        values = hull_field(nodes, masks, cam_from_world, camera_matrix, tolerated_misses=tolerated_misses)
-        if floor_plane is not None:
-            normal, offset = floor_plane
-            np.minimum(
-                values, (nodes @ np.asarray(normal, dtype=np.float64) + offset).astype(np.float32), out=values
-            )
-        return values
-
+    field_at = _hull_field_function(masks, cam_from_world, camera_matrix, floor_plane, tolerated_misses)
     coarse = max(voxel_size * 4, float(np.max(high - low)) / 48)
-    grid, inside = _coarse_hull(field_at, low, high, coarse, max_grow)
-    fine, nodes, band = _fine_field(field_at, grid, inside, voxel_size)
-    if inflate > 0:
-        fine.field += np.float32(inflate)
-    # close the surface: the outermost layer of nodes is outside by construction
-    fine.field[[0, -1]] = -voxel_size
-    fine.field[:, [0, -1]] = -voxel_size
-    fine.field[:, :, [0, -1]] = -voxel_size
-    vertices, faces = marching_tetrahedra(fine.field, fine.origin, fine.spacing)
+    grid, inside = _coarse_hull_grid(field_at, low, high, coarse, max_grow)
+    fine, nodes, band = _fine_hull_field(field_at, grid, inside, coarse, voxel_size, inflate)
+    vertices, faces = marching_cubes(fine.field, fine.origin, fine.spacing)
     if len(faces) == 0:
         raise ReconstructionError("dense/hull: empty hull at the fine resolution")
     colors = None
@@ -216,9 +189,23 @@ def visual_hull(
     return mesh
 
 
-def _coarse_hull(field_at, low: np.ndarray, high: np.ndarray, coarse: float, max_grow: int):
-    """(coarse grid with its field, inside nodes): the box grown by half its size on every face the
-    hull touches, up to ``max_grow`` times; a hull that still touches one is refused."""
+def _hull_field_function(masks, cam_from_world, camera_matrix, floor_plane, tolerated_misses):
+    """The hull field at given nodes, clipped by the floor plane when one is given."""
+
+    def field_at(nodes: np.ndarray) -> np.ndarray:
+        values = hull_field(nodes, masks, cam_from_world, camera_matrix, tolerated_misses=tolerated_misses)
+        if floor_plane is not None:
+            normal, offset = floor_plane
+            np.minimum(
+                values, (nodes @ np.asarray(normal, dtype=np.float64) + offset).astype(np.float32), out=values
+            )
+        return values
+
+    return field_at
+
+
+def _coarse_hull_grid(field_at, low: np.ndarray, high: np.ndarray, coarse: float, max_grow: int):
+    """Coarse pass: sample the field on a grid, growing the box while the hull touches a face."""
     touching = [True]
     for _ in range(max_grow + 1):
         grid = _grid(low, high, coarse)
@@ -250,17 +237,18 @@ def _coarse_hull(field_at, low: np.ndarray, high: np.ndarray, coarse: float, max
     return grid, inside
 
 
-def _fine_field(field_at, grid: HullGrid, inside: np.ndarray, voxel_size: float):
-    """(fine grid over the coarse hull's box, its node count, band node count): the coarse field
-    interpolated to the fine nodes; only nodes near its zero level need the real field."""
-    from scipy.ndimage import map_coordinates
-
-    coarse = grid.spacing
+def _fine_hull_field(
+    field_at, grid: HullGrid, inside: np.ndarray, coarse: float, voxel_size: float, inflate: float
+):
+    """Fine pass on the tightened box: the real field only in a band around the coarse surface, closed."""
     occupied = np.argwhere(inside)
     low_tight = grid.origin + (occupied.min(axis=0) - 1) * coarse
     high_tight = grid.origin + (occupied.max(axis=0) + 1) * coarse
     fine = _grid(low_tight, high_tight, voxel_size)
     nodes = fine.node_positions()
+    # coarse field interpolated to the fine nodes; only nodes near its zero level need the real field
+    from scipy.ndimage import map_coordinates
+
     coords = ((nodes - grid.origin) / coarse).T
     values = map_coordinates(grid.field, coords, order=1, mode="nearest").astype(np.float32)
     band = np.flatnonzero(np.abs(values) < 2.5 * coarse)
@@ -269,6 +257,12 @@ def _fine_field(field_at, grid: HullGrid, inside: np.ndarray, voxel_size: float)
         pick = band[start : start + chunk]
         values[pick] = field_at(nodes[pick])
     fine.field = values.reshape(fine.field.shape)
+    if inflate > 0:
+        fine.field += np.float32(inflate)
+    # close the surface: the outermost layer of nodes is outside by construction
+    fine.field[[0, -1]] = -voxel_size
+    fine.field[:, [0, -1]] = -voxel_size
+    fine.field[:, :, [0, -1]] = -voxel_size
     return fine, nodes, band
 
 
@@ -473,25 +467,41 @@ def refine_top_by_photoconsistency(
     valid_columns = np.isfinite(top)
     if valid_columns.sum() < 10:
         return hull
-    surface = _fine_top(top, valid_columns, grid, oversample, max_slope_deg)
-    if surface.active.sum() < 10:
+    nx, ny = top.shape
+    fine_shape, step, fine_top, fine_valid, gx, gy = _fine_top_grid(top, valid_columns, grid, oversample)
+    normals = _height_field_normals(fine_top, step)
+    steep = normals[..., 2] < math.cos(math.radians(max_slope_deg))
+    active = fine_valid & ~steep
+    if active.sum() < 10:
         return hull
     names = [n for n in cam_from_world if n in images]
-    pairs = [
-        (names[i], names[(i + k) % len(names)])
-        for k in pair_offsets
-        for i in range(len(names))
-        if len(names) > 2 * k
-    ]
+    grey = {n: cv2.cvtColor(images[n], cv2.COLOR_RGB2GRAY).astype(np.float32) for n in names}
+    points_xy = np.stack([gx[active], gy[active]], axis=1)
+    top_active = fine_top[active].astype(np.float64)
+    facing = _facing_views(names, cam_from_world, points_xy, top_active, normals[active])
     depths = np.arange(0.0, max_depth + 1e-12, depth_step)
-    scores = _depth_scores(surface, depths, images, cam_from_world, camera_matrix, pairs, window, min_pairs)
-    cut, confident = _best_cuts(scores, depth_step, min_score)
-    column_cut, column_ok = _column_cuts(surface, cut, confident, oversample, smooth, valid_columns)
-    new_top = top - np.where(column_ok, column_cut, 0.0)
-    z_nodes = grid.origin[2] + grid.spacing * np.arange(field.shape[2])
-    cap = np.where(column_ok, new_top, np.inf)[:, :, None] - z_nodes[None, None, :]
-    np.minimum(field, cap.astype(np.float32), out=field)
-    vertices, faces = marching_tetrahedra(field, grid.origin, grid.spacing)
+    pairs = _ring_pairs(names, pair_offsets)
+    scores = _photoconsistency_scores(
+        depths,
+        points_xy,
+        top_active,
+        names,
+        grey,
+        cam_from_world,
+        camera_matrix,
+        active,
+        fine_shape,
+        facing,
+        pairs,
+        window,
+        min_pairs,
+    )
+    cut, confident = _best_cut_depths(scores, depths, depth_step, min_score)
+    cut_map = np.full(fine_shape, np.nan, np.float32)
+    cut_map[active] = np.where(confident, cut, np.nan)
+    column_cut, column_ok = _smoothed_column_cuts(cut_map, smooth, oversample, nx, ny, valid_columns)
+    _cap_columns(field, grid, top, column_ok, column_cut)
+    vertices, faces = marching_cubes(field, grid.origin, grid.spacing)
     refined = HullMesh(vertices, faces, None, HullGrid(grid.origin, grid.spacing, field))
     log.info(
         "top refinement",
@@ -504,20 +514,28 @@ def refine_top_by_photoconsistency(
     return refined
 
 
-@dataclass
-class _TopSurface:
-    """The hull's top on a grid ``oversample`` times finer than the hull's: heights, where it is
-    usable (inside the hull's columns, not steeper than the slope limit), and there: xy, z, normals."""
-
-    shape: tuple[int, int]
-    active: np.ndarray
-    points_xy: np.ndarray
-    z: np.ndarray
-    normals: np.ndarray
+def _ring_pairs(names: list[str], pair_offsets: tuple[int, ...]) -> list[tuple[str, str]]:
+    """View pairs ``k`` apart on the ring for every offset ``k`` the ring is long enough for."""
+    return [
+        (names[i], names[(i + k) % len(names)])
+        for k in pair_offsets
+        for i in range(len(names))
+        if len(names) > 2 * k
+    ]
 
 
-def _fine_top(top, valid_columns, grid: HullGrid, oversample: int, max_slope_deg: float) -> _TopSurface:
+def _cap_columns(field, grid: HullGrid, top, column_ok, column_cut) -> None:
+    """Lower the field's top in place to the cut height of every column with a confident cut."""
+    new_top = top - np.where(column_ok, column_cut, 0.0)
+    z_nodes = grid.origin[2] + grid.spacing * np.arange(field.shape[2])
+    cap = np.where(column_ok, new_top, np.inf)[:, :, None] - z_nodes[None, None, :]
+    np.minimum(field, cap.astype(np.float32), out=field)
+
+
+def _fine_top_grid(top: np.ndarray, valid_columns: np.ndarray, grid: HullGrid, oversample: int):
+    """The hull top resampled on a grid ``oversample`` times finer than the columns, with its x/y nodes."""
     filled = np.where(valid_columns, top, np.nanmin(top))
+    # fine ortho grid over the columns
     nx, ny = top.shape
     fine_shape = ((nx - 1) * oversample + 1, (ny - 1) * oversample + 1)
     step = grid.spacing / oversample
@@ -530,40 +548,51 @@ def _fine_top(top, valid_columns, grid: HullGrid, oversample: int, max_slope_deg
     xs = grid.origin[0] + step * np.arange(fine_shape[0])
     ys = grid.origin[1] + step * np.arange(fine_shape[1])
     gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    return fine_shape, step, fine_top, fine_valid, gx, gy
+
+
+def _height_field_normals(fine_top: np.ndarray, step: float) -> np.ndarray:
+    """Unit upward normals of a height field sampled every ``step`` metres."""
     slope_x, slope_y = np.gradient(fine_top.astype(np.float64), step)
     normals = np.stack([-slope_x, -slope_y, np.ones_like(slope_x)], axis=-1)
     normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
-    steep = normals[..., 2] < math.cos(math.radians(max_slope_deg))
-    active = fine_valid & ~steep
-    return _TopSurface(
-        fine_shape,
-        active,
-        np.stack([gx[active], gy[active]], axis=1),
-        fine_top[active].astype(np.float64),
-        normals[active],
-    )
+    return normals
 
 
-def _depth_scores(
-    surface: _TopSurface, depths, images, cam_from_world, camera_matrix, pairs, window, min_pairs
-):
-    """(depths, spots) mean ZNCC over the view pairs that both face a spot, at each depth below the
-    hull's top (-1 where fewer than ``min_pairs`` pairs see it)."""
-    names = [n for n in cam_from_world if n in images]
-    grey = {n: cv2.cvtColor(images[n], cv2.COLOR_RGB2GRAY).astype(np.float32) for n in names}
-    fx, fy, cx, cy = camera_matrix[0, 0], camera_matrix[1, 1], camera_matrix[0, 2], camera_matrix[1, 2]
-    # which views face each spot (the top is convex-ish: a normal test stands in for visibility)
+def _facing_views(names, cam_from_world, points_xy, top_active, normals_active) -> dict[str, np.ndarray]:
+    """Per view, which top points face it (the top is convex-ish: a normal test stands in for visibility)."""
     facing = {}
     for name in names:
         pose = cam_from_world[name]
         centre = -pose[:3, :3].T @ pose[:3, 3]
-        ray = centre - np.column_stack([surface.points_xy, surface.z])
+        ray = centre - np.column_stack([points_xy, top_active])
         ray /= np.linalg.norm(ray, axis=1, keepdims=True)
-        facing[name] = np.einsum("ij,ij->i", ray, surface.normals) > 0.3
-    scores = np.full((len(depths), len(surface.z)), -1.0, np.float32)
-    image_of = np.zeros(surface.shape, np.float32)
+        facing[name] = np.einsum("ij,ij->i", ray, normals_active) > 0.3
+    return facing
+
+
+def _photoconsistency_scores(
+    depths,
+    points_xy,
+    top_active,
+    names,
+    grey,
+    cam_from_world,
+    camera_matrix,
+    active,
+    shape,
+    facing,
+    pairs,
+    window,
+    min_pairs,
+) -> np.ndarray:
+    """Mean windowed ZNCC of the facing view pairs at every tested depth below every active top point."""
+    fx, fy, cx, cy = camera_matrix[0, 0], camera_matrix[1, 1], camera_matrix[0, 2], camera_matrix[1, 2]
+    scores = np.full((len(depths), len(top_active)), -1.0, np.float32)
+    image_of = np.zeros(shape, np.float32)
     for level, depth in enumerate(tqdm(depths, desc="top refinement", unit="level", leave=False)):
-        points = np.column_stack([surface.points_xy, surface.z - depth])
+        z = top_active - depth
+        points = np.column_stack([points_xy, z])
         ortho = {}
         for name in names:
             pose = cam_from_world[name]
@@ -571,44 +600,42 @@ def _depth_scores(
             u = fx * cam[:, 0] / cam[:, 2] + cx
             v = fy * cam[:, 1] / cam[:, 2] + cy
             image_of[:] = 0.0
-            image_of[surface.active] = _sample_image(grey[name], u, v)
+            image_of[active] = _sample_image(grey[name], u, v)
             ortho[name] = image_of.copy()
-        total = np.zeros(len(surface.z), np.float32)
-        count = np.zeros(len(surface.z), np.float32)
+        total = np.zeros(len(top_active), np.float32)
+        count = np.zeros(len(top_active), np.float32)
         for a, b in pairs:
             both = facing[a] & facing[b]
             if not both.any():
                 continue
-            similarity = _zncc(ortho[a], ortho[b], window)[surface.active]
+            similarity = _zncc(ortho[a], ortho[b], window)[active]
             total[both] += similarity[both]
             count[both] += 1
         scores[level] = np.where(count >= min_pairs, total / np.maximum(count, 1), -1.0)
     return scores
 
 
-def _best_cuts(scores: np.ndarray, depth_step: float, min_score: float) -> tuple[np.ndarray, np.ndarray]:
-    """(depth of the best score per spot, refined by a parabola through its neighbours; whether that
-    score is at least ``min_score``)."""
-    columns = np.arange(scores.shape[1])
+def _best_cut_depths(scores: np.ndarray, depths: np.ndarray, depth_step: float, min_score: float):
+    """Best-scoring cut depth per point (parabolic sub-step) and whether its score is confident."""
     best = np.argmax(scores, axis=0)
-    best_score = scores[best, columns]
-    left = scores[np.maximum(best - 1, 0), columns]
-    right = scores[np.minimum(best + 1, len(scores) - 1), columns]
+    best_score = scores[best, np.arange(len(best))]
+    # parabola through the neighbours of the best level for a sub-step depth
+    left = scores[np.maximum(best - 1, 0), np.arange(len(best))]
+    right = scores[np.minimum(best + 1, len(depths) - 1), np.arange(len(best))]
     curvature = left - 2 * best_score + right
     offset = np.where(
-        (best > 0) & (best < len(scores) - 1) & (curvature < 0),
+        (best > 0) & (best < len(depths) - 1) & (curvature < 0),
         0.5 * (left - right) / np.where(curvature < 0, curvature, -1.0),
         0.0,
     )
-    return (best + np.clip(offset, -0.5, 0.5)) * depth_step, best_score >= min_score
+    cut = (best + np.clip(offset, -0.5, 0.5)) * depth_step
+    confident = best_score >= min_score
+    return cut, confident
 
 
-def _column_cuts(surface: _TopSurface, cut, confident, oversample: int, smooth: int, valid_columns):
-    """(cut per hull column, where it is backed by confident spots): a robust smoothing (median of
-    the confident cuts around each column) brought back to the hull's grid."""
-    nx, ny = valid_columns.shape
-    cut_map = np.full(surface.shape, np.nan, np.float32)
-    cut_map[surface.active] = np.where(confident, cut, np.nan)
+def _smoothed_column_cuts(cut_map, smooth: int, oversample: int, nx: int, ny: int, valid_columns):
+    """Robustly smoothed cuts (median of the confident ones around) per hull column, and where to apply them."""
+    # robust smoothing: median of the confident cuts around each column
     cut_filled = np.where(np.isfinite(cut_map), cut_map, 0).astype(np.float32)
     weight = np.isfinite(cut_map).astype(np.float32)
     box = (smooth, smooth)
@@ -624,17 +651,4 @@ def _column_cuts(surface: _TopSurface, cut, confident, oversample: int, smooth: 
 
 
 def _sample_image(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    count = len(u)
-    width = 4096
-    rows = -(-count // width)
-    map_u = np.full(rows * width, -10.0, np.float32)
-    map_v = np.full(rows * width, -10.0, np.float32)
-    map_u[:count], map_v[:count] = u, v
-    values = cv2.remap(
-        image,
-        map_u.reshape(rows, width),
-        map_v.reshape(rows, width),
-        cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_REPLICATE,
-    )
-    return values.reshape(-1)[:count]
+    return sample_bilinear(image, np.column_stack([u, v]), outside="replicate", exact=False)

@@ -334,26 +334,17 @@ def refine_rig_by_silhouettes(
     may disagree: thin leaves vanish edge-on); Nelder-Mead from the match-based rig. Few matches on a
     weakly textured object leave the axis a few degrees off; the outlines pin it down. ``ray_masks``:
     where the rays may start (default: anywhere on the outline)."""
-    from scipy.optimize import minimize
-
+    rng = np.random.default_rng(seed)
     names = sorted(masks, key=lambda n: angles_deg[n])
     chosen = names[:: max(1, len(names) // ray_views)][:ray_views]
-    rays = _outline_rays(
-        masks, chosen, camera_matrix, pixels_per_view, np.random.default_rng(seed), ray_masks
-    )
-    cost = _silhouette_miss(
-        rig, masks, names, angles_deg, camera_matrix, rays, depth_samples, tolerated_misses
+    rays = _silhouette_edge_rays(masks, chosen, camera_matrix, pixels_per_view, rng, ray_masks)
+    depths = np.linspace(0.3, 2.0, depth_samples) * rig.distance
+    cost = _silhouette_miss_cost(
+        rig, masks, angles_deg, names, camera_matrix, rays, depths, depth_samples, tolerated_misses
     )
     start = rig_params(rig.cam_from_table_at_zero)
     before = cost(start)
-    step = math.radians(2.0)
-    simplex = np.array([start, start + [step, 0, 0], start + [0, step, 0], start + [0, 0, step]])
-    fit = minimize(
-        cost,
-        start,
-        method="Nelder-Mead",
-        options={"initial_simplex": simplex, "xatol": math.radians(0.02), "fatol": 1e-7, "maxfev": 150},
-    )
+    fit = _nelder_mead_from_rig(cost, start)
     pose = rig_from_params(fit.x, rig.distance)
     change = math.degrees(math.acos(np.clip(pose[:3, 2] @ rig.axis_in_camera, -1.0, 1.0)))
     log.info(
@@ -368,17 +359,17 @@ def refine_rig_by_silhouettes(
     )
 
 
-def _outline_rays(
-    masks, chosen, camera_matrix, pixels_per_view: int, rng, ray_masks=None
+def _silhouette_edge_rays(
+    masks, chosen, camera_matrix, pixels_per_view, rng, ray_masks=None
 ) -> dict[str, np.ndarray]:
-    """Camera-frame directions through up to ``pixels_per_view`` object pixels within 2 px of the
-    outline (and inside ``ray_masks`` when given), per chosen view."""
+    """Camera-frame ray directions through random object pixels within 2 px of each chosen view's
+    outline (and inside ``ray_masks`` when given)."""
     kernel = np.ones((5, 5), np.uint8)
     k_inv = np.linalg.inv(camera_matrix)
     rays = {}
     for name in chosen:
         mask = (np.asarray(masks[name]) > 0).astype(np.uint8)
-        edge = mask & (1 - cv2.erode(mask, kernel))
+        edge = mask & (1 - cv2.erode(mask, kernel))  # object pixels within 2 px of the outline
         if ray_masks is not None:
             edge &= np.asarray(ray_masks[name]).astype(np.uint8)
         v, u = np.nonzero(edge)
@@ -389,13 +380,13 @@ def _outline_rays(
     return rays
 
 
-def _silhouette_miss(rig, masks, names, angles_deg, camera_matrix, rays, depth_samples, tolerated_misses):
-    """The cost of rig parameters: rms over the outline rays of how far (metric) each misses the
-    visual hull of the other views at its best depth."""
+def _silhouette_miss_cost(
+    rig, masks, angles_deg, names, camera_matrix, rays, depths, depth_samples, tolerated_misses
+):
+    """The silhouette-coherence cost of rig parameters: RMS metric miss of the edge rays."""
     from host.dense import _sample, _signed_distance_px
     from host.sfm import turntable_cam_from_table
 
-    depths = np.linspace(0.3, 2.0, depth_samples) * rig.distance
     signed = {n: _signed_distance_px(masks[n]) for n in names}  # pixels, > 0 inside
     fx, fy, cx, cy = camera_matrix[0, 0], camera_matrix[1, 1], camera_matrix[0, 2], camera_matrix[1, 2]
     focal = 0.5 * (fx + fy)
@@ -427,6 +418,20 @@ def _silhouette_miss(rig, masks, names, angles_deg, camera_matrix, rays, depth_s
         return math.sqrt(total / max(count, 1))
 
     return cost
+
+
+def _nelder_mead_from_rig(cost, start: np.ndarray):
+    """Minimise ``cost`` by Nelder-Mead from ``start`` on a 2-degree initial simplex."""
+    from scipy.optimize import minimize
+
+    step = math.radians(2.0)
+    simplex = np.array([start, start + [step, 0, 0], start + [0, step, 0], start + [0, 0, step]])
+    return minimize(
+        cost,
+        start,
+        method="Nelder-Mead",
+        options={"initial_simplex": simplex, "xatol": math.radians(0.02), "fatol": 1e-7, "maxfev": 150},
+    )
 
 
 def turntable_axis_from_centres(centres: np.ndarray, angles_deg: Sequence[float] | None = None) -> dict:
