@@ -1,15 +1,20 @@
 """Robustness of every host pipeline on randomised simulated scenes the pipelines were not tuned on.
 
-    python bench/robustness_bench.py [--pipelines turntable,stems,thermal] [--seeds 2000-2019] [--quick]
+    python bench/robustness_bench.py [--only turntable,stems,thermal] [--seeds 3000-3019] [--quick]
+    python bench/robustness_bench.py --only tuber          # the turntable's tuber part alone
+    python bench/robustness_bench.py --only plant          # ... its plant part (rim, pose-less scale)
+    python bench/robustness_bench.py --rows saved.jsonl    # the tables of rows printed before
 
 Each pipeline is a module ``bench/robustness/<name>.py`` with ``run(seeds, quick) -> rows`` (one row
 per seed and metric: pipeline, seed, metric, value, truth, error, goal, within_goal, flagged, reason)
-and its own ``TUNING_SEEDS`` and ``REPORT_SEEDS``; the bench loads whichever modules exist, runs them
-on their report seeds (or ``--seeds``), refuses seeds that overlap the tuning seeds, and prints per
-pipeline and metric: every seed's error, the distribution of |error| (median / p90 / max), the share
-within the goal, and for each result outside its goal whether it was flagged. The last line counts
-the unflagged failures (the worst defect: a wrong number marked trustworthy); the exit code is 1 when
-there is any.
+and its own ``TUNING_SEEDS`` and ``REPORT_SEEDS`` (the split of bench/robustness/seeds.py); the bench
+loads whichever modules exist, runs them on their report seeds (or ``--seeds``), refuses seeds that
+overlap the tuning seeds, and prints per pipeline and metric: every seed's error, the distribution of
+|error| (median / p90 / max), the share within the goal, and for each result outside its goal whether
+it was flagged. Stems are grouped per pipeline (one row per stem; how many were found). The last line
+counts the unflagged failures (the worst defect: a wrong number marked trustworthy); the exit code is 1
+when there is any. Every row also goes to stderr as a JSON line (the turntable's as soon as measured,
+the others' when their pipeline ends), which ``--rows`` reads back.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ import structlog
 
 HERE = Path(__file__).resolve().parent
 PIPELINES = ("turntable", "stems", "thermal")
+PARTS = {"tuber": ("turntable", "tuber"), "plant": ("turntable", "plant")}  # --only tuber / plant
 
 
 def _load(name: str):
@@ -71,13 +77,19 @@ def _scaled(metric: str, value: float) -> str:
     return f"{value:+.4f}"
 
 
+def _group(metric: str) -> str:
+    """The table a row goes to: one per stem would be a table per stem ("diameter_mm stem3")."""
+    return metric.split()[0] if metric.startswith(("diameter_mm", "spurious_stem", "pair")) else metric
+
+
 def print_table(rows: list[dict]) -> int:
     """Per-seed errors, distribution and flags of one pipeline's rows; returns the unflagged failures."""
     unflagged = 0
-    for metric in dict.fromkeys(r["metric"] for r in rows):
-        mine = [r for r in rows if r["metric"] == metric]
+    for metric in dict.fromkeys(_group(r["metric"]) for r in rows):
+        mine = [r for r in rows if _group(r["metric"]) == metric]
         errors = np.array([abs(r["error"]) for r in mine if r["error"] is not None])
         within = sum(r["within_goal"] for r in mine)
+        found = sum(r["value"] is not None for r in mine)
         failures = [r for r in mine if not r["within_goal"]]
         bad = [r for r in failures if not r["flagged"]]
         unflagged += len(bad)
@@ -89,7 +101,8 @@ def print_table(rows: list[dict]) -> int:
             if len(errors)
             else "no values"
         )
-        print(f"  {metric:<30} goal {goal:>7}  {within}/{len(mine)} within  |error| {dist}")
+        measured = "" if found == len(mine) else f"  ({found}/{len(mine)} measured)"
+        print(f"  {metric:<30} goal {goal:>7}  {within}/{len(mine)} within  |error| {dist}{measured}")
         per_seed = "  ".join(
             f"{r['seed']}:{_scaled(metric, r['error'])}{'' if r['within_goal'] else ('F' if r['flagged'] else '!')}"
             for r in mine
@@ -105,7 +118,13 @@ def print_table(rows: list[dict]) -> int:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--pipelines", default=",".join(PIPELINES))
+    parser.add_argument(
+        "--only",
+        "--pipelines",
+        dest="only",
+        default=",".join(PIPELINES),
+        help=f"comma-separated: {', '.join(PIPELINES)}, or a turntable part ({', '.join(PARTS)})",
+    )
     parser.add_argument("--seeds", help="e.g. 2000-2019 or 1,2,3 (default: each pipeline's report seeds)")
     parser.add_argument("--quick", action="store_true", help="smaller runs, for a first look")
     parser.add_argument("--rows", type=Path, help="print the tables of rows saved before (JSON lines)")
@@ -126,18 +145,37 @@ def main() -> int:
     logging.disable(logging.WARNING)
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.ERROR))
     total_unflagged, ran = 0, 0
-    for name in args.pipelines.split(","):
-        module = _load(name.strip())
+    chosen = [name.strip() for name in args.only.split(",") if name.strip()]
+    unknown = [name for name in chosen if name not in PIPELINES and name not in PARTS]
+    if unknown:
+        print(f"error: --only {','.join(unknown)}: not one of {', '.join((*PIPELINES, *PARTS))}")
+        return 2
+    runs: dict[str, tuple[str, ...] | None] = {}  # pipeline -> turntable parts (None: all)
+    for name in chosen:
+        pipeline, part = PARTS.get(name, (name, None))
+        if part is None:
+            runs[pipeline] = None
+        elif pipeline not in runs or runs[pipeline] is not None:
+            runs[pipeline] = (*(runs.get(pipeline) or ()), part)
+    for name, parts in runs.items():
+        module = _load(name)
         if module is None:
             print(f"{name}: no bench/robustness/{name}.py, skipped")
             continue
-        seeds = _seeds(args.seeds) if args.seeds else list(module.REPORT_SEEDS)
+        try:
+            seeds = _seeds(args.seeds) if args.seeds else list(module.REPORT_SEEDS)
+        except ValueError:
+            print(f"error: --seeds {args.seeds!r}: expected e.g. 3000-3019 or 1,2,3")
+            return 2
         overlap = sorted(set(seeds) & set(module.TUNING_SEEDS))
         if overlap:
             print(f"{name}: seeds {overlap} were used for tuning; report on others")
             return 2
         start = time.perf_counter()
-        rows = module.run(seeds, quick=args.quick)
+        rows = module.run(seeds, quick=args.quick, **({"parts": parts} if parts else {}))
+        if name != "turntable":  # the turntable module prints its rows as it goes
+            for row in rows:
+                print(json.dumps(row, default=float), file=sys.stderr, flush=True)
         seconds = time.perf_counter() - start
         print(
             f"\n{name}: tuning seeds {_ranges(module.TUNING_SEEDS)} ({len(module.TUNING_SEEDS)}), "

@@ -2,7 +2,10 @@
 the pot's rim, and the pose-less scale from the pot prior; per result, whether it was flagged.
 
     python bench/robustness/turntable.py             # tuning seeds, then the report seeds
-    python bench/robustness/turntable.py --quick     # 12 views, fewer seeds
+    python bench/robustness/turntable.py --quick     # 16 views, fewer seeds
+    python bench/robustness/turntable.py --tuning-seeds --report-seeds 3000 3001 --parts plant
+
+The tables of the issue (distribution, flags) come from ``bench/robustness_bench.py --only turntable``.
 
 Each seed renders the ``tuber`` and ``potted_plant`` scenes with ``varied=True`` (skins pale yellow to
 red and purple with soil patches; pots of any colour; any light box, table shade, key-light direction
@@ -160,20 +163,27 @@ def run(seeds: list[int], quick: bool = False, workers: int = 2, parts=("tuber",
     return sorted(rows, key=lambda r: (r["metric"].split()[0], r["seed"]))
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     import argparse
 
+    from bench.robustness.seeds import add_seed_arguments, chosen_seeds
+
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--seeds", help="comma-separated seeds (default: tuning, then report seeds)")
+    add_seed_arguments(parser, "16 views, 2 tuning and 5 report seeds")
     parser.add_argument("--parts", default="tuber,plant", help="tuber, plant (the plant includes pose-less)")
-    args = parser.parse_args()
-    seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else TUNING_SEEDS + REPORT_SEEDS
-    for row in run(seeds, args.quick, parts=tuple(args.parts.split(","))):
-        error = "-" if row["error"] is None else f"{row['error']:+.4f}"
-        print(
-            f"{row['seed']:>5} {row['metric']:<32} {error:>9} ok={row['within_goal']} flagged={row['flagged']}"
-        )
+    args = parser.parse_args(argv)
+    parts = tuple(p.strip() for p in args.parts.split(","))
+    if not set(parts) <= {"tuber", "plant"}:
+        raise SystemExit(f"error: --parts {args.parts!r}: tuber and/or plant")
+    tuning, report = chosen_seeds(args, TUNING_SEEDS, REPORT_SEEDS, 2, 5)
+    for title, seeds in (("tuning", tuning), ("report", report)):
+        print(f"{title} seeds {seeds}")
+        for row in run(seeds, args.quick, parts=parts):
+            error = "-" if row["error"] is None else f"{row['error']:+.4f}"
+            print(
+                f"{row['seed']:>5} {row['metric']:<32} {error:>9} ok={row['within_goal']} "
+                f"flagged={row['flagged']}"
+            )
     return 0
 
 
