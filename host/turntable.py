@@ -68,7 +68,8 @@ from host.turntable_checks import (
     check_underside,
     check_underside_support,
 )
-from host.turntable_masks import learnt_object_masks
+from host.turntable_masks import TableTop, find_table, learnt_object_masks
+from host.turntable_table import fit_table_with_rig, static_region
 
 __all__ = [
     "TurntableOptions",
@@ -84,6 +85,11 @@ log = structlog.get_logger()
 
 # what the SfM sees (object and turntable, not the static light box); no opening: leaves seen edge-on
 # are a pixel or two wide
+# pose-less table fit (host.turntable_table): the share of its circles' points on the outline and their
+# rms distance; the default plant's fit: 71 % and 0.64 px
+MIN_TABLE_SUPPORT = 0.5
+POT_CLIP_M = 0.02
+MAX_TABLE_RMS_PX = 1.2
 SCENE_MASK = MaskConfig(
     rules=("not_background",), background_delta_e=12.0, open_radius=0, keep_fraction=0.0, fill_holes=True
 )
@@ -208,19 +214,12 @@ def process_turntable_views(
     with _timed(times, "sfm"):
         sfm = _sparse_model(image_root, views, scene_masks, posed, options, quality)
     with _timed(times, "masks"):
-        if not posed and sfm.turntable_rig.source == "matches":
-            # the rig fitted to few matches is refined on the outlines of what turns, before the
-            # table (found from its far edge on these poses) seeds the masks' colours; then once
-            # more on the object's own outlines, and the masks are learnt again on those poses
-            _refine_rig(sfm, views, scene_masks)
-            object_masks, _ = _object_masks(views, scene_masks, sfm, kind, posed)
-            _refine_rig(sfm, views, object_masks, moving_only=False)
-        object_masks, mask_report = _object_masks(views, scene_masks, sfm, kind, posed)
+        object_masks, mask_report, table = _masks_on_final_poses(views, scene_masks, sfm, kind, posed)
         quality += mask_report.problems
         first = next(v for v in views if v.name in object_masks)
         save_mask_overlay(first.image, object_masks[first.name], products / "mask_first_view.png")
     with _timed(times, "sfm"):
-        scale_summary = None if posed else _make_metric(sfm, views, object_masks, options, quality)
+        scale_summary = None if posed else _make_metric(sfm, views, object_masks, options, quality, table)
     quality += [f"sfm/{q}" for q in sfm.quality]
     save_sfm_products(sfm, products, "sparse")
     with _timed(times, "levelling"):
@@ -233,28 +232,23 @@ def process_turntable_views(
         hull = _dense_hull(images, masks_used, poses, sfm, floor, kind, posed, options)
     with _timed(times, "traits"):
         summary: dict[str, Any] = {"kind": kind, "views": len(views), "largest_gap_deg": gap}
-        if kind == "tuber":
-            traits, cloud_points, cloud_colors = _tuber_results(
-                hull, sfm, masks_used, poses, options, products, summary, quality
-            )
-        else:
-            traits, cloud_points, cloud_colors = _plant_results(
-                hull, masks_used, poses, intrinsics, options, floor, summary, quality
-            )
-        summary["masks"] = mask_report.summary()
-        if kind == "tuber":
-            summary["masks"]["outline_edges"] = check_outline_edges(
-                images, masks_used, scene_masks, options, quality
-            )
+        traits = _results(
+            hull,
+            sfm,
+            masks_used,
+            scene_masks,
+            poses,
+            images,
+            kind,
+            options,
+            floor,
+            products,
+            summary,
+            quality,
+        )
+        summary["masks"] = {**mask_report.summary(), **summary.get("masks", {})}
         summary["silhouettes"] = check_silhouettes(
             hull, masks_used, poses, intrinsics, kind, options, quality
-        )
-        write_ply(products / "dense.ply", cloud_points, cloud_colors)
-        plot_three_sides(
-            cloud_points,
-            cloud_colors,
-            products / "dense.png",
-            title=f"{kind}: visual hull, {len(cloud_points)} points",
         )
     summary["traits"] = traits
     summary["sfm"] = sfm.summary()
@@ -275,6 +269,53 @@ def process_turntable_views(
         **{k: v for k, v in traits.items() if isinstance(v, float)},
     )
     return summary
+
+
+def _masks_on_final_poses(views, scene_masks, sfm, kind: str, posed: bool):
+    """Object masks on the final poses. Pose-less runs: the rig fitted to few matches is refined on
+    the outlines of what turns, then fitted together with the table top to the table's outline
+    (host.turntable_table); that table bounds the object and seeds the masks' colours (its ring and
+    side are not the object)."""
+    table = None
+    if not posed and sfm.turntable_rig.source == "matches":
+        _refine_rig(sfm, views, scene_masks)
+        table = _fit_table(sfm, views, scene_masks)
+    masks, report = _object_masks(views, scene_masks, sfm, kind, posed, table)
+    if table is not None:
+        report.table_fit = table.fit_summary
+        if table.fit_summary["support"] < MIN_TABLE_SUPPORT or table.fit_summary["rms_px"] > MAX_TABLE_RMS_PX:
+            report.problems.append(
+                f"pose-less table: its outline fits the rig poorly (support {table.fit_summary['support']:.0%}, "
+                f"rms {table.fit_summary['rms_px']:.2f} px; want >= {MIN_TABLE_SUPPORT:.0%}, <= "
+                f"{MAX_TABLE_RMS_PX} px): rig and scale uncertain"
+            )
+    return masks, report, table
+
+
+def _results(
+    hull, sfm, masks, scene_masks, poses, images, kind, options, floor, products: Path, summary, quality
+) -> dict:
+    """Traits of the hull and the checks of its kind; writes the dense cloud and its picture."""
+    intrinsics = sfm.intrinsics
+    if kind == "tuber":
+        traits, cloud_points, cloud_colors = _tuber_results(
+            hull, sfm, masks, poses, options, products, summary, quality
+        )
+        summary["masks"] = {
+            "outline_edges": check_outline_edges(images, masks, scene_masks, options, quality)
+        }
+    else:
+        traits, cloud_points, cloud_colors = _plant_results(
+            hull, masks, poses, intrinsics, options, floor, summary, quality
+        )
+    write_ply(products / "dense.ply", cloud_points, cloud_colors)
+    plot_three_sides(
+        cloud_points,
+        cloud_colors,
+        products / "dense.png",
+        title=f"{kind}: visual hull, {len(cloud_points)} points",
+    )
+    return traits
 
 
 @contextmanager
@@ -411,7 +452,7 @@ def _plant_results(hull, masks, poses, intrinsics, options, floor, summary: dict
     return traits, cloud_points, cloud_colors
 
 
-def _object_masks(views, scene_masks, sfm, kind: str, posed: bool):
+def _object_masks(views, scene_masks, sfm, kind: str, posed: bool, table=None):
     """Object masks of the registered views, learnt from the run's own geometry and colours
     (host.turntable_masks): for plants everything on the table (pot, soil, plant), for tubers the tuber."""
     poses = {v.name: sfm.cam_from_world[v.name] for v in views if v.name in sfm.cam_from_world}
@@ -424,6 +465,7 @@ def _object_masks(views, scene_masks, sfm, kind: str, posed: bool):
             sfm.points,
             posed=posed,
             thin_parts=kind == "plant",
+            table=table,
         )
     except ReconstructionError as error:
         raise ReconstructionError(f"turntable/masks: {error}") from None
@@ -439,7 +481,6 @@ def _refine_rig(sfm, views, scene_masks, moving_only: bool = True) -> None:
     masks = {n: scene_masks[n] for n in angles}
     static = np.mean([m for m in masks.values()], axis=0) >= 0.9
     moving = cv2.dilate(static.astype(np.uint8), np.ones((7, 7), np.uint8)) == 0
-    old = sfm.turntable_rig.cam_from_table_at_zero
     rig = refine_rig_by_silhouettes(
         sfm.turntable_rig,
         masks,
@@ -447,14 +488,45 @@ def _refine_rig(sfm, views, scene_masks, moving_only: bool = True) -> None:
         sfm.intrinsics.matrix,
         ray_masks={n: moving for n in masks} if moving_only and moving.sum() > 0 else None,
     )
-    sfm.turntable_rig = rig
-    moved = np.linalg.inv(rig.cam_from_table_at_zero) @ old
+    _set_rig(sfm, rig, angles)
+
+
+def _set_rig(sfm, rig, angles: dict[str, float]) -> None:
+    """A new rig becomes every view's pose; the sparse points, triangulated on the old one, move
+    with it as the first camera sees them."""
+    moved = np.linalg.inv(rig.cam_from_table_at_zero) @ sfm.turntable_rig.cam_from_table_at_zero
     sfm.points = sfm.points @ moved[:3, :3].T + moved[:3, 3]
+    sfm.turntable_rig = rig
     for name, angle in angles.items():
         sfm.cam_from_world[name] = turntable_cam_from_table(rig.cam_from_table_at_zero, angle)
 
 
-def _make_metric(sfm, views, object_masks, options: TurntableOptions, quality: list[str]) -> dict:
+def _fit_table(sfm, views, scene_masks) -> TableTop | None:
+    """Pose-less runs: the table top found by its far edge on the current rig, then fitted together
+    with the rig to the table's outline and the edge between its lit top and its side (the median
+    of the views: what turns with the table averages away, the round table stays); the fitted rig
+    becomes every view's pose. None (rig kept) when no table edge is found."""
+    angles = {v.name: v.angle_deg for v in views if v.name in sfm.cam_from_world and v.name in scene_masks}
+    poses = {n: sfm.cam_from_world[n] for n in angles}
+    matrix = sfm.intrinsics.matrix
+    start = find_table(scene_masks, poses, matrix, posed=False)
+    if start is None:
+        log.info("pose-less table not found by its far edge; rig kept")
+        return None
+    grey = np.median(
+        np.stack([cv2.cvtColor(v.image, cv2.COLOR_RGB2GRAY) for v in views if v.name in angles]), axis=0
+    ).astype(np.uint8)
+    edges = cv2.Canny(cv2.GaussianBlur(grey, (0, 0), 1.0), 10, 30) > 0
+    static = static_region({n: scene_masks[n] for n in angles})
+    fit = fit_table_with_rig(static, sfm.turntable_rig, matrix, start.z, start.radius, edges=edges)
+    _set_rig(sfm, fit.rig, angles)
+    # the fit holds the table's height to a few millimetres: it bounds the object with a margin
+    return TableTop(fit.z, fit.radius, start.unit, bounds=True, margin=0.012, fit_summary=fit.summary())
+
+
+def _make_metric(
+    sfm, views, object_masks, options: TurntableOptions, quality: list[str], table: TableTop | None = None
+) -> dict:
     """Scale a pose-less model (turntable frame up to scale, origin at the camera's height) into
     metres with the table top at z = 0, in place: from printed markers when they are seen, else from
     the pot's prior size."""
@@ -476,15 +548,17 @@ def _make_metric(sfm, views, object_masks, options: TurntableOptions, quality: l
             problems.append(str(error))
     if estimate is None and prior.has_pot:
         try:
-            pot_hull = _pot_hull_unscaled(sfm, object_masks)
+            pot_hull = _pot_hull_unscaled(sfm, object_masks, table)
             pot = find_pot(pot_hull)
             estimate = scale_from_object_prior(
                 pot_surface(pot_hull, pot), prior.pot_diameter_m, prior.pot_height_m
             )
             table_z = estimate.details["table_z_model"]
             quality += [f"scale/{problem}" for problem in pot.problems]
-            # the hull's own foot (a pot stands on the table) against the prior's height
-            foot_gap = (pot.foot_z - table_z) * estimate.scale
+            # the hull's own foot (a pot stands on the table), or the table fitted with the rig (the
+            # clipped hull has no foot), against where the prior's height puts the table
+            foot_z = table.z if table is not None and table.bounds else pot.foot_z
+            foot_gap = (foot_z - table_z) * estimate.scale
             estimate.details["pot_foot_gap_m"] = foot_gap
             if abs(foot_gap) > options.max_pot_foot_gap_m:
                 quality.append(
@@ -518,8 +592,10 @@ def _make_metric(sfm, views, object_masks, options: TurntableOptions, quality: l
     }
 
 
-def _pot_hull_unscaled(sfm, object_masks) -> HullMesh:
-    """Visual hull of everything on the table in the model's own units (no table plane to clip at)."""
+def _pot_hull_unscaled(sfm, object_masks, table: TableTop | None = None) -> HullMesh:
+    """Visual hull of everything on the table in the model's own units. A table fitted with the rig
+    clips it POT_CLIP_M (metres' worth) above its top: the table's shaded ring around the pot's foot,
+    whose colour the table's seeds may not explain, then cannot widen the pot's lowest slices."""
     masks = {n: object_masks[n] for n in sfm.cam_from_world if n in object_masks}
     if len(masks) < 3:
         raise ReconstructionError(f"scale/pot: object masks in only {len(masks)} registered views")
@@ -530,8 +606,14 @@ def _pot_hull_unscaled(sfm, object_masks) -> HullMesh:
         np.array([-0.3, -0.3, -1.2]) * distance + [0, 0, height],
         np.array([0.3, 0.3, 0.0]) * distance + [0, 0, height],
     )
+    floor = None
+    if table is not None and table.bounds:
+        floor = (np.array([0.0, 0.0, 1.0]), -(table.z + POT_CLIP_M * table.unit))
+        bounds[0][2] = max(bounds[0][2], table.z)
     poses = {n: sfm.cam_from_world[n] for n in masks}
-    return visual_hull(masks, poses, sfm.intrinsics.matrix, bounds, distance / 400.0, max_grow=4)
+    return visual_hull(
+        masks, poses, sfm.intrinsics.matrix, bounds, distance / 400.0, max_grow=4, floor_plane=floor
+    )
 
 
 def _scale_model(sfm, scale: float, table_z: float) -> None:

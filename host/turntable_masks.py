@@ -17,7 +17,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -52,6 +52,7 @@ class MaskReport:
     views_grown: int
     most_grown_px: int
     problems: list[str]
+    table_fit: dict | None = None  # pose-less runs: the table fitted with the rig
 
     def summary(self) -> dict:
         return {
@@ -63,6 +64,7 @@ class MaskReport:
             "outside_share_after_max": round(self.outside_share_after, 4),
             "views_grown": self.views_grown,
             "most_grown_px": self.most_grown_px,
+            **({"table_fit": self.table_fit} if self.table_fit else {}),
         }
 
 
@@ -88,6 +90,12 @@ class TableTop:
     z: float
     radius: float
     unit: float
+    # whether the table bounds the object (points above it, the box not below it) and by how much
+    # (metres' worth): a posed model's z = 0 and a table fitted with the rig do; a far edge found on
+    # a rig that may be off only seeds colours
+    bounds: bool = True
+    margin: float = 0.004
+    fit_summary: dict | None = field(default=None, compare=False)  # a table fitted with the rig
 
 
 def object_points(points: np.ndarray, table: TableTop | None) -> np.ndarray:
@@ -95,7 +103,7 @@ def object_points(points: np.ndarray, table: TableTop | None) -> np.ndarray:
     but the outer 2 % on each axis."""
     points = np.asarray(points, np.float64)
     if table is not None:
-        points = points[points[:, 2] > table.z + 0.004 * table.unit]
+        points = points[points[:, 2] > table.z + table.margin * table.unit]
     if len(points) < 20:
         raise ReconstructionError(f"masks/geometry: only {len(points)} sparse points on the object (need 20)")
     # badly triangulated points (few matches on weak texture) would blow the object's box up to the
@@ -112,7 +120,7 @@ def object_box(points: np.ndarray, table: TableTop | None) -> tuple[np.ndarray, 
     margin = 0.25 * (high - low).max() + (0.01 * table.unit if table is not None else 0.0)
     low, high = low - margin, high + margin
     if table is not None:
-        low[2] = max(low[2], table.z - 0.002 * table.unit)
+        low[2] = max(low[2], table.z - max(0.002, table.margin - 0.002) * table.unit)
     return low, high
 
 
@@ -191,7 +199,7 @@ def far_edge_fit(
         return None
     good = np.argwhere(scores >= max(min_score, 0.5 * scores.max()))
     k, j = good[np.argmax(radii[good[:, 1]])]
-    return TableTop(float(heights[k]), float(radii[j]), unit)
+    return TableTop(float(heights[k]), float(radii[j]), unit, bounds=False)
 
 
 def _far_edge_score(scene_masks, poses, matrix, z: float, radii: np.ndarray, name: str, step_px: float = 3.0):
@@ -266,55 +274,19 @@ def learnt_object_masks(
     *,
     posed: bool,
     thin_parts: bool,
+    table: TableTop | None = None,
 ) -> tuple[dict[str, np.ndarray], MaskReport]:
     """Object masks of the registered views (see the module doc). ``thin_parts``: plants (leaves seen
     edge-on are a pixel wide: no opening, no hole filling); otherwise a compact object (a tuber:
-    structures much thinner than it, a pin holding it, are opened away)."""
-    table = find_table(scene_masks, poses, matrix, posed)
-    # a pose-less table is found from its far edge to a few millimetres on a rig that may still be a
-    # little off (and the sim's truth is not there to say): it seeds the table's colours, bounds nothing
-    bounding_table = table if posed else None
-    points = object_points(sparse_points, bounding_table)
-    box = object_box(points, bounding_table)
-    # where the object may hide the table's ring (the ring's seeds skip it): the object's box above
-    # the table (unclamped, a pose-less box spans the whole table and would leave no seeds)
-    points_box = box if posed or table is None else object_box(points, table)
-    rng = np.random.default_rng(0)
-    if bounding_table is not None and len(points) < WEAK_SFM_POINTS:
-        # a few badly triangulated points bound nothing: whatever stands on the table top may be object
-        r, z = table.radius, table.z
-        box = (np.array([-r, -r, z - 0.002 * table.unit]), np.array([r, r, max(box[1][2], z + 4 * r)]))
-
-    def some(pixels: np.ndarray, n: int) -> np.ndarray:
-        return pixels[rng.choice(len(pixels), min(len(pixels), n), replace=False)] if len(pixels) else pixels
-
-    projected, regions, point_samples, sky_samples, other_samples = {}, {}, [], [], []
-    for name, pose in poses.items():
-        image = images[name]
-        uv, _ = project(points, pose, matrix)
-        projected[name] = uv
-        regions[name] = box_region(image.shape[:2], box, pose, matrix)
-        point_samples.append(_pixels_at(image, uv))
-        other_samples.append(some(image[~regions[name]], 3000))
-        if table is not None:
-            # not background and not where the table can be: the object seen against the light box
-            # (leaves above the table's horizon); the outer ring of the table top: the table itself
-            # the side's seeds: pose-less runs only (where nothing else keeps the table out; on the
-            # default posed tuber they cost ~0.15 % of volume)
-            covered, table_ring = _table_regions(image.shape[:2], pose, matrix, table, side=not posed)
-            sky_samples.append(some(image[scene_masks[name] & ~covered], 1500))
-            # the object standing on the table hides the ring's far side: where the object's own
-            # points' box is seen, the ring's pixels may be the object (its lit side taught to "other"
-            # would cut it out of every view it faces)
-            table_ring &= scene_masks[name]
-            if points_box is not None:
-                table_ring &= ~box_region(image.shape[:2], points_box, pose, matrix)
-            other_samples.append(some(image[table_ring], 1500))
-    sky = np.concatenate(sky_samples) if sky_samples else np.zeros((0, 3), np.uint8)
-    # few sparse points (SfM fell back to the priors) are often badly triangulated ones that land on
-    # the table: then the object's colours come from where it is seen against the box alone
-    seeds = [sky] if len(points) < WEAK_SFM_POINTS and len(sky) >= 500 else [*point_samples, sky]
-    colours = learn_scene_colours(np.concatenate(seeds), np.concatenate(other_samples))
+    structures much thinner than it, a pin holding it, are opened away). ``table``: the table top
+    when already found (pose-less runs: fitted with the rig, host.turntable_table)."""
+    table = table or find_table(scene_masks, poses, matrix, posed)
+    points, box, points_box = _object_geometry(sparse_points, table, posed)
+    projected = {name: project(points, pose, matrix)[0] for name, pose in poses.items()}
+    regions = {name: box_region(images[name].shape[:2], box, pose, matrix) for name, pose in poses.items()}
+    colours = _learn_colours(
+        images, scene_masks, poses, matrix, table, posed, points, projected, regions, points_box
+    )
     masks = {}
     for name in poses:
         image = images[name]
@@ -328,12 +300,75 @@ def learnt_object_masks(
             fill_holes=not thin_parts,
             keep_fraction=0.002 if thin_parts else 0.05,
         )
+    report = _grow_and_check(masks, projected, regions, scene_masks)
+    report.colour_samples = (colours.object_samples, colours.other_samples)
+    return masks, report
+
+
+def _object_geometry(sparse_points: np.ndarray, table: TableTop | None, posed: bool):
+    """(object points, the box the object can be in, the box of its points above the table)."""
+    bounding_table = table if table is not None and table.bounds else None
+    points = object_points(sparse_points, bounding_table)
+    box = object_box(points, bounding_table)
+    # where the object may hide the table's ring (the ring's seeds skip it): the object's box above
+    # the table (unclamped, a pose-less box spans the whole table and would leave no seeds)
+    points_box = box if bounding_table is not None or table is None else object_box(points, table)
+    if bounding_table is not None and len(points) < WEAK_SFM_POINTS:
+        # a few badly triangulated points bound nothing: whatever stands on the table top may be object
+        r, z = table.radius, table.z
+        box = (
+            np.array([-r, -r, z - max(0.002, table.margin - 0.002) * table.unit]),
+            np.array([r, r, max(box[1][2], z + 4 * r)]),
+        )
+    return points, box, points_box
+
+
+def _learn_colours(images, scene_masks, poses, matrix, table, posed, points, projected, regions, points_box):
+    """Lab mixtures of "object" (where its sparse points project; where it is seen against the light
+    box above the table's horizon) and "other" (outside the box's image; the table's outer ring and,
+    pose-less, its side)."""
+    rng = np.random.default_rng(0)
+
+    def some(pixels: np.ndarray, n: int) -> np.ndarray:
+        return pixels[rng.choice(len(pixels), min(len(pixels), n), replace=False)] if len(pixels) else pixels
+
+    point_samples, sky_samples, other_samples = [], [], []
+    for name, pose in poses.items():
+        image = images[name]
+        point_samples.append(_pixels_at(image, projected[name]))
+        other_samples.append(some(image[~regions[name]], 3000))
+        if table is None:
+            continue
+        # not background and not where the table can be: the object seen against the light box
+        # (leaves above the table's horizon); the outer ring of the table top: the table itself;
+        # the side's seeds: pose-less runs only (where nothing else keeps the table out; on the
+        # default posed tuber they cost ~0.15 % of volume)
+        covered, table_ring = _table_regions(image.shape[:2], pose, matrix, table, side=not posed)
+        sky_samples.append(some(image[scene_masks[name] & ~covered], 1500))
+        # the object standing on the table hides the ring's far side: where the object's own
+        # points' box is seen, the ring's pixels may be the object (its lit side taught to "other"
+        # would cut it out of every view it faces)
+        table_ring &= scene_masks[name]
+        if points_box is not None:
+            table_ring &= ~box_region(image.shape[:2], points_box, pose, matrix)
+        other_samples.append(some(image[table_ring], 1500))
+    sky = np.concatenate(sky_samples) if sky_samples else np.zeros((0, 3), np.uint8)
+    # few sparse points (SfM fell back to the priors) are often badly triangulated ones that land on
+    # the table: then the object's colours come from where it is seen against the box alone
+    seeds = [sky] if len(points) < WEAK_SFM_POINTS and len(sky) >= 500 else [*point_samples, sky]
+    return learn_scene_colours(np.concatenate(seeds), np.concatenate(other_samples))
+
+
+def _grow_and_check(masks, projected, regions, scene_masks) -> MaskReport:
+    """Masks grown (in place) until the consistent object points fit, and the checks of module doc
+    step 4 (colour samples filled in by the caller)."""
     consistent = _consistent_points(masks, projected)
     before, after, grown_views, most = [], [], 0, 0
-    for name in poses:
+    kept = {}
+    for name in masks:
         allowed = regions[name] & scene_masks[name]
-        projected[name] = projected[name][consistent]
-        masks[name], grown, share_before, share_after = grow_to_contain(masks[name], projected[name], allowed)
+        kept[name] = projected[name][consistent]
+        masks[name], grown, share_before, share_after = grow_to_contain(masks[name], kept[name], allowed)
         before.append(share_before)
         after.append(share_after)
         grown_views += grown > 0
@@ -346,7 +381,7 @@ def learnt_object_masks(
             f"of the views (> {MAX_INCONSISTENT_SHARE:.0%}): the masks or the points are wrong"
         )
     if max(after) > MAX_SHARE_OUTSIDE:
-        worst = max(poses, key=lambda n: points_outside_share(masks[n], projected[n]))
+        worst = max(masks, key=lambda n: points_outside_share(masks[n], kept[n]))
         problems.append(
             f"masks: {max(after):.1%} of the object's sparse points fall outside the mask of {worst} even "
             f"after growing it (> {MAX_SHARE_OUTSIDE:.0%}): the masks miss part of the object"
@@ -356,18 +391,17 @@ def learnt_object_masks(
             f"masks: a mask had to grow {most} px to hold the object's sparse points (> {MAX_GROWN_PX} px): "
             f"the colours learnt from the scene do not separate the object well"
         )
-    report = MaskReport(
-        views=len(poses),
-        object_points=len(points),
+    return MaskReport(
+        views=len(masks),
+        object_points=len(consistent),
         inconsistent_points=int((~consistent).sum()),
-        colour_samples=(colours.object_samples, colours.other_samples),
+        colour_samples=(0, 0),
         outside_share_before=max(before),
         outside_share_after=max(after),
         views_grown=int(grown_views),
         most_grown_px=int(most),
         problems=problems,
     )
-    return masks, report
 
 
 def _consistent_points(masks: dict[str, np.ndarray], projected: dict[str, np.ndarray]) -> np.ndarray:
