@@ -47,6 +47,7 @@ from host.masks import MaskConfig, object_mask, save_mask_overlay
 from host.pot import PotFit, find_pot, pot_surface
 from host.runs import load_run, write_json_atomic
 from host.scale import (
+    ScaleEstimate,
     ScalePrior,
     refine_rig_by_silhouettes,
     scale_from_markers,
@@ -69,7 +70,7 @@ from host.turntable_checks import (
     check_underside_support,
 )
 from host.turntable_masks import TableTop, find_table, learnt_object_masks
-from host.turntable_table import fit_table_with_rig, static_region
+from host.turntable_table import fit_rim, fit_table_with_rig, static_region
 
 __all__ = [
     "TurntableOptions",
@@ -88,7 +89,6 @@ log = structlog.get_logger()
 # pose-less table fit (host.turntable_table): the share of its circles' points on the outline and their
 # rms distance; the default plant's fit: 71 % and 0.64 px
 MIN_TABLE_SUPPORT = 0.5
-POT_CLIP_M = 0.02
 MAX_TABLE_RMS_PX = 1.2
 SCENE_MASK = MaskConfig(
     rules=("not_background",), background_delta_e=12.0, open_radius=0, keep_fraction=0.0, fill_holes=True
@@ -219,7 +219,11 @@ def process_turntable_views(
         first = next(v for v in views if v.name in object_masks)
         save_mask_overlay(first.image, object_masks[first.name], products / "mask_first_view.png")
     with _timed(times, "sfm"):
-        scale_summary = None if posed else _make_metric(sfm, views, object_masks, options, quality, table)
+        scale_summary, rim = (
+            (None, None)
+            if posed
+            else _make_metric(sfm, views, object_masks, options, quality, table, scene_masks)
+        )
     quality += [f"sfm/{q}" for q in sfm.quality]
     save_sfm_products(sfm, products, "sparse")
     with _timed(times, "levelling"):
@@ -245,6 +249,7 @@ def process_turntable_views(
             products,
             summary,
             quality,
+            rim,
         )
         summary["masks"] = {**mask_report.summary(), **summary.get("masks", {})}
         summary["silhouettes"] = check_silhouettes(
@@ -293,7 +298,7 @@ def _masks_on_final_poses(views, scene_masks, sfm, kind: str, posed: bool):
 
 
 def _results(
-    hull, sfm, masks, scene_masks, poses, images, kind, options, floor, products: Path, summary, quality
+    hull, sfm, masks, scene_masks, poses, images, kind, options, floor, products: Path, summary, quality, rim
 ) -> dict:
     """Traits of the hull and the checks of its kind; writes the dense cloud and its picture."""
     intrinsics = sfm.intrinsics
@@ -306,7 +311,7 @@ def _results(
         }
     else:
         traits, cloud_points, cloud_colors = _plant_results(
-            hull, masks, poses, intrinsics, options, floor, summary, quality
+            hull, masks, poses, intrinsics, options, floor, summary, quality, rim
         )
     write_ply(products / "dense.ply", cloud_points, cloud_colors)
     plot_three_sides(
@@ -425,9 +430,12 @@ def _tuber_results(hull, sfm, masks, poses, options, products: Path, summary: di
     return traits, hull.vertices, hull.colors
 
 
-def _plant_results(hull, masks, poses, intrinsics, options, floor, summary: dict, quality: list[str]):
+def _plant_results(
+    hull, masks, poses, intrinsics, options, floor, summary: dict, quality: list[str], rim: PotFit | None
+):
     """(traits, cloud points, cloud colours) of a potted plant: the filtered cloud, its height above
-    the table and, when the pot is found by its shape, above the rim and the width above it."""
+    the table and, when the pot is found by its shape (or, pose-less, its rim was fitted with the
+    table: ``rim``), above the rim and the width above it."""
     voxel, inflate = options.plant_voxel_m, options.plant_voxel_m
     keep = clean_cloud(hull.vertices, None, k=12, std_ratio=3.0, min_cluster_fraction=0.02)
     removed = 1.0 - keep.mean()
@@ -440,7 +448,7 @@ def _plant_results(hull, masks, poses, intrinsics, options, floor, summary: dict
     cloud_points, cloud_colors = hull.vertices[keep], hull.colors[keep]
     traits = plant_traits(cloud_points, base_z=0.0, inflation=inflate)
     traits["height_above_turntable_m"] = traits.pop("height_m")
-    pot = _pot_rim(masks, poses, intrinsics, options, floor, quality)
+    pot = rim if rim is not None else _pot_rim(masks, poses, intrinsics, options, floor, quality)
     if pot is not None:
         summary["pot"] = pot.summary()
         traits["pot_rim_z_m"] = pot.rim_z
@@ -525,22 +533,31 @@ def _fit_table(sfm, views, scene_masks) -> TableTop | None:
 
 
 def _make_metric(
-    sfm, views, object_masks, options: TurntableOptions, quality: list[str], table: TableTop | None = None
-) -> dict:
+    sfm,
+    views,
+    object_masks,
+    options: TurntableOptions,
+    quality: list[str],
+    table: TableTop | None = None,
+    scene_masks: dict | None = None,
+) -> tuple[dict, PotFit | None]:
     """Scale a pose-less model (turntable frame up to scale, origin at the camera's height) into
     metres with the table top at z = 0, in place: from printed markers when they are seen, else from
-    the pot's prior size."""
+    the pot's prior size. Returns the scale's summary and, when the pot's rim was fitted with the
+    table (host.turntable_table), that rim in metres (the pot of the height above the rim)."""
     prior = options.scale_prior
-    matrix = sfm.intrinsics.matrix
-    images = {v.name: v.image for v in views}
     axis = turntable_axis_from_centres(
         np.array([camera_centre(sfm.cam_from_world[n]) for n in sfm.registered_names])
     )
-    estimate, table_z, problems = None, None, []
+    estimate, table_z, problems, rim = None, None, [], None
     if prior.has_markers:
         try:
             estimate = scale_from_markers(
-                images, sfm.cam_from_world, matrix, prior.marker_length_m, prior.marker_dictionary
+                {v.name: v.image for v in views},
+                sfm.cam_from_world,
+                sfm.intrinsics.matrix,
+                prior.marker_length_m,
+                prior.marker_dictionary,
             )
             corners = np.concatenate(list(estimate.details.pop("corners_model").values()))
             table_z = float(np.median(corners[:, 2]))  # markers lie on the table top
@@ -548,23 +565,10 @@ def _make_metric(
             problems.append(str(error))
     if estimate is None and prior.has_pot:
         try:
-            pot_hull = _pot_hull_unscaled(sfm, object_masks, table)
-            pot = find_pot(pot_hull)
-            estimate = scale_from_object_prior(
-                pot_surface(pot_hull, pot), prior.pot_diameter_m, prior.pot_height_m
-            )
-            table_z = estimate.details["table_z_model"]
-            quality += [f"scale/{problem}" for problem in pot.problems]
-            # the hull's own foot (a pot stands on the table), or the table fitted with the rig (the
-            # clipped hull has no foot), against where the prior's height puts the table
-            foot_z = table.z if table is not None and table.bounds else pot.foot_z
-            foot_gap = (foot_z - table_z) * estimate.scale
-            estimate.details["pot_foot_gap_m"] = foot_gap
-            if abs(foot_gap) > options.max_pot_foot_gap_m:
-                quality.append(
-                    f"scale: the pot's foot in the hull is {foot_gap * 1e3:+.1f} mm from where the prior "
-                    f"height puts the table (> {options.max_pot_foot_gap_m * 1e3:.0f} mm): wrong prior or pot"
-                )
+            if table is not None and table.bounds and scene_masks is not None:
+                estimate, table_z, rim = _scale_from_rim(sfm, scene_masks, table, options)
+            else:
+                estimate, table_z = _scale_from_pot_hull(sfm, object_masks, options, quality)
         except ReconstructionError as error:
             problems.append(str(error))
     if estimate is None:
@@ -584,18 +588,68 @@ def _make_metric(
         table_z_model=round(table_z, 5),
         spread=round(estimate.spread, 4),
     )
-    return {
+    summary = {
         **estimate.summary(),
         "table_z_model": table_z,
         "axis_rms_off_circle_rel": axis["rms_off_circle_rel"],
         "problems": problems,
     }
+    return summary, rim
 
 
-def _pot_hull_unscaled(sfm, object_masks, table: TableTop | None = None) -> HullMesh:
-    """Visual hull of everything on the table in the model's own units. A table fitted with the rig
-    clips it POT_CLIP_M (metres' worth) above its top: the table's shaded ring around the pot's foot,
-    whose colour the table's seeds may not explain, then cannot widen the pot's lowest slices."""
+def _scale_from_pot_hull(sfm, object_masks, options: TurntableOptions, quality: list[str]):
+    """(scale estimate, table height in the model) from the pot found by its shape in the hull."""
+    prior = options.scale_prior
+    pot_hull = _pot_hull_unscaled(sfm, object_masks)
+    pot = find_pot(pot_hull)
+    estimate = scale_from_object_prior(pot_surface(pot_hull, pot), prior.pot_diameter_m, prior.pot_height_m)
+    table_z = estimate.details["table_z_model"]
+    quality += [f"scale/{problem}" for problem in pot.problems]
+    # the hull's own foot (a pot stands on the table) against the prior's height
+    foot_gap = (pot.foot_z - table_z) * estimate.scale
+    estimate.details["pot_foot_gap_m"] = foot_gap
+    if abs(foot_gap) > options.max_pot_foot_gap_m:
+        quality.append(
+            f"scale: the pot's foot in the hull is {foot_gap * 1e3:+.1f} mm from where the prior "
+            f"height puts the table (> {options.max_pot_foot_gap_m * 1e3:.0f} mm): wrong prior or pot"
+        )
+    return estimate, table_z
+
+
+def _scale_from_rim(sfm, scene_masks, table: TableTop, options: TurntableOptions):
+    """(scale estimate, table height, rim in metres) from the pot's rim circle fitted on the static
+    outline over the table fitted with the rig: the scale from the rim's diameter, its spread the
+    disagreement with the prior's height (rim above the fitted table)."""
+    prior = options.scale_prior
+    names = [n for n in sfm.cam_from_world if n in scene_masks]
+    static = static_region({n: scene_masks[n] for n in names})
+    rim = fit_rim(static, sfm.turntable_rig, sfm.intrinsics.matrix, table.z, table.radius)
+    if rim is None:
+        raise ReconstructionError("scale/pot: no round rim above the table follows the static outline")
+    by_diameter = prior.pot_diameter_m / (2 * rim.radius)
+    by_height = prior.pot_height_m / max(rim.z - table.z, 1e-9)
+    estimate = ScaleEstimate(
+        by_diameter,
+        abs(by_diameter / by_height - 1.0),
+        "pot_prior",
+        1,
+        {"by_diameter": by_diameter, "by_height": by_height, "rim": rim.summary(), "table_z_model": table.z},
+    )
+    pot = PotFit(
+        rim_z=(rim.z - table.z) * by_diameter,
+        foot_z=0.0,
+        top_diameter=2 * rim.radius * by_diameter,
+        centre_xy=(0.0, 0.0),
+        roundness=rim.support,
+        line_rms_rel=0.0,
+        slices=0,
+        problems=(),
+    )
+    return estimate, table.z, pot
+
+
+def _pot_hull_unscaled(sfm, object_masks) -> HullMesh:
+    """Visual hull of everything on the table in the model's own units (no table plane to clip at)."""
     masks = {n: object_masks[n] for n in sfm.cam_from_world if n in object_masks}
     if len(masks) < 3:
         raise ReconstructionError(f"scale/pot: object masks in only {len(masks)} registered views")
@@ -606,14 +660,8 @@ def _pot_hull_unscaled(sfm, object_masks, table: TableTop | None = None) -> Hull
         np.array([-0.3, -0.3, -1.2]) * distance + [0, 0, height],
         np.array([0.3, 0.3, 0.0]) * distance + [0, 0, height],
     )
-    floor = None
-    if table is not None and table.bounds:
-        floor = (np.array([0.0, 0.0, 1.0]), -(table.z + POT_CLIP_M * table.unit))
-        bounds[0][2] = max(bounds[0][2], table.z)
     poses = {n: sfm.cam_from_world[n] for n in masks}
-    return visual_hull(
-        masks, poses, sfm.intrinsics.matrix, bounds, distance / 400.0, max_grow=4, floor_plane=floor
-    )
+    return visual_hull(masks, poses, sfm.intrinsics.matrix, bounds, distance / 400.0, max_grow=4)
 
 
 def _scale_model(sfm, scale: float, table_z: float) -> None:

@@ -185,3 +185,89 @@ def fit_table_with_rig(
     )
     log.info("table and rig fitted to the table's outline", **result.summary())
     return result
+
+
+@dataclass(frozen=True)
+class RimFit:
+    """The pot's rim: a circle on the axis (height ``z``, ``radius``; model units) whose far half runs
+    along the static region's outline, above the table and inside it."""
+
+    z: float
+    radius: float
+    support: float
+    rms_px: float
+
+    def summary(self) -> dict:
+        return {
+            "z": self.z,
+            "radius": self.radius,
+            "support": round(self.support, 3),
+            "rms_px": round(self.rms_px, 3),
+        }
+
+
+def fit_rim(
+    static: np.ndarray,
+    rig: TurntableRig,
+    matrix: np.ndarray,
+    table_z: float,
+    table_radius: float,
+    cap_px: float = 3.0,
+) -> RimFit | None:
+    """The pot's rim on a rig and table already fitted: the circle on the axis, between 5 % of the
+    table's radius above the table and the cameras' height, narrower than 85 % of the table, whose
+    far half best follows the static outline (a round pot turns into itself like the table; the
+    leaves move and are not in the static region), then refined. None when no circle follows it
+    over half of its far half."""
+    from scipy.optimize import minimize
+
+    distance = _outline_distance(static)
+    pose = rig.cam_from_table_at_zero
+    heights = table_z + table_radius * np.linspace(0.05, 3.0, 120)
+    heights = heights[heights < -0.02 * rig.distance]
+    radii = table_radius * np.linspace(0.1, 0.85, 76)
+
+    # the table's own far edge is on the outline too, and circles above it can run along it: points
+    # there say nothing about a rim
+    table_edge = np.zeros(static.shape, np.uint8)
+    for u, v in np.round(_circle_halves(pose, matrix, table_z, table_radius, True)).astype(int):
+        cv2.circle(table_edge, (int(u), int(v)), 3, 1, -1)
+    low_z, high_z = heights[0], heights[-1] if len(heights) else table_z
+
+    def share(z: float, r: float) -> tuple[float, float]:
+        if not (radii[0] <= r <= radii[-1] and low_z <= z <= high_z):
+            return 0.0, float("inf")
+        uv = _circle_halves(pose, matrix, z, r, True)
+        values, inside = _sample(distance, uv, cap_px)
+        u, v = np.round(uv[inside]).astype(int).T if inside.any() else (np.zeros(0, int),) * 2
+        on_table = table_edge[v, u] > 0 if inside.any() else np.zeros(0, bool)
+        if inside.sum() < 20 or on_table.mean() > 0.3:
+            return 0.0, float("inf")
+        near = values[inside] < 1.0
+        return float(near.mean()), float(np.mean(values[inside] ** 2))
+
+    scores = np.array([[share(z, r)[0] for r in radii] for z in heights])
+    if scores.size == 0 or scores.max() < 0.5:
+        return None
+    k, j = np.unravel_index(int(np.argmax(scores)), scores.shape)
+
+    def cost(params) -> float:
+        return share(params[0], abs(params[1]))[1]
+
+    step = (heights[1] - heights[0], radii[1] - radii[0]) if len(heights) > 1 else (0.01, 0.01)
+    origin = np.array([heights[k], radii[j]])
+    fit = minimize(
+        cost,
+        origin,
+        method="Nelder-Mead",
+        options={
+            "initial_simplex": np.vstack([origin, origin + np.diag(step)]),
+            "xatol": 1e-7,
+            "fatol": 1e-6,
+        },
+    )
+    z, r = float(fit.x[0]), float(abs(fit.x[1]))
+    support, mean_sq = share(z, r)
+    result = RimFit(z, r, support, math.sqrt(mean_sq))
+    log.info("pot rim fitted to the static outline", **result.summary())
+    return result

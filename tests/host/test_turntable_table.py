@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 
 from host.scale import TurntableRig, rig_from_params, rig_params
-from host.turntable_table import fit_table_with_rig, static_region
+from host.turntable_table import fit_rim, fit_table_with_rig, static_region
 
 MATRIX = np.array([[500.0, 0, 319.5], [0, 500.0, 179.5], [0, 0, 1]])
 TRUE = np.array([math.radians(110.0), math.radians(-90.0), math.radians(-90.0)])
 Z, RADIUS, THICKNESS = -0.307, 0.125, 0.0167  # the default potted plant's table in model units
+RIM_HEIGHT, RIM_RADIUS = 0.081, 0.048  # its pot's
 
 
 def _rig(params) -> TurntableRig:
@@ -21,14 +22,15 @@ def _rig(params) -> TurntableRig:
     return TurntableRig(pose, pose[:3, 2].copy(), 0.5, 0.0, 0, 0)
 
 
-def _drawn_table(hidden_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+def _drawn_table(hidden_deg: float = 0.0, pot: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """(static region, edges) of a table seen on the true rig: the top lighter than its side, and a
-    pot-like box hiding the middle of the far edge when ``hidden_deg`` > 0."""
+    pot-like box hiding the middle of the far edge when ``hidden_deg`` > 0, or a round pot (rim
+    RIM_RADIUS at RIM_HEIGHT above the table, foot 3/4 as wide)."""
     pose = rig_from_params(TRUE, 0.5)
     ring = np.linspace(0, 2 * np.pi, 720, endpoint=False)
 
-    def outline(z: float) -> np.ndarray:
-        points = np.column_stack([RADIUS * np.cos(ring), RADIUS * np.sin(ring), np.full_like(ring, z)])
+    def outline(z: float, radius: float = RADIUS) -> np.ndarray:
+        points = np.column_stack([radius * np.cos(ring), radius * np.sin(ring), np.full_like(ring, z)])
         cam = points @ pose[:3, :3].T + pose[:3, 3]
         uv = cam[:, :2] / cam[:, 2:3] * [500.0, 500.0] + [319.5, 179.5]
         return np.round(uv * 8).astype(np.int32)  # 3 bits of sub-pixel precision
@@ -42,6 +44,9 @@ def _drawn_table(hidden_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         centre = np.mean(top, axis=0) / 8
         half = 40
         cv2.rectangle(image, (int(centre[0] - half), 150), (int(centre[0] + half), int(centre[1])), 150, -1)
+    if pot:
+        rim, foot = outline(Z + RIM_HEIGHT, RIM_RADIUS), outline(Z, 0.75 * RIM_RADIUS)
+        cv2.fillPoly(image, [cv2.convexHull(np.concatenate([rim, foot]))], 150, cv2.LINE_AA, 3)
     region = image < 200
     edges = cv2.Canny(cv2.GaussianBlur(image, (0, 0), 1.0), 10, 30) > 0
     return region, edges
@@ -67,3 +72,14 @@ def test_static_region_is_what_every_view_holds():
     assert static_region({"a": a, "b": b}).tolist() == a.tolist()
     # rig_params round-trips the rig the fit returns
     assert np.allclose(rig_params(rig_from_params(TRUE, 0.5)), TRUE)
+
+
+def test_pot_rim_fitted_on_the_static_outline_above_the_table():
+    region, _ = _drawn_table(pot=True)
+    rim = fit_rim(region, _rig(TRUE), MATRIX, Z, RADIUS)
+    assert rim is not None and rim.support > 0.8
+    assert rim.z - Z == pytest.approx(RIM_HEIGHT, rel=0.03)
+    assert rim.radius == pytest.approx(RIM_RADIUS, rel=0.02)
+    # no pot on the table: nothing round above it
+    bare, _ = _drawn_table()
+    assert fit_rim(bare, _rig(TRUE), MATRIX, Z, RADIUS) is None
