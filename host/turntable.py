@@ -18,9 +18,11 @@ pose at table angle 0 and the commanded table angle), then:
 
 Runs without a camera pose (rigs with no pose calibration) need a scale prior (``TurntableOptions.
 scale_prior``: the pot's rim diameter and height, or printed ArUco markers of known size): the camera's
-pose relative to the table axis is fitted to the matches and refined on the outlines (host.scale), which
-gives the turntable frame up to scale; markers (triangulated) or the pot's visual hull then give the
-scale and the table plane. Without a pose and without a prior the run is refused ("turntable/scale").
+pose relative to the table axis is fitted to the matches, refined on the outlines (host.scale) and
+fitted together with the table top to the table's outline (host.turntable_table), which gives the
+turntable frame up to scale; markers (triangulated) or the pot's rim circle (its visual hull when no
+table was fitted) then give the scale (host.turntable_poseless). Without a pose and without a prior the
+run is refused ("turntable/scale"). Simulated runs: host.turntable_sim.
 
 Problems that make the result untrustworthy raise ``ReconstructionError`` naming the stage; weaker
 ones are listed under ``quality`` in the returned summary (and in ``traits.json``).
@@ -28,7 +30,6 @@ ones are listed under ``quality`` in the returned summary (and in ``traits.json`
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from contextlib import contextmanager
@@ -44,20 +45,14 @@ from agent.errors import ReconstructionError
 from host.cloud import fit_plane_ransac, write_ply
 from host.dense import HullMesh, hull_bounds_from_points, refine_top_by_photoconsistency, visual_hull
 from host.masks import MaskConfig, object_mask, save_mask_overlay
-from host.pot import PotFit, find_pot, pot_surface
+from host.pot import PotFit, find_pot
 from host.runs import load_run, write_json_atomic
 from host.scale import (
-    ScaleEstimate,
     ScalePrior,
-    refine_rig_by_silhouettes,
-    scale_from_markers,
-    scale_from_object_prior,
-    turntable_axis_from_centres,
 )
 from host.sfm import (
     Intrinsics,
     SfmOptions,
-    camera_centre,
     run_sfm,
     save_sfm_products,
     turntable_cam_from_table,
@@ -69,8 +64,9 @@ from host.turntable_checks import (
     check_underside,
     check_underside_support,
 )
-from host.turntable_masks import TableTop, find_table, learnt_object_masks
-from host.turntable_table import fit_rim, fit_table_with_rig, static_region
+from host.turntable_masks import learnt_object_masks
+from host.turntable_poseless import fit_table, make_metric, refine_rig
+from host.turntable_sim import write_simulated_run
 
 __all__ = [
     "TurntableOptions",
@@ -222,7 +218,7 @@ def process_turntable_views(
         scale_summary, rim = (
             (None, None)
             if posed
-            else _make_metric(sfm, views, object_masks, options, quality, table, scene_masks)
+            else make_metric(sfm, views, object_masks, options, quality, table, scene_masks)
         )
     quality += [f"sfm/{q}" for q in sfm.quality]
     save_sfm_products(sfm, products, "sparse")
@@ -283,8 +279,8 @@ def _masks_on_final_poses(views, scene_masks, sfm, kind: str, posed: bool):
     side are not the object)."""
     table = None
     if not posed and sfm.turntable_rig.source == "matches":
-        _refine_rig(sfm, views, scene_masks)
-        table = _fit_table(sfm, views, scene_masks)
+        refine_rig(sfm, views, scene_masks)
+        table = fit_table(sfm, views, scene_masks)
     masks, report = _object_masks(views, scene_masks, sfm, kind, posed, table)
     if table is not None:
         report.table_fit = table.fit_summary
@@ -479,201 +475,6 @@ def _object_masks(views, scene_masks, sfm, kind: str, posed: bool, table=None):
         raise ReconstructionError(f"turntable/masks: {error}") from None
 
 
-def _refine_rig(sfm, views, scene_masks, moving_only: bool = True) -> None:
-    """Pose-less runs: the rig found from the matches, refined on the outlines of what turns (few
-    matches on weak texture leave its axis degrees off), becomes every view's pose. The scene masks
-    hold the table too, whose outline is the same in every view (it says little about the axis and
-    would outweigh the object's): the rays start on the outline away from what never moves. The
-    sparse points, triangulated on the old rig, move with it as the first camera sees them."""
-    angles = {v.name: v.angle_deg for v in views if v.name in sfm.cam_from_world and v.name in scene_masks}
-    masks = {n: scene_masks[n] for n in angles}
-    static = np.mean([m for m in masks.values()], axis=0) >= 0.9
-    moving = cv2.dilate(static.astype(np.uint8), np.ones((7, 7), np.uint8)) == 0
-    rig = refine_rig_by_silhouettes(
-        sfm.turntable_rig,
-        masks,
-        angles,
-        sfm.intrinsics.matrix,
-        ray_masks={n: moving for n in masks} if moving_only and moving.sum() > 0 else None,
-    )
-    _set_rig(sfm, rig, angles)
-
-
-def _set_rig(sfm, rig, angles: dict[str, float]) -> None:
-    """A new rig becomes every view's pose; the sparse points, triangulated on the old one, move
-    with it as the first camera sees them."""
-    moved = np.linalg.inv(rig.cam_from_table_at_zero) @ sfm.turntable_rig.cam_from_table_at_zero
-    sfm.points = sfm.points @ moved[:3, :3].T + moved[:3, 3]
-    sfm.turntable_rig = rig
-    for name, angle in angles.items():
-        sfm.cam_from_world[name] = turntable_cam_from_table(rig.cam_from_table_at_zero, angle)
-
-
-def _fit_table(sfm, views, scene_masks) -> TableTop | None:
-    """Pose-less runs: the table top found by its far edge on the current rig, then fitted together
-    with the rig to the table's outline and the edge between its lit top and its side (the median
-    of the views: what turns with the table averages away, the round table stays); the fitted rig
-    becomes every view's pose. None (rig kept) when no table edge is found."""
-    angles = {v.name: v.angle_deg for v in views if v.name in sfm.cam_from_world and v.name in scene_masks}
-    poses = {n: sfm.cam_from_world[n] for n in angles}
-    matrix = sfm.intrinsics.matrix
-    start = find_table(scene_masks, poses, matrix, posed=False)
-    if start is None:
-        log.info("pose-less table not found by its far edge; rig kept")
-        return None
-    grey = np.median(
-        np.stack([cv2.cvtColor(v.image, cv2.COLOR_RGB2GRAY) for v in views if v.name in angles]), axis=0
-    ).astype(np.uint8)
-    edges = cv2.Canny(cv2.GaussianBlur(grey, (0, 0), 1.0), 10, 30) > 0
-    static = static_region({n: scene_masks[n] for n in angles})
-    fit = fit_table_with_rig(static, sfm.turntable_rig, matrix, start.z, start.radius, edges=edges)
-    _set_rig(sfm, fit.rig, angles)
-    # the fit holds the table's height to a few millimetres: it bounds the object with a margin
-    return TableTop(fit.z, fit.radius, start.unit, bounds=True, margin=0.012, fit_summary=fit.summary())
-
-
-def _make_metric(
-    sfm,
-    views,
-    object_masks,
-    options: TurntableOptions,
-    quality: list[str],
-    table: TableTop | None = None,
-    scene_masks: dict | None = None,
-) -> tuple[dict, PotFit | None]:
-    """Scale a pose-less model (turntable frame up to scale, origin at the camera's height) into
-    metres with the table top at z = 0, in place: from printed markers when they are seen, else from
-    the pot's prior size. Returns the scale's summary and, when the pot's rim was fitted with the
-    table (host.turntable_table), that rim in metres (the pot of the height above the rim)."""
-    prior = options.scale_prior
-    axis = turntable_axis_from_centres(
-        np.array([camera_centre(sfm.cam_from_world[n]) for n in sfm.registered_names])
-    )
-    estimate, table_z, problems, rim = None, None, [], None
-    if prior.has_markers:
-        try:
-            estimate = scale_from_markers(
-                {v.name: v.image for v in views},
-                sfm.cam_from_world,
-                sfm.intrinsics.matrix,
-                prior.marker_length_m,
-                prior.marker_dictionary,
-            )
-            corners = np.concatenate(list(estimate.details.pop("corners_model").values()))
-            table_z = float(np.median(corners[:, 2]))  # markers lie on the table top
-        except ReconstructionError as error:
-            problems.append(str(error))
-    if estimate is None and prior.has_pot:
-        try:
-            if table is not None and table.bounds and scene_masks is not None:
-                estimate, table_z, rim = _scale_from_rim(sfm, scene_masks, table, options)
-            else:
-                estimate, table_z = _scale_from_pot_hull(sfm, object_masks, options, quality)
-        except ReconstructionError as error:
-            problems.append(str(error))
-    if estimate is None:
-        raise ReconstructionError(
-            f"turntable/scale: no camera_pose and the scale prior gave no scale: {'; '.join(problems)}"
-        )
-    if estimate.spread > options.max_scale_disagreement:
-        quality.append(
-            f"scale: {estimate.source} spread {estimate.spread:.1%} > "
-            f"{options.max_scale_disagreement:.0%} (scale uncertain)"
-        )
-    _scale_model(sfm, estimate.scale, table_z)
-    log.info(
-        "pose-less model made metric",
-        source=estimate.source,
-        scale=round(estimate.scale, 5),
-        table_z_model=round(table_z, 5),
-        spread=round(estimate.spread, 4),
-    )
-    summary = {
-        **estimate.summary(),
-        "table_z_model": table_z,
-        "axis_rms_off_circle_rel": axis["rms_off_circle_rel"],
-        "problems": problems,
-    }
-    return summary, rim
-
-
-def _scale_from_pot_hull(sfm, object_masks, options: TurntableOptions, quality: list[str]):
-    """(scale estimate, table height in the model) from the pot found by its shape in the hull."""
-    prior = options.scale_prior
-    pot_hull = _pot_hull_unscaled(sfm, object_masks)
-    pot = find_pot(pot_hull)
-    estimate = scale_from_object_prior(pot_surface(pot_hull, pot), prior.pot_diameter_m, prior.pot_height_m)
-    table_z = estimate.details["table_z_model"]
-    quality += [f"scale/{problem}" for problem in pot.problems]
-    # the hull's own foot (a pot stands on the table) against the prior's height
-    foot_gap = (pot.foot_z - table_z) * estimate.scale
-    estimate.details["pot_foot_gap_m"] = foot_gap
-    if abs(foot_gap) > options.max_pot_foot_gap_m:
-        quality.append(
-            f"scale: the pot's foot in the hull is {foot_gap * 1e3:+.1f} mm from where the prior "
-            f"height puts the table (> {options.max_pot_foot_gap_m * 1e3:.0f} mm): wrong prior or pot"
-        )
-    return estimate, table_z
-
-
-def _scale_from_rim(sfm, scene_masks, table: TableTop, options: TurntableOptions):
-    """(scale estimate, table height, rim in metres) from the pot's rim circle fitted on the static
-    outline over the table fitted with the rig: the scale from the rim's diameter, its spread the
-    disagreement with the prior's height (rim above the fitted table)."""
-    prior = options.scale_prior
-    names = [n for n in sfm.cam_from_world if n in scene_masks]
-    static = static_region({n: scene_masks[n] for n in names})
-    rim = fit_rim(static, sfm.turntable_rig, sfm.intrinsics.matrix, table.z, table.radius)
-    if rim is None:
-        raise ReconstructionError("scale/pot: no round rim above the table follows the static outline")
-    by_diameter = prior.pot_diameter_m / (2 * rim.radius)
-    by_height = prior.pot_height_m / max(rim.z - table.z, 1e-9)
-    estimate = ScaleEstimate(
-        by_diameter,
-        abs(by_diameter / by_height - 1.0),
-        "pot_prior",
-        1,
-        {"by_diameter": by_diameter, "by_height": by_height, "rim": rim.summary(), "table_z_model": table.z},
-    )
-    pot = PotFit(
-        rim_z=(rim.z - table.z) * by_diameter,
-        foot_z=0.0,
-        top_diameter=2 * rim.radius * by_diameter,
-        centre_xy=(0.0, 0.0),
-        roundness=rim.support,
-        line_rms_rel=0.0,
-        slices=0,
-        problems=(),
-    )
-    return estimate, table.z, pot
-
-
-def _pot_hull_unscaled(sfm, object_masks) -> HullMesh:
-    """Visual hull of everything on the table in the model's own units (no table plane to clip at)."""
-    masks = {n: object_masks[n] for n in sfm.cam_from_world if n in object_masks}
-    if len(masks) < 3:
-        raise ReconstructionError(f"scale/pot: object masks in only {len(masks)} registered views")
-    distance = float(np.mean([np.linalg.norm(camera_centre(p)[:2]) for p in sfm.cam_from_world.values()]))
-    height = float(np.mean([camera_centre(p)[2] for p in sfm.cam_from_world.values()]))
-    # the pot stands on the axis below the cameras: start from a box there, the hull grows it
-    bounds = (
-        np.array([-0.3, -0.3, -1.2]) * distance + [0, 0, height],
-        np.array([0.3, 0.3, 0.0]) * distance + [0, 0, height],
-    )
-    poses = {n: sfm.cam_from_world[n] for n in masks}
-    return visual_hull(masks, poses, sfm.intrinsics.matrix, bounds, distance / 400.0, max_grow=4)
-
-
-def _scale_model(sfm, scale: float, table_z: float) -> None:
-    """``X' = scale * (X - table_z e_z)`` applied to the sparse points and the cameras (kept rigid)."""
-    shift = np.array([0.0, 0.0, table_z])
-    sfm.points = scale * (sfm.points - shift)
-    for name, pose in sfm.cam_from_world.items():
-        scaled = pose.copy()
-        scaled[:3, 3] = scale * (pose[:3, :3] @ shift + pose[:3, 3])
-        sfm.cam_from_world[name] = scaled
-
-
 def _turntable_sfm_options(base: SfmOptions, views: list[TurntableView]) -> SfmOptions:
     """Ring matching (views up to ~45 deg apart) unless set otherwise: far-apart views of a turntable
     share no surface, and their matches come from repeated texture on round objects."""
@@ -775,132 +576,3 @@ def compare_with_truth(kind: str, traits: dict, truth: dict) -> dict[str, float]
             out["height_above_rim_error_m"] = traits["height_above_rim_m"] - gt["height_above_rim_m"]
         out["width_error_m"] = traits["width_m"] - gt["width_m"]
     return out
-
-
-def write_simulated_run(
-    out_dir: Path,
-    scene_name: str = "tuber",
-    *,
-    seed: int = 0,
-    views: int = 24,
-    step_deg: float | None = None,
-    skip_deg: tuple[float, float] | None = None,
-    image_scale: float = 1.0,
-    blur_sigma_px: float = 0.0,
-    intrinsics_factor: float = 1.0,
-    rig: str = "sim-turntable",
-    run_id: str | None = None,
-    camera_pose: bool = True,
-    varied: bool = False,
-) -> Path:
-    """Render a turntable run of a simulated scene into the recorded-run layout (for tests, benchmarks and
-    demos). ``skip_deg`` leaves out views in [a, b); ``blur_sigma_px`` blurs every frame;
-    ``intrinsics_factor`` scales the focal lengths written to the metadata (a wrong calibration);
-    ``camera_pose=False`` leaves the camera's pose out of the metadata (a rig without pose calibration);
-    ``varied=True`` draws the scene's look (colours, light, box, placement) and the camera's place from
-    ``seed`` (the robustness bench)."""
-    scene, camera, world_to_cam = _simulated_scene(scene_name, seed, varied)
-    if image_scale != 1.0:
-        camera = _scaled_sim_camera(camera, image_scale)
-    run_id = run_id or f"{scene_name}-{seed}-{views}v"
-    run_dir = Path(out_dir) / rig / run_id
-    (run_dir / "frames").mkdir(parents=True, exist_ok=True)
-    step_deg = 360.0 / views if step_deg is None else step_deg
-    lines = []
-    written = 0
-    for step in range(views):
-        angle = (step * step_deg) % 360.0
-        if skip_deg is not None and skip_deg[0] <= angle < skip_deg[1]:
-            continue
-        name = _render_sim_frame(run_dir, scene, camera, world_to_cam, angle, step, seed, blur_sigma_px)
-        intrinsics = camera.to_dict()
-        intrinsics["fx"] *= intrinsics_factor
-        intrinsics["fy"] *= intrinsics_factor
-        lines.append(
-            _sim_frame_record(rig, run_id, step, name, camera, intrinsics, world_to_cam, angle, scene)
-        )
-        if not camera_pose:
-            del lines[-1]["camera_pose"]
-        written += 1
-    _write_sim_run_index(run_dir, lines, rig, run_id, views, step_deg, written)
-    return run_dir
-
-
-def _scaled_sim_camera(camera, image_scale: float):
-    """The simulated camera resampled by ``image_scale`` (pixel centres kept aligned)."""
-    from agent.drivers.sim.scene import PinholeCamera
-
-    return PinholeCamera(
-        round(camera.width * image_scale),
-        round(camera.height * image_scale),
-        camera.fx * image_scale,
-        camera.fy * image_scale,
-        (camera.cx + 0.5) * image_scale - 0.5,
-        (camera.cy + 0.5) * image_scale - 0.5,
-    )
-
-
-def _render_sim_frame(
-    run_dir: Path, scene, camera, world_to_cam, angle: float, step: int, seed: int, blur_sigma_px: float
-) -> str:
-    """Render, optionally blur and write one turntable frame; returns its run-relative file name."""
-    render = scene.render(
-        camera, world_to_cam, turntable_deg=angle, outputs=("color",), noise_seed=seed * 1000 + step
-    )
-    image = np.array(render.color)
-    if blur_sigma_px > 0:
-        image = cv2.GaussianBlur(image, (0, 0), blur_sigma_px)
-    name = f"frames/cam0_color_{step:04d}.png"
-    cv2.imwrite(str(run_dir / name), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-    return name
-
-
-def _sim_frame_record(
-    rig: str, run_id: str, step: int, name: str, camera, intrinsics: dict, world_to_cam, angle: float, scene
-) -> dict:
-    """The frames.jsonl record of one simulated frame."""
-    return {
-        "rig": rig,
-        "run_id": run_id,
-        "camera": "cam0",
-        "stream": "color",
-        "step": step,
-        "sequence": step,
-        "file": name,
-        "width": camera.width,
-        "height": camera.height,
-        "dtype": "uint8",
-        "encoding": "png",
-        "intrinsics": intrinsics,
-        "camera_pose": {"world_to_cam": np.asarray(world_to_cam).tolist()},
-        "pose": {"turntable_deg": angle},
-        "ground_truth": scene.ground_truth(turntable_deg=angle),
-    }
-
-
-def _write_sim_run_index(
-    run_dir: Path, lines: list[dict], rig: str, run_id: str, views: int, step_deg: float, written: int
-) -> None:
-    """Write the simulated run's frames.jsonl and its complete manifest."""
-    (run_dir / "frames.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines))
-    write_json_atomic(
-        run_dir / "manifest.json",
-        {
-            "rig": rig,
-            "run_id": run_id,
-            "plan": {"name": "turntable", "views": views, "step_deg": step_deg},
-            "status": "complete",
-            "expected_frames": written,
-            "received_frames": written,
-        },
-    )
-
-
-def _simulated_scene(scene_name: str, seed: int, varied: bool):
-    """(scene, camera, world_to_cam) of a simulated run: the default look and camera, or both drawn
-    from ``seed``."""
-    from agent.drivers.sim.scene import default_camera_for, make_scene, varied_camera_for
-
-    if varied:
-        return make_scene(scene_name, seed=seed, varied=True), *varied_camera_for(scene_name, seed)
-    return make_scene(scene_name, seed=seed), *default_camera_for(scene_name)

@@ -1,0 +1,222 @@
+"""Pose-less turntable runs (no camera pose in the frames): the rig from the matches refined on the
+outlines of what turns, fitted with the table to its outline (host.turntable_table), then the model
+made metric by printed markers or the pot's prior size (host.turntable's module doc)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import structlog
+
+from agent.errors import ReconstructionError
+from host.dense import HullMesh, visual_hull
+from host.pot import PotFit, find_pot, pot_surface
+from host.scale import (
+    ScaleEstimate,
+    refine_rig_by_silhouettes,
+    scale_from_markers,
+    scale_from_object_prior,
+    turntable_axis_from_centres,
+)
+from host.sfm import camera_centre, turntable_cam_from_table
+from host.turntable_masks import TableTop, find_table
+from host.turntable_table import fit_rim, fit_table_with_rig, static_region
+
+__all__ = ["fit_table", "make_metric", "refine_rig"]
+
+log = structlog.get_logger()
+
+
+def refine_rig(sfm, views, scene_masks, moving_only: bool = True) -> None:
+    """Pose-less runs: the rig found from the matches, refined on the outlines of what turns (few
+    matches on weak texture leave its axis degrees off), becomes every view's pose. The scene masks
+    hold the table too, whose outline is the same in every view (it says little about the axis and
+    would outweigh the object's): the rays start on the outline away from what never moves. The
+    sparse points, triangulated on the old rig, move with it as the first camera sees them."""
+    angles = {v.name: v.angle_deg for v in views if v.name in sfm.cam_from_world and v.name in scene_masks}
+    masks = {n: scene_masks[n] for n in angles}
+    static = np.mean([m for m in masks.values()], axis=0) >= 0.9
+    moving = cv2.dilate(static.astype(np.uint8), np.ones((7, 7), np.uint8)) == 0
+    rig = refine_rig_by_silhouettes(
+        sfm.turntable_rig,
+        masks,
+        angles,
+        sfm.intrinsics.matrix,
+        ray_masks={n: moving for n in masks} if moving_only and moving.sum() > 0 else None,
+    )
+    _set_rig(sfm, rig, angles)
+
+
+def _set_rig(sfm, rig, angles: dict[str, float]) -> None:
+    """A new rig becomes every view's pose; the sparse points, triangulated on the old one, move
+    with it as the first camera sees them."""
+    moved = np.linalg.inv(rig.cam_from_table_at_zero) @ sfm.turntable_rig.cam_from_table_at_zero
+    sfm.points = sfm.points @ moved[:3, :3].T + moved[:3, 3]
+    sfm.turntable_rig = rig
+    for name, angle in angles.items():
+        sfm.cam_from_world[name] = turntable_cam_from_table(rig.cam_from_table_at_zero, angle)
+
+
+def fit_table(sfm, views, scene_masks) -> TableTop | None:
+    """Pose-less runs: the table top found by its far edge on the current rig, then fitted together
+    with the rig to the table's outline and the edge between its lit top and its side (the median
+    of the views: what turns with the table averages away, the round table stays); the fitted rig
+    becomes every view's pose. None (rig kept) when no table edge is found."""
+    angles = {v.name: v.angle_deg for v in views if v.name in sfm.cam_from_world and v.name in scene_masks}
+    poses = {n: sfm.cam_from_world[n] for n in angles}
+    matrix = sfm.intrinsics.matrix
+    start = find_table(scene_masks, poses, matrix, posed=False)
+    if start is None:
+        log.info("pose-less table not found by its far edge; rig kept")
+        return None
+    grey = np.median(
+        np.stack([cv2.cvtColor(v.image, cv2.COLOR_RGB2GRAY) for v in views if v.name in angles]), axis=0
+    ).astype(np.uint8)
+    edges = cv2.Canny(cv2.GaussianBlur(grey, (0, 0), 1.0), 10, 30) > 0
+    static = static_region({n: scene_masks[n] for n in angles})
+    fit = fit_table_with_rig(static, sfm.turntable_rig, matrix, start.z, start.radius, edges=edges)
+    _set_rig(sfm, fit.rig, angles)
+    # the fit holds the table's height to a few millimetres: it bounds the object with a margin
+    return TableTop(fit.z, fit.radius, start.unit, bounds=True, margin=0.012, fit_summary=fit.summary())
+
+
+def make_metric(
+    sfm,
+    views,
+    object_masks,
+    options,
+    quality: list[str],
+    table: TableTop | None = None,
+    scene_masks: dict | None = None,
+) -> tuple[dict, PotFit | None]:
+    """Scale a pose-less model (turntable frame up to scale, origin at the camera's height) into
+    metres with the table top at z = 0, in place: from printed markers when they are seen, else from
+    the pot's prior size. Returns the scale's summary and, when the pot's rim was fitted with the
+    table (host.turntable_table), that rim in metres (the pot of the height above the rim)."""
+    prior = options.scale_prior
+    axis = turntable_axis_from_centres(
+        np.array([camera_centre(sfm.cam_from_world[n]) for n in sfm.registered_names])
+    )
+    estimate, table_z, problems, rim = None, None, [], None
+    if prior.has_markers:
+        try:
+            estimate = scale_from_markers(
+                {v.name: v.image for v in views},
+                sfm.cam_from_world,
+                sfm.intrinsics.matrix,
+                prior.marker_length_m,
+                prior.marker_dictionary,
+            )
+            corners = np.concatenate(list(estimate.details.pop("corners_model").values()))
+            table_z = float(np.median(corners[:, 2]))  # markers lie on the table top
+        except ReconstructionError as error:
+            problems.append(str(error))
+    if estimate is None and prior.has_pot:
+        try:
+            if table is not None and table.bounds and scene_masks is not None:
+                estimate, table_z, rim = _scale_from_rim(sfm, scene_masks, table, options)
+            else:
+                estimate, table_z = _scale_from_pot_hull(sfm, object_masks, options, quality)
+        except ReconstructionError as error:
+            problems.append(str(error))
+    if estimate is None:
+        raise ReconstructionError(
+            f"turntable/scale: no camera_pose and the scale prior gave no scale: {'; '.join(problems)}"
+        )
+    if estimate.spread > options.max_scale_disagreement:
+        quality.append(
+            f"scale: {estimate.source} spread {estimate.spread:.1%} > "
+            f"{options.max_scale_disagreement:.0%} (scale uncertain)"
+        )
+    _scale_model(sfm, estimate.scale, table_z)
+    log.info(
+        "pose-less model made metric",
+        source=estimate.source,
+        scale=round(estimate.scale, 5),
+        table_z_model=round(table_z, 5),
+        spread=round(estimate.spread, 4),
+    )
+    summary = {
+        **estimate.summary(),
+        "table_z_model": table_z,
+        "axis_rms_off_circle_rel": axis["rms_off_circle_rel"],
+        "problems": problems,
+    }
+    return summary, rim
+
+
+def _scale_from_pot_hull(sfm, object_masks, options, quality: list[str]):
+    """(scale estimate, table height in the model) from the pot found by its shape in the hull."""
+    prior = options.scale_prior
+    pot_hull = _pot_hull_unscaled(sfm, object_masks)
+    pot = find_pot(pot_hull)
+    estimate = scale_from_object_prior(pot_surface(pot_hull, pot), prior.pot_diameter_m, prior.pot_height_m)
+    table_z = estimate.details["table_z_model"]
+    quality += [f"scale/{problem}" for problem in pot.problems]
+    # the hull's own foot (a pot stands on the table) against the prior's height
+    foot_gap = (pot.foot_z - table_z) * estimate.scale
+    estimate.details["pot_foot_gap_m"] = foot_gap
+    if abs(foot_gap) > options.max_pot_foot_gap_m:
+        quality.append(
+            f"scale: the pot's foot in the hull is {foot_gap * 1e3:+.1f} mm from where the prior "
+            f"height puts the table (> {options.max_pot_foot_gap_m * 1e3:.0f} mm): wrong prior or pot"
+        )
+    return estimate, table_z
+
+
+def _scale_from_rim(sfm, scene_masks, table: TableTop, options):
+    """(scale estimate, table height, rim in metres) from the pot's rim circle fitted on the static
+    outline over the table fitted with the rig: the scale from the rim's diameter, its spread the
+    disagreement with the prior's height (rim above the fitted table)."""
+    prior = options.scale_prior
+    names = [n for n in sfm.cam_from_world if n in scene_masks]
+    static = static_region({n: scene_masks[n] for n in names})
+    rim = fit_rim(static, sfm.turntable_rig, sfm.intrinsics.matrix, table.z, table.radius)
+    if rim is None:
+        raise ReconstructionError("scale/pot: no round rim above the table follows the static outline")
+    by_diameter = prior.pot_diameter_m / (2 * rim.radius)
+    by_height = prior.pot_height_m / max(rim.z - table.z, 1e-9)
+    estimate = ScaleEstimate(
+        by_diameter,
+        abs(by_diameter / by_height - 1.0),
+        "pot_prior",
+        1,
+        {"by_diameter": by_diameter, "by_height": by_height, "rim": rim.summary(), "table_z_model": table.z},
+    )
+    pot = PotFit(
+        rim_z=(rim.z - table.z) * by_diameter,
+        foot_z=0.0,
+        top_diameter=2 * rim.radius * by_diameter,
+        centre_xy=(0.0, 0.0),
+        roundness=rim.support,
+        line_rms_rel=0.0,
+        slices=0,
+        problems=(),
+    )
+    return estimate, table.z, pot
+
+
+def _pot_hull_unscaled(sfm, object_masks) -> HullMesh:
+    """Visual hull of everything on the table in the model's own units (no table plane to clip at)."""
+    masks = {n: object_masks[n] for n in sfm.cam_from_world if n in object_masks}
+    if len(masks) < 3:
+        raise ReconstructionError(f"scale/pot: object masks in only {len(masks)} registered views")
+    distance = float(np.mean([np.linalg.norm(camera_centre(p)[:2]) for p in sfm.cam_from_world.values()]))
+    height = float(np.mean([camera_centre(p)[2] for p in sfm.cam_from_world.values()]))
+    # the pot stands on the axis below the cameras: start from a box there, the hull grows it
+    bounds = (
+        np.array([-0.3, -0.3, -1.2]) * distance + [0, 0, height],
+        np.array([0.3, 0.3, 0.0]) * distance + [0, 0, height],
+    )
+    poses = {n: sfm.cam_from_world[n] for n in masks}
+    return visual_hull(masks, poses, sfm.intrinsics.matrix, bounds, distance / 400.0, max_grow=4)
+
+
+def _scale_model(sfm, scale: float, table_z: float) -> None:
+    """``X' = scale * (X - table_z e_z)`` applied to the sparse points and the cameras (kept rigid)."""
+    shift = np.array([0.0, 0.0, table_z])
+    sfm.points = scale * (sfm.points - shift)
+    for name, pose in sfm.cam_from_world.items():
+        scaled = pose.copy()
+        scaled[:3, 3] = scale * (pose[:3, :3] @ shift + pose[:3, 3])
+        sfm.cam_from_world[name] = scaled
