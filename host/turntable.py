@@ -113,8 +113,10 @@ class TurntableOptions:
     max_underside_gap_m: float = 0.006  # tuber: hull bottom below the lowest sparse point
     max_underside_gap_rel: float = 0.15  # ... or this share of its thickness, whichever is larger
     # resting tuber: an axis that the unsupported underside (the uncarved lip under its belly) may
-    # lengthen by more than this is flagged (with the hull's other errors it may miss the 1.5 mm goal)
-    max_underside_axis_doubt_m: float = 0.0006
+    # lengthen by more than this is flagged: with the hull's other axis errors (p90 0.3-0.4 mm on the
+    # report seeds) it may miss the 1.5 mm goal. 1.0 mm since main's marching-cubes hull: the default
+    # tuber (seed 0) reads 0.89 mm of doubt against a true +0.79 mm on that axis (0.6 mm flagged it)
+    max_underside_axis_doubt_m: float = 0.0010
     # tuber: edge energy 2-4 px outside the mask's lower outline over that on it (a cut-away underside)
     max_outline_edge_ratio: float = 0.3
     min_silhouette_iou_plant: float = 0.6
