@@ -70,6 +70,8 @@ def _scaled(metric: str, value: float) -> str:
     """Errors in the unit a reader thinks in: mm for lengths, % for relative ones."""
     if value is None:
         return "-"
+    if "_mm" in metric:  # rows already in millimetres (stems)
+        return f"{value:+.2f}mm"
     if any(word in metric for word in ("volume", "scale")):
         return f"{value * 100:+.2f}%"
     if any(word in metric for word in ("axis", "height", "diameter", "width")):
