@@ -326,16 +326,18 @@ def refine_rig_by_silhouettes(
     depth_samples: int = 96,
     tolerated_misses: int = 2,
     seed: int = 0,
+    ray_masks: Mapping[str, np.ndarray] | None = None,
 ) -> TurntableRig:
     """Refine the rig on silhouette coherence: with the right poses the ray through every object pixel
     near a silhouette's edge meets the visual hull of the other views; a tilted axis makes rays miss.
     The cost is the mean metric miss of such rays (host.dense.hull_field, ``tolerated_misses`` views
     may disagree: thin leaves vanish edge-on); Nelder-Mead from the match-based rig. Few matches on a
-    weakly textured object leave the axis a few degrees off; the outlines pin it down."""
+    weakly textured object leave the axis a few degrees off; the outlines pin it down. ``ray_masks``:
+    where the rays may start (default: anywhere on the outline)."""
     rng = np.random.default_rng(seed)
     names = sorted(masks, key=lambda n: angles_deg[n])
     chosen = names[:: max(1, len(names) // ray_views)][:ray_views]
-    rays = _silhouette_edge_rays(masks, chosen, camera_matrix, pixels_per_view, rng)
+    rays = _silhouette_edge_rays(masks, chosen, camera_matrix, pixels_per_view, rng, ray_masks)
     depths = np.linspace(0.3, 2.0, depth_samples) * rig.distance
     cost = _silhouette_miss_cost(
         rig, masks, angles_deg, names, camera_matrix, rays, depths, depth_samples, tolerated_misses
@@ -357,14 +359,19 @@ def refine_rig_by_silhouettes(
     )
 
 
-def _silhouette_edge_rays(masks, chosen, camera_matrix, pixels_per_view, rng) -> dict[str, np.ndarray]:
-    """Camera-frame ray directions through random object pixels near each chosen view's outline."""
+def _silhouette_edge_rays(
+    masks, chosen, camera_matrix, pixels_per_view, rng, ray_masks=None
+) -> dict[str, np.ndarray]:
+    """Camera-frame ray directions through random object pixels within 2 px of each chosen view's
+    outline (and inside ``ray_masks`` when given)."""
     kernel = np.ones((5, 5), np.uint8)
     k_inv = np.linalg.inv(camera_matrix)
     rays = {}
     for name in chosen:
         mask = (np.asarray(masks[name]) > 0).astype(np.uint8)
         edge = mask & (1 - cv2.erode(mask, kernel))  # object pixels within 2 px of the outline
+        if ray_masks is not None:
+            edge &= np.asarray(ray_masks[name]).astype(np.uint8)
         v, u = np.nonzero(edge)
         if len(u) == 0:
             continue
