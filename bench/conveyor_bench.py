@@ -33,26 +33,48 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from agent.drivers.sim.conveyor import ConveyorScene, twin_cloud  # noqa: E402
 from host.conveyor.pipeline import ConveyorRun  # noqa: E402
 from host.conveyor.simstream import attach_truth, belt_stream  # noqa: E402
-from host.registration import register, rotation_error_deg  # noqa: E402
+from host.registration import RegistrationOptions, register, rotation_error_deg  # noqa: E402
+
+DENOISE_S = [0.0]  # time inside the normal-direction averaging (host.conveyor.measure.surface_mean)
+
+
+def _time_denoising() -> None:
+    """Count the time of the measuring step's normal-direction averaging (for the breakdown)."""
+    import host.conveyor.measure as measure
+
+    inner = measure.surface_mean
+
+    def timed(*args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return inner(*args, **kwargs)
+        finally:
+            DENOISE_S[0] += time.perf_counter() - t0
+
+    measure.surface_mean = timed
 
 
 def run_belt(scene, width, height):
     run = ConveyorRun()
     metas, proc, base, frames = {}, 0.0, 0.0, 0
+    cpu = 0.0
     for f in belt_stream(scene, width=width, height=height):
         metas[f.index] = {"ground_truth": f.meta["ground_truth"], "camera_pose": f.meta["camera_pose"]}
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         run.add(f)
         proc += time.perf_counter() - t0
+        cpu += time.process_time() - c0
         if run.belt is not None:
             t0 = time.perf_counter()
             run.belt.height_map(f.depth_mm, f.intrinsics, run._rays)
             base += time.perf_counter() - t0
         frames += 1
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     result = run.finish()
     proc += time.perf_counter() - t0
+    cpu += time.process_time() - c0
     attach_truth(metas, result.tubers, result.belt)
+    result.timings_s["cpu_s"] = cpu
     return result, metas, proc, base, frames
 
 
@@ -122,7 +144,7 @@ def registration_report(scene, result, metas, n: int, rng) -> None:
         twin = local @ g[:3, :3].T + g[:3, 3]
         truth = g @ true_transform(t, metas, result.belt)
         t0 = time.perf_counter()
-        reg = register(t.points, t.colors, twin, colours)
+        reg = register(t.points, t.colors, twin, colours, RegistrationOptions(belt_frame=True))
         stats[with_pin].append(
             (
                 reg.rmse_m * 1000,
@@ -144,6 +166,8 @@ def registration_report(scene, result, metas, n: int, rng) -> None:
         a[~np.isfinite(a)] = np.nan
         wrong = np.mean(a[:, 2] > 10)
         trusted_wrong = sum(1 for x, row in zip(s, a, strict=True) if x[4] and row[2] > 10)
+        over2 = int(np.sum(a[:, 2] > 2))
+        trusted_over2 = sum(1 for x, row in zip(s, a, strict=True) if x[4] and row[2] > 2)
         reasons = {}
         for x in s:
             for r in x[7]:
@@ -156,7 +180,10 @@ def registration_report(scene, result, metas, n: int, rng) -> None:
             f"{sum(x[5] for x in s)}/{len(s)}; trustworthy {sum(x[4] for x in s)}/{len(s)}; "
             f"{np.mean([x[6] for x in s]):.1f} s each"
         )
-        print(f"   wrong and marked trustworthy: {trusted_wrong} (must be 0); flag reasons {reasons}")
+        print(
+            f"   wrong and marked trustworthy: {trusted_wrong} (must be 0); rotation error > 2 deg: {over2}, of "
+            f"them trustworthy {trusted_over2} (goal 0: <= 2 deg or flagged); flag reasons {reasons}"
+        )
         if with_pin:
             print(
                 "   targets: RMSE <= 0.5 mm median, rotation <= 2 deg (published: 0.59 +- 0.11 mm, Chamfer 1.04)"
@@ -164,14 +191,27 @@ def registration_report(scene, result, metas, n: int, rng) -> None:
 
 
 def speed_report(result, proc, base, frames) -> None:
+    timings = dict(result.timings_s)
+    cpu = timings.pop("cpu_s", None)
     duration = frames / 30.0
     print(
         f"speed: {frames} frames = {duration:.1f} s of belt at 30 fps processed in {proc:.1f} s -> "
         f"{duration / proc:.2f}x real time ({proc / frames * 1000:.0f} ms/frame; budget 33 ms)"
+        + (
+            ""
+            if cpu is None
+            else f"; CPU time {cpu:.1f} s (all threads) -> {duration / cpu:.2f}x real time by CPU time (the wall "
+            "time counts other programs' load too)"
+        )
     )
-    total = sum(result.timings_s.values())
-    parts = ", ".join(f"{k} {v:.1f} s ({v / total * 100:.0f} %)" for k, v in result.timings_s.items())
+    total = sum(timings.values())
+    parts = ", ".join(f"{k} {v:.1f} s ({v / total * 100:.0f} %)" for k, v in timings.items())
     print(f"   where the time goes: {parts}")
+    if timings.get("measure"):
+        print(
+            f"   of the measuring: normal-direction averaging {DENOISE_S[0]:.1f} s "
+            f"({DENOISE_S[0] / timings['measure'] * 100:.0f} %)"
+        )
     print(
         f"   baseline of this run (height map per frame only): {base / frames * 1000:.1f} ms/frame; the pipeline "
         f"is {proc / max(base, 1e-9):.0f}x the baseline"
@@ -185,6 +225,7 @@ def main(argv=None) -> int:
     ap.add_argument("--width", type=int, default=848)
     ap.add_argument("--register", type=int, default=30)
     args = ap.parse_args(argv)
+    _time_denoising()
     height = round(args.width * 9 / 16)
     scene = ConveyorScene(args.seed, n_tubers=args.tubers, touching_fraction=0.3, pin_fraction=0.8)
     print(

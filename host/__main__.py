@@ -180,6 +180,11 @@ DELEGATED = {
         "main",
         "the conveyor pipeline on a folder of colour + 16-bit depth PNGs with intrinsics",
     ),
+    "register-twin": (
+        "host.registration.cli",
+        "main",
+        "a partial RGB-D tuber cloud onto its complete twin (mesh or cloud): transform, RMSE, Chamfer",
+    ),
     "mapping": (
         "host.mapping.__main__",
         "main",

@@ -31,6 +31,10 @@ class Intrinsics:
     cy: float
 
     def __post_init__(self):
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool):
+                raise ReconstructionError(f"intrinsics: {name} must be a whole number, got {value!r}")
         for name in ("fx", "fy", "cx", "cy"):
             value = getattr(self, name)
             if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value):
@@ -39,9 +43,18 @@ class Intrinsics:
             raise ReconstructionError(f"intrinsics: image size {self.width}x{self.height} outside 16..8192")
         if not (self.fx > 0 and self.fy > 0):
             raise ReconstructionError(f"intrinsics: focal lengths must be positive, got {self.fx}, {self.fy}")
+        if not (0 <= self.cx <= self.width and 0 <= self.cy <= self.height):
+            raise ReconstructionError(
+                f"intrinsics: principal point ({self.cx}, {self.cy}) lies outside the "
+                f"{self.width}x{self.height} image"
+            )
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Intrinsics:
+        """Ours (``width, height, fx, fy, cx, cy``) or Open3D's camera JSON (``intrinsic_matrix``
+        column-major); strict types: no strings for numbers, no booleans, no NaN."""
+        if not isinstance(data, dict):
+            raise ReconstructionError(f"intrinsics: want a JSON object, got {type(data).__name__}")
         if "intrinsic_matrix" in data:  # Open3D PinholeCameraIntrinsic JSON: column-major 3x3
             k = data["intrinsic_matrix"]
             if not isinstance(k, list) or len(k) != 9:
@@ -54,12 +67,10 @@ class Intrinsics:
                 "cx": k[6],
                 "cy": k[7],
             }
-        try:
-            return cls(
-                int(data["width"]), int(data["height"]), data["fx"], data["fy"], data["cx"], data["cy"]
-            )
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ReconstructionError(f"intrinsics: need width, height, fx, fy, cx, cy ({exc})") from None
+        missing = [k for k in ("width", "height", "fx", "fy", "cx", "cy") if data.get(k) is None]
+        if missing:
+            raise ReconstructionError(f"intrinsics: need width, height, fx, fy, cx, cy (missing {missing})")
+        return cls(data["width"], data["height"], data["fx"], data["fy"], data["cx"], data["cy"])
 
     def scaled(self, width: int, height: int) -> Intrinsics:
         sx, sy = width / self.width, height / self.height
@@ -136,6 +147,16 @@ def _pick_dir(folder: Path, names: tuple[str, ...]) -> Path:
     raise StorageError(f"{folder}: no {' or '.join(n + '/' for n in names)} folder")
 
 
+def depth_scale(raw: dict[str, Any], path: Path) -> float:
+    """Depth units per metre of a folder's PNGs (Open3D's ``depth_scale``; 1000 = millimetres)."""
+    value = raw.get("depth_scale", 1000.0)
+    if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value):
+        raise ReconstructionError(f"{path}: depth_scale must be a finite number, got {value!r}")
+    if not 1.0 <= value <= 1e6:
+        raise ReconstructionError(f"{path}: depth_scale {value:g} units per metre is outside 1..1e6")
+    return float(value)
+
+
 def folder_frames(
     folder: Path, fps: float = 30.0, intrinsics_file: Path | None = None
 ) -> Iterator[RGBDFrame]:
@@ -168,7 +189,7 @@ def folder_frames(
     except (OSError, ValueError) as exc:
         raise StorageError(f"{path}: cannot read intrinsics: {exc}") from None
     intr = Intrinsics.from_dict(raw)
-    scale_mm = 1000.0 / float(raw.get("depth_scale", 1000.0))  # Open3D: depth units per metre
+    scale_mm = 1000.0 / depth_scale(raw, path)
     for i, (cp, dp) in enumerate(zip(colours, depths, strict=True)):
         depth = read_frame_file(dp)
         if depth.dtype != np.uint16:

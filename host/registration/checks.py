@@ -66,12 +66,13 @@ def _pin_checks(t: np.ndarray, pins, o) -> dict[str, Any]:
 
 def _geometry_agreement(t: np.ndarray, fit: tuple[float, float], scored, s, o) -> dict[str, Any]:
     """The best geometry-only candidate, fully refined like the chosen one, against the chosen one."""
-    from host.registration.core import _final, choose
+    from host.registration.core import choose
 
     geo = [c for c in scored if not c["name"].startswith("pin")]
     if not geo or len(geo) == len(scored):
         return {}
-    alt = _final(s, geo[choose(geo)]["transform"], o)
+    # refined on geometry alone: this check asks whether the shape fits better elsewhere
+    alt, _, _ = g.refine(s.src, s.dst, geo[choose(geo, o)]["transform"], o.icp_distance_m)
     angle = g.rotation_deg(alt, t)
     alt_fit = g.dense_fit(np.asarray(s.src.points), s.dst_points, alt, o.icp_distance_m)
     better = alt_fit[0] > fit[0] + 0.03 or alt_fit[1] < 0.85 * fit[1]
@@ -88,27 +89,57 @@ def _geometry_agreement(t: np.ndarray, fit: tuple[float, float], scored, s, o) -
     }
 
 
-def _margin(scored, best: int, t: np.ndarray, o) -> tuple[float, int]:
-    """(texture margin of the chosen rotation over its best distinct rival that fits the shape about as
-    well, how many such rivals)."""
-    chosen = scored[best]
+def _margin(final, t: np.ndarray, o) -> tuple[float, int]:
+    """(combined-residual margin of the chosen rotation over its best distinct rival that rests on the
+    belt like it, how many such rivals); 1.0 without a rival."""
+    from host.registration.core import rests_on_belt
+
     rivals = [
-        c["texture"]
-        for k, c in enumerate(scored)
-        if k != best
-        and g.rotation_deg(c["transform"], t) > 2 * o.step_deg
-        and c["fitness"] > 0.9 * chosen["fitness"]
-        and c["rmse_mm"] <= 1.3 * chosen["rmse_mm"]
+        c["residual"]
+        for c in final[1:]
+        if g.rotation_deg(c["transform"], t) > 2 * o.step_deg and rests_on_belt(c, o)
     ]
-    return ((chosen["texture"] - max(rivals)) if rivals else 1.0), len(rivals)
+    return ((min(rivals) - final[0]["residual"]) if rivals else 1.0), len(rivals)
 
 
-def self_check(s, t: np.ndarray, scored, best: int, pins, o) -> dict[str, Any]:
+def _belt_check(final, o) -> dict[str, Any]:
+    from host.registration.core import rests_on_belt
+
+    if "belt" not in final[0]:
+        return {}
+    return {
+        "belt_contact": _check(
+            rests_on_belt(final[0], o),
+            final[0]["belt"],
+            f"the twin rests on the belt under the view: <= {o.max_below_belt_mm:g} mm below it, <= "
+            f"{o.max_over_bare_belt:g} of its plan view over belt seen bare, <= {o.max_above_seen:g} of the "
+            "view's cells with the twin 3 mm above the seen surface",
+        )
+    }
+
+
+def rotation_spread_deg(s, t: np.ndarray, o, nudge_deg: float = 4.0) -> float:
+    """How far point-to-plane ICP lands from ``t`` when started ``nudge_deg`` either way about the view
+    axis (the partial cloud's direction of least spread, through its centroid): a well-determined
+    rotation pulls both starts back onto it; a flat minimum (a smooth tuber whose top alone hardly fixes
+    the turn about the view axis) leaves them apart by about the rotation's own uncertainty."""
+    src = np.asarray(s.coarse_src.points)
+    centre, axes = g.principal(src)
+    worst = 0.0
+    for sign in (-1.0, 1.0):
+        turn = g.rotation_about(axes[2], sign * nudge_deg)
+        start = t @ g.rigid(turn, centre - turn @ centre)
+        landed, _, _ = g.refine(s.src, s.dst, start, o.icp_distance_m, iterations=30, scales=(2.0, 1.0))
+        worst = max(worst, g.rotation_deg(landed, t))
+    return worst
+
+
+def self_check(s, t: np.ndarray, scored, final, pins, o) -> dict[str, Any]:
     """The quality record of a registration (see the module docstring)."""
     fitness, rmse = g.dense_fit(np.asarray(s.src.points), s.dst_points, t, o.icp_distance_m)
-    noise = float(np.hypot(surface_noise_m(np.asarray(s.src.points)), surface_noise_m(s.dst_points)))
+    noise = s.noise_m
     noise_limit = o.noise_factor * noise + o.noise_slack_m
-    margin, rivals = _margin(scored, best, t, o)
+    margin, rivals = _margin(final, t, o)
     quality = {
         "rmse_mm": _check(rmse <= o.max_rmse_m, round(rmse * 1000, 4), f"<= {o.max_rmse_m * 1000:g} mm"),
         "fitness": _check(fitness >= o.min_fitness, round(fitness, 4), f">= {o.min_fitness}"),
@@ -121,7 +152,14 @@ def self_check(s, t: np.ndarray, scored, best: int, pins, o) -> dict[str, Any]:
         "candidate_margin": _check(
             margin >= o.min_margin,
             {"margin": round(margin, 3), "rivals_fitting_the_shape": rivals},
-            f"skin texture agrees >= {o.min_margin} better than any other rotation fitting the shape",
+            f"combined residual ({o.colour_weight:g} colour, {1 - o.colour_weight:g} geometry) >= "
+            f"{o.min_margin} below that of any other rotation fitting the shape (and resting on the belt)",
+        ),
+        "rotation_settled": _check(
+            (spread := rotation_spread_deg(s, t, o)) <= o.max_rotation_spread_deg,
+            round(spread, 2),
+            f"ICP started 4 deg either way about the view axis lands within {o.max_rotation_spread_deg:g} "
+            "deg of the result",
         ),
         "pin": _check(
             pins[0] is not None and pins[1] is not None,
@@ -129,6 +167,7 @@ def self_check(s, t: np.ndarray, scored, best: int, pins, o) -> dict[str, Any]:
             "a pin in both clouds (else global registration, less certain)",
         ),
     }
+    quality.update(_belt_check(final, o))
     quality.update(_pin_checks(t, pins, o))
     quality.update(_geometry_agreement(t, (fitness, rmse), scored, s, o))
     return quality

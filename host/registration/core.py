@@ -13,8 +13,9 @@ import structlog
 from scipy.spatial import cKDTree
 
 from agent.errors import ReconstructionError
+from host.registration import evidence as ev
 from host.registration import geometry as g
-from host.registration.checks import self_check
+from host.registration.checks import self_check, surface_noise_m
 from host.registration.pin import Pin, find_pin
 
 log = structlog.get_logger("phenorig.registration")
@@ -25,7 +26,14 @@ class RegistrationOptions:
     step_deg: float = 10.0
     icp_distance_m: float = 0.003
     colour_icp: bool = True
-    lambda_geometric: float = 0.5
+    lambda_geometric: float = 0.5  # the final coloured ICP (kept only where geometry still agrees)
+    judge_lambda_geometric: float = 0.1  # the finalists' coloured ICP: the published 10 % geometry
+    belt_frame: bool = False  # the partial cloud is in the conveyor's belt frame (z up, belt at z = 0)
+    finalists: int = 4  # distinct rotations refined fully and judged by the combined residual
+    colour_weight: float = 0.9  # of the combined residual (the published coloured-ICP weighting)
+    max_below_belt_mm: float = 3.0  # the twin may reach this far through the belt (tilt, noise) ...
+    max_over_bare_belt: float = 0.08  # ... and cover this share of its seen plan view over bare belt
+    max_above_seen: float = 0.1  # ... and stand 3 mm above the seen surface on this share of cells
     voxel_m: float = 0.001
     pin_cluster_m: float = 0.008
     max_rmse_m: float = 0.0015
@@ -35,6 +43,7 @@ class RegistrationOptions:
     noise_slack_m: float = 0.00025
     max_pin_gap_m: float = 0.0045  # after ICP the pins still coincide (a partial view sees the cap only)
     max_pin_tilt_deg: float = 25.0
+    max_rotation_spread_deg: float = 1.5  # rotation_settled: restarts 4 deg off land this close
     agree_deg: float = 10.0  # pin-guided and geometry-only choices agreeing within this
 
 
@@ -51,6 +60,7 @@ class RegistrationResult:
     trustworthy: bool
     quality: dict[str, Any] = field(default_factory=dict)
     reasons: list[str] = field(default_factory=list)
+    finalists: list[dict[str, Any]] = field(default_factory=list)  # refined rivals, best first
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -62,6 +72,7 @@ class RegistrationResult:
             "certainty": self.certainty,
             "chosen_candidate": self.chosen,
             "candidates": self.candidates,
+            "finalists": self.finalists,
             "trustworthy": self.trustworthy,
             "reasons": self.reasons,
             "quality": self.quality,
@@ -72,16 +83,6 @@ class RegistrationResult:
         return Path(path)
 
 
-def _texture(pc) -> np.ndarray:
-    """Skin texture per point: grey level minus its 3 mm neighbourhood's mean (a high-pass that keeps the
-    lenticels and blotches, drops the shading, which differs between a lit belt view and a twin)."""
-    grey = np.asarray(pc.colors) @ np.array([0.299, 0.587, 0.114])
-    pts = np.asarray(pc.points)
-    _, idx = cKDTree(pts).query(pts, k=min(24, len(pts)))
-    hp = grey - grey[idx].mean(axis=1)
-    return (hp - hp.mean()) / (hp.std() + 1e-9)
-
-
 @dataclass
 class _Scene:
     """The two clouds as the steps need them."""
@@ -90,10 +91,11 @@ class _Scene:
     dst: Any
     coarse_src: Any
     coarse_dst: Any
-    src_tex: np.ndarray
-    dst_tex: np.ndarray
+    src_sig: np.ndarray  # skin signal per point of src (evidence.skin_signal)
+    dst_sig: np.ndarray
     dst_tree: cKDTree
     dst_points: np.ndarray
+    noise_m: float  # the two clouds' surface noise together
 
 
 def _prepare(src_points, src_colors, dst_points, dst_colors, o: RegistrationOptions) -> _Scene:
@@ -105,63 +107,116 @@ def _prepare(src_points, src_colors, dst_points, dst_colors, o: RegistrationOpti
             )
     src = g.cloud(src_points, src_colors, o.voxel_m)
     dst = g.cloud(dst_points, dst_colors, o.voxel_m)
+    src_pts, dst_pts = np.asarray(src.points), np.asarray(dst.points)
     return _Scene(
         src,
         dst,
         src.voxel_down_sample(2 * o.voxel_m),
         dst.voxel_down_sample(2 * o.voxel_m),
-        _texture(src),
-        _texture(dst),
-        cKDTree(np.asarray(dst.points)),
+        ev.skin_signal(src_pts, np.asarray(src.colors)),
+        ev.skin_signal(dst_pts, np.asarray(dst.colors)),
+        cKDTree(dst_pts),
         np.asarray(dst_points, float),
+        float(np.hypot(surface_noise_m(src_pts), surface_noise_m(np.asarray(dst_points, float)))),
     )
 
 
-def _texture_agreement(s: _Scene, t: np.ndarray) -> float:
-    """Correlation of the skin texture of the partial cloud with the twin's under a transform."""
-    pts = np.asarray(s.src.points) @ t[:3, :3].T + t[:3, 3]
-    d, idx = s.dst_tree.query(pts, distance_upper_bound=0.002)
-    ok = np.isfinite(d)
-    if ok.sum() < 50:
-        return -1.0
-    return float(np.corrcoef(s.src_tex[ok], s.dst_tex[idx[ok]])[0, 1])
+def _colour(s: _Scene, t: np.ndarray) -> float:
+    """Agreement of the skin signals of the partial cloud and the twin under a transform."""
+    i, j, _ = ev.correspondences(np.asarray(s.src.points), s.dst_tree, t, 0.002)
+    return ev.colour_agreement(s.src_sig, s.dst_sig, (i, j))
+
+
+def _evidence(s: _Scene, name: str, t: np.ndarray, fitness: float, rmse: float, o) -> dict[str, Any]:
+    row = {
+        "name": name,
+        "fitness": round(fitness, 4),
+        "rmse_mm": round(rmse * 1000, 4),
+        "texture": round(_colour(s, t), 4),
+        "transform": t,
+    }
+    if o.belt_frame:
+        row["belt"] = ev.belt_evidence(
+            np.asarray(s.coarse_src.points), np.asarray(s.coarse_dst.points), t
+        ).as_dict()
+    return row
 
 
 def score_candidates(s: _Scene, cands, o: RegistrationOptions) -> list[dict[str, Any]]:
-    """Each candidate after a short coarse ICP: its fit (overlap, RMSE) and its skin-texture agreement."""
+    """Each candidate after a short coarse-to-fine ICP: its fit (overlap, RMSE), its skin-colour
+    agreement and (in the belt frame) how the twin rests on the belt under the view."""
     scored = []
     for name, init in cands:
         t, fitness, rmse = g.refine(
             s.coarse_src, s.coarse_dst, init, o.icp_distance_m, iterations=10, scales=(4.0, 1.5)
         )
-        scored.append(
-            {
-                "name": name,
-                "fitness": round(fitness, 4),
-                "rmse_mm": round(rmse * 1000, 4),
-                "texture": round(_texture_agreement(s, t), 4),
-                "transform": t,
-            }
-        )
+        scored.append(_evidence(s, name, t, fitness, rmse, o))
     return scored
 
 
-def choose(scored: list[dict[str, Any]]) -> int:
-    """Among the candidates that fit the shape (overlap within 5 % and RMSE within 30 % of the best),
-    the one whose skin texture agrees best: on a near-ellipsoid several rotations fit the shape alike,
-    and it is the skin that tells them apart (what a person picks in the published workflow)."""
+def rests_on_belt(c: dict[str, Any], o: RegistrationOptions) -> bool:
+    """The candidate's twin stands on the belt under the view (always true outside the belt frame)."""
+    b = c.get("belt")
+    return b is None or (
+        b["below_belt_mm"] <= o.max_below_belt_mm
+        and b["over_bare_belt"] <= o.max_over_bare_belt
+        and b["above_seen"] <= o.max_above_seen
+    )
+
+
+def plausible(scored: list[dict[str, Any]], o: RegistrationOptions | None = None) -> list[int]:
+    """Candidates that fit the shape (overlap within 5 % and RMSE within 30 % of the best) and, in the
+    belt frame, rest on the belt under the view; if none rests on the belt, the shape alone decides
+    (the belt evidence is then reported by the self-check, not used to pick)."""
     best_fit = max(c["fitness"] for c in scored)
     fitting = [k for k, c in enumerate(scored) if c["fitness"] >= best_fit - 0.05]
     best_rmse = min(scored[k]["rmse_mm"] for k in fitting)
     fitting = [k for k in fitting if scored[k]["rmse_mm"] <= 1.3 * best_rmse]
-    return max(fitting, key=lambda k: scored[k]["texture"])
+    if o is None:
+        return fitting
+    resting = [k for k in fitting if rests_on_belt(scored[k], o)]
+    return resting or fitting
 
 
-def _final(s: _Scene, t: np.ndarray, o: RegistrationOptions) -> np.ndarray:
-    t, _, _ = g.refine(s.src, s.dst, t, o.icp_distance_m)
-    if o.colour_icp:
-        t = g.colour_icp(s.src, s.dst, t, o.icp_distance_m, o.lambda_geometric)
-    return t
+def choose(scored: list[dict[str, Any]], o: RegistrationOptions | None = None) -> int:
+    """Among the plausible candidates (:func:`plausible`), the one whose skin colour agrees best: on a
+    near-ellipsoid several rotations fit the shape alike, and it is the skin that tells them apart
+    (what a person picks in the published workflow)."""
+    return max(plausible(scored, o), key=lambda k: scored[k]["texture"])
+
+
+def _distinct(scored, order: list[int], apart_deg: float, count: int) -> list[int]:
+    """The first ``count`` of ``order`` whose rotations lie ``apart_deg`` from every one taken before."""
+    taken: list[int] = []
+    for k in order:
+        if all(g.rotation_deg(scored[k]["transform"], scored[j]["transform"]) > apart_deg for j in taken):
+            taken.append(k)
+        if len(taken) == count:
+            break
+    return taken
+
+
+def finalists(s: _Scene, scored, pool: list[int], o: RegistrationOptions) -> list[dict[str, Any]]:
+    """The best distinct plausible rotations, each refined fully (multi-scale point-to-plane ICP on the
+    full clouds, then coloured ICP with the published 10 % geometry / 90 % colour weighting) and judged
+    by the combined residual; sorted best first."""
+    cands = [scored[k] for k in pool]
+    order = [pool[k] for k in sorted(range(len(cands)), key=lambda k: -cands[k]["texture"])]
+    picked = _distinct(scored, order, 2 * o.step_deg, o.finalists)
+    out = []
+    for k in picked:
+        refined, _, _ = g.refine(s.src, s.dst, scored[k]["transform"], o.icp_distance_m)
+        t = refined
+        if o.colour_icp:  # on the 2 mm clouds: a rival is judged, not yet finished
+            t = g.colour_icp(s.coarse_src, s.coarse_dst, t, o.icp_distance_m, o.judge_lambda_geometric, 15)
+        fitness, rmse = g.dense_fit(np.asarray(s.src.points), s.dst_points, t, o.icp_distance_m)
+        colour = _colour(s, t)
+        row = _evidence(s, scored[k]["name"], t, fitness, rmse, o)
+        row["candidate"] = k
+        row["refined"] = refined  # the winner is finished from here (its geometric optimum)
+        row["residual"] = round(ev.combined_residual(rmse, colour, s.noise_m, o.colour_weight), 4)
+        out.append(row)
+    return sorted(out, key=lambda r: (not rests_on_belt(r, o), r["residual"]))
 
 
 def register(
@@ -181,14 +236,18 @@ def register(
     scored = score_candidates(s, g.pin_candidates(src_pin, dst_pin, o.step_deg), o) if pin_used else []
     scored += geometric
     pool = [k for k, c in enumerate(scored) if c["name"].startswith("pin")] or list(range(len(scored)))
-    best = pool[choose([scored[k] for k in pool])]
-    t = _final(s, scored[best]["transform"], o)
-    quality = self_check(s, t, scored, best, (src_pin, dst_pin), o)
+    final = finalists(s, scored, [pool[k] for k in plausible([scored[k] for k in pool], o)], o)
+    best = final[0]["candidate"]
+    t = final[0]["refined"]
+    if o.colour_icp:
+        t = g.colour_icp(s.src, s.dst, t, o.icp_distance_m, o.lambda_geometric)
+    quality = self_check(s, t, scored, final, (src_pin, dst_pin), o)
     reasons = [f"{k} = {q['value']} ({q['limit']})" for k, q in quality.items() if not q["ok"]]
     fitness, rmse = quality["fitness"]["value"], quality["rmse_mm"]["value"] / 1000
     chamfer = g.one_way_chamfer(np.asarray(s.src.points), s.dst_points, t)
-    for c in scored:
+    for c in scored + final:
         c.pop("transform")
+        c.pop("refined", None)
     result = RegistrationResult(
         t,
         rmse,
@@ -201,6 +260,7 @@ def register(
         not reasons,
         quality,
         reasons,
+        final,
     )
     log.info(
         "registered",

@@ -140,7 +140,9 @@ def one_way_chamfer(src_points: np.ndarray, dst_points: np.ndarray, transform: n
     return float(d.mean())
 
 
-def colour_icp(src, dst, t: np.ndarray, distance: float, lambda_geometric: float) -> np.ndarray:
+def colour_icp(
+    src, dst, t: np.ndarray, distance: float, lambda_geometric: float, iterations: int = 30
+) -> np.ndarray:
     """Open3D's coloured ICP from ``t``; kept only if the geometric fit does not get worse."""
     o3d = _o3d()
     try:
@@ -153,7 +155,7 @@ def colour_icp(src, dst, t: np.ndarray, distance: float, lambda_geometric: float
                 lambda_geometric=lambda_geometric
             ),
             o3d.pipelines.registration.ICPConvergenceCriteria(
-                relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=30
+                relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iterations
             ),
         )
     except RuntimeError as exc:  # too few colour correspondences: keep the geometric result

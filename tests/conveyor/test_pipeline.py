@@ -232,3 +232,27 @@ def test_demo_belt_table_prints_measured_next_to_truth(capsys):
     _print_belt(summary)
     out = capsys.readouterr().out
     assert "1 tubers counted (truth 1)" in out and "90.0 /    92.0" in out
+
+
+def test_normal_averaging_converges_on_the_surface():
+    """Twenty noisy views of an ellipsoid cap, merged on a 1 mm grid (0.7 mm RMS off the surface): two
+    over-relaxed re-centrings bring the points to within 0.15 mm RMS of the true surface."""
+    from host.conveyor.measure import surface_mean
+
+    rng = np.random.default_rng(3)
+    a, b, c = 0.04, 0.03, 0.022
+    u, v = rng.uniform(0, 2 * np.pi, 60000), np.arccos(rng.uniform(0.2, 1, 60000))
+    raw = np.stack([a * np.sin(v) * np.cos(u), b * np.sin(v) * np.sin(u), c * np.cos(v)], 1)
+    raw += rng.normal(0, 0.0006, raw.shape) * np.array([0.3, 0.3, 1.0])
+    cells = np.floor(raw / 0.001).astype(np.int64)
+    _, inverse = np.unique(cells, axis=0, return_inverse=True)
+    inverse = inverse.ravel()
+    points = np.stack([np.bincount(inverse, raw[:, i]) for i in range(3)], 1) / np.bincount(inverse)[:, None]
+
+    def rms_off(p):
+        r = np.sqrt((p[:, 0] / a) ** 2 + (p[:, 1] / b) ** 2 + (p[:, 2] / c) ** 2)
+        return float(np.sqrt(np.mean(np.linalg.norm(p - p / r[:, None], axis=1) ** 2)))
+
+    inner = np.linalg.norm(points[:, :2], axis=1) < 0.02  # away from the cut rim
+    before, after = rms_off(points[inner]), rms_off(surface_mean(points, raw)[inner])
+    assert before > 0.0004 and after < 0.4 * before

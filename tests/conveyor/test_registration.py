@@ -60,3 +60,19 @@ def test_bad_clouds_are_refused():
     bad[3, 1] = np.nan
     with pytest.raises(ReconstructionError, match="twin"):
         register(np.random.rand(500, 3), np.zeros((500, 3), np.uint8), bad, np.zeros((500, 3), np.uint8))
+
+
+def test_belt_contact_tells_the_upper_half_from_the_lower():
+    """The twin brought into the belt frame by the right transform stands on the belt under the view; the
+    same view matched onto the twin's underside puts the twin through the belt and over bare belt."""
+    from host.registration.evidence import belt_evidence
+
+    partial, _, twin, _, truth = _partial_and_twin(74, pin=False)
+    right = belt_evidence(partial, twin, truth)
+    assert right.below_mm < 1.0 and right.over_bare_belt < 0.05 and right.top_mm < 1.0
+    flip = np.eye(4)
+    flip[:3, :3] = Rotation.from_euler("x", 180, degrees=True).as_matrix()
+    centre = partial.mean(axis=0)
+    flip[:3, 3] = centre - flip[:3, :3] @ centre  # turned over in place: the view now faces the belt
+    wrong = belt_evidence(partial, twin, truth @ flip)
+    assert wrong.below_mm > 10.0 or wrong.over_bare_belt > 0.3 or wrong.above_seen > 0.3
