@@ -3,10 +3,13 @@
 With a push-pin in both clouds (the 3DPotatoTwin protocol): the pin head is found in each cloud as the
 compact group of points whose chroma is far from the tuber's own skin (learnt per cloud, no colour
 constants); the pins' centres and outward surface normals fix the alignment up to a rotation about the
-pin normal. That rotation is searched (every ``step_deg``): each candidate is refined by point-to-plane
-ICP and scored by its trimmed RMSE and overlap; the best candidate wins and is refined by Open3D's
-coloured ICP (``lambda_geometric`` weights geometry against colour). The gap to the runner-up is kept:
-two candidates that fit equally well are an ambiguity, reported as such.
+pin normal. That rotation is searched (every ``step_deg``): each candidate is refined by coarse-to-fine
+point-to-plane ICP and scored by its fit (trimmed RMSE, overlap), its skin colour (two-scale band-passed
+grey, :mod:`host.registration.evidence`) and, for a view in the conveyor's belt frame, the belt contact
+(the twin must stand on the belt under the view: the belt side is never seen). The best distinct
+plausible rotations are refined fully and judged by the published coloured-ICP weighting (90 % colour,
+10 % geometry); the winner is finished by Open3D's coloured ICP. The margin to the best rival is kept:
+two rotations that fit equally well are an ambiguity, reported as such.
 
 Geometry-only candidates come from global registration (FPFH features + RANSAC) and from the principal
 axes of both clouds (four proper sign flips). Without a pin (or when one cloud shows none) they are the
@@ -17,7 +20,8 @@ Every result checks itself (:mod:`host.registration.checks`): fit, residuals aga
 noise, the margin of the chosen rotation over its rivals, the pins still together after ICP and of one
 colour, agreement with the geometry-only choice; any failed check makes it ``trustworthy: false`` with
 the reason. Modules: ``pin`` (finding the head), ``geometry`` (candidates, ICP, fit measures),
-``checks``, ``core`` (``register``).
+``evidence`` (skin colour, belt contact, the combined residual), ``checks``, ``core`` (``register``),
+``cli`` (``python -m host register-twin``).
 
 Outputs (``RegistrationResult.to_dict``): the 4x4 transform taking the partial cloud onto the twin,
 inlier RMSE, one-way Chamfer distance (mean distance of the partial cloud's points to the twin), the

@@ -129,7 +129,9 @@ def rotation_spread_deg(s, t: np.ndarray, o, nudge_deg: float = 4.0) -> float:
     for sign in (-1.0, 1.0):
         turn = g.rotation_about(axes[2], sign * nudge_deg)
         start = t @ g.rigid(turn, centre - turn @ centre)
-        landed, _, _ = g.refine(s.src, s.dst, start, o.icp_distance_m, iterations=30, scales=(2.0, 1.0))
+        landed, _, _ = g.refine(
+            s.coarse_src, s.dst, start, o.icp_distance_m, iterations=30, scales=(2.0, 1.0)
+        )
         worst = max(worst, g.rotation_deg(landed, t))
     return worst
 
