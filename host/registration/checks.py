@@ -157,6 +157,12 @@ def self_check(s, t: np.ndarray, scored, final, pins, o) -> dict[str, Any]:
             f"combined residual ({o.colour_weight:g} colour, {1 - o.colour_weight:g} geometry) >= "
             f"{o.min_margin} below that of any other rotation fitting the shape (and resting on the belt)",
         ),
+        "skin_agreement": _check(
+            final[0]["texture"] >= o.min_skin_agreement,
+            final[0]["texture"],
+            f"the skin signals of view and twin correlate >= {o.min_skin_agreement:g} under the chosen rotation "
+            "(a lower agreement leaves the turn about the view axis to the shape alone: a few degrees)",
+        ),
         "rotation_settled": _check(
             (spread := rotation_spread_deg(s, t, o)) <= o.max_rotation_spread_deg,
             round(spread, 2),
