@@ -153,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     from agent.fsutil import atomic_write
 
-    atomic_write(out, json.dumps(data, indent=2).encode())
+    atomic_write(out, json.dumps(data, indent=2, allow_nan=False).encode())
     print(
         f"rmse {data['rmse_mm']} mm, one-way Chamfer {data['chamfer_one_way_mm']} mm, pin "
         f"{'used' if result.pin_used else 'not found'}, trustworthy {result.trustworthy}"

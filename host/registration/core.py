@@ -64,6 +64,10 @@ class RegistrationResult:
     finalists: list[dict[str, Any]] = field(default_factory=list)  # refined rivals, best first
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: a figure without evidence (no inlier at all: RMSE inf) is null, never Infinity."""
+        return _json_safe(self._fields())
+
+    def _fields(self) -> dict[str, Any]:
         return {
             "transform": self.transform.round(9).tolist(),
             "rmse_mm": round(self.rmse_m * 1000, 4),
@@ -80,8 +84,18 @@ class RegistrationResult:
         }
 
     def write(self, path: Path) -> Path:
-        Path(path).write_text(json.dumps(self.to_dict(), indent=2))
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2, allow_nan=False))
         return Path(path)
+
+
+def _json_safe(value: Any) -> Any:
+    if isinstance(value, float):
+        return value if np.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    return value
 
 
 @dataclass
