@@ -11,10 +11,13 @@ noise) runs under the camera at 30 fps; the conveyor pipeline processes the stre
   all tubers and trustworthy ones;
 - registration: ``--register`` fused partial clouds with a pin registered onto their complete twins
   (sampled from the exact shape with its skin, moved by a random rigid transform): RMSE, one-way
-  Chamfer, rotation error, share of wrong rotation choices (> 10 deg off); plus a few without a pin
-  (global registration, flagged);
-- speed: the pipeline's time against the stream's duration (ratio to real time at 30 fps), where the time
-  goes, and the baseline of the same run (height maps alone, the least any depth pipeline does).
+  Chamfer, rotation error, share of wrong rotation choices (> 10 deg off), how many are off by > 2 deg and
+  how many of those are still marked trustworthy (goal 0); plus a few without a pin (global
+  registration, flagged). The partial clouds are in the belt frame, so the belt contact is used;
+- speed: the pipeline's time against the stream's duration (ratio to real time at 30 fps, by wall time
+  and by CPU time: on a shared machine the wall time counts other programs too), where the time goes
+  (and the normal-direction averaging's share of the measuring), and the baseline of the same run
+  (height maps alone, the least any depth pipeline does).
 The seed defaults to one never used while writing the pipeline.
 """
 
