@@ -43,6 +43,10 @@ DRIVER_REQUIRED: dict[str, dict[str, Any]] = {
     "thermal.flir_jpeg": {"folder": "/tmp"},
     "thermal.folder": {"folder": "/tmp"},
     "thermal.y16": {"source": "/dev/video0"},
+    # the sim cameras' optional plant tag: present, so its own numbers are tried with a valid kind beside them
+    "sim.camera": {"plant_tag": {"kind": "aruco", "aruco_id": 7}},
+    "sim.rgbd": {"plant_tag": {"kind": "aruco", "aruco_id": 7}},
+    "sim.stereo": {"plant_tag": {"kind": "aruco", "aruco_id": 7}},
 }
 DEVICES = {
     "tt": {"driver": "sim.turntable"},
