@@ -290,7 +290,9 @@ def main(argv: list[str] | None = None) -> int:
         summaries.append({"belt": {k: v for k, v in belt.items() if k != "tubers"}, "tubers": belt["tubers"]})
     print(f"\ndemo finished in {time.monotonic() - t0:.0f} s; summary in {args.out / 'demo_summary.json'}")
     (args.out / "demo_summary.json").write_text(json.dumps(summaries, indent=2, default=str))
-    ok = all(s["status"] == "complete" and s.get("process_exit", 0) == 0 for s in summaries)
+    # the belt entry is a plain-folder run, not a recorded one: its failures raise, it has no status
+    recorded = [s for s in summaries if "belt" not in s]
+    ok = all(s["status"] == "complete" and s.get("process_exit", 0) == 0 for s in recorded)
     return 0 if ok else 1
 
 
