@@ -43,10 +43,11 @@ DRIVER_REQUIRED: dict[str, dict[str, Any]] = {
     "thermal.flir_jpeg": {"folder": "/tmp"},
     "thermal.folder": {"folder": "/tmp"},
     "thermal.y16": {"source": "/dev/video0"},
-    # the sim cameras' optional plant tag: present, so its own numbers are tried with a valid kind beside them
-    "sim.camera": {"plant_tag": {"kind": "aruco", "aruco_id": 7}},
-    "sim.rgbd": {"plant_tag": {"kind": "aruco", "aruco_id": 7}},
-    "sim.stereo": {"plant_tag": {"kind": "aruco", "aruco_id": 7}},
+}
+# optional nested models with a required field of their own: present in the base, so their numbers are
+# tried beside a valid value (the sim cameras' plant tag needs its kind)
+OPTIONAL_NESTED: dict[str, dict[str, Any]] = {
+    kind: {"plant_tag": {"kind": "aruco", "aruco_id": 7}} for kind in ("sim.camera", "sim.rgbd", "sim.stereo")
 }
 DEVICES = {
     "tt": {"driver": "sim.turntable"},
@@ -157,7 +158,7 @@ def test_every_driver_options_model_refuses_non_numbers():
     drivers = available_drivers()
     assert len(drivers) >= 18, sorted(drivers)
     for kind, cls in drivers.items():
-        base = {"driver": kind, **DRIVER_REQUIRED.get(kind, {})}
+        base = {"driver": kind, **DRIVER_REQUIRED.get(kind, {}), **OPTIONAL_NESTED.get(kind, {})}
         assert _config_refuses(_rig({"d": base}), "x") == "accepted", kind  # the base itself is valid
         for field, number, place in numeric_slots(cls.Options):
             for value in _hostile(number):
