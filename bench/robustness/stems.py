@@ -30,6 +30,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from agent.errors import ReconstructionError  # noqa: E402
+from bench.robustness.rows import result_row  # noqa: E402
 from bench.robustness.seeds import (  # noqa: E402
     add_seed_arguments,
     chosen_fresh_seeds,
@@ -51,21 +52,7 @@ PIPELINE = "stems"
 
 
 def _row(seed, metric, value, truth, goal, flagged, reason, bark=None) -> dict:
-    error = None if value is None or truth is None else value - truth
-    within = error is not None and abs(error) <= goal
-    return {
-        "pipeline": PIPELINE,
-        "seed": seed,
-        "metric": metric,
-        "value": value,
-        "truth": truth,
-        "error": error,
-        "goal": goal,
-        "within_goal": bool(within),
-        "flagged": bool(flagged),
-        "reason": reason,
-        "bark": bark,
-    }
+    return result_row(PIPELINE, seed, metric, value, truth, goal, flagged, reason, bark=bark)
 
 
 def measure_seed(seed: int, quick: bool = False) -> list[dict]:

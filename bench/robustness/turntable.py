@@ -36,6 +36,7 @@ if str(REPO) not in sys.path:
 
 from agent.drivers.sim.scene import varied_camera_for  # noqa: E402
 from agent.errors import ReconstructionError  # noqa: E402
+from bench.robustness.rows import result_row  # noqa: E402
 from host.scale import ScalePrior  # noqa: E402
 from host.turntable import TurntableOptions, process_turntable_run, write_simulated_run  # noqa: E402
 
@@ -48,21 +49,7 @@ GOALS = {"volume_rel": 0.03, "axis_m": 0.0015, "height_m": 0.003, "scale_rel": 0
 
 
 def _row(seed, metric, value, truth, goal, flagged, reason, relative=False) -> dict:
-    error = None
-    if value is not None and truth is not None:
-        error = value / truth - 1.0 if relative else value - truth
-    return {
-        "pipeline": PIPELINE,
-        "seed": seed,
-        "metric": metric,
-        "value": value,
-        "truth": truth,
-        "error": error,
-        "goal": goal,
-        "within_goal": error is not None and abs(error) <= goal,
-        "flagged": bool(flagged),
-        "reason": reason,
-    }
+    return result_row(PIPELINE, seed, metric, value, truth, goal, flagged, reason, relative)
 
 
 def _process(run: Path, options: TurntableOptions | None) -> tuple[dict | None, bool, str]:
