@@ -50,7 +50,7 @@ class ThermalConfig(BaseModel):
     min_plant_pixels: Int(ge=0, le=100_000_000) = 200
     dry_offset_c: Finite(gt=0.0, le=50.0) = 7.0
     wet_region_thermal_px: tuple[Int(ge=0), Int(ge=0), Int(ge=0), Int(ge=0)] | None = None  # x0, y0, x1, y1
-    wet_window_px: Int(ge=3, le=1001) = 21
+    wet_window_px: Int(ge=3, le=1001) = 21  # then 2/3, 1/2, 1/3 of it (>= 7 px) if none fits
     wet_max_std_c: Finite(gt=0.0, le=50.0) = 0.35
     wet_min_depression_c: Finite(ge=0.0, le=50.0) = (
         1.0  # a wet surface evaporates: colder than the air by at least this

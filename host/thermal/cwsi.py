@@ -88,7 +88,26 @@ def find_wet_reference(
                 f"(std {ref.std_c:.2f} degC): is the reference in view?"
             )
         return ref
+    # a reference partly covered by a leaf leaves no window of the configured size beside the canopy:
+    # smaller windows (down to a third of it, never under 7 px) still give a median over 49+ pixels
     win = config.wet_window_px
+    windows = [win] + [w for w in (win * 2 // 3 | 1, win // 2 | 1, win // 3 | 1) if 7 <= w < win]
+    for size in dict.fromkeys(windows):
+        found = _coldest_uniform_window(thermal, canopy_in_thermal, air_temp_c, config, size)
+        if found is not None:
+            return found
+    raise ReconstructionError(
+        f"CWSI: no wet reference in view (no uniform non-canopy patch of {windows[-1]}x{windows[-1]} px "
+        f"or more colder than the air {air_temp_c:.1f} degC - {config.wet_min_depression_c} degC); "
+        "configure wet_region_thermal_px or bring the reference into the thermal view"
+    )
+
+
+def _coldest_uniform_window(
+    thermal: np.ndarray, canopy_in_thermal: np.ndarray, air_temp_c: float, config: ThermalConfig, win: int
+) -> WetReference | None:
+    """The coldest ``win`` x ``win`` window that is uniform, not canopy, wholly inside the image and
+    colder than the air, or None."""
     t = np.nan_to_num(thermal.astype(np.float64), nan=1e6)
     mean = cv2.boxFilter(t, -1, (win, win), normalize=True, borderType=cv2.BORDER_REFLECT)
     mean_sq = cv2.boxFilter(t * t, -1, (win, win), normalize=True, borderType=cv2.BORDER_REFLECT)
@@ -100,11 +119,7 @@ def find_wet_reference(
     candidates[:, : half + 1] = candidates[:, -half - 1 :] = False
     candidates &= mean < air_temp_c - config.wet_min_depression_c
     if not candidates.any():
-        raise ReconstructionError(
-            f"CWSI: no wet reference in view (no uniform non-canopy patch of {win}x{win} px colder than "
-            f"the air {air_temp_c:.1f} degC - {config.wet_min_depression_c} degC); configure "
-            "wet_region_thermal_px or bring the reference into the thermal view"
-        )
+        return None
     scored = np.where(candidates, mean, np.inf)
     y, x = np.unravel_index(int(np.argmin(scored)), scored.shape)
     region = (int(x - half), int(y - half), int(x + half + 1), int(y + half + 1))

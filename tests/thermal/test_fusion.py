@@ -14,6 +14,7 @@ from host.thermal import (
     FusionGeometry,
     ThermalConfig,
     cwsi_values,
+    find_wet_reference,
     kmeans_filter,
     main_thermal,
     process_capture,
@@ -320,3 +321,21 @@ def test_orb_features_register_as_well(capture, fused):
     )
     assert np.hypot(*np.subtract(orb.registration.offset_px, fused.registration.offset_px)) <= 0.5
     assert abs(orb.summary["canopy_cwsi"] - capture["ground_truth"]["canopy"]["canopy_cwsi"]) <= 0.02
+
+
+def test_wet_reference_partly_under_a_leaf_is_found_in_a_smaller_window():
+    # 21 °C wet panel 24x24 px, a warm leaf covering all but its 12x24 px left part
+    thermal = np.full((120, 160), 30.0) + np.random.default_rng(3).normal(0, 0.05, (120, 160))
+    thermal[40:64, 60:84] = 21.0 + np.random.default_rng(4).normal(0, 0.05, (24, 24))
+    canopy = np.zeros(thermal.shape, bool)
+    canopy[30:75, 72:110] = True
+    thermal[canopy] = 27.0
+    wet = find_wet_reference(thermal, canopy, 28.0, ThermalConfig())
+    x0, y0, x1, y1 = wet.region_thermal_px
+    assert x1 - x0 < 21 and 60 <= x0 and x1 <= 72 and 40 <= y0 and y1 <= 64
+    assert abs(wet.temp_c - 21.0) < 0.05
+    # a sliver of reference narrower than the smallest window is still refused, with the size named
+    canopy[30:75, 66:110] = True
+    thermal[canopy] = 27.0
+    with pytest.raises(ReconstructionError, match="no wet reference in view.*7x7 px"):
+        find_wet_reference(thermal, canopy, 28.0, ThermalConfig())
