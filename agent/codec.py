@@ -19,6 +19,7 @@ import sys
 import crc32c
 import cv2
 import numpy as np
+import xxhash
 import zstandard
 
 from agent.errors import StorageError
@@ -172,11 +173,46 @@ def _decode_zstd(payload: bytes, filter_name: str, dtype: str, shape: tuple[int,
     return _undo_filter(data, filter_name, dt, shape).astype(np.dtype(dtype), copy=False)
 
 
-def checksum(payload: bytes | bytearray | memoryview) -> str:
-    """CRC-32C (Castagnoli) of the payload as 8 hex digits. It catches torn spool files and corrupted
-    copies; CRC-32C rather than zlib's CRC-32 because CPUs compute it in hardware (SSE4.2, ARMv8):
-    about 0.1 ms for a 2.8 MB frame against 1-1.6 ms, which matters at 30 frame sets a second."""
-    return f"{crc32c.crc32c(payload):08x}"
+CRC32C = "crc32c"
+XXH3_64 = "xxh3_64"
+CHECKSUM_ALGORITHMS = (CRC32C, XXH3_64)
+_HEX_DIGITS = {CRC32C: 8, XXH3_64: 16}
+
+
+def checksum(payload: bytes | bytearray | memoryview, algorithm: str = CRC32C) -> str:
+    """The payload's checksum as lowercase hex (docs/protocol.md#checksum); it catches torn spool
+    files and corrupted copies.
+
+    - ``crc32c`` (8 digits, the default and what a frame without ``checksum_algorithm`` carries):
+      CRC-32C (Castagnoli), computed in hardware (SSE4.2, ARMv8), ~0.12 ms for a 2.8 MB frame; a
+      pure-Python version is in the protocol page, so a consumer needs no package for it.
+    - ``xxh3_64`` (16 digits): XXH3 64-bit, seed 0, canonical (big-endian) form; ~0.06 ms for the
+      same frame (SIMD, memory speed). Half the CPU of CRC-32C on each side of a raw frame link
+      (bench/throughput.py); needs the ``xxhash`` package to verify."""
+    if algorithm == CRC32C:
+        return f"{crc32c.crc32c(payload):08x}"
+    if algorithm == XXH3_64:
+        return f"{xxhash.xxh3_64_intdigest(payload):016x}"
+    raise StorageError(f"unknown checksum algorithm {algorithm!r} (known: {', '.join(CHECKSUM_ALGORITHMS)})")
+
+
+def checksum_algorithm(meta: dict) -> str:
+    """The algorithm a frame's metadata names (``crc32c`` when it names none: older agents, spooled
+    frames and recorded runs from before the field existed); an unknown or malformed one is refused."""
+    algorithm = meta.get("checksum_algorithm", CRC32C)
+    if algorithm not in CHECKSUM_ALGORITHMS:
+        raise StorageError(f"unknown checksum algorithm {str(algorithm)[:40]!r}")
+    return algorithm
+
+
+def verify(payload: bytes | bytearray | memoryview, meta: dict) -> bool:
+    """True when the payload matches the metadata's checksum under the algorithm the metadata names.
+    A checksum of the wrong length for that algorithm (a mislabelled frame) never matches."""
+    algorithm = checksum_algorithm(meta)
+    expected = meta.get("checksum")
+    if not isinstance(expected, str) or len(expected) != _HEX_DIGITS[algorithm]:
+        return False
+    return checksum(payload, algorithm) == expected
 
 
 def preview_jpeg(image: np.ndarray, width: int, quality: int) -> bytes:

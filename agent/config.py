@@ -83,6 +83,9 @@ class ZenohSection(Strict):
 class PublishSection(Strict):
     frame_encoding: Literal["png", "raw", "zstd"] = "png"
     png_compression: Int(ge=0, le=9) = 1
+    # payload checksum named in each frame's metadata: crc32c (verifiable with no package) or xxh3_64
+    # (half the CPU on both sides of a raw link; consumers need the xxhash package)
+    checksum: Literal["crc32c", "xxh3_64"] = "crc32c"
     preview_width: Int(ge=32, le=1920) = 320
     preview_quality: Int(ge=10, le=95) = 70
     preview_max_fps: Finite(ge=0.01, le=30) = 5.0

@@ -161,16 +161,21 @@ class FramePublisher:
         checksums run on the worker while the next stream is encoded; the last one (or a lone one) is
         computed here, where handing it over would cost more than the CRC itself (~0.1 ms a frame)."""
         streams = list(frameset.frames.items())
+        algorithm = getattr(self.publish_cfg, "checksum", codec.CRC32C)
         pending = []
         for i, (stream, frame) in enumerate(streams):
             encoding = codec.choose_encoding(frame.image, self.publish_cfg.frame_encoding)
             payload = codec.encode(frame.image, encoding, self.publish_cfg.png_compression)
-            crc = self._checksums.submit(codec.checksum, payload) if i < len(streams) - 1 else None
+            last = i == len(streams) - 1
+            crc = None if last else self._checksums.submit(codec.checksum, payload, algorithm)
             meta = self.build_meta(run, step, frameset, stream, frame.image, encoding, pose)
+            meta["checksum_algorithm"] = algorithm
             pending.append((meta, payload, crc))
         prepared = []
         for meta, payload, crc in pending:
-            meta["checksum"] = codec.checksum(payload) if crc is None else crc.result(CHECKSUM_TIMEOUT_S)
+            meta["checksum"] = (
+                codec.checksum(payload, algorithm) if crc is None else crc.result(CHECKSUM_TIMEOUT_S)
+            )
             prepared.append((meta, payload))
         return prepared
 

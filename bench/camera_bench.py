@@ -58,7 +58,7 @@ def host_process(port: int, key: str, commands, results) -> None:
 
     def on_frame(sample: zenoh.Sample) -> None:
         meta = json.loads(sample.attachment.to_bytes())
-        ok = codec.checksum(sample.payload.to_bytes()) == meta["checksum"]
+        ok = codec.verify(sample.payload.to_bytes(), meta)
         with lock:
             state["count"] += 1
             state["bad"] += not ok

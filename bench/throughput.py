@@ -14,8 +14,11 @@ Frame path (goal >= 0.95 of the baseline):
 - baseline: what a raw Zenoh program does per new frame: ``ndarray.tobytes()`` and ``put``, and a
   subscriber that only takes the bytes;
 - ours: the agent's frame path (``FramePublisher.prepare``: grab buffer as payload without a copy,
-  CRC-32C, metadata) and ``send``, with a host that parses the metadata, verifies the
-  checksum and decodes the array; PNG (compression 1, the default for Wi-Fi links) on fewer frames.
+  checksum, metadata) and ``send``, with a host that parses the metadata, verifies the checksum
+  (``codec.verify``, the algorithm the metadata names) and decodes the array. The goal row uses
+  ``[publish] checksum = "xxh3_64"``; the default CRC-32C rows beside it show what that buys, and
+  "host no check" what verifying costs at all; PNG (compression 1, the default for Wi-Fi links) on
+  fewer frames.
 
 Spool (goal >= 0.8 of the disk's limit), colour (HxWx3 uint8) + depth (HxW uint16) frame sets:
 - limit: the disk's own fsynced sequential write rate, a plain ``write`` + ``fsync`` loop of the same
@@ -72,6 +75,12 @@ def photo_like(width: int, height: int, seed: int = 0) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------- the host side
+def _verify(payload: bytes, meta: dict) -> bool:
+    if hasattr(codec, "verify"):
+        return codec.verify(payload, meta)
+    return codec.checksum(payload) == meta["checksum"]  # before issue 21: CRC-32C only
+
+
 def consume(sub, n: int, decode: bool, verify: bool, result: dict) -> None:
     got = 0
     while got < n:
@@ -83,7 +92,7 @@ def consume(sub, n: int, decode: bool, verify: bool, result: dict) -> None:
             np.frombuffer(payload, np.uint8)
         else:
             meta = json.loads(sample.attachment.to_bytes())
-            if verify and codec.checksum(payload) != meta["checksum"]:
+            if verify and not _verify(payload, meta):
                 raise SystemExit("checksum mismatch")
             img = codec.decode(payload, meta["encoding"], meta["dtype"], meta["shape"])
             assert img.shape == tuple(meta["shape"])
@@ -132,9 +141,10 @@ def _prepare(publisher: FramePublisher, run, step, fs: FrameSet) -> list:
     return items
 
 
-def _publisher(agent, keys: Keys, spool: Spool, encoding: str) -> FramePublisher:
+def _publisher(agent, keys: Keys, spool: Spool, encoding: str, checksum: str = "crc32c") -> FramePublisher:
     cfg = SimpleNamespace(
         frame_encoding=encoding,
+        checksum=checksum,
         png_compression=1,
         preview_width=320,
         preview_quality=70,
@@ -154,7 +164,8 @@ def frame_path_senders(agent, keys: Keys, spool: Spool, image: np.ndarray, frame
     raw_pub = agent.declare_publisher("bench/raw", congestion_control=zenoh.CongestionControl.BLOCK)
     once = image.tobytes()
     ours = {enc: _publisher(agent, keys, spool, enc) for enc in ("raw", "png")}
-    runs = {enc: _run(f"bench-{enc}", frames) for enc in ("raw", "png")}
+    ours["xxh3"] = _publisher(agent, keys, spool, "raw", "xxh3_64")
+    runs = {enc: _run(f"bench-{enc}", frames) for enc in ("raw", "png", "xxh3")}
 
     def our_send(enc: str) -> Callable[[int], None]:
         def send(i: int) -> None:
@@ -180,8 +191,9 @@ def frame_path_senders(agent, keys: Keys, spool: Spool, image: np.ndarray, frame
             0,
             0,
         ),
-        "ours: frame path raw, host verifies CRC": (frames_key, frames, our_send("raw"), 1, 1),
-        "ours: frame path raw, no host CRC": (frames_key, frames, our_send("raw"), 1, 0),
+        GOAL_ROW: (frames_key, frames, our_send("xxh3"), 1, 1),
+        "ours: frame path raw, crc32c, host verifies": (frames_key, frames, our_send("raw"), 1, 1),
+        "ours: frame path raw, crc32c, host no check": (frames_key, frames, our_send("raw"), 1, 0),
         "ours: spool (fsync) + publish + decode": (frames_key, min(frames, 40), full, 1, 1),
         "ours: frame path png, host verifies CRC": (frames_key, min(frames, 20), our_send("png"), 1, 1),
     }
@@ -218,6 +230,7 @@ def bench_frame_path(args, image: np.ndarray, tmp: Path) -> list[tuple[str, floa
 
 
 BASELINE = "baseline: raw zenoh, tobytes + put"
+GOAL_ROW = "ours: frame path raw, xxh3_64, host verifies"
 
 
 def ratio_rows(rates: dict[str, list[float]], baseline: str) -> list[tuple[str, float, float]]:
@@ -257,13 +270,20 @@ def profile_frame(image: np.ndarray) -> list[tuple[str, float]]:
             ("copy: ndarray.tobytes (baseline agent)", _cpu_ms(image.tobytes)),
             ("copy: zenoh put, no subscriber (both)", _cpu_ms(lambda: publisher.put(once))),
             ("copy: ZBytes.to_bytes (both hosts)", _cpu_ms(carried.to_bytes)),
-            ("CRC-32C of the payload (ours, each side)", _cpu_ms(lambda: codec.checksum(payload))),
+            ("CRC-32C of the payload (crc32c, each side)", _cpu_ms(lambda: codec.checksum(payload))),
+            ("XXH3-64 of the payload (xxh3_64, each side)", _cpu_ms(lambda: _xxh3(payload))),
             ("zlib CRC-32 of the payload (before issue 21)", _cpu_ms(lambda: zlib.crc32(payload), 10)),
         ]
         publisher.undeclare()
     finally:
         session.close()
     return rows
+
+
+def _xxh3(payload) -> str:
+    import xxhash  # noqa: PLC0415 (an optional figure before issue 21 made it a dependency)
+
+    return f"{xxhash.xxh3_64_intdigest(payload):016x}"
 
 
 def print_profile(rows: list[tuple[str, float]]) -> None:
@@ -359,7 +379,7 @@ def print_table(title: str, unit: str, mb: float, rows: list[tuple], goal: float
     for name, rate, ratio, *per_cpu in rows:
         tail = f" {per_cpu[0]:>10.1f} {per_cpu[1]:>6.2f}" if per_cpu else ""
         print(f"{name:<46} {rate:>9.1f} {rate * mb:>8.1f} {ratio:>6.2f}{tail}")
-    ours = rows[2]
+    ours = next((row for row in rows if row[0] == GOAL_ROW), rows[2])
     judged = ours[4] if cpu else ours[2]
     basis = "per CPU second" if cpu else "wall clock"
     print(f"goal {ours[0]} >= {goal:.2f} of the baseline ({basis}): {'met' if judged >= goal else 'NOT met'}")

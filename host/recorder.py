@@ -126,9 +126,16 @@ class RunWriter:
         if fid != identity or (n_steps is not None and not 0 <= int(meta["step"]) < int(n_steps)):
             self.rejected += 1
             raise StorageError(f"frame {fid}: identity does not match its metadata or the run's steps")
-        if codec.checksum(payload) != meta.get("checksum"):
+        try:
+            matches = codec.verify(payload, meta)  # under the algorithm the metadata names (crc32c if none)
+        except StorageError as exc:  # an algorithm this host does not know
             self.rejected += 1
-            raise StorageError(f"frame {fid}: payload does not match its checksum")
+            raise StorageError(f"frame {fid}: {exc}") from exc
+        if not matches:
+            self.rejected += 1
+            raise StorageError(
+                f"frame {fid}: payload does not match its {codec.checksum_algorithm(meta)} checksum"
+            )
         if self.manifest.get("expected_frames") is None and meta.get("expected_frames"):
             self.manifest["expected_frames"] = meta["expected_frames"]
             self.manifest.setdefault("plan_name", meta.get("plan"))

@@ -31,7 +31,7 @@ from typing import Any
 import structlog
 
 from agent.capture.folder_lock import lock_folder
-from agent.codec import checksum
+from agent.codec import checksum, verify
 from agent.errors import SpoolFull, StorageError
 from agent.fsutil import fsync_dir
 
@@ -169,7 +169,9 @@ class Spool:
         parts: list[bytes | bytearray] = [MAGIC]
         for meta, payload in items:
             size = len(payload)
-            meta = {**meta, "checksum": meta.get("checksum") or checksum(payload), "payload_bytes": size}
+            if not meta.get("checksum"):  # the publisher computed it; a direct caller may not have
+                meta = {**meta, "checksum": checksum(payload), "checksum_algorithm": "crc32c"}
+            meta = {**meta, "payload_bytes": size}
             header = json.dumps(meta, separators=(",", ":")).encode()
             parts += [len(header).to_bytes(8, "big") + header, payload]
         try:
@@ -259,7 +261,10 @@ class Spool:
             if not isinstance(meta, dict) or not isinstance(meta.get("payload_bytes"), int):
                 return None
             payload = data[start : start + meta["payload_bytes"]]
-            if len(payload) != meta["payload_bytes"] or checksum(payload) != meta.get("checksum"):
+            try:
+                if len(payload) != meta["payload_bytes"] or not verify(payload, meta):
+                    return None
+            except StorageError:  # an algorithm this agent does not know: not a frame it wrote
                 return None
             records.append((meta, payload))
             offset = start + len(payload)

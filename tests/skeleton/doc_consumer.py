@@ -98,7 +98,7 @@ def main(port: int, rig: str, doc: Path) -> dict:
             data = sample.payload.to_bytes()
             assert str(sample.key_expr) == f"{base}/frames/{meta['camera']}/{meta['stream']}"
             assert str(sample.encoding).startswith(meta["encoding"])
-            if crc32c_hex(data) != meta["checksum"]:
+            if meta.get("checksum_algorithm", "crc32c") != "crc32c" or crc32c_hex(data) != meta["checksum"]:
                 continue
             shape = (
                 png_shape(data)
