@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import statistics
 import time
 from pathlib import Path
 
@@ -24,13 +25,13 @@ import cv2
 import numpy as np
 import structlog
 
-from host.calibration import rectification_maps
 from host.stereo import (
     compute_disparity,
     evaluate_disparity,
     load_middlebury_scene,
     params_for_range,
     reconstruct_pair,
+    stereo_maps,
     textbook_sgbm,
 )
 
@@ -69,6 +70,29 @@ def accuracy_table(data: Path) -> bool:
     return all_ok
 
 
+def accuracy_table_large(data: Path, width: int = 1280, height: int = 720) -> None:
+    """The same scenes upscaled to the timed size (truth scaled with them): the large-image path
+    (right view and left edge strip from the half-size pair) that the native sizes never take."""
+    print(f"\nThe scenes upscaled to {width}x{height} (the timed path: half-size right view and left strip)")
+    print(f"{'scene':8s} | {'raw bad':>8s} {'MAE':>6s} {'dens':>6s} | {'filled bad':>10s} {'MAE':>6s}")
+    for name in ("tsukuba", "venus", "teddy", "cones"):
+        scene = load_middlebury_scene(data / "middlebury_stereo" / name)
+        scale = width / scene.left.shape[1]
+        left, right = (
+            cv2.resize(v, (width, height), interpolation=cv2.INTER_CUBIC) for v in (scene.left, scene.right)
+        )
+        truth = cv2.resize(scene.truth, (width, height), interpolation=cv2.INTER_NEAREST) * scale
+        mask = cv2.resize(scene.nonocc.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST) > 0
+        count = int(np.ceil(scene.num_disparities * scale / 16)) * 16
+        result = compute_disparity(left, right, params_for_range(left, 0, count))
+        raw = evaluate_disparity(result.disparity, result.valid, truth, mask)
+        filled = evaluate_disparity(result.filled, np.ones_like(result.valid), truth, mask)
+        print(
+            f"{name:8s} | {raw['bad_rate'] * 100:7.2f}% {raw['mae']:6.3f} {raw['density']:6.3f} |"
+            f" {filled['bad_rate'] * 100:9.2f}% {filled['mae']:6.3f}"
+        )
+
+
 def _identity_rig(width: int, height: int, focal: float, baseline: float) -> dict:
     camera = np.array([[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1]])
     dist = np.zeros(5)
@@ -101,6 +125,7 @@ def _identity_rig(width: int, height: int, focal: float, baseline: float) -> dic
 def timing_table(data: Path, repeat: int) -> bool:
     scene = load_middlebury_scene(data / "middlebury_stereo" / "cones")
     print("\nEnd-to-end time (rectify + SGBM + right-view check + speckle + median + fill + reproject)")
+    print("CPU ratios are medians over the rounds of (end-to-end / bare SGBM of the same round)")
     print(
         f"{'size':>10s} {'disp':>5s} {'block':>5s} {'check':>5s} | {'bare SGBM':>9s} {'end-to-end':>10s}"
         f" {'ratio':>6s} | {'bare CPU':>9s} {'e2e CPU':>10s} {'ratio':>6s} | stages (wall)"
@@ -112,7 +137,7 @@ def timing_table(data: Path, repeat: int) -> bool:
         count = int(np.ceil(scene.num_disparities * width / scene.left.shape[1] / 16)) * 16
         params = params_for_range(left, 0, count)
         calibration = _identity_rig(width, height, focal=1.4 * width, baseline=0.038)
-        maps = rectification_maps(calibration)
+        maps = stereo_maps(calibration)
         grey_left, grey_right = (
             cv2.cvtColor(left, cv2.COLOR_BGR2GRAY),
             cv2.cvtColor(right, cv2.COLOR_BGR2GRAY),
@@ -130,7 +155,9 @@ def timing_table(data: Path, repeat: int) -> bool:
             full.append(time.perf_counter() - start)
             full_cpu.append(time.process_time() - cpu)
         ratio = min(full) / min(bare)
-        cpu_ratio = min(full_cpu) / min(bare_cpu)
+        # each round's own ratio: both calls ran under the same neighbours' load
+        cpu_ratios = sorted(f / b for f, b in zip(full_cpu, bare_cpu, strict=True))
+        cpu_ratio = statistics.median(cpu_ratios)
         if width == 1280:
             # judged on CPU seconds (all threads): a shared machine moves wall-clock ratios by ~0.3
             all_ok &= cpu_ratio <= GOAL_1280
@@ -141,9 +168,10 @@ def timing_table(data: Path, repeat: int) -> bool:
             f" {min(full):9.3f}s {ratio:6.2f} | {min(bare_cpu):8.3f}s {min(full_cpu):9.3f}s"
             f" {cpu_ratio:6.2f} | {stages}"
         )
+        print(f"{'':>28s} CPU ratio spread over {repeat} rounds: {cpu_ratios[0]:.2f}-{cpu_ratios[-1]:.2f}")
     print(
         f"goal (end-to-end <= {GOAL_1280}x the bare SGBM call at 1280x720, CPU seconds): "
-        f"{'met' if all_ok else 'MISSED'} (best of {repeat}; wall-clock ratios move by ~0.3 on a shared machine)"
+        f"{'met' if all_ok else 'MISSED'} (CPU: median of {repeat} rounds; wall: best of {repeat}, it moves by ~0.3 on a shared machine)"
     )
     return all_ok
 
@@ -155,6 +183,7 @@ def main() -> int:
     args = parser.parse_args()
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
     accurate = accuracy_table(args.data)
+    accuracy_table_large(args.data)
     fast = timing_table(args.data, args.repeat)
     return 0 if accurate and fast else 1
 

@@ -9,17 +9,22 @@ Steps, as the gantry and field rigs do them:
    rounded up to 16. The block size comes from the image's texture (fraction of pixels with a strong
    gradient): fine texture takes a small block, bland surfaces a larger one.
 3. **SGBM** (3-way mode, grey images, P1/P2 = 8/32 x block area) left-to-right and right-to-left
-   (the right view is matched as the mirrored problem; both views are padded on the left so that
-   SGBM does not give up on the first minDisparity + numDisparities columns), then a **left-right
-   consistency check** (|d_L(x) - d_R(x - d_L)| <= 1 px; above 0.5 MP the right view is matched at
-   half resolution with a 2 px tolerance, which rejects the same mismatches at 1/8 of the cost),
-   **speckle filtering** (small disconnected disparity islands removed) and a **median filter** on
-   the valid pixels. This is the "raw" disparity: sparse, with the invalid pixels marked. Without a
-   depth range the search is estimated from a coarse match of the pair (``estimate_disparity_range``).
-4. **Hole filling** by a multi-level mean filter over integral images: starting from a large window
-   and halving it down to 3x3, every invalid pixel takes the mean of the valid disparities in its
-   window, so the finest window that sees valid neighbours wins. The result is 100 % dense.
-5. **Reprojection** with the rectified Q to metres in the rectified left camera frame, a depth cut
+   (the right view is matched as the mirrored problem), then a **left-right consistency check**
+   (|d_L(x) - d_R(x - d_L)| <= 1 px), **speckle filtering** (small disconnected disparity islands
+   removed) and a **median filter** on the valid pixels, fused on one int16 map. SGBM gives up on
+   the first minDisparity + numDisparities columns: a pair with minDisparity > 0 is first shifted by
+   it (those columns cannot match anyway), and below 0.5 MP both views are padded on the left by
+   numDisparities. Above 0.5 MP the left view is matched at full size *unpadded*; the right view and
+   the left edge strip come from the half-size pair (1/8 of the cost each; the check then takes a
+   2 px tolerance): 1.20x the bare SGBM call instead of 1.34x, with the same bad-pixel rates on the
+   native Middlebury scenes (bench/stereo_bench.py prints the upscaled ones too). This is the "raw"
+   disparity: sparse, with the invalid pixels marked. Without a depth range the search is estimated
+   from a coarse match of the pair (``estimate_disparity_range``).
+4. **Hole filling** by a multi-level mean filter: starting from a large window and halving it down to
+   3x3, every invalid pixel takes the mean of the valid disparities in its window, so the finest
+   window that sees valid neighbours wins (box filters up to 31x31, integral images beyond). The
+   result is 100 % dense.
+5. **Reprojection** (only of the pixels kept; image-sized planes when most are) with the rectified Q to metres in the rectified left camera frame, a depth cut
    (the field rig kept 0.002-0.8 m), a coloured PLY (``host.cloud.write_ply``) and a false-colour
    disparity PNG.
 """
@@ -31,7 +36,7 @@ from host.stereo.disparity import (
     left_right_check,
 )
 from host.stereo.evaluation import MiddleburyScene, evaluate_disparity, load_middlebury_scene, textbook_sgbm
-from host.stereo.geometry import disparity_to_points, q_from_rectified, rectify_pair
+from host.stereo.geometry import disparity_to_points, q_from_rectified, rectify_pair, stereo_maps
 from host.stereo.params import (
     DEFAULT_DEPTH_RANGE_M,
     StereoParams,
@@ -77,6 +82,7 @@ __all__ = [
     "reconstruct_pair",
     "rectify_pair",
     "save_stereo_products",
+    "stereo_maps",
     "textbook_sgbm",
     "texture_block_size",
 ]

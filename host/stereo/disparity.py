@@ -29,32 +29,59 @@ class DisparityResult:
 
 
 def _match_both_ways(left: np.ndarray, right: np.ndarray, params: StereoParams, half_right: bool):
-    """Fixed-point left disparity and float right disparity (NaN = none). The right view is matched
-    as the mirrored problem (same positive disparities); ``half_right`` matches it at half
-    resolution, 8x cheaper, which is enough to confirm or reject the full-resolution left result.
-    Two full-size runs go in parallel threads (OpenCV releases the GIL)."""
+    """(fixed-point left disparity, float right disparity at its own resolution (NaN = none), that
+    resolution's scale: 1 or 2). The right view is matched as the mirrored problem (same positive
+    disparities). ``half_right`` matches it at half resolution, 8x cheaper, which is enough to confirm
+    or reject the full-resolution left result; its map stays at half size (the check samples it
+    there). Two full-size runs go in parallel threads (OpenCV releases the GIL)."""
+    if half_right:
+        return (*_match_with_half_views(left, right, params), 2)
     invalid_fixed = (params.min_disparity - 1) * 16
 
     def right_to_left():
-        if not half_right:
-            fixed = cv2.flip(_sgbm_padded(params, cv2.flip(right, 1), cv2.flip(left, 1)), 1)
-            return np.where(fixed > invalid_fixed, fixed.astype(np.float32) / 16.0, np.nan)
-        small_left = cv2.resize(left, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
-        small_right = cv2.resize(right, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
-        low = int(np.floor(params.min_disparity / 2))
-        count = int(np.ceil((params.max_disparity / 2 - low + 1) / 16.0)) * 16
-        half = replace(params, min_disparity=low, num_disparities=count)
-        fixed = cv2.flip(_sgbm_padded(half, cv2.flip(small_right, 1), cv2.flip(small_left, 1)), 1)
-        disparity = np.where(fixed > (low - 1) * 16, fixed.astype(np.float32) / 8.0, np.nan)  # x2 scale
-        return cv2.resize(disparity, (left.shape[1], left.shape[0]), interpolation=cv2.INTER_NEAREST)
+        fixed = cv2.flip(_sgbm_padded(params, cv2.flip(right, 1), cv2.flip(left, 1)), 1)
+        return np.where(fixed > invalid_fixed, fixed.astype(np.float32) / 16.0, np.nan)
 
-    if half_right:
-        # SGBM_3WAY already uses every core, so the cheap half-size pass simply follows
-        return _sgbm_padded(params, left, right), right_to_left()
     with ThreadPoolExecutor(max_workers=1) as pool:
         future_right = pool.submit(right_to_left)
         fixed_left = _sgbm_padded(params, left, right)
         disparity_right = future_right.result()
+    return fixed_left, disparity_right, 1
+
+
+STRIP_MARGIN_PX = 32  # half-size columns matched beyond the left strip, so its aggregation has context
+
+
+def _match_with_half_views(left: np.ndarray, right: np.ndarray, params: StereoParams):
+    """The large-image path: the left view at full resolution *without* padding, the right view and
+    the left strip SGBM leaves unmatched (its first minDisparity + numDisparities columns) from the
+    half-size pair, which costs 1/8 of a full match per view. Padding the full-size pair instead cost
+    numDisparities / width more SGBM work (14 % at 1280x720 with 176 disparities); the strip at half
+    size costs ~2 %. (SGBM_3WAY already uses every core, so the passes simply follow each other.)"""
+    height, width = left.shape[:2]
+    small_left = cv2.resize(left, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+    small_right = cv2.resize(right, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+    low = int(np.floor(params.min_disparity / 2))
+    count = int(np.ceil((params.max_disparity / 2 - low + 1) / 16.0)) * 16
+    half = replace(params, min_disparity=low, num_disparities=count)
+    fixed_right = cv2.flip(_sgbm_padded(half, cv2.flip(small_right, 1), cv2.flip(small_left, 1)), 1)
+    disparity_right = np.where(fixed_right > (low - 1) * 16, fixed_right.astype(np.float32) / 8.0, np.nan)
+
+    fixed_left = _sgbm_padded(params, left, right, pad=False)
+    edge = min(max(params.max_disparity + 1, 0), width)  # columns left unmatched without padding
+    if edge:
+        columns = min(small_left.shape[1], -(-edge // 2) + STRIP_MARGIN_PX)
+        strip = _sgbm_padded(half, small_left[:, :columns], small_right[:, :columns])
+        found = (strip > (low - 1) * 16).astype(np.float32)
+        values = strip.astype(np.float32) * found
+        size = (2 * columns, 2 * strip.shape[0])
+        # bilinear mean of the valid half-size estimates around each full-size pixel
+        weight = cv2.resize(found, size, interpolation=cv2.INTER_LINEAR)[:height, :edge]
+        total = cv2.resize(values, size, interpolation=cv2.INTER_LINEAR)[:height, :edge]
+        ok = weight > 0.99
+        upsampled = np.rint(2 * total / np.maximum(weight, 1e-6)).astype(np.int16)
+        region = fixed_left[: upsampled.shape[0], :edge]
+        np.copyto(region, upsampled, where=ok & (region <= (params.min_disparity - 1) * 16))
     return fixed_left, disparity_right
 
 
@@ -64,26 +91,54 @@ def left_right_check(
     valid_left: np.ndarray,
     valid_right: np.ndarray,
     max_diff: float,
+    scale: int = 1,
 ) -> np.ndarray:
     """Valid mask of left disparities confirmed by the right view: d_R(x - d_L(x)) ~ d_L(x).
 
-    The right map is sampled at x - d_L by one nearest-neighbour ``cv2.remap`` (NaN outside the image
-    and where the right view has no estimate), not by fancy indexing: 5-10x faster at 1280x720."""
+    The right map (full size, or 1/``scale`` of it: pixel (x, y) of the left view then reads
+    (floor(x / scale), floor(y / scale)), as a nearest-neighbour upscale would) is sampled at x - d_L
+    by one nearest-neighbour ``cv2.remap`` (NaN outside the image and where the right view has no
+    estimate), not by fancy indexing: 5-10x faster at 1280x720."""
     height, width = disparity_left.shape
     columns = np.arange(width, dtype=np.float32)[None, :]
-    map_x = np.rint(columns - np.where(valid_left, disparity_left, np.float32(0))).astype(np.float32)
-    map_y = np.broadcast_to(np.arange(height, dtype=np.float32)[:, None], (height, width))
+    map_x = np.rint(columns - np.where(valid_left, disparity_left, np.float32(0)))
+    rows = np.arange(height, dtype=np.float32)
+    if scale > 1:
+        map_x = np.floor(map_x * np.float32(1.0 / scale), out=map_x)  # exact: scale is a power of 2
+        rows = np.floor(rows / scale)
+    map_y = np.empty((height, width), np.float32)
+    map_y[...] = rows[:, None]
     right = np.where(valid_right, disparity_right, np.float32(np.nan)).astype(np.float32, copy=False)
     seen = cv2.remap(
         right,
-        map_x,
-        np.ascontiguousarray(map_y),
+        map_x.astype(np.float32, copy=False),
+        map_y,
         cv2.INTER_NEAREST,
         borderMode=cv2.BORDER_CONSTANT,
         borderValue=float("nan"),
     )
     with np.errstate(invalid="ignore"):
         return valid_left & (np.abs(seen - disparity_left) <= max_diff)
+
+
+def _filtered(fixed_left: np.ndarray, valid: np.ndarray, params: StereoParams, pixels: int):
+    """(disparity float32 with NaN where invalid, valid): speckle islands removed, then the 5x5
+    median taken wherever the window's median is itself a valid disparity. Fused: one int16 map is
+    speckle-filtered in place and scaled once; no float copy of the unfiltered map is made."""
+    invalid_fixed = (params.min_disparity - 1) * 16
+    # speckles: islands of similar disparity smaller than ~1/4000 of the image
+    speckle_size = params.speckle_size or max(50, pixels // 4000)
+    checked = np.full(fixed_left.shape, invalid_fixed, np.int16)
+    np.copyto(checked, fixed_left, where=valid)
+    cv2.filterSpeckles(checked, invalid_fixed, speckle_size, int(params.speckle_range * 16))
+    valid = checked > invalid_fixed
+    disparity = checked.astype(np.float32)
+    disparity *= np.float32(1.0 / 16.0)  # invalid pixels read min_disparity - 1
+    if params.median_size:
+        median = cv2.medianBlur(disparity, params.median_size)
+        np.copyto(disparity, median, where=median >= params.min_disparity)
+    disparity[~valid] = np.nan
+    return disparity, valid
 
 
 def compute_disparity(
@@ -96,31 +151,21 @@ def compute_disparity(
     start = time.perf_counter()
     left_grey, right_grey = _grey(left), _grey(right)
     half_right = params.half_right_check(left_grey.size)
-    fixed_left, disparity_right = _match_both_ways(left_grey, right_grey, params, half_right)
+    fixed_left, disparity_right, scale = _match_both_ways(left_grey, right_grey, params, half_right)
     timings["sgbm_s"] = time.perf_counter() - start
 
     start = time.perf_counter()
-    invalid_fixed = (params.min_disparity - 1) * 16
-    valid_left = fixed_left > invalid_fixed
-    disparity_left = fixed_left.astype(np.float32) / 16.0
+    valid_left = fixed_left > (params.min_disparity - 1) * 16
     tolerance = max(params.lr_max_diff, 2.0) if half_right else params.lr_max_diff
     valid = left_right_check(
-        disparity_left, disparity_right, valid_left, np.isfinite(disparity_right), tolerance
+        fixed_left.astype(np.float32) / 16.0,
+        disparity_right,
+        valid_left,
+        np.isfinite(disparity_right),
+        tolerance,
+        scale,
     )
-
-    # speckles: islands of similar disparity smaller than ~1/4000 of the image
-    speckle_size = params.speckle_size or max(50, left_grey.size // 4000)
-    checked = np.where(valid, fixed_left, invalid_fixed).astype(np.int16)
-    cv2.filterSpeckles(checked, invalid_fixed, speckle_size, int(params.speckle_range * 16))
-    valid &= checked > invalid_fixed
-
-    disparity = np.where(valid, disparity_left, np.float32(params.min_disparity - 1))
-    if params.median_size:
-        # median over the map, kept only where the window's median is itself a valid disparity
-        median = cv2.medianBlur(disparity, params.median_size)
-        usable = valid & (median >= params.min_disparity)
-        disparity = np.where(usable, median, disparity)
-    disparity = np.where(valid, disparity, np.nan).astype(np.float32)
+    disparity, valid = _filtered(fixed_left, valid, params, left_grey.size)
     timings["filter_s"] = time.perf_counter() - start
 
     filled = None
@@ -131,51 +176,79 @@ def compute_disparity(
     return DisparityResult(disparity, valid, filled, timings)
 
 
+BOX_FILTER_MAX_WINDOW = 31  # float32 box sums of 1/16 px disparities stay exact up to 31x31 (< 2**24)
+
+
+def _hole_windows(height: int, width: int, max_window: int) -> list[int]:
+    if max_window <= 0:
+        max_window = 2 * max(height, width) + 1  # large enough to reach across the whole image
+    windows = [3]
+    while windows[-1] < max_window:
+        windows.append(2 * windows[-1] + 1)  # 3, 7, 15, 31, ...: each window about half the next
+    return windows
+
+
 def fill_disparity_holes(disparity: np.ndarray, valid: np.ndarray, max_window: int = 0) -> np.ndarray:
     """Dense disparity by the multi-level mean filter: windows from large (``max_window``, default one
     that spans the image) halved down to 3x3; each invalid pixel gets the mean of the valid pixels in
-    its window, a finer window overriding a coarser one wherever it sees valid pixels. Box sums come
-    from integral images, so each level costs O(pixels) whatever its size."""
+    its window (clipped at the border), a finer window overriding a coarser one wherever it sees
+    valid pixels.
+
+    Coarse-to-fine overwriting leaves every hole with the mean of the finest window that sees valid
+    pixels, so the levels run fine-to-coarse and stop once every hole has a value, visiting only the
+    holes still open. Windows up to 31x31 are whole-image box filters (SIMD, one gather per level;
+    their float32 sums are exact for 1/16 px disparities); the rare larger ones read box sums from
+    float64 integral images at the remaining holes, so each level costs O(pixels) whatever its size."""
     height, width = valid.shape
-    values = np.where(valid, disparity, 0).astype(np.float64)
-    filled = np.where(valid, disparity, np.nan).astype(np.float32)
+    filled = np.where(valid, disparity, np.float32(np.nan)).astype(np.float32, copy=False)
     if valid.all():
         return filled
     if not valid.any():
         raise ReconstructionError("stereo: no valid disparity to fill holes from")
-    if max_window <= 0:
-        max_window = 2 * max(height, width) + 1  # large enough to reach across the whole image
-    windows = []
-    window = 3
-    while True:
-        windows.append(window)
-        if window >= max_window:
-            break
-        window = 2 * window + 1  # 3, 7, 15, 31, ...: each window about half the next
-    sums = cv2.integral(values, sdepth=cv2.CV_64F).reshape(-1)
+    values = np.where(valid, disparity, np.float32(0)).astype(np.float32, copy=False)
+    counted = valid.view(np.uint8)  # box counts as uint16 (at most 31 x 31 = 961)
+    holes = np.flatnonzero(~valid)  # flat indices: far cheaper than 2-D nonzero and fancy indexing
+    out = filled.reshape(-1)
+    windows = _hole_windows(height, width, max_window)
+    small = [w for w in windows if w <= BOX_FILTER_MAX_WINDOW]
+    for window in small:
+        box = {"ksize": (window, window), "normalize": False, "borderType": cv2.BORDER_CONSTANT}
+        count = cv2.boxFilter(counted, cv2.CV_16U, **box).reshape(-1).take(holes)
+        reached = count > 0
+        if reached.any():
+            total = cv2.boxFilter(values, -1, **box).reshape(-1).take(holes[reached])
+            out[holes[reached]] = (total.astype(np.float64) / count[reached]).astype(np.float32)
+            holes = holes[~reached]
+        if holes.size == 0:
+            return filled
+    holes = _fill_from_integrals(out, values, valid, holes, windows[len(small) :])
+    if holes.size:
+        out[holes] = float(disparity[valid].mean())  # beyond the largest window
+    return filled
+
+
+def _fill_from_integrals(out, values, valid, holes, windows) -> np.ndarray:
+    """The large-window levels at the remaining ``holes`` (flat indices) from integral images; returns
+    the holes no window reached."""
+    if not windows or holes.size == 0:
+        return holes
+    height, width = valid.shape
+    sums = cv2.integral(values.astype(np.float64), sdepth=cv2.CV_64F).reshape(-1)
     counts = cv2.integral(valid.astype(np.uint8), sdepth=cv2.CV_32S).reshape(-1)
     stride = width + 1
-
-    def box_corners(rows: np.ndarray, cols: np.ndarray, half: int):
-        # window clipped at the image border; integral-image corner indices
-        top = np.maximum(rows - half, 0) * stride
-        bottom = np.minimum(rows + half + 1, height) * stride
-        left = np.maximum(cols - half, 0)
-        right = np.minimum(cols + half + 1, width)
-        return bottom + right, top + right, bottom + left, top + left
+    rows, cols = np.divmod(holes, width)
 
     def box(table: np.ndarray, corners) -> np.ndarray:
         a, b, c, d = corners
         return table.take(a) - table.take(b) - table.take(c) + table.take(d)
 
-    # Coarse-to-fine overwriting leaves every hole with the mean of the finest window that sees
-    # valid pixels; going fine-to-coarse and stopping once every hole has a value gives the same
-    # map and only visits the holes still open (wide holes need the large windows).
-    holes = np.flatnonzero(~valid)  # flat indices: far cheaper than 2-D nonzero and fancy indexing
-    rows, cols = np.divmod(holes, width)
-    out = filled.reshape(-1)
     for window in windows:
-        corners = box_corners(rows, cols, window // 2)
+        half = window // 2  # window clipped at the image border; integral-image corner indices
+        top = np.maximum(rows - half, 0) * stride
+        bottom = np.minimum(rows + half + 1, height) * stride
+        left = np.maximum(cols - half, 0)
+        right = np.minimum(cols + half + 1, width)
+        corners = (bottom + right, top + right, bottom + left, top + left)
         count = box(counts, corners)
         reached = count > 0
         if reached.any():
@@ -185,6 +258,4 @@ def fill_disparity_holes(disparity: np.ndarray, valid: np.ndarray, max_window: i
             holes, rows, cols = holes[keep], rows[keep], cols[keep]
         if holes.size == 0:
             break
-    if holes.size:
-        out[holes] = float(disparity[valid].mean())  # beyond the largest window
-    return filled
+    return holes

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -13,6 +13,9 @@ from agent.errors import ReconstructionError
 log = structlog.get_logger()
 
 DEFAULT_DEPTH_RANGE_M = (0.002, 0.8)  # the field rig's cut
+SHIFT_MARGIN_PX = (
+    16  # real columns kept before the shifted match: identical accuracy (Middlebury cones, minD 10-20)
+)
 
 
 @dataclass
@@ -122,16 +125,33 @@ def _grey(image: np.ndarray) -> np.ndarray:
     return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
 
 
-def _sgbm_padded(params: StereoParams, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-    """Fixed-point (x16) left disparity. SGBM gives up on the first minDisparity + numDisparities
-    columns even where their match lies inside the right image (up to a fifth of a wide field
-    image), so both views are padded on the left by that much and the padding is cut off again."""
-    pad = max(params.min_disparity + params.num_disparities, 0)
-    if pad == 0:
-        return params.matcher().compute(left, right)
-    padded_left = cv2.copyMakeBorder(left, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
-    padded_right = cv2.copyMakeBorder(right, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
-    return params.matcher().compute(padded_left, padded_right)[:, pad:]
+def _sgbm_padded(params: StereoParams, left: np.ndarray, right: np.ndarray, pad: bool = True) -> np.ndarray:
+    """Fixed-point (x16) left disparity, invalid = (minDisparity - 1) * 16. SGBM gives up on the first
+    minDisparity + numDisparities columns even where their match lies inside the right image (up to a
+    fifth of a wide field image), so both views are padded on the left and the padding cut off again
+    (``pad=False`` leaves that strip invalid, for a caller that matches it otherwise).
+    With minDisparity > 0 the pair is first shifted by it (left loses its first minDisparity columns,
+    which no disparity of the range can match, right its last ones) and matched from 0: the padding
+    is numDisparities instead of minDisparity + numDisparities, and SGBM's width shrinks by
+    2 x minDisparity columns (a rig at 0.2-0.8 m has minDisparity ~ numDisparities / 3)."""
+    height, width = left.shape[:2]
+    shift = max(params.min_disparity - SHIFT_MARGIN_PX, 0)
+    if shift >= width:
+        return np.full((height, width), (params.min_disparity - 1) * 16, np.int16)
+    matched = replace(params, min_disparity=params.min_disparity - shift)
+    if shift:
+        left, right = left[:, shift:], right[:, : width - shift]
+    pad = max(matched.min_disparity + matched.num_disparities, 0) if pad else 0
+    if pad:
+        left = cv2.copyMakeBorder(left, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+        right = cv2.copyMakeBorder(right, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+    fixed = matched.matcher().compute(left, right)[:, pad:]
+    if not shift:
+        return fixed
+    out = np.full((height, width), (params.min_disparity - 1) * 16, np.int16)
+    found = fixed > (matched.min_disparity - 1) * 16
+    np.add(fixed, np.int16(shift * 16), out=out[:, shift:], where=found)
+    return out
 
 
 def estimate_disparity_range(left: np.ndarray, right: np.ndarray, scale: int = 4) -> tuple[int, int]:

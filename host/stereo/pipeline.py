@@ -60,7 +60,7 @@ def reconstruct_pair(
     timings = {}
     start = time.perf_counter()
     if calibration is not None:
-        left, right = rectify_pair(left, right, calibration, maps)
+        left, right = rectify_pair(left, right, calibration, maps, grey_right=True)
         q = np.array(calibration["Q"], dtype=np.float64)
         focal_px = float(calibration["P1"][0][0])
         baseline_m = float(calibration["baseline_m"])

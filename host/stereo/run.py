@@ -13,6 +13,7 @@ import structlog
 
 from agent.errors import ReconstructionError, StorageError
 from host.runs import file_safe
+from host.stereo.geometry import stereo_maps
 from host.stereo.pipeline import reconstruct_pair, save_stereo_products
 
 log = structlog.get_logger()
@@ -121,9 +122,7 @@ def process_stereo_run(
         if geometry.get("calibration") is not None:
             key = id(geometry["calibration"])
             if key not in maps_cache:
-                from host.calibration import rectification_maps
-
-                maps_cache[key] = rectification_maps(geometry["calibration"])
+                maps_cache[key] = stereo_maps(geometry["calibration"])
             maps = maps_cache[key]
         products = reconstruct_pair(
             left,
