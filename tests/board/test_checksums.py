@@ -20,9 +20,9 @@ from agent.drivers.base import Frame, FrameSet
 from agent.errors import StorageError
 from agent.publisher import FramePublisher
 from host.recorder import RunWriter
+from tests.faults.test_recorder_storage import RIG, RUN
+from tests.faults.test_recorder_storage import frame as recorder_frame
 from tests.support import free_port
-
-RUN = "20261217T000000-sweep-c0ffee"
 
 
 def test_check_values_and_input_kinds():
@@ -60,37 +60,26 @@ def test_the_config_names_one_of_the_two_algorithms():
             PublishSection(checksum=bad)
 
 
-def _meta(step: int, payload: bytes, **fields) -> dict:
-    return {
-        "frame_id": f"{RUN}:{step}:cam0:color",
-        "rig": "r1",
-        "run_id": RUN,
-        "plan": "sweep",
-        "step": step,
-        "steps": 4,
-        "expected_frames": 4,
-        "camera": "cam0",
-        "stream": "color",
-        "encoding": codec.PNG,
-        "dtype": "uint8",
-        "shape": [8, 8, 3],
-        **fields,
-    }
+def _frame(step: int, **fields) -> tuple[dict, bytes]:
+    meta, payload = recorder_frame(step, np.random.default_rng(step))
+    meta = {key: value for key, value in meta.items() if key != "checksum"}
+    return {**meta, **fields}, payload
 
 
 def test_the_recorder_stores_old_and_new_frames_and_refuses_mislabelled_ones(tmp_path):
-    payload = codec.encode(np.full((8, 8, 3), 90, np.uint8), codec.PNG)
-    writer = RunWriter(tmp_path, "r1", RUN)
+    writer = RunWriter(tmp_path, RIG, RUN)
     try:
-        assert writer.store(_meta(0, payload, checksum=codec.checksum(payload)), payload)  # older agent
+        meta, payload = _frame(0)
+        assert writer.store({**meta, "checksum": codec.checksum(payload)}, payload)  # an older agent
+        meta, payload = _frame(1)
         xxh = codec.checksum(payload, codec.XXH3_64)
-        assert writer.store(_meta(1, payload, checksum=xxh, checksum_algorithm="xxh3_64"), payload)
+        assert writer.store({**meta, "checksum": xxh, "checksum_algorithm": "xxh3_64"}, payload)
+        meta, payload = _frame(2, checksum_algorithm="xxh3_64")
         with pytest.raises(StorageError, match="does not match its xxh3_64 checksum"):
-            writer.store(
-                _meta(2, payload, checksum=codec.checksum(payload), checksum_algorithm="xxh3_64"), payload
-            )
+            writer.store({**meta, "checksum": codec.checksum(payload)}, payload)
+        meta, payload = _frame(3, checksum_algorithm="xxh4")
         with pytest.raises(StorageError, match="unknown checksum algorithm"):
-            writer.store(_meta(3, payload, checksum=xxh, checksum_algorithm="xxh4"), payload)
+            writer.store({**meta, "checksum": codec.checksum(payload, codec.XXH3_64)}, payload)
         assert writer.stored == {f"{RUN}:0:cam0:color", f"{RUN}:1:cam0:color"} and writer.rejected == 2
         lines = [json.loads(line) for line in (writer.path / "frames.jsonl").read_text().splitlines()]
         assert [line.get("checksum_algorithm") for line in lines] == [None, "xxh3_64"]  # kept as sent
@@ -120,7 +109,7 @@ def _publisher(session, spool, algorithm: str) -> FramePublisher:
         preview_max_fps=0.001,
         checksum=algorithm,
     )
-    return FramePublisher(session, Keys("phenorig", "r1"), spool, cfg)
+    return FramePublisher(session, Keys("phenorig", RIG), spool, cfg)
 
 
 @pytest.mark.parametrize("algorithm", codec.CHECKSUM_ALGORITHMS)
@@ -130,7 +119,7 @@ def test_frames_on_the_bus_name_their_algorithm_and_verify(tmp_path, algorithm):
     host = zenoh.open(zenoh_config("peer", [], [f"tcp/127.0.0.1:{port}"], False))
     publisher = _publisher(agent, Spool(tmp_path / "spool", 10**7), algorithm)
     try:
-        sub = host.declare_subscriber("phenorig/r1/frames/**", zenoh.handlers.RingChannel(8))
+        sub = host.declare_subscriber(f"phenorig/{RIG}/frames/**", zenoh.handlers.RingChannel(8))
         time.sleep(0.3)
         grabbed = codec.grab_buffer((24, 32, 3), np.uint8)
         grabbed[...] = np.arange(grabbed.size, dtype=np.uint32).reshape(grabbed.shape) % 249
