@@ -233,7 +233,7 @@ def _fill_from_integrals(out, values, valid, holes, windows) -> np.ndarray:
     if not windows or holes.size == 0:
         return holes
     height, width = valid.shape
-    sums = cv2.integral(values.astype(np.float64), sdepth=cv2.CV_64F).reshape(-1)
+    sums = cv2.integral(values, sdepth=cv2.CV_64F).reshape(-1)  # float32 in, float64 sums: exact
     counts = cv2.integral(valid.astype(np.uint8), sdepth=cv2.CV_32S).reshape(-1)
     stride = width + 1
     rows, cols = np.divmod(holes, width)
