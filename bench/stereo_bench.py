@@ -7,7 +7,10 @@ Accuracy is over each scene's nonocc mask: bad = share of |error| > 1 px, MAE in
 of the mask with an estimate. "raw" is our filtered but unfilled disparity (evaluated where valid),
 "filled" the 100 % dense map. The baseline is OpenCV's stereo_match sample setting (blockSize 5,
 P1/P2 = 8/32 * 3 * 5^2, disp12MaxDiff 1, uniqueness 10, speckle 100/32) on the colour images.
-Timing, in wall and CPU seconds of the process (all threads; the goal is judged on CPU): Middlebury
+The same four scenes upscaled to 1280x720 (truth scaled with them) show the large-image path (above
+0.5 MP: right view and left edge strip from the half-size pair), which the native sizes never take.
+Timing, in wall and CPU seconds of the process (all threads; the goal is judged on the median over
+rounds of each round's CPU ratio, its spread printed, as neighbours' load moves single figures): Middlebury
 cones upscaled to each size (disparity range scaled with it), rectification from a calibration record
 included (maps built once per rig, as in a run), PLY/PNG writing excluded; the bare
 call is one StereoSGBM.compute with the same parameters on the same grey images.

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
@@ -100,25 +101,38 @@ def left_right_check(
     by one nearest-neighbour ``cv2.remap`` (NaN outside the image and where the right view has no
     estimate), not by fancy indexing: 5-10x faster at 1280x720."""
     height, width = disparity_left.shape
-    columns = np.arange(width, dtype=np.float32)[None, :]
-    map_x = np.rint(columns - np.where(valid_left, disparity_left, np.float32(0)))
-    rows = np.arange(height, dtype=np.float32)
+    # in place on one float map: each fresh full-size array costs its page faults as well
+    map_x = np.where(valid_left, disparity_left, np.float32(0)).astype(np.float32, copy=False)
+    np.subtract(np.arange(width, dtype=np.float32)[None, :], map_x, out=map_x)
+    np.rint(map_x, out=map_x)
     if scale > 1:
-        map_x = np.floor(map_x * np.float32(1.0 / scale), out=map_x)  # exact: scale is a power of 2
-        rows = np.floor(rows / scale)
-    map_y = np.empty((height, width), np.float32)
-    map_y[...] = rows[:, None]
+        np.multiply(map_x, np.float32(1.0 / scale), out=map_x)  # exact: scale is a power of 2
+        np.floor(map_x, out=map_x)
     right = np.where(valid_right, disparity_right, np.float32(np.nan)).astype(np.float32, copy=False)
     seen = cv2.remap(
         right,
-        map_x.astype(np.float32, copy=False),
-        map_y,
+        map_x,
+        _row_map(height, width, scale),
         cv2.INTER_NEAREST,
         borderMode=cv2.BORDER_CONSTANT,
         borderValue=float("nan"),
     )
+    np.subtract(seen, disparity_left, out=seen)
+    np.abs(seen, out=seen)
     with np.errstate(invalid="ignore"):
-        return valid_left & (np.abs(seen - disparity_left) <= max_diff)
+        confirmed = np.less_equal(seen, np.float32(max_diff))
+    confirmed &= valid_left
+    return confirmed
+
+
+@functools.lru_cache(maxsize=4)
+def _row_map(height: int, width: int, scale: int) -> np.ndarray:
+    """The y map of the check, floor(y / scale) at every pixel: the same for every pair of a size."""
+    rows = np.floor(np.arange(height, dtype=np.float32) / scale)
+    map_y = np.empty((height, width), np.float32)
+    map_y[...] = rows[:, None]
+    map_y.flags.writeable = False
+    return map_y
 
 
 def _filtered(fixed_left: np.ndarray, valid: np.ndarray, params: StereoParams, pixels: int):
@@ -132,8 +146,7 @@ def _filtered(fixed_left: np.ndarray, valid: np.ndarray, params: StereoParams, p
     np.copyto(checked, fixed_left, where=valid)
     cv2.filterSpeckles(checked, invalid_fixed, speckle_size, int(params.speckle_range * 16))
     valid = checked > invalid_fixed
-    disparity = checked.astype(np.float32)
-    disparity *= np.float32(1.0 / 16.0)  # invalid pixels read min_disparity - 1
+    disparity = np.multiply(checked, np.float32(1.0 / 16.0), dtype=np.float32)  # invalid: min_disparity - 1
     if params.median_size:
         median = cv2.medianBlur(disparity, params.median_size)
         np.copyto(disparity, median, where=median >= params.min_disparity)
@@ -158,7 +171,7 @@ def compute_disparity(
     valid_left = fixed_left > (params.min_disparity - 1) * 16
     tolerance = max(params.lr_max_diff, 2.0) if half_right else params.lr_max_diff
     valid = left_right_check(
-        fixed_left.astype(np.float32) / 16.0,
+        np.multiply(fixed_left, np.float32(1.0 / 16.0), dtype=np.float32),  # one pass, exact
         disparity_right,
         valid_left,
         np.isfinite(disparity_right),
