@@ -72,10 +72,30 @@ def run_seed(seed: int, args) -> dict:
         "octomap_ratio_to_raw": s["octomap"]["memory_ratio_to_raw_keyframes"],
         "octomap": s["octomap"],
         "speed": s["speed"],
+        "speed_cpu": s["speed_cpu"],
+        "trajectory_check": _trajectory_check(s),
         "timing_s": s["timing_s"],
         "fruit_model": s["colour_model"],
         "wall_s": round(wall, 1),
     }  # fmt: skip
+
+
+def _trajectory_check(summary: dict) -> dict:
+    """The pipeline's own verdict on its trajectory (the two passes' stems against each other)."""
+    check = next((c for c in summary["quality"]["checks"] if c["check"] == "trajectory_passes"), {})
+    return {k: v for k, v in check.items() if k != "offsets"}
+
+
+def _trajectory_lines(r: dict) -> None:
+    c, cpu = r["trajectory_check"], r["speed_cpu"]
+    err = r["trajectory_rmse_m"]
+    verdict = "flagged" if not c.get("passed", True) else "passed"
+    right = (err is not None and err > ACCEPT["trajectory_rmse_m"][0]) == (not c.get("passed", True))
+    print(f"  trajectory check: estimate {_fmt(c.get('estimate_m'))} m (limit {c.get('limit_m')} m), "
+          f"{c.get('matched_stems')} stems seen from both passes: {verdict}; true RMSE {_fmt(err)} m: "
+          f"{'right' if right else 'WRONG'} verdict")  # fmt: skip
+    steps = ", ".join(f"{k} {v:.1f} s" for k, v in cpu["cpu_s_by_step"].items())
+    print(f"  CPU: {cpu['cpu_s']} s (all threads) = {cpu['realtime_ratio_cpu']:.3f}x real time; {steps}")
 
 
 def _fmt(v, nd=3):
@@ -106,6 +126,7 @@ def report(rows: list[dict], args) -> None:
         print(f"  speed: {sp['processing_s']} s for {sp['sequence_s']} s of stream = {sp['realtime_ratio']:.3f}x "
               f"real time ({sp['ms_per_frame']} ms/frame); {shares}; sim rendering {t['reading_frames']} s "
               "(not counted)")  # fmt: skip
+        _trajectory_lines(r)
     print("\nfigure                      target     seed system   " + "  ".join(f"seed {r['seed']:>4}" for r in rows)
           + "      mean  met")  # fmt: skip
     for key, (target, seed_fig) in ACCEPT.items():
@@ -117,6 +138,10 @@ def report(rows: list[dict], args) -> None:
               + f"  {_fmt(mean):>8}  {'yes' if met else 'NO'}")  # fmt: skip
     speeds = [r["speed"]["realtime_ratio"] for r in rows]
     print(f"{'speed (x real time)':<27} {'report':<10} {'-':<13} " + "  ".join(f"{v:>9.3f}" for v in speeds))
+    cpu = [r["speed_cpu"]["realtime_ratio_cpu"] for r in rows]
+    print(
+        f"{'speed, CPU time (x real)':<27} {'report':<10} {'-':<13} " + "  ".join(f"{v:>9.3f}" for v in cpu)
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -14,7 +14,7 @@ import structlog
 from tqdm import tqdm
 
 from agent.errors import ReconstructionError
-from host.mapping import evaluate, fruit, fusion, plants
+from host.mapping import evaluate, fruit, fusion, plants, trajectory_checks
 from host.mapping.odometry import OdometryOptions, Tracker, close_loops, optimise
 
 log = structlog.get_logger("phenorig.mapping")
@@ -30,6 +30,7 @@ class MappingOptions:
     floor_clearance_m: float = 0.025
     max_lost_fraction: float = 0.02
     max_loop_drift_fraction: float = 0.03
+    passes: trajectory_checks.PassCheckOptions = field(default_factory=trajectory_checks.PassCheckOptions)
     seed: int = 0
 
 
@@ -49,18 +50,23 @@ class MappingResult:
 
 
 class Timer:
+    """Wall seconds per step, and CPU seconds (all threads of the process): on a shared, loaded machine
+    the wall clock measures the other users too, the CPU time only this work."""
+
     def __init__(self):
         self.seconds: dict[str, float] = {}
+        self.cpu_seconds: dict[str, float] = {}
 
     def __call__(self, name: str):
         timer = self
 
         class _Span:
             def __enter__(self):
-                self.t0 = time.perf_counter()
+                self.t0, self.c0 = time.perf_counter(), time.process_time()
 
             def __exit__(self, *exc):
                 timer.seconds[name] = timer.seconds.get(name, 0.0) + time.perf_counter() - self.t0
+                timer.cpu_seconds[name] = timer.cpu_seconds.get(name, 0.0) + time.process_time() - self.c0
 
         return _Span()
 
@@ -161,6 +167,8 @@ def map_frames(
         x_range = tuple(row_info["path_along_m"])
         band = plants.pass_through(pts, options.row_half_width_m, x_range, options.floor_clearance_m)
         row_pts, row_cols = pts[band], cols[band]
+    with timer("trajectory_check"):
+        checks.append(trajectory_checks.pass_consistency(traj.keyframes, tracker.K, to_row, options.passes))
     with timer("octomap"):
         octree, octo = fusion.octomap_store(pts, options.octomap_m)
     with timer("plants"):
@@ -255,7 +263,15 @@ def _summary(run, traj, times, loop, checks, octo, n_dense, raw_points, plant_re
             "realtime_ratio": round(duration / max(processing, 1e-9), 3),
             "ms_per_frame": round(1000 * processing / max(len(metas), 1), 1),
         },  # fmt: skip
+        "speed_cpu": _cpu_speed(timer, duration),
     }
+
+
+def _cpu_speed(timer: Timer, duration: float) -> dict[str, Any]:
+    """The speed in CPU seconds (see Timer): the figure that does not depend on the machine's load."""
+    cpu = sum(timer.cpu_seconds.values())
+    return {"cpu_s": round(cpu, 2), "realtime_ratio_cpu": round(duration / max(cpu, 1e-9), 3),
+            "cpu_s_by_step": {k: round(v, 2) for k, v in timer.cpu_seconds.items()}}  # fmt: skip
 
 
 def score(
