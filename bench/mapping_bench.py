@@ -91,7 +91,7 @@ def _trajectory_lines(r: dict) -> None:
     err = r["trajectory_rmse_m"]
     verdict = "flagged" if not c.get("passed", True) else "passed"
     right = (err is not None and err > ACCEPT["trajectory_rmse_m"][0]) == (not c.get("passed", True))
-    print(f"  trajectory check: estimate {_fmt(c.get('estimate_m'))} m (limit {c.get('limit_m')} m), "
+    print(f"  trajectory check: half the passes' stem offset {_fmt(c.get('half_offset_m'))} m (limit {c.get('limit_m')} m), "
           f"{c.get('matched_stems')} stems seen from both passes: {verdict}; true RMSE {_fmt(err)} m: "
           f"{'right' if right else 'WRONG'} verdict")  # fmt: skip
     steps = ", ".join(f"{k} {v:.1f} s" for k, v in cpu["cpu_s_by_step"].items())

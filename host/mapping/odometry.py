@@ -49,9 +49,11 @@ class OdometryOptions:
     loop_min_fitness: float = 0.15
     track_width_px: int = 320  # odometry runs on images this wide (the TSDF gets the full frames)
     # Gauss-Newton iterations per pyramid level, coarse to fine. The finest level needs ~10 to converge:
-    # with 3 (Open3D's example default, 10/5/3) a sideways step stops 0.1-0.9 deg short in heading, and
-    # the result inherits its start, i.e. the previous frame's error: more frames per keyframe, more drift.
-    iterations: tuple[int, ...] = (3, 5, 10)
+    # with 3 (Open3D's example default, 10/5/3) a sideways step stops 0.1-1 deg short in heading, and the
+    # result inherits its start, i.e. the previous frame's error: more frames per keyframe, more drift.
+    # A coarser third level only adds that ambiguity back (the gyro + constant-velocity start is good).
+    # Measured on frame pairs of seed 12 at 640x480 (bench/odometry_iterations.py).
+    iterations: tuple[int, ...] = (3, 10)
     still_m: float = 0.01  # the images see no more motion than this at a standstill (tracking jitter)
     min_still_samples: int = 100  # 0.5 s at 200 Hz for a standstill gyro bias
     gyro_sigma_floor_rad: float = 3e-4  # the least rotation uncertainty a gyro edge claims
@@ -127,7 +129,6 @@ class Trajectory:
     loops: list[dict[str, Any]] = field(default_factory=list)
     gravity_cam: list[np.ndarray] = field(default_factory=list)  # mean accelerometer per frame (camera)
     gyro_bias: dict[str, Any] = field(default_factory=dict)  # how the bias was found, and its value
-    gyro_dt: dict[int, float] = field(default_factory=dict)  # edge index of each gyro edge -> its seconds
 
     def frame_poses(self) -> np.ndarray:
         return np.stack(
@@ -251,7 +252,6 @@ class Tracker:
         t[:3, :3] = self._gyro_kf
         sigma = max(GYRO_ANGLE_WALK * math.sqrt(self._gyro_kf_s), self.options.gyro_sigma_floor_rad)
         info = np.diag([1 / sigma**2] * 3 + [1e-6] * 3)
-        self.traj.gyro_dt[len(self.traj.edges)] = self._gyro_kf_s
         self.traj.edges.append((k_new, k_new - 1, t, info, False))
 
     def _new_keyframe(self, frame: RGBDFrame, rgbd, pose: np.ndarray) -> None:
@@ -364,64 +364,6 @@ def close_loops(tracker: Tracker, traj: Trajectory) -> None:
         traj.loops.append(record)
         if accepted:
             traj.edges.append((j, i, t, tracker.information(src, dst, t), True))
-
-
-def _log_rotation(r: np.ndarray) -> np.ndarray:
-    angle = math.radians(rotation_deg(r))
-    w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]) / 2
-    return w * (angle / math.sin(angle)) if angle > 1e-9 else w
-
-
-def _loop_residuals(gyro: dict[int, tuple[np.ndarray, float]], loops: list, delta: np.ndarray) -> np.ndarray:
-    """Per loop edge (j -> i): the rotation left between the gyro's chain i..j (its bias corrected by
-    ``delta``) and the loop's registered rotation, as a rotation vector."""
-    out = []
-    for i, j, r_loop in loops:
-        chain = np.eye(3)
-        for k in range(i + 1, j + 1):
-            r_k, dt = gyro[k]
-            chain = chain @ r_k @ _so3_exp(-delta * dt)
-        out.append(_log_rotation(chain.T @ r_loop))
-    return np.concatenate(out)
-
-
-def correct_gyro_bias(traj: Trajectory, prior_rad_s: float = 5e-4) -> dict[str, Any]:
-    """Refine the gyro bias with the loop closures and re-state the gyro edges with it.
-
-    The standstill bias is the gyro's mean over ~2 s: its error (noise, then the bias's own walk) is
-    ~0.01-0.02 deg/s, i.e. 1-1.5 deg of heading over a 70 s loop, which the tight gyro edges impose on the
-    graph. The loop closure's registered rotation is the truth of the same chain to ~0.05 deg: the bias
-    change that makes the gyro's chain agree with it is solved for (Gauss-Newton, a prior of
-    ``prior_rad_s`` on the change: the axes the loop does not observe stay put). A constant change, as the
-    bias walks little within a run. Returns the record; the gyro edges are updated in place."""
-    gyro = {traj.edges[e][0]: (traj.edges[e][2][:3, :3].copy(), dt) for e, dt in traj.gyro_dt.items()}
-    loops = [(t, s, m[:3, :3]) for s, t, m, _info, unc in traj.edges if unc and s > t]
-    loops = [(i, j, r) for i, j, r in loops if all(k in gyro for k in range(i + 1, j + 1))]
-    if not loops:
-        return {"corrected": False, "why": "no loop closure spans a chain of gyro edges"}
-    delta = np.zeros(3)
-    before = _loop_residuals(gyro, loops, delta)
-    for _ in range(3):
-        res = _loop_residuals(gyro, loops, delta)
-        jac = np.stack([(_loop_residuals(gyro, loops, delta + e) - res) / 1e-6 for e in np.eye(3) * 1e-6], 1)
-        sigma_loop = math.radians(0.05)
-        a = jac.T @ jac / sigma_loop**2 + np.eye(3) / prior_rad_s**2
-        delta = delta - np.linalg.solve(a, jac.T @ res / sigma_loop**2 + delta / prior_rad_s**2)
-    after = _loop_residuals(gyro, loops, delta)
-    for e, dt in traj.gyro_dt.items():
-        s, t, m, info, unc = traj.edges[e]
-        m = m.copy()
-        m[:3, :3] = m[:3, :3] @ _so3_exp(-delta * dt)
-        traj.edges[e] = (s, t, m, info, unc)
-    return {
-        "corrected": True,
-        "loops": len(loops),
-        "bias_change_rad_s": delta.round(7).tolist(),
-        "loop_rotation_left_deg": [
-            round(math.degrees(float(np.max(np.linalg.norm(v.reshape(-1, 3), axis=1)))), 4)
-            for v in (before, after)
-        ],
-    }
 
 
 def optimise(traj: Trajectory) -> dict[str, Any]:

@@ -7,9 +7,12 @@ outbound map's stem and the return map's stem is the relative error of the two p
 stem's own thickness: each side sees its near surface). Loop closure cannot hide this: it makes the ends of
 the loop agree, not the middles of the two passes, and a drifted pass bends away from the other one.
 
-If the truth lies between the two passes, each is off by half the offset, so half the RMS offset over the
-matched stems estimates the trajectory's error (``estimate_m``). Its limit is calibrated on the tuning
-seeds (see docs/mapping.md): above it the trajectory, and every map figure built on it, is not trusted.
+The figure is half the RMS offset over the matched stems (``half_offset_m``: each pass off by half, if
+the truth lies between them). It understates the camera's own error, about 3x in the simulator's runs:
+a heading error moves the camera sideways while the map it builds stays nearly put (the lever arm from
+the camera to the row), and the passes share some of their error. Its limit is calibrated on tuning
+seed 1 against the true RMSE (see docs/mapping.md): above it the trajectory, and every map figure built on
+it, is not trusted.
 
 Only geometry is used: keyframe depth back-projected into the row frame, the low band under the leaves
 (where little but stems stands) and :func:`host.mapping.plants.find_stems` on each pass's points.
@@ -28,7 +31,7 @@ from host.mapping.plants import find_stems
 
 @dataclass(frozen=True)
 class PassCheckOptions:
-    limit_m: float = 0.03  # estimated trajectory error above which the trajectory is not trusted
+    limit_m: float = 0.02  # half the passes' RMS stem offset above which the trajectory is not trusted
     pixel_stride: int = 2  # back-project every n-th depth pixel (the band is dense; speed)
     depth_max_m: float = 1.6  # the TSDF's range: what the map itself is built from
     band_m: tuple[float, float] = (0.04, 0.16)  # stem band above the floor, under the leaves
@@ -134,10 +137,10 @@ def pass_consistency(
             "cannot be checked against itself",
         }
     d = np.array([a - b for a, b in pairs])  # outbound - return, (x along, y across)
-    estimate = float(np.sqrt(np.mean(np.sum(d**2, axis=1)))) / 2
+    half = float(np.sqrt(np.mean(np.sum(d**2, axis=1)))) / 2
     check |= {
-        "passed": estimate <= o.limit_m,
-        "estimate_m": round(estimate, 4),
+        "passed": half <= o.limit_m,
+        "half_offset_m": round(half, 4),
         "offset_along_m": {"median": round(float(np.median(d[:, 0])), 4), "rms": _rms(d[:, 0])},
         "offset_across_m": {"median": round(float(np.median(d[:, 1])), 4), "rms": _rms(d[:, 1])},
         "max_offset_m": round(float(np.max(np.linalg.norm(d, axis=1))), 4),
@@ -145,8 +148,8 @@ def pass_consistency(
     }
     if not check["passed"]:
         check["why"] = (
-            f"the two passes put the same {len(pairs)} stems {2 * estimate:.3f} m apart (RMS): the "
-            f"trajectory is off by about {estimate:.3f} m, more than {o.limit_m} m"
+            f"the two passes put the same {len(pairs)} stems {2 * half:.3f} m apart (RMS; half of it "
+            f"{half:.3f} m > {o.limit_m} m): the trajectory is not consistent with itself"
         )
     return check
 

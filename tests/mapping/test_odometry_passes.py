@@ -48,7 +48,7 @@ def test_true_poses_pass_with_a_small_estimate(row_keyframes):
     assert check["passed"], check
     assert check["matched_stems"] >= min(4, len(scene.plants) - 1)
     assert check["outbound_keyframes"] > 10 and check["return_keyframes"] > 10
-    assert check["estimate_m"] < 0.012  # the stems' own thickness seen from both sides, ~1 cm apart
+    assert check["half_offset_m"] < 0.012  # the stems' own thickness seen from both sides, ~1 cm apart
 
 
 @pytest.mark.parametrize("shift", [(0.08, 0.0), (0.0, 0.07), (0.05, 0.05)])
@@ -57,8 +57,8 @@ def test_a_pass_moved_off_the_truth_is_caught_with_its_offset(row_keyframes, shi
     move = np.eye(4)
     move[:2, 3] = shift
     check = pass_consistency(_moved(kfs, 1.0, move), K, np.eye(4))
-    assert not check["passed"] and "trajectory is off" in check["why"]
-    assert check["estimate_m"] == pytest.approx(np.hypot(*shift) / 2, abs=0.012)
+    assert not check["passed"] and "not consistent" in check["why"]
+    assert check["half_offset_m"] == pytest.approx(np.hypot(*shift) / 2, abs=0.012)
 
 
 def test_a_pass_turned_off_the_truth_is_caught(row_keyframes):
