@@ -126,25 +126,32 @@ def mapping_run_frames(run_dir: Path):
     return with_imu(), count, manifest
 
 
+def greenhouse_frame(scene: Any, index: int, t: float, cam: Any, rng: np.random.Generator, t_prev: float):
+    """One frame of the simulated greenhouse at time ``t``: colour with sensor noise, D435i-like depth,
+    the IMU samples since ``t_prev`` and the frame's ground truth."""
+    from agent.drivers.sim.camera import depth_to_mm
+
+    intr = Intrinsics(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
+    scene.at_time(t)
+    r = scene.render(cam, scene.world_to_cam())
+    noise = rng.normal(0, 1.5, r.color.shape).astype(np.int16)
+    color = np.clip(r.color.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+    meta = {"ground_truth": scene.ground_truth(), "imu": scene.imu_between(t_prev, t)}
+    return RGBDFrame(index, t, color, depth_to_mm(r.depth, 0.1, 10.0), intr, meta)
+
+
 def greenhouse_stream(
     scene: Any, fps: float = 15.0, width: int = 640, height: int = 480, duration_s: float | None = None
 ) -> Iterator[RGBDFrame]:
-    """Frames of :class:`agent.drivers.sim.greenhouse.GreenhouseScene` at exact frame times, with colour
-    noise, the IMU samples since the previous frame and the frame's ground truth."""
-    from agent.drivers.sim.camera import depth_to_mm
+    """Frames of :class:`agent.drivers.sim.greenhouse.GreenhouseScene` at exact frame times (see
+    :func:`greenhouse_frame`)."""
     from agent.drivers.sim.greenhouse import d435i_camera
 
     cam = d435i_camera(width, height)
-    intr = Intrinsics(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
     total = scene.duration_s() if duration_s is None else min(duration_s, scene.duration_s())
     rng = np.random.default_rng(scene.seed + 99)
     previous = -1.0 / fps
     for i in range(int(total * fps)):
         t = i / fps
-        scene.at_time(t)
-        r = scene.render(cam, scene.world_to_cam())
-        noise = rng.normal(0, 1.5, r.color.shape).astype(np.int16)
-        color = np.clip(r.color.astype(np.int16) + noise, 0, 255).astype(np.uint8)
-        meta = {"ground_truth": scene.ground_truth(), "imu": scene.imu_between(previous, t)}
+        yield greenhouse_frame(scene, i, t, cam, rng, previous)
         previous = t
-        yield RGBDFrame(i, t, color, depth_to_mm(r.depth, 0.1, 10.0), intr, meta)
