@@ -18,8 +18,9 @@ is optimised. Poses are camera-to-map (map = the first camera frame).
 The IMU: the gyro bias is the gyro's mean while the vehicle stands at the start (VIO initialisation); then
 each pair of consecutive keyframes also gets a *gyro edge*, the gyro's rotation between them with its own
 (small) uncertainty and no say on translation. RGB-D odometry alone drifts in yaw (a sideways step and a
-small turn look alike to it; ~0.2 deg per keyframe here), the gyro does not; the optimiser, through the
-odometry edges' coupled rotation/translation information, moves the translations to agree.
+small turn look alike to it: ~0.2 deg per keyframe here when under-converged, ~0.04 deg with the
+``iterations`` below), the gyro does not; the optimiser, through the odometry edges' coupled
+rotation/translation information, moves the translations to agree.
 """
 
 from __future__ import annotations
