@@ -13,7 +13,7 @@ from agent.drivers.sim.greenhouse import GreenhouseScene, d435i_camera
 from host.mapping.odometry import Keyframe, subsample_colour
 from host.mapping.trajectory_checks import PassCheckOptions, pass_consistency
 
-STRAIGHT_STEP_S = 0.25  # 7.5 cm between keyframes at 0.3 m/s
+STRAIGHT_STEP_S = 0.33  # 10 cm between keyframes at 0.3 m/s, as the tracker makes them
 
 
 @pytest.fixture(scope="module")
