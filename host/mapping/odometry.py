@@ -18,8 +18,9 @@ is optimised. Poses are camera-to-map (map = the first camera frame).
 The IMU: the gyro bias is the gyro's mean while the vehicle stands at the start (VIO initialisation); then
 each pair of consecutive keyframes also gets a *gyro edge*, the gyro's rotation between them with its own
 (small) uncertainty and no say on translation. RGB-D odometry alone drifts in yaw (a sideways step and a
-small turn look alike to it; ~0.2 deg per keyframe here), the gyro does not; the optimiser, through the
-odometry edges' coupled rotation/translation information, moves the translations to agree.
+small turn look alike to it: ~0.2 deg per keyframe here when under-converged, ~0.04 deg with the
+``iterations`` below), the gyro does not; the optimiser, through the odometry edges' coupled
+rotation/translation information, moves the translations to agree.
 """
 
 from __future__ import annotations
@@ -48,6 +49,12 @@ class OdometryOptions:
     loop_min_path_m: float = 3.0
     loop_min_fitness: float = 0.15
     track_width_px: int = 320  # odometry runs on images this wide (the TSDF gets the full frames)
+    # Gauss-Newton iterations per pyramid level, coarse to fine. The finest level needs ~10 to converge:
+    # with 3 (Open3D's example default, 10/5/3) a sideways step stops 0.1-1 deg short in heading, and the
+    # result inherits its start, i.e. the previous frame's error: more frames per keyframe, more drift.
+    # A coarser third level only adds that ambiguity back (the gyro + constant-velocity start is good).
+    # Measured on frame pairs of seed 12 at 640x480 (bench/odometry_iterations.py).
+    iterations: tuple[int, ...] = (3, 10)
     still_m: float = 0.01  # the images see no more motion than this at a standstill (tracking jitter)
     min_still_samples: int = 100  # 0.5 s at 200 Hz for a standstill gyro bias
     gyro_sigma_floor_rad: float = 3e-4  # the least rotation uncertainty a gyro edge claims
@@ -79,6 +86,24 @@ def gyro_rotation(samples: list[dict[str, Any]], t_from: float, t_to: float, bia
     if samples and last < t_to:  # hold the last rate to the frame time
         r = r @ _so3_exp((np.asarray(samples[-1]["gyro_rps"], float) - bias) * (t_to - last))
     return r
+
+
+def subsample_colour(color: np.ndarray, step: int) -> np.ndarray:
+    """Every ``step``-th pixel from ``step // 2`` of a box-filtered image: the depth's pixel centres.
+
+    A plain area resize averages the block [s*j, s*j + s - 1], centred at s*j + (s - 1) / 2: for an even
+    step that is half a full-resolution pixel off the depth sample at s*j + s // 2, so colour and depth
+    of one tracking pixel would not be the same ray (and the photometric term is biased at every edge).
+    The box here has s + 1 taps with half weights at its ends for an even step, so it is centred on the
+    depth sample."""
+    import cv2
+
+    taps = np.ones(step + 1 - step % 2, np.float32)
+    if step % 2 == 0:
+        taps[[0, -1]] = 0.5
+    taps /= taps.sum()
+    smooth = cv2.sepFilter2D(color, -1, taps, taps, borderType=cv2.BORDER_REPLICATE)
+    return np.ascontiguousarray(smooth[step // 2 :: step, step // 2 :: step])
 
 
 @dataclass
@@ -137,14 +162,12 @@ class Tracker:
         self._gyro_kf_s = 0.0
 
     def rgbd(self, color: np.ndarray, depth_mm: np.ndarray):
-        """Open3D RGB-D image at tracking resolution (colour area-averaged, depth subsampled: no mixing
-        of depths across edges)."""
-        import cv2
-
+        """Open3D RGB-D image at tracking resolution (colour box-averaged, depth subsampled: no mixing
+        of depths across edges), both sampled at the same pixel centres."""
         g = self.o3d.t.geometry
         if self.step > 1:
             h, w = depth_mm.shape
-            color = cv2.resize(color, (w // self.step, h // self.step), interpolation=cv2.INTER_AREA)
+            color = subsample_colour(color, self.step)[: h // self.step, : w // self.step]
             depth_mm = depth_mm[self.step // 2 :: self.step, self.step // 2 :: self.step][
                 : h // self.step, : w // self.step
             ]
@@ -152,10 +175,10 @@ class Tracker:
             g.Image(self.core.Tensor(np.ascontiguousarray(color))), g.Image(self.core.Tensor(depth_mm))
         )
 
-    def register(self, source, target, init: np.ndarray, iterations=(10, 5, 3)):
+    def register(self, source, target, init: np.ndarray, iterations: tuple[int, ...] | None = None):
         """(T source->target, fitness, inlier rmse) of hybrid multi-scale odometry."""
         odo = self.o3d.t.pipelines.odometry
-        criteria = [odo.OdometryConvergenceCriteria(n) for n in iterations]
+        criteria = [odo.OdometryConvergenceCriteria(n) for n in iterations or self.options.iterations]
         try:
             res = odo.rgbd_odometry_multi_scale(
                 source, target, self.K_t, self.core.Tensor(init), 1000.0, self.options.depth_max_m, criteria
@@ -326,7 +349,7 @@ def close_loops(tracker: Tracker, traj: Trajectory) -> None:
         ki, kj = traj.keyframes[i], traj.keyframes[j]
         src, dst = tracker.rgbd(kj.color, kj.depth_mm), tracker.rgbd(ki.color, ki.depth_mm)
         init = np.linalg.inv(ki.pose) @ kj.pose
-        t, fit, rmse = tracker.register(src, dst, init, iterations=(30, 20, 10))
+        t, fit, rmse = tracker.register(src, dst, init, iterations=(30, 20, 20))
         correction = np.linalg.inv(init) @ t
         record = {
             "keyframes": [i, j],
