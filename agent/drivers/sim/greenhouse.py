@@ -112,6 +112,18 @@ def sphere(centre, radius: float, n_lat: int = 10, n_lon: int = 16) -> tuple[np.
     return np.asarray(centre) + radius * v, f
 
 
+def fruit_sphere(centre, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """A fruit's mesh: 20 x 32 facets, its vertices pushed out so the mesh holds the true sphere's volume.
+
+    A polyhedron on the sphere lies inside it: the former 10 x 16 mesh held 4.9 % less volume (1.7 % less
+    radius) than the truth it was scored against, a bias no fit can remove; this one holds it exactly, its surface within 0.4 % of the radius."""
+    v, f = sphere((0.0, 0.0, 0.0), 1.0, 20, 32)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    volume = float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum()) / 6.0
+    scale = (4.0 / 3.0 * math.pi / volume) ** (1.0 / 3.0)
+    return np.asarray(centre) + radius * scale * v, f
+
+
 def leaf_blade(base, azimuth, length, width, droop, rng) -> tuple[np.ndarray, np.ndarray]:
     """A drooping elliptic blade from ``base`` outwards along ``azimuth`` (a grid of 6 x 4 cells)."""
     u = np.linspace(0, 1, 7)
@@ -323,7 +335,7 @@ class GreenhouseScene:
         for v, f in plant.leaves:
             mb.add(v, f, obj, KIND_LEAF, leaf)
         for fr in plant.fruits:
-            mb.add(*sphere(fr["centre_m"], fr["radius_m"]), 100_000 + fr["id"], KIND_FRUIT, fr["rgb"])
+            mb.add(*fruit_sphere(fr["centre_m"], fr["radius_m"]), 100_000 + fr["id"], KIND_FRUIT, fr["rgb"])
             # the calyx: a little green star on top
             mb.add(*sphere(np.add(fr["centre_m"], [0, 0, fr["radius_m"] * 0.92]), fr["radius_m"] * 0.3, 3, 6),
                    obj, KIND_STEM, self.colours["stem"])  # fmt: skip
