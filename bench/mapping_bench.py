@@ -82,6 +82,14 @@ def _fmt(v, nd=3):
     return "n/a" if v is None else f"{v:.{nd}f}" if isinstance(v, float) else str(v)
 
 
+def _print_fruit_trust(f: dict) -> None:
+    """Volume error split by the run's own per-fruit verdict (issue 18f): what it vouches for vs flags."""
+    if "fruit_matched_trustworthy" in f:
+        print(f"  fruit volume: {_fmt(f['volume_error_trustworthy_pct'], 1)} % on the {f['fruit_matched_trustworthy']} "
+              f"trustworthy matched fruit, {_fmt(f['volume_error_flagged_pct'], 1)} % on the "
+              f"{f['fruit_matched'] - f['fruit_matched_trustworthy']} flagged")  # fmt: skip
+
+
 def report(rows: list[dict], args) -> None:
     print(f"\nUGV mapping bench: {len(rows)} unseen seeds, {args.width}x{args.height} at {args.fps:g} fps, "
           f"{args.speed} m/s, row {args.row_length} m\n")  # fmt: skip
@@ -92,6 +100,7 @@ def report(rows: list[dict], args) -> None:
         print(f"  fruit: {f['fruit_found']} found / {f['fruit_visible']} visible / {f['fruit_true']} true; "
               f"{f['fruit_matched']} matched, {f['fruit_false']} false, {f['fruit_missed_visible']} missed; "
               f"radius error {_fmt(f['radius_error_mm'], 2)} mm")  # fmt: skip
+        _print_fruit_trust(f)
         p = r["plants"]
         print(f"  plants: {p['plants_found']} found / {p['plants_true']} true, {p['plants_scored']} scored")
         o = r["octomap"]

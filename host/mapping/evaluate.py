@@ -140,11 +140,14 @@ def score_fruit(
     true = truth["fruits"]
     ref = np.array([t["centre_m"] for t in true]).reshape(-1, 3)
     pairs = _match(centres + _local_shift(centres, ref), ref, 0.02)
-    vol_err, rad_err = [], []
+    vol_err, rad_err, trusted = [], [], []
     for i, j, _d in pairs:
         fruits[i].truth = true[j]
         vol_err.append(abs(fruits[i].volume_m3 - true[j]["volume_m3"]) / true[j]["volume_m3"])
         rad_err.append(abs(fruits[i].radius_m - true[j]["radius_m"]) * 1000)
+        trusted.append(bool(fruits[i].trustworthy))
+    ok = np.array(trusted, bool)
+    vol = np.array(vol_err)
     matched_true = {true[j]["id"] for _i, j, _d in pairs}
     n_vis = len(visible)
     return {
@@ -157,4 +160,8 @@ def score_fruit(
         "count_error_pct": round(100 * abs(len(fruits) - n_vis) / n_vis, 2) if n_vis else None,
         "volume_error_pct": round(100 * float(np.mean(vol_err)), 2) if vol_err else None,
         "radius_error_mm": round(float(np.mean(rad_err)), 2) if rad_err else None,
+        # the volumes the run vouches for (fruit flagged for their fit left out) and those it flagged
+        "fruit_matched_trustworthy": int(ok.sum()),
+        "volume_error_trustworthy_pct": round(100 * float(vol[ok].mean()), 2) if ok.any() else None,
+        "volume_error_flagged_pct": round(100 * float(vol[~ok].mean()), 2) if (~ok).any() else None,
     }

@@ -20,7 +20,10 @@ Each fruit records its points, residual RMS and how much of the sphere they cove
 between truss neighbours, a leaf's curve, a mostly hidden fruit) and is not counted; a fruit under 0.45
 coverage or 80 points, or with a surface residual over 2.5 mm, is counted but not trustworthy (its radius,
 hence volume, is weakly supported). Limits chosen on tuning seeds 1 and 3 (true fruit: coverage 5th
-percentile 0.51, points 130). Fruit are solid, so interpenetrating fits are one fruit.
+percentile 0.51, points 130). A radius held at a bound (23 or 30 mm) was not fixed by the points: the
+fruit is counted, its volume not vouched for. Fruit are solid, so fits whose centres are closer than 0.8 x
+the sum of their radii are one fruit; fits that interpenetrate less are truss neighbours, both counted,
+neither's radius trusted.
 """
 
 from __future__ import annotations
@@ -209,6 +212,9 @@ def _judge(f: Fruit, free_radius: float, opt: dict[str, float]) -> str | None:
         return "sliver"  # a gap between truss neighbours, a leaf's curve, a fruit mostly hidden
     if not FREE_BOUNDS_M[0] <= free_radius <= FREE_BOUNDS_M[1]:
         return "radius"  # held at a bound the points do not agree with: not a fruit-sized sphere
+    if min(abs(f.radius_m - b) for b in RADIUS_BOUNDS_M) < 2e-4:
+        f.trustworthy = False
+        f.reasons.append(f"radius held at the {1000 * f.radius_m:.0f} mm bound: the points did not fix it")
     if f.rms_m > opt["max_rms_m"]:
         f.trustworthy = False
         f.reasons.append(f"surface residual {1000 * f.rms_m:.1f} mm")
@@ -284,12 +290,24 @@ def _explained(cand: np.ndarray, fruits: list[Fruit], margin_m: float = 0.006) -
     return round(float(np.mean(d < radii[k] + margin_m)), 4)
 
 
-def _merge_duplicates(fruits: list[Fruit], overlap: float = 0.9) -> list[Fruit]:
-    """Fruit are solid: two fitted spheres that interpenetrate (centres closer than ``overlap`` x the sum of
-    their radii) cannot both be fruit; keep the better supported (more points)."""
+def _merge_duplicates(fruits: list[Fruit], same: float = 0.8) -> list[Fruit]:
+    """Fruit are solid: of two fitted spheres whose centres are closer than ``same`` x the sum of their
+    radii, the better supported (more points) is kept and the other is the same fruit from a second seed.
+    Truss neighbours touch (centres >= r1 + r2 apart) and the fits are +-2 mm in radius (tuning seeds 1
+    and 3), so two fits may interpenetrate by a few mm and still be two fruit: they are kept, neither's
+    radius trusted. (At 0.9 x the sum, 20 of the 27 fruit missed on tuning seed 1 were neighbours dropped
+    that way; at 0.8 the count rose from 93 to 100 of 120 with no false fit.)"""
     fruits = sorted(fruits, key=lambda f: -f.points)
     kept: list[Fruit] = []
     for f in fruits:
-        if all(np.linalg.norm(f.centre - k.centre) > overlap * (f.radius_m + k.radius_m) for k in kept):
-            kept.append(f)
+        gaps = [(np.linalg.norm(f.centre - k.centre) / (f.radius_m + k.radius_m), k) for k in kept]
+        if any(g < same for g, _k in gaps):
+            continue
+        for _g, k in (x for x in gaps if x[0] < 1.0):
+            for a, b in ((f, k), (k, f)):
+                a.trustworthy = False
+                a.reasons.append(
+                    f"interpenetrates the fit at {np.round(b.centre, 3).tolist()}: radius uncertain"
+                )
+        kept.append(f)
     return kept
