@@ -257,7 +257,7 @@ def find_fruit(
     for seed, _votes in seeds:
         idx = np.asarray(tree.query_ball_point(seed, RADIUS_BOUNDS_M[1] + 0.006), int)
         fit = fit_at_seed(pts[idx], seed, rng) if len(idx) >= opt["min_points"] else None
-        if fit is None:
+        if fit is None or fit[2].sum() < 8:  # the last refinement can leave the inliers behind
             rejected["no_fit"] += 1
             continue
         c, r, inl = fit
