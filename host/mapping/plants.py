@@ -119,15 +119,20 @@ def _r(v, nd=4):
     return None if v is None else round(float(v), nd)
 
 
-def plant_top(p: np.ndarray, min_span_m: float = 0.025, slab_m: float = 0.02) -> float:
-    """Highest z whose slab [z - slab, z] spans more than ``min_span_m`` horizontally."""
-    order = np.argsort(p[:, 2])[::-1]
-    zs = p[order, 2]
-    for z in zs[:: max(1, len(zs) // 400)]:
-        slab = p[(p[:, 2] <= z) & (p[:, 2] > z - slab_m)]
-        if len(slab) >= 5 and np.max(np.ptp(slab[:, :2], axis=0)) > min_span_m:
-            return float(z)
-    return float(zs[0])
+def plant_top(p: np.ndarray, min_span_m: float = 0.015, slab_m: float = 0.02) -> float:
+    """Highest z whose slab [z - slab, z] spans more than ``min_span_m`` horizontally.
+
+    The span is what tells the plant from its string (1.6 mm thick: at most one 5 mm voxel and its noise in
+    the map). At 25 mm it also cut a growing tip the map shows narrow (tuning seed 1, plant 3: 0.594 m for
+    0.645 m; its top 2 cm spanned 14 x 28 mm); at 15 mm that plant is 0.645 m and no other moves. Every
+    point from the top down is a candidate (a window of the sorted heights), not every 1/400th."""
+    order = np.argsort(p[:, 2])
+    zs, xy = p[order, 2], p[order, :2]
+    for i in range(len(zs) - 1, -1, -1):
+        lo = int(np.searchsorted(zs, zs[i] - slab_m, side="right"))
+        if i + 1 - lo >= 5 and np.max(np.ptp(xy[lo : i + 1], axis=0)) > min_span_m:
+            return float(zs[i])
+    return float(zs[-1])
 
 
 def measure_plants(
