@@ -1,6 +1,7 @@
 """Conveyor RGB-D bench: count, volume, registration and speed on a randomised simulated belt.
 
     PYTHONPATH=. python bench/conveyor_bench.py [--seed 7001] [--tubers 50] [--width 848] [--register 30]
+        [--profile N]
 
 One belt of ``--tubers`` randomised tubers (touching neighbours, soil, push-pins on 80 %, D405-like depth
 noise) runs under the camera at 30 fps; the conveyor pipeline processes the stream as it is rendered
@@ -17,7 +18,8 @@ noise) runs under the camera at 30 fps; the conveyor pipeline processes the stre
 - speed: the pipeline's time against the stream's duration (ratio to real time at 30 fps, by wall time
   and by CPU time: on a shared machine the wall time counts other programs too), where the time goes
   (and the normal-direction averaging's share of the measuring), and the baseline of the same run
-  (height maps alone, the least any depth pipeline does).
+  (height maps alone, the least any depth pipeline does); with ``--profile N`` the N functions of the
+  pipeline with the most own time (cProfile).
 The seed defaults to one never used while writing the pipeline.
 """
 
@@ -57,14 +59,14 @@ def _time_denoising() -> None:
     measure.surface_mean = timed
 
 
-def run_belt(scene, width, height):
+def run_belt(scene, width, height, profiler=None):
     run = ConveyorRun()
     metas, proc, base, frames = {}, 0.0, 0.0, 0
     cpu = 0.0
     for f in belt_stream(scene, width=width, height=height):
         metas[f.index] = {"ground_truth": f.meta["ground_truth"], "camera_pose": f.meta["camera_pose"]}
         t0, c0 = time.perf_counter(), time.process_time()
-        run.add(f)
+        _profiled(profiler, run.add, f)
         proc += time.perf_counter() - t0
         cpu += time.process_time() - c0
         if run.belt is not None:
@@ -73,12 +75,37 @@ def run_belt(scene, width, height):
             base += time.perf_counter() - t0
         frames += 1
     t0, c0 = time.perf_counter(), time.process_time()
-    result = run.finish()
+    result = _profiled(profiler, run.finish)
     proc += time.perf_counter() - t0
     cpu += time.process_time() - c0
     attach_truth(metas, result.tubers, result.belt)
     result.timings_s["cpu_s"] = cpu
     return result, metas, proc, base, frames
+
+
+def _profiled(profiler, call, *args):
+    """``call(*args)``, counted by ``profiler`` if there is one (only the pipeline, never the renderer)."""
+    if profiler is None:
+        return call(*args)
+    profiler.enable()
+    try:
+        return call(*args)
+    finally:
+        profiler.disable()
+
+
+def profile_report(profiler, top: int) -> None:
+    """The pipeline's functions by their own time (cProfile), the costliest ``top``."""
+    import io
+    import pstats
+
+    out = io.StringIO()
+    pstats.Stats(profiler, stream=out).sort_stats("tottime").print_stats(top)
+    lines = [x for x in out.getvalue().splitlines() if x.strip()]
+    start = next((k for k, x in enumerate(lines) if x.lstrip().startswith("ncalls")), 0)
+    print("   profile (own time per function, pipeline only):")
+    for line in lines[start:]:
+        print("     " + line)
 
 
 def count_report(scene, result) -> None:
@@ -158,6 +185,7 @@ def registration_report(scene, result, metas, n: int, rng) -> None:
                 reg.pin_used,
                 time.perf_counter() - t0,
                 [r.split(" = ")[0] for r in reg.reasons],
+                reg.quality.get("rotation_stable", {}).get("value", {}).get("jackknife_deg", math.nan),
             )
         )
     for with_pin, label in ((True, "with pin"), (False, "without pin (global, flagged)")):
@@ -185,7 +213,9 @@ def registration_report(scene, result, metas, n: int, rng) -> None:
         )
         print(
             f"   wrong and marked trustworthy: {trusted_wrong} (must be 0); rotation error > 2 deg: {over2}, of "
-            f"them trustworthy {trusted_over2} (goal 0: <= 2 deg or flagged); flag reasons {reasons}"
+            f"them trustworthy {trusted_over2} (goal 0: <= 2 deg or flagged); flag reasons {reasons}; rotation "
+            f"1-sigma by jackknife median {np.nanmedian([x[8] for x in s]):.2f} deg against error median "
+            f"{np.median(a[:, 2]):.2f} deg"
         )
         if with_pin:
             print(
@@ -227,6 +257,7 @@ def main(argv=None) -> int:
     ap.add_argument("--tubers", type=int, default=50)
     ap.add_argument("--width", type=int, default=848)
     ap.add_argument("--register", type=int, default=30)
+    ap.add_argument("--profile", type=int, default=0, metavar="N", help="print the N costliest functions")
     args = ap.parse_args(argv)
     _time_denoising()
     height = round(args.width * 9 / 16)
@@ -236,7 +267,12 @@ def main(argv=None) -> int:
         f"{scene.speed} m/s, {scene.duration_s():.1f} s"
     )
     t0 = time.perf_counter()
-    result, metas, proc, base, frames = run_belt(scene, args.width, height)
+    profiler = None
+    if args.profile > 0:
+        import cProfile
+
+        profiler = cProfile.Profile()
+    result, metas, proc, base, frames = run_belt(scene, args.width, height, profiler)
     print(
         f"(rendering + processing took {time.perf_counter() - t0:.0f} s; belt speed estimated "
         f"{result.speed_mps:.4f} m/s, true {scene.speed})"
@@ -244,6 +280,8 @@ def main(argv=None) -> int:
     count_report(scene, result)
     volume_report(result)
     speed_report(result, proc, base, frames)
+    if profiler is not None:
+        profile_report(profiler, args.profile)
     registration_report(scene, result, metas, args.register, np.random.default_rng(args.seed))
     return 0
 

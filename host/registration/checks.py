@@ -119,21 +119,68 @@ def _belt_check(final, o) -> dict[str, Any]:
 
 
 def rotation_spread_deg(s, t: np.ndarray, o, nudge_deg: float = 4.0) -> float:
-    """How far point-to-plane ICP lands from ``t`` when started ``nudge_deg`` either way about the view
-    axis (the partial cloud's direction of least spread, through its centroid): a well-determined
-    rotation pulls both starts back onto it; a flat minimum (a smooth tuber whose top alone hardly fixes
-    the turn about the view axis) leaves them apart by about the rotation's own uncertainty."""
-    src = np.asarray(s.coarse_src.points)
-    centre, axes = g.principal(src)
+    """How far the finishing step (:func:`host.registration.core.finish`) lands from ``t`` when started
+    ``nudge_deg`` either way about the view axis (the partial cloud's direction of least spread, through
+    its centroid): a well-determined rotation pulls both starts back onto it; a flat minimum (a plain
+    skin on a smooth tuber, whose top alone hardly fixes the turn about the view axis) leaves them apart
+    by about the rotation's own uncertainty."""
+    from host.registration.core import finish
+
+    centre, axes = g.principal(np.asarray(s.coarse_src.points))
     worst = 0.0
     for sign in (-1.0, 1.0):
         turn = g.rotation_about(axes[2], sign * nudge_deg)
-        start = t @ g.rigid(turn, centre - turn @ centre)
-        landed, _, _ = g.refine(
-            s.coarse_src, s.dst, start, o.icp_distance_m, iterations=30, scales=(2.0, 1.0)
-        )
+        landed = finish(s, t @ g.rigid(turn, centre - turn @ centre), o)
         worst = max(worst, g.rotation_deg(landed, t))
     return worst
+
+
+def _sectors(points: np.ndarray, blocks: int) -> np.ndarray:
+    """Sector index per point: the plan view (the cloud's two largest principal axes) cut into
+    ``blocks`` equal angles about its centroid."""
+    centre, axes = g.principal(points)
+    uv = (points - centre) @ axes[:2].T
+    turn = (np.arctan2(uv[:, 1], uv[:, 0]) + np.pi) / (2 * np.pi)
+    return np.minimum((turn * blocks).astype(int), blocks - 1)
+
+
+def rotation_jackknife_deg(s, t: np.ndarray, o, blocks: int = 8) -> tuple[float, float]:
+    """(jackknife standard error of the finished rotation, largest single deviation), in degrees.
+
+    The finishing step (:func:`host.registration.core.finish`) is repeated on the partial view with one
+    sector of it left out at a time. A rotation the whole view fixes (curvature and skin pattern all
+    round) hardly moves; one that rests on a single region (a flank with a fusion error, a near-round
+    cap whose turn only one patch of skin pins down) moves by about its own uncertainty. Restarting ICP
+    on the full view cannot see this: it lands back on the same biased optimum."""
+    from dataclasses import replace
+
+    from scipy.spatial.transform import Rotation
+
+    from host.registration.core import finish
+
+    sector = _sectors(np.asarray(s.sig_src.points), blocks)
+    turns = []
+    for k in range(blocks):
+        keep = np.flatnonzero(sector != k).tolist()
+        # the fine steps as register runs them: the shape's optimum of the rest, then the skin's (a
+        # finish refused for want of skin leaves the rest's own geometric optimum, not the start)
+        shape, _, _ = g.refine(s.src.select_by_index(keep), s.dst, t, o.icp_distance_m, scales=(1.0,))
+        moved = finish(replace(s, sig_src=s.sig_src.select_by_index(keep)), shape, o)
+        turns.append(Rotation.from_matrix(moved[:3, :3] @ t[:3, :3].T).as_rotvec(degrees=True))
+    turns = np.asarray(turns)
+    spread = turns - turns.mean(axis=0)
+    se = float(np.sqrt((blocks - 1) / blocks * np.sum(spread**2)))
+    return se, float(np.linalg.norm(turns, axis=1).max())
+
+
+def _rotation_stable(s, t: np.ndarray, o) -> dict[str, Any]:
+    se, worst = rotation_jackknife_deg(s, t, o)
+    return _check(
+        se <= o.max_rotation_jackknife_deg,
+        {"jackknife_deg": round(se, 3), "largest_deviation_deg": round(worst, 3)},
+        f"jackknife standard error of the rotation (the finish repeated with each eighth of the view left "
+        f"out) <= {o.max_rotation_jackknife_deg:g} deg",
+    )
 
 
 def self_check(s, t: np.ndarray, scored, final, pins, o) -> dict[str, Any]:
@@ -166,9 +213,10 @@ def self_check(s, t: np.ndarray, scored, final, pins, o) -> dict[str, Any]:
         "rotation_settled": _check(
             (spread := rotation_spread_deg(s, t, o)) <= o.max_rotation_spread_deg,
             round(spread, 2),
-            f"ICP started 4 deg either way about the view axis lands within {o.max_rotation_spread_deg:g} "
-            "deg of the result",
+            f"the finishing coloured ICP started 4 deg either way about the view axis lands within "
+            f"{o.max_rotation_spread_deg:g} deg of the result",
         ),
+        "rotation_stable": _rotation_stable(s, t, o),
         "pin": _check(
             pins[0] is not None and pins[1] is not None,
             {"partial": pins[0] is not None, "twin": pins[1] is not None},

@@ -26,7 +26,7 @@ class RegistrationOptions:
     step_deg: float = 10.0
     icp_distance_m: float = 0.003
     colour_icp: bool = True
-    lambda_geometric: float = 0.5  # the final coloured ICP (kept only where geometry still agrees)
+    lambda_geometric: float = 0.1  # the finishing coloured ICP on the skin signals (the published 10 %)
     judge_lambda_geometric: float = 0.1  # the finalists' coloured ICP: the published 10 % geometry
     belt_frame: bool = False  # the partial cloud is in the conveyor's belt frame (z up, belt at z = 0)
     finalists: int = 4  # distinct rotations refined fully and judged by the combined residual
@@ -44,6 +44,7 @@ class RegistrationOptions:
     max_pin_gap_m: float = 0.0045  # after ICP the pins still coincide (a partial view sees the cap only)
     max_pin_tilt_deg: float = 25.0
     max_rotation_spread_deg: float = 1.5  # rotation_settled: restarts 4 deg off land this close
+    max_rotation_jackknife_deg: float = 2.0  # rotation_stable: its 1-sigma (jackknife) within the 2 deg goal
     min_skin_agreement: float = 0.25  # skin_agreement: the chosen rotation's skin signals correlate this well
     agree_deg: float = 10.0  # pin-guided and geometry-only choices agreeing within this
 
@@ -111,6 +112,8 @@ class _Scene:
     dst_tree: cKDTree
     dst_points: np.ndarray
     noise_m: float  # the two clouds' surface noise together
+    sig_src: Any = None  # src and dst coloured by their skin signals (geometry.signal_cloud)
+    sig_dst: Any = None
 
 
 def _prepare(src_points, src_colors, dst_points, dst_colors, o: RegistrationOptions) -> _Scene:
@@ -123,16 +126,20 @@ def _prepare(src_points, src_colors, dst_points, dst_colors, o: RegistrationOpti
     src = g.cloud(src_points, src_colors, o.voxel_m)
     dst = g.cloud(dst_points, dst_colors, o.voxel_m)
     src_pts, dst_pts = np.asarray(src.points), np.asarray(dst.points)
+    src_sig = ev.skin_signal(src_pts, np.asarray(src.colors))
+    dst_sig = ev.skin_signal(dst_pts, np.asarray(dst.colors))
     return _Scene(
         src,
         dst,
         src.voxel_down_sample(2 * o.voxel_m),
         dst.voxel_down_sample(2 * o.voxel_m),
-        ev.skin_signal(src_pts, np.asarray(src.colors)),
-        ev.skin_signal(dst_pts, np.asarray(dst.colors)),
+        src_sig,
+        dst_sig,
         cKDTree(dst_pts),
         np.asarray(dst_points, float),
         float(np.hypot(surface_noise_m(src_pts), surface_noise_m(np.asarray(dst_points, float)))),
+        g.signal_cloud(src, src_sig),
+        g.signal_cloud(dst, dst_sig),
     )
 
 
@@ -234,6 +241,17 @@ def finalists(s: _Scene, scored, pool: list[int], o: RegistrationOptions) -> lis
     return sorted(out, key=lambda r: (not rests_on_belt(r, o), r["residual"]))
 
 
+def finish(s: _Scene, t: np.ndarray, o: RegistrationOptions) -> np.ndarray:
+    """The winner from its geometric optimum to the skin's: coloured ICP (10 % geometry, 90 % colour) on
+    the skin signals. On a near-round tuber a turn about the centre of its cap barely changes the
+    seen geometry, so a few tenths of a mm of fusion error elsewhere (an edge band, the flanks) moved the
+    point-to-plane optimum 2.6-3.5 deg off (bench seeds 7001 and 5151); the lenticels and blotches
+    fix that turn. Kept only where the geometry still agrees (:func:`geometry.colour_icp`)."""
+    if not o.colour_icp:
+        return t
+    return g.colour_icp(s.sig_src, s.sig_dst, t, o.icp_distance_m, o.lambda_geometric, refit=True)
+
+
 def register(
     src_points: np.ndarray,
     src_colors: np.ndarray,
@@ -253,9 +271,7 @@ def register(
     pool = [k for k, c in enumerate(scored) if c["name"].startswith("pin")] or list(range(len(scored)))
     final = finalists(s, scored, [pool[k] for k in plausible([scored[k] for k in pool], o)], o)
     best = final[0]["candidate"]
-    t = final[0]["refined"]
-    if o.colour_icp:
-        t = g.colour_icp(s.src, s.dst, t, o.icp_distance_m, o.lambda_geometric)
+    t = finish(s, final[0]["refined"], o)
     quality = self_check(s, t, scored, final, (src_pin, dst_pin), o)
     reasons = [f"{k} = {q['value']} ({q['limit']})" for k, q in quality.items() if not q["ok"]]
     fitness, rmse = quality["fitness"]["value"], quality["rmse_mm"]["value"] / 1000

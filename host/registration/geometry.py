@@ -140,10 +140,29 @@ def one_way_chamfer(src_points: np.ndarray, dst_points: np.ndarray, transform: n
     return float(d.mean())
 
 
+def signal_cloud(pc, signal: np.ndarray):
+    """A copy of ``pc`` coloured by a skin signal (:func:`host.registration.evidence.skin_signal`, one
+    grey level per point: 0.5 + 0.15 x the scales' mean, clipped to 0..1). Coloured ICP on it follows
+    the skin's own pattern; on the raw colours it also follows the shading of the belt's lamps, which
+    the twin's albedo does not have (a tuber lit from one side pulled 1-2 deg off on the bench)."""
+    o3d = _o3d()
+    grey = np.clip(0.5 + 0.15 * np.asarray(signal, float).reshape(len(signal), -1).mean(axis=1), 0.0, 1.0)
+    out = o3d.geometry.PointCloud(pc)
+    out.colors = o3d.utility.Vector3dVector(np.repeat(grey[:, None], 3, axis=1))
+    return out
+
+
 def colour_icp(
-    src, dst, t: np.ndarray, distance: float, lambda_geometric: float, iterations: int = 30
+    src,
+    dst,
+    t: np.ndarray,
+    distance: float,
+    lambda_geometric: float,
+    iterations: int = 30,
+    refit: bool = False,
 ) -> np.ndarray:
-    """Open3D's coloured ICP from ``t``; kept only if the geometric fit does not get worse."""
+    """Open3D's coloured ICP from ``t`` (``refit``: its translation refitted on the surface, see
+    :func:`refit_translation`); kept only if the geometric fit does not get worse."""
     o3d = _o3d()
     try:
         r = o3d.pipelines.registration.registration_colored_icp(
@@ -162,10 +181,36 @@ def colour_icp(
         log.warning("coloured ICP failed; geometric ICP kept", error=str(exc))
         return t
     new = np.asarray(r.transformation)
+    if refit:
+        new = refit_translation(src, dst, new, distance)
     # colour may pull along a smooth surface, never away from it: keep it only if geometry still agrees
     if evaluate(src, dst, new, distance)[1] <= 1.1 * evaluate(src, dst, t, distance)[1]:
         return new
     return t
+
+
+def refit_translation(src, dst, t: np.ndarray, distance: float, iterations: int = 10) -> np.ndarray:
+    """``t`` with its rotation kept and its translation refitted by point-to-plane least squares: the
+    skin fixes the turn, the surface fixes the position (coloured ICP weighs a grey-level difference
+    against metres, so its colour term dominates whatever the weighting and lets the view float up
+    to ~1 mm off the surface)."""
+    src_pts = np.asarray(src.points)
+    dst_pts, normals = np.asarray(dst.points), np.asarray(dst.normals)
+    tree = cKDTree(dst_pts)
+    out = t.copy()
+    for _ in range(iterations):
+        moved = src_pts @ out[:3, :3].T + out[:3, 3]
+        d, j = tree.query(moved, distance_upper_bound=distance, workers=-1)
+        ok = np.isfinite(d)
+        if ok.sum() < 50:
+            return t
+        n = normals[j[ok]]
+        r = np.einsum("ij,ij->i", dst_pts[j[ok]] - moved[ok], n)
+        step, *_ = np.linalg.lstsq(n, r, rcond=None)
+        out[:3, 3] += step
+        if np.linalg.norm(step) < 1e-6:
+            break
+    return out
 
 
 def evaluate(src, dst, t: np.ndarray, distance: float) -> tuple[float, float]:
