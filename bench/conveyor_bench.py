@@ -185,7 +185,9 @@ def registration_report(scene, result, metas, n: int, rng) -> None:
                 reg.pin_used,
                 time.perf_counter() - t0,
                 [r.split(" = ")[0] for r in reg.reasons],
-                reg.quality.get("rotation_stable", {}).get("value", {}).get("jackknife_deg", math.nan),
+                reg.quality.get("rotation_stable", {})
+                .get("value", {})
+                .get("largest_deviation_deg", math.nan),
             )
         )
     for with_pin, label in ((True, "with pin"), (False, "without pin (global, flagged)")):
@@ -214,7 +216,7 @@ def registration_report(scene, result, metas, n: int, rng) -> None:
         print(
             f"   wrong and marked trustworthy: {trusted_wrong} (must be 0); rotation error > 2 deg: {over2}, of "
             f"them trustworthy {trusted_over2} (goal 0: <= 2 deg or flagged); flag reasons {reasons}; rotation "
-            f"1-sigma by jackknife median {np.nanmedian([x[8] for x in s]):.2f} deg against error median "
+            f"deviation with an eighth of the view left out median {np.nanmedian([x[8] for x in s]):.2f} deg, error median "
             f"{np.median(a[:, 2]):.2f} deg"
         )
         if with_pin:

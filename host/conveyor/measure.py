@@ -151,7 +151,8 @@ def surface_mean(
     out = points.copy()
     for _ in range(iterations):
         _, idx = tree.query(out, k=k, workers=-1)
-        along = np.einsum("nkj,nj->n", raw[idx] - out[:, None, :], normal) / k
+        # n . (mean of the neighbours - point), without the (N, k, 3) difference array
+        along = np.einsum("nkj,nj->n", raw[idx], normal) / k - np.einsum("nj,nj->n", out, normal)
         out += normal * (relax * along)[:, None]
     return out
 
@@ -162,7 +163,8 @@ def _normals(points: np.ndarray, k: int = 24) -> np.ndarray:
     from scipy.spatial import cKDTree
 
     _, nb = cKDTree(points).query(points, k=k, workers=-1)
-    local = points[nb] - points[nb].mean(axis=1, keepdims=True)
+    local = points[nb]
+    local -= local.mean(axis=1, keepdims=True)
     _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))
     return vecs[:, :, 0]
 

@@ -32,6 +32,7 @@ class Observation:
     centroid: np.ndarray = field(init=False)
     cap: np.ndarray = field(init=False)
     cells: np.ndarray = field(init=False)
+    bounds: np.ndarray = field(init=False)  # (2, 2): plan-view min and max corner
 
     def __post_init__(self):
         self.centroid = self.points[:, :2].mean(axis=0)
@@ -41,6 +42,7 @@ class Observation:
         top = float(np.percentile(z, 99))
         self.cap = self.points[z > 0.9 * top, :2].mean(axis=0)
         self.cells = footprint_cells(self.points[:, :2])
+        self.bounds = np.stack([self.points[:, :2].min(axis=0), self.points[:, :2].max(axis=0)])
 
 
 def footprint_cells(xy: np.ndarray, shift=(0.0, 0.0)) -> np.ndarray:
@@ -88,6 +90,11 @@ def belt_displacement(
     return np.median(v[near[best]], axis=0)
 
 
+def _apart(a: np.ndarray, b: np.ndarray) -> bool:
+    """Two plan-view boxes ((min, max) corners) more than a footprint cell apart on some axis."""
+    return bool(np.any(a[0] > b[1] + CELL_M) or np.any(b[0] > a[1] + CELL_M))
+
+
 def overlap(a_cells: np.ndarray, b_cells: np.ndarray) -> float:
     if not len(a_cells) or not len(b_cells):
         return 0.0
@@ -127,7 +134,10 @@ class Tracker:
         for o in obs:
             owners, sizes, cell_sets = [], [], []
             for track in self.active:
-                moved = track.last.points[:, :2] + step * (1 + track.missed)
+                shift = step * (1 + track.missed)
+                if _apart(track.last.bounds + shift, o.bounds):
+                    continue  # footprints that cannot share a cell (the costly part is the cells)
+                moved = track.last.points[:, :2] + shift
                 cells = footprint_cells(moved)
                 if len(cells) and len(np.intersect1d(cells, o.cells, assume_unique=True)) >= 0.6 * len(cells):
                     if all(overlap(cells, other) < 0.3 for other in cell_sets):  # two tubers, not one twice

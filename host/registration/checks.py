@@ -174,12 +174,16 @@ def rotation_jackknife_deg(s, t: np.ndarray, o, blocks: int = 8) -> tuple[float,
 
 
 def _rotation_stable(s, t: np.ndarray, o) -> dict[str, Any]:
+    """Gated on the largest leave-one-out deviation: calibrated on bench seed 7001, where every rotation
+    over 2 deg off moved more than 2 deg with some eighth left out and none within 2 deg did (the
+    jackknife standard error, reported beside it, also grew with a single dominant feature such as the
+    pin head and flagged right results)."""
     se, worst = rotation_jackknife_deg(s, t, o)
     return _check(
-        se <= o.max_rotation_jackknife_deg,
-        {"jackknife_deg": round(se, 3), "largest_deviation_deg": round(worst, 3)},
-        f"jackknife standard error of the rotation (the finish repeated with each eighth of the view left "
-        f"out) <= {o.max_rotation_jackknife_deg:g} deg",
+        worst <= o.max_rotation_leave_out_deg,
+        {"largest_deviation_deg": round(worst, 3), "jackknife_deg": round(se, 3)},
+        f"the fine steps redone with each eighth of the view left out land within "
+        f"{o.max_rotation_leave_out_deg:g} deg of the result",
     )
 
 

@@ -44,7 +44,7 @@ class RegistrationOptions:
     max_pin_gap_m: float = 0.0045  # after ICP the pins still coincide (a partial view sees the cap only)
     max_pin_tilt_deg: float = 25.0
     max_rotation_spread_deg: float = 1.5  # rotation_settled: restarts 4 deg off land this close
-    max_rotation_jackknife_deg: float = 2.0  # rotation_stable: its 1-sigma (jackknife) within the 2 deg goal
+    max_rotation_leave_out_deg: float = 2.0  # rotation_stable: an eighth of the view left out moves it less
     min_skin_agreement: float = 0.25  # skin_agreement: the chosen rotation's skin signals correlate this well
     agree_deg: float = 10.0  # pin-guided and geometry-only choices agreeing within this
 

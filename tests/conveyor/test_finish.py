@@ -62,7 +62,7 @@ def test_the_jackknife_sees_a_skin_that_does_not_pin_the_turn():
     for colours in ((pc, tc), (_plain(pc, rng), _plain(tc, rng))):
         s = _scene(partial, colours[0], twin, colours[1])
         t = core.finish(s, g.refine(s.src, s.dst, truth, 0.003)[0], o)
-        spreads.append(rotation_jackknife_deg(s, t, o, blocks=4)[0])
+        spreads.append(rotation_jackknife_deg(s, t, o, blocks=4)[1])
     assert spreads[0] < 1.0 and spreads[1] > 2 * spreads[0], spreads
 
 
