@@ -8,7 +8,8 @@ point-to-plane ICP and scored by its fit (trimmed RMSE, overlap), its skin colou
 grey, :mod:`host.registration.evidence`) and, for a view in the conveyor's belt frame, the belt contact
 (the twin must stand on the belt under the view: the belt side is never seen). The best distinct
 plausible rotations are refined fully and judged by the published coloured-ICP weighting (90 % colour,
-10 % geometry); the winner is finished by Open3D's coloured ICP. The margin to the best rival is kept:
+10 % geometry); the winner is finished by the skin (``core.finish_parts``: coloured ICP on the skin
+signals, averaged with the shape's optimum where the two agree within 2 deg). The margin to the best rival is kept:
 two rotations that fit equally well are an ambiguity, reported as such.
 
 Geometry-only candidates come from global registration (FPFH features + RANSAC) and from the principal

@@ -12,6 +12,10 @@ Every check is computed from the two clouds and the candidates themselves, none 
 - ``pin_agreement``: after the free ICP the two pins still coincide (position and normal): a false pin
   (a clod taken for a head) pins the wrong places together and ICP pulls them apart;
 - ``pin_colour``: both heads have the same hue;
+- ``rotation_settled`` / ``rotation_stable``: the finish restarted 4 deg either way lands back on the
+  result, and redone with each eighth of the view left out lands within 2 deg of it (a rotation one
+  region decides is uncertain); ``shape_skin_agreement`` (added by ``core.register``): the shape's and
+  the skin's optima within 2 deg;
 - ``geometry_agreement``: the geometry-only choice (FPFH + RANSAC, principal axes) either agrees with the
   pin-guided one or fits worse; a better-fitting geometric alignment elsewhere means the pin misled.
 """
@@ -174,10 +178,11 @@ def rotation_jackknife_deg(s, t: np.ndarray, o, blocks: int = 8) -> tuple[float,
 
 
 def _rotation_stable(s, t: np.ndarray, o) -> dict[str, Any]:
-    """Gated on the largest leave-one-out deviation: calibrated on bench seed 7001, where every rotation
-    over 2 deg off moved more than 2 deg with some eighth left out and none within 2 deg did (the
-    jackknife standard error, reported beside it, also grew with a single dominant feature such as the
-    pin head and flagged right results)."""
+    """Gated on the largest leave-one-out deviation, calibrated on bench seed 7001 (skin-only finish):
+    it exceeded 2 deg on 3 of the 5 rotations more than 2 deg off (the other two were firm here and
+    are what ``shape_skin_agreement`` is for) and on 3 of 30 within 2 deg. The jackknife standard error,
+    reported beside it, also grew with a single dominant feature such as the pin head and flagged right
+    results."""
     se, worst = rotation_jackknife_deg(s, t, o)
     return _check(
         worst <= o.max_rotation_leave_out_deg,

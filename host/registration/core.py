@@ -45,6 +45,7 @@ class RegistrationOptions:
     max_pin_tilt_deg: float = 25.0
     max_rotation_spread_deg: float = 1.5  # rotation_settled: restarts 4 deg off land this close
     max_rotation_leave_out_deg: float = 2.0  # rotation_stable: an eighth of the view left out moves it less
+    max_shape_skin_deg: float = 2.0  # shape_skin_agreement: the skin's finish moved the shape's optimum less
     min_skin_agreement: float = 0.25  # skin_agreement: the chosen rotation's skin signals correlate this well
     agree_deg: float = 10.0  # pin-guided and geometry-only choices agreeing within this
 
@@ -241,15 +242,41 @@ def finalists(s: _Scene, scored, pool: list[int], o: RegistrationOptions) -> lis
     return sorted(out, key=lambda r: (not rests_on_belt(r, o), r["residual"]))
 
 
-def finish(s: _Scene, t: np.ndarray, o: RegistrationOptions) -> np.ndarray:
-    """The winner from its geometric optimum to the skin's: coloured ICP (10 % geometry, 90 % colour) on
-    the skin signals. On a near-round tuber a turn about the centre of its cap barely changes the
-    seen geometry, so a few tenths of a mm of fusion error elsewhere (an edge band, the flanks) moved the
-    point-to-plane optimum 2.6-3.5 deg off (bench seeds 7001 and 5151); the lenticels and blotches
-    fix that turn. Kept only where the geometry still agrees (:func:`geometry.colour_icp`)."""
+def finish_parts(s: _Scene, shape: np.ndarray, o: RegistrationOptions) -> tuple[np.ndarray, float]:
+    """(finished transform, degrees between the shape's and the skin's optima) from the shape's optimum.
+
+    The skin's optimum is coloured ICP (10 % geometry, 90 % colour) on the skin signals, its
+    translation refitted on the surface. On a near-round tuber a turn about its cap's centre barely
+    changes the seen shape, and a few tenths of a mm of fusion error on a flank moved the point-to-plane
+    optimum 2.6-3.5 deg off (bench seeds 7001, 5151), where the lenticels and blotches still fix the
+    turn; on a firm shape the skin alone was up to 2 deg off where the shape was right. Neither cue wins
+    everywhere and their errors were of one size (median 0.9 and 0.8 deg on seed 7001), so the two are
+    averaged (geodesic midpoint of the rotations, translation refitted) when they agree within
+    ``max_shape_skin_deg``; further apart one of them is wrong, the skin's is returned and the
+    self-check flags it."""
     if not o.colour_icp:
-        return t
-    return g.colour_icp(s.sig_src, s.sig_dst, t, o.icp_distance_m, o.lambda_geometric, refit=True)
+        return shape, 0.0
+    skin = g.colour_icp(s.sig_src, s.sig_dst, shape, o.icp_distance_m, o.lambda_geometric, refit=True)
+    parting = g.rotation_deg(shape, skin)
+    if parting > o.max_shape_skin_deg:
+        return skin, parting
+    return g.refit_translation(s.src, s.dst, g.midpoint(shape, skin), o.icp_distance_m), parting
+
+
+def finish(s: _Scene, shape: np.ndarray, o: RegistrationOptions) -> np.ndarray:
+    """The finished transform from the shape's optimum (:func:`finish_parts`)."""
+    return finish_parts(s, shape, o)[0]
+
+
+def shape_skin_agreement(angle: float, o: RegistrationOptions) -> dict[str, Any]:
+    """The shape's optimum (point-to-plane) and the skin's within ``max_shape_skin_deg``: where the two
+    cues part by more, one of them is wrong and the evidence cannot say which (the skin was right on the
+    near-round tubers of issue 17, and pulled firm shapes 2 deg off on others)."""
+    return {
+        "ok": bool(angle <= o.max_shape_skin_deg),
+        "value": round(angle, 2),
+        "limit": f"the skin's finish turns the shape's optimum by <= {o.max_shape_skin_deg:g} deg",
+    }
 
 
 def register(
@@ -271,8 +298,9 @@ def register(
     pool = [k for k, c in enumerate(scored) if c["name"].startswith("pin")] or list(range(len(scored)))
     final = finalists(s, scored, [pool[k] for k in plausible([scored[k] for k in pool], o)], o)
     best = final[0]["candidate"]
-    t = finish(s, final[0]["refined"], o)
+    t, parting = finish_parts(s, final[0]["refined"], o)
     quality = self_check(s, t, scored, final, (src_pin, dst_pin), o)
+    quality["shape_skin_agreement"] = shape_skin_agreement(parting, o)
     reasons = [f"{k} = {q['value']} ({q['limit']})" for k, q in quality.items() if not q["ok"]]
     fitness, rmse = quality["fitness"]["value"], quality["rmse_mm"]["value"] / 1000
     chamfer = g.one_way_chamfer(np.asarray(s.src.points), s.dst_points, t)

@@ -189,6 +189,14 @@ def colour_icp(
     return t
 
 
+def midpoint(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The transform halfway between two: rotation on the geodesic between theirs, mean translation."""
+    from scipy.spatial.transform import Rotation
+
+    half = Rotation.from_matrix(b[:3, :3] @ a[:3, :3].T).as_rotvec() / 2
+    return rigid(Rotation.from_rotvec(half).as_matrix() @ a[:3, :3], (a[:3, 3] + b[:3, 3]) / 2)
+
+
 def refit_translation(src, dst, t: np.ndarray, distance: float, iterations: int = 10) -> np.ndarray:
     """``t`` with its rotation kept and its translation refitted by point-to-plane least squares: the
     skin fixes the turn, the surface fixes the position (coloured ICP weighs a grey-level difference

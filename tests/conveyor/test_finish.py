@@ -6,6 +6,7 @@ self-check sees how firmly the view pins the rotation."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from host.registration import core
 from host.registration import geometry as g
@@ -26,14 +27,15 @@ def _scene(partial, pc, twin, tc):
     return core._prepare(partial, pc, twin, tc, core.RegistrationOptions())
 
 
-def test_the_skin_finish_corrects_a_geometric_optimum_pulled_off_by_a_flank():
+def test_the_skin_finish_pulls_back_a_geometric_optimum_a_flank_pulled_off():
     partial, pc, twin, tc, truth = _partial_and_twin(75, pin=True)
     s = _scene(_flank_error(partial, 0.002), pc, twin, tc)
     geometric, _, _ = g.refine(s.src, s.dst, truth, 0.003)
-    finished = core.finish(s, geometric, core.RegistrationOptions())
+    finished, parting = core.finish_parts(s, geometric, core.RegistrationOptions())
     before, after = g.rotation_deg(geometric, truth), g.rotation_deg(finished, truth)
     assert before > 1.0, before  # the flank does pull the shape's optimum away
-    assert after < 0.7 * before, (before, after)
+    assert parting > 0.5  # the skin sees it (and the finish meets it halfway: within 2 deg)
+    assert after < 0.85 * before, (before, after)
     # the position still comes from the surface: the finish does not float the view off it
     fit_geo = g.dense_fit(np.asarray(s.src.points), s.dst_points, geometric, 0.003)
     fit_fin = g.dense_fit(np.asarray(s.src.points), s.dst_points, finished, 0.003)
@@ -63,8 +65,21 @@ def test_the_jackknife_sees_a_skin_that_does_not_pin_the_turn():
         s = _scene(partial, colours[0], twin, colours[1])
         t = core.finish(s, g.refine(s.src, s.dst, truth, 0.003)[0], o)
         spreads.append(rotation_jackknife_deg(s, t, o, blocks=4)[1])
-    assert spreads[0] < 1.0 and spreads[1] > 2 * spreads[0], spreads
+    limit = o.max_rotation_leave_out_deg  # the check passes the textured view and flags the plain one
+    assert spreads[0] < limit < spreads[1] and spreads[1] > 1.5 * spreads[0], spreads
 
 
 def _plain(colours: np.ndarray, rng) -> np.ndarray:
     return np.clip(rng.normal(150, 12, colours.shape), 0, 255).astype(np.uint8)
+
+
+def test_shape_and_skin_parting_by_more_than_the_goal_is_flagged():
+    o = core.RegistrationOptions()
+    shape = g.rigid(g.rotation_about(np.array([0.3, 0.2, 1.0]), 17.0), np.array([0.01, 0.02, 0.0]))
+    for turn, ok in ((1.0, True), (3.0, False)):
+        skin = shape @ g.rigid(g.rotation_about(np.array([1.0, 0.0, 0.0]), turn), np.zeros(3))
+        check = core.shape_skin_agreement(g.rotation_deg(shape, skin), o)
+        assert check["ok"] is ok and check["value"] == pytest.approx(turn, abs=0.01)
+        half = g.midpoint(shape, skin)
+        assert g.rotation_deg(half, shape) == pytest.approx(turn / 2, abs=1e-6)
+        assert g.rotation_deg(half, skin) == pytest.approx(turn / 2, abs=1e-6)
