@@ -101,7 +101,11 @@ class TurntableOptions:
     max_angle_gap_deg: float = 60.0  # a bigger hole in the ring leaves the hull loose: flagged
     max_level_tilt_deg: float = 2.0
     max_level_offset_m: float = 0.003
-    sfm: SfmOptions = field(default_factory=lambda: SfmOptions(pre_blur_sigma_px=1.0))
+    sfm: SfmOptions = field(
+        default_factory=lambda: SfmOptions(
+            pre_blur_sigma_px=1.0, normalise_contrast=True, triangulate_known_poses=True
+        )
+    )
     scene_mask: MaskConfig = SCENE_MASK
     # runs without a camera pose take their scale from this (pot size and/or printed markers)
     scale_prior: ScalePrior = field(default_factory=ScalePrior)

@@ -62,15 +62,42 @@ def _pycolmap_device() -> pycolmap.Device:
     return pycolmap.Device.cpu
 
 
-def _blurred_copies(image_dir: Path, names: list[str], target: Path, sigma: float) -> Path:
+def _prepared_copies(
+    image_dir: Path,
+    names: list[str],
+    target: Path,
+    sigma: float,
+    stretch: bool = False,
+    masks: Mapping[str, np.ndarray] | None = None,
+) -> Path:
+    """Copies of the views as SIFT should see them: blurred by ``sigma`` (> 0) and, with ``stretch``,
+    their grey levels inside their mask (if any) stretched to 0-255 (``stretch_contrast``)."""
     for name in names:
         image = cv2.imread(str(image_dir / name), cv2.IMREAD_COLOR)
         if image is None:
             raise ReconstructionError(f"sfm/input: cannot read {image_dir / name}")
+        if sigma > 0:
+            image = cv2.GaussianBlur(image, (0, 0), sigma)
+        if stretch:
+            mask = (masks or {}).get(name)
+            image = stretch_contrast(image, None if mask is None else np.asarray(mask) > 0)
         out = target / name
         out.parent.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(out), cv2.GaussianBlur(image, (0, 0), sigma), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        cv2.imwrite(str(out), image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
     return target
+
+
+def stretch_contrast(image: np.ndarray, mask: np.ndarray | None, percentiles=(1.0, 99.0)) -> np.ndarray:
+    """The grey image SIFT sees (COLMAP reads views as grey), its 1st-99th percentile inside ``mask``
+    mapped linearly to 0-255. Grey, not colour: a colour stretch clips the dominant channel (the green
+    of leaves) and flattens the very texture it should bring out. A range already wider is kept."""
+    grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+    usable = mask is not None and mask.shape == grey.shape and mask.any()
+    low, high = np.percentile(grey[mask] if usable else grey, percentiles)
+    gain = 255.0 / max(float(high - low), 8.0)  # a flat view is not blown up into noise
+    if gain <= 1.0:
+        return grey
+    return np.clip((grey.astype(np.float32) - low) * gain, 0, 255).astype(np.uint8)
 
 
 def _write_masks(masks: Mapping[str, np.ndarray], mask_dir: Path) -> None:

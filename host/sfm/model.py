@@ -90,6 +90,18 @@ class SfmOptions:
     # keypoints (on the simulated pot, sigma 1 px gives 8x more verified matches; clean images such
     # as the Middlebury temple lose views with it, hence off by default)
     pre_blur_sigma_px: float = 0.0
+    # stretch each view's grey levels inside its mask to the full 0-255 range before SIFT: the DoG
+    # peak threshold is absolute, so a dim light box or a dark pot loses the features of its texture
+    # (varied plant seed 3000, half size: ~100 features per view as shot, ~225 stretched)
+    normalise_contrast: bool = False
+    # with known camera poses (``prior_poses`` without ``turntable_angles_deg``): the sparse model is
+    # triangulated from the verified matches with the cameras held at those poses (COLMAP's point
+    # triangulator), no free incremental mapping that weak texture can make fail or drift
+    triangulate_known_poses: bool = False
+    known_pose_max_point_error_px: float = 2.0  # known-pose points fitting their rays worse: dropped
+    # known poses: the views' own relative rotations over the poses' (host.sfm.known_poses); a focal
+    # length off by k scales it by about k (temple: 0.99 right, 0.89 at 0.9x): beyond this, refused
+    max_rotation_disagreement: float = 0.05
     # camera-centre priors also enter COLMAP's mapping (position-prior BA), not only the final
     # alignment: weakly textured objects otherwise drift round the ring and never close the loop
     use_prior_positions: bool = True

@@ -20,17 +20,18 @@ from tqdm import tqdm
 from agent.errors import ReconstructionError
 from host.sfm.checks import check_image_sizes
 from host.sfm.colmap import (
-    _blurred_copies,
     _colmap_warnings_only,
     _extract,
     _features_per_image,
     _map,
     _match,
+    _prepared_copies,
     _robust_bundle_adjust,
     _write_masks,
     _write_position_priors,
 )
 from host.sfm.geometry import camera_centre, similarity_fit, turntable_cam_from_table
+from host.sfm.known_poses import drop_poorly_fitting_points, known_pose_model, prior_model
 from host.sfm.model import Intrinsics, SfmOptions, SfmResult, Similarity
 
 log = structlog.get_logger()
@@ -105,6 +106,8 @@ def run_sfm(
                 state.times[name] = time.perf_counter() - start
                 state.cpu_times[name] = time.process_time() - cpu
                 progress.update()
+        if state.image_dir != Path(image_dir):  # points coloured from the views as shot, not as prepared
+            state.model.extract_colors_for_all_images(str(image_dir))
         result = _result(
             state.model,
             intrinsics,
@@ -186,9 +189,14 @@ def _stage_features(state: _Run, masks: Mapping[str, np.ndarray] | None) -> None
     options, names = state.options, state.names
     if state.database.exists():
         state.database.unlink()
-    if options.pre_blur_sigma_px > 0:
-        state.image_dir = _blurred_copies(
-            state.image_dir, names, state.work_dir / "images", options.pre_blur_sigma_px
+    if options.pre_blur_sigma_px > 0 or options.normalise_contrast:
+        state.image_dir = _prepared_copies(
+            state.image_dir,
+            names,
+            state.work_dir / "images",
+            options.pre_blur_sigma_px,
+            options.normalise_contrast,
+            masks,
         )
     mask_dir = None
     if masks:
@@ -219,6 +227,21 @@ def _stage_matching(state: _Run) -> None:
 
 
 def _stage_mapping(state: _Run) -> None:
+    if state.prior_poses and state.angles is None and state.options.triangulate_known_poses:
+        state.model = known_pose_model(
+            state.database,
+            state.image_dir,
+            state.work_dir,
+            state.prior_poses,
+            state.intrinsics,
+            state.options,
+        )
+        _check_registration(state)
+        return
+    _stage_free_mapping(state)
+
+
+def _stage_free_mapping(state: _Run) -> None:
     options, names = state.options, state.names
     with_priors = bool(state.prior_centres) and options.use_prior_positions and state.rig is None
     model = _map(state.database, state.image_dir, state.work_dir, options, with_priors=with_priors)
@@ -261,13 +284,20 @@ def _stage_mapping(state: _Run) -> None:
 def _rebuild_from_priors(state: _Run, free_problem: str) -> pycolmap.Reconstruction:
     state.log.warning("free mapping rejected; rebuilding from the pose priors", problem=free_problem)
     # poses stay at the priors: a pose BA on a weakly linked ring bends it again
-    model = _prior_model(state.database, state.image_dir, state.work_dir, state.prior_poses)
-    error = model.compute_mean_reprojection_error() if model.num_points3D() else math.inf
+    model = prior_model(state.database, state.image_dir, state.work_dir, state.prior_poses)
+    triangulated = model.num_points3D()
+    error = model.compute_mean_reprojection_error() if triangulated else math.inf
+    # wrong matches cannot pull the held cameras, they only leave points that fit badly: dropped,
+    # unless they are most of the points (then the priors are wrong)
+    dropped = drop_poorly_fitting_points(model, state.options.known_pose_max_point_error_px)
+    if triangulated and dropped <= 0.5 * triangulated:
+        error = model.compute_mean_reprojection_error() if model.num_points3D() else math.inf
     if error > state.options.max_mean_reprojection_px:
         raise ReconstructionError(
             f"sfm/mapping: free SfM failed ({free_problem}) and the matches do not fit the pose "
-            f"priors either ({error:.2f} px mean reprojection error): wrong intrinsics, camera "
-            f"pose or table angles"
+            f"priors either ({error:.2f} px mean reprojection error, {dropped} of {triangulated} "
+            f"points off by > {state.options.known_pose_max_point_error_px} px): wrong intrinsics, "
+            f"camera pose or table angles"
         )
     state.quality.append(
         f"mapping: free SfM rejected ({free_problem}); points triangulated with the "
@@ -384,33 +414,6 @@ def _model_problem(model, names, prior_centres, options) -> tuple[str | None, bo
             f"{fit.rms * 1e3:.1f} mm rms ({fit.rms / radius:.1%} of the ring radius)"
         ), True
     return None, False
-
-
-def _prior_model(
-    database: Path, image_dir: Path, work_dir: Path, prior_poses: Mapping[str, np.ndarray]
-) -> pycolmap.Reconstruction:
-    """Points triangulated from the verified matches with the cameras held at their prior poses."""
-    reconstruction = pycolmap.Reconstruction()
-    with pycolmap.Database.open(database) as db:
-        for camera in db.read_all_cameras():
-            reconstruction.add_camera_with_trivial_rig(camera)
-        for image in db.read_all_images():
-            if image.name not in prior_poses:
-                continue
-            keypoints = db.read_keypoints(image.image_id)[:, :2].astype(np.float64)
-            posed = pycolmap.Image(
-                name=image.name,
-                camera_id=image.camera_id,
-                image_id=image.image_id,
-                points2D=pycolmap.Point2DList([pycolmap.Point2D(p) for p in keypoints]),
-            )
-            pose = np.asarray(prior_poses[image.name], dtype=np.float64)
-            reconstruction.add_image_with_trivial_frame(posed, pycolmap.Rigid3d(pose[:3, :]))
-    options = pycolmap.IncrementalPipelineOptions()
-    options.triangulation.ignore_two_view_tracks = False
-    out_dir = work_dir / "prior_model"
-    out_dir.mkdir(exist_ok=True)
-    return pycolmap.triangulate_points(reconstruction, database, image_dir, out_dir, options=options)
 
 
 def _align_to_priors(
