@@ -34,6 +34,7 @@ import structlog
 HERE = Path(__file__).resolve().parent
 PIPELINES = ("turntable", "stems", "thermal")
 PARTS = {"tuber": ("turntable", "tuber"), "plant": ("turntable", "plant")}  # --only tuber / plant
+PARTS.update({"plant_posed": ("turntable", "plant_posed"), "plant_poseless": ("turntable", "plant_poseless")})
 
 
 def _load(name: str):

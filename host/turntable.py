@@ -102,9 +102,7 @@ class TurntableOptions:
     max_level_tilt_deg: float = 2.0
     max_level_offset_m: float = 0.003
     sfm: SfmOptions = field(
-        default_factory=lambda: SfmOptions(
-            pre_blur_sigma_px=1.0, normalise_contrast=True, triangulate_known_poses=True
-        )
+        default_factory=lambda: SfmOptions(pre_blur_sigma_px=1.0, normalise_contrast=True)
     )
     scene_mask: MaskConfig = SCENE_MASK
     # runs without a camera pose take their scale from this (pot size and/or printed markers)
@@ -124,6 +122,11 @@ class TurntableOptions:
     # tuber: edge energy 2-4 px outside the mask's lower outline over that on it (a cut-away underside)
     max_outline_edge_ratio: float = 0.3
     min_silhouette_iou_plant: float = 0.6
+    # posed runs of these kinds take their sparse model from the known poses (host.sfm.known_poses):
+    # free mapping refused the varied plant seeds (thin leaves, dim light). Tubers keep free mapping
+    # aligned to the poses: it maps their texture reliably and is what proves the intrinsics (a 0.7x
+    # focal length still triangulates at sub-pixel error with the poses held)
+    known_pose_kinds: tuple[str, ...] = ("plant",)
 
 
 @dataclass
@@ -214,7 +217,7 @@ def process_turntable_views(
         scene_masks = _scene_masks(views, options)
     posed = _posed_or_prior(views, options)
     with _timed(times, "sfm"):
-        sfm = _sparse_model(image_root, views, scene_masks, posed, options, quality)
+        sfm = _sparse_model(image_root, views, scene_masks, posed, options, quality, kind)
     with _timed(times, "masks"):
         object_masks, mask_report, table = _masks_on_final_poses(views, scene_masks, sfm, kind, posed)
         quality += mask_report.problems
@@ -372,9 +375,9 @@ def _posed_or_prior(views: list[TurntableView], options: TurntableOptions) -> bo
     return posed
 
 
-def _sparse_model(image_root, views, scene_masks, posed: bool, options, quality: list[str]):
-    """SfM on the scene masks: posed runs on the commanded angles' poses, pose-less ones on a rig
-    fitted to the matches."""
+def _sparse_model(image_root, views, scene_masks, posed: bool, options, quality: list[str], kind: str):
+    """SfM on the scene masks: posed runs on the commanded angles' poses (triangulated with them for
+    ``options.known_pose_kinds``), pose-less ones on a rig fitted to the matches."""
     prior_poses = (
         {v.name: turntable_cam_from_table(v.cam_from_world_at_zero, v.angle_deg) for v in views}
         if posed
@@ -387,7 +390,7 @@ def _sparse_model(image_root, views, scene_masks, posed: bool, options, quality:
             views[0].intrinsics,
             masks=scene_masks,
             prior_poses=prior_poses,
-            options=_turntable_sfm_options(options.sfm, views),
+            options=_turntable_sfm_options(options.sfm, views, kind in options.known_pose_kinds),
             turntable_angles_deg=None if posed else {v.name: v.angle_deg for v in views},
         )
     except ReconstructionError as error:
@@ -481,11 +484,16 @@ def _object_masks(views, scene_masks, sfm, kind: str, posed: bool, table=None):
         raise ReconstructionError(f"turntable/masks: {error}") from None
 
 
-def _turntable_sfm_options(base: SfmOptions, views: list[TurntableView]) -> SfmOptions:
+def _turntable_sfm_options(
+    base: SfmOptions, views: list[TurntableView], known_poses: bool = False
+) -> SfmOptions:
     """Ring matching (views up to ~45 deg apart) unless set otherwise: far-apart views of a turntable
-    share no surface, and their matches come from repeated texture on round objects."""
+    share no surface, and their matches come from repeated texture on round objects. ``known_poses``:
+    a posed run is triangulated with its poses (host.sfm.known_poses)."""
     from dataclasses import replace
 
+    if known_poses:
+        base = replace(base, triangulate_known_poses=True)
     if base.matching != "auto":
         return base
     step = 360.0 / max(len(views), 1)

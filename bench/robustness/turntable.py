@@ -46,6 +46,12 @@ PIPELINE = "turntable"
 TUNING_SEEDS = [*range(100, 106), *range(2000, 2020)]
 REPORT_SEEDS = list(range(3000, 3020))
 GOALS = {"volume_rel": 0.03, "axis_m": 0.0015, "height_m": 0.003, "scale_rel": 0.02}
+# the plant part: 3000-3003 were looked at while the known-pose triangulation, the contrast stretch
+# and the full-size plant views were worked out (SfM refused them all before), so the plant reports
+# on 3004-3023
+PLANT_TUNING_SEEDS = [*TUNING_SEEDS, *range(3000, 3004)]
+PLANT_REPORT_SEEDS = list(range(3004, 3024))
+PLANT_IMAGE_SCALE = 1.0  # half size leaves ~100 SIFT features a view on a dim varied scene
 
 
 def _row(seed, metric, value, truth, goal, flagged, reason, relative=False) -> dict:
@@ -91,25 +97,27 @@ def _tuber_rows(seed: int, out: Path, views: int, scale: float) -> list[dict]:
 
 
 def _plant_rows(seed: int, out: Path, views: int, scale: float) -> list[dict]:
-    run = write_simulated_run(out, "potted_plant", seed=seed, views=views, image_scale=scale, varied=True)
+    run = write_simulated_run(
+        out, "potted_plant", seed=seed, views=views, image_scale=PLANT_IMAGE_SCALE, varied=True
+    )
     truth = _truth(run)
     plant = truth["plant"]
     summary, flagged, reason = _process(run, None)
     traits = (summary or {}).get("traits", {})
-    rows = [
+    return [
         _row(seed, "plant height above table", traits.get("height_above_turntable_m"),
              plant["height_above_turntable_m"], GOALS["height_m"], flagged, reason),
         _row(seed, "plant height above rim", traits.get("height_above_rim_m"), plant["height_above_rim_m"],
              GOALS["height_m"], flagged or "height_above_rim_m" not in traits, reason),
     ]  # fmt: skip
-    return rows + _poseless_rows(seed, out, views, scale, truth)
 
 
-def _poseless_rows(seed: int, out: Path, views: int, scale: float, truth: dict) -> list[dict]:
+def _poseless_rows(seed: int, out: Path, views: int, scale: float) -> list[dict]:
     run = write_simulated_run(
-        out, "potted_plant", seed=seed, views=views, image_scale=scale, varied=True, camera_pose=False,
-        run_id=f"potted_plant-{seed}-noprior",
+        out, "potted_plant", seed=seed, views=views, image_scale=PLANT_IMAGE_SCALE, varied=True,
+        camera_pose=False, run_id=f"potted_plant-{seed}-noprior",
     )  # fmt: skip
+    truth = _truth(run)
     pot = truth["pot"]
     options = TurntableOptions(
         scale_prior=ScalePrior(pot_diameter_m=pot["top_diameter_m"], pot_height_m=pot["height_m"])
@@ -129,9 +137,12 @@ def _poseless_rows(seed: int, out: Path, views: int, scale: float, truth: dict) 
     ]  # fmt: skip
 
 
+ROWS = {"tuber": _tuber_rows, "plant_posed": _plant_rows, "plant_poseless": _poseless_rows}
+
+
 def _task(part: str, seed: int, views: int, scale: float) -> list[dict]:
     with tempfile.TemporaryDirectory(prefix=f"robust-{part}-{seed}-") as tmp:
-        rows = (_tuber_rows if part == "tuber" else _plant_rows)(seed, Path(tmp), views, scale)
+        rows = ROWS[part](seed, Path(tmp), views, scale)
     for row in rows:  # progress: a long bench that is stopped still leaves its rows
         print(json.dumps(row), file=sys.stderr, flush=True)
     return rows
@@ -143,11 +154,24 @@ def run(seeds: list[int], quick: bool = False, workers: int = 2, parts=("tuber",
     from concurrent.futures import ProcessPoolExecutor
 
     views, scale = (16, 0.5) if quick else (24, 0.5)
-    tasks = [(part, seed) for seed in seeds for part in parts]
+    _refuse_plant_tuning_seeds(seeds, parts)
+    # "plant" is its posed and its pose-less run, each a task (all posed ones first: the shorter)
+    parts = [p for part in parts for p in (("plant_posed", "plant_poseless") if part == "plant" else (part,))]
+    tasks = [(part, seed) for part in parts for seed in seeds]
     with ProcessPoolExecutor(workers) as pool:
         futures = [pool.submit(_task, part, seed, views, scale) for part, seed in tasks]
         rows = [row for future in futures for row in future.result()]
     return sorted(rows, key=lambda r: (r["metric"].split()[0], r["seed"]))
+
+
+def _refuse_plant_tuning_seeds(seeds: list[int], parts) -> None:
+    plant = any(part.startswith("plant") for part in parts)
+    overlap = sorted(set(seeds) & set(PLANT_TUNING_SEEDS) - set(TUNING_SEEDS)) if plant else []
+    if overlap:
+        raise SystemExit(
+            f"error: seeds {overlap} were used to tune the plant part; report it on others "
+            f"(e.g. --only plant --seeds {PLANT_REPORT_SEEDS[0]}-{PLANT_REPORT_SEEDS[-1]})"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -160,8 +184,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--parts", default="tuber,plant", help="tuber, plant (the plant includes pose-less)")
     args = parser.parse_args(argv)
     parts = tuple(p.strip() for p in args.parts.split(","))
-    if not set(parts) <= {"tuber", "plant"}:
-        raise SystemExit(f"error: --parts {args.parts!r}: tuber and/or plant")
+    if not set(parts) <= {"tuber", "plant", *ROWS}:
+        raise SystemExit(
+            f"error: --parts {args.parts!r}: tuber and/or plant (or plant_posed, plant_poseless)"
+        )
     tuning, report = chosen_seeds(args, TUNING_SEEDS, REPORT_SEEDS, 2, 5)
     for title, seeds in (("tuning", tuning), ("report", report)):
         print(f"{title} seeds {seeds}")

@@ -8,10 +8,17 @@ longer check is checked here:
 - a wrong match cannot pull a held camera, it only leaves a point that fits its rays badly: points
   whose mean reprojection error exceeds ``SfmOptions.known_pose_max_point_error_px`` are dropped
   (most points dropping means the poses are wrong: refused);
-- rays that meet at the poses do not prove the intrinsics (views a few degrees apart triangulate
-  almost as well with a wrong focal length): the views' own relative rotations (essential matrix of
-  every matched pair) must agree with the poses' (``rotation_agreement``); a focal length off by a
-  factor k scales them by about k (Middlebury temple: 0.99 right, 0.89 at 0.9x, 0.73 at 0.7x).
+- the verified matches of every pair against the epipolar lines the known poses draw
+  (``epipolar_agreement``, logged): no refusal on it, since it does not separate wrong poses from
+  right ones on a turntable: the Middlebury temple with its poses mixed up keeps 29-38 % of its
+  matches within 2 px (and still triangulates 387 points at 0.68 px), a rightly posed varied plant
+  37-49 % (its table's and pot's round outlines match along themselves, off the true lines);
+- rays that meet at the poses do not prove the intrinsics: on the Middlebury temple (8 neighbouring
+  views) a focal length 0.7x the true one still triangulates at 0.4 px. Checking the views' own
+  relative rotations (essential matrix per pair) against the poses' told 0.7x apart on the temple
+  (ratio 0.73) but not on a turntable plant (0.14-0.73 with the right focal length: a small object
+  far away leaves the rotation ambiguous), so it is not used; the turntable's own checks (table
+  level, masks against points, silhouettes) remain.
 """
 
 from __future__ import annotations
@@ -20,21 +27,19 @@ import math
 from collections.abc import Mapping
 from pathlib import Path
 
-import cv2
+import cv2  # noqa: F401  (before pycolmap, see host.sfm)
 import numpy as np
 import pycolmap
 import structlog
 
 from agent.errors import ReconstructionError
-from host.sfm.model import Intrinsics, SfmOptions
+from host.sfm.model import SfmOptions
 
-__all__ = ["drop_poorly_fitting_points", "known_pose_model", "prior_model", "rotation_agreement"]
+__all__ = ["drop_poorly_fitting_points", "epipolar_agreement", "known_pose_model", "prior_model"]
 
 log = structlog.get_logger()
 
-MIN_PAIR_INLIERS = 20  # a pair with fewer verified matches gives no reliable essential matrix
-MIN_PAIR_ROTATION_DEG = 3.0  # the ratio of smaller rotations is mostly noise
-MIN_CHECKED_PAIRS = 3
+EPIPOLAR_TOLERANCE_PX = 2.0
 
 
 def known_pose_model(
@@ -42,12 +47,12 @@ def known_pose_model(
     image_dir: Path,
     work_dir: Path,
     poses: Mapping[str, np.ndarray],
-    intrinsics: Intrinsics,
     options: SfmOptions,
 ) -> pycolmap.Reconstruction:
-    """The sparse model of the module doc; raises ``ReconstructionError`` (sfm/mapping, sfm/alignment)
-    when the matches contradict the poses or too few points remain."""
-    agreement, pairs = rotation_agreement(database, poses, intrinsics)
+    """The sparse model of the module doc; raises ``ReconstructionError`` (sfm/mapping) when most
+    points fit the poses badly or too few points remain. The intrinsics are not proven by it: callers
+    that can afford free mapping as a check (a well-textured object) keep it (host.turntable)."""
+    share, matches = epipolar_agreement(database, poses)
     model = prior_model(database, image_dir, work_dir, poses)
     triangulated = model.num_points3D()
     error = model.compute_mean_reprojection_error() if triangulated else math.inf
@@ -62,16 +67,9 @@ def known_pose_model(
         dropped=dropped,
         points=points,
         kept_reprojection_px=round(kept_error, 3),
-        rotation_agreement=None if agreement is None else round(agreement, 4),
-        checked_pairs=pairs,
+        epipolar_share=round(share, 4),
+        checked_matches=matches,
     )
-    if agreement is not None and abs(agreement - 1.0) > options.max_rotation_disagreement:
-        raise ReconstructionError(
-            f"sfm/alignment: the views contradict the known camera poses: their own relative rotations "
-            f"are {agreement:.3f}x the poses' (median of {pairs} pairs; want within "
-            f"{options.max_rotation_disagreement:.0%}): wrong intrinsics (focal length), camera pose or "
-            f"table angles"
-        )
     if triangulated and dropped > 0.5 * triangulated:
         raise ReconstructionError(
             f"sfm/mapping: {dropped} of {triangulated} points triangulated with the known camera poses "
@@ -92,50 +90,55 @@ def known_pose_model(
     return model
 
 
-def rotation_agreement(
-    database: Path, poses: Mapping[str, np.ndarray], intrinsics: Intrinsics
-) -> tuple[float | None, int]:
-    """(median over matched pairs of the rotation angle the pair's own essential matrix gives over
-    the angle between its known poses, pairs checked); None when fewer than ``MIN_CHECKED_PAIRS``
-    pairs have enough matches and rotation to tell."""
-    matrix = intrinsics.matrix
-    ratios = []
+def epipolar_agreement(database: Path, poses: Mapping[str, np.ndarray]) -> tuple[float, int]:
+    """(share of the verified inlier matches of all pairs within ``EPIPOLAR_TOLERANCE_PX`` of the
+    epipolar line the known poses put them on, in both views; how many matches were checked)."""
+    close, total = 0, 0
     with pycolmap.Database.open(database) as db:
-        names = {image.image_id: image.name for image in db.read_all_images()}
-        # COLMAP keypoints put pixel centres at +0.5, our intrinsics at integers
-        keypoints = {i: db.read_keypoints(i)[:, :2].astype(np.float64) - 0.5 for i in names}
-        ids = sorted(i for i in names if names[i] in poses)
+        cameras = {camera.camera_id: camera.calibration_matrix() for camera in db.read_all_cameras()}
+        images = {image.image_id: image for image in db.read_all_images() if image.name in poses}
+        keypoints = {i: db.read_keypoints(i)[:, :2].astype(np.float64) for i in images}
+        ids = sorted(images)
         for index, first in enumerate(ids):
             for second in ids[index + 1 :]:
                 if not db.exists_two_view_geometry(first, second):
                     continue
                 inliers = np.asarray(db.read_two_view_geometry(first, second).inlier_matches)
-                known = _rotation_deg(
-                    np.asarray(poses[names[second]])[:3, :3] @ np.asarray(poses[names[first]])[:3, :3].T
-                )
-                if len(inliers) < MIN_PAIR_INLIERS or known < MIN_PAIR_ROTATION_DEG:
+                if len(inliers) == 0:
                     continue
-                seen = _pair_rotation_deg(
-                    keypoints[first][inliers[:, 0]], keypoints[second][inliers[:, 1]], matrix
+                fundamental = _fundamental(
+                    np.asarray(poses[images[first].name]),
+                    np.asarray(poses[images[second].name]),
+                    cameras[images[first].camera_id],
+                    cameras[images[second].camera_id],
                 )
-                if seen is not None:
-                    ratios.append(seen / known)
-    if len(ratios) < MIN_CHECKED_PAIRS:
-        return None, len(ratios)
-    return float(np.median(ratios)), len(ratios)
+                distance = _epipolar_distance(
+                    fundamental, keypoints[first][inliers[:, 0]], keypoints[second][inliers[:, 1]]
+                )
+                close += int((distance <= EPIPOLAR_TOLERANCE_PX).sum())
+                total += len(inliers)
+    return (close / total if total else 1.0), total
 
 
-def _pair_rotation_deg(first: np.ndarray, second: np.ndarray, matrix: np.ndarray) -> float | None:
-    """The rotation angle between two views from their matches alone (essential matrix, RANSAC)."""
-    essential, inliers = cv2.findEssentialMat(first, second, matrix, cv2.RANSAC, 0.999, 1.0)
-    if essential is None or essential.shape != (3, 3):
-        return None
-    _, rotation, _, _ = cv2.recoverPose(essential, first, second, matrix, mask=inliers)
-    return _rotation_deg(rotation)
+def _fundamental(first: np.ndarray, second: np.ndarray, k_first: np.ndarray, k_second: np.ndarray):
+    """F with x2^T F x1 = 0 for pixels of two views with cam_from_world poses ``first``, ``second``."""
+    relative = second @ np.linalg.inv(first)
+    t = relative[:3, 3]
+    cross = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    return np.linalg.inv(k_second).T @ cross @ relative[:3, :3] @ np.linalg.inv(k_first)
 
 
-def _rotation_deg(rotation: np.ndarray) -> float:
-    return math.degrees(math.acos(float(np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0))))
+def _epipolar_distance(fundamental: np.ndarray, first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    """Per match, the larger of the two point-to-epipolar-line distances (pixels)."""
+    one = np.column_stack([first, np.ones(len(first))])
+    two = np.column_stack([second, np.ones(len(second))])
+    lines_in_second = one @ fundamental.T
+    lines_in_first = two @ fundamental
+    residual = np.abs(np.sum(two * lines_in_second, axis=1))
+    return np.maximum(
+        residual / np.maximum(np.hypot(lines_in_second[:, 0], lines_in_second[:, 1]), 1e-12),
+        residual / np.maximum(np.hypot(lines_in_first[:, 0], lines_in_first[:, 1]), 1e-12),
+    )
 
 
 def drop_poorly_fitting_points(model: pycolmap.Reconstruction, max_error_px: float) -> int:

@@ -99,9 +99,6 @@ class SfmOptions:
     # triangulator), no free incremental mapping that weak texture can make fail or drift
     triangulate_known_poses: bool = False
     known_pose_max_point_error_px: float = 2.0  # known-pose points fitting their rays worse: dropped
-    # known poses: the views' own relative rotations over the poses' (host.sfm.known_poses); a focal
-    # length off by k scales it by about k (temple: 0.99 right, 0.89 at 0.9x): beyond this, refused
-    max_rotation_disagreement: float = 0.05
     # camera-centre priors also enter COLMAP's mapping (position-prior BA), not only the final
     # alignment: weakly textured objects otherwise drift round the ring and never close the loop
     use_prior_positions: bool = True

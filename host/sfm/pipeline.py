@@ -229,12 +229,7 @@ def _stage_matching(state: _Run) -> None:
 def _stage_mapping(state: _Run) -> None:
     if state.prior_poses and state.angles is None and state.options.triangulate_known_poses:
         state.model = known_pose_model(
-            state.database,
-            state.image_dir,
-            state.work_dir,
-            state.prior_poses,
-            state.intrinsics,
-            state.options,
+            state.database, state.image_dir, state.work_dir, state.prior_poses, state.options
         )
         _check_registration(state)
         return

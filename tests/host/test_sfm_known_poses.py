@@ -9,7 +9,8 @@ import pytest
 
 from agent.errors import ReconstructionError
 from host.sfm import Intrinsics, SfmOptions, load_middlebury_cameras, run_sfm
-from host.sfm.colmap import stretch_contrast
+from host.sfm.colmap import _extract, _match, stretch_contrast
+from host.sfm.known_poses import epipolar_agreement
 
 KNOWN = SfmOptions(triangulate_known_poses=True, matching="ring", ring_neighbours=2)
 
@@ -61,8 +62,30 @@ def test_known_poses_are_triangulated_with_the_cameras_held(temple, monkeypatch)
     assert np.percentile(np.linalg.norm(result.points - centre, axis=1), 90) < 0.15
 
 
-def test_known_poses_that_the_matches_contradict_are_refused(temple):
+def test_the_matches_tell_right_poses_from_mixed_up_ones_on_their_epipolar_lines(temple, tmp_path):
     folder, names, intrinsics, truth = temple
-    wrong = Intrinsics(intrinsics.fx * 0.7, intrinsics.fy * 0.7, intrinsics.cx, intrinsics.cy, 640, 480)
-    with pytest.raises(ReconstructionError, match=r"sfm/(mapping|alignment): .*known camera poses"):
-        run_sfm(folder, names, wrong, prior_poses={n: truth[n] for n in names}, options=KNOWN)
+    database = tmp_path / "database.db"
+    _extract(database, folder, names, intrinsics, None, KNOWN)
+    _match(database, names, tmp_path, KNOWN)
+    right, checked = epipolar_agreement(database, {n: truth[n] for n in names})
+    order = [names[i] for i in (3, 6, 0, 5, 1, 7, 2, 4)]  # the rig's angles mixed up
+    mixed, _ = epipolar_agreement(database, dict(zip(names, [truth[n] for n in order], strict=True)))
+    assert checked > 500
+    assert right > 0.95 and mixed < 0.6  # measured 0.99 and 0.29
+
+
+def test_known_poses_with_too_few_points_are_refused(temple, tmp_path):
+    folder, names, intrinsics, truth = temple
+    # masks that leave each view a 40 px square: a handful of features, no model to trust
+    masks = {n: np.zeros((480, 640), np.uint8) for n in names}
+    for mask in masks.values():
+        mask[220:260, 300:340] = 1
+    options = SfmOptions(
+        triangulate_known_poses=True, matching="ring", ring_neighbours=2, min_features_per_image=0
+    )
+    with pytest.raises(
+        ReconstructionError, match=r"sfm/mapping: only \d+ points triangulated with the known"
+    ):
+        run_sfm(
+            folder, names, intrinsics, masks=masks, prior_poses={n: truth[n] for n in names}, options=options
+        )
