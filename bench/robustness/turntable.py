@@ -10,11 +10,12 @@ The tables of the issue (distribution, flags) come from ``bench/robustness_bench
 Each seed renders the ``tuber`` and ``potted_plant`` scenes with ``varied=True`` (skins pale yellow to
 red and purple with soil patches; pots of any colour; any light box, table shade, key-light direction
 and strength; the object off centre or held on a pin above the table) from a camera whose height,
-distance and aim are drawn from the seed (``varied_camera_for``), 24 views (``--quick``: 16), tubers at
-full size 1280x720 (at half size SfM on a tuber is fragile even on the default look), plants at half
-size, and runs ``process_turntable_run``: the tuber and
-the plant with the camera pose, the plant again without it, scaled by its pot (rim diameter and height
-from the truth, as a user would type them). Goals: volume 3 %, axes 1.5 mm, heights 3 mm, scale 2 %;
+distance and aim are drawn from the seed (``varied_camera_for``), 24 views (``--quick``: 16), tubers and
+plants at full size 1280x720 (at half size SfM on a tuber is fragile even on the default look, and a
+dim varied plant keeps ~100 SIFT features a view), and runs ``process_turntable_run``: the tuber and
+the plant with the camera pose (parts ``tuber``, ``plant_posed``), the plant again without it, scaled by
+its pot (rim diameter and height from the truth, as a user would type them; ``plant_poseless``);
+``plant`` is both plant parts. The plant part was tuned on 3000-3003 and refuses them. Goals: volume 3 %, axes 1.5 mm, heights 3 mm, scale 2 %;
 a result outside its goal must carry ``trustworthy: false`` (the run's quality says why), or the run
 must be refused with a reason.
 """
