@@ -101,9 +101,7 @@ class TurntableOptions:
     max_angle_gap_deg: float = 60.0  # a bigger hole in the ring leaves the hull loose: flagged
     max_level_tilt_deg: float = 2.0
     max_level_offset_m: float = 0.003
-    sfm: SfmOptions = field(
-        default_factory=lambda: SfmOptions(pre_blur_sigma_px=1.0, normalise_contrast=True)
-    )
+    sfm: SfmOptions = field(default_factory=lambda: SfmOptions(pre_blur_sigma_px=1.0))
     scene_mask: MaskConfig = SCENE_MASK
     # runs without a camera pose take their scale from this (pot size and/or printed markers)
     scale_prior: ScalePrior = field(default_factory=ScalePrior)
@@ -122,10 +120,11 @@ class TurntableOptions:
     # tuber: edge energy 2-4 px outside the mask's lower outline over that on it (a cut-away underside)
     max_outline_edge_ratio: float = 0.3
     min_silhouette_iou_plant: float = 0.6
-    # posed runs of these kinds take their sparse model from the known poses (host.sfm.known_poses):
-    # free mapping refused the varied plant seeds (thin leaves, dim light). Tubers keep free mapping
-    # aligned to the poses: it maps their texture reliably and is what proves the intrinsics (a 0.7x
-    # focal length still triangulates at sub-pixel error with the poses held)
+    # runs of these kinds have their views' contrast stretched before SIFT (SfmOptions.
+    # normalise_contrast) and, when posed, take their sparse model from the known poses (host.sfm.
+    # known_poses): free mapping refused the varied plant seeds (thin leaves, dim light). Tubers keep
+    # free mapping aligned to the poses, as before: it maps their texture reliably and is what proves
+    # the intrinsics (a 0.7x focal length still triangulates at sub-pixel error with the poses held)
     known_pose_kinds: tuple[str, ...] = ("plant",)
 
 
@@ -489,11 +488,11 @@ def _turntable_sfm_options(
 ) -> SfmOptions:
     """Ring matching (views up to ~45 deg apart) unless set otherwise: far-apart views of a turntable
     share no surface, and their matches come from repeated texture on round objects. ``known_poses``:
-    a posed run is triangulated with its poses (host.sfm.known_poses)."""
+    contrast stretched, and a posed run triangulated with its poses (host.sfm.known_poses)."""
     from dataclasses import replace
 
     if known_poses:
-        base = replace(base, triangulate_known_poses=True)
+        base = replace(base, triangulate_known_poses=True, normalise_contrast=True)
     if base.matching != "auto":
         return base
     step = 360.0 / max(len(views), 1)
