@@ -12,7 +12,11 @@ mapping), tuned for object captures where the intrinsics are known:
   incremental mapping keeps; on the Middlebury temple ring this halves the camera-centre error;
 - when the camera centres are known (turntable angles + the camera's pose at angle 0), the model is
   similarity-aligned to them, which puts it in metres and in the turntable frame, and the residual of
-  that fit is a check on the whole reconstruction.
+  that fit is a check on the whole reconstruction;
+- with ``SfmOptions.triangulate_known_poses`` and known poses there is no free mapping at all: the
+  matches are triangulated with the cameras held (host.sfm.known_poses; posed turntable plants);
+- ``SfmOptions.normalise_contrast`` stretches each view's grey levels inside its mask before SIFT
+  (dim scenes lose their texture's features to SIFT's absolute DoG threshold).
 
 Import order matters: cv2 is imported before pycolmap (pycolmap first breaks later zlib compression).
 """
