@@ -120,11 +120,12 @@ class TurntableOptions:
     # tuber: edge energy 2-4 px outside the mask's lower outline over that on it (a cut-away underside)
     max_outline_edge_ratio: float = 0.3
     min_silhouette_iou_plant: float = 0.6
-    # runs of these kinds have their views' contrast stretched before SIFT (SfmOptions.
-    # normalise_contrast) and, when posed, take their sparse model from the known poses (host.sfm.
-    # known_poses): free mapping refused the varied plant seeds (thin leaves, dim light). Tubers keep
-    # free mapping aligned to the poses, as before: it maps their texture reliably and is what proves
-    # the intrinsics (a 0.7x focal length still triangulates at sub-pixel error with the poses held)
+    # posed runs of these kinds have their views' contrast stretched before SIFT (SfmOptions.
+    # normalise_contrast) and take their sparse model from the known poses (host.sfm.known_poses):
+    # free mapping refused the varied plant seeds (thin leaves, dim light). Tubers keep free mapping
+    # aligned to the poses, as before: it maps their texture reliably and is what proves the
+    # intrinsics (a 0.7x focal length still triangulates at sub-pixel error with the poses held).
+    # Pose-less runs are unchanged (their rig comes from free matches and outlines)
     known_pose_kinds: tuple[str, ...] = ("plant",)
 
 
@@ -389,7 +390,7 @@ def _sparse_model(image_root, views, scene_masks, posed: bool, options, quality:
             views[0].intrinsics,
             masks=scene_masks,
             prior_poses=prior_poses,
-            options=_turntable_sfm_options(options.sfm, views, kind in options.known_pose_kinds),
+            options=_turntable_sfm_options(options.sfm, views, posed and kind in options.known_pose_kinds),
             turntable_angles_deg=None if posed else {v.name: v.angle_deg for v in views},
         )
     except ReconstructionError as error:

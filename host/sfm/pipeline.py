@@ -282,11 +282,13 @@ def _rebuild_from_priors(state: _Run, free_problem: str) -> pycolmap.Reconstruct
     model = prior_model(state.database, state.image_dir, state.work_dir, state.prior_poses)
     triangulated = model.num_points3D()
     error = model.compute_mean_reprojection_error() if triangulated else math.inf
-    # wrong matches cannot pull the held cameras, they only leave points that fit badly: dropped,
-    # unless they are most of the points (then the priors are wrong)
-    dropped = drop_poorly_fitting_points(model, state.options.known_pose_max_point_error_px)
-    if triangulated and dropped <= 0.5 * triangulated:
-        error = model.compute_mean_reprojection_error() if model.num_points3D() else math.inf
+    dropped = 0
+    if error > state.options.max_mean_reprojection_px:
+        # wrong matches cannot pull the held cameras, they only leave points that fit badly: dropped,
+        # unless they are most of the points (then the priors are wrong)
+        dropped = drop_poorly_fitting_points(model, state.options.known_pose_max_point_error_px)
+        if triangulated and dropped <= 0.5 * triangulated:
+            error = model.compute_mean_reprojection_error() if model.num_points3D() else math.inf
     if error > state.options.max_mean_reprojection_px:
         raise ReconstructionError(
             f"sfm/mapping: free SfM failed ({free_problem}) and the matches do not fit the pose "
