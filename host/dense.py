@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -64,6 +64,7 @@ class HullMesh:
     faces: np.ndarray  # (F, 3) int, counter-clockwise seen from outside
     colors: np.ndarray | None
     grid: HullGrid
+    notes: dict = field(default_factory=dict)  # what later steps did to it (host.hull_underside)
 
     @property
     def volume(self) -> float:

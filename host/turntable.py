@@ -117,6 +117,10 @@ class TurntableOptions:
     # report seeds) it may miss the 1.5 mm goal. 1.0 mm since main's marching-cubes hull: the default
     # tuber (seed 0) reads 0.89 mm of doubt against a true +0.79 mm on that axis (0.6 mm flagged it)
     max_underside_axis_doubt_m: float = 0.0010
+    # held above the table: the unseen bottom closed by the tuber's own ellipsoid (host.hull_underside);
+    # flagged when a second fit puts its lowest point further away than this
+    close_underside: bool = True
+    max_underside_closure_doubt_m: float = 0.0010
     # tuber: edge energy 2-4 px outside the mask's lower outline over that on it (a cut-away underside)
     max_outline_edge_ratio: float = 0.3
     min_silhouette_iou_plant: float = 0.6
@@ -414,8 +418,21 @@ def _dense_hull(images, masks, poses, sfm, floor, kind: str, posed: bool, option
     )
     if options.refine_top and kind == "tuber":  # thin leaves are no height field
         hull = refine_top_by_photoconsistency(hull, images, poses, matrix)
+    if options.close_underside and kind == "tuber":
+        hull = _closed_underside(hull, poses, floor)
     hull.colors = _colours(hull, images, poses, matrix)
     return hull
+
+
+def _closed_underside(hull: HullMesh, poses, floor) -> HullMesh:
+    """A tuber held above the table: its unseen bottom (an uncarved cone) closed by the ellipsoid of
+    its seen lower half (host.hull_underside); what was done goes to ``hull.notes``."""
+    from host.hull_underside import close_unseen_underside
+
+    normal, offset = floor
+    closed, report = close_unseen_underside(hull, poses, floor_z=float(-offset / normal[2]))
+    closed.notes["underside_closure"] = report.summary()
+    return closed
 
 
 def _tuber_results(hull, sfm, masks, poses, options, products: Path, summary: dict, quality: list[str]):

@@ -3,7 +3,8 @@ fails (the result is then ``trustworthy: false``) and returns its figures for th
 
 - silhouettes: the final mesh re-projected into every view against that view's mask;
 - underside: a hull that reaches far below the object's lowest sparse point and does not stand on
-  the table (an object held on a pin: its bottom is an uncarved cone);
+  the table (an object held on a pin: its bottom is an uncarved cone); when that cone was closed by
+  the object's own ellipsoid (host.hull_underside), how much the closed bottom depends on the fit;
 - underside support: how much the principal axes depend on the part of a resting object below its
   lowest sparse point, which no feature supports and no view sees from below (the uncarved lip
   between the object's belly and the table);
@@ -76,13 +77,32 @@ def check_underside(hull, sparse_points, traits, options, quality: list[str]) ->
         box_area(0.5 * (bottom + hull.vertices[:, 2].max())), 1e-12
     )
     hanging = bottom > options.max_underside_gap_m / 3 or foot_share < 0.05
-    if gap > limit and hanging:
+    figures = {"hull_bottom_z_m": bottom, "lowest_sparse_z_m": lowest, "gap_m": gap, "foot_share": foot_share}
+    closure = hull.notes.get("underside_closure") or {}
+    if closure.get("closed"):  # the bottom is the tuber's own ellipsoid: how sure is that?
+        _check_closure(closure, options, quality)
+    elif gap > limit and hanging:
+        refused = f"; not closed: {closure['reason']}" if closure.get("reason") else ""
         quality.append(
             f"underside: the hull reaches {gap * 1e3:.1f} mm below the lowest sparse point (> {limit * 1e3:.1f} "
             f"mm) and does not stand on the table (foot {bottom * 1e3:.1f} mm up, {foot_share:.0%} of the "
-            f"middle's width): the object is held above the table and its bottom is not seen"
+            f"middle's width): the object is held above the table and its bottom is not seen{refused}"
         )
-    return {"hull_bottom_z_m": bottom, "lowest_sparse_z_m": lowest, "gap_m": gap, "foot_share": foot_share}
+    return figures
+
+
+def _check_closure(closure: dict, options, quality: list[str]) -> None:
+    """A bottom closed by the ellipsoid of the seen lower half (host.hull_underside) is flagged when a
+    second fit (the seen lower two thirds) puts its lowest point elsewhere by more than the limit."""
+    doubt = closure.get("doubt_m")
+    if doubt is None or doubt > options.max_underside_closure_doubt_m:
+        shown = "no second fit" if doubt is None else f"{doubt * 1e3:.1f} mm"
+        quality.append(
+            f"underside: the object is held above the table; its unseen bottom, closed by the ellipsoid "
+            f"of its seen lower half ({closure['depth_m'] * 1e3:.1f} mm of uncarved cone removed), depends "
+            f"on the fit ({shown} between two fits, > {options.max_underside_closure_doubt_m * 1e3:.1f} "
+            f"mm): its thickness is uncertain"
+        )
 
 
 def check_underside_support(hull, underside: dict, options, quality: list[str]) -> dict:

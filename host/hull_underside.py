@@ -1,0 +1,302 @@
+"""The underside no camera sees: closing a visual hull's bottom by the surface around it.
+
+Turntable cameras look down on the object. A bottom point whose outward normal is within the
+cameras' elevation of straight down faces away from every view, so no silhouette carves under it:
+the hull there is a shallow cone of tangent planes (each view's lowest silhouette ray swept round)
+that reaches below the object's true bottom by ``R (1 / cos(elevation) - 1)`` for a round bottom
+of radius ``R``: 0.9 mm at 15 deg, 7.6 mm at 40 deg on a 25 mm half-thickness. A tuber resting on
+the table is cut off by the table top; one held on a pin above it keeps the whole cone, and its
+thickness (and every axis tilted towards the vertical) is over-estimated.
+
+No view, sparse point or photo-consistency can see the cap, and carving with the table or the pin
+does not help either (every point of the cone projects inside the object's silhouette in every view:
+the table behind it is never seen). The cap is closed by the object's own shape instead:
+
+1. the hull's bottom as a height field (lowest zero crossing per grid column), lightly smoothed, and
+   its outward normals; per column, how squarely the best view sees it: the cone's patches are
+   tangent to the view that made them and face away from all others (``n . (c - p) <= 0``), so
+   ``unseen`` is where no view sees the bottom by more than ``margin_deg``;
+2. an ellipsoid fitted (algebraic least squares, refitted without the points 2.5 rms off it) to the
+   hull's vertices that some view does see, below their median height: the seen lower half, whose
+   sides the silhouettes pin down to a fraction of a millimetre. A tuber is an ellipsoid with bumps:
+   its underside continues the seen lower half's curvature under the cap, where a local fit of the
+   band round the cap (tried first: a quadratic height field through its heights and slopes) curved
+   too fast and left two thirds of the cone;
+3. the unseen columns are carved up to that ellipsoid's lower surface, never above the middle of a
+   column and never below the hull (the closure only removes what no view supports); the mesh is
+   re-extracted.
+
+A resting object is left alone: the table top already clips the cone, and on the default tuber the
+closure carved 1 % of volume too much at the contact (a tuber rests on its flattest part, flatter
+than the ellipsoid). The fit refuses (the hull stays as it was, the report says why) when too few
+seen points are left, the quadric is not an ellipsoid or fits badly. ``doubt_m`` compares the lowest
+closed point with that of a second fit, on the seen lower two thirds: how much the closed bottom
+depends on the choice of fit (host.turntable_checks flags a large one).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+import structlog
+from scipy.ndimage import gaussian_filter
+
+from host.dense import HullGrid, HullMesh
+from host.mesh import marching_cubes
+from host.sfm import camera_centre
+
+__all__ = ["UndersideClosure", "close_unseen_underside"]
+
+log = structlog.get_logger()
+
+DOUBT_PERCENTILE = 67  # the second fit's share of the seen points (the lowest)
+
+
+@dataclass
+class UndersideClosure:
+    """What closing the unseen underside did (``closed`` False: the hull is unchanged, ``reason`` why)."""
+
+    closed: bool
+    reason: str = ""
+    unseen_columns: int = 0
+    band_columns: int = 0
+    depth_m: float = 0.0  # largest lift of the bottom (cone tip to closure)
+    extrapolation_m: float = 0.0  # largest distance from an unseen column to the band
+    fit_rms_m: float = 0.0
+    doubt_m: float = 0.0  # the closed bottom's lowest point: lower-half fit against lower-two-thirds fit
+    volume_removed_m3: float = 0.0
+    resting: bool = False  # the hull stands on the table: left as it is
+
+    def summary(self) -> dict:
+        out = {
+            "closed": self.closed,
+            "resting": self.resting,
+            "unseen_columns": self.unseen_columns,
+            "band_columns": self.band_columns,
+            "depth_m": round(self.depth_m, 6),
+            "extrapolation_m": round(self.extrapolation_m, 6),
+            "fit_rms_m": round(self.fit_rms_m, 6),
+            "doubt_m": round(self.doubt_m, 6) if math.isfinite(self.doubt_m) else None,
+            "volume_removed_m3": float(f"{self.volume_removed_m3:.4g}"),
+        }
+        return {**out, "reason": self.reason} if self.reason else out
+
+
+def bottom_surface(field: np.ndarray, origin: np.ndarray, spacing: float) -> np.ndarray:
+    """Height of the lowest zero crossing of each (x, y) column of the field (NaN: empty column)."""
+    inside = field > 0
+    has = inside.any(axis=2)
+    low = np.maximum(np.argmax(inside, axis=2), 1)  # lowest inside node per column
+    rows, cols = np.indices(low.shape)
+    here, below = field[rows, cols, low], field[rows, cols, low - 1]
+    fraction = np.where(here - below > 0, here / np.maximum(here - below, 1e-12), 0.0)
+    height = origin[2] + spacing * (low - np.clip(fraction, 0.0, 1.0))
+    return np.where(has, height, np.nan)
+
+
+def _smoothed(height: np.ndarray, valid: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian smoothing of a height field with holes (normalised by the weights)."""
+    filled = np.where(valid, height, 0.0)
+    weight = gaussian_filter(valid.astype(np.float64), sigma)
+    return np.where(valid, gaussian_filter(filled, sigma) / np.maximum(weight, 1e-9), np.nan)
+
+
+def _best_view_cosine(xyz: np.ndarray, normals: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Per surface point, the largest cosine between its outward normal and the ray to a camera."""
+    best = np.full(len(xyz), -1.0)
+    for centre in centres:
+        ray = centre - xyz
+        ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-12)
+        np.maximum(best, np.einsum("ij,ij->i", ray, normals), out=best)
+    return best
+
+
+@dataclass(frozen=True)
+class Ellipsoid:
+    """``(p - centre)^T shape (p - centre) = 1``."""
+
+    centre: np.ndarray
+    shape: np.ndarray  # symmetric positive definite (1 / metres^2)
+
+    def lowest_z(self) -> float:
+        """Height of its lowest point (the support function downwards)."""
+        return float(self.centre[2] - math.sqrt(np.linalg.inv(self.shape)[2, 2]))
+
+    def lower_z(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Lowest z where the vertical line through (x, y) meets it (NaN where it misses)."""
+        a = self.shape
+        dx, dy = x - self.centre[0], y - self.centre[1]
+        half_lin = a[0, 2] * dx + a[1, 2] * dy
+        const = a[0, 0] * dx * dx + 2 * a[0, 1] * dx * dy + a[1, 1] * dy * dy - 1.0
+        disc = half_lin * half_lin - a[2, 2] * const
+        root = (-half_lin - np.sqrt(np.maximum(disc, 0.0))) / a[2, 2]
+        return np.where(disc >= 0, self.centre[2] + root, np.nan)
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """First-order geometric distance of points to its surface (value over gradient)."""
+        offset = points - self.centre
+        value = np.einsum("ij,jk,ik->i", offset, self.shape, offset) - 1.0
+        gradient = 2 * offset @ self.shape
+        return value / np.maximum(np.linalg.norm(gradient, axis=1), 1e-12)
+
+
+def fit_ellipsoid(points: np.ndarray) -> Ellipsoid | None:
+    """Algebraic least-squares quadric through ``points`` (on centred, scaled coordinates, for
+    conditioning); None when it is not an ellipsoid."""
+    mean = points.mean(axis=0)
+    scale = float(np.abs(points - mean).max()) or 1.0
+    x, y, z = ((points - mean) / scale).T
+    design = np.column_stack(
+        [x * x, y * y, z * z, 2 * x * y, 2 * x * z, 2 * y * z, 2 * x, 2 * y, 2 * z, np.ones_like(x)]
+    )
+    q = np.linalg.svd(design, full_matrices=False)[2][-1]
+    a = np.array([[q[0], q[3], q[4]], [q[3], q[1], q[5]], [q[4], q[5], q[2]]])
+    g, c = q[6:9], q[9]
+    values = np.linalg.eigvalsh(a)
+    if values.max() < 0:
+        a, g, c = -a, -g, -c
+        values = -values[::-1]
+    if values.min() <= 0:
+        return None
+    # q^T a q + 2 g . q + c = 0  ->  (q - m)^T a (q - m) = m^T a m - c, with m = -a^-1 g
+    centre = -np.linalg.solve(a, g)
+    level = float(centre @ a @ centre - c)
+    if level <= 0:
+        return None
+    return Ellipsoid(mean + scale * centre, a / (level * scale**2))
+
+
+def close_unseen_underside(
+    hull: HullMesh,
+    cam_from_world: Mapping[str, np.ndarray],
+    *,
+    margin_deg: float = 6.0,
+    smooth_voxels: float = 1.5,
+    min_fit_points: int = 200,
+    max_fit_rms_m: float = 0.0012,
+    floor_z: float | None = None,
+) -> tuple[HullMesh, UndersideClosure]:
+    """The hull with its unseen underside closed by the ellipsoid of its seen lower half (module doc)."""
+    grid = hull.grid
+    centres = np.array([camera_centre(pose) for pose in cam_from_world.values()])
+    unseen, bottom, gx, gy = _unseen_bottom(grid, centres, margin_deg, smooth_voxels)
+    report = UndersideClosure(False, unseen_columns=int(unseen.sum()))
+    if floor_z is not None and np.nanmin(bottom) < floor_z + 1.5 * grid.spacing:
+        # resting: the table top clipped the cone; what is left, the lip round the contact, is
+        # flatter than any smooth fit says (a resting tuber sits on its flattest part), so it stays
+        report.resting = True
+        report.reason = "the object rests on the table, whose top closes its bottom"
+        return hull, report
+    if not unseen.any():
+        report.reason = "every part of the bottom is seen"
+        return hull, report
+    from host.dense import vertex_normals
+
+    normals = vertex_normals(hull.vertices, hull.faces)
+    seen = _best_view_cosine(hull.vertices, normals, centres) > math.sin(math.radians(margin_deg))
+    lower = seen & (hull.vertices[:, 2] < np.median(hull.vertices[seen, 2])) if seen.any() else seen
+    report.band_columns = int(lower.sum())
+    if lower.sum() < min_fit_points:
+        report.reason = f"only {int(lower.sum())} seen hull points below the middle (< {min_fit_points})"
+        return hull, report
+    fit = _robust_ellipsoid(hull.vertices[lower])
+    if fit is None:
+        report.reason = "the seen lower half is not ellipsoid-like (the fitted quadric is not closed)"
+        return hull, report
+    ellipsoid, report.fit_rms_m = fit
+    if report.fit_rms_m > max_fit_rms_m:
+        report.reason = f"the seen lower half fits an ellipsoid to {report.fit_rms_m * 1e3:.2f} mm rms only"
+        return hull, report
+    closure = np.full(bottom.shape, np.nan)
+    closure[unseen] = ellipsoid.lower_z(gx[unseen], gy[unseen])
+    report.doubt_m = _closure_doubt(hull.vertices[seen], bottom, closure, unseen, gx, gy)
+    return _carve(hull, bottom, closure, unseen, report)
+
+
+def _closure_doubt(seen_vertices, bottom, closure, unseen, gx, gy) -> float:
+    """How much the closed bottom depends on the fit: the lowest point of the closure from the seen
+    lower half against that from the seen lower two thirds (a lower third alone is ill-conditioned:
+    0.9 mm apart on an exact ellipsoid); inf when the
+    second fit fails."""
+    part = seen_vertices[seen_vertices[:, 2] < np.percentile(seen_vertices[:, 2], DOUBT_PERCENTILE)]
+    fit = _robust_ellipsoid(part) if len(part) >= 100 else None
+    if fit is None:
+        return math.inf
+    other = np.full(bottom.shape, np.nan)
+    other[unseen] = fit[0].lower_z(gx[unseen], gy[unseen])
+
+    def lowest(heights):
+        lifted = np.where(np.isfinite(heights), np.maximum(heights, bottom), bottom)
+        return float(np.nanmin(lifted[unseen]))
+
+    return abs(lowest(closure) - lowest(other))
+
+
+def _unseen_bottom(grid: HullGrid, centres: np.ndarray, margin_deg: float, smooth_voxels: float):
+    """(columns whose bottom no view sees by more than ``margin_deg``, the bottom heights, column x, y)."""
+    spacing = grid.spacing
+    bottom = bottom_surface(grid.field, grid.origin, spacing)
+    valid = np.isfinite(bottom)
+    smooth = _smoothed(bottom, valid, smooth_voxels)
+    slope_x, slope_y = np.gradient(smooth, spacing)
+    xs = grid.origin[0] + spacing * np.arange(bottom.shape[0])
+    ys = grid.origin[1] + spacing * np.arange(bottom.shape[1])
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    usable = valid & np.isfinite(slope_x) & np.isfinite(slope_y)
+    normals = np.stack([slope_x, slope_y, -np.ones_like(slope_x)], axis=-1)
+    normals /= np.linalg.norm(np.nan_to_num(normals), axis=-1, keepdims=True).clip(1e-12)
+    seen = np.full(bottom.shape, -1.0)
+    xyz = np.stack([gx, gy, smooth], axis=-1)
+    seen[usable] = _best_view_cosine(xyz[usable], normals[usable], centres)
+    # the bottom proper: surfaces steeper than 70 deg are the sides, which the silhouettes carve
+    floorish = usable & (np.hypot(slope_x, slope_y) < math.tan(math.radians(70.0)))
+    return floorish & (seen < math.sin(math.radians(margin_deg))), bottom, gx, gy
+
+
+def _robust_ellipsoid(points: np.ndarray):
+    """((A, (b, c)), rms distance) of an ellipsoid fitted twice, the second time without the points
+    farther than 2.5 rms from the first (bumps, the pin's stub); None when it is no ellipsoid."""
+    fit = fit_ellipsoid(points)
+    if fit is None:
+        return None
+    distance = np.abs(fit.distance(points))
+    rms = float(np.sqrt(np.mean(distance**2)))
+    kept = points[distance <= 2.5 * rms]
+    if len(kept) >= 0.5 * len(points):
+        refit = fit_ellipsoid(kept)
+        if refit is not None:
+            fit = refit
+            rms = float(np.sqrt(np.mean(fit.distance(kept) ** 2)))
+    return fit, rms
+
+
+def _carve(hull: HullMesh, bottom, closure, unseen, report: UndersideClosure):
+    """Carve the unseen columns up to the closure (never above the middle of a column) and re-mesh."""
+    from scipy.ndimage import distance_transform_edt
+
+    grid = hull.grid
+    spacing = grid.spacing
+    # never above the middle of the column: the closure is the bottom, not a cut through the object
+    height = (grid.field > 0).sum(axis=2) * spacing
+    closure = np.minimum(closure, bottom + 0.5 * height)
+    lift = np.where(unseen & np.isfinite(closure), closure - bottom, 0.0)
+    carve = lift > 0
+    if not carve.any():
+        report.reason = "the fitted bottom lies below the hull's"
+        return hull, report
+    field = grid.field.copy()
+    z_nodes = grid.origin[2] + spacing * np.arange(field.shape[2])
+    floor_cap = np.where(carve, closure, -np.inf)[:, :, None]
+    np.minimum(field, (z_nodes[None, None, :] - floor_cap).astype(np.float32), out=field)
+    vertices, faces = marching_cubes(field, grid.origin, spacing)
+    closed = HullMesh(vertices, faces, None, HullGrid(grid.origin, spacing, field))
+    report.closed = True
+    report.depth_m = float(lift[carve].max())
+    seen_bottom = np.isfinite(bottom) & ~unseen
+    report.extrapolation_m = float(distance_transform_edt(~seen_bottom)[carve].max() * spacing)
+    report.volume_removed_m3 = hull.volume - closed.volume
+    log.info("underside closed", **report.summary())
+    return closed, report
