@@ -335,7 +335,7 @@ def _learn_colours(images, scene_masks, poses, matrix, table, posed, points, pro
     point_samples, sky_samples, other_samples = [], [], []
     for name, pose in poses.items():
         image = images[name]
-        point_samples.append(_pixels_at(image, projected[name]))
+        point_samples.append(_pixels_at(image, _off_rim(projected[name])))
         other_samples.append(some(image[~regions[name]], 3000))
         if table is None:
             continue
@@ -357,6 +357,20 @@ def _learn_colours(images, scene_masks, poses, matrix, table, posed, points, pro
     # the table: then the object's colours come from where it is seen against the box alone
     seeds = [sky] if len(points) < WEAK_SFM_POINTS and len(sky) >= 500 else [*point_samples, sky]
     return learn_scene_colours(np.concatenate(seeds), np.concatenate(other_samples))
+
+
+def _off_rim(uv: np.ndarray, clearance_px: float = 2.0) -> np.ndarray:
+    """The projected object points at least ``clearance_px`` inside their own convex outline. A
+    point on the object's rim in this view projects onto the silhouette's edge, where a fraction of
+    a pixel of triangulation error shows what is behind it: seeded as "object", the table's colour
+    enters the object's model (on the default tuber 4 % of the seeds, a pixel-wide seam of table
+    along its upper outline in every view, +0.1 % of volume)."""
+    if len(uv) < 10:
+        return uv
+    outline = cv2.convexHull(uv.astype(np.float32))
+    inside = np.array([cv2.pointPolygonTest(outline, (float(u), float(v)), True) for u, v in uv])
+    kept = uv[inside >= clearance_px]
+    return kept if len(kept) >= 0.5 * len(uv) else uv
 
 
 def _grow_and_check(masks, projected, regions, scene_masks) -> MaskReport:
