@@ -118,8 +118,11 @@ class TurntableOptions:
     # tuber (seed 0) reads 0.89 mm of doubt against a true +0.79 mm on that axis (0.6 mm flagged it)
     max_underside_axis_doubt_m: float = 0.0010
     # held above the table: the unseen bottom closed by the tuber's own ellipsoid (host.hull_underside);
-    # flagged when a second fit puts its lowest point further away than this
+    # flagged when that removed a deeper cone than this (the closure's error grows with it: a quarter
+    # of it may stay, 1.1 mm here, within the goal with the hull's other errors) or when a second fit
+    # puts its lowest point further away than this
     close_underside: bool = True
+    max_underside_closure_depth_m: float = 0.0045
     max_underside_closure_doubt_m: float = 0.0010
     # tuber: edge energy 2-4 px outside the mask's lower outline over that on it (a cut-away underside)
     max_outline_edge_ratio: float = 0.3

@@ -92,16 +92,25 @@ def check_underside(hull, sparse_points, traits, options, quality: list[str]) ->
 
 
 def _check_closure(closure: dict, options, quality: list[str]) -> None:
-    """A bottom closed by the ellipsoid of the seen lower half (host.hull_underside) is flagged when a
-    second fit (the seen lower two thirds) puts its lowest point elsewhere by more than the limit."""
-    doubt = closure.get("doubt_m")
-    if doubt is None or doubt > options.max_underside_closure_doubt_m:
+    """A bottom closed by the ellipsoid of the seen lower half (host.hull_underside) is an
+    extrapolation: flagged when it removed a deep cone (its error grows with the depth: on the report
+    seeds up to a quarter of it, +2.1 mm of thickness left after removing ~7 mm at 35 deg elevation),
+    or when a second fit (the seen lower two thirds) puts its lowest point elsewhere."""
+    depth, doubt = closure["depth_m"], closure.get("doubt_m")
+    where = (
+        f"the object is held above the table; its unseen bottom was closed by the ellipsoid of its "
+        f"seen lower half ({depth * 1e3:.1f} mm of uncarved cone removed)"
+    )
+    if depth > options.max_underside_closure_depth_m:
+        quality.append(
+            f"underside: {where}, deeper than {options.max_underside_closure_depth_m * 1e3:.1f} mm: an "
+            f"extrapolation that may be off by a quarter of that: its thickness is uncertain"
+        )
+    elif doubt is None or doubt > options.max_underside_closure_doubt_m:
         shown = "no second fit" if doubt is None else f"{doubt * 1e3:.1f} mm"
         quality.append(
-            f"underside: the object is held above the table; its unseen bottom, closed by the ellipsoid "
-            f"of its seen lower half ({closure['depth_m'] * 1e3:.1f} mm of uncarved cone removed), depends "
-            f"on the fit ({shown} between two fits, > {options.max_underside_closure_doubt_m * 1e3:.1f} "
-            f"mm): its thickness is uncertain"
+            f"underside: {where}, which depends on the fit ({shown} between two fits, > "
+            f"{options.max_underside_closure_doubt_m * 1e3:.1f} mm): its thickness is uncertain"
         )
 
 

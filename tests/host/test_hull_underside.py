@@ -4,6 +4,7 @@ the closure takes it back to the true bottom, and leaves alone what the views do
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -46,6 +47,7 @@ def _ellipsoid_masks(poses, centre, semi_axes, yaw_deg: float) -> dict[str, np.n
     return masks
 
 
+@functools.lru_cache(maxsize=4)  # several tests look at the same hull: built once
 def _hull(elevation_deg: float, lift_m: float, semi_axes=(0.045, 0.030, 0.025), yaw_deg: float = 20.0):
     centre = np.array([0.004, -0.003, lift_m + semi_axes[2]])
     poses = _ring(elevation_deg, centre)
@@ -111,16 +113,18 @@ def test_a_closed_bottom_is_flagged_only_when_the_fits_disagree():
     from host.turntable import TurntableOptions
     from host.turntable_checks import check_underside
 
-    hull, poses = _hull(30.0, lift_m=0.025)
+    hull, poses = _hull(25.0, lift_m=0.025)
     closed, report = close_unseen_underside(hull, poses, floor_z=0.0)
     on_surface = closed.vertices[closed.vertices[:, 2] > 0.045][::5]  # sparse points: the seen part
     traits = {"thickness_m": 0.05}
-    for doubt, flagged in ((0.0004, False), (0.004, True), (None, True)):
-        closed.notes["underside_closure"] = {**report.summary(), "doubt_m": doubt}
+    cases = ((0.003, 0.0004, ""), (0.003, 0.004, "depends on the fit"), (0.003, None, "no second fit"),
+             (0.007, 0.0004, "deeper than 4.5 mm"))  # fmt: skip
+    for depth, doubt, why in cases:
+        closed.notes["underside_closure"] = {**report.summary(), "depth_m": depth, "doubt_m": doubt}
         quality: list[str] = []
         check_underside(closed, on_surface, traits, TurntableOptions(), quality)
-        assert bool(quality) == flagged, (doubt, quality)
-        assert not quality or "depends on the fit" in quality[0]
+        assert bool(quality) == bool(why), (depth, doubt, quality)
+        assert not quality or why in quality[0]
     # the same hull without a closure: held above the table, its bottom unseen, flagged as such
     quality = []
     check_underside(SimpleNamespace(vertices=hull.vertices, grid=hull.grid, notes={}), on_surface, traits,
