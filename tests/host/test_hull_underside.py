@@ -19,7 +19,7 @@ WIDTH, HEIGHT, FOCAL = 640, 480, 900.0
 MATRIX = np.array([[FOCAL, 0.0, WIDTH / 2 - 0.5], [0.0, FOCAL, HEIGHT / 2 - 0.5], [0.0, 0.0, 1.0]])
 
 
-def _ring(elevation_deg: float, target, views: int = 24, distance: float = 0.34) -> dict[str, np.ndarray]:
+def _ring(elevation_deg: float, target, views: int = 16, distance: float = 0.34) -> dict[str, np.ndarray]:
     poses = {}
     for k in range(views):
         azimuth = 2 * math.pi * k / views
