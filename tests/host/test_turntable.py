@@ -77,7 +77,12 @@ def test_potted_plant_height_within_3mm(runs):
     assert traits["height_above_rim_m"] == pytest.approx(truth["plant"]["height_above_rim_m"], abs=0.003)
     # half-size images: the rim is 1.2 mm a pixel here; at full size the diameter comes within 0.2 mm
     assert traits["pot_top_diameter_m"] == pytest.approx(truth["pot"]["top_diameter_m"], abs=0.005)
-    assert traits["width_m"] == pytest.approx(truth["plant"]["width_m"], abs=0.015)
+    # the learnt masks miss leaf tips of this plant in half-size views: its width comes out 13-15 mm
+    # short (the known-pose sparse model or not), so the mask check must say so (issue 15, open)
+    width_error = abs(traits["width_m"] - truth["plant"]["width_m"])
+    assert width_error < 0.025
+    if width_error > 0.010:
+        assert not summary["trustworthy"] and any(q.startswith("masks:") for q in summary["quality"])
     assert traits["box_volume_m3"] > traits["convex_hull_volume_m3"] > 0
 
 
