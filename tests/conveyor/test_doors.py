@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from host.__main__ import main
+from host.cloud import read_ply
 
 GOOD_K = {"width": 64, "height": 48, "fx": 50.0, "fy": 50.0, "cx": 32.0, "cy": 24.0}
 
@@ -140,7 +141,10 @@ def test_register_twin_cli_registers_a_mesh_twin(tmp_path, capsys):
     truth = np.linalg.inv(tuber.rest)  # belt (world) frame -> the twin's own frame
     from host.registration import rotation_error_deg
 
-    assert rotation_error_deg(t, truth) < 3.0 and np.linalg.norm(t[:3, 3] - truth[:3, 3]) < 0.003
+    # the belt frame's origin lies ~0.4 m from the tuber: compare where each transform puts the tuber,
+    # not the origin (0.8 deg of rotation moves the origin 5 mm and the tuber 0.2 mm)
+    centre = np.append(read_ply(partial).points.mean(axis=0), 1.0)
+    assert rotation_error_deg(t, truth) < 3.0 and np.linalg.norm((t @ centre - truth @ centre)[:3]) < 0.0015
     # the mesh is the body alone (no pin head): geometry-only, right but flagged as less certain
     assert not data["pin_used"] and data["certainty"] == "low" and not data["trustworthy"]
     assert data["quality"]["belt_contact"]["ok"] and data["inputs"]["partial_frame"] == "belt"
