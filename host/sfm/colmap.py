@@ -253,3 +253,15 @@ def _robust_bundle_adjust(reconstruction: pycolmap.Reconstruction, options: SfmO
 def _features_per_image(database: Path) -> dict[str, int]:
     with pycolmap.Database.open(database) as db:
         return {image.name: db.num_keypoints_for_image(image.image_id) for image in db.read_all_images()}
+
+
+def verified_pairs(db: pycolmap.Database, ids: Sequence[int], min_inliers: int = 1):
+    """(first id, second id, (M, 2) inlier keypoint indices) for each geometrically verified pair of
+    ``ids`` (in id order) with at least ``min_inliers`` inlier matches."""
+    for index, first in enumerate(ids):
+        for second in ids[index + 1 :]:
+            if not db.exists_two_view_geometry(first, second):
+                continue
+            inliers = np.asarray(db.read_two_view_geometry(first, second).inlier_matches)
+            if len(inliers) >= min_inliers:
+                yield first, second, inliers

@@ -33,6 +33,7 @@ import pycolmap
 import structlog
 
 from agent.errors import ReconstructionError
+from host.sfm.colmap import verified_pairs
 from host.sfm.model import SfmOptions
 
 __all__ = ["drop_poorly_fitting_points", "epipolar_agreement", "known_pose_model", "prior_model"]
@@ -98,25 +99,18 @@ def epipolar_agreement(database: Path, poses: Mapping[str, np.ndarray]) -> tuple
         cameras = {camera.camera_id: camera.calibration_matrix() for camera in db.read_all_cameras()}
         images = {image.image_id: image for image in db.read_all_images() if image.name in poses}
         keypoints = {i: db.read_keypoints(i)[:, :2].astype(np.float64) for i in images}
-        ids = sorted(images)
-        for index, first in enumerate(ids):
-            for second in ids[index + 1 :]:
-                if not db.exists_two_view_geometry(first, second):
-                    continue
-                inliers = np.asarray(db.read_two_view_geometry(first, second).inlier_matches)
-                if len(inliers) == 0:
-                    continue
-                fundamental = _fundamental(
-                    np.asarray(poses[images[first].name]),
-                    np.asarray(poses[images[second].name]),
-                    cameras[images[first].camera_id],
-                    cameras[images[second].camera_id],
-                )
-                distance = _epipolar_distance(
-                    fundamental, keypoints[first][inliers[:, 0]], keypoints[second][inliers[:, 1]]
-                )
-                close += int((distance <= EPIPOLAR_TOLERANCE_PX).sum())
-                total += len(inliers)
+        for first, second, inliers in verified_pairs(db, sorted(images)):
+            fundamental = _fundamental(
+                np.asarray(poses[images[first].name]),
+                np.asarray(poses[images[second].name]),
+                cameras[images[first].camera_id],
+                cameras[images[second].camera_id],
+            )
+            distance = _epipolar_distance(
+                fundamental, keypoints[first][inliers[:, 0]], keypoints[second][inliers[:, 1]]
+            )
+            close += int((distance <= EPIPOLAR_TOLERANCE_PX).sum())
+            total += len(inliers)
     return (close / total if total else 1.0), total
 
 

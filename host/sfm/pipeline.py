@@ -29,6 +29,7 @@ from host.sfm.colmap import (
     _robust_bundle_adjust,
     _write_masks,
     _write_position_priors,
+    verified_pairs,
 )
 from host.sfm.geometry import camera_centre, similarity_fit, turntable_cam_from_table
 from host.sfm.known_poses import drop_poorly_fitting_points, known_pose_model, prior_model
@@ -370,17 +371,9 @@ def _rig_from_database(
     with pycolmap.Database.open(database) as db:
         images = {image.image_id: image.name for image in db.read_all_images()}
         keypoints = {i: db.read_keypoints(i)[:, :2].astype(np.float64) for i in images}
-        ids = sorted(images)
-        for a_index, first in enumerate(ids):
-            for second in ids[a_index + 1 :]:
-                if not db.exists_two_view_geometry(first, second):
-                    continue
-                inliers = np.asarray(db.read_two_view_geometry(first, second).inlier_matches)
-                if len(inliers) < 15:
-                    continue
-                name_1, name_2 = images[first], images[second]
-                delta = float(angles_deg[name_2]) - float(angles_deg[name_1])
-                pairs.append((delta, keypoints[first][inliers[:, 0]], keypoints[second][inliers[:, 1]]))
+        for first, second, inliers in verified_pairs(db, sorted(images), min_inliers=15):
+            delta = float(angles_deg[images[second]]) - float(angles_deg[images[first]])
+            pairs.append((delta, keypoints[first][inliers[:, 0]], keypoints[second][inliers[:, 1]]))
     # COLMAP keypoints put pixel centres at +0.5, as do the database intrinsics
     matrix = intrinsics.matrix.copy()
     matrix[0, 2] += 0.5
