@@ -31,9 +31,11 @@ import structlog
 from host.stereo import (
     compute_disparity,
     evaluate_disparity,
+    fill_disparity_holes,
     load_middlebury_scene,
     params_for_range,
     reconstruct_pair,
+    rectify_pair,
     stereo_maps,
     textbook_sgbm,
 )
@@ -179,6 +181,76 @@ def timing_table(data: Path, repeat: int) -> bool:
     return all_ok
 
 
+def _median_cpu_ms(run, rounds: int) -> float:
+    times = []
+    for _ in range(rounds):
+        cpu = time.process_time()
+        run()
+        times.append(time.process_time() - cpu)
+    return statistics.median(times) * 1e3
+
+
+def stage_table(data: Path, rounds: int, width: int = 1280, height: int = 720) -> None:
+    """CPU milliseconds of each stage of the end-to-end path at one size (median over rounds, all
+    threads), beside the bare SGBM call of the same parameters: where the time beyond it goes."""
+    from host.stereo.disparity import _filtered, _match_both_ways, left_right_check
+    from host.stereo.geometry import disparity_to_points
+    from host.stereo.params import _grey, _sgbm_padded
+
+    scene = load_middlebury_scene(data / "middlebury_stereo" / "cones")
+    left = cv2.resize(scene.left, (width, height), interpolation=cv2.INTER_CUBIC)
+    right = cv2.resize(scene.right, (width, height), interpolation=cv2.INTER_CUBIC)
+    count = int(np.ceil(scene.num_disparities * width / scene.left.shape[1] / 16)) * 16
+    params = params_for_range(left, 0, count)
+    calibration = _identity_rig(width, height, focal=1.4 * width, baseline=0.038)
+    maps = stereo_maps(calibration)
+    rect_left, rect_right = rectify_pair(left, right, calibration, maps, grey_right=True)
+    grey_left, grey_right = _grey(rect_left), _grey(rect_right)
+    half = params.half_right_check(grey_left.size)
+    fixed, right_map, scale = _match_both_ways(grey_left, grey_right, params, half)
+    invalid = (params.min_disparity - 1) * 16
+    tolerance = max(params.lr_max_diff, 2.0) if half else params.lr_max_diff
+
+    def check():
+        return left_right_check(
+            np.multiply(fixed, np.float32(1 / 16), dtype=np.float32),
+            right_map,
+            fixed > invalid,
+            np.isfinite(right_map),
+            tolerance,
+            scale,
+        )
+
+    checked = check()
+    disparity, valid = _filtered(fixed, checked, params, grey_left.size)
+    filled = fill_disparity_holes(disparity, valid, params.fill_max_window)
+    ones = np.ones_like(valid)
+    q = np.array(calibration["Q"])
+    stages = [
+        ("bare SGBM call (the baseline)", lambda: params.matcher().compute(grey_left, grey_right)),
+        ("rectify (colour left, grey right)", lambda: rectify_pair(left, right, calibration, maps, True)),
+        ("grey of the left view", lambda: _grey(rect_left)),
+        (
+            "SGBM left, unpadded (= the bare call)",
+            lambda: _sgbm_padded(params, grey_left, grey_right, pad=False),
+        ),
+        (
+            "SGBM left + half-size right + strip",
+            lambda: _match_both_ways(grey_left, grey_right, params, half),
+        ),
+        ("left-right check", check),
+        ("speckle + median + scale", lambda: _filtered(fixed, checked, params, grey_left.size)),
+        ("hole filling", lambda: fill_disparity_holes(disparity, valid, params.fill_max_window)),
+        ("reprojection + colours", lambda: disparity_to_points(filled, ones, q, rect_left, (0.002, 100.0))),
+    ]
+    print(f"\nWhere the CPU goes at {width}x{height} (ms, all threads, median of {rounds} rounds)")
+    bare = None
+    for name, run in stages:
+        ms = _median_cpu_ms(run, rounds)
+        bare = bare or ms
+        print(f"  {name:<40s} {ms:8.1f} ms  {ms / bare:5.2f} of bare")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--data", type=Path, default=DATA)
@@ -187,6 +259,7 @@ def main() -> int:
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
     accurate = accuracy_table(args.data)
     accuracy_table_large(args.data)
+    stage_table(args.data, max(args.repeat, 5))
     fast = timing_table(args.data, args.repeat)
     return 0 if accurate and fast else 1
 

@@ -137,8 +137,10 @@ def _row_map(height: int, width: int, scale: int) -> np.ndarray:
 
 def _filtered(fixed_left: np.ndarray, valid: np.ndarray, params: StereoParams, pixels: int):
     """(disparity float32 with NaN where invalid, valid): speckle islands removed, then the 5x5
-    median taken wherever the window's median is itself a valid disparity. Fused: one int16 map is
-    speckle-filtered in place and scaled once; no float copy of the unfiltered map is made."""
+    median taken wherever the window's median is itself a valid disparity. Fused on the fixed-point
+    map: it is speckle-filtered in place, its median is taken on the uint16 offsets from the invalid
+    value (the same order as the float disparities, so the very same medians, at a third of the
+    float median's cost) and it is scaled to pixels once."""
     invalid_fixed = (params.min_disparity - 1) * 16
     # speckles: islands of similar disparity smaller than ~1/4000 of the image
     speckle_size = params.speckle_size or max(50, pixels // 4000)
@@ -146,10 +148,15 @@ def _filtered(fixed_left: np.ndarray, valid: np.ndarray, params: StereoParams, p
     np.copyto(checked, fixed_left, where=valid)
     cv2.filterSpeckles(checked, invalid_fixed, speckle_size, int(params.speckle_range * 16))
     valid = checked > invalid_fixed
-    disparity = np.multiply(checked, np.float32(1.0 / 16.0), dtype=np.float32)  # invalid: min_disparity - 1
+    # offsets from the invalid value, 0 = invalid: modulo 2**16, exact since every value lies in
+    # [invalid_fixed, 32767]
+    offsets = checked.view(np.uint16)
+    np.subtract(offsets, np.uint16(invalid_fixed % 65536), out=offsets)
     if params.median_size:
-        median = cv2.medianBlur(disparity, params.median_size)
-        np.copyto(disparity, median, where=median >= params.min_disparity)
+        median = cv2.medianBlur(offsets, params.median_size)
+        np.copyto(offsets, median, where=median >= 16)  # a valid disparity: >= min_disparity
+    disparity = np.multiply(offsets, np.float32(1.0 / 16.0), dtype=np.float32)
+    np.add(disparity, np.float32(params.min_disparity - 1), out=disparity)  # exact: 1/16 steps
     disparity[~valid] = np.nan
     return disparity, valid
 

@@ -153,3 +153,27 @@ def test_the_edge_strip_and_the_shift_agree_with_the_disparity_they_find(minimum
     result = compute_disparity(left, right, params, fill=True)
     assert np.isfinite(result.filled).all()
     assert np.mean(np.abs(result.filled[8:-8, d + 8 : -8] - d) <= 1.0) > 0.97
+
+
+@pytest.mark.parametrize("minimum", [-8, 0, 37])
+def test_the_fixed_point_median_equals_the_float_median(minimum):
+    """The median of the uint16 offsets from the invalid value is the float median of the pixels."""
+    from host.stereo.disparity import _filtered
+
+    rng = np.random.default_rng(11)
+    params = StereoParams(min_disparity=minimum, num_disparities=64, speckle_size=20)
+    invalid = (minimum - 1) * 16
+    smooth = cv2.GaussianBlur(rng.uniform(0, 64 * 16, (90, 120)).astype(np.float32), (0, 0), 6)
+    fixed = (invalid + 16 + np.round(smooth + rng.normal(0, 6, smooth.shape))).astype(np.int16)
+    fixed[rng.random(fixed.shape) < 0.2] = invalid
+    valid = fixed > invalid
+    disparity, kept = _filtered(fixed, valid, params, fixed.size)
+    # the reference: speckles on the int16 map, then the float median where it is a valid disparity
+    checked = np.where(valid, fixed, np.int16(invalid)).astype(np.int16)
+    cv2.filterSpeckles(checked, invalid, 20, int(params.speckle_range * 16))
+    as_float = checked.astype(np.float32) / 16
+    median = cv2.medianBlur(as_float, 5)
+    expected = np.where(median >= minimum, median, as_float)
+    expected[checked <= invalid] = np.nan
+    assert np.array_equal(kept, checked > invalid) and kept.mean() > 0.5
+    np.testing.assert_array_equal(disparity, expected)
