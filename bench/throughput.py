@@ -107,7 +107,10 @@ def measure(
 ) -> tuple[float, float]:
     """(frames per wall second, frames per CPU second of the whole process: agent, Zenoh and host
     threads) from the first send to the last frame the host took (and checked)."""
-    sub = host.declare_subscriber(key, zenoh.handlers.RingChannel(16))
+    # a ring drops the oldest sample when the host falls behind; the SHM rows' puts outrun it, so
+    # they take a FIFO (its back-pressure is the SHM pool running dry and the put waiting)
+    channel = zenoh.handlers.FifoChannel(16) if "shm" in key else zenoh.handlers.RingChannel(16)
+    sub = host.declare_subscriber(key, channel)
     time.sleep(0.3)  # let the subscription propagate
     result: dict = {}
     thread = threading.Thread(target=consume, args=(sub, n, decode, verify, result), daemon=True)
@@ -182,6 +185,18 @@ def frame_path_senders(agent, keys: Keys, spool: Spool, image: np.ndarray, frame
         ours["raw"].spool.ack(ours["raw"].spool.frame_ids())
 
     frames_key = f"{keys.base}/frames/**"
+    shm_put = _shm_putter(image.nbytes)
+    shm_raw = agent.declare_publisher("bench/raw-shm", congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def ours_shm(i: int) -> None:
+        fs = FrameSet("cam0", f"s{i}", {"shm": Frame("shm", grabbed, time.time_ns(), i)}, {})
+        publisher = ours["xxh3"]
+        for meta, payload in _prepare(publisher, runs["xxh3"], SimpleNamespace(index=i), fs):
+            meta = {**meta, "publish_ns": time.time_ns()}
+            key = publisher.keys.frames(meta["camera"], meta["stream"])
+            attachment = json.dumps(meta, separators=(",", ":"), default=str).encode()
+            shm_put(publisher._publisher(key), payload, attachment)
+
     senders = {
         "limit: raw zenoh, one bytes object re-put": ("bench/raw", frames, lambda i: raw_pub.put(once), 0, 0),
         "baseline: raw zenoh, tobytes + put": (
@@ -197,7 +212,36 @@ def frame_path_senders(agent, keys: Keys, spool: Spool, image: np.ndarray, frame
         "ours: spool (fsync) + publish + decode": (frames_key, min(frames, 40), full, 1, 1),
         "ours: frame path png, host verifies CRC": (frames_key, min(frames, 20), our_send("png"), 1, 1),
     }
-    return {"senders": senders, "close": [p.close for p in ours.values()] + [raw_pub.undeclare]}
+    if shm_put is not None:
+        senders[SHM_RAW] = ("bench/raw-shm", frames, lambda i: shm_put(shm_raw, once, None), 0, 0)
+        senders[SHM_OURS] = (f"{keys.base}/frames/cam0/shm", frames, ours_shm, 1, 1)
+    closers = [p.close for p in ours.values()] + [raw_pub.undeclare, shm_raw.undeclare]
+    return {"senders": senders, "close": closers}
+
+
+SHM_RAW = "same machine only: raw zenoh, payload in SHM"
+SHM_OURS = "same machine only: ours xxh3_64, payload in SHM"
+
+
+def _shm_putter(size: int):
+    """put(publisher, payload, attachment) through a Zenoh shared-memory buffer, or None where this
+    zenoh-python has no SHM. zenoh-python 1.10's ``ZShmMut`` is writable only by ``__setitem__`` from a
+    bytes/bytearray (no buffer protocol: neither a grab nor a checksum can work in it), so the payload
+    is copied in once, as ``ZBytes`` copies it; what SHM removes is the transport's copies, and only
+    between sessions on one machine (a rig's host is across a network, where Zenoh sends the bytes)."""
+    try:
+        from zenoh import shm
+    except ImportError:
+        return None
+    provider = shm.ShmProvider.default_backend(size * 40)  # the host's ring holds 16 in flight
+    policy = shm.BlockOn(shm.GarbageCollect())  # waits for the host to drop a sample (measure() bounds it)
+
+    def put(publisher, payload, attachment) -> None:
+        buffer = provider.alloc(size, policy)
+        buffer[0:size] = payload
+        publisher.put(zenoh.ZBytes(buffer), attachment=attachment)
+
+    return put
 
 
 def bench_frame_path(args, image: np.ndarray, tmp: Path) -> list[tuple[str, float, float]]:
@@ -273,11 +317,59 @@ def profile_frame(image: np.ndarray) -> list[tuple[str, float]]:
             ("CRC-32C of the payload (crc32c, each side)", _cpu_ms(lambda: codec.checksum(payload))),
             ("XXH3-64 of the payload (xxh3_64, each side)", _cpu_ms(lambda: _xxh3(payload))),
             ("zlib CRC-32 of the payload (before issue 21)", _cpu_ms(lambda: zlib.crc32(payload), 10)),
+            *_python_rows(session, grabbed, payload),
         ]
         publisher.undeclare()
     finally:
         session.close()
     return rows
+
+
+def _python_rows(session, grabbed: np.ndarray, payload) -> list[tuple[str, float]]:
+    """The frame path's own Python work per frame, without any pass over the payload."""
+    with tempfile.TemporaryDirectory() as tmp:
+        publisher = _publisher(session, Keys("bench", "rig"), Spool(Path(tmp) / "s", int(1e9)), "raw")
+        fs = FrameSet("cam0", "p", {"color": Frame("color", grabbed, time.time_ns(), 0)}, {})
+        run, step = _run("profile", 10), SimpleNamespace(index=0)
+        meta = publisher.build_meta(run, step, fs, "color", grabbed, codec.RAW, {})
+        meta["checksum"] = codec.checksum(payload)
+        attachment = json.dumps(meta, separators=(",", ":"), default=str).encode()
+        carried = bytes(payload)
+
+        def agent_side() -> None:
+            built = publisher.build_meta(run, step, fs, "color", grabbed, codec.RAW, {})
+            codec.encode(grabbed, codec.RAW)
+            json.dumps({**built, "publish_ns": 0}, separators=(",", ":"), default=str).encode()
+
+        def host_side() -> None:
+            got = json.loads(attachment)
+            codec.decode(carried, got["encoding"], got["dtype"], got["shape"])
+
+        rows = [
+            ("python: agent metadata + payload + JSON", _cpu_ms(agent_side, 400)),
+            ("python: host JSON + decode (no copy)", _cpu_ms(host_side, 400)),
+        ]
+        publisher.close()
+    return rows
+
+
+def print_bounds(profile: dict[str, float], frames: list[tuple] | None) -> None:
+    """The best ratio any frame path can reach with zenoh-python 1.10's API: the baseline's CPU per
+    frame, minus the one copy ours avoids (tobytes), plus a checksum pass on each side and our own
+    Python work (ZBytes has no buffer protocol, so no checksum can ride on Zenoh's copies)."""
+    if not frames:
+        return
+    base_ms = 1e3 / next(row[3] for row in frames if row[0] == BASELINE)
+    python_ms = sum(ms for name, ms in profile.items() if name.startswith("python:"))
+    tobytes_ms = profile["copy: ndarray.tobytes (baseline agent)"]
+    print(f"\nBest reachable ratio per CPU second (baseline {base_ms:.3f} ms CPU a frame in this run)")
+    for label, key in (("crc32c", "CRC-32C"), ("xxh3_64", "XXH3-64")):
+        pass_ms = next(ms for name, ms in profile.items() if name.startswith(key))
+        ours_ms = base_ms - tobytes_ms + 2 * pass_ms + python_ms
+        print(
+            f"  {label:8s}: {base_ms:.3f} - {tobytes_ms:.3f} (tobytes) + 2 x {pass_ms:.3f} (checksum)"
+            f" + {python_ms:.3f} (python) = {ours_ms:.3f} ms -> at best {base_ms / ours_ms:.3f}"
+        )
 
 
 def _xxh3(payload) -> str:
@@ -408,6 +500,7 @@ def main() -> int:
         print_table("Frame path (ratio to the baseline)", "frames/s", mb, frames, 0.95)
     if profile:
         print_profile(profile)
+        print_bounds(dict(profile), frames)
     if spool:
         print_table("Spool (ratio to the disk limit)", "sets/s", mb * 5 / 3, spool, 0.8)
     return 0
