@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
 import structlog
@@ -125,9 +127,7 @@ def _dense_points(disparity, candidate, q, colors, depth_range_m):
         depth = inverse_w * np.float32(q[2, 3])
         keep = candidate & np.isfinite(depth) & (depth >= depth_range_m[0]) & (depth <= depth_range_m[1])
         xyz = cv2.merge([x_term * inverse_w, y_term * inverse_w, depth]).reshape(-1, 3)
-    grid = np.empty((height, width, 2), np.int32)  # (row, col) of every pixel: no integer division
-    grid[..., 0] = np.arange(height, dtype=np.int32)[:, None]
-    grid[..., 1] = np.arange(width, dtype=np.int32)[None, :]
+    grid = _pixel_grid(height, width)
     if keep.all():
         flat, points, pixels = None, xyz, grid.reshape(-1, 2)
     else:
@@ -138,6 +138,17 @@ def _dense_points(disparity, candidate, q, colors, depth_range_m):
     code = cv2.COLOR_GRAY2RGB if colors.ndim == 2 else cv2.COLOR_BGR2RGB
     rgb = cv2.cvtColor(colors, code).reshape(-1, 3)
     return points, (rgb if flat is None else np.take(rgb, flat, axis=0)), pixels
+
+
+@functools.lru_cache(maxsize=4)
+def _pixel_grid(height: int, width: int) -> np.ndarray:
+    """(row, col) int32 of every pixel, (H, W, 2), read-only: the same for every pair of a size, so
+    it is built once (7 MB at 1280x720) and a fully kept map returns a view of it as its pixels."""
+    grid = np.empty((height, width, 2), np.int32)
+    grid[..., 0] = np.arange(height, dtype=np.int32)[:, None]
+    grid[..., 1] = np.arange(width, dtype=np.int32)[None, :]
+    grid.flags.writeable = False
+    return grid
 
 
 def _point_colours(colors: np.ndarray | None, flat: np.ndarray) -> np.ndarray | None:
