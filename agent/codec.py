@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 
 import crc32c
@@ -89,8 +90,9 @@ def _owning_buffer(arr: np.ndarray) -> bytes | bytearray | None:
         return None
     if arr.nbytes == 0:
         return None
-    start = np.frombuffer(base, np.uint8).ctypes.data
-    return base if start == arr.ctypes.data else None
+    # a C-contiguous array as long as the buffer it lies in can only start at its start: no address
+    # comparison needed (``ctypes.data`` costs ~5 us a call, a few % of a frame's own Python work)
+    return base
 
 
 def raw_payload(image: np.ndarray) -> bytes | bytearray:
@@ -144,8 +146,10 @@ def decode(payload: bytes, encoding: str, dtype: str, shape: list[int] | tuple[i
     elif encoding.startswith(ZSTD + ";"):
         img = _decode_zstd(payload, encoding.rsplit(";", 1)[1], dtype, tuple(shape))
     elif encoding.startswith("application/octet-stream"):
+        if not all(type(n) is int and n >= 0 for n in shape):
+            raise StorageError(f"frame shape {str(shape)[:60]} is not a list of sizes")
         dt = np.dtype(dtype).newbyteorder("<")
-        expected = int(np.prod(shape)) * dt.itemsize
+        expected = math.prod(shape) * dt.itemsize  # (np.prod of a list costs ~8 us a frame)
         if len(payload) != expected:
             raise StorageError(f"raw payload has {len(payload)} bytes, metadata says {expected}")
         img = np.frombuffer(payload, dt).reshape(shape).astype(np.dtype(dtype), copy=False)

@@ -87,3 +87,19 @@ def test_zstd_frames_are_recorded_like_png_ones(tmp_path):
     images = [run.image(f) for f in frames]
     assert images[0].shape == (180, 320, 3) and images[0].dtype == np.uint8
     assert np.abs(images[0].astype(int) - images[1].astype(int)).mean() > 1.0
+
+
+@pytest.mark.parametrize("shape", [[2.0, 3], [True, 6], ["2", 3], [-2, -3]])
+def test_a_raw_frame_whose_shape_is_not_sizes_is_refused(shape):
+    with pytest.raises(StorageError, match="shape"):
+        codec.decode(bytes(6), codec.RAW, "uint8", shape)
+
+
+def test_only_a_grab_buffer_in_full_is_its_own_payload():
+    grabbed = codec.grab_buffer((6, 8, 3), np.uint8)
+    grabbed[...] = np.arange(grabbed.size).reshape(grabbed.shape) % 251
+    own = codec.raw_payload(grabbed)
+    assert isinstance(own, bytearray) and np.shares_memory(np.frombuffer(own, np.uint8), grabbed)
+    for view in (grabbed[::-1], grabbed[1:], grabbed[:, :, ::-1], grabbed.transpose(1, 0, 2)):
+        payload = codec.raw_payload(view)  # not the buffer's bytes in their order: copied
+        assert isinstance(payload, bytes) and payload == np.ascontiguousarray(view).tobytes()
