@@ -127,6 +127,16 @@ def _identity_rig(width: int, height: int, focal: float, baseline: float) -> dic
     }
 
 
+def _timed_pair(scene, width: int, height: int):
+    """(left, right, disparity count, params, calibration, maps) of the timed scene upscaled to a size
+    (its disparity range scaled with it), behind an identity rig's rectification."""
+    left = cv2.resize(scene.left, (width, height), interpolation=cv2.INTER_CUBIC)
+    right = cv2.resize(scene.right, (width, height), interpolation=cv2.INTER_CUBIC)
+    count = int(np.ceil(scene.num_disparities * width / scene.left.shape[1] / 16)) * 16
+    calibration = _identity_rig(width, height, focal=1.4 * width, baseline=0.038)
+    return left, right, count, params_for_range(left, 0, count), calibration, stereo_maps(calibration)
+
+
 def timing_table(data: Path, repeat: int) -> bool:
     scene = load_middlebury_scene(data / "middlebury_stereo" / "cones")
     print("\nEnd-to-end time (rectify + SGBM + right-view check + speckle + median + fill + reproject)")
@@ -137,12 +147,7 @@ def timing_table(data: Path, repeat: int) -> bool:
     )
     all_ok = True
     for width, height in ((1280, 720), (2048, 1536)):
-        left = cv2.resize(scene.left, (width, height), interpolation=cv2.INTER_CUBIC)
-        right = cv2.resize(scene.right, (width, height), interpolation=cv2.INTER_CUBIC)
-        count = int(np.ceil(scene.num_disparities * width / scene.left.shape[1] / 16)) * 16
-        params = params_for_range(left, 0, count)
-        calibration = _identity_rig(width, height, focal=1.4 * width, baseline=0.038)
-        maps = stereo_maps(calibration)
+        left, right, count, params, calibration, maps = _timed_pair(scene, width, height)
         grey_left, grey_right = (
             cv2.cvtColor(left, cv2.COLOR_BGR2GRAY),
             cv2.cvtColor(right, cv2.COLOR_BGR2GRAY),
@@ -198,12 +203,7 @@ def stage_table(data: Path, rounds: int, width: int = 1280, height: int = 720) -
     from host.stereo.params import _grey, _sgbm_padded
 
     scene = load_middlebury_scene(data / "middlebury_stereo" / "cones")
-    left = cv2.resize(scene.left, (width, height), interpolation=cv2.INTER_CUBIC)
-    right = cv2.resize(scene.right, (width, height), interpolation=cv2.INTER_CUBIC)
-    count = int(np.ceil(scene.num_disparities * width / scene.left.shape[1] / 16)) * 16
-    params = params_for_range(left, 0, count)
-    calibration = _identity_rig(width, height, focal=1.4 * width, baseline=0.038)
-    maps = stereo_maps(calibration)
+    left, right, _, params, calibration, maps = _timed_pair(scene, width, height)
     rect_left, rect_right = rectify_pair(left, right, calibration, maps, grey_right=True)
     grey_left, grey_right = _grey(rect_left), _grey(rect_right)
     half = params.half_right_check(grey_left.size)
