@@ -11,13 +11,17 @@ Steps, as the gantry and field rigs do them:
 3. **SGBM** (3-way mode, grey images, P1/P2 = 8/32 x block area) left-to-right and right-to-left
    (the right view is matched as the mirrored problem), then a **left-right consistency check**
    (|d_L(x) - d_R(x - d_L)| <= 1 px), **speckle filtering** (small disconnected disparity islands
-   removed) and a **median filter** on the valid pixels, fused on one int16 map. SGBM gives up on
+   removed) and a **median filter** on the valid pixels, fused on one int16 map (the median is taken
+   on its uint16 offsets from the invalid value: the float median's very values at a third of its
+   cost). SGBM gives up on
    the first minDisparity + numDisparities columns: a pair with minDisparity > 0 is first shifted by
    it (those columns cannot match anyway), and below 0.5 MP both views are padded on the left by
    numDisparities. Above 0.5 MP the left view is matched at full size *unpadded*; the right view and
    the left edge strip come from the half-size pair (1/8 of the cost each; the check then takes a
-   2 px tolerance): 1.20x the bare SGBM call instead of 1.34x, with the same bad-pixel rates on the
-   native Middlebury scenes (bench/stereo_bench.py prints the upscaled ones too). This is the "raw"
+   2 px tolerance), with the same bad-pixel rates on the native Middlebury scenes (bench/stereo_bench.py
+   prints the upscaled ones too, and each stage's CPU beside the bare SGBM call: at 1280x720 the
+   half-size right view costs 0.18 of it, the strip 0.04, rectification, check, filters, filling and
+   reprojection 0.25 together; end to end 1.45-1.50x in CPU seconds on a loaded 2-core machine). This is the "raw"
    disparity: sparse, with the invalid pixels marked. Without a depth range the search is estimated
    from a coarse match of the pair (``estimate_disparity_range``).
 4. **Hole filling** by a multi-level mean filter: starting from a large window and halving it down to
