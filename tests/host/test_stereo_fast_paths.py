@@ -85,15 +85,31 @@ def _fill_reference(disparity: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return out.astype(np.float32)
 
 
-def test_fill_by_box_filters_and_integrals_equals_the_definition():
+def test_fill_by_distance_and_integrals_equals_the_definition():
     rng = np.random.default_rng(5)
     disparity = (rng.integers(16, 60 * 16, (70, 90)) / 16.0).astype(np.float32)  # 1/16 px steps
     valid = rng.random((70, 90)) > 0.25
-    valid[10:60, 20:75] = False  # a wide hole: its centre needs windows past 31 (the integral levels)
+    valid[10:60, 20:75] = False  # a wide hole: its centre needs windows past 31
+    valid[:, :9] = False  # an edge strip (as SGBM leaves): windows clipped at the border
+    valid[:4, :] = False
     filled = fill_disparity_holes(np.where(valid, disparity, np.nan), valid)
     reference = _fill_reference(disparity, valid)
     np.testing.assert_allclose(filled, reference, rtol=1e-6)
     assert np.array_equal(filled[valid], disparity[valid])
+
+
+def test_holes_beyond_the_largest_window_take_the_mean_of_every_valid_pixel():
+    disparity = np.full((40, 50), 10.0, np.float32)
+    disparity[:, 25:] = 30.0
+    valid = np.ones((40, 50), bool)
+    valid[10:30, 15:35] = False  # its centre is 10 px from any valid pixel; max_window 7 reaches 3
+    filled = fill_disparity_holes(np.where(valid, disparity, np.nan), valid, max_window=7)
+    reference = _fill_reference(disparity, valid)
+    near = np.zeros_like(valid)
+    near[7:33, 12:38] = True
+    near[13:27, 18:32] = False  # the holes within 3 px of a valid pixel
+    np.testing.assert_allclose(filled[near & ~valid], reference[near & ~valid], rtol=1e-6)
+    assert np.allclose(filled[13:27, 18:32], disparity[valid].mean())
 
 
 def test_dense_reprojection_equals_opencv_where_it_keeps_points():
