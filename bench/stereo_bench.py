@@ -186,13 +186,16 @@ def timing_table(data: Path, repeat: int) -> bool:
     return all_ok
 
 
-def _median_cpu_ms(run, rounds: int) -> float:
-    times = []
+def _cpu_rounds(stages: list, rounds: int) -> list[list[float]]:
+    """CPU milliseconds of each stage in each round, the stages taking turns within a round (a load
+    spike then hits one round of every stage, not every round of one stage)."""
+    times: list[list[float]] = [[] for _ in stages]
     for _ in range(rounds):
-        cpu = time.process_time()
-        run()
-        times.append(time.process_time() - cpu)
-    return statistics.median(times) * 1e3
+        for i, (_, run) in enumerate(stages):
+            cpu = time.process_time()
+            run()
+            times[i].append((time.process_time() - cpu) * 1e3)
+    return times
 
 
 def stage_table(data: Path, rounds: int, width: int = 1280, height: int = 720) -> None:
@@ -243,12 +246,14 @@ def stage_table(data: Path, rounds: int, width: int = 1280, height: int = 720) -
         ("hole filling", lambda: fill_disparity_holes(disparity, valid, params.fill_max_window)),
         ("reprojection + colours", lambda: disparity_to_points(filled, ones, q, rect_left, (0.002, 100.0))),
     ]
-    print(f"\nWhere the CPU goes at {width}x{height} (ms, all threads, median of {rounds} rounds)")
-    bare = None
-    for name, run in stages:
-        ms = _median_cpu_ms(run, rounds)
-        bare = bare or ms
-        print(f"  {name:<40s} {ms:8.1f} ms  {ms / bare:5.2f} of bare")
+    print(
+        f"\nWhere the CPU goes at {width}x{height} (ms, all threads, median of {rounds} interleaved"
+        " rounds; share = median of each round's stage / bare SGBM)"
+    )
+    times = _cpu_rounds(stages, rounds)
+    for (name, _), stage in zip(stages, times, strict=True):
+        share = statistics.median(t / b for t, b in zip(stage, times[0], strict=True))
+        print(f"  {name:<40s} {statistics.median(stage):8.1f} ms  {share:5.2f} of bare")
 
 
 def main() -> int:

@@ -26,8 +26,9 @@ Steps, as the gantry and field rigs do them:
    from a coarse match of the pair (``estimate_disparity_range``).
 4. **Hole filling** by a multi-level mean filter: starting from a large window and halving it down to
    3x3, every invalid pixel takes the mean of the valid disparities in its window, so the finest
-   window that sees valid neighbours wins (box filters up to 31x31, integral images beyond). The
-   result is 100 % dense.
+   window that sees valid neighbours wins (that window comes from each hole's chessboard distance
+   to the nearest valid pixel, one distance transform; its mean from integral images). The result
+   is 100 % dense.
 5. **Reprojection** (only of the pixels kept; image-sized planes when most are) with the rectified Q to metres in the rectified left camera frame, a depth cut
    (the field rig kept 0.002-0.8 m), a coloured PLY (``host.cloud.write_ply``) and a false-colour
    disparity PNG.
