@@ -107,10 +107,10 @@ def measure(
 ) -> tuple[float, float]:
     """(frames per wall second, frames per CPU second of the whole process: agent, Zenoh and host
     threads) from the first send to the last frame the host took (and checked)."""
-    # a ring drops the oldest sample when the host falls behind; the SHM rows' puts outrun it, so
-    # they take a FIFO (its back-pressure is the SHM pool running dry and the put waiting)
-    channel = zenoh.handlers.FifoChannel(16) if "shm" in key else zenoh.handlers.RingChannel(16)
-    sub = host.declare_subscriber(key, channel)
+    # a bounded FIFO, not a ring: a ring drops the oldest sample whenever the host thread is starved
+    # (a loaded machine), which ends the round; a full FIFO holds Zenoh's receiver back instead, and
+    # that back-pressure reaches the agent's BLOCK puts (or, for the SHM rows, its pool)
+    sub = host.declare_subscriber(key, zenoh.handlers.FifoChannel(16))
     time.sleep(0.3)  # let the subscription propagate
     result: dict = {}
     thread = threading.Thread(target=consume, args=(sub, n, decode, verify, result), daemon=True)
