@@ -144,8 +144,7 @@ def _filtered(fixed_left: np.ndarray, valid: np.ndarray, params: StereoParams, p
     invalid_fixed = (params.min_disparity - 1) * 16
     # speckles: islands of similar disparity smaller than ~1/4000 of the image
     speckle_size = params.speckle_size or max(50, pixels // 4000)
-    checked = np.full(fixed_left.shape, invalid_fixed, np.int16)
-    np.copyto(checked, fixed_left, where=valid)
+    checked = np.where(valid, fixed_left, np.int16(invalid_fixed))  # one pass, int16
     cv2.filterSpeckles(checked, invalid_fixed, speckle_size, int(params.speckle_range * 16))
     valid = checked > invalid_fixed
     # offsets from the invalid value, 0 = invalid: modulo 2**16, exact since every value lies in
