@@ -21,7 +21,7 @@ Steps, as the gantry and field rigs do them:
    2 px tolerance), with the same bad-pixel rates on the native Middlebury scenes (bench/stereo_bench.py
    prints the upscaled ones too, and each stage's CPU beside the bare SGBM call: at 1280x720 the
    half-size right view costs 0.18 of it, the strip 0.04, rectification, check, filters, filling and
-   reprojection 0.25 together; end to end 1.45-1.50x in CPU seconds on a loaded 2-core machine). This is the "raw"
+   reprojection ~0.2 together; end to end 1.40-1.50x in CPU seconds on a loaded 2-core machine). This is the "raw"
    disparity: sparse, with the invalid pixels marked. Without a depth range the search is estimated
    from a coarse match of the pair (``estimate_disparity_range``).
 4. **Hole filling** by a multi-level mean filter: starting from a large window and halving it down to
