@@ -85,15 +85,31 @@ def _fill_reference(disparity: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return out.astype(np.float32)
 
 
-def test_fill_by_box_filters_and_integrals_equals_the_definition():
+def test_fill_by_distance_and_integrals_equals_the_definition():
     rng = np.random.default_rng(5)
     disparity = (rng.integers(16, 60 * 16, (70, 90)) / 16.0).astype(np.float32)  # 1/16 px steps
     valid = rng.random((70, 90)) > 0.25
-    valid[10:60, 20:75] = False  # a wide hole: its centre needs windows past 31 (the integral levels)
+    valid[10:60, 20:75] = False  # a wide hole: its centre needs windows past 31
+    valid[:, :9] = False  # an edge strip (as SGBM leaves): windows clipped at the border
+    valid[:4, :] = False
     filled = fill_disparity_holes(np.where(valid, disparity, np.nan), valid)
     reference = _fill_reference(disparity, valid)
     np.testing.assert_allclose(filled, reference, rtol=1e-6)
     assert np.array_equal(filled[valid], disparity[valid])
+
+
+def test_holes_beyond_the_largest_window_take_the_mean_of_every_valid_pixel():
+    disparity = np.full((40, 50), 10.0, np.float32)
+    disparity[:, 25:] = 30.0
+    valid = np.ones((40, 50), bool)
+    valid[10:30, 15:35] = False  # its centre is 10 px from any valid pixel; max_window 7 reaches 3
+    filled = fill_disparity_holes(np.where(valid, disparity, np.nan), valid, max_window=7)
+    reference = _fill_reference(disparity, valid)
+    near = np.zeros_like(valid)
+    near[7:33, 12:38] = True
+    near[13:27, 18:32] = False  # the holes within 3 px of a valid pixel
+    np.testing.assert_allclose(filled[near & ~valid], reference[near & ~valid], rtol=1e-6)
+    assert np.allclose(filled[13:27, 18:32], disparity[valid].mean())
 
 
 def test_dense_reprojection_equals_opencv_where_it_keeps_points():
@@ -153,3 +169,27 @@ def test_the_edge_strip_and_the_shift_agree_with_the_disparity_they_find(minimum
     result = compute_disparity(left, right, params, fill=True)
     assert np.isfinite(result.filled).all()
     assert np.mean(np.abs(result.filled[8:-8, d + 8 : -8] - d) <= 1.0) > 0.97
+
+
+@pytest.mark.parametrize("minimum", [-8, 0, 37])
+def test_the_fixed_point_median_equals_the_float_median(minimum):
+    """The median of the uint16 offsets from the invalid value is the float median of the pixels."""
+    from host.stereo.disparity import _filtered
+
+    rng = np.random.default_rng(11)
+    params = StereoParams(min_disparity=minimum, num_disparities=64, speckle_size=20)
+    invalid = (minimum - 1) * 16
+    smooth = cv2.GaussianBlur(rng.uniform(0, 64 * 16, (90, 120)).astype(np.float32), (0, 0), 6)
+    fixed = (invalid + 16 + np.round(smooth + rng.normal(0, 6, smooth.shape))).astype(np.int16)
+    fixed[rng.random(fixed.shape) < 0.2] = invalid
+    valid = fixed > invalid
+    disparity, kept = _filtered(fixed, valid, params, fixed.size)
+    # the reference: speckles on the int16 map, then the float median where it is a valid disparity
+    checked = np.where(valid, fixed, np.int16(invalid)).astype(np.int16)
+    cv2.filterSpeckles(checked, invalid, 20, int(params.speckle_range * 16))
+    as_float = checked.astype(np.float32) / 16
+    median = cv2.medianBlur(as_float, 5)
+    expected = np.where(median >= minimum, median, as_float)
+    expected[checked <= invalid] = np.nan
+    assert np.array_equal(kept, checked > invalid) and kept.mean() > 0.5
+    np.testing.assert_array_equal(disparity, expected)
