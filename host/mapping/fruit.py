@@ -51,6 +51,9 @@ class Fruit:
     trustworthy: bool = True
     reasons: list[str] = field(default_factory=list)
     truth: dict[str, Any] | None = None
+    lab_cov: np.ndarray | None = field(default=None, repr=False)  # its map points' CIELAB covariance
+    tsdf_radius_m: float | None = None  # the fused map's radius, when the keyframes' depth replaced it
+    depth_fit: dict[str, Any] | None = None  # the keyframe-depth fit's record (host.mapping.fruit_depth)
 
     @property
     def volume_m3(self) -> float:
@@ -76,6 +79,18 @@ class Fruit:
             "truth_id": ""
             if self.truth is None
             else self.truth["id"],  # simulated runs: the matched true fruit
+            **self._depth_columns(),
+        }
+
+    def _depth_columns(self) -> dict[str, Any]:
+        """The fused map's radius and the keyframe-depth fit's support (empty: the map's radius stands)."""
+        d = self.depth_fit or {}
+        return {
+            "map_radius_mm": "" if self.tsdf_radius_m is None else round(self.tsdf_radius_m * 1000, 2),
+            "depth_views": d.get("views", ""),
+            "depth_rays": d.get("points", ""),
+            "depth_coverage": d.get("coverage", ""),
+            "depth_passes": d.get("passes", ""),
         }
 
 
@@ -246,6 +261,7 @@ def find_fruit(
     candidate = _mahalanobis2(lab_pts, mean, cov) > 16.0
     info: dict[str, Any] = {
         "foliage_lab_mean": mean.round(1).tolist(),
+        "foliage_lab_cov": cov.round(2).tolist(),
         "candidate_points": int(candidate.sum()),
     }
     if candidate.sum() < opt["min_points"]:
@@ -263,7 +279,9 @@ def find_fruit(
         c, r, inl = fit
         q = pts[idx[inl]]
         rms = float(np.sqrt(np.mean((np.linalg.norm(q - c, axis=1) - r) ** 2)))
-        f = Fruit(c, r, int(inl.sum()), rms, _coverage(q, c), lab_pts[idx[inl]].mean(0).round(1).tolist())
+        f_lab = lab_pts[idx[inl]]
+        f = Fruit(c, r, int(inl.sum()), rms, _coverage(q, c), f_lab.mean(0).round(1).tolist(),
+                  lab_cov=np.cov(f_lab.T) + np.eye(3))  # fmt: skip
         why = _judge(f, _free_radius(q, c), opt)
         if why:
             rejected[why] += 1

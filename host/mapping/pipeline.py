@@ -14,7 +14,7 @@ import structlog
 from tqdm import tqdm
 
 from agent.errors import ReconstructionError
-from host.mapping import evaluate, fruit, fusion, plants, trajectory_checks
+from host.mapping import evaluate, fruit, fruit_depth, fusion, plants, trajectory_checks
 from host.mapping.odometry import OdometryOptions, Tracker, close_loops, optimise
 
 log = structlog.get_logger("phenorig.mapping")
@@ -181,6 +181,10 @@ def map_frames(
         centres = np.array([f.centre for f in fruits]).reshape(-1, 3)
         for f, pid in zip(fruits, plants.assign_fruit(plant_results, centres), strict=True):
             f.plant = pid
+    with timer("fruit_depth"):
+        colour_model["depth_fit"] = fruit_depth.refine_radii(
+            fruits, traj.keyframes, tracker.K, to_row, colour_model, options.integrate_depth_max_m
+        )
     wall = time.perf_counter() - wall0
     summary = _summary(run, traj, times, loop, checks, octo, len(dense), raw_points, plant_results, fruits,
                        colour_model, row_info, timer, wall, metas)  # fmt: skip
@@ -195,6 +199,7 @@ def map_frames(
 
 MIN_EXPLAINED = 0.85  # fruit-coloured points on counted fruit; tuning seed 1 at a 30 % undercount: 0.70
 MAX_AT_BOUND = 0.2  # fruit whose radius sits at 23 or 30 mm: the points did not pin the radius down
+MAX_VOLUME_ERROR_PCT = 8.0  # issue 18's goal: a larger expected error is not vouched for
 
 
 def _fruit_checks(fruits: list, colour_model: dict[str, Any], bad_fruit: int) -> list[dict[str, Any]]:
@@ -218,7 +223,22 @@ def _fruit_checks(fruits: list, colour_model: dict[str, Any], bad_fruit: int) ->
     if not volume["passed"]:
         volume["why"] = (f"{100 * share:.0f} % of the fitted radii sit at the 23/30 mm bounds: the map does "
                          "not resolve the radius, volumes are uncertain")  # fmt: skip
-    return [support, missed, volume]
+    return [support, missed, volume, _volume_precision(colour_model.get("depth_fit") or {})]
+
+
+def _volume_precision(depth: dict[str, Any]) -> dict[str, Any]:
+    """The fruit seen from both aisles give two radii each: their spread is the run's own measure of how
+    well a radius is known, and the volume error it implies must be within the goal."""
+    expected = depth.get("expected_volume_error_pct")
+    check = {"check": "fruit_volume_precision", "passed": expected is not None and expected <= MAX_VOLUME_ERROR_PCT,
+             "limit_pct": MAX_VOLUME_ERROR_PCT, **depth}  # fmt: skip
+    if expected is None:
+        check["why"] = (f"only {depth.get('fruit_seen_from_both_sides', 0)} fruit seen from both sides: the "
+                        "radii's precision is unknown")  # fmt: skip
+    elif not check["passed"]:
+        check["why"] = (f"the two sides' radii of the same fruit differ by {depth['side_radius_spread_mm']} mm "
+                        f"(robust SD): ~{expected} % volume error expected, over {MAX_VOLUME_ERROR_PCT} %")  # fmt: skip
+    return check
 
 
 def _summary(run, traj, times, loop, checks, octo, n_dense, raw_points, plant_results, fruits, colour_model,
