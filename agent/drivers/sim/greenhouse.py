@@ -163,7 +163,11 @@ def _fruit_colour(rng) -> tuple[str, tuple]:
 
 
 def _trusses(rng, stem, height, plant_id, first_fruit_id) -> list[dict]:
+    """2-3 trusses of 2-6 fruit. No fruit enters another, of its own truss or of another truss of the
+    plant (fruit are solid; trusses at nearby heights used to interpenetrate: 39 pairs on seed 1, which
+    no counting can resolve)."""
     fruits, fid = [], first_fruit_id
+    on_plant: list[tuple[np.ndarray, float]] = []
     for truss in range(int(rng.integers(2, 4))):
         h = height * rng.uniform(0.15, 0.65)
         k = int(np.searchsorted(stem[:, 2], h))
@@ -177,9 +181,10 @@ def _trusses(rng, stem, height, plant_id, first_fruit_id) -> list[dict]:
                 a = az + rng.uniform(-0.9, 0.9)
                 dist = rng.uniform(0.035, 0.09)
                 c = anchor + np.array([dist * math.cos(a), dist * math.sin(a), rng.uniform(-0.09, 0.0)])
-                if all(np.linalg.norm(c - pc) > r + pr + 0.003 for pc, pr in placed):
+                if all(np.linalg.norm(c - pc) > r + pr + 0.003 for pc, pr in placed + on_plant):
                     placed.append((c, r))
                     break
+        on_plant += placed
         for c, r in placed:
             ripe_kind, ripe_rgb = (
                 (kind, _colour(rng, rgb, 0.05)) if rng.uniform() < 0.8 else _fruit_colour(rng)
