@@ -34,6 +34,23 @@ ACCEPT = {  # issue 18 acceptance (seed system's field figures in brackets)
 }
 
 
+_TRAJ = ["tracking", "loop_closure_drift", "trajectory_passes"]
+FLAGGED_BY = {  # the run's own checks that stand behind each figure: a failed one flags the figure
+    "trajectory_rmse_m": _TRAJ,
+    "fruit_count_error_pct": _TRAJ + ["fruit_support", "fruit_count_complete"],
+    "fruit_volume_error_pct": _TRAJ + ["fruit_volume", "fruit_volume_precision"],
+    "plant_height_error_pct": _TRAJ,
+    "canopy_width_error_pct": _TRAJ,
+    "plant_volume_error_pct": _TRAJ + ["plant_volume"],
+}
+
+
+def flagged(summary: dict) -> dict[str, bool]:
+    """Per acceptance figure: does the run itself say it is not to be trusted?"""
+    failed = {c["check"] for c in summary["quality"]["checks"] if not c["passed"]}
+    return {key: bool(failed & set(checks)) for key, checks in FLAGGED_BY.items()}
+
+
 def run_seed(seed: int, args) -> dict:
     from agent.drivers.sim.greenhouse import GreenhouseScene
     from host.mapping import MappingOptions, map_frames
@@ -76,6 +93,7 @@ def run_seed(seed: int, args) -> dict:
         "trajectory_check": _trajectory_check(s),
         "timing_s": s["timing_s"],
         "fruit_model": s["colour_model"],
+        "flagged": flagged(s),
         "wall_s": round(wall, 1),
     }  # fmt: skip
 
@@ -98,12 +116,25 @@ def _trajectory_lines(r: dict) -> None:
     print(f"  CPU: {cpu['cpu_s']} s (all threads) = {cpu['realtime_ratio_cpu']:.3f}x real time; {steps}")
 
 
+def _cell(r: dict, key: str, target: float) -> str:
+    v, flag = r[key], r.get("flagged", {}).get(key, False)
+    mark = "F" if flag else ("!" if v is not None and v > target else " ")
+    return f"{_fmt(v):>9}{mark}"
+
+
 def _fmt(v, nd=3):
     return "n/a" if v is None else f"{v:.{nd}f}" if isinstance(v, float) else str(v)
 
 
-def _print_fruit_trust(f: dict) -> None:
-    """Volume error split by the run's own per-fruit verdict (issue 18f): what it vouches for vs flags."""
+def _print_fruit_trust(f: dict, model: dict) -> None:
+    """Volume error split by the run's own per-fruit verdict (issue 18f): what it vouches for vs flags;
+    the keyframe-depth fit's run-level evidence (the two sides' radii) against the true volume error."""
+    d = model.get("depth_fit") or {}
+    if d:
+        print(f"  fruit radius from keyframe depth: {d.get('fruit_refitted')} of {d.get('fruit')} refitted; "
+              f"{d.get('fruit_seen_from_both_sides')} seen from both sides, their radii differ by "
+              f"{_fmt(d.get('side_radius_spread_mm'), 2)} mm (robust SD): expected volume error "
+              f"{_fmt(d.get('expected_volume_error_pct'), 1)} %, true {_fmt(f['volume_error_pct'], 1)} %")  # fmt: skip
     if "fruit_matched_trustworthy" in f:
         print(f"  fruit volume: {_fmt(f['volume_error_trustworthy_pct'], 1)} % on the {f['fruit_matched_trustworthy']} "
               f"trustworthy matched fruit, {_fmt(f['volume_error_flagged_pct'], 1)} % on the "
@@ -120,7 +151,7 @@ def report(rows: list[dict], args) -> None:
         print(f"  fruit: {f['fruit_found']} found / {f['fruit_visible']} visible / {f['fruit_true']} true; "
               f"{f['fruit_matched']} matched, {f['fruit_false']} false, {f['fruit_missed_visible']} missed; "
               f"radius error {_fmt(f['radius_error_mm'], 2)} mm")  # fmt: skip
-        _print_fruit_trust(f)
+        _print_fruit_trust(f, r["fruit_model"])
         p = r["plants"]
         print(f"  plants: {p['plants_found']} found / {p['plants_true']} true, {p['plants_scored']} scored")
         o = r["octomap"]
@@ -136,14 +167,14 @@ def report(rows: list[dict], args) -> None:
               f"real time ({sp['ms_per_frame']} ms/frame); {shares}; sim rendering {t['reading_frames']} s "
               "(not counted)")  # fmt: skip
         _trajectory_lines(r)
-    print("\nfigure                      target     seed system   " + "  ".join(f"seed {r['seed']:>4}" for r in rows)
-          + "      mean  met")  # fmt: skip
+    print("\nfigure                      target     seed system   " + "  ".join(f"seed {r['seed']:>5}" for r in rows)
+          + "      mean  met   (F: the run flags it; !: over the goal and not flagged)")  # fmt: skip
     for key, (target, seed_fig) in ACCEPT.items():
         vals = [r[key] for r in rows]
         good = [v for v in vals if v is not None]
         mean = float(np.mean(good)) if good else None
         met = mean is not None and mean <= target and len(good) == len(vals)
-        print(f"{key:<27} <= {target:<7g} {seed_fig:<13} " + "  ".join(f"{_fmt(v):>9}" for v in vals)
+        print(f"{key:<27} <= {target:<7g} {seed_fig:<13} " + "  ".join(_cell(r, key, target) for r in rows)
               + f"  {_fmt(mean):>8}  {'yes' if met else 'NO'}")  # fmt: skip
     speeds = [r["speed"]["realtime_ratio"] for r in rows]
     print(f"{'speed (x real time)':<27} {'report':<10} {'-':<13} " + "  ".join(f"{v:>9.3f}" for v in speeds))

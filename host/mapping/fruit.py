@@ -287,7 +287,9 @@ def find_fruit(
             rejected[why] += 1
             continue
         fruits.append(f)
+    n_fits = len(fruits)
     fruits = _merge_duplicates(fruits)
+    info["merged_or_wedged"] = n_fits - len(fruits)
     info.update(seeds=len(seeds), rejected_fits=rejected["sliver"] + rejected["radius"], rejected=rejected,
                 candidates_explained=_explained(pts[candidate], fruits))  # fmt: skip
     return fruits, info
@@ -314,18 +316,33 @@ def _merge_duplicates(fruits: list[Fruit], same: float = 0.8) -> list[Fruit]:
     Truss neighbours touch (centres >= r1 + r2 apart) and the fits are +-2 mm in radius (tuning seeds 1
     and 3), so two fits may interpenetrate by a few mm and still be two fruit: they are kept, neither's
     radius trusted. (At 0.9 x the sum, 20 of the 27 fruit missed on tuning seed 1 were neighbours dropped
-    that way; at 0.8 the count rose from 93 to 100 of 120 with no false fit.)"""
+    that way; at 0.8 the count rose from 93 to 100 of 120 with no false fit.) A fit that enters two or
+    more kept fruit is wedged into their gap (see :func:`_drop_wedged`)."""
     fruits = sorted(fruits, key=lambda f: -f.points)
     kept: list[Fruit] = []
     for f in fruits:
-        gaps = [(np.linalg.norm(f.centre - k.centre) / (f.radius_m + k.radius_m), k) for k in kept]
-        if any(g < same for g, _k in gaps):
-            continue
-        for _g, k in (x for x in gaps if x[0] < 1.0):
-            for a, b in ((f, k), (k, f)):
-                a.trustworthy = False
-                a.reasons.append(
-                    f"interpenetrates the fit at {np.round(b.centre, 3).tolist()}: radius uncertain"
-                )
-        kept.append(f)
+        if all(np.linalg.norm(f.centre - k.centre) / (f.radius_m + k.radius_m) >= same for k in kept):
+            kept.append(f)
+    kept = _drop_wedged(kept)
+    for i, f in enumerate(kept):
+        for k in kept[i + 1 :]:
+            if np.linalg.norm(f.centre - k.centre) / (f.radius_m + k.radius_m) < 1.0:
+                for a, b in ((f, k), (k, f)):
+                    a.trustworthy = False
+                    a.reasons.append(
+                        f"interpenetrates the fit at {np.round(b.centre, 3).tolist()}: radius uncertain"
+                    )
+    return kept
+
+
+def _drop_wedged(fruits: list[Fruit]) -> list[Fruit]:
+    """Drop fits that enter two or more other fits (least supported first): a sphere wedged into the gap
+    between counted fruit, fitted across their facing caps, is no fruit of its own. (With the simulated
+    fruit made solid: on tuning seed 1, over two RANSAC draws, 3 of the 5 false fits were wedged and no
+    true fruit was; report seed 12 had one true and one false wedged fit over the same two draws.)"""
+    kept = list(fruits)
+    for f in sorted(fruits, key=lambda f: f.points):
+        others = [k for k in kept if k is not f]
+        if sum(np.linalg.norm(f.centre - k.centre) / (f.radius_m + k.radius_m) < 1.0 for k in others) >= 2:
+            kept = others
     return kept
