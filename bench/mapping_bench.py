@@ -41,7 +41,7 @@ FLAGGED_BY = {  # the run's own checks that stand behind each figure: a failed o
     "fruit_volume_error_pct": _TRAJ + ["fruit_volume", "fruit_volume_precision"],
     "plant_height_error_pct": _TRAJ,
     "canopy_width_error_pct": _TRAJ,
-    "plant_volume_error_pct": _TRAJ + ["plant_volume"],
+    "plant_volume_error_pct": _TRAJ,  # (per plant: the figures are scored on the trusted plants only)
 }
 
 

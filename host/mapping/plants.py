@@ -172,22 +172,51 @@ def measure_plants(
             res.trustworthy = False
         out.append(res)
     _flag_gaps(out)
+    _flag_row_ends(out, pts)
     return out
 
 
-def _flag_gaps(plants: list[PlantResult], factor: float = 1.6, min_gap_m: float = 0.6) -> None:
+def _flag_gaps(
+    plants: list[PlantResult], factor: float = 1.6, min_gap_m: float = 0.6, narrow: float = 0.7
+) -> None:
     """A gap between found stems much wider than the row's pitch (its lower quartile of gaps) is a stem
-    missed: the plants either side of it may hold that plant's points, so their traits are not trusted."""
+    missed: the plants either side of it may hold that plant's points, so their traits are not trusted.
+    A gap much narrower than the pitch (under ``narrow`` x it: plants are set out at a pitch, the
+    simulator's at 0.42-0.58 m) holds a false stem (a low leaf or fruit in the stem band): it took points
+    from the plants either side, so those and the pair are not trusted. (Tuning seed 1: the plant beside
+    a stem found 0.24 m from the next at a 0.48 m pitch was 40 % short in volume, trusted.)"""
     if len(plants) < 3:
         return
     xs = np.array([p.stem_xy[0] for p in plants])
     gaps = np.diff(xs)
-    limit = max(min_gap_m, factor * float(np.percentile(gaps, 25)))
+    pitch = float(np.percentile(gaps, 25))
+    limit = max(min_gap_m, factor * pitch)
     for i in np.flatnonzero(gaps > limit):
         for p in (plants[i], plants[i + 1]):
             p.trustworthy = False
             p.reasons.append(f"a stem was probably missed beside it ({gaps[i]:.2f} m to the next, pitch "
-                             f"{np.percentile(gaps, 25):.2f} m): it may hold that plant's points")  # fmt: skip
+                             f"{pitch:.2f} m): it may hold that plant's points")  # fmt: skip
+    for i in np.flatnonzero(gaps < narrow * pitch):
+        for p in plants[max(i - 1, 0) : i + 3]:
+            p.trustworthy = False
+            p.reasons.append(f"stems {gaps[i]:.2f} m apart at x {xs[i]:.2f} m (pitch {pitch:.2f} m): one is "
+                             "probably false and took points from the plants beside it")  # fmt: skip
+
+
+def _flag_row_ends(plants: list[PlantResult], pts: np.ndarray, reach_m: float = 0.4) -> None:
+    """The row's canopy (points above 20 cm) going on further past the first or last stem than a leaf
+    reaches is a plant whose stem was not found: its points are in the end plant. (Report seed 11: the
+    canopy went on 0.65 m past the last stem, which came out 40 % over in volume, trusted; every other
+    row end of seeds 1, 11, 12, 21 went on 0.14-0.32 m.)"""
+    canopy = pts[pts[:, 2] > 0.2, 0]
+    if not plants or len(canopy) < 100:
+        return
+    lo, hi = np.percentile(canopy, [0.1, 99.9])
+    for plant, beyond in ((plants[0], plants[0].stem_xy[0] - lo), (plants[-1], hi - plants[-1].stem_xy[0])):
+        if beyond > reach_m:
+            plant.trustworthy = False
+            plant.reasons.append(f"the row's canopy goes on {beyond:.2f} m past it (a leaf reaches {reach_m} m): "
+                                 "a plant beyond it was probably missed and its points are in this one")  # fmt: skip
 
 
 def assign_fruit(plants: list[PlantResult], fruit_centres: np.ndarray) -> list[int | None]:
