@@ -99,10 +99,12 @@ def ray_sphere_range(rays: np.ndarray, c: np.ndarray, r: float) -> tuple[np.ndar
 
 def pixels_of(
     kf, K: np.ndarray, row_to_cam: np.ndarray, centre: np.ndarray, radius: float, lab_img: np.ndarray,
-    gate_m: float,
+    gate_m: float, others: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:  # fmt: skip
     """(rays, ranges, Lab) of the depth pixels in the fruit's projected disc whose range lies within
-    ``gate_m`` of the sphere; None when the fruit is not in the view."""
+    ``gate_m`` of the sphere and nearer it than any of the ``others`` (centres (n, 3) in the row frame,
+    radii): a ray that ends on a truss neighbour is the neighbour's. None when the fruit is not in the
+    view."""
     c = row_to_cam[:3, :3] @ centre + row_to_cam[:3, 3]
     if c[2] < 0.15:
         return None
@@ -125,6 +127,9 @@ def pixels_of(
     rays, ranges = d / norm[:, None], z * norm
     expected, cos_inc = ray_sphere_range(rays, c, radius)
     near = (cos_inc > 0) & (np.abs(ranges - expected) < gate_m)
+    for oc, orad in zip(*(others or ((), ())), strict=True):
+        t_o, cos_o = ray_sphere_range(rays, row_to_cam[:3, :3] @ oc + row_to_cam[:3, 3], orad)
+        near &= ~((cos_o > 0) & (np.abs(ranges - t_o) < np.abs(ranges - expected)))
     return rays[near], ranges[near], lab_img[vv[near], uu[near]]
 
 
@@ -134,11 +139,17 @@ def gather_views(
 ) -> list[list[View]]:  # fmt: skip
     """Per fruit, the views of the keyframes that see it (colour- and range-gated pixels)."""
     import cv2
+    from scipy.spatial import cKDTree
 
     views: list[list[View]] = [[] for _ in fruits]
     if not fruits:
         return views
     centres = np.array([f.centre for f in fruits])
+    radii = np.array([f.radius_m for f in fruits])
+    close = cKDTree(centres).query_ball_point(centres, 2 * RADIUS_BOUNDS_M[1] + 0.01)
+    others = [
+        (centres[[j for j in c if j != i]], radii[[j for j in c if j != i]]) for i, c in enumerate(close)
+    ]
     for k, kf in enumerate(keyframes):
         row_to_cam = np.linalg.inv(to_row @ kf.pose)
         z = centres @ row_to_cam[2, :3] + row_to_cam[2, 3]
@@ -147,7 +158,7 @@ def gather_views(
             continue
         lab_img = cv2.cvtColor(np.ascontiguousarray(kf.color), cv2.COLOR_RGB2LAB).astype(float)
         for i in seen:
-            got = pixels_of(kf, K, row_to_cam, centres[i], fruits[i].radius_m, lab_img, gate_m)
+            got = pixels_of(kf, K, row_to_cam, centres[i], fruits[i].radius_m, lab_img, gate_m, others[i])
             if got is None:
                 continue
             rays, ranges, lab_px = got
