@@ -12,7 +12,7 @@ a Huber loss and grazing rays (incidence over 75 deg, where stereo depth mixes w
 out. Consecutive keyframes agree to ~1.4 mm at a fruit, but the vehicle's two passes (one from each
 aisle) disagree by ~11 mm (tuning seed 1, against the true poses): each pass (a run of consecutive
 keyframes) gets its own translation under a loose prior (``PASS_SIGMA_M``), so the passes' offset does
-not become radius. (Measured per fruit on tuning seed 1, matched fruit: map fit |radius error| 1.35 mm;
+not become radius. (Measured per fruit on tuning seed 1 before the simulator's fruit were made solid, matched fruit: map fit |radius error| 1.35 mm;
 all views with the estimated poses 1.53 mm; one offset per view 1.38 mm; one per pass 1.09 mm; with the
 true poses and no offsets 0.81 mm. A local ICP of the passes' foliage recovered the offset along the row
 and up, not across it, and was dropped.)
