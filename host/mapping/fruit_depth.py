@@ -343,18 +343,26 @@ def _side_difference(vs: list[View], f) -> float | None:
     return fits[0].radius_m - fits[1].radius_m
 
 
+UNEXPLAINED_BIAS_M = 0.00043  # radius bias with the true poses on tuning seed 1 (-0.43 mm), cause not found
+
+
 def _side_spread(diffs: list[float]) -> dict[str, Any]:
     """Robust spread of the two sides' radius difference, and the volume error it implies: each side's
     radius error is spread / sqrt(2), and the joint fit was found no better (tuning seed 1: spread 1.47 mm,
-    implied |error| 1.04 mm, true 1.09 mm), so mean |volume error| ~ 3 * 0.8 * (spread / sqrt(2)) / r."""
+    implied |error| 1.04 mm, true 1.09 mm). The spread cannot see a bias both sides share, and one remains
+    (-0.2 to -0.7 mm even with the true poses; docs/mapping.md): its tuning-seed size is added, so the mean
+    |volume error| ~ 3 * (0.8 * spread / sqrt(2) + bias) / r. (Without it, seed 14 at 640x480 read 4.8 %
+    expected for 10.0 % true.)"""
     if len(diffs) < 5:
         return {"fruit_seen_from_both_sides": len(diffs)}
     d = np.asarray(diffs)
     spread = 1.4826 * float(np.median(np.abs(d - np.median(d))))
-    expected = 3 * math.sqrt(2 / math.pi) * spread / math.sqrt(2) / float(np.mean(RADIUS_BOUNDS_M))
+    radius_error = math.sqrt(2 / math.pi) * spread / math.sqrt(2) + UNEXPLAINED_BIAS_M
+    expected = 3 * radius_error / float(np.mean(RADIUS_BOUNDS_M))
     return {
         "fruit_seen_from_both_sides": len(diffs),
         "side_radius_spread_mm": round(1000 * spread, 2),
         "side_radius_bias_mm": round(1000 * float(np.median(d)), 2),
+        "unexplained_bias_mm": 1000 * UNEXPLAINED_BIAS_M,
         "expected_volume_error_pct": round(100 * expected, 1),
     }

@@ -121,9 +121,10 @@ def test_a_fruit_no_keyframe_sees_whole_keeps_the_map_radius_and_is_flagged(scen
 
 
 def test_the_run_check_reads_the_sides_radii_against_each_other():
-    tight = fruit_depth._side_spread(list(np.random.default_rng(1).normal(0, 0.0004, 40)))
+    tight = fruit_depth._side_spread(list(np.random.default_rng(1).normal(0, 0.0003, 40)))
     loose = fruit_depth._side_spread(list(np.random.default_rng(1).normal(0, 0.002, 40)))
-    assert _volume_precision(tight)["passed"] and tight["expected_volume_error_pct"] < 4
+    # 0.3 mm of spread: 0.17 mm of radius error, plus the 0.43 mm bias the spread cannot see
+    assert _volume_precision(tight)["passed"] and 6 < tight["expected_volume_error_pct"] < 8
     check = _volume_precision(loose)
     assert not check["passed"] and "volume error expected" in check["why"]
     few = _volume_precision(fruit_depth._side_spread([0.001, 0.0]))
