@@ -215,7 +215,8 @@ def _fruit_checks(fruits: list, colour_model: dict[str, Any], bad_fruit: int) ->
               "candidates_explained": explained, "limit": MIN_EXPLAINED}  # fmt: skip
     if not missed["passed"]:
         missed["why"] = (f"only {100 * explained:.0f} % of the fruit-coloured points lie on a counted fruit: "
-                         "fruit were missed, the count is low")  # fmt: skip
+                         "fruit were missed (the count is low) or other surfaces carry fruit colours")  # fmt: skip
+        # the two are not told apart: seed 14 at 640x480 read 63 % with no fruit missed (5 false fits)
     at_bound = [f for f in fruits if min(abs(f.radius_m - b) for b in fruit.RADIUS_BOUNDS_M) < 2e-4]
     share = len(at_bound) / max(len(fruits), 1)
     volume = {"check": "fruit_volume", "passed": bool(fruits) and share <= MAX_AT_BOUND,
