@@ -51,6 +51,9 @@ class Fruit:
     trustworthy: bool = True
     reasons: list[str] = field(default_factory=list)
     truth: dict[str, Any] | None = None
+    lab_cov: np.ndarray | None = field(default=None, repr=False)  # its map points' CIELAB covariance
+    tsdf_radius_m: float | None = None  # the fused map's radius, when the keyframes' depth replaced it
+    depth_fit: dict[str, Any] | None = None  # the keyframe-depth fit's record (host.mapping.fruit_depth)
 
     @property
     def volume_m3(self) -> float:
@@ -76,6 +79,18 @@ class Fruit:
             "truth_id": ""
             if self.truth is None
             else self.truth["id"],  # simulated runs: the matched true fruit
+            **self._depth_columns(),
+        }
+
+    def _depth_columns(self) -> dict[str, Any]:
+        """The fused map's radius and the keyframe-depth fit's support (empty: the map's radius stands)."""
+        d = self.depth_fit or {}
+        return {
+            "map_radius_mm": "" if self.tsdf_radius_m is None else round(self.tsdf_radius_m * 1000, 2),
+            "depth_views": d.get("views", ""),
+            "depth_rays": d.get("points", ""),
+            "depth_coverage": d.get("coverage", ""),
+            "depth_passes": d.get("passes", ""),
         }
 
 
@@ -246,6 +261,7 @@ def find_fruit(
     candidate = _mahalanobis2(lab_pts, mean, cov) > 16.0
     info: dict[str, Any] = {
         "foliage_lab_mean": mean.round(1).tolist(),
+        "foliage_lab_cov": cov.round(2).tolist(),
         "candidate_points": int(candidate.sum()),
     }
     if candidate.sum() < opt["min_points"]:
@@ -263,13 +279,17 @@ def find_fruit(
         c, r, inl = fit
         q = pts[idx[inl]]
         rms = float(np.sqrt(np.mean((np.linalg.norm(q - c, axis=1) - r) ** 2)))
-        f = Fruit(c, r, int(inl.sum()), rms, _coverage(q, c), lab_pts[idx[inl]].mean(0).round(1).tolist())
+        f_lab = lab_pts[idx[inl]]
+        f = Fruit(c, r, int(inl.sum()), rms, _coverage(q, c), f_lab.mean(0).round(1).tolist(),
+                  lab_cov=np.cov(f_lab.T) + np.eye(3))  # fmt: skip
         why = _judge(f, _free_radius(q, c), opt)
         if why:
             rejected[why] += 1
             continue
         fruits.append(f)
+    n_fits = len(fruits)
     fruits = _merge_duplicates(fruits)
+    info["merged_or_wedged"] = n_fits - len(fruits)
     info.update(seeds=len(seeds), rejected_fits=rejected["sliver"] + rejected["radius"], rejected=rejected,
                 candidates_explained=_explained(pts[candidate], fruits))  # fmt: skip
     return fruits, info
@@ -296,18 +316,33 @@ def _merge_duplicates(fruits: list[Fruit], same: float = 0.8) -> list[Fruit]:
     Truss neighbours touch (centres >= r1 + r2 apart) and the fits are +-2 mm in radius (tuning seeds 1
     and 3), so two fits may interpenetrate by a few mm and still be two fruit: they are kept, neither's
     radius trusted. (At 0.9 x the sum, 20 of the 27 fruit missed on tuning seed 1 were neighbours dropped
-    that way; at 0.8 the count rose from 93 to 100 of 120 with no false fit.)"""
+    that way; at 0.8 the count rose from 93 to 100 of 120 with no false fit.) A fit that enters two or
+    more kept fruit is wedged into their gap (see :func:`_drop_wedged`)."""
     fruits = sorted(fruits, key=lambda f: -f.points)
     kept: list[Fruit] = []
     for f in fruits:
-        gaps = [(np.linalg.norm(f.centre - k.centre) / (f.radius_m + k.radius_m), k) for k in kept]
-        if any(g < same for g, _k in gaps):
-            continue
-        for _g, k in (x for x in gaps if x[0] < 1.0):
-            for a, b in ((f, k), (k, f)):
-                a.trustworthy = False
-                a.reasons.append(
-                    f"interpenetrates the fit at {np.round(b.centre, 3).tolist()}: radius uncertain"
-                )
-        kept.append(f)
+        if all(np.linalg.norm(f.centre - k.centre) / (f.radius_m + k.radius_m) >= same for k in kept):
+            kept.append(f)
+    kept = _drop_wedged(kept)
+    for i, f in enumerate(kept):
+        for k in kept[i + 1 :]:
+            if np.linalg.norm(f.centre - k.centre) / (f.radius_m + k.radius_m) < 1.0:
+                for a, b in ((f, k), (k, f)):
+                    a.trustworthy = False
+                    a.reasons.append(
+                        f"interpenetrates the fit at {np.round(b.centre, 3).tolist()}: radius uncertain"
+                    )
+    return kept
+
+
+def _drop_wedged(fruits: list[Fruit]) -> list[Fruit]:
+    """Drop fits that enter two or more other fits (least supported first): a sphere wedged into the gap
+    between counted fruit, fitted across their facing caps, is no fruit of its own. (With the simulated
+    fruit made solid: on tuning seed 1, over two RANSAC draws, 3 of the 5 false fits were wedged and no
+    true fruit was; report seed 12 had one true and one false wedged fit over the same two draws.)"""
+    kept = list(fruits)
+    for f in sorted(fruits, key=lambda f: f.points):
+        others = [k for k in kept if k is not f]
+        if sum(np.linalg.norm(f.centre - k.centre) / (f.radius_m + k.radius_m) < 1.0 for k in others) >= 2:
+            kept = others
     return kept
