@@ -4,9 +4,22 @@ A pot is a surface of revolution standing on the table: in the visual hull of ev
 (pot, soil, plant), its horizontal slices from the foot upwards are filled discs whose radius grows
 linearly (a cone frustum, or stays put: a cylinder) up to the rim. Above the rim the hull closes into
 the cone over the opening that no camera can carve, so the radius falls; leaves come higher up and
-are neither discs nor on the line. ``find_pot`` walks the slices from the bottom, takes the run of
-disc-like slices on one line, and puts the rim at its top. Its confidence figures (how round, how
-straight, how tall the run) go into the result's quality; a run that is not a pot is refused.
+are neither discs nor on the line.
+
+Each slice is measured as a circle by its wall, not by its area: the hull's field is followed out from
+the slice's centre along ``ANGLE_BINS`` directions to its first zero crossing (sub-voxel), and a circle
+is fitted to the crossings that agree with it. A leaf hanging over the side, or a wedge the masks
+failed to carve, takes a few directions and leaves the circle alone (an area or farthest-node measure
+was pulled by both: the rim was lost on a quarter of the varied scenes). ``support`` is the share of
+directions on the circle.
+
+``find_pot`` walks the slices up from the table, keeping those on one frustum line (a few unsupported
+slices may interrupt the wall), and puts the rim where the radius leaves the line; the rim height is
+refined to where the wall's line meets the falling cone above it. Its figures go into the result:
+``confidence`` is the share of the wall between the foot and the rim (directions x slices) that lies on
+the fitted frustum; ``line_rms_rel`` how straight the wall is; ``rim_narrowing`` how fast the hull
+narrows above the rim (a rim hidden under leaves does not). A bottom that is no pot is refused; a pot
+whose figures fall short of the bounds is returned with its ``problems`` (never trusted).
 
 Works in any unit (pose-less models are scaled by the pot itself).
 """
@@ -20,11 +33,26 @@ import numpy as np
 from agent.errors import ReconstructionError
 from host.dense import HullMesh
 
-__all__ = ["PotFit", "find_pot"]
+__all__ = ["PotFit", "SliceCircle", "find_pot", "pot_surface", "slice_circles"]
 
-MIN_ROUNDNESS = 0.8  # slice area / area of the circle through its farthest node
-MAX_LINE_RMS = 0.03  # radius residual of the frustum line, relative to the rim radius
+ANGLE_BINS = 90
+MIN_SLICE_SUPPORT = 0.5  # share of a slice's directions on its circle for it to count as pot wall
+MAX_WALL_GAP = 3  # unsupported slices tolerated inside the wall (a leaf over the side)
 MIN_SLICES = 6
+MIN_CONFIDENCE = 0.75  # share of the wall on the frustum: below it the pot is not trusted
+MAX_LINE_RMS = 0.015  # radius rms off the frustum line, relative to the rim radius (walls: 0.3-0.4 %)
+MIN_RIM_NARROWING = 0.5  # radius lost per height above a clear rim (cameras up to ~60 deg above it)
+MAX_FOOT_GAP_SLICES = 3  # the wall starts this many slices above the lowest one at most
+
+
+@dataclass(frozen=True)
+class SliceCircle:
+    """One horizontal slice of the hull measured as a circle by its wall."""
+
+    z: float
+    radius: float
+    centre: tuple[float, float]
+    support: float  # share of the directions whose wall lies on the circle
 
 
 @dataclass(frozen=True)
@@ -33,10 +61,12 @@ class PotFit:
     foot_z: float
     top_diameter: float
     centre_xy: tuple[float, float]
-    roundness: float  # mean over the pot's slices
+    roundness: float  # mean share of each wall slice's directions on its circle
     line_rms_rel: float
     slices: int
     problems: tuple[str, ...]
+    confidence: float = 1.0  # share of the wall (directions x slices, foot to rim) on the frustum
+    rim_narrowing: float = 0.0  # radius the hull loses per unit of height above the rim
 
     @property
     def confident(self) -> bool:
@@ -51,91 +81,204 @@ class PotFit:
             "roundness": round(self.roundness, 4),
             "line_rms_rel": round(self.line_rms_rel, 4),
             "slices": self.slices,
+            "confidence": round(self.confidence, 4),
+            "rim_narrowing": round(self.rim_narrowing, 3),
             "confident": self.confident,
             "problems": list(self.problems),
         }
 
 
-def _slices(hull: HullMesh):
+# ---------------------------------------------------------------------------------------- slices
+
+_DIRECTIONS = np.linspace(-np.pi, np.pi, ANGLE_BINS, endpoint=False) + np.pi / ANGLE_BINS
+_UNIT = np.column_stack([np.cos(_DIRECTIONS), np.sin(_DIRECTIONS)])
+
+
+def _wall_crossings(layer: np.ndarray, centre_ij: np.ndarray, step: float = 0.25) -> np.ndarray:
+    """Distance (in nodes) from ``centre_ij`` to the first zero crossing of ``layer`` along every
+    direction (linear between samples); nan where the ray leaves the grid without one."""
+    from scipy.ndimage import map_coordinates
+
+    reach = float(np.hypot(*layer.shape))
+    radii = np.arange(0.0, reach, step)
+    coords = centre_ij[:, None, None] + _UNIT.T[:, :, None] * radii[None, None, :]  # (2, bins, samples)
+    values = map_coordinates(layer, coords.reshape(2, -1), order=1, mode="constant", cval=-1.0)
+    values = values.reshape(ANGLE_BINS, len(radii))
+    outside = values <= 0
+    first = np.where(outside.any(axis=1), outside.argmax(axis=1), -1)
+    out = np.full(ANGLE_BINS, np.nan)
+    ok = first > 0
+    rows = np.nonzero(ok)[0]
+    before, after = values[rows, first[ok] - 1], values[rows, first[ok]]
+    fraction = before / np.maximum(before - after, 1e-12)
+    out[ok] = radii[first[ok] - 1] + fraction * step
+    return out
+
+
+def _circle_through(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least-squares (algebraic) circle through 2-D points: centre and radius."""
+    design = np.column_stack([2 * points, np.ones(len(points))])
+    target = (points**2).sum(axis=1)
+    (cx, cy, c), *_ = np.linalg.lstsq(design, target, rcond=None)
+    return np.array([cx, cy]), float(np.sqrt(max(c + cx * cx + cy * cy, 0.0)))
+
+
+def _slice_circle(layer: np.ndarray, spacing: float) -> tuple[np.ndarray, float, float] | None:
+    """(centre in nodes, radius in nodes, support) of one slice's field, or None when it holds too
+    little to be a wall. Three rounds: crossings from the centre, circle through those that agree
+    with their median, the centre moved to it."""
+    inside = layer > 0
+    if inside.sum() < 12:
+        return None
+    centre = np.argwhere(inside).mean(axis=0)
+    radius, support = 0.0, 0.0
+    for _ in range(3):
+        if layer[tuple(np.round(centre).astype(int))] <= 0:
+            return None  # the centre is outside: a ring or a crescent, not a disc
+        crossings = _wall_crossings(layer, centre)
+        valid = np.isfinite(crossings)
+        if valid.sum() < ANGLE_BINS // 3:
+            return None
+        median = float(np.median(crossings[valid]))
+        tolerance = max(1.5, 0.05 * median)  # in nodes
+        agree = valid & (np.abs(crossings - median) <= tolerance)
+        if agree.sum() < 8:
+            return None
+        points = centre + _UNIT[agree] * crossings[agree, None]
+        centre, radius = _circle_through(points)
+        if not (0 <= centre[0] < layer.shape[0] and 0 <= centre[1] < layer.shape[1]):
+            return None
+        support = float(agree.mean())
+    return centre, radius, support
+
+
+def slice_circles(hull: HullMesh) -> list[SliceCircle | None]:
+    """Every horizontal slice of the hull's field as a circle (None: too little to measure)."""
     grid = hull.grid
-    inside = grid.field > 0
-    xy = grid.origin[:2] + grid.spacing * np.stack(
-        np.meshgrid(np.arange(inside.shape[0]), np.arange(inside.shape[1]), indexing="ij"), axis=-1
-    )
-    z = grid.origin[2] + grid.spacing * np.arange(inside.shape[2])
-    rows = []
-    for k in range(inside.shape[2]):
-        layer = inside[:, :, k]
-        n = int(layer.sum())
-        if n < 4:
-            rows.append((z[k], 0.0, 0.0, np.zeros(2)))
+    out: list[SliceCircle | None] = []
+    for k in range(grid.field.shape[2]):
+        fit = _slice_circle(np.asarray(grid.field[:, :, k], np.float64), grid.spacing)
+        if fit is None:
+            out.append(None)
             continue
-        members = xy[layer]
-        centre = members.mean(axis=0)
-        r_far = float(np.linalg.norm(members - centre, axis=1).max()) + 0.5 * grid.spacing
-        area = n * grid.spacing**2
-        rows.append((z[k], float(np.sqrt(area / np.pi)), area / (np.pi * r_far**2), centre))
-    return rows
+        centre, radius, support = fit
+        xy = grid.origin[:2] + grid.spacing * centre
+        z = float(grid.origin[2] + grid.spacing * k)
+        out.append(SliceCircle(z, radius * grid.spacing, (float(xy[0]), float(xy[1])), support))
+    return out
+
+
+# ------------------------------------------------------------------------------------------- wall
+
+
+def _is_wall(row: SliceCircle | None, spacing: float) -> bool:
+    return row is not None and row.support >= MIN_SLICE_SUPPORT and row.radius >= 3 * spacing
+
+
+def _line(wall: list[SliceCircle]) -> np.ndarray:
+    """The frustum's radius against height, the foot slice left out (the floor cuts it)."""
+    body = wall[1:] if len(wall) > 3 else wall
+    z, r = np.array([w.z for w in body]), np.array([w.radius for w in body])
+    return np.polyfit(z, r, 1) if len(body) >= 2 else np.array([0.0, r.mean()])
+
+
+def _walk_wall(rows: list[SliceCircle | None], start: int, spacing: float) -> tuple[list[int], int]:
+    """Indices of the wall's slices from ``start`` up, and the index of the first slice above it
+    (where the radius left the frustum line, or the wall stopped being round)."""
+    wall, gaps, k = [start], 0, start + 1
+    for k in range(start + 1, len(rows)):
+        row = rows[k]
+        if not _is_wall(row, spacing):
+            gaps += 1
+            if gaps > MAX_WALL_GAP:
+                return wall, wall[-1] + 1
+            continue
+        members = [rows[i] for i in wall]
+        expected = np.polyval(_line(members), row.z) if len(wall) >= 4 else members[-1].radius
+        if abs(row.radius - expected) > max(0.75 * spacing, 0.02 * expected):
+            return wall, k
+        wall.append(k)
+        gaps = 0
+    return wall, min(k + 1, len(rows))
+
+
+def _rim_height(rows, wall: list[int], above: int, coeffs: np.ndarray, spacing: float) -> tuple[float, float]:
+    """(rim height, narrowing): where the wall's line meets the line through the two slices above
+    it (the cone over the opening), within a slice of the wall's top; the narrowing is how much
+    faster that cone loses radius per unit of height than the wall gains it (~1/tan of the camera's
+    elevation over the rim; 0 when the slices above do not narrow: leaves on the rim)."""
+    top = rows[wall[-1]]
+    nxt = rows[above] if above < len(rows) else None
+    after = rows[above + 1] if above + 1 < len(rows) else None
+    if nxt is None or after is None:
+        return top.z + 0.5 * spacing, 0.0
+    slope = (after.radius - nxt.radius) / (after.z - nxt.z)
+    narrowing = float(coeffs[0] - slope)
+    if narrowing <= 0 or nxt.radius >= np.polyval(coeffs, nxt.z):
+        return top.z + 0.5 * spacing, max(narrowing, 0.0)
+    # wall: r = a z + b; cone: r = nxt.radius + slope (z - nxt.z)
+    z = (nxt.radius - slope * nxt.z - coeffs[1]) / narrowing
+    return float(np.clip(z, top.z - spacing, nxt.z)), narrowing
 
 
 def find_pot(hull: HullMesh) -> PotFit:
     """The pot at the bottom of ``hull`` (z up, the table below it). Raises ``ReconstructionError``
-    when the bottom of the hull is not a round, straight-sided run of slices."""
-    rows = _slices(hull)
-    start = next((k for k, row in enumerate(rows) if row[1] > 0 and row[2] >= MIN_ROUNDNESS), None)
-    if start is None:
+    when the bottom of the hull is no round, straight-sided wall; a wall whose figures fall short is
+    returned with ``problems``."""
+    spacing = hull.grid.spacing
+    rows = slice_circles(hull)
+    lowest = next((k for k, row in enumerate(rows) if row is not None), None)
+    start = next((k for k, row in enumerate(rows) if _is_wall(row, spacing)), None)
+    if start is None or lowest is None:
         raise ReconstructionError("pot: no round slice at the bottom of the hull (no pot under the plant?)")
-    best = start
-    end = start
-    for k in range(start + 1, len(rows)):
-        _, radius, roundness, _ = rows[k]
-        if roundness < MIN_ROUNDNESS or radius < 0.96 * rows[best][1]:
-            break
-        end = k
-        if radius >= rows[best][1]:
-            best = k
-    run = rows[start : best + 1]
-    if len(run) < MIN_SLICES:
+    wall, above = _walk_wall(rows, start, spacing)
+    if len(wall) < MIN_SLICES:
         raise ReconstructionError(
-            f"pot: only {len(run)} round slices at the bottom of the hull (need {MIN_SLICES}); no pot?"
+            f"pot: only {len(wall)} round slices on one line at the bottom of the hull "
+            f"(need {MIN_SLICES}); no pot?"
         )
-    z = np.array([r[0] for r in run])
-    radius = np.array([r[1] for r in run])
-    body = slice(1, len(run)) if len(run) > MIN_SLICES else slice(0, len(run))  # the foot slice is cut
-    coeffs = np.polyfit(z[body], radius[body], 1)
-    line_rms = float(np.sqrt(np.mean((np.polyval(coeffs, z[body]) - radius[body]) ** 2)))
-    rim_radius = float(np.polyval(coeffs, z[-1]))
-    rim_z = _rim_height(hull, run[-1], rim_radius)
-    roundness = float(np.mean([r[2] for r in run]))
-    problems = []
-    if line_rms / rim_radius > MAX_LINE_RMS:
-        problems.append(f"pot: sides not straight (radius rms {line_rms / rim_radius:.1%} of the rim radius)")
-    if roundness < 0.88:
-        problems.append(f"pot: slices not round (roundness {roundness:.2f} < 0.88)")
-    if end > best + 2 and rows[end][1] > rows[best][1] * 0.99:
-        problems.append("pot: no clear rim (the hull stays as wide above it)")
+    members = [rows[k] for k in wall]
+    coeffs = _line(members)
+    body = members[1:] if len(members) > 3 else members
+    residual = np.array([w.radius - np.polyval(coeffs, w.z) for w in body])
+    rim_z, drop = _rim_height(rows, wall, above, coeffs, spacing)
+    rim_radius = float(np.polyval(coeffs, rim_z))
+    line_rms = float(np.sqrt(np.mean(residual**2))) / rim_radius
+    roundness = float(np.mean([w.support for w in members]))
+    # the share of the whole wall, foot to rim, seen on the frustum: slices missing count as nothing
+    confidence = float(sum(w.support for w in members) / (wall[-1] - lowest + 1))
+    problems = _problems(confidence, line_rms, drop, start - lowest)
     return PotFit(
         rim_z=rim_z,
-        foot_z=float(z[0] - 0.5 * hull.grid.spacing),
+        foot_z=float(members[0].z - 0.5 * spacing),
         top_diameter=2 * rim_radius,
-        centre_xy=tuple(float(c) for c in run[-1][3]),
+        centre_xy=members[-1].centre,
         roundness=roundness,
-        line_rms_rel=line_rms / rim_radius,
-        slices=len(run),
+        line_rms_rel=line_rms,
+        slices=len(wall),
         problems=tuple(problems),
+        confidence=confidence,
+        rim_narrowing=drop,
     )
 
 
-def _rim_height(hull: HullMesh, rim_row, rim_radius: float) -> float:
-    """Sub-voxel rim height: the highest hull vertex near the rim's radius close to the rim slice."""
-    z, _, _, centre = rim_row
-    spacing = hull.grid.spacing
-    near = hull.vertices[np.abs(hull.vertices[:, 2] - z) < 2 * spacing]
-    if len(near):
-        ring = near[np.linalg.norm(near[:, :2] - centre, axis=1) > rim_radius - 0.5 * spacing]
-        if len(ring):  # the top of the outer wall, not a stray vertex of the cone over the opening
-            return float(np.percentile(ring[:, 2], 90))
-    return float(z)
+def _problems(confidence: float, line_rms: float, drop: float, foot_gap: int) -> list[str]:
+    problems = []
+    if confidence < MIN_CONFIDENCE:
+        problems.append(
+            f"pot: only {confidence:.0%} of its wall lies on one frustum (< {MIN_CONFIDENCE:.0%}): "
+            f"not a clear pot"
+        )
+    if line_rms > MAX_LINE_RMS:
+        problems.append(f"pot: sides not straight (radius rms {line_rms:.1%} of the rim radius)")
+    if drop < MIN_RIM_NARROWING:
+        problems.append(
+            f"pot: no clear rim (the hull narrows by {drop:.2f} of its height above it, want >= "
+            f"{MIN_RIM_NARROWING}; leaves on the rim?)"
+        )
+    if foot_gap > MAX_FOOT_GAP_SLICES:
+        problems.append(f"pot: its round wall starts {foot_gap} slices above the hull's foot")
+    return problems
 
 
 def pot_surface(hull: HullMesh, pot: PotFit) -> np.ndarray:

@@ -114,7 +114,9 @@ def make_metric(
     if estimate is None and prior.has_pot:
         try:
             if table is not None and table.bounds and scene_masks is not None:
-                estimate, table_z, rim = _scale_from_rim(sfm, scene_masks, table, options)
+                estimate, table_z, rim = _scale_from_pot_on_table(
+                    sfm, object_masks, scene_masks, table, options, quality
+                )
             else:
                 estimate, table_z = _scale_from_pot_hull(sfm, object_masks, options, quality)
         except ReconstructionError as error:
@@ -164,6 +166,61 @@ def _scale_from_pot_hull(sfm, object_masks, options, quality: list[str]):
     return estimate, table_z
 
 
+def _scale_from_pot_on_table(sfm, object_masks, scene_masks, table: TableTop, options, quality: list[str]):
+    """(scale estimate, table height, pot in metres) on a table fitted with the rig: the pot found by
+    its shape (host.pot) in the hull clipped at that table. Two independent figures: the rim's
+    diameter against the prior's (the scale) and the rim's height above the fitted table against the
+    prior's height; their disagreement is the spread. A pot the hull does not show falls back to the
+    rim circle on the static outline (``_scale_from_rim``), which needs the pot on the axis."""
+    prior = options.scale_prior
+    try:
+        pot_hull = _pot_hull_unscaled(sfm, object_masks, table.z)
+        pot = find_pot(pot_hull)
+    except ReconstructionError as error:
+        log.info("pot not found in the hull; trying the rim on the static outline", problem=str(error))
+        estimate, table_z, rim = _scale_from_rim(sfm, scene_masks, table, options)
+        quality.append(f"scale/{error} (scale from the rim circle in the views instead)")
+        return estimate, table_z, rim
+    quality += [f"scale/{problem}" for problem in pot.problems]
+    rim_height = pot.rim_z - table.z
+    if rim_height <= 0:
+        raise ReconstructionError("scale/pot: the rim found is not above the fitted table")
+    by_diameter = prior.pot_diameter_m / pot.top_diameter
+    by_height = prior.pot_height_m / rim_height
+    foot_gap = (pot.foot_z - table.z) * by_diameter
+    estimate = ScaleEstimate(
+        by_diameter,
+        abs(by_diameter / by_height - 1.0),
+        "pot_prior",
+        pot.slices,
+        {
+            "by_diameter": by_diameter,
+            "by_height": by_height,
+            "pot": pot.summary(),
+            "pot_foot_gap_m": foot_gap,
+            "table_z_model": table.z,
+        },
+    )
+    if abs(foot_gap) > options.max_pot_foot_gap_m:
+        quality.append(
+            f"scale: the pot's wall starts {foot_gap * 1e3:+.1f} mm above the fitted table "
+            f"(> {options.max_pot_foot_gap_m * 1e3:.0f} mm): the pot's foot is not seen, or not a pot"
+        )
+    metric = PotFit(
+        rim_z=rim_height * by_diameter,
+        foot_z=foot_gap,
+        top_diameter=pot.top_diameter * by_diameter,
+        centre_xy=tuple(float(c) * by_diameter for c in pot.centre_xy),
+        roundness=pot.roundness,
+        line_rms_rel=pot.line_rms_rel,
+        slices=pot.slices,
+        problems=pot.problems,
+        confidence=pot.confidence,
+        rim_narrowing=pot.rim_narrowing,
+    )
+    return estimate, table.z, metric
+
+
 def _scale_from_rim(sfm, scene_masks, table: TableTop, options):
     """(scale estimate, table height, rim in metres) from the pot's rim circle fitted on the static
     outline over the table fitted with the rig: the scale from the rim's diameter, its spread the
@@ -196,8 +253,9 @@ def _scale_from_rim(sfm, scene_masks, table: TableTop, options):
     return estimate, table.z, pot
 
 
-def _pot_hull_unscaled(sfm, object_masks) -> HullMesh:
-    """Visual hull of everything on the table in the model's own units (no table plane to clip at)."""
+def _pot_hull_unscaled(sfm, object_masks, table_z: float | None = None) -> HullMesh:
+    """Visual hull of everything on the table in the model's own units, clipped at the table top when
+    its height ``table_z`` is known."""
     masks = {n: object_masks[n] for n in sfm.cam_from_world if n in object_masks}
     if len(masks) < 3:
         raise ReconstructionError(f"scale/pot: object masks in only {len(masks)} registered views")
@@ -208,8 +266,14 @@ def _pot_hull_unscaled(sfm, object_masks) -> HullMesh:
         np.array([-0.3, -0.3, -1.2]) * distance + [0, 0, height],
         np.array([0.3, 0.3, 0.0]) * distance + [0, 0, height],
     )
+    floor = None
+    if table_z is not None:
+        bounds[0][2] = max(bounds[0][2], table_z - 0.01 * distance)
+        floor = (np.array([0.0, 0.0, 1.0]), -table_z)
     poses = {n: sfm.cam_from_world[n] for n in masks}
-    return visual_hull(masks, poses, sfm.intrinsics.matrix, bounds, distance / 400.0, max_grow=4)
+    return visual_hull(
+        masks, poses, sfm.intrinsics.matrix, bounds, distance / 400.0, floor_plane=floor, max_grow=4
+    )
 
 
 def _scale_model(sfm, scale: float, table_z: float) -> None:
