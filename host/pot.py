@@ -39,10 +39,11 @@ ANGLE_BINS = 90
 MIN_SLICE_SUPPORT = 0.5  # share of a slice's directions on its circle for it to count as pot wall
 MAX_WALL_GAP = 3  # unsupported slices tolerated inside the wall (a leaf over the side)
 MIN_SLICES = 6
-MIN_CONFIDENCE = 0.75  # share of the wall on the frustum: below it the pot is not trusted
+MIN_CONFIDENCE = 0.6  # share of the wall on the frustum: below it the pot is not trusted
 MAX_LINE_RMS = 0.015  # radius rms off the frustum line, relative to the rim radius (walls: 0.3-0.4 %)
 MIN_RIM_NARROWING = 0.5  # radius lost per height above a clear rim (cameras up to ~60 deg above it)
 MAX_FOOT_GAP_SLICES = 3  # the wall starts this many slices above the lowest one at most
+START_CANDIDATES = 8  # the wall is walked from each of the lowest round slices
 
 
 @dataclass(frozen=True)
@@ -228,10 +229,13 @@ def find_pot(hull: HullMesh) -> PotFit:
     spacing = hull.grid.spacing
     rows = slice_circles(hull)
     lowest = next((k for k, row in enumerate(rows) if row is not None), None)
-    start = next((k for k, row in enumerate(rows) if _is_wall(row, spacing)), None)
-    if start is None or lowest is None:
+    starts = [k for k, row in enumerate(rows) if _is_wall(row, spacing)][:START_CANDIDATES]
+    if not starts or lowest is None:
         raise ReconstructionError("pot: no round slice at the bottom of the hull (no pot under the plant?)")
-    wall, above = _walk_wall(rows, start, spacing)
+    # the longest wall from the lowest round slices: a flange at the foot (a shadow in the masks)
+    # is no start
+    wall, above = max((_walk_wall(rows, k, spacing) for k in starts), key=lambda found: len(found[0]))
+    start = wall[0]
     if len(wall) < MIN_SLICES:
         raise ReconstructionError(
             f"pot: only {len(wall)} round slices on one line at the bottom of the hull "

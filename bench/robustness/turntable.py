@@ -135,6 +135,9 @@ def _poseless_rows(seed: int, out: Path, views: int, scale: float) -> list[dict]
         _row(seed, "pose-less scale", distance, true_distance, GOALS["scale_rel"], flagged, reason, True),
         _row(seed, "pose-less height above table", traits.get("height_above_turntable_m"),
              truth["plant"]["height_above_turntable_m"], GOALS["height_m"], flagged, reason),
+        _row(seed, "pose-less height above rim", traits.get("height_above_rim_m"),
+             truth["plant"]["height_above_rim_m"], GOALS["height_m"],
+             flagged or "height_above_rim_m" not in traits, reason),
     ]  # fmt: skip
 
 

@@ -126,3 +126,14 @@ def test_slice_circles_measure_radius_by_the_wall():
     rows = slice_circles(_hull(lambda x, y, z: _pot_field(x, y, z, r0=0.05, r1=0.05)))
     wall = [r for r in rows if r is not None and 0.004 < r.z < 0.085]
     assert all(r.radius == pytest.approx(0.05, abs=0.0004) and r.support > 0.95 for r in wall)
+
+
+def test_a_flange_at_the_foot_is_no_start_of_the_wall():
+    # the pot's shadow on the table stays in learnt masks and widens the hull's lowest slices
+    def flanged(x, y, z):
+        flange = np.minimum(0.065 - np.hypot(x, y), np.minimum(z, 0.003 - z))
+        return np.maximum(_pot_field(x, y, z), flange)
+
+    pot = find_pot(_hull(flanged))
+    assert pot.rim_z == pytest.approx(0.0913, abs=0.0008)
+    assert pot.foot_z < 0.008 and pot.confident, pot.problems
