@@ -75,9 +75,52 @@ def fit_table(sfm, views, scene_masks) -> TableTop | None:
     edges = cv2.Canny(cv2.GaussianBlur(grey, (0, 0), 1.0), 10, 30) > 0
     static = static_region({n: scene_masks[n] for n in angles})
     fit = fit_table_with_rig(static, sfm.turntable_rig, matrix, start.z, start.radius, edges=edges)
+    below = _share_below(sfm.points, fit, sfm.turntable_rig)
+    if below > MAX_POINTS_BELOW_TABLE:
+        # a pot centred on the axis has a rim that turns into itself like the table: the fit took
+        # it (seeds 3007, 3010: "table" 59 mm wide at the rim's height, half the points below it).
+        # Again from below the object's lowest points, as wide as the static region there
+        retry = _fit_lower_table(sfm, static, matrix, edges)
+        retry_below = _share_below(sfm.points, retry, sfm.turntable_rig) if retry is not None else 1.0
+        log.info("table fit above the object's points; refitted lower", below=below, retry_below=retry_below)
+        if retry is not None and retry_below < below:
+            fit, below = retry, retry_below
     _set_rig(sfm, fit.rig, angles)
     # the fit holds the table's height to a few millimetres: it bounds the object with a margin
-    return TableTop(fit.z, fit.radius, start.unit, bounds=True, margin=0.012, fit_summary=fit.summary())
+    summary = {**fit.summary(), "points_below_share": round(below, 4)}
+    return TableTop(fit.z, fit.radius, start.unit, bounds=True, margin=0.012, fit_summary=summary)
+
+
+MAX_POINTS_BELOW_TABLE = 0.1  # share of the sparse points over the table below its fitted top
+
+
+def _share_below(points: np.ndarray, fit, old_rig) -> float:
+    """Share of the sparse points within 1.5 table radii of the axis that lie more than 1 % of the
+    camera's distance below the fitted top (points in the frame of ``old_rig``, moved to the fit's)."""
+    moved = np.linalg.inv(fit.rig.cam_from_table_at_zero) @ old_rig.cam_from_table_at_zero
+    p = points @ moved[:3, :3].T + moved[:3, 3]
+    near = np.hypot(p[:, 0], p[:, 1]) < 1.5 * fit.radius
+    if near.sum() < 10:
+        return 0.0
+    return float(np.mean(p[near, 2] < fit.z - 0.01 * fit.rig.distance))
+
+
+def _fit_lower_table(sfm, static: np.ndarray, matrix: np.ndarray, edges):
+    """The table fitted again from starts at and below the object's lowest sparse points (the
+    table's own top has few), its radius the half-width of the static region's widest row (at the
+    camera's distance); of the fits with few points below, the best supported. None without points."""
+    if len(sfm.points) < 10:
+        return None
+    rig = sfm.turntable_rig
+    lowest = float(np.percentile(sfm.points[:, 2], 2))
+    radius = 0.5 * float(static.sum(axis=1).max()) * rig.distance / float(matrix[0, 0])
+    fits = [
+        fit_table_with_rig(static, rig, matrix, lowest - step * rig.distance, radius, edges=edges)
+        for step in (0.0, 0.06, 0.12)
+    ]
+    return min(
+        fits, key=lambda fit: (_share_below(sfm.points, fit, rig) > MAX_POINTS_BELOW_TABLE, -fit.support)
+    )
 
 
 def make_metric(
