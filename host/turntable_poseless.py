@@ -4,6 +4,8 @@ made metric by printed markers or the pot's prior size (host.turntable's module 
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import structlog
@@ -249,17 +251,12 @@ def _scale_from_pot_on_table(sfm, object_masks, scene_masks, table: TableTop, op
             f"scale: the pot's wall starts {foot_gap * 1e3:+.1f} mm above the fitted table "
             f"(> {options.max_pot_foot_gap_m * 1e3:.0f} mm): the pot's foot is not seen, or not a pot"
         )
-    metric = PotFit(
+    metric = replace(  # in metres above the table; the figures are ratios and stay
+        pot,
         rim_z=rim_height * by_diameter,
         foot_z=foot_gap,
         top_diameter=pot.top_diameter * by_diameter,
         centre_xy=tuple(float(c) * by_diameter for c in pot.centre_xy),
-        roundness=pot.roundness,
-        line_rms_rel=pot.line_rms_rel,
-        slices=pot.slices,
-        problems=pot.problems,
-        confidence=pot.confidence,
-        rim_narrowing=pot.rim_narrowing,
     )
     return estimate, table.z, metric
 

@@ -111,3 +111,19 @@ def test_an_off_centre_pot_under_a_varied_camera_scales_as_well():
     assert estimate.scale == pytest.approx(metres_per_unit, rel=0.01)
     assert estimate.spread < 0.02
     assert np.hypot(*pot.centre_xy) > 0.02
+
+
+def test_a_table_fit_with_the_object_below_it_is_told_apart():
+    # a centred pot's rim turns into itself like the table top, and a pose-less table fit can take
+    # it: then the pot's own sparse points lie below the "table"
+    from host.turntable_poseless import MAX_POINTS_BELOW_TABLE, _share_below
+
+    rig = SimpleNamespace(cam_from_table_at_zero=np.eye(4), distance=0.5)
+    rng = np.random.default_rng(3)
+    wall = np.column_stack(
+        [0.05 * np.cos(a := rng.uniform(0, 6.3, 300)), 0.05 * np.sin(a), rng.uniform(-0.3, -0.2, 300)]
+    )
+    on_the_rim = SimpleNamespace(rig=rig, z=-0.22, radius=0.05)
+    on_the_table = SimpleNamespace(rig=rig, z=-0.3, radius=0.12)
+    assert _share_below(wall, on_the_rim, rig) > 0.5 > MAX_POINTS_BELOW_TABLE
+    assert _share_below(wall, on_the_table, rig) == 0.0
