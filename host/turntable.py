@@ -107,6 +107,9 @@ class TurntableOptions:
     scale_prior: ScalePrior = field(default_factory=ScalePrior)
     max_scale_disagreement: float = 0.03  # pot x/y vs z factor, or marker spread: above it, flagged
     max_pot_foot_gap_m: float = 0.004  # pose-less: the pot's foot vs the table the prior height implies
+    # pose-less pot prior: rim diameter vs rim height above the fitted table; 0.1-0.6 % where the scale
+    # came within 0.5 % (default plant, seeds 3010, 3011), so a scale off by the 2 % goal shows
+    max_pot_scale_spread: float = 0.02
     pot_voxel_m: float = 0.002
     max_filtered_share: float = 0.10  # plant cloud: more removed as outliers than this, flagged
     min_silhouette_iou_tuber: float = 0.93

@@ -170,10 +170,10 @@ def make_metric(
         raise ReconstructionError(
             f"turntable/scale: no camera_pose and the scale prior gave no scale: {'; '.join(problems)}"
         )
-    if estimate.spread > options.max_scale_disagreement:
+    bound = options.max_pot_scale_spread if estimate.source == "pot_prior" else options.max_scale_disagreement
+    if estimate.spread > bound:
         quality.append(
-            f"scale: {estimate.source} spread {estimate.spread:.1%} > "
-            f"{options.max_scale_disagreement:.0%} (scale uncertain)"
+            f"scale: {estimate.source} spread {estimate.spread:.1%} > {bound:.0%} (scale uncertain)"
         )
     _scale_model(sfm, estimate.scale, table_z)
     log.info(
