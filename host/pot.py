@@ -266,23 +266,25 @@ def find_pot(hull: HullMesh) -> PotFit:
     )
 
 
-def _problems(confidence: float, line_rms: float, drop: float, foot_gap: int) -> list[str]:
-    problems = []
-    if confidence < MIN_CONFIDENCE:
-        problems.append(
-            f"pot: only {confidence:.0%} of its wall lies on one frustum (< {MIN_CONFIDENCE:.0%}): "
-            f"not a clear pot"
-        )
-    if line_rms > MAX_LINE_RMS:
-        problems.append(f"pot: sides not straight (radius rms {line_rms:.1%} of the rim radius)")
-    if drop < MIN_RIM_NARROWING:
-        problems.append(
-            f"pot: no clear rim (the hull narrows by {drop:.2f} of its height above it, want >= "
-            f"{MIN_RIM_NARROWING}; leaves on the rim?)"
-        )
-    if foot_gap > MAX_FOOT_GAP_SLICES:
-        problems.append(f"pot: its round wall starts {foot_gap} slices above the hull's foot")
-    return problems
+def _problems(confidence: float, line_rms: float, narrowing: float, foot_gap: int) -> list[str]:
+    checks = (
+        (
+            confidence < MIN_CONFIDENCE,
+            f"pot: only {confidence:.0%} of its wall lies on one frustum (< {MIN_CONFIDENCE:.0%}): not a "
+            f"clear pot",
+        ),
+        (line_rms > MAX_LINE_RMS, f"pot: sides not straight (radius rms {line_rms:.1%} of the rim radius)"),
+        (
+            narrowing < MIN_RIM_NARROWING,
+            f"pot: no clear rim (the hull narrows by {narrowing:.2f} of its height above it, want >= "
+            f"{MIN_RIM_NARROWING}; leaves on the rim?)",
+        ),
+        (
+            foot_gap > MAX_FOOT_GAP_SLICES,
+            f"pot: its round wall starts {foot_gap} slices above the hull's foot",
+        ),
+    )
+    return [message for failed, message in checks if failed]
 
 
 def pot_surface(hull: HullMesh, pot: PotFit) -> np.ndarray:
