@@ -289,6 +289,7 @@ def _scale_from_rim(sfm, scene_masks, table: TableTop, options):
         line_rms_rel=0.0,
         slices=0,
         problems=(),
+        confidence=rim.support,  # the share of the rim's far half on the static outline
     )
     return estimate, table.z, pot
 
