@@ -4,6 +4,8 @@ made metric by printed markers or the pot's prior size (host.turntable's module 
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import structlog
@@ -75,9 +77,52 @@ def fit_table(sfm, views, scene_masks) -> TableTop | None:
     edges = cv2.Canny(cv2.GaussianBlur(grey, (0, 0), 1.0), 10, 30) > 0
     static = static_region({n: scene_masks[n] for n in angles})
     fit = fit_table_with_rig(static, sfm.turntable_rig, matrix, start.z, start.radius, edges=edges)
+    below = _share_below(sfm.points, fit, sfm.turntable_rig)
+    if below > MAX_POINTS_BELOW_TABLE:
+        # a pot centred on the axis has a rim that turns into itself like the table: the fit took
+        # it (seeds 3007, 3010: "table" 59 mm wide at the rim's height, half the points below it).
+        # Again from below the object's lowest points, as wide as the static region there
+        retry = _fit_lower_table(sfm, static, matrix, edges)
+        retry_below = _share_below(sfm.points, retry, sfm.turntable_rig) if retry is not None else 1.0
+        log.info("table fit above the object's points; refitted lower", below=below, retry_below=retry_below)
+        if retry is not None and retry_below < below:
+            fit, below = retry, retry_below
     _set_rig(sfm, fit.rig, angles)
     # the fit holds the table's height to a few millimetres: it bounds the object with a margin
-    return TableTop(fit.z, fit.radius, start.unit, bounds=True, margin=0.012, fit_summary=fit.summary())
+    summary = {**fit.summary(), "points_below_share": round(below, 4)}
+    return TableTop(fit.z, fit.radius, start.unit, bounds=True, margin=0.012, fit_summary=summary)
+
+
+MAX_POINTS_BELOW_TABLE = 0.1  # share of the sparse points over the table below its fitted top
+
+
+def _share_below(points: np.ndarray, fit, old_rig) -> float:
+    """Share of the sparse points within 1.5 table radii of the axis that lie more than 1 % of the
+    camera's distance below the fitted top (points in the frame of ``old_rig``, moved to the fit's)."""
+    moved = np.linalg.inv(fit.rig.cam_from_table_at_zero) @ old_rig.cam_from_table_at_zero
+    p = points @ moved[:3, :3].T + moved[:3, 3]
+    near = np.hypot(p[:, 0], p[:, 1]) < 1.5 * fit.radius
+    if near.sum() < 10:
+        return 0.0
+    return float(np.mean(p[near, 2] < fit.z - 0.01 * fit.rig.distance))
+
+
+def _fit_lower_table(sfm, static: np.ndarray, matrix: np.ndarray, edges):
+    """The table fitted again from starts at and below the object's lowest sparse points (the
+    table's own top has few), its radius the half-width of the static region's widest row (at the
+    camera's distance); of the fits with few points below, the best supported. None without points."""
+    if len(sfm.points) < 10:
+        return None
+    rig = sfm.turntable_rig
+    lowest = float(np.percentile(sfm.points[:, 2], 2))
+    radius = 0.5 * float(static.sum(axis=1).max()) * rig.distance / float(matrix[0, 0])
+    fits = [
+        fit_table_with_rig(static, rig, matrix, lowest - step * rig.distance, radius, edges=edges)
+        for step in (0.0, 0.06, 0.12)
+    ]
+    return min(
+        fits, key=lambda fit: (_share_below(sfm.points, fit, rig) > MAX_POINTS_BELOW_TABLE, -fit.support)
+    )
 
 
 def make_metric(
@@ -114,7 +159,9 @@ def make_metric(
     if estimate is None and prior.has_pot:
         try:
             if table is not None and table.bounds and scene_masks is not None:
-                estimate, table_z, rim = _scale_from_rim(sfm, scene_masks, table, options)
+                estimate, table_z, rim = _scale_from_pot_on_table(
+                    sfm, object_masks, scene_masks, table, options, quality
+                )
             else:
                 estimate, table_z = _scale_from_pot_hull(sfm, object_masks, options, quality)
         except ReconstructionError as error:
@@ -123,10 +170,10 @@ def make_metric(
         raise ReconstructionError(
             f"turntable/scale: no camera_pose and the scale prior gave no scale: {'; '.join(problems)}"
         )
-    if estimate.spread > options.max_scale_disagreement:
+    bound = options.max_pot_scale_spread if estimate.source == "pot_prior" else options.max_scale_disagreement
+    if estimate.spread > bound:
         quality.append(
-            f"scale: {estimate.source} spread {estimate.spread:.1%} > "
-            f"{options.max_scale_disagreement:.0%} (scale uncertain)"
+            f"scale: {estimate.source} spread {estimate.spread:.1%} > {bound:.0%} (scale uncertain)"
         )
     _scale_model(sfm, estimate.scale, table_z)
     log.info(
@@ -164,6 +211,56 @@ def _scale_from_pot_hull(sfm, object_masks, options, quality: list[str]):
     return estimate, table_z
 
 
+def _scale_from_pot_on_table(sfm, object_masks, scene_masks, table: TableTop, options, quality: list[str]):
+    """(scale estimate, table height, pot in metres) on a table fitted with the rig: the pot found by
+    its shape (host.pot) in the hull clipped at that table. Two independent figures: the rim's
+    diameter against the prior's (the scale) and the rim's height above the fitted table against the
+    prior's height; their disagreement is the spread. A pot the hull does not show falls back to the
+    rim circle on the static outline (``_scale_from_rim``), which needs the pot on the axis."""
+    prior = options.scale_prior
+    try:
+        pot_hull = _pot_hull_unscaled(sfm, object_masks, table.z)
+        pot = find_pot(pot_hull)
+    except ReconstructionError as error:
+        log.info("pot not found in the hull; trying the rim on the static outline", problem=str(error))
+        estimate, table_z, rim = _scale_from_rim(sfm, scene_masks, table, options)
+        quality.append(f"scale/{error} (scale from the rim circle in the views instead)")
+        return estimate, table_z, rim
+    quality += [f"scale/{problem}" for problem in pot.problems]
+    rim_height = pot.rim_z - table.z
+    if rim_height <= 0:
+        raise ReconstructionError("scale/pot: the rim found is not above the fitted table")
+    by_diameter = prior.pot_diameter_m / pot.top_diameter
+    by_height = prior.pot_height_m / rim_height
+    foot_gap = (pot.foot_z - table.z) * by_diameter
+    estimate = ScaleEstimate(
+        by_diameter,
+        abs(by_diameter / by_height - 1.0),
+        "pot_prior",
+        pot.slices,
+        {
+            "by_diameter": by_diameter,
+            "by_height": by_height,
+            "pot": pot.summary(),
+            "pot_foot_gap_m": foot_gap,
+            "table_z_model": table.z,
+        },
+    )
+    if abs(foot_gap) > options.max_pot_foot_gap_m:
+        quality.append(
+            f"scale: the pot's wall starts {foot_gap * 1e3:+.1f} mm above the fitted table "
+            f"(> {options.max_pot_foot_gap_m * 1e3:.0f} mm): the pot's foot is not seen, or not a pot"
+        )
+    metric = replace(  # in metres above the table; the figures are ratios and stay
+        pot,
+        rim_z=rim_height * by_diameter,
+        foot_z=foot_gap,
+        top_diameter=pot.top_diameter * by_diameter,
+        centre_xy=tuple(float(c) * by_diameter for c in pot.centre_xy),
+    )
+    return estimate, table.z, metric
+
+
 def _scale_from_rim(sfm, scene_masks, table: TableTop, options):
     """(scale estimate, table height, rim in metres) from the pot's rim circle fitted on the static
     outline over the table fitted with the rig: the scale from the rim's diameter, its spread the
@@ -192,12 +289,14 @@ def _scale_from_rim(sfm, scene_masks, table: TableTop, options):
         line_rms_rel=0.0,
         slices=0,
         problems=(),
+        confidence=rim.support,  # the share of the rim's far half on the static outline
     )
     return estimate, table.z, pot
 
 
-def _pot_hull_unscaled(sfm, object_masks) -> HullMesh:
-    """Visual hull of everything on the table in the model's own units (no table plane to clip at)."""
+def _pot_hull_unscaled(sfm, object_masks, table_z: float | None = None) -> HullMesh:
+    """Visual hull of everything on the table in the model's own units, clipped at the table top when
+    its height ``table_z`` is known."""
     masks = {n: object_masks[n] for n in sfm.cam_from_world if n in object_masks}
     if len(masks) < 3:
         raise ReconstructionError(f"scale/pot: object masks in only {len(masks)} registered views")
@@ -208,8 +307,14 @@ def _pot_hull_unscaled(sfm, object_masks) -> HullMesh:
         np.array([-0.3, -0.3, -1.2]) * distance + [0, 0, height],
         np.array([0.3, 0.3, 0.0]) * distance + [0, 0, height],
     )
+    floor = None
+    if table_z is not None:
+        bounds[0][2] = max(bounds[0][2], table_z - 0.01 * distance)
+        floor = (np.array([0.0, 0.0, 1.0]), -table_z)
     poses = {n: sfm.cam_from_world[n] for n in masks}
-    return visual_hull(masks, poses, sfm.intrinsics.matrix, bounds, distance / 400.0, max_grow=4)
+    return visual_hull(
+        masks, poses, sfm.intrinsics.matrix, bounds, distance / 400.0, floor_plane=floor, max_grow=4
+    )
 
 
 def _scale_model(sfm, scale: float, table_z: float) -> None:
