@@ -243,10 +243,21 @@ def learn_scene_colours(
 
 
 def clean_object_mask(
-    raw: np.ndarray, *, open_radius: int, fill_holes: bool, keep_fraction: float
+    raw: np.ndarray,
+    *,
+    open_radius: int,
+    fill_holes: bool,
+    keep_fraction: float,
+    link_px: int = 0,
+    seeds: np.ndarray | None = None,
 ) -> np.ndarray:
     """Opening (drops structures thinner than ``2 open_radius + 1`` px: a pin under a tuber), closing,
-    components of at least ``keep_fraction`` of the largest, optional hole filling."""
+    components of at least ``keep_fraction`` of the largest, optional hole filling. ``link_px``: also
+    keep the smaller components that reach a kept one across gaps of up to ``2 link_px`` pixels, chain
+    by chain (a leaf seen edge-on is thinner than a pixel and comes out as a dotted line of 1-3 pixel
+    fragments; each is far under ``keep_fraction``, yet together they are the leaf). ``seeds``: pixels
+    known to be object (where its sparse points project): the components they touch are kept too,
+    whatever their size (a leaf seen edge-on whose base is hidden links to nothing else)."""
     mask = np.asarray(raw, np.uint8)
     if open_radius > 0:
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _disk(open_radius))
@@ -255,8 +266,22 @@ def clean_object_mask(
     if count <= 1:
         return np.zeros(mask.shape, bool)
     areas = stats[1:, cv2.CC_STAT_AREA]
-    mask = np.isin(labels, 1 + np.flatnonzero(areas >= keep_fraction * areas.max()))
-    return _fill_holes(mask) if fill_holes else mask
+    kept = np.isin(labels, 1 + np.flatnonzero(areas >= keep_fraction * areas.max()))
+    if seeds is not None:
+        touched = np.unique(labels[np.asarray(seeds, bool)])
+        kept |= np.isin(labels, touched[touched > 0])
+    if link_px > 0:
+        kept = linked_to(mask > 0, kept, link_px)
+    return _fill_holes(kept) if fill_holes else kept
+
+
+def linked_to(mask: np.ndarray, core: np.ndarray, link_px: int) -> np.ndarray:
+    """The pixels of ``mask`` whose component reaches ``core`` through gaps of at most ``2 link_px``
+    pixels (the components of the mask dilated by ``link_px`` that hold a core pixel)."""
+    bridged = cv2.dilate(mask.astype(np.uint8), _disk(link_px))
+    _, labels = cv2.connectedComponents(bridged, connectivity=8)
+    reached = np.unique(labels[core])
+    return mask & np.isin(labels, reached[reached > 0])
 
 
 def points_outside_share(mask: np.ndarray, pixels: np.ndarray, tolerance_px: float = 1.5) -> float:

@@ -13,6 +13,13 @@
    or the other model cannot explain it.
 4. Every object point must project inside every mask: the share outside is measured per view, and a
    mask that is too tight is grown (never trusted) until the points fit; the figures go to quality.
+   A point that projects onto the empty light box (outside the scene mask) in two or more views is
+   refuted by the images themselves (nothing there stops a ray: a wrong match that fitted its two
+   rays): it seeds no colour, bounds nothing and is no evidence against a mask; such points are
+   counted, and flagged when many. A point on the light box in one view only is not judged there.
+5. Thin parts (plants): a leaf seen edge-on is thinner than a pixel and comes out as a dotted line;
+   its fragments are kept when they chain to the object across gaps of a few pixels
+   (host.masks.clean_object_mask's ``link_px``) rather than dropped as specks.
 """
 
 from __future__ import annotations
@@ -37,6 +44,10 @@ __all__ = ["MaskReport", "box_region", "learnt_object_masks", "object_points", "
 MAX_SHARE_OUTSIDE = 0.02  # after growing: more object points than this outside a mask is a failure
 MAX_GROWN_PX = 6  # a mask that needed more growth than this was wrong, not just tight
 MAX_INCONSISTENT_SHARE = 0.08  # more object points than this outside many views' masks is a failure
+MIN_REFUTING_VIEWS = 2  # a point on the empty light box in this many views is not on the object
+MAX_REFUTED_SHARE = 0.35  # more sparse points refuted than this: the sparse model itself is doubtful
+BACKDROP_TOLERANCE_PX = 1.5  # a point this far outside the scene mask is on the light box
+THIN_LINK_PX = 2  # thin parts: fragments within 2 x this many pixels of the object are kept
 WEAK_SFM_POINTS = 500  # fewer object points than this: not trusted as colour seeds
 TYPICAL_CAMERA_DISTANCE_M = 0.5  # sizes margins and search steps in pose-less (unscaled) models
 
@@ -53,6 +64,8 @@ class MaskReport:
     most_grown_px: int
     problems: list[str]
     table_fit: dict | None = None  # pose-less runs: the table fitted with the rig
+    refuted_points: int = 0  # sparse points on the empty light box in >= MIN_REFUTING_VIEWS views
+    sparse_points: int = 0  # all sparse points the refutation judged
 
     def summary(self) -> dict:
         return {
@@ -64,6 +77,8 @@ class MaskReport:
             "outside_share_after_max": round(self.outside_share_after, 4),
             "views_grown": self.views_grown,
             "most_grown_px": self.most_grown_px,
+            "refuted_points": self.refuted_points,
+            "sparse_points": self.sparse_points,
             **({"table_fit": self.table_fit} if self.table_fit else {}),
         }
 
@@ -259,6 +274,16 @@ def _table_regions(shape, pose, matrix, table: TableTop, side: bool) -> tuple[np
     return covered > 0, ring | ((covered > 0) & (whole_top == 0)) if side else ring
 
 
+def _point_pixels(shape: tuple[int, int], uv: np.ndarray, radius_px: int = 1) -> np.ndarray:
+    """Boolean image: the pixels within ``radius_px`` of the projected points (a point on a leaf a pixel
+    wide may round onto its neighbour)."""
+    seeds = np.zeros(shape, np.uint8)
+    u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+    ok = (u >= 0) & (v >= 0) & (u < shape[1]) & (v < shape[0])
+    seeds[v[ok], u[ok]] = 1
+    return cv2.dilate(seeds, _disk(radius_px)) > 0
+
+
 def _pixels_at(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
     ok = (u >= 0) & (v >= 0) & (u < image.shape[1]) & (v < image.shape[0])
@@ -281,7 +306,9 @@ def learnt_object_masks(
     structures much thinner than it, a pin holding it, are opened away). ``table``: the table top
     when already found (pose-less runs: fitted with the rig, host.turntable_table)."""
     table = table or find_table(scene_masks, poses, matrix, posed)
-    points, box, points_box = _object_geometry(sparse_points, table, posed)
+    backdrops = {name: light_box_pixels(images[name], scene_masks[name]) for name in poses}
+    refuted = refuted_points(sparse_points, backdrops, poses, matrix)
+    points, box, points_box = _object_geometry(np.asarray(sparse_points)[~refuted], table, posed)
     projected = {name: project(points, pose, matrix)[0] for name, pose in poses.items()}
     regions = {name: box_region(images[name].shape[:2], box, pose, matrix) for name, pose in poses.items()}
     colours = _learn_colours(
@@ -299,9 +326,12 @@ def learnt_object_masks(
             open_radius=0 if thin_parts else max(1, round(0.03 * np.sqrt(area))),
             fill_holes=not thin_parts,
             keep_fraction=0.002 if thin_parts else 0.05,
+            link_px=THIN_LINK_PX if thin_parts else 0,
+            seeds=_point_pixels(allowed.shape, projected[name]) if thin_parts else None,
         )
-    report = _grow_and_check(masks, projected, regions, scene_masks)
+    report = _grow_and_check(masks, projected, regions, scene_masks, backdrops)
     report.colour_samples = (colours.object_samples, colours.other_samples)
+    _report_refuted(report, refuted)
     return masks, report
 
 
@@ -373,15 +403,78 @@ def _off_rim(uv: np.ndarray, clearance_px: float = 2.0) -> np.ndarray:
     return kept if len(kept) >= 0.5 * len(uv) else uv
 
 
-def _grow_and_check(masks, projected, regions, scene_masks) -> MaskReport:
+def _distance_outside(mask: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Per projected point (N, 2 pixels): its distance outside ``mask`` in pixels (0 inside; inf off
+    the image)."""
+    distance = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 3)
+    u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+    seen = (u >= 0) & (v >= 0) & (u < mask.shape[1]) & (v < mask.shape[0])
+    out = np.full(len(uv), np.inf, np.float32)
+    out[seen] = distance[v[seen], u[seen]]
+    return out
+
+
+def light_box_pixels(image: np.ndarray, scene_mask: np.ndarray, delta_e: float = 12.0) -> np.ndarray:
+    """The pixels that show the empty light box: outside the scene mask and, in the image itself,
+    within ``delta_e`` (CIELAB) of the light box's colour (the median of the image border). Both
+    must hold: a scene mask that cut part of the object away (a shadow taken for background) leaves
+    the object's own colour there, which no ray can pass."""
+    lab = cv2.cvtColor(np.asarray(image, np.uint8).astype(np.float32) / 255.0, cv2.COLOR_RGB2LAB)
+    border = np.concatenate([lab[:8].reshape(-1, 3), lab[-8:].reshape(-1, 3)])
+    colour = np.median(
+        np.concatenate([border, lab[:, :8].reshape(-1, 3), lab[:, -8:].reshape(-1, 3)]), axis=0
+    )
+    return ~np.asarray(scene_mask, bool) & (np.linalg.norm(lab - colour, axis=2) < delta_e)
+
+
+def _on_backdrop(backdrop: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Which projected points land on the empty light box: in the image, and more than
+    ``BACKDROP_TOLERANCE_PX`` from any pixel that is not ``backdrop`` (light_box_pixels)."""
+    distance = _distance_outside(~backdrop, uv)
+    return np.isfinite(distance) & (distance > BACKDROP_TOLERANCE_PX)
+
+
+def refuted_points(
+    points: np.ndarray, backdrops: dict[str, np.ndarray], poses: dict[str, np.ndarray], matrix: np.ndarray
+) -> np.ndarray:
+    """Boolean per sparse point: it projects onto the empty light box (``backdrops``: light_box_pixels
+    per view) in at least ``MIN_REFUTING_VIEWS`` views. A ray through a light-box pixel meets nothing:
+    a point there is not on the object in that view (a wrong match that fitted its own two rays,
+    which a posed triangulation cannot refuse)."""
+    points = np.asarray(points, np.float64)
+    if len(points) == 0:
+        return np.zeros(0, bool)
+    votes = np.zeros(len(points), int)
+    for name, pose in poses.items():
+        uv, depth = project(points, pose, matrix)
+        votes += _on_backdrop(backdrops[name], uv) & (depth > 0)
+    return votes >= MIN_REFUTING_VIEWS
+
+
+def _report_refuted(report: MaskReport, refuted: np.ndarray) -> None:
+    """The refuted points' figures into ``report``, and a problem when they are many."""
+    report.refuted_points, report.sparse_points = int(refuted.sum()), len(refuted)
+    share = float(refuted.mean()) if len(refuted) else 0.0
+    if share > MAX_REFUTED_SHARE:
+        report.problems.append(
+            f"masks: {share:.1%} of the sparse points ({report.refuted_points} of {len(refuted)}) project "
+            f"onto the empty light box in {MIN_REFUTING_VIEWS} or more views (> {MAX_REFUTED_SHARE:.0%}): "
+            f"the sparse points are mostly wrong matches (or the scene mask took the object for the light "
+            f"box): they bound and seed nothing reliably"
+        )
+
+
+def _grow_and_check(masks, projected, regions, scene_masks, backdrops) -> MaskReport:
     """Masks grown (in place) until the consistent object points fit, and the checks of module doc
-    step 4 (colour samples filled in by the caller)."""
-    consistent = _consistent_points(masks, projected)
+    step 4 (colour samples filled in by the caller). A point on the light box in a view is not judged
+    in that view: no mask may hold the light box (growth stays inside the scene mask)."""
+    judged = {name: ~_on_backdrop(backdrops[name], projected[name]) for name in masks}
+    consistent = _consistent_points(masks, projected, judged)
     before, after, grown_views, most = [], [], 0, 0
     kept = {}
     for name in masks:
         allowed = regions[name] & scene_masks[name]
-        kept[name] = projected[name][consistent]
+        kept[name] = projected[name][consistent & judged[name]]
         masks[name], grown, share_before, share_after = grow_to_contain(masks[name], kept[name], allowed)
         before.append(share_before)
         after.append(share_after)
@@ -418,19 +511,16 @@ def _grow_and_check(masks, projected, regions, scene_masks) -> MaskReport:
     )
 
 
-def _consistent_points(masks: dict[str, np.ndarray], projected: dict[str, np.ndarray]) -> np.ndarray:
+def _consistent_points(
+    masks: dict[str, np.ndarray], projected: dict[str, np.ndarray], judged: dict[str, np.ndarray]
+) -> np.ndarray:
     """Which object points fit the masks: a mask too tight in one view leaves a point outside in one
     or two views (grown for); a badly triangulated point (weak texture, few matches) lands outside in
     many, and growing every mask until it fits would bloat the hull. Outside in over a quarter of
-    the views: not trusted (counted, flagged when many)."""
+    the views: not trusted (counted, flagged when many). Only the views that judge a point count."""
     outside = np.zeros(len(next(iter(projected.values()))), int)
     for name, mask in masks.items():
-        distance = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 3)
-        u, v = np.round(projected[name][:, 0]).astype(int), np.round(projected[name][:, 1]).astype(int)
-        seen = (u >= 0) & (v >= 0) & (u < mask.shape[1]) & (v < mask.shape[0])
-        far = ~seen
-        far[seen] = distance[v[seen], u[seen]] > 1.5
-        outside += far
+        outside += (_distance_outside(mask, projected[name]) > 1.5) & judged[name]
     return outside <= 0.25 * len(masks)
 
 

@@ -85,8 +85,8 @@ def test_masks_that_miss_the_object_are_flagged_not_trusted(pinned_purple_tuber)
 
 
 def test_badly_triangulated_points_are_counted_not_grown_for_and_many_are_flagged(pinned_purple_tuber):
-    """Points outside the masks of most views are bad triangulations (weak texture, few matches):
-    growing every mask to hold them would bloat the hull; they are counted, and flagged when many."""
+    """Points on the empty light box in several views are bad triangulations (weak texture, wrong
+    matches): refuted by the images, they are counted, never grown for, and flagged when many."""
     scene = pinned_purple_tuber
     images, poses, ids = _views(scene, _small_pose("tuber", scene.seed), n=4)
     sparse = scene.sample_surface("tuber", n=600, seed=1)
@@ -100,11 +100,11 @@ def test_badly_triangulated_points_are_counted_not_grown_for_and_many_are_flagge
         return learnt_object_masks(images, scene_masks, poses, SMALL.K, points, posed=True, thin_parts=False)
 
     masks, report = with_floating(20)
-    assert not report.problems and report.inconsistent_points >= 15 and report.most_grown_px == 0
+    assert not report.problems and report.refuted_points >= 15 and report.most_grown_px == 0
     for name in images:
         assert _iou(masks[name], scene.mask(ids[name], "tuber")) > 0.93, name
-    _, report = with_floating(90)
-    assert any("over a quarter of the views" in problem for problem in report.problems)
+    _, report = with_floating(400)  # 40 % of the points
+    assert any("onto the empty light box" in problem for problem in report.problems)
 
 
 def test_colours_are_learnt_from_seeds_not_constants():
