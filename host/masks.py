@@ -250,6 +250,7 @@ def clean_object_mask(
     keep_fraction: float,
     link_px: int = 0,
     seeds: np.ndarray | None = None,
+    link_within: np.ndarray | None = None,
 ) -> np.ndarray:
     """Opening (drops structures thinner than ``2 open_radius + 1`` px: a pin under a tuber), closing,
     components of at least ``keep_fraction`` of the largest, optional hole filling. ``link_px``: also
@@ -257,7 +258,10 @@ def clean_object_mask(
     by chain (a leaf seen edge-on is thinner than a pixel and comes out as a dotted line of 1-3 pixel
     fragments; each is far under ``keep_fraction``, yet together they are the leaf). ``seeds``: pixels
     known to be object (where its sparse points project): the components they touch are kept too,
-    whatever their size (a leaf seen edge-on whose base is hidden links to nothing else)."""
+    whatever their size (a leaf seen edge-on whose base is hidden links to nothing else).
+    ``link_within``: where links and seeds may keep fragments (where the colour decision is clean:
+    against a light box; over a table of a colour near the object's the decision is speckled, links
+    would chain the speckles into one field and a wrong match's point would keep a speck)."""
     mask = np.asarray(raw, np.uint8)
     if open_radius > 0:
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _disk(open_radius))
@@ -268,10 +272,12 @@ def clean_object_mask(
     areas = stats[1:, cv2.CC_STAT_AREA]
     kept = np.isin(labels, 1 + np.flatnonzero(areas >= keep_fraction * areas.max()))
     if seeds is not None:
-        touched = np.unique(labels[np.asarray(seeds, bool)])
+        seeds = np.asarray(seeds, bool) if link_within is None else np.asarray(seeds, bool) & link_within
+        touched = np.unique(labels[seeds])
         kept |= np.isin(labels, touched[touched > 0])
     if link_px > 0:
-        kept = linked_to(mask > 0, kept, link_px)
+        linkable = (mask > 0) if link_within is None else (mask > 0) & np.asarray(link_within, bool)
+        kept |= linked_to(linkable, kept, link_px)
     return _fill_holes(kept) if fill_holes else kept
 
 

@@ -274,6 +274,14 @@ def _table_regions(shape, pose, matrix, table: TableTop, side: bool) -> tuple[np
     return covered > 0, ring | ((covered > 0) & (whole_top == 0)) if side else ring
 
 
+def _off_table(shape: tuple[int, int], pose: np.ndarray, matrix: np.ndarray, table: TableTop | None):
+    """The pixels the table cannot cover (its top and side): seen against the light box, where the
+    scene mask alone tells the object; None (anywhere) when the table is not known."""
+    if table is None:
+        return None
+    return ~_table_regions(shape, pose, matrix, table, side=False)[0]
+
+
 def _point_pixels(shape: tuple[int, int], uv: np.ndarray, radius_px: int = 1) -> np.ndarray:
     """Boolean image: the pixels within ``radius_px`` of the projected points (a point on a leaf a pixel
     wide may round onto its neighbour)."""
@@ -328,6 +336,7 @@ def learnt_object_masks(
             keep_fraction=0.002 if thin_parts else 0.05,
             link_px=THIN_LINK_PX if thin_parts else 0,
             seeds=_point_pixels(allowed.shape, projected[name]) if thin_parts else None,
+            link_within=_off_table(allowed.shape, poses[name], matrix, table) if thin_parts else None,
         )
     report = _grow_and_check(masks, projected, regions, scene_masks, backdrops)
     report.colour_samples = (colours.object_samples, colours.other_samples)
