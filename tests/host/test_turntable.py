@@ -77,12 +77,14 @@ def test_potted_plant_height_within_3mm(runs):
     assert traits["height_above_rim_m"] == pytest.approx(truth["plant"]["height_above_rim_m"], abs=0.003)
     # half-size images: the rim is 1.2 mm a pixel here; at full size the diameter comes within 0.2 mm
     assert traits["pot_top_diameter_m"] == pytest.approx(truth["pot"]["top_diameter_m"], abs=0.005)
-    # the learnt masks miss leaf tips of this plant in half-size views: its width comes out 13-15 mm
-    # short (the known-pose sparse model or not), so the mask check must say so (issue 15, open)
-    width_error = abs(traits["width_m"] - truth["plant"]["width_m"])
-    assert width_error < 0.025
-    if width_error > 0.010:
-        assert not summary["trustworthy"] and any(q.startswith("masks:") for q in summary["quality"])
+    # the learnt masks hold this plant (19 of its ~250,000 true pixels missed over 24 views, edge-on
+    # leaves kept; the sparse points on the light box refuted, not held against them): no mask flag
+    assert not any(q.startswith("masks:") for q in summary["quality"]), summary["quality"]
+    assert summary["masks"]["refuted_points"] > 0 and summary["masks"]["most_grown_px"] <= 6
+    # the width comes out 10.4 mm short: the hull carves the sub-pixel leaf tips (with the true
+    # silhouettes as masks it is still 6.8 mm short; was 15 mm with the masks that dropped edge-on
+    # leaves). Not flagged by any check yet (issue 15, open: a width check on the carved tips)
+    assert -0.012 < traits["width_m"] - truth["plant"]["width_m"] < 0.003
     assert traits["box_volume_m3"] > traits["convex_hull_volume_m3"] > 0
 
 
