@@ -316,7 +316,10 @@ def learnt_object_masks(
     table = table or find_table(scene_masks, poses, matrix, posed)
     backdrops = {name: light_box_pixels(images[name], scene_masks[name]) for name in poses}
     refuted = refuted_points(sparse_points, backdrops, poses, matrix)
-    points, box, points_box = _object_geometry(np.asarray(sparse_points)[~refuted], table, posed)
+    try:
+        points, box, points_box = _object_geometry(np.asarray(sparse_points)[~refuted], table, posed)
+    except ReconstructionError:  # too few left to bound the object (a sparse pose-less model): all of
+        points, box, points_box = _object_geometry(sparse_points, table, posed)  # them, as before
     projected = {name: project(points, pose, matrix)[0] for name, pose in poses.items()}
     regions = {name: box_region(images[name].shape[:2], box, pose, matrix) for name, pose in poses.items()}
     colours = _learn_colours(
