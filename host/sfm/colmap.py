@@ -238,7 +238,53 @@ def _map(
     return max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
 
 
-def _robust_bundle_adjust(reconstruction: pycolmap.Reconstruction, options: SfmOptions) -> None:
+def _robust_bundle_adjust(
+    reconstruction: pycolmap.Reconstruction,
+    options: SfmOptions,
+    priors_from: Path | None = None,
+    refine_focal: bool | None = None,
+) -> None:
+    """A Cauchy-robust bundle adjustment of the whole model. ``priors_from``: a database whose
+    camera-position priors stay in the adjustment, as they were in the mapping: without them a
+    weakly linked ring (a tuber with few features) relaxes into a saddle that leaves the priors
+    (varied seed 3019: 1.2 mm rms off them after mapping with 1 mm priors, 3.3 mm after a free BA)."""
+    adjustment = _robust_ba_options(options)
+    if refine_focal is not None:
+        adjustment.refine_focal_length = refine_focal
+    priors = []
+    if priors_from is not None:
+        with pycolmap.Database.open(priors_from) as db:
+            priors = list(db.read_all_pose_priors())
+    if not priors:
+        pycolmap.bundle_adjustment(reconstruction, adjustment)
+        return
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in reconstruction.reg_image_ids():
+        config.add_image(image_id)
+    prior_options = pycolmap.PosePriorBundleAdjustmentOptions()
+    prior_options.ceres.prior_position_loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    adjuster = pycolmap.create_pose_prior_bundle_adjuster(
+        adjustment, prior_options, config, priors, reconstruction
+    )
+    adjuster.solve()
+    reconstruction.update_point_3d_errors()  # the mean reprojection error reads them
+
+
+def focal_ratio_with_priors(
+    reconstruction: pycolmap.Reconstruction, options: SfmOptions, priors_from: Path
+) -> float:
+    """The focal length a copy of the model settles on when it is free, with the camera positions
+    held by their priors, over the one given. On a turntable the views' positions and the images
+    together fix the focal length; a wrong calibration (0.7x) settles near its inverse, while the
+    positions held by the priors keep the model's other residuals small."""
+    trial = pycolmap.Reconstruction(reconstruction)
+    given = {i: float(c.mean_focal_length()) for i, c in trial.cameras.items()}
+    _robust_bundle_adjust(trial, options, priors_from, refine_focal=True)
+    ratios = [float(trial.cameras[i].mean_focal_length()) / f for i, f in given.items() if f > 0]
+    return float(np.median(ratios)) if ratios else 1.0
+
+
+def _robust_ba_options(options: SfmOptions) -> pycolmap.BundleAdjustmentOptions:
     adjustment = pycolmap.BundleAdjustmentOptions()
     adjustment.refine_focal_length = options.refine_intrinsics
     adjustment.refine_principal_point = False
@@ -247,7 +293,7 @@ def _robust_bundle_adjust(reconstruction: pycolmap.Reconstruction, options: SfmO
     adjustment.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     adjustment.ceres.loss_function_scale = 1.0
     adjustment.ceres.solver_options.function_tolerance = options.ba_function_tolerance
-    pycolmap.bundle_adjustment(reconstruction, adjustment)
+    return adjustment
 
 
 def _features_per_image(database: Path) -> dict[str, int]:

@@ -29,6 +29,7 @@ from host.sfm.colmap import (
     _robust_bundle_adjust,
     _write_masks,
     _write_position_priors,
+    focal_ratio_with_priors,
     verified_pairs,
 )
 from host.sfm.geometry import camera_centre, similarity_fit, turntable_cam_from_table
@@ -242,7 +243,9 @@ def _stage_free_mapping(state: _Run) -> None:
     with_priors = bool(state.prior_centres) and options.use_prior_positions and state.rig is None
     model = _map(state.database, state.image_dir, state.work_dir, options, with_priors=with_priors)
     if model is not None and options.robust_final_ba:
-        _robust_bundle_adjust(model, options)
+        _robust_bundle_adjust(model, options, state.database if with_priors else None)
+    if with_priors and model is not None and not options.refine_intrinsics:
+        _check_focal_against_priors(state, model)
     match_rig = state.rig
     if (
         state.rig is not None
@@ -275,6 +278,21 @@ def _stage_free_mapping(state: _Run) -> None:
         raise ReconstructionError("sfm/mapping: no model was built (too few matches between views?)")
     state.model = model
     _check_registration(state)
+
+
+def _check_focal_against_priors(state: _Run, model: pycolmap.Reconstruction) -> None:
+    """Refuses a calibration the views contradict: with the camera positions held by their priors
+    a model that may change its focal length moves it away from a wrong one (the priors themselves
+    bend a model little enough to pass the centre check with 0.7x the true focal length)."""
+    ratio = focal_ratio_with_priors(model, state.options, state.database)
+    state.log.info("sfm focal check", focal_ratio=round(ratio, 4))
+    limit = state.options.max_focal_disagreement
+    if abs(ratio - 1.0) > limit:
+        raise ReconstructionError(
+            f"sfm/intrinsics: with the cameras held at their pose priors the views want a focal length "
+            f"{ratio:.3f}x the calibrated one (more than {limit:.0%} off): wrong intrinsics, or a camera "
+            f"pose or table angles that do not belong to these frames"
+        )
 
 
 def _rebuild_from_priors(state: _Run, free_problem: str) -> pycolmap.Reconstruction:

@@ -85,7 +85,7 @@ def test_temple_camera_centres_within_2mm_of_ground_truth(temple, temple_model):
 def test_wrong_focal_length_is_refused_when_pose_priors_are_known(temple):
     folder, names, intrinsics, truth = temple
     wrong = Intrinsics(intrinsics.fx * 0.7, intrinsics.fy * 0.7, intrinsics.cx, intrinsics.cy, 640, 480)
-    with pytest.raises(ReconstructionError, match=r"sfm/(alignment|mapping)"):
+    with pytest.raises(ReconstructionError, match=r"sfm/(alignment|mapping|intrinsics)"):
         run_sfm(folder, names, wrong, prior_poses=truth)
 
 
