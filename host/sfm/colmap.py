@@ -245,9 +245,8 @@ def _robust_bundle_adjust(
     refine_focal: bool | None = None,
 ) -> None:
     """A Cauchy-robust bundle adjustment of the whole model. ``priors_from``: a database whose
-    camera-position priors stay in the adjustment, as they were in the mapping: without them a
-    weakly linked ring (a tuber with few features) relaxes into a saddle that leaves the priors
-    (varied seed 3019: 1.2 mm rms off them after mapping with 1 mm priors, 3.3 mm after a free BA)."""
+    camera-position priors stay in the adjustment, as they were in the mapping (Cauchy-robust
+    too: a wrong prior must not bend the model); ``refine_focal`` overrides the options' choice."""
     adjustment = _robust_ba_options(options)
     if refine_focal is not None:
         adjustment.refine_focal_length = refine_focal

@@ -243,7 +243,7 @@ def _stage_free_mapping(state: _Run) -> None:
     with_priors = bool(state.prior_centres) and options.use_prior_positions and state.rig is None
     model = _map(state.database, state.image_dir, state.work_dir, options, with_priors=with_priors)
     if model is not None and options.robust_final_ba:
-        _robust_bundle_adjust(model, options, state.database if with_priors else None)
+        model = _final_bundle_adjust(state, model, with_priors)
     if with_priors and model is not None and not options.refine_intrinsics:
         _check_focal_against_priors(state, model)
     match_rig = state.rig
@@ -278,6 +278,25 @@ def _stage_free_mapping(state: _Run) -> None:
         raise ReconstructionError("sfm/mapping: no model was built (too few matches between views?)")
     state.model = model
     _check_registration(state)
+
+
+def _final_bundle_adjust(
+    state: _Run, model: pycolmap.Reconstruction, with_priors: bool
+) -> pycolmap.Reconstruction:
+    """The robust bundle adjustment of the mapped model; when the priors were in the mapping and the
+    adjusted model has left them, the mapped model adjusted again with them kept: a weakly textured
+    ring (varied tuber 3019, ~550 points) relaxes into a saddle without them (5.8 mm rms off the
+    priors, refused), and stays on them with them (1.25 mm)."""
+    mapped = pycolmap.Reconstruction(model) if with_priors else None
+    _robust_bundle_adjust(model, state.options)
+    if mapped is None:
+        return model
+    problem, contradicts = _model_problem(model, state.names, state.prior_centres, state.options)
+    if not contradicts:
+        return model
+    state.log.warning("adjusted model left the pose priors; adjusting with them kept", problem=problem)
+    _robust_bundle_adjust(mapped, state.options, state.database)
+    return mapped
 
 
 def _check_focal_against_priors(state: _Run, model: pycolmap.Reconstruction) -> None:
