@@ -264,6 +264,8 @@ def process_turntable_views(
             rim,
         )
         summary["masks"] = {**mask_report.summary(), **summary.get("masks", {})}
+        if hasattr(mask_report, "snapped_px"):  # tubers (_snap_tuber_outlines)
+            summary["masks"]["snapped_px"] = mask_report.snapped_px
         summary["silhouettes"] = check_silhouettes(
             hull, masks_used, poses, intrinsics, kind, options, quality
         )
@@ -490,7 +492,7 @@ def _object_masks(views, scene_masks, sfm, kind: str, posed: bool, table=None):
     (host.turntable_masks): for plants everything on the table (pot, soil, plant), for tubers the tuber."""
     poses = {v.name: sfm.cam_from_world[v.name] for v in views if v.name in sfm.cam_from_world}
     try:
-        return learnt_object_masks(
+        masks, report = learnt_object_masks(
             {v.name: v.image for v in views},
             scene_masks,
             poses,
@@ -502,6 +504,23 @@ def _object_masks(views, scene_masks, sfm, kind: str, posed: bool, table=None):
         )
     except ReconstructionError as error:
         raise ReconstructionError(f"turntable/masks: {error}") from None
+    if kind == "tuber":
+        _snap_tuber_outlines(views, masks, scene_masks, report)
+    return masks, report
+
+
+def _snap_tuber_outlines(views, masks: dict, scene_masks: dict, report) -> None:
+    """The tuber's lower outline moved out to the image's edge where a shaded underside of the
+    table's colour was left out (host.turntable_masks.snap_lower_outline); in place, counted in the
+    report (``report.snapped_px``: pixels added over all views)."""
+    from host.turntable_masks import snap_lower_outline
+
+    images = {v.name: v.image for v in views}
+    added = 0
+    for name in masks:
+        masks[name], pixels = snap_lower_outline(images[name], masks[name], scene_masks[name])
+        added += pixels
+    report.snapped_px = added
 
 
 def _turntable_sfm_options(

@@ -500,3 +500,67 @@ def _colour_gradient(rgb: np.ndarray) -> np.ndarray:
         total += cv2.Sobel(lab[..., channel], cv2.CV_32F, 1, 0) ** 2
         total += cv2.Sobel(lab[..., channel], cv2.CV_32F, 0, 1) ** 2
     return np.sqrt(total)
+
+
+def snap_lower_outline(
+    image: np.ndarray,
+    mask: np.ndarray,
+    scene_mask: np.ndarray,
+    max_px: int = 8,
+    min_gain: float = 1.5,
+    sectors: int = 90,
+) -> tuple[np.ndarray, int]:
+    """A compact object's mask with its lower outline (the part seen against the table, which
+    ``outline_edge_offset`` checks) moved out to the image's edge where that edge lies outside it:
+    a shaded underside of about the table's colour is left out by a colour model, but its edge
+    against the table is still the strongest one near the outline. The pixels outside within
+    ``max_px`` are grouped by the direction (one of ``sectors`` round the mask's centre) of their
+    nearest outline pixel and binned by their distance to it; in a sector where one bin's mean colour
+    gradient exceeds ``min_gain`` times that on the outline, the pixels before that bin are added.
+    Returns (mask, pixels added); a mask already on its edge is returned unchanged."""
+    ys, xs = np.nonzero(mask)
+    if len(ys) < 50:
+        return mask, 0
+    distance, labels = cv2.distanceTransformWithLabels(
+        (~mask).astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
+    )
+    lower = np.zeros(mask.shape, bool)
+    lower[int(ys.mean() + 0.3 * (ys.max() - ys.mean())) :] = True
+    band = lower & scene_mask & ~mask & (distance <= max_px + 0.5)
+    if not band.any():
+        return mask, 0
+    # the direction of every mask pixel from the centre, by its distance-transform label
+    sector_of = np.zeros(labels.max() + 1, int)
+    angle = np.arctan2(ys - ys.mean(), xs - xs.mean())
+    sector_of[labels[ys, xs]] = ((angle + np.pi) / (2 * np.pi) * sectors).astype(int) % sectors
+    gradient = _colour_gradient(image)
+    width = max_px + 1
+    index = sector_of[labels[band]] * width + np.rint(distance[band]).astype(int)
+    means = _binned_mean(index, gradient[band], sectors * width).reshape(sectors, width)
+    inside = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 5)
+    rim = mask & (inside <= 1.5)
+    on_rim = _binned_mean(sector_of[labels[rim]], gradient[rim], sectors)
+    on_outline = np.maximum(means[:, 1], on_rim)
+    peak = np.argmax(means[:, 1:], axis=1) + 1
+    strong = means[np.arange(sectors), peak] > min_gain * np.maximum(on_outline, 1e-6)
+    # the edge lies between the peak bin and its stronger neighbour: the peak is object when that
+    # neighbour is the outer one
+    rows = np.arange(sectors)
+    outer = means[rows, np.minimum(peak + 1, max_px)] * (peak < max_px)
+    reach = np.where(strong, peak + (outer > means[rows, peak - 1]), 0)  # bins taken, exclusive
+    added = np.zeros(mask.shape, bool)
+    added[band] = np.rint(distance[band]) < reach[sector_of[labels[band]]]
+    if not added.any():
+        return mask, 0
+    # closed, then opened: single pixels reaching further than their neighbours make a ragged
+    # outline and a rough hull (surface area), not more object
+    joined = cv2.morphologyEx((mask | added).astype(np.uint8), cv2.MORPH_CLOSE, _disk(1))
+    snapped = _fill_holes(mask | (cv2.morphologyEx(joined, cv2.MORPH_OPEN, _disk(2)) > 0))
+    return snapped, int((snapped & ~mask).sum())
+
+
+def _binned_mean(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
+    """Mean of ``values`` per ``index`` bin (0 where a bin is empty)."""
+    sums = np.bincount(index, values, minlength=size)
+    counts = np.bincount(index, minlength=size)
+    return sums / np.maximum(counts, 1)
