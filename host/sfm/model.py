@@ -110,9 +110,9 @@ class SfmOptions:
     min_registered_fraction: float = 0.75  # below this the reconstruction is refused
     max_mean_reprojection_px: float = 1.0  # above this the model is flagged
     max_prior_residual_fraction: float = 0.01  # rms centre residual / camera distance; above: refused
-    # posed runs: the focal length a prior-held model settles on, off the calibrated one by more than
-    # this share: refused (host.sfm.pipeline._check_focal_against_priors)
-    max_focal_disagreement: float = 0.10
+    # posed runs adjusted with their priors kept: the focal length a prior-held copy settles on, off
+    # the calibrated one by more than this share: refused (host.sfm.pipeline._check_focal_against_priors)
+    max_focal_disagreement: float = 0.25
     min_features_per_image: int = 100  # images with fewer are flagged (blur, empty mask)
     min_points: int = 50
 

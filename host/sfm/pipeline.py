@@ -244,8 +244,6 @@ def _stage_free_mapping(state: _Run) -> None:
     model = _map(state.database, state.image_dir, state.work_dir, options, with_priors=with_priors)
     if model is not None and options.robust_final_ba:
         model = _final_bundle_adjust(state, model, with_priors)
-    if with_priors and model is not None and not options.refine_intrinsics:
-        _check_focal_against_priors(state, model)
     match_rig = state.rig
     if (
         state.rig is not None
@@ -296,13 +294,17 @@ def _final_bundle_adjust(
         return model
     state.log.warning("adjusted model left the pose priors; adjusting with them kept", problem=problem)
     _robust_bundle_adjust(mapped, state.options, state.database)
+    if not state.options.refine_intrinsics:
+        _check_focal_against_priors(state, mapped)
     return mapped
 
 
 def _check_focal_against_priors(state: _Run, model: pycolmap.Reconstruction) -> None:
-    """Refuses a calibration the views contradict: with the camera positions held by their priors
-    a model that may change its focal length moves it away from a wrong one (the priors themselves
-    bend a model little enough to pass the centre check with 0.7x the true focal length)."""
+    """Refuses a calibration the views contradict, where the priors had to hold the model: with the
+    camera positions held by them, a model that may change its focal length moves it away from a
+    wrong one (0.7x the true focal length wants 3.5x; the priors alone bend that model to 1.2 % of
+    the ring radius off them, next to the 1 % limit). On a small object the focal length is weakly
+    fixed (varied tuber 3001, right calibration: 1.18x), hence a wide limit and only on this path."""
     ratio = focal_ratio_with_priors(model, state.options, state.database)
     state.log.info("sfm focal check", focal_ratio=round(ratio, 4))
     limit = state.options.max_focal_disagreement
