@@ -52,6 +52,11 @@ GOALS = {"volume_rel": 0.03, "axis_m": 0.0015, "height_m": 0.003, "scale_rel": 0
 # on 3004-3023
 PLANT_TUNING_SEEDS = [*TUNING_SEEDS, *range(3000, 3004)]
 PLANT_REPORT_SEEDS = list(range(3004, 3024))
+# the tuber part: 3000-3019 were looked at (3006-3008, 3017-3019, their misses) while the posed SfM's
+# prior-kept adjustment and the lower-outline snap were worked out, so the tuber reports on 3100-3119
+# (--only tuber --seeds 3100-3119) and 3000-3019 only show the state on the seeds it was changed on
+TUBER_TUNING_SEEDS = [*TUNING_SEEDS, *range(3000, 3020)]
+TUBER_REPORT_SEEDS = list(range(3100, 3120))
 PLANT_IMAGE_SCALE = 1.0  # half size leaves ~100 SIFT features a view on a dim varied scene
 
 
