@@ -29,6 +29,7 @@ from host.sfm.colmap import (
     _robust_bundle_adjust,
     _write_masks,
     _write_position_priors,
+    focal_ratio_with_priors,
     verified_pairs,
 )
 from host.sfm.geometry import camera_centre, similarity_fit, turntable_cam_from_table
@@ -242,7 +243,7 @@ def _stage_free_mapping(state: _Run) -> None:
     with_priors = bool(state.prior_centres) and options.use_prior_positions and state.rig is None
     model = _map(state.database, state.image_dir, state.work_dir, options, with_priors=with_priors)
     if model is not None and options.robust_final_ba:
-        _robust_bundle_adjust(model, options)
+        model = _final_bundle_adjust(state, model, with_priors)
     match_rig = state.rig
     if (
         state.rig is not None
@@ -275,6 +276,44 @@ def _stage_free_mapping(state: _Run) -> None:
         raise ReconstructionError("sfm/mapping: no model was built (too few matches between views?)")
     state.model = model
     _check_registration(state)
+
+
+def _final_bundle_adjust(
+    state: _Run, model: pycolmap.Reconstruction, with_priors: bool
+) -> pycolmap.Reconstruction:
+    """The robust bundle adjustment of the mapped model; when the priors were in the mapping and the
+    adjusted model has left them, the mapped model adjusted again with them kept: a weakly textured
+    ring (varied tuber 3019, ~550 points) relaxes into a saddle without them (5.8 mm rms off the
+    priors, refused), and stays on them with them (1.25 mm)."""
+    mapped = pycolmap.Reconstruction(model) if with_priors else None
+    _robust_bundle_adjust(model, state.options)
+    if mapped is None:
+        return model
+    problem, contradicts = _model_problem(model, state.names, state.prior_centres, state.options)
+    if not contradicts:
+        return model
+    state.log.warning("adjusted model left the pose priors; adjusting with them kept", problem=problem)
+    _robust_bundle_adjust(mapped, state.options, state.database)
+    if not state.options.refine_intrinsics:
+        _check_focal_against_priors(state, mapped)
+    return mapped
+
+
+def _check_focal_against_priors(state: _Run, model: pycolmap.Reconstruction) -> None:
+    """Refuses a calibration the views contradict, where the priors had to hold the model: with the
+    camera positions held by them, a model that may change its focal length moves it away from a
+    wrong one (0.7x the true focal length wants 3.5x; the priors alone bend that model to 1.2 % of
+    the ring radius off them, next to the 1 % limit). On a small object the focal length is weakly
+    fixed (varied tuber 3001, right calibration: 1.18x), hence a wide limit and only on this path."""
+    ratio = focal_ratio_with_priors(model, state.options, state.database)
+    state.log.info("sfm focal check", focal_ratio=round(ratio, 4))
+    limit = state.options.max_focal_disagreement
+    if abs(ratio - 1.0) > limit:
+        raise ReconstructionError(
+            f"sfm/intrinsics: with the cameras held at their pose priors the views want a focal length "
+            f"{ratio:.3f}x the calibrated one (more than {limit:.0%} off): wrong intrinsics, or a camera "
+            f"pose or table angles that do not belong to these frames"
+        )
 
 
 def _rebuild_from_priors(state: _Run, free_problem: str) -> pycolmap.Reconstruction:
