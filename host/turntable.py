@@ -61,6 +61,7 @@ from host.traits import clean_cloud, plant_traits, plot_three_sides, tuber_trait
 from host.turntable_checks import (
     check_outline_edges,
     check_silhouettes,
+    check_top_support,
     check_underside,
     check_underside_support,
 )
@@ -120,6 +121,9 @@ class TurntableOptions:
     # report seeds) it may miss the 1.5 mm goal. 1.0 mm since main's marching-cubes hull: the default
     # tuber (seed 0) reads 0.89 mm of doubt against a true +0.79 mm on that axis (0.6 mm flagged it)
     max_underside_axis_doubt_m: float = 0.0010
+    max_top_gap_m: float = 0.001  # hull top above the cap's sparse points (tuning seeds: good <= 0.8 mm)
+    top_cap_radius_rel: float = 0.15  # of the object's mean horizontal extent
+    min_top_cap_points: int = 10
     # held above the table: the unseen bottom closed by the tuber's own ellipsoid (host.hull_underside);
     # flagged when that removed a deeper cone than this (the closure's error grows with it: a quarter
     # of it may stay, 1.1 mm here, within the goal with the hull's other errors) or when a second fit
@@ -456,6 +460,7 @@ def _tuber_results(hull, sfm, masks, poses, options, products: Path, summary: di
     traits = tuber_traits(hull.vertices, hull.faces)
     summary["underside"] = check_underside(hull, sfm.points, traits, options, quality)
     summary["underside_support"] = check_underside_support(hull, summary["underside"], options, quality)
+    summary["top_support"] = check_top_support(hull, sfm.points, options, quality)
     _write_mesh(products / "tuber_mesh.ply", hull.vertices, hull.faces, hull.colors)
     return traits, hull.vertices, hull.colors
 

@@ -23,7 +23,13 @@ from host.sfm import camera_centre
 from host.traits import principal_extents, solid_moments
 from host.turntable_masks import outline_edge_offset, silhouette_agreement
 
-__all__ = ["check_outline_edges", "check_silhouettes", "check_underside", "check_underside_support"]
+__all__ = [
+    "check_outline_edges",
+    "check_silhouettes",
+    "check_top_support",
+    "check_underside",
+    "check_underside_support",
+]
 
 
 def check_silhouettes(hull, masks, poses, intrinsics, kind: str, options, quality: list[str]) -> dict:
@@ -112,6 +118,34 @@ def _check_closure(closure: dict, options, quality: list[str]) -> None:
             f"underside: {where}, which depends on the fit ({shown} between two fits, > "
             f"{options.max_underside_closure_doubt_m * 1e3:.1f} mm): its thickness is uncertain"
         )
+
+
+def check_top_support(hull, sparse_points, options, quality: list[str]) -> dict:
+    """The hull's top against the skin's own points under it. Every view looks at the top from the
+    side, so its curve is carved by no silhouette and only refined by photo-consistency; the sparse
+    points triangulated on the cap say where it is. A top standing well above them is too high, and
+    so is the vertical axis (the thickness of a resting tuber)."""
+    from scipy.spatial import cKDTree
+
+    vertices = hull.vertices
+    top = vertices[int(np.argmax(vertices[:, 2]))]
+    distance, _ = cKDTree(vertices).query(sparse_points, distance_upper_bound=0.003)
+    on_surface = sparse_points[np.isfinite(distance)]
+    radius = options.top_cap_radius_rel * float(np.ptp(vertices[:, 0]) + np.ptp(vertices[:, 1])) / 2
+    upper = on_surface[:, 2] > 0.5 * (vertices[:, 2].min() + top[2])  # not the bottom under the top
+    cap = on_surface[upper & (np.linalg.norm(on_surface[:, :2] - top[:2], axis=1) < radius)]
+    if len(cap) < options.min_top_cap_points:
+        return {"cap_points": int(len(cap))}
+    # a high percentile, not the maximum: one badly triangulated point must not excuse the hull
+    supported = float(np.percentile(cap[:, 2], 97))
+    gap = float(top[2]) - supported
+    if gap > options.max_top_gap_m:
+        quality.append(
+            f"top: the hull's top stands {gap * 1e3:.1f} mm above the sparse points on its cap (> "
+            f"{options.max_top_gap_m * 1e3:.1f} mm; {len(cap)} points within {radius * 1e3:.0f} mm): the top "
+            f"is not carved down to the skin, the vertical axis is overestimated"
+        )
+    return {"cap_points": int(len(cap)), "gap_m": round(gap, 6)}
 
 
 def check_underside_support(hull, underside: dict, options, quality: list[str]) -> dict:
