@@ -56,16 +56,20 @@ def check_silhouettes(hull, masks, poses, intrinsics, kind: str, options, qualit
     }
 
 
+def points_on_hull(vertices: np.ndarray, sparse_points: np.ndarray, within_m: float = 0.003) -> np.ndarray:
+    """The object's own sparse points: those on the hull's surface (table points lie off it, or under it)."""
+    from scipy.spatial import cKDTree
+
+    distance, _ = cKDTree(vertices).query(sparse_points, distance_upper_bound=within_m)
+    return sparse_points[np.isfinite(distance)]
+
+
 def check_underside(hull, sparse_points, traits, options, quality: list[str]) -> dict:
     """No camera looks up: under an object held above the table (on a pin) the silhouettes leave a
     cone that no view carves, and a shaded underside gives no features. Where the hull reaches far
     below the object's lowest sparse point, its bottom is a guess: flagged."""
-    from scipy.spatial import cKDTree
-
     bottom = float(hull.vertices[:, 2].min())
-    # the object's own points: on the hull's surface (table points lie off it, or under it)
-    distance, _ = cKDTree(hull.vertices).query(sparse_points, distance_upper_bound=0.003)
-    on_surface = sparse_points[np.isfinite(distance)]
+    on_surface = points_on_hull(hull.vertices, sparse_points)
     if len(on_surface) < 20:
         quality.append("underside: too few sparse points on the object to check the hull's bottom")
         return {}
@@ -125,12 +129,9 @@ def check_top_support(hull, sparse_points, options, quality: list[str]) -> dict:
     side, so its curve is carved by no silhouette and only refined by photo-consistency; the sparse
     points triangulated on the cap say where it is. A top standing well above them is too high, and
     so is the vertical axis (the thickness of a resting tuber)."""
-    from scipy.spatial import cKDTree
-
     vertices = hull.vertices
     top = vertices[int(np.argmax(vertices[:, 2]))]
-    distance, _ = cKDTree(vertices).query(sparse_points, distance_upper_bound=0.003)
-    on_surface = sparse_points[np.isfinite(distance)]
+    on_surface = points_on_hull(vertices, sparse_points)
     radius = options.top_cap_radius_rel * float(np.ptp(vertices[:, 0]) + np.ptp(vertices[:, 1])) / 2
     upper = on_surface[:, 2] > 0.5 * (vertices[:, 2].min() + top[2])  # not the bottom under the top
     cap = on_surface[upper & (np.linalg.norm(on_surface[:, :2] - top[:2], axis=1) < radius)]
