@@ -2,6 +2,10 @@
 
 A frame's identity is ``<run_id>:<step>:<camera>:<stream>``: the host de-duplicates by it and
 acknowledges it, and only then is it deleted from the spool. Unacknowledged frames are re-sent.
+
+The frame path has no copy of its own: a frame grabbed into a grab buffer is its own payload (the
+only copy on the way to the wire is Zenoh's, into its ``ZBytes``), its checksum runs on the caller
+while the previous frame is put on the bus by the sender thread (agent/frame_sender.py).
 """
 
 from __future__ import annotations
@@ -20,12 +24,16 @@ from agent import codec
 from agent.bus import Keys
 from agent.capture.spool import Spool
 from agent.drivers.base import FrameSet
+from agent.frame_sender import FrameSender
 from agent.validation import loads_limited
 
 log = structlog.get_logger("phenorig.publisher")
 
 METADATA_VERSION = 1
 CHECKSUM_TIMEOUT_S = 10.0  # a CRC-32C of the largest frame takes milliseconds; more means a hung worker
+SEND_QUEUE_FRAMES = 4  # frames between the spool and the bus: enough to overlap, little memory held
+# longer than Zenoh's own BLOCK limit (congestion wait_before_close, 5 s by default) on every queued put
+SEND_TIMEOUT_S = 30.0
 
 
 def frame_id(run_id: str, step: int, camera: str, stream: str) -> str:
@@ -50,9 +58,11 @@ class FramePublisher:
         # CRC-32C of a frame set's payloads on a worker (crc32c releases the GIL): the checksum of one
         # stream runs while the next one is encoded
         self._checksums = ThreadPoolExecutor(max_workers=1, thread_name_prefix="frame-crc")
+        self._sender = FrameSender(self._put, self._unsent, depth=SEND_QUEUE_FRAMES)
         self._ack_sub = session.declare_subscriber(keys.ack, self._on_ack)
 
     def close(self) -> None:
+        self._sender.close(SEND_TIMEOUT_S)
         self._checksums.shutdown(wait=False, cancel_futures=True)
         try:
             self._ack_sub.undeclare()
@@ -159,7 +169,8 @@ class FramePublisher:
         """(metadata with checksum, payload) of every stream of a frame set. A raw frame grabbed into a
         grab buffer (``codec.grab_buffer``) is its own payload: no copy. With several streams the
         checksums run on the worker while the next stream is encoded; the last one (or a lone one) is
-        computed here, where handing it over would cost more than the CRC itself (~0.1 ms a frame)."""
+        computed here, where handing it over would cost more than the checksum itself (~0.1 ms a
+        frame), while the sender thread puts the previous frame on the bus."""
         streams = list(frameset.frames.items())
         algorithm = getattr(self.publish_cfg, "checksum", codec.CRC32C)
         pending = []
@@ -194,10 +205,37 @@ class FramePublisher:
         return len(prepared)
 
     def send(self, meta: dict[str, Any], payload: bytes | bytearray) -> None:
+        """Hand a prepared frame to the sender thread (in order, bounded, nothing dropped: a frame it
+        cannot put is logged and, spooled, re-sent). ``flush`` waits until it is on the bus."""
+        with self._lock:
+            self._sent_at[meta["frame_id"]] = time.monotonic()  # queued counts as sent for re-sends
+        self._sender.submit(meta, payload, SEND_TIMEOUT_S)
+
+    def flush(self, timeout_s: float = SEND_TIMEOUT_S) -> bool:
+        """Wait until every frame handed to ``send`` has been put on the bus; False on timeout."""
+        return self._sender.flush(timeout_s)
+
+    @property
+    def unsent(self) -> int:
+        """Frames the sender could not put (each logged; spooled ones are re-sent)."""
+        return self._sender.unsent
+
+    def _unsent(self, meta: dict[str, Any], reason: str) -> None:
+        with self._lock:
+            self._sent_at.pop(meta["frame_id"], None)  # due for the next periodic re-send
+        log.warning(
+            "frame not put on the bus: it stays in the spool and is re-sent",
+            frame_id=meta["frame_id"],
+            run_id=meta.get("run_id"),
+            device=meta.get("camera"),
+            step=meta.get("step"),
+            reason=reason,
+        )
+
+    def _put(self, meta: dict[str, Any], payload: bytes | bytearray) -> None:
+        """One frame onto Zenoh, now (the sender thread; re-sends on their own thread)."""
         meta = {**meta, "publish_ns": time.time_ns()}
         key = self.keys.frames(meta["camera"], meta["stream"])
-        with self._lock:
-            self._sent_at[meta["frame_id"]] = time.monotonic()
         self._publisher(key).put(
             payload,
             encoding=zenoh.Encoding(meta["encoding"]),
@@ -216,7 +254,9 @@ class FramePublisher:
                 return 0
         n = 0
         for meta, payload in self.spool.pending(run_id, ids):
-            self.send(meta, payload)
+            with self._lock:
+                self._sent_at[meta["frame_id"]] = time.monotonic()
+            self._put(meta, payload)  # on the caller's (re-send) thread: new frames keep their queue
             n += 1
         self.resent += n
         if n:

@@ -1,24 +1,34 @@
 """Frame throughput and spool rate, each against its own limit measured in the same run.
 
-    python bench/throughput.py [--frames 200] [--rounds 5] [--width 1280 --height 720]
+    nice -n 5 python bench/throughput.py --only frames      # the frame-path goal: ~1.5 min at idle
+    python bench/throughput.py [--frames 100] [--rounds 15] [--runs 2] [--width 1280 --height 720]
 
-Two Zenoh sessions on loopback TCP (as agent and host are on a real rig). Every figure is the median of
-``--rounds`` interleaved rounds (baseline, then ours, then the next round), because the machine is shared.
+Two Zenoh sessions on loopback TCP (as agent and host are on a real rig), in one process. Every row
+has its own key and subscriber, declared once. A warm-up round (not counted), then ``--rounds`` short
+rounds, interleaved: each round measures every row once, in a shuffled order, so a neighbour's burst
+lands on all rows alike. A row's ratio in a round is its rate over the baseline's rate in that same
+round; the table prints the median ratio over the rounds and its spread (the interquartile range),
+for ``--runs`` independent runs (fresh sessions) and over all of them.
 
-Ratios are medians over the rounds of (rate / the baseline's rate in the same round). The frame path is
-also measured per CPU second of the process (all threads), which a loaded machine disturbs far less
-than wall-clock rates; its goal is judged on that ratio.
+The goal is judged as the issue measures it: frames per second (wall clock), at idle. What limits the
+frame rate of a raw frame link is how much of each frame's work lies on its critical path, which is
+what a worker changes (a checksum that overlaps the previous frame's put costs CPU but no frames per
+second); so the wall ratio is the verdict and the ratio per CPU second of the whole process (agent,
+Zenoh and host threads) is printed beside it, labelled, for what the same frames cost in CPU. A wall
+rate means something only on an idle machine, so the load average at the start and end and the CPU
+the other processes took during the rounds (bench/machine_load.py) are printed, and on a busy
+machine the verdict is withheld ("not judged: load X"): run it again when the machine is idle.
 
-Frame path (goal >= 0.95 of the baseline):
+Frame path (goal >= 0.95 of the baseline, frames/s):
 - limit: plain ``put`` of one bytes object again and again (no per-frame work at all);
 - baseline: what a raw Zenoh program does per new frame: ``ndarray.tobytes()`` and ``put``, and a
   subscriber that only takes the bytes;
-- ours: the agent's frame path (``FramePublisher.prepare``: grab buffer as payload without a copy,
-  checksum, metadata) and ``send``, with a host that parses the metadata, verifies the checksum
-  (``codec.verify``, the algorithm the metadata names) and decodes the array. The goal row uses
-  ``[publish] checksum = "xxh3_64"``; the default CRC-32C rows beside it show what that buys, and
-  "host no check" what verifying costs at all; PNG (compression 1, the default for Wi-Fi links) on
-  fewer frames.
+- ours: the agent's frame path as the product runs it (``FramePublisher.prepare``: grab buffer as the
+  payload without a copy, checksum, metadata; ``send``: the sender thread puts it while the next
+  frame is prepared) and the host's receive path as the recorder runs it (host/frame_intake.py:
+  metadata, payload, checksum on a worker one frame ahead), which then decodes the array. Rows for
+  the default CRC-32C (the goal) and ``[publish] checksum = "xxh3_64"``; "host no check" is the same
+  agent with a host that verifies nothing (what verifying costs at all); PNG on a few frames.
 
 Spool (goal >= 0.8 of the disk's limit), colour (HxWx3 uint8) + depth (HxW uint16) frame sets:
 - limit: the disk's own fsynced sequential write rate, a plain ``write`` + ``fsync`` loop of the same
@@ -43,6 +53,7 @@ import threading
 import time
 import zlib
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -56,6 +67,12 @@ from agent.bus import Keys, recv_timeout, zenoh_config  # noqa: E402
 from agent.capture.spool import Spool  # noqa: E402
 from agent.drivers.base import Frame, FrameSet  # noqa: E402
 from agent.publisher import FramePublisher  # noqa: E402
+from bench.machine_load import LoadReport, MachineLoad  # noqa: E402
+
+try:  # the host's receive path (absent before issue 21's worker: the "before" figures inline it)
+    from host.frame_intake import FrameIntake, receive_lane
+except ImportError:  # pragma: no cover
+    FrameIntake = receive_lane = None
 
 
 def free_port() -> int:
@@ -75,54 +92,88 @@ def photo_like(width: int, height: int, seed: int = 0) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------- the host side
-def _verify(payload: bytes, meta: dict) -> bool:
-    if hasattr(codec, "verify"):
-        return codec.verify(payload, meta)
-    return codec.checksum(payload) == meta["checksum"]  # before issue 21: CRC-32C only
+PLAIN, CHECKED, UNCHECKED = "plain", "checked", "unchecked"  # what a row's host does with a frame
 
 
-def consume(sub, n: int, decode: bool, verify: bool, result: dict) -> None:
+def _decode(meta: dict, payload) -> None:
+    img = codec.decode(payload, meta["encoding"], meta["dtype"], meta["shape"])
+    assert img.shape == tuple(meta["shape"])
+
+
+def consume_plain(sub, n: int, host: str, result: dict, stop: threading.Event) -> None:
+    """The baseline's subscriber (takes the bytes), or ours without a check ("host no check"), or,
+    before host/frame_intake.py existed, ours with the check inline."""
     got = 0
-    while got < n:
-        sample = recv_timeout(sub.handler, 10.0)
+    while got < n and not stop.is_set():
+        sample = recv_timeout(sub.handler, 0.2)
         if sample is None:
-            break
+            continue
         payload = sample.payload.to_bytes()
-        if not decode:
+        if host == PLAIN:
             np.frombuffer(payload, np.uint8)
         else:
             meta = json.loads(sample.attachment.to_bytes())
-            if verify and not _verify(payload, meta):
-                raise SystemExit("checksum mismatch")
-            img = codec.decode(payload, meta["encoding"], meta["dtype"], meta["shape"])
-            assert img.shape == tuple(meta["shape"])
+            if host == CHECKED and not codec.verify(payload, meta):
+                result["error"] = "checksum mismatch"
+                return
+            _decode(meta, payload)
         got += 1
     result["got"] = got
-    result["end"] = time.perf_counter()
-    result["cpu_end"] = time.process_time()
 
 
-def measure(
-    host, key: str, n: int, send: Callable[[int], None], decode: bool, verify: bool = True
-) -> tuple[float, float]:
+def consume_product(sub, n: int, intake, result: dict, stop: threading.Event) -> None:
+    """The recorder's receive path (``receive_lane``: one frame ahead, checksum on the intake's
+    worker), then the decode a consumer does; the recorder writes files where this decodes."""
+    got = [0]
+
+    def handle(frame) -> None:
+        if not frame.matches():
+            result["error"] = "checksum mismatch"
+            stop.set()
+            return
+        _decode(frame.meta, frame.payload)
+        got[0] += 1
+
+    def refuse(sample, exc: Exception) -> None:
+        result["error"] = f"frame refused: {exc}"
+        stop.set()
+
+    receive_lane(sub.handler, intake, handle, refuse, stop, poll_s=0.2, until=lambda: got[0] >= n)
+    result["got"] = got[0]
+
+
+@dataclass
+class Row:
+    key: str
+    frames: int
+    send: Callable[[int], None]
+    host: str  # PLAIN, CHECKED or UNCHECKED
+    sub: object = None
+
+
+def measure(row: Row, intake, n: int | None = None) -> tuple[float, float]:
     """(frames per wall second, frames per CPU second of the whole process: agent, Zenoh and host
     threads) from the first send to the last frame the host took (and checked)."""
-    # a bounded FIFO, not a ring: a ring drops the oldest sample whenever the host thread is starved
-    # (a loaded machine), which ends the round; a full FIFO holds Zenoh's receiver back instead, and
-    # that back-pressure reaches the agent's BLOCK puts (or, for the SHM rows, its pool)
-    sub = host.declare_subscriber(key, zenoh.handlers.FifoChannel(16))
-    time.sleep(0.3)  # let the subscription propagate
+    n = row.frames if n is None else n
     result: dict = {}
-    thread = threading.Thread(target=consume, args=(sub, n, decode, verify, result), daemon=True)
+    stop = threading.Event()
+    if row.host == CHECKED and intake is not None:
+        target, args = consume_product, (row.sub, n, intake, result, stop)
+    else:
+        target, args = consume_plain, (row.sub, n, row.host, result, stop)
+    thread = threading.Thread(target=target, args=args, daemon=True)
     thread.start()
     start, cpu_start = time.perf_counter(), time.process_time()
     for i in range(n):
-        send(i)
+        row.send(i)
     thread.join(60)
-    sub.undeclare()
+    end, cpu_end = time.perf_counter(), time.process_time()
+    stop.set()
     if result.get("got") != n:
-        raise SystemExit(f"{key}: the host took {result.get('got')} of {n} frames")
-    return n / (result["end"] - start), n / max(result["cpu_end"] - cpu_start, 1e-9)
+        raise SystemExit(
+            f"{row.key}: the host took {result.get('got')} of {n} frames {result.get('error', '')}"
+        )
+    return n / (end - start), n / max(cpu_end - cpu_start, 1e-9)
 
 
 # ------------------------------------------------------------------------------------- frame path
@@ -160,67 +211,104 @@ def _run(name: str, frames: int) -> SimpleNamespace:
     return SimpleNamespace(run_id=name, plan_name="bench", steps=[0] * frames, expected_frames=frames)
 
 
-def frame_path_senders(agent, keys: Keys, spool: Spool, image: np.ndarray, frames: int) -> dict:
-    """name -> (key, frames, send(i), decode, verify); the grab buffer stands for the camera's frame."""
-    grabbed = _grab_buffer(image.shape, image.dtype)
-    grabbed[...] = image  # the camera's own work (the grab), the same in every path, not timed
-    raw_pub = agent.declare_publisher("bench/raw", congestion_control=zenoh.CongestionControl.BLOCK)
-    once = image.tobytes()
-    ours = {enc: _publisher(agent, keys, spool, enc) for enc in ("raw", "png")}
-    ours["xxh3"] = _publisher(agent, keys, spool, "raw", "xxh3_64")
-    runs = {enc: _run(f"bench-{enc}", frames) for enc in ("raw", "png", "xxh3")}
-
-    def our_send(enc: str) -> Callable[[int], None]:
-        def send(i: int) -> None:
-            fs = FrameSet("cam0", f"t{i}", {"color": Frame("color", grabbed, time.time_ns(), i)}, {})
-            publisher = ours[enc]
-            for meta, payload in _prepare(publisher, runs[enc], SimpleNamespace(index=i), fs):
-                publisher.send(meta, payload)
-
-        return send
-
-    def full(i: int) -> None:
-        fs = FrameSet("cam0", f"f{i}", {"color": Frame("color", grabbed, time.time_ns(), i)}, {})
-        ours["raw"].publish_frameset(runs["raw"], SimpleNamespace(index=10_000_000 + i), fs, {})
-        ours["raw"].spool.ack(ours["raw"].spool.frame_ids())
-
-    frames_key = f"{keys.base}/frames/**"
-    shm_put = _shm_putter(image.nbytes)
-    shm_raw = agent.declare_publisher("bench/raw-shm", congestion_control=zenoh.CongestionControl.BLOCK)
-
-    def ours_shm(i: int) -> None:
-        fs = FrameSet("cam0", f"s{i}", {"shm": Frame("shm", grabbed, time.time_ns(), i)}, {})
-        publisher = ours["xxh3"]
-        for meta, payload in _prepare(publisher, runs["xxh3"], SimpleNamespace(index=i), fs):
-            meta = {**meta, "publish_ns": time.time_ns()}
-            key = publisher.keys.frames(meta["camera"], meta["stream"])
-            attachment = json.dumps(meta, separators=(",", ":"), default=str).encode()
-            shm_put(publisher._publisher(key), payload, attachment)
-
-    senders = {
-        "limit: raw zenoh, one bytes object re-put": ("bench/raw", frames, lambda i: raw_pub.put(once), 0, 0),
-        "baseline: raw zenoh, tobytes + put": (
-            "bench/raw",
-            frames,
-            lambda i: raw_pub.put(image.tobytes()),
-            0,
-            0,
-        ),
-        GOAL_ROW: (frames_key, frames, our_send("xxh3"), 1, 1),
-        "ours: frame path raw, crc32c, host verifies": (frames_key, frames, our_send("raw"), 1, 1),
-        "ours: frame path raw, crc32c, host no check": (frames_key, frames, our_send("raw"), 1, 0),
-        "ours: spool (fsync) + publish + decode": (frames_key, min(frames, 40), full, 1, 1),
-        "ours: frame path png, host verifies CRC": (frames_key, min(frames, 20), our_send("png"), 1, 1),
-    }
-    if shm_put is not None:
-        senders[SHM_RAW] = ("bench/raw-shm", frames, lambda i: shm_put(shm_raw, once, None), 0, 0)
-        senders[SHM_OURS] = (f"{keys.base}/frames/cam0/shm", frames, ours_shm, 1, 1)
-    closers = [p.close for p in ours.values()] + [raw_pub.undeclare, shm_raw.undeclare]
-    return {"senders": senders, "close": closers}
-
-
+LIMIT_ROW = "limit: raw zenoh, one bytes object re-put"
+BASELINE = "baseline: raw zenoh, tobytes + put"
+GOAL_ROW = "ours: frame path raw, crc32c, host verifies"
+XXH3_ROW = "ours: frame path raw, xxh3_64, host verifies"
+NO_CHECK_ROW = "ours: frame path raw, crc32c, host no check"
+FULL_ROW = "ours: spool (fsync) + publish + decode"
+PNG_ROW = "ours: frame path png, host verifies CRC"
 SHM_RAW = "same machine only: raw zenoh, payload in SHM"
 SHM_OURS = "same machine only: ours xxh3_64, payload in SHM"
+JUDGED = (GOAL_ROW, XXH3_ROW)  # the default checksum is the goal; xxh3_64 judged beside it
+
+
+class FramePathRows:
+    """Every row's sender and host, each on its own key (subscribers declared once, up front);
+    the grab buffer stands for the camera's frame."""
+
+    def __init__(self, agent, host, spool: Spool, image: np.ndarray, frames: int):
+        self.agent, self.host = agent, host
+        self.grabbed = _grab_buffer(image.shape, image.dtype)
+        self.grabbed[...] = image  # the camera's own work (the grab), the same in every path, not timed
+        self.image, self.once = image, image.tobytes()
+        self.publishers: dict[str, FramePublisher] = {}
+        self.raw_pubs: list = []
+        self.rows: dict[str, Row] = {}
+        self._raw_rows(frames)
+        self._our_rows(spool, frames)
+        self._shm_rows(frames)
+        for row in self.rows.values():
+            # a bounded FIFO, not a ring: a ring drops the oldest sample whenever the host thread is
+            # starved (a loaded machine), which ends the round; a full FIFO holds Zenoh's receiver back
+            # instead, and that back-pressure reaches the agent's BLOCK puts (or the SHM rows' pool)
+            row.sub = host.declare_subscriber(row.key, zenoh.handlers.FifoChannel(16))
+        time.sleep(0.5)  # let the subscriptions propagate
+
+    def _raw_pub(self, key: str):
+        pub = self.agent.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        self.raw_pubs.append(pub)
+        return pub
+
+    def _raw_rows(self, frames: int) -> None:
+        limit, base = self._raw_pub("bench/limit"), self._raw_pub("bench/baseline")
+        self.rows[LIMIT_ROW] = Row("bench/limit", frames, lambda i: limit.put(self.once), PLAIN)
+        self.rows[BASELINE] = Row("bench/baseline", frames, lambda i: base.put(self.image.tobytes()), PLAIN)
+
+    def _ours(self, name: str, spool: Spool, encoding: str, checksum: str, frames: int, host: str) -> None:
+        rig = f"row{len(self.publishers)}"
+        publisher = _publisher(self.agent, Keys("bench", rig), spool, encoding, checksum)
+        self.publishers[name] = publisher
+        run = _run(f"bench-{rig}", frames)
+
+        def send(i: int) -> None:
+            fs = FrameSet("cam0", f"t{i}", {"color": Frame("color", self.grabbed, time.time_ns(), i)}, {})
+            for meta, payload in _prepare(publisher, run, SimpleNamespace(index=i), fs):
+                publisher.send(meta, payload)
+
+        self.rows[name] = Row(f"bench/{rig}/frames/**", frames, send, host)
+
+    def _our_rows(self, spool: Spool, frames: int) -> None:
+        self._ours(GOAL_ROW, spool, "raw", "crc32c", frames, CHECKED)
+        self._ours(XXH3_ROW, spool, "raw", "xxh3_64", frames, CHECKED)
+        self._ours(NO_CHECK_ROW, spool, "raw", "crc32c", frames, UNCHECKED)
+        self._ours(PNG_ROW, spool, "png", "crc32c", min(frames, 4), CHECKED)
+        self._ours(FULL_ROW, spool, "raw", "crc32c", min(frames, 40), CHECKED)
+        publisher, run = self.publishers[FULL_ROW], _run("bench-full", frames)
+
+        def full(i: int) -> None:
+            fs = FrameSet("cam0", f"f{i}", {"color": Frame("color", self.grabbed, time.time_ns(), i)}, {})
+            publisher.publish_frameset(run, SimpleNamespace(index=10_000_000 + i), fs, {})
+            publisher.spool.ack(publisher.spool.frame_ids())
+
+        self.rows[FULL_ROW].send = full
+
+    def _shm_rows(self, frames: int) -> None:
+        shm_put = _shm_putter(self.image.nbytes)
+        if shm_put is None:
+            return
+        shm_raw = self._raw_pub("bench/shm")
+        self.rows[SHM_RAW] = Row("bench/shm", frames, lambda i: shm_put(shm_raw, self.once, None), PLAIN)
+        self._ours(SHM_OURS, None, "raw", "xxh3_64", frames, CHECKED)
+        publisher, run = self.publishers[SHM_OURS], _run("bench-shm", frames)
+
+        def ours_shm(i: int) -> None:  # the product's prepare, then the payload through SHM
+            fs = FrameSet("cam0", f"s{i}", {"color": Frame("color", self.grabbed, time.time_ns(), i)}, {})
+            for meta, payload in _prepare(publisher, run, SimpleNamespace(index=i), fs):
+                meta = {**meta, "publish_ns": time.time_ns()}
+                key = publisher.keys.frames(meta["camera"], meta["stream"])
+                attachment = json.dumps(meta, separators=(",", ":"), default=str).encode()
+                shm_put(publisher._publisher(key), payload, attachment)
+
+        self.rows[SHM_OURS].send = ours_shm
+
+    def close(self) -> None:
+        for row in self.rows.values():
+            row.sub.undeclare()
+        for publisher in self.publishers.values():
+            publisher.close()
+        for pub in self.raw_pubs:
+            pub.undeclare()
 
 
 def _shm_putter(size: int):
@@ -233,7 +321,7 @@ def _shm_putter(size: int):
         from zenoh import shm
     except ImportError:
         return None
-    provider = shm.ShmProvider.default_backend(size * 40)  # the host's ring holds 16 in flight
+    provider = shm.ShmProvider.default_backend(size * 40)  # the host's FIFO holds 16 in flight
     policy = shm.BlockOn(shm.GarbageCollect())  # waits for the host to drop a sample (measure() bounds it)
 
     def put(publisher, payload, attachment) -> None:
@@ -244,45 +332,62 @@ def _shm_putter(size: int):
     return put
 
 
-def bench_frame_path(args, image: np.ndarray, tmp: Path) -> list[tuple[str, float, float]]:
+@dataclass
+class FrameRun:
+    wall: dict[str, list[float]]  # row -> its rate in each round
+    cpu: dict[str, list[float]]
+    load: LoadReport
+
+
+def bench_frame_path(args, image: np.ndarray, tmp: Path) -> FrameRun:
     port = free_port()
     agent = zenoh.open(zenoh_config("peer", [f"tcp/127.0.0.1:{port}"], [], False))
     host = zenoh.open(zenoh_config("peer", [], [f"tcp/127.0.0.1:{port}"], False))
+    intake = FrameIntake() if FrameIntake is not None else None
     time.sleep(0.5)
-    spool = Spool(tmp / "spool-frame-path", int(50e9))
-    made = frame_path_senders(agent, Keys("bench", "rig"), spool, image, args.frames)
-    rates: dict[str, list[float]] = {name: [] for name in made["senders"]}
-    per_cpu: dict[str, list[float]] = {name: [] for name in made["senders"]}
-    order = list(made["senders"])
+    made = FramePathRows(agent, host, Spool(tmp / "spool-frame-path", int(50e9)), image, args.frames)
+    wall: dict[str, list[float]] = {name: [] for name in made.rows}
+    cpu: dict[str, list[float]] = {name: [] for name in made.rows}
+    order = list(made.rows)
     rng = random.Random(0)
     try:
-        for _ in range(args.rounds):
-            rng.shuffle(order)  # no path always runs right after the slow PNG one
-            for name in order:
-                key, n, send, decode, verify = made["senders"][name]
-                wall, cpu = measure(host, key, n, send, bool(decode), bool(verify))
-                rates[name].append(wall)
-                per_cpu[name].append(cpu)
+        for row in made.rows.values():  # warm-up: first frames pay for allocations and routes
+            measure(row, intake, min(row.frames, 20))
+        with MachineLoad() as load:
+            for _ in range(args.rounds):
+                rng.shuffle(order)  # no path always runs right after the slow PNG one
+                for name in order:
+                    rate, per_cpu = measure(made.rows[name], intake)
+                    wall[name].append(rate)
+                    cpu[name].append(per_cpu)
     finally:
-        for close in made["close"]:
-            close()
+        made.close()
+        if intake is not None:
+            intake.close()
         agent.close()
         host.close()
-    wall = ratio_rows(rates, BASELINE)
-    cpu = ratio_rows(per_cpu, BASELINE)
-    return [(*w, c[1], c[2]) for w, c in zip(wall, cpu, strict=True)]
+    return FrameRun(wall, cpu, load.report)
 
 
-BASELINE = "baseline: raw zenoh, tobytes + put"
-GOAL_ROW = "ours: frame path raw, xxh3_64, host verifies"
+def ratios(rates: dict[str, list[float]], baseline: str) -> dict[str, list[float]]:
+    """Per row, its rate over the baseline's rate in the same round, round by round."""
+    base = rates[baseline]
+    return {name: [x / b for x, b in zip(r, base, strict=True)] for name, r in rates.items()}
+
+
+def spread(values: list[float]) -> tuple[float, float, float]:
+    """(median, first quartile, third quartile)."""
+    if len(values) < 2:
+        return values[0], values[0], values[0]
+    q1, q2, q3 = statistics.quantiles(values, n=4, method="inclusive")
+    return q2, q1, q3
 
 
 def ratio_rows(rates: dict[str, list[float]], baseline: str) -> list[tuple[str, float, float]]:
     """(name, median rate, median over rounds of rate / that round's baseline rate)."""
-    base = rates[baseline]
     return [
-        (name, statistics.median(r), statistics.median(x / b for x, b in zip(r, base, strict=True)))
-        for name, r in rates.items()
+        (name, statistics.median(rates[name]), statistics.median(r))
+        for name, r in ratios(rates, baseline).items()
     ]
 
 
@@ -298,10 +403,10 @@ def _cpu_ms(run: Callable[[], object], repeat: int = 40, rounds: int = 5) -> flo
     return best * 1e3
 
 
-def profile_frame(image: np.ndarray) -> list[tuple[str, float]]:
-    """CPU milliseconds of each piece of work a frame costs on its way, on this frame: where the gap
-    between the baseline and ours goes. A CRC-32C pass costs as much as a copy of the frame (both
-    are bound by memory bandwidth), so a checksum on each side is what ours pays beyond the baseline."""
+def profile_frame(image: np.ndarray) -> list[tuple[str, str, float]]:
+    """(thread, piece, CPU ms) of each piece of work a frame costs on its way, on this frame: where
+    the gap between the baseline and ours goes, and on which thread it lies. A checksum pass costs
+    about what a copy of the frame costs (both are bound by memory bandwidth)."""
     grabbed = _grab_buffer(image.shape, image.dtype)
     grabbed[...] = image
     payload = codec.raw_payload(grabbed)
@@ -310,19 +415,25 @@ def profile_frame(image: np.ndarray) -> list[tuple[str, float]]:
     try:
         publisher = session.declare_publisher("bench/profile")
         carried = zenoh.ZBytes(once)
+        python = _python_rows(session, grabbed, payload)
         rows = [
-            ("copy: ndarray.tobytes (baseline agent)", _cpu_ms(image.tobytes)),
-            ("copy: zenoh put, no subscriber (both)", _cpu_ms(lambda: publisher.put(once))),
-            ("copy: ZBytes.to_bytes (both hosts)", _cpu_ms(carried.to_bytes)),
-            ("CRC-32C of the payload (crc32c, each side)", _cpu_ms(lambda: codec.checksum(payload))),
-            ("XXH3-64 of the payload (xxh3_64, each side)", _cpu_ms(lambda: _xxh3(payload))),
-            ("zlib CRC-32 of the payload (before issue 21)", _cpu_ms(lambda: zlib.crc32(payload), 10)),
-            *_python_rows(session, grabbed, payload),
+            (AGENT, "copy: ndarray.tobytes (baseline only)", _cpu_ms(image.tobytes)),
+            (AGENT, python[0][0], python[0][1]),
+            (AGENT, "CRC-32C of the payload (crc32c)", _cpu_ms(lambda: codec.checksum(payload))),
+            (AGENT, "XXH3-64 of the payload (xxh3_64)", _cpu_ms(lambda: _xxh3(payload))),
+            (PUT, "zenoh put (copy into ZBytes), no subscriber", _cpu_ms(lambda: publisher.put(payload))),
+            (HOST, "copy: ZBytes.to_bytes (both hosts)", _cpu_ms(carried.to_bytes)),
+            (HOST, python[1][0], python[1][1]),
+            (CHECK, "CRC-32C / XXH3-64 of the payload (as above)", 0.0),
+            (OLD, "zlib CRC-32 of the payload (before issue 21)", _cpu_ms(lambda: zlib.crc32(payload), 10)),
         ]
         publisher.undeclare()
     finally:
         session.close()
     return rows
+
+
+AGENT, PUT, HOST, CHECK, OLD = "agent caller", "agent sender", "host lane", "host check", "reference"
 
 
 def _python_rows(session, grabbed: np.ndarray, payload) -> list[tuple[str, float]]:
@@ -346,30 +457,11 @@ def _python_rows(session, grabbed: np.ndarray, payload) -> list[tuple[str, float
             codec.decode(carried, got["encoding"], got["dtype"], got["shape"])
 
         rows = [
-            ("python: agent metadata + payload + JSON", _cpu_ms(agent_side, 400)),
-            ("python: host JSON + decode (no copy)", _cpu_ms(host_side, 400)),
+            ("python: metadata + payload + JSON", _cpu_ms(agent_side, 400)),
+            ("python: JSON + decode (no copy)", _cpu_ms(host_side, 400)),
         ]
         publisher.close()
     return rows
-
-
-def print_bounds(profile: dict[str, float], frames: list[tuple] | None) -> None:
-    """The best ratio any frame path can reach with zenoh-python 1.10's API: the baseline's CPU per
-    frame, minus the one copy ours avoids (tobytes), plus a checksum pass on each side and our own
-    Python work (ZBytes has no buffer protocol, so no checksum can ride on Zenoh's copies)."""
-    if not frames:
-        return
-    base_ms = 1e3 / next(row[3] for row in frames if row[0] == BASELINE)
-    python_ms = sum(ms for name, ms in profile.items() if name.startswith("python:"))
-    tobytes_ms = profile["copy: ndarray.tobytes (baseline agent)"]
-    print(f"\nBest reachable ratio per CPU second (baseline {base_ms:.3f} ms CPU a frame in this run)")
-    for label, key in (("crc32c", "CRC-32C"), ("xxh3_64", "XXH3-64")):
-        pass_ms = next(ms for name, ms in profile.items() if name.startswith(key))
-        ours_ms = base_ms - tobytes_ms + 2 * pass_ms + python_ms
-        print(
-            f"  {label:8s}: {base_ms:.3f} - {tobytes_ms:.3f} (tobytes) + 2 x {pass_ms:.3f} (checksum)"
-            f" + {python_ms:.3f} (python) = {ours_ms:.3f} ms -> at best {base_ms / ours_ms:.3f}"
-        )
 
 
 def _xxh3(payload) -> str:
@@ -378,10 +470,45 @@ def _xxh3(payload) -> str:
     return f"{xxhash.xxh3_64_intdigest(payload):016x}"
 
 
-def print_profile(rows: list[tuple[str, float]]) -> None:
-    print("\nWhere a frame's CPU goes (ms per frame, best of 5 rounds)")
-    for name, ms in rows:
-        print(f"  {name:<46} {ms:>7.3f}")
+def print_profile(rows: list[tuple[str, str, float]], base_cpu_ms: float | None) -> None:
+    """The pieces by thread, then what lies on each side's critical path before (one thread does
+    it all, in turn) and after (the sender and the check worker take their part off it)."""
+    print("\nWhere a frame's CPU goes (ms per frame, best of 5 rounds), by the thread it runs on")
+    for thread, name, ms in rows:
+        if ms:
+            print(f"  {thread:<13} {name:<46} {ms:>7.3f}")
+    ms = {name: value for _, name, value in rows}
+    python_agent, python_host = (
+        next(v for n, v in ms.items() if n.startswith(k)) for k in ("python: m", "python: J")
+    )
+    put, to_bytes = (
+        ms["zenoh put (copy into ZBytes), no subscriber"],
+        ms["copy: ZBytes.to_bytes (both hosts)"],
+    )
+    print("Critical path per frame (CPU ms; the put also waits for the transport, the same in every row)")
+    print(f"  baseline agent: tobytes + put = {ms['copy: ndarray.tobytes (baseline only)'] + put:.3f}")
+    for label, key in (
+        ("crc32c", "CRC-32C of the payload (crc32c)"),
+        ("xxh3_64", "XXH3-64 of the payload (xxh3_64)"),
+    ):
+        check = ms[key]
+        caller = python_agent + check
+        print(
+            f"  ours {label:<8} agent: before {caller + put:.3f} (python + checksum + put, one thread) ->"
+            f" after max({caller:.3f} caller, {put:.3f} sender) = {max(caller, put):.3f};"
+            f" host: before {to_bytes + python_host + check:.3f} -> after"
+            f" max({to_bytes + python_host:.3f} lane, {check:.3f} worker) = {max(to_bytes + python_host, check):.3f}"
+        )
+    if base_cpu_ms:
+        tobytes = ms["copy: ndarray.tobytes (baseline only)"]
+        print(f"Best ratio per CPU second (the baseline took {base_cpu_ms:.3f} ms CPU a frame in this run)")
+        for label, key in (("crc32c", "CRC-32C"), ("xxh3_64", "XXH3-64")):
+            check = next(v for n, v in ms.items() if n.startswith(key))
+            ours = base_cpu_ms - tobytes + 2 * check + python_agent + python_host
+            print(
+                f"  {label:8s}: {base_cpu_ms:.3f} - {tobytes:.3f} (tobytes) + 2 x {check:.3f} (checksum) +"
+                f" {python_agent + python_host:.3f} (python) = {ours:.3f} ms -> at best {base_cpu_ms / ours:.3f}"
+            )
 
 
 # ------------------------------------------------------------------------------------- spool
@@ -461,46 +588,94 @@ OURS_SPOOL = "ours: Spool.put_set, colour + depth"
 
 
 def print_table(title: str, unit: str, mb: float, rows: list[tuple], goal: float) -> None:
-    """Rows (name, rate, ratio[, per CPU-s, ratio per CPU-s]); the goal is judged on the ratio per
-    CPU second when there is one: on a machine loaded past its cores, wall-clock rates follow the
-    neighbours, while the CPU a frame costs is what bounds the rate on an idle board."""
+    """Rows (name, median rate, median ratio): the spool's table (wall clock, its own disk limit)."""
     print(f"\n{title}")
-    cpu = len(rows[0]) > 3
-    extra = f" {'per CPU-s':>10} {'ratio':>6}" if cpu else ""
-    print(f"{'path':<46} {unit:>9} {'MB/s':>8} {'ratio':>6}{extra}")
-    for name, rate, ratio, *per_cpu in rows:
-        tail = f" {per_cpu[0]:>10.1f} {per_cpu[1]:>6.2f}" if per_cpu else ""
-        print(f"{name:<46} {rate:>9.1f} {rate * mb:>8.1f} {ratio:>6.2f}{tail}")
-    ours = next((row for row in rows if row[0] == GOAL_ROW), rows[2])
-    judged = ours[4] if cpu else ours[2]
-    basis = "per CPU second" if cpu else "wall clock"
-    print(f"goal {ours[0]} >= {goal:.2f} of the baseline ({basis}): {'met' if judged >= goal else 'NOT met'}")
+    print(f"{'path':<46} {unit:>9} {'MB/s':>8} {'ratio':>6}")
+    for name, rate, ratio in rows:
+        print(f"{name:<46} {rate:>9.1f} {rate * mb:>8.1f} {ratio:>6.2f}")
+    ours = rows[2]
+    print(
+        f"goal {ours[0]} >= {goal:.2f} of the limit (wall clock): {'met' if ours[2] >= goal else 'NOT met'}"
+    )
+
+
+def _cell(values: list[float]) -> str:
+    median, q1, q3 = spread(values)
+    return f"{median:>5.2f} [{q1:.2f}-{q3:.2f}]"
+
+
+def print_frame_table(title: str, mb: float, wall: dict, cpu: dict) -> None:
+    """Median rate, median ratio to the baseline [interquartile range], per wall and per CPU second."""
+    print(f"\n{title}")
+    print(
+        f"{'path':<48} {'frames/s':>8} {'MB/s':>7} {'ratio [IQR]':>17} {'per CPU-s':>9} {'ratio [IQR]':>17}"
+    )
+    wall_ratio, cpu_ratio = ratios(wall, BASELINE), ratios(cpu, BASELINE)
+    for name in wall:
+        rate = statistics.median(wall[name])
+        print(
+            f"{name:<48} {rate:>8.1f} {rate * mb:>7.0f} {_cell(wall_ratio[name]):>17}"
+            f" {statistics.median(cpu[name]):>9.1f} {_cell(cpu_ratio[name]):>17}"
+        )
+
+
+def print_verdict(wall: dict, loads: list[LoadReport], goal: float) -> None:
+    """The goal on frames/s (wall clock), judged only when every run had the machine to itself."""
+    busy = [load for load in loads if not load.idle]
+    wall_ratio = ratios(wall, BASELINE)
+    for name in JUDGED:
+        median, q1, q3 = spread(wall_ratio[name])
+        head = f"goal {name} >= {goal:.2f} of the baseline (frames/s): median {median:.3f} [IQR {q1:.3f}-{q3:.3f}]"
+        if busy:
+            print(f"{head}: not judged: {busy[0].busy_reason()} (run it again at idle)")
+        else:
+            print(f"{head}: {'met' if median >= goal else 'NOT met'}")
+
+
+def frame_path_report(args, image: np.ndarray, tmp: Path) -> tuple[dict, dict]:
+    """``--runs`` runs of the frame path, each printed, then all rounds together with the verdict.
+    Returns the pooled (wall, cpu) rates."""
+    mb = image.nbytes / 1e6
+    wall: dict[str, list[float]] = {}
+    cpu: dict[str, list[float]] = {}
+    loads = []
+    for k in range(args.runs):
+        run = bench_frame_path(args, image, tmp)
+        loads.append(run.load)
+        title = f"Frame path, run {k + 1} of {args.runs}: {args.rounds} rounds of {args.frames} frames; {run.load.describe()}"
+        print_frame_table(title, mb, run.wall, run.cpu)
+        for name in run.wall:
+            wall.setdefault(name, []).extend(run.wall[name])
+            cpu.setdefault(name, []).extend(run.cpu[name])
+    if args.runs > 1:
+        print_frame_table(f"Frame path, all {args.runs} runs ({len(wall[BASELINE])} rounds)", mb, wall, cpu)
+    print_verdict(wall, loads, 0.95)
+    return wall, cpu
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=200)
-    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--frames", type=int, default=100, help="frames per row and round (spool: sets / 4)")
+    ap.add_argument("--rounds", type=int, default=15)
+    ap.add_argument("--runs", type=int, default=2, help="independent frame-path runs (fresh sessions)")
     ap.add_argument("--width", type=int, default=1280)
     ap.add_argument("--height", type=int, default=720)
     ap.add_argument("--dir", type=Path, default=None, help="folder on the disk to test (default: temp)")
     ap.add_argument("--only", choices=("frames", "spool", "profile"), default=None)
     args = ap.parse_args()
+    if min(args.frames, args.rounds, args.runs) < 1:
+        ap.error("--frames, --rounds and --runs must be at least 1")
     image = photo_like(args.width, args.height)
-    with tempfile.TemporaryDirectory(dir=args.dir) as tmp:
-        frames = bench_frame_path(args, image, Path(tmp)) if args.only in (None, "frames") else None
-        spool = bench_spool(args, image, Path(tmp)) if args.only in (None, "spool") else None
-    profile = profile_frame(image) if args.only in (None, "frames", "profile") else None
     mb = image.nbytes / 1e6
-    print(
-        f"frame {args.width}x{args.height}x3 uint8 = {mb:.2f} MB, {args.frames} frames, loopback TCP, "
-        f"median of {args.rounds} interleaved rounds, load average {os.getloadavg()[0]:.1f}"
-    )
-    if frames:
-        print_table("Frame path (ratio to the baseline)", "frames/s", mb, frames, 0.95)
-    if profile:
-        print_profile(profile)
-        print_bounds(dict(profile), frames)
+    print(f"frame {args.width}x{args.height}x3 uint8 = {mb:.2f} MB, loopback TCP, {os.cpu_count()} cores")
+    wall = cpu = None
+    with tempfile.TemporaryDirectory(dir=args.dir) as tmp:
+        if args.only in (None, "frames"):
+            wall, cpu = frame_path_report(args, image, Path(tmp))
+        spool = bench_spool(args, image, Path(tmp)) if args.only in (None, "spool") else None
+    if args.only in (None, "frames", "profile"):
+        base_cpu_ms = 1e3 / statistics.median(cpu[BASELINE]) if cpu else None
+        print_profile(profile_frame(image), base_cpu_ms)
     if spool:
         print_table("Spool (ratio to the disk limit)", "sets/s", mb * 5 / 3, spool, 0.8)
     return 0

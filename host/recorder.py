@@ -5,6 +5,10 @@ back-pressure to the publisher (which blocks, its frames safe in the board's spo
 dropping; every frame is verified against its checksum, de-duplicated by identity, written and fsynced
 before it is acknowledged; a run is marked complete only when every expected frame is stored.
 
+Each lane receives through host/frame_intake.py, one frame ahead: a frame's checksum runs on a
+worker while the frame before it is stored; a frame is stored (and so acknowledged) only once its own
+check has finished, and a bad checksum is refused in ``RunWriter.store`` as before.
+
 Storage errors are a state, not a crash. When the output folder cannot store (disk full, I/O error,
 read-only), the recorder stops acknowledging, withdraws its liveliness token (agents must not count a
 host that cannot store; their spools keep the frames), publishes why on ``<prefix>/_host/<id>/status``
@@ -20,6 +24,7 @@ import os
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +37,7 @@ from agent import codec
 from agent.bus import Keys, call, recv_timeout
 from agent.errors import BusError, StorageError
 from agent.fsutil import atomic_write
+from host.frame_intake import FrameIntake, IncomingFrame, receive_lane
 from host.runs import FRAMES_INDEX, MANIFEST, write_json_atomic
 from host.storage_health import StorageHealth
 
@@ -114,8 +120,11 @@ class RunWriter:
         self._update_status()
         self.save()
 
-    def store(self, meta: dict[str, Any], payload: bytes) -> bool:
-        """Verify and write one frame. Returns False for a duplicate (already stored)."""
+    def store(
+        self, meta: dict[str, Any], payload: bytes | memoryview, check: Callable[[], bool] | None = None
+    ) -> bool:
+        """Verify and write one frame. Returns False for a duplicate (already stored). ``check``: the
+        checksum's verdict when it was started elsewhere (``IncomingFrame.matches``), waited for here."""
         fid = meta["frame_id"]
         if fid in self.stored:
             self.duplicates += 1
@@ -127,7 +136,8 @@ class RunWriter:
             self.rejected += 1
             raise StorageError(f"frame {fid}: identity does not match its metadata or the run's steps")
         try:
-            matches = codec.verify(payload, meta)  # under the algorithm the metadata names (crc32c if none)
+            # under the algorithm the metadata names (crc32c if none)
+            matches = check() if check is not None else codec.verify(payload, meta)
         except StorageError as exc:  # an algorithm this host does not know
             self.rejected += 1
             raise StorageError(f"frame {fid}: {exc}") from exc
@@ -254,6 +264,7 @@ class Recorder:
         self.frames_refused = 0  # frames not stored (nor acknowledged) while storage was unusable
         self.fatal = False  # exit_on_storage_error and storage failed: the caller should exit non-zero
         self._largest_frame = 0
+        self._intake = FrameIntake(workers=2)  # checksums off the lanes (shared by every lane)
         self._refresh: set[tuple[str, str]] = set()  # runs to re-ask the agent about after recovery
         self.fifo_frames = fifo_frames
         self.rigs = list(rigs) if rigs else ([] if rig == "*" else [rig])
@@ -297,6 +308,7 @@ class Recorder:
         self._stop.set()
         for t in self._threads + self._lane_threads:
             t.join(5.0)
+        self._intake.close()
         self._flush_acks()
         self._withdraw_token()
         subscribers = [*self._lanes.values(), self._discovery, self._events, self._status_pub]
@@ -484,10 +496,7 @@ class Recorder:
         log.info("recording rig", rig=rig, prefix=self.prefix)
 
     def _lane_loop(self, sub: Any) -> None:
-        while not self._stop.is_set():
-            sample = recv_timeout(sub.handler, 0.05)
-            if sample is not None:
-                self._on_frame(sample)
+        receive_lane(sub.handler, self._intake, self._on_frame, self._refuse, self._stop)
 
     def _discovery_loop(self) -> None:
         """Frames of rigs that have no lane yet are stored here and open the rig's lane; frames of
@@ -500,7 +509,12 @@ class Recorder:
             rig = str(sample.key_expr).split("/")[prefix_parts]
             if rig in self._lanes:
                 continue
-            self._on_frame(sample)
+            try:
+                frame = self._intake.take(sample)
+            except (StorageError, ValueError) as exc:
+                self._refuse(sample, exc)
+                continue
+            self._on_frame(frame)
             self._open_lane(rig)
 
     def _housekeeping_loop(self) -> None:
@@ -530,12 +544,19 @@ class Recorder:
         except OSError as exc:
             self._storage_failed(exc, "saving a run manifest")
 
-    def _on_frame(self, sample: zenoh.Sample) -> None:
+    def _refuse(self, sample: zenoh.Sample, exc: Exception) -> None:
+        """A sample that is not a frame (no or bad metadata): not stored, not acknowledged."""
+        self.errors += 1
+        log.error(
+            "frame rejected (not acknowledged; the agent will re-send)",
+            key=str(sample.key_expr),
+            error=str(exc),
+        )
+
+    def _on_frame(self, frame: IncomingFrame) -> None:
+        """Store one frame taken off the bus (its checksum may still be running: ``store`` waits)."""
+        meta, payload = frame.meta, frame.payload
         try:
-            if sample.attachment is None:
-                raise StorageError(f"frame on {sample.key_expr} has no metadata attachment")
-            meta = json.loads(sample.attachment.to_bytes())
-            payload = sample.payload.to_bytes()
             self._largest_frame = max(self._largest_frame, len(payload))
             if not self.storing:  # not stored, so not acknowledged: it stays in the agent's spool
                 self.frames_refused += 1
@@ -543,7 +564,7 @@ class Recorder:
             with self._lock:
                 w = self._writer(meta["rig"], meta["run_id"])
             with w.store_lock:  # rigs store in parallel, each run's frames one at a time
-                stored = w.store(meta, payload)
+                stored = w.store(meta, payload, frame.matches)
             # duplicates are acknowledged too: the agent re-sent because an ack was lost
             with self._acks_lock:
                 self._pending_acks.setdefault(meta["rig"], []).append(meta["frame_id"])
@@ -554,13 +575,11 @@ class Recorder:
         except (StorageError, KeyError, ValueError, TypeError) as exc:
             self.errors += 1
             log.error(
-                "frame rejected (not acknowledged; the agent will re-send)",
-                key=str(sample.key_expr),
-                error=str(exc),
+                "frame rejected (not acknowledged; the agent will re-send)", key=frame.key, error=str(exc)
             )
         except OSError as exc:  # the folder, not the frame: ENOSPC, EIO, EROFS ...
             self.frames_refused += 1
-            self._storage_failed(exc, f"storing frame {sample.key_expr}")
+            self._storage_failed(exc, f"storing frame {frame.key}")
 
     def _flush_acks(self) -> None:
         with self._acks_lock:
