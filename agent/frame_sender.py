@@ -87,7 +87,7 @@ class FrameSender:
         try:
             self._queue.put(_STOP, timeout=1.0)
         except queue.Full:  # the put is stuck in Zenoh: the daemon thread ends with the process
-            log.warning("frame sender still busy at close", step="close")
+            log.warning("frame sender still busy at close: frames left to the spool", frames=self.pending)
             return
         self._thread.join(timeout_s)
 
@@ -99,7 +99,10 @@ class FrameSender:
     # -- the sending thread -----------------------------------------------------------------
     def _loop(self) -> None:
         while True:
-            item = self._queue.get()
+            try:
+                item = self._queue.get(timeout=1.0)
+            except queue.Empty:
+                continue  # idle: the stop comes through the queue, after what was queued before it
             if item is _STOP:
                 return
             meta, payload = item

@@ -34,6 +34,7 @@ CHECKSUM_TIMEOUT_S = 10.0  # a CRC-32C of the largest frame takes milliseconds; 
 SEND_QUEUE_FRAMES = 4  # frames between the spool and the bus: enough to overlap, little memory held
 # longer than Zenoh's own BLOCK limit (congestion wait_before_close, 5 s by default) on every queued put
 SEND_TIMEOUT_S = 30.0
+CLOSE_TIMEOUT_S = 5.0  # at shutdown: what is not on the bus by then stays in the spool for the re-send
 
 
 def frame_id(run_id: str, step: int, camera: str, stream: str) -> str:
@@ -62,7 +63,7 @@ class FramePublisher:
         self._ack_sub = session.declare_subscriber(keys.ack, self._on_ack)
 
     def close(self) -> None:
-        self._sender.close(SEND_TIMEOUT_S)
+        self._sender.close(CLOSE_TIMEOUT_S)
         self._checksums.shutdown(wait=False, cancel_futures=True)
         try:
             self._ack_sub.undeclare()
