@@ -118,7 +118,12 @@ def consume_plain(sub, n: int, host: str, result: dict, stop: threading.Event) -
                 return
             _decode(meta, payload)
         got += 1
-    result["got"] = got
+    _done(result, got)
+
+
+def _done(result: dict, got: int) -> None:
+    """The consumer's own clock at its last frame (a thread join would add the scheduler's delay)."""
+    result["got"], result["end"], result["cpu_end"] = got, time.perf_counter(), time.process_time()
 
 
 def consume_product(sub, n: int, intake, result: dict, stop: threading.Event) -> None:
@@ -139,7 +144,7 @@ def consume_product(sub, n: int, intake, result: dict, stop: threading.Event) ->
         stop.set()
 
     receive_lane(sub.handler, intake, handle, refuse, stop, poll_s=0.2, until=lambda: got[0] >= n)
-    result["got"] = got[0]
+    _done(result, got[0])
 
 
 @dataclass
@@ -167,13 +172,12 @@ def measure(row: Row, intake, n: int | None = None) -> tuple[float, float]:
     for i in range(n):
         row.send(i)
     thread.join(60)
-    end, cpu_end = time.perf_counter(), time.process_time()
     stop.set()
     if result.get("got") != n:
         raise SystemExit(
             f"{row.key}: the host took {result.get('got')} of {n} frames {result.get('error', '')}"
         )
-    return n / (end - start), n / max(cpu_end - cpu_start, 1e-9)
+    return n / (result["end"] - start), n / max(result["cpu_end"] - cpu_start, 1e-9)
 
 
 # ------------------------------------------------------------------------------------- frame path
@@ -424,7 +428,6 @@ def profile_frame(image: np.ndarray) -> list[tuple[str, str, float]]:
             (PUT, "zenoh put (copy into ZBytes), no subscriber", _cpu_ms(lambda: publisher.put(payload))),
             (HOST, "copy: ZBytes.to_bytes (both hosts)", _cpu_ms(carried.to_bytes)),
             (HOST, python[1][0], python[1][1]),
-            (CHECK, "CRC-32C / XXH3-64 of the payload (as above)", 0.0),
             (OLD, "zlib CRC-32 of the payload (before issue 21)", _cpu_ms(lambda: zlib.crc32(payload), 10)),
         ]
         publisher.undeclare()
@@ -433,7 +436,8 @@ def profile_frame(image: np.ndarray) -> list[tuple[str, str, float]]:
     return rows
 
 
-AGENT, PUT, HOST, CHECK, OLD = "agent caller", "agent sender", "host lane", "host check", "reference"
+# the thread each piece runs on in ours (the host's check worker runs the agent's checksum again)
+AGENT, PUT, HOST, OLD = "agent caller", "agent sender", "host lane", "reference"
 
 
 def _python_rows(session, grabbed: np.ndarray, payload) -> list[tuple[str, float]]:
@@ -475,8 +479,7 @@ def print_profile(rows: list[tuple[str, str, float]], base_cpu_ms: float | None)
     it all, in turn) and after (the sender and the check worker take their part off it)."""
     print("\nWhere a frame's CPU goes (ms per frame, best of 5 rounds), by the thread it runs on")
     for thread, name, ms in rows:
-        if ms:
-            print(f"  {thread:<13} {name:<46} {ms:>7.3f}")
+        print(f"  {thread:<13} {name:<46} {ms:>7.3f}")
     ms = {name: value for _, name, value in rows}
     python_agent, python_host = (
         next(v for n, v in ms.items() if n.startswith(k)) for k in ("python: m", "python: J")

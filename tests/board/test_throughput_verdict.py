@@ -1,0 +1,41 @@
+"""bench/throughput.py judges the frame-path goal on frames/s only when the machine was idle, and says
+why it did not otherwise; its ratios are per round, against the same round's baseline."""
+
+from __future__ import annotations
+
+from bench.machine_load import LoadReport, MachineLoad
+from bench.throughput import BASELINE, GOAL_ROW, XXH3_ROW, print_verdict, ratios, spread
+
+
+def _wall(goal: float) -> dict[str, list[float]]:
+    base = [700.0, 650.0, 720.0, 690.0]
+    return {BASELINE: base, GOAL_ROW: [b * goal for b in base], XXH3_ROW: [b * 0.90 for b in base]}
+
+
+def test_the_verdict_is_withheld_on_a_busy_machine_and_given_at_idle(capsys):
+    idle = LoadReport(load_start=0.3, load_end=1.4, others_cores=0.05, cores=2)
+    busy = LoadReport(load_start=0.4, load_end=9.0, others_cores=1.3, cores=2)
+    print_verdict(_wall(0.97), [idle, idle], 0.95)
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].endswith(": met") and "median 0.970" in lines[0]
+    assert lines[1].endswith(": NOT met")  # the xxh3_64 row at 0.90
+    print_verdict(_wall(0.97), [idle, busy], 0.95)
+    out = capsys.readouterr().out
+    assert out.count("not judged: load 0.4 at start, other processes used 1.30 cores") == 2
+    assert LoadReport(3.5, 3.0, 0.0, 2).idle is False  # busy before it began
+
+
+def test_ratios_are_taken_round_by_round_and_spread_is_the_quartiles():
+    rates = {BASELINE: [100.0, 200.0], "ours": [95.0, 210.0]}
+    assert ratios(rates, BASELINE)["ours"] == [0.95, 1.05]
+    assert spread([1.0, 2.0, 3.0, 4.0, 5.0]) == (3.0, 2.0, 4.0)
+    assert spread([0.9]) == (0.9, 0.9, 0.9)
+
+
+def test_machine_load_reads_the_kernels_counters():
+    with MachineLoad() as load:
+        sum(range(200_000))
+    report = load.report
+    assert report.cores >= 1 and report.load_start >= 0.0
+    assert report.others_cores is None or report.others_cores >= 0.0
+    assert "load average" in report.describe()
