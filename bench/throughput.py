@@ -67,6 +67,7 @@ from agent.bus import Keys, recv_timeout, zenoh_config  # noqa: E402
 from agent.capture.spool import Spool  # noqa: E402
 from agent.drivers.base import Frame, FrameSet  # noqa: E402
 from agent.publisher import FramePublisher  # noqa: E402
+from bench import thread_cpu  # noqa: E402
 from bench.machine_load import LoadReport, MachineLoad  # noqa: E402
 
 try:  # the host's receive path (absent before issue 21's worker: the "before" figures inline it)
@@ -124,6 +125,7 @@ def consume_plain(sub, n: int, host: str, result: dict, stop: threading.Event) -
 def _done(result: dict, got: int) -> None:
     """The consumer's own clock at its last frame (a thread join would add the scheduler's delay)."""
     result["got"], result["end"], result["cpu_end"] = got, time.perf_counter(), time.process_time()
+    result["threads"] = thread_cpu.snapshot()  # while this thread is still alive
 
 
 def consume_product(sub, n: int, intake, result: dict, stop: threading.Event) -> None:
@@ -156,9 +158,10 @@ class Row:
     sub: object = None
 
 
-def measure(row: Row, intake, n: int | None = None) -> tuple[float, float]:
+def measure(row: Row, intake, n: int | None = None, threads: dict | None = None) -> tuple[float, float]:
     """(frames per wall second, frames per CPU second of the whole process: agent, Zenoh and host
-    threads) from the first send to the last frame the host took (and checked)."""
+    threads) from the first send to the last frame the host took (and checked). ``threads``: CPU
+    seconds by thread group are added to it."""
     n = row.frames if n is None else n
     result: dict = {}
     stop = threading.Event()
@@ -166,7 +169,8 @@ def measure(row: Row, intake, n: int | None = None) -> tuple[float, float]:
         target, args = consume_product, (row.sub, n, intake, result, stop)
     else:
         target, args = consume_plain, (row.sub, n, row.host, result, stop)
-    thread = threading.Thread(target=target, args=args, daemon=True)
+    thread = threading.Thread(target=target, args=args, name="host-lane", daemon=True)
+    before = thread_cpu.snapshot()
     thread.start()
     start, cpu_start = time.perf_counter(), time.process_time()
     for i in range(n):
@@ -177,6 +181,9 @@ def measure(row: Row, intake, n: int | None = None) -> tuple[float, float]:
         raise SystemExit(
             f"{row.key}: the host took {result.get('got')} of {n} frames {result.get('error', '')}"
         )
+    if threads is not None:
+        for group, cpu in thread_cpu.spent(before, result["threads"]).items():
+            threads[group] = threads.get(group, 0.0) + cpu
     return n / (result["end"] - start), n / max(result["cpu_end"] - cpu_start, 1e-9)
 
 
@@ -341,6 +348,7 @@ class FrameRun:
     wall: dict[str, list[float]]  # row -> its rate in each round
     cpu: dict[str, list[float]]
     load: LoadReport
+    threads: dict[str, dict[str, float]]  # row -> thread group -> CPU seconds over the rounds
 
 
 def bench_frame_path(args, image: np.ndarray, tmp: Path) -> FrameRun:
@@ -352,6 +360,7 @@ def bench_frame_path(args, image: np.ndarray, tmp: Path) -> FrameRun:
     made = FramePathRows(agent, host, Spool(tmp / "spool-frame-path", int(50e9)), image, args.frames)
     wall: dict[str, list[float]] = {name: [] for name in made.rows}
     cpu: dict[str, list[float]] = {name: [] for name in made.rows}
+    threads: dict[str, dict[str, float]] = {name: {} for name in made.rows}
     order = list(made.rows)
     rng = random.Random(0)
     try:
@@ -361,7 +370,7 @@ def bench_frame_path(args, image: np.ndarray, tmp: Path) -> FrameRun:
             for _ in range(args.rounds):
                 rng.shuffle(order)  # no path always runs right after the slow PNG one
                 for name in order:
-                    rate, per_cpu = measure(made.rows[name], intake)
+                    rate, per_cpu = measure(made.rows[name], intake, threads=threads[name])
                     wall[name].append(rate)
                     cpu[name].append(per_cpu)
     finally:
@@ -370,7 +379,7 @@ def bench_frame_path(args, image: np.ndarray, tmp: Path) -> FrameRun:
             intake.close()
         agent.close()
         host.close()
-    return FrameRun(wall, cpu, load.report)
+    return FrameRun(wall, cpu, load.report, threads)
 
 
 def ratios(rates: dict[str, list[float]], baseline: str) -> dict[str, list[float]]:
@@ -635,6 +644,30 @@ def print_verdict(wall: dict, loads: list[LoadReport], goal: float) -> None:
             print(f"{head}: {'met' if median >= goal else 'NOT met'}")
 
 
+THREAD_ROWS = {BASELINE: "baseline", GOAL_ROW: "ours crc32c", XXH3_ROW: "ours xxh3_64"}
+THREAD_LABELS = {
+    "MainThread": "agent: caller (the engine's thread)",
+    "frame-send": "agent: sender thread (put)",
+    "host-lane": "host: lane (receive loop)",
+    "frame-check": "host: check worker",
+}
+
+
+def print_thread_table(threads: dict[str, dict[str, float]], frames: dict[str, int], wall: dict) -> None:
+    """Where the time goes per frame, measured in the rounds themselves: CPU ms by thread."""
+    print("\nWhere the time goes per frame in these rounds (CPU ms by thread; wall ms = 1 / median rate)")
+    names = [n for n in THREAD_ROWS if n in threads]
+    print(f"{'thread':<38}" + "".join(f" {THREAD_ROWS[n]:>13}" for n in names))
+    groups = sorted({g for n in names for g in threads[n]}, key=lambda g: (g.startswith("zenoh"), g))
+    for group in groups:
+        per_frame = [1e3 * threads[n].get(group, 0.0) / frames[n] for n in names]
+        if max(per_frame) >= 0.0005:  # idle threads (callbacks, watchdogs) left out
+            print(f"{THREAD_LABELS.get(group, group):<38}" + "".join(f" {ms:>13.3f}" for ms in per_frame))
+    total = "".join(f" {1e3 * sum(threads[n].values()) / frames[n]:>13.3f}" for n in names)
+    print(f"{'all threads (CPU)':<38}{total}")
+    print(f"{'wall per frame':<38}" + "".join(f" {1e3 / statistics.median(wall[n]):>13.3f}" for n in names))
+
+
 def frame_path_report(args, image: np.ndarray, tmp: Path) -> tuple[dict, dict]:
     """``--runs`` runs of the frame path, each printed, then all rounds together with the verdict.
     Returns the pooled (wall, cpu) rates."""
@@ -642,6 +675,7 @@ def frame_path_report(args, image: np.ndarray, tmp: Path) -> tuple[dict, dict]:
     wall: dict[str, list[float]] = {}
     cpu: dict[str, list[float]] = {}
     loads = []
+    threads: dict[str, dict[str, float]] = {}
     for k in range(args.runs):
         run = bench_frame_path(args, image, tmp)
         loads.append(run.load)
@@ -650,9 +684,13 @@ def frame_path_report(args, image: np.ndarray, tmp: Path) -> tuple[dict, dict]:
         for name in run.wall:
             wall.setdefault(name, []).extend(run.wall[name])
             cpu.setdefault(name, []).extend(run.cpu[name])
+            for group, spent in run.threads[name].items():
+                threads.setdefault(name, {})[group] = threads.get(name, {}).get(group, 0.0) + spent
     if args.runs > 1:
         print_frame_table(f"Frame path, all {args.runs} runs ({len(wall[BASELINE])} rounds)", mb, wall, cpu)
     print_verdict(wall, loads, 0.95)
+    frames = {name: args.frames * len(wall[name]) for name in wall}
+    print_thread_table(threads, frames, wall)
     return wall, cpu
 
 
