@@ -3,6 +3,8 @@ why it did not otherwise; its ratios are per round, against the same round's bas
 
 from __future__ import annotations
 
+import threading
+
 from bench.machine_load import LoadReport, MachineLoad
 from bench.throughput import BASELINE, GOAL_ROW, XXH3_ROW, print_verdict, ratios, spread
 
@@ -39,3 +41,20 @@ def test_machine_load_reads_the_kernels_counters():
     assert report.cores >= 1 and report.load_start >= 0.0
     assert report.others_cores is None or report.others_cores >= 0.0
     assert "load average" in report.describe()
+
+
+def test_thread_cpu_names_python_threads_by_their_name_and_counts_their_cpu():
+    from bench import thread_cpu
+
+    before = thread_cpu.snapshot()
+    seen = {}
+
+    def busy() -> None:
+        sum(range(3_000_000))  # ~0.1 s of CPU, well above the kernel's 10 ms tick
+        seen["after"] = thread_cpu.snapshot()  # while this thread is alive
+
+    worker = threading.Thread(target=busy, name="frame-check_3")
+    worker.start()
+    worker.join(60)
+    spent = thread_cpu.spent(before, seen["after"])
+    assert spent["frame-check"] > 0.0 and "MainThread" in spent
