@@ -178,6 +178,7 @@ def bench_variant(agent, keys: Keys, cam, seconds: float, variant, row: int, hos
 
         loop = run_pipelined if pipelined else run_loop
         n, elapsed, dropped = loop(cam, seconds, publish)
+        publisher.flush()  # the sender thread's queue on the bus before the host is asked
         received, bad = host_report(commands, results, sent[0])
         publisher.close()
     where = "tmpfs spool" if spool_parent else "disk spool"
