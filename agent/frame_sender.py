@@ -121,7 +121,8 @@ class FrameSender:
                 self._idle.notify_all()
 
     def _unsent(self, meta: dict[str, Any], reason: str) -> None:
-        self.unsent += 1
+        with self._idle:  # the caller (no room) and the sending thread (a failed put) both count
+            self.unsent += 1
         try:
             self._on_unsent(meta, reason)
         except Exception:
