@@ -1,6 +1,6 @@
 """Frame throughput and spool rate, each against its own limit measured in the same run.
 
-    nice -n 5 python bench/throughput.py --only frames      # the frame-path goal: ~1.5 min at idle
+    nice -n 5 python bench/throughput.py --only frames      # the frame-path goal: 2 min at most
     python bench/throughput.py [--frames 100] [--rounds 15] [--runs 2] [--width 1280 --height 720]
 
 Two Zenoh sessions on loopback TCP (as agent and host are on a real rig), in one process. Every row
