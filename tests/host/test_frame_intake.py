@@ -148,3 +148,22 @@ def test_the_recorder_stores_and_acknowledges_a_frame_only_once_its_check_has_fi
         ack_sub.undeclare()
     lines = (tmp_path / "out" / RIG / RUN / "frames.jsonl").read_text().splitlines()
     assert [json.loads(line)["step"] for line in lines] == [0, 1, 2]
+
+
+def test_the_recorder_stores_a_payload_it_was_handed_as_a_memoryview(tmp_path):
+    """Where a zenoh-python exports ZBytes' buffer, payload_of hands on a memoryview, no copy."""
+    from host.recorder import RunWriter
+
+    writer = RunWriter(tmp_path, RIG, RUN)
+    try:
+        meta, payload = _frames(1)[0]
+        assert writer.store(meta, memoryview(payload))
+        image = np.arange(48 * 64 * 3, dtype=np.uint8).reshape(48, 64, 3)
+        raw = codec.raw_payload(image)
+        meta = {**meta, "frame_id": f"{RUN}:1:cam0:color", "step": 1, "encoding": codec.RAW}
+        meta["checksum"] = codec.checksum(raw)
+        assert writer.store(meta, memoryview(raw))
+    finally:
+        writer.close()
+    assert writer.stored == {f"{RUN}:0:cam0:color", f"{RUN}:1:cam0:color"}
+    assert (writer.path / "frames" / "00000_cam0_color.png").read_bytes() == payload
