@@ -1,14 +1,15 @@
 """Frame throughput and spool rate, each against its own limit measured in the same run.
 
     nice -n 5 python bench/throughput.py --only frames      # the frame-path goal: 2 min at most
-    python bench/throughput.py [--frames 100] [--rounds 15] [--runs 2] [--width 1280 --height 720]
+    python bench/throughput.py [--frames 100] [--rounds 12] [--runs 2] [--width 1280 --height 720]
 
 Two Zenoh sessions on loopback TCP (as agent and host are on a real rig), in one process. Every row
 has its own key and subscriber, declared once. A warm-up round (not counted), then ``--rounds`` short
-rounds, interleaved: each round measures every row once, in a shuffled order, so a neighbour's burst
-lands on all rows alike. A row's ratio in a round is its rate over the baseline's rate in that same
-round; the table prints the median ratio over the rounds and its spread (the interquartile range),
-for ``--runs`` independent runs (fresh sessions) and over all of them.
+rounds: each measures every row once, in a shuffled order, with the baseline measured again between
+every two rows (B r1 B r2 ... B), and a row's ratio is its rate over the mean of the two baselines
+next to it, so a drift of the machine's speed cancels instead of landing on the rows that ran far
+from one baseline. The table prints the median ratio and its spread (the interquartile range), for
+``--runs`` independent runs (fresh sessions) and over all of them.
 
 The goal is judged as the issue measures it: frames per second (wall clock), at idle. What limits the
 frame rate of a raw frame link is how much of each frame's work lies on its critical path, which is
@@ -231,6 +232,7 @@ FULL_ROW = "ours: spool (fsync) + publish + decode"
 PNG_ROW = "ours: frame path png, host verifies CRC"
 SHM_RAW = "same machine only: raw zenoh, payload in SHM"
 SHM_OURS = "same machine only: ours xxh3_64, payload in SHM"
+ROW_ORDER = (LIMIT_ROW, BASELINE, GOAL_ROW, XXH3_ROW, NO_CHECK_ROW, FULL_ROW, PNG_ROW, SHM_RAW, SHM_OURS)
 JUDGED = (GOAL_ROW, XXH3_ROW)  # the default checksum is the goal; xxh3_64 judged beside it
 
 
@@ -345,10 +347,56 @@ def _shm_putter(size: int):
 
 @dataclass
 class FrameRun:
-    wall: dict[str, list[float]]  # row -> its rate in each round
-    cpu: dict[str, list[float]]
+    wall: dict[str, list[float]]  # row -> its rate (frames per wall second) in each measurement
+    cpu: dict[str, list[float]]  # row -> frames per CPU second of the process
+    wall_ratio: dict[str, list[float]]  # row -> its rate over the baselines measured next to it
+    cpu_ratio: dict[str, list[float]]
     load: LoadReport
     threads: dict[str, dict[str, float]]  # row -> thread group -> CPU seconds over the rounds
+
+    def add(self, name: str, rates: tuple[float, float], ratio: tuple[float, float] = (1.0, 1.0)) -> None:
+        for series, value in zip(
+            (self.wall, self.cpu, self.wall_ratio, self.cpu_ratio), (*rates, *ratio), strict=True
+        ):
+            series.setdefault(name, []).append(value)
+
+    def extend(self, other: FrameRun) -> None:
+        for mine, theirs in zip(
+            (self.wall, self.cpu, self.wall_ratio, self.cpu_ratio),
+            (other.wall, other.cpu, other.wall_ratio, other.cpu_ratio),
+            strict=True,
+        ):
+            for name, values in theirs.items():
+                mine.setdefault(name, []).extend(values)
+        for name, groups in other.threads.items():
+            for group, cpu in groups.items():
+                self.threads.setdefault(name, {})[group] = self.threads.get(name, {}).get(group, 0.0) + cpu
+
+
+def adjacent_ratio(rate: float, before: float, after: float) -> float:
+    """A row's rate over the mean of the baseline measured just before it and just after it: a drift
+    of the machine's speed during the round cancels out (to first order) instead of landing on
+    whichever rows ran far from the round's one baseline."""
+    return rate / (0.5 * (before + after))
+
+
+def _rounds(made: FramePathRows, intake, rounds: int, run: FrameRun) -> None:
+    """Each round: the baseline, then every other row in a shuffled order, each followed by the
+    baseline again (B r1 B r2 B ... rk B)."""
+    base = made.rows[BASELINE]
+    order = [name for name in made.rows if name != BASELINE]
+    rng = random.Random(0)
+    for _ in range(rounds):
+        rng.shuffle(order)  # no path always runs right after the slow PNG one
+        before = measure(base, intake, threads=run.threads.setdefault(BASELINE, {}))
+        run.add(BASELINE, before)
+        for name in order:
+            rates = measure(made.rows[name], intake, threads=run.threads.setdefault(name, {}))
+            after = measure(base, intake, threads=run.threads[BASELINE])
+            run.add(BASELINE, after)
+            ratio = tuple(adjacent_ratio(r, b, a) for r, b, a in zip(rates, before, after, strict=True))
+            run.add(name, rates, ratio)
+            before = after
 
 
 def bench_frame_path(args, image: np.ndarray, tmp: Path) -> FrameRun:
@@ -358,32 +406,24 @@ def bench_frame_path(args, image: np.ndarray, tmp: Path) -> FrameRun:
     intake = FrameIntake() if FrameIntake is not None else None
     time.sleep(0.5)
     made = FramePathRows(agent, host, Spool(tmp / "spool-frame-path", int(50e9)), image, args.frames)
-    wall: dict[str, list[float]] = {name: [] for name in made.rows}
-    cpu: dict[str, list[float]] = {name: [] for name in made.rows}
-    threads: dict[str, dict[str, float]] = {name: {} for name in made.rows}
-    order = list(made.rows)
-    rng = random.Random(0)
+    run = FrameRun({}, {}, {}, {}, None, {})
     try:
         for row in made.rows.values():  # warm-up: first frames pay for allocations and routes
             measure(row, intake, min(row.frames, 20))
         with MachineLoad() as load:
-            for _ in range(args.rounds):
-                rng.shuffle(order)  # no path always runs right after the slow PNG one
-                for name in order:
-                    rate, per_cpu = measure(made.rows[name], intake, threads=threads[name])
-                    wall[name].append(rate)
-                    cpu[name].append(per_cpu)
+            _rounds(made, intake, args.rounds, run)
+        run.load = load.report
     finally:
         made.close()
         if intake is not None:
             intake.close()
         agent.close()
         host.close()
-    return FrameRun(wall, cpu, load.report, threads)
+    return run
 
 
 def ratios(rates: dict[str, list[float]], baseline: str) -> dict[str, list[float]]:
-    """Per row, its rate over the baseline's rate in the same round, round by round."""
+    """Per row, its rate over the baseline's rate in the same round, round by round (the spool)."""
     base = rates[baseline]
     return {name: [x / b for x, b in zip(r, base, strict=True)] for name, r in rates.items()}
 
@@ -616,25 +656,23 @@ def _cell(values: list[float]) -> str:
     return f"{median:>5.2f} [{q1:.2f}-{q3:.2f}]"
 
 
-def print_frame_table(title: str, mb: float, wall: dict, cpu: dict) -> None:
+def print_frame_table(title: str, mb: float, run: FrameRun) -> None:
     """Median rate, median ratio to the baseline [interquartile range], per wall and per CPU second."""
     print(f"\n{title}")
     print(
         f"{'path':<48} {'frames/s':>8} {'MB/s':>7} {'ratio [IQR]':>17} {'per CPU-s':>9} {'ratio [IQR]':>17}"
     )
-    wall_ratio, cpu_ratio = ratios(wall, BASELINE), ratios(cpu, BASELINE)
-    for name in wall:
-        rate = statistics.median(wall[name])
+    for name in [n for n in ROW_ORDER if n in run.wall]:
+        rate = statistics.median(run.wall[name])
         print(
-            f"{name:<48} {rate:>8.1f} {rate * mb:>7.0f} {_cell(wall_ratio[name]):>17}"
-            f" {statistics.median(cpu[name]):>9.1f} {_cell(cpu_ratio[name]):>17}"
+            f"{name:<48} {rate:>8.1f} {rate * mb:>7.0f} {_cell(run.wall_ratio[name]):>17}"
+            f" {statistics.median(run.cpu[name]):>9.1f} {_cell(run.cpu_ratio[name]):>17}"
         )
 
 
-def print_verdict(wall: dict, loads: list[LoadReport], goal: float) -> None:
+def print_verdict(wall_ratio: dict[str, list[float]], loads: list[LoadReport], goal: float) -> None:
     """The goal on frames/s (wall clock), judged only when every run had the machine to itself."""
     busy = [load for load in loads if not load.idle]
-    wall_ratio = ratios(wall, BASELINE)
     for name in JUDGED:
         median, q1, q3 = spread(wall_ratio[name])
         head = f"goal {name} >= {goal:.2f} of the baseline (frames/s): median {median:.3f} [IQR {q1:.3f}-{q3:.3f}]"
@@ -668,36 +706,30 @@ def print_thread_table(threads: dict[str, dict[str, float]], frames: dict[str, i
     print(f"{'wall per frame':<38}" + "".join(f" {1e3 / statistics.median(wall[n]):>13.3f}" for n in names))
 
 
-def frame_path_report(args, image: np.ndarray, tmp: Path) -> tuple[dict, dict]:
-    """``--runs`` runs of the frame path, each printed, then all rounds together with the verdict.
-    Returns the pooled (wall, cpu) rates."""
+def frame_path_report(args, image: np.ndarray, tmp: Path) -> FrameRun:
+    """``--runs`` runs of the frame path, each printed, then all rounds together with the verdict."""
     mb = image.nbytes / 1e6
-    wall: dict[str, list[float]] = {}
-    cpu: dict[str, list[float]] = {}
+    pooled = FrameRun({}, {}, {}, {}, None, {})
     loads = []
-    threads: dict[str, dict[str, float]] = {}
     for k in range(args.runs):
         run = bench_frame_path(args, image, tmp)
         loads.append(run.load)
         title = f"Frame path, run {k + 1} of {args.runs}: {args.rounds} rounds of {args.frames} frames; {run.load.describe()}"
-        print_frame_table(title, mb, run.wall, run.cpu)
-        for name in run.wall:
-            wall.setdefault(name, []).extend(run.wall[name])
-            cpu.setdefault(name, []).extend(run.cpu[name])
-            for group, spent in run.threads[name].items():
-                threads.setdefault(name, {})[group] = threads.get(name, {}).get(group, 0.0) + spent
+        print_frame_table(title, mb, run)
+        pooled.extend(run)
     if args.runs > 1:
-        print_frame_table(f"Frame path, all {args.runs} runs ({len(wall[BASELINE])} rounds)", mb, wall, cpu)
-    print_verdict(wall, loads, 0.95)
-    frames = {name: args.frames * len(wall[name]) for name in wall}
-    print_thread_table(threads, frames, wall)
-    return wall, cpu
+        rounds = args.runs * args.rounds
+        print_frame_table(f"Frame path, all {args.runs} runs ({rounds} rounds)", mb, pooled)
+    print_verdict(pooled.wall_ratio, loads, 0.95)
+    frames = {name: args.frames * len(pooled.wall[name]) for name in pooled.wall}
+    print_thread_table(pooled.threads, frames, pooled.wall)
+    return pooled
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=100, help="frames per row and round (spool: sets / 4)")
-    ap.add_argument("--rounds", type=int, default=15)
+    ap.add_argument("--rounds", type=int, default=12)
     ap.add_argument("--runs", type=int, default=2, help="independent frame-path runs (fresh sessions)")
     ap.add_argument("--width", type=int, default=1280)
     ap.add_argument("--height", type=int, default=720)
@@ -709,13 +741,13 @@ def main() -> int:
     image = photo_like(args.width, args.height)
     mb = image.nbytes / 1e6
     print(f"frame {args.width}x{args.height}x3 uint8 = {mb:.2f} MB, loopback TCP, {os.cpu_count()} cores")
-    wall = cpu = None
+    frames = None
     with tempfile.TemporaryDirectory(dir=args.dir) as tmp:
         if args.only in (None, "frames"):
-            wall, cpu = frame_path_report(args, image, Path(tmp))
+            frames = frame_path_report(args, image, Path(tmp))
         spool = bench_spool(args, image, Path(tmp)) if args.only in (None, "spool") else None
     if args.only in (None, "frames", "profile"):
-        base_cpu_ms = 1e3 / statistics.median(cpu[BASELINE]) if cpu else None
+        base_cpu_ms = 1e3 / statistics.median(frames.cpu[BASELINE]) if frames else None
         print_profile(profile_frame(image), base_cpu_ms)
     if spool:
         print_table("Spool (ratio to the disk limit)", "sets/s", mb * 5 / 3, spool, 0.8)

@@ -6,12 +6,11 @@ from __future__ import annotations
 import threading
 
 from bench.machine_load import LoadReport, MachineLoad
-from bench.throughput import BASELINE, GOAL_ROW, XXH3_ROW, print_verdict, ratios, spread
+from bench.throughput import GOAL_ROW, XXH3_ROW, adjacent_ratio, print_verdict, spread
 
 
 def _wall(goal: float) -> dict[str, list[float]]:
-    base = [700.0, 650.0, 720.0, 690.0]
-    return {BASELINE: base, GOAL_ROW: [b * goal for b in base], XXH3_ROW: [b * 0.90 for b in base]}
+    return {GOAL_ROW: [goal - 0.01, goal, goal + 0.02], XXH3_ROW: [0.89, 0.90, 0.91]}
 
 
 def test_the_verdict_is_withheld_on_a_busy_machine_and_given_at_idle(capsys):
@@ -27,9 +26,8 @@ def test_the_verdict_is_withheld_on_a_busy_machine_and_given_at_idle(capsys):
     assert LoadReport(3.5, 3.0, 0.0, 2).idle is False  # busy before it began
 
 
-def test_ratios_are_taken_round_by_round_and_spread_is_the_quartiles():
-    rates = {BASELINE: [100.0, 200.0], "ours": [95.0, 210.0]}
-    assert ratios(rates, BASELINE)["ours"] == [0.95, 1.05]
+def test_a_rate_is_judged_against_the_baselines_measured_next_to_it_and_spread_is_the_quartiles():
+    assert adjacent_ratio(95.0, 90.0, 110.0) == 0.95  # the machine sped up during the row: both count
     assert spread([1.0, 2.0, 3.0, 4.0, 5.0]) == (3.0, 2.0, 4.0)
     assert spread([0.9]) == (0.9, 0.9, 0.9)
 
