@@ -29,7 +29,10 @@ Frame path (goal >= 0.95 of the baseline, frames/s):
   frame is prepared) and the host's receive path as the recorder runs it (host/frame_intake.py:
   metadata, payload, checksum on a worker one frame ahead), which then decodes the array. Rows for
   the default CRC-32C (the goal) and ``[publish] checksum = "xxh3_64"``; "host no check" is the same
-  agent with a host that verifies nothing (what verifying costs at all); PNG on a few frames.
+  agent with a host that verifies nothing (what verifying costs at all); "the same, serial" is the
+  crc32c path with the put on the caller and the check inline (no sender thread, no check worker:
+  the frame path before issue 21's workers), so the rounds show what the workers buy; PNG on a few
+  frames.
 
 Spool (goal >= 0.8 of the disk's limit), colour (HxWx3 uint8) + depth (HxW uint16) frame sets:
 - limit: the disk's own fsynced sequential write rate, a plain ``write`` + ``fsync`` loop of the same
@@ -94,7 +97,8 @@ def photo_like(width: int, height: int, seed: int = 0) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------- the host side
-PLAIN, CHECKED, UNCHECKED = "plain", "checked", "unchecked"  # what a row's host does with a frame
+# what a row's host does with a frame: take the bytes; the product's lane; check inline; no check
+PLAIN, CHECKED, INLINE, UNCHECKED = "plain", "checked", "inline", "unchecked"
 
 
 def _decode(meta: dict, payload) -> None:
@@ -115,7 +119,7 @@ def consume_plain(sub, n: int, host: str, result: dict, stop: threading.Event) -
             np.frombuffer(payload, np.uint8)
         else:
             meta = json.loads(sample.attachment.to_bytes())
-            if host == CHECKED and not codec.verify(payload, meta):
+            if host in (CHECKED, INLINE) and not codec.verify(payload, meta):
                 result["error"] = "checksum mismatch"
                 return
             _decode(meta, payload)
@@ -228,11 +232,23 @@ BASELINE = "baseline: raw zenoh, tobytes + put"
 GOAL_ROW = "ours: frame path raw, crc32c, host verifies"
 XXH3_ROW = "ours: frame path raw, xxh3_64, host verifies"
 NO_CHECK_ROW = "ours: frame path raw, crc32c, host no check"
+SERIAL_ROW = "  the same, serial: put on caller, check inline"  # what the sender and the check worker buy
 FULL_ROW = "ours: spool (fsync) + publish + decode"
 PNG_ROW = "ours: frame path png, host verifies CRC"
 SHM_RAW = "same machine only: raw zenoh, payload in SHM"
 SHM_OURS = "same machine only: ours xxh3_64, payload in SHM"
-ROW_ORDER = (LIMIT_ROW, BASELINE, GOAL_ROW, XXH3_ROW, NO_CHECK_ROW, FULL_ROW, PNG_ROW, SHM_RAW, SHM_OURS)
+ROW_ORDER = (
+    LIMIT_ROW,
+    BASELINE,
+    GOAL_ROW,
+    SERIAL_ROW,
+    XXH3_ROW,
+    NO_CHECK_ROW,
+    FULL_ROW,
+    PNG_ROW,
+    SHM_RAW,
+    SHM_OURS,
+)
 JUDGED = (GOAL_ROW, XXH3_ROW)  # the default checksum is the goal; xxh3_64 judged beside it
 
 
@@ -285,6 +301,16 @@ class FramePathRows:
         self._ours(GOAL_ROW, spool, "raw", "crc32c", frames, CHECKED)
         self._ours(XXH3_ROW, spool, "raw", "xxh3_64", frames, CHECKED)
         self._ours(NO_CHECK_ROW, spool, "raw", "crc32c", frames, UNCHECKED)
+        self._ours(SERIAL_ROW, spool, "raw", "crc32c", frames, INLINE)
+        serial, serial_run = self.publishers[SERIAL_ROW], _run("bench-serial", frames)
+        put_now = getattr(serial, "_put", None) or serial.send  # on the caller, as before the sender
+
+        def send_serial(i: int) -> None:
+            fs = FrameSet("cam0", f"t{i}", {"color": Frame("color", self.grabbed, time.time_ns(), i)}, {})
+            for meta, payload in _prepare(serial, serial_run, SimpleNamespace(index=i), fs):
+                put_now(meta, payload)
+
+        self.rows[SERIAL_ROW].send = send_serial
         self._ours(PNG_ROW, spool, "png", "crc32c", min(frames, 4), CHECKED)
         self._ours(FULL_ROW, spool, "raw", "crc32c", min(frames, 40), CHECKED)
         publisher, run = self.publishers[FULL_ROW], _run("bench-full", frames)
@@ -548,7 +574,7 @@ def print_profile(rows: list[tuple[str, str, float]], base_cpu_ms: float | None)
         print(
             f"  ours {label:<8} agent: before {caller + put:.3f} (python + checksum + put, one thread) ->"
             f" after max({caller:.3f} caller, {put:.3f} sender) = {max(caller, put):.3f};"
-            f" host: before {to_bytes + python_host + check:.3f} -> after"
+            f" host: {to_bytes + python_host + check:.3f} in place -> with frames queued"
             f" max({to_bytes + python_host:.3f} lane, {check:.3f} worker) = {max(to_bytes + python_host, check):.3f}"
         )
     if base_cpu_ms:
@@ -682,7 +708,12 @@ def print_verdict(wall_ratio: dict[str, list[float]], loads: list[LoadReport], g
             print(f"{head}: {'met' if median >= goal else 'NOT met'}")
 
 
-THREAD_ROWS = {BASELINE: "baseline", GOAL_ROW: "ours crc32c", XXH3_ROW: "ours xxh3_64"}
+THREAD_ROWS = {
+    BASELINE: "baseline",
+    SERIAL_ROW: "crc32c serial",
+    GOAL_ROW: "ours crc32c",
+    XXH3_ROW: "ours xxh3_64",
+}
 THREAD_LABELS = {
     "MainThread": "agent: caller (the engine's thread)",
     "frame-send": "agent: sender thread (put)",

@@ -1,13 +1,16 @@
-"""The host's receive path for frames: metadata, the payload out of Zenoh, its checksum on a worker.
+"""The host's receive path for frames: metadata, the payload out of Zenoh, its checksum on a worker
+while the next frame is taken.
 
 ``receive_lane`` is the loop every frame consumer of the host runs (the recorder's lanes, and
-bench/throughput.py, which measures this very loop). It looks one frame ahead: frame *i+1* is taken
-(metadata parsed, payload copied out, checksum started on a worker) before frame *i* is handed on,
-so the check of one frame runs while the previous one is stored. Frames are handed on one at a time,
-in the order they came, each only once its own check has finished; the last one as soon as nothing
-else is waiting. A frame is acknowledged only after it is stored, so a frame whose check has not
-finished is never acknowledged. The look-ahead is one frame: the bound that keeps the FIFO's
-back-pressure on the agent intact.
+bench/throughput.py, which measures this very loop). It looks one frame ahead: frame *i* is taken
+(metadata parsed, payload copied out); when frame *i+1* is already waiting, frame *i*'s checksum is
+started on a worker and runs while frame *i+1* is taken, and frame *i* is handed on after that;
+when nothing is waiting, frame *i* is checked on the loop itself and handed on at once (there is
+nothing to overlap then, and a hand-over to a worker would only add its own cost: ~0.2 ms of CPU a
+frame on a loaded machine, bench/throughput.py). Frames are handed on one at a time, in the order
+they came, each only once its own check has finished, and a frame is acknowledged only after it is
+stored, so a frame whose check has not finished is never acknowledged. The look-ahead is one frame:
+the bound that keeps the FIFO's back-pressure on the agent intact.
 
 The payload: zenoh-python 1.10's wheels are built for the stable ABI of Python 3.9 (``cp39-abi3``),
 where ``ZBytes`` can export no buffer (its ``__getbuffer__`` exists only in builds for Python 3.11+),
@@ -55,17 +58,19 @@ def payload_of(sample: zenoh.Sample) -> bytes | memoryview:
 
 @dataclass
 class IncomingFrame:
-    """A frame taken off the bus; its checksum may still be running on the worker."""
+    """A frame taken off the bus; its checksum may be running on the worker (``check_aside``)."""
 
     key: str
     meta: dict[str, Any]
     payload: bytes | memoryview
-    _check: Future
+    _check: Future | None = None
 
     def matches(self, timeout_s: float = CHECK_TIMEOUT_S) -> bool:
-        """Whether the payload matches the checksum its metadata names (waits for the worker).
-        Raises ``StorageError`` for an algorithm this host does not know (as ``codec.verify``), or
-        a check that did not finish in time."""
+        """Whether the payload matches the checksum its metadata names (waits for the worker, or
+        checks here if it was never handed to one). Raises ``StorageError`` for an algorithm this
+        host does not know (as ``codec.verify``), or a check that did not finish in time."""
+        if self._check is None:
+            return codec.verify(self.payload, self.meta)
         try:
             return self._check.result(timeout_s)
         except FutureTimeout as exc:
@@ -80,20 +85,23 @@ class FrameIntake:
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix=name)
 
     def take(self, sample: zenoh.Sample) -> IncomingFrame:
-        """Parse the metadata, take the payload and start its check. A sample without metadata,
-        or metadata that is not a JSON object, raises ``StorageError`` (``ValueError`` for bad JSON)."""
+        """Parse the metadata and take the payload. A sample without metadata, or metadata that is
+        not a JSON object, raises ``StorageError`` (``ValueError`` for bad JSON)."""
         key = str(sample.key_expr)
         if sample.attachment is None:
             raise StorageError(f"frame on {key} has no metadata attachment")
         meta = json.loads(sample.attachment.to_bytes())
         if not isinstance(meta, dict):
             raise StorageError(f"frame on {key}: its metadata is not a JSON object")
-        payload = payload_of(sample)
-        try:
-            check = self._pool.submit(codec.verify, payload, meta)
-        except RuntimeError as exc:  # shut down: the consumer is closing, the frame is re-sent later
-            raise StorageError(f"frame on {key}: the intake is closed") from exc
-        return IncomingFrame(key, meta, payload, check)
+        return IncomingFrame(key, meta, payload_of(sample))
+
+    def check_aside(self, frame: IncomingFrame) -> None:
+        """Start the frame's checksum on a worker (its ``matches`` then waits for it)."""
+        if frame._check is None:
+            try:
+                frame._check = self._pool.submit(codec.verify, frame.payload, frame.meta)
+            except RuntimeError:  # shut down (the consumer is closing): ``matches`` checks in place
+                pass
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=False)
@@ -117,6 +125,8 @@ def receive_lane(
         sample = handler.try_recv() if ahead is not None else recv_timeout(handler, poll_s)
         taken = None
         if sample is not None:
+            if ahead is not None:  # a frame waits behind it: check it on the worker meanwhile
+                intake.check_aside(ahead)
             try:
                 taken = intake.take(sample)
             except (StorageError, ValueError) as exc:
@@ -124,7 +134,7 @@ def receive_lane(
                 continue
         elif ahead is None:
             continue
-        if ahead is not None:  # the next frame's check has started (or nothing else is waiting)
+        if ahead is not None:  # the next frame is taken (or nothing else is waiting)
             handle(ahead)
         ahead = taken
         if until is not None and until():

@@ -1,5 +1,5 @@
-"""The host's receive path: checksums on a worker, one frame ahead, frames handed on in order and only
-after their own check; the recorder neither stores nor acknowledges a frame whose check is still
+"""The host's receive path: checksums on a worker while the next frame is taken, frames handed on in
+order and only after their own check; the recorder neither stores nor acknowledges a frame whose check is still
 running, and a bad checksum ends as it always did (refused, counted, not acknowledged)."""
 
 from __future__ import annotations
@@ -71,8 +71,7 @@ def test_frames_are_handed_on_in_order_after_their_check_and_nothing_taken_is_dr
     intake = FrameIntake()
 
     def handle(f: IncomingFrame) -> None:
-        handled_check = f.matches()
-        handed.append((f.meta["step"], handled_check))
+        handed.append((f.meta["step"], f.matches(), f._check is not None))
         if len(handed) == 3:
             stop.set()  # the frame taken ahead of this one is still handed on
 
@@ -80,7 +79,8 @@ def test_frames_are_handed_on_in_order_after_their_check_and_nothing_taken_is_dr
         receive_lane(_replay(samples), intake, handle, lambda s, e: refused.append(str(e)), stop, poll_s=0.01)
     finally:
         intake.close()
-    assert handed == [(0, True), (1, True), (2, False), (3, True)]
+    # checked on the worker while the next frame was taken; the last one (nothing behind it) in place
+    assert handed == [(0, True, True), (1, True, True), (2, False, True), (3, True, False)]
     assert refused == []  # stopped before the sample without metadata was taken: it stays unread
     stop.clear()
     intake = FrameIntake()
