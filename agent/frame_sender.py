@@ -14,6 +14,10 @@ acknowledges them, so the publisher's re-send path publishes them again.
 
 A payload handed over belongs to the sender until its put has returned: drivers grab each frame
 into a new grab buffer (``codec.grab_buffer``), never into one that is still queued.
+
+``depth=0`` puts each frame on the caller instead, with no thread (the serial path, which
+bench/throughput.py measures beside the threaded one: on a machine whose cores are busy, hand-overs
+between threads cost more than the overlap gains).
 """
 
 from __future__ import annotations
@@ -48,8 +52,10 @@ class FrameSender:
         self.sent = 0
         self.unsent = 0
         self._closed = False
-        self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
-        self._thread.start()
+        self._thread = None
+        if depth > 0:
+            self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
+            self._thread.start()
 
     def submit(self, meta: dict[str, Any], payload: Payload, timeout_s: float) -> bool:
         """Queue one frame; False (and ``on_unsent``) when the queue had no room within ``timeout_s``
@@ -57,6 +63,8 @@ class FrameSender:
         if self._closed:
             self._unsent(meta, "the publisher is closed")
             return False
+        if self._thread is None:  # serial: put here, now
+            return self._put_one(meta, payload)
         with self._idle:
             self._busy += 1
         try:
@@ -84,6 +92,8 @@ class FrameSender:
             return
         self.flush(timeout_s)
         self._closed = True
+        if self._thread is None:
+            return
         try:
             self._queue.put(_STOP, timeout=1.0)
         except queue.Full:  # the put is stuck in Zenoh: the daemon thread ends with the process
@@ -105,14 +115,19 @@ class FrameSender:
                 continue  # idle: the stop comes through the queue, after what was queued before it
             if item is _STOP:
                 return
-            meta, payload = item
             try:
-                self._put(meta, payload)
-                self.sent += 1
-            except Exception as exc:  # Zenoh refused it (session closed, link down): re-sent later
-                self._unsent(meta, f"{type(exc).__name__}: {exc}")
+                self._put_one(*item)
             finally:
                 self._finished()
+
+    def _put_one(self, meta: dict[str, Any], payload: Payload) -> bool:
+        try:
+            self._put(meta, payload)
+        except Exception as exc:  # Zenoh refused it (session closed, link down): re-sent later
+            self._unsent(meta, f"{type(exc).__name__}: {exc}")
+            return False
+        self.sent += 1
+        return True
 
     def _finished(self) -> None:
         with self._idle:

@@ -42,7 +42,15 @@ def frame_id(run_id: str, step: int, camera: str, stream: str) -> str:
 
 
 class FramePublisher:
-    def __init__(self, session: zenoh.Session, keys: Keys, spool: Spool, publish: Any):
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        spool: Spool,
+        publish: Any,
+        send_queue: int = SEND_QUEUE_FRAMES,
+    ):
+        """``send_queue``: frames the sender thread may hold; 0 puts each frame on the caller."""
         self.session = session
         self.keys = keys
         self.spool = spool
@@ -59,7 +67,7 @@ class FramePublisher:
         # CRC-32C of a frame set's payloads on a worker (crc32c releases the GIL): the checksum of one
         # stream runs while the next one is encoded
         self._checksums = ThreadPoolExecutor(max_workers=1, thread_name_prefix="frame-crc")
-        self._sender = FrameSender(self._put, self._unsent, depth=SEND_QUEUE_FRAMES)
+        self._sender = FrameSender(self._put, self._unsent, depth=send_queue)
         self._ack_sub = session.declare_subscriber(keys.ack, self._on_ack)
 
     def close(self) -> None:

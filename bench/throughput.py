@@ -163,14 +163,17 @@ class Row:
     sub: object = None
 
 
-def measure(row: Row, intake, n: int | None = None, threads: dict | None = None) -> tuple[float, float]:
+def measure(
+    row: Row, intakes: dict, n: int | None = None, threads: dict | None = None
+) -> tuple[float, float]:
     """(frames per wall second, frames per CPU second of the whole process: agent, Zenoh and host
     threads) from the first send to the last frame the host took (and checked). ``threads``: CPU
     seconds by thread group are added to it."""
     n = row.frames if n is None else n
     result: dict = {}
     stop = threading.Event()
-    if row.host == CHECKED and intake is not None:
+    intake = intakes.get(row.host)  # the product's receive path (None before host/frame_intake.py)
+    if intake is not None:
         target, args = consume_product, (row.sub, n, intake, result, stop)
     else:
         target, args = consume_plain, (row.sub, n, row.host, result, stop)
@@ -211,7 +214,9 @@ def _prepare(publisher: FramePublisher, run, step, fs: FrameSet) -> list:
     return items
 
 
-def _publisher(agent, keys: Keys, spool: Spool, encoding: str, checksum: str = "crc32c") -> FramePublisher:
+def _publisher(
+    agent, keys: Keys, spool: Spool, encoding: str, checksum: str = "crc32c", serial: bool = False
+) -> FramePublisher:
     cfg = SimpleNamespace(
         frame_encoding=encoding,
         checksum=checksum,
@@ -220,6 +225,11 @@ def _publisher(agent, keys: Keys, spool: Spool, encoding: str, checksum: str = "
         preview_quality=70,
         preview_max_fps=0.001,
     )
+    if serial:
+        try:
+            return FramePublisher(agent, keys, spool, cfg, send_queue=0)  # each put on the caller
+        except TypeError:  # before the sender thread: the publisher is serial anyway
+            pass
     return FramePublisher(agent, keys, spool, cfg)
 
 
@@ -286,7 +296,8 @@ class FramePathRows:
 
     def _ours(self, name: str, spool: Spool, encoding: str, checksum: str, frames: int, host: str) -> None:
         rig = f"row{len(self.publishers)}"
-        publisher = _publisher(self.agent, Keys("bench", rig), spool, encoding, checksum)
+        serial = host == INLINE
+        publisher = _publisher(self.agent, Keys("bench", rig), spool, encoding, checksum, serial)
         self.publishers[name] = publisher
         run = _run(f"bench-{rig}", frames)
 
@@ -302,15 +313,6 @@ class FramePathRows:
         self._ours(XXH3_ROW, spool, "raw", "xxh3_64", frames, CHECKED)
         self._ours(NO_CHECK_ROW, spool, "raw", "crc32c", frames, UNCHECKED)
         self._ours(SERIAL_ROW, spool, "raw", "crc32c", frames, INLINE)
-        serial, serial_run = self.publishers[SERIAL_ROW], _run("bench-serial", frames)
-        put_now = getattr(serial, "_put", None) or serial.send  # on the caller, as before the sender
-
-        def send_serial(i: int) -> None:
-            fs = FrameSet("cam0", f"t{i}", {"color": Frame("color", self.grabbed, time.time_ns(), i)}, {})
-            for meta, payload in _prepare(serial, serial_run, SimpleNamespace(index=i), fs):
-                put_now(meta, payload)
-
-        self.rows[SERIAL_ROW].send = send_serial
         self._ours(PNG_ROW, spool, "png", "crc32c", min(frames, 4), CHECKED)
         self._ours(FULL_ROW, spool, "raw", "crc32c", min(frames, 40), CHECKED)
         publisher, run = self.publishers[FULL_ROW], _run("bench-full", frames)
@@ -406,7 +408,7 @@ def adjacent_ratio(rate: float, before: float, after: float) -> float:
     return rate / (0.5 * (before + after))
 
 
-def _rounds(made: FramePathRows, intake, rounds: int, run: FrameRun) -> None:
+def _rounds(made: FramePathRows, intake: dict, rounds: int, run: FrameRun) -> None:
     """Each round: the baseline, then every other row in a shuffled order, each followed by the
     baseline again (B r1 B r2 B ... rk B)."""
     base = made.rows[BASELINE]
@@ -429,7 +431,8 @@ def bench_frame_path(args, image: np.ndarray, tmp: Path) -> FrameRun:
     port = free_port()
     agent = zenoh.open(zenoh_config("peer", [f"tcp/127.0.0.1:{port}"], [], False))
     host = zenoh.open(zenoh_config("peer", [], [f"tcp/127.0.0.1:{port}"], False))
-    intake = FrameIntake() if FrameIntake is not None else None
+    # the recorder's intake (a check worker), and the same with every check in place (the serial row)
+    intake = {CHECKED: FrameIntake(), INLINE: FrameIntake(workers=0)} if FrameIntake is not None else {}
     time.sleep(0.5)
     made = FramePathRows(agent, host, Spool(tmp / "spool-frame-path", int(50e9)), image, args.frames)
     run = FrameRun({}, {}, {}, {}, None, {})
@@ -441,8 +444,8 @@ def bench_frame_path(args, image: np.ndarray, tmp: Path) -> FrameRun:
         run.load = load.report
     finally:
         made.close()
-        if intake is not None:
-            intake.close()
+        for each in intake.values():
+            each.close()
         agent.close()
         host.close()
     return run

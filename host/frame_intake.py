@@ -79,10 +79,11 @@ class IncomingFrame:
 
 class FrameIntake:
     """Takes frames off Zenoh samples; their checksums run on ``workers`` threads (crc32c and xxhash
-    release the GIL, so a check runs beside the receive loop, not after it)."""
+    release the GIL, so a check runs beside the receive loop, not after it); with 0 workers every
+    check runs in place (the serial path the bench measures beside this one)."""
 
     def __init__(self, workers: int = 1, name: str = "frame-check"):
-        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix=name)
+        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix=name) if workers else None
 
     def take(self, sample: zenoh.Sample) -> IncomingFrame:
         """Parse the metadata and take the payload. A sample without metadata, or metadata that is
@@ -97,14 +98,15 @@ class FrameIntake:
 
     def check_aside(self, frame: IncomingFrame) -> None:
         """Start the frame's checksum on a worker (its ``matches`` then waits for it)."""
-        if frame._check is None:
+        if frame._check is None and self._pool is not None:
             try:
                 frame._check = self._pool.submit(codec.verify, frame.payload, frame.meta)
             except RuntimeError:  # shut down (the consumer is closing): ``matches`` checks in place
                 pass
 
     def close(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=False)
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=False)
 
 
 def receive_lane(

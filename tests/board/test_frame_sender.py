@@ -127,3 +127,19 @@ def test_the_grab_buffer_is_the_payload_and_a_frame_the_bus_refused_is_re_sent_f
         publisher.close()
         agent.close()
         host.close()
+
+
+def test_depth_zero_puts_on_the_caller_and_still_reports_a_refused_frame():
+    callers: list[str] = []
+
+    def put(meta, payload) -> None:
+        callers.append(threading.current_thread().name)
+        if meta["frame_id"] == "f1":
+            raise RuntimeError("link down")
+
+    sender, unsent = _sender(put, depth=0)
+    assert sender.submit({"frame_id": "f0"}, b"x", timeout_s=1.0)
+    assert not sender.submit({"frame_id": "f1"}, b"x", timeout_s=1.0)
+    assert sender.flush(0.1) and sender.pending == 0
+    sender.close(1.0)
+    assert callers == [threading.current_thread().name] * 2 and unsent == [("f1", "RuntimeError: link down")]

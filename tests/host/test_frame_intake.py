@@ -167,3 +167,23 @@ def test_the_recorder_stores_a_payload_it_was_handed_as_a_memoryview(tmp_path):
         writer.close()
     assert writer.stored == {f"{RUN}:0:cam0:color", f"{RUN}:1:cam0:color"}
     assert (writer.path / "frames" / "00000_cam0_color.png").read_bytes() == payload
+
+
+def test_without_workers_every_check_runs_in_place(link):
+    samples = _samples(link, _frames(3))
+    stop = threading.Event()
+    intake = FrameIntake(workers=0)
+    handed: list[tuple[int, bool, bool]] = []
+    try:
+        receive_lane(
+            _replay(samples),
+            intake,
+            lambda f: handed.append((f.meta["step"], f.matches(), f._check is None)),
+            lambda s, e: None,
+            stop,
+            poll_s=0.01,
+            until=lambda: len(handed) == 3,
+        )
+    finally:
+        intake.close()
+    assert handed == [(0, True, True), (1, True, True), (2, True, True)]
