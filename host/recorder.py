@@ -45,6 +45,9 @@ from host.storage_health import StorageHealth
 log = structlog.get_logger("phenorig.recorder")
 
 _EXT = {codec.PNG: ".png"}
+# checksum workers the lanes hand a frame's check to while they take the next frame (0: every check in
+# place; bench/throughput.py measures both, its "serial" row being that and FramePublisher(send_queue=0))
+CHECK_WORKERS = 2
 
 
 def _frame_file_name(meta: dict[str, Any]) -> str:
@@ -265,7 +268,7 @@ class Recorder:
         self.frames_refused = 0  # frames not stored (nor acknowledged) while storage was unusable
         self.fatal = False  # exit_on_storage_error and storage failed: the caller should exit non-zero
         self._largest_frame = 0
-        self._intake = FrameIntake(workers=2)  # checksums off the lanes (shared by every lane)
+        self._intake = FrameIntake(workers=CHECK_WORKERS)  # shared by every lane
         self._refresh: set[tuple[str, str]] = set()  # runs to re-ask the agent about after recovery
         self.fifo_frames = fifo_frames
         self.rigs = list(rigs) if rigs else ([] if rig == "*" else [rig])
