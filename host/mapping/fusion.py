@@ -50,7 +50,8 @@ def integrate(keyframes: list[Keyframe], K: np.ndarray, voxel_m: float = 0.005, 
     pcd = vbg.extract_point_cloud(3.0)
     pts = pcd.point.positions.numpy().astype(np.float64)
     cols = (np.clip(pcd.point.colors.numpy(), 0, 1) * 255 + 0.5).astype(np.uint8)
-    return pts, cols, raw
+    order = np.lexsort(pts.T[::-1])  # the voxel hash map's order varies with thread timing: sorted, the
+    return pts[order], cols[order], raw  # cloud is the same every run (RANSAC samples draw from it)
 
 
 def gravity_frame(
