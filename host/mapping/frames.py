@@ -155,3 +155,27 @@ def greenhouse_stream(
         t = i / fps
         yield greenhouse_frame(scene, i, t, cam, rng, previous)
         previous = t
+
+
+def greenhouse_true_keyframes(
+    scene: Any, width: int, height: int, spacing_m: float = 0.10, fps: float = 10.0
+):
+    """Keyframes of the simulated greenhouse at the TRUE poses, one every ``spacing_m`` of the path (the
+    tracker's spacing), with each one's object ids: for studies and tests of the fruit measurements
+    without the tracking's error. (keyframes, object-id images, K)."""
+    from agent.drivers.sim.greenhouse import d435i_camera
+    from host.mapping.odometry import Keyframe
+
+    cam = d435i_camera(width, height)
+    rng = np.random.default_rng(scene.seed + 99)
+    out, ids, last, path = [], [], None, 0.0
+    for i in range(int(scene.duration_s() * fps)):
+        pose = np.linalg.inv(scene.world_to_cam(i / fps))
+        step = 0.0 if last is None else float(np.linalg.norm(pose[:3, 3] - last[:3, 3]))
+        if last is not None and step < spacing_m:
+            continue
+        last, path = pose, path + step
+        frame = greenhouse_frame(scene, i, i / fps, cam, rng, i / fps)
+        out.append(Keyframe(i, frame.t_s, pose, frame.color, frame.depth_mm, path))
+        ids.append(scene.last_object_id)
+    return out, ids, cam.K

@@ -54,6 +54,7 @@ class Fruit:
     lab_cov: np.ndarray | None = field(default=None, repr=False)  # its map points' CIELAB covariance
     tsdf_radius_m: float | None = None  # the fused map's radius, when the keyframes' depth replaced it
     depth_fit: dict[str, Any] | None = None  # the keyframe-depth fit's record (host.mapping.fruit_depth)
+    outline_radius_m: float | None = None  # the colour outlines' radius (host.mapping.fruit_outline)
 
     @property
     def volume_m3(self) -> float:
@@ -91,6 +92,9 @@ class Fruit:
             "depth_rays": d.get("points", ""),
             "depth_coverage": d.get("coverage", ""),
             "depth_passes": d.get("passes", ""),
+            "outline_radius_mm": ""
+            if self.outline_radius_m is None
+            else round(self.outline_radius_m * 1000, 2),
         }
 
 

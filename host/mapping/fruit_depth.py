@@ -25,13 +25,14 @@ points|; 0.5 for a hemisphere) and the spread of the radius when each view is le
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from host.mapping.fruit import RADIUS_BOUNDS_M
+from host.mapping.fruit_outline import outline_radius
+from host.mapping.fruit_radius import combine
 
 Z_REF_M = 0.6  # residuals are scaled to the error they would have at this depth (stereo: error ~ z^2)
 
@@ -139,17 +140,12 @@ def gather_views(
 ) -> list[list[View]]:  # fmt: skip
     """Per fruit, the views of the keyframes that see it (colour- and range-gated pixels)."""
     import cv2
-    from scipy.spatial import cKDTree
 
     views: list[list[View]] = [[] for _ in fruits]
     if not fruits:
         return views
     centres = np.array([f.centre for f in fruits])
-    radii = np.array([f.radius_m for f in fruits])
-    close = cKDTree(centres).query_ball_point(centres, 2 * RADIUS_BOUNDS_M[1] + 0.01)
-    others = [
-        (centres[[j for j in c if j != i]], radii[[j for j in c if j != i]]) for i, c in enumerate(close)
-    ]
+    others = _neighbours(fruits)
     for k, kf in enumerate(keyframes):
         row_to_cam = np.linalg.inv(to_row @ kf.pose)
         z = centres @ row_to_cam[2, :3] + row_to_cam[2, 3]
@@ -298,19 +294,53 @@ def refine_radii(
     foliage = (np.asarray(colour_model["foliage_lab_mean"]), np.asarray(colour_model["foliage_lab_cov"]))
     models = [(np.asarray(f.colour_lab, float), f.lab_cov) for f in fruits]
     views = gather_views(fruits, keyframes, K, to_row, models, foliage, depth_max_m)
-    refitted, side_diffs = 0, []
-    for f, vs in zip(fruits, views, strict=True):
+    neighbours = _neighbours(fruits)
+    refitted, side_diffs, depth_r, outlines = 0, [], [], []
+    for f, vs, others in zip(fruits, views, neighbours, strict=True):
         fit = fit_rays(vs, f.centre, f.radius_m, PASS_SIGMA_M, group=view_groups(vs)) if vs else None
+        centre = f.centre if fit is None else fit.centre
+        outlines.append(outline_radius(keyframes, K, to_row, centre, f.radius_m, others, depth_max_m,
+                                       None if fit is None else _pass_shift(vs, fit)))  # fmt: skip
+        depth_r.append(None if fit is None else fit.radius_m)
         if fit is None:
-            f.trustworthy = False
-            f.reasons.append("no keyframe saw it whole: radius from the fused map")
+            if outlines[-1] is None:
+                f.trustworthy = False
+                f.reasons.append("no keyframe saw it whole: radius from the fused map")
             continue
         _adopt(f, fit)
         refitted += 1
         diff = _side_difference(vs, f)
         if diff is not None:
             side_diffs.append(diff)
-    return {"fruit_refitted": refitted, "fruit": len(fruits), **_side_spread(side_diffs)}
+    evidence = combine(fruits, depth_r, outlines, side_diffs)
+    return {"fruit_refitted": refitted, "fruit": len(fruits), **evidence}
+
+
+def _pass_shift(views: list[View], fit: RayFit):
+    """keyframe index -> the fit's offset of the pass of the depth view nearest it in the sequence."""
+    kf = np.array([v.keyframe for v in views])
+    group = view_groups(views)
+
+    def shift(k: int) -> np.ndarray:
+        g = group[int(np.argmin(np.abs(kf - k)))]
+        return fit.offsets_m[g] if g < len(fit.offsets_m) else np.zeros(3)
+
+    return shift
+
+
+def _neighbours(fruits: list) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per fruit, the centres and radii of the others within reach of touching it (truss neighbours)."""
+    from scipy.spatial import cKDTree
+
+    if not fruits:
+        return []
+    centres = np.array([f.centre for f in fruits])
+    radii = np.array([f.radius_m for f in fruits])
+    close = cKDTree(centres).query_ball_point(centres, 2 * RADIUS_BOUNDS_M[1] + 0.01)
+    return [
+        (centres[[j for j in c if j != i]], radii[[j for j in c if j != i]])
+        for i, c in enumerate(sorted(c) for c in close)
+    ]
 
 
 def _adopt(f, fit: RayFit) -> None:
@@ -341,28 +371,3 @@ def _side_difference(vs: list[View], f) -> float | None:
     if any(x is None or x.points < MIN_POINTS for x in fits):
         return None
     return fits[0].radius_m - fits[1].radius_m
-
-
-UNEXPLAINED_BIAS_M = 0.00043  # radius bias with the true poses on tuning seed 1 (-0.43 mm), cause not found
-
-
-def _side_spread(diffs: list[float]) -> dict[str, Any]:
-    """Robust spread of the two sides' radius difference, and the volume error it implies: each side's
-    radius error is spread / sqrt(2), and the joint fit was found no better (tuning seed 1: spread 1.47 mm,
-    implied |error| 1.04 mm, true 1.09 mm). The spread cannot see a bias both sides share, and one remains
-    (-0.2 to -0.7 mm even with the true poses; docs/mapping.md): its tuning-seed size is added, so the mean
-    |volume error| ~ 3 * (0.8 * spread / sqrt(2) + bias) / r. (Without it, seed 14 at 640x480 read 4.8 %
-    expected for 10.0 % true.)"""
-    if len(diffs) < 5:
-        return {"fruit_seen_from_both_sides": len(diffs)}
-    d = np.asarray(diffs)
-    spread = 1.4826 * float(np.median(np.abs(d - np.median(d))))
-    radius_error = math.sqrt(2 / math.pi) * spread / math.sqrt(2) + UNEXPLAINED_BIAS_M
-    expected = 3 * radius_error / float(np.mean(RADIUS_BOUNDS_M))
-    return {
-        "fruit_seen_from_both_sides": len(diffs),
-        "side_radius_spread_mm": round(1000 * spread, 2),
-        "side_radius_bias_mm": round(1000 * float(np.median(d)), 2),
-        "unexplained_bias_mm": 1000 * UNEXPLAINED_BIAS_M,
-        "expected_volume_error_pct": round(100 * expected, 1),
-    }

@@ -130,9 +130,21 @@ def map_frames(
     """Map an RGB-D(+IMU) sequence; with ``truth`` (the simulator's) also score it."""
     options = options or MappingOptions()
     timer = Timer()
-    rng = np.random.default_rng(options.seed)
     wall0 = time.perf_counter()
     tracker, metas, fx = _track(frames, count, options, timer, run)
+    return map_tracked(tracker, metas, fx, options, run, truth, timer, wall0)
+
+
+def map_tracked(
+    tracker: Tracker, metas: list, fx: float, options: MappingOptions, run: str = "folder",
+    truth: dict[str, Any] | None = None, timer: Timer | None = None, wall0: float | None = None,
+) -> MappingResult:  # fmt: skip
+    """Everything after tracking: loops, graph, map, filtering, plants, fruit. Given the same tracking it
+    gives the same result, run after run (every random draw seeded from ``options.seed``, clouds sorted,
+    Open3D's reductions on one thread); the tracking itself is not bit-repeatable (docs/mapping.md)."""
+    timer = timer or Timer()
+    wall0 = time.perf_counter() if wall0 is None else wall0
+    rng = np.random.default_rng(options.seed)
     traj = tracker.traj
     with timer("loop_closure"):
         optimise(traj)  # odometry + gyro edges first: loop candidates are then found from better poses
@@ -228,8 +240,9 @@ def _fruit_checks(fruits: list, colour_model: dict[str, Any], bad_fruit: int) ->
 
 
 def _volume_precision(depth: dict[str, Any]) -> dict[str, Any]:
-    """The fruit seen from both aisles give two radii each: their spread is the run's own measure of how
-    well a radius is known, and the volume error it implies must be within the goal."""
+    """The fruit's radii measured twice (both aisles, depth and outline: host.mapping.fruit_radius) give
+    the run's own measure of how well a radius is known; the volume error it implies must be within the
+    goal."""
     expected = depth.get("expected_volume_error_pct")
     check = {"check": "fruit_volume_precision", "passed": expected is not None and expected <= MAX_VOLUME_ERROR_PCT,
              "limit_pct": MAX_VOLUME_ERROR_PCT, **depth}  # fmt: skip
@@ -237,8 +250,10 @@ def _volume_precision(depth: dict[str, Any]) -> dict[str, Any]:
         check["why"] = (f"only {depth.get('fruit_seen_from_both_sides', 0)} fruit seen from both sides: the "
                         "radii's precision is unknown")  # fmt: skip
     elif not check["passed"]:
-        check["why"] = (f"the two sides' radii of the same fruit differ by {depth['side_radius_spread_mm']} mm "
-                        f"(robust SD): ~{expected} % volume error expected, over {MAX_VOLUME_ERROR_PCT} %")  # fmt: skip
+        check["why"] = (f"one side's radius error {depth.get('depth_side_sd_mm')} mm (depth), "
+                        f"{depth.get('outline_side_sd_mm')} mm (outline), the methods differ by "
+                        f"{depth.get('depth_minus_outline_mm')} mm: ~{expected} % volume error expected, "
+                        f"over {MAX_VOLUME_ERROR_PCT} %")  # fmt: skip
     return check
 
 

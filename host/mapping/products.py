@@ -91,7 +91,7 @@ PLANT_HEADER = ["plant", "stem_x_m", "stem_y_m", "points", "height_m", "canopy_w
                 "fruit_count", "trustworthy", "reasons"]  # fmt: skip
 FRUIT_HEADER = ["fruit", "plant", "x_m", "y_m", "z_m", "radius_mm", "volume_cm3", "points", "rms_mm", "coverage",
                 "L", "a", "b", "trustworthy", "reasons", "truth_id",
-                "map_radius_mm", "depth_views", "depth_rays", "depth_coverage", "depth_passes"]  # fmt: skip
+                "map_radius_mm", "depth_views", "depth_rays", "depth_coverage", "depth_passes", "outline_radius_mm"]  # fmt: skip
 
 
 def write_products(out: Path, result: Any) -> dict[str, str]:

@@ -5,13 +5,13 @@ the leaf's pixels are left out by colour; the run's check reads the two sides' r
 
 from __future__ import annotations
 
-import math
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from host.mapping import fruit, fruit_depth
+from host.mapping.fruit_radius import combine
 from host.mapping.pipeline import _volume_precision
 
 W, H, F = 320, 240, 191.5
@@ -120,13 +120,17 @@ def test_a_fruit_no_keyframe_sees_whole_keeps_the_map_radius_and_is_flagged(scen
     assert "no keyframe saw it whole" in f.reasons[0]
 
 
-def test_the_run_check_reads_the_sides_radii_against_each_other():
-    tight = fruit_depth._side_spread(list(np.random.default_rng(1).normal(0, 0.0003, 40)))
-    loose = fruit_depth._side_spread(list(np.random.default_rng(1).normal(0, 0.002, 40)))
-    # 0.3 mm of spread: 0.17 mm of radius error, plus the 0.43 mm bias the spread cannot see
-    assert _volume_precision(tight)["passed"] and 6 < tight["expected_volume_error_pct"] < 8
+def test_the_run_check_reads_the_radii_measured_twice():
+    """The run check stands on the run's own evidence (host.mapping.fruit_radius): no constant."""
+    rng = np.random.default_rng(1)
+    fruits = [_fruit([0.0, 0.0, 0.5], 0.026, rng) for _ in range(30)]
+
+    def record(side_sd):
+        return combine(fruits, [0.026] * 30, [None] * 30, list(rng.normal(0, side_sd, 30)))
+
+    tight, loose = record(0.0003), record(0.002)
+    assert _volume_precision(tight)["passed"] and tight["expected_volume_error_pct"] < 3
     check = _volume_precision(loose)
     assert not check["passed"] and "volume error expected" in check["why"]
-    few = _volume_precision(fruit_depth._side_spread([0.001, 0.0]))
+    few = _volume_precision(combine(fruits[:2], [0.026, 0.026], [None, None], [0.001, 0.0]))
     assert not few["passed"] and "precision is unknown" in few["why"]
-    assert math.isclose(loose["side_radius_spread_mm"], 2.0, rel_tol=0.35)

@@ -256,6 +256,7 @@ class GreenhouseScene:
         row_spacing_m: float = 1.8,
         laps: float = 1.0,
         strings: bool = True,
+        exact_depth: bool = False,
     ):
         if not 0.5 <= row_length_m <= 50:
             raise ValueError(f"greenhouse: row_length_m must be 0.5..50, got {row_length_m!r}")
@@ -294,6 +295,7 @@ class GreenhouseScene:
             for k, y in enumerate((-row_spacing_m, row_spacing_m))
         ]
         self.strings = strings
+        self.exact_depth = bool(exact_depth)  # studies only (bench/fruit_radius_study.py): depth = the truth
         self._build_mesh()
         self.time_s = 0.0
         self._lock = threading.Lock()
@@ -444,7 +446,9 @@ class GreenhouseScene:
         ids = np.where(cast["valid"], self.tri_id[cast["prim"]], -1).astype(np.int32)
         self.last_object_id = ids
         depth = None
-        if "depth" in outputs:
+        if "depth" in outputs and self.exact_depth:
+            depth = true_depth.copy()
+        elif "depth" in outputs:
             rng = np.random.default_rng(np.random.SeedSequence([self.seed, frame, 18]))
             fx_d405 = camera.fx * D435I_BASELINE_M / D405_BASELINE_M  # same f*b as the D435i
             depth = d405_depth(true_depth, fx_d405, rng, **self.noise)
