@@ -89,6 +89,10 @@ def study_seed(seed: int, args) -> dict[str, list[float]]:
                 fit = fd.fit_rays(vs, c, r, None, bounds=(0.015, 0.040)) if vs else None
                 if fit is not None and fit.points >= fd.MIN_POINTS:
                     errors.setdefault(name + " (true poses)", []).append(1000 * (fit.radius_m - r))
+                # the pipeline's fit: a translation per pass under PASS_SIGMA_M, the radius to the bounds
+                fit = fd.fit_rays(vs, c, r, fd.PASS_SIGMA_M, group=fd.view_groups(vs)) if vs else None
+                if fit is not None and fit.points >= fd.MIN_POINTS:
+                    errors.setdefault(name + ", pass offsets", []).append(1000 * (fit.radius_m - r))
             if True:
                 got = outline_radius(kfs, K, np.eye(4), c, r, others)
                 if got is not None:

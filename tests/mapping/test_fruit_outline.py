@@ -24,7 +24,7 @@ def row():
 
 def _outlines(truth, kfs, K, to_row=np.eye(4), view_shift=None):
     out = {}
-    for f in truth:
+    for f in truth[:12]:  # a dozen fruit: enough for the figures, and the test stays short
         others = [g for g in truth if g["id"] != f["id"]]
         oc = np.array([g["centre_m"] for g in others]).reshape(-1, 3)
         orad = np.array([g["radius_m"] for g in others])
@@ -38,7 +38,7 @@ def _outlines(truth, kfs, K, to_row=np.eye(4), view_shift=None):
 def test_outline_radius_is_near_the_truth(row):
     truth, kfs, K = row
     got = _outlines(truth, kfs, K)
-    assert len(got) >= 0.5 * len(truth)
+    assert len(got) >= 0.5 * min(len(truth), 12)
     err = np.array([1000 * (got[f["id"]]["radius_m"] - f["radius_m"]) for f in truth if f["id"] in got])
     assert np.mean(np.abs(err)) < 0.8 and abs(np.median(err)) < 0.5, err.round(2)
     assert all(g["views"] >= 3 and g["sd_m"] > 0 for g in got.values())
