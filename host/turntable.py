@@ -68,6 +68,7 @@ from host.turntable_checks import (
 from host.turntable_masks import learnt_object_masks
 from host.turntable_poseless import fit_table, make_metric, refine_rig
 from host.turntable_sim import write_simulated_run
+from host.turntable_width import WidthOptions
 
 __all__ = [
     "TurntableOptions",
@@ -99,6 +100,8 @@ class TurntableOptions:
     plant_voxel_m: float = 0.002
     refine_top: bool = True
     plant_tolerated_misses: int = 2  # flat leaves vanish from views that see them edge-on
+    # the plant's width: its leaf tips placed by the silhouettes the hull carved them from, checked
+    width: WidthOptions = field(default_factory=WidthOptions)
     max_angle_gap_deg: float = 60.0  # a bigger hole in the ring leaves the hull loose: flagged
     max_level_tilt_deg: float = 2.0
     max_level_offset_m: float = 0.003
@@ -484,6 +487,7 @@ def _plant_results(
     traits = plant_traits(cloud_points, base_z=0.0, inflation=inflate)
     traits["height_above_turntable_m"] = traits.pop("height_m")
     pot = rim if rim is not None else _pot_rim(masks, poses, intrinsics, options, floor, quality)
+    width_points = cloud_points
     if pot is not None:
         summary["pot"] = pot.summary()
         traits["pot_rim_z_m"] = pot.rim_z
@@ -491,8 +495,33 @@ def _plant_results(
         traits["height_above_rim_m"] = traits["height_above_turntable_m"] - pot.rim_z
         above_rim = cloud_points[cloud_points[:, 2] > pot.rim_z + 2 * voxel]
         if len(above_rim) >= 4:  # the plant's width, not the pot's
-            traits["width_m"] = plant_traits(above_rim, base_z=0.0, inflation=inflate)["width_m"]
+            width_points = above_rim
+    traits["width_m"] = _supported_width(
+        width_points, hull, masks, poses, intrinsics, options, summary, quality
+    )
     return traits, cloud_points, cloud_colors
+
+
+def _supported_width(points, hull, masks, poses, intrinsics, options, summary: dict, quality: list[str]):
+    """The width with its leaf tips placed by the silhouettes, and its own check (host.turntable_width)."""
+    from dataclasses import replace
+
+    from host.turntable_width import supported_width
+
+    width_options = replace(options.width, tolerated_misses=options.plant_tolerated_misses)
+    report = supported_width(
+        points,
+        hull.vertices,
+        hull.faces,
+        options.plant_voxel_m,
+        masks,
+        poses,
+        intrinsics.matrix,
+        width_options,
+    )
+    summary["width"] = report.summary()
+    quality += report.problems
+    return report.width_m
 
 
 def _object_masks(views, scene_masks, sfm, kind: str, posed: bool, table=None):

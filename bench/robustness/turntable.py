@@ -46,7 +46,8 @@ PIPELINE = "turntable"
 # tuber's underside and outline were designed after its misses there: the report moved on to 3000-3019
 TUNING_SEEDS = [*range(100, 106), *range(2000, 2020)]
 REPORT_SEEDS = list(range(3000, 3020))
-GOALS = {"volume_rel": 0.03, "axis_m": 0.0015, "height_m": 0.003, "scale_rel": 0.02}
+# the plant's width: 3 mm as its heights (2 % of the default plant's 179 mm would be 3.6 mm)
+GOALS = {"volume_rel": 0.03, "axis_m": 0.0015, "height_m": 0.003, "scale_rel": 0.02, "width_m": 0.003}
 # the plant part: 3000-3003 were looked at while the known-pose triangulation, the contrast stretch
 # and the full-size plant views were worked out (SfM refused them all before), so the plant reports
 # on 3004-3023
@@ -118,6 +119,7 @@ def _plant_rows(seed: int, out: Path, views: int, scale: float) -> list[dict]:
              plant["height_above_turntable_m"], GOALS["height_m"], flagged, reason),
         _row(seed, "plant height above rim", traits.get("height_above_rim_m"), plant["height_above_rim_m"],
              GOALS["height_m"], flagged or "height_above_rim_m" not in traits, reason),
+        _row(seed, "plant width", traits.get("width_m"), plant["width_m"], GOALS["width_m"], flagged, reason),
     ]  # fmt: skip
 
 
