@@ -249,7 +249,7 @@ def process_turntable_views(
     quality += [f"sfm/{q}" for q in sfm.quality]
     save_sfm_products(sfm, products, "sparse")
     with _timed(times, "levelling"):
-        floor = _check_level(sfm.points, options, quality)
+        floor = _check_level(_off_object(sfm.points, object_masks, sfm), options, quality)
     # ring order matters to the photo-consistency pairs
     poses = {v.name: sfm.cam_from_world[v.name] for v in views if v.name in sfm.cam_from_world}
     masks_used = {n: object_masks[n] for n in poses}
@@ -576,11 +576,38 @@ def _turntable_sfm_options(
     return replace(base, matching="ring", ring_neighbours=max(2, round(45.0 / step)))
 
 
+def _off_object(points: np.ndarray, masks: dict, sfm, margin_px: int = 2, misses: int = 2) -> np.ndarray:
+    """The sparse points that are not the object's: outside its masks (grown by ``margin_px``) in more
+    than ``misses`` views. A point of the object lies inside its silhouette in every view; the pot's
+    foot (its wall's lowest centimetre) does, and would tilt a table plane fitted through it (seeds
+    3009, 3017: 34 of 36 points near z = 0 on the wall, the fit 5.3 deg off)."""
+    grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1, 2 * margin_px + 1))
+    outside = np.zeros(len(points), int)
+    matrix = sfm.intrinsics.matrix
+    for name, mask in masks.items():
+        pose = sfm.cam_from_world.get(name)
+        if pose is None:
+            continue
+        cam = points @ pose[:3, :3].T + pose[:3, 3]
+        ahead = cam[:, 2] > 1e-6
+        uv = np.round(
+            (cam[:, :2] / np.where(ahead, cam[:, 2], 1.0)[:, None]) * np.diag(matrix)[:2] + matrix[:2, 2]
+        )
+        grown = cv2.dilate((np.asarray(mask) > 0).astype(np.uint8), grow)
+        height, width = grown.shape
+        inside = ahead & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < width) & (uv[:, 1] < height)
+        on_object = np.zeros(len(points), bool)
+        on_object[inside] = grown[uv[inside, 1].astype(int), uv[inside, 0].astype(int)] > 0
+        outside += ~on_object
+    return points[outside > misses]
+
+
 def _check_level(
     points: np.ndarray, options: TurntableOptions, quality: list[str]
 ) -> tuple[np.ndarray, float]:
-    """The turntable plane from sparse points below the object; returns the floor plane used (z = 0,
-    the frame the pose priors define) after checking that the fitted plane agrees with it."""
+    """The turntable plane from sparse points off the object (``_off_object``) near z = 0; returns the
+    floor plane used (z = 0, the frame the pose priors define) after checking that the fitted plane
+    agrees with it."""
     floor = (np.array([0.0, 0.0, 1.0]), 0.0)
     low = points[np.abs(points[:, 2]) < 0.01]
     if len(low) < 30:  # a plain turntable gives few features: nothing to check against, not a fault
@@ -595,7 +622,8 @@ def _check_level(
     if tilt > options.max_level_tilt_deg or abs(height) > options.max_level_offset_m:
         raise ReconstructionError(
             f"turntable/levelling: the table plane fitted to the model is tilted {tilt:.1f} deg and at "
-            f"z = {height * 1e3:.1f} mm, but the pose priors put it at z = 0 (wrong camera pose or angles?)"
+            f"z = {height * 1e3:.1f} mm ({int(inliers.sum())} of {len(low)} sparse points off the object "
+            f"near z = 0 on it), but the pose priors put it at z = 0 (wrong camera pose or angles?)"
         )
     return floor
 
