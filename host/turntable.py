@@ -335,7 +335,7 @@ def _results(
         }
     else:
         traits, cloud_points, cloud_colors = _plant_results(
-            hull, masks, poses, intrinsics, options, floor, summary, quality, rim
+            hull, masks, poses, intrinsics, options, floor, summary, quality, rim, products
         )
     write_ply(products / "dense.ply", cloud_points, cloud_colors)
     plot_three_sides(
@@ -469,7 +469,16 @@ def _tuber_results(hull, sfm, masks, poses, options, products: Path, summary: di
 
 
 def _plant_results(
-    hull, masks, poses, intrinsics, options, floor, summary: dict, quality: list[str], rim: PotFit | None
+    hull,
+    masks,
+    poses,
+    intrinsics,
+    options,
+    floor,
+    summary: dict,
+    quality: list[str],
+    rim: PotFit | None,
+    products: Path | None = None,
 ):
     """(traits, cloud points, cloud colours) of a potted plant: the filtered cloud, its height above
     the table and, when the pot is found by its shape (or, pose-less, its rim was fitted with the
@@ -497,16 +506,19 @@ def _plant_results(
         if len(above_rim) >= 4:  # the plant's width, not the pot's
             width_points = above_rim
     traits["width_m"] = _supported_width(
-        width_points, hull, masks, poses, intrinsics, options, summary, quality
+        width_points, hull, masks, poses, intrinsics, options, summary, quality, products
     )
     return traits, cloud_points, cloud_colors
 
 
-def _supported_width(points, hull, masks, poses, intrinsics, options, summary: dict, quality: list[str]):
-    """The width with its leaf tips placed by the silhouettes, and its own check (host.turntable_width)."""
+def _supported_width(
+    points, hull, masks, poses, intrinsics, options, summary: dict, quality: list[str], products=None
+):
+    """The width with its leaf tips placed by the silhouettes, and its own check (host.turntable_width);
+    its picture from above in ``products/width.png``."""
     from dataclasses import replace
 
-    from host.turntable_width import supported_width
+    from host.turntable_width import plot_width, supported_width
 
     width_options = replace(options.width, tolerated_misses=options.plant_tolerated_misses)
     report = supported_width(
@@ -521,6 +533,8 @@ def _supported_width(points, hull, masks, poses, intrinsics, options, summary: d
     )
     summary["width"] = report.summary()
     quality += report.problems
+    if products is not None:
+        plot_width(points, report, Path(products) / "width.png")
     return report.width_m
 
 

@@ -378,3 +378,37 @@ def _problems(report: WidthReport, options: WidthOptions) -> list[str]:
             f"width {report.width_m * 1e3:.1f} mm not trustworthy"
         )
     return problems
+
+
+def plot_width(points: np.ndarray, report: WidthReport, path) -> None:
+    """PNG of the plant from above: the hull's points, every tip where the hull put it and where the
+    silhouettes moved it, and the width between its two ends (red when not trustworthy)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    points = np.asarray(points)
+    if len(points) > 40000:
+        points = points[np.random.default_rng(0).choice(len(points), 40000, replace=False)]
+    fig, ax = plt.subplots(figsize=(6.5, 6.5))
+    ax.scatter(points[:, 0] * 1e3, points[:, 1] * 1e3, s=0.2, c="tab:green", alpha=0.4)
+    for end in report.ends:
+        start, moved = end.point * 1e3, end.moved() * 1e3
+        ax.annotate("", moved[:2], start[:2], arrowprops={"arrowstyle": "->", "color": "tab:blue"})
+        ax.plot(*moved[:2], "o", color="tab:blue", ms=4)
+    first, second = (end.moved() * 1e3 for end in report.ends)
+    colour = "tab:red" if report.problems else "black"
+    ax.plot([first[0], second[0]], [first[1], second[1]], "-", color=colour, lw=1)
+    doubt = sum(end.doubt_m for end in report.ends) * 1e3
+    ax.set_title(
+        f"width {report.width_m * 1e3:.1f} mm (hull alone {report.hull_width_m * 1e3:.1f} mm), "
+        f"doubt {doubt:.1f} mm{'  NOT TRUSTED' if report.problems else ''}",
+        fontsize=9,
+    )
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("y (mm)")
+    ax.set_aspect("equal", adjustable="datalim")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
