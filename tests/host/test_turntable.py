@@ -81,10 +81,11 @@ def test_potted_plant_height_within_3mm(runs):
     # leaves kept; the sparse points on the light box refuted, not held against them): no mask flag
     assert not any(q.startswith("masks:") for q in summary["quality"]), summary["quality"]
     assert summary["masks"]["refuted_points"] > 0 and summary["masks"]["most_grown_px"] <= 6
-    # the width comes out 10.4 mm short: the hull carves the sub-pixel leaf tips (with the true
-    # silhouettes as masks it is still 6.8 mm short; was 15 mm with the masks that dropped edge-on
-    # leaves). Not flagged by any check yet (issue 15, open: a width check on the carved tips)
-    assert -0.012 < traits["width_m"] - truth["plant"]["width_m"] < 0.003
+    # the hull alone carves the sub-pixel leaf tips (11 mm short); their apexes triangulated from the
+    # masks' extreme pixels (host.turntable_width) bring the width within 0.3 mm, checked and trusted
+    assert traits["width_m"] == pytest.approx(truth["plant"]["width_m"], abs=0.0015)
+    assert summary["width"]["hull_width_mm"] < truth["plant"]["width_m"] * 1e3 - 5
+    assert not any(q.startswith("width:") for q in summary["quality"]), summary["quality"]
     assert traits["box_volume_m3"] > traits["convex_hull_volume_m3"] > 0
 
 

@@ -12,31 +12,11 @@ import pytest
 
 from agent.errors import ReconstructionError
 from host.turntable import TurntableOptions, _check_level, _off_object
+from tests.host.test_turntable_width import ring_poses
 
 WIDTH_PX, HEIGHT_PX, FOCAL_PX = 480, 360, 500.0
 CAMERA = np.array([[FOCAL_PX, 0, WIDTH_PX / 2], [0, FOCAL_PX, HEIGHT_PX / 2], [0, 0, 1.0]])
 POT_RADIUS, POT_HEIGHT = 0.045, 0.10
-
-
-def _poses(views: int = 16) -> dict[str, np.ndarray]:
-    """A camera 0.5 m from the axis, 30 degrees above the table, the table turning under it."""
-    elevation = math.radians(30)
-    centre = np.array([0.5 * math.cos(elevation), 0.0, 0.05 + 0.5 * math.sin(elevation)])
-    forward = (np.array([0.0, 0.0, 0.05]) - centre) / np.linalg.norm(centre - [0.0, 0.0, 0.05])
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    rotation = np.stack([right, np.cross(forward, right), forward])
-    poses = {}
-    for step in range(views):
-        angle = 2 * math.pi * step / views
-        table = np.array(
-            [[math.cos(angle), -math.sin(angle), 0], [math.sin(angle), math.cos(angle), 0], [0, 0, 1]]
-        )
-        pose = np.eye(4)
-        pose[:3, :3] = rotation @ table
-        pose[:3, 3] = -rotation @ centre
-        poses[f"view{step:02d}"] = pose
-    return poses
 
 
 def _pot_masks(poses) -> dict[str, np.ndarray]:
@@ -78,7 +58,7 @@ def _scene_points(
 
 @pytest.fixture(scope="module")
 def rig():
-    poses = _poses()
+    poses = ring_poses(16, distance=0.5, elevation_deg=30.0, aim_z=0.05)
     return SimpleNamespace(cam_from_world=poses, intrinsics=SimpleNamespace(matrix=CAMERA)), _pot_masks(poses)
 
 

@@ -38,23 +38,26 @@ def _leaf(azimuth_deg: float, elevation_deg: float, roll_deg: float, half_length
 LEAVES = [_leaf(20, 10, 25, 0.05, 0.015), _leaf(200, 20, 25, 0.045, 0.014), _leaf(110, 35, -10, 0.03, 0.012)]
 
 
-def _poses(views: int = VIEWS) -> dict[str, np.ndarray]:
-    """A camera 0.45 m from the axis, 25 degrees above the leaves, the table turning under it."""
-    elevation = math.radians(25)
-    centre = np.array([0.45 * math.cos(elevation), 0.0, 0.1 + 0.45 * math.sin(elevation)])
-    forward = (np.array([0.0, 0.0, 0.1]) - centre) / np.linalg.norm(centre - [0.0, 0.0, 0.1])
+def ring_poses(
+    views: int = VIEWS, distance: float = 0.45, elevation_deg: float = 25.0, aim_z: float = 0.1
+) -> dict[str, np.ndarray]:
+    """A camera ``distance`` from the axis, ``elevation_deg`` above the point it aims at on the axis,
+    the table turning under it (cam_from_world per view, OpenCV axes)."""
+    elevation = math.radians(elevation_deg)
+    aim = np.array([0.0, 0.0, aim_z])
+    centre = aim + distance * np.array([math.cos(elevation), 0.0, math.sin(elevation)])
+    forward = (aim - centre) / distance
     right = np.cross(forward, [0.0, 0.0, 1.0])
     right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    rotation = np.stack([right, down, forward])
+    rotation = np.stack([right, np.cross(forward, right), forward])
     poses = {}
     for step in range(views):
-        angle = math.radians(360.0 * step / views)
-        table = np.array(
+        angle = 2 * math.pi * step / views
+        turn = np.array(
             [[math.cos(angle), -math.sin(angle), 0], [math.sin(angle), math.cos(angle), 0], [0, 0, 1]]
         )
         pose = np.eye(4)
-        pose[:3, :3] = rotation @ table
+        pose[:3, :3] = rotation @ turn
         pose[:3, 3] = -rotation @ centre
         poses[f"view{step:02d}"] = pose
     return poses
@@ -102,7 +105,7 @@ def _true_width(leaves=LEAVES) -> float:
 
 @pytest.fixture(scope="module")
 def plant():
-    poses = _poses()
+    poses = ring_poses()
     masks = _masks(poses)
     bounds = (np.array([-0.08, -0.08, 0.0]), np.array([0.08, 0.08, 0.16]))
     hull = visual_hull(masks, poses, CAMERA, bounds, VOXEL, inflate=VOXEL, tolerated_misses=2)
@@ -117,8 +120,13 @@ def _width(plant, masks=None, **options):
     )
 
 
-def test_carved_tips_are_placed_by_the_silhouettes(plant):
-    report = _width(plant)
+@pytest.fixture(scope="module")
+def reference(plant):
+    return _width(plant)
+
+
+def test_carved_tips_are_placed_by_the_silhouettes(reference):
+    report = reference
     truth = _true_width()
     # the hull carves the tips the edge-on views miss: the width the hull alone gives is short
     assert report.hull_width_m - truth < -0.003
@@ -129,9 +137,8 @@ def test_carved_tips_are_placed_by_the_silhouettes(plant):
     assert max(end["extension_mm"] for end in ends) > 1.5
 
 
-def test_a_blob_in_two_views_moves_no_tip(plant):
+def test_a_blob_in_two_views_moves_no_tip(plant, reference):
     poses, masks, _ = plant
-    reference = _width(plant)
     lied = {name: mask.copy() for name, mask in masks.items()}
     end = reference.ends[0]
     for name in list(poses)[:24:12]:  # two views only, far apart
@@ -148,9 +155,8 @@ def test_a_blob_in_two_views_moves_no_tip(plant):
     assert report.width_m == pytest.approx(reference.width_m, abs=1e-4)
 
 
-def test_views_that_disagree_on_a_tip_are_flagged(plant):
+def test_views_that_disagree_on_a_tip_are_flagged(plant, reference):
     poses, masks, _ = plant
-    reference = _width(plant)
     lied = {name: mask.copy() for name, mask in masks.items()}
     end = reference.ends[0]
     rng = np.random.default_rng(5)
