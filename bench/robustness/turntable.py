@@ -119,8 +119,22 @@ def _plant_rows(seed: int, out: Path, views: int, scale: float) -> list[dict]:
              plant["height_above_turntable_m"], GOALS["height_m"], flagged, reason),
         _row(seed, "plant height above rim", traits.get("height_above_rim_m"), plant["height_above_rim_m"],
              GOALS["height_m"], flagged or "height_above_rim_m" not in traits, reason),
-        _row(seed, "plant width", traits.get("width_m"), plant["width_m"], GOALS["width_m"], flagged, reason),
+        _row(seed, "plant width", traits.get("width_m"), plant["width_m"], GOALS["width_m"], flagged, reason)
+        | _width_figures(summary, plant["width_m"]),
     ]  # fmt: skip
+
+
+def _width_figures(summary: dict | None, truth: float) -> dict:
+    """The hull-alone width's error and the width's own check, for the row (host.turntable_width)."""
+    width = (summary or {}).get("width")
+    if not width:
+        return {}
+    support = width["support"]
+    return {
+        "hull_width_error_m": width["hull_width_mm"] / 1e3 - truth,
+        "width_doubt_m": support["doubt_mm"] / 1e3,
+        "width_flagged": any(q.startswith("width:") for q in summary["quality"]),
+    }
 
 
 def _poseless_rows(seed: int, out: Path, views: int, scale: float) -> list[dict]:
