@@ -127,8 +127,7 @@ def supported_width(
     hull_width, _ = _diameter(points[:, :2])
     tips = _tips(points, inflation, options.directions)
     views = _projected_views(vertices, faces, masks, poses, camera_matrix)
-    for tip in tips:
-        _measure_tip(tip, vertices, faces, views, camera_matrix, options)
+    _measure_outer_tips(tips, vertices, faces, views, camera_matrix, options)
     # the diameter's ends are extreme in its direction: a tip each (to within 1 - cos 2.5 deg)
     width, (i, j) = _diameter(np.array([tip.moved()[:2] for tip in tips]))
     report = WidthReport(hull_width - 2 * inflation, width, (tips[i], tips[j]), len(tips))
@@ -150,6 +149,19 @@ def _diameter(xy: np.ndarray) -> tuple[float, tuple[int, int]]:
     distances = squareform(pdist(xy[corners]))
     a, b = np.unravel_index(int(np.argmax(distances)), distances.shape)
     return float(distances[a, b]), (int(corners[a]), int(corners[b]))
+
+
+def _measure_outer_tips(tips: list[TipReach], vertices, faces, views, camera_matrix, options) -> None:
+    """Measures the tips that may end the width, farthest-reaching first: a tip moves at most
+    ``max_reach_m``, so one whose farthest partner is more than twice that short of the width so far
+    cannot end it (nor can any tip after it)."""
+    farthest = squareform(pdist(np.array([tip.point[:2] for tip in tips]))).max(axis=1)
+    best = float(farthest.max())
+    for index in np.argsort(-farthest):
+        if farthest[index] + 2 * options.max_reach_m < best:
+            break
+        _measure_tip(tips[index], vertices, faces, views, camera_matrix, options)
+        best = max(best, _diameter(np.array([tip.moved()[:2] for tip in tips]))[0])
 
 
 def _tips(points: np.ndarray, inflation: float, directions: int) -> list[TipReach]:
