@@ -145,7 +145,10 @@ def supported_width(
 
 def _diameter(xy: np.ndarray) -> tuple[float, tuple[int, int]]:
     """Largest distance between two 2-D points and their indices."""
-    corners = ConvexHull(xy).vertices if len(xy) >= 3 else np.arange(len(xy))
+    try:
+        corners = ConvexHull(xy).vertices
+    except Exception:  # scipy's QhullError: fewer than 3 points, or all on a line
+        corners = np.arange(len(xy))
     distances = squareform(pdist(xy[corners]))
     a, b = np.unravel_index(int(np.argmax(distances)), distances.shape)
     return float(distances[a, b]), (int(corners[a]), int(corners[b]))
@@ -238,7 +241,7 @@ def _measure_tip(tip: TipReach, vertices, faces, views: list[_View], camera_matr
     for view in views:
         uv, _ = _project(ends, view.pose, camera_matrix)
         scales.append((uv, float(np.linalg.norm(uv[1] - uv[0])) * 1e3))
-    best = max(scale for _, scale in scales)
+    best = max((scale for _, scale in scales), default=0.0)
     own = np.linalg.norm(vertices - tip.point, axis=1) <= options.own_part_m
     others = ~own[faces].any(axis=1)
     rays = []
