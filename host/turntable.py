@@ -66,6 +66,7 @@ from host.turntable_checks import (
     check_underside_support,
 )
 from host.turntable_masks import learnt_object_masks
+from host.turntable_plant_checks import check_sparse_outside_hull
 from host.turntable_poseless import fit_table, make_metric, refine_rig
 from host.turntable_sim import write_simulated_run
 from host.turntable_width import WidthOptions
@@ -279,6 +280,10 @@ def process_turntable_views(
         summary["silhouettes"] = check_silhouettes(
             hull, masks_used, poses, intrinsics, kind, options, quality
         )
+        if kind == "plant":
+            summary["sparse_outside_hull"] = check_sparse_outside_hull(
+                hull, sfm.points, getattr(mask_report, "refuted", None), quality
+            )
     summary["traits"] = traits
     summary["sfm"] = sfm.summary()
     if scale_summary is not None:

@@ -466,6 +466,7 @@ def refuted_points(
 def _report_refuted(report: MaskReport, refuted: np.ndarray) -> None:
     """The refuted points' figures into ``report``, and a problem when they are many."""
     report.refuted_points, report.sparse_points = int(refuted.sum()), len(refuted)
+    report.refuted = refuted  # per sparse point, for the plant's hull check (host.turntable_plant_checks)
     share = float(refuted.mean()) if len(refuted) else 0.0
     if share > MAX_REFUTED_SHARE:
         report.problems.append(

@@ -173,3 +173,18 @@ def test_an_end_seen_across_by_too_few_views_is_not_trusted(plant):
     # only views that see the end's direction almost square on may measure it: one or two per end
     report = _width(plant, min_scale_share=0.995)
     assert any("measured by" in p and p.startswith("width:") for p in report.problems), report.problems
+
+
+def test_sparse_points_above_the_hull_are_a_missed_part(plant):
+    # seed 3026's case: masks that kept the pot, the hull 138 mm low, the plant's points above it
+    from host.turntable_plant_checks import check_sparse_outside_hull
+
+    _, _, hull = plant
+    on_leaves = np.vstack([outline[np.r_[40:180:20, 220:360:20]] for outline, _ in LEAVES])  # off the tips
+    above = np.array([[0.0, 0.0, 0.15 + 0.01 * k] for k in range(6)])
+    quality: list[str] = []
+    assert check_sparse_outside_hull(hull, on_leaves, None, quality)["outside"] == 0 and not quality
+    summary = check_sparse_outside_hull(hull, np.vstack([on_leaves, above]), None, quality)
+    assert summary["outside"] == 6 and quality and quality[0].startswith("hull:")
+    refuted = np.r_[np.zeros(len(on_leaves), bool), np.ones(6, bool)]  # on the light box: wrong matches
+    assert check_sparse_outside_hull(hull, np.vstack([on_leaves, above]), refuted, [])["outside"] == 0
