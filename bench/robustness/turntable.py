@@ -15,7 +15,7 @@ plants at full size 1280x720 (at half size SfM on a tuber is fragile even on the
 dim varied plant keeps ~100 SIFT features a view), and runs ``process_turntable_run``: the tuber and
 the plant with the camera pose (parts ``tuber``, ``plant_posed``), the plant again without it, scaled by
 its pot (rim diameter and height from the truth, as a user would type them; ``plant_poseless``);
-``plant`` is both plant parts. The plant part was tuned on 3000-3003 and refuses them. Goals: volume 3 %, axes 1.5 mm, heights 3 mm, scale 2 %;
+``plant`` is both plant parts. The plant part was tuned on 3000-3003 and refuses them. Goals: volume 3 %, axes 1.5 mm, heights and the posed plant's width 3 mm, scale 2 %;
 a result outside its goal must carry ``trustworthy: false`` (the run's quality says why), or the run
 must be refused with a reason.
 """
