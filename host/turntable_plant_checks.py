@@ -20,7 +20,9 @@ __all__ = ["check_sparse_outside_hull"]
 OUTSIDE_M = 0.003
 # this many such points are a missed part; fewer may be stray matches on the table's edge
 MIN_POINTS = 5
-ABOVE_TABLE_M = 0.01  # points lower than this are the table's (its edge's matches are noisy)
+# points lower than this are the table's: its texture's matches stand a little off it, outside the
+# hull (the default plant: 6 points at 11-13 mm flagged a good hull at 1 cm)
+ABOVE_TABLE_M = 0.02
 
 
 def check_sparse_outside_hull(

@@ -85,7 +85,7 @@ def test_potted_plant_height_within_3mm(runs):
     # masks' extreme pixels (host.turntable_width) bring the width within 0.3 mm, checked and trusted
     assert traits["width_m"] == pytest.approx(truth["plant"]["width_m"], abs=0.0015)
     assert summary["width"]["hull_width_mm"] < truth["plant"]["width_m"] * 1e3 - 5
-    assert not any(q.startswith("width:") for q in summary["quality"]), summary["quality"]
+    assert not any(q.startswith(("width:", "hull:")) for q in summary["quality"]), summary["quality"]
     assert traits["box_volume_m3"] > traits["convex_hull_volume_m3"] > 0
 
 
