@@ -250,7 +250,7 @@ def process_turntable_views(
     quality += [f"sfm/{q}" for q in sfm.quality]
     save_sfm_products(sfm, products, "sparse")
     with _timed(times, "levelling"):
-        floor = _check_level(_off_object(sfm.points, object_masks, sfm), options, quality)
+        floor = _level_or_flag(sfm.points, object_masks, sfm, options, quality)
     # ring order matters to the photo-consistency pairs
     poses = {v.name: sfm.cam_from_world[v.name] for v in views if v.name in sfm.cam_from_world}
     masks_used = {n: object_masks[n] for n in poses}
@@ -621,8 +621,30 @@ def _off_object(points: np.ndarray, masks: dict, sfm, margin_px: int = 2, misses
     return points[outside > misses]
 
 
+def _level_or_flag(points: np.ndarray, masks: dict, sfm, options, quality: list[str]):
+    """The levelling check on the table's own points (``_off_object``). With too few of them, the plane
+    through every sparse point near z = 0 (the object's foot too) is all there is: tilted, it makes
+    the table unconfirmed in ``quality``, not a refusal. Fresh seeds 3026 and 3032 were refused by that
+    fit alone (the pot's foot), and their masks were wrong (the plant's top left out; the table top
+    taken in): a model nothing else confirms stays flagged."""
+    table = _off_object(points, masks, sfm)
+    if int(np.sum(np.abs(table[:, 2]) < 0.01)) >= 30:
+        return _check_level(table, options, quality)
+    try:
+        return _check_level(points, options, quality, what="sparse points near z = 0, the object's foot too,")
+    except ReconstructionError as error:
+        quality.append(
+            f"levelling: too few sparse points off the object near z = 0 to check the table, and "
+            f"{str(error).removeprefix('turntable/levelling: ')}: the table is unconfirmed"
+        )
+        return (np.array([0.0, 0.0, 1.0]), 0.0)
+
+
 def _check_level(
-    points: np.ndarray, options: TurntableOptions, quality: list[str]
+    points: np.ndarray,
+    options: TurntableOptions,
+    quality: list[str],
+    what: str = "sparse points off the object",
 ) -> tuple[np.ndarray, float]:
     """The turntable plane from sparse points off the object (``_off_object``) near z = 0; returns the
     floor plane used (z = 0, the frame the pose priors define) after checking that the fitted plane
@@ -641,8 +663,8 @@ def _check_level(
     if tilt > options.max_level_tilt_deg or abs(height) > options.max_level_offset_m:
         raise ReconstructionError(
             f"turntable/levelling: the table plane fitted to the model is tilted {tilt:.1f} deg and at "
-            f"z = {height * 1e3:.1f} mm ({int(inliers.sum())} of {len(low)} sparse points off the object "
-            f"near z = 0 on it), but the pose priors put it at z = 0 (wrong camera pose or angles?)"
+            f"z = {height * 1e3:.1f} mm ({int(inliers.sum())} of {len(low)} {what} on it), but the pose "
+            f"priors put it at z = 0 (wrong camera pose or angles?)"
         )
     return floor
 

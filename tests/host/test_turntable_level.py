@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from agent.errors import ReconstructionError
-from host.turntable import TurntableOptions, _check_level, _off_object
+from host.turntable import TurntableOptions, _check_level, _level_or_flag, _off_object
 from tests.host.test_turntable_width import ring_poses
 
 WIDTH_PX, HEIGHT_PX, FOCAL_PX = 480, 360, 500.0
@@ -73,17 +73,22 @@ def test_the_pots_foot_is_not_taken_for_the_table(rig):
     assert normal[2] == 1.0 and offset == 0.0 and not quality
 
 
-def test_a_foot_rich_table_poor_model_is_no_longer_refused(rig):
+def test_a_foot_rich_table_poor_model_is_flagged_not_refused(rig):
     # seed 3009's case: 34 of the 36 points near z = 0 on the pot's wall fitted a 5.3 degree table
     sfm, masks = rig
     foot, top = _scene_points(np.random.default_rng(2), wall=40, table=8, band_tilt_deg=5.3)
+    points = np.vstack([foot, top])
     with pytest.raises(ReconstructionError, match="levelling"):
-        _check_level(np.vstack([foot, top]), TurntableOptions(), [])
-    _check_level(_off_object(np.vstack([foot, top]), masks, sfm), TurntableOptions(), [])
+        _check_level(points, TurntableOptions(), [])  # every point near z = 0: the foot's tilt
+    assert len(_off_object(points, masks, sfm)) <= 8  # the table's own: too few to check it
+    quality: list[str] = []
+    normal, offset = _level_or_flag(points, masks, sfm, TurntableOptions(), quality)
+    assert normal[2] == 1.0 and offset == 0.0
+    assert len(quality) == 1 and quality[0].startswith("levelling:") and "unconfirmed" in quality[0]
 
 
 def test_a_tilted_table_is_still_refused_with_its_figures(rig):
     sfm, masks = rig
     foot, top = _scene_points(np.random.default_rng(3), wall=30, table=80, tilt_deg=4.0)
-    with pytest.raises(ReconstructionError, match=r"tilted 4\.0 deg .* sparse points off the object"):
+    with pytest.raises(ReconstructionError, match=r"tilted 4\.0 deg .* sparse points off the object on it"):
         _check_level(_off_object(np.vstack([foot, top]), masks, sfm), TurntableOptions(), [])
