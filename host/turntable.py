@@ -66,8 +66,10 @@ from host.turntable_checks import (
     check_underside_support,
 )
 from host.turntable_masks import learnt_object_masks
+from host.turntable_plant_checks import check_sparse_outside_hull
 from host.turntable_poseless import fit_table, make_metric, refine_rig
 from host.turntable_sim import write_simulated_run
+from host.turntable_width import WidthOptions
 
 __all__ = [
     "TurntableOptions",
@@ -99,6 +101,8 @@ class TurntableOptions:
     plant_voxel_m: float = 0.002
     refine_top: bool = True
     plant_tolerated_misses: int = 2  # flat leaves vanish from views that see them edge-on
+    # the plant's width: its leaf tips placed by the silhouettes the hull carved them from, checked
+    width: WidthOptions = field(default_factory=WidthOptions)
     max_angle_gap_deg: float = 60.0  # a bigger hole in the ring leaves the hull loose: flagged
     max_level_tilt_deg: float = 2.0
     max_level_offset_m: float = 0.003
@@ -246,7 +250,7 @@ def process_turntable_views(
     quality += [f"sfm/{q}" for q in sfm.quality]
     save_sfm_products(sfm, products, "sparse")
     with _timed(times, "levelling"):
-        floor = _check_level(sfm.points, options, quality)
+        floor = _level_or_flag(sfm.points, object_masks, sfm, options, quality)
     # ring order matters to the photo-consistency pairs
     poses = {v.name: sfm.cam_from_world[v.name] for v in views if v.name in sfm.cam_from_world}
     masks_used = {n: object_masks[n] for n in poses}
@@ -276,6 +280,10 @@ def process_turntable_views(
         summary["silhouettes"] = check_silhouettes(
             hull, masks_used, poses, intrinsics, kind, options, quality
         )
+        if kind == "plant":
+            summary["sparse_outside_hull"] = check_sparse_outside_hull(
+                hull, sfm.points, getattr(mask_report, "refuted", None), quality
+            )
     summary["traits"] = traits
     summary["sfm"] = sfm.summary()
     if scale_summary is not None:
@@ -332,7 +340,7 @@ def _results(
         }
     else:
         traits, cloud_points, cloud_colors = _plant_results(
-            hull, masks, poses, intrinsics, options, floor, summary, quality, rim
+            hull, masks, poses, intrinsics, options, floor, summary, quality, rim, products
         )
     write_ply(products / "dense.ply", cloud_points, cloud_colors)
     plot_three_sides(
@@ -466,7 +474,16 @@ def _tuber_results(hull, sfm, masks, poses, options, products: Path, summary: di
 
 
 def _plant_results(
-    hull, masks, poses, intrinsics, options, floor, summary: dict, quality: list[str], rim: PotFit | None
+    hull,
+    masks,
+    poses,
+    intrinsics,
+    options,
+    floor,
+    summary: dict,
+    quality: list[str],
+    rim: PotFit | None,
+    products: Path | None = None,
 ):
     """(traits, cloud points, cloud colours) of a potted plant: the filtered cloud, its height above
     the table and, when the pot is found by its shape (or, pose-less, its rim was fitted with the
@@ -484,6 +501,7 @@ def _plant_results(
     traits = plant_traits(cloud_points, base_z=0.0, inflation=inflate)
     traits["height_above_turntable_m"] = traits.pop("height_m")
     pot = rim if rim is not None else _pot_rim(masks, poses, intrinsics, options, floor, quality)
+    width_points = cloud_points
     if pot is not None:
         summary["pot"] = pot.summary()
         traits["pot_rim_z_m"] = pot.rim_z
@@ -491,8 +509,38 @@ def _plant_results(
         traits["height_above_rim_m"] = traits["height_above_turntable_m"] - pot.rim_z
         above_rim = cloud_points[cloud_points[:, 2] > pot.rim_z + 2 * voxel]
         if len(above_rim) >= 4:  # the plant's width, not the pot's
-            traits["width_m"] = plant_traits(above_rim, base_z=0.0, inflation=inflate)["width_m"]
+            width_points = above_rim
+    traits["width_m"] = _supported_width(
+        width_points, hull, masks, poses, intrinsics, options, summary, quality, products
+    )
     return traits, cloud_points, cloud_colors
+
+
+def _supported_width(
+    points, hull, masks, poses, intrinsics, options, summary: dict, quality: list[str], products=None
+):
+    """The width with its leaf tips placed by the silhouettes, and its own check (host.turntable_width);
+    its picture from above in ``products/width.png``."""
+    from dataclasses import replace
+
+    from host.turntable_width import plot_width, supported_width
+
+    width_options = replace(options.width, tolerated_misses=options.plant_tolerated_misses)
+    report = supported_width(
+        points,
+        hull.vertices,
+        hull.faces,
+        options.plant_voxel_m,
+        masks,
+        poses,
+        intrinsics.matrix,
+        width_options,
+    )
+    summary["width"] = report.summary()
+    quality += report.problems
+    if products is not None:
+        plot_width(points, report, Path(products) / "width.png")
+    return report.width_m
 
 
 def _object_masks(views, scene_masks, sfm, kind: str, posed: bool, table=None):
@@ -547,11 +595,60 @@ def _turntable_sfm_options(
     return replace(base, matching="ring", ring_neighbours=max(2, round(45.0 / step)))
 
 
+def _off_object(points: np.ndarray, masks: dict, sfm, margin_px: int = 2, misses: int = 2) -> np.ndarray:
+    """The sparse points that are not the object's: outside its masks (grown by ``margin_px``) in more
+    than ``misses`` views. A point of the object lies inside its silhouette in every view; the pot's
+    foot (its wall's lowest centimetre) does, and would tilt a table plane fitted through it (seeds
+    3009, 3017: 34 of 36 points near z = 0 on the wall, the fit 5.3 deg off)."""
+    grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1, 2 * margin_px + 1))
+    outside = np.zeros(len(points), int)
+    matrix = sfm.intrinsics.matrix
+    for name, mask in masks.items():
+        pose = sfm.cam_from_world.get(name)
+        if pose is None:
+            continue
+        cam = points @ pose[:3, :3].T + pose[:3, 3]
+        ahead = cam[:, 2] > 1e-6
+        uv = np.round(
+            (cam[:, :2] / np.where(ahead, cam[:, 2], 1.0)[:, None]) * np.diag(matrix)[:2] + matrix[:2, 2]
+        )
+        grown = cv2.dilate((np.asarray(mask) > 0).astype(np.uint8), grow)
+        height, width = grown.shape
+        inside = ahead & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < width) & (uv[:, 1] < height)
+        on_object = np.zeros(len(points), bool)
+        on_object[inside] = grown[uv[inside, 1].astype(int), uv[inside, 0].astype(int)] > 0
+        outside += ~on_object
+    return points[outside > misses]
+
+
+def _level_or_flag(points: np.ndarray, masks: dict, sfm, options, quality: list[str]):
+    """The levelling check on the table's own points (``_off_object``). With too few of them, the plane
+    through every sparse point near z = 0 (the object's foot too) is all there is: tilted, it makes
+    the table unconfirmed in ``quality``, not a refusal. Fresh seeds 3026 and 3032 were refused by that
+    fit alone (the pot's foot), and their masks were wrong (the plant's top left out; the table top
+    taken in): a model nothing else confirms stays flagged."""
+    table = _off_object(points, masks, sfm)
+    if int(np.sum(np.abs(table[:, 2]) < 0.01)) >= 30:
+        return _check_level(table, options, quality)
+    try:
+        return _check_level(points, options, quality, what="sparse points near z = 0, the object's foot too,")
+    except ReconstructionError as error:
+        quality.append(
+            f"levelling: too few sparse points off the object near z = 0 to check the table, and "
+            f"{str(error).removeprefix('turntable/levelling: ')}: the table is unconfirmed"
+        )
+        return (np.array([0.0, 0.0, 1.0]), 0.0)
+
+
 def _check_level(
-    points: np.ndarray, options: TurntableOptions, quality: list[str]
+    points: np.ndarray,
+    options: TurntableOptions,
+    quality: list[str],
+    what: str = "sparse points off the object",
 ) -> tuple[np.ndarray, float]:
-    """The turntable plane from sparse points below the object; returns the floor plane used (z = 0,
-    the frame the pose priors define) after checking that the fitted plane agrees with it."""
+    """The turntable plane from sparse points off the object (``_off_object``) near z = 0; returns the
+    floor plane used (z = 0, the frame the pose priors define) after checking that the fitted plane
+    agrees with it."""
     floor = (np.array([0.0, 0.0, 1.0]), 0.0)
     low = points[np.abs(points[:, 2]) < 0.01]
     if len(low) < 30:  # a plain turntable gives few features: nothing to check against, not a fault
@@ -566,7 +663,8 @@ def _check_level(
     if tilt > options.max_level_tilt_deg or abs(height) > options.max_level_offset_m:
         raise ReconstructionError(
             f"turntable/levelling: the table plane fitted to the model is tilted {tilt:.1f} deg and at "
-            f"z = {height * 1e3:.1f} mm, but the pose priors put it at z = 0 (wrong camera pose or angles?)"
+            f"z = {height * 1e3:.1f} mm ({int(inliers.sum())} of {len(low)} {what} on it), but the pose "
+            f"priors put it at z = 0 (wrong camera pose or angles?)"
         )
     return floor
 

@@ -15,7 +15,7 @@ plants at full size 1280x720 (at half size SfM on a tuber is fragile even on the
 dim varied plant keeps ~100 SIFT features a view), and runs ``process_turntable_run``: the tuber and
 the plant with the camera pose (parts ``tuber``, ``plant_posed``), the plant again without it, scaled by
 its pot (rim diameter and height from the truth, as a user would type them; ``plant_poseless``);
-``plant`` is both plant parts. The plant part was tuned on 3000-3003 and refuses them. Goals: volume 3 %, axes 1.5 mm, heights 3 mm, scale 2 %;
+``plant`` is both plant parts. The plant part was tuned on 3000-3003 and refuses them. Goals: volume 3 %, axes 1.5 mm, heights and the posed plant's width 3 mm, scale 2 %;
 a result outside its goal must carry ``trustworthy: false`` (the run's quality says why), or the run
 must be refused with a reason.
 """
@@ -46,7 +46,8 @@ PIPELINE = "turntable"
 # tuber's underside and outline were designed after its misses there: the report moved on to 3000-3019
 TUNING_SEEDS = [*range(100, 106), *range(2000, 2020)]
 REPORT_SEEDS = list(range(3000, 3020))
-GOALS = {"volume_rel": 0.03, "axis_m": 0.0015, "height_m": 0.003, "scale_rel": 0.02}
+# the plant's width: 3 mm as its heights (2 % of the default plant's 179 mm would be 3.6 mm)
+GOALS = {"volume_rel": 0.03, "axis_m": 0.0015, "height_m": 0.003, "scale_rel": 0.02, "width_m": 0.003}
 # the plant part: 3000-3003 were looked at while the known-pose triangulation, the contrast stretch
 # and the full-size plant views were worked out (SfM refused them all before), so the plant reports
 # on 3004-3023
@@ -118,7 +119,22 @@ def _plant_rows(seed: int, out: Path, views: int, scale: float) -> list[dict]:
              plant["height_above_turntable_m"], GOALS["height_m"], flagged, reason),
         _row(seed, "plant height above rim", traits.get("height_above_rim_m"), plant["height_above_rim_m"],
              GOALS["height_m"], flagged or "height_above_rim_m" not in traits, reason),
+        _row(seed, "plant width", traits.get("width_m"), plant["width_m"], GOALS["width_m"], flagged, reason)
+        | _width_figures(summary, plant["width_m"]),
     ]  # fmt: skip
+
+
+def _width_figures(summary: dict | None, truth: float) -> dict:
+    """The hull-alone width's error and the width's own check, for the row (host.turntable_width)."""
+    width = (summary or {}).get("width")
+    if not width:
+        return {}
+    support = width["support"]
+    return {
+        "hull_width_error_m": width["hull_width_mm"] / 1e3 - truth,
+        "width_doubt_m": support["doubt_mm"] / 1e3,
+        "width_flagged": any(q.startswith("width:") for q in summary["quality"]),
+    }
 
 
 def _poseless_rows(seed: int, out: Path, views: int, scale: float) -> list[dict]:
