@@ -176,6 +176,10 @@ def _sampson(params, pairs, k_inv) -> np.ndarray:
     return np.concatenate(out)
 
 
+RIG_START_ELEVATIONS_DEG = (5.0, 15.0, 25.0, 35.0, 45.0, 55.0, 65.0)
+RIG_LOSS_SCALE_PX = 0.5  # Sampson distance at which a match's pull is halved
+
+
 def turntable_rig_from_matches(
     matches: Sequence[tuple[float, np.ndarray, np.ndarray]],
     camera_matrix: np.ndarray,
@@ -189,7 +193,7 @@ def turntable_rig_from_matches(
     view 2 (N, 2)) per pair. A point fixed to the table at camera-1 coordinates X is seen by camera 2 at
     R_u(delta) (X - q) + q, with u the table's up axis and q the closest point of the axis, both in
     camera coordinates: three unknowns (u: 2, direction of q: 1; |q| = ``distance`` fixes the scale).
-    They are fitted to the Sampson distances of all matches (Huber loss) from several upright starts.
+    They are fitted to the Sampson distances of all matches (Cauchy loss) from several upright starts.
     """
     from scipy.optimize import least_squares
 
@@ -211,8 +215,12 @@ def turntable_rig_from_matches(
         )
     k_inv = np.linalg.inv(camera_matrix)
     best = None
-    # the camera stands upright looking at the axis, from somewhere between level and steeply above
-    for elevation in (5.0, 25.0, 45.0, 65.0):
+    # the camera stands upright looking at the axis, from somewhere between level and steeply above.
+    # Starts every 10 deg and a tight Cauchy loss: on a weakly textured plant half the verified
+    # matches are wrong (round outlines matched along themselves), and a Huber loss or starts 20 deg
+    # apart settle on a rig ~19 deg off (varied seed 3005: 24 % of the matches within 1 px there,
+    # 45 % at the true rig)
+    for elevation in RIG_START_ELEVATIONS_DEG:
         e = math.radians(elevation)
         u0 = np.array([0.0, -math.cos(e), -math.sin(e)])
         q0 = np.array([0.0, 0.0, 1.0]) - (u0[2]) * u0
@@ -224,8 +232,8 @@ def turntable_rig_from_matches(
             _sampson,
             np.array([theta0, phi0, psi0]),
             args=(prepared, k_inv),
-            loss="huber",
-            f_scale=1.0,
+            loss="cauchy",
+            f_scale=RIG_LOSS_SCALE_PX,
             x_scale=0.1,
             max_nfev=200,
         )

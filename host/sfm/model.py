@@ -102,6 +102,10 @@ class SfmOptions:
     # camera-centre priors also enter COLMAP's mapping (position-prior BA), not only the final
     # alignment: weakly textured objects otherwise drift round the ring and never close the loop
     use_prior_positions: bool = True
+    # pose-less sweeps (``turntable_angles_deg``) rebuilt on their rig: the rig's three angles adjusted
+    # with the points on the tracks' reprojection error (host.sfm.rig_adjust) instead of held as the
+    # two-view matches left them (a fraction of a degree off: points > 1 px off, refused)
+    adjust_rig_on_tracks: bool = True
     prior_sigma_m: float = 0.003
     stationary_max_px: float = 2.0
     num_threads: int = -1

@@ -35,6 +35,7 @@ from host.sfm.colmap import (
 from host.sfm.geometry import camera_centre, similarity_fit, turntable_cam_from_table
 from host.sfm.known_poses import drop_poorly_fitting_points, known_pose_model, prior_model
 from host.sfm.model import Intrinsics, SfmOptions, SfmResult, Similarity
+from host.sfm.rig_adjust import model_on_adjusted_rig
 
 log = structlog.get_logger()
 
@@ -149,6 +150,7 @@ class _Run:
     model: pycolmap.Reconstruction | None = None
     registered: dict[str, int] = field(default_factory=dict)
     alignment: Similarity | None = None
+    rig_adjustment: dict = field(default_factory=dict)
 
     @property
     def database(self) -> Path:
@@ -318,8 +320,10 @@ def _check_focal_against_priors(state: _Run, model: pycolmap.Reconstruction) -> 
 
 def _rebuild_from_priors(state: _Run, free_problem: str) -> pycolmap.Reconstruction:
     state.log.warning("free mapping rejected; rebuilding from the pose priors", problem=free_problem)
-    # poses stay at the priors: a pose BA on a weakly linked ring bends it again
-    model = prior_model(state.database, state.image_dir, state.work_dir, state.prior_poses)
+    if state.rig is not None and state.options.adjust_rig_on_tracks:
+        model = _model_on_adjusted_rig(state)
+    else:  # poses stay at the priors: a pose BA on a weakly linked ring bends it again
+        model = prior_model(state.database, state.image_dir, state.work_dir, state.prior_poses)
     triangulated = model.num_points3D()
     error = model.compute_mean_reprojection_error() if triangulated else math.inf
     dropped = 0
@@ -340,6 +344,20 @@ def _rebuild_from_priors(state: _Run, free_problem: str) -> pycolmap.Reconstruct
         f"mapping: free SfM rejected ({free_problem}); points triangulated with the "
         f"cameras at their pose priors"
     )
+    return model
+
+
+def _model_on_adjusted_rig(state: _Run) -> pycolmap.Reconstruction:
+    """A pose-less sweep's tracks triangulated on its rig, the rig adjusted on them (host.sfm.rig_adjust:
+    three unknowns for all the poses, no ring to bend) and the tracks triangulated again on it."""
+
+    def triangulate(rig) -> pycolmap.Reconstruction:
+        poses = _rig_poses(rig, state.angles, state.names)
+        return prior_model(state.database, state.image_dir, state.work_dir, poses)
+
+    rig, model, figures = model_on_adjusted_rig(state.rig, triangulate, state.angles)
+    state.use_rig(rig)
+    state.rig_adjustment = figures
     return model
 
 
