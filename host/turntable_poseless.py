@@ -21,7 +21,7 @@ from host.scale import (
     turntable_axis_from_centres,
 )
 from host.sfm import camera_centre, turntable_cam_from_table
-from host.turntable_masks import TableTop, find_table
+from host.turntable_masks import TYPICAL_CAMERA_DISTANCE_M, TableTop, find_table
 from host.turntable_table import fit_rim, fit_table_with_rig, static_region
 
 __all__ = ["fit_table", "make_metric", "refine_rig"]
@@ -67,15 +67,22 @@ def fit_table(sfm, views, scene_masks) -> TableTop | None:
     angles = {v.name: v.angle_deg for v in views if v.name in sfm.cam_from_world and v.name in scene_masks}
     poses = {n: sfm.cam_from_world[n] for n in angles}
     matrix = sfm.intrinsics.matrix
-    start = find_table(scene_masks, poses, matrix, posed=False)
-    if start is None:
-        log.info("pose-less table not found by its far edge; rig kept")
-        return None
     grey = np.median(
         np.stack([cv2.cvtColor(v.image, cv2.COLOR_RGB2GRAY) for v in views if v.name in angles]), axis=0
     ).astype(np.uint8)
     edges = cv2.Canny(cv2.GaussianBlur(grey, (0, 0), 1.0), 10, 30) > 0
     static = static_region({n: scene_masks[n] for n in angles})
+    start = find_table(scene_masks, poses, matrix, posed=False)
+    if start is None:
+        fit = _table_without_far_edge(sfm, static, matrix, edges)
+        if fit is None:
+            log.info("pose-less table not found by its far edge nor under the object; rig kept")
+            return None
+        below = _share_below(sfm.points, fit, sfm.turntable_rig)
+        _set_rig(sfm, fit.rig, angles)
+        summary = {**fit.summary(), "points_below_share": round(below, 4), "start": "under the object"}
+        unit = sfm.turntable_rig.distance / TYPICAL_CAMERA_DISTANCE_M
+        return TableTop(fit.z, fit.radius, unit, bounds=True, margin=0.012, fit_summary=summary)
     fit = fit_table_with_rig(static, sfm.turntable_rig, matrix, start.z, start.radius, edges=edges)
     below = _share_below(sfm.points, fit, sfm.turntable_rig)
     if below > MAX_POINTS_BELOW_TABLE:
@@ -105,6 +112,26 @@ def _share_below(points: np.ndarray, fit, old_rig) -> float:
     if near.sum() < 10:
         return 0.0
     return float(np.mean(p[near, 2] < fit.z - 0.01 * fit.rig.distance))
+
+
+def _table_without_far_edge(sfm, static: np.ndarray, matrix: np.ndarray, edges):
+    """The table when no circle runs along its far edge (varied seeds 3005, 3006, 3009: refused for
+    "no pot" in the unclipped hull): fitted from starts under the object's lowest sparse points
+    (``_fit_lower_table``), kept only when its outline supports it as the table check asks
+    (``MIN_TABLE_SUPPORT``) with few points below it; None otherwise."""
+    from host.turntable import MAX_TABLE_RMS_PX, MIN_TABLE_SUPPORT
+
+    fit = _fit_lower_table(sfm, static, matrix, edges)
+    if fit is None:
+        return None
+    below = _share_below(sfm.points, fit, sfm.turntable_rig)
+    good = (
+        fit.support >= MIN_TABLE_SUPPORT
+        and fit.rms_px <= MAX_TABLE_RMS_PX
+        and below <= MAX_POINTS_BELOW_TABLE
+    )
+    log.info("pose-less table from under the object", kept=good, below=round(below, 4), **fit.summary())
+    return fit if good else None
 
 
 def _fit_lower_table(sfm, static: np.ndarray, matrix: np.ndarray, edges):
