@@ -121,6 +121,9 @@ def _plant_rows(seed: int, out: Path, views: int, scale: float) -> list[dict]:
     ]  # fmt: skip
 
 
+# the pose-less rig from the matches (Cauchy loss, starts every 10 deg), its adjustment on the tracks
+# and the table fitted from under the object were worked out on 3005 and 3006 (SfM refused, no table):
+# those two are seen for the pose-less part
 def _poseless_rows(seed: int, out: Path, views: int, scale: float) -> list[dict]:
     run = write_simulated_run(
         out, "potted_plant", seed=seed, views=views, image_scale=PLANT_IMAGE_SCALE, varied=True,
