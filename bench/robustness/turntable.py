@@ -137,6 +137,9 @@ def _width_figures(summary: dict | None, truth: float) -> dict:
     }
 
 
+# the pose-less rig from the matches (Cauchy loss, starts every 10 deg), its adjustment on the tracks
+# and the table fitted from under the object were worked out on 3005 and 3006 (SfM refused, no table):
+# those two are seen for the pose-less part
 def _poseless_rows(seed: int, out: Path, views: int, scale: float) -> list[dict]:
     run = write_simulated_run(
         out, "potted_plant", seed=seed, views=views, image_scale=PLANT_IMAGE_SCALE, varied=True,
