@@ -211,9 +211,14 @@ class SceneColours:
 
 
 def learn_scene_colours(
-    object_pixels: np.ndarray, other_pixels: np.ndarray, seed: int = 0, max_samples: int = 20000
+    object_pixels: np.ndarray,
+    other_pixels: np.ndarray,
+    seed: int = 0,
+    max_samples: int = 20000,
+    sure_other: np.ndarray | None = None,
 ) -> SceneColours:
-    """Fit :class:`SceneColours` to RGB samples of the two geometric classes."""
+    """Fit :class:`SceneColours` to RGB samples of the two geometric classes. ``sure_other``: more
+    "other" samples that geometry puts off the object (kept whatever the object model says of them)."""
     from sklearn.mixture import GaussianMixture
 
     rng = np.random.default_rng(seed)
@@ -236,6 +241,8 @@ def learn_scene_colours(
     typical = np.percentile(object_model.score_samples(obj), 10)
     cleaner = other[object_model.score_samples(other) < typical]
     other = cleaner if len(cleaner) >= 200 else other
+    if sure_other is not None and len(sure_other):
+        other = np.concatenate([other, subsample(sure_other)])
     other_model = GaussianMixture(4, covariance_type="full", reg_covar=1.0, random_state=seed).fit(other)
     # the 0.2 % tail of the other class's own pixels: sensor noise and anti-aliased edges stay inside
     novelty = float(np.percentile(other_model.score_samples(other), 0.2)) - 3.0

@@ -43,6 +43,13 @@ __all__ = ["MaskReport", "box_region", "learnt_object_masks", "object_points", "
 
 MAX_SHARE_OUTSIDE = 0.02  # after growing: more object points than this outside a mask is a failure
 MAX_GROWN_PX = 6  # a mask that needed more growth than this was wrong, not just tight
+# compact objects, grown locally: more added than this over the whole outline's length was a wrong
+# mask, not a local bite (2 px all round is ~1.3 mm on each axis of a tuber 0.33 m away at f = 1000 px,
+# near the 1.5 mm goal; seed 3102's soil patch at the outline, filled: 1.1 px)
+MAX_WIDENING_PX = 2.0
+# compact objects: the object's projected sparse points are joined into its mask across gaps of up to
+# twice this (a soil patch with few features; the points lie ~3-4 px apart on a textured skin)
+POINT_COVER_GAP_PX = 8
 MAX_INCONSISTENT_SHARE = 0.08  # more object points than this outside many views' masks is a failure
 MIN_REFUTING_VIEWS = 2  # a point on the empty light box in this many views is not on the object
 MAX_REFUTED_SHARE = 0.35  # more sparse points refuted than this: the sparse model itself is doubtful
@@ -66,6 +73,7 @@ class MaskReport:
     table_fit: dict | None = None  # pose-less runs: the table fitted with the rig
     refuted_points: int = 0  # sparse points on the empty light box in >= MIN_REFUTING_VIEWS views
     sparse_points: int = 0  # all sparse points the refutation judged
+    widest_growth_px: float = 0.0  # compact objects: the growth's added pixels over the outline's length
 
     def summary(self) -> dict:
         return {
@@ -77,6 +85,7 @@ class MaskReport:
             "outside_share_after_max": round(self.outside_share_after, 4),
             "views_grown": self.views_grown,
             "most_grown_px": self.most_grown_px,
+            "widest_growth_px": self.widest_growth_px,
             "refuted_points": self.refuted_points,
             "sparse_points": self.sparse_points,
             **({"table_fit": self.table_fit} if self.table_fit else {}),
@@ -323,7 +332,17 @@ def learnt_object_masks(
     projected = {name: project(points, pose, matrix)[0] for name, pose in poses.items()}
     regions = {name: box_region(images[name].shape[:2], box, pose, matrix) for name, pose in poses.items()}
     colours = _learn_colours(
-        images, scene_masks, poses, matrix, table, posed, points, projected, regions, points_box
+        images,
+        scene_masks,
+        poses,
+        matrix,
+        table,
+        posed,
+        points,
+        projected,
+        regions,
+        points_box,
+        compact=not thin_parts,
     )
     masks = {}
     for name in poses:
@@ -341,10 +360,32 @@ def learnt_object_masks(
             seeds=_point_pixels(allowed.shape, projected[name]) if thin_parts else None,
             link_within=_off_table(allowed.shape, poses[name], matrix, table) if thin_parts else None,
         )
-    report = _grow_and_check(masks, projected, regions, scene_masks, backdrops)
+        if not thin_parts:
+            masks[name] = with_point_cover(masks[name], projected[name], allowed)
+    report = _grow_and_check(masks, projected, regions, scene_masks, backdrops, local=not thin_parts)
     report.colour_samples = (colours.object_samples, colours.other_samples)
     _report_refuted(report, refuted)
     return masks, report
+
+
+def with_point_cover(
+    mask: np.ndarray, uv: np.ndarray, allowed: np.ndarray, gap_px: int = POINT_COVER_GAP_PX
+) -> np.ndarray:
+    """A compact object's mask joined with where its own sparse points lie densely: their projections
+    closed across gaps of up to ``2 gap_px`` (which never reaches past the outermost points: the
+    closing stays inside their convex hull), opened (a pin's line of points, stray single points)
+    and kept where it touches the mask. A soil patch of the table's colour at the outline is left
+    out by the colours (seed 3107: 1.5 % of every view, -17 % of volume) but carries the object's
+    points all the same."""
+    points = _point_pixels(mask.shape, uv, 0)
+    cover = cv2.morphologyEx(points.astype(np.uint8), cv2.MORPH_CLOSE, _disk(gap_px))
+    cover = (cv2.morphologyEx(cover, cv2.MORPH_OPEN, _disk(2)) > 0) & allowed
+    if not cover.any():
+        return mask
+    count, labels = cv2.connectedComponents(cover.astype(np.uint8), connectivity=8)
+    touching = np.unique(labels[cover & (cv2.dilate(mask.astype(np.uint8), _disk(1)) > 0)])
+    joined = mask | (np.isin(labels, touching[touching > 0]) & cover)
+    return _fill_holes(joined) & (allowed | mask)
 
 
 def _object_geometry(sparse_points: np.ndarray, table: TableTop | None, posed: bool):
@@ -365,20 +406,25 @@ def _object_geometry(sparse_points: np.ndarray, table: TableTop | None, posed: b
     return points, box, points_box
 
 
-def _learn_colours(images, scene_masks, poses, matrix, table, posed, points, projected, regions, points_box):
+def _learn_colours(
+    images, scene_masks, poses, matrix, table, posed, points, projected, regions, points_box, compact=False
+):
     """Lab mixtures of "object" (where its sparse points project; where it is seen against the light
     box above the table's horizon) and "other" (outside the box's image; the table's outer ring and,
-    pose-less, its side)."""
+    pose-less, its side; ``compact`` objects also the box's image away from their points:
+    near_table_pixels)."""
     rng = np.random.default_rng(0)
 
     def some(pixels: np.ndarray, n: int) -> np.ndarray:
         return pixels[rng.choice(len(pixels), min(len(pixels), n), replace=False)] if len(pixels) else pixels
 
-    point_samples, sky_samples, other_samples = [], [], []
+    point_samples, sky_samples, other_samples, sure_samples = [], [], [], []
     for name, pose in poses.items():
         image = images[name]
         point_samples.append(_pixels_at(image, _off_rim(projected[name])))
         other_samples.append(some(image[~regions[name]], 3000))
+        if compact:
+            sure_samples.append(some(image[near_table_pixels(projected[name], regions[name])], 1500))
         if table is None:
             continue
         # not background and not where the table can be: the object seen against the light box
@@ -398,7 +444,25 @@ def _learn_colours(images, scene_masks, poses, matrix, table, posed, points, pro
     # few sparse points (SfM fell back to the priors) are often badly triangulated ones that land on
     # the table: then the object's colours come from where it is seen against the box alone
     seeds = [sky] if len(points) < WEAK_SFM_POINTS and len(sky) >= 500 else [*point_samples, sky]
-    return learn_scene_colours(np.concatenate(seeds), np.concatenate(other_samples))
+    sure = np.concatenate(sure_samples) if sure_samples else None
+    return learn_scene_colours(np.concatenate(seeds), np.concatenate(other_samples), sure_other=sure)
+
+
+def near_table_pixels(uv: np.ndarray, region: np.ndarray) -> np.ndarray:
+    """A compact object's surroundings in one view: the pixels of its box's image (``region``) more
+    than a margin (15 % of the object's size, plus 4 px) outside the convex hull of its projected
+    sparse points. They are the table and the light box by geometry, whatever their colour: the
+    table's shades right round the object, which the colours must tell from it (seed 3114: a dark
+    purple skin on a dark grey table; the table seeds, far off on its ring, were dropped as
+    explained by the skin's dark spots, and the whole box's image became object: +525 % volume)."""
+    inside = (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < region.shape[1]) & (uv[:, 1] < region.shape[0])
+    if inside.sum() < 10:
+        return np.zeros(region.shape, bool)
+    outline = cv2.convexHull(np.round(uv[inside]).astype(np.int32))
+    hull = np.zeros(region.shape, np.uint8)
+    cv2.fillConvexPoly(hull, outline, 1)
+    margin = round(0.15 * np.sqrt(hull.sum()) + 4)
+    return region & (cv2.dilate(hull, _disk(margin)) == 0)
 
 
 def _off_rim(uv: np.ndarray, clearance_px: float = 2.0) -> np.ndarray:
@@ -476,22 +540,26 @@ def _report_refuted(report: MaskReport, refuted: np.ndarray) -> None:
         )
 
 
-def _grow_and_check(masks, projected, regions, scene_masks, backdrops) -> MaskReport:
+def _grow_and_check(masks, projected, regions, scene_masks, backdrops, local: bool = False) -> MaskReport:
     """Masks grown (in place) until the consistent object points fit, and the checks of module doc
     step 4 (colour samples filled in by the caller). A point on the light box in a view is not judged
-    in that view: no mask may hold the light box (growth stays inside the scene mask)."""
+    in that view: no mask may hold the light box (growth stays inside the scene mask). ``local``
+    (compact objects): grown only round the points left outside (grow_towards_points)."""
     judged = {name: ~_on_backdrop(backdrops[name], projected[name]) for name in masks}
     consistent = _consistent_points(masks, projected, judged)
-    before, after, grown_views, most = [], [], 0, 0
+    before, after, grown_views, most, widest = [], [], 0, 0, 0.0
     kept = {}
     for name in masks:
         allowed = regions[name] & scene_masks[name]
         kept[name] = projected[name][consistent & judged[name]]
-        masks[name], grown, share_before, share_after = grow_to_contain(masks[name], kept[name], allowed)
+        grow = grow_towards_points if local else grow_to_contain
+        tight = masks[name]
+        masks[name], grown, share_before, share_after = grow(tight, kept[name], allowed)
         before.append(share_before)
         after.append(share_after)
         grown_views += grown > 0
         most = max(most, grown)
+        widest = max(widest, _outline_widening_px(tight, masks[name]))
     problems = []
     dropped = 1.0 - float(consistent.mean())
     if dropped > MAX_INCONSISTENT_SHARE:
@@ -505,7 +573,13 @@ def _grow_and_check(masks, projected, regions, scene_masks, backdrops) -> MaskRe
             f"masks: {max(after):.1%} of the object's sparse points fall outside the mask of {worst} even "
             f"after growing it (> {MAX_SHARE_OUTSIDE:.0%}): the masks miss part of the object"
         )
-    elif most > MAX_GROWN_PX:
+    elif local and widest > MAX_WIDENING_PX:
+        problems.append(
+            f"masks: growing the masks to hold the object's sparse points widened one by {widest:.1f} px "
+            f"over its whole outline (> {MAX_WIDENING_PX} px; locally up to {most} px): the colours "
+            f"learnt from the scene do not separate the object well"
+        )
+    elif not local and most > MAX_GROWN_PX:
         problems.append(
             f"masks: a mask had to grow {most} px to hold the object's sparse points (> {MAX_GROWN_PX} px): "
             f"the colours learnt from the scene do not separate the object well"
@@ -520,7 +594,47 @@ def _grow_and_check(masks, projected, regions, scene_masks, backdrops) -> MaskRe
         views_grown=int(grown_views),
         most_grown_px=int(most),
         problems=problems,
+        widest_growth_px=round(widest, 2),
     )
+
+
+def _outline_widening_px(before: np.ndarray, after: np.ndarray) -> float:
+    """The pixels a growth added over the length of the outline it started from: how far the whole
+    outline moved on average (a local bite filled moves it little, a growth all round by its width)."""
+    added = int((after & ~before).sum())
+    if added == 0:
+        return 0.0
+    contours, _ = cv2.findContours(before.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    return added / max(sum(len(c) for c in contours), 1)
+
+
+def grow_towards_points(
+    mask: np.ndarray,
+    pixels: np.ndarray,
+    allowed: np.ndarray,
+    max_share: float = 0.01,
+    max_px: int = 12,
+    hopeless_share: float = 0.1,
+    reach_px: int = 8,
+) -> tuple[np.ndarray, int, float, float]:
+    """A compact object's mask grown only where its points say it is too tight: two pixels a step
+    (within ``allowed``), near (``reach_px``) the points still more than 1.5 px outside, until at most
+    ``max_share`` of them is. A patch of the table's colour on the skin at the outline (soil) cuts a
+    local bite; growing the whole outline to reach the few points in it inflated every side (seed
+    3102: 12 px all round in 19 views, +3.3 mm on the length). Same returns as
+    host.masks.grow_to_contain (mask, pixels grown, share before, share after)."""
+    before = share = points_outside_share(mask, pixels)
+    grown = 0
+    while max_share < share <= hopeless_share and grown < max_px:
+        far = _distance_outside(mask, pixels) > 1.5
+        near = _point_pixels(mask.shape, pixels[far & np.all(np.isfinite(pixels), axis=1)], reach_px)
+        step = (cv2.dilate(mask.astype(np.uint8), _disk(2)) > 0) & allowed & near
+        if not (step & ~mask).any():
+            break
+        mask = mask | step
+        grown += 2
+        share = points_outside_share(mask, pixels)
+    return mask, grown, before, share
 
 
 def _consistent_points(
