@@ -47,6 +47,10 @@ MAX_GROWN_PX = 6  # a mask that needed more growth than this was wrong, not just
 # mask, not a local bite (2 px all round is ~1.3 mm on each axis of a tuber 0.33 m away at f = 1000 px,
 # near the 1.5 mm goal; seed 3102's soil patch at the outline, filled: 1.1 px)
 MAX_WIDENING_PX = 2.0
+# compact objects: masks that cover more of the outline of the box's image than this (median view)
+# took the table for the object: the colours are learnt again with the pixels geometry puts off the
+# object taught as "other" (near_table_pixels), kept when they do better (3114: the whole box)
+MAX_BOX_EDGE_SHARE = 0.2
 # compact objects: the object's projected sparse points are joined into its mask across gaps of up to
 # twice this (a soil patch with few features; the points lie ~3-4 px apart on a textured skin)
 POINT_COVER_GAP_PX = 8
@@ -74,6 +78,7 @@ class MaskReport:
     refuted_points: int = 0  # sparse points on the empty light box in >= MIN_REFUTING_VIEWS views
     sparse_points: int = 0  # all sparse points the refutation judged
     widest_growth_px: float = 0.0  # compact objects: the growth's added pixels over the outline's length
+    box_edge_share: float = 0.0  # compact objects: median share of the box's image's outline in a mask
 
     def summary(self) -> dict:
         return {
@@ -86,6 +91,7 @@ class MaskReport:
             "views_grown": self.views_grown,
             "most_grown_px": self.most_grown_px,
             "widest_growth_px": self.widest_growth_px,
+            "box_edge_share": self.box_edge_share,
             "refuted_points": self.refuted_points,
             "sparse_points": self.sparse_points,
             **({"table_fit": self.table_fit} if self.table_fit else {}),
@@ -332,17 +338,7 @@ def learnt_object_masks(
     projected = {name: project(points, pose, matrix)[0] for name, pose in poses.items()}
     regions = {name: box_region(images[name].shape[:2], box, pose, matrix) for name, pose in poses.items()}
     colours = _learn_colours(
-        images,
-        scene_masks,
-        poses,
-        matrix,
-        table,
-        posed,
-        points,
-        projected,
-        regions,
-        points_box,
-        compact=not thin_parts,
+        images, scene_masks, poses, matrix, table, posed, points, projected, regions, points_box
     )
     masks = {}
     for name in poses:
@@ -362,10 +358,52 @@ def learnt_object_masks(
         )
         if not thin_parts:
             masks[name] = with_point_cover(masks[name], projected[name], allowed)
+    wild = 0.0 if thin_parts else box_edge_share(masks, regions, scene_masks)
+    if wild > MAX_BOX_EDGE_SHARE:
+        relearnt = _learn_colours(
+            images, scene_masks, poses, matrix, table, posed, points, projected, regions, points_box, True
+        )
+        again = _compact_masks(images, scene_masks, regions, projected, relearnt)
+        if box_edge_share(again, regions, scene_masks) < wild and _fits_points(again, projected):
+            colours, masks = relearnt, again
     report = _grow_and_check(masks, projected, regions, scene_masks, backdrops, local=not thin_parts)
     report.colour_samples = (colours.object_samples, colours.other_samples)
+    report.box_edge_share = round(wild, 4)
     _report_refuted(report, refuted)
     return masks, report
+
+
+def box_edge_share(masks: dict, regions: dict, scene_masks: dict) -> float:
+    """The median share of the outline of the box's image (the bound the object's points give, with a
+    quarter of its size to spare; within the scene mask) that a mask covers: nil where the mask
+    follows the object, most of it when the colours took the table for the object (seed 3114)."""
+    shares = []
+    for name, mask in masks.items():
+        region = regions[name].astype(np.uint8)
+        edge = (region > 0) & (cv2.erode(region, _disk(2)) == 0) & scene_masks[name]
+        edge[[0, -1], :] = edge[:, [0, -1]] = False  # the image's border is no edge of the box
+        if edge.sum() >= 20:
+            shares.append(float((edge & mask).sum()) / float(edge.sum()))
+    return float(np.median(shares)) if shares else 0.0
+
+
+def _fits_points(masks: dict, projected: dict, hopeless_share: float = 0.1) -> bool:
+    """Whether the object's points fit every mask well enough to be grown for (host.masks.grow_to_contain)."""
+    return all(points_outside_share(mask, projected[name]) <= hopeless_share for name, mask in masks.items())
+
+
+def _compact_masks(images, scene_masks, regions, projected, colours) -> dict[str, np.ndarray]:
+    """A compact object's masks from learnt colours (as in learnt_object_masks): opened (a pin), holes
+    filled, joined with its points' cover."""
+    masks = {}
+    for name, uv in projected.items():
+        allowed = regions[name] & scene_masks[name]
+        raw = np.zeros(allowed.shape, bool)
+        raw[allowed] = colours.object_score(images[name][allowed])
+        radius = max(1, round(0.03 * np.sqrt(max(int(raw.sum()), 1))))
+        mask = clean_object_mask(raw, open_radius=radius, fill_holes=True, keep_fraction=0.05)
+        masks[name] = with_point_cover(mask, uv, allowed)
+    return masks
 
 
 def with_point_cover(
