@@ -26,9 +26,10 @@ the table behind it is never seen). The cap is closed by the object's own shape 
    column and never below the hull (the closure only removes what no view supports); the mesh is
    re-extracted.
 
-A resting object is left alone: the table top already clips the cone, and on the default tuber the
-closure carved 1 % of volume too much at the contact (a tuber rests on its flattest part, flatter
-than the ellipsoid). The fit refuses (the hull stays as it was, the report says why) when too few
+A resting object is left alone unless ``close_resting``: the table top already clips the cone, but
+leaves the lip round the contact (+2 mm of thickness on seeds 3006, 3017); closed, the ellipsoid is
+lowered to touch the table when the fit floats above it, and the contact itself (at or under the
+ellipsoid) is never carved. The fit refuses (the hull stays as it was, the report says why) when too few
 seen points are left, the quadric is not an ellipsoid or fits badly. ``doubt_m`` compares the lowest
 closed point with that of a second fit, on the seen lower two thirds: how much the closed bottom
 depends on the choice of fit (host.turntable_checks flags a large one).
@@ -53,6 +54,11 @@ __all__ = ["UndersideClosure", "close_unseen_underside"]
 log = structlog.get_logger()
 
 DOUBT_PERCENTILE = 67  # the second fit's share of the seen points (the lowest)
+# the fit takes only hull points some view sees by more than this: next to the unseen cap the hull is
+# still the cone of one view's tangent planes, which its neighbours 15 deg round see at a few degrees
+# (6 deg let them in: held seeds 3007, 3018, 3117 closed 1.7-2.0 mm too deep; 15 deg: 0.1-0.8 mm; an
+# exact ellipsoid's silhouettes: 0.1 mm -> 0.2-0.3 mm)
+FIT_MARGIN_DEG = 15.0
 
 
 @dataclass
@@ -178,6 +184,7 @@ def close_unseen_underside(
     min_fit_points: int = 200,
     max_fit_rms_m: float = 0.0012,
     floor_z: float | None = None,
+    close_resting: bool = False,
 ) -> tuple[HullMesh, UndersideClosure]:
     """The hull with its unseen underside closed by the ellipsoid of its seen lower half (module doc)."""
     grid = hull.grid
@@ -185,19 +192,21 @@ def close_unseen_underside(
     unseen, bottom, gx, gy = _unseen_bottom(grid, centres, margin_deg, smooth_voxels)
     report = UndersideClosure(False, unseen_columns=int(unseen.sum()))
     if floor_z is not None and np.nanmin(bottom) < floor_z + 1.5 * grid.spacing:
-        # resting: the table top clipped the cone; what is left, the lip round the contact, is
-        # flatter than any smooth fit says (a resting tuber sits on its flattest part), so it stays
+        # resting: the table top clipped the cone; what is left is the lip round the contact
         report.resting = True
-        report.reason = "the object rests on the table, whose top closes its bottom"
-        return hull, report
+        if not close_resting:
+            report.reason = "the object rests on the table, whose top closes its bottom"
+            return hull, report
     if not unseen.any():
         report.reason = "every part of the bottom is seen"
         return hull, report
     from host.dense import vertex_normals
 
     normals = vertex_normals(hull.vertices, hull.faces)
-    seen = _best_view_cosine(hull.vertices, normals, centres) > math.sin(math.radians(margin_deg))
+    best = _best_view_cosine(hull.vertices, normals, centres)
+    seen = best > math.sin(math.radians(margin_deg))
     lower = seen & (hull.vertices[:, 2] < np.median(hull.vertices[seen, 2])) if seen.any() else seen
+    lower &= best > math.sin(math.radians(FIT_MARGIN_DEG))
     report.band_columns = int(lower.sum())
     if lower.sum() < min_fit_points:
         report.reason = f"only {int(lower.sum())} seen hull points below the middle (< {min_fit_points})"
@@ -210,9 +219,14 @@ def close_unseen_underside(
     if report.fit_rms_m > max_fit_rms_m:
         report.reason = f"the seen lower half fits an ellipsoid to {report.fit_rms_m * 1e3:.2f} mm rms only"
         return hull, report
+    if report.resting and ellipsoid.lowest_z() > floor_z:
+        # it stands on the table: its bottom touches the table top, however the fit floats
+        ellipsoid = Ellipsoid(ellipsoid.centre - [0.0, 0.0, ellipsoid.lowest_z() - floor_z], ellipsoid.shape)
     closure = np.full(bottom.shape, np.nan)
     closure[unseen] = ellipsoid.lower_z(gx[unseen], gy[unseen])
-    report.doubt_m = _closure_doubt(hull.vertices[seen], bottom, closure, unseen, gx, gy)
+    report.doubt_m = _closure_doubt(
+        hull.vertices[seen & (best > math.sin(math.radians(FIT_MARGIN_DEG)))], bottom, closure, unseen, gx, gy
+    )
     return _carve(hull, bottom, closure, unseen, report)
 
 

@@ -125,11 +125,14 @@ class TurntableOptions:
     top_cap_radius_rel: float = 0.15  # of the object's mean horizontal extent
     min_top_cap_points: int = 10
     # held above the table: the unseen bottom closed by the tuber's own ellipsoid (host.hull_underside);
-    # flagged when that removed a deeper cone than this (the closure's error grows with it: a quarter
-    # of it may stay, 1.1 mm here, within the goal with the hull's other errors) or when a second fit
-    # puts its lowest point further away than this
+    # flagged when that removed a deeper cone than this (the deepest closure checked: 15.5 mm on
+    # tuning seed 3018, thickness +0.09 mm) or when a second fit puts its lowest point further away
+    # than this
     close_underside: bool = True
-    max_underside_closure_depth_m: float = 0.0045
+    max_underside_closure_depth_m: float = 0.016
+    # resting: the lip between the belly and the table (the cone the table top clipped) closed the same
+    # way, the ellipsoid lowered to touch the table (seeds 3006, 3017: +2 mm of thickness from the lip)
+    close_resting_underside: bool = True
     max_underside_closure_doubt_m: float = 0.0010
     # tuber: edge energy 2-4 px outside the mask's lower outline over that on it (a cut-away underside)
     max_outline_edge_ratio: float = 0.3
@@ -438,18 +441,20 @@ def _dense_hull(images, masks, poses, sfm, floor, kind: str, posed: bool, option
     if options.refine_top and kind == "tuber":  # thin leaves are no height field
         hull = refine_top_by_photoconsistency(hull, images, poses, matrix)
     if options.close_underside and kind == "tuber":
-        hull = _closed_underside(hull, poses, floor)
+        hull = _closed_underside(hull, poses, floor, options.close_resting_underside)
     hull.colors = _colours(hull, images, poses, matrix)
     return hull
 
 
-def _closed_underside(hull: HullMesh, poses, floor) -> HullMesh:
+def _closed_underside(hull: HullMesh, poses, floor, close_resting: bool = False) -> HullMesh:
     """A tuber held above the table: its unseen bottom (an uncarved cone) closed by the ellipsoid of
     its seen lower half (host.hull_underside); what was done goes to ``hull.notes``."""
     from host.hull_underside import close_unseen_underside
 
     normal, offset = floor
-    closed, report = close_unseen_underside(hull, poses, floor_z=float(-offset / normal[2]))
+    closed, report = close_unseen_underside(
+        hull, poses, floor_z=float(-offset / normal[2]), close_resting=close_resting
+    )
     closed.notes["underside_closure"] = report.summary()
     return closed
 

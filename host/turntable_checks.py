@@ -103,20 +103,26 @@ def check_underside(hull, sparse_points, traits, options, quality: list[str]) ->
 
 def _check_closure(closure: dict, options, quality: list[str]) -> None:
     """A bottom closed by the ellipsoid of the seen lower half (host.hull_underside) is an
-    extrapolation: flagged when it removed a deep cone (its error grows with the depth: on the report
-    seeds up to a quarter of it, +2.1 mm of thickness left after removing ~7 mm at 35 deg elevation),
-    or when a second fit (the seen lower two thirds) puts its lowest point elsewhere."""
+    extrapolation: flagged when it removed a deeper cone than any closure was checked on (tuning
+    seeds: cones of 4-15.5 mm closed within 0.1-0.8 mm of thickness, since the fit leaves out the
+    cone's grazing facets), or, held above the table, when a second fit (the seen lower two thirds)
+    puts its lowest point elsewhere (a resting object's lowest point is the table's: no test there;
+    check_underside_support bounds what its closed lip may still add)."""
     depth, doubt = closure["depth_m"], closure.get("doubt_m")
+    resting = bool(closure.get("resting"))
     where = (
-        f"the object is held above the table; its unseen bottom was closed by the ellipsoid of its "
+        f"the object rests on the table; the unseen lip round its contact was closed by the ellipsoid "
+        f"of its seen lower half ({depth * 1e3:.1f} mm removed)"
+        if resting
+        else f"the object is held above the table; its unseen bottom was closed by the ellipsoid of its "
         f"seen lower half ({depth * 1e3:.1f} mm of uncarved cone removed)"
     )
     if depth > options.max_underside_closure_depth_m:
         quality.append(
-            f"underside: {where}, deeper than {options.max_underside_closure_depth_m * 1e3:.1f} mm: an "
-            f"extrapolation that may be off by a quarter of that: its thickness is uncertain"
+            f"underside: {where}, deeper than {options.max_underside_closure_depth_m * 1e3:.1f} mm (deeper "
+            f"than any closure was checked on): an extrapolation, its thickness is uncertain"
         )
-    elif doubt is None or doubt > options.max_underside_closure_doubt_m:
+    elif not resting and (doubt is None or doubt > options.max_underside_closure_doubt_m):
         shown = "no second fit" if doubt is None else f"{doubt * 1e3:.1f} mm"
         quality.append(
             f"underside: {where}, which depends on the fit ({shown} between two fits, > "

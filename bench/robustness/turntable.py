@@ -58,8 +58,11 @@ PLANT_REPORT_SEEDS = list(range(3004, 3024))
 # the tuber part: 3000-3019 were looked at (3006-3008, 3017-3019, their misses) while the posed SfM's
 # prior-kept adjustment and the lower-outline snap were worked out, so the tuber reports on 3100-3119
 # (--only tuber --seeds 3100-3119) and 3000-3019 only show the state on the seeds it was changed on
-TUBER_TUNING_SEEDS = [*TUNING_SEEDS, *range(3000, 3020)]
-TUBER_REPORT_SEEDS = list(range(3100, 3120))
+# 3100-3119 were looked at in turn (3102, 3107, 3114, 3117: their misses, and 3105) while the local
+# mask growth, the relearnt colours of a wild mask and the closures' fit were worked out: the tuber
+# reports on 3200-3219 (--only tuber --seeds 3200-3219)
+TUBER_TUNING_SEEDS = [*TUNING_SEEDS, *range(3000, 3020), *range(3100, 3120)]
+TUBER_REPORT_SEEDS = list(range(3200, 3220))
 PLANT_IMAGE_SCALE = 1.0  # half size leaves ~100 SIFT features a view on a dim varied scene
 
 

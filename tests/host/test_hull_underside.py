@@ -118,7 +118,7 @@ def test_a_closed_bottom_is_flagged_only_when_the_fits_disagree():
     on_surface = closed.vertices[closed.vertices[:, 2] > 0.045][::5]  # sparse points: the seen part
     traits = {"thickness_m": 0.05}
     cases = ((0.003, 0.0004, ""), (0.003, 0.004, "depends on the fit"), (0.003, None, "no second fit"),
-             (0.007, 0.0004, "deeper than 4.5 mm"))  # fmt: skip
+             (0.017, 0.0004, "deeper than 16.0 mm"))  # fmt: skip
     for depth, doubt, why in cases:
         closed.notes["underside_closure"] = {**report.summary(), "depth_m": depth, "doubt_m": doubt}
         quality: list[str] = []
@@ -130,3 +130,29 @@ def test_a_closed_bottom_is_flagged_only_when_the_fits_disagree():
     check_underside(SimpleNamespace(vertices=hull.vertices, grid=hull.grid, notes={}), on_surface, traits,
                     TurntableOptions(), quality)  # fmt: skip
     assert quality and "held above the table" in quality[0]
+
+
+def _volume_below(hull, z: float) -> float:
+    grid = hull.grid
+    heights = grid.origin[2] + grid.spacing * np.arange(grid.field.shape[2])
+    return float((grid.field[:, :, heights < z] > 0).sum() * grid.spacing**3)
+
+
+def test_a_resting_ellipsoids_lip_is_closed_and_it_still_touches_the_table():
+    """Resting, the table top clips the cone but leaves a lip round the contact; closed on request,
+    the bottom comes back towards the true one and the object keeps standing on the table (the
+    untextured top keeps its roof here: the bottom is what is checked)."""
+    a, b, c = 0.045, 0.030, 0.025
+    hull, poses = _hull(38.0, lift_m=0.0)
+    closed, report = close_unseen_underside(hull, poses, floor_z=0.0, close_resting=True)
+    assert report.resting and report.closed, report.reason
+    assert closed.vertices[:, 2].min() == pytest.approx(0.0, abs=0.3e-3)
+    # the grid's nodes lie on whole millimetres: those under 8 mm stand for the slab up to 7.5 mm;
+    # the cap of the true ellipsoid below h is pi a b h^2 (3c - h) / (3 c^2)
+    height = 0.0075
+    cap = math.pi * a * b * height**2 * (3 * c - height) / (3 * c**2)
+    lip, left = _volume_below(hull, 0.008) - cap, _volume_below(closed, 0.008) - cap
+    assert lip > 0.15 * cap and abs(left) < 0.35 * lip, (cap, lip, left)
+    # the sides above the lip are not touched
+    widths = tuber_traits(closed.vertices, closed.faces)["axis_lengths_m"][:2]
+    assert np.allclose(widths, tuber_traits(hull.vertices, hull.faces)["axis_lengths_m"][:2], atol=0.3e-3)

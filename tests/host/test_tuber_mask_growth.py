@@ -81,3 +81,22 @@ def test_the_check_flags_a_growth_that_widens_the_whole_outline():
     masks, *rest = _five_views(bitten, rim)
     report = _grow_and_check(masks, *rest, local=True)
     assert report.most_grown_px >= 6 and 0 < report.widest_growth_px < 2.0 and not report.problems, report
+
+
+def test_a_mask_that_fills_the_box_is_told_from_one_on_the_object():
+    """The box's image bounds the object with room to spare: a mask along its outline took the table
+    for the object; the pixels away from the points' outline are the table by geometry."""
+    from host.turntable_masks import box_edge_share, near_table_pixels
+
+    shape = (200, 200)
+    region = np.zeros(shape, bool)
+    region[20:180, 20:180] = True
+    scene = np.ones(shape, bool)
+    points = _rim_points((100, 100), 38, 200)
+    good = {"v": _disc(shape, (100, 100), 40)}
+    wild = {"v": region.copy()}
+    assert box_edge_share(good, {"v": region}, {"v": scene}) == 0.0
+    assert box_edge_share(wild, {"v": region}, {"v": scene}) > 0.9
+    table = near_table_pixels(points, region)
+    assert not (table & good["v"]).any()  # never on the object
+    assert table.sum() > 0.3 * region.sum() and not (table & ~region).any()
