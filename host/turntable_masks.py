@@ -43,17 +43,6 @@ __all__ = ["MaskReport", "box_region", "learnt_object_masks", "object_points", "
 
 MAX_SHARE_OUTSIDE = 0.02  # after growing: more object points than this outside a mask is a failure
 MAX_GROWN_PX = 6  # a mask that needed more growth than this was wrong, not just tight
-# compact objects, grown locally: more added than this over the whole outline's length was a wrong
-# mask, not a local bite (2 px all round is ~1.3 mm on each axis of a tuber 0.33 m away at f = 1000 px,
-# near the 1.5 mm goal; seed 3102's soil patch at the outline, filled: 1.1 px)
-MAX_WIDENING_PX = 2.0
-# compact objects: masks that cover more of the outline of the box's image than this (median view)
-# took the table for the object: the colours are learnt again with the pixels geometry puts off the
-# object taught as "other" (near_table_pixels), kept when they do better (3114: the whole box)
-MAX_BOX_EDGE_SHARE = 0.2
-# compact objects: the object's projected sparse points are joined into its mask across gaps of up to
-# twice this (a soil patch with few features; the points lie ~3-4 px apart on a textured skin)
-POINT_COVER_GAP_PX = 8
 MAX_INCONSISTENT_SHARE = 0.08  # more object points than this outside many views' masks is a failure
 MIN_REFUTING_VIEWS = 2  # a point on the empty light box in this many views is not on the object
 MAX_REFUTED_SHARE = 0.35  # more sparse points refuted than this: the sparse model itself is doubtful
@@ -328,6 +317,8 @@ def learnt_object_masks(
     edge-on are a pixel wide: no opening, no hole filling); otherwise a compact object (a tuber:
     structures much thinner than it, a pin holding it, are opened away). ``table``: the table top
     when already found (pose-less runs: fitted with the rig, host.turntable_table)."""
+    from host import tuber_masks as tuber  # compact objects (it imports this module)
+
     table = table or find_table(scene_masks, poses, matrix, posed)
     backdrops = {name: light_box_pixels(images[name], scene_masks[name]) for name in poses}
     refuted = refuted_points(sparse_points, backdrops, poses, matrix)
@@ -357,73 +348,20 @@ def learnt_object_masks(
             link_within=_off_table(allowed.shape, poses[name], matrix, table) if thin_parts else None,
         )
         if not thin_parts:
-            masks[name] = with_point_cover(masks[name], projected[name], allowed)
-    wild = 0.0 if thin_parts else box_edge_share(masks, regions, scene_masks)
-    if wild > MAX_BOX_EDGE_SHARE:
+            masks[name] = tuber.with_point_cover(masks[name], projected[name], allowed)
+    wild = 0.0 if thin_parts else tuber.box_edge_share(masks, regions, scene_masks)
+    if wild > tuber.MAX_BOX_EDGE_SHARE:
         relearnt = _learn_colours(
             images, scene_masks, poses, matrix, table, posed, points, projected, regions, points_box, True
         )
-        again = _compact_masks(images, scene_masks, regions, projected, relearnt)
-        if box_edge_share(again, regions, scene_masks) < wild and _fits_points(again, projected):
+        again = tuber.compact_masks(images, scene_masks, regions, projected, relearnt)
+        if tuber.box_edge_share(again, regions, scene_masks) < wild and tuber.fits_points(again, projected):
             colours, masks = relearnt, again
     report = _grow_and_check(masks, projected, regions, scene_masks, backdrops, local=not thin_parts)
     report.colour_samples = (colours.object_samples, colours.other_samples)
     report.box_edge_share = round(wild, 4)
     _report_refuted(report, refuted)
     return masks, report
-
-
-def box_edge_share(masks: dict, regions: dict, scene_masks: dict) -> float:
-    """The median share of the outline of the box's image (the bound the object's points give, with a
-    quarter of its size to spare; within the scene mask) that a mask covers: nil where the mask
-    follows the object, most of it when the colours took the table for the object (seed 3114)."""
-    shares = []
-    for name, mask in masks.items():
-        region = regions[name].astype(np.uint8)
-        edge = (region > 0) & (cv2.erode(region, _disk(2)) == 0) & scene_masks[name]
-        edge[[0, -1], :] = edge[:, [0, -1]] = False  # the image's border is no edge of the box
-        if edge.sum() >= 20:
-            shares.append(float((edge & mask).sum()) / float(edge.sum()))
-    return float(np.median(shares)) if shares else 0.0
-
-
-def _fits_points(masks: dict, projected: dict, hopeless_share: float = 0.1) -> bool:
-    """Whether the object's points fit every mask well enough to be grown for (host.masks.grow_to_contain)."""
-    return all(points_outside_share(mask, projected[name]) <= hopeless_share for name, mask in masks.items())
-
-
-def _compact_masks(images, scene_masks, regions, projected, colours) -> dict[str, np.ndarray]:
-    """A compact object's masks from learnt colours (as in learnt_object_masks): opened (a pin), holes
-    filled, joined with its points' cover."""
-    masks = {}
-    for name, uv in projected.items():
-        allowed = regions[name] & scene_masks[name]
-        raw = np.zeros(allowed.shape, bool)
-        raw[allowed] = colours.object_score(images[name][allowed])
-        radius = max(1, round(0.03 * np.sqrt(max(int(raw.sum()), 1))))
-        mask = clean_object_mask(raw, open_radius=radius, fill_holes=True, keep_fraction=0.05)
-        masks[name] = with_point_cover(mask, uv, allowed)
-    return masks
-
-
-def with_point_cover(
-    mask: np.ndarray, uv: np.ndarray, allowed: np.ndarray, gap_px: int = POINT_COVER_GAP_PX
-) -> np.ndarray:
-    """A compact object's mask joined with where its own sparse points lie densely: their projections
-    closed across gaps of up to ``2 gap_px`` (which never reaches past the outermost points: the
-    closing stays inside their convex hull), opened (a pin's line of points, stray single points)
-    and kept where it touches the mask. A soil patch of the table's colour at the outline is left
-    out by the colours (seed 3107: 1.5 % of every view, -17 % of volume) but carries the object's
-    points all the same."""
-    points = _point_pixels(mask.shape, uv, 0)
-    cover = cv2.morphologyEx(points.astype(np.uint8), cv2.MORPH_CLOSE, _disk(gap_px))
-    cover = (cv2.morphologyEx(cover, cv2.MORPH_OPEN, _disk(2)) > 0) & allowed
-    if not cover.any():
-        return mask
-    count, labels = cv2.connectedComponents(cover.astype(np.uint8), connectivity=8)
-    touching = np.unique(labels[cover & (cv2.dilate(mask.astype(np.uint8), _disk(1)) > 0)])
-    joined = mask | (np.isin(labels, touching[touching > 0]) & cover)
-    return _fill_holes(joined) & (allowed | mask)
 
 
 def _object_geometry(sparse_points: np.ndarray, table: TableTop | None, posed: bool):
@@ -450,7 +388,9 @@ def _learn_colours(
     """Lab mixtures of "object" (where its sparse points project; where it is seen against the light
     box above the table's horizon) and "other" (outside the box's image; the table's outer ring and,
     pose-less, its side; ``compact`` objects also the box's image away from their points:
-    near_table_pixels)."""
+    host.tuber_masks.near_table_pixels)."""
+    from host import tuber_masks as tuber  # compact objects (it imports this module)
+
     rng = np.random.default_rng(0)
 
     def some(pixels: np.ndarray, n: int) -> np.ndarray:
@@ -462,7 +402,7 @@ def _learn_colours(
         point_samples.append(_pixels_at(image, _off_rim(projected[name])))
         other_samples.append(some(image[~regions[name]], 3000))
         if compact:
-            sure_samples.append(some(image[near_table_pixels(projected[name], regions[name])], 1500))
+            sure_samples.append(some(image[tuber.near_table_pixels(projected[name], regions[name])], 1500))
         if table is None:
             continue
         # not background and not where the table can be: the object seen against the light box
@@ -484,23 +424,6 @@ def _learn_colours(
     seeds = [sky] if len(points) < WEAK_SFM_POINTS and len(sky) >= 500 else [*point_samples, sky]
     sure = np.concatenate(sure_samples) if sure_samples else None
     return learn_scene_colours(np.concatenate(seeds), np.concatenate(other_samples), sure_other=sure)
-
-
-def near_table_pixels(uv: np.ndarray, region: np.ndarray) -> np.ndarray:
-    """A compact object's surroundings in one view: the pixels of its box's image (``region``) more
-    than a margin (15 % of the object's size, plus 4 px) outside the convex hull of its projected
-    sparse points. They are the table and the light box by geometry, whatever their colour: the
-    table's shades right round the object, which the colours must tell from it (seed 3114: a dark
-    purple skin on a dark grey table; the table seeds, far off on its ring, were dropped as
-    explained by the skin's dark spots, and the whole box's image became object: +525 % volume)."""
-    inside = (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < region.shape[1]) & (uv[:, 1] < region.shape[0])
-    if inside.sum() < 10:
-        return np.zeros(region.shape, bool)
-    outline = cv2.convexHull(np.round(uv[inside]).astype(np.int32))
-    hull = np.zeros(region.shape, np.uint8)
-    cv2.fillConvexPoly(hull, outline, 1)
-    margin = round(0.15 * np.sqrt(hull.sum()) + 4)
-    return region & (cv2.dilate(hull, _disk(margin)) == 0)
 
 
 def _off_rim(uv: np.ndarray, clearance_px: float = 2.0) -> np.ndarray:
@@ -582,7 +505,9 @@ def _grow_and_check(masks, projected, regions, scene_masks, backdrops, local: bo
     """Masks grown (in place) until the consistent object points fit, and the checks of module doc
     step 4 (colour samples filled in by the caller). A point on the light box in a view is not judged
     in that view: no mask may hold the light box (growth stays inside the scene mask). ``local``
-    (compact objects): grown only round the points left outside (grow_towards_points)."""
+    (compact objects): grown only round the points left outside (host.tuber_masks.grow_towards_points)."""
+    from host import tuber_masks as tuber  # compact objects (it imports this module)
+
     judged = {name: ~_on_backdrop(backdrops[name], projected[name]) for name in masks}
     consistent = _consistent_points(masks, projected, judged)
     before, after, grown_views, most, widest = [], [], 0, 0, 0.0
@@ -590,14 +515,14 @@ def _grow_and_check(masks, projected, regions, scene_masks, backdrops, local: bo
     for name in masks:
         allowed = regions[name] & scene_masks[name]
         kept[name] = projected[name][consistent & judged[name]]
-        grow = grow_towards_points if local else grow_to_contain
+        grow = tuber.grow_towards_points if local else grow_to_contain
         tight = masks[name]
         masks[name], grown, share_before, share_after = grow(tight, kept[name], allowed)
         before.append(share_before)
         after.append(share_after)
         grown_views += grown > 0
         most = max(most, grown)
-        widest = max(widest, _outline_widening_px(tight, masks[name]))
+        widest = max(widest, tuber.outline_widening_px(tight, masks[name]))
     problems = []
     dropped = 1.0 - float(consistent.mean())
     if dropped > MAX_INCONSISTENT_SHARE:
@@ -611,10 +536,10 @@ def _grow_and_check(masks, projected, regions, scene_masks, backdrops, local: bo
             f"masks: {max(after):.1%} of the object's sparse points fall outside the mask of {worst} even "
             f"after growing it (> {MAX_SHARE_OUTSIDE:.0%}): the masks miss part of the object"
         )
-    elif local and widest > MAX_WIDENING_PX:
+    elif local and widest > tuber.MAX_WIDENING_PX:
         problems.append(
             f"masks: growing the masks to hold the object's sparse points widened one by {widest:.1f} px "
-            f"over its whole outline (> {MAX_WIDENING_PX} px; locally up to {most} px): the colours "
+            f"over its whole outline (> {tuber.MAX_WIDENING_PX} px; locally up to {most} px): the colours "
             f"learnt from the scene do not separate the object well"
         )
     elif not local and most > MAX_GROWN_PX:
@@ -634,45 +559,6 @@ def _grow_and_check(masks, projected, regions, scene_masks, backdrops, local: bo
         problems=problems,
         widest_growth_px=round(widest, 2),
     )
-
-
-def _outline_widening_px(before: np.ndarray, after: np.ndarray) -> float:
-    """The pixels a growth added over the length of the outline it started from: how far the whole
-    outline moved on average (a local bite filled moves it little, a growth all round by its width)."""
-    added = int((after & ~before).sum())
-    if added == 0:
-        return 0.0
-    contours, _ = cv2.findContours(before.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    return added / max(sum(len(c) for c in contours), 1)
-
-
-def grow_towards_points(
-    mask: np.ndarray,
-    pixels: np.ndarray,
-    allowed: np.ndarray,
-    max_share: float = 0.01,
-    max_px: int = 12,
-    hopeless_share: float = 0.1,
-    reach_px: int = 8,
-) -> tuple[np.ndarray, int, float, float]:
-    """A compact object's mask grown only where its points say it is too tight: two pixels a step
-    (within ``allowed``), near (``reach_px``) the points still more than 1.5 px outside, until at most
-    ``max_share`` of them is. A patch of the table's colour on the skin at the outline (soil) cuts a
-    local bite; growing the whole outline to reach the few points in it inflated every side (seed
-    3102: 12 px all round in 19 views, +3.3 mm on the length). Same returns as
-    host.masks.grow_to_contain (mask, pixels grown, share before, share after)."""
-    before = share = points_outside_share(mask, pixels)
-    grown = 0
-    while max_share < share <= hopeless_share and grown < max_px:
-        far = _distance_outside(mask, pixels) > 1.5
-        near = _point_pixels(mask.shape, pixels[far & np.all(np.isfinite(pixels), axis=1)], reach_px)
-        step = (cv2.dilate(mask.astype(np.uint8), _disk(2)) > 0) & allowed & near
-        if not (step & ~mask).any():
-            break
-        mask = mask | step
-        grown += 2
-        share = points_outside_share(mask, pixels)
-    return mask, grown, before, share
 
 
 def _consistent_points(

@@ -4,7 +4,8 @@ of the table's colour at the outline bites into it), not all round."""
 import numpy as np
 
 from host.masks import points_outside_share
-from host.turntable_masks import _grow_and_check, _outline_widening_px, grow_towards_points
+from host.tuber_masks import grow_towards_points, outline_widening_px
+from host.turntable_masks import _grow_and_check
 
 
 def _disc(shape, centre, radius):
@@ -38,7 +39,7 @@ def test_a_bite_is_filled_where_the_points_are_and_nowhere_else():
     far_side[:, :130] = True
     assert (grown & ~mask & far_side).sum() == 0
     assert (grown & ~truth).sum() < 0.05 * truth.sum()
-    assert _outline_widening_px(mask, grown) < 2.0
+    assert outline_widening_px(mask, grown) < 2.0
 
 
 def test_a_wrong_mask_is_left_for_the_flag_and_a_good_one_alone():
@@ -86,7 +87,7 @@ def test_the_check_flags_a_growth_that_widens_the_whole_outline():
 def test_a_mask_that_fills_the_box_is_told_from_one_on_the_object():
     """The box's image bounds the object with room to spare: a mask along its outline took the table
     for the object; the pixels away from the points' outline are the table by geometry."""
-    from host.turntable_masks import box_edge_share, near_table_pixels
+    from host.tuber_masks import box_edge_share, near_table_pixels
 
     shape = (200, 200)
     region = np.zeros(shape, bool)

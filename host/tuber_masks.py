@@ -1,0 +1,149 @@
+"""A compact object's masks (a tuber) checked and mended by its own sparse points and box
+(host.turntable_masks calls these for objects without thin parts):
+
+- grown only round the points left outside (``grow_towards_points``), and the growth measured over
+  the whole outline (``outline_widening_px``): a local bite filled moves it little;
+- joined with where its points lie densely (``with_point_cover``);
+- a mask along the outline of the box's image (``box_edge_share``) took the table for the object: the
+  colours are learnt again with the pixels geometry puts off the object (``near_table_pixels``)
+  taught as "other" (``relearnt_masks``).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from host.masks import _disk, _fill_holes, clean_object_mask, points_outside_share
+from host.turntable_masks import _distance_outside, _point_pixels
+
+__all__ = [
+    "box_edge_share",
+    "fits_points",
+    "compact_masks",
+    "grow_towards_points",
+    "near_table_pixels",
+    "outline_widening_px",
+    "with_point_cover",
+]
+
+# compact objects, grown locally: more added than this over the whole outline's length was a wrong
+# mask, not a local bite (2 px all round is ~1.3 mm on each axis of a tuber 0.33 m away at f = 1000 px,
+# near the 1.5 mm goal; seed 3102's soil patch at the outline, filled: 1.1 px)
+MAX_WIDENING_PX = 2.0
+# compact objects: masks that cover more of the outline of the box's image than this (median view)
+# took the table for the object: the colours are learnt again with the pixels geometry puts off the
+# object taught as "other" (near_table_pixels), kept when they do better (3114: the whole box)
+MAX_BOX_EDGE_SHARE = 0.2
+# compact objects: the object's projected sparse points are joined into its mask across gaps of up to
+# twice this (a soil patch with few features; the points lie ~3-4 px apart on a textured skin)
+POINT_COVER_GAP_PX = 8
+
+
+def grow_towards_points(
+    mask: np.ndarray,
+    pixels: np.ndarray,
+    allowed: np.ndarray,
+    max_share: float = 0.01,
+    max_px: int = 12,
+    hopeless_share: float = 0.1,
+    reach_px: int = 8,
+) -> tuple[np.ndarray, int, float, float]:
+    """A compact object's mask grown only where its points say it is too tight: two pixels a step
+    (within ``allowed``), near (``reach_px``) the points still more than 1.5 px outside, until at most
+    ``max_share`` of them is. A patch of the table's colour on the skin at the outline (soil) cuts a
+    local bite; growing the whole outline to reach the few points in it inflated every side (seed
+    3102: 12 px all round in 19 views, +3.3 mm on the length). Same returns as
+    host.masks.grow_to_contain (mask, pixels grown, share before, share after)."""
+    before = share = points_outside_share(mask, pixels)
+    grown = 0
+    while max_share < share <= hopeless_share and grown < max_px:
+        far = _distance_outside(mask, pixels) > 1.5
+        near = _point_pixels(mask.shape, pixels[far & np.all(np.isfinite(pixels), axis=1)], reach_px)
+        step = (cv2.dilate(mask.astype(np.uint8), _disk(2)) > 0) & allowed & near
+        if not (step & ~mask).any():
+            break
+        mask = mask | step
+        grown += 2
+        share = points_outside_share(mask, pixels)
+    return mask, grown, before, share
+
+
+def outline_widening_px(before: np.ndarray, after: np.ndarray) -> float:
+    """The pixels a growth added over the length of the outline it started from: how far the whole
+    outline moved on average (a local bite filled moves it little, a growth all round by its width)."""
+    added = int((after & ~before).sum())
+    if added == 0:
+        return 0.0
+    contours, _ = cv2.findContours(before.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    return added / max(sum(len(c) for c in contours), 1)
+
+
+def with_point_cover(
+    mask: np.ndarray, uv: np.ndarray, allowed: np.ndarray, gap_px: int = POINT_COVER_GAP_PX
+) -> np.ndarray:
+    """A compact object's mask joined with where its own sparse points lie densely: their projections
+    closed across gaps of up to ``2 gap_px`` (which never reaches past the outermost points: the
+    closing stays inside their convex hull), opened (a pin's line of points, stray single points)
+    and kept where it touches the mask. A soil patch of the table's colour at the outline is left
+    out by the colours (seed 3107: 1.5 % of every view, -17 % of volume) but carries the object's
+    points all the same."""
+    points = _point_pixels(mask.shape, uv, 0)
+    cover = cv2.morphologyEx(points.astype(np.uint8), cv2.MORPH_CLOSE, _disk(gap_px))
+    cover = (cv2.morphologyEx(cover, cv2.MORPH_OPEN, _disk(2)) > 0) & allowed
+    if not cover.any():
+        return mask
+    count, labels = cv2.connectedComponents(cover.astype(np.uint8), connectivity=8)
+    touching = np.unique(labels[cover & (cv2.dilate(mask.astype(np.uint8), _disk(1)) > 0)])
+    joined = mask | (np.isin(labels, touching[touching > 0]) & cover)
+    return _fill_holes(joined) & (allowed | mask)
+
+
+def box_edge_share(masks: dict, regions: dict, scene_masks: dict) -> float:
+    """The median share of the outline of the box's image (the bound the object's points give, with a
+    quarter of its size to spare; within the scene mask) that a mask covers: nil where the mask
+    follows the object, most of it when the colours took the table for the object (seed 3114)."""
+    shares = []
+    for name, mask in masks.items():
+        region = regions[name].astype(np.uint8)
+        edge = (region > 0) & (cv2.erode(region, _disk(2)) == 0) & scene_masks[name]
+        edge[[0, -1], :] = edge[:, [0, -1]] = False  # the image's border is no edge of the box
+        if edge.sum() >= 20:
+            shares.append(float((edge & mask).sum()) / float(edge.sum()))
+    return float(np.median(shares)) if shares else 0.0
+
+
+def near_table_pixels(uv: np.ndarray, region: np.ndarray) -> np.ndarray:
+    """A compact object's surroundings in one view: the pixels of its box's image (``region``) more
+    than a margin (15 % of the object's size, plus 4 px) outside the convex hull of its projected
+    sparse points. They are the table and the light box by geometry, whatever their colour: the
+    table's shades right round the object, which the colours must tell from it (seed 3114: a dark
+    purple skin on a dark grey table; the table seeds, far off on its ring, were dropped as
+    explained by the skin's dark spots, and the whole box's image became object: +525 % volume)."""
+    inside = (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < region.shape[1]) & (uv[:, 1] < region.shape[0])
+    if inside.sum() < 10:
+        return np.zeros(region.shape, bool)
+    outline = cv2.convexHull(np.round(uv[inside]).astype(np.int32))
+    hull = np.zeros(region.shape, np.uint8)
+    cv2.fillConvexPoly(hull, outline, 1)
+    margin = round(0.15 * np.sqrt(hull.sum()) + 4)
+    return region & (cv2.dilate(hull, _disk(margin)) == 0)
+
+
+def fits_points(masks: dict, projected: dict, hopeless_share: float = 0.1) -> bool:
+    """Whether the object's points fit every mask well enough to be grown for (host.masks.grow_to_contain)."""
+    return all(points_outside_share(mask, projected[name]) <= hopeless_share for name, mask in masks.items())
+
+
+def compact_masks(images, scene_masks, regions, projected, colours) -> dict[str, np.ndarray]:
+    """A compact object's masks from learnt colours (as in learnt_object_masks): opened (a pin), holes
+    filled, joined with its points' cover."""
+    masks = {}
+    for name, uv in projected.items():
+        allowed = regions[name] & scene_masks[name]
+        raw = np.zeros(allowed.shape, bool)
+        raw[allowed] = colours.object_score(images[name][allowed])
+        radius = max(1, round(0.03 * np.sqrt(max(int(raw.sum()), 1))))
+        mask = clean_object_mask(raw, open_radius=radius, fill_holes=True, keep_fraction=0.05)
+        masks[name] = with_point_cover(mask, uv, allowed)
+    return masks
