@@ -3,7 +3,6 @@
 
 - grown only round the points left outside (``grow_towards_points``), and the growth measured over
   the whole outline (``outline_widening_px``): a local bite filled moves it little;
-- joined with where its points lie densely (``with_point_cover``);
 - a mask along the outline of the box's image (``box_edge_share``) took the table for the object: the
   colours are learnt again with the pixels geometry puts off the object (``near_table_pixels``)
   taught as "other" (``relearnt_masks``).
@@ -14,7 +13,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from host.masks import _disk, _fill_holes, clean_object_mask, points_outside_share
+from host.masks import _disk, clean_object_mask, points_outside_share
 from host.turntable_masks import _distance_outside, _point_pixels
 
 __all__ = [
@@ -24,7 +23,6 @@ __all__ = [
     "grow_towards_points",
     "near_table_pixels",
     "outline_widening_px",
-    "with_point_cover",
 ]
 
 # compact objects, grown locally: more added than this over the whole outline's length was a wrong
@@ -35,9 +33,6 @@ MAX_WIDENING_PX = 2.0
 # took the table for the object: the colours are learnt again with the pixels geometry puts off the
 # object taught as "other" (near_table_pixels), kept when they do better (3114: the whole box)
 MAX_BOX_EDGE_SHARE = 0.2
-# compact objects: the object's projected sparse points are joined into its mask across gaps of up to
-# twice this (a soil patch with few features; the points lie ~3-4 px apart on a textured skin)
-POINT_COVER_GAP_PX = 8
 
 
 def grow_towards_points(
@@ -79,26 +74,6 @@ def outline_widening_px(before: np.ndarray, after: np.ndarray) -> float:
     return added / max(sum(len(c) for c in contours), 1)
 
 
-def with_point_cover(
-    mask: np.ndarray, uv: np.ndarray, allowed: np.ndarray, gap_px: int = POINT_COVER_GAP_PX
-) -> np.ndarray:
-    """A compact object's mask joined with where its own sparse points lie densely: their projections
-    closed across gaps of up to ``2 gap_px`` (which never reaches past the outermost points: the
-    closing stays inside their convex hull), opened (a pin's line of points, stray single points)
-    and kept where it touches the mask. A soil patch of the table's colour at the outline is left
-    out by the colours (seed 3107: 1.5 % of every view, -17 % of volume) but carries the object's
-    points all the same."""
-    points = _point_pixels(mask.shape, uv, 0)
-    cover = cv2.morphologyEx(points.astype(np.uint8), cv2.MORPH_CLOSE, _disk(gap_px))
-    cover = (cv2.morphologyEx(cover, cv2.MORPH_OPEN, _disk(2)) > 0) & allowed
-    if not cover.any():
-        return mask
-    count, labels = cv2.connectedComponents(cover.astype(np.uint8), connectivity=8)
-    touching = np.unique(labels[cover & (cv2.dilate(mask.astype(np.uint8), _disk(1)) > 0)])
-    joined = mask | (np.isin(labels, touching[touching > 0]) & cover)
-    return _fill_holes(joined) & (allowed | mask)
-
-
 def box_edge_share(masks: dict, regions: dict, scene_masks: dict) -> float:
     """The median share of the outline of the box's image (the bound the object's points give, with a
     quarter of its size to spare; within the scene mask) that a mask covers: nil where the mask
@@ -137,13 +112,12 @@ def fits_points(masks: dict, projected: dict, hopeless_share: float = 0.1) -> bo
 
 def compact_masks(images, scene_masks, regions, projected, colours) -> dict[str, np.ndarray]:
     """A compact object's masks from learnt colours (as in learnt_object_masks): opened (a pin), holes
-    filled, joined with its points' cover."""
+    filled."""
     masks = {}
-    for name, uv in projected.items():
+    for name in projected:
         allowed = regions[name] & scene_masks[name]
         raw = np.zeros(allowed.shape, bool)
         raw[allowed] = colours.object_score(images[name][allowed])
         radius = max(1, round(0.03 * np.sqrt(max(int(raw.sum()), 1))))
-        mask = clean_object_mask(raw, open_radius=radius, fill_holes=True, keep_fraction=0.05)
-        masks[name] = with_point_cover(mask, uv, allowed)
+        masks[name] = clean_object_mask(raw, open_radius=radius, fill_holes=True, keep_fraction=0.05)
     return masks

@@ -347,8 +347,6 @@ def learnt_object_masks(
             seeds=_point_pixels(allowed.shape, projected[name]) if thin_parts else None,
             link_within=_off_table(allowed.shape, poses[name], matrix, table) if thin_parts else None,
         )
-        if not thin_parts:
-            masks[name] = tuber.with_point_cover(masks[name], projected[name], allowed)
     wild = 0.0 if thin_parts else tuber.box_edge_share(masks, regions, scene_masks)
     if wild > tuber.MAX_BOX_EDGE_SHARE:
         relearnt = _learn_colours(
