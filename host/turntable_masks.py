@@ -66,6 +66,8 @@ class MaskReport:
     table_fit: dict | None = None  # pose-less runs: the table fitted with the rig
     refuted_points: int = 0  # sparse points on the empty light box in >= MIN_REFUTING_VIEWS views
     sparse_points: int = 0  # all sparse points the refutation judged
+    widest_growth_px: float = 0.0  # compact objects: the growth's added pixels over the outline's length
+    box_edge_share: float = 0.0  # compact objects: median share of the box's image's outline in a mask
 
     def summary(self) -> dict:
         return {
@@ -77,6 +79,8 @@ class MaskReport:
             "outside_share_after_max": round(self.outside_share_after, 4),
             "views_grown": self.views_grown,
             "most_grown_px": self.most_grown_px,
+            "widest_growth_px": self.widest_growth_px,
+            "box_edge_share": self.box_edge_share,
             "refuted_points": self.refuted_points,
             "sparse_points": self.sparse_points,
             **({"table_fit": self.table_fit} if self.table_fit else {}),
@@ -313,6 +317,8 @@ def learnt_object_masks(
     edge-on are a pixel wide: no opening, no hole filling); otherwise a compact object (a tuber:
     structures much thinner than it, a pin holding it, are opened away). ``table``: the table top
     when already found (pose-less runs: fitted with the rig, host.turntable_table)."""
+    from host import tuber_masks as tuber  # compact objects (it imports this module)
+
     table = table or find_table(scene_masks, poses, matrix, posed)
     backdrops = {name: light_box_pixels(images[name], scene_masks[name]) for name in poses}
     refuted = refuted_points(sparse_points, backdrops, poses, matrix)
@@ -341,8 +347,17 @@ def learnt_object_masks(
             seeds=_point_pixels(allowed.shape, projected[name]) if thin_parts else None,
             link_within=_off_table(allowed.shape, poses[name], matrix, table) if thin_parts else None,
         )
-    report = _grow_and_check(masks, projected, regions, scene_masks, backdrops)
+    wild = 0.0 if thin_parts else tuber.box_edge_share(masks, regions, scene_masks)
+    if wild > tuber.MAX_BOX_EDGE_SHARE:
+        relearnt = _learn_colours(
+            images, scene_masks, poses, matrix, table, posed, points, projected, regions, points_box, True
+        )
+        again = tuber.compact_masks(images, scene_masks, regions, projected, relearnt)
+        if tuber.box_edge_share(again, regions, scene_masks) < wild and tuber.fits_points(again, projected):
+            colours, masks = relearnt, again
+    report = _grow_and_check(masks, projected, regions, scene_masks, backdrops, local=not thin_parts)
     report.colour_samples = (colours.object_samples, colours.other_samples)
+    report.box_edge_share = round(wild, 4)
     _report_refuted(report, refuted)
     return masks, report
 
@@ -365,20 +380,27 @@ def _object_geometry(sparse_points: np.ndarray, table: TableTop | None, posed: b
     return points, box, points_box
 
 
-def _learn_colours(images, scene_masks, poses, matrix, table, posed, points, projected, regions, points_box):
+def _learn_colours(
+    images, scene_masks, poses, matrix, table, posed, points, projected, regions, points_box, compact=False
+):
     """Lab mixtures of "object" (where its sparse points project; where it is seen against the light
     box above the table's horizon) and "other" (outside the box's image; the table's outer ring and,
-    pose-less, its side)."""
+    pose-less, its side; ``compact`` objects also the box's image away from their points:
+    host.tuber_masks.near_table_pixels)."""
+    from host import tuber_masks as tuber  # compact objects (it imports this module)
+
     rng = np.random.default_rng(0)
 
     def some(pixels: np.ndarray, n: int) -> np.ndarray:
         return pixels[rng.choice(len(pixels), min(len(pixels), n), replace=False)] if len(pixels) else pixels
 
-    point_samples, sky_samples, other_samples = [], [], []
+    point_samples, sky_samples, other_samples, sure_samples = [], [], [], []
     for name, pose in poses.items():
         image = images[name]
         point_samples.append(_pixels_at(image, _off_rim(projected[name])))
         other_samples.append(some(image[~regions[name]], 3000))
+        if compact:
+            sure_samples.append(some(image[tuber.near_table_pixels(projected[name], regions[name])], 1500))
         if table is None:
             continue
         # not background and not where the table can be: the object seen against the light box
@@ -398,7 +420,8 @@ def _learn_colours(images, scene_masks, poses, matrix, table, posed, points, pro
     # few sparse points (SfM fell back to the priors) are often badly triangulated ones that land on
     # the table: then the object's colours come from where it is seen against the box alone
     seeds = [sky] if len(points) < WEAK_SFM_POINTS and len(sky) >= 500 else [*point_samples, sky]
-    return learn_scene_colours(np.concatenate(seeds), np.concatenate(other_samples))
+    sure = np.concatenate(sure_samples) if sure_samples else None
+    return learn_scene_colours(np.concatenate(seeds), np.concatenate(other_samples), sure_other=sure)
 
 
 def _off_rim(uv: np.ndarray, clearance_px: float = 2.0) -> np.ndarray:
@@ -477,22 +500,28 @@ def _report_refuted(report: MaskReport, refuted: np.ndarray) -> None:
         )
 
 
-def _grow_and_check(masks, projected, regions, scene_masks, backdrops) -> MaskReport:
+def _grow_and_check(masks, projected, regions, scene_masks, backdrops, local: bool = False) -> MaskReport:
     """Masks grown (in place) until the consistent object points fit, and the checks of module doc
     step 4 (colour samples filled in by the caller). A point on the light box in a view is not judged
-    in that view: no mask may hold the light box (growth stays inside the scene mask)."""
+    in that view: no mask may hold the light box (growth stays inside the scene mask). ``local``
+    (compact objects): grown only round the points left outside (host.tuber_masks.grow_towards_points)."""
+    from host import tuber_masks as tuber  # compact objects (it imports this module)
+
     judged = {name: ~_on_backdrop(backdrops[name], projected[name]) for name in masks}
     consistent = _consistent_points(masks, projected, judged)
-    before, after, grown_views, most = [], [], 0, 0
+    before, after, grown_views, most, widest = [], [], 0, 0, 0.0
     kept = {}
     for name in masks:
         allowed = regions[name] & scene_masks[name]
         kept[name] = projected[name][consistent & judged[name]]
-        masks[name], grown, share_before, share_after = grow_to_contain(masks[name], kept[name], allowed)
+        grow = tuber.grow_towards_points if local else grow_to_contain
+        tight = masks[name]
+        masks[name], grown, share_before, share_after = grow(tight, kept[name], allowed)
         before.append(share_before)
         after.append(share_after)
         grown_views += grown > 0
         most = max(most, grown)
+        widest = max(widest, tuber.outline_widening_px(tight, masks[name]))
     problems = []
     dropped = 1.0 - float(consistent.mean())
     if dropped > MAX_INCONSISTENT_SHARE:
@@ -506,7 +535,13 @@ def _grow_and_check(masks, projected, regions, scene_masks, backdrops) -> MaskRe
             f"masks: {max(after):.1%} of the object's sparse points fall outside the mask of {worst} even "
             f"after growing it (> {MAX_SHARE_OUTSIDE:.0%}): the masks miss part of the object"
         )
-    elif most > MAX_GROWN_PX:
+    elif local and widest > tuber.MAX_WIDENING_PX:
+        problems.append(
+            f"masks: growing the masks to hold the object's sparse points widened one by {widest:.1f} px "
+            f"over its whole outline (> {tuber.MAX_WIDENING_PX} px; locally up to {most} px): the colours "
+            f"learnt from the scene do not separate the object well"
+        )
+    elif not local and most > MAX_GROWN_PX:
         problems.append(
             f"masks: a mask had to grow {most} px to hold the object's sparse points (> {MAX_GROWN_PX} px): "
             f"the colours learnt from the scene do not separate the object well"
@@ -521,6 +556,7 @@ def _grow_and_check(masks, projected, regions, scene_masks, backdrops) -> MaskRe
         views_grown=int(grown_views),
         most_grown_px=int(most),
         problems=problems,
+        widest_growth_px=round(widest, 2),
     )
 
 
