@@ -541,7 +541,8 @@ def _grow_and_check(masks, projected, regions, scene_masks, backdrops, local: bo
             f"over its whole outline (> {tuber.MAX_WIDENING_PX} px; locally up to {most} px): the colours "
             f"learnt from the scene do not separate the object well"
         )
-    elif not local and most > MAX_GROWN_PX:
+    elif most > MAX_GROWN_PX:  # grown locally too: a deep bite where points landed says the colours
+        # may have bitten where none did (seed 3201: grown 8 px, volume -3.6 %, trusted without this)
         problems.append(
             f"masks: a mask had to grow {most} px to hold the object's sparse points (> {MAX_GROWN_PX} px): "
             f"the colours learnt from the scene do not separate the object well"

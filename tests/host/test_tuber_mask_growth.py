@@ -73,7 +73,8 @@ def _five_views(first_mask, points):
 
 def test_the_check_flags_a_growth_that_widens_the_whole_outline():
     """Some points 10 px outside all round: no local bite, the report flags the widening; a bite
-    filled is reported (its figures) but not flagged."""
+    filled is no widening, but a bite deeper than 6 px is still flagged (where the points found a
+    bite, the colours may have bitten where none landed: seed 3201)."""
     points = np.concatenate([_rim_points((100, 100), 48, 370), _rim_points((100, 100), 57, 30)])
     masks, *rest = _five_views(_disc((200, 200), (100, 100), 50), points)
     report = _grow_and_check(masks, *rest, local=True)
@@ -81,7 +82,10 @@ def test_the_check_flags_a_growth_that_widens_the_whole_outline():
     _, bitten, rim = _bitten_mask()
     masks, *rest = _five_views(bitten, rim)
     report = _grow_and_check(masks, *rest, local=True)
-    assert report.most_grown_px >= 6 and 0 < report.widest_growth_px < 2.0 and not report.problems, report
+    assert report.most_grown_px >= 6 and 0 < report.widest_growth_px < 2.0, report
+    assert not any("widened" in p for p in report.problems), report
+    assert bool(report.problems) == (report.most_grown_px > 6), report
+    assert all("had to grow" in p for p in report.problems), report
 
 
 def test_a_mask_that_fills_the_box_is_told_from_one_on_the_object():
