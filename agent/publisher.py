@@ -31,7 +31,10 @@ log = structlog.get_logger("phenorig.publisher")
 
 METADATA_VERSION = 1
 CHECKSUM_TIMEOUT_S = 10.0  # a CRC-32C of the largest frame takes milliseconds; more means a hung worker
-SEND_QUEUE_FRAMES = 4  # frames between the spool and the bus: enough to overlap, little memory held
+# frames the sender thread may hold between the spool and the bus; 0: each put on the caller. At idle on
+# 2 cores (bench/throughput.py, 24 rounds) the put on the caller kept 0.96 of raw Zenoh's frames/s and
+# a 4-frame sender thread 0.85: the hand-overs between threads cost more than the overlap gained
+SEND_QUEUE_FRAMES = 0
 # longer than Zenoh's own BLOCK limit (congestion wait_before_close, 5 s by default) on every queued put
 SEND_TIMEOUT_S = 30.0
 CLOSE_TIMEOUT_S = 5.0  # at shutdown: what is not on the bus by then stays in the spool for the re-send

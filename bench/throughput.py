@@ -25,14 +25,14 @@ Frame path (goal >= 0.95 of the baseline, frames/s):
 - baseline: what a raw Zenoh program does per new frame: ``ndarray.tobytes()`` and ``put``, and a
   subscriber that only takes the bytes;
 - ours: the agent's frame path as the product runs it (``FramePublisher.prepare``: grab buffer as the
-  payload without a copy, checksum, metadata; ``send``: the sender thread puts it while the next
-  frame is prepared) and the host's receive path as the recorder runs it (host/frame_intake.py:
-  metadata, payload, checksum on a worker one frame ahead), which then decodes the array. Rows for
-  the default CRC-32C (the goal) and ``[publish] checksum = "xxh3_64"``; "host no check" is the same
-  agent with a host that verifies nothing (what verifying costs at all); "the same, serial" is the
-  crc32c path with the put on the caller and the check inline (no sender thread, no check worker:
-  the frame path before issue 21's workers), so the rounds show what the workers buy; PNG on a few
-  frames.
+  payload without a copy, checksum, metadata; ``send``: the put on the caller) and the host's receive
+  path as the recorder runs it (host/frame_intake.py: metadata, payload, checksum in place), which
+  then decodes the array. Rows for the default CRC-32C (the goal) and ``[publish] checksum =
+  "xxh3_64"``; "host no check" is the same agent with a host that verifies nothing (what verifying
+  costs at all); "the same, threaded" is the crc32c path with the put on a sender thread and the check
+  on a worker one frame ahead (``FramePublisher(send_queue=4)``, ``FrameIntake(workers=1)``), which
+  the product does not use by default: at idle on 2 cores it kept 0.85 of the baseline against the
+  serial path's 0.96 (the hand-overs cost more than the overlap gains); PNG on a few frames.
 
 Spool (goal >= 0.8 of the disk's limit), colour (HxWx3 uint8) + depth (HxW uint16) frame sets:
 - limit: the disk's own fsynced sequential write rate, a plain ``write`` + ``fsync`` loop of the same
@@ -215,7 +215,7 @@ def _prepare(publisher: FramePublisher, run, step, fs: FrameSet) -> list:
 
 
 def _publisher(
-    agent, keys: Keys, spool: Spool, encoding: str, checksum: str = "crc32c", serial: bool = False
+    agent, keys: Keys, spool: Spool, encoding: str, checksum: str = "crc32c", threaded: bool = False
 ) -> FramePublisher:
     cfg = SimpleNamespace(
         frame_encoding=encoding,
@@ -225,11 +225,8 @@ def _publisher(
         preview_quality=70,
         preview_max_fps=0.001,
     )
-    if serial:
-        try:
-            return FramePublisher(agent, keys, spool, cfg, send_queue=0)  # each put on the caller
-        except TypeError:  # before the sender thread: the publisher is serial anyway
-            pass
+    if threaded:  # the product's default is the put on the caller (agent.publisher.SEND_QUEUE_FRAMES)
+        return FramePublisher(agent, keys, spool, cfg, send_queue=4)
     return FramePublisher(agent, keys, spool, cfg)
 
 
@@ -242,7 +239,7 @@ BASELINE = "baseline: raw zenoh, tobytes + put"
 GOAL_ROW = "ours: frame path raw, crc32c, host verifies"
 XXH3_ROW = "ours: frame path raw, xxh3_64, host verifies"
 NO_CHECK_ROW = "ours: frame path raw, crc32c, host no check"
-SERIAL_ROW = "  the same, serial: put on caller, check inline"  # what the sender and the check worker buy
+THREADED_ROW = "  the same, threaded: put on a sender, check on a worker"  # what the threads would buy
 FULL_ROW = "ours: spool (fsync) + publish + decode"
 PNG_ROW = "ours: frame path png, host verifies CRC"
 SHM_RAW = "same machine only: raw zenoh, payload in SHM"
@@ -251,7 +248,7 @@ ROW_ORDER = (
     LIMIT_ROW,
     BASELINE,
     GOAL_ROW,
-    SERIAL_ROW,
+    THREADED_ROW,
     XXH3_ROW,
     NO_CHECK_ROW,
     FULL_ROW,
@@ -296,8 +293,8 @@ class FramePathRows:
 
     def _ours(self, name: str, spool: Spool, encoding: str, checksum: str, frames: int, host: str) -> None:
         rig = f"row{len(self.publishers)}"
-        serial = host == INLINE
-        publisher = _publisher(self.agent, Keys("bench", rig), spool, encoding, checksum, serial)
+        threaded = host == CHECKED
+        publisher = _publisher(self.agent, Keys("bench", rig), spool, encoding, checksum, threaded)
         self.publishers[name] = publisher
         run = _run(f"bench-{rig}", frames)
 
@@ -309,12 +306,12 @@ class FramePathRows:
         self.rows[name] = Row(f"bench/{rig}/frames/**", frames, send, host)
 
     def _our_rows(self, spool: Spool, frames: int) -> None:
-        self._ours(GOAL_ROW, spool, "raw", "crc32c", frames, CHECKED)
-        self._ours(XXH3_ROW, spool, "raw", "xxh3_64", frames, CHECKED)
+        self._ours(GOAL_ROW, spool, "raw", "crc32c", frames, INLINE)
+        self._ours(XXH3_ROW, spool, "raw", "xxh3_64", frames, INLINE)
         self._ours(NO_CHECK_ROW, spool, "raw", "crc32c", frames, UNCHECKED)
-        self._ours(SERIAL_ROW, spool, "raw", "crc32c", frames, INLINE)
-        self._ours(PNG_ROW, spool, "png", "crc32c", min(frames, 4), CHECKED)
-        self._ours(FULL_ROW, spool, "raw", "crc32c", min(frames, 40), CHECKED)
+        self._ours(THREADED_ROW, spool, "raw", "crc32c", frames, CHECKED)
+        self._ours(PNG_ROW, spool, "png", "crc32c", min(frames, 4), INLINE)
+        self._ours(FULL_ROW, spool, "raw", "crc32c", min(frames, 40), INLINE)
         publisher, run = self.publishers[FULL_ROW], _run("bench-full", frames)
 
         def full(i: int) -> None:
@@ -431,7 +428,7 @@ def bench_frame_path(args, image: np.ndarray, tmp: Path) -> FrameRun:
     port = free_port()
     agent = zenoh.open(zenoh_config("peer", [f"tcp/127.0.0.1:{port}"], [], False))
     host = zenoh.open(zenoh_config("peer", [], [f"tcp/127.0.0.1:{port}"], False))
-    # the recorder's intake (a check worker), and the same with every check in place (the serial row)
+    # the recorder's intake (every check in place), and the same with a check worker (the threaded row)
     intake = {CHECKED: FrameIntake(), INLINE: FrameIntake(workers=0)} if FrameIntake is not None else {}
     time.sleep(0.5)
     made = FramePathRows(agent, host, Spool(tmp / "spool-frame-path", int(50e9)), image, args.frames)
@@ -575,9 +572,9 @@ def print_profile(rows: list[tuple[str, str, float]], base_cpu_ms: float | None)
         check = ms[key]
         caller = python_agent + check
         print(
-            f"  ours {label:<8} agent: before {caller + put:.3f} (python + checksum + put, one thread) ->"
-            f" after max({caller:.3f} caller, {put:.3f} sender) = {max(caller, put):.3f};"
-            f" host: {to_bytes + python_host + check:.3f} in place -> with frames queued"
+            f"  ours {label:<8} agent: serial (the default) {caller + put:.3f} (python + checksum + put) ->"
+            f" threaded max({caller:.3f} caller, {put:.3f} sender) = {max(caller, put):.3f};"
+            f" host: {to_bytes + python_host + check:.3f} in place (the default) -> with a worker"
             f" max({to_bytes + python_host:.3f} lane, {check:.3f} worker) = {max(to_bytes + python_host, check):.3f}"
         )
     if base_cpu_ms:
@@ -713,7 +710,7 @@ def print_verdict(wall_ratio: dict[str, list[float]], loads: list[LoadReport], g
 
 THREAD_ROWS = {
     BASELINE: "baseline",
-    SERIAL_ROW: "crc32c serial",
+    THREADED_ROW: "crc32c threaded",
     GOAL_ROW: "ours crc32c",
     XXH3_ROW: "ours xxh3_64",
 }

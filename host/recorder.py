@@ -46,8 +46,10 @@ log = structlog.get_logger("phenorig.recorder")
 
 _EXT = {codec.PNG: ".png"}
 # checksum workers the lanes hand a frame's check to while they take the next frame (0: every check in
-# place; bench/throughput.py measures both, its "serial" row being that and FramePublisher(send_queue=0))
-CHECK_WORKERS = 2
+# place). bench/throughput.py measures both: at idle on 2 cores, checks in place with the agent's put on
+# its caller kept 0.96 of raw Zenoh's frames/s, a worker and a sender thread 0.85 (hand-overs cost more
+# than the overlap gains); a host with cores to spare may set workers
+CHECK_WORKERS = 0
 
 
 def _frame_file_name(meta: dict[str, Any]) -> str:
