@@ -5,10 +5,10 @@ back-pressure to the publisher (which blocks, its frames safe in the board's spo
 dropping; every frame is verified against its checksum, de-duplicated by identity, written and fsynced
 before it is acknowledged; a run is marked complete only when every expected frame is stored.
 
-Each lane receives through host/frame_intake.py, one frame ahead: when frames queue up, a frame's
-checksum runs on a worker while the next one is taken off the bus; a frame is stored (and so
-acknowledged) only once its own check has finished, and a bad checksum is refused in
-``RunWriter.store`` as before.
+Each lane receives through host/frame_intake.py. By default each frame's checksum is checked in place
+(``CHECK_WORKERS``); with workers a lane looks one frame ahead and checks on a worker while the next is
+taken off the bus. Either way a frame is stored (and so acknowledged) only once its own check has
+finished, and a bad checksum is refused in ``RunWriter.store`` as before.
 
 Storage errors are a state, not a crash. When the output folder cannot store (disk full, I/O error,
 read-only), the recorder stops acknowledging, withdraws its liveliness token (agents must not count a
