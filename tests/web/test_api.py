@@ -343,13 +343,20 @@ def test_event_stream_pushes_status_and_run_events(idle, web):
         c.stream("GET", "/api/events") as s,
     ):
         assert s.headers["content-type"].startswith("text/event-stream")
-        c.post("/api/runs", json={"plan": "sweep", "params": {"views": 30}})
+        # Headers go out before the stream's generator subscribes to the hub; its first status says
+        # it has. A run started earlier could finish unseen (the page then learns it from status).
+        started = False
+        deadline = time.monotonic() + 60  # the stream never ends by itself: fail, do not hang
         kind = None
         for line in s.iter_lines():
+            assert time.monotonic() < deadline, f"run not seen to its end in 60 s: {seen['event']}"
             if line.startswith("event: "):
                 kind = line[7:]
             elif line.startswith("data: ") and kind:
                 seen[kind].append(json.loads(line[6:]))
+                if kind == "status" and not started:
+                    c.post("/api/runs", json={"plan": "sweep", "params": {"views": 30}})
+                    started = True
                 run_frames = [f for f in seen["frame"] if f["source"] == "run"]
                 if (
                     any(e.get("to") == "completed" for e in seen["event"])
