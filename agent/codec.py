@@ -14,10 +14,11 @@
 
 from __future__ import annotations
 
+import importlib
 import math
 import sys
+from typing import Any
 
-import crc32c
 import cv2
 import numpy as np
 import xxhash
@@ -181,6 +182,26 @@ CRC32C = "crc32c"
 XXH3_64 = "xxh3_64"
 CHECKSUM_ALGORITHMS = (CRC32C, XXH3_64)
 _HEX_DIGITS = {CRC32C: 8, XXH3_64: 16}
+_CRC32C_CHECK = (b"123456789", 0xE3069283)  # the catalogued check value of CRC-32C (iSCSI)
+
+
+def _crc32c_backend() -> tuple[str, Any]:
+    """The fastest CRC-32C package that is installed and gives the catalogued value. Measured on
+    a 2.76 MB frame (bench/frame_profile.py, x86-64 with PCLMULQDQ): crc32c-rs 31 GB/s cache-warm
+    and 28 GB/s from memory (CRC instructions interleaved with carry-less-multiply folding), the
+    ``crc32c`` package 24 and 16 GB/s (CRC instructions alone). Both release the GIL; both are
+    dependencies, crc32c-rs first, ``crc32c`` where crc32c-rs has no wheel or fails its check."""
+    for module, name in (("crc32c_rs", "crc32c-rs"), ("crc32c", "crc32c")):
+        try:
+            fn = importlib.import_module(module).crc32c
+            if fn(_CRC32C_CHECK[0]) == _CRC32C_CHECK[1]:
+                return name, fn
+        except (ImportError, AttributeError, RuntimeError, TypeError):
+            continue
+    raise ImportError("no CRC-32C package: pip install crc32c-rs (or crc32c)")
+
+
+CRC32C_BACKEND, crc32c_value = _crc32c_backend()
 
 
 def checksum(payload: bytes | bytearray | memoryview, algorithm: str = CRC32C) -> str:
@@ -188,13 +209,13 @@ def checksum(payload: bytes | bytearray | memoryview, algorithm: str = CRC32C) -
     files and corrupted copies.
 
     - ``crc32c`` (8 digits, the default and what a frame without ``checksum_algorithm`` carries):
-      CRC-32C (Castagnoli), computed in hardware (SSE4.2, ARMv8), ~0.12 ms for a 2.8 MB frame; a
-      pure-Python version is in the protocol page, so a consumer needs no package for it.
+      CRC-32C (Castagnoli), in hardware (SSE4.2 + PCLMULQDQ, ARMv8 CRC), ~0.09 ms for a 2.8 MB
+      frame (``CRC32C_BACKEND``); a pure-Python version is in the protocol page, so a consumer
+      needs no package for it.
     - ``xxh3_64`` (16 digits): XXH3 64-bit, seed 0, canonical (big-endian) form; ~0.06 ms for the
-      same frame (SIMD, memory speed). Half the CPU of CRC-32C on each side of a raw frame link
-      (bench/throughput.py); needs the ``xxhash`` package to verify."""
+      same frame (SIMD, memory speed); needs the ``xxhash`` package to verify."""
     if algorithm == CRC32C:
-        return f"{crc32c.crc32c(payload):08x}"
+        return f"{crc32c_value(payload):08x}"
     if algorithm == XXH3_64:
         return f"{xxhash.xxh3_64_intdigest(payload):016x}"
     raise StorageError(f"unknown checksum algorithm {algorithm!r} (known: {', '.join(CHECKSUM_ALGORITHMS)})")

@@ -4,13 +4,15 @@ A frame's identity is ``<run_id>:<step>:<camera>:<stream>``: the host de-duplica
 acknowledges it, and only then is it deleted from the spool. Unacknowledged frames are re-sent.
 
 The frame path has no copy of its own: a frame grabbed into a grab buffer is its own payload (the
-only copy on the way to the wire is Zenoh's, into its ``ZBytes``), its checksum runs on the caller
-while the previous frame is put on the bus by the sender thread (agent/frame_sender.py).
+only copy on the way to the wire is Zenoh's, into its ``ZBytes``). By default its checksum and its put
+both run on the caller (``SEND_QUEUE_FRAMES``; a sender thread is an option, agent/frame_sender.py).
+What a frame costs beyond raw Zenoh's ``tobytes`` + ``put`` is, line by line, in bench/frame_profile.py:
+the CRC-32C (the fastest package installed, agent/codec.py) and ~10 µs of Python (the metadata dict,
+its JSON by orjson, agent/meta_json.py).
 """
 
 from __future__ import annotations
 
-import json
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -20,7 +22,7 @@ import numpy as np
 import structlog
 import zenoh
 
-from agent import codec
+from agent import codec, meta_json
 from agent.bus import Keys
 from agent.capture.spool import Spool
 from agent.drivers.base import FrameSet
@@ -251,7 +253,7 @@ class FramePublisher:
         self._publisher(key).put(
             payload,
             encoding=zenoh.Encoding(meta["encoding"]),
-            attachment=json.dumps(meta, separators=(",", ":"), default=str).encode(),
+            attachment=meta_json.dumps(meta),
         )
 
     def resend_pending(self, run_id: str | None = None, older_than_s: float | None = None) -> int:

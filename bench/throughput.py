@@ -46,7 +46,6 @@ Full step: spool + publish + host decode, raw, against the frame-path baseline.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import random
 import socket
@@ -66,7 +65,7 @@ import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agent import codec  # noqa: E402
+from agent import codec, meta_json  # noqa: E402
 from agent.bus import Keys, recv_timeout, zenoh_config  # noqa: E402
 from agent.capture.spool import Spool  # noqa: E402
 from agent.drivers.base import Frame, FrameSet  # noqa: E402
@@ -118,7 +117,7 @@ def consume_plain(sub, n: int, host: str, result: dict, stop: threading.Event) -
         if host == PLAIN:
             np.frombuffer(payload, np.uint8)
         else:
-            meta = json.loads(sample.attachment.to_bytes())
+            meta = meta_json.loads(sample.attachment.to_bytes())
             if host in (CHECKED, INLINE) and not codec.verify(payload, meta):
                 result["error"] = "checksum mismatch"
                 return
@@ -335,7 +334,7 @@ class FramePathRows:
             for meta, payload in _prepare(publisher, run, SimpleNamespace(index=i), fs):
                 meta = {**meta, "publish_ns": time.time_ns()}
                 key = publisher.keys.frames(meta["camera"], meta["stream"])
-                attachment = json.dumps(meta, separators=(",", ":"), default=str).encode()
+                attachment = meta_json.dumps(meta)
                 shm_put(publisher._publisher(key), payload, attachment)
 
         self.rows[SHM_OURS].send = ours_shm
@@ -523,16 +522,16 @@ def _python_rows(session, grabbed: np.ndarray, payload) -> list[tuple[str, float
         run, step = _run("profile", 10), SimpleNamespace(index=0)
         meta = publisher.build_meta(run, step, fs, "color", grabbed, codec.RAW, {})
         meta["checksum"] = codec.checksum(payload)
-        attachment = json.dumps(meta, separators=(",", ":"), default=str).encode()
+        attachment = meta_json.dumps(meta)
         carried = bytes(payload)
 
         def agent_side() -> None:
             built = publisher.build_meta(run, step, fs, "color", grabbed, codec.RAW, {})
             codec.encode(grabbed, codec.RAW)
-            json.dumps({**built, "publish_ns": 0}, separators=(",", ":"), default=str).encode()
+            meta_json.dumps({**built, "publish_ns": 0})
 
         def host_side() -> None:
-            got = json.loads(attachment)
+            got = meta_json.loads(attachment)
             codec.decode(carried, got["encoding"], got["dtype"], got["shape"])
 
         rows = [

@@ -21,7 +21,6 @@ and that copy goes too (``ZBYTES_EXPORTS_BUFFER``).
 
 from __future__ import annotations
 
-import json
 import threading
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -31,7 +30,7 @@ from typing import Any
 
 import zenoh
 
-from agent import codec
+from agent import codec, meta_json
 from agent.bus import recv_timeout
 from agent.errors import StorageError
 
@@ -91,7 +90,7 @@ class FrameIntake:
         key = str(sample.key_expr)
         if sample.attachment is None:
             raise StorageError(f"frame on {key} has no metadata attachment")
-        meta = json.loads(sample.attachment.to_bytes())
+        meta = meta_json.loads(sample.attachment.to_bytes())
         if not isinstance(meta, dict):
             raise StorageError(f"frame on {key}: its metadata is not a JSON object")
         return IncomingFrame(key, meta, payload_of(sample))

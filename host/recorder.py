@@ -34,7 +34,7 @@ import numpy as np
 import structlog
 import zenoh
 
-from agent import codec
+from agent import codec, meta_json
 from agent.bus import Keys, call, recv_timeout
 from agent.errors import BusError, StorageError
 from agent.fsutil import atomic_write
@@ -175,7 +175,7 @@ class RunWriter:
             # host clock minus the board's, plus the (small) transit time: a board without RTC whose clock
             # is wrong shows here as seconds or hours, frame by frame, where the host can correct it
             line["clock_offset_ns"] = received - meta["publish_ns"]
-        self._append_index((json.dumps(line, separators=(",", ":"), default=str) + "\n").encode())
+        self._append_index(meta_json.dumps(line) + b"\n")
         self.stored.add(fid)
         self._note_plant(meta)
         self.manifest["received_frames"] = len(self.stored)
