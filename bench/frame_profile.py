@@ -295,17 +295,36 @@ def _checksum_candidates() -> list[tuple[str, Callable]]:
 
 # ------------------------------------------------------------------------------------- report
 def print_rows(title: str, rows: list[tuple]) -> None:
+    """The pieces of each side, the rest of its whole function (the whole minus its pieces: calls,
+    locks, and how the passes over the payload evict each other's cache lines, which timing each piece
+    alone on a warm payload leaves out) and what lies beyond raw Zenoh's whole: the checksum, the
+    copy raw Zenoh makes and ours does not, and everything else."""
     print(f"\n{title}")
     print(f"  {'piece (CPU µs per frame, on the thread that runs it)':<56} {'ours':>8} {'raw zenoh':>9}")
     for side in (AGENT, HOST):
         print(f"  {side}")
-        for s, name, ours, raw in rows:
-            if s == side:
+        mine = [r for r in rows if r[0] == side]
+        for _, name, ours, raw in mine:
+            if not name.startswith("WHOLE"):
                 print(f"    {name:<54} {_us(ours):>8} {_us(raw):>9}")
-        wholes = [r for r in rows if r[0] == side and r[1].startswith("WHOLE")]
-        ours = next(r[2] for r in wholes if r[2] is not None)
-        raw = next(r[3] for r in wholes if r[3] is not None)
-        print(f"    {'beyond raw Zenoh (ours - raw, whole functions)':<54} {ours - raw:>8.1f}")
+        whole = next(r[2] for r in mine if r[1].startswith("WHOLE") and r[2] is not None)
+        raw_whole = next(r[3] for r in mine if r[1].startswith("WHOLE") and r[3] is not None)
+        pieces = sum(r[2] for r in mine if r[2] is not None and not r[1].startswith("WHOLE"))
+        check = next(r[2] for r in mine if r[1].startswith(("checksum", "check:")))
+        print(f"    {'the rest of the whole (calls, locks, cache interplay)':<54} {whole - pieces:>8.1f}")
+        for _, name, ours, raw in mine:
+            if name.startswith("WHOLE"):
+                print(f"    {name:<54} {_us(ours):>8} {_us(raw):>9}")
+        saved = sum(r[3] for r in mine if r[2] == 0.0 and r[3] is not None)  # raw Zenoh's, not ours
+        beyond = whole - raw_whole
+        other = beyond - check + saved
+        print(
+            f"    beyond raw Zenoh: {beyond:.1f} = checksum {check:.1f} - raw Zenoh's own copy {saved:.1f}"
+            f" + everything else {other:.1f}"
+        )
+        print(
+            f"SUMMARY {title.split()[-1]} {side} beyond={beyond:.1f} checksum={check:.1f} other={other:.1f}"
+        )
 
 
 def _us(value: float | None) -> str:

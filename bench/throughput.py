@@ -71,6 +71,7 @@ from agent.capture.spool import Spool  # noqa: E402
 from agent.drivers.base import Frame, FrameSet  # noqa: E402
 from agent.publisher import FramePublisher  # noqa: E402
 from bench import thread_cpu  # noqa: E402
+from bench.frame_profile import cpu_us  # noqa: E402
 from bench.machine_load import LoadReport, MachineLoad  # noqa: E402
 
 try:  # the host's receive path (absent before issue 21's worker: the "before" figures inline it)
@@ -471,14 +472,8 @@ def ratio_rows(rates: dict[str, list[float]], baseline: str) -> list[tuple[str, 
 
 # ------------------------------------------------------------------------------------- profile
 def _cpu_ms(run: Callable[[], object], repeat: int = 40, rounds: int = 5) -> float:
-    """Best over ``rounds`` of the mean CPU milliseconds of ``run``."""
-    best = float("inf")
-    for _ in range(rounds):
-        start = time.process_time()
-        for _ in range(repeat):
-            run()
-        best = min(best, (time.process_time() - start) / repeat)
-    return best * 1e3
+    """Best over ``rounds`` of the mean CPU milliseconds of ``run`` on this thread."""
+    return cpu_us(run, repeat, rounds) / 1e3
 
 
 def profile_frame(image: np.ndarray) -> list[tuple[str, str, float]]:
