@@ -17,6 +17,7 @@ from __future__ import annotations
 import importlib
 import math
 import sys
+import time
 from typing import Any
 
 import cv2
@@ -185,20 +186,44 @@ _HEX_DIGITS = {CRC32C: 8, XXH3_64: 16}
 _CRC32C_CHECK = (b"123456789", 0xE3069283)  # the catalogued check value of CRC-32C (iSCSI)
 
 
-def _crc32c_backend() -> tuple[str, Any]:
-    """The fastest CRC-32C package that is installed and gives the catalogued value. Measured on
-    a 2.76 MB frame (bench/frame_profile.py, x86-64 with PCLMULQDQ): crc32c-rs 31 GB/s cache-warm
-    and 28 GB/s from memory (CRC instructions interleaved with carry-less-multiply folding), the
-    ``crc32c`` package 24 and 16 GB/s (CRC instructions alone). Both release the GIL; both are
-    dependencies, crc32c-rs first, ``crc32c`` where crc32c-rs has no wheel or fails its check."""
+def _crc32c_candidates() -> list[tuple[str, Any]]:
+    """(name, function) of each CRC-32C package installed that gives the catalogued check value."""
+    found = []
     for module, name in (("crc32c_rs", "crc32c-rs"), ("crc32c", "crc32c")):
         try:
             fn = importlib.import_module(module).crc32c
             if fn(_CRC32C_CHECK[0]) == _CRC32C_CHECK[1]:
-                return name, fn
+                found.append((name, fn))
         except (ImportError, AttributeError, RuntimeError, TypeError):
             continue
-    raise ImportError("no CRC-32C package: pip install crc32c-rs (or crc32c)")
+    return found
+
+
+def _cpu_ns(fn: Any, data: bytes, rounds: int = 5) -> int:
+    best = None
+    for _ in range(rounds):
+        start = time.thread_time_ns()
+        fn(data)
+        spent = time.thread_time_ns() - start
+        best = spent if best is None else min(best, spent)
+    return best
+
+
+def _crc32c_backend() -> tuple[str, Any]:
+    """The fastest CRC-32C package here, timed at import on 512 KiB (~0.1 ms). Both are dependencies
+    and give the same value; which is faster depends on the processor: crc32c-rs interleaves the CRC
+    instructions with carry-less-multiply folding (x86-64 PCLMULQDQ, ARMv8 PMULL), 31 GB/s cache-warm
+    and 28 from memory on this x86-64 against the ``crc32c`` package's 24 and 16
+    (bench/frame_profile.py), but where its folding needs an extension the processor lacks (ARMv8
+    crypto: absent on a Raspberry Pi 4) it falls back to tables, while ``crc32c`` still uses the CRC
+    instructions alone. crc32c-rs is kept unless the other is 10 % faster, so the choice is stable."""
+    found = _crc32c_candidates()
+    if not found:
+        raise ImportError("no CRC-32C package: pip install crc32c-rs (or crc32c)")
+    probe = bytes(range(256)) * 2048
+    timed = [(_cpu_ns(fn, probe) * (1.0 if i == 0 else 1.1), name, fn) for i, (name, fn) in enumerate(found)]
+    _, name, fn = min(timed, key=lambda t: t[0])
+    return name, fn
 
 
 CRC32C_BACKEND, crc32c_value = _crc32c_backend()

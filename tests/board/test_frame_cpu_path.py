@@ -36,6 +36,34 @@ def test_the_chosen_crc32c_package_passes_its_check_value():
     assert codec.crc32c_value(b"") == 0
 
 
+def test_the_faster_package_is_picked_and_a_missing_one_is_said(monkeypatch):
+    def slow(data):  # a package on a processor where it falls back to tables
+        sum(range(200_000))
+        return codec.crc32c_value(data)
+
+    fast = codec.crc32c_value
+    monkeypatch.setattr(codec, "_crc32c_candidates", lambda: [("crc32c-rs", slow), ("crc32c", fast)])
+    assert codec._crc32c_backend() == ("crc32c", fast)
+    monkeypatch.setattr(codec, "_crc32c_candidates", lambda: [("crc32c-rs", fast), ("crc32c", slow)])
+    assert codec._crc32c_backend() == ("crc32c-rs", fast)
+    monkeypatch.setattr(codec, "_crc32c_candidates", lambda: [("crc32c", fast)])
+    assert codec._crc32c_backend() == ("crc32c", fast)
+    monkeypatch.setattr(codec, "_crc32c_candidates", list)
+    with pytest.raises(ImportError, match="no CRC-32C package"):
+        codec._crc32c_backend()
+
+
+def test_a_package_that_gives_a_wrong_value_is_not_used(monkeypatch):
+    import importlib
+
+    real = importlib.import_module
+    broken = type("Broken", (), {"crc32c": staticmethod(lambda data: 0)})
+    monkeypatch.setattr(
+        importlib, "import_module", lambda name: broken if name == "crc32c_rs" else real(name)
+    )
+    assert [name for name, _ in codec._crc32c_candidates()] == ["crc32c"]
+
+
 def test_both_crc32c_packages_agree_on_every_length_offset_and_buffer_kind():
     import crc32c  # the fallback package (a dependency too)
 
