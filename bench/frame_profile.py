@@ -219,7 +219,6 @@ def host_rows(link: Link, image: np.ndarray, spool: Spool, checksum: str, reps: 
     intake = FrameIntake(workers=0)
     frames = [intake.take(s) for s in samples]
     cycle = _cycler(samples)
-    framecycle = _cycler(frames)
     raw = [f.payload for f in frames]
     rawcycle = _cycler(raw)
     meta = frames[0].meta
@@ -229,7 +228,8 @@ def host_rows(link: Link, image: np.ndarray, spool: Spool, checksum: str, reps: 
         ("take: attachment.to_bytes", lambda: next(cycle).attachment.to_bytes()),
         ("take: metadata JSON parse", lambda: meta_json.loads(attachment)),
         ("take: payload out of Zenoh (to_bytes)", lambda: payload_of(next(cycle))),
-        ("check: verify (checksum + compare)", lambda: next(framecycle).matches()),
+        # on one frame, again and again: cache-warm, as right after its copy out of Zenoh in the product
+        ("check: verify (checksum + compare)", frames[0].matches),
         (
             "decode: raw bytes -> ndarray view",
             lambda: codec.decode(next(rawcycle), meta["encoding"], meta["dtype"], meta["shape"]),
