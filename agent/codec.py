@@ -210,7 +210,7 @@ def _cpu_ns(fn: Any, data: bytes, rounds: int = 5) -> int:
 
 
 def _crc32c_backend() -> tuple[str, Any]:
-    """The fastest CRC-32C package here, timed at import on 512 KiB (~0.1 ms). Both are dependencies
+    """The fastest CRC-32C package here, timed at import on 512 KiB (~0.2 ms). Both are dependencies
     and give the same value; which is faster depends on the processor: crc32c-rs interleaves the CRC
     instructions with carry-less-multiply folding (x86-64 PCLMULQDQ, ARMv8 PMULL), 31 GB/s cache-warm
     and 28 from memory on this x86-64 against the ``crc32c`` package's 24 and 16
