@@ -217,13 +217,16 @@ def _crc32c_backend() -> tuple[str, Any]:
     (bench/frame_profile.py), but where its folding needs an extension the processor lacks (ARMv8
     crypto: absent on a Raspberry Pi 4) it falls back to tables, while ``crc32c`` still uses the CRC
     instructions alone. crc32c-rs is kept unless the other is 10 % faster, so the choice is stable."""
-    found = _crc32c_candidates()
+    return _fastest(_crc32c_candidates(), _cpu_ns)
+
+
+def _fastest(found: list[tuple[str, Any]], cost: Any) -> tuple[str, Any]:
+    """The first of ``found`` unless another costs 10 % less (``cost(fn, probe)``, any unit)."""
     if not found:
         raise ImportError("no CRC-32C package: pip install crc32c-rs (or crc32c)")
     probe = bytes(range(256)) * 2048
-    timed = [(_cpu_ns(fn, probe) * (1.0 if i == 0 else 1.1), name, fn) for i, (name, fn) in enumerate(found)]
-    _, name, fn = min(timed, key=lambda t: t[0])
-    return name, fn
+    timed = [(cost(fn, probe) * (1.0 if i == 0 else 1.1), i) for i, (_, fn) in enumerate(found)]
+    return found[min(timed)[1]]
 
 
 CRC32C_BACKEND, crc32c_value = _crc32c_backend()

@@ -36,21 +36,24 @@ def test_the_chosen_crc32c_package_passes_its_check_value():
     assert codec.crc32c_value(b"") == 0
 
 
-def test_the_faster_package_is_picked_and_a_missing_one_is_said(monkeypatch):
-    def slow(data):  # a package on a processor where it falls back to tables
-        sum(range(200_000))
-        return codec.crc32c_value(data)
+def test_the_faster_package_is_kept_unless_the_other_is_ten_percent_faster():
+    def rs(data):
+        return 0
 
-    fast = codec.crc32c_value
-    monkeypatch.setattr(codec, "_crc32c_candidates", lambda: [("crc32c-rs", slow), ("crc32c", fast)])
-    assert codec._crc32c_backend() == ("crc32c", fast)
-    monkeypatch.setattr(codec, "_crc32c_candidates", lambda: [("crc32c-rs", fast), ("crc32c", slow)])
-    assert codec._crc32c_backend() == ("crc32c-rs", fast)
-    monkeypatch.setattr(codec, "_crc32c_candidates", lambda: [("crc32c", fast)])
-    assert codec._crc32c_backend() == ("crc32c", fast)
-    monkeypatch.setattr(codec, "_crc32c_candidates", list)
+    def ic(data):
+        return 0
+
+    found = [("crc32c-rs", rs), ("crc32c", ic)]
+
+    def costs(rs_cost, ic_cost):  # what timing each would give (no clock in this test)
+        return lambda fn, probe: {rs: rs_cost, ic: ic_cost}[fn]
+
+    assert codec._fastest(found, costs(100, 50)) == ("crc32c", ic)  # crc32c-rs on tables (no PMULL)
+    assert codec._fastest(found, costs(100, 95)) == ("crc32c-rs", rs)  # within 10 %: stays put
+    assert codec._fastest(found, costs(77, 100)) == ("crc32c-rs", rs)
+    assert codec._fastest(found[1:], costs(1, 100)) == ("crc32c", ic)
     with pytest.raises(ImportError, match="no CRC-32C package"):
-        codec._crc32c_backend()
+        codec._fastest([], costs(1, 1))
 
 
 def test_a_package_that_gives_a_wrong_value_is_not_used(monkeypatch):
