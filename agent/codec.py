@@ -14,10 +14,12 @@
 
 from __future__ import annotations
 
+import importlib
 import math
 import sys
+import time
+from typing import Any
 
-import crc32c
 import cv2
 import numpy as np
 import xxhash
@@ -181,6 +183,53 @@ CRC32C = "crc32c"
 XXH3_64 = "xxh3_64"
 CHECKSUM_ALGORITHMS = (CRC32C, XXH3_64)
 _HEX_DIGITS = {CRC32C: 8, XXH3_64: 16}
+_CRC32C_CHECK = (b"123456789", 0xE3069283)  # the catalogued check value of CRC-32C (iSCSI)
+
+
+def _crc32c_candidates() -> list[tuple[str, Any]]:
+    """(name, function) of each CRC-32C package installed that gives the catalogued check value."""
+    found = []
+    for module, name in (("crc32c_rs", "crc32c-rs"), ("crc32c", "crc32c")):
+        try:
+            fn = importlib.import_module(module).crc32c
+            if fn(_CRC32C_CHECK[0]) == _CRC32C_CHECK[1]:
+                found.append((name, fn))
+        except (ImportError, AttributeError, RuntimeError, TypeError):
+            continue
+    return found
+
+
+def _cpu_ns(fn: Any, data: bytes, rounds: int = 5) -> int:
+    best = None
+    for _ in range(rounds):
+        start = time.thread_time_ns()
+        fn(data)
+        spent = time.thread_time_ns() - start
+        best = spent if best is None else min(best, spent)
+    return best
+
+
+def _crc32c_backend() -> tuple[str, Any]:
+    """The fastest CRC-32C package here, timed at import on 512 KiB (~0.2 ms). Both are dependencies
+    and give the same value; which is faster depends on the processor: crc32c-rs interleaves the CRC
+    instructions with carry-less-multiply folding (x86-64 PCLMULQDQ, ARMv8 PMULL), 31 GB/s cache-warm
+    and 28 from memory on this x86-64 against the ``crc32c`` package's 24 and 16
+    (bench/frame_profile.py), but where its folding needs an extension the processor lacks (ARMv8
+    crypto: absent on a Raspberry Pi 4) it falls back to tables, while ``crc32c`` still uses the CRC
+    instructions alone. crc32c-rs is kept unless the other is 10 % faster, so the choice is stable."""
+    return _fastest(_crc32c_candidates(), _cpu_ns)
+
+
+def _fastest(found: list[tuple[str, Any]], cost: Any) -> tuple[str, Any]:
+    """The first of ``found`` unless another costs 10 % less (``cost(fn, probe)``, any unit)."""
+    if not found:
+        raise ImportError("no CRC-32C package: pip install crc32c-rs (or crc32c)")
+    probe = bytes(range(256)) * 2048
+    timed = [(cost(fn, probe) * (1.0 if i == 0 else 1.1), i) for i, (_, fn) in enumerate(found)]
+    return found[min(timed)[1]]
+
+
+CRC32C_BACKEND, crc32c_value = _crc32c_backend()
 
 
 def checksum(payload: bytes | bytearray | memoryview, algorithm: str = CRC32C) -> str:
@@ -188,13 +237,13 @@ def checksum(payload: bytes | bytearray | memoryview, algorithm: str = CRC32C) -
     files and corrupted copies.
 
     - ``crc32c`` (8 digits, the default and what a frame without ``checksum_algorithm`` carries):
-      CRC-32C (Castagnoli), computed in hardware (SSE4.2, ARMv8), ~0.12 ms for a 2.8 MB frame; a
-      pure-Python version is in the protocol page, so a consumer needs no package for it.
+      CRC-32C (Castagnoli), in hardware (SSE4.2 + PCLMULQDQ, ARMv8 CRC), ~0.09 ms for a 2.8 MB
+      frame (``CRC32C_BACKEND``); a pure-Python version is in the protocol page, so a consumer
+      needs no package for it.
     - ``xxh3_64`` (16 digits): XXH3 64-bit, seed 0, canonical (big-endian) form; ~0.06 ms for the
-      same frame (SIMD, memory speed). Half the CPU of CRC-32C on each side of a raw frame link
-      (bench/throughput.py); needs the ``xxhash`` package to verify."""
+      same frame (SIMD, memory speed); needs the ``xxhash`` package to verify."""
     if algorithm == CRC32C:
-        return f"{crc32c.crc32c(payload):08x}"
+        return f"{crc32c_value(payload):08x}"
     if algorithm == XXH3_64:
         return f"{xxhash.xxh3_64_intdigest(payload):016x}"
     raise StorageError(f"unknown checksum algorithm {algorithm!r} (known: {', '.join(CHECKSUM_ALGORITHMS)})")
