@@ -67,7 +67,7 @@ from host.turntable_checks import (
 )
 from host.turntable_masks import learnt_object_masks
 from host.turntable_plant_checks import check_sparse_outside_hull
-from host.turntable_poseless import fit_table, make_metric, refine_rig
+from host.turntable_poseless import drop_refuted_points, fit_table, make_metric, refine_rig
 from host.turntable_sim import write_simulated_run
 from host.turntable_width import WidthOptions
 
@@ -317,6 +317,7 @@ def _masks_on_final_poses(views, scene_masks, sfm, kind: str, posed: bool):
     if not posed and sfm.turntable_rig.source in ("matches", "tracks"):  # not a complete free sweep
         refine_rig(sfm, views, scene_masks)
         table = fit_table(sfm, views, scene_masks)
+        drop_refuted_points(sfm, views, scene_masks)  # wrong matches the images refute
     masks, report = _object_masks(views, scene_masks, sfm, kind, posed, table)
     if table is not None:
         report.table_fit = table.fit_summary

@@ -21,10 +21,16 @@ from host.scale import (
     turntable_axis_from_centres,
 )
 from host.sfm import camera_centre, turntable_cam_from_table
-from host.turntable_masks import TYPICAL_CAMERA_DISTANCE_M, TableTop, find_table
+from host.turntable_masks import (
+    TYPICAL_CAMERA_DISTANCE_M,
+    TableTop,
+    find_table,
+    light_box_pixels,
+    refuted_points,
+)
 from host.turntable_table import fit_rim, fit_table_with_rig, static_region
 
-__all__ = ["fit_table", "make_metric", "refine_rig"]
+__all__ = ["drop_refuted_points", "fit_table", "make_metric", "refine_rig"]
 
 log = structlog.get_logger()
 
@@ -150,6 +156,43 @@ def _fit_lower_table(sfm, static: np.ndarray, matrix: np.ndarray, edges):
     return min(
         fits, key=lambda fit: (_share_below(sfm.points, fit, rig) > MAX_POINTS_BELOW_TABLE, -fit.support)
     )
+
+
+# A pose-less sweep's sparse points are triangulated on the rig from its own matches, wrong ones too
+# (a weak plant's round outlines match along themselves): on varied seeds 3004-3023 36-55 % of them
+# project onto the empty light box where the scale came right (3009, scale +25 %: 86 %). The rig's
+# Cauchy fit stands on the rest; when the images refute more than this share, too few are left
+MAX_POSELESS_REFUTED_SHARE = 0.7
+
+
+def drop_refuted_points(sfm, views, scene_masks) -> dict:
+    """Pose-less runs, once the rig is final: the sparse points the images refute (on the empty light
+    box in two or more views, host.turntable_masks.refuted_points: wrong matches that fitted their own
+    two rays) leave the model, so they bound, seed and level nothing. Their count goes to the model's
+    notes, and to its quality when they were most of the points. Returns the figures."""
+    poses = {v.name: sfm.cam_from_world[v.name] for v in views if v.name in sfm.cam_from_world}
+    images = {v.name: v.image for v in views}
+    backdrops = {n: light_box_pixels(images[n], scene_masks[n]) for n in poses}
+    refuted = refuted_points(sfm.points, backdrops, poses, sfm.intrinsics.matrix)
+    total = len(refuted)
+    share = float(refuted.mean()) if total else 0.0
+    figures = {"refuted_points": int(refuted.sum()), "sparse_points": total, "refuted_share": round(share, 4)}
+    if total:
+        sfm.points = sfm.points[~refuted]
+        if len(sfm.colors) == total:
+            sfm.colors = sfm.colors[~refuted]
+    sfm.notes.append(
+        f"pose-less: {figures['refuted_points']} of {total} sparse points ({share:.0%}) project onto the "
+        f"empty light box in 2 or more views (wrong matches): dropped"
+    )
+    if share > MAX_POSELESS_REFUTED_SHARE:
+        sfm.quality.append(
+            f"mapping: {share:.0%} of the sparse points ({figures['refuted_points']} of {total}) project "
+            f"onto the empty light box in 2 or more views (> {MAX_POSELESS_REFUTED_SHARE:.0%}): the rig "
+            f"rests on matches the images mostly refute (or the scene mask took the object for the light box)"
+        )
+    log.info("pose-less sparse points refuted by the light box dropped", **figures)
+    return figures
 
 
 def make_metric(

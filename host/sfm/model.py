@@ -162,6 +162,10 @@ class SfmResult:
     stage_cpu_seconds: dict[str, float] = field(default_factory=dict)
     # runs without a camera pose: the camera's pose relative to the table found from the matches
     turntable_rig: object | None = None
+    # pose-less sweeps rebuilt on the rig: the figures of its adjustment on the tracks (host.sfm.rig_adjust)
+    rig_adjustment: dict = field(default_factory=dict)
+    # what was done that is no problem in itself (a pose-less sweep rebuilt on its rig, as designed)
+    notes: list[str] = field(default_factory=list)
 
     @property
     def registered_names(self) -> list[str]:
@@ -176,6 +180,7 @@ class SfmResult:
             "mean_reprojection_px": round(self.mean_reprojection_px, 4),
             "mean_track_length": round(self.mean_track_length, 3),
             "quality": list(self.quality),
+            "notes": list(self.notes),
             "stage_seconds": {k: round(v, 3) for k, v in self.stage_seconds.items()},
             "stage_cpu_seconds": {k: round(v, 3) for k, v in self.stage_cpu_seconds.items()},
         }
@@ -187,6 +192,8 @@ class SfmResult:
                 "nominal_distance": self.turntable_rig.distance,
                 "source": self.turntable_rig.source,
             }
+        if self.rig_adjustment:
+            out["rig_adjustment"] = dict(self.rig_adjustment)
         if self.alignment is not None:
             out["prior_alignment"] = {
                 "scale": self.alignment.scale,

@@ -35,7 +35,7 @@ from host.sfm.colmap import (
 from host.sfm.geometry import camera_centre, similarity_fit, turntable_cam_from_table
 from host.sfm.known_poses import drop_poorly_fitting_points, known_pose_model, prior_model
 from host.sfm.model import Intrinsics, SfmOptions, SfmResult, Similarity
-from host.sfm.rig_adjust import model_on_adjusted_rig
+from host.sfm.rig_adjust import model_on_adjusted_rig, rig_adjustment_problems
 
 log = structlog.get_logger()
 
@@ -121,6 +121,8 @@ def run_sfm(
             state.times,
         )
         result.turntable_rig = state.rig
+        result.rig_adjustment = state.rig_adjustment
+        result.notes = state.notes
         result.stage_cpu_seconds = state.cpu_times
         return result
     finally:
@@ -144,6 +146,7 @@ class _Run:
     times: dict[str, float] = field(default_factory=dict)
     cpu_times: dict[str, float] = field(default_factory=dict)
     quality: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
     features: dict[str, int] = field(default_factory=dict)
     mode: str = ""
     rig: Any = None
@@ -340,10 +343,14 @@ def _rebuild_from_priors(state: _Run, free_problem: str) -> pycolmap.Reconstruct
             f"points off by > {state.options.known_pose_max_point_error_px} px): wrong intrinsics, "
             f"camera pose or table angles"
         )
-    state.quality.append(
-        f"mapping: free SfM rejected ({free_problem}); points triangulated with the "
-        f"cameras at their pose priors"
-    )
+    rebuilt = f"mapping: free SfM rejected ({free_problem}); points triangulated with the cameras at their pose priors"
+    if (
+        state.rig_adjustment
+    ):  # pose-less: the rig adjusted on the tracks is the designed path, its figures judge it
+        state.notes.append(rebuilt.replace("their pose priors", "the rig adjusted on the tracks"))
+        state.quality += rig_adjustment_problems(state.rig_adjustment, state.options)
+    else:  # posed: the cameras were held where the plan put them, the views did not confirm it
+        state.quality.append(rebuilt)
     return model
 
 

@@ -25,7 +25,7 @@ import structlog
 
 from host.sfm.geometry import turntable_cam_from_table
 
-__all__ = ["RigTracks", "adjust_rig", "rig_tracks"]
+__all__ = ["RigTracks", "adjust_rig", "rig_adjustment_problems", "rig_tracks"]
 
 log = structlog.get_logger()
 
@@ -237,3 +237,27 @@ def model_on_adjusted_rig(rig, triangulate, angles_deg: Mapping[str, float], rou
         if last["axis_change_deg"] < 0.01:
             break
     return rig, model, figures
+
+
+# A rig the tracks support leaves most of their observations within 2 px (wrong matches, which stay
+# off, are the rest); a rig they do not leaves most of them off, or the inliers spread to the 2 px cut
+MIN_TRACK_SHARE_WITHIN_2PX = 0.5
+MAX_TRACK_INLIER_RMS_PX = 0.9
+
+
+def rig_adjustment_problems(figures: Mapping[str, float], options=None) -> list[str]:
+    """The quality lines of a pose-less model rebuilt on its rig adjusted on the tracks: none when the
+    tracks support the rig (``figures`` from ``adjust_rig``)."""
+    problems = []
+    share, rms = figures.get("within_2px_after", 0.0), figures.get("rms_after_px", math.inf)
+    if share < MIN_TRACK_SHARE_WITHIN_2PX:
+        problems.append(
+            f"mapping: only {share:.0%} of the tracks' observations lie within 2 px of the rig adjusted "
+            f"on them (< {MIN_TRACK_SHARE_WITHIN_2PX:.0%}): the rig is weakly supported by the matches"
+        )
+    if rms > MAX_TRACK_INLIER_RMS_PX:
+        problems.append(
+            f"mapping: the tracks' inliers are {rms:.2f} px rms off the rig adjusted on them "
+            f"(> {MAX_TRACK_INLIER_RMS_PX} px): the rig fits them loosely"
+        )
+    return problems

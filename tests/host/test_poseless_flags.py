@@ -1,0 +1,107 @@
+"""The flags of a pose-less turntable run judged on evidence: the rig adjusted on the tracks
+(host.sfm.rig_adjust.rig_adjustment_problems) and the sparse points the images refute
+(host.turntable_poseless.drop_refuted_points), in place of notes that fired on every run."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+
+from host.sfm import turntable_cam_from_table
+from host.sfm.rig_adjust import (
+    MAX_TRACK_INLIER_RMS_PX,
+    MIN_TRACK_SHARE_WITHIN_2PX,
+    rig_adjustment_problems,
+)
+from host.turntable_masks import project
+from host.turntable_poseless import MAX_POSELESS_REFUTED_SHARE, drop_refuted_points
+from tests.host.test_turntable_table import MATRIX, TRUE, _rig
+
+SHAPE = (360, 640)
+LIGHT_BOX = (235, 235, 230)
+OBJECT = (60, 120, 40)
+
+
+def test_a_rig_the_tracks_support_raises_nothing():
+    figures = {"within_2px_after": 0.8, "rms_after_px": 0.5}
+    assert rig_adjustment_problems(figures) == []
+
+
+def test_a_rig_most_tracks_miss_or_fit_loosely_is_flagged_with_its_figures():
+    weak = rig_adjustment_problems(
+        {"within_2px_after": MIN_TRACK_SHARE_WITHIN_2PX - 0.1, "rms_after_px": 0.5}
+    )
+    assert len(weak) == 1 and "40%" in weak[0] and "weakly supported" in weak[0]
+    loose = rig_adjustment_problems({"within_2px_after": 0.8, "rms_after_px": MAX_TRACK_INLIER_RMS_PX + 0.3})
+    assert len(loose) == 1 and "1.20 px" in loose[0]
+    assert len(rig_adjustment_problems({})) == 2  # no figures: no evidence, both flagged
+
+
+def _views_and_points(wrong: int, right: int = 60, seed: int = 1):
+    """Views of a rig with the object a green column on the axis (its outline the scene mask), the
+    rest the light box; ``right`` points inside the column, ``wrong`` ones beside it (off the object
+    in every view, as a wrong match that fitted only its own two rays)."""
+    rng = np.random.default_rng(seed)
+    rig = _rig(TRUE)
+    z = -0.2
+    on_object = np.column_stack([rng.uniform(-0.02, 0.02, (right, 2)), rng.uniform(z, z + 0.1, right)])
+    beside = np.column_stack(
+        [rng.uniform(0.12, 0.16, wrong), np.zeros(wrong), rng.uniform(z, z + 0.1, wrong)]
+    )
+    column = np.array(
+        [
+            [r * np.cos(a), r * np.sin(a), h]
+            for a in np.linspace(0, 2 * np.pi, 48)
+            for r in (0.03,)
+            for h in (z, z + 0.12)
+        ]
+    )
+    views, masks, poses = [], {}, {}
+    for k in range(8):
+        name, angle = f"v{k}", 45.0 * k
+        pose = turntable_cam_from_table(rig.cam_from_table_at_zero, angle)
+        uv, _ = project(column, pose, MATRIX)
+        hull = cv2_hull(uv)
+        image = np.empty((*SHAPE, 3), np.uint8)
+        image[:] = LIGHT_BOX
+        image[hull] = OBJECT
+        views.append(SimpleNamespace(name=name, image=image, angle_deg=angle))
+        masks[name], poses[name] = hull, pose
+    points = np.vstack([on_object, beside])
+    sfm = SimpleNamespace(
+        points=points,
+        colors=np.zeros((len(points), 3), np.uint8),
+        cam_from_world=poses,
+        intrinsics=SimpleNamespace(matrix=MATRIX),
+        notes=[],
+        quality=[],
+    )
+    return sfm, views, masks
+
+
+def cv2_hull(uv: np.ndarray) -> np.ndarray:
+    import cv2
+
+    mask = np.zeros(SHAPE, np.uint8)
+    cv2.fillConvexPoly(mask, cv2.convexHull(np.round(uv).astype(np.int32)), 1)
+    return mask > 0
+
+
+def test_points_the_light_box_refutes_leave_the_model_and_are_counted():
+    sfm, views, masks = _views_and_points(wrong=40)
+    kept_before = sfm.points[:60].copy()
+    figures = drop_refuted_points(sfm, views, masks)
+    assert figures["refuted_points"] == 40 and figures["sparse_points"] == 100
+    np.testing.assert_array_equal(sfm.points, kept_before)
+    assert len(sfm.colors) == 60
+    assert "40 of 100 sparse points (40%)" in sfm.notes[0] and "dropped" in sfm.notes[0]
+    assert sfm.quality == []  # below the pose-less limit: the rig stands on the rest
+
+
+def test_a_model_the_light_box_mostly_refutes_is_flagged():
+    sfm, views, masks = _views_and_points(wrong=200, right=40)
+    figures = drop_refuted_points(sfm, views, masks)
+    assert figures["refuted_share"] > MAX_POSELESS_REFUTED_SHARE
+    assert len(sfm.quality) == 1 and "mostly refute" in sfm.quality[0] and "83%" in sfm.quality[0]
+    assert len(sfm.points) == 40
