@@ -191,6 +191,7 @@ def drop_refuted_points(sfm, views, scene_masks) -> dict:
             f"onto the empty light box in 2 or more views (> {MAX_POSELESS_REFUTED_SHARE:.0%}): the rig "
             f"rests on matches the images mostly refute (or the scene mask took the object for the light box)"
         )
+    sfm.refuted_dropped = figures
     log.info("pose-less sparse points refuted by the light box dropped", **figures)
     return figures
 

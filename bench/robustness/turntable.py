@@ -162,13 +162,30 @@ def _poseless_rows(seed: int, out: Path, views: int, scale: float) -> list[dict]
         distance = summary["scale"]["scale"] * summary["sfm"]["turntable_rig"]["nominal_distance"]
     traits = (summary or {}).get("traits", {})
     return [
-        _row(seed, "pose-less scale", distance, true_distance, GOALS["scale_rel"], flagged, reason, True),
+        _row(seed, "pose-less scale", distance, true_distance, GOALS["scale_rel"], flagged, reason, True)
+        | _poseless_figures(summary),
         _row(seed, "pose-less height above table", traits.get("height_above_turntable_m"),
              truth["plant"]["height_above_turntable_m"], GOALS["height_m"], flagged, reason),
         _row(seed, "pose-less height above rim", traits.get("height_above_rim_m"),
              truth["plant"]["height_above_rim_m"], GOALS["height_m"],
              flagged or "height_above_rim_m" not in traits, reason),
     ]  # fmt: skip
+
+
+def _poseless_figures(summary: dict | None) -> dict:
+    """The evidence the pose-less scale is judged on, for the row: the pot prior's spread (rim diameter
+    against height), the rig's support on the tracks and the share of sparse points the light box
+    refuted (host.turntable_poseless, host.sfm.rig_adjust)."""
+    if not summary or "scale" not in summary:
+        return {}
+    sfm = summary["sfm"]
+    adjusted, dropped = sfm.get("rig_adjustment", {}), sfm.get("refuted_dropped", {})
+    return {
+        "scale_spread": summary["scale"]["relative_spread"],
+        "rig_within_2px": adjusted.get("within_2px_after"),
+        "rig_rms_px": adjusted.get("rms_after_px"),
+        "refuted_share": dropped.get("refuted_share"),
+    }
 
 
 ROWS = {"tuber": _tuber_rows, "plant_posed": _plant_rows, "plant_poseless": _poseless_rows}

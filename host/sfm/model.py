@@ -119,6 +119,9 @@ class SfmOptions:
     max_focal_disagreement: float = 0.25
     min_features_per_image: int = 100  # images with fewer are flagged (blur, empty mask)
     min_points: int = 50
+    # a pose-less sweep rebuilt on its rig adjusted on the tracks: three unknowns for all the poses, so
+    # fewer points still fix it; down to this many the model is kept and flagged, not refused
+    min_points_on_rig: int = 25
 
 
 @dataclass
@@ -166,6 +169,8 @@ class SfmResult:
     rig_adjustment: dict = field(default_factory=dict)
     # what was done that is no problem in itself (a pose-less sweep rebuilt on its rig, as designed)
     notes: list[str] = field(default_factory=list)
+    # pose-less runs: the sparse points the empty light box refutes, dropped (host.turntable_poseless)
+    refuted_dropped: dict = field(default_factory=dict)
 
     @property
     def registered_names(self) -> list[str]:
@@ -194,6 +199,8 @@ class SfmResult:
             }
         if self.rig_adjustment:
             out["rig_adjustment"] = dict(self.rig_adjustment)
+        if self.refuted_dropped:
+            out["refuted_dropped"] = dict(self.refuted_dropped)
         if self.alignment is not None:
             out["prior_alignment"] = {
                 "scale": self.alignment.scale,

@@ -395,8 +395,14 @@ def _check_registration(state: _Run) -> None:
             f"mapping: mean reprojection error {reprojection:.2f} px > "
             f"{options.max_mean_reprojection_px} px (wrong intrinsics?)"
         )
-    if model.num_points3D() < options.min_points:
-        raise ReconstructionError(f"sfm/mapping: only {model.num_points3D()} 3D points triangulated")
+    points = model.num_points3D()
+    if points < options.min_points and state.rig_adjustment and points >= options.min_points_on_rig:
+        state.quality.append(
+            f"mapping: only {points} 3D points triangulated (< {options.min_points}): the rig adjusted on "
+            f"their tracks holds the poses, but they bound and seed the object's masks thinly"
+        )
+    elif points < options.min_points:
+        raise ReconstructionError(f"sfm/mapping: only {points} 3D points triangulated")
 
 
 def _stage_alignment(state: _Run) -> None:

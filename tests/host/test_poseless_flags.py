@@ -105,3 +105,50 @@ def test_a_model_the_light_box_mostly_refutes_is_flagged():
     assert figures["refuted_share"] > MAX_POSELESS_REFUTED_SHARE
     assert len(sfm.quality) == 1 and "mostly refute" in sfm.quality[0] and "83%" in sfm.quality[0]
     assert len(sfm.points) == 40
+
+
+class _FakeModel:
+    """The few calls ``_check_registration`` makes of a pycolmap model."""
+
+    def __init__(self, names: list[str], points: int):
+        self.images = {i: SimpleNamespace(name=n) for i, n in enumerate(names)}
+        self._points = points
+
+    def reg_image_ids(self):
+        return list(self.images)
+
+    def num_points3D(self):
+        return self._points
+
+    def compute_mean_reprojection_error(self):
+        return 0.6
+
+
+def _registration_state(points: int, on_rig: bool):
+    from host.sfm import SfmOptions
+
+    names = [f"v{k}" for k in range(24)]
+    return SimpleNamespace(
+        model=_FakeModel(names, points),
+        names=names,
+        mode="angles",
+        options=SfmOptions(),
+        log=SimpleNamespace(info=lambda *a, **k: None),
+        quality=[],
+        rig_adjustment={"within_2px_after": 0.9, "rms_after_px": 0.5} if on_rig else {},
+    )
+
+
+def test_a_pose_less_model_on_its_adjusted_rig_with_few_points_is_kept_and_flagged():
+    import pytest
+
+    from agent.errors import ReconstructionError
+    from host.sfm.pipeline import _check_registration
+
+    state = _registration_state(47, on_rig=True)
+    _check_registration(state)
+    assert len(state.quality) == 1 and "only 47 3D points" in state.quality[0]
+    with pytest.raises(ReconstructionError, match="only 47 3D points"):
+        _check_registration(_registration_state(47, on_rig=False))  # posed: as before
+    with pytest.raises(ReconstructionError, match="only 20 3D points"):
+        _check_registration(_registration_state(20, on_rig=True))
