@@ -332,6 +332,12 @@ def _scale_from_pot_on_table(sfm, object_masks, scene_masks, table: TableTop, op
     return estimate, table.z, metric
 
 
+# the rim circle's two figures (diameter, height above the fitted table) this far apart: no rim of
+# a pot on the axis (seeds 3009 and fresh 3028, pots 15 and 23 mm off the axis: 45 % and 78 % apart,
+# scales +25 % and +52 %, flagged; where the scale came right the two agree within 0.4 %)
+MAX_RIM_SPREAD = 0.1
+
+
 def _scale_from_rim(sfm, scene_masks, table: TableTop, options):
     """(scale estimate, table height, rim in metres) from the pot's rim circle fitted on the static
     outline over the table fitted with the rig: the scale from the rim's diameter, its spread the
@@ -344,9 +350,16 @@ def _scale_from_rim(sfm, scene_masks, table: TableTop, options):
         raise ReconstructionError("scale/pot: no round rim above the table follows the static outline")
     by_diameter = prior.pot_diameter_m / (2 * rim.radius)
     by_height = prior.pot_height_m / max(rim.z - table.z, 1e-9)
+    spread = abs(by_diameter / by_height - 1.0)
+    if spread > MAX_RIM_SPREAD:
+        raise ReconstructionError(
+            f"scale/pot: the pot is not in the hull and the rim circle on the static outline is no pot's "
+            f"rim: its diameter and its height above the table give scales {spread:.0%} apart "
+            f"(> {MAX_RIM_SPREAD:.0%}; that circle needs the pot on the axis)"
+        )
     estimate = ScaleEstimate(
         by_diameter,
-        abs(by_diameter / by_height - 1.0),
+        spread,
         "pot_prior",
         1,
         {"by_diameter": by_diameter, "by_height": by_height, "rim": rim.summary(), "table_z_model": table.z},

@@ -348,7 +348,7 @@ def _rebuild_from_priors(state: _Run, free_problem: str) -> pycolmap.Reconstruct
         state.rig_adjustment
     ):  # pose-less: the rig adjusted on the tracks is the designed path, its figures judge it
         state.notes.append(rebuilt.replace("their pose priors", "the rig adjusted on the tracks"))
-        state.quality += rig_adjustment_problems(state.rig_adjustment, state.options)
+        state.quality += rig_adjustment_problems(state.rig_adjustment)
     else:  # posed: the cameras were held where the plan put them, the views did not confirm it
         state.quality.append(rebuilt)
     return model

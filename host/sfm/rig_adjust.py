@@ -245,7 +245,7 @@ MIN_TRACK_SHARE_WITHIN_2PX = 0.5
 MAX_TRACK_INLIER_RMS_PX = 0.9
 
 
-def rig_adjustment_problems(figures: Mapping[str, float], options=None) -> list[str]:
+def rig_adjustment_problems(figures: Mapping[str, float]) -> list[str]:
     """The quality lines of a pose-less model rebuilt on its rig adjusted on the tracks: none when the
     tracks support the rig (``figures`` from ``adjust_rig``)."""
     problems = []

@@ -152,3 +152,35 @@ def test_a_pose_less_model_on_its_adjusted_rig_with_few_points_is_kept_and_flagg
         _check_registration(_registration_state(47, on_rig=False))  # posed: as before
     with pytest.raises(ReconstructionError, match="only 20 3D points"):
         _check_registration(_registration_state(20, on_rig=True))
+
+
+def _rim_run(rim_z: float, radius: float):
+    """(sfm, scene masks, table, options) for ``_scale_from_rim`` with the rim fit given."""
+    from host.scale import ScalePrior
+    from host.turntable import TurntableOptions
+    from host.turntable_masks import TableTop
+    from host.turntable_table import RimFit
+
+    sfm = SimpleNamespace(
+        cam_from_world={"v0": np.eye(4)}, turntable_rig=None, intrinsics=SimpleNamespace(matrix=MATRIX)
+    )
+    table = TableTop(-0.3, 0.12, 1.0)
+    options = TurntableOptions(scale_prior=ScalePrior(pot_diameter_m=0.12, pot_height_m=0.1))
+    return sfm, {"v0": np.ones(SHAPE, bool)}, table, options, RimFit(rim_z, radius, 0.8, 0.4)
+
+
+def test_a_rim_circle_whose_height_and_diameter_disagree_is_refused(monkeypatch):
+    import pytest
+
+    import host.turntable_poseless as poseless
+    from agent.errors import ReconstructionError
+
+    # a pot 0.12 m wide, 0.1 m high at 1.25 model units a metre: rim 0.075 wide, 0.0625 above the table
+    sfm, masks, table, options, rim = _rim_run(-0.3 + 0.0625, 0.0375 * 1.005)
+    monkeypatch.setattr(poseless, "fit_rim", lambda *a, **k: rim)
+    estimate, _, pot = poseless._scale_from_rim(sfm, masks, table, options)
+    assert estimate.spread < 0.01 and pot.top_diameter == pytest.approx(0.12)
+    sfm, masks, table, options, wrong = _rim_run(-0.3 + 0.0625, 0.0375 * 0.7)  # another circle
+    monkeypatch.setattr(poseless, "fit_rim", lambda *a, **k: wrong)
+    with pytest.raises(ReconstructionError, match="no pot's rim"):
+        poseless._scale_from_rim(sfm, masks, table, options)
