@@ -21,10 +21,16 @@ from host.scale import (
     turntable_axis_from_centres,
 )
 from host.sfm import camera_centre, turntable_cam_from_table
-from host.turntable_masks import TYPICAL_CAMERA_DISTANCE_M, TableTop, find_table
+from host.turntable_masks import (
+    TYPICAL_CAMERA_DISTANCE_M,
+    TableTop,
+    find_table,
+    light_box_pixels,
+    refuted_points,
+)
 from host.turntable_table import fit_rim, fit_table_with_rig, static_region
 
-__all__ = ["fit_table", "make_metric", "refine_rig"]
+__all__ = ["drop_refuted_points", "fit_table", "make_metric", "refine_rig"]
 
 log = structlog.get_logger()
 
@@ -150,6 +156,44 @@ def _fit_lower_table(sfm, static: np.ndarray, matrix: np.ndarray, edges):
     return min(
         fits, key=lambda fit: (_share_below(sfm.points, fit, rig) > MAX_POINTS_BELOW_TABLE, -fit.support)
     )
+
+
+# A pose-less sweep's sparse points are triangulated on the rig from its own matches, wrong ones too
+# (a weak plant's round outlines match along themselves): on varied seeds 3004-3023 36-55 % of them
+# project onto the empty light box where the scale came right (3009, scale +25 %: 86 %). The rig's
+# Cauchy fit stands on the rest; when the images refute more than this share, too few are left
+MAX_POSELESS_REFUTED_SHARE = 0.7
+
+
+def drop_refuted_points(sfm, views, scene_masks) -> dict:
+    """Pose-less runs, once the rig is final: the sparse points the images refute (on the empty light
+    box in two or more views, host.turntable_masks.refuted_points: wrong matches that fitted their own
+    two rays) leave the model, so they bound, seed and level nothing. Their count goes to the model's
+    notes, and to its quality when they were most of the points. Returns the figures."""
+    poses = {v.name: sfm.cam_from_world[v.name] for v in views if v.name in sfm.cam_from_world}
+    images = {v.name: v.image for v in views}
+    backdrops = {n: light_box_pixels(images[n], scene_masks[n]) for n in poses}
+    refuted = refuted_points(sfm.points, backdrops, poses, sfm.intrinsics.matrix)
+    total = len(refuted)
+    share = float(refuted.mean()) if total else 0.0
+    figures = {"refuted_points": int(refuted.sum()), "sparse_points": total, "refuted_share": round(share, 4)}
+    if total:
+        sfm.points = sfm.points[~refuted]
+        if len(sfm.colors) == total:
+            sfm.colors = sfm.colors[~refuted]
+    sfm.notes.append(
+        f"pose-less: {figures['refuted_points']} of {total} sparse points ({share:.0%}) project onto the "
+        f"empty light box in 2 or more views (wrong matches): dropped"
+    )
+    if share > MAX_POSELESS_REFUTED_SHARE:
+        sfm.quality.append(
+            f"mapping: {share:.0%} of the sparse points ({figures['refuted_points']} of {total}) project "
+            f"onto the empty light box in 2 or more views (> {MAX_POSELESS_REFUTED_SHARE:.0%}): the rig "
+            f"rests on matches the images mostly refute (or the scene mask took the object for the light box)"
+        )
+    sfm.refuted_dropped = figures
+    log.info("pose-less sparse points refuted by the light box dropped", **figures)
+    return figures
 
 
 def make_metric(
@@ -288,6 +332,12 @@ def _scale_from_pot_on_table(sfm, object_masks, scene_masks, table: TableTop, op
     return estimate, table.z, metric
 
 
+# the rim circle's two figures (diameter, height above the fitted table) this far apart: no rim of
+# a pot on the axis (seeds 3009 and fresh 3028, pots 15 and 23 mm off the axis: 45 % and 78 % apart,
+# scales +25 % and +52 %, flagged; where the scale came right the two agree within 0.4 %)
+MAX_RIM_SPREAD = 0.1
+
+
 def _scale_from_rim(sfm, scene_masks, table: TableTop, options):
     """(scale estimate, table height, rim in metres) from the pot's rim circle fitted on the static
     outline over the table fitted with the rig: the scale from the rim's diameter, its spread the
@@ -300,9 +350,16 @@ def _scale_from_rim(sfm, scene_masks, table: TableTop, options):
         raise ReconstructionError("scale/pot: no round rim above the table follows the static outline")
     by_diameter = prior.pot_diameter_m / (2 * rim.radius)
     by_height = prior.pot_height_m / max(rim.z - table.z, 1e-9)
+    spread = abs(by_diameter / by_height - 1.0)
+    if spread > MAX_RIM_SPREAD:
+        raise ReconstructionError(
+            f"scale/pot: the pot is not in the hull and the rim circle on the static outline is no pot's "
+            f"rim: its diameter and its height above the table give scales {spread:.0%} apart "
+            f"(> {MAX_RIM_SPREAD:.0%}; that circle needs the pot on the axis)"
+        )
     estimate = ScaleEstimate(
         by_diameter,
-        abs(by_diameter / by_height - 1.0),
+        spread,
         "pot_prior",
         1,
         {"by_diameter": by_diameter, "by_height": by_height, "rim": rim.summary(), "table_z_model": table.z},

@@ -119,6 +119,9 @@ class SfmOptions:
     max_focal_disagreement: float = 0.25
     min_features_per_image: int = 100  # images with fewer are flagged (blur, empty mask)
     min_points: int = 50
+    # a pose-less sweep rebuilt on its rig adjusted on the tracks: three unknowns for all the poses, so
+    # fewer points still fix it; down to this many the model is kept and flagged, not refused
+    min_points_on_rig: int = 25
 
 
 @dataclass
@@ -162,6 +165,12 @@ class SfmResult:
     stage_cpu_seconds: dict[str, float] = field(default_factory=dict)
     # runs without a camera pose: the camera's pose relative to the table found from the matches
     turntable_rig: object | None = None
+    # pose-less sweeps rebuilt on the rig: the figures of its adjustment on the tracks (host.sfm.rig_adjust)
+    rig_adjustment: dict = field(default_factory=dict)
+    # what was done that is no problem in itself (a pose-less sweep rebuilt on its rig, as designed)
+    notes: list[str] = field(default_factory=list)
+    # pose-less runs: the sparse points the empty light box refutes, dropped (host.turntable_poseless)
+    refuted_dropped: dict = field(default_factory=dict)
 
     @property
     def registered_names(self) -> list[str]:
@@ -176,6 +185,7 @@ class SfmResult:
             "mean_reprojection_px": round(self.mean_reprojection_px, 4),
             "mean_track_length": round(self.mean_track_length, 3),
             "quality": list(self.quality),
+            "notes": list(self.notes),
             "stage_seconds": {k: round(v, 3) for k, v in self.stage_seconds.items()},
             "stage_cpu_seconds": {k: round(v, 3) for k, v in self.stage_cpu_seconds.items()},
         }
@@ -187,6 +197,10 @@ class SfmResult:
                 "nominal_distance": self.turntable_rig.distance,
                 "source": self.turntable_rig.source,
             }
+        if self.rig_adjustment:
+            out["rig_adjustment"] = dict(self.rig_adjustment)
+        if self.refuted_dropped:
+            out["refuted_dropped"] = dict(self.refuted_dropped)
         if self.alignment is not None:
             out["prior_alignment"] = {
                 "scale": self.alignment.scale,
