@@ -34,6 +34,8 @@ from typing import Any
 
 import numpy as np
 
+from host.mapping import fruit_misses
+
 RADIUS_BOUNDS_M = (0.023, 0.030)
 SEARCH_BOUNDS_M = (0.019, 0.035)  # RANSAC hypotheses outside these are dropped at once
 FREE_BOUNDS_M = (0.0215, 0.0315)  # the refined sphere's unconstrained radius must be a fruit's (+-1.5 mm)
@@ -55,6 +57,7 @@ class Fruit:
     tsdf_radius_m: float | None = None  # the fused map's radius, when the keyframes' depth replaced it
     depth_fit: dict[str, Any] | None = None  # the keyframe-depth fit's record (host.mapping.fruit_depth)
     outline_radius_m: float | None = None  # the colour outlines' radius (host.mapping.fruit_outline)
+    found_by: str = "seed"  # "leftover": recovered from the fruit-coloured points left (fruit_misses)
 
     @property
     def volume_m3(self) -> float:
@@ -80,6 +83,7 @@ class Fruit:
             "truth_id": ""
             if self.truth is None
             else self.truth["id"],  # simulated runs: the matched true fruit
+            "found_by": self.found_by,
             **self._depth_columns(),
         }
 
@@ -275,28 +279,42 @@ def find_fruit(
     tree = cKDTree(pts)
     fruits, rejected = [], {"sliver": 0, "radius": 0, "no_fit": 0}
     for seed, _votes in seeds:
-        idx = np.asarray(tree.query_ball_point(seed, RADIUS_BOUNDS_M[1] + 0.006), int)
-        fit = fit_at_seed(pts[idx], seed, rng) if len(idx) >= opt["min_points"] else None
-        if fit is None or fit[2].sum() < 8:  # the last refinement can leave the inliers behind
-            rejected["no_fit"] += 1
-            continue
-        c, r, inl = fit
-        q = pts[idx[inl]]
-        rms = float(np.sqrt(np.mean((np.linalg.norm(q - c, axis=1) - r) ** 2)))
-        f_lab = lab_pts[idx[inl]]
-        f = Fruit(c, r, int(inl.sum()), rms, _coverage(q, c), f_lab.mean(0).round(1).tolist(),
-                  lab_cov=np.cov(f_lab.T) + np.eye(3))  # fmt: skip
-        why = _judge(f, _free_radius(q, c), opt)
-        if why:
+        f, why = fit_fruit(pts, lab_pts, tree, seed, rng, opt)
+        if f is None:
             rejected[why] += 1
             continue
         fruits.append(f)
     n_fits = len(fruits)
     fruits = _merge_duplicates(fruits)
     info["merged_or_wedged"] = n_fits - len(fruits)
+    explained = _explained(pts[candidate], fruits)  # before recovery: what the seeded fits left
+    recovered, record = fruit_misses.recover(pts, lab_pts, np.flatnonzero(candidate), fruits, rng, opt)
+    fruits += recovered
+    still, after = fruit_misses.probable_misses(pts[candidate], fruits)
+    record["candidates_explained"] = explained
+    record["uncounted_points_after"] = after["uncounted_points"]
     info.update(seeds=len(seeds), rejected_fits=rejected["sliver"] + rejected["radius"], rejected=rejected,
-                candidates_explained=_explained(pts[candidate], fruits))  # fmt: skip
+                candidates_explained=explained, recovered_fruit=len(recovered),
+                count_check=fruit_misses.count_check(len(fruits), record, still))  # fmt: skip
     return fruits, info
+
+
+def fit_fruit(
+    pts: np.ndarray, lab_pts: np.ndarray, tree, seed: np.ndarray, rng: np.random.Generator, opt: dict[str, float]
+) -> tuple[Fruit | None, str | None]:  # fmt: skip
+    """The fruit fitted round one centre hypothesis and judged (:func:`_judge`), or (None, why not)."""
+    idx = np.asarray(tree.query_ball_point(seed, RADIUS_BOUNDS_M[1] + 0.006), int)
+    fit = fit_at_seed(pts[idx], seed, rng) if len(idx) >= opt["min_points"] else None
+    if fit is None or fit[2].sum() < 8:  # the last refinement can leave the inliers behind
+        return None, "no_fit"
+    c, r, inl = fit
+    q = pts[idx[inl]]
+    rms = float(np.sqrt(np.mean((np.linalg.norm(q - c, axis=1) - r) ** 2)))
+    f_lab = lab_pts[idx[inl]]
+    f = Fruit(c, r, int(inl.sum()), rms, _coverage(q, c), f_lab.mean(0).round(1).tolist(),
+              lab_cov=np.cov(f_lab.T) + np.eye(3))  # fmt: skip
+    why = _judge(f, _free_radius(q, c), opt)
+    return (None, why) if why else (f, None)
 
 
 def _explained(cand: np.ndarray, fruits: list[Fruit], margin_m: float = 0.006) -> float:

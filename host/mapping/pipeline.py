@@ -14,7 +14,7 @@ import structlog
 from tqdm import tqdm
 
 from agent.errors import ReconstructionError
-from host.mapping import evaluate, fruit, fruit_depth, fusion, plants, trajectory_checks
+from host.mapping import evaluate, fruit, fruit_depth, fruit_misses, fusion, plants, trajectory_checks
 from host.mapping.odometry import OdometryOptions, Tracker, close_loops, optimise
 
 log = structlog.get_logger("phenorig.mapping")
@@ -209,26 +209,20 @@ def map_tracked(
     return result
 
 
-MIN_EXPLAINED = 0.85  # fruit-coloured points on counted fruit; tuning seed 1 at a 30 % undercount: 0.70
 MAX_AT_BOUND = 0.2  # fruit whose radius sits at 23 or 30 mm: the points did not pin the radius down
 MAX_VOLUME_ERROR_PCT = 8.0  # issue 18's goal: a larger expected error is not vouched for
 
 
 def _fruit_checks(fruits: list, colour_model: dict[str, Any], bad_fruit: int) -> list[dict[str, Any]]:
-    """The fruit count's and volumes' own evidence: slivers against fruit, fruit-coloured points left on no
-    counted fruit (missed fruit), radii held at a bound (volume unresolved)."""
+    """The fruit count's and volumes' own evidence: slivers against fruit, fruit-shaped clusters of fruit-
+    coloured points left on no counted fruit (missed fruit, host.mapping.fruit_misses), radii held at a bound
+    (volume unresolved)."""
     rejected = int(colour_model.get("rejected_fits", 0))
     support = {"check": "fruit_support", "passed": rejected <= max(3, len(fruits) - bad_fruit),
                "fruit": len(fruits), "rejected_fits": rejected, "not_trustworthy": bad_fruit}  # fmt: skip
     if not support["passed"]:
         support["why"] = "most sphere fits were slivers: the fruit were seen too partially to count"
-    explained = float(colour_model.get("candidates_explained", 1.0))
-    missed = {"check": "fruit_count_complete", "passed": explained >= MIN_EXPLAINED,
-              "candidates_explained": explained, "limit": MIN_EXPLAINED}  # fmt: skip
-    if not missed["passed"]:
-        missed["why"] = (f"only {100 * explained:.0f} % of the fruit-coloured points lie on a counted fruit: "
-                         "fruit were missed (the count is low) or other surfaces carry fruit colours")  # fmt: skip
-        # the two are not told apart: seed 14 at 640x480 read 63 % with no fruit missed (5 false fits)
+    missed = colour_model.pop("count_check", None) or fruit_misses.count_check(len(fruits), {}, [])
     at_bound = [f for f in fruits if min(abs(f.radius_m - b) for b in fruit.RADIUS_BOUNDS_M) < 2e-4]
     share = len(at_bound) / max(len(fruits), 1)
     volume = {"check": "fruit_volume", "passed": bool(fruits) and share <= MAX_AT_BOUND,

@@ -90,7 +90,7 @@ def row_picture(path: Path, pts: np.ndarray, cols: np.ndarray, plants: list, fru
 PLANT_HEADER = ["plant", "stem_x_m", "stem_y_m", "points", "height_m", "canopy_width_m", "volume_m3",
                 "fruit_count", "trustworthy", "reasons"]  # fmt: skip
 FRUIT_HEADER = ["fruit", "plant", "x_m", "y_m", "z_m", "radius_mm", "volume_cm3", "points", "rms_mm", "coverage",
-                "L", "a", "b", "trustworthy", "reasons", "truth_id",
+                "L", "a", "b", "trustworthy", "reasons", "truth_id", "found_by",
                 "map_radius_mm", "depth_views", "depth_rays", "depth_coverage", "depth_passes", "outline_radius_mm"]  # fmt: skip
 
 

@@ -76,14 +76,14 @@ def test_a_truss_splits_into_its_fruit_and_leaves_give_none(cloud):
     assert info["seeds"] >= 3 and all(abs(f.centre[0] - 0.9) > 0.05 for f in found)
 
 
-def test_fruit_coloured_points_left_over_flag_an_undercount(cloud):
+def test_a_crown_left_over_is_no_probable_miss(cloud):
+    """A leaf hides all of a fruit but its crown (60 points): too little to be a fruit-shaped cluster, so
+    the count stands (tests/mapping/test_fruit_misses.py: a whole missed fruit is recovered or flagged)."""
     found, info, _truss = cloud
     assert 0.8 < info["candidates_explained"] < 0.99  # the hidden fruit's crown lies on no counted fruit
-    checks = {c["check"]: c for c in _fruit_checks(found, info | {"candidates_explained": 0.6}, 0)}
-    assert (
-        not checks["fruit_count_complete"]["passed"]
-        and "count is low" in checks["fruit_count_complete"]["why"]
-    )
+    checks = {c["check"]: c for c in _fruit_checks(found, dict(info), 0)}
+    count = checks["fruit_count_complete"]
+    assert count["passed"] and count["probable_misses_left"] == 0 and count["recovered"] == 0, count
     assert checks["fruit_support"]["passed"] and checks["fruit_volume"]["passed"]
     pinned = [fruit.Fruit(np.zeros(3), 0.030, 200, 0.001, 0.6, [0, 0, 0]) for _ in range(3)]
     assert not {c["check"]: c for c in _fruit_checks(pinned, info, 0)}["fruit_volume"]["passed"]
