@@ -39,6 +39,9 @@ class PassCheckOptions:
     match_m: float = 0.12  # stems of the two passes within this along the row are the same stem
     min_stems: int = 4  # fewer matched stems than this: the check cannot judge
     min_pass_keyframes: int = 5  # fewer on one side: the run did not come back along the row
+    min_span: float = 0.75  # a stem's column spans this share of the band's 1 cm levels
+    mismatch_m: float = 0.015  # least residual from the passes' smooth disagreement that is a mismatch
+    max_mismatched: float = 1 / 3  # more stems off the smooth disagreement than this: no verdict
 
 
 def _side_of(keyframes: list[Keyframe], to_row: np.ndarray, across_min: float) -> np.ndarray:
@@ -73,14 +76,18 @@ def band_points(
     return np.concatenate(out)
 
 
-def locate_stem(pts: np.ndarray, x_peak: float, window_m: float = 0.04, cell_m: float = 0.012) -> np.ndarray:
-    """(x, y) of the stem at a density peak along the row: the vertical column (``cell_m`` square) that
-    spans the most 1 cm levels of the band, then the median of its points. A stem is a thin line through
-    the whole band; a low fruit (a 5 cm ball) or a drooping leaf tip in the band spans a few levels only,
-    however many points it has, so the window's plain median would be pulled towards it."""
+def locate_stem(
+    pts: np.ndarray, x_peak: float, window_m: float = 0.08, cell_m: float = 0.012
+) -> tuple[np.ndarray, int]:  # fmt: skip
+    """(x, y) of the stem near a density peak along the row, and how many 1 cm levels of the band its
+    column spans: the vertical column (``cell_m`` square) within ``window_m`` that spans the most levels,
+    then the median of its points. A stem is a thin line through the whole band; a low fruit (a 5 cm ball)
+    or a drooping leaf tip in the band spans a few levels only, however many points it has. The peak of
+    a pass's density is often a leaf or fruit a few cm beside the stem (seed 21: 4 of 14 peaks 4-8 cm
+    off), so the window reaches 8 cm, a sixth of the least stem spacing."""
     near = pts[np.abs(pts[:, 0] - x_peak) < window_m]
     if len(near) < 5:
-        return np.array([x_peak, float(np.median(near[:, 1])) if len(near) else 0.0])
+        return np.array([x_peak, float(np.median(near[:, 1])) if len(near) else 0.0]), 0
     cells = np.floor(near[:, :2] / (cell_m / 2)).astype(int)  # half-cell grid: columns overlap by half
     levels = np.floor(near[:, 2] / 0.01).astype(int)
     best, best_score = None, (-1, -1)
@@ -89,7 +96,19 @@ def locate_stem(pts: np.ndarray, x_peak: float, window_m: float = 0.04, cell_m: 
         score = (len(np.unique(levels[inside])), int(inside.sum()))
         if score > best_score:
             best, best_score = inside, score
-    return np.median(near[best, :2], axis=0)
+    return np.median(near[best, :2], axis=0), best_score[0]
+
+
+def pass_stems(pts: np.ndarray, options: PassCheckOptions) -> list[np.ndarray]:
+    """The stems of one pass's band points: density peaks whose column spans ``min_span`` of the band's
+    levels (a stem stands through the band; a leaf tip or a low fruit does not), one per location."""
+    levels = round(1000 * (options.band_m[1] - options.band_m[0])) // 10
+    out: list[np.ndarray] = []
+    for xy in find_stems(pts):
+        at, span = locate_stem(pts, xy[0])
+        if span >= options.min_span * levels and all(abs(at[0] - o[0]) > 0.02 for o in out):
+            out.append(at)
+    return out
 
 
 def _match(a: list[np.ndarray], b: list[np.ndarray], gate: float) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -122,7 +141,7 @@ def pass_consistency(
     for name, sign in (("outbound", first), ("return", -first)):
         kfs = [k for k, s in zip(keyframes, side, strict=True) if s == sign]
         pts = band_points(kfs, K, to_row, o)
-        stems[name] = [locate_stem(pts, xy[0]) for xy in find_stems(pts)] if kfs else []
+        stems[name] = pass_stems(pts, o) if kfs else []
         check[f"{name}_keyframes"] = len(kfs)
         check[f"{name}_stems"] = len(stems[name])
     if min(check["outbound_keyframes"], check["return_keyframes"]) < o.min_pass_keyframes:
@@ -136,22 +155,78 @@ def pass_consistency(
             "why": f"only {len(pairs)} stems seen from both passes (need {o.min_stems}): the trajectory "
             "cannot be checked against itself",
         }
+    return check | _offset_verdict(pairs, o)
+
+
+def smooth_inliers(x: np.ndarray, d: np.ndarray, floor_m: float) -> np.ndarray:
+    """Pairs whose offset follows the passes' smooth disagreement along the row. A trajectory error is
+    smooth along a pass (a heading drift grows linearly, a bias walk bends slowly); two different things
+    taken for one stem are a jump. The line through two pairs that most others follow within ``floor_m``
+    starts it (so a few jumps cannot pull the first fit); then each component is fitted by a polynomial
+    in x (quadratic from 8 pairs, else a line) and a pair more than max(3 robust SD, ``floor_m``) off it
+    in either component is a mismatch, refitted without, three times."""
+    keep = _line_consensus(x, d, floor_m)
+    deg = 2 if len(x) >= 8 else 1
+    for _ in range(3):
+        if keep.sum() <= deg + 1:
+            break
+        res = np.zeros_like(d)
+        for k in range(d.shape[1]):
+            coef = np.polyfit(x[keep], d[keep, k], deg)
+            res[:, k] = d[:, k] - np.polyval(coef, x)
+        sd = 1.4826 * np.median(np.abs(res[keep]), axis=0)
+        new = np.all(np.abs(res) <= np.maximum(3 * sd, floor_m), axis=1)
+        if np.array_equal(new, keep):
+            break
+        keep = new
+    return keep
+
+
+def _line_consensus(x: np.ndarray, d: np.ndarray, tol_m: float) -> np.ndarray:
+    """Pairs within ``tol_m`` (both components) of the line through two pairs that the most follow."""
+    best = np.ones(len(x), bool)
+    best_n = 0
+    for i in range(len(x)):
+        for j in range(i + 1, len(x)):
+            if abs(x[j] - x[i]) < 1e-6:
+                continue
+            slope = (d[j] - d[i]) / (x[j] - x[i])
+            res = d - (d[i] + np.outer(x - x[i], slope))
+            ok = np.all(np.abs(res) <= tol_m, axis=1)
+            if ok.sum() > best_n:
+                best, best_n = ok, int(ok.sum())
+    return best
+
+
+def _offset_verdict(pairs: list[tuple[np.ndarray, np.ndarray]], o: PassCheckOptions) -> dict[str, Any]:
+    """The figure (half the RMS offset of the stems on the passes' smooth disagreement) and the verdict."""
     d = np.array([a - b for a, b in pairs])  # outbound - return, (x along, y across)
-    half = float(np.sqrt(np.mean(np.sum(d**2, axis=1)))) / 2
-    check |= {
-        "passed": half <= o.limit_m,
+    x = np.array([a[0] for a, _b in pairs])
+    ok = smooth_inliers(x, d, o.mismatch_m)
+    half = float(np.sqrt(np.mean(np.sum(d[ok] ** 2, axis=1)))) / 2
+    mismatched = int((~ok).sum())
+    out = {
+        "passed": half <= o.limit_m and mismatched <= o.max_mismatched * len(pairs),
         "half_offset_m": round(half, 4),
-        "offset_along_m": {"median": round(float(np.median(d[:, 0])), 4), "rms": _rms(d[:, 0])},
-        "offset_across_m": {"median": round(float(np.median(d[:, 1])), 4), "rms": _rms(d[:, 1])},
-        "max_offset_m": round(float(np.max(np.linalg.norm(d, axis=1))), 4),
-        "offsets": [[round(float(a[0]), 3), *np.round(a - b, 4).tolist()] for a, b in pairs],
-    }
-    if not check["passed"]:
-        check["why"] = (
-            f"the two passes put the same {len(pairs)} stems {2 * half:.3f} m apart (RMS; half of it "
+        "mismatched_stems": mismatched,
+        "half_offset_all_m": round(float(np.sqrt(np.mean(np.sum(d**2, axis=1)))) / 2, 4),
+        "offset_along_m": {"median": round(float(np.median(d[ok, 0])), 4), "rms": _rms(d[ok, 0])},
+        "offset_across_m": {"median": round(float(np.median(d[ok, 1])), 4), "rms": _rms(d[ok, 1])},
+        "max_offset_m": round(float(np.max(np.linalg.norm(d[ok], axis=1))), 4),
+        "offsets": [[round(float(a[0]), 3), *np.round(a - b, 4).tolist(), bool(k)]
+                    for (a, b), k in zip(pairs, ok, strict=True)],
+    }  # fmt: skip
+    if half > o.limit_m:
+        out["why"] = (
+            f"the two passes put the same {int(ok.sum())} stems {2 * half:.3f} m apart (RMS; half of it "
             f"{half:.3f} m > {o.limit_m} m): the trajectory is not consistent with itself"
         )
-    return check
+    elif not out["passed"]:
+        out["why"] = (
+            f"{mismatched} of {len(pairs)} stems seen from both passes are off the passes' smooth "
+            "disagreement: the passes disagree unevenly (a jump in the trajectory?), it cannot be vouched for"
+        )
+    return out
 
 
 def _rms(v: np.ndarray) -> float:
