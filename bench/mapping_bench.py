@@ -57,7 +57,13 @@ def run_seed(seed: int, args) -> dict:
     from host.mapping.frames import greenhouse_stream
     from host.mapping.products import write_products
 
-    scene = GreenhouseScene(seed, row_length_m=args.row_length, speed_mps=args.speed)
+    scene = GreenhouseScene(
+        seed,
+        row_length_m=args.row_length,
+        speed_mps=args.speed,
+        depth_noise_scale=args.depth_noise_scale,
+        gyro_bias_step_dps=args.gyro_bias_step_dps,
+    )
     count = int(scene.duration_s() * args.fps)
     t0 = time.perf_counter()
     result = map_frames(
@@ -94,6 +100,7 @@ def run_seed(seed: int, args) -> dict:
         "timing_s": s["timing_s"],
         "fruit_model": s["colour_model"],
         "flagged": flagged(s),
+        "count_check": _count_check(s, result.fruits),
         "wall_s": round(wall, 1),
     }  # fmt: skip
 
@@ -104,13 +111,36 @@ def _trajectory_check(summary: dict) -> dict:
     return {k: v for k, v in check.items() if k != "offsets"}
 
 
+def _count_check(summary: dict, fruits: list) -> dict:
+    """The count's own check (host.mapping.fruit_misses) and, from the truth, how many of the fruit it
+    recovered are real."""
+    check = next((c for c in summary["quality"]["checks"] if c["check"] == "fruit_count_complete"), {})
+    rec = [f for f in fruits if f.found_by == "leftover"]
+    return {k: v for k, v in check.items() if k != "left"} | {
+        "recovered_true": sum(1 for f in rec if f.truth is not None),
+        "recovered_false": sum(1 for f in rec if f.truth is None),
+    }
+
+
+def _count_line(r: dict) -> None:
+    c = r["count_check"]
+    err = r["fruit_count_error_pct"]
+    right = (err is not None and err > ACCEPT["fruit_count_error_pct"][0]) == (not c.get("passed", True))
+    print(f"  count check: {c.get('probable_misses_left')} probable misses left of {r['fruit']['fruit_found']} counted "
+          f"({_fmt(100 * c.get('probable_missed_fraction', 0.0), 1)} %, limit {_fmt(100 * c.get('limit', 0.0), 0)} %); "
+          f"{c.get('recovered')} recovered from {c.get('probable_misses')} probable misses ({c['recovered_true']} real, "
+          f"{c['recovered_false']} false); true count error {_fmt(err, 2)} %: "
+          f"{'right' if right else 'WRONG'} verdict")  # fmt: skip
+
+
 def _trajectory_lines(r: dict) -> None:
     c, cpu = r["trajectory_check"], r["speed_cpu"]
     err = r["trajectory_rmse_m"]
     verdict = "flagged" if not c.get("passed", True) else "passed"
     right = (err is not None and err > ACCEPT["trajectory_rmse_m"][0]) == (not c.get("passed", True))
     print(f"  trajectory check: half the passes' stem offset {_fmt(c.get('half_offset_m'))} m (limit {c.get('limit_m')} m), "
-          f"{c.get('matched_stems')} stems seen from both passes: {verdict}; true RMSE {_fmt(err)} m: "
+          f"{c.get('matched_stems')} stems seen from both passes, {c.get('mismatched_stems')} mismatched (all stems: "
+          f"{_fmt(c.get('half_offset_all_m'))} m): {verdict}; true RMSE {_fmt(err)} m: "
           f"{'right' if right else 'WRONG'} verdict")  # fmt: skip
     steps = ", ".join(f"{k} {v:.1f} s" for k, v in cpu["cpu_s_by_step"].items())
     print(f"  CPU: {cpu['cpu_s']} s (all threads) = {cpu['realtime_ratio_cpu']:.3f}x real time; {steps}")
@@ -168,6 +198,7 @@ def report(rows: list[dict], args) -> None:
               f"real time ({sp['ms_per_frame']} ms/frame); {shares}; sim rendering {t['reading_frames']} s "
               "(not counted)")  # fmt: skip
         _trajectory_lines(r)
+        _count_line(r)
     print("\nfigure                      target     seed system   " + "  ".join(f"seed {r['seed']:>5}" for r in rows)
           + "      mean  met   (F: the run flags it; !: over the goal and not flagged)")  # fmt: skip
     for key, (target, seed_fig) in ACCEPT.items():
@@ -177,12 +208,27 @@ def report(rows: list[dict], args) -> None:
         met = mean is not None and mean <= target and len(good) == len(vals)
         print(f"{key:<27} <= {target:<7g} {seed_fig:<13} " + "  ".join(_cell(r, key, target) for r in rows)
               + f"  {_fmt(mean):>8}  {'yes' if met else 'NO'}")  # fmt: skip
+    _costs(rows)
     speeds = [r["speed"]["realtime_ratio"] for r in rows]
     print(f"{'speed (x real time)':<27} {'report':<10} {'-':<13} " + "  ".join(f"{v:>9.3f}" for v in speeds))
     cpu = [r["speed_cpu"]["realtime_ratio_cpu"] for r in rows]
     print(
         f"{'speed, CPU time (x real)':<27} {'report':<10} {'-':<13} " + "  ".join(f"{v:>9.3f}" for v in cpu)
     )
+
+
+def _costs(rows: list[dict]) -> None:
+    """The checks' two kinds of mistake over the seeds: good figures flagged (a cost: a good run sent
+    back) and figures over the goal not flagged (the worst defect)."""
+    print("checks' mistakes over these seeds:")
+    for key, (target, _seed) in ACCEPT.items():
+        if key not in FLAGGED_BY:
+            continue
+        vals = [(r["seed"], r[key], r["flagged"][key]) for r in rows]
+        good_flagged = [s for s, v, f in vals if v is not None and v <= target and f]
+        bad_unflagged = [s for s, v, f in vals if v is not None and v > target and not f]
+        print(f"  {key}: good but flagged {len(good_flagged)} {good_flagged or ''}; over the goal and not flagged "
+              f"{len(bad_unflagged)} {bad_unflagged or ''}")  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -194,6 +240,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--height", type=int, default=480)
     ap.add_argument("--fps", type=float, default=15.0)
     ap.add_argument("--out", type=Path, default=None, help="write each seed's products here")
+    ap.add_argument("--depth-noise-scale", type=float, default=1.0, help="a bad case: a noisier depth unit")
+    ap.add_argument("--gyro-bias-step-dps", type=float, default=0.0,
+                    help="a bad case: the gyro's yaw offset steps by this once the vehicle moves")  # fmt: skip
     ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     args = ap.parse_args(argv)
     rows = []

@@ -90,7 +90,7 @@ def test_plants_and_fruit_match_the_row(row, mapped):
     # scores count and volume against the truth)
     assert 0.4 * n_true <= summary["fruit_count"] <= 2.5 * n_true
     radii = [float(r.split(",")[5]) for r in (out / "fruit.csv").read_text().splitlines()[1:]]
-    assert all(23.0 <= r <= 30.0 for r in radii)
+    assert all(23.0 <= r <= 30.0 for r in radii), (out / "fruit.csv").read_text()
 
 
 def test_products_are_readable(mapped):

@@ -257,6 +257,8 @@ class GreenhouseScene:
         laps: float = 1.0,
         strings: bool = True,
         exact_depth: bool = False,
+        depth_noise_scale: float = 1.0,
+        gyro_bias_step_dps: float = 0.0,
     ):
         if not 0.5 <= row_length_m <= 50:
             raise ValueError(f"greenhouse: row_length_m must be 0.5..50, got {row_length_m!r}")
@@ -264,6 +266,10 @@ class GreenhouseScene:
             raise ValueError(f"greenhouse: speed_mps must be 0.05..2, got {speed_mps!r}")
         if not 0.6 <= aisle_m <= 1.5 or not aisle_m * 1.5 <= row_spacing_m <= 4.0:
             raise ValueError(f"greenhouse: aisle {aisle_m!r} / row spacing {row_spacing_m!r} out of range")
+        for name, value, lo, hi in (("depth_noise_scale", depth_noise_scale, 0.5, 5.0),
+                                    ("gyro_bias_step_dps", gyro_bias_step_dps, -1.0, 1.0)):  # fmt: skip
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not lo <= value <= hi:
+                raise ValueError(f"greenhouse: {name} must be a number in {lo}..{hi}, got {value!r}")
         self.seed = int(seed)
         self.params = {
             "row_length_m": float(row_length_m),
@@ -271,11 +277,16 @@ class GreenhouseScene:
             "aisle_m": float(aisle_m),
             "row_spacing_m": float(row_spacing_m),
             "laps": float(laps),
+            "depth_noise_scale": float(depth_noise_scale),
+            "gyro_bias_step_dps": float(gyro_bias_step_dps),
         }
         rng = np.random.default_rng(np.random.SeedSequence([0x6EE4, self.seed]))
         self.path = LoopPath(float(row_length_m), float(aisle_m))
         self.motion = VehicleMotion(self.path, rng, speed_mps=speed_mps, laps=laps)
-        self.imu = SimIMU(self.motion, np.random.default_rng([self.seed, 0x1A0]))
+        # study knobs (bench/mapping_bench.py --bad): a yaw-rate offset step after the standstill (the
+        # camera's y axis is the vehicle's vertical), a noisier depth unit
+        step = (0.0, math.radians(float(gyro_bias_step_dps)), 0.0)
+        self.imu = SimIMU(self.motion, np.random.default_rng([self.seed, 0x1A0]), gyro_bias_step_rps=step)
         self.colours = {
             "leaf": _colour(rng, (0.16, 0.42, 0.12), 0.2),
             "stem": _colour(rng, (0.3, 0.5, 0.2), 0.15),
@@ -288,7 +299,10 @@ class GreenhouseScene:
             "sky": float(rng.uniform(0.3, 0.5)),
             "texture_seed": int(rng.integers(0, 2**31)),
         }
-        self.noise = {"subpixel_rms": float(rng.uniform(0.06, 0.1)), "flying_fraction": 0.3}
+        self.noise = {
+            "subpixel_rms": float(rng.uniform(0.06, 0.1)) * float(depth_noise_scale),
+            "flying_fraction": 0.3,
+        }
         self.plants = self._row(rng, 0.0, 0, float(row_length_m))
         self.neighbours = [
             self._row(rng, y, 1000 * (k + 1), float(row_length_m), 10_000 * (k + 1))

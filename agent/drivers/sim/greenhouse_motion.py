@@ -159,9 +159,16 @@ def _log_so3(r: np.ndarray) -> np.ndarray:
 class SimIMU:
     """200 Hz accelerometer + gyroscope in the camera frame; biases random-walk from a random start."""
 
-    def __init__(self, motion: VehicleMotion, rng: np.random.Generator, rate_hz: float = 200.0):
+    def __init__(
+        self, motion: VehicleMotion, rng: np.random.Generator, rate_hz: float = 200.0,
+        gyro_bias_step_rps: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    ):  # fmt: skip
         self.motion, self.rate_hz = motion, float(rate_hz)
         self.rng = rng
+        # a study knob (default off): the gyro's zero-rate offset steps once the vehicle pulls away, as
+        # when the motors warm the housing (BMI055: offset drift +-0.015 deg/s per K); the standstill
+        # bias the tracker learns is then wrong by this much for the whole run
+        self.gyro_bias_step_rps = np.asarray(gyro_bias_step_rps, float)
         self.accel_bias0 = rng.uniform(0.05, 0.4, 3) * rng.choice([-1, 1], 3)  # m/s^2 (5-40 mg)
         self.gyro_bias0 = np.radians(rng.uniform(0.1, 0.5, 3)) * rng.choice([-1, 1], 3)
         n = int(motion.duration_s * self.rate_hz) + 2
@@ -194,6 +201,7 @@ class SimIMU:
         idx = np.clip(k, 0, len(self._accel_bias) - 1)
         accel = force + self._accel_bias[idx] + self._accel_noise[idx]
         gyro = rate + self._gyro_bias[idx] + self._gyro_noise[idx]
+        gyro += np.outer(t > self.motion.standstill_s, self.gyro_bias_step_rps)
         return [
             {"t_s": round(float(ti), 6), "accel_mps2": a.round(5).tolist(), "gyro_rps": g.round(6).tolist()}
             for ti, a, g in zip(t, accel, gyro, strict=True)
