@@ -229,5 +229,23 @@ def _offset_verdict(pairs: list[tuple[np.ndarray, np.ndarray]], o: PassCheckOpti
     return out
 
 
+def with_heading_drift(keyframes: list[Keyframe], rate_deg_s: float, up: np.ndarray | None = None,
+                       ) -> list[Keyframe]:  # fmt: skip
+    """For studies (tests, bench/trajectory_drift.py): the keyframes re-integrated with a constant heading-
+    rate error about ``up`` (row frame z by default; a gyro offset the tracker did not learn): each step
+    between keyframes turned by the heading error accumulated so far."""
+    from host.mapping.odometry import _so3_exp
+
+    axis = np.array([0.0, 0.0, 1.0]) if up is None else np.asarray(up, float) / np.linalg.norm(up)
+    out = [keyframes[0]]
+    for prev, k in zip(keyframes, keyframes[1:], strict=False):
+        rot = _so3_exp(axis * np.radians(rate_deg_s) * (k.t_s - keyframes[0].t_s))
+        pose = np.eye(4)
+        pose[:3, :3] = rot @ k.pose[:3, :3]
+        pose[:3, 3] = out[-1].pose[:3, 3] + rot @ (k.pose[:3, 3] - prev.pose[:3, 3])
+        out.append(Keyframe(k.index, k.t_s, pose, k.color, k.depth_mm, k.path_m))
+    return out
+
+
 def _rms(v: np.ndarray) -> float:
     return round(float(np.sqrt(np.mean(v**2))), 4)

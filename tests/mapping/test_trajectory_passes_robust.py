@@ -8,13 +8,13 @@ from __future__ import annotations
 import numpy as np
 
 from host.mapping import evaluate
-from host.mapping.odometry import Keyframe
 from host.mapping.trajectory_checks import (
     PassCheckOptions,
     _offset_verdict,
     pass_consistency,
     pass_stems,
     smooth_inliers,
+    with_heading_drift,
 )
 from tests.mapping.test_odometry_passes import row_keyframes  # noqa: F401  (the rendered row's fixture)
 
@@ -65,27 +65,13 @@ def test_mismatched_stems_are_left_out_of_the_figure():
     assert not bad["passed"] and "unevenly" in bad["why"]
 
 
-def _yaw_drifted(keyframes: list[Keyframe], rate_deg_s: float) -> list[Keyframe]:
-    """The keyframes re-integrated with a constant heading-rate error (a gyro offset the tracker did not
-    learn): each step between keyframes turned by the heading error accumulated so far."""
-    out = [keyframes[0]]
-    for prev, k in zip(keyframes, keyframes[1:], strict=False):
-        th = np.radians(rate_deg_s) * (k.t_s - keyframes[0].t_s)
-        rz = np.array([[np.cos(th), -np.sin(th), 0], [np.sin(th), np.cos(th), 0], [0, 0, 1.0]])
-        pose = np.eye(4)
-        pose[:3, :3] = rz @ k.pose[:3, :3]
-        pose[:3, 3] = out[-1].pose[:3, 3] + rz @ (k.pose[:3, 3] - prev.pose[:3, 3])
-        out.append(Keyframe(k.index, k.t_s, pose, k.color, k.depth_mm, 0.0))
-    return out
-
-
 def test_a_drifting_trajectory_fails_and_a_tiny_drift_passes(row_keyframes):  # noqa: F811
     _scene, K, kfs = row_keyframes
     truth = np.array([k.pose for k in kfs])
     times = np.array([k.t_s for k in kfs])
     verdicts = {}
     for rate in (0.005, 0.12):
-        moved = _yaw_drifted(kfs, rate)
+        moved = with_heading_drift(kfs, rate)
         rmse = evaluate.trajectory_error(times, np.array([k.pose for k in moved]), truth)["rmse_m"]
         verdicts[rate] = (rmse, pass_consistency(moved, K, np.eye(4)))
     small, large = verdicts[0.005], verdicts[0.12]
