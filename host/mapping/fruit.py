@@ -284,9 +284,10 @@ def find_fruit(
             rejected[why] += 1
             continue
         fruits.append(f)
-    n_fits = len(fruits)
-    fruits = _merge_duplicates(fruits)
-    info["merged_or_wedged"] = n_fits - len(fruits)
+    fits = fruits
+    fruits = _merge_duplicates(fits)
+    info["merged_or_wedged"] = len(fits) - len(fruits)
+    merged = fruit_misses.merged_apart(fits, fruits)
     explained = _explained(pts[candidate], fruits)  # before recovery: what the seeded fits left
     recovered, record = fruit_misses.recover(pts, lab_pts, np.flatnonzero(candidate), fruits, rng, opt)
     fruits += recovered
@@ -295,7 +296,7 @@ def find_fruit(
     record["uncounted_points_after"] = after["uncounted_points"]
     info.update(seeds=len(seeds), rejected_fits=rejected["sliver"] + rejected["radius"], rejected=rejected,
                 candidates_explained=explained, recovered_fruit=len(recovered),
-                count_check=fruit_misses.count_check(len(fruits), record, still))  # fmt: skip
+                count_check=fruit_misses.count_check(len(fruits), record, still, merged))  # fmt: skip
     return fruits, info
 
 

@@ -164,22 +164,47 @@ def _distrust_touching(new: list, counted: list) -> None:
                 break
 
 
-def count_check(n_fruit: int, record: dict[str, Any], still_missed: list[Leftover]) -> dict[str, Any]:
-    """``fruit_count_complete``: the probable misses left uncounted as a share of the count (module doc)."""
-    share = len(still_missed) / max(n_fruit, 1)
+def merged_apart(fits: list, kept: list) -> list:
+    """Fits the merge rule folded into a kept fruit although their centre lies outside it (farther from
+    the kept centre than either radius): two fits of one fruit share a centre within a few mm, so such a
+    fit is as likely a touching neighbour lost to the rule as the same fruit. Fits that entered two or
+    more kept fruit (wedged into their gap, no fruit: ``fruit._drop_wedged``) are not counted here."""
+    kept_ids = {id(k) for k in kept}
+    out = []
+    for f in fits:
+        if id(f) in kept_ids or not kept:
+            continue
+        d = np.array([np.linalg.norm(f.centre - k.centre) for k in kept])
+        r = np.array([k.radius_m for k in kept])
+        if np.sum(d < f.radius_m + r) >= 2:
+            continue  # wedged
+        j = int(np.argmin(d))
+        if d[j] > min(f.radius_m, r[j]):
+            out.append(f)
+    return out
+
+
+def count_check(n_fruit: int, record: dict[str, Any], still_missed: list[Leftover], merged: list | None = None,
+                ) -> dict[str, Any]:  # fmt: skip
+    """``fruit_count_complete``: the probable misses left uncounted, and the fits merged away with their
+    centre outside the fruit they were merged into, as a share of the count (module doc)."""
+    merged = merged or []
+    share = (len(still_missed) + len(merged)) / max(n_fruit, 1)
     check = {
         "check": "fruit_count_complete",
         "passed": share <= MAX_MISSED_FRACTION,
         "probable_missed_fraction": round(share, 4),
         "limit": MAX_MISSED_FRACTION,
         "probable_misses_left": len(still_missed),
+        "merged_apart": len(merged),
         "left": [c.record() for c in still_missed],
         **{k: v for k, v in record.items() if k != "left"},
     }
     if not check["passed"]:
         check["why"] = (
             f"{len(still_missed)} clusters of fruit-coloured points on no counted fruit fit a fruit-sized "
-            f"sphere ({100 * share:.1f} % of the {n_fruit} counted, over {100 * MAX_MISSED_FRACTION:.0f} %): "
+            f"sphere and {len(merged)} fits were merged into a fruit their centre lies outside of "
+            f"({100 * share:.1f} % of the {n_fruit} counted, over {100 * MAX_MISSED_FRACTION:.0f} %): "
             "fruit were missed, the count is low"
         )
     return check
