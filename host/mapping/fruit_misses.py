@@ -16,8 +16,11 @@ recovered fruit meets the bar of every counted fruit and gets its own per-fruit 
 must meet the bar of a *trusted* fruit to be counted at all (coverage 0.45, 80 points): a leftover cap of a
 leaf or the far side of a counted fruit fits a fruit-sized sphere over a smaller part of it. A probable miss whose refit fails that bar is not counted but stays evidence.
 
-The check (``fruit_count_complete``): the probable misses still uncounted after recovery, as a share of
-the count, against the count's goal (5 %). A leftover cluster that is a real fruit the refit could not
+The check (``fruit_count_complete``): the probable misses still uncounted after recovery, plus the fits
+the merge rule folded into a fruit their centre lies outside of (:func:`merged_apart`: a touching
+neighbour lost to the rule as likely as a second fit of the same fruit; a 2.5x noisier depth unit on
+tuning seed 21 lost 30 % of the fruit that way and left no fruit-shaped leftover), as a share of the
+count, against the count's goal (5 %). A leftover cluster that is a real fruit the refit could not
 pin down is exactly what makes the count low; one that is not a fruit at all mostly fails the sphere test.
 The earlier figure (the share of fruit-coloured points on counted fruit) is still reported, but no longer
 decides: it also counts every stray foliage point, so it flagged good counts in bright scenes and missed a

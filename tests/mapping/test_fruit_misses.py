@@ -1,7 +1,8 @@
 """The fruit count's evidence of misses (host.mapping.fruit_misses) on synthetic fused clouds: a whole fruit
 the seeded fits left out is recovered with its own verdict; one seen too partially to be refitted stays a
 probable miss and, past 5 % of the count, flags the count; leftovers that are no fruit (a reddish leaf, the
-far cap of a counted fruit, a crown of 60 points) are not taken for misses."""
+far cap of a counted fruit, a crown of 60 points) are not taken for misses; a fit the merge rule folded
+into a fruit its centre lies outside of is evidence of a miss, a duplicate or a wedged fit is not."""
 
 from __future__ import annotations
 
@@ -109,3 +110,20 @@ def test_leftovers_that_are_no_fruit_are_not_misses():
 
 def _unit(p: np.ndarray) -> np.ndarray:
     return p / np.linalg.norm(p, axis=1, keepdims=True)
+
+
+def test_a_fit_merged_into_a_fruit_its_centre_lies_outside_of_is_evidence_of_a_miss():
+    """Two fits of one fruit share a centre (3 mm apart): a duplicate, no evidence. A fit 35 mm from the
+    kept one (a touching neighbour the 0.8 rule folded in) is; a fit wedged between two kept fruit is not
+    (no fruit of its own); 1 such fit of 10 counted flags the count at 10 %."""
+
+    def fit(x, points=300):
+        return fruit.Fruit(np.array([x, 0.0, 0.5]), 0.025, points, 0.001, 0.6, [0.0, 0.0, 0.0])
+
+    kept = [fit(0.0, 400), fit(0.3, 400), fit(0.35, 400)]
+    duplicate, neighbour, wedged = fit(0.003), fit(0.035), fit(0.325)
+    apart = fruit_misses.merged_apart([*kept, duplicate, neighbour, wedged], kept)
+    assert apart == [neighbour]
+    check = fruit_misses.count_check(10, {}, [], apart)
+    assert not check["passed"] and check["merged_apart"] == 1 and "merged into a fruit" in check["why"]
+    assert fruit_misses.count_check(30, {}, [], apart)["passed"]  # 1 of 30: 3.3 %
