@@ -126,7 +126,8 @@ def _count_line(r: dict) -> None:
     c = r["count_check"]
     err = r["fruit_count_error_pct"]
     right = (err is not None and err > ACCEPT["fruit_count_error_pct"][0]) == (not c.get("passed", True))
-    print(f"  count check: {c.get('probable_misses_left')} probable misses left of {r['fruit']['fruit_found']} counted "
+    print(f"  count check: {c.get('probable_misses_left')} probable misses left + {c.get('merged_apart')} fits merged "
+        f"apart, of {r['fruit']['fruit_found']} counted "
           f"({_fmt(100 * c.get('probable_missed_fraction', 0.0), 1)} %, limit {_fmt(100 * c.get('limit', 0.0), 0)} %); "
           f"{c.get('recovered')} recovered from {c.get('probable_misses')} probable misses ({c['recovered_true']} real, "
           f"{c['recovered_false']} false); true count error {_fmt(err, 2)} %: "
