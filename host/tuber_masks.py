@@ -3,6 +3,10 @@
 
 - grown only round the points left outside (``grow_towards_points``), and the growth measured over
   the whole outline (``outline_widening_px``): a local bite filled moves it little;
+- an outline that lies on flat colour a few pixels outside a strong edge (a skin patch of the table's
+  colour at the outline, taught as object, let the table in: seed 3200, 2 px all round, +1.7 / +2.0
+  mm on the long axes) peeled in to that edge (``peel_to_edge``), and how much of the final outline
+  still lies off the image's edges measured (``off_edge_share``);
 - a mask along the outline of the box's image (``box_edge_share``) took the table for the object: the
   colours are learnt again with the pixels geometry puts off the object (``near_table_pixels``)
   taught as "other" (``relearnt_masks``).
@@ -14,7 +18,7 @@ import cv2
 import numpy as np
 
 from host.masks import _disk, clean_object_mask, points_outside_share
-from host.turntable_masks import _distance_outside, _point_pixels
+from host.turntable_masks import _binned_mean, _colour_gradient, _distance_outside, _point_pixels
 
 __all__ = [
     "box_edge_share",
@@ -22,7 +26,9 @@ __all__ = [
     "compact_masks",
     "grow_towards_points",
     "near_table_pixels",
+    "off_edge_share",
     "outline_widening_px",
+    "peel_to_edge",
 ]
 
 # compact objects, grown locally: more added than this over the whole outline's length was a wrong
@@ -121,3 +127,80 @@ def compact_masks(images, scene_masks, regions, projected, colours) -> dict[str,
         radius = max(1, round(0.03 * np.sqrt(max(int(raw.sum()), 1))))
         masks[name] = clean_object_mask(raw, open_radius=radius, fill_holes=True, keep_fraction=0.05)
     return masks
+
+
+def _inward_profiles(image: np.ndarray, mask: np.ndarray, max_px: int, sectors: int):
+    """Per sector of directions round the mask's centre, the mean colour gradient of the mask's pixels
+    binned by their distance in from its outline (column 1: the outline itself); with each inner
+    pixel's sector and bin, for peeling."""
+    ys, xs = np.nonzero(mask)
+    inside = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 5)
+    depth = np.rint(inside).astype(int)
+    near = mask & (depth <= max_px)
+    ny, nx = np.nonzero(near)
+    sector = ((np.arctan2(ny - ys.mean(), nx - xs.mean()) + np.pi) / (2 * np.pi) * sectors).astype(int)
+    sector %= sectors
+    width = max_px + 1
+    index = sector * width + np.clip(depth[near], 0, max_px)
+    gradient = _colour_gradient(image)
+    means = _binned_mean(index, gradient[near], sectors * width).reshape(sectors, width)
+    return means, (ny, nx), sector, depth[near]
+
+
+def _off_edge_sectors(means: np.ndarray, weak: float, min_gain: float) -> tuple[np.ndarray, np.ndarray]:
+    """(sectors whose outline lies off the object's edge, the bin of the edge inside them): the
+    outline's gradient is weak against that of the whole outline (median sector) and a bin further
+    in holds an edge ``min_gain`` times stronger, of the outline's usual strength."""
+    outline = np.maximum(means[:, 1], 1e-6)
+    typical = float(np.median(means[:, 1]))
+    peak = np.argmax(means[:, 2:], axis=1) + 2
+    strength = means[np.arange(len(means)), peak]
+    off = (outline < weak * typical) & (strength > min_gain * outline) & (strength > weak * typical)
+    return off, peak
+
+
+def peel_to_edge(
+    image: np.ndarray,
+    mask: np.ndarray,
+    max_px: int = 8,
+    sectors: int | None = None,
+    weak: float = 0.5,
+    min_gain: float = 2.0,
+) -> tuple[np.ndarray, int]:
+    """A compact object's mask peeled in, sector by sector round its centre, to the image's edge where
+    its outline lies on flat colour and a strong edge runs up to ``max_px`` inside it: table pixels of
+    about a skin patch's colour let in at the outline (seed 3200). A sector's outline is off the edge
+    when its gradient is under ``weak`` times the whole outline's (median sector) and a bin further
+    in is ``min_gain`` times stronger; the pixels outside that bin are removed. The geometry of the
+    object's edge decides, not its colour. ``sectors`` None: one per 1.5 px of outline (a blob a few
+    pixels wide is a sector of its own: 90 sectors left half of seed 3200's table in). Returns (mask,
+    pixels removed)."""
+    if mask.sum() < 200:
+        return mask, 0
+    if sectors is None:
+        contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        sectors = int(np.clip(sum(len(c) for c in contours) / 1.5, 90, 1440))
+    means, (ny, nx), sector, depth = _inward_profiles(image, mask, max_px, sectors)
+    off, peak = _off_edge_sectors(means, weak, min_gain)
+    if not off.any():
+        return mask, 0
+    # the edge lies between the peak bin and its stronger neighbour: the peak is table when the
+    # outer neighbour is the stronger one
+    rows = np.arange(sectors)
+    outer = means[rows, peak - 1] > means[rows, np.minimum(peak + 1, max_px)]
+    keep_from = peak + ~outer
+    drop = off[sector] & (depth < keep_from[sector])
+    peeled = mask.copy()
+    peeled[ny[drop], nx[drop]] = False
+    peeled = clean_object_mask(peeled, open_radius=1, fill_holes=True, keep_fraction=0.5)
+    peeled &= mask
+    return peeled, int((mask & ~peeled).sum())
+
+
+def off_edge_share(image: np.ndarray, mask: np.ndarray, max_px: int = 8, sectors: int = 90) -> float:
+    """The share of a silhouette's outline (sectors round its centre) that lies on flat colour with a
+    strong edge up to ``max_px`` inside it (as ``peel_to_edge`` decides): a silhouette too wide there."""
+    if mask.sum() < 200:
+        return 0.0
+    means = _inward_profiles(image, mask, max_px, sectors)[0]
+    return float(_off_edge_sectors(means, 0.5, 2.0)[0].mean())

@@ -60,6 +60,7 @@ from host.sfm import (
 from host.traits import clean_cloud, plant_traits, plot_three_sides, tuber_traits, write_traits
 from host.turntable_checks import (
     check_outline_edges,
+    check_outline_off_edge,
     check_silhouettes,
     check_top_support,
     check_underside,
@@ -140,6 +141,10 @@ class TurntableOptions:
     max_underside_closure_doubt_m: float = 0.0010
     # tuber: edge energy 2-4 px outside the mask's lower outline over that on it (a cut-away underside)
     max_outline_edge_ratio: float = 0.3
+    # tuber: share of the outline (median view) on flat colour with a strong edge up to 16 px inside
+    # it (host.tuber_masks.off_edge_share): the silhouettes, and so the hull, too wide there (seed
+    # 3200 before the outline was peeled to the edge: 0.28, +1.7 / +2.0 mm on the long axes)
+    max_outline_off_edge_share: float = 0.1
     min_silhouette_iou_plant: float = 0.6
     # posed runs of these kinds have their views' contrast stretched before SIFT (SfmOptions.
     # normalise_contrast) and take their sparse model from the known poses (host.sfm.known_poses):
@@ -280,6 +285,7 @@ def process_turntable_views(
         summary["masks"] = {**mask_report.summary(), **summary.get("masks", {})}
         if hasattr(mask_report, "snapped_px"):  # tubers (_snap_tuber_outlines)
             summary["masks"]["snapped_px"] = mask_report.snapped_px
+            summary["masks"]["peeled_px"] = mask_report.peeled_px
         summary["silhouettes"] = check_silhouettes(
             hull, masks_used, poses, intrinsics, kind, options, quality
         )
@@ -339,7 +345,8 @@ def _results(
             hull, sfm, masks, poses, options, products, summary, quality
         )
         summary["masks"] = {
-            "outline_edges": check_outline_edges(images, masks, scene_masks, options, quality)
+            "outline_edges": check_outline_edges(images, masks, scene_masks, options, quality),
+            "outline_off_edge": check_outline_off_edge(images, masks, options, quality),
         }
     else:
         traits, cloud_points, cloud_colors = _plant_results(
@@ -571,17 +578,23 @@ def _object_masks(views, scene_masks, sfm, kind: str, posed: bool, table=None):
 
 
 def _snap_tuber_outlines(views, masks: dict, scene_masks: dict, report) -> None:
-    """The tuber's lower outline moved out to the image's edge where a shaded underside of the
-    table's colour was left out (host.turntable_masks.snap_lower_outline); in place, counted in the
-    report (``report.snapped_px``: pixels added over all views)."""
+    """The tuber's outline peeled in to the image's edge where it lies on flat table a few pixels
+    outside it (host.tuber_masks.peel_to_edge: seed 3200), then its lower outline moved out to the
+    edge where a shaded underside of the table's colour was left out
+    (host.turntable_masks.snap_lower_outline); in place, counted in the report (``report.peeled_px``,
+    ``report.snapped_px``: pixels removed and added over all views)."""
+    from host.tuber_masks import peel_to_edge
     from host.turntable_masks import snap_lower_outline
 
     images = {v.name: v.image for v in views}
-    added = 0
+    added = peeled = 0
     for name in masks:
+        masks[name], removed = peel_to_edge(images[name], masks[name])
         masks[name], pixels = snap_lower_outline(images[name], masks[name], scene_masks[name])
         added += pixels
+        peeled += removed
     report.snapped_px = added
+    report.peeled_px = peeled
 
 
 def _turntable_sfm_options(

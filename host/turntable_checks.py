@@ -10,7 +10,9 @@ fails (the result is then ``trustworthy: false``) and returns its figures for th
   between the object's belly and the table);
 - outline edges: whether the mask's lower outline, seen against the table and decided by colour
   alone, lies on the image's edge (a shaded underside of the table's colour cut away leaves the true
-  edge outside the mask and the hull too small).
+  edge outside the mask and the hull too small);
+- outline off edge: whether the outline the hull was carved from lies on flat colour with a strong
+  edge a few pixels inside it (table of a skin patch's colour let in: the hull too wide there).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from host.turntable_masks import outline_edge_offset, silhouette_agreement
 
 __all__ = [
     "check_outline_edges",
+    "check_outline_off_edge",
     "check_silhouettes",
     "check_top_support",
     "check_underside",
@@ -195,3 +198,22 @@ def check_outline_edges(images, masks, scene_masks, options, quality: list[str])
             f"cut away a shaded part of the table's colour, the hull is too small there"
         )
     return {"edge_ratio_median": round(median, 3), "views": len(ratios)}
+
+
+def check_outline_off_edge(images, masks, options, quality: list[str], every: int = 3) -> dict:
+    """The outlines the hull was carved from against the image's own edges (host.tuber_masks.
+    off_edge_share, searched 16 px in: twice as far as the outline was peeled): per view (every
+    ``every``-th) the share of the outline on flat colour with a strong edge inside it."""
+    from host.tuber_masks import off_edge_share
+
+    shares = {name: off_edge_share(images[name], masks[name], 16) for name in list(masks)[::every]}
+    if not shares:
+        return {}
+    median = float(np.median(list(shares.values())))
+    if median > options.max_outline_off_edge_share:
+        quality.append(
+            f"masks: {median:.0%} of the object's outline (median over {len(shares)} views) lies on flat "
+            f"colour with a strong edge up to 16 px inside it (> {options.max_outline_off_edge_share:.0%}): "
+            f"the masks took in some of the table there, the hull and its axes are too large"
+        )
+    return {"off_edge_share_median": round(median, 3), "views": len(shares)}
