@@ -26,6 +26,7 @@ __all__ = [
     "compact_masks",
     "grow_towards_points",
     "near_table_pixels",
+    "object_points_uv",
     "off_edge_share",
     "outline_widening_px",
     "peel_to_edge",
@@ -166,6 +167,7 @@ def peel_to_edge(
     sectors: int | None = None,
     weak: float = 0.5,
     min_gain: float = 2.0,
+    points_uv: np.ndarray | None = None,
 ) -> tuple[np.ndarray, int]:
     """A compact object's mask peeled in, sector by sector round its centre, to the image's edge where
     its outline lies on flat colour and a strong edge runs up to ``max_px`` inside it: table pixels of
@@ -173,8 +175,11 @@ def peel_to_edge(
     when its gradient is under ``weak`` times the whole outline's (median sector) and a bin further
     in is ``min_gain`` times stronger; the pixels outside that bin are removed. The geometry of the
     object's edge decides, not its colour. ``sectors`` None: one per 1.5 px of outline (a blob a few
-    pixels wide is a sector of its own: 90 sectors left half of seed 3200's table in). Returns (mask,
-    pixels removed)."""
+    pixels wide is a sector of its own: 90 sectors left half of seed 3200's table in). A soil patch of
+    the table's colour on the skin at the outline looks the same (flat colour, the patch's edge
+    inside): the object's own sparse points (``points_uv``) tell it, and a sector where one of them
+    lies more than a pixel outside the edge is kept (seed 3102: peeled without them, volume -4.7 %).
+    Returns (mask, pixels removed)."""
     if mask.sum() < 200:
         return mask, 0
     if sectors is None:
@@ -189,12 +194,48 @@ def peel_to_edge(
     rows = np.arange(sectors)
     outer = means[rows, peak - 1] > means[rows, np.minimum(peak + 1, max_px)]
     keep_from = peak + ~outer
+    if points_uv is not None and len(points_uv):
+        off &= ~_sectors_with_points(mask.shape, points_uv, (ny, nx), sector, depth, keep_from, sectors)
     drop = off[sector] & (depth < keep_from[sector])
     peeled = mask.copy()
     peeled[ny[drop], nx[drop]] = False
     peeled = clean_object_mask(peeled, open_radius=1, fill_holes=True, keep_fraction=0.5)
     peeled &= mask
     return peeled, int((mask & ~peeled).sum())
+
+
+def _sectors_with_points(shape, points_uv, near_pixels, sector, depth, keep_from, sectors) -> np.ndarray:
+    """Per sector, whether one of the object's points projects more than a pixel outside the edge
+    found in it (a point on the edge itself, a rim point, rounds either way)."""
+    sector_at = np.full(shape, -1, int)
+    depth_at = np.zeros(shape, int)
+    sector_at[near_pixels], depth_at[near_pixels] = sector, depth
+    u, v = np.round(points_uv[:, 0]).astype(int), np.round(points_uv[:, 1]).astype(int)
+    ok = (u >= 0) & (v >= 0) & (u < shape[1]) & (v < shape[0])
+    hit_sector, hit_depth = sector_at[v[ok], u[ok]], depth_at[v[ok], u[ok]]
+    hit = hit_sector >= 0
+    outside_edge = hit_depth[hit] < keep_from[hit_sector[hit]] - 1
+    held = np.zeros(sectors, bool)
+    held[hit_sector[hit][outside_edge]] = True
+    return held
+
+
+def object_points_uv(points: np.ndarray, masks: dict, poses: dict, matrix, misses: int = 2) -> dict:
+    """Per view, the pixels of the sparse points that are the object's: inside its masks in all but
+    ``misses`` views (the table's points fall outside most of them)."""
+    projected, inside = {}, np.zeros(len(points), int)
+    for name, mask in masks.items():
+        cam = points @ poses[name][:3, :3].T + poses[name][:3, 3]
+        ahead = cam[:, 2] > 1e-6
+        uv = (cam[:, :2] / np.where(ahead, cam[:, 2], 1.0)[:, None]) * np.diag(matrix)[:2] + matrix[:2, 2]
+        u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+        ok = ahead & (u >= 0) & (v >= 0) & (u < mask.shape[1]) & (v < mask.shape[0])
+        hit = np.zeros(len(points), bool)
+        hit[ok] = mask[v[ok], u[ok]]
+        inside += hit
+        projected[name] = uv
+    mine = inside >= len(masks) - misses
+    return {name: uv[mine] for name, uv in projected.items()}
 
 
 def off_edge_share(image: np.ndarray, mask: np.ndarray, max_px: int = 8, sectors: int = 90) -> float:

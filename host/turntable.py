@@ -573,23 +573,28 @@ def _object_masks(views, scene_masks, sfm, kind: str, posed: bool, table=None):
     except ReconstructionError as error:
         raise ReconstructionError(f"turntable/masks: {error}") from None
     if kind == "tuber":
-        _snap_tuber_outlines(views, masks, scene_masks, report)
+        _snap_tuber_outlines(views, masks, scene_masks, report, (sfm.points, poses, sfm.intrinsics.matrix))
     return masks, report
 
 
-def _snap_tuber_outlines(views, masks: dict, scene_masks: dict, report) -> None:
+def _snap_tuber_outlines(views, masks: dict, scene_masks: dict, report, sparse=None) -> None:
     """The tuber's outline peeled in to the image's edge where it lies on flat table a few pixels
     outside it (host.tuber_masks.peel_to_edge: seed 3200), then its lower outline moved out to the
     edge where a shaded underside of the table's colour was left out
     (host.turntable_masks.snap_lower_outline); in place, counted in the report (``report.peeled_px``,
-    ``report.snapped_px``: pixels removed and added over all views)."""
-    from host.tuber_masks import peel_to_edge
+    ``report.snapped_px``: pixels removed and added over all views). ``sparse`` (points, poses,
+    camera matrix): the object's points, which keep a soil patch at the outline from being peeled."""
+    from host.tuber_masks import object_points_uv, peel_to_edge
     from host.turntable_masks import snap_lower_outline
 
     images = {v.name: v.image for v in views}
+    points_uv = {}
+    if sparse is not None:
+        points, poses, matrix = sparse
+        points_uv = object_points_uv(points, {n: masks[n] for n in poses}, poses, matrix)
     added = peeled = 0
     for name in masks:
-        masks[name], removed = peel_to_edge(images[name], masks[name])
+        masks[name], removed = peel_to_edge(images[name], masks[name], points_uv=points_uv.get(name))
         masks[name], pixels = snap_lower_outline(images[name], masks[name], scene_masks[name])
         added += pixels
         peeled += removed

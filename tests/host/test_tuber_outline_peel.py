@@ -77,3 +77,19 @@ def test_the_check_flags_a_wide_outline_and_passes_a_good_one():
     figures = check_outline_off_edge({"v": image}, {"v": wide}, options, quality, every=1)
     assert figures["off_edge_share_median"] > options.max_outline_off_edge_share
     assert len(quality) == 1 and "too large" in quality[0]
+
+
+def test_a_soil_patch_at_the_outline_holding_the_objects_points_is_kept():
+    """A patch of the table's colour on the skin at the outline looks like table let in (flat colour,
+    a strong edge inside): the object's sparse points on it keep it (seed 3102)."""
+    image, truth = _scene(seed=5)
+    patch = np.zeros(SHAPE, np.uint8)
+    cv2.circle(patch, (73, 120), 13, 1, -1)  # 6 px deep into the left end of the outline
+    on_patch = truth & (patch > 0)
+    image[on_patch] = np.clip(TABLE + np.random.default_rng(6).normal(0, 2.0, (on_patch.sum(), 3)), 0, 255)
+    unguided, _ = peel_to_edge(image, truth)
+    assert (on_patch & ~unguided).sum() > 0.3 * on_patch.sum()  # without the points it is peeled
+    ys, xs = np.nonzero(on_patch)
+    points = np.column_stack([xs, ys])[:: max(1, len(xs) // 30)].astype(float)
+    guided, _ = peel_to_edge(image, truth, points_uv=points)
+    assert (on_patch & ~guided).sum() < 0.1 * on_patch.sum()
