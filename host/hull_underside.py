@@ -31,8 +31,9 @@ leaves the lip round the contact (+2 mm of thickness on seeds 3006, 3017); close
 lowered to touch the table when the fit floats above it, and the contact itself (at or under the
 ellipsoid) is never carved. The fit refuses (the hull stays as it was, the report says why) when too few
 seen points are left, the quadric is not an ellipsoid or fits badly. ``doubt_m`` compares the lowest
-closed point with that of a second fit, on the seen lower two thirds: how much the closed bottom
-depends on the choice of fit (host.turntable_checks flags a large one).
+closed point with those of two other fits, on the seen lower two thirds and on the lower half seen
+by more than 25 deg: how much the closed bottom depends on the choice of fit (host.turntable_checks
+flags a large one).
 """
 
 from __future__ import annotations
@@ -59,6 +60,10 @@ DOUBT_PERCENTILE = 67  # the second fit's share of the seen points (the lowest)
 # (6 deg let them in: held seeds 3007, 3018, 3117 closed 1.7-2.0 mm too deep; 15 deg: 0.1-0.8 mm; an
 # exact ellipsoid's silhouettes: 0.1 mm -> 0.2-0.3 mm)
 FIT_MARGIN_DEG = 15.0
+# the doubt also refits on the hull points seen more squarely than this: a bottom that is no
+# ellipsoid's (a bump under the belly) moves with the points the fit takes (held seed 3018: 19.6 ->
+# 21.9 mm at 25 deg, the true bottom at 22.8 mm, thickness +3.7 mm; 3007: 16.6 -> 16.0 mm, +1.2 mm)
+DOUBT_MARGIN_DEG = 25.0
 
 
 @dataclass
@@ -227,6 +232,11 @@ def close_unseen_underside(
     report.doubt_m = _closure_doubt(
         hull.vertices[seen & (best > math.sin(math.radians(FIT_MARGIN_DEG)))], bottom, closure, unseen, gx, gy
     )
+    squarely = seen & (best > math.sin(math.radians(DOUBT_MARGIN_DEG)))
+    squarely &= hull.vertices[:, 2] < np.median(hull.vertices[seen, 2])
+    report.doubt_m = max(
+        report.doubt_m, _refit_doubt(hull.vertices[squarely], bottom, closure, unseen, gx, gy)
+    )
     return _carve(hull, bottom, closure, unseen, report)
 
 
@@ -236,6 +246,12 @@ def _closure_doubt(seen_vertices, bottom, closure, unseen, gx, gy) -> float:
     0.9 mm apart on an exact ellipsoid); inf when the
     second fit fails."""
     part = seen_vertices[seen_vertices[:, 2] < np.percentile(seen_vertices[:, 2], DOUBT_PERCENTILE)]
+    return _refit_doubt(part, bottom, closure, unseen, gx, gy)
+
+
+def _refit_doubt(part, bottom, closure, unseen, gx, gy) -> float:
+    """The lowest point of the closure against that of an ellipsoid fitted to ``part`` (inf when that
+    fit fails)."""
     fit = _robust_ellipsoid(part) if len(part) >= 100 else None
     if fit is None:
         return math.inf
