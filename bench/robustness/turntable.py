@@ -62,8 +62,10 @@ PLANT_REPORT_SEEDS = list(range(3004, 3024))
 # 3100-3119 were looked at in turn (3102, 3107, 3114, 3117: their misses, and 3105) while the local
 # mask growth, the relearnt colours of a wild mask and the closures' fit were worked out: the tuber
 # reports on 3200-3219 (--only tuber --seeds 3200-3219)
-TUBER_TUNING_SEEDS = [*TUNING_SEEDS, *range(3000, 3020), *range(3100, 3120)]
-TUBER_REPORT_SEEDS = list(range(3200, 3220))
+# 3200-3219 were looked at in turn (3200: its unflagged axes, the outline peeled to the image's edge;
+# 3201, 3202, 3205, 3216) while the peel and its check were worked out: the tuber reports on 3220-3239
+TUBER_TUNING_SEEDS = [*TUNING_SEEDS, *range(3000, 3020), *range(3100, 3120), *range(3200, 3220)]
+TUBER_REPORT_SEEDS = list(range(3220, 3240))
 PLANT_IMAGE_SCALE = 1.0  # half size leaves ~100 SIFT features a view on a dim varied scene
 
 
