@@ -1,0 +1,61 @@
+"""The doubt of a held object's closed underside (host.hull_underside): a bottom that is no ellipsoid's
+(here an ellipsoid cut flat well above its lowest point, as a tuber with a flattened belly) cannot be
+closed by the ellipsoid of the seen lower half; it must then be closed close to its true bottom or
+carry a doubt the pipeline flags (tuning seed 3018: thickness +3.7 mm with a doubt of 0.9 mm, now 2.6 mm:
+its bottom deviates where the views see it, and the fits disagree). A flat bottom wholly inside the cap
+no view sees is a known open failure: the seen lower half is an exact ellipsoid, every fit agrees
+(doubt 0.07 mm) and the bottom is closed 9.9 mm too deep, unflagged (strict xfail until the pin's entry
+point, which is on the true bottom, is used as evidence)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from host.dense import visual_hull
+from host.hull_underside import close_unseen_underside
+from host.turntable import TurntableOptions
+from tests.host.test_hull_underside import HEIGHT, MATRIX, WIDTH, _ring
+
+
+def _cut_ellipsoid_masks(poses, centre, semi_axes, cut_z: float) -> dict[str, np.ndarray]:
+    """Exact silhouettes of an axis-aligned ellipsoid cut off below ``cut_z``: a ray sees it when its
+    chord through the ellipsoid reaches above the cut (height is linear along the chord)."""
+    shape = np.diag(1.0 / np.asarray(semi_axes) ** 2)
+    u, v = np.meshgrid(np.arange(WIDTH), np.arange(HEIGHT))
+    pixels = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], axis=1) @ np.linalg.inv(MATRIX).T
+    masks = {}
+    for name, pose in poses.items():
+        rays = pixels @ pose[:3, :3]
+        eye = -pose[:3, :3].T @ pose[:3, 3]
+        origin = eye - centre
+        a = np.einsum("ij,jk,ik->i", rays, shape, rays)
+        b = 2 * rays @ (shape @ origin)
+        c = origin @ shape @ origin - 1.0
+        disc = b * b - 4 * a * c
+        root = np.sqrt(np.maximum(disc, 0.0))
+        highest = np.maximum(*(eye[2] + rays[:, 2] * (-b + s * root) / (2 * a) for s in (-1, 1)))
+        masks[name] = ((disc >= 0) & (highest > cut_z)).reshape(HEIGHT, WIDTH)
+    return masks
+
+
+@pytest.mark.xfail(
+    strict=True, reason="a flat bottom wholly in the unseen cap: every fit agrees, closed too deep"
+)
+def test_a_flat_bottom_is_closed_near_it_or_flagged():
+    semi_axes, lift = (0.045, 0.030, 0.025), 0.025
+    centre = np.array([0.0, 0.0, lift + semi_axes[2]])
+    cut_z = centre[2] - 0.6 * semi_axes[2]  # 10 mm above the ellipsoid's lowest point
+    poses = _ring(30.0, centre)
+    masks = _cut_ellipsoid_masks(poses, centre, semi_axes, cut_z)
+    hull = visual_hull(
+        masks, poses, MATRIX, (centre - 0.06, centre + 0.06), 0.001, floor_plane=(np.array([0, 0, 1.0]), 0.0)
+    )
+    closed, report = close_unseen_underside(hull, poses, floor_z=0.0)
+    assert report.closed and not report.resting, report.reason
+    error = abs(float(closed.vertices[:, 2].min()) - cut_z)
+    limit = TurntableOptions().max_underside_closure_doubt_m
+    assert error < 1.5e-3 or report.doubt_m > limit, (error, report.doubt_m)
+    assert math.isfinite(report.depth_m) and report.depth_m > 0
