@@ -188,16 +188,29 @@ def check_underside_support(hull, underside: dict, options, quality: list[str]) 
 def check_outline_edges(images, masks, scene_masks, options, quality: list[str]) -> dict:
     """The mask's lower outline on the image's edge (host.turntable_masks.outline_edge_offset)."""
     ratios = outline_edge_offset(images, masks, scene_masks)
-    if not ratios:
-        return {}
-    median = float(np.median(list(ratios.values())))
-    if median > options.max_outline_edge_ratio:
-        quality.append(
+    limit = options.max_outline_edge_ratio
+    median = _median_or_flag(
+        ratios,
+        limit,
+        quality,
+        lambda m: (
             f"masks: the image's edges run 2-4 px outside the object's lower outline (edge ratio "
-            f"{median:.2f} > {options.max_outline_edge_ratio:.2f} over {len(ratios)} views): the masks "
-            f"cut away a shaded part of the table's colour, the hull is too small there"
-        )
-    return {"edge_ratio_median": round(median, 3), "views": len(ratios)}
+            f"{m:.2f} > {limit:.2f} over {len(ratios)} views): the masks cut away a shaded part of the "
+            f"table's colour, the hull is too small there"
+        ),
+    )
+    return {} if median is None else {"edge_ratio_median": round(median, 3), "views": len(ratios)}
+
+
+def _median_or_flag(per_view: dict, limit: float, quality: list[str], reason) -> float | None:
+    """The median of a per-view figure (None without views); ``reason(median)`` goes to ``quality``
+    when it is above ``limit``."""
+    if not per_view:
+        return None
+    median = float(np.median(list(per_view.values())))
+    if median > limit:
+        quality.append(reason(median))
+    return median
 
 
 def check_outline_off_edge(images, masks, options, quality: list[str], every: int = 3) -> dict:
@@ -207,13 +220,15 @@ def check_outline_off_edge(images, masks, options, quality: list[str], every: in
     from host.tuber_masks import off_edge_share
 
     shares = {name: off_edge_share(images[name], masks[name], 16) for name in list(masks)[::every]}
-    if not shares:
-        return {}
-    median = float(np.median(list(shares.values())))
-    if median > options.max_outline_off_edge_share:
-        quality.append(
-            f"masks: {median:.0%} of the object's outline (median over {len(shares)} views) lies on flat "
-            f"colour with a strong edge up to 16 px inside it (> {options.max_outline_off_edge_share:.0%}): "
-            f"the masks took in some of the table there, the hull and its axes are too large"
-        )
-    return {"off_edge_share_median": round(median, 3), "views": len(shares)}
+    limit = options.max_outline_off_edge_share
+    median = _median_or_flag(
+        shares,
+        limit,
+        quality,
+        lambda m: (
+            f"masks: {m:.0%} of the object's outline (median over {len(shares)} views) lies on flat "
+            f"colour with a strong edge up to 16 px inside it (> {limit:.0%}): the masks took in some of the "
+            f"table there, the hull and its axes are too large"
+        ),
+    )
+    return {} if median is None else {"off_edge_share_median": round(median, 3), "views": len(shares)}
