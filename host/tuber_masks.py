@@ -139,8 +139,7 @@ def _inward_profiles(image: np.ndarray, mask: np.ndarray, max_px: int, sectors: 
     depth = np.rint(inside).astype(int)
     near = mask & (depth <= max_px)
     ny, nx = np.nonzero(near)
-    sector = ((np.arctan2(ny - ys.mean(), nx - xs.mean()) + np.pi) / (2 * np.pi) * sectors).astype(int)
-    sector %= sectors
+    sector = _sector_of(ny, nx, (ys.mean(), xs.mean()), sectors)
     width = max_px + 1
     index = sector * width + np.clip(depth[near], 0, max_px)
     gradient = _colour_gradient(image)
@@ -168,6 +167,7 @@ def peel_to_edge(
     weak: float = 0.5,
     min_gain: float = 2.0,
     points_uv: np.ndarray | None = None,
+    max_table_delta_e: float = 6.0,
 ) -> tuple[np.ndarray, int]:
     """A compact object's mask peeled in, sector by sector round its centre, to the image's edge where
     its outline lies on flat colour and a strong edge runs up to ``max_px`` inside it: table pixels of
@@ -179,7 +179,10 @@ def peel_to_edge(
     the table's colour on the skin at the outline looks the same (flat colour, the patch's edge
     inside): the object's own sparse points (``points_uv``) tell it, and a sector where one of them
     lies more than a pixel outside the edge is kept (seed 3102: peeled without them, volume -4.7 %).
-    Returns (mask, pixels removed)."""
+    So is a shaded underside, whose shade darkens slowly (no edge at the outline) but is not the
+    table's colour: a sector is peeled only where what it removes has the colour of the table just
+    outside it (within ``max_table_delta_e``, CIELAB; seed 3228: 1078 px of shaded underside peeled,
+    volume -2.1 % -> -3.8 %, unflagged). Returns (mask, pixels removed)."""
     if mask.sum() < 200:
         return mask, 0
     if sectors is None:
@@ -197,11 +200,43 @@ def peel_to_edge(
     if points_uv is not None and len(points_uv):
         off &= ~_sectors_with_points(mask.shape, points_uv, (ny, nx), sector, depth, keep_from, sectors)
     drop = off[sector] & (depth < keep_from[sector])
+    unlike = _unlike_the_table(image, mask, (ny[drop], nx[drop]), sector[drop], sectors, max_table_delta_e)
+    drop &= ~unlike[sector]
     peeled = mask.copy()
     peeled[ny[drop], nx[drop]] = False
     peeled = clean_object_mask(peeled, open_radius=1, fill_holes=True, keep_fraction=0.5)
     peeled &= mask
     return peeled, int((mask & ~peeled).sum())
+
+
+def _sector_of(ys: np.ndarray, xs: np.ndarray, centre: tuple[float, float], sectors: int) -> np.ndarray:
+    return ((np.arctan2(ys - centre[0], xs - centre[1]) + np.pi) / (2 * np.pi) * sectors).astype(
+        int
+    ) % sectors
+
+
+def _unlike_the_table(image, mask, dropped, dropped_sector, sectors: int, max_delta_e: float) -> np.ndarray:
+    """Per sector, whether the pixels a peel would remove differ in colour (mean CIELAB, more than
+    ``max_delta_e``) from the table 2-4 px outside the outline in that direction."""
+    unlike = np.zeros(sectors, bool)
+    if len(dropped_sector) == 0:
+        return unlike
+    ys, xs = np.nonzero(mask)
+    centre = (ys.mean(), xs.mean())
+    outside = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 5)
+    oy, ox = np.nonzero((outside >= 1.5) & (outside <= 4.5))
+    lab = cv2.cvtColor(image.astype(np.float32) / 255.0, cv2.COLOR_RGB2LAB)
+    means = []
+    for rows, cols, where in (
+        (dropped[0], dropped[1], dropped_sector),
+        (oy, ox, _sector_of(oy, ox, centre, sectors)),
+    ):
+        count = np.bincount(where, minlength=sectors)
+        sums = np.stack([np.bincount(where, lab[rows, cols, c], minlength=sectors) for c in range(3)], axis=1)
+        means.append((sums / np.maximum(count, 1)[:, None], count > 0))
+    (inner, has_inner), (table, has_table) = means
+    unlike[has_inner & has_table] = np.linalg.norm(inner - table, axis=1)[has_inner & has_table] > max_delta_e
+    return unlike
 
 
 def _sectors_with_points(shape, points_uv, near_pixels, sector, depth, keep_from, sectors) -> np.ndarray:

@@ -93,3 +93,18 @@ def test_a_soil_patch_at_the_outline_holding_the_objects_points_is_kept():
     points = np.column_stack([xs, ys])[:: max(1, len(xs) // 30)].astype(float)
     guided, _ = peel_to_edge(image, truth, points_uv=points)
     assert (on_patch & ~guided).sum() < 0.1 * on_patch.sum()
+
+
+def test_a_shaded_underside_unlike_the_table_is_kept():
+    """A shaded underside darkens slowly (no edge at the outline) to a colour that is not the table's:
+    it is the object's, and stays (seed 3228: peeled, volume -2.1 % -> -3.8 %, unflagged)."""
+    image, truth = _scene(seed=7)
+    inner = cv2.distanceTransform(truth.astype(np.uint8), cv2.DIST_L2, 5)
+    lower = np.indices(SHAPE)[0] > 150
+    shade = truth & lower & (inner <= 6)
+    # flat, a little darker than the table: a weak step at the outline, the skin's edge inside it
+    image[shade] = np.clip(TABLE - 25.0 + np.random.default_rng(8).normal(0, 2.0, (shade.sum(), 3)), 0, 255)
+    unguided, _ = peel_to_edge(image, truth, max_table_delta_e=1e9)
+    assert (shade & ~unguided).sum() > 0.5 * shade.sum()  # by the edges alone it is peeled
+    peeled, _ = peel_to_edge(image, truth)
+    assert (shade & ~peeled).sum() < 0.1 * shade.sum()
