@@ -66,7 +66,7 @@ from host.turntable_checks import (
     check_underside_support,
 )
 from host.turntable_masks import learnt_object_masks
-from host.turntable_plant_checks import check_sparse_outside_hull
+from host.turntable_plant_checks import check_sparse_outside_hull, check_table_in_hull, check_wall_above_rim
 from host.turntable_poseless import fit_table, make_metric, refine_rig
 from host.turntable_sim import write_simulated_run
 from host.turntable_width import WidthOptions
@@ -287,6 +287,8 @@ def process_turntable_views(
             summary["sparse_outside_hull"] = check_sparse_outside_hull(
                 hull, sfm.points, getattr(mask_report, "refuted", None), quality
             )
+            if posed:  # the table at z = 0 (pose-less: its own table fit, host.turntable_table)
+                summary["table_footprint"] = _check_table_footprint(hull, scene_masks, poses, sfm, quality)
     summary["traits"] = traits
     summary["sfm"] = sfm.summary()
     if scale_summary is not None:
@@ -645,6 +647,15 @@ def _level_or_flag(points: np.ndarray, masks: dict, sfm, options, quality: list[
         return (np.array([0.0, 0.0, 1.0]), 0.0)
 
 
+def _check_table_footprint(hull, scene_masks, poses, sfm, quality: list[str]) -> dict:
+    """Whether the masks hold the table top (host.turntable_plant_checks.check_table_in_hull), the
+    table's radius measured on the scene masks at z = 0."""
+    from host.turntable_masks import table_radius
+
+    radius = table_radius(scene_masks, poses, sfm.intrinsics.matrix)
+    return check_table_in_hull(hull, radius, quality)
+
+
 def _check_level(
     points: np.ndarray,
     options: TurntableOptions,
@@ -709,6 +720,7 @@ def _pot_rim(masks, poses, intrinsics, options, floor, quality) -> PotFit | None
         quality.append(f"pot: not found ({error}); no height above the rim")
         return None
     quality += list(pot.problems)
+    quality += check_wall_above_rim(hull, pot)
     if pot.foot_z > 0.01:
         quality.append(f"pot: the round part starts {pot.foot_z * 1e3:.0f} mm above the table (not a pot?)")
     prior = options.scale_prior

@@ -68,6 +68,7 @@ class MaskReport:
     sparse_points: int = 0  # all sparse points the refutation judged
     widest_growth_px: float = 0.0  # compact objects: the growth's added pixels over the outline's length
     box_edge_share: float = 0.0  # compact objects: median share of the box's image's outline in a mask
+    bare_table_dropped_px: int = 0  # posed plants: the bare table's pixels taken out (host.table_pixels)
 
     def summary(self) -> dict:
         return {
@@ -81,6 +82,7 @@ class MaskReport:
             "most_grown_px": self.most_grown_px,
             "widest_growth_px": self.widest_growth_px,
             "box_edge_share": self.box_edge_share,
+            "bare_table_dropped_px": self.bare_table_dropped_px,
             "refuted_points": self.refuted_points,
             "sparse_points": self.sparse_points,
             **({"table_fit": self.table_fit} if self.table_fit else {}),
@@ -331,12 +333,15 @@ def learnt_object_masks(
     colours = _learn_colours(
         images, scene_masks, poses, matrix, table, posed, points, projected, regions, points_box
     )
+    bare = _bare_table(images, scene_masks, poses, matrix, table, points) if thin_parts and posed else None
     masks = {}
     for name in poses:
         image = images[name]
         allowed = regions[name] & scene_masks[name]
         raw = np.zeros(allowed.shape, bool)
         raw[allowed] = colours.object_score(image[allowed])
+        if bare is not None:
+            raw, _ = bare.drop(name, raw, image, colours.object_model)
         area = max(int(raw.sum()), 1)
         masks[name] = clean_object_mask(
             raw,
@@ -358,8 +363,41 @@ def learnt_object_masks(
     report = _grow_and_check(masks, projected, regions, scene_masks, backdrops, local=not thin_parts)
     report.colour_samples = (colours.object_samples, colours.other_samples)
     report.box_edge_share = round(wild, 4)
+    report.bare_table_dropped_px = bare.dropped if bare is not None else 0
     _report_refuted(report, refuted)
     return masks, report
+
+
+class _BareTable:
+    """The bare table's pixels per view and their colours (host.table_pixels), for plant masks."""
+
+    def __init__(self, pixels: dict, colours):
+        self.pixels, self.colours, self.dropped = pixels, colours, 0
+
+    def drop(self, name: str, raw: np.ndarray, image: np.ndarray, object_model):
+        from host.table_pixels import drop_bare_table
+
+        raw, dropped = drop_bare_table(raw, image, self.pixels[name], self.colours, object_model)
+        self.dropped += dropped
+        return raw, dropped
+
+
+def _bare_table(images, scene_masks, poses, matrix, table: TableTop | None, points) -> _BareTable | None:
+    """The table top seen bare in a posed run (host.table_pixels); None without a table or with too
+    few such pixels to learn its colours from."""
+    from host import table_pixels
+
+    if table is None or not table.bounds:
+        return None
+    pixels = {
+        name: table_pixels.bare_table_pixels(images[name].shape[:2], pose, matrix, table, points)
+        & scene_masks[name]
+        for name, pose in poses.items()
+    }
+    samples = np.concatenate([images[name][pixels[name]] for name in poses])
+    if len(samples) < table_pixels.MIN_BARE_PIXELS:
+        return None
+    return _BareTable(pixels, table_pixels.TableColours(samples))
 
 
 def _object_geometry(sparse_points: np.ndarray, table: TableTop | None, posed: bool):

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.ndimage import map_coordinates
 
-__all__ = ["check_sparse_outside_hull"]
+__all__ = ["check_sparse_outside_hull", "check_table_in_hull", "check_wall_above_rim"]
 
 # outside the hull's (inflated) surface by more than this: the 3 mm goal of the plant's traits
 OUTSIDE_M = 0.003
@@ -52,3 +52,111 @@ def check_sparse_outside_hull(
             f"part of the plant"
         )
     return summary
+
+
+# the masks holding the table top: the hull's footprint at the table against the table and against
+# what stands on it. A pot is a wall: its cross-section widens (or stays) upward, and its foot covers a
+# small part of the table (the tuning seeds: 11-13 % of the top, ratio 0.88-0.95 to the section 20 mm up,
+# never the table's edge). Masks that hold the table carve a flat cone from the table's disc: on seed
+# 3032 (grey pot on a grey table) the footprint covered 88 % of the top, 57 % of its edge, and shrank to
+# 0.79 of it 20 mm higher
+FOOT_Z_M = 0.004  # the section "at the table": above the floor clip, below any pot's first wall step
+ABOVE_Z_M = 0.020  # the section of what stands on the table
+MAX_TOP_SHARE = 0.5  # of the table top's area under the footprint
+MAX_EDGE_SHARE = 0.25  # of the table's edge (a ring 4-10 mm inside it) under the footprint
+MAX_SPREAD = 1.3  # footprint area over the section 20 mm higher
+
+
+def _section(grid, z: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """(inside, x, y, z used) of the hull's horizontal section nearest height ``z``."""
+    nx, ny, nz = grid.field.shape
+    k = int(np.clip(np.rint((z - grid.origin[2]) / grid.spacing), 0, nz - 1))
+    x = grid.origin[0] + grid.spacing * np.arange(nx)
+    y = grid.origin[1] + grid.spacing * np.arange(ny)
+    xx, yy = np.meshgrid(x, y, indexing="ij")
+    return grid.field[:, :, k] > 0, xx, yy, float(grid.origin[2] + grid.spacing * k)
+
+
+def check_table_in_hull(hull, table_radius: float | None, quality: list[str]) -> dict:
+    """Whether the masks hold the table top, from the hull's own footprint: the share of the table's
+    top (radius ``table_radius`` on the axis, metres; None when unknown) and of its edge that the
+    section at ``FOOT_Z_M`` covers, and that section's area over the section at ``ABOVE_Z_M``; any
+    figure over its limit is flagged (heights above the table hold, the rim and the width do not)."""
+    grid = hull.grid
+    foot, xx, yy, foot_z = _section(grid, FOOT_Z_M)
+    above, _, _, above_z = _section(grid, ABOVE_Z_M)
+    cell = grid.spacing**2
+    foot_area, above_area = float(foot.sum() * cell), float(above.sum() * cell)
+    spread = foot_area / max(above_area, cell)
+    summary = {
+        "foot_z_mm": round(foot_z * 1e3, 1),
+        "foot_area_cm2": round(foot_area * 1e4, 1),
+        "spread": round(spread, 3),
+    }
+    problems = []
+    if spread > MAX_SPREAD:
+        problems.append(
+            f"its footprint is {spread:.2f} times its section {above_z * 1e3:.0f} mm higher "
+            f"(> {MAX_SPREAD}; a pot's wall does not narrow upward)"
+        )
+    if table_radius:
+        radius = np.hypot(xx, yy)
+        top_share = foot_area / (np.pi * table_radius**2)
+        ring = (radius > table_radius - 0.010) & (radius < table_radius - 0.004)
+        edge_share = float(foot[ring].mean()) if ring.any() else 0.0
+        summary |= {"table_radius_mm": round(table_radius * 1e3, 1), "top_share": round(top_share, 3)}
+        summary["edge_share"] = round(edge_share, 3)
+        if top_share > MAX_TOP_SHARE:
+            problems.append(f"its footprint covers {top_share:.0%} of the table top (> {MAX_TOP_SHARE:.0%})")
+        if edge_share > MAX_EDGE_SHARE:
+            problems.append(
+                f"it reaches the table's edge over {edge_share:.0%} of it (> {MAX_EDGE_SHARE:.0%})"
+            )
+    if problems:
+        quality.append(
+            f"masks: the hull at the table ({foot_z * 1e3:.0f} mm up) spreads over the table: "
+            + "; ".join(problems)
+            + ": the masks hold the table top (rim and width not trustworthy)"
+        )
+    summary["table_in_masks"] = bool(problems)
+    return summary
+
+
+# the rim found below the pot's top: the wall goes on above it. On seed 3032 (after the table was taken
+# out of its masks) a bulge of the hull's foot bent the wall's line and the rim came out at 43 mm on a
+# 100 mm pot (+56 mm above the rim), while the sections 10-20 mm over it were still the pot's: round
+# (support 0.8-1.0), 93-96 % of the rim's radius, on its centre. Above a true rim stand soil, stem and
+# leaves: no round section that wide
+WALL_ABOVE_M = (0.010, 0.020)
+MIN_WALL_SUPPORT = 0.75
+MIN_WALL_RADIUS_SHARE = 0.85
+MAX_WALL_CENTRE_SHIFT_M = 0.005
+
+
+def check_wall_above_rim(hull, pot) -> list[str]:
+    """Problems (empty when none) of a rim whose pot wall continues above it in ``hull`` (the strict
+    hull the pot was found in, host.pot): every section ``WALL_ABOVE_M`` over the rim a circle of at
+    least ``MIN_WALL_RADIUS_SHARE`` of the rim's radius on the rim's centre."""
+    from host.pot import slice_circles
+
+    rows = slice_circles(hull)
+    grid = hull.grid
+    radius = 0.5 * pot.top_diameter
+    found = []
+    for dz in WALL_ABOVE_M:
+        k = int(round((pot.rim_z + dz - grid.origin[2]) / grid.spacing))
+        row = rows[k] if 0 <= k < len(rows) else None
+        shift = None if row is None else float(np.hypot(*(np.subtract(row.centre, pot.centre_xy))))
+        if (
+            row is None
+            or row.support < MIN_WALL_SUPPORT
+            or row.radius < MIN_WALL_RADIUS_SHARE * radius
+            or shift > MAX_WALL_CENTRE_SHIFT_M
+        ):
+            return []
+        found.append(row.radius / radius)
+    return [
+        f"pot: its wall goes on above the rim found at {pot.rim_z * 1e3:.0f} mm (sections "
+        f"{WALL_ABOVE_M[0] * 1e3:.0f}-{WALL_ABOVE_M[1] * 1e3:.0f} mm higher are round, "
+        f"{min(found):.0%}-{max(found):.0%} of its radius): the rim is not the pot's top"
+    ]

@@ -1,0 +1,86 @@
+"""The table top's own pixels in a posed plant run, found by geometry and taken out of the masks.
+
+A pot of the table's colour defeats the colour mixtures of host.turntable_masks: on fresh seed 3032 a
+grey pot (Lab 42.4, -0.6, 0.3) stood on a grey table (44.6, -2.1, 1.3; delta E 2.8), the object's box
+(the leaves' spread plus its margin) hid 78-95 % of the table's ring from the "other" seeds, and every
+view's mask held the table top (rim +88 mm, width +75 mm). Geometry says where the table is seen
+bare: a pixel outside the image of the object's sparse points' convex hull (grown by a margin) has a
+ray that meets no part of the object; inside the table top's image it sees the table top. Those
+pixels teach the table's own colours (a mixture learnt from them, nothing else), and there a mask
+pixel the table's model explains and the object's does not explain better is dropped. Leaf tips
+beyond the sparse points stay: they are not of the table's colour (a leaf of exactly the table's
+colour beyond every sparse point would be lost: the width's own check sees the tip's missing support).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from host.masks import lab_features
+
+__all__ = ["bare_table_pixels", "TableColours", "drop_bare_table"]
+
+MARGIN_M = 0.006  # the object's points' hull grown by this (leaf edges, the pot's foot below its points)
+SLAB_M = 0.02  # the object's points' hulls are taken in slabs this high
+MIN_BARE_PIXELS = 2000  # fewer bare table pixels over the run than this: nothing learnt, nothing dropped
+TAIL_PERCENT = 1.0  # the table model's tail: a pixel scored below its own 1 % is not the table's colour
+
+
+def bare_table_pixels(shape, pose: np.ndarray, matrix: np.ndarray, table, object_points: np.ndarray):
+    """Boolean image: the table's pixels (its top and side: host.turntable_masks._table_regions)
+    whose rays pass outside the object: outside the images of the convex hulls of its sparse points
+    in horizontal slabs (``SLAB_M`` high, overlapping by half), grown by ``MARGIN_M`` at the table's
+    depth. One hull of all the points would span the table beside the pot under the leaves' spread."""
+    from host.turntable_masks import _table_regions, project
+
+    table_image = _table_regions(shape, pose, matrix, table, side=False)[0]  # its top and side
+    object_image = np.zeros(shape, np.uint8)
+    z = object_points[:, 2]
+    slab = SLAB_M * table.unit
+    for low in np.arange(z.min() - 0.5 * slab, z.max() + 0.5 * slab, 0.5 * slab) if len(z) else []:
+        layer = object_points[(z >= low) & (z < low + slab)]
+        if len(layer) >= 3:
+            uv, _ = project(layer, pose, matrix)
+            cv2.fillConvexPoly(object_image, cv2.convexHull(np.round(uv).astype(np.int32)), 1)
+    depth = float(pose[2, 3])  # the table centre's depth
+    margin_px = max(2, int(np.ceil(MARGIN_M * table.unit * matrix[0, 0] / max(depth, 1e-6))))
+    grown = cv2.dilate(object_image, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1,) * 2))
+    return table_image & (grown == 0)
+
+
+class TableColours:
+    """A Lab mixture of the bare table's pixels and its own tail: which pixels are of the table's
+    colour (and not better explained by the object's model)."""
+
+    def __init__(self, pixels: np.ndarray, seed: int = 0, max_samples: int = 20000):
+        from sklearn.mixture import GaussianMixture
+
+        rng = np.random.default_rng(seed)
+        pixels = np.asarray(pixels).reshape(-1, 3)
+        if len(pixels) > max_samples:
+            pixels = pixels[rng.choice(len(pixels), max_samples, replace=False)]
+        features = lab_features(pixels)
+        self.model = GaussianMixture(3, covariance_type="full", reg_covar=1.0, random_state=seed).fit(
+            features
+        )
+        self.tail = float(np.percentile(self.model.score_samples(features), TAIL_PERCENT))
+        self.samples = len(pixels)
+
+    def table_like(self, rgb_pixels: np.ndarray, object_model) -> np.ndarray:
+        features = lab_features(rgb_pixels)
+        table = self.model.score_samples(features)
+        return (table >= self.tail) & (table >= object_model.score_samples(features))
+
+
+def drop_bare_table(
+    raw: np.ndarray, image: np.ndarray, bare: np.ndarray, colours: TableColours, object_model
+):
+    """``raw`` (a colour decision, boolean image) without its bare-table pixels of the table's colour;
+    returns (mask, pixels dropped)."""
+    candidates = raw & bare
+    if not candidates.any():
+        return raw, 0
+    drop = np.zeros(raw.shape, bool)
+    drop[candidates] = colours.table_like(image[candidates], object_model)
+    return raw & ~drop, int(drop.sum())
