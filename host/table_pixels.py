@@ -21,8 +21,9 @@ from host.masks import lab_features
 
 __all__ = ["bare_table_pixels", "TableColours", "drop_bare_table"]
 
-MARGIN_M = 0.006  # the object's points' hull grown by this (leaf edges, the pot's foot below its points)
+MARGIN_M = 0.002  # the object's points' hulls grown by this: leaf edges; 6 mm kept a 7 mm bulge of table at the pot's foot (3032: rim at 44 mm of 100), 2 mm none
 SLAB_M = 0.02  # the object's points' hulls are taken in slabs this high
+FOOT_M = 0.005  # its lowest points this far above its lowest, copied onto the table (the pot's foot)
 MIN_BARE_PIXELS = 2000  # fewer bare table pixels over the run than this: nothing learnt, nothing dropped
 TAIL_PERCENT = 1.0  # the table model's tail: a pixel scored below its own 1 % is not the table's colour
 
@@ -36,8 +37,19 @@ def bare_table_pixels(shape, pose: np.ndarray, matrix: np.ndarray, table, object
 
     table_image = _table_regions(shape, pose, matrix, table, side=False)[0]  # its top and side
     object_image = np.zeros(shape, np.uint8)
-    z = object_points[:, 2]
     slab = SLAB_M * table.unit
+    # what stands on the table reaches down to it: its lowest points (within FOOT_M) copied onto the top
+    # (the pot's foot below its lowest points is of the table's colour when the pot is)
+    lowest = (
+        object_points[object_points[:, 2] < object_points[:, 2].min() + FOOT_M * table.unit]
+        if len(object_points)
+        else None
+    )
+    if lowest is not None:
+        object_points = np.vstack(
+            [object_points, np.column_stack([lowest[:, :2], np.full(len(lowest), table.z)])]
+        )
+    z = object_points[:, 2]
     for low in np.arange(z.min() - 0.5 * slab, z.max() + 0.5 * slab, 0.5 * slab) if len(z) else []:
         layer = object_points[(z >= low) & (z < low + slab)]
         if len(layer) >= 3:

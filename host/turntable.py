@@ -253,7 +253,9 @@ def process_turntable_views(
     quality += [f"sfm/{q}" for q in sfm.quality]
     save_sfm_products(sfm, products, "sparse")
     with _timed(times, "levelling"):
-        floor = _level_or_flag(sfm.points, object_masks, sfm, options, quality)
+        floor = _level_or_flag(
+            sfm.points, object_masks, sfm, options, quality, scene_masks if posed else None
+        )
     # ring order matters to the photo-consistency pairs
     poses = {v.name: sfm.cam_from_world[v.name] for v in views if v.name in sfm.cam_from_world}
     masks_used = {n: object_masks[n] for n in poses}
@@ -628,15 +630,20 @@ def _off_object(points: np.ndarray, masks: dict, sfm, margin_px: int = 2, misses
     return points[outside > misses]
 
 
-def _level_or_flag(points: np.ndarray, masks: dict, sfm, options, quality: list[str]):
-    """The levelling check on the table's own points (``_off_object``). With too few of them, the plane
-    through every sparse point near z = 0 (the object's foot too) is all there is: tilted, it makes
-    the table unconfirmed in ``quality``, not a refusal. Fresh seeds 3026 and 3032 were refused by that
-    fit alone (the pot's foot), and their masks were wrong (the plant's top left out; the table top
-    taken in): a model nothing else confirms stays flagged."""
+def _level_or_flag(points: np.ndarray, masks: dict, sfm, options, quality: list[str], scene_masks=None):
+    """The levelling check on the table's own points (``_off_object``). With too few of them, a posed
+    run's table is checked by its outline (host.turntable_level: where the far edge of its top fits
+    the scene masks); without that, the plane through every sparse point near z = 0 (the object's
+    foot too) is all there is: tilted, it makes the table unconfirmed in ``quality``, not a refusal.
+    Fresh seeds 3026 and 3032 were refused by that fit alone (the pot's foot), and their masks were
+    wrong (the plant's top left out; the table top taken in): a model nothing else confirms stays
+    flagged."""
     table = _off_object(points, masks, sfm)
     if int(np.sum(np.abs(table[:, 2]) < 0.01)) >= 30:
         return _check_level(table, options, quality)
+    outline = _outline_level(scene_masks, sfm, options)
+    if outline is not None:
+        return outline
     try:
         return _check_level(points, options, quality, what="sparse points near z = 0, the object's foot too,")
     except ReconstructionError as error:
@@ -645,6 +652,19 @@ def _level_or_flag(points: np.ndarray, masks: dict, sfm, options, quality: list[
             f"{str(error).removeprefix('turntable/levelling: ')}: the table is unconfirmed"
         )
         return (np.array([0.0, 0.0, 1.0]), 0.0)
+
+
+def _outline_level(scene_masks, sfm, options):
+    """The floor (z = 0) when the table's outline confirms it (host.turntable_level), else None."""
+    from host.turntable_level import table_height_from_outline
+
+    if scene_masks is None:
+        return None
+    level = table_height_from_outline(scene_masks, sfm.cam_from_world, sfm.intrinsics.matrix)
+    if level is None:
+        return None
+    log.info("table plane from its outline", **level.summary())
+    return (np.array([0.0, 0.0, 1.0]), 0.0) if level.confirms(options.max_level_offset_m) else None
 
 
 def _check_table_footprint(hull, scene_masks, poses, sfm, quality: list[str]) -> dict:
