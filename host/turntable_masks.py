@@ -325,7 +325,9 @@ def learnt_object_masks(
     backdrops = {name: light_box_pixels(images[name], scene_masks[name]) for name in poses}
     refuted = refuted_points(sparse_points, backdrops, poses, matrix)
     try:
-        points, box, points_box = _object_geometry(np.asarray(sparse_points)[~refuted], table, posed)
+        points, box, points_box = _object_geometry(
+            np.asarray(sparse_points)[~refuted], table, posed, thin_parts
+        )
     except ReconstructionError:  # too few left to bound the object (a sparse pose-less model): all of
         points, box, points_box = _object_geometry(sparse_points, table, posed)  # them, as before
     projected = {name: project(points, pose, matrix)[0] for name, pose in poses.items()}
@@ -400,10 +402,16 @@ def _bare_table(images, scene_masks, poses, matrix, table: TableTop | None, poin
     return _BareTable(pixels, table_pixels.TableColours(samples))
 
 
-def _object_geometry(sparse_points: np.ndarray, table: TableTop | None, posed: bool):
-    """(object points, the box the object can be in, the box of its points above the table)."""
+def _object_geometry(sparse_points: np.ndarray, table: TableTop | None, posed: bool, plant: bool = False):
+    """(object points, the box the object can be in, the box of its points above the table).
+    ``plant``: a posed plant's points trimmed by their neighbours (host.plant_points)."""
+    from host.plant_points import plant_points
+
     bounding_table = table if table is not None and table.bounds else None
-    points = object_points(sparse_points, bounding_table)
+    if plant and posed and bounding_table is not None:
+        points = plant_points(sparse_points, bounding_table)
+    else:
+        points = object_points(sparse_points, bounding_table)
     box = object_box(points, bounding_table)
     # where the object may hide the table's ring (the ring's seeds skip it): the object's box above
     # the table (unclamped, a pose-less box spans the whole table and would leave no seeds)

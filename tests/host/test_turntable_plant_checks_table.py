@@ -143,3 +143,21 @@ def test_the_tables_outline_confirms_its_height_and_refuses_a_model_6mm_off():
     lowered[2, 3] = -0.006  # the model's frame 6 mm below the true one: the table at z = +6 mm in it
     off = table_height_from_outline(scene_masks, {n: p @ lowered for n, p in poses.items()}, camera.K)
     assert abs(off.z_m - level.z_m - 0.006) <= 0.001 and not off.confirms(0.003), off.summary()
+
+
+def test_a_plants_few_high_points_bound_its_masks_and_a_stray_one_does_not():
+    """Seed 3026: the pot holds 98 % of the sparse points, the dark upper plant the highest 2 %."""
+    from host.plant_points import plant_points
+    from host.turntable_masks import TableTop, object_points
+
+    rng = np.random.default_rng(3)
+    angle, z = rng.uniform(0, 2 * np.pi, 2400), rng.uniform(0.005, 0.1, 2400)
+    pot = np.column_stack([0.05 * np.cos(angle), 0.05 * np.sin(angle), z])
+    stem = np.column_stack([rng.normal(0, 0.002, 45), rng.normal(0, 0.002, 45), np.linspace(0.15, 0.27, 45)])
+    stray = np.array([[0.12, -0.1, 0.2]])
+    points = np.vstack([pot, stem, stray])
+    table = TableTop(0.0, 0.15, 1.0)
+    assert object_points(points, table)[:, 2].max() < 0.15  # the rank trim takes the whole upper plant
+    kept = plant_points(points, table)
+    assert kept[:, 2].max() > 0.26 and not np.any(np.all(np.isclose(kept, stray[0]), axis=1))
+    assert len(kept) >= 0.95 * (len(pot) + len(stem))
