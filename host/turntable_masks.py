@@ -404,15 +404,18 @@ def _bare_table(images, scene_masks, poses, matrix, table: TableTop | None, poin
 
 def _object_geometry(sparse_points: np.ndarray, table: TableTop | None, posed: bool, plant: bool = False):
     """(object points, the box the object can be in, the box of its points above the table).
-    ``plant``: a posed plant's points trimmed by their neighbours (host.plant_points)."""
+    ``plant``: a posed plant's box reaches up to its points trimmed by their neighbours, not by
+    their rank (host.plant_points)."""
     from host.plant_points import plant_points
 
     bounding_table = table if table is not None and table.bounds else None
-    if plant and posed and bounding_table is not None:
-        points = plant_points(sparse_points, bounding_table)
-    else:
-        points = object_points(sparse_points, bounding_table)
+    points = object_points(sparse_points, bounding_table)
     box = object_box(points, bounding_table)
+    if plant and posed and bounding_table is not None:  # only the box's top: a wider box would hide
+        # the table's ring from the colour seeds (seeds 3044-3063: 9 pots lost in a table kept)
+        box[1][2] = max(
+            box[1][2], object_box(plant_points(sparse_points, bounding_table), bounding_table)[1][2]
+        )
     # where the object may hide the table's ring (the ring's seeds skip it): the object's box above
     # the table (unclamped, a pose-less box spans the whole table and would leave no seeds)
     points_box = box if bounding_table is not None or table is None else object_box(points, table)
