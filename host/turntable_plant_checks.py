@@ -113,10 +113,14 @@ def check_table_in_hull(hull, table_radius: float | None, quality: list[str]) ->
                 f"it reaches the table's edge over {edge_share:.0%} of it (> {MAX_EDGE_SHARE:.0%})"
             )
     if problems:
+        # the spread alone: a wide foot, or nothing on it (fresh seeds 3055, 3059, 3062, 3063 when the
+        # masks lost the pot: 9-141 times the section 20 mm up)
+        held = len(problems) > (spread > MAX_SPREAD)
+        verdict = "hold the table top" if held else "hold the table top or lost what stands on it (the pot)"
         quality.append(
             f"masks: the hull at the table ({foot_z * 1e3:.0f} mm up) spreads over the table: "
             + "; ".join(problems)
-            + ": the masks hold the table top (rim and width not trustworthy)"
+            + f": the masks {verdict} (rim and width not trustworthy)"
         )
     summary["table_in_masks"] = bool(problems)
     return summary

@@ -63,6 +63,7 @@ def test_without_the_tables_radius_the_spread_still_sees_the_table():
     quality: list[str] = []
     held = check_table_in_hull(_grid(lambda x, y, z: _pot(x, y, z) | _table_cone(x, y, z)), None, quality)
     assert held["spread"] > 1.3 and held["table_in_masks"] and "times its section" in quality[0]
+    assert "or lost what stands on it" in quality[0]
     assert "top_share" not in held
 
 
