@@ -135,32 +135,45 @@ WALL_ABOVE_M = (0.010, 0.020)
 MIN_WALL_SUPPORT = 0.75
 MIN_WALL_RADIUS_SHARE = 0.85
 MAX_WALL_CENTRE_SHIFT_M = 0.005
+# fresh seed 3055: the wall bitten (sections 28-60 mm not round, support 0.1-0.5), the rim found at 26 mm
+# of 100 (+74 mm, trusted); the sections 10-20 mm over it held 105-110 % of the rim circle's area; over
+# true rims 26-60 % (3032: 26 % at +10 mm; 3055's own rim: 60 % and 30 %)
+MIN_WALL_AREA_SHARE = 0.85
 
 
 def check_wall_above_rim(hull, pot) -> list[str]:
     """Problems (empty when none) of a rim whose pot wall continues above it in ``hull`` (the strict
     hull the pot was found in, host.pot): every section ``WALL_ABOVE_M`` over the rim a circle of at
-    least ``MIN_WALL_RADIUS_SHARE`` of the rim's radius on the rim's centre."""
+    least ``MIN_WALL_RADIUS_SHARE`` of the rim's radius on the rim's centre, or (a wall bitten by a
+    mask that lost part of it in a view: not round) of at least ``MIN_WALL_AREA_SHARE`` of the rim
+    circle's area."""
     from host.pot import slice_circles
 
     rows = slice_circles(hull)
     grid = hull.grid
     radius = 0.5 * pot.top_diameter
-    found = []
+    round_share, area_share = [], []
     for dz in WALL_ABOVE_M:
         k = int(round((pot.rim_z + dz - grid.origin[2]) / grid.spacing))
-        row = rows[k] if 0 <= k < len(rows) else None
+        if not 0 <= k < len(rows):
+            return []
+        area_share.append(float((grid.field[:, :, k] > 0).sum()) * grid.spacing**2 / (np.pi * radius**2))
+        row = rows[k]
         shift = None if row is None else float(np.hypot(*(np.subtract(row.centre, pot.centre_xy))))
         if (
-            row is None
-            or row.support < MIN_WALL_SUPPORT
-            or row.radius < MIN_WALL_RADIUS_SHARE * radius
-            or shift > MAX_WALL_CENTRE_SHIFT_M
+            row is not None
+            and row.support >= MIN_WALL_SUPPORT
+            and row.radius >= MIN_WALL_RADIUS_SHARE * radius
+            and shift <= MAX_WALL_CENTRE_SHIFT_M
         ):
-            return []
-        found.append(row.radius / radius)
+            round_share.append(row.radius / radius)
+    span = f"sections {WALL_ABOVE_M[0] * 1e3:.0f}-{WALL_ABOVE_M[1] * 1e3:.0f} mm higher"
+    if len(round_share) == len(WALL_ABOVE_M):
+        found = f"{span} are round, {min(round_share):.0%}-{max(round_share):.0%} of its radius"
+    elif min(area_share) >= MIN_WALL_AREA_SHARE:
+        found = f"{span} hold {min(area_share):.0%}-{max(area_share):.0%} of the rim circle's area"
+    else:
+        return []
     return [
-        f"pot: its wall goes on above the rim found at {pot.rim_z * 1e3:.0f} mm (sections "
-        f"{WALL_ABOVE_M[0] * 1e3:.0f}-{WALL_ABOVE_M[1] * 1e3:.0f} mm higher are round, "
-        f"{min(found):.0%}-{max(found):.0%} of its radius): the rim is not the pot's top"
+        f"pot: its wall goes on above the rim found at {pot.rim_z * 1e3:.0f} mm ({found}): the rim is not the pot's top"
     ]
