@@ -162,3 +162,21 @@ def test_a_plants_few_high_points_bound_its_masks_and_a_stray_one_does_not():
     kept = plant_points(points, table)
     assert kept[:, 2].max() > 0.26 and not np.any(np.all(np.isclose(kept, stray[0]), axis=1))
     assert len(kept) >= 0.95 * (len(pot) + len(stem))
+
+
+def test_a_rim_found_under_a_bitten_wall_is_flagged_by_the_walls_area():
+    """Seed 3055: a mask lost part of the wall in a view, its sections stopped being round, and the
+    rim came out at 26 mm of 100."""
+
+    def bitten(x, y, z):
+        r, angle = np.hypot(x - 0.02, y), np.arctan2(y, x - 0.02)
+        bites = (z > 0.03) & (z < 0.07) & (r > 0.03) & (np.cos(5 * angle) > 0.6)  # five notches
+        return _pot(x, y, z) & ~bites
+
+    hull = _grid(bitten)
+    low = PotFit(rim_z=0.026, foot_z=0.002, top_diameter=2 * (0.045 + 0.015 * 0.26), centre_xy=(0.02, 0.0),
+                 roundness=1.0, line_rms_rel=0.0, slices=12, problems=(), confidence=1.0, rim_narrowing=0.5)  # fmt: skip
+    problems = check_wall_above_rim(hull, low)
+    assert len(problems) == 1 and "26 mm" in problems[0] and "of the rim circle's area" in problems[0], (
+        problems
+    )
