@@ -47,6 +47,10 @@ MAX_INCONSISTENT_SHARE = 0.08  # more object points than this outside many views
 MIN_REFUTING_VIEWS = 2  # a point on the empty light box in this many views is not on the object
 MAX_REFUTED_SHARE = 0.35  # more sparse points refuted than this: the sparse model itself is doubtful
 BACKDROP_TOLERANCE_PX = 1.5  # a point this far outside the scene mask is on the light box
+# posed plants: the bare table (host.table_pixels) is taken out only when the colours hold this share
+# of it (seed 3032: most of it; fresh seeds 3053, 3063, whose pots the drop lost: the colours had kept
+# the table out, main found their rims within 0.7 mm)
+BARE_TABLE_HELD_SHARE = 0.2
 THIN_LINK_PX = 2  # thin parts: fragments within 2 x this many pixels of the object are kept
 WEAK_SFM_POINTS = 500  # fewer object points than this: not trusted as colour seeds
 TYPICAL_CAMERA_DISTANCE_M = 0.5  # sizes margins and search steps in pose-less (unscaled) models
@@ -336,6 +340,8 @@ def learnt_object_masks(
         images, scene_masks, poses, matrix, table, posed, points, projected, regions, points_box
     )
     bare = _bare_table(images, scene_masks, poses, matrix, table, points) if thin_parts and posed else None
+    if bare is not None and bare.held_share(images, regions, scene_masks, colours) < BARE_TABLE_HELD_SHARE:
+        bare = None  # the colours keep the table out: nothing to take (a drop there bites table-grey pots)
     masks = {}
     for name in poses:
         image = images[name]
@@ -375,6 +381,15 @@ class _BareTable:
 
     def __init__(self, pixels: dict, colours):
         self.pixels, self.colours, self.dropped = pixels, colours, 0
+
+    def held_share(self, images, regions, scene_masks, colours) -> float:
+        """The share of the bare table's pixels that the colour decision puts in the object."""
+        held = total = 0
+        for name, bare in self.pixels.items():
+            candidates = bare & regions[name] & scene_masks[name]
+            total += int(bare.sum())
+            held += int(colours.object_score(images[name][candidates]).sum())
+        return held / max(total, 1)
 
     def drop(self, name: str, raw: np.ndarray, image: np.ndarray, object_model):
         from host.table_pixels import drop_bare_table
