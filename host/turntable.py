@@ -67,7 +67,7 @@ from host.turntable_checks import (
     check_underside_support,
 )
 from host.turntable_masks import learnt_object_masks
-from host.turntable_plant_checks import check_sparse_outside_hull
+from host.turntable_plant_checks import check_sparse_outside_hull, check_table_in_hull, check_wall_above_rim
 from host.turntable_poseless import drop_refuted_points, fit_table, make_metric, refine_rig
 from host.turntable_sim import write_simulated_run
 from host.turntable_width import WidthOptions
@@ -258,7 +258,9 @@ def process_turntable_views(
     quality += [f"sfm/{q}" for q in sfm.quality]
     save_sfm_products(sfm, products, "sparse")
     with _timed(times, "levelling"):
-        floor = _level_or_flag(sfm.points, object_masks, sfm, options, quality)
+        floor = _level_or_flag(
+            sfm.points, object_masks, sfm, options, quality, scene_masks if posed else None
+        )
     # ring order matters to the photo-consistency pairs
     poses = {v.name: sfm.cam_from_world[v.name] for v in views if v.name in sfm.cam_from_world}
     masks_used = {n: object_masks[n] for n in poses}
@@ -293,6 +295,8 @@ def process_turntable_views(
             summary["sparse_outside_hull"] = check_sparse_outside_hull(
                 hull, sfm.points, getattr(mask_report, "refuted", None), quality
             )
+            if posed:  # the table at z = 0 (pose-less: its own table fit, host.turntable_table)
+                summary["table_footprint"] = _check_table_footprint(hull, scene_masks, poses, sfm, quality)
     summary["traits"] = traits
     summary["sfm"] = sfm.summary()
     if scale_summary is not None:
@@ -645,15 +649,20 @@ def _off_object(points: np.ndarray, masks: dict, sfm, margin_px: int = 2, misses
     return points[outside > misses]
 
 
-def _level_or_flag(points: np.ndarray, masks: dict, sfm, options, quality: list[str]):
-    """The levelling check on the table's own points (``_off_object``). With too few of them, the plane
-    through every sparse point near z = 0 (the object's foot too) is all there is: tilted, it makes
-    the table unconfirmed in ``quality``, not a refusal. Fresh seeds 3026 and 3032 were refused by that
-    fit alone (the pot's foot), and their masks were wrong (the plant's top left out; the table top
-    taken in): a model nothing else confirms stays flagged."""
+def _level_or_flag(points: np.ndarray, masks: dict, sfm, options, quality: list[str], scene_masks=None):
+    """The levelling check on the table's own points (``_off_object``). With too few of them, a posed
+    run's table is checked by its outline (host.turntable_level: where the far edge of its top fits
+    the scene masks); without that, the plane through every sparse point near z = 0 (the object's
+    foot too) is all there is: tilted, it makes the table unconfirmed in ``quality``, not a refusal.
+    Fresh seeds 3026 and 3032 were refused by that fit alone (the pot's foot), and their masks were
+    wrong (the plant's top left out; the table top taken in): a model nothing else confirms stays
+    flagged."""
     table = _off_object(points, masks, sfm)
     if int(np.sum(np.abs(table[:, 2]) < 0.01)) >= 30:
         return _check_level(table, options, quality)
+    outline = _outline_level(scene_masks, sfm, options)
+    if outline is not None:
+        return outline
     try:
         return _check_level(points, options, quality, what="sparse points near z = 0, the object's foot too,")
     except ReconstructionError as error:
@@ -662,6 +671,28 @@ def _level_or_flag(points: np.ndarray, masks: dict, sfm, options, quality: list[
             f"{str(error).removeprefix('turntable/levelling: ')}: the table is unconfirmed"
         )
         return (np.array([0.0, 0.0, 1.0]), 0.0)
+
+
+def _outline_level(scene_masks, sfm, options):
+    """The floor (z = 0) when the table's outline confirms it (host.turntable_level), else None."""
+    from host.turntable_level import table_height_from_outline
+
+    if scene_masks is None:
+        return None
+    level = table_height_from_outline(scene_masks, sfm.cam_from_world, sfm.intrinsics.matrix)
+    if level is None:
+        return None
+    log.info("table plane from its outline", **level.summary())
+    return (np.array([0.0, 0.0, 1.0]), 0.0) if level.confirms(options.max_level_offset_m) else None
+
+
+def _check_table_footprint(hull, scene_masks, poses, sfm, quality: list[str]) -> dict:
+    """Whether the masks hold the table top (host.turntable_plant_checks.check_table_in_hull), the
+    table's radius measured on the scene masks at z = 0."""
+    from host.turntable_masks import table_radius
+
+    radius = table_radius(scene_masks, poses, sfm.intrinsics.matrix)
+    return check_table_in_hull(hull, radius, quality)
 
 
 def _check_level(
@@ -728,6 +759,7 @@ def _pot_rim(masks, poses, intrinsics, options, floor, quality) -> PotFit | None
         quality.append(f"pot: not found ({error}); no height above the rim")
         return None
     quality += list(pot.problems)
+    quality += check_wall_above_rim(hull, pot)
     if pot.foot_z > 0.01:
         quality.append(f"pot: the round part starts {pot.foot_z * 1e3:.0f} mm above the table (not a pot?)")
     prior = options.scale_prior

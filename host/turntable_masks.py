@@ -47,6 +47,10 @@ MAX_INCONSISTENT_SHARE = 0.08  # more object points than this outside many views
 MIN_REFUTING_VIEWS = 2  # a point on the empty light box in this many views is not on the object
 MAX_REFUTED_SHARE = 0.35  # more sparse points refuted than this: the sparse model itself is doubtful
 BACKDROP_TOLERANCE_PX = 1.5  # a point this far outside the scene mask is on the light box
+# posed plants: the bare table (host.table_pixels) is taken out only when the colours hold this share
+# of it (seed 3032: most of it; fresh seeds 3053, 3063, whose pots the drop lost: the colours had kept
+# the table out, main found their rims within 0.7 mm)
+BARE_TABLE_HELD_SHARE = 0.2
 THIN_LINK_PX = 2  # thin parts: fragments within 2 x this many pixels of the object are kept
 WEAK_SFM_POINTS = 500  # fewer object points than this: not trusted as colour seeds
 TYPICAL_CAMERA_DISTANCE_M = 0.5  # sizes margins and search steps in pose-less (unscaled) models
@@ -68,6 +72,7 @@ class MaskReport:
     sparse_points: int = 0  # all sparse points the refutation judged
     widest_growth_px: float = 0.0  # compact objects: the growth's added pixels over the outline's length
     box_edge_share: float = 0.0  # compact objects: median share of the box's image's outline in a mask
+    bare_table_dropped_px: int = 0  # posed plants: the bare table's pixels taken out (host.table_pixels)
 
     def summary(self) -> dict:
         return {
@@ -81,6 +86,7 @@ class MaskReport:
             "most_grown_px": self.most_grown_px,
             "widest_growth_px": self.widest_growth_px,
             "box_edge_share": self.box_edge_share,
+            "bare_table_dropped_px": self.bare_table_dropped_px,
             "refuted_points": self.refuted_points,
             "sparse_points": self.sparse_points,
             **({"table_fit": self.table_fit} if self.table_fit else {}),
@@ -323,7 +329,9 @@ def learnt_object_masks(
     backdrops = {name: light_box_pixels(images[name], scene_masks[name]) for name in poses}
     refuted = refuted_points(sparse_points, backdrops, poses, matrix)
     try:
-        points, box, points_box = _object_geometry(np.asarray(sparse_points)[~refuted], table, posed)
+        points, box, points_box = _object_geometry(
+            np.asarray(sparse_points)[~refuted], table, posed, thin_parts
+        )
     except ReconstructionError:  # too few left to bound the object (a sparse pose-less model): all of
         points, box, points_box = _object_geometry(sparse_points, table, posed)  # them, as before
     projected = {name: project(points, pose, matrix)[0] for name, pose in poses.items()}
@@ -331,12 +339,17 @@ def learnt_object_masks(
     colours = _learn_colours(
         images, scene_masks, poses, matrix, table, posed, points, projected, regions, points_box
     )
+    bare = _bare_table(images, scene_masks, poses, matrix, table, points) if thin_parts and posed else None
+    if bare is not None and bare.held_share(images, regions, scene_masks, colours) < BARE_TABLE_HELD_SHARE:
+        bare = None  # the colours keep the table out: nothing to take (a drop there bites table-grey pots)
     masks = {}
     for name in poses:
         image = images[name]
         allowed = regions[name] & scene_masks[name]
         raw = np.zeros(allowed.shape, bool)
         raw[allowed] = colours.object_score(image[allowed])
+        if bare is not None:
+            raw, _ = bare.drop(name, raw, image, colours.object_model)
         area = max(int(raw.sum()), 1)
         masks[name] = clean_object_mask(
             raw,
@@ -358,15 +371,66 @@ def learnt_object_masks(
     report = _grow_and_check(masks, projected, regions, scene_masks, backdrops, local=not thin_parts)
     report.colour_samples = (colours.object_samples, colours.other_samples)
     report.box_edge_share = round(wild, 4)
+    report.bare_table_dropped_px = bare.dropped if bare is not None else 0
     _report_refuted(report, refuted)
     return masks, report
 
 
-def _object_geometry(sparse_points: np.ndarray, table: TableTop | None, posed: bool):
-    """(object points, the box the object can be in, the box of its points above the table)."""
+class _BareTable:
+    """The bare table's pixels per view and their colours (host.table_pixels), for plant masks."""
+
+    def __init__(self, pixels: dict, colours):
+        self.pixels, self.colours, self.dropped = pixels, colours, 0
+
+    def held_share(self, images, regions, scene_masks, colours) -> float:
+        """The share of the bare table's pixels that the colour decision puts in the object."""
+        held = total = 0
+        for name, bare in self.pixels.items():
+            candidates = bare & regions[name] & scene_masks[name]
+            total += int(bare.sum())
+            held += int(colours.object_score(images[name][candidates]).sum())
+        return held / max(total, 1)
+
+    def drop(self, name: str, raw: np.ndarray, image: np.ndarray, object_model):
+        from host.table_pixels import drop_bare_table
+
+        raw, dropped = drop_bare_table(raw, image, self.pixels[name], self.colours, object_model)
+        self.dropped += dropped
+        return raw, dropped
+
+
+def _bare_table(images, scene_masks, poses, matrix, table: TableTop | None, points) -> _BareTable | None:
+    """The table top seen bare in a posed run (host.table_pixels); None without a table or with too
+    few such pixels to learn its colours from."""
+    from host import table_pixels
+
+    if table is None or not table.bounds:
+        return None
+    pixels = {
+        name: table_pixels.bare_table_pixels(images[name].shape[:2], pose, matrix, table, points)
+        & scene_masks[name]
+        for name, pose in poses.items()
+    }
+    samples = np.concatenate([images[name][pixels[name]] for name in poses])
+    if len(samples) < table_pixels.MIN_BARE_PIXELS:
+        return None
+    return _BareTable(pixels, table_pixels.TableColours(samples))
+
+
+def _object_geometry(sparse_points: np.ndarray, table: TableTop | None, posed: bool, plant: bool = False):
+    """(object points, the box the object can be in, the box of its points above the table).
+    ``plant``: a posed plant's box reaches up to its points trimmed by their neighbours, not by
+    their rank (host.plant_points)."""
+    from host.plant_points import plant_points
+
     bounding_table = table if table is not None and table.bounds else None
     points = object_points(sparse_points, bounding_table)
     box = object_box(points, bounding_table)
+    if plant and posed and bounding_table is not None:  # only the box's top: a wider box would hide
+        # the table's ring from the colour seeds (seeds 3044-3063: 9 pots lost in a table kept)
+        box[1][2] = max(
+            box[1][2], object_box(plant_points(sparse_points, bounding_table), bounding_table)[1][2]
+        )
     # where the object may hide the table's ring (the ring's seeds skip it): the object's box above
     # the table (unclamped, a pose-less box spans the whole table and would leave no seeds)
     points_box = box if bounding_table is not None or table is None else object_box(points, table)
