@@ -333,7 +333,7 @@ def _explained(cand: np.ndarray, fruits: list[Fruit], margin_m: float = 0.006) -
     return round(float(np.mean(d < radii[k] + margin_m)), 4)
 
 
-def _merge_duplicates(fruits: list[Fruit], same: float = 0.8) -> list[Fruit]:
+def _merge_duplicates(fruits: list[Fruit], same: float = fruit_misses.SAME_FRUIT) -> list[Fruit]:
     """Fruit are solid: of two fitted spheres whose centres are closer than ``same`` x the sum of their
     radii, the better supported (more points) is kept and the other is the same fruit from a second seed.
     Truss neighbours touch (centres >= r1 + r2 apart) and the fits are +-2 mm in radius (tuning seeds 1

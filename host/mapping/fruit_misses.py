@@ -39,7 +39,7 @@ MARGIN_M = 0.006  # a point within a counted fruit's radius + this lies on that 
 MIN_CLUSTER_POINTS = 80  # the trusted fruit's least support (FIT_LIMITS["trusted_points"])
 RADIUS_M = (0.020, 0.033)  # the fruit bounds (23-30 mm) widened by an algebraic fit's error on a cap
 MAX_RMS_M = 0.004  # a fruit cap's residual in the fused map (its depth noise ~2-3 mm)
-SAME_FRUIT = 0.8  # centres closer than this x the sum of radii are one fruit (fruit._merge_duplicates)
+SAME_FRUIT = 0.8  # centres closer than this x the sum of radii are one fruit (also fruit._merge_duplicates)
 MAX_MISSED_FRACTION = 0.05  # issue 18's count goal
 
 
