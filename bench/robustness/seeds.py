@@ -10,6 +10,8 @@ change was final).
 from __future__ import annotations
 
 import argparse
+import json
+from pathlib import Path
 
 FRESH_SEEDS = list(range(3000, 3020))
 
@@ -21,6 +23,16 @@ def add_seed_arguments(parser: argparse.ArgumentParser, quick_help: str) -> None
     parser.add_argument(
         "--fresh-seeds", type=int, nargs="*", default=None, help=f"default {FRESH_SEEDS[0]}-{FRESH_SEEDS[-1]}"
     )
+    parser.add_argument(
+        "--rows-json", type=Path, default=None, help="also write every row (full reasons) to this JSON file"
+    )
+
+
+def save_rows(args: argparse.Namespace, rows_by_set: dict[str, list[dict]]) -> None:
+    """Write the rows of each seed set to ``--rows-json`` (if given), so flags can be studied afterwards."""
+    path = getattr(args, "rows_json", None)
+    if path is not None:
+        path.write_text(json.dumps(rows_by_set, indent=1, default=float))
 
 
 def chosen_seeds(

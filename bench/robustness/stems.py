@@ -35,6 +35,7 @@ from bench.robustness.seeds import (  # noqa: E402
     add_seed_arguments,
     chosen_fresh_seeds,
     chosen_seeds,
+    save_rows,
 )
 from host.stems import (  # noqa: E402
     match_to_truth,
@@ -194,18 +195,23 @@ def main(argv: list[str] | None = None) -> int:
     tuning, report = chosen_seeds(args, TUNING_SEEDS, REPORT_SEEDS, 3, 5)
     fresh = chosen_fresh_seeds(args, TUNING_SEEDS, 5)
     print(f"stems robustness: tuning seeds {tuning}; report seeds {report}; fresh seeds {fresh}")
+    saved = {}
     if tuning:
-        summarise(run(tuning, args.quick), "tuning seeds")
+        saved["tuning"] = run(tuning, args.quick)
+        summarise(saved["tuning"], "tuning seeds")
     met = True
     for title, seeds in (("report seeds", report), ("fresh seeds (never tuned on)", fresh)):
         if not seeds:
             continue
-        ok = _met(summarise(run(seeds, args.quick), title))
+        saved[title.split(" ")[0]] = rows = run(seeds, args.quick)
+        save_rows(args, saved)
+        ok = _met(summarise(rows, title))
         print(
             f"acceptance on the {title.split(' (')[0]} (>= 90 % found, MAE <= 1.0 mm, no crash,"
             f" zero unflagged): {'met' if ok else 'MISSED'}"
         )
         met = met and ok
+    save_rows(args, saved)
     return 0 if met else 1
 
 

@@ -62,6 +62,7 @@ from bench.robustness.seeds import (  # noqa: E402
     add_seed_arguments,
     chosen_fresh_seeds,
     chosen_seeds,
+    save_rows,
 )
 from host.thermal import FusionGeometry, ThermalConfig, process_capture  # noqa: E402
 
@@ -248,19 +249,24 @@ def main(argv: list[str] | None = None) -> int:
     tuning, report = chosen_seeds(args, TUNING_SEEDS, REPORT_SEEDS, 2, 5)
     fresh = chosen_fresh_seeds(args, TUNING_SEEDS, 5)
     print(f"thermal CWSI robustness: tuning seeds {tuning}; report seeds {report}; fresh seeds {fresh}")
+    saved = {}
     if tuning:
-        summarise(run(tuning, args.quick), "tuning seeds")
+        saved["tuning"] = run(tuning, args.quick)
+        summarise(saved["tuning"], "tuning seeds")
     met = True
     for title, seeds in (("report seeds (2017 diagnosed)", report), ("fresh seeds (never tuned on)", fresh)):
         if not seeds:
             continue
-        figures = summarise(run(seeds, args.quick), title)
+        saved[title.split(" ")[0]] = rows = run(seeds, args.quick)
+        save_rows(args, saved)
+        figures = summarise(rows, title)
         for label, f in (("visible canopy", figures), ("all leaves", figures["all_leaves"])):
             print(
                 f"acceptance on the {title.split(' (')[0]} vs {label} (>= 95 % within {GOAL},"
                 f" zero unflagged failures): {'met' if _met(f) else 'MISSED'}"
             )
         met = met and _met(figures)
+    save_rows(args, saved)
     return 0 if met else 1
 
 
