@@ -87,17 +87,16 @@ def _measure_pair(seed: int, pair: dict, truth: list[dict]) -> list[dict]:
         if fits:
             fit = min(fits, key=lambda f: f.trustworthy)  # two fits on one stem: the doubtful one counts
             used.update(id(f) for f in fits)
-            rows.append(
-                _row(
-                    seed,
-                    f"diameter_mm {name}",
-                    1000 * fit.diameter_m,
-                    true_mm,
-                    GOAL_MM,
-                    not fit.trustworthy,
-                    "; ".join(fit.reasons),
-                )
+            row = _row(
+                seed,
+                f"diameter_mm {name}",
+                1000 * fit.diameter_m,
+                true_mm,
+                GOAL_MM,
+                not fit.trustworthy,
+                "; ".join(fit.reasons),
             )
+            rows.append({**row, "checks": _check_figures(fit)})
             continue
         failed = [f for f, m in zip(scan.failures, failure_matches, strict=True) if m and m["name"] == name]
         reason = failed[0]["reason"] if failed else "not found"
@@ -116,6 +115,16 @@ def _measure_pair(seed: int, pair: dict, truth: list[dict]) -> list[dict]:
                 )
             )
     return rows
+
+
+def _check_figures(fit) -> dict:
+    """Every self-check's figure of a fitted stem, passed or not, so what a flag reads on good and on
+    wrong stems can be compared (``--rows-json``)."""
+    figures = {name: check["value"] for name, check in fit.quality.items()}
+    figures["diameter_fit_mm"] = 1000 * fit.diameter_fit_m
+    figures["diameter_silhouette_mm"] = 1000 * fit.diameter_silhouette_m
+    figures["diameter_sigma_mm"] = 1000 * fit.diameter_sigma_m
+    return figures
 
 
 def run(seeds: list[int], quick: bool = False) -> list[dict]:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from host.stems.fit import DEFAULT_BAND_M
+from host.stems.fit import BAND_LIMITS_M, DEFAULT_BAND_M, checked_band
 from host.stems.run import process_stems_run
 
 
@@ -18,7 +18,7 @@ def main_stems(argv: list[str]) -> int:
     parser.add_argument("--calibration", help="stereo calibration JSON (else the frames' own geometry)")
     parser.add_argument(
         "--band",
-        type=finite_float(-10.0, 10.0, unit="m"),
+        type=finite_float(*BAND_LIMITS_M, unit="m"),
         nargs=2,
         default=DEFAULT_BAND_M,
         metavar=("LOW", "HIGH"),
@@ -32,6 +32,12 @@ def main_stems(argv: list[str]) -> int:
         help="depth range of interest in metres (sets the disparity search)",
     )
     args = parser.parse_args(argv)
+    try:  # a band the fit cannot use is refused before any pair is matched
+        band = checked_band(tuple(args.band))
+    except ValueError as exc:
+        parser.error(str(exc))
+    if args.match_depth and not args.match_depth[0] < args.match_depth[1]:
+        parser.error(f"--match-depth {args.match_depth[0]:g} {args.match_depth[1]:g}: want NEAR < FAR")
     calibration = None
     if args.calibration:
         from host.calibration import load_calibration
@@ -40,7 +46,7 @@ def main_stems(argv: list[str]) -> int:
     summary = process_stems_run(
         Path(args.run_dir),
         calibration,
-        band_m=tuple(args.band),
+        band_m=band,
         match_depth_range_m=tuple(args.match_depth) if args.match_depth else None,
     )
     print(

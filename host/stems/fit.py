@@ -24,6 +24,10 @@ log = structlog.get_logger()
 
 
 DEFAULT_BAND_M = (0.05, 0.10)
+# a band measures a stem between these heights above the ground (a field rig's camera sits < 2 m up),
+# and spans at least two of the fit's 5 mm slices so a widened one can be told from the rest
+BAND_LIMITS_M = (0.0, 2.0)
+MIN_BAND_WIDTH_M = 0.01
 # The stem's silhouette across the view is a second estimate of its diameter, independent of the
 # circle: the points' 2-98 percentile width drops ~4 % and stereo loses the grazing edges, so on the
 # tuning seeds (bench/robustness/stems.py) diameter ~ 1.11 x width - 0.8 mm, residual std 0.75 mm.
@@ -33,6 +37,23 @@ SILHOUETTE_SIGMA_M = 0.00075
 # The circle's covariance treats every stereo point as independent; SGBM blocks correlate ~5x5 pixels,
 # so its standard error is inflated by 5 (sqrt of 25) before the two estimates are weighted.
 FIT_SIGMA_INFLATION = 5.0
+
+
+def checked_band(band_m) -> tuple[float, float]:
+    """The measuring band (low, high) in metres above the ground, refused in one line unless both are
+    finite numbers in ``BAND_LIMITS_M`` with high at least ``MIN_BAND_WIDTH_M`` above low."""
+    values = list(band_m) if isinstance(band_m, (list, tuple)) else [band_m]
+    if len(values) != 2 or not all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in values
+    ):
+        raise ValueError(f"stem band {band_m!r}: want two finite heights in metres (low, high)")
+    low, high = float(values[0]), float(values[1])
+    if not BAND_LIMITS_M[0] <= low < high <= BAND_LIMITS_M[1] or high - low < MIN_BAND_WIDTH_M:
+        raise ValueError(
+            f"stem band {low:g}-{high:g} m: want {BAND_LIMITS_M[0]:g} <= low < high <= {BAND_LIMITS_M[1]:g} m"
+            f" above the ground, at least {MIN_BAND_WIDTH_M:g} m wide"
+        )
+    return low, high
 
 
 @dataclass

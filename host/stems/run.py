@@ -14,7 +14,7 @@ from agent.errors import ReconstructionError
 from agent.fsutil import atomic_write
 from host.runs import file_safe
 from host.stems.cloud import StemScan, measure_stems_in_cloud, save_stem_products, write_stems_csv
-from host.stems.fit import DEFAULT_BAND_M
+from host.stems.fit import DEFAULT_BAND_M, checked_band
 
 log = structlog.get_logger()
 
@@ -53,6 +53,7 @@ def process_stems_run(
     from host.runs import load_run
     from host.stereo import _stereo_pairs, match_range_for, pair_inputs, reconstruct_pair
 
+    band_m = checked_band(band_m)
     run = load_run(run_dir)
     pairs = _stereo_pairs(run.frames)
     if not pairs:

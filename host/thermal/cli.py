@@ -23,10 +23,12 @@ def _cmd_regions(args: argparse.Namespace) -> int:
     mask = cv2.imread(str(args.mask), cv2.IMREAD_COLOR)
     if mask is None:
         raise ReconstructionError(f"cannot read mask {args.mask}")
-    colours = {}
-    for spec in args.object or ["1:255,0,0"]:
-        number, _, bgr = spec.partition(":")
-        colours[int(number)] = tuple(int(v) for v in bgr.split(","))
+    colours = dict(args.object or [object_spec("1:255,0,0")])
+    absent = [n for n, bgr in colours.items() if not np.all(mask == bgr, axis=2).any()]
+    if absent:  # a statistics row of nothing (area 0, NaN) would pass for a measurement
+        raise ReconstructionError(
+            f"mask {args.mask}: no pixel has the colour of object {absent[0]} {colours[absent[0]]}"
+        )
     params = read_irimage_parameters(Path(args.params)) if args.params else None
     overrides = _flir_overrides(args)
     rows = flir_region_table([Path(p) for p in args.jpegs], mask, colours, params, overrides)
@@ -57,6 +59,23 @@ def _cmd_regions(args: argparse.Namespace) -> int:
     plt.close(fig)
     print(json.dumps({"rows": len(rows), "csv": str(out), "picture": str(out.with_suffix(".png"))}))
     return 0
+
+
+def object_spec(text: str) -> tuple[int, tuple[int, int, int]]:
+    """``NUMBER:B,G,R`` of ``--object``: a whole object number >= 1 and three whole 0-255 channels."""
+    number, colon, bgr = text.partition(":")
+    channels = bgr.split(",")
+    whole = [number, *channels]
+    if (
+        not colon
+        or len(channels) != 3
+        or not all(part.strip().isascii() and part.strip().isdigit() for part in whole)
+    ):
+        raise argparse.ArgumentTypeError(f"{text!r}: want NUMBER:B,G,R, e.g. 1:255,0,0 (whole numbers)")
+    values = [int(part) for part in whole]
+    if not 1 <= values[0] <= 65535 or any(v > 255 for v in values[1:]):
+        raise argparse.ArgumentTypeError(f"{text!r}: the object number must be 1-65535 and B,G,R 0-255")
+    return values[0], (values[1], values[2], values[3])
 
 
 def _cmd_flir(args: argparse.Namespace) -> int:
@@ -90,7 +109,10 @@ def _cmd_flir(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    config = json.loads(Path(args.config).read_text()) if args.config else None
+    from host.files.schemas import load_json
+
+    # strict (no NaN/Infinity, no duplicate keys) and bounded in size; ThermalConfig checks the options
+    config = load_json(Path(args.config)) if args.config else None
     summary = process_thermal_run(
         Path(args.run_dir),
         calibration=Path(args.calibration) if args.calibration else None,
@@ -195,7 +217,12 @@ def main_thermal(argv: list[str]) -> int:
     p = sub.add_parser("regions", help="per-object temperatures of FLIR JPEGs over a colour-coded mask")
     p.add_argument("jpegs", nargs="+")
     p.add_argument("--mask", required=True, help="colour-coded mask image (e.g. IRimage's leaves.tif)")
-    p.add_argument("--object", action="append", help="NUMBER:B,G,R of an object's mask colour (repeatable)")
+    p.add_argument(
+        "--object",
+        action="append",
+        type=object_spec,
+        help="NUMBER:B,G,R of an object's mask colour (repeatable)",
+    )
     p.add_argument("--params", default=None, help="IRimage parameters.csv with per-image object parameters")
     p.add_argument("--out", required=True, help="CSV to write (a PNG is written beside it)")
     _add_flir_overrides(p)

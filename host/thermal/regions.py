@@ -75,14 +75,36 @@ def flir_region_table(
 
 def read_irimage_parameters(path: Path) -> dict[str, dict[str, float]]:
     """IRimage's ``parameters.csv`` (Obj_emissivity, Obj_distance, Air_temp, Air_rel_hum, App_refl_temp)."""
+    from agent.drivers.flir import FlirParams
+
+    columns = {
+        "emissivity": "Obj_emissivity",
+        "object_distance_m": "Obj_distance",
+        "atmospheric_temp_c": "Air_temp",
+        "relative_humidity": "Air_rel_hum",
+        "reflected_temp_c": "App_refl_temp",
+    }
     with open(path, newline="") as handle:
-        return {
-            row["Image"]: {
-                "emissivity": float(row["Obj_emissivity"]),
-                "object_distance_m": float(row["Obj_distance"]),
-                "atmospheric_temp_c": float(row["Air_temp"]),
-                "relative_humidity": float(row["Air_rel_hum"]),
-                "reflected_temp_c": float(row["App_refl_temp"]),
-            }
-            for row in csv.DictReader(handle)
-        }
+        reader = csv.DictReader(handle)
+        missing = [c for c in ("Image", *columns.values()) if c not in (reader.fieldnames or [])]
+        if missing:
+            raise ValueError(f"{path}: IRimage parameters lack the column(s) {', '.join(missing)}")
+        table = {}
+        for line, row in enumerate(reader, start=2):
+            values = {name: _finite_cell(path, line, row[column]) for name, column in columns.items()}
+            try:  # the FLIR conversion's own physical ranges, named with the file and line
+                FlirParams().overridden(**values)
+            except ValueError as exc:
+                raise ValueError(f"{path} line {line}: {exc}") from None
+            table[row["Image"]] = values
+        return table
+
+
+def _finite_cell(path: Path, line: int, text: str | None) -> float:
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        raise ValueError(f"{path} line {line}: {text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise ValueError(f"{path} line {line}: {text!r} is not a finite number")
+    return value
