@@ -37,6 +37,7 @@ from bench.robustness.seeds import (  # noqa: E402
     chosen_seeds,
     save_rows,
 )
+from bench.robustness.stem_flags import print_flag_study  # noqa: E402
 from host.stems import (  # noqa: E402
     match_to_truth,
     measure_stems_in_cloud,
@@ -96,7 +97,8 @@ def _measure_pair(seed: int, pair: dict, truth: list[dict]) -> list[dict]:
                 not fit.trustworthy,
                 "; ".join(fit.reasons),
             )
-            rows.append({**row, "checks": _check_figures(fit)})
+            failed = [name for name, check in fit.quality.items() if not check["passed"]]
+            rows.append({**row, "checks": _check_figures(fit), "failed": failed})
             continue
         failed = [f for f, m in zip(scan.failures, failure_matches, strict=True) if m and m["name"] == name]
         reason = failed[0]["reason"] if failed else "not found"
@@ -199,6 +201,11 @@ def _met(figures: dict) -> bool:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     add_seed_arguments(parser, "2/3 resolution, 3 tuning, 5 report and 5 fresh seeds")
+    parser.add_argument(
+        "--flag-study",
+        action="store_true",
+        help="also print what each self-check reads on good and wrong stems, pooled over every set run",
+    )
     args = parser.parse_args(argv)
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.ERROR))
     tuning, report = chosen_seeds(args, TUNING_SEEDS, REPORT_SEEDS, 3, 5)
@@ -221,6 +228,8 @@ def main(argv: list[str] | None = None) -> int:
         )
         met = met and ok
     save_rows(args, saved)
+    if args.flag_study:
+        print_flag_study([r for rows in saved.values() for r in rows], " + ".join(saved))
     return 0 if met else 1
 
 
