@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pytest
 
-from host.__main__ import main
 from host.calibration import load_calibration
 from host.stems.fit import checked_band
 from host.stems.run import process_stems_run
+from tests.cli_refusal import refused_in_one_line
 from tests.ecosystem.runs import stems_run
 
 
@@ -24,16 +24,6 @@ def run_dir(tmp_path_factory) -> Path:
 def _products(run: Path) -> set[str]:
     products = run / "products"
     return {p.name for p in products.iterdir()} if products.is_dir() else set()
-
-
-def _refused(argv: list[str], capsys) -> str:
-    code = main(argv)
-    err = capsys.readouterr().err
-    assert code == 2, err
-    assert "Traceback" not in err
-    lines = [line for line in err.strip().splitlines() if "error:" in line]
-    assert len(lines) == 1, err
-    return lines[0]
 
 
 @pytest.mark.parametrize(
@@ -51,15 +41,15 @@ def _refused(argv: list[str], capsys) -> str:
 )
 def test_a_band_the_fit_cannot_use_is_refused_before_any_pair(run_dir, capsys, band, named):
     before = _products(run_dir)
-    line = _refused(["stems", str(run_dir), "--band", *band], capsys)
+    line = refused_in_one_line(["stems", str(run_dir), "--band", *band], capsys)
     assert named in line and line.startswith("python -m host stems: error:")
     assert _products(run_dir) == before  # nothing measured, nothing written
 
 
 def test_a_depth_range_upside_down_or_not_finite_is_refused(run_dir, capsys):
-    assert "NEAR < FAR" in _refused(["stems", str(run_dir), "--match-depth", "2", "0.5"], capsys)
-    assert "finite" in _refused(["stems", str(run_dir), "--match-depth", "0.2", "nan"], capsys)
-    assert "must be >" in _refused(["stems", str(run_dir), "--match-depth", "0", "1"], capsys)
+    assert "NEAR < FAR" in refused_in_one_line(["stems", str(run_dir), "--match-depth", "2", "0.5"], capsys)
+    assert "finite" in refused_in_one_line(["stems", str(run_dir), "--match-depth", "0.2", "nan"], capsys)
+    assert "must be >" in refused_in_one_line(["stems", str(run_dir), "--match-depth", "0", "1"], capsys)
 
 
 def _write(path: Path, text: str | bytes) -> Path:
@@ -82,7 +72,7 @@ def _write(path: Path, text: str | bytes) -> Path:
 def test_a_bad_calibration_file_is_refused_naming_it(run_dir, tmp_path, capsys, content, named):
     before = _products(run_dir)
     path = _write(tmp_path / "calibration.json", content)
-    line = _refused(["stems", str(run_dir), "--calibration", str(path)], capsys)
+    line = refused_in_one_line(["stems", str(run_dir), "--calibration", str(path)], capsys)
     assert line.startswith("error: stems:") and str(path) in line and named in line, line
     assert _products(run_dir) == before
 
@@ -106,7 +96,7 @@ def test_a_calibration_with_wrong_types_is_refused_naming_the_field(run_dir, tmp
     bad = json.loads(json.dumps(good))
     bad["left"]["K"][0][0] = "50"  # a number written as text is not a number
     path = _write(tmp_path / "calibration.json", json.dumps(bad))
-    line = _refused(["stems", str(run_dir), "--calibration", str(path)], capsys)
+    line = refused_in_one_line(["stems", str(run_dir), "--calibration", str(path)], capsys)
     assert "left.K" in line, line
 
 
@@ -115,7 +105,7 @@ def test_a_huge_calibration_file_is_refused_without_reading_it(run_dir, tmp_path
     with open(path, "wb") as handle:  # sparse: 200 MB on paper, no time spent writing it
         handle.seek(200 * 1024 * 1024)
         handle.write(b"}")
-    line = _refused(["stems", str(run_dir), "--calibration", str(path)], capsys)
+    line = refused_in_one_line(["stems", str(run_dir), "--calibration", str(path)], capsys)
     assert "too big" in line, line
 
 

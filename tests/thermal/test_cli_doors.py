@@ -13,6 +13,7 @@ import pytest
 
 from agent.drivers.flir import read_flir_jpeg
 from host.__main__ import main
+from tests.cli_refusal import refused_in_one_line
 
 JPEG = "flir_thermal_leaves/comparison_with_flir_tools/200_deg_neutral.jpg"
 
@@ -31,16 +32,6 @@ def mask(jpeg, tmp_path) -> Path:
     path = tmp_path / "mask.png"
     cv2.imwrite(str(path), image)
     return path
-
-
-def _refused(argv: list[str], capsys) -> str:
-    code = main(argv)
-    err = capsys.readouterr().err
-    assert code == 2, err
-    assert "Traceback" not in err
-    lines = [line for line in err.strip().splitlines() if "error:" in line]
-    assert len(lines) == 1, err
-    return lines[0]
 
 
 def _regions(jpeg: Path, mask: Path, out: Path, *extra: str) -> list[str]:
@@ -74,14 +65,16 @@ def test_a_good_object_spec_measures_its_region(jpeg, mask, tmp_path, capsys):
 )
 def test_a_bad_object_spec_is_refused_in_one_line(jpeg, mask, tmp_path, capsys, spec, named):
     out = tmp_path / "regions.csv"
-    line = _refused(_regions(jpeg, mask, out, "--object", spec), capsys)
+    line = refused_in_one_line(_regions(jpeg, mask, out, "--object", spec), capsys)
     assert "--object" in line and named in line, line
     assert not out.exists() and not out.with_suffix(".png").exists()
 
 
 def test_an_object_colour_in_no_pixel_of_the_mask_is_refused(jpeg, mask, tmp_path, capsys):
     out = tmp_path / "regions.csv"  # the default object 1 is BGR 255,0,0 (blue): not in this mask
-    line = _refused(_regions(jpeg, mask, out, "--object", "1:0,0,255", "--object", "2:255,0,0"), capsys)
+    line = refused_in_one_line(
+        _regions(jpeg, mask, out, "--object", "1:0,0,255", "--object", "2:255,0,0"), capsys
+    )
     assert "no pixel has the colour of object 2" in line, line
     assert not out.exists()
 
@@ -108,7 +101,9 @@ def test_a_bad_irimage_parameter_table_is_refused_naming_file_and_line(
     params = tmp_path / "parameters.csv"
     params.write_text(table)
     out = tmp_path / "regions.csv"
-    line = _refused(_regions(jpeg, mask, out, "--object", "1:0,0,255", "--params", str(params)), capsys)
+    line = refused_in_one_line(
+        _regions(jpeg, mask, out, "--object", "1:0,0,255", "--params", str(params)), capsys
+    )
     assert str(params) in line and named in line, line
     assert not out.exists()
 
@@ -134,7 +129,7 @@ def test_a_good_irimage_parameter_table_is_used(jpeg, mask, tmp_path, capsys):
 def test_a_bad_thermal_option_file_is_refused_in_one_line(tmp_path, capsys, text, named):
     config = tmp_path / "thermal.json"
     config.write_text(text)
-    line = _refused(["thermal", "run", str(tmp_path), "--config", str(config)], capsys)
+    line = refused_in_one_line(["thermal", "run", str(tmp_path), "--config", str(config)], capsys)
     assert line.startswith("error: thermal:") and str(config) in line and named in line, line
 
 
@@ -143,11 +138,13 @@ def test_a_huge_thermal_option_file_is_refused_without_reading_it(tmp_path, caps
     with open(config, "wb") as handle:  # sparse: 200 MB on paper
         handle.seek(200 * 1024 * 1024)
         handle.write(b"}")
-    assert "too big" in _refused(["thermal", "run", str(tmp_path), "--config", str(config)], capsys)
+    assert "too big" in refused_in_one_line(
+        ["thermal", "run", str(tmp_path), "--config", str(config)], capsys
+    )
 
 
 def test_a_good_option_file_reaches_the_run(tmp_path, capsys):
     config = tmp_path / "thermal.json"
     config.write_text(json.dumps({"ratio": 0.7}))
-    line = _refused(["thermal", "run", str(tmp_path), "--config", str(config)], capsys)
+    line = refused_in_one_line(["thermal", "run", str(tmp_path), "--config", str(config)], capsys)
     assert "thermal.json" not in line  # the options passed; what is refused is the folder (no run)
