@@ -232,6 +232,12 @@ def stem_candidates(
                     "reason": f"{len(rest)} points standing {1000 * rest_height:.0f} mm tall with no "
                     "measurable stem column (crossing or hidden stems?)",
                     "centre_m": points[in_window[rest]].mean(axis=0).tolist(),
+                    "width_m": float(
+                        2
+                        * np.percentile(
+                            np.linalg.norm(uvh[rest, :2] - np.median(uvh[rest, :2], axis=0), axis=1), 98
+                        )
+                    ),
                 }
             )
     return found, unexplained

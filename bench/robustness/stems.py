@@ -39,6 +39,7 @@ from bench.robustness.seeds import (  # noqa: E402
 )
 from bench.robustness.stem_flags import print_flag_study  # noqa: E402
 from host.stems import (  # noqa: E402
+    axis_distance_m,
     match_to_truth,
     measure_stems_in_cloud,
     render_stems_pair,
@@ -78,9 +79,10 @@ def _measure_pair(seed: int, pair: dict, truth: list[dict]) -> list[dict]:
         ]
     except Exception as exc:  # noqa: BLE001 - a crash is what this bench exists to catch
         return [_row(seed, "pair", None, None, GOAL_MM, False, f"crash: {type(exc).__name__}: {exc}")]
-    w2c = pair["world_to_cam"]
-    fit_matches = match_to_truth([f.centre_m for f in scan.fits], truth, w2c)
-    failure_matches = match_to_truth([f["centre_m"] for f in scan.failures], truth, w2c, 0.03)
+    w2c = np.asarray(pair["world_to_cam"])
+    fit_matches = match_to_truth(
+        [f.centre_m for f in scan.fits], truth, w2c, radii_m=[f.diameter_m / 2 for f in scan.fits]
+    )
     rows, used = [], set()
     for stem in truth:
         name, true_mm = stem["name"], 1000 * stem["diameter_m"]
@@ -100,7 +102,7 @@ def _measure_pair(seed: int, pair: dict, truth: list[dict]) -> list[dict]:
             failed = [name for name, check in fit.quality.items() if not check["passed"]]
             rows.append({**row, "checks": _check_figures(fit), "failed": failed})
             continue
-        failed = [f for f, m in zip(scan.failures, failure_matches, strict=True) if m and m["name"] == name]
+        failed = [f for f in scan.failures if _inside_failure(f, stem, w2c)]
         reason = failed[0]["reason"] if failed else "not found"
         rows.append(_row(seed, f"diameter_mm {name}", None, true_mm, GOAL_MM, bool(failed), reason))
     for fit in scan.fits:
@@ -117,6 +119,14 @@ def _measure_pair(seed: int, pair: dict, truth: list[dict]) -> list[dict]:
                 )
             )
     return rows
+
+
+def _inside_failure(failure: dict, stem: dict, world_to_cam: np.ndarray) -> bool:
+    """A true stem is inside a failed column when its axis passes within the column's half width
+    (``width_m``) plus 1 cm of the column's centre, or within 3 cm: two stems side by side that
+    formed one column are both unmeasured, and both are flagged by its failure."""
+    reach = max(0.03, failure.get("width_m", 0.0) / 2 + 0.01)
+    return axis_distance_m(failure["centre_m"], stem, world_to_cam) < reach
 
 
 def _check_figures(fit) -> dict:

@@ -59,7 +59,7 @@ from host.stems.cloud import (
 )
 from host.stems.fit import DEFAULT_BAND_M, StemFit, measure_stem
 from host.stems.geometry import axis_from_normals, local_pca, otsu_threshold
-from host.stems.run import match_to_truth, process_stems_run
+from host.stems.run import axis_distance_m, match_to_truth, process_stems_run
 
 _VALIDATION = ("synthetic_stem_scan", "render_stems_pair", "stereo_of_pair")
 
@@ -80,6 +80,7 @@ __all__ = [
     "StemFit",
     "StemScan",
     "arc_coverage_deg",
+    "axis_distance_m",
     "axis_from_normals",
     "circle_radius_sigma",
     "fit_circle_kasa",

@@ -137,6 +137,15 @@ def _drop_other_colours(colors: np.ndarray | None, members: np.ndarray, core: np
     return members[~outliers]
 
 
+def column_reach_m(points: np.ndarray, normal: np.ndarray) -> float:
+    """Width across the ground of a column's points: twice the 98th percentile of their horizontal
+    distance from its centre line (the few farthest points, a stray leaf tip, do not count)."""
+    if len(points) < 3:
+        return 0.0
+    uv = (points @ ground_basis(normal).T)[:, :2]
+    return float(2 * np.percentile(np.linalg.norm(uv - np.median(uv, axis=0), axis=1), 98))
+
+
 def _column_core(points: np.ndarray, normal: np.ndarray, width_m: float) -> np.ndarray:
     """Points within a third of the column's width of its centre line (the stem itself, not a leaf)."""
     uv = (points @ ground_basis(normal).T)[:, :2]
@@ -187,6 +196,9 @@ def measure_stems_in_cloud(
                     "reason": str(exc),
                     "trustworthy": False,
                     "centre_m": points[members].mean(axis=0).tolist(),
+                    # how far across the failed column reaches: two stems side by side that formed one
+                    # column both lie inside it, and both are unmeasured
+                    "width_m": column_reach_m(points[members], normal),
                 }
             )
             continue

@@ -124,19 +124,33 @@ def _add_truth(rows: list[dict], scan: Any, left_meta: dict) -> None:
         row["truth_error_m"] = None if match is None else fit.diameter_m - match["diameter_m"]
 
 
-def match_to_truth(
-    centres_m: list, truth_stems: list[dict], world_to_cam: np.ndarray, max_distance_m: float = 0.01
-) -> list[dict | None]:
-    """For each fitted axis point (camera frame) the truth stem whose axis passes nearest (or None)."""
+def axis_distance_m(centre_m, stem: dict, world_to_cam: np.ndarray) -> float:
+    """Distance (m) from a point in the camera frame to a truth stem's axis."""
     rotation, translation = world_to_cam[:3, :3], world_to_cam[:3, 3]
+    point = rotation @ np.asarray(stem["axis_point_m"]) + translation
+    direction = rotation @ np.asarray(stem["axis_direction"])
+    return float(np.linalg.norm(np.cross(np.asarray(centre_m) - point, direction)))
+
+
+def match_to_truth(
+    centres_m: list,
+    truth_stems: list[dict],
+    world_to_cam: np.ndarray,
+    max_distance_m: float = 0.01,
+    radii_m: list[float] | None = None,
+) -> list[dict | None]:
+    """For each fitted axis point (camera frame) the truth stem whose axis passes nearest (or None):
+    within ``max_distance_m``, or, given the fitted ``radii_m``, wherever the fitted circle overlaps
+    the true stem's section (a bad fit's centre can sit a few mm further off than the match radius)."""
     matches = []
-    for centre in centres_m:
-        best, best_distance = None, max_distance_m
+    for number, centre in enumerate(centres_m):
+        best, best_margin = None, 0.0
         for stem in truth_stems:
-            point = rotation @ np.asarray(stem["axis_point_m"]) + translation
-            direction = rotation @ np.asarray(stem["axis_direction"])
-            distance = float(np.linalg.norm(np.cross(np.asarray(centre) - point, direction)))
-            if distance < best_distance:
-                best, best_distance = stem, distance
+            reach = max_distance_m
+            if radii_m is not None:
+                reach = max(reach, radii_m[number] + stem["diameter_m"] / 2)
+            margin = reach - axis_distance_m(centre, stem, world_to_cam)
+            if margin > best_margin:
+                best, best_margin = stem, margin
         matches.append(best)
     return matches
