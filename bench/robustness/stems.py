@@ -35,8 +35,11 @@ from bench.robustness.seeds import (  # noqa: E402
     add_seed_arguments,
     chosen_fresh_seeds,
     chosen_seeds,
+    save_rows,
 )
+from bench.robustness.stem_flags import print_flag_study  # noqa: E402
 from host.stems import (  # noqa: E402
+    axis_distance_m,
     match_to_truth,
     measure_stems_in_cloud,
     render_stems_pair,
@@ -76,9 +79,10 @@ def _measure_pair(seed: int, pair: dict, truth: list[dict]) -> list[dict]:
         ]
     except Exception as exc:  # noqa: BLE001 - a crash is what this bench exists to catch
         return [_row(seed, "pair", None, None, GOAL_MM, False, f"crash: {type(exc).__name__}: {exc}")]
-    w2c = pair["world_to_cam"]
-    fit_matches = match_to_truth([f.centre_m for f in scan.fits], truth, w2c)
-    failure_matches = match_to_truth([f["centre_m"] for f in scan.failures], truth, w2c, 0.03)
+    w2c = np.asarray(pair["world_to_cam"])
+    fit_matches = match_to_truth(
+        [f.centre_m for f in scan.fits], truth, w2c, radii_m=[f.diameter_m / 2 for f in scan.fits]
+    )
     rows, used = [], set()
     for stem in truth:
         name, true_mm = stem["name"], 1000 * stem["diameter_m"]
@@ -86,19 +90,19 @@ def _measure_pair(seed: int, pair: dict, truth: list[dict]) -> list[dict]:
         if fits:
             fit = min(fits, key=lambda f: f.trustworthy)  # two fits on one stem: the doubtful one counts
             used.update(id(f) for f in fits)
-            rows.append(
-                _row(
-                    seed,
-                    f"diameter_mm {name}",
-                    1000 * fit.diameter_m,
-                    true_mm,
-                    GOAL_MM,
-                    not fit.trustworthy,
-                    "; ".join(fit.reasons),
-                )
+            row = _row(
+                seed,
+                f"diameter_mm {name}",
+                1000 * fit.diameter_m,
+                true_mm,
+                GOAL_MM,
+                not fit.trustworthy,
+                "; ".join(fit.reasons),
             )
+            failed = [name for name, check in fit.quality.items() if not check["passed"]]
+            rows.append({**row, "checks": _check_figures(fit), "failed": failed})
             continue
-        failed = [f for f, m in zip(scan.failures, failure_matches, strict=True) if m and m["name"] == name]
+        failed = [f for f in scan.failures if _inside_failure(f, stem, w2c)]
         reason = failed[0]["reason"] if failed else "not found"
         rows.append(_row(seed, f"diameter_mm {name}", None, true_mm, GOAL_MM, bool(failed), reason))
     for fit in scan.fits:
@@ -115,6 +119,24 @@ def _measure_pair(seed: int, pair: dict, truth: list[dict]) -> list[dict]:
                 )
             )
     return rows
+
+
+def _inside_failure(failure: dict, stem: dict, world_to_cam: np.ndarray) -> bool:
+    """A true stem is inside a failed column when its axis passes within the column's half width
+    (``width_m``) plus 1 cm of the column's centre, or within 3 cm: two stems side by side that
+    formed one column are both unmeasured, and both are flagged by its failure."""
+    reach = max(0.03, failure.get("width_m", 0.0) / 2 + 0.01)
+    return axis_distance_m(failure["centre_m"], stem, world_to_cam) < reach
+
+
+def _check_figures(fit) -> dict:
+    """Every self-check's figure of a fitted stem, passed or not, so what a flag reads on good and on
+    wrong stems can be compared (``--rows-json``)."""
+    figures = {name: check["value"] for name, check in fit.quality.items()}
+    figures["diameter_fit_mm"] = 1000 * fit.diameter_fit_m
+    figures["diameter_silhouette_mm"] = 1000 * fit.diameter_silhouette_m
+    figures["diameter_sigma_mm"] = 1000 * fit.diameter_sigma_m
+    return figures
 
 
 def run(seeds: list[int], quick: bool = False) -> list[dict]:
@@ -189,23 +211,35 @@ def _met(figures: dict) -> bool:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     add_seed_arguments(parser, "2/3 resolution, 3 tuning, 5 report and 5 fresh seeds")
+    parser.add_argument(
+        "--flag-study",
+        action="store_true",
+        help="also print what each self-check reads on good and wrong stems, pooled over every set run",
+    )
     args = parser.parse_args(argv)
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.ERROR))
     tuning, report = chosen_seeds(args, TUNING_SEEDS, REPORT_SEEDS, 3, 5)
     fresh = chosen_fresh_seeds(args, TUNING_SEEDS, 5)
     print(f"stems robustness: tuning seeds {tuning}; report seeds {report}; fresh seeds {fresh}")
+    saved = {}
     if tuning:
-        summarise(run(tuning, args.quick), "tuning seeds")
+        saved["tuning"] = run(tuning, args.quick)
+        summarise(saved["tuning"], "tuning seeds")
     met = True
     for title, seeds in (("report seeds", report), ("fresh seeds (never tuned on)", fresh)):
         if not seeds:
             continue
-        ok = _met(summarise(run(seeds, args.quick), title))
+        saved[title.split(" ")[0]] = rows = run(seeds, args.quick)
+        save_rows(args, saved)
+        ok = _met(summarise(rows, title))
         print(
             f"acceptance on the {title.split(' (')[0]} (>= 90 % found, MAE <= 1.0 mm, no crash,"
             f" zero unflagged): {'met' if ok else 'MISSED'}"
         )
         met = met and ok
+    save_rows(args, saved)
+    if args.flag_study:
+        print_flag_study([r for rows in saved.values() for r in rows], " + ".join(saved))
     return 0 if met else 1
 
 
