@@ -34,7 +34,7 @@ ACCEPT = {  # issue 18 acceptance (seed system's field figures in brackets)
 }
 
 
-_TRAJ = ["tracking", "loop_closure_drift", "trajectory_passes"]
+_TRAJ = ["tracking", "loop_closure_drift", "cross_pass", "trajectory_passes"]
 FLAGGED_BY = {  # the run's own checks that stand behind each figure: a failed one flags the figure
     "trajectory_rmse_m": _TRAJ,
     "fruit_count_error_pct": _TRAJ + ["fruit_support", "fruit_count_complete"],

@@ -1,4 +1,4 @@
-"""``python -m host mapping FOLDER [--out DIR] [--fps 15] [--intrinsics FILE] [--voxel-m 0.005]``: the UGV
+"""``python -m host mapping FOLDER [--out DIR] [--fps 15] [--intrinsics FILE] [--voxel-m 0.005] [--no-cross-pass]``: the UGV
 mapping pipeline on a plain folder (``color/*.png``, 16-bit ``depth/*.png`` in mm, ``intrinsic.json``;
 optional ``timestamps.txt`` and ``imu.csv``). Products go to FOLDER/products/mapping (or ``--out``).
 Errors reach the host CLI's one error boundary (``error: mapping: why``, exit 2)."""
@@ -22,12 +22,16 @@ def main(argv: list[str] | None = None) -> int:
         "--intrinsics", type=existing_file, default=None, help="intrinsics JSON (ours or Open3D's)"
     )
     parser.add_argument("--voxel-m", type=finite_float(0.002, 0.05), default=0.005, help="TSDF voxel (m)")
+    parser.add_argument("--no-cross-pass", action="store_true",
+                        help="do not tie the two passes along the row by the stems both saw (host.mapping.cross_pass)")  # fmt: skip
     args = parser.parse_args(argv)
     from host.mapping import MappingOptions, process_folder
+    from host.mapping.cross_pass import CrossPassOptions
 
-    summary = process_folder(
-        args.folder, args.out, args.fps, args.intrinsics, MappingOptions(voxel_m=args.voxel_m)
+    options = MappingOptions(
+        voxel_m=args.voxel_m, cross_pass=CrossPassOptions(enabled=not args.no_cross_pass)
     )
+    summary = process_folder(args.folder, args.out, args.fps, args.intrinsics, options)
     speed = summary["speed"]
     print(
         f"{summary['frames']} frames, {summary['keyframes']} keyframes; {summary['plant_count']} plants, "

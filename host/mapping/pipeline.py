@@ -14,7 +14,16 @@ import structlog
 from tqdm import tqdm
 
 from agent.errors import ReconstructionError
-from host.mapping import evaluate, fruit, fruit_depth, fruit_misses, fusion, plants, trajectory_checks
+from host.mapping import (
+    cross_pass,
+    evaluate,
+    fruit,
+    fruit_depth,
+    fruit_misses,
+    fusion,
+    plants,
+    trajectory_checks,
+)
 from host.mapping.odometry import OdometryOptions, Tracker, close_loops, optimise
 
 log = structlog.get_logger("phenorig.mapping")
@@ -31,6 +40,7 @@ class MappingOptions:
     max_lost_fraction: float = 0.02
     max_loop_drift_fraction: float = 0.03
     passes: trajectory_checks.PassCheckOptions = field(default_factory=trajectory_checks.PassCheckOptions)
+    cross_pass: cross_pass.CrossPassOptions = field(default_factory=cross_pass.CrossPassOptions)
     seed: int = 0
 
 
@@ -123,6 +133,54 @@ def _checks(traj, n_frames: int, loop: dict, options: MappingOptions, path_m: fl
     return checks
 
 
+@dataclass
+class _Map:
+    """The map built from the keyframes' poses, in the row frame (see :func:`_build_map`)."""
+
+    poses: np.ndarray
+    dense: np.ndarray
+    raw_points: int
+    to_row: np.ndarray
+    row_info: dict[str, Any]
+    x_range: tuple
+    pts: np.ndarray
+    cols: np.ndarray
+    row_pts: np.ndarray
+    row_cols: np.ndarray
+    checks: list[dict[str, Any]]
+    rng: np.random.Generator  # where the map's draws left off: the fruit's draws go on from here
+
+
+def _build_map(traj, K: np.ndarray, options: MappingOptions, timer: Timer, run: str) -> _Map:
+    """Integrate the keyframes, find gravity and the row, filter: the dense map and its row frame. Its
+    random draws start from ``options.seed`` each time (the map of the same poses is the same map)."""
+    rng = np.random.default_rng(options.seed)
+    poses = traj.frame_poses()
+    with timer("integration"):
+        dense, dense_cols, raw_points = fusion.integrate(
+            traj.keyframes, K, options.voxel_m, options.integrate_depth_max_m
+        )
+    if len(dense) < 1000:
+        raise ReconstructionError(f"{run}: the map has only {len(dense)} points: nothing to measure")
+    checks = []
+    with timer("filtering"):
+        up = _up_in_map(traj, poses)
+        if up is None:
+            up = -poses[0, :3, 1]  # no IMU: the first view's image-up
+            checks.append({"check": "gravity", "passed": True, "note": "no IMU: up from the first view"})
+        grav, floor = fusion.gravity_frame(dense, up, rng)
+        checks.append({"check": "floor", "passed": "floor_tilt_from_imu_deg" in floor, **floor})
+        g_pts = fusion.apply(grav, dense)
+        row_t, row_info = plants.row_frame(fusion.apply(grav, poses[:, :3, 3]), g_pts)
+        pts = fusion.apply(row_t, g_pts)
+        keep = fusion.statistical_filter(pts, 16, 2.0)
+        pts, cols = pts[keep], dense_cols[keep]
+        x_range = tuple(row_info["path_along_m"])
+        band = plants.pass_through(pts, options.row_half_width_m, x_range, options.floor_clearance_m)
+    return _Map(poses, dense, raw_points, row_t @ grav, row_info, x_range, pts, cols, pts[band], cols[band],
+                checks, rng)  # fmt: skip
+
+
 def map_frames(
     frames: Iterable, count: int | None = None, options: MappingOptions | None = None, run: str = "folder",
     truth: dict[str, Any] | None = None,
@@ -144,7 +202,6 @@ def map_tracked(
     Open3D's reductions on one thread); the tracking itself is not bit-repeatable (docs/mapping.md)."""
     timer = timer or Timer()
     wall0 = time.perf_counter() if wall0 is None else wall0
-    rng = np.random.default_rng(options.seed)
     traj = tracker.traj
     with timer("loop_closure"):
         optimise(traj)  # odometry + gyro edges first: loop candidates are then found from better poses
@@ -153,32 +210,26 @@ def map_tracked(
             optimise(traj) if any(r["accepted"] for r in traj.loops) else {"optimised": True, "loop_edges": 0}
         )
         loop["gyro_bias"] = {**traj.gyro_bias, "rad_s": tracker.gyro_bias.round(6).tolist()}
-    poses = traj.frame_poses()
     times = np.asarray(traj.times)
+    m = _build_map(traj, tracker.K, options, timer, run)
+    if options.cross_pass.enabled:
+        with timer("cross_pass"):
+            tie = cross_pass.tie_passes(traj, tracker.K, m.to_row, options.passes, options.cross_pass)
+        loop["cross_pass_edges"] = tie.get("edges", 0) if tie["applied"] else 0
+        if tie["applied"]:  # the poses moved: the map is built again from them
+            m = _build_map(traj, tracker.K, options, timer, run)
+        m.checks.append(tie)
+    poses, to_row, row_info, x_range, rng = m.poses, m.to_row, m.row_info, m.x_range, m.rng
+    pts, cols, row_pts, row_cols, dense, raw_points = (
+        m.pts,
+        m.cols,
+        m.row_pts,
+        m.row_cols,
+        m.dense,
+        m.raw_points,
+    )
     path_m = float(np.sum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)))
-    with timer("integration"):
-        dense, dense_cols, raw_points = fusion.integrate(
-            traj.keyframes, tracker.K, options.voxel_m, options.integrate_depth_max_m
-        )
-    if len(dense) < 1000:
-        raise ReconstructionError(f"{run}: the map has only {len(dense)} points: nothing to measure")
-    checks = _checks(traj, len(metas), loop, options, path_m)
-    with timer("filtering"):
-        up = _up_in_map(traj, poses)
-        if up is None:
-            up = -poses[0, :3, 1]  # no IMU: the first view's image-up
-            checks.append({"check": "gravity", "passed": True, "note": "no IMU: up from the first view"})
-        grav, floor = fusion.gravity_frame(dense, up, rng)
-        checks.append({"check": "floor", "passed": "floor_tilt_from_imu_deg" in floor, **floor})
-        g_pts = fusion.apply(grav, dense)
-        row_t, row_info = plants.row_frame(fusion.apply(grav, poses[:, :3, 3]), g_pts)
-        to_row = row_t @ grav
-        pts = fusion.apply(row_t, g_pts)
-        keep = fusion.statistical_filter(pts, 16, 2.0)
-        pts, cols = pts[keep], dense_cols[keep]
-        x_range = tuple(row_info["path_along_m"])
-        band = plants.pass_through(pts, options.row_half_width_m, x_range, options.floor_clearance_m)
-        row_pts, row_cols = pts[band], cols[band]
+    checks = _checks(traj, len(metas), loop, options, path_m) + m.checks
     with timer("trajectory_check"):
         checks.append(trajectory_checks.pass_consistency(traj.keyframes, tracker.K, to_row, options.passes))
     with timer("octomap"):

@@ -87,6 +87,45 @@ def row_picture(path: Path, pts: np.ndarray, cols: np.ndarray, plants: list, fru
         raise OSError(f"{path}: could not write the picture")
 
 
+def passes_picture(path: Path, check: dict[str, Any]) -> bool:
+    """The stems' offsets between the two passes along the row (outbound - return, the stems' thickness
+    taken out): across (top) and along (bottom), before the cross-pass tie (red) and after it (green);
+    hollow: a pair off the passes' smooth disagreement. False (nothing drawn) without offsets."""
+    import cv2
+
+    before, after = check.get("offsets_before") or [], check.get("offsets_after") or []
+    if not before:
+        return False
+    pts = np.array([r[:3] for r in before + after], float)
+    x_lo, x_hi = pts[:, 0].min() - 0.2, pts[:, 0].max() + 0.2
+    span = max(0.02, float(np.abs(pts[:, 1:]).max()) * 1.15)
+    w, h, pad = 900, 200, 40
+
+    def panel(k: int, name: str) -> np.ndarray:
+        img = np.full((h, w, 3), 255, np.uint8)
+
+        def at(x, v):
+            return int(pad + (x - x_lo) / (x_hi - x_lo) * (w - 2 * pad)), int(h / 2 - v / span * (h / 2 - 20))
+
+        cv2.line(img, at(x_lo, 0), at(x_hi, 0), (160, 160, 160), 1)
+        for rows, colour in ((before, (0, 0, 210)), (after, (0, 150, 0))):
+            for r in rows:
+                cv2.circle(img, at(r[0], r[k]), 4, colour, -1 if (len(r) < 4 or r[3]) else 1)
+        cv2.putText(
+            img, f"{name}: +/-{100 * span:.1f} cm", (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1
+        )
+        return img
+
+    title = np.full((24, w, 3), 255, np.uint8)
+    cv2.putText(title, f"stem offsets between the passes along the row ({x_lo:.1f} to {x_hi:.1f} m): red before "
+                f"the cross-pass tie (half RMS {check.get('half_offset_before_m')} m), green after "
+                f"({check.get('half_offset_after_m')} m)", (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)  # fmt: skip
+    img = np.vstack([title, panel(2, "across"), np.full((4, w, 3), 128, np.uint8), panel(1, "along")])
+    if not cv2.imwrite(str(path), img):
+        raise OSError(f"{path}: could not write the picture")
+    return True
+
+
 PLANT_HEADER = ["plant", "stem_x_m", "stem_y_m", "points", "height_m", "canopy_width_m", "volume_m3",
                 "fruit_count", "trustworthy", "reasons"]  # fmt: skip
 FRUIT_HEADER = ["fruit", "plant", "x_m", "y_m", "z_m", "radius_mm", "volume_cm3", "points", "rms_mm", "coverage",
@@ -111,6 +150,9 @@ def write_products(out: Path, result: Any) -> dict[str, str]:
     write_csv(files["fruit_csv"], [f.row(i) for i, f in enumerate(result.fruits)], FRUIT_HEADER)
     row_picture(files["picture"], result.row_points, result.row_colours, result.plants, result.fruits)
     paths = {k: str(v) for k, v in files.items()}
+    tie = next((c for c in result.summary["quality"]["checks"] if c["check"] == "cross_pass"), {})
+    if passes_picture(out / "passes.png", tie):
+        paths["passes_picture"] = str(out / "passes.png")
     if result.octree is not None:
         from host.mapping.fusion import write_octomap
 

@@ -129,10 +129,11 @@ def _match(a: list[np.ndarray], b: list[np.ndarray], gate: float) -> list[tuple[
     return sorted(pairs, key=lambda p: p[0][0])
 
 
-def pass_consistency(
+def pass_pairs(
     keyframes: list[Keyframe], K: np.ndarray, to_row: np.ndarray, options: PassCheckOptions | None = None
-) -> dict[str, Any]:
-    """The ``trajectory_passes`` check: the two passes' stems against each other (see the module doc)."""
+) -> tuple[dict[str, Any], list[tuple[np.ndarray, np.ndarray]], np.ndarray]:
+    """The stems each pass saw, matched: (the check's counts, (outbound, return) row-frame (x, y) pairs,
+    per keyframe its pass: +1 outbound, -1 return, 0 neither). No pairs when one pass is missing."""
     o = options or PassCheckOptions()
     side = _side_of(keyframes, to_row, o.across_min)
     check: dict[str, Any] = {"check": "trajectory_passes", "limit_m": o.limit_m}
@@ -144,10 +145,21 @@ def pass_consistency(
         stems[name] = pass_stems(pts, o) if kfs else []
         check[f"{name}_keyframes"] = len(kfs)
         check[f"{name}_stems"] = len(stems[name])
+    pass_of = side * first
+    if min(check["outbound_keyframes"], check["return_keyframes"]) < o.min_pass_keyframes:
+        return check, [], pass_of
+    return check, _match(stems["outbound"], stems["return"], o.match_m), pass_of
+
+
+def pass_consistency(
+    keyframes: list[Keyframe], K: np.ndarray, to_row: np.ndarray, options: PassCheckOptions | None = None
+) -> dict[str, Any]:
+    """The ``trajectory_passes`` check: the two passes' stems against each other (see the module doc)."""
+    o = options or PassCheckOptions()
+    check, pairs, _pass_of = pass_pairs(keyframes, K, to_row, o)
     if min(check["outbound_keyframes"], check["return_keyframes"]) < o.min_pass_keyframes:
         return check | {"passed": True, "applicable": False, "note": "one pass along the row only: no "
                         "second view of the stems to check the trajectory against"}  # fmt: skip
-    pairs = _match(stems["outbound"], stems["return"], o.match_m)
     check["matched_stems"] = len(pairs)
     if len(pairs) < o.min_stems:
         return check | {
