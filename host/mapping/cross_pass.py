@@ -49,6 +49,7 @@ class CrossPassOptions:
     thickness_sigma_m: float = 0.003  # how well that is known (stems differ, depth noise at the edge)
     sigma_floor_m: float = 0.003  # the least offset uncertainty a stem is given
     keyframes_per_stem: int = 2  # per pass: the keyframes nearest the stem along the row
+    reach_m: float = 0.3  # ... and no farther from it along the row than this (it is in their view's middle)
     limit_m: float = 0.02  # half the RMS offset left after the tie (thickness out) above which it failed
 
 
@@ -109,8 +110,8 @@ def stem_edges(
     for xs, ds in zip(x, d, strict=True):
         near = {}
         for p in (1, -1):
-            idx = np.flatnonzero(pass_of == p)
-            near[p] = idx[np.argsort(np.abs(cam_x[idx] - xs))[:n]] if len(idx) else idx
+            idx = np.flatnonzero((pass_of == p) & (np.abs(cam_x - xs) <= o.reach_m))
+            near[p] = idx[np.argsort(np.abs(cam_x[idx] - xs))[:n]]
         if not len(near[1]) or not len(near[-1]):
             continue
         shift = np.eye(4)
