@@ -27,6 +27,10 @@ __all__ = ["TableFit", "fit_table_with_rig", "static_region"]
 log = structlog.get_logger()
 
 _RING = np.linspace(0.0, 2 * np.pi, 180, endpoint=False)
+# a table fit is no table when its circle shrank below this share of the radius it started from, or
+# it turned the rig's axis further than this (fits that held: 0.25-4 deg; seed 3014's point: 65 deg)
+MIN_TABLE_RADIUS_SHARE = 0.5
+MAX_TABLE_AXIS_CHANGE_DEG = 10.0
 
 
 @dataclass(frozen=True)
@@ -42,6 +46,21 @@ class TableFit:
     rms_px: float
     support: float
     axis_change_deg: float
+    start_radius: float = math.nan  # the radius the fit started from
+
+    @property
+    def degenerate(self) -> str | None:
+        """Why this fit is no table (None when it may be one): a circle shrunk to a point follows
+        any outline (seed 3014: radius 0, "support" 100 %, the axis turned 65 deg), and a rig
+        turned by more than a few degrees is no refinement of the one the matches gave."""
+        if not self.radius >= MIN_TABLE_RADIUS_SHARE * self.start_radius:
+            return (
+                f"its radius shrank to {self.radius / self.start_radius:.0%} of the start's "
+                f"(< {MIN_TABLE_RADIUS_SHARE:.0%})"
+            )
+        if self.axis_change_deg > MAX_TABLE_AXIS_CHANGE_DEG:
+            return f"it turned the axis by {self.axis_change_deg:.1f} deg (> {MAX_TABLE_AXIS_CHANGE_DEG:.0f} deg)"
+        return None
 
     def summary(self) -> dict:
         return {
@@ -182,8 +201,9 @@ def fit_table_with_rig(
         float(np.sqrt(np.mean(found**2))) if len(found) else float("inf"),
         len(found) / max(total, 1),
         change,
+        float(radius),
     )
-    log.info("table and rig fitted to the table's outline", **result.summary())
+    log.info("table and rig fitted to the table's outline", degenerate=result.degenerate, **result.summary())
     return result
 
 

@@ -292,6 +292,7 @@ def _robust_ba_options(options: SfmOptions) -> pycolmap.BundleAdjustmentOptions:
     adjustment.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     adjustment.ceres.loss_function_scale = 1.0
     adjustment.ceres.solver_options.function_tolerance = options.ba_function_tolerance
+    adjustment.ceres.solver_options.num_threads = options.num_threads
     return adjustment
 
 

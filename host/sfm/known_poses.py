@@ -54,7 +54,7 @@ def known_pose_model(
     points fit the poses badly or too few points remain. The intrinsics are not proven by it: callers
     that can afford free mapping as a check (a well-textured object) keep it (host.turntable)."""
     share, matches = epipolar_agreement(database, poses)
-    model = prior_model(database, image_dir, work_dir, poses)
+    model = prior_model(database, image_dir, work_dir, poses, options.seed, options.num_threads)
     triangulated = model.num_points3D()
     error = model.compute_mean_reprojection_error() if triangulated else math.inf
     dropped = drop_poorly_fitting_points(model, options.known_pose_max_point_error_px)
@@ -146,9 +146,16 @@ def drop_poorly_fitting_points(model: pycolmap.Reconstruction, max_error_px: flo
 
 
 def prior_model(
-    database: Path, image_dir: Path, work_dir: Path, prior_poses: Mapping[str, np.ndarray]
+    database: Path,
+    image_dir: Path,
+    work_dir: Path,
+    prior_poses: Mapping[str, np.ndarray],
+    seed: int = 0,
+    num_threads: int = -1,
 ) -> pycolmap.Reconstruction:
-    """Points triangulated from the verified matches with the cameras held at their prior poses."""
+    """Points triangulated from the verified matches with the cameras held at their prior poses.
+    COLMAP's triangulation draws its RANSAC samples from ``seed`` (its default, -1, seeds from the
+    clock: the same pose-less sweep gave 888 and 890 track observations, seed 3014)."""
     reconstruction = pycolmap.Reconstruction()
     with pycolmap.Database.open(database) as db:
         for camera in db.read_all_cameras():
@@ -167,6 +174,8 @@ def prior_model(
             reconstruction.add_image_with_trivial_frame(posed, pycolmap.Rigid3d(pose[:3, :]))
     options = pycolmap.IncrementalPipelineOptions()
     options.triangulation.ignore_two_view_tracks = False
+    options.random_seed = seed
+    options.num_threads = num_threads
     out_dir = work_dir / "prior_model"
     out_dir.mkdir(exist_ok=True)
     return pycolmap.triangulate_points(reconstruction, database, image_dir, out_dir, options=options)

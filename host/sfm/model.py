@@ -109,6 +109,10 @@ class SfmOptions:
     prior_sigma_m: float = 0.003
     stationary_max_px: float = 2.0
     num_threads: int = -1
+    # pose-less sweeps run COLMAP on this many threads (0: ``num_threads``): on two threads the same
+    # sweep gave other tracks (points' hashes differ, 888 vs 890 observations) and scales 0.015 % apart
+    # (seed 3014), on one the same figures every run; CPU seconds the same (features 16.5 vs 16.6-19.1)
+    poseless_num_threads: int = 1
     seed: int = 0
     # quality gates
     min_registered_fraction: float = 0.75  # below this the reconstruction is refused

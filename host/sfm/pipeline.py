@@ -7,7 +7,7 @@ import shutil
 import tempfile
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -76,6 +76,8 @@ def run_sfm(
     are listed in ``result.quality``.
     """
     options = options or SfmOptions()
+    if turntable_angles_deg is not None and not prior_poses and options.poseless_num_threads:
+        options = replace(options, num_threads=options.poseless_num_threads)
     names = list(image_names)
     _check_inputs(Path(image_dir), names, intrinsics)
     pair_angles = _pair_angles(names, pair_angles_deg or turntable_angles_deg)
@@ -326,7 +328,14 @@ def _rebuild_from_priors(state: _Run, free_problem: str) -> pycolmap.Reconstruct
     if state.rig is not None and state.options.adjust_rig_on_tracks:
         model = _model_on_adjusted_rig(state)
     else:  # poses stay at the priors: a pose BA on a weakly linked ring bends it again
-        model = prior_model(state.database, state.image_dir, state.work_dir, state.prior_poses)
+        model = prior_model(
+            state.database,
+            state.image_dir,
+            state.work_dir,
+            state.prior_poses,
+            state.options.seed,
+            state.options.num_threads,
+        )
     triangulated = model.num_points3D()
     error = model.compute_mean_reprojection_error() if triangulated else math.inf
     dropped = 0
@@ -360,7 +369,14 @@ def _model_on_adjusted_rig(state: _Run) -> pycolmap.Reconstruction:
 
     def triangulate(rig) -> pycolmap.Reconstruction:
         poses = _rig_poses(rig, state.angles, state.names)
-        return prior_model(state.database, state.image_dir, state.work_dir, poses)
+        return prior_model(
+            state.database,
+            state.image_dir,
+            state.work_dir,
+            poses,
+            state.options.seed,
+            state.options.num_threads,
+        )
 
     rig, model, figures = model_on_adjusted_rig(state.rig, triangulate, state.angles)
     state.use_rig(rig)
