@@ -13,6 +13,7 @@ import structlog
 from agent.errors import ReconstructionError
 from host.dense import HullMesh, visual_hull
 from host.pot import PotFit, find_pot, pot_surface
+from host.pot_rim import fit_rim_anywhere, rim_targets
 from host.scale import (
     ScaleEstimate,
     refine_rig_by_silhouettes,
@@ -91,15 +92,19 @@ def fit_table(sfm, views, scene_masks) -> TableTop | None:
         return TableTop(fit.z, fit.radius, unit, bounds=True, margin=0.012, fit_summary=summary)
     fit = fit_table_with_rig(static, sfm.turntable_rig, matrix, start.z, start.radius, edges=edges)
     below = _share_below(sfm.points, fit, sfm.turntable_rig)
-    if below > MAX_POINTS_BELOW_TABLE:
+    if below > MAX_POINTS_BELOW_TABLE or fit.degenerate:
         # a pot centred on the axis has a rim that turns into itself like the table: the fit took
         # it (seeds 3007, 3010: "table" 59 mm wide at the rim's height, half the points below it).
         # Again from below the object's lowest points, as wide as the static region there
         retry = _fit_lower_table(sfm, static, matrix, edges)
-        retry_below = _share_below(sfm.points, retry, sfm.turntable_rig) if retry is not None else 1.0
+        usable = retry is not None and retry.degenerate is None
+        retry_below = _share_below(sfm.points, retry, sfm.turntable_rig) if usable else 1.0
         log.info("table fit above the object's points; refitted lower", below=below, retry_below=retry_below)
-        if retry is not None and retry_below < below:
+        if usable and (retry_below < below or fit.degenerate):
             fit, below = retry, retry_below
+    if fit.degenerate:
+        log.info("pose-less table fit is no table; rig kept", reason=fit.degenerate)
+        return None
     _set_rig(sfm, fit.rig, angles)
     # the fit holds the table's height to a few millimetres: it bounds the object with a margin
     summary = {**fit.summary(), "points_below_share": round(below, 4)}
@@ -132,7 +137,8 @@ def _table_without_far_edge(sfm, static: np.ndarray, matrix: np.ndarray, edges):
         return None
     below = _share_below(sfm.points, fit, sfm.turntable_rig)
     good = (
-        fit.support >= MIN_TABLE_SUPPORT
+        fit.degenerate is None
+        and fit.support >= MIN_TABLE_SUPPORT
         and fit.rms_px <= MAX_TABLE_RMS_PX
         and below <= MAX_POINTS_BELOW_TABLE
     )
@@ -154,7 +160,12 @@ def _fit_lower_table(sfm, static: np.ndarray, matrix: np.ndarray, edges):
         for step in (0.0, 0.06, 0.12)
     ]
     return min(
-        fits, key=lambda fit: (_share_below(sfm.points, fit, rig) > MAX_POINTS_BELOW_TABLE, -fit.support)
+        fits,
+        key=lambda fit: (
+            fit.degenerate is not None,
+            _share_below(sfm.points, fit, rig) > MAX_POINTS_BELOW_TABLE,
+            -fit.support,
+        ),
     )
 
 
@@ -231,7 +242,7 @@ def make_metric(
         try:
             if table is not None and table.bounds and scene_masks is not None:
                 estimate, table_z, rim = _scale_from_pot_on_table(
-                    sfm, object_masks, scene_masks, table, options, quality
+                    sfm, object_masks, scene_masks, table, options, quality, {v.name: v.image for v in views}
                 )
             else:
                 estimate, table_z = _scale_from_pot_hull(sfm, object_masks, options, quality)
@@ -282,19 +293,21 @@ def _scale_from_pot_hull(sfm, object_masks, options, quality: list[str]):
     return estimate, table_z
 
 
-def _scale_from_pot_on_table(sfm, object_masks, scene_masks, table: TableTop, options, quality: list[str]):
+def _scale_from_pot_on_table(
+    sfm, object_masks, scene_masks, table: TableTop, options, quality: list[str], images=None
+):
     """(scale estimate, table height, pot in metres) on a table fitted with the rig: the pot found by
     its shape (host.pot) in the hull clipped at that table. Two independent figures: the rim's
     diameter against the prior's (the scale) and the rim's height above the fitted table against the
     prior's height; their disagreement is the spread. A pot the hull does not show falls back to the
-    rim circle on the static outline (``_scale_from_rim``), which needs the pot on the axis."""
+    rim circle (``_scale_from_rim``), on the axis or off it."""
     prior = options.scale_prior
     try:
         pot_hull = _pot_hull_unscaled(sfm, object_masks, table.z)
         pot = find_pot(pot_hull)
     except ReconstructionError as error:
         log.info("pot not found in the hull; trying the rim on the static outline", problem=str(error))
-        estimate, table_z, rim = _scale_from_rim(sfm, scene_masks, table, options)
+        estimate, table_z, rim = _scale_from_rim(sfm, scene_masks, table, options, images, quality)
         quality.append(f"scale/{error} (scale from the rim circle in the views instead)")
         return estimate, table_z, rim
     quality += [f"scale/{problem}" for problem in pot.problems]
@@ -333,49 +346,90 @@ def _scale_from_pot_on_table(sfm, object_masks, scene_masks, table: TableTop, op
 
 
 # the rim circle's two figures (diameter, height above the fitted table) this far apart: no rim of
-# a pot on the axis (seeds 3009 and fresh 3028, pots 15 and 23 mm off the axis: 45 % and 78 % apart,
-# scales +25 % and +52 %, flagged; where the scale came right the two agree within 0.4 %)
+# a pot (seeds 3009 and fresh 3028, pots 15 and 23 mm off the axis, taken on it: 45 % and 78 % apart,
+# scales +25 % and +52 %; where the scale came right the two agree within 0.4 %)
 MAX_RIM_SPREAD = 0.1
 
 
-def _scale_from_rim(sfm, scene_masks, table: TableTop, options):
-    """(scale estimate, table height, rim in metres) from the pot's rim circle fitted on the static
-    outline over the table fitted with the rig: the scale from the rim's diameter, its spread the
-    disagreement with the prior's height (rim above the fitted table)."""
+def _scale_from_rim(sfm, scene_masks, table: TableTop, options, images, quality: list[str]):
+    """(scale estimate, table height, rim in metres) from the pot's rim circle over the table fitted
+    with the rig: first the circle on the axis whose far half follows the static outline; when its
+    diameter and height above the table disagree (a pot off the axis: that circle is the disc every
+    view covers, ``r - d``), the circle fixed in the table frame wherever it stands (host.pot_rim),
+    kept when its two figures agree better. The scale from the rim's diameter, its spread the
+    disagreement with the prior's height."""
     prior = options.scale_prior
     names = [n for n in sfm.cam_from_world if n in scene_masks]
     static = static_region({n: scene_masks[n] for n in names})
     rim = fit_rim(static, sfm.turntable_rig, sfm.intrinsics.matrix, table.z, table.radius)
     if rim is None:
         raise ReconstructionError("scale/pot: no round rim above the table follows the static outline")
-    by_diameter = prior.pot_diameter_m / (2 * rim.radius)
-    by_height = prior.pot_height_m / max(rim.z - table.z, 1e-9)
-    spread = abs(by_diameter / by_height - 1.0)
+    diameter, height = 2 * rim.radius, rim.z - table.z
+    spread, by_diameter, by_height = _rim_scales(prior, diameter, height)
+    centre, support, details = (0.0, 0.0), rim.support, {"rim": rim.summary()}
+    if spread > options.max_pot_scale_spread:
+        anywhere = _rim_anywhere(sfm, scene_masks, table, rim, images, names)
+        if anywhere is not None:
+            moved = _rim_scales(prior, 2 * anywhere.radius, anywhere.z - table.z)
+            details["rim_anywhere"] = {**anywhere.summary(), "spread": moved[0]}
+            log.info("pot rim off the axis", on_axis_spread=round(spread, 4), spread=round(moved[0], 4))
+            if moved[0] < spread:
+                spread, by_diameter, by_height = moved
+                diameter, height = 2 * anywhere.radius, anywhere.z - table.z
+                centre, support = anywhere.centre_xy, anywhere.support
+                quality += _anywhere_problems(anywhere)
     if spread > MAX_RIM_SPREAD:
         raise ReconstructionError(
-            f"scale/pot: the pot is not in the hull and the rim circle on the static outline is no pot's "
-            f"rim: its diameter and its height above the table give scales {spread:.0%} apart "
-            f"(> {MAX_RIM_SPREAD:.0%}; that circle needs the pot on the axis)"
+            f"scale/pot: the pot is not in the hull and no rim circle fits it: the best circle's diameter "
+            f"and its height above the table give scales {spread:.0%} apart (> {MAX_RIM_SPREAD:.0%})"
         )
     estimate = ScaleEstimate(
         by_diameter,
         spread,
         "pot_prior",
         1,
-        {"by_diameter": by_diameter, "by_height": by_height, "rim": rim.summary(), "table_z_model": table.z},
+        {"by_diameter": by_diameter, "by_height": by_height, **details, "table_z_model": table.z},
     )
     pot = PotFit(
-        rim_z=(rim.z - table.z) * by_diameter,
+        rim_z=height * by_diameter,
         foot_z=0.0,
-        top_diameter=2 * rim.radius * by_diameter,
-        centre_xy=(0.0, 0.0),
-        roundness=rim.support,
+        top_diameter=diameter * by_diameter,
+        centre_xy=(centre[0] * by_diameter, centre[1] * by_diameter),
+        roundness=support,
         line_rms_rel=0.0,
         slices=0,
         problems=(),
-        confidence=rim.support,  # the share of the rim's far half on the static outline
+        confidence=support,  # the share of the rim's far half on the outline (or the views' edges)
     )
     return estimate, table.z, pot
+
+
+def _rim_scales(prior, diameter: float, height: float) -> tuple[float, float, float]:
+    """(spread, scale by the diameter, scale by the height above the table) of one rim circle."""
+    by_diameter = prior.pot_diameter_m / max(diameter, 1e-12)
+    by_height = prior.pot_height_m / max(height, 1e-9)
+    return abs(by_diameter / by_height - 1.0), by_diameter, by_height
+
+
+def _rim_anywhere(sfm, scene_masks, table: TableTop, rim, images, names):
+    """The rim fitted in the table frame from the static rim's height and radius (host.pot_rim)."""
+    if not images:
+        return None
+    targets = rim_targets({n: images[n] for n in names if n in images}, scene_masks)
+    poses = {n: sfm.cam_from_world[n] for n in targets}
+    return fit_rim_anywhere(targets, poses, sfm.intrinsics.matrix, rim.z, rim.radius, table.z, table.radius)
+
+
+MIN_RIM_VIEWS_SUPPORTED = 0.6  # share of views with most of the far half of the rim on an edge
+
+
+def _anywhere_problems(anywhere) -> list[str]:
+    if anywhere.views_supported >= MIN_RIM_VIEWS_SUPPORTED:
+        return []
+    return [
+        f"scale: the rim off the axis is on the edges of only {anywhere.views_supported:.0%} of the views "
+        f"(< {MIN_RIM_VIEWS_SUPPORTED:.0%}): the rim is not clearly seen"
+    ]
 
 
 def _pot_hull_unscaled(sfm, object_masks, table_z: float | None = None) -> HullMesh:
