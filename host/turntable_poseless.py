@@ -351,7 +351,9 @@ def _scale_from_pot_on_table(
 MAX_RIM_SPREAD = 0.1
 
 
-def _scale_from_rim(sfm, scene_masks, table: TableTop, options, images, quality: list[str]):
+def _scale_from_rim(
+    sfm, scene_masks, table: TableTop, options, images=None, quality: list[str] | None = None
+):
     """(scale estimate, table height, rim in metres) from the pot's rim circle over the table fitted
     with the rig: first the circle on the axis whose far half follows the static outline; when its
     diameter and height above the table disagree (a pot off the axis: that circle is the disc every
@@ -377,6 +379,7 @@ def _scale_from_rim(sfm, scene_masks, table: TableTop, options, images, quality:
                 spread, by_diameter, by_height = moved
                 diameter, height = 2 * anywhere.radius, anywhere.z - table.z
                 centre, support = anywhere.centre_xy, anywhere.support
+                quality = [] if quality is None else quality
                 quality += _anywhere_problems(anywhere)
     if spread > MAX_RIM_SPREAD:
         raise ReconstructionError(

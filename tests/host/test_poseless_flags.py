@@ -182,5 +182,5 @@ def test_a_rim_circle_whose_height_and_diameter_disagree_is_refused(monkeypatch)
     assert estimate.spread < 0.01 and pot.top_diameter == pytest.approx(0.12)
     sfm, masks, table, options, wrong = _rim_run(-0.3 + 0.0625, 0.0375 * 0.7)  # another circle
     monkeypatch.setattr(poseless, "fit_rim", lambda *a, **k: wrong)
-    with pytest.raises(ReconstructionError, match="no pot's rim"):
+    with pytest.raises(ReconstructionError, match=r"no rim circle fits it: .* scales \d+% apart"):
         poseless._scale_from_rim(sfm, masks, table, options)
