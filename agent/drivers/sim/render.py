@@ -488,7 +488,10 @@ class BumpyEllipsoid(Primitive):
     bump_amplitudes: tuple[float, ...] = ()
     bump_kappas: tuple[float, ...] = ()
     bump_centres: tuple[tuple[float, float, float], ...] = ()
-    ray_samples: int = 12
+    # samples along the bounding chord before the root is refined: a grazing ray whose chord through
+    # the skin is shorter than a step goes unseen (12: silhouettes up to a tenth of a pixel tight on
+    # the outline, seed 0 lost 21 of 26 486 pixels and its exact-mask hull 0.1 % of the volume; 32: 3)
+    ray_samples: int = 32
     refine_steps: int = 4
 
     def __post_init__(self):
