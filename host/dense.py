@@ -238,6 +238,16 @@ def _coarse_hull_grid(field_at, low: np.ndarray, high: np.ndarray, coarse: float
     return grid, inside
 
 
+def field_volume(grid: HullGrid) -> float:
+    """Volume inside the grid's field by each node's share of its cell (0.5 + value / spacing, clipped
+    to 0..1): the marching-cubes mesh cuts the chords of the hull's ridges, where the cones of two
+    views meet, and comes out below the solid its field describes (seed 0 with exact masks and poses:
+    0.28 % of the volume under the nodes' count, moving each vertex onto the field's own zero along its
+    edge recovered 0.03 %); the share of each cell is unbiased for any surface orientation."""
+    share = np.clip(0.5 + grid.field.astype(np.float64) / grid.spacing, 0.0, 1.0)
+    return float(share.sum() * grid.spacing**3)
+
+
 def _fine_hull_field(
     field_at, grid: HullGrid, inside: np.ndarray, coarse: float, voxel_size: float, inflate: float
 ):

@@ -151,15 +151,22 @@ def principal_extents(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
     return projected.max(axis=0) - projected.min(axis=0), axes
 
 
-def tuber_traits(vertices: np.ndarray, faces: np.ndarray) -> dict[str, float | list[float]]:
-    """Traits of a closed tuber mesh (metres)."""
+def tuber_traits(
+    vertices: np.ndarray, faces: np.ndarray, volume: float | None = None
+) -> dict[str, float | list[float]]:
+    """Traits of a closed tuber mesh (metres). ``volume``: the solid's volume measured otherwise (the
+    hull's field, host.dense.field_volume), used for the volume and the traits made from it; the
+    mesh's own is kept as ``mesh_volume_m3``."""
     from host.dense import mesh_area, mesh_volume
 
     vertices = np.asarray(vertices, dtype=np.float64)
-    volume = mesh_volume(vertices, faces)
+    mesh_volume_m3 = mesh_volume(vertices, faces)
     area = mesh_area(vertices, faces)
-    if volume <= 0 or area <= 0:
-        raise ReconstructionError(f"traits/tuber: mesh is not closed and outward-oriented (V={volume:.3g})")
+    if mesh_volume_m3 <= 0 or area <= 0:
+        raise ReconstructionError(
+            f"traits/tuber: mesh is not closed and outward-oriented (V={mesh_volume_m3:.3g})"
+        )
+    volume = mesh_volume_m3 if volume is None or not math.isfinite(volume) or volume <= 0 else float(volume)
     extents, axes = principal_extents(vertices, faces)
     hull_volume = float(ConvexHull(vertices).volume)
     return {
@@ -168,6 +175,7 @@ def tuber_traits(vertices: np.ndarray, faces: np.ndarray) -> dict[str, float | l
         "width_m": float(extents[1]),
         "thickness_m": float(extents[2]),
         "volume_m3": volume,
+        "mesh_volume_m3": mesh_volume_m3,
         "surface_area_m2": area,
         "volume_to_surface_m": volume / area,
         "aspect_ratio": float(extents[0] / extents[2]),

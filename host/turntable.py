@@ -43,7 +43,13 @@ import structlog
 
 from agent.errors import ReconstructionError
 from host.cloud import fit_plane_ransac, write_ply
-from host.dense import HullMesh, hull_bounds_from_points, refine_top_by_photoconsistency, visual_hull
+from host.dense import (
+    HullMesh,
+    field_volume,
+    hull_bounds_from_points,
+    refine_top_by_photoconsistency,
+    visual_hull,
+)
 from host.masks import MaskConfig, object_mask, save_mask_overlay
 from host.pot import PotFit, find_pot
 from host.runs import load_run, write_json_atomic
@@ -99,6 +105,9 @@ SCENE_MASK = MaskConfig(
 class TurntableOptions:
     kind: str | None = None  # "tuber" or "plant"; None: from the ground truth, else from colours
     tuber_voxel_m: float = 0.001
+    # the tuber's volume from its hull's field, not its mesh, whose chords cut the hull's ridges
+    # (host.dense.field_volume; seed 0, exact masks: -0.60 % -> -0.47 %)
+    tuber_field_volume: bool = True
     plant_voxel_m: float = 0.002
     refine_top: bool = True
     plant_tolerated_misses: int = 2  # flat leaves vanish from views that see them edge-on
@@ -482,7 +491,9 @@ def _closed_underside(hull: HullMesh, poses, floor, close_resting: bool = False)
 def _tuber_results(hull, sfm, masks, poses, options, products: Path, summary: dict, quality: list[str]):
     """(traits, cloud points, cloud colours) of a tuber: its watertight mesh and the checks of its
     bottom and lower outline (host.turntable_checks)."""
-    traits = tuber_traits(hull.vertices, hull.faces)
+    # the mesh cuts the chords of the hull's ridges: the volume from its field (host.dense.field_volume)
+    volume = field_volume(hull.grid) if options.tuber_field_volume else None
+    traits = tuber_traits(hull.vertices, hull.faces, volume=volume)
     summary["underside"] = check_underside(hull, sfm.points, traits, options, quality)
     summary["underside_support"] = check_underside_support(hull, summary["underside"], options, quality)
     summary["top_support"] = check_top_support(hull, sfm.points, options, quality)
