@@ -109,8 +109,9 @@ def _check_closure(closure: dict, options, quality: list[str]) -> None:
     extrapolation: flagged when it removed a deeper cone than any closure was checked on (tuning
     seeds: cones of 4-15.5 mm closed within 0.1-0.8 mm of thickness, since the fit leaves out the
     cone's grazing facets), or, held above the table, when a second fit (the seen lower two thirds)
-    puts its lowest point elsewhere (a resting object's lowest point is the table's: no test there;
-    check_underside_support bounds what its closed lip may still add)."""
+    puts its lowest point elsewhere (a resting object's lowest point is the table's, and
+    check_underside_support bounds what its closed lip may still add; there the same disagreement says
+    its lower sides are no one smooth surface, so its volume is flagged)."""
     depth, doubt = closure["depth_m"], closure.get("doubt_m")
     resting = bool(closure.get("resting"))
     where = (
@@ -130,6 +131,15 @@ def _check_closure(closure: dict, options, quality: list[str]) -> None:
         quality.append(
             f"underside: {where}, which depends on the fit ({shown} between two fits, > "
             f"{options.max_underside_closure_doubt_m * 1e3:.1f} mm): its thickness is uncertain"
+        )
+    elif resting and doubt is not None and doubt > options.max_underside_closure_doubt_m:
+        # resting, the table fixes the lowest point, but fits of the seen lower half and two thirds that
+        # disagree say the lower sides are no one smooth surface: masks cut in there (a shaded side of
+        # the table's colour; fresh seed 3256: doubt 3.9 mm at volume -14 %, good resting tubers 0.3-0.6)
+        quality.append(
+            f"underside: {where}; its seen lower part fits no one ellipsoid ({doubt * 1e3:.1f} mm between "
+            f"two fits, > {options.max_underside_closure_doubt_m * 1e3:.1f} mm): the masks may cut into its "
+            f"lower sides, its volume is uncertain"
         )
 
 

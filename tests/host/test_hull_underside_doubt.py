@@ -4,8 +4,12 @@ closed by the ellipsoid of the seen lower half; it must then be closed close to 
 carry a doubt the pipeline flags (tuning seed 3018: thickness +3.7 mm with a doubt of 0.9 mm, now 2.6 mm:
 its bottom deviates where the views see it, and the fits disagree). A flat bottom wholly inside the cap
 no view sees is a known open failure: the seen lower half is an exact ellipsoid, every fit agrees
-(doubt 0.07 mm) and the bottom is closed 9.9 mm too deep, unflagged (strict xfail until the pin's entry
-point, which is on the true bottom, is used as evidence)."""
+(doubt 0.07 mm) and the bottom is closed 9.9 mm too deep, unflagged (strict xfail). The pin under a held
+tuber is no way out: a point of the pin is seen by a view exactly when that view's ray to it misses the
+tuber, i.e. when the point lies outside the hull, so the highest the pin is seen in any view is the
+hull's own bottom at the pin, never its entry into the flesh (exact masks, true poses, held seeds 3007
+and 3001: pin seen up to 7.55 / 14.53 mm, the hull's bottom there 7.99 / 14.79 mm, the true bottom
+17.82 / 16.83 mm)."""
 
 from __future__ import annotations
 

@@ -73,3 +73,20 @@ def test_rays_that_graze_the_simulated_tuber_still_meet_it():
     missed, missed_coarse = int((truth & ~default).sum()), int((truth & ~coarse).sum())
     assert missed_coarse > 0, "the test no longer has grazing rays"
     assert missed <= 0.25 * missed_coarse, (missed, missed_coarse)
+
+
+def _closure_quality(doubt_m: float, resting: bool) -> list[str]:
+    from host.turntable import TurntableOptions
+    from host.turntable_checks import _check_closure
+
+    quality: list[str] = []
+    closure = {"closed": True, "resting": resting, "depth_m": 0.003, "doubt_m": doubt_m}
+    _check_closure(closure, TurntableOptions(), quality)
+    return quality
+
+
+def test_a_resting_tuber_whose_lower_sides_fit_no_one_ellipsoid_is_flagged():
+    # fresh seed 3256: masks cut into the shaded lower sides, volume -14 %, the two fits 3.9 mm apart
+    assert any("lower sides" in line for line in _closure_quality(0.0039, resting=True))
+    # good resting tubers (seeds 0, 3005): 0.3-0.6 mm
+    assert _closure_quality(0.00058, resting=True) == []
