@@ -329,3 +329,43 @@ def grow_to_contain(
         grown += 2
         share = points_outside_share(mask, pixels)
     return mask, grown, before, share
+
+
+def grow_while_points_come_in(
+    mask: np.ndarray,
+    pixels: np.ndarray,
+    allowed: np.ndarray,
+    max_share: float = 0.01,
+    max_steps: int = 6,
+    hopeless_share: float = 0.1,
+) -> tuple[np.ndarray, int, float, float]:
+    """grow_to_contain for masks of thin parts (plants), keeping only the growth that brought object
+    points in: the mask of the last step that took a point inside, the steps after it undone. A point
+    that 12 px of growth never reaches lies far from the mask (a stray match, or a part the masks
+    lost, which the hull's own checks count); the growth towards it lands on background only, and
+    counting it as "had to grow 12 px" flagged good plants (seeds 3049 and 3054: one point of 66 and
+    of 105 outside before and after 12 px). Same returns as grow_to_contain."""
+    before = share = points_outside_share(mask, pixels)
+    kept, kept_px, kept_share = mask, 0, before
+    grown = 0
+    while max_share < share <= hopeless_share and grown < 2 * max_steps:
+        mask = (cv2.dilate(mask.astype(np.uint8), _disk(2)) > 0) & allowed
+        grown += 2
+        share = points_outside_share(mask, pixels)
+        if share < kept_share:  # this step took points in: the growth so far was needed
+            kept, kept_px, kept_share = mask, grown, share
+    return kept, kept_px, before, kept_share
+
+
+def fill_small_holes(mask: np.ndarray, max_px: int) -> np.ndarray:
+    """``mask`` with its holes of at most ``max_px`` pixels filled: specks of a textured surface that
+    the colours gave to the background (a grey pot's dark flecks over a black table, seed 3061: the
+    hull's lower wall came out pitted, no longer round, and the pot was not trusted). Larger holes
+    stay: a plant's leaves and stem enclose real background."""
+    mask = np.asarray(mask, bool)
+    holes = _fill_holes(mask) & ~mask
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(holes.astype(np.uint8), connectivity=4)
+    if count <= 1:
+        return mask
+    small = 1 + np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] <= max_px)
+    return mask | np.isin(labels, small)

@@ -25,6 +25,10 @@ MARGIN_M = 0.002  # the object's points' hulls grown by this: leaf edges; 6 mm k
 SLAB_M = 0.02  # the object's points' hulls are taken in slabs this high
 FOOT_M = 0.005  # its lowest points this far above its lowest, copied onto the table (the pot's foot)
 MIN_BARE_PIXELS = 2000  # fewer bare table pixels over the run than this: nothing learnt, nothing dropped
+# the object's points stop this far above the table: the column under their lowest slab is the object's
+# (3049: 75 mm; a pot with points down its side stops within a slab of the table)
+COLUMN_GAP_M = 0.03
+COLUMN_POINTS = 8  # a slab with this many of the object's points is its body (fewer: stray matches)
 TAIL_PERCENT = 1.0  # the table model's tail: a pixel scored below its own 1 % is not the table's colour
 
 
@@ -49,6 +53,10 @@ def bare_table_pixels(shape, pose: np.ndarray, matrix: np.ndarray, table, object
         object_points = np.vstack(
             [object_points, np.column_stack([lowest[:, :2], np.full(len(lowest), table.z)])]
         )
+    column = _column_to_table(object_points, table)
+    if column is not None:
+        uv, _ = project(column, pose, matrix)
+        cv2.fillConvexPoly(object_image, cv2.convexHull(np.round(uv).astype(np.int32)), 1)
     z = object_points[:, 2]
     for low in np.arange(z.min() - 0.5 * slab, z.max() + 0.5 * slab, 0.5 * slab) if len(z) else []:
         layer = object_points[(z >= low) & (z < low + slab)]
@@ -59,6 +67,29 @@ def bare_table_pixels(shape, pose: np.ndarray, matrix: np.ndarray, table, object
     margin_px = max(2, int(np.ceil(MARGIN_M * table.unit * matrix[0, 0] / max(depth, 1e-6))))
     grown = cv2.dilate(object_image, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1,) * 2))
     return table_image & (grown == 0)
+
+
+def _column_to_table(object_points: np.ndarray, table) -> np.ndarray | None:
+    """The lowest slab of the object's points that holds ``COLUMN_POINTS`` of them, with its copy on
+    the table, as one solid (points whose convex hull in a view is its image), when that slab starts
+    well above the table: a smooth pot gives SfM few features (seed 3049: a black pot, no point
+    below 75 mm of its 100; 3061: five between 5 and 80 mm), the slabs' hulls then leave its body
+    out, and its body over the table's image was taken for bare table (3049: the hull's foot at
+    27 mm, the pot lost). Whatever stands on the table reaches down to it; None when the points
+    reach the table (their own slabs then bound the object)."""
+    above = object_points[object_points[:, 2] > table.z + 0.5 * FOOT_M * table.unit]  # not the copies
+    if len(above) < COLUMN_POINTS:
+        return None
+    z = np.sort(above[:, 2])
+    slab = SLAB_M * table.unit
+    # the lowest z whose slab [z, z + slab) holds COLUMN_POINTS points
+    counts = np.searchsorted(z, z + slab) - np.arange(len(z))
+    full = np.flatnonzero(counts >= COLUMN_POINTS)
+    if not len(full) or z[full[0]] - table.z < COLUMN_GAP_M * table.unit:
+        return None
+    bottom = z[full[0]]
+    low = above[(above[:, 2] >= bottom) & (above[:, 2] < bottom + slab)]
+    return np.vstack([low, np.column_stack([low[:, :2], np.full(len(low), table.z)])])
 
 
 class TableColours:

@@ -34,7 +34,8 @@ from host.masks import (
     _disk,
     _fill_holes,
     clean_object_mask,
-    grow_to_contain,
+    fill_small_holes,
+    grow_while_points_come_in,
     learn_scene_colours,
     points_outside_share,
 )
@@ -51,6 +52,7 @@ BACKDROP_TOLERANCE_PX = 1.5  # a point this far outside the scene mask is on the
 # of it (seed 3032: most of it; fresh seeds 3053, 3063, whose pots the drop lost: the colours had kept
 # the table out, main found their rims within 0.7 mm)
 BARE_TABLE_HELD_SHARE = 0.2
+THIN_SPECK_PX = 24  # thin parts: holes this small are a surface's flecks, not background seen through
 THIN_LINK_PX = 2  # thin parts: fragments within 2 x this many pixels of the object are kept
 WEAK_SFM_POINTS = 500  # fewer object points than this: not trusted as colour seeds
 TYPICAL_CAMERA_DISTANCE_M = 0.5  # sizes margins and search steps in pose-less (unscaled) models
@@ -360,6 +362,8 @@ def learnt_object_masks(
             seeds=_point_pixels(allowed.shape, projected[name]) if thin_parts else None,
             link_within=_off_table(allowed.shape, poses[name], matrix, table) if thin_parts else None,
         )
+        if thin_parts:  # (holes are filled whole for compact objects)
+            masks[name] = fill_small_holes(masks[name], THIN_SPECK_PX)
     wild = 0.0 if thin_parts else tuber.box_edge_share(masks, regions, scene_masks)
     if wild > tuber.MAX_BOX_EDGE_SHARE:
         relearnt = _learn_colours(
@@ -578,7 +582,7 @@ def _grow_and_check(masks, projected, regions, scene_masks, backdrops, local: bo
     for name in masks:
         allowed = regions[name] & scene_masks[name]
         kept[name] = projected[name][consistent & judged[name]]
-        grow = tuber.grow_towards_points if local else grow_to_contain
+        grow = tuber.grow_towards_points if local else grow_while_points_come_in
         tight = masks[name]
         masks[name], grown, share_before, share_after = grow(tight, kept[name], allowed)
         before.append(share_before)

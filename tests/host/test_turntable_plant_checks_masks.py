@@ -1,0 +1,112 @@
+"""Posed plants' masks judged on their own evidence: growth counted only where it brought the object's
+sparse points in (host.masks.grow_while_points_come_in), a textured pot's flecks not left as holes
+(host.masks.fill_small_holes), and a smooth pot with no sparse points on its body kept whole by the
+column under its lowest points (host.table_pixels)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agent.drivers.sim.render import rotation_z
+from agent.drivers.sim.scene import PinholeCamera, make_scene, varied_camera_for
+from host.masks import fill_small_holes, grow_to_contain, grow_while_points_come_in, points_outside_share
+
+SMALL = PinholeCamera.from_fov(320, 180, 250.0)
+
+
+def _square_and_points(far: bool):
+    mask = np.zeros((120, 120), bool)
+    mask[20:100, 20:100] = True
+    # the object's points: a ring 5 px outside the tight mask (it is too tight) ...
+    ring = [[x, y] for x in range(25, 96, 3) for y in (15, 104)] + [
+        [x, y] for y in range(25, 96, 3) for x in (15, 104)
+    ]
+    inner = [[x, y] for x in range(25, 96, 2) for y in range(25, 96, 2)]
+    points = np.array(inner + ring + ([[60, 118]] if far else []), float)  # ... and one stray far below
+    return mask, points
+
+
+def test_growth_that_brings_no_point_in_is_undone_and_not_counted():
+    """Seeds 3049 and 3054: one point of 66 (of 105) outside before and after 12 px of growth."""
+    mask, _ = _square_and_points(False)
+    inner = np.array([[x, y] for x in range(25, 96, 2) for y in range(25, 96, 2)], float)
+    stray = np.vstack([inner[:60], [[60, 118]]])  # 1 of 61 outside, 18 px below the mask
+    old, old_px, before, after = grow_to_contain(mask, stray, np.ones_like(mask))
+    assert old_px == 12 and before == after > 0.01  # the old rule: 12 px grown for nothing
+    kept, kept_px, before, after = grow_while_points_come_in(mask, stray, np.ones_like(mask))
+    assert kept_px == 0 and np.array_equal(kept, mask) and before == after
+
+
+def test_growth_is_counted_up_to_the_last_step_that_brought_points_in():
+    for far in (False, True):
+        mask, points = _square_and_points(far)
+        kept, px, before, after = grow_while_points_come_in(mask, points, np.ones_like(mask))
+        assert before > 0.05 and px == 4, (far, px)  # two steps of 2 px bring the ring in, no more
+        assert after == pytest.approx(points_outside_share(kept, points))
+        assert after <= (1.5 / len(points) if far else 0.0)  # only the stray left outside
+        # what was kept is the mask grown by 4 px: the steps towards the stray were undone
+        assert kept.sum() < (mask.shape[0] - 2 * 14) ** 2
+
+
+def test_small_holes_are_flecks_and_large_ones_stay():
+    mask = np.zeros((80, 80), bool)
+    mask[10:70, 10:70] = True
+    mask[20:23, 20:24] = False  # 12 px: a fleck
+    mask[40:50, 40:50] = False  # 100 px: background seen between leaves
+    filled = fill_small_holes(mask, 24)
+    assert filled[20:23, 20:24].all() and not filled[40:50, 40:50].any()
+    assert filled.sum() == mask.sum() + 12
+    outside = np.zeros_like(mask)  # nothing enclosed, nothing filled
+    outside[:, :5] = True
+    assert np.array_equal(fill_small_holes(outside, 24), outside)
+
+
+@pytest.fixture(scope="module")
+def smooth_pot_views():
+    """Seed 3049's case: a plant whose sparse points stop at 75 mm (leaves, stem, soil and the pot's
+    top; its smooth body gave SfM none), 4 views at 320x180 with the pot's pixels."""
+    scene = make_scene("potted_plant", seed=45, varied=True)
+    pose = varied_camera_for("potted_plant", 45)[1]
+    views = []
+    for k in range(4):
+        turn = np.eye(4)
+        turn[:3, :3] = rotation_z(90.0 * k)
+        render = scene.render(SMALL, pose, 90.0 * k, outputs=("object_id",), noise_seed=k)
+        views.append((pose @ turn, scene.mask(render.object_id, "pot")))
+    points = scene.sample_surface("leaf", "stem", "soil", "pot", n=1500, seed=2)
+    return views, points[points[:, 2] > 0.075]
+
+
+def _pot_seen_as_bare(views, points) -> float:
+    from host.table_pixels import bare_table_pixels
+    from host.turntable_masks import TableTop
+
+    table = TableTop(0.0, 0.15, 1.0)
+    bare = pot = 0
+    for pose, pot_pixels in views:
+        pixels = bare_table_pixels(pot_pixels.shape, pose, SMALL.K, table, points)
+        bare, pot = bare + (pixels & pot_pixels).sum(), pot + pot_pixels.sum()
+    return bare / pot
+
+
+def test_a_smooth_pot_without_points_on_its_body_is_not_bare_table(smooth_pot_views, monkeypatch):
+    import host.table_pixels as table_pixels
+
+    views, points = smooth_pot_views
+    assert _pot_seen_as_bare(views, points) <= 0.01  # the column under the lowest points holds it
+    monkeypatch.setattr(table_pixels, "COLUMN_GAP_M", 10.0)  # no column: the slabs' hulls alone
+    assert _pot_seen_as_bare(views, points) > 0.2  # the pot's body over the table's image: "bare"
+
+
+def test_points_down_to_the_table_need_no_column():
+    from host.table_pixels import _column_to_table
+    from host.turntable_masks import TableTop
+
+    rng = np.random.default_rng(1)
+    angle, z = rng.uniform(0, 2 * np.pi, 400), rng.uniform(0.004, 0.1, 400)
+    wall = np.column_stack([0.05 * np.cos(angle), 0.05 * np.sin(angle), z])
+    table = TableTop(0.0, 0.15, 1.0)
+    assert _column_to_table(wall, table) is None
+    column = _column_to_table(wall[wall[:, 2] > 0.075], table)
+    assert column is not None and column[:, 2].min() == 0.0 and column[:, 2].max() < 0.1
