@@ -72,11 +72,11 @@ def bare_table_pixels(shape, pose: np.ndarray, matrix: np.ndarray, table, object
 def _column_to_table(object_points: np.ndarray, table) -> np.ndarray | None:
     """The lowest slab of the object's points that holds ``COLUMN_POINTS`` of them, with its copy on
     the table, as one solid (points whose convex hull in a view is its image), when that slab starts
-    well above the table: a smooth pot gives SfM few features (seed 3049: a black pot, no point
-    below 75 mm of its 100; 3061: five between 5 and 80 mm), the slabs' hulls then leave its body
-    out, and its body over the table's image was taken for bare table (3049: the hull's foot at
-    27 mm, the pot lost). Whatever stands on the table reaches down to it; None when the points
-    reach the table (their own slabs then bound the object)."""
+    well above the table: a smooth pot gives SfM few features (seed 3049: a red pot dark in its
+    light, no point below 75 mm of its 100; 3061: five between 5 and 80 mm), the slabs' hulls then
+    leave its body out, and its body over the table's image was taken for bare table (3049: the
+    hull's foot at 27 mm, the pot lost). Whatever stands on the table reaches down to it; None when
+    the points reach the table (their own slabs then bound the object)."""
     above = object_points[object_points[:, 2] > table.z + 0.5 * FOOT_M * table.unit]  # not the copies
     if len(above) < COLUMN_POINTS:
         return None

@@ -119,7 +119,7 @@ def _plant_rows(seed: int, out: Path, views: int, scale: float) -> list[dict]:
     plant = truth["plant"]
     summary, flagged, reason = _process(run, None)
     traits = (summary or {}).get("traits", {})
-    return [
+    rows = [
         _row(seed, "plant height above table", traits.get("height_above_turntable_m"),
              plant["height_above_turntable_m"], GOALS["height_m"], flagged, reason),
         _row(seed, "plant height above rim", traits.get("height_above_rim_m"), plant["height_above_rim_m"],
@@ -127,6 +127,25 @@ def _plant_rows(seed: int, out: Path, views: int, scale: float) -> list[dict]:
         _row(seed, "plant width", traits.get("width_m"), plant["width_m"], GOALS["width_m"], flagged, reason)
         | _width_figures(summary, plant["width_m"]),
     ]  # fmt: skip
+    look = _plant_look(seed, truth)
+    return [row | look for row in rows]
+
+
+def _plant_look(seed: int, truth: dict) -> dict:
+    """What the seed drew for the pot, for the row: its colour, its Lab distance to the table's (a pot
+    of the table's colour: 3032, 4.5) and how far off the table's centre it stands."""
+    from agent.drivers.sim.scene import make_scene
+
+    scene = make_scene("potted_plant", seed=seed, varied=True)
+    pot = next(p for p in scene.primitives if p.role == "pot").material.rgb
+    table = next(p for p in scene.primitives if p.role == "turntable").material.rgb
+    lab = cv2.cvtColor(np.array([[pot, table]], np.float32), cv2.COLOR_RGB2Lab)[0]
+    return {
+        "pot_rgb": [round(float(c), 2) for c in pot],
+        "pot_white": bool(min(pot) > 0.75),
+        "pot_table_delta_e": round(float(np.linalg.norm(lab[0] - lab[1])), 1),
+        "off_centre_mm": round(float(np.hypot(*truth["pot"]["centre_xy_m"])) * 1e3, 1),
+    }
 
 
 def _width_figures(summary: dict | None, truth: float) -> dict:
