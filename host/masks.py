@@ -321,30 +321,12 @@ def grow_to_contain(
     """A mask that leaves object points outside is too tight: dilate it (within ``allowed``) two pixels
     at a time until at most ``max_share`` of them is outside. One that leaves more than
     ``hopeless_share`` outside is not tight but wrong (or the points are): left as it is, for the
-    caller to flag. Returns (mask, pixels grown, share before, share after)."""
-    before = share = points_outside_share(mask, pixels)
-    grown = 0
-    while max_share < share <= hopeless_share and grown < 2 * max_steps:
-        mask = (cv2.dilate(mask.astype(np.uint8), _disk(2)) > 0) & allowed
-        grown += 2
-        share = points_outside_share(mask, pixels)
-    return mask, grown, before, share
-
-
-def grow_while_points_come_in(
-    mask: np.ndarray,
-    pixels: np.ndarray,
-    allowed: np.ndarray,
-    max_share: float = 0.01,
-    max_steps: int = 6,
-    hopeless_share: float = 0.1,
-) -> tuple[np.ndarray, int, float, float]:
-    """grow_to_contain for masks of thin parts (plants), keeping only the growth that brought object
-    points in: the mask of the last step that took a point inside, the steps after it undone. A point
-    that 12 px of growth never reaches lies far from the mask (a stray match, or a part the masks
-    lost, which the hull's own checks count); the growth towards it lands on background only, and
-    counting it as "had to grow 12 px" flagged good plants (seeds 3049 and 3054: one point of 66 and
-    of 105 outside before and after 12 px). Same returns as grow_to_contain."""
+    caller to flag. Only the growth that brought points in is kept: the mask of the last step that
+    took a point inside, the steps after it undone. A point that 12 px of growth never reaches lies
+    far from the mask (a stray match, or a part the masks lost, which the hull's own checks count);
+    growth towards it lands on background only, and counting it as "had to grow 12 px" flagged good
+    plants (seeds 3049 and 3054: one point of 66 and of 105 outside before and after 12 px). Returns
+    (mask, pixels grown, share before, share after)."""
     before = share = points_outside_share(mask, pixels)
     kept, kept_px, kept_share = mask, 0, before
     grown = 0

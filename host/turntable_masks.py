@@ -35,7 +35,7 @@ from host.masks import (
     _fill_holes,
     clean_object_mask,
     fill_small_holes,
-    grow_while_points_come_in,
+    grow_to_contain,
     learn_scene_colours,
     points_outside_share,
 )
@@ -582,7 +582,7 @@ def _grow_and_check(masks, projected, regions, scene_masks, backdrops, local: bo
     for name in masks:
         allowed = regions[name] & scene_masks[name]
         kept[name] = projected[name][consistent & judged[name]]
-        grow = tuber.grow_towards_points if local else grow_while_points_come_in
+        grow = tuber.grow_towards_points if local else grow_to_contain
         tight = masks[name]
         masks[name], grown, share_before, share_after = grow(tight, kept[name], allowed)
         before.append(share_before)

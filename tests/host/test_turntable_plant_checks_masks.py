@@ -1,5 +1,5 @@
 """Posed plants' masks judged on their own evidence: growth counted only where it brought the object's
-sparse points in (host.masks.grow_while_points_come_in), a textured pot's flecks not left as holes
+sparse points in (host.masks.grow_to_contain), a textured pot's flecks not left as holes
 (host.masks.fill_small_holes), and a smooth pot with no sparse points on its body kept whole by the
 column under its lowest points (host.table_pixels)."""
 
@@ -10,7 +10,7 @@ import pytest
 
 from agent.drivers.sim.render import rotation_z
 from agent.drivers.sim.scene import PinholeCamera, make_scene, varied_camera_for
-from host.masks import fill_small_holes, grow_to_contain, grow_while_points_come_in, points_outside_share
+from host.masks import fill_small_holes, grow_to_contain, points_outside_share
 
 SMALL = PinholeCamera.from_fov(320, 180, 250.0)
 
@@ -32,16 +32,14 @@ def test_growth_that_brings_no_point_in_is_undone_and_not_counted():
     mask, _ = _square_and_points(False)
     inner = np.array([[x, y] for x in range(25, 96, 2) for y in range(25, 96, 2)], float)
     stray = np.vstack([inner[:60], [[60, 118]]])  # 1 of 61 outside, 18 px below the mask
-    old, old_px, before, after = grow_to_contain(mask, stray, np.ones_like(mask))
-    assert old_px == 12 and before == after > 0.01  # the old rule: 12 px grown for nothing
-    kept, kept_px, before, after = grow_while_points_come_in(mask, stray, np.ones_like(mask))
-    assert kept_px == 0 and np.array_equal(kept, mask) and before == after
+    kept, kept_px, before, after = grow_to_contain(mask, stray, np.ones_like(mask))
+    assert before > 0.01 and kept_px == 0 and np.array_equal(kept, mask) and before == after
 
 
 def test_growth_is_counted_up_to_the_last_step_that_brought_points_in():
     for far in (False, True):
         mask, points = _square_and_points(far)
-        kept, px, before, after = grow_while_points_come_in(mask, points, np.ones_like(mask))
+        kept, px, before, after = grow_to_contain(mask, points, np.ones_like(mask))
         assert before > 0.05 and px == 4, (far, px)  # two steps of 2 px bring the ring in, no more
         assert after == pytest.approx(points_outside_share(kept, points))
         assert after <= (1.5 / len(points) if far else 0.0)  # only the stray left outside
