@@ -44,6 +44,11 @@ __all__ = ["MaskReport", "box_region", "learnt_object_masks", "object_points", "
 
 MAX_SHARE_OUTSIDE = 0.02  # after growing: more object points than this outside a mask is a failure
 MAX_GROWN_PX = 6  # a mask that needed more growth than this was wrong, not just tight
+# plants: fewer points than this outside one view's mask are no evidence of a missed part, whatever
+# their share (dim plants keep 45-150 points; tuning seed 3034: 3 of 131 in one view, 2.3 %, nothing
+# outside the hull, every trait within 0.8 mm); the hull's own check counts the same way
+# (host.turntable_plant_checks.MIN_POINTS)
+MIN_MISSED_POINTS = 5
 MAX_INCONSISTENT_SHARE = 0.08  # more object points than this outside many views' masks is a failure
 MIN_REFUTING_VIEWS = 2  # a point on the empty light box in this many views is not on the object
 MAX_REFUTED_SHARE = 0.35  # more sparse points refuted than this: the sparse model itself is doubtful
@@ -597,11 +602,12 @@ def _grow_and_check(masks, projected, regions, scene_masks, backdrops, local: bo
             f"masks: {dropped:.1%} of the object's sparse points fall outside the masks of over a quarter "
             f"of the views (> {MAX_INCONSISTENT_SHARE:.0%}): the masks or the points are wrong"
         )
-    if max(after) > MAX_SHARE_OUTSIDE:
-        worst = max(masks, key=lambda n: points_outside_share(masks[n], kept[n]))
+    worst = max(masks, key=lambda n: points_outside_share(masks[n], kept[n]))
+    missed = round(max(after) * len(kept[worst]))
+    if max(after) > MAX_SHARE_OUTSIDE and (local or missed >= MIN_MISSED_POINTS):
         problems.append(
-            f"masks: {max(after):.1%} of the object's sparse points fall outside the mask of {worst} even "
-            f"after growing it (> {MAX_SHARE_OUTSIDE:.0%}): the masks miss part of the object"
+            f"masks: {max(after):.1%} of the object's sparse points ({missed}) fall outside the mask of "
+            f"{worst} even after growing it (> {MAX_SHARE_OUTSIDE:.0%}): the masks miss part of the object"
         )
     elif local and widest > tuber.MAX_WIDENING_PX:
         problems.append(

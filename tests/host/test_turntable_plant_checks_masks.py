@@ -108,3 +108,29 @@ def test_points_down_to_the_table_need_no_column():
     assert _column_to_table(wall, table) is None
     column = _column_to_table(wall[wall[:, 2] > 0.075], table)
     assert column is not None and column[:, 2].min() == 0.0 and column[:, 2].max() < 0.1
+
+
+def _plant_masks_with_points_outside(count: int):
+    """Four views of a square plant mask holding 130 points, ``count`` of them 20 px outside the mask
+    of the first view only (a few stray matches, or a part that view's mask lost)."""
+    inner = np.array([[x, y] for x in range(30, 90, 5) for y in range(30, 90, 5)][:130], float)
+    names = [f"v{k}" for k in range(4)]
+    mask = np.zeros((120, 120), bool)
+    mask[25:95, 25:95] = True
+    projected = {n: inner.copy() for n in names}
+    projected["v0"][:count] = [[110.0, 60.0]] * count
+    everywhere = {n: np.ones_like(mask) for n in names}
+    nowhere = {n: np.zeros_like(mask) for n in names}
+    return {n: mask.copy() for n in names}, projected, everywhere, nowhere
+
+
+def test_a_plants_few_points_outside_one_view_are_no_missed_part_and_many_are():
+    from host.turntable_masks import _grow_and_check
+
+    masks, projected, everywhere, nowhere = _plant_masks_with_points_outside(3)  # 2.3 %: tuning seed 3034
+    report = _grow_and_check(masks, projected, everywhere, everywhere, nowhere)
+    assert report.outside_share_after > 0.02 and report.problems == [], report.problems
+    masks, projected, everywhere, nowhere = _plant_masks_with_points_outside(8)
+    report = _grow_and_check(masks, projected, everywhere, everywhere, nowhere)
+    assert len(report.problems) == 1 and "(8) fall outside the mask of v0" in report.problems[0]
+    assert report.most_grown_px == 0  # 12 px of growth brought none of them in: undone
