@@ -67,7 +67,12 @@ from host.turntable_checks import (
     check_underside_support,
 )
 from host.turntable_masks import learnt_object_masks
-from host.turntable_plant_checks import check_sparse_outside_hull, check_table_in_hull, check_wall_above_rim
+from host.turntable_plant_checks import (
+    check_sparse_outside_hull,
+    check_table_in_hull,
+    check_top_in_masks,
+    check_wall_above_rim,
+)
 from host.turntable_poseless import drop_refuted_points, fit_table, make_metric, refine_rig
 from host.turntable_sim import write_simulated_run
 from host.turntable_width import WidthOptions
@@ -297,6 +302,9 @@ def process_turntable_views(
             )
             if posed:  # the table at z = 0 (pose-less: its own table fit, host.turntable_table)
                 summary["table_footprint"] = _check_table_footprint(hull, scene_masks, poses, sfm, quality)
+                summary["top_in_masks"] = check_top_in_masks(
+                    hull.vertices, masks_used, poses, intrinsics.matrix, quality
+                )
     summary["traits"] = traits
     summary["sfm"] = sfm.summary()
     if scale_summary is not None:

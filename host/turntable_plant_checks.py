@@ -177,3 +177,52 @@ def check_wall_above_rim(hull, pot) -> list[str]:
     return [
         f"pot: its wall goes on above the rim found at {pot.rim_z * 1e3:.0f} mm ({found}): the rim is not the pot's top"
     ]
+
+
+# the plant's top in the masks against the hull's: the hull lies inside every mask, so its outline's
+# highest pixel in a view is at most the mask's; where other views' masks carved the top (a thin upper
+# leaf tip lost in some of them), the masks reach above the hull's outline in the views that kept it.
+# Fresh seed 3096: the hull's top 7.6 mm under the plant's, trusted. The rise is measured in the hull's
+# column range only (a speck elsewhere in a mask is no top) and in metres of height at the top.
+TOP_RISE_M = 0.003  # the plant height's goal
+MIN_TOP_VIEWS_SHARE = 0.25  # of the views whose masks reach that far above the hull's outline
+
+
+def check_top_in_masks(vertices, masks: dict, poses: dict, matrix, quality: list[str]) -> dict:
+    """Per view, how far the mask reaches above the hull's outline (metres of height at the hull's top);
+    flagged when over ``TOP_RISE_M`` in at least ``MIN_TOP_VIEWS_SHARE`` of the views."""
+    from host.turntable_masks import project
+
+    rises = {}
+    for name, pose in poses.items():
+        uv, depth = project(np.asarray(vertices, np.float64), pose, matrix)
+        mask = np.asarray(masks[name], bool)
+        height, width = mask.shape
+        inside = (depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
+        if not inside.any():
+            continue
+        top = int(np.argmin(np.where(inside, uv[:, 1], np.inf)))
+        left, right = int(np.floor(uv[inside, 0].min())), int(np.ceil(uv[inside, 0].max())) + 1
+        rows = np.flatnonzero(mask[:, max(left, 0) : min(right, width)].any(axis=1))
+        # pixels per metre of height at the top (a view from above sees a height foreshortened)
+        raised, _ = project(np.asarray(vertices, np.float64)[top : top + 1] + [0.0, 0.0, 0.001], pose, matrix)
+        per_m = float(uv[top, 1] - raised[0, 1]) / 0.001
+        if len(rows) and per_m > 0.1 * float(matrix[1][1]):
+            rises[name] = max(float(uv[top, 1] - rows[0]), 0.0) / per_m
+    if not rises:
+        return {"views": 0}
+    values = np.array(list(rises.values()))
+    high = int((values > TOP_RISE_M).sum())
+    summary = {
+        "views": len(values),
+        "median_rise_mm": round(float(np.median(values)) * 1e3, 2),
+        "max_rise_mm": round(float(values.max()) * 1e3, 2),
+        "views_over_goal": high,
+    }
+    if high >= max(2, MIN_TOP_VIEWS_SHARE * len(values)):
+        quality.append(
+            f"height: the masks reach more than {TOP_RISE_M * 1e3:.0f} mm above the hull's top in {high} of "
+            f"{len(values)} views (median {summary['median_rise_mm']:.1f} mm, up to "
+            f"{summary['max_rise_mm']:.1f} mm): the hull carved the plant's top, its height is low"
+        )
+    return summary

@@ -134,3 +134,45 @@ def test_a_plants_few_points_outside_one_view_are_no_missed_part_and_many_are():
     report = _grow_and_check(masks, projected, everywhere, everywhere, nowhere)
     assert len(report.problems) == 1 and "(8) fall outside the mask of v0" in report.problems[0]
     assert report.most_grown_px == 0  # 12 px of growth brought none of them in: undone
+
+
+def _box_points(top: float) -> np.ndarray:
+    axis = np.linspace(-0.03, 0.03, 7)
+    heights = np.linspace(0.0, top, 30)
+    x, y, z = np.meshgrid(axis, axis, heights, indexing="ij")
+    return np.column_stack([x.ravel(), y.ravel(), z.ravel()])
+
+
+def _silhouette(points, pose, matrix, shape=(720, 1280)) -> np.ndarray:
+    import cv2
+
+    from host.turntable_masks import project
+
+    uv, _ = project(points, pose, matrix)
+    mask = np.zeros(shape, np.uint8)
+    cv2.fillConvexPoly(mask, cv2.convexHull(np.round(uv).astype(np.int32)), 1)
+    return mask > 0
+
+
+def test_masks_reaching_above_the_hulls_top_flag_a_carved_top():
+    """Fresh seed 3096: the hull's top 7.6 mm under the plant's (a thin top leaf carved by some
+    views), every other check passed."""
+    from host.turntable_plant_checks import check_top_in_masks
+
+    camera = PinholeCamera.from_fov(1280, 720, 1000.0)
+    pose = varied_camera_for("potted_plant", 45)[1]
+    poses = {}
+    for k in range(8):
+        turn = np.eye(4)
+        turn[:3, :3] = rotation_z(45.0 * k)
+        poses[f"v{k}"] = pose @ turn
+    hull = _box_points(0.20)
+    quality: list[str] = []
+    same = {n: _silhouette(hull, p, camera.K) for n, p in poses.items()}
+    good = check_top_in_masks(hull, same, poses, camera.K, quality)
+    assert quality == [] and good["max_rise_mm"] < 1.0, good
+    taller = {n: _silhouette(_box_points(0.208) if k % 2 else hull, p, camera.K)
+              for k, (n, p) in enumerate(poses.items())}  # fmt: skip
+    carved = check_top_in_masks(hull, taller, poses, camera.K, quality)
+    assert carved["views_over_goal"] == 4 and 6.0 < carved["max_rise_mm"] < 10.0, carved
+    assert len(quality) == 1 and "the hull carved the plant's top" in quality[0]
