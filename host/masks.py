@@ -321,11 +321,33 @@ def grow_to_contain(
     """A mask that leaves object points outside is too tight: dilate it (within ``allowed``) two pixels
     at a time until at most ``max_share`` of them is outside. One that leaves more than
     ``hopeless_share`` outside is not tight but wrong (or the points are): left as it is, for the
-    caller to flag. Returns (mask, pixels grown, share before, share after)."""
+    caller to flag. Only the growth that brought points in is kept: the mask of the last step that
+    took a point inside, the steps after it undone. A point that 12 px of growth never reaches lies
+    far from the mask (a stray match, or a part the masks lost, which the hull's own checks count);
+    growth towards it lands on background only, and counting it as "had to grow 12 px" flagged good
+    plants (seeds 3049 and 3054: one point of 66 and of 105 outside before and after 12 px). Returns
+    (mask, pixels grown, share before, share after)."""
     before = share = points_outside_share(mask, pixels)
+    kept, kept_px, kept_share = mask, 0, before
     grown = 0
     while max_share < share <= hopeless_share and grown < 2 * max_steps:
         mask = (cv2.dilate(mask.astype(np.uint8), _disk(2)) > 0) & allowed
         grown += 2
         share = points_outside_share(mask, pixels)
-    return mask, grown, before, share
+        if share < kept_share:  # this step took points in: the growth so far was needed
+            kept, kept_px, kept_share = mask, grown, share
+    return kept, kept_px, before, kept_share
+
+
+def fill_small_holes(mask: np.ndarray, max_px: int) -> np.ndarray:
+    """``mask`` with its holes of at most ``max_px`` pixels filled: specks of a textured surface that
+    the colours gave to the background (a grey pot's dark flecks over a black table, seed 3061: the
+    hull's lower wall came out pitted, no longer round, and the pot was not trusted). Larger holes
+    stay: a plant's leaves and stem enclose real background."""
+    mask = np.asarray(mask, bool)
+    holes = _fill_holes(mask) & ~mask
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(holes.astype(np.uint8), connectivity=4)
+    if count <= 1:
+        return mask
+    small = 1 + np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] <= max_px)
+    return mask | np.isin(labels, small)
