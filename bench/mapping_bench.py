@@ -127,7 +127,9 @@ def _count_line(r: dict) -> None:
     err = r["fruit_count_error_pct"]
     right = (err is not None and err > ACCEPT["fruit_count_error_pct"][0]) == (not c.get("passed", True))
     print(f"  count check: {c.get('probable_misses_left')} probable misses left + {c.get('merged_apart')} fits merged "
-        f"apart, of {r['fruit']['fruit_found']} counted "
+        f"apart + {c.get('hidden_by_colour')} likely hidden by the colour gate (counted fruit under "
+        f"{_fmt(100 * c.get('colour_edge_share', 0.0), 0)} % fruit colour; least share {c.get('least_share')}, "
+        f"p5/p25/p50 {c.get('share_p5_p25_p50')}), of {r['fruit']['fruit_found']} counted "
           f"({_fmt(100 * c.get('probable_missed_fraction', 0.0), 1)} %, limit {_fmt(100 * c.get('limit', 0.0), 0)} %); "
           f"{c.get('recovered')} recovered from {c.get('probable_misses')} probable misses ({c['recovered_true']} real, "
           f"{c['recovered_false']} false); true count error {_fmt(err, 2)} %: "

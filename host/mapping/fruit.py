@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from host.mapping import fruit_misses
+from host.mapping import fruit_colour_edge, fruit_misses
 
 RADIUS_BOUNDS_M = (0.023, 0.030)
 SEARCH_BOUNDS_M = (0.019, 0.035)  # RANSAC hypotheses outside these are dropped at once
@@ -296,7 +296,8 @@ def find_fruit(
     record["uncounted_points_after"] = after["uncounted_points"]
     info.update(seeds=len(seeds), rejected_fits=rejected["sliver"] + rejected["radius"], rejected=rejected,
                 candidates_explained=explained, recovered_fruit=len(recovered),
-                count_check=fruit_misses.count_check(len(fruits), record, still, merged))  # fmt: skip
+                count_check=fruit_misses.count_check(len(fruits), record, still, merged,
+                                                     fruit_colour_edge.colour_edge(pts, candidate, fruits)))  # fmt: skip
     return fruits, info
 
 

@@ -22,6 +22,9 @@ neighbour lost to the rule as likely as a second fit of the same fruit; a 2.5x n
 tuning seed 21 lost 30 % of the fruit that way and left no fruit-shaped leftover), as a share of the
 count, against the count's goal (5 %). A leftover cluster that is a real fruit the refit could not
 pin down is exactly what makes the count low; one that is not a fruit at all mostly fails the sphere test.
+The fruit the colour gate hid (an unripe fruit whose green sits near the foliage's shows too few
+fruit-coloured points to leave any cluster here) are estimated from the counted fruit at the gate's edge
+(:mod:`host.mapping.fruit_colour_edge`) and added to the same share.
 The earlier figure (the share of fruit-coloured points on counted fruit) is still reported, but no longer
 decides: it also counts every stray foliage point, so it flagged good counts in bright scenes and missed a
 low count in a dull one.
@@ -188,11 +191,14 @@ def merged_apart(fits: list, kept: list) -> list:
 
 
 def count_check(n_fruit: int, record: dict[str, Any], still_missed: list[Leftover], merged: list | None = None,
-                ) -> dict[str, Any]:  # fmt: skip
-    """``fruit_count_complete``: the probable misses left uncounted, and the fits merged away with their
-    centre outside the fruit they were merged into, as a share of the count (module doc)."""
+                edge: dict[str, Any] | None = None) -> dict[str, Any]:  # fmt: skip
+    """``fruit_count_complete``: the probable misses left uncounted, the fits merged away with their
+    centre outside the fruit they were merged into, and the fruit the colour gate likely hid
+    (``edge``: host.mapping.fruit_colour_edge), as a share of the count (module doc)."""
     merged = merged or []
-    share = (len(still_missed) + len(merged)) / max(n_fruit, 1)
+    edge = edge or {}
+    hidden = int(edge.get("expected_hidden", 0))
+    share = (len(still_missed) + len(merged) + hidden) / max(n_fruit, 1)
     check = {
         "check": "fruit_count_complete",
         "passed": share <= MAX_MISSED_FRACTION,
@@ -200,14 +206,18 @@ def count_check(n_fruit: int, record: dict[str, Any], still_missed: list[Leftove
         "limit": MAX_MISSED_FRACTION,
         "probable_misses_left": len(still_missed),
         "merged_apart": len(merged),
+        "hidden_by_colour": hidden,
         "left": [c.record() for c in still_missed],
         **{k: v for k, v in record.items() if k != "left"},
+        **edge,
     }
     if not check["passed"]:
         check["why"] = (
             f"{len(still_missed)} clusters of fruit-coloured points on no counted fruit fit a fruit-sized "
-            f"sphere and {len(merged)} fits were merged into a fruit their centre lies outside of "
-            f"({100 * share:.1f} % of the {n_fruit} counted, over {100 * MAX_MISSED_FRACTION:.0f} %): "
+            f"sphere, {len(merged)} fits were merged into a fruit their centre lies outside of and "
+            f"{hidden} counted fruit showed under {100 * edge.get('colour_edge_share', 0):.0f} % fruit colour "
+            f"(as many likely hidden by the colour gate) ({100 * share:.1f} % of the {n_fruit} counted, over "
+            f"{100 * MAX_MISSED_FRACTION:.0f} %): "
             "fruit were missed, the count is low"
         )
     return check
