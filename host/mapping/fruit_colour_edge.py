@@ -2,10 +2,10 @@
 
 A fruit is found only if enough of its surface passes the fruit-colour gate (``fruit.find_fruit``: points
 whose CIELAB colour is over 4 sigma from the scene's foliage). Ripe fruit pass whole. An unripe fruit's
-green sits near the foliage's, so the gate cuts through its colour spread: on fresh seed 46 every missed
-visible fruit was green and well mapped (385-523 map points on its surface) but only 6-25 % of those points
-passed the gate, while the counted fruit's lowest share was 16 %. Such a miss leaves no fruit-shaped cluster
-of fruit colour for :mod:`host.mapping.fruit_misses` to see.
+green sits near the foliage's, so the gate cuts through its colour spread: on fresh seed 46 every
+missed visible fruit was green, four of the five well mapped (385-523 map points on the sphere) with only
+8-25 % of those points through the gate, while the counted fruit's lowest share was 16 % (docs/mapping.md,
+18e). Such a miss leaves no fruit-shaped cluster of fruit colour for :mod:`host.mapping.fruit_misses`.
 
 The run's own evidence is the counted fruit's shares. Those counted with under :data:`EDGE_SHARE` (30 %) of
 their surface fruit-coloured sit at the gate's edge; the least share a fit can still be counted on is about
@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-EDGE_SHARE = 0.30  # ~2 x the least share a counted fruit shows (0.14-0.16 on seeds 41 and 46)
+EDGE_SHARE = 0.30  # ~2 x the least share a counted fruit shows (0.155-0.157 on seeds 46 and 50)
 SHELL_M = 0.004  # a point within this of a fruit's sphere lies on its surface (map noise ~2-3 mm)
 MIN_SHELL_POINTS = 40  # a fruit whose surface holds fewer map points gives no share worth counting
 
