@@ -30,7 +30,6 @@ ones are listed under ``quality`` in the returned summary (and in ``traits.json`
 
 from __future__ import annotations
 
-import math
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -42,7 +41,7 @@ import numpy as np
 import structlog
 
 from agent.errors import ReconstructionError
-from host.cloud import fit_plane_ransac, write_ply
+from host.cloud import write_ply
 from host.dense import (
     HullMesh,
     field_volume,
@@ -72,6 +71,7 @@ from host.turntable_checks import (
     check_underside,
     check_underside_support,
 )
+from host.turntable_level import level_or_flag
 from host.turntable_masks import learnt_object_masks
 from host.turntable_plant_checks import (
     check_sparse_outside_hull,
@@ -272,9 +272,7 @@ def process_turntable_views(
     quality += [f"sfm/{q}" for q in sfm.quality]
     save_sfm_products(sfm, products, "sparse")
     with _timed(times, "levelling"):
-        floor = _level_or_flag(
-            sfm.points, object_masks, sfm, options, quality, scene_masks if posed else None
-        )
+        floor = level_or_flag(sfm.points, object_masks, sfm, options, quality, scene_masks if posed else None)
     # ring order matters to the photo-consistency pairs
     poses = {v.name: sfm.cam_from_world[v.name] for v in views if v.name in sfm.cam_from_world}
     masks_used = {n: object_masks[n] for n in poses}
@@ -642,69 +640,6 @@ def _turntable_sfm_options(
     return replace(base, matching="ring", ring_neighbours=max(2, round(45.0 / step)))
 
 
-def _off_object(points: np.ndarray, masks: dict, sfm, margin_px: int = 2, misses: int = 2) -> np.ndarray:
-    """The sparse points that are not the object's: outside its masks (grown by ``margin_px``) in more
-    than ``misses`` views. A point of the object lies inside its silhouette in every view; the pot's
-    foot (its wall's lowest centimetre) does, and would tilt a table plane fitted through it (seeds
-    3009, 3017: 34 of 36 points near z = 0 on the wall, the fit 5.3 deg off)."""
-    grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1, 2 * margin_px + 1))
-    outside = np.zeros(len(points), int)
-    matrix = sfm.intrinsics.matrix
-    for name, mask in masks.items():
-        pose = sfm.cam_from_world.get(name)
-        if pose is None:
-            continue
-        cam = points @ pose[:3, :3].T + pose[:3, 3]
-        ahead = cam[:, 2] > 1e-6
-        uv = np.round(
-            (cam[:, :2] / np.where(ahead, cam[:, 2], 1.0)[:, None]) * np.diag(matrix)[:2] + matrix[:2, 2]
-        )
-        grown = cv2.dilate((np.asarray(mask) > 0).astype(np.uint8), grow)
-        height, width = grown.shape
-        inside = ahead & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < width) & (uv[:, 1] < height)
-        on_object = np.zeros(len(points), bool)
-        on_object[inside] = grown[uv[inside, 1].astype(int), uv[inside, 0].astype(int)] > 0
-        outside += ~on_object
-    return points[outside > misses]
-
-
-def _level_or_flag(points: np.ndarray, masks: dict, sfm, options, quality: list[str], scene_masks=None):
-    """The levelling check on the table's own points (``_off_object``). With too few of them, a posed
-    run's table is checked by its outline (host.turntable_level: where the far edge of its top fits
-    the scene masks); without that, the plane through every sparse point near z = 0 (the object's
-    foot too) is all there is: tilted, it makes the table unconfirmed in ``quality``, not a refusal.
-    Fresh seeds 3026 and 3032 were refused by that fit alone (the pot's foot), and their masks were
-    wrong (the plant's top left out; the table top taken in): a model nothing else confirms stays
-    flagged."""
-    table = _off_object(points, masks, sfm)
-    if int(np.sum(np.abs(table[:, 2]) < 0.01)) >= 30:
-        return _check_level(table, options, quality)
-    outline = _outline_level(scene_masks, sfm, options)
-    if outline is not None:
-        return outline
-    try:
-        return _check_level(points, options, quality, what="sparse points near z = 0, the object's foot too,")
-    except ReconstructionError as error:
-        quality.append(
-            f"levelling: too few sparse points off the object near z = 0 to check the table, and "
-            f"{str(error).removeprefix('turntable/levelling: ')}: the table is unconfirmed"
-        )
-        return (np.array([0.0, 0.0, 1.0]), 0.0)
-
-
-def _outline_level(scene_masks, sfm, options):
-    """The floor (z = 0) when the table's outline confirms it (host.turntable_level), else None."""
-    from host.turntable_level import table_height_from_outline
-
-    if scene_masks is None:
-        return None
-    level = table_height_from_outline(scene_masks, sfm.cam_from_world, sfm.intrinsics.matrix)
-    if level is None:
-        return None
-    log.info("table plane from its outline", **level.summary())
-    return (np.array([0.0, 0.0, 1.0]), 0.0) if level.confirms(options.max_level_offset_m) else None
-
-
 def _check_table_footprint(hull, scene_masks, poses, sfm, quality: list[str]) -> dict:
     """Whether the masks hold the table top (host.turntable_plant_checks.check_table_in_hull), the
     table's radius measured on the scene masks at z = 0."""
@@ -712,35 +647,6 @@ def _check_table_footprint(hull, scene_masks, poses, sfm, quality: list[str]) ->
 
     radius = table_radius(scene_masks, poses, sfm.intrinsics.matrix)
     return check_table_in_hull(hull, radius, quality)
-
-
-def _check_level(
-    points: np.ndarray,
-    options: TurntableOptions,
-    quality: list[str],
-    what: str = "sparse points off the object",
-) -> tuple[np.ndarray, float]:
-    """The turntable plane from sparse points off the object (``_off_object``) near z = 0; returns the
-    floor plane used (z = 0, the frame the pose priors define) after checking that the fitted plane
-    agrees with it."""
-    floor = (np.array([0.0, 0.0, 1.0]), 0.0)
-    low = points[np.abs(points[:, 2]) < 0.01]
-    if len(low) < 30:  # a plain turntable gives few features: nothing to check against, not a fault
-        log.info("table plane not checked", sparse_points_near_table=len(low))
-        return floor
-    normal, offset, inliers = fit_plane_ransac(low, threshold=0.001, iterations=300, seed=0)
-    if normal[2] < 0:
-        normal, offset = -normal, -offset
-    tilt = math.degrees(math.acos(min(1.0, abs(float(normal[2])))))
-    height = -offset / normal[2]
-    log.info("table plane", tilt_deg=round(tilt, 3), z_mm=round(height * 1e3, 3), inliers=int(inliers.sum()))
-    if tilt > options.max_level_tilt_deg or abs(height) > options.max_level_offset_m:
-        raise ReconstructionError(
-            f"turntable/levelling: the table plane fitted to the model is tilted {tilt:.1f} deg and at "
-            f"z = {height * 1e3:.1f} mm ({int(inliers.sum())} of {len(low)} {what} on it), but the pose "
-            f"priors put it at z = 0 (wrong camera pose or angles?)"
-        )
-    return floor
 
 
 def _object_bounds(points: np.ndarray, min_z: float = 0.002) -> tuple[np.ndarray, np.ndarray]:

@@ -1,4 +1,4 @@
-"""The levelling check's table points (host.turntable._off_object, _check_level): the pot's foot lies
+"""The levelling check's table points (host.turntable_level.off_object_points, check_level): the pot's foot lies
 inside the object's silhouette in every view and is no table, whatever its height above z = 0."""
 
 from __future__ import annotations
@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from agent.errors import ReconstructionError
-from host.turntable import TurntableOptions, _check_level, _level_or_flag, _off_object
+from host.turntable import TurntableOptions
+from host.turntable_level import check_level, level_or_flag, off_object_points
 from tests.host.test_turntable_width import ring_poses
 
 WIDTH_PX, HEIGHT_PX, FOCAL_PX = 480, 360, 500.0
@@ -65,11 +66,11 @@ def rig():
 def test_the_pots_foot_is_not_taken_for_the_table(rig):
     sfm, masks = rig
     foot, top = _scene_points(np.random.default_rng(1), wall=40, table=60)
-    kept = _off_object(np.vstack([foot, top]), masks, sfm)
+    kept = off_object_points(np.vstack([foot, top]), masks, sfm)
     assert len(kept) >= 55  # the table points (a few by the foot hide behind the pot in most views)
     assert np.min(np.hypot(kept[:, 0], kept[:, 1])) > POT_RADIUS + 0.005  # none of the foot's
     quality: list[str] = []
-    normal, offset = _check_level(kept, TurntableOptions(), quality)
+    normal, offset = check_level(kept, TurntableOptions(), quality)
     assert normal[2] == 1.0 and offset == 0.0 and not quality
 
 
@@ -79,10 +80,10 @@ def test_a_foot_rich_table_poor_model_is_flagged_not_refused(rig):
     foot, top = _scene_points(np.random.default_rng(2), wall=40, table=8, band_tilt_deg=5.3)
     points = np.vstack([foot, top])
     with pytest.raises(ReconstructionError, match="levelling"):
-        _check_level(points, TurntableOptions(), [])  # every point near z = 0: the foot's tilt
-    assert len(_off_object(points, masks, sfm)) <= 8  # the table's own: too few to check it
+        check_level(points, TurntableOptions(), [])  # every point near z = 0: the foot's tilt
+    assert len(off_object_points(points, masks, sfm)) <= 8  # the table's own: too few to check it
     quality: list[str] = []
-    normal, offset = _level_or_flag(points, masks, sfm, TurntableOptions(), quality)
+    normal, offset = level_or_flag(points, masks, sfm, TurntableOptions(), quality)
     assert normal[2] == 1.0 and offset == 0.0
     assert len(quality) == 1 and quality[0].startswith("levelling:") and "unconfirmed" in quality[0]
 
@@ -91,4 +92,4 @@ def test_a_tilted_table_is_still_refused_with_its_figures(rig):
     sfm, masks = rig
     foot, top = _scene_points(np.random.default_rng(3), wall=30, table=80, tilt_deg=4.0)
     with pytest.raises(ReconstructionError, match=r"tilted 4\.0 deg .* sparse points off the object on it"):
-        _check_level(_off_object(np.vstack([foot, top]), masks, sfm), TurntableOptions(), [])
+        check_level(off_object_points(np.vstack([foot, top]), masks, sfm), TurntableOptions(), [])
