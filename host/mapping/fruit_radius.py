@@ -46,7 +46,7 @@ def combine(fruits: list, depth: list[float | None], outline: list[dict | None],
     for f, d, o in zip(fruits, depth, outline, strict=True):
         got = _one(f, d, o, sd_depth, sd_outline, offset)  # weighed by the side spreads' ratio
         if got is not None:
-            shares.append(got[1] * abs(offset))
+            shares.append(got[1] * (abs(d - o["radius_m"]) if got[2] else abs(offset)))
             expected.append(_expected_abs(scale * got[0], shares[-1]) / max(f.radius_m, 1e-3))
     record = {
         "fruit_seen_from_both_sides": len(depth_sides),
@@ -86,11 +86,13 @@ def _expected_abs(sd: float, bias_rms: float) -> float:
     return sd * math.sqrt(2 / math.pi) * math.exp(-(z**2) / 2) + bias_rms * math.erf(z / math.sqrt(2))
 
 
-def _one(f, d, o, sd_depth, sd_outline, offset) -> tuple[float, float] | None:
-    """Fruit ``f`` takes the weighted radius; (its radius SD, its share of the methods' median
-    disagreement) or None. The disagreement is a bias of one method or of both in an unknown split
-    lambda : 1 - lambda; taken uniform, the weighted radius carries (lambda - w_outline) of it, RMS
-    sqrt(1/3 - w + w^2); a fruit with one method carries lambda of it, RMS 1/sqrt(3)."""
+def _one(f, d, o, sd_depth, sd_outline, offset) -> tuple[float, float, bool] | None:
+    """Fruit ``f`` takes the weighted radius; (its radius SD, its share of the methods' disagreement,
+    whether its own methods disagree) or None. The disagreement is a bias of one method or of both in an
+    unknown split lambda : 1 - lambda; taken uniform, the weighted radius carries (lambda - w_outline) of
+    it, RMS sqrt(1/3 - w + w^2); a fruit with one method carries lambda of it, RMS 1/sqrt(3). A fruit
+    whose two radii disagree beyond their noise shows that one method is off by that much on it: it
+    carries its share of its own disagreement, not of the run's median."""
     meas = []
     if d is not None and sd_depth is not None:
         meas.append((d, sd_depth))
@@ -105,11 +107,12 @@ def _one(f, d, o, sd_depth, sd_outline, offset) -> tuple[float, float] | None:
     f.outline_radius_m = None if o is None else o["radius_m"]
     f.radius_m = float(np.clip(r, 0.019, 0.035))
     if len(meas) < 2:
-        return sd, 1 / math.sqrt(3)
-    if abs(d - o["radius_m"] - offset) > DISAGREE_SIGMAS * math.hypot(meas[0][1], meas[1][1]):
+        return sd, 1 / math.sqrt(3), False
+    disagree = abs(d - o["radius_m"] - offset) > DISAGREE_SIGMAS * math.hypot(meas[0][1], meas[1][1])
+    if disagree:
         f.trustworthy = False
         f.reasons.append(
             f"depth radius {1000 * d:.1f} mm and outline radius {1000 * o['radius_m']:.1f} mm disagree"
         )
     w_out = float(w[1] / w.sum())
-    return sd, math.sqrt(1 / 3 - w_out + w_out**2)
+    return sd, math.sqrt(1 / 3 - w_out + w_out**2), disagree
