@@ -168,7 +168,9 @@ def _print_fruit_trust(f: dict, model: dict) -> None:
               f"{d.get('outline_fruit')} with an outline radius; one side's radius error {_fmt(d.get('depth_side_sd_mm'), 2)} "
               f"mm (depth, {d.get('fruit_seen_from_both_sides')} fruit), {_fmt(d.get('outline_side_sd_mm'), 2)} mm "
               f"(outline, {d.get('outline_seen_from_both_sides')}), depth - outline {_fmt(d.get('depth_minus_outline_mm'), 2)} mm: expected volume error "
-              f"{_fmt(d.get('expected_volume_error_pct'), 1)} %, true {_fmt(f['volume_error_pct'], 1)} %")  # fmt: skip
+              f"{_fmt(d.get('expected_volume_error_pct'), 2)} % + {_fmt(d.get('expected_volume_error_se_pct'), 2)} % "
+              f"({d.get('fruit_radii_disagreeing')} fruit's radii disagree) = {_fmt(d.get('expected_volume_error_bound_pct'), 2)} %, "
+              f"true {_fmt(f['volume_error_pct'], 2)} %")  # fmt: skip
     if "fruit_matched_trustworthy" in f:
         print(f"  fruit volume: {_fmt(f['volume_error_trustworthy_pct'], 1)} % on the {f['fruit_matched_trustworthy']} "
               f"trustworthy matched fruit, {_fmt(f['volume_error_flagged_pct'], 1)} % on the "

@@ -42,12 +42,18 @@ def combine(fruits: list, depth: list[float | None], outline: list[dict | None],
     both = [(d, o["radius_m"]) for d, o in zip(depth, outline, strict=True) if d is not None and o]
     offset = float(np.median([d - o for d, o in both])) if len(both) >= MIN_PAIRS else 0.0
     scale = _disagreement_scale([d - o for d, o in both], offset, sd_depth, sd_outline)
-    expected, shares = [], []
+    expected, spread, shares, disagreeing = [], [], [], 0
     for f, d, o in zip(fruits, depth, outline, strict=True):
         got = _one(f, d, o, sd_depth, sd_outline, offset)  # weighed by the side spreads' ratio
         if got is not None:
+            disagreeing += got[2]
             shares.append(got[1] * (abs(d - o["radius_m"]) if got[2] else abs(offset)))
-            expected.append(_expected_abs(scale * got[0], shares[-1]) / max(f.radius_m, 1e-3))
+            mean_abs = _expected_abs(scale * got[0], shares[-1])
+            expected.append(mean_abs / max(f.radius_m, 1e-3))
+            # |e|'s own variance, E e^2 - (E|e|)^2: the row's mean error scatters by it over the fruit
+            spread.append(
+                max((scale * got[0]) ** 2 + shares[-1] ** 2 - mean_abs**2, 0.0) / max(f.radius_m, 1e-3) ** 2
+            )
     record = {
         "fruit_seen_from_both_sides": len(depth_sides),
         "outline_fruit": sum(1 for o in outline if o),
@@ -56,11 +62,15 @@ def combine(fruits: list, depth: list[float | None], outline: list[dict | None],
         "outline_side_sd_mm": None if sd_outline is None else round(1000 * sd_outline, 2),
         "depth_minus_outline_mm": round(1000 * offset, 2) if len(both) >= MIN_PAIRS else None,
         "disagreement_scale": round(scale, 3),
+        "fruit_radii_disagreeing": disagreeing,
     }
     if not expected or (sd_depth is None and sd_outline is None):
         return record
     record["disagreement_share_mm"] = round(1000 * float(np.mean(shares)), 2)
-    record["expected_volume_error_pct"] = round(100 * 3 * float(np.mean(expected)), 1)
+    mean, se = 3 * float(np.mean(expected)), 3 * math.sqrt(sum(spread)) / len(spread)
+    record["expected_volume_error_pct"] = round(100 * mean, 2)
+    record["expected_volume_error_se_pct"] = round(100 * se, 2)
+    record["expected_volume_error_bound_pct"] = round(100 * (mean + se), 2)
     return record
 
 
@@ -91,8 +101,9 @@ def _one(f, d, o, sd_depth, sd_outline, offset) -> tuple[float, float, bool] | N
     whether its own methods disagree) or None. The disagreement is a bias of one method or of both in an
     unknown split lambda : 1 - lambda; taken uniform, the weighted radius carries (lambda - w_outline) of
     it, RMS sqrt(1/3 - w + w^2); a fruit with one method carries lambda of it, RMS 1/sqrt(3). A fruit
-    whose two radii disagree beyond their noise shows that one method is off by that much on it: it
-    carries its share of its own disagreement, not of the run's median."""
+    whose two radii disagree beyond their noise shows that one method failed on it (a leaf or a neighbour
+    in the outline, a depth fit held at its bound): it carries its share of its own disagreement, not of
+    the run's median, the failed method either one."""
     meas = []
     if d is not None and sd_depth is not None:
         meas.append((d, sd_depth))
@@ -115,4 +126,6 @@ def _one(f, d, o, sd_depth, sd_outline, offset) -> tuple[float, float, bool] | N
             f"depth radius {1000 * d:.1f} mm and outline radius {1000 * o['radius_m']:.1f} mm disagree"
         )
     w_out = float(w[1] / w.sum())
-    return sd, math.sqrt(1 / 3 - w_out + w_out**2), disagree
+    if disagree:  # one method failed on it (either equally likely): it carries w_out or 1 - w_out of it
+        return sd, math.sqrt((w_out**2 + (1 - w_out) ** 2) / 2), True
+    return sd, math.sqrt(1 / 3 - w_out + w_out**2), False

@@ -288,7 +288,7 @@ def _volume_precision(depth: dict[str, Any]) -> dict[str, Any]:
     """The fruit's radii measured twice (both aisles, depth and outline: host.mapping.fruit_radius) give
     the run's own measure of how well a radius is known; the volume error it implies must be within the
     goal."""
-    expected = depth.get("expected_volume_error_pct")
+    expected = depth.get("expected_volume_error_bound_pct")  # one SE over the mean: this row's n fruit
     check = {"check": "fruit_volume_precision", "passed": expected is not None and expected <= MAX_VOLUME_ERROR_PCT,
              "limit_pct": MAX_VOLUME_ERROR_PCT, **depth}  # fmt: skip
     if expected is None:
@@ -297,8 +297,10 @@ def _volume_precision(depth: dict[str, Any]) -> dict[str, Any]:
     elif not check["passed"]:
         check["why"] = (f"one side's radius error {depth.get('depth_side_sd_mm')} mm (depth), "
                         f"{depth.get('outline_side_sd_mm')} mm (outline), the methods differ by "
-                        f"{depth.get('depth_minus_outline_mm')} mm: ~{expected} % volume error expected, "
-                        f"over {MAX_VOLUME_ERROR_PCT} %")  # fmt: skip
+                        f"{depth.get('depth_minus_outline_mm')} mm, {depth.get('fruit_radii_disagreeing')} fruit's "
+                        f"radii disagree: ~{depth.get('expected_volume_error_pct')} % (+ "
+                        f"{depth.get('expected_volume_error_se_pct')} % for {depth.get('fruit')} fruit's scatter) "
+                        f"volume error expected, over {MAX_VOLUME_ERROR_PCT} %")  # fmt: skip
     return check
 
 
