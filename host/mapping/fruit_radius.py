@@ -102,8 +102,9 @@ def _one(f, d, o, sd_depth, sd_outline, offset) -> tuple[float, float, bool] | N
     unknown split lambda : 1 - lambda; taken uniform, the weighted radius carries (lambda - w_outline) of
     it, RMS sqrt(1/3 - w + w^2); a fruit with one method carries lambda of it, RMS 1/sqrt(3). A fruit
     whose two radii disagree beyond their noise shows that one method failed on it (a leaf or a neighbour
-    in the outline, a depth fit held at its bound): it carries its share of its own disagreement, not of
-    the run's median, the failed method either one."""
+    in the outline, a depth fit held at its bound): it carries its own disagreement, not the run's median,
+    weighted as if the method it leans on failed (which one did is unknown; an outline that swallowed a
+    neighbour is the commoner fault and also the heavier-weighted method)."""
     meas = []
     if d is not None and sd_depth is not None:
         meas.append((d, sd_depth))
@@ -126,6 +127,6 @@ def _one(f, d, o, sd_depth, sd_outline, offset) -> tuple[float, float, bool] | N
             f"depth radius {1000 * d:.1f} mm and outline radius {1000 * o['radius_m']:.1f} mm disagree"
         )
     w_out = float(w[1] / w.sum())
-    if disagree:  # one method failed on it (either equally likely): it carries w_out or 1 - w_out of it
-        return sd, math.sqrt((w_out**2 + (1 - w_out) ** 2) / 2), True
+    if disagree:  # one method failed on it, maybe the heavier-weighted one: it carries that weight of it
+        return sd, max(w_out, 1 - w_out), True
     return sd, math.sqrt(1 / 3 - w_out + w_out**2), False
