@@ -26,6 +26,8 @@ import cv2
 import numpy as np
 import structlog
 
+from host.turntable_masks import project
+
 __all__ = ["AnywhereRim", "fit_rim_anywhere", "rim_targets"]
 
 log = structlog.get_logger()
@@ -90,10 +92,8 @@ def _far_half_distances(params, poses, matrix, targets, table_edge) -> list[np.n
     for name, pose in poses.items():
         centre = -pose[:3, :3].T @ pose[:3, 3]
         far = (circle[:, :2] - [cx, cy]) @ ([cx, cy] - centre[:2]) > 0
-        cam = circle[far] @ pose[:3, :3].T + pose[:3, 3]
-        ahead = cam[:, 2] > 1e-9
-        uv = (cam[ahead] @ matrix.T)[:, :2] / cam[ahead, 2:3]
-        u, v = np.round(uv).astype(int).T
+        uv, depth = project(circle[far], pose, matrix)
+        u, v = np.round(uv[depth > 1e-9]).astype(int).T
         target = targets[name]
         inside = (u >= 0) & (v >= 0) & (u < target.shape[1]) & (v < target.shape[0])
         u, v = u[inside], v[inside]
