@@ -24,6 +24,7 @@ from agent.errors import (
     DeviceTimeout,
     LimitError,
     MotionFault,
+    ProtocolError,
 )
 
 AXES = "xyz"
@@ -97,7 +98,13 @@ class McuGantry(McuDevice):
     def status(self) -> dict[str, str]:
         st = self.request("STATUS")
         self.state = st.get("state")
-        self.last_pos = floats(st["pos"])  # type: ignore[assignment]
+        try:  # a reply garbled on the wire ('72.72.689') is the link's fault, typed and named
+            pos = floats(st["pos"])
+        except (KeyError, ValueError) as exc:
+            raise ProtocolError(self.name, f"STATUS reply without a readable pos: {st!r}") from exc
+        if len(pos) != 3 or not all(math.isfinite(v) for v in pos):
+            raise ProtocolError(self.name, f"STATUS reply pos {st['pos']!r} is not three finite numbers")
+        self.last_pos = pos  # type: ignore[assignment]
         return st
 
     def position(self) -> Vec3:
