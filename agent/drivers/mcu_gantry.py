@@ -16,7 +16,16 @@ from typing import Any
 from pydantic import Field
 
 from agent.drivers.base import CommandSpec, Role, stage_motion_commands
-from agent.drivers.mcu_protocol import Frame, McuDevice, McuDeviceOptions, floats
+from agent.drivers.mcu_protocol import (
+    UNKNOWN_ALARM,
+    Frame,
+    McuDevice,
+    McuDeviceOptions,
+    event_alarm_code,
+    floats,
+    reply_number,
+    reply_numbers,
+)
 from agent.errors import (
     DeviceDisconnected,
     DeviceError,
@@ -24,7 +33,6 @@ from agent.errors import (
     DeviceTimeout,
     LimitError,
     MotionFault,
-    ProtocolError,
 )
 
 AXES = "xyz"
@@ -82,7 +90,7 @@ class McuGantry(McuDevice):
         if frame.word in ("DONE", "HOMED") and frame.args.get("id", "").isdigit():
             self._done_ids.add(int(frame.args["id"]))
         elif frame.word == "ALARM":
-            self.alarm = int(frame.args.get("code", 0))
+            self.alarm = event_alarm_code(frame)
             self.homed = False
             self.confirmed = None
         elif frame.word == "HELLO":  # the board rebooted under us: its position is gone
@@ -98,12 +106,7 @@ class McuGantry(McuDevice):
     def status(self) -> dict[str, str]:
         st = self.request("STATUS")
         self.state = st.get("state")
-        try:  # a reply garbled on the wire ('72.72.689') is the link's fault, typed and named
-            pos = floats(st["pos"])
-        except (KeyError, ValueError) as exc:
-            raise ProtocolError(self.name, f"STATUS reply without a readable pos: {st!r}") from exc
-        if len(pos) != 3 or not all(math.isfinite(v) for v in pos):
-            raise ProtocolError(self.name, f"STATUS reply pos {st['pos']!r} is not three finite numbers")
+        pos = reply_numbers(self.name, st, "pos", 3)
         self.last_pos = pos  # type: ignore[assignment]
         return st
 
@@ -210,7 +213,7 @@ class McuGantry(McuDevice):
             st = self.status()
             now = time.monotonic()
             if self.alarm or st.get("state") == "alarm":
-                self.alarm = self.alarm or int(st.get("alarm", 0)) or 99
+                self.alarm = self.alarm or reply_number(self.name, st, "alarm", int, 0) or UNKNOWN_ALARM
                 raise self._alarm_error()
             if st.get("state") == "hold":
                 end += now - last  # held on purpose: the deadline waits too
@@ -336,7 +339,7 @@ class McuGantry(McuDevice):
             "state": st.get("state"),
             "position_mm": list(self.last_pos),
             "homed": st.get("homed") == "1",
-            "alarm": int(st.get("alarm", 0)),
+            "alarm": reply_number(self.name, st, "alarm", int, 0),
         }
 
     def health(self) -> dict[str, Any]:

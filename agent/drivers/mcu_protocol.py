@@ -15,6 +15,7 @@ overall deadline) for the reply carrying its id; events go to the driver's ``on_
 from __future__ import annotations
 
 import itertools
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -131,6 +132,37 @@ class McuError(DeviceRejected):
 
 def floats(text: str) -> tuple[float, ...]:
     return tuple(float(v) for v in text.split(","))
+
+
+def reply_numbers(
+    device: str, reply: dict[str, str], key: str, count: int, kind: type = float, default: Any = None
+) -> tuple[Any, ...]:
+    """``reply[key]`` as ``count`` finite numbers of ``kind``. A frame that lost bytes can still pass its
+    CRC-8 (1 in 256), so a value that does not read is the link's fault: typed, and naming the device."""
+    text = reply.get(key)
+    if text is None and default is not None:
+        return (default,) * count
+    try:
+        values = tuple(kind(v) for v in str(text).split(","))
+    except ValueError:
+        raise ProtocolError(device, f"reply field {key}={text!r} does not read as {kind.__name__}") from None
+    if len(values) != count or not all(math.isfinite(v) for v in values):
+        raise ProtocolError(device, f"reply field {key}={text!r} is not {count} finite number(s)")
+    return values
+
+
+def reply_number(
+    device: str, reply: dict[str, str], key: str, kind: type = float, default: Any = None
+) -> Any:
+    return reply_numbers(device, reply, key, 1, kind, default)[0]
+
+
+UNKNOWN_ALARM = 99  # an ALARM whose code did not survive the wire is still an alarm
+
+
+def event_alarm_code(frame: Frame) -> int:
+    code = frame.args.get("code", "0")
+    return int(code) if code.isdigit() else UNKNOWN_ALARM
 
 
 @dataclass

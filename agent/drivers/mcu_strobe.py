@@ -15,7 +15,7 @@ from typing import Any
 from pydantic import Field
 
 from agent.drivers.base import Role, Trigger
-from agent.drivers.mcu_protocol import McuDevice, McuDeviceOptions, McuError
+from agent.drivers.mcu_protocol import McuDevice, McuDeviceOptions, McuError, reply_number
 from agent.drivers.serial_link import ReconnectPolicy
 from agent.errors import DeviceError, DeviceRejected, LimitError, ProtocolError
 
@@ -140,7 +140,11 @@ class McuStrobe(McuDevice):
 
     def probe_state(self) -> dict[str, Any]:
         st = self.request("STATUS")
-        return {"state": st.get("state"), "lit": st.get("lit"), "duty": float(st.get("duty", 0))}
+        return {
+            "state": st.get("state"),
+            "lit": st.get("lit"),
+            "duty": reply_number(self.name, st, "duty", float, 0.0),
+        }
 
     def health(self) -> dict[str, Any]:
         return {**super().health(), "pulses": self.pulses}

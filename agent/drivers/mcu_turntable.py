@@ -14,7 +14,14 @@ from typing import Any, Literal
 from pydantic import Field
 
 from agent.drivers.base import CommandSpec, Role
-from agent.drivers.mcu_protocol import Frame, McuDevice, McuDeviceOptions
+from agent.drivers.mcu_protocol import (
+    UNKNOWN_ALARM,
+    Frame,
+    McuDevice,
+    McuDeviceOptions,
+    event_alarm_code,
+    reply_number,
+)
 from agent.errors import DeviceDisconnected, DeviceError, DeviceRejected, DeviceTimeout, MotionFault
 
 
@@ -71,7 +78,7 @@ class McuTurntable(McuDevice):
         if frame.word in ("DONE", "HOMED") and frame.args.get("id", "").isdigit():
             self._done.add(int(frame.args["id"]))
         elif frame.word == "ALARM":
-            self.alarm = int(frame.args.get("code", 0))
+            self.alarm = event_alarm_code(frame)
             self.indexed = False
         elif frame.word == "HELLO":
             self.indexed = False
@@ -80,7 +87,8 @@ class McuTurntable(McuDevice):
     def _status(self) -> dict[str, str]:
         st = self.request("STATUS")
         self.state = st["state"]
-        self.steps, self.encoder = int(st["pos"]), int(st["enc"])
+        self.steps = reply_number(self.name, st, "pos", int)
+        self.encoder = reply_number(self.name, st, "enc", int)
         self.indexed = st.get("indexed") == "1"
         return st
 
@@ -148,7 +156,7 @@ class McuTurntable(McuDevice):
                     )
                 st = self._status()
                 if st["state"] == "alarm":
-                    self.alarm = self.alarm or int(st.get("alarm", 0)) or 99
+                    self.alarm = self.alarm or reply_number(self.name, st, "alarm", int, 0) or UNKNOWN_ALARM
                     continue
                 if st["state"] == "idle":
                     break

@@ -8,7 +8,7 @@ import pytest
 
 from agent.drivers.fake_firmware import board
 from agent.drivers.mcu_gantry import McuAlarm, McuGantry, McuGantryOptions
-from agent.drivers.mcu_protocol import McuError, crc8, decode, encode, request_body
+from agent.drivers.mcu_protocol import UNKNOWN_ALARM, McuError, crc8, decode, encode, request_body
 from agent.errors import (
     DeviceDisconnected,
     DeviceError,
@@ -245,6 +245,31 @@ def test_corrupted_replies_mid_move(gantry, gurl, knob):
     assert gantry.move_to(50, 50, 0) == pytest.approx((50, 50, 0), abs=0.01)
 
 
+@pytest.mark.parametrize("pos", ["72.72.689", "1.0,2.0", "nan,0,0", "inf,1,2", "1,,2"])
+def test_status_with_a_garbled_position_is_a_protocol_error(gantry, gurl, pos):
+    # A frame whose bytes were lost can still pass its CRC-8 (1 in 256): the driver must type the fault.
+    emu = board(gurl)
+    real = emu.handle
+
+    def garbled(verb, args, rid):
+        reply = real(verb, args, rid)
+        return {**reply, "pos": pos} if verb == "STATUS" else reply
+
+    emu.handle = garbled
+    with pytest.raises(ProtocolError) as info:
+        gantry.status()
+    assert info.value.device == "stage" and "pos" in str(info.value)
+    emu.handle = real
+    assert gantry.status()["state"] == "idle"  # the next good reply is read again
+
+
+def test_alarm_whose_code_is_garbled_is_still_an_alarm(gantry, gurl):
+    emu = board(gurl)
+    emu.event("ALARM", code="1x")  # passed its CRC, lost its code
+    eventually(lambda: gantry.alarm == UNKNOWN_ALARM, 2.0, "the alarm to be recorded")
+    assert gantry.health()["alarm_text"] == "unknown alarm"
+
+
 def test_late_hello(unique):
     url = f"mcusim://{unique('m')}?board=gantry&time_scale=0.01&late_banner_s=0.3"
     g = make_gantry(url, hello_timeout_s=2.0)
@@ -449,3 +474,20 @@ def test_sensor_faults(unique, knob, value):
         s.read()
     assert t.elapsed < 1.0 and info.value.device == "air"
     s.close()
+
+
+@pytest.mark.parametrize("field,value", [("pos", "12.5"), ("enc", "nan"), ("pos", "3,4")])
+def test_turntable_status_with_a_garbled_count_is_a_protocol_error(table, turl, field, value):
+    emu = board(turl)
+    real = emu.handle
+
+    def garbled(verb, args, rid):
+        reply = real(verb, args, rid)
+        return {**reply, field: value} if verb == "STATUS" else reply
+
+    emu.handle = garbled
+    with pytest.raises(ProtocolError) as info:
+        table.probe_state()
+    assert info.value.device == "table" and field in str(info.value)
+    emu.handle = real
+    table.probe_state()
