@@ -85,6 +85,7 @@ class GrblStream:
         if not line:
             return
         if line == "ok" or line.startswith("error:"):
+            code = None if line == "ok" else int(line[6:])  # garbled: a fault before any line is taken off
             with self._cond:
                 if not self._pending and self._orphan_replies:
                     # GRBL answers the line it was running when a reset or alarm aborted it
@@ -94,8 +95,8 @@ class GrblStream:
                 if not self._pending:
                     raise ValueError("reply with no command outstanding")
                 p = self._pending.popleft()
-                if line != "ok":
-                    p.error = grbl_error(self.name, int(line[6:]), p.line)
+                if code is not None:
+                    p.error = grbl_error(self.name, code, p.line)
                 p.done.set()
                 self._cond.notify_all()
             return

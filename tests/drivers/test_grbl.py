@@ -325,6 +325,18 @@ def test_error_reply_mid_move(gantry, url):
     assert gantry.move_to(100, 100, 0) == pytest.approx((100, 100, 0), abs=0.01)  # an error is not a fault
 
 
+def test_garbled_error_code_fails_the_line_at_once(gantry, url):
+    emu = board(url)
+    gantry.home()
+    real = emu.send_line
+    emu.send_line = lambda text: real("error:2O" if text == "error:20" else text)  # a letter O for a 0
+    emu.faults.error_next = 20
+    with Timer() as t, pytest.raises(ProtocolError) as info:
+        gantry.move_to(100, 100, 0)
+    assert t.elapsed < 1.0 and info.value.device == "gantry" and "error:2O" in str(info.value)
+    emu.send_line = real
+
+
 def test_error_reply_mid_move_stops_the_machine(gantry, url):
     emu = board(url)
     gantry.home()
