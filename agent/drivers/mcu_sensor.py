@@ -10,7 +10,7 @@ from typing import Any
 from pydantic import Field
 
 from agent.drivers.base import Role
-from agent.drivers.mcu_protocol import McuDevice, McuDeviceOptions
+from agent.drivers.mcu_protocol import McuDevice, McuDeviceOptions, reply_number
 from agent.drivers.serial_link import ReconnectPolicy
 from agent.errors import ProtocolError
 
@@ -34,19 +34,18 @@ class McuEnvironmentSensor(McuDevice):
         with self._op_lock:
             self.ready()
             r = self.request("READ", timeout)
-            try:
-                reading = {
-                    "air_temperature_c": float(r["t"]),
-                    "relative_humidity_pct": float(r["rh"]),
-                    "illuminance_lux": float(r["lux"]),
-                }
-                age = int(r.get("age_ms", 0))
-            except (KeyError, ValueError) as exc:
-                raise ProtocolError(self.name, f"READ reply {r} lacks t/rh/lux: {exc}") from None
+            reading = {
+                "air_temperature_c": reply_number(self.name, r, "t"),
+                "relative_humidity_pct": reply_number(self.name, r, "rh"),
+                "illuminance_lux": reply_number(self.name, r, "lux"),
+            }
+            age = reply_number(self.name, r, "age_ms", int, 0)
             if age > self.options.max_age_ms:
                 raise ProtocolError(self.name, f"reading is {age} ms old (sensor stuck?)")
             if not (
-                -40 <= reading["air_temperature_c"] <= 85 and 0 <= reading["relative_humidity_pct"] <= 100
+                -40 <= reading["air_temperature_c"] <= 85
+                and 0 <= reading["relative_humidity_pct"] <= 100
+                and reading["illuminance_lux"] >= 0
             ):
                 raise ProtocolError(self.name, f"reading {reading} outside the sensor's range")
             self.last = reading

@@ -476,6 +476,17 @@ def test_sensor_faults(unique, knob, value):
     s.close()
 
 
+@pytest.mark.parametrize("reading", ["lux=nan", "lux=-5", "rh=inf", "air_c=nan"])
+def test_sensor_reading_that_is_not_a_finite_physical_number_is_refused(unique, reading):
+    url = f"mcusim://{unique('a')}?board=sensor&{reading}"
+    s = make_sensor(url)
+    s.open()
+    with pytest.raises(ProtocolError) as info:
+        s.read()
+    assert info.value.device == "air" and s.last is None  # nothing half-read is kept
+    s.close()
+
+
 @pytest.mark.parametrize("field,value", [("pos", "12.5"), ("enc", "nan"), ("pos", "3,4")])
 def test_turntable_status_with_a_garbled_count_is_a_protocol_error(table, turl, field, value):
     emu = board(turl)
