@@ -76,11 +76,12 @@ from host.turntable_masks import learnt_object_masks
 from host.turntable_plant_checks import (
     check_sparse_outside_hull,
     check_table_in_hull,
-    check_top_in_masks,
     check_wall_above_rim,
 )
 from host.turntable_poseless import drop_refuted_points, fit_table, make_metric, refine_rig
 from host.turntable_sim import write_simulated_run
+from host.turntable_top import TopOptions, plant_top
+from host.turntable_trait_trust import PLANT_SCOPES, trait_trust
 from host.turntable_width import WidthOptions
 
 __all__ = [
@@ -118,6 +119,8 @@ class TurntableOptions:
     plant_tolerated_misses: int = 2  # flat leaves vanish from views that see them edge-on
     # the plant's width: its leaf tips placed by the silhouettes the hull carved them from, checked
     width: WidthOptions = field(default_factory=WidthOptions)
+    # the posed plant's top where the hull carved a leaf several views lost (host.turntable_top)
+    top: TopOptions = field(default_factory=TopOptions)
     max_angle_gap_deg: float = 60.0  # a bigger hole in the ring leaves the hull loose: flagged
     max_level_tilt_deg: float = 2.0
     max_level_offset_m: float = 0.003
@@ -309,20 +312,22 @@ def process_turntable_views(
             )
             if posed:  # the table at z = 0 (pose-less: its own table fit, host.turntable_table)
                 summary["table_footprint"] = _check_table_footprint(hull, scene_masks, poses, sfm, quality)
-                summary["top_in_masks"] = check_top_in_masks(
-                    hull.vertices, masks_used, poses, intrinsics.matrix, quality
-                )
+                summary |= plant_top(hull, masks_used, poses, intrinsics.matrix, options, traits, quality)
     summary["traits"] = traits
     summary["sfm"] = sfm.summary()
     if scale_summary is not None:
         summary["scale"] = scale_summary
     summary["quality"] = quality
     summary["trustworthy"] = not quality
+    # per trait: a flag of one trait leaves the others (host.turntable_trait_trust); pose-less runs keep
+    # every flag run-wide (their pot is their scale)
+    summary["trait_trust"] = trait_trust(traits, quality, PLANT_SCOPES if kind == "plant" and posed else ())
     summary["stage_seconds"] = {k: round(v, 3) for k, v in times.items()}
     truth = views[0].ground_truth
     if truth:
         summary["truth_check"] = compare_with_truth(kind, traits, truth)
-    write_traits({"kind": kind, **traits, "quality": quality}, products)
+    trusted = {name: trust["trustworthy"] for name, trust in summary["trait_trust"].items()}
+    write_traits({"kind": kind, **traits, "quality": quality, "trustworthy_traits": trusted}, products)
     write_json_atomic(products / "turntable_summary.json", summary)
     summary["products"] = sorted(str(p.relative_to(products)) for p in products.iterdir())
     bound.info(

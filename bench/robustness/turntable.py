@@ -119,16 +119,29 @@ def _plant_rows(seed: int, out: Path, views: int, scale: float) -> list[dict]:
     plant = truth["plant"]
     summary, flagged, reason = _process(run, None)
     traits = (summary or {}).get("traits", {})
+    height, rim, width = (
+        _trait_flag(summary, name, flagged, reason)
+        for name in ("height_above_turntable_m", "height_above_rim_m", "width_m")
+    )
     rows = [
         _row(seed, "plant height above table", traits.get("height_above_turntable_m"),
-             plant["height_above_turntable_m"], GOALS["height_m"], flagged, reason),
+             plant["height_above_turntable_m"], GOALS["height_m"], *height),
         _row(seed, "plant height above rim", traits.get("height_above_rim_m"), plant["height_above_rim_m"],
-             GOALS["height_m"], flagged or "height_above_rim_m" not in traits, reason),
-        _row(seed, "plant width", traits.get("width_m"), plant["width_m"], GOALS["width_m"], flagged, reason)
+             GOALS["height_m"], rim[0] or "height_above_rim_m" not in traits, rim[1]),
+        _row(seed, "plant width", traits.get("width_m"), plant["width_m"], GOALS["width_m"], *width)
         | _width_figures(summary, plant["width_m"]),
     ]  # fmt: skip
     look = _plant_look(seed, truth)
     return [row | look for row in rows]
+
+
+def _trait_flag(summary: dict | None, name: str, flagged: bool, reason: str) -> tuple[bool, str]:
+    """(flagged, reason) of one posed-plant trait: its own trust (host.turntable_trait_trust), the
+    run's when the run was refused or the trait is missing."""
+    trust = (summary or {}).get("trait_trust", {}).get(name)
+    if trust is None:
+        return flagged, reason
+    return not trust["trustworthy"], "; ".join(trust["reasons"])[:300]
 
 
 def _plant_look(seed: int, truth: dict) -> dict:

@@ -1,0 +1,157 @@
+"""The posed plant's top where the hull carved it (``top`` in the turntable summary).
+
+Why: the plant's hull keeps a point only when at most ``tolerated_misses`` views' masks miss it. A top
+leaf that several neighbouring views lose from their masks is carved away whole, and the plant's height
+becomes that of the next highest part. Seed 3096: its top leaf (255-274 mm) seen nearly edge-on from
+its dark underside against a dark box in views 13-15 of 16 (6 %, 0 % and 12 % of its 330-370 pixels in
+those masks, 93-96 % in the others): three misses, the hull's top was the leaf below it, 7.6 mm low.
+
+What: around the hull's top the hull field is sampled twice, as the hull does (``tolerated_misses``)
+and again tolerating a quarter of the views (``relaxed_misses``). What the relaxed hull adds counts
+only where it is connected to the strict hull (a leaf hangs on the plant; a loose blob where other
+views' cones cross is no part of it), and only when it raises the top by more than ``min_rise_m``
+(below that the strict top stands: the relaxed hull is looser at every tapered tip). The raised top
+is then checked as the strict one is (host.turntable_plant_checks.check_top_in_masks): the masks must
+not reach above its outline in a quarter of the views; a restored part that reaches the sampled box's
+top is no leaf tip but an open cone and is refused (flagged, the strict height kept).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import structlog
+from scipy import ndimage
+
+from host.dense import hull_field
+
+__all__ = ["TopOptions", "restored_top"]
+
+log = structlog.get_logger()
+
+
+@dataclass(frozen=True)
+class TopOptions:
+    relaxed_share: float = 0.25  # of the views that may miss a part of the top (a run of edge-on views)
+    below_m: float = 0.04  # the box reaches this far under the hull's top (a restored leaf's base)
+    above_m: float = 0.04  # and this far above it (a leaf tip the hull lost)
+    margin_m: float = 0.01  # beyond the hull's horizontal extent
+    min_rise_m: float = 0.0015  # the relaxed top higher than the strict by less: the strict top stands
+
+
+def restored_top(
+    vertices: np.ndarray,
+    masks: dict,
+    poses: dict,
+    matrix,
+    voxel: float,
+    inflation: float,
+    tolerated_misses: int,
+    options: TopOptions = TopOptions(),
+) -> dict:
+    """The top of the plant (metres, inflation taken off) from the hull ``vertices`` (its inflated
+    surface) and the masks' agreement above it: ``{"top_z", "strict_top_z", "relaxed_misses",
+    "restored", "points" (surface points of the restored part, inflated as ``vertices``), "problem"}``."""
+    vertices = np.asarray(vertices, np.float64)
+    relaxed = max(tolerated_misses + 1, int(round(options.relaxed_share * len(poses))))
+    nodes, shape, spacing, origin = _box(vertices, voxel, options)
+    level = -inflation  # the inflated surface, as the hull's vertices
+    strict = hull_field(nodes, masks, poses, matrix, tolerated_misses=tolerated_misses).reshape(shape)
+    loose = hull_field(nodes, masks, poses, matrix, tolerated_misses=relaxed).reshape(shape)
+    kept = _connected_to(loose > level, strict > level)
+    strict_top = float(vertices[:, 2].max()) - inflation
+    result = {
+        "strict_top_z": strict_top,
+        "top_z": strict_top,
+        "relaxed_misses": relaxed,
+        "restored": False,
+        "points": np.empty((0, 3)),
+        "problem": "",
+    }
+    if not kept.any():
+        return result
+    points = _top_surface(loose, kept, level, origin, spacing)
+    top = float(points[:, 2].max()) - inflation
+    result["relaxed_top_z"] = top
+    if top - strict_top <= options.min_rise_m:
+        return result
+    if kept[:, :, -1].any():
+        result["problem"] = (
+            f"height: the masks of all but {relaxed} views hold the plant up to the top of the "
+            f"{options.above_m * 1e3:.0f} mm searched above the hull's top: no leaf tip, the top is not "
+            f"placed (height from the hull, which may be low)"
+        )
+        return result
+    result |= {"top_z": top, "restored": True, "points": points[points[:, 2] > strict_top + inflation]}
+    log.info(
+        "plant top restored",
+        step="traits/top",
+        strict_top_mm=round(strict_top * 1e3, 2),
+        top_mm=round(top * 1e3, 2),
+        relaxed_misses=relaxed,
+    )
+    return result
+
+
+def _box(vertices: np.ndarray, voxel: float, options: TopOptions):
+    """Nodes (N, 3) of a grid around the hull's top, its shape, spacing and origin."""
+    top = float(vertices[:, 2].max())
+    low = np.array([*(vertices[:, :2].min(axis=0) - options.margin_m), top - options.below_m])
+    high = np.array([*(vertices[:, :2].max(axis=0) + options.margin_m), top + options.above_m])
+    counts = np.maximum(np.ceil((high - low) / voxel).astype(int) + 1, 2)
+    axes = [low[i] + voxel * np.arange(counts[i]) for i in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+    return grid.reshape(-1, 3), tuple(counts), voxel, low
+
+
+def _connected_to(loose: np.ndarray, strict: np.ndarray) -> np.ndarray:
+    """The parts of ``loose`` (bool grid) that touch ``strict`` (26-connected)."""
+    labels, _ = ndimage.label(loose, structure=np.ones((3, 3, 3), bool))
+    touching = np.unique(labels[strict & loose])
+    return np.isin(labels, touching[touching > 0])
+
+
+def _top_surface(field: np.ndarray, kept: np.ndarray, level: float, origin, spacing: float) -> np.ndarray:
+    """Per column of the grid holding ``kept`` nodes, the point where ``field`` crosses ``level``
+    above its highest kept node (linear between the two nodes)."""
+    nx, ny, nz = kept.shape
+    has = kept.any(axis=2)
+    # the highest kept node per column (argmax of the reversed column)
+    highest = nz - 1 - np.argmax(kept[:, :, ::-1], axis=2)
+    i, j = np.nonzero(has)
+    k = highest[i, j]
+    below = field[i, j, k]
+    above = np.where(k + 1 < nz, field[i, j, np.minimum(k + 1, nz - 1)], level - spacing)
+    share = np.clip((below - level) / np.maximum(below - above, 1e-9), 0.0, 1.0)
+    z = origin[2] + spacing * (k + share)
+    return np.stack([origin[0] + spacing * i, origin[1] + spacing * j, z], axis=1)
+
+
+def plant_top(hull, masks: dict, poses: dict, matrix, options, traits: dict, quality: list[str]) -> dict:
+    """Restores a carved top into the plant's height traits (``options``: the TurntableOptions) and
+    checks the top against the masks; returns the summary's ``top`` and ``top_in_masks``."""
+    from host.turntable_plant_checks import check_top_in_masks
+
+    voxel = options.plant_voxel_m
+    top = restored_top(
+        hull.vertices, masks, poses, matrix, voxel, voxel, options.plant_tolerated_misses, options.top
+    )
+    if top["problem"]:
+        quality.append(top["problem"])
+    if top["restored"] and top["top_z"] > traits["height_above_turntable_m"]:
+        rise = top["top_z"] - traits["height_above_turntable_m"]
+        traits["height_above_turntable_m"] = top["top_z"]
+        if "height_above_rim_m" in traits:
+            traits["height_above_rim_m"] += rise
+    outline = np.concatenate([np.asarray(hull.vertices, np.float64), top["points"]])
+    checked = check_top_in_masks(outline, masks, poses, matrix, quality)
+    summary = {
+        "hull_top_mm": round(top["strict_top_z"] * 1e3, 2),
+        "top_mm": round(top["top_z"] * 1e3, 2),
+        "restored": top["restored"],
+        "relaxed_misses": top["relaxed_misses"],
+    }
+    if "relaxed_top_z" in top:
+        summary["relaxed_top_mm"] = round(top["relaxed_top_z"] * 1e3, 2)
+    return {"top": summary, "top_in_masks": checked}
