@@ -14,7 +14,13 @@ from __future__ import annotations
 import numpy as np
 from scipy.ndimage import map_coordinates
 
-__all__ = ["check_sparse_outside_hull", "check_table_in_hull", "check_wall_above_rim"]
+__all__ = [
+    "check_sparse_outside_hull",
+    "check_table_in_hull",
+    "check_top_in_masks",
+    "check_wall_above_rim",
+    "top_rises",
+]
 
 # outside the hull's (inflated) surface by more than this: the 3 mm goal of the plant's traits
 OUTSIDE_M = 0.003
@@ -191,6 +197,29 @@ MIN_TOP_VIEWS_SHARE = 0.25  # of the views whose masks reach that far above the 
 def check_top_in_masks(vertices, masks: dict, poses: dict, matrix, quality: list[str]) -> dict:
     """Per view, how far the mask reaches above the hull's outline (metres of height at the hull's top);
     flagged when over ``TOP_RISE_M`` in at least ``MIN_TOP_VIEWS_SHARE`` of the views."""
+    rises = top_rises(vertices, masks, poses, matrix)
+    if not rises:
+        return {"views": 0}
+    values = np.array(list(rises.values()))
+    high = int((values > TOP_RISE_M).sum())
+    summary = {
+        "views": len(values),
+        "median_rise_mm": round(float(np.median(values)) * 1e3, 2),
+        "max_rise_mm": round(float(values.max()) * 1e3, 2),
+        "views_over_goal": high,
+    }
+    if high >= max(2, MIN_TOP_VIEWS_SHARE * len(values)):
+        quality.append(
+            f"height: the masks reach more than {TOP_RISE_M * 1e3:.0f} mm above the hull's top in {high} of "
+            f"{len(values)} views (median {summary['median_rise_mm']:.1f} mm, up to "
+            f"{summary['max_rise_mm']:.1f} mm): the hull carved the plant's top, its height is low"
+        )
+    return summary
+
+
+def top_rises(vertices, masks: dict, poses: dict, matrix) -> dict[str, float]:
+    """Per view (those that see the top), how far its mask reaches above the outline of ``vertices``
+    in their column range, in metres of height at their highest point."""
     from host.turntable_masks import project
 
     rises = {}
@@ -209,20 +238,4 @@ def check_top_in_masks(vertices, masks: dict, poses: dict, matrix, quality: list
         per_m = float(uv[top, 1] - raised[0, 1]) / 0.001
         if len(rows) and per_m > 0.1 * float(matrix[1][1]):
             rises[name] = max(float(uv[top, 1] - rows[0]), 0.0) / per_m
-    if not rises:
-        return {"views": 0}
-    values = np.array(list(rises.values()))
-    high = int((values > TOP_RISE_M).sum())
-    summary = {
-        "views": len(values),
-        "median_rise_mm": round(float(np.median(values)) * 1e3, 2),
-        "max_rise_mm": round(float(values.max()) * 1e3, 2),
-        "views_over_goal": high,
-    }
-    if high >= max(2, MIN_TOP_VIEWS_SHARE * len(values)):
-        quality.append(
-            f"height: the masks reach more than {TOP_RISE_M * 1e3:.0f} mm above the hull's top in {high} of "
-            f"{len(values)} views (median {summary['median_rise_mm']:.1f} mm, up to "
-            f"{summary['max_rise_mm']:.1f} mm): the hull carved the plant's top, its height is low"
-        )
-    return summary
+    return rises

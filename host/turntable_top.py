@@ -11,7 +11,9 @@ and again tolerating a quarter of the views (``relaxed_misses``). What the relax
 only where it is connected to the strict hull (a leaf hangs on the plant; a loose blob where other
 views' cones cross is no part of it), and only when it raises the top by more than ``min_rise_m``
 (below that the strict top stands: the relaxed hull is looser at every tapered tip). The raised top
-is then checked as the strict one is (host.turntable_plant_checks.check_top_in_masks): the masks must
+is restored only where the masks themselves reach above the hull's top (in more views than the
+hull tolerates, host.turntable_plant_checks.top_rises) and no higher than they reach; it is then
+checked as the strict one is (host.turntable_plant_checks.check_top_in_masks): the masks must
 not reach above its outline in a quarter of the views; a restored part that reaches the sampled box's
 top is no leaf tip but an open cone and is refused (flagged, the strict height kept).
 """
@@ -53,13 +55,10 @@ def restored_top(
     """The top of the plant (metres, inflation taken off) from the hull ``vertices`` (its inflated
     surface) and the masks' agreement above it: ``{"top_z", "strict_top_z", "relaxed_misses",
     "restored", "points" (surface points of the restored part, inflated as ``vertices``), "problem"}``."""
+    from host.turntable_plant_checks import top_rises
+
     vertices = np.asarray(vertices, np.float64)
     relaxed = max(tolerated_misses + 1, int(round(options.relaxed_share * len(poses))))
-    nodes, shape, spacing, origin = _box(vertices, voxel, options)
-    level = -inflation  # the inflated surface, as the hull's vertices
-    strict = hull_field(nodes, masks, poses, matrix, tolerated_misses=tolerated_misses).reshape(shape)
-    loose = hull_field(nodes, masks, poses, matrix, tolerated_misses=relaxed).reshape(shape)
-    kept = _connected_to(loose > level, strict > level)
     strict_top = float(vertices[:, 2].max()) - inflation
     result = {
         "strict_top_z": strict_top,
@@ -69,6 +68,18 @@ def restored_top(
         "points": np.empty((0, 3)),
         "problem": "",
     }
+    # the masks' own evidence first: no view's mask above the hull's top, nothing to restore (a
+    # relaxed hull higher than that is where other parts' cones cross, no leaf)
+    rises = np.array(list(top_rises(vertices, masks, poses, matrix).values()) or [0.0])
+    result["beyond_views"] = int((rises > options.min_rise_m).sum())
+    result["mask_rise_z"] = float(rises.max())
+    if result["beyond_views"] < tolerated_misses + 1:
+        return result
+    nodes, shape, spacing, origin = _box(vertices, voxel, options)
+    level = -inflation  # the inflated surface, as the hull's vertices
+    strict = hull_field(nodes, masks, poses, matrix, tolerated_misses=tolerated_misses).reshape(shape)
+    loose = hull_field(nodes, masks, poses, matrix, tolerated_misses=relaxed).reshape(shape)
+    kept = _connected_to(loose > level, strict > level)
     if not kept.any():
         return result
     points = _top_surface(loose, kept, level, origin, spacing)
@@ -81,6 +92,13 @@ def restored_top(
             f"height: the masks of all but {relaxed} views hold the plant up to the top of the "
             f"{options.above_m * 1e3:.0f} mm searched above the hull's top: no leaf tip, the top is not "
             f"placed (height from the hull, which may be low)"
+        )
+        return result
+    if top - strict_top > result["mask_rise_z"] + voxel:
+        result["problem"] = (
+            f"height: the hull of all but {relaxed} views rises {(top - strict_top) * 1e3:.1f} mm above the "
+            f"hull's top, more than any mask reaches above it ({result['mask_rise_z'] * 1e3:.1f} mm): the "
+            f"top is not placed (height from the hull)"
         )
         return result
     result |= {"top_z": top, "restored": True, "points": points[points[:, 2] > strict_top + inflation]}
@@ -147,6 +165,8 @@ def plant_top(hull, masks: dict, poses: dict, matrix, options, traits: dict, qua
     outline = np.concatenate([np.asarray(hull.vertices, np.float64), top["points"]])
     checked = check_top_in_masks(outline, masks, poses, matrix, quality)
     summary = {
+        "beyond_views": top["beyond_views"],
+        "mask_rise_mm": round(top["mask_rise_z"] * 1e3, 2),
         "hull_top_mm": round(top["strict_top_z"] * 1e3, 2),
         "top_mm": round(top["top_z"] * 1e3, 2),
         "restored": top["restored"],

@@ -71,8 +71,20 @@ def test_a_leaf_three_views_lost_is_carved_and_its_top_restored_by_the_other_vie
     assert strict < LEAF_TOP - 0.010  # the hull lost the leaf: its top is the post's
     top = restored_top(hull.vertices, masks, poses, CAMERA.K, VOXEL, VOXEL, 2)
     assert top["restored"] and top["problem"] == "" and top["relaxed_misses"] == 4
+    assert top["beyond_views"] >= 3 and top["mask_rise_z"] >= top["top_z"] - strict - VOXEL
     assert abs(top["top_z"] - LEAF_TOP) < 0.0015, top["top_z"]
     assert len(top["points"]) and top["points"][:, 2].max() > strict + VOXEL
+
+
+def test_no_top_is_restored_where_no_mask_reaches_above_the_hull(carved):
+    """The relaxed hull alone is no evidence (other parts' cones cross above a plant): with the hull's
+    outline 12 mm higher than the post, no mask reaches above it and nothing is restored, though the
+    relaxed hull's top (the leaf's) stands 3 mm above that outline's top."""
+    hull, masks, poses = carved
+    raised = hull.vertices + [0.0, 0.0, 0.012]
+    top = restored_top(raised, masks, poses, CAMERA.K, VOXEL, VOXEL, 2)
+    assert top["beyond_views"] == 0 and not top["restored"] and top["problem"] == ""
+    assert top["top_z"] == pytest.approx(float(raised[:, 2].max()) - VOXEL)
 
 
 def test_a_top_every_view_agrees_on_stands():
