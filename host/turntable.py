@@ -81,7 +81,7 @@ from host.turntable_plant_checks import (
 from host.turntable_poseless import drop_refuted_points, fit_table, make_metric, refine_rig
 from host.turntable_sim import write_simulated_run
 from host.turntable_top import TopOptions, plant_top
-from host.turntable_trait_trust import PLANT_SCOPES, trait_trust
+from host.turntable_trait_trust import plant_scopes, trait_trust, width_rim_free
 from host.turntable_width import WidthOptions
 
 __all__ = [
@@ -321,7 +321,9 @@ def process_turntable_views(
     summary["trustworthy"] = not quality
     # per trait: a flag of one trait leaves the others (host.turntable_trait_trust); pose-less runs keep
     # every flag run-wide (their pot is their scale)
-    summary["trait_trust"] = trait_trust(traits, quality, PLANT_SCOPES if kind == "plant" and posed else ())
+    summary["trait_trust"] = trait_trust(
+        traits, quality, plant_scopes(summary) if kind == "plant" and posed else ()
+    )
     summary["stage_seconds"] = {k: round(v, 3) for k, v in times.items()}
     truth = views[0].ground_truth
     if truth:
@@ -552,6 +554,8 @@ def _plant_results(
     traits["width_m"] = _supported_width(
         width_points, hull, masks, poses, intrinsics, options, summary, quality, products
     )
+    if pot is not None:  # whether a wrong rim could move the width (host.turntable_trait_trust)
+        summary["width"]["rim_free"] = width_rim_free(cloud_points, width_points)
     return traits, cloud_points, cloud_colors
 
 

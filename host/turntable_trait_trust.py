@@ -19,7 +19,11 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-__all__ = ["PLANT_SCOPES", "trait_trust"]
+import numpy as np
+
+from host.turntable_width import horizontal_diameter
+
+__all__ = ["PLANT_SCOPES", "plant_scopes", "trait_trust", "width_rim_free"]
 
 HEIGHTS = ("height_above_turntable_m", "height_above_rim_m", "box_volume_m3", "convex_hull_volume_m3")
 WIDTHS = ("width_m", "width_x_m", "width_y_m", "box_volume_m3", "convex_hull_volume_m3")
@@ -32,10 +36,31 @@ PLANT_SCOPES: tuple[tuple[str, tuple[str, ...]], ...] = (
     # the width's own silhouette check (host.turntable_width)
     ("width:", WIDTHS),
     # the pot's fit (host.pot, check_wall_above_rim): the rim, and the width taken above the rim
+    # (unless the width is rim-free, plant_scopes)
     ("pot:", RIM + WIDTHS),
     # masks holding the table top (check_table_in_hull): heights above the table hold (its own line)
     ("masks: the hull at the table", RIM + WIDTHS),
 )
+
+
+# the whole plant's width and the width above the rim this close: the width's ends stand above any rim
+RIM_FREE_M = 0.0005
+
+
+def width_rim_free(points: np.ndarray, above_rim: np.ndarray) -> bool:
+    """Whether the width taken above the rim (``above_rim``) is the whole cloud's (``points``): then
+    both its ends stand above the rim and no rim, right or wrong, moves it (a rim found too high drops
+    no wider part; one too low adds no wider pot)."""
+    whole = horizontal_diameter(np.asarray(points)[:, :2])
+    return bool(abs(whole - horizontal_diameter(np.asarray(above_rim)[:, :2])) <= RIM_FREE_M)
+
+
+def plant_scopes(summary: Mapping) -> tuple[tuple[str, tuple[str, ...]], ...]:
+    """``PLANT_SCOPES`` for this run: a pot's flag leaves the width when the width is rim-free
+    (``summary["width"]["rim_free"]``)."""
+    if not summary.get("width", {}).get("rim_free"):
+        return PLANT_SCOPES
+    return tuple((start, RIM) if start == "pot:" else (start, names) for start, names in PLANT_SCOPES)
 
 
 def trait_trust(

@@ -35,7 +35,7 @@ import structlog
 from scipy.spatial import ConvexHull
 from scipy.spatial.distance import pdist, squareform
 
-__all__ = ["WidthOptions", "TipReach", "WidthReport", "supported_width"]
+__all__ = ["WidthOptions", "TipReach", "WidthReport", "horizontal_diameter", "supported_width"]
 
 log = structlog.get_logger()
 
@@ -141,6 +141,11 @@ def supported_width(
         doubt_mm=[round(end.doubt_m * 1e3, 2) for end in report.ends],
     )
     return report
+
+
+def horizontal_diameter(xy: np.ndarray) -> float:
+    """Largest distance between two 2-D points."""
+    return _diameter(np.asarray(xy, np.float64))[0]
 
 
 def _diameter(xy: np.ndarray) -> tuple[float, tuple[int, int]]:

@@ -12,7 +12,7 @@ from agent.drivers.sim.scene import PinholeCamera, varied_camera_for
 from host.dense import visual_hull
 from host.turntable_masks import project
 from host.turntable_top import restored_top
-from host.turntable_trait_trust import PLANT_SCOPES, trait_trust
+from host.turntable_trait_trust import PLANT_SCOPES, plant_scopes, trait_trust
 
 CAMERA = PinholeCamera.from_fov(1280, 720, 1000.0)
 VOXEL = 0.002
@@ -179,3 +179,27 @@ def test_tubers_keep_every_flag_run_wide():
     trust = trait_trust({"volume_m3": 1e-4, "axis_lengths_m": [0.1, 0.06, 0.05]}, ["width: x"])
     assert list(trust) == ["volume_m3", "axis_lengths_m"]
     assert not any(item["trustworthy"] for item in trust.values())
+
+
+def _plant_cloud(leaf_z: float) -> np.ndarray:
+    """A pot (radius 60 mm up to 100 mm) and two leaf tips 180 mm apart at ``leaf_z``."""
+    angles = np.linspace(0, 2 * np.pi, 60, endpoint=False)
+    pot = np.column_stack([0.06 * np.cos(angles), 0.06 * np.sin(angles), np.full(60, 0.05)])
+    leaves = np.array([[-0.09, 0.0, leaf_z], [0.09, 0.0, leaf_z], [0.0, 0.02, 0.2]])
+    return np.vstack([pot, leaves])
+
+
+def test_a_pot_flag_leaves_the_width_when_no_rim_could_move_it():
+    """Seed 3094: "no clear rim" (rim +2.2 mm) flagged the width too, whose ends stand far above."""
+    from host.turntable_trait_trust import width_rim_free
+
+    cloud = _plant_cloud(0.16)
+    assert width_rim_free(cloud, cloud[cloud[:, 2] > 0.10])
+    # a rim found at 0.17 m (on the leaves) would drop the widest leaves: the width is the rim's
+    assert not width_rim_free(cloud, cloud[cloud[:, 2] > 0.17])
+    line = ["pot: no clear rim (the hull narrows by 0.00 of its height above it)"]
+    free = trait_trust(TRAITS, line, plant_scopes({"width": {"rim_free": True}}))
+    assert free["width_m"]["trustworthy"] and not free["height_above_rim_m"]["trustworthy"]
+    bound = trait_trust(TRAITS, line, plant_scopes({"width": {"rim_free": False}}))
+    assert not bound["width_m"]["trustworthy"]
+    assert plant_scopes({}) == PLANT_SCOPES
