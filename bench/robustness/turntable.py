@@ -17,7 +17,8 @@ the plant with the camera pose (parts ``tuber``, ``plant_posed``), the plant aga
 its pot (rim diameter and height from the truth, as a user would type them; ``plant_poseless``);
 ``plant`` is both plant parts. The plant part was tuned on 3000-3003 and refuses them. Goals: volume 3 %, axes 1.5 mm, heights and the posed plant's width 3 mm, scale 2 %;
 a result outside its goal must carry ``trustworthy: false`` (the run's quality says why), or the run
-must be refused with a reason.
+must be refused with a reason. A posed plant's row is flagged by its own trait's trust (``trait_trust``,
+host.turntable_trait_trust: a flag of the plant's top leaves its width), the others by the run's.
 """
 
 from __future__ import annotations
