@@ -47,6 +47,12 @@ import structlog
 from scipy.ndimage import gaussian_filter
 
 from host.dense import HullGrid, HullMesh
+from host.hull_underside_evidence import (
+    OVERREACH_PER_RMS,
+    extrapolation_below_seen,
+    overreach_refutes,
+    silhouette_overreach,
+)
 from host.mesh import marching_cubes
 from host.sfm import camera_centre
 
@@ -80,6 +86,9 @@ class UndersideClosure:
     doubt_m: float = 0.0  # the closed bottom's lowest point: lower-half fit against lower-two-thirds fit
     volume_removed_m3: float = 0.0
     resting: bool = False  # the hull stands on the table: left as it is
+    overreach_m: float = 0.0  # held: how far the ellipsoid crosses the silhouettes under the cap (p95)
+    below_fit_m: float = 0.0  # held: the closed bottom below the lowest point the ellipsoid was fitted to
+    doubt_reason: str = ""  # what the doubt stands for when it is not the fits' disagreement
 
     def summary(self) -> dict:
         out = {
@@ -93,6 +102,10 @@ class UndersideClosure:
             "doubt_m": round(self.doubt_m, 6) if math.isfinite(self.doubt_m) else None,
             "volume_removed_m3": float(f"{self.volume_removed_m3:.4g}"),
         }
+        if not self.resting and self.closed:
+            out.update(overreach_m=round(self.overreach_m, 6), below_fit_m=round(self.below_fit_m, 6))
+        if self.doubt_reason:
+            out["doubt_reason"] = self.doubt_reason
         return {**out, "reason": self.reason} if self.reason else out
 
 
@@ -229,15 +242,38 @@ def close_unseen_underside(
         ellipsoid = Ellipsoid(ellipsoid.centre - [0.0, 0.0, ellipsoid.lowest_z() - floor_z], ellipsoid.shape)
     closure = np.full(bottom.shape, np.nan)
     closure[unseen] = ellipsoid.lower_z(gx[unseen], gy[unseen])
-    report.doubt_m = _closure_doubt(
-        hull.vertices[seen & (best > math.sin(math.radians(FIT_MARGIN_DEG)))], bottom, closure, unseen, gx, gy
+    report.doubt_m = _fits_doubt(hull.vertices, seen, best, bottom, closure, unseen, gx, gy)
+    if not report.resting:  # a resting object's lowest point is the table's
+        _silhouette_doubt(report, hull.vertices[lower], bottom, closure, unseen)
+    return _carve(hull, bottom, closure, unseen, report)
+
+
+def _fits_doubt(vertices, seen, best, bottom, closure, unseen, gx, gy) -> float:
+    """The closure's lowest point against those of the two other fits (module doc)."""
+    doubt = _closure_doubt(
+        vertices[seen & (best > math.sin(math.radians(FIT_MARGIN_DEG)))], bottom, closure, unseen, gx, gy
     )
     squarely = seen & (best > math.sin(math.radians(DOUBT_MARGIN_DEG)))
-    squarely &= hull.vertices[:, 2] < np.median(hull.vertices[seen, 2])
-    report.doubt_m = max(
-        report.doubt_m, _refit_doubt(hull.vertices[squarely], bottom, closure, unseen, gx, gy)
-    )
-    return _carve(hull, bottom, closure, unseen, report)
+    squarely &= vertices[:, 2] < np.median(vertices[seen, 2])
+    return max(doubt, _refit_doubt(vertices[squarely], bottom, closure, unseen, gx, gy))
+
+
+def _silhouette_doubt(report: UndersideClosure, fitted: np.ndarray, bottom, closure, unseen) -> None:
+    """Held above the table: where the closing ellipsoid crosses the silhouettes' tangent planes
+    under the cap by more than its scatter on the seen skin, the silhouettes refute it, and the closed
+    bottom may lie anywhere between the ellipsoid's and the lowest fitted point: that range is its
+    doubt (host.hull_underside_evidence)."""
+    report.overreach_m = silhouette_overreach(closure, bottom, unseen)
+    lifted = np.where(np.isfinite(closure), np.maximum(closure, bottom), bottom)
+    report.below_fit_m = extrapolation_below_seen(float(np.nanmin(lifted[unseen])), fitted[:, 2])
+    if overreach_refutes(report.overreach_m, report.fit_rms_m) and report.below_fit_m > report.doubt_m:
+        report.doubt_m = report.below_fit_m
+        report.doubt_reason = (
+            f"the ellipsoid of the seen lower half crosses the silhouettes under the unseen bottom by "
+            f"{report.overreach_m * 1e3:.2f} mm (> {OVERREACH_PER_RMS:g} x its {report.fit_rms_m * 1e3:.2f} mm "
+            f"rms on the seen skin): the bottom is no ellipsoid's, it may lie anywhere up to "
+            f"{report.below_fit_m * 1e3:.1f} mm above the closure"
+        )
 
 
 def _closure_doubt(seen_vertices, bottom, closure, unseen, gx, gy) -> float:

@@ -1,0 +1,54 @@
+"""What the rig's own evidence says about a held object's closed bottom (host.hull_underside).
+
+The closure continues the ellipsoid of the seen lower half under the cap no view sees. Two figures
+say whether the evidence supports that continuation:
+
+- **silhouette overreach**: under the unseen cap the visual hull is made of the lowest silhouette
+  rays' tangent planes, and the object touches every one of them (a silhouette is real evidence where
+  the hull's bottom is tangent to a view ray). An ellipsoid that continues the object's shape stays
+  inside those planes up to its own scatter on the seen skin; one that crosses them by much more says
+  the bottom turns away from the seen curvature (a belly flattened above the silhouettes' contact:
+  the strict case of tests/host/test_hull_underside_doubt.py, 0.87-1.65 mm over at a fit rms of
+  0.1 mm; good held tuning seeds 3252 / 3254: 0.07 / 0.54 mm at 0.35 / 0.42 mm rms).
+- **extrapolation**: how far the closed bottom lies below the lowest hull point some view sees. When
+  the silhouettes refute the ellipsoid, nothing the rig has pins the bottom inside that range, so the
+  range itself is the closed bottom's doubt (a flat bottom at the lowest seen point is as consistent
+  with the evidence as the ellipsoid's).
+
+A cut below the silhouettes' contact curve leaves every view unchanged (the same masks as the whole
+ellipsoid's): no evidence can see it, only the ellipsoid prior closes it, and the docs say so.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["OVERREACH_PERCENTILE", "extrapolation_below_seen", "overreach_refutes", "silhouette_overreach"]
+
+OVERREACH_PERCENTILE = 95  # of the unseen columns: a few cells at the pin's stub or a ridge do not count
+# the ellipsoid crosses the silhouettes' planes by more than this many times its rms on the seen skin ...
+OVERREACH_PER_RMS = 3.0
+# ... and by more than this (a voxel's third: the hull's bottom is interpolated to a fraction of it)
+MIN_OVERREACH_M = 0.0003
+SEEN_PERCENTILE = 2  # the fitted points' lowest (extrapolation_below_seen)
+
+
+def silhouette_overreach(lower_z: np.ndarray, bottom: np.ndarray, unseen: np.ndarray) -> float:
+    """How far (metres, the ``OVERREACH_PERCENTILE``-th percentile over the unseen columns) the
+    closing surface ``lower_z`` reaches below the hull's bottom: positive where it crosses the
+    silhouettes' tangent planes, negative where it stays above them (NaN columns: it misses them)."""
+    reach = (bottom - lower_z)[unseen]
+    reach = reach[np.isfinite(reach)]
+    return float(np.percentile(reach, OVERREACH_PERCENTILE)) if len(reach) else 0.0
+
+
+def overreach_refutes(overreach_m: float, fit_rms_m: float) -> bool:
+    """Whether the silhouettes refute the closing ellipsoid (module doc)."""
+    return overreach_m > max(MIN_OVERREACH_M, OVERREACH_PER_RMS * fit_rms_m)
+
+
+def extrapolation_below_seen(closed_bottom_z: float, seen_z: np.ndarray) -> float:
+    """How far the closed bottom lies below the seen hull points' lowest (their ``SEEN_PERCENTILE``-th
+    percentile: a ridge of the cone or the pin's stub seen at a grazing angle is no skin; held seed
+    3018 has fitted points 5 mm below its closed bottom); 0 without seen points."""
+    return max(0.0, float(np.percentile(seen_z, SEEN_PERCENTILE)) - closed_bottom_z) if len(seen_z) else 0.0

@@ -1,0 +1,94 @@
+"""The silhouettes as evidence on a held object's unseen bottom (host.hull_underside_evidence): under
+the cap the hull is the lowest silhouette rays' tangent planes, which the object touches; a closing
+ellipsoid that crosses them by more than its scatter on the seen skin is refuted, and the closure's
+doubt becomes its whole extrapolation below the fitted points. What lies below the silhouettes' contact
+curve changes no view: there only the ellipsoid prior speaks, and these tests pin that limit down."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from host.hull_underside import close_unseen_underside
+from host.hull_underside_evidence import extrapolation_below_seen, overreach_refutes, silhouette_overreach
+from host.turntable import TurntableOptions
+from host.turntable_checks import check_underside
+from tests.host.test_hull_underside import _ellipsoid_masks, _hull, _ring
+from tests.host.test_hull_underside_doubt import _cut_ellipsoid_masks
+
+SEMI_AXES, LIFT = (0.045, 0.030, 0.025), 0.025
+
+
+def test_overreach_is_a_high_percentile_of_the_crossing_over_the_unseen_columns():
+    bottom = np.zeros((10, 10))
+    unseen = np.zeros((10, 10), bool)
+    unseen[:, :5] = True  # 50 unseen columns
+    lower = np.full((10, 10), 0.001)  # the closure 1 mm above the hull everywhere
+    assert silhouette_overreach(lower, bottom, unseen) == pytest.approx(-0.001)
+    lower[:1, :2] = -0.002  # 2 of 50 columns cross by 2 mm: under the 95th percentile's reach
+    assert silhouette_overreach(lower, bottom, unseen) < 0.0
+    lower[:, :1] = -0.002  # 10 of 50 do
+    assert silhouette_overreach(lower, bottom, unseen) == pytest.approx(0.002)
+    lower[:, :5] = np.nan  # the ellipsoid misses every unseen column: nothing crosses
+    assert silhouette_overreach(lower, bottom, unseen) == 0.0
+    lower[:, 5:] = -0.01  # seen columns never count
+    assert silhouette_overreach(lower, bottom, unseen) == 0.0
+
+
+def test_the_silhouettes_refute_only_beyond_the_fits_own_scatter():
+    assert not overreach_refutes(0.00054, 0.00042)  # good held tuning seed 3254
+    assert not overreach_refutes(0.00007, 0.00035)  # 3252
+    assert overreach_refutes(0.00087, 0.00009)  # the flat bottom at 30 deg
+    assert not overreach_refutes(0.00025, 0.00001)  # within a voxel's interpolation
+    skin = np.r_[0.007, np.linspace(0.025, 0.045, 200)]  # one stray point low (the pin's stub)
+    assert 0.005 <= extrapolation_below_seen(0.020, skin) < 0.0056  # from the skin, not the stray point
+    assert extrapolation_below_seen(0.030, skin) == 0.0
+    assert extrapolation_below_seen(0.030, np.zeros(0)) == 0.0
+
+
+def test_a_whole_held_ellipsoid_stays_inside_its_silhouettes():
+    hull, poses = _hull(25.0, lift_m=LIFT)
+    closed, report = close_unseen_underside(hull, poses, floor_z=0.0)
+    assert report.closed and not report.doubt_reason
+    assert report.overreach_m < 0.2e-3  # the closure touches the tangent planes, never crosses them
+    # it extrapolates from the lowest fitted point down to the bottom: most of the cap
+    assert 0.004 < report.below_fit_m < SEMI_AXES[2]
+    assert closed.vertices[:, 2].min() == pytest.approx(LIFT, abs=0.4e-3)
+
+
+def test_a_refuted_closure_is_flagged_naming_the_unseen_bottom():
+    from tests.host.test_hull_underside_doubt import flat_bottom_hull
+
+    hull, poses, cut_z = flat_bottom_hull(0.6)
+    closed, report = close_unseen_underside(hull, poses, floor_z=0.0)
+    closed.notes["underside_closure"] = report.summary()
+    on_surface = closed.vertices[closed.vertices[:, 2] > 0.045][::5]  # sparse points: the seen part
+    quality: list[str] = []
+    check_underside(closed, on_surface, {"thickness_m": 0.05}, TurntableOptions(), quality)
+    assert quality and "unseen bottom" in quality[0], quality
+    assert report.below_fit_m > 0.004  # the range the bottom may lie in: the flat cut is inside it
+    assert cut_z <= closed.vertices[:, 2].min() + report.below_fit_m + 1e-3
+    # and the same check on a whole ellipsoid's closure passes
+    whole, whole_poses = _hull(25.0, lift_m=LIFT)
+    closed, report = close_unseen_underside(whole, whole_poses, floor_z=0.0)
+    closed.notes["underside_closure"] = report.summary()
+    quality = []
+    check_underside(closed, on_surface, {"thickness_m": 0.05}, TurntableOptions(), quality)
+    assert not quality, quality
+
+
+def test_a_flat_bottom_below_the_silhouettes_contact_changes_no_view():
+    """The limit of any closure: at 30 deg the lowest silhouette rays touch this ellipsoid 0.69 (long
+    side) and 0.82 (short side) of its half-thickness below the centre (c cos / sqrt(a^2 sin^2 + c^2
+    cos^2) at the 30 deg tangent plane); a cut 0.85 down leaves every mask the whole ellipsoid's, so the
+    hull, the closure and its doubt are the whole ellipsoid's, and a bottom 3.75 mm higher cannot be
+    told from it by any view. Cut 0.6 down it crosses the short side's contact: the views facing that
+    side see their lowest outline rise (the case the closure flags)."""
+    centre = np.array([0.0, 0.0, LIFT + SEMI_AXES[2]])
+    poses = dict(list(_ring(30.0, centre).items())[::4])  # four views round, facing either side
+    whole = _ellipsoid_masks(poses, centre, SEMI_AXES, 0.0)
+    below = _cut_ellipsoid_masks(poses, centre, SEMI_AXES, centre[2] - 0.85 * SEMI_AXES[2])
+    assert all((below[name] != whole[name]).sum() <= 2 for name in poses)  # a grazing pixel at most
+    above = _cut_ellipsoid_masks(poses, centre, SEMI_AXES, centre[2] - 0.6 * SEMI_AXES[2])
+    changed = [int((above[name] != whole[name]).sum()) for name in poses]
+    assert max(changed) > 100, changed
