@@ -48,6 +48,8 @@ from scipy.ndimage import gaussian_filter
 
 from host.dense import HullGrid, HullMesh
 from host.hull_underside_evidence import (
+    CONFIRMED_OVERREACH_M,
+    ERROR_PER_OVERREACH,
     OVERREACH_PER_RMS,
     extrapolation_below_seen,
     overreach_refutes,
@@ -87,6 +89,7 @@ class UndersideClosure:
     volume_removed_m3: float = 0.0
     resting: bool = False  # the hull stands on the table: left as it is
     overreach_m: float = 0.0  # held: how far the ellipsoid crosses the silhouettes under the cap (p95)
+    fits_doubt_m: float = 0.0  # held: the fits' disagreement alone (doubt_m also weighs the silhouettes)
     below_fit_m: float = 0.0  # held: the closed bottom below the lowest point the ellipsoid was fitted to
     doubt_reason: str = ""  # what the doubt stands for when it is not the fits' disagreement
 
@@ -103,7 +106,12 @@ class UndersideClosure:
             "volume_removed_m3": float(f"{self.volume_removed_m3:.4g}"),
         }
         if not self.resting and self.closed:
-            out.update(overreach_m=round(self.overreach_m, 6), below_fit_m=round(self.below_fit_m, 6))
+            fits = round(self.fits_doubt_m, 6) if math.isfinite(self.fits_doubt_m) else None
+            out.update(
+                overreach_m=round(self.overreach_m, 6),
+                below_fit_m=round(self.below_fit_m, 6),
+                fits_doubt_m=fits,
+            )
         if self.doubt_reason:
             out["doubt_reason"] = self.doubt_reason
         return {**out, "reason": self.reason} if self.reason else out
@@ -259,20 +267,36 @@ def _fits_doubt(vertices, seen, best, bottom, closure, unseen, gx, gy) -> float:
 
 
 def _silhouette_doubt(report: UndersideClosure, fitted: np.ndarray, bottom, closure, unseen) -> None:
-    """Held above the table: where the closing ellipsoid crosses the silhouettes' tangent planes
-    under the cap by more than its scatter on the seen skin, the silhouettes refute it, and the closed
-    bottom may lie anywhere between the ellipsoid's and the lowest fitted point: that range is its
-    doubt (host.hull_underside_evidence)."""
+    """Held above the table, the doubt by the lowest silhouettes' tangent planes under the cap
+    (host.hull_underside_evidence): a closing ellipsoid that crosses them by far more than its scatter
+    on the seen skin is refuted, and the bottom may lie anywhere between the ellipsoid's and the lowest
+    fitted point; one that touches them is confirmed, and the fits' disagreement (which moves only the
+    fits that do not touch them) gives way to the planes' own figure; in between, the larger counts."""
+    report.fits_doubt_m = report.doubt_m
     report.overreach_m = silhouette_overreach(closure, bottom, unseen)
     lifted = np.where(np.isfinite(closure), np.maximum(closure, bottom), bottom)
     report.below_fit_m = extrapolation_below_seen(float(np.nanmin(lifted[unseen])), fitted[:, 2])
-    if overreach_refutes(report.overreach_m, report.fit_rms_m) and report.below_fit_m > report.doubt_m:
-        report.doubt_m = report.below_fit_m
+    crossing, by_planes = f"{report.overreach_m * 1e3:+.2f} mm", ERROR_PER_OVERREACH * abs(report.overreach_m)
+    if overreach_refutes(report.overreach_m, report.fit_rms_m):
+        report.doubt_m = max(report.doubt_m, report.below_fit_m)
         report.doubt_reason = (
             f"the ellipsoid of the seen lower half crosses the silhouettes under the unseen bottom by "
-            f"{report.overreach_m * 1e3:.2f} mm (> {OVERREACH_PER_RMS:g} x its {report.fit_rms_m * 1e3:.2f} mm "
-            f"rms on the seen skin): the bottom is no ellipsoid's, it may lie anywhere up to "
-            f"{report.below_fit_m * 1e3:.1f} mm above the closure"
+            f"{crossing} (> {OVERREACH_PER_RMS:g} x its {report.fit_rms_m * 1e3:.2f} mm rms on the seen "
+            f"skin): the bottom is no ellipsoid's, it may lie anywhere up to {report.below_fit_m * 1e3:.1f} "
+            f"mm above the closure"
+        )
+    elif abs(report.overreach_m) <= CONFIRMED_OVERREACH_M:
+        report.doubt_m = by_planes
+        report.doubt_reason = (
+            f"the closed bottom meets the silhouettes' tangent planes under the unseen bottom to {crossing}: "
+            f"about {by_planes * 1e3:.1f} mm of bottom (the fits' {report.fits_doubt_m * 1e3:.1f} mm "
+            f"disagreement moves only fits that do not meet them)"
+        )
+    elif by_planes > report.doubt_m:
+        report.doubt_m = by_planes
+        report.doubt_reason = (
+            f"the closed bottom meets the silhouettes' tangent planes under the unseen bottom {crossing} off "
+            f"(crossing them: too deep; short of them: too shallow), about {by_planes * 1e3:.1f} mm of bottom"
         )
 
 

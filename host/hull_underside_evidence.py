@@ -10,6 +10,10 @@ say whether the evidence supports that continuation:
   the bottom turns away from the seen curvature (a belly flattened above the silhouettes' contact:
   the strict case of tests/host/test_hull_underside_doubt.py, 0.87-1.65 mm over at a fit rms of
   0.1 mm; good held tuning seeds 3252 / 3254: 0.07 / 0.54 mm at 0.35 / 0.42 mm rms).
+  Short of that, the crossing estimates the closed bottom's error (``ERROR_PER_OVERREACH``), both
+  ways: a fit whose bottom is too deep crosses the planes, one too shallow stays inside them. A
+  closure that meets them (``CONFIRMED_OVERREACH_M``) is confirmed by them: other fits of the seen
+  skin that put the bottom elsewhere do not meet them, so their disagreement no longer counts.
 - **extrapolation**: how far the closed bottom lies below the lowest hull point some view sees. When
   the silhouettes refute the ellipsoid, nothing the rig has pins the bottom inside that range, so the
   range itself is the closed bottom's doubt (a flat bottom at the lowest seen point is as consistent
@@ -23,14 +27,30 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["OVERREACH_PERCENTILE", "extrapolation_below_seen", "overreach_refutes", "silhouette_overreach"]
+__all__ = [
+    "CONFIRMED_OVERREACH_M",
+    "ERROR_PER_OVERREACH",
+    "OVERREACH_PERCENTILE",
+    "extrapolation_below_seen",
+    "overreach_refutes",
+    "silhouette_overreach",
+]
 
 OVERREACH_PERCENTILE = 95  # of the unseen columns: a few cells at the pin's stub or a ridge do not count
 # the ellipsoid crosses the silhouettes' planes by more than this many times its rms on the seen skin ...
-OVERREACH_PER_RMS = 3.0
+# (held tuning seeds: good closures 0.2-2.9 times, 3007 the highest; refuted 3018 7.2, the flat bottom 9.7)
+OVERREACH_PER_RMS = 5.0
 # ... and by more than this (a voxel's third: the hull's bottom is interpolated to a fraction of it)
 MIN_OVERREACH_M = 0.0003
 SEEN_PERCENTILE = 2  # the fitted points' lowest (extrapolation_below_seen)
+# where they do not refute it, the closed bottom is off by about this many times the crossing (the lower
+# surface and its tangent planes move together): 25 fits (margins 10-30 deg, lower two thirds) on held
+# tuning seeds 3007, 3018, 3252, 3254, 3255 had bottom errors 0.8-1.7 (median 1.5) times their crossing
+ERROR_PER_OVERREACH = 1.5
+# a closure within this of its tangent planes is confirmed by them: the fits that disagree with it miss
+# them (held tuning seeds 3252 / 3255: closure 0.07 / 0.05 mm, bottom 0.04 / 0.13 mm off; the fits 25 deg
+# up, 1.2 / 0.9 mm higher, stop 0.73 / 0.55 mm short of them); refuted or wrong fits: 0.87-2.81 mm
+CONFIRMED_OVERREACH_M = 0.0003
 
 
 def silhouette_overreach(lower_z: np.ndarray, bottom: np.ndarray, unseen: np.ndarray) -> float:

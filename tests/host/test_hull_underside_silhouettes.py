@@ -49,8 +49,11 @@ def test_the_silhouettes_refute_only_beyond_the_fits_own_scatter():
 def test_a_whole_held_ellipsoid_stays_inside_its_silhouettes():
     hull, poses = _hull(25.0, lift_m=LIFT)
     closed, report = close_unseen_underside(hull, poses, floor_z=0.0)
-    assert report.closed and not report.doubt_reason
-    assert report.overreach_m < 0.2e-3  # the closure touches the tangent planes, never crosses them
+    assert report.closed
+    assert abs(report.overreach_m) < 0.2e-3  # the closure touches the tangent planes, never crosses them
+    # confirmed by them: its doubt is theirs, however the fits of the seen skin disagree
+    assert "meets the silhouettes' tangent planes" in report.doubt_reason
+    assert report.doubt_m == pytest.approx(1.5 * abs(report.overreach_m)) and report.doubt_m < 0.3e-3
     # it extrapolates from the lowest fitted point down to the bottom: most of the cap
     assert 0.004 < report.below_fit_m < SEMI_AXES[2]
     assert closed.vertices[:, 2].min() == pytest.approx(LIFT, abs=0.4e-3)
