@@ -95,3 +95,30 @@ def test_a_flat_bottom_below_the_silhouettes_contact_changes_no_view():
     above = _cut_ellipsoid_masks(poses, centre, SEMI_AXES, centre[2] - 0.6 * SEMI_AXES[2])
     changed = [int((above[name] != whole[name]).sum()) for name in poses]
     assert max(changed) > 100, changed
+
+
+def test_the_doubt_weighs_the_planes_against_the_fits():
+    """Held: confirmed by the planes, their figure; refuted, the whole extrapolation; in between, the
+    larger of 1.5 x the crossing and the fits' disagreement (synthetic heights, one unseen patch)."""
+    from host.hull_underside import UndersideClosure, _silhouette_doubt
+
+    bottom = np.zeros((8, 8))
+    unseen = np.zeros((8, 8), bool)
+    unseen[2:6, 2:6] = True
+    fitted = np.column_stack([np.zeros(50), np.zeros(50), np.linspace(0.010, 0.030, 50)])
+
+    def doubt(closure_height: float, fits_doubt: float, rms: float) -> UndersideClosure:
+        report = UndersideClosure(True, doubt_m=fits_doubt, fit_rms_m=rms)
+        _silhouette_doubt(report, fitted, bottom, np.where(unseen, closure_height, np.nan), unseen)
+        return report
+
+    short = doubt(0.0007, 0.0004, 0.0003)  # 0.7 mm short of the planes: too shallow
+    assert short.overreach_m == pytest.approx(-0.0007) and short.doubt_m == pytest.approx(0.00105)
+    assert "too shallow" in short.doubt_reason and short.fits_doubt_m == pytest.approx(0.0004)
+    assert doubt(0.0007, 0.002, 0.0003).doubt_m == pytest.approx(0.002)  # the fits' larger: theirs
+    met = doubt(0.0001, 0.002, 0.0003)  # meets the planes: the fits' 2 mm gives way
+    assert met.doubt_m == pytest.approx(0.00015) and "meets the silhouettes" in met.doubt_reason
+    refuted = doubt(-0.002, 0.0001, 0.0002)  # 2 mm across at 0.2 mm rms
+    assert "no ellipsoid's" in refuted.doubt_reason
+    assert refuted.below_fit_m == pytest.approx(0.0104, abs=0.2e-3)  # down from the fitted points' lowest
+    assert refuted.doubt_m == pytest.approx(refuted.below_fit_m)
