@@ -33,7 +33,10 @@ ellipsoid) is never carved. The fit refuses (the hull stays as it was, the repor
 seen points are left, the quadric is not an ellipsoid or fits badly. ``doubt_m`` compares the lowest
 closed point with those of two other fits, on the seen lower two thirds and on the lower half seen
 by more than 25 deg: how much the closed bottom depends on the choice of fit (host.turntable_checks
-flags a large one).
+flags a large one). Held above the table, the lowest silhouettes' tangent planes under the cap weigh
+in (host.hull_underside_evidence): a closure that meets them takes their figure as its doubt, one that
+crosses them far beyond its scatter is refuted and takes its whole extrapolation below the fitted
+points; ``doubt_reason`` says which.
 """
 
 from __future__ import annotations
