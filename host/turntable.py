@@ -114,6 +114,9 @@ class TurntableOptions:
     # (host.dense.field_volume; seed 0, exact masks: -0.60 % -> -0.47 %)
     tuber_field_volume: bool = True
     plant_voxel_m: float = 0.002
+    # posed tubers: the hull on the rig's commanded poses where they reproject the free model's tracks
+    # as well as its own poses do (host.tuber_poses; seed 3005: volume -0.76 % -> +0.01 %)
+    tuber_commanded_poses: bool = True
     refine_top: bool = True
     plant_tolerated_misses: int = 2  # flat leaves vanish from views that see them edge-on
     # the plant's width: its leaf tips placed by the silhouettes the hull carved them from, checked
@@ -258,6 +261,11 @@ def process_turntable_views(
     posed = _posed_or_prior(views, options)
     with _timed(times, "sfm"):
         sfm = _sparse_model(image_root, views, scene_masks, posed, options, quality, kind)
+        hull_poses = (
+            _tuber_hull_poses(sfm, views)
+            if kind == "tuber" and posed and options.tuber_commanded_poses
+            else None
+        )
     with _timed(times, "masks"):
         object_masks, mask_report, table = _masks_on_final_poses(views, scene_masks, sfm, kind, posed)
         quality += mask_report.problems
@@ -281,6 +289,8 @@ def process_turntable_views(
         hull = _dense_hull(images, masks_used, poses, sfm, floor, kind, posed, options)
     with _timed(times, "traits"):
         summary: dict[str, Any] = {"kind": kind, "views": len(views), "largest_gap_deg": gap}
+        if hull_poses is not None:
+            summary["hull_poses"] = hull_poses
         traits = _results(
             hull,
             sfm,
@@ -331,6 +341,25 @@ def process_turntable_views(
         **{k: v for k, v in traits.items() if isinstance(v, float)},
     )
     return summary
+
+
+def _tuber_hull_poses(sfm, views) -> dict:
+    """A posed tuber's poses and points for the masks, the hull and its checks: the commanded ones
+    where they explain the free model's tracks as well as its own (host.tuber_poses), in place on
+    ``sfm``; returns the summary of the choice."""
+    from host.tuber_poses import choose_hull_poses, model_observations
+
+    commanded = {v.name: turntable_cam_from_table(v.cam_from_world_at_zero, v.angle_deg) for v in views}
+    choice = choose_hull_poses(
+        model_observations(sfm.reconstruction),
+        sfm.cam_from_world,
+        commanded,
+        sfm.intrinsics.matrix,
+        sfm.points,
+    )
+    sfm.cam_from_world, sfm.points = choice.poses, choice.points
+    log.info("tuber hull poses", step="sfm", **{k: v for k, v in choice.summary().items() if v is not None})
+    return choice.summary()
 
 
 def _masks_on_final_poses(views, scene_masks, sfm, kind: str, posed: bool):
@@ -501,6 +530,7 @@ def _tuber_results(hull, sfm, masks, poses, options, products: Path, summary: di
     volume = field_volume(hull.grid) if options.tuber_field_volume else None
     traits = tuber_traits(hull.vertices, hull.faces, volume=volume)
     summary["underside"] = check_underside(hull, sfm.points, traits, options, quality)
+    summary["underside_closure"] = hull.notes.get("underside_closure")
     summary["underside_support"] = check_underside_support(hull, summary["underside"], options, quality)
     summary["top_support"] = check_top_support(hull, sfm.points, options, quality)
     _write_mesh(products / "tuber_mesh.ply", hull.vertices, hull.faces, hull.colors)

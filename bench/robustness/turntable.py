@@ -105,10 +105,29 @@ def _tuber_rows(seed: int, out: Path, views: int, scale: float) -> list[dict]:
             True,
         )
     ]
+    rows[0]["figures"] = _tuber_figures(summary)
     measured = traits.get("axis_lengths_m") or [None] * 3
     for index, (value, true) in enumerate(zip(measured, truth["axis_lengths_m"], strict=True)):
         rows.append(_row(seed, f"tuber axis {index}", value, true, GOALS["axis_m"], flagged, reason))
     return rows
+
+
+def _tuber_figures(summary: dict | None) -> dict:
+    """What the tuber's checks read (to see them on good and wrong results alike): the hull's poses,
+    its silhouettes against the masks, the underside closure's two fits."""
+    if summary is None:
+        return {}
+    closure = summary.get("underside_closure") or {}
+    poses = summary.get("hull_poses") or {}
+    return {
+        "hull_poses": poses.get("source"),
+        "worst_view_bias_px": poses.get("worst_view_bias_px"),
+        "silhouette_iou_min": (summary.get("silhouettes") or {}).get("iou_min"),
+        "silhouette_iou_median": (summary.get("silhouettes") or {}).get("iou_median"),
+        "closure_resting": closure.get("resting"),
+        "closure_doubt_mm": None if closure.get("doubt_m") is None else round(closure["doubt_m"] * 1e3, 2),
+        "closure_depth_mm": None if closure.get("depth_m") is None else round(closure["depth_m"] * 1e3, 2),
+    }
 
 
 def _plant_rows(seed: int, out: Path, views: int, scale: float) -> list[dict]:
