@@ -64,6 +64,7 @@ from host.sfm import (
 )
 from host.traits import clean_cloud, plant_traits, plot_three_sides, tuber_traits, write_traits
 from host.turntable_checks import (
+    check_carved_silhouettes,
     check_outline_edges,
     check_outline_off_edge,
     check_silhouettes,
@@ -136,6 +137,9 @@ class TurntableOptions:
     pot_voxel_m: float = 0.002
     max_filtered_share: float = 0.10  # plant cloud: more removed as outliers than this, flagged
     min_silhouette_iou_tuber: float = 0.93
+    # tuber: the band of each view's mask the other views carved away, median view (host.turntable_checks.
+    # check_carved_silhouettes; consistent masks 0.000-0.011 px, seed 3256's cut soil patches 0.81 px)
+    max_carved_band_px: float = 0.2
     max_underside_gap_m: float = 0.006  # tuber: hull bottom below the lowest sparse point
     max_underside_gap_rel: float = 0.15  # ... or this share of its thickness, whichever is larger
     # resting tuber: an axis that the unsupported underside (the uncarved lip under its belly) may
@@ -533,6 +537,9 @@ def _tuber_results(hull, sfm, masks, poses, options, products: Path, summary: di
     summary["underside_closure"] = hull.notes.get("underside_closure")
     summary["underside_support"] = check_underside_support(hull, summary["underside"], options, quality)
     summary["top_support"] = check_top_support(hull, sfm.points, options, quality)
+    summary["carved_silhouettes"] = check_carved_silhouettes(
+        hull, masks, poses, sfm.intrinsics.matrix, options, quality
+    )
     _write_mesh(products / "tuber_mesh.ply", hull.vertices, hull.faces, hull.colors)
     return traits, hull.vertices, hull.colors
 

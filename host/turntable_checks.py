@@ -12,7 +12,9 @@ fails (the result is then ``trustworthy: false``) and returns its figures for th
   alone, lies on the image's edge (a shaded underside of the table's colour cut away leaves the true
   edge outside the mask and the hull too small);
 - outline off edge: whether the outline the hull was carved from lies on flat colour with a strong
-  edge a few pixels inside it (table of a skin patch's colour let in: the hull too wide there).
+  edge a few pixels inside it (table of a skin patch's colour let in: the hull too wide there);
+- carved silhouettes (compact objects): how wide a band of each view's mask the other views carved
+  away (masks that disagree: a soil patch or a shaded side cut from some views only).
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ from host.traits import principal_extents, solid_moments
 from host.turntable_masks import outline_edge_offset, silhouette_agreement
 
 __all__ = [
+    "carved_band_px",
+    "check_carved_silhouettes",
     "check_outline_edges",
     "check_outline_off_edge",
     "check_silhouettes",
@@ -57,6 +61,70 @@ def check_silhouettes(hull, masks, poses, intrinsics, kind: str, options, qualit
         "iou_median": round(float(np.median(values)), 4),
         "worst": worst,
     }
+
+
+def mesh_silhouette(vertices: np.ndarray, faces: np.ndarray, pose, matrix, shape) -> np.ndarray:
+    """The pixels whose centres the mesh's triangles cover in one view, each triangle filled on its
+    own (filled together, overlapping ones would cancel) with 1/16 px precision: the outline a mask
+    is compared with to a fraction of a pixel. Only the triangles facing the camera: every ray into
+    a closed mesh enters through one."""
+    import cv2
+
+    cam = vertices @ np.asarray(pose)[:3, :3].T + np.asarray(pose)[:3, 3]
+    drawn = np.zeros(shape, np.uint8)
+    if np.any(cam[:, 2] <= 1e-6):
+        return drawn > 0
+    uv = cam[:, :2] / cam[:, 2:3] * np.diag(matrix)[:2] + matrix[:2, 2]
+    corners = uv[faces]
+    # facing the camera: the outward normal (the winding that gives the mesh a positive volume)
+    # against the ray to the triangle
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    normals = np.cross(b - a, c - a)
+    outward = 1.0 if np.einsum("ij,ij->i", a, normals).sum() >= 0 else -1.0
+    centre = -np.asarray(pose)[:3, :3].T @ np.asarray(pose)[:3, 3]
+    facing = outward * np.einsum("ij,ij->i", a - centre, normals) < 0
+    for triangle in np.round(corners[facing] * 16).astype(np.int32):
+        cv2.fillConvexPoly(drawn, triangle, 1, lineType=cv2.LINE_8, shift=4)
+    return drawn > 0
+
+
+def carved_band_px(vertices, faces, masks: dict, poses: dict, matrix) -> dict[str, float]:
+    """Per view, the mean width in pixels of the band of its mask outside the hull's silhouette:
+    what the other views carved away from it (the area over the outline's length). Masks and poses
+    that agree leave a fraction of a pixel (the voxel's rounding); a view whose mask holds a side
+    that others cut off (a soil patch of the table's colour on the outline) leaves a band."""
+    import cv2
+
+    bands = {}
+    for name, mask in masks.items():
+        if name not in poses or not mask.any():
+            continue
+        drawn = mesh_silhouette(vertices, faces, poses[name], matrix, mask.shape)
+        contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        length = sum(cv2.arcLength(c, True) for c in contours)
+        bands[name] = float((mask & ~drawn).sum()) / max(length, 1.0)
+    return bands
+
+
+def check_carved_silhouettes(hull, masks: dict, poses: dict, matrix, options, quality: list[str]) -> dict:
+    """A compact object's masks against each other through its hull: the band of each view's mask the
+    other views carved away (``carved_band_px``), flagged when the median view's is wider than
+    ``options.max_carved_band_px``. Masks that agree leave none (seeds 0, 3005 and the demo: median
+    0.000 px, max 0.011), while soil patches and a shaded side cut from some views only left 0.81 px
+    (median; max 1.15) on seed 3256, volume -13 %, which no other check flagged once its poses were
+    right: the hull is the intersection, so whatever one view cuts, every other view shows."""
+    bands = carved_band_px(hull.vertices, hull.faces, masks, poses, matrix)
+    if not bands:
+        return {}
+    values = np.array(list(bands.values()))
+    median, worst = float(np.median(values)), max(bands, key=bands.get)
+    if median > options.max_carved_band_px:
+        quality.append(
+            f"silhouettes: the other views carved a band of {median:.2f} px (median view; {bands[worst]:.2f} "
+            f"in {worst}) off each view's mask (> {options.max_carved_band_px:.2f} px): the masks disagree "
+            f"between views (parts of the object cut from some of them), the hull misses what any one cut"
+        )
+    return {"median_px": round(median, 4), "max_px": round(float(values.max()), 4), "worst": worst}
 
 
 def points_on_hull(vertices: np.ndarray, sparse_points: np.ndarray, within_m: float = 0.003) -> np.ndarray:

@@ -38,6 +38,10 @@ def test_tuber_traits_match_the_simulated_truth(tuber_result):
     assert traits["surface_area_m2"] == pytest.approx(truth["surface_area_m2"], rel=0.05)
     assert 0.9 < traits["convexity"] <= 1.0
     assert summary["quality"] == [] and summary["trustworthy"]
+    # the hull on the commanded poses (host.tuber_poses): they explain the tracks as the free ones do
+    poses = summary["hull_poses"]
+    assert poses["source"] == "commanded", poses["reason"]
+    assert poses["commanded_track_rms_px"] < 1.1 * poses["free_track_rms_px"] + 0.05
 
 
 def test_tuber_products_are_written(tuber_result):
