@@ -178,8 +178,7 @@ def _check_closure(closure: dict, options, quality: list[str]) -> None:
     seeds: cones of 4-15.5 mm closed within 0.1-0.8 mm of thickness, since the fit leaves out the
     cone's grazing facets), or, held above the table, when a second fit (the seen lower two thirds)
     puts its lowest point elsewhere (a resting object's lowest point is the table's, and
-    check_underside_support bounds what its closed lip may still add; there the same disagreement says
-    its lower sides are no one smooth surface, so its volume is flagged)."""
+    check_underside_support bounds what its closed lip may still add)."""
     depth, doubt = closure["depth_m"], closure.get("doubt_m")
     resting = bool(closure.get("resting"))
     where = (
@@ -200,15 +199,11 @@ def _check_closure(closure: dict, options, quality: list[str]) -> None:
             f"underside: {where}, which depends on the fit ({shown} between two fits, > "
             f"{options.max_underside_closure_doubt_m * 1e3:.1f} mm): its thickness is uncertain"
         )
-    elif resting and doubt is not None and doubt > options.max_underside_closure_doubt_m:
-        # resting, the table fixes the lowest point, but fits of the seen lower half and two thirds that
-        # disagree say the lower sides are no one smooth surface: masks cut in there (a shaded side of
-        # the table's colour; fresh seed 3256: doubt 3.9 mm at volume -14 %, good resting tubers 0.3-0.6)
-        quality.append(
-            f"underside: {where}; its seen lower part fits no one ellipsoid ({doubt * 1e3:.1f} mm between "
-            f"two fits, > {options.max_underside_closure_doubt_m * 1e3:.1f} mm): the masks may cut into its "
-            f"lower sides, its volume is uncertain"
-        )
+    # resting, the table fixes the lowest point and the two fits' disagreement says nothing on its own:
+    # on the commanded poses good resting tubers read 1.2-3.5 mm (tuning seeds 3240 3.48 mm at -0.07 %,
+    # 3249 1.62 at +0.10 %, 3242 1.22 at -1.14 %) and seed 3256, masks cut into its lower sides at
+    # -13 %, 0.0 (its closure removed nothing); masks that cut into a side are what
+    # check_carved_silhouettes sees
 
 
 def check_top_support(hull, sparse_points, options, quality: list[str]) -> dict:

@@ -85,8 +85,11 @@ def _closure_quality(doubt_m: float, resting: bool) -> list[str]:
     return quality
 
 
-def test_a_resting_tuber_whose_lower_sides_fit_no_one_ellipsoid_is_flagged():
-    # fresh seed 3256: masks cut into the shaded lower sides, volume -14 %, the two fits 3.9 mm apart
-    assert any("lower sides" in line for line in _closure_quality(0.0039, resting=True))
-    # good resting tubers (seeds 0, 3005): 0.3-0.6 mm
+def test_the_closure_fits_disagreeing_flag_a_held_tuber_not_a_resting_one():
+    # held above the table the second fit moves the unseen bottom itself: its thickness is uncertain
+    assert any("thickness is uncertain" in line for line in _closure_quality(0.0015, resting=False))
+    # resting, the table fixes the lowest point: good resting tubers read 1.2-3.5 mm on the commanded
+    # poses (3240: 3.48 mm at -0.07 %) and 3256, cut into, 0.0: the disagreement is no evidence there
+    # (masks cut into a side are host.turntable_checks.check_carved_silhouettes's)
+    assert _closure_quality(0.0035, resting=True) == []
     assert _closure_quality(0.00058, resting=True) == []
