@@ -194,11 +194,14 @@ def _check_closure(closure: dict, options, quality: list[str]) -> None:
             f"than any closure was checked on): an extrapolation, its thickness is uncertain"
         )
     elif not resting and (doubt is None or doubt > options.max_underside_closure_doubt_m):
-        shown = "no second fit" if doubt is None else f"{doubt * 1e3:.1f} mm"
-        quality.append(
-            f"underside: {where}, which depends on the fit ({shown} between two fits, > "
-            f"{options.max_underside_closure_doubt_m * 1e3:.1f} mm): its thickness is uncertain"
-        )
+        limit = f"> {options.max_underside_closure_doubt_m * 1e3:.1f} mm"
+        if doubt is None:
+            shown = f"no second fit, {limit}"
+        elif closure.get("doubt_reason"):  # the silhouettes under the cap set the doubt, not the fits
+            shown = f"{doubt * 1e3:.1f} mm of doubt, {limit}: {closure['doubt_reason']}"
+        else:
+            shown = f"{doubt * 1e3:.1f} mm between two fits, {limit}"
+        quality.append(f"underside: {where}, which depends on the fit ({shown}): its thickness is uncertain")
     # resting, the table fixes the lowest point and the two fits' disagreement says nothing on its own:
     # on the commanded poses good resting tubers read 1.2-3.5 mm (tuning seeds 3240 3.48 mm at -0.07 %,
     # 3249 1.62 at +0.10 %, 3242 1.22 at -1.14 %) and seed 3256, masks cut into its lower sides at

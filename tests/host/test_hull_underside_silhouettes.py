@@ -122,3 +122,19 @@ def test_the_doubt_weighs_the_planes_against_the_fits():
     assert "no ellipsoid's" in refuted.doubt_reason
     assert refuted.below_fit_m == pytest.approx(0.0104, abs=0.2e-3)  # down from the fitted points' lowest
     assert refuted.doubt_m == pytest.approx(refuted.below_fit_m)
+
+
+def test_the_held_flag_names_what_set_its_doubt():
+    from host.turntable import TurntableOptions
+    from host.turntable_checks import _check_closure
+
+    held = {"depth_m": 0.003, "doubt_m": 0.002, "resting": False}
+    by_fits, by_planes = [], []
+    _check_closure(held, TurntableOptions(), by_fits)
+    _check_closure(
+        {**held, "doubt_reason": "the closed bottom meets the silhouettes' planes"},
+        TurntableOptions(),
+        by_planes,
+    )
+    assert "between two fits" in by_fits[0] and "silhouettes' planes" not in by_fits[0]
+    assert "silhouettes' planes" in by_planes[0] and "between two fits" not in by_planes[0]
