@@ -70,7 +70,11 @@ def fit_table(sfm, views, scene_masks) -> TableTop | None:
     """Pose-less runs: the table top found by its far edge on the current rig, then fitted together
     with the rig to the table's outline and the edge between its lit top and its side (the median
     of the views: what turns with the table averages away, the round table stays); the fitted rig
-    becomes every view's pose. None (rig kept) when no table edge is found."""
+    becomes every view's pose. None (rig kept) when no table edge is found. The sparse points that
+    judge and start the fits (a fit with many points below it took the pot's rim) are those the
+    light box does not refute: wrong matches lie anywhere, below the table too, where they would
+    refuse the true table for the points under it and start the lower fits beneath it (the pot's rim
+    taken for the table on seed 3068 still has 32 % of the points the light box leaves below it)."""
     angles = {v.name: v.angle_deg for v in views if v.name in sfm.cam_from_world and v.name in scene_masks}
     poses = {n: sfm.cam_from_world[n] for n in angles}
     matrix = sfm.intrinsics.matrix
@@ -79,26 +83,27 @@ def fit_table(sfm, views, scene_masks) -> TableTop | None:
     ).astype(np.uint8)
     edges = cv2.Canny(cv2.GaussianBlur(grey, (0, 0), 1.0), 10, 30) > 0
     static = static_region({n: scene_masks[n] for n in angles})
+    points = sfm.points[~_refuted(sfm, views, scene_masks)]
     start = find_table(scene_masks, poses, matrix, posed=False)
     if start is None:
-        fit = _table_without_far_edge(sfm, static, matrix, edges)
+        fit = _table_without_far_edge(points, sfm.turntable_rig, static, matrix, edges)
         if fit is None:
             log.info("pose-less table not found by its far edge nor under the object; rig kept")
             return None
-        below = _share_below(sfm.points, fit, sfm.turntable_rig)
+        below = _share_below(points, fit, sfm.turntable_rig)
         _set_rig(sfm, fit.rig, angles)
         summary = {**fit.summary(), "points_below_share": round(below, 4), "start": "under the object"}
         unit = sfm.turntable_rig.distance / TYPICAL_CAMERA_DISTANCE_M
         return TableTop(fit.z, fit.radius, unit, bounds=True, margin=0.012, fit_summary=summary)
     fit = fit_table_with_rig(static, sfm.turntable_rig, matrix, start.z, start.radius, edges=edges)
-    below = _share_below(sfm.points, fit, sfm.turntable_rig)
+    below = _share_below(points, fit, sfm.turntable_rig)
     if below > MAX_POINTS_BELOW_TABLE or fit.degenerate:
         # a pot centred on the axis has a rim that turns into itself like the table: the fit took
         # it (seeds 3007, 3010: "table" 59 mm wide at the rim's height, half the points below it).
         # Again from below the object's lowest points, as wide as the static region there
-        retry = _fit_lower_table(sfm, static, matrix, edges)
+        retry = _fit_lower_table(points, sfm.turntable_rig, static, matrix, edges)
         usable = retry is not None and retry.degenerate is None
-        retry_below = _share_below(sfm.points, retry, sfm.turntable_rig) if usable else 1.0
+        retry_below = _share_below(points, retry, sfm.turntable_rig) if usable else 1.0
         log.info("table fit above the object's points; refitted lower", below=below, retry_below=retry_below)
         if usable and (retry_below < below or fit.degenerate):
             fit, below = retry, retry_below
@@ -107,7 +112,7 @@ def fit_table(sfm, views, scene_masks) -> TableTop | None:
         return None
     _set_rig(sfm, fit.rig, angles)
     # the fit holds the table's height to a few millimetres: it bounds the object with a margin
-    summary = {**fit.summary(), "points_below_share": round(below, 4)}
+    summary = {**fit.summary(), "points_below_share": round(below, 4), "points_judged": len(points)}
     return TableTop(fit.z, fit.radius, start.unit, bounds=True, margin=0.012, fit_summary=summary)
 
 
@@ -125,17 +130,17 @@ def _share_below(points: np.ndarray, fit, old_rig) -> float:
     return float(np.mean(p[near, 2] < fit.z - 0.01 * fit.rig.distance))
 
 
-def _table_without_far_edge(sfm, static: np.ndarray, matrix: np.ndarray, edges):
+def _table_without_far_edge(points: np.ndarray, rig, static: np.ndarray, matrix: np.ndarray, edges):
     """The table when no circle runs along its far edge (varied seeds 3005, 3006, 3009: refused for
     "no pot" in the unclipped hull): fitted from starts under the object's lowest sparse points
     (``_fit_lower_table``), kept only when its outline supports it as the table check asks
     (``MIN_TABLE_SUPPORT``) with few points below it; None otherwise."""
     from host.turntable import MAX_TABLE_RMS_PX, MIN_TABLE_SUPPORT
 
-    fit = _fit_lower_table(sfm, static, matrix, edges)
+    fit = _fit_lower_table(points, rig, static, matrix, edges)
     if fit is None:
         return None
-    below = _share_below(sfm.points, fit, sfm.turntable_rig)
+    below = _share_below(points, fit, rig)
     good = (
         fit.degenerate is None
         and fit.support >= MIN_TABLE_SUPPORT
@@ -146,14 +151,17 @@ def _table_without_far_edge(sfm, static: np.ndarray, matrix: np.ndarray, edges):
     return fit if good else None
 
 
-def _fit_lower_table(sfm, static: np.ndarray, matrix: np.ndarray, edges):
-    """The table fitted again from starts at and below the object's lowest sparse points (the
-    table's own top has few), its radius the half-width of the static region's widest row (at the
-    camera's distance); of the fits with few points below, the best supported. None without points."""
-    if len(sfm.points) < 10:
+def _fit_lower_table(points: np.ndarray, rig, static: np.ndarray, matrix: np.ndarray, edges):
+    """The table fitted again from starts at and below the object's lowest sparse points (``points``
+    in the frame of ``rig``; the table's own top has few), its radius the half-width of the static
+    region's widest row (at the camera's distance); of the fits with few points below, the one whose
+    circles lie closest to the outline and edges (the fit's own cost). The share of circle points
+    within 2 px rewards a loose fit: on fresh seed 3081 a rig turned 3.8 deg reached 92 % at 1.10 px
+    rms (cost 1.79 px^2; scale -2.37 %) against the true table's 86 % at 0.55 px (1.48 px^2; +0.08 %).
+    None without points."""
+    if len(points) < 10:
         return None
-    rig = sfm.turntable_rig
-    lowest = float(np.percentile(sfm.points[:, 2], 2))
+    lowest = float(np.percentile(points[:, 2], 2))
     radius = 0.5 * float(static.sum(axis=1).max()) * rig.distance / float(matrix[0, 0])
     fits = [
         fit_table_with_rig(static, rig, matrix, lowest - step * rig.distance, radius, edges=edges)
@@ -163,8 +171,8 @@ def _fit_lower_table(sfm, static: np.ndarray, matrix: np.ndarray, edges):
         fits,
         key=lambda fit: (
             fit.degenerate is not None,
-            _share_below(sfm.points, fit, rig) > MAX_POINTS_BELOW_TABLE,
-            -fit.support,
+            _share_below(points, fit, rig) > MAX_POINTS_BELOW_TABLE,
+            fit.cost,
         ),
     )
 
@@ -176,15 +184,21 @@ def _fit_lower_table(sfm, static: np.ndarray, matrix: np.ndarray, edges):
 MAX_POSELESS_REFUTED_SHARE = 0.7
 
 
+def _refuted(sfm, views, scene_masks) -> np.ndarray:
+    """Per sparse point, whether the light box refutes it on the current poses (refuted_points)."""
+    poses = {v.name: sfm.cam_from_world[v.name] for v in views if v.name in sfm.cam_from_world}
+    poses = {n: p for n, p in poses.items() if n in scene_masks}
+    images = {v.name: v.image for v in views}
+    backdrops = {n: light_box_pixels(images[n], scene_masks[n]) for n in poses}
+    return refuted_points(sfm.points, backdrops, poses, sfm.intrinsics.matrix)
+
+
 def drop_refuted_points(sfm, views, scene_masks) -> dict:
     """Pose-less runs, once the rig is final: the sparse points the images refute (on the empty light
     box in two or more views, host.turntable_masks.refuted_points: wrong matches that fitted their own
     two rays) leave the model, so they bound, seed and level nothing. Their count goes to the model's
     notes, and to its quality when they were most of the points. Returns the figures."""
-    poses = {v.name: sfm.cam_from_world[v.name] for v in views if v.name in sfm.cam_from_world}
-    images = {v.name: v.image for v in views}
-    backdrops = {n: light_box_pixels(images[n], scene_masks[n]) for n in poses}
-    refuted = refuted_points(sfm.points, backdrops, poses, sfm.intrinsics.matrix)
+    refuted = _refuted(sfm, views, scene_masks)
     total = len(refuted)
     share = float(refuted.mean()) if total else 0.0
     figures = {"refuted_points": int(refuted.sum()), "sparse_points": total, "refuted_share": round(share, 4)}
@@ -308,7 +322,10 @@ def _scale_from_pot_on_table(
     except ReconstructionError as error:
         log.info("pot not found in the hull; trying the rim on the static outline", problem=str(error))
         estimate, table_z, rim = _scale_from_rim(sfm, scene_masks, table, options, images, quality)
-        quality.append(f"scale/{error} (scale from the rim circle in the views instead)")
+        # the rim's own two figures (its diameter, its height above the fitted table) judge it as
+        # they judge the hull's pot (the spread), with its support in the views: the path is a note
+        estimate.details["path"] = f"the rim circle in the views ({error})"
+        sfm.notes.append(f"scale: from the pot's rim circle in the views; the hull showed no pot ({error})")
         return estimate, table_z, rim
     quality += [f"scale/{problem}" for problem in pot.problems]
     rim_height = pot.rim_z - table.z

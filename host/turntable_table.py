@@ -47,6 +47,7 @@ class TableFit:
     support: float
     axis_change_deg: float
     start_radius: float = math.nan  # the radius the fit started from
+    cost: float = math.nan  # the fit's own objective: mean squared capped distance (px^2)
 
     @property
     def degenerate(self) -> str | None:
@@ -69,6 +70,7 @@ class TableFit:
             "axis_change_deg": round(self.axis_change_deg, 3),
             "radius_over_distance": round(self.radius / self.rig.distance, 4),
             "height_over_distance": round(-self.z / self.rig.distance, 4),
+            "cost_px2": round(self.cost, 3),
         }
 
 
@@ -202,6 +204,7 @@ def fit_table_with_rig(
         len(found) / max(total, 1),
         change,
         float(radius),
+        float(np.mean(values**2)) if len(values) else cap_px**2,
     )
     log.info("table and rig fitted to the table's outline", degenerate=result.degenerate, **result.summary())
     return result

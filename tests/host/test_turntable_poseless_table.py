@@ -26,7 +26,8 @@ def _sfm(rig, rng) -> SimpleNamespace:
 def test_table_found_from_under_the_object_when_its_far_edge_is_not():
     region, edges = _drawn_table(pot=True)
     start = _rig(TRUE + np.radians([1.5, -1.0, 0.5]))
-    fit = _table_without_far_edge(_sfm(start, np.random.default_rng(3)), region, MATRIX, edges)
+    sfm = _sfm(start, np.random.default_rng(3))
+    fit = _table_without_far_edge(sfm.points, sfm.turntable_rig, region, MATRIX, edges)
     assert fit is not None
     axis_error = math.degrees(math.acos(np.clip(fit.rig.axis_in_camera @ _rig(TRUE).axis_in_camera, -1, 1)))
     assert axis_error < 0.3
@@ -38,5 +39,6 @@ def test_no_table_is_made_up_where_the_outline_shows_none():
     blank = np.zeros_like(region)
     blank[150:200, 300:340] = True  # a box, no round table anywhere
     start = _rig(TRUE)
-    fit = _table_without_far_edge(_sfm(start, np.random.default_rng(4)), blank, MATRIX, np.zeros_like(edges))
+    sfm = _sfm(start, np.random.default_rng(4))
+    fit = _table_without_far_edge(sfm.points, sfm.turntable_rig, blank, MATRIX, np.zeros_like(edges))
     assert fit is None

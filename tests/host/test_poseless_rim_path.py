@@ -1,0 +1,50 @@
+"""A pose-less scale from the pot's rim circle in the views (the hull showed no pot) is judged on its
+own evidence, as the hull's pot is: the path is a note; a rim its views do not support is flagged
+(and one whose diameter and height above the table disagree, by make_metric's spread check)."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import host.turntable_poseless as poseless
+from agent.errors import ReconstructionError
+from host.pot_rim import AnywhereRim
+from host.scale import ScaleEstimate, ScalePrior
+from host.turntable import TurntableOptions
+from host.turntable_masks import TableTop
+
+
+def _run(monkeypatch, spread: float):
+    """_scale_from_pot_on_table with a hull that shows no pot and a rim whose figures are given."""
+
+    def no_pot(_hull):
+        raise ReconstructionError("pot: only 2 round slices on one line at the bottom of the hull")
+
+    def rim(sfm, scene_masks, table, options, images, quality):
+        estimate = ScaleEstimate(1.25, spread, "pot_prior", 1, {"table_z_model": table.z})
+        return estimate, table.z, None
+
+    monkeypatch.setattr(poseless, "_pot_hull_unscaled", lambda *a, **k: None)
+    monkeypatch.setattr(poseless, "find_pot", no_pot)
+    monkeypatch.setattr(poseless, "_scale_from_rim", rim)
+    sfm = SimpleNamespace(notes=[])
+    options = TurntableOptions(scale_prior=ScalePrior(pot_diameter_m=0.12, pot_height_m=0.1))
+    quality: list[str] = []
+    estimate, _, _ = poseless._scale_from_pot_on_table(
+        sfm, {}, {}, TableTop(-0.3, 0.12, 1.0), options, quality
+    )
+    return estimate, quality, sfm.notes
+
+
+def test_the_rim_path_is_a_note_when_its_figures_agree(monkeypatch):
+    estimate, quality, notes = _run(monkeypatch, spread=0.003)  # 3069: 0.33 %, every view on the rim
+    assert quality == []
+    assert "rim circle in the views" in estimate.details["path"] and "2 round slices" in notes[0]
+
+
+def test_a_rim_most_views_do_not_carry_is_flagged():
+    weak = AnywhereRim((0.01, 0.0), -0.2, 0.048, 0.7, poseless.MIN_RIM_VIEWS_SUPPORTED - 0.2, 0.8)
+    problems = poseless._anywhere_problems(weak)
+    assert len(problems) == 1 and "40%" in problems[0] and "not clearly seen" in problems[0]
+    strong = AnywhereRim((0.01, 0.0), -0.2, 0.048, 0.96, 1.0, 0.23)
+    assert poseless._anywhere_problems(strong) == []
