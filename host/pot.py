@@ -43,6 +43,10 @@ MIN_CONFIDENCE = 0.6  # share of the wall on the frustum: below it the pot is no
 MAX_LINE_RMS = 0.015  # radius rms off the frustum line, relative to the rim radius (walls: 0.3-0.4 %)
 MIN_RIM_NARROWING = 0.5  # radius lost per height above a clear rim (cameras up to ~60 deg above it)
 MAX_FOOT_GAP_SLICES = 3  # the wall starts this many slices above the lowest one at most
+# a rim's lip: the hull may widen off the wall's line this many slices above it before the cone over
+# the opening, by this share of the wall's radius at most (wider: a leaf lying on the rim)
+LIP_SLICES = 3
+MAX_LIP_WIDENING = 0.1
 START_CANDIDATES = 8  # the wall is walked from each of the lowest round slices
 
 
@@ -222,6 +226,25 @@ def _rim_height(rows, wall: list[int], above: int, coeffs: np.ndarray, spacing: 
     return float(np.clip(z, top.z - spacing, nxt.z)), narrowing
 
 
+def _narrowing_past_lip(rows, above: int, coeffs: np.ndarray) -> float:
+    """How much faster than the wall widens the hull narrows past a lip: the widest of the first
+    ``LIP_SLICES`` slices above the wall (within ``MAX_LIP_WIDENING`` of its line) and the next two
+    measured after it. Posed seed 3094: the two slices above the wall 4 % wider than its line, then falling
+    3.5 faster than the wall widens; read from the first slice above the wall, the hull "narrowed
+    0.00" and its clear rim was flagged. 0 when nothing narrows there."""
+    window = [k for k in range(above, min(above + LIP_SLICES, len(rows))) if rows[k] is not None]
+    if not window:
+        return 0.0
+    peak = max(window, key=lambda k: rows[k].radius)
+    if rows[peak].radius > (1 + MAX_LIP_WIDENING) * np.polyval(coeffs, rows[peak].z):
+        return 0.0
+    beyond = [rows[k] for k in range(peak + 1, min(peak + 1 + LIP_SLICES, len(rows))) if rows[k] is not None]
+    if len(beyond) < 2:
+        return 0.0
+    nxt, after = beyond[:2]
+    return max(float(coeffs[0] - (after.radius - nxt.radius) / (after.z - nxt.z)), 0.0)
+
+
 def find_pot(hull: HullMesh) -> PotFit:
     """The pot at the bottom of ``hull`` (z up, the table below it). Raises ``ReconstructionError``
     when the bottom of the hull is no round, straight-sided wall; a wall whose figures fall short is
@@ -246,6 +269,8 @@ def find_pot(hull: HullMesh) -> PotFit:
     body = members[1:] if len(members) > 3 else members
     residual = np.array([w.radius - np.polyval(coeffs, w.z) for w in body])
     rim_z, drop = _rim_height(rows, wall, above, coeffs, spacing)
+    if drop < MIN_RIM_NARROWING:
+        drop = max(drop, _narrowing_past_lip(rows, above, coeffs))
     rim_radius = float(np.polyval(coeffs, rim_z))
     line_rms = float(np.sqrt(np.mean(residual**2))) / rim_radius
     roundness = float(np.mean([w.support for w in members]))
