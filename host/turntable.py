@@ -272,7 +272,8 @@ def process_turntable_views(
     quality += [f"sfm/{q}" for q in sfm.quality]
     save_sfm_products(sfm, products, "sparse")
     with _timed(times, "levelling"):
-        floor = level_or_flag(sfm.points, object_masks, sfm, options, quality, scene_masks if posed else None)
+        # pose-less: z = 0 is the table fitted to its outline, which the outline check measures again
+        floor = level_or_flag(sfm.points, object_masks, sfm, options, quality, scene_masks)
     # ring order matters to the photo-consistency pairs
     poses = {v.name: sfm.cam_from_world[v.name] for v in views if v.name in sfm.cam_from_world}
     masks_used = {n: object_masks[n] for n in poses}
