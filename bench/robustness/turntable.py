@@ -163,7 +163,9 @@ def _width_figures(summary: dict | None, truth: float) -> dict:
 
 # the pose-less rig from the matches (Cauchy loss, starts every 10 deg), its adjustment on the tracks
 # and the table fitted from under the object were worked out on 3005 and 3006 (SfM refused, no table):
-# those two are seen for the pose-less part
+# those two are seen for the pose-less part; of fresh 3064-3083, 3068/3081/3082 (misses) and 3069/3077
+# (false flags) were looked at while the lower table fits' ranking and the rim path's note were worked
+# out: the pose-less part reports on 3104-3123 (--only plant_poseless --seeds 3104-3123)
 def _poseless_rows(seed: int, out: Path, views: int, scale: float) -> list[dict]:
     run = write_simulated_run(
         out, "potted_plant", seed=seed, views=views, image_scale=PLANT_IMAGE_SCALE, varied=True,
