@@ -79,7 +79,13 @@ from host.turntable_plant_checks import (
     check_top_in_masks,
     check_wall_above_rim,
 )
-from host.turntable_poseless import drop_refuted_points, fit_table, make_metric, refine_rig
+from host.turntable_poseless import (
+    drop_refuted_points,
+    fit_table,
+    make_metric,
+    refine_rig,
+    scale_doubt_problems,
+)
 from host.turntable_sim import write_simulated_run
 from host.turntable_width import WidthOptions
 
@@ -314,6 +320,8 @@ def process_turntable_views(
                     hull.vertices, masks_used, poses, intrinsics.matrix, quality
                 )
     summary["traits"] = traits
+    if scale_summary is not None:  # pose-less: the scale's own doubt carried to the heights
+        quality += scale_doubt_problems(traits, scale_summary)
     summary["sfm"] = sfm.summary()
     if scale_summary is not None:
         summary["scale"] = scale_summary

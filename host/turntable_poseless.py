@@ -31,7 +31,7 @@ from host.turntable_masks import (
 )
 from host.turntable_table import fit_rim, fit_table_with_rig, static_region
 
-__all__ = ["drop_refuted_points", "fit_table", "make_metric", "refine_rig"]
+__all__ = ["drop_refuted_points", "fit_table", "make_metric", "refine_rig", "scale_doubt_problems"]
 
 log = structlog.get_logger()
 
@@ -483,3 +483,25 @@ def _scale_model(sfm, scale: float, table_z: float) -> None:
         scaled = pose.copy()
         scaled[:3, 3] = scale * (pose[:3, :3] @ shift + pose[:3, 3])
         sfm.cam_from_world[name] = scaled
+
+
+# the scale's spread (its two figures' disagreement) is how far it may be off, and a length that
+# many metres long may be off by its share: within the 2 % goal, a scale can still move a tall
+# plant's height past the heights' 3 mm (fresh seed 3110: spread 1.7 % on 0.30 m, scale +1.63 %,
+# height +3.7 mm; the other 19 fresh seeds 0.1-2.0 mm)
+MAX_SCALED_HEIGHT_DOUBT_M = 0.003
+
+
+def scale_doubt_problems(traits: dict, scale_summary: dict | None) -> list[str]:
+    """The plant's height times the scale's spread, flagged above ``MAX_SCALED_HEIGHT_DOUBT_M``."""
+    height = traits.get("height_above_turntable_m")
+    if not scale_summary or height is None:
+        return []
+    spread = float(scale_summary.get("relative_spread", 0.0))
+    doubt = abs(height) * spread
+    if doubt <= MAX_SCALED_HEIGHT_DOUBT_M:
+        return []
+    return [
+        f"scale: its spread {spread:.1%} leaves the plant's height {height * 1e3:.0f} mm uncertain by "
+        f"{doubt * 1e3:.1f} mm (> {MAX_SCALED_HEIGHT_DOUBT_M * 1e3:.0f} mm)"
+    ]

@@ -48,3 +48,14 @@ def test_a_rim_most_views_do_not_carry_is_flagged():
     assert len(problems) == 1 and "40%" in problems[0] and "not clearly seen" in problems[0]
     strong = AnywhereRim((0.01, 0.0), -0.2, 0.048, 0.96, 1.0, 0.23)
     assert poseless._anywhere_problems(strong) == []
+
+
+def test_a_scale_spread_that_moves_the_height_past_its_goal_is_flagged():
+    # fresh seed 3110: spread 1.7 % on a 0.33 m plant (height +3.7 mm); 3113: 0.73 % (+1.8 mm)
+    doubtful = poseless.scale_doubt_problems({"height_above_turntable_m": 0.33}, {"relative_spread": 0.017})
+    assert len(doubtful) == 1 and "5.6 mm" in doubtful[0] and "1.7%" in doubtful[0]
+    assert (
+        poseless.scale_doubt_problems({"height_above_turntable_m": 0.33}, {"relative_spread": 0.0073}) == []
+    )
+    assert poseless.scale_doubt_problems({"volume_m3": 1e-4}, {"relative_spread": 0.05}) == []  # a tuber
+    assert poseless.scale_doubt_problems({"height_above_turntable_m": 0.33}, None) == []  # posed
