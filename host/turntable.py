@@ -316,9 +316,10 @@ def process_turntable_views(
             )
             if posed:  # the table at z = 0 (pose-less: its own table fit, host.turntable_table)
                 summary["table_footprint"] = _check_table_footprint(hull, scene_masks, poses, sfm, quality)
-                summary["top_in_masks"] = check_top_in_masks(
-                    hull.vertices, masks_used, poses, intrinsics.matrix, quality
-                )
+            # pose-less too (fresh seed 3107: scale +0.01 %, the hull's top 15 mm low, trusted)
+            summary["top_in_masks"] = check_top_in_masks(
+                hull.vertices, masks_used, poses, intrinsics.matrix, quality
+            )
     summary["traits"] = traits
     if scale_summary is not None:  # pose-less: the scale's own doubt carried to the heights
         quality += scale_doubt_problems(traits, scale_summary)
