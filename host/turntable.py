@@ -77,9 +77,16 @@ from host.turntable_masks import learnt_object_masks
 from host.turntable_plant_checks import (
     check_sparse_outside_hull,
     check_table_in_hull,
+    check_top_in_masks,
     check_wall_above_rim,
 )
-from host.turntable_poseless import drop_refuted_points, fit_table, make_metric, refine_rig
+from host.turntable_poseless import (
+    drop_refuted_points,
+    fit_table,
+    make_metric,
+    refine_rig,
+    scale_doubt_problems,
+)
 from host.turntable_sim import write_simulated_run
 from host.turntable_top import TopOptions, plant_top
 from host.turntable_trait_trust import plant_scopes, trait_trust, width_rim_free
@@ -287,7 +294,8 @@ def process_turntable_views(
     quality += [f"sfm/{q}" for q in sfm.quality]
     save_sfm_products(sfm, products, "sparse")
     with _timed(times, "levelling"):
-        floor = level_or_flag(sfm.points, object_masks, sfm, options, quality, scene_masks if posed else None)
+        # pose-less: z = 0 is the table fitted to its outline, which the outline check measures again
+        floor = level_or_flag(sfm.points, object_masks, sfm, options, quality, scene_masks)
     # ring order matters to the photo-consistency pairs
     poses = {v.name: sfm.cam_from_world[v.name] for v in views if v.name in sfm.cam_from_world}
     masks_used = {n: object_masks[n] for n in poses}
@@ -327,7 +335,14 @@ def process_turntable_views(
             if posed:  # the table at z = 0 (pose-less: its own table fit, host.turntable_table)
                 summary["table_footprint"] = _check_table_footprint(hull, scene_masks, poses, sfm, quality)
                 summary |= plant_top(hull, masks_used, poses, intrinsics.matrix, options, traits, quality)
+            else:  # pose-less: the check only (fresh seed 3107: scale +0.01 %, the hull's top 15 mm low,
+                # trusted); restoring the top (plant_top) has been measured on posed runs only
+                summary["top_in_masks"] = check_top_in_masks(
+                    hull.vertices, masks_used, poses, intrinsics.matrix, quality
+                )
     summary["traits"] = traits
+    if scale_summary is not None:  # pose-less: the scale's own doubt carried to the heights
+        quality += scale_doubt_problems(traits, scale_summary)
     summary["sfm"] = sfm.summary()
     if scale_summary is not None:
         summary["scale"] = scale_summary
