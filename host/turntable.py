@@ -260,7 +260,10 @@ def process_turntable_run(run_dir: Path, options: TurntableOptions | None = None
 def process_turntable_views(
     image_root: Path, views: list[TurntableView], products: Path, options: TurntableOptions | None = None
 ) -> dict[str, Any]:
-    """The pipeline of the module doc on views already loaded; products are written to ``products``."""
+    """The pipeline of the module doc on views already loaded; products are written to ``products``.
+
+    Long on purpose: one straight pass over the stages, each a call into its own module; cut in two,
+    each half would take a dozen of the values the stages hand on."""
     options = options or TurntableOptions()
     products = Path(products)
     products.mkdir(parents=True, exist_ok=True)
