@@ -296,6 +296,10 @@ class Recorder:
         self._status_pub = session.declare_publisher(
             self.status_key, encoding=zenoh.Encoding.APPLICATION_JSON
         )
+        # every lane before the token: an agent that sees the token re-sends at once, and a frame that
+        # finds no subscriber yet is dropped by Zenoh and never acknowledged
+        for r in self.rigs:
+            self._open_lane(r)
         self._declare_token()
         self._threads = [
             threading.Thread(target=self._housekeeping_loop, name="recorder-housekeeping", daemon=True),
@@ -307,8 +311,6 @@ class Recorder:
             )
         for t in self._threads:
             t.start()
-        for r in self.rigs:
-            self._open_lane(r)
 
     def close(self) -> None:
         self._stop.set()
