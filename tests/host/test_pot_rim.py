@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
+from agent.drivers.sim.render import look_at
 from agent.errors import ReconstructionError
 from host.scale import ScalePrior, TurntableRig
 from host.sfm import turntable_cam_from_table
@@ -28,14 +29,7 @@ POT_CENTRE = np.array([0.011, -0.0145])  # 18.2 mm off the axis
 
 
 def _camera_at_zero() -> np.ndarray:
-    centre, target = np.array([0.0, -0.5, 0.0]), np.array([0.0, 0.0, -0.3])
-    forward = (target - centre) / np.linalg.norm(target - centre)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    rotation = np.vstack([right, np.cross(forward, right), forward])
-    pose = np.eye(4)
-    pose[:3, :3], pose[:3, 3] = rotation, -rotation @ centre
-    return pose
+    return look_at([0.0, -0.5, 0.0], [0.0, 0.0, -0.3])
 
 
 def _solid(pose, centre_xy, radius_top, radius_bottom, z_top, z_bottom) -> np.ndarray:

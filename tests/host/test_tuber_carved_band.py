@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
+from agent.drivers.sim.render import look_at
 from host.mesh import marching_cubes
 from host.sfm import turntable_cam_from_table
 from host.turntable_checks import carved_band_px, check_carved_silhouettes, mesh_silhouette
@@ -27,13 +28,7 @@ def _sphere_mesh(spacing: float = 0.001):
 
 
 def _poses(views: int = 8) -> dict:
-    centre, target = np.array([0.0, -0.30, 0.12]), np.array([0.0, 0.0, RADIUS])
-    forward = (target - centre) / np.linalg.norm(target - centre)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    rotation = np.stack([right, np.cross(forward, right), forward])
-    zero = np.eye(4)
-    zero[:3, :3], zero[:3, 3] = rotation, -rotation @ centre
+    zero = look_at([0.0, -0.30, 0.12], [0.0, 0.0, RADIUS])
     return {f"v{k}": turntable_cam_from_table(zero, 360.0 * k / views) for k in range(views)}
 
 

@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
+from agent.drivers.sim.render import look_at
 from host.sfm import turntable_cam_from_table
 from host.tuber_poses import TrackMargin, choose_hull_poses, triangulate, view_residuals
 
@@ -16,15 +17,7 @@ VIEWS = 24
 
 def _camera_at_zero() -> np.ndarray:
     """A camera 0.33 m from the table's axis, 0.15 m above it, looking at the tuber's middle."""
-    centre, target = np.array([0.0, -0.30, 0.15]), np.array([0.0, 0.0, 0.025])
-    forward = (target - centre) / np.linalg.norm(target - centre)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    rotation = np.stack([right, down, forward])
-    pose = np.eye(4)
-    pose[:3, :3], pose[:3, 3] = rotation, -rotation @ centre
-    return pose
+    return look_at([0.0, -0.30, 0.15], [0.0, 0.0, 0.025])
 
 
 def _ring(angle_offsets: dict[int, float] | None = None) -> dict[str, np.ndarray]:
