@@ -328,6 +328,7 @@ def process_turntable_views(
         if hasattr(mask_report, "snapped_px"):  # tubers (_snap_tuber_outlines)
             summary["masks"]["snapped_px"] = mask_report.snapped_px
             summary["masks"]["peeled_px"] = mask_report.peeled_px
+            summary["masks"]["bites"] = getattr(mask_report, "bites", None)
         summary["silhouettes"] = check_silhouettes(
             hull, masks_used, poses, intrinsics, kind, options, quality
         )
@@ -660,6 +661,13 @@ def _object_masks(views, scene_masks, sfm, kind: str, posed: bool, table=None):
         raise ReconstructionError(f"turntable/masks: {error}") from None
     if kind == "tuber":
         _snap_tuber_outlines(views, masks, scene_masks, report, (sfm.points, poses, sfm.intrinsics.matrix))
+        if posed:  # bites the other views refute (host.tuber_bites; the posed frame's table at z = 0)
+            from host.tuber_bites import mend_bitten_masks
+
+            images = {v.name: v.image for v in views}
+            report.bites = mend_bitten_masks(
+                images, masks, scene_masks, poses, sfm.intrinsics.matrix, sfm.points
+            )
     return masks, report
 
 
