@@ -36,7 +36,10 @@ by more than 25 deg: how much the closed bottom depends on the choice of fit (ho
 flags a large one). Held above the table, the lowest silhouettes' tangent planes under the cap weigh
 in (host.hull_underside_evidence): a closure that meets them takes their figure as its doubt, one that
 crosses them far beyond its scatter is refuted and takes its whole extrapolation below the fitted
-points; ``doubt_reason`` says which.
+points; ``doubt_reason`` says which. A held closure that stops short of every one of those planes is
+lowered to meet them (the object touches each), and so are the fits its doubt compares it with. Held,
+what hangs under the bottom narrower than a 2 mm ball (the pin's stub, before the fit; the cone's ridges
+next to the unseen columns, after the carve) is lifted (host.hull_underside_spikes).
 """
 
 from __future__ import annotations
@@ -51,13 +54,14 @@ from scipy.ndimage import gaussian_filter
 
 from host.dense import HullGrid, HullMesh
 from host.hull_underside_evidence import (
-    CONFIRMED_OVERREACH_M,
     ERROR_PER_OVERREACH,
     OVERREACH_PER_RMS,
     extrapolation_below_seen,
     overreach_refutes,
     silhouette_overreach,
+    touch_silhouettes,
 )
+from host.hull_underside_spikes import spike_lift
 from host.mesh import marching_cubes
 from host.sfm import camera_centre
 
@@ -95,6 +99,9 @@ class UndersideClosure:
     fits_doubt_m: float = 0.0  # held: the fits' disagreement alone (doubt_m also weighs the silhouettes)
     below_fit_m: float = 0.0  # held: the closed bottom below the lowest point the ellipsoid was fitted to
     doubt_reason: str = ""  # what the doubt stands for when it is not the fits' disagreement
+    touch_shift_m: float = 0.0  # held: how far the closure was lowered to touch the silhouettes' planes
+    spike_lift_m: float = 0.0  # held: the deepest stub or ridge lifted under the closed bottom
+    spike_columns: int = 0
 
     def summary(self) -> dict:
         out = {
@@ -114,6 +121,9 @@ class UndersideClosure:
                 overreach_m=round(self.overreach_m, 6),
                 below_fit_m=round(self.below_fit_m, 6),
                 fits_doubt_m=fits,
+                touch_shift_m=round(self.touch_shift_m, 6),
+                spike_lift_m=round(self.spike_lift_m, 6),
+                spike_columns=self.spike_columns,
             )
         if self.doubt_reason:
             out["doubt_reason"] = self.doubt_reason
@@ -226,6 +236,18 @@ def close_unseen_underside(
         if not close_resting:
             report.reason = "the object rests on the table, whose top closes its bottom"
             return hull, report
+    if not report.resting and _lift_spikes(
+        field := hull.grid.field.copy(), grid.origin, grid.spacing, report
+    ):
+        # held: the pin's stub off the bottom before anything is fitted to it or judged by it
+        hull = HullMesh(
+            *marching_cubes(field, grid.origin, grid.spacing),
+            None,
+            HullGrid(grid.origin, grid.spacing, field),
+        )
+        grid = hull.grid
+        unseen, bottom, gx, gy = _unseen_bottom(grid, centres, margin_deg, smooth_voxels)
+        report.unseen_columns = int(unseen.sum())
     if not unseen.any():
         report.reason = "every part of the bottom is seen"
         return hull, report
@@ -253,33 +275,38 @@ def close_unseen_underside(
         ellipsoid = Ellipsoid(ellipsoid.centre - [0.0, 0.0, ellipsoid.lowest_z() - floor_z], ellipsoid.shape)
     closure = np.full(bottom.shape, np.nan)
     closure[unseen] = ellipsoid.lower_z(gx[unseen], gy[unseen])
-    report.doubt_m = _fits_doubt(hull.vertices, seen, best, bottom, closure, unseen, gx, gy)
+    held = not report.resting
+    if held:  # the object touches every lowest silhouette's tangent plane (host.hull_underside_evidence)
+        closure, report.touch_shift_m = touch_silhouettes(closure, bottom, unseen)
+    report.doubt_m = _fits_doubt(hull.vertices, seen, best, bottom, closure, unseen, gx, gy, held)
     if not report.resting:  # a resting object's lowest point is the table's
         _silhouette_doubt(report, hull.vertices[lower], bottom, closure, unseen)
     return _carve(hull, bottom, closure, unseen, report)
 
 
-def _fits_doubt(vertices, seen, best, bottom, closure, unseen, gx, gy) -> float:
-    """The closure's lowest point against those of the two other fits (module doc)."""
-    doubt = _closure_doubt(
-        vertices[seen & (best > math.sin(math.radians(FIT_MARGIN_DEG)))], bottom, closure, unseen, gx, gy
-    )
+def _fits_doubt(vertices, seen, best, bottom, closure, unseen, gx, gy, touch: bool) -> float:
+    """The closure's lowest point against those of the two other fits (module doc); ``touch``: each
+    moved down to the silhouettes' planes first, as the closure was."""
+    fitted = vertices[seen & (best > math.sin(math.radians(FIT_MARGIN_DEG)))]
+    doubt = _closure_doubt(fitted, bottom, closure, unseen, gx, gy, touch)
     squarely = seen & (best > math.sin(math.radians(DOUBT_MARGIN_DEG)))
     squarely &= vertices[:, 2] < np.median(vertices[seen, 2])
-    return max(doubt, _refit_doubt(vertices[squarely], bottom, closure, unseen, gx, gy))
+    return max(doubt, _refit_doubt(vertices[squarely], bottom, closure, unseen, gx, gy, touch))
 
 
 def _silhouette_doubt(report: UndersideClosure, fitted: np.ndarray, bottom, closure, unseen) -> None:
     """Held above the table, the doubt by the lowest silhouettes' tangent planes under the cap
     (host.hull_underside_evidence): a closing ellipsoid that crosses them by far more than its scatter
     on the seen skin is refuted, and the bottom may lie anywhere between the ellipsoid's and the lowest
-    fitted point; one that touches them is confirmed, and the fits' disagreement (which moves only the
-    fits that do not touch them) gives way to the planes' own figure; in between, the larger counts."""
+    fitted point; otherwise the larger of the planes' figure and the fits' disagreement, each fit
+    lowered to the planes as the closure was (before, fits that stopped short of them disagreed by
+    their shortfall: held tuning seeds 3402 / 3436, 1.30 / 1.79 mm untouched, 0.63 / 0.64 touched)."""
     report.fits_doubt_m = report.doubt_m
     report.overreach_m = silhouette_overreach(closure, bottom, unseen)
     lifted = np.where(np.isfinite(closure), np.maximum(closure, bottom), bottom)
     report.below_fit_m = extrapolation_below_seen(float(np.nanmin(lifted[unseen])), fitted[:, 2])
     crossing, by_planes = f"{report.overreach_m * 1e3:+.2f} mm", ERROR_PER_OVERREACH * abs(report.overreach_m)
+    lowered = f", lowered {report.touch_shift_m * 1e3:.2f} mm to meet them" if report.touch_shift_m else ""
     if overreach_refutes(report.overreach_m, report.fit_rms_m):
         report.doubt_m = max(report.doubt_m, report.below_fit_m)
         report.doubt_reason = (
@@ -288,31 +315,30 @@ def _silhouette_doubt(report: UndersideClosure, fitted: np.ndarray, bottom, clos
             f"skin): the bottom is no ellipsoid's, it may lie anywhere up to {report.below_fit_m * 1e3:.1f} "
             f"mm above the closure"
         )
-    elif abs(report.overreach_m) <= CONFIRMED_OVERREACH_M:
+    elif by_planes >= report.doubt_m:
         report.doubt_m = by_planes
         report.doubt_reason = (
-            f"the closed bottom meets the silhouettes' tangent planes under the unseen bottom to {crossing}: "
-            f"about {by_planes * 1e3:.1f} mm of bottom (the fits' {report.fits_doubt_m * 1e3:.1f} mm "
-            f"disagreement moves only fits that do not meet them)"
+            f"the closed bottom meets the silhouettes' tangent planes under the unseen bottom {crossing} off"
+            f"{lowered} (crossing them: too deep; short of them: too shallow), about {by_planes * 1e3:.1f} mm of "
+            f"bottom"
         )
-    elif by_planes > report.doubt_m:
-        report.doubt_m = by_planes
+    elif lowered:
         report.doubt_reason = (
-            f"the closed bottom meets the silhouettes' tangent planes under the unseen bottom {crossing} off "
-            f"(crossing them: too deep; short of them: too shallow), about {by_planes * 1e3:.1f} mm of bottom"
+            f"the closed bottom meets the silhouettes' tangent planes under the unseen bottom{lowered}; fits "
+            f"of the seen skin lowered to them put its lowest point {report.doubt_m * 1e3:.1f} mm apart"
         )
 
 
-def _closure_doubt(seen_vertices, bottom, closure, unseen, gx, gy) -> float:
+def _closure_doubt(seen_vertices, bottom, closure, unseen, gx, gy, touch: bool = False) -> float:
     """How much the closed bottom depends on the fit: the lowest point of the closure from the seen
     lower half against that from the seen lower two thirds (a lower third alone is ill-conditioned:
     0.9 mm apart on an exact ellipsoid); inf when the
     second fit fails."""
     part = seen_vertices[seen_vertices[:, 2] < np.percentile(seen_vertices[:, 2], DOUBT_PERCENTILE)]
-    return _refit_doubt(part, bottom, closure, unseen, gx, gy)
+    return _refit_doubt(part, bottom, closure, unseen, gx, gy, touch)
 
 
-def _refit_doubt(part, bottom, closure, unseen, gx, gy) -> float:
+def _refit_doubt(part, bottom, closure, unseen, gx, gy, touch: bool = False) -> float:
     """The lowest point of the closure against that of an ellipsoid fitted to ``part`` (inf when that
     fit fails)."""
     fit = _robust_ellipsoid(part) if len(part) >= 100 else None
@@ -320,6 +346,8 @@ def _refit_doubt(part, bottom, closure, unseen, gx, gy) -> float:
         return math.inf
     other = np.full(bottom.shape, np.nan)
     other[unseen] = fit[0].lower_z(gx[unseen], gy[unseen])
+    if touch:
+        other = touch_silhouettes(other, bottom, unseen)[0]
 
     def lowest(heights):
         lifted = np.where(np.isfinite(heights), np.maximum(heights, bottom), bottom)
@@ -366,6 +394,23 @@ def _robust_ellipsoid(points: np.ndarray):
     return fit, rms
 
 
+def _lift_spikes(field: np.ndarray, origin: np.ndarray, spacing: float, report: UndersideClosure) -> bool:
+    """Carve (in place) what hangs under the bottom narrower than a ball (host.hull_underside_spikes),
+    never above the middle of a column; whether anything was."""
+    bottom = bottom_surface(field, origin, spacing)
+    lift = spike_lift(bottom, spacing)
+    lift = np.minimum(lift, 0.5 * (field > 0).sum(axis=2) * spacing)
+    lifted = lift > 0
+    if not lifted.any():
+        return False
+    report.spike_lift_m = max(report.spike_lift_m, float(lift.max()))
+    report.spike_columns += int(lifted.sum())
+    z_nodes = origin[2] + spacing * np.arange(field.shape[2])
+    floor_cap = np.where(lifted, bottom + lift, -np.inf)[:, :, None]
+    np.minimum(field, (z_nodes[None, None, :] - floor_cap).astype(np.float32), out=field)
+    return True
+
+
 def _carve(hull: HullMesh, bottom, closure, unseen, report: UndersideClosure):
     """Carve the unseen columns up to the closure (never above the middle of a column) and re-mesh."""
     from scipy.ndimage import distance_transform_edt
@@ -384,6 +429,8 @@ def _carve(hull: HullMesh, bottom, closure, unseen, report: UndersideClosure):
     z_nodes = grid.origin[2] + spacing * np.arange(field.shape[2])
     floor_cap = np.where(carve, closure, -np.inf)[:, :, None]
     np.minimum(field, (z_nodes[None, None, :] - floor_cap).astype(np.float32), out=field)
+    if not report.resting:  # held: the cone's ridges left outside the unseen columns
+        _lift_spikes(field, grid.origin, spacing, report)
     vertices, faces = marching_cubes(field, grid.origin, spacing)
     closed = HullMesh(vertices, faces, None, HullGrid(grid.origin, spacing, field))
     report.closed = True

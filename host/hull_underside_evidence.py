@@ -10,10 +10,12 @@ say whether the evidence supports that continuation:
   the bottom turns away from the seen curvature (a belly flattened above the silhouettes' contact:
   the strict case of tests/host/test_hull_underside_doubt.py, 0.87-1.65 mm over at a fit rms of
   0.1 mm; good held tuning seeds 3252 / 3254: 0.07 / 0.54 mm at 0.35 / 0.42 mm rms).
-  Short of that, the crossing estimates the closed bottom's error (``ERROR_PER_OVERREACH``), both
-  ways: a fit whose bottom is too deep crosses the planes, one too shallow stays inside them. A
-  closure that meets them (``CONFIRMED_OVERREACH_M``) is confirmed by them: other fits of the seen
-  skin that put the bottom elsewhere do not meet them, so their disagreement no longer counts.
+  Short of that, the crossing estimates the closed bottom's error (``ERROR_PER_OVERREACH``) where the
+  closure is too deep. A closure that stays short of every plane is too shallow: its silhouettes would
+  be smaller than the masks, so it is lowered until it meets them (``touch_silhouettes``), and so is
+  each fit its doubt compares it with (on the commanded poses the seen lower half's ellipsoid stopped
+  short on held tuning seeds 3402 / 3436 by 0.34 / 0.51 mm, its bottom 1.3 / 1.8 mm above the true
+  one; lowered, volume -1.84 -> -1.26 % and -3.41 -> -2.43 %).
 - **extrapolation**: how far the closed bottom lies below the lowest hull point some view sees. When
   the silhouettes refute the ellipsoid, nothing the rig has pins the bottom inside that range, so the
   range itself is the closed bottom's doubt (a flat bottom at the lowest seen point is as consistent
@@ -28,12 +30,12 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
-    "CONFIRMED_OVERREACH_M",
     "ERROR_PER_OVERREACH",
     "OVERREACH_PERCENTILE",
     "extrapolation_below_seen",
     "overreach_refutes",
     "silhouette_overreach",
+    "touch_silhouettes",
 ]
 
 OVERREACH_PERCENTILE = 95  # of the unseen columns: a few cells at the pin's stub or a ridge do not count
@@ -47,10 +49,6 @@ SEEN_PERCENTILE = 2  # the fitted points' lowest (extrapolation_below_seen)
 # surface and its tangent planes move together): 25 fits (margins 10-30 deg, lower two thirds) on held
 # tuning seeds 3007, 3018, 3252, 3254, 3255 had bottom errors 0.8-1.7 (median 1.5) times their crossing
 ERROR_PER_OVERREACH = 1.5
-# a closure within this of its tangent planes is confirmed by them: the fits that disagree with it miss
-# them (held tuning seeds 3252 / 3255: closure 0.07 / 0.05 mm, bottom 0.04 / 0.13 mm off; the fits 25 deg
-# up, 1.2 / 0.9 mm higher, stop 0.73 / 0.55 mm short of them); refuted or wrong fits: 0.87-2.81 mm
-CONFIRMED_OVERREACH_M = 0.0003
 
 
 def silhouette_overreach(lower_z: np.ndarray, bottom: np.ndarray, unseen: np.ndarray) -> float:
@@ -72,3 +70,13 @@ def extrapolation_below_seen(closed_bottom_z: float, seen_z: np.ndarray) -> floa
     percentile: a ridge of the cone or the pin's stub seen at a grazing angle is no skin; held seed
     3018 has fitted points 5 mm below its closed bottom); 0 without seen points."""
     return max(0.0, float(np.percentile(seen_z, SEEN_PERCENTILE)) - closed_bottom_z) if len(seen_z) else 0.0
+
+
+def touch_silhouettes(
+    lower_z: np.ndarray, bottom: np.ndarray, unseen: np.ndarray
+) -> tuple[np.ndarray, float]:
+    """(the closing surface, how far it was lowered): moved down until it meets the silhouettes' tangent
+    planes under the cap when it stops short of them (its overreach negative). The object touches every
+    one of those planes, so a closure short of all of them has silhouettes smaller than the masks."""
+    short = -silhouette_overreach(lower_z, bottom, unseen)
+    return (lower_z - short, short) if short > 0 else (lower_z, 0.0)

@@ -51,9 +51,9 @@ def test_a_whole_held_ellipsoid_stays_inside_its_silhouettes():
     closed, report = close_unseen_underside(hull, poses, floor_z=0.0)
     assert report.closed
     assert abs(report.overreach_m) < 0.2e-3  # the closure touches the tangent planes, never crosses them
-    # confirmed by them: its doubt is theirs, however the fits of the seen skin disagree
-    assert "meets the silhouettes' tangent planes" in report.doubt_reason
-    assert report.doubt_m == pytest.approx(1.5 * abs(report.overreach_m)) and report.doubt_m < 0.3e-3
+    # it meets them, never short of them (nothing to lower), and the fits lowered to them agree
+    assert report.touch_shift_m == 0.0 and report.doubt_m < 0.3e-3
+    assert report.doubt_m == pytest.approx(max(1.5 * abs(report.overreach_m), report.fits_doubt_m))
     # it extrapolates from the lowest fitted point down to the bottom: most of the cap
     assert 0.004 < report.below_fit_m < SEMI_AXES[2]
     assert closed.vertices[:, 2].min() == pytest.approx(LIFT, abs=0.4e-3)
@@ -98,8 +98,8 @@ def test_a_flat_bottom_below_the_silhouettes_contact_changes_no_view():
 
 
 def test_the_doubt_weighs_the_planes_against_the_fits():
-    """Held: confirmed by the planes, their figure; refuted, the whole extrapolation; in between, the
-    larger of 1.5 x the crossing and the fits' disagreement (synthetic heights, one unseen patch)."""
+    """Held: refuted by the planes, the whole extrapolation; otherwise the larger of 1.5 x the crossing
+    and the fits' disagreement (synthetic heights, one unseen patch)."""
     from host.hull_underside import UndersideClosure, _silhouette_doubt
 
     bottom = np.zeros((8, 8))
@@ -116,8 +116,11 @@ def test_the_doubt_weighs_the_planes_against_the_fits():
     assert short.overreach_m == pytest.approx(-0.0007) and short.doubt_m == pytest.approx(0.00105)
     assert "too shallow" in short.doubt_reason and short.fits_doubt_m == pytest.approx(0.0004)
     assert doubt(0.0007, 0.002, 0.0003).doubt_m == pytest.approx(0.002)  # the fits' larger: theirs
-    met = doubt(0.0001, 0.002, 0.0003)  # meets the planes: the fits' 2 mm gives way
-    assert met.doubt_m == pytest.approx(0.00015) and "meets the silhouettes" in met.doubt_reason
+    # meets the planes: the fits count as well, since each was lowered to the planes as the closure was
+    # (they used to give way to the planes' 0.15 mm, as fits left short of them disagreed by that)
+    met = doubt(0.0001, 0.002, 0.0003)
+    assert met.doubt_m == pytest.approx(0.002) and met.doubt_reason == ""
+    assert doubt(0.0001, 0.0001, 0.0003).doubt_m == pytest.approx(0.00015)
     refuted = doubt(-0.002, 0.0001, 0.0002)  # 2 mm across at 0.2 mm rms
     assert "no ellipsoid's" in refuted.doubt_reason
     assert refuted.below_fit_m == pytest.approx(0.0104, abs=0.2e-3)  # down from the fitted points' lowest
@@ -138,3 +141,24 @@ def test_the_held_flag_names_what_set_its_doubt():
     )
     assert "between two fits" in by_fits[0] and "silhouettes' planes" not in by_fits[0]
     assert "silhouettes' planes" in by_planes[0] and "between two fits" not in by_planes[0]
+
+
+def test_a_closure_short_of_every_plane_is_lowered_to_meet_them():
+    """The object touches every lowest silhouette's tangent plane: a closure that stays inside all of
+    them is too shallow (held tuning seeds 3402 / 3436: 0.34 / 0.51 mm short, bottom 1.3 / 1.8 mm
+    high), one that crosses them is left to the crossing's doubt."""
+    from host.hull_underside_evidence import touch_silhouettes
+
+    bottom = np.zeros((8, 8))
+    unseen = np.zeros((8, 8), bool)
+    unseen[2:6, 2:6] = True
+    short = np.where(unseen, 0.0007, np.nan)
+    short[2, 2] = 0.0009
+    lowered, shift = touch_silhouettes(short, bottom, unseen)
+    assert shift == pytest.approx(0.0007) and silhouette_overreach(lowered, bottom, unseen) == pytest.approx(
+        0.0
+    )
+    assert lowered[2, 2] == pytest.approx(0.0002) and np.isnan(lowered[0, 0])
+    crossing = np.where(unseen, -0.001, np.nan)
+    kept, shift = touch_silhouettes(crossing, bottom, unseen)
+    assert shift == 0.0 and np.array_equal(kept, crossing, equal_nan=True)
