@@ -298,9 +298,10 @@ def _silhouette_doubt(report: UndersideClosure, fitted: np.ndarray, bottom, clos
     """Held above the table, the doubt by the lowest silhouettes' tangent planes under the cap
     (host.hull_underside_evidence): a closing ellipsoid that crosses them by far more than its scatter
     on the seen skin is refuted, and the bottom may lie anywhere between the ellipsoid's and the lowest
-    fitted point; otherwise the larger of the planes' figure and the fits' disagreement, each fit
+    fitted point; otherwise the largest of the planes' figure, the fits' disagreement, each fit
     lowered to the planes as the closure was (before, fits that stopped short of them disagreed by
-    their shortfall: held tuning seeds 3402 / 3436, 1.30 / 1.79 mm untouched, 0.63 / 0.64 touched)."""
+    their shortfall: held tuning seeds 3402 / 3436, 1.30 / 1.79 mm untouched, 0.63 / 0.64 touched),
+    and how far the closure was lowered (tuning seeds: 0.34-0.51 mm)."""
     report.fits_doubt_m = report.doubt_m
     report.overreach_m = silhouette_overreach(closure, bottom, unseen)
     lifted = np.where(np.isfinite(closure), np.maximum(closure, bottom), bottom)
@@ -321,6 +322,13 @@ def _silhouette_doubt(report: UndersideClosure, fitted: np.ndarray, bottom, clos
             f"the closed bottom meets the silhouettes' tangent planes under the unseen bottom {crossing} off"
             f"{lowered} (crossing them: too deep; short of them: too shallow), about {by_planes * 1e3:.1f} mm of "
             f"bottom"
+        )
+    elif report.touch_shift_m > report.doubt_m:
+        # the lowering is a doubt of its own: planes that a grown lower outline put too low drag it down
+        report.doubt_m = report.touch_shift_m
+        report.doubt_reason = (
+            f"the closed bottom stopped short of the silhouettes' tangent planes under the unseen bottom"
+            f"{lowered}: about that much of bottom rests on the lowest outlines alone"
         )
     elif lowered:
         report.doubt_reason = (

@@ -121,6 +121,9 @@ def test_the_doubt_weighs_the_planes_against_the_fits():
     met = doubt(0.0001, 0.002, 0.0003)
     assert met.doubt_m == pytest.approx(0.002) and met.doubt_reason == ""
     assert doubt(0.0001, 0.0001, 0.0003).doubt_m == pytest.approx(0.00015)
+    lowered = UndersideClosure(True, doubt_m=0.0004, fit_rms_m=0.0003, touch_shift_m=0.0012)
+    _silhouette_doubt(lowered, fitted, bottom, np.where(unseen, 0.0, np.nan), unseen)
+    assert lowered.doubt_m == pytest.approx(0.0012) and "lowered 1.20 mm" in lowered.doubt_reason
     refuted = doubt(-0.002, 0.0001, 0.0002)  # 2 mm across at 0.2 mm rms
     assert "no ellipsoid's" in refuted.doubt_reason
     assert refuted.below_fit_m == pytest.approx(0.0104, abs=0.2e-3)  # down from the fitted points' lowest
