@@ -129,6 +129,8 @@ def _tuber_figures(summary: dict | None) -> dict:
         "closure_resting": closure.get("resting"),
         "closure_doubt_mm": None if closure.get("doubt_m") is None else round(closure["doubt_m"] * 1e3, 2),
         "closure_depth_mm": None if closure.get("depth_m") is None else round(closure["depth_m"] * 1e3, 2),
+        "closure_lowered_mm": round(closure.get("touch_shift_m", 0.0) * 1e3, 2),  # held: to the planes
+        "closure_spike_mm": round(closure.get("spike_lift_m", 0.0) * 1e3, 2),  # held: stub / ridges lifted
     }
 
 
