@@ -100,6 +100,7 @@ class UndersideClosure:
     below_fit_m: float = 0.0  # held: the closed bottom below the lowest point the ellipsoid was fitted to
     doubt_reason: str = ""  # what the doubt stands for when it is not the fits' disagreement
     touch_shift_m: float = 0.0  # held: how far the closure was lowered to touch the silhouettes' planes
+    short_fits_doubt_m: float = 0.0  # held, lowered: the fits' disagreement before lowering
     spike_lift_m: float = 0.0  # held: the deepest stub or ridge lifted under the closed bottom
     spike_columns: int = 0
 
@@ -122,6 +123,9 @@ class UndersideClosure:
                 below_fit_m=round(self.below_fit_m, 6),
                 fits_doubt_m=fits,
                 touch_shift_m=round(self.touch_shift_m, 6),
+                short_fits_doubt_m=round(self.short_fits_doubt_m, 6)
+                if math.isfinite(self.short_fits_doubt_m)
+                else None,
                 spike_lift_m=round(self.spike_lift_m, 6),
                 spike_columns=self.spike_columns,
             )
@@ -277,7 +281,12 @@ def close_unseen_underside(
     closure[unseen] = ellipsoid.lower_z(gx[unseen], gy[unseen])
     held = not report.resting
     if held:  # the object touches every lowest silhouette's tangent plane (host.hull_underside_evidence)
+        fitted_closure = closure
         closure, report.touch_shift_m = touch_silhouettes(closure, bottom, unseen)
+        if report.touch_shift_m:  # short of the planes: the fits as fitted still say how far off it was
+            report.short_fits_doubt_m = _fits_doubt(
+                hull.vertices, seen, best, bottom, fitted_closure, unseen, gx, gy, False
+            )
     report.doubt_m = _fits_doubt(hull.vertices, seen, best, bottom, closure, unseen, gx, gy, held)
     if not report.resting:  # a resting object's lowest point is the table's
         _silhouette_doubt(report, hull.vertices[lower], bottom, closure, unseen)
@@ -301,7 +310,8 @@ def _silhouette_doubt(report: UndersideClosure, fitted: np.ndarray, bottom, clos
     fitted point; otherwise the largest of the planes' figure, the fits' disagreement, each fit
     lowered to the planes as the closure was (before, fits that stopped short of them disagreed by
     their shortfall: held tuning seeds 3402 / 3436, 1.30 / 1.79 mm untouched, 0.63 / 0.64 touched),
-    and how far the closure was lowered (tuning seeds: 0.34-0.51 mm)."""
+    and, for a closure that was lowered, how far and the fits' disagreement as fitted (module doc of
+    host.hull_underside_evidence: lowered, the bottom stayed 1-2.5 mm high)."""
     report.fits_doubt_m = report.doubt_m
     report.overreach_m = silhouette_overreach(closure, bottom, unseen)
     lifted = np.where(np.isfinite(closure), np.maximum(closure, bottom), bottom)
@@ -323,12 +333,16 @@ def _silhouette_doubt(report: UndersideClosure, fitted: np.ndarray, bottom, clos
             f"{lowered} (crossing them: too deep; short of them: too shallow), about {by_planes * 1e3:.1f} mm of "
             f"bottom"
         )
-    elif report.touch_shift_m > report.doubt_m:
-        # the lowering is a doubt of its own: planes that a grown lower outline put too low drag it down
-        report.doubt_m = report.touch_shift_m
+    elif max(report.touch_shift_m, report.short_fits_doubt_m) > report.doubt_m:
+        # a closure short of the planes keeps the doubt of its fits as fitted: lowered to the planes it was
+        # still 1-2.5 mm above the true bottom on held seeds 3402 / 3436 / 3271 and fresh 3509 (seen: the
+        # lowered fits agreed to 0.56 mm there, -3.06 % unflagged; as fitted 1.26 mm), and the lowering
+        # itself is a doubt (planes that a grown lower outline put too low drag the closure down)
+        report.doubt_m = max(report.touch_shift_m, report.short_fits_doubt_m)
         report.doubt_reason = (
             f"the closed bottom stopped short of the silhouettes' tangent planes under the unseen bottom"
-            f"{lowered}: about that much of bottom rests on the lowest outlines alone"
+            f"{lowered}; the fits of the seen skin as fitted put its lowest point {report.short_fits_doubt_m * 1e3:.1f}"
+            f" mm apart: a bottom bulkier than the seen lower half's ellipsoid, or lower outlines cut"
         )
     elif lowered:
         report.doubt_reason = (

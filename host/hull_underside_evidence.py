@@ -15,7 +15,9 @@ say whether the evidence supports that continuation:
   be smaller than the masks, so it is lowered until it meets them (``touch_silhouettes``), and so is
   each fit its doubt compares it with (on the commanded poses the seen lower half's ellipsoid stopped
   short on held tuning seeds 3402 / 3436 by 0.34 / 0.51 mm, its bottom 1.3 / 1.8 mm above the true
-  one; lowered, volume -1.84 -> -1.26 % and -3.41 -> -2.43 %).
+  one; lowered, volume -1.84 -> -1.26 % and -3.41 -> -2.43 %). Lowered, the bottom still stood 1-2.5
+  mm above the true one (3402, 3436, 3271, fresh 3509): a closure short of the planes keeps the
+  doubt of its fits as fitted, however well the lowered fits agree.
 - **extrapolation**: how far the closed bottom lies below the lowest hull point some view sees. When
   the silhouettes refute the ellipsoid, nothing the rig has pins the bottom inside that range, so the
   range itself is the closed bottom's doubt (a flat bottom at the lowest seen point is as consistent

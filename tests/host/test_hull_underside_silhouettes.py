@@ -124,6 +124,16 @@ def test_the_doubt_weighs_the_planes_against_the_fits():
     lowered = UndersideClosure(True, doubt_m=0.0004, fit_rms_m=0.0003, touch_shift_m=0.0012)
     _silhouette_doubt(lowered, fitted, bottom, np.where(unseen, 0.0, np.nan), unseen)
     assert lowered.doubt_m == pytest.approx(0.0012) and "lowered 1.20 mm" in lowered.doubt_reason
+    # lowered, the fits as fitted keep their say (fresh seed 3509, seen: lowered 0.35 mm, the lowered fits
+    # 0.56 mm apart, as fitted 1.26 mm, the bottom 1.9 mm high and the volume -3.06 %)
+    short = UndersideClosure(
+        True, doubt_m=0.00056, fit_rms_m=0.0005, touch_shift_m=0.00035, short_fits_doubt_m=0.00126
+    )
+    _silhouette_doubt(short, fitted, bottom, np.where(unseen, 0.0, np.nan), unseen)
+    assert (
+        short.doubt_m == pytest.approx(0.00126)
+        and "as fitted put its lowest point 1.3 mm" in short.doubt_reason
+    )
     refuted = doubt(-0.002, 0.0001, 0.0002)  # 2 mm across at 0.2 mm rms
     assert "no ellipsoid's" in refuted.doubt_reason
     assert refuted.below_fit_m == pytest.approx(0.0104, abs=0.2e-3)  # down from the fitted points' lowest
