@@ -463,6 +463,8 @@ def refine_top_by_photoconsistency(
     min_pairs: int = 4,
     pair_offsets: tuple[int, ...] = (1, 2),
     smooth: int = 3,
+    rescore_band: float = 0.001,
+    rescore_step: float = 0.00005,
 ) -> HullMesh:
     """Carve the top of a visual hull down to the photo-consistent surface.
 
@@ -471,6 +473,14 @@ def refine_top_by_photoconsistency(
     hull grid, heights from the hull top down to ``max_depth`` below it are tested by the windowed
     ZNCC of the views (neighbours on the ring) that face that spot; where a height wins clearly, the
     column is cut there. Views must be given in ring order (as SfM names them).
+
+    The windows of that first pass lie on the hull's roof lowered, which is peaked where the roof
+    overshoots most (its apex): there the best window holds its centre high and the cut falls short
+    (demo tuber: its highest points 0.26-0.38 mm above the true top, where the first pass's median
+    error is 0.03 mm). The heights are therefore scored a second time, within ``rescore_band`` of the
+    first pass's smoothed surface, whose windows have the surface's own shape. Heights, not cuts, are
+    smoothed: a cut is deepest at the roof's ridge and averaging it there undercuts the apex. Demo
+    tuber: highest point +0.35 -> +0.04 mm, thickness +0.31 -> -0.00 mm.
     """
     grid = hull.grid
     field = grid.field.copy()
@@ -480,37 +490,37 @@ def refine_top_by_photoconsistency(
         return hull
     nx, ny = top.shape
     fine_shape, step, fine_top, fine_valid, gx, gy = _fine_top_grid(top, valid_columns, grid, oversample)
-    normals = _height_field_normals(fine_top, step)
-    steep = normals[..., 2] < math.cos(math.radians(max_slope_deg))
-    active = fine_valid & ~steep
-    if active.sum() < 10:
-        return hull
     names = [n for n in cam_from_world if n in images]
-    grey = {n: cv2.cvtColor(images[n], cv2.COLOR_RGB2GRAY).astype(np.float32) for n in names}
-    points_xy = np.stack([gx[active], gy[active]], axis=1)
-    top_active = fine_top[active].astype(np.float64)
-    facing = _facing_views(names, cam_from_world, points_xy, top_active, normals[active])
-    depths = np.arange(0.0, max_depth + 1e-12, depth_step)
-    pairs = _ring_pairs(names, pair_offsets)
-    scores = _photoconsistency_scores(
-        depths,
-        points_xy,
-        top_active,
-        names,
-        grey,
-        cam_from_world,
-        camera_matrix,
-        active,
-        fine_shape,
-        facing,
-        pairs,
-        window,
-        min_pairs,
+    views = _TopViews(
+        names=names,
+        grey={n: cv2.cvtColor(images[n], cv2.COLOR_RGB2GRAY).astype(np.float32) for n in names},
+        cam_from_world=cam_from_world,
+        camera_matrix=camera_matrix,
+        pairs=_ring_pairs(names, pair_offsets),
+        min_pairs=min_pairs,
+        window=window,
+        min_score=min_score,
+        max_slope_deg=max_slope_deg,
+        fine_valid=fine_valid,
+        gx=gx,
+        gy=gy,
+        step=step,
     )
-    cut, confident = _best_cut_depths(scores, depths, depth_step, min_score)
-    cut_map = np.full(fine_shape, np.nan, np.float32)
-    cut_map[active] = np.where(confident, cut, np.nan)
-    column_cut, column_ok = _smoothed_column_cuts(cut_map, smooth, oversample, nx, ny, valid_columns)
+    # first pass: from the hull's roof down to max_depth below it
+    first, confident = _photo_heights(views, fine_top, fine_valid, max_depth, depth_step)
+    if first is None:
+        return hull
+    surface, support = _smoothed_heights(first, fine_top, smooth)
+    # second pass: around the first pass's surface, whose windows have the surface's own shape; it may
+    # start over the roof (the cap only lowers), so where the roof is tight (the sides) the estimates
+    # are not held at the roof and err downwards only
+    start = surface + rescore_band
+    second, _ = _photo_heights(views, start, support > 0.5, 2 * rescore_band, rescore_step)
+    if second is not None:
+        surface, support = _smoothed_heights(second, fine_top, smooth)
+    column_top = surface[::oversample, ::oversample][:nx, :ny]
+    column_ok = (support[::oversample, ::oversample][:nx, :ny] > 0.5) & valid_columns
+    column_cut = np.maximum(top - column_top, 0.0)
     _cap_columns(field, grid, top, column_ok, column_cut)
     vertices, faces = marching_cubes(field, grid.origin, grid.spacing)
     refined = HullMesh(vertices, faces, None, HullGrid(grid.origin, grid.spacing, field))
@@ -518,7 +528,7 @@ def refine_top_by_photoconsistency(
         "top refinement",
         columns_cut=int(column_ok.sum()),
         mean_cut_mm=round(float(np.nanmean(np.where(column_ok, column_cut, np.nan))) * 1e3, 3),
-        confident_fraction=round(float(confident.mean()), 3),
+        confident_fraction=round(float(confident), 3),
         volume_before_cm3=round(hull.volume * 1e6, 3),
         volume_after_cm3=round(refined.volume * 1e6, 3),
     )
@@ -544,22 +554,31 @@ def _cap_columns(field, grid: HullGrid, top, column_ok, column_cut) -> None:
 
 
 def _fine_top_grid(top: np.ndarray, valid_columns: np.ndarray, grid: HullGrid, oversample: int):
-    """The hull top resampled on a grid ``oversample`` times finer than the columns, with its x/y nodes."""
+    """The hull top resampled on a grid ``oversample`` times finer than the columns, with its x/y nodes:
+    fine node ``k * oversample`` is column ``k`` (cv2.resize aligns pixel centres, not corners, which
+    put the heights up to a quarter column off their x/y: on a 45-degree side a quarter millimetre);
+    a fine node is valid where every column it is interpolated from is."""
     filled = np.where(valid_columns, top, np.nanmin(top))
-    # fine ortho grid over the columns
-    nx, ny = top.shape
-    fine_shape = ((nx - 1) * oversample + 1, (ny - 1) * oversample + 1)
+    fine_top = _upsampled(filled.astype(np.float64), oversample)
+    fine_valid = _upsampled(valid_columns.astype(np.float64), oversample) > 1.0 - 1e-9
+    fine_shape = fine_top.shape
     step = grid.spacing / oversample
-    fine_top = cv2.resize(
-        filled.astype(np.float32), (fine_shape[1], fine_shape[0]), interpolation=cv2.INTER_LINEAR
-    )
-    fine_valid = cv2.resize(
-        valid_columns.astype(np.uint8), (fine_shape[1], fine_shape[0]), interpolation=cv2.INTER_NEAREST
-    ).astype(bool)
     xs = grid.origin[0] + step * np.arange(fine_shape[0])
     ys = grid.origin[1] + step * np.arange(fine_shape[1])
     gx, gy = np.meshgrid(xs, ys, indexing="ij")
     return fine_shape, step, fine_top, fine_valid, gx, gy
+
+
+def _upsampled(values: np.ndarray, oversample: int) -> np.ndarray:
+    """Bilinear interpolation of a 2D array at every ``1 / oversample`` of its spacing, ends included."""
+    for axis in (0, 1):
+        count = values.shape[axis]
+        position = np.arange((count - 1) * oversample + 1) / oversample
+        low = np.minimum(np.floor(position).astype(int), max(count - 2, 0))
+        high = np.minimum(low + 1, count - 1)
+        weight = np.expand_dims(position - low, 1 - axis)
+        values = np.take(values, low, axis=axis) * (1.0 - weight) + np.take(values, high, axis=axis) * weight
+    return values
 
 
 def _height_field_normals(fine_top: np.ndarray, step: float) -> np.ndarray:
@@ -644,21 +663,70 @@ def _best_cut_depths(scores: np.ndarray, depths: np.ndarray, depth_step: float, 
     return cut, confident
 
 
-def _smoothed_column_cuts(cut_map, smooth: int, oversample: int, nx: int, ny: int, valid_columns):
-    """Robustly smoothed cuts (median of the confident ones around) per hull column, and where to apply them."""
-    # robust smoothing: median of the confident cuts around each column
-    cut_filled = np.where(np.isfinite(cut_map), cut_map, 0).astype(np.float32)
-    weight = np.isfinite(cut_map).astype(np.float32)
+def _smoothed_heights(height_map: np.ndarray, fallback: np.ndarray, smooth: int):
+    """(robustly smoothed heights, share of confident points around each point): the mean of the
+    confident heights in a ``smooth`` box, then a 5x5 median; ``fallback`` where none is near."""
+    weight = np.isfinite(height_map).astype(np.float32)
+    heights = np.where(weight > 0, height_map, 0.0).astype(np.float32)
     box = (smooth, smooth)
-    smoothed = cv2.boxFilter(cut_filled, -1, box, normalize=False) / np.maximum(
-        cv2.boxFilter(weight, -1, box, normalize=False), 1e-6
+    near = cv2.boxFilter(weight, -1, box, normalize=False)
+    mean = cv2.boxFilter(heights, -1, box, normalize=False) / np.maximum(near, 1e-6)
+    mean = np.where(near > 0, mean, fallback).astype(np.float32)
+    smoothed = cv2.medianBlur(mean, 5)
+    return smoothed.astype(np.float64), cv2.boxFilter(weight, -1, (5, 5))
+
+
+@dataclass
+class _TopViews:
+    """What the photo-consistency passes over the top share: the views, their pairs and the fine grid."""
+
+    names: list[str]
+    grey: dict[str, np.ndarray]
+    cam_from_world: Mapping[str, np.ndarray]
+    camera_matrix: np.ndarray
+    pairs: list[tuple[str, str]]
+    min_pairs: int
+    window: int
+    min_score: float
+    max_slope_deg: float
+    fine_valid: np.ndarray
+    gx: np.ndarray
+    gy: np.ndarray
+    step: float
+
+
+def _photo_heights(views: _TopViews, surface: np.ndarray, usable: np.ndarray, span: float, depth_step: float):
+    """(height map of the photo-consistent top, NaN where no height won clearly; confident share) from
+    ``surface`` down to ``span`` below it, on the usable points not too steep to be a top; (None, 0)
+    when fewer than ten points are left."""
+    normals = _height_field_normals(surface, views.step)
+    steep = normals[..., 2] < math.cos(math.radians(views.max_slope_deg))
+    active = views.fine_valid & usable & ~steep
+    if active.sum() < 10:
+        return None, 0.0
+    points_xy = np.stack([views.gx[active], views.gy[active]], axis=1)
+    start = surface[active].astype(np.float64)
+    facing = _facing_views(views.names, views.cam_from_world, points_xy, start, normals[active])
+    depths = np.arange(0.0, span + 1e-12, depth_step)
+    scores = _photoconsistency_scores(
+        depths,
+        points_xy,
+        start,
+        views.names,
+        views.grey,
+        views.cam_from_world,
+        views.camera_matrix,
+        active,
+        surface.shape,
+        facing,
+        views.pairs,
+        views.window,
+        views.min_pairs,
     )
-    smoothed = cv2.medianBlur(np.where(weight > 0, smoothed, 0).astype(np.float32), 5)
-    column_cut = smoothed[::oversample, ::oversample][:nx, :ny]
-    column_ok = (
-        cv2.boxFilter(weight, -1, (5, 5))[::oversample, ::oversample][:nx, :ny] > 0.5
-    ) & valid_columns
-    return column_cut, column_ok
+    cut, confident = _best_cut_depths(scores, depths, depth_step, views.min_score)
+    heights = np.full(surface.shape, np.nan)
+    heights[active] = np.where(confident, start - cut, np.nan)
+    return heights, float(confident.mean())
 
 
 def _sample_image(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
