@@ -515,9 +515,11 @@ def refine_top_by_photoconsistency(
     # start over the roof (the cap only lowers), so where the roof is tight (the sides) the estimates
     # are not held at the roof and err downwards only
     start = surface + rescore_band
-    second, _ = _photo_heights(views, start, support > 0.5, 2 * rescore_band, rescore_step)
-    if second is not None:
-        surface, support = _smoothed_heights(second, fine_top, smooth)
+    second, confident_again = _photo_heights(views, start, support > 0.5, 2 * rescore_band, rescore_step)
+    if second is not None:  # where no height wins clearly the second time, the first pass's stands
+        again, support_again = _smoothed_heights(second, fine_top, smooth)
+        surface = np.where(support_again > 0.5, again, surface)
+        support = np.maximum(support, support_again)
     column_top = surface[::oversample, ::oversample][:nx, :ny]
     column_ok = (support[::oversample, ::oversample][:nx, :ny] > 0.5) & valid_columns
     column_cut = np.maximum(top - column_top, 0.0)
@@ -529,6 +531,7 @@ def refine_top_by_photoconsistency(
         columns_cut=int(column_ok.sum()),
         mean_cut_mm=round(float(np.nanmean(np.where(column_ok, column_cut, np.nan))) * 1e3, 3),
         confident_fraction=round(float(confident), 3),
+        confident_again_fraction=round(float(confident_again), 3),
         volume_before_cm3=round(hull.volume * 1e6, 3),
         volume_after_cm3=round(refined.volume * 1e6, 3),
     )
