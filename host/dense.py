@@ -549,10 +549,19 @@ def _ring_pairs(names: list[str], pair_offsets: tuple[int, ...]) -> list[tuple[s
 
 
 def _cap_columns(field, grid: HullGrid, top, column_ok, column_cut) -> None:
-    """Lower the field's top in place to the cut height of every column with a confident cut."""
+    """Lower the field's top in place to the cut height of every column with a confident cut.
+
+    The cap is a distance across the new top, not down the column: the height over the node times the
+    top's normal's z. The field is metric (host.dense.hull_field) and the surface is where its linear
+    interpolation crosses zero; a vertical cap outside (1 / cos(slope) too large) beside the metric
+    field inside pulled that crossing inwards on the sides: capped at the true heights, the demo
+    tuber's sides at 35-60 degrees stood 0.12 mm inside the truth, at 60-80 degrees 0.30 mm."""
     new_top = top - np.where(column_ok, column_cut, 0.0)
+    filled = np.where(np.isfinite(new_top), new_top, np.nanmin(new_top))
+    # clamped: beside an empty column the slope is the grid's edge, not the top's
+    across = np.maximum(_height_field_normals(filled, grid.spacing)[..., 2], 0.25)
     z_nodes = grid.origin[2] + grid.spacing * np.arange(field.shape[2])
-    cap = np.where(column_ok, new_top, np.inf)[:, :, None] - z_nodes[None, None, :]
+    cap = (np.where(column_ok, new_top, np.inf)[:, :, None] - z_nodes[None, None, :]) * across[:, :, None]
     np.minimum(field, cap.astype(np.float32), out=field)
 
 

@@ -101,3 +101,23 @@ def test_the_refined_top_of_a_textured_dome_reaches_its_apex():
     top = refined.vertices[:, 2].max()
     # the first pass alone, on the roof lowered, stopped 0.81 mm over the apex; with the second 0.02
     assert abs(top - apex) < 0.1e-3, f"refined top {1e3 * (top - apex):+.3f} mm off the apex"
+
+
+def test_capping_columns_at_their_own_top_leaves_a_sphere_as_it_was():
+    """A cap down the column (1 / cos(slope) too steep outside the metric field) pulled the sides in."""
+    from host.dense import _cap_columns, _top_surface, field_volume
+
+    spacing, radius = 0.001, 0.025
+    axis = np.arange(-0.03, 0.0305, spacing)
+    x, y, z = np.meshgrid(axis, axis, axis, indexing="ij")
+    field = (radius - np.sqrt(x**2 + y**2 + z**2)).astype(np.float32)  # metric, as hull_field is
+    grid = HullGrid(np.array([axis[0]] * 3), spacing, field.copy())
+    top = _top_surface(field, grid.origin, spacing)
+    ok = np.isfinite(top)
+    before = field_volume(grid)
+    _cap_columns(grid.field, grid, top, ok, np.zeros_like(top))
+    after = field_volume(grid)
+    # the vertical cap took 0.34 % of the sphere (its upper sides 0.1-0.3 mm inside)
+    assert abs(after / before - 1) < 0.0005, (
+        f"capping at the own top changed the volume {after / before - 1:+.4%}"
+    )
