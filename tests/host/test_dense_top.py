@@ -41,7 +41,7 @@ def test_a_fine_node_is_valid_only_where_all_its_columns_are():
     assert math.isclose(_upsampled(np.array([[0.0, 1.0], [2.0, 3.0]]), 2)[1, 1], 1.5)
 
 
-WIDTH, HEIGHT, FOCAL = 480, 360, 1350.0
+WIDTH, HEIGHT, FOCAL = 400, 300, 1125.0
 MATRIX = np.array([[FOCAL, 0.0, WIDTH / 2 - 0.5], [0.0, FOCAL, HEIGHT / 2 - 0.5], [0.0, 0.0, 1.0]])
 RADIUS = 0.025
 CENTRE = np.array([0.003, -0.002, RADIUS])
