@@ -177,12 +177,14 @@ class TurntableOptions:
     # 3200 before the outline was peeled to the edge: 0.28, +1.7 / +2.0 mm on the long axes)
     max_outline_off_edge_share: float = 0.1
     min_silhouette_iou_plant: float = 0.6
-    # posed runs of these kinds have their views' contrast stretched before SIFT (SfmOptions.
-    # normalise_contrast) and take their sparse model from the known poses (host.sfm.known_poses):
-    # free mapping refused the varied plant seeds (thin leaves, dim light). Tubers keep free mapping
-    # aligned to the poses, as before: it maps their texture reliably and is what proves the
-    # intrinsics (a 0.7x focal length still triangulates at sub-pixel error with the poses held).
-    # Pose-less runs are unchanged (their rig comes from free matches and outlines)
+    # runs of these kinds have their views' contrast stretched before SIFT (SfmOptions.
+    # normalise_contrast) and, when posed, take their sparse model from the known poses (host.sfm.
+    # known_poses): free mapping refused the varied plant seeds (thin leaves, dim light). Tubers keep
+    # free mapping aligned to the poses, as before: it maps their texture reliably and is what proves
+    # the intrinsics (a 0.7x focal length still triangulates at sub-pixel error with the poses held).
+    # Pose-less plants are stretched too: their rig comes from the matches, and a dim scene left too
+    # few (fresh seed 3144: 1 view pair, refused; stretched 25 pairs, +0.08 %; the default plant at
+    # half size 5 pairs and 6 views under 100 features, flagged; stretched 17 pairs, +0.44 %, trusted)
     known_pose_kinds: tuple[str, ...] = ("plant",)
 
 
@@ -502,7 +504,7 @@ def _sparse_model(image_root, views, scene_masks, posed: bool, options, quality:
             views[0].intrinsics,
             masks=scene_masks,
             prior_poses=prior_poses,
-            options=_turntable_sfm_options(options.sfm, views, posed and kind in options.known_pose_kinds),
+            options=_turntable_sfm_options(options.sfm, views, posed, kind in options.known_pose_kinds),
             turntable_angles_deg=None if posed else {v.name: v.angle_deg for v in views},
         )
     except ReconstructionError as error:
@@ -689,15 +691,18 @@ def _snap_tuber_outlines(views, masks: dict, scene_masks: dict, report, sparse=N
 
 
 def _turntable_sfm_options(
-    base: SfmOptions, views: list[TurntableView], known_poses: bool = False
+    base: SfmOptions, views: list[TurntableView], posed: bool = False, known_pose_kind: bool = False
 ) -> SfmOptions:
     """Ring matching (views up to ~45 deg apart) unless set otherwise: far-apart views of a turntable
-    share no surface, and their matches come from repeated texture on round objects. ``known_poses``:
-    contrast stretched, and a posed run triangulated with its poses (host.sfm.known_poses)."""
+    share no surface, and their matches come from repeated texture on round objects. A
+    ``known_pose_kind`` has its contrast stretched, and a posed run of it is triangulated with its
+    poses (host.sfm.known_poses)."""
     from dataclasses import replace
 
-    if known_poses:
-        base = replace(base, triangulate_known_poses=True, normalise_contrast=True)
+    if known_pose_kind:
+        base = replace(base, normalise_contrast=True)
+        if posed:
+            base = replace(base, triangulate_known_poses=True)
     if base.matching != "auto":
         return base
     step = 360.0 / max(len(views), 1)
