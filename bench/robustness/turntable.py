@@ -199,7 +199,9 @@ def _width_figures(summary: dict | None, truth: float) -> dict:
 # and the table fitted from under the object were worked out on 3005 and 3006 (SfM refused, no table):
 # those two are seen for the pose-less part; of fresh 3064-3083, 3068/3081/3082 (misses) and 3069/3077
 # (false flags) were looked at while the lower table fits' ranking and the rim path's note were worked
-# out: the pose-less part reports on 3104-3123 (--only plant_poseless --seeds 3104-3123)
+# out: the pose-less part reports on 3104-3123 (--only plant_poseless --seeds 3104-3123); fresh 3144-3163
+# measured the checks added after it, and 3144/3147 (refused for matches) were looked at while pose-less
+# plants got the contrast stretch: it reports on 3184-3193
 def _poseless_rows(seed: int, out: Path, views: int, scale: float) -> list[dict]:
     run = write_simulated_run(
         out, "potted_plant", seed=seed, views=views, image_scale=PLANT_IMAGE_SCALE, varied=True,
