@@ -380,16 +380,44 @@ def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 # Ours: same partition as Open3D's cluster_dbscan(eps, min_points=1) and scikit-learn's DBSCAN, about
 # as fast as Open3D's (0.7-1.5x its time across runs of bench/library_bench.py) and 5-11x faster than
 # scikit-learn's.
+# the pairs' list and its graph take ~50 bytes a pair: 100 M pairs is ~5 GB. A cloud much denser than
+# its radius (a pose-less rig gone wrong, fresh seed 3148: a hull box of 185 blocks) asked for more than
+# the machine's 24 GB and ended the process with std::bad_alloc instead of a refusal
+MAX_CLUSTER_PAIRS = 100_000_000
+
+
+def _refuse_too_many_pairs(tree: cKDTree, points: np.ndarray, radius: float) -> None:
+    """A ReconstructionError when linking ``points`` within ``radius`` would take more than
+    MAX_CLUSTER_PAIRS pairs: estimated from a sample first (cheap), counted exactly only when the
+    estimate comes near the limit."""
+    count = len(points)
+    sample = np.random.default_rng(0).choice(count, size=min(count, 2000), replace=False)
+    neighbours = tree.query_ball_point(points[sample], radius, return_length=True)
+    if float(np.mean(neighbours)) * count / 2.0 < MAX_CLUSTER_PAIRS / 10:
+        return
+    pairs = (int(tree.count_neighbors(tree, radius)) - count) // 2  # ordered pairs, self included
+    if pairs > MAX_CLUSTER_PAIRS:
+        raise ReconstructionError(
+            f"cloud/clusters: {count} points linked within {radius * 1e3:.1f} mm make {pairs:.3g} pairs "
+            f"(> {MAX_CLUSTER_PAIRS:.0e}): the cloud is far denser than its clustering radius (a wrong "
+            "scale or a runaway reconstruction?)"
+        )
+
+
 def euclidean_clusters(points: np.ndarray, radius: float, min_size: int = 1) -> np.ndarray:
     """Label each point by its connected component, two points being linked when closer than
     ``radius``. Labels run 0, 1, ... from the largest cluster down; clusters smaller than
     ``min_size`` get -1."""
     points = _as_points(points)
+    if not (np.isfinite(radius) and radius >= 0):
+        raise ValueError(f"euclidean clusters: the radius must be a finite number >= 0, got {radius}")
     count = len(points)
     labels = np.full(count, -1, dtype=np.int64)
     if count == 0:
         return labels
-    pairs = cKDTree(points).query_pairs(radius, output_type="ndarray")
+    tree = cKDTree(points)
+    _refuse_too_many_pairs(tree, points, radius)
+    pairs = tree.query_pairs(radius, output_type="ndarray")
     graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(count, count))
     _, components = connected_components(graph, directed=False)
     sizes = np.bincount(components)

@@ -129,3 +129,22 @@ def test_euclidean_clusters_labels_by_size_and_drops_small():
     tiny = rng.normal(scale=0.001, size=(3, 3)) + [0, 1, 0]
     labels = euclidean_clusters(np.vstack([small, tiny, big]), radius=0.05, min_size=10)
     assert set(labels[103:]) == {0} and set(labels[:100]) == {1} and set(labels[100:103]) == {-1}
+
+
+def test_euclidean_clusters_refuses_a_cloud_far_denser_than_its_radius(monkeypatch):
+    # fresh pose-less seed 3148: the pairs' list outgrew the machine and ended the process (bad_alloc)
+    import host.cloud as cloud
+    from agent.errors import ReconstructionError
+
+    monkeypatch.setattr(cloud, "MAX_CLUSTER_PAIRS", 1_000_000)
+    dense = np.random.default_rng(5).uniform(0, 0.01, size=(3000, 3))  # ~4.5 M pairs within 20 mm
+    with pytest.raises(ReconstructionError, match="pairs"):
+        euclidean_clusters(dense, radius=0.02)
+    labels = euclidean_clusters(dense[:1000], radius=0.02)  # ~0.5 M pairs: clustered as before
+    assert set(labels) == {0}
+
+
+@pytest.mark.parametrize("radius", [float("nan"), float("inf"), -1.0])
+def test_euclidean_clusters_refuses_a_radius_that_is_not_a_finite_number_at_least_zero(radius):
+    with pytest.raises(ValueError, match="radius"):
+        euclidean_clusters(np.zeros((4, 3)), radius=radius)
