@@ -52,6 +52,7 @@ from host.thermal.cwsi import (
     find_wet_reference,
     ground_pixels,
     kmeans_filter,
+    kmeans_leaf_groups,
     splat_mask,
     two_means_1d,
 )
@@ -94,6 +95,7 @@ __all__ = [
     "geometry_from_sim_metadata",
     "ground_pixels",
     "kmeans_filter",
+    "kmeans_leaf_groups",
     "main_thermal",
     "mask_region_stats",
     "match_left_right",

@@ -47,6 +47,9 @@ class ThermalConfig(BaseModel):
     kmeans_scope: Literal["plant", "canopy"] = "plant"  # "plant" | "canopy"
     kmeans_min_separation_c: Finite(ge=0.0, le=100.0) = 2.0
     kmeans_max_removed: Finite(ge=0.0, le=1.0) = 0.35  # flag when k-means drops more than this share
+    # soil mixes into samples at the canopy's edge: on 26 tuning seeds every removed cluster was such a
+    # fringe (median 0.3-0.9 thermal px from the edge); a cluster whose median lies deeper is leaves
+    kmeans_fringe_max_thermal_px: Finite(ge=0.0, le=1000.0) = 2.0
     min_plant_pixels: Int(ge=0, le=100_000_000) = 200
     dry_offset_c: Finite(gt=0.0, le=50.0) = 7.0
     wet_region_thermal_px: tuple[Int(ge=0), Int(ge=0), Int(ge=0), Int(ge=0)] | None = None  # x0, y0, x1, y1

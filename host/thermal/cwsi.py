@@ -35,25 +35,85 @@ def two_means_1d(values: np.ndarray) -> tuple[np.ndarray, float, float]:
     return labels, float(s[:split].mean()), float(s[split:].mean())
 
 
-def kmeans_filter(temperatures: np.ndarray, groups: np.ndarray, config: ThermalConfig) -> np.ndarray:
+def kmeans_filter(
+    temperatures: np.ndarray,
+    groups: np.ndarray,
+    config: ThermalConfig,
+    edge_distance_px: np.ndarray | None = None,
+) -> np.ndarray:
     """Keep-mask: within each group, drop the smaller of two temperature clusters when they are at
-    least ``kmeans_min_separation_c`` apart (soil seen through or beside leaves)."""
+    least ``kmeans_min_separation_c`` apart (soil seen through or beside leaves).
+
+    Soil mixes into a sample only within about a thermal pixel of the canopy's edge, so with
+    ``edge_distance_px`` (per sample, thermal pixels to the nearest non-canopy pixel) a minority lying
+    deeper than ``kmeans_fringe_max_thermal_px`` (median) is leaves, not soil: two plants the image
+    joined into one region, or a leaf drier than its neighbours. Such a group is split into its two
+    clusters and each is filtered on its own."""
     keep = np.ones(len(temperatures), bool)
     if not config.kmeans:
         return keep
+    if edge_distance_px is not None:
+        edge_distance_px = np.asarray(edge_distance_px, float)
+        if edge_distance_px.shape != (len(temperatures),) or not np.isfinite(edge_distance_px).all():
+            raise ValueError("kmeans_filter: edge_distance_px needs one finite distance per temperature")
     scope = groups if config.kmeans_scope == "plant" else np.zeros(len(temperatures), int)
     for group in np.unique(scope):
         if group < 0:
             continue
         index = np.nonzero(scope == group)[0]
-        if len(index) < 10:
-            continue
-        labels, low, high = two_means_1d(temperatures[index])
-        if not high - low >= config.kmeans_min_separation_c:
-            continue
-        minority = 0 if (labels == 0).sum() < (labels == 1).sum() else 1
-        keep[index[labels == minority]] = False
+        _filter_group(temperatures, index, edge_distance_px, config, keep, splits_left=1)
     return keep
+
+
+def kmeans_leaf_groups(
+    temperatures: np.ndarray, groups: np.ndarray, config: ThermalConfig, edge_distance_px: np.ndarray
+) -> int:
+    """How many groups hold a second body of leaves (a minority cluster away from the canopy's edge)
+    that ``kmeans_filter`` kept rather than removed as soil."""
+    scope = groups if config.kmeans_scope == "plant" else np.zeros(len(temperatures), int)
+    found = 0
+    for group in np.unique(scope[scope >= 0]):
+        index = np.nonzero(scope == group)[0]
+        minority = _minority(temperatures, index, config)
+        if minority is not None and _is_leaf_body(edge_distance_px, minority, config):
+            found += 1
+    return found
+
+
+def _minority(temperatures: np.ndarray, index: np.ndarray, config: ThermalConfig) -> np.ndarray | None:
+    """The smaller of the group's two temperature clusters, or None when they are not apart."""
+    if len(index) < 10:
+        return None
+    labels, low, high = two_means_1d(temperatures[index])
+    if not high - low >= config.kmeans_min_separation_c:
+        return None
+    minority = 0 if (labels == 0).sum() < (labels == 1).sum() else 1
+    return index[labels == minority]
+
+
+def _is_leaf_body(edge_distance_px: np.ndarray | None, minority: np.ndarray, config: ThermalConfig) -> bool:
+    return edge_distance_px is not None and float(np.median(edge_distance_px[minority])) > (
+        config.kmeans_fringe_max_thermal_px
+    )
+
+
+def _filter_group(
+    temperatures: np.ndarray,
+    index: np.ndarray,
+    edge_distance_px: np.ndarray | None,
+    config: ThermalConfig,
+    keep: np.ndarray,
+    splits_left: int,
+) -> None:
+    minority = _minority(temperatures, index, config)
+    if minority is None:
+        return
+    if not _is_leaf_body(edge_distance_px, minority, config):
+        keep[minority] = False
+        return
+    if splits_left > 0:  # two bodies of leaves: each may still carry its own soil fringe
+        for part in (minority, np.setdiff1d(index, minority, assume_unique=True)):
+            _filter_group(temperatures, part, edge_distance_px, config, keep, splits_left - 1)
 
 
 @dataclass

@@ -27,6 +27,7 @@ from host.thermal.cwsi import (
     find_wet_reference,
     ground_pixels,
     kmeans_filter,
+    kmeans_leaf_groups,
     splat_mask,
 )
 from host.thermal.geometry import (
@@ -107,7 +108,7 @@ def process_capture(
         cloud = _drop_outliers(cloud, counts, config)
     flags = list(registration.flags)
     with stage("thermal/kmeans", timings, key="kmeans_s"):
-        cloud, plant_labels = _kmeans_per_plant(cloud, canopy, counts, flags, config)
+        cloud, plant_labels = _kmeans_per_plant(cloud, canopy, geometry, counts, flags, config)
     with stage("thermal/cwsi", timings, key="cwsi_s"):
         wet, t_dry, cwsi, clipped, canopy_in_thermal = _reference_and_cwsi(
             thermal, canopy, cloud, registration, geometry, air_temp_c, counts, flags, config
@@ -301,7 +302,12 @@ def _drop_outliers(cloud: _CanopyCloud, counts: dict[str, Any], config: ThermalC
 
 
 def _kmeans_per_plant(
-    cloud: _CanopyCloud, canopy: np.ndarray, counts: dict[str, Any], flags: list[str], config: ThermalConfig
+    cloud: _CanopyCloud,
+    canopy: np.ndarray,
+    geometry: FusionGeometry,
+    counts: dict[str, Any],
+    flags: list[str],
+    config: ThermalConfig,
 ) -> tuple[_CanopyCloud, tuple[np.ndarray, np.ndarray]]:
     """Plants = connected canopy regions of the left image; per plant, the k-means temperature filter.
     Returns the cloud (labelled by plant) and (label image, small-region flags) for the coverage check."""
@@ -310,15 +316,28 @@ def _kmeans_per_plant(
     labels = label_image[cloud.pixels[:, 0], cloud.pixels[:, 1]]
     small = stats[:, cv2.CC_STAT_AREA] < config.min_plant_pixels
     cloud.labels = np.where(small[labels], -1, labels)
-    keep = kmeans_filter(cloud.temps, cloud.labels, config)
+    edge_distance = _canopy_edge_distance_thermal_px(canopy, cloud.pixels, geometry)
+    keep = kmeans_filter(cloud.temps, cloud.labels, config, edge_distance)
     removed = int((~keep).sum())
     counts["kmeans_removed"] = removed
+    counts["kmeans_leaf_groups"] = kmeans_leaf_groups(cloud.temps, cloud.labels, config, edge_distance)
     if len(cloud.temps) and removed / len(cloud.temps) > config.kmeans_max_removed:
         flags.append(
             f"k-means removed {removed} of {len(cloud.temps)} points ({removed / len(cloud.temps):.0%}): "
             "check registration and the canopy thresholds"
         )
     return cloud.select(keep), (label_image, small)
+
+
+def _canopy_edge_distance_thermal_px(
+    canopy: np.ndarray, pixels: np.ndarray, geometry: FusionGeometry
+) -> np.ndarray:
+    """Per sample, its distance to the canopy's edge in the left image, in thermal pixels (the left
+    image's pixels over the thermal camera's, along x)."""
+    inside = np.pad(canopy.astype(np.uint8), 1)  # the image border counts as an edge
+    distance = cv2.distanceTransform(inside, cv2.DIST_L2, 5)[1:-1, 1:-1]
+    colour_px_per_thermal_px = geometry.image_size[0] / geometry.thermal_size[0]
+    return distance[pixels[:, 0], pixels[:, 1]] / colour_px_per_thermal_px
 
 
 def _reference_and_cwsi(

@@ -88,6 +88,7 @@ CSV_COLUMNS = (
     "homography_transfer_rms_px",
     "control_point_error_px",
     "kmeans_removed",
+    "kmeans_leaf_groups",
     "outliers_removed",
     "flags",
     "trustworthy",

@@ -240,6 +240,7 @@ def _row_of(s: dict[str, Any]) -> dict[str, Any]:
         "homography_transfer_rms_px": reg["transfer_rms_px"],
         "control_point_error_px": reg["control_point_error_px"],
         "kmeans_removed": s["kmeans_removed"],
+        "kmeans_leaf_groups": s["kmeans_leaf_groups"],
         "outliers_removed": s["outliers_removed"],
         "flags": "; ".join(s["flags"]),
         "trustworthy": s["trustworthy"],

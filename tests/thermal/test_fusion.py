@@ -16,6 +16,7 @@ from host.thermal import (
     cwsi_values,
     find_wet_reference,
     kmeans_filter,
+    kmeans_leaf_groups,
     main_thermal,
     process_capture,
     process_thermal_run,
@@ -224,6 +225,30 @@ def test_no_wet_reference_in_view_is_refused(capture):
         capture["left"], capture["right"], capture["thermal"], _geometry(capture), 25.0, soil
     )
     assert not fused.summary["ok"] and any("not below the air" in f for f in fused.summary["flags"])
+
+
+def test_kmeans_keeps_a_second_body_of_leaves_and_drops_only_the_soil_fringe():
+    # fresh seed 3340: two plants (24.9 and 27.9 degC) touching in the image made one region, and the
+    # filter dropped the hotter plant whole as "soil" (CWSI -0.033, unflagged)
+    rng = np.random.default_rng(1)
+    cool, warm, fringe = rng.normal(24.0, 0.3, 600), rng.normal(28.0, 0.3, 350), rng.normal(33.0, 0.3, 50)
+    temps = np.r_[cool, warm, fringe]
+    depth = np.r_[rng.uniform(2, 12, 600), rng.uniform(2, 12, 350), rng.uniform(0, 0.8, 50)]
+    groups = np.zeros(len(temps), int)
+    config = ThermalConfig()
+    keep = kmeans_filter(temps, groups, config, depth)
+    assert keep[:950].all() and not keep[950:].any()
+    assert kmeans_leaf_groups(temps, groups, config, depth) == 1
+    # without the distances (the old rule) the warm plant is dropped: what the edge test prevents
+    assert not kmeans_filter(temps, groups, config)[600:950].any()
+    # a soil fringe at the edge is still removed when the distances are given
+    edge_only = np.r_[cool, fringe]
+    keep = kmeans_filter(edge_only, np.zeros(650, int), config, np.r_[depth[:600], depth[950:]])
+    assert keep[:600].all() and not keep[600:].any()
+    with pytest.raises(ValueError, match="one finite distance"):
+        kmeans_filter(temps, groups, config, np.r_[depth[:-1], np.nan])
+    with pytest.raises(ValueError, match="one finite distance"):
+        kmeans_filter(temps, groups, config, depth[:10])
 
 
 def test_two_means_kmeans_filter_and_cwsi_clipping():
