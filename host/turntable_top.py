@@ -163,6 +163,11 @@ def plant_top(hull, masks: dict, poses: dict, matrix, options, traits: dict, qua
         if "height_above_rim_m" in traits:
             traits["height_above_rim_m"] += rise
     outline = np.concatenate([np.asarray(hull.vertices, np.float64), top["points"]])
+    placed = _placed_top(outline, hull, masks, poses, matrix, options)
+    if placed.apex is not None and placed.supported:
+        traits["height_above_turntable_m"] += placed.extension_m
+        if "height_above_rim_m" in traits:
+            traits["height_above_rim_m"] += placed.extension_m
     checked = check_top_in_masks(outline, masks, poses, matrix, quality)
     summary = {
         "beyond_views": top["beyond_views"],
@@ -174,4 +179,21 @@ def plant_top(hull, masks: dict, poses: dict, matrix, options, traits: dict, qua
     }
     if "relaxed_top_z" in top:
         summary["relaxed_top_mm"] = round(top["relaxed_top_z"] * 1e3, 2)
+    summary["placed"] = placed.summary()
+    summary["placed_top_mm"] = round(traits["height_above_turntable_m"] * 1e3, 2)
     return {"top": summary, "top_in_masks": checked}
+
+
+def _placed_top(outline: np.ndarray, hull, masks: dict, poses: dict, matrix, options):
+    """The plant's highest point (``outline``: the hull's inflated surface and any restored part) placed
+    by the silhouettes as the width's leaf tips are (host.turntable_width.place_tip along +z)."""
+    from dataclasses import replace
+
+    from host.turntable_width import place_tip
+
+    voxel = options.plant_voxel_m
+    highest = outline[int(np.argmax(outline[:, 2]))] - [0.0, 0.0, voxel]
+    width_options = replace(options.width, tolerated_misses=options.plant_tolerated_misses)
+    return place_tip(
+        highest, np.array([0.0, 0.0, 1.0]), hull.vertices, hull.faces, masks, poses, matrix, width_options
+    )

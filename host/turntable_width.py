@@ -35,7 +35,7 @@ import structlog
 from scipy.spatial import ConvexHull
 from scipy.spatial.distance import pdist, squareform
 
-__all__ = ["WidthOptions", "TipReach", "WidthReport", "horizontal_diameter", "supported_width"]
+__all__ = ["WidthOptions", "TipReach", "WidthReport", "horizontal_diameter", "place_tip", "supported_width"]
 
 log = structlog.get_logger()
 
@@ -141,6 +141,30 @@ def supported_width(
         doubt_mm=[round(end.doubt_m * 1e3, 2) for end in report.ends],
     )
     return report
+
+
+def place_tip(
+    point: np.ndarray,
+    direction: np.ndarray,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    masks: dict[str, np.ndarray],
+    poses: dict[str, np.ndarray],
+    camera_matrix: np.ndarray,
+    options: WidthOptions = WidthOptions(),
+) -> TipReach:
+    """One tip of the hull (``point``, inflation taken off, extreme along the unit ``direction``: the
+    plant's top is its tip along +z) placed by the silhouettes as the width's ends are."""
+    point, direction = np.asarray(point, np.float64), np.asarray(direction, np.float64)
+    if point.shape != (3,) or direction.shape != (3,) or not np.isfinite([*point, *direction]).all():
+        raise ValueError(f"place_tip: point and direction must be 3 finite numbers, got {point}, {direction}")
+    norm = float(np.linalg.norm(direction))
+    if norm < 1e-9:
+        raise ValueError("place_tip: direction must not be zero")
+    tip = TipReach(point, direction / norm)
+    views = _projected_views(vertices, faces, masks, poses, camera_matrix)
+    _measure_tip(tip, vertices, faces, views, camera_matrix, options)
+    return tip
 
 
 def horizontal_diameter(xy: np.ndarray) -> float:

@@ -149,7 +149,7 @@ def _plant_rows(seed: int, out: Path, views: int, scale: float) -> list[dict]:
     )
     rows = [
         _row(seed, "plant height above table", traits.get("height_above_turntable_m"),
-             plant["height_above_turntable_m"], GOALS["height_m"], *height),
+             plant["height_above_turntable_m"], GOALS["height_m"], *height) | _top_figures(summary),
         _row(seed, "plant height above rim", traits.get("height_above_rim_m"), plant["height_above_rim_m"],
              GOALS["height_m"], rim[0] or "height_above_rim_m" not in traits, rim[1]),
         _row(seed, "plant width", traits.get("width_m"), plant["width_m"], GOALS["width_m"], *width)
@@ -182,6 +182,18 @@ def _plant_look(seed: int, truth: dict) -> dict:
         "pot_white": bool(min(pot) > 0.75),
         "pot_table_delta_e": round(float(np.linalg.norm(lab[0] - lab[1])), 1),
         "off_centre_mm": round(float(np.hypot(*truth["pot"]["centre_xy_m"])) * 1e3, 1),
+    }
+
+
+def _top_figures(summary: dict | None) -> dict:
+    """The hull's top and where the silhouettes placed it, for the row (host.turntable_top)."""
+    top = (summary or {}).get("top")
+    if not top:
+        return {}
+    return {
+        "hull_top_mm": top["hull_top_mm"],
+        "top_mm": top.get("placed_top_mm"),
+        "placed": top.get("placed"),
     }
 
 
