@@ -16,6 +16,16 @@ hull tolerates, host.turntable_plant_checks.top_rises) and no higher than they r
 checked as the strict one is (host.turntable_plant_checks.check_top_in_masks): the masks must
 not reach above its outline in a quarter of the views; a restored part that reaches the sampled box's
 top is no leaf tip but an open cone and is refused (flagged, the strict height kept).
+
+Then the top is placed as the width's leaf tips are (host.turntable_width.place_tip along +z). Why:
+the heights read low on every seed (fresh 3164-3183: -0.2 to -1.4 mm, median -0.83) though nothing
+was lost: the hull keeps a pointed tip only as far as the third-worst view's mask holds it, and a
+point-sampled mask ends short of a sub-pixel tip (seed 3172: the learnt masks equal the renderer's
+object ids there, both 0.4-0.9 px short in 19 of 24 views and 1.6-4.8 px in the three that see the
+leaf edge-on; the hull's zero level, sampled finely, tops out 1.4 mm under the leaf). The views that
+reach beyond the hull's top triangulate the apex; the height's own check, as the width's: the top
+measured by enough views and their doubt within ``max_doubt_m``, else flagged (the hull's top, maybe
+carved, stands).
 """
 
 from __future__ import annotations
@@ -28,7 +38,7 @@ from scipy import ndimage
 
 from host.dense import hull_field
 
-__all__ = ["TopOptions", "restored_top"]
+__all__ = ["TopOptions", "restored_top", "top_doubt"]
 
 log = structlog.get_logger()
 
@@ -40,6 +50,9 @@ class TopOptions:
     above_m: float = 0.04  # and this far above it (a leaf tip the hull lost)
     margin_m: float = 0.01  # beyond the hull's horizontal extent
     min_rise_m: float = 0.0015  # the relaxed top higher than the strict by less: the strict top stands
+    # the top placed by the silhouettes (host.turntable_width.place_tip): its doubt over this, flagged;
+    # half the heights' 3 mm goal, as each of the width's two ends shares the width's 3 mm
+    max_doubt_m: float = 0.0015
 
 
 def restored_top(
@@ -163,11 +176,13 @@ def plant_top(hull, masks: dict, poses: dict, matrix, options, traits: dict, qua
         if "height_above_rim_m" in traits:
             traits["height_above_rim_m"] += rise
     outline = np.concatenate([np.asarray(hull.vertices, np.float64), top["points"]])
-    placed = _placed_top(outline, hull, masks, poses, matrix, options)
+    placed = _placed_top(outline, traits["height_above_turntable_m"], hull, masks, poses, matrix, options)
     if placed.apex is not None and placed.supported:
         traits["height_above_turntable_m"] += placed.extension_m
         if "height_above_rim_m" in traits:
             traits["height_above_rim_m"] += placed.extension_m
+    doubt = top_doubt(placed, options.plant_tolerated_misses)
+    quality += _placed_top_problems(placed, doubt, traits["height_above_turntable_m"], options.top)
     checked = check_top_in_masks(outline, masks, poses, matrix, quality)
     summary = {
         "beyond_views": top["beyond_views"],
@@ -180,20 +195,56 @@ def plant_top(hull, masks: dict, poses: dict, matrix, options, traits: dict, qua
     if "relaxed_top_z" in top:
         summary["relaxed_top_mm"] = round(top["relaxed_top_z"] * 1e3, 2)
     summary["placed"] = placed.summary()
+    summary["doubt_mm"] = None if doubt is None else round(doubt * 1e3, 2)
     summary["placed_top_mm"] = round(traits["height_above_turntable_m"] * 1e3, 2)
     return {"top": summary, "top_in_masks": checked}
 
 
-def _placed_top(outline: np.ndarray, hull, masks: dict, poses: dict, matrix, options):
-    """The plant's highest point (``outline``: the hull's inflated surface and any restored part) placed
-    by the silhouettes as the width's leaf tips are (host.turntable_width.place_tip along +z)."""
+def _placed_top(outline: np.ndarray, height: float, hull, masks: dict, poses: dict, matrix, options):
+    """The plant's highest point placed by the silhouettes as the width's leaf tips are
+    (host.turntable_width.place_tip along +z): of ``outline`` (the hull's inflated surface and any
+    restored part), the highest point at the measured ``height`` (inflation off) or under it (the
+    cloud's clean-up may have dropped a stray part above it)."""
     from dataclasses import replace
 
     from host.turntable_width import place_tip
 
     voxel = options.plant_voxel_m
-    highest = outline[int(np.argmax(outline[:, 2]))] - [0.0, 0.0, voxel]
+    candidates = outline[outline[:, 2] <= height + voxel + 1e-9]
+    candidates = outline if len(candidates) == 0 else candidates
+    highest = candidates[int(np.argmax(candidates[:, 2]))] - [0.0, 0.0, voxel]
     width_options = replace(options.width, tolerated_misses=options.plant_tolerated_misses)
     return place_tip(
         highest, np.array([0.0, 0.0, 1.0]), hull.vertices, hull.faces, masks, poses, matrix, width_options
     )
+
+
+def top_doubt(placed, tolerated_misses: int) -> float | None:
+    """The doubt (metres) the silhouettes leave on the placed top ``placed`` (a TipReach): the apex's
+    own (its views' scatter and the half pixel), or, for a top the views do not pin to one apex (a
+    flat or round top: each view's highest pixel is another point of it; the hull's height kept), how
+    far the masks reach above the hull's top in the view that no ``tolerated_misses`` others outreach,
+    plus the half pixel; None when too few views measure it."""
+    if placed.supported:
+        return placed.doubt_m
+    if placed.beyond and len(placed.reaches_m) > tolerated_misses:
+        reach = sorted(placed.reaches_m)[-(tolerated_misses + 1)]
+        return reach + 0.5 * float(np.mean(placed.footprints_m))
+    return None
+
+
+def _placed_top_problems(placed, doubt: float | None, height: float, options: TopOptions) -> list[str]:
+    """The height's own check, as the width's ends (host.turntable_width): the top measured by enough
+    views (``doubt`` not None, see ``top_doubt``) and that doubt within ``options.max_doubt_m``."""
+    if doubt is None:
+        return [
+            f"height: the plant's top is {placed.unsupported}: the hull's top stands, and a leaf tip "
+            f"there may be carved (height {height * 1e3:.1f} mm unsupported)"
+        ]
+    if doubt > options.max_doubt_m:
+        return [
+            f"height: the silhouettes leave {doubt * 1e3:.1f} mm of doubt on the plant's top "
+            f"(> {options.max_doubt_m * 1e3:.1f} mm; moved {placed.extension_m * 1e3:.1f} mm above the "
+            f"hull's top by {placed.rays} views): height {height * 1e3:.1f} mm not trustworthy"
+        ]
+    return []

@@ -56,3 +56,42 @@ def test_place_tip_refuses_what_is_no_point_or_direction(plant):
         place_tip([0.0, 0.1], [0, 0, 1], hull.vertices, hull.faces, masks, poses, CAMERA)
     with pytest.raises(ValueError, match="must not be zero"):
         place_tip([0.0, 0.0, 0.1], [0, 0, 0], hull.vertices, hull.faces, masks, poses, CAMERA)
+
+
+def _tip(**fields):
+    from host.turntable_width import TipReach
+
+    return TipReach(np.zeros(3), np.array([0.0, 0.0, 1.0]), **fields)
+
+
+@pytest.mark.parametrize(
+    ("tip", "doubt_mm", "flagged"),
+    [
+        # placed (or agreeing with the hull): the apex's own doubt
+        (_tip(supported=True, doubt_m=0.0005), 0.5, False),
+        (_tip(supported=True, doubt_m=0.002), 2.0, True),
+        # 5 views reach beyond the hull but pin no apex (a flat top): the third-furthest reach and the
+        # half pixel
+        (
+            _tip(reaches_m=[0.0, 0.0005, 0.001, 0.002, 0.003], footprints_m=[0.0005] * 5, beyond=5),
+            1.25,
+            False,
+        ),
+        (_tip(reaches_m=[0.0, 0.001, 0.002, 0.003, 0.004], footprints_m=[0.0005] * 5, beyond=5), 2.25, True),
+        # two views measure it: nothing checks the hull's top
+        (
+            _tip(reaches_m=[0.0, 0.0], footprints_m=[0.0005] * 2, unsupported="measured by 2 views"),
+            None,
+            True,
+        ),
+    ],
+)
+def test_the_height_carries_the_doubt_its_top_was_placed_with(tip, doubt_mm, flagged):
+    from host.turntable_top import TopOptions, _placed_top_problems, top_doubt
+
+    doubt = top_doubt(tip, tolerated_misses=2)
+    assert (doubt is None) == (doubt_mm is None)
+    if doubt_mm is not None:
+        assert doubt * 1e3 == pytest.approx(doubt_mm)
+    problems = _placed_top_problems(tip, doubt, 0.3, TopOptions())
+    assert bool(problems) == flagged and all(line.startswith("height:") for line in problems), problems
