@@ -194,6 +194,7 @@ def _top_figures(summary: dict | None) -> dict:
         "hull_top_mm": top["hull_top_mm"],
         "top_mm": top.get("placed_top_mm"),
         "placed": top.get("placed"),
+        "top_doubt_mm": top.get("doubt_mm"),
     }
 
 
