@@ -269,20 +269,6 @@ def _robust_bundle_adjust(
     reconstruction.update_point_3d_errors()  # the mean reprojection error reads them
 
 
-def focal_ratio_with_priors(
-    reconstruction: pycolmap.Reconstruction, options: SfmOptions, priors_from: Path
-) -> float:
-    """The focal length a copy of the model settles on when it is free, with the camera positions
-    held by their priors, over the one given. On a turntable the views' positions and the images
-    together fix the focal length; a wrong calibration (0.7x) settles near its inverse, while the
-    positions held by the priors keep the model's other residuals small."""
-    trial = pycolmap.Reconstruction(reconstruction)
-    given = {i: float(c.mean_focal_length()) for i, c in trial.cameras.items()}
-    _robust_bundle_adjust(trial, options, priors_from, refine_focal=True)
-    ratios = [float(trial.cameras[i].mean_focal_length()) / f for i, f in given.items() if f > 0]
-    return float(np.median(ratios)) if ratios else 1.0
-
-
 def _robust_ba_options(options: SfmOptions) -> pycolmap.BundleAdjustmentOptions:
     adjustment = pycolmap.BundleAdjustmentOptions()
     adjustment.refine_focal_length = options.refine_intrinsics

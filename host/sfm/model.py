@@ -118,9 +118,18 @@ class SfmOptions:
     min_registered_fraction: float = 0.75  # below this the reconstruction is refused
     max_mean_reprojection_px: float = 1.0  # above this the model is flagged
     max_prior_residual_fraction: float = 0.01  # rms centre residual / camera distance; above: refused
-    # posed runs adjusted with their priors kept: the focal length a prior-held copy settles on, off
-    # the calibrated one by more than this share: refused (host.sfm.pipeline._check_focal_against_priors)
+    # posed runs freely mapped: the focal length the views ask for with every camera held at its
+    # commanded pose (host.sfm.held_focal), off the calibrated one by more than this share: refused
     max_focal_disagreement: float = 0.25
+    # ... by more than this: flagged. A calibration e off scales a hull carved on the commanded poses
+    # by about e (a tuber's volume by 3e: 1 % is the 3 % goal); right calibrations read 0.04-0.51 % off
+    # on the tubers measured (3005, 3460, 3461, 3464, 3508), 0.98x reads 2.2 % (3461)
+    max_held_focal_error: float = 0.01
+    check_held_pose_focal: bool = True  # also on posed runs whose free model fits the priors
+    # a posed run whose complete free model contradicts its priors is rebuilt on them, and trusted when
+    # the views confirm them: the focal length above, and at most this share of the points triangulated
+    # on them fitting badly (3464: 2.5 %; its table angles 3 % off: 9 %, the camera 5 mm aside: 19 %)
+    max_held_dropped_share: float = 0.06
     min_features_per_image: int = 100  # images with fewer are flagged (blur, empty mask)
     min_points: int = 50
     # a pose-less sweep rebuilt on its rig adjusted on the tracks: three unknowns for all the poses, so
@@ -175,6 +184,8 @@ class SfmResult:
     notes: list[str] = field(default_factory=list)
     # pose-less runs: the sparse points the empty light box refutes, dropped (host.turntable_poseless)
     refuted_dropped: dict = field(default_factory=dict)
+    # posed runs: the focal length the views ask for on the commanded poses (host.sfm.held_focal)
+    held_pose_focal: dict = field(default_factory=dict)
 
     @property
     def registered_names(self) -> list[str]:
@@ -205,6 +216,8 @@ class SfmResult:
             out["rig_adjustment"] = dict(self.rig_adjustment)
         if self.refuted_dropped:
             out["refuted_dropped"] = dict(self.refuted_dropped)
+        if self.held_pose_focal:
+            out["held_pose_focal"] = dict(self.held_pose_focal)
         if self.alignment is not None:
             out["prior_alignment"] = {
                 "scale": self.alignment.scale,

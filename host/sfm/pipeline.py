@@ -29,10 +29,10 @@ from host.sfm.colmap import (
     _robust_bundle_adjust,
     _write_masks,
     _write_position_priors,
-    focal_ratio_with_priors,
     verified_pairs,
 )
 from host.sfm.geometry import camera_centre, similarity_fit, turntable_cam_from_table
+from host.sfm.held_focal import HeldPoseFocal, held_pose_focal, held_pose_focal_of_model
 from host.sfm.known_poses import drop_poorly_fitting_points, known_pose_model, prior_model
 from host.sfm.model import Intrinsics, SfmOptions, SfmResult, Similarity
 from host.sfm.rig_adjust import model_on_adjusted_rig, rig_adjustment_problems
@@ -124,6 +124,7 @@ def run_sfm(
         )
         result.turntable_rig = state.rig
         result.rig_adjustment = state.rig_adjustment
+        result.held_pose_focal = state.held_pose_focal
         result.notes = state.notes
         result.stage_cpu_seconds = state.cpu_times
         return result
@@ -156,6 +157,7 @@ class _Run:
     registered: dict[str, int] = field(default_factory=dict)
     alignment: Similarity | None = None
     rig_adjustment: dict = field(default_factory=dict)
+    held_pose_focal: dict = field(default_factory=dict)
 
     @property
     def database(self) -> Path:
@@ -268,19 +270,26 @@ def _stage_free_mapping(state: _Run) -> None:
         )
         state.use_rig(match_rig)
         contradicts = False
-    if contradicts:
+    if contradicts and not _posed(state):
         # a complete model that disagrees with the priors: the images and the metadata cannot
         # both be right (two-view checks cannot tell a wrong focal length on a turntable)
         raise ReconstructionError(
             f"sfm/alignment: {free_problem}: wrong intrinsics, wrong camera "
             f"pose, wrong table angles, or a model bent by a gap in the ring"
         )
+    held_checked = False
     if free_problem and state.prior_poses:
-        model = _rebuild_from_priors(state, free_problem)
+        # posed and contradicted: a weakly textured ring the free model bent (tuber 3464: 84-218
+        # features a view, most pairs explained by a homography, 24 cameras 38-52 mm rms off the
+        # priors) or a calibration or pose that is wrong, which the matches on the commanded poses tell
+        model = _rebuild_from_priors(state, free_problem, contradicted=contradicts)
+        held_checked = _posed(state)
     elif free_problem:
         raise ReconstructionError(f"sfm/mapping: {free_problem}")
     if model is None or model.num_reg_images() == 0:
         raise ReconstructionError("sfm/mapping: no model was built (too few matches between views?)")
+    if _posed(state) and state.options.check_held_pose_focal and not held_checked:
+        _check_held_pose_focal(state)
     state.model = model
     _check_registration(state)
 
@@ -291,7 +300,8 @@ def _final_bundle_adjust(
     """The robust bundle adjustment of the mapped model; when the priors were in the mapping and the
     adjusted model has left them, the mapped model adjusted again with them kept: a weakly textured
     ring (varied tuber 3019, ~550 points) relaxes into a saddle without them (5.8 mm rms off the
-    priors, refused), and stays on them with them (1.25 mm)."""
+    priors, refused), and stays on them with them (1.25 mm). Whether the calibration belongs to the
+    views is checked on the commanded poses afterwards (``_check_held_pose_focal``)."""
     mapped = pycolmap.Reconstruction(model) if with_priors else None
     _robust_bundle_adjust(model, state.options)
     if mapped is None:
@@ -301,29 +311,49 @@ def _final_bundle_adjust(
         return model
     state.log.warning("adjusted model left the pose priors; adjusting with them kept", problem=problem)
     _robust_bundle_adjust(mapped, state.options, state.database)
-    if not state.options.refine_intrinsics:
-        _check_focal_against_priors(state, mapped)
     return mapped
 
 
-def _check_focal_against_priors(state: _Run, model: pycolmap.Reconstruction) -> None:
-    """Refuses a calibration the views contradict, where the priors had to hold the model: with the
-    camera positions held by them, a model that may change its focal length moves it away from a
-    wrong one (0.7x the true focal length wants 3.5x; the priors alone bend that model to 1.2 % of
-    the ring radius off them, next to the 1 % limit). On a small object the focal length is weakly
-    fixed (varied tuber 3001, right calibration: 1.18x), hence a wide limit and only on this path."""
-    ratio = focal_ratio_with_priors(model, state.options, state.database)
-    state.log.info("sfm focal check", focal_ratio=round(ratio, 4))
-    limit = state.options.max_focal_disagreement
-    if abs(ratio - 1.0) > limit:
-        raise ReconstructionError(
-            f"sfm/intrinsics: with the cameras held at their pose priors the views want a focal length "
-            f"{ratio:.3f}x the calibrated one (more than {limit:.0%} off): wrong intrinsics, or a camera "
-            f"pose or table angles that do not belong to these frames"
+def _posed(state: _Run) -> bool:
+    """Whether the run's poses are commanded (posed turntable or ring), not fitted to the matches."""
+    return bool(state.prior_poses) and state.angles is None and state.rig is None
+
+
+def _check_held_pose_focal(state: _Run, on_poses: pycolmap.Reconstruction | None = None) -> HeldPoseFocal:
+    """Refuses a calibration the views contradict and flags one they doubt, with every camera held at
+    its commanded pose (host.sfm.held_focal: right calibrations read within 0.51 % on the tubers
+    measured, wrong ones ask for the true focal length within 0.75 %). ``on_poses``: the matches
+    already triangulated on those poses (else triangulated here)."""
+    options = state.options
+    if on_poses is None:
+        held = held_pose_focal(state.database, state.image_dir, state.work_dir, state.prior_poses, options)
+    else:
+        held = held_pose_focal_of_model(on_poses, options)
+    state.held_pose_focal = held.summary()
+    error = held.ratio - 1.0
+    if not math.isfinite(error):
+        state.quality.append(
+            f"intrinsics: only {held.points - held.dropped} points fit the commanded poses: the focal "
+            f"length could not be checked on them"
         )
+    elif abs(error) > options.max_focal_disagreement:
+        raise ReconstructionError(
+            f"sfm/intrinsics: with the cameras held at their commanded poses the views want a focal length "
+            f"{held.ratio:.3f}x the calibrated one (more than {options.max_focal_disagreement:.0%} off): "
+            f"wrong intrinsics, or a camera pose or table angles that do not belong to these frames"
+        )
+    elif abs(error) > options.max_held_focal_error:
+        state.quality.append(
+            f"intrinsics: with the cameras held at their commanded poses the views want a focal length "
+            f"{held.ratio:.4f}x the calibrated one (more than {options.max_held_focal_error:.1%} off: "
+            f"sizes scale with it): calibration or camera pose in doubt"
+        )
+    return held
 
 
-def _rebuild_from_priors(state: _Run, free_problem: str) -> pycolmap.Reconstruction:
+def _rebuild_from_priors(
+    state: _Run, free_problem: str, contradicted: bool = False
+) -> pycolmap.Reconstruction:
     state.log.warning("free mapping rejected; rebuilding from the pose priors", problem=free_problem)
     if state.rig is not None and state.options.adjust_rig_on_tracks:
         model = _model_on_adjusted_rig(state)
@@ -336,6 +366,7 @@ def _rebuild_from_priors(state: _Run, free_problem: str) -> pycolmap.Reconstruct
             state.options.seed,
             state.options.num_threads,
         )
+    held = _check_held_pose_focal(state, model) if _posed(state) else None
     triangulated = model.num_points3D()
     error = model.compute_mean_reprojection_error() if triangulated else math.inf
     dropped = 0
@@ -358,9 +389,25 @@ def _rebuild_from_priors(state: _Run, free_problem: str) -> pycolmap.Reconstruct
     ):  # pose-less: the rig adjusted on the tracks is the designed path, its figures judge it
         state.notes.append(rebuilt.replace("their pose priors", "the rig adjusted on the tracks"))
         state.quality += rig_adjustment_problems(state.rig_adjustment)
+    elif contradicted and held is not None and _held_pose_evidence(held, state.options):
+        # posed, the free model bent but complete: the views confirm the calibration on the commanded
+        # poses and nearly all their matches fit them, so the bent model is the one not to trust
+        state.notes.append(rebuilt + f" (they confirm them: {held.summary()})")
     else:  # posed: the cameras were held where the plan put them, the views did not confirm it
         state.quality.append(rebuilt)
     return model
+
+
+def _held_pose_evidence(held: HeldPoseFocal, options: SfmOptions) -> bool:
+    """Whether the matches on the commanded poses confirm them: the focal length they ask for within
+    ``max_held_focal_error`` and at most ``max_held_dropped_share`` of their points fitting badly
+    (tuber 3464 on its commanded poses: 2.5 %; its angles 3 % off: 9 %, shuffled in pairs: 25 %,
+    the camera 5 mm sideways: 19 %)."""
+    return (
+        math.isfinite(held.ratio)
+        and abs(held.ratio - 1.0) <= options.max_held_focal_error
+        and held.dropped_share <= options.max_held_dropped_share
+    )
 
 
 def _model_on_adjusted_rig(state: _Run) -> pycolmap.Reconstruction:
