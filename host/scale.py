@@ -237,7 +237,7 @@ def turntable_rig_from_matches(
             x_scale=0.1,
             max_nfev=200,
         )
-        if best is None or fit.cost < best.cost:
+        if best is None or _closer_rig(fit, best):
             best = fit
     u, _ = _rig_from_params(best.x)
     residuals = _sampson(best.x, prepared, k_inv)
@@ -259,6 +259,24 @@ def turntable_rig_from_matches(
             f"({inliers.mean():.0%} within 2 px): wrong table angles or intrinsics?"
         )
     return TurntableRig(pose, u, distance, rms, int(len(residuals)), len(prepared))
+
+
+def _close_matches(fit) -> int:
+    """Matches within the loss scale of a rig fit (its residuals are the Sampson distances)."""
+    return int(np.sum(np.abs(fit.fun) < RIG_LOSS_SCALE_PX))
+
+
+def _closer_rig(fit, best) -> bool:
+    """Whether ``fit`` beats ``best``: more matches within the loss scale, then the lower cost. The
+    Cauchy cost alone let a plant whose matches are half wrong pick a rig 23.8 deg off (fresh seed
+    3190, stretched: cost 550 with 13.5 % of the matches within 0.5 px, against 600 and 29 % for the
+    minimum 1.2 deg from the true axis; its rebuild then missed the reprojection bound at 1.00 px).
+    Where the starts found the true rig the two rankings agree (seeds 3068, 3081, 3144, 3148:
+    56-67 % within 0.5 px against 6-14 % for the other minima)."""
+    closer, current = _close_matches(fit), _close_matches(best)
+    if closer != current:
+        return closer > current
+    return fit.cost < best.cost
 
 
 def rig_from_params(params: Sequence[float], distance: float) -> np.ndarray:
