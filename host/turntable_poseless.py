@@ -327,16 +327,19 @@ def _scale_from_pot_on_table(
         estimate.details["path"] = f"the rim circle in the views ({error})"
         sfm.notes.append(f"scale: from the pot's rim circle in the views; the hull showed no pot ({error})")
         return estimate, table_z, rim
-    quality += [f"scale/{problem}" for problem in pot.problems]
     rim_height = pot.rim_z - table.z
     if rim_height <= 0:
         raise ReconstructionError("scale/pot: the rim found is not above the fitted table")
     by_diameter = prior.pot_diameter_m / pot.top_diameter
     by_height = prior.pot_height_m / rim_height
+    spread = abs(by_diameter / by_height - 1.0)
+    if spread > MAX_RIM_SPREAD:
+        return _rim_instead_of_hull_pot(sfm, scene_masks, table, options, images, quality, spread)
+    quality += [f"scale/{problem}" for problem in pot.problems]
     foot_gap = (pot.foot_z - table.z) * by_diameter
     estimate = ScaleEstimate(
         by_diameter,
-        abs(by_diameter / by_height - 1.0),
+        spread,
         "pot_prior",
         pot.slices,
         {
@@ -422,6 +425,30 @@ def _scale_from_rim(
         confidence=support,  # the share of the rim's far half on the outline (or the views' edges)
     )
     return estimate, table.z, pot
+
+
+def _rim_instead_of_hull_pot(sfm, scene_masks, table: TableTop, options, images, quality, hull_spread: float):
+    """The rim circle in the views (``_scale_from_rim``) when the hull's pot gave scales by its
+    diameter and its height above the table more than MAX_RIM_SPREAD apart: that is no pot of the
+    prior's shape (fresh seed 3148: a 20 mm round slice low in the hull, 52 % apart, scale +380 %;
+    its hull then grew to 185 blocks and took 12 min to be refused by the clustering). Refused when
+    the rim's figures do not agree better."""
+    problem = (
+        f"the pot found in the hull gives scales by its diameter and its height above the table "
+        f"{hull_spread:.0%} apart (> {MAX_RIM_SPREAD:.0%})"
+    )
+    try:
+        rim_quality: list[str] = []
+        estimate, table_z, rim = _scale_from_rim(sfm, scene_masks, table, options, images, rim_quality)
+    except ReconstructionError as error:
+        raise ReconstructionError(f"scale/pot: {problem}, and no rim circle replaces it ({error})") from None
+    if estimate.spread >= hull_spread:
+        raise ReconstructionError(f"scale/pot: {problem}, the rim circle's {estimate.spread:.0%}")
+    quality += rim_quality
+    estimate.details["path"] = f"the rim circle in the views ({problem})"
+    sfm.notes.append(f"scale: from the pot's rim circle in the views; {problem}")
+    log.info("hull's pot refused by its spread; the rim circle instead", hull_spread=round(hull_spread, 4))
+    return estimate, table_z, rim
 
 
 def _rim_scales(prior, diameter: float, height: float) -> tuple[float, float, float]:

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 from types import SimpleNamespace
 
+import pytest
+
 import host.turntable_poseless as poseless
 from agent.errors import ReconstructionError
 from host.pot_rim import AnywhereRim
@@ -59,3 +61,45 @@ def test_a_scale_spread_that_moves_the_height_past_its_goal_is_flagged():
     )
     assert poseless.scale_doubt_problems({"volume_m3": 1e-4}, {"relative_spread": 0.05}) == []  # a tuber
     assert poseless.scale_doubt_problems({"height_above_turntable_m": 0.33}, None) == []  # posed
+
+
+def _run_with_hull_pot(monkeypatch, rim_spread: float | None):
+    """_scale_from_pot_on_table with a hull whose pot is 20 mm wide and 25 mm high in model units
+    (fresh seed 3148: its two figures 52 % apart, scale +380 %) on a table 0.3 below the cameras; the
+    rim circle's spread given (None: no rim found)."""
+    from host.pot import PotFit
+
+    pot = PotFit(
+        rim_z=-0.3 + 0.0255, foot_z=-0.3, top_diameter=0.0201, centre_xy=(0.0, 0.0), roundness=0.9,
+        line_rms_rel=0.01, slices=4, problems=("pot: narrow",), confidence=0.9,
+    )  # fmt: skip
+
+    def rim(sfm, scene_masks, table, options, images, quality):
+        if rim_spread is None:
+            raise ReconstructionError("scale/pot: no round rim above the table follows the static outline")
+        return ScaleEstimate(1.25, rim_spread, "pot_prior", 1, {"table_z_model": table.z}), table.z, None
+
+    monkeypatch.setattr(poseless, "_pot_hull_unscaled", lambda *a, **k: None)
+    monkeypatch.setattr(poseless, "find_pot", lambda _hull: pot)
+    monkeypatch.setattr(poseless, "_scale_from_rim", rim)
+    sfm = SimpleNamespace(notes=[])
+    options = TurntableOptions(scale_prior=ScalePrior(pot_diameter_m=0.12, pot_height_m=0.1))
+    quality: list[str] = []
+    estimate, _, _ = poseless._scale_from_pot_on_table(
+        sfm, {}, {}, TableTop(-0.3, 0.12, 1.0), options, quality
+    )
+    return estimate, quality, sfm.notes
+
+
+def test_a_hull_pot_whose_two_figures_disagree_gives_way_to_the_rim_circle(monkeypatch):
+    estimate, quality, notes = _run_with_hull_pot(monkeypatch, rim_spread=0.005)  # 3148's rim: 0.51 %
+    assert estimate.scale == 1.25 and estimate.spread == 0.005
+    assert quality == []  # the hull's pot's problems are not the rim's
+    assert "52% apart" in estimate.details["path"] and "rim circle" in notes[0]
+
+
+def test_a_hull_pot_whose_two_figures_disagree_is_refused_early_without_a_better_rim(monkeypatch):
+    with pytest.raises(ReconstructionError, match=r"52% apart \(> 10%\).*no rim circle"):
+        _run_with_hull_pot(monkeypatch, rim_spread=None)
+    with pytest.raises(ReconstructionError, match=r"52% apart.*rim circle's 60%"):
+        _run_with_hull_pot(monkeypatch, rim_spread=0.6)
