@@ -400,8 +400,9 @@ def _masks_on_final_poses(views, scene_masks, sfm, kind: str, posed: bool):
     (host.turntable_table); that table bounds the object and seeds the masks' colours (its ring and
     side are not the object)."""
     table = None
-    if not posed and sfm.turntable_rig.source in ("matches", "tracks"):  # not a complete free sweep
-        refine_rig(sfm, views, scene_masks)
+    if not posed:
+        if sfm.turntable_rig.source in ("matches", "tracks"):  # not a complete free sweep
+            refine_rig(sfm, views, scene_masks)
         table = fit_table(sfm, views, scene_masks)
         drop_refuted_points(sfm, views, scene_masks)  # wrong matches the images refute
     masks, report = _object_masks(views, scene_masks, sfm, kind, posed, table)

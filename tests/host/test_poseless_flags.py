@@ -184,3 +184,24 @@ def test_a_rim_circle_whose_height_and_diameter_disagree_is_refused(monkeypatch)
     monkeypatch.setattr(poseless, "fit_rim", lambda *a, **k: wrong)
     with pytest.raises(ReconstructionError, match=r"no rim circle fits it: .* scales \d+% apart"):
         poseless._scale_from_rim(sfm, masks, table, options)
+
+
+def _final_poses_steps(monkeypatch, source: str) -> list[str]:
+    """The pose-less steps host.turntable._masks_on_final_poses takes on a rig from ``source``."""
+    import host.turntable as turntable
+
+    steps: list[str] = []
+    monkeypatch.setattr(turntable, "refine_rig", lambda *a, **k: steps.append("refine"))
+    monkeypatch.setattr(turntable, "fit_table", lambda *a, **k: steps.append("table"))
+    monkeypatch.setattr(turntable, "drop_refuted_points", lambda *a, **k: steps.append("drop"))
+    monkeypatch.setattr(turntable, "_object_masks", lambda *a, **k: ({}, SimpleNamespace(problems=[])))
+    sfm = SimpleNamespace(turntable_rig=SimpleNamespace(source=source))
+    turntable._masks_on_final_poses([], {}, sfm, "plant", posed=False)
+    return steps
+
+
+def test_a_complete_free_sweep_gets_its_table_fitted_and_its_refuted_points_dropped(monkeypatch):
+    # seed 3110 maps freely: without the table fit its pot, 17 mm off the axis, was looked for in the
+    # unclipped hull and not found (refused); on the fitted table +0.43 %, heights +1.38 / +0.71 mm
+    assert _final_poses_steps(monkeypatch, "free_model") == ["table", "drop"]
+    assert _final_poses_steps(monkeypatch, "tracks") == ["refine", "table", "drop"]
