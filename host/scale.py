@@ -385,6 +385,33 @@ def refine_rig_by_silhouettes(
     )
 
 
+def silhouette_misses(
+    rigs: Sequence[TurntableRig],
+    masks: Mapping[str, np.ndarray],
+    angles_deg: Mapping[str, float],
+    camera_matrix: np.ndarray,
+    ray_masks: Mapping[str, np.ndarray] | None = None,
+    ray_views: int = 8,
+    pixels_per_view: int = 150,
+    depth_samples: int = 96,
+    tolerated_misses: int = 2,
+    seed: int = 0,
+) -> list[float]:
+    """The silhouette-coherence cost ``refine_rig_by_silhouettes`` minimises (RMS miss of the rays
+    near the outlines, in the model's units) of each rig, on the same rays: how well each set of
+    poses lets what turns meet its own hull."""
+    rng = np.random.default_rng(seed)
+    names = sorted(masks, key=lambda n: angles_deg[n])
+    chosen = names[:: max(1, len(names) // ray_views)][:ray_views]
+    rays = _silhouette_edge_rays(masks, chosen, camera_matrix, pixels_per_view, rng, ray_masks)
+    first = rigs[0]
+    depths = np.linspace(0.3, 2.0, depth_samples) * first.distance
+    cost = _silhouette_miss_cost(
+        first, masks, angles_deg, names, camera_matrix, rays, depths, depth_samples, tolerated_misses
+    )
+    return [cost(rig_params(rig.cam_from_table_at_zero)) for rig in rigs]
+
+
 def _silhouette_edge_rays(
     masks, chosen, camera_matrix, pixels_per_view, rng, ray_masks=None
 ) -> dict[str, np.ndarray]:

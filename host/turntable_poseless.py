@@ -19,6 +19,7 @@ from host.scale import (
     refine_rig_by_silhouettes,
     scale_from_markers,
     scale_from_object_prior,
+    silhouette_misses,
     turntable_axis_from_centres,
 )
 from host.sfm import camera_centre, turntable_cam_from_table
@@ -90,9 +91,15 @@ def fit_table(sfm, views, scene_masks) -> TableTop | None:
         if fit is None:
             log.info("pose-less table not found by its far edge nor under the object; rig kept")
             return None
+        fit, misses = _judged_by_silhouettes(sfm, fit, points, static, edges, scene_masks, angles, None)
         below = _share_below(points, fit, sfm.turntable_rig)
         _set_rig(sfm, fit.rig, angles)
-        summary = {**fit.summary(), "points_below_share": round(below, 4), "start": "under the object"}
+        summary = {
+            **fit.summary(),
+            "points_below_share": round(below, 4),
+            "start": "under the object",
+            **misses,
+        }
         unit = sfm.turntable_rig.distance / TYPICAL_CAMERA_DISTANCE_M
         return TableTop(fit.z, fit.radius, unit, bounds=True, margin=0.012, fit_summary=summary)
     fit = fit_table_with_rig(static, sfm.turntable_rig, matrix, start.z, start.radius, edges=edges)
@@ -110,13 +117,95 @@ def fit_table(sfm, views, scene_masks) -> TableTop | None:
     if fit.degenerate:
         log.info("pose-less table fit is no table; rig kept", reason=fit.degenerate)
         return None
+    fit, misses = _judged_by_silhouettes(sfm, fit, points, static, edges, scene_masks, angles, start)
+    below = _share_below(points, fit, sfm.turntable_rig)
     _set_rig(sfm, fit.rig, angles)
     # the fit holds the table's height to a few millimetres: it bounds the object with a margin
-    summary = {**fit.summary(), "points_below_share": round(below, 4), "points_judged": len(points)}
+    summary = {**fit.summary(), "points_below_share": round(below, 4), "points_judged": len(points), **misses}
     return TableTop(fit.z, fit.radius, start.unit, bounds=True, margin=0.012, fit_summary=summary)
 
 
 MAX_POINTS_BELOW_TABLE = 0.1  # share of the sparse points over the table below its fitted top
+
+# The table fit turns the rig the silhouettes of what turns were refined on (by 0.15-0.8 deg where
+# it found the table); a fit that took another circle for the table turns it further, and the
+# turning outlines then miss their own hull. Misses on the fit's rig over the refined rig's: good
+# tables 1.001-1.019 (seeds 3081, 3144, 3148, 3157, 3190), the default plant 1.06; wrong ones 1.79
+# (3005: 4.0 deg off, the table at 0.713 of the distance against 0.600) and 2.21 (3068: top and side
+# one grey, 4.1 deg off, 0.742 against 0.623)
+MAX_TABLE_SILHOUETTE_MISS_RATIO = 1.5
+
+
+def _silhouette_miss_ratio(sfm, fit, scene_masks, angles) -> float | None:
+    """The silhouettes' miss on the table fit's rig over their miss on the current rig (the one
+    refined on them, or a free sweep's): rays from the outline away from what never moves, as the
+    refinement's. None without such an outline."""
+    masks = {n: scene_masks[n] for n in angles}
+    if len(masks) < 3:
+        return None
+    static = np.mean([m for m in masks.values()], axis=0) >= 0.9
+    moving = cv2.dilate(static.astype(np.uint8), np.ones((7, 7), np.uint8)) == 0
+    if moving.sum() == 0:
+        return None
+    ray_masks = {n: moving for n in masks}
+    current, fitted = silhouette_misses(
+        [sfm.turntable_rig, fit.rig], masks, angles, sfm.intrinsics.matrix, ray_masks=ray_masks
+    )
+    ratio = fitted / max(current, 1e-12)
+    log.info("table fit's rig against the silhouettes", miss_current=current, miss_table=fitted, ratio=ratio)
+    return ratio
+
+
+def _judged_by_silhouettes(sfm, fit, points, static, edges, scene_masks, angles, start):
+    """(table fit, figures): a fit whose rig the silhouettes refute (``_silhouette_miss_ratio`` over
+    MAX_TABLE_SILHOUETTE_MISS_RATIO) gives way to the table refitted on the current rig held
+    (``_held_rig_table``) when that fit passes the table check's bounds (a note); otherwise it stays,
+    flagged. Seed 3005: the fit from under the object 4.0 deg off the truth (0.713 of the distance
+    against 0.600, cost 2.12 px^2, 1.79x the misses); held, 0.597 at 0.96 px^2, support 89 %."""
+    from host.turntable import MAX_TABLE_RMS_PX, MIN_TABLE_SUPPORT
+
+    ratio = _silhouette_miss_ratio(sfm, fit, scene_masks, angles)
+    figures = {} if ratio is None else {"silhouette_miss_ratio": round(ratio, 4)}
+    if ratio is None or ratio <= MAX_TABLE_SILHOUETTE_MISS_RATIO:
+        return fit, figures
+    refuted = (
+        f"the silhouettes of what turns miss {ratio:.2f}x as much on the rig fitted with the table as on "
+        f"the rig refined on them (> {MAX_TABLE_SILHOUETTE_MISS_RATIO}x)"
+    )
+    held = _held_rig_table(points, sfm.turntable_rig, static, sfm.intrinsics.matrix, edges, start)
+    if held is not None and held.support >= MIN_TABLE_SUPPORT and held.rms_px <= MAX_TABLE_RMS_PX:
+        sfm.notes.append(
+            f"pose-less table: {refuted}; refitted on that rig held (support {held.support:.0%}, rms "
+            f"{held.rms_px:.2f} px)"
+        )
+        log.info("table fit refuted by the silhouettes; refitted on the rig held", **held.summary())
+        return held, {**figures, "rig_held": True}
+    sfm.quality.append(
+        f"table: {refuted}, and the table refitted on the rig held fits its outline poorly: the table fit "
+        f"took another circle for the table; its height and the scale are uncertain"
+    )
+    return fit, figures
+
+
+def _held_rig_table(points: np.ndarray, rig, static: np.ndarray, matrix: np.ndarray, edges, start):
+    """The table refitted with ``rig`` held, from the far edge's start (``start``, a TableTop or
+    None) and the starts under the object's lowest points; ranked as ``_fit_lower_table`` ranks."""
+    if len(points) < 10:
+        return None
+    lowest = float(np.percentile(points[:, 2], 2))
+    radius = 0.5 * float(static.sum(axis=1).max()) * rig.distance / float(matrix[0, 0])
+    starts = [(lowest - step * rig.distance, radius) for step in (0.0, 0.06, 0.12)]
+    if start is not None:
+        starts.insert(0, (start.z, start.radius))
+    fits = [fit_table_with_rig(static, rig, matrix, z, r, edges=edges, hold_rig=True) for z, r in starts]
+    return min(
+        fits,
+        key=lambda fit: (
+            fit.degenerate is not None,
+            _share_below(points, fit, rig) > MAX_POINTS_BELOW_TABLE,
+            fit.cost,
+        ),
+    )
 
 
 def _share_below(points: np.ndarray, fit, old_rig) -> float:
@@ -333,7 +422,7 @@ def _scale_from_pot_on_table(
     by_diameter = prior.pot_diameter_m / pot.top_diameter
     by_height = prior.pot_height_m / rim_height
     spread = abs(by_diameter / by_height - 1.0)
-    if spread > MAX_RIM_SPREAD:
+    if spread > MAX_HULL_POT_SPREAD:
         return _rim_instead_of_hull_pot(sfm, scene_masks, table, options, images, quality, spread)
     quality += [f"scale/{problem}" for problem in pot.problems]
     foot_gap = (pot.foot_z - table.z) * by_diameter
@@ -427,15 +516,21 @@ def _scale_from_rim(
     return estimate, table.z, pot
 
 
+# the hull's pot's two figures this far apart: no pot of the prior's shape (fresh seed 3148: a 20 mm
+# round slice low in the hull, 52 %; 3068 on its table refitted on the held rig: 92 %); a prior typed
+# 15 % off shows as 15 % and stays a flagged scale
+MAX_HULL_POT_SPREAD = 0.25
+
+
 def _rim_instead_of_hull_pot(sfm, scene_masks, table: TableTop, options, images, quality, hull_spread: float):
     """The rim circle in the views (``_scale_from_rim``) when the hull's pot gave scales by its
-    diameter and its height above the table more than MAX_RIM_SPREAD apart: that is no pot of the
+    diameter and its height above the table more than MAX_HULL_POT_SPREAD apart: that is no pot of the
     prior's shape (fresh seed 3148: a 20 mm round slice low in the hull, 52 % apart, scale +380 %;
     its hull then grew to 185 blocks and took 12 min to be refused by the clustering). Refused when
     the rim's figures do not agree better."""
     problem = (
         f"the pot found in the hull gives scales by its diameter and its height above the table "
-        f"{hull_spread:.0%} apart (> {MAX_RIM_SPREAD:.0%})"
+        f"{hull_spread:.0%} apart (> {MAX_HULL_POT_SPREAD:.0%}: a wrong prior, or no pot of its shape)"
     )
     try:
         rim_quality: list[str] = []

@@ -168,11 +168,12 @@ def fit_table_with_rig(
     thickness: float | None = None,
     cap_px: float = 3.0,
     edges: np.ndarray | None = None,
+    hold_rig: bool = False,
 ) -> TableFit:
     """Rig angles, table height, radius and side thickness that put the top's far half and the
     side's near lower edge on the static region's outline, and the top's near half on ``edges``
     (Nelder-Mead from the given rig and table; distances capped: hidden or absent parts of the
-    outline do not pull)."""
+    outline do not pull). ``hold_rig``: the rig's angles stay, the table's three figures move."""
     distance = _outline_distance(static)
     edge_distance = None
     if edges is not None:
@@ -183,10 +184,17 @@ def fit_table_with_rig(
     best = start
     # coarse to fine: a wide cap first (the outline pulls from afar), the given one last; the tilt
     # towards the camera is the weakest direction, so the coarse pass also starts tilted both ways
-    for cap, tilts in ((3 * cap_px, (0.0, -1.5, 1.5)), (cap_px, (0.0,))):
+    for cap, tilts in ((3 * cap_px, (0.0,) if hold_rig else (0.0, -1.5, 1.5)), (cap_px, (0.0,))):
         cost = _fit_cost(start, distance, edge_distance, rig.distance, matrix, cap)
-        fits = [_nelder_mead(cost, best + [math.radians(t), 0, 0, 0, 0, 0], steps) for t in tilts]
-        best = min(fits, key=lambda f: f.fun).x
+        if hold_rig:
+            held = start[:3]
+            fit = _nelder_mead(
+                lambda table, c=cost, h=held: c(np.concatenate([h, table])), best[3:], steps[3:]
+            )
+            best = np.concatenate([held, fit.x])
+        else:
+            fits = [_nelder_mead(cost, best + [math.radians(t), 0, 0, 0, 0, 0], steps) for t in tilts]
+            best = min(fits, key=lambda f: f.fun).x
         steps = steps * 0.3
     values, total = _cost_terms(best, distance, rig.distance, matrix, cap_px, edge_distance)
     found = values[values < 0.75 * cap_px]

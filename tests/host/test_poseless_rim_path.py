@@ -99,7 +99,7 @@ def test_a_hull_pot_whose_two_figures_disagree_gives_way_to_the_rim_circle(monke
 
 
 def test_a_hull_pot_whose_two_figures_disagree_is_refused_early_without_a_better_rim(monkeypatch):
-    with pytest.raises(ReconstructionError, match=r"52% apart \(> 10%\).*no rim circle"):
+    with pytest.raises(ReconstructionError, match=r"52% apart \(> 25%: a wrong prior.*no rim circle"):
         _run_with_hull_pot(monkeypatch, rim_spread=None)
     with pytest.raises(ReconstructionError, match=r"52% apart.*rim circle's 60%"):
         _run_with_hull_pot(monkeypatch, rim_spread=0.6)
