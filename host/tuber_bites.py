@@ -12,7 +12,9 @@ hull those views carve still holds the bitten part. So each view's mask is grown
   holds below the silhouette) and is neither outside the scene mask nor on the empty light box.
 
 The pixels added are measured over the outline's length (``BiteReport``): geometry decides, not a
-colour rule.
+colour rule. The same hull judges a growth towards the object's points deeper than host.turntable_masks
+allows (``judge_deep_growth``): on the final masks, what the other views' hull holds was a bite, not
+table taken for the object, and the growth's flag is withdrawn.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ import numpy as np
 from host.masks import _disk
 from host.turntable_masks import project
 
-__all__ = ["BiteReport", "fill_bites", "mend_bitten_masks"]
+__all__ = ["BiteReport", "fill_bites", "growth_held_share", "judge_deep_growth", "mend_bitten_masks"]
 
 # the object's box round its points, each side grown by this share of its size (the outline the bites
 # cut lies within it: the points reach the skin, not past it)
@@ -35,6 +37,12 @@ MIN_VIEWS = 8  # fewer views leave a hull too loose to refute a bite
 # 3284, soil patches bitten in several neighbouring views: missed 2.36 px per outline pixel, 1.45
 # after one pass, 1.06 after two; a third added nothing more on 3256 and 3284)
 PASSES = 2
+# a mask grown deeper than host.turntable_masks.MAX_GROWN_PX towards its points is judged on the final
+# masks: trusted when the other views' hull holds this share of what the growth added (the colours bit
+# where the points landed and the other views refute the bite, which the fill mends wherever it lies;
+# seed 3446: 12 px, 1.000 of it held in all 7 grown views, final masks 0.07 px per outline pixel
+# missed, volume -1.07 %, flagged before)
+MIN_GROWTH_HELD_SHARE = 0.95
 
 
 def mend_bitten_masks(
@@ -56,6 +64,54 @@ def mend_bitten_masks(
         snapped += added
     masks.update(mended)
     return {**report.summary(), "snapped_px": snapped}
+
+
+def judge_deep_growth(report, masks, poses, matrix, points, floor_z: float = 0.0, voxel_m: float = 0.00125):
+    """The deep growth of ``report`` (host.turntable_masks.MaskReport: ``deep_growth``, per view the
+    pixels a growth deeper than MAX_GROWN_PX added) judged on the final ``masks``: its problem is
+    withdrawn when the other views' hull holds at least MIN_GROWTH_HELD_SHARE of those pixels in
+    every such view. Returns the share (None: no deep growth, or no hull to judge it by)."""
+    grown = getattr(report, "deep_growth", None) or {}
+    if not grown:
+        return None
+    share = growth_held_share(masks, grown, poses, matrix, points, floor_z=floor_z, voxel_m=voxel_m)
+    problem = getattr(report, "deep_growth_problem", "")
+    if share is not None and share >= MIN_GROWTH_HELD_SHARE and problem in report.problems:
+        report.problems.remove(problem)
+    return share
+
+
+def growth_held_share(
+    masks,
+    grown: dict[str, np.ndarray],
+    poses,
+    matrix,
+    points,
+    *,
+    floor_z: float = 0.0,
+    voxel_m: float = 0.00125,
+) -> float | None:
+    """The smallest share, over the views in ``grown`` (per view, the pixels a growth added), of those
+    pixels that the other views' hull holds (voxels of the object's box kept by all the other views'
+    ``masks`` but one per 12 views, as fill_bites builds it); None with too few views or points."""
+    points = _checked_points(points)
+    matrix = np.asarray(matrix, np.float64)
+    if matrix.shape != (3, 3) or not np.all(np.isfinite(matrix)):
+        raise ValueError("tuber bites: the camera matrix must be a finite 3x3 array")
+    if not (np.isfinite(floor_z) and np.isfinite(voxel_m) and voxel_m > 0):
+        raise ValueError(
+            f"tuber bites: floor_z and voxel_m must be finite (voxel_m > 0), got {floor_z}, {voxel_m}"
+        )
+    names = [n for n in masks if n in poses]
+    if len(names) < MIN_VIEWS or not set(grown) <= set(names):
+        return None
+    projected = _projected_box(masks, poses, matrix, points, names, floor_z, voxel_m)
+    if projected is None:
+        return None
+    tolerated = max(1, round(len(names) / 12))
+    held = _held_by_the_others(masks, names, *projected, tolerated, only=set(grown))
+    shares = [float((added & held[n]).sum()) / max(int(added.sum()), 1) for n, added in grown.items()]
+    return min(shares)
 
 
 @dataclass
@@ -112,17 +168,10 @@ def fill_bites(
         return out, report
     tolerated = max(1, round(len(names) / 12)) if tolerated is None else int(tolerated)
     report.tolerated_views = tolerated
-    object_points = _object_points(points, masks, poses, matrix, names, floor_z)
-    if len(object_points) < 20:
+    projected = _projected_box(masks, poses, matrix, points, names, floor_z, voxel_m)
+    if projected is None:
         return out, report
-    voxels = _box_voxels(object_points, floor_z, voxel_m)
-    # each voxel's pixel in each view (-1: off the image or behind it), projected once for all passes
-    shape = next(iter(masks.values())).shape
-    pixels, radii = [], []
-    for name in names:
-        uv, z = project(voxels, poses[name], matrix)
-        pixels.append(_flat_pixels(uv, z, shape))
-        radii.append(max(1, int(np.ceil(0.6 * voxel_m * matrix[0, 0] / max(float(np.median(z)), 1e-6)))))
+    pixels, radii = projected
     for step in range(max(1, int(passes))):
         added = _one_pass(out, names, pixels, radii, scene_masks, backdrops, tolerated, report, step == 0)
         report.added_px_per_pass.append(added)
@@ -134,14 +183,10 @@ def fill_bites(
 
 def _one_pass(masks, names, pixels, radii, scene_masks, backdrops, tolerated, report, first) -> int:
     """One pass of fill_bites over every view, in place on ``masks``; returns the pixels added."""
-    outside = np.stack([~_lookup(masks[n], p) for n, p in zip(names, pixels, strict=True)])
-    carved = outside.sum(axis=0)
     added = 0
     fills = {}
-    for index, name in enumerate(names):
+    for name, refuted in _held_by_the_others(masks, names, pixels, radii, tolerated).items():
         mask = masks[name]
-        kept = pixels[index][(carved - outside[index] <= tolerated) & (pixels[index] >= 0)]
-        refuted = _drawn(kept, mask.shape, radii[index])
         allowed = scene_masks[name] if backdrops is None else scene_masks[name] & ~backdrops[name]
         bite = refuted & allowed & _convex_outline(mask) & ~mask
         # opened: the convex outline and the voxels' footprints lie a pixel past the mask's own
@@ -157,6 +202,37 @@ def _one_pass(masks, names, pixels, radii, scene_masks, backdrops, tolerated, re
             report.changed.add(name)
             added += int(bite.sum())
     return added
+
+
+def _projected_box(masks, poses, matrix, points, names, floor_z: float, voxel_m: float):
+    """(per view, each voxel of the object's box's flat pixel (-1: off the image or behind it); per
+    view, a voxel's footprint radius in pixels), projected once for all passes; None when fewer than
+    20 of the points are the object's."""
+    object_points = _object_points(points, masks, poses, matrix, names, floor_z)
+    if len(object_points) < 20:
+        return None
+    voxels = _box_voxels(object_points, floor_z, voxel_m)
+    shape = next(iter(masks.values())).shape
+    pixels, radii = [], []
+    for name in names:
+        uv, z = project(voxels, poses[name], matrix)
+        pixels.append(_flat_pixels(uv, z, shape))
+        radii.append(max(1, int(np.ceil(0.6 * voxel_m * matrix[0, 0] / max(float(np.median(z)), 1e-6)))))
+    return pixels, radii
+
+
+def _held_by_the_others(masks, names, pixels, radii, tolerated: int, only=None) -> dict[str, np.ndarray]:
+    """Per view (``only`` those, None: all), the pixels of the voxels that all the other views' masks
+    but ``tolerated`` of them keep: where the other views' hull says the object is."""
+    outside = np.stack([~_lookup(masks[n], p) for n, p in zip(names, pixels, strict=True)])
+    carved = outside.sum(axis=0)
+    held = {}
+    for index, name in enumerate(names):
+        if only is not None and name not in only:
+            continue
+        kept = pixels[index][(carved - outside[index] <= tolerated) & (pixels[index] >= 0)]
+        held[name] = _drawn(kept, masks[name].shape, radii[index])
+    return held
 
 
 def _checked_points(points) -> np.ndarray:

@@ -664,11 +664,14 @@ def _object_masks(views, scene_masks, sfm, kind: str, posed: bool, table=None):
     if kind == "tuber":
         _snap_tuber_outlines(views, masks, scene_masks, report, (sfm.points, poses, sfm.intrinsics.matrix))
         if posed:  # bites the other views refute (host.tuber_bites; the posed frame's table at z = 0)
-            from host.tuber_bites import mend_bitten_masks
+            from host.tuber_bites import judge_deep_growth, mend_bitten_masks
 
             images = {v.name: v.image for v in views}
             report.bites = mend_bitten_masks(
                 images, masks, scene_masks, poses, sfm.intrinsics.matrix, sfm.points
+            )
+            report.bites["deep_growth_held_share"] = judge_deep_growth(
+                report, masks, poses, sfm.intrinsics.matrix, sfm.points
             )
     return masks, report
 

@@ -80,6 +80,10 @@ class MaskReport:
     widest_growth_px: float = 0.0  # compact objects: the growth's added pixels over the outline's length
     box_edge_share: float = 0.0  # compact objects: median share of the box's image's outline in a mask
     bare_table_dropped_px: int = 0  # posed plants: the bare table's pixels taken out (host.table_pixels)
+    # compact objects: per view grown deeper than MAX_GROWN_PX, the pixels the growth added, and the
+    # problem that growth raised (judged again on the final masks: host.tuber_bites.judge_deep_growth)
+    deep_growth: dict = field(default_factory=dict, repr=False)
+    deep_growth_problem: str = ""
 
     def summary(self) -> dict:
         return {
@@ -583,7 +587,7 @@ def _grow_and_check(masks, projected, regions, scene_masks, backdrops, local: bo
     judged = {name: ~_on_backdrop(backdrops[name], projected[name]) for name in masks}
     consistent = _consistent_points(masks, projected, judged)
     before, after, grown_views, most, widest = [], [], 0, 0, 0.0
-    kept = {}
+    kept, added = {}, {}
     for name in masks:
         allowed = regions[name] & scene_masks[name]
         kept[name] = projected[name][consistent & judged[name]]
@@ -595,6 +599,8 @@ def _grow_and_check(masks, projected, regions, scene_masks, backdrops, local: bo
         grown_views += grown > 0
         most = max(most, grown)
         widest = max(widest, tuber.outline_widening_px(tight, masks[name]))
+        if local and grown > MAX_GROWN_PX:
+            added[name] = masks[name] & ~tight
     problems = []
     dropped = 1.0 - float(consistent.mean())
     if dropped > MAX_INCONSISTENT_SHARE:
@@ -616,12 +622,13 @@ def _grow_and_check(masks, projected, regions, scene_masks, backdrops, local: bo
             f"learnt from the scene do not separate the object well"
         )
     elif most > MAX_GROWN_PX:  # grown locally too: a deep bite where points landed says the colours
-        # may have bitten where none did (seed 3201: grown 8 px, volume -3.6 %, trusted without this)
+        # may have bitten where none did (seed 3201: grown 8 px, volume -3.6 %, trusted without this);
+        # a compact object's posed run judges it again on its final masks (host.tuber_bites)
         problems.append(
             f"masks: a mask had to grow {most} px to hold the object's sparse points (> {MAX_GROWN_PX} px): "
             f"the colours learnt from the scene do not separate the object well"
         )
-    return MaskReport(
+    report = MaskReport(
         views=len(masks),
         object_points=len(consistent),
         inconsistent_points=int((~consistent).sum()),
@@ -633,6 +640,9 @@ def _grow_and_check(masks, projected, regions, scene_masks, backdrops, local: bo
         problems=problems,
         widest_growth_px=round(widest, 2),
     )
+    if added and problems and problems[-1].startswith(f"masks: a mask had to grow {most} px"):
+        report.deep_growth, report.deep_growth_problem = added, problems[-1]
+    return report
 
 
 def _consistent_points(

@@ -127,6 +127,7 @@ def _tuber_figures(summary: dict | None) -> dict:
         "silhouette_iou_median": (summary.get("silhouettes") or {}).get("iou_median"),
         "carved_band_px": (summary.get("carved_silhouettes") or {}).get("median_px"),
         "bites_filled_px": ((summary.get("masks") or {}).get("bites") or {}).get("median_px"),
+        "deep_growth_held": ((summary.get("masks") or {}).get("bites") or {}).get("deep_growth_held_share"),
         "closure_resting": closure.get("resting"),
         "closure_doubt_mm": None if closure.get("doubt_m") is None else round(closure["doubt_m"] * 1e3, 2),
         "closure_depth_mm": None if closure.get("depth_m") is None else round(closure["depth_m"] * 1e3, 2),
