@@ -57,7 +57,6 @@ from host.hull_underside_evidence import (
     ERROR_PER_OVERREACH,
     OVERREACH_PER_RMS,
     extrapolation_below_seen,
-    meet_seen_skin,
     overreach_refutes,
     silhouette_overreach,
     touch_silhouettes,
@@ -104,7 +103,6 @@ class UndersideClosure:
     short_fits_doubt_m: float = 0.0  # held, lowered: the fits' disagreement before lowering
     spike_lift_m: float = 0.0  # held: the deepest stub or ridge lifted under the closed bottom
     spike_columns: int = 0
-    ring_shift_m: float = 0.0  # held: the lowest point moved to meet the seen skin round the cap (+: down)
 
     def summary(self) -> dict:
         out = {
@@ -130,7 +128,6 @@ class UndersideClosure:
                 else None,
                 spike_lift_m=round(self.spike_lift_m, 6),
                 spike_columns=self.spike_columns,
-                ring_shift_m=round(self.ring_shift_m, 6),
             )
         if self.doubt_reason:
             out["doubt_reason"] = self.doubt_reason
@@ -293,14 +290,6 @@ def close_unseen_underside(
     report.doubt_m = _fits_doubt(hull.vertices, seen, best, bottom, closure, unseen, gx, gy, held)
     if not report.resting:  # a resting object's lowest point is the table's
         _silhouette_doubt(report, hull.vertices[lower], bottom, closure, unseen)
-        # the closure meets the seen skin round the cap (host.hull_underside_evidence); its bottom moves
-        # by the ring's misfit, which the doubt takes on (the fits' and the planes' figures were the
-        # closure's before it)
-        closure, report.ring_shift_m = meet_seen_skin(closure, bottom, unseen)
-        report.doubt_m += abs(report.ring_shift_m)
-        if abs(report.ring_shift_m) >= 5e-5:
-            met = f"moved {report.ring_shift_m * 1e3:+.2f} mm (down: +) to meet the seen skin round the cap"
-            report.doubt_reason = f"{report.doubt_reason}; then {met}" if report.doubt_reason else met
     return _carve(hull, bottom, closure, unseen, report)
 
 

@@ -23,13 +23,6 @@ say whether the evidence supports that continuation:
   range itself is the closed bottom's doubt (a flat bottom at the lowest seen point is as consistent
   with the evidence as the ellipsoid's).
 
-- **the seen skin at the ring**: round the unseen columns the hull's bottom is the skin the views see
-  (their silhouettes touch it there), measured to 0.05 mm (median) on held tuning seeds. The fitted
-  ellipsoid, even lowered to the planes, still stood above that skin there and carved it (0.2-0.8 mm at
-  the 10th percentile, normals 25-35 deg below the horizontal: 3402, 3436, 3271, 3263) with a bottom
-  0.5-2.5 mm high: its misfit on that ring is carried in under the cap (``meet_seen_skin``), so the
-  closure meets the skin it continues; the bottom moves by that misfit, which the doubt then adds.
-
 A cut below the silhouettes' contact curve leaves every view unchanged (the same masks as the whole
 ellipsoid's): no evidence can see it, only the ellipsoid prior closes it, and the docs say so.
 """
@@ -42,7 +35,6 @@ __all__ = [
     "ERROR_PER_OVERREACH",
     "OVERREACH_PERCENTILE",
     "extrapolation_below_seen",
-    "meet_seen_skin",
     "overreach_refutes",
     "silhouette_overreach",
     "touch_silhouettes",
@@ -59,8 +51,6 @@ SEEN_PERCENTILE = 2  # the fitted points' lowest (extrapolation_below_seen)
 # surface and its tangent planes move together): 25 fits (margins 10-30 deg, lower two thirds) on held
 # tuning seeds 3007, 3018, 3252, 3254, 3255 had bottom errors 0.8-1.7 (median 1.5) times their crossing
 ERROR_PER_OVERREACH = 1.5
-RING_COLUMNS = 2  # the unseen columns this close (in columns) to a seen one are the ring round the cap
-MIN_RING_COLUMNS = 10
 
 
 def silhouette_overreach(lower_z: np.ndarray, bottom: np.ndarray, unseen: np.ndarray) -> float:
@@ -92,29 +82,3 @@ def touch_silhouettes(
     one of those planes, so a closure short of all of them has silhouettes smaller than the masks."""
     short = -silhouette_overreach(lower_z, bottom, unseen)
     return (lower_z - short, short) if short > 0 else (lower_z, 0.0)
-
-
-def meet_seen_skin(lower_z: np.ndarray, bottom: np.ndarray, unseen: np.ndarray) -> tuple[np.ndarray, float]:
-    """(the closing surface moved to meet the hull's bottom on the ring of unseen columns next to the
-    seen ones, how far its lowest column moved, metres, signed: positive down): the misfit on the ring
-    (closure above the skin: positive) carried in under the cap by inverse-square distance weights, so
-    the closure continues the seen skin instead of cutting it (module doc). Unchanged (0.0) when the
-    ring has fewer than MIN_RING_COLUMNS columns."""
-    from scipy.ndimage import binary_dilation
-
-    seen = np.isfinite(bottom) & ~unseen
-    ring = unseen & binary_dilation(seen, iterations=RING_COLUMNS) & np.isfinite(lower_z)
-    cap = unseen & np.isfinite(lower_z)
-    if ring.sum() < MIN_RING_COLUMNS or not cap.any():
-        return lower_z, 0.0
-    misfit = (lower_z - bottom)[ring]
-    ring_at, cap_at = np.argwhere(ring).astype(np.float64), np.argwhere(cap).astype(np.float64)
-    moved = np.empty(len(cap_at))
-    for start in range(0, len(cap_at), 4096):  # (cap columns x ring columns) weights, a block at a time
-        block = cap_at[start : start + 4096]
-        weights = 1.0 / (((block[:, None, :] - ring_at[None, :, :]) ** 2).sum(axis=2) + 0.25)
-        moved[start : start + 4096] = weights @ misfit / weights.sum(axis=1)
-    met = lower_z.copy()
-    met[cap] = lower_z[cap] - moved
-    lowest = int(np.argmin(lower_z[cap]))
-    return met, float(moved[lowest])

@@ -78,8 +78,6 @@ def test_a_flat_bottom_is_closed_near_it_or_flagged():
         report.overreach_m > 0.5e-3
         and "crosses the silhouettes under the unseen bottom" in report.doubt_reason
     )
-    # the doubt: the whole extrapolation, and the move to meet the seen skin round the cap
-    assert report.doubt_m == pytest.approx(report.below_fit_m + abs(report.ring_shift_m))
-    assert report.doubt_m > 5 * limit
+    assert report.doubt_m == pytest.approx(report.below_fit_m) and report.doubt_m > 5 * limit
     summary = report.summary()
     assert summary["doubt_reason"] == report.doubt_reason and summary["overreach_m"] > 0.5e-3

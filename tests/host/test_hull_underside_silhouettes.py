@@ -53,8 +53,7 @@ def test_a_whole_held_ellipsoid_stays_inside_its_silhouettes():
     assert abs(report.overreach_m) < 0.2e-3  # the closure touches the tangent planes, never crosses them
     # it meets them, never short of them (nothing to lower), and the fits lowered to them agree
     assert report.touch_shift_m == 0.0 and report.doubt_m < 0.3e-3
-    by_planes_or_fits = max(1.5 * abs(report.overreach_m), report.fits_doubt_m)
-    assert report.doubt_m == pytest.approx(by_planes_or_fits + abs(report.ring_shift_m))  # + meeting the skin
+    assert report.doubt_m == pytest.approx(max(1.5 * abs(report.overreach_m), report.fits_doubt_m))
     # it extrapolates from the lowest fitted point down to the bottom: most of the cap
     assert 0.004 < report.below_fit_m < SEMI_AXES[2]
     assert closed.vertices[:, 2].min() == pytest.approx(LIFT, abs=0.4e-3)
