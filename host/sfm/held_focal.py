@@ -44,6 +44,22 @@ class HeldPoseFocal:
     points: int  # points triangulated on the commanded poses
     dropped: int  # of them, fitting their rays worse than known_pose_max_point_error_px
     reprojection_px: float  # mean error of the kept points at the given focal length
+    # how much worse the given focal length fits than the settled one, in units of the residuals'
+    # own variance: the cost's curvature along the focal length, so |ratio - 1| / sqrt(significance)
+    # is how precisely the views fix the ratio
+    significance: float = math.inf
+
+    @property
+    def precision(self) -> float:
+        """The ratio's standard error as the cost's curvature gives it (0 when it did not move)."""
+        deviation = abs(self.ratio - 1.0)
+        if deviation == 0.0:
+            return 0.0
+        return deviation / math.sqrt(self.significance) if self.significance > 0 else math.inf
+
+    def pinned(self, tolerance: float) -> bool:
+        """Whether the views fix the focal length to within ``tolerance`` (a share of it)."""
+        return self.precision <= tolerance
 
     @property
     def dropped_share(self) -> float:
@@ -55,6 +71,8 @@ class HeldPoseFocal:
             "points": self.points,
             "dropped": self.dropped,
             "reprojection_px": round(self.reprojection_px, 4),
+            "significance": round(self.significance, 2) if math.isfinite(self.significance) else None,
+            "precision": round(self.precision, 5) if math.isfinite(self.precision) else None,
         }
 
 
@@ -78,8 +96,27 @@ def held_pose_focal_of_model(model: pycolmap.Reconstruction, options: SfmOptions
         return HeldPoseFocal(math.nan, points, dropped, math.inf)
     reprojection = float(trial.compute_mean_reprojection_error())
     given = {i: float(c.mean_focal_length()) for i, c in trial.cameras.items()}
+    at_given = pycolmap.Reconstruction(trial)
+    pycolmap.bundle_adjustment(at_given, _held_adjustment(options, refine_focal=False))
+    pycolmap.bundle_adjustment(trial, _held_adjustment(options, refine_focal=True))
+    for adjusted in (at_given, trial):
+        adjusted.update_point_3d_errors()  # each point's error as adjusted, not as triangulated
+    ratios = [float(trial.cameras[i].mean_focal_length()) / f for i, f in given.items() if f > 0]
+    result = HeldPoseFocal(
+        float(np.median(ratios)) if ratios else math.nan,
+        points,
+        dropped,
+        reprojection,
+        _significance(at_given, trial),
+    )
+    log.info("sfm held-pose focal", stage="sfm", **result.summary())
+    return result
+
+
+def _held_adjustment(options: SfmOptions, refine_focal: bool) -> pycolmap.BundleAdjustmentOptions:
+    """Points (and the focal length if ``refine_focal``) adjusted, every camera held at its pose."""
     adjustment = pycolmap.BundleAdjustmentOptions()
-    adjustment.refine_focal_length = True
+    adjustment.refine_focal_length = refine_focal
     adjustment.refine_principal_point = False
     adjustment.refine_extra_params = False
     adjustment.refine_rig_from_world = False  # every camera stays at its commanded pose
@@ -87,8 +124,23 @@ def held_pose_focal_of_model(model: pycolmap.Reconstruction, options: SfmOptions
     adjustment.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     adjustment.ceres.loss_function_scale = 1.0
     adjustment.ceres.solver_options.num_threads = options.num_threads
-    pycolmap.bundle_adjustment(trial, adjustment)
-    ratios = [float(trial.cameras[i].mean_focal_length()) / f for i, f in given.items() if f > 0]
-    result = HeldPoseFocal(float(np.median(ratios)) if ratios else math.nan, points, dropped, reprojection)
-    log.info("sfm held-pose focal", stage="sfm", **result.summary())
-    return result
+    return adjustment
+
+
+def _significance(at_given: pycolmap.Reconstruction, settled: pycolmap.Reconstruction) -> float:
+    """(cost at the given focal length - cost at the settled one) / the residuals' variance, each
+    cost the sum of squared reprojection errors (a point's mean error squared times its track's
+    length). Fresh posed tuber run 5 at 16 views and 0.4x: 199 points on tracks of 2-4 views read
+    0.674x the calibrated focal length at 0.246 px against 0.248 px at the given one: significance
+    22.5, so the ratio is known to +-6.9 % only, and the ratio alone had refused the run."""
+
+    def cost(model: pycolmap.Reconstruction) -> tuple[float, int]:
+        errors = [(p.error, len(p.track.elements)) for p in model.points3D.values()]
+        return sum(e * e * n for e, n in errors), sum(n for _, n in errors)
+
+    given_cost, observations = cost(at_given)
+    settled_cost, _ = cost(settled)
+    residual_dof = 2 * observations - 3 * settled.num_points3D() - 1
+    if residual_dof <= 0 or settled_cost <= 0.0:
+        return math.inf if given_cost > settled_cost else 0.0
+    return max(given_cost - settled_cost, 0.0) / (settled_cost / residual_dof)

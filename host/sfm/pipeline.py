@@ -336,6 +336,14 @@ def _check_held_pose_focal(state: _Run, on_poses: pycolmap.Reconstruction | None
             f"intrinsics: only {held.points - held.dropped} points fit the commanded poses: the focal "
             f"length could not be checked on them"
         )
+    elif abs(error) > options.max_held_focal_error and not held.pinned(options.max_held_focal_error):
+        # the views leave the focal length loose (short tracks, a far small object): its ratio is no
+        # evidence either way, so the calibration stands unchecked, as before this check existed
+        state.notes.append(
+            f"intrinsics: with the cameras held at their commanded poses the views fix the focal length "
+            f"only to +-{held.precision:.1%} ({held.ratio:.3f}x fits barely better than the calibrated "
+            f"one): the calibration is not checked"
+        )
     elif abs(error) > options.max_focal_disagreement:
         raise ReconstructionError(
             f"sfm/intrinsics: with the cameras held at their commanded poses the views want a focal length "
