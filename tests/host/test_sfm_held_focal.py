@@ -12,7 +12,7 @@ import pytest
 
 from agent.errors import ReconstructionError
 from host.sfm import Intrinsics, SfmOptions, load_middlebury_cameras, run_sfm, turntable_cam_from_table
-from host.sfm.held_focal import held_pose_focal_of_model
+from host.sfm.held_focal import HeldPoseFocal, held_pose_focal_of_model
 
 FOCAL, WIDTH, HEIGHT = 1000.0, 1280, 720
 
@@ -151,3 +151,21 @@ def test_a_calibration_a_few_percent_off_is_flagged_not_refused(temple):
     result = run_sfm(folder, names, listed, prior_poses={n: truth[n] for n in names})
     assert result.held_pose_focal["focal_ratio"] == pytest.approx(AGREED, abs=0.005)
     assert any(q.startswith("intrinsics: with the cameras held") for q in result.quality)
+
+
+def test_a_focal_length_the_views_leave_loose_is_neither_refused_nor_flagged(temple, monkeypatch):
+    # a posed 16-view tuber at 0.4x (tracks of 2-4 views): the held adjustment read 0.674x at 0.246 px
+    # against 0.248 px at the calibrated focal length, significance 22.5: the ratio known to +-6.9 %
+    # only, yet it alone refused a run whose calibration was right
+    from host.sfm import pipeline
+
+    loose = HeldPoseFocal(ratio=0.674, points=208, dropped=9, reprojection_px=0.248, significance=22.5)
+    assert loose.precision == pytest.approx(0.0687, abs=1e-3) and not loose.pinned(0.01)
+    assert HeldPoseFocal(1.432, 300, 14, 0.87, significance=63742.0).pinned(0.01)
+    assert HeldPoseFocal(1.0, 300, 0, 0.2, significance=0.0).precision == 0.0
+    monkeypatch.setattr(pipeline, "held_pose_focal", lambda *args, **kwargs: loose)
+    monkeypatch.setattr(pipeline, "held_pose_focal_of_model", lambda *args, **kwargs: loose)
+    folder, names, intrinsics, truth = temple
+    result = run_sfm(folder, names, intrinsics, prior_poses={n: truth[n] for n in names})
+    assert not any(q.startswith("intrinsics:") for q in result.quality)
+    assert any("fix the focal length only to +-6.9%" in n for n in result.notes)
