@@ -95,13 +95,7 @@ def growth_held_share(
     pixels that the other views' hull holds (voxels of the object's box kept by all the other views'
     ``masks`` but one per 12 views, as fill_bites builds it); None with too few views or points."""
     points = _checked_points(points)
-    matrix = np.asarray(matrix, np.float64)
-    if matrix.shape != (3, 3) or not np.all(np.isfinite(matrix)):
-        raise ValueError("tuber bites: the camera matrix must be a finite 3x3 array")
-    if not (np.isfinite(floor_z) and np.isfinite(voxel_m) and voxel_m > 0):
-        raise ValueError(
-            f"tuber bites: floor_z and voxel_m must be finite (voxel_m > 0), got {floor_z}, {voxel_m}"
-        )
+    matrix = _checked_camera(matrix, floor_z, voxel_m)
     names = [n for n in masks if n in poses]
     if len(names) < MIN_VIEWS or not set(grown) <= set(names):
         return None
@@ -154,13 +148,7 @@ def fill_bites(
     12 views); ``passes``: a bite filled in one pass frees the voxels it carved for the next (the
     per-view figures are the first pass's). Returns (masks, report)."""
     points = _checked_points(points)
-    matrix = np.asarray(matrix, np.float64)
-    if matrix.shape != (3, 3) or not np.all(np.isfinite(matrix)):
-        raise ValueError("tuber bites: the camera matrix must be a finite 3x3 array")
-    if not (np.isfinite(floor_z) and np.isfinite(voxel_m) and voxel_m > 0):
-        raise ValueError(
-            f"tuber bites: floor_z and voxel_m must be finite (voxel_m > 0), got {floor_z}, {voxel_m}"
-        )
+    matrix = _checked_camera(matrix, floor_z, voxel_m)
     names = [n for n in masks if n in poses]
     report = BiteReport(views=len(names))
     out = {n: m.copy() for n, m in masks.items()}
@@ -233,6 +221,18 @@ def _held_by_the_others(masks, names, pixels, radii, tolerated: int, only=None) 
         kept = pixels[index][(carved - outside[index] <= tolerated) & (pixels[index] >= 0)]
         held[name] = _drawn(kept, masks[name].shape, radii[index])
     return held
+
+
+def _checked_camera(matrix, floor_z: float, voxel_m: float) -> np.ndarray:
+    """The camera matrix as a finite 3x3 array; the floor and voxel size finite (voxel > 0)."""
+    matrix = np.asarray(matrix, np.float64)
+    if matrix.shape != (3, 3) or not np.all(np.isfinite(matrix)):
+        raise ValueError("tuber bites: the camera matrix must be a finite 3x3 array")
+    if not (np.isfinite(floor_z) and np.isfinite(voxel_m) and voxel_m > 0):
+        raise ValueError(
+            f"tuber bites: floor_z and voxel_m must be finite (voxel_m > 0), got {floor_z}, {voxel_m}"
+        )
+    return matrix
 
 
 def _checked_points(points) -> np.ndarray:

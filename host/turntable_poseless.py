@@ -198,14 +198,7 @@ def _held_rig_table(points: np.ndarray, rig, static: np.ndarray, matrix: np.ndar
     if start is not None:
         starts.insert(0, (start.z, start.radius))
     fits = [fit_table_with_rig(static, rig, matrix, z, r, edges=edges, hold_rig=True) for z, r in starts]
-    return min(
-        fits,
-        key=lambda fit: (
-            fit.degenerate is not None,
-            _share_below(points, fit, rig) > MAX_POINTS_BELOW_TABLE,
-            fit.cost,
-        ),
-    )
+    return _best_table_fit(fits, points, rig)
 
 
 def _share_below(points: np.ndarray, fit, old_rig) -> float:
@@ -256,14 +249,7 @@ def _fit_lower_table(points: np.ndarray, rig, static: np.ndarray, matrix: np.nda
         fit_table_with_rig(static, rig, matrix, lowest - step * rig.distance, radius, edges=edges)
         for step in (0.0, 0.06, 0.12)
     ]
-    return min(
-        fits,
-        key=lambda fit: (
-            fit.degenerate is not None,
-            _share_below(points, fit, rig) > MAX_POINTS_BELOW_TABLE,
-            fit.cost,
-        ),
-    )
+    return _best_table_fit(fits, points, rig)
 
 
 # A pose-less sweep's sparse points are triangulated on the rig from its own matches, wrong ones too
@@ -627,3 +613,16 @@ def scale_doubt_problems(traits: dict, scale_summary: dict | None) -> list[str]:
         f"scale: its spread {spread:.1%} leaves the plant's height {height * 1e3:.0f} mm uncertain by "
         f"{doubt * 1e3:.1f} mm (> {MAX_SCALED_HEIGHT_DOUBT_M * 1e3:.0f} mm)"
     ]
+
+
+def _best_table_fit(fits: list, points: np.ndarray, rig):
+    """Of the table fits from several starts: a proper fit before a degenerate one, one with few
+    sparse points below it before one with many, then the lowest cost."""
+    return min(
+        fits,
+        key=lambda fit: (
+            fit.degenerate is not None,
+            _share_below(points, fit, rig) > MAX_POINTS_BELOW_TABLE,
+            fit.cost,
+        ),
+    )
