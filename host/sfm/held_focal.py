@@ -57,9 +57,13 @@ class HeldPoseFocal:
             return 0.0
         return deviation / math.sqrt(self.significance) if self.significance > 0 else math.inf
 
-    def pinned(self, tolerance: float) -> bool:
-        """Whether the views fix the focal length to within ``tolerance`` (a share of it)."""
-        return self.precision <= tolerance
+    @property
+    def least_error(self) -> float:
+        """How far off the calibration is at the least, as the views say it (|ratio - 1| less two
+        standard errors; 0 when that is all the views can tell)."""
+        if not math.isfinite(self.ratio):
+            return math.nan
+        return max(abs(self.ratio - 1.0) - 2.0 * self.precision, 0.0)
 
     @property
     def dropped_share(self) -> float:
@@ -73,6 +77,7 @@ class HeldPoseFocal:
             "reprojection_px": round(self.reprojection_px, 4),
             "significance": round(self.significance, 2) if math.isfinite(self.significance) else None,
             "precision": round(self.precision, 5) if math.isfinite(self.precision) else None,
+            "least_error": round(self.least_error, 5) if math.isfinite(self.least_error) else None,
         }
 
 

@@ -336,25 +336,26 @@ def _check_held_pose_focal(state: _Run, on_poses: pycolmap.Reconstruction | None
             f"intrinsics: only {held.points - held.dropped} points fit the commanded poses: the focal "
             f"length could not be checked on them"
         )
-    elif abs(error) > options.max_held_focal_error and not held.pinned(options.max_held_focal_error):
-        # the views leave the focal length loose (short tracks, a far small object): its ratio is no
-        # evidence either way, so the calibration stands unchecked, as before this check existed
-        state.notes.append(
-            f"intrinsics: with the cameras held at their commanded poses the views fix the focal length "
-            f"only to +-{held.precision:.1%} ({held.ratio:.3f}x fits barely better than the calibrated "
-            f"one): the calibration is not checked"
-        )
-    elif abs(error) > options.max_focal_disagreement:
+    elif held.least_error > options.max_focal_disagreement:
         raise ReconstructionError(
             f"sfm/intrinsics: with the cameras held at their commanded poses the views want a focal length "
-            f"{held.ratio:.3f}x the calibrated one (more than {options.max_focal_disagreement:.0%} off): "
-            f"wrong intrinsics, or a camera pose or table angles that do not belong to these frames"
+            f"{held.ratio:.3f}x (+-{held.precision:.1%}) the calibrated one (more than "
+            f"{options.max_focal_disagreement:.0%} off): wrong intrinsics, or a camera pose or table angles "
+            f"that do not belong to these frames"
         )
-    elif abs(error) > options.max_held_focal_error:
+    elif held.least_error > options.max_held_focal_error:
         state.quality.append(
             f"intrinsics: with the cameras held at their commanded poses the views want a focal length "
-            f"{held.ratio:.4f}x the calibrated one (more than {options.max_held_focal_error:.1%} off: "
-            f"sizes scale with it): calibration or camera pose in doubt"
+            f"{held.ratio:.4f}x (+-{held.precision:.1%}) the calibrated one (more than "
+            f"{options.max_held_focal_error:.1%} off: sizes scale with it): calibration or camera pose in doubt"
+        )
+    elif abs(error) > options.max_held_focal_error:
+        # the views leave the focal length loose (short tracks, a far small object): the ratio's own
+        # two standard errors reach the calibrated one, so it is no evidence against it
+        state.notes.append(
+            f"intrinsics: with the cameras held at their commanded poses the views fix the focal length "
+            f"only to +-{held.precision:.1%} ({held.ratio:.3f}x): the calibration is not checked to "
+            f"{options.max_held_focal_error:.0%}"
         )
     return held
 

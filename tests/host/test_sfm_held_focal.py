@@ -153,19 +153,29 @@ def test_a_calibration_a_few_percent_off_is_flagged_not_refused(temple):
     assert any(q.startswith("intrinsics: with the cameras held") for q in result.quality)
 
 
-def test_a_focal_length_the_views_leave_loose_is_neither_refused_nor_flagged(temple, monkeypatch):
+def test_a_focal_length_the_views_fix_loosely_is_judged_by_its_least_error(temple, monkeypatch):
     # a posed 16-view tuber at 0.4x (tracks of 2-4 views): the held adjustment read 0.674x at 0.246 px
-    # against 0.248 px at the calibrated focal length, significance 22.5: the ratio known to +-6.9 %
-    # only, yet it alone refused a run whose calibration was right
+    # against 0.248 px at the calibrated focal length (significance 22.5): +-6.9 %, so at the least
+    # 19 % off: flagged, not refused (the ratio alone had refused a run whose calibration is right);
+    # 0.7x intrinsics on a 24-view tuber at 0.5x read 1.401x +-5.7 %: at least 29 % off, refused
     from host.sfm import pipeline
 
     loose = HeldPoseFocal(ratio=0.674, points=208, dropped=9, reprojection_px=0.248, significance=22.5)
-    assert loose.precision == pytest.approx(0.0687, abs=1e-3) and not loose.pinned(0.01)
-    assert HeldPoseFocal(1.432, 300, 14, 0.87, significance=63742.0).pinned(0.01)
+    assert loose.precision == pytest.approx(0.0687, abs=1e-3)
+    assert loose.least_error == pytest.approx(0.326 - 2 * 0.0687, abs=2e-3)
+    wrong = HeldPoseFocal(1.40091, 862, 14, 0.2349, significance=49.54)
+    assert wrong.least_error > 0.25
     assert HeldPoseFocal(1.0, 300, 0, 0.2, significance=0.0).precision == 0.0
-    monkeypatch.setattr(pipeline, "held_pose_focal", lambda *args, **kwargs: loose)
-    monkeypatch.setattr(pipeline, "held_pose_focal_of_model", lambda *args, **kwargs: loose)
+    assert HeldPoseFocal(1.03, 300, 0, 0.2, significance=1.0).least_error == 0.0  # 3 % +- 3 %
+    assert math.isnan(HeldPoseFocal(math.nan, 10, 0, math.inf).least_error)
     folder, names, intrinsics, truth = temple
-    result = run_sfm(folder, names, intrinsics, prior_poses={n: truth[n] for n in names})
-    assert not any(q.startswith("intrinsics:") for q in result.quality)
-    assert any("fix the focal length only to +-6.9%" in n for n in result.notes)
+    for held, flagged in ((loose, True), (HeldPoseFocal(1.03, 300, 0, 0.2, significance=1.0), False)):
+        monkeypatch.setattr(pipeline, "held_pose_focal", lambda *args, held=held, **kwargs: held)
+        monkeypatch.setattr(pipeline, "held_pose_focal_of_model", lambda *args, held=held, **kwargs: held)
+        result = run_sfm(folder, names, intrinsics, prior_poses={n: truth[n] for n in names})
+        assert any(q.startswith("intrinsics: with the cameras held") for q in result.quality) == flagged
+        assert any("the calibration is not checked" in n for n in result.notes) == (not flagged)
+    monkeypatch.setattr(pipeline, "held_pose_focal", lambda *args, **kwargs: wrong)
+    monkeypatch.setattr(pipeline, "held_pose_focal_of_model", lambda *args, **kwargs: wrong)
+    with pytest.raises(ReconstructionError, match=r"1\.401x \(\+-5\.7%\)"):
+        run_sfm(folder, names, intrinsics, prior_poses={n: truth[n] for n in names})
