@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import threading
 import time
 import uuid
@@ -45,6 +46,8 @@ from host.storage_health import StorageHealth
 log = structlog.get_logger("phenorig.recorder")
 
 _EXT = {codec.PNG: ".png"}
+# the temporary name agent/fsutil.atomic_write gives a file it has not yet renamed into place
+_TORN_WRITE = re.compile(r".+\.[0-9a-f]{8}\.tmp")
 # checksum workers the lanes hand a frame's check to while they take the next frame (0: every check in
 # place). bench/throughput.py measures both: at idle on 2 cores, checks in place with the agent's put on
 # its caller kept 0.96 of raw Zenoh's frames/s, a worker and a sender thread 0.85 (hand-overs cost more
@@ -87,8 +90,29 @@ class RunWriter:
                 "created_ns": time.time_ns(),
             }
         )
+        self._remove_torn_writes()
         self._repair_index()
         self._index = open(self.path / FRAMES_INDEX, "ab", buffering=0)
+
+    def _remove_torn_writes(self) -> None:
+        """Delete the temporary files of writes cut off by a crash (``atomic_write`` leaves
+        ``<name>.<hex>.tmp``). Such a frame was never acknowledged, so the agent re-sends it; a leftover
+        would otherwise sit in ``frames/`` for ever beside the frame's good copy."""
+        torn = [
+            p
+            for folder in (self.path, self.path / "frames")
+            for p in folder.iterdir()
+            if p.is_file() and _TORN_WRITE.fullmatch(p.name)
+        ]
+        for p in torn:
+            p.unlink(missing_ok=True)
+        if torn:
+            log.warning(
+                "torn writes removed on reopen (their frames are re-sent)",
+                run_id=self.run_id,
+                step="reopen",
+                files=sorted(p.name for p in torn),
+            )
 
     def _repair_index(self) -> None:
         """Re-read stored frame ids; drop a last line torn by a crash (its frame is re-sent)."""
@@ -412,8 +436,10 @@ class Recorder:
         """Close every open run; each is reopened from disk (and repaired there) by its next frame."""
         with self._lock:
             for key, w in list(self.runs.items()):
+                # wait out a store in flight: the reopen removes temporary files it takes for torn
                 try:
-                    w.close()
+                    with w.store_lock:
+                        w.close()
                 except OSError:
                     pass
                 self._refresh.add(key)  # its state events may be missed meanwhile: ask the agent then
