@@ -50,7 +50,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import structlog
-from scipy.ndimage import gaussian_filter
+from scipy.ndimage import binary_dilation, gaussian_filter
 
 from host.dense import HullGrid, HullMesh
 from host.hull_underside_evidence import (
@@ -79,6 +79,10 @@ FIT_MARGIN_DEG = 15.0
 # ellipsoid's (a bump under the belly) moves with the points the fit takes (held seed 3018: 19.6 ->
 # 21.9 mm at 25 deg, the true bottom at 22.8 mm, thickness +3.7 mm; 3007: 16.6 -> 16.0 mm, +1.2 mm)
 DOUBT_MARGIN_DEG = 25.0
+# the cone's ridges lie next to the unseen columns (host.hull_underside_spikes): a ring this wide
+# round them is no seen skin either (held seed 3568: a 1 mm ring left 0 fitted points over 1 mm outside
+# the true skin, against 33 with none)
+CONE_RING_M = 0.002
 
 
 @dataclass
@@ -259,7 +263,8 @@ def close_unseen_underside(
 
     normals = vertex_normals(hull.vertices, hull.faces)
     best = _best_view_cosine(hull.vertices, normals, centres)
-    seen = best > math.sin(math.radians(margin_deg))
+    # the cone's facets are unseen by their columns' heights, whatever the mesh's normals say there
+    seen = (best > math.sin(math.radians(margin_deg))) & ~_over_unseen(hull.vertices, grid, unseen, bottom)
     lower = seen & (hull.vertices[:, 2] < np.median(hull.vertices[seen, 2])) if seen.any() else seen
     lower &= best > math.sin(math.radians(FIT_MARGIN_DEG))
     report.band_columns = int(lower.sum())
@@ -397,6 +402,24 @@ def _unseen_bottom(grid: HullGrid, centres: np.ndarray, margin_deg: float, smoot
     # the bottom proper: surfaces steeper than 70 deg are the sides, which the silhouettes carve
     floorish = usable & (np.hypot(slope_x, slope_y) < math.tan(math.radians(70.0)))
     return floorish & (seen < math.sin(math.radians(margin_deg))), bottom, gx, gy
+
+
+def _over_unseen(vertices: np.ndarray, grid: HullGrid, unseen: np.ndarray, bottom: np.ndarray) -> np.ndarray:
+    """Per vertex, whether it lies in the lower half of an unseen column or of one within
+    ``CONE_RING_M`` of them: the uncarved cone and its ridges. A ragged cone (every view's tangent
+    plane cut by its neighbours' into ridges and slivers) has mesh normals pointing anywhere, and
+    those looked squarely seen: held seed 3568 (cameras at 30-34 deg, a 9 mm keel under a 34 mm lift)
+    fitted 261 cone points 2-7 mm below the true bottom into the seen lower half, 1.56 mm rms,
+    refused; without them 0.7-0.8 mm."""
+    if not unseen.any():
+        return np.zeros(len(vertices), bool)
+    ring = max(1, int(round(CONE_RING_M / grid.spacing)))
+    zone = binary_dilation(unseen, iterations=ring) & np.isfinite(bottom)
+    cols = np.round((vertices[:, :2] - grid.origin[:2]) / grid.spacing).astype(int)
+    cols = np.clip(cols, 0, np.array(unseen.shape) - 1)
+    column_height = (grid.field > 0).sum(axis=2) * grid.spacing
+    middle = np.where(zone, bottom + 0.5 * column_height, -np.inf)
+    return vertices[:, 2] < middle[cols[:, 0], cols[:, 1]]
 
 
 def _robust_ellipsoid(points: np.ndarray):

@@ -156,3 +156,29 @@ def test_a_resting_ellipsoids_lip_is_closed_and_it_still_touches_the_table():
     # the sides above the lip are not touched
     widths = tuber_traits(closed.vertices, closed.faces)["axis_lengths_m"][:2]
     assert np.allclose(widths, tuber_traits(hull.vertices, hull.faces)["axis_lengths_m"][:2], atol=0.3e-3)
+
+
+def test_a_ragged_cone_is_no_seen_skin():
+    """Pits in the uncarved cone (its facets cut by the neighbouring views into ridges and slivers, as
+    under held seed 3568's 9 mm keel) give mesh normals that point every way, some squarely at a view;
+    their columns are unseen, so they stay out of the fit and the bottom closes as on the clean cone
+    (taken into the fit, it closed 5.4 mm too deep with a doubt of 0.7 mm, under the flag's 1 mm)."""
+    from host.dense import HullGrid, HullMesh
+    from host.mesh import marching_cubes
+
+    lift = 0.025
+    hull, poses = _hull(38.0, lift_m=lift)  # the held test's hull: built once
+    grid = hull.grid
+    field = grid.field.copy()
+    heights = grid.origin[2] + grid.spacing * np.arange(field.shape[2])
+    cone = np.argwhere((field > 0) & (heights[None, None, :] < lift - 0.0015))
+    pits = np.random.default_rng(3).choice(len(cone), size=len(cone) // 25, replace=False)
+    i, j, k = cone[pits].T
+    field[i, j, k] = -np.abs(field[i, j, k]) - 0.5 * grid.spacing
+    ragged = HullMesh(
+        *marching_cubes(field, grid.origin, grid.spacing), None, HullGrid(grid.origin, grid.spacing, field)
+    )
+    closed, report = close_unseen_underside(ragged, poses, floor_z=0.0)
+    assert report.closed, report.reason
+    assert closed.vertices[:, 2].min() == pytest.approx(lift, abs=0.4e-3)
+    assert report.fit_rms_m < 0.2e-3
