@@ -17,7 +17,9 @@ the table behind it is never seen). The cap is closed by the object's own shape 
    tangent to the view that made them and face away from all others (``n . (c - p) <= 0``), so
    ``unseen`` is where no view sees the bottom by more than ``margin_deg``;
 2. an ellipsoid fitted (algebraic least squares, refitted without the points 2.5 rms off it) to the
-   hull's vertices that some view does see, below their median height: the seen lower half, whose
+   hull's vertices that some view does see (by their mesh normals, and never over the lower half of
+   an unseen column or one next to them: a ragged cone's normals point anywhere), below their median
+   height: the seen lower half, whose
    sides the silhouettes pin down to a fraction of a millimetre. A tuber is an ellipsoid with bumps:
    its underside continues the seen lower half's curvature under the cap, where a local fit of the
    band round the cap (tried first: a quadratic height field through its heights and slopes) curved
