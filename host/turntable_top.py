@@ -224,9 +224,12 @@ def top_doubt(placed, tolerated_misses: int) -> float | None:
     own (its views' scatter and the half pixel), or, for a top the views do not pin to one apex (a
     flat or round top: each view's highest pixel is another point of it; the hull's height kept), how
     far the masks reach above the hull's top in the view that no ``tolerated_misses`` others outreach,
-    plus the half pixel; None when too few views measure it."""
+    plus the half pixel; None when too few views measure it or it may run out of the frame
+    (host.turntable_width._check_cut_views)."""
     if placed.supported:
         return placed.doubt_m
+    if placed.cut_short > tolerated_misses:
+        return None
     if placed.beyond and len(placed.reaches_m) > tolerated_misses:
         reach = sorted(placed.reaches_m)[-(tolerated_misses + 1)]
         return reach + 0.5 * float(np.mean(placed.footprints_m))

@@ -18,11 +18,12 @@ again from the half that reach furthest (the others stop short at the tip's sub-
 width is the diameter of the moved tips (its ends are extreme in its direction).
 
 The check (``width.support``): each end of the width must be measured by at least that many views
-(not hidden behind other parts' projections, nor at the frame's edge), the views that reach beyond
-the hull must agree on one apex, and the doubt they leave (the apex's standard error from the
-scatter of their extreme pixels plus the half pixel no mask resolves, in metres at the tip) must
-stay within ``max_doubt_m`` for both ends together; else the width is not trustworthy, with the
-figures. A tip that no mask holds (masks clipped in every view) is beyond any check here.
+(not hidden behind other parts' projections, nor cut by the frame's edge: the search is clipped to
+the frame, and a silhouette that reaches its edge may go on outside the image), the views that
+reach beyond the hull must agree on one apex, and the doubt they leave (the apex's standard error
+from the scatter of their extreme pixels plus the half pixel no mask resolves, in metres at the tip)
+must stay within ``max_doubt_m`` for both ends together; else the width is not trustworthy, with
+the figures. A tip that no mask holds (masks clipped in every view) is beyond any check here.
 """
 
 from __future__ import annotations
@@ -38,6 +39,18 @@ from scipy.spatial.distance import pdist, squareform
 __all__ = ["WidthOptions", "TipReach", "WidthReport", "horizontal_diameter", "place_tip", "supported_width"]
 
 log = structlog.get_logger()
+
+# a silhouette this close to the frame's edge may go on outside the image: the edge row itself and the
+# one-pixel gap a dotted sub-pixel tip may leave before it (_reach_px joins such gaps)
+FRAME_MARGIN_PX = 2
+
+
+@dataclass(frozen=True)
+class _Cut:
+    """_reach_px's answer where the tip's silhouette runs out of the frame: it reaches at least
+    ``reach_px`` beyond the hull's tip (to the frame's edge), how much further is unknown."""
+
+    reach_px: float
 
 
 @dataclass(frozen=True)
@@ -66,6 +79,8 @@ class TipReach:
     reaches_m: list[float] = field(default_factory=list)  # one per view that measures it
     footprints_m: list[float] = field(default_factory=list)  # one pixel at the tip in those views
     hidden: int = 0  # views whose silhouette there runs into other parts (ambiguous)
+    cut: int = 0  # views whose silhouette there runs out of the frame (may go on outside the image)
+    cut_short: int = 0  # of those, views whose silhouette runs on past the placed tip (_check_cut_views)
     unsupported: str = ""  # why the tip cannot be placed (empty: it can)
     extension_m: float = 0.0  # how far the apex lies beyond the hull's point along ``direction``
     apex: np.ndarray | None = None  # triangulated from the views' extreme pixels, when beyond the hull
@@ -85,6 +100,8 @@ class TipReach:
             "beyond_views": self.beyond,
             "apex_views": self.rays,
             "hidden_views": self.hidden,
+            "cut_views": self.cut,
+            "cut_past_views": self.cut_short,
             "supported": self.supported,
         }
 
@@ -273,7 +290,7 @@ def _measure_tip(tip: TipReach, vertices, faces, views: list[_View], camera_matr
     best = max((scale for _, scale in scales), default=0.0)
     own = np.linalg.norm(vertices - tip.point, axis=1) <= options.own_part_m
     others = ~own[faces].any(axis=1)
-    rays = []
+    rays, cut_views = [], []
     for view, (uv, scale) in zip(views, scales, strict=True):
         if scale < options.min_scale_share * best:
             continue
@@ -282,12 +299,39 @@ def _measure_tip(tip: TipReach, vertices, faces, views: list[_View], camera_matr
         if found is None:
             tip.hidden += 1
             continue
+        if isinstance(found, _Cut):
+            tip.cut += 1
+            cut_views.append((view.pose, uv[0], direction, found.reach_px))
+            continue
         reach_px, pixel = found
         tip.reaches_m.append(max(reach_px, 0.0) / scale)
         tip.footprints_m.append(1.0 / scale)
         if reach_px >= options.min_reach_px:
             rays.append((view.pose, pixel, scale, reach_px / scale))
     _decide(tip, rays, camera_matrix, options)
+    _check_cut_views(tip, cut_views, camera_matrix, options)
+
+
+def _check_cut_views(tip: TipReach, cut_views, camera_matrix, options) -> None:
+    """Where the tip would leave the frame: a view whose silhouette of the tip runs out of the frame
+    says the tip reaches at least that far (to the frame's edge) in that view. The placed tip (or
+    the hull's, when the masks did not move it) must project that far too (within
+    ``max_residual_px``); more than ``tolerated_misses`` views whose silhouette runs on past it out
+    of the frame leave the tip unmeasured (it may lie outside the image)."""
+    moved = tip.moved()
+    short = 0
+    for pose, start, direction, reach_px in cut_views:
+        uv, _ = _project(moved[None], pose, camera_matrix)
+        if float((uv[0] - start) @ direction) < reach_px - options.max_residual_px:
+            short += 1
+    tip.cut_short = short
+    if tip.supported and short > options.tolerated_misses:
+        tip.supported = False
+        tip.unsupported = (
+            f"cut by the frame's edge: in {short} of the {len(cut_views)} views that lose it at the "
+            f"frame's edge its silhouette runs on past where it was placed (want <= "
+            f"{options.tolerated_misses}; it may lie outside the image)"
+        )
 
 
 def _decide(tip: TipReach, rays, camera_matrix, options) -> None:
@@ -298,8 +342,8 @@ def _decide(tip: TipReach, rays, camera_matrix, options) -> None:
     tip.supported = len(tip.reaches_m) >= needed
     if not tip.supported:
         tip.unsupported = (
-            f"measured by {len(tip.reaches_m)} views ({tip.hidden} hidden behind other parts or at the "
-            f"frame's edge; want >= {needed})"
+            f"measured by {len(tip.reaches_m)} views ({tip.hidden} hidden behind other parts, {tip.cut} "
+            f"cut by the frame's edge; want >= {needed})"
         )
     if tip.footprints_m:  # the half pixel no mask resolves
         tip.doubt_m = 0.5 * float(np.mean(tip.footprints_m))
@@ -363,20 +407,30 @@ def _reach_px(view: _View, others_faces: np.ndarray, start, direction, radius_px
     """How far (pixels along ``direction``) the mask reaches beyond ``start`` through pixels that no
     other part of the hull explains, connected to ``start``, and the pixel that reaches furthest
     ((0, start) when the mask stops short of it); None when that region runs into another part's
-    projection or the search's edge (the silhouette there cannot be told apart)."""
+    projection or the search's edge (the silhouette there cannot be told apart); ``CUT`` when it (or
+    ``start``) comes within ``FRAME_MARGIN_PX`` of the frame's edge (a ``_Cut``: the search itself is
+    clipped to the frame)."""
     height, width = view.mask.shape
+    margin = FRAME_MARGIN_PX
+    if not (margin <= start[0] < width - margin and margin <= start[1] < height - margin):
+        return _Cut(0.0)  # the hull's tip itself at or beyond the frame's edge
     radius = int(np.ceil(radius_px)) + 3
-    x0, y0 = int(round(start[0])) - radius, int(round(start[1])) - radius
-    x1, y1 = x0 + 2 * radius + 1, y0 + 2 * radius + 1
-    if x0 < 0 or y0 < 0 or x1 > width or y1 > height:
-        return None  # the tip is at the frame's edge: its silhouette may be cut
+    centre_x, centre_y = int(round(start[0])), int(round(start[1]))
+    # the search clipped to the frame (seed 3216: its top 16-23 px under the frame's top edge, every
+    # view's window crossed it and the top counted as measured by none); a silhouette that runs into
+    # the frame's edge is refused below, as one that runs into the search's rim
+    x0, y0 = max(centre_x - radius, 0), max(centre_y - radius, 0)
+    x1, y1 = min(centre_x + radius + 1, width), min(centre_y + radius + 1, height)
     others = _raster(view, others_faces, (x0, y0), (x1, y1))
     ys, xs = np.mgrid[y0:y1, x0:x1]
     along = (xs - start[0]) * direction[0] + (ys - start[1]) * direction[1]
     ahead = (along >= -1.0) & (np.hypot(xs - start[0], ys - start[1]) <= radius)
     free = view.mask[y0:y1, x0:x1] & ~others & ahead
-    seed = free & (np.hypot(xs - start[0], ys - start[1]) <= 2.5)
+    near = np.hypot(xs - start[0], ys - start[1]) <= 2.5
+    seed = free & near
     if not seed.any():
+        if (view.mask[y0:y1, x0:x1] & ahead & near).any():
+            return None  # the mask goes on there, but other parts' projection covers it
         return 0.0, np.asarray(start, float)  # the mask stops short of the hull's tip here
     # aliased sub-pixel tips are dotted: a one-pixel gap still connects
     joined = cv2.dilate(free.astype(np.uint8), np.ones((3, 3), np.uint8)) & ahead
@@ -386,6 +440,10 @@ def _reach_px(view: _View, others_faces: np.ndarray, start, direction, radius_px
     rim = np.hypot(xs - start[0], ys - start[1]) > radius - 1.5
     if (keep & (touching | rim)).any():
         return None
+    # where the tip would leave the frame: a silhouette at its edge may go on outside the image
+    frame = (xs < margin) | (xs >= width - margin) | (ys < margin) | (ys >= height - margin)
+    if (keep & frame).any():
+        return _Cut(max(float(along[keep].max()) + 0.5, 0.0))
     index = int(np.argmax(np.where(keep, along, -np.inf)))
     # the silhouette's edge lies half a pixel beyond the last centre inside it (as in host.dense)
     edge = np.array([xs.flat[index], ys.flat[index]], float) + 0.5 * np.asarray(direction)

@@ -106,7 +106,10 @@ def test_a_leaf_lost_by_more_views_than_tolerated_stays_carved_and_the_top_check
     quality: list[str] = []
     found = plant_top(hull, masks, poses, CAMERA.K, TurntableOptions(), traits, quality)
     assert not found["top"]["restored"] and traits["height_above_turntable_m"] < LEAF_TOP - 0.010
-    assert len(quality) == 1 and quality[0].startswith("height:"), quality
+    # the masks above the hull's top (check_top_in_masks), and the placed top's own check: the views
+    # whose search starts inside the other parts' projection see nothing of the top and measure nothing
+    assert any("the hull carved the plant's top" in line for line in quality), quality
+    assert all(line.startswith("height:") for line in quality), quality
     trust = trait_trust(traits, quality, PLANT_SCOPES)
     assert not trust["height_above_turntable_m"]["trustworthy"] and trust["width_m"]["trustworthy"]
 

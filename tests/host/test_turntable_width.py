@@ -188,3 +188,43 @@ def test_sparse_points_above_the_hull_are_a_missed_part(plant):
     assert summary["outside"] == 6 and quality and quality[0].startswith("hull:")
     refuted = np.r_[np.zeros(len(on_leaves), bool), np.ones(6, bool)]  # on the light box: wrong matches
     assert check_sparse_outside_hull(hull, np.vstack([on_leaves, above]), refuted, [])["outside"] == 0
+
+
+def _window_view(mask: np.ndarray, triangle=None):
+    from host.turntable_width import _View
+
+    corners = np.zeros((0, 3, 2), np.float32) if triangle is None else np.array([triangle], np.float32)
+    centres = corners.mean(axis=1) if len(corners) else np.zeros((0, 2), np.float32)
+    half = float(np.abs(corners - centres[:, None, :]).max()) if len(corners) else 0.0
+    return _View(mask > 0, np.eye(4), corners, np.arange(len(corners)), centres[:, 0], centres[:, 1], half)
+
+
+def test_a_tip_search_is_clipped_to_the_frame_and_refuses_a_silhouette_at_its_edge():
+    from host.turntable_width import _Cut, _reach_px
+
+    up = np.array([0.0, -1.0])
+    mask = np.zeros((60, 80), np.uint8)
+    mask[9:40, 38:43] = 1  # a leaf ending 9 px under the frame's top edge
+    found = _reach_px(_window_view(mask), np.zeros(0, bool), (40.0, 30.0), up, 20.0)  # window crosses it
+    assert not isinstance(found, _Cut) and found is not None
+    assert found[0] == pytest.approx(21.5)  # rows 30 -> 9, and the pixel's half
+    mask[0:9, 38:43] = 1  # the same leaf running out of the frame
+    cut = _reach_px(_window_view(mask), np.zeros(0, bool), (40.0, 30.0), up, 40.0)
+    assert isinstance(cut, _Cut) and cut.reach_px == pytest.approx(30.5)
+    assert isinstance(_reach_px(_window_view(mask), np.zeros(0, bool), (40.0, 1.0), up, 20.0), _Cut)
+
+
+def test_a_tip_search_that_starts_under_another_part_measures_nothing():
+    from host.turntable_width import _reach_px
+
+    mask = np.zeros((60, 80), np.uint8)
+    mask[10:50, 20:60] = 1
+    # another part's projection over the tip's start: the mask there is that part's, not the tip's
+    other = [(25.0, 45.0), (55.0, 45.0), (40.0, 25.0)]
+    assert (
+        _reach_px(_window_view(mask, other), np.ones(1, bool), (40.0, 35.0), np.array([0.0, -1.0]), 10.0)
+        is None
+    )
+    # no mask at the start at all: the mask stops short of the hull's tip
+    found = _reach_px(_window_view(mask * 0), np.zeros(0, bool), (40.0, 35.0), np.array([0.0, -1.0]), 10.0)
+    assert found[0] == 0.0
