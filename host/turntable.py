@@ -344,7 +344,7 @@ def process_turntable_views(
             else:  # pose-less: the check only (fresh seed 3107: scale +0.01 %, the hull's top 15 mm low,
                 # trusted); restoring the top (plant_top) has been measured on posed runs only
                 summary["top_in_masks"] = check_top_in_masks(
-                    hull.vertices, masks_used, poses, intrinsics.matrix, quality
+                    hull.vertices, masks_used, poses, intrinsics.matrix, quality, options.plant_voxel_m
                 )
     summary["traits"] = traits
     if scale_summary is not None:  # pose-less: the scale's own doubt carried to the heights

@@ -189,15 +189,32 @@ def check_wall_above_rim(hull, pot) -> list[str]:
 # highest pixel in a view is at most the mask's; where other views' masks carved the top (a thin upper
 # leaf tip lost in some of them), the masks reach above the hull's outline in the views that kept it.
 # Fresh seed 3096: the hull's top 7.6 mm under the plant's, trusted. The rise is measured in the hull's
-# column range only (a speck elsewhere in a mask is no top) and in metres of height at the top.
+# column range only (a speck elsewhere in a mask is no top) and in metres of height at the top, from
+# the reported top: the hull's own (its inflated surface stands a voxel, 2 mm, higher and hid that
+# much of every rise: 3172 and 3216 read 0.0 mm in every view, 0.4-1.7 mm against the hull's own top)
+# or, posed, the top the silhouettes placed (0.0-0.1 mm there)
 TOP_RISE_M = 0.003  # the plant height's goal
 MIN_TOP_VIEWS_SHARE = 0.25  # of the views whose masks reach that far above the hull's outline
 
 
-def check_top_in_masks(vertices, masks: dict, poses: dict, matrix, quality: list[str]) -> dict:
-    """Per view, how far the mask reaches above the hull's outline (metres of height at the hull's top);
-    flagged when over ``TOP_RISE_M`` in at least ``MIN_TOP_VIEWS_SHARE`` of the views."""
-    rises = top_rises(vertices, masks, poses, matrix)
+def check_top_in_masks(
+    vertices, masks: dict, poses: dict, matrix, quality: list[str], inflation: float = 0.0, top=None
+) -> dict:
+    """Per view, how far the mask reaches above the outline of the plant's reported top (metres of
+    height at its highest point); flagged when over ``TOP_RISE_M`` in at least ``MIN_TOP_VIEWS_SHARE``
+    of the views. ``vertices`` is the hull's surface ``inflation`` outside the hull (taken off: the
+    masks are compared with the hull's own top, as its height is), ``top`` (a point, or None) the top
+    the silhouettes placed above it (host.turntable_top: the posed plant's height)."""
+    inflation = float(inflation)
+    if not np.isfinite(inflation) or inflation < 0:
+        raise ValueError(f"check_top_in_masks: inflation must be a finite length >= 0, got {inflation}")
+    outline = np.asarray(vertices, np.float64) - [0.0, 0.0, inflation]
+    if top is not None:
+        top = np.asarray(top, np.float64)
+        if top.shape != (3,) or not np.isfinite(top).all():
+            raise ValueError(f"check_top_in_masks: top must be 3 finite numbers, got {top}")
+        outline = np.vstack([outline, top])
+    rises = top_rises(outline, masks, poses, matrix)
     if not rises:
         return {"views": 0}
     values = np.array(list(rises.values()))

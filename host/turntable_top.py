@@ -183,7 +183,9 @@ def plant_top(hull, masks: dict, poses: dict, matrix, options, traits: dict, qua
             traits["height_above_rim_m"] += placed.extension_m
     doubt = top_doubt(placed, options.plant_tolerated_misses)
     quality += _placed_top_problems(placed, doubt, traits["height_above_turntable_m"], options.top)
-    checked = check_top_in_masks(outline, masks, poses, matrix, quality)
+    # the masks against the reported top: the hull's own (inflation off) or the placed apex
+    apex = placed.apex if placed.apex is not None and placed.supported else None
+    checked = check_top_in_masks(outline, masks, poses, matrix, quality, inflation=voxel, top=apex)
     summary = {
         "beyond_views": top["beyond_views"],
         "mask_rise_mm": round(top["mask_rise_z"] * 1e3, 2),

@@ -176,3 +176,43 @@ def test_masks_reaching_above_the_hulls_top_flag_a_carved_top():
     carved = check_top_in_masks(hull, taller, poses, camera.K, quality)
     assert carved["views_over_goal"] == 4 and 6.0 < carved["max_rise_mm"] < 10.0, carved
     assert len(quality) == 1 and "the hull carved the plant's top" in quality[0]
+
+
+def test_the_top_check_reads_the_masks_against_the_hulls_own_top_not_its_inflated_surface():
+    """The plant's hull is meshed a voxel (2 mm) outside itself: against that surface a top 4 mm
+    low read 2 mm and passed; the inflation is taken off (and a placed top counts as the top)."""
+    from host.turntable_plant_checks import check_top_in_masks
+
+    camera = PinholeCamera.from_fov(1280, 720, 1000.0)
+    pose = varied_camera_for("potted_plant", 45)[1]
+    poses = {}
+    for k in range(8):
+        turn = np.eye(4)
+        turn[:3, :3] = rotation_z(45.0 * k)
+        poses[f"v{k}"] = pose @ turn
+    hull = _box_points(0.20)
+    inflated = hull + [0.0, 0.0, 0.002]
+    taller = {n: _silhouette(_box_points(0.204) if k % 2 else hull, p, camera.K)
+              for k, (n, p) in enumerate(poses.items())}  # fmt: skip
+    quality: list[str] = []
+    as_before = check_top_in_masks(inflated, taller, poses, camera.K, quality)
+    assert quality == [] and as_before["max_rise_mm"] < 2.5, as_before  # 2 mm hidden
+    low = check_top_in_masks(inflated, taller, poses, camera.K, quality, inflation=0.002)
+    assert low["views_over_goal"] == 4 and 3.5 < low["max_rise_mm"] < 5.0, low
+    assert len(quality) == 1 and "the hull carved the plant's top" in quality[0]
+    same = {n: _silhouette(hull, p, camera.K) for n, p in poses.items()}
+    quality.clear()
+    good = check_top_in_masks(inflated, same, poses, camera.K, quality, inflation=0.002, top=[0.0, 0.0, 0.1])
+    assert quality == [] and good["max_rise_mm"] < 1.0, good
+
+
+@pytest.mark.parametrize(
+    ("inflation", "top", "message"),
+    [(float("nan"), None, "inflation must be"), (-0.001, None, "inflation must be"),
+     (0.002, [0.0, np.inf, 0.2], "top must be 3 finite"), (0.002, [0.0, 0.2], "top must be 3 finite")],
+)  # fmt: skip
+def test_the_top_check_refuses_a_bad_inflation_or_top(inflation, top, message):
+    from host.turntable_plant_checks import check_top_in_masks
+
+    with pytest.raises(ValueError, match=message):
+        check_top_in_masks(_box_points(0.2), {}, {}, np.eye(3), [], inflation=inflation, top=top)

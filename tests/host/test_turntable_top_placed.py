@@ -46,6 +46,10 @@ def test_a_pointed_top_the_hull_carved_is_placed_by_the_silhouettes(plant):
     rise = traits["height_above_turntable_m"] - strict
     assert traits["height_above_rim_m"] == pytest.approx(strict - 0.1 + rise)
     assert found["top"]["placed_top_mm"] == pytest.approx(traits["height_above_turntable_m"] * 1e3, abs=0.01)
+    # the masks against the placed top (not the hull's, 1.07 mm lower): no higher in most views (in
+    # one, another leaf's carved tip outreaches it by 1.95 mm)
+    checked = found["top_in_masks"]
+    assert checked["median_rise_mm"] < 0.5 and checked["views_over_goal"] == 0, checked
 
 
 def test_place_tip_refuses_what_is_no_point_or_direction(plant):
