@@ -196,6 +196,7 @@ def _top_figures(summary: dict | None) -> dict:
         "top_mm": top.get("placed_top_mm"),
         "placed": top.get("placed"),
         "top_doubt_mm": top.get("doubt_mm"),
+        "top_in_masks": (summary or {}).get("top_in_masks"),
     }
 
 
@@ -261,6 +262,7 @@ def _poseless_figures(summary: dict | None) -> dict:
         "rig_within_2px": adjusted.get("within_2px_after"),
         "rig_rms_px": adjusted.get("rms_after_px"),
         "refuted_share": dropped.get("refuted_share"),
+        "top_in_masks": summary.get("top_in_masks"),
     }
 
 
