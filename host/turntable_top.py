@@ -183,7 +183,9 @@ def plant_top(hull, masks: dict, poses: dict, matrix, options, traits: dict, qua
             traits["height_above_rim_m"] += placed.extension_m
     doubt = top_doubt(placed, options.plant_tolerated_misses)
     quality += _placed_top_problems(placed, doubt, traits["height_above_turntable_m"], options.top)
-    checked = check_top_in_masks(outline, masks, poses, matrix, quality)
+    # the masks against the reported top: the hull's own (inflation off) or the placed apex
+    apex = placed.apex if placed.apex is not None and placed.supported else None
+    checked = check_top_in_masks(outline, masks, poses, matrix, quality, inflation=voxel, top=apex)
     summary = {
         "beyond_views": top["beyond_views"],
         "mask_rise_mm": round(top["mask_rise_z"] * 1e3, 2),
@@ -224,9 +226,12 @@ def top_doubt(placed, tolerated_misses: int) -> float | None:
     own (its views' scatter and the half pixel), or, for a top the views do not pin to one apex (a
     flat or round top: each view's highest pixel is another point of it; the hull's height kept), how
     far the masks reach above the hull's top in the view that no ``tolerated_misses`` others outreach,
-    plus the half pixel; None when too few views measure it."""
+    plus the half pixel; None when too few views measure it or it may run out of the frame
+    (host.turntable_width._check_cut_views)."""
     if placed.supported:
         return placed.doubt_m
+    if placed.cut_short > tolerated_misses:
+        return None
     if placed.beyond and len(placed.reaches_m) > tolerated_misses:
         reach = sorted(placed.reaches_m)[-(tolerated_misses + 1)]
         return reach + 0.5 * float(np.mean(placed.footprints_m))
