@@ -432,14 +432,15 @@ def _bare_table(images, scene_masks, poses, matrix, table: TableTop | None, poin
 
 def _object_geometry(sparse_points: np.ndarray, table: TableTop | None, posed: bool, plant: bool = False):
     """(object points, the box the object can be in, the box of its points above the table).
-    ``plant``: a posed plant's box reaches up to its points trimmed by their neighbours, not by
-    their rank (host.plant_points)."""
+    ``plant``: a plant's box reaches up to its points trimmed by their neighbours, not by their rank
+    (host.plant_points), posed or on a pose-less table fitted with the rig (pose-less seed 3201: the
+    two top leaves were the highest 2 % of the points, the box stopped under them, height -36 mm)."""
     from host.plant_points import plant_points
 
     bounding_table = table if table is not None and table.bounds else None
     points = object_points(sparse_points, bounding_table)
     box = object_box(points, bounding_table)
-    if plant and posed and bounding_table is not None:  # only the box's top: a wider box would hide
+    if plant and bounding_table is not None:  # only the box's top: a wider box would hide
         # the table's ring from the colour seeds (seeds 3044-3063: 9 pots lost in a table kept)
         box[1][2] = max(
             box[1][2], object_box(plant_points(sparse_points, bounding_table), bounding_table)[1][2]
