@@ -48,6 +48,16 @@ MAX_FOOT_GAP_SLICES = 3  # the wall starts this many slices above the lowest one
 LIP_SLICES = 3
 MAX_LIP_WIDENING = 0.1
 START_CANDIDATES = 8  # the wall is walked from each of the lowest round slices
+# the cone over the opening is read on its straight part, not on the two slices just above the wall:
+# near the rim every view bounds it almost alike and the hull is the least of their pixel-quantised
+# outlines, inside the true cone (the simulator's true masks and poses, seed 3172, 0.67 mm pixels:
+# 0.46 mm inside at the rim, 0.29 at 2 mm above it, 0.17 at 4, 0.01 at 6; half that at twice the
+# resolution). Read just above the wall the rim came 0.21 mm low there (3209: 0.17; posed plants'
+# height above the rim leant +0.2 to +0.5 mm on 15/15 fresh seeds); on the straight part -0.03 and
+# -0.06 mm. Higher up the cone bends with the views' polygon (its slope 2.14 -> 2.26 per mm on 3172)
+CONE_SLICES = 5  # slices above the wall the cone may be read on
+CONE_START = 2  # the top ones of them start its line ...
+CONE_TOLERANCE = 0.05  # ... and each lower slice within this share of the spacing of it extends it
 
 
 @dataclass(frozen=True)
@@ -208,8 +218,9 @@ def _walk_wall(rows: list[SliceCircle | None], start: int, spacing: float) -> tu
 
 
 def _rim_height(rows, wall: list[int], above: int, coeffs: np.ndarray, spacing: float) -> tuple[float, float]:
-    """(rim height, narrowing): where the wall's line meets the line through the two slices above
-    it (the cone over the opening), within a slice of the wall's top; the narrowing is how much
+    """(rim height, narrowing): where the wall's line meets the cone over the opening (its straight
+    part, ``_cone_past_rounding``; else the line through the two slices above the wall), within a
+    slice of the wall's top; the narrowing, read on those two slices, is how much
     faster that cone loses radius per unit of height than the wall gains it (~1/tan of the camera's
     elevation over the rim; 0 when the slices above do not narrow: leaves on the rim)."""
     top = rows[wall[-1]]
@@ -221,9 +232,38 @@ def _rim_height(rows, wall: list[int], above: int, coeffs: np.ndarray, spacing: 
     narrowing = float(coeffs[0] - slope)
     if narrowing <= 0 or nxt.radius >= np.polyval(coeffs, nxt.z):
         return top.z + 0.5 * spacing, max(narrowing, 0.0)
-    # wall: r = a z + b; cone: r = nxt.radius + slope (z - nxt.z)
-    z = (nxt.radius - slope * nxt.z - coeffs[1]) / narrowing
+    cone = _cone_past_rounding(rows, above, spacing)
+    if cone is not None and coeffs[0] - cone[0] > 0:
+        slope, offset = cone
+    else:  # the cone: r = nxt.radius + slope (z - nxt.z)
+        offset = nxt.radius - slope * nxt.z
+    # wall: r = a z + b
+    z = (offset - coeffs[1]) / (coeffs[0] - slope)
     return float(np.clip(z, top.z - spacing, nxt.z)), narrowing
+
+
+def _cone_past_rounding(rows, above: int, spacing: float) -> np.ndarray | None:
+    """(slope, offset) of the cone over the opening on its straight part: of the up to ``CONE_SLICES``
+    narrowing slices from the first above the wall, the top ``CONE_START`` and, downwards, each next
+    one within ``CONE_TOLERANCE`` (of the spacing) of the line through those above it. None when no
+    such line is found (too few slices: leaves, the stem)."""
+    cone = []
+    for k in range(above, min(above + CONE_SLICES, len(rows))):
+        row = rows[k]
+        if not _is_wall(row, spacing) or (cone and row.radius >= cone[-1].radius):
+            break
+        cone.append(row)
+    if len(cone) < CONE_START:
+        return None
+    z, r = np.array([row.z for row in cone]), np.array([row.radius for row in cone])
+    first = len(cone) - CONE_START
+    fit = np.polyfit(z[first:], r[first:], 1)
+    if np.max(np.abs(np.polyval(fit, z[first:]) - r[first:])) > CONE_TOLERANCE * spacing:
+        return None  # the top slices are no line
+    while first > 0 and abs(np.polyval(fit, z[first - 1]) - r[first - 1]) <= CONE_TOLERANCE * spacing:
+        first -= 1
+        fit = np.polyfit(z[first:], r[first:], 1)
+    return fit
 
 
 def _narrowing_past_lip(rows, above: int, coeffs: np.ndarray) -> float:
