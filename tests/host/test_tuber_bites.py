@@ -46,12 +46,17 @@ def _scene_masks(masks: dict) -> dict:
     return {name: table | mask for name, mask in masks.items()}
 
 
-@pytest.fixture(scope="module")
-def sphere():
+def sphere_views() -> tuple[dict, dict]:
+    """(poses, true masks) of the test sphere on its ring of views."""
     vertices, faces = _mesh()
     poses = _poses()
     masks = {n: mesh_silhouette(vertices, faces, p, MATRIX, SHAPE) for n, p in poses.items()}
     return poses, masks
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    return sphere_views()
 
 
 def _bitten(mask: np.ndarray, radius_px: int = 12) -> np.ndarray:

@@ -11,9 +11,8 @@ import numpy as np
 import pytest
 
 from host.tuber_bites import growth_held_share, judge_deep_growth
-from host.turntable_checks import mesh_silhouette
 from host.turntable_masks import _grow_and_check
-from tests.host.test_tuber_bites import MATRIX, SHAPE, _bitten, _mesh, _poses, _surface_points
+from tests.host.test_tuber_bites import MATRIX, SHAPE, _bitten, _surface_points, sphere_views
 
 DEEP = "masks: a mask had to grow 12 px to hold the object's sparse points (> 6 px): the colours ..."
 OTHER = "silhouettes: something else"
@@ -21,10 +20,7 @@ OTHER = "silhouettes: something else"
 
 @pytest.fixture(scope="module")
 def sphere():
-    vertices, faces = _mesh()
-    poses = _poses()
-    masks = {n: mesh_silhouette(vertices, faces, p, MATRIX, SHAPE) for n, p in poses.items()}
-    return poses, masks
+    return sphere_views()
 
 
 def _report(grown: dict) -> SimpleNamespace:

@@ -9,20 +9,14 @@ import pytest
 
 from host.tuber_bites import fill_bites
 from host.tuber_mask_cuts import mend_convex_cuts, moved_to_edge
-from host.turntable_checks import mesh_silhouette
-from tests.host.test_tuber_bites import MATRIX, SHAPE, _poses, _scene_masks, _surface_points
+from tests.host.test_tuber_bites import MATRIX, SHAPE, _scene_masks, _surface_points, sphere_views
 
 TABLE, SKIN, SHADE = 100, 200, 30  # the shaded side is darker than the table, with an edge against it
 
 
 @pytest.fixture(scope="module")
 def sphere():
-    from tests.host.test_tuber_bites import _mesh
-
-    vertices, faces = _mesh()
-    poses = _poses()
-    masks = {n: mesh_silhouette(vertices, faces, p, MATRIX, SHAPE) for n, p in poses.items()}
-    return poses, masks
+    return sphere_views()
 
 
 def _cut(mask: np.ndarray, depth_px: int = 12) -> tuple[np.ndarray, np.ndarray]:

@@ -154,11 +154,8 @@ def _silhouette(points, pose, matrix, shape=(720, 1280)) -> np.ndarray:
     return mask > 0
 
 
-def test_masks_reaching_above_the_hulls_top_flag_a_carved_top():
-    """Fresh seed 3096: the hull's top 7.6 mm under the plant's (a thin top leaf carved by some
-    views), every other check passed."""
-    from host.turntable_plant_checks import check_top_in_masks
-
+def _ring_of_views() -> tuple[PinholeCamera, dict]:
+    """A light-box camera and its eight views 45 deg apart round the potted plant."""
     camera = PinholeCamera.from_fov(1280, 720, 1000.0)
     pose = varied_camera_for("potted_plant", 45)[1]
     poses = {}
@@ -166,6 +163,15 @@ def test_masks_reaching_above_the_hulls_top_flag_a_carved_top():
         turn = np.eye(4)
         turn[:3, :3] = rotation_z(45.0 * k)
         poses[f"v{k}"] = pose @ turn
+    return camera, poses
+
+
+def test_masks_reaching_above_the_hulls_top_flag_a_carved_top():
+    """Fresh seed 3096: the hull's top 7.6 mm under the plant's (a thin top leaf carved by some
+    views), every other check passed."""
+    from host.turntable_plant_checks import check_top_in_masks
+
+    camera, poses = _ring_of_views()
     hull = _box_points(0.20)
     quality: list[str] = []
     same = {n: _silhouette(hull, p, camera.K) for n, p in poses.items()}
@@ -183,13 +189,7 @@ def test_the_top_check_reads_the_masks_against_the_hulls_own_top_not_its_inflate
     low read 2 mm and passed; the inflation is taken off (and a placed top counts as the top)."""
     from host.turntable_plant_checks import check_top_in_masks
 
-    camera = PinholeCamera.from_fov(1280, 720, 1000.0)
-    pose = varied_camera_for("potted_plant", 45)[1]
-    poses = {}
-    for k in range(8):
-        turn = np.eye(4)
-        turn[:3, :3] = rotation_z(45.0 * k)
-        poses[f"v{k}"] = pose @ turn
+    camera, poses = _ring_of_views()
     hull = _box_points(0.20)
     inflated = hull + [0.0, 0.0, 0.002]
     taller = {n: _silhouette(_box_points(0.204) if k % 2 else hull, p, camera.K)
