@@ -49,9 +49,7 @@ def mend_bitten_masks(
     images, masks, scene_masks, poses, matrix, points, floor_z: float = 0.0, voxel_m: float = 0.00125
 ) -> dict:
     """``fill_bites`` over PASSES, in place on ``masks``, then the lower outline of every view it
-    changed snapped to the image's edge again, then the cuts along a convex stretch of the outline
-    moved out to the edge (host.tuber_mask_cuts); returns the report's summary."""
-    from host.tuber_mask_cuts import mend_convex_cuts
+    changed snapped to the image's edge again; returns the report's summary."""
     from host.turntable_masks import snap_lower_outline
 
     mended, report = fill_bites(
@@ -65,11 +63,7 @@ def mend_bitten_masks(
         mended[name], added = snap_lower_outline(images[name], mended[name], scene_masks[name])
         snapped += added
     masks.update(mended)
-    cuts = mend_convex_cuts(
-        images, masks, scene_masks, poses, matrix, points, floor_z=floor_z, voxel_m=voxel_m
-    )
-    cuts["changed"] = len(cuts["changed"])
-    return {**report.summary(), "snapped_px": snapped, "cuts": cuts}
+    return {**report.summary(), "snapped_px": snapped}
 
 
 def judge_deep_growth(report, masks, poses, matrix, points, floor_z: float = 0.0, voxel_m: float = 0.00125):
