@@ -205,6 +205,8 @@ def check_top_in_masks(
     of the views. ``vertices`` is the hull's surface ``inflation`` outside the hull (taken off: the
     masks are compared with the hull's own top, as its height is), ``top`` (a point, or None) the top
     the silhouettes placed above it (host.turntable_top: the posed plant's height)."""
+    if isinstance(inflation, bool) or not isinstance(inflation, (int, float, np.integer, np.floating)):
+        raise ValueError(f"check_top_in_masks: inflation must be a number (metres), got {inflation!r}")
     inflation = float(inflation)
     if not np.isfinite(inflation) or inflation < 0:
         raise ValueError(f"check_top_in_masks: inflation must be a finite length >= 0, got {inflation}")

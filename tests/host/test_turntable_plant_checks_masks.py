@@ -209,6 +209,7 @@ def test_the_top_check_reads_the_masks_against_the_hulls_own_top_not_its_inflate
 @pytest.mark.parametrize(
     ("inflation", "top", "message"),
     [(float("nan"), None, "inflation must be"), (-0.001, None, "inflation must be"),
+     ("0.002", None, "inflation must be a number"), (True, None, "inflation must be a number"),
      (0.002, [0.0, np.inf, 0.2], "top must be 3 finite"), (0.002, [0.0, 0.2], "top must be 3 finite")],
 )  # fmt: skip
 def test_the_top_check_refuses_a_bad_inflation_or_top(inflation, top, message):
